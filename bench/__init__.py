@@ -1,0 +1,1 @@
+"""Test automation: start the nodes, record the bus, score a log, report and plot (``etc-bench``)."""

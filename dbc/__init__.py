@@ -1,0 +1,76 @@
+"""The bus contract: ``etc.dbc``, a strict loader, the message names and the frame codec.
+
+Everything that passes between the ECU and the plant is a frame of this database.
+``ecu`` and ``plant`` both depend on this package and never on each other.
+
+>>> db = load()
+>>> db.get_message_by_name(TPS).frame_id
+176
+>>> bitrate(db)
+1000000
+"""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+
+import cantools
+import cantools.database
+
+#: The DBC shipped with the package.
+DBC_PATH = Path(str(resources.files(__package__).joinpath("etc.dbc")))
+
+# Message names (the roles the nodes and the bench look up).
+MOTOR_CMD = "ETC_MOTOR_CMD"
+TPS = "ETC_TPS"
+PEDAL = "ETC_PEDAL"
+SUPPLY = "ETC_SUPPLY"
+STATUS = "ETC_ECU_STATUS"
+TRUTH = "ETC_PLANT_TRUTH"
+
+REQUIRED_MESSAGES = (MOTOR_CMD, TPS, PEDAL, SUPPLY, STATUS, TRUTH)
+
+
+class DbcError(Exception):
+    """A DBC file that is missing, malformed, or lacks what the nodes need (one-line message)."""
+
+
+def load(path: str | Path | None = None) -> cantools.database.can.Database:
+    """Load a DBC with cantools in strict mode and check it holds the ETC messages.
+
+    Raises :class:`DbcError` with a one-line reason for a missing or malformed file.
+    """
+    path = Path(path) if path is not None else DBC_PATH
+    try:
+        db = cantools.database.load_file(str(path), database_format="dbc", strict=True)
+    except FileNotFoundError:
+        raise DbcError(f"DBC file not found: {path}") from None
+    except OSError as exc:
+        raise DbcError(f"cannot read DBC file {path}: {exc.strerror or exc}") from None
+    except Exception as exc:  # cantools raises several parser error types
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise DbcError(f"malformed DBC file {path}: {first}") from None
+    names = {m.name for m in db.messages}
+    missing = [n for n in REQUIRED_MESSAGES if n not in names]
+    if missing:
+        raise DbcError(f"DBC file {path} lacks message(s): {', '.join(missing)}")
+    if bitrate(db) is None:
+        raise DbcError(f"DBC file {path} declares no bitrate (BA_ \"Baudrate\")")
+    return db
+
+
+def bitrate(db: cantools.database.can.Database) -> int | None:
+    """The bitrate the DBC declares (its ``Baudrate`` attribute), in bit/s."""
+    for bus in db.buses:
+        if bus.baudrate:
+            return int(bus.baudrate)
+    return None
+
+
+from dbc.codec import Codec, FrameError  # noqa: E402  (re-exported)
+
+__all__ = [
+    "DBC_PATH", "MOTOR_CMD", "TPS", "PEDAL", "SUPPLY", "STATUS", "TRUTH", "REQUIRED_MESSAGES",
+    "DbcError", "load", "bitrate", "Codec", "FrameError",
+]

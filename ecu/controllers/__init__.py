@@ -1,0 +1,1 @@
+"""The controllers the ECU can run, selected by name."""
