@@ -1,1 +1,20 @@
-"""The controllers the ECU can run, selected by name."""
+"""The controllers the ECU can run, selected by name (``ecu --controller NAME``)."""
+
+from __future__ import annotations
+
+from ecu.calibration import Calibration
+from ecu.controllers.base import Controller
+from ecu.controllers.pid import PidController
+
+CONTROLLERS: dict[str, type[Controller]] = {
+    PidController.name: PidController,
+}
+
+
+def make(name: str, cal: Calibration, dt: float) -> Controller:
+    """Instantiate the controller ``name`` from the calibration (ValueError for an unknown name)."""
+    try:
+        cls = CONTROLLERS[name]
+    except KeyError:
+        raise ValueError(f"unknown controller {name!r} (choose from {', '.join(CONTROLLERS)})") from None
+    return cls(cal, dt)

@@ -1,0 +1,126 @@
+"""``etc-bench``: run the ECU and the plant over a bus, record it, score the log.
+
+    etc-bench                          # run the default experiment
+    etc-bench run --controller pid --scenario step
+    etc-bench analyze results/pid-step-seed0.blf
+    etc-bench busload                  # bus load of the DBC schedule
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import dbc
+from dbc.bus import UsageError, add_bus_arguments, run_main
+from dbc.busload import format_schedule, schedule_load
+
+PROG = "etc-bench"
+
+
+def _bus_args(args: argparse.Namespace) -> list[str] | None:
+    """Explicit bus arguments to pass to the nodes, or None for a fresh udp_multicast group."""
+    out: list[str] = []
+    for key, flag in (("interface", "-i"), ("channel", "-c"), ("bitrate", "-b"), ("port", "--port")):
+        if key in args and getattr(args, key) is not None:
+            out += [flag, str(getattr(args, key))]
+    if "bus_kwargs" in args and args.bus_kwargs:
+        out += ["--bus-kwargs", *(f"{k}={v}" for k, v in args.bus_kwargs.items())]
+    return out or None
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from bench import runner
+    from bench.logs import read_log
+    from bench.metrics import max_error, rms_error, scoring_start
+
+    spec = runner.RunSpec(controller=args.controller, scenario=args.scenario, seed=args.seed,
+                          noise=args.noise, noise_level_deg=args.noise_level, mode=args.mode,
+                          duration_s=args.duration, plant_set=args.plant_set, ecu_set=args.ecu_set,
+                          bus_args=_bus_args(args))
+    print(f"{PROG}: running {spec.controller} on {spec.scenario} ({spec.mode}, seed {spec.seed}, "
+          f"noise {spec.noise} {spec.noise_level_deg:g} deg RMS)", file=sys.stderr)
+    result = runner.run(spec, args.out)
+    run = read_log(result.log)
+    if len(run) == 0:
+        raise UsageError(f"{result.log}: no control steps recorded")
+    t0 = scoring_start(run.t, run.target_deg)
+    sel = run.t >= t0
+    eps = run.error_deg[sel]
+    raw = (run.raw_deg - run.true_deg)[sel]
+    print(f"{'controller':<12} {'scenario':<10} {'MAX deg':>8} {'RMS deg':>8} {'raw RMS':>8} {'steps':>6} {'wall s':>7}")
+    print(f"{spec.controller:<12} {run_label(spec.scenario):<10} {max_error(eps):>8.4f} {rms_error(eps):>8.4f} "
+          f"{rms_error(raw[~_isnan(raw)]):>8.4f} {len(run):>6} {result.wall_s:>7.2f}")
+    print(f"log: {result.log}   ({result.plant_report.removeprefix('plant: ')})")
+    return 0
+
+
+def _isnan(a):
+    import numpy as np
+    return np.isnan(a)
+
+
+def run_label(scenario: str) -> str:
+    from pathlib import Path
+    return Path(scenario).stem
+
+
+def cmd_analyze(args: argparse.Namespace) -> int:
+    from bench.logs import read_log
+    from bench.metrics import max_error, rms_error, scoring_start
+
+    run = read_log(args.log)
+    if len(run) == 0:
+        raise UsageError(f"{args.log}: no control steps in this log (no {dbc.STATUS} frames after a {dbc.TRUTH} frame)")
+    t0 = args.start if args.start is not None else scoring_start(run.t, run.target_deg)
+    sel = run.t >= t0
+    eps = run.error_deg[sel]
+    print(f"{args.log}: {len(run)} steps ({run.t[-1] - run.t[0] + 1e-3:.3f} s), scored from {t0:.3f} s")
+    print(f"MAX {max_error(eps):.4f} deg   RMS {rms_error(eps):.4f} deg")
+    if run.bad_frames:
+        print("rejected frames: " + ", ".join(f"{k} {v}" for k, v in sorted(run.bad_frames.items())))
+    return 0
+
+
+def cmd_busload(args: argparse.Namespace) -> int:
+    rows, rate = schedule_load(dbc.load(args.dbc))
+    print(format_schedule(rows, rate))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description="ETC bench: ECU and plant over a CAN bus, scored from the bus log.")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    r = sub.add_parser("run", help="run one controller on one scenario over the bus and score it")
+    r.add_argument("--controller", default="pid")
+    r.add_argument("--scenario", default="step", help="step, test1, test2 or a .csv pedal replay")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--noise", default="bimodal")
+    r.add_argument("--noise-level", type=float, default=1.0, metavar="DEG")
+    r.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"))
+    r.add_argument("--duration", type=float, default=None, metavar="S")
+    r.add_argument("--plant-set", action="append", default=[], metavar="NAME=VALUE")
+    r.add_argument("--ecu-set", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    r.add_argument("--out", default="results", metavar="DIR")
+    add_bus_arguments(r)
+    r.set_defaults(func=cmd_run)
+
+    a = sub.add_parser("analyze", help="score a recorded log (.blf, .asc, candump .log)")
+    a.add_argument("log")
+    a.add_argument("--start", type=float, default=None, metavar="S",
+                   help="score from S seconds (default: from the first move of the target)")
+    a.set_defaults(func=cmd_analyze)
+
+    b = sub.add_parser("busload", help="bus load of the DBC's cyclic schedule (worst-case bit stuffing)")
+    b.add_argument("--dbc", default=None, metavar="FILE")
+    b.set_defaults(func=cmd_busload)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        args = parser.parse_args(["run", *(argv or sys.argv[1:])])
+    return run_main(PROG, lambda: args.func(args))

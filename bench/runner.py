@@ -1,0 +1,100 @@
+"""Run the ECU and the plant as two OS processes over a real python-can bus, and record it.
+
+Each run gets its own udp_multicast group and port (``dbc.bus.fresh_udp_group``, hop_limit=0,
+so nothing leaves the host and concurrent runs never cross-talk) unless explicit bus arguments
+are given (e.g. ``-i socketcan -c vcan0``). The plant records the bus (``plant --log``); the ECU
+is stopped with SIGTERM once the plant has finished.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from dbc.bus import UsageError, fresh_udp_group
+
+
+@dataclass
+class RunSpec:
+    controller: str = "pid"
+    scenario: str = "step"
+    seed: int = 0
+    noise: str = "bimodal"
+    noise_level_deg: float = 1.0
+    mode: str = "lockstep"
+    duration_s: float | None = None
+    plant_set: list[str] = field(default_factory=list)
+    ecu_set: list[str] = field(default_factory=list)
+    bus_args: list[str] | None = None      # None: a fresh udp_multicast group for this run
+
+    @property
+    def label(self) -> str:
+        return f"{self.controller}-{Path(self.scenario).stem}-seed{self.seed}"
+
+
+@dataclass
+class RunResult:
+    spec: RunSpec
+    log: Path
+    wall_s: float
+    plant_report: str
+    ecu_report: str
+
+
+class RunError(UsageError):
+    """A node failed (its one-line error is the message)."""
+
+
+def _last_line(text: str) -> str:
+    lines = [ln for ln in text.strip().splitlines() if ln.strip()]
+    return lines[-1] if lines else ""
+
+
+def run(spec: RunSpec, out_dir: str | Path, timeout_s: float = 600.0) -> RunResult:
+    """Run one scenario over the bus; returns where the log is. Raises RunError if a node fails."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    log = out_dir / f"{spec.label}.blf"
+    if spec.bus_args is None:
+        group, port = fresh_udp_group()
+        bus_args = ["-i", "udp_multicast", "-c", group, "--port", str(port)]
+    else:
+        bus_args = list(spec.bus_args)
+    py = [sys.executable, "-m"]
+    ecu_cmd = py + ["ecu", *bus_args, "--controller", spec.controller, "--peer-timeout", "30"]
+    for item in spec.ecu_set:
+        ecu_cmd += ["--set", item]
+    plant_cmd = py + ["plant", *bus_args, "--scenario", spec.scenario, "--mode", spec.mode,
+                      "--seed", str(spec.seed), "--noise", spec.noise,
+                      "--noise-level", str(spec.noise_level_deg), "--log", str(log)]
+    if spec.duration_s is not None:
+        plant_cmd += ["--duration", str(spec.duration_s)]
+    for item in spec.plant_set:
+        plant_cmd += ["--set", item]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    start = time.perf_counter()
+    ecu = subprocess.Popen(ecu_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        plant = subprocess.run(plant_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                               env=env, timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        raise RunError(f"{spec.label}: the plant did not finish within {timeout_s:g} s") from None
+    finally:
+        if ecu.poll() is None:
+            ecu.send_signal(signal.SIGTERM)
+        try:
+            _, ecu_err = ecu.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            ecu.kill()
+            _, ecu_err = ecu.communicate()
+    wall = time.perf_counter() - start
+    if plant.returncode != 0:
+        ecu_hint = _last_line(ecu_err) if ecu.returncode not in (0, -signal.SIGTERM) else ""
+        raise RunError(f"{spec.label}: {_last_line(plant.stderr) or 'plant failed'}"
+                       + (f" [{ecu_hint}]" if ecu_hint else ""))
+    return RunResult(spec, log, wall, _last_line(plant.stderr), _last_line(ecu_err))

@@ -1,0 +1,79 @@
+"""The ECU's calibration: one TOML file (``ecu/calibration.toml`` by default) plus overrides.
+
+A calibration is a mapping ``section -> {key: value}``. Overrides come from the command line as
+``SECTION.KEY=VALUE`` and must name an existing key; the value is converted to that key's type.
+
+>>> cal = load(overrides={"pid.kp": "55"})
+>>> cal["pid"]["kp"], cal["model"]["n"]
+(55.0, 20.68)
+"""
+
+from __future__ import annotations
+
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Any, Mapping
+
+DEFAULT_PATH = Path(str(resources.files(__package__).joinpath("calibration.toml")))
+
+Calibration = dict[str, dict[str, Any]]
+
+
+class CalibrationError(ValueError):
+    """A calibration file or override that cannot be used (one-line message)."""
+
+
+def _convert(text: str, like: Any, name: str) -> Any:
+    if isinstance(like, bool):
+        low = text.strip().lower()
+        if low in ("1", "true", "yes", "on"):
+            return True
+        if low in ("0", "false", "no", "off"):
+            return False
+        raise CalibrationError(f"{name} expects true or false, got {text!r}")
+    if isinstance(like, (int, float)):
+        try:
+            return float(text)
+        except ValueError:
+            raise CalibrationError(f"{name} expects a number, got {text!r}") from None
+    if isinstance(like, list):
+        try:
+            return [float(v) for v in text.strip("[]").split(",") if v.strip()]
+        except ValueError:
+            raise CalibrationError(f"{name} expects a comma-separated list of numbers, got {text!r}") from None
+    return text
+
+
+def load(path: str | Path | None = None, overrides: Mapping[str, str] | None = None) -> Calibration:
+    """Read a calibration file and apply ``SECTION.KEY=VALUE`` overrides."""
+    path = Path(path) if path is not None else DEFAULT_PATH
+    try:
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+    except FileNotFoundError:
+        raise CalibrationError(f"calibration file not found: {path}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise CalibrationError(f"malformed calibration file {path}: {exc}") from None
+    except OSError as exc:
+        raise CalibrationError(f"cannot read calibration file {path}: {exc.strerror or exc}") from None
+    cal: Calibration = {}
+    for section, table in data.items():
+        if not isinstance(table, dict):
+            raise CalibrationError(f"{path}: top-level key {section!r} must be a [section]")
+        cal[section] = {k: (float(v) if isinstance(v, int) and not isinstance(v, bool) else v)
+                        for k, v in table.items()}
+    for name, text in (overrides or {}).items():
+        section, _, key = name.partition(".")
+        if section not in cal or key not in cal[section]:
+            valid = ", ".join(f"{s}.{k}" for s in cal for k in cal[s])
+            raise CalibrationError(f"unknown calibration key {name!r}; valid keys: {valid}")
+        cal[section][key] = _convert(text, cal[section][key], name)
+    return cal
+
+
+def section(cal: Calibration, name: str) -> dict[str, Any]:
+    try:
+        return cal[name]
+    except KeyError:
+        raise CalibrationError(f"the calibration has no [{name}] section") from None

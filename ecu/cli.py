@@ -1,0 +1,81 @@
+"""``ecu``: run the throttle ECU on a CAN bus.
+
+    ecu --controller pid                          # udp_multicast on this host (no root)
+    ecu -i socketcan -c vcan0 --controller pid    # SocketCAN
+    ecu -i pcan -c PCAN_USBBUS1 -b 1000000 ...    # a real adapter: same code
+
+Bus arguments are python-can's (see ``can.logger --help``); without any, python-can's config
+files and environment are consulted, then udp_multicast (hop_limit=0) is used.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+import dbc
+from dbc.bus import (BusError, Recorder, UsageError, add_bus_arguments, bus_config, describe,
+                     install_signal_handlers, open_bus, parse_assignments, run_main)
+from ecu import calibration
+from ecu.controllers import CONTROLLERS, make
+from ecu.node import EcuCore, EcuNode
+
+PROG = "ecu"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description="Electronic throttle ECU on a CAN bus: one control "
+                                "step and one motor command per ETC_TPS frame.")
+    p.add_argument("--controller", default="pid", metavar="NAME",
+                   help=f"control law: {', '.join(CONTROLLERS)} (default pid)")
+    p.add_argument("--dbc", default=None, metavar="FILE", help="bus database (default: the packaged etc.dbc)")
+    p.add_argument("--calibration", default=None, metavar="FILE",
+                   help="calibration TOML (default: the packaged ecu/calibration.toml)")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override one calibration value (repeatable), e.g. --set pid.kp=50")
+    p.add_argument("--log", default=None, metavar="FILE",
+                   help="record every frame on the bus, own transmissions included (.blf, .asc, .log)")
+    p.add_argument("--peer-timeout", type=float, default=None, metavar="S",
+                   help="exit with an error when no ETC_TPS frame arrives for S seconds (default: wait forever)")
+    p.add_argument("-v", "--verbose", action="store_true", help="log at INFO")
+    add_bus_arguments(p)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format=f"{PROG}: %(message)s")
+    return run_main(PROG, lambda: _run(args))
+
+
+def _run(args: argparse.Namespace) -> int:
+    install_signal_handlers()
+    db = dbc.load(args.dbc)
+    try:
+        cal = calibration.load(args.calibration, parse_assignments(args.set, "--set"))
+        core = EcuCore(dbc.Codec(db), cal, make(args.controller, cal, float(cal["actuator"]["control_period_s"])))
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    config = bus_config(args, default_bitrate=dbc.bitrate(db))
+    recorder = Recorder(args.log, channel=str(config.get("channel"))) if args.log else None
+    try:
+        bus = open_bus(config)
+    except BusError:
+        if recorder:
+            recorder.stop()
+        raise
+    print(f"{PROG}: controller {args.controller} on {describe(config)}", file=sys.stderr)
+    node = EcuNode(bus, core, recorder, args.peer_timeout)
+    try:
+        node.run()
+    finally:
+        bus.shutdown()
+        if recorder:
+            recorder.stop()
+        f = core.faults
+        print(f"{PROG}: {core.steps} control steps; faults: crc {f.checksum}, length {f.length}, "
+              f"unknown id {f.unknown_id}, sequence {f.sequence}, repeated {f.repeated}, tx {f.tx_error}",
+              file=sys.stderr)
+    return 0

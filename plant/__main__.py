@@ -1,0 +1,3 @@
+from plant.cli import main
+
+raise SystemExit(main())

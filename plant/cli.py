@@ -1,0 +1,102 @@
+"""``plant``: run the throttle body, its sensors and the pedal on a CAN bus.
+
+    plant --scenario step                                  # lockstep over udp_multicast
+    plant -i socketcan -c vcan0 --scenario test1 --mode realtime --log run.blf
+    plant --scenario pedal.csv --seed 7 --noise laplace --noise-level 0.8
+
+Bus arguments are python-can's (see ``can.logger --help``); without any, python-can's config
+files and environment are consulted, then udp_multicast (hop_limit=0) is used.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import sys
+
+import dbc
+from dbc.bus import (BusError, Recorder, UsageError, add_bus_arguments, bus_config, describe,
+                     install_signal_handlers, open_bus, parse_assignments, run_main)
+from plant import scenarios
+from plant.node import MODES, PlantNode, PlantSim
+from plant.noise import NOISE_MODELS
+from plant.params import ThrottleParams
+
+PROG = "plant"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description="Throttle body, sensors and pedal on a CAN bus.")
+    p.add_argument("--scenario", default="step", metavar="NAME",
+                   help=f"{', '.join(scenarios.SCENARIOS)}, or a .csv pedal replay (default step)")
+    p.add_argument("--mode", default="lockstep", choices=MODES,
+                   help="lockstep: advance when the ECU has answered (deterministic, default); "
+                        "realtime: send on the wall clock")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="simulated seconds (default: the scenario's length)")
+    p.add_argument("--seed", type=int, default=0, help="seed of all noise (default 0)")
+    p.add_argument("--noise", default="bimodal", metavar="MODEL",
+                   help=f"sensor noise model: {', '.join(NOISE_MODELS)} (default bimodal)")
+    p.add_argument("--noise-level", type=float, default=1.0, metavar="DEG",
+                   help="RMS of the sensor angle noise, degrees (default 1.0)")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="override a throttle-body parameter (repeatable), e.g. --set Fs=0.3 --set supply_V=13.5")
+    p.add_argument("--latency-ms", type=float, default=0.25, metavar="MS",
+                   help="lockstep: sensor-to-actuator delay of the loop (default 0.25 ms)")
+    p.add_argument("--peer-timeout", type=float, default=5.0, metavar="S",
+                   help="give up when the ECU has not answered for S seconds (default 5)")
+    p.add_argument("--log", default=None, metavar="FILE",
+                   help="record every frame on the bus, own transmissions included (.blf, .asc, .log)")
+    p.add_argument("--dbc", default=None, metavar="FILE", help="bus database (default: the packaged etc.dbc)")
+    p.add_argument("-v", "--verbose", action="store_true", help="log at INFO")
+    add_bus_arguments(p)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format=f"{PROG}: %(message)s")
+    return run_main(PROG, lambda: _run(args))
+
+
+def _run(args: argparse.Namespace) -> int:
+    install_signal_handlers()
+    db = dbc.load(args.dbc)
+    try:
+        scenario = scenarios.get(args.scenario)
+        if args.duration is not None:
+            if args.duration <= 0:
+                raise ValueError("--duration must be positive")
+            scenario = dataclasses.replace(scenario, duration_s=args.duration)
+        params = ThrottleParams().with_overrides(parse_assignments(args.set, "--set"))
+        sim = PlantSim(scenario, params, seed=args.seed, noise=args.noise, noise_rms_deg=args.noise_level)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    config = bus_config(args, default_bitrate=dbc.bitrate(db))
+    recorder = Recorder(args.log, channel=str(config.get("channel"))) if args.log else None
+    try:
+        bus = open_bus(config)
+    except BusError:
+        if recorder:
+            recorder.stop()
+        raise
+    node = PlantNode(bus, dbc.Codec(db), sim, args.mode, recorder, latency_s=args.latency_ms / 1e3,
+                     peer_timeout_s=args.peer_timeout)
+    print(f"{PROG}: {scenario.name} ({scenario.duration_s:g} s, {args.mode}) on {describe(config)}; "
+          f"noise {sim.noise.describe()}, seed {args.seed}", file=sys.stderr)
+    try:
+        node.run()
+    finally:
+        bus.shutdown()
+        if recorder:
+            recorder.stop()
+        sim_s = node.ticks * sim.dt
+        speed = sim_s / node.wall_s if node.wall_s > 0 else float("nan")
+        f = node.faults
+        print(f"{PROG}: {node.ticks} ticks, {sim_s:.3f} s simulated in {node.wall_s:.2f} s wall "
+              f"({speed:.2f}x real time); faults: crc {f.checksum}, sequence {f.sequence}, "
+              f"late {f.late_commands}, overruns {f.overruns}, tx {f.tx_error}"
+              + (f"; log {recorder.path} ({recorder.count} frames)" if recorder else ""), file=sys.stderr)
+    return 0

@@ -1,0 +1,265 @@
+"""The plant node: throttle body, sensors and pedal on a CAN bus, in one of two time modes.
+
+:class:`PlantSim` is the plant without a bus (pure, seeded): it samples the sensors at tick k
+and advances the throttle body under the motor command. :class:`PlantNode` puts it on a bus.
+
+Per tick k (period 1 ms, t_k = k dt), the plant sends, in this order:
+ETC_PLANT_TRUTH (true angle at t_k), ETC_PEDAL and ETC_SUPPLY (every 10th tick, their DBC
+cycle), then ETC_TPS, which triggers the ECU's control step. The ECU answers with
+ETC_ECU_STATUS and ETC_MOTOR_CMD.
+
+Time modes (DESIGN.md):
+
+``lockstep``
+    After sending tick k the plant waits for the motor command, then integrates [t_k, t_k+1]:
+    the previous command for ``latency_s`` (the sensor-to-actuator delay a real loop has:
+    transmission of two frames plus the ECU's computation, 0.25 ms by default), the new one
+    for the rest. A run is deterministic for a seed and runs as fast as the two processes can
+    exchange frames. Log timestamps are simulated time (the run's start on the wall clock plus
+    t_k; frames of the ECU at t_k + latency), so ``cantools plot`` and ``can.player`` see the
+    simulated time axis.
+``realtime``
+    The plant sends on the wall clock (absolute deadlines, no drift) and integrates the
+    dynamics in substeps, holding the last motor command (zero-order hold) and switching to a
+    new one at the moment it arrives, as a HIL bench does. Log timestamps are wall-clock.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+
+import can
+
+import dbc
+from dbc.bus import Recorder, UsageError
+from dbc.codec import AliveCounter, Codec, FrameError
+from plant.body import ThrottleBody
+from plant.noise import NoiseStream, make_noise, rng_for
+from plant.params import ThrottleParams
+from plant.scenarios import Scenario
+from plant.sensors import PedalSensor, TpsSensor
+
+log = logging.getLogger(__name__)
+
+MODES = ("lockstep", "realtime")
+
+
+@dataclass
+class PlantFaults:
+    checksum: int = 0
+    length: int = 0
+    sequence: int = 0
+    repeated: int = 0
+    late_commands: int = 0     # realtime: tick deadlines passed while no command had arrived
+    overruns: int = 0          # realtime: ticks sent later than one period after their deadline
+    tx_error: int = 0
+
+
+class PlantSim:
+    """Throttle body + sensors + pedal scenario, stepped tick by tick (no bus, no clock)."""
+
+    def __init__(self, scenario: Scenario, params: ThrottleParams, seed: int = 0,
+                 noise: str = "bimodal", noise_rms_deg: float = 1.0, dt: float = 1e-3):
+        self.scenario = scenario
+        self.params = params
+        self.seed = seed
+        self.dt = dt
+        self.noise = make_noise(noise, noise_rms_deg)
+        self.body = ThrottleBody(params)
+        self.tps = TpsSensor(NoiseStream(self.noise, rng_for(seed, "tps-common")),
+                             rng=rng_for(seed, "tps-electrical"))
+        self.pedal_sensor = PedalSensor(rng=rng_for(seed, "pedal"))
+        self.duty = 0.0
+        self.enable = False
+        self.pedal_every = 10
+
+    @property
+    def n_ticks(self) -> int:
+        return int(round(self.scenario.duration_s / self.dt))
+
+    def frames(self, k: int) -> list[tuple[str, dict]]:
+        """The frames the plant sends at tick k (sensors sampled at t_k), in sending order."""
+        body = self.body
+        angle = body.angle_deg
+        out = [(dbc.TRUTH, {"TrueAngle_deg": angle, "TrueVelocity_degps": math.degrees(body.velocity_rad_s)})]
+        if k % self.pedal_every == 0:
+            v1, v2 = self.pedal_sensor.read(self.scenario.pedal(k * self.dt))
+            out.append((dbc.PEDAL, {"APP1_Voltage": v1, "APP2_Voltage": v2}))
+            out.append((dbc.SUPPLY, {"SupplyVoltage_V": round(body.supply_V, 2)}))
+        v1, v2 = self.tps.read(angle)
+        out.append((dbc.TPS, {"TPS1_Voltage": v1, "TPS2_Voltage": v2}))
+        return out
+
+    def command(self, values: dict) -> None:
+        """Apply a decoded ETC_MOTOR_CMD from now on."""
+        self.enable = bool(values["MotorEnable"])
+        self.duty = values["DutyCycle_pct"] / 100.0 if self.enable else 0.0
+
+    def advance(self, duration_s: float) -> None:
+        if duration_s > 0.0:
+            self.body.advance(self.duty, duration_s, self.enable)
+
+
+class PlantNode:
+    """The plant on a python-can bus."""
+
+    def __init__(self, bus: can.BusABC, codec: Codec, sim: PlantSim, mode: str = "lockstep",
+                 recorder: Recorder | None = None, latency_s: float = 2.5e-4,
+                 peer_timeout_s: float = 5.0, handshake_interval_s: float = 0.2):
+        if mode not in MODES:
+            raise UsageError(f"unknown time mode {mode!r} (choose from {', '.join(MODES)})")
+        if not 0.0 <= latency_s < sim.dt:
+            raise UsageError(f"latency must be in [0, {sim.dt * 1e3:g}) ms")
+        self.bus, self.sim, self.mode, self.recorder = bus, sim, mode, recorder
+        self.latency_s = latency_s
+        self.peer_timeout_s = peer_timeout_s
+        self.handshake_interval_s = handshake_interval_s
+        self.codec = codec
+        self.faults = PlantFaults()
+        self._tx_counter = {n: 0 for n in (dbc.TRUTH, dbc.PEDAL, dbc.SUPPLY, dbc.TPS)}
+        self._own = {self.codec.spec(n).frame_id for n in self._tx_counter}
+        self._cmd_id = self.codec.spec(dbc.MOTOR_CMD).frame_id
+        self._cmd_alive = AliveCounter(max_delta=2)
+        self.ticks = 0
+        self.wall_s = 0.0
+        self._t_wall0 = time.time()
+        self._tx_error_reported = False
+
+    # -- frames --------------------------------------------------------------------------
+    def _encode(self, k: int) -> list[can.Message]:
+        out = []
+        for name, signals in self.sim.frames(k):
+            c = self._tx_counter[name]
+            self._tx_counter[name] = (c + 1) & 0xF
+            out.append(self.codec.frame(name, signals, c))
+        return out
+
+    def _send(self, frames: list[can.Message], stamp: float | None) -> None:
+        for msg in frames:
+            msg.timestamp = time.time() if stamp is None else stamp
+            try:
+                self.bus.send(msg)
+            except can.CanError as exc:
+                self.faults.tx_error += 1
+                if not self._tx_error_reported:
+                    log.error("send failed: %s (counted; further failures are counted silently)", exc)
+                    self._tx_error_reported = True
+                continue
+            if self.recorder:
+                self.recorder.record(msg)
+
+    def _take(self, msg: can.Message, stamp: float | None) -> dict | None:
+        """Log a received frame. Returns the signals of a motor command ({} for a rejected one),
+        None for any other frame."""
+        if msg.arbitration_id in self._own:
+            return None                       # our own frame echoed back (udp_multicast)
+        if stamp is not None:
+            msg.timestamp = stamp
+        if self.recorder:
+            self.recorder.record(msg)
+        if msg.arbitration_id != self._cmd_id or msg.is_error_frame:
+            return None
+        try:
+            spec, values = self.codec.decode(msg.arbitration_id, msg.data)
+        except FrameError as exc:
+            setattr(self.faults, exc.kind, getattr(self.faults, exc.kind, 0) + 1)
+            return {}                         # a command arrived, if a bad one: keep the last
+        status = self._cmd_alive.check(values[spec.counter_signal])
+        if status == AliveCounter.REPEATED:
+            self.faults.repeated += 1
+        elif status == AliveCounter.WRONG_SEQUENCE:
+            self.faults.sequence += 1
+        return values
+
+    # -- time modes ----------------------------------------------------------------------
+    def run(self) -> None:
+        start = time.perf_counter()
+        try:
+            if self.mode == "lockstep":
+                self._run_lockstep()
+            else:
+                self._run_realtime()
+        finally:
+            self.wall_s = time.perf_counter() - start
+
+    def _wait_command(self, timeout_s: float, stamp: float | None) -> dict | None:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0.0:
+                return None
+            msg = self.bus.recv(remaining)
+            if msg is not None:
+                cmd = self._take(msg, stamp)
+                if cmd is not None:
+                    return cmd
+
+    def _run_lockstep(self) -> None:
+        sim, dt, lat = self.sim, self.sim.dt, self.latency_s
+        t0 = self._t_wall0
+        frames = self._encode(0)
+        waited = 0.0
+        while True:                            # handshake: repeat tick 0 until the ECU answers
+            self._send(frames, t0)
+            cmd = self._wait_command(self.handshake_interval_s, t0 + lat)
+            if cmd is not None:
+                break
+            waited += self.handshake_interval_s
+            if waited >= self.peer_timeout_s:
+                raise UsageError(f"no {dbc.MOTOR_CMD} within {self.peer_timeout_s:g} s: "
+                                 "is the ECU running on this bus?")
+        for k in range(sim.n_ticks):
+            if k:
+                self._send(self._encode(k), t0 + k * dt)
+                cmd = self._wait_command(self.peer_timeout_s, t0 + k * dt + lat)
+                if cmd is None:
+                    raise UsageError(f"the ECU stopped answering at t = {k * dt:.3f} s "
+                                     f"(no {dbc.MOTOR_CMD} for {self.peer_timeout_s:g} s)")
+            # [t_k, t_k + latency] under the previous command, then the new one
+            sim.advance(lat)
+            if cmd:
+                sim.command(cmd)
+            sim.advance(dt - lat)
+            self.ticks = k + 1
+
+    def _run_realtime(self) -> None:
+        sim, dt = self.sim, self.sim.dt
+        spin_s = 3e-4                          # poll (instead of sleeping in select) this close to a deadline
+        clock = time.perf_counter
+        t_start = clock()
+        t_done = 0.0                           # simulated time integrated so far
+        got_command = True
+        for k in range(sim.n_ticks + 1):
+            deadline = t_start + k * dt
+            while True:                        # until the deadline: take commands as they arrive
+                now = clock()
+                remaining = deadline - now
+                if remaining <= 0.0:
+                    break
+                msg = self.bus.recv(remaining - spin_s if remaining > spin_s else 0.0)
+                if msg is None:
+                    continue
+                t_rx = clock() - t_start
+                if t_rx > t_done:              # hold the old command up to its arrival
+                    sim.advance(t_rx - t_done)
+                    t_done = t_rx
+                cmd = self._take(msg, None)
+                if cmd is not None:
+                    got_command = True
+                    if cmd:
+                        sim.command(cmd)
+            if k == sim.n_ticks:
+                break
+            if not got_command and k:
+                self.faults.late_commands += 1
+            if clock() - deadline > dt:
+                self.faults.overruns += 1
+            if k * dt > t_done:
+                sim.advance(k * dt - t_done)
+                t_done = k * dt
+            got_command = False
+            self._send(self._encode(k), None)
+            self.ticks = k + 1

@@ -1,0 +1,154 @@
+"""Pedal scenarios: what the driver (or the test engineer) does, as a reference angle over time.
+
+Scenarios are written as reference valve angles in degrees; the plant turns them into a pedal
+position with the bench convention of ``dbc.transfer.PEDAL_FULL_DEG`` (the ECU's default pedal
+map is its inverse). The paper gives neither test profile's numbers (EQUATIONS.md, "Test
+protocol"), so these are our own:
+
+``step``
+    20 deg until 0.5 s, then 50 deg (1.5 s).
+``test1``
+    Trapezium with several amplitudes (paper section 4.3), 30 s: 10 deg for 1 s, then five
+    trapezia of heights 20, 40, 60, 30 and 50 deg above 10 deg, each a 0.2 s rise, 3.0 s
+    plateau, 0.2 s fall and 2.4 s at 10 deg.
+``test2``
+    Sine (paper section 4.4), 21 s: 40 deg for 1 s, then 40 + 20 sin(2 pi f (t - 1)) deg with
+    f = 1 Hz (medium frequency) for 10 s and f = 3 Hz (high frequency) for 10 s.
+``FILE.csv``
+    Pedal replay: a header row, a column ``time_s`` and one of ``pedal`` (0..1), ``pedal_pct``
+    (0..100) or ``target_deg``; linear interpolation between rows, the last value held.
+
+Every scenario also names its parts (``segments``): the time windows the metrics report on
+separately (for test 2 the medium- and high-frequency parts).
+"""
+
+from __future__ import annotations
+
+import bisect
+import csv
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from dbc.transfer import PEDAL_FULL_DEG
+
+SCENARIOS = ("step", "test1", "test2")
+
+
+class ScenarioError(ValueError):
+    """An unknown scenario or an unusable CSV file (one-line message)."""
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    duration_s: float
+    reference_deg: Callable[[float], float]
+    segments: tuple[tuple[str, float, float], ...] = field(default=())
+
+    def pedal(self, t: float) -> float:
+        """Pedal position (0..1) that makes the ECU's default pedal map aim at the reference."""
+        p = self.reference_deg(t) / PEDAL_FULL_DEG
+        return 0.0 if p < 0.0 else 1.0 if p > 1.0 else p
+
+
+class PiecewiseLinear:
+    """Linear interpolation through (t, value) breakpoints, constant outside them."""
+
+    def __init__(self, times: list[float], values: list[float]):
+        if len(times) != len(values) or not times:
+            raise ScenarioError("a profile needs as many values as times, and at least one")
+        if any(b < a for a, b in zip(times, times[1:])):
+            raise ScenarioError("profile times must not decrease")
+        self.times, self.values = list(times), list(values)
+
+    def __call__(self, t: float) -> float:
+        i = bisect.bisect_right(self.times, t)
+        if i == 0:
+            return self.values[0]
+        if i == len(self.times):
+            return self.values[-1]
+        t0, t1 = self.times[i - 1], self.times[i]
+        v0, v1 = self.values[i - 1], self.values[i]
+        return v0 if t1 == t0 else v0 + (v1 - v0) * (t - t0) / (t1 - t0)
+
+
+def step() -> Scenario:
+    return Scenario("step", 1.5, PiecewiseLinear([0.0, 0.5, 0.5], [20.0, 20.0, 50.0]),
+                    (("step", 0.5, 1.5),))
+
+
+def test1() -> Scenario:
+    base, rise, plateau, low = 10.0, 0.2, 3.0, 2.4
+    times, values = [0.0, 1.0], [base, base]
+    t = 1.0
+    for height in (20.0, 40.0, 60.0, 30.0, 50.0):
+        times += [t + rise, t + rise + plateau, t + 2 * rise + plateau, t + 2 * rise + plateau + low]
+        values += [base + height, base + height, base, base]
+        t += 2 * rise + plateau + low
+    return Scenario("test1", t, PiecewiseLinear(times, values), (("trapezium", 1.0, t),))
+
+
+def test2() -> Scenario:
+    centre, amp, settle, part = 40.0, 20.0, 1.0, 10.0
+    f_med, f_high = 1.0, 3.0
+
+    def ref(t: float) -> float:
+        if t < settle:
+            return centre
+        if t < settle + part:
+            return centre + amp * math.sin(2 * math.pi * f_med * (t - settle))
+        return centre + amp * math.sin(2 * math.pi * f_high * (t - settle - part))
+
+    return Scenario("test2", settle + 2 * part, ref,
+                    (("medium", settle, settle + part), ("high", settle + part, settle + 2 * part)))
+
+
+def from_csv(path: str | Path) -> Scenario:
+    """A pedal replay from a CSV file (see the module docstring for the columns)."""
+    path = Path(path)
+    try:
+        with open(path, newline="") as fh:
+            rows = list(csv.DictReader(fh))
+    except FileNotFoundError:
+        raise ScenarioError(f"scenario file not found: {path}") from None
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise ScenarioError(f"cannot read scenario file {path}: {exc}") from None
+    if not rows:
+        raise ScenarioError(f"{path}: no data rows (a header with time_s and pedal/pedal_pct/target_deg, then rows)")
+    columns = set(rows[0])
+    if "time_s" not in columns:
+        raise ScenarioError(f"{path}: no time_s column (found: {', '.join(sorted(c for c in columns if c))})")
+    for col, to_deg in (("target_deg", 1.0), ("pedal", PEDAL_FULL_DEG), ("pedal_pct", PEDAL_FULL_DEG / 100.0)):
+        if col in columns:
+            break
+    else:
+        raise ScenarioError(f"{path}: needs a pedal, pedal_pct or target_deg column")
+    times, values = [], []
+    for line, row in enumerate(rows, start=2):
+        try:
+            t, v = float(row["time_s"]), float(row[col])
+        except (TypeError, ValueError):
+            raise ScenarioError(f"{path}:{line}: not a number in time_s or {col}") from None
+        if not (math.isfinite(t) and math.isfinite(v)):
+            raise ScenarioError(f"{path}:{line}: not a finite number")
+        times.append(t)
+        values.append(v * to_deg)
+    if any(b < a for a, b in zip(times, times[1:])):
+        raise ScenarioError(f"{path}: time_s must not decrease")
+    if times[0] < 0:
+        raise ScenarioError(f"{path}: time_s must start at 0 or later")
+    return Scenario(path.stem, max(times[-1], 0.001), PiecewiseLinear(times, values),
+                    (("replay", 0.0, max(times[-1], 0.001)),))
+
+
+def get(name: str) -> Scenario:
+    """A named scenario, or a CSV pedal replay when ``name`` ends in .csv."""
+    if name.lower().endswith(".csv"):
+        return from_csv(name)
+    builders = {"step": step, "test1": test1, "test2": test2}
+    try:
+        return builders[name]()
+    except KeyError:
+        raise ScenarioError(f"unknown scenario {name!r} (choose from {', '.join(SCENARIOS)}, or a .csv pedal file)") from None

@@ -1,0 +1,203 @@
+"""The bus contract: every message round-trips strictly, E2E counter and CRC, bus load."""
+
+import random
+import shutil
+import subprocess
+import sys
+
+import cantools
+import crccheck.crc
+import pytest
+
+import dbc
+from dbc import busload
+from dbc.codec import AliveCounter, BadChecksum, BadLength, Codec, UnknownFrame
+
+
+@pytest.fixture(scope="module")
+def db():
+    return dbc.load()
+
+
+@pytest.fixture(scope="module")
+def codec(db):
+    return Codec(db)
+
+
+def crc8_autosar_bitwise(data: bytes) -> int:
+    """CRC-8/AUTOSAR (poly 0x2F, init 0xFF, no reflection, xorout 0xFF), bit by bit."""
+    crc = 0xFF
+    for byte in data:
+        crc ^= byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x2F) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+    return crc ^ 0xFF
+
+
+def test_reference_crc_matches_catalogue_check_value():
+    # the CRC catalogue's check value of CRC-8/AUTOSAR for "123456789"
+    assert crc8_autosar_bitwise(b"123456789") == 0xDF
+
+
+def random_values(message, rnd):
+    values = {}
+    for sig in message.signals:
+        if sig.name.endswith(("_CRC", "_Counter")):
+            continue
+        lo, hi = sig.minimum, sig.maximum
+        raw = rnd.uniform(lo, hi)
+        values[sig.name] = round((raw - sig.offset) / sig.scale) * sig.scale + sig.offset
+        values[sig.name] = min(hi, max(lo, values[sig.name]))
+    return values
+
+
+def test_every_message_round_trips_strictly_with_counter_and_crc(db, codec):
+    rnd = random.Random(1)
+    for message in db.messages:
+        spec = codec.spec(message.name)
+        for counter in range(16):
+            values = random_values(message, rnd)
+            data = codec.encode(message.name, values, counter)
+            assert len(data) == message.length
+            # cantools itself, strict, decodes what the codec encoded
+            decoded = db.decode_message(message.frame_id, data, decode_choices=False)
+            assert decoded[spec.counter_signal] == counter
+            for name, value in values.items():
+                assert decoded[name] == pytest.approx(value, abs=message.get_signal_by_name(name).scale / 2)
+            # the CRC is AUTOSAR profile 2: CRC8 over bytes 1..n-1 and the DataID
+            assert data[0] == crc8_autosar_bitwise(data[1:] + bytes([spec.data_id]))
+            _, back = codec.decode(message.frame_id, data)
+            assert back[spec.counter_signal] == counter
+
+
+def test_strict_encoding_rejects_out_of_range(codec):
+    with pytest.raises(Exception):
+        codec.encode(dbc.MOTOR_CMD, {"MotorEnable": 1, "DutyCycle_pct": 150.0}, 0)
+
+
+def test_every_single_bit_error_is_detected(codec):
+    data = codec.encode(dbc.TPS, {"TPS1_Voltage": 1.5, "TPS2_Voltage": 3.5}, 7)
+    for bit in range(8 * len(data)):
+        bad = bytearray(data)
+        bad[bit // 8] ^= 1 << (bit % 8)
+        with pytest.raises(BadChecksum):
+            codec.decode(0xB0, bytes(bad))
+
+
+def test_wrong_length_and_unknown_id_are_rejected(codec):
+    data = codec.encode(dbc.TPS, {"TPS1_Voltage": 1.5, "TPS2_Voltage": 3.5}, 0)
+    with pytest.raises(BadLength):
+        codec.decode(0xB0, data[:-1])
+    with pytest.raises(BadLength):
+        codec.decode(0xB0, data + b"\x00")
+    with pytest.raises(UnknownFrame):
+        codec.decode(0x555, data)
+
+
+def test_alive_counter_states():
+    ac = AliveCounter(max_delta=2)
+    seq = [15, 0, 0, 2, 3, 9]
+    assert [ac.check(c) for c in seq] == ["INITIAL", "OK", "REPEATED", "OK_SOME_LOST", "OK", "WRONG_SEQUENCE"]
+
+
+def test_contract_cycle_times_counters_and_bitrate(db):
+    assert dbc.bitrate(db) == 1_000_000
+    for message in db.messages:
+        assert message.cycle_time, message.name
+        names = [s.name for s in message.signals]
+        assert sum(n.endswith("_Counter") for n in names) == 1
+        assert sum(n.endswith("_CRC") for n in names) == 1
+    truth = db.get_message_by_name(dbc.TRUTH)
+    status = db.get_message_by_name(dbc.STATUS)
+    assert "TRUTH" in truth.name and "STATUS" in status.name
+    assert [s.name for s in truth.signals if "Angle" in s.name] == ["TrueAngle_deg"]
+    assert [s.name for s in status.signals if "Target" in s.name] == ["TargetAngle_deg"]
+
+
+def test_cantools_dump_works():
+    exe = shutil.which("cantools") or None
+    cmd = [exe] if exe else [sys.executable, "-m", "cantools"]
+    out = subprocess.run(cmd + ["dump", str(dbc.DBC_PATH)], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "ETC_ECU_STATUS" in out.stdout
+
+
+def test_loader_errors_are_one_line(tmp_path):
+    with pytest.raises(dbc.DbcError, match="not found"):
+        dbc.load(tmp_path / "none.dbc")
+    bad = tmp_path / "bad.dbc"
+    bad.write_text('VERSION ""\nBO_ x\n')
+    with pytest.raises(dbc.DbcError, match="malformed") as err:
+        dbc.load(bad)
+    assert "\n" not in str(err.value)
+    overlap = tmp_path / "overlap.dbc"
+    overlap.write_text(dbc.DBC_PATH.read_text().replace("SG_ TPS2_Voltage : 24|12", "SG_ TPS2_Voltage : 20|12"))
+    with pytest.raises(dbc.DbcError, match="overlapping"):  # strict mode catches overlapping signals
+        dbc.load(overlap)
+    partial = tmp_path / "partial.dbc"
+    text = dbc.DBC_PATH.read_text()
+    partial.write_text(text.replace("BO_ 1008 ETC_PLANT_TRUTH", "BO_ 1008 SOMETHING_ELSE"))
+    with pytest.raises(dbc.DbcError, match="lacks"):
+        dbc.load(partial)
+
+
+# -- bus load -----------------------------------------------------------------------------
+
+def bits_msb(value, width):
+    return [(value >> i) & 1 for i in range(width - 1, -1, -1)]
+
+
+def test_crc15_matches_crccheck():
+    # leading zero bits do not change a CRC with initial value 0, so pad to whole bytes
+    rnd = random.Random(3)
+    for _ in range(50):
+        n = rnd.randrange(0, 9)
+        data = bytes(rnd.randrange(256) for _ in range(n))
+        ident = rnd.randrange(0x800)
+        stream = busload.unstuffed_bits(ident, data)[:-15]
+        pad = (-len(stream)) % 8
+        bits = [0] * pad + stream
+        as_bytes = bytes(int("".join(map(str, bits[i:i + 8])), 2) for i in range(0, len(bits), 8))
+        assert busload.crc15(stream) == crccheck.crc.Crc15Can.calc(as_bytes)
+
+
+def test_frame_bits_hand_examples():
+    # all-dominant frame: 34 zero bits (SOF, ID 0, RTR, IDE, r0, DLC 0, CRC 0): a stuff bit after
+    # every 5 equal bits -> 6, plus the 13-bit tail
+    assert busload.frame_bits(0x000, b"") == 34 + 6 + 13
+    # ID 0x7FF: 0 1111 1111 111 0 0 0 0000 ... the stuffing of the ones is counted by hand
+    bits = busload.unstuffed_bits(0x7FF, b"")
+    manual, run_bit, run = 0, None, 0
+    for b in bits:
+        run = run + 1 if b == run_bit else 1
+        run_bit = b
+        if run == 5:
+            manual += 1
+            run_bit, run = 1 - b, 1
+    assert busload.frame_bits(0x7FF, b"") == len(bits) + manual + 13
+
+
+def test_worst_case_bound_holds_and_is_tight_enough():
+    rnd = random.Random(5)
+    for dlc in range(9):
+        worst = busload.worst_case_bits(dlc)
+        seen = max(busload.frame_bits(rnd.randrange(0x800), bytes(rnd.choice((0, 0xFF, 0x0F, 0xF0, rnd.randrange(256)))
+                                                                     for _ in range(dlc)))
+                   for _ in range(300))
+        assert seen <= worst
+        assert busload.worst_case_bits(dlc) == 47 + 8 * dlc + (34 + 8 * dlc - 1) // 4
+
+
+def test_schedule_load_under_half_the_bitrate(db):
+    rows, rate = busload.schedule_load(db)
+    total = sum(r.load_pct for r in rows)
+    # by hand: sum over messages of worst-case bits / cycle time / bitrate
+    hand = sum(busload.worst_case_bits(m.length) * 1000.0 / m.cycle_time for m in db.messages) / rate * 100
+    assert total == pytest.approx(hand)
+    assert total <= 50.0
+
+
+def test_busload_command_prints_the_table():
+    out = subprocess.run([sys.executable, "-m", "bench", "busload"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "total" in out.stdout and "ETC_TPS" in out.stdout
