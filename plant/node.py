@@ -37,7 +37,7 @@ import dbc
 from dbc.bus import Recorder, UsageError
 from dbc.codec import AliveCounter, Codec, FrameError
 from plant.body import ThrottleBody
-from plant.noise import NoiseStream, make_noise, rng_for
+from plant.noise import make_noise
 from plant.params import ThrottleParams
 from plant.scenarios import Scenario
 from plant.sensors import PedalSensor, TpsSensor
@@ -69,9 +69,8 @@ class PlantSim:
         self.dt = dt
         self.noise = make_noise(noise, noise_rms_deg)
         self.body = ThrottleBody(params)
-        self.tps = TpsSensor(NoiseStream(self.noise, rng_for(seed, "tps-common")),
-                             rng=rng_for(seed, "tps-electrical"))
-        self.pedal_sensor = PedalSensor(rng=rng_for(seed, "pedal"))
+        self.tps = TpsSensor.from_seed(seed, self.noise)
+        self.pedal_sensor = PedalSensor.from_seed(seed)
         self.duty = 0.0
         self.enable = False
         self.pedal_every = 10

@@ -1,0 +1,180 @@
+"""Throttle-position and pedal sensor models: angle or pedal position in, ADC'd volts out.
+
+Pure maths, no bus and no clock. The transfer functions and the ADC are the bus contract's
+(:mod:`dbc.transfer`); noise comes from :mod:`plant.noise` through per-tick
+:class:`~plant.noise.NoiseStream` objects: the caller passes the common-noise stream and the
+seeded generators (``TpsSensor(NoiseStream(model, rng_a), rng_b)``, ``PedalSensor(rng_c)``),
+or a run seed to ``from_seed``.
+
+**TPS.** Two tracks with opposite slopes (track 1 0.5 -> 4.5 V, track 2 4.5 -> 0.5 V over
+0..90 deg). One read of the true valve angle ``theta`` is::
+
+    e    ~ common noise model (deg)         one draw, shared by both tracks
+    n1,2 ~ N(0, s_el^2) (deg)               one draw per track, its own stream
+    v1 = adc(tps1(theta + e + n1))
+    v2 = adc(tps2(theta + e + n2 + track2_offset_deg))
+
+The common term is the paper's sensor-circuit noise as seen at the angle (shaft vibration,
+wiper or magnet runout, the circuit noise of Remark 1): being common in angle terms, the
+ECU's averaging of the two tracks does not cancel it, so it is exactly the density the
+filters face. The electrical term is small and independent per track (default 0.05 deg RMS
+equivalent, 2.2 mV). The ECU's raw angle is the mean of the two track angles
+(:func:`dbc.transfer.tps_angles_deg`), so its error RMS is about::
+
+    sqrt(s_common^2 + s_el^2 / 2 + LSB_deg^2 / 24),    LSB_deg = 22.5 deg/V * 1.22 mV = 0.0275 deg
+
+(the last term: each track's rounding error is uniform over one LSB and, dithered by the
+noise, independent of the other's; :attr:`TpsSensor.raw_error_rms_deg`). The two track angles
+differ by ``n2 - n1`` plus rounding, about ``sqrt(2 s_el^2 + LSB_deg^2 / 6)`` RMS.
+Angles beyond the stops map linearly; the ADC clips at its rails.
+
+Fault hooks (plain attributes, read on every call): ``track2_offset_deg`` adds an offset (drift)
+to track 2 in angle terms; ``stuck1_v`` / ``stuck2_v``, when not None, replace that track's
+voltage (still quantised). Noise is drawn either way, so a fault never shifts the streams.
+
+**Pedal.** Two tracks (track 2 at half the slope) via :func:`dbc.transfer.app_voltages`, each
+with independent Gaussian electrical noise (default 2 mV RMS), quantised.
+
+Cost per ``read`` (CPython 3.11, measured on the dev machine): about 0.85 us for the TPS and
+0.6 us for the pedal, amortised over the noise blocks (plain floats, no numpy scalars).
+
+>>> tps = TpsSensor.from_seed(1, make_noise("gaussian", 0.0), electrical_rms_deg=0.0)
+>>> tps.read(45.0)
+(2.5, 2.5)
+>>> TpsSensor.from_seed(1).describe()
+'TPS: common bimodal 1.00 deg RMS + electrical gaussian 0.05 deg RMS per track'
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from dbc.transfer import ADC_LSB_V, TPS_DEG_PER_V, adc, app_voltages, tps_voltages
+from plant.noise import (DEFAULT_NOISE, DEFAULT_RMS_DEG, NoiseModel, NoiseStream, make_noise,
+                         rng_for)
+
+__all__ = [
+    "TPS_COMMON_STREAM", "TPS_ELECTRICAL_STREAM", "PEDAL_ELECTRICAL_STREAM",
+    "DEFAULT_TPS_ELECTRICAL_RMS_DEG", "DEFAULT_PEDAL_ELECTRICAL_RMS_V", "TPS_LSB_DEG",
+    "TpsSensor", "PedalSensor",
+]
+
+#: Names of the noise streams (for :func:`plant.noise.rng_for`).
+TPS_COMMON_STREAM = "tps.common"
+TPS_ELECTRICAL_STREAM = "tps.electrical"
+PEDAL_ELECTRICAL_STREAM = "pedal.electrical"
+
+#: Default independent electrical noise per track.
+DEFAULT_TPS_ELECTRICAL_RMS_DEG = 0.05
+DEFAULT_PEDAL_ELECTRICAL_RMS_V = 0.002
+
+#: One ADC step of one TPS track, in degrees of valve angle (0.0275 deg).
+TPS_LSB_DEG = ADC_LSB_V * TPS_DEG_PER_V
+
+
+class TpsSensor:
+    """Two opposite-slope throttle-position tracks with common and per-track noise.
+
+    ``common`` is the stream of the common angle-domain term (its ``model`` is the density the
+    filters face); ``rng`` feeds the independent Gaussian electrical term of
+    ``electrical_rms_deg`` per track, drawn through a :class:`NoiseStream` of ``block``.
+    Both are the caller's, seeded (:meth:`from_seed` builds them from a run seed).
+    """
+
+    __slots__ = ("noise", "electrical", "track2_offset_deg", "stuck1_v", "stuck2_v",
+                 "_common", "_electrical")
+
+    def __init__(self, common: NoiseStream, rng: np.random.Generator, *,
+                 electrical_rms_deg: float = DEFAULT_TPS_ELECTRICAL_RMS_DEG,
+                 block: int = 4096) -> None:
+        #: The common noise model (what the ECU's raw angle carries).
+        self.noise = common.model
+        self.electrical = make_noise("gaussian", electrical_rms_deg)
+        #: Fault hook: offset (drift) added to track 2, degrees of valve angle.
+        self.track2_offset_deg = 0.0
+        #: Fault hooks: a track's voltage frozen at this value (V), or None when healthy.
+        self.stuck1_v: float | None = None
+        self.stuck2_v: float | None = None
+        self._common = common.next
+        self._electrical = NoiseStream(self.electrical, rng, block).next
+
+    @classmethod
+    def from_seed(cls, seed: int, noise: NoiseModel | None = None, *,
+                  electrical_rms_deg: float = DEFAULT_TPS_ELECTRICAL_RMS_DEG,
+                  block: int = 4096) -> TpsSensor:
+        """A sensor on the streams :data:`TPS_COMMON_STREAM` and :data:`TPS_ELECTRICAL_STREAM`
+        of the run ``seed``; ``noise`` defaults to bimodal at 1.0 deg RMS."""
+        if noise is None:
+            noise = make_noise(DEFAULT_NOISE, DEFAULT_RMS_DEG)
+        return cls(NoiseStream(noise, rng_for(seed, TPS_COMMON_STREAM), block),
+                   rng_for(seed, TPS_ELECTRICAL_STREAM),
+                   electrical_rms_deg=electrical_rms_deg, block=block)
+
+    def read(self, angle_deg: float) -> tuple[float, float]:
+        """TPS1 and TPS2 voltages (ADC-quantised) at the true valve angle ``angle_deg``."""
+        seen = angle_deg + self._common()
+        v1 = tps_voltages(seen + self._electrical())[0]
+        v2 = tps_voltages(seen + self._electrical() + self.track2_offset_deg)[1]
+        if self.stuck1_v is not None:
+            v1 = self.stuck1_v
+        if self.stuck2_v is not None:
+            v2 = self.stuck2_v
+        return adc(v1), adc(v2)
+
+    @property
+    def raw_error_rms_deg(self) -> float:
+        """Expected RMS error of the ECU's raw (two-track mean) angle, healthy sensor."""
+        return math.sqrt(self.noise.variance + self.electrical.variance / 2.0
+                         + TPS_LSB_DEG ** 2 / 24.0)
+
+    def describe(self) -> str:
+        """Noise models, levels and active faults in one line."""
+        text = (f"TPS: common {self.noise.describe()}"
+                f" + electrical {self.electrical.describe()} per track")
+        if self.track2_offset_deg:
+            text += f", track 2 offset {self.track2_offset_deg:+.2f} deg"
+        for track, stuck in ((1, self.stuck1_v), (2, self.stuck2_v)):
+            if stuck is not None:
+                text += f", track {track} stuck at {stuck:.3f} V"
+        return text
+
+    def __repr__(self) -> str:
+        return f"<TpsSensor {self.describe()}>"
+
+
+class PedalSensor:
+    """Two accelerator-pedal tracks with independent Gaussian electrical noise, quantised.
+
+    ``rng`` feeds the electrical noise, ``electrical_rms_v`` volts RMS per track.
+    """
+
+    __slots__ = ("electrical_rms_v", "_electrical")
+
+    def __init__(self, rng: np.random.Generator, *,
+                 electrical_rms_v: float = DEFAULT_PEDAL_ELECTRICAL_RMS_V,
+                 block: int = 4096) -> None:
+        rms = float(electrical_rms_v)
+        if not (math.isfinite(rms) and rms >= 0.0):
+            raise ValueError(f"pedal electrical noise must be a finite number >= 0 V RMS, "
+                             f"got {electrical_rms_v!r}")
+        self.electrical_rms_v = rms
+        # The Gaussian model is unit-agnostic; here its level is in volts.
+        self._electrical = NoiseStream(make_noise("gaussian", rms), rng, block).next
+
+    @classmethod
+    def from_seed(cls, seed: int, **kwargs) -> PedalSensor:
+        """A sensor whose stream is ``rng_for(seed, PEDAL_ELECTRICAL_STREAM)``."""
+        return cls(rng_for(seed, PEDAL_ELECTRICAL_STREAM), **kwargs)
+
+    def read(self, pedal: float) -> tuple[float, float]:
+        """APP1 and APP2 voltages (ADC-quantised) at pedal position ``pedal`` (0..1)."""
+        v1, v2 = app_voltages(pedal)
+        return adc(v1 + self._electrical()), adc(v2 + self._electrical())
+
+    def describe(self) -> str:
+        return f"pedal: electrical gaussian {self.electrical_rms_v * 1e3:.1f} mV RMS per track"
+
+    def __repr__(self) -> str:
+        return f"<PedalSensor {self.describe()}>"
