@@ -1,0 +1,372 @@
+"""The throttle body as a hybrid (nonsmooth) mechanical system, integrated by time-stepping.
+
+Coordinates are valve-side throughout (SI): the valve angle ``theta`` and speed ``omega``; the
+motor angle ``phi = theta_m / n`` and speed ``nu = theta_m' / n``, so the motor rotor inertia
+and damping appear reflected through the gear (``J1 = n^2 Jm``, ``B1 = n^2 Bm + ...``).
+The gear gap is ``delta = phi - theta``, confined to ``[-g, g]`` with ``g = backlash / 2``.
+
+Model (paper Eqs. 1-6, inductance neglected as in the paper):
+
+    motor  J1 nu'    = Tm - B1 nu - Tc                             Eqs. 1-2 through the gear
+           Tm        = n kt V / Ra,   B1 = n^2 Bm + n^2 kb kt / Ra  (EMF term only if enabled;
+                     Eq. 2's -kt kb theta_m' / Ra moved into the damping)
+    valve  J2 omega' = Tc - B2 omega - Tsp(theta) - Tf - Td        Eq. 3
+           Tsp       = ksp (theta - theta0) + TLH Sgn(theta - theta0)     Eq. 4 (set-valued)
+           Tf        = Fs Sgn(omega), |Tf| <= r Fs while stuck             Eq. 5 (set-valued)
+    gear   Tc >= 0 if delta = +g,  Tc <= 0 if delta = -g,  Tc = 0 inside   Eq. 6 (unilateral)
+    stops  closed <= theta <= wide_open, reaction only on contact, impact law
+           omega+ = -e omega-
+    with J1 + J2 = J and B1 + B2 = B + n^2 kb kt / Ra, so for zero backlash and the gear in
+    contact the two bodies are one and the model is exactly the paper's Eq. 7.
+
+Here ``Sgn`` is the set-valued sign (Sgn(0) = [-1, 1]); ``r`` is ``stiction_ratio``.
+
+Time-stepping (Moreau-Jean / Stewart-Trinkle style, first order). Per substep h, from the
+state (theta, omega, delta, nu) at the start of the step, the new velocities w = omega+,
+nu+ solve
+
+    M1 nu+ = J1 nu + h Tm - P                                    M1 = J1 + h B1
+    M2 w   = J2 omega - h ksp (theta - theta0) - h Td + P - R    M2 = J2 + h B2
+    R  in  h Fb Sgn(w) + h TLH Sgn(theta + h w - theta0) + N_[closed, wide_open](theta + h w)
+    P  in  N_[-g, g](delta + h (nu+ - w))
+
+and the positions follow, theta+ = theta + h w, delta+ = delta + h (nu+ - w) (semi-implicit
+Euler). Viscous terms are implicit (in M1, M2), the spring's linear part is explicit, and
+every set-valued law is implicit, evaluated at the *end-of-step* velocity or position:
+
+- Coulomb friction (Eq. 5) at w: the valve sticks (w = 0 exactly) whenever the impulse needed
+  to hold it is within h Fb. Fb is the breakaway torque r Fs if the valve was at rest at the
+  start of the step, else the kinetic Fs; if a stuck valve breaks away, the step is solved
+  again with Fs (so stiction r > 1 gives a true breakaway jump). This is the implicit Euler
+  treatment of Filippov sign laws, which is chattering-free (Acary and Brogliato 2010).
+- Limp-home detent (Eq. 4's TLH Sgn(theta - theta0)) at the end-of-step position, i.e. at
+  w = w* = (theta0 - theta)/h: a valve arriving slowly is caught exactly at theta0 and held
+  by up to TLH (plus friction), while a fast one passes through with the torque flipping.
+- Stops at the end-of-step position: w is confined to [(closed - theta)/h, (open - theta)/h]
+  (a velocity-level normal cone), so the valve can never pass a stop; landing on one is an
+  impact: the post-impact speed is set to -e times the speed at the start of the step
+  (Newton's law; e = 0 stops it dead), for the valve and, if the gear is pressing it into
+  the stop, for the motor too: Moreau's multi-contact law with an inelastic gear makes the
+  engaged train rebound (or stop) as one body.
+- Gear contact (Eq. 6) at the end-of-step gap: contact happens exactly when the free motion
+  would close the gap, and then nu+ - w = (+-g - delta)/h, which lands the gap on +-g: an
+  inelastic impact spread over one substep (P is internal, so J1 nu + J2 omega is conserved
+  while the relative speed is lost). A persisting contact needs P of the right sign at
+  every substep, so separation happens as soon as the motor stops pushing.
+
+How the small complementarity problem is decided. With the stops, detent and friction all
+acting on the valve, R(w) is a maximal monotone graph, so "M w + R(w) contains y" has exactly
+one solution for any mass M > 0: it is piecewise linear in y with at most two interior
+breakpoints (w = 0 and w = w*) and two walls; ``_solve_valve`` walks them. The gear impulse P
+enters the valve with a plus and the motor with a minus, so the gap rate nu+ - w decreases
+strictly with P. Hence: solve the valve alone (P = 0); if the gap stays in [-g, g] that is the
+answer (gear open); if it would exceed +g the answer has P > 0 and delta+ = +g, i.e. both
+bodies move together with nu+ = w + (g - delta)/h, which is the same scalar problem with
+M = M1 + M2 and y = y_valve + M1 (nu_free - (g - delta)/h); symmetrically for -g. The sign of
+the needed impulse (of P and of R) thereby decides engaged/open, stuck/sliding, caught at
+the detent or not, and at a stop or not, with no tolerances. With stiction (r > 1) the
+friction graph is not monotone; the memory rule above (solve with r Fs, re-solve with Fs if
+that slides) selects the solution. Positions are set exactly onto theta0, a stop or +-g when
+the solution lands there, so a valve at rest has speed exactly 0 (in the substep that lands
+on theta0 the speed is that substep's mean, (theta0 - theta)/h; from the next it is 0).
+
+H-bridge (Eq. 2's u): V = clip(duty, -duty_limit, duty_limit) * supply_V while enabled. With
+``enable=False`` all switches are open: no motor torque and no back-EMF damping (free-wheel
+diode conduction above the supply is not modelled). With ``pwm_ripple`` each PWM period is an
+on-part (|duty| of the period at sign(duty) * supply_V) and an off-part (0 V with the armature
+shorted, so back-EMF braking continues), each integrated in its own equal substeps; the PWM
+phase carries over from one ``advance`` call to the next.
+
+>>> from plant.params import ThrottleParams
+>>> body = ThrottleBody(ThrottleParams(), angle_deg=30.0)
+>>> body.advance(0.0, 2.0, enable=False)
+>>> round(body.angle_deg, 9), body.velocity_rad_s
+(12.0, 0.0)
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+from plant.params import ThrottleParams
+
+__all__ = ["BodyState", "ThrottleBody"]
+
+_EPS_SEGMENT_S = 1e-12
+
+
+class BodyState(NamedTuple):
+    """Everything ``advance`` depends on, for :meth:`ThrottleBody.restore`."""
+
+    theta_rad: float
+    omega_rad_s: float
+    gap_rad: float  # phi - theta, in [-backlash/2, backlash/2]
+    nu_rad_s: float  # motor speed referred to the valve side
+    pwm_phase_s: float
+    current_A: float
+
+
+def _solve_valve(y: float, M: float, a: float, c: float, p: float, lo: float, hi: float) -> float:
+    """The unique w with  M w + a Sgn(w) + c Sgn(w - p) + N_[lo, hi](w)  containing y.
+
+    M > 0 is the (damped) mass, a = h Fb the friction impulse bound, c = h TLH the detent
+    impulse bound, p = w* the speed that ends the step on theta0, [lo, hi] the speeds that
+    keep the valve between the stops (lo <= 0 <= hi and lo <= p <= hi). The left side is
+    monotone in w: left of both breakpoints it is M w - a - c, it jumps by 2a at w = 0 and
+    by 2c at w = p, so the walk below returns a breakpoint itself when y falls in its jump
+    (stick / caught at the detent), and the clip onto [lo, hi] is the stop reaction. The
+    returned value *is* 0.0, p, lo or hi in those cases, which the caller uses to snap.
+    """
+    if p >= 0.0:
+        p1, a1, p2, a2 = 0.0, a, p, c
+    else:
+        p1, a1, p2, a2 = p, c, 0.0, a
+    t = y + a1 + a2
+    if t <= M * p1:
+        w = t / M
+    elif y <= M * p1 + a1 - a2:
+        w = p1
+    else:
+        t = y - a1 + a2
+        if t <= M * p2:
+            w = t / M
+        elif y <= M * p2 + a1 + a2:
+            w = p2
+        else:
+            w = (y - a1 - a2) / M
+    if w <= lo:
+        return lo
+    if w >= hi:
+        return hi
+    return w
+
+
+class ThrottleBody:
+    """The throttle body's mechanics: motor, gear with backlash, spring, friction, stops.
+
+    ``ThrottleBody(params, angle_deg=None)`` starts at rest at ``angle_deg`` (default the
+    limp-home angle theta0) with the motor centred in the backlash. ``advance(duty, duration_s,
+    enable=True)`` integrates. ``supply_V`` may be changed between calls (supply sag).
+    """
+
+    def __init__(self, params: ThrottleParams, angle_deg: float | None = None) -> None:
+        self.params = params
+        p = params
+        self.supply_V = float(p.supply_V)
+        self._substep = p.substep_s
+        self._theta0 = p.theta0_rad
+        self._closed = p.closed_rad
+        self._open = p.wide_open_rad
+        self._g = 0.5 * p.backlash_rad
+        self._J1 = p.J_motor
+        self._J2 = p.J_valve
+        self._B1_mech = p.B_motor
+        self._B_emf = p.B_emf
+        self._B2 = p.B_valve
+        self._tpv = p.torque_per_volt
+        self._e = p.stop_restitution
+        self._duty_limit = p.duty_limit
+        self._period = p.pwm_period_s
+        self._ripple = p.pwm_ripple
+        self._emf_per_rad_s = p.n * p.kb  # V per (valve-side rad/s of the motor)
+        self._Ra = p.Ra
+        self._consts: dict[tuple[float, bool], tuple[float, ...]] = {}
+        theta = self._theta0 if angle_deg is None else math.radians(angle_deg)
+        self.restore(BodyState(theta, 0.0, 0.0, 0.0, 0.0, 0.0))
+
+    # --- state ------------------------------------------------------------------------
+    @property
+    def state(self) -> BodyState:
+        return BodyState(self._th, self._om, self._gap, self._nu, self._phase, self._current)
+
+    @state.setter
+    def state(self, value: BodyState) -> None:
+        self.restore(value)
+
+    def restore(self, state: tuple[float, ...]) -> None:
+        """Set the state from a :class:`BodyState` (or a plain 6-tuple) taken by ``state``."""
+        if len(state) != len(BodyState._fields):
+            raise ValueError(f"a body state has {len(BodyState._fields)} fields "
+                             f"{BodyState._fields}, got {len(state)}")
+        th, om, gap, nu, phase, current = (float(v) for v in state)
+        if not all(math.isfinite(v) for v in (th, om, gap, nu, phase, current)):
+            raise ValueError(f"body state must be finite, got {tuple(state)}")
+        if not self._closed <= th <= self._open:
+            raise ValueError(f"valve angle {math.degrees(th):.6g} deg is outside the stops "
+                             f"[{self.params.closed_deg}, {self.params.wide_open_deg}]")
+        if abs(gap) > self._g * (1.0 + 1e-12):
+            raise ValueError(f"gear gap {gap:.3g} rad exceeds half the backlash ({self._g:.3g})")
+        self._th, self._om, self._nu = th, om, nu
+        self._gap = max(-self._g, min(self._g, gap))
+        self._phase = phase % self._period
+        self._current = current
+
+    @property
+    def angle_rad(self) -> float:
+        return self._th
+
+    @property
+    def angle_deg(self) -> float:
+        return math.degrees(self._th)
+
+    @property
+    def velocity_rad_s(self) -> float:
+        return self._om
+
+    @property
+    def motor_angle_rad(self) -> float:
+        """Motor angle referred to the valve side, phi = theta_m / n (rad)."""
+        return self._th + self._gap
+
+    @property
+    def motor_velocity_rad_s(self) -> float:
+        """Motor speed referred to the valve side, nu = theta_m' / n (rad/s)."""
+        return self._nu
+
+    @property
+    def gap_rad(self) -> float:
+        """Gear gap phi - theta, in [-backlash/2, +backlash/2]."""
+        return self._gap
+
+    @property
+    def motor_current_A(self) -> float:
+        """Armature current averaged over the last ``advance`` call (0 with the bridge off).
+
+        i = (V - kb n nu) / Ra (Eq. 2 with inductance neglected); its mean over the call is
+        exact from the mean voltage and the motor's net rotation during the call.
+        """
+        return self._current
+
+    # --- integration ------------------------------------------------------------------
+    def advance(self, duty: float, duration_s: float, enable: bool = True) -> None:
+        """Integrate for ``duration_s`` holding the bridge command ``duty`` (-1..1).
+
+        Averaged bridge: ceil(duration_s / substep_s) equal substeps at the mean voltage.
+        With ``pwm_ripple`` the interval is cut at the PWM edges and each piece gets its own
+        equal substeps.
+        """
+        if not duration_s >= 0.0:
+            raise ValueError(f"duration_s must be >= 0, got {duration_s}")
+        if duty != duty:
+            raise ValueError("duty is NaN")
+        if duration_s == 0.0:
+            return
+        lim = self._duty_limit
+        d = lim if duty > lim else (-lim if duty < -lim else duty)
+        phi0 = self._th + self._gap
+        if not enable:
+            self._integrate(0.0, False, duration_s)
+            self._current = 0.0
+            self._phase = (self._phase + duration_s) % self._period
+        elif not self._ripple:
+            volts = d * self.supply_V
+            self._integrate(volts, True, duration_s)
+            self._current = (volts - self._emf_per_rad_s
+                             * (self._th + self._gap - phi0) / duration_s) / self._Ra
+            self._phase = (self._phase + duration_s) % self._period
+        else:
+            volts_time = self._integrate_pwm(d, duration_s)
+            self._current = (volts_time - self._emf_per_rad_s
+                             * (self._th + self._gap - phi0)) / (duration_s * self._Ra)
+
+    def _integrate_pwm(self, d: float, duration_s: float) -> float:
+        """Ripple mode: on-part at sign(d)*supply, off-part at 0 V shorted. Returns int V dt."""
+        period = self._period
+        on_len = abs(d) * period
+        v_on = math.copysign(self.supply_V, d)
+        phase = self._phase
+        left = duration_s
+        volts_time = 0.0
+        while left > _EPS_SEGMENT_S:
+            if phase < on_len:
+                seg = min(on_len - phase, left)
+                volts = v_on
+            else:
+                seg = min(period - phase, left)
+                volts = 0.0
+            if seg > _EPS_SEGMENT_S:
+                self._integrate(volts, True, seg)
+                volts_time += volts * seg
+            left -= seg
+            phase += seg
+            if phase >= period - _EPS_SEGMENT_S:
+                phase = 0.0
+        self._phase = phase
+        return volts_time
+
+    def _step_constants(self, h: float, enabled: bool) -> tuple[float, ...]:
+        key = (h, enabled)
+        k = self._consts.get(key)
+        if k is None:
+            p = self.params
+            B1 = self._B1_mech + (self._B_emf if enabled else 0.0)
+            M1 = self._J1 + h * B1
+            M2 = self._J2 + h * self._B2
+            k = (1.0 / h, M1, M2, M1 + M2, 1.0 / M1, h * p.ksp, h * p.airflow_torque_Nm,
+                 h * p.Fs, h * p.breakaway_Nm, h * p.TLH)
+            if len(self._consts) > 64:
+                self._consts.clear()
+            self._consts[key] = k
+        return k
+
+    def _integrate(self, volts: float, enabled: bool, duration_s: float) -> None:
+        """The hot loop: equal substeps at constant armature voltage (see module docstring)."""
+        nsub = math.ceil(duration_s / self._substep - 1e-9)
+        if nsub < 1:
+            nsub = 1
+        h = duration_s / nsub
+        ih, M1, M2, M, iM1, hk, hTd, aF, aB, aT = self._step_constants(h, enabled)
+        hTm = h * self._tpv * volts if enabled else 0.0
+        J1, J2 = self._J1, self._J2
+        th0, thc, tho, g, e = self._theta0, self._closed, self._open, self._g, self._e
+        solve = _solve_valve
+        th, om, gap, nu = self._th, self._om, self._gap, self._nu
+        for _ in range(nsub):
+            # free motor speed: M1 nu_f = J1 nu + h Tm (implicit damping, Eqs. 1-2)
+            nf = (J1 * nu + hTm) * iM1
+            # valve impulse without the set-valued laws (Eq. 3, spring's linear part explicit)
+            yv = J2 * om - hk * (th - th0) - hTd
+            ws = (th0 - th) * ih       # speed that ends the step on theta0 (detent, Eq. 4)
+            lo = (thc - th) * ih       # speeds that keep the valve between the stops
+            hi = (tho - th) * ih
+            a = aB if om == 0.0 else aF  # breakaway bound if at rest (Eq. 5, stiction)
+            while True:
+                w = solve(yv, M2, a, aT, ws, lo, hi)  # gear open: P = 0
+                gn = gap + h * (nf - w)
+                if gn > g:                             # gear closes at +g: P > 0
+                    wc = (g - gap) * ih
+                    w = solve(yv + M1 * (nf - wc), M, a, aT, ws, lo, hi)
+                    nun = w + wc
+                    gn = g
+                elif gn < -g:                          # gear closes at -g: P < 0
+                    wc = (-g - gap) * ih
+                    w = solve(yv + M1 * (nf - wc), M, a, aT, ws, lo, hi)
+                    nun = w + wc
+                    gn = -g
+                else:
+                    nun = nf
+                if w == 0.0 or a == aF:
+                    break
+                a = aF                                 # broke away: slide on kinetic Fs
+            # positions (semi-implicit Euler), snapped onto a breakpoint the solve landed on
+            if w == ws:
+                th = th0
+            elif w == lo:
+                if th != thc:                      # new impact on the closed stop
+                    w = -e * (om if om < 0.0 else 0.0)
+                    if gn == -g:                   # gear pressing: the train rebounds
+                        nun = w
+                th = thc
+            elif w == hi:
+                if th != tho:                      # new impact on the wide-open stop
+                    w = -e * (om if om > 0.0 else 0.0)
+                    if gn == g:
+                        nun = w
+                th = tho
+            else:
+                th += h * w
+            om = w
+            nu = nun
+            gap = gn
+        self._th, self._om, self._gap, self._nu = th, om, gap, nu
