@@ -1,14 +1,18 @@
 """Read a recorded bus log (.blf, .asc, candump .log, ...) back into per-step signals.
 
-Scoring uses the log alone. Each control step k appears on the bus as (dbc/etc.dbc, plant/node):
+Scoring uses the log alone. Each control step k appears on the bus as (dbc/etc.dbc, plant/node,
+ecu/node):
 
     ETC_PLANT_TRUTH(k)  [ETC_PEDAL, ETC_SUPPLY]  ETC_TPS(k)  ETC_ECU_STATUS(k)  ETC_MOTOR_CMD(k)
 
-so a STATUS frame belongs to the latest TRUTH frame before it. The step index comes from the
-TRUTH alive counter (a jump of d > 1 means d - 1 lost TRUTH frames), not from timestamps:
-in a lockstep run recorded by an outside tool (candump) the wall-clock timestamps say nothing
-about simulated time, and the same run must score the same from any recording. Time is
-k * the TRUTH cycle time (``GenMsgCycleTime``, 1 ms).
+TRUTH and TPS carry k mod 16 as their alive counter and the ECU's STATUS and CMD carry the
+counter of the TPS frame they answer, so a STATUS frame is paired with the latest TRUTH frame of
+the same counter, however late it came (a realtime run on a loaded machine can answer after the
+next tick's frames). The step index comes from the TRUTH alive counter (a jump of d > 1 means
+d - 1 lost TRUTH frames), not from timestamps: in a lockstep run recorded by an outside tool
+(candump) the wall-clock timestamps say nothing about simulated time, and the same run must
+score the same from any recording. Time is k times the TRUTH cycle time (``GenMsgCycleTime``,
+1 ms).
 
 Frames that fail the E2E check are counted and skipped.
 """
@@ -29,7 +33,7 @@ from dbc.transfer import tps_angles_deg
 
 @dataclass
 class RunLog:
-    """Per-step signals of one run (one row per ETC_ECU_STATUS frame paired with its truth)."""
+    """Per-step signals of one run (one row per control step: its STATUS paired with its TRUTH)."""
 
     t: np.ndarray             # s, step index times the TRUTH cycle
     true_deg: np.ndarray      # true valve angle
@@ -66,14 +70,13 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
     dt = codec.spec(dbc.TRUTH).cycle_time_s or 1e-3
     wanted = {truth_id, tps_id, status_id, cmd_id}
 
-    rows: list[tuple] = []
+    rows: dict[int, list] = {}          # tick -> row
+    truth_at: dict[int, tuple] = {}     # counter -> (tick, angle, velocity) of the latest TRUTH
+    raw_at: dict[int, float] = {}       # counter -> raw angle of the latest TPS
     bad: dict[str, int] = {}
     frames = 0
     tick = -1
     last_counter = None
-    truth = (np.nan, np.nan)
-    raw = np.nan
-    pending = None  # the STATUS row of this tick, completed by its motor command
     try:
         reader = can.LogReader(path)
     except Exception as exc:
@@ -89,30 +92,27 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
                 bad[exc.kind] = bad.get(exc.kind, 0) + 1
                 continue
             fid = msg.arbitration_id
+            c = v[spec.counter_signal]
             if fid == truth_id:
-                c = v[spec.counter_signal]
                 tick += 1 if last_counter is None else (c - last_counter) & 0xF
                 last_counter = c
-                truth = (v["TrueAngle_deg"], v["TrueVelocity_degps"])
-                raw = np.nan
+                truth_at[c] = (tick, v["TrueAngle_deg"], v["TrueVelocity_degps"])
             elif fid == tps_id:
-                a1, a2 = tps_angles_deg(v["TPS1_Voltage"], v["TPS2_Voltage"])
-                raw = 0.5 * (a1 + a2)
-            elif fid == status_id and tick >= 0:
-                pending = [tick * dt, truth[0], v["TargetAngle_deg"], v["EstimatedAngle_deg"], raw,
-                           truth[1], v["GainK1"], v["GainK2"], v["EcuState"], np.nan]
-                rows.append(pending)
-            elif fid == cmd_id and pending is not None:
-                pending[9] = v["DutyCycle_pct"]
-                pending = None
+                raw_at[c] = 0.5 * sum(tps_angles_deg(v["TPS1_Voltage"], v["TPS2_Voltage"]))
+            elif fid == status_id and c in truth_at:
+                k, angle, velocity = truth_at[c]
+                if tick - k < 8:              # an answer to a tick more than 8 steps old is stale
+                    rows[k] = [k * dt, angle, v["TargetAngle_deg"], v["EstimatedAngle_deg"],
+                               raw_at.get(c, np.nan), velocity, v["GainK1"], v["GainK2"],
+                               v["EcuState"], np.nan]
+            elif fid == cmd_id and c in truth_at:
+                row = rows.get(truth_at[c][0])
+                if row is not None:
+                    row[9] = v["DutyCycle_pct"]
     except Exception as exc:  # a truncated or corrupt file: keep what was read
         bad["unreadable"] = bad.get("unreadable", 0) + 1
         if not rows:
             raise UsageError(f"cannot read log {path}: {exc}") from None
-    a = np.array(rows, dtype=float).reshape(-1, 10)
-    # a repeated tick (the plant's start-up handshake) keeps its last row
-    if len(a):
-        keep = np.append(a[1:, 0] != a[:-1, 0], True)
-        a = a[keep]
+    a = np.array([rows[k] for k in sorted(rows)], dtype=float).reshape(-1, 10)
     return RunLog(a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4], a[:, 5], a[:, 6], a[:, 7], a[:, 8],
                   a[:, 9], frames, bad)

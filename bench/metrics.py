@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 
-def scoring_start(t: np.ndarray, target_deg: np.ndarray, move_tol_deg: float = 0.05) -> float:
+def scoring_start(t: np.ndarray, target_deg: np.ndarray, move_tol_deg: float = 0.5) -> float:
     """Time of the first step at which the target has moved from its initial value."""
     if len(target_deg) == 0:
         return 0.0

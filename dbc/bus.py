@@ -92,6 +92,14 @@ def describe(config: dict[str, Any]) -> str:
     return text
 
 
+def log_channel(config: dict[str, Any]) -> str:
+    """The interface name to write into candump-format logs: the SocketCAN interface itself,
+    ``can0`` for buses that have no interface name (udp_multicast groups, virtual channels)."""
+    if config.get("interface") == "socketcan" and config.get("channel"):
+        return str(config["channel"])
+    return "can0"
+
+
 def open_bus(config: dict[str, Any]) -> can.BusABC:
     """Open the bus, turning every failure into a :class:`BusError` with one line of reason."""
     interface = config.get("interface")
@@ -145,6 +153,7 @@ class Recorder:
         self.count = 0
 
     def record(self, msg: can.Message) -> None:
+        """Write one frame (set ``msg.is_rx = False`` on frames the node sent itself)."""
         self.writer.on_message_received(msg)
         self.count += 1
 

@@ -10,8 +10,14 @@ Per ETC_TPS frame (``GenMsgCycleTime`` 1 ms):
    triggers nothing; a bad CRC is counted and the step runs on the last good measurement;
 2. TPS voltages -> raw angle; pedal samples -> target with slope (ecu.sensing);
 3. controller step -> armature voltage -> duty = u / supply voltage, within the duty limit;
-4. send ETC_ECU_STATUS, then ETC_MOTOR_CMD. Status goes first so that every observer of the
-   bus sees, per step, TRUTH/TPS of step k, then STATUS of step k, before anything of step k+1.
+4. send ETC_ECU_STATUS, then ETC_MOTOR_CMD.
+
+Both answers carry, as their E2E alive counter, the counter of the ETC_TPS frame that triggered
+the step (after a TPS frame with a bad CRC: the last good counter + 1). The counter still
+advances by one per frame in normal operation, a skipped step shows as a jump of two, and
+whoever reads the bus can pair each answer with the sensor frame it answers: the lockstep plant
+waits for the command of its own tick, and the log reader pairs STATUS(k) with TRUTH(k) however
+late the answer came.
 """
 
 from __future__ import annotations
@@ -77,14 +83,14 @@ class EcuCore:
         self._supply_id = self.codec.spec(dbc.SUPPLY).frame_id
         self._ignored = {self.codec.spec(n).frame_id for n in (dbc.MOTOR_CMD, dbc.STATUS, dbc.TRUTH)}
         self._alive = {i: AliveCounter(max_delta=2) for i in (self._tps_id, self._pedal_id, self._supply_id)}
-        self._tx_counter = {dbc.STATUS: 0, dbc.MOTOR_CMD: 0}
+        self.step_counter = 15   # alive counter of the TPS frame being answered
         sts = self.codec.spec(dbc.STATUS)
         self._k_max = sts.limits("GainK1")[1]
         self._angle_lim = sts.limits("TargetAngle_deg")
 
     # -- receive -------------------------------------------------------------------------
-    def handle(self, frame_id: int, data: bytes) -> list[tuple[str, dict]]:
-        """Process one received frame; return the frames (name, signals) to send, in order."""
+    def handle(self, frame_id: int, data: bytes) -> list[tuple[str, dict, int]]:
+        """Process one received frame; return the frames (name, signals, counter) to send, in order."""
         if frame_id in self._ignored:
             return []
         try:
@@ -92,6 +98,7 @@ class EcuCore:
         except FrameError as exc:
             if exc.kind == "checksum" and frame_id == self._tps_id:
                 self.faults.checksum += 1
+                self.step_counter = (self.step_counter + 1) & 0xF
                 return self._control_step(None)     # the step runs, on the last good sample
             setattr(self.faults, exc.kind, getattr(self.faults, exc.kind) + 1)
             return []
@@ -102,6 +109,7 @@ class EcuCore:
         if status == AliveCounter.WRONG_SEQUENCE:
             self.faults.sequence += 1
         if frame_id == self._tps_id:
+            self.step_counter = values[spec.counter_signal]
             return self._control_step(self.tps.angle(values["TPS1_Voltage"], values["TPS2_Voltage"]))
         if frame_id == self._pedal_id:
             self.target.pedal(app_positions(values["APP1_Voltage"], values["APP2_Voltage"])[0])
@@ -110,7 +118,7 @@ class EcuCore:
         return []
 
     # -- control -------------------------------------------------------------------------
-    def _control_step(self, z: float | None) -> list[tuple[str, dict]]:
+    def _control_step(self, z: float | None) -> list[tuple[str, dict, int]]:
         if z is not None:
             if math.isnan(self.z):
                 self.controller.reset(z)
@@ -137,12 +145,7 @@ class EcuCore:
             "GainK2": min(self._k_max, max(0.0, c.k2)),
         }
         cmd = {"MotorEnable": 1 if ready else 0, "DutyCycle_pct": duty}
-        return [(dbc.STATUS, status), (dbc.MOTOR_CMD, cmd)]
-
-    def next_counter(self, name: str) -> int:
-        c = self._tx_counter[name]
-        self._tx_counter[name] = (c + 1) & 0xF
-        return c
+        return [(dbc.STATUS, status, self.step_counter), (dbc.MOTOR_CMD, cmd, self.step_counter)]
 
 
 class EcuNode:
@@ -180,12 +183,13 @@ class EcuNode:
                 rec.record(msg)
             if msg.arbitration_id == self._tps_id:
                 last_tps = now
-            for name, signals in core.handle(msg.arbitration_id, msg.data):
-                self._send(name, signals)
+            for name, signals, counter in core.handle(msg.arbitration_id, msg.data):
+                self._send(name, signals, counter)
 
-    def _send(self, name: str, signals: dict) -> None:
+    def _send(self, name: str, signals: dict, counter: int) -> None:
         core = self.core
-        out = core.codec.frame(name, signals, core.next_counter(name), timestamp=time.time())
+        out = core.codec.frame(name, signals, counter, timestamp=time.time())
+        out.is_rx = False
         try:
             self.bus.send(out)
         except can.CanError as exc:

@@ -17,7 +17,7 @@ import sys
 
 import dbc
 from dbc.bus import (BusError, Recorder, UsageError, add_bus_arguments, bus_config, describe,
-                     install_signal_handlers, open_bus, parse_assignments, run_main)
+                     install_signal_handlers, log_channel, open_bus, parse_assignments, run_main)
 from plant import scenarios
 from plant.node import MODES, PlantNode, PlantSim
 from plant.noise import NOISE_MODELS
@@ -75,7 +75,7 @@ def _run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     config = bus_config(args, default_bitrate=dbc.bitrate(db))
-    recorder = Recorder(args.log, channel=str(config.get("channel"))) if args.log else None
+    recorder = Recorder(args.log, log_channel(config)) if args.log else None
     try:
         bus = open_bus(config)
     except BusError:

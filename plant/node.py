@@ -5,8 +5,9 @@ and advances the throttle body under the motor command. :class:`PlantNode` puts 
 
 Per tick k (period 1 ms, t_k = k dt), the plant sends, in this order:
 ETC_PLANT_TRUTH (true angle at t_k), ETC_PEDAL and ETC_SUPPLY (every 10th tick, their DBC
-cycle), then ETC_TPS, which triggers the ECU's control step. The ECU answers with
-ETC_ECU_STATUS and ETC_MOTOR_CMD.
+cycle), then ETC_TPS, which triggers the ECU's control step. TRUTH and TPS both carry
+k mod 16 as their alive counter; the ECU answers with ETC_ECU_STATUS and ETC_MOTOR_CMD carrying
+the same counter (ecu/node.py), which is how the plant knows the command of its own tick.
 
 Time modes (DESIGN.md):
 
@@ -53,6 +54,7 @@ class PlantFaults:
     length: int = 0
     sequence: int = 0
     repeated: int = 0
+    stale_commands: int = 0    # lockstep: commands answering another tick (ignored)
     late_commands: int = 0     # realtime: tick deadlines passed while no command had arrived
     overruns: int = 0          # realtime: ticks sent later than one period after their deadline
     tx_error: int = 0
@@ -118,9 +120,10 @@ class PlantNode:
         self.handshake_interval_s = handshake_interval_s
         self.codec = codec
         self.faults = PlantFaults()
-        self._tx_counter = {n: 0 for n in (dbc.TRUTH, dbc.PEDAL, dbc.SUPPLY, dbc.TPS)}
-        self._own = {self.codec.spec(n).frame_id for n in self._tx_counter}
+        self._slow_counter = {dbc.PEDAL: 0, dbc.SUPPLY: 0}   # TRUTH and TPS count ticks
+        self._own = {self.codec.spec(n).frame_id for n in (dbc.TRUTH, dbc.PEDAL, dbc.SUPPLY, dbc.TPS)}
         self._cmd_id = self.codec.spec(dbc.MOTOR_CMD).frame_id
+        self._cmd_counter = self.codec.spec(dbc.MOTOR_CMD).counter_signal
         self._cmd_alive = AliveCounter(max_delta=2)
         self.ticks = 0
         self.wall_s = 0.0
@@ -131,14 +134,18 @@ class PlantNode:
     def _encode(self, k: int) -> list[can.Message]:
         out = []
         for name, signals in self.sim.frames(k):
-            c = self._tx_counter[name]
-            self._tx_counter[name] = (c + 1) & 0xF
+            if name in self._slow_counter:
+                c = self._slow_counter[name]
+                self._slow_counter[name] = (c + 1) & 0xF
+            else:
+                c = k & 0xF
             out.append(self.codec.frame(name, signals, c))
         return out
 
     def _send(self, frames: list[can.Message], stamp: float | None) -> None:
         for msg in frames:
             msg.timestamp = time.time() if stamp is None else stamp
+            msg.is_rx = False
             try:
                 self.bus.send(msg)
             except can.CanError as exc:
@@ -184,7 +191,8 @@ class PlantNode:
         finally:
             self.wall_s = time.perf_counter() - start
 
-    def _wait_command(self, timeout_s: float, stamp: float | None) -> dict | None:
+    def _wait_command(self, k: int, timeout_s: float, stamp: float | None) -> dict | None:
+        """Wait for the motor command answering tick k ({} if it arrived with a bad CRC)."""
         deadline = time.monotonic() + timeout_s
         while True:
             remaining = deadline - time.monotonic()
@@ -193,8 +201,12 @@ class PlantNode:
             msg = self.bus.recv(remaining)
             if msg is not None:
                 cmd = self._take(msg, stamp)
-                if cmd is not None:
-                    return cmd
+                if cmd is None:
+                    continue
+                if cmd and cmd[self._cmd_counter] != k & 0xF:
+                    self.faults.stale_commands += 1
+                    continue
+                return cmd
 
     def _run_lockstep(self) -> None:
         sim, dt, lat = self.sim, self.sim.dt, self.latency_s
@@ -203,7 +215,7 @@ class PlantNode:
         waited = 0.0
         while True:                            # handshake: repeat tick 0 until the ECU answers
             self._send(frames, t0)
-            cmd = self._wait_command(self.handshake_interval_s, t0 + lat)
+            cmd = self._wait_command(0, self.handshake_interval_s, t0 + lat)
             if cmd is not None:
                 break
             waited += self.handshake_interval_s
@@ -213,7 +225,7 @@ class PlantNode:
         for k in range(sim.n_ticks):
             if k:
                 self._send(self._encode(k), t0 + k * dt)
-                cmd = self._wait_command(self.peer_timeout_s, t0 + k * dt + lat)
+                cmd = self._wait_command(k, self.peer_timeout_s, t0 + k * dt + lat)
                 if cmd is None:
                     raise UsageError(f"the ECU stopped answering at t = {k * dt:.3f} s "
                                      f"(no {dbc.MOTOR_CMD} for {self.peer_timeout_s:g} s)")

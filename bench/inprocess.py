@@ -1,0 +1,77 @@
+"""The same run in one process, without a bus: PlantSim and EcuCore exchanging the same frames.
+
+Every frame is still encoded and decoded with the DBC codec (E2E counter and CRC included);
+only the bus is missing. This is the reference the bus runs are compared with: the lockstep
+protocol over a real bus must give identical results, and the speed ratio between the two
+shows what the bus costs.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+import dbc
+from bench.logs import RunLog
+from dbc.codec import Codec
+from dbc.transfer import tps_angles_deg
+from ecu import calibration
+from ecu.controllers import make
+from ecu.node import EcuCore
+from plant.node import PlantSim
+from plant.params import ThrottleParams
+from plant.scenarios import Scenario
+
+
+def simulate(controller: str, scenario: Scenario, seed: int = 0, noise: str = "bimodal",
+             noise_rms_deg: float = 1.0, plant_set: dict | None = None, ecu_set: dict | None = None,
+             latency_s: float = 2.5e-4, codec: Codec | None = None) -> tuple[RunLog, float]:
+    """Run ``controller`` on ``scenario`` in lockstep in this process. Returns (log, wall seconds)."""
+    codec = codec or Codec(dbc.load())
+    cal = calibration.load(overrides=ecu_set or {})
+    dt = float(cal["actuator"]["control_period_s"])
+    core = EcuCore(codec, cal, make(controller, cal, dt))
+    sim = PlantSim(scenario, ThrottleParams().with_overrides(plant_set or {}), seed=seed, noise=noise,
+                   noise_rms_deg=noise_rms_deg, dt=dt)
+    counters: dict[str, int] = {}
+    n = sim.n_ticks
+    rows = np.full((n, 10), np.nan)
+    start = time.perf_counter()
+    for k in range(n):
+        true_deg = velocity = raw = math.nan
+        cmd = status = None
+        for name, signals in sim.frames(k):
+            if name in (dbc.TRUTH, dbc.TPS):
+                c = k & 0xF             # as the plant node does: TRUTH and TPS count ticks
+            else:
+                c = counters.get(name, 0)
+                counters[name] = (c + 1) & 0xF
+            spec = codec.spec(name)
+            data = codec.encode(name, signals, c)
+            if name == dbc.TRUTH:
+                _, v = codec.decode(spec.frame_id, data)
+                true_deg, velocity = v["TrueAngle_deg"], v["TrueVelocity_degps"]
+                continue
+            if name == dbc.TPS:
+                _, v = codec.decode(spec.frame_id, data)
+                raw = 0.5 * sum(tps_angles_deg(v["TPS1_Voltage"], v["TPS2_Voltage"]))
+            for out_name, out_signals, oc in core.handle(spec.frame_id, data):
+                out_spec = codec.spec(out_name)
+                _, decoded = codec.decode(out_spec.frame_id, codec.encode(out_name, out_signals, oc))
+                if out_name == dbc.STATUS:
+                    status = decoded
+                else:
+                    cmd = decoded
+        sim.advance(latency_s)
+        if cmd is not None:
+            sim.command(cmd)
+        sim.advance(dt - latency_s)
+        if status is not None:
+            rows[k] = (k * dt, true_deg, status["TargetAngle_deg"], status["EstimatedAngle_deg"], raw,
+                       velocity, status["GainK1"], status["GainK2"], status["EcuState"],
+                       cmd["DutyCycle_pct"] if cmd else math.nan)
+    wall = time.perf_counter() - start
+    rows = rows[~np.isnan(rows[:, 0])]
+    return RunLog(*(rows[:, i] for i in range(10)), frames=0), wall

@@ -1,0 +1,108 @@
+"""What bad input gets: a one-line error, a non-zero exit, no traceback, logs complete so far."""
+
+import signal
+import subprocess
+import sys
+import time
+
+import can
+import pytest
+
+from bench.logs import read_log
+from dbc.bus import fresh_udp_group
+
+pytestmark = pytest.mark.slow
+
+
+def run(module, *args, timeout=60):
+    return subprocess.run([sys.executable, "-m", module, *args], capture_output=True, text=True, timeout=timeout)
+
+
+def fresh_bus():
+    group, port = fresh_udp_group()
+    return ["-i", "udp_multicast", "-c", group, "--port", str(port)]
+
+
+def assert_one_line_error(proc, needle):
+    assert proc.returncode != 0
+    assert "Traceback" not in proc.stderr
+    errors = [ln for ln in proc.stderr.splitlines() if "error" in ln]
+    assert len(errors) == 1, proc.stderr
+    assert needle in errors[0], proc.stderr
+
+
+def test_unknown_controller():
+    assert_one_line_error(run("ecu", *fresh_bus(), "--controller", "nope"), "unknown controller 'nope'")
+
+
+def test_unknown_scenario():
+    assert_one_line_error(run("plant", *fresh_bus(), "--scenario", "nope"), "unknown scenario 'nope'")
+
+
+def test_unknown_noise_model_and_plant_parameter():
+    assert_one_line_error(run("plant", *fresh_bus(), "--noise", "pink"), "pink")
+    assert_one_line_error(run("plant", *fresh_bus(), "--set", "Fz=1"), "Fz")
+
+
+def test_unknown_interface_is_refused_by_the_argument_parser():
+    proc = run("plant", "-i", "no_such_interface")
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert "invalid choice" in proc.stderr
+
+
+def test_unusable_channel():
+    proc = run("ecu", "-i", "socketcan", "-c", "nosuchcan7")
+    assert_one_line_error(proc, "cannot open socketcan nosuchcan7")
+
+
+def test_missing_and_malformed_dbc(tmp_path):
+    assert_one_line_error(run("ecu", *fresh_bus(), "--dbc", str(tmp_path / "no.dbc")), "DBC file not found")
+    bad = tmp_path / "bad.dbc"
+    bad.write_text("BO_ x\n")
+    assert_one_line_error(run("plant", *fresh_bus(), "--dbc", str(bad)), "malformed DBC")
+
+
+def test_missing_and_malformed_csv(tmp_path):
+    assert_one_line_error(run("plant", *fresh_bus(), "--scenario", str(tmp_path / "none.csv")), "not found")
+    bad = tmp_path / "bad.csv"
+    bad.write_text("time_s,pedal\n0,0.1\n0.5,abc\n")
+    assert_one_line_error(run("plant", *fresh_bus(), "--scenario", str(bad)), "bad.csv:3")
+    nocol = tmp_path / "nocol.csv"
+    nocol.write_text("t,x\n0,1\n")
+    assert_one_line_error(run("plant", *fresh_bus(), "--scenario", str(nocol)), "no time_s column")
+
+
+def test_plant_whose_ecu_never_answers(tmp_path):
+    log = tmp_path / "silent.blf"
+    proc = run("plant", *fresh_bus(), "--peer-timeout", "0.6", "--log", str(log))
+    assert_one_line_error(proc, "is the ECU running on this bus?")
+    # the log is complete up to that point: the repeated tick-0 frames are all there
+    with can.LogReader(log) as reader:
+        frames = list(reader)
+    assert len(frames) >= 4 and {m.arbitration_id for m in frames} >= {0xB0, 0x3F0}
+
+
+def test_ecu_whose_plant_never_sends():
+    assert_one_line_error(run("ecu", *fresh_bus(), "--peer-timeout", "0.5"), "is the plant running on this bus?")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_signals_end_both_nodes_cleanly_with_logs_flushed(tmp_path, sig):
+    bus = fresh_bus()
+    ecu_log, plant_log = tmp_path / "ecu.asc", tmp_path / "plant.blf"
+    ecu = subprocess.Popen([sys.executable, "-m", "ecu", *bus, "--log", str(ecu_log)],
+                           stderr=subprocess.PIPE, text=True)
+    plant = subprocess.Popen([sys.executable, "-m", "plant", *bus, "--scenario", "test1", "--mode", "realtime",
+                              "--log", str(plant_log)], stderr=subprocess.PIPE, text=True)
+    time.sleep(3.0)
+    plant.send_signal(sig)
+    _, plant_err = plant.communicate(timeout=20)
+    ecu.send_signal(sig)
+    _, ecu_err = ecu.communicate(timeout=20)
+    assert plant.returncode == 0 and ecu.returncode == 0, (plant_err, ecu_err)
+    assert "Traceback" not in plant_err + ecu_err
+    plant_run = read_log(plant_log)
+    ecu_run = read_log(ecu_log)
+    assert len(plant_run) > 100
+    # the ECU saw every step the plant logged (its log holds its own STATUS frames)
+    assert abs(len(ecu_run) - len(plant_run)) <= 2

@@ -1,0 +1,86 @@
+"""End to end: the ECU and the plant as two OS processes over udp_multicast (hop_limit=0)."""
+
+import subprocess
+import sys
+
+import can
+import numpy as np
+import pytest
+
+import dbc
+from bench import runner
+from bench.inprocess import simulate
+from bench.logs import read_log
+from plant import scenarios
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def step_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("e2e")
+    return runner.run(runner.RunSpec(controller="pid", scenario="step", seed=3), out)
+
+
+def test_step_is_tracked_within_1_deg_within_0_3_s(step_run):
+    run = read_log(step_run.log)
+    assert len(run) == 1500                       # every control step of the 1.5 s scenario
+    step_at = 0.5                                 # plant/scenarios.py: 20 -> 50 deg at 0.5 s
+    assert run.target_deg[run.t >= step_at + 0.02].min() > 49.0
+    settled = run.t >= step_at + 0.3
+    assert np.abs(run.error_deg[settled]).max() < 1.0
+    # and it did have to move: before the step the valve sat near 20 deg
+    assert abs(np.median(run.true_deg[(run.t > 0.3) & (run.t < step_at)]) - 20.0) < 1.0
+
+
+def test_recorded_log_decodes_with_cantools(step_run):
+    db = dbc.load()
+    counts: dict[str, int] = {}
+    with can.LogReader(step_run.log) as reader:
+        for msg in reader:
+            message = db.get_message_by_frame_id(msg.arbitration_id)
+            message.decode(msg.data, decode_choices=False)     # raises on a frame it cannot decode
+            counts[message.name] = counts.get(message.name, 0) + 1
+    ticks = 1500
+    assert counts[dbc.TPS] >= ticks and counts[dbc.TRUTH] >= ticks
+    assert counts[dbc.STATUS] == ticks and counts[dbc.MOTOR_CMD] == ticks
+    assert counts[dbc.PEDAL] >= ticks // 10
+
+
+def test_bus_run_equals_the_same_run_in_one_process(step_run):
+    """Lockstep is deterministic: over the bus and without it, step for step the same."""
+    bus = read_log(step_run.log)
+    ref, _ = simulate("pid", scenarios.get("step"), seed=3)
+    for name in ("true_deg", "target_deg", "est_deg", "duty_pct"):
+        np.testing.assert_array_equal(getattr(bus, name), getattr(ref, name), err_msg=name)
+
+
+def test_lockstep_log_timestamps_are_simulated_time(step_run):
+    with can.LogReader(step_run.log) as reader:
+        truth = [m.timestamp for m in reader if m.arbitration_id == 0x3F0]
+    steps = np.diff(truth)
+    steps = steps[steps > 0]                      # the start-up handshake repeats tick 0
+    np.testing.assert_allclose(steps, 1e-3, atol=2e-6)
+
+
+@pytest.mark.parametrize("suffix", [".asc", ".log"])
+def test_other_log_formats_decode_with_cantools_cli(tmp_path, suffix):
+    log = tmp_path / f"run{suffix}"
+    group, port = dbc.bus.fresh_udp_group()
+    bus = ["-i", "udp_multicast", "-c", group, "--port", str(port)]
+    ecu = subprocess.Popen([sys.executable, "-m", "ecu", *bus, "--peer-timeout", "20"],
+                           stderr=subprocess.PIPE, text=True)
+    try:
+        plant = subprocess.run([sys.executable, "-m", "plant", *bus, "--duration", "0.1", "--log", str(log)],
+                               capture_output=True, text=True, timeout=60)
+    finally:
+        ecu.terminate()
+        ecu.communicate(timeout=10)
+    assert plant.returncode == 0, plant.stderr
+    assert len(read_log(log)) == 100
+    if suffix == ".log":
+        out = subprocess.run([sys.executable, "-m", "cantools", "decode", str(dbc.DBC_PATH)],
+                             stdin=open(log), capture_output=True, text=True, timeout=60)
+        assert out.returncode == 0, out.stderr
+        assert out.stdout.count("ETC_ECU_STATUS(") == 100
+        assert "Unknown frame" not in out.stdout
