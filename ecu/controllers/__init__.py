@@ -4,10 +4,12 @@ from __future__ import annotations
 
 from ecu.calibration import Calibration
 from ecu.controllers.base import Controller
+from ecu.controllers.backstepping import BcController, StbcController
+from ecu.controllers.fuzzy_pid import FuzzyPidFfController
 from ecu.controllers.pid import PidController
 
 CONTROLLERS: dict[str, type[Controller]] = {
-    PidController.name: PidController,
+    c.name: c for c in (StbcController, BcController, FuzzyPidFfController, PidController)
 }
 
 

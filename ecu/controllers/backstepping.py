@@ -1,0 +1,193 @@
+"""Backstepping control (paper section 3.2, Eqs. 15-24) and the four controllers built on it.
+
+The law, re-derived against the model of Eq. 9 (EQUATIONS.md, "Backstepping"):
+
+    eps1 = x1 - theta_r                                  (15)
+    x2d  = -k1 eps1 + theta_r'                           (18)
+    eps2 = x2 - x2d = x2 + k1 eps1 - theta_r'            (19)
+    V2'  = -k1 eps1^2 + eps2 [ (1 - ksp/J) x1 + (k1 - alpha) x2 - theta_r - k1 theta_r'
+                               - theta_r'' + beta + b u ]                     (21)
+    u    = (1/b) [ (ksp/J - 1 - k1 k2) x1 + (alpha - k1 - k2) x2 - beta
+                   + (1 + k1 k2) theta_r + (k1 + k2) theta_r' + theta_r'' ]   (24)
+
+with b = n kt / (J Ra). Eq. 24 is correct as printed once its lost minus signs are restored;
+substituting it into Eq. 9 gives the error dynamics
+
+    eps1' = -k1 eps1 + eps2,    eps2' = -eps1 - k2 eps2 + D                  (25)-(26)
+
+i.e. the matrix [[-k1, 1], [-1, -k2]] (the printed [[-k1, 1], [1, k2]] lost its signs), Hurwitz
+for k1, k2 > 0 (tests/test_backstepping.py checks this on the model).
+
+Two corrections for an implementation that sees x1 and x2 only through estimates, each a
+calibration choice (``friction_sign``, ``friction_band_rad_s``, ``detent_band_deg``):
+
+* beta contains Fs sgn(x2) and TLH sgn(x1 - theta0). With an estimated velocity, sgn(x2_hat)
+  flips with the estimate's noise at rest and kicks u by 2 Fs Ra/(n kt) = 1.7 V; worse, at rest
+  sgn(0) = 0 leaves the friction uncompensated, so the valve sticks until the error terms alone
+  exceed Fs: with k1 k2 ~ 3150 that is an error of about 2.4 deg (the "piecewise constant error
+  component typically due to friction" of section 4.3). ``friction_sign = "desired"`` takes the
+  sign of the desired velocity x2d of Eq. 18 instead (friction compensation by the commanded
+  motion, as in Canudas de Wit's friction compensators), which breaks the valve free as soon as
+  there is an error; ``"estimate"`` keeps the printed sgn(x2). Either sign passes through a
+  boundary layer sat(v / friction_band_rad_s) (0 = the bare sign function).
+* sgn(x1 - theta0) likewise passes through sat((x1 - theta0) / detent_band).
+
+Both are exact (the printed law) with bands of 0 and ``friction_sign = "estimate"``.
+
+Velocity: the law needs x2. ``bc`` and ``stbc`` (no filter) differentiate the raw measurement
+through a first-order low-pass (``velocity_filter_hz``); ``kf-stbc`` and ``sbcklf`` take x1 and
+x2 from their filters.
+
+Saturation and anti-windup: the law has no integrator to wind up; the base class clips u to
+the supply, and the Kalman filter of ``kf-stbc`` is predicted with the clipped (applied) voltage.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Mapping
+
+from ecu.calibration import Calibration, section
+from ecu.controllers.base import Controller, lowpass_coefficient, params
+from ecu.fuzzy import FuzzyTuner, FuzzyTunerConfig
+from ecu.model import NominalModel
+
+FRICTION_SIGNS = ("desired", "estimate")
+
+
+def sat(x: float, band: float) -> float:
+    """sat(x / band) in [-1, 1]; the sign function when band is 0."""
+    if band > 0.0:
+        y = x / band
+        return 1.0 if y > 1.0 else -1.0 if y < -1.0 else y
+    return (x > 0.0) - (x < 0.0)
+
+
+def nominal_model(cal: Calibration) -> NominalModel:
+    return NominalModel().with_overrides(dict(section(cal, "model")))
+
+
+class BacksteppingLaw:
+    """Eq. 24 on the nominal model, with the two documented corrections."""
+
+    def __init__(self, model: NominalModel, friction_sign: str = "desired",
+                 friction_band_rad_s: float = 0.0, detent_band_rad: float = 0.0):
+        if friction_sign not in FRICTION_SIGNS:
+            raise ValueError(f"friction_sign must be one of {', '.join(FRICTION_SIGNS)}, got {friction_sign!r}")
+        if friction_band_rad_s < 0 or detent_band_rad < 0:
+            raise ValueError("friction and detent bands must be >= 0")
+        self.model = model
+        self.inv_b = 1.0 / model.b                  # J Ra / (n kt), V per rad/s^2
+        self.spring = model.spring_rate             # ksp / J
+        self.alpha = model.alpha
+        self.theta0 = model.theta0
+        self.spring_offset = model.ksp * model.theta0 / model.J
+        self.friction = model.Fs / model.J
+        self.detent = model.TLH / model.J
+        self.use_desired = friction_sign == "desired"
+        self.friction_band = friction_band_rad_s
+        self.detent_band = detent_band_rad
+
+    def voltage(self, k1: float, k2: float, x1: float, x2: float,
+                r: float, dr: float, ddr: float) -> float:
+        """u of Eq. 24 (volts, before saturation)."""
+        e1 = x1 - r
+        v = (dr - k1 * e1) if self.use_desired else x2          # x2d of Eq. 18, or x2
+        # beta(x1, x2) of Eq. 9 with the boundary layers
+        beta = (self.spring_offset - self.friction * sat(v, self.friction_band)
+                - self.detent * sat(x1 - self.theta0, self.detent_band))
+        k12 = k1 * k2
+        return self.inv_b * ((self.spring - 1.0 - k12) * x1 + (self.alpha - k1 - k2) * x2 - beta
+                             + (1.0 + k12) * r + (k1 + k2) * dr + ddr)
+
+
+def law_from(cal: Calibration, name: str) -> BacksteppingLaw:
+    """The law with the corrections the calibration section ``name`` chooses."""
+    p = params(cal, name, ("friction_sign", "friction_band_rad_s", "detent_band_deg"))
+    return BacksteppingLaw(nominal_model(cal), str(p["friction_sign"]), float(p["friction_band_rad_s"]),
+                           math.radians(float(p["detent_band_deg"])))
+
+
+def fuzzy_config(sec: Mapping[str, Any]) -> FuzzyTunerConfig:
+    """The fuzzy tuner of a self-tuning controller from its calibration section."""
+    return FuzzyTunerConfig().with_overrides({
+        "e1_range_deg": float(sec["fuzzy_e1_range_deg"]),
+        "de1_range_deg_s": float(sec["fuzzy_de1_range_deg_s"]),
+        "k1_peaks": tuple(sec["fuzzy_k1_peaks"]),
+        "k2_peaks": tuple(sec["fuzzy_k2_peaks"]),
+    })
+
+
+class _Backstepping(Controller):
+    """Common part: the law, its gains, and the raw-measurement velocity estimate."""
+
+    def __init__(self, cal: Calibration, dt: float):
+        super().__init__(cal, dt)
+        self.sec = section(cal, self.name)
+        self.law = law_from(cal, self.name)
+
+    def gains(self, e1: float, de1: float) -> tuple[float, float]:
+        return self.k1, self.k2
+
+    def states(self, z: float) -> tuple[float, float]:
+        raise NotImplementedError
+
+    def _step(self, z, r, dr, ddr, u_max):
+        x1, x2 = self.states(z)
+        self.estimate, self.velocity = x1, x2
+        self.k1, self.k2 = self.gains(x1 - r, x2 - dr)
+        return self.law.voltage(self.k1, self.k2, x1, x2, r, dr, ddr)
+
+
+class _RawDifferentiator:
+    """x1 = z, x2 = first-order low-passed finite difference of z (bc, stbc: no filter)."""
+
+    def __init__(self, cutoff_hz: float, dt: float):
+        self.a = lowpass_coefficient(cutoff_hz, dt)
+        self.dt = dt
+        self.reset(0.0)
+
+    def reset(self, angle: float) -> None:
+        self.z_prev = angle
+        self.v = 0.0
+
+    def __call__(self, z: float) -> tuple[float, float]:
+        self.v += (1.0 - self.a) * ((z - self.z_prev) / self.dt - self.v)
+        self.z_prev = z
+        return z, self.v
+
+
+class BcController(_Backstepping):
+    """Traditional backstepping: fixed k1, k2, raw measurement."""
+
+    name = "bc"
+
+    def __init__(self, cal: Calibration, dt: float):
+        super().__init__(cal, dt)
+        self.k1, self.k2 = float(self.sec["k1"]), float(self.sec["k2"])
+        if self.k1 <= 0 or self.k2 <= 0:
+            raise ValueError("bc: k1 and k2 must be positive (Eqs. 25-26 are Hurwitz only then)")
+        self.diff = _RawDifferentiator(float(self.sec["velocity_filter_hz"]), dt)
+        self.states = self.diff
+
+    def reset(self, angle: float) -> None:
+        super().reset(angle)
+        self.diff.reset(angle)
+
+
+class StbcController(_Backstepping):
+    """Self-tuning backstepping: fuzzy k1, k2 from (e1, de1), raw measurement."""
+
+    name = "stbc"
+
+    def __init__(self, cal: Calibration, dt: float):
+        super().__init__(cal, dt)
+        self.tuner = FuzzyTuner(fuzzy_config(self.sec))
+        self.gains = self.tuner.gain_map().lookup
+        self.k1, self.k2 = self.gains(0.0, 0.0)
+        self.diff = _RawDifferentiator(float(self.sec["velocity_filter_hz"]), dt)
+        self.states = self.diff
+
+    def reset(self, angle: float) -> None:
+        super().reset(angle)
+        self.diff.reset(angle)

@@ -1,0 +1,88 @@
+"""The backstepping law (Eq. 24) against the model of Eq. 9: error dynamics of Eqs. 25-26."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+from scipy.linalg import expm
+
+from ecu.controllers.backstepping import BacksteppingLaw, sat
+from ecu.model import NominalModel
+from plant.body import ThrottleBody
+from plant.params import ThrottleParams
+
+M = NominalModel()
+
+
+def sgn(x):
+    return (x > 0) - (x < 0)
+
+
+def model_rhs(x1, x2, u):
+    """Eq. 9 written out from Table 1 in the test (not the ECU's code)."""
+    J, Ra, n, kt, kb = 0.0021, 1.15, 20.68, 0.0185, 0.0285
+    ksp, Fs, TLH, B, th0 = 0.087, 0.284, 0.396, 0.0088, math.radians(12.0)
+    alpha = (n * n * kb * kt / Ra + B) / J
+    beta = (ksp * th0 - Fs * sgn(x2) - TLH * sgn(x1 - th0)) / J
+    return -ksp / J * x1 - alpha * x2 + beta + n * kt / (J * Ra) * u
+
+
+def reference(t):
+    w = 3.0
+    return 0.7 + 0.2 * math.sin(w * t), 0.2 * w * math.cos(w * t), -0.2 * w * w * math.sin(w * t)
+
+
+@pytest.mark.parametrize("k1,k2", [(47.5, 67.5), (20.0, 30.0), (80.0, 40.0)])
+def test_closed_loop_error_follows_eqs_25_26(k1, k2):
+    law = BacksteppingLaw(M, friction_sign="estimate", friction_band_rad_s=0.0, detent_band_rad=0.0)
+
+    def rhs(t, x):
+        r, dr, ddr = reference(t)
+        x1, x2 = float(x[0]), float(x[1])
+        u = law.voltage(k1, k2, x1, x2, r, dr, ddr)
+        return [x2, model_rhs(x1, x2, u)]
+
+    x0 = [0.9, -1.0]                 # away from the reference: eps1(0) = 0.2 rad
+    ts = np.linspace(0.0, 0.3, 301)
+    sol = solve_ivp(rhs, (0.0, 0.3), x0, t_eval=ts, rtol=1e-10, atol=1e-12, method="LSODA")
+    assert sol.success
+    r = np.array([reference(t) for t in ts])
+    eps1 = sol.y[0] - r[:, 0]
+    eps2 = sol.y[1] + k1 * eps1 - r[:, 1]                   # Eq. 19
+    A = np.array([[-k1, 1.0], [-1.0, -k2]])                 # Eqs. 25-26 with the signs restored
+    e0 = np.array([eps1[0], eps2[0]])
+    predicted = np.array([expm(A * t) @ e0 for t in ts])
+    np.testing.assert_allclose(eps1, predicted[:, 0], atol=1e-6)
+    np.testing.assert_allclose(eps2, predicted[:, 1], atol=1e-4 * max(1.0, abs(e0[1])))
+    # the printed matrix [[-k1, 1], [1, k2]] has an unstable eigenvalue: it cannot be the dynamics
+    assert np.linalg.eigvals(np.array([[-k1, 1.0], [1.0, k2]])).real.max() > 0
+
+
+def test_sat_is_the_sign_function_without_band():
+    assert [sat(x, 0.0) for x in (-2.0, 0.0, 3.0)] == [-1, 0, 1]
+    assert sat(0.25, 0.5) == 0.5 and sat(-9.0, 0.5) == -1.0
+
+
+def test_discrete_law_on_the_hybrid_plant_decays_as_predicted():
+    """1 kHz zero-order-hold implementation on the full throttle body, backlash 0, no noise,
+    true states fed back: the error decays as Eqs. 25-26 predict (within the sampling effects)."""
+    k1, k2 = 47.5, 67.5
+    law = BacksteppingLaw(M, friction_sign="estimate", friction_band_rad_s=0.0, detent_band_rad=0.0)
+    body = ThrottleBody(ThrottleParams(backlash_deg=0.0), angle_deg=30.0)
+    r = math.radians(36.0)
+    dt, steps = 1e-3, 200
+    err = []
+    for _ in range(steps):
+        x1, x2 = body.angle_rad, body.velocity_rad_s
+        err.append(x1 - r)
+        u = law.voltage(k1, k2, x1, x2, r, 0.0, 0.0)
+        u = max(-11.4, min(11.4, u))
+        body.advance(u / 12.0, dt)
+    err = np.array(err)
+    A = np.array([[-k1, 1.0], [-1.0, -k2]])
+    e0 = np.array([err[0], k1 * err[0]])                      # eps2(0) = x2 + k1 eps1 = k1 eps1
+    predicted = np.array([(expm(A * k * dt) @ e0)[0] for k in range(steps)])
+    # sampling with the 1 ms hold: within 10% of the initial error at every step, and settled
+    assert np.max(np.abs(err - predicted)) < 0.1 * abs(err[0])
+    assert abs(err[-1]) < 0.01 * abs(err[0])
