@@ -5,8 +5,8 @@ import shutil
 import subprocess
 import sys
 
-import cantools
 import crccheck.crc
+from cantools.autosar.end_to_end import compute_profile2_crc
 import pytest
 
 import dbc
@@ -66,13 +66,18 @@ def test_every_message_round_trips_strictly_with_counter_and_crc(db, codec):
                 assert decoded[name] == pytest.approx(value, abs=message.get_signal_by_name(name).scale / 2)
             # the CRC is AUTOSAR profile 2: CRC8 over bytes 1..n-1 and the DataID
             assert data[0] == crc8_autosar_bitwise(data[1:] + bytes([spec.data_id]))
+            assert data[0] == compute_profile2_crc(data, spec.data_id)      # cantools' helper
             _, back = codec.decode(message.frame_id, data)
             assert back[spec.counter_signal] == counter
 
 
-def test_strict_encoding_rejects_out_of_range(codec):
-    with pytest.raises(Exception):
+def test_strict_encoding_rejects_out_of_range_and_missing_signals(codec):
+    with pytest.raises(dbc.FrameError, match="DutyCycle_pct"):
         codec.encode(dbc.MOTOR_CMD, {"MotorEnable": 1, "DutyCycle_pct": 150.0}, 0)
+    with pytest.raises(dbc.FrameError, match="TrueAngle_deg"):
+        codec.encode(dbc.TRUTH, {"TrueAngle_deg": -25.0, "TrueVelocity_degps": 0.0}, 0)
+    with pytest.raises(KeyError):
+        codec.encode(dbc.MOTOR_CMD, {"MotorEnable": 1}, 0)
 
 
 def test_every_single_bit_error_is_detected(codec):
