@@ -72,8 +72,8 @@ class NominalModel:
 
     def beta(self, x1: float, x2: float) -> float:
         """beta(x1, x2) = [ksp theta0 - Fs sgn(x2) - TLH sgn(x1 - theta0)] / J (Eq. 9), rad/s^2."""
-        s2 = (x2 > 0.0) - (x2 < 0.0)
-        s1 = (x1 > self.theta0) - (x1 < self.theta0)
+        s2 = float(x2 > 0.0) - float(x2 < 0.0)
+        s1 = float(x1 > self.theta0) - float(x1 < self.theta0)
         return (self.ksp * self.theta0 - self.Fs * s2 - self.TLH * s1) / self.J
 
     def with_overrides(self, values: dict) -> "NominalModel":

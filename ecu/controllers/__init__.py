@@ -4,12 +4,14 @@ from __future__ import annotations
 
 from ecu.calibration import Calibration
 from ecu.controllers.base import Controller
-from ecu.controllers.backstepping import BcController, StbcController
+from ecu.controllers.backstepping import (BcController, KfStbcController, SbcklfController,
+                                         StbcController)
 from ecu.controllers.fuzzy_pid import FuzzyPidFfController
 from ecu.controllers.pid import PidController
 
 CONTROLLERS: dict[str, type[Controller]] = {
-    c.name: c for c in (StbcController, BcController, FuzzyPidFfController, PidController)
+    c.name: c for c in (SbcklfController, KfStbcController, StbcController, BcController,
+                          FuzzyPidFfController, PidController)
 }
 
 

@@ -50,6 +50,8 @@ from typing import Any, Mapping
 from ecu.calibration import Calibration, section
 from ecu.controllers.base import Controller, lowpass_coefficient, params
 from ecu.fuzzy import FuzzyTuner, FuzzyTunerConfig
+from ecu.kalman import KFConfig, StandardKalmanFilter
+from ecu.klf import KalmanLikeFilter, KLFConfig
 from ecu.model import NominalModel
 
 FRICTION_SIGNS = ("desired", "estimate")
@@ -60,7 +62,7 @@ def sat(x: float, band: float) -> float:
     if band > 0.0:
         y = x / band
         return 1.0 if y > 1.0 else -1.0 if y < -1.0 else y
-    return (x > 0.0) - (x < 0.0)
+    return float(x > 0.0) - float(x < 0.0)
 
 
 def nominal_model(cal: Calibration) -> NominalModel:
@@ -191,3 +193,54 @@ class StbcController(_Backstepping):
     def reset(self, angle: float) -> None:
         super().reset(angle)
         self.diff.reset(angle)
+
+
+def klf_config(cal: Calibration, dt: float) -> KLFConfig:
+    """The Kalman-like filter's settings from the calibration's [klf] section."""
+    p = section(cal, "klf")
+    return KLFConfig(N=int(p["N"]), cell_width_deg=float(p["cell_width_deg"]),
+                     R=math.radians(float(p["noise_rms_deg"])) ** 2, accel_psd=float(p["accel_psd"]),
+                     motion_model=bool(p["motion_model"]), projection=str(p["projection"]), dt=dt,
+                     travel_min_deg=float(section(cal, "sensing")["closed_deg"]),
+                     travel_max_deg=float(section(cal, "sensing")["wide_open_deg"]))
+
+
+def kf_config(cal: Calibration, dt: float) -> KFConfig:
+    """The standard Kalman filter's settings from the calibration's [kf] section."""
+    p = section(cal, "kf")
+    return KFConfig(R=math.radians(float(p["noise_rms_deg"])) ** 2, accel_psd=float(p["accel_psd"]),
+                    dt=dt, use_beta=bool(p["use_beta"]))
+
+
+class KfStbcController(StbcController):
+    """Kalman filter + self-tuning backstepping: x1, x2 from the standard KF (ecu/kalman.py),
+    predicted with the voltage the previous step applied (after saturation)."""
+
+    name = "kf-stbc"
+
+    def __init__(self, cal: Calibration, dt: float):
+        super().__init__(cal, dt)
+        self.kf = StandardKalmanFilter(kf_config(cal, dt), nominal_model(cal))
+        self.states = self._kf_states
+
+    def reset(self, angle: float) -> None:
+        super().reset(angle)
+        self.kf.reset(angle)
+
+    def _kf_states(self, z: float) -> tuple[float, float]:
+        return self.kf.step(z, self.u)
+
+
+class SbcklfController(StbcController):
+    """SBCKLF: x1, x2 from the Kalman-like filter (ecu/klf.py, Eqs. 10-14), fuzzy k1, k2."""
+
+    name = "sbcklf"
+
+    def __init__(self, cal: Calibration, dt: float):
+        super().__init__(cal, dt)
+        self.klf = KalmanLikeFilter(klf_config(cal, dt))
+        self.states = self.klf.step
+
+    def reset(self, angle: float) -> None:
+        super().reset(angle)
+        self.klf.reset(angle)
