@@ -115,6 +115,10 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("busload", help="bus load of the DBC's cyclic schedule (worst-case bit stuffing)")
     b.add_argument("--dbc", default=None, metavar="FILE")
     b.set_defaults(func=cmd_busload)
+
+    from bench import perf, tune
+    perf.add_parser(sub)
+    tune.add_parser(sub)
     return p
 
 

@@ -101,7 +101,7 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
                 raw_at[c] = 0.5 * sum(tps_angles_deg(v["TPS1_Voltage"], v["TPS2_Voltage"]))
             elif fid == status_id and c in truth_at:
                 k, angle, velocity = truth_at[c]
-                if tick - k < 8:              # an answer to a tick more than 8 steps old is stale
+                if tick - k < 15:             # 16 ticks later the 4-bit counter repeats
                     rows[k] = [k * dt, angle, v["TargetAngle_deg"], v["EstimatedAngle_deg"],
                                raw_at.get(c, np.nan), velocity, v["GainK1"], v["GainK2"],
                                v["EcuState"], np.nan]

@@ -77,3 +77,30 @@ def section(cal: Calibration, name: str) -> dict[str, Any]:
         return cal[name]
     except KeyError:
         raise CalibrationError(f"the calibration has no [{name}] section") from None
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(float(value))
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    text = str(value).replace("\\", "\\\\").replace('"', '\\"')
+    return f'"{text}"'
+
+
+def dump(cal: Calibration) -> str:
+    """TOML text of a calibration (what :func:`load` reads back unchanged).
+
+    >>> cal = load()
+    >>> import tomllib
+    >>> tomllib.loads(dump(cal)) == cal
+    True
+    """
+    lines = []
+    for name, table in cal.items():
+        lines.append(f"[{name}]")
+        lines += [f"{key} = {_toml_value(value)}" for key, value in table.items()]
+        lines.append("")
+    return "\n".join(lines)

@@ -9,12 +9,28 @@ to the safety monitor).
 
 Target: the pedal position p (0..1, from track 1) maps linearly to ``p * pedal_full_deg``,
 clamped to ``[target_min_deg, target_max_deg]``. Pedal frames arrive every ``pedal_period_s``
-(10 ms) while the controller runs every millisecond, so the target is the first-order hold of the
-pedal samples: linear interpolation from the previous sample to the newest one over one pedal
-period, i.e. the samples delayed by one period. Ramps are reproduced exactly (one period late),
-the target is continuous, and its slope is the reference derivative theta_r' that the model-based
-controllers take (paper Remark 5 takes the derivatives of the trapezium as 0; set
-``reference_derivatives = false`` for that). theta_r'' of a piecewise-linear target is zero.
+(10 ms) while the controller runs every millisecond, and the model-based controllers need the
+target's first and second derivatives (Eq. 24 feeds theta_r' and theta_r'' forward), so the
+target is reconstructed from the samples (``pedal_interpolation``):
+
+``bspline`` (default)
+    the uniform cubic B-spline through the last four samples P0..P3, evaluated on the segment
+    between P1 and P2 while P3 is the newest (two pedal periods late)::
+
+        r(s)   = [(1-s)^3 P0 + (3s^3 - 6s^2 + 4) P1 + (-3s^3 + 3s^2 + 3s + 1) P2 + s^3 P3] / 6
+        r'(s)  = [-3(1-s)^2 P0 + (9s^2 - 12s) P1 + (-9s^2 + 6s + 3) P2 + 3s^2 P3] / (6 T)
+        r''(s) = [(1-s) P0 + (3s - 2) P1 + (1 - 3s) P2 + s P3] / T^2,   s in (0, 1]
+
+    r, r' and r'' are continuous, flats stay flat and ramps straight (the spline reproduces
+    linear data exactly), corners are rounded over two periods without overshoot (convex
+    hull), and r'' is the acceleration the law needs on a sine: at 3 Hz and 20 deg it is
+    124 rad/s^2, 0.8 V of feedforward that a piecewise-linear target (r'' = 0) would leave out.
+``linear``
+    the first-order hold: linear interpolation from the previous sample to the newest over one
+    period (one period late), r' the segment slope, r'' = 0.
+
+If the next sample is late the target holds (r' = r'' = 0). ``reference_derivatives = false``
+feeds r' = r'' = 0 (the paper's Remark 5 choice for the trapezium).
 """
 
 from __future__ import annotations
@@ -46,14 +62,17 @@ class TpsDecoder:
 
 
 class PedalTarget:
-    """Pedal samples (10 ms) to a 1 kHz target angle with slope, by first-order hold.
+    """Pedal samples (10 ms) to a 1 kHz target angle with its derivatives (see the module doc).
 
     >>> pt = PedalTarget({"pedal_full_deg": 90.0, "target_min_deg": 0.0, "target_max_deg": 90.0,
-    ...                   "pedal_period_s": 0.01, "reference_derivatives": True}, dt=0.001)
+    ...                   "pedal_period_s": 0.01, "reference_derivatives": True,
+    ...                   "pedal_interpolation": "linear"}, dt=0.001)
     >>> pt.pedal(0.2); pt.pedal(0.3)   # two samples: 18 deg then 27 deg
     >>> [round(math.degrees(pt.step()[0]), 2) for _ in range(3)]
     [18.9, 19.8, 20.7]
     """
+
+    MODES = ("bspline", "linear")
 
     def __init__(self, sensing: Mapping[str, Any], dt: float):
         self._full = math.radians(float(sensing["pedal_full_deg"]))
@@ -62,39 +81,60 @@ class PedalTarget:
         period = float(sensing["pedal_period_s"])
         if period < dt:
             raise ValueError("sensing.pedal_period_s must be at least the control period")
-        self._steps_per_sample = period / dt
-        self._dt = dt
+        self.mode = str(sensing.get("pedal_interpolation", "bspline"))
+        if self.mode not in self.MODES:
+            raise ValueError(f"sensing.pedal_interpolation must be one of {', '.join(self.MODES)}")
+        self._n = period / dt                 # control steps per pedal sample
+        self._T = period
         self._derivs = bool(sensing["reference_derivatives"])
-        self._prev: float | None = None
-        self._last: float | None = None
+        self._p: list[float] = []             # the last four samples, oldest first
         self._since = 0
         self.target = self._min
 
     @property
     def valid(self) -> bool:
         """True once a pedal sample has arrived."""
-        return self._last is not None
+        return bool(self._p)
 
     def pedal(self, position: float) -> None:
         """A new pedal sample (0 released .. 1 fully pressed)."""
         angle = min(self._max, max(self._min, position * self._full))
-        if self._last is None:
+        p = self._p
+        if not p:
+            p.extend((angle,) * 4)
             self.target = angle
-        # restart the interpolation from where the target is now, so it stays continuous
-        self._prev = self.target
-        self._last = angle
+        elif self.mode == "linear":
+            # restart from where the target is now, so it stays continuous if a sample is early
+            p[2], p[3] = self.target, angle
+        else:
+            del p[0]
+            p.append(angle)
         self._since = 0
 
     def step(self) -> tuple[float, float, float]:
         """Advance one control period; returns (theta_r, theta_r', theta_r'') in rad, rad/s, rad/s^2."""
-        if self._last is None:
+        p = self._p
+        if not p:
             return self.target, 0.0, 0.0
         self._since += 1
-        n = self._steps_per_sample
-        if self._since >= n:
-            self.target = self._last
-            slope = 0.0
+        if self._since > self._n:             # the next sample is late: hold
+            s, moving = 1.0, False
         else:
-            slope = (self._last - self._prev) / (n * self._dt)
-            self.target = self._prev + (self._last - self._prev) * (self._since / n)
-        return self.target, (slope if self._derivs else 0.0), 0.0
+            s, moving = self._since / self._n, True
+        if self.mode == "linear":
+            a, b = p[2], p[3]
+            self.target = a + (b - a) * s
+            d1, d2 = (b - a) / self._T, 0.0
+        else:
+            p0, p1, p2, p3 = p
+            u = 1.0 - s
+            s2 = s * s
+            s3 = s2 * s
+            self.target = (u * u * u * p0 + (3 * s3 - 6 * s2 + 4) * p1
+                           + (-3 * s3 + 3 * s2 + 3 * s + 1) * p2 + s3 * p3) / 6.0
+            d1 = (-3 * u * u * p0 + (9 * s2 - 12 * s) * p1 + (-9 * s2 + 6 * s + 3) * p2
+                  + 3 * s2 * p3) / (6.0 * self._T)
+            d2 = (u * p0 + (3 * s - 2) * p1 + (1 - 3 * s) * p2 + s * p3) / (self._T * self._T)
+        if not (moving and self._derivs):
+            return self.target, 0.0, 0.0
+        return self.target, d1, d2

@@ -178,8 +178,11 @@ class _Branch:
 
 
 def bang_bang_time(from_deg: float, to_deg: float, params: ThrottleParams,
-                   voltage: float | None = None) -> float:
+                   voltage: float | None = None, fraction: float | None = None) -> float:
     """Minimum time (s) to move the reduced model (Eq. 7) from rest to rest, |u| <= Vmax.
+
+    With ``fraction`` (0..1): the time at which that time-optimal motion passes
+    ``from + fraction * (to - from)`` (the limit for a rise-time measure such as 90 %).
 
     Vmax defaults to duty_limit * supply_V. The reduced model is second order with real
     poles (here about -0.43 and -97 1/s), and while the valve moves one way its Coulomb and
@@ -201,6 +204,8 @@ def bang_bang_time(from_deg: float, to_deg: float, params: ThrottleParams,
     if not vmax > 0.0:
         raise ValueError(f"voltage must be > 0, got {vmax}")
     th_a, th_b = math.radians(from_deg), math.radians(to_deg)
+    if fraction is not None and not 0.0 <= fraction <= 1.0:
+        raise ValueError(f"fraction must be in [0, 1], got {fraction}")
     if th_a == th_b:
         return 0.0
     s = 1 if th_b > th_a else -1
@@ -220,4 +225,11 @@ def bang_bang_time(from_deg: float, to_deg: float, params: ThrottleParams,
         return s * (accel.at(theta)[1] - brake.at(theta)[1])
 
     th_switch = brentq(mismatch, th_a, th_b, xtol=1e-14, rtol=1e-13)
-    return accel.at(th_switch)[0] + brake.at(th_switch)[0]
+    total = accel.at(th_switch)[0] + brake.at(th_switch)[0]
+    if fraction is None:
+        return total
+    # when the time-optimal motion passes from + fraction (to - from)
+    th_c = th_a + fraction * (th_b - th_a)
+    if s * (th_c - th_switch) <= 0:
+        return accel.at(th_c)[0]
+    return total - brake.at(th_c)[0]

@@ -23,6 +23,10 @@ Time modes (DESIGN.md):
     The plant sends on the wall clock (absolute deadlines, no drift) and integrates the
     dynamics in substeps, holding the last motor command (zero-order hold) and switching to a
     new one at the moment it arrives, as a HIL bench does. Log timestamps are wall-clock.
+
+Both modes start with the same handshake: tick 0 is repeated every 0.2 s until the ECU has
+answered it (a starting ECU may need a moment), so a run always begins with the ECU alive;
+``peer_timeout_s`` without an answer is a one-line error.
 """
 
 from __future__ import annotations
@@ -208,20 +212,25 @@ class PlantNode:
                     continue
                 return cmd
 
-    def _run_lockstep(self) -> None:
-        sim, dt, lat = self.sim, self.sim.dt, self.latency_s
-        t0 = self._t_wall0
+    def _handshake(self, stamp: float | None, cmd_stamp: float | None) -> dict:
+        """Repeat tick 0 until the ECU answers it (its start-up may take a while); returns the
+        tick-0 command. The ECU sees the repeats as REPEATED frames and answers only once."""
         frames = self._encode(0)
         waited = 0.0
-        while True:                            # handshake: repeat tick 0 until the ECU answers
-            self._send(frames, t0)
-            cmd = self._wait_command(0, self.handshake_interval_s, t0 + lat)
+        while True:
+            self._send(frames, stamp)
+            cmd = self._wait_command(0, self.handshake_interval_s, cmd_stamp)
             if cmd is not None:
-                break
+                return cmd
             waited += self.handshake_interval_s
             if waited >= self.peer_timeout_s:
                 raise UsageError(f"no {dbc.MOTOR_CMD} within {self.peer_timeout_s:g} s: "
                                  "is the ECU running on this bus?")
+
+    def _run_lockstep(self) -> None:
+        sim, dt, lat = self.sim, self.sim.dt, self.latency_s
+        t0 = self._t_wall0
+        cmd = self._handshake(t0, t0 + lat)
         for k in range(sim.n_ticks):
             if k:
                 self._send(self._encode(k), t0 + k * dt)
@@ -237,34 +246,47 @@ class PlantNode:
             self.ticks = k + 1
 
     def _run_realtime(self) -> None:
+        """The scenario clock starts when the ECU has answered tick 0 (the handshake), then
+        runs on absolute deadlines t_start + k dt."""
         sim, dt = self.sim, self.sim.dt
         spin_s = 3e-4                          # poll (instead of sleeping in select) this close to a deadline
         clock = time.perf_counter
+        cmd = self._handshake(None, None)
+        if cmd:
+            sim.command(cmd)
         t_start = clock()
+        self.ticks = 1
         t_done = 0.0                           # simulated time integrated so far
         got_command = True
-        for k in range(sim.n_ticks + 1):
+
+        def on_frame(msg: can.Message) -> None:
+            nonlocal t_done, got_command
+            t_rx = clock() - t_start
+            if t_rx > t_done:                  # hold the old command up to its arrival
+                sim.advance(t_rx - t_done)
+                t_done = t_rx
+            cmd = self._take(msg, None)
+            if cmd is not None:
+                got_command = True
+                if cmd:
+                    sim.command(cmd)
+
+        for k in range(1, sim.n_ticks + 1):
             deadline = t_start + k * dt
             while True:                        # until the deadline: take commands as they arrive
-                now = clock()
-                remaining = deadline - now
+                remaining = deadline - clock()
                 if remaining <= 0.0:
                     break
                 msg = self.bus.recv(remaining - spin_s if remaining > spin_s else 0.0)
-                if msg is None:
-                    continue
-                t_rx = clock() - t_start
-                if t_rx > t_done:              # hold the old command up to its arrival
-                    sim.advance(t_rx - t_done)
-                    t_done = t_rx
-                cmd = self._take(msg, None)
-                if cmd is not None:
-                    got_command = True
-                    if cmd:
-                        sim.command(cmd)
+                if msg is not None:
+                    on_frame(msg)
+            # take what has arrived even when late (catching up after a stall), so commands
+            # apply and the log keeps the bus order
+            while (msg := self.bus.recv(0.0)) is not None:
+                on_frame(msg)
             if k == sim.n_ticks:
                 break
-            if not got_command and k:
+            if not got_command:
                 self.faults.late_commands += 1
             if clock() - deadline > dt:
                 self.faults.overruns += 1

@@ -9,11 +9,16 @@ protocol"), so these are our own:
     20 deg until 0.5 s, then 50 deg (1.5 s).
 ``test1``
     Trapezium with several amplitudes (paper section 4.3), 30 s: 10 deg for 1 s, then five
-    trapezia of heights 20, 40, 60, 30 and 50 deg above 10 deg, each a 0.2 s rise, 3.0 s
-    plateau, 0.2 s fall and 2.4 s at 10 deg.
+    trapezia of heights 20, 40, 60, 30 and 50 deg above 10 deg, each a 0.4 s rise, 3.0 s
+    plateau, 0.4 s fall and 2.0 s at 10 deg (ramps of 50 to 150 deg/s).
 ``test2``
     Sine (paper section 4.4), 21 s: 40 deg for 1 s, then 40 + 20 sin(2 pi f (t - 1)) deg with
     f = 1 Hz (medium frequency) for 10 s and f = 3 Hz (high frequency) for 10 s.
+``tune``
+    The tuning scenario (neither test 1 nor test 2, so tuned gains are scored on profiles they
+    were not fitted to), 13 s: 25 deg for 1 s; ramps 25 -> 45 (0.3 s), 45 -> 30 (0.2 s),
+    30 -> 65 (0.35 s), 65 -> 15 (0.5 s), each followed by a hold of about 1.2 s; then a chirp
+    40 + 12 sin(phi(t)) deg whose frequency rises linearly from 0.5 to 4 Hz over 5 s.
 ``FILE.csv``
     Pedal replay: a header row, a column ``time_s`` and one of ``pedal`` (0..1), ``pedal_pct``
     (0..100) or ``target_deg``; linear interpolation between rows, the last value held.
@@ -33,7 +38,7 @@ from typing import Callable
 
 from dbc.transfer import PEDAL_FULL_DEG
 
-SCENARIOS = ("step", "test1", "test2")
+SCENARIOS = ("step", "test1", "test2", "tune")
 
 
 class ScenarioError(ValueError):
@@ -80,7 +85,7 @@ def step() -> Scenario:
 
 
 def test1() -> Scenario:
-    base, rise, plateau, low = 10.0, 0.2, 3.0, 2.4
+    base, rise, plateau, low = 10.0, 0.4, 3.0, 2.0
     times, values = [0.0, 1.0], [base, base]
     t = 1.0
     for height in (20.0, 40.0, 60.0, 30.0, 50.0):
@@ -103,6 +108,27 @@ def test2() -> Scenario:
 
     return Scenario("test2", settle + 2 * part, ref,
                     (("medium", settle, settle + part), ("high", settle + part, settle + 2 * part)))
+
+
+def tune() -> Scenario:
+    ramps = PiecewiseLinear([0.0, 1.0, 1.3, 2.5, 2.7, 3.9, 4.25, 5.45, 5.95, 7.15],
+                            [25.0, 25.0, 45.0, 45.0, 30.0, 30.0, 65.0, 65.0, 15.0, 15.0])
+    chirp_start, chirp_len, f0, f1 = 7.15, 5.0, 0.5, 4.0
+    hold_to = chirp_start + 0.85        # 15 -> 40 deg ramp into the chirp's mid level
+
+    def ref(t: float) -> float:
+        if t < chirp_start:
+            return ramps(t)
+        if t < hold_to:
+            return 15.0 + 25.0 * (t - chirp_start) / (hold_to - chirp_start)
+        tau = t - hold_to
+        if tau > chirp_len:
+            return 40.0
+        phase = 2 * math.pi * (f0 * tau + 0.5 * (f1 - f0) / chirp_len * tau * tau)
+        return 40.0 + 12.0 * math.sin(phase)
+
+    return Scenario("tune", hold_to + chirp_len + 0.0, ref,
+                    (("ramps", 1.0, chirp_start), ("chirp", hold_to, hold_to + chirp_len)))
 
 
 def from_csv(path: str | Path) -> Scenario:
@@ -147,7 +173,7 @@ def get(name: str) -> Scenario:
     """A named scenario, or a CSV pedal replay when ``name`` ends in .csv."""
     if name.lower().endswith(".csv"):
         return from_csv(name)
-    builders = {"step": step, "test1": test1, "test2": test2}
+    builders = {"step": step, "test1": test1, "test2": test2, "tune": tune}
     try:
         return builders[name]()
     except KeyError:

@@ -1,5 +1,6 @@
 """What bad input gets: a one-line error, a non-zero exit, no traceback, logs complete so far."""
 
+import re
 import signal
 import subprocess
 import sys
@@ -94,15 +95,24 @@ def test_signals_end_both_nodes_cleanly_with_logs_flushed(tmp_path, sig):
                            stderr=subprocess.PIPE, text=True)
     plant = subprocess.Popen([sys.executable, "-m", "plant", *bus, "--scenario", "test1", "--mode", "realtime",
                               "--log", str(plant_log)], stderr=subprocess.PIPE, text=True)
-    time.sleep(3.0)
+    first = plant.stderr.readline()            # the plant is up (handlers installed) ...
+    assert first.startswith("plant: test1")
+    time.sleep(2.0)                            # ... and running
     plant.send_signal(sig)
     _, plant_err = plant.communicate(timeout=20)
+    plant_err = first + plant_err
     ecu.send_signal(sig)
     _, ecu_err = ecu.communicate(timeout=20)
     assert plant.returncode == 0 and ecu.returncode == 0, (plant_err, ecu_err)
     assert "Traceback" not in plant_err + ecu_err
-    plant_run = read_log(plant_log)
-    ecu_run = read_log(ecu_log)
-    assert len(plant_run) > 100
-    # the ECU saw every step the plant logged (its log holds its own STATUS frames)
-    assert abs(len(ecu_run) - len(plant_run)) <= 2
+    # flushed: every frame each node reports having sent is in its log
+    ticks = int(re.search(r"plant: (\d+) ticks", plant_err).group(1))
+    steps = int(re.search(r"ecu: (\d+) control steps", ecu_err).group(1))
+    assert ticks > 100 and steps > 100
+    with can.LogReader(plant_log) as reader:
+        tps = sum(1 for m in reader if m.arbitration_id == 0xB0 and not m.is_rx)
+    with can.LogReader(ecu_log) as reader:
+        status = sum(1 for m in reader if m.arbitration_id == 0x1A0 and not m.is_rx)
+    assert ticks <= tps <= ticks + 30          # + the start-up handshake's repeats of tick 0
+    assert status == steps
+    assert len(read_log(plant_log)) > 100

@@ -26,7 +26,7 @@ def test_step_is_tracked_within_1_deg_within_0_3_s(step_run):
     run = read_log(step_run.log)
     assert len(run) == 1500                       # every control step of the 1.5 s scenario
     step_at = 0.5                                 # plant/scenarios.py: 20 -> 50 deg at 0.5 s
-    assert run.target_deg[run.t >= step_at + 0.02].min() > 49.0
+    assert run.target_deg[run.t >= step_at + 0.04].min() > 49.0   # the B-spline target: 2-3 pedal periods
     settled = run.t >= step_at + 0.3
     assert np.abs(run.error_deg[settled]).max() < 1.0
     # and it did have to move: before the step the valve sat near 20 deg
