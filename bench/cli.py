@@ -1,9 +1,12 @@
 """``etc-bench``: run the ECU and the plant over a bus, record it, score the log.
 
-    etc-bench                          # run the default experiment
-    etc-bench run --controller pid --scenario step
-    etc-bench analyze results/pid-step-seed0.blf
+    etc-bench                          # the paper's experiment: six controllers x test 1, test 2
+    etc-bench --tests test1,test2,step --controllers sbcklf,pid --jobs 2 --out results
+    etc-bench run --controller pid --scenario step      # one run
+    etc-bench analyze results/logs/sbcklf-test1-seed0.blf
     etc-bench busload                  # bus load of the DBC schedule
+    etc-bench perf                     # cost of one control step per controller
+    etc-bench tune                     # the fair tuning procedure
 """
 
 from __future__ import annotations
@@ -27,6 +30,13 @@ def _bus_args(args: argparse.Namespace) -> list[str] | None:
     if "bus_kwargs" in args and args.bus_kwargs:
         out += ["--bus-kwargs", *(f"{k}={v}" for k, v in args.bus_kwargs.items())]
     return out or None
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from bench import experiment
+
+    args.bus_args = _bus_args(args)
+    return experiment.run_experiment(args)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -89,8 +99,15 @@ def cmd_busload(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=PROG, description="ETC bench: ECU and plant over a CAN bus, scored from the bus log.")
+    p = argparse.ArgumentParser(prog=PROG, description="ETC bench: ECU and plant over a CAN bus, scored from the bus log. "
+                                "Without a command: the experiment (etc-bench experiment --help).")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    from bench import experiment
+    e = sub.add_parser("experiment", help="the paper's experiment over the bus (the default command)")
+    experiment.add_arguments(e)
+    add_bus_arguments(e)
+    e.set_defaults(func=cmd_experiment)
 
     r = sub.add_parser("run", help="run one controller on one scenario over the bus and score it")
     r.add_argument("--controller", default="pid")
@@ -122,9 +139,13 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+COMMANDS = ("experiment", "run", "analyze", "busload", "perf", "tune", "periods")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or (argv[0] not in COMMANDS and argv[0] not in ("-h", "--help")):
+        argv = ["experiment", *argv]
     args = parser.parse_args(argv)
-    if args.command is None:
-        args = parser.parse_args(["run", *(argv or sys.argv[1:])])
     return run_main(PROG, lambda: args.func(args))

@@ -219,13 +219,15 @@ def score(run, start_s: float | None = None) -> Score:
     sel = run.t >= t0
     t, target, true = run.t[sel], run.target_deg[sel], run.true_deg[sel]
     eps = true - target
-    steady = steady_mask(t, target)
+    # steadiness and the levels before an edge need the target's history: judged on the whole run
+    steady_all = steady_mask(run.t, run.target_deg)
+    steady = steady_all[sel]
     parts = {}
     sine_like = len(t) > 0 and steady.mean() < 0.2     # a sine test: almost nothing is flat
     for part in (sine_parts(t, target) if sine_like else []):
         m = (t >= part.start_s) & (t <= part.end_s)
         parts[f"{part.frequency_hz:.2g} Hz"] = max_error(eps[m])
-    edges = rising_edges(t, target, true, steady)
+    edges = [e for e in rising_edges(run.t, run.target_deg, run.true_deg, steady_all) if e.target_cross_s >= t0]
     raw = (run.raw_deg - run.true_deg)[sel]
     raw = raw[np.isfinite(raw)]
     est = (run.est_deg - run.true_deg)[sel]

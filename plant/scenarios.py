@@ -19,6 +19,8 @@ protocol"), so these are our own:
     were not fitted to), 13 s: 25 deg for 1 s; ramps 25 -> 45 (0.3 s), 45 -> 30 (0.2 s),
     30 -> 65 (0.35 s), 65 -> 15 (0.5 s), each followed by a hold of about 1.2 s; then a chirp
     40 + 12 sin(phi(t)) deg whose frequency rises linearly from 0.5 to 4 Hz over 5 s.
+``test1-quick``, ``test2-quick``
+    Smoke-test versions: test 1 with one trapezium (40 deg, 6.8 s); test 2 with 2 s parts (5 s).
 ``FILE.csv``
     Pedal replay: a header row, a column ``time_s`` and one of ``pedal`` (0..1), ``pedal_pct``
     (0..100) or ``target_deg``; linear interpolation between rows, the last value held.
@@ -38,7 +40,7 @@ from typing import Callable
 
 from dbc.transfer import PEDAL_FULL_DEG
 
-SCENARIOS = ("step", "test1", "test2", "tune")
+SCENARIOS = ("step", "test1", "test2", "tune", "test1-quick", "test2-quick")
 
 
 class ScenarioError(ValueError):
@@ -84,19 +86,19 @@ def step() -> Scenario:
                     (("step", 0.5, 1.5),))
 
 
-def test1() -> Scenario:
+def test1(heights: tuple[float, ...] = (20.0, 40.0, 60.0, 30.0, 50.0), name: str = "test1") -> Scenario:
     base, rise, plateau, low = 10.0, 0.4, 3.0, 2.0
     times, values = [0.0, 1.0], [base, base]
     t = 1.0
-    for height in (20.0, 40.0, 60.0, 30.0, 50.0):
+    for height in heights:
         times += [t + rise, t + rise + plateau, t + 2 * rise + plateau, t + 2 * rise + plateau + low]
         values += [base + height, base + height, base, base]
         t += 2 * rise + plateau + low
-    return Scenario("test1", t, PiecewiseLinear(times, values), (("trapezium", 1.0, t),))
+    return Scenario(name, t, PiecewiseLinear(times, values), (("trapezium", 1.0, t),))
 
 
-def test2() -> Scenario:
-    centre, amp, settle, part = 40.0, 20.0, 1.0, 10.0
+def test2(part: float = 10.0, name: str = "test2") -> Scenario:
+    centre, amp, settle = 40.0, 20.0, 1.0
     f_med, f_high = 1.0, 3.0
 
     def ref(t: float) -> float:
@@ -106,7 +108,7 @@ def test2() -> Scenario:
             return centre + amp * math.sin(2 * math.pi * f_med * (t - settle))
         return centre + amp * math.sin(2 * math.pi * f_high * (t - settle - part))
 
-    return Scenario("test2", settle + 2 * part, ref,
+    return Scenario(name, settle + 2 * part, ref,
                     (("medium", settle, settle + part), ("high", settle + part, settle + 2 * part)))
 
 
@@ -173,7 +175,9 @@ def get(name: str) -> Scenario:
     """A named scenario, or a CSV pedal replay when ``name`` ends in .csv."""
     if name.lower().endswith(".csv"):
         return from_csv(name)
-    builders = {"step": step, "test1": test1, "test2": test2, "tune": tune}
+    builders = {"step": step, "test1": test1, "test2": test2, "tune": tune,
+                "test1-quick": lambda: test1((40.0,), "test1-quick"),
+                "test2-quick": lambda: test2(2.0, "test2-quick")}
     try:
         return builders[name]()
     except KeyError:

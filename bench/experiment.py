@@ -1,0 +1,235 @@
+"""The paper's experiment over the CAN bus: ``etc-bench`` with no arguments.
+
+Every chosen controller runs every chosen test with the plant and the ECU as two OS processes on
+their own bus (a fresh udp_multicast group per run, hop_limit 0, unless bus arguments are given),
+in lockstep by default. Each run's bus log is written to ``OUT/logs/`` and scored from the log
+alone (bench.logs, bench.metrics). The output folder gets ``results.json`` (one object per run),
+the figures (bench.plots) and the tables are printed with the paper's figures beside ours.
+
+Speed: each run's lockstep speed (simulated seconds per wall second, from the plant's own
+count) is printed with the speed of the same run simulated in one process without a bus
+(bench.inprocess), measured on the run's first ``INPROCESS_S`` seconds; the in-process slice
+must also equal the bus run step for step, which the record states.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import re
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from pathlib import Path
+
+import numpy as np
+
+from bench import plots, report, runner
+from bench.inprocess import simulate
+from bench.logs import read_log
+from bench.metrics import score
+from dbc.bus import UsageError, parse_assignments
+from plant import scenarios
+from plant.dynamics import bang_bang_time
+from plant.params import ThrottleParams
+
+TESTS = ("test1", "test2", "step")
+DEFAULT_TESTS = ("test1", "test2")
+INPROCESS_S = 2.0
+
+
+def _speed_from_report(text: str) -> float:
+    m = re.search(r"([\d.]+) s simulated in ([\d.]+) s wall", text)
+    return float(m.group(1)) / float(m.group(2)) if m and float(m.group(2)) > 0 else float("nan")
+
+
+def response_limits(s, params: ThrottleParams) -> list[float]:
+    """Per rising edge: the lag at 90 % a time-optimal (bang-bang) motion starting when the
+    target starts to rise would have; 0 where the target itself is slower than that."""
+    out = []
+    for e in s.edges:
+        try:
+            t90 = bang_bang_time(e.low_deg, e.high_deg, params, fraction=0.9)
+        except ValueError:
+            continue
+        out.append(max(0.0, e.start_s + t90 - e.target_cross_s))
+    return out
+
+
+def record_of(spec: runner.RunSpec, result: runner.RunResult, params: ThrottleParams, test: str) -> tuple[dict, object]:
+    run = read_log(result.log)
+    if len(run) == 0:
+        raise UsageError(f"{result.log}: no control steps recorded")
+    s = score(run)
+    limits = response_limits(s, params)
+    limit = float(np.median(limits)) if limits else float("nan")
+    rec = {
+        "controller": spec.controller, "test": test, "max_deg": s.max_deg, "rms_deg": s.rms_deg,
+        "sseb_deg": s.sseb_deg, "teb_deg": s.teb_deg, "teb_parts": s.teb_parts,
+        "response_s": s.response_s, "response_limit_s": limit,
+        "response_ratio": s.response_s / limit if limit > 0 and math.isfinite(s.response_s) else float("nan"),
+        "rising_edges": len(s.edges), "seed": spec.seed, "noise": spec.noise,
+        "noise_level_deg": spec.noise_level_deg, "raw_rms_deg": s.raw_rms_deg, "est_rms_deg": s.est_rms_deg,
+        "duration_s": float(run.t[-1] - run.t[0] + 1e-3), "scored_from_s": s.start_s, "start_s": s.start_s,
+        "wall_s": result.wall_s, "speed_x": _speed_from_report(result.plant_report), "mode": spec.mode,
+        "plant_set": list(spec.plant_set), "log": str(result.log), "steps": len(run),
+    }
+    if test == "step" and s.edges:
+        after = run.t >= s.edges[0].start_s + 0.3
+        rec["settled_max_deg"] = float(np.max(np.abs(run.error_deg[after]))) if after.any() else float("nan")
+    return rec, run
+
+
+def inprocess_check(spec: runner.RunSpec, run, plant_set: dict) -> tuple[float, bool]:
+    """Speed of the same run in one process on its first seconds, and whether it matches."""
+    scenario = dataclasses.replace(scenarios.get(spec.scenario), duration_s=INPROCESS_S)
+    ref, wall = simulate(spec.controller, scenario, seed=spec.seed, noise=spec.noise,
+                         noise_rms_deg=spec.noise_level_deg, plant_set=plant_set)
+    n = min(len(ref), len(run))
+    same = n > 0 and bool(np.array_equal(ref.true_deg[:n], run.true_deg[:n])
+                          and np.array_equal(ref.duty_pct[:n], run.duty_pct[:n]))
+    return INPROCESS_S / wall, same
+
+
+def _sanitize(x):
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _sanitize(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_sanitize(v) for v in x]
+    return x
+
+
+def run_experiment(args) -> int:
+    from tqdm import tqdm
+
+    start = time.perf_counter()
+    controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
+    tests = [t.strip() for t in args.tests.split(",") if t.strip()]
+    from ecu.controllers import CONTROLLERS
+    bad = [c for c in controllers if c not in CONTROLLERS]
+    if bad:
+        raise UsageError(f"unknown controller(s) {', '.join(bad)} (choose from {', '.join(CONTROLLERS)})")
+    bad = [t for t in tests if t not in TESTS]
+    if bad:
+        raise UsageError(f"unknown test(s) {', '.join(bad)} (choose from {', '.join(TESTS)})")
+    plant_set = parse_assignments(args.plant_set, "--plant-set")
+    try:
+        params = ThrottleParams().with_overrides(plant_set)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    out = Path(args.out)
+    logs = out / "logs"
+    bus_args = args.bus_args
+    jobs = max(1, args.jobs)
+    if bus_args is not None and jobs > 1:
+        print("etc-bench: explicit bus arguments: runs share that bus, so they run one at a time", file=sys.stderr)
+        jobs = 1
+    scenario_of = {t: (f"{t}-quick" if args.quick and t != "step" else t) for t in tests}
+    specs = [(runner.RunSpec(controller=c, scenario=scenario_of[t], seed=args.seed, noise=args.noise,
+                             noise_level_deg=args.noise_level, mode=args.mode, plant_set=list(args.plant_set),
+                             bus_args=bus_args), t)
+             for t in tests for c in controllers]
+    print(f"etc-bench: {len(specs)} runs ({', '.join(controllers)} x {', '.join(scenario_of[t] for t in tests)}), "
+          f"{args.mode}, noise {args.noise} {args.noise_level:g} deg RMS, seed {args.seed}, {jobs} at a time, "
+          f"logs in {logs}/", file=sys.stderr)
+    records, runs, failures = [], {}, []
+    with ThreadPoolExecutor(max_workers=jobs) as pool, \
+            tqdm(total=len(specs), unit="run", file=sys.stderr, disable=args.no_progress) as bar:
+        futures = {pool.submit(runner.run, spec, logs): (spec, test) for spec, test in specs}
+        for fut in as_completed(futures):
+            spec, test = futures[fut]
+            try:
+                rec, run = record_of(spec, fut.result(), params, scenario_of[test])
+            except UsageError as exc:
+                failures.append(str(exc))
+                bar.write(f"etc-bench: error: {exc}")
+            else:
+                records.append(rec)
+                runs[(rec["controller"], rec["test"])] = run
+                bar.set_postfix_str(f"{spec.controller} {scenario_of[test]}: RMS {rec['rms_deg']:.3f} deg")
+            bar.update()
+    if args.mode == "lockstep":
+        for rec in records:
+            spec = next(s for s, t in specs if s.controller == rec["controller"] and scenario_of[t] == rec["test"])
+            rec["inprocess_speed_x"], rec["matches_inprocess"] = inprocess_check(spec, runs[(rec["controller"], rec["test"])],
+                                                                                plant_set)
+            rec["bus_to_inprocess_speed"] = rec["speed_x"] / rec["inprocess_speed_x"]
+    for table in (report.test1_table(records), report.test2_table(records), report.step_table(records)):
+        if table:
+            print(table)
+            print()
+    if records:
+        print(report.ranking(records))
+        print()
+        print(report.goals(records))
+        print()
+    figures = _figures(records, runs, out, args)
+    _speed_table(records)
+    out.mkdir(parents=True, exist_ok=True)
+    results_path = Path(args.json) if args.json else out / "results.json"
+    results_path.write_text(json.dumps(_sanitize(records), indent=2) + "\n")
+    wall = time.perf_counter() - start
+    print(f"results: {results_path}; figures: {', '.join(str(f) for f in figures)}")
+    print(f"wall time {wall:.1f} s for {len(records)} runs")
+    if failures:
+        print(f"etc-bench: error: {len(failures)} of {len(specs)} runs failed", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _figures(records, runs, out: Path, args) -> list[Path]:
+    from ecu import calibration
+    from plant.noise import make_noise
+
+    figs = []
+    for rec in records:
+        path = out / f"{rec['controller']}-{rec['test']}.png"
+        plots.run_figure(rec, runs[(rec["controller"], rec["test"])], path)
+        figs.append(path)
+    path = out / "fuzzy-surfaces.png"
+    plots.fuzzy_surfaces(calibration.load(), path)
+    figs.append(path)
+    raw = [run.raw_deg - run.true_deg for run in runs.values()]
+    if raw:
+        path = out / "noise-density.png"
+        plots.noise_density(np.concatenate(raw), make_noise(args.noise, args.noise_level), path)
+        figs.append(path)
+    path = out / "overview.png"
+    plots.overview(records, path)
+    figs.append(path)
+    return figs
+
+
+def _speed_table(records) -> None:
+    if not records:
+        return
+    print("lockstep speed (simulated s per wall s): over the bus | in one process without a bus | ratio")
+    for rec in report._sorted(records):
+        inproc = rec.get("inprocess_speed_x", float("nan"))
+        same = rec.get("matches_inprocess")
+        print(f"  {rec['controller']:<13} {rec['test']:<12} {rec['speed_x']:6.2f}x | {inproc:6.2f}x | "
+              f"{rec['speed_x'] / inproc if inproc == inproc else float('nan'):5.2f}"
+              + ("" if same is None else ("  (identical step for step)" if same else "  (DIFFERS from the bus run)")))
+    print()
+
+
+def add_arguments(p) -> None:
+    from ecu.controllers import CONTROLLERS
+
+    p.add_argument("--controllers", default=",".join(CONTROLLERS), metavar="A,B", help="default: all six")
+    p.add_argument("--tests", default=",".join(DEFAULT_TESTS), metavar="T,..",
+                   help=f"of {', '.join(TESTS)} (default {','.join(DEFAULT_TESTS)})")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--noise", default="bimodal", metavar="MODEL")
+    p.add_argument("--noise-level", type=float, default=1.0, metavar="DEG")
+    p.add_argument("--plant-set", action="append", default=[], metavar="NAME=VALUE",
+                   help="any throttle-body parameter, e.g. --plant-set Fs=0.3 (repeatable)")
+    p.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"))
+    p.add_argument("--jobs", type=int, default=2, help="runs in parallel, each on its own bus (default 2)")
+    p.add_argument("--out", default="results", metavar="DIR")
+    p.add_argument("--json", default=None, metavar="FILE", help="results file (default OUT/results.json)")
+    p.add_argument("--quick", action="store_true", help="shortened scenarios (a smoke test)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -1,0 +1,123 @@
+"""Figures of an experiment (PNG, matplotlib's Agg backend: no display needed).
+
+* ``<controller>-<test>.png``: reference and true angle, and the tracking error (paper Figs. 8-19);
+* ``fuzzy-surfaces.png``: k1(e1, de1) and k2(e1, de1) of SBCKLF's tuner (paper Fig. 6);
+* ``noise-density.png``: the raw sensor angle error against a Gaussian of the same variance
+  (paper Fig. 3);
+* ``overview.png``: the six controllers side by side, ours against the paper.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from bench.paper import paper  # noqa: E402
+from bench.report import ORDER  # noqa: E402
+
+TITLES = {"sbcklf": "SBCKLF", "kf-stbc": "Kalman filter + self-tuning backstepping",
+          "stbc": "Self-tuning backstepping", "bc": "Traditional backstepping",
+          "fuzzy-pid-ff": "Fuzzy PID with feedforward", "pid": "PID"}
+
+
+def run_figure(record: dict, run, path: Path) -> None:
+    t, ref, true = run.t, run.target_deg, run.true_deg
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(10, 6), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
+    a1.plot(t, ref, color="tab:blue", lw=1.2, label="reference (ECU target)")
+    a1.plot(t, true, color="tab:red", lw=0.9, ls="--", label="true angle")
+    a1.set_ylabel("angle (deg)")
+    a1.legend(loc="upper right", fontsize=8)
+    a1.grid(alpha=0.3)
+    sel = t >= record["start_s"]
+    a2.plot(t[sel], (true - ref)[sel], color="tab:green", lw=0.7)
+    for b in (record["sseb_deg"],):
+        if math.isfinite(b):
+            a2.axhline(b, color="grey", lw=0.6, ls=":")
+            a2.axhline(-b, color="grey", lw=0.6, ls=":")
+    a2.set_ylabel("tracking error (deg)")
+    a2.set_xlabel("time (s)")
+    a2.grid(alpha=0.3)
+    name = TITLES.get(record["controller"], record["controller"])
+    fig.suptitle(f"{name}, {record['test']}: MAX {record['max_deg']:.3f} deg, RMS {record['rms_deg']:.3f} deg "
+                 f"(noise {record['noise']} {record['noise_level_deg']:.2f} deg RMS, seed {record['seed']})",
+                 fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def fuzzy_surfaces(cal, path: Path) -> None:
+    from ecu.controllers.backstepping import fuzzy_config
+    from ecu.fuzzy import FuzzyTuner
+
+    s = FuzzyTuner(fuzzy_config(cal["sbcklf"])).surfaces(41, 41, span=1.2)
+    e, de = np.meshgrid(np.degrees(s.e1), np.degrees(s.de1))
+    fig = plt.figure(figsize=(11, 4.8))
+    for i, (k, label) in enumerate(((s.k1, "k1"), (s.k2, "k2"))):
+        ax = fig.add_subplot(1, 2, i + 1, projection="3d")
+        ax.plot_surface(e, de, k, cmap="viridis", linewidth=0, antialiased=True)
+        ax.set_xlabel("e1 (deg)")
+        ax.set_ylabel("de1 (deg/s)")
+        ax.set_zlabel(label)
+        ax.set_title(f"{label}(e1, de1)")
+    fig.suptitle("Fuzzy self-tuning surfaces of SBCKLF (Tables 2-3, Eq. 37; calibration [sbcklf])", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def noise_density(errors_deg: np.ndarray, model, path: Path) -> None:
+    from scipy import stats
+
+    x = errors_deg[np.isfinite(errors_deg)]
+    sd = float(np.std(x))
+    grid = np.linspace(-4 * sd, 4 * sd, 400)
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    ax.hist(x, bins=120, range=(grid[0], grid[-1]), density=True, color="tab:blue", alpha=0.45,
+            label=f"measured raw sensor error ({len(x)} samples)")
+    ax.plot(grid, model.pdf(grid), color="tab:blue", lw=1.5, label=f"model: {model.describe()}")
+    ax.plot(grid, stats.norm.pdf(grid, float(np.mean(x)), sd), color="tab:red", lw=1.2, ls="--",
+            label=f"Gaussian of the same variance (sd {sd:.3f} deg)")
+    k2, p = stats.normaltest(x)
+    ax.set_title(f"Sensor angle noise density (normality test p = {p:.1e}; kurtosis "
+                 f"{stats.kurtosis(x, fisher=False):.2f})", fontsize=10)
+    ax.set_xlabel("raw sensor angle error (deg)")
+    ax.set_ylabel("probability density")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def overview(records: list[dict], path: Path) -> None:
+    tests = [t for t in ("test1", "test2", "test1-quick", "test2-quick") if any(r["test"] == t for r in records)]
+    ctrls = [c for c in ORDER if any(r["controller"] == c for r in records)]
+    if not tests or not ctrls:
+        return
+    fig, axes = plt.subplots(1, len(tests), figsize=(6 * len(tests), 4.5), squeeze=False)
+    width = 0.38
+    for ax, test in zip(axes[0], tests):
+        x = np.arange(len(ctrls))
+        for j, (key, color) in enumerate((("max_deg", "tab:orange"), ("rms_deg", "tab:blue"))):
+            ours = [next((r[key] for r in records if r["controller"] == c and r["test"] == test), np.nan) for c in ctrls]
+            theirs = [paper(c, test, key) for c in ctrls]
+            ax.bar(x + (j - 0.5) * width, ours, width, color=color, label=f"{key[:3].upper()} ours")
+            ax.plot(x + (j - 0.5) * width, theirs, "k_", markersize=18, mew=2,
+                    label=f"{key[:3].upper()} paper" if j == 0 else None)
+        ax.set_xticks(x)
+        ax.set_xticklabels(ctrls, rotation=20)
+        ax.set_ylabel("tracking error (deg)")
+        ax.set_title(test)
+        ax.grid(axis="y", alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle("Six controllers over the CAN bus: bars ours, black marks the paper (Table 4)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
