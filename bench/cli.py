@@ -39,10 +39,19 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     return experiment.run_experiment(args)
 
 
+def format_score(s) -> str:
+    """One paragraph of a run's metrics (bench.metrics.Score)."""
+    parts = "".join(f", TEB {k} {v:.4f}" for k, v in s.teb_parts.items())
+    resp = f"{s.response_s:.4f} s over {len(s.edges)} rising edge(s)" if s.edges else "- (no rising edge)"
+    return (f"MAX {s.max_deg:.4f} deg   RMS {s.rms_deg:.4f} deg   SSEB {s.sseb_deg:.4f} deg   "
+            f"TEB {s.teb_deg:.4f} deg{parts}\nresponse {resp}   raw sensor error RMS {s.raw_rms_deg:.4f} deg   "
+            f"estimate error RMS {s.est_rms_deg:.4f} deg")
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from bench import runner
     from bench.logs import read_log
-    from bench.metrics import max_error, rms_error, scoring_start
+    from bench.metrics import score
 
     spec = runner.RunSpec(controller=args.controller, scenario=args.scenario, seed=args.seed,
                           noise=args.noise, noise_level_deg=args.noise_level, mode=args.mode,
@@ -54,39 +63,22 @@ def cmd_run(args: argparse.Namespace) -> int:
     run = read_log(result.log)
     if len(run) == 0:
         raise UsageError(f"{result.log}: no control steps recorded")
-    t0 = scoring_start(run.t, run.target_deg)
-    sel = run.t >= t0
-    eps = run.error_deg[sel]
-    raw = (run.raw_deg - run.true_deg)[sel]
-    print(f"{'controller':<12} {'scenario':<10} {'MAX deg':>8} {'RMS deg':>8} {'raw RMS':>8} {'steps':>6} {'wall s':>7}")
-    print(f"{spec.controller:<12} {run_label(spec.scenario):<10} {max_error(eps):>8.4f} {rms_error(eps):>8.4f} "
-          f"{rms_error(raw[~_isnan(raw)]):>8.4f} {len(run):>6} {result.wall_s:>7.2f}")
+    print(f"{spec.controller} on {spec.scenario}: {len(run)} steps in {result.wall_s:.2f} s wall")
+    print(format_score(score(run)))
     print(f"log: {result.log}   ({result.plant_report.removeprefix('plant: ')})")
     return 0
 
 
-def _isnan(a):
-    import numpy as np
-    return np.isnan(a)
-
-
-def run_label(scenario: str) -> str:
-    from pathlib import Path
-    return Path(scenario).stem
-
-
 def cmd_analyze(args: argparse.Namespace) -> int:
     from bench.logs import read_log
-    from bench.metrics import max_error, rms_error, scoring_start
+    from bench.metrics import score
 
     run = read_log(args.log)
     if len(run) == 0:
-        raise UsageError(f"{args.log}: no control steps in this log (no {dbc.STATUS} frames after a {dbc.TRUTH} frame)")
-    t0 = args.start if args.start is not None else scoring_start(run.t, run.target_deg)
-    sel = run.t >= t0
-    eps = run.error_deg[sel]
-    print(f"{args.log}: {len(run)} steps ({run.t[-1] - run.t[0] + 1e-3:.3f} s), scored from {t0:.3f} s")
-    print(f"MAX {max_error(eps):.4f} deg   RMS {rms_error(eps):.4f} deg")
+        raise UsageError(f"{args.log}: no control steps in this log (no {dbc.STATUS} frames answering a {dbc.TRUTH} frame)")
+    s = score(run, args.start)
+    print(f"{args.log}: {len(run)} steps ({run.t[-1] - run.t[0] + 1e-3:.3f} s), scored from {s.start_s:.3f} s")
+    print(format_score(s))
     if run.bad_frames:
         print("rejected frames: " + ", ".join(f"{k} {v}" for k, v in sorted(run.bad_frames.items())))
     return 0

@@ -178,8 +178,9 @@ def format_periods(report: PeriodsReport) -> str:
              f"{'max ms':>8} {'dev %':>7} {'gaps':>5} {'bits':>8} {'load %':>7}"]
     for row in r.rows:
         ident = f"0x{row.frame_id:08X}" if row.extended else f"0x{row.frame_id:03X}"
-        cycle = f"{row.cycle_ms:>8g}" if row.cycle_ms else f"{'-':>8}"
+        cycle = _ms(row.cycle_ms, 8)
         dev = row.deviation_pct
+        dev = None if dev is None else round(dev, 1) + 0.0     # no "-0.0"
         lines.append(f"{ident:>10} {row.name or '(not in DBC)':<16} {row.count:>6} {cycle} "
                      f"{_ms(row.median_ms, 9)} {_ms(row.p99_ms, 8)} {_ms(row.max_ms, 8)} "
                      f"{(f'{dev:+.1f}' if dev is not None else '-'):>7} "

@@ -1,0 +1,76 @@
+"""etc-bench's experiment end to end (quick scenarios): results.json, figures, analyze agrees."""
+
+import json
+import re
+import subprocess
+import sys
+
+import pytest
+
+pytestmark = pytest.mark.slow
+
+KEYS = {"controller", "test", "max_deg", "rms_deg", "sseb_deg", "teb_deg", "response_s", "seed",
+        "noise", "raw_rms_deg", "duration_s", "wall_s", "log"}
+
+
+@pytest.fixture(scope="module")
+def experiment(tmp_path_factory):
+    out = tmp_path_factory.mktemp("exp")
+    proc = subprocess.run([sys.executable, "-m", "bench", "--quick", "--controllers", "sbcklf,pid",
+                           "--tests", "test1,test2,step", "--out", str(out), "--no-progress"],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    return out, proc.stdout, json.loads((out / "results.json").read_text())
+
+
+def test_results_json_has_one_object_per_run_with_the_keys(experiment):
+    out, _, results = experiment
+    assert isinstance(results, list) and len(results) == 6
+    for r in results:
+        assert KEYS <= set(r), KEYS - set(r)
+        assert r["noise"] == "bimodal" and r["seed"] == 0
+        assert 0.9 < r["raw_rms_deg"] < 1.1                  # the default noise level, measured
+        assert r["matches_inprocess"] is True               # the bus run equals the in-process run
+    assert {(r["controller"], r["test"]) for r in results} == {
+        (c, t) for c in ("sbcklf", "pid") for t in ("test1-quick", "test2-quick", "step")}
+
+
+def test_figures_are_written(experiment):
+    out, _, results = experiment
+    for r in results:
+        assert (out / f"{r['controller']}-{r['test']}.png").stat().st_size > 10_000
+    for name in ("fuzzy-surfaces.png", "noise-density.png", "overview.png"):
+        assert (out / name).stat().st_size > 10_000
+
+
+def test_tables_print_ours_beside_the_paper(experiment):
+    _, stdout, _ = experiment
+    assert "Test 1 (trapezium)" in stdout and "Test 2 (sine" in stdout and "Step 20 -> 50 deg" in stdout
+    assert "1.745" in stdout          # the paper's SBCKLF test 1 MAX in the adjacent column
+    assert "ranking on test2-quick by RMS" in stdout
+
+
+def test_analyze_scores_a_log_as_the_experiment_did(experiment):
+    _, _, results = experiment
+    r = next(x for x in results if x["controller"] == "sbcklf" and x["test"] == "test2-quick")
+    proc = subprocess.run([sys.executable, "-m", "bench", "analyze", r["log"]], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    m = re.search(r"MAX ([\d.]+) deg\s+RMS ([\d.]+) deg", proc.stdout)
+    assert float(m.group(1)) == pytest.approx(r["max_deg"], abs=1e-4)
+    assert float(m.group(2)) == pytest.approx(r["rms_deg"], abs=1e-4)
+
+
+def test_step_response_is_compared_with_the_time_optimal_limit(experiment):
+    _, _, results = experiment
+    for r in (x for x in results if x["test"] == "step"):
+        assert r["rising_edges"] == 1
+        assert 0 < r["response_limit_s"] < 0.05           # bang-bang 20 -> 50 deg crosses 90 % in 41 ms
+        assert r["response_s"] >= r["response_limit_s"]    # nothing beats the time-optimal motion
+
+
+def test_unknown_controller_and_test_are_one_line_errors():
+    for args in (["--controllers", "nope"], ["--tests", "test9"]):
+        proc = subprocess.run([sys.executable, "-m", "bench", *args], capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 1 and "Traceback" not in proc.stderr
+        assert proc.stderr.strip().count("\n") == 0 and "error" in proc.stderr
