@@ -8,7 +8,8 @@ Procedure, identical for all six:
 * objective: J = RMS + 0.25 MAX of the tracking error in degrees (scoring window as in
   bench/metrics.py), averaged over the two seeds;
 * search space: four parameters per controller (:data:`SPACES`), each with bounds and searched
-  in log scale;
+  in log scale (k1 >= 20 is Remark 4's floor, b = min(2 k1, ...) >= 40; the PID gains' bounds
+  were widened after a first run in which kp and ki ended on them);
 * optimiser: scipy's bounded Nelder-Mead from the calibration's current values, with the same
   budget of objective evaluations for every controller (default 80);
 * runs: in one process without a bus (bench.inprocess: the same ECU and plant code, the same
@@ -43,9 +44,9 @@ FUZZY_WIDTH = 0.05
 #: Per controller: (calibration key, lower bound, upper bound). Keys ending in ``@k1``/``@k2``
 #: are the PM peaks of the fuzzy output sets.
 SPACES: dict[str, list[tuple[str, float, float]]] = {
-    "pid": [("pid.kp", 5.0, 300.0), ("pid.ki", 10.0, 5000.0), ("pid.kd", 0.01, 3.0),
+    "pid": [("pid.kp", 5.0, 3000.0), ("pid.ki", 10.0, 100000.0), ("pid.kd", 0.01, 3.0),
             ("pid.derivative_filter_hz", 5.0, 200.0)],
-    "fuzzy-pid-ff": [("fuzzy-pid-ff.kp", 5.0, 300.0), ("fuzzy-pid-ff.ki", 10.0, 5000.0),
+    "fuzzy-pid-ff": [("fuzzy-pid-ff.kp", 5.0, 3000.0), ("fuzzy-pid-ff.ki", 10.0, 100000.0),
                      ("fuzzy-pid-ff.kd", 0.01, 3.0), ("fuzzy-pid-ff.derivative_filter_hz", 5.0, 200.0)],
     "bc": [("bc.k1", 20.0, 200.0), ("bc.k2", 20.0, 300.0), ("bc.velocity_filter_hz", 5.0, 100.0),
            ("bc.friction_band_rad_s", 0.01, 2.0)],
