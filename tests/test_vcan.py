@@ -1,0 +1,425 @@
+"""The nodes on real SocketCAN (vcan0) next to can-utils: candump, canplayer, cansend.
+
+Skipped where there is no vcan0 or no can-utils (this machine, CI's host). They run inside the VM:
+
+    scripts/vcan-vm.sh -- python -m pytest tests/test_vcan.py -q -p no:cacheprovider
+
+With ETC_REQUIRE_VCAN=1 in the environment a missing prerequisite fails instead of skipping, so
+a VM run that silently tested nothing cannot pass. Python is about ten times slower in the VM
+(software emulation), so the scenarios are short and every wait is a generous timeout on a
+condition (a line on stderr, candump's socket registered, a frame count in the capture), not a
+fixed sleep (the one exception: where /proc/net/can cannot show candump's socket).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+import dbc
+from bench.logs import read_log
+from dbc.codec import Codec, FrameError
+from dbc.transfer import app_positions, tps_voltages
+
+CHANNEL = "vcan0"
+TOOLS = ("candump", "cansend", "canplayer")
+START_TIMEOUT_S = 180        # a node's start (imports) in the VM: 10-60 s; generous
+RUN_TIMEOUT_S = 600
+DURATION_S = 1.0             # the lockstep run: 1000 control steps, the step at 0.5 s
+TICKS = 1000
+PLANT_IDS = {0x0B0, 0x0C0, 0x0D0, 0x3F0}          # ETC_TPS, ETC_PEDAL, ETC_SUPPLY, ETC_PLANT_TRUTH
+REPLAY_CHUNK_STEPS = 50      # canplayer plays the recording 50 steps (~110 frames) at a time
+REPLAY_FRAME_GAP_S = 0.001   # ... one frame per ms, then waits until the ECU has answered them
+CANDUMP_RCVBUF = 4 << 20     # candump -r: room for seconds of frames should the VM stall it
+
+
+def _prerequisite_missing() -> str | None:
+    net = Path("/sys/class/net") / CHANNEL
+    if not net.exists():
+        return f"no {CHANNEL} here (sudo scripts/vcan-up.sh, or run inside scripts/vcan-vm.sh)"
+    if not int((net / "flags").read_text(), 16) & 0x1:
+        return f"{CHANNEL} is down (sudo scripts/vcan-up.sh)"
+    missing = [t for t in TOOLS if shutil.which(t) is None]
+    if missing:
+        return f"{', '.join(missing)} not on PATH (apt-get install can-utils)"
+    return None
+
+
+MISSING = _prerequisite_missing()
+REQUIRED = os.environ.get("ETC_REQUIRE_VCAN") == "1"
+
+pytestmark = [pytest.mark.vcan, pytest.mark.slow,
+              pytest.mark.skipif(MISSING is not None and not REQUIRED, reason=MISSING or "")]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _vcan_required():
+    if MISSING is not None:
+        pytest.fail(f"ETC_REQUIRE_VCAN=1 but {MISSING}")
+
+
+BUS = ["-i", "socketcan", "-c", CHANNEL]
+ENV = dict(os.environ, PYTHONUNBUFFERED="1")
+
+
+# -- processes ------------------------------------------------------------------------------
+class Proc:
+    """A child process with its stderr in a file (no pipe to fill up), stopped with SIGINT."""
+
+    def __init__(self, cmd: list[str], workdir: Path, name: str, stdout: Path | None = None):
+        self.name, self.cmd = name, cmd
+        self.err_path = workdir / f"{name}.stderr"
+        with open(self.err_path, "w") as err, open(stdout or os.devnull, "w") as out:
+            self.proc = subprocess.Popen(cmd, stdout=out, stderr=err, stdin=subprocess.DEVNULL, env=ENV)
+
+    @property
+    def stderr(self) -> str:
+        return self.err_path.read_text(errors="replace")
+
+    def wait_for(self, text: str, timeout_s: float = START_TIMEOUT_S) -> None:
+        deadline = time.monotonic() + timeout_s
+        while text not in self.stderr:
+            if self.proc.poll() is not None:
+                pytest.fail(f"{self.name} exited ({self.proc.returncode}) before printing {text!r}:\n{self.stderr}")
+            if time.monotonic() > deadline:
+                pytest.fail(f"{self.name} did not print {text!r} within {timeout_s:g} s:\n{self.stderr}")
+            time.sleep(0.1)
+
+    def stop(self, timeout_s: float = 120) -> int:
+        """SIGINT (what Ctrl-C sends), then wait; returns the exit code."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+        try:
+            return self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self.kill()
+            pytest.fail(f"{self.name} did not exit within {timeout_s:g} s of SIGINT:\n{self.stderr}")
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(30)
+
+
+class Procs(list):
+    def start(self, *args, **kwargs) -> Proc:
+        p = Proc(*args, **kwargs)
+        self.append(p)
+        return p
+
+    def kill_all(self) -> None:
+        for p in self:
+            p.kill()
+
+
+@pytest.fixture
+def procs():
+    started = Procs()
+    yield started
+    started.kill_all()
+
+
+def raw_receivers(channel: str = CHANNEL) -> int | None:
+    """Raw CAN sockets receiving every frame of ``channel`` (None if procfs does not say)."""
+    try:
+        text = Path("/proc/net/can/rcvlist_all").read_text()
+    except OSError:
+        return None
+    return sum(1 for line in text.splitlines() if line.split()[:1] == [channel])
+
+
+def start_candump(procs: Procs, workdir: Path, name: str) -> tuple[Proc, Path]:
+    """``candump -L vcan0 > NAME.log``, returned once its socket is bound."""
+    capture = workdir / f"{name}.log"
+    before = raw_receivers()
+    dump = procs.start(["candump", "-L", "-r", str(CANDUMP_RCVBUF), CHANNEL], workdir, name, stdout=capture)
+    deadline = time.monotonic() + START_TIMEOUT_S
+    if before is None:
+        time.sleep(2.0)          # no procfs view of the receivers: give the C program a moment
+    else:
+        while raw_receivers() <= before:
+            if dump.proc.poll() is not None:
+                pytest.fail(f"candump exited ({dump.proc.returncode}): {dump.stderr}")
+            if time.monotonic() > deadline:
+                pytest.fail("candump did not open its socket")
+            time.sleep(0.05)
+    return dump, capture
+
+
+def start_ecu(procs: Procs, workdir: Path, name: str = "ecu") -> Proc:
+    ecu = procs.start([sys.executable, "-m", "ecu", *BUS, "--controller", "pid"], workdir, name)
+    ecu.wait_for(f"ecu: controller pid on socketcan {CHANNEL}")      # printed once the bus is open
+    return ecu
+
+
+def capture_lines(path: Path) -> list[tuple[float, int, str]]:
+    """(timestamp, ID, 'ID#DATA') of every frame of a ``candump -L`` file."""
+    out = []
+    for line in path.read_text().splitlines():
+        if not line.startswith("("):
+            continue
+        stamp, _iface, frame = line.split()[:3]
+        out.append((float(stamp.strip("()")), int(frame.split("#")[0], 16), frame))
+    return out
+
+
+class CaptureCounter:
+    """Counts the frames per ID of a growing ``candump -L`` file (candump flushes every line),
+    reading only what was added since the last look."""
+
+    def __init__(self, path: Path):
+        self.path, self.offset, self.counts, self._partial = path, 0, Counter(), ""
+
+    def update(self) -> Counter:
+        with open(self.path) as f:
+            f.seek(self.offset)
+            text = self._partial + f.read()
+            self.offset = f.tell()
+        lines = text.split("\n")
+        self._partial = lines.pop()                  # an unfinished last line
+        for line in lines:
+            if line.startswith("("):
+                self.counts[int(line.split()[2].split("#")[0], 16)] += 1
+        return self.counts
+
+    def wait_for(self, frame_id: int, count: int, timeout_s: float = RUN_TIMEOUT_S) -> int:
+        """Wait until the file holds ``count`` frames of ``frame_id``; returns how many it has."""
+        deadline = time.monotonic() + timeout_s
+        while self.update()[frame_id] < count and time.monotonic() < deadline:
+            time.sleep(0.2)
+        return self.counts[frame_id]
+
+
+EXIT_LINE = re.compile(r"ecu: (\d+) control steps; faults: crc (\d+), length (\d+), unknown id (\d+)")
+
+
+def ecu_exit_line(stderr: str) -> dict[str, int]:
+    m = EXIT_LINE.search(stderr)
+    assert m, f"no fault line in the ECU's stderr:\n{stderr}"
+    return dict(zip(("steps", "crc", "length", "unknown_id"), map(int, m.groups())))
+
+
+def decode_all(codec: Codec, path: Path, frame_id: int) -> list[dict]:
+    """The E2E-checked signals of every frame of one ID in a capture, in capture order."""
+    out = []
+    with can.LogReader(path) as reader:
+        for msg in reader:
+            if msg.arbitration_id == frame_id:
+                out.append(codec.decode(msg.arbitration_id, msg.data)[1])
+    return out
+
+
+@pytest.fixture(scope="module")
+def codec():
+    return Codec(dbc.load())
+
+
+# -- 1. ECU and plant in lockstep on vcan0, captured by candump ------------------------------
+@pytest.fixture(scope="module")
+def lockstep_run(tmp_path_factory):
+    workdir = tmp_path_factory.mktemp("vcan-lockstep")
+    procs = Procs()
+    try:
+        dump, capture = start_candump(procs, workdir, "candump")
+        ecu = start_ecu(procs, workdir)
+        blf = workdir / "run.blf"
+        plant = subprocess.run([sys.executable, "-m", "plant", *BUS, "--scenario", "step",
+                                "--duration", str(DURATION_S), "--seed", "3", "--peer-timeout", "120",
+                                "--log", str(blf)],
+                               capture_output=True, text=True, timeout=RUN_TIMEOUT_S, env=ENV)
+        assert plant.returncode == 0, plant.stderr
+        # the plant has had every answer; let candump write the last ones before stopping it
+        CaptureCounter(capture).wait_for(0x1A0, TICKS, timeout_s=120)
+        ecu_rc = ecu.stop()
+        dump.stop()
+        return {"dir": workdir, "capture": capture, "blf": blf, "plant": plant.stderr,
+                "ecu": ecu.stderr, "ecu_rc": ecu_rc}
+    finally:
+        procs.kill_all()
+
+
+def test_lockstep_over_socketcan_answers_every_step(lockstep_run):
+    assert lockstep_run["ecu_rc"] == 0, lockstep_run["ecu"]
+    assert "Traceback" not in lockstep_run["ecu"]
+    assert f"plant: {TICKS} ticks" in lockstep_run["plant"], lockstep_run["plant"]
+    line = ecu_exit_line(lockstep_run["ecu"])
+    assert line == {"steps": TICKS, "crc": 0, "length": 0, "unknown_id": 0}, lockstep_run["ecu"]
+    counts = Counter(fid for _, fid, _ in capture_lines(lockstep_run["capture"]))
+    assert counts[0x1A0] == TICKS                                      # STATUS: one per step
+    assert counts[0x0A0] >= TICKS     # CMD: one per step, and the safe command on a TPS timeout
+    assert counts[0x0B0] >= TICKS and counts[0x3F0] >= TICKS          # TPS, TRUTH (+ handshake repeats)
+    assert counts[0x0C0] >= TICKS // 10 and counts[0x0D0] >= TICKS // 10
+    assert set(counts) == {0x0A0, 0x0B0, 0x0C0, 0x0D0, 0x1A0, 0x3F0}
+
+
+def test_every_captured_frame_decodes_with_the_cantools_cli(lockstep_run, codec):
+    capture = lockstep_run["capture"]
+    frames = capture_lines(capture)
+    with open(capture) as stdin:
+        out = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line", str(dbc.DBC_PATH)],
+                             stdin=stdin, capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
+    assert out.returncode == 0, out.stderr
+    decoded = [ln for ln in out.stdout.splitlines() if " :: " in ln]
+    assert "Unknown" not in out.stdout
+    assert len(decoded) == len(frames)
+    assert all(re.search(r" :: ETC_[A-Z_]+\(", ln) for ln in decoded)
+    assert sum(" :: ETC_ECU_STATUS(" in ln for ln in decoded) == TICKS
+    # and every frame passes the E2E check (length and CRC) of the bus contract
+    with can.LogReader(capture) as reader:
+        for msg in reader:
+            try:
+                codec.decode(msg.arbitration_id, msg.data)
+            except FrameError as exc:
+                pytest.fail(f"captured frame {msg} fails the E2E check: {exc}")
+
+
+def test_candump_capture_scores_like_the_plants_own_recording(lockstep_run, capsys):
+    """``etc-bench analyze`` (its entry point, in this process: a VM start of Python costs
+    seconds) gives the same steps and metrics from candump's capture as from the plant's log."""
+    from bench.cli import main as etc_bench
+
+    def analyze(path):
+        assert etc_bench(["analyze", str(path)]) == 0
+        first, *rest = capsys.readouterr().out.splitlines()
+        assert first.startswith(f"{path}: ")
+        return first.removeprefix(f"{path}: "), rest
+
+    candump, own = analyze(lockstep_run["capture"]), analyze(lockstep_run["blf"])
+    assert candump == own
+    assert candump[0].startswith(f"{TICKS} steps (")
+    metrics = next(ln for ln in candump[1] if ln.startswith("MAX"))
+    assert re.match(r"MAX \d+\.\d+ deg +RMS \d+\.\d+ deg", metrics), metrics
+
+
+def test_timing_report_of_the_candump_capture(lockstep_run):
+    from bench.periods import analyze_periods
+
+    report = analyze_periods(lockstep_run["capture"], dbc.load())
+    assert report.row(dbc.STATUS).count == TICKS and report.row(dbc.MOTOR_CMD).count >= TICKS
+    assert report.bitrate == 1_000_000
+    # wall-clock stamps of a lockstep run: positive periods, a load far below the 1 kHz schedule's
+    assert report.row(dbc.TPS).median_ms > 0 and 0 < report.load_pct < 47
+
+
+# -- 2. canplayer replays a recorded pedal into a running ECU --------------------------------
+def replay_chunks(original: Path) -> list[tuple[list[str], int]]:
+    """The plant's frames of a lockstep capture in chunks of whole steps, each with the number of
+    ETC_ECU_STATUS answers the ECU had given in the original run once it had them all."""
+    chunks, frames, answered = [], [], 0
+    for _, fid, frame in capture_lines(original):
+        if fid == 0x1A0:
+            answered += 1
+        elif fid in PLANT_IDS:
+            # ETC_PLANT_TRUTH opens a tick; in lockstep the answers of all earlier ones are in
+            closed = chunks[-1][1] if chunks else 0
+            if fid == 0x3F0 and answered - closed >= REPLAY_CHUNK_STEPS:
+                chunks.append((frames, answered))
+                frames = []
+            frames.append(frame)
+    chunks.append((frames, answered))
+    return chunks
+
+
+def test_canplayer_replay_drives_the_ecu_like_the_original_run(lockstep_run, codec, procs, tmp_path):
+    # The plant's frames of the lockstep capture (ETC_TPS, ETC_PEDAL, ETC_SUPPLY, ETC_PLANT_TRUTH),
+    # replayed by canplayer into a fresh ECU. In the VM the ECU is slower than the 1 kHz
+    # schedule, so the recording is replayed in slow motion, 50 steps at a time, each chunk
+    # only once the ECU has answered the previous one: no frame waits long enough in a socket
+    # queue to be dropped, however slow the machine.
+    chunks = replay_chunks(lockstep_run["capture"])
+    assert sum(len(f) for f, _ in chunks) == sum(1 for _, fid, _ in capture_lines(lockstep_run["capture"])
+                                                 if fid in PLANT_IDS)
+    dump, capture = start_candump(procs, tmp_path, "replay-candump")
+    ecu = start_ecu(procs, tmp_path)
+    answers = CaptureCounter(capture)
+    for j, (frames, expected) in enumerate(chunks):
+        replay = tmp_path / f"replay-{j:02d}.log"       # candump -L format, as canplayer reads it
+        replay.write_text("".join(f"({1.0 + i * REPLAY_FRAME_GAP_S:.6f}) {CHANNEL} {frame}\n"
+                                  for i, frame in enumerate(frames)))
+        player = subprocess.run(["canplayer", "-I", str(replay), f"{CHANNEL}={CHANNEL}"],
+                                capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
+        assert player.returncode == 0, player.stderr
+        n = answers.wait_for(0x1A0, expected, timeout_s=START_TIMEOUT_S)
+        assert n == expected, f"after chunk {j} the ECU had answered {n} of {expected} steps:\n{ecu.stderr}"
+    assert ecu.stop() == 0, ecu.stderr
+    dump.stop()
+    original_status = decode_all(codec, lockstep_run["capture"], 0x1A0)
+    assert len(original_status) == TICKS and answers.update()[0x1A0] == TICKS
+
+    replayed = Counter(fid for _, fid, _ in capture_lines(capture))
+    assert {fid: replayed[fid] for fid in PLANT_IDS} == Counter(
+        fid for _, fid, _ in capture_lines(lockstep_run["capture"]) if fid in PLANT_IDS)
+
+    # the same frames in the same order: the ECU computes step for step the targets it computed
+    # in the run (its state and DTCs may differ: its TPS timeout runs on the wall clock)
+    status = decode_all(codec, capture, 0x1A0)
+    assert [s["STS_Counter"] for s in status] == [s["STS_Counter"] for s in original_status]
+    assert [s["TargetAngle_deg"] for s in status] == [s["TargetAngle_deg"] for s in original_status]
+
+    # and the target is the replayed pedal: the pedal frame of tick k is the (k/10)-th new one
+    # (the start-up handshake repeats tick 0's); the target, a B-spline of the last four pedal
+    # samples, stays within their range: 20 deg until the step at tick 500, then 50 deg
+    pedal, last = [], None
+    for p in decode_all(codec, capture, 0x0C0):
+        if p["APP_Counter"] != last:
+            pedal.append(90.0 * app_positions(p["APP1_Voltage"], p["APP2_Voltage"])[0])
+            last = p["APP_Counter"]
+    pedal = np.array(pedal)
+    assert len(pedal) == TICKS // 10
+    before, after = pedal[:50], pedal[50:]
+    assert abs(before.mean() - 20.0) < 0.2 and abs(after.mean() - 50.0) < 0.2
+    target = np.array([s["TargetAngle_deg"] for s in status])
+    q = 0.01                                       # TargetAngle_deg resolution
+    assert before.min() - q <= target[:500].min() and target[:500].max() <= before.max() + q
+    assert after.min() - q <= target[540:].min() and target[540:].max() <= after.max() + q
+    first_up = int(np.argmax(target > 35.0))
+    assert 500 <= first_up < 530                   # follows the step within the spline's lag
+    # read_log pairs the original's STATUS with TRUTH: the same targets, tick by tick
+    assert np.array_equal(read_log(lockstep_run["capture"]).target_deg, target)
+
+
+# -- 3. cansend: bad frames are counted and ignored, the ECU keeps answering -----------------
+def cansend(frame: str) -> None:
+    out = subprocess.run(["cansend", CHANNEL, frame], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, f"cansend {frame}: {out.stderr}"
+
+
+def test_cansend_bad_frames_are_counted_and_the_ecu_keeps_running(codec, procs, tmp_path):
+    ecu = start_ecu(procs, tmp_path)
+    answers = can.Bus(interface="socketcan", channel=CHANNEL, receive_own_messages=False,
+                      can_filters=[{"can_id": 0x1A0, "can_mask": 0x7FF}, {"can_id": 0x0A0, "can_mask": 0x7FF}])
+    try:
+        v1, v2 = tps_voltages(30.0)
+        good = codec.encode(dbc.TPS, {"TPS1_Voltage": v1, "TPS2_Voltage": v2}, counter=5)
+        bad_crc = bytes([good[0] ^ 0x5A]) + good[1:]
+        cansend(f"0B0#{bad_crc.hex().upper()}")            # checksum: counted (a step on the last sample)
+        cansend("0B0#0102")                                # length 2, ETC_TPS has 5: counted, ignored
+        cansend("123#DEADBEEF")                            # not in the DBC: counted, ignored
+        cansend(f"0B0#{good.hex().upper()}")               # a good frame afterwards ...
+        seen: list[tuple[int, int]] = []
+        deadline = time.monotonic() + RUN_TIMEOUT_S
+        while (0x0A0, 5) not in seen and time.monotonic() < deadline:
+            msg = answers.recv(1.0)
+            if msg is not None:
+                spec, values = codec.decode(msg.arbitration_id, msg.data)
+                seen.append((msg.arbitration_id, values[spec.counter_signal]))
+        assert (0x1A0, 5) in seen and (0x0A0, 5) in seen, f"... is answered; got {seen}"
+        assert ecu.proc.poll() is None, ecu.stderr
+    finally:
+        answers.shutdown()
+    rc = ecu.stop()
+    assert rc == 0 and "Traceback" not in ecu.stderr, ecu.stderr
+    faults = ecu_exit_line(ecu.stderr)
+    assert faults["crc"] >= 1 and faults["length"] >= 1 and faults["unknown_id"] >= 1, ecu.stderr
+    assert faults["steps"] >= 1
