@@ -56,7 +56,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     spec = runner.RunSpec(controller=args.controller, scenario=args.scenario, seed=args.seed,
                           noise=args.noise, noise_level_deg=args.noise_level, mode=args.mode,
                           duration_s=args.duration, plant_set=args.plant_set, ecu_set=args.ecu_set,
-                          bus_args=_bus_args(args))
+                          faults=args.fault, bus_args=_bus_args(args))
     print(f"{PROG}: running {spec.controller} on {spec.scenario} ({spec.mode}, seed {spec.seed}, "
           f"noise {spec.noise} {spec.noise_level_deg:g} deg RMS)", file=sys.stderr)
     result = runner.run(spec, args.out)
@@ -102,7 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.set_defaults(func=cmd_experiment)
 
     r = sub.add_parser("run", help="run one controller on one scenario over the bus and score it")
-    r.add_argument("--controller", default="pid")
+    r.add_argument("--controller", default="sbcklf")
     r.add_argument("--scenario", default="step", help="step, test1, test2 or a .csv pedal replay")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--noise", default="bimodal")
@@ -111,6 +111,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--duration", type=float, default=None, metavar="S")
     r.add_argument("--plant-set", action="append", default=[], metavar="NAME=VALUE")
     r.add_argument("--ecu-set", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    r.add_argument("--fault", action="append", default=[], metavar="NAME[=VALUE][@START[:END]]",
+                   help="inject a plant fault (repeatable), e.g. --fault tps2-drift=5@1.0 (see plant --help)")
     r.add_argument("--out", default="results", metavar="DIR")
     add_bus_arguments(r)
     r.set_defaults(func=cmd_run)
@@ -125,8 +127,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--dbc", default=None, metavar="FILE")
     b.set_defaults(func=cmd_busload)
 
-    from bench import perf, tune
+    from bench import perf, periods, tune
     perf.add_parser(sub)
+    periods.add_parser(sub)
     tune.add_parser(sub)
     return p
 

@@ -21,7 +21,7 @@ from dbc.bus import UsageError, fresh_udp_group
 
 @dataclass
 class RunSpec:
-    controller: str = "pid"
+    controller: str = "sbcklf"
     scenario: str = "step"
     seed: int = 0
     noise: str = "bimodal"
@@ -30,6 +30,7 @@ class RunSpec:
     duration_s: float | None = None
     plant_set: list[str] = field(default_factory=list)
     ecu_set: list[str] = field(default_factory=list)
+    faults: list[str] = field(default_factory=list)      # plant --fault NAME[=VALUE][@START[:END]]
     bus_args: list[str] | None = None      # None: a fresh udp_multicast group for this run
 
     @property
@@ -76,6 +77,8 @@ def run(spec: RunSpec, out_dir: str | Path, timeout_s: float = 600.0) -> RunResu
         plant_cmd += ["--duration", str(spec.duration_s)]
     for item in spec.plant_set:
         plant_cmd += ["--set", item]
+    for item in spec.faults:
+        plant_cmd += ["--fault", item]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     start = time.perf_counter()
     ecu = subprocess.Popen(ecu_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)

@@ -3,6 +3,10 @@
     ecu --controller pid                          # udp_multicast on this host (no root)
     ecu -i socketcan -c vcan0 --controller pid    # SocketCAN
     ecu -i pcan -c PCAN_USBBUS1 -b 1000000 ...    # a real adapter: same code
+    ecu --dtc-file dtc.json                       # DTC memory kept over restarts
+
+UDS (ISO 14229-1 over ISO-TP, can-isotp) answers on request ID 0x7E0 with response ID 0x7E8
+(standard 11-bit IDs; ``[uds]`` in the calibration), on the same bus as the control traffic.
 
 Bus arguments are python-can's (see ``can.logger --help``); without any, python-can's config
 files and environment are consulted, then udp_multicast (hop_limit=0) is used.
@@ -12,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 
 import dbc
@@ -19,7 +24,8 @@ from dbc.bus import (BusError, Recorder, UsageError, add_bus_arguments, bus_conf
                      install_signal_handlers, log_channel, open_bus, parse_assignments, run_main)
 from ecu import calibration
 from ecu.controllers import CONTROLLERS, make
-from ecu.node import EcuCore, EcuNode
+from ecu.dtc import CDTC, PDTC, dtc_code
+from ecu.node import STATE_NAMES, EcuCore, EcuNode
 
 PROG = "ecu"
 
@@ -27,8 +33,8 @@ PROG = "ecu"
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description="Electronic throttle ECU on a CAN bus: one control "
                                 "step and one motor command per ETC_TPS frame.")
-    p.add_argument("--controller", default="pid", metavar="NAME",
-                   help=f"control law: {', '.join(CONTROLLERS)} (default pid)")
+    p.add_argument("--controller", default="sbcklf", metavar="NAME",
+                   help=f"control law: {', '.join(CONTROLLERS)} (default sbcklf)")
     p.add_argument("--dbc", default=None, metavar="FILE", help="bus database (default: the packaged etc.dbc)")
     p.add_argument("--calibration", default=None, metavar="FILE",
                    help="calibration TOML (default: the packaged ecu/calibration.toml)")
@@ -36,8 +42,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override one calibration value (repeatable), e.g. --set pid.kp=50")
     p.add_argument("--log", default=None, metavar="FILE",
                    help="record every frame on the bus, own transmissions included (.blf, .asc, .log)")
+    p.add_argument("--dtc-file", default=None, metavar="FILE",
+                   help="keep the DTC memory in this JSON file: read at start, written on changes "
+                        "(at most once a second), after a clear or an ECUReset, and on exit")
     p.add_argument("--peer-timeout", type=float, default=None, metavar="S",
                    help="exit with an error when no ETC_TPS frame arrives for S seconds (default: wait forever)")
+    p.add_argument("--rt-priority", type=int, default=None, metavar="N",
+                   help="run under the SCHED_FIFO real-time policy at priority N (1-99; needs root or "
+                        "CAP_SYS_NICE): on a loaded machine this is what keeps the 3 ms TPS-loss "
+                        "reaction; without it the ECU takes whatever the scheduler gives")
     p.add_argument("-v", "--verbose", action="store_true", help="log at INFO")
     add_bus_arguments(p)
     return p
@@ -50,8 +63,20 @@ def main(argv: list[str] | None = None) -> int:
     return run_main(PROG, lambda: _run(args))
 
 
+def _set_rt_priority(priority: int) -> None:
+    if not 1 <= priority <= 99:
+        raise UsageError(f"--rt-priority must be in 1..99, got {priority}")
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, OSError) as exc:
+        print(f"{PROG}: warning: cannot run at real-time priority {priority} "
+              f"({getattr(exc, 'strerror', None) or exc}); running at normal priority", file=sys.stderr)
+
+
 def _run(args: argparse.Namespace) -> int:
     install_signal_handlers()
+    if args.rt_priority is not None:
+        _set_rt_priority(args.rt_priority)
     db = dbc.load(args.dbc)
     try:
         cal = calibration.load(args.calibration, parse_assignments(args.set, "--set"))
@@ -66,16 +91,29 @@ def _run(args: argparse.Namespace) -> int:
         if recorder:
             recorder.stop()
         raise
-    print(f"{PROG}: controller {args.controller} on {describe(config)}", file=sys.stderr)
-    node = EcuNode(bus, core, recorder, args.peer_timeout)
     try:
-        node.run()
-    finally:
+        node = EcuNode(bus, core, recorder, args.peer_timeout, args.dtc_file)
+    except BaseException:
         bus.shutdown()
         if recorder:
             recorder.stop()
+        raise
+    print(f"{PROG}: controller {args.controller} on {describe(config)}; UDS 0x{core.uds_request_id:03X}/"
+          f"0x{core.uds_response_id:03X}", file=sys.stderr)
+    try:
+        node.run()
+    finally:
+        try:
+            node.close()
+        finally:
+            bus.shutdown()
+            if recorder:
+                recorder.stop()
         f = core.faults
         print(f"{PROG}: {core.steps} control steps; faults: crc {f.checksum}, length {f.length}, "
-              f"unknown id {f.unknown_id}, sequence {f.sequence}, repeated {f.repeated}, tx {f.tx_error}",
-              file=sys.stderr)
+              f"unknown id {f.unknown_id}, sequence {f.sequence}, repeated {f.repeated}, "
+              f"timeouts {f.timeout}, tx {f.tx_error}", file=sys.stderr)
+        stored = [(dtc_code(n), s) for n, s in core.dtcs.by_status_mask(CDTC | PDTC)]
+        print(f"{PROG}: state {STATE_NAMES[core.state]}; DTCs: "
+              + (", ".join(f"{code} 0x{s:02X}" for code, s in stored) if stored else "none"), file=sys.stderr)
     return 0

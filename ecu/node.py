@@ -1,16 +1,22 @@
 """The ECU node: event-driven, one control step and one motor command per ETC_TPS frame.
 
 :class:`EcuCore` is the ECU without a bus: ``handle(frame_id, data)`` takes one received frame
-and returns the frames to send, so tests and fuzzers drive it directly. :class:`EcuNode` puts it
-on a python-can bus.
+and returns the frames to send, ``tick(now_s)`` runs the receive timeouts on a clock the caller
+owns, ``diag_request(payload, now_s)`` answers one UDS request; tests and fuzzers drive it
+directly. :class:`EcuNode` puts it on a python-can bus, with ISO-TP (can-isotp) for UDS, in
+one thread.
 
 Per ETC_TPS frame (``GenMsgCycleTime`` 1 ms):
 
 1. check length, CRC and alive counter (dbc.codec); a repeated counter is no new data and
-   triggers nothing; a bad CRC is counted and the step runs on the last good measurement;
-2. TPS voltages -> raw angle; pedal samples -> target with slope (ecu.sensing);
-3. controller step -> armature voltage -> duty = u / supply voltage, within the duty limit;
-4. send ETC_ECU_STATUS, then ETC_MOTOR_CMD.
+   triggers nothing; a frame failing the check is counted and the step runs on the last good
+   measurement (ecu.safety bridges ``tps_invalid_frames - 1`` of them, then limp-home);
+2. the safety monitor (ecu.safety): range and correlation checks, DTC reports, which tracks to
+   use, the state (Init, Normal, Degraded, LimpHome);
+3. pedal samples -> target with slope (ecu.sensing), limited in Degraded;
+4. controller step -> armature voltage -> duty = u / supply voltage, within the duty limit;
+   MotorEnable 0 and duty 0 outside Normal and Degraded;
+5. send ETC_ECU_STATUS, then ETC_MOTOR_CMD.
 
 Both answers carry, as their E2E alive counter, the counter of the ETC_TPS frame that triggered
 the step (after a TPS frame with a bad CRC: the last good counter + 1). The counter still
@@ -18,28 +24,75 @@ advances by one per frame in normal operation, a skipped step shows as a jump of
 whoever reads the bus can pair each answer with the sensor frame it answers: the lockstep plant
 waits for the command of its own tick, and the log reader pairs STATUS(k) with TRUTH(k) however
 late the answer came.
+
+**TPS timeout** (``tick``, on the node's clock). After ``[safety] tps_timeout_cycles`` cycle
+times (2 ms) without an ETC_TPS frame, counted from the arrival of the last one (the kernel's
+receive timestamp where the interface gives one), ``tick`` returns the safe
+command, ETC_MOTOR_CMD with MotorEnable 0 and duty 0, and the ECU is in limp-home; U0107 then
+gets one failed check per further cycle time of silence (confirmed after its debounce). Waking
+up and sending take 0.1-0.5 ms here, so the safe command is on the bus within three cycle times
+(3 ms) of the last frame.
+
+That deadline is a wall-clock one, and it supervises a *cyclic* sender: with the default
+``tps_deadline = "cyclic"`` it is in force while the frames keep their cycle (over the last 32
+intervals the mean within 10 % and the median within 25 % of GenMsgCycleTime), which a realtime
+plant or a real sensor does, however much single frames jitter. A lockstep plant paces its frames by the ECU's answers (here 0.1-0.3 ms apart, faster
+than real time) and pauses whenever the operating system or its own log writer holds it up
+(a .blf container flush takes 4-5 ms, every ~800 ticks): such a sender is only held to the
+backstop ``tps_backstop_s`` (1 s), so a pause of the simulation does not read as a lost
+sensor. ``tps_deadline = "always"`` holds any sender to the 2 ms deadline (a killed
+lockstep plant then gets its safe command within 3 ms too), ``"off"`` to none.
+
+The safe command repeats the alive counter of the last step, so a lockstep plant that is only
+slow ignores it as the answer to a tick it has already applied, while a realtime plant, which
+takes every command as it comes, applies it at once. If the next ETC_TPS frame then arrives with
+the following counter (nothing was lost: the sender was late, not gone), the ECU first repeats
+its last regular command (same counter), so that the last command on the bus for every tick is
+the one the plant applied, and then answers the new frame normally: a late frame ends
+limp-home at once (communication faults do not latch). If frames were lost, the controller
+starts afresh from the new measurement.
 """
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, fields
+from pathlib import Path
 
 import can
+import isotp
 
 import dbc
 from dbc.bus import Recorder, UsageError
 from dbc.codec import AliveCounter, Codec, FrameError
-from dbc.transfer import app_positions
+from ecu import dids, dtc
 from ecu.calibration import Calibration, section
-from ecu.controllers import Controller
+from ecu.controllers import Controller, make
+from ecu.controllers.backstepping import nominal_model
+from ecu.safety import (STATE_DEGRADED, STATE_INIT, STATE_LIMP_HOME, STATE_NAMES, STATE_NORMAL,
+                        SafetyConfig, SafetyMonitor)
 from ecu.sensing import PedalTarget, TpsDecoder
+from ecu.uds import UdsConfig, UdsServer
 
 log = logging.getLogger(__name__)
 
-STATE_INIT, STATE_NORMAL, STATE_DEGRADED, STATE_LIMP_HOME = 0, 1, 2, 3
+__all__ = ["STATE_INIT", "STATE_NORMAL", "STATE_DEGRADED", "STATE_LIMP_HOME", "STATE_NAMES",
+           "Faults", "EcuCore", "EcuNode", "DiagLink", "SAFE_COMMAND"]
+
+#: The ETC_TPS frames count as cyclic when, over the last CYCLIC_WINDOW intervals, the mean is
+#: within CYCLIC_MEAN_TOLERANCE of their cycle time and the median within
+#: CYCLIC_MEDIAN_TOLERANCE (see EcuCore.tps_timeout_s). A sender on the wall clock keeps its
+#: mean exactly however much single frames jitter or bunch up after a delay; the median keeps
+#: one long pause of a faster-than-real-time lockstep plant from pulling its mean into the band.
+CYCLIC_WINDOW = 32
+CYCLIC_MEAN_TOLERANCE = 0.1
+CYCLIC_MEDIAN_TOLERANCE = 0.25
+
+#: What the ECU commands when it may not drive the motor.
+SAFE_COMMAND = {"MotorEnable": 0, "DutyCycle_pct": 0.0}
 
 
 @dataclass
@@ -51,152 +104,487 @@ class Faults:
     checksum: int = 0
     sequence: int = 0
     repeated: int = 0
+    timeout: int = 0          # ETC_TPS timeouts (safe commands sent)
     tx_error: int = 0
     bus_error: int = 0
+    isotp: int = 0            # ISO-TP protocol errors on the diagnostic link
 
     def total(self) -> int:
-        return sum(vars(self).values())
+        return sum(getattr(self, f.name) for f in fields(self))
 
 
-@dataclass
 class EcuCore:
-    """The ECU's logic between received frames and frames to send (no bus, no clock)."""
+    """The ECU's logic between received frames and frames to send (no bus, no clock).
 
-    codec: Codec
-    cal: Calibration
-    controller: Controller
-    faults: Faults = field(default_factory=Faults)
+    ``dtcs`` may be given to share a fault memory (it survives :meth:`reset`, as the DTC memory
+    of a real ECU survives an ECUReset); by default one is built from ``[safety]``.
+    """
 
-    def __post_init__(self):
+    def __init__(self, codec: Codec, cal: Calibration, controller: Controller,
+                 faults: Faults | None = None, dtcs: dtc.DtcMemory | None = None):
+        self.codec = codec
+        self.cal = cal
+        self.controller = controller
+        self.faults = faults if faults is not None else Faults()
         act = section(self.cal, "actuator")
         self.dt = float(act["control_period_s"])
         self.duty_limit_pct = 100.0 * float(act["duty_limit"])
-        self.supply_V = float(act["nominal_supply_V"])
+        self.nominal_supply_V = float(act["nominal_supply_V"])
+        self.safety_cfg = SafetyConfig.from_calibration(cal.get("safety", {}))
+        self.dtcs = dtcs if dtcs is not None else self.safety_cfg.memory()
+        self._model = nominal_model(cal)
+        self._tps_id = codec.spec(dbc.TPS).frame_id
+        self._pedal_id = codec.spec(dbc.PEDAL).frame_id
+        self._supply_id = codec.spec(dbc.SUPPLY).frame_id
+        uds = cal.get("uds", {})
+        self.uds_request_id = int(uds.get("request_id", 0x7E0))
+        self.uds_response_id = int(uds.get("response_id", 0x7E8))
+        self._ignored = {codec.spec(n).frame_id for n in (dbc.MOTOR_CMD, dbc.STATUS, dbc.TRUTH)}
+        self._ignored |= {self.uds_request_id, self.uds_response_id}   # diagnostics: known IDs
+        self._tps_cycle_s = codec.spec(dbc.TPS).cycle_time_s or self.dt
+        self._pedal_cycle_s = codec.spec(dbc.PEDAL).cycle_time_s or 0.01
+        self._supply_cycle_s = codec.spec(dbc.SUPPLY).cycle_time_s or 0.01
+        self._tps_timeout_s = self.safety_cfg.tps_timeout_cycles * self._tps_cycle_s
+        self._tps_backstop_s = self.safety_cfg.tps_backstop_s
+        self._deadline_mode = self.safety_cfg.tps_deadline
+        sts = codec.spec(dbc.STATUS)
+        self._k_max = sts.limits("GainK1")[1]
+        self._angle_lim = sts.limits("TargetAngle_deg")
+        self.steps = 0
+        self.uds = UdsServer(UdsConfig.from_calibration(uds), dids.build(self), self.dtcs,
+                             on_reset=self._on_ecu_reset, on_clear=self._on_clear)
+        #: Set when the fault memory should be written now (after a clear or a reset).
+        self.nvm_request = False
+        self._init_application()
+
+    def _init_application(self) -> None:
+        """What starts afresh at power-up and at every ECUReset (the fault memory does not)."""
         sensing = section(self.cal, "sensing")
         self.tps = TpsDecoder(sensing)
         self.target = PedalTarget(sensing, self.dt)
-        self.state = STATE_INIT
-        self.steps = 0
+        self.monitor = SafetyMonitor(self.safety_cfg, self.dtcs, self.tps, self._model, self.dt,
+                                     self.nominal_supply_V, self._pedal_cycle_s, self._supply_cycle_s)
         self.z = math.nan
-        self._tps_id = self.codec.spec(dbc.TPS).frame_id
-        self._pedal_id = self.codec.spec(dbc.PEDAL).frame_id
-        self._supply_id = self.codec.spec(dbc.SUPPLY).frame_id
-        self._ignored = {self.codec.spec(n).frame_id for n in (dbc.MOTOR_CMD, dbc.STATUS, dbc.TRUTH)}
         self._alive = {i: AliveCounter(max_delta=2) for i in (self._tps_id, self._pedal_id, self._supply_id)}
         self.step_counter = 15   # alive counter of the TPS frame being answered
-        sts = self.codec.spec(dbc.STATUS)
-        self._k_max = sts.limits("GainK1")[1]
-        self._angle_lim = sts.limits("TargetAngle_deg")
+        self.estimate = 0.0
+        self.target_angle = 0.0
+        self.target_limit: float | None = None
+        self.supply_V = self.nominal_supply_V
+        self._last_cmd: dict | None = None
+        self._tps_last_s: float | None = None    # arrival of the last ETC_TPS frame
+        self._tps_rx_s: float | None = None
+        self._intervals: collections.deque = collections.deque()   # the last CYCLIC_WINDOW intervals
+        self._interval_sum = 0.0
+        #: The ETC_TPS frames keep their cycle (see CYCLIC_WINDOW above).
+        self.tps_cyclic = False
+        self._timed_out = False
+        self._silence_reports = 0
+
+    @property
+    def state(self) -> int:
+        return self.monitor.state
 
     # -- receive -------------------------------------------------------------------------
-    def handle(self, frame_id: int, data: bytes) -> list[tuple[str, dict, int]]:
-        """Process one received frame; return the frames (name, signals, counter) to send, in order."""
+    def handle(self, frame_id: int, data: bytes, now_s: float | None = None) -> list[tuple[str, dict, int]]:
+        """Process one received frame; return the frames (name, signals, counter) to send, in
+        order. ``now_s`` (monotonic seconds) arms the ETC_TPS timeout (see :meth:`tick`)."""
         if frame_id in self._ignored:
             return []
+        mon = self.monitor
         try:
             spec, values = self.codec.decode(frame_id, data)
         except FrameError as exc:
-            if exc.kind == "checksum" and frame_id == self._tps_id:
-                self.faults.checksum += 1
-                self.step_counter = (self.step_counter + 1) & 0xF
-                return self._control_step(None)     # the step runs, on the last good sample
             setattr(self.faults, exc.kind, getattr(self.faults, exc.kind) + 1)
+            if exc.kind == "unknown_id":
+                return []
+            if frame_id == self._tps_id:
+                out = self._tps_arrival(now_s, (self.step_counter + 1) & 0xF)
+                self.step_counter = (self.step_counter + 1) & 0xF
+                mon.tps_invalid()
+                return out + self._control_step()     # the step runs, on the last good sample
+            if frame_id == self._pedal_id:
+                mon.pedal_invalid()
+            else:
+                mon.supply_invalid()
             return []
-        status = self._alive[frame_id].check(values[spec.counter_signal])
+        counter = values[spec.counter_signal]
+        status = self._alive[frame_id].check(counter)
         if status == AliveCounter.REPEATED:
             self.faults.repeated += 1
             return []
+        if frame_id == self._tps_id:
+            resync = self._timed_out
+            out = self._tps_arrival(now_s, counter)
+            self.step_counter = counter
+            if status == AliveCounter.WRONG_SEQUENCE and not resync:
+                self.faults.sequence += 1
+                mon.tps_invalid()
+            else:
+                mon.tps_frame(values["TPS1_Voltage"], values["TPS2_Voltage"])
+            return out + self._control_step()
         if status == AliveCounter.WRONG_SEQUENCE:
             self.faults.sequence += 1
-        if frame_id == self._tps_id:
-            self.step_counter = values[spec.counter_signal]
-            return self._control_step(self.tps.angle(values["TPS1_Voltage"], values["TPS2_Voltage"]))
+            if frame_id == self._pedal_id:
+                mon.pedal_invalid()
+            else:
+                mon.supply_invalid()
+            return []
         if frame_id == self._pedal_id:
-            self.target.pedal(app_positions(values["APP1_Voltage"], values["APP2_Voltage"])[0])
+            position = mon.pedal_frame(values["APP1_Voltage"], values["APP2_Voltage"])
+            if position is not None:
+                self.target.pedal(position)
         else:
-            self.supply_V = values["SupplyVoltage_V"]
+            mon.supply_frame(values["SupplyVoltage_V"])
         return []
 
+    def _tps_arrival(self, now_s: float | None, counter: int) -> list[tuple[str, dict, int]]:
+        """A frame on the ETC_TPS ID: restarts the timeout; after a timeout, either repeats the
+        last regular command (the frame is the next one: it was late, not lost) or makes the
+        controller start afresh (frames were lost)."""
+        if now_s is not None:
+            if self._tps_rx_s is not None:
+                self._intervals.append(now_s - self._tps_rx_s)
+                self._interval_sum += now_s - self._tps_rx_s
+                if len(self._intervals) > CYCLIC_WINDOW:
+                    self._interval_sum -= self._intervals.popleft()
+                if len(self._intervals) == CYCLIC_WINDOW:
+                    cycle = self._tps_cycle_s
+                    cyclic = abs(self._interval_sum / CYCLIC_WINDOW - cycle) <= CYCLIC_MEAN_TOLERANCE * cycle
+                    if cyclic:
+                        median = sorted(self._intervals)[CYCLIC_WINDOW // 2]
+                        cyclic = abs(median - cycle) <= CYCLIC_MEDIAN_TOLERANCE * cycle
+                    self.tps_cyclic = cyclic
+            self._tps_rx_s = self._tps_last_s = now_s
+        out: list[tuple[str, dict, int]] = []
+        if self._timed_out:
+            self._timed_out = False
+            self._silence_reports = 0
+            if counter == (self.step_counter + 1) & 0xF and self._last_cmd is not None:
+                out.append((dbc.MOTOR_CMD, self._last_cmd, self.step_counter))
+            else:
+                self.z = math.nan
+        return out
+
+    # -- the clock -----------------------------------------------------------------------
+    def _deadline(self, limit: float) -> float:
+        return self._tps_last_s + limit
+
+    def tps_timeout_s(self) -> float | None:
+        """The ETC_TPS deadline in force (s after the arrival of the last frame), None: none.
+
+        ``[safety] tps_deadline``: "always" supervises ``tps_timeout_cycles`` cycle times;
+        "cyclic" (default) does so while the frames keep their cycle and otherwise only the
+        backstop ``tps_backstop_s``; "off" supervises nothing."""
+        mode = self._deadline_mode
+        if mode == "off":
+            return None
+        if mode == "always" or self.tps_cyclic:
+            return self._tps_timeout_s
+        return self._tps_backstop_s
+
+    def tick(self, now_s: float) -> list[tuple[str, dict, int]]:
+        """Timers at ``now_s``: the UDS S3 timer and the ETC_TPS timeout. Returns the safe
+        command when the timeout has just expired, [] otherwise."""
+        self.uds.tick(now_s)
+        limit = self.tps_timeout_s()
+        if self._tps_last_s is None or limit is None:
+            return []
+        deadline = self._deadline(limit)
+        if now_s < deadline:
+            return []
+        out: list[tuple[str, dict, int]] = []
+        if not self._timed_out:
+            self._timed_out = True
+            self.faults.timeout += 1
+            out.append((dbc.MOTOR_CMD, dict(SAFE_COMMAND), self.step_counter))
+        # one failed U0107 check per cycle time of silence after the timeout (catching up)
+        due = int((now_s - deadline) / self._tps_cycle_s) + 1
+        cap = self.dtcs.config("U0107").confirm_count
+        n = min(due - self._silence_reports, cap)
+        if n > 0:
+            self.monitor.tps_silent(n)
+        self._silence_reports = max(self._silence_reports, due)
+        return out
+
+    def next_deadline(self) -> float | None:
+        """When :meth:`tick` has something to do next (monotonic s), None if nothing is due."""
+        limit = self.tps_timeout_s()
+        if self._tps_last_s is None or limit is None:
+            return None
+        if not self._timed_out:
+            return self._deadline(limit)
+        if self.dtcs.failed("U0107"):
+            return None
+        return self._deadline(limit) + self._silence_reports * self._tps_cycle_s
+
     # -- control -------------------------------------------------------------------------
-    def _control_step(self, z: float | None) -> list[tuple[str, dict, int]]:
+    def _control_step(self) -> list[tuple[str, dict, int]]:
+        mon = self.monitor
+        d = mon.step()
+        z = d.z
         if z is not None:
             if math.isnan(self.z):
                 self.controller.reset(z)
             self.z = z
         r, dr, ddr = self.target.step()
-        ready = self.target.valid and not math.isnan(self.z) and self.supply_V > 1.0
-        if ready:
-            self.state = STATE_NORMAL
-            u = self.controller.step(self.z, r, dr, ddr, self.supply_V)
-            duty = 100.0 * u / self.supply_V
-            duty = max(-self.duty_limit_pct, min(self.duty_limit_pct, duty))
-        else:
-            duty = 0.0
+        if d.target_max is not None and r > d.target_max:
+            r, dr, ddr = d.target_max, 0.0, 0.0
+        supply = d.supply_V
+        run = d.state in (STATE_NORMAL, STATE_DEGRADED) and z is not None
+        duty = 0.0
+        if run:
+            u = self.controller.step(self.z, r, dr, ddr, supply)
+            duty = 100.0 * u / supply
+            if duty != duty:                      # not a number: never drive on it
+                run, duty = False, 0.0
+            else:
+                duty = max(-self.duty_limit_pct, min(self.duty_limit_pct, duty))
+        mon.after_step(z, r, duty * 0.01 * supply, run)
         self.steps += 1
         c = self.controller
-        est = c.estimate if ready else (0.0 if math.isnan(self.z) else self.z)
+        est = c.estimate if run else (0.0 if math.isnan(self.z) else self.z)
+        if not math.isfinite(est):
+            est = 0.0
+        self.estimate, self.target_angle, self.target_limit, self.supply_V = est, r, d.target_max, supply
         lo, hi = self._angle_lim
+        k1 = c.k1 if math.isfinite(c.k1) else 0.0
+        k2 = c.k2 if math.isfinite(c.k2) else 0.0
         status = {
-            "EcuState": self.state,
-            "ActiveDtcCount": 0,
+            "EcuState": d.state,
+            "ActiveDtcCount": min(31, self.dtcs.active_count()),
             "TargetAngle_deg": min(hi, max(lo, math.degrees(r))),
             "EstimatedAngle_deg": min(hi, max(lo, math.degrees(est))),
-            "GainK1": min(self._k_max, max(0.0, c.k1)),
-            "GainK2": min(self._k_max, max(0.0, c.k2)),
+            "GainK1": min(self._k_max, max(0.0, k1)),
+            "GainK2": min(self._k_max, max(0.0, k2)),
         }
-        cmd = {"MotorEnable": 1 if ready else 0, "DutyCycle_pct": duty}
+        cmd = {"MotorEnable": 1 if run else 0, "DutyCycle_pct": duty}
+        self._last_cmd = cmd
         return [(dbc.STATUS, status, self.step_counter), (dbc.MOTOR_CMD, cmd, self.step_counter)]
+
+    # -- diagnostics ---------------------------------------------------------------------
+    def diag_request(self, payload: bytes, now_s: float) -> bytes | None:
+        """One UDS request (a complete ISO-TP payload) -> its response payload (None: none)."""
+        return self.uds.handle(payload, now_s)
+
+    def _on_ecu_reset(self, kind: int) -> None:
+        """ECUReset: a new operation cycle; the application restarts, the fault memory and
+        the calibration (with any gains written over UDS) survive."""
+        self.dtcs.start_operation_cycle()
+        self.controller = make(self.controller.name, self.cal, self.dt)
+        self._init_application()
+        self.nvm_request = True
+
+    def _on_clear(self) -> None:
+        self.nvm_request = True
+
+    def set_gains(self, section_name: str, values: dict[str, float]) -> None:
+        """A calibration write: the live controller and the calibration (kept over a reset)."""
+        for key, value in values.items():
+            self.cal[section_name][key] = float(value)
+            setattr(self.controller, key, float(value))
+
+    # -- fault memory image --------------------------------------------------------------
+    def nvm_image(self) -> dict:
+        image = self.dtcs.to_dict()
+        image["security_attempts"] = self.uds.attempts
+        return image
+
+    def load_nvm_image(self, image: dict, now_s: float) -> None:
+        """Restore a saved fault memory (power-up: a new operation cycle starts)."""
+        self.dtcs.load_dict(image)
+        self.dtcs.start_operation_cycle()
+        self.uds.attempts = max(0, int(image.get("security_attempts", 0)))
+        self.uds.reset(now_s)
+
+
+class DiagLink:
+    """ISO-TP between the node's bus loop and the UDS server, without threads.
+
+    A can-isotp :class:`isotp.TransportLayerLogic` whose receive function pops the frames the
+    node loop pushed (``feed``) and whose transmit function sends through the node; the node
+    calls :meth:`process` after feeding a frame and while a transfer is in progress.
+    """
+
+    def __init__(self, send, rx_id: int, tx_id: int, padding: int | None = 0xCC):
+        self._send = send
+        self._rx: collections.deque = collections.deque()
+        self.errors = 0
+        params = {"stmin": 0, "blocksize": 0, "tx_padding": padding, "logger_name": "ecu.isotp"}
+        logging.getLogger("ecu.isotp").setLevel(logging.ERROR)
+        self.layer = isotp.TransportLayerLogic(
+            rxfn=self._rxfn, txfn=self._txfn,
+            address=isotp.Address(isotp.AddressingMode.Normal_11bits, rxid=rx_id, txid=tx_id),
+            error_handler=self._error, params=params)
+
+    def _rxfn(self, timeout: float) -> isotp.CanMessage | None:
+        return self._rx.popleft() if self._rx else None
+
+    def _txfn(self, msg: isotp.CanMessage) -> None:
+        self._send(can.Message(arbitration_id=msg.arbitration_id, is_extended_id=False,
+                               dlc=msg.dlc, data=bytes(msg.data)))
+
+    def _error(self, error: Exception) -> None:
+        self.errors += 1
+
+    def feed(self, msg: can.Message) -> None:
+        self._rx.append(isotp.CanMessage(arbitration_id=msg.arbitration_id, dlc=len(msg.data),
+                                         data=bytes(msg.data), extended_id=False))
+
+    def process(self) -> list[bytes]:
+        """Run the ISO-TP state machines; returns the requests completed."""
+        self.layer.process()
+        out = []
+        while (payload := self.layer.recv()) is not None:
+            out.append(bytes(payload))
+        return out
+
+    def send(self, payload: bytes) -> None:
+        self.layer.send(payload)
+        self.layer.process()
+
+    @property
+    def busy(self) -> bool:
+        return self.layer.transmitting() or self.layer.is_rx_active()
 
 
 class EcuNode:
-    """The ECU on a python-can bus."""
+    """The ECU on a python-can bus: the receive loop, the clock, UDS over ISO-TP, the NVM file."""
+
+    #: Longest wait in the receive loop (for the peer timeout and the UDS timers).
+    IDLE_WAIT_S = 0.1
+    #: Fewest seconds between two writes of the fault memory while running.
+    NVM_INTERVAL_S = 1.0
 
     def __init__(self, bus: can.BusABC, core: EcuCore, recorder: Recorder | None = None,
-                 peer_timeout_s: float | None = None):
+                 peer_timeout_s: float | None = None, dtc_file: str | Path | None = None):
         self.bus = bus
         self.core = core
         self.recorder = recorder
         self.peer_timeout_s = peer_timeout_s
+        self.dtc_file = Path(dtc_file) if dtc_file else None
         codec = core.codec
-        self._own = {codec.spec(dbc.MOTOR_CMD).frame_id, codec.spec(dbc.STATUS).frame_id}
+        self._own = {codec.spec(dbc.MOTOR_CMD).frame_id, codec.spec(dbc.STATUS).frame_id,
+                     core.uds_response_id}
         self._tps_id = codec.spec(dbc.TPS).frame_id
         self._tx_error_reported = False
+        padding = core.cal.get("uds", {}).get("tx_padding", 0xCC)
+        self.diag = DiagLink(self._send_raw, core.uds_request_id, core.uds_response_id,
+                             None if padding is None or int(padding) < 0 else int(padding))
+        self._stop = False
+        self._nvm_revision = -1
+        self._nvm_saved_s = -math.inf
+        if self.dtc_file is not None:
+            try:
+                image = dtc.load(self.dtc_file)
+            except ValueError as exc:
+                log.warning("%s; starting with an empty fault memory", exc)
+                image = None
+            if image is not None:
+                try:
+                    core.load_nvm_image(image, time.monotonic())
+                except (ValueError, TypeError) as exc:
+                    log.warning("DTC memory %s unusable (%s); starting with an empty one", self.dtc_file, exc)
+
+    def stop(self) -> None:
+        """Ask :meth:`run` to return (from another thread; within IDLE_WAIT_S)."""
+        self._stop = True
 
     def run(self, max_steps: int | None = None) -> None:
         core, bus, rec = self.core, self.bus, self.recorder
         last_tps = time.monotonic()
-        while max_steps is None or core.steps < max_steps:
-            msg = bus.recv(0.1)
+        while not self._stop and (max_steps is None or core.steps < max_steps):
             now = time.monotonic()
-            if msg is None:
-                if self.peer_timeout_s and now - last_tps > self.peer_timeout_s:
-                    raise UsageError(f"no {dbc.TPS} frame for {self.peer_timeout_s:g} s: is the plant running on this bus?")
-                continue
-            if msg.is_error_frame:
-                core.faults.bus_error += 1
-                if rec:
-                    rec.record(msg)
-                continue
-            if msg.arbitration_id in self._own:   # our own frames echoed by udp_multicast
-                continue
-            if rec:
-                rec.record(msg)
-            if msg.arbitration_id == self._tps_id:
-                last_tps = now
-            for name, signals, counter in core.handle(msg.arbitration_id, msg.data):
-                self._send(name, signals, counter)
+            wait = self.IDLE_WAIT_S
+            deadline = core.next_deadline()
+            if deadline is not None:
+                wait = min(wait, max(0.0, deadline - now))
+            if self.diag.busy:
+                wait = min(wait, 0.001)
+            msg = bus.recv(wait)
+            now = time.monotonic()
+            if msg is not None:
+                if msg.is_error_frame:
+                    core.faults.bus_error += 1
+                    if rec:
+                        rec.record(msg)
+                elif msg.arbitration_id not in self._own:   # our own frames echoed by udp_multicast
+                    if rec:
+                        rec.record(msg)
+                    if msg.arbitration_id == core.uds_request_id:
+                        self.diag.feed(msg)
+                        self._diagnostics(now)
+                    else:
+                        arrival = now
+                        if msg.arbitration_id == self._tps_id:
+                            # the kernel's receive timestamp (host clock) where the interface
+                            # gives one: the frame's arrival, not when this loop got to it
+                            lag = time.time() - msg.timestamp
+                            if 0.0 < lag < 0.05:
+                                arrival = now - lag
+                        answers = core.handle(msg.arbitration_id, msg.data, arrival)
+                        for name, signals, counter in answers:
+                            self._send(name, signals, counter)
+                        if msg.arbitration_id == self._tps_id:
+                            last_tps = now
+            elif self.peer_timeout_s and now - last_tps > self.peer_timeout_s:
+                raise UsageError(f"no {dbc.TPS} frame for {self.peer_timeout_s:g} s: is the plant running on this bus?")
+            deadline = core.next_deadline()
+            if deadline is None or now >= deadline:
+                for name, signals, counter in core.tick(now):
+                    self._send(name, signals, counter)
+            if self.diag.busy:
+                self._diagnostics(now)
+            self._save_nvm(now)
 
-    def _send(self, name: str, signals: dict, counter: int) -> None:
+    def _diagnostics(self, now: float) -> None:
         core = self.core
-        out = core.codec.frame(name, signals, counter, timestamp=time.time())
+        for request in self.diag.process():
+            response = core.diag_request(request, now)
+            if response is not None:
+                try:
+                    self.diag.send(response)
+                except (ValueError, RuntimeError) as exc:
+                    core.faults.isotp += 1
+                    log.error("UDS response not sent: %s", exc)
+        core.faults.isotp = self.diag.errors
+
+    def _save_nvm(self, now: float, force: bool = False) -> None:
+        core = self.core
+        if self.dtc_file is None:
+            return
+        rev = core.dtcs.stored_revision
+        if not force:
+            if rev == self._nvm_revision and not core.nvm_request:
+                return
+            if not core.nvm_request and now - self._nvm_saved_s < self.NVM_INTERVAL_S:
+                return
+        try:
+            dtc.save(core.nvm_image(), self.dtc_file)
+        except OSError as exc:
+            log.error("cannot write DTC memory %s: %s", self.dtc_file, exc)
+        self._nvm_revision = rev
+        self._nvm_saved_s = now
+        core.nvm_request = False
+
+    def close(self) -> None:
+        """Write the fault memory one last time (the CLI calls this on exit and on signals)."""
+        self._save_nvm(time.monotonic(), force=True)
+
+    def _send_raw(self, out: can.Message) -> None:
+        out.timestamp = time.time()
         out.is_rx = False
         try:
             self.bus.send(out)
         except can.CanError as exc:
-            core.faults.tx_error += 1
+            self.core.faults.tx_error += 1
             if not self._tx_error_reported:
-                log.error("send of %s failed: %s (counted; further failures are counted silently)", name, exc)
+                log.error("send of 0x%03X failed: %s (counted; further failures are counted silently)",
+                          out.arbitration_id, exc)
                 self._tx_error_reported = True
             return
         if self.recorder:
             self.recorder.record(out)
+
+    def _send(self, name: str, signals: dict, counter: int) -> None:
+        self._send_raw(self.core.codec.frame(name, signals, counter))

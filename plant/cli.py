@@ -3,6 +3,7 @@
     plant --scenario step                                  # lockstep over udp_multicast
     plant -i socketcan -c vcan0 --scenario test1 --mode realtime --log run.blf
     plant --scenario pedal.csv --seed 7 --noise laplace --noise-level 0.8
+    plant --scenario step --fault tps2-drift=5.0@1.0 --fault crc=0.1@0.5:0.7
 
 Bus arguments are python-can's (see ``can.logger --help``); without any, python-can's config
 files and environment are consulted, then udp_multicast (hop_limit=0) is used.
@@ -19,7 +20,7 @@ import dbc
 from dbc.bus import (BusError, Recorder, UsageError, add_bus_arguments, bus_config, describe,
                      install_signal_handlers, log_channel, open_bus, parse_assignments, run_main)
 from plant import scenarios
-from plant.node import MODES, PlantNode, PlantSim
+from plant.node import FAULTS, MODES, PlantNode, PlantSim, parse_fault
 from plant.noise import NOISE_MODELS
 from plant.params import ThrottleParams
 
@@ -42,6 +43,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="RMS of the sensor angle noise, degrees (default 1.0)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="override a throttle-body parameter (repeatable), e.g. --set Fs=0.3 --set supply_V=13.5")
+    p.add_argument("--fault", action="append", default=[], metavar="NAME[=VALUE][@START[:END]]",
+                   help="inject a fault from simulated time START (s, default 0) until END (default: "
+                        "the end), repeatable: " + "; ".join(
+                            f"{n}" + (f"[={d:g}]" if d is not None else ("[=V]" if u else "")) + f" ({h}"
+                            + (f", {u}" if u else "") + ")" for n, (d, u, h) in FAULTS.items()))
     p.add_argument("--latency-ms", type=float, default=0.25, metavar="MS",
                    help="lockstep: sensor-to-actuator delay of the loop (default 0.25 ms)")
     p.add_argument("--peer-timeout", type=float, default=5.0, metavar="S",
@@ -71,7 +77,9 @@ def _run(args: argparse.Namespace) -> int:
                 raise ValueError("--duration must be positive")
             scenario = dataclasses.replace(scenario, duration_s=args.duration)
         params = ThrottleParams().with_overrides(parse_assignments(args.set, "--set"))
-        sim = PlantSim(scenario, params, seed=args.seed, noise=args.noise, noise_rms_deg=args.noise_level)
+        faults = [parse_fault(text) for text in args.fault]
+        sim = PlantSim(scenario, params, seed=args.seed, noise=args.noise, noise_rms_deg=args.noise_level,
+                       faults=faults)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     config = bus_config(args, default_bitrate=dbc.bitrate(db))
@@ -85,7 +93,8 @@ def _run(args: argparse.Namespace) -> int:
     node = PlantNode(bus, dbc.Codec(db), sim, args.mode, recorder, latency_s=args.latency_ms / 1e3,
                      peer_timeout_s=args.peer_timeout)
     print(f"{PROG}: {scenario.name} ({scenario.duration_s:g} s, {args.mode}) on {describe(config)}; "
-          f"noise {sim.noise.describe()}, seed {args.seed}", file=sys.stderr)
+          f"noise {sim.noise.describe()}, seed {args.seed}"
+          + "".join(f"; fault {f.describe()}" for f in sim.faults), file=sys.stderr)
     try:
         node.run()
     finally:

@@ -27,6 +27,20 @@ Time modes (DESIGN.md):
 Both modes start with the same handshake: tick 0 is repeated every 0.2 s until the ECU has
 answered it (a starting ECU may need a moment), so a run always begins with the ECU alive;
 ``peer_timeout_s`` without an answer is a one-line error.
+
+Fault injection (``plant --fault NAME[=VALUE][@START[:END]]``, :func:`parse_fault`): each fault
+acts from simulated time START (default 0) until END (default: the end of the run):
+
+``tps2-drift[=DEG]``     TPS track 2 reads DEG (default 5.0) degrees too far open
+``tps1-stuck[=V]``       TPS track 1 frozen at V volts (default: what it read at START)
+``tps2-stuck[=V]``       the same for track 2
+``pedal-drop``           no ETC_PEDAL frames
+``crc[=FRACTION]``       that fraction (default 1: every one) of the ETC_TPS frames carries a
+                         wrong CRC, evenly spread
+``supply-sag[=V]``       the supply (H-bridge and ETC_SUPPLY) at V volts (default 9.0)
+
+The sensor faults go through the hooks of :class:`plant.sensors.TpsSensor`, so the noise
+streams are drawn as in a healthy run.
 """
 
 from __future__ import annotations
@@ -51,6 +65,73 @@ log = logging.getLogger(__name__)
 
 MODES = ("lockstep", "realtime")
 
+#: Fault name -> (default value, unit, help).
+FAULTS = {
+    "tps2-drift": (5.0, "deg", "TPS track 2 offset"),
+    "tps1-stuck": (None, "V", "TPS track 1 frozen (default: at its reading at START)"),
+    "tps2-stuck": (None, "V", "TPS track 2 frozen (default: at its reading at START)"),
+    "pedal-drop": (None, "", "no ETC_PEDAL frames"),
+    "crc": (1.0, "", "fraction of ETC_TPS frames with a wrong CRC"),
+    "supply-sag": (9.0, "V", "supply voltage"),
+}
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One injected fault, active for start_s <= t < end_s (simulated time)."""
+
+    name: str
+    value: float | None = None
+    start_s: float = 0.0
+    end_s: float = math.inf
+
+    def active(self, t: float) -> bool:
+        return self.start_s <= t < self.end_s
+
+    def describe(self) -> str:
+        unit = FAULTS[self.name][1]
+        text = self.name + ("" if self.value is None else f"={self.value:g}{' ' + unit if unit else ''}")
+        return text + f" from {self.start_s:g} s" + ("" if math.isinf(self.end_s) else f" to {self.end_s:g} s")
+
+
+def parse_fault(text: str) -> Fault:
+    """``NAME[=VALUE][@START[:END]]`` -> :class:`Fault` (ValueError with a one-line reason).
+
+    >>> parse_fault("tps2-drift=5.0@1.0")
+    Fault(name='tps2-drift', value=5.0, start_s=1.0, end_s=inf)
+    >>> parse_fault("pedal-drop@0.5:0.8").end_s
+    0.8
+    """
+    spec, _, when = text.strip().partition("@")
+    name, sep, value = spec.partition("=")
+    name = name.strip()
+    if name not in FAULTS:
+        raise ValueError(f"unknown fault {name!r} (choose from {', '.join(FAULTS)})")
+    default = FAULTS[name][0]
+    try:
+        if sep:
+            if name == "pedal-drop":
+                raise ValueError
+            v = float(value)
+        else:
+            v = default
+        start, _, end = when.partition(":")
+        start_s = float(start) if start.strip() else 0.0
+        end_s = float(end) if end.strip() else math.inf
+    except ValueError:
+        raise ValueError(f"bad fault {text!r}: expected NAME[=VALUE][@START[:END]], e.g. tps2-drift=5.0@1.0") from None
+    if v is not None and not math.isfinite(v):
+        raise ValueError(f"bad fault {text!r}: the value must be a finite number")
+    if not (math.isfinite(start_s) and start_s >= 0.0 and end_s > start_s):
+        raise ValueError(f"bad fault {text!r}: need 0 <= START < END")
+    if name == "crc" and not 0.0 < v <= 1.0:
+        raise ValueError(f"bad fault {text!r}: the crc fraction must be in (0, 1]")
+    if name == "supply-sag" and not 0.0 <= v <= 40.95:
+        raise ValueError(f"bad fault {text!r}: the supply must be within 0..40.95 V (the ETC_SUPPLY range)")
+    if name.endswith("-stuck") and v is not None and not 0.0 <= v <= 5.0:
+        raise ValueError(f"bad fault {text!r}: a stuck track reads 0..5 V")
+    return Fault(name, v, start_s, end_s)
+
 
 @dataclass
 class PlantFaults:
@@ -68,7 +149,8 @@ class PlantSim:
     """Throttle body + sensors + pedal scenario, stepped tick by tick (no bus, no clock)."""
 
     def __init__(self, scenario: Scenario, params: ThrottleParams, seed: int = 0,
-                 noise: str = "bimodal", noise_rms_deg: float = 1.0, dt: float = 1e-3):
+                 noise: str = "bimodal", noise_rms_deg: float = 1.0, dt: float = 1e-3,
+                 faults: tuple[Fault, ...] | list[Fault] = ()):
         self.scenario = scenario
         self.params = params
         self.seed = seed
@@ -80,6 +162,44 @@ class PlantSim:
         self.duty = 0.0
         self.enable = False
         self.pedal_every = 10
+        self.faults = tuple(faults)
+        self._frozen: dict[str, float] = {}     # stuck tracks frozen at their reading at START
+
+    def _apply_faults(self, t: float) -> tuple[bool, dict]:
+        """Set the sensor and supply hooks for time t; returns (pedal frames dropped, stuck
+        tracks to freeze after this read)."""
+        tps, body = self.tps, self.body
+        tps.track2_offset_deg = 0.0
+        tps.stuck1_v = tps.stuck2_v = None
+        body.supply_V = float(self.params.supply_V)
+        drop = False
+        freeze = {}
+        for f in self.faults:
+            if not f.active(t):
+                continue
+            if f.name == "tps2-drift":
+                tps.track2_offset_deg = f.value
+            elif f.name in ("tps1-stuck", "tps2-stuck"):
+                value = f.value if f.value is not None else self._frozen.get(f.name)
+                if value is None:
+                    freeze[f.name] = True       # the first active read sets the value
+                elif f.name == "tps1-stuck":
+                    tps.stuck1_v = value
+                else:
+                    tps.stuck2_v = value
+            elif f.name == "pedal-drop":
+                drop = True
+            elif f.name == "supply-sag":
+                body.supply_V = f.value
+        return drop, freeze
+
+    def corrupt(self, k: int) -> bool:
+        """Whether the ETC_TPS frame of tick k carries a wrong CRC (the ``crc`` fault)."""
+        t = k * self.dt
+        for f in self.faults:
+            if f.name == "crc" and f.active(t):
+                return math.floor((k + 1) * f.value) > math.floor(k * f.value)
+        return False
 
     @property
     def n_ticks(self) -> int:
@@ -88,13 +208,18 @@ class PlantSim:
     def frames(self, k: int) -> list[tuple[str, dict]]:
         """The frames the plant sends at tick k (sensors sampled at t_k), in sending order."""
         body = self.body
+        drop, freeze = self._apply_faults(k * self.dt) if self.faults else (False, None)
         angle = body.angle_deg
         out = [(dbc.TRUTH, {"TrueAngle_deg": angle, "TrueVelocity_degps": math.degrees(body.velocity_rad_s)})]
         if k % self.pedal_every == 0:
             v1, v2 = self.pedal_sensor.read(self.scenario.pedal(k * self.dt))
-            out.append((dbc.PEDAL, {"APP1_Voltage": v1, "APP2_Voltage": v2}))
+            if not drop:
+                out.append((dbc.PEDAL, {"APP1_Voltage": v1, "APP2_Voltage": v2}))
             out.append((dbc.SUPPLY, {"SupplyVoltage_V": round(body.supply_V, 2)}))
         v1, v2 = self.tps.read(angle)
+        if freeze:
+            for name in freeze:
+                self._frozen[name] = v1 if name == "tps1-stuck" else v2
         out.append((dbc.TPS, {"TPS1_Voltage": v1, "TPS2_Voltage": v2}))
         return out
 
@@ -143,7 +268,10 @@ class PlantNode:
                 self._slow_counter[name] = (c + 1) & 0xF
             else:
                 c = k & 0xF
-            out.append(self.codec.frame(name, signals, c))
+            msg = self.codec.frame(name, signals, c)
+            if name == dbc.TPS and self.sim.faults and self.sim.corrupt(k):
+                msg.data[0] ^= 0xFF           # fault injection: a wrong E2E CRC
+            out.append(msg)
         return out
 
     def _send(self, frames: list[can.Message], stamp: float | None) -> None:

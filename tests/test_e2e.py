@@ -19,7 +19,7 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def step_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("e2e")
-    return runner.run(runner.RunSpec(controller="pid", scenario="step", seed=3), out)
+    return runner.run(runner.RunSpec(controller="sbcklf", scenario="step", seed=3), out)
 
 
 def test_step_is_tracked_within_1_deg_within_0_3_s(step_run):
@@ -50,7 +50,7 @@ def test_recorded_log_decodes_with_cantools(step_run):
 def test_bus_run_equals_the_same_run_in_one_process(step_run):
     """Lockstep is deterministic: over the bus and without it, step for step the same."""
     bus = read_log(step_run.log)
-    ref, _ = simulate("pid", scenarios.get("step"), seed=3)
+    ref, _ = simulate("sbcklf", scenarios.get("step"), seed=3)
     for name in ("true_deg", "target_deg", "est_deg", "duty_pct"):
         np.testing.assert_array_equal(getattr(bus, name), getattr(ref, name), err_msg=name)
 

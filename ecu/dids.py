@@ -1,0 +1,158 @@
+"""The ECU's UDS data identifiers: encodings, and the table :class:`ecu.uds.UdsServer` serves.
+
+All multi-byte values are big-endian. Angles are signed 16-bit in 0.01 deg; gains IEEE 754
+float32 (the status frame's GainK1/K2 saturate at 127.5, UDS has full precision).
+
+=======  ===========================  ====  ==========================================  =====
+DID      name                         len   encoding                                    R/W
+=======  ===========================  ====  ==========================================  =====
+0xF195   software version             16    ASCII, space padded ("ETC-ECU 0.1.0")       R
+0xF190   VIN                          17    ASCII ([uds] vin)                           R
+0xF186   active diagnostic session    1     0x01 default, 0x03 extended                 R
+0x0100   estimated throttle angle     2     int16, 0.01 deg (the angle the controller   R
+                                            uses: filter estimate or raw)
+0x0101   target angle                 2     int16, 0.01 deg (after the degraded limit)  R
+0x0102   ECU state                    1     0 Init, 1 Normal, 2 Degraded, 3 LimpHome    R
+0x0103   safety detail                4     TPS tracks in use (bit 0 TPS1, bit 1 TPS2), R
+                                            APP tracks in use (bit 0 APP1, bit 1 APP2),
+                                            active DTC count, target limit in deg
+                                            (0xFF: none)
+0x0104   receive error counters       12    6 x uint16 (saturating): unknown ID,        R
+                                            length, checksum, alive-counter sequence,
+                                            repeated counter, ETC_TPS timeouts
+0x0105   supply voltage in use        2     uint16, 0.01 V                              R
+0x0110   active controller            12    ASCII, space padded ("sbcklf", ...)         R
+0x0111   k1, k2 now                   8     2 x float32, 1/s (0 for laws without them)  R
+0x0120   bc gains k1, k2              8     2 x float32, 1/s; write: each in            R/W
+                                            (0, 200], active controller bc
+0x0121   PID gains kp, ki, kd         12    3 x float32 (V/rad, V/(rad s), V s/rad);    R/W
+                                            write: kp in [0, 1000], ki in [0, 10000],
+                                            kd in [0, 10], active controller pid or
+                                            fuzzy-pid-ff
+=======  ===========================  ====  ==========================================  =====
+
+Writes (WriteDataByIdentifier, extended session after SecurityAccess level 1) change the live
+controller at once and the ECU's calibration, so they survive an ECUReset (not a restart). A
+write for a controller that is not running answers 0x22 conditionsNotCorrect; a value out of
+range or not finite 0x31 requestOutOfRange; a wrong length 0x13.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from typing import Any
+
+from ecu.uds import CONDITIONS_NOT_CORRECT, REQUEST_OUT_OF_RANGE, Did
+
+SW_VERSION_LEN = 16
+VIN_LEN = 17
+NAME_LEN = 12
+
+BC_GAIN_MAX = 200.0
+PID_LIMITS = ((0.0, 1000.0), (0.0, 10000.0), (0.0, 10.0))
+PID_CONTROLLERS = ("pid", "fuzzy-pid-ff")
+
+
+def software_version() -> str:
+    try:
+        from importlib.metadata import version
+
+        v = version("etc-emulator")
+    except Exception:  # not installed as a distribution (a source checkout on sys.path)
+        v = "0.0.0"
+    return f"ETC-ECU {v}"
+
+
+def ascii_field(text: str, length: int) -> bytes:
+    """Text as ASCII, truncated or space padded to ``length`` bytes."""
+    return text.encode("ascii", "replace")[:length].ljust(length, b" ")
+
+
+def check_vin(vin: str) -> str:
+    vin = str(vin)
+    if len(vin) != VIN_LEN or not vin.isascii() or not vin.isalnum() or any(c in vin.upper() for c in "IOQ"):
+        raise ValueError(f"uds.vin must be 17 letters and digits without I, O, Q, got {vin!r}")
+    return vin
+
+
+def angle(value_rad: float) -> bytes:
+    """int16 in 0.01 deg, saturating (0 for a value that is not a number)."""
+    if not math.isfinite(value_rad):
+        return b"\x00\x00"
+    raw = round(math.degrees(value_rad) * 100.0)
+    return struct.pack(">h", max(-32768, min(32767, raw)))
+
+
+def u16(value: float) -> bytes:
+    return struct.pack(">H", max(0, min(0xFFFF, int(value)))) if math.isfinite(value) else b"\x00\x00"
+
+
+def floats(*values: float) -> bytes:
+    return struct.pack(f">{len(values)}f", *values)
+
+
+def build(core: Any) -> dict[int, Did]:
+    """The DID table of an :class:`ecu.node.EcuCore` (values read when the request comes)."""
+    vin = check_vin(core.cal.get("uds", {}).get("vin", "1ETCEMU0000000001"))
+    version = ascii_field(software_version(), SW_VERSION_LEN)
+
+    def safety_detail() -> bytes:
+        mon = core.monitor
+        limit = 0xFF if core.target_limit is None else min(254, int(round(math.degrees(core.target_limit))))
+        return bytes((mon.tracks, mon.pedal_tracks, min(255, core.dtcs.active_count()), limit))
+
+    def counters() -> bytes:
+        f = core.faults
+        return b"".join(u16(v) for v in (f.unknown_id, f.length, f.checksum, f.sequence, f.repeated, f.timeout))
+
+    def k_now() -> bytes:
+        c = core.controller
+        return floats(c.k1, c.k2)
+
+    def bc_read() -> bytes:
+        c = core.controller
+        if c.name == "bc":
+            return floats(c.k1, c.k2)
+        return floats(float(core.cal["bc"]["k1"]), float(core.cal["bc"]["k2"]))
+
+    def bc_write(data: bytes) -> int | None:
+        k1, k2 = struct.unpack(">2f", data)
+        if not all(math.isfinite(k) and 0.0 < k <= BC_GAIN_MAX for k in (k1, k2)):
+            return REQUEST_OUT_OF_RANGE
+        if core.controller.name != "bc":
+            return CONDITIONS_NOT_CORRECT
+        core.set_gains("bc", {"k1": k1, "k2": k2})
+        return None
+
+    def pid_read() -> bytes:
+        c = core.controller
+        if c.name in PID_CONTROLLERS:
+            return floats(c.kp, c.ki, c.kd)
+        sec = core.cal["pid"]
+        return floats(float(sec["kp"]), float(sec["ki"]), float(sec["kd"]))
+
+    def pid_write(data: bytes) -> int | None:
+        values = struct.unpack(">3f", data)
+        if not all(math.isfinite(v) and lo <= v <= hi for v, (lo, hi) in zip(values, PID_LIMITS)):
+            return REQUEST_OUT_OF_RANGE
+        if core.controller.name not in PID_CONTROLLERS:
+            return CONDITIONS_NOT_CORRECT
+        core.set_gains(core.controller.name, dict(zip(("kp", "ki", "kd"), values)))
+        return None
+
+    table = [
+        Did(0xF195, "software version", lambda: version),
+        Did(0xF190, "VIN", lambda: vin.encode("ascii")),
+        Did(0x0100, "estimated throttle angle", lambda: angle(core.estimate)),
+        Did(0x0101, "target angle", lambda: angle(core.target_angle)),
+        Did(0x0102, "ECU state", lambda: bytes((core.state,))),
+        Did(0x0103, "safety detail", safety_detail),
+        Did(0x0104, "receive error counters", counters),
+        Did(0x0105, "supply voltage in use", lambda: u16(round(core.supply_V * 100.0))),
+        Did(0x0110, "active controller", lambda: ascii_field(core.controller.name, NAME_LEN)),
+        Did(0x0111, "k1, k2 now", k_now),
+        Did(0x0120, "bc gains k1, k2", bc_read, bc_write, 8),
+        Did(0x0121, "PID gains kp, ki, kd", pid_read, pid_write, 12),
+    ]
+    return {d.did: d for d in table}

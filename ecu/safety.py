@@ -1,0 +1,465 @@
+"""The ECU's safety monitor: receive-side validity, plausibility checks, DTC reports, the state.
+
+Pure logic (no bus, no clock): :class:`~ecu.node.EcuCore` feeds it every received sample and
+asks it, once per control step, which measurement to use and in which state to run. Limits,
+debounce and healing counts come from the calibration's ``[safety]`` section (the comments
+there justify each value).
+
+Checks and the DTCs they report (``confirm``/``heal``: consecutive bad/good checks, ecu.dtc):
+
+=======  ===================================================  ==================  ===================
+DTC      check                                                checked             reaction
+=======  ===================================================  ==================  ===================
+P0122/3  TPS1 voltage below/above its fault band              every TPS frame     track 1 out
+P0222/3  TPS2 voltage below/above its fault band              every TPS frame     track 2 out
+P2135    |TPS1 angle - TPS2 angle| > tps_correlation_deg      TPS frame, both in  blamed track out,
+                                                              range               or limp-home
+P2122/3  APP1 voltage below/above its fault band              every pedal frame   APP1 out
+P2127/8  APP2 voltage below/above its fault band              every pedal frame   APP2 out
+P2138    |APP1 - APP2| > app_correlation (of the travel)      pedal frame, both   degraded on the
+                                                              in range            lower pedal value
+P2101    |angle - target| > tracking_error_deg                every step, motor   limp-home
+                                                              enabled
+P0562/3  supply below supply_low_V / above supply_high_V      every supply frame  warning only
+U0107    ETC_TPS silent for tps_timeout_cycles                every TPS cycle     limp-home while
+                                                              time (node clock)   silent
+U0407    ETC_TPS frame fails E2E (CRC, length, counter)       every TPS frame     limp-home after
+                                                                                  tps_invalid_frames
+U0108    ETC_PEDAL silent for pedal_timeout_cycles            every step          limp-home
+U0408    ETC_PEDAL frame fails E2E                            every pedal frame   (as its timeout)
+U0109    ETC_SUPPLY silent for supply_timeout_cycles          every step          degraded, nominal
+                                                                                  supply assumed
+U0409    ETC_SUPPLY frame fails E2E                           every supply frame  (as its timeout)
+=======  ===================================================  ==================  ===================
+
+A track out of its electrical band is never used, from the first such sample (no debounce is
+needed to ignore a voltage that is no angle); the debounce decides the DTC and the state.
+
+**Which TPS track is right** when both are in range but disagree (P2135): the controller's own
+estimate cannot tell, since it is fed the mean of the two tracks and sits halfway between them.
+The monitor therefore keeps its own model-based observer, a standard Kalman filter on the
+ECU's nominal throttle model (ecu.kalman, driven by the armature voltage actually applied),
+updated only with samples whose tracks agree. From the first disagreeing sample it runs on the
+model alone, and the mean residual of each track against it is accumulated over the
+disagreement (the common noise averages out: 1 deg RMS over 10 samples is 0.3 deg). When P2135
+qualifies, the track whose mean residual is within ``observer_max_residual_deg`` while the
+other's exceeds it by ``observer_margin_deg`` is kept; otherwise the monitor cannot tell and
+the ECU goes to limp-home. One case comes first: a track whose voltage did not change once
+over the disagreement while the other's did is frozen (a healthy track carries tens of ADC
+codes of noise) and is the one blamed. That matters for a track stuck while the valve rests:
+the tracks then disagree only when the live track's noise takes it away from the frozen value,
+so over exactly those samples the *live* track is the one far from the estimate.
+
+**State machine** (``state()``, evaluated every step; EcuState in ETC_ECU_STATUS)::
+
+      INIT --(TPS sample, pedal sample, supply >= min)--> NORMAL
+      NORMAL --(one TPS track or one APP track out, P2138, ETC_SUPPLY lost)--> DEGRADED
+      NORMAL, DEGRADED --(both tracks out, P2135 unresolved, P2101, TPS or pedal
+                          unavailable, supply < supply_min_control_V)--> LIMP_HOME
+      DEGRADED, LIMP_HOME --(recovery, below)--> NORMAL
+
+* NORMAL: the mean of both TPS tracks, APP1, full target range.
+* DEGRADED: the remaining TPS track (or APP track, or the lower of the two pedal values), the
+  target limited to ``degraded_max_deg``.
+* LIMP_HOME: MotorEnable 0, duty 0: the H-bridge is open and the spring holds the valve at
+  theta0.
+
+Recovery: plausibility faults (P01xx/P02xx/P21xx) latch their reaction for the operation cycle
+(they act while their testFailedThisOperationCycle bit is set), so the ECU stays degraded or in
+limp-home until an ECUReset (a new operation cycle) or ClearDiagnosticInformation, after which
+a fault still present is detected again. Communication faults do not latch: the state follows
+the data, i.e. the ECU leaves limp-home with the first valid TPS frame after a timeout, and
+with the first valid pedal frame after a pedal timeout *that shows the pedal released*
+(position <= ``pedal_release_max``), so the valve never jumps to where the driver's foot
+happens to be. Supply faults act while present.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import Any, Mapping
+
+from dbc.transfer import app_positions
+from ecu.dtc import DtcConfig, DtcMemory
+from ecu.kalman import KFConfig, StandardKalmanFilter
+from ecu.model import NominalModel
+from ecu.sensing import TpsDecoder
+
+STATE_INIT, STATE_NORMAL, STATE_DEGRADED, STATE_LIMP_HOME = 0, 1, 2, 3
+STATE_NAMES = ("Init", "Normal", "Degraded", "LimpHome")
+
+#: ``[safety] tps_deadline``: when the ETC_TPS timeout is supervised on the wall clock.
+TPS_DEADLINES = ("cyclic", "always", "off")
+
+#: (code, description, warning lamp, default [confirm, heal]) of every DTC the ECU supports.
+#: The counts are in checks of the DTC's own rate (table above): TPS frames and control steps
+#: every 1 ms, pedal and supply frames every 10 ms. ``[safety] debounce_CODE`` overrides them.
+DTCS = (
+    ("P0122", "Throttle position sensor 1 circuit low", True, (5, 50)),
+    ("P0123", "Throttle position sensor 1 circuit high", True, (5, 50)),
+    ("P0222", "Throttle position sensor 2 circuit low", True, (5, 50)),
+    ("P0223", "Throttle position sensor 2 circuit high", True, (5, 50)),
+    ("P2135", "Throttle position sensor 1/2 voltage correlation", True, (10, 100)),
+    ("P2122", "Accelerator pedal position sensor 1 circuit low", True, (3, 10)),
+    ("P2123", "Accelerator pedal position sensor 1 circuit high", True, (3, 10)),
+    ("P2127", "Accelerator pedal position sensor 2 circuit low", True, (3, 10)),
+    ("P2128", "Accelerator pedal position sensor 2 circuit high", True, (3, 10)),
+    ("P2138", "Accelerator pedal position sensor 1/2 voltage correlation", True, (3, 10)),
+    ("P2101", "Throttle actuator control motor circuit range/performance", True, (300, 100)),
+    ("P0562", "System voltage low", False, (5, 5)),
+    ("P0563", "System voltage high", False, (5, 5)),
+    ("U0107", "Lost communication with throttle body (ETC_TPS)", True, (10, 100)),
+    ("U0407", "Invalid data received from throttle body (ETC_TPS)", True, (3, 100)),
+    ("U0108", "Lost communication with pedal module (ETC_PEDAL)", True, (10, 100)),
+    ("U0408", "Invalid data received from pedal module (ETC_PEDAL)", True, (3, 10)),
+    ("U0109", "Lost communication with supply monitor (ETC_SUPPLY)", False, (10, 100)),
+    ("U0409", "Invalid data received from supply monitor (ETC_SUPPLY)", False, (3, 10)),
+)
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """The ``[safety]`` section (units in the names; debounce pairs are [confirm, heal])."""
+
+    tps_timeout_cycles: float = 2.0
+    tps_deadline: str = "cyclic"
+    tps_backstop_s: float = 1.0
+    tps_invalid_frames: float = 3.0
+    pedal_timeout_cycles: float = 3.0
+    supply_timeout_cycles: float = 3.0
+    tps_fault_low_V: float = 0.2
+    tps_fault_high_V: float = 4.8
+    app1_fault_low_V: float = 0.2
+    app1_fault_high_V: float = 4.8
+    app2_fault_low_V: float = 0.1
+    app2_fault_high_V: float = 2.4
+    tps_correlation_deg: float = 2.0
+    app_correlation: float = 0.05
+    observer_max_residual_deg: float = 1.5
+    observer_margin_deg: float = 1.0
+    tracking_error_deg: float = 8.0
+    supply_low_V: float = 10.0
+    supply_high_V: float = 16.0
+    supply_min_control_V: float = 6.0
+    degraded_max_deg: float = 30.0
+    pedal_release_max: float = 0.05
+    aging_cycles: float = 40.0
+    wir_off_cycles: float = 3.0
+    debounce: tuple[tuple[str, int, int], ...] = ()
+
+    @classmethod
+    def from_calibration(cls, sec: Mapping[str, Any]) -> "SafetyConfig":
+        values: dict[str, Any] = {}
+        debounce = []
+        names = {f.name for f in fields(cls)}
+        for key, value in sec.items():
+            if key.startswith("debounce_"):
+                code = key.removeprefix("debounce_")
+                if code not in {d[0] for d in DTCS}:
+                    raise ValueError(f"safety.{key}: no DTC {code}")
+                if not isinstance(value, (list, tuple)) or len(value) != 2:
+                    raise ValueError(f"safety.{key} must be [confirm, heal]")
+                debounce.append((code, int(value[0]), int(value[1])))
+            elif key == "tps_deadline":
+                values[key] = str(value)
+            elif key in names and key != "debounce":
+                values[key] = float(value)
+            else:
+                raise ValueError(f"unknown calibration key safety.{key}")
+        cfg = cls(**values, debounce=tuple(debounce))
+        cfg.check()
+        return cfg
+
+    def check(self) -> None:
+        if self.tps_deadline not in TPS_DEADLINES:
+            raise ValueError(f"safety.tps_deadline must be one of {', '.join(TPS_DEADLINES)}, got {self.tps_deadline!r}")
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name not in ("debounce", "tps_deadline") and not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"safety.{f.name} must be a finite number >= 0, got {v!r}")
+        if self.tps_fault_low_V >= self.tps_fault_high_V or self.app1_fault_low_V >= self.app1_fault_high_V \
+                or self.app2_fault_low_V >= self.app2_fault_high_V:
+            raise ValueError("safety: each fault band needs low_V < high_V")
+        if self.tps_timeout_cycles <= 0 or self.tps_backstop_s <= 0 or self.tps_invalid_frames < 1:
+            raise ValueError("safety: tps_timeout_cycles > 0, tps_backstop_s > 0 and tps_invalid_frames >= 1 required")
+
+    def dtc_configs(self) -> list[DtcConfig]:
+        counts = {code: (n, m) for code, n, m in self.debounce}
+        return [DtcConfig(code, text, *counts.get(code, default), warning_indicator=lamp)
+                for code, text, lamp, default in DTCS]
+
+    def memory(self) -> DtcMemory:
+        return DtcMemory(self.dtc_configs(), int(self.aging_cycles), int(self.wir_off_cycles))
+
+
+@dataclass
+class Decision:
+    """What one control step runs with (``z`` None: no position feedback)."""
+
+    state: int
+    z: float | None            # measurement, rad
+    supply_V: float
+    target_max: float | None   # rad, None: the full range
+
+
+class SafetyMonitor:
+    """Plausibility and availability of the inputs, DTC reports, and the operating state.
+
+    ``dt`` is the control period; ``pedal_cycle_s`` and ``supply_cycle_s`` are the DBC cycle
+    times of ETC_PEDAL and ETC_SUPPLY (their timeouts are counted in control steps).
+    """
+
+    def __init__(self, cfg: SafetyConfig, dtcs: DtcMemory, tps: TpsDecoder, model: NominalModel,
+                 dt: float, nominal_supply_V: float, pedal_cycle_s: float = 0.01,
+                 supply_cycle_s: float = 0.01):
+        self.cfg = cfg
+        self.dtcs = dtcs
+        self.tps = tps
+        self.dt = float(dt)
+        self.nominal_supply_V = float(nominal_supply_V)
+        self._corr = math.radians(cfg.tps_correlation_deg)
+        self._max_res = math.radians(cfg.observer_max_residual_deg)
+        self._margin = math.radians(cfg.observer_margin_deg)
+        self._track_err = math.radians(cfg.tracking_error_deg)
+        self._limit = math.radians(cfg.degraded_max_deg)
+        self._pedal_timeout = int(math.ceil(cfg.pedal_timeout_cycles * pedal_cycle_s / dt - 1e-9))
+        self._supply_timeout = int(math.ceil(cfg.supply_timeout_cycles * supply_cycle_s / dt - 1e-9))
+        self._invalid_max = int(cfg.tps_invalid_frames)
+        self.observer = StandardKalmanFilter(KFConfig(dt=dt), model)
+        # TPS
+        self.z: float | None = None      # measurement of this step (rad)
+        self.tracks = 0                  # bit 0: track 1 in use, bit 1: track 2
+        self._tps_seen = False
+        self._tps_invalid_run = 0        # consecutive invalid TPS frames
+        self.tps_timed_out = False
+        self._observer_ready = False
+        self._res = [0.0, 0.0, 0]        # residual sums of track 1, 2 and their count
+        self._window_v = (0.0, 0.0)      # the voltages at the start of the disagreement
+        self._varied = [False, False]    # whether each track's voltage changed since
+        self.blame: int | None = None    # P2135: 1 or 2 = that track is wrong, 0 = cannot tell
+        self._latch_rev = -1
+        self._latch_blame: int | None = None
+        self._latch = (False,) * 6
+        # pedal
+        self.pedal_tracks = 0
+        self._pedal_age: int | None = None       # steps since the last valid pedal frame
+        self._pedal_frame_age: int | None = None  # steps since the last pedal frame, valid or not
+        self._pedal_recovering = False
+        self._pedal_valid_seen = False
+        # supply
+        self.supply_V = self.nominal_supply_V
+        self._supply_age: int | None = None
+        self._supply_frame_age: int | None = None
+        self.state = STATE_INIT
+
+    # -- TPS ------------------------------------------------------------------------------
+    def tps_frame(self, v1: float, v2: float) -> None:
+        """A valid ETC_TPS frame: range and correlation checks, the measurement of this step."""
+        cfg, rep = self.cfg, self.dtcs.report
+        self._tps_seen = True
+        self._tps_invalid_run = 0
+        self.tps_timed_out = False
+        rep("U0407", False)
+        rep("U0107", False)
+        low1, high1 = v1 < cfg.tps_fault_low_V, v1 > cfg.tps_fault_high_V
+        low2, high2 = v2 < cfg.tps_fault_low_V, v2 > cfg.tps_fault_high_V
+        rep("P0122", low1)
+        rep("P0123", high1)
+        rep("P0222", low2)
+        rep("P0223", high2)
+        a1, a2 = self.tps.angles(v1, v2)
+        in1, in2 = not (low1 or high1), not (low2 or high2)
+        agree = True
+        if in1 and in2:
+            agree = abs(a1 - a2) <= self._corr
+            rep("P2135", not agree)
+            if not agree and self.dtcs.failed("P2135") and self.blame is None:
+                self._decide_blame()
+        bad1, bad2 = self._latches()[:2]
+        use1, use2 = in1 and not bad1, in2 and not bad2
+        if use1 and use2:
+            z = self.tps.angle(v1, v2)          # the raw measurement of ecu.sensing: the mean
+            self.tracks = 3
+        elif use1:
+            z, self.tracks = a1, 1
+        elif use2:
+            z, self.tracks = a2, 2
+        else:
+            z, self.tracks = None, 0
+        self.z = z
+        # the observer: corrected only by samples that agree (or by the one trusted track)
+        if z is None:
+            return
+        if not self._observer_ready:
+            self.observer.reset(z)
+            self._observer_ready = True
+        if self.tracks == 3 and not agree:
+            x = self.observer.angle
+            res = self._res
+            if not res[2]:
+                self._window_v = (v1, v2)
+                self._varied = [False, False]
+            else:
+                self._varied[0] |= v1 != self._window_v[0]
+                self._varied[1] |= v2 != self._window_v[1]
+            res[0] += a1 - x
+            res[1] += a2 - x
+            res[2] += 1
+        else:
+            self.observer.update(z)
+            self._res = [0.0, 0.0, 0]
+
+    def _decide_blame(self) -> None:
+        s1, s2, n = self._res
+        if n == 0:
+            self.blame = 0
+            return
+        if n > 1 and self._varied[0] != self._varied[1]:
+            # one track's voltage did not change once over the disagreement while the other's
+            # did: a frozen track (a healthy one carries noise of tens of ADC codes)
+            self.blame = 2 if self._varied[0] else 1
+            return
+        r1, r2 = abs(s1 / n), abs(s2 / n)
+        if r1 <= self._max_res and r2 - r1 >= self._margin:
+            self.blame = 2
+        elif r2 <= self._max_res and r1 - r2 >= self._margin:
+            self.blame = 1
+        else:
+            self.blame = 0
+
+    def _latches(self) -> tuple[bool, bool, bool, bool, bool, bool]:
+        """(TPS1 out, TPS2 out, APP1 out, APP2 out, P2138, limp-home) from the faults latched in
+        this operation cycle (testFailedThisOperationCycle); recomputed only when a status changed."""
+        rev = self.dtcs.revision
+        if rev != self._latch_rev or self.blame != self._latch_blame:
+            f = self.dtcs.failed_this_cycle
+            p2135 = f("P2135")
+            if not p2135:
+                self.blame = None                 # a new cycle or a clear forgets the verdict
+            bad1 = f("P0122") or f("P0123") or (p2135 and self.blame == 1)
+            bad2 = f("P0222") or f("P0223") or (p2135 and self.blame == 2)
+            app1 = f("P2122") or f("P2123")
+            app2 = f("P2127") or f("P2128")
+            limp = (bad1 and bad2) or (p2135 and self.blame == 0) or f("P2101") or (app1 and app2)
+            self._latch = (bad1, bad2, app1, app2, f("P2138"), limp)
+            self._latch_rev, self._latch_blame = rev, self.blame
+        return self._latch
+
+    def tps_invalid(self) -> None:
+        """An ETC_TPS frame that failed the E2E check: the last good sample is bridged for
+        ``tps_invalid_frames - 1`` frames, then there is no measurement."""
+        self.tps_timed_out = False
+        self._tps_invalid_run += 1
+        self.dtcs.report("U0407", True)
+        if self._tps_invalid_run >= self._invalid_max:
+            self.z = None
+            self.tracks = 0
+
+    def tps_silent(self, reports: int = 1) -> None:
+        """The node clock: ETC_TPS silent beyond its timeout; ``reports`` U0107 checks failed."""
+        self.tps_timed_out = True
+        for _ in range(reports):
+            self.dtcs.report("U0107", True)
+        self.state = STATE_LIMP_HOME
+
+    # -- pedal and supply ----------------------------------------------------------------
+    def pedal_frame(self, v1: float, v2: float) -> float | None:
+        """A valid ETC_PEDAL frame: checks; returns the pedal position to use (None: none)."""
+        cfg, rep = self.cfg, self.dtcs.report
+        self._pedal_frame_age = 0
+        rep("U0408", False)
+        low1, high1 = v1 < cfg.app1_fault_low_V, v1 > cfg.app1_fault_high_V
+        low2, high2 = v2 < cfg.app2_fault_low_V, v2 > cfg.app2_fault_high_V
+        rep("P2122", low1)
+        rep("P2123", high1)
+        rep("P2127", low2)
+        rep("P2128", high2)
+        p1, p2 = app_positions(v1, v2)
+        in1, in2 = not (low1 or high1), not (low2 or high2)
+        disagree = False
+        if in1 and in2:
+            disagree = abs(p1 - p2) > cfg.app_correlation
+            rep("P2138", disagree)
+        _, _, app_bad1, app_bad2, p2138, _ = self._latches()
+        use1, use2 = in1 and not app_bad1, in2 and not app_bad2
+        if use1 and use2:
+            if disagree or p2138:
+                p, self.pedal_tracks = min(p1, p2), 3
+            else:
+                p, self.pedal_tracks = p1, 3      # APP1, as ecu.sensing always did
+        elif use1:
+            p, self.pedal_tracks = p1, 1
+        elif use2:
+            p, self.pedal_tracks = p2, 2
+        else:
+            self.pedal_tracks = 0
+            return None
+        self._pedal_valid_seen = True
+        if self._pedal_recovering:
+            if p > cfg.pedal_release_max:
+                return p                          # tracked, but limp-home until released
+            self._pedal_recovering = False
+        self._pedal_age = 0
+        return p
+
+    def pedal_invalid(self) -> None:
+        self._pedal_frame_age = 0
+        self.dtcs.report("U0408", True)
+
+    def supply_frame(self, volts: float) -> None:
+        cfg, rep = self.cfg, self.dtcs.report
+        self._supply_frame_age = 0
+        self._supply_age = 0
+        rep("U0409", False)
+        rep("P0562", volts < cfg.supply_low_V)
+        rep("P0563", volts > cfg.supply_high_V)
+        self.supply_V = float(volts)
+
+    def supply_invalid(self) -> None:
+        self._supply_frame_age = 0
+        self.dtcs.report("U0409", True)
+
+    # -- per control step ----------------------------------------------------------------
+    def step(self) -> Decision:
+        """Once per ETC_TPS frame, after :meth:`tps_frame` or :meth:`tps_invalid`."""
+        cfg, rep = self.cfg, self.dtcs.report
+        # pedal and supply timeouts, counted in control steps from the first step on
+        self._pedal_age = (self._pedal_age or 0) + 1
+        self._pedal_frame_age = (self._pedal_frame_age or 0) + 1
+        self._supply_age = (self._supply_age or 0) + 1
+        self._supply_frame_age = (self._supply_frame_age or 0) + 1
+        if self._pedal_age > self._pedal_timeout:
+            self._pedal_recovering = True         # until a valid frame shows the pedal released
+        rep("U0108", self._pedal_frame_age > self._pedal_timeout)
+        supply_lost = self._supply_age > self._supply_timeout
+        rep("U0109", self._supply_frame_age > self._supply_timeout)
+        supply = self.nominal_supply_V if supply_lost else self.supply_V
+        z = self.z
+        # present and latched faults -> state
+        bad1, bad2, app_bad1, app_bad2, p2138, limp = self._latches()
+        degraded = bad1 or bad2 or app_bad1 or app_bad2 or p2138
+        if z is None and (self._tps_seen or self._tps_invalid_run >= self._invalid_max):
+            limp = True                           # no position feedback
+        if self._pedal_recovering or supply < cfg.supply_min_control_V:
+            limp = True
+        if supply_lost:
+            degraded = True
+        if limp:
+            state = STATE_LIMP_HOME
+        elif z is None or not self._pedal_valid_seen:
+            state = STATE_INIT
+        elif degraded:
+            state = STATE_DEGRADED
+        else:
+            state = STATE_NORMAL
+        self.state = state
+        return Decision(state, z, supply, self._limit if state == STATE_DEGRADED else None)
+
+    def after_step(self, z: float | None, target: float, volts_applied: float, enabled: bool) -> None:
+        """The step's outcome: P2101 (while the motor runs), and the observer's prediction
+        with the voltage now applied over the next period."""
+        if enabled and z is not None:
+            self.dtcs.report("P2101", abs(z - target) > self._track_err)
+        if self._observer_ready:
+            self.observer.predict(volts_applied if enabled else 0.0)

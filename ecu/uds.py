@@ -1,0 +1,426 @@
+"""A UDS server (ISO 14229-1) for the ECU: the service handlers, without a transport or a clock.
+
+``UdsServer.handle(request, now_s)`` takes one complete request (the payload ISO-TP delivered)
+and returns the response payload: a positive response (request SID + 0x40), a negative
+response ``7F SID NRC``, or None when the request's suppressPosRspMsgIndicationBit asks for no
+positive response. It never raises for any input. Time comes in as ``now_s`` (monotonic
+seconds), so the S3 timer and the security delay are testable without waiting.
+
+Services (sessions: D default 0x01, E extended 0x03):
+
+======  =============================  =======  ===============================================
+SID     service                        session  sub-functions / parameters
+======  =============================  =======  ===============================================
+0x10    DiagnosticSessionControl       D E      0x01 default, 0x03 extended; response carries
+                                                P2 (ms) and P2* (10 ms units)
+0x11    ECUReset                       D E      0x01 hard, 0x02 key off/on, 0x03 soft
+0x14    ClearDiagnosticInformation     D E      group 0xFFFFFF (all) or one DTC number
+0x19    ReadDTCInformation             D E      0x01 number by status mask, 0x02 DTCs by
+                                                status mask, 0x0A supported DTCs
+0x22    ReadDataByIdentifier           D E      up to ``MAX_DIDS`` identifiers per request
+0x27    SecurityAccess                 E        0x01 requestSeed, 0x02 sendKey (level 1)
+0x2E    WriteDataByIdentifier          E        after SecurityAccess level 1
+0x3E    TesterPresent                  D E      0x00
+======  =============================  =======  ===============================================
+
+The suppressPosRspMsgIndicationBit (bit 7 of the sub-function) is honoured for 0x10, 0x11 and
+0x3E. Negative responses are always sent (physical addressing).
+
+NRCs, checked in the order of ISO 14229-1's general and per-service flow charts:
+0x11 serviceNotSupported, 0x7F serviceNotSupportedInActiveSession, 0x13
+incorrectMessageLengthOrInvalidFormat (minimum length first, the exact length after the
+sub-function or identifier is known), 0x12 subFunctionNotSupported, 0x31 requestOutOfRange
+(unknown DID or DTC group, a value out of range), 0x33 securityAccessDenied (a write while
+locked), 0x22 conditionsNotCorrect (a write the ECU cannot take now), 0x24
+requestSequenceError (sendKey without a seed), 0x35 invalidKey, 0x36 exceededNumberOfAttempts
+(the ``max_attempts``-th wrong key; starts the delay), 0x37 requiredTimeDelayNotExpired
+(requestSeed during the delay).
+
+**Security access, level 1.** The seed is 4 random bytes from a PRNG seeded once per ECU start
+(``[uds] rng_seed``; 0 seeds it from the operating system). The key is::
+
+    key = ROTL32(seed XOR secret, 7)        (32-bit, big-endian on the wire)
+
+with ``secret`` = ``[uds] security_secret`` (default 0x5A3C96E1). An unlocked ECU answers a
+requestSeed with the seed 00 00 00 00. A wrong key counts an attempt; the ``max_attempts``-th
+(default 3) answers 0x36 and starts a delay of ``security_delay_s`` (default 10 s) during which
+requestSeed answers 0x37; after it the count starts again. The count survives an ECUReset (and
+the delay restarts after one), so resetting the ECU does not buy extra attempts. Any session
+change, an S3 timeout (``s3_timeout_s`` without a request outside the default session) and an
+ECUReset lock the ECU again.
+
+>>> srv = UdsServer(UdsConfig(rng_seed=1), {}, None)
+>>> srv.handle(bytes([0x10, 0x03]), 0.0).hex()
+'5003003201f4'
+>>> srv.handle(bytes([0x2E, 0xF1, 0x90, 0x41]), 0.0).hex()   # unknown DID
+'7f2e31'
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import random
+import struct
+from dataclasses import dataclass
+from typing import Any, Callable, Mapping
+
+from ecu.dtc import AVAILABILITY_MASK, DTC_FORMAT, DtcMemory
+
+log = logging.getLogger(__name__)
+
+SESSION_DEFAULT = 0x01
+SESSION_EXTENDED = 0x03
+
+# service identifiers
+DSC, ECU_RESET, CLEAR_DTC, READ_DTC, RDBI, SECURITY, WDBI, TESTER_PRESENT = (
+    0x10, 0x11, 0x14, 0x19, 0x22, 0x27, 0x2E, 0x3E)
+
+# negative response codes
+GENERAL_REJECT = 0x10
+SERVICE_NOT_SUPPORTED = 0x11
+SUBFUNCTION_NOT_SUPPORTED = 0x12
+INCORRECT_LENGTH = 0x13
+CONDITIONS_NOT_CORRECT = 0x22
+REQUEST_SEQUENCE_ERROR = 0x24
+REQUEST_OUT_OF_RANGE = 0x31
+SECURITY_ACCESS_DENIED = 0x33
+INVALID_KEY = 0x35
+EXCEEDED_ATTEMPTS = 0x36
+DELAY_NOT_EXPIRED = 0x37
+SERVICE_NOT_SUPPORTED_IN_SESSION = 0x7F
+
+NRC_NAMES = {
+    GENERAL_REJECT: "generalReject", SERVICE_NOT_SUPPORTED: "serviceNotSupported",
+    SUBFUNCTION_NOT_SUPPORTED: "subFunctionNotSupported",
+    INCORRECT_LENGTH: "incorrectMessageLengthOrInvalidFormat",
+    CONDITIONS_NOT_CORRECT: "conditionsNotCorrect", REQUEST_SEQUENCE_ERROR: "requestSequenceError",
+    REQUEST_OUT_OF_RANGE: "requestOutOfRange", SECURITY_ACCESS_DENIED: "securityAccessDenied",
+    INVALID_KEY: "invalidKey", EXCEEDED_ATTEMPTS: "exceededNumberOfAttempts",
+    DELAY_NOT_EXPIRED: "requiredTimeDelayNotExpired",
+    SERVICE_NOT_SUPPORTED_IN_SESSION: "serviceNotSupportedInActiveSession",
+}
+
+#: Which session supports which service.
+SERVICE_SESSIONS = {
+    DSC: {SESSION_DEFAULT, SESSION_EXTENDED},
+    ECU_RESET: {SESSION_DEFAULT, SESSION_EXTENDED},
+    CLEAR_DTC: {SESSION_DEFAULT, SESSION_EXTENDED},
+    READ_DTC: {SESSION_DEFAULT, SESSION_EXTENDED},
+    RDBI: {SESSION_DEFAULT, SESSION_EXTENDED},
+    SECURITY: {SESSION_EXTENDED},
+    WDBI: {SESSION_EXTENDED},
+    TESTER_PRESENT: {SESSION_DEFAULT, SESSION_EXTENDED},
+}
+
+#: Most identifiers one ReadDataByIdentifier request may name.
+MAX_DIDS = 16
+#: DID of the active diagnostic session (ISO 14229-1 ActiveDiagnosticSessionDataIdentifier).
+DID_ACTIVE_SESSION = 0xF186
+
+
+def rotl32(x: int, n: int) -> int:
+    x &= 0xFFFFFFFF
+    return ((x << n) | (x >> (32 - n))) & 0xFFFFFFFF
+
+
+def security_key(seed: int, secret: int) -> int:
+    """The level-1 key of a 32-bit seed: ROTL32(seed XOR secret, 7).
+
+    >>> hex(security_key(0x12345678, 0x5A3C96E1))
+    '0x4604ca4'
+    """
+    return rotl32(seed ^ secret, 7)
+
+
+@dataclass(frozen=True)
+class UdsConfig:
+    """The ``[uds]`` section's server settings."""
+
+    p2_ms: int = 50
+    p2_star_ms: int = 5000
+    s3_timeout_s: float = 5.0
+    security_secret: int = 0x5A3C96E1
+    max_attempts: int = 3
+    security_delay_s: float = 10.0
+    rng_seed: int = 0
+
+    @classmethod
+    def from_calibration(cls, sec: Mapping[str, Any]) -> "UdsConfig":
+        try:
+            secret = sec.get("security_secret", cls.security_secret)
+            secret = int(secret, 0) if isinstance(secret, str) else int(secret)
+            cfg = cls(p2_ms=int(sec.get("p2_ms", cls.p2_ms)), p2_star_ms=int(sec.get("p2_star_ms", cls.p2_star_ms)),
+                      s3_timeout_s=float(sec.get("s3_timeout_s", cls.s3_timeout_s)), security_secret=secret,
+                      max_attempts=int(sec.get("security_max_attempts", cls.max_attempts)),
+                      security_delay_s=float(sec.get("security_delay_s", cls.security_delay_s)),
+                      rng_seed=int(sec.get("rng_seed", cls.rng_seed)))
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"calibration [uds]: {exc}") from None
+        if not (0 <= cfg.p2_ms <= 0xFFFF and 0 <= cfg.p2_star_ms // 10 <= 0xFFFF and cfg.max_attempts >= 1
+                and cfg.s3_timeout_s > 0 and cfg.security_delay_s >= 0 and 0 <= cfg.security_secret <= 0xFFFFFFFF):
+            raise ValueError("calibration [uds]: timing, attempts or secret out of range")
+        return cfg
+
+
+@dataclass
+class Did:
+    """One data identifier: ``read() -> bytes``; ``write(data) -> NRC or None`` (None: done).
+
+    ``length`` is the exact length of the data a write must carry."""
+
+    did: int
+    name: str
+    read: Callable[[], bytes] | None
+    write: Callable[[bytes], int | None] | None = None
+    length: int | None = None
+
+
+class UdsServer:
+    """Sessions, security access and the service handlers; see the module documentation.
+
+    ``dids``: the data identifiers; ``dtcs``: the fault memory (None: an ECU without one,
+    ReadDTCInformation and ClearDiagnosticInformation then answer 0x11); ``on_reset(type)`` is
+    called after a positive ECUReset response has been built; ``on_clear()`` after a clear.
+    """
+
+    def __init__(self, cfg: UdsConfig, dids: Mapping[int, Did], dtcs: DtcMemory | None,
+                 on_reset: Callable[[int], None] | None = None, on_clear: Callable[[], None] | None = None):
+        self.cfg = cfg
+        self.dids = dict(dids)
+        self.dtcs = dtcs
+        self.on_reset = on_reset
+        self.on_clear = on_clear
+        seed = cfg.rng_seed or int.from_bytes(os.urandom(8), "big")
+        self._rng = random.Random(seed)
+        self.session = SESSION_DEFAULT
+        self.unlocked = False
+        self._seed: int | None = None
+        self.attempts = 0
+        self._delay_until: float | None = None
+        self._last_request_s = 0.0
+        self.requests = 0
+        self.negative = 0
+
+    # -- timers --------------------------------------------------------------------------
+    def tick(self, now_s: float) -> None:
+        """S3: back to the default session (locked) after ``s3_timeout_s`` without a request."""
+        if self.session != SESSION_DEFAULT and now_s - self._last_request_s > self.cfg.s3_timeout_s:
+            self._enter_session(SESSION_DEFAULT)
+        if self._delay_until is not None and now_s >= self._delay_until:
+            self._delay_until = None
+            self.attempts = 0
+
+    def reset(self, now_s: float) -> None:
+        """What an ECUReset does to the server: default session, locked; the attempt count is
+        kept and, at its limit, the delay starts again."""
+        self._enter_session(SESSION_DEFAULT)
+        if self.attempts >= self.cfg.max_attempts:
+            self._delay_until = now_s + self.cfg.security_delay_s
+
+    def _enter_session(self, session: int) -> None:
+        self.session = session
+        self.unlocked = False
+        self._seed = None
+
+    # -- dispatch ------------------------------------------------------------------------
+    def handle(self, request: bytes, now_s: float) -> bytes | None:
+        """One request in, its response out (None: positive response suppressed)."""
+        if not request:
+            return None
+        self.tick(now_s)
+        self.requests += 1
+        self._last_request_s = now_s
+        sid = request[0]
+        handler = self._handlers.get(sid)
+        if handler is None:
+            response = self._nrc(sid, SERVICE_NOT_SUPPORTED)
+        elif self.session not in SERVICE_SESSIONS[sid]:
+            response = self._nrc(sid, SERVICE_NOT_SUPPORTED_IN_SESSION)
+        else:
+            try:
+                response = handler(self, bytes(request), now_s)
+            except Exception:           # a handler bug must not take the ECU down: answer 0x10
+                log.exception("UDS request %s failed", bytes(request[:16]).hex())
+                response = self._nrc(sid, GENERAL_REJECT)
+        if response is not None and response[0] == 0x7F:
+            self.negative += 1
+        return response
+
+    def _nrc(self, sid: int, code: int) -> bytes:
+        return bytes((0x7F, sid, code))
+
+    @staticmethod
+    def _suppress(sub: int) -> bool:
+        return bool(sub & 0x80)
+
+    # -- 0x10 DiagnosticSessionControl ---------------------------------------------------
+    def _session_control(self, req: bytes, now_s: float) -> bytes | None:
+        if len(req) < 2:
+            return self._nrc(DSC, INCORRECT_LENGTH)
+        sub = req[1] & 0x7F
+        if sub not in (SESSION_DEFAULT, SESSION_EXTENDED):
+            return self._nrc(DSC, SUBFUNCTION_NOT_SUPPORTED)
+        if len(req) != 2:
+            return self._nrc(DSC, INCORRECT_LENGTH)
+        if not (sub == SESSION_DEFAULT and self.session == SESSION_DEFAULT):
+            self._enter_session(sub)        # every transition relocks security
+        if self._suppress(req[1]):
+            return None
+        return bytes((0x50, sub)) + struct.pack(">HH", self.cfg.p2_ms, self.cfg.p2_star_ms // 10)
+
+    # -- 0x3E TesterPresent --------------------------------------------------------------
+    def _tester_present(self, req: bytes, now_s: float) -> bytes | None:
+        if len(req) < 2:
+            return self._nrc(TESTER_PRESENT, INCORRECT_LENGTH)
+        if req[1] & 0x7F != 0x00:
+            return self._nrc(TESTER_PRESENT, SUBFUNCTION_NOT_SUPPORTED)
+        if len(req) != 2:
+            return self._nrc(TESTER_PRESENT, INCORRECT_LENGTH)
+        return None if self._suppress(req[1]) else bytes((0x7E, 0x00))
+
+    # -- 0x11 ECUReset -------------------------------------------------------------------
+    def _ecu_reset(self, req: bytes, now_s: float) -> bytes | None:
+        if len(req) < 2:
+            return self._nrc(ECU_RESET, INCORRECT_LENGTH)
+        sub = req[1] & 0x7F
+        if sub not in (0x01, 0x02, 0x03):
+            return self._nrc(ECU_RESET, SUBFUNCTION_NOT_SUPPORTED)
+        if len(req) != 2:
+            return self._nrc(ECU_RESET, INCORRECT_LENGTH)
+        response = None if self._suppress(req[1]) else bytes((0x51, sub))
+        self.reset(now_s)
+        if self.on_reset is not None:
+            self.on_reset(sub)
+        return response
+
+    # -- 0x22 ReadDataByIdentifier -------------------------------------------------------
+    def _read_did(self, req: bytes, now_s: float) -> bytes:
+        if len(req) < 3 or (len(req) - 1) % 2 or (len(req) - 1) // 2 > MAX_DIDS:
+            return self._nrc(RDBI, INCORRECT_LENGTH)
+        out = bytearray((0x62,))
+        for i in range(1, len(req), 2):
+            did = (req[i] << 8) | req[i + 1]
+            data = self._did_data(did)
+            if data is not None:
+                out += req[i:i + 2] + data
+        if len(out) == 1:
+            return self._nrc(RDBI, REQUEST_OUT_OF_RANGE)
+        return bytes(out)
+
+    def _did_data(self, did: int) -> bytes | None:
+        if did == DID_ACTIVE_SESSION:
+            return bytes((self.session,))
+        entry = self.dids.get(did)
+        if entry is None or entry.read is None:
+            return None
+        return bytes(entry.read())
+
+    # -- 0x2E WriteDataByIdentifier ------------------------------------------------------
+    def _write_did(self, req: bytes, now_s: float) -> bytes:
+        if len(req) < 4:
+            return self._nrc(WDBI, INCORRECT_LENGTH)
+        did = (req[1] << 8) | req[2]
+        entry = self.dids.get(did)
+        if entry is None or entry.write is None:
+            return self._nrc(WDBI, REQUEST_OUT_OF_RANGE)
+        if not self.unlocked:
+            return self._nrc(WDBI, SECURITY_ACCESS_DENIED)
+        data = req[3:]
+        if entry.length is not None and len(data) != entry.length:
+            return self._nrc(WDBI, INCORRECT_LENGTH)
+        nrc = entry.write(data)
+        if nrc is not None:
+            return self._nrc(WDBI, nrc)
+        return bytes((0x6E,)) + req[1:3]
+
+    # -- 0x27 SecurityAccess -------------------------------------------------------------
+    def _security_access(self, req: bytes, now_s: float) -> bytes:
+        if len(req) < 2:
+            return self._nrc(SECURITY, INCORRECT_LENGTH)
+        sub = req[1]
+        if sub == 0x01:                                       # requestSeed, level 1
+            if len(req) != 2:
+                return self._nrc(SECURITY, INCORRECT_LENGTH)
+            if self._delay_until is not None:
+                return self._nrc(SECURITY, DELAY_NOT_EXPIRED)
+            if self.unlocked:
+                return bytes((0x67, 0x01, 0, 0, 0, 0))
+            seed = 0
+            while seed == 0:
+                seed = self._rng.getrandbits(32)
+            self._seed = seed
+            return bytes((0x67, 0x01)) + seed.to_bytes(4, "big")
+        if sub == 0x02:                                       # sendKey, level 1
+            if len(req) != 6:
+                return self._nrc(SECURITY, INCORRECT_LENGTH)
+            if self._seed is None:
+                return self._nrc(SECURITY, REQUEST_SEQUENCE_ERROR)
+            seed, self._seed = self._seed, None
+            if int.from_bytes(req[2:6], "big") == security_key(seed, self.cfg.security_secret):
+                self.unlocked = True
+                self.attempts = 0
+                return bytes((0x67, 0x02))
+            self.attempts += 1
+            if self.attempts >= self.cfg.max_attempts:
+                self._delay_until = now_s + self.cfg.security_delay_s
+                return self._nrc(SECURITY, EXCEEDED_ATTEMPTS)
+            return self._nrc(SECURITY, INVALID_KEY)
+        return self._nrc(SECURITY, SUBFUNCTION_NOT_SUPPORTED)
+
+    @property
+    def delay_active(self) -> bool:
+        return self._delay_until is not None
+
+    # -- 0x19 ReadDTCInformation ---------------------------------------------------------
+    def _read_dtc(self, req: bytes, now_s: float) -> bytes:
+        if self.dtcs is None:
+            return self._nrc(READ_DTC, SERVICE_NOT_SUPPORTED)
+        if len(req) < 2:
+            return self._nrc(READ_DTC, INCORRECT_LENGTH)
+        sub = req[1]
+        if sub in (0x01, 0x02):
+            if len(req) != 3:
+                return self._nrc(READ_DTC, INCORRECT_LENGTH)
+            records = self.dtcs.by_status_mask(req[2])
+            if sub == 0x01:
+                return bytes((0x59, 0x01, AVAILABILITY_MASK, DTC_FORMAT)) + struct.pack(">H", len(records))
+            return bytes((0x59, 0x02, AVAILABILITY_MASK)) + self._records(records)
+        if sub == 0x0A:
+            if len(req) != 2:
+                return self._nrc(READ_DTC, INCORRECT_LENGTH)
+            return bytes((0x59, 0x0A, AVAILABILITY_MASK)) + self._records(self.dtcs.supported())
+        return self._nrc(READ_DTC, SUBFUNCTION_NOT_SUPPORTED)
+
+    @staticmethod
+    def _records(records: list[tuple[int, int]]) -> bytes:
+        return b"".join(number.to_bytes(3, "big") + bytes((status,)) for number, status in records)
+
+    # -- 0x14 ClearDiagnosticInformation -------------------------------------------------
+    def _clear_dtc(self, req: bytes, now_s: float) -> bytes:
+        if self.dtcs is None:
+            return self._nrc(CLEAR_DTC, SERVICE_NOT_SUPPORTED)
+        if len(req) != 4:
+            return self._nrc(CLEAR_DTC, INCORRECT_LENGTH)
+        if not self.dtcs.clear(int.from_bytes(req[1:4], "big")):
+            return self._nrc(CLEAR_DTC, REQUEST_OUT_OF_RANGE)
+        if self.on_clear is not None:
+            self.on_clear()
+        return bytes((0x54,))
+
+    _handlers = {
+        DSC: _session_control, TESTER_PRESENT: _tester_present, ECU_RESET: _ecu_reset,
+        RDBI: _read_did, WDBI: _write_did, SECURITY: _security_access, READ_DTC: _read_dtc,
+        CLEAR_DTC: _clear_dtc,
+    }
+
+
+def is_valid_response(request: bytes, response: bytes | None) -> bool:
+    """Whether ``response`` is a well-formed answer to ``request``: a positive response (SID +
+    0x40), a negative response ``7F SID NRC`` with a known NRC, or None where suppression is
+    allowed (a positive response to a request with bit 7 of its sub-function set)."""
+    if response is None:
+        return len(request) >= 2 and request[0] in (DSC, ECU_RESET, TESTER_PRESENT) and bool(request[1] & 0x80)
+    if len(response) == 3 and response[0] == 0x7F:
+        return response[1] == request[0] and response[2] in NRC_NAMES
+    return len(response) >= 1 and response[0] == (request[0] + 0x40) & 0xFF

@@ -1,0 +1,271 @@
+"""Fault injection end to end: the ECU and the plant as two OS processes over udp_multicast (a
+fresh group, hop_limit 0), the faults injected by ``plant --fault``, this process the UDS tester
+(udsoncan over can-isotp on the same bus) that reads the DTCs and the state out of the real
+``ecu`` process. Reaction times come from the recorded log: simulated ticks in lockstep, the
+ECU's own log timestamps (kernel receive time, send time) for the killed plant."""
+
+from __future__ import annotations
+
+import json
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+import dbc
+from bench.logs import read_log
+from dbc.bus import fresh_udp_group
+from ecu.dtc import CDTC, TF, TFTOC, dtc_code
+from ecu.safety import STATE_DEGRADED, STATE_LIMP_HOME, STATE_NORMAL
+from plant import scenarios
+from plant.node import Fault, PlantSim, parse_fault
+from plant.params import ThrottleParams
+from uds_tester import uds_client
+
+pytestmark = pytest.mark.slow
+
+FAULT_AT = 0.7          # s, simulated; the step scenario sits at 50 deg from about 0.55 s
+DURATION = 1.2
+
+
+class Ecu:
+    """An ``ecu`` process on a fresh udp_multicast group, and UDS access to it."""
+
+    def __init__(self, *args: str, group: tuple[str, int] | None = None):
+        self.group, self.port = group or fresh_udp_group()
+        self.bus_args = ["-i", "udp_multicast", "-c", self.group, "--port", str(self.port)]
+        self.proc = subprocess.Popen([sys.executable, "-m", "ecu", *self.bus_args, "--set", "uds.rng_seed=11", *args],
+                                     stderr=subprocess.PIPE, text=True)
+        self.banner = self.proc.stderr.readline()       # printed once the bus is open
+        assert self.banner.startswith("ecu: controller"), self.banner
+        self.err = ""
+
+    def tester(self):
+        bus = can.Bus(interface="udp_multicast", channel=self.group, port=self.port, hop_limit=0)
+        return _Tester(bus)
+
+    def stop(self, sig=signal.SIGTERM) -> str:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+        _, rest = self.proc.communicate(timeout=20)
+        self.err = self.banner + rest
+        return self.err
+
+
+class _Tester:
+    def __init__(self, bus):
+        self.bus = bus
+        self._cm = uds_client(bus)
+
+    def __enter__(self):
+        return self._cm.__enter__()
+
+    def __exit__(self, *exc):
+        try:
+            return self._cm.__exit__(*exc)
+        finally:
+            self.bus.shutdown()
+
+
+def confirmed(client) -> dict[str, int]:
+    return {dtc_code(d.id): d.status.get_byte_as_int() for d in client.get_dtc_by_status_mask(CDTC).service_data.dtcs}
+
+
+@pytest.fixture(scope="module")
+def ecu():
+    e = Ecu("--controller", "pid")
+    yield e
+    err = e.stop()
+    assert e.proc.returncode == 0 and "Traceback" not in err, err
+
+
+def run_plant(ecu: Ecu, log: Path, *faults: str, mode="lockstep", scenario="step", duration=DURATION):
+    """A fresh operation cycle and an empty fault memory, then one plant run with the faults."""
+    with ecu.tester() as client:
+        client.ecu_reset(1)
+        client.clear_dtc()
+    cmd = [sys.executable, "-m", "plant", *ecu.bus_args, "--scenario", scenario, "--mode", mode, "--seed", "2",
+           "--duration", str(duration), "--log", str(log)]
+    for f in faults:
+        cmd += ["--fault", f]
+    plant = subprocess.run(cmd, capture_output=True, text=True, timeout=180)
+    assert plant.returncode == 0, plant.stderr
+    assert ecu.proc.poll() is None, "the ECU died"
+    with ecu.tester() as client:
+        dtcs = confirmed(client)
+        state = client.read_data_by_identifier_first(0x0102)[0]
+        detail = client.read_data_by_identifier_first(0x0103)
+        counters = client.read_data_by_identifier_first(0x0104)
+    return read_log(log), dtcs, state, detail, counters
+
+
+def status_signal(log: Path, name: str) -> np.ndarray:
+    """A signal of every ETC_ECU_STATUS in the log, in order (lockstep: one per tick)."""
+    codec = dbc.Codec(dbc.load())
+    with can.LogReader(log) as reader:
+        return np.array([codec.decode(m.arbitration_id, m.data)[1][name] for m in reader
+                         if m.arbitration_id == 0x1A0])
+
+
+def first_t(run, mask) -> float:
+    idx = np.nonzero(mask)[0]
+    assert len(idx), "never"
+    return float(run.t[idx[0]])
+
+
+def only(dtcs: dict, *expected: str) -> None:
+    """The expected DTCs are confirmed; besides them at most U0107 (the plant has ended)."""
+    assert set(expected) <= set(dtcs) <= set(expected) | {"U0107"}, dtcs
+
+
+def test_tps2_drift(ecu, tmp_path):
+    run, dtcs, state, detail, _ = run_plant(ecu, tmp_path / "drift.blf", f"tps2-drift=5.0@{FAULT_AT}")
+    only(dtcs, "P2135")
+    assert dtcs["P2135"] & (TF | TFTOC)
+    t = first_t(run, run.state == STATE_DEGRADED)
+    assert t == pytest.approx(FAULT_AT + 0.009, abs=1e-6)      # 10 checks: 10 ms
+    assert set(run.state[run.t >= t]) == {STATE_DEGRADED}
+    assert run.target_deg[run.t >= t].max() <= 30.0
+    assert state == STATE_DEGRADED and detail[0] == 0b01       # TPS1 in use
+    assert np.abs(run.true_deg[run.t > t + 0.3] - 30.0).max() < 2.0
+
+
+def test_tps1_stuck_at_ground(ecu, tmp_path):
+    run, dtcs, state, detail, _ = run_plant(ecu, tmp_path / "stuck.blf", f"tps1-stuck=0.0@{FAULT_AT}")
+    only(dtcs, "P0122")
+    assert first_t(run, run.state == STATE_DEGRADED) == pytest.approx(FAULT_AT + 0.004, abs=1e-6)   # 5 samples
+    assert state == STATE_DEGRADED and detail[0] == 0b10       # TPS2 in use
+
+
+def test_pedal_frames_dropped(ecu, tmp_path):
+    run, dtcs, state, _, _ = run_plant(ecu, tmp_path / "pedal.blf", f"pedal-drop@{FAULT_AT}")
+    only(dtcs, "U0108")
+    t = first_t(run, run.state == STATE_LIMP_HOME)
+    assert t == pytest.approx(FAULT_AT - 0.010 + 0.030, abs=1e-6)   # 30 ms after the last frame
+    assert np.abs(run.duty_pct[run.t >= t]).max() == 0.0
+    assert abs(run.true_deg[-1] - 12.0) < 2.0                 # the spring holds theta0
+    assert state == STATE_LIMP_HOME
+
+
+def test_corrupted_tps_checksums(ecu, tmp_path):
+    run, dtcs, state, _, counters = run_plant(ecu, tmp_path / "crc.blf", f"crc@{FAULT_AT}")
+    only(dtcs, "U0407")
+    assert first_t(run, run.state == STATE_LIMP_HOME) == pytest.approx(FAULT_AT + 0.002, abs=1e-6)  # 3rd frame
+    bad = round((DURATION - FAULT_AT) / 1e-3)
+    assert run.bad_frames == {"checksum": bad}                 # what the log reader rejected, too
+    assert counters[2] == bad                                  # the ECU's checksum counter (DID 0x0104)
+    assert len(run) == round(DURATION / 1e-3)                  # the ECU answered every frame
+    assert state == STATE_LIMP_HOME
+
+
+def test_supply_sag_to_9_v(ecu, tmp_path):
+    run, dtcs, state, _, _ = run_plant(ecu, tmp_path / "sag.blf", f"supply-sag=9.0@{FAULT_AT}")
+    only(dtcs, "P0562")
+    assert set(run.state[run.t > 0.01]) == {STATE_NORMAL}     # a warning: control goes on
+    # P0562 after 5 supply frames below 10 V: the frames at 0.70 .. 0.74 s
+    count = status_signal(tmp_path / "sag.blf", "ActiveDtcCount")
+    assert np.nonzero(count)[0][0] * 1e-3 == pytest.approx(FAULT_AT + 0.040)
+    assert np.abs(run.true_deg[run.t > 0.9] - 50.0).max() < 2.0
+    assert state == STATE_NORMAL
+
+
+# -- the plant killed -----------------------------------------------------------------------
+
+def reaction_after_kill(log: Path) -> tuple[float, int, int]:
+    """(seconds from the last ETC_TPS frame to the first disabled motor command after it,
+    that command's alive counter, the counter of the last regular command)."""
+    codec = dbc.Codec(dbc.load())
+    with can.LogReader(log) as reader:
+        msgs = list(reader)
+    last_tps = max(i for i, m in enumerate(msgs) if m.arbitration_id == 0x0B0)
+    t_tps = msgs[last_tps].timestamp
+    regular = None
+    for m in msgs[last_tps + 1:]:
+        if m.arbitration_id != 0x0A0:
+            continue
+        _, v = codec.decode(m.arbitration_id, m.data)
+        if v["MotorEnable"] == 0 and v["DutyCycle_pct"] == 0.0:
+            return m.timestamp - t_tps, v["CMD_Counter"], regular
+        regular = v["CMD_Counter"]
+    raise AssertionError("no safe command after the last ETC_TPS frame")
+
+
+def kill_plant(ecu: Ecu, mode: str) -> None:
+    plant = subprocess.Popen([sys.executable, "-m", "plant", *ecu.bus_args, "--scenario", "test1", "--mode", mode],
+                             stderr=subprocess.PIPE, text=True)
+    assert plant.stderr.readline().startswith("plant: test1")
+    time.sleep(1.0)                                            # running
+    assert plant.poll() is None
+    plant.kill()
+    plant.wait(timeout=10)
+    plant.stderr.close()
+    time.sleep(0.3)                                            # 2 ms timeout, U0107 after 12 ms
+
+
+@pytest.mark.parametrize("mode, extra", [("realtime", []), ("lockstep", ["--set", "safety.tps_deadline=always"])])
+def test_killed_plant_motor_off_within_3_ms(tmp_path, mode, extra):
+    log, nvm = tmp_path / "ecu.log", tmp_path / "dtc.json"
+    ecu = Ecu("--controller", "pid", "--log", str(log), "--dtc-file", str(nvm), "--rt-priority", "20", *extra)
+    try:
+        kill_plant(ecu, mode)
+        assert ecu.proc.poll() is None, "the ECU died"
+        with ecu.tester() as client:
+            assert client.read_data_by_identifier_first(0x0102) == (STATE_LIMP_HOME,)
+            dtcs = confirmed(client)
+    finally:
+        err = ecu.stop()
+    assert ecu.proc.returncode == 0 and "Traceback" not in err, err
+    assert dtcs.keys() == {"U0107"} and dtcs["U0107"] & TF
+    reaction, counter, regular = reaction_after_kill(log)
+    rt = "real-time priority" not in err                       # the ECU got SCHED_FIFO
+    assert reaction <= (0.003 if rt else 0.010), f"{reaction * 1e3:.3f} ms ({mode}, rt={rt})"
+    assert regular is None or counter == regular               # the counter of the last step
+    assert re.search(r"timeouts [1-9]", err)
+    # the DTC memory was written on SIGTERM and comes back after a restart
+    image = json.loads(nvm.read_text())
+    assert image["dtcs"]["U0107"]["status"] & CDTC
+    if mode == "realtime":
+        again = Ecu("--controller", "pid", "--dtc-file", str(nvm))
+        try:
+            with again.tester() as client:
+                status = confirmed(client)["U0107"]
+        finally:
+            again.stop()
+        assert status & CDTC and not status & TFTOC            # stored; a new operation cycle
+
+
+# -- the fault options ------------------------------------------------------------------------
+
+def test_fault_specs_parse():
+    assert parse_fault("tps2-drift=5.0@1.0") == Fault("tps2-drift", 5.0, 1.0)
+    assert parse_fault("tps2-drift") == Fault("tps2-drift", 5.0, 0.0)
+    assert parse_fault("tps1-stuck@0.3") == Fault("tps1-stuck", None, 0.3)
+    assert parse_fault("pedal-drop@0.5:0.8") == Fault("pedal-drop", None, 0.5, 0.8)
+    assert parse_fault("crc=0.25@0.1") == Fault("crc", 0.25, 0.1)
+    assert parse_fault("supply-sag") == Fault("supply-sag", 9.0, 0.0)
+    for bad in ("nope", "crc=2", "crc=0", "pedal-drop=3", "tps2-drift=x", "supply-sag=50", "tps1-stuck=6",
+                "crc@1:0.5", "crc@-1", "tps2-drift=nan"):
+        with pytest.raises(ValueError):
+            parse_fault(bad)
+
+
+def test_crc_fraction_is_spread_evenly():
+    sim = PlantSim(scenarios.get("step"), ThrottleParams(), faults=[parse_fault("crc=0.1@0.2")])
+    corrupted = [k for k in range(1500) if sim.corrupt(k)]
+    assert len(corrupted) == 130 and set(np.diff(corrupted)) == {10} and corrupted[0] >= 200
+
+
+@pytest.mark.parametrize("spec, needle", [("nope", "unknown fault 'nope'"), ("crc=2", "crc fraction")])
+def test_bad_fault_option_is_a_one_line_error(spec, needle):
+    group, port = fresh_udp_group()
+    proc = subprocess.run([sys.executable, "-m", "plant", "-i", "udp_multicast", "-c", group, "--port", str(port),
+                           "--fault", spec], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr
+    errors = [ln for ln in proc.stderr.splitlines() if "error" in ln]
+    assert len(errors) == 1 and needle in errors[0], proc.stderr

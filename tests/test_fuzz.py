@@ -1,0 +1,154 @@
+"""Property-based fuzzing (hypothesis, derandomized): random and malformed frames, clock ticks
+and UDS requests into the ECU. It never raises, never commands beyond the duty limit (nor
+drives with the motor disabled), every frame it sends encodes within the DBC, and every UDS
+request gets a well-formed positive or negative response."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import udsoncan
+from hypothesis import HealthCheck, given, settings, strategies as st
+
+import dbc
+from dbc.codec import Codec
+from ecu import calibration, dids
+from ecu.controllers import make
+from ecu.node import DiagLink, EcuCore
+from ecu.uds import GENERAL_REJECT, NRC_NAMES, is_valid_response
+from uds_tester import key_of
+
+CODEC = Codec(dbc.load())
+CAL = calibration.load(overrides={"uds.rng_seed": "3"})
+SPEC = {n: CODEC.spec(n) for n in (dbc.TPS, dbc.PEDAL, dbc.SUPPLY, dbc.MOTOR_CMD, dbc.STATUS, dbc.TRUTH)}
+KNOWN_IDS = [s.frame_id for s in SPEC.values()] + [0x7E0, 0x7E8]
+DUTY_LIMIT_PCT = 100.0 * CAL["actuator"]["duty_limit"]
+TEMPLATES = {c: EcuCore(CODEC, CAL, make(c, CAL, 1e-3)) for c in ("pid", "sbcklf", "fuzzy-pid-ff")}
+FUZZ = settings(derandomize=True, deadline=None, suppress_health_check=[HealthCheck.too_slow],
+                max_examples=300)
+
+
+def fresh(controller: str) -> EcuCore:
+    """A new ECU (a deep copy of a built one: building sbcklf's gain map takes 0.2 s)."""
+    core = copy.deepcopy(TEMPLATES[controller], {id(CODEC): CODEC})
+    core.uds.dids = dids.build(core)              # the DID closures must see the copy
+    return core
+
+
+def valid_frame(name: str):
+    """A frame of ``name`` with correct E2E protection and random signals within the DBC."""
+    spec = SPEC[name]
+    fields = {sig: st.floats(lo, hi, allow_nan=False) for sig, lo, hi in spec.ranges}
+    return st.builds(lambda values, counter: (spec.frame_id, CODEC.encode(name, values, counter)),
+                     st.fixed_dictionaries(fields), st.integers(0, 15))
+
+
+raw_frame = st.tuples(st.one_of(st.sampled_from(KNOWN_IDS), st.integers(0, 0x7FF)),
+                      st.binary(min_size=0, max_size=8))
+event = st.one_of(
+    st.tuples(st.just("frame"), st.one_of(raw_frame, valid_frame(dbc.TPS), valid_frame(dbc.PEDAL),
+                                          valid_frame(dbc.SUPPLY))),
+    st.tuples(st.just("tick"), st.floats(0.0, 0.05)),
+    st.tuples(st.just("uds"), st.binary(min_size=1, max_size=24)),
+)
+
+
+def check_outputs(out, core):
+    for name, signals, counter in out:
+        assert name in (dbc.STATUS, dbc.MOTOR_CMD)
+        assert 0 <= counter <= 15
+        CODEC.encode(name, signals, counter)     # within the DBC ranges (raises otherwise)
+        if name == dbc.MOTOR_CMD:
+            assert abs(signals["DutyCycle_pct"]) <= DUTY_LIMIT_PCT
+            assert signals["MotorEnable"] in (0, 1)
+            if not signals["MotorEnable"]:
+                assert signals["DutyCycle_pct"] == 0.0
+        else:
+            assert signals["EcuState"] in (0, 1, 2, 3)
+            assert 0 <= signals["ActiveDtcCount"] <= 31
+            if signals["EcuState"] == 3:
+                assert dbc.MOTOR_CMD in [n for n, _, _ in out]
+
+
+@pytest.mark.parametrize("controller", list(TEMPLATES))
+@FUZZ
+@given(events=st.lists(event, min_size=1, max_size=80))
+def test_random_frames_ticks_and_requests_never_break_the_ecu(controller, events):
+    core = fresh(controller)
+    now = 1000.0
+    for kind, value in events:
+        if kind == "frame":
+            fid, data = value
+            out = core.handle(fid, data, now)
+            check_outputs(out, core)
+        elif kind == "tick":
+            now += value
+            check_outputs(core.tick(now), core)
+        else:
+            response = core.diag_request(value, now)
+            assert is_valid_response(value, response)
+        assert core.state in (0, 1, 2, 3)
+        assert core.faults.total() >= 0
+
+
+SIDS = [0x10, 0x11, 0x14, 0x19, 0x22, 0x27, 0x2E, 0x3E]
+DID_BYTES = st.sampled_from([0xF195, 0xF190, 0xF186, 0x0100, 0x0101, 0x0102, 0x0103, 0x0104, 0x0105,
+                             0x0110, 0x0111, 0x0120, 0x0121, 0x1234]).map(lambda d: d.to_bytes(2, "big"))
+structured = st.builds(lambda sid, head, tail: bytes((sid,)) + head + tail, st.sampled_from(SIDS),
+                       st.one_of(st.binary(max_size=1), DID_BYTES), st.binary(max_size=16))
+request = st.one_of(st.binary(min_size=1, max_size=40), structured)
+
+
+@settings(FUZZ, max_examples=1500)
+@given(prefix=st.sampled_from(["none", "extended", "unlocked"]), requests=st.lists(request, min_size=1, max_size=12),
+       controller=st.sampled_from(["pid", "fuzzy-pid-ff"]))
+def test_every_uds_request_gets_a_valid_answer(prefix, requests, controller):
+    core = fresh(controller)
+    now = 0.0
+    if prefix != "none":
+        assert core.diag_request(b"\x10\x03", now)[0] == 0x50
+    if prefix == "unlocked":
+        seed = int.from_bytes(core.diag_request(b"\x27\x01", now)[2:], "big")
+        assert core.diag_request(b"\x27\x02" + key_of(seed).to_bytes(4, "big"), now) == b"\x67\x02"
+    for req in requests:
+        now += 0.01
+        response = core.diag_request(req, now)
+        assert is_valid_response(req, response), (req.hex(), response)
+        if response is None:
+            continue
+        if response[0] == 0x7F:
+            assert response[2] in NRC_NAMES and response[2] != GENERAL_REJECT   # no internal error
+        if response[:1] == b"\x7f" and response[2] == 0x11:
+            continue                               # a service udsoncan does not know either
+        parsed = udsoncan.Response.from_payload(response)
+        assert parsed.valid, (req.hex(), response.hex(), parsed.invalid_reason)
+        if response[0] != 0x7F:
+            assert parsed.service.request_id() == req[0]
+    for controller_attr in ("k1", "k2"):
+        assert getattr(core.controller, controller_attr) >= 0.0
+
+
+@FUZZ
+@given(frames=st.lists(st.binary(min_size=0, max_size=8), min_size=1, max_size=30))
+def test_random_iso_tp_frames_on_the_request_id(frames):
+    """The ISO-TP layer: whatever comes on 0x7E0, nothing raises and what goes out is a frame."""
+    sent = []
+    link = DiagLink(sent.append, 0x7E0, 0x7E8)
+    core = fresh("pid")
+
+    class Frame:
+        arbitration_id = 0x7E0
+
+        def __init__(self, data):
+            self.data = data
+
+    for data in frames:
+        link.feed(Frame(data))
+        for req in link.process():
+            response = core.diag_request(req, 0.0)
+            assert is_valid_response(req, response)
+            if response is not None:
+                link.send(response)
+    for msg in sent:
+        assert msg.arbitration_id == 0x7E8 and len(msg.data) == 8    # padded ISO-TP frames

@@ -1,0 +1,410 @@
+"""The safety monitor and the state machine, in one process: PlantSim with injected faults and
+EcuCore exchanging encoded frames (as bench.inprocess does), plus hand-made frame sequences
+and a simulated clock for the timeouts. Reaction times are counted in control steps (1 ms)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+import dbc
+from dbc.codec import Codec
+from dbc.transfer import app_voltages, tps_voltages
+from ecu import calibration
+from ecu.controllers import make
+from ecu.dtc import CDTC, TF, TFTOC, dtc_code
+from ecu.node import SAFE_COMMAND, EcuCore
+from ecu.safety import (STATE_DEGRADED, STATE_INIT, STATE_LIMP_HOME, STATE_NORMAL, SafetyConfig)
+from plant import scenarios
+from plant.node import PlantSim, parse_fault
+from plant.params import ThrottleParams
+
+CODEC = Codec(dbc.load())
+TPS_ID, PEDAL_ID, SUPPLY_ID = (CODEC.spec(n).frame_id for n in (dbc.TPS, dbc.PEDAL, dbc.SUPPLY))
+DT = 1e-3
+
+
+def new_core(controller="pid", overrides=None) -> EcuCore:
+    cal = calibration.load(overrides=overrides or {})
+    return EcuCore(CODEC, cal, make(controller, cal, DT))
+
+
+@dataclasses.dataclass
+class Run:
+    core: EcuCore
+    t: np.ndarray
+    true_deg: np.ndarray
+    state: np.ndarray
+    dtc_count: np.ndarray
+    target_deg: np.ndarray
+    duty: np.ndarray
+    enable: np.ndarray
+    tracks: np.ndarray
+
+    def first(self, mask) -> float | None:
+        idx = np.nonzero(mask)[0]
+        return float(self.t[idx[0]]) if len(idx) else None
+
+    def confirmed(self) -> set[str]:
+        return {dtc_code(n) for n, _ in self.core.dtcs.by_status_mask(CDTC)}
+
+
+def simulate(faults=(), controller="pid", scenario="step", duration=1.2, seed=1, on_tick=None,
+             overrides=None, plant_set=None) -> Run:
+    """Lockstep in one process, the frames encoded and decoded as on the bus (crc fault included)."""
+    core = new_core(controller, overrides)
+    sc = scenario if isinstance(scenario, scenarios.Scenario) else scenarios.get(scenario)
+    sc = dataclasses.replace(sc, duration_s=duration)
+    sim = PlantSim(sc, ThrottleParams().with_overrides(plant_set or {}), seed=seed, dt=DT,
+                   faults=[parse_fault(f) for f in faults])
+    counters: dict[str, int] = {}
+    rows = []
+    for k in range(sim.n_ticks):
+        if on_tick is not None:
+            on_tick(k, core)
+        status = cmd = None
+        for name, signals in sim.frames(k):
+            if name == dbc.TRUTH:
+                true_deg = signals["TrueAngle_deg"]
+                continue
+            if name == dbc.TPS:
+                c = k & 0xF
+            else:
+                c = counters.get(name, 0)
+                counters[name] = (c + 1) & 0xF
+            data = bytearray(CODEC.encode(name, signals, c))
+            if name == dbc.TPS and sim.corrupt(k):
+                data[0] ^= 0xFF
+            for out, values, _ in core.handle(CODEC.spec(name).frame_id, bytes(data)):
+                if out == dbc.STATUS:
+                    status = values
+                else:
+                    cmd = values
+        sim.advance(2.5e-4)
+        sim.command(cmd)
+        sim.advance(DT - 2.5e-4)
+        rows.append((k * DT, true_deg, status["EcuState"], status["ActiveDtcCount"], status["TargetAngle_deg"],
+                     cmd["DutyCycle_pct"], cmd["MotorEnable"], core.monitor.tracks))
+    a = np.array(rows)
+    return Run(core, *(a[:, i] for i in range(a.shape[1])))
+
+
+def ticks(seconds: float) -> int:
+    return int(round(seconds / DT))
+
+
+# -- healthy --------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("controller", ["pid", "sbcklf"])
+def test_healthy_run_sets_no_dtc_and_stays_normal(controller):
+    run = simulate(controller=controller)
+    assert set(run.state) == {STATE_NORMAL}
+    assert run.confirmed() == set() and run.dtc_count.max() == 0
+    assert set(run.tracks) == {3}
+
+
+# -- TPS ------------------------------------------------------------------------------------
+
+def test_tps2_drift_degrades_on_track_1_within_p2135_debounce():
+    run = simulate(["tps2-drift=5.0@0.8"])
+    n = run.core.dtcs.config("P2135").confirm_count
+    t = run.first(run.state == STATE_DEGRADED)
+    # P2135 fails from the first drifted sample (tick 800) and qualifies on the n-th
+    assert t == pytest.approx(0.8 + (n - 1) * DT)
+    assert run.confirmed() == {"P2135"}
+    after = run.t >= t
+    assert set(run.state[after]) == {STATE_DEGRADED}           # latched for the operation cycle
+    assert set(run.tracks[after]) == {1}                       # TPS1 kept, TPS2 blamed
+    assert run.target_deg[after].max() <= 30.0 + 1e-9          # the degraded limit
+    settled = run.t > t + 0.3
+    assert np.abs(run.true_deg[settled] - 30.0).max() < 2.0    # and it still controls, on TPS1
+    assert run.enable[after].min() == 1
+
+
+@pytest.mark.parametrize("fault, dtc, kept", [("tps1-stuck=0.0@0.8", "P0122", 2), ("tps1-stuck=5.0@0.8", "P0123", 2),
+                                              ("tps2-stuck=0.0@0.8", "P0222", 1), ("tps2-stuck=5.0@0.8", "P0223", 1)])
+def test_track_out_of_range_degrades_on_the_other(fault, dtc, kept):
+    run = simulate([fault])
+    n = run.core.dtcs.config(dtc).confirm_count
+    assert run.first(run.state == STATE_DEGRADED) == pytest.approx(0.8 + (n - 1) * DT)
+    assert run.confirmed() == {dtc}
+    assert set(run.tracks[run.t >= 0.8]) == {kept}            # never used from its first bad sample
+
+
+@pytest.mark.parametrize("fault, kept", [("tps1-stuck@0.3", 2), ("tps2-stuck@0.3", 1)])
+def test_frozen_track_is_found_when_the_valve_moves(fault, kept):
+    # frozen at its reading at 0.3 s (20 deg plus that sample's noise); at the latest the step to
+    # 50 deg at 0.5 s separates the tracks (before it, the live track's noise may already)
+    run = simulate([fault])
+    assert run.confirmed() == {"P2135"}
+    t = run.first(run.state == STATE_DEGRADED)
+    assert 0.3 < t < 0.56
+    assert set(run.tracks[run.t >= t]) == {kept}
+
+
+@pytest.mark.parametrize("controller", ["sbcklf", "bc", "fuzzy-pid-ff"])
+@pytest.mark.parametrize("at, offset", [("0.3", 5.0), ("0.52", 5.0), ("1.0", -4.0)])
+def test_p2135_never_keeps_the_wrong_track(controller, at, offset):
+    """At rest, during the step and after it: TPS2 is blamed, or the ECU cannot tell and goes
+    to limp-home; never does it drive on the drifted track."""
+    run = simulate([f"tps2-drift={offset}@{at}"], controller=controller, duration=1.2)
+    assert "P2135" in run.confirmed()
+    assert 2 not in set(run.tracks[run.t > float(at) + 0.02]) or run.state[-1] == STATE_LIMP_HOME
+    assert run.state[-1] in (STATE_DEGRADED, STATE_LIMP_HOME)
+
+
+def test_both_tracks_out_means_limp_home():
+    run = simulate(["tps1-stuck=0.0@0.8", "tps2-stuck=0.0@0.8"])
+    t = run.first(run.state == STATE_LIMP_HOME)
+    assert t == pytest.approx(0.8)                            # no track left: no feedback at once
+    assert run.confirmed() == {"P0122", "P0222"}
+    limp = run.t >= t
+    assert run.enable[limp].max() == 0 and np.abs(run.duty[limp]).max() == 0.0
+    # the spring takes the valve to theta0 = 12 deg (limp-home position)
+    assert abs(run.true_deg[-1] - 12.0) < 1.5
+
+
+# -- pedal ----------------------------------------------------------------------------------
+
+def test_pedal_drop_is_limp_home_and_u0108():
+    run = simulate(["pedal-drop@0.8"])
+    # the last pedal frame came at tick 790; 3 cycles (30 steps) later the pedal is lost
+    t = run.first(run.state == STATE_LIMP_HOME)
+    assert t == pytest.approx(0.790 + 0.030)
+    assert run.enable[run.t >= t].max() == 0
+    assert run.confirmed() == {"U0108"}
+    n = run.core.dtcs.config("U0108").confirm_count
+    # U0108 confirmed n steps after the timeout: visible as the active count
+    assert run.first(run.dtc_count > 0) == pytest.approx(t + (n - 1) * DT)
+
+
+def test_pedal_recovery_waits_for_the_released_pedal(tmp_path):
+    csv = tmp_path / "pedal.csv"
+    # 30 % (27 deg) .. the frames drop 0.3-0.4 s .. released at 0.6 s .. 30 % again from 0.8 s
+    csv.write_text("time_s,pedal\n0,0.3\n0.55,0.3\n0.6,0.0\n0.75,0.0\n0.8,0.3\n")
+    run = simulate(["pedal-drop@0.3:0.4"], scenario=scenarios.get(str(csv)), duration=1.0)
+    limp = run.state == STATE_LIMP_HOME
+    assert run.first(limp) == pytest.approx(0.29 + 0.030)
+    back = run.first((run.t > 0.4) & (run.state == STATE_NORMAL))
+    assert 0.6 <= back <= 0.62                                # not at 0.4 s, with the pedal at 30 %
+    assert set(run.state[(run.t >= back)]) == {STATE_NORMAL}
+
+
+def test_pedal_tracks_disagreeing_degrade_on_the_lower_value():
+    core = new_core()
+    frames = FrameFeeder(core)
+    v1, _ = app_voltages(0.5)
+    _, v2 = app_voltages(0.2)                                 # APP2 says 20 %, APP1 50 %
+    for k in range(60):
+        if k % 10 == 0:
+            frames.pedal(v1, v2)
+        frames.tps(20.0)
+    assert core.dtcs.failed("P2138") and core.state == STATE_DEGRADED
+    assert core.monitor.pedal_tracks == 3
+    assert math.degrees(core.target.target) == pytest.approx(0.2 * 90.0, abs=0.5)
+
+
+# -- E2E ------------------------------------------------------------------------------------
+
+def test_corrupted_tps_frames_limp_home_at_the_third():
+    run = simulate(["crc@0.8"])
+    assert run.first(run.state == STATE_LIMP_HOME) == pytest.approx(0.802)
+    assert run.confirmed() == {"U0407"}
+    assert run.core.faults.checksum == ticks(1.2 - 0.8)
+    assert run.enable[run.t >= 0.802].max() == 0
+
+
+def test_sporadic_crc_errors_are_bridged():
+    run = simulate(["crc=0.1@0.3"])
+    assert set(run.state) == {STATE_NORMAL} and run.confirmed() == set()
+    assert run.core.faults.checksum == ticks(0.9) // 10
+    settled = run.t > 0.8
+    assert np.abs(run.true_deg[settled] - 50.0).max() < 2.0
+
+
+# -- supply ---------------------------------------------------------------------------------
+
+def test_supply_sag_to_9_v_is_a_warning_and_control_goes_on():
+    run = simulate(["supply-sag@0.8"])
+    assert set(run.state) == {STATE_NORMAL}
+    assert run.confirmed() == {"P0562"}
+    assert run.core.supply_V == pytest.approx(9.0)
+    status = run.core.dtcs.status("P0562")
+    assert status & TF and not status & 0x80                   # no warning lamp for P0562
+    assert np.abs(run.true_deg[run.t > 1.0] - 50.0).max() < 2.0
+    assert run.dtc_count[-1] == 1
+
+
+def test_supply_below_6_v_is_limp_home():
+    run = simulate(["supply-sag=5.0@0.8"])
+    assert run.first(run.state == STATE_LIMP_HOME) == pytest.approx(0.8)
+    assert run.enable[run.t >= 0.8].max() == 0
+
+
+# -- P2101 ----------------------------------------------------------------------------------
+
+class FrameFeeder:
+    """Hand-made frames with correct E2E protection for an EcuCore."""
+
+    def __init__(self, core: EcuCore):
+        self.core = core
+        self.c = {TPS_ID: 0, PEDAL_ID: 0, SUPPLY_ID: 0}
+        self.out: list = []
+
+    def _send(self, fid, name, signals, now_s=None):
+        c = self.c[fid]
+        self.c[fid] = (c + 1) & 0xF
+        self.out = self.core.handle(fid, CODEC.encode(name, signals, c), now_s)
+        return self.out
+
+    def tps(self, angle_deg, now_s=None):
+        v1, v2 = tps_voltages(angle_deg)
+        return self._send(TPS_ID, dbc.TPS, {"TPS1_Voltage": v1, "TPS2_Voltage": v2}, now_s)
+
+    def pedal(self, v1, v2):
+        return self._send(PEDAL_ID, dbc.PEDAL, {"APP1_Voltage": v1, "APP2_Voltage": v2})
+
+    def pedal_at(self, position):
+        return self.pedal(*app_voltages(position))
+
+    def supply(self, volts=12.0):
+        return self._send(SUPPLY_ID, dbc.SUPPLY, {"SupplyVoltage_V": volts})
+
+
+def test_stuck_valve_sets_p2101_after_0_3_s_and_reset_releases_the_latch():
+    core = new_core()
+    f = FrameFeeder(core)
+    n = core.dtcs.config("P2101").confirm_count
+    states = []
+    for k in range(600):
+        if k % 10 == 0:
+            f.pedal_at(50 / 90)
+            f.supply()
+        f.tps(20.0)                                            # the valve does not follow: 30 deg off
+        states.append(core.state)
+    limp_at = states.index(STATE_LIMP_HOME)
+    assert limp_at == n            # n failed checks (steps 0..n-1), the motor off from the next step
+    assert core.dtcs.failed("P2101") and core.dtcs.status("P2101") & CDTC
+    # ECUReset: a new operation cycle; the DTC stays stored, the latch is released
+    assert core.diag_request(bytes((0x11, 0x01)), 0.0) == bytes((0x51, 0x01))
+    assert core.dtcs.status("P2101") & CDTC and not core.dtcs.status("P2101") & TFTOC
+    assert core.state == STATE_INIT
+    f.c = dict.fromkeys(f.c, 0)
+    f.pedal_at(50 / 90)
+    f.supply()
+    f.tps(20.0)
+    assert core.state == STATE_NORMAL
+
+
+def test_clear_releases_a_latch_and_a_present_fault_comes_back():
+    events = {}
+
+    def on_tick(k, core):
+        if k == 1000:
+            assert core.diag_request(bytes((0x14, 0xFF, 0xFF, 0xFF)), 0.0) == b"\x54"
+            events["cleared"] = True
+
+    run = simulate(["tps2-drift=5.0@0.8"], on_tick=on_tick)
+    assert events
+    n = run.core.dtcs.config("P2135").confirm_count
+    after = run.t >= 1.0
+    normal_again = run.first(after & (run.state == STATE_NORMAL))
+    degraded_again = run.first((run.t > normal_again) & (run.state == STATE_DEGRADED))
+    assert normal_again == pytest.approx(1.0)
+    assert degraded_again == pytest.approx(1.0 + (n - 1) * DT)
+
+
+# -- the TPS timeout on a simulated clock ---------------------------------------------------
+
+def primed(period_s: float, overrides=None, n=40):
+    core = new_core(overrides=overrides)
+    f = FrameFeeder(core)
+    now = 100.0
+    for k in range(n):
+        if k % 10 == 0:
+            f.pedal_at(0.3)
+            f.supply()
+        now += period_s
+        f.tps(27.0, now)
+    return core, f, now
+
+
+def test_tps_timeout_sends_the_safe_command_after_two_cycles_and_confirms_u0107():
+    core, f, t_last = primed(1e-3)
+    last_cmd = f.out[1]
+    assert core.tps_cyclic and core.state == STATE_NORMAL
+    assert core.tick(t_last + 0.00199) == []
+    safe = core.tick(t_last + 0.002)
+    assert safe == [(dbc.MOTOR_CMD, SAFE_COMMAND, last_cmd[2])]   # the counter of the last step
+    assert core.state == STATE_LIMP_HOME and core.tick(t_last + 0.0021) == []
+    n = core.dtcs.config("U0107").confirm_count
+    core.tick(t_last + 0.002 + (n - 2) * 1e-3)
+    assert not core.dtcs.failed("U0107")
+    core.tick(t_last + 0.002 + (n - 1) * 1e-3)
+    assert core.dtcs.failed("U0107") and core.dtcs.status("U0107") & CDTC
+    assert core.next_deadline() is None                        # nothing more to time
+    # the next frame (nothing lost, only late): the last regular command again, then the step
+    out = f.tps(27.0, t_last + 0.05)
+    assert out[0] == last_cmd
+    assert [name for name, _, _ in out[1:]] == [dbc.STATUS, dbc.MOTOR_CMD]
+    assert out[2][1]["MotorEnable"] == 1 and core.state == STATE_NORMAL
+
+
+def test_frames_lost_across_a_timeout_restart_the_controller():
+    core, f, t_last = primed(1e-3)
+    core.tick(t_last + 0.01)
+    f.c[TPS_ID] = (f.c[TPS_ID] + 5) & 0xF                     # five frames never came
+    out = f.tps(27.0, t_last + 0.02)
+    assert [name for name, _, _ in out] == [dbc.STATUS, dbc.MOTOR_CMD]
+    assert core.state == STATE_NORMAL
+
+
+def test_a_sender_off_its_cycle_is_held_to_the_backstop_only():
+    core, f, t_last = primed(2e-4)                             # a lockstep plant, 5x real time
+    assert not core.tps_cyclic
+    assert core.tick(t_last + 0.5) == []
+    assert core.next_deadline() == pytest.approx(t_last + 1.0)
+    assert core.tick(t_last + 1.0)[0][1] == SAFE_COMMAND
+    core, f, t_last = primed(2e-4, {"safety.tps_deadline": "always"})
+    assert core.tick(t_last + 0.002)[0][1] == SAFE_COMMAND
+    core, f, t_last = primed(1e-3, {"safety.tps_deadline": "off"})
+    assert core.tick(t_last + 10.0) == [] and core.next_deadline() is None
+
+
+def test_repeated_tps_frame_triggers_nothing():
+    core, f, _ = primed(1e-3)
+    steps = core.steps
+    f.c[TPS_ID] = (f.c[TPS_ID] - 1) & 0xF
+    assert f.tps(27.0) == [] and core.steps == steps and core.faults.repeated == 1
+
+
+def test_no_tps_frames_yet_no_timeout():
+    core = new_core()
+    assert core.next_deadline() is None and core.tick(1e6) == []
+    assert core.state == STATE_INIT
+
+
+# -- configuration --------------------------------------------------------------------------
+
+@pytest.mark.parametrize("section, message", [({"nope": 1.0}, "unknown calibration key"),
+                                              ({"tps_deadline": "sometimes"}, "tps_deadline"),
+                                              ({"debounce_P9999": [1, 1]}, "no DTC"),
+                                              ({"debounce_P2135": [1]}, "[confirm, heal]"),
+                                              ({"tps_fault_low_V": 5.0}, "low_V < high_V")])
+def test_bad_safety_sections_are_refused(section, message):
+    with pytest.raises(ValueError, match=message.replace("[", r"\[")):
+        SafetyConfig.from_calibration(section)
+
+
+def test_calibration_file_and_defaults_agree():
+    """The defaults in ecu/safety.py are what ecu/calibration.toml says (one source of truth
+    for a calibration without a [safety] section)."""
+    from_file = SafetyConfig.from_calibration(calibration.load()["safety"])
+    defaults = SafetyConfig()
+    assert {f.name: getattr(from_file, f.name) for f in dataclasses.fields(SafetyConfig) if f.name != "debounce"} \
+        == {f.name: getattr(defaults, f.name) for f in dataclasses.fields(SafetyConfig) if f.name != "debounce"}
+    assert [(c.code, c.confirm_count, c.heal_count) for c in from_file.dtc_configs()] \
+        == [(c.code, c.confirm_count, c.heal_count) for c in defaults.dtc_configs()]

@@ -1,0 +1,258 @@
+"""UDS: udsoncan's client against the ECU node (ISO-TP over a python-can virtual bus, the node
+in a thread), and the server's timers and NRC order on a simulated clock."""
+
+from __future__ import annotations
+
+import threading
+import uuid
+
+import can
+import pytest
+import udsoncan
+from udsoncan.exceptions import NegativeResponseException
+
+import dbc
+from dbc.codec import Codec
+from ecu import calibration
+from ecu.controllers import make
+from ecu.dtc import CDTC, TFTOC, dtc_number
+from ecu.node import EcuCore, EcuNode
+from ecu.uds import is_valid_response
+from uds_tester import SECRET, key_of, nrc, raw, uds_client
+
+CODEC = Codec(dbc.load())
+
+
+def new_core(controller="bc", **overrides) -> EcuCore:
+    cal = calibration.load(overrides={"uds.rng_seed": "7", **overrides})
+    return EcuCore(CODEC, cal, make(controller, cal, 1e-3))
+
+
+class NodeThread:
+    """An EcuNode on one end of a virtual bus, run in a thread; the test holds the other end."""
+
+    def __init__(self, core: EcuCore):
+        channel = f"uds-{uuid.uuid4().hex}"
+        self.ecu_bus = can.Bus(interface="virtual", channel=channel)
+        self.bus = can.Bus(interface="virtual", channel=channel)
+        self.core = core
+        self.node = EcuNode(self.ecu_bus, core)
+        self.thread = threading.Thread(target=self.node.run, daemon=True)
+        self.thread.start()
+
+    def close(self):
+        self.node.stop()
+        self.thread.join(timeout=5)
+        self.ecu_bus.shutdown()
+        self.bus.shutdown()
+        assert not self.thread.is_alive()
+
+
+@pytest.fixture
+def ecu():
+    core = new_core()
+    for _ in range(core.dtcs.config("P2135").confirm_count):   # a stored fault to read out
+        core.dtcs.report("P2135", True)
+    n = NodeThread(core)
+    yield n
+    n.close()
+
+
+def test_identification_and_live_data(ecu):
+    cal = ecu.core.cal
+    with uds_client(ecu.bus) as client:
+        values = client.read_data_by_identifier([0xF195, 0xF190, 0x0110, 0xF186]).service_data.values
+        assert values[0xF195].startswith("ETC-ECU ")
+        assert values[0xF190] == cal["uds"]["vin"] and len(values[0xF190]) == 17
+        assert values[0x0110] == "bc".ljust(12)
+        assert values[0xF186] == (1,)
+        values = client.read_data_by_identifier([0x0100, 0x0101, 0x0102, 0x0103, 0x0104, 0x0105, 0x0111]).service_data.values
+        assert values[0x0102] == (0,)                         # Init: no plant on this bus
+        assert values[0x0103] == (0, 0, 1, 0xFF)              # no tracks in use, 1 active DTC, no limit
+        assert values[0x0104] == (0,) * 6
+        assert values[0x0105] == (1200,)                      # nominal 12.00 V until ETC_SUPPLY
+        k1, k2 = values[0x0111]
+        assert k1 == pytest.approx(cal["bc"]["k1"]) and k2 == pytest.approx(cal["bc"]["k2"])
+
+
+def test_sessions_and_tester_present(ecu):
+    with uds_client(ecu.bus) as client:
+        r = client.change_session(3)
+        assert r.service_data.session_echo == 3
+        assert r.service_data.p2_server_max == pytest.approx(0.050)
+        assert r.service_data.p2_star_server_max == pytest.approx(5.0)
+        assert client.read_data_by_identifier_first(0xF186) == (3,)
+        client.tester_present()
+        client.change_session(1)
+        assert client.read_data_by_identifier_first(0xF186) == (1,)
+        with pytest.raises(NegativeResponseException) as e:
+            client.change_session(2)                         # programming: not supported
+        assert nrc(e) == 0x12
+
+
+def test_calibration_write_needs_extended_session_and_security(ecu):
+    with uds_client(ecu.bus) as client:
+        with pytest.raises(NegativeResponseException) as e:
+            client.write_data_by_identifier(0x0120, (30.0, 90.0))
+        assert nrc(e) == 0x7F                                 # serviceNotSupportedInActiveSession
+        with pytest.raises(NegativeResponseException) as e:
+            client.request_seed(1)
+        assert nrc(e) == 0x7F
+        client.change_session(3)
+        with pytest.raises(NegativeResponseException) as e:
+            client.write_data_by_identifier(0x0120, (30.0, 90.0))
+        assert nrc(e) == 0x33                                 # securityAccessDenied
+        client.unlock_security_access(1)
+        client.write_data_by_identifier(0x0120, (30.0, 90.0))
+        assert client.read_data_by_identifier_first(0x0111) == (30.0, 90.0)   # live at once
+        assert (ecu.core.controller.k1, ecu.core.controller.k2) == (30.0, 90.0)
+        assert client.read_data_by_identifier_first(0x0120) == (30.0, 90.0)
+        for bad in ((0.0, 90.0), (30.0, 201.0), (float("nan"), 90.0)):
+            with pytest.raises(NegativeResponseException) as e:
+                client.write_data_by_identifier(0x0120, bad)
+            assert nrc(e) == 0x31                             # requestOutOfRange
+        assert raw(client, bytes.fromhex("2e0120") + bytes(7)) == bytes.fromhex("7f2e13")
+        with pytest.raises(NegativeResponseException) as e:   # PID gains: not the running law
+            client.write_data_by_identifier(0x0121, (50.0, 500.0, 0.3))
+        assert nrc(e) == 0x22                                 # conditionsNotCorrect
+        with pytest.raises(NegativeResponseException) as e:
+            client.write_data_by_identifier(0xF190, "1ETCEMU0000000002")
+        assert nrc(e) == 0x31                                 # read-only identifier
+        client.change_session(1)                              # a session change locks again
+        client.change_session(3)
+        with pytest.raises(NegativeResponseException) as e:
+            client.write_data_by_identifier(0x0120, (31.0, 91.0))
+        assert nrc(e) == 0x33
+
+
+def test_wrong_keys_count_and_lock_out(ecu):
+    with uds_client(ecu.bus) as client:
+        client.change_session(3)
+        for expected in (0x35, 0x35, 0x36):
+            seed = int.from_bytes(client.request_seed(1).service_data.seed, "big")
+            with pytest.raises(NegativeResponseException) as e:
+                client.send_key(2, (key_of(seed) ^ 1).to_bytes(4, "big"))
+            assert nrc(e) == expected
+        with pytest.raises(NegativeResponseException) as e:
+            client.request_seed(1)
+        assert nrc(e) == 0x37                                 # requiredTimeDelayNotExpired
+
+
+def test_read_dtcs_by_status_mask_and_clear(ecu):
+    with uds_client(ecu.bus) as client:
+        r = client.get_number_of_dtc_by_status_mask(CDTC)
+        assert r.service_data.dtc_count == 1 and r.service_data.dtc_format == 0x00
+        dtcs = client.get_dtc_by_status_mask(CDTC).service_data.dtcs
+        assert [(d.id, d.status.get_byte_as_int()) for d in dtcs] == [(dtc_number("P2135"), 0xAF)]
+        supported = client.get_supported_dtc().service_data.dtcs
+        assert len(supported) == len(ecu.core.dtcs.codes) and dtc_number("U0107") in {d.id for d in supported}
+        assert {d.status.get_byte_as_int() for d in supported if d.id != dtc_number("P2135")} == {0x50}
+        with pytest.raises(NegativeResponseException) as e:
+            client.clear_dtc(0x123456)
+        assert nrc(e) == 0x31
+        client.clear_dtc(0xFFFFFF)
+        assert client.get_number_of_dtc_by_status_mask(0xFF).service_data.dtc_count == len(ecu.core.dtcs.codes)
+        assert client.get_number_of_dtc_by_status_mask(CDTC).service_data.dtc_count == 0
+
+
+def test_ecu_reset_keeps_the_dtc_memory(ecu):
+    with uds_client(ecu.bus) as client:
+        client.change_session(3)
+        client.unlock_security_access(1)
+        client.write_data_by_identifier(0x0120, (25.0, 80.0))
+        r = client.ecu_reset(1)
+        assert r.service_data.reset_type_echo == 1
+        assert client.read_data_by_identifier_first(0xF186) == (1,)           # back in default
+        dtcs = client.get_dtc_by_status_mask(CDTC).service_data.dtcs
+        assert [d.id for d in dtcs] == [dtc_number("P2135")]
+        status = dtcs[0].status.get_byte_as_int()
+        assert status & CDTC and not status & TFTOC                         # a new operation cycle
+        assert client.read_data_by_identifier_first(0x0111) == (25.0, 80.0)  # the calibration stays
+        assert client.read_data_by_identifier_first(0x0102) == (0,)
+
+
+def test_unknown_service_and_malformed_requests(ecu):
+    with uds_client(ecu.bus) as client:
+        assert raw(client, b"\x85\x01") == b"\x7f\x85\x11"
+        assert raw(client, b"\x22\xf1") == b"\x7f\x22\x13"
+        assert raw(client, b"\x22\x12\x34") == b"\x7f\x22\x31"
+        assert raw(client, b"\x22\x12\x34\xf1\x90")[:3] == b"\x62\xf1\x90"    # the known one only
+        assert raw(client, b"\x19\x05") == b"\x7f\x19\x12"
+        assert raw(client, b"\x19\x02") == b"\x7f\x19\x13"
+        assert raw(client, b"\x14\xff\xff") == b"\x7f\x14\x13"
+        assert raw(client, b"\x11\x04") == b"\x7f\x11\x12"
+        assert raw(client, b"\x3e\x01") == b"\x7f\x3e\x12"
+        client.conn.send(b"\x3e\x80")                         # suppressPosRspMsgIndicationBit
+        assert client.conn.wait_frame(timeout=0.5) is None
+
+
+# -- the server on a simulated clock --------------------------------------------------------
+
+def ask(core: EcuCore, hexreq: str, now: float = 0.0) -> str | None:
+    req = bytes.fromhex(hexreq)
+    resp = core.diag_request(req, now)
+    assert is_valid_response(req, resp)
+    if resp is not None:
+        parsed = udsoncan.Response.from_payload(resp)
+        assert parsed.valid, resp.hex()
+    return None if resp is None else resp.hex()
+
+
+def unlock(core: EcuCore, now: float = 0.0) -> None:
+    seed = int(ask(core, "2701", now)[4:], 16)
+    assert ask(core, "2702" + f"{key_of(seed):08x}", now) == "6702"
+
+
+def test_s3_timeout_returns_to_the_default_session_locked():
+    core = new_core()
+    ask(core, "1003", 0.0)
+    unlock(core, 0.0)
+    ask(core, "3e00", 4.9)                                   # keeps the session alive
+    core.uds.tick(9.8)
+    assert core.uds.session == 3 and core.uds.unlocked
+    core.uds.tick(10.0)                                      # 5.1 s after the last request
+    assert core.uds.session == 1 and not core.uds.unlocked
+    assert ask(core, "22f186", 10.1) == "62f18601"
+
+
+def test_security_delay_and_attempt_count_survive_a_reset():
+    core = new_core()
+    ask(core, "1003")
+    for expected in ("7f2735", "7f2735", "7f2736"):
+        ask(core, "2701", 1.0)
+        assert ask(core, "270200000000", 1.0) == expected
+    ask(core, "1003", 10.9)                                  # (S3 took it back to default meanwhile)
+    assert ask(core, "2701", 10.9) == "7f2737"
+    assert ask(core, "2701", 11.0).startswith("6701")        # 10 s after the third wrong key
+    assert ask(core, "270200000000", 11.0) == "7f2735"       # the count started again
+    for _ in range(2):
+        ask(core, "2701", 11.0)
+        ask(core, "270200000000", 11.0)
+    assert ask(core, "1101", 12.0) == "5101"                 # a reset does not buy attempts
+    ask(core, "1003", 12.0)
+    ask(core, "1003", 21.9)
+    assert ask(core, "2701", 21.9) == "7f2737"
+    assert ask(core, "2701", 22.1).startswith("6701")
+
+
+def test_seed_rules():
+    core = new_core()
+    ask(core, "1003")
+    assert ask(core, "270201020304") == "7f2724"             # sendKey without a seed
+    assert ask(core, "270101") == "7f2713"                   # requestSeed takes no data
+    assert ask(core, "2703") == "7f2712"
+    unlock(core)
+    assert ask(core, "2701") == "670100000000"               # already unlocked: zero seed
+    a, b = new_core(), new_core()                            # two ECU starts, rng_seed 7
+    for c in (a, b):
+        c.diag_request(b"\x10\x03", 0)
+    assert a.diag_request(b"\x27\x01", 0) == b.diag_request(b"\x27\x01", 0)   # seeded per start
+    assert key_of(0x12345678) == 0x04604CA4 and SECRET == 0x5A3C96E1
+
+
+def test_suppressed_positive_responses():
+    core = new_core()
+    assert ask(core, "1083") is None and core.uds.session == 3
+    assert ask(core, "3e80") is None
+    assert ask(core, "1181") is None
+    assert ask(core, "1003") == "5003003201f4"
