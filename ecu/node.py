@@ -493,13 +493,14 @@ class EcuNode:
     def run(self, max_steps: int | None = None) -> None:
         core, bus, rec = self.core, self.bus, self.recorder
         last_tps = time.monotonic()
+        diag_active = False          # an ISO-TP exchange is under way (checked only then)
         while not self._stop and (max_steps is None or core.steps < max_steps):
             now = time.monotonic()
             wait = self.IDLE_WAIT_S
             deadline = core.next_deadline()
             if deadline is not None:
                 wait = min(wait, max(0.0, deadline - now))
-            if self.diag.busy:
+            if diag_active:
                 wait = min(wait, 0.001)
             msg = bus.recv(wait)
             now = time.monotonic()
@@ -514,6 +515,7 @@ class EcuNode:
                     if msg.arbitration_id == core.uds_request_id:
                         self.diag.feed(msg)
                         self._diagnostics(now)
+                        diag_active = True
                     else:
                         arrival = now
                         if msg.arbitration_id == self._tps_id:
@@ -529,13 +531,18 @@ class EcuNode:
                             last_tps = now
             elif self.peer_timeout_s and now - last_tps > self.peer_timeout_s:
                 raise UsageError(f"no {dbc.TPS} frame for {self.peer_timeout_s:g} s: is the plant running on this bus?")
-            deadline = core.next_deadline()
+            # the deadline from the top of the loop: a TPS frame handled since only moves it
+            # later, and tick() checks the one in force
             if deadline is None or now >= deadline:
                 for name, signals, counter in core.tick(now):
                     self._send(name, signals, counter)
-            if self.diag.busy:
-                self._diagnostics(now)
-            self._save_nvm(now)
+            if diag_active:
+                if self.diag.busy:
+                    self._diagnostics(now)
+                else:
+                    diag_active = False
+            if self.dtc_file is not None:
+                self._save_nvm(now)
 
     def _diagnostics(self, now: float) -> None:
         core = self.core
