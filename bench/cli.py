@@ -127,14 +127,15 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--dbc", default=None, metavar="FILE")
     b.set_defaults(func=cmd_busload)
 
-    from bench import perf, periods, tune
+    from bench import perf, periods, sweep, tune
     perf.add_parser(sub)
     periods.add_parser(sub)
     tune.add_parser(sub)
+    sweep.add_parser(sub)
     return p
 
 
-COMMANDS = ("experiment", "run", "analyze", "busload", "perf", "tune", "periods")
+COMMANDS = ("experiment", "run", "analyze", "busload", "perf", "tune", "periods", "sweep")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -20,6 +20,14 @@ and k2 are the PM peaks, PS and PB sit at 0.95 and 1.05 of them (the paper's Rem
 [45, 50] and [65, 70] have this width around 47.5 and 67.5).
 
 The result is a calibration file that ``ecu --calibration FILE`` loads.
+
+Tuning for a production spread (``--sweep N --quantile median|p95``): the objective becomes
+the median or the 95th percentile of J over a fixed set of N plant variants (bench.variants:
+samples 0..N-1 of the sweep seed ``--sweep-seed``, default 101, so the set differs from the
+evaluation sweeps' default seed 0), each run once on the scenario ``--sweep-scenario``
+(default ``tune``: neither test 1 nor test 2, as above) with its own noise model, level and
+seed, on the compiled fast path of bench.sweep (the node code's maths). Same search space,
+bounded Nelder-Mead and evaluation budget; the calibration file is written the same way.
 """
 
 from __future__ import annotations
@@ -28,7 +36,9 @@ import math
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 from scipy.optimize import minimize
@@ -100,6 +110,28 @@ def objective(controller: str, values: dict[str, float], seeds=TUNE_SEEDS) -> fl
     return float(np.mean(js))
 
 
+QUANTILES = ("median", "p95")
+
+
+def sweep_objective(controller: str, values: dict[str, float], n: int = 20, quantile: str = "median",
+                    seed: int = 101, scenario: str = "tune") -> float:
+    """The median or p95 of J = RMS + 0.25 MAX (deg) over sweep samples 0..n-1 (fast path)."""
+    from bench.sweep import make_tasks, run_task
+
+    if quantile not in QUANTILES:
+        raise ValueError(f"quantile must be one of {', '.join(QUANTILES)}, got {quantile!r}")
+    try:
+        ecu_set = overrides(values)
+        calibration.load(overrides=ecu_set)
+        records = []
+        for task in make_tasks(n, seed, [controller], [scenario], n, ecu_set=ecu_set):
+            records += run_task(task)
+    except ValueError:
+        return 1e3                          # an invalid point of the space (e.g. k2 too small)
+    js = np.array([r["J_deg"] if math.isfinite(r["J_deg"]) else 1e3 for r in records])
+    return float(np.median(js) if quantile == "median" else np.percentile(js, 95))
+
+
 @dataclass
 class TuneResult:
     controller: str
@@ -111,8 +143,11 @@ class TuneResult:
     wall_s: float
 
 
-def tune(controller: str, budget: int = 80, cal: calibration.Calibration | None = None) -> TuneResult:
+def tune(controller: str, budget: int = 80, cal: calibration.Calibration | None = None,
+         evaluate: Callable[[str, dict], float] | None = None) -> TuneResult:
+    """Tune ``controller``; ``evaluate(controller, values)`` replaces :func:`objective` if given."""
     cal = cal or calibration.load()
+    evaluate = evaluate or objective
     space = SPACES[controller]
     keys = [k for k, _, _ in space]
     lo = np.log([b[1] for b in space])
@@ -126,7 +161,7 @@ def tune(controller: str, budget: int = 80, cal: calibration.Calibration | None 
         x = np.clip(x, lo, hi)
         key = tuple(np.round(x, 9))
         if key not in cache:
-            cache[key] = objective(controller, dict(zip(keys, np.exp(x))))
+            cache[key] = evaluate(controller, dict(zip(keys, np.exp(x))))
         return cache[key]
 
     start_j = f(x0)
@@ -149,12 +184,24 @@ def _tune_one(args):
     return tune(*args)
 
 
-def run(controllers: list[str], budget: int, out: str, jobs: int) -> list[TuneResult]:
+def run(controllers: list[str], budget: int, out: str, jobs: int, sweep: dict | None = None) -> list[TuneResult]:
+    """Tune and write the calibration. ``sweep``: the keyword arguments of
+    :func:`sweep_objective` (n, quantile, seed, scenario) to tune for a sweep's quantile."""
     cal = calibration.load()
-    print(f"tuning {', '.join(controllers)}: scenario 'tune', seeds {TUNE_SEEDS}, J = RMS + 0.25 MAX, "
-          f"bounded Nelder-Mead, {budget} evaluations each")
+    evaluate = None
+    if sweep:
+        from bench import fastpath
+
+        fastpath.warm_up()                  # compiled once here; the forked workers inherit it
+        evaluate = partial(sweep_objective, **sweep)
+        what = (f"the {sweep['quantile']} of J = RMS + 0.25 MAX over {sweep['n']} sweep variants "
+                f"(seed {sweep['seed']}, scenario '{sweep['scenario']}', fast path)")
+    else:
+        what = f"scenario 'tune', seeds {TUNE_SEEDS}, J = RMS + 0.25 MAX"
+    print(f"tuning {', '.join(controllers)}: {what}, bounded Nelder-Mead, {budget} evaluations each")
     with ProcessPoolExecutor(max_workers=max(1, jobs)) as pool:
-        results = list(pool.map(_tune_one, [(c, budget, cal) for c in controllers]))
+        results = list(pool.map(_tune_one, [(c, budget, cal) + ((evaluate,) if evaluate else ())
+                                            for c in controllers]))
     lines = []
     for r in results:
         print(f"{r.controller}: J {r.start_j:.4f} -> {r.best_j:.4f} deg in {r.evaluations} evaluations "
@@ -166,9 +213,14 @@ def run(controllers: list[str], budget: int, out: str, jobs: int) -> list[TuneRe
             value = [float(v) for v in text.split(",")] if "," in text else float(text)
             cal[sec][name] = value
         lines.append(f"# {r.controller}: J {r.start_j:.4f} -> {r.best_j:.4f} deg ({r.evaluations} evaluations)")
-    header = ("# ETC ECU calibration written by `etc-bench tune` (bench/tune.py): scenario 'tune', "
-              f"seeds {TUNE_SEEDS},\n# J = RMS + 0.25 MAX, bounded Nelder-Mead, {budget} evaluations per controller.\n"
-              + "\n".join(lines) + "\n\n")
+    if sweep:
+        header = ("# ETC ECU calibration written by `etc-bench tune --sweep` (bench/tune.py): objective\n"
+                  f"# {what},\n# bounded Nelder-Mead, {budget} evaluations per controller.\n"
+                  + "\n".join(lines) + "\n\n")
+    else:
+        header = ("# ETC ECU calibration written by `etc-bench tune` (bench/tune.py): scenario 'tune', "
+                  f"seeds {TUNE_SEEDS},\n# J = RMS + 0.25 MAX, bounded Nelder-Mead, {budget} evaluations per controller.\n"
+                  + "\n".join(lines) + "\n\n")
     Path(out).write_text(header + calibration.dump(cal))
     print(f"calibration written to {out} (use: ecu --calibration {out})")
     return results
@@ -182,6 +234,11 @@ def add_parser(sub) -> None:
     p.add_argument("--budget", type=int, default=80, help="objective evaluations per controller (default 80)")
     p.add_argument("--jobs", type=int, default=2, help="controllers tuned in parallel (default 2)")
     p.add_argument("--out", default="tuned-calibration.toml", metavar="FILE")
+    p.add_argument("--sweep", type=int, default=0, metavar="N",
+                   help="tune for a quantile of J over N sweep variants instead (fast path; default off)")
+    p.add_argument("--quantile", default="median", choices=QUANTILES, help="with --sweep: median or p95")
+    p.add_argument("--sweep-seed", type=int, default=101, metavar="S", help="with --sweep: the variants' seed")
+    p.add_argument("--sweep-scenario", default="tune", metavar="NAME", help="with --sweep: default 'tune'")
     p.set_defaults(func=_cmd)
 
 
@@ -194,5 +251,13 @@ def _cmd(args) -> int:
         raise UsageError(f"unknown controller(s) {', '.join(unknown)} (choose from {', '.join(SPACES)})")
     if args.budget < 6:
         raise UsageError("--budget must be at least 6 evaluations")
-    run(names, args.budget, args.out, args.jobs)
+    sweep = None
+    if getattr(args, "sweep", 0):
+        from bench.sweep import SWEEP_TESTS
+
+        if args.sweep < 1 or args.sweep_scenario not in SWEEP_TESTS:
+            raise UsageError(f"--sweep needs N >= 1 and --sweep-scenario one of {', '.join(SWEEP_TESTS)}")
+        sweep = {"n": args.sweep, "quantile": args.quantile, "seed": args.sweep_seed,
+                 "scenario": args.sweep_scenario}
+    run(names, args.budget, args.out, args.jobs, sweep)
     return 0

@@ -1,0 +1,298 @@
+"""The fast path of sweeps: bench.inprocess.simulate's lockstep run, compiled (numba).
+
+Per tick k (period dt = 1 ms), exactly what the plant node and the ECU do in lockstep
+(plant/node.py, ecu/node.py, bench/inprocess.py), with the frames' quantisation and without
+the frames:
+
+1. TRUTH: the true angle at t_k, as the frame carries it (0.002 deg, offset -20);
+2. PEDAL (every 10th tick, before the TPS frame): APP voltages from the scenario's pedal and
+   the pedal noise, 12-bit ADC; the ECU's target r, r', r'' (cubic B-spline of the 10 ms
+   samples) depends on these frames only, so it is computed once per run
+   (ecu.fast.target_series) and shared by the controllers; SUPPLY: round(supply, 2) V;
+3. TPS: one common and two electrical noise draws, both tracks through the 12-bit ADC; the
+   ECU's safety monitor picks the measurement (ecu.fast.ecu_step); one controller step;
+   duty = 100 u / supply within the duty limit, as the DutyCycle_pct signal decodes
+   (0.01 %); the status target as TargetAngle decodes (0.01 deg);
+4. the plant integrates [t_k, t_k + 0.25 ms] under the previous command and the rest of the
+   period under the new one (the lockstep latency).
+
+The maths is the node code's own, statement for statement (plant.fast, ecu.fast,
+ecu.fast_klf): for every controller but sbcklf the arithmetic is the same, so every decoded
+frame equals bench.inprocess.simulate's; sbcklf's KLF sums its matrix products in another
+order than BLAS, and the frames have still been equal in every run compared (the bound and
+the measurements are in tests/test_sweep.py).
+
+Scores: :func:`quick_score` gives RMS, MAX, SSEB and TEB with bench.metrics' own definitions
+and numpy calls (the steady mask is computed once per run's target, which the controllers
+share); :func:`simulate_fast` returns a :class:`bench.logs.RunLog` that bench.metrics.score
+takes, for the comparisons with the scalar path.
+
+Compilation: the kernels are compiled on first use and cached on disk by numba (``cache=True``
+on the entry point; 10-30 s once, then about a second per process). numba checks
+only the entry point's own file for staleness, so this module fingerprints the sources of all
+compiled kernels and drops the cache when one has changed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import math
+import time
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+from numba import njit
+
+import dbc
+from bench.logs import RunLog
+from dbc import transfer
+from bench.metrics import max_error, rms_error, scoring_start, steady_mask
+from ecu import calibration
+from ecu import fast as efast
+from ecu import fast_klf
+from plant import fast as pfast
+from plant.noise import make_noise
+from plant.params import ThrottleParams
+from plant import scenarios
+from plant.scenarios import Scenario
+
+__all__ = ["RunInputs", "FastRun", "UnsupportedRun", "prepare", "run_controller", "quick_score",
+           "simulate_fast", "compiled_controller", "warm_up"]
+
+LATENCY_S = 2.5e-4
+PEDAL_EVERY = 10
+
+
+@njit(cache=True)
+def closed_loop(bc, s, ec, kind, p, gm, t1, t2, kp, centres, n_cells, n_taps, common, tps_el,
+                supply_V, r, dr, ddr, latency_s, rest_s, true_out, duty_out, est_out):
+    """One lockstep run of n = len(true_out) ticks; fills the decoded TRUTH angle, duty and
+    estimated angle per tick. ``s`` is the body state (changed in place). Returns the
+    safety-monitor state (its flags name branches this path does not implement)."""
+    st = np.zeros(efast.N_ST)
+    ss = np.zeros(efast.N_SS)
+    x = np.zeros(n_cells)
+    P = np.zeros((n_cells, n_cells))
+    T = np.zeros((n_cells, n_cells))
+    xp = np.zeros(n_cells)
+    vec = np.zeros(4 * n_cells + n_taps + 2)
+    kern = np.zeros(n_taps)
+    duty = 0.0                               # PlantSim: no command yet, bridge off
+    enable = False
+    for k in range(true_out.shape[0]):
+        angle = s[0] * efast.RAD_TO_DEG      # body.angle_deg
+        true_out[k] = efast.quantise(angle, 0.002, -20.0)
+        v1, v2 = pfast.tps_read(angle, common[k], tps_el[2 * k], tps_el[2 * k + 1])
+        run, duty_pct, est = efast.ecu_step(ec, ss, kind, p, gm, t1, t2, kp, centres, st, x, P, T,
+                                            xp, vec, kern, v1, v2, r[k], dr[k], ddr[k], supply_V)
+        duty_out[k] = duty_pct
+        est_out[k] = est
+        pfast.advance(s, bc, duty, latency_s, enable)
+        enable = run                         # PlantSim.command
+        duty = duty_pct / 100.0 if enable else 0.0
+        pfast.advance(s, bc, duty, rest_s, enable)
+    return ss
+
+
+@njit(cache=True)
+def _targets(ec, pedal, pedal_el, n_ticks, pedal_every, r, dr, ddr, target_out, app1, app2):
+    pfast.pedal_series(pedal, pedal_el, app1, app2)
+    efast.target_series(ec, app1, n_ticks, pedal_every, r, dr, ddr)
+    lo, hi = ec[efast.E_ANGLE_LO], ec[efast.E_ANGLE_HI]
+    for k in range(n_ticks):
+        target_out[k] = efast.quantise(min(hi, max(lo, r[k] * efast.RAD_TO_DEG)), 0.01, -20.0)
+
+
+# --- numba's cache knows only this file: drop it when a kernel source changed ---------------
+def _fingerprint() -> str:
+    """SHA-256 of every source the compiled kernels take code or constants from."""
+    h = hashlib.sha256()
+    for mod in (pfast, efast, fast_klf, transfer):
+        h.update(Path(mod.__file__).read_bytes())
+    return h.hexdigest()
+
+
+def _check_cache() -> None:
+    cache = getattr(closed_loop, "_cache", None)
+    path = getattr(cache, "_cache_path", None)
+    if path is None:
+        return
+    stamp = Path(path) / "fastpath.kernels.sha256"
+    current = _fingerprint()
+    try:
+        if stamp.exists() and stamp.read_text().strip() == current:
+            return
+        for fn in (closed_loop, _targets):
+            fn._cache.flush()
+        stamp.parent.mkdir(parents=True, exist_ok=True)
+        stamp.write_text(current + "\n")
+    except OSError:
+        pass                                 # a read-only cache: numba compiles in memory
+
+
+_check_cache()
+
+
+# --- inputs of one run --------------------------------------------------------------------
+_PEDAL_CACHE: dict[tuple, np.ndarray] = {}
+
+
+def _pedal_positions(scenario: Scenario, n_ticks: int, dt: float, cache: bool) -> np.ndarray:
+    """scenario.pedal(k dt) at every pedal tick, exactly as PlantSim.frames calls it. With
+    ``cache`` (a built-in scenario, by name and length) the values are kept for the next run."""
+    key = (scenario.name, scenario.duration_s, n_ticks, dt)
+    if cache and key in _PEDAL_CACHE:
+        return _PEDAL_CACHE[key]
+    out = np.array([scenario.pedal(k * dt) for k in range(0, n_ticks, PEDAL_EVERY)])
+    if cache:
+        if len(_PEDAL_CACHE) > 32:
+            _PEDAL_CACHE.clear()
+        _PEDAL_CACHE[key] = out
+    return out
+
+
+@functools.lru_cache(maxsize=1)
+def _codec() -> dbc.Codec:
+    return dbc.Codec(dbc.load())
+
+
+def supply_as_received(supply_V: float) -> float:
+    """The supply the ECU reads: PlantSim sends round(supply, 2) through the DBC codec."""
+    codec = _codec()
+    spec = codec.spec(dbc.SUPPLY)
+    data = codec.encode(dbc.SUPPLY, {"SupplyVoltage_V": round(supply_V, 2)}, 0)
+    return float(codec.decode(spec.frame_id, data)[1]["SupplyVoltage_V"])
+
+
+class RunInputs(NamedTuple):
+    """What every controller's run of one (plant, scenario, noise, seed) shares."""
+
+    n: int
+    t: np.ndarray
+    bc: np.ndarray          # body constants
+    s0: np.ndarray          # initial body state
+    common: np.ndarray
+    tps_el: np.ndarray
+    supply_V: float         # as the ECU receives it
+    r: np.ndarray
+    dr: np.ndarray
+    ddr: np.ndarray
+    target_deg: np.ndarray  # as ETC_ECU_STATUS carries it
+    steady: np.ndarray      # bench.metrics.steady_mask of that target
+    ec: np.ndarray
+    flags: int              # pedal branches of the safety monitor the compiled path lacks
+
+
+def prepare(scenario: Scenario, params: ThrottleParams, seed: int, noise: str, noise_rms_deg: float,
+            cal: calibration.Calibration, dt: float = 1e-3, builtin: bool = False) -> RunInputs:
+    """Noise streams, the ECU's target and its steady mask for one run (bench.inprocess's).
+    ``builtin``: the scenario is a built-in one (plant.scenarios.get), so its pedal profile
+    may be cached by name and length."""
+    if builtin and scenario.name not in scenarios.SCENARIOS:
+        raise ValueError(f"{scenario.name!r} is not a built-in scenario")
+    n = int(round(scenario.duration_s / dt))
+    ec = efast.ecu_constants(cal, dt)
+    common, tps_el, pedal_el = pfast.noise_streams(seed, make_noise(noise, noise_rms_deg), n, PEDAL_EVERY)
+    pedal = _pedal_positions(scenario, n, dt, builtin)
+    r, dr, ddr, target = (np.zeros(n) for _ in range(4))
+    app1, app2 = np.zeros(len(pedal)), np.zeros(len(pedal))
+    _targets(ec, pedal, pedal_el, n, PEDAL_EVERY, r, dr, ddr, target, app1, app2)
+    t = np.arange(n) * dt
+    return RunInputs(n, t, pfast.body_constants(params), pfast.initial_state(params), common, tps_el,
+                     supply_as_received(params.supply_V), r, dr, ddr, target, steady_mask(t, target), ec,
+                     efast.pedal_flags(ec, app1, app2))
+
+
+_COMPILED: dict[tuple, efast.CompiledController] = {}
+
+
+def compiled_controller(name: str, ecu_set: dict | None = None, dt: float = 1e-3,
+                        cal_path: str | None = None) -> efast.CompiledController:
+    """The compiled constants of controller ``name`` under the calibration overrides (cached)."""
+    key = (name, tuple(sorted((ecu_set or {}).items())), dt, cal_path)
+    c = _COMPILED.get(key)
+    if c is None:
+        if len(_COMPILED) > 64:
+            _COMPILED.clear()
+        c = _COMPILED[key] = efast.compile_controller(name, calibration.load(cal_path, ecu_set or {}), dt)
+    return c
+
+
+class FastRun(NamedTuple):
+    true_deg: np.ndarray     # per tick, as ETC_PLANT_TRUTH decodes
+    duty_pct: np.ndarray     # as ETC_MOTOR_CMD decodes
+    est_deg: np.ndarray      # as ETC_ECU_STATUS decodes
+    flags: int               # ecu.fast FLAG_*: branches the compiled ECU does not implement
+    limp_steps: int          # steps the safety monitor held the motor off
+    limp_home: bool          # P2101 latched: limp-home for the rest of the run
+
+
+def run_controller(c: efast.CompiledController, inp: RunInputs, latency_s: float = LATENCY_S,
+                   dt: float = 1e-3) -> FastRun:
+    """One compiled run on prepared inputs."""
+    true, duty, est = np.empty(inp.n), np.empty(inp.n), np.empty(inp.n)
+    ss = closed_loop(inp.bc, inp.s0.copy(), inp.ec, c.kind, c.p, c.gm, c.k1, c.k2, c.kp, c.centres,
+                     c.n_cells, c.n_taps, inp.common, inp.tps_el, inp.supply_V, inp.r, inp.dr, inp.ddr,
+                     latency_s, dt - latency_s, true, duty, est)
+    return FastRun(true, duty, est, int(ss[efast.SS_FLAGS]) | inp.flags, int(ss[efast.SS_LIMP_STEPS]),
+                   bool(ss[efast.SS_LIMP]))
+
+
+class UnsupportedRun(RuntimeError):
+    """The run takes a branch of the ECU's safety monitor the compiled path does not implement."""
+
+    def __init__(self, flags: int):
+        super().__init__(f"the compiled path does not implement this run's safety-monitor branch "
+                         f"(flags {flags:#x}): rerun it on the scalar path")
+        self.flags = flags
+
+
+class QuickScore(NamedTuple):
+    rms_deg: float
+    max_deg: float
+    sseb_deg: float
+    teb_deg: float
+
+
+def quick_score(t: np.ndarray, true_deg: np.ndarray, target_deg: np.ndarray,
+                steady: np.ndarray) -> QuickScore:
+    """RMS, MAX, SSEB, TEB of bench.metrics.score with its window, mask and numpy calls."""
+    t0 = scoring_start(t, target_deg)
+    sel = t >= t0
+    eps = true_deg[sel] - target_deg[sel]
+    st = steady[sel]
+    return QuickScore(rms_error(eps), max_error(eps),
+                      max_error(eps[st]) if st.any() else math.nan,
+                      max_error(eps[~st]) if (~st).any() else math.nan)
+
+
+def simulate_fast(controller: str, scenario: Scenario, seed: int = 0, noise: str = "bimodal",
+                  noise_rms_deg: float = 1.0, plant_set: dict | None = None, ecu_set: dict | None = None,
+                  latency_s: float = LATENCY_S) -> tuple[RunLog, float]:
+    """bench.inprocess.simulate on the fast path: (log, wall seconds). The log has the signals
+    the scores use (t, true, target, estimate, duty); the others are NaN."""
+    cal = calibration.load(overrides=ecu_set or {})
+    dt = float(cal["actuator"]["control_period_s"])
+    params = ThrottleParams().with_overrides(plant_set or {})
+    start = time.perf_counter()
+    inp = prepare(scenario, params, seed, noise, noise_rms_deg, cal, dt)
+    c = compiled_controller(controller, ecu_set, dt)
+    run = run_controller(c, inp, latency_s, dt)
+    wall = time.perf_counter() - start
+    if run.flags:
+        raise UnsupportedRun(run.flags)
+    nan = np.full(inp.n, np.nan)
+    return RunLog(inp.t, run.true_deg, inp.target_deg, run.est_deg, nan, nan, nan, nan, nan,
+                  run.duty_pct), wall
+
+
+def warm_up() -> float:
+    """Compile (or load from the cache) the kernels; returns the seconds it took."""
+    start = time.perf_counter()
+    sc = dataclasses.replace(scenarios.get("step"), duration_s=0.02)
+    for name in efast.KINDS:
+        simulate_fast(name, sc)
+    return time.perf_counter() - start

@@ -1,0 +1,516 @@
+"""Compiled twin of the ECU's per-step maths, for sweeps of thousands of runs (numba).
+
+Statement for statement the scalar code, so a compiled run equals the node code's:
+
+* :func:`tps_angle` is :meth:`ecu.sensing.TpsDecoder.angle`; :func:`target_series` runs
+  :class:`ecu.sensing.PedalTarget` (pedal samples every 10 ms to the 1 kHz target with the cubic
+  B-spline or the linear hold, r, r', r'') over a whole run: the target depends on the pedal
+  frames only, never on the loop, so one series serves every controller;
+* :func:`ctl_reset` / :func:`ctl_step` are ``Controller.reset`` / ``Controller.step`` of the six
+  laws (ecu/controllers): PID, the fuzzy PID with feedforward, bc, stbc, kf-stbc and sbcklf:
+  the backstepping law of Eq. 24 with its boundary layers (:func:`law_voltage`), the fuzzy
+  gain map's bilinear lookup (:func:`gain_lookup`, :meth:`ecu.fuzzy.GainMap.lookup`), the
+  raw differentiator, the standard KF (:func:`kf_step`, ecu/kalman.py) and the KLF
+  (ecu/fast_klf.py), and the supply saturation of the base class;
+* :func:`ecu_step` is ``EcuCore._control_step`` with the part of its safety monitor
+  (ecu/safety.py) that healthy sensors can reach: per-sample track selection by the TPS fault
+  bands (a sample beyond them on both tracks is a step without measurement: limp-home, motor
+  off, for that step), the controller reset on the first measurement, P2101 (tracking error
+  above ``tracking_error_deg`` for its debounce count: limp-home for the rest of the run);
+  then the controller step, duty = 100 u / supply within the duty limit, and the frame
+  quantisation of the answer (DutyCycle_pct 0.01 %, EstimatedAngle 0.01 deg, as cantools
+  encodes and decodes them). Branches it does not implement (a TPS range or correlation DTC
+  qualifying, a pedal fault, a supply below ``supply_min_control_V``) are flagged, and the
+  caller reruns such a run on the scalar path (bench.fastpath.UnsupportedRun).
+
+Every constant is read off the real objects (:func:`compile_controller` builds the scalar
+controller with :func:`ecu.controllers.make` and copies its numbers), so the compiled laws use
+the calibration exactly as the ECU does. Arithmetic is identical (IEEE, no fast-math, same
+operation order) for PID, fuzzy PID, bc, stbc and kf-stbc; the KLF of sbcklf agrees to
+rounding (its scalar form multiplies through BLAS; see ecu/fast_klf.py).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+from numba import njit
+
+from dbc.transfer import APP1_HIGH_V, APP1_LOW_V, APP2_HIGH_V, APP2_LOW_V
+from ecu.calibration import Calibration, section
+from ecu.controllers import make
+from ecu.fast_klf import (N_KLF_CONSTANTS, ST_ANGLE, ST_OFF, ST_V, ST_YPRIOR, klf_constants,
+                          klf_reset, klf_step)
+from ecu.fuzzy import GainMap
+from ecu.sensing import PedalTarget, TpsDecoder
+
+__all__ = ["KINDS", "CompiledController", "compile_controller", "ecu_constants", "tps_angle",
+           "target_series", "ctl_reset", "ctl_step", "ecu_step", "new_state"]
+
+KINDS = ("pid", "fuzzy-pid-ff", "bc", "stbc", "kf-stbc", "sbcklf")
+PID, FPID, BC, STBC, KFSTBC, SBCKLF = range(6)
+
+# --- controller constants (p) --------------------------------------------------------------
+P_DUTY_LIMIT, P_DT, P_KP, P_KI, P_KD, P_A = range(6)                 # common, PID, filters
+(F_VPN, F_KSP, F_TLH, F_FS, F_TH0, F_DB, F_FB, F_FG) = range(6, 14)  # fuzzy PID feedforward
+(L_INVB, L_SPRING, L_ALPHA, L_TH0, L_SOFF, L_FRIC, L_DET, L_DESIRED, L_FB, L_DB,
+ L_K1, L_K2) = range(6, 18)                                           # backstepping law (Eq. 24)
+(KF_F11, KF_F12, KF_F21, KF_F22, KF_B1, KF_B2, KF_E1, KF_E2, KF_Q11, KF_Q12, KF_Q22, KF_R,
+ KF_BETA, KF_KSP, KF_TH0, KF_FS, KF_TLH, KF_J, KF_SA, KF_SV) = range(18, 38)
+N_P = 38
+# --- gain map constants (gm) ---------------------------------------------------------------
+G_E1R, G_DE1R, G_ES, G_DS, G_ELAST, G_DLAST, G_ND, G_ITOP, G_JTOP = range(9)
+# --- state (st) ------------------------------------------------------------------------------
+(ST_U, ST_EST, ST_VEL, ST_K1, ST_K2, ST_INT, ST_ZPREV, ST_DZ, ST_FRESH,
+ ST_X1, ST_X2, ST_P11, ST_P12, ST_P22) = range(14)
+N_ST = 18
+assert (ST_OFF, ST_ANGLE, ST_V, ST_YPRIOR) == (14, 15, 16, 17)
+# --- ECU constants (ec) ----------------------------------------------------------------------
+(E_CLOSED, E_LOW, E_HIGH, E_RPV, E_FULL, E_MIN, E_MAX, E_N, E_T, E_DERIVS, E_BSPLINE,
+ E_DUTY_PCT, E_ANGLE_LO, E_ANGLE_HI,
+ # the safety monitor's healthy-sensor part (ecu/safety.py, calibration [safety])
+ E_SAFETY, E_TPS_LO_V, E_TPS_HI_V, E_CORR, E_TRACK_ERR, E_SUPPLY_MIN, E_APP1_LO_V, E_APP1_HI_V,
+ E_APP2_LO_V, E_APP2_HI_V, E_APP_CORR, E_C_P0122, E_C_P0123, E_C_P0222, E_C_P0223, E_C_P2135,
+ E_C_P2101) = range(31)
+N_E = 31
+# --- safety monitor state (ss) and the branches the compiled path does not take (flags) --------
+(SS_HAVE_Z, SS_Z, SS_P0122, SS_P0123, SS_P0222, SS_P0223, SS_P2135, SS_P2101, SS_LIMP,
+ SS_FLAGS, SS_LIMP_STEPS) = range(11)
+N_SS = 11
+#: Flags: the scalar ECU would take a branch of its safety monitor that the compiled path does
+#: not implement (a TPS range or correlation DTC qualifying, a pedal fault, a supply too low to
+#: drive); a run with a flag must be rerun on the scalar path (bench.fastpath does).
+FLAG_TPS_RANGE, FLAG_TPS_CORRELATION, FLAG_PEDAL, FLAG_SUPPLY = 1, 2, 4, 8
+
+_APP1_SPAN_V = APP1_HIGH_V - APP1_LOW_V
+#: math.degrees(x) is x * (180 / pi) in CPython; the same constant here
+RAD_TO_DEG = 180.0 / math.pi
+
+
+class CompiledController(NamedTuple):
+    """Everything :func:`ctl_step` needs for one controller and calibration."""
+
+    name: str
+    kind: int
+    p: np.ndarray          # law constants (N_P,)
+    gm: np.ndarray         # gain map constants (9,)
+    k1: np.ndarray         # gain map grids, row-major as GainMap stores them
+    k2: np.ndarray
+    kp: np.ndarray         # KLF constants (N_KLF_CONSTANTS,)
+    centres: np.ndarray    # KLF cell centres (rad)
+    n_cells: int           # KLF window N (1 when unused)
+    n_taps: int            # KLF kernel taps L (1 when unused)
+
+
+def _gain_map(gmap: GainMap) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    gm = np.zeros(9)
+    gm[G_E1R], gm[G_DE1R] = gmap.e1_range, gmap.de1_range
+    gm[G_ES], gm[G_DS] = gmap._e_scale, gmap._d_scale
+    gm[G_ELAST], gm[G_DLAST] = gmap._e_last, gmap._d_last
+    gm[G_ND], gm[G_ITOP], gm[G_JTOP] = gmap._n_d, gmap._i_top, gmap._j_top
+    return gm, np.array(gmap._k1), np.array(gmap._k2)
+
+
+def compile_controller(name: str, cal: Calibration, dt: float) -> CompiledController:
+    """Build the scalar controller ``name`` from ``cal`` and copy its constants."""
+    c = make(name, cal, dt)
+    kind = KINDS.index(name)
+    p = np.zeros(N_P)
+    p[P_DUTY_LIMIT], p[P_DT] = c.duty_limit, c.dt
+    gm, k1, k2 = np.zeros(9), np.zeros(4), np.zeros(4)
+    kp, centres, n_cells, n_taps = np.zeros(N_KLF_CONSTANTS), np.zeros(1), 1, 1
+    if kind in (PID, FPID):
+        p[P_KP], p[P_KI], p[P_KD], p[P_A] = c.kp, c.ki, c.kd, c._a
+    if kind == FPID:
+        p[F_VPN], p[F_KSP], p[F_TLH], p[F_FS], p[F_TH0] = c.volts_per_Nm, c.ksp, c.TLH, c.Fs, c.theta0
+        p[F_DB], p[F_FB], p[F_FG] = c.detent_band, c.friction_band, c.friction_gain
+        gm, k1, k2 = _gain_map(c.schedule.__self__)
+    if kind >= BC:
+        law = c.law
+        p[L_INVB], p[L_SPRING], p[L_ALPHA], p[L_TH0] = law.inv_b, law.spring, law.alpha, law.theta0
+        p[L_SOFF], p[L_FRIC], p[L_DET] = law.spring_offset, law.friction, law.detent
+        p[L_DESIRED], p[L_FB], p[L_DB] = float(law.use_desired), law.friction_band, law.detent_band
+        p[P_A] = c.diff.a
+    if kind == BC:
+        p[L_K1], p[L_K2] = c.k1, c.k2
+    if kind >= STBC:
+        gm, k1, k2 = _gain_map(c.gains.__self__)
+    if kind == KFSTBC:
+        kf = c.kf
+        p[KF_F11], p[KF_F12], p[KF_F21], p[KF_F22] = kf._f11, kf._f12, kf._f21, kf._f22
+        p[KF_B1], p[KF_B2], p[KF_E1], p[KF_E2] = kf._b1, kf._b2, kf._e1, kf._e2
+        p[KF_Q11], p[KF_Q12], p[KF_Q22], p[KF_R] = kf._q11, kf._q12, kf._q22, kf.R
+        p[KF_BETA] = float(kf.use_beta)
+        m = kf.model
+        p[KF_KSP], p[KF_TH0], p[KF_FS], p[KF_TLH], p[KF_J] = m.ksp, m.theta0, m.Fs, m.TLH, m.J
+        p[KF_SA], p[KF_SV] = math.radians(kf.config.P0_angle_deg), kf.config.P0_velocity
+    if kind == SBCKLF:
+        kp, centres = klf_constants(c.klf)
+        n_cells, n_taps = c.klf.chain.N, c.klf.chain.L
+    return CompiledController(name, kind, p, gm, k1, k2, kp, centres, n_cells, n_taps)
+
+
+def ecu_constants(cal: Calibration, dt: float) -> np.ndarray:
+    """Sensing, target and actuator constants of the calibration, read off the ECU's objects."""
+    sensing = section(cal, "sensing")
+    tps = TpsDecoder(sensing)
+    target = PedalTarget(sensing, dt)
+    ec = np.zeros(N_E)
+    ec[E_CLOSED], ec[E_LOW], ec[E_HIGH], ec[E_RPV] = tps._closed, tps._low, tps._high, tps._rad_per_V
+    ec[E_FULL], ec[E_MIN], ec[E_MAX] = target._full, target._min, target._max
+    ec[E_N], ec[E_T] = target._n, target._T
+    ec[E_DERIVS], ec[E_BSPLINE] = float(target._derivs), float(target.mode == "bspline")
+    ec[E_DUTY_PCT] = 100.0 * float(section(cal, "actuator")["duty_limit"])
+    ec[E_ANGLE_LO], ec[E_ANGLE_HI] = -20.0, 143.83          # ETC_ECU_STATUS angle range (DBC)
+    _safety_constants(cal, ec)
+    return ec
+
+
+def _safety_constants(cal: Calibration, ec: np.ndarray) -> None:
+    """The [safety] limits and debounce counts the healthy-sensor path needs (SafetyConfig's)."""
+    try:
+        from ecu.safety import SafetyConfig
+    except ImportError:                       # an ECU without a safety monitor
+        ec[E_SAFETY] = 0.0
+        return
+    cfg = SafetyConfig.from_calibration(cal.get("safety", {}))
+    confirm = {c.code: c.confirm_count for c in cfg.dtc_configs()}
+    ec[E_SAFETY] = 1.0
+    ec[E_TPS_LO_V], ec[E_TPS_HI_V] = cfg.tps_fault_low_V, cfg.tps_fault_high_V
+    ec[E_CORR] = math.radians(cfg.tps_correlation_deg)
+    ec[E_TRACK_ERR] = math.radians(cfg.tracking_error_deg)
+    ec[E_SUPPLY_MIN] = cfg.supply_min_control_V
+    ec[E_APP1_LO_V], ec[E_APP1_HI_V] = cfg.app1_fault_low_V, cfg.app1_fault_high_V
+    ec[E_APP2_LO_V], ec[E_APP2_HI_V] = cfg.app2_fault_low_V, cfg.app2_fault_high_V
+    ec[E_APP_CORR] = cfg.app_correlation
+    for idx, code in ((E_C_P0122, "P0122"), (E_C_P0123, "P0123"), (E_C_P0222, "P0222"),
+                      (E_C_P0223, "P0223"), (E_C_P2135, "P2135"), (E_C_P2101, "P2101")):
+        ec[idx] = confirm[code]
+
+
+def new_state() -> np.ndarray:
+    return np.zeros(N_ST)
+
+
+def pedal_flags(ec: np.ndarray, app1: np.ndarray, app2: np.ndarray) -> int:
+    """FLAG_PEDAL if any pedal sample would trip a pedal check of the safety monitor (range
+    P2122-P2128, correlation P2138): the compiled target assumes APP1 is used throughout."""
+    if ec[E_SAFETY] == 0.0:
+        return 0
+    p1 = (app1 - APP1_LOW_V) / _APP1_SPAN_V
+    p2 = (app2 - APP2_LOW_V) / (APP2_HIGH_V - APP2_LOW_V)
+    bad = ((app1 < ec[E_APP1_LO_V]) | (app1 > ec[E_APP1_HI_V]) | (app2 < ec[E_APP2_LO_V])
+           | (app2 > ec[E_APP2_HI_V]) | (np.abs(p1 - p2) > ec[E_APP_CORR]))
+    return FLAG_PEDAL if bool(bad.any()) else 0
+
+
+# ============================================================================================
+@njit(cache=False)
+def tps_angle(ec, v1, v2):
+    """TpsDecoder.angle: the mean of the two track angles (rad)."""
+    return ec[E_CLOSED] + ((v1 - ec[E_LOW]) + (ec[E_HIGH] - v2)) * 0.5 * ec[E_RPV]
+
+
+@njit(cache=False)
+def target_series(ec, app1, n_ticks, pedal_every, r, dr, ddr):
+    """PedalTarget over a run: pedal sample m (APP1 volts ``app1[m]``) arrives before the
+    control step of tick m * pedal_every; fills r, r', r'' (rad, rad/s, rad/s^2) per tick."""
+    p = np.zeros(4)
+    since = 0
+    n = ec[E_N]
+    T = ec[E_T]
+    target = ec[E_MIN]
+    for k in range(n_ticks):
+        if k % pedal_every == 0:
+            position = (app1[k // pedal_every] - APP1_LOW_V) / _APP1_SPAN_V   # app_positions()[0]
+            angle = min(ec[E_MAX], max(ec[E_MIN], position * ec[E_FULL]))
+            if k == 0:
+                p[:] = angle
+                target = angle
+            elif ec[E_BSPLINE] == 0.0:
+                p[2], p[3] = target, angle
+            else:
+                p[0], p[1], p[2], p[3] = p[1], p[2], p[3], angle
+            since = 0
+        since += 1
+        if since > n:
+            s, moving = 1.0, False
+        else:
+            s, moving = since / n, True
+        if ec[E_BSPLINE] == 0.0:
+            a, b = p[2], p[3]
+            target = a + (b - a) * s
+            d1, d2 = (b - a) / T, 0.0
+        else:
+            p0, p1, p2, p3 = p[0], p[1], p[2], p[3]
+            u = 1.0 - s
+            s2 = s * s
+            s3 = s2 * s
+            target = (u * u * u * p0 + (3 * s3 - 6 * s2 + 4) * p1
+                      + (-3 * s3 + 3 * s2 + 3 * s + 1) * p2 + s3 * p3) / 6.0
+            d1 = (-3 * u * u * p0 + (9 * s2 - 12 * s) * p1 + (-9 * s2 + 6 * s + 3) * p2
+                  + 3 * s2 * p3) / (6.0 * T)
+            d2 = (u * p0 + (3 * s - 2) * p1 + (1 - 3 * s) * p2 + s * p3) / (T * T)
+        r[k] = target
+        if moving and ec[E_DERIVS] != 0.0:
+            dr[k], ddr[k] = d1, d2
+        else:
+            dr[k], ddr[k] = 0.0, 0.0
+
+
+@njit(cache=False)
+def _sgn(x):
+    """float(x > 0) - float(x < 0): the sign with sgn(0) = 0."""
+    return (1.0 if x > 0.0 else 0.0) - (1.0 if x < 0.0 else 0.0)
+
+
+@njit(cache=False)
+def sat(x, band):
+    """ecu.controllers.backstepping.sat: sat(x / band), the sign function for band 0."""
+    if band > 0.0:
+        y = x / band
+        return 1.0 if y > 1.0 else -1.0 if y < -1.0 else y
+    return _sgn(x)
+
+
+@njit(cache=False)
+def gain_lookup(gm, t1, t2, e1, de1):
+    """GainMap.lookup: bilinear (k1, k2) at (e1, de1), clamped at the grid edges."""
+    x = (e1 + gm[G_E1R]) * gm[G_ES]
+    if x <= 0.0:
+        i, fx = 0, 0.0
+    elif x >= gm[G_ELAST]:
+        i, fx = int(gm[G_ITOP]), 1.0
+    else:
+        i = int(x)
+        fx = x - i
+    y = (de1 + gm[G_DE1R]) * gm[G_DS]
+    if y <= 0.0:
+        j, fy = 0, 0.0
+    elif y >= gm[G_DLAST]:
+        j, fy = int(gm[G_JTOP]), 1.0
+    else:
+        j = int(y)
+        fy = y - j
+    n = int(gm[G_ND])
+    k = i * n + j
+    a, b, c, d = t1[k], t1[k + 1], t1[k + n], t1[k + n + 1]
+    lo = a + (b - a) * fy
+    k1 = lo + (c + (d - c) * fy - lo) * fx
+    a, b, c, d = t2[k], t2[k + 1], t2[k + n], t2[k + n + 1]
+    lo = a + (b - a) * fy
+    k2 = lo + (c + (d - c) * fy - lo) * fx
+    return k1, k2
+
+
+@njit(cache=False)
+def law_voltage(p, k1, k2, x1, x2, r, dr, ddr):
+    """BacksteppingLaw.voltage: u of Eq. 24 with the friction and detent boundary layers."""
+    e1 = x1 - r
+    v = (dr - k1 * e1) if p[L_DESIRED] != 0.0 else x2
+    beta = (p[L_SOFF] - p[L_FRIC] * sat(v, p[L_FB]) - p[L_DET] * sat(x1 - p[L_TH0], p[L_DB]))
+    k12 = k1 * k2
+    return p[L_INVB] * ((p[L_SPRING] - 1.0 - k12) * x1 + (p[L_ALPHA] - k1 - k2) * x2 - beta
+                        + (1.0 + k12) * r + (k1 + k2) * dr + ddr)
+
+
+@njit(cache=False)
+def kf_step(p, st, z, u_volts):
+    """StandardKalmanFilter.step(z, u): predict with the applied voltage (and beta), update."""
+    x1, x2 = st[ST_X1], st[ST_X2]
+    if p[KF_BETA] != 0.0:                     # NominalModel.beta(x1, x2), Eq. 9
+        s2 = _sgn(x2)
+        s1 = (1.0 if x1 > p[KF_TH0] else 0.0) - (1.0 if x1 < p[KF_TH0] else 0.0)
+        w = (p[KF_KSP] * p[KF_TH0] - p[KF_FS] * s2 - p[KF_TLH] * s1) / p[KF_J]
+    else:
+        w = 0.0
+    f11, f12, f21, f22 = p[KF_F11], p[KF_F12], p[KF_F21], p[KF_F22]
+    x1n = f11 * x1 + f12 * x2 + p[KF_B1] * u_volts + p[KF_E1] * w
+    x2n = f21 * x1 + f22 * x2 + p[KF_B2] * u_volts + p[KF_E2] * w
+    p11, p12, p22 = st[ST_P11], st[ST_P12], st[ST_P22]
+    a11 = f11 * p11 + f12 * p12
+    a12 = f11 * p12 + f12 * p22
+    a21 = f21 * p11 + f22 * p12
+    a22 = f21 * p12 + f22 * p22
+    p11 = a11 * f11 + a12 * f12 + p[KF_Q11]
+    p12 = a11 * f21 + a12 * f22 + p[KF_Q12]
+    p22 = a21 * f21 + a22 * f22 + p[KF_Q22]
+    R = p[KF_R]
+    y = z - x1n
+    S = p11 + R
+    g1 = p11 / S
+    g2 = p12 / S
+    x1n += g1 * y
+    x2n += g2 * y
+    m = 1.0 - g1
+    t11 = m * p11
+    t12 = m * p12
+    t21 = p12 - g2 * p11
+    t22 = p22 - g2 * p12
+    st[ST_P11] = t11 * m + R * g1 * g1
+    st[ST_P12] = -t11 * g2 + t12 + R * g1 * g2
+    st[ST_P22] = -t21 * g2 + t22 + R * g2 * g2
+    st[ST_X1], st[ST_X2] = x1n, x2n
+    return x1n, x2n
+
+
+@njit(cache=False)
+def ctl_reset(kind, p, kp, centres, st, x, P, angle):
+    """Controller.reset(angle) of each law (and its filter's reset)."""
+    st[ST_EST] = angle
+    st[ST_VEL] = 0.0
+    st[ST_U] = 0.0
+    st[ST_INT] = 0.0
+    st[ST_FRESH] = 1.0                        # PID: z_prev is None
+    st[ST_DZ] = 0.0
+    st[ST_ZPREV] = angle                      # _RawDifferentiator.reset
+    if kind == KFSTBC:
+        st[ST_X1], st[ST_X2] = angle, 0.0
+        sa, sv = p[KF_SA], p[KF_SV]
+        st[ST_P11], st[ST_P12], st[ST_P22] = sa * sa, 0.0, sv * sv
+    elif kind == SBCKLF:
+        klf_reset(kp, centres, st, x, P, angle)
+
+
+@njit(cache=False)
+def _pid_derivative(p, st, z):
+    if st[ST_FRESH] != 0.0:
+        st[ST_ZPREV] = z
+        st[ST_FRESH] = 0.0
+    st[ST_DZ] += (1.0 - p[P_A]) * ((z - st[ST_ZPREV]) / p[P_DT] - st[ST_DZ])
+    st[ST_ZPREV] = z
+    return st[ST_DZ]
+
+
+@njit(cache=False, inline='always')
+def ctl_step(kind, p, gm, t1, t2, kp, centres, st, x, P, T, xp, vec, kern, z, r, dr, ddr,
+             supply_V):
+    """Controller.step: the law's _step, then |u| <= duty_limit * supply_V. Returns u (V)."""
+    u_max = p[P_DUTY_LIMIT] * supply_V
+    if kind == PID or kind == FPID:
+        dz = _pid_derivative(p, st, z)
+        st[ST_EST], st[ST_VEL] = z, dz
+        e = r - z
+        if kind == PID:
+            ki = p[P_KI]
+            u = p[P_KP] * e + st[ST_INT] - p[P_KD] * dz
+        else:
+            kp_pct, kid_pct = gain_lookup(gm, t1, t2, e, dr - dz)
+            ki = p[P_KI] * kid_pct * 0.01
+            x2d = dr + p[F_FG] * e                # FuzzyPidFfController.feedforward
+            ff = p[F_VPN] * (p[F_KSP] * (r - p[F_TH0]) + p[F_TLH] * sat(r - p[F_TH0], p[F_DB])
+                             + p[F_FS] * sat(x2d, p[F_FB]))
+            u = (ff + p[P_KP] * kp_pct * 0.01 * e + st[ST_INT] - p[P_KD] * kid_pct * 0.01 * dz)
+        # conditional integration
+        if -u_max < u < u_max or (u >= u_max) != (e > 0.0):
+            st[ST_INT] += ki * e * p[P_DT]
+    else:
+        if kind == BC or kind == STBC:        # _RawDifferentiator
+            st[ST_DZ] += (1.0 - p[P_A]) * ((z - st[ST_ZPREV]) / p[P_DT] - st[ST_DZ])
+            st[ST_ZPREV] = z
+            x1, x2 = z, st[ST_DZ]
+        elif kind == KFSTBC:
+            x1, x2 = kf_step(p, st, z, st[ST_U])
+        else:
+            x1, x2 = klf_step(kp, centres, st, x, P, T, xp, vec, kern, z)
+        st[ST_EST], st[ST_VEL] = x1, x2
+        if kind == BC:
+            k1, k2 = p[L_K1], p[L_K2]
+        else:
+            k1, k2 = gain_lookup(gm, t1, t2, x1 - r, x2 - dr)
+        st[ST_K1], st[ST_K2] = k1, k2
+        u = law_voltage(p, k1, k2, x1, x2, r, dr, ddr)
+    if u > u_max:
+        u = u_max
+    elif u < -u_max:
+        u = -u_max
+    st[ST_U] = u
+    return u
+
+
+@njit(cache=False)
+def quantise(value, scale, offset):
+    """A DBC signal through cantools: raw = round((v - offset) / scale), v' = raw scale + offset."""
+    return np.rint((value - offset) / scale) * scale + offset
+
+
+@njit(cache=False)
+def _report(ss, idx, failed, confirm):
+    """A DTC's test result (ecu.dtc debounce): the run of consecutive failed checks; True when
+    it reaches the confirm count (the DTC qualifies, its reaction latches for the cycle)."""
+    if failed:
+        ss[idx] = ss[idx] + 1.0 if ss[idx] > 0.0 else 1.0
+        return ss[idx] >= confirm
+    ss[idx] = 0.0
+    return False
+
+
+@njit(cache=False, inline='always')
+def ecu_step(ec, ss, kind, p, gm, t1, t2, kp, centres, st, x, P, T, xp, vec, kern, v1, v2,
+             r, dr, ddr, supply_V):
+    """EcuCore._control_step for one TPS frame (TPS1, TPS2 volts as decoded), with the safety
+    monitor's healthy-sensor part: per-sample track selection by the fault bands (both tracks:
+    their mean; one: its angle; none: no measurement, limp-home for the step), the controller
+    reset on the first measurement, P2101 (tracking error, latching limp-home) and the supply
+    floor. Returns (MotorEnable, DutyCycle_pct and EstimatedAngle_deg as decoded); branches it
+    does not implement set ss[SS_FLAGS]."""
+    z = 0.0
+    have = True
+    if ec[E_SAFETY] != 0.0:
+        # SafetyMonitor.tps_frame: range checks (P0122/3, P0222/3), correlation (P2135)
+        lo, hi = ec[E_TPS_LO_V], ec[E_TPS_HI_V]
+        low1, high1, low2, high2 = v1 < lo, v1 > hi, v2 < lo, v2 > hi
+        if (_report(ss, SS_P0122, low1, ec[E_C_P0122]) | _report(ss, SS_P0123, high1, ec[E_C_P0123])
+                | _report(ss, SS_P0222, low2, ec[E_C_P0222]) | _report(ss, SS_P0223, high2, ec[E_C_P0223])):
+            ss[SS_FLAGS] = float(int(ss[SS_FLAGS]) | FLAG_TPS_RANGE)
+        a1 = ec[E_CLOSED] + (v1 - ec[E_LOW]) * ec[E_RPV]        # TpsDecoder.angles
+        a2 = ec[E_CLOSED] + (ec[E_HIGH] - v2) * ec[E_RPV]
+        in1 = not (low1 or high1)
+        in2 = not (low2 or high2)
+        if in1 and in2:
+            if _report(ss, SS_P2135, abs(a1 - a2) > ec[E_CORR], ec[E_C_P2135]):
+                ss[SS_FLAGS] = float(int(ss[SS_FLAGS]) | FLAG_TPS_CORRELATION)
+            z = tps_angle(ec, v1, v2)
+        elif in1:
+            z = a1
+        elif in2:
+            z = a2
+        else:
+            have = False
+        if supply_V < ec[E_SUPPLY_MIN]:
+            ss[SS_FLAGS] = float(int(ss[SS_FLAGS]) | FLAG_SUPPLY)
+        run = have and ss[SS_LIMP] == 0.0                       # SafetyMonitor.step
+    else:
+        z = tps_angle(ec, v1, v2)
+        run = supply_V > 1.0
+    if have:
+        if ss[SS_HAVE_Z] == 0.0:
+            ctl_reset(kind, p, kp, centres, st, x, P, z)
+            ss[SS_HAVE_Z] = 1.0
+        ss[SS_Z] = z
+    duty = 0.0
+    if run:
+        u = ctl_step(kind, p, gm, t1, t2, kp, centres, st, x, P, T, xp, vec, kern, ss[SS_Z], r, dr,
+                     ddr, supply_V)
+        duty = 100.0 * u / supply_V
+        if duty != duty:                      # not a number: never drive on it
+            run, duty = False, 0.0
+        else:
+            lim = ec[E_DUTY_PCT]
+            duty = max(-lim, min(lim, duty))
+    if ec[E_SAFETY] != 0.0:
+        if run and have:                      # SafetyMonitor.after_step: P2101
+            if _report(ss, SS_P2101, abs(z - r) > ec[E_TRACK_ERR], ec[E_C_P2101]):
+                ss[SS_LIMP] = 1.0
+        if not run:
+            ss[SS_LIMP_STEPS] += 1.0
+    if run:
+        est = st[ST_EST]
+    else:
+        est = ss[SS_Z] if ss[SS_HAVE_Z] != 0.0 else 0.0
+    if not math.isfinite(est):
+        est = 0.0
+    est_deg = min(ec[E_ANGLE_HI], max(ec[E_ANGLE_LO], est * RAD_TO_DEG))
+    return run, quantise(duty, 0.01, 0.0), quantise(est_deg, 0.01, -20.0)

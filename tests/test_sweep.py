@@ -1,0 +1,248 @@
+"""Robustness sweeps (bench/sweep.py): the compiled fast path against the node code, sampling,
+executors (local pool, Dask LocalCluster, killed workers), outputs, the bus.
+
+Tolerance of the fast-path comparison. The compiled plant and the compiled PID, fuzzy PID, bc,
+stbc and kf-stbc do the scalar code's IEEE operations in the scalar code's order (no
+fast-math), so their runs are equal bit for bit: every decoded TRUTH angle, duty and target.
+The compiled KLF (sbcklf) sums its matrix products in another order than BLAS does, about
+1e-16 relative per step; the estimate reaches the plant only through the duty, quantised to
+0.01 % by the DutyCycle_pct signal, and a difference of ~1e-12 % changes a rounded duty with a
+probability of ~1e-10 per step (~1e-5 per 30 s run). So equality is expected there too, and a
+flip, should one ever happen, moves the scores by about one quantum of the TRUTH angle
+(0.002 deg); the scores are compared to ``SCORE_TOL_KLF``, every other run exactly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+
+from bench import fastpath, sweep, sweep_report
+from bench.inprocess import simulate
+from bench.metrics import score
+from bench.variants import VariantSpace, draw
+from plant import scenarios
+
+CONTROLLERS = ("pid", "fuzzy-pid-ff", "bc", "stbc", "kf-stbc", "sbcklf")
+SCORE_TOL_KLF = 5e-3      # deg; see the module docstring (expected: 0)
+
+
+def _short(name: str, seconds: float):
+    return dataclasses.replace(scenarios.get(name), duration_s=seconds)
+
+
+def _compare(controller, scenario, seed, noise, level, plant_set, ecu_set=None):
+    a, _ = simulate(controller, scenario, seed=seed, noise=noise, noise_rms_deg=level,
+                    plant_set=plant_set, ecu_set=ecu_set)
+    b, _ = fastpath.simulate_fast(controller, scenario, seed=seed, noise=noise, noise_rms_deg=level,
+                                  plant_set=plant_set, ecu_set=ecu_set)
+    sa, sb = score(a), score(b)
+    np.testing.assert_array_equal(a.target_deg, b.target_deg)
+    if controller != "sbcklf":
+        np.testing.assert_array_equal(a.true_deg, b.true_deg)
+        np.testing.assert_array_equal(a.duty_pct, b.duty_pct)
+        tol = 0.0
+    else:
+        tol = SCORE_TOL_KLF
+    for key in ("rms_deg", "max_deg", "sseb_deg", "teb_deg"):
+        x, y = getattr(sa, key), getattr(sb, key)
+        assert (math.isnan(x) and math.isnan(y)) or abs(x - y) <= tol, (controller, key, x, y)
+    return a, b
+
+
+def _json(records):
+    """Records as JSON has them (NaN -> None), so lists compare with ==."""
+    return json.loads(json.dumps(sweep.sanitize(records)))
+
+
+@pytest.fixture(scope="module", autouse=True)
+def compiled():
+    fastpath.warm_up()
+
+
+@pytest.mark.parametrize("sample, test", [(0, "test1"), (1, "test2")])
+def test_fast_path_equals_node_code_on_sweep_samples(sample, test):
+    v = draw(11, sample)
+    for c in CONTROLLERS:
+        _compare(c, _short(test, 1.6), v.seed, v.noise, v.noise_level_deg, v.plant)
+
+
+def test_fast_path_equals_node_code_in_the_safety_branches():
+    # a plant too weak to follow: P2101 latches limp-home (motor off) for the backstepping laws
+    weak = {"Ra": 2.2, "kt": 0.013, "kb": 0.02, "supply_V": 9.0, "Fs": 0.34}
+    for c in ("pid", "bc", "sbcklf"):
+        a, _ = _compare(c, _short("test1", 2.4), 13, "gaussian", 0.5, weak)
+        if c == "bc":
+            assert (a.state == 3).sum() > 100          # the branch was taken
+    # heavy impulsive noise at 10 deg: samples beyond the TPS fault bands (no measurement)
+    a, b = _compare("stbc", _short("test1", 1.2), 10, "impulsive", 3.0, {})
+    assert 0 < (a.state == 3).sum() < 50
+    # a 30 deg step at 9 V: the duty saturates at the H-bridge limit
+    a, _ = _compare("kf-stbc", _short("step", 0.8), 2, "uniform", 0.7, {"supply_V": 9.0})
+    assert np.max(np.abs(a.duty_pct)) == 95.0
+    # the KLF with one random-walk stage (accel_psd 100) as well as several (the calibration's)
+    _compare("sbcklf", _short("test2", 1.5), 3, "bimodal", 1.0, {"backlash_deg": 0.5},
+             {"klf.accel_psd": "100"})
+
+
+def test_quick_score_is_bench_metrics_score():
+    from ecu import calibration
+
+    v = draw(2, 4)
+    for test in ("test1", "test2"):
+        sc = _short(test, 4.0)
+        inp = fastpath.prepare(sc, v.params(), v.seed, v.noise, v.noise_level_deg, calibration.load(),
+                               builtin=True)
+        for c in ("pid", "sbcklf"):
+            run = fastpath.run_controller(fastpath.compiled_controller(c), inp)
+            q = fastpath.quick_score(inp.t, run.true_deg, inp.target_deg, inp.steady)
+            s = score(fastpath.simulate_fast(c, sc, v.seed, v.noise, v.noise_level_deg, v.plant)[0])
+            assert q == pytest.approx((s.rms_deg, s.max_deg, s.sseb_deg, s.teb_deg), abs=0, rel=0,
+                                      nan_ok=True)
+
+
+def test_unimplemented_safety_branch_falls_back_to_the_scalar_path(tmp_path):
+    # below supply_min_control_V the ECU never drives the motor: flagged, rerun on the scalar path
+    space = VariantSpace(supply_V=(4.0, 5.0), noise_models=("gaussian",))
+    with pytest.raises(fastpath.UnsupportedRun):
+        fastpath.simulate_fast("pid", _short("step", 0.6), plant_set={"supply_V": 4.5})
+    rec = sweep.run_task(sweep.SweepTask(3, (0,), ("pid",), ("step",), space, 0.6))[0]
+    assert rec["path"] == "scalar"
+    v = draw(3, 0, space)
+    s = score(simulate("pid", _short("step", 0.6), v.seed, v.noise, v.noise_level_deg, v.plant)[0])
+    assert (rec["rms_deg"], rec["max_deg"]) == (s.rms_deg, s.max_deg)
+
+
+def test_sample_i_depends_on_seed_and_i_only():
+    a = [draw(5, i) for i in range(6)]
+    assert [draw(5, i) for i in (3, 1, 5)] == [a[3], a[1], a[5]]
+    assert draw(6, 3) != a[3] and len({v.seed for v in a}) == 6
+    for v in a:
+        v.params()                                      # a valid throttle body
+        for k in ("kt", "kb", "Ra", "ksp", "TLH", "Fs", "J", "B"):
+            assert 0.4 < v.plant[k] / getattr(v.params().__class__(), k) < 1.7
+        assert 9.0 <= v.plant["supply_V"] <= 16.0 and 0.5 <= v.noise_level_deg <= 1.5
+    small = sweep.make_tasks(3, 5, ["pid"], ["test1"], 1)
+    large = sweep.make_tasks(7, 5, ["pid"], ["test1"], 3)
+    assert [i for t in small for i in t.indices] == [0, 1, 2]
+    assert [i for t in large for i in t.indices] == list(range(7))
+
+
+def test_local_pool_records_independent_of_n_jobs_and_batch():
+    kw = dict(controllers=["pid", "sbcklf"], tests=["test1"], duration_s=1.5)
+    one = _json(sweep.run_sweep(sweep.make_tasks(3, 9, batch=1, **kw), jobs=1, progress=False))
+    two = _json(sweep.run_sweep(sweep.make_tasks(5, 9, batch=2, **kw), jobs=2, progress=False))
+    assert one == [r for r in two if r["sample"] < 3] and len(two) == 10
+    assert one == _json(sorted(sweep.run_task(sweep.make_tasks(3, 9, batch=3, **kw)[0]), key=sweep.order_key))
+
+
+def test_local_pool_retries_a_killed_worker(tmp_path):
+    kw = dict(controllers=["pid"], tests=["test1"], duration_s=1.0)
+    flag = tmp_path / "crashed"
+    ref = _json(sweep.run_sweep(sweep.make_tasks(4, 2, batch=1, **kw), jobs=2, progress=False))
+    got = _json(sweep.run_sweep(sweep.make_tasks(4, 2, batch=1, crash_once=str(flag), **kw), jobs=2,
+                                progress=False))
+    assert flag.exists() and got == ref
+
+
+def test_dask_local_cluster_gives_the_local_records_and_survives_a_killed_worker(tmp_path):
+    distributed = pytest.importorskip("dask.distributed")
+    kw = dict(controllers=["pid", "sbcklf"], tests=["test1", "test2"], duration_s=1.2)
+    local = _json(sweep.run_sweep(sweep.make_tasks(6, 4, batch=2, **kw), jobs=2, progress=False))
+    flag = tmp_path / "crashed"
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster:
+        got = _json(sweep.run_sweep(sweep.make_tasks(6, 4, batch=2, **kw), dask=cluster.scheduler_address,
+                                    progress=False))
+        assert got == local
+        again = _json(sweep.run_sweep(sweep.make_tasks(6, 4, batch=3, crash_once=str(flag), **kw),
+                                      dask=cluster.scheduler_address, retries=2, progress=False))
+    assert flag.exists() and again == local
+
+
+def test_summary_quantiles_match_numpy():
+    rng = np.random.default_rng(0)
+    x = rng.lognormal(size=501)
+    med, p95, worst = sweep_report.summary(list(x) + [None, float("nan")])
+    assert (med, p95, worst) == (np.median(x), np.percentile(x, 95), np.max(x))
+    assert sweep_report.summary(range(1, 101)) == (50.5, 95.05, 100.0)
+    assert all(math.isnan(v) for v in sweep_report.summary([None, float("nan")]))
+    recs = [{"sample": i, "controller": "pid", "test": "test1", "rms_deg": float(i), "max_deg": 2.0 * i,
+             "sseb_deg": math.nan, "J_deg": 1.5 * i, "meets_paper_sbcklf": i < 25, "limp_home": i > 98}
+            for i in range(1, 101)]
+    table = sweep_report.table(recs, 100, 0)
+    assert "pid           | 50.500 95.050 100.000 | 101.000 190.100 200.000 |      -      -      - |   24%     2" in table
+
+
+def test_cli_writes_records_table_plots_and_a_worst_command_that_reproduces(tmp_path):
+    from bench.cli import main
+
+    out = tmp_path / "sw"
+    rc = main(["sweep", "--n", "3", "--seed", "21", "--controllers", "pid,sbcklf", "--tests", "test1",
+               "--duration", "1.6", "--jobs", "1", "--out", str(out), "--json", str(tmp_path / "r.json"),
+               "--no-progress"])
+    assert rc == 0
+    records = json.loads((tmp_path / "r.json").read_text())
+    assert len(records) == 6
+    for key in ("sample", "controller", "test", "rms_deg", "max_deg", "sseb_deg", "limp_home", "kt", "kb", "Ra", "ksp",
+                "TLH", "Fs", "J", "B", "supply_V", "backlash_deg", "temperature_C", "noise",
+                "noise_level_deg", "seed"):
+        assert all(key in r for r in records), key
+    assert {r["sample"] for r in records} == {0, 1, 2}
+    assert (out / "box-test1.png").stat().st_size > 1000 and (out / "table.txt").exists()
+    worst = json.loads((out / "worst.json").read_text())
+    assert [w["controller"] for w in worst] == ["sbcklf", "pid"]
+    assert (out / "worst.sh").read_text().count("etc-bench run --controller") == 2
+    for w in worst:
+        args = sweep_report.parse_command(w["command"])
+        rec = max((r for r in records if r["controller"] == w["controller"]), key=lambda r: r["J_deg"])
+        assert args["seed"] == rec["seed"] and args["noise_rms_deg"] == rec["noise_level_deg"]
+        log, _ = simulate(args["controller"], _short(args["scenario"], args["duration_s"]), seed=args["seed"],
+                          noise=args["noise"], noise_rms_deg=args["noise_rms_deg"], plant_set=args["plant_set"])
+        s = score(log)
+        assert abs(s.rms_deg - w["rms_deg"]) <= SCORE_TOL_KLF and abs(s.max_deg - w["max_deg"]) <= SCORE_TOL_KLF
+
+
+@pytest.mark.slow
+def test_over_bus_scores_equal_the_sweep(tmp_path):
+    from bench import sweep_checks
+
+    space = VariantSpace()
+    records = sweep.run_task(sweep.SweepTask(8, (0,), ("pid", "sbcklf"), ("test1",), space, 1.2))
+    assert sweep_checks.over_bus(records, 8, space, 1, ["pid", "sbcklf"], ["test1"], 1.2, {}, tmp_path, jobs=2)
+    rows = json.loads((tmp_path / "over-bus.json").read_text())
+    assert len(rows) == 2 and all(r["max_abs_diff_deg"] == 0.0 for r in rows)
+
+
+def test_cache_fingerprint_covers_every_kernel_source():
+    import inspect
+
+    src = inspect.getsource(fastpath._fingerprint)
+    assert all(name in src for name in ("pfast", "efast", "fast_klf", "transfer"))
+    assert len(fastpath._fingerprint()) == 64 and os.path.exists(fastpath.__file__)
+
+
+def test_tune_for_a_sweep_quantile_writes_a_calibration_the_ecu_loads(tmp_path, capsys):
+    from bench.cli import main
+    from bench.tune import sweep_objective
+    from ecu import calibration
+
+    out = tmp_path / "tuned.toml"
+    rc = main(["tune", "--controllers", "pid", "--budget", "6", "--jobs", "1", "--sweep", "3",
+               "--quantile", "p95", "--sweep-seed", "7", "--sweep-scenario", "step", "--out", str(out)])
+    assert rc == 0
+    text = out.read_text()
+    assert "the p95 of J = RMS + 0.25 MAX over 3 sweep variants (seed 7, scenario 'step'" in text
+    cal = calibration.load(out)
+    printed = capsys.readouterr().out
+    start, best = (float(x) for x in printed.split("pid: J ")[1].split(" deg")[0].split(" -> "))
+    assert best <= start
+    values = {k: float(cal["pid"][k.split(".")[1]]) for k in ("pid.kp", "pid.ki", "pid.kd",
+                                                               "pid.derivative_filter_hz")}
+    assert sweep_objective("pid", values, n=3, quantile="p95", seed=7, scenario="step") == \
+        pytest.approx(best, rel=1e-3)
