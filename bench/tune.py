@@ -3,21 +3,29 @@ comparison controllers were tuned "through intensive testing"; here, with the sa
 
 Procedure, identical for all six:
 
-* scenario: ``tune`` (plant/scenarios.py), neither test 1 nor test 2;
+* scenarios: ``tune`` (plant/scenarios.py), neither test 1 nor test 2, and ``step``;
 * noise: the default (bimodal, 1 deg RMS), seeds 101 and 102 (the benchmark runs seed 0);
-* objective: J = RMS + 0.25 MAX of the tracking error in degrees (scoring window as in
-  bench/metrics.py), averaged over the two seeds;
-* search space: four parameters per controller (:data:`SPACES`), each with bounds and searched
-  in log scale (k1 >= 20 is Remark 4's floor, b = min(2 k1, ...) >= 40; the PID gains' bounds
-  were widened after a first run in which kp and ki ended on them);
-* optimiser: scipy's bounded Nelder-Mead from the calibration's current values, with the same
-  budget of objective evaluations for every controller (default 80);
-* runs: in one process without a bus (bench.inprocess: the same ECU and plant code, the same
-  frames), so the search is fast; the bus runs are identical to in-process runs.
+* objective, in degrees::
 
-For the self-tuning controllers the fuzzy output sets are scaled as a whole: the searched k1
-and k2 are the PM peaks, PS and PB sit at 0.95 and 1.05 of them (the paper's Remark 4 ranges
-[45, 50] and [65, 70] have this width around 47.5 and 67.5).
+      J = mean over the seeds of (RMS + 0.25 MAX) on 'tune'
+          + 0.25 * max(0, response / limit - 1) on 'step'
+
+  (scoring as in bench/metrics.py; response is the lag at 90 % of the 20 -> 50 deg step,
+  limit the time-optimal one, bench.experiment.response_limits): accuracy on tracking plus a
+  quarter of a degree for every time-optimal response time the step takes beyond the
+  time-optimal, since a throttle must also follow a driver's tip-in;
+* search space (:data:`SPACES`), bounded and searched in log scale: four parameters for the
+  fixed-gain laws (pid, bc), six for the self-tuning ones, whose fuzzy output sets are searched
+  by their PS peak and their PB/PS ratio (PM the geometric mean): a ratio near 1 is the paper's
+  Remark 4 design (k1 in [45, 50], k2 in [65, 70], fixed in effect), a large one lets the gains
+  rise with the error as section 3.2 intends. k1 >= 20 is Remark 4's floor (b = min(2 k1, ...)
+  >= 40);
+* optimiser: scipy's bounded Nelder-Mead from the calibration's current values, restarted from
+  the best point whenever it converges, until the same budget of objective evaluations is spent
+  for every controller (default 400);
+* runs: on the compiled fast path (bench.fastpath, the node code's maths, equal to
+  bench.inprocess and so to the bus runs), falling back to bench.inprocess where a run leaves
+  the fast path's scope.
 
 The result is a calibration file that ``ecu --calibration FILE`` loads.
 
@@ -49,36 +57,49 @@ from ecu import calibration
 from plant import scenarios
 
 TUNE_SEEDS = (101, 102)
-FUZZY_WIDTH = 0.05
+STEP_WEIGHT = 0.25      # deg per time-optimal response time beyond the time-optimal
 
-#: Per controller: (calibration key, lower bound, upper bound). Keys ending in ``@k1``/``@k2``
-#: are the PM peaks of the fuzzy output sets.
+#: Per controller: (key, lower bound, upper bound). ``SECTION.KEY`` is a calibration value;
+#: ``SECTION@k1`` / ``SECTION@k2`` the PS peak of a fuzzy output and ``SECTION@k1/ratio`` its PB/PS
+#: ratio; ``SECTION@kp_pct/ratio`` the PB/PS ratio of a fuzzy PID schedule around 100 %.
 SPACES: dict[str, list[tuple[str, float, float]]] = {
     "pid": [("pid.kp", 5.0, 3000.0), ("pid.ki", 10.0, 100000.0), ("pid.kd", 0.01, 3.0),
             ("pid.derivative_filter_hz", 5.0, 200.0)],
     "fuzzy-pid-ff": [("fuzzy-pid-ff.kp", 5.0, 3000.0), ("fuzzy-pid-ff.ki", 10.0, 100000.0),
-                     ("fuzzy-pid-ff.kd", 0.01, 3.0), ("fuzzy-pid-ff.derivative_filter_hz", 5.0, 200.0)],
-    "bc": [("bc.k1", 20.0, 200.0), ("bc.k2", 20.0, 300.0), ("bc.velocity_filter_hz", 5.0, 100.0),
-           ("bc.friction_band_rad_s", 0.01, 2.0)],
-    "stbc": [("stbc@k1", 20.0, 200.0), ("stbc@k2", 22.0, 300.0), ("stbc.velocity_filter_hz", 5.0, 100.0),
-             ("stbc.friction_band_rad_s", 0.01, 2.0)],
-    "kf-stbc": [("kf-stbc@k1", 20.0, 200.0), ("kf-stbc@k2", 22.0, 300.0), ("kf.accel_psd", 1.0, 1e4),
-                ("kf-stbc.friction_band_rad_s", 0.01, 2.0)],
-    "sbcklf": [("sbcklf@k1", 20.0, 200.0), ("sbcklf@k2", 22.0, 300.0), ("klf.accel_psd", 1.0, 1e4),
-               ("sbcklf.friction_band_rad_s", 0.01, 2.0)],
+                     ("fuzzy-pid-ff.kd", 0.01, 3.0), ("fuzzy-pid-ff.derivative_filter_hz", 5.0, 200.0),
+                     ("fuzzy-pid-ff@kp_pct/ratio", 1.05, 20.0), ("fuzzy-pid-ff@kid_pct/ratio", 1.05, 20.0)],
+    "bc": [("bc.k1", 20.0, 300.0), ("bc.k2", 20.0, 500.0), ("bc.velocity_filter_hz", 5.0, 200.0),
+           ("bc.friction_band_rad_s", 0.005, 2.0)],
+    "stbc": [("stbc@k1", 20.0, 300.0), ("stbc@k1/ratio", 1.05, 20.0), ("stbc@k2", 21.0, 500.0),
+             ("stbc@k2/ratio", 1.05, 20.0), ("stbc.velocity_filter_hz", 5.0, 200.0),
+             ("stbc.friction_band_rad_s", 0.005, 2.0)],
+    "kf-stbc": [("kf-stbc@k1", 20.0, 300.0), ("kf-stbc@k1/ratio", 1.05, 20.0), ("kf-stbc@k2", 21.0, 500.0),
+                ("kf-stbc@k2/ratio", 1.05, 20.0), ("kf.accel_psd", 1.0, 1e5),
+                ("kf-stbc.friction_band_rad_s", 0.005, 2.0)],
+    "sbcklf": [("sbcklf@k1", 20.0, 300.0), ("sbcklf@k1/ratio", 1.05, 20.0), ("sbcklf@k2", 21.0, 500.0),
+               ("sbcklf@k2/ratio", 1.05, 20.0), ("klf.accel_psd", 1.0, 1e5),
+               ("sbcklf.friction_band_rad_s", 0.005, 2.0)],
 }
+
+
+def _fmt(peaks) -> str:
+    return ",".join(f"{p:.6g}" for p in peaks)
 
 
 def overrides(values: dict[str, float]) -> dict[str, str]:
     """Calibration overrides (``SECTION.KEY`` -> text) for a point of a search space."""
     out = {}
     for key, v in values.items():
-        if "@" in key:
-            sec, which = key.split("@")
-            peaks = [v * (1 - FUZZY_WIDTH), v, v * (1 + FUZZY_WIDTH)]
-            out[f"{sec}.fuzzy_{which}_peaks"] = ",".join(f"{p:.6g}" for p in peaks)
-        else:
+        if "@" not in key:
             out[key] = f"{v:.6g}"
+            continue
+        sec, what = key.split("@")
+        if what.endswith("_pct/ratio"):             # a fuzzy PID schedule: PS, 100 %, PB
+            root = math.sqrt(v)
+            out[f"{sec}.fuzzy_{what.removesuffix('/ratio')}"] = _fmt((100.0 / root, 100.0, 100.0 * root))
+        elif not what.endswith("/ratio"):            # a fuzzy gain: PS and PB/PS
+            ratio = values.get(f"{key}/ratio", 1.0 / 0.95 * 1.05)
+            out[f"{sec}.fuzzy_{what}_peaks"] = _fmt((v, v * math.sqrt(ratio), v * ratio))
     return out
 
 
@@ -86,8 +107,15 @@ def current_values(controller: str, cal: calibration.Calibration) -> dict[str, f
     values = {}
     for key, lo, hi in SPACES[controller]:
         if "@" in key:
-            sec, which = key.split("@")
-            v = float(cal[sec][f"fuzzy_{which}_peaks"][1])
+            sec, what = key.split("@")
+            if what.endswith("_pct/ratio"):
+                peaks = cal[sec][f"fuzzy_{what.removesuffix('/ratio')}"]
+                v = float(peaks[2]) / float(peaks[0])
+            elif what.endswith("/ratio"):
+                peaks = cal[sec][f"fuzzy_{what.removesuffix('/ratio')}_peaks"]
+                v = float(peaks[2]) / float(peaks[0])
+            else:
+                v = float(cal[sec][f"fuzzy_{what}_peaks"][0])
         else:
             sec, name = key.split(".")
             v = float(cal[sec][name])
@@ -95,19 +123,36 @@ def current_values(controller: str, cal: calibration.Calibration) -> dict[str, f
     return values
 
 
+def _run(controller: str, scenario, seed: int, ecu_set: dict):
+    from bench.fastpath import UnsupportedRun, simulate_fast
+
+    try:
+        return simulate_fast(controller, scenario, seed=seed, ecu_set=ecu_set)[0]
+    except UnsupportedRun:
+        return simulate(controller, scenario, seed=seed, ecu_set=ecu_set)[0]
+
+
 def objective(controller: str, values: dict[str, float], seeds=TUNE_SEEDS) -> float:
-    """J = RMS + 0.25 MAX (deg) on the tuning scenario, averaged over the seeds."""
-    scenario = scenarios.get("tune")
-    js = []
-    for seed in seeds:
-        try:
-            run, _ = simulate(controller, scenario, seed=seed, ecu_set=overrides(values))
-        except ValueError:
-            return 1e3                      # an invalid point of the space (e.g. k2 too small)
-        s = score(run)
-        j = s.rms_deg + 0.25 * s.max_deg
-        js.append(j if math.isfinite(j) else 1e3)
-    return float(np.mean(js))
+    """J of the module docstring (deg): tracking on 'tune' plus the step's excess response time."""
+    from bench.experiment import response_limits
+    from plant.params import ThrottleParams
+
+    ecu_set = overrides(values)
+    try:
+        calibration.load(overrides=ecu_set)
+        js = []
+        for seed in seeds:
+            s = score(_run(controller, scenarios.get("tune"), seed, ecu_set))
+            j = s.rms_deg + 0.25 * s.max_deg
+            js.append(j if math.isfinite(j) else 1e3)
+        step = score(_run(controller, scenarios.get("step"), seeds[0], ecu_set))
+    except ValueError:
+        return 1e3                      # an invalid point of the space
+    limits = response_limits(step, ThrottleParams())
+    if not limits or not math.isfinite(step.response_s):
+        return 1e3
+    ratio = step.response_s / max(float(np.median(limits)), 1e-3)
+    return float(np.mean(js)) + STEP_WEIGHT * max(0.0, ratio - 1.0)
 
 
 QUANTILES = ("median", "p95")
@@ -143,7 +188,7 @@ class TuneResult:
     wall_s: float
 
 
-def tune(controller: str, budget: int = 80, cal: calibration.Calibration | None = None,
+def tune(controller: str, budget: int = 400, cal: calibration.Calibration | None = None,
          evaluate: Callable[[str, dict], float] | None = None) -> TuneResult:
     """Tune ``controller``; ``evaluate(controller, values)`` replaces :func:`objective` if given."""
     cal = cal or calibration.load()
@@ -165,15 +210,31 @@ def tune(controller: str, budget: int = 80, cal: calibration.Calibration | None 
         return cache[key]
 
     start_j = f(x0)
-    # initial simplex: each parameter 30 % up (down where that leaves the bounds)
-    simplex = [x0]
-    for i in range(len(x0)):
-        x = x0.copy()
-        x[i] = x[i] + math.log(1.3) if x[i] + math.log(1.3) <= hi[i] else x[i] - math.log(1.3)
-        simplex.append(x)
-    res = minimize(f, x0, method="Nelder-Mead", bounds=list(zip(lo, hi)),
-                   options={"maxfev": budget - 1, "initial_simplex": np.array(simplex),
-                            "xatol": 1e-3, "fatol": 1e-4})
+
+    def simplex_at(x0: np.ndarray, step: float) -> np.ndarray:
+        """Each parameter a factor ``step`` up (down where that leaves the bounds)."""
+        points = [x0]
+        for i in range(len(x0)):
+            x = x0.copy()
+            x[i] = x[i] + math.log(step) if x[i] + math.log(step) <= hi[i] else x[i] - math.log(step)
+            points.append(x)
+        return np.array(points)
+
+    # Nelder-Mead, restarted from the best point with a fresh simplex (factor 1.3, then wider
+    # and narrower in turn) whenever it converges, until the budget is spent: every controller
+    # uses its whole budget
+    steps = (1.3, 2.0, 1.1)
+    restart = 0
+    while len(cache) < budget:
+        best_x = np.array(min(cache, key=cache.get))
+        left = budget - len(cache)
+        evals_before = len(cache)
+        minimize(f, best_x, method="Nelder-Mead", bounds=list(zip(lo, hi)),
+                 options={"maxfev": left, "initial_simplex": simplex_at(best_x, steps[restart % 3]),
+                          "xatol": 1e-3, "fatol": 1e-4})
+        restart += 1
+        if len(cache) == evals_before:      # nothing new to evaluate (all points cached)
+            break
     best_x = min(cache, key=cache.get)
     best = dict(zip(keys, np.exp(np.array(best_x))))
     return TuneResult(controller, start, start_j, best, cache[best_x], len(cache),
@@ -197,7 +258,8 @@ def run(controllers: list[str], budget: int, out: str, jobs: int, sweep: dict | 
         what = (f"the {sweep['quantile']} of J = RMS + 0.25 MAX over {sweep['n']} sweep variants "
                 f"(seed {sweep['seed']}, scenario '{sweep['scenario']}', fast path)")
     else:
-        what = f"scenario 'tune', seeds {TUNE_SEEDS}, J = RMS + 0.25 MAX"
+        what = (f"scenarios 'tune' and 'step', seeds {TUNE_SEEDS}, "
+                f"J = RMS + 0.25 MAX + {STEP_WEIGHT} (step response / time-optimal - 1)")
     print(f"tuning {', '.join(controllers)}: {what}, bounded Nelder-Mead, {budget} evaluations each")
     with ProcessPoolExecutor(max_workers=max(1, jobs)) as pool:
         results = list(pool.map(_tune_one, [(c, budget, cal) + ((evaluate,) if evaluate else ())
@@ -219,7 +281,7 @@ def run(controllers: list[str], budget: int, out: str, jobs: int, sweep: dict | 
                   + "\n".join(lines) + "\n\n")
     else:
         header = ("# ETC ECU calibration written by `etc-bench tune` (bench/tune.py): scenario 'tune', "
-                  f"seeds {TUNE_SEEDS},\n# J = RMS + 0.25 MAX, bounded Nelder-Mead, {budget} evaluations per controller.\n"
+                  f"seeds {TUNE_SEEDS},\n# J = RMS + 0.25 MAX on tune + {STEP_WEIGHT} (step response / time-optimal - 1), bounded Nelder-Mead, {budget} evaluations per controller.\n"
                   + "\n".join(lines) + "\n\n")
     Path(out).write_text(header + calibration.dump(cal))
     print(f"calibration written to {out} (use: ecu --calibration {out})")
@@ -231,7 +293,7 @@ def add_parser(sub) -> None:
 
     p = sub.add_parser("tune", help="tune controllers with the one fair procedure; writes a calibration file")
     p.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated (default: all six)")
-    p.add_argument("--budget", type=int, default=80, help="objective evaluations per controller (default 80)")
+    p.add_argument("--budget", type=int, default=400, help="objective evaluations per controller (default 400)")
     p.add_argument("--jobs", type=int, default=2, help="controllers tuned in parallel (default 2)")
     p.add_argument("--out", default="tuned-calibration.toml", metavar="FILE")
     p.add_argument("--sweep", type=int, default=0, metavar="N",

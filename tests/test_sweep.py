@@ -74,9 +74,11 @@ def test_fast_path_equals_node_code_on_sweep_samples(sample, test):
 
 def test_fast_path_equals_node_code_in_the_safety_branches():
     # a plant too weak to follow: P2101 latches limp-home (motor off) for the backstepping laws
+    # (bc with soft gains, so the branch is taken whatever the shipped calibration)
     weak = {"Ra": 2.2, "kt": 0.013, "kb": 0.02, "supply_V": 9.0, "Fs": 0.34}
+    soft_bc = {"bc.k1": "20", "bc.k2": "125"}
     for c in ("pid", "bc", "sbcklf"):
-        a, _ = _compare(c, _short("test1", 2.4), 13, "gaussian", 0.5, weak)
+        a, _ = _compare(c, _short("test1", 2.4), 13, "gaussian", 0.5, weak, soft_bc if c == "bc" else None)
         if c == "bc":
             assert (a.state == 3).sum() > 100          # the branch was taken
     # heavy impulsive noise at 10 deg: samples beyond the TPS fault bands (no measurement)
