@@ -222,6 +222,17 @@ class CellChain:
         self.var_cells = (self.diffusion / self.cell_width) ** 2
         self.n_fold = max(1, math.ceil(self.var_cells / _STAGE_VAR_MAX - 1e-12))
         self.L = 2 * self.n_fold + 2          # taps: shift [1-f, f] convolved with the walk
+        # the n-fold walk [a, 1-2a, a]^n in closed form: tap m (0..2n) is
+        # sum_p M[m, p] a^p (1-2a)^(n-p), M[m, p] = sum over k of the multinomial
+        # n! / (i! j! k!) with i + k = p (a-steps down and up), j = n - p, m = j + 2k
+        n = self.n_fold
+        M = np.zeros((2 * n + 1, n + 1))
+        for p in range(n + 1):
+            for k in range(p + 1):
+                i, j = p - k, n - p
+                M[j + 2 * k, p] += math.factorial(n) // (math.factorial(i) * math.factorial(j) * math.factorial(k))
+        self._walk_M = M
+        self._powers = np.arange(n + 1)
         self.kernel_buf = np.zeros(self.L)
         N, L = self.N, self.L
         # shifts s in [-smax, smax]: beyond +-(N + L - 2) every tap sends all mass to one edge
@@ -264,11 +275,12 @@ class CellChain:
             k[2] = g * a + f * c
             k[3] = f * a
         else:
-            stage = np.array([a, 1.0 - 2.0 * a, a])
-            walk = stage
-            for _ in range(n - 1):
-                walk = np.convolve(walk, stage)
-            k[:] = np.convolve(walk, [g, f])
+            c = 1.0 - 2.0 * a
+            walk = self._walk_M @ np.array([a ** p * c ** (n - p) for p in range(n + 1)])
+            # convolved with the shift [g, f]
+            k[:-1] = g * walk
+            k[-1] = 0.0
+            k[1:] += f * walk
         return s - n
 
     def window_offset(self, mean_cells: float) -> int:
