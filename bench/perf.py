@@ -10,7 +10,9 @@ timed per step with ``time.perf_counter_ns``:
   and decode, sensing, target, controller step, status and command signals), the share of the
   1 ms period the ECU spends per step before the bus.
 
-Reported as median and 99th percentile over all steps after the first 100 (warm-up).
+Reported as median and 99th percentile over all steps after the first 100 (warm-up) of every
+round; the controllers are measured in interleaved rounds (see :func:`run`), and the lowest
+round median is printed beside the pooled one.
 """
 
 from __future__ import annotations
@@ -31,8 +33,10 @@ from plant.params import ThrottleParams
 from plant.scenarios import get as get_scenario
 
 
-def measure(controller: str, seconds: float = 12.0, seed: int = 0, codec: Codec | None = None) -> dict:
-    """Median and p99 step costs (microseconds) of ``controller`` over ``seconds`` of test 1."""
+def measure(controller: str, seconds: float = 12.0, seed: int = 0, codec: Codec | None = None,
+            keep_samples: bool = False) -> dict:
+    """Median and p99 step costs (microseconds) of ``controller`` over ``seconds`` of test 1
+    (with ``keep_samples`` also the per-step costs, as ``_step_us`` and ``_frame_us``)."""
     codec = codec or Codec(dbc.load())
     cal = calibration.load()
     dt = float(cal["actuator"]["control_period_s"])
@@ -87,23 +91,43 @@ def measure(controller: str, seconds: float = 12.0, seed: int = 0, codec: Codec 
     s = step_ns[100:]
     s = s[~np.isnan(s)] / 1e3
     f = frame_ns[100:] / 1e3
-    return {"step_us_median": float(np.median(s)), "step_us_p99": float(np.percentile(s, 99)),
-            "frame_us_median": float(np.median(f)), "frame_us_p99": float(np.percentile(f, 99)),
-            "steps": int(len(s))}
+    r = {"step_us_median": float(np.median(s)), "step_us_p99": float(np.percentile(s, 99)),
+         "frame_us_median": float(np.median(f)), "frame_us_p99": float(np.percentile(f, 99)),
+         "steps": int(len(s))}
+    if keep_samples:
+        r["_step_us"], r["_frame_us"] = s, f
+    return r
 
 
-def run(controllers: list[str], seconds: float, json_path: str | None) -> dict:
+def run(controllers: list[str], seconds: float, json_path: str | None, rounds: int = 3) -> dict:
+    """Measure every controller ``rounds`` times, interleaved (a, b, .., a, b, ..), and pool the
+    steps: a burst of load from elsewhere on the host then spreads over all controllers instead
+    of landing on one. Medians and p99 are of the pooled steps; ``round_medians`` shows the
+    spread between rounds and ``step_us_best_round`` the lowest of them (timeit's convention: on
+    a shared host the least disturbed round is closest to the machine's own speed)."""
     codec = Codec(dbc.load())
+    per_round: dict[str, list[dict]] = {name: [] for name in controllers}
+    print(f"cost of one control step, {seconds:g} s of test 1 closed loop per controller and round, "
+          f"{rounds} interleaved round(s) ({int(seconds * 1000) * rounds} steps), microseconds")
+    for _ in range(rounds):
+        for name in controllers:
+            per_round[name].append(measure(name, seconds, codec=codec, keep_samples=True))
+    print(f"{'controller':<14} {'step median':>11} {'step p99':>9} {'frame median':>12} {'frame p99':>9}"
+          f" {'best round':>10}  round medians")
     results = {}
-    print(f"cost of one control step, {seconds:g} s of test 1 closed loop per controller "
-          f"({int(seconds * 1000)} steps), microseconds")
-    print(f"{'controller':<14} {'step median':>11} {'step p99':>9} {'frame median':>12} {'frame p99':>9}")
     for name in controllers:
-        r = measure(name, seconds, codec=codec)
+        rs = per_round[name]
+        s = np.concatenate([r.pop("_step_us") for r in rs])
+        f = np.concatenate([r.pop("_frame_us") for r in rs])
+        r = {"step_us_median": float(np.median(s)), "step_us_p99": float(np.percentile(s, 99)),
+             "frame_us_median": float(np.median(f)), "frame_us_p99": float(np.percentile(f, 99)),
+             "steps": int(len(s)), "round_step_us_median": [round(x["step_us_median"], 2) for x in rs],
+             "step_us_best_round": min(x["step_us_median"] for x in rs)}
         results[name] = r
+        spread = " ".join(f"{x:.1f}" for x in r["round_step_us_median"])
         print(f"{name:<14} {r['step_us_median']:>11.1f} {r['step_us_p99']:>9.1f} "
-              f"{r['frame_us_median']:>12.1f} {r['frame_us_p99']:>9.1f}")
-    out = {"controllers": results, "seconds": seconds, "unit": "us"}
+              f"{r['frame_us_median']:>12.1f} {r['frame_us_p99']:>9.1f} {r['step_us_best_round']:>10.1f}  {spread}")
+    out = {"controllers": results, "seconds": seconds, "rounds": rounds, "unit": "us"}
     if json_path:
         Path(json_path).write_text(json.dumps(out, indent=2) + "\n")
     return out
@@ -113,6 +137,8 @@ def add_parser(sub) -> None:
     p = sub.add_parser("perf", help="cost of one control step per controller (median and p99, microseconds)")
     p.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated (default: all six)")
     p.add_argument("--seconds", type=float, default=12.0, help="closed-loop seconds per controller (default 12)")
+    p.add_argument("--rounds", type=int, default=3,
+                   help="interleaved rounds, steps pooled (default 3)")
     p.add_argument("--json", default=None, metavar="FILE", help="also write the figures as JSON")
     p.set_defaults(func=_cmd)
 
@@ -126,5 +152,7 @@ def _cmd(args) -> int:
         raise UsageError(f"unknown controller(s) {', '.join(unknown)} (choose from {', '.join(CONTROLLERS)})")
     if args.seconds * 1000 < 10_000:
         raise UsageError("--seconds must give at least 10,000 steps (10 s)")
-    run(names, args.seconds, args.json)
+    if args.rounds < 1:
+        raise UsageError("--rounds must be at least 1")
+    run(names, args.seconds, args.json, args.rounds)
     return 0

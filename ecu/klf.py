@@ -99,6 +99,19 @@ Velocity (the backstepping law's x2)
     suffices and the interpolation never exceeds the diffusion: 0.25 deg.
     Velocity error on the throttle trajectory: 1.09 rad/s RMS (raw difference 24.8).
 
+Calibration (ecu/calibration.toml [klf]): the grid follows q
+    The defaults above are the filter's best in isolation. In the closed loop the one tuning
+    procedure (bench/tune.py) settles on q = 3373 (K1 = 0.368, K2 = 83.7 1/s): a faster tracker
+    that lets the backstepping law react within a few ms, at a matched diffusion of 0.463 deg per
+    step. The cell width then follows the same rule, [1.22, 2] x diffusion = [0.57, 0.93] deg,
+    and the calibration uses 0.75 deg with N = 12 (9 deg, about +-7 posterior standard
+    deviations). Measured at q = 3373 (a 1 Hz, 30 deg sine plus steps, 1 deg Gaussian noise,
+    20 s): 16 x 0.25 deg needs a 6-fold walk (14 taps), its 4 deg window holds up to 0.2 of the
+    mass in the edge cells (median 4e-3), 0.520 deg RMS, 19.2 us per step; 12 x 0.75 deg holds
+    at most 3e-3 (median 2e-9), 0.536 deg RMS, 13.4 us (8 / 10 cells: 0.36 / 0.07 edge mass).
+    Closed loop (bench.inprocess, seed 0) the two grids score the same within 0.03 deg: test 1
+    MAX 1.578 / 1.600, RMS 0.182 / 0.181 deg; test 2 MAX 0.770 / 0.746, RMS 0.205 / 0.204 deg.
+
 Accuracy, cost
     On trajectories sampled from the chain (plain walk, Gaussian noise) the KLF's MSE is 1.01
     to 1.02 times the exact filter's (``ecu.hmm``, the conditional mean) and 0.17 of the raw

@@ -1,0 +1,43 @@
+"""etc-bench perf: the JSON schema the issue names, interleaved rounds pooled, bad input refused."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+from bench import perf
+
+
+def test_perf_json_schema_and_pooling(tmp_path, monkeypatch):
+    # the pooled median is the median of all rounds' steps, not of one round: feed known samples
+    samples = iter([np.array([1.0, 2.0, 3.0]), np.array([10.0, 11.0, 12.0])])
+
+    def fake_measure(name, seconds, codec=None, keep_samples=False):
+        s = next(samples)
+        return {"step_us_median": float(np.median(s)), "step_us_p99": 0.0, "frame_us_median": 0.0,
+                "frame_us_p99": 0.0, "steps": len(s), "_step_us": s, "_frame_us": s + 100.0}
+
+    monkeypatch.setattr(perf, "measure", fake_measure)
+    out = perf.run(["pid"], 10.0, str(tmp_path / "p.json"), rounds=2)
+    r = json.loads((tmp_path / "p.json").read_text())["controllers"]["pid"]
+    assert r["step_us_median"] == 6.5                   # median of 1 2 3 10 11 12
+    assert r["step_us_best_round"] == 2.0
+    assert r["round_step_us_median"] == [2.0, 11.0]
+    assert r["frame_us_median"] == 106.5
+    assert r["steps"] == 6
+    assert out["controllers"]["pid"] == r
+
+
+def test_perf_real_run_measures_every_step(tmp_path):
+    r = perf.measure("pid", seconds=1.0, keep_samples=True)
+    assert r["steps"] == 900                             # 1000 steps, the first 100 are warm-up
+    assert len(r["_step_us"]) == 900 and np.all(r["_step_us"] > 0)
+    # the whole frame handling contains the controller step
+    assert r["frame_us_median"] > r["step_us_median"]
+
+
+def test_perf_refuses_too_few_steps():
+    p = subprocess.run([sys.executable, "-m", "bench", "perf", "--seconds", "2"], capture_output=True, text=True)
+    assert p.returncode != 0 and "Traceback" not in p.stderr
+    assert "10,000 steps" in p.stderr
