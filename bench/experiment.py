@@ -36,7 +36,7 @@ from plant.params import ThrottleParams
 
 TESTS = ("test1", "test2", "step")
 DEFAULT_TESTS = ("test1", "test2")
-INPROCESS_S = 2.0
+INPROCESS_S = 1.0
 
 
 def _speed_from_report(text: str) -> float:
@@ -147,15 +147,19 @@ def run_experiment(args) -> int:
                 failures.append(str(exc))
                 bar.write(f"etc-bench: error: {exc}")
             else:
+                # the run's figure is drawn now, while the other runs are still going (it fills
+                # the core the last runs leave idle)
+                plots.run_figure(rec, run, _run_figure_path(out, rec))
                 records.append(rec)
                 runs[(rec["controller"], rec["test"])] = run
                 bar.set_postfix_str(f"{spec.controller} {scenario_of[test]}: RMS {rec['rms_deg']:.3f} deg")
             bar.update()
     if args.mode == "lockstep":
+        # after the bus runs, one at a time: the in-process speed is measured on a quiet machine
         for rec in records:
             spec = next(s for s, t in specs if s.controller == rec["controller"] and scenario_of[t] == rec["test"])
-            rec["inprocess_speed_x"], rec["matches_inprocess"] = inprocess_check(spec, runs[(rec["controller"], rec["test"])],
-                                                                                plant_set)
+            rec["inprocess_speed_x"], rec["matches_inprocess"] = inprocess_check(
+                spec, runs[(rec["controller"], rec["test"])], plant_set)
             rec["bus_to_inprocess_speed"] = rec["speed_x"] / rec["inprocess_speed_x"]
     for table in (report.test1_table(records), report.test2_table(records), report.step_table(records)):
         if table:
@@ -180,15 +184,15 @@ def run_experiment(args) -> int:
     return 0
 
 
+def _run_figure_path(out: Path, rec: dict) -> Path:
+    return out / f"{rec['controller']}-{rec['test']}.png"
+
+
 def _figures(records, runs, out: Path, args) -> list[Path]:
     from ecu import calibration
     from plant.noise import make_noise
 
-    figs = []
-    for rec in records:
-        path = out / f"{rec['controller']}-{rec['test']}.png"
-        plots.run_figure(rec, runs[(rec["controller"], rec["test"])], path)
-        figs.append(path)
+    figs = [_run_figure_path(out, rec) for rec in report._sorted(records)]    # drawn as each run ended
     path = out / "fuzzy-surfaces.png"
     plots.fuzzy_surfaces(calibration.load(), path)
     figs.append(path)
