@@ -59,7 +59,8 @@ P_DUTY_LIMIT, P_DT, P_KP, P_KI, P_KD, P_A = range(6)                 # common, P
  L_K1, L_K2) = range(6, 18)                                           # backstepping law (Eq. 24)
 (KF_F11, KF_F12, KF_F21, KF_F22, KF_B1, KF_B2, KF_E1, KF_E2, KF_Q11, KF_Q12, KF_Q22, KF_R,
  KF_BETA, KF_KSP, KF_TH0, KF_FS, KF_TLH, KF_J, KF_SA, KF_SV) = range(18, 38)
-N_P = 38
+L_DTARGET = 38                                                        # detent side from the target
+N_P = 39
 # --- gain map constants (gm) ---------------------------------------------------------------
 G_E1R, G_DE1R, G_ES, G_DS, G_ELAST, G_DLAST, G_ND, G_ITOP, G_JTOP = range(9)
 # --- state (st) ------------------------------------------------------------------------------
@@ -132,6 +133,7 @@ def compile_controller(name: str, cal: Calibration, dt: float) -> CompiledContro
         p[L_INVB], p[L_SPRING], p[L_ALPHA], p[L_TH0] = law.inv_b, law.spring, law.alpha, law.theta0
         p[L_SOFF], p[L_FRIC], p[L_DET] = law.spring_offset, law.friction, law.detent
         p[L_DESIRED], p[L_FB], p[L_DB] = float(law.use_desired), law.friction_band, law.detent_band
+        p[L_DTARGET] = float(law.detent_from_target)
         p[P_A] = c.diff.a
     if kind == BC:
         p[L_K1], p[L_K2] = c.k1, c.k2
@@ -310,7 +312,8 @@ def law_voltage(p, k1, k2, x1, x2, r, dr, ddr):
     """BacksteppingLaw.voltage: u of Eq. 24 with the friction and detent boundary layers."""
     e1 = x1 - r
     v = (dr - k1 * e1) if p[L_DESIRED] != 0.0 else x2
-    beta = (p[L_SOFF] - p[L_FRIC] * sat(v, p[L_FB]) - p[L_DET] * sat(x1 - p[L_TH0], p[L_DB]))
+    side = (r if p[L_DTARGET] != 0.0 else x1) - p[L_TH0]
+    beta = (p[L_SOFF] - p[L_FRIC] * sat(v, p[L_FB]) - p[L_DET] * sat(side, p[L_DB]))
     k12 = k1 * k2
     return p[L_INVB] * ((p[L_SPRING] - 1.0 - k12) * x1 + (p[L_ALPHA] - k1 - k2) * x2 - beta
                         + (1.0 + k12) * r + (k1 + k2) * dr + ddr)

@@ -86,3 +86,26 @@ def test_discrete_law_on_the_hybrid_plant_decays_as_predicted():
     # sampling with the 1 ms hold: within 10% of the initial error at every step, and settled
     assert np.max(np.abs(err - predicted)) < 0.1 * abs(err[0])
     assert abs(err[-1]) < 0.01 * abs(err[0])
+
+
+@pytest.mark.parametrize("side", [+1.0, -1.0])
+def test_detent_side_from_the_target_pushes_the_valve_out_of_the_limp_home_well(side):
+    """At x1 = theta0 the printed sgn(x1 - theta0) compensates nothing; detent_sign = 'target'
+    compensates the full offset torque towards the target: u changes by Ra TLH / (n kt) volts
+    (Table 1: 1.15 * 0.396 / (20.68 * 0.0185) = 1.190 V), and not at all away from theta0."""
+    th0 = math.radians(12.0)
+    band = math.radians(0.5)
+    kw = dict(friction_sign="estimate", friction_band_rad_s=0.0, detent_band_rad=band)
+    est = BacksteppingLaw(M, detent_sign="estimate", **kw)
+    tgt = BacksteppingLaw(M, detent_sign="target", **kw)
+    r = th0 + side * math.radians(2.0)
+    du = tgt.voltage(47.5, 67.5, th0, 0.0, r, 0.0, 0.0) - est.voltage(47.5, 67.5, th0, 0.0, r, 0.0, 0.0)
+    assert du == pytest.approx(side * 1.15 * 0.396 / (20.68 * 0.0185), rel=1e-9)
+    assert 1.15 * 0.396 / (20.68 * 0.0185) == pytest.approx(1.190, abs=1e-3)
+    # both sides agree once the valve is out of the band on the target's side
+    x1 = th0 + side * math.radians(5.0)
+    r = th0 + side * math.radians(6.0)
+    assert tgt.voltage(47.5, 67.5, x1, 0.1, r, 0.0, 0.0) == pytest.approx(
+        est.voltage(47.5, 67.5, x1, 0.1, r, 0.0, 0.0), rel=1e-12)
+    with pytest.raises(ValueError, match="detent_sign"):
+        BacksteppingLaw(M, detent_sign="nope")

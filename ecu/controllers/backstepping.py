@@ -18,8 +18,9 @@ substituting it into Eq. 9 gives the error dynamics
 i.e. the matrix [[-k1, 1], [-1, -k2]] (the printed [[-k1, 1], [1, k2]] lost its signs), Hurwitz
 for k1, k2 > 0 (tests/test_backstepping.py checks this on the model).
 
-Two corrections for an implementation that sees x1 and x2 only through estimates, each a
-calibration choice (``friction_sign``, ``friction_band_rad_s``, ``detent_band_deg``):
+Three corrections for an implementation that sees x1 and x2 only through estimates, each a
+calibration choice (``friction_sign``, ``friction_band_rad_s``, ``detent_sign``,
+``detent_band_deg``):
 
 * beta contains Fs sgn(x2) and TLH sgn(x1 - theta0). With an estimated velocity, sgn(x2_hat)
   flips with the estimate's noise at rest and kicks u by 2 Fs Ra/(n kt) = 1.7 V; worse, at rest
@@ -30,9 +31,22 @@ calibration choice (``friction_sign``, ``friction_band_rad_s``, ``detent_band_de
   motion, as in Canudas de Wit's friction compensators), which breaks the valve free as soon as
   there is an error; ``"estimate"`` keeps the printed sgn(x2). Either sign passes through a
   boundary layer sat(v / friction_band_rad_s) (0 = the bare sign function).
-* sgn(x1 - theta0) likewise passes through sat((x1 - theta0) / detent_band).
+* sgn(x1 - theta0) likewise passes through a boundary layer, sat(. / detent_band).
+* The same argument holds for the limp-home detent: the offset torque TLH sgn(theta - theta0)
+  points towards theta0 from both sides, so theta0 is a V-shaped well. With the printed
+  sgn(x1 - theta0) the compensation is zero exactly where the valve sits in the well (x1 =
+  theta0, within the band and the estimate's noise), so a valve leaving the limp-home position
+  hangs there until the error terms alone exceed TLH: 50 ms and 1.6 deg on test 1's first ramp
+  with ``sbcklf``. ``detent_sign = "target"`` takes the side of theta0 from the target,
+  sat((theta_r - theta0) / detent_band), the detent feedforward fuzzy-pid-ff uses: the
+  compensation already points over the well when the target has left it. ``"estimate"`` keeps
+  the printed sgn(x1 - theta0). Measured (bench.inprocess, seed 0, test 1 MAX, estimate ->
+  target): sbcklf 1.600 -> 0.638 deg, bc 0.916 -> 0.824, stbc 0.882 -> 0.882, kf-stbc 0.370 ->
+  0.370 (its model-based filter had the valve over the well already); the tuning scenario
+  ('tune', seed 101) scores the same to 1e-3 deg either way, so the gains stand.
 
-Both are exact (the printed law) with bands of 0 and ``friction_sign = "estimate"``.
+All three are exact (the printed law) with bands of 0, ``friction_sign = "estimate"`` and
+``detent_sign = "estimate"``.
 
 Velocity: the law needs x2. ``bc`` and ``stbc`` (no filter) differentiate the raw measurement
 through a first-order low-pass (``velocity_filter_hz``); ``kf-stbc`` and ``sbcklf`` take x1 and
@@ -55,6 +69,7 @@ from ecu.klf import KalmanLikeFilter, KLFConfig
 from ecu.model import NominalModel
 
 FRICTION_SIGNS = ("desired", "estimate")
+DETENT_SIGNS = ("target", "estimate")
 
 
 def sat(x: float, band: float) -> float:
@@ -73,9 +88,12 @@ class BacksteppingLaw:
     """Eq. 24 on the nominal model, with the two documented corrections."""
 
     def __init__(self, model: NominalModel, friction_sign: str = "desired",
-                 friction_band_rad_s: float = 0.0, detent_band_rad: float = 0.0):
+                 friction_band_rad_s: float = 0.0, detent_band_rad: float = 0.0,
+                 detent_sign: str = "estimate"):
         if friction_sign not in FRICTION_SIGNS:
             raise ValueError(f"friction_sign must be one of {', '.join(FRICTION_SIGNS)}, got {friction_sign!r}")
+        if detent_sign not in DETENT_SIGNS:
+            raise ValueError(f"detent_sign must be one of {', '.join(DETENT_SIGNS)}, got {detent_sign!r}")
         if friction_band_rad_s < 0 or detent_band_rad < 0:
             raise ValueError("friction and detent bands must be >= 0")
         self.model = model
@@ -89,15 +107,18 @@ class BacksteppingLaw:
         self.use_desired = friction_sign == "desired"
         self.friction_band = friction_band_rad_s
         self.detent_band = detent_band_rad
+        self.detent_from_target = detent_sign == "target"
 
     def voltage(self, k1: float, k2: float, x1: float, x2: float,
                 r: float, dr: float, ddr: float) -> float:
         """u of Eq. 24 (volts, before saturation)."""
         e1 = x1 - r
         v = (dr - k1 * e1) if self.use_desired else x2          # x2d of Eq. 18, or x2
-        # beta(x1, x2) of Eq. 9 with the boundary layers
+        # beta(x1, x2) of Eq. 9 with the boundary layers; the detent's side of theta0 from the
+        # target or the estimate
+        side = (r if self.detent_from_target else x1) - self.theta0
         beta = (self.spring_offset - self.friction * sat(v, self.friction_band)
-                - self.detent * sat(x1 - self.theta0, self.detent_band))
+                - self.detent * sat(side, self.detent_band))
         k12 = k1 * k2
         return self.inv_b * ((self.spring - 1.0 - k12) * x1 + (self.alpha - k1 - k2) * x2 - beta
                              + (1.0 + k12) * r + (k1 + k2) * dr + ddr)
@@ -105,9 +126,9 @@ class BacksteppingLaw:
 
 def law_from(cal: Calibration, name: str) -> BacksteppingLaw:
     """The law with the corrections the calibration section ``name`` chooses."""
-    p = params(cal, name, ("friction_sign", "friction_band_rad_s", "detent_band_deg"))
+    p = params(cal, name, ("friction_sign", "friction_band_rad_s", "detent_sign", "detent_band_deg"))
     return BacksteppingLaw(nominal_model(cal), str(p["friction_sign"]), float(p["friction_band_rad_s"]),
-                           math.radians(float(p["detent_band_deg"])))
+                           math.radians(float(p["detent_band_deg"])), str(p["detent_sign"]))
 
 
 def fuzzy_config(sec: Mapping[str, Any]) -> FuzzyTunerConfig:
