@@ -7,6 +7,8 @@
     etc-bench busload                  # bus load of the DBC schedule
     etc-bench perf                     # cost of one control step per controller
     etc-bench tune                     # the fair tuning procedure
+    etc-bench sweep --n 500            # Monte Carlo over a production spread (local pool or --dask)
+    etc-bench periods run.log          # measured message periods and bus load of a capture
 """
 
 from __future__ import annotations
