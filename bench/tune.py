@@ -226,7 +226,8 @@ def tune(controller: str, budget: int = 400, cal: calibration.Calibration | None
     steps = (1.3, 2.0, 1.1)
     restart = 0
     while len(cache) < budget:
-        best_x = np.array(min(cache, key=cache.get))
+        # (the cache keys are rounded to 1e-9: clip, or a point on a bound may sit 1e-10 past it)
+        best_x = np.clip(np.array(min(cache, key=cache.get)), lo, hi)
         left = budget - len(cache)
         evals_before = len(cache)
         minimize(f, best_x, method="Nelder-Mead", bounds=list(zip(lo, hi)),

@@ -35,3 +35,29 @@ def test_every_space_key_names_a_calibration_value():
 def test_an_invalid_point_scores_the_penalty():
     # PS below Remark 4's floor of 20: the fuzzy config refuses it, the objective penalises it
     assert tune.objective("stbc", {"stbc@k1": 5.0, "stbc@k1/ratio": 2.0}) == 1e3
+
+
+def test_a_start_on_a_bound_tunes_without_leaving_the_box():
+    """A calibration value on (or past) a bound of the space: every evaluated point stays inside
+    the box, the optimiser gets no out-of-bounds start (no OptimizeWarning), the budget is spent,
+    and the minimum of a known bowl is found (its centre inside the box)."""
+    import warnings
+
+    cal = calibration.load(overrides={"pid.kp": "3000", "pid.kd": "5.0"})   # kp on, kd past its bound
+    seen = []
+    centre = {"pid.kp": 300.0, "pid.ki": 1000.0, "pid.kd": 0.1, "pid.derivative_filter_hz": 50.0}
+
+    def bowl(controller, values):
+        seen.append(values)
+        return sum(math.log(values[k] / centre[k]) ** 2 for k in centre)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        r = tune.tune("pid", budget=150, cal=cal, evaluate=bowl)
+    bounds = {k: (lo, hi) for k, lo, hi in tune.SPACES["pid"]}
+    for values in seen:
+        for k, v in values.items():
+            lo, hi = bounds[k]
+            assert lo * (1 - 1e-12) <= v <= hi * (1 + 1e-12), (k, v)
+    assert 145 <= r.evaluations <= 150          # the budget, less points the simplex revisits
+    assert r.best_j < 0.05
