@@ -110,7 +110,7 @@ def overview(records: list[dict], path: Path) -> None:
             theirs = [paper(c, test, key) for c in ctrls]
             ax.bar(x + (j - 0.5) * width, ours, width, color=color, label=f"{key[:3].upper()} ours")
             ax.plot(x + (j - 0.5) * width, theirs, "k_", markersize=18, mew=2,
-                    label=f"{key[:3].upper()} paper" if j == 0 else None)
+                    label="paper (on each bar)" if j == 0 else None)
         ax.set_xticks(x)
         ax.set_xticklabels(ctrls, rotation=20)
         ax.set_ylabel("tracking error (deg)")
