@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import socket
 import sys
@@ -173,6 +174,18 @@ def install_signal_handlers() -> None:
 
     signal.signal(signal.SIGTERM, handler)
     signal.signal(signal.SIGINT, handler)
+
+
+def set_rt_priority(prog: str, priority: int) -> None:
+    """Run this process under SCHED_FIFO at ``priority`` (1-99); a one-line warning where the
+    host refuses (no root or CAP_SYS_NICE), and the node runs at normal priority."""
+    if not 1 <= priority <= 99:
+        raise UsageError(f"--rt-priority must be in 1..99, got {priority}")
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, OSError) as exc:
+        print(f"{prog}: warning: cannot run at real-time priority {priority} "
+              f"({getattr(exc, 'strerror', None) or exc}); running at normal priority", file=sys.stderr)
 
 
 def fatal(prog: str, message: str, code: int = 1) -> None:

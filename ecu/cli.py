@@ -16,12 +16,12 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 import sys
 
 import dbc
 from dbc.bus import (BusError, Recorder, UsageError, add_bus_arguments, bus_config, describe,
-                     install_signal_handlers, log_channel, open_bus, parse_assignments, run_main)
+                     install_signal_handlers, log_channel, open_bus, parse_assignments, run_main,
+                     set_rt_priority)
 from ecu import calibration
 from ecu.controllers import CONTROLLERS, make
 from ecu.dtc import CDTC, PDTC, dtc_code
@@ -63,20 +63,10 @@ def main(argv: list[str] | None = None) -> int:
     return run_main(PROG, lambda: _run(args))
 
 
-def _set_rt_priority(priority: int) -> None:
-    if not 1 <= priority <= 99:
-        raise UsageError(f"--rt-priority must be in 1..99, got {priority}")
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (AttributeError, OSError) as exc:
-        print(f"{PROG}: warning: cannot run at real-time priority {priority} "
-              f"({getattr(exc, 'strerror', None) or exc}); running at normal priority", file=sys.stderr)
-
-
 def _run(args: argparse.Namespace) -> int:
     install_signal_handlers()
     if args.rt_priority is not None:
-        _set_rt_priority(args.rt_priority)
+        set_rt_priority(PROG, args.rt_priority)
     db = dbc.load(args.dbc)
     try:
         cal = calibration.load(args.calibration, parse_assignments(args.set, "--set"))

@@ -18,7 +18,8 @@ import sys
 
 import dbc
 from dbc.bus import (BusError, Recorder, UsageError, add_bus_arguments, bus_config, describe,
-                     install_signal_handlers, log_channel, open_bus, parse_assignments, run_main)
+                     install_signal_handlers, log_channel, open_bus, parse_assignments, run_main,
+                     set_rt_priority)
 from plant import scenarios
 from plant.node import FAULTS, MODES, PlantNode, PlantSim, parse_fault
 from plant.noise import NOISE_MODELS
@@ -55,6 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log", default=None, metavar="FILE",
                    help="record every frame on the bus, own transmissions included (.blf, .asc, .log)")
     p.add_argument("--dbc", default=None, metavar="FILE", help="bus database (default: the packaged etc.dbc)")
+    p.add_argument("--rt-priority", type=int, default=None, metavar="N",
+                   help="run under the SCHED_FIFO real-time policy at priority N (1-99; needs root or "
+                        "CAP_SYS_NICE): in realtime mode it keeps the 1 ms frame cycle on a loaded host")
     p.add_argument("-v", "--verbose", action="store_true", help="log at INFO")
     add_bus_arguments(p)
     return p
@@ -69,6 +73,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     install_signal_handlers()
+    if args.rt_priority is not None:
+        set_rt_priority(PROG, args.rt_priority)
     db = dbc.load(args.dbc)
     try:
         scenario = scenarios.get(args.scenario)
