@@ -60,7 +60,8 @@ P_DUTY_LIMIT, P_DT, P_KP, P_KI, P_KD, P_A = range(6)                 # common, P
 (KF_F11, KF_F12, KF_F21, KF_F22, KF_B1, KF_B2, KF_E1, KF_E2, KF_Q11, KF_Q12, KF_Q22, KF_R,
  KF_BETA, KF_KSP, KF_TH0, KF_FS, KF_TLH, KF_J, KF_SA, KF_SV) = range(18, 38)
 L_DTARGET = 38                                                        # detent side from the target
-N_P = 39
+L_AIDED = 39                                                          # sbcklf: model-aided KLF
+N_P = 40
 # --- gain map constants (gm) ---------------------------------------------------------------
 G_E1R, G_DE1R, G_ES, G_DS, G_ELAST, G_DLAST, G_ND, G_ITOP, G_JTOP = range(9)
 # --- state (st) ------------------------------------------------------------------------------
@@ -149,6 +150,7 @@ def compile_controller(name: str, cal: Calibration, dt: float) -> CompiledContro
         p[KF_KSP], p[KF_TH0], p[KF_FS], p[KF_TLH], p[KF_J] = m.ksp, m.theta0, m.Fs, m.TLH, m.J
         p[KF_SA], p[KF_SV] = math.radians(kf.config.P0_angle_deg), kf.config.P0_velocity
     if kind == SBCKLF:
+        p[L_AIDED] = float(c.model_input)
         kp, centres = klf_constants(c.klf)
         n_cells, n_taps = c.klf.chain.N, c.klf.chain.L
     return CompiledController(name, kind, p, gm, k1, k2, kp, centres, n_cells, n_taps)
@@ -417,7 +419,12 @@ def ctl_step(kind, p, gm, t1, t2, kp, centres, st, x, P, T, xp, vec, kern, z, r,
         elif kind == KFSTBC:
             x1, x2 = kf_step(p, st, z, st[ST_U])
         else:
-            x1, x2 = klf_step(kp, centres, st, x, P, T, xp, vec, kern, z)
+            a = 0.0
+            if p[L_AIDED] != 0.0:                 # SbcklfController.model_acceleration
+                xa, va = st[ST_ANGLE], st[ST_V]
+                a = (-p[L_SPRING] * xa - p[L_ALPHA] * va + p[L_SOFF] - p[L_FRIC] * _sgn(va)
+                     - p[L_DET] * _sgn(xa - p[L_TH0]) + st[ST_U] / p[L_INVB])
+            x1, x2 = klf_step(kp, centres, st, x, P, T, xp, vec, kern, z, a)
         st[ST_EST], st[ST_VEL] = x1, x2
         if kind == BC:
             k1, k2 = p[L_K1], p[L_K2]

@@ -219,8 +219,8 @@ def _kernel(kp, d_cells, kern, scratch):
 
 
 @njit(cache=False)
-def klf_step(kp, centres, st, x, P, T, xp, vec, kern, z):
-    """KalmanLikeFilter.step(z): predict (Eqs. 10, 13-14), update (Eqs. 11-12, 14, Joseph),
+def klf_step(kp, centres, st, x, P, T, xp, vec, kern, z, a):
+    """KalmanLikeFilter.step(z, a): predict (Eqs. 10, 13-14), update (Eqs. 11-12, 14, Joseph),
     moments projection, alpha-beta velocity. Returns (angle, velocity)."""
     N = int(kp[K_N])
     L = int(kp[K_L])
@@ -230,7 +230,8 @@ def klf_step(kp, centres, st, x, P, T, xp, vec, kern, z):
     offset = int(st[ST_OFF])
     # ---- predict: phi for the displacement v dt, window moved onto the predicted mean
     mean_cells = st[ST_ANGLE] * kp[K_INV_W] - kp[K_CELL0]
-    d_cells = st[ST_V] * kp[K_DPV]
+    dt = kp[K_DT]
+    d_cells = (st[ST_V] + 0.5 * a * dt) * kp[K_DPV]
     first = _kernel(kp, d_cells, kern, vec[4 * N:])
     new = int(np.rint(mean_cells + d_cells - kp[K_HALF]))
     top = int(kp[K_TOP])
@@ -328,9 +329,9 @@ def klf_step(kp, centres, st, x, P, T, xp, vec, kern, z):
         x[j] = 1.0
         angle = centres[offset + j]
     st[ST_YPRIOR] = y_prior
-    # alpha-beta velocity: v += (K2/K1) (angle(k+1|k+1) - angle(k|k) - v dt)
+    # alpha-beta velocity: v += a dt + (K2/K1) (angle(k+1|k+1) - angle(k|k) - v dt - a dt^2/2)
     v = st[ST_V]
-    v = v + kp[K_VGAIN] * (angle - st[ST_ANGLE] - v * kp[K_DT])
+    v = v + a * dt + kp[K_VGAIN] * (angle - st[ST_ANGLE] - v * dt - 0.5 * a * dt * dt)
     st[ST_V] = v
     st[ST_ANGLE] = angle
     return angle, v

@@ -99,6 +99,15 @@ Velocity (the backstepping law's x2)
     suffices and the interpolation never exceeds the diffusion: 0.25 deg.
     Velocity error on the throttle trajectory: 1.09 rad/s RMS (raw difference 24.8).
 
+Model-aided motion model (``step(z, accel)``)
+    phi's shift may also carry a known acceleration a over the period: d = (v + a dt / 2) dt,
+    and the velocity is predicted with it, v(k+1) = v(k) + a dt + (K2 / K1) (angle(k+1|k+1) -
+    angle(k|k) - v(k) dt - a dt^2 / 2). That is the transition matrix of the chain given the
+    applied input (a controlled Markov chain, phi(u)), and in the interior the KLF is then the
+    alpha-beta tracker with a known input. ``sbcklf`` with ``[klf] model_input = true`` passes
+    the acceleration of the nominal model (Eq. 9) at the last estimate and the applied voltage
+    (ecu/controllers/backstepping.py); a = 0 is the model-free filter above, bit for bit.
+
 Calibration (ecu/calibration.toml [klf]): the grid follows q
     The defaults above are the filter's best in isolation. In the closed loop the one tuning
     procedure (bench/tune.py) settles on q = 3373 (K1 = 0.368, K2 = 83.7 1/s): a faster tracker
@@ -397,6 +406,7 @@ class CellFilter:
         self.y_prior = 0.0                   # y(k+1|k), the predicted angle
         self._angle = 0.0
         self._v = 0.0
+        self._a = 0.0                        # known acceleration over the coming period, rad/s^2
         self._set_offset(0)
         self._allocate(N)
         self.reset(c.travel_min)
@@ -423,17 +433,18 @@ class CellFilter:
         self._H0 = float(self.H[0])
 
     def _predict_args(self) -> tuple[int, float, float]:
-        """(offset, mean in global cells, displacement v dt in cells) for CellChain."""
-        return self.offset, self._angle * self._inv_w - self._cell0, self._v * self._d_per_v
+        """(offset, mean in global cells, displacement (v + a dt / 2) dt in cells) for CellChain."""
+        return (self.offset, self._angle * self._inv_w - self._cell0,
+                (self._v + 0.5 * self._a * self._dt) * self._d_per_v)
 
     def _rotate(self, xp: np.ndarray) -> None:
         """``xp`` (written into the free buffer) becomes x and x_prior; the old x is X(k|k)."""
         self._x_spare, self._x_filtered, self.x, self.x_prior = self._x_filtered, self.x, xp, xp
 
     def _finish_update(self, angle: float) -> None:
-        # alpha-beta velocity: v += (K2/K1) (angle(k+1|k+1) - angle(k|k) - v dt)
-        v = self._v
-        self._v = v + self.velocity_gain * (angle - self._angle - v * self._dt)
+        # alpha-beta velocity: v += a dt + (K2/K1) (angle(k+1|k+1) - angle(k|k) - v dt - a dt^2/2)
+        v, a, dt = self._v, self._a, self._dt
+        self._v = v + a * dt + self.velocity_gain * (angle - self._angle - v * dt - 0.5 * a * dt * dt)
         self._angle = angle
 
     def predict(self) -> None:
@@ -442,8 +453,11 @@ class CellFilter:
     def update(self, z: float) -> None:
         raise NotImplementedError
 
-    def step(self, z: float) -> tuple[float, float]:
-        """One period: predict(), update(z); returns (angle_rad, velocity_rad_s)."""
+    def step(self, z: float, accel: float = 0.0) -> tuple[float, float]:
+        """One period: predict(), update(z); returns (angle_rad, velocity_rad_s). ``accel``
+        (rad/s^2) is a known acceleration over the period (the model-aided motion model of the
+        module docstring); 0 is the model-free filter."""
+        self._a = accel
         self.predict()
         self.update(z)
         return self._angle, self._v
@@ -534,7 +548,7 @@ class KalmanLikeFilter(CellFilter):
         F, P, T, Pd = self.F, self.P, self._T, self._P_diag
         # phi for the displacement v dt, moving the window onto the predicted mean
         new = self.chain.transition(self.offset, self._angle * self._inv_w - self._cell0,
-                                    self._v * self._d_per_v, F)
+                                    (self._v + 0.5 * self._a * self._dt) * self._d_per_v, F)
         if new != self.offset:
             self._set_offset(new)
         x = self.x
@@ -602,9 +616,9 @@ class KalmanLikeFilter(CellFilter):
                 xn[j] = 1.0
                 angle = float(H[j])
         self._x_spare, self.x = self.x, xn
-        # alpha-beta velocity: v += (K2/K1) (angle(k+1|k+1) - angle(k|k) - v dt)
-        v = self._v
-        self._v = v + self.velocity_gain * (angle - self._angle - v * self._dt)
+        # alpha-beta velocity: v += a dt + (K2/K1) (angle(k+1|k+1) - angle(k|k) - v dt - a dt^2/2)
+        v, a, dt = self._v, self._a, self._dt
+        self._v = v + a * dt + self.velocity_gain * (angle - self._angle - v * dt - 0.5 * a * dt * dt)
         self._angle = angle
 
     def _project_clip(self, xn: np.ndarray, y: float) -> float:

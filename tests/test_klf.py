@@ -397,6 +397,42 @@ def test_equals_the_matched_alpha_beta_tracker_in_the_interior():
     assert np.abs(np.degrees(win[800:, 0] - ref[800:, 0])).max() < 0.06
 
 
+def test_known_acceleration_gives_the_alpha_beta_tracker_with_input():
+    """With a known acceleration the whole-grid KLF is the steady-state tracker of the double
+    integrator with that input (predict p = a + v dt + u dt^2/2, v + u dt; correct with K1,
+    K2), written out here from the model, not from ecu.klf; and accel = 0 is the model-free
+    filter bit for bit."""
+    q = 100.0
+    F = np.array([[1.0, DT], [0.0, 1.0]])
+    Q = q * np.array([[DT ** 3 / 3, DT ** 2 / 2], [DT ** 2 / 2, DT]])
+    H = np.array([[1.0, 0.0]])
+    P = solve_discrete_are(F.T, H.T, Q, np.array([[R1]]))
+    k1, k2 = (P @ H.T / (H @ P @ H.T + R1)).ravel()
+    n = 2000
+    t = np.arange(n) * DT
+    w = 2 * np.pi * 2.0
+    theta = np.radians(45.0) + np.radians(6.0) * np.sin(w * t)
+    acc = -np.radians(6.0) * w * w * np.sin(w * t)        # the true acceleration, known
+    z = theta + DEG * np.random.default_rng(8).standard_normal(n)
+    a, v = float(z[0]), 0.0
+    ref = np.empty((n, 2))
+    for k in range(n):
+        u = float(acc[k - 1]) if k else 0.0                # acceleration over the coming period
+        p, vp = a + v * DT + 0.5 * u * DT * DT, v + u * DT
+        a, v = p + k1 * (z[k] - p), vp + k2 / k1 * k1 * (z[k] - p)
+        ref[k] = a, v
+    klf = KalmanLikeFilter(KLFConfig(N=None, travel_min_deg=36.0, travel_max_deg=54.0))
+    klf.reset(float(z[0]))
+    out = np.array([klf.step(float(z[k]), float(acc[k - 1]) if k else 0.0) for k in range(n)])
+    assert np.abs(np.degrees(out[800:, 0] - ref[800:, 0])).max() < 2e-3
+    assert np.abs(out[800:, 1] - ref[800:, 1]).max() < 3e-3
+    # accel = 0: bit for bit the model-free filter
+    f0 = KalmanLikeFilter()
+    f0.reset(float(z[0]))
+    zero = np.array([f0.step(float(zk), 0.0) for zk in z[:300]])
+    np.testing.assert_array_equal(zero, run_filter(KalmanLikeFilter(), z[:300], z[0]))
+
+
 # --------------------------------------------------- probability vector and the window
 
 def test_stays_a_probability_vector_and_window_follows(throttle):

@@ -90,6 +90,9 @@ def test_fast_path_equals_node_code_in_the_safety_branches():
     # the KLF with one random-walk stage (accel_psd 100) as well as several (the calibration's)
     _compare("sbcklf", _short("test2", 1.5), 3, "bimodal", 1.0, {"backlash_deg": 0.5},
              {"klf.accel_psd": "100"})
+    # the model-aided KLF (the acceleration of Eq. 9 in its motion model), both settings
+    for aided in ("true", "false"):
+        _compare("sbcklf", _short("test1", 1.5), 4, "laplace", 0.8, {"Fs": 0.3}, {"klf.model_input": aided})
 
 
 def test_quick_score_is_bench_metrics_score():

@@ -253,14 +253,33 @@ class KfStbcController(StbcController):
 
 
 class SbcklfController(StbcController):
-    """SBCKLF: x1, x2 from the Kalman-like filter (ecu/klf.py, Eqs. 10-14), fuzzy k1, k2."""
+    """SBCKLF: x1, x2 from the Kalman-like filter (ecu/klf.py, Eqs. 10-14), fuzzy k1, k2.
+
+    With ``[klf] model_input = true`` the filter's motion model carries the acceleration the
+    nominal model (Eq. 9) gives at the last estimate (x1, x2) and the voltage applied last
+    (after saturation), a = -ksp/J x1 - alpha x2 + beta(x1, x2) + b u, with the bare signs
+    of Eq. 9 in beta (as the Kalman filter of ``kf-stbc`` predicts); false: a = 0.
+    """
 
     name = "sbcklf"
 
     def __init__(self, cal: Calibration, dt: float):
         super().__init__(cal, dt)
         self.klf = KalmanLikeFilter(klf_config(cal, dt))
-        self.states = self.klf.step
+        self.model_input = bool(section(cal, "klf")["model_input"])
+        self.states = self._aided_states if self.model_input else self.klf.step
+
+    def model_acceleration(self, x1: float, x2: float, u: float) -> float:
+        """Eq. 9's x2' at (x1, x2) under the armature voltage u (rad/s^2)."""
+        law = self.law
+        s2 = float(x2 > 0.0) - float(x2 < 0.0)
+        s1 = float(x1 > law.theta0) - float(x1 < law.theta0)
+        return (-law.spring * x1 - law.alpha * x2 + law.spring_offset - law.friction * s2
+                - law.detent * s1 + u / law.inv_b)
+
+    def _aided_states(self, z: float) -> tuple[float, float]:
+        klf = self.klf
+        return klf.step(z, self.model_acceleration(klf.angle, klf.velocity, self.u))
 
     def reset(self, angle: float) -> None:
         super().reset(angle)
