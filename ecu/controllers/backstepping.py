@@ -259,6 +259,16 @@ class SbcklfController(StbcController):
     nominal model (Eq. 9) gives at the last estimate (x1, x2) and the voltage applied last
     (after saturation), a = -ksp/J x1 - alpha x2 + beta(x1, x2) + b u, with the bare signs
     of Eq. 9 in beta (as the Kalman filter of ``kf-stbc`` predicts); false: a = 0.
+
+    Experimental, off in the shipped calibrations. Measured with sbcklf retuned by the same
+    procedure and budget (J 0.572 -> 0.255 deg; 16 cells of 0.15 deg for its q = 4.4): test 1
+    MAX 0.42, RMS 0.098 deg, test 2 MAX 0.53, RMS 0.156 deg, step response 1.07 x time-optimal
+    (model-free: 2.06 x). Not the default yet because the friction term makes the velocity
+    update unstable at rest: with sgn(x2) it chatters, and through a boundary layer its slope
+    Fs / (J band) dt exceeds 2 for the tuned band (2.2), so the estimate oscillates inside
+    the band and rounding-level differences grow (the compiled twin then parts from this code
+    in the limp-home branch of tests/test_sweep.py). A stiction-aware (Karnopp) friction
+    prediction is the fix to make next.
     """
 
     name = "sbcklf"
