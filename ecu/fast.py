@@ -322,6 +322,28 @@ def law_voltage(p, k1, k2, x1, x2, r, dr, ddr):
 
 
 @njit(cache=False)
+def model_acceleration(p, x1, x2, u, dt):
+    """ecu.controllers.backstepping.model_acceleration (the model-aided KLF's input)."""
+    a0 = (-p[L_SPRING] * x1 - p[L_ALPHA] * x2 + p[L_SOFF]
+          - p[L_DET] * sat(x1 - p[L_TH0], p[L_DB]) + u / p[L_INVB])
+    F = p[L_FRIC]
+    tau = dt
+    if x2 != 0.0:
+        s = 1.0 if x2 > 0.0 else -1.0
+        a1 = a0 - F * s
+        if a1 * s >= 0.0 or -x2 / a1 >= dt:
+            return a1
+        tau = dt + x2 / a1
+    if a0 > F:
+        v_end = (a0 - F) * tau
+    elif a0 < -F:
+        v_end = (a0 + F) * tau
+    else:
+        v_end = 0.0
+    return (v_end - x2) / dt
+
+
+@njit(cache=False)
 def kf_step(p, st, z, u_volts):
     """StandardKalmanFilter.step(z, u): predict with the applied voltage (and beta), update."""
     x1, x2 = st[ST_X1], st[ST_X2]
@@ -420,10 +442,8 @@ def ctl_step(kind, p, gm, t1, t2, kp, centres, st, x, P, T, xp, vec, kern, z, r,
             x1, x2 = kf_step(p, st, z, st[ST_U])
         else:
             a = 0.0
-            if p[L_AIDED] != 0.0:                 # SbcklfController.model_acceleration
-                xa, va = st[ST_ANGLE], st[ST_V]
-                a = (-p[L_SPRING] * xa - p[L_ALPHA] * va + p[L_SOFF] - p[L_FRIC] * _sgn(va)
-                     - p[L_DET] * _sgn(xa - p[L_TH0]) + st[ST_U] / p[L_INVB])
+            if p[L_AIDED] != 0.0:
+                a = model_acceleration(p, st[ST_ANGLE], st[ST_V], st[ST_U], p[P_DT])
             x1, x2 = klf_step(kp, centres, st, x, P, T, xp, vec, kern, z, a)
         st[ST_EST], st[ST_VEL] = x1, x2
         if kind == BC:

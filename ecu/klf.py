@@ -110,16 +110,20 @@ Model-aided motion model (``step(z, accel)``)
 
 Calibration (ecu/calibration.toml [klf]): the grid follows q
     The defaults above are the filter's best in isolation. In the closed loop the one tuning
-    procedure (bench/tune.py) settles on q = 3373 (K1 = 0.368, K2 = 83.7 1/s): a faster tracker
-    that lets the backstepping law react within a few ms, at a matched diffusion of 0.463 deg per
-    step. The cell width then follows the same rule, [1.22, 2] x diffusion = [0.57, 0.93] deg,
-    and the calibration uses 0.75 deg with N = 12 (9 deg, about +-7 posterior standard
-    deviations). Measured at q = 3373 (a 1 Hz, 30 deg sine plus steps, 1 deg Gaussian noise,
-    20 s): 16 x 0.25 deg needs a 6-fold walk (14 taps), its 4 deg window holds up to 0.2 of the
-    mass in the edge cells (median 4e-3), 0.520 deg RMS, 19.2 us per step; 12 x 0.75 deg holds
-    at most 3e-3 (median 2e-9), 0.536 deg RMS, 13.4 us (8 / 10 cells: 0.36 / 0.07 edge mass).
-    Closed loop (bench.inprocess, seed 0) the two grids score the same within 0.03 deg: test 1
-    MAX 1.578 / 1.600, RMS 0.182 / 0.181 deg; test 2 MAX 0.770 / 0.746, RMS 0.205 / 0.204 deg.
+    procedure (bench/tune.py) sets q with the gains, and the grid follows by the same rule, cell
+    width in [1.22, 2] x the matched diffusion, window about +-3 or more posterior standard
+    deviations:
+
+    * model-free (``model_input = false``): q = 3373 (K1 = 0.368, K2 = 83.7 1/s), diffusion
+      0.463 deg, 12 cells of 0.75 deg. Measured at that q (a 1 Hz, 30 deg sine plus steps,
+      1 deg Gaussian noise, 20 s): 16 x 0.25 deg needs a 6-fold walk (14 taps), its 4 deg
+      window holds up to 0.2 of the mass in the edge cells, 0.520 deg RMS, 19.2 us per step;
+      12 x 0.75 deg holds at most 3e-3, 0.536 deg RMS, 13.4 us;
+    * model-aided (``model_input = true``, the shipped calibration): the motion model knows the
+      acceleration, so the tracker trusts it: q = 1.03 (K1 = 0.059, K2 = 1.8 1/s), diffusion
+      0.061 deg, 16 cells of 0.1 deg (1.6 deg, +-3.2 posterior standard deviations of 0.25
+      deg). Grids of 12-20 cells of 0.1-0.15 deg score within 0.02 deg of each other on test 1
+      and test 2 (bench.inprocess, seed 0).
 
 Accuracy, cost
     On trajectories sampled from the chain (plain walk, Gaussian noise) the KLF's MSE is 1.01

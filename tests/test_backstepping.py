@@ -109,3 +109,41 @@ def test_detent_side_from_the_target_pushes_the_valve_out_of_the_limp_home_well(
         est.voltage(47.5, 67.5, x1, 0.1, r, 0.0, 0.0), rel=1e-12)
     with pytest.raises(ValueError, match="detent_sign"):
         BacksteppingLaw(M, detent_sign="nope")
+
+
+def _a0_hand(x1, x2, u):
+    """Eq. 9 without friction, from Table 1 (x1 beyond the detent band: sgn = +1)."""
+    J, Ra, n, kt, kb = 0.0021, 1.15, 20.68, 0.0185, 0.0285
+    ksp, TLH, B, th0 = 0.087, 0.396, 0.0088, math.radians(12.0)
+    alpha = (n * n * kb * kt / Ra + B) / J
+    return (-ksp * x1 - alpha * J * x2 + ksp * th0 - TLH + n * kt / Ra * u) / J
+
+
+def test_model_acceleration_coulomb_and_stiction_by_hand():
+    from ecu.controllers.backstepping import model_acceleration
+
+    law = BacksteppingLaw(M, detent_band_rad=math.radians(0.5))
+    dt, F = 1e-3, 0.284 / 0.0021                    # Fs / J = 135.2 rad/s^2
+    x1 = 0.6                                        # 34 deg: beyond the detent band
+    # moving up the whole period: a0 - F
+    u = 8.0
+    a0 = _a0_hand(x1, 5.0, u)
+    assert model_acceleration(law, x1, 5.0, u, dt) == pytest.approx(a0 - F, rel=1e-9)
+    # u chosen so |a0| < F at rest: a slow valve stops within the period and sticks
+    u_hold = (0.087 * (x1 - math.radians(12.0)) + 0.396) * 1.15 / (20.68 * 0.0185)   # a0(x2=0) = 0
+    assert abs(_a0_hand(x1, 0.0, u_hold)) < 1e-9
+    v = 0.02
+    assert model_acceleration(law, x1, v, u_hold, dt) == pytest.approx(-v / dt, rel=1e-9)
+    assert model_acceleration(law, x1, 0.0, u_hold, dt) == 0.0
+    # strong downward drive: stops at t = v / (F - a0), then breaks away down for the rest
+    u_down = -8.0
+    a0d = _a0_hand(x1, v, u_down)
+    t_stop = v / -(a0d - F)
+    a0_rest = _a0_hand(x1, v, u_down)               # a0 is evaluated at the period's start
+    v_end = (a0_rest + F) * (dt - t_stop)
+    assert model_acceleration(law, x1, v, u_down, dt) == pytest.approx((v_end - v) / dt, rel=1e-9)
+    # continuous through x2 = 0 from both sides (no chatter on the sign of a noisy estimate)
+    for uu in (u_hold, u, u_down):
+        at0 = model_acceleration(law, x1, 0.0, uu, dt)
+        for eps in (1e-9, -1e-9):
+            assert model_acceleration(law, x1, eps, uu, dt) == pytest.approx(at0, abs=1e-3)

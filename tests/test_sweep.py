@@ -90,9 +90,11 @@ def test_fast_path_equals_node_code_in_the_safety_branches():
     # the KLF with one random-walk stage (accel_psd 100) as well as several (the calibration's)
     _compare("sbcklf", _short("test2", 1.5), 3, "bimodal", 1.0, {"backlash_deg": 0.5},
              {"klf.accel_psd": "100"})
-    # the model-aided KLF (the acceleration of Eq. 9 in its motion model), both settings
-    for aided in ("true", "false"):
-        _compare("sbcklf", _short("test1", 1.5), 4, "laplace", 0.8, {"Fs": 0.3}, {"klf.model_input": aided})
+    # the model-aided KLF (the acceleration of Eq. 9 in its motion model) and the model-free one
+    # with its own settings (12 cells of 0.75 deg, q 3373: the model-free tuning)
+    model_free = {"klf.model_input": "false", "klf.accel_psd": "3373", "klf.N": "12", "klf.cell_width_deg": "0.75"}
+    for ecu_set in ({"klf.model_input": "true"}, model_free):
+        _compare("sbcklf", _short("test1", 1.5), 4, "laplace", 0.8, {"Fs": 0.3}, ecu_set)
 
 
 def test_quick_score_is_bench_metrics_score():

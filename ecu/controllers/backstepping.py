@@ -80,6 +80,40 @@ def sat(x: float, band: float) -> float:
     return float(x > 0.0) - float(x < 0.0)
 
 
+def model_acceleration(law: "BacksteppingLaw", x1: float, x2: float, u: float, dt: float) -> float:
+    """The mean acceleration (rad/s^2) of Eq. 9's valve over one period dt from velocity x2 at
+    angle x1 under the armature voltage u, with Coulomb friction and stiction (the model-aided
+    KLF's input, ``[klf] model_input``).
+
+    a0 = -ksp/J x1 - alpha x2 + ksp theta0 / J - TLH/J sat((x1 - theta0) / detent_band) + b u is
+    the acceleration without friction, F = Fs / J. Moving (x2 != 0, s = sgn x2): a1 = a0 - F s;
+    if that stops the valve within the period (a1 s < 0, t_stop = -x2 / a1 < dt), it rests for
+    the remaining tau = dt - t_stop, stuck if |a0| <= F, else accelerating at a0 - F sgn(a0);
+    at rest (x2 = 0) the same with tau = dt. The result is (v_end - x2) / dt. It is continuous
+    in x2 (x2 -> 0 from either side gives the at-rest value), so the velocity update cannot
+    chatter at rest; the bare sgn(x2) of Eq. 9 would switch a by 2 F = 270 rad/s^2 on the sign
+    of an estimate's noise, and a boundary layer of 0.06 rad/s makes the update unstable
+    (slope F dt / band > 2).
+    """
+    a0 = (-law.spring * x1 - law.alpha * x2 + law.spring_offset
+          - law.detent * sat(x1 - law.theta0, law.detent_band) + u / law.inv_b)
+    F = law.friction
+    tau = dt
+    if x2 != 0.0:
+        s = 1.0 if x2 > 0.0 else -1.0
+        a1 = a0 - F * s
+        if a1 * s >= 0.0 or -x2 / a1 >= dt:
+            return a1                              # moves the whole period
+        tau = dt + x2 / a1                         # rests for dt - t_stop
+    if a0 > F:
+        v_end = (a0 - F) * tau
+    elif a0 < -F:
+        v_end = (a0 + F) * tau
+    else:
+        v_end = 0.0                                # stuck: friction holds the valve
+    return (v_end - x2) / dt
+
+
 def nominal_model(cal: Calibration) -> NominalModel:
     return NominalModel().with_overrides(dict(section(cal, "model")))
 
@@ -256,19 +290,19 @@ class SbcklfController(StbcController):
     """SBCKLF: x1, x2 from the Kalman-like filter (ecu/klf.py, Eqs. 10-14), fuzzy k1, k2.
 
     With ``[klf] model_input = true`` the filter's motion model carries the acceleration the
-    nominal model (Eq. 9) gives at the last estimate (x1, x2) and the voltage applied last
-    (after saturation), a = -ksp/J x1 - alpha x2 + beta(x1, x2) + b u, with the bare signs
-    of Eq. 9 in beta (as the Kalman filter of ``kf-stbc`` predicts); false: a = 0.
+    nominal model (Eq. 9) gives over the coming period at the last estimate (x1, x2) and the
+    voltage applied last (after saturation): :func:`model_acceleration`. false: a = 0.
 
-    Experimental, off in the shipped calibrations. Measured with sbcklf retuned by the same
-    procedure and budget (J 0.572 -> 0.255 deg; 16 cells of 0.15 deg for its q = 4.4): test 1
-    MAX 0.42, RMS 0.098 deg, test 2 MAX 0.53, RMS 0.156 deg, step response 1.07 x time-optimal
-    (model-free: 2.06 x). Not the default yet because the friction term makes the velocity
-    update unstable at rest: with sgn(x2) it chatters, and through a boundary layer its slope
-    Fs / (J band) dt exceeds 2 for the tuned band (2.2), so the estimate oscillates inside
-    the band and rounding-level differences grow (the compiled twin then parts from this code
-    in the limp-home branch of tests/test_sweep.py). A stiction-aware (Karnopp) friction
-    prediction is the fix to make next.
+    Interpretation: the paper's Eq. 10 predicts with the transition matrix phi alone and says
+    phi comes from the valve's motion; the issue leaves open how. The motion of a throttle under
+    a known armature voltage is Eq. 9, so phi here is the chain's transition matrix given the
+    input, phi(u) (a controlled Markov chain): the KLF stays Eqs. 10-14, its prediction knows
+    what the Kalman filter of ``kf-stbc`` knows (model and applied voltage), and the two filters
+    are compared on equal information. Measured (the one tuning procedure, 400 evaluations each
+    way; bench.inprocess, seed 0): J 0.572 -> 0.241 deg; test 1 MAX 0.638 -> 0.358, RMS 0.166
+    -> 0.101 deg; test 2 MAX 0.746 -> 0.510, RMS 0.204 -> 0.156 deg; step response 2.06 -> 1.03
+    x the time-optimal (the velocity estimate is good enough for gains that saturate the
+    motor for the whole rise).
     """
 
     name = "sbcklf"
@@ -279,17 +313,9 @@ class SbcklfController(StbcController):
         self.model_input = bool(section(cal, "klf")["model_input"])
         self.states = self._aided_states if self.model_input else self.klf.step
 
-    def model_acceleration(self, x1: float, x2: float, u: float) -> float:
-        """Eq. 9's x2' at (x1, x2) under the armature voltage u (rad/s^2)."""
-        law = self.law
-        s2 = float(x2 > 0.0) - float(x2 < 0.0)
-        s1 = float(x1 > law.theta0) - float(x1 < law.theta0)
-        return (-law.spring * x1 - law.alpha * x2 + law.spring_offset - law.friction * s2
-                - law.detent * s1 + u / law.inv_b)
-
     def _aided_states(self, z: float) -> tuple[float, float]:
         klf = self.klf
-        return klf.step(z, self.model_acceleration(klf.angle, klf.velocity, self.u))
+        return klf.step(z, model_acceleration(self.law, klf.angle, klf.velocity, self.u, self.dt))
 
     def reset(self, angle: float) -> None:
         super().reset(angle)
