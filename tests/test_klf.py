@@ -370,14 +370,18 @@ def test_clip_projection_lets_the_spread_grow(throttle):
     assert rms_deg(np.array(angles) - theta) > 1.4 * rms_deg(est[:, 0] - theta)
 
 
-def test_equals_the_matched_alpha_beta_tracker_in_the_interior():
-    # K1, K2 from scipy's DARE for the white-acceleration model (q = 100, R = (1 deg)^2)
-    q = 100.0
+def _dare_tracker_gains(q: float) -> tuple[float, float]:
+    """K1, K2 from scipy's DARE for the white-acceleration model (PSD q, R = (1 deg)^2)."""
     F = np.array([[1.0, DT], [0.0, 1.0]])
     Q = q * np.array([[DT ** 3 / 3, DT ** 2 / 2], [DT ** 2 / 2, DT]])
     H = np.array([[1.0, 0.0]])
     P = solve_discrete_are(F.T, H.T, Q, np.array([[R1]]))
     k1, k2 = (P @ H.T / (H @ P @ H.T + R1)).ravel()
+    return float(k1), float(k2)
+
+
+def test_equals_the_matched_alpha_beta_tracker_in_the_interior():
+    k1, k2 = _dare_tracker_gains(100.0)
     n = 2000
     theta = np.radians(45.0 + 5.0 * np.sin(2 * np.pi * np.arange(n) * DT))
     z = theta + DEG * np.random.default_rng(6).standard_normal(n)
@@ -402,12 +406,7 @@ def test_known_acceleration_gives_the_alpha_beta_tracker_with_input():
     integrator with that input (predict p = a + v dt + u dt^2/2, v + u dt; correct with K1,
     K2), written out here from the model, not from ecu.klf; and accel = 0 is the model-free
     filter bit for bit."""
-    q = 100.0
-    F = np.array([[1.0, DT], [0.0, 1.0]])
-    Q = q * np.array([[DT ** 3 / 3, DT ** 2 / 2], [DT ** 2 / 2, DT]])
-    H = np.array([[1.0, 0.0]])
-    P = solve_discrete_are(F.T, H.T, Q, np.array([[R1]]))
-    k1, k2 = (P @ H.T / (H @ P @ H.T + R1)).ravel()
+    k1, k2 = _dare_tracker_gains(100.0)
     n = 2000
     t = np.arange(n) * DT
     w = 2 * np.pi * 2.0
