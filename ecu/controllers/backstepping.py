@@ -41,7 +41,7 @@ calibration choice (``friction_sign``, ``friction_band_rad_s``, ``detent_sign``,
   sat((theta_r - theta0) / detent_band), the detent feedforward fuzzy-pid-ff uses: the
   compensation already points over the well when the target has left it. ``"estimate"`` keeps
   the printed sgn(x1 - theta0). Measured (bench.inprocess, seed 0, test 1 MAX, estimate ->
-  target): sbcklf 1.600 -> 0.638 deg, bc 0.916 -> 0.824, stbc 0.882 -> 0.882, kf-stbc 0.370 ->
+  target; sbcklf then model-free): sbcklf 1.600 -> 0.638 deg, bc 0.916 -> 0.824, stbc 0.882 -> 0.882, kf-stbc 0.370 ->
   0.370 (its model-based filter had the valve over the well already); the tuning scenario
   ('tune', seed 101) scores the same to 1e-3 deg either way, so the gains stand.
 
@@ -119,7 +119,7 @@ def nominal_model(cal: Calibration) -> NominalModel:
 
 
 class BacksteppingLaw:
-    """Eq. 24 on the nominal model, with the two documented corrections."""
+    """Eq. 24 on the nominal model, with the three documented corrections."""
 
     def __init__(self, model: NominalModel, friction_sign: str = "desired",
                  friction_band_rad_s: float = 0.0, detent_band_rad: float = 0.0,
