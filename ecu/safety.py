@@ -253,6 +253,13 @@ class SafetyMonitor:
         self._supply_frame_age: int | None = None
         self.state = STATE_INIT
 
+    def _in_range(self, v: float, low_V: float, high_V: float, code_low: str, code_high: str) -> bool:
+        """One sensor track's out-of-range DTCs (below low_V, above high_V); True when in range."""
+        low, high = v < low_V, v > high_V
+        self.dtcs.report(code_low, low)
+        self.dtcs.report(code_high, high)
+        return not (low or high)
+
     # -- TPS ------------------------------------------------------------------------------
     def tps_frame(self, v1: float, v2: float) -> None:
         """A valid ETC_TPS frame: range and correlation checks, the measurement of this step."""
@@ -262,14 +269,9 @@ class SafetyMonitor:
         self.tps_timed_out = False
         rep("U0407", False)
         rep("U0107", False)
-        low1, high1 = v1 < cfg.tps_fault_low_V, v1 > cfg.tps_fault_high_V
-        low2, high2 = v2 < cfg.tps_fault_low_V, v2 > cfg.tps_fault_high_V
-        rep("P0122", low1)
-        rep("P0123", high1)
-        rep("P0222", low2)
-        rep("P0223", high2)
+        in1 = self._in_range(v1, cfg.tps_fault_low_V, cfg.tps_fault_high_V, "P0122", "P0123")
+        in2 = self._in_range(v2, cfg.tps_fault_low_V, cfg.tps_fault_high_V, "P0222", "P0223")
         a1, a2 = self.tps.angles(v1, v2)
-        in1, in2 = not (low1 or high1), not (low2 or high2)
         agree = True
         if in1 and in2:
             agree = abs(a1 - a2) <= self._corr
@@ -369,14 +371,9 @@ class SafetyMonitor:
         cfg, rep = self.cfg, self.dtcs.report
         self._pedal_frame_age = 0
         rep("U0408", False)
-        low1, high1 = v1 < cfg.app1_fault_low_V, v1 > cfg.app1_fault_high_V
-        low2, high2 = v2 < cfg.app2_fault_low_V, v2 > cfg.app2_fault_high_V
-        rep("P2122", low1)
-        rep("P2123", high1)
-        rep("P2127", low2)
-        rep("P2128", high2)
+        in1 = self._in_range(v1, cfg.app1_fault_low_V, cfg.app1_fault_high_V, "P2122", "P2123")
+        in2 = self._in_range(v2, cfg.app2_fault_low_V, cfg.app2_fault_high_V, "P2127", "P2128")
         p1, p2 = app_positions(v1, v2)
-        in1, in2 = not (low1 or high1), not (low2 or high2)
         disagree = False
         if in1 and in2:
             disagree = abs(p1 - p2) > cfg.app_correlation
