@@ -29,7 +29,7 @@ from bench import plots, report, runner
 from bench.inprocess import simulate
 from bench.logs import read_log
 from bench.metrics import score
-from dbc.bus import UsageError, parse_assignments
+from dbc.bus import UsageError, parse_assignments, parse_names
 from plant import scenarios
 from plant.dynamics import bang_bang_time
 from plant.params import ThrottleParams
@@ -92,29 +92,13 @@ def inprocess_check(spec: runner.RunSpec, run, plant_set: dict) -> tuple[float, 
     return INPROCESS_S / wall, same
 
 
-def _sanitize(x):
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {k: _sanitize(v) for k, v in x.items()}
-    if isinstance(x, list):
-        return [_sanitize(v) for v in x]
-    return x
-
-
 def run_experiment(args) -> int:
     from tqdm import tqdm
 
     start = time.perf_counter()
-    controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
-    tests = [t.strip() for t in args.tests.split(",") if t.strip()]
     from ecu.controllers import CONTROLLERS
-    bad = [c for c in controllers if c not in CONTROLLERS]
-    if bad:
-        raise UsageError(f"unknown controller(s) {', '.join(bad)} (choose from {', '.join(CONTROLLERS)})")
-    bad = [t for t in tests if t not in TESTS]
-    if bad:
-        raise UsageError(f"unknown test(s) {', '.join(bad)} (choose from {', '.join(TESTS)})")
+    controllers = parse_names(args.controllers, CONTROLLERS, "controller")
+    tests = parse_names(args.tests, TESTS, "test")
     plant_set = parse_assignments(args.plant_set, "--plant-set")
     try:
         params = ThrottleParams().with_overrides(plant_set)
@@ -174,7 +158,7 @@ def run_experiment(args) -> int:
     _speed_table(records)
     out.mkdir(parents=True, exist_ok=True)
     results_path = Path(args.json) if args.json else out / "results.json"
-    results_path.write_text(json.dumps(_sanitize(records), indent=2) + "\n")
+    results_path.write_text(json.dumps(report.sanitize(records), indent=2) + "\n")
     wall = time.perf_counter() - start
     print(f"results: {results_path}; figures: {', '.join(str(f) for f in figures)}")
     print(f"wall time {wall:.1f} s for {len(records)} runs")

@@ -144,12 +144,9 @@ def add_parser(sub) -> None:
 
 
 def _cmd(args) -> int:
-    from dbc.bus import UsageError
+    from dbc.bus import UsageError, parse_names
 
-    names = [c.strip() for c in args.controllers.split(",") if c.strip()]
-    unknown = [c for c in names if c not in CONTROLLERS]
-    if unknown:
-        raise UsageError(f"unknown controller(s) {', '.join(unknown)} (choose from {', '.join(CONTROLLERS)})")
+    names = parse_names(args.controllers, CONTROLLERS, "controller")
     if args.seconds * 1000 < 10_000:
         raise UsageError("--seconds must give at least 10,000 steps (10 s)")
     if args.rounds < 1:

@@ -9,6 +9,17 @@ from bench.paper import paper
 ORDER = ("sbcklf", "kf-stbc", "stbc", "bc", "fuzzy-pid-ff", "pid")
 
 
+def sanitize(x):
+    """NaN and inf to None, recursively (JSON has no NaN): what results files are written with."""
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: sanitize(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [sanitize(v) for v in x]
+    return x
+
+
 def _f(x: float, width: int = 6, digits: int = 3) -> str:
     if x is None or (isinstance(x, float) and not math.isfinite(x)):
         return f"{'-':>{width}}"

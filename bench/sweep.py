@@ -43,6 +43,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable, Iterator
 
+from bench.report import sanitize
 from bench.variants import VariantSpace, draw
 from ecu import calibration
 
@@ -245,17 +246,6 @@ def run_sweep(tasks: list[SweepTask], jobs: int = 1, dask: str | None = None, re
     return records
 
 
-def sanitize(x):
-    """NaN and inf to None, recursively (JSON has no NaN)."""
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {k: sanitize(v) for k, v in x.items()}
-    if isinstance(x, list):
-        return [sanitize(v) for v in x]
-    return x
-
-
 def calibration_overrides(path: str | None) -> dict[str, str]:
     """A calibration file as SECTION.KEY=VALUE overrides of the packaged one (what differs)."""
     if not path:
@@ -320,15 +310,13 @@ def add_parser(sub) -> None:
 
 def _cmd(args) -> int:
     from bench import sweep_report
-    from dbc.bus import UsageError, parse_assignments
+    from dbc.bus import UsageError, parse_assignments, parse_names
     from ecu.controllers import CONTROLLERS
 
-    controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
-    tests = [t.strip() for t in args.tests.split(",") if t.strip()]
-    bad = [c for c in controllers if c not in CONTROLLERS] + [t for t in tests if t not in SWEEP_TESTS]
-    if bad or not controllers or not tests:
-        raise UsageError(f"unknown controller(s) or test(s): {', '.join(bad) or 'none given'} "
-                         f"(controllers: {', '.join(CONTROLLERS)}; tests: {', '.join(SWEEP_TESTS)})")
+    controllers = parse_names(args.controllers, CONTROLLERS, "controller")
+    tests = parse_names(args.tests, SWEEP_TESTS, "test")
+    if not controllers or not tests:
+        raise UsageError("--controllers and --tests need at least one name each")
     n = args.n if args.n is not None else (48 if args.bench else 100)
     if n < 1 or args.jobs < 1 or args.batch < 1 or args.retries < 0 or args.over_bus < 0:
         raise UsageError("--n, --jobs and --batch must be >= 1; --retries and --over-bus >= 0")

@@ -84,7 +84,7 @@ def over_bus(records: list[dict], seed: int, space: VariantSpace, k: int, contro
     ok = worst <= BUS_TOLERANCE_DEG
     verdict = "identical" if worst == 0 else f"{'within' if ok else 'BEYOND'} the tolerance {BUS_TOLERANCE_DEG:g} deg"
     print(f"over the bus: largest |score difference| {worst:.3g} deg ({verdict})")
-    from bench.sweep import sanitize
+    from bench.report import sanitize
 
     (out / "over-bus.json").write_text(json.dumps(sanitize(results), indent=1) + "\n")
     return ok

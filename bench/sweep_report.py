@@ -175,7 +175,7 @@ def worst_samples(records: list[dict], ecu_set: dict | None, duration_s: float |
                      f"MAX {w['max_deg']:.4f} deg")
         lines.append(w["command"])
     (out / "worst.sh").write_text("\n".join(lines) + "\n")
-    from bench.sweep import sanitize
+    from bench.report import sanitize
 
     (out / "worst.json").write_text(json.dumps(sanitize(worst), indent=1) + "\n")
     return worst

@@ -306,12 +306,9 @@ def add_parser(sub) -> None:
 
 
 def _cmd(args) -> int:
-    from dbc.bus import UsageError
+    from dbc.bus import UsageError, parse_names
 
-    names = [c.strip() for c in args.controllers.split(",") if c.strip()]
-    unknown = [c for c in names if c not in SPACES]
-    if unknown:
-        raise UsageError(f"unknown controller(s) {', '.join(unknown)} (choose from {', '.join(SPACES)})")
+    names = parse_names(args.controllers, SPACES, "controller")
     if args.budget < 6:
         raise UsageError("--budget must be at least 6 evaluations")
     sweep = None

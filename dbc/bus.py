@@ -194,6 +194,17 @@ def fatal(prog: str, message: str, code: int = 1) -> None:
     raise SystemExit(code)
 
 
+def parse_names(text: str, known: Iterable[str], what: str) -> list[str]:
+    """Split a comma-separated option (``--controllers a,b``) and check every name against
+    ``known``, with a one-line error naming the unknown ones and the choices."""
+    known = tuple(known)
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    bad = [n for n in names if n not in known]
+    if bad:
+        raise UsageError(f"unknown {what}(s) {', '.join(bad)} (choose from {', '.join(known)})")
+    return names
+
+
 def parse_assignments(items: Iterable[str], what: str) -> dict[str, str]:
     """Split ``NAME=VALUE`` strings into a dict, with a one-line error for a malformed one."""
     out: dict[str, str] = {}
