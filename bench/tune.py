@@ -204,7 +204,9 @@ def tune(controller: str, budget: int = 400, cal: calibration.Calibration | None
 
     def f(x):
         x = np.clip(x, lo, hi)
-        key = tuple(np.round(x, 9))
+        # rounded to 1e-9 for the cache, and clipped again: a point on a bound must not round
+        # past it (the restarts below start from these keys, and scipy warns outside the box)
+        key = tuple(np.clip(np.round(x, 9), lo, hi))
         if key not in cache:
             cache[key] = evaluate(controller, dict(zip(keys, np.exp(x))))
         return cache[key]
@@ -226,8 +228,7 @@ def tune(controller: str, budget: int = 400, cal: calibration.Calibration | None
     steps = (1.3, 2.0, 1.1)
     restart = 0
     while len(cache) < budget:
-        # (the cache keys are rounded to 1e-9: clip, or a point on a bound may sit 1e-10 past it)
-        best_x = np.clip(np.array(min(cache, key=cache.get)), lo, hi)
+        best_x = np.array(min(cache, key=cache.get))
         left = budget - len(cache)
         evals_before = len(cache)
         minimize(f, best_x, method="Nelder-Mead", bounds=list(zip(lo, hi)),
