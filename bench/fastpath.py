@@ -5,8 +5,8 @@ Per tick k (period dt = 1 ms), exactly what the plant node and the ECU do in loc
 the frames:
 
 1. TRUTH: the true angle at t_k, as the frame carries it (0.002 deg, offset -20);
-2. PEDAL (every 10th tick, before the TPS frame): APP voltages from the scenario's pedal and
-   the pedal noise, 12-bit ADC; the ECU's target r, r', r'' (cubic B-spline of the 10 ms
+2. PEDAL (every 2nd tick, before the TPS frame): APP voltages from the scenario's pedal and
+   the pedal noise, 12-bit ADC; the ECU's target r, r', r'' (the led cubic B-spline of the 2 ms
    samples) depends on these frames only, so it is computed once per run
    (ecu.fast.target_series) and shared by the controllers; SUPPLY: round(supply, 2) V;
 3. TPS: one common and two electrical noise draws, both tracks through the 12-bit ADC; the
@@ -63,7 +63,7 @@ __all__ = ["RunInputs", "FastRun", "UnsupportedRun", "prepare", "run_controller"
            "simulate_fast", "compiled_controller", "warm_up"]
 
 LATENCY_S = 2.5e-4
-PEDAL_EVERY = 10
+PEDAL_EVERY = dbc.cycle_ticks(dbc.PEDAL, 1e-3)   # ticks per ETC_PEDAL frame (DBC cycle time)
 
 
 @njit(cache=True)

@@ -52,7 +52,7 @@ def simulate(controller: str, scenario: Scenario, seed: int = 0, noise: str = "b
             data = codec.encode(name, signals, c)
             if name == dbc.TRUTH:
                 _, v = codec.decode(spec.frame_id, data)
-                true_deg, velocity = v["TrueAngle_deg"], v["TrueVelocity_degps"]
+                true_deg = v["TrueAngle_deg"]
                 continue
             if name == dbc.TPS:
                 _, v = codec.decode(spec.frame_id, data)

@@ -96,7 +96,7 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
             if fid == truth_id:
                 tick += 1 if last_counter is None else (c - last_counter) & 0xF
                 last_counter = c
-                truth_at[c] = (tick, v["TrueAngle_deg"], v["TrueVelocity_degps"])
+                truth_at[c] = (tick, v["TrueAngle_deg"], np.nan)
             elif fid == tps_id:
                 raw_at[c] = 0.5 * sum(tps_angles_deg(v["TPS1_Voltage"], v["TPS2_Voltage"]))
             elif fid == status_id and c in truth_at:

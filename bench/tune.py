@@ -62,23 +62,38 @@ STEP_WEIGHT = 0.25      # deg per time-optimal response time beyond the time-opt
 #: Per controller: (key, lower bound, upper bound). ``SECTION.KEY`` is a calibration value;
 #: ``SECTION@k1`` / ``SECTION@k2`` the PS peak of a fuzzy output and ``SECTION@k1/ratio`` its PB/PS
 #: ratio; ``SECTION@kp_pct/ratio`` the PB/PS ratio of a fuzzy PID schedule around 100 %.
+def _self_tuning(sec: str, filter_key: str | None) -> list[tuple[str, float, float]]:
+    """The space of a self-tuning backstepping controller: the fuzzy output sets (PS peak and
+    PB/PS ratio of k1 and k2), the fuzzy input ranges (the universes of e1 and e1' in Tables
+    2-3), the filter's noise PSD (or the raw differentiator's cut-off) and the friction band."""
+    space = [(f"{sec}@k1", 20.0, 300.0), (f"{sec}@k1/ratio", 1.05, 20.0), (f"{sec}@k2", 21.0, 500.0),
+             (f"{sec}@k2/ratio", 1.05, 20.0),
+             (f"{sec}.fuzzy_e1_range_deg", 0.2, 20.0), (f"{sec}.fuzzy_de1_range_deg_s", 10.0, 2000.0)]
+    space.append((filter_key, 1.0, 1e5) if filter_key else (f"{sec}.velocity_filter_hz", 5.0, 200.0))
+    space.append((f"{sec}.friction_band_rad_s", 0.005, 2.0))
+    return space
+
+
+#: Per controller: (key, lower bound, upper bound). ``SECTION.KEY`` is a calibration value;
+#: ``SECTION@k1`` / ``SECTION@k2`` the PS peak of a fuzzy output and ``SECTION@k1/ratio`` its PB/PS
+#: ratio; ``SECTION@kp_pct/ratio`` the PB/PS ratio of a fuzzy PID schedule around 100 %.
+#: Every parameter the paper leaves free is here but the boundary layer of the detent sign
+#: (``detent_band_deg``, 0.5 deg: a smoothing of the printed sgn, not a design parameter) and
+#: the KLF's grid (``N``, ``cell_width_deg``: set by the rule of ecu/klf.py from accel_psd).
 SPACES: dict[str, list[tuple[str, float, float]]] = {
     "pid": [("pid.kp", 5.0, 3000.0), ("pid.ki", 10.0, 100000.0), ("pid.kd", 0.01, 3.0),
             ("pid.derivative_filter_hz", 5.0, 200.0)],
     "fuzzy-pid-ff": [("fuzzy-pid-ff.kp", 5.0, 3000.0), ("fuzzy-pid-ff.ki", 10.0, 100000.0),
                      ("fuzzy-pid-ff.kd", 0.01, 3.0), ("fuzzy-pid-ff.derivative_filter_hz", 5.0, 200.0),
-                     ("fuzzy-pid-ff@kp_pct/ratio", 1.05, 20.0), ("fuzzy-pid-ff@kid_pct/ratio", 1.05, 20.0)],
+                     ("fuzzy-pid-ff@kp_pct/ratio", 1.05, 20.0), ("fuzzy-pid-ff@kid_pct/ratio", 1.05, 20.0),
+                     ("fuzzy-pid-ff.friction_sign_gain", 1.0, 1000.0),
+                     ("fuzzy-pid-ff.friction_band_rad_s", 0.005, 2.0)],
     "bc": [("bc.k1", 20.0, 300.0), ("bc.k2", 20.0, 500.0), ("bc.velocity_filter_hz", 5.0, 200.0),
            ("bc.friction_band_rad_s", 0.005, 2.0)],
-    "stbc": [("stbc@k1", 20.0, 300.0), ("stbc@k1/ratio", 1.05, 20.0), ("stbc@k2", 21.0, 500.0),
-             ("stbc@k2/ratio", 1.05, 20.0), ("stbc.velocity_filter_hz", 5.0, 200.0),
-             ("stbc.friction_band_rad_s", 0.005, 2.0)],
-    "kf-stbc": [("kf-stbc@k1", 20.0, 300.0), ("kf-stbc@k1/ratio", 1.05, 20.0), ("kf-stbc@k2", 21.0, 500.0),
-                ("kf-stbc@k2/ratio", 1.05, 20.0), ("kf.accel_psd", 1.0, 1e5),
-                ("kf-stbc.friction_band_rad_s", 0.005, 2.0)],
-    "sbcklf": [("sbcklf@k1", 20.0, 300.0), ("sbcklf@k1/ratio", 1.05, 20.0), ("sbcklf@k2", 21.0, 500.0),
-               ("sbcklf@k2/ratio", 1.05, 20.0), ("klf.accel_psd", 1.0, 1e5),
-               ("sbcklf.friction_band_rad_s", 0.005, 2.0)],
+    "stbc": _self_tuning("stbc", None),
+    "kf-stbc": _self_tuning("kf-stbc", "kf.accel_psd"),
+    "sbcklf": _self_tuning("sbcklf", "klf.accel_psd"),
+    "sbcklf-ma": _self_tuning("sbcklf-ma", "klf-ma.accel_psd"),
 }
 
 

@@ -12,6 +12,7 @@ Everything that passes between the ECU and the plant is a frame of this database
 
 from __future__ import annotations
 
+import functools
 from importlib import resources
 from pathlib import Path
 
@@ -68,9 +69,27 @@ def bitrate(db: cantools.database.can.Database) -> int | None:
     return None
 
 
+@functools.cache
+def _shipped() -> cantools.database.can.Database:
+    return load()
+
+
+def cycle_ticks(name: str, dt: float) -> int:
+    """Control periods ``dt`` per cycle of message ``name`` in the shipped DBC (its
+    ``GenMsgCycleTime``): the plant's sending cadence and the ECU's expected sample period.
+
+    >>> cycle_ticks(PEDAL, 1e-3), cycle_ticks(SUPPLY, 1e-3)
+    (2, 10)
+    """
+    cycle_ms = _shipped().get_message_by_name(name).cycle_time
+    if not cycle_ms:
+        raise DbcError(f"message {name} declares no GenMsgCycleTime")
+    return max(1, int(round(cycle_ms * 1e-3 / dt)))
+
+
 from dbc.codec import Codec, FrameError  # noqa: E402  (re-exported)
 
 __all__ = [
     "DBC_PATH", "MOTOR_CMD", "TPS", "PEDAL", "SUPPLY", "STATUS", "TRUTH", "REQUIRED_MESSAGES",
-    "DbcError", "load", "bitrate", "Codec", "FrameError",
+    "DbcError", "load", "bitrate", "cycle_ticks", "Codec", "FrameError",
 ]

@@ -3,8 +3,8 @@
 Statement for statement the scalar code, so a compiled run equals the node code's:
 
 * :func:`tps_angle` is :meth:`ecu.sensing.TpsDecoder.angle`; :func:`target_series` runs
-  :class:`ecu.sensing.PedalTarget` (pedal samples every 10 ms to the 1 kHz target with the cubic
-  B-spline or the linear hold, r, r', r'') over a whole run: the target depends on the pedal
+  :class:`ecu.sensing.PedalTarget` (pedal samples every 2 ms to the 1 kHz target with the led
+  cubic B-spline, :func:`ecu.sensing.bspline_target` compiled, or the linear hold; r, r', r'') over a whole run: the target depends on the pedal
   frames only, never on the loop, so one series serves every controller;
 * :func:`ctl_reset` / :func:`ctl_step` are ``Controller.reset`` / ``Controller.step`` of the six
   laws (ecu/controllers): PID, the fuzzy PID with feedforward, bc, stbc, kf-stbc and sbcklf:
@@ -38,19 +38,22 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
+import dbc
 from dbc.transfer import APP1_HIGH_V, APP1_LOW_V, APP2_HIGH_V, APP2_LOW_V
 from ecu.calibration import Calibration, section
 from ecu.controllers import make
 from ecu.fast_klf import (N_KLF_CONSTANTS, ST_ANGLE, ST_OFF, ST_V, ST_YPRIOR, klf_constants,
                           klf_reset, klf_step)
 from ecu.fuzzy import GainMap
-from ecu.sensing import PedalTarget, TpsDecoder
+from ecu.sensing import PedalTarget, TpsDecoder, bspline_target
 
 __all__ = ["KINDS", "CompiledController", "compile_controller", "ecu_constants", "tps_angle",
            "target_series", "ctl_reset", "ctl_step", "ecu_step", "new_state"]
 
 KINDS = ("pid", "fuzzy-pid-ff", "bc", "stbc", "kf-stbc", "sbcklf")
 PID, FPID, BC, STBC, KFSTBC, SBCKLF = range(6)
+#: controller name -> kind (the variant sbcklf-ma is the sbcklf kind with its own sections)
+KIND_OF = {**{name: i for i, name in enumerate(KINDS)}, "sbcklf-ma": SBCKLF}
 
 # --- controller constants (p) --------------------------------------------------------------
 P_DUTY_LIMIT, P_DT, P_KP, P_KI, P_KD, P_A = range(6)                 # common, PID, filters
@@ -61,7 +64,8 @@ P_DUTY_LIMIT, P_DT, P_KP, P_KI, P_KD, P_A = range(6)                 # common, P
  KF_BETA, KF_KSP, KF_TH0, KF_FS, KF_TLH, KF_J, KF_SA, KF_SV) = range(18, 38)
 L_DTARGET = 38                                                        # detent side from the target
 L_AIDED = 39                                                          # sbcklf: model-aided KLF
-N_P = 40
+P_REFDERIV = 40                                                       # Controller.reference_derivatives
+N_P = 41
 # --- gain map constants (gm) ---------------------------------------------------------------
 G_E1R, G_DE1R, G_ES, G_DS, G_ELAST, G_DLAST, G_ND, G_ITOP, G_JTOP = range(9)
 # --- state (st) ------------------------------------------------------------------------------
@@ -75,8 +79,8 @@ assert (ST_OFF, ST_ANGLE, ST_V, ST_YPRIOR) == (14, 15, 16, 17)
  # the safety monitor's healthy-sensor part (ecu/safety.py, calibration [safety])
  E_SAFETY, E_TPS_LO_V, E_TPS_HI_V, E_CORR, E_TRACK_ERR, E_SUPPLY_MIN, E_APP1_LO_V, E_APP1_HI_V,
  E_APP2_LO_V, E_APP2_HI_V, E_APP_CORR, E_C_P0122, E_C_P0123, E_C_P0222, E_C_P0223, E_C_P2135,
- E_C_P2101) = range(31)
-N_E = 31
+ E_C_P2101, E_LEAD) = range(32)
+N_E = 32
 # --- safety monitor state (ss) and the branches the compiled path does not take (flags) --------
 (SS_HAVE_Z, SS_Z, SS_P0122, SS_P0123, SS_P0222, SS_P0223, SS_P2135, SS_P2101, SS_LIMP,
  SS_FLAGS, SS_LIMP_STEPS) = range(11)
@@ -118,9 +122,10 @@ def _gain_map(gmap: GainMap) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def compile_controller(name: str, cal: Calibration, dt: float) -> CompiledController:
     """Build the scalar controller ``name`` from ``cal`` and copy its constants."""
     c = make(name, cal, dt)
-    kind = KINDS.index(name)
+    kind = KIND_OF[name]
     p = np.zeros(N_P)
     p[P_DUTY_LIMIT], p[P_DT] = c.duty_limit, c.dt
+    p[P_REFDERIV] = float(c.reference_derivatives)
     gm, k1, k2 = np.zeros(9), np.zeros(4), np.zeros(4)
     kp, centres, n_cells, n_taps = np.zeros(N_KLF_CONSTANTS), np.zeros(1), 1, 1
     if kind in (PID, FPID):
@@ -160,12 +165,13 @@ def ecu_constants(cal: Calibration, dt: float) -> np.ndarray:
     """Sensing, target and actuator constants of the calibration, read off the ECU's objects."""
     sensing = section(cal, "sensing")
     tps = TpsDecoder(sensing)
-    target = PedalTarget(sensing, dt)
+    target = PedalTarget(sensing, dt, dbc.cycle_ticks(dbc.PEDAL, dt) * dt)
     ec = np.zeros(N_E)
     ec[E_CLOSED], ec[E_LOW], ec[E_HIGH], ec[E_RPV] = tps._closed, tps._low, tps._high, tps._rad_per_V
     ec[E_FULL], ec[E_MIN], ec[E_MAX] = target._full, target._min, target._max
     ec[E_N], ec[E_T] = target._n, target._T
     ec[E_DERIVS], ec[E_BSPLINE] = float(target._derivs), float(target.mode == "bspline")
+    ec[E_LEAD] = target.lead_s
     ec[E_DUTY_PCT] = 100.0 * float(section(cal, "actuator")["duty_limit"])
     ec[E_ANGLE_LO], ec[E_ANGLE_HI] = -20.0, 143.83          # ETC_ECU_STATUS angle range (DBC)
     _safety_constants(cal, ec)
@@ -217,6 +223,9 @@ def tps_angle(ec, v1, v2):
     return ec[E_CLOSED] + ((v1 - ec[E_LOW]) + (ec[E_HIGH] - v2)) * 0.5 * ec[E_RPV]
 
 
+_bspline_target = njit(cache=False)(bspline_target)
+
+
 @njit(cache=False)
 def target_series(ec, app1, n_ticks, pedal_every, r, dr, ddr):
     """PedalTarget over a run: pedal sample m (APP1 volts ``app1[m]``) arrives before the
@@ -248,15 +257,7 @@ def target_series(ec, app1, n_ticks, pedal_every, r, dr, ddr):
             target = a + (b - a) * s
             d1, d2 = (b - a) / T, 0.0
         else:
-            p0, p1, p2, p3 = p[0], p[1], p[2], p[3]
-            u = 1.0 - s
-            s2 = s * s
-            s3 = s2 * s
-            target = (u * u * u * p0 + (3 * s3 - 6 * s2 + 4) * p1
-                      + (-3 * s3 + 3 * s2 + 3 * s + 1) * p2 + s3 * p3) / 6.0
-            d1 = (-3 * u * u * p0 + (9 * s2 - 12 * s) * p1 + (-9 * s2 + 6 * s + 3) * p2
-                  + 3 * s2 * p3) / (6.0 * T)
-            d2 = (u * p0 + (3 * s - 2) * p1 + (1 - 3 * s) * p2 + s * p3) / (T * T)
+            target, d1, d2 = _bspline_target(p[0], p[1], p[2], p[3], s, T, ec[E_LEAD])
         r[k] = target
         if moving and ec[E_DERIVS] != 0.0:
             dr[k], ddr[k] = d1, d2
@@ -416,6 +417,9 @@ def ctl_step(kind, p, gm, t1, t2, kp, centres, st, x, P, T, xp, vec, kern, z, r,
              supply_V):
     """Controller.step: the law's _step, then |u| <= duty_limit * supply_V. Returns u (V)."""
     u_max = p[P_DUTY_LIMIT] * supply_V
+    if p[P_REFDERIV] == 0.0:
+        dr = 0.0
+        ddr = 0.0
     if kind == PID or kind == FPID:
         dz = _pid_derivative(p, st, z)
         st[ST_EST], st[ST_VEL] = z, dz

@@ -142,7 +142,7 @@ class EcuCore:
         self._ignored = {codec.spec(n).frame_id for n in (dbc.MOTOR_CMD, dbc.STATUS, dbc.TRUTH)}
         self._ignored |= {self.uds_request_id, self.uds_response_id}   # diagnostics: known IDs
         self._tps_cycle_s = codec.spec(dbc.TPS).cycle_time_s or self.dt
-        self._pedal_cycle_s = codec.spec(dbc.PEDAL).cycle_time_s or 0.01
+        self._pedal_cycle_s = codec.spec(dbc.PEDAL).cycle_time_s or 0.002
         self._supply_cycle_s = codec.spec(dbc.SUPPLY).cycle_time_s or 0.01
         self._tps_timeout_s = self.safety_cfg.tps_timeout_cycles * self._tps_cycle_s
         self._tps_backstop_s = self.safety_cfg.tps_backstop_s
@@ -161,7 +161,7 @@ class EcuCore:
         """What starts afresh at power-up and at every ECUReset (the fault memory does not)."""
         sensing = section(self.cal, "sensing")
         self.tps = TpsDecoder(sensing)
-        self.target = PedalTarget(sensing, self.dt)
+        self.target = PedalTarget(sensing, self.dt, self._pedal_cycle_s)
         self.monitor = SafetyMonitor(self.safety_cfg, self.dtcs, self.tps, self._model, self.dt,
                                      self.nominal_supply_V, self._pedal_cycle_s, self._supply_cycle_s)
         self.z = math.nan

@@ -8,29 +8,51 @@ measurement the controllers see is their mean (the plausibility checks that comp
 to the safety monitor).
 
 Target: the pedal position p (0..1, from track 1) maps linearly to ``p * pedal_full_deg``,
-clamped to ``[target_min_deg, target_max_deg]``. Pedal frames arrive every ``pedal_period_s``
-(10 ms) while the controller runs every millisecond, and the model-based controllers need the
-target's first and second derivatives (Eq. 24 feeds theta_r' and theta_r'' forward), so the
-target is reconstructed from the samples (``pedal_interpolation``):
+clamped to ``[target_min_deg, target_max_deg]``. Pedal frames arrive every pedal period T (the
+DBC's GenMsgCycleTime of ETC_PEDAL, 2 ms) while the controller runs every millisecond, and the
+model-based controllers need the target's first and second derivatives (Eq. 24 feeds theta_r'
+and theta_r'' forward), so the target is reconstructed from the samples
+(``pedal_interpolation``):
 
 ``bspline`` (default)
-    the uniform cubic B-spline through the last four samples P0..P3, evaluated on the segment
-    between P1 and P2 while P3 is the newest (two pedal periods late)::
+    the uniform cubic B-spline through the last four samples P0..P3, on the segment between
+    P1 and P2 while P3 is the newest::
 
-        r(s)   = [(1-s)^3 P0 + (3s^3 - 6s^2 + 4) P1 + (-3s^3 + 3s^2 + 3s + 1) P2 + s^3 P3] / 6
-        r'(s)  = [-3(1-s)^2 P0 + (9s^2 - 12s) P1 + (-9s^2 + 6s + 3) P2 + 3s^2 P3] / (6 T)
-        r''(s) = [(1-s) P0 + (3s - 2) P1 + (1 - 3s) P2 + s P3] / T^2,   s in (0, 1]
+        B(s)   = [(1-s)^3 P0 + (3s^3 - 6s^2 + 4) P1 + (-3s^3 + 3s^2 + 3s + 1) P2 + s^3 P3] / 6
+        B'(s)  = [-3(1-s)^2 P0 + (9s^2 - 12s) P1 + (-9s^2 + 6s + 3) P2 + 3s^2 P3] / (6 T)
+        B''(s) = [(1-s) P0 + (3s - 2) P1 + (1 - 3s) P2 + s P3] / T^2,   s in (0, 1]
 
-    r, r' and r'' are continuous, flats stay flat and ramps straight (the spline reproduces
-    linear data exactly), corners are rounded over two periods without overshoot (convex
-    hull), and r'' is the acceleration the law needs on a sine: at 3 Hz and 20 deg it is
-    124 rad/s^2, 0.8 V of feedforward that a piecewise-linear target (r'' = 0) would leave out.
+    B, B' and B'' are continuous, flats stay flat and ramps straight (the spline reproduces
+    linear data exactly), corners are rounded without overshoot (convex hull). On a ramp B is
+    the demand 2T - dt late (3 ms at T = 2 ms: the newest sample is used from the step it
+    arrives in). That lag is taken back with a lead h (``target_lead_s``), the second-order
+    Taylor step of the spline::
+
+        theta_r   = B + h B' + h^2/2 B''
+        theta_r'  = B' + h B''
+        theta_r'' = B''
+
+    each a sum of continuous terms, so continuous; on a ramp (B'' = 0) theta_r is the demand
+    2T - dt - h late. h trades lag against overshoot at a corner (the lead carries the ramp on
+    for a moment) and against pedal noise (h B'' amplifies the samples' differences). Measured
+    with the plant's pedal noise (2 mV RMS per track, 12-bit ADC) and ``--scenario test1/test2``
+    (docs/target.md): h = 1.5 ms gives 1.5 ms lag on the ramps and 1.3 ms on the sines
+    (cross-correlation of the rates), no overshoot without noise and about the noise's own
+    excursion with it.
 ``linear``
     the first-order hold: linear interpolation from the previous sample to the newest over one
-    period (one period late), r' the segment slope, r'' = 0.
+    period (one period late), r' the segment slope, r'' = 0; no lead.
 
-If the next sample is late the target holds (r' = r'' = 0). ``reference_derivatives = false``
-feeds r' = r'' = 0 (the paper's Remark 5 choice for the trapezium).
+Why 2 ms and a short lead, not 10 ms and a long one: a corner of the demand is known only
+when the first sample after it arrives, up to T later. A target that lags the demand by L on
+the ramps has run V (T - L) past the corner by then (V the ramp rate, up to 150 deg/s on test
+1): T <= 2 ms is what keeps both the lag (<= 2 ms) and the corner overshoot (<= 0.2 deg)
+within bounds. ETC_PEDAL at 2 ms costs 5.25 % of the bus (worst-case stuffing) against 1.05 %
+at 10 ms; ETC_PLANT_TRUTH lost its velocity signal to pay for it (``etc-bench busload``).
+
+If the next sample is late the target holds (the lead terms frozen at s = 1, r' = r'' = 0).
+``reference_derivatives = false`` feeds r' = r'' = 0 (the paper's Remark 5 choice for the
+trapezium).
 """
 
 from __future__ import annotations
@@ -61,12 +83,28 @@ class TpsDecoder:
         return self._closed + ((v1 - self._low) + (self._high - v2)) * 0.5 * self._rad_per_V
 
 
+def bspline_target(p0: float, p1: float, p2: float, p3: float, s: float, T: float,
+                   h: float) -> tuple[float, float, float]:
+    """The led B-spline target of the module docstring at parameter s in (0, 1]:
+    (theta_r, theta_r', theta_r''). Plain arithmetic, so numba compiles it for the fast path."""
+    u = 1.0 - s
+    s2 = s * s
+    s3 = s2 * s
+    b = (u * u * u * p0 + (3.0 * s3 - 6.0 * s2 + 4.0) * p1
+         + (-3.0 * s3 + 3.0 * s2 + 3.0 * s + 1.0) * p2 + s3 * p3) / 6.0
+    d1 = (-3.0 * u * u * p0 + (9.0 * s2 - 12.0 * s) * p1 + (-9.0 * s2 + 6.0 * s + 3.0) * p2
+          + 3.0 * s2 * p3) / (6.0 * T)
+    d2 = (u * p0 + (3.0 * s - 2.0) * p1 + (1.0 - 3.0 * s) * p2 + s * p3) / (T * T)
+    return b + h * d1 + 0.5 * h * h * d2, d1 + h * d2, d2
+
+
 class PedalTarget:
-    """Pedal samples (10 ms) to a 1 kHz target angle with its derivatives (see the module doc).
+    """Pedal samples (every ``period_s``) to a 1 kHz target angle with its derivatives (see
+    the module doc).
 
     >>> pt = PedalTarget({"pedal_full_deg": 90.0, "target_min_deg": 0.0, "target_max_deg": 90.0,
-    ...                   "pedal_period_s": 0.01, "reference_derivatives": True,
-    ...                   "pedal_interpolation": "linear"}, dt=0.001)
+    ...                   "reference_derivatives": True, "pedal_interpolation": "linear"},
+    ...                  dt=0.001, period_s=0.01)
     >>> pt.pedal(0.2); pt.pedal(0.3)   # two samples: 18 deg then 27 deg
     >>> [round(math.degrees(pt.step()[0]), 2) for _ in range(3)]
     [18.9, 19.8, 20.7]
@@ -74,16 +112,19 @@ class PedalTarget:
 
     MODES = ("bspline", "linear")
 
-    def __init__(self, sensing: Mapping[str, Any], dt: float):
+    def __init__(self, sensing: Mapping[str, Any], dt: float, period_s: float):
         self._full = math.radians(float(sensing["pedal_full_deg"]))
         self._min = math.radians(float(sensing["target_min_deg"]))
         self._max = math.radians(float(sensing["target_max_deg"]))
-        period = float(sensing["pedal_period_s"])
+        period = float(period_s)
         if period < dt:
-            raise ValueError("sensing.pedal_period_s must be at least the control period")
+            raise ValueError("the pedal period must be at least the control period")
         self.mode = str(sensing.get("pedal_interpolation", "bspline"))
         if self.mode not in self.MODES:
             raise ValueError(f"sensing.pedal_interpolation must be one of {', '.join(self.MODES)}")
+        self.lead_s = float(sensing.get("target_lead_s", 0.0)) if self.mode == "bspline" else 0.0
+        if not 0.0 <= self.lead_s <= 2.0 * period:
+            raise ValueError(f"sensing.target_lead_s must be in [0, {2.0 * period:g}] s (two pedal periods)")
         self._n = period / dt                 # control steps per pedal sample
         self._T = period
         self._derivs = bool(sensing["reference_derivatives"])
@@ -126,15 +167,7 @@ class PedalTarget:
             self.target = a + (b - a) * s
             d1, d2 = (b - a) / self._T, 0.0
         else:
-            p0, p1, p2, p3 = p
-            u = 1.0 - s
-            s2 = s * s
-            s3 = s2 * s
-            self.target = (u * u * u * p0 + (3 * s3 - 6 * s2 + 4) * p1
-                           + (-3 * s3 + 3 * s2 + 3 * s + 1) * p2 + s3 * p3) / 6.0
-            d1 = (-3 * u * u * p0 + (9 * s2 - 12 * s) * p1 + (-9 * s2 + 6 * s + 3) * p2
-                  + 3 * s2 * p3) / (6.0 * self._T)
-            d2 = (u * p0 + (3 * s - 2) * p1 + (1 - 3 * s) * p2 + s * p3) / (self._T * self._T)
+            self.target, d1, d2 = bspline_target(p[0], p[1], p[2], p[3], s, self._T, self.lead_s)
         if not (moving and self._derivs):
             return self.target, 0.0, 0.0
         return self.target, d1, d2

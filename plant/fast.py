@@ -238,7 +238,7 @@ def _blocks(model: NoiseModel, rng: np.random.Generator, count: int) -> np.ndarr
     return np.concatenate([model.sample(rng, NOISE_BLOCK) for _ in range(n_blocks)])[:count]
 
 
-def noise_streams(seed: int, noise: NoiseModel, n_ticks: int, pedal_every: int = 10,
+def noise_streams(seed: int, noise: NoiseModel, n_ticks: int, pedal_every: int,
                   tps_electrical_rms_deg: float = DEFAULT_TPS_ELECTRICAL_RMS_DEG,
                   pedal_electrical_rms_v: float = DEFAULT_PEDAL_ELECTRICAL_RMS_V
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

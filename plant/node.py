@@ -4,8 +4,8 @@
 and advances the throttle body under the motor command. :class:`PlantNode` puts it on a bus.
 
 Per tick k (period 1 ms, t_k = k dt), the plant sends, in this order:
-ETC_PLANT_TRUTH (true angle at t_k), ETC_PEDAL and ETC_SUPPLY (every 10th tick, their DBC
-cycle), then ETC_TPS, which triggers the ECU's control step. TRUTH and TPS both carry
+ETC_PLANT_TRUTH (true angle at t_k), ETC_PEDAL (every 2nd tick) and ETC_SUPPLY (every 10th
+tick: their DBC cycle times), then ETC_TPS, which triggers the ECU's control step. TRUTH and TPS both carry
 k mod 16 as their alive counter; the ECU answers with ETC_ECU_STATUS and ETC_MOTOR_CMD carrying
 the same counter (ecu/node.py), which is how the plant knows the command of its own tick.
 
@@ -53,6 +53,7 @@ from dataclasses import dataclass
 import can
 
 import dbc
+from dbc import cycle_ticks
 from dbc.bus import Recorder, UsageError
 from dbc.codec import AliveCounter, Codec, FrameError
 from plant.body import ThrottleBody
@@ -161,7 +162,9 @@ class PlantSim:
         self.pedal_sensor = PedalSensor.from_seed(seed)
         self.duty = 0.0
         self.enable = False
-        self.pedal_every = 10
+        #: ticks between ETC_PEDAL frames and between ETC_SUPPLY frames (their DBC cycle times)
+        self.pedal_every = cycle_ticks(dbc.PEDAL, dt)
+        self.supply_every = cycle_ticks(dbc.SUPPLY, dt)
         self.faults = tuple(faults)
         self._frozen: dict[str, float] = {}     # stuck tracks frozen at their reading at START
 
@@ -210,11 +213,12 @@ class PlantSim:
         body = self.body
         drop, freeze = self._apply_faults(k * self.dt) if self.faults else (False, None)
         angle = body.angle_deg
-        out = [(dbc.TRUTH, {"TrueAngle_deg": angle, "TrueVelocity_degps": math.degrees(body.velocity_rad_s)})]
+        out = [(dbc.TRUTH, {"TrueAngle_deg": angle})]
         if k % self.pedal_every == 0:
             v1, v2 = self.pedal_sensor.read(self.scenario.pedal(k * self.dt))
             if not drop:
                 out.append((dbc.PEDAL, {"APP1_Voltage": v1, "APP2_Voltage": v2}))
+        if k % self.supply_every == 0:
             out.append((dbc.SUPPLY, {"SupplyVoltage_V": round(body.supply_V, 2)}))
         v1, v2 = self.tps.read(angle)
         if freeze:

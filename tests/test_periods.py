@@ -25,8 +25,8 @@ TOL_MS = 1e-3                   # 1 us
 # 3.0 x2. Median 1.0; nearest-rank p99 = the 198th smallest = 2.0 (an interpolating percentile
 # would give 2.01); gaps (> 1.5 ms): 2.0 x2 and 3.0 x2.
 TPS_PERIODS_US = [1000] * 180 + [950] * 10 + [1050] * 5 + [1450] + [2000] * 2 + [3000] * 2
-# ETC_PEDAL (cycle 10 ms): 20 periods of 10.2 ms, +2 % slow.
-PEDAL_PERIODS_US = [10200] * 20
+# ETC_PEDAL (cycle 2 ms): 20 periods of 2.04 ms, +2 % slow.
+PEDAL_PERIODS_US = [2040] * 20
 
 
 @pytest.fixture(scope="module")
@@ -101,8 +101,9 @@ def test_median_p99_max_and_gaps_are_the_constructed_ones(capture):
 
     pedal = report.row(0x0C0)
     assert pedal.name == dbc.PEDAL and pedal.count == 21 and pedal.gaps == 0
-    assert pedal.median_ms == pytest.approx(10.2, abs=TOL_MS)
-    assert pedal.p99_ms == pytest.approx(10.2, abs=TOL_MS)
+    assert pedal.cycle_ms == 2.0
+    assert pedal.median_ms == pytest.approx(2.04, abs=TOL_MS)
+    assert pedal.p99_ms == pytest.approx(2.04, abs=TOL_MS)
     assert pedal.deviation_pct == pytest.approx(2.0, abs=0.01)
 
 

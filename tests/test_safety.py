@@ -25,6 +25,8 @@ from plant.params import ThrottleParams
 CODEC = Codec(dbc.load())
 TPS_ID, PEDAL_ID, SUPPLY_ID = (CODEC.spec(n).frame_id for n in (dbc.TPS, dbc.PEDAL, dbc.SUPPLY))
 DT = 1e-3
+PEDAL_EVERY = dbc.cycle_ticks(dbc.PEDAL, DT)      # control steps per ETC_PEDAL frame (2)
+SUPPLY_EVERY = dbc.cycle_ticks(dbc.SUPPLY, DT)    # and per ETC_SUPPLY frame (10)
 
 
 def new_core(controller="pid", overrides=None) -> EcuCore:
@@ -171,9 +173,11 @@ def test_both_tracks_out_means_limp_home():
 
 def test_pedal_drop_is_limp_home_and_u0108():
     run = simulate(["pedal-drop@0.8"])
-    # the last pedal frame came at tick 790; 3 cycles (30 steps) later the pedal is lost
+    # the last pedal frame came one pedal cycle before 0.8 s (tick 798); 3 cycles (6 steps) later
+    # the pedal is lost
+    cycle = PEDAL_EVERY * DT
     t = run.first(run.state == STATE_LIMP_HOME)
-    assert t == pytest.approx(0.790 + 0.030)
+    assert t == pytest.approx(0.8 - cycle + 3 * cycle)
     assert run.enable[run.t >= t].max() == 0
     assert run.confirmed() == {"U0108"}
     n = run.core.dtcs.config("U0108").confirm_count
@@ -187,7 +191,8 @@ def test_pedal_recovery_waits_for_the_released_pedal(tmp_path):
     csv.write_text("time_s,pedal\n0,0.3\n0.55,0.3\n0.6,0.0\n0.75,0.0\n0.8,0.3\n")
     run = simulate(["pedal-drop@0.3:0.4"], scenario=scenarios.get(str(csv)), duration=1.0)
     limp = run.state == STATE_LIMP_HOME
-    assert run.first(limp) == pytest.approx(0.29 + 0.030)
+    cycle = PEDAL_EVERY * DT
+    assert run.first(limp) == pytest.approx(0.3 - cycle + 3 * cycle)
     back = run.first((run.t > 0.4) & (run.state == STATE_NORMAL))
     assert 0.6 <= back <= 0.62                                # not at 0.4 s, with the pedal at 30 %
     assert set(run.state[(run.t >= back)]) == {STATE_NORMAL}
@@ -199,7 +204,7 @@ def test_pedal_tracks_disagreeing_degrade_on_the_lower_value():
     v1, _ = app_voltages(0.5)
     _, v2 = app_voltages(0.2)                                 # APP2 says 20 %, APP1 50 %
     for k in range(60):
-        if k % 10 == 0:
+        if k % PEDAL_EVERY == 0:
             frames.pedal(v1, v2)
         frames.tps(20.0)
     assert core.dtcs.failed("P2138") and core.state == STATE_DEGRADED
@@ -280,8 +285,9 @@ def test_stuck_valve_sets_p2101_after_0_3_s_and_reset_releases_the_latch():
     n = core.dtcs.config("P2101").confirm_count
     states = []
     for k in range(600):
-        if k % 10 == 0:
+        if k % PEDAL_EVERY == 0:
             f.pedal_at(50 / 90)
+        if k % SUPPLY_EVERY == 0:
             f.supply()
         f.tps(20.0)                                            # the valve does not follow: 30 deg off
         states.append(core.state)
@@ -324,8 +330,9 @@ def primed(period_s: float, overrides=None, n=40):
     f = FrameFeeder(core)
     now = 100.0
     for k in range(n):
-        if k % 10 == 0:
+        if k % PEDAL_EVERY == 0:
             f.pedal_at(0.3)
+        if k % SUPPLY_EVERY == 0:
             f.supply()
         now += period_s
         f.tps(27.0, now)

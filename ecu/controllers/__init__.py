@@ -5,13 +5,13 @@ from __future__ import annotations
 from ecu.calibration import Calibration
 from ecu.controllers.base import Controller
 from ecu.controllers.backstepping import (BcController, KfStbcController, SbcklfController,
-                                         StbcController)
+                                         SbcklfMaController, StbcController)
 from ecu.controllers.fuzzy_pid import FuzzyPidFfController
 from ecu.controllers.pid import PidController
 
 CONTROLLERS: dict[str, type[Controller]] = {
-    c.name: c for c in (SbcklfController, KfStbcController, StbcController, BcController,
-                          FuzzyPidFfController, PidController)
+    c.name: c for c in (SbcklfController, SbcklfMaController, KfStbcController, StbcController,
+                          BcController, FuzzyPidFfController, PidController)
 }
 
 

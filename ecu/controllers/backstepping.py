@@ -251,9 +251,10 @@ class StbcController(_Backstepping):
         self.diff.reset(angle)
 
 
-def klf_config(cal: Calibration, dt: float) -> KLFConfig:
-    """The Kalman-like filter's settings from the calibration's [klf] section."""
-    p = section(cal, "klf")
+def klf_config(cal: Calibration, dt: float, name: str = "klf") -> KLFConfig:
+    """The Kalman-like filter's settings from the calibration section ``name`` ([klf] for
+    sbcklf, [klf-ma] for sbcklf-ma)."""
+    p = section(cal, name)
     return KLFConfig(N=int(p["N"]), cell_width_deg=float(p["cell_width_deg"]),
                      R=math.radians(float(p["noise_rms_deg"])) ** 2, accel_psd=float(p["accel_psd"]),
                      motion_model=bool(p["motion_model"]), projection=str(p["projection"]), dt=dt,
@@ -288,30 +289,26 @@ class KfStbcController(StbcController):
 
 
 class SbcklfController(StbcController):
-    """SBCKLF: x1, x2 from the Kalman-like filter (ecu/klf.py, Eqs. 10-14), fuzzy k1, k2.
+    """SBCKLF as the paper prints it: x1, x2 from the Kalman-like filter (ecu/klf.py, Eqs.
+    10-14), fuzzy k1, k2 (Tables 2-3, Eq. 37), the backstepping law of Eq. 24.
 
-    With ``[klf] model_input = true`` the filter's motion model carries the acceleration the
-    nominal model (Eq. 9) gives over the coming period at the last estimate (x1, x2) and the
-    voltage applied last (after saturation): :func:`model_acceleration`. false: a = 0.
-
-    Interpretation: the paper's Eq. 10 predicts with the transition matrix phi alone and says
-    phi comes from the valve's motion; the issue leaves open how. The motion of a throttle under
-    a known armature voltage is Eq. 9, so phi here is the chain's transition matrix given the
-    input, phi(u) (a controlled Markov chain): the KLF stays Eqs. 10-14, its prediction knows
-    what the Kalman filter of ``kf-stbc`` knows (model and applied voltage), and the two filters
-    are compared on equal information. Measured (the one tuning procedure, 400 evaluations each
-    way; bench.inprocess, seed 0): J 0.572 -> 0.241 deg; test 1 MAX 0.638 -> 0.358, RMS 0.166
-    -> 0.101 deg; test 2 MAX 0.746 -> 0.510, RMS 0.204 -> 0.156 deg; step response 2.06 -> 1.03
-    x the time-optimal (the velocity estimate is good enough for gains that saturate the
-    motor for the whole rise).
+    The paper's section 3.1 (difference 1 from the Kalman filter): the control input does not
+    affect the KLF's state, so [klf] ``model_input = false``: phi is the valve's motion model
+    (constant velocity plus the matched random walk) and nothing else. The reference
+    derivatives: Remark 5 takes theta_r' = theta_r'' = 0 for the trapezium; an ECU cannot tell
+    a trapezium from any other pedal motion, so [sbcklf] ``reference_derivatives = false``
+    applies it to every reference (the paper is silent on the sine's). The corrections are the law's documented ones (module docstring: the restored signs, friction
+    and detent signs with their boundary layers), where the paper is silent or wrong.
     """
 
     name = "sbcklf"
+    #: the calibration section of the filter
+    klf_section = "klf"
 
     def __init__(self, cal: Calibration, dt: float):
         super().__init__(cal, dt)
-        self.klf = KalmanLikeFilter(klf_config(cal, dt))
-        self.model_input = bool(section(cal, "klf")["model_input"])
+        self.klf = KalmanLikeFilter(klf_config(cal, dt, self.klf_section))
+        self.model_input = bool(section(cal, self.klf_section)["model_input"])
         self.states = self._aided_states if self.model_input else self.klf.step
 
     def _aided_states(self, z: float) -> tuple[float, float]:
@@ -321,3 +318,18 @@ class SbcklfController(StbcController):
     def reset(self, angle: float) -> None:
         super().reset(angle)
         self.klf.reset(angle)
+
+
+class SbcklfMaController(SbcklfController):
+    """This project's variant of SBCKLF (not the paper's algorithm): the model-aided KLF.
+
+    [klf-ma] ``model_input = true``: the filter's motion model carries the acceleration the
+    nominal model (Eq. 9) gives over the coming period at the last estimate (x1, x2) and the
+    voltage applied last (after saturation), :func:`model_acceleration`; phi becomes phi(u), a
+    controlled Markov chain, so the KLF knows what the Kalman filter of ``kf-stbc`` knows
+    (model and applied voltage). The reference derivatives are always fed forward. Gains in
+    [sbcklf-ma], tuned by the same procedure and budget as every controller.
+    """
+
+    name = "sbcklf-ma"
+    klf_section = "klf-ma"

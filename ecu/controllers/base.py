@@ -20,6 +20,9 @@ class Controller:
     def __init__(self, cal: Calibration, dt: float):
         self.dt = float(dt)
         self.duty_limit = float(section(cal, "actuator")["duty_limit"])
+        #: False: the law gets theta_r' = theta_r'' = 0 (the paper's Remark 5), whatever the
+        #: target reconstruction provides ([sensing] reference_derivatives still applies to all)
+        self.reference_derivatives = bool(section(cal, self.name).get("reference_derivatives", True))
         self.estimate = 0.0      # the angle (rad) the law used: filter estimate or raw
         self.velocity = 0.0      # the velocity (rad/s) the law used, where it uses one
         self.k1 = 0.0            # backstepping gains in use (0 where the law has none)
@@ -35,6 +38,8 @@ class Controller:
     def step(self, z: float, r: float, dr: float, ddr: float, supply_V: float) -> float:
         """One control step: measurement z (rad), reference r, r', r'' -> armature voltage (V)."""
         u_max = self.duty_limit * supply_V
+        if not self.reference_derivatives:
+            dr = ddr = 0.0
         u = self._step(z, r, dr, ddr, u_max)
         if u > u_max:
             u = u_max
