@@ -194,7 +194,10 @@ def test_pedal_recovery_waits_for_the_released_pedal(tmp_path):
     cycle = PEDAL_EVERY * DT
     assert run.first(limp) == pytest.approx(0.3 - cycle + 3 * cycle)
     back = run.first((run.t > 0.4) & (run.state == STATE_NORMAL))
-    assert 0.6 <= back <= 0.62                                # not at 0.4 s, with the pedal at 30 %
+    # not at 0.4 s, with the pedal at 30 %: at the first pedal frame that reads released (<= 5 %
+    # of travel), 0.6 - 0.05 * (0.05 / 0.3) = 0.5917 s on the release ramp, or one cycle later
+    released = 0.6 - 0.05 * (0.05 / 0.3)
+    assert released <= back <= released + cycle + DT
     assert set(run.state[(run.t >= back)]) == {STATE_NORMAL}
 
 
