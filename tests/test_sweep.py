@@ -28,7 +28,8 @@ from bench.metrics import score
 from bench.variants import VariantSpace, draw
 from plant import scenarios
 
-CONTROLLERS = ("pid", "fuzzy-pid-ff", "bc", "stbc", "kf-stbc", "sbcklf")
+CONTROLLERS = ("pid", "fuzzy-pid-ff", "bc", "stbc", "kf-stbc", "sbcklf", "sbcklf-ma")
+KLF_CONTROLLERS = ("sbcklf", "sbcklf-ma")
 SCORE_TOL_KLF = 5e-3      # deg; see the module docstring (expected: 0)
 
 
@@ -43,7 +44,7 @@ def _compare(controller, scenario, seed, noise, level, plant_set, ecu_set=None):
                                   plant_set=plant_set, ecu_set=ecu_set)
     sa, sb = score(a), score(b)
     np.testing.assert_array_equal(a.target_deg, b.target_deg)
-    if controller != "sbcklf":
+    if controller not in KLF_CONTROLLERS:
         np.testing.assert_array_equal(a.true_deg, b.true_deg)
         np.testing.assert_array_equal(a.duty_pct, b.duty_pct)
         tol = 0.0
@@ -90,11 +91,10 @@ def test_fast_path_equals_node_code_in_the_safety_branches():
     # the KLF with one random-walk stage (accel_psd 100) as well as several (the calibration's)
     _compare("sbcklf", _short("test2", 1.5), 3, "bimodal", 1.0, {"backlash_deg": 0.5},
              {"klf.accel_psd": "100"})
-    # the model-aided KLF (the acceleration of Eq. 9 in its motion model) and the model-free one
-    # with its own settings (12 cells of 0.75 deg, q 3373: the model-free tuning)
-    model_free = {"klf.model_input": "false", "klf.accel_psd": "3373", "klf.N": "12", "klf.cell_width_deg": "0.75"}
-    for ecu_set in ({"klf.model_input": "true"}, model_free):
-        _compare("sbcklf", _short("test1", 1.5), 4, "laplace", 0.8, {"Fs": 0.3}, ecu_set)
+    # the model-free KLF of sbcklf (12 cells of 0.75 deg) and the model-aided one of sbcklf-ma
+    # (the acceleration of Eq. 9 in its motion model, 16 cells of 0.1 deg)
+    for c in KLF_CONTROLLERS:
+        _compare(c, _short("test1", 1.5), 4, "laplace", 0.8, {"Fs": 0.3})
 
 
 def test_quick_score_is_bench_metrics_score():
