@@ -54,9 +54,9 @@ from ecu import calibration
 from ecu import fast as efast
 from ecu import fast_klf
 from plant import fast as pfast
-from plant.noise import make_noise
+from plant.noise import GaussMarkovNoise, make_noise
 from plant.params import ThrottleParams
-from plant import scenarios
+from plant import scenarios, units
 from plant.scenarios import Scenario
 
 __all__ = ["RunInputs", "FastRun", "UnsupportedRun", "prepare", "run_controller", "quick_score",
@@ -85,7 +85,7 @@ def closed_loop(bc, s, ec, kind, p, gm, t1, t2, kp, centres, n_cells, n_taps, co
     for k in range(true_out.shape[0]):
         angle = s[0] * efast.RAD_TO_DEG      # body.angle_deg
         true_out[k] = efast.quantise(angle, 0.002, -20.0)
-        v1, v2 = pfast.tps_read(angle, common[k], tps_el[2 * k], tps_el[2 * k + 1])
+        v1, v2 = pfast.tps_read(angle, common[k], tps_el[2 * k], tps_el[2 * k + 1], bc)
         run, duty_pct, est = efast.ecu_step(ec, ss, kind, p, gm, t1, t2, kp, centres, st, x, P, T,
                                             xp, vec, kern, v1, v2, r[k], dr[k], ddr[k], supply_V)
         duty_out[k] = duty_pct
@@ -195,7 +195,10 @@ def prepare(scenario: Scenario, params: ThrottleParams, seed: int, noise: str, n
         raise ValueError(f"{scenario.name!r} is not a built-in scenario")
     n = int(round(scenario.duration_s / dt))
     ec = efast.ecu_constants(cal, dt)
-    common, tps_el, pedal_el = pfast.noise_streams(seed, make_noise(noise, noise_rms_deg), n, PEDAL_EVERY)
+    coloured = (GaussMarkovNoise(params.tps_gm_rms_deg, params.tps_gm_tau_s, dt)
+                if params.tps_gm_rms_deg > 0.0 else None)
+    common, tps_el, pedal_el = pfast.noise_streams(seed, make_noise(noise, noise_rms_deg), n, PEDAL_EVERY,
+                                                   coloured=coloured)
     pedal = _pedal_positions(scenario, n, dt, builtin)
     r, dr, ddr, target = (np.zeros(n) for _ in range(4))
     app1, app2 = np.zeros(len(pedal)), np.zeros(len(pedal))
@@ -271,12 +274,14 @@ def quick_score(t: np.ndarray, true_deg: np.ndarray, target_deg: np.ndarray,
 
 def simulate_fast(controller: str, scenario: Scenario, seed: int = 0, noise: str = "bimodal",
                   noise_rms_deg: float = 1.0, plant_set: dict | None = None, ecu_set: dict | None = None,
-                  latency_s: float = LATENCY_S) -> tuple[RunLog, float]:
+                  latency_s: float = LATENCY_S, plant: str | ThrottleParams | units.Plant | None = None
+                  ) -> tuple[RunLog, float]:
     """bench.inprocess.simulate on the fast path: (log, wall seconds). The log has the signals
-    the scores use (t, true, target, estimate, duty); the others are NaN."""
+    the scores use (t, true, target, estimate, duty); the others are NaN. ``plant`` as there
+    (default the bench unit)."""
     cal = calibration.load(overrides=ecu_set or {})
     dt = float(cal["actuator"]["control_period_s"])
-    params = ThrottleParams().with_overrides(plant_set or {})
+    params = units.load(plant).params.with_overrides(plant_set or {})
     start = time.perf_counter()
     inp = prepare(scenario, params, seed, noise, noise_rms_deg, cal, dt)
     c = compiled_controller(controller, ecu_set, dt)

@@ -9,11 +9,14 @@ the node code's run bit for bit (tests/test_sweep.py checks whole runs):
 * :func:`advance` is :meth:`~plant.body.ThrottleBody.advance` for the averaged bridge (the
   compiled path has no ``pwm_ripple``: :func:`body_constants` refuses it);
 * :func:`tps_read` and :func:`pedal_read` are :meth:`plant.sensors.TpsSensor.read` (healthy
-  sensor: no offset, nothing stuck) and :meth:`plant.sensors.PedalSensor.read`, the 12-bit ADC
-  of :func:`dbc.transfer.adc` included;
-* :func:`noise_streams` draws the run's three noise streams with the very generators and block
-  size the plant node uses (``rng_for(seed, name)``, ``NoiseStream`` blocks of 4096), so the
-  compiled run sees the same noise realisation number for number.
+  sensor: no fault offset, nothing stuck; the unit's end-of-line gains and offsets, which
+  :func:`body_constants` reads off the params, included) and
+  :meth:`plant.sensors.PedalSensor.read`, the 12-bit ADC of :func:`dbc.transfer.adc` included;
+* :func:`noise_streams` draws the run's noise streams with the very generators and block
+  size the plant node uses (``rng_for(seed, name)``, ``NoiseStream`` / ``GaussMarkovStream``
+  blocks of 4096), so the compiled run sees the same noise realisation number for number; the
+  coloured Gauss-Markov term is added to the white common draw there, once per run, as the
+  node adds it (``angle + (white + coloured)``), so the per-tick kernel is unchanged by it.
 
 The body state is a float array ``[theta, omega, gap, nu]`` (rad, rad/s, rad, rad/s); the
 constants a float array filled by :func:`body_constants` from a :class:`plant.params.ThrottleParams`
@@ -31,18 +34,20 @@ from numba import njit
 from dbc.transfer import (ADC_BITS, ADC_LSB_V, APP1_HIGH_V, APP1_LOW_V, APP2_HIGH_V, APP2_LOW_V,
                           CLOSED_DEG, TPS_HIGH_V, TPS_LOW_V, WIDE_OPEN_DEG)
 from plant.body import ThrottleBody
-from plant.noise import NoiseModel, make_noise, rng_for
+from plant.noise import GaussMarkovNoise, NoiseModel, make_noise, rng_for
 from plant.params import ThrottleParams
 from plant.sensors import (DEFAULT_PEDAL_ELECTRICAL_RMS_V, DEFAULT_TPS_ELECTRICAL_RMS_DEG,
-                           PEDAL_ELECTRICAL_STREAM, TPS_COMMON_STREAM, TPS_ELECTRICAL_STREAM)
+                           PEDAL_ELECTRICAL_STREAM, TPS_COLOURED_STREAM, TPS_COMMON_STREAM,
+                           TPS_ELECTRICAL_STREAM)
 
 __all__ = ["body_constants", "initial_state", "solve_valve", "integrate", "advance", "adc",
            "tps_read", "pedal_read", "pedal_series", "noise_streams", "NOISE_BLOCK"]
 
 # indices of the constants vector (body_constants)
 (C_TH0, C_CLOSED, C_OPEN, C_G, C_J1, C_J2, C_B1M, C_BEMF, C_B2, C_TPV, C_E, C_DUTY_LIMIT,
- C_SUBSTEP, C_KSP, C_TD, C_FS, C_FB, C_TLH, C_SUPPLY) = range(19)
-N_CONSTANTS = 19
+ C_SUBSTEP, C_KSP, C_TD, C_FS, C_FB, C_TLH, C_SUPPLY, C_TPS1_GAIN, C_TPS1_OFFSET, C_TPS2_GAIN,
+ C_TPS2_OFFSET) = range(23)
+N_CONSTANTS = 23
 
 #: Block size of the plant's noise streams (plant.sensors: NoiseStream(..., block=4096)).
 NOISE_BLOCK = 4096
@@ -79,6 +84,11 @@ def body_constants(params: ThrottleParams) -> np.ndarray:
     c[C_FB] = params.breakaway_Nm
     c[C_TLH] = params.TLH
     c[C_SUPPLY] = body.supply_V
+    # the integrated TPS's end-of-line characteristics (plant.sensors.TpsSensor)
+    c[C_TPS1_GAIN] = params.tps1_gain
+    c[C_TPS1_OFFSET] = params.tps1_offset_deg
+    c[C_TPS2_GAIN] = params.tps2_gain
+    c[C_TPS2_OFFSET] = params.tps2_offset_deg
     return c
 
 
@@ -213,13 +223,14 @@ def adc(volts):
 
 
 @njit(cache=False)
-def tps_read(angle_deg, common, el1, el2):
-    """TpsSensor.read of a healthy sensor: (TPS1, TPS2) volts from one common and two
-    electrical draws (dbc.transfer.tps_voltages, then the ADC)."""
+def tps_read(angle_deg, common, el1, el2, c):
+    """TpsSensor.read of a healthy sensor: (TPS1, TPS2) volts from one common draw (white plus
+    coloured, see noise_streams), two electrical draws and the tracks' end-of-line gains and
+    offsets in ``c`` (body_constants), through dbc.transfer.tps_voltages and the ADC."""
     seen = angle_deg + common
-    x1 = seen + el1
+    x1 = seen * c[C_TPS1_GAIN] + c[C_TPS1_OFFSET] + el1
     v1 = TPS_LOW_V + _TPS_SPAN_V * ((x1 - CLOSED_DEG) / _TRAVEL_DEG)
-    x2 = seen + el2 + 0.0                      # + track2_offset_deg (0: healthy)
+    x2 = seen * c[C_TPS2_GAIN] + c[C_TPS2_OFFSET] + el2 + 0.0   # + track2_offset_deg (0: healthy)
     v2 = TPS_HIGH_V - _TPS_SPAN_V * ((x2 - CLOSED_DEG) / _TRAVEL_DEG)
     return adc(v1), adc(v2)
 
@@ -238,18 +249,36 @@ def _blocks(model: NoiseModel, rng: np.random.Generator, count: int) -> np.ndarr
     return np.concatenate([model.sample(rng, NOISE_BLOCK) for _ in range(n_blocks)])[:count]
 
 
+def _coloured_blocks(model: GaussMarkovNoise, rng: np.random.Generator, count: int) -> np.ndarray:
+    """``count`` samples exactly as a GaussMarkovStream hands them out (blocks of 4096, each
+    continuing from the last sample of the previous one)."""
+    n_blocks = max(1, -(-count // NOISE_BLOCK))
+    parts, last = [], None
+    for _ in range(n_blocks):
+        part = model.path(rng, NOISE_BLOCK, last)
+        last = float(part[-1])
+        parts.append(part)
+    return np.concatenate(parts)[:count]
+
+
 def noise_streams(seed: int, noise: NoiseModel, n_ticks: int, pedal_every: int = 10,
                   tps_electrical_rms_deg: float = DEFAULT_TPS_ELECTRICAL_RMS_DEG,
-                  pedal_electrical_rms_v: float = DEFAULT_PEDAL_ELECTRICAL_RMS_V
+                  pedal_electrical_rms_v: float = DEFAULT_PEDAL_ELECTRICAL_RMS_V,
+                  coloured: GaussMarkovNoise | None = None
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The run's noise, as ``PlantSim(seed=seed)`` draws it over ``n_ticks`` ticks.
 
     Returns (common (n,), tps electrical (2n,), pedal electrical (2 m,)), m the pedal samples
     (every ``pedal_every`` ticks); per tick the TPS takes one common draw and two electrical
-    draws (track 1, then track 2), per pedal sample two electrical draws (APP1, APP2).
+    draws (track 1, then track 2), per pedal sample two electrical draws (APP1, APP2). With
+    ``coloured`` (a Gauss-Markov model of level > 0), its path on the stream
+    :data:`~plant.sensors.TPS_COLOURED_STREAM` is added to the white common draws, element
+    by element (TpsSensor.read's ``white + coloured``).
     """
     n_pedal = -(-n_ticks // pedal_every)
     common = _blocks(noise, rng_for(seed, TPS_COMMON_STREAM), n_ticks)
+    if coloured is not None and coloured.rms > 0.0:
+        common = common + _coloured_blocks(coloured, rng_for(seed, TPS_COLOURED_STREAM), n_ticks)
     tps_el = _blocks(make_noise("gaussian", tps_electrical_rms_deg),
                      rng_for(seed, TPS_ELECTRICAL_STREAM), 2 * n_ticks)
     pedal_el = _blocks(make_noise("gaussian", float(pedal_electrical_rms_v)),

@@ -157,7 +157,7 @@ class PlantSim:
         self.dt = dt
         self.noise = make_noise(noise, noise_rms_deg)
         self.body = ThrottleBody(params)
-        self.tps = TpsSensor.from_seed(seed, self.noise)
+        self.tps = TpsSensor.for_plant(seed, self.noise, params, dt)
         self.pedal_sensor = PedalSensor.from_seed(seed)
         self.duty = 0.0
         self.enable = False

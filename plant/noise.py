@@ -1,4 +1,5 @@
-"""Seeded white measurement-noise models for the throttle-position sensor (pure maths).
+"""Seeded measurement-noise models for the throttle-position sensor (pure maths): white
+densities, and one coloured (Gauss-Markov) component.
 
 The paper (section 3.1, Remarks 1 and 2) measures the position-sensor noise as *white but
 non-Gaussian*: its power spectral density is flat while its probability density is not normal
@@ -40,6 +41,17 @@ model          theory  measured: median (5 % - 95 %)
 ``impulsive``  15.74   15.85 (13.27 - 19.52)
 =============  ======  ===============================
 
+**Coloured component** (:class:`GaussMarkovNoise`): next to the white term, the common angle
+noise may carry a first-order Gauss-Markov (Ornstein-Uhlenbeck) process of RMS ``sigma`` and
+correlation time ``tau``, sampled every ``dt`` with the exact discretisation::
+
+    x[0] = sigma w[0],   x[k+1] = a x[k] + sqrt(1 - a^2) sigma w[k+1],   a = exp(-dt / tau)
+
+with w i.i.d. N(0, 1): stationary from the first sample, variance sigma^2 and autocorrelation
+exp(-|lag| / tau) exactly (no Euler error). It is what a filter tuned for white noise cannot
+remove: slow wiper/magnet wander, reference ripple, shaft vibration below the loop bandwidth.
+It is drawn from its own stream (``"tps.coloured"``), so adding it shifts no other stream.
+
 Seeding: :func:`rng_for` derives one independent :class:`numpy.random.Generator` per named
 stream (``"tps.common"``, ``"tps.electrical"``, ...) from a run seed, so a run is reproduced
 from its seed alone and adding a stream never shifts the numbers of another.
@@ -69,6 +81,7 @@ __all__ = [
     "NOISE_MODELS", "DEFAULT_NOISE", "DEFAULT_RMS_DEG",
     "NoiseModel", "GaussianNoise", "UniformNoise", "BimodalNoise", "LaplaceNoise",
     "StudentTNoise", "ImpulsiveNoise", "make_noise", "NoiseStream", "rng_for",
+    "GaussMarkovNoise", "GaussMarkovStream",
 ]
 
 #: The model used when none is chosen, and its level (deg RMS).
@@ -326,6 +339,103 @@ class NoiseStream:
 
     def __repr__(self) -> str:
         return f"NoiseStream({self.model!r}, block={self.block})"
+
+
+class GaussMarkovNoise:
+    """First-order Gauss-Markov (Ornstein-Uhlenbeck) noise: RMS ``rms_deg``, correlation time
+    ``tau_s``, sampled every ``dt_s`` (the module docstring's exact discretisation).
+
+    Immutable and holds no generator, like :class:`NoiseModel`; ``path`` continues a path
+    from a given last value, so a path drawn in blocks equals the path drawn at once (given
+    the same normal draws).
+    """
+
+    __slots__ = ("rms", "tau_s", "dt_s", "a", "c")
+
+    def __init__(self, rms_deg: float, tau_s: float, dt_s: float = 1e-3) -> None:
+        rms, tau, dt = float(rms_deg), float(tau_s), float(dt_s)
+        if not (math.isfinite(rms) and rms >= 0.0):
+            raise ValueError(f"coloured noise level must be a finite number >= 0 deg RMS, got {rms_deg!r}")
+        if not (math.isfinite(tau) and tau > 0.0):
+            raise ValueError(f"coloured noise correlation time must be > 0 s, got {tau_s!r}")
+        if not (math.isfinite(dt) and dt > 0.0):
+            raise ValueError(f"coloured noise sample period must be > 0 s, got {dt_s!r}")
+        self.rms, self.tau_s, self.dt_s = rms, tau, dt
+        #: One-step correlation a = exp(-dt / tau) and innovation gain sqrt(1 - a^2) sigma.
+        self.a = math.exp(-dt / tau)
+        self.c = math.sqrt(1.0 - self.a * self.a) * rms
+
+    @property
+    def variance(self) -> float:
+        """Stationary variance (deg^2), ``rms ** 2``."""
+        return self.rms * self.rms
+
+    def autocorrelation(self, lag_s: float | np.ndarray) -> np.ndarray:
+        """Theoretical autocorrelation coefficient exp(-|lag| / tau)."""
+        return np.exp(-np.abs(np.asarray(lag_s, dtype=float)) / self.tau_s)
+
+    def path(self, rng: np.random.Generator, size: int, last: float | None = None) -> np.ndarray:
+        """``size`` consecutive samples (deg) continuing from the sample ``last`` (None: a fresh
+        stationary start, x[0] = sigma w[0]); zeros, drawing nothing, at level 0."""
+        if self.rms == 0.0:
+            return np.zeros(size)
+        w = rng.standard_normal(size)
+        out = np.empty(size)
+        a, c = self.a, self.c
+        x = self.rms * float(w[0]) if last is None else a * last + c * float(w[0])
+        out[0] = x
+        for k in range(1, size):
+            x = a * x + c * float(w[k])
+            out[k] = x
+        return out
+
+    def describe(self) -> str:
+        return f"gauss-markov {self.rms:.2f} deg RMS, tau {self.tau_s * 1e3:g} ms"
+
+    __str__ = describe
+
+    def __repr__(self) -> str:
+        return f"GaussMarkovNoise({self.rms!r}, {self.tau_s!r}, {self.dt_s!r})"
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, GaussMarkovNoise):
+            return NotImplemented
+        return (self.rms, self.tau_s, self.dt_s) == (other.rms, other.tau_s, other.dt_s)
+
+    def __hash__(self) -> int:
+        return hash((self.rms, self.tau_s, self.dt_s))
+
+
+class GaussMarkovStream:
+    """Per-tick source of a :class:`GaussMarkovNoise` path: ``next()`` is one sample (float),
+    drawn ``block`` at a time; the numbers are those of one ``path(rng, n)`` call cut into
+    blocks (each block continues from the last sample of the previous one)."""
+
+    __slots__ = ("model", "rng", "block", "_it", "_last")
+
+    def __init__(self, model: GaussMarkovNoise, rng: np.random.Generator, block: int = 4096) -> None:
+        if not isinstance(block, int) or isinstance(block, bool) or block < 1:
+            raise ValueError(f"block must be a positive integer, got {block!r}")
+        self.model = model
+        self.rng = rng
+        self.block = block
+        self._it = iter(())
+        self._last: float | None = None
+
+    def next(self) -> float:
+        """The next sample (deg)."""
+        try:
+            return next(self._it)
+        except StopIteration:
+            values = self.model.path(self.rng, self.block, self._last).tolist()
+            self._last = values[-1]
+            self._it = iter(values)
+            return next(self._it)
+
+    __next__ = next
+
+    def __iter__(self) -> GaussMarkovStream:
+        return self
 
 
 def rng_for(seed: int, stream_name: str) -> np.random.Generator:

@@ -93,6 +93,22 @@ class ThrottleParams:
     #: instead of the averaged voltage duty * supply.
     pwm_ripple: bool = False
 
+    # --- added: the throttle body's own position sensor (its end-of-line errors) -----------
+    #: Per-track characteristic of the integrated TPS: track i reads the angle
+    #: ``tpsI_gain * seen + tpsI_offset_deg`` (seen: the valve angle from the closed stop plus the
+    #: common angle noise), then its nominal transfer (dbc.transfer.tps_voltages) and the ADC.
+    #: 1 and 0 are a perfect sensor (the ECU decodes with the nominal characteristic, as a real
+    #: ECU without an end-of-line learn does). The production figures are in bench/variants.py
+    #: and plant/sensors.py.
+    tps1_gain: float = 1.0
+    tps1_offset_deg: float = 0.0
+    tps2_gain: float = 1.0
+    tps2_offset_deg: float = 0.0
+    #: Coloured (first-order Gauss-Markov) part of the common TPS angle noise, next to the white
+    #: one: RMS (deg; 0 = none) and correlation time (s). See plant.noise.GaussMarkovNoise.
+    tps_gm_rms_deg: float = 0.0
+    tps_gm_tau_s: float = 0.1
+
     # --- added: load and numerics ---------------------------------------------------------
     #: Airflow torque T_d on the valve, N m, constant (Eq. 3; positive closes the valve).
     airflow_torque_Nm: float = 0.0
@@ -133,6 +149,19 @@ class ThrottleParams:
         if not 0.0 < self.duty_limit <= 1.0:
             raise ValueError("plant parameter duty_limit must be in (0, 1], "
                              f"got {self.duty_limit}")
+        for track in (1, 2):
+            gain = getattr(self, f"tps{track}_gain")
+            offset = getattr(self, f"tps{track}_offset_deg")
+            if not 0.8 <= gain <= 1.2:
+                raise ValueError(f"plant parameter tps{track}_gain must be within 0.8..1.2 "
+                                 f"(a sensor, not a different one), got {gain}")
+            if abs(offset) > 10.0:
+                raise ValueError(f"plant parameter tps{track}_offset_deg must be within +-10 deg, "
+                                 f"got {offset}")
+        if self.tps_gm_rms_deg < 0.0:
+            raise ValueError(f"plant parameter tps_gm_rms_deg must be >= 0, got {self.tps_gm_rms_deg}")
+        if self.tps_gm_tau_s <= 0.0:
+            raise ValueError(f"plant parameter tps_gm_tau_s must be > 0, got {self.tps_gm_tau_s}")
         if self.substep_s > MAX_SUBSTEP_S:
             raise ValueError(f"plant parameter substep_s must be <= {MAX_SUBSTEP_S} s, "
                              f"got {self.substep_s}")

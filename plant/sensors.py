@@ -10,9 +10,34 @@ or a run seed to ``from_seed``.
 0..90 deg). One read of the true valve angle ``theta`` is::
 
     e    ~ common noise model (deg)         one draw, shared by both tracks
+    c    ~ coloured Gauss-Markov term (deg)  one sample of its path, shared (0 when off)
     n1,2 ~ N(0, s_el^2) (deg)               one draw per track, its own stream
-    v1 = adc(tps1(theta + e + n1))
-    v2 = adc(tps2(theta + e + n2 + track2_offset_deg))
+    seen = theta + (e + c)
+    v1 = adc(tps1(g1 seen + o1 + n1))
+    v2 = adc(tps2(g2 seen + o2 + n2 + track2_offset_deg))
+
+**End-of-line errors.** ``g1, g2`` (gain) and ``o1, o2`` (offset, degrees of valve angle at the
+closed stop) are the unit's own track characteristics; the ECU decodes both tracks with the
+nominal transfer (``[sensing]`` of its calibration, dbc.transfer), as a real ECU does without
+an end-of-line learn, so it sees ``(g1 + g2)/2 theta + (o1 + o2)/2`` and a track mismatch
+``(g1 - g2) seen + (o1 - o2)``. Perfect sensor: g = 1, o = 0 (bit for bit today's reads).
+The figures of a production line (bench/variants.py, :data:`EOL_TOLERANCES`): per track
+``g = 1 + gc + gd_i``, ``o = oc + od_i``, with a common part (gc +- 1.0 %, oc +- 0.5 deg) and a
+per-track part (gd +- 0.3 %, od +- 0.15 deg), uniform. Why these:
+
+* both tracks of an ETC sensor sit on one element (a dual-track potentiometer on one substrate
+  swept by one wiper carrier, or a dual-die Hall IC under one magnet) fixed to one shaft, so
+  mounting angle, magnet and substrate errors are common; what the electronics add per track
+  is much smaller. Common +-0.5 deg at the closed stop is the stop-to-sensor mounting
+  tolerance; +-1 % of gain gives at most 0.9 deg at wide open; together <= 1.4 deg, about
+  1.5 % of the 90 deg span, the order of the "+-1.5-2 % of span" absolute accuracy usually
+  quoted for throttle position sensors;
+* the per-track part gives a worst-case track mismatch of 2 x 0.15 + 2 x 0.003 x 90 = 0.84 deg
+  at wide open, well under the ECU's P2135 threshold (|TPS1 - TPS2| > 2 deg, ecu/safety.py):
+  the remaining 1.16 deg is 16 standard deviations of the mismatch's electrical noise
+  (sqrt(2) x 0.05 deg) plus ADC rounding, so a healthy unit never sets P2135 anywhere in the
+  travel (tests/test_sensors.py checks the corners of the spread). Correlation thresholds are
+  set with that kind of margin over the healthy mismatch for exactly this reason.
 
 The common term is the paper's sensor-circuit noise as seen at the angle (shaft vibration,
 wiper or magnet runout, the circuit noise of Remark 1): being common in angle terms, the
@@ -52,11 +77,12 @@ import math
 import numpy as np
 
 from dbc.transfer import ADC_LSB_V, TPS_DEG_PER_V, adc, app_voltages, tps_voltages
-from plant.noise import (DEFAULT_NOISE, DEFAULT_RMS_DEG, NoiseModel, NoiseStream, make_noise,
-                         rng_for)
+from plant.noise import (DEFAULT_NOISE, DEFAULT_RMS_DEG, GaussMarkovNoise, GaussMarkovStream,
+                         NoiseModel, NoiseStream, make_noise, rng_for)
 
 __all__ = [
-    "TPS_COMMON_STREAM", "TPS_ELECTRICAL_STREAM", "PEDAL_ELECTRICAL_STREAM",
+    "TPS_COMMON_STREAM", "TPS_ELECTRICAL_STREAM", "TPS_COLOURED_STREAM", "PEDAL_ELECTRICAL_STREAM",
+    "EOL_TOLERANCES",
     "DEFAULT_TPS_ELECTRICAL_RMS_DEG", "DEFAULT_PEDAL_ELECTRICAL_RMS_V", "TPS_LSB_DEG",
     "TpsSensor", "PedalSensor",
 ]
@@ -64,11 +90,17 @@ __all__ = [
 #: Names of the noise streams (for :func:`plant.noise.rng_for`).
 TPS_COMMON_STREAM = "tps.common"
 TPS_ELECTRICAL_STREAM = "tps.electrical"
+TPS_COLOURED_STREAM = "tps.coloured"
 PEDAL_ELECTRICAL_STREAM = "pedal.electrical"
 
 #: Default independent electrical noise per track.
 DEFAULT_TPS_ELECTRICAL_RMS_DEG = 0.05
 DEFAULT_PEDAL_ELECTRICAL_RMS_V = 0.002
+
+#: Production end-of-line tolerances of the TPS (half-widths of uniform ranges; see the module
+#: docstring): common gain error (fraction) and offset (deg), per-track gain error and offset.
+EOL_TOLERANCES = {"common_gain": 0.010, "common_offset_deg": 0.5,
+                  "track_gain": 0.003, "track_offset_deg": 0.15}
 
 #: One ADC step of one TPS track, in degrees of valve angle (0.0275 deg).
 TPS_LSB_DEG = ADC_LSB_V * TPS_DEG_PER_V
@@ -81,17 +113,34 @@ class TpsSensor:
     filters face); ``rng`` feeds the independent Gaussian electrical term of
     ``electrical_rms_deg`` per track, drawn through a :class:`NoiseStream` of ``block``.
     Both are the caller's, seeded (:meth:`from_seed` builds them from a run seed).
+    ``gain`` and ``offset_deg`` are the two tracks' end-of-line characteristics (g1, g2) and
+    (o1, o2); ``coloured``, if given, the stream of the common Gauss-Markov term.
     """
 
-    __slots__ = ("noise", "electrical", "track2_offset_deg", "stuck1_v", "stuck2_v",
-                 "_common", "_electrical")
+    __slots__ = ("noise", "electrical", "coloured", "gain", "offset_deg", "track2_offset_deg",
+                 "stuck1_v", "stuck2_v", "_common", "_electrical", "_coloured",
+                 "_g1", "_o1", "_g2", "_o2")
 
     def __init__(self, common: NoiseStream, rng: np.random.Generator, *,
                  electrical_rms_deg: float = DEFAULT_TPS_ELECTRICAL_RMS_DEG,
-                 block: int = 4096) -> None:
+                 block: int = 4096, gain: tuple[float, float] = (1.0, 1.0),
+                 offset_deg: tuple[float, float] = (0.0, 0.0),
+                 coloured: GaussMarkovStream | None = None) -> None:
         #: The common noise model (what the ECU's raw angle carries).
         self.noise = common.model
         self.electrical = make_noise("gaussian", electrical_rms_deg)
+        g1, g2 = (float(g) for g in gain)
+        o1, o2 = (float(o) for o in offset_deg)
+        if not all(math.isfinite(v) for v in (g1, g2, o1, o2)) or g1 <= 0.0 or g2 <= 0.0:
+            raise ValueError(f"TPS track gains must be finite and > 0 and offsets finite, "
+                             f"got {gain!r}, {offset_deg!r}")
+        #: End-of-line characteristics of the tracks: (g1, g2), (o1, o2) deg.
+        self.gain = (g1, g2)
+        self.offset_deg = (o1, o2)
+        self._g1, self._o1, self._g2, self._o2 = g1, o1, g2, o2
+        #: The coloured model (None: no coloured term).
+        self.coloured = coloured.model if coloured is not None and coloured.model.rms > 0.0 else None
+        self._coloured = coloured.next if self.coloured is not None else None
         #: Fault hook: offset (drift) added to track 2, degrees of valve angle.
         self.track2_offset_deg = 0.0
         #: Fault hooks: a track's voltage frozen at this value (V), or None when healthy.
@@ -103,20 +152,42 @@ class TpsSensor:
     @classmethod
     def from_seed(cls, seed: int, noise: NoiseModel | None = None, *,
                   electrical_rms_deg: float = DEFAULT_TPS_ELECTRICAL_RMS_DEG,
-                  block: int = 4096) -> TpsSensor:
-        """A sensor on the streams :data:`TPS_COMMON_STREAM` and :data:`TPS_ELECTRICAL_STREAM`
-        of the run ``seed``; ``noise`` defaults to bimodal at 1.0 deg RMS."""
+                  block: int = 4096, gain: tuple[float, float] = (1.0, 1.0),
+                  offset_deg: tuple[float, float] = (0.0, 0.0),
+                  coloured: GaussMarkovNoise | None = None) -> TpsSensor:
+        """A sensor on the streams :data:`TPS_COMMON_STREAM`, :data:`TPS_ELECTRICAL_STREAM`
+        and (with ``coloured``) :data:`TPS_COLOURED_STREAM` of the run ``seed``; ``noise``
+        defaults to bimodal at 1.0 deg RMS."""
         if noise is None:
             noise = make_noise(DEFAULT_NOISE, DEFAULT_RMS_DEG)
+        stream = (GaussMarkovStream(coloured, rng_for(seed, TPS_COLOURED_STREAM), block)
+                  if coloured is not None else None)
         return cls(NoiseStream(noise, rng_for(seed, TPS_COMMON_STREAM), block),
                    rng_for(seed, TPS_ELECTRICAL_STREAM),
-                   electrical_rms_deg=electrical_rms_deg, block=block)
+                   electrical_rms_deg=electrical_rms_deg, block=block, gain=gain,
+                   offset_deg=offset_deg, coloured=stream)
+
+    @classmethod
+    def for_plant(cls, seed: int, noise: NoiseModel, params, dt_s: float = 1e-3,
+                  block: int = 4096) -> TpsSensor:
+        """The sensor of a :class:`plant.params.ThrottleParams` (its tps* fields), read every
+        ``dt_s``, on the streams of the run ``seed``."""
+        coloured = (GaussMarkovNoise(params.tps_gm_rms_deg, params.tps_gm_tau_s, dt_s)
+                    if params.tps_gm_rms_deg > 0.0 else None)
+        return cls.from_seed(seed, noise, block=block,
+                             gain=(params.tps1_gain, params.tps2_gain),
+                             offset_deg=(params.tps1_offset_deg, params.tps2_offset_deg),
+                             coloured=coloured)
 
     def read(self, angle_deg: float) -> tuple[float, float]:
         """TPS1 and TPS2 voltages (ADC-quantised) at the true valve angle ``angle_deg``."""
-        seen = angle_deg + self._common()
-        v1 = tps_voltages(seen + self._electrical())[0]
-        v2 = tps_voltages(seen + self._electrical() + self.track2_offset_deg)[1]
+        if self._coloured is None:
+            seen = angle_deg + self._common()
+        else:                                   # white + coloured, then the angle (plant.fast)
+            seen = angle_deg + (self._common() + self._coloured())
+        v1 = tps_voltages(seen * self._g1 + self._o1 + self._electrical())[0]
+        v2 = tps_voltages(seen * self._g2 + self._o2 + self._electrical()
+                          + self.track2_offset_deg)[1]
         if self.stuck1_v is not None:
             v1 = self.stuck1_v
         if self.stuck2_v is not None:
@@ -125,14 +196,26 @@ class TpsSensor:
 
     @property
     def raw_error_rms_deg(self) -> float:
-        """Expected RMS error of the ECU's raw (two-track mean) angle, healthy sensor."""
-        return math.sqrt(self.noise.variance + self.electrical.variance / 2.0
+        """Expected RMS noise of the ECU's raw (two-track mean) angle, healthy sensor with
+        perfect gains (the end-of-line errors add a bias, not noise)."""
+        coloured = self.coloured.variance if self.coloured is not None else 0.0
+        return math.sqrt(self.noise.variance + coloured + self.electrical.variance / 2.0
                          + TPS_LSB_DEG ** 2 / 24.0)
 
+    def mismatch_deg(self, angle_deg: float) -> float:
+        """The noise-free track mismatch TPS1 - TPS2 (deg) the EOL errors give at an angle."""
+        return (self._g1 - self._g2) * angle_deg + (self._o1 - self._o2)
+
     def describe(self) -> str:
-        """Noise models, levels and active faults in one line."""
-        text = (f"TPS: common {self.noise.describe()}"
-                f" + electrical {self.electrical.describe()} per track")
+        """Noise models, levels, end-of-line errors and active faults in one line."""
+        text = f"TPS: common {self.noise.describe()}"
+        if self.coloured is not None:
+            text += f" + {self.coloured.describe()}"
+        text += f" + electrical {self.electrical.describe()} per track"
+        if self.gain != (1.0, 1.0) or self.offset_deg != (0.0, 0.0):
+            text += ", EOL " + ", ".join(
+                f"track {i} gain {g:.4f} offset {o:+.3f} deg"
+                for i, (g, o) in enumerate(zip(self.gain, self.offset_deg), 1))
         if self.track2_offset_deg:
             text += f", track 2 offset {self.track2_offset_deg:+.2f} deg"
         for track, stuck in ((1, self.stuck1_v), (2, self.stuck2_v)):
