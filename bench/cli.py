@@ -50,6 +50,28 @@ def format_score(s) -> str:
             f"estimate error RMS {s.est_rms_deg:.4f} deg")
 
 
+def plant_name(spec: str) -> str:
+    """The plant ``spec`` checked (plant.units.load: a one-line error for an unknown name or a
+    bad file) and returned as the runs name it."""
+    from plant import units
+
+    try:
+        units.load(spec)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    return spec
+
+
+def add_plant_argument(p: argparse.ArgumentParser) -> None:
+    """``--plant NAME|FILE.toml`` (run, experiment)."""
+    from plant import units
+
+    p.add_argument("--plant", default=units.DEFAULT_PLANT, metavar="NAME|FILE.toml",
+                   help=f"the throttle body: {', '.join(units.NAMES)} or a plant file (default "
+                        f"{units.DEFAULT_PLANT}: the frozen production unit; nominal: the ECU's own "
+                        "model); --plant-set overrides parameters on top of it")
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from bench import runner
     from bench.logs import read_log
@@ -57,15 +79,16 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     spec = runner.RunSpec(controller=args.controller, scenario=args.scenario, seed=args.seed,
                           noise=args.noise, noise_level_deg=args.noise_level, mode=args.mode,
-                          duration_s=args.duration, plant_set=args.plant_set, ecu_set=args.ecu_set,
-                          faults=args.fault, bus_args=_bus_args(args))
+                          duration_s=args.duration, plant=plant_name(args.plant), plant_set=args.plant_set,
+                          ecu_set=args.ecu_set, faults=args.fault, bus_args=_bus_args(args))
     print(f"{PROG}: running {spec.controller} on {spec.scenario} ({spec.mode}, seed {spec.seed}, "
-          f"noise {spec.noise} {spec.noise_level_deg:g} deg RMS)", file=sys.stderr)
+          f"plant {spec.plant}" + (f" with {' '.join(spec.plant_set)}" if spec.plant_set else "")
+          + f", noise {spec.noise} {spec.noise_level_deg:g} deg RMS)", file=sys.stderr)
     result = runner.run(spec, args.out)
     run = read_log(result.log)
     if len(run) == 0:
         raise UsageError(f"{result.log}: no control steps recorded")
-    print(f"{spec.controller} on {spec.scenario}: {len(run)} steps in {result.wall_s:.2f} s wall")
+    print(f"{spec.controller} on {spec.scenario}, plant {spec.plant}: {len(run)} steps in {result.wall_s:.2f} s wall")
     print(format_score(score(run)))
     print(f"log: {result.log}   ({result.plant_report.removeprefix('plant: ')})")
     return 0
@@ -100,6 +123,7 @@ def build_parser() -> argparse.ArgumentParser:
     from bench import experiment
     e = sub.add_parser("experiment", help="the paper's experiment over the bus (the default command)")
     experiment.add_arguments(e)
+    add_plant_argument(e)
     add_bus_arguments(e)
     e.set_defaults(func=cmd_experiment)
 
@@ -111,6 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--noise-level", type=float, default=1.0, metavar="DEG")
     r.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"))
     r.add_argument("--duration", type=float, default=None, metavar="S")
+    add_plant_argument(r)
     r.add_argument("--plant-set", action="append", default=[], metavar="NAME=VALUE")
     r.add_argument("--ecu-set", action="append", default=[], metavar="SECTION.KEY=VALUE")
     r.add_argument("--fault", action="append", default=[], metavar="NAME[=VALUE][@START[:END]]",

@@ -30,7 +30,7 @@ from bench.inprocess import simulate
 from bench.logs import read_log
 from bench.metrics import score
 from dbc.bus import UsageError, parse_assignments, parse_names
-from plant import scenarios
+from plant import scenarios, units
 from plant.dynamics import bang_bang_time
 from plant.params import ThrottleParams
 
@@ -73,7 +73,7 @@ def record_of(spec: runner.RunSpec, result: runner.RunResult, params: ThrottlePa
         "noise_level_deg": spec.noise_level_deg, "raw_rms_deg": s.raw_rms_deg, "est_rms_deg": s.est_rms_deg,
         "duration_s": float(run.t[-1] - run.t[0] + 1e-3), "scored_from_s": s.start_s, "start_s": s.start_s,
         "wall_s": result.wall_s, "speed_x": _speed_from_report(result.plant_report), "mode": spec.mode,
-        "plant_set": list(spec.plant_set), "log": str(result.log), "steps": len(run),
+        "plant": spec.plant, "plant_set": list(spec.plant_set), "log": str(result.log), "steps": len(run),
     }
     if test == "step" and s.edges:
         after = run.t >= s.edges[0].start_s + 0.3
@@ -85,7 +85,7 @@ def inprocess_check(spec: runner.RunSpec, run, plant_set: dict) -> tuple[float, 
     """Speed of the same run in one process on its first seconds, and whether it matches."""
     scenario = dataclasses.replace(scenarios.get(spec.scenario), duration_s=INPROCESS_S)
     ref, wall = simulate(spec.controller, scenario, seed=spec.seed, noise=spec.noise,
-                         noise_rms_deg=spec.noise_level_deg, plant_set=plant_set)
+                         noise_rms_deg=spec.noise_level_deg, plant_set=plant_set, plant=spec.plant)
     n = min(len(ref), len(run))
     same = n > 0 and bool(np.array_equal(ref.true_deg[:n], run.true_deg[:n])
                           and np.array_equal(ref.duty_pct[:n], run.duty_pct[:n]))
@@ -100,8 +100,9 @@ def run_experiment(args) -> int:
     controllers = parse_names(args.controllers, CONTROLLERS, "controller")
     tests = parse_names(args.tests, TESTS, "test")
     plant_set = parse_assignments(args.plant_set, "--plant-set")
+    plant = getattr(args, "plant", units.DEFAULT_PLANT)
     try:
-        params = ThrottleParams().with_overrides(plant_set)
+        params = units.load(plant).params.with_overrides(plant_set)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     out = Path(args.out)
@@ -113,11 +114,12 @@ def run_experiment(args) -> int:
         jobs = 1
     scenario_of = {t: (f"{t}-quick" if args.quick and t != "step" else t) for t in tests}
     specs = [(runner.RunSpec(controller=c, scenario=scenario_of[t], seed=args.seed, noise=args.noise,
-                             noise_level_deg=args.noise_level, mode=args.mode, plant_set=list(args.plant_set),
+                             noise_level_deg=args.noise_level, mode=args.mode, plant=plant,
+                             plant_set=list(args.plant_set),
                              bus_args=bus_args), t)
              for t in tests for c in controllers]
     print(f"etc-bench: {len(specs)} runs ({', '.join(controllers)} x {', '.join(scenario_of[t] for t in tests)}), "
-          f"{args.mode}, noise {args.noise} {args.noise_level:g} deg RMS, seed {args.seed}, {jobs} at a time, "
+          f"{args.mode}, plant {plant}, noise {args.noise} {args.noise_level:g} deg RMS, seed {args.seed}, {jobs} at a time, "
           f"logs in {logs}/", file=sys.stderr)
     records, runs, failures = [], {}, []
     with ThreadPoolExecutor(max_workers=jobs) as pool, \

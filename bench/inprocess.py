@@ -20,6 +20,7 @@ from dbc.transfer import tps_angles_deg
 from ecu import calibration
 from ecu.controllers import make
 from ecu.node import EcuCore
+from plant import units
 from plant.node import PlantSim
 from plant.params import ThrottleParams
 from plant.scenarios import Scenario
@@ -27,13 +28,18 @@ from plant.scenarios import Scenario
 
 def simulate(controller: str, scenario: Scenario, seed: int = 0, noise: str = "bimodal",
              noise_rms_deg: float = 1.0, plant_set: dict | None = None, ecu_set: dict | None = None,
-             latency_s: float = 2.5e-4, codec: Codec | None = None) -> tuple[RunLog, float]:
-    """Run ``controller`` on ``scenario`` in lockstep in this process. Returns (log, wall seconds)."""
+             latency_s: float = 2.5e-4, codec: Codec | None = None,
+             plant: str | ThrottleParams | units.Plant | None = None) -> tuple[RunLog, float]:
+    """Run ``controller`` on ``scenario`` in lockstep in this process. Returns (log, wall seconds).
+
+    ``plant``: a plant name or file (plant.units; default the bench unit) or ThrottleParams;
+    ``plant_set`` overrides parameters on top of it (a sweep variant: ``plant="nominal"``,
+    ``plant_set=variant.plant``)."""
     codec = codec or Codec(dbc.load())
     cal = calibration.load(overrides=ecu_set or {})
     dt = float(cal["actuator"]["control_period_s"])
     core = EcuCore(codec, cal, make(controller, cal, dt))
-    sim = PlantSim(scenario, ThrottleParams().with_overrides(plant_set or {}), seed=seed, noise=noise,
+    sim = PlantSim(scenario, units.load(plant).params.with_overrides(plant_set or {}), seed=seed, noise=noise,
                    noise_rms_deg=noise_rms_deg, dt=dt)
     counters: dict[str, int] = {}
     n = sim.n_ticks

@@ -21,6 +21,10 @@ from dbc.bus import UsageError, fresh_udp_group
 
 @dataclass
 class RunSpec:
+    """One run. ``plant`` names the throttle body (plant.units: ``bench``, the default, the
+    frozen production unit; ``nominal``, the ECU's own model; or a plant FILE.toml);
+    ``plant_set`` overrides parameters on top of it."""
+
     controller: str = "sbcklf"
     scenario: str = "step"
     seed: int = 0
@@ -28,6 +32,7 @@ class RunSpec:
     noise_level_deg: float = 1.0
     mode: str = "lockstep"
     duration_s: float | None = None
+    plant: str = "bench"
     plant_set: list[str] = field(default_factory=list)
     ecu_set: list[str] = field(default_factory=list)
     faults: list[str] = field(default_factory=list)      # plant --fault NAME[=VALUE][@START[:END]]
@@ -35,7 +40,8 @@ class RunSpec:
 
     @property
     def label(self) -> str:
-        return f"{self.controller}-{Path(self.scenario).stem}-seed{self.seed}"
+        plant = "" if self.plant == "bench" else f"-{Path(self.plant).stem}"
+        return f"{self.controller}-{Path(self.scenario).stem}-seed{self.seed}{plant}"
 
 
 @dataclass
@@ -72,7 +78,7 @@ def run(spec: RunSpec, out_dir: str | Path, timeout_s: float = 600.0) -> RunResu
         ecu_cmd += ["--set", item]
     plant_cmd = py + ["plant", *bus_args, "--scenario", spec.scenario, "--mode", spec.mode,
                       "--seed", str(spec.seed), "--noise", spec.noise,
-                      "--noise-level", str(spec.noise_level_deg), "--log", str(log)]
+                      "--noise-level", str(spec.noise_level_deg), "--plant", spec.plant, "--log", str(log)]
     if spec.duration_s is not None:
         plant_cmd += ["--duration", str(spec.duration_s)]
     for item in spec.plant_set:

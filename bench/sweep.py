@@ -44,7 +44,7 @@ from pathlib import Path
 from typing import Callable, Iterable, Iterator
 
 from bench.report import sanitize
-from bench.variants import VariantSpace, draw
+from bench.variants import BASE_PLANT, VariantSpace, draw
 from ecu import calibration
 
 TESTS = ("test1", "test2")
@@ -121,7 +121,7 @@ def run_task(task: SweepTask) -> list[dict]:
                 run = fastpath.run_controller(compiled[c], inp, dt=dt)
                 if run.flags:                       # a branch the compiled ECU lacks: scalar path
                     log, _ = simulate(c, sc, seed=v.seed, noise=v.noise, noise_rms_deg=v.noise_level_deg,
-                                      plant_set=v.plant, ecu_set=ecu_set)
+                                      plant=BASE_PLANT, plant_set=v.plant, ecu_set=ecu_set)
                     s = score(log)
                     rms, mx, sseb, teb = s.rms_deg, s.max_deg, s.sseb_deg, s.teb_deg
                     limp, path = int((log.state == 3).sum()), "scalar"
@@ -133,7 +133,8 @@ def run_task(task: SweepTask) -> list[dict]:
                 rec = {"sample": i, "controller": c, "test": test, "rms_deg": rms, "max_deg": mx,
                        "sseb_deg": sseb, "teb_deg": teb, "J_deg": rms + J_MAX_WEIGHT * mx,
                        "meets_paper_sbcklf": meets_paper(test, rms, mx, sseb), "limp_steps": limp,
-                       "limp_home": gave_up, "path": path, "duration_s": sc.duration_s}
+                       "limp_home": gave_up, "path": path, "duration_s": sc.duration_s,
+                       "plant": f"variant {task.seed}/{i}"}
                 rec.update(v.record())
                 out.append(rec)
     return out

@@ -29,7 +29,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from pathlib import Path
 
-from bench.variants import VariantSpace, draw
+from bench.variants import BASE_PLANT, VariantSpace, draw
 
 #: Bus and in-process scores must agree to this (deg); both are the same arithmetic.
 BUS_TOLERANCE_DEG = 1e-9
@@ -48,7 +48,7 @@ def over_bus(records: list[dict], seed: int, space: VariantSpace, k: int, contro
             for c in controllers:
                 specs.append((i, test, runner.RunSpec(
                     controller=c, scenario=test, seed=v.seed, noise=v.noise, noise_level_deg=v.noise_level_deg,
-                    duration_s=duration_s, plant_set=v.plant_set(),
+                    duration_s=duration_s, plant=BASE_PLANT, plant_set=v.plant_set(),
                     ecu_set=[f"{a}={b}" for a, b in sorted(ecu_set.items())])))
     index = {(r["sample"], r["test"], r["controller"]): r for r in records}
     logs = out / "bus-logs"

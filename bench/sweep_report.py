@@ -125,12 +125,11 @@ def box_plots(records: list[dict], out: Path) -> list[Path]:
 
 def run_command(rec: dict, ecu_set: dict | None = None, duration_s: float | None = None) -> str:
     """The ``etc-bench run`` command that reruns the run of ``rec`` alone over the bus."""
-    from bench.variants import SPREAD_PARAMETERS
+    from bench.variants import BASE_PLANT, PLANT_FIELDS
 
-    plant = [f"--plant-set {k}={rec[k]!r}" for k in
-             (*SPREAD_PARAMETERS, "theta0_deg", "backlash_deg", "stiction_ratio", "supply_V")]
+    plant = [f"--plant-set {k}={rec[k]!r}" for k in PLANT_FIELDS if k in rec]
     cmd = [f"etc-bench run --controller {rec['controller']} --scenario {rec['test']} --seed {rec['seed']}",
-           f"--noise {rec['noise']} --noise-level {rec['noise_level_deg']!r}", *plant]
+           f"--noise {rec['noise']} --noise-level {rec['noise_level_deg']!r} --plant {BASE_PLANT}", *plant]
     cmd += [f"--ecu-set {k}={v}" for k, v in sorted((ecu_set or {}).items())]
     if duration_s:
         cmd.append(f"--duration {duration_s!r}")
@@ -149,7 +148,7 @@ def parse_command(cmd: str) -> dict:
             args["duration_s"] = float(value)
         else:
             key = {"--controller": "controller", "--scenario": "scenario", "--seed": "seed",
-                   "--noise": "noise", "--noise-level": "noise_rms_deg"}[flag]
+                   "--noise": "noise", "--noise-level": "noise_rms_deg", "--plant": "plant"}[flag]
             args[key] = int(value) if key == "seed" else float(value) if key == "noise_rms_deg" else value
     return args
 

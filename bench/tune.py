@@ -23,6 +23,10 @@ Procedure, identical for all six:
 * optimiser: scipy's bounded Nelder-Mead from the calibration's current values, restarted from
   the best point whenever it converges, until the same budget of objective evaluations is spent
   for every controller (default 400);
+* plant: the ``nominal`` model (plant.units, :data:`TUNE_PLANT`), never the bench unit the
+  benchmark is scored on (``--plant bench``, the default of every run): tuning never sees the
+  unit it is evaluated on, so the benchmark's scores are out of sample for the plant as well
+  as for the scenarios and seeds;
 * runs: on the compiled fast path (bench.fastpath, the node code's maths, equal to
   bench.inprocess and so to the bus runs), falling back to bench.inprocess where a run leaves
   the fast path's scope.
@@ -34,8 +38,10 @@ the median or the 95th percentile of J over a fixed set of N plant variants (ben
 samples 0..N-1 of the sweep seed ``--sweep-seed``, default 101, so the set differs from the
 evaluation sweeps' default seed 0), each run once on the scenario ``--sweep-scenario``
 (default ``tune``: neither test 1 nor test 2, as above) with its own noise model, level and
-seed, on the compiled fast path of bench.sweep (the node code's maths). Same search space,
-bounded Nelder-Mead and evaluation budget; the calibration file is written the same way.
+seed, on the compiled fast path of bench.sweep (the node code's maths). The variants are their
+own plants (the nominal model x the production spread, bench.variants), none of them the
+bench unit (a frozen draw of another seed, plant/units/bench.toml). Same search space, bounded
+Nelder-Mead and evaluation budget; the calibration file is written the same way.
 """
 
 from __future__ import annotations
@@ -57,6 +63,9 @@ from ecu import calibration
 from plant import scenarios
 
 TUNE_SEEDS = (101, 102)
+#: The plant :func:`objective` runs on: the ECU's nominal model, explicitly, never the default
+#: bench unit (plant.units.DEFAULT_PLANT) that the benchmark evaluates on.
+TUNE_PLANT = "nominal"
 STEP_WEIGHT = 0.25      # deg per time-optimal response time beyond the time-optimal
 
 #: Per controller: (key, lower bound, upper bound). ``SECTION.KEY`` is a calibration value;
@@ -124,18 +133,20 @@ def current_values(controller: str, cal: calibration.Calibration) -> dict[str, f
 
 
 def _run(controller: str, scenario, seed: int, ecu_set: dict):
+    """One tuning run, on :data:`TUNE_PLANT` (never the bench unit)."""
     from bench.fastpath import UnsupportedRun, simulate_fast
 
     try:
-        return simulate_fast(controller, scenario, seed=seed, ecu_set=ecu_set)[0]
+        return simulate_fast(controller, scenario, seed=seed, ecu_set=ecu_set, plant=TUNE_PLANT)[0]
     except UnsupportedRun:
-        return simulate(controller, scenario, seed=seed, ecu_set=ecu_set)[0]
+        return simulate(controller, scenario, seed=seed, ecu_set=ecu_set, plant=TUNE_PLANT)[0]
 
 
 def objective(controller: str, values: dict[str, float], seeds=TUNE_SEEDS) -> float:
-    """J of the module docstring (deg): tracking on 'tune' plus the step's excess response time."""
+    """J of the module docstring (deg): tracking on 'tune' plus the step's excess response time,
+    on the plant :data:`TUNE_PLANT` (the nominal model, not the bench unit)."""
     from bench.experiment import response_limits
-    from plant.params import ThrottleParams
+    from plant import units
 
     ecu_set = overrides(values)
     try:
@@ -148,7 +159,7 @@ def objective(controller: str, values: dict[str, float], seeds=TUNE_SEEDS) -> fl
         step = score(_run(controller, scenarios.get("step"), seeds[0], ecu_set))
     except ValueError:
         return 1e3                      # an invalid point of the space
-    limits = response_limits(step, ThrottleParams())
+    limits = response_limits(step, units.load(TUNE_PLANT).params)
     if not limits or not math.isfinite(step.response_s):
         return 1e3
     ratio = step.response_s / max(float(np.median(limits)), 1e-3)

@@ -4,6 +4,7 @@
     plant -i socketcan -c vcan0 --scenario test1 --mode realtime --log run.blf
     plant --scenario pedal.csv --seed 7 --noise laplace --noise-level 0.8
     plant --scenario step --fault tps2-drift=5.0@1.0 --fault crc=0.1@0.5:0.7
+    plant --plant nominal --scenario test1               # the ECU's own model, not the bench unit
 
 Bus arguments are python-can's (see ``can.logger --help``); without any, python-can's config
 files and environment are consulted, then udp_multicast (hop_limit=0) is used.
@@ -20,10 +21,9 @@ import dbc
 from dbc.bus import (BusError, Recorder, UsageError, add_bus_arguments, bus_config, describe,
                      install_signal_handlers, log_channel, open_bus, parse_assignments, run_main,
                      set_rt_priority)
-from plant import scenarios
+from plant import scenarios, units
 from plant.node import FAULTS, MODES, PlantNode, PlantSim, parse_fault
 from plant.noise import NOISE_MODELS
-from plant.params import ThrottleParams
 
 PROG = "plant"
 
@@ -42,8 +42,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"sensor noise model: {', '.join(NOISE_MODELS)} (default bimodal)")
     p.add_argument("--noise-level", type=float, default=1.0, metavar="DEG",
                    help="RMS of the sensor angle noise, degrees (default 1.0)")
+    p.add_argument("--plant", default=units.DEFAULT_PLANT, metavar="NAME|FILE.toml",
+                   help=f"the throttle body: {', '.join(units.NAMES)} or a plant file (default "
+                        f"{units.DEFAULT_PLANT}: the frozen production unit, plant/units/bench.toml; "
+                        "nominal: the ECU's own model, Table 1 with perfect sensors)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                   help="override a throttle-body parameter (repeatable), e.g. --set Fs=0.3 --set supply_V=13.5")
+                   help="override a throttle-body parameter of that plant (repeatable), e.g. --set Fs=0.3 --set supply_V=13.5")
     p.add_argument("--fault", action="append", default=[], metavar="NAME[=VALUE][@START[:END]]",
                    help="inject a fault from simulated time START (s, default 0) until END (default: "
                         "the end), repeatable: " + "; ".join(
@@ -82,7 +86,8 @@ def _run(args: argparse.Namespace) -> int:
             if args.duration <= 0:
                 raise ValueError("--duration must be positive")
             scenario = dataclasses.replace(scenario, duration_s=args.duration)
-        params = ThrottleParams().with_overrides(parse_assignments(args.set, "--set"))
+        plant = units.load(args.plant).with_overrides(parse_assignments(args.set, "--set"))
+        params = plant.params
         faults = [parse_fault(text) for text in args.fault]
         sim = PlantSim(scenario, params, seed=args.seed, noise=args.noise, noise_rms_deg=args.noise_level,
                        faults=faults)
@@ -99,7 +104,8 @@ def _run(args: argparse.Namespace) -> int:
     node = PlantNode(bus, dbc.Codec(db), sim, args.mode, recorder, latency_s=args.latency_ms / 1e3,
                      peer_timeout_s=args.peer_timeout)
     print(f"{PROG}: {scenario.name} ({scenario.duration_s:g} s, {args.mode}) on {describe(config)}; "
-          f"noise {sim.noise.describe()}, seed {args.seed}"
+          f"plant {plant.name}" + (" (with --set)" if args.set else "")
+          + f"; noise {sim.noise.describe()}, seed {args.seed}"
           + "".join(f"; fault {f.describe()}" for f in sim.faults), file=sys.stderr)
     try:
         node.run()

@@ -210,7 +210,8 @@ def test_cli_writes_records_table_plots_and_a_worst_command_that_reproduces(tmp_
         rec = max((r for r in records if r["controller"] == w["controller"]), key=lambda r: r["J_deg"])
         assert args["seed"] == rec["seed"] and args["noise_rms_deg"] == rec["noise_level_deg"]
         log, _ = simulate(args["controller"], _short(args["scenario"], args["duration_s"]), seed=args["seed"],
-                          noise=args["noise"], noise_rms_deg=args["noise_rms_deg"], plant_set=args["plant_set"])
+                          noise=args["noise"], noise_rms_deg=args["noise_rms_deg"], plant_set=args["plant_set"],
+                          plant=args["plant"])
         s = score(log)
         assert abs(s.rms_deg - w["rms_deg"]) <= SCORE_TOL_KLF and abs(s.max_deg - w["max_deg"]) <= SCORE_TOL_KLF
 
