@@ -31,8 +31,8 @@ import pytest
 from scipy import integrate, optimize, stats
 
 from plant import noise as noise_mod
-from plant.noise import (DEFAULT_NOISE, DEFAULT_RMS_DEG, NOISE_MODELS, NoiseStream, make_noise,
-                         rng_for)
+from plant.noise import (DEFAULT_NOISE, DEFAULT_RMS_DEG, NOISE_MODELS, GaussMarkovNoise,
+                         GaussMarkovStream, NoiseStream, make_noise, rng_for)
 
 SEED = 20230415
 N = 200_000          # samples for the moment, KS, whiteness and histogram tests
@@ -357,3 +357,97 @@ def test_bad_seed_or_stream_name(seed, stream):
 def test_bad_block():
     with pytest.raises(ValueError):
         NoiseStream(make_noise("gaussian", 1.0), rng_for(1, "a"), block=0)
+
+
+# -- the coloured (Gauss-Markov) component ----------------------------------------------------
+# Oracles: the Ornstein-Uhlenbeck process's analytic variance sigma^2 and autocorrelation
+# exp(-lag/tau); scipy.signal.lfilter as an independent implementation of the recursion.
+# Statistical tolerances: Z = 5 standard errors of the estimators for an AR(1) sequence with
+# a = exp(-dt/tau) (Bartlett): var(s^2) ~ 2 sigma^4 (1 + a^2) / ((1 - a^2) n) and
+# var(rho_hat(h)) ~ [(1 + a^2)(1 - a^(2h)) / (1 - a^2) - 2 h a^(2h)] / n.
+
+GM_N = 1_000_000
+
+
+def _gm_path(rms=0.3, tau=0.05, dt=1e-3, n=GM_N, seed=SEED):
+    model = GaussMarkovNoise(rms, tau, dt)
+    return model, model.path(rng_for(seed, "test.gm"), n)
+
+
+def _acf(x, lag):
+    x = x - x.mean()
+    return float(np.dot(x[:-lag], x[lag:]) / np.dot(x, x))
+
+
+def test_gauss_markov_variance_and_autocorrelation_at_tau():
+    model, x = _gm_path()
+    a, n = math.exp(-1e-3 / 0.05), len(x)
+    var_se = math.sqrt(2.0 * (1 + a * a) / ((1 - a * a) * n)) * 0.3 ** 2
+    assert abs(float(np.var(x)) - 0.09) <= Z * var_se
+    for h in (1, 10, 50, 150):                          # lag 50 = tau: exp(-1)
+        rho_se = math.sqrt(((1 + a * a) * (1 - a ** (2 * h)) / (1 - a * a) - 2 * h * a ** (2 * h)) / n)
+        assert abs(_acf(x, h) - math.exp(-h / 50)) <= Z * rho_se, h
+    assert abs(_acf(x, 50) - math.exp(-1.0)) < 0.03
+    assert float(model.autocorrelation(0.05)) == pytest.approx(math.exp(-1.0))
+
+
+def test_gauss_markov_is_not_white_and_its_spectrum_is_first_order():
+    # Welch PSD against the analytic first-order spectrum 2 sigma^2 tau / (1 + (2 pi f tau)^2)
+    from scipy import signal
+
+    model, x = _gm_path(rms=0.2, tau=0.02, n=400_000)
+    f, pxx = signal.welch(x, fs=1000.0, nperseg=4096)
+    sel = (f > 1.0) & (f < 100.0)
+    # discrete-time AR(1) spectrum (exact for the sampled process): c^2 / |1 - a e^{-jw}|^2 / fs
+    w = 2 * math.pi * f[sel] / 1000.0
+    theory = 2 * model.c ** 2 / np.abs(1 - model.a * np.exp(-1j * w)) ** 2 / 1000.0
+    ratio = pxx[sel] / theory
+    assert 0.9 < float(np.median(ratio)) < 1.1
+    assert pxx[sel][0] > 50 * pxx[sel][-1]              # coloured: far from flat
+
+
+def test_gauss_markov_recursion_equals_scipy_lfilter():
+    from scipy import signal
+
+    model = GaussMarkovNoise(0.25, 0.1, 1e-3)
+    x = model.path(rng_for(3, "test.gm"), 5000)
+    w = rng_for(3, "test.gm").standard_normal(5000)
+    y = signal.lfilter([model.c], [1.0, -model.a], w[1:], zi=[model.a * 0.25 * w[0]])[0]
+    assert x[0] == 0.25 * w[0]
+    np.testing.assert_allclose(x[1:], y, rtol=0, atol=1e-13)
+    assert model.a == math.exp(-0.01) and model.c == pytest.approx(0.25 * math.sqrt(1 - math.exp(-0.02)))
+
+
+def test_gauss_markov_stream_equals_one_path():
+    model = GaussMarkovNoise(0.3, 0.05, 1e-3)
+    stream = GaussMarkovStream(model, rng_for(SEED, "test.gm"), block=100)
+    got = [stream.next() for _ in range(350)]
+    want = model.path(rng_for(SEED, "test.gm"), 400)[:350].tolist()
+    assert got == want and all(type(v) is float for v in got)
+
+
+def test_gauss_markov_zero_level_and_bad_parameters():
+    model = GaussMarkovNoise(0.0, 0.1)
+    rng = rng_for(1, "test.gm")
+    assert not np.any(model.path(rng, 100))
+    assert np.array_equal(rng.random(3), rng_for(1, "test.gm").random(3))     # drew nothing
+    for bad in ((-0.1, 0.1), (math.nan, 0.1), (0.1, 0.0), (0.1, -1.0), (0.1, math.inf)):
+        with pytest.raises(ValueError):
+            GaussMarkovNoise(*bad)
+    assert GaussMarkovNoise(0.12, 0.35).describe() == "gauss-markov 0.12 deg RMS, tau 350 ms"
+
+
+def test_coloured_term_leaves_the_white_streams_unchanged():
+    from plant import fast as pfast
+    from plant.sensors import TPS_COLOURED_STREAM
+
+    white = make_noise("bimodal", 1.0)
+    gm = GaussMarkovNoise(0.2, 0.1, 1e-3)
+    c0, e0, p0 = pfast.noise_streams(9, white, 9000)
+    c1, e1, p1 = pfast.noise_streams(9, white, 9000, coloured=gm)
+    assert np.array_equal(e0, e1) and np.array_equal(p0, p1)
+    # the common draws are the white ones plus the coloured path of its own stream
+    path = gm.path(rng_for(9, TPS_COLOURED_STREAM), 4096)
+    assert np.array_equal(c1[:4096], c0[:4096] + path)
+    # and the white common stream is the one it always was (its first draws, by hand)
+    assert np.array_equal(c0[:4096], white.sample(rng_for(9, "tps.common"), 4096))

@@ -414,3 +414,21 @@ def test_state_restore_reproduces_the_trajectory():
     assert body.state == first
     with pytest.raises(ValueError):
         body.restore((math.radians(95.0), 0.0, 0.0, 0.0, 0.0, 0.0))
+
+
+@pytest.mark.parametrize("overrides, fragment", [
+    ({"tps1_gain": 0.5}, "tps1_gain must be within"),
+    ({"tps2_gain": 1.3}, "tps2_gain must be within"),
+    ({"tps1_offset_deg": 11.0}, "tps1_offset_deg must be within"),
+    ({"tps_gm_rms_deg": -0.1}, "tps_gm_rms_deg must be >= 0"),
+    ({"tps_gm_tau_s": 0.0}, "tps_gm_tau_s must be > 0"),
+])
+def test_sensor_parameters_are_validated(overrides, fragment):
+    with pytest.raises(ValueError, match=fragment):
+        ThrottleParams().with_overrides(overrides)
+
+
+def test_sensor_parameters_default_to_a_perfect_sensor():
+    p = ThrottleParams().with_overrides(["tps1_gain=1.004", "tps2_offset_deg=-0.2"])
+    assert (p.tps1_gain, p.tps2_gain, p.tps1_offset_deg, p.tps2_offset_deg) == (1.004, 1.0, 0.0, -0.2)
+    assert ThrottleParams().tps_gm_rms_deg == 0.0

@@ -223,3 +223,105 @@ def test_explicit_construction_equals_from_seed():
                           read_many(TpsSensor.from_seed(5, model), 12.5, 300))
     pedal = PedalSensor(rng=rng_for(5, "pedal.electrical"))
     assert np.array_equal(read_many(pedal, 0.2, 300), read_many(PedalSensor.from_seed(5), 0.2, 300))
+
+
+# -- end-of-line errors -----------------------------------------------------------------------
+
+def eol_tps(gain, offset, seed=SEED, noise=None, coloured=None) -> TpsSensor:
+    if noise is None:
+        return TpsSensor(NoiseStream(make_noise("gaussian", 0.0), np.random.default_rng(0)),
+                         np.random.default_rng(0), electrical_rms_deg=0.0, gain=gain, offset_deg=offset)
+    return TpsSensor.from_seed(seed, noise, gain=gain, offset_deg=offset, coloured=coloured)
+
+
+def test_eol_errors_hand_checked_codes():
+    # track 1: 45 * 1.01 + 0.3 = 45.75 deg -> 0.5 + 4 * 45.75 / 90 = 2.53333 V = 2075.31 LSB
+    # track 2: 45 * 0.99 - 0.2 = 44.35 deg -> 4.5 - 4 * 44.35 / 90 = 2.52889 V = 2071.67 LSB
+    assert eol_tps((1.01, 0.99), (0.3, -0.2)).read(45.0) == (2075 * LSB_V, 2072 * LSB_V)
+    # at the closed stop only the offsets act: 0.3 deg -> 0.51333 V = 420.52 LSB -> 421;
+    # -0.2 deg -> 4.50889 V = 3693.68 LSB -> 3694
+    assert eol_tps((1.01, 0.99), (0.3, -0.2)).read(0.0) == (421 * LSB_V, 3694 * LSB_V)
+
+
+def test_perfect_characteristic_reads_bit_for_bit_as_before():
+    from plant.params import ThrottleParams
+
+    model = make_noise("laplace", 0.7)
+    plain = read_many(TpsSensor.from_seed(8, model), 33.3, 2000)
+    via_params = read_many(TpsSensor.for_plant(8, model, ThrottleParams()), 33.3, 2000)
+    explicit = read_many(TpsSensor.from_seed(8, model, gain=(1.0, 1.0), offset_deg=(0.0, 0.0)), 33.3, 2000)
+    assert np.array_equal(plain, via_params) and np.array_equal(plain, explicit)
+
+
+def test_ecu_sees_the_mean_characteristic():
+    # the ECU decodes with the nominal transfer: mean angle (g1 + g2)/2 theta + (o1 + o2)/2
+    tps = eol_tps((1.012, 1.006), (0.4, 0.1))
+    for theta in (5.0, 30.0, 60.0, 85.0):
+        a1, a2 = track_angles(np.array([tps.read(theta)]))[0]
+        assert 0.5 * (a1 + a2) == pytest.approx(1.009 * theta + 0.25, abs=LSB_DEG)
+        assert a1 - a2 == pytest.approx(0.006 * theta + 0.3, abs=LSB_DEG)
+        assert tps.mismatch_deg(theta) == pytest.approx(0.006 * theta + 0.3, abs=1e-12)
+
+
+def test_describe_names_eol_errors_and_coloured_noise():
+    from plant.noise import GaussMarkovNoise
+
+    text = eol_tps((1.0025, 0.998), (0.3, -0.1), noise=make_noise("bimodal", 1.0),
+                   coloured=GaussMarkovNoise(0.12, 0.35)).describe()
+    assert "gauss-markov 0.12 deg RMS, tau 350 ms" in text
+    assert "track 1 gain 1.0025 offset +0.300 deg" in text and "track 2 gain 0.9980 offset -0.100 deg" in text
+
+
+def _spread_corners():
+    """Every corner of the production spread's TPS box (bench.variants), as (gains, offsets)."""
+    import itertools
+
+    from bench.variants import VariantSpace
+
+    sp = VariantSpace()
+    for sg, so, s1, s2, t1, t2 in itertools.product((-1, 1), repeat=6):
+        gc, oc = sg * sp.tps_common_gain, so * sp.tps_common_offset_deg
+        yield ((1 + gc + s1 * sp.tps_track_gain, 1 + gc + s2 * sp.tps_track_gain),
+               (oc + t1 * sp.tps_track_offset_deg, oc + t2 * sp.tps_track_offset_deg))
+
+
+def test_no_corner_of_the_spread_has_a_p2135_mismatch_without_noise():
+    from ecu import calibration
+
+    limit = float(calibration.load()["safety"]["tps_correlation_deg"])
+    theta = np.linspace(0.0, 90.0, 181)
+    worst = 0.0
+    for gains, offsets in _spread_corners():
+        a = track_angles(np.array([eol_tps(gains, offsets).read(t) for t in theta]))
+        worst = max(worst, float(np.max(np.abs(a[:, 0] - a[:, 1]))))
+    # the documented worst case (plant/sensors.py): 2 x 0.15 + 2 x 0.003 x 90 = 0.84 deg
+    assert 0.80 < worst < 0.84 + 2 * LSB_DEG
+    assert worst < 0.5 * limit
+
+
+def test_healthy_unit_at_the_worst_corners_never_sets_p2135_over_the_travel():
+    # the two corners of largest |mismatch| at wide open, with the default white noise at the
+    # spread's top level and the coloured term at its largest, read by the ECU's own monitor
+    # while the valve sweeps 0 -> 90 -> 0 deg
+    from bench.variants import VariantSpace
+    from plant.noise import GaussMarkovNoise
+    from tests.test_safety import new_core
+
+    sp = VariantSpace()
+    g, o = sp.tps_track_gain, sp.tps_track_offset_deg
+    worst = [((1 + 0.01 + g, 1 + 0.01 - g), (0.5 + o, 0.5 - o)),
+             ((1 - 0.01 - g, 1 - 0.01 + g), (-0.5 - o, -0.5 + o))]
+    sweep = np.concatenate([np.linspace(0, 90, 6000), np.linspace(90, 0, 6000)])
+    for k, (gains, offsets) in enumerate(worst):
+        core = new_core()
+        tps = eol_tps(gains, offsets, seed=k, noise=make_noise("impulsive", sp.noise_level_deg[1]),
+                      coloured=GaussMarkovNoise(sp.tps_gm_rms_deg[1], sp.tps_gm_tau_s[0]))
+        worst_gap = 0.0
+        for theta in sweep:
+            v1, v2 = tps.read(float(theta))
+            a1, a2 = core.monitor.tps.angles(v1, v2)
+            if 0.2 < v1 < 4.8 and 0.2 < v2 < 4.8:
+                worst_gap = max(worst_gap, abs(math.degrees(a1 - a2)))
+            core.monitor.tps_frame(v1, v2)
+            assert not core.monitor.dtcs.failed("P2135"), (k, theta)
+        assert 0.7 < worst_gap < 2.0
