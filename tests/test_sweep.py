@@ -36,11 +36,13 @@ def _short(name: str, seconds: float):
     return dataclasses.replace(scenarios.get(name), duration_s=seconds)
 
 
-def _compare(controller, scenario, seed, noise, level, plant_set, ecu_set=None):
+def _compare(controller, scenario, seed, noise, level, plant_set, ecu_set=None, plant="nominal"):
+    """The same run on the node code and the fast path; ``plant_set`` on top of ``plant`` (a
+    sweep variant's overrides are relative to the nominal model)."""
     a, _ = simulate(controller, scenario, seed=seed, noise=noise, noise_rms_deg=level,
-                    plant_set=plant_set, ecu_set=ecu_set)
+                    plant_set=plant_set, ecu_set=ecu_set, plant=plant)
     b, _ = fastpath.simulate_fast(controller, scenario, seed=seed, noise=noise, noise_rms_deg=level,
-                                  plant_set=plant_set, ecu_set=ecu_set)
+                                  plant_set=plant_set, ecu_set=ecu_set, plant=plant)
     sa, sb = score(a), score(b)
     np.testing.assert_array_equal(a.target_deg, b.target_deg)
     if controller != "sbcklf":
@@ -70,6 +72,21 @@ def test_fast_path_equals_node_code_on_sweep_samples(sample, test):
     v = draw(11, sample)
     for c in CONTROLLERS:
         _compare(c, _short(test, 1.6), v.seed, v.noise, v.noise_level_deg, v.plant)
+
+
+def test_fast_path_equals_node_code_on_the_bench_unit():
+    # the default plant: the frozen unit, with its TPS end-of-line errors and coloured noise
+    # (a run past the first 4096-sample noise block, so the coloured path's continuation too)
+    from plant import units
+
+    bench = units.load("bench").params
+    assert bench.tps1_gain != 1.0 and bench.tps_gm_rms_deg > 0.0
+    for c in CONTROLLERS:
+        _compare(c, _short("test1", 4.5), 0, "bimodal", 1.0, {}, plant="bench")
+    # a unit at the spread's corners: the largest gains, offsets and coloured level
+    corner = {"tps1_gain": 1.013, "tps2_gain": 1.007, "tps1_offset_deg": 0.65,
+              "tps2_offset_deg": 0.35, "tps_gm_rms_deg": 0.3, "tps_gm_tau_s": 0.02}
+    _compare("stbc", _short("test2", 1.5), 5, "impulsive", 1.5, corner)
 
 
 def test_fast_path_equals_node_code_in_the_safety_branches():
@@ -108,7 +125,8 @@ def test_quick_score_is_bench_metrics_score():
         for c in ("pid", "sbcklf"):
             run = fastpath.run_controller(fastpath.compiled_controller(c), inp)
             q = fastpath.quick_score(inp.t, run.true_deg, inp.target_deg, inp.steady)
-            s = score(fastpath.simulate_fast(c, sc, v.seed, v.noise, v.noise_level_deg, v.plant)[0])
+            s = score(fastpath.simulate_fast(c, sc, v.seed, v.noise, v.noise_level_deg, v.plant,
+                                             plant="nominal")[0])
             assert q == pytest.approx((s.rms_deg, s.max_deg, s.sseb_deg, s.teb_deg), abs=0, rel=0,
                                       nan_ok=True)
 
@@ -117,11 +135,11 @@ def test_unimplemented_safety_branch_falls_back_to_the_scalar_path(tmp_path):
     # below supply_min_control_V the ECU never drives the motor: flagged, rerun on the scalar path
     space = VariantSpace(supply_V=(4.0, 5.0), noise_models=("gaussian",))
     with pytest.raises(fastpath.UnsupportedRun):
-        fastpath.simulate_fast("pid", _short("step", 0.6), plant_set={"supply_V": 4.5})
+        fastpath.simulate_fast("pid", _short("step", 0.6), plant_set={"supply_V": 4.5}, plant="nominal")
     rec = sweep.run_task(sweep.SweepTask(3, (0,), ("pid",), ("step",), space, 0.6))[0]
     assert rec["path"] == "scalar"
     v = draw(3, 0, space)
-    s = score(simulate("pid", _short("step", 0.6), v.seed, v.noise, v.noise_level_deg, v.plant)[0])
+    s = score(simulate("pid", _short("step", 0.6), v.seed, v.noise, v.noise_level_deg, v.plant, plant="nominal")[0])
     assert (rec["rms_deg"], rec["max_deg"]) == (s.rms_deg, s.max_deg)
 
 
