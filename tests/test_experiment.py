@@ -29,7 +29,10 @@ def test_results_json_has_one_object_per_run_with_the_keys(experiment):
     for r in results:
         assert KEYS <= set(r), KEYS - set(r)
         assert r["noise"] == "bimodal" and r["seed"] == 0
-        assert 0.9 < r["raw_rms_deg"] < 1.1                  # the default noise level, measured
+        assert r["plant"] == "bench"                         # the default plant, named
+        # the default noise level, measured, plus the bench unit's own sensor errors: coloured
+        # 0.12 deg RMS and an EOL bias of 0.22 deg + 0.34 % of the angle (plant/units/bench.toml)
+        assert 0.95 < r["raw_rms_deg"] < 1.25
         assert r["matches_inprocess"] is True               # the bus run equals the in-process run
     assert {(r["controller"], r["test"]) for r in results} == {
         (c, t) for c in ("sbcklf", "pid") for t in ("test1-quick", "test2-quick", "step")}
