@@ -1,7 +1,8 @@
 """``etc-bench sweep``: Monte Carlo robustness of the six controllers over plant variants.
 
 N plant variants (bench.variants: Table 1 spread, temperature, backlash, stiction, supply,
-noise model and level, run seed; sample i depends only on the sweep seed and i) are run with
+noise model and level, run seed, TPS end-of-line errors and coloured noise; sample i depends
+only on the sweep seed and i) are run with
 every chosen controller on every chosen test (test 1 and test 2 by default) and scored with
 bench.metrics' RMS, MAX, SSEB and TEB. The runs are bench.inprocess's lockstep runs on the
 compiled fast path (bench.fastpath: the node code's maths, equal to it bit for bit on the
@@ -294,6 +295,11 @@ def add_parser(sub) -> None:
     p.add_argument("--theta0-spread", type=float, default=1.0, metavar="DEG", help="limp-home angle 12 +- DEG")
     p.add_argument("--noise-models", default=",".join(NOISE_MODELS), metavar="M,..", help="default: all six")
     p.add_argument("--noise-level", default="0.5,1.5", metavar="LOW,HIGH", help="deg RMS (default 0.5,1.5)")
+    p.add_argument("--tps-coloured", default="0,0.3", metavar="LOW,HIGH",
+                   help="RMS of the TPS's coloured (Gauss-Markov) noise, deg (default 0,0.3)")
+    p.add_argument("--no-sensor-errors", action="store_true",
+                   help="perfect TPS tracks and no coloured noise (the TPS end-of-line errors and the "
+                        "coloured term are drawn all the same, so the other draws stay as they are)")
     p.add_argument("--calibration", default=None, metavar="FILE", help="ECU calibration (default: the packaged one)")
     p.add_argument("--ecu-set", action="append", default=[], metavar="SECTION.KEY=VALUE")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="local worker processes (default: CPUs)")
@@ -330,7 +336,9 @@ def _cmd(args) -> int:
                              _pair(args.stiction, "stiction"), _pair(args.temperature, "temperature"),
                              _pair(args.supply, "supply"),
                              tuple(m.strip() for m in args.noise_models.split(",") if m.strip()),
-                             _pair(args.noise_level, "noise-level"))
+                             _pair(args.noise_level, "noise-level"),
+                             tps_gm_rms_deg=_pair(args.tps_coloured, "tps-coloured"),
+                             sensor_errors=not args.no_sensor_errors)
         ecu_set = calibration_overrides(args.calibration)
         ecu_set.update(parse_assignments(args.ecu_set, "--ecu-set"))
         calibration.load(overrides=ecu_set)
