@@ -1,4 +1,8 @@
-"""Physical parameters of the throttle body (paper Table 1, plus what the full model needs).
+"""Physical parameters of the throttle body (paper Table 1, plus what the full model needs) and
+of its integrated position sensor (end-of-line errors, coloured noise; perfect by default).
+
+The defaults are the *nominal* plant, the ECU's own model; the default bench plant is a
+production unit drawn from a spread about them (plant/units.py, plant/units/bench.toml).
 
 Everything is SI inside; a name carries its unit where it is not SI (``theta0_deg``,
 ``supply_V``, ``backlash_deg``, ``pwm_hz``). Angles are valve angles, measured from the
