@@ -46,9 +46,17 @@ def test_bench_unit_file_is_frozen_literals_with_its_provenance():
 
 
 def test_bench_unit_was_drawn_from_the_spread_as_its_header_says():
-    # holds while the spread keeps its shape; if the spread changes, the unit must NOT be
-    # redrawn (the file is frozen): then this test documents the change and is to be relaxed
-    v = draw(20261216, 0, VariantSpace(temperature_C=(25.0, 25.0), supply_V=(12.0, 12.0)))
+    # the spread of the day of the draw, spelled out (so a later change of VariantSpace's
+    # defaults does not touch this check; the unit itself is frozen in its file either way)
+    from plant.noise import NOISE_MODELS
+
+    space_of_the_draw = VariantSpace(
+        spread=0.2, theta0_spread_deg=1.0, backlash_deg=(0.0, 0.6), stiction_ratio=(1.0, 1.3),
+        temperature_C=(25.0, 25.0), supply_V=(12.0, 12.0), noise_models=NOISE_MODELS,
+        noise_level_deg=(0.5, 1.5), tps_common_gain=0.010, tps_common_offset_deg=0.5,
+        tps_track_gain=0.003, tps_track_offset_deg=0.15, tps_gm_rms_deg=(0.0, 0.3),
+        tps_gm_tau_s=(0.02, 0.5))
+    v = draw(20261216, 0, space_of_the_draw)
     assert units.load("bench").params == ThrottleParams().with_overrides(v.plant)
 
 
