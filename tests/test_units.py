@@ -145,3 +145,13 @@ def test_tuning_objective_runs_on_the_nominal_plant(monkeypatch):
     monkeypatch.setattr(tune, "simulate", fake_scalar)
     assert tune._run("pid", scenarios.get("step"), 101, {}) == "log"
     assert seen == ["nominal", "nominal"] and tune.TUNE_PLANT == "nominal" != units.DEFAULT_PLANT
+
+
+def test_bench_run_and_experiment_reject_a_bad_plant_in_one_line(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[plant]\nRa = 0\n")
+    for args in (["run", "--plant", "prototype"], ["--plant", str(bad)]):
+        out = subprocess.run([sys.executable, "-m", "bench", *args, "--out", str(tmp_path)],
+                             capture_output=True, text=True, timeout=60)
+        assert out.returncode != 0 and "Traceback" not in out.stderr
+        assert out.stderr.strip().count("\n") == 0 and "plant" in out.stderr, out.stderr
