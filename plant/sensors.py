@@ -61,7 +61,9 @@ voltage (still quantised). Noise is drawn either way, so a fault never shifts th
 with independent Gaussian electrical noise (default 2 mV RMS), quantised.
 
 Cost per ``read`` (CPython 3.11, measured on the dev machine): about 0.85 us for the TPS and
-0.6 us for the pedal, amortised over the noise blocks (plain floats, no numpy scalars).
+0.6 us for the pedal, amortised over the noise blocks (plain floats, no numpy scalars); the
+end-of-line gains and offsets cost two multiply-adds, the coloured term one more stream step
+(its block recursion, about 0.15 us a sample, is paid once per 4096 reads).
 
 >>> tps = TpsSensor.from_seed(1, make_noise("gaussian", 0.0), electrical_rms_deg=0.0)
 >>> tps.read(45.0)
