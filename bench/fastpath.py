@@ -9,8 +9,10 @@ the frames:
    the pedal noise, 12-bit ADC; the ECU's target r, r', r'' (cubic B-spline of the 10 ms
    samples) depends on these frames only, so it is computed once per run
    (ecu.fast.target_series) and shared by the controllers; SUPPLY: round(supply, 2) V;
-3. TPS: one common and two electrical noise draws, both tracks through the 12-bit ADC; the
-   ECU's safety monitor picks the measurement (ecu.fast.ecu_step); one controller step;
+3. TPS: one common (white plus the unit's coloured term, plant.fast.noise_streams) and two
+   electrical noise draws, each track through the unit's end-of-line gain and offset and the
+   12-bit ADC; the ECU's safety monitor picks the measurement (ecu.fast.ecu_step); one
+   controller step;
    duty = 100 u / supply within the duty limit, as the DutyCycle_pct signal decodes
    (0.01 %); the status target as TargetAngle decodes (0.01 deg);
 4. the plant integrates [t_k, t_k + 0.25 ms] under the previous command and the rest of the
