@@ -443,8 +443,8 @@ def test_coloured_term_leaves_the_white_streams_unchanged():
 
     white = make_noise("bimodal", 1.0)
     gm = GaussMarkovNoise(0.2, 0.1, 1e-3)
-    c0, e0, p0 = pfast.noise_streams(9, white, 9000)
-    c1, e1, p1 = pfast.noise_streams(9, white, 9000, coloured=gm)
+    c0, e0, p0 = pfast.noise_streams(9, white, 9000, 10)
+    c1, e1, p1 = pfast.noise_streams(9, white, 9000, 10, coloured=gm)
     assert np.array_equal(e0, e1) and np.array_equal(p0, p1)
     # the common draws are the white ones plus the coloured path of its own stream
     path = gm.path(rng_for(9, TPS_COLOURED_STREAM), 4096)
