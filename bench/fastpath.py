@@ -50,6 +50,7 @@ from numba import njit
 
 import dbc
 from bench.logs import RunLog
+from bench.paper import with_protocol
 from dbc import transfer
 from bench.metrics import max_error, rms_error, scoring_start, steady_mask
 from ecu import calibration
@@ -281,7 +282,8 @@ def simulate_fast(controller: str, scenario: Scenario, seed: int = 0, noise: str
     """bench.inprocess.simulate on the fast path: (log, wall seconds). The log has the signals
     the scores use (t, true, target, estimate, duty); the others are NaN. ``plant`` as there
     (default the bench unit)."""
-    cal = calibration.load(overrides=ecu_set or {})
+    ecu_set = with_protocol(controller, scenario.name, ecu_set)
+    cal = calibration.load(overrides=ecu_set)
     dt = float(cal["actuator"]["control_period_s"])
     params = units.load(plant).params.with_overrides(plant_set or {})
     start = time.perf_counter()

@@ -15,6 +15,7 @@ import numpy as np
 
 import dbc
 from bench.logs import RunLog
+from bench.paper import with_protocol
 from dbc.codec import Codec
 from dbc.transfer import tps_angles_deg
 from ecu import calibration
@@ -36,7 +37,8 @@ def simulate(controller: str, scenario: Scenario, seed: int = 0, noise: str = "b
     ``plant_set`` overrides parameters on top of it (a sweep variant: ``plant="nominal"``,
     ``plant_set=variant.plant``)."""
     codec = codec or Codec(dbc.load())
-    cal = calibration.load(overrides=ecu_set or {})
+    ecu_set = with_protocol(controller, scenario.name, ecu_set)
+    cal = calibration.load(overrides=ecu_set)
     dt = float(cal["actuator"]["control_period_s"])
     core = EcuCore(codec, cal, make(controller, cal, dt))
     sim = PlantSim(scenario, units.load(plant).params.with_overrides(plant_set or {}), seed=seed, noise=noise,

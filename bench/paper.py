@@ -10,6 +10,8 @@ Note: the text of section 4.3 gives the SSEB of kf-stbc and stbc as 2.3 and 2.8 
 
 from __future__ import annotations
 
+from pathlib import Path
+
 NAN = float("nan")
 
 PAPER: dict[str, dict[str, dict[str, float]]] = {
@@ -26,6 +28,39 @@ PAPER: dict[str, dict[str, dict[str, float]]] = {
     "pid": {"test1": {"max_deg": 5.0027, "rms_deg": 2.3035, "sseb_deg": 3.9, "teb_deg": 5.0, "response_s": 0.16},
             "test2": {"max_deg": 6.3145, "rms_deg": 2.8279, "teb_medium_deg": 5.1, "teb_high_deg": 6.3}},
 }
+
+
+#: The paper's trapezium tests, where Remark 5 applies.
+TRAPEZIUM_TESTS = ("test1", "test1-quick")
+#: The controllers of the paper's experiment (sbcklf-ma is this project's, outside it).
+PAPER_CONTROLLERS = tuple(PAPER)
+
+
+def protocol(controller: str, scenario: str) -> dict[str, str]:
+    """Calibration overrides the paper's experiment sets for a controller on a scenario.
+
+    Remark 5: "When the reference value is the trapezium signal, since the values before and
+    after the trapezium signal are constant and the trapezium moment is not differentiable, its
+    derivative is always considered to be 0". Our reading: the trapezium is piecewise linear,
+    its ramps have the derivative of their slope, and what is not differentiable are its
+    corners, where the reconstruction's theta_r'' lives (ecu/sensing.py: the spline rounds each
+    corner over two pedal periods); so on the trapezium tests the paper's controllers get
+    theta_r' and not theta_r'' (``reference_feedforward = "first"``). On the sine the paper says
+    nothing, and Eq. 24 takes both. Measured with sbcklf on the bench unit (seed 0, test 1,
+    fast path, docs/results.md): "first" MAX 1.73 / RMS 0.43 deg, "both" 1.28 / 0.45, "none"
+    (the other reading, theta_r' = 0 on the ramps too) 4.96 / 1.15: only "first" is near the
+    paper's 1.745 / 0.411. An ECU cannot tell a trapezium from other pedal motion, so this is
+    the bench's protocol, not ECU behaviour; the variant sbcklf-ma is outside the paper's
+    experiment and always takes both.
+    """
+    if controller in PAPER_CONTROLLERS and Path(scenario).stem in TRAPEZIUM_TESTS:
+        return {f"{controller}.reference_feedforward": "first"}
+    return {}
+
+
+def with_protocol(controller: str, scenario: str, ecu_set: dict | None) -> dict[str, str]:
+    """The protocol's overrides under the caller's own (which win)."""
+    return {**protocol(controller, scenario), **(ecu_set or {})}
 
 
 def paper(controller: str, test: str, key: str) -> float:

@@ -16,6 +16,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from bench.paper import protocol
 from dbc.bus import UsageError, fresh_udp_group
 
 
@@ -74,7 +75,9 @@ def run(spec: RunSpec, out_dir: str | Path, timeout_s: float = 600.0) -> RunResu
         bus_args = list(spec.bus_args)
     py = [sys.executable, "-m"]
     ecu_cmd = py + ["ecu", *bus_args, "--controller", spec.controller, "--peer-timeout", "30"]
-    for item in spec.ecu_set:
+    for key, value in protocol(spec.controller, spec.scenario).items():   # the paper's Remark 5
+        ecu_cmd += ["--set", f"{key}={value}"]
+    for item in spec.ecu_set:                      # after the protocol: the user's own win
         ecu_cmd += ["--set", item]
     plant_cmd = py + ["plant", *bus_args, "--scenario", spec.scenario, "--mode", spec.mode,
                       "--seed", str(spec.seed), "--noise", spec.noise,

@@ -44,6 +44,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable, Iterator
 
+from bench.paper import with_protocol
 from bench.report import sanitize
 from bench.variants import BASE_PLANT, VariantSpace, draw
 from ecu import calibration
@@ -110,7 +111,8 @@ def run_task(task: SweepTask) -> list[dict]:
     ecu_set = dict(task.ecu_set)
     cal = calibration.load(overrides=ecu_set)
     dt = float(cal["actuator"]["control_period_s"])
-    compiled = {c: fastpath.compiled_controller(c, ecu_set, dt) for c in task.controllers}
+    compiled = {(c, test): fastpath.compiled_controller(c, with_protocol(c, test, ecu_set), dt)
+                for c in task.controllers for test in task.tests}
     out = []
     for i in task.indices:
         v = draw(task.seed, i, task.space)
@@ -119,7 +121,7 @@ def run_task(task: SweepTask) -> list[dict]:
             sc = scenario_for(test, task.duration_s)
             inp = fastpath.prepare(sc, params, v.seed, v.noise, v.noise_level_deg, cal, dt, builtin=True)
             for c in task.controllers:
-                run = fastpath.run_controller(compiled[c], inp, dt=dt)
+                run = fastpath.run_controller(compiled[c, test], inp, dt=dt)
                 if run.flags:                       # a branch the compiled ECU lacks: scalar path
                     log, _ = simulate(c, sc, seed=v.seed, noise=v.noise, noise_rms_deg=v.noise_level_deg,
                                       plant=BASE_PLANT, plant_set=v.plant, ecu_set=ecu_set)

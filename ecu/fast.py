@@ -417,9 +417,10 @@ def ctl_step(kind, p, gm, t1, t2, kp, centres, st, x, P, T, xp, vec, kern, z, r,
              supply_V):
     """Controller.step: the law's _step, then |u| <= duty_limit * supply_V. Returns u (V)."""
     u_max = p[P_DUTY_LIMIT] * supply_V
-    if p[P_REFDERIV] == 0.0:
-        dr = 0.0
+    if p[P_REFDERIV] < 2.0:
         ddr = 0.0
+        if p[P_REFDERIV] < 1.0:
+            dr = 0.0
     if kind == PID or kind == FPID:
         dz = _pid_derivative(p, st, z)
         st[ST_EST], st[ST_VEL] = z, dz

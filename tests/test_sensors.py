@@ -305,7 +305,14 @@ def test_healthy_unit_at_the_worst_corners_never_sets_p2135_over_the_travel():
     # while the valve sweeps 0 -> 90 -> 0 deg
     from bench.variants import VariantSpace
     from plant.noise import GaussMarkovNoise
-    from tests.test_safety import new_core
+    import dbc
+    from ecu import calibration
+    from ecu.controllers import make
+    from ecu.node import EcuCore
+
+    def new_core():
+        cal = calibration.load()
+        return EcuCore(dbc.Codec(dbc.load()), cal, make("pid", cal, 1e-3))
 
     sp = VariantSpace()
     g, o = sp.tps_track_gain, sp.tps_track_offset_deg

@@ -25,6 +25,7 @@ import pytest
 from bench import fastpath, sweep, sweep_report
 from bench.inprocess import simulate
 from bench.metrics import score
+from bench.paper import with_protocol
 from bench.variants import VariantSpace, draw
 from plant import scenarios
 
@@ -123,7 +124,7 @@ def test_quick_score_is_bench_metrics_score():
         inp = fastpath.prepare(sc, v.params(), v.seed, v.noise, v.noise_level_deg, calibration.load(),
                                builtin=True)
         for c in ("pid", "sbcklf"):
-            run = fastpath.run_controller(fastpath.compiled_controller(c), inp)
+            run = fastpath.run_controller(fastpath.compiled_controller(c, with_protocol(c, test, None)), inp)
             q = fastpath.quick_score(inp.t, run.true_deg, inp.target_deg, inp.steady)
             s = score(fastpath.simulate_fast(c, sc, v.seed, v.noise, v.noise_level_deg, v.plant,
                                              plant="nominal")[0])

@@ -20,9 +20,11 @@ class Controller:
     def __init__(self, cal: Calibration, dt: float):
         self.dt = float(dt)
         self.duty_limit = float(section(cal, "actuator")["duty_limit"])
-        #: False: the law gets theta_r' = theta_r'' = 0 (the paper's Remark 5), whatever the
-        #: target reconstruction provides ([sensing] reference_derivatives still applies to all)
-        self.reference_derivatives = bool(section(cal, self.name).get("reference_derivatives", True))
+        #: How many of the target's derivatives the law gets: 2 (theta_r' and theta_r''), 1
+        #: (theta_r' only, theta_r'' = 0: the paper's Remark 5 on the trapezium) or 0, from the
+        #: section's ``reference_feedforward`` = "both" / "first" / "none"; [sensing]
+        #: reference_derivatives = false still zeroes both for every controller
+        self.reference_derivatives = reference_derivative_count(section(cal, self.name)["reference_feedforward"])
         self.estimate = 0.0      # the angle (rad) the law used: filter estimate or raw
         self.velocity = 0.0      # the velocity (rad/s) the law used, where it uses one
         self.k1 = 0.0            # backstepping gains in use (0 where the law has none)
@@ -38,8 +40,10 @@ class Controller:
     def step(self, z: float, r: float, dr: float, ddr: float, supply_V: float) -> float:
         """One control step: measurement z (rad), reference r, r', r'' -> armature voltage (V)."""
         u_max = self.duty_limit * supply_V
-        if not self.reference_derivatives:
-            dr = ddr = 0.0
+        if self.reference_derivatives < 2:
+            ddr = 0.0
+            if self.reference_derivatives < 1:
+                dr = 0.0
         u = self._step(z, r, dr, ddr, u_max)
         if u > u_max:
             u = u_max
@@ -50,6 +54,18 @@ class Controller:
 
     def _step(self, z: float, r: float, dr: float, ddr: float, u_max: float) -> float:
         raise NotImplementedError
+
+
+#: ``reference_feedforward`` settings and how many of theta_r', theta_r'' each passes
+REFERENCE_FEEDFORWARD = {"both": 2, "first": 1, "none": 0}
+
+
+def reference_derivative_count(value: str) -> int:
+    """2, 1 or 0 for a ``reference_feedforward`` of "both", "first" or "none"."""
+    try:
+        return REFERENCE_FEEDFORWARD[value]
+    except KeyError:
+        raise ValueError(f"reference_feedforward must be one of {', '.join(REFERENCE_FEEDFORWARD)}, got {value!r}") from None
 
 
 def lowpass_coefficient(cutoff_hz: float, dt: float) -> float:
