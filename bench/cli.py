@@ -42,12 +42,22 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
 
 def format_score(s) -> str:
-    """One paragraph of a run's metrics (bench.metrics.Score)."""
+    """One paragraph of a run's metrics (bench.metrics.Score), each reference labelled."""
     parts = "".join(f", TEB {k} {v:.4f}" for k, v in s.teb_parts.items())
     resp = f"{s.response_s:.4f} s over {len(s.edges)} rising edge(s)" if s.edges else "- (no rising edge)"
-    return (f"MAX {s.max_deg:.4f} deg   RMS {s.rms_deg:.4f} deg   SSEB {s.sseb_deg:.4f} deg   "
-            f"TEB {s.teb_deg:.4f} deg{parts}\nresponse {resp}   raw sensor error RMS {s.raw_rms_deg:.4f} deg   "
-            f"estimate error RMS {s.est_rms_deg:.4f} deg")
+    out = (f"vs ECU target:    MAX {s.max_deg:.4f} deg   RMS {s.rms_deg:.4f} deg   SSEB {s.sseb_deg:.4f} deg   "
+           f"TEB {s.teb_deg:.4f} deg{parts}\n                  lag at 90 % {resp}\n")
+    d = s.demand
+    if d.samples:
+        dparts = "".join(f", TEB {k} {v:.4f}" for k, v in d.teb_parts.items())
+        dresp = (f"{d.rise_s:.4f} s from the start of the rise, over {len(d.edges)} rising edge(s)"
+                 if d.edges else "- (no rising edge)")
+        out += (f"vs driver demand: MAX {d.max_deg:.4f} deg   RMS {d.rms_deg:.4f} deg   SSEB {d.sseb_deg:.4f} deg   "
+                f"TEB {d.teb_deg:.4f} deg{dparts}\n                  response {dresp}\n"
+                f"target lag behind the demand {s.target_lag_s * 1e3:.2f} ms\n")
+    else:
+        out += "vs driver demand: - (no ETC_PEDAL frames in the log)\n"
+    return out + (f"raw sensor error RMS {s.raw_rms_deg:.4f} deg   estimate error RMS {s.est_rms_deg:.4f} deg")
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -71,18 +81,61 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+#: analyze refuses a log with more than this percentage of its steps missing (see check_losses).
+MAX_MISSING_PCT = 1.0
+
+
+def check_losses(run, log, max_missing_pct: float = MAX_MISSING_PCT) -> None:
+    """Warn (one line on stderr, with the count) on any missing step; refuse (UsageError) above
+    ``max_missing_pct`` per cent of the steps. Why 1 %: a missing step can hold any error up to
+    MAX, so with a fraction f missing the RMS is uncertain by up to sqrt(RMS^2 + f MAX^2) - RMS,
+    and MAX itself may be the lost sample; at f = 1 % and today's test-1 figures (RMS 0.10,
+    MAX 0.36 deg) that bound is 6 % of the RMS, the same order as the difference between two
+    controllers worth ranking; above it the table would rank noise."""
+    missing, expected = run.missing_steps, max(run.steps_expected, len(run))
+    if not missing:
+        return
+    pct = 100.0 * missing / expected
+    longest = max((n for _, n in run.gaps), default=0)
+    print(f"{PROG}: warning: {log}: {missing} of {expected} steps missing ({pct:.2f} %; "
+          f"{len(run.gaps)} gap(s) of TRUTH frames, longest {longest} steps)", file=sys.stderr)
+    if pct > max_missing_pct:
+        raise UsageError(f"{log}: {missing} of {expected} steps missing ({pct:.2f} %), more than "
+                         f"{max_missing_pct:g} %: refusing to score (--max-missing PCT to change)")
+
+
 def cmd_analyze(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from bench.experiment import score_record
     from bench.logs import read_log
     from bench.metrics import score
+    from bench.report import sanitize
+    from dbc.bus import parse_assignments
+    from plant.params import ThrottleParams
 
+    try:
+        params = ThrottleParams().with_overrides(parse_assignments(args.plant_set, "--plant-set"))
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
     run = read_log(args.log)
     if len(run) == 0:
         raise UsageError(f"{args.log}: no control steps in this log (no {dbc.STATUS} frames answering a {dbc.TRUTH} frame)")
+    check_losses(run, args.log, args.max_missing)
     s = score(run, args.start)
     print(f"{args.log}: {len(run)} steps ({run.t[-1] - run.t[0] + 1e-3:.3f} s), scored from {s.start_s:.3f} s")
     print(format_score(s))
     if run.bad_frames:
         print("rejected frames: " + ", ".join(f"{k} {v}" for k, v in sorted(run.bad_frames.items())))
+    if args.json:
+        rec = {"controller": None, "test": None, "seed": None, "noise": None, "noise_level_deg": None}
+        rec.update(score_record(run, params, args.start))
+        rec.update({"log": str(args.log), "plant_set": list(args.plant_set), "bad_frames": dict(run.bad_frames)})
+        try:
+            Path(args.json).write_text(json.dumps(sanitize(rec), indent=2) + "\n")
+        except OSError as exc:
+            raise UsageError(f"cannot write {args.json}: {exc}") from None
     return 0
 
 
@@ -122,7 +175,12 @@ def build_parser() -> argparse.ArgumentParser:
     a = sub.add_parser("analyze", help="score a recorded log (.blf, .asc, candump .log)")
     a.add_argument("log")
     a.add_argument("--start", type=float, default=None, metavar="S",
-                   help="score from S seconds (default: from the first move of the target)")
+                   help="score from S seconds (default: from the first move of each reference)")
+    a.add_argument("--json", default=None, metavar="FILE", help="write the score as one results.json record")
+    a.add_argument("--max-missing", type=float, default=MAX_MISSING_PCT, metavar="PCT",
+                   help=f"refuse a log with more than PCT %% of its steps missing (default {MAX_MISSING_PCT:g})")
+    a.add_argument("--plant-set", action="append", default=[], metavar="NAME=VALUE",
+                   help="the plant the time-optimal limits are computed on (default: nominal)")
     a.set_defaults(func=cmd_analyze)
 
     b = sub.add_parser("busload", help="bus load of the DBC's cyclic schedule (worst-case bit stuffing)")

@@ -28,13 +28,13 @@ import numpy as np
 from bench import plots, report, runner
 from bench.inprocess import simulate
 from bench.logs import read_log
-from bench.metrics import score
+from bench.metrics import RISE_FRACTION, SETTLE_FRACTION, SETTLE_LIMIT_S, score
 from dbc.bus import UsageError, parse_assignments, parse_names
 from plant import scenarios
 from plant.dynamics import bang_bang_time
 from plant.params import ThrottleParams
 
-TESTS = ("test1", "test2", "step")
+TESTS = ("test1", "test2", "step", "close")
 DEFAULT_TESTS = ("test1", "test2")
 INPROCESS_S = 1.0
 
@@ -45,39 +45,92 @@ def _speed_from_report(text: str) -> float:
 
 
 def response_limits(s, params: ThrottleParams) -> list[float]:
-    """Per rising edge: the lag at 90 % a time-optimal (bang-bang) motion starting when the
-    target starts to rise would have; 0 where the target itself is slower than that."""
+    """Per rising edge of the target: the lag at 90 % a time-optimal (bang-bang) motion starting
+    when the target starts to rise would have; 0 where the target itself is slower than that."""
     out = []
     for e in s.edges:
         try:
-            t90 = bang_bang_time(e.low_deg, e.high_deg, params, fraction=0.9)
+            t90 = bang_bang_time(e.low_deg, e.high_deg, params, fraction=RISE_FRACTION)
         except ValueError:
             continue
         out.append(max(0.0, e.start_s + t90 - e.target_cross_s))
     return out
 
 
+def demand_response_limits(s, params: ThrottleParams) -> list[float]:
+    """Per rising edge of the demand: the time-optimal (bang-bang) 90 % time from rest at the
+    low level, from the moment the demand starts to rise (the start the response counts from)."""
+    out = []
+    for e in s.demand.edges:
+        try:
+            out.append(bang_bang_time(e.low_deg, e.high_deg, params, fraction=RISE_FRACTION))
+        except ValueError:
+            continue
+    return out
+
+
+def close_limit(e, params: ThrottleParams) -> float:
+    """Time-optimal settling of a closing move: bang-bang to within 2 % of its travel."""
+    try:
+        return bang_bang_time(e.high_deg, e.low_deg, params, fraction=1.0 - SETTLE_FRACTION)
+    except ValueError:
+        return float("nan")
+
+
+def _median(x: list[float]) -> float:
+    x = [v for v in x if math.isfinite(v)]
+    return float(np.median(x)) if x else float("nan")
+
+
+def _ratio(a: float, b: float) -> float:
+    return a / b if b > 0 and math.isfinite(a) and math.isfinite(b) else float("nan")
+
+
+def score_record(run, params: ThrottleParams, start_s: float | None = None) -> dict:
+    """The score keys of a results record, from a RunLog alone (runs and ``analyze`` alike):
+    today's keys against the ECU's target, the ``demand_*`` keys against the driver's demand,
+    ``target_lag_ms``, and the closing move of the largest falling edge of the demand."""
+    s = score(run, start_s)
+    limit = _median(response_limits(s, params))
+    d = s.demand
+    d_limit = _median(demand_response_limits(s, params))
+    rec = {
+        "max_deg": s.max_deg, "rms_deg": s.rms_deg, "sseb_deg": s.sseb_deg, "teb_deg": s.teb_deg,
+        "teb_parts": s.teb_parts, "response_s": s.response_s, "response_limit_s": limit,
+        "response_ratio": _ratio(s.response_s, limit), "rising_edges": len(s.edges),
+        "raw_rms_deg": s.raw_rms_deg, "est_rms_deg": s.est_rms_deg,
+        "duration_s": float(run.t[-1] - run.t[0] + 1e-3), "scored_from_s": s.start_s, "start_s": s.start_s,
+        "steps": len(run), "steps_expected": run.steps_expected or len(run), "missing_steps": run.missing_steps,
+        "reference": "ECU target (keys without prefix) and driver demand (demand_*)",
+        "demand_max_deg": d.max_deg, "demand_rms_deg": d.rms_deg, "demand_sseb_deg": d.sseb_deg,
+        "demand_teb_deg": d.teb_deg, "demand_teb_parts": d.teb_parts, "demand_scored_from_s": d.start_s,
+        "demand_response_s": d.rise_s, "demand_response_limit_s": d_limit,
+        "demand_response_ratio": _ratio(d.rise_s, d_limit), "demand_rising_edges": len(d.edges),
+        "target_lag_ms": s.target_lag_s * 1e3,
+    }
+    if s.edges:
+        after = run.t >= s.edges[0].start_s + 0.3
+        rec["settled_max_deg"] = float(np.max(np.abs(run.error_deg[after]))) if after.any() else float("nan")
+    if d.falls:
+        e = max(d.falls, key=lambda f: f.high_deg - f.low_deg)
+        lim = close_limit(e, params)
+        rec.update({"close_from_deg": e.high_deg, "close_to_deg": e.low_deg, "close_settle_s": e.settle_s,
+                    "close_limit_s": lim, "close_ratio": _ratio(e.settle_s, lim),
+                    "close_pass": bool(math.isfinite(e.settle_s) and e.settle_s <= SETTLE_LIMIT_S)})
+    return rec
+
+
 def record_of(spec: runner.RunSpec, result: runner.RunResult, params: ThrottleParams, test: str) -> tuple[dict, object]:
     run = read_log(result.log)
     if len(run) == 0:
         raise UsageError(f"{result.log}: no control steps recorded")
-    s = score(run)
-    limits = response_limits(s, params)
-    limit = float(np.median(limits)) if limits else float("nan")
-    rec = {
-        "controller": spec.controller, "test": test, "max_deg": s.max_deg, "rms_deg": s.rms_deg,
-        "sseb_deg": s.sseb_deg, "teb_deg": s.teb_deg, "teb_parts": s.teb_parts,
-        "response_s": s.response_s, "response_limit_s": limit,
-        "response_ratio": s.response_s / limit if limit > 0 and math.isfinite(s.response_s) else float("nan"),
-        "rising_edges": len(s.edges), "seed": spec.seed, "noise": spec.noise,
-        "noise_level_deg": spec.noise_level_deg, "raw_rms_deg": s.raw_rms_deg, "est_rms_deg": s.est_rms_deg,
-        "duration_s": float(run.t[-1] - run.t[0] + 1e-3), "scored_from_s": s.start_s, "start_s": s.start_s,
-        "wall_s": result.wall_s, "speed_x": _speed_from_report(result.plant_report), "mode": spec.mode,
-        "plant_set": list(spec.plant_set), "log": str(result.log), "steps": len(run),
-    }
-    if test == "step" and s.edges:
-        after = run.t >= s.edges[0].start_s + 0.3
-        rec["settled_max_deg"] = float(np.max(np.abs(run.error_deg[after]))) if after.any() else float("nan")
+    rec = {"controller": spec.controller, "test": test, "seed": spec.seed, "noise": spec.noise,
+           "noise_level_deg": spec.noise_level_deg}
+    rec.update(score_record(run, params))
+    if test != "step":
+        rec.pop("settled_max_deg", None)
+    rec.update({"wall_s": result.wall_s, "speed_x": _speed_from_report(result.plant_report), "mode": spec.mode,
+                "plant_set": list(spec.plant_set), "log": str(result.log)})
     return rec, run
 
 
@@ -111,7 +164,7 @@ def run_experiment(args) -> int:
     if bus_args is not None and jobs > 1:
         print("etc-bench: explicit bus arguments: runs share that bus, so they run one at a time", file=sys.stderr)
         jobs = 1
-    scenario_of = {t: (f"{t}-quick" if args.quick and t != "step" else t) for t in tests}
+    scenario_of = {t: (f"{t}-quick" if args.quick and t not in ("step", "close") else t) for t in tests}
     specs = [(runner.RunSpec(controller=c, scenario=scenario_of[t], seed=args.seed, noise=args.noise,
                              noise_level_deg=args.noise_level, mode=args.mode, plant_set=list(args.plant_set),
                              bus_args=bus_args), t)
@@ -145,7 +198,8 @@ def run_experiment(args) -> int:
             rec["inprocess_speed_x"], rec["matches_inprocess"] = inprocess_check(
                 spec, runs[(rec["controller"], rec["test"])], plant_set)
             rec["bus_to_inprocess_speed"] = rec["speed_x"] / rec["inprocess_speed_x"]
-    for table in (report.test1_table(records), report.test2_table(records), report.step_table(records)):
+    for table in (report.test1_table(records), report.test2_table(records), report.step_table(records),
+                  report.close_table(records)):
         if table:
             print(table)
             print()

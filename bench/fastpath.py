@@ -22,9 +22,9 @@ frame equals bench.inprocess.simulate's; sbcklf's KLF sums its matrix products i
 order than BLAS, and the frames have still been equal in every run compared (the bound and
 the measurements are in tests/test_sweep.py).
 
-Scores: :func:`quick_score` gives RMS, MAX, SSEB and TEB with bench.metrics' own definitions
-and numpy calls (the steady mask is computed once per run's target, which the controllers
-share); :func:`simulate_fast` returns a :class:`bench.logs.RunLog` that bench.metrics.score
+Scores: :func:`quick_score` gives RMS, MAX, SSEB and TEB against the ECU's target and RMS and
+MAX against the driver's demand through bench.metrics.errors, the scorer's own function (the
+steady masks are computed once per run's target and demand, which the controllers share); :func:`simulate_fast` returns a :class:`bench.logs.RunLog` that bench.metrics.score
 takes, for the comparisons with the scalar path.
 
 Compilation: the kernels are compiled on first use and cached on disk by numba (``cache=True``
@@ -47,9 +47,9 @@ import numpy as np
 from numba import njit
 
 import dbc
-from bench.logs import RunLog
+from bench.logs import RunLog, demand_on_steps
 from dbc import transfer
-from bench.metrics import max_error, rms_error, scoring_start, steady_mask
+from bench.metrics import errors, scoring_start, steady_mask
 from ecu import calibration
 from ecu import fast as efast
 from ecu import fast_klf
@@ -184,6 +184,8 @@ class RunInputs(NamedTuple):
     steady: np.ndarray      # bench.metrics.steady_mask of that target
     ec: np.ndarray
     flags: int              # pedal branches of the safety monitor the compiled path lacks
+    demand_deg: np.ndarray | None = None     # the driver's demand (bench.logs.demand_on_steps)
+    demand_steady: np.ndarray | None = None  # bench.metrics.steady_mask of the demand
 
 
 def prepare(scenario: Scenario, params: ThrottleParams, seed: int, noise: str, noise_rms_deg: float,
@@ -201,9 +203,13 @@ def prepare(scenario: Scenario, params: ThrottleParams, seed: int, noise: str, n
     app1, app2 = np.zeros(len(pedal)), np.zeros(len(pedal))
     _targets(ec, pedal, pedal_el, n, PEDAL_EVERY, r, dr, ddr, target, app1, app2)
     t = np.arange(n) * dt
+    demand = demand_on_steps(np.arange(len(pedal)) * PEDAL_EVERY, app1, np.arange(n))
+    ok = np.isfinite(demand)
+    demand_steady = np.zeros(n, dtype=bool)
+    demand_steady[ok] = steady_mask(t[ok], demand[ok])
     return RunInputs(n, t, pfast.body_constants(params), pfast.initial_state(params), common, tps_el,
                      supply_as_received(params.supply_V), r, dr, ddr, target, steady_mask(t, target), ec,
-                     efast.pedal_flags(ec, app1, app2))
+                     efast.pedal_flags(ec, app1, app2), demand, demand_steady)
 
 
 _COMPILED: dict[tuple, efast.CompiledController] = {}
@@ -255,18 +261,21 @@ class QuickScore(NamedTuple):
     max_deg: float
     sseb_deg: float
     teb_deg: float
+    demand_rms_deg: float = math.nan
+    demand_max_deg: float = math.nan
 
 
 def quick_score(t: np.ndarray, true_deg: np.ndarray, target_deg: np.ndarray,
-                steady: np.ndarray) -> QuickScore:
-    """RMS, MAX, SSEB, TEB of bench.metrics.score with its window, mask and numpy calls."""
-    t0 = scoring_start(t, target_deg)
-    sel = t >= t0
-    eps = true_deg[sel] - target_deg[sel]
-    st = steady[sel]
-    return QuickScore(rms_error(eps), max_error(eps),
-                      max_error(eps[st]) if st.any() else math.nan,
-                      max_error(eps[~st]) if (~st).any() else math.nan)
+                steady: np.ndarray, demand_deg: np.ndarray | None = None,
+                demand_steady: np.ndarray | None = None) -> QuickScore:
+    """RMS, MAX, SSEB, TEB against the ECU's target and RMS, MAX against the demand, through
+    bench.metrics.errors with bench.metrics.score's windows and masks."""
+    target = errors(t, true_deg, target_deg, steady, scoring_start(t, target_deg))
+    if demand_deg is None:
+        return QuickScore(*target)
+    ok = np.isfinite(demand_deg)
+    d = errors(t[ok], true_deg[ok], demand_deg[ok], demand_steady[ok], scoring_start(t[ok], demand_deg[ok]))
+    return QuickScore(*target, d[0], d[1])
 
 
 def simulate_fast(controller: str, scenario: Scenario, seed: int = 0, noise: str = "bimodal",
@@ -286,7 +295,7 @@ def simulate_fast(controller: str, scenario: Scenario, seed: int = 0, noise: str
         raise UnsupportedRun(run.flags)
     nan = np.full(inp.n, np.nan)
     return RunLog(inp.t, run.true_deg, inp.target_deg, run.est_deg, nan, nan, nan, nan, nan,
-                  run.duty_pct), wall
+                  run.duty_pct, demand_deg=inp.demand_deg), wall
 
 
 def warm_up() -> float:

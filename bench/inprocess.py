@@ -14,7 +14,7 @@ import time
 import numpy as np
 
 import dbc
-from bench.logs import RunLog
+from bench.logs import RunLog, demand_on_steps
 from dbc.codec import Codec
 from dbc.transfer import tps_angles_deg
 from ecu import calibration
@@ -38,6 +38,7 @@ def simulate(controller: str, scenario: Scenario, seed: int = 0, noise: str = "b
     counters: dict[str, int] = {}
     n = sim.n_ticks
     rows = np.full((n, 10), np.nan)
+    pedal_k, pedal_v = [], []               # the ETC_PEDAL frames: step sent, APP1 as decoded
     start = time.perf_counter()
     for k in range(n):
         true_deg = velocity = raw = math.nan
@@ -57,6 +58,10 @@ def simulate(controller: str, scenario: Scenario, seed: int = 0, noise: str = "b
             if name == dbc.TPS:
                 _, v = codec.decode(spec.frame_id, data)
                 raw = 0.5 * sum(tps_angles_deg(v["TPS1_Voltage"], v["TPS2_Voltage"]))
+            elif name == dbc.PEDAL:
+                _, v = codec.decode(spec.frame_id, data)
+                pedal_k.append(k)
+                pedal_v.append(v["APP1_Voltage"])
             for out_name, out_signals, oc in core.handle(spec.frame_id, data):
                 out_spec = codec.spec(out_name)
                 _, decoded = codec.decode(out_spec.frame_id, codec.encode(out_name, out_signals, oc))
@@ -73,5 +78,7 @@ def simulate(controller: str, scenario: Scenario, seed: int = 0, noise: str = "b
                        velocity, status["GainK1"], status["GainK2"], status["EcuState"],
                        cmd["DutyCycle_pct"] if cmd else math.nan)
     wall = time.perf_counter() - start
-    rows = rows[~np.isnan(rows[:, 0])]
-    return RunLog(*(rows[:, i] for i in range(10)), frames=0), wall
+    kept = ~np.isnan(rows[:, 0])
+    rows = rows[kept]
+    demand = demand_on_steps(pedal_k, pedal_v, np.nonzero(kept)[0]) if pedal_k else None
+    return RunLog(*(rows[:, i] for i in range(10)), frames=0, demand_deg=demand), wall

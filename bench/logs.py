@@ -8,11 +8,41 @@ ecu/node):
 TRUTH and TPS carry k mod 16 as their alive counter and the ECU's STATUS and CMD carry the
 counter of the TPS frame they answer, so a STATUS frame is paired with the latest TRUTH frame of
 the same counter, however late it came (a realtime run on a loaded machine can answer after the
-next tick's frames). The step index comes from the TRUTH alive counter (a jump of d > 1 means
-d - 1 lost TRUTH frames), not from timestamps: in a lockstep run recorded by an outside tool
-(candump) the wall-clock timestamps say nothing about simulated time, and the same run must
-score the same from any recording. Time is k times the TRUTH cycle time (``GenMsgCycleTime``,
-1 ms).
+next tick's frames). Time is k times the TRUTH cycle time (``GenMsgCycleTime``, 1 ms), never the
+timestamps themselves: in a lockstep run recorded by an outside tool (candump, can.logger) the
+wall-clock timestamps run faster or slower than 1 ms per tick, and the same run must score the
+same from any recording.
+
+Placing the steps (:func:`place_steps`): the 4-bit TRUTH counter gives the step modulo 16 and
+the timestamps tell how many whole wraps of 16 a gap lost.
+
+1. The log's own tick interval tau is the median interval between consecutive TRUTH frames
+   over the 101 frames around each gap (a local median: a lockstep run recorded on the wall
+   clock changes speed).
+2. Between two consecutive TRUTH frames with counters c0, c1 and timestamps s0, s1,
+   d_c = (c1 - c0) mod 16 and the timestamp estimate is g = (s1 - s0) / tau. The step advances
+   by d = d_c + 16 m, m >= 0 the whole number nearest (g - d_c) / 16 (m >= 1 when d_c = 0 and
+   g >= 8; d_c = 0 with g < 8 is a repeated frame, skipped and counted as ``repeated``).
+3. A catch-up is not a loss: a realtime plant that stalled sends the ticks it owes in a burst
+   (plant.node), so when the 8 TRUTH frames after a long gap come at under half the tick
+   interval, the gap was a delay and m = 0.
+4. Every step between is missing: ``RunLog.missing_steps`` counts them, ``RunLog.gaps`` lists
+   (step, length) per gap.
+
+Limits of the rule, stated: the timestamps only decide whole wraps, so an error of up to 8 ticks
+in the timestamp estimate is harmless; a wall-clock recording of a lockstep run that paused for
+more than 8 of its own tick intervals without losing a frame reads as 16 lost steps (warned and
+counted, never silent). Lockstep logs from the bench's own recorder carry simulated time
+(k x 1 ms), on which the rule is exact.
+
+The driver's demand (:func:`demand_deg`, :func:`demand_on_steps`): each ETC_PEDAL frame's APP1
+voltage through dbc.transfer's pedal transfer function, times the bench convention
+``dbc.transfer.PEDAL_FULL_DEG`` (the ECU's default pedal map), clamped to the target limits of
+the ECU's default calibration (``DEMAND_MIN_DEG``..``DEMAND_MAX_DEG`` = 2..88 deg,
+[sensing] target_min_deg / target_max_deg; a test holds them equal). Each sample is placed at
+the step of the TRUTH frame it followed (the plant sends it in the same tick) and the samples
+are linearly interpolated onto the steps; the pedal period comes from the frames, not from a
+constant. Before the first sample the demand is NaN, after the last it holds.
 
 Frames that fail the E2E check are counted and skipped.
 """
@@ -28,7 +58,36 @@ import numpy as np
 import dbc
 from dbc.bus import UsageError
 from dbc.codec import Codec, FrameError
-from dbc.transfer import tps_angles_deg
+from dbc.transfer import PEDAL_FULL_DEG, app_positions, tps_angles_deg
+
+#: Target limits of the ECU's default calibration ([sensing] target_min_deg, target_max_deg):
+#: the demand is clamped to them, as the ECU's own target is.
+DEMAND_MIN_DEG = 2.0
+DEMAND_MAX_DEG = 88.0
+
+#: TRUTH intervals around a gap from which the log's own tick interval is taken.
+TICK_WINDOW = 101
+
+
+def demand_deg(app1_V) -> np.ndarray:
+    """The driver's demand (deg) from APP1 voltages: pedal position (dbc.transfer.app_positions)
+    times PEDAL_FULL_DEG, clamped to DEMAND_MIN_DEG..DEMAND_MAX_DEG."""
+    v = np.asarray(app1_V, dtype=float)
+    pos = app_positions(v, 0.0)[0]
+    return np.clip(pos * PEDAL_FULL_DEG, DEMAND_MIN_DEG, DEMAND_MAX_DEG)
+
+
+def demand_on_steps(sample_steps, app1_V, steps) -> np.ndarray:
+    """The demand at each of ``steps`` (step indices): the pedal samples sent at
+    ``sample_steps`` linearly interpolated, NaN before the first sample, held after the last."""
+    steps = np.asarray(steps, dtype=float)
+    ks = np.asarray(sample_steps, dtype=float)
+    if len(ks) == 0:
+        return np.full(len(steps), np.nan)
+    order = np.argsort(ks, kind="stable")
+    d = np.interp(steps, ks[order], demand_deg(np.asarray(app1_V, dtype=float)[order]))
+    d[steps < ks[order][0]] = np.nan
+    return d
 
 
 @dataclass
@@ -47,14 +106,83 @@ class RunLog:
     duty_pct: np.ndarray
     frames: int = 0
     bad_frames: dict = field(default_factory=dict)
+    demand_deg: np.ndarray | None = None   # the driver's demand (ETC_PEDAL), None without pedal frames
+    steps_expected: int = 0   # steps from the first to the last TRUTH frame (0: not from a log)
+    missing_steps: int = 0    # of those, steps without a scored row (TRUTH or STATUS lost)
+    gaps: list = field(default_factory=list)   # (first missing step, length) per gap of TRUTH frames
 
     @property
     def error_deg(self) -> np.ndarray:
         """Tracking error: true angle minus target."""
         return self.true_deg - self.target_deg
 
+    @property
+    def demand_error_deg(self) -> np.ndarray:
+        """Error against the driver's demand: true angle minus demand."""
+        if self.demand_deg is None:
+            return np.full(len(self.t), np.nan)
+        return self.true_deg - self.demand_deg
+
     def __len__(self) -> int:
         return len(self.t)
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Step index of each TRUTH frame (-1: a repeated frame, skipped) and the gaps."""
+
+    steps: np.ndarray
+    gaps: list
+    repeated: int
+
+    @property
+    def missing(self) -> int:
+        return int(sum(n for _, n in self.gaps))
+
+
+def place_steps(counters, stamps, after_stamps=None, same_as_previous=None) -> Placement:
+    """Step indices of a log's TRUTH frames from their alive counters and timestamps (the rule
+    of the module docstring). ``after_stamps[i]``: the timestamp of the last frame of any kind
+    before TRUTH frame i (default: the previous TRUTH frame's); ``same_as_previous[i]``: frame i
+    carries the same values as the last placed TRUTH frame (a repeat, e.g. the handshake)."""
+    c = np.asarray(counters, dtype=int)
+    s = np.asarray(stamps, dtype=float)
+    n = len(c)
+    steps = np.full(n, -1, dtype=np.int64)
+    gaps: list[tuple[int, int]] = []
+    if n == 0:
+        return Placement(steps, gaps, 0)
+    iv = np.diff(s)
+    pos = iv[iv > 0]
+    tau_global = float(np.median(pos)) if len(pos) else 1.0
+    repeated = 0
+    steps[0] = k = 0
+    last = 0                                  # index of the last placed frame
+    for i in range(1, n):
+        dc = int(c[i] - c[last]) & 0xF
+        lo, hi = max(0, i - TICK_WINDOW // 2), min(n - 1, i + TICK_WINDOW // 2)
+        w = iv[lo:hi]
+        w = w[w > 0]
+        tau = float(np.median(w)) if len(w) else tau_global
+        since = s[i] - (s[last] if after_stamps is None else max(s[last], after_stamps[i]))
+        # ticks elapsed by the clock: from the previous TRUTH frame, or 1 + the time since the
+        # last frame of the previous tick (its answer), in tick intervals
+        g = (since / tau if after_stamps is None else 1.0 + since / tau) if tau > 0 else float(dc)
+        if dc == 0 and (g < 8 or (same_as_previous is not None and same_as_previous[i])):
+            repeated += 1
+            continue
+        m = max(0, int(round((g - dc) / 16.0)))
+        if dc == 0:
+            m = max(1, m)
+        elif m and i + 8 < n and s[i + 8] - s[i] < 0.5 * 8 * tau:
+            m = 0                             # a catch-up burst: the gap was a delay
+        d = dc + 16 * m
+        if d > 1:
+            gaps.append((k + 1, d - 1))
+        k += d
+        steps[i] = k
+        last = i
+    return Placement(steps, gaps, repeated)
 
 
 def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
@@ -67,16 +195,20 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
     tps_id = codec.spec(dbc.TPS).frame_id
     status_id = codec.spec(dbc.STATUS).frame_id
     cmd_id = codec.spec(dbc.MOTOR_CMD).frame_id
+    pedal_id = codec.spec(dbc.PEDAL).frame_id
     dt = codec.spec(dbc.TRUTH).cycle_time_s or 1e-3
-    wanted = {truth_id, tps_id, status_id, cmd_id}
+    wanted = {truth_id, tps_id, status_id, cmd_id, pedal_id}
 
-    rows: dict[int, list] = {}          # tick -> row
-    truth_at: dict[int, tuple] = {}     # counter -> (tick, angle, velocity) of the latest TRUTH
-    raw_at: dict[int, float] = {}       # counter -> raw angle of the latest TPS
+    # pass 1: decode; every frame refers to the TRUTH frame it followed or answers
+    events: list[tuple] = []            # (kind, truth index, values)
+    truth_c: list[int] = []
+    truth_s: list[float] = []
+    truth_after: list[float] = []       # timestamp of the frame before each TRUTH frame
+    truth_same: list[bool] = []         # same values as the TRUTH frame before (a repeat)
+    last_stamp = -np.inf
+    last_truth = None
     bad: dict[str, int] = {}
     frames = 0
-    tick = -1
-    last_counter = None
     try:
         reader = can.LogReader(path)
     except Exception as exc:
@@ -92,27 +224,54 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
                 bad[exc.kind] = bad.get(exc.kind, 0) + 1
                 continue
             fid = msg.arbitration_id
-            c = v[spec.counter_signal]
             if fid == truth_id:
-                tick += 1 if last_counter is None else (c - last_counter) & 0xF
-                last_counter = c
-                truth_at[c] = (tick, v["TrueAngle_deg"], v["TrueVelocity_degps"])
-            elif fid == tps_id:
-                raw_at[c] = 0.5 * sum(tps_angles_deg(v["TPS1_Voltage"], v["TPS2_Voltage"]))
-            elif fid == status_id and c in truth_at:
-                k, angle, velocity = truth_at[c]
-                if tick - k < 15:             # 16 ticks later the 4-bit counter repeats
-                    rows[k] = [k * dt, angle, v["TargetAngle_deg"], v["EstimatedAngle_deg"],
-                               raw_at.get(c, np.nan), velocity, v["GainK1"], v["GainK2"],
-                               v["EcuState"], np.nan]
-            elif fid == cmd_id and c in truth_at:
-                row = rows.get(truth_at[c][0])
-                if row is not None:
-                    row[9] = v["DutyCycle_pct"]
+                values = (v[spec.counter_signal], v["TrueAngle_deg"], v["TrueVelocity_degps"])
+                truth_c.append(values[0])
+                truth_s.append(float(msg.timestamp))
+                truth_after.append(last_stamp)
+                truth_same.append(values == last_truth)
+                last_truth = values
+            last_stamp = float(msg.timestamp)
+            events.append((fid, len(truth_c) - 1, v[spec.counter_signal], v))
     except Exception as exc:  # a truncated or corrupt file: keep what was read
         bad["unreadable"] = bad.get("unreadable", 0) + 1
-        if not rows:
+        if not truth_c:
             raise UsageError(f"cannot read log {path}: {exc}") from None
-    a = np.array([rows[k] for k in sorted(rows)], dtype=float).reshape(-1, 10)
+    placed = place_steps(truth_c, truth_s, truth_after, truth_same)
+
+    # pass 2: pair as before, with the placed step of each TRUTH frame
+    rows: dict[int, list] = {}          # step -> row
+    truth_at: dict[int, tuple] = {}     # counter -> (step, angle, velocity) of the latest TRUTH
+    raw_at: dict[int, float] = {}       # counter -> raw angle of the latest TPS
+    pedal_k: list[int] = []
+    pedal_v: list[float] = []
+    step = -1
+    for fid, ti, c, v in events:
+        if fid == truth_id:
+            k = int(placed.steps[ti])
+            if k < 0:
+                continue                  # a repeated frame
+            step = k
+            truth_at[c] = (k, v["TrueAngle_deg"], v["TrueVelocity_degps"])
+        elif fid == pedal_id:
+            if step >= 0:
+                pedal_k.append(step)
+                pedal_v.append(v["APP1_Voltage"])
+        elif fid == tps_id:
+            raw_at[c] = 0.5 * sum(tps_angles_deg(v["TPS1_Voltage"], v["TPS2_Voltage"]))
+        elif fid == status_id and c in truth_at:
+            k, angle, velocity = truth_at[c]
+            if step - k < 15:             # 16 steps later the 4-bit counter repeats
+                rows[k] = [k * dt, angle, v["TargetAngle_deg"], v["EstimatedAngle_deg"],
+                           raw_at.get(c, np.nan), velocity, v["GainK1"], v["GainK2"],
+                           v["EcuState"], np.nan]
+        elif fid == cmd_id and c in truth_at:
+            row = rows.get(truth_at[c][0])
+            if row is not None:
+                row[9] = v["DutyCycle_pct"]
+    keys = sorted(rows)
+    a = np.array([rows[k] for k in keys], dtype=float).reshape(-1, 10)
+    demand = demand_on_steps(pedal_k, pedal_v, keys) if pedal_k else None
+    expected = int(placed.steps.max()) + 1 if len(truth_c) else 0
     return RunLog(a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4], a[:, 5], a[:, 6], a[:, 7], a[:, 8],
-                  a[:, 9], frames, bad)
+                  a[:, 9], frames, bad, demand, expected, expected - len(keys), list(placed.gaps))

@@ -1,7 +1,16 @@
 """Tracking metrics of a run, computed from the per-step signals of its bus log.
 
-The tracking error is eps(i) = theta(i) - theta_r(i): the true valve angle (bench truth frame)
-minus the ECU's target, at each control step i (every 1 ms).
+Two references, each named with its result:
+
+* vs the ECU's target (ETC_ECU_STATUS.TargetAngle_deg): eps(i) = theta(i) - theta_r(i), the
+  true valve angle (bench truth frame) minus the ECU's target at each control step i (every
+  1 ms): controller tracking, the paper's metric (keys ``max_deg``, ``rms_deg``, ...);
+* vs the driver's demand (the ETC_PEDAL frames, bench.logs.demand_on_steps): theta(i) - d(i),
+  pedal to valve, what the car does (keys ``demand_max_deg``, ``demand_rms_deg``, ...). It
+  includes the lag of the ECU's target behind the pedal, which the first one cannot see.
+
+Both use the same definitions below (:func:`tracking`), each with its own reference's scoring
+window, steadiness and edges.
 
 Scoring window
     A run starts with the valve at rest at the limp-home angle theta0 = 12 deg, not at the
@@ -35,11 +44,41 @@ Response time (paper section 4.3, "the rising stage")
     the target did. ``response_s`` is the median over the rising edges of a run (NaN if none).
     :func:`rising_edges` also returns each edge's levels and start, from which the bench
     computes the time-optimal limit (plant.dynamics.bang_bang_time with fraction 0.9).
+
+Start of an edge
+    The moment the reference starts to rise (:func:`rise_start`): from the first sample more
+    than ``flat_tol_deg`` above the low level, walk back down the move while each step still
+    rises by at least half of the step after it; the sample where that stops is the foot of
+    the move. On the demand, which is linear between pedal samples, this is the pedal sample
+    from which the demand rises (for a ramp that starts on a sample, the ramp's start exactly;
+    for a step between two samples, the sample before it, which makes the measure
+    conservative: the step is known one pedal period later at most).
+
+Response time as the paper measures it (vs the demand)
+    Per rising edge of the demand: the time at which the valve first reaches L0 + 0.9 (L1 - L0)
+    minus the moment the demand starts to rise (``rise_s`` of each edge); the median over the
+    edges is ``demand_response_s``. The time-optimal limit of an edge is the bang-bang 90 %
+    time from rest at L0 towards L1 (plant.dynamics.bang_bang_time), from the same start: no
+    controller can do better, and a result below it would be a bug in this metric.
+
+Closing move (the paper's minimum objective, section 3.3: full open to full closed, settled
+within 2 %, within 200 ms)
+    Per falling edge of the demand (from a steady level L1 down to a steady L0, by at least
+    ``min_edge_deg``): the time from the moment the demand starts to fall (as for a rise) to the
+    last moment the valve is more than 2 % of the travel |L1 - L0| from L0, before the next
+    edge or the end of the run (NaN if it is still outside at the end). The limit is the
+    bang-bang time to 98 % of the same move.
+
+Target lag (:func:`reference_lag_s`)
+    The lag of the ECU's target behind the demand: the peak of the cross-correlation of their
+    first differences (rates) over the scoring window, refined by a parabola through the peak
+    and its neighbours (sub-sample); positive means the target comes later.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -47,6 +86,10 @@ FLAT_TOL_DEG = 0.25
 SETTLE_S = 0.3
 MIN_EDGE_DEG = 2.0
 RISE_FRACTION = 0.9
+SETTLE_FRACTION = 0.02      # the paper's closing objective: within 2 % of the travel ...
+SETTLE_LIMIT_S = 0.2        # ... within 200 ms
+FOOT_RATIO = 0.5            # rise_start: the foot of a move is where a step rises by less than half the next
+MAX_LAG_S = 0.1             # reference_lag_s searches lags within +-this
 
 
 def scoring_start(t: np.ndarray, target_deg: np.ndarray, move_tol_deg: float = 0.5) -> float:
@@ -142,17 +185,51 @@ def sine_parts(t: np.ndarray, target_deg: np.ndarray, min_halves: int = 3,
     return out
 
 
+def rise_start(t: np.ndarray, ref: np.ndarray, i0: int, low_deg: float, sign: int = 1,
+               tol_deg: float = FLAT_TOL_DEG) -> float:
+    """The moment the reference starts to leave ``low_deg`` after index i0 (rising for sign +1,
+    falling for -1; see the module docstring). NaN if it never leaves."""
+    x = sign * (ref[i0:] - low_deg)
+    out = np.nonzero(x > tol_deg)[0]
+    if not len(out):
+        return float("nan")
+    k = int(out[0])
+    # walk back down the move while each step still rises by at least half the next one
+    while k > 0:
+        inc = x[k] - x[k - 1]
+        nxt = x[k + 1] - x[k] if k + 1 < len(x) else inc
+        if inc <= 0.0 or inc < FOOT_RATIO * nxt:
+            break
+        k -= 1
+    return float(t[i0 + k])
+
+
 @dataclass(frozen=True)
 class RisingEdge:
-    start_s: float         # last steady sample at the low level
+    start_s: float         # the moment the reference starts to rise (rise_start)
     low_deg: float
     high_deg: float
-    target_cross_s: float  # target reaches low + 0.9 (high - low)
+    target_cross_s: float  # the reference reaches low + 0.9 (high - low)
     true_cross_s: float    # true angle reaches it (NaN if never)
 
     @property
     def response_s(self) -> float:
+        """Lag at 90 %: the valve's crossing minus the reference's."""
         return self.true_cross_s - self.target_cross_s
+
+    @property
+    def rise_s(self) -> float:
+        """Response as the paper measures it: the valve's 90 % crossing minus the start."""
+        return self.true_cross_s - self.start_s
+
+
+@dataclass(frozen=True)
+class FallingEdge:
+    start_s: float         # the moment the reference starts to fall
+    high_deg: float
+    low_deg: float
+    settle_s: float        # from start until the valve stays within 2 % of the travel of low (NaN: never)
+    level_s: float = float("nan")   # the reference is steady at low again
 
 
 def rising_edges(t: np.ndarray, target_deg: np.ndarray, true_deg: np.ndarray,
@@ -182,7 +259,9 @@ def rising_edges(t: np.ndarray, target_deg: np.ndarray, true_deg: np.ndarray,
                 tc = np.nonzero(target_deg[seg] >= level)[0]
                 vc = np.nonzero(true_deg[i:] >= level)[0]
                 if len(tc):
-                    edges.append(RisingEdge(float(t[i]), low, high, float(t[i + tc[0]]),
+                    start = rise_start(t[:j + 1], target_deg[:j + 1], max(0, i - w), low)
+                    edges.append(RisingEdge(start if math.isfinite(start) else float(t[i]), low, high,
+                                            float(t[i + tc[0]]),
                                             float(t[i + vc[0]]) if len(vc) else float("nan")))
             i = j
         else:
@@ -196,9 +275,139 @@ def response_time(edges: list[RisingEdge]) -> float:
     return float(np.median(r)) if r else float("nan")
 
 
+def falling_edges(t: np.ndarray, ref: np.ndarray, true_deg: np.ndarray, steady: np.ndarray,
+                  min_edge_deg: float = MIN_EDGE_DEG, fraction: float = SETTLE_FRACTION) -> list[FallingEdge]:
+    """Falling edges between steady levels and the valve's settling time (module docstring)."""
+    edges = []
+    n = len(t)
+    i = 0
+    w = max(1, int(round(SETTLE_S / max(float(t[1] - t[0]), 1e-9)))) if n > 1 else 1
+    while i < n - 1:
+        if steady[i] and not steady[i + 1]:
+            j = i + 1
+            while j < n and not steady[j]:
+                j += 1
+            if j >= n:
+                break
+            high = float(np.median(ref[max(0, i - w):i + 1]))
+            low = float(np.median(ref[j:j + w]))
+            if high - low >= min_edge_deg:
+                start = rise_start(t[:j + 1], ref[:j + 1], max(0, i - w), high, sign=-1)
+                # until the reference leaves its new level again (or the run ends)
+                k = j
+                while k < n and steady[k]:
+                    k += 1
+                end = n if k >= n else max(j, k - w)
+                tol = fraction * (high - low)
+                out = np.nonzero(np.abs(true_deg[i:end] - low) > tol)[0]
+                if not len(out):
+                    settle = 0.0
+                elif i + out[-1] + 1 >= end:
+                    settle = float("nan")           # still outside at the end
+                else:
+                    settle = float(t[i + out[-1] + 1]) - start
+                edges.append(FallingEdge(start, high, low, settle, float(t[j])))
+            i = j
+        else:
+            i += 1
+    return edges
+
+
+def reference_lag_s(t: np.ndarray, lead: np.ndarray, lagging: np.ndarray,
+                    max_lag_s: float = MAX_LAG_S) -> float:
+    """Delay of ``lagging`` behind ``lead`` (s, positive: later) from the cross-correlation of
+    their first differences, with parabolic sub-sample interpolation of the peak. NaN when
+    either is flat or shorter than the search range."""
+    ok = np.isfinite(lead) & np.isfinite(lagging)
+    if len(t) < 3 or not ok.all():
+        t, lead, lagging = t[ok], lead[ok], lagging[ok]
+    if len(t) < 3:
+        return float("nan")
+    dt = float(np.median(np.diff(t)))
+    a, b = np.diff(lead), np.diff(lagging)
+    a, b = a - a.mean(), b - b.mean()
+    L = int(min(round(max_lag_s / dt), len(a) // 2))
+    if L < 1 or not (np.any(a) and np.any(b)):
+        return float("nan")
+    n = len(a)
+    # r[l] = sum_i a[i] b[i + l]: b delayed by l matches a
+    r = np.array([np.dot(a[max(0, -l):n - max(0, l)], b[max(0, l):n - max(0, -l)]) for l in range(-L, L + 1)])
+    p = int(np.argmax(r))
+    frac = 0.0
+    if 0 < p < len(r) - 1:
+        den = r[p - 1] - 2.0 * r[p] + r[p + 1]
+        if den < 0:
+            frac = 0.5 * (r[p - 1] - r[p + 1]) / den
+    return float((p - L + frac) * dt)
+
+
+@dataclass(frozen=True)
+class Tracking:
+    """The metrics of the valve against one reference (the ECU's target or the demand)."""
+
+    start_s: float
+    max_deg: float
+    rms_deg: float
+    sseb_deg: float
+    teb_deg: float
+    teb_parts: dict
+    edges: list
+    falls: list
+    samples: int
+
+    @property
+    def response_s(self) -> float:
+        """Median lag at 90 % over the rising edges."""
+        return response_time(self.edges)
+
+    @property
+    def rise_s(self) -> float:
+        """Median response from the start of the rise (the paper's measure)."""
+        r = [e.rise_s for e in self.edges if np.isfinite(e.rise_s)]
+        return float(np.median(r)) if r else float("nan")
+
+
+NO_TRACKING = Tracking(float("nan"), float("nan"), float("nan"), float("nan"), float("nan"), {}, [], [], 0)
+
+
+def errors(t: np.ndarray, true_deg: np.ndarray, ref: np.ndarray, steady: np.ndarray,
+           t0: float) -> tuple[float, float, float, float]:
+    """RMS, MAX, SSEB, TEB of true - ref over t >= t0 (the one computation of them)."""
+    sel = t >= t0
+    eps = true_deg[sel] - ref[sel]
+    st = steady[sel]
+    return (rms_error(eps), max_error(eps), max_error(eps[st]) if st.any() else float("nan"),
+            max_error(eps[~st]) if (~st).any() else float("nan"))
+
+
+def tracking(t: np.ndarray, true_deg: np.ndarray, ref: np.ndarray, start_s: float | None = None) -> Tracking:
+    """Every metric of the valve against one reference (see the module docstring)."""
+    ok = np.isfinite(ref)
+    if not ok.any():
+        return NO_TRACKING
+    if not ok.all():                         # the demand before the first pedal frame
+        t, true_deg, ref = t[ok], true_deg[ok], ref[ok]
+    t0 = scoring_start(t, ref) if start_s is None else start_s
+    sel = t >= t0
+    # steadiness and the levels before an edge need the reference's history: judged on the whole run
+    steady_all = steady_mask(t, ref)
+    steady = steady_all[sel]
+    rms, mx, sb, tb = errors(t, true_deg, ref, steady_all, t0)
+    ts, eps = t[sel], (true_deg - ref)[sel]
+    parts = {}
+    sine_like = len(ts) > 0 and steady.mean() < 0.2     # a sine test: almost nothing is flat
+    for part in (sine_parts(ts, ref[sel]) if sine_like else []):
+        m = (ts >= part.start_s) & (ts <= part.end_s)
+        parts[f"{part.frequency_hz:.2g} Hz"] = max_error(eps[m])
+    edges = [e for e in rising_edges(t, ref, true_deg, steady_all) if e.target_cross_s >= t0]
+    falls = [e for e in falling_edges(t, ref, true_deg, steady_all) if e.level_s >= t0]
+    return Tracking(t0, mx, rms, sb, tb, parts, edges, falls, int(sel.sum()))
+
+
 @dataclass
 class Score:
-    """All metrics of one run (degrees and seconds)."""
+    """All metrics of one run (degrees and seconds): vs the ECU's target (the first fields,
+    today's keys) and vs the driver's demand (``demand``, NO_TRACKING without pedal frames)."""
 
     start_s: float
     max_deg: float
@@ -211,25 +420,28 @@ class Score:
     raw_rms_deg: float
     est_rms_deg: float
     samples: int
+    demand: Tracking = NO_TRACKING
+    target_lag_s: float = float("nan")   # the ECU's target behind the demand (positive: later)
+    target: Tracking = NO_TRACKING
+
+    @property
+    def demand_response_s(self) -> float:
+        """Response as the paper measures it: from the moment the demand starts to rise."""
+        return self.demand.rise_s
 
 
 def score(run, start_s: float | None = None) -> Score:
-    """Score a :class:`bench.logs.RunLog` (see the module docstring for each metric)."""
-    t0 = scoring_start(run.t, run.target_deg) if start_s is None else start_s
-    sel = run.t >= t0
-    t, target, true = run.t[sel], run.target_deg[sel], run.true_deg[sel]
-    eps = true - target
-    # steadiness and the levels before an edge need the target's history: judged on the whole run
-    steady_all = steady_mask(run.t, run.target_deg)
-    steady = steady_all[sel]
-    parts = {}
-    sine_like = len(t) > 0 and steady.mean() < 0.2     # a sine test: almost nothing is flat
-    for part in (sine_parts(t, target) if sine_like else []):
-        m = (t >= part.start_s) & (t <= part.end_s)
-        parts[f"{part.frequency_hz:.2g} Hz"] = max_error(eps[m])
-    edges = [e for e in rising_edges(run.t, run.target_deg, run.true_deg, steady_all) if e.target_cross_s >= t0]
+    """Score a :class:`bench.logs.RunLog` against both references (module docstring)."""
+    tgt = tracking(run.t, run.true_deg, run.target_deg, start_s)
+    demand = getattr(run, "demand_deg", None)
+    dem = NO_TRACKING if demand is None else tracking(run.t, run.true_deg, demand, start_s)
+    sel = run.t >= tgt.start_s
     raw = (run.raw_deg - run.true_deg)[sel]
     raw = raw[np.isfinite(raw)]
     est = (run.est_deg - run.true_deg)[sel]
-    return Score(t0, max_error(eps), rms_error(eps), sseb(eps, steady), teb(eps, steady), parts,
-                 response_time(edges), edges, rms_error(raw), rms_error(est), int(sel.sum()))
+    lag = float("nan")
+    if demand is not None and math.isfinite(dem.start_s):
+        w = run.t >= min(tgt.start_s, dem.start_s)
+        lag = reference_lag_s(run.t[w], demand[w], run.target_deg[w])
+    return Score(tgt.start_s, tgt.max_deg, tgt.rms_deg, tgt.sseb_deg, tgt.teb_deg, tgt.teb_parts,
+                 tgt.response_s, tgt.edges, rms_error(raw), rms_error(est), tgt.samples, dem, lag, tgt)

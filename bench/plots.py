@@ -1,6 +1,7 @@
 """Figures of an experiment (PNG, matplotlib's Agg backend: no display needed).
 
-* ``<controller>-<test>.png``: reference and true angle, and the tracking error (paper Figs. 8-19);
+* ``<controller>-<test>.png``: driver demand, ECU target and true angle, and the error against
+  each (paper Figs. 8-19);
 * ``fuzzy-surfaces.png``: k1(e1, de1) and k2(e1, de1) of SBCKLF's tuner (paper Fig. 6);
 * ``noise-density.png``: the raw sensor angle error against a Gaussian of the same variance
   (paper Fig. 3);
@@ -28,24 +29,33 @@ TITLES = {"sbcklf": "SBCKLF", "kf-stbc": "Kalman filter + self-tuning backsteppi
 
 def run_figure(record: dict, run, path: Path) -> None:
     t, ref, true = run.t, run.target_deg, run.true_deg
+    demand = getattr(run, "demand_deg", None)
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(10, 6), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
-    a1.plot(t, ref, color="tab:blue", lw=1.2, label="reference (ECU target)")
-    a1.plot(t, true, color="tab:red", lw=0.9, ls="--", label="true angle")
+    if demand is not None:
+        a1.plot(t, demand, color="tab:grey", lw=1.6, alpha=0.7, label="driver demand (ETC_PEDAL)")
+    a1.plot(t, ref, color="tab:blue", lw=1.2, label="ECU target (ETC_ECU_STATUS)")
+    a1.plot(t, true, color="tab:red", lw=0.9, ls="--", label="true angle (ETC_PLANT_TRUTH)")
     a1.set_ylabel("angle (deg)")
     a1.legend(loc="upper right", fontsize=8)
     a1.grid(alpha=0.3)
     sel = t >= record["start_s"]
-    a2.plot(t[sel], (true - ref)[sel], color="tab:green", lw=0.7)
+    if demand is not None:
+        a2.plot(t[sel], (true - demand)[sel], color="tab:grey", lw=0.7, alpha=0.8, label="true - demand")
+    a2.plot(t[sel], (true - ref)[sel], color="tab:green", lw=0.7, label="true - target")
     for b in (record["sseb_deg"],):
-        if math.isfinite(b):
+        if b is not None and math.isfinite(b):
             a2.axhline(b, color="grey", lw=0.6, ls=":")
             a2.axhline(-b, color="grey", lw=0.6, ls=":")
-    a2.set_ylabel("tracking error (deg)")
+    a2.set_ylabel("error (deg)")
     a2.set_xlabel("time (s)")
+    a2.legend(loc="upper right", fontsize=8)
     a2.grid(alpha=0.3)
     name = TITLES.get(record["controller"], record["controller"])
-    fig.suptitle(f"{name}, {record['test']}: MAX {record['max_deg']:.3f} deg, RMS {record['rms_deg']:.3f} deg "
-                 f"(noise {record['noise']} {record['noise_level_deg']:.2f} deg RMS, seed {record['seed']})",
+    d_max, d_rms, lag = (record.get(k) for k in ("demand_max_deg", "demand_rms_deg", "target_lag_ms"))
+    vs_demand = (f"; vs demand MAX {d_max:.3f}, RMS {d_rms:.3f} deg, target lag {lag:.1f} ms"
+                 if None not in (d_max, d_rms, lag) and math.isfinite(d_rms) else "")
+    fig.suptitle(f"{name}, {record['test']}: vs target MAX {record['max_deg']:.3f}, RMS {record['rms_deg']:.3f} deg"
+                 f"{vs_demand}\n(noise {record['noise']} {record['noise_level_deg']:.2f} deg RMS, seed {record['seed']})",
                  fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -108,16 +118,21 @@ def overview(records: list[dict], path: Path) -> None:
         for j, (key, color) in enumerate((("max_deg", "tab:orange"), ("rms_deg", "tab:blue"))):
             ours = [next((r[key] for r in records if r["controller"] == c and r["test"] == test), np.nan) for c in ctrls]
             theirs = [paper(c, test, key) for c in ctrls]
-            ax.bar(x + (j - 0.5) * width, ours, width, color=color, label=f"{key[:3].upper()} ours")
+            ax.bar(x + (j - 0.5) * width, ours, width, color=color, label=f"{key[:3].upper()} ours vs ECU target")
             ax.plot(x + (j - 0.5) * width, theirs, "k_", markersize=18, mew=2,
                     label="paper (on each bar)" if j == 0 else None)
+            vs_demand = [next((r.get("demand_" + key) for r in records if r["controller"] == c and r["test"] == test), None)
+                         for c in ctrls]
+            ax.plot(x + (j - 0.5) * width, [np.nan if v is None else v for v in vs_demand], "o", color=color,
+                    mec="k", label=f"{key[:3].upper()} vs driver demand")
         ax.set_xticks(x)
         ax.set_xticklabels(ctrls, rotation=20)
         ax.set_ylabel("tracking error (deg)")
         ax.set_title(test)
         ax.grid(axis="y", alpha=0.3)
         ax.legend(fontsize=8)
-    fig.suptitle("Six controllers over the CAN bus: bars ours, black marks the paper (Table 4)", fontsize=10)
+    fig.suptitle("Controllers over the CAN bus: bars ours vs the ECU target, dots ours vs the driver demand, "
+                 "black marks the paper (Table 4)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+from bench.metrics import SETTLE_LIMIT_S
 from bench.paper import paper
 
 ORDER = ("sbcklf", "kf-stbc", "stbc", "bc", "fuzzy-pid-ff", "pid")
@@ -35,21 +36,42 @@ def _sorted(records):
                                           r["controller"]))
 
 
+def _g(r: dict, key: str) -> float:
+    v = r.get(key)
+    return float("nan") if v is None else v
+
+
 def test1_table(records) -> str:
     rows = [r for r in records if r["test"].startswith("test1")]
     if not rows:
         return ""
     noise = f"{rows[0]['noise']} {rows[0]['noise_level_deg']:.2f} deg RMS"
     out = [f"Test 1 (trapezium), {rows[0]['test']}, noise {noise}, seed {rows[0]['seed']}: ours | paper",
+           "vs ECU target (controller tracking, the paper's metric):",
            f"{'controller':<13} {'MAX deg':>13} {'RMS deg':>13} {'SSEB deg':>13} {'TEB deg':>13} "
-           f"{'response s':>13} {'raw RMS':>7} {'est RMS':>7} {'speed':>6}"]
+           f"{'lag@90% s':>9} {'raw RMS':>7} {'est RMS':>7} {'speed':>6}"]
     for r in _sorted(rows):
         c, t = r["controller"], "test1"
         out.append(f"{c:<13} {_pair(r['max_deg'], paper(c, t, 'max_deg'))} {_pair(r['rms_deg'], paper(c, t, 'rms_deg'))} "
                    f"{_pair(r['sseb_deg'], paper(c, t, 'sseb_deg'))} {_pair(r['teb_deg'], paper(c, t, 'teb_deg'))} "
-                   f"{_pair(r['response_s'], paper(c, t, 'response_s'))} {_f(r['raw_rms_deg'], 7)} "
+                   f"{_f(r['response_s'], 9)} {_f(r['raw_rms_deg'], 7)} "
                    f"{_f(r['est_rms_deg'], 7)} {r['speed_x']:>5.1f}x")
+    out += ["vs driver demand (ETC_PEDAL, pedal to valve; response from the moment the demand starts to rise):",
+            f"{'controller':<13} {'MAX deg':>13} {'RMS deg':>13} {'SSEB deg':>13} {'TEB deg':>13} "
+            f"{'response s':>13} {'target lag ms':>13}"]
+    for r in _sorted(rows):
+        c, t = r["controller"], "test1"
+        out.append(f"{c:<13} {_pair(_g(r, 'demand_max_deg'), paper(c, t, 'max_deg'))} "
+                   f"{_pair(_g(r, 'demand_rms_deg'), paper(c, t, 'rms_deg'))} "
+                   f"{_pair(_g(r, 'demand_sseb_deg'), paper(c, t, 'sseb_deg'))} "
+                   f"{_pair(_g(r, 'demand_teb_deg'), paper(c, t, 'teb_deg'))} "
+                   f"{_pair(_g(r, 'demand_response_s'), paper(c, t, 'response_s'))} {_f(_g(r, 'target_lag_ms'), 13, 2)}")
     return "\n".join(out)
+
+
+def _teb_med_high(parts: dict | None) -> tuple[float, float]:
+    p = list((parts or {}).values())
+    return (p[0] if p else float("nan")), (p[1] if len(p) > 1 else float("nan"))
 
 
 def test2_table(records) -> str:
@@ -58,16 +80,25 @@ def test2_table(records) -> str:
         return ""
     noise = f"{rows[0]['noise']} {rows[0]['noise_level_deg']:.2f} deg RMS"
     out = [f"Test 2 (sine, medium then high frequency), {rows[0]['test']}, noise {noise}, seed {rows[0]['seed']}: ours | paper",
+           "vs ECU target (controller tracking, the paper's metric):",
            f"{'controller':<13} {'MAX deg':>13} {'RMS deg':>13} {'TEB med deg':>13} {'TEB high deg':>13} "
            f"{'raw RMS':>7} {'est RMS':>7} {'speed':>6}"]
     for r in _sorted(rows):
         c, t = r["controller"], "test2"
-        parts = list(r.get("teb_parts", {}).values())
-        med = parts[0] if parts else float("nan")
-        high = parts[1] if len(parts) > 1 else float("nan")
+        med, high = _teb_med_high(r.get("teb_parts"))
         out.append(f"{c:<13} {_pair(r['max_deg'], paper(c, t, 'max_deg'))} {_pair(r['rms_deg'], paper(c, t, 'rms_deg'))} "
                    f"{_pair(med, paper(c, t, 'teb_medium_deg'))} {_pair(high, paper(c, t, 'teb_high_deg'))} "
                    f"{_f(r['raw_rms_deg'], 7)} {_f(r['est_rms_deg'], 7)} {r['speed_x']:>5.1f}x")
+    out += ["vs driver demand (ETC_PEDAL, pedal to valve):",
+            f"{'controller':<13} {'MAX deg':>13} {'RMS deg':>13} {'TEB med deg':>13} {'TEB high deg':>13} "
+            f"{'target lag ms':>13}"]
+    for r in _sorted(rows):
+        c, t = r["controller"], "test2"
+        med, high = _teb_med_high(r.get("demand_teb_parts"))
+        out.append(f"{c:<13} {_pair(_g(r, 'demand_max_deg'), paper(c, t, 'max_deg'))} "
+                   f"{_pair(_g(r, 'demand_rms_deg'), paper(c, t, 'rms_deg'))} "
+                   f"{_pair(med, paper(c, t, 'teb_medium_deg'))} {_pair(high, paper(c, t, 'teb_high_deg'))} "
+                   f"{_f(_g(r, 'target_lag_ms'), 13, 2)}")
     freqs = list(rows[0].get("teb_parts", {}))
     if freqs:
         out.append(f"(parts found in the log: {', '.join(freqs)})")
@@ -78,12 +109,33 @@ def step_table(records) -> str:
     rows = [r for r in records if r["test"] == "step"]
     if not rows:
         return ""
-    out = ["Step 20 -> 50 deg: response (lag at 90 %) against the time-optimal limit (bang-bang at "
-           "full supply, same plant, from the moment the target starts to rise)",
-           f"{'controller':<13} {'response s':>10} {'limit s':>8} {'ratio':>6} {'MAX after 0.3 s':>16}"]
+    out = ["Step 20 -> 50 deg against the time-optimal limit (bang-bang at full supply, same plant)",
+           "  vs driver demand: response = valve at 90 % of the rise minus the moment the demand starts to rise;",
+           "    limit = the bang-bang 90 % time from the same start (the paper's response time)",
+           "  vs ECU target: lag at 90 % (valve minus target crossing), limit from when the target starts to rise",
+           f"{'controller':<13} {'demand: response s':>18} {'limit s':>8} {'ratio':>6} | {'target: lag s':>13} "
+           f"{'limit s':>8} {'ratio':>6} {'MAX after 0.3 s':>16}"]
     for r in _sorted(rows):
-        out.append(f"{r['controller']:<13} {_f(r['response_s'], 10, 4)} {_f(r.get('response_limit_s'), 8, 4)} "
-                   f"{_f(r.get('response_ratio'), 6, 2)} {_f(r.get('settled_max_deg'), 16)}")
+        out.append(f"{r['controller']:<13} {_f(_g(r, 'demand_response_s'), 18, 4)} {_f(_g(r, 'demand_response_limit_s'), 8, 4)} "
+                   f"{_f(_g(r, 'demand_response_ratio'), 6, 2)} | {_f(r['response_s'], 13, 4)} "
+                   f"{_f(r.get('response_limit_s'), 8, 4)} {_f(r.get('response_ratio'), 6, 2)} "
+                   f"{_f(r.get('settled_max_deg'), 16)}")
+    return "\n".join(out)
+
+
+def close_table(records) -> str:
+    rows = [r for r in records if r["test"] == "close" and r.get("close_settle_s", "absent") != "absent"]
+    if not rows:
+        return ""
+    r0 = rows[0]
+    out = [f"Closing move {_f(r0.get('close_from_deg'), 0, 0).strip()} -> {_f(r0.get('close_to_deg'), 0, 0).strip()} deg "
+           f"(the paper's minimum objective: full open to full closed, within 2 % of the travel within "
+           f"{SETTLE_LIMIT_S * 1e3:.0f} ms), vs driver demand, from the moment the demand starts to fall",
+           f"{'controller':<13} {'settle s':>9} {'limit s':>8} {'ratio':>6} {'<= 0.2 s':>8}"]
+    for r in _sorted(rows):
+        verdict = "pass" if r.get("close_pass") else "FAIL"
+        out.append(f"{r['controller']:<13} {_f(_g(r, 'close_settle_s'), 9, 4)} {_f(_g(r, 'close_limit_s'), 8, 4)} "
+                   f"{_f(_g(r, 'close_ratio'), 6, 2)} {verdict:>8}")
     return "\n".join(out)
 
 
@@ -92,26 +144,36 @@ GOAL_KEYS = {"test1": ("max_deg", "rms_deg", "sseb_deg", "teb_deg", "response_s"
 
 
 def goals(records) -> str:
-    """SBCKLF against the paper's SBCKLF: the floor (below it) and the goal (30 % below it)."""
+    """SBCKLF against the paper's SBCKLF (floor: below it; goal: 30 % below it), against each
+    reference. The response is the paper's measure (from the moment the demand starts to
+    rise), so it appears under the demand only."""
     lines = ["SBCKLF against the paper's SBCKLF (floor: below it; goal: 30 % below it)"]
     for test, keys in GOAL_KEYS.items():
         r = next((x for x in records if x["controller"] == "sbcklf" and x["test"] == test), None)
         if r is None:
             lines.append(f"  {test}: not run (the goals refer to the full tests, not --quick)")
             continue
-        for key in keys:
-            ours, theirs = r[key], paper("sbcklf", test, key)
-            if not (math.isfinite(ours) and math.isfinite(theirs)):
-                continue
-            verdict = "goal met" if ours <= 0.7 * theirs else "floor met" if ours < theirs else "NOT met"
-            lines.append(f"  {test} {key:<11} {ours:8.4f} vs paper {theirs:7.4f} ({ours / theirs * 100:5.1f} %): {verdict}")
+        for ref, prefix in (("vs ECU target", ""), ("vs driver demand", "demand_")):
+            for key in keys:
+                if key == "response_s" and not prefix:
+                    continue                  # the lag at 90 % behind the target is not the paper's measure
+                ours, theirs = _g(r, prefix + key), paper("sbcklf", test, key)
+                if not (math.isfinite(ours) and math.isfinite(theirs)):
+                    continue
+                verdict = "goal met" if ours <= 0.7 * theirs else "floor met" if ours < theirs else "NOT met"
+                lines.append(f"  {test} {ref:<16} {key:<11} {ours:8.4f} vs paper {theirs:7.4f} "
+                             f"({ours / theirs * 100:5.1f} %): {verdict}")
     return "\n".join(lines)
 
 
 def ranking(records) -> str:
-    """The honest ranking per test by RMS (then MAX)."""
+    """The honest ranking per test by RMS (then MAX), against each reference."""
     lines = []
     for test in sorted({r["test"] for r in records}):
-        rows = sorted((r for r in records if r["test"] == test), key=lambda r: (r["rms_deg"], r["max_deg"]))
-        lines.append(f"ranking on {test} by RMS: " + " < ".join(f"{r['controller']} ({r['rms_deg']:.3f})" for r in rows))
+        for label, prefix in (("vs ECU target", ""), ("vs driver demand", "demand_")):
+            rows = [r for r in records if r["test"] == test and math.isfinite(_g(r, prefix + "rms_deg"))]
+            rows.sort(key=lambda r: (_g(r, prefix + "rms_deg"), _g(r, prefix + "max_deg")))
+            if rows:
+                lines.append(f"ranking on {test} by RMS {label}: "
+                             + " < ".join(f"{r['controller']} ({_g(r, prefix + 'rms_deg'):.3f})" for r in rows))
     return "\n".join(lines)

@@ -124,14 +124,17 @@ def run_task(task: SweepTask) -> list[dict]:
                                       plant_set=v.plant, ecu_set=ecu_set)
                     s = score(log)
                     rms, mx, sseb, teb = s.rms_deg, s.max_deg, s.sseb_deg, s.teb_deg
+                    d_rms, d_max = s.demand.rms_deg, s.demand.max_deg
                     limp, path = int((log.state == 3).sum()), "scalar"
                     gave_up = bool(len(log) and log.state[-1] == 3)
                 else:
-                    q = fastpath.quick_score(inp.t, run.true_deg, inp.target_deg, inp.steady)
-                    rms, mx, sseb, teb = q
+                    q = fastpath.quick_score(inp.t, run.true_deg, inp.target_deg, inp.steady,
+                                             inp.demand_deg, inp.demand_steady)
+                    rms, mx, sseb, teb, d_rms, d_max = q
                     limp, path, gave_up = run.limp_steps, "compiled", run.limp_home
                 rec = {"sample": i, "controller": c, "test": test, "rms_deg": rms, "max_deg": mx,
                        "sseb_deg": sseb, "teb_deg": teb, "J_deg": rms + J_MAX_WEIGHT * mx,
+                       "demand_rms_deg": d_rms, "demand_max_deg": d_max,
                        "meets_paper_sbcklf": meets_paper(test, rms, mx, sseb), "limp_steps": limp,
                        "limp_home": gave_up, "path": path, "duration_s": sc.duration_s}
                 rec.update(v.record())

@@ -19,6 +19,11 @@ protocol"), so these are our own:
     were not fitted to), 13 s: 25 deg for 1 s; ramps 25 -> 45 (0.3 s), 45 -> 30 (0.2 s),
     30 -> 65 (0.35 s), 65 -> 15 (0.5 s), each followed by a hold of about 1.2 s; then a chirp
     40 + 12 sin(phi(t)) deg whose frequency rises linearly from 0.5 to 4 Hz over 5 s.
+``close``
+    The paper's minimum objective (section 3.3: full open to full closed, settled within 2 %
+    within 200 ms), 1.5 s: the pedal held at the top target limit (88 deg, the ECU's default
+    ``target_max_deg``) until 0.8 s, then released (0 deg: the ECU's target goes to its bottom
+    limit, 2 deg).
 ``test1-quick``, ``test2-quick``
     Smoke-test versions: test 1 with one trapezium (40 deg, 6.8 s); test 2 with 2 s parts (5 s).
 ``FILE.csv``
@@ -40,7 +45,7 @@ from typing import Callable
 
 from dbc.transfer import PEDAL_FULL_DEG
 
-SCENARIOS = ("step", "test1", "test2", "tune", "test1-quick", "test2-quick")
+SCENARIOS = ("step", "test1", "test2", "tune", "close", "test1-quick", "test2-quick")
 
 
 class ScenarioError(ValueError):
@@ -84,6 +89,11 @@ class PiecewiseLinear:
 def step() -> Scenario:
     return Scenario("step", 1.5, PiecewiseLinear([0.0, 0.5, 0.5], [20.0, 20.0, 50.0]),
                     (("step", 0.5, 1.5),))
+
+
+def close() -> Scenario:
+    return Scenario("close", 1.5, PiecewiseLinear([0.0, 0.8, 0.8], [88.0, 88.0, 0.0]),
+                    (("close", 0.8, 1.5),))
 
 
 def test1(heights: tuple[float, ...] = (20.0, 40.0, 60.0, 30.0, 50.0), name: str = "test1") -> Scenario:
@@ -175,7 +185,7 @@ def get(name: str) -> Scenario:
     """A named scenario, or a CSV pedal replay when ``name`` ends in .csv."""
     if name.lower().endswith(".csv"):
         return from_csv(name)
-    builders = {"step": step, "test1": test1, "test2": test2, "tune": tune,
+    builders = {"step": step, "test1": test1, "test2": test2, "tune": tune, "close": close,
                 "test1-quick": lambda: test1((40.0,), "test1-quick"),
                 "test2-quick": lambda: test2(2.0, "test2-quick")}
     try:

@@ -97,7 +97,27 @@ def test_fast_path_equals_node_code_in_the_safety_branches():
         _compare("sbcklf", _short("test1", 1.5), 4, "laplace", 0.8, {"Fs": 0.3}, ecu_set)
 
 
-def test_quick_score_is_bench_metrics_score():
+def _steady_by_hand(target, w=300, tol=0.25):
+    """The steady mask of bench/metrics.py's docstring, one sample at a time."""
+    out = np.zeros(len(target), dtype=bool)
+    for i in range(w, len(target)):
+        win = target[i - w:i + 1]
+        out[i] = win.max() - target[i] <= tol and target[i] - win.min() <= tol
+    return out
+
+
+def _errors_by_hand(true, ref):
+    """RMS, MAX, SSEB, TEB by plain numpy on the raw arrays: window from the first sample
+    0.5 deg away from the first value, steady as the docstring defines it."""
+    i0 = int(np.argmax(np.abs(ref - ref[0]) > 0.5))
+    eps = (true - ref)[i0:]
+    st = _steady_by_hand(ref)[i0:]
+    return (math.sqrt(float(np.sum(eps * eps)) / len(eps)), float(np.abs(eps).max()),
+            float(np.abs(eps[st]).max()) if st.any() else math.nan,
+            float(np.abs(eps[~st]).max()) if (~st).any() else math.nan)
+
+
+def test_quick_score_against_numpy_by_hand_and_the_scenario():
     from ecu import calibration
 
     v = draw(2, 4)
@@ -105,12 +125,20 @@ def test_quick_score_is_bench_metrics_score():
         sc = _short(test, 4.0)
         inp = fastpath.prepare(sc, v.params(), v.seed, v.noise, v.noise_level_deg, calibration.load(),
                                builtin=True)
+        # the demand is the scenario's pedal (x 90 deg, clamped 2..88) at the 10 ms pedal ticks,
+        # linearly interpolated, within the pedal's electrical noise (2 mV = 0.045 deg RMS, 5 sd)
+        k = np.arange(0, inp.n, 10)
+        by_hand = np.interp(np.arange(inp.n), k, np.clip([90.0 * sc.pedal(i * 1e-3) for i in k], 2.0, 88.0))
+        assert np.abs(inp.demand_deg - by_hand).max() < 0.25
         for c in ("pid", "sbcklf"):
             run = fastpath.run_controller(fastpath.compiled_controller(c), inp)
-            q = fastpath.quick_score(inp.t, run.true_deg, inp.target_deg, inp.steady)
-            s = score(fastpath.simulate_fast(c, sc, v.seed, v.noise, v.noise_level_deg, v.plant)[0])
-            assert q == pytest.approx((s.rms_deg, s.max_deg, s.sseb_deg, s.teb_deg), abs=0, rel=0,
-                                      nan_ok=True)
+            q = fastpath.quick_score(inp.t, run.true_deg, inp.target_deg, inp.steady,
+                                     inp.demand_deg, inp.demand_steady)
+            assert tuple(q[:4]) == pytest.approx(_errors_by_hand(run.true_deg, inp.target_deg), rel=1e-12,
+                                                 nan_ok=True)
+            d = _errors_by_hand(run.true_deg, inp.demand_deg)
+            assert (q.demand_rms_deg, q.demand_max_deg) == pytest.approx(d[:2], rel=1e-12)
+            assert q.demand_rms_deg > q.rms_deg       # the target's lag behind the pedal costs
 
 
 def test_unimplemented_safety_branch_falls_back_to_the_scalar_path(tmp_path):
