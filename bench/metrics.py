@@ -71,8 +71,10 @@ within 2 %, within 200 ms)
 
 Target lag (:func:`reference_lag_s`)
     The lag of the ECU's target behind the demand: the peak of the cross-correlation of their
-    first differences (rates) over the scoring window, refined by a parabola through the peak
-    and its neighbours (sub-sample); positive means the target comes later.
+    first differences (rates) over the scoring window (from ``MAX_LAG_S`` = 0.1 s before the
+    earlier of the two references' first move, so that the first move is whole), refined by a
+    parabola through the peak and its neighbours (sub-sample); positive means the target comes
+    later. Searched within +-0.1 s.
 """
 
 from __future__ import annotations
@@ -441,7 +443,7 @@ def score(run, start_s: float | None = None) -> Score:
     est = (run.est_deg - run.true_deg)[sel]
     lag = float("nan")
     if demand is not None and math.isfinite(dem.start_s):
-        w = run.t >= min(tgt.start_s, dem.start_s)
+        w = run.t >= min(tgt.start_s, dem.start_s) - MAX_LAG_S      # the first move whole
         lag = reference_lag_s(run.t[w], demand[w], run.target_deg[w])
     return Score(tgt.start_s, tgt.max_deg, tgt.rms_deg, tgt.sseb_deg, tgt.teb_deg, tgt.teb_parts,
                  tgt.response_s, tgt.edges, rms_error(raw), rms_error(est), tgt.samples, dem, lag, tgt)

@@ -87,3 +87,92 @@ def test_score_of_a_whole_run():
     assert s.teb_deg == pytest.approx(1.2)
     assert s.raw_rms_deg == pytest.approx(1.0)
     assert s.teb_parts == {}
+
+
+# --- the driver's demand, the target's lag, the paper's response and the closing move --------
+
+from bench import logs  # noqa: E402
+
+
+def test_demand_from_app1_volts_by_hand():
+    # APP1: 0.5 V released .. 4.5 V fully pressed (etc.dbc), x 90 deg, clamped to 2..88 deg
+    v = np.array([0.5, 0.6, 2.5, 4.4, 4.5])
+    np.testing.assert_allclose(logs.demand_deg(v), [2.0, 2.25, 45.0, 87.75, 88.0], rtol=0, atol=1e-12)
+
+
+def test_demand_limits_are_the_default_calibrations_target_limits():
+    from ecu import calibration
+
+    sensing = calibration.load()["sensing"]
+    assert (logs.DEMAND_MIN_DEG, logs.DEMAND_MAX_DEG) == (sensing["target_min_deg"], sensing["target_max_deg"])
+
+
+@pytest.mark.parametrize("period", [10, 2])
+def test_demand_is_interpolated_between_the_steps_the_samples_were_sent_in(period):
+    k = np.arange(5, 200, period)                        # the first sample at step 5
+    angle = 10.0 + 0.3 * k                                # a ramp of 0.3 deg per step
+    v = 0.5 + 4.0 * angle / 90.0
+    d = logs.demand_on_steps(k, v, np.arange(200))
+    assert np.isnan(d[:5]).all()
+    np.testing.assert_allclose(d[5:k[-1] + 1], 10.0 + 0.3 * np.arange(5, k[-1] + 1), atol=1e-9)
+    assert (d[k[-1]:] == d[k[-1]]).all()                  # held after the last sample
+
+
+@pytest.mark.parametrize("delay_ms", [7.3, -4.6, 19.0])
+def test_lag_estimator_recovers_a_known_delay(delay_ms):
+    t = np.arange(0, 8, 1e-3)
+    lead = (np.interp(t, [0, 1, 1.4, 3, 3.4, 4], [10, 10, 50, 50, 10, 10])
+            + np.where(t > 4, 15 * np.sin(2 * np.pi * 1.3 * (t - 4)), 0.0))
+    rng = np.random.default_rng(5)
+    lagging = np.interp(t - delay_ms * 1e-3, t, lead) + 0.01 * rng.standard_normal(t.size)
+    assert metrics.reference_lag_s(t, lead, lagging) * 1e3 == pytest.approx(delay_ms, abs=0.15)
+
+
+def test_rise_start_is_the_foot_of_a_ramp_and_of_a_step():
+    t = np.arange(0, 2, 1e-3)
+    ramp = np.interp(t, [0, 1.0, 1.4, 2], [10, 10, 50, 50])
+    steady = metrics.steady_mask(t, ramp)
+    e, = metrics.rising_edges(t, ramp, ramp, steady)
+    assert e.start_s == pytest.approx(1.0, abs=1e-9)
+    step = np.where(t < 0.7, 20.0, 50.0)
+    e, = metrics.rising_edges(t, step, step, metrics.steady_mask(t, step))
+    assert e.start_s == pytest.approx(0.699, abs=1e-9)    # the last sample at the low level
+
+
+def test_response_from_the_start_of_the_demand_and_the_lag_at_90_percent():
+    dt = 1e-3
+    t = np.arange(0, 3, dt)
+    demand = np.interp(t, [0, 1.0, 1.1, 3], [10, 10, 50, 50])
+    true = np.interp(t - 0.020, t, demand)               # the valve 20 ms behind the demand
+    tr = metrics.tracking(t, true, demand)
+    e, = tr.edges
+    assert e.rise_s == pytest.approx(0.9 * 0.1 + 0.020, abs=dt)   # from the demand's start
+    assert e.response_s == pytest.approx(0.020, abs=dt)           # lag at 90 %
+    assert tr.rise_s == pytest.approx(0.110, abs=dt)
+
+
+def test_closing_move_settling_time_of_a_first_order_valve():
+    dt = 1e-3
+    t = np.arange(0, 1.5, dt)
+    demand = np.where(t < 0.8, 88.0, 2.0)
+    tau = 0.03                                           # within 2 % after tau ln 50 = 117.4 ms
+    true = np.where(t < 0.8, 88.0, 2.0 + 86.0 * np.exp(-(t - 0.8) / tau))
+    fall, = metrics.tracking(t, true, demand).falls
+    assert fall.start_s == pytest.approx(0.799, abs=1e-9)
+    assert fall.settle_s == pytest.approx(0.001 + tau * math.log(50.0), abs=1.5 * dt)
+    # a valve that never gets there has no settling time
+    fall, = metrics.tracking(t, np.where(t < 0.8, 88.0, 10.0), demand).falls
+    assert math.isnan(fall.settle_s)
+
+
+def test_score_has_both_references_labelled():
+    dt = 1e-3
+    t = np.arange(0, 4, dt)
+    demand = np.interp(t, [0, 1, 1.4, 4], [10, 10, 40, 40])
+    target = np.interp(t - 0.019, t, demand)             # the target 19 ms late
+    run = logs.RunLog(t, target.copy(), target, target, np.full_like(t, np.nan), *(np.full_like(t, np.nan),) * 5,
+                      demand_deg=demand)
+    s = metrics.score(run)
+    assert s.max_deg == pytest.approx(0.0) and s.rms_deg == pytest.approx(0.0)
+    assert s.demand.max_deg == pytest.approx(75.0 * 0.019, rel=0.02)   # 75 deg/s x 19 ms
+    assert s.target_lag_s == pytest.approx(0.019, abs=2e-4)

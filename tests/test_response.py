@@ -1,0 +1,57 @@
+"""No controller beats the time-optimal limit: on the 20 -> 50 deg step (the paper's response
+time, from the moment the demand starts to rise) and on the closing move 88 -> 2 deg (the
+paper's minimum objective). Every controller in ecu.controllers.CONTROLLERS, in one process
+(bench.inprocess: the bus run's frames without the bus). A result faster than the bang-bang
+motion of the same plant from the same start would be a bug in the metric, not a controller."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from bench.experiment import score_record
+from bench.inprocess import simulate
+from ecu.controllers import CONTROLLERS
+from plant import scenarios
+from plant.dynamics import bang_bang_time
+from plant.params import ThrottleParams
+
+PARAMS = ThrottleParams()
+
+
+@pytest.fixture(scope="module", params=list(CONTROLLERS))
+def records(request):
+    out = {}
+    for test in ("step", "close"):
+        run, _ = simulate(request.param, scenarios.get(test))
+        out[test] = score_record(run, PARAMS)
+    return request.param, out
+
+
+def test_the_step_starts_where_the_demand_does_and_its_limit_is_bang_bang(records):
+    _, rec = records
+    r = rec["step"]
+    assert r["demand_rising_edges"] == 1
+    # the pedal sample before the step (0.49 s) is where the interpolated demand starts to rise
+    t90 = bang_bang_time(20.0, 50.0, PARAMS, fraction=0.9)
+    assert r["demand_response_limit_s"] == pytest.approx(t90, rel=0.01)
+    assert 0.035 < t90 < 0.05
+
+
+def test_no_controller_beats_the_time_optimal_step(records):
+    name, rec = records
+    r = rec["step"]
+    assert math.isfinite(r["demand_response_s"]), name
+    assert r["demand_response_s"] >= r["demand_response_limit_s"], name
+    assert r["response_s"] >= r["response_limit_s"], name       # the lag behind the target too
+
+
+def test_no_controller_beats_the_time_optimal_close(records):
+    name, rec = records
+    r = rec["close"]
+    assert (r["close_from_deg"], r["close_to_deg"]) == pytest.approx((88.0, 2.0), abs=0.05)
+    assert r["close_limit_s"] == pytest.approx(bang_bang_time(88.0, 2.0, PARAMS, fraction=0.98), rel=0.01)
+    assert math.isfinite(r["close_settle_s"]), name
+    assert r["close_settle_s"] >= r["close_limit_s"], name
+    assert r["close_pass"] == (r["close_settle_s"] <= 0.2)
