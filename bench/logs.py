@@ -6,9 +6,11 @@ ecu/node):
     ETC_PLANT_TRUTH(k)  [ETC_PEDAL, ETC_SUPPLY]  ETC_TPS(k)  ETC_ECU_STATUS(k)  ETC_MOTOR_CMD(k)
 
 TRUTH and TPS carry k mod 16 as their alive counter and the ECU's STATUS and CMD carry the
-counter of the TPS frame they answer, so a STATUS frame is paired with the latest TRUTH frame of
-the same counter, however late it came (a realtime run on a loaded machine can answer after the
-next tick's frames). Time is k times the TRUTH cycle time (``GenMsgCycleTime``, 1 ms), never the
+counter of the TPS frame they answer, so a STATUS frame is paired with the TRUTH frame of the
+step it answers: the step of its counter nearest the latest TRUTH frame's (at most 8 steps
+before it, for a realtime run on a loaded machine that answers after the next ticks' frames, or
+7 after it, when the answered step's own TRUTH frame was lost: then the answer is dropped, not
+paired with an older TRUTH frame of the same counter). Time is k times the TRUTH cycle time (``GenMsgCycleTime``, 1 ms), never the
 timestamps themselves: in a lockstep run recorded by an outside tool (candump, can.logger) the
 wall-clock timestamps run faster or slower than 1 ms per tick, and the same run must score the
 same from any recording.
@@ -40,7 +42,9 @@ voltage through dbc.transfer's pedal transfer function, times the bench conventi
 ``dbc.transfer.PEDAL_FULL_DEG`` (the ECU's default pedal map), clamped to the target limits of
 the ECU's default calibration (``DEMAND_MIN_DEG``..``DEMAND_MAX_DEG`` = 2..88 deg,
 [sensing] target_min_deg / target_max_deg; a test holds them equal). Each sample is placed at
-the step of the TRUTH frame it followed (the plant sends it in the same tick) and the samples
+the step it was sent in: that of the ETC_TPS frame that follows it in the same tick (its counter,
+nearest the latest TRUTH frame's step, so a lost TRUTH frame does not move it), else that of the
+TRUTH frame it followed. The samples
 are linearly interpolated onto the steps; the pedal period comes from the frames, not from a
 constant. Before the first sample the demand is NaN, after the last it holds.
 
@@ -185,6 +189,14 @@ def place_steps(counters, stamps, after_stamps=None, same_as_previous=None) -> P
     return Placement(steps, gaps, repeated)
 
 
+def _answered_step(step: int, counter: int) -> int:
+    """The step an answer (STATUS, CMD) with ``counter`` belongs to, ``step`` being the latest
+    TRUTH frame's: the step of that counter at most 8 steps before or 7 after it (an answer can
+    come late, and its own TRUTH frame may have been lost)."""
+    ahead = (counter - step) & 0xF
+    return step + ahead if ahead <= 7 else step + ahead - 16
+
+
 def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
     """Decode a log file into a :class:`RunLog` (UsageError for a missing or unreadable file)."""
     path = Path(path)
@@ -246,27 +258,35 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
     pedal_k: list[int] = []
     pedal_v: list[float] = []
     step = -1
+    pending: list[float] = []           # pedal samples waiting for the TPS frame of their tick
     for fid, ti, c, v in events:
         if fid == truth_id:
             k = int(placed.steps[ti])
             if k < 0:
                 continue                  # a repeated frame
+            if pending and step >= 0:     # no TPS frame came after them: the TRUTH frame's step
+                pedal_k.extend([step] * len(pending))
+                pedal_v.extend(pending)
+            pending = []
             step = k
             truth_at[c] = (k, v["TrueAngle_deg"], v["TrueVelocity_degps"])
         elif fid == pedal_id:
-            if step >= 0:
-                pedal_k.append(step)
-                pedal_v.append(v["APP1_Voltage"])
+            pending.append(v["APP1_Voltage"])
         elif fid == tps_id:
             raw_at[c] = 0.5 * sum(tps_angles_deg(v["TPS1_Voltage"], v["TPS2_Voltage"]))
+            if pending and step >= 0:     # the tick's TPS frame names its step (its TRUTH may be lost)
+                pedal_k.extend([_answered_step(step, c)] * len(pending))
+                pedal_v.extend(pending)
+                pending = []
         elif fid == status_id and c in truth_at:
             k, angle, velocity = truth_at[c]
-            if step - k < 15:             # 16 steps later the 4-bit counter repeats
+            if k == _answered_step(step, c):
                 rows[k] = [k * dt, angle, v["TargetAngle_deg"], v["EstimatedAngle_deg"],
                            raw_at.get(c, np.nan), velocity, v["GainK1"], v["GainK2"],
                            v["EcuState"], np.nan]
         elif fid == cmd_id and c in truth_at:
-            row = rows.get(truth_at[c][0])
+            k = truth_at[c][0]
+            row = rows.get(k) if k == _answered_step(step, c) else None
             if row is not None:
                 row[9] = v["DutyCycle_pct"]
     keys = sorted(rows)

@@ -1,0 +1,169 @@
+"""``etc-bench analyze`` refuses to guess: steps are placed by alive counter and timestamp, every
+missing step is counted, a loss is warned about and a large one refused, and the same run scores
+the same from any recording (simulated or wall-clock timestamps at any speed).
+
+The lossy logs are made from a real recorded run (test1-quick, pid, over udp_multicast) by
+filtering frames out and writing the rest with python-can's own writers; the original log is the
+oracle for the step count and the placement."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import can
+import numpy as np
+import pytest
+
+import dbc
+from bench import runner
+from bench.experiment import score_record
+from bench.logs import place_steps, read_log
+from bench.metrics import score
+from bench.report import sanitize
+from plant.params import ThrottleParams
+
+pytestmark = pytest.mark.slow
+
+TRUTH_ID = dbc.Codec(dbc.load()).spec(dbc.TRUTH).frame_id
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    out = tmp_path_factory.mktemp("analyze")
+    result = runner.run(runner.RunSpec(controller="pid", scenario="test1-quick"), out)
+    msgs = list(can.LogReader(result.log))     # simulated time: tick k at t0 + k ms
+    return out, result.log, msgs, read_log(result.log)
+
+
+def _write(path, msgs):
+    with can.Logger(str(path)) as w:
+        for m in msgs:
+            w.on_message_received(m)
+    return path
+
+
+def _restamp(msgs, per_tick_s, seed=3):
+    """The same frames with wall-clock-like timestamps: per_tick_s per 1 ms of simulated time,
+    plus a seeded jitter of a tenth of that (order kept)."""
+    rng = np.random.default_rng(seed)
+    t0 = msgs[0].timestamp
+    out, last = [], -np.inf
+    for m in msgs:
+        ts = t0 + (m.timestamp - t0) * per_tick_s / 1e-3 + abs(rng.normal(0, 0.1 * per_tick_s))
+        ts = max(ts, last + 1e-7)
+        last = ts
+        out.append(can.Message(timestamp=ts, arbitration_id=m.arbitration_id, data=m.data,
+                               is_extended_id=m.is_extended_id, dlc=m.dlc))
+    return out
+
+
+def _drop_ticks(msgs, orig_t0, first, last, only_truth=False):
+    """Remove the frames of simulated ticks first..last (all of them, or the TRUTH frames only)."""
+    def tick(m):
+        return int(round((m.timestamp - orig_t0) / 1e-3))
+    return [m for m in msgs if not (first <= tick(m) <= last and (not only_truth or m.arbitration_id == TRUTH_ID))]
+
+
+def _same_placement(run, ref, demand_atol=0.0):
+    """Every step of ``run`` is a step of ``ref`` at the same time, with the same values (the
+    demand within ``demand_atol`` where pedal samples were lost and it interpolates across)."""
+    idx = np.searchsorted(ref.t, run.t)
+    assert np.allclose(ref.t[idx], run.t, atol=1e-12)
+    for name in ("true_deg", "target_deg", "duty_pct"):
+        np.testing.assert_array_equal(getattr(run, name), getattr(ref, name)[idx], err_msg=name)
+    np.testing.assert_allclose(run.demand_deg, ref.demand_deg[idx], rtol=0, atol=demand_atol)
+
+
+def test_a_clean_recording_has_no_missing_step(recorded):
+    _, _, _, ref = recorded
+    assert ref.missing_steps == 0 and ref.gaps == []
+    assert ref.steps_expected == len(ref) == 6800
+
+
+@pytest.mark.parametrize("per_tick_s", [0.25e-3, 3e-3])
+def test_wall_clock_timestamps_at_any_speed_score_the_same(recorded, per_tick_s):
+    out, _, msgs, ref = recorded
+    run = read_log(_write(out / f"wall-{per_tick_s}.log", _restamp(msgs, per_tick_s)))
+    assert run.missing_steps == 0 and len(run) == len(ref)
+    _same_placement(run, ref)
+    assert score(run).rms_deg == score(ref).rms_deg and score(run).demand.rms_deg == score(ref).demand.rms_deg
+
+
+@pytest.mark.parametrize("per_tick_s", [1e-3, 0.4e-3])
+def test_dropped_frames_and_a_gap_longer_than_16_are_placed_and_counted(recorded, per_tick_s):
+    out, _, msgs, ref = recorded
+    t0 = msgs[0].timestamp
+    lossy = _drop_ticks(msgs, t0, 3000, 3039)                    # 40 ticks: the counter wraps twice
+    lossy = _drop_ticks(lossy, t0, 1000, 1002, only_truth=True)  # 3 TRUTH frames alone
+    if per_tick_s != 1e-3:
+        lossy = _restamp(lossy, per_tick_s)
+    run = read_log(_write(out / f"lossy-{per_tick_s}.blf", lossy))
+    assert run.steps_expected == ref.steps_expected               # the time axis did not shrink
+    assert run.missing_steps == 43
+    assert (3000, 40) in run.gaps and (1000, 3) in run.gaps
+    assert run.t[-1] == ref.t[-1]
+    # the pedal samples of ticks 3000-3030 are lost: across them the demand interpolates
+    # between its neighbours, within the pedal's noise (2 mV = 0.045 deg RMS) on this plateau
+    _same_placement(run, ref, demand_atol=0.2)
+
+
+def test_a_catch_up_burst_is_a_delay_not_a_loss(recorded):
+    # a realtime plant that stalled sends the ticks it owes at once: frames of ticks 2001-2030
+    # stamped just after tick 2030, none lost
+    out, _, msgs, ref = recorded
+    t0 = msgs[0].timestamp
+    burst = []
+    for m in msgs:
+        k = (m.timestamp - t0) / 1e-3
+        ts = t0 + 2.030 + (k - 2001) * 1e-6 if 2000.5 < k < 2030.5 else m.timestamp
+        burst.append(can.Message(timestamp=ts, arbitration_id=m.arbitration_id, data=m.data, dlc=m.dlc))
+    run = read_log(_write(out / "burst.asc", burst))
+    assert run.missing_steps == 0
+    _same_placement(run, ref)
+
+
+def test_place_steps_rule_by_hand():
+    # counters of steps 0..9, 10 lost, 11..40, then 33 lost (41..73), 74..79; timestamps 1 ms
+    steps = [*range(10), *range(11, 41), *range(74, 80)]
+    p = place_steps([k & 0xF for k in steps], [k * 1e-3 for k in steps])
+    assert p.steps.tolist() == steps and p.gaps == [(10, 1), (41, 33)] and p.missing == 34
+    # the same counters without the timestamps' help (all 1 ms apart) would shrink the axis
+    p = place_steps([k & 0xF for k in steps], [i * 1e-3 for i in range(len(steps))])
+    assert p.missing == 2 and p.steps[-1] == 79 - 32
+
+
+def _analyze(*args):
+    return subprocess.run([sys.executable, "-m", "bench", "analyze", *map(str, args)],
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_analyze_warns_with_the_count_and_writes_the_run_record(recorded):
+    out, log, msgs, ref = recorded
+    t0 = msgs[0].timestamp
+    path = _write(out / "warn.blf", _drop_ticks(msgs, t0, 3000, 3039))
+    proc = _analyze(path, "--json", out / "warn.json")
+    assert proc.returncode == 0, proc.stderr
+    warning = [ln for ln in proc.stderr.splitlines() if "warning" in ln]
+    assert len(warning) == 1 and "40 of 6800 steps missing" in warning[0]
+    rec = json.loads((out / "warn.json").read_text())
+    assert rec["missing_steps"] == 40 and rec["steps_expected"] == 6800
+    # the same record as a run writes: the scorer's keys and values
+    expected = sanitize(score_record(read_log(path), ThrottleParams()))
+    for key, value in expected.items():
+        assert rec[key] == (pytest.approx(value, nan_ok=True) if isinstance(value, float) else value), key
+    # a clean log: no warning
+    proc = _analyze(log)
+    assert proc.returncode == 0 and "warning" not in proc.stderr
+
+
+def test_analyze_refuses_a_log_with_too_many_missing_steps(recorded):
+    out, _, msgs, _ = recorded
+    path = _write(out / "refuse.blf", _drop_ticks(msgs, msgs[0].timestamp, 4000, 4099))   # 1.5 %
+    proc = _analyze(path)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr
+    err = [ln for ln in proc.stderr.splitlines() if "error" in ln]
+    assert len(err) == 1 and "100 of 6800 steps missing" in err[0] and "refusing" in err[0]
+    assert "MAX" not in proc.stdout                                # nothing was scored
+    assert _analyze(path, "--max-missing", "2").returncode == 0
