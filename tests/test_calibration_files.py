@@ -24,7 +24,11 @@ def test_calibration_file_builds_every_controller(path):
     for sec in packaged:
         assert set(cal[sec]) == set(packaged[sec]), sec    # same keys in each
     for name in CONTROLLERS:
-        c = make(name, cal, 1e-3)
-        c.reset(0.3)
-        u = c.step(0.3, 0.35, 0.0, 0.0, 12.0)
-        assert abs(u) <= 0.95 * 12.0
+        # from rest at 0.30 rad, the first command rises with the target (each law drives
+        # towards it): a sign error or a dead law in a shipped file fails here
+        u = []
+        for r in (0.29, 0.30, 0.31):
+            c = make(name, cal, 1e-3)
+            c.reset(0.3)
+            u.append(c.step(0.3, r, 0.0, 0.0, 12.0))
+        assert u[0] < u[1] < u[2], (name, u)

@@ -6,13 +6,15 @@ request gets a well-formed positive or negative response."""
 from __future__ import annotations
 
 import copy
+import dataclasses
+import struct
 
 import pytest
 import udsoncan
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 import dbc
-from dbc.codec import Codec
+from dbc.codec import Codec, FrameError
 from ecu import calibration, dids
 from ecu.controllers import make
 from ecu.node import DiagLink, EcuCore
@@ -23,6 +25,8 @@ CODEC = Codec(dbc.load())
 CAL = calibration.load(overrides={"uds.rng_seed": "3"})
 SPEC = {n: CODEC.spec(n) for n in (dbc.TPS, dbc.PEDAL, dbc.SUPPLY, dbc.MOTOR_CMD, dbc.STATUS, dbc.TRUTH)}
 KNOWN_IDS = [s.frame_id for s in SPEC.values()] + [0x7E0, 0x7E8]
+#: What the ECU does not take as input: its own frames, the bench truth, its diagnostic IDs.
+IGNORED = {SPEC[n].frame_id for n in (dbc.MOTOR_CMD, dbc.STATUS, dbc.TRUTH)} | {0x7E0, 0x7E8}
 DUTY_LIMIT_PCT = 100.0 * CAL["actuator"]["duty_limit"]
 TEMPLATES = {c: EcuCore(CODEC, CAL, make(c, CAL, 1e-3)) for c in ("pid", "sbcklf", "fuzzy-pid-ff")}
 FUZZ = settings(derandomize=True, deadline=None, suppress_health_check=[HealthCheck.too_slow],
@@ -78,18 +82,34 @@ def test_random_frames_ticks_and_requests_never_break_the_ecu(controller, events
     core = fresh(controller)
     now = 1000.0
     for kind, value in events:
+        before = dataclasses.asdict(core.faults)
         if kind == "frame":
             fid, data = value
             out = core.handle(fid, data, now)
             check_outputs(out, core)
+            after = dataclasses.asdict(core.faults)
+            counted = {k: after[k] - before[k] for k in after if after[k] != before[k]}
+            # the oracle: our own decode of the frame with the DBC codec
+            try:
+                CODEC.decode(fid, data)
+                rejected = None
+            except FrameError as exc:
+                rejected = exc.kind
+            if fid in IGNORED:
+                assert counted == {}
+            elif rejected:
+                assert counted == {rejected: 1}, (hex(fid), data.hex(), counted)     # counted once, by kind
+            else:
+                assert set(counted) <= {"sequence", "repeated"} and sum(counted.values()) <= 1, counted
         elif kind == "tick":
             now += value
             check_outputs(core.tick(now), core)
+            after = dataclasses.asdict(core.faults)
+            assert all(after[k] >= before[k] for k in after)
         else:
             response = core.diag_request(value, now)
             assert is_valid_response(value, response)
         assert core.state in (0, 1, 2, 3)
-        assert core.faults.total() >= 0
 
 
 SIDS = [0x10, 0x11, 0x14, 0x19, 0x22, 0x27, 0x2E, 0x3E]
@@ -125,8 +145,11 @@ def test_every_uds_request_gets_a_valid_answer(prefix, requests, controller):
         assert parsed.valid, (req.hex(), response.hex(), parsed.invalid_reason)
         if response[0] != 0x7F:
             assert parsed.service.request_id() == req[0]
-    for controller_attr in ("k1", "k2"):
-        assert getattr(core.controller, controller_attr) >= 0.0
+    # after any sequence, DID 0x0111 (k1, k2 now) reads what the controller holds: 0 for these
+    # two laws, which have no backstepping gains (nor may a write to the bc DID 0x0120 set them)
+    now += 0.01
+    answer = core.diag_request(b"\x22\x01\x11", now)
+    assert answer == b"\x62\x01\x11" + struct.pack(">ff", 0.0, 0.0), answer
 
 
 @FUZZ

@@ -2,7 +2,8 @@
 
 References: filterpy's KalmanFilter (the textbook recursion, Joseph form), scipy.signal's
 cont2discrete (ZOH), scipy.linalg.solve_discrete_are (steady state), scipy.integrate.quad_vec
-(the process-noise integral), and a simulation of Eq. 9 by fixed-step RK4 (not the ZOH matrices).
+(the process-noise integral), a simulation of Eq. 9 by fixed-step RK4 (not the ZOH matrices), and
+the bench's throttle body (plant.body), which the filter's model does not match exactly.
 """
 
 from __future__ import annotations
@@ -131,9 +132,40 @@ def _simulate_closed_loop(n: int, sub: int = 10):
     return th, om, us
 
 
-def test_tracks_a_simulated_model_trajectory():
-    th, om, us = _simulate_closed_loop(3000)
-    assert 9.0 < np.degrees(th.min()) and np.degrees(th.max()) < 82.0
+def _simulate_plant_closed_loop(n: int):
+    """The bench's throttle body (plant.body.ThrottleBody: motor, gears with backlash, limp-home
+    spring and detent, Coulomb and viscous friction with stiction, stops), not the filter's
+    model, driven by the same law on its true state through the H-bridge duty. Returns theta,
+    theta' and the volts the bridge applied over each period."""
+    from plant.body import ThrottleBody
+    from plant.params import ThrottleParams
+
+    m = NominalModel()
+    ksp_J, a, b = m.ksp / m.J, m.alpha, m.b
+    params = ThrottleParams()
+    t = np.arange(n) * DT
+    r = np.radians(np.select([t < 0.3, t < 0.8, t < 1.2, t < 1.7, t < 2.0],
+                             [10.0, 60.0, 30.0, 30.0 + 100.0 * (t - 1.2), 80.0],
+                             45.0 + 30.0 * np.sin(2 * np.pi * 2.0 * (t - 2.0)))).tolist()
+    body = ThrottleBody(params, angle_deg=math.degrees(r[0]))
+    limit = params.duty_limit
+    th, om, us = np.empty(n), np.empty(n), np.empty(n)
+    for i in range(n):
+        x1, x2 = body.angle_rad, body.velocity_rad_s
+        th[i], om[i] = x1, x2
+        u = (ksp_J * x1 + a * x2 - m.beta(x1, x2) + 900.0 * (r[i] - x1) - 60.0 * x2) / b
+        duty = min(max(u / body.supply_V, -limit), limit)
+        us[i] = duty * body.supply_V
+        body.advance(duty, DT)
+    return th, om, us
+
+
+@pytest.mark.parametrize("truth", ["model", "plant"])
+def test_tracks_a_trajectory_of_its_model_and_of_the_real_plant(truth):
+    # "model": Eq. 9 by RK4, the filter's own model; "plant": the bench's throttle body, which
+    # the filter does not model exactly (backlash, stiction, detent, stops)
+    th, om, us = (_simulate_closed_loop if truth == "model" else _simulate_plant_closed_loop)(3000)
+    assert 8.0 < np.degrees(th.min()) and np.degrees(th.max()) < 84.0      # the law followed r
     rng = np.random.default_rng(11)
     z = th + 1.0 * DEG * rng.standard_normal(th.size)
     kf = StandardKalmanFilter()
@@ -149,7 +181,8 @@ def test_tracks_a_simulated_model_trajectory():
     rms_angle = math.sqrt(np.mean(e_angle ** 2))
     rms_vel = math.sqrt(np.mean(e_vel ** 2))
     rms_raw = math.sqrt(np.mean(np.degrees(z - th) ** 2))
-    # measured 0.25 deg and 0.25 rad/s (q = 100); raw 1.0 deg, raw difference ~25 rad/s
+    # measured (q = 100): model 0.25 deg and 0.25 rad/s, plant 0.27 deg and 0.21 rad/s;
+    # raw 1.0 deg, raw difference ~25 rad/s
     assert rms_angle < 0.35 and rms_angle < 0.4 * rms_raw
     assert rms_vel < 0.5
 
