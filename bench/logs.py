@@ -21,10 +21,13 @@ the timestamps tell how many whole wraps of 16 a gap lost.
 1. The log's own tick interval tau is the median interval between consecutive TRUTH frames
    over the 101 frames around each gap (a local median: a lockstep run recorded on the wall
    clock changes speed).
-2. Between two consecutive TRUTH frames with counters c0, c1 and timestamps s0, s1,
-   d_c = (c1 - c0) mod 16 and the timestamp estimate is g = (s1 - s0) / tau. The step advances
-   by d = d_c + 16 m, m >= 0 the whole number nearest (g - d_c) / 16 (m >= 1 when d_c = 0 and
-   g >= 8; d_c = 0 with g < 8 is a repeated frame, skipped and counted as ``repeated``).
+2. Between two consecutive TRUTH frames with counters c0, c1, d_c = (c1 - c0) mod 16, and the
+   clock's estimate of the steps elapsed is g = 1 + (s1 - s_last) / tau, s_last the timestamp of
+   the last frame of any kind before the new TRUTH frame (the previous tick's answer: so a
+   lockstep ECU that is slow to answer one tick, or to answer the first, is no gap). The step
+   advances by d = d_c + 16 m, m >= 0 the whole number nearest (g - d_c) / 16 (m >= 1 when
+   d_c = 0). d_c = 0 with g < 8, or with the same values as the frame before, is a repeated
+   frame (the plant's start-up handshake repeats tick 0): skipped.
 3. A catch-up is not a loss: a realtime plant that stalled sends the ticks it owes in a burst
    (plant.node), so when the 8 TRUTH frames after a long gap come at under half the tick
    interval, the gap was a delay and m = 0.
@@ -33,8 +36,8 @@ the timestamps tell how many whole wraps of 16 a gap lost.
 
 Limits of the rule, stated: the timestamps only decide whole wraps, so an error of up to 8 ticks
 in the timestamp estimate is harmless; a wall-clock recording of a lockstep run that paused for
-more than 8 of its own tick intervals without losing a frame reads as 16 lost steps (warned and
-counted, never silent). Lockstep logs from the bench's own recorder carry simulated time
+more than 8 of its own tick intervals between an answer and the next tick, without losing a
+frame, reads as 16 lost steps (warned and counted, never silent). Lockstep logs from the bench's own recorder carry simulated time
 (k x 1 ms), on which the rule is exact.
 
 The driver's demand (:func:`demand_deg`, :func:`demand_on_steps`): each ETC_PEDAL frame's APP1

@@ -40,7 +40,9 @@ def run_figure(record: dict, run, path: Path) -> None:
     a1.grid(alpha=0.3)
     sel = t >= record["start_s"]
     if demand is not None:
-        a2.plot(t[sel], (true - demand)[sel], color="tab:grey", lw=0.7, alpha=0.8, label="true - demand")
+        d0 = record.get("demand_scored_from_s")
+        dsel = t >= (d0 if d0 is not None and math.isfinite(d0) else record["start_s"])
+        a2.plot(t[dsel], (true - demand)[dsel], color="tab:grey", lw=0.7, alpha=0.8, label="true - demand")
     a2.plot(t[sel], (true - ref)[sel], color="tab:green", lw=0.7, label="true - target")
     for b in (record["sseb_deg"],):
         if b is not None and math.isfinite(b):

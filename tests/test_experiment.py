@@ -10,14 +10,15 @@ import pytest
 pytestmark = pytest.mark.slow
 
 KEYS = {"controller", "test", "max_deg", "rms_deg", "sseb_deg", "teb_deg", "response_s", "seed",
-        "noise", "raw_rms_deg", "duration_s", "wall_s", "log"}
+        "noise", "raw_rms_deg", "duration_s", "wall_s", "log",
+        "demand_max_deg", "demand_rms_deg", "demand_response_s", "demand_response_limit_s", "target_lag_ms"}
 
 
 @pytest.fixture(scope="module")
 def experiment(tmp_path_factory):
     out = tmp_path_factory.mktemp("exp")
     proc = subprocess.run([sys.executable, "-m", "bench", "--quick", "--controllers", "sbcklf,pid",
-                           "--tests", "test1,test2,step", "--out", str(out), "--no-progress"],
+                           "--tests", "test1,test2,step,close", "--out", str(out), "--no-progress"],
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
     return out, proc.stdout, json.loads((out / "results.json").read_text())
@@ -25,14 +26,19 @@ def experiment(tmp_path_factory):
 
 def test_results_json_has_one_object_per_run_with_the_keys(experiment):
     out, _, results = experiment
-    assert isinstance(results, list) and len(results) == 6
+    assert isinstance(results, list) and len(results) == 8
     for r in results:
         assert KEYS <= set(r), KEYS - set(r)
         assert r["noise"] == "bimodal" and r["seed"] == 0
         assert 0.9 < r["raw_rms_deg"] < 1.1                  # the default noise level, measured
         assert r["matches_inprocess"] is True               # the bus run equals the in-process run
+        assert r["missing_steps"] == 0
+        if r["test"] != "close":
+            # the ECU's target lags the pedal (B-spline two pedal periods late): measured 18.5-19 ms
+            assert 10.0 < r["target_lag_ms"] < 25.0
+            assert r["demand_rms_deg"] > r["rms_deg"]
     assert {(r["controller"], r["test"]) for r in results} == {
-        (c, t) for c in ("sbcklf", "pid") for t in ("test1-quick", "test2-quick", "step")}
+        (c, t) for c in ("sbcklf", "pid") for t in ("test1-quick", "test2-quick", "step", "close")}
 
 
 def test_figures_are_written(experiment):
@@ -46,6 +52,8 @@ def test_figures_are_written(experiment):
 def test_tables_print_ours_beside_the_paper(experiment):
     _, stdout, _ = experiment
     assert "Test 1 (trapezium)" in stdout and "Test 2 (sine" in stdout and "Step 20 -> 50 deg" in stdout
+    assert stdout.count("vs ECU target (controller tracking") == 2 and stdout.count("vs driver demand (ETC_PEDAL") == 2
+    assert "Closing move 88 -> 2 deg" in stdout
     assert "1.745" in stdout          # the paper's SBCKLF test 1 MAX in the adjacent column
     assert "ranking on test2-quick by RMS" in stdout
 
@@ -61,12 +69,31 @@ def test_analyze_scores_a_log_as_the_experiment_did(experiment):
     assert float(m.group(2)) == pytest.approx(r["rms_deg"], abs=1e-4)
 
 
+def test_analyze_json_is_the_record_the_run_wrote(experiment, tmp_path):
+    _, _, results = experiment
+    r = next(x for x in results if x["controller"] == "sbcklf" and x["test"] == "test1-quick")
+    proc = subprocess.run([sys.executable, "-m", "bench", "analyze", r["log"], "--json", str(tmp_path / "a.json")],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    a = json.loads((tmp_path / "a.json").read_text())
+    for key in ("max_deg", "rms_deg", "sseb_deg", "demand_max_deg", "demand_rms_deg", "target_lag_ms",
+                "demand_response_s", "response_s", "steps", "missing_steps"):
+        assert a[key] == pytest.approx(r[key]), key
+
+
+def test_close_is_scored_against_its_time_optimal_limit(experiment):
+    _, _, results = experiment
+    for r in (x for x in results if x["test"] == "close"):
+        assert r["close_limit_s"] < r["close_settle_s"] and isinstance(r["close_pass"], bool)
+
+
 def test_step_response_is_compared_with_the_time_optimal_limit(experiment):
     _, _, results = experiment
     for r in (x for x in results if x["test"] == "step"):
         assert r["rising_edges"] == 1
         assert 0 < r["response_limit_s"] < 0.05           # bang-bang 20 -> 50 deg crosses 90 % in 41 ms
         assert r["response_s"] >= r["response_limit_s"]    # nothing beats the time-optimal motion
+        assert r["demand_response_s"] >= r["demand_response_limit_s"]
 
 
 def test_unknown_controller_and_test_are_one_line_errors():
