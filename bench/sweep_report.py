@@ -3,8 +3,8 @@
 * :func:`summary`: median, 95th percentile (numpy's default, linear interpolation between
   order statistics) and worst (largest) of a metric over the variants, NaNs ignored (test 2
   has no steady samples, hence no SSEB);
-* :func:`table`: one block per test, one row per controller: RMS, MAX and SSEB as median /
-  p95 / worst, the fraction of variants at least as good as the paper's SBCKLF on every figure
+* :func:`table`: one block per test, one row per controller: RMS, MAX and SSEB against the
+  ECU's target and RMS and MAX against the driver's demand as median / p95 / worst, the fraction of variants at least as good as the paper's SBCKLF on every figure
   the paper gives for that test, and in how many runs the ECU gave up: P2101 (tracking error
   beyond 8 deg for 0.3 s) latched limp-home, motor off, for the rest of the run;
 * :func:`box_plots`: ``box-<test>.png``, boxes of RMS, MAX and SSEB per controller (whiskers
@@ -24,6 +24,8 @@ import numpy as np
 from bench.report import ORDER
 
 METRICS = (("rms_deg", "RMS"), ("max_deg", "MAX"), ("sseb_deg", "SSEB"))
+#: The table's columns: the ECU-target metrics, then RMS and MAX against the driver's demand.
+TABLE_METRICS = METRICS + (("demand_rms_deg", "RMS vs demand"), ("demand_max_deg", "MAX vs demand"))
 TEST_TITLES = {"test1": "Test 1 (trapezium)", "test2": "Test 2 (sine)"}
 
 
@@ -66,13 +68,13 @@ def table(records: list[dict], n: int, seed: int, space=None) -> str:
                    f"deg, median / p95 / worst; 'meets' = fraction at least as good as the paper's SBCKLF ({crit})")
         if space is not None:
             out.append(f"  variants: {space.describe()}")
-        head = "".join(f" | {name:^20}" for _, name in METRICS)
+        head = "".join(f" | {name:^20}" for _, name in TABLE_METRICS)
         out.append(f"{'controller':<13}{head} | {'meets':>5} {'P2101':>5}")
         for c in _controllers(rows):
             rc = [r for r in rows if r["controller"] == c]
             cells = ""
-            for key, _ in METRICS:
-                med, p95, worst = summary(r[key] for r in rc)
+            for key, _ in TABLE_METRICS:
+                med, p95, worst = summary(r.get(key) for r in rc)
                 cells += f" | {_f(med)} {_f(p95)} {_f(worst)}"
             meets = [r["meets_paper_sbcklf"] for r in rc if r.get("meets_paper_sbcklf") is not None]
             frac = f"{100.0 * sum(meets) / len(meets):4.0f}%" if meets else f"{'-':>5}"

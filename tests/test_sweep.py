@@ -151,6 +151,8 @@ def test_unimplemented_safety_branch_falls_back_to_the_scalar_path(tmp_path):
     v = draw(3, 0, space)
     s = score(simulate("pid", _short("step", 0.6), v.seed, v.noise, v.noise_level_deg, v.plant)[0])
     assert (rec["rms_deg"], rec["max_deg"]) == (s.rms_deg, s.max_deg)
+    assert (rec["demand_rms_deg"], rec["demand_max_deg"]) == (s.demand.rms_deg, s.demand.max_deg)
+    assert math.isfinite(rec["demand_rms_deg"])
 
 
 def test_sample_i_depends_on_seed_and_i_only():
@@ -208,10 +210,12 @@ def test_summary_quantiles_match_numpy():
     assert sweep_report.summary(range(1, 101)) == (50.5, 95.05, 100.0)
     assert all(math.isnan(v) for v in sweep_report.summary([None, float("nan")]))
     recs = [{"sample": i, "controller": "pid", "test": "test1", "rms_deg": float(i), "max_deg": 2.0 * i,
-             "sseb_deg": math.nan, "J_deg": 1.5 * i, "meets_paper_sbcklf": i < 25, "limp_home": i > 98}
+             "sseb_deg": math.nan, "J_deg": 1.5 * i, "meets_paper_sbcklf": i < 25, "limp_home": i > 98,
+             "demand_rms_deg": 3.0 * i, "demand_max_deg": 4.0 * i}
             for i in range(1, 101)]
     table = sweep_report.table(recs, 100, 0)
-    assert "pid           | 50.500 95.050 100.000 | 101.000 190.100 200.000 |      -      -      - |   24%     2" in table
+    assert ("pid           | 50.500 95.050 100.000 | 101.000 190.100 200.000 |      -      -      - "
+            "| 151.500 285.150 300.000 | 202.000 380.200 400.000 |   24%     2") in table
 
 
 def test_cli_writes_records_table_plots_and_a_worst_command_that_reproduces(tmp_path):
