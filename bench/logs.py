@@ -6,11 +6,11 @@ ecu/node):
     ETC_PLANT_TRUTH(k)  [ETC_PEDAL, ETC_SUPPLY]  ETC_TPS(k)  ETC_ECU_STATUS(k)  ETC_MOTOR_CMD(k)
 
 TRUTH and TPS carry k mod 16 as their alive counter and the ECU's STATUS and CMD carry the
-counter of the TPS frame they answer, so a STATUS frame is paired with the TRUTH frame of the
-step it answers: the step of its counter nearest the latest TRUTH frame's (at most 8 steps
-before it, for a realtime run on a loaded machine that answers after the next ticks' frames, or
-7 after it, when the answered step's own TRUTH frame was lost: then the answer is dropped, not
-paired with an older TRUTH frame of the same counter). Time is k times the TRUTH cycle time (``GenMsgCycleTime``, 1 ms), never the
+counter of the TPS frame they answer, so a STATUS frame is paired with the latest TRUTH frame of
+the same counter, however late it came (a realtime run on a loaded machine can answer after the
+next ticks' frames), if that is less than 16 steps old; but when the log has lost the TRUTH
+frames of the steps just ahead and one of them has the answer's counter, the answer is that
+step's and is dropped (it has no truth), not paired with an older TRUTH frame. Time is k times the TRUTH cycle time (``GenMsgCycleTime``, 1 ms), never the
 timestamps themselves: in a lockstep run recorded by an outside tool (candump, can.logger) the
 wall-clock timestamps run faster or slower than 1 ms per tick, and the same run must score the
 same from any recording.
@@ -18,9 +18,10 @@ same from any recording.
 Placing the steps (:func:`place_steps`): the 4-bit TRUTH counter gives the step modulo 16 and
 the timestamps tell how many whole wraps of 16 a gap lost.
 
-1. The log's own tick interval tau is the median interval between consecutive TRUTH frames
-   over the 101 frames around each gap (a local median: a lockstep run recorded on the wall
-   clock changes speed).
+1. The log's own tick interval tau is the mean interval between consecutive TRUTH frames
+   over the 101 frames around each gap, the gap itself left out (local: a lockstep run
+   recorded on the wall clock changes speed; a mean: a realtime run's bursts and stalls
+   average out).
 2. Between two consecutive TRUTH frames with counters c0, c1, d_c = (c1 - c0) mod 16, and the
    clock's estimate of the steps elapsed is g = 1 + (s1 - s_last) / tau, s_last the timestamp of
    the last frame of any kind before the new TRUTH frame (the previous tick's answer: so a
@@ -28,9 +29,14 @@ the timestamps tell how many whole wraps of 16 a gap lost.
    advances by d = d_c + 16 m, m >= 0 the whole number nearest (g - d_c) / 16 (m >= 1 when
    d_c = 0). d_c = 0 with g < 8, or with the same values as the frame before, is a repeated
    frame (the plant's start-up handshake repeats tick 0): skipped.
-3. A catch-up is not a loss: a realtime plant that stalled sends the ticks it owes in a burst
-   (plant.node), so when the 8 TRUTH frames after a long gap come at under half the tick
-   interval, the gap was a delay and m = 0.
+3. The ETC_PEDAL frames' own alive counter checks every gap: the number of pedal periods
+   between the last pedal frame before the gap and the first after it is known modulo 16 (160
+   steps at a 10 ms pedal period, 32 at 2 ms; the period is measured from the placed pedal
+   frames), and m is the whole number nearest the clock's estimate that agrees with it. Where
+   no pedal frame can tell (none within 32 consecutive TRUTH frames after the gap), a catch-up
+   is not a loss: a realtime plant that stalled sends the ticks it owes in a burst
+   (plant.node), so when the TRUTH frames after a long gap (up to 8) come at under half the
+   tick interval, or the gap is the log's last, it was a delay and m = 0.
 4. Every step between is missing: ``RunLog.missing_steps`` counts them, ``RunLog.gaps`` lists
    (step, length) per gap.
 
@@ -147,11 +153,13 @@ class Placement:
         return int(sum(n for _, n in self.gaps))
 
 
-def place_steps(counters, stamps, after_stamps=None, same_as_previous=None) -> Placement:
+def place_steps(counters, stamps, after_stamps=None, same_as_previous=None, pedal=None) -> Placement:
     """Step indices of a log's TRUTH frames from their alive counters and timestamps (the rule
     of the module docstring). ``after_stamps[i]``: the timestamp of the last frame of any kind
     before TRUTH frame i (default: the previous TRUTH frame's); ``same_as_previous[i]``: frame i
-    carries the same values as the last placed TRUTH frame (a repeat, e.g. the handshake)."""
+    carries the same values as the last placed TRUTH frame (a repeat, e.g. the handshake);
+    ``pedal``: (index of the TRUTH frame it followed, alive counter) of each ETC_PEDAL frame,
+    in log order, for the cross-check of step 3."""
     c = np.asarray(counters, dtype=int)
     s = np.asarray(stamps, dtype=float)
     n = len(c)
@@ -161,18 +169,41 @@ def place_steps(counters, stamps, after_stamps=None, same_as_previous=None) -> P
         return Placement(steps, gaps, 0)
     iv = np.diff(s)
     pos = iv[iv > 0]
-    tau_global = float(np.median(pos)) if len(pos) else 1.0
+    tau_global = float(np.mean(pos)) if len(pos) else 1.0
+    csum = np.concatenate(([0.0], np.cumsum(np.where(iv > 0, iv, 0.0))))
+    cnt = np.concatenate(([0], np.cumsum(iv > 0)))
+    ped = list(pedal or [])
+    ped_ti = np.array([p[0] for p in ped], dtype=np.int64)
+    ped_c = [p[1] for p in ped]
+    period = None                             # pedal period in steps, from placed pedal frames
+    last_ped = None                           # (step, counter) of the last placed pedal frame
+    next_ped = 0                              # index into ped of the next pedal frame to place
     repeated = 0
     steps[0] = k = 0
     last = 0                                  # index of the last placed frame
+
+    def place_pedals(upto: int) -> None:
+        nonlocal next_ped, period, last_ped
+        while next_ped < len(ped) and ped_ti[next_ped] <= upto:
+            ti = ped_ti[next_ped]
+            if ti >= 0 and steps[ti] >= 0:
+                ks, pc = int(steps[ti]), ped_c[next_ped]
+                if last_ped is not None and ((pc - last_ped[1]) & 0xF) == 1 and ks > last_ped[0]:
+                    period = ks - last_ped[0]
+                last_ped = (ks, pc)
+            next_ped += 1
+
+    place_pedals(0)
     for i in range(1, n):
         dc = int(c[i] - c[last]) & 0xF
-        lo, hi = max(0, i - TICK_WINDOW // 2), min(n - 1, i + TICK_WINDOW // 2)
-        w = iv[lo:hi]
-        w = w[w > 0]
-        tau = float(np.median(w)) if len(w) else tau_global
+        # the tick interval: mean of the positive intervals around, this gap excluded
+        lo, hi = max(0, i - 1 - TICK_WINDOW // 2), min(n - 1, i + TICK_WINDOW // 2)
+        total, count = csum[hi] - csum[lo], cnt[hi] - cnt[lo]
+        if iv[i - 1] > 0:
+            total, count = total - iv[i - 1], count - 1
+        tau = total / count if count > 0 else tau_global
         since = s[i] - (s[last] if after_stamps is None else max(s[last], after_stamps[i]))
-        # ticks elapsed by the clock: from the previous TRUTH frame, or 1 + the time since the
+        # steps elapsed by the clock: from the previous TRUTH frame, or 1 + the time since the
         # last frame of the previous tick (its answer), in tick intervals
         g = (since / tau if after_stamps is None else 1.0 + since / tau) if tau > 0 else float(dc)
         if dc == 0 and (g < 8 or (same_as_previous is not None and same_as_previous[i])):
@@ -181,23 +212,55 @@ def place_steps(counters, stamps, after_stamps=None, same_as_previous=None) -> P
         m = max(0, int(round((g - dc) / 16.0)))
         if dc == 0:
             m = max(1, m)
-        elif m and i + 8 < n and s[i + 8] - s[i] < 0.5 * 8 * tau:
-            m = 0                             # a catch-up burst: the gap was a delay
+        if dc != 1 or m:
+            checked = _pedal_check(c, i, k + dc, m, dc == 0, ped_ti, ped_c, next_ped, last_ped, period)
+            if checked is not None:
+                m = checked
+            elif m and dc:
+                after = min(8, n - 1 - i)     # a catch-up burst (the frames after it come at
+                if after == 0 or s[i + after] - s[i] < 0.5 * after * tau:   # under half the
+                    m = 0                     # tick interval) or the log's end: a delay
         d = dc + 16 * m
         if d > 1:
             gaps.append((k + 1, d - 1))
         k += d
         steps[i] = k
         last = i
+        place_pedals(i)
     return Placement(steps, gaps, repeated)
 
 
-def _answered_step(step: int, counter: int) -> int:
-    """The step an answer (STATUS, CMD) with ``counter`` belongs to, ``step`` being the latest
-    TRUTH frame's: the step of that counter at most 8 steps before or 7 after it (an answer can
-    come late, and its own TRUTH frame may have been lost)."""
-    ahead = (counter - step) & 0xF
-    return step + ahead if ahead <= 7 else step + ahead - 16
+def _pedal_check(c, i, k_no_wrap, m_clock, need_wrap, ped_ti, ped_c, next_ped, last_ped, period):
+    """The number of lost wraps at TRUTH frame i that the ETC_PEDAL counter allows, nearest the
+    clock's ``m_clock``; None when the pedal frames cannot tell (module docstring, step 3)."""
+    if last_ped is None or not period or next_ped >= len(ped_ti):
+        return None
+    ti = int(ped_ti[next_ped])               # the first pedal frame at or after TRUTH frame i
+    if ti < i or ti - i > 32:
+        return None
+    for q in range(i + 1, ti + 1):           # consecutive TRUTH frames up to it
+        if (int(c[q]) - int(c[q - 1])) & 0xF != 1:
+            return None
+    n_pedal = (ped_c[next_ped] - last_ped[1]) & 0xF
+    span = 16 * period
+    ok = [mm for mm in range((1 if need_wrap else 0), m_clock + 12)
+          if (k_no_wrap + 16 * mm + (ti - i) - last_ped[0] - n_pedal * period) % span == 0]
+    return min(ok, key=lambda mm: abs(mm - m_clock)) if ok else None
+
+
+def _answered_step(step: int, next_step: int | None, counter: int, known: int | None) -> int | None:
+    """The step an answer (STATUS, CMD, or the TPS frame after a pedal sample) with ``counter``
+    belongs to, ``step`` being the latest placed TRUTH frame's and ``next_step`` the next one's:
+    ``known``, the latest TRUTH frame with that counter, if it is less than 16 steps old (an
+    answer can come late), unless a step between ``step`` and ``next_step`` with that counter
+    (its own TRUTH frame lost) is nearer; None when neither."""
+    late = step - known if known is not None and 0 <= step - known < 16 else None
+    if next_step is not None and next_step - step > 1 and late != 0:
+        first, last = step + 1, next_step - 1
+        ahead = (counter - first) & 0xF
+        if ahead <= last - first and (late is None or ahead + 1 < late):
+            return first + ahead                  # a step whose TRUTH frame is missing, nearer
+    return known if late is not None else None
 
 
 def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
@@ -220,6 +283,7 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
     truth_s: list[float] = []
     truth_after: list[float] = []       # timestamp of the frame before each TRUTH frame
     truth_same: list[bool] = []         # same values as the TRUTH frame before (a repeat)
+    truth_pedal: list[tuple] = []       # (TRUTH frame it followed, counter) per ETC_PEDAL frame
     last_stamp = -np.inf
     last_truth = None
     bad: dict[str, int] = {}
@@ -239,6 +303,8 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
                 bad[exc.kind] = bad.get(exc.kind, 0) + 1
                 continue
             fid = msg.arbitration_id
+            if fid == pedal_id:
+                truth_pedal.append((len(truth_c) - 1, v[spec.counter_signal]))
             if fid == truth_id:
                 values = (v[spec.counter_signal], v["TrueAngle_deg"], v["TrueVelocity_degps"])
                 truth_c.append(values[0])
@@ -252,7 +318,7 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
         bad["unreadable"] = bad.get("unreadable", 0) + 1
         if not truth_c:
             raise UsageError(f"cannot read log {path}: {exc}") from None
-    placed = place_steps(truth_c, truth_s, truth_after, truth_same)
+    placed = place_steps(truth_c, truth_s, truth_after, truth_same, truth_pedal)
 
     # pass 2: pair as before, with the placed step of each TRUTH frame
     rows: dict[int, list] = {}          # step -> row
@@ -260,7 +326,14 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
     raw_at: dict[int, float] = {}       # counter -> raw angle of the latest TPS
     pedal_k: list[int] = []
     pedal_v: list[float] = []
-    step = -1
+    # the next placed step after each TRUTH frame (None after the last)
+    next_after: list[int | None] = [None] * len(truth_c)
+    nxt = None
+    for ti in range(len(truth_c) - 1, -1, -1):
+        next_after[ti] = nxt
+        if placed.steps[ti] >= 0:
+            nxt = int(placed.steps[ti])
+    step, next_step = -1, None
     pending: list[float] = []           # pedal samples waiting for the TPS frame of their tick
     for fid, ti, c, v in events:
         if fid == truth_id:
@@ -271,25 +344,30 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
                 pedal_k.extend([step] * len(pending))
                 pedal_v.extend(pending)
             pending = []
-            step = k
+            step, next_step = k, next_after[ti]
             truth_at[c] = (k, v["TrueAngle_deg"], v["TrueVelocity_degps"])
-        elif fid == pedal_id:
+            continue
+        if step < 0:
+            continue
+        known = truth_at[c][0] if c in truth_at else None
+        if fid == pedal_id:
             pending.append(v["APP1_Voltage"])
         elif fid == tps_id:
             raw_at[c] = 0.5 * sum(tps_angles_deg(v["TPS1_Voltage"], v["TPS2_Voltage"]))
-            if pending and step >= 0:     # the tick's TPS frame names its step (its TRUTH may be lost)
-                pedal_k.extend([_answered_step(step, c)] * len(pending))
+            if pending:                   # the tick's TPS frame names its step (its TRUTH may be lost)
+                k = _answered_step(step, next_step, c, known)
+                pedal_k.extend([step if k is None else k] * len(pending))
                 pedal_v.extend(pending)
                 pending = []
-        elif fid == status_id and c in truth_at:
-            k, angle, velocity = truth_at[c]
-            if k == _answered_step(step, c):
+        elif fid == status_id and known is not None:
+            k = _answered_step(step, next_step, c, known)
+            if k == known:
+                _, angle, velocity = truth_at[c]
                 rows[k] = [k * dt, angle, v["TargetAngle_deg"], v["EstimatedAngle_deg"],
                            raw_at.get(c, np.nan), velocity, v["GainK1"], v["GainK2"],
                            v["EcuState"], np.nan]
-        elif fid == cmd_id and c in truth_at:
-            k = truth_at[c][0]
-            row = rows.get(k) if k == _answered_step(step, c) else None
+        elif fid == cmd_id and known is not None:
+            row = rows.get(known) if _answered_step(step, next_step, c, known) == known else None
             if row is not None:
                 row[9] = v["DutyCycle_pct"]
     keys = sorted(rows)

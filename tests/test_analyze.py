@@ -167,3 +167,25 @@ def test_analyze_refuses_a_log_with_too_many_missing_steps(recorded):
     assert len(err) == 1 and "100 of 6800 steps missing" in err[0] and "refusing" in err[0]
     assert "MAX" not in proc.stdout                                # nothing was scored
     assert _analyze(path, "--max-missing", "2").returncode == 0
+
+
+def _pedal_of(steps):
+    """ETC_PEDAL frames of a lockstep run at a 10 ms period: after the TRUTH frame of every
+    10th step, counting pedal frames modulo 16."""
+    return [(i, (k // 10) & 0xF) for i, k in enumerate(steps) if k % 10 == 0]
+
+
+def test_the_pedal_counter_tells_a_pause_from_a_loss():
+    # a pause of 40 ms before step 50 and nothing lost (a wall-clock recording of a lockstep run
+    # that stalled): the clock alone would read two lost wraps, the pedal counter says none
+    steps = list(range(100))
+    stamps = [k * 1e-3 + (0.040 if k >= 50 else 0.0) for k in steps]
+    c = [k & 0xF for k in steps]
+    assert place_steps(c, stamps).missing == 32                        # the clock alone
+    p = place_steps(c, stamps, pedal=_pedal_of(steps))
+    assert p.missing == 0 and p.steps.tolist() == steps
+    # 33 steps lost with timestamps that do not show it (1 ms per frame received): the pedal
+    # frames before (step 30) and after (step 80) are 5 pedal periods apart
+    steps = [*range(40), *range(73, 121)]
+    p = place_steps([k & 0xF for k in steps], [i * 1e-3 for i in range(len(steps))], pedal=_pedal_of(steps))
+    assert p.steps.tolist() == steps and p.gaps == [(40, 33)]
