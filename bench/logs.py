@@ -41,21 +41,22 @@ the timestamps tell how many whole wraps of 16 a gap lost.
    (step, length) per gap.
 
 Limits of the rule, stated: the timestamps only decide whole wraps, so an error of up to 8 ticks
-in the timestamp estimate is harmless; a wall-clock recording of a lockstep run that paused for
-more than 8 of its own tick intervals between an answer and the next tick, without losing a
-frame, reads as 16 lost steps (warned and counted, never silent). Lockstep logs from the bench's own recorder carry simulated time
-(k x 1 ms), on which the rule is exact.
+in the clock's estimate is harmless, and the pedal counter overrules the clock within its range
+(160 steps at 10 ms, 32 at 2 ms). Without a pedal frame to tell (a log without ETC_PEDAL, or a
+gap just before the log's end), a wall-clock recording of a lockstep run that paused for more
+than 8 of its own tick intervals between an answer and the next tick, without losing a frame,
+reads as lost wraps: warned and counted, never silent. Lockstep logs from the bench's own
+recorder carry simulated time (k x 1 ms), on which the rule is exact.
 
 The driver's demand (:func:`demand_deg`, :func:`demand_on_steps`): each ETC_PEDAL frame's APP1
 voltage through dbc.transfer's pedal transfer function, times the bench convention
 ``dbc.transfer.PEDAL_FULL_DEG`` (the ECU's default pedal map), clamped to the target limits of
 the ECU's default calibration (``DEMAND_MIN_DEG``..``DEMAND_MAX_DEG`` = 2..88 deg,
 [sensing] target_min_deg / target_max_deg; a test holds them equal). Each sample is placed at
-the step it was sent in: that of the ETC_TPS frame that follows it in the same tick (its counter,
-nearest the latest TRUTH frame's step, so a lost TRUTH frame does not move it), else that of the
-TRUTH frame it followed. The samples
-are linearly interpolated onto the steps; the pedal period comes from the frames, not from a
-constant. Before the first sample the demand is NaN, after the last it holds.
+the step it was sent in: that of the ETC_TPS frame that follows it in the same tick (by its
+counter, so a lost TRUTH frame does not move it), else that of the TRUTH frame it followed. The
+samples are linearly interpolated onto the steps; the pedal period comes from the frames, not
+from a constant. Before the first sample the demand is NaN, after the last it holds.
 
 Frames that fail the E2E check are counted and skipped.
 """

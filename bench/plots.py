@@ -110,7 +110,8 @@ def noise_density(errors_deg: np.ndarray, model, path: Path) -> None:
 
 def overview(records: list[dict], path: Path) -> None:
     tests = [t for t in ("test1", "test2", "test1-quick", "test2-quick") if any(r["test"] == t for r in records)]
-    ctrls = [c for c in ORDER if any(r["controller"] == c for r in records)]
+    names = {r["controller"] for r in records}
+    ctrls = [c for c in ORDER if c in names] + sorted(names - set(ORDER))   # a new variant too
     if not tests or not ctrls:
         return
     fig, axes = plt.subplots(1, len(tests), figsize=(6 * len(tests), 4.5), squeeze=False)
@@ -130,6 +131,7 @@ def overview(records: list[dict], path: Path) -> None:
         ax.set_xticks(x)
         ax.set_xticklabels(ctrls, rotation=20)
         ax.set_ylabel("tracking error (deg)")
+        ax.margins(y=0.3)                       # room for the legend above the highest dot
         ax.set_title(test)
         ax.grid(axis="y", alpha=0.3)
         ax.legend(fontsize=8)
