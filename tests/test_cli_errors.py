@@ -116,3 +116,12 @@ def test_signals_end_both_nodes_cleanly_with_logs_flushed(tmp_path, sig):
     assert ticks <= tps <= ticks + 30          # + the start-up handshake's repeats of tick 0
     assert status == steps
     assert len(read_log(plant_log)) > 100
+
+
+def test_analyze_bad_input_is_one_line(tmp_path):
+    assert_one_line_error(run("bench", "analyze", str(tmp_path / "none.blf")), "log file not found")
+    empty = tmp_path / "empty.asc"
+    with can.Logger(str(empty)) as w:
+        w.on_message_received(can.Message(arbitration_id=0x123, data=b"\x00", timestamp=1.0))
+    assert_one_line_error(run("bench", "analyze", str(empty)), "no control steps")
+    assert_one_line_error(run("bench", "analyze", str(empty), "--plant-set", "Fz=1"), "Fz")
