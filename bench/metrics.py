@@ -37,7 +37,7 @@ Parts of a sine test (Table 6: TEB at medium and at high frequency)
     in order (for test 2: medium, then high). Only runs whose target is flat less than 20 % of
     the time are split this way (a trapezium is not a sine).
 
-Response time (paper section 4.3, "the rising stage")
+Lag at 90 % (``response_s``, against the ECU's target)
     For each rising edge of the target (a rise from one steady level L0 to a higher one L1,
     by at least ``min_edge_deg`` = 2 deg), the response time is the lag at 90 % of the edge:
     the time at which the true angle first reaches L0 + 0.9 (L1 - L0) minus the time at which
@@ -80,7 +80,7 @@ Target lag (:func:`reference_lag_s`)
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
