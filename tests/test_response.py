@@ -33,7 +33,6 @@ def test_the_step_starts_where_the_demand_does_and_its_limit_is_bang_bang(record
     _, rec = records
     r = rec["step"]
     assert r["demand_rising_edges"] == 1
-    # the pedal sample before the step (0.49 s) is where the interpolated demand starts to rise
     t90 = bang_bang_time(20.0, 50.0, PARAMS, fraction=0.9)
     assert r["demand_response_limit_s"] == pytest.approx(t90, rel=0.01)
     assert 0.035 < t90 < 0.05

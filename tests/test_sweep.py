@@ -125,9 +125,10 @@ def test_quick_score_against_numpy_by_hand_and_the_scenario():
         sc = _short(test, 4.0)
         inp = fastpath.prepare(sc, v.params(), v.seed, v.noise, v.noise_level_deg, calibration.load(),
                                builtin=True)
-        # the demand is the scenario's pedal (x 90 deg, clamped 2..88) at the 10 ms pedal ticks,
-        # linearly interpolated, within the pedal's electrical noise (2 mV = 0.045 deg RMS, 5 sd)
-        k = np.arange(0, inp.n, 10)
+        # the demand is the scenario's pedal (x 90 deg, clamped 2..88) at the pedal ticks (the
+        # ETC_PEDAL schedule), linearly interpolated, within the pedal's electrical noise
+        # (2 mV = 0.045 deg RMS, 5 sd)
+        k = np.arange(0, inp.n, fastpath.PEDAL_EVERY)
         by_hand = np.interp(np.arange(inp.n), k, np.clip([90.0 * sc.pedal(i * 1e-3) for i in k], 2.0, 88.0))
         assert np.abs(inp.demand_deg - by_hand).max() < 0.25
         for c in ("pid", "sbcklf"):
