@@ -60,6 +60,28 @@ def format_score(s) -> str:
     return out + (f"raw sensor error RMS {s.raw_rms_deg:.4f} deg   estimate error RMS {s.est_rms_deg:.4f} deg")
 
 
+def plant_name(spec: str) -> str:
+    """The plant ``spec`` checked (plant.units.load: a one-line error for an unknown name or a
+    bad file) and returned as the runs name it."""
+    from plant import units
+
+    try:
+        units.load(spec)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    return spec
+
+
+def add_plant_argument(p: argparse.ArgumentParser) -> None:
+    """``--plant NAME|FILE.toml`` (run, experiment)."""
+    from plant import units
+
+    p.add_argument("--plant", default=units.DEFAULT_PLANT, metavar="NAME|FILE.toml",
+                   help=f"the throttle body: {', '.join(units.NAMES)} or a plant file (default "
+                        f"{units.DEFAULT_PLANT}: the frozen production unit; nominal: the ECU's own "
+                        "model); --plant-set overrides parameters on top of it")
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from bench import runner
     from bench.logs import read_log
@@ -67,15 +89,16 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     spec = runner.RunSpec(controller=args.controller, scenario=args.scenario, seed=args.seed,
                           noise=args.noise, noise_level_deg=args.noise_level, mode=args.mode,
-                          duration_s=args.duration, plant_set=args.plant_set, ecu_set=args.ecu_set,
-                          faults=args.fault, bus_args=_bus_args(args))
+                          duration_s=args.duration, plant=plant_name(args.plant), plant_set=args.plant_set,
+                          ecu_set=args.ecu_set, faults=args.fault, bus_args=_bus_args(args))
     print(f"{PROG}: running {spec.controller} on {spec.scenario} ({spec.mode}, seed {spec.seed}, "
-          f"noise {spec.noise} {spec.noise_level_deg:g} deg RMS)", file=sys.stderr)
+          f"plant {spec.plant}" + (f" with {' '.join(spec.plant_set)}" if spec.plant_set else "")
+          + f", noise {spec.noise} {spec.noise_level_deg:g} deg RMS)", file=sys.stderr)
     result = runner.run(spec, args.out)
     run = read_log(result.log)
     if len(run) == 0:
         raise UsageError(f"{result.log}: no control steps recorded")
-    print(f"{spec.controller} on {spec.scenario}: {len(run)} steps in {result.wall_s:.2f} s wall")
+    print(f"{spec.controller} on {spec.scenario}, plant {spec.plant}: {len(run)} steps in {result.wall_s:.2f} s wall")
     print(format_score(score(run)))
     print(f"log: {result.log}   ({result.plant_report.removeprefix('plant: ')})")
     return 0
@@ -113,10 +136,11 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     from bench.metrics import score
     from bench.report import sanitize
     from dbc.bus import parse_assignments
-    from plant.params import ThrottleParams
+    from plant import units
 
     try:
-        params = ThrottleParams().with_overrides(parse_assignments(args.plant_set, "--plant-set"))
+        plant = units.load(args.plant)
+        params = plant.params.with_overrides(parse_assignments(args.plant_set, "--plant-set"))
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     run = read_log(args.log)
@@ -131,7 +155,8 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     if args.json:
         rec = {"controller": None, "test": None, "seed": None, "noise": None, "noise_level_deg": None}
         rec.update(score_record(run, params, args.start))
-        rec.update({"log": str(args.log), "plant_set": list(args.plant_set), "bad_frames": dict(run.bad_frames)})
+        rec.update({"log": str(args.log), "plant": plant.name, "plant_set": list(args.plant_set),
+                    "bad_frames": dict(run.bad_frames)})
         try:
             Path(args.json).write_text(json.dumps(sanitize(rec), indent=2) + "\n")
         except OSError as exc:
@@ -153,6 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
     from bench import experiment
     e = sub.add_parser("experiment", help="the paper's experiment over the bus (the default command)")
     experiment.add_arguments(e)
+    add_plant_argument(e)
     add_bus_arguments(e)
     e.set_defaults(func=cmd_experiment)
 
@@ -164,6 +190,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--noise-level", type=float, default=1.0, metavar="DEG")
     r.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"))
     r.add_argument("--duration", type=float, default=None, metavar="S")
+    add_plant_argument(r)
     r.add_argument("--plant-set", action="append", default=[], metavar="NAME=VALUE")
     r.add_argument("--ecu-set", action="append", default=[], metavar="SECTION.KEY=VALUE")
     r.add_argument("--fault", action="append", default=[], metavar="NAME[=VALUE][@START[:END]]",
@@ -179,8 +206,10 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--json", default=None, metavar="FILE", help="write the score as one results.json record")
     a.add_argument("--max-missing", type=float, default=MAX_MISSING_PCT, metavar="PCT",
                    help=f"refuse a log with more than PCT %% of its steps missing (default {MAX_MISSING_PCT:g})")
+    a.add_argument("--plant", default=None, metavar="bench|nominal|FILE.toml",
+                   help="the plant the time-optimal limits are computed on (default: the bench unit)")
     a.add_argument("--plant-set", action="append", default=[], metavar="NAME=VALUE",
-                   help="the plant the time-optimal limits are computed on (default: nominal)")
+                   help="a throttle-body parameter of that plant (repeatable)")
     a.set_defaults(func=cmd_analyze)
 
     b = sub.add_parser("busload", help="bus load of the DBC's cyclic schedule (worst-case bit stuffing)")

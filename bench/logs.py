@@ -32,11 +32,12 @@ the timestamps tell how many whole wraps of 16 a gap lost.
 3. The ETC_PEDAL frames' own alive counter checks every gap: the number of pedal periods
    between the last pedal frame before the gap and the first after it is known modulo 16 (160
    steps at a 10 ms pedal period, 32 at 2 ms; the period is measured from the placed pedal
-   frames), and m is the whole number nearest the clock's estimate that agrees with it. Where
-   no pedal frame can tell (none within 32 consecutive TRUTH frames after the gap), a catch-up
-   is not a loss: a realtime plant that stalled sends the ticks it owes in a burst
-   (plant.node), so when the TRUTH frames after a long gap (up to 8) come at under half the
-   tick interval, or the gap is the log's last, it was a delay and m = 0.
+   frames): m must agree with it. A catch-up is not a loss: a realtime plant that stalled sends
+   the ticks it owes in a burst (plant.node), so when the TRUTH frames after a long gap (up to
+   8) come at under half the tick interval, or the gap is the log's last, it was a delay: m is
+   the smallest value the pedal counter allows (0 if no pedal frame can tell: none within 32
+   consecutive TRUTH frames after the gap). Otherwise m is the allowed value nearest the
+   clock's estimate.
 4. Every step between is missing: ``RunLog.missing_steps`` counts them, ``RunLog.gaps`` lists
    (step, length) per gap.
 
@@ -214,13 +215,15 @@ def place_steps(counters, stamps, after_stamps=None, same_as_previous=None, peda
         if dc == 0:
             m = max(1, m)
         if dc != 1 or m:
-            checked = _pedal_check(c, i, k + dc, m, dc == 0, ped_ti, ped_c, next_ped, last_ped, period)
-            if checked is not None:
-                m = checked
-            elif m and dc:
-                after = min(8, n - 1 - i)     # a catch-up burst (the frames after it come at
-                if after == 0 or s[i + after] - s[i] < 0.5 * after * tau:   # under half the
-                    m = 0                     # tick interval) or the log's end: a delay
+            allowed = _pedal_check(c, i, k + dc, m, dc == 0, ped_ti, ped_c, next_ped, last_ped, period)
+            # a delay, not a loss: a catch-up burst (the frames after the gap come at under half
+            # the tick interval) or the log's last gap
+            after = min(8, n - 1 - i)
+            delay = bool(m and dc and (after == 0 or s[i + after] - s[i] < 0.5 * after * tau))
+            if allowed is None:               # no pedal frame to tell
+                m = 0 if delay else m
+            elif allowed:
+                m = min(allowed) if delay else min(allowed, key=lambda mm: abs(mm - m))
         d = dc + 16 * m
         if d > 1:
             gaps.append((k + 1, d - 1))
@@ -232,8 +235,8 @@ def place_steps(counters, stamps, after_stamps=None, same_as_previous=None, peda
 
 
 def _pedal_check(c, i, k_no_wrap, m_clock, need_wrap, ped_ti, ped_c, next_ped, last_ped, period):
-    """The number of lost wraps at TRUTH frame i that the ETC_PEDAL counter allows, nearest the
-    clock's ``m_clock``; None when the pedal frames cannot tell (module docstring, step 3)."""
+    """The numbers of lost wraps at TRUTH frame i (up to the clock's ``m_clock`` + 11) that the
+    ETC_PEDAL counter allows; None when the pedal frames cannot tell (module docstring, step 3)."""
     if last_ped is None or not period or next_ped >= len(ped_ti):
         return None
     ti = int(ped_ti[next_ped])               # the first pedal frame at or after TRUTH frame i
@@ -244,9 +247,8 @@ def _pedal_check(c, i, k_no_wrap, m_clock, need_wrap, ped_ti, ped_c, next_ped, l
             return None
     n_pedal = (ped_c[next_ped] - last_ped[1]) & 0xF
     span = 16 * period
-    ok = [mm for mm in range((1 if need_wrap else 0), m_clock + 12)
-          if (k_no_wrap + 16 * mm + (ti - i) - last_ped[0] - n_pedal * period) % span == 0]
-    return min(ok, key=lambda mm: abs(mm - m_clock)) if ok else None
+    return [mm for mm in range((1 if need_wrap else 0), m_clock + 12)
+            if (k_no_wrap + 16 * mm + (ti - i) - last_ped[0] - n_pedal * period) % span == 0]
 
 
 def _answered_step(step: int, next_step: int | None, counter: int, known: int | None) -> int | None:
@@ -307,7 +309,7 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
             if fid == pedal_id:
                 truth_pedal.append((len(truth_c) - 1, v[spec.counter_signal]))
             if fid == truth_id:
-                values = (v[spec.counter_signal], v["TrueAngle_deg"], v["TrueVelocity_degps"])
+                values = (v[spec.counter_signal], v["TrueAngle_deg"])
                 truth_c.append(values[0])
                 truth_s.append(float(msg.timestamp))
                 truth_after.append(last_stamp)
@@ -346,7 +348,7 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
                 pedal_v.extend(pending)
             pending = []
             step, next_step = k, next_after[ti]
-            truth_at[c] = (k, v["TrueAngle_deg"], v["TrueVelocity_degps"])
+            truth_at[c] = (k, v["TrueAngle_deg"], np.nan)     # TRUTH carries no velocity
             continue
         if step < 0:
             continue

@@ -22,7 +22,7 @@ from bench.experiment import score_record
 from bench.logs import place_steps, read_log
 from bench.metrics import score
 from bench.report import sanitize
-from plant.params import ThrottleParams
+from plant import units
 
 pytestmark = pytest.mark.slow
 
@@ -150,7 +150,7 @@ def test_analyze_warns_with_the_count_and_writes_the_run_record(recorded):
     rec = json.loads((out / "warn.json").read_text())
     assert rec["missing_steps"] == 40 and rec["steps_expected"] == 6800
     # the same record as a run writes: the scorer's keys and values
-    expected = sanitize(score_record(read_log(path), ThrottleParams()))
+    expected = sanitize(score_record(read_log(path), units.load(units.DEFAULT_PLANT).params))
     for key, value in expected.items():
         assert rec[key] == (pytest.approx(value, nan_ok=True) if isinstance(value, float) else value), key
     # a clean log: no warning

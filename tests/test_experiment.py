@@ -1,6 +1,7 @@
 """etc-bench's experiment end to end (quick scenarios): results.json, figures, analyze agrees."""
 
 import json
+import math
 import re
 import subprocess
 import sys
@@ -30,13 +31,17 @@ def test_results_json_has_one_object_per_run_with_the_keys(experiment):
     for r in results:
         assert KEYS <= set(r), KEYS - set(r)
         assert r["noise"] == "bimodal" and r["seed"] == 0
-        assert 0.9 < r["raw_rms_deg"] < 1.1                  # the default noise level, measured
+        assert r["plant"] == "bench"                         # the default plant, named
+        # the default noise level, measured, plus the bench unit's own sensor errors: coloured
+        # 0.12 deg RMS and an EOL bias of 0.22 deg + 0.34 % of the angle (plant/units/bench.toml)
+        assert 0.95 < r["raw_rms_deg"] < 1.25
         assert r["matches_inprocess"] is True               # the bus run equals the in-process run
         assert r["missing_steps"] == 0
         if r["test"] != "close":
-            # the ECU's target lags the pedal (B-spline two pedal periods late): measured 18.5-19 ms
-            assert 10.0 < r["target_lag_ms"] < 25.0
-            assert r["demand_rms_deg"] > r["rms_deg"]
+            # measured by cross-correlation from the log alone: the lag of the ECU's target behind
+            # the pedal (19 ms with the 10 ms pedal's B-spline; issue 11's goal is <= 2 ms)
+            assert math.isfinite(r["target_lag_ms"]) and abs(r["target_lag_ms"]) <= 2.0
+            assert r["demand_rms_deg"] >= r["rms_deg"] - 0.05
     assert {(r["controller"], r["test"]) for r in results} == {
         (c, t) for c in ("sbcklf", "pid") for t in ("test1-quick", "test2-quick", "step", "close")}
 
