@@ -46,6 +46,7 @@ def _compare(controller, scenario, seed, noise, level, plant_set, ecu_set=None, 
                                   plant_set=plant_set, ecu_set=ecu_set, plant=plant)
     sa, sb = score(a), score(b)
     np.testing.assert_array_equal(a.target_deg, b.target_deg)
+    np.testing.assert_array_equal(a.demand_deg, b.demand_deg)     # the same ETC_PEDAL voltages
     if controller not in KLF_CONTROLLERS:
         np.testing.assert_array_equal(a.true_deg, b.true_deg)
         np.testing.assert_array_equal(a.duty_pct, b.duty_pct)
@@ -55,6 +56,9 @@ def _compare(controller, scenario, seed, noise, level, plant_set, ecu_set=None, 
     for key in ("rms_deg", "max_deg", "sseb_deg", "teb_deg"):
         x, y = getattr(sa, key), getattr(sb, key)
         assert (math.isnan(x) and math.isnan(y)) or abs(x - y) <= tol, (controller, key, x, y)
+    for key in ("rms_deg", "max_deg"):
+        x, y = getattr(sa.demand, key), getattr(sb.demand, key)
+        assert abs(x - y) <= tol, (controller, "demand_" + key, x, y)
     return a, b
 
 
