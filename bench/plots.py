@@ -22,7 +22,8 @@ import numpy as np  # noqa: E402
 from bench.paper import paper  # noqa: E402
 from bench.report import ORDER  # noqa: E402
 
-TITLES = {"sbcklf": "SBCKLF", "kf-stbc": "Kalman filter + self-tuning backstepping",
+TITLES = {"sbcklf": "SBCKLF (the paper's)", "sbcklf-ma": "SBCKLF with the model-aided KLF (this project's variant)",
+          "kf-stbc": "Kalman filter + self-tuning backstepping",
           "stbc": "Self-tuning backstepping", "bc": "Traditional backstepping",
           "fuzzy-pid-ff": "Fuzzy PID with feedforward", "pid": "PID"}
 

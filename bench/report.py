@@ -7,7 +7,7 @@ import math
 from bench.metrics import SETTLE_LIMIT_S
 from bench.paper import paper
 
-ORDER = ("sbcklf", "kf-stbc", "stbc", "bc", "fuzzy-pid-ff", "pid")
+ORDER = ("sbcklf", "sbcklf-ma", "kf-stbc", "stbc", "bc", "fuzzy-pid-ff", "pid")
 
 
 def sanitize(x):
