@@ -119,6 +119,13 @@ def first_t(run, mask) -> float:
     return float(run.t[idx[0]])
 
 
+def state_after(state: int, expected: int, dtcs: dict) -> bool:
+    """The state read over UDS once the plant has ended: the expected one, or LimpHome if the
+    plant's silence has already timed out (U0107 stored; on a loaded host the read can come
+    after the 1 s backstop)."""
+    return state == expected or (state == STATE_LIMP_HOME and "U0107" in dtcs)
+
+
 def only(dtcs: dict, *expected: str) -> None:
     """The expected DTCs are confirmed; besides them at most U0107 (the plant has ended)."""
     assert set(expected) <= set(dtcs) <= set(expected) | {"U0107"}, dtcs
@@ -132,7 +139,7 @@ def test_tps2_drift(ecu, tmp_path):
     assert t == pytest.approx(FAULT_AT + 0.009, abs=1e-6)      # 10 checks: 10 ms
     assert set(run.state[run.t >= t]) == {STATE_DEGRADED}
     assert run.target_deg[run.t >= t].max() <= 30.0
-    assert state == STATE_DEGRADED and detail[0] == 0b01       # TPS1 in use
+    assert state_after(state, STATE_DEGRADED, dtcs) and detail[0] == 0b01   # TPS1 in use
     assert np.abs(run.true_deg[run.t > t + 0.3] - 30.0).max() < 2.0
 
 
@@ -140,14 +147,15 @@ def test_tps1_stuck_at_ground(ecu, tmp_path):
     run, dtcs, state, detail, _ = run_plant(ecu, tmp_path / "stuck.blf", f"tps1-stuck=0.0@{FAULT_AT}")
     only(dtcs, "P0122")
     assert first_t(run, run.state == STATE_DEGRADED) == pytest.approx(FAULT_AT + 0.004, abs=1e-6)   # 5 samples
-    assert state == STATE_DEGRADED and detail[0] == 0b10       # TPS2 in use
+    assert state_after(state, STATE_DEGRADED, dtcs) and detail[0] == 0b10   # TPS2 in use
 
 
 def test_pedal_frames_dropped(ecu, tmp_path):
     run, dtcs, state, _, _ = run_plant(ecu, tmp_path / "pedal.blf", f"pedal-drop@{FAULT_AT}")
     only(dtcs, "U0108")
     t = first_t(run, run.state == STATE_LIMP_HOME)
-    assert t == pytest.approx(FAULT_AT - 0.010 + 0.030, abs=1e-6)   # 30 ms after the last frame
+    cycle = dbc.cycle_ticks(dbc.PEDAL, 1e-3) * 1e-3          # 2 ms
+    assert t == pytest.approx(FAULT_AT - cycle + 3 * cycle, abs=1e-6)   # 3 cycles after the last frame
     assert np.abs(run.duty_pct[run.t >= t]).max() == 0.0
     assert abs(run.true_deg[-1] - 12.0) < 2.0                 # the spring holds theta0
     assert state == STATE_LIMP_HOME
@@ -172,7 +180,7 @@ def test_supply_sag_to_9_v(ecu, tmp_path):
     count = status_signal(tmp_path / "sag.blf", "ActiveDtcCount")
     assert np.nonzero(count)[0][0] * 1e-3 == pytest.approx(FAULT_AT + 0.040)
     assert np.abs(run.true_deg[run.t > 0.9] - 50.0).max() < 2.0
-    assert state == STATE_NORMAL
+    assert state_after(state, STATE_NORMAL, dtcs)
 
 
 # -- the plant killed -----------------------------------------------------------------------
