@@ -51,6 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run under the SCHED_FIFO real-time policy at priority N (1-99; needs root or "
                         "CAP_SYS_NICE): on a loaded machine this is what keeps the 3 ms TPS-loss "
                         "reaction; without it the ECU takes whatever the scheduler gives")
+    p.add_argument("--write-a2l", default=None, metavar="FILE",
+                   help="write the A2L of this calibration (XCP: characteristics, measurements, CAN IDs) "
+                        "to FILE and exit; the packaged ecu/etc.a2l is this for the packaged calibration")
     p.add_argument("-v", "--verbose", action="store_true", help="log at INFO")
     add_bus_arguments(p)
     return p
@@ -70,9 +73,24 @@ def _run(args: argparse.Namespace) -> int:
     db = dbc.load(args.dbc)
     try:
         cal = calibration.load(args.calibration, parse_assignments(args.set, "--set"))
+        if args.write_a2l:
+            from ecu.dids import software_version
+            from ecu.xcp import a2l
+
+            text = a2l.write(cal, software_version(), dbc.bitrate(db))
+            try:
+                with open(args.write_a2l, "w", encoding="ascii") as fh:
+                    fh.write(text)
+            except OSError as exc:
+                raise UsageError(f"cannot write {args.write_a2l}: {exc.strerror or exc}") from None
+            print(f"{PROG}: wrote {args.write_a2l}", file=sys.stderr)
+            return 0
         core = EcuCore(dbc.Codec(db), cal, make(args.controller, cal, float(cal["actuator"]["control_period_s"])))
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    if core.xcp_secret_source == "development":
+        print(f"{PROG}: WARNING: XCP seed & key uses the built-in development secret: anyone can calibrate "
+              f"this ECU. Set ETC_XCP_SECRET or --set xcp.secret_file=FILE.", file=sys.stderr)
     config = bus_config(args, default_bitrate=dbc.bitrate(db))
     recorder = Recorder(args.log, log_channel(config)) if args.log else None
     try:
@@ -89,7 +107,7 @@ def _run(args: argparse.Namespace) -> int:
             recorder.stop()
         raise
     print(f"{PROG}: controller {args.controller} on {describe(config)}; UDS 0x{core.uds_request_id:03X}/"
-          f"0x{core.uds_response_id:03X}", file=sys.stderr)
+          f"0x{core.uds_response_id:03X}; XCP 0x{core.xcp_ids.cmd:03X}/0x{core.xcp_ids.res:03X}", file=sys.stderr)
     try:
         node.run()
     finally:

@@ -204,6 +204,21 @@ class DtcMemory:
     def status(self, code: str) -> int:
         return self._entries[code].status
 
+    def reconfigure(self, configs: Iterable[DtcConfig], aging_cycles: int, wir_off_cycles: int) -> None:
+        """New debounce counts and aging limits for the same DTCs (a calibration write); status
+        bits and counters carry on, a counter beyond a lowered limit is clamped to it."""
+        configs = list(configs)
+        if {c.code for c in configs} != set(self._entries) or aging_cycles < 1 or wir_off_cycles < 1:
+            raise ValueError("reconfigure: the same DTCs and aging/WIR limits >= 1 required")
+        for cfg in configs:
+            e = self._entries[cfg.code]
+            e.cfg = cfg
+            e.heal = -cfg.heal_count
+            e.counter = max(e.heal, min(cfg.confirm_count, e.counter))
+        self._by_number = {e.cfg.number: e for e in self._entries.values()}
+        self.aging_cycles = int(aging_cycles)
+        self.wir_off_cycles = int(wir_off_cycles)
+
     def config(self, code: str) -> DtcConfig:
         return self._entries[code].cfg
 

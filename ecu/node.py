@@ -56,6 +56,7 @@ starts afresh from the new measurement.
 from __future__ import annotations
 
 import collections
+import copy
 import logging
 import math
 import time
@@ -76,6 +77,10 @@ from ecu.safety import (STATE_DEGRADED, STATE_INIT, STATE_LIMP_HOME, STATE_NAMES
                         SafetyConfig, SafetyMonitor)
 from ecu.sensing import PedalTarget, TpsDecoder
 from ecu.uds import UdsConfig, UdsServer
+from ecu.xcp import XcpIds, attach
+from ecu.xcp import protocol as xcp_protocol
+from ecu.xcp.daq import MAX_DAQ
+from ecu.xcp.memory import WORKING_PAGE, Characteristic, a2l_name
 
 log = logging.getLogger(__name__)
 
@@ -141,6 +146,8 @@ class EcuCore:
         self.uds_response_id = int(uds.get("response_id", 0x7E8))
         self._ignored = {codec.spec(n).frame_id for n in (dbc.MOTOR_CMD, dbc.STATUS, dbc.TRUTH)}
         self._ignored |= {self.uds_request_id, self.uds_response_id}   # diagnostics: known IDs
+        self.xcp_ids = XcpIds.from_calibration(cal.get("xcp", {}))
+        self._ignored |= {self.xcp_ids.cmd, self.xcp_ids.res} | set(range(self.xcp_ids.daq, self.xcp_ids.daq + MAX_DAQ))
         self._tps_cycle_s = codec.spec(dbc.TPS).cycle_time_s or self.dt
         self._pedal_cycle_s = codec.spec(dbc.PEDAL).cycle_time_s or 0.01
         self._supply_cycle_s = codec.spec(dbc.SUPPLY).cycle_time_s or 0.01
@@ -155,6 +162,15 @@ class EcuCore:
                              on_reset=self._on_ecu_reset, on_clear=self._on_clear)
         #: Set when the fault memory should be written now (after a clear or a reset).
         self.nvm_request = False
+        #: The calibration the ECU started with (the XCP reference page; ECUReset returns to it).
+        self.reference_cal = copy.deepcopy(cal)
+        #: Calibration changes waiting for the next control step (applied there, in order).
+        self._pending: list = []
+        #: DAQ frames of the last step: (CAN ID, None for the XCP RES ID; data). The node sends them.
+        self.xcp_tx: list[tuple[int | None, bytes]] = []
+        self.duty_pct = 0.0
+        self.xcp, self.xcp_secret_source = attach(self, dids.software_version())
+        self._daq_events = self.xcp.daq._by_event
         self._init_application()
 
     def _init_application(self) -> None:
@@ -320,6 +336,8 @@ class EcuCore:
 
     # -- control -------------------------------------------------------------------------
     def _control_step(self) -> list[tuple[str, dict, int]]:
+        if self._pending:                         # calibration writes since the last step
+            self._apply_pending()
         mon = self.monitor
         d = mon.step()
         z = d.z
@@ -360,6 +378,14 @@ class EcuCore:
         }
         cmd = {"MotorEnable": 1 if run else 0, "DutyCycle_pct": duty}
         self._last_cmd = cmd
+        self.duty_pct = duty
+        ev_1ms, ev_10ms = self._daq_events
+        if ev_1ms or ev_10ms:                     # DAQ: the 1 ms event, every 10th step the 10 ms one
+            xcp = self.xcp
+            if ev_1ms:
+                xcp.event(0, self.steps, self.xcp_tx)
+            if ev_10ms and self.steps % 10 == 0:
+                xcp.event(1, self.steps, self.xcp_tx)
         return [(dbc.STATUS, status, self.step_counter), (dbc.MOTOR_CMD, cmd, self.step_counter)]
 
     # -- diagnostics ---------------------------------------------------------------------
@@ -368,9 +394,15 @@ class EcuCore:
         return self.uds.handle(payload, now_s)
 
     def _on_ecu_reset(self, kind: int) -> None:
-        """ECUReset: a new operation cycle; the application restarts, the fault memory and
-        the calibration (with any gains written over UDS) survive."""
+        """ECUReset: a new operation cycle; the application restarts on the reference page
+        (the calibration the ECU started with: writes over XCP or UDS are undone), the fault
+        memory survives."""
         self.dtcs.start_operation_cycle()
+        for name, table in self.reference_cal.items():
+            self.cal[name] = copy.deepcopy(table)
+        self.xcp.reset()
+        self._pending.clear()
+        self._use_safety(SafetyConfig.from_calibration(self.cal.get("safety", {})))
         self.controller = make(self.controller.name, self.cal, self.dt)
         self._init_application()
         self.nvm_request = True
@@ -379,10 +411,98 @@ class EcuCore:
         self.nvm_request = True
 
     def set_gains(self, section_name: str, values: dict[str, float]) -> None:
-        """A calibration write: the live controller and the calibration (kept over a reset)."""
+        """A calibration write over UDS: the same path as an XCP write to the working page (and
+        undone by ECUReset), applied at once: a UDS read that follows sees it."""
         for key, value in values.items():
-            self.cal[section_name][key] = float(value)
-            setattr(self.controller, key, float(value))
+            char = self.xcp.pages.by_name(a2l_name(section_name, key))
+            if self.commit_characteristic(char, float(value)):
+                self.xcp.set_value(char, float(value))
+        self._apply_pending()
+
+    def _apply_pending(self) -> None:
+        for apply in self._pending:
+            apply()
+        self._pending.clear()
+
+    # -- calibration (XCP working page, UDS writes) ----------------------------------------
+    def commit_characteristic(self, char: Characteristic, value) -> bool:
+        """A complete characteristic written to the working page (inside its limits): checked
+        by building what uses it, applied at the next control step. False: refused (the
+        combination is invalid, e.g. a fault band with low >= high), nothing changes.
+
+        While the ECU runs on the reference page the value is only kept on the working page
+        (:meth:`select_page` applies it when the ECU returns to that page)."""
+        if self.xcp.ecu_page != WORKING_PAGE:
+            return True
+        table = self.cal[char.section]
+        old = table[char.key]
+        table[char.key] = value
+        try:
+            action = self._prepare(char.section, char.key)
+        except (ValueError, TypeError, ArithmeticError) as exc:
+            table[char.key] = old
+            log.info("XCP: %s = %r refused: %s", char.name, value, exc)
+            return False
+        if action is not None:
+            self._pending.append(action)
+        return True
+
+    def _prepare(self, section_name: str, key: str):
+        """What applies a changed calibration value at the next step (None: nothing runs on it now).
+
+        Keys a law reads from an attribute every step (``live_parameters``) are set in place;
+        any other key of the running controller's sections builds a new controller, which
+        starts from the current measurement. Building costs what starting the ECU costs (a
+        fuzzy gain map: about 0.1 s, in the node's thread): tune fuzzy sets and filter
+        structure with the plant in lockstep. Safety thresholds reconfigure the monitor and
+        the DTC debounce in place."""
+        c = self.controller
+        if section_name == "safety":
+            cfg = SafetyConfig.from_calibration(self.cal["safety"])
+            cfg.dtc_configs()
+            return lambda: self._use_safety(cfg)
+        if section_name not in c.sections:
+            return None
+        if section_name == c.name and key in c.live_parameters:
+            value = float(self.cal[section_name][key])
+            return lambda: setattr(self.controller, key, value)
+        new = make(c.name, self.cal, self.dt)
+        return lambda: self._swap_controller(new)
+
+    def _swap_controller(self, new: Controller) -> None:
+        if not math.isnan(self.z):
+            new.reset(self.z)
+        self.controller = new
+
+    def _use_safety(self, cfg: SafetyConfig) -> None:
+        self.safety_cfg = cfg
+        self.monitor.configure(cfg)
+        self.dtcs.reconfigure(cfg.dtc_configs(), int(cfg.aging_cycles), int(cfg.wir_off_cycles))
+        self._tps_timeout_s = cfg.tps_timeout_cycles * self._tps_cycle_s
+        self._tps_backstop_s = cfg.tps_backstop_s
+        self._deadline_mode = cfg.tps_deadline
+
+    def select_page(self, page: int) -> None:
+        """The ECU switches to calibration page ``page`` (SET_CAL_PAGE, COPY_CAL_PAGE): every
+        characteristic takes that page's value at the next control step."""
+        pages = self.xcp.pages
+        for char in pages.chars:
+            self.cal[char.section][char.key] = pages.value(char, page)
+        try:
+            safety = SafetyConfig.from_calibration(self.cal["safety"])
+            new = make(self.controller.name, self.cal, self.dt)
+        except (ValueError, TypeError, ArithmeticError) as exc:
+            log.error("XCP: calibration page %d unusable (%s); the ECU keeps its values", page, exc)
+            return
+        self._pending += [lambda: self._use_safety(safety), lambda: self._swap_controller(new)]
+
+    def xcp_request(self, data: bytes) -> list[bytes]:
+        """One XCP command (the data of a frame on the CMD identifier) -> the response CTOs."""
+        try:
+            return self.xcp.handle(bytes(data))
+        except Exception:                       # a defect must not stop the control loop
+            log.exception("XCP command %s failed", bytes(data).hex())
+            return [bytes((xcp_protocol.PID_ERR, xcp_protocol.ERR_GENERIC))]
 
     # -- fault memory image --------------------------------------------------------------
     def nvm_image(self) -> dict:
@@ -464,8 +584,11 @@ class EcuNode:
         self.peer_timeout_s = peer_timeout_s
         self.dtc_file = Path(dtc_file) if dtc_file else None
         codec = core.codec
+        ids = core.xcp_ids
         self._own = {codec.spec(dbc.MOTOR_CMD).frame_id, codec.spec(dbc.STATUS).frame_id,
-                     core.uds_response_id}
+                     core.uds_response_id, ids.res} | set(range(ids.daq, ids.daq + MAX_DAQ))
+        self._xcp_cmd = ids.cmd
+        self._xcp_res = ids.res
         self._tps_id = codec.spec(dbc.TPS).frame_id
         self._tx_error_reported = False
         padding = core.cal.get("uds", {}).get("tx_padding", 0xCC)
@@ -516,6 +639,10 @@ class EcuNode:
                         self.diag.feed(msg)
                         self._diagnostics(now)
                         diag_active = True
+                    elif msg.arbitration_id == self._xcp_cmd:
+                        for data in core.xcp_request(msg.data):
+                            self._send_raw(can.Message(arbitration_id=self._xcp_res, is_extended_id=False,
+                                                       data=data))
                     else:
                         arrival = now
                         if msg.arbitration_id == self._tps_id:
@@ -527,6 +654,12 @@ class EcuNode:
                         answers = core.handle(msg.arbitration_id, msg.data, arrival)
                         for name, signals, counter in answers:
                             self._send(name, signals, counter)
+                        if core.xcp_tx:
+                            res = self._xcp_res
+                            for can_id, data in core.xcp_tx:
+                                self._send_raw(can.Message(arbitration_id=res if can_id is None else can_id,
+                                                           is_extended_id=False, data=data))
+                            core.xcp_tx.clear()
                         if msg.arbitration_id == self._tps_id:
                             last_tps = now
             elif self.peer_timeout_s and now - last_tps > self.peer_timeout_s:

@@ -210,22 +210,30 @@ class SafetyMonitor:
     times of ETC_PEDAL and ETC_SUPPLY (their timeouts are counted in control steps).
     """
 
-    def __init__(self, cfg: SafetyConfig, dtcs: DtcMemory, tps: TpsDecoder, model: NominalModel,
-                 dt: float, nominal_supply_V: float, pedal_cycle_s: float = 0.01,
-                 supply_cycle_s: float = 0.01):
+    def configure(self, cfg: SafetyConfig) -> None:
+        """Use these thresholds from the next check on (a calibration write; the state, the
+        debounce counters and the DTC memory carry on)."""
+        dt = self.dt
         self.cfg = cfg
-        self.dtcs = dtcs
-        self.tps = tps
-        self.dt = float(dt)
-        self.nominal_supply_V = float(nominal_supply_V)
         self._corr = math.radians(cfg.tps_correlation_deg)
         self._max_res = math.radians(cfg.observer_max_residual_deg)
         self._margin = math.radians(cfg.observer_margin_deg)
         self._track_err = math.radians(cfg.tracking_error_deg)
         self._limit = math.radians(cfg.degraded_max_deg)
-        self._pedal_timeout = int(math.ceil(cfg.pedal_timeout_cycles * pedal_cycle_s / dt - 1e-9))
-        self._supply_timeout = int(math.ceil(cfg.supply_timeout_cycles * supply_cycle_s / dt - 1e-9))
+        self._pedal_timeout = int(math.ceil(cfg.pedal_timeout_cycles * self._pedal_cycle_s / dt - 1e-9))
+        self._supply_timeout = int(math.ceil(cfg.supply_timeout_cycles * self._supply_cycle_s / dt - 1e-9))
         self._invalid_max = int(cfg.tps_invalid_frames)
+
+    def __init__(self, cfg: SafetyConfig, dtcs: DtcMemory, tps: TpsDecoder, model: NominalModel,
+                 dt: float, nominal_supply_V: float, pedal_cycle_s: float = 0.01,
+                 supply_cycle_s: float = 0.01):
+        self.dtcs = dtcs
+        self.tps = tps
+        self.dt = float(dt)
+        self.nominal_supply_V = float(nominal_supply_V)
+        self._pedal_cycle_s = pedal_cycle_s
+        self._supply_cycle_s = supply_cycle_s
+        self.configure(cfg)
         self.observer = StandardKalmanFilter(KFConfig(dt=dt), model)
         # TPS
         self.z: float | None = None      # measurement of this step (rad)

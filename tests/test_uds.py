@@ -167,7 +167,8 @@ def test_ecu_reset_keeps_the_dtc_memory(ecu):
         assert [d.id for d in dtcs] == [dtc_number("P2135")]
         status = dtcs[0].status.get_byte_as_int()
         assert status & CDTC and not status & TFTOC                         # a new operation cycle
-        assert client.read_data_by_identifier_first(0x0111) == (25.0, 80.0)  # the calibration stays
+        # ECUReset returns to the reference page: the written gains are undone
+        assert client.read_data_by_identifier_first(0x0111) == pytest.approx((68.072, 120.37), rel=1e-6)
         assert client.read_data_by_identifier_first(0x0102) == (0,)
 
 

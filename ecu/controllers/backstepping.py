@@ -219,6 +219,8 @@ class BcController(_Backstepping):
     """Traditional backstepping: fixed k1, k2, raw measurement."""
 
     name = "bc"
+    sections = ("bc",)
+    live_parameters = ("k1", "k2")
 
     def __init__(self, cal: Calibration, dt: float):
         super().__init__(cal, dt)
@@ -237,6 +239,7 @@ class StbcController(_Backstepping):
     """Self-tuning backstepping: fuzzy k1, k2 from (e1, de1), raw measurement."""
 
     name = "stbc"
+    sections = ("stbc",)
 
     def __init__(self, cal: Calibration, dt: float):
         super().__init__(cal, dt)
@@ -273,6 +276,7 @@ class KfStbcController(StbcController):
     predicted with the voltage the previous step applied (after saturation)."""
 
     name = "kf-stbc"
+    sections = ("kf-stbc", "kf")
 
     def __init__(self, cal: Calibration, dt: float):
         super().__init__(cal, dt)
@@ -307,6 +311,7 @@ class SbcklfController(StbcController):
     """
 
     name = "sbcklf"
+    sections = ("sbcklf", "klf")
 
     def __init__(self, cal: Calibration, dt: float):
         super().__init__(cal, dt)

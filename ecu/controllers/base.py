@@ -16,6 +16,11 @@ class Controller:
     """
 
     name: ClassVar[str] = ""
+    #: The calibration sections the controller is built from (besides model, sensing, actuator).
+    sections: ClassVar[tuple[str, ...]] = ()
+    #: Keys of its own section that it reads from an attribute of that name every step, so a
+    #: calibration write can set them in place (the others rebuild the controller).
+    live_parameters: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, cal: Calibration, dt: float):
         self.dt = float(dt)

@@ -41,6 +41,8 @@ KID_TABLE = (("PS", "PM", "PB", "PM", "PS"),) * 5
 
 class FuzzyPidFfController(Controller):
     name = "fuzzy-pid-ff"
+    sections = ("fuzzy-pid-ff",)
+    live_parameters = ("kp", "ki", "kd")
 
     def __init__(self, cal: Calibration, dt: float):
         super().__init__(cal, dt)

@@ -17,6 +17,8 @@ from ecu.controllers.base import Controller, lowpass_coefficient, params
 
 class PidController(Controller):
     name = "pid"
+    sections = ("pid",)
+    live_parameters = ("kp", "ki", "kd")
 
     def __init__(self, cal: Calibration, dt: float):
         super().__init__(cal, dt)

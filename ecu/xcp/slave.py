@@ -1,0 +1,431 @@
+"""The XCP slave: a core with no bus and no clock, fed one CTO at a time (like ecu.uds).
+
+:meth:`XcpSlave.handle` takes the data of one frame on the CMD identifier and returns the
+response CTOs (``FF ...`` positive, ``FE code`` error; none to a command while disconnected,
+as the standard requires, or when the frame is empty). :meth:`XcpSlave.event` samples the
+DAQ lists of one event channel. Nothing a master sends raises: a malformed command is
+ERR_CMD_SYNTAX, an unknown one ERR_CMD_UNKNOWN, a parameter out of range ERR_OUT_OF_RANGE.
+
+ASAM MCD-1 XCP 1.x on classic CAN: MAX_CTO = MAX_DTO = 8, Intel byte order, byte granularity,
+no block modes (masters split transfers into single UPLOAD/DOWNLOAD commands), resources
+CAL/PAG and DAQ, each protected by seed and key (:mod:`ecu.xcp.security`) until unlocked;
+UPLOAD, SHORT_UPLOAD, BUILD_CHECKSUM and the info commands are open.
+
+Memory (:mod:`ecu.xcp.memory`): the information region (GET_ID texts, event names), the
+calibration segment (two pages: 0 reference, read-only; 1 working, RAM) and the measurement
+region. DOWNLOAD writes the working page; a characteristic whose last byte has arrived is
+checked against its limits and handed to ``commit`` (the ECU applies it at its next control
+step); a refused one is restored and answered ERR_OUT_OF_RANGE.
+"""
+
+from __future__ import annotations
+
+import random
+import struct
+import zlib
+from dataclasses import dataclass
+from typing import Callable
+
+from ecu.xcp import daq as D
+from ecu.xcp import protocol as P
+from ecu.xcp.memory import INFO_BASE, REFERENCE_PAGE, WORKING_PAGE, CalibrationPages, Characteristic
+from ecu.xcp.security import KEY_LEN, SEED_LEN, compute_key
+
+MAX_CTO = 8
+MAX_CHECKSUM_BLOCK = 0x10000
+PROTOCOL_VERSION = 0x01
+TRANSPORT_VERSION = 0x01
+DRIVER_VERSION = 0x10
+
+_MIN_LEN = {
+    P.CONNECT: 2, P.GET_ID: 2, P.GET_SEED: 3, P.UNLOCK: 2, P.SET_MTA: 8, P.UPLOAD: 2,
+    P.SHORT_UPLOAD: 8, P.BUILD_CHECKSUM: 8, P.DOWNLOAD: 2, P.SHORT_DOWNLOAD: 8,
+    P.SET_CAL_PAGE: 4, P.GET_CAL_PAGE: 3, P.COPY_CAL_PAGE: 5, P.SET_DAQ_PTR: 6, P.WRITE_DAQ: 8,
+    P.SET_DAQ_LIST_MODE: 8, P.GET_DAQ_LIST_MODE: 4, P.START_STOP_DAQ_LIST: 4,
+    P.START_STOP_SYNCH: 2, P.GET_DAQ_EVENT_INFO: 4, P.ALLOC_DAQ: 4, P.ALLOC_ODT: 5,
+    P.ALLOC_ODT_ENTRY: 6,
+}
+_CAL_COMMANDS = {P.DOWNLOAD, P.SHORT_DOWNLOAD, P.SET_CAL_PAGE, P.COPY_CAL_PAGE}
+_DAQ_COMMANDS = {P.FREE_DAQ, P.ALLOC_DAQ, P.ALLOC_ODT, P.ALLOC_ODT_ENTRY, P.SET_DAQ_PTR, P.WRITE_DAQ,
+                 P.SET_DAQ_LIST_MODE, P.START_STOP_DAQ_LIST, P.START_STOP_SYNCH}
+
+
+class _Refused(Exception):
+    def __init__(self, code: int, extra: bytes = b""):
+        self.code, self.extra = code, extra
+
+
+@dataclass(frozen=True)
+class SlaveConfig:
+    """What the slave says about itself."""
+
+    a2l_name: str                  # GET_ID type 1: the A2L file name without path and extension
+    ident: str                     # GET_ID type 0: ASCII text
+    secret: bytes
+    rng_seed: int = 0              # 0: seeds from the operating system
+
+
+class XcpSlave:
+    """One XCP slave. ``commit(char, value)`` applies a complete characteristic written to the
+    working page (False: refused); ``ecu_page(page)`` switches the page the ECU runs on."""
+
+    def __init__(self, config: SlaveConfig, pages: CalibrationPages, daq: D.DaqProcessor,
+                 commit: Callable[[Characteristic, object], bool], ecu_page: Callable[[int], None]):
+        self.config = config
+        self.pages = pages
+        self.daq = daq
+        self._commit = commit
+        self._ecu_page_cb = ecu_page
+        self._rng = random.Random(config.rng_seed or None)
+        self._committed = bytearray(pages.working)
+        self.connected = False
+        self.protection = P.RES_CAL_PAG | P.RES_DAQ
+        self.mta = 0
+        self.xcp_page = WORKING_PAGE
+        self.ecu_page = WORKING_PAGE
+        self._seed: tuple[int, bytes] | None = None
+        self._key_rx = b""
+        # information region: GET_ID texts and event channel names
+        texts = [config.ident.encode("ascii", "replace"), config.a2l_name.encode("ascii", "replace")]
+        texts += [name.encode("ascii") for name, _, _ in D.EVENTS]
+        self._info = b"".join(texts)
+        self._info_at = []
+        pos = INFO_BASE
+        for t in texts:
+            self._info_at.append((pos, len(t)))
+            pos += len(t)
+        self.errors = 0
+
+    # -- entry points ----------------------------------------------------------------------
+    def handle(self, data: bytes) -> list[bytes]:
+        """One command CTO -> the response CTOs."""
+        if not data:
+            return []
+        cmd = data[0]
+        if not self.connected and cmd != P.CONNECT:
+            return []
+        try:
+            if len(data) < _MIN_LEN.get(cmd, 1):
+                raise _Refused(P.ERR_CMD_SYNTAX)
+            if cmd in _CAL_COMMANDS and self.protection & P.RES_CAL_PAG:
+                raise _Refused(P.ERR_ACCESS_LOCKED)
+            if cmd in _DAQ_COMMANDS and self.protection & P.RES_DAQ:
+                raise _Refused(P.ERR_ACCESS_LOCKED)
+            handler = self._HANDLERS.get(cmd)
+            if handler is None:
+                raise _Refused(P.ERR_CMD_UNKNOWN)
+            return [handler(self, data)]
+        except _Refused as exc:
+            self.errors += 1
+            return [bytes((P.PID_ERR, exc.code)) + exc.extra]
+        except D.DaqError as exc:
+            self.errors += 1
+            return [bytes((P.PID_ERR, exc.code))]
+        except (struct.error, IndexError, ValueError):
+            self.errors += 1
+            return [bytes((P.PID_ERR, P.ERR_CMD_SYNTAX))]
+
+    def event(self, channel: int, ticks: int, out: list) -> None:
+        """Sample the DAQ lists of ``channel`` at time ``ticks`` (ms); DTOs appended to ``out``."""
+        self.daq.event(channel, ticks, out)
+
+    def reset(self) -> None:
+        """ECUReset: the working page becomes the reference page again, both page pointers
+        point at the working page, DAQ stops, the session ends."""
+        self.daq.free()
+        self.pages.working[:] = self.pages.reference
+        self._committed[:] = self.pages.reference
+        self.xcp_page = self.ecu_page = WORKING_PAGE
+        self._disconnect()
+
+    def set_value(self, char: Characteristic, value) -> None:
+        """A value that reached the ECU another way (UDS): onto the working page."""
+        self.pages.set_value(char, value)
+        off = char.address - self.pages.base
+        self._committed[off:off + char.size] = self.pages.working[off:off + char.size]
+
+    # -- session ---------------------------------------------------------------------------
+    def _disconnect(self) -> None:
+        self.connected = False
+        self.protection = P.RES_CAL_PAG | P.RES_DAQ
+        self._seed = None
+        self._key_rx = b""
+
+    def _connect(self, data: bytes) -> bytes:
+        if data[1] not in (0, 1):
+            raise _Refused(P.ERR_OUT_OF_RANGE)
+        if not self.connected:
+            self.protection = P.RES_CAL_PAG | P.RES_DAQ
+        self.connected = True
+        comm_mode_basic = 0x80          # Intel, byte granularity, no slave block mode, optional info
+        return struct.pack("<BBBBHBB", P.PID_RES, P.RES_CAL_PAG | P.RES_DAQ, comm_mode_basic, MAX_CTO,
+                           D.MAX_DTO, PROTOCOL_VERSION, TRANSPORT_VERSION)
+
+    def _disconnect_cmd(self, data: bytes) -> bytes:
+        self.daq.stop_all()
+        self._disconnect()
+        return bytes((P.PID_RES,))
+
+    def _get_status(self, data: bytes) -> bytes:
+        session = P.SESSION_DAQ_RUNNING if self.daq.running else 0
+        return struct.pack("<BBBBH", P.PID_RES, session, self.protection, 0, 0)
+
+    def _synch(self, data: bytes) -> bytes:
+        raise _Refused(P.ERR_CMD_SYNCH)
+
+    def _comm_mode_info(self, data: bytes) -> bytes:
+        return struct.pack("<BBBBBBBB", P.PID_RES, 0, 0x00, 0, 0, 0, 0, DRIVER_VERSION)
+
+    def _get_id(self, data: bytes) -> bytes:
+        kind = data[1]
+        if kind not in (0, 1):
+            raise _Refused(P.ERR_OUT_OF_RANGE)
+        address, length = self._info_at[kind]
+        self.mta = address
+        return struct.pack("<BBHI", P.PID_RES, 0, 0, length)
+
+    # -- seed and key ----------------------------------------------------------------------
+    def _get_seed(self, data: bytes) -> bytes:
+        mode, resource = data[1], data[2]
+        if mode != 0:
+            if self._seed is None:
+                raise _Refused(P.ERR_SEQUENCE)
+            return bytes((P.PID_RES, 0))            # the seed fits the first part
+        if resource not in (P.RES_CAL_PAG, P.RES_DAQ):
+            raise _Refused(P.ERR_OUT_OF_RANGE)
+        if not self.protection & resource:
+            self._seed = None
+            return bytes((P.PID_RES, 0))            # not protected (any more): no seed
+        seed = bytes(self._rng.randrange(256) for _ in range(SEED_LEN))
+        self._seed = (resource, seed)
+        self._key_rx = b""
+        return bytes((P.PID_RES, SEED_LEN)) + seed
+
+    def _unlock(self, data: bytes) -> bytes:
+        if self._seed is None:
+            raise _Refused(P.ERR_SEQUENCE)
+        remaining = data[1]
+        part = data[2:2 + min(remaining, MAX_CTO - 2)]
+        if remaining == 0 or len(part) < min(remaining, MAX_CTO - 2):
+            raise _Refused(P.ERR_CMD_SYNTAX)
+        if not self._key_rx and remaining != KEY_LEN:
+            self._seed = None
+            self._disconnect()
+            raise _Refused(P.ERR_ACCESS_LOCKED)
+        self._key_rx += part
+        if remaining > len(part):
+            return bytes((P.PID_RES, self.protection))
+        resource, seed = self._seed
+        key, self._key_rx, self._seed = self._key_rx, b"", None
+        if key != compute_key(self.config.secret, resource, seed):
+            self._disconnect()                      # the standard: a wrong key ends the session
+            raise _Refused(P.ERR_ACCESS_LOCKED)
+        self.protection &= ~resource
+        return bytes((P.PID_RES, self.protection))
+
+    # -- memory ----------------------------------------------------------------------------
+    def _read(self, address: int, length: int) -> bytes:
+        if INFO_BASE <= address and address + length <= INFO_BASE + len(self._info):
+            return self._info[address - INFO_BASE:address - INFO_BASE + length]
+        if self.pages.contains(address, length):
+            return self.pages.read(self.xcp_page, address, length)
+        if self.daq.reader.contains(address, length):
+            return self.daq.reader.read(address, length)
+        raise _Refused(P.ERR_ACCESS_DENIED)
+
+    def _set_mta(self, data: bytes) -> bytes:
+        self.mta = struct.unpack_from("<I", data, 4)[0]
+        return bytes((P.PID_RES,))
+
+    def _upload(self, data: bytes) -> bytes:
+        n = data[1]
+        if not 1 <= n <= MAX_CTO - 1:
+            raise _Refused(P.ERR_OUT_OF_RANGE)
+        out = self._read(self.mta, n)
+        self.mta += n
+        return bytes((P.PID_RES,)) + out
+
+    def _short_upload(self, data: bytes) -> bytes:
+        n = data[1]
+        if not 1 <= n <= MAX_CTO - 1:
+            raise _Refused(P.ERR_OUT_OF_RANGE)
+        address = struct.unpack_from("<I", data, 4)[0]
+        out = self._read(address, n)
+        self.mta = address + n
+        return bytes((P.PID_RES,)) + out
+
+    def _build_checksum(self, data: bytes) -> bytes:
+        size = struct.unpack_from("<I", data, 4)[0]
+        if not 1 <= size <= MAX_CHECKSUM_BLOCK:
+            raise _Refused(P.ERR_OUT_OF_RANGE, struct.pack("<HI", 0, MAX_CHECKSUM_BLOCK))
+        crc = zlib.crc32(self._read(self.mta, size)) & 0xFFFFFFFF
+        self.mta += size
+        return struct.pack("<BBHI", P.PID_RES, P.XCP_CRC_32, 0, crc)
+
+    def _write(self, address: int, payload: bytes) -> None:
+        pages = self.pages
+        if not pages.contains(address, len(payload)):
+            raise _Refused(P.ERR_ACCESS_DENIED)
+        if self.xcp_page == REFERENCE_PAGE:
+            raise _Refused(P.ERR_WRITE_PROTECTED)
+        off = address - pages.base
+        pages.working[off:off + len(payload)] = payload
+        refused = False
+        for char in pages.completed(address, len(payload)):
+            a, b = char.address - pages.base, char.address - pages.base + char.size
+            raw = bytes(pages.working[a:b])
+            if char.check(raw) and self._commit(char, char.decode(raw)):
+                self._committed[a:b] = raw
+            else:
+                pages.working[a:b] = self._committed[a:b]
+                refused = True
+        if refused:
+            raise _Refused(P.ERR_OUT_OF_RANGE)
+
+    def _download(self, data: bytes) -> bytes:
+        n = data[1]
+        if not 1 <= n <= MAX_CTO - 2:
+            raise _Refused(P.ERR_OUT_OF_RANGE)
+        if len(data) < 2 + n:
+            raise _Refused(P.ERR_CMD_SYNTAX)
+        address = self.mta
+        self.mta += n
+        self._write(address, bytes(data[2:2 + n]))
+        return bytes((P.PID_RES,))
+
+    def _short_download(self, data: bytes) -> bytes:
+        n = data[1]
+        if n > MAX_CTO - 8 or n == 0:              # on classic CAN the header fills the frame
+            raise _Refused(P.ERR_OUT_OF_RANGE)
+        return bytes((P.PID_RES,))                  # unreachable with MAX_CTO 8
+
+    # -- paging ----------------------------------------------------------------------------
+    def _check_page(self, segment: int, page: int) -> None:
+        if segment != 0:
+            raise _Refused(P.ERR_SEGMENT_NOT_VALID)
+        if page not in (REFERENCE_PAGE, WORKING_PAGE):
+            raise _Refused(P.ERR_PAGE_NOT_VALID)
+
+    def _set_cal_page(self, data: bytes) -> bytes:
+        mode, segment, page = data[1], data[2], data[3]
+        if mode & P.PAG_ALL:
+            segment = 0
+        self._check_page(segment, page)
+        if not mode & (P.PAG_ECU | P.PAG_XCP) or mode & ~(P.PAG_ECU | P.PAG_XCP | P.PAG_ALL):
+            raise _Refused(P.ERR_MODE_NOT_VALID)
+        if mode & P.PAG_XCP:
+            self.xcp_page = page
+        if mode & P.PAG_ECU and page != self.ecu_page:
+            self.ecu_page = page
+            self._ecu_page_cb(page)
+        return bytes((P.PID_RES,))
+
+    def _get_cal_page(self, data: bytes) -> bytes:
+        mode, segment = data[1], data[2]
+        if segment != 0:
+            raise _Refused(P.ERR_SEGMENT_NOT_VALID)
+        if mode not in (P.PAG_ECU, P.PAG_XCP):
+            raise _Refused(P.ERR_MODE_NOT_VALID)
+        return bytes((P.PID_RES, 0, 0, self.ecu_page if mode == P.PAG_ECU else self.xcp_page))
+
+    def _pag_processor_info(self, data: bytes) -> bytes:
+        return bytes((P.PID_RES, 1, 0))             # one segment, no freeze
+
+    def _copy_cal_page(self, data: bytes) -> bytes:
+        src_seg, src, dst_seg, dst = data[1:5]
+        self._check_page(src_seg, src)
+        self._check_page(dst_seg, dst)
+        if dst == REFERENCE_PAGE:
+            raise _Refused(P.ERR_WRITE_PROTECTED)
+        if src == dst:
+            return bytes((P.PID_RES,))
+        self.pages.working[:] = self.pages.reference
+        self._committed[:] = self.pages.reference
+        if self.ecu_page == WORKING_PAGE:
+            self._ecu_page_cb(WORKING_PAGE)         # the ECU runs the copied values from now
+        return bytes((P.PID_RES,))
+
+    # -- DAQ -------------------------------------------------------------------------------
+    def _daq_processor_info(self, data: bytes) -> bytes:
+        # dynamic, prescaler, timestamps, PID_OFF; identification field: absolute ODT number
+        properties = 0x01 | 0x02 | 0x10 | 0x20
+        return struct.pack("<BBHHBB", P.PID_RES, properties, D.MAX_DAQ, len(D.EVENTS), 0, 0x00)
+
+    def _daq_resolution_info(self, data: bytes) -> bytes:
+        ts_mode = D.TIMESTAMP_SIZE | (P.UNIT_1MS << 4)          # 2 bytes, not fixed, 1 ms unit
+        return struct.pack("<BBBBBBH", P.PID_RES, 1, D.MAX_ODT_ENTRY_SIZE, 1, 0, ts_mode, 1)
+
+    def _daq_event_info(self, data: bytes) -> bytes:
+        number = struct.unpack_from("<H", data, 2)[0]
+        if number >= len(D.EVENTS):
+            raise _Refused(P.ERR_OUT_OF_RANGE)
+        name, cycle_ms, _ = D.EVENTS[number]
+        address, length = self._info_at[2 + number]
+        self.mta = address
+        return struct.pack("<BBBBBBB", P.PID_RES, 0x04, 0xFF, length, cycle_ms, P.UNIT_1MS, 0)
+
+    def _free_daq(self, data: bytes) -> bytes:
+        self.daq.free()
+        return bytes((P.PID_RES,))
+
+    def _alloc_daq(self, data: bytes) -> bytes:
+        self.daq.alloc_daq(struct.unpack_from("<H", data, 2)[0])
+        return bytes((P.PID_RES,))
+
+    def _alloc_odt(self, data: bytes) -> bytes:
+        self.daq.alloc_odt(struct.unpack_from("<H", data, 2)[0], data[4])
+        return bytes((P.PID_RES,))
+
+    def _alloc_odt_entry(self, data: bytes) -> bytes:
+        self.daq.alloc_odt_entry(struct.unpack_from("<H", data, 2)[0], data[4], data[5])
+        return bytes((P.PID_RES,))
+
+    def _set_daq_ptr(self, data: bytes) -> bytes:
+        self.daq.set_ptr(struct.unpack_from("<H", data, 2)[0], data[4], data[5])
+        return bytes((P.PID_RES,))
+
+    def _write_daq(self, data: bytes) -> bytes:
+        self.daq.write(data[1], data[2], struct.unpack_from("<I", data, 4)[0])
+        return bytes((P.PID_RES,))
+
+    def _set_daq_list_mode(self, data: bytes) -> bytes:
+        daq, event = struct.unpack_from("<HH", data, 2)
+        self.daq.set_mode(data[1], daq, event, data[6], data[7])
+        return bytes((P.PID_RES,))
+
+    def _get_daq_list_mode(self, data: bytes) -> bytes:
+        lst = self.daq.get_mode(struct.unpack_from("<H", data, 2)[0])
+        status = (P.DAQ_STATUS_SELECTED if lst.selected else 0) | (P.DAQ_STATUS_RUNNING if lst.running else 0)
+        status |= lst.mode & (P.DAQ_MODE_TIMESTAMP | P.DAQ_MODE_PID_OFF)
+        return struct.pack("<BBHHBB", P.PID_RES, status, 0, lst.event if lst.event is not None else 0xFFFF,
+                           lst.prescaler, lst.priority)
+
+    def _start_stop_daq_list(self, data: bytes) -> bytes:
+        first = self.daq.start_stop(data[1], struct.unpack_from("<H", data, 2)[0])
+        return bytes((P.PID_RES, first))
+
+    def _start_stop_synch(self, data: bytes) -> bytes:
+        self.daq.synch(data[1])
+        return bytes((P.PID_RES,))
+
+    def _get_daq_clock(self, data: bytes) -> bytes:
+        return struct.pack("<BBBBI", P.PID_RES, 0, 0, 0, self.clock_ticks & 0xFFFFFFFF)
+
+    #: The DAQ clock (ms) for GET_DAQ_CLOCK: the ECU sets it every control step.
+    clock_ticks = 0
+
+    _HANDLERS = {
+        P.CONNECT: _connect, P.DISCONNECT: _disconnect_cmd, P.GET_STATUS: _get_status,
+        P.SYNCH: _synch, P.GET_COMM_MODE_INFO: _comm_mode_info, P.GET_ID: _get_id,
+        P.GET_SEED: _get_seed, P.UNLOCK: _unlock, P.SET_MTA: _set_mta, P.UPLOAD: _upload,
+        P.SHORT_UPLOAD: _short_upload, P.BUILD_CHECKSUM: _build_checksum, P.DOWNLOAD: _download,
+        P.SHORT_DOWNLOAD: _short_download, P.SET_CAL_PAGE: _set_cal_page,
+        P.GET_CAL_PAGE: _get_cal_page, P.GET_PAG_PROCESSOR_INFO: _pag_processor_info,
+        P.COPY_CAL_PAGE: _copy_cal_page, P.GET_DAQ_PROCESSOR_INFO: _daq_processor_info,
+        P.GET_DAQ_RESOLUTION_INFO: _daq_resolution_info, P.GET_DAQ_EVENT_INFO: _daq_event_info,
+        P.FREE_DAQ: _free_daq, P.ALLOC_DAQ: _alloc_daq, P.ALLOC_ODT: _alloc_odt,
+        P.ALLOC_ODT_ENTRY: _alloc_odt_entry, P.SET_DAQ_PTR: _set_daq_ptr, P.WRITE_DAQ: _write_daq,
+        P.SET_DAQ_LIST_MODE: _set_daq_list_mode, P.GET_DAQ_LIST_MODE: _get_daq_list_mode,
+        P.START_STOP_DAQ_LIST: _start_stop_daq_list, P.START_STOP_SYNCH: _start_stop_synch,
+        P.GET_DAQ_CLOCK: _get_daq_clock,
+    }
