@@ -129,15 +129,16 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--dbc", default=None, metavar="FILE")
     b.set_defaults(func=cmd_busload)
 
-    from bench import perf, periods, sweep, tune
+    from bench import perf, periods, sweep, tune, xcp
     perf.add_parser(sub)
+    xcp.add_parser(sub)
     periods.add_parser(sub)
     tune.add_parser(sub)
     sweep.add_parser(sub)
     return p
 
 
-COMMANDS = ("experiment", "run", "analyze", "busload", "perf", "tune", "periods", "sweep")
+COMMANDS = ("experiment", "run", "analyze", "busload", "perf", "tune", "periods", "sweep", "daq")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -88,9 +88,6 @@ def _run(args: argparse.Namespace) -> int:
         core = EcuCore(dbc.Codec(db), cal, make(args.controller, cal, float(cal["actuator"]["control_period_s"])))
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    if core.xcp_secret_source == "development":
-        print(f"{PROG}: WARNING: XCP seed & key uses the built-in development secret: anyone can calibrate "
-              f"this ECU. Set ETC_XCP_SECRET or --set xcp.secret_file=FILE.", file=sys.stderr)
     config = bus_config(args, default_bitrate=dbc.bitrate(db))
     recorder = Recorder(args.log, log_channel(config)) if args.log else None
     try:
@@ -108,6 +105,9 @@ def _run(args: argparse.Namespace) -> int:
         raise
     print(f"{PROG}: controller {args.controller} on {describe(config)}; UDS 0x{core.uds_request_id:03X}/"
           f"0x{core.uds_response_id:03X}; XCP 0x{core.xcp_ids.cmd:03X}/0x{core.xcp_ids.res:03X}", file=sys.stderr)
+    if core.xcp_secret_source == "development":
+        print(f"{PROG}: WARNING: XCP seed & key uses the built-in development secret: anyone can calibrate "
+              f"this ECU. Set ETC_XCP_SECRET or --set xcp.secret_file=FILE.", file=sys.stderr)
     try:
         node.run()
     finally:

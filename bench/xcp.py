@@ -1,0 +1,188 @@
+"""The calibration-tool side of XCP: pyxcp (the open-source master) against a running ECU.
+
+:func:`master_app` is the pyxcp configuration for an ``ecu`` on a udp_multicast group
+(hop_limit 0, the ECU's XCP identifiers, seed & key from :mod:`ecu.xcp.security` with the
+secret in ``ETC_XCP_SECRET``); :func:`daq_list` builds a pyxcp DAQ list from measurement names
+of the A2L; :class:`DaqCapture` keeps every decoded sample.
+
+``etc-bench daq`` is the DAQ goal: it runs the ECU and a realtime plant (test 1 by default),
+runs the README's DAQ list at the 1 ms event for the whole run, and prints the samples received
+against the control steps, gaps in the DAQ timestamp, and the measured message periods of the
+run's log with and without DAQ (``etc-bench periods``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from dbc.bus import UsageError, fresh_udp_group
+
+#: The README's DAQ list (PID_OFF, one CAN frame per ms): 2-byte timestamp + 3 x int16.
+README_DAQ = ("target_deg", "estimate_deg", "duty_pct")
+
+_TYPES = {"SWORD": "I16", "UWORD": "U16", "UBYTE": "U8", "SBYTE": "I8", "ULONG": "U32", "FLOAT32_IEEE": "F32"}
+
+
+def master_app(group: str, port: int, pid_off: bool = False, cal: dict | None = None):
+    """A pyxcp application (configuration) for the ECU on this udp_multicast group."""
+    from pyxcp.config import create_application_from_config, set_application
+
+    from ecu import calibration
+    from ecu.xcp import XcpIds
+    from ecu.xcp.security import seed_n_key_function
+
+    ids = XcpIds.from_calibration((cal or calibration.load()).get("xcp", {}))
+    argv, sys.argv = sys.argv, sys.argv[:1]       # pyxcp would read this program's options as its own
+    try:
+        app = _app(create_application_from_config, ids, group, pid_off, seed_n_key_function)
+    finally:
+        sys.argv = argv
+    app.transport.layer = "CAN"
+    app.transport.can.udp_multicast.port = port
+    app.transport.can.udp_multicast.hop_limit = 0
+    # pyxcp's DAQ processor reads PID_OFF from the configuration of the global application
+    app.config.Transport.layer = "CAN"
+    app.config.Transport.Can.pid_off = pid_off
+    set_application(app)
+    return app
+
+
+def _app(create, ids, group, pid_off, seed_n_key_function):
+    return create({
+        "Transport": {"CAN": {"interface": "udp_multicast", "channel": group, "can_id_master": ids.cmd,
+                              "can_id_slave": ids.res, "daq_identifier": [ids.daq] if pid_off else [],
+                              "pid_off": pid_off}},
+        "General": {"seed_n_key_function": seed_n_key_function, "disable_error_handling": True},
+    })
+
+
+def daq_list(names, event: int = 0, name: str = "daq"):
+    """A pyxcp DAQ list of these measurements (by name, from ecu.xcp.signals) at ``event``."""
+    from pyxcp.daq_stim import DaqList
+
+    from ecu.xcp.signals import MEASUREMENTS
+
+    by_name = {m.name: m for m in MEASUREMENTS}
+    unknown = [n for n in names if n not in by_name]
+    if unknown:
+        raise UsageError(f"unknown measurement(s) {', '.join(unknown)} (choose from {', '.join(by_name)})")
+    return DaqList(name=name, event_num=event, stim=False, enable_timestamps=True,
+                   measurements=[(n, by_name[n].address, 0, _TYPES[by_name[n].type]) for n in names],
+                   priority=0, prescaler=1)
+
+
+def capture_class():
+    from pyxcp.daq_stim import DaqOnlinePolicy
+
+    class DaqCapture(DaqOnlinePolicy):
+        """Keeps (slave timestamp ns, {name: raw}) of every sample, in arrival order."""
+
+        def __init__(self, daq_lists):
+            super().__init__(daq_lists)
+            self.samples: list[tuple[int, dict[str, int | float]]] = []
+
+        def initialize(self):
+            pass
+
+        def finalize(self):
+            pass
+
+        def on_daq_list(self, daq_list: int, timestamp0: int, timestamp1: int, payload: list):
+            names = [h[0] for h in self.daq_lists[daq_list].headers]
+            self.samples.append((timestamp1, dict(zip(names, payload))))
+
+    return DaqCapture
+
+
+def gaps(samples, counter: str | None = None) -> tuple[int, int]:
+    """(timestamp steps other than 1 ms, counter steps other than +1) between consecutive samples."""
+    ts_gaps = sum(1 for (a, _), (b, _) in zip(samples, samples[1:]) if b - a != 1_000_000)
+    if counter is None:
+        return ts_gaps, 0
+    c_gaps = sum(1 for (_, a), (_, b) in zip(samples, samples[1:]) if (b[counter] - a[counter]) & 0xFFFF != 1)
+    return ts_gaps, c_gaps
+
+
+def _run_once(args, with_daq: bool, out_dir: Path) -> dict:
+    group, port = fresh_udp_group()
+    bus = ["-i", "udp_multicast", "-c", group, "--port", str(port)]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env.setdefault("ETC_XCP_SECRET", "etc-bench daq")
+    os.environ["ETC_XCP_SECRET"] = env["ETC_XCP_SECRET"]
+    prio = ["--rt-priority", str(args.rt_priority)] if args.rt_priority else []
+    log = out_dir / f"daq-{'on' if with_daq else 'off'}.blf"
+    ecu = subprocess.Popen([sys.executable, "-m", "ecu", *bus, "--controller", args.controller, *prio],
+                           stderr=subprocess.PIPE, text=True, env=env)
+    banner = ecu.stderr.readline()
+    if not banner.startswith("ecu: controller"):
+        raise UsageError(f"ecu did not start: {banner.strip()}")
+    plant = None
+    result: dict = {}
+    try:
+        plant = subprocess.Popen([sys.executable, "-m", "plant", *bus, "--scenario", args.scenario, "--mode",
+                                  "realtime", "--duration", str(args.duration), "--log", str(log), *prio],
+                                 stderr=subprocess.PIPE, text=True, env=env)
+        if with_daq:
+            from pyxcp.master import Master
+
+            app = master_app(group, port, pid_off=True)      # before the DAQ processor: it reads it
+            capture = capture_class()([daq_list(README_DAQ)])
+            with Master("can", config=app, policy=capture) as x:
+                x.connect()
+                x.cond_unlock()
+                capture.setup()
+                capture.start()
+                plant.wait(timeout=args.duration + 60)
+                capture.stop()
+                x.disconnect()
+            result["samples"] = capture.samples
+        _, plant_err = plant.communicate(timeout=args.duration + 60)
+        if plant.returncode != 0:
+            raise UsageError(f"plant failed: {plant_err.strip().splitlines()[-1] if plant_err.strip() else plant.returncode}")
+    finally:
+        if plant is not None and plant.poll() is None:
+            plant.kill()
+        if ecu.poll() is None:
+            ecu.send_signal(signal.SIGTERM)
+        _, ecu_err = ecu.communicate(timeout=20)
+    result["ecu"] = ecu_err.strip().splitlines()[0] if ecu_err.strip() else ""
+    result["steps"] = int(result["ecu"].split()[1]) if result["ecu"].startswith("ecu: ") else 0
+    result["log"] = log
+    return result
+
+
+def cmd_daq(args: argparse.Namespace) -> int:
+    from bench.periods import analyze_periods, format_periods
+
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    runs = {}
+    for with_daq in (False, True):
+        runs[with_daq] = _run_once(args, with_daq, out_dir)
+    on = runs[True]
+    samples = on["samples"]
+    ts_gaps, _ = gaps(samples)
+    print(f"DAQ list {', '.join(README_DAQ)} (PID_OFF, 2-byte timestamp) at the 1 ms event, "
+          f"{args.duration:g} s of {args.scenario} in realtime:")
+    print(f"  control steps {on['steps']}, DAQ samples received {len(samples)}, lost {on['steps'] - len(samples)} "
+          f"(the samples before the list started and after it stopped included), timestamp gaps {ts_gaps}")
+    for with_daq in (False, True):
+        print(f"\nperiods without DAQ:" if not with_daq else "\nperiods with DAQ:")
+        print(format_periods(analyze_periods(runs[with_daq]["log"])))
+    return 0
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("daq", help="DAQ goal: the README's DAQ list over a realtime run, samples lost and periods")
+    p.add_argument("--scenario", default="test1")
+    p.add_argument("--duration", type=float, default=60.0, metavar="S")
+    p.add_argument("--controller", default="sbcklf")
+    p.add_argument("--rt-priority", type=int, default=None, metavar="N")
+    p.add_argument("--out", default="results/daq", metavar="DIR")
+    p.set_defaults(func=cmd_daq)
