@@ -51,6 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run under the SCHED_FIFO real-time policy at priority N (1-99; needs root or "
                         "CAP_SYS_NICE): on a loaded machine this is what keeps the 3 ms TPS-loss "
                         "reaction; without it the ECU takes whatever the scheduler gives")
+    p.add_argument("--save-calibration", default=None, metavar="FILE",
+                   help="on exit, write the XCP working page (every characteristic as calibrated) as a "
+                        "calibration TOML file that --calibration loads")
     p.add_argument("--write-a2l", default=None, metavar="FILE",
                    help="write the A2L of this calibration (XCP: characteristics, measurements, CAN IDs) "
                         "to FILE and exit; the packaged ecu/etc.a2l is this for the packaged calibration")
@@ -64,6 +67,17 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format=f"{PROG}: %(message)s")
     return run_main(PROG, lambda: _run(args))
+
+
+def _save_calibration(core: EcuCore, path: str) -> None:
+    try:
+        with open(path, "w", encoding="utf-8") as fh:
+            fh.write("# The XCP working page of an ecu run (ecu --save-calibration); load it with\n"
+                     "# ecu --calibration FILE.\n" + calibration.dump(core.working_calibration()))
+    except OSError as exc:
+        print(f"{PROG}: error: cannot write {path}: {exc.strerror or exc}", file=sys.stderr)
+        return
+    print(f"{PROG}: working page saved to {path}", file=sys.stderr)
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -113,6 +127,8 @@ def _run(args: argparse.Namespace) -> int:
     finally:
         try:
             node.close()
+            if args.save_calibration:
+                _save_calibration(core, args.save_calibration)
         finally:
             bus.shutdown()
             if recorder:

@@ -496,6 +496,15 @@ class EcuCore:
             return
         self._pending += [lambda: self._use_safety(safety), lambda: self._swap_controller(new)]
 
+    def working_calibration(self) -> Calibration:
+        """The calibration with every characteristic as the working page holds it (what
+        ``ecu --save-calibration`` writes and ``ecu --calibration`` loads)."""
+        cal = copy.deepcopy(self.reference_cal)
+        pages = self.xcp.pages
+        for char in pages.chars:
+            cal[char.section][char.key] = pages.value(char, WORKING_PAGE)
+        return cal
+
     def xcp_request(self, data: bytes) -> list[bytes]:
         """One XCP command (the data of a frame on the CMD identifier) -> the response CTOs."""
         try:

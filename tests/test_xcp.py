@@ -1,0 +1,397 @@
+"""The XCP slave core (no bus): commands and their standard errors, seed & key, calibration
+pages and their semantics, DAQ allocation limits and DTO layout, hypothesis on malformed input,
+and the generated A2L read by an independent parser (pya2l) whose every address reads back,
+through UPLOAD, the value the ECU uses.
+
+Expected values are hand-computed from the standard's tables, ecu/calibration.toml (read with
+tomllib) and HMAC-SHA256, never taken from the code under test."""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import hmac
+import math
+import struct
+import tomllib
+from pathlib import Path
+
+import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
+
+import dbc
+from dbc.codec import Codec
+from ecu import calibration, dids
+from ecu.controllers import make
+from ecu.node import EcuCore
+
+CODEC = Codec(dbc.load())
+TOML = tomllib.loads(Path(calibration.DEFAULT_PATH).read_text())
+SECRET = b"unit-test secret"
+ROOT = Path(__file__).resolve().parents[1]
+
+CAL_BASE = 0x10000
+
+
+def new_core(controller="bc", monkeypatch=None, **over):
+    cal = calibration.load(overrides={"xcp.rng_seed": "7", **over})
+    return EcuCore(CODEC, cal, make(controller, cal, 1e-3))
+
+
+@pytest.fixture
+def core(monkeypatch):
+    monkeypatch.setenv("ETC_XCP_SECRET", SECRET.decode())
+    return new_core()
+
+
+def cmd(core, *parts) -> bytes:
+    data = b"".join(p if isinstance(p, bytes) else bytes((p,)) for p in parts)
+    out = core.xcp_request(data)
+    assert len(out) <= 1
+    return out[0] if out else None
+
+
+def u32(v): return struct.pack("<I", v)
+def u16(v): return struct.pack("<H", v)
+
+
+def connect_unlocked(core):
+    assert cmd(core, 0xFF, 0x00)[0] == 0xFF
+    for resource in (0x01, 0x04):
+        r = cmd(core, 0xF8, 0x00, resource)
+        seed = r[2:2 + r[1]]
+        key = hmac.new(SECRET, bytes((resource,)) + seed, hashlib.sha256).digest()[:6]
+        assert cmd(core, 0xF7, len(key), key)[0] == 0xFF
+
+
+def step(core, counter, angle_V=1.0):
+    tps = CODEC.encode(dbc.TPS, {"TPS1_Voltage": angle_V, "TPS2_Voltage": 5.0 - angle_V}, counter & 0xF)
+    return core.handle(CODEC.spec(dbc.TPS).frame_id, tps)
+
+
+def address_of(core, name):
+    return core.xcp.pages.by_name(name).address
+
+
+def upload(core, address, n):
+    out = b""
+    while n:
+        k = min(7, n)
+        r = cmd(core, 0xF4, k, 0, 0, u32(address))
+        assert r[0] == 0xFF, r
+        out += r[1:]
+        address += k
+        n -= k
+    return out
+
+
+def download(core, address, data):
+    assert cmd(core, 0xF6, 0, 0, 0, u32(address)) == b"\xff"
+    r = None
+    while data:
+        part, data = data[:6], data[6:]
+        r = cmd(core, 0xF0, len(part), part)
+        if r[0] != 0xFF:
+            return r
+    return r
+
+
+# -- session, identification, protection -------------------------------------------------------
+def test_connect_get_status_get_id_and_synch(core):
+    assert cmd(core, 0xFD) is None                    # disconnected: silent
+    # FF, resources CAL/PAG|DAQ, COMM_MODE_BASIC (Intel, byte, optional), MAX_CTO 8, MAX_DTO 8, v1, v1
+    assert cmd(core, 0xFF, 0x00) == bytes.fromhex("ff 05 80 08 0800 01 01".replace(" ", ""))
+    assert cmd(core, 0xFD) == bytes.fromhex("ff00050000 00".replace(" ", ""))[:6]   # both locked
+    r = cmd(core, 0xFA, 0x01)
+    assert r[0] == 0xFF and struct.unpack("<I", r[4:8])[0] == 3
+    assert cmd(core, 0xF5, 3) == b"\xffetc"           # the A2L name, through the MTA
+    assert cmd(core, 0xFC) == b"\xfe\x00"             # ERR_CMD_SYNCH
+    assert cmd(core, 0xFE) == b"\xff"
+    assert cmd(core, 0xFD) is None
+
+
+def test_locked_resources_and_a_wrong_key(core):
+    cmd(core, 0xFF, 0)
+    k1 = address_of(core, "bc.k1")
+    assert cmd(core, 0xF6, 0, 0, 0, u32(k1)) == b"\xff"
+    assert cmd(core, 0xF0, 2, b"\x00\x00") == b"\xfe\x25"          # ERR_ACCESS_LOCKED
+    assert cmd(core, 0xD6) == b"\xfe\x25"                          # FREE_DAQ locked too
+    assert cmd(core, 0xEB, 0x03, 0, 0) == b"\xfe\x25"              # SET_CAL_PAGE
+    assert cmd(core, 0xF7, 6, bytes(6)) == b"\xfe\x29"             # UNLOCK without GET_SEED
+    r = cmd(core, 0xF8, 0, 0x01)
+    assert r[1] == 6
+    assert cmd(core, 0xF7, 6, bytes(6)) == b"\xfe\x25"             # wrong key: locked, disconnected
+    assert cmd(core, 0xFD) is None
+    connect_unlocked(core)
+    assert cmd(core, 0xFD)[2] == 0x00                              # nothing protected any more
+    assert cmd(core, 0xF8, 0, 0x01) == b"\xff\x00"                 # unprotected: empty seed
+
+
+def test_malformed_and_unknown_commands(core):
+    connect_unlocked(core)
+    assert cmd(core, 0xF6, 0, 0) == b"\xfe\x21"                    # SET_MTA too short
+    assert cmd(core, 0xF0, 6, b"\x01") == b"\xfe\x21"              # DOWNLOAD shorter than n
+    assert cmd(core, 0xF0, 7, bytes(6)) == b"\xfe\x22"             # more than a frame holds
+    assert cmd(core, 0xF5, 8) == b"\xfe\x22"
+    assert cmd(core, 0xF5, 0) == b"\xfe\x22"
+    assert cmd(core, 0xC0) == b"\xfe\x20"                          # ERR_CMD_UNKNOWN
+    assert cmd(core, 0xFA, 0x07) == b"\xfe\x22"
+    assert cmd(core, 0xF4, 4, 0, 0, u32(0x7000_0000)) == b"\xfe\x24"   # unmapped: ACCESS_DENIED
+    assert cmd(core, 0xF8, 0, 0x10) == b"\xfe\x22"                 # PGM: no such resource
+    assert core.xcp_request(b"") == []
+
+
+# -- calibration ---------------------------------------------------------------------------------
+def test_upload_download_limits_and_the_next_step(core):
+    connect_unlocked(core)
+    k1 = address_of(core, "bc.k1")
+    assert struct.unpack("<d", upload(core, k1, 8))[0] == TOML["bc"]["k1"] == 68.072
+    status, _ = step(core, 0)
+    assert status[1]["GainK1"] == 68.072
+    # a partial write does nothing yet; the completing one applies at the next step
+    assert cmd(core, 0xF6, 0, 0, 0, u32(k1)) == b"\xff"
+    value = struct.pack("<d", 55.0)
+    assert cmd(core, 0xF0, 6, value[:6]) == b"\xff"
+    assert core.controller.k1 == 68.072 and not core._pending
+    assert cmd(core, 0xF0, 2, value[6:]) == b"\xff"
+    assert core.controller.k1 == 68.072                            # not before the next step
+    status, _ = step(core, 1)
+    assert status[1]["GainK1"] == 55.0 and core.controller.k1 == 55.0
+    # out of the limits (0, 200]: refused with ERR_OUT_OF_RANGE, nothing changes
+    assert download(core, k1, struct.pack("<d", 500.0)) == b"\xfe\x22"
+    assert download(core, k1, struct.pack("<d", math.nan)) == b"\xfe\x22"
+    assert struct.unpack("<d", upload(core, k1, 8))[0] == 55.0
+    step(core, 2)
+    assert core.controller.k1 == 55.0
+    # a list characteristic is applied whole (sbcklf's fuzzy set is not running: stored only)
+    peaks = address_of(core, "sbcklf.fuzzy_k1_peaks")
+    assert download(core, peaks, struct.pack("<3d", 21.0, 60.0, 170.0)) == b"\xff"
+    assert core.cal["sbcklf"]["fuzzy_k1_peaks"] == [21.0, 60.0, 170.0]
+    # a safety threshold reaches the monitor at the next step
+    corr = address_of(core, "safety.tps_correlation_deg")
+    assert download(core, corr, struct.pack("<d", 3.0)) == b"\xff"
+    step(core, 3)
+    assert core.monitor.cfg.tps_correlation_deg == 3.0
+    # a combination the safety monitor refuses (fault band low >= high)
+    low = address_of(core, "safety.tps_fault_low_V")
+    assert download(core, low, struct.pack("<d", 4.9)) == b"\xfe\x22"
+    assert core.cal["safety"]["tps_fault_low_V"] == 0.2
+
+
+def test_pages_copy_and_ecu_reset(core):
+    connect_unlocked(core)
+    k1 = address_of(core, "bc.k1")
+    download(core, k1, struct.pack("<d", 40.0))
+    step(core, 0)
+    assert cmd(core, 0xEA, 0x01, 0) == b"\xff\x00\x00\x01"         # ECU on the working page
+    assert cmd(core, 0xEB, 0x02, 0, 0) == b"\xff"                  # XCP reads the reference page
+    assert struct.unpack("<d", upload(core, k1, 8))[0] == 68.072
+    assert download(core, k1, struct.pack("<d", 41.0)) == b"\xfe\x23"   # write protected
+    assert cmd(core, 0xEB, 0x02, 0, 2) == b"\xfe\x26"              # no page 2
+    assert cmd(core, 0xEB, 0x02, 1, 0) == b"\xfe\x28"              # no segment 1
+    assert cmd(core, 0xE4, 0, 1, 0, 0) == b"\xfe\x23"              # COPY onto the reference page
+    # the ECU on the reference page: the controller runs 68.072 from the next step
+    assert cmd(core, 0xEB, 0x01, 0, 0) == b"\xff"
+    step(core, 1)
+    assert core.controller.k1 == 68.072
+    assert cmd(core, 0xEB, 0x01, 0, 1) == b"\xff"
+    step(core, 2)
+    assert core.controller.k1 == 40.0
+    # the working page saved as a calibration file loads as such
+    saved = calibration.dump(core.working_calibration())
+    assert tomllib.loads(saved)["bc"]["k1"] == 40.0
+    # ECUReset (UDS 0x11 0x01): back to the reference page
+    assert core.diag_request(b"\x11\x01", 0.0) == b"\x51\x01"
+    assert core.controller.k1 == 68.072
+    assert core.xcp.connected is False
+    connect_unlocked(core)
+    assert struct.unpack("<d", upload(core, k1, 8))[0] == 68.072
+    # COPY_CAL_PAGE reference -> working undoes a write
+    download(core, k1, struct.pack("<d", 30.0))
+    assert cmd(core, 0xE4, 0, 0, 0, 1) == b"\xff"
+    step(core, 3)
+    assert core.controller.k1 == 68.072
+
+
+def test_uds_gain_write_goes_to_the_working_page(core):
+    connect_unlocked(core)
+    core.set_gains("bc", {"k1": 33.0, "k2": 99.0})
+    assert struct.unpack("<2d", upload(core, address_of(core, "bc.k1"), 16)) == (33.0, 99.0)
+
+
+def test_build_checksum_is_crc32_of_the_page(core):
+    import zlib
+
+    connect_unlocked(core)
+    k1 = address_of(core, "bc.k1")
+    cmd(core, 0xF6, 0, 0, 0, u32(k1))
+    r = cmd(core, 0xF3, 0, 0, 0, u32(16))
+    expected = zlib.crc32(struct.pack("<2d", TOML["bc"]["k1"], TOML["bc"]["k2"]))
+    assert r == struct.pack("<BBHI", 0xFF, 0x09, 0, expected)
+    assert cmd(core, 0xF3, 0, 0, 0, u32(0x20000))[:2] == b"\xfe\x22"
+
+
+# -- DAQ -----------------------------------------------------------------------------------------
+def meas(core, name):
+    return next(m for m in core.xcp.daq.reader.measurements if m.name == name)
+
+
+def test_daq_allocation_limits_and_sequence(core):
+    connect_unlocked(core)
+    assert cmd(core, 0xD4, 0, u16(0), 1) == b"\xfe\x29"            # ALLOC_ODT before ALLOC_DAQ
+    assert cmd(core, 0xD6) == b"\xff"
+    assert cmd(core, 0xD5, 0, u16(5)) == b"\xfe\x30"               # MAX_DAQ is 4
+    assert cmd(core, 0xD5, 0, u16(1)) == b"\xff"
+    assert cmd(core, 0xD5, 0, u16(1)) == b"\xfe\x29"               # twice
+    assert cmd(core, 0xD4, 0, u16(0), 17) == b"\xfe\x30"           # 16 ODTs per list
+    assert cmd(core, 0xD4, 0, u16(3), 1) == b"\xfe\x22"            # no list 3
+    assert cmd(core, 0xD4, 0, u16(0), 2) == b"\xff"
+    assert cmd(core, 0xD3, 0, u16(0), 0, 8) == b"\xfe\x30"         # 7 entries per ODT
+    assert cmd(core, 0xD3, 0, u16(0), 0, 2) == b"\xff"
+    assert cmd(core, 0xD3, 0, u16(0), 1, 1) == b"\xff"
+    assert cmd(core, 0xE2, 0, u16(0), 0, 2) == b"\xfe\x22"         # entry 2 of 2
+    assert cmd(core, 0xE2, 0, u16(0), 0, 0) == b"\xff"
+    assert cmd(core, 0xE1, 0xFF, 8, 0, u32(0x20000)) == b"\xfe\x22"   # larger than an entry may be
+    assert cmd(core, 0xE1, 0xFF, 2, 0, u32(0x10000)) == b"\xfe\x24"   # not measurement memory
+    assert cmd(core, 0xE1, 0x03, 1, 0, u32(0x20000)) == b"\xfe\x22"   # bit entries: not supported
+    assert cmd(core, 0xE0, 0x02, u16(0), u16(0), 1, 0) == b"\xfe\x27"   # STIM
+    assert cmd(core, 0xE0, 0x10, u16(0), u16(9), 1, 0) == b"\xfe\x22"   # no event 9
+    assert cmd(core, 0xE0, 0x20, u16(0), u16(0), 1, 0) == b"\xfe\x2a"   # PID_OFF with 2 ODTs
+    assert cmd(core, 0xDE, 1, u16(0)) == b"\xfe\x2a"               # no event assigned yet
+    # two 7-byte entries in an ODT with PID and timestamp: more than the frame holds
+    assert cmd(core, 0xE1, 0xFF, 6, 0, u32(0x20000)) == b"\xff"
+    assert cmd(core, 0xE0, 0x10, u16(0), u16(0), 1, 0) == b"\xff"
+    assert cmd(core, 0xDE, 1, u16(0)) == b"\xfe\x2a"               # 6 + PID + 2 > 8
+
+
+def test_daq_dtos_with_pid_and_pid_off(core):
+    connect_unlocked(core)
+    t, s, c = meas(core, "target_deg"), meas(core, "state"), meas(core, "step_counter")
+    assert cmd(core, 0xDA) == struct.pack("<BBHHBB", 0xFF, 0x33, 4, 2, 0, 0)
+    assert cmd(core, 0xD9) == struct.pack("<BBBBBBH", 0xFF, 1, 7, 1, 0, 0x62, 1)
+    assert cmd(core, 0xD7, 0, u16(0))[1:7] == bytes((0x04, 0xFF, 11, 1, 6, 0))   # "control_1ms"
+    for command in ((0xD6,), (0xD5, 0, u16(2)), (0xD4, 0, u16(0), 1), (0xD4, 0, u16(1), 1),
+                    (0xD3, 0, u16(0), 0, 2), (0xD3, 0, u16(1), 0, 1),
+                    (0xE2, 0, u16(0), 0, 0), (0xE1, 0xFF, 2, 0, u32(t.address)), (0xE1, 0xFF, 1, 0, u32(s.address)),
+                    (0xE2, 0, u16(1), 0, 0), (0xE1, 0xFF, 2, 0, u32(c.address)),
+                    (0xE0, 0x10, u16(0), u16(0), 1, 0), (0xE0, 0x30, u16(1), u16(1), 1, 0)):
+        assert cmd(core, *command) == b"\xff", command
+    assert cmd(core, 0xDE, 2, u16(0)) == b"\xff\x00"               # select; FIRST_PID 0
+    assert cmd(core, 0xDE, 2, u16(1)) == b"\xff\x01"
+    assert cmd(core, 0xDD, 1) == b"\xff"
+    assert cmd(core, 0xFD)[1] & 0x40                               # DAQ_RUNNING
+    core.xcp_tx.clear()
+    for k in range(1, 11):
+        step(core, k)
+    frames = list(core.xcp_tx)
+    list0 = [d for i, d in frames if i is None]
+    list1 = [(i, d) for i, d in frames if i is not None]
+    assert len(list0) == 10 and len(list1) == 1                    # 1 ms event, 10 ms event
+    steps = core.steps
+    raw_target = round(math.degrees(core.target_angle) * 100)
+    # PID 0 | timestamp (ms, Intel) | target int16 0.01 deg | state
+    assert list0[-1] == bytes((0,)) + struct.pack("<H", steps) + struct.pack("<h", raw_target) + bytes((core.state,))
+    # PID_OFF on daq_id + 1: timestamp | the step counter, at the 10th step
+    assert list1 == [(0x603, struct.pack("<HH", 10, 10))]
+    assert [struct.unpack_from("<H", d, 1)[0] for d in list0] == list(range(steps - 9, steps + 1))
+    assert cmd(core, 0xDD, 0) == b"\xff"
+    core.xcp_tx.clear()
+    step(core, 11)
+    assert core.xcp_tx == []
+
+
+# -- bad input never crashes nor costs a control step --------------------------------------------
+COMMANDS = [0xFF, 0xFE, 0xFD, 0xFC, 0xFB, 0xFA, 0xF8, 0xF7, 0xF6, 0xF5, 0xF4, 0xF3, 0xF0, 0xED, 0xEB,
+            0xEA, 0xE9, 0xE4, 0xE2, 0xE1, 0xE0, 0xDF, 0xDE, 0xDD, 0xDC, 0xDA, 0xD9, 0xD7, 0xD6, 0xD5,
+            0xD4, 0xD3]
+packet = st.one_of(st.binary(max_size=8),
+                   st.builds(lambda c, rest: bytes((c,)) + rest, st.sampled_from(COMMANDS), st.binary(max_size=7)))
+
+
+@settings(derandomize=True, deadline=None, max_examples=200, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.lists(packet, max_size=40))
+def test_random_packets_never_crash_nor_miss_a_step(core, packets):
+    core = copy.deepcopy(core, {id(CODEC): CODEC})   # a fresh ECU per example (the fixture's secret)
+    core.uds.dids = dids.build(core)
+    connect_unlocked(core)
+    for k, data in enumerate(packets):
+        before = core.steps
+        out = core.xcp_request(data)
+        for r in out:
+            assert 1 <= len(r) <= 8 and r[0] in (0xFF, 0xFE)
+            if r[0] == 0xFE:
+                assert r[1] in (0x00, 0x10, 0x11, 0x20, 0x21, 0x22, 0x23, 0x24, 0x25, 0x26, 0x27, 0x28,
+                                0x29, 0x2A, 0x30, 0x31)
+                assert r[1] != 0x31, data.hex()           # no defect reached the generic catch
+        answers = step(core, k)
+        assert core.steps == before + 1
+        assert [a[0] for a in answers][-1] == dbc.MOTOR_CMD
+        for can_id, dto in core.xcp_tx:
+            assert len(dto) <= 8
+        core.xcp_tx.clear()
+        if not core.xcp.connected:
+            connect_unlocked(core)
+
+
+# -- the A2L, read by pya2l ---------------------------------------------------------------------
+def test_shipped_a2l_is_current():
+    from ecu.dids import software_version
+    from ecu.xcp import a2l
+
+    shipped = (ROOT / "ecu" / "etc.a2l").read_text()
+    assert shipped == a2l.write(calibration.load(), software_version(), 1_000_000), \
+        "ecu/etc.a2l is stale: regenerate it with `ecu --write-a2l ecu/etc.a2l`"
+
+
+_DECODE = {"UBYTE": "<B", "SBYTE": "<b", "UWORD": "<H", "SWORD": "<h", "ULONG": "<I", "FLOAT32_IEEE": "<f",
+           "FLOAT64_IEEE": "<d"}
+
+
+def test_a2l_parses_and_every_address_reads_back_what_the_ecu_uses(core):
+    from pya2l.parser import A2lParser
+
+    with A2lParser() as parser:
+        tree = parser.tree_from_a2l((ROOT / "ecu" / "etc.a2l").read_bytes())
+    module = tree.PROJECT.MODULE[0]
+    layouts = {r.Name.Value: r.FNC_VALUES.DataType.Value for r in module.RECORD_LAYOUT}
+    compu = {c.Name.Value: c for c in module.COMPU_METHOD}
+    connect_unlocked(core)
+    for k in range(30):
+        step(core, k, 1.0 + 0.01 * k)
+    # every characteristic: the calibration file's value, as the ECU runs it
+    names = set()
+    for c in module.CHARACTERISTIC:
+        name, address = c.Name.Value, c.Address.Value
+        section, _, key = name.partition(".")
+        section = next(s for s in TOML if s.replace("-", "_") == section)
+        expected = TOML[section][key]
+        dtype = layouts[c.Deposit.Value]
+        count = c.MATRIX_DIM.XDim.Value if c.Type == "VAL_BLK" or c.HasField("MATRIX_DIM") else 1
+        size = struct.calcsize(_DECODE[dtype])
+        values = [struct.unpack(_DECODE[dtype], upload(core, address + i * size, size))[0] for i in range(count)]
+        got = values if isinstance(expected, list) else values[0]
+        if isinstance(expected, bool):
+            got = bool(got)
+        assert got == expected, name
+        assert c.LowerLimit.Value <= min(values) and max(values) <= c.UpperLimit.Value, name
+        names.add((section, key))
+    numeric = {(s, k) for s in ("pid", "bc", "stbc", "fuzzy-pid-ff", "kf-stbc", "sbcklf", "klf", "kf", "safety")
+               for k, v in TOML[s].items() if not isinstance(v, str)}
+    assert names == numeric
+    # every measurement: the ECU's value now, through the A2L's conversion
+    truth = {"angle_deg": math.degrees(core.z), "target_deg": math.degrees(core.target_angle),
+             "estimate_deg": math.degrees(core.estimate), "k1": core.controller.k1, "k2": core.controller.k2,
+             "duty_pct": core.duty_pct, "state": core.state, "supply_V": core.supply_V,
+             "dtc_count": core.dtcs.active_count(), "filter_var_deg2": 0.0, "step_counter": core.steps}
+    seen = set()
+    for m in module.MEASUREMENT:
+        name = m.Name.Value
+        fmt = _DECODE[m.DataType.Value]
+        raw = struct.unpack(fmt, upload(core, m.ECU_ADDRESS.Address.Value, struct.calcsize(fmt)))[0]
+        cm = compu[m.Conversion.Value]
+        a, b = cm.COEFFS_LINEAR.A.Value, cm.COEFFS_LINEAR.B.Value
+        assert a * raw + b == pytest.approx(truth[name], abs=abs(a) / 2 + 1e-9), name
+        seen.add(name)
+    assert seen == set(truth)
+    assert {"angle_deg", "target_deg", "estimate_deg", "k1", "k2", "duty_pct", "state", "supply_V", "dtc_count",
+            "filter_var_deg2"} <= seen
