@@ -62,6 +62,28 @@ def _app(create, ids, group, pid_off, seed_n_key_function):
     })
 
 
+#: Receive buffer of the master's udp_multicast socket: 4 MiB hold about 0.5 s of this bus (the
+#: Linux default, 208 KiB, about 25 ms: a loaded host's scheduler stall longer than that loses
+#: DAQ frames at the master, not on the bus).
+RCVBUF_BYTES = 4 << 20
+
+
+def master_bus(group: str, port: int):
+    """The master's own python-can bus (hop_limit 0) with a large receive buffer, for pyxcp's
+    ``transport_layer_interface``."""
+    import socket
+
+    import can
+
+    bus = can.Bus(interface="udp_multicast", channel=group, port=port, hop_limit=0)
+    sock = socket.fromfd(bus.fileno(), socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
+    finally:
+        sock.close()                          # a duplicate: the bus keeps its socket
+    return bus
+
+
 def daq_list(names, event: int = 0, name: str = "daq"):
     """A pyxcp DAQ list of these measurements (by name, from ecu.xcp.signals) at ``event``."""
     from pyxcp.daq_stim import DaqList
@@ -133,7 +155,8 @@ def _run_once(args, with_daq: bool, out_dir: Path) -> dict:
 
             app = master_app(group, port, pid_off=True)      # before the DAQ processor: it reads it
             capture = capture_class()([daq_list(README_DAQ)])
-            with Master("can", config=app, policy=capture) as x:
+            bus_x = master_bus(group, port)
+            with Master("can", config=app, policy=capture, transport_layer_interface=bus_x) as x:
                 x.connect()
                 x.cond_unlock()
                 capture.setup()
@@ -141,6 +164,7 @@ def _run_once(args, with_daq: bool, out_dir: Path) -> dict:
                 plant.wait(timeout=args.duration + 60)
                 capture.stop()
                 x.disconnect()
+            bus_x.shutdown()
             result["samples"] = capture.samples
         _, plant_err = plant.communicate(timeout=args.duration + 60)
         if plant.returncode != 0:

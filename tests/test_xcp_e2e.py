@@ -1,0 +1,180 @@
+"""pyxcp, the real XCP master, against a running ``ecu`` process over udp_multicast (a fresh
+group, hop_limit 0) with a realtime plant: connect, GET_ID, a locked resource before UNLOCK,
+upload and download of a characteristic that changes the next step's k1 (seen in
+ETC_ECU_STATUS on the bus), a refused out-of-range value, and a DAQ list of 8 measurements at
+the 1 ms event for 10 s of control steps without a gap in its counter or its timestamps."""
+
+from __future__ import annotations
+
+import os
+import signal
+import struct
+import subprocess
+import sys
+import threading
+import time
+
+import can
+import pytest
+
+import dbc
+from dbc.bus import fresh_udp_group
+
+pytestmark = pytest.mark.slow
+
+pyxcp = pytest.importorskip("pyxcp")
+
+SECRET = "e2e secret"
+DAQ_STEPS = 10_000              # 10 s of 1 ms control steps
+WALL_LIMIT_S = 30.0
+
+
+class BusWatch:
+    """Every frame on the bus as this process hears it, in order (ID, data)."""
+
+    def __init__(self, group: str, port: int):
+        self.bus = can.Bus(interface="udp_multicast", channel=group, port=port, hop_limit=0)
+        self.frames: list[tuple[int, bytes]] = []
+        self._stop = False
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self):
+        while not self._stop:
+            msg = self.bus.recv(0.1)
+            if msg is not None:
+                self.frames.append((msg.arbitration_id, bytes(msg.data)))
+
+    def close(self):
+        self._stop = True
+        self.thread.join(2)
+        self.bus.shutdown()
+
+
+@pytest.fixture(scope="module")
+def session():
+    group, port = fresh_udp_group()
+    bus = ["-i", "udp_multicast", "-c", group, "--port", str(port)]
+    os.environ["ETC_XCP_SECRET"] = SECRET
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    ecu = subprocess.Popen([sys.executable, "-m", "ecu", *bus, "--controller", "bc", "--set", "xcp.rng_seed=3"],
+                           stderr=subprocess.PIPE, text=True, env=env)
+    banner = ecu.stderr.readline()
+    assert banner.startswith("ecu: controller"), banner
+    assert "XCP 0x600/0x601" in banner
+    plant = subprocess.Popen([sys.executable, "-m", "plant", *bus, "--scenario", "test1", "--mode", "realtime",
+                              "--duration", "28"], stderr=subprocess.PIPE, text=True, env=env)
+    from bench.xcp import master_app
+
+    app = master_app(group, port)
+    try:
+        yield app, (group, port)
+    finally:
+        for proc in (plant, ecu):
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        plant.communicate(timeout=20)
+        ecu.communicate(timeout=20)
+        from pyxcp.config import reset_application
+
+        reset_application()
+
+
+def test_pyxcp_calibrates_the_running_ecu(session):
+    from pyxcp.master import Master
+    from pyxcp.types import XcpResponseError
+
+    from ecu.xcp.memory import characteristics
+    from ecu import calibration
+
+    app, (group, port) = session
+    watch = BusWatch(group, port)          # only here: it takes CPU from pyxcp's receive thread
+    try:
+        _calibrate(app, watch)
+    finally:
+        watch.close()
+
+
+def _calibrate(app, watch):
+    from pyxcp.master import Master
+    from pyxcp.types import XcpResponseError
+
+    from ecu import calibration
+    from ecu.xcp.memory import characteristics
+
+    k1 = next(c for c in characteristics(calibration.load()) if c.name == "bc.k1").address
+    status_id = dbc.load().get_message_by_name(dbc.STATUS).frame_id
+    deadline = time.monotonic() + 15.0                          # the plant is running
+    while not any(fid == status_id for fid, _ in watch.frames[-50:]) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    with Master("can", config=app) as x:
+        x.connect()
+        x.getCommModeInfo()
+        assert x.slaveProperties.supportsCalpag and x.slaveProperties.supportsDaq
+        assert x.identifier(1) == "etc"                          # GET_ID: the A2L name
+        x.setMta(k1)
+        assert struct.unpack("<d", x.fetch(8))[0] == 68.072      # ecu/calibration.toml [bc] k1
+        assert x.getCurrentProtectionStatus()["calpag"] is True
+        x.setMta(k1)
+        with pytest.raises(XcpResponseError) as err:             # locked before UNLOCK
+            x.download(struct.pack("<d", 55.0)[:6])
+        assert str(err.value.get_error_code()) == "ERR_ACCESS_LOCKED"      # 0x25
+        x.cond_unlock()
+        assert x.getCurrentProtectionStatus()["calpag"] is False
+        mark = len(watch.frames)
+        x.push(k1, 0, struct.pack("<d", 55.0))
+        time.sleep(0.2)
+        frames = watch.frames[mark:]
+        # the response that completed the write, then the next step's status: k1 = 55 (0.5/bit)
+        last_res = max(i for i, (fid, data) in enumerate(frames) if fid == 0x601 and data[:1] == b"\xff")
+        after = [data for fid, data in frames[last_res:] if fid == status_id]
+        before = [data for fid, data in frames[:last_res] if fid == status_id]
+        db = dbc.load()
+        assert db.decode_message(status_id, after[0])["GainK1"] == 55.0
+        if before:
+            assert db.decode_message(status_id, before[-1])["GainK1"] == 68.0
+        x.setMta(k1)
+        assert struct.unpack("<d", x.fetch(8))[0] == 55.0
+        value = struct.pack("<d", 250.0)                        # outside (0, 200]
+        x.setMta(k1)
+        x.download(value[:6])                                    # staged: not complete yet
+        with pytest.raises(XcpResponseError) as err:             # the completing part is refused
+            x.download(value[6:])
+        assert str(err.value.get_error_code()) == "ERR_OUT_OF_RANGE"       # 0x22
+        x.setMta(k1)
+        assert struct.unpack("<d", x.fetch(8))[0] == 55.0
+        x.disconnect()
+
+
+def test_pyxcp_daq_list_at_the_1ms_event(session):
+    from pyxcp.master import Master
+
+    from bench.xcp import capture_class, daq_list, gaps, master_bus
+
+    app, group_port = session
+    names = ["angle_deg", "target_deg", "estimate_deg", "k1", "k2", "duty_pct", "state", "step_counter"]
+    capture = capture_class()([daq_list(names)])
+    bus = master_bus(*group_port)
+    with Master("can", config=app, policy=capture, transport_layer_interface=bus) as x:
+        x.connect()
+        x.cond_unlock()
+        capture.setup()
+        capture.start()
+        start = time.monotonic()
+        while time.monotonic() - start < WALL_LIMIT_S:
+            time.sleep(0.2)
+            s = capture.samples
+            if len(s) > 1 and s[-1][0] - s[0][0] >= DAQ_STEPS * 1_000_000:
+                break
+        capture.stop()
+        x.disconnect()
+    bus.shutdown()
+    samples = capture.samples
+    assert samples, "no DAQ sample"
+    span_ms = (samples[-1][0] - samples[0][0]) // 1_000_000
+    assert span_ms >= DAQ_STEPS, f"only {span_ms} control steps within {WALL_LIMIT_S} s"
+    assert gaps(samples, "step_counter") == (0, 0)
+    assert len(samples) == span_ms + 1
+    first = samples[0][1]
+    assert set(first) == set(names)
+    assert all(s[1]["k1"] == 550 for s in samples)               # 55 /s from the other test, 0.1/bit
