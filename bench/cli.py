@@ -58,7 +58,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     spec = runner.RunSpec(controller=args.controller, scenario=args.scenario, seed=args.seed,
                           noise=args.noise, noise_level_deg=args.noise_level, mode=args.mode,
                           duration_s=args.duration, plant_set=args.plant_set, ecu_set=args.ecu_set,
-                          faults=args.fault, bus_args=_bus_args(args))
+                          faults=args.fault, bus_args=_bus_args(args), log_format=args.log_format)
     print(f"{PROG}: running {spec.controller} on {spec.scenario} ({spec.mode}, seed {spec.seed}, "
           f"noise {spec.noise} {spec.noise_level_deg:g} deg RMS)", file=sys.stderr)
     result = runner.run(spec, args.out)
@@ -83,6 +83,43 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     print(format_score(s))
     if run.bad_frames:
         print("rejected frames: " + ", ".join(f"{k} {v}" for k, v in sorted(run.bad_frames.items())))
+    return 0
+
+
+LOG_FORMATS = ("blf", "asc", "log", "mf4")
+
+
+def add_log_format(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--log-format", default="blf", choices=LOG_FORMATS,
+                        help="format of the recorded bus logs (mf4: ASAM MDF4, needs the [mdf] extra; default blf)")
+
+
+def cmd_decode(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    try:
+        from asammdf import MDF
+    except ImportError:
+        raise UsageError("decode needs asammdf: pip install 'etc-emulator[mdf]'") from None
+    src = Path(args.log)
+    if not src.exists():
+        raise UsageError(f"log file not found: {src}")
+    if src.suffix.lower() != ".mf4":
+        raise UsageError(f"{src}: decode reads an .mf4 bus log (record one with --log FILE.mf4)")
+    db_path = Path(args.dbc) if args.dbc else dbc.DBC_PATH
+    dbc.load(db_path)                          # a one-line error for a bad DBC
+    out = Path(args.output) if args.output else src.with_name(src.stem + "-decoded.mf4")
+    try:
+        with MDF(str(src)) as mdf:
+            decoded = mdf.extract_bus_logging({"CAN": [(str(db_path), 0)]})
+            decoded.save(str(out), overwrite=True)
+            n = sum(len(g.channels) for g in decoded.groups)
+            decoded.close()
+    except OSError as exc:
+        raise UsageError(f"cannot decode {src}: {exc.strerror or exc}") from None
+    except Exception as exc:                   # asammdf raises plain exceptions for a bad file
+        raise UsageError(f"cannot decode {src}: {exc}") from None
+    print(f"{out}: {n} channels, physical signals of {db_path.name}")
     return 0
 
 
@@ -116,10 +153,18 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--fault", action="append", default=[], metavar="NAME[=VALUE][@START[:END]]",
                    help="inject a plant fault (repeatable), e.g. --fault tps2-drift=5@1.0 (see plant --help)")
     r.add_argument("--out", default="results", metavar="DIR")
+    add_log_format(r)
     add_bus_arguments(r)
     r.set_defaults(func=cmd_run)
 
-    a = sub.add_parser("analyze", help="score a recorded log (.blf, .asc, candump .log)")
+    d = sub.add_parser("decode", help="MDF4 bus log -> MDF4 of physical signals by the DBC (asammdf), "
+                                      "for the asammdf GUI")
+    d.add_argument("log", help="an .mf4 bus log (ecu/plant --log FILE.mf4)")
+    d.add_argument("-o", "--output", default=None, metavar="FILE", help="default: LOG-decoded.mf4")
+    d.add_argument("--dbc", default=None, metavar="FILE")
+    d.set_defaults(func=cmd_decode)
+
+    a = sub.add_parser("analyze", help="score a recorded log (.blf, .asc, candump .log, .mf4)")
     a.add_argument("log")
     a.add_argument("--start", type=float, default=None, metavar="S",
                    help="score from S seconds (default: from the first move of the target)")
@@ -138,7 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-COMMANDS = ("experiment", "run", "analyze", "busload", "perf", "tune", "periods", "sweep", "daq")
+COMMANDS = ("experiment", "run", "analyze", "busload", "perf", "tune", "periods", "sweep", "daq", "decode")
 
 
 def main(argv: list[str] | None = None) -> int:

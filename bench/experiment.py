@@ -114,7 +114,7 @@ def run_experiment(args) -> int:
     scenario_of = {t: (f"{t}-quick" if args.quick and t != "step" else t) for t in tests}
     specs = [(runner.RunSpec(controller=c, scenario=scenario_of[t], seed=args.seed, noise=args.noise,
                              noise_level_deg=args.noise_level, mode=args.mode, plant_set=list(args.plant_set),
-                             bus_args=bus_args), t)
+                             bus_args=bus_args, log_format=getattr(args, "log_format", "blf")), t)
              for t in tests for c in controllers]
     print(f"etc-bench: {len(specs)} runs ({', '.join(controllers)} x {', '.join(scenario_of[t] for t in tests)}), "
           f"{args.mode}, noise {args.noise} {args.noise_level:g} deg RMS, seed {args.seed}, {jobs} at a time, "
@@ -218,6 +218,8 @@ def add_arguments(p) -> None:
     p.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"))
     p.add_argument("--jobs", type=int, default=2, help="runs in parallel, each on its own bus (default 2)")
     p.add_argument("--out", default="results", metavar="DIR")
+    p.add_argument("--log-format", default="blf", choices=("blf", "asc", "log", "mf4"),
+                   help="format of the recorded bus logs (mf4: ASAM MDF4, needs the [mdf] extra; default blf)")
     p.add_argument("--json", default=None, metavar="FILE", help="results file (default OUT/results.json)")
     p.add_argument("--quick", action="store_true", help="shortened scenarios (a smoke test)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

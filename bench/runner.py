@@ -32,6 +32,7 @@ class RunSpec:
     ecu_set: list[str] = field(default_factory=list)
     faults: list[str] = field(default_factory=list)      # plant --fault NAME[=VALUE][@START[:END]]
     bus_args: list[str] | None = None      # None: a fresh udp_multicast group for this run
+    log_format: str = "blf"                # the plant's log: blf, asc, log or mf4 (ASAM MDF4)
 
     @property
     def label(self) -> str:
@@ -60,7 +61,7 @@ def run(spec: RunSpec, out_dir: str | Path, timeout_s: float = 600.0) -> RunResu
     """Run one scenario over the bus; returns where the log is. Raises RunError if a node fails."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    log = out_dir / f"{spec.label}.blf"
+    log = out_dir / f"{spec.label}.{spec.log_format}"
     if spec.bus_args is None:
         group, port = fresh_udp_group()
         bus_args = ["-i", "udp_multicast", "-c", group, "--port", str(port)]

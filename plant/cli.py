@@ -54,7 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--peer-timeout", type=float, default=5.0, metavar="S",
                    help="give up when the ECU has not answered for S seconds (default 5)")
     p.add_argument("--log", default=None, metavar="FILE",
-                   help="record every frame on the bus, own transmissions included (.blf, .asc, .log)")
+                   help="record every frame on the bus, own transmissions included (.blf, .asc, .log; .mf4 ASAM MDF4 with the [mdf] extra)")
     p.add_argument("--dbc", default=None, metavar="FILE", help="bus database (default: the packaged etc.dbc)")
     p.add_argument("--rt-priority", type=int, default=None, metavar="N",
                    help="run under the SCHED_FIFO real-time policy at priority N (1-99; needs root or "

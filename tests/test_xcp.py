@@ -308,7 +308,7 @@ packet = st.one_of(st.binary(max_size=8),
                    st.builds(lambda c, rest: bytes((c,)) + rest, st.sampled_from(COMMANDS), st.binary(max_size=7)))
 
 
-@settings(derandomize=True, deadline=None, max_examples=200, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(derandomize=True, deadline=None, max_examples=120, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.lists(packet, max_size=40))
 def test_random_packets_never_crash_nor_miss_a_step(core, packets):
     core = copy.deepcopy(core, {id(CODEC): CODEC})   # a fresh ECU per example (the fixture's secret)

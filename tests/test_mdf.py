@@ -1,0 +1,89 @@
+"""MDF4 logs: the nodes record ASAM MDF4 (python-can's writer on asammdf), asammdf reads the
+file back, ``etc-bench analyze`` scores it exactly as the .blf of the same run, and
+``etc-bench decode`` writes the physical signals by the DBC (asammdf's bus-logging extraction)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import dbc
+from dbc.bus import fresh_udp_group
+
+pytestmark = pytest.mark.slow
+asammdf = pytest.importorskip("asammdf")
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory):
+    out = tmp_path_factory.mktemp("mdf")
+    group, port = fresh_udp_group()
+    bus = ["-i", "udp_multicast", "-c", group, "--port", str(port)]
+    ecu = subprocess.Popen([sys.executable, "-m", "ecu", *bus, "--log", str(out / "run.blf")],
+                           stderr=subprocess.PIPE, text=True)
+    assert ecu.stderr.readline().startswith("ecu: controller")
+    plant = subprocess.run([sys.executable, "-m", "plant", *bus, "--scenario", "step", "--duration", "0.8",
+                            "--log", str(out / "run.mf4")], capture_output=True, text=True, timeout=120)
+    ecu.terminate()
+    ecu.communicate(timeout=20)
+    assert plant.returncode == 0, plant.stderr
+    return out / "run.mf4", out / "run.blf"
+
+
+def bench(capsys, *argv) -> tuple[int, str, str]:
+    """``etc-bench ARGV`` in this process (its CLI, without a second interpreter's start-up)."""
+    from bench.cli import main
+
+    capsys.readouterr()
+    code = main(list(argv))
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def analyze(capsys, path) -> list[str]:
+    code, out, err = bench(capsys, "analyze", str(path))
+    assert code == 0, err
+    return out.splitlines()
+
+
+def test_asammdf_reads_the_nodes_mf4(logs):
+    mf4, _ = logs
+    with asammdf.MDF(str(mf4)) as mdf:
+        ids = mdf.get("CAN_DataFrame.ID").samples.astype(int) & 0x7FF
+    db = dbc.load()
+    tps = db.get_message_by_name(dbc.TPS).frame_id
+    status = db.get_message_by_name(dbc.STATUS).frame_id
+    # 0.8 s of 1 ms ticks: 800 sensor frames, each answered by one status frame
+    assert np.count_nonzero(ids == tps) == 800
+    assert np.count_nonzero(ids == status) == 800
+
+
+def test_analyze_scores_mf4_as_the_blf_of_the_same_run(logs, capsys):
+    mf4, blf = logs
+    a, b = analyze(capsys, mf4), analyze(capsys, blf)
+    assert a[1:] == b[1:]                           # the same metrics, line for line
+    assert a[0].split(":", 1)[1] == b[0].split(":", 1)[1]   # the same steps and scoring start
+    assert "MAX" in a[1]
+
+
+def test_decode_writes_physical_signals(logs, tmp_path, capsys):
+    mf4, _ = logs
+    out = tmp_path / "decoded.mf4"
+    code, _, err = bench(capsys, "decode", str(mf4), "-o", str(out))
+    assert code == 0, err
+    with asammdf.MDF(str(out)) as mdf:
+        names = set(mdf.channels_db)
+        assert "TargetAngle_deg" in names and "TPS1_Voltage" in names
+        target = mdf.get("TargetAngle_deg").samples
+    assert len(target) == 800
+    assert 19.0 < float(target.max()) <= 50.5              # the step scenario: 20 -> 50 deg
+
+
+def test_bad_decode_input_is_a_one_line_error(tmp_path, capsys, logs):
+    code, _, err = bench(capsys, "decode", str(tmp_path / "none.mf4"))
+    assert code == 1 and err.count("\n") == 1 and "not found" in err
+    code, _, err = bench(capsys, "decode", str(logs[1]))
+    assert code == 1 and err.count("\n") == 1 and "reads an .mf4" in err
