@@ -125,6 +125,11 @@ def cmd_decode(args: argparse.Namespace) -> int:
 
 def cmd_busload(args: argparse.Namespace) -> int:
     rows, rate = schedule_load(dbc.load(args.dbc))
+    if args.daq is not None:
+        from bench.xcp import daq_frames
+
+        names = [n.strip() for n in args.daq.split(",") if n.strip()] if args.daq else None
+        rows += daq_frames(names, rate, pid_off=not args.daq_pid)
     print(format_schedule(rows, rate))
     return 0
 
@@ -172,6 +177,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("busload", help="bus load of the DBC's cyclic schedule (worst-case bit stuffing)")
     b.add_argument("--dbc", default=None, metavar="FILE")
+    b.add_argument("--daq", nargs="?", const="", default=None, metavar="NAMES",
+                   help="add an XCP DAQ list at the 1 ms event (comma-separated measurements of ecu/etc.a2l; "
+                        "without NAMES the README's list), as its DTOs go on the bus: 2-byte timestamp, "
+                        "PID_OFF unless --daq-pid")
+    b.add_argument("--daq-pid", action="store_true", help="DTOs with a PID (one byte each, ODTs as pyxcp packs them)")
     b.set_defaults(func=cmd_busload)
 
     from bench import perf, periods, sweep, tune, xcp

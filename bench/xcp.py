@@ -99,6 +99,38 @@ def daq_list(names, event: int = 0, name: str = "daq"):
                    priority=0, prescaler=1)
 
 
+def daq_frames(names, rate: int, pid_off: bool = True):
+    """Bus-load rows of a DAQ list at the 1 ms event: its DTOs as the ECU sends them (2-byte
+    timestamp in the first; with PID_OFF one frame on the list's own ID, else one PID byte
+    per ODT, ODTs filled in order up to 8 bytes)."""
+    from dbc.busload import extra_row
+    from ecu import calibration
+    from ecu.xcp import XcpIds
+    from ecu.xcp.daq import MAX_DTO, TIMESTAMP_SIZE
+    from ecu.xcp.signals import MEASUREMENTS
+
+    by_name = {m.name: m for m in MEASUREMENTS}
+    names = list(names or README_DAQ)
+    unknown = [n for n in names if n not in by_name]
+    if unknown:
+        raise UsageError(f"unknown measurement(s) {', '.join(unknown)} (choose from {', '.join(by_name)})")
+    ids = XcpIds.from_calibration(calibration.load().get("xcp", {}))
+    sizes = [by_name[n].size for n in names]
+    header = 0 if pid_off else 1
+    odts, used = [], header + TIMESTAMP_SIZE
+    for size in sizes:
+        if used + size > MAX_DTO:
+            odts.append(used)
+            used = header
+        used += size
+    odts.append(used)
+    if pid_off and len(odts) > 1:
+        raise UsageError(f"{', '.join(names)}: {sum(sizes)} bytes need {len(odts)} frames; PID_OFF carries one "
+                         f"(at most {MAX_DTO - TIMESTAMP_SIZE} bytes): use --daq-pid")
+    can_id = ids.daq if pid_off else ids.res
+    return [extra_row(f"XCP DAQ ODT{k}", can_id, dlc, 1.0, rate) for k, dlc in enumerate(odts)]
+
+
 def capture_class():
     from pyxcp.daq_stim import DaqOnlinePolicy
 

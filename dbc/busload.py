@@ -118,6 +118,13 @@ def schedule_load(db) -> tuple[list[LoadRow], int]:
     return rows, rate
 
 
+def extra_row(name: str, frame_id: int, dlc: int, cycle_ms: float, rate: int) -> LoadRow:
+    """A row for frames the DBC does not schedule (e.g. an XCP DAQ list's DTOs)."""
+    worst = worst_case_bits(dlc)
+    return LoadRow(name, frame_id, dlc, float(cycle_ms), 34 + 8 * dlc + _TAIL_BITS, worst,
+                   worst * (1000.0 / cycle_ms) / rate * 100.0)
+
+
 def format_schedule(rows: list[LoadRow], rate: int) -> str:
     lines = [f"bus load of the DBC schedule at {rate / 1000:g} kbit/s (worst-case bit stuffing)",
              f"{'message':<18} {'ID':>5} {'DLC':>3} {'cycle':>8} {'bits':>5} {'worst':>5} {'load':>7}"]

@@ -395,3 +395,29 @@ def test_a2l_parses_and_every_address_reads_back_what_the_ecu_uses(core):
     assert seen == set(truth)
     assert {"angle_deg", "target_deg", "estimate_deg", "k1", "k2", "duty_pct", "state", "supply_V", "dtc_count",
             "filter_var_deg2"} <= seen
+
+
+# -- the bus: the DAQ list's load, the event-driven frames -------------------------------------
+def test_busload_with_the_readme_daq_list(capsys):
+    from bench.cli import main
+    from dbc.busload import schedule_load
+
+    rows, rate = schedule_load(dbc.load())
+    base = sum(r.load_pct for r in rows)
+    assert main(["busload", "--daq"]) == 0
+    out = capsys.readouterr().out
+    # one 8-byte frame per ms (2-byte timestamp + 3 x int16, PID_OFF on 0x602):
+    # 34 + 64 + 13 + floor(97 / 4) = 135 bits per ms of 1 Mbit/s = 13.5 %
+    row = next(line for line in out.splitlines() if line.startswith("XCP DAQ ODT0"))
+    assert "0x602" in row and row.split()[-1] == "13.50%"
+    total = float(next(line for line in out.splitlines() if line.startswith("total")).split()[-1].rstrip("%"))
+    assert total == pytest.approx(base + 13.5, abs=0.01)
+    assert main(["busload", "--daq", "angle_deg,target_deg,estimate_deg,k1"]) == 1   # 8 bytes: no PID_OFF frame
+    assert "use --daq-pid" in capsys.readouterr().err
+
+
+def test_event_driven_frames_are_declared_event():
+    db = dbc.load()
+    sends = {m.name: m.send_type for m in db.messages}
+    assert sends[dbc.MOTOR_CMD] == sends[dbc.STATUS] == "Event"     # once per received ETC_TPS frame
+    assert {sends[n] for n in (dbc.TPS, dbc.PEDAL, dbc.SUPPLY, dbc.TRUTH)} == {"Cyclic"}
