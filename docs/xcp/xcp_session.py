@@ -1,0 +1,56 @@
+"""A pyxcp session with the running ECU: python xcp_session.py -c pyxcp_conf.py
+
+Connect, read the A2L name, unlock, upload a gain, download a new one, run a DAQ list at the
+1 ms event for 5 s and plot it (daq.png). Start the nodes first (README, "XCP")."""
+
+import struct
+import time
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+from pyxcp.cmdline import ArgumentParser
+from pyxcp.daq_stim import DaqList, DaqToCsv
+
+# addresses and types from ecu/etc.a2l (MEASUREMENT ... ECU_ADDRESS; CHARACTERISTIC bc.k1)
+BC_K1 = 0x10020                                    # FLOAT64, 1/s, limits 0.001 .. 200
+daq = DaqList(name="daq", event_num=0, stim=False, enable_timestamps=True, priority=0, prescaler=1,
+              measurements=[("target_deg", 0x20002, 0, "I16"),      # SWORD, 0.01 deg
+                            ("estimate_deg", 0x20004, 0, "I16"),
+                            ("duty_pct", 0x2000A, 0, "I16")])        # SWORD, 0.01 %
+recorder = DaqToCsv([daq])                         # writes daq.csv
+
+with ArgumentParser(description="ETC ECU session").run(policy=recorder) as x:
+    x.connect()
+    x.getCommModeInfo()
+    print("A2L:", x.identifier(1))                 # GET_ID 1: "etc" -> ecu/etc.a2l
+    x.cond_unlock()                                # GET_SEED / UNLOCK for CAL/PAG and DAQ
+    x.setMta(BC_K1)
+    print("bc.k1 =", struct.unpack("<d", x.fetch(8))[0])
+    x.setMta(BC_K1)
+    new = struct.pack("<d", 60.0)
+    x.download(new[:6])                            # two DOWNLOADs: 6 + 2 bytes of the FLOAT64;
+    x.download(new[6:])                            # the ECU runs 60.0 from its next control step
+    x.setMta(BC_K1)
+    print("bc.k1 =", struct.unpack("<d", x.fetch(8))[0])
+    recorder.setup()
+    recorder.start()
+    time.sleep(5.0)
+    recorder.stop()
+    x.disconnect()
+
+with open("daq.csv") as fh:
+    header, *lines = fh.read().splitlines()
+names = [h.strip() for h in header.split(",")[2:]]
+rows = [line.split(",") for line in lines]
+t = [(int(r[1]) - int(rows[0][1])) * 1e-9 for r in rows]          # DAQ timestamp (ns)
+fig, (angles, duty) = plt.subplots(2, 1, sharex=True)
+for k, name in enumerate(names):                   # raw x 0.01: deg, %
+    (duty if name == "duty_pct" else angles).plot(t, [int(r[2 + k]) * 0.01 for r in rows], label=name)
+angles.set_ylabel("deg")
+angles.legend()
+duty.set_ylabel("duty %")
+duty.set_xlabel("s (DAQ timestamp)")
+fig.savefig("daq.png")
+print(f"{len(rows)} samples at the 1 ms event -> daq.png")
