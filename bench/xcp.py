@@ -18,7 +18,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 from dbc.bus import UsageError, fresh_udp_group
@@ -229,7 +228,7 @@ def cmd_daq(args: argparse.Namespace) -> int:
     print(f"  control steps {on['steps']}, DAQ samples received {len(samples)}, lost {on['steps'] - len(samples)} "
           f"(the samples before the list started and after it stopped included), timestamp gaps {ts_gaps}")
     for with_daq in (False, True):
-        print(f"\nperiods without DAQ:" if not with_daq else "\nperiods with DAQ:")
+        print("\nperiods with DAQ:" if with_daq else "\nperiods without DAQ:")
         print(format_periods(analyze_periods(runs[with_daq]["log"])))
     return 0
 

@@ -100,8 +100,8 @@ def download(core, address, data):
 def test_connect_get_status_get_id_and_synch(core):
     assert cmd(core, 0xFD) is None                    # disconnected: silent
     # FF, resources CAL/PAG|DAQ, COMM_MODE_BASIC (Intel, byte, optional), MAX_CTO 8, MAX_DTO 8, v1, v1
-    assert cmd(core, 0xFF, 0x00) == bytes.fromhex("ff 05 80 08 0800 01 01".replace(" ", ""))
-    assert cmd(core, 0xFD) == bytes.fromhex("ff00050000 00".replace(" ", ""))[:6]   # both locked
+    assert cmd(core, 0xFF, 0x00) == bytes.fromhex("ff0580080800" "0101")
+    assert cmd(core, 0xFD) == bytes.fromhex("ff0005000000")     # both resources locked
     r = cmd(core, 0xFA, 0x01)
     assert r[0] == 0xFF and struct.unpack("<I", r[4:8])[0] == 3
     assert cmd(core, 0xF5, 3) == b"\xffetc"           # the A2L name, through the MTA
