@@ -83,6 +83,21 @@ def master_bus(group: str, port: int):
     return bus
 
 
+def retry(command, *args, attempts: int = 3, **kwargs):
+    """Run a pyxcp command, repeating it after a timeout (the standard's remedy for a lost
+    frame; udp_multicast drops frames when a process on an overloaded host does not read its
+    socket in time). Only for commands that are idempotent, or groups of commands that are as
+    a whole (SET_MTA + UPLOAD/DOWNLOAD, the DAQ setup that starts with FREE_DAQ)."""
+    from pyxcp.types import XcpTimeoutError
+
+    for attempt in range(attempts):
+        try:
+            return command(*args, **kwargs)
+        except XcpTimeoutError:
+            if attempt == attempts - 1:
+                raise
+
+
 def daq_list(names, event: int = 0, name: str = "daq"):
     """A pyxcp DAQ list of these measurements (by name, from ecu.xcp.signals) at ``event``."""
     from pyxcp.daq_stim import DaqList
@@ -169,7 +184,7 @@ def _run_once(args, with_daq: bool, out_dir: Path) -> dict:
     env.setdefault("ETC_XCP_SECRET", "etc-bench daq")
     os.environ["ETC_XCP_SECRET"] = env["ETC_XCP_SECRET"]
     prio = ["--rt-priority", str(args.rt_priority)] if args.rt_priority else []
-    log = out_dir / f"daq-{'on' if with_daq else 'off'}.blf"
+    log = out_dir / f"daq-{'on' if with_daq else 'off'}.{args.log_format}"
     ecu = subprocess.Popen([sys.executable, "-m", "ecu", *bus, "--controller", args.controller, *prio],
                            stderr=subprocess.PIPE, text=True, env=env)
     banner = ecu.stderr.readline()
@@ -188,13 +203,13 @@ def _run_once(args, with_daq: bool, out_dir: Path) -> dict:
             capture = capture_class()([daq_list(README_DAQ)])
             bus_x = master_bus(group, port)
             with Master("can", config=app, policy=capture, transport_layer_interface=bus_x) as x:
-                x.connect()
-                x.cond_unlock()
-                capture.setup()
-                capture.start()
+                retry(x.connect)
+                retry(x.cond_unlock)
+                retry(capture.setup)
+                retry(capture.start)
                 plant.wait(timeout=args.duration + 60)
-                capture.stop()
-                x.disconnect()
+                retry(capture.stop)
+                retry(x.disconnect)
             bus_x.shutdown()
             result["samples"] = capture.samples
         _, plant_err = plant.communicate(timeout=args.duration + 60)
@@ -240,4 +255,6 @@ def add_parser(sub) -> None:
     p.add_argument("--controller", default="sbcklf")
     p.add_argument("--rt-priority", type=int, default=None, metavar="N")
     p.add_argument("--out", default="results/daq", metavar="DIR")
+    p.add_argument("--log-format", default="blf", choices=("blf", "asc", "log", "mf4"),
+                   help="format of the two runs' bus logs (default blf)")
     p.set_defaults(func=cmd_daq)

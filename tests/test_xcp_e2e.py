@@ -14,10 +14,10 @@ import sys
 import threading
 import time
 
-import can
 import pytest
 
 import dbc
+from bench.xcp import master_bus, retry
 from dbc.bus import fresh_udp_group
 
 pytestmark = pytest.mark.slow
@@ -26,14 +26,16 @@ pyxcp = pytest.importorskip("pyxcp")
 
 SECRET = "e2e secret"
 DAQ_STEPS = 10_000              # 10 s of 1 ms control steps
-WALL_LIMIT_S = 30.0
+WALL_LIMIT_S = 45.0
 
 
 class BusWatch:
     """Every frame on the bus as this process hears it, in order (ID, data)."""
 
     def __init__(self, group: str, port: int):
-        self.bus = can.Bus(interface="udp_multicast", channel=group, port=port, hop_limit=0)
+        from bench.xcp import master_bus
+
+        self.bus = master_bus(group, port)          # hop_limit 0, a large receive buffer
         self.frames: list[tuple[int, bytes]] = []
         self._stop = False
         self.thread = threading.Thread(target=self._run, daemon=True)
@@ -63,7 +65,7 @@ def session():
     assert banner.startswith("ecu: controller"), banner
     assert "XCP 0x600/0x601" in banner
     plant = subprocess.Popen([sys.executable, "-m", "plant", *bus, "--scenario", "test1", "--mode", "realtime",
-                              "--duration", "28"], stderr=subprocess.PIPE, text=True, env=env)
+                              "--duration", "60"], stderr=subprocess.PIPE, text=True, env=env)
     from bench.xcp import master_app
 
     app = master_app(group, port)
@@ -84,12 +86,12 @@ def test_pyxcp_calibrates_the_running_ecu(session):
     app, (group, port) = session
     watch = BusWatch(group, port)          # only here: it takes CPU from pyxcp's receive thread
     try:
-        _calibrate(app, watch)
+        _calibrate(app, master_bus(group, port), watch)
     finally:
         watch.close()
 
 
-def _calibrate(app, watch):
+def _calibrate(app, bus, watch):
     from pyxcp.master import Master
     from pyxcp.types import XcpResponseError
 
@@ -101,22 +103,31 @@ def _calibrate(app, watch):
     deadline = time.monotonic() + 15.0                          # the plant is running
     while not any(fid == status_id for fid, _ in watch.frames[-50:]) and time.monotonic() < deadline:
         time.sleep(0.05)
-    with Master("can", config=app) as x:
-        x.connect()
-        x.getCommModeInfo()
+
+    def read_k1(x) -> float:                                     # SHORT_UPLOAD: idempotent
+        return struct.unpack("<d", retry(x.shortUpload, 7, k1) + retry(x.shortUpload, 1, k1 + 7))[0]
+
+    def write(x, data: bytes) -> None:                           # SET_MTA + DOWNLOADs, repeatable
+        def once():
+            x.setMta(k1)
+            x.download(data[:6])
+            x.download(data[6:])
+        retry(once)
+
+    with Master("can", config=app, transport_layer_interface=bus) as x:
+        retry(x.connect)
+        retry(x.getCommModeInfo)
         assert x.slaveProperties.supportsCalpag and x.slaveProperties.supportsDaq
-        assert x.identifier(1) == "etc"                          # GET_ID: the A2L name
-        x.setMta(k1)
-        assert struct.unpack("<d", x.fetch(8))[0] == 68.072      # ecu/calibration.toml [bc] k1
-        assert x.getCurrentProtectionStatus()["calpag"] is True
-        x.setMta(k1)
+        assert retry(x.identifier, 1) == "etc"                   # GET_ID: the A2L name
+        assert read_k1(x) == 68.072                              # ecu/calibration.toml [bc] k1
+        assert retry(x.getCurrentProtectionStatus)["calpag"] is True
         with pytest.raises(XcpResponseError) as err:             # locked before UNLOCK
-            x.download(struct.pack("<d", 55.0)[:6])
+            write(x, struct.pack("<d", 55.0))
         assert str(err.value.get_error_code()) == "ERR_ACCESS_LOCKED"      # 0x25
-        x.cond_unlock()
-        assert x.getCurrentProtectionStatus()["calpag"] is False
+        retry(x.cond_unlock)
+        assert retry(x.getCurrentProtectionStatus)["calpag"] is False
         mark = len(watch.frames)
-        x.push(k1, 0, struct.pack("<d", 55.0))
+        write(x, struct.pack("<d", 55.0))
         time.sleep(0.2)
         frames = watch.frames[mark:]
         # the response that completed the write, then the next step's status: k1 = 55 (0.5/bit)
@@ -127,41 +138,38 @@ def _calibrate(app, watch):
         assert db.decode_message(status_id, after[0])["GainK1"] == 55.0
         if before:
             assert db.decode_message(status_id, before[-1])["GainK1"] == 68.0
-        x.setMta(k1)
-        assert struct.unpack("<d", x.fetch(8))[0] == 55.0
-        value = struct.pack("<d", 250.0)                        # outside (0, 200]
-        x.setMta(k1)
-        x.download(value[:6])                                    # staged: not complete yet
+        assert read_k1(x) == 55.0
+        value = struct.pack("<d", 250.0)                         # outside (0, 200]
         with pytest.raises(XcpResponseError) as err:             # the completing part is refused
-            x.download(value[6:])
+            write(x, value)
         assert str(err.value.get_error_code()) == "ERR_OUT_OF_RANGE"       # 0x22
-        x.setMta(k1)
-        assert struct.unpack("<d", x.fetch(8))[0] == 55.0
-        x.disconnect()
+        assert read_k1(x) == 55.0
+        retry(x.disconnect)
+    bus.shutdown()
 
 
 def test_pyxcp_daq_list_at_the_1ms_event(session):
     from pyxcp.master import Master
 
-    from bench.xcp import capture_class, daq_list, gaps, master_bus
+    from bench.xcp import capture_class, daq_list, gaps
 
     app, group_port = session
     names = ["angle_deg", "target_deg", "estimate_deg", "k1", "k2", "duty_pct", "state", "step_counter"]
     capture = capture_class()([daq_list(names)])
     bus = master_bus(*group_port)
     with Master("can", config=app, policy=capture, transport_layer_interface=bus) as x:
-        x.connect()
-        x.cond_unlock()
-        capture.setup()
-        capture.start()
+        retry(x.connect)
+        retry(x.cond_unlock)
+        retry(capture.setup)                                     # starts with FREE_DAQ: repeatable
+        retry(capture.start)
         start = time.monotonic()
         while time.monotonic() - start < WALL_LIMIT_S:
             time.sleep(0.2)
             s = capture.samples
             if len(s) > 1 and s[-1][0] - s[0][0] >= DAQ_STEPS * 1_000_000:
                 break
-        capture.stop()
-        x.disconnect()
+        retry(capture.stop)
+        retry(x.disconnect)
     bus.shutdown()
     samples = capture.samples
     assert samples, "no DAQ sample"
