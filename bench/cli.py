@@ -193,7 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-COMMANDS = ("experiment", "run", "analyze", "busload", "perf", "tune", "periods", "sweep", "daq", "decode")
+COMMANDS = ("experiment", "run", "analyze", "busload", "perf", "tune", "periods", "sweep", "daq", "decode", "cal-latency")
 
 
 def main(argv: list[str] | None = None) -> int:
