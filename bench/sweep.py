@@ -303,6 +303,8 @@ def add_parser(sub) -> None:
     p.add_argument("--out", default="results/sweep", metavar="DIR")
     p.add_argument("--over-bus", type=int, default=0, metavar="K",
                    help="also run the first K samples over the bus and compare the scores")
+    p.add_argument("--log-format", default="blf", choices=("blf", "asc", "log", "mf4"),
+                   help="format of the --over-bus runs' logs (mf4: ASAM MDF4, the [mdf] extra; default blf)")
     p.add_argument("--bench", action="store_true", help="measure runs per second on 1 and 2 workers, then stop")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_cmd)
@@ -370,7 +372,7 @@ def _cmd(args) -> int:
         from bench import sweep_checks
 
         ok = sweep_checks.over_bus(records, args.seed, space, args.over_bus, controllers, tests, args.duration,
-                                   ecu_set, out, jobs=min(2, args.jobs))
+                                   ecu_set, out, jobs=min(2, args.jobs), log_format=args.log_format)
         if not ok:
             print("etc-bench sweep: error: the bus runs do not score as the in-process runs", file=sys.stderr)
             return 1

@@ -36,7 +36,7 @@ BUS_TOLERANCE_DEG = 1e-9
 
 
 def over_bus(records: list[dict], seed: int, space: VariantSpace, k: int, controllers, tests,
-             duration_s: float | None, ecu_set: dict, out: Path, jobs: int = 2) -> bool:
+             duration_s: float | None, ecu_set: dict, out: Path, jobs: int = 2, log_format: str = "blf") -> bool:
     from bench import runner
     from bench.logs import read_log
     from bench.metrics import score
@@ -49,7 +49,7 @@ def over_bus(records: list[dict], seed: int, space: VariantSpace, k: int, contro
                 specs.append((i, test, runner.RunSpec(
                     controller=c, scenario=test, seed=v.seed, noise=v.noise, noise_level_deg=v.noise_level_deg,
                     duration_s=duration_s, plant_set=v.plant_set(),
-                    ecu_set=[f"{a}={b}" for a, b in sorted(ecu_set.items())])))
+                    ecu_set=[f"{a}={b}" for a, b in sorted(ecu_set.items())], log_format=log_format)))
     index = {(r["sample"], r["test"], r["controller"]): r for r in records}
     logs = out / "bus-logs"
     print(f"\nover the bus: {len(specs)} runs (samples 0..{k - 1}), {jobs} at a time, logs in {logs}/",

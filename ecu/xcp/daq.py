@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import struct
 from dataclasses import dataclass, field
+from math import isfinite
 from typing import Any, Callable
 
 from ecu.xcp import protocol as P
@@ -109,8 +110,20 @@ class MeasurementReader:
         parts = [p for a, n in ranges for p in self._parts(a, n)]
 
         def reader(m: Measurement) -> Callable[[], float | int]:
-            read, raw = m.read, m.raw
-            return lambda: raw(read(core))
+            """m.raw(m.read(core)), with everything but the value resolved now."""
+            read = m.read
+            if m.type == "FLOAT32_IEEE":
+                return lambda: (v if isfinite(v := read(core)) else 0.0)
+            lo, hi = m.raw_limits
+            factor, offset = m.factor, m.offset
+
+            def get() -> int:
+                v = read(core)
+                if not isfinite(v):
+                    return 0
+                r = round((v - offset) / factor)
+                return lo if r < lo else hi if r > hi else r
+            return get
 
         if all(kind != "cut" for kind, *_ in parts):
             fmt = "<" + "".join(f"{stop}x" if kind == "pad" else m.code for kind, m, _, stop in parts)
