@@ -16,11 +16,16 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from bench.paper import protocol
 from dbc.bus import UsageError, fresh_udp_group
 
 
 @dataclass
 class RunSpec:
+    """One run. ``plant`` names the throttle body (plant.units: ``bench``, the default, the
+    frozen production unit; ``nominal``, the ECU's own model; or a plant FILE.toml);
+    ``plant_set`` overrides parameters on top of it."""
+
     controller: str = "sbcklf"
     scenario: str = "step"
     seed: int = 0
@@ -28,6 +33,7 @@ class RunSpec:
     noise_level_deg: float = 1.0
     mode: str = "lockstep"
     duration_s: float | None = None
+    plant: str = "bench"
     plant_set: list[str] = field(default_factory=list)
     ecu_set: list[str] = field(default_factory=list)
     faults: list[str] = field(default_factory=list)      # plant --fault NAME[=VALUE][@START[:END]]
@@ -36,7 +42,8 @@ class RunSpec:
 
     @property
     def label(self) -> str:
-        return f"{self.controller}-{Path(self.scenario).stem}-seed{self.seed}"
+        plant = "" if self.plant == "bench" else f"-{Path(self.plant).stem}"
+        return f"{self.controller}-{Path(self.scenario).stem}-seed{self.seed}{plant}"
 
 
 @dataclass
@@ -69,11 +76,13 @@ def run(spec: RunSpec, out_dir: str | Path, timeout_s: float = 600.0) -> RunResu
         bus_args = list(spec.bus_args)
     py = [sys.executable, "-m"]
     ecu_cmd = py + ["ecu", *bus_args, "--controller", spec.controller, "--peer-timeout", "30"]
-    for item in spec.ecu_set:
+    for key, value in protocol(spec.controller, spec.scenario).items():   # the paper's Remark 5
+        ecu_cmd += ["--set", f"{key}={value}"]
+    for item in spec.ecu_set:                      # after the protocol: the user's own win
         ecu_cmd += ["--set", item]
     plant_cmd = py + ["plant", *bus_args, "--scenario", spec.scenario, "--mode", spec.mode,
                       "--seed", str(spec.seed), "--noise", spec.noise,
-                      "--noise-level", str(spec.noise_level_deg), "--log", str(log)]
+                      "--noise-level", str(spec.noise_level_deg), "--plant", spec.plant, "--log", str(log)]
     if spec.duration_s is not None:
         plant_cmd += ["--duration", str(spec.duration_s)]
     for item in spec.plant_set:

@@ -149,7 +149,7 @@ class EcuCore:
         self.xcp_ids = XcpIds.from_calibration(cal.get("xcp", {}))
         self._ignored |= {self.xcp_ids.cmd, self.xcp_ids.res} | set(range(self.xcp_ids.daq, self.xcp_ids.daq + MAX_DAQ))
         self._tps_cycle_s = codec.spec(dbc.TPS).cycle_time_s or self.dt
-        self._pedal_cycle_s = codec.spec(dbc.PEDAL).cycle_time_s or 0.01
+        self._pedal_cycle_s = codec.spec(dbc.PEDAL).cycle_time_s or 0.002
         self._supply_cycle_s = codec.spec(dbc.SUPPLY).cycle_time_s or 0.01
         self._tps_timeout_s = self.safety_cfg.tps_timeout_cycles * self._tps_cycle_s
         self._tps_backstop_s = self.safety_cfg.tps_backstop_s
@@ -177,7 +177,7 @@ class EcuCore:
         """What starts afresh at power-up and at every ECUReset (the fault memory does not)."""
         sensing = section(self.cal, "sensing")
         self.tps = TpsDecoder(sensing)
-        self.target = PedalTarget(sensing, self.dt)
+        self.target = PedalTarget(sensing, self.dt, self._pedal_cycle_s)
         self.monitor = SafetyMonitor(self.safety_cfg, self.dtcs, self.tps, self._model, self.dt,
                                      self.nominal_supply_V, self._pedal_cycle_s, self._supply_cycle_s)
         self.z = math.nan

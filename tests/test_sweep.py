@@ -25,10 +25,12 @@ import pytest
 from bench import fastpath, sweep, sweep_report
 from bench.inprocess import simulate
 from bench.metrics import score
+from bench.paper import with_protocol
 from bench.variants import VariantSpace, draw
 from plant import scenarios
 
-CONTROLLERS = ("pid", "fuzzy-pid-ff", "bc", "stbc", "kf-stbc", "sbcklf")
+CONTROLLERS = ("pid", "fuzzy-pid-ff", "bc", "stbc", "kf-stbc", "sbcklf", "sbcklf-ma")
+KLF_CONTROLLERS = ("sbcklf", "sbcklf-ma")
 SCORE_TOL_KLF = 5e-3      # deg; see the module docstring (expected: 0)
 
 
@@ -36,14 +38,16 @@ def _short(name: str, seconds: float):
     return dataclasses.replace(scenarios.get(name), duration_s=seconds)
 
 
-def _compare(controller, scenario, seed, noise, level, plant_set, ecu_set=None):
+def _compare(controller, scenario, seed, noise, level, plant_set, ecu_set=None, plant="nominal"):
+    """The same run on the node code and the fast path; ``plant_set`` on top of ``plant`` (a
+    sweep variant's overrides are relative to the nominal model)."""
     a, _ = simulate(controller, scenario, seed=seed, noise=noise, noise_rms_deg=level,
-                    plant_set=plant_set, ecu_set=ecu_set)
+                    plant_set=plant_set, ecu_set=ecu_set, plant=plant)
     b, _ = fastpath.simulate_fast(controller, scenario, seed=seed, noise=noise, noise_rms_deg=level,
-                                  plant_set=plant_set, ecu_set=ecu_set)
+                                  plant_set=plant_set, ecu_set=ecu_set, plant=plant)
     sa, sb = score(a), score(b)
     np.testing.assert_array_equal(a.target_deg, b.target_deg)
-    if controller != "sbcklf":
+    if controller not in KLF_CONTROLLERS:
         np.testing.assert_array_equal(a.true_deg, b.true_deg)
         np.testing.assert_array_equal(a.duty_pct, b.duty_pct)
         tol = 0.0
@@ -72,6 +76,21 @@ def test_fast_path_equals_node_code_on_sweep_samples(sample, test):
         _compare(c, _short(test, 1.6), v.seed, v.noise, v.noise_level_deg, v.plant)
 
 
+def test_fast_path_equals_node_code_on_the_bench_unit():
+    # the default plant: the frozen unit, with its TPS end-of-line errors and coloured noise
+    # (a run past the first 4096-sample noise block, so the coloured path's continuation too)
+    from plant import units
+
+    bench = units.load("bench").params
+    assert bench.tps1_gain != 1.0 and bench.tps_gm_rms_deg > 0.0
+    for c in CONTROLLERS:
+        _compare(c, _short("test1", 4.5), 0, "bimodal", 1.0, {}, plant="bench")
+    # a unit at the spread's corners: the largest gains, offsets and coloured level
+    corner = {"tps1_gain": 1.013, "tps2_gain": 1.007, "tps1_offset_deg": 0.65,
+              "tps2_offset_deg": 0.35, "tps_gm_rms_deg": 0.3, "tps_gm_tau_s": 0.02}
+    _compare("stbc", _short("test2", 1.5), 5, "impulsive", 1.5, corner)
+
+
 def test_fast_path_equals_node_code_in_the_safety_branches():
     # a plant too weak to follow: P2101 latches limp-home (motor off) for the backstepping laws
     # (bc with soft gains, so the branch is taken whatever the shipped calibration)
@@ -90,11 +109,10 @@ def test_fast_path_equals_node_code_in_the_safety_branches():
     # the KLF with one random-walk stage (accel_psd 100) as well as several (the calibration's)
     _compare("sbcklf", _short("test2", 1.5), 3, "bimodal", 1.0, {"backlash_deg": 0.5},
              {"klf.accel_psd": "100"})
-    # the model-aided KLF (the acceleration of Eq. 9 in its motion model) and the model-free one
-    # with its own settings (12 cells of 0.75 deg, q 3373: the model-free tuning)
-    model_free = {"klf.model_input": "false", "klf.accel_psd": "3373", "klf.N": "12", "klf.cell_width_deg": "0.75"}
-    for ecu_set in ({"klf.model_input": "true"}, model_free):
-        _compare("sbcklf", _short("test1", 1.5), 4, "laplace", 0.8, {"Fs": 0.3}, ecu_set)
+    # the model-free KLF of sbcklf (12 cells of 0.75 deg) and the model-aided one of sbcklf-ma
+    # (the acceleration of Eq. 9 in its motion model, 16 cells of 0.1 deg)
+    for c in KLF_CONTROLLERS:
+        _compare(c, _short("test1", 1.5), 4, "laplace", 0.8, {"Fs": 0.3})
 
 
 def test_quick_score_is_bench_metrics_score():
@@ -106,9 +124,10 @@ def test_quick_score_is_bench_metrics_score():
         inp = fastpath.prepare(sc, v.params(), v.seed, v.noise, v.noise_level_deg, calibration.load(),
                                builtin=True)
         for c in ("pid", "sbcklf"):
-            run = fastpath.run_controller(fastpath.compiled_controller(c), inp)
+            run = fastpath.run_controller(fastpath.compiled_controller(c, with_protocol(c, test, None)), inp)
             q = fastpath.quick_score(inp.t, run.true_deg, inp.target_deg, inp.steady)
-            s = score(fastpath.simulate_fast(c, sc, v.seed, v.noise, v.noise_level_deg, v.plant)[0])
+            s = score(fastpath.simulate_fast(c, sc, v.seed, v.noise, v.noise_level_deg, v.plant,
+                                             plant="nominal")[0])
             assert q == pytest.approx((s.rms_deg, s.max_deg, s.sseb_deg, s.teb_deg), abs=0, rel=0,
                                       nan_ok=True)
 
@@ -117,11 +136,11 @@ def test_unimplemented_safety_branch_falls_back_to_the_scalar_path(tmp_path):
     # below supply_min_control_V the ECU never drives the motor: flagged, rerun on the scalar path
     space = VariantSpace(supply_V=(4.0, 5.0), noise_models=("gaussian",))
     with pytest.raises(fastpath.UnsupportedRun):
-        fastpath.simulate_fast("pid", _short("step", 0.6), plant_set={"supply_V": 4.5})
+        fastpath.simulate_fast("pid", _short("step", 0.6), plant_set={"supply_V": 4.5}, plant="nominal")
     rec = sweep.run_task(sweep.SweepTask(3, (0,), ("pid",), ("step",), space, 0.6))[0]
     assert rec["path"] == "scalar"
     v = draw(3, 0, space)
-    s = score(simulate("pid", _short("step", 0.6), v.seed, v.noise, v.noise_level_deg, v.plant)[0])
+    s = score(simulate("pid", _short("step", 0.6), v.seed, v.noise, v.noise_level_deg, v.plant, plant="nominal")[0])
     assert (rec["rms_deg"], rec["max_deg"]) == (s.rms_deg, s.max_deg)
 
 
@@ -210,7 +229,8 @@ def test_cli_writes_records_table_plots_and_a_worst_command_that_reproduces(tmp_
         rec = max((r for r in records if r["controller"] == w["controller"]), key=lambda r: r["J_deg"])
         assert args["seed"] == rec["seed"] and args["noise_rms_deg"] == rec["noise_level_deg"]
         log, _ = simulate(args["controller"], _short(args["scenario"], args["duration_s"]), seed=args["seed"],
-                          noise=args["noise"], noise_rms_deg=args["noise_rms_deg"], plant_set=args["plant_set"])
+                          noise=args["noise"], noise_rms_deg=args["noise_rms_deg"], plant_set=args["plant_set"],
+                          plant=args["plant"])
         s = score(log)
         assert abs(s.rms_deg - w["rms_deg"]) <= SCORE_TOL_KLF and abs(s.max_deg - w["max_deg"]) <= SCORE_TOL_KLF
 

@@ -31,6 +31,7 @@ SECRET = b"unit-test secret"
 ROOT = Path(__file__).resolve().parents[1]
 
 CAL_BASE = 0x10000
+K1_REF = TOML["bc"]["k1"]            # the packaged calibration's bc.k1
 
 
 def new_core(controller="bc", monkeypatch=None, **over):
@@ -145,16 +146,16 @@ def test_malformed_and_unknown_commands(core):
 def test_upload_download_limits_and_the_next_step(core):
     connect_unlocked(core)
     k1 = address_of(core, "bc.k1")
-    assert struct.unpack("<d", upload(core, k1, 8))[0] == TOML["bc"]["k1"] == 68.072
+    assert struct.unpack("<d", upload(core, k1, 8))[0] == K1_REF
     status, _ = step(core, 0)
-    assert status[1]["GainK1"] == 68.072
+    assert status[1]["GainK1"] == K1_REF
     # a partial write does nothing yet; the completing one applies at the next step
     assert cmd(core, 0xF6, 0, 0, 0, u32(k1)) == b"\xff"
     value = struct.pack("<d", 55.0)
     assert cmd(core, 0xF0, 6, value[:6]) == b"\xff"
-    assert core.controller.k1 == 68.072 and not core._pending
+    assert core.controller.k1 == K1_REF and not core._pending
     assert cmd(core, 0xF0, 2, value[6:]) == b"\xff"
-    assert core.controller.k1 == 68.072                            # not before the next step
+    assert core.controller.k1 == K1_REF                            # not before the next step
     status, _ = step(core, 1)
     assert status[1]["GainK1"] == 55.0 and core.controller.k1 == 55.0
     # out of the limits (0, 200]: refused with ERR_OUT_OF_RANGE, nothing changes
@@ -185,15 +186,15 @@ def test_pages_copy_and_ecu_reset(core):
     step(core, 0)
     assert cmd(core, 0xEA, 0x01, 0) == b"\xff\x00\x00\x01"         # ECU on the working page
     assert cmd(core, 0xEB, 0x02, 0, 0) == b"\xff"                  # XCP reads the reference page
-    assert struct.unpack("<d", upload(core, k1, 8))[0] == 68.072
+    assert struct.unpack("<d", upload(core, k1, 8))[0] == K1_REF
     assert download(core, k1, struct.pack("<d", 41.0)) == b"\xfe\x23"   # write protected
     assert cmd(core, 0xEB, 0x02, 0, 2) == b"\xfe\x26"              # no page 2
     assert cmd(core, 0xEB, 0x02, 1, 0) == b"\xfe\x28"              # no segment 1
     assert cmd(core, 0xE4, 0, 1, 0, 0) == b"\xfe\x23"              # COPY onto the reference page
-    # the ECU on the reference page: the controller runs 68.072 from the next step
+    # the ECU on the reference page: the controller runs the file's k1 from the next step
     assert cmd(core, 0xEB, 0x01, 0, 0) == b"\xff"
     step(core, 1)
-    assert core.controller.k1 == 68.072
+    assert core.controller.k1 == K1_REF
     assert cmd(core, 0xEB, 0x01, 0, 1) == b"\xff"
     step(core, 2)
     assert core.controller.k1 == 40.0
@@ -202,15 +203,15 @@ def test_pages_copy_and_ecu_reset(core):
     assert tomllib.loads(saved)["bc"]["k1"] == 40.0
     # ECUReset (UDS 0x11 0x01): back to the reference page
     assert core.diag_request(b"\x11\x01", 0.0) == b"\x51\x01"
-    assert core.controller.k1 == 68.072
+    assert core.controller.k1 == K1_REF
     assert core.xcp.connected is False
     connect_unlocked(core)
-    assert struct.unpack("<d", upload(core, k1, 8))[0] == 68.072
+    assert struct.unpack("<d", upload(core, k1, 8))[0] == K1_REF
     # COPY_CAL_PAGE reference -> working undoes a write
     download(core, k1, struct.pack("<d", 30.0))
     assert cmd(core, 0xE4, 0, 0, 0, 1) == b"\xff"
     step(core, 3)
-    assert core.controller.k1 == 68.072
+    assert core.controller.k1 == K1_REF
 
 
 def test_uds_gain_write_goes_to_the_working_page(core):
@@ -375,7 +376,8 @@ def test_a2l_parses_and_every_address_reads_back_what_the_ecu_uses(core):
         assert got == expected, name
         assert c.LowerLimit.Value <= min(values) and max(values) <= c.UpperLimit.Value, name
         names.add((section, key))
-    numeric = {(s, k) for s in ("pid", "bc", "stbc", "fuzzy-pid-ff", "kf-stbc", "sbcklf", "klf", "kf", "safety")
+    numeric = {(s, k) for s in ("pid", "bc", "stbc", "fuzzy-pid-ff", "kf-stbc", "sbcklf", "sbcklf-ma", "klf",
+                                  "klf-ma", "kf", "safety")
                for k, v in TOML[s].items() if not isinstance(v, str)}
     assert names == numeric
     # every measurement: the ECU's value now, through the A2L's conversion

@@ -13,18 +13,21 @@ import subprocess
 import sys
 import threading
 import time
+import tomllib
 
 import pytest
 
 import dbc
 from bench.xcp import master_bus, retry
 from dbc.bus import fresh_udp_group
+from ecu import calibration
 
 pytestmark = pytest.mark.slow
 
 pyxcp = pytest.importorskip("pyxcp")
 
 SECRET = "e2e secret"
+K1_REF = tomllib.loads(calibration.DEFAULT_PATH.read_text())["bc"]["k1"]
 DAQ_STEPS = 10_000              # 10 s of 1 ms control steps
 WALL_LIMIT_S = 45.0
 
@@ -119,7 +122,7 @@ def _calibrate(app, bus, watch):
         retry(x.getCommModeInfo)
         assert x.slaveProperties.supportsCalpag and x.slaveProperties.supportsDaq
         assert retry(x.identifier, 1) == "etc"                   # GET_ID: the A2L name
-        assert read_k1(x) == 68.072                              # ecu/calibration.toml [bc] k1
+        assert read_k1(x) == K1_REF                              # ecu/calibration.toml [bc] k1
         assert retry(x.getCurrentProtectionStatus)["calpag"] is True
         with pytest.raises(XcpResponseError) as err:             # locked before UNLOCK
             write(x, struct.pack("<d", 55.0))
@@ -137,7 +140,7 @@ def _calibrate(app, bus, watch):
         db = dbc.load()
         assert db.decode_message(status_id, after[0])["GainK1"] == 55.0
         if before:
-            assert db.decode_message(status_id, before[-1])["GainK1"] == 68.0
+            assert db.decode_message(status_id, before[-1])["GainK1"] == round(K1_REF / 0.5) * 0.5
         assert read_k1(x) == 55.0
         value = struct.pack("<d", 250.0)                         # outside (0, 200]
         with pytest.raises(XcpResponseError) as err:             # the completing part is refused

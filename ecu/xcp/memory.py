@@ -28,7 +28,8 @@ from typing import Any, Callable
 from ecu.calibration import Calibration
 
 #: Calibration sections whose numeric keys are characteristics.
-SECTIONS = ("pid", "bc", "stbc", "fuzzy-pid-ff", "kf-stbc", "sbcklf", "klf", "kf", "safety")
+SECTIONS = ("pid", "bc", "stbc", "fuzzy-pid-ff", "kf-stbc", "sbcklf", "sbcklf-ma", "klf", "klf-ma", "kf",
+            "safety")
 
 #: Base address of the calibration segment (segment 0, both pages at the same addresses).
 CAL_BASE = 0x0001_0000
@@ -40,8 +41,9 @@ INFO_BASE = 0x0003_0000
 REFERENCE_PAGE = 0
 WORKING_PAGE = 1
 
-#: (pattern on "section.key", minimum, maximum, unit). The first match wins; every
-#: characteristic must match one (checked when the map is built). Limits are the physically
+#: (pattern on "section.key", minimum, maximum, unit). The first match wins; every numeric
+#: characteristic must match one (a new calibration key without limits stops the ECU at start
+#: with its name; switches are 0/1 and need none). Limits are the physically
 #: meaningful range, wide enough for tuning, narrow enough that a typo cannot hurt the bench.
 LIMITS: tuple[tuple[str, float, float, str], ...] = (
     ("bc.k1", 1e-3, 200.0, "1/s"),          # UDS DID 0x0120: (0, 200]
@@ -61,8 +63,8 @@ LIMITS: tuple[tuple[str, float, float, str], ...] = (
     ("*_filter_hz", 0.0, 500.0, "Hz"),       # 0: no filter; Nyquist of the 1 kHz step is 500 Hz
     ("*.friction_band_rad_s", 0.0, 10.0, "rad/s"),
     ("*.detent_band_deg", 0.0, 10.0, "deg"),
-    ("klf.N", 4.0, 64.0, "cells"),
-    ("klf.cell_width_deg", 0.005, 2.0, "deg"),
+    ("klf*.N", 4.0, 64.0, "cells"),
+    ("klf*.cell_width_deg", 0.005, 2.0, "deg"),
     ("*.noise_rms_deg", 0.001, 10.0, "deg"),
     ("*.accel_psd", 1e-6, 1e6, "rad^2/s^3"),
     ("safety.tps_timeout_cycles", 1.0, 100.0, "cycles"),
@@ -81,7 +83,6 @@ LIMITS: tuple[tuple[str, float, float, str], ...] = (
     ("safety.aging_cycles", 1.0, 255.0, "cycles"),
     ("safety.wir_off_cycles", 1.0, 255.0, "cycles"),
     ("safety.debounce_*", 1.0, 10000.0, "checks"),
-    ("*", 0.0, 1.0, ""),                     # switches (klf.motion_model, kf.use_beta, ...)
 )
 
 
@@ -141,7 +142,7 @@ def _limits(section: str, key: str) -> tuple[float, float, str]:
     for pattern, lo, hi, unit in LIMITS:
         if fnmatch.fnmatchcase(name, pattern):
             return lo, hi, unit
-    raise ValueError(f"no limits for characteristic {name}")   # unreachable: "*" matches
+    raise ValueError(f"no limits for characteristic {name}: add it to LIMITS in ecu/xcp/memory.py")
 
 
 def characteristics(cal: Calibration) -> list[Characteristic]:
@@ -158,9 +159,7 @@ def characteristics(cal: Calibration) -> list[Characteristic]:
                 kind, count = "list", len(value)
             else:
                 continue                      # text: not a characteristic
-            lo, hi, unit = _limits(section, key)
-            if kind == "bool":
-                lo, hi = 0.0, 1.0
+            lo, hi, unit = (0.0, 1.0, "") if kind == "bool" else _limits(section, key)
             c = Characteristic(a2l_name(section, key), section, key, kind, count, address, lo, hi, unit)
             out.append(c)
             address += (c.size + 7) // 8 * 8
