@@ -78,8 +78,17 @@ def test_decode_writes_physical_signals(logs, tmp_path, capsys):
         names = set(mdf.channels_db)
         assert "TargetAngle_deg" in names and "TPS1_Voltage" in names
         target = mdf.get("TargetAngle_deg").samples
-    assert len(target) == 800
-    assert 19.0 < float(target.max()) <= 50.5              # the step scenario: 20 -> 50 deg
+    # the same frames decoded by cantools (strict) from python-can's reading of the bus log
+    import can
+
+    db = dbc.load()
+    status = db.get_message_by_name(dbc.STATUS)
+    with can.LogReader(str(mf4)) as reader:
+        expected = [db.decode_message(status.frame_id, bytes(m.data))["TargetAngle_deg"]
+                    for m in reader if m.arbitration_id == status.frame_id]
+    assert len(target) == len(expected) == 800
+    assert np.allclose(target, expected, atol=1e-9)
+    assert 19.0 < float(target.max()) < 60.0               # the step scenario: 20 -> 50 deg
 
 
 def test_bad_decode_input_is_a_one_line_error(tmp_path, capsys, logs):
