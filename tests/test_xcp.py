@@ -295,6 +295,7 @@ def test_daq_dtos_with_pid_and_pid_off(core):
     # PID_OFF on daq_id + 1: timestamp | the step counter, at the 10th step
     assert list1 == [(0x603, struct.pack("<HH", 10, 10))]
     assert [struct.unpack_from("<H", d, 1)[0] for d in list0] == list(range(steps - 9, steps + 1))
+    assert cmd(core, 0xDC) == struct.pack("<BBBBI", 0xFF, 0, 0, 0, steps)     # GET_DAQ_CLOCK
     assert cmd(core, 0xDD, 0) == b"\xff"
     core.xcp_tx.clear()
     step(core, 11)

@@ -46,4 +46,5 @@ def attach(core: Any, ident: str) -> tuple[XcpSlave, str]:
     pages = CalibrationPages(characteristics(core.cal), core.cal)
     daq = DaqProcessor(MeasurementReader(MEASUREMENTS, core), ids.daq)
     config = SlaveConfig(A2L_NAME, ident, secret, int(sec.get("rng_seed", 0)))
-    return XcpSlave(config, pages, daq, core.commit_characteristic, core.select_page), source
+    slave = XcpSlave(config, pages, daq, core.commit_characteristic, core.select_page, clock=lambda: core.steps)
+    return slave, source

@@ -70,12 +70,14 @@ class XcpSlave:
     working page (False: refused); ``ecu_page(page)`` switches the page the ECU runs on."""
 
     def __init__(self, config: SlaveConfig, pages: CalibrationPages, daq: D.DaqProcessor,
-                 commit: Callable[[Characteristic, object], bool], ecu_page: Callable[[int], None]):
+                 commit: Callable[[Characteristic, object], bool], ecu_page: Callable[[int], None],
+                 clock: Callable[[], int] = lambda: 0):
         self.config = config
         self.pages = pages
         self.daq = daq
         self._commit = commit
         self._ecu_page_cb = ecu_page
+        self._clock = clock
         self._rng = random.Random(config.rng_seed or None)
         self._committed = bytearray(pages.working)
         self.connected = False
@@ -409,10 +411,8 @@ class XcpSlave:
         return bytes((P.PID_RES,))
 
     def _get_daq_clock(self, data: bytes) -> bytes:
-        return struct.pack("<BBBBI", P.PID_RES, 0, 0, 0, self.clock_ticks & 0xFFFFFFFF)
-
-    #: The DAQ clock (ms) for GET_DAQ_CLOCK: the ECU sets it every control step.
-    clock_ticks = 0
+        """The DAQ clock now: the timestamp the next DTO would carry (ms, 32 bits)."""
+        return struct.pack("<BBBBI", P.PID_RES, 0, 0, 0, self._clock() & 0xFFFFFFFF)
 
     _HANDLERS = {
         P.CONNECT: _connect, P.DISCONNECT: _disconnect_cmd, P.GET_STATUS: _get_status,
