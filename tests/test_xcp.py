@@ -179,7 +179,7 @@ def test_upload_download_limits_and_the_next_step(core):
     assert core.cal["safety"]["tps_fault_low_V"] == 0.2
 
 
-def test_pages_copy_and_ecu_reset(core):
+def test_pages_copy_and_ecu_reset(core, tmp_path):
     connect_unlocked(core)
     k1 = address_of(core, "bc.k1")
     download(core, k1, struct.pack("<d", 40.0))
@@ -199,8 +199,11 @@ def test_pages_copy_and_ecu_reset(core):
     step(core, 2)
     assert core.controller.k1 == 40.0
     # the working page saved as a calibration file loads as such
-    saved = calibration.dump(core.working_calibration())
-    assert tomllib.loads(saved)["bc"]["k1"] == 40.0
+    saved = tmp_path / "working.toml"
+    saved.write_text(calibration.dump(core.working_calibration()))
+    loaded = calibration.load(saved)                               # what ecu --calibration reads
+    assert loaded["bc"]["k1"] == 40.0 and loaded["bc"]["k2"] == TOML["bc"]["k2"]
+    EcuCore(CODEC, loaded, make("bc", loaded, 1e-3))               # and runs
     # ECUReset (UDS 0x11 0x01): back to the reference page
     assert core.diag_request(b"\x11\x01", 0.0) == b"\x51\x01"
     assert core.controller.k1 == K1_REF
