@@ -427,3 +427,18 @@ def test_event_driven_frames_are_declared_event():
     sends = {m.name: m.send_type for m in db.messages}
     assert sends[dbc.MOTOR_CMD] == sends[dbc.STATUS] == "Event"     # once per received ETC_TPS frame
     assert {sends[n] for n in (dbc.TPS, dbc.PEDAL, dbc.SUPPLY, dbc.TRUTH)} == {"Cyclic"}
+
+
+def test_an_unreadable_secret_file_is_a_one_line_error(tmp_path, capsys, monkeypatch):
+    import signal
+
+    from ecu.cli import main
+
+    monkeypatch.setattr(signal, "signal", lambda *a: None)   # keep pytest's handlers (the CLI installs its own)
+    monkeypatch.delenv("ETC_XCP_SECRET", raising=False)
+    assert main(["-i", "virtual", "--set", f"xcp.secret_file={tmp_path / 'none'}"]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "cannot read XCP secret file" in err
+    (tmp_path / "empty").write_text("\n")
+    assert main(["-i", "virtual", "--set", f"xcp.secret_file={tmp_path / 'empty'}"]) == 1
+    assert "is empty" in capsys.readouterr().err
