@@ -41,7 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override one calibration value (repeatable), e.g. --set pid.kp=50")
     p.add_argument("--log", default=None, metavar="FILE",
-                   help="record every frame on the bus, own transmissions included (.blf, .asc, .log)")
+                   help="record every frame on the bus, own transmissions included (.blf, .asc, .log; .mf4 ASAM MDF4 with the [mdf] extra)")
     p.add_argument("--dtc-file", default=None, metavar="FILE",
                    help="keep the DTC memory in this JSON file: read at start, written on changes "
                         "(at most once a second), after a clear or an ECUReset, and on exit")
@@ -51,6 +51,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run under the SCHED_FIFO real-time policy at priority N (1-99; needs root or "
                         "CAP_SYS_NICE): on a loaded machine this is what keeps the 3 ms TPS-loss "
                         "reaction; without it the ECU takes whatever the scheduler gives")
+    p.add_argument("--save-calibration", default=None, metavar="FILE",
+                   help="on exit, write the XCP working page (every characteristic as calibrated) as a "
+                        "calibration TOML file that --calibration loads")
+    p.add_argument("--write-a2l", default=None, metavar="FILE",
+                   help="write the A2L of this calibration (XCP: characteristics, measurements, CAN IDs) "
+                        "to FILE and exit; the packaged ecu/etc.a2l is this for the packaged calibration")
     p.add_argument("-v", "--verbose", action="store_true", help="log at INFO")
     add_bus_arguments(p)
     return p
@@ -63,6 +69,17 @@ def main(argv: list[str] | None = None) -> int:
     return run_main(PROG, lambda: _run(args))
 
 
+def _save_calibration(core: EcuCore, path: str) -> None:
+    try:
+        with open(path, "w", encoding="utf-8") as fh:
+            fh.write("# The XCP working page of an ecu run (ecu --save-calibration); load it with\n"
+                     "# ecu --calibration FILE.\n" + calibration.dump(core.working_calibration()))
+    except OSError as exc:
+        print(f"{PROG}: error: cannot write {path}: {exc.strerror or exc}", file=sys.stderr)
+        return
+    print(f"{PROG}: working page saved to {path}", file=sys.stderr)
+
+
 def _run(args: argparse.Namespace) -> int:
     install_signal_handlers()
     if args.rt_priority is not None:
@@ -70,6 +87,18 @@ def _run(args: argparse.Namespace) -> int:
     db = dbc.load(args.dbc)
     try:
         cal = calibration.load(args.calibration, parse_assignments(args.set, "--set"))
+        if args.write_a2l:
+            from ecu.dids import software_version
+            from ecu.xcp import a2l
+
+            text = a2l.write(cal, software_version(), dbc.bitrate(db))
+            try:
+                with open(args.write_a2l, "w", encoding="ascii") as fh:
+                    fh.write(text)
+            except OSError as exc:
+                raise UsageError(f"cannot write {args.write_a2l}: {exc.strerror or exc}") from None
+            print(f"{PROG}: wrote {args.write_a2l}", file=sys.stderr)
+            return 0
         core = EcuCore(dbc.Codec(db), cal, make(args.controller, cal, float(cal["actuator"]["control_period_s"])))
     except ValueError as exc:
         raise UsageError(str(exc)) from None
@@ -89,12 +118,17 @@ def _run(args: argparse.Namespace) -> int:
             recorder.stop()
         raise
     print(f"{PROG}: controller {args.controller} on {describe(config)}; UDS 0x{core.uds_request_id:03X}/"
-          f"0x{core.uds_response_id:03X}", file=sys.stderr)
+          f"0x{core.uds_response_id:03X}; XCP 0x{core.xcp_ids.cmd:03X}/0x{core.xcp_ids.res:03X}", file=sys.stderr)
+    if core.xcp_secret_source == "development":
+        print(f"{PROG}: WARNING: XCP seed & key uses the built-in development secret: anyone can calibrate "
+              f"this ECU. Set ETC_XCP_SECRET or --set xcp.secret_file=FILE.", file=sys.stderr)
     try:
         node.run()
     finally:
         try:
             node.close()
+            if args.save_calibration:
+                _save_calibration(core, args.save_calibration)
         finally:
             bus.shutdown()
             if recorder:

@@ -219,6 +219,8 @@ class BcController(_Backstepping):
     """Traditional backstepping: fixed k1, k2, raw measurement."""
 
     name = "bc"
+    sections = ("bc",)
+    live_parameters = ("k1", "k2")
 
     def __init__(self, cal: Calibration, dt: float):
         super().__init__(cal, dt)
@@ -237,6 +239,7 @@ class StbcController(_Backstepping):
     """Self-tuning backstepping: fuzzy k1, k2 from (e1, de1), raw measurement."""
 
     name = "stbc"
+    sections = ("stbc",)
 
     def __init__(self, cal: Calibration, dt: float):
         super().__init__(cal, dt)
@@ -274,6 +277,7 @@ class KfStbcController(StbcController):
     predicted with the voltage the previous step applied (after saturation)."""
 
     name = "kf-stbc"
+    sections = ("kf-stbc", "kf")
 
     def __init__(self, cal: Calibration, dt: float):
         super().__init__(cal, dt)
@@ -304,6 +308,10 @@ class SbcklfController(StbcController):
     name = "sbcklf"
     #: the calibration section of the filter
     klf_section = "klf"
+
+    @property
+    def sections(self) -> tuple[str, ...]:
+        return (self.name, self.klf_section)
 
     def __init__(self, cal: Calibration, dt: float):
         super().__init__(cal, dt)
