@@ -58,7 +58,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     spec = runner.RunSpec(controller=args.controller, scenario=args.scenario, seed=args.seed,
                           noise=args.noise, noise_level_deg=args.noise_level, mode=args.mode,
                           duration_s=args.duration, plant_set=args.plant_set, ecu_set=args.ecu_set,
-                          faults=args.fault, bus_args=_bus_args(args))
+                          faults=args.fault, injects=args.inject, bus_args=_bus_args(args))
     print(f"{PROG}: running {spec.controller} on {spec.scenario} ({spec.mode}, seed {spec.seed}, "
           f"noise {spec.noise} {spec.noise_level_deg:g} deg RMS)", file=sys.stderr)
     result = runner.run(spec, args.out)
@@ -115,6 +115,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--ecu-set", action="append", default=[], metavar="SECTION.KEY=VALUE")
     r.add_argument("--fault", action="append", default=[], metavar="NAME[=VALUE][@START[:END]]",
                    help="inject a plant fault (repeatable), e.g. --fault tps2-drift=5@1.0 (see plant --help)")
+    r.add_argument("--inject", action="append", default=[], metavar="NAME=VALUE[@START[:END]]",
+                   help="inject an ECU software fault (repeatable), e.g. --inject gain-scale=-1@1.0 "
+                        "(see ecu --help)")
     r.add_argument("--out", default="results", metavar="DIR")
     add_bus_arguments(r)
     r.set_defaults(func=cmd_run)

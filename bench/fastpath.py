@@ -53,6 +53,7 @@ from bench.metrics import max_error, rms_error, scoring_start, steady_mask
 from ecu import calibration
 from ecu import fast as efast
 from ecu import fast_klf
+from ecu import monitoring
 from plant import fast as pfast
 from plant.noise import make_noise
 from plant.params import ThrottleParams
@@ -110,7 +111,7 @@ def _targets(ec, pedal, pedal_el, n_ticks, pedal_every, r, dr, ddr, target_out, 
 def _fingerprint() -> str:
     """SHA-256 of every source the compiled kernels take code or constants from."""
     h = hashlib.sha256()
-    for mod in (pfast, efast, fast_klf, transfer):
+    for mod in (pfast, efast, fast_klf, monitoring, transfer):
         h.update(Path(mod.__file__).read_bytes())
     return h.hexdigest()
 

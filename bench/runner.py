@@ -31,6 +31,7 @@ class RunSpec:
     plant_set: list[str] = field(default_factory=list)
     ecu_set: list[str] = field(default_factory=list)
     faults: list[str] = field(default_factory=list)      # plant --fault NAME[=VALUE][@START[:END]]
+    injects: list[str] = field(default_factory=list)     # ecu --inject NAME=VALUE[@START[:END]]
     bus_args: list[str] | None = None      # None: a fresh udp_multicast group for this run
 
     @property
@@ -70,6 +71,8 @@ def run(spec: RunSpec, out_dir: str | Path, timeout_s: float = 600.0) -> RunResu
     ecu_cmd = py + ["ecu", *bus_args, "--controller", spec.controller, "--peer-timeout", "30"]
     for item in spec.ecu_set:
         ecu_cmd += ["--set", item]
+    for item in spec.injects:
+        ecu_cmd += ["--inject", item]
     plant_cmd = py + ["plant", *bus_args, "--scenario", spec.scenario, "--mode", spec.mode,
                       "--seed", str(spec.seed), "--noise", spec.noise,
                       "--noise-level", str(spec.noise_level_deg), "--log", str(log)]

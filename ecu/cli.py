@@ -4,6 +4,7 @@
     ecu -i socketcan -c vcan0 --controller pid    # SocketCAN
     ecu -i pcan -c PCAN_USBBUS1 -b 1000000 ...    # a real adapter: same code
     ecu --dtc-file dtc.json                       # DTC memory kept over restarts
+    ecu --inject estimator-drift=20@1.0           # a software fault from 1 s of step time on
 
 UDS (ISO 14229-1 over ISO-TP, can-isotp) answers on request ID 0x7E0 with response ID 0x7E8
 (standard 11-bit IDs; ``[uds]`` in the calibration), on the same bus as the control traffic.
@@ -25,6 +26,7 @@ from dbc.bus import (BusError, Recorder, UsageError, add_bus_arguments, bus_conf
 from ecu import calibration
 from ecu.controllers import CONTROLLERS, make
 from ecu.dtc import CDTC, PDTC, dtc_code
+from ecu.inject import INJECTIONS, parse_inject
 from ecu.node import STATE_NAMES, EcuCore, EcuNode
 
 PROG = "ecu"
@@ -51,6 +53,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run under the SCHED_FIFO real-time policy at priority N (1-99; needs root or "
                         "CAP_SYS_NICE): on a loaded machine this is what keeps the 3 ms TPS-loss "
                         "reaction; without it the ECU takes whatever the scheduler gives")
+    p.add_argument("--inject", action="append", default=[], metavar="NAME=VALUE[@START[:END]]",
+                   help="inject a software fault (repeatable; START, END in s of the ECU's step count x "
+                        "control period, simulated time in lockstep): "
+                        + ", ".join(f"{n}={u or 'K'} ({h})" for n, (u, h) in INJECTIONS.items()))
     p.add_argument("-v", "--verbose", action="store_true", help="log at INFO")
     add_bus_arguments(p)
     return p
@@ -69,8 +75,10 @@ def _run(args: argparse.Namespace) -> int:
         set_rt_priority(PROG, args.rt_priority)
     db = dbc.load(args.dbc)
     try:
+        injections = [parse_inject(text) for text in args.inject]
         cal = calibration.load(args.calibration, parse_assignments(args.set, "--set"))
-        core = EcuCore(dbc.Codec(db), cal, make(args.controller, cal, float(cal["actuator"]["control_period_s"])))
+        core = EcuCore(dbc.Codec(db), cal, make(args.controller, cal, float(cal["actuator"]["control_period_s"])),
+                       injections=injections)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     config = bus_config(args, default_bitrate=dbc.bitrate(db))
@@ -90,6 +98,8 @@ def _run(args: argparse.Namespace) -> int:
         raise
     print(f"{PROG}: controller {args.controller} on {describe(config)}; UDS 0x{core.uds_request_id:03X}/"
           f"0x{core.uds_response_id:03X}", file=sys.stderr)
+    for inj in injections:
+        print(f"{PROG}: injecting {inj.describe()}", file=sys.stderr)
     try:
         node.run()
     finally:

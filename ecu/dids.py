@@ -29,6 +29,19 @@ DID      name                         len   encoding                            
                                             write: kp in [0, 1000], ki in [0, 10000],
                                             kd in [0, 10], active controller pid or
                                             fuzzy-pid-ff
+0x0130   level 2/3 monitoring         21    uint8 status bits (0 tracking failed P2119,  R
+                                            1 estimator failing P1630, 2 fallback
+                                            controller P1631, 3 wrong direction P1632,
+                                            4 oscillation P1633, 5 program flow P0606);
+                                            uint16 tracking up/down counter; int16
+                                            band, int16 raw TPS - target, int16 mean of
+                                            estimate - raw TPS (0.01 deg each); uint16
+                                            estimator re-initialisations this cycle,
+                                            wrong-direction run (steps), oscillation
+                                            half cycles, steps over the time budget,
+                                            steps with a wrong checkpoint sequence,
+                                            longest step (us) (ecu/monitoring.py,
+                                            ecu/flow.py)
 =======  ===========================  ====  ==========================================  =====
 
 Writes (WriteDataByIdentifier, extended session after SecurityAccess level 1) change the live
@@ -43,6 +56,7 @@ import math
 import struct
 from typing import Any
 
+from ecu.monitoring import S_BAND, S_CNT, S_EMA, S_ERR, S_NOSC, S_WD
 from ecu.uds import CONDITIONS_NOT_CORRECT, REQUEST_OUT_OF_RANGE, Did
 
 SW_VERSION_LEN = 16
@@ -141,6 +155,14 @@ def build(core: Any) -> dict[int, Did]:
         core.set_gains(core.controller.name, dict(zip(("kp", "ki", "kd"), values)))
         return None
 
+    def monitoring() -> bytes:
+        fm, fl = core.fmon, core.flow
+        ms = fm.ms
+        status = fm.status_bits() | int(fl.failed) << 5
+        return (bytes((status,)) + u16(ms[S_CNT]) + angle(ms[S_BAND]) + angle(ms[S_ERR]) + angle(ms[S_EMA])
+                + b"".join(u16(v) for v in (fm.est_violations, ms[S_WD], ms[S_NOSC], fl.missed_budget,
+                                            fl.missed_sequence, fl.longest_ns // 1000)))
+
     table = [
         Did(0xF195, "software version", lambda: version),
         Did(0xF190, "VIN", lambda: vin.encode("ascii")),
@@ -154,5 +176,6 @@ def build(core: Any) -> dict[int, Did]:
         Did(0x0111, "k1, k2 now", k_now),
         Did(0x0120, "bc gains k1, k2", bc_read, bc_write, 8),
         Did(0x0121, "PID gains kp, ki, kd", pid_read, pid_write, 12),
+        Did(0x0130, "level 2/3 monitoring", monitoring),
     ]
     return {d.did: d for d in table}

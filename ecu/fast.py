@@ -16,12 +16,16 @@ Statement for statement the scalar code, so a compiled run equals the node code'
   (ecu/safety.py) that healthy sensors can reach: per-sample track selection by the TPS fault
   bands (a sample beyond them on both tracks is a step without measurement: limp-home, motor
   off, for that step), the controller reset on the first measurement, P2101 (tracking error
-  above ``tracking_error_deg`` for its debounce count: limp-home for the rest of the run);
-  then the controller step, duty = 100 u / supply within the duty limit, and the frame
+  above ``tracking_error_deg`` for its debounce count: limp-home for the rest of the run),
+  the level 2 function monitor (ecu/monitoring.py's :func:`~ecu.monitoring.monitor_step`
+  itself, compiled here: tracking, wrong direction and oscillation latch limp-home as in the
+  node); then the controller step, duty = 100 u / supply within the duty limit, and the frame
   quantisation of the answer (DutyCycle_pct 0.01 %, EstimatedAngle 0.01 deg, as cantools
   encodes and decodes them). Branches it does not implement (a TPS range or correlation DTC
-  qualifying, a pedal fault, a supply below ``supply_min_control_V``) are flagged, and the
-  caller reruns such a run on the scalar path (bench.fastpath.UnsupportedRun).
+  qualifying, a pedal fault, a supply below ``supply_min_control_V``, an implausible estimate:
+  the node re-initialises its estimator and may change controller) are flagged, and the
+  caller reruns such a run on the scalar path (bench.fastpath.UnsupportedRun). The level 3
+  program-flow monitor (ecu/flow.py) supervises the node's computer and has no part here.
 
 Every constant is read off the real objects (:func:`compile_controller` builds the scalar
 controller with :func:`ecu.controllers.make` and copies its numbers), so the compiled laws use
@@ -44,6 +48,7 @@ from ecu.calibration import Calibration, section
 from ecu.controllers import make
 from ecu.fast_klf import (N_KLF_CONSTANTS, ST_ANGLE, ST_OFF, ST_V, ST_YPRIOR, klf_constants,
                           klf_reset, klf_step)
+from ecu import monitoring as mon
 from ecu.fuzzy import GainMap
 from ecu.sensing import PedalTarget, TpsDecoder, bspline_target
 
@@ -65,7 +70,8 @@ P_DUTY_LIMIT, P_DT, P_KP, P_KI, P_KD, P_A = range(6)                 # common, P
 L_DTARGET = 38                                                        # detent side from the target
 L_AIDED = 39                                                          # sbcklf: model-aided KLF
 P_REFDERIV = 40                                                       # Controller.reference_derivatives
-N_P = 41
+P_MON = 41                                 # ecu.monitoring constants (mc) of this controller, N_C slots
+N_P = P_MON + mon.N_C
 # --- gain map constants (gm) ---------------------------------------------------------------
 G_E1R, G_DE1R, G_ES, G_DS, G_ELAST, G_DLAST, G_ND, G_ITOP, G_JTOP = range(9)
 # --- state (st) ------------------------------------------------------------------------------
@@ -84,11 +90,14 @@ N_E = 32
 # --- safety monitor state (ss) and the branches the compiled path does not take (flags) --------
 (SS_HAVE_Z, SS_Z, SS_P0122, SS_P0123, SS_P0222, SS_P0223, SS_P2135, SS_P2101, SS_LIMP,
  SS_FLAGS, SS_LIMP_STEPS) = range(11)
-N_SS = 11
+SS_MON = 11                                # ecu.monitoring state (ms), N_S slots
+N_SS = SS_MON + mon.N_S
 #: Flags: the scalar ECU would take a branch of its safety monitor that the compiled path does
 #: not implement (a TPS range or correlation DTC qualifying, a pedal fault, a supply too low to
 #: drive); a run with a flag must be rerun on the scalar path (bench.fastpath does).
-FLAG_TPS_RANGE, FLAG_TPS_CORRELATION, FLAG_PEDAL, FLAG_SUPPLY = 1, 2, 4, 8
+FLAG_TPS_RANGE, FLAG_TPS_CORRELATION, FLAG_PEDAL, FLAG_SUPPLY, FLAG_MONITOR = 1, 2, 4, 8, 16
+#: Level 2 events that latch limp-home (P2119, P1632, P1633); P1630 is FLAG_MONITOR.
+_MON_LIMP = mon.EV_TRACKING | mon.EV_WRONG_DIRECTION | mon.EV_OSCILLATION
 
 _APP1_SPAN_V = APP1_HIGH_V - APP1_LOW_V
 #: math.degrees(x) is x * (180 / pi) in CPython; the same constant here
@@ -154,6 +163,7 @@ def compile_controller(name: str, cal: Calibration, dt: float) -> CompiledContro
         m = kf.model
         p[KF_KSP], p[KF_TH0], p[KF_FS], p[KF_TLH], p[KF_J] = m.ksp, m.theta0, m.Fs, m.TLH, m.J
         p[KF_SA], p[KF_SV] = math.radians(kf.config.P0_angle_deg), kf.config.P0_velocity
+    p[P_MON:] = mon.MonitorBounds.derive(cal, name).constants()
     if kind == SBCKLF:
         p[L_AIDED] = float(c.model_input)
         kp, centres = klf_constants(c.klf)
@@ -224,6 +234,7 @@ def tps_angle(ec, v1, v2):
 
 
 _bspline_target = njit(cache=False)(bspline_target)
+_monitor_step = njit(cache=False)(mon.monitor_step)
 
 
 @njit(cache=False)
@@ -538,6 +549,15 @@ def ecu_step(ec, ss, kind, p, gm, t1, t2, kp, centres, st, x, P, T, xp, vec, ker
         if run and have:                      # SafetyMonitor.after_step: P2101
             if _report(ss, SS_P2101, abs(z - r) > ec[E_TRACK_ERR], ec[E_C_P2101]):
                 ss[SS_LIMP] = 1.0
+        if run:                               # EcuCore: the level 2 function monitor
+            ev = _monitor_step(p[P_MON:], ss[SS_MON:], ss[SS_Z], r, st[ST_EST], duty * 0.01 * supply_V,
+                               supply_V, True)
+            if ev & _MON_LIMP:
+                ss[SS_LIMP] = 1.0
+            if ev & mon.EV_ESTIMATOR:
+                ss[SS_FLAGS] = float(int(ss[SS_FLAGS]) | FLAG_MONITOR)
+        else:
+            ss[SS_MON + mon.S_ON] = 0.0
         if not run:
             ss[SS_LIMP_STEPS] += 1.0
     if run:

@@ -70,8 +70,11 @@ from dbc.bus import Recorder, UsageError
 from dbc.codec import AliveCounter, Codec, FrameError
 from ecu import dids, dtc
 from ecu.calibration import Calibration, section
-from ecu.controllers import Controller, make
+from ecu.controllers import CONTROLLERS, Controller, make
 from ecu.controllers.backstepping import nominal_model
+from ecu.flow import CP_CONTROL, CP_INPUT, CP_MONITOR, CP_OUTPUT, CP_TARGET, FlowMonitor
+from ecu.inject import Injection, Injector
+from ecu.monitoring import EV_ESTIMATOR, FunctionMonitor, MonitorBounds, MonitorConfig
 from ecu.safety import (STATE_DEGRADED, STATE_INIT, STATE_LIMP_HOME, STATE_NAMES, STATE_NORMAL,
                         SafetyConfig, SafetyMonitor)
 from ecu.sensing import PedalTarget, TpsDecoder
@@ -118,13 +121,23 @@ class EcuCore:
 
     ``dtcs`` may be given to share a fault memory (it survives :meth:`reset`, as the DTC memory
     of a real ECU survives an ECUReset); by default one is built from ``[safety]``.
+    ``injections`` are software faults to inject (ecu.inject, ``ecu --inject``).
+
+    Level 2 and 3 monitoring (ecu/monitoring.py, ecu/flow.py) run in every control step: the
+    function monitor ``fmon`` on the raw measurement, the target, the estimate and the applied
+    voltage; the program-flow monitor ``flow`` over the step's checkpoints. On an implausible
+    estimate (P1630) the controller is re-initialised on the measurement; at the
+    ``[monitoring] estimator_degrade_count``-th time in the operation cycle (P1631) the
+    ``fallback_controller`` (raw measurement, no filter) takes over, Degraded.
     """
 
     def __init__(self, codec: Codec, cal: Calibration, controller: Controller,
-                 faults: Faults | None = None, dtcs: dtc.DtcMemory | None = None):
+                 faults: Faults | None = None, dtcs: dtc.DtcMemory | None = None,
+                 injections: tuple[Injection, ...] | list[Injection] = ()):
         self.codec = codec
         self.cal = cal
         self.controller = controller
+        self.primary_name = controller.name
         self.faults = faults if faults is not None else Faults()
         act = section(self.cal, "actuator")
         self.dt = float(act["control_period_s"])
@@ -151,6 +164,11 @@ class EcuCore:
         self._k_max = sts.limits("GainK1")[1]
         self._angle_lim = sts.limits("TargetAngle_deg")
         self.steps = 0
+        self.mon_cfg = MonitorConfig.from_calibration(cal.get("monitoring", {}))
+        if self.mon_cfg.fallback_controller not in CONTROLLERS:
+            raise ValueError(f"monitoring.fallback_controller: unknown controller {self.mon_cfg.fallback_controller!r}")
+        self.mon_bounds = MonitorBounds.derive(cal, controller.name, self.mon_cfg)
+        self.injector = Injector(injections, self.dt) if injections else None
         self.uds = UdsServer(UdsConfig.from_calibration(uds), dids.build(self), self.dtcs,
                              on_reset=self._on_ecu_reset, on_clear=self._on_clear)
         #: Set when the fault memory should be written now (after a clear or a reset).
@@ -164,6 +182,7 @@ class EcuCore:
         self.target = PedalTarget(sensing, self.dt, self._pedal_cycle_s)
         self.monitor = SafetyMonitor(self.safety_cfg, self.dtcs, self.tps, self._model, self.dt,
                                      self.nominal_supply_V, self._pedal_cycle_s, self._supply_cycle_s)
+        self._init_monitoring()
         self.z = math.nan
         self._alive = {i: AliveCounter(max_delta=2) for i in (self._tps_id, self._pedal_id, self._supply_id)}
         self.step_counter = 15   # alive counter of the TPS frame being answered
@@ -180,6 +199,12 @@ class EcuCore:
         self.tps_cyclic = False
         self._timed_out = False
         self._silence_reports = 0
+
+    def _init_monitoring(self) -> None:
+        """Level 2 and 3 monitors for a new operation cycle (or after a clear)."""
+        self.fmon = FunctionMonitor(self.mon_bounds, self.dtcs)
+        self.flow = FlowMonitor(self.mon_cfg.step_budget_fraction * self.dt, int(self.mon_cfg.flow_confirm),
+                                self.dtcs)
 
     @property
     def state(self) -> int:
@@ -320,8 +345,15 @@ class EcuCore:
 
     # -- control -------------------------------------------------------------------------
     def _control_step(self) -> list[tuple[str, dict, int]]:
-        mon = self.monitor
+        mon, flow, inj = self.monitor, self.flow, self.injector
+        flow.begin()
+        primary = not self.fmon.fallback_active
+        if inj is not None:
+            inj.begin_step(self.steps)
+            if primary:
+                self.controller.gain_scale = inj.gain_scale
         d = mon.step()
+        flow.checkpoint(CP_INPUT)
         z = d.z
         if z is not None:
             if math.isnan(self.z):
@@ -332,17 +364,28 @@ class EcuCore:
             r, dr, ddr = d.target_max, 0.0, 0.0
         supply = d.supply_V
         run = d.state in (STATE_NORMAL, STATE_DEGRADED) and z is not None
+        flow.checkpoint(CP_TARGET)
         duty = 0.0
         if run:
-            u = self.controller.step(self.z, r, dr, ddr, supply)
+            if inj is not None and primary:
+                u = self.controller.step(self.z + inj.offset, r, dr, ddr, supply)
+                inj.overrun()
+            else:
+                u = self.controller.step(self.z, r, dr, ddr, supply)
+            flow.checkpoint(CP_CONTROL)
             duty = 100.0 * u / supply
             if duty != duty:                      # not a number: never drive on it
                 run, duty = False, 0.0
             else:
                 duty = max(-self.duty_limit_pct, min(self.duty_limit_pct, duty))
-        mon.after_step(z, r, duty * 0.01 * supply, run)
-        self.steps += 1
+        volts = duty * 0.01 * supply
+        mon.after_step(z, r, volts, run)
         c = self.controller
+        if self.fmon.step(self.z, r, c.estimate, volts, supply, run) & EV_ESTIMATOR:
+            self._estimator_implausible()
+            c = self.controller
+        flow.checkpoint(CP_MONITOR)
+        self.steps += 1
         est = c.estimate if run else (0.0 if math.isnan(self.z) else self.z)
         if not math.isfinite(est):
             est = 0.0
@@ -360,7 +403,21 @@ class EcuCore:
         }
         cmd = {"MotorEnable": 1 if run else 0, "DutyCycle_pct": duty}
         self._last_cmd = cmd
+        flow.checkpoint(CP_OUTPUT)
+        flow.end()
         return [(dbc.STATUS, status, self.step_counter), (dbc.MOTOR_CMD, cmd, self.step_counter)]
+
+    def _estimator_implausible(self) -> None:
+        """P1630 (ecu.monitoring): re-initialise the estimator on the measurement (the KLF's
+        window re-centred on it: a point mass at z); at the ``estimator_degrade_count``-th time
+        in the operation cycle the fallback controller takes over (P1631: Degraded)."""
+        if self.injector is not None:
+            self.injector.estimator_reset()
+        fmon = self.fmon
+        if fmon.est_violations >= fmon.bounds.degrade_count and not fmon.fallback_active:
+            self.controller = make(fmon.bounds.fallback, self.cal, self.dt)
+            fmon.fallback_active = True
+        self.controller.reset(self.z)
 
     # -- diagnostics ---------------------------------------------------------------------
     def diag_request(self, payload: bytes, now_s: float) -> bytes | None:
@@ -371,11 +428,18 @@ class EcuCore:
         """ECUReset: a new operation cycle; the application restarts, the fault memory and
         the calibration (with any gains written over UDS) survive."""
         self.dtcs.start_operation_cycle()
-        self.controller = make(self.controller.name, self.cal, self.dt)
+        self.controller = make(self.primary_name, self.cal, self.dt)
         self._init_application()
         self.nvm_request = True
 
     def _on_clear(self) -> None:
+        """ClearDiagnosticInformation: the latched reactions end, so the level 2 and 3 monitors
+        start afresh and the primary controller takes over again from the fallback."""
+        if self.fmon.fallback_active:
+            self.controller = make(self.primary_name, self.cal, self.dt)
+            if not math.isnan(self.z):
+                self.controller.reset(self.z)
+        self._init_monitoring()
         self.nvm_request = True
 
     def set_gains(self, section_name: str, values: dict[str, float]) -> None:

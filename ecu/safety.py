@@ -82,8 +82,10 @@ from typing import Any, Mapping
 
 from dbc.transfer import app_positions
 from ecu.dtc import DtcConfig, DtcMemory
+from ecu.flow import FLOW_DTCS
 from ecu.kalman import KFConfig, StandardKalmanFilter
 from ecu.model import NominalModel
+from ecu.monitoring import MONITOR_DTCS
 from ecu.sensing import TpsDecoder
 
 STATE_INIT, STATE_NORMAL, STATE_DEGRADED, STATE_LIMP_HOME = 0, 1, 2, 3
@@ -115,7 +117,11 @@ DTCS = (
     ("U0408", "Invalid data received from pedal module (ETC_PEDAL)", True, (3, 10)),
     ("U0109", "Lost communication with supply monitor (ETC_SUPPLY)", False, (10, 100)),
     ("U0409", "Invalid data received from supply monitor (ETC_SUPPLY)", False, (3, 10)),
-)
+) + MONITOR_DTCS + FLOW_DTCS   # level 2 and 3 monitoring (ecu/monitoring.py, ecu/flow.py)
+
+#: Level 2/3 DTCs whose reaction latches: LimpHome, and Degraded (the fallback controller).
+MONITOR_LIMP = ("P2119", "P1632", "P1633", "P0606")
+MONITOR_DEGRADED = ("P1631",)
 
 
 @dataclass(frozen=True)
@@ -240,7 +246,7 @@ class SafetyMonitor:
         self.blame: int | None = None    # P2135: 1 or 2 = that track is wrong, 0 = cannot tell
         self._latch_rev = -1
         self._latch_blame: int | None = None
-        self._latch = (False,) * 6
+        self._latch = (False,) * 7
         # pedal
         self.pedal_tracks = 0
         self._pedal_age: int | None = None       # steps since the last valid pedal frame
@@ -330,8 +336,9 @@ class SafetyMonitor:
         else:
             self.blame = 0
 
-    def _latches(self) -> tuple[bool, bool, bool, bool, bool, bool]:
-        """(TPS1 out, TPS2 out, APP1 out, APP2 out, P2138, limp-home) from the faults latched in
+    def _latches(self) -> tuple[bool, bool, bool, bool, bool, bool, bool]:
+        """(TPS1 out, TPS2 out, APP1 out, APP2 out, P2138, limp-home, degraded by level 2
+        monitoring: MONITOR_DEGRADED) from the faults latched in
         this operation cycle (testFailedThisOperationCycle); recomputed only when a status changed."""
         rev = self.dtcs.revision
         if rev != self._latch_rev or self.blame != self._latch_blame:
@@ -344,7 +351,9 @@ class SafetyMonitor:
             app1 = f("P2122") or f("P2123")
             app2 = f("P2127") or f("P2128")
             limp = (bad1 and bad2) or (p2135 and self.blame == 0) or f("P2101") or (app1 and app2)
-            self._latch = (bad1, bad2, app1, app2, f("P2138"), limp)
+            limp = limp or any(f(code) for code in MONITOR_LIMP)
+            degraded = any(f(code) for code in MONITOR_DEGRADED)
+            self._latch = (bad1, bad2, app1, app2, f("P2138"), limp, degraded)
             self._latch_rev, self._latch_blame = rev, self.blame
         return self._latch
 
@@ -378,7 +387,7 @@ class SafetyMonitor:
         if in1 and in2:
             disagree = abs(p1 - p2) > cfg.app_correlation
             rep("P2138", disagree)
-        _, _, app_bad1, app_bad2, p2138, _ = self._latches()
+        _, _, app_bad1, app_bad2, p2138, _, _ = self._latches()
         use1, use2 = in1 and not app_bad1, in2 and not app_bad2
         if use1 and use2:
             if disagree or p2138:
@@ -434,8 +443,8 @@ class SafetyMonitor:
         supply = self.nominal_supply_V if supply_lost else self.supply_V
         z = self.z
         # present and latched faults -> state
-        bad1, bad2, app_bad1, app_bad2, p2138, limp = self._latches()
-        degraded = bad1 or bad2 or app_bad1 or app_bad2 or p2138
+        bad1, bad2, app_bad1, app_bad2, p2138, limp, function_degraded = self._latches()
+        degraded = bad1 or bad2 or app_bad1 or app_bad2 or p2138 or function_degraded
         if z is None and (self._tps_seen or self._tps_invalid_run >= self._invalid_max):
             limp = True                           # no position feedback
         if self._pedal_recovering or supply < cfg.supply_min_control_V:

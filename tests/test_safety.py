@@ -283,7 +283,9 @@ class FrameFeeder:
 
 
 def test_stuck_valve_sets_p2101_after_0_3_s_and_reset_releases_the_latch():
-    core = new_core()
+    # the level 2 tracking band (P2119, tests/test_monitoring.py) confirms a stuck valve within
+    # 31 ms and would end the test there; this one is about P2101's own debounce
+    core = new_core(overrides={"monitoring.tracking_confirm": "1000000"})
     f = FrameFeeder(core)
     n = core.dtcs.config("P2101").confirm_count
     states = []

@@ -193,7 +193,9 @@ class _Backstepping(Controller):
     def _step(self, z, r, dr, ddr, u_max):
         x1, x2 = self.states(z)
         self.estimate, self.velocity = x1, x2
-        self.k1, self.k2 = self.gains(x1 - r, x2 - dr)
+        k1, k2 = self.gains(x1 - r, x2 - dr)
+        g = self.gain_scale
+        self.k1, self.k2 = k1 * g, k2 * g
         return self.law.voltage(self.k1, self.k2, x1, x2, r, dr, ddr)
 
 

@@ -16,6 +16,8 @@ class Controller:
     """
 
     name: ClassVar[str] = ""
+    #: The gains times this factor (1: as calibrated); the fault injection ``gain-scale``.
+    gain_scale: float = 1.0
 
     def __init__(self, cal: Calibration, dt: float):
         self.dt = float(dt)

@@ -88,9 +88,10 @@ class FuzzyPidFfController(Controller):
         e = r - z
         kp_pct, kid_pct = self.schedule(e, dr - self._dz)
         self.k1, self.k2 = 0.0, 0.0
-        ki = self.ki * kid_pct * 0.01
-        u = (self.feedforward(r, dr, e) + self.kp * kp_pct * 0.01 * e + self.integral
-             - self.kd * kid_pct * 0.01 * self._dz)
+        g = self.gain_scale
+        ki = self.ki * g * kid_pct * 0.01
+        u = (self.feedforward(r, dr, e) + self.kp * g * kp_pct * 0.01 * e + self.integral
+             - self.kd * g * kid_pct * 0.01 * self._dz)
         if -u_max < u < u_max or (u >= u_max) != (e > 0.0):
             self.integral += ki * e * self.dt
         return u

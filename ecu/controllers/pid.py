@@ -41,8 +41,9 @@ class PidController(Controller):
         self._z_prev = z
         self.estimate, self.velocity = z, self._dz
         e = r - z
-        u = self.kp * e + self.integral - self.kd * self._dz
+        g = self.gain_scale
+        u = self.kp * g * e + self.integral - self.kd * g * self._dz
         # conditional integration: integrate unless saturated and the error pushes further out
         if -u_max < u < u_max or (u >= u_max) != (e > 0.0):
-            self.integral += self.ki * e * self.dt
+            self.integral += self.ki * g * e * self.dt
         return u

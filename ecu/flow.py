@@ -1,0 +1,104 @@
+"""E-Gas level 3, the computer: program flow and the time budget of each control step.
+
+Level 2 (ecu/monitoring.py) is only worth what the computer running it is worth. Each control
+step (:meth:`ecu.node.EcuCore._control_step`) passes its checkpoints, in this order::
+
+    CP_INPUT    the safety monitor's decision (measurement, state)
+    CP_TARGET   the target
+    CP_CONTROL  the controller step (only when the motor is driven)
+    CP_MONITOR  the level 2 monitor
+    CP_OUTPUT   the status and the motor command
+
+:meth:`FlowMonitor.end` checks that the step passed exactly one of the two allowed sequences
+(with or without CP_CONTROL) and that it finished within the step budget,
+``[monitoring] step_budget_fraction`` of the control period (0.5 ms of the 1 ms: the rest is
+the node's receive, send and diagnostics). The time is the step's wall time
+(``time.perf_counter_ns``, 0.1 us a read); a step over the budget is confirmed with the
+thread's CPU time over the step (``time.thread_time_ns``, 0.5 us a read, the second read only
+for a step over the wall budget): a step the operating system merely preempted (a loaded host)
+used no more CPU than usual and is not counted. A step that misses either check is counted
+(:attr:`missed_budget`, :attr:`missed_sequence`, UDS DID 0x0130); ``flow_confirm`` such steps
+in a row confirm P0606 and the ECU goes to LimpHome (the bridge open: the computer can no
+longer be trusted to drive it); ``flow_confirm`` good steps in a row heal it (the latch holds
+for the operation cycle, as every plausibility fault).
+"""
+
+from __future__ import annotations
+
+import time
+
+CP_INPUT, CP_TARGET, CP_CONTROL, CP_MONITOR, CP_OUTPUT = 1, 2, 3, 4, 5
+
+#: ("P0606", description, warning lamp, [confirm, heal]): debounced here, hence [1, 1].
+FLOW_DTCS = (("P0606", "Control module processor fault (program flow or step time budget)", True, (1, 1)),)
+
+
+def signature(checkpoints) -> int:
+    """The order-sensitive signature of a checkpoint sequence (base 8 digits)."""
+    sig = 0
+    for cp in checkpoints:
+        sig = sig * 8 + cp
+    return sig
+
+
+#: The two sequences a step may take: with the controller step, and with the motor off.
+SIG_RUN = signature((CP_INPUT, CP_TARGET, CP_CONTROL, CP_MONITOR, CP_OUTPUT))
+SIG_OFF = signature((CP_INPUT, CP_TARGET, CP_MONITOR, CP_OUTPUT))
+
+
+class FlowMonitor:
+    """Checkpoints and the time budget of each control step (see the module docstring)."""
+
+    def __init__(self, budget_s: float, confirm: int, dtcs, wall=time.perf_counter_ns,
+                 cpu=time.thread_time_ns):
+        self.budget_ns = int(budget_s * 1e9)
+        self.confirm = int(confirm)
+        self.dtcs = dtcs
+        self._wall = wall
+        self._cpu = cpu
+        self._sig = 0
+        self._t0 = 0
+        self._cpu0 = 0
+        self._bad_run = 0
+        self._good_run = 0
+        self.failed = False
+        #: steps over the budget (CPU time confirmed) and steps with a wrong checkpoint sequence
+        self.missed_budget = 0
+        self.missed_sequence = 0
+        #: the longest step seen, ns (wall)
+        self.longest_ns = 0
+
+    def begin(self) -> None:
+        self._sig = 0
+        self._cpu0 = self._cpu()
+        self._t0 = self._wall()
+
+    def checkpoint(self, cp: int) -> None:
+        self._sig = self._sig * 8 + cp
+
+    def end(self) -> None:
+        """The step is complete: check its sequence and its time; debounce P0606."""
+        wall = self._wall() - self._t0
+        if wall > self.longest_ns:
+            self.longest_ns = wall
+        bad = False
+        if self._sig != SIG_RUN and self._sig != SIG_OFF:
+            self.missed_sequence += 1
+            bad = True
+        if wall > self.budget_ns and self._cpu() - self._cpu0 > self.budget_ns:
+            self.missed_budget += 1
+            bad = True
+        if bad:
+            self._good_run = 0
+            self._bad_run += 1
+            if self._bad_run >= self.confirm and not self.failed:
+                self.failed = True
+                self.dtcs.report("P0606", True)
+        elif self.failed:
+            self._good_run += 1
+            if self._good_run >= self.confirm:
+                self.failed = False
+                self._bad_run = 0
+                self.dtcs.report("P0606", False)
+        else:
+            self._bad_run = 0
