@@ -54,7 +54,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     from bench import runner
     from bench.logs import read_log
     from bench.metrics import score
+    from ecu.inject import parse_inject
 
+    for text in args.inject:                  # a bad one: a one-line error before any node starts
+        try:
+            parse_inject(text)
+        except ValueError as exc:
+            raise UsageError(f"--inject: {exc}") from None
     spec = runner.RunSpec(controller=args.controller, scenario=args.scenario, seed=args.seed,
                           noise=args.noise, noise_level_deg=args.noise_level, mode=args.mode,
                           duration_s=args.duration, plant_set=args.plant_set, ecu_set=args.ecu_set,
@@ -68,6 +74,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     print(f"{spec.controller} on {spec.scenario}: {len(run)} steps in {result.wall_s:.2f} s wall")
     print(format_score(score(run)))
     print(f"log: {result.log}   ({result.plant_report.removeprefix('plant: ')})")
+    if result.ecu_report:
+        print(result.ecu_report)              # "ecu: state ...; DTCs: ..." (its stored DTCs)
     return 0
 
 

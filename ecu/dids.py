@@ -29,10 +29,11 @@ DID      name                         len   encoding                            
                                             write: kp in [0, 1000], ki in [0, 10000],
                                             kd in [0, 10], active controller pid or
                                             fuzzy-pid-ff
-0x0130   level 2/3 monitoring         21    uint8 status bits (0 tracking failed P2119,  R
-                                            1 estimator failing P1630, 2 fallback
-                                            controller P1631, 3 wrong direction P1632,
-                                            4 oscillation P1633, 5 program flow P0606);
+0x0130   level 2/3 monitoring         21    uint8: bit n set when that DTC failed this   R
+                                            operation cycle (0 P2119 tracking, 1 P1630
+                                            estimator, 2 P1631 fallback controller,
+                                            3 P1632 wrong direction, 4 P1633
+                                            oscillation, 5 P0606 program flow);
                                             uint16 tracking up/down counter; int16
                                             band, int16 raw TPS - target, int16 mean of
                                             estimate - raw TPS (0.01 deg each); uint16
@@ -57,6 +58,9 @@ import struct
 from typing import Any
 
 from ecu.monitoring import S_BAND, S_CNT, S_EMA, S_ERR, S_NOSC, S_WD
+
+#: DID 0x0130's status bits: the DTC's reaction latched in this operation cycle (TFTOC).
+MONITOR_CODES = ("P2119", "P1630", "P1631", "P1632", "P1633", "P0606")
 from ecu.uds import CONDITIONS_NOT_CORRECT, REQUEST_OUT_OF_RANGE, Did
 
 SW_VERSION_LEN = 16
@@ -158,7 +162,9 @@ def build(core: Any) -> dict[int, Did]:
     def monitoring() -> bytes:
         fm, fl = core.fmon, core.flow
         ms = fm.ms
-        status = fm.status_bits() | int(fl.failed) << 5
+        status = 0
+        for bit, code in enumerate(MONITOR_CODES):
+            status |= int(core.dtcs.failed_this_cycle(code)) << bit
         return (bytes((status,)) + u16(ms[S_CNT]) + angle(ms[S_BAND]) + angle(ms[S_ERR]) + angle(ms[S_EMA])
                 + b"".join(u16(v) for v in (fm.est_violations, ms[S_WD], ms[S_NOSC], fl.missed_budget,
                                             fl.missed_sequence, fl.longest_ns // 1000)))

@@ -14,7 +14,8 @@ long as no frame is lost). The syntax is the plant's ``--fault`` one (dbc.timed)
 ``gain-scale=K``          the controller's gains times K (the backstepping k1, k2 after the
                           fuzzy map; the PID's kp, ki, kd): K = 1 is the healthy controller
 ``step-overrun=MS``       each control step runs MS milliseconds longer (busy, inside the
-                          controller step: CPU time, as a runaway loop takes it)
+                          controller step: MS of the thread's CPU time, as a runaway loop
+                          takes it)
 ========================  =====================================================================
 
 The injections act on the controller running at START (the primary one); the fallback
@@ -105,8 +106,9 @@ class Injector:
         self.offset = 0.0
 
     def overrun(self) -> None:
-        """Spend the injected overrun (busy, so it is CPU time, not a sleep)."""
+        """Spend the injected overrun as CPU time of this thread (busy: a longer computation,
+        not a sleep; on a loaded host the step then takes at least as long in wall time)."""
         if self.overrun_s > 0.0:
-            end = time.perf_counter() + self.overrun_s
-            while time.perf_counter() < end:
+            end = time.thread_time_ns() + int(self.overrun_s * 1e9)
+            while time.thread_time_ns() < end:
                 pass

@@ -403,10 +403,3 @@ class FunctionMonitor:
             rep("P1632", True)
         if ev & EV_OSCILLATION:
             rep("P1633", True)
-
-    def status_bits(self) -> int:
-        """bit 0 tracking failed, 1 estimator failed now, 2 fallback controller, 3 wrong direction,
-        4 oscillation (the latched qualified results of this operation cycle)."""
-        ms = self.ms
-        return (int(ms[S_TRACK] != 0.0) | int(self._est_failed) << 1 | int(self.fallback_active) << 2
-                | int(ms[S_WDQ] != 0.0) << 3 | int(ms[S_OSC] != 0.0) << 4)

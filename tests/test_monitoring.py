@@ -1,0 +1,412 @@
+"""E-Gas level 2 and 3 monitoring (ecu/monitoring.py, ecu/flow.py) and the ECU's software fault
+injection (ecu/inject.py): the bounds by hand from the calibration, each check on hand-made
+signals with the step it must fire at worked out here, the node's reactions in one process,
+and no false trip on the default experiment's runs and a seeded sweep sample (the compiled path
+runs the same monitor_step). The runs over the bus are in tests/test_monitoring_e2e.py."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import struct
+
+import numpy as np
+import pytest
+
+import dbc
+from dbc.codec import Codec
+from dbc.timed import parse_timed
+from ecu import calibration
+from ecu.controllers import make
+from ecu.flow import CP_CONTROL, CP_INPUT, CP_MONITOR, CP_OUTPUT, CP_TARGET, FlowMonitor
+from ecu.inject import Injector, parse_inject
+from ecu.monitoring import (EV_ESTIMATOR, EV_OSCILLATION, EV_TRACKING, EV_WRONG_DIRECTION, N_S,
+                            MonitorBounds, monitor_step)
+from ecu.node import EcuCore
+from ecu.safety import STATE_DEGRADED, STATE_LIMP_HOME, STATE_NORMAL
+from plant import scenarios
+from plant.node import PlantSim
+from plant.params import ThrottleParams
+
+CODEC = Codec(dbc.load())
+DT = 1e-3
+DEG = math.pi / 180.0
+
+# Table 1 (ecu/calibration.toml [model]) and [actuator], written out: the hand calculation
+KT, KB, RA, KSP, TH0, TLH, FS, N, J, B = 0.0185, 0.0285, 1.15, 0.087, 12.0, 0.396, 0.284, 20.68, 0.0021, 0.0088
+B_GAIN = N * KT / (J * RA)                                   # 158.42 rad/s^2 per V
+ALPHA = (N * N * KB * KT / RA + B) / J                        # 97.56 1/s
+LOAD = (KSP * (90.0 - TH0) * DEG + TLH + FS) / J              # 380.2 rad/s^2: spring at 90 deg, detent, friction
+SLEW_12V = 0.5 * (B_GAIN * 0.95 * 12.0 - LOAD) / ALPHA       # 7.307 rad/s = 418.7 deg/s
+STEP_SLEW_DEG = SLEW_12V * DT / DEG                          # 0.4187 deg per step
+A_TAU = 1.0 - math.exp(-DT * math.log(10.0) / 0.1)            # tau = 0.1 s / ln 10 = 43.4 ms
+
+
+def bounds(controller="sbcklf", overrides=None) -> MonitorBounds:
+    return MonitorBounds.derive(calibration.load(overrides=overrides or {}), controller)
+
+
+def test_bounds_are_derived_from_the_calibration_by_hand():
+    b = bounds()
+    assert b.static_band / DEG == pytest.approx(3.0 + 2.0 * 1.0)             # tolerance + 2 x 1 deg noise
+    assert b.tau == pytest.approx(0.1 / math.log(10.0)) and b.a_tau == pytest.approx(A_TAU)
+    assert b.slew(12.0) == pytest.approx(SLEW_12V, rel=1e-12)
+    assert math.degrees(b.slew(12.0)) == pytest.approx(418.67, abs=0.01)
+    assert b.slew(2.0) == 0.0             # 158.4 x 0.95 x 2 V = 301 < 380 rad/s^2: it cannot hold it open
+    assert b.est_bound / DEG == pytest.approx(3.0)                            # 3 x noise_rms
+    assert b.est_noise / DEG == pytest.approx(1.0 / math.sqrt(63.0))          # 0.126 deg: 24 x below
+    lp_a = 1.0 - math.exp(-2.0 * math.pi * 100.0 * DT)                        # 0.4665
+    assert b.lp_noise / DEG == pytest.approx(math.sqrt(lp_a / (2.0 - lp_a)))  # 0.5516 deg
+    assert b.osc_band / DEG == pytest.approx(3.0 + 4.0 * 0.55156, abs=1e-4)   # 5.206 deg
+    assert b.wd_confirm == math.ceil(3.0 / (ALPHA * DT)) == 31                # 3 / alpha = 30.75 ms
+    assert b.friction_V == pytest.approx(FS * RA / (N * KT))                  # 0.854 V
+    assert (b.settle, b.osc_gap, b.confirm, b.degrade_count, b.fallback) == (100, 250, 40, 2, "bc")
+    # the noise is the one the controller's estimator is calibrated for
+    assert bounds("kf-stbc", {"kf.noise_rms_deg": "2.0"}).static_band / DEG == pytest.approx(3.0 + 4.0)
+    assert bounds("sbcklf", {"kf.noise_rms_deg": "2.0"}).static_band / DEG == pytest.approx(5.0)
+    assert bounds("sbcklf-ma", {"klf-ma.noise_rms_deg": "0.5"}).est_bound / DEG == pytest.approx(1.5)
+
+
+def run_monitor(b: MonitorBounds, z, r, est=None, u=None, supply=12.0):
+    """monitor_step over the sequences (rad, V); the events per step."""
+    mc, ms = b.constants(), [0.0] * N_S
+    n = len(z)
+    est = z if est is None else est
+    u = np.zeros(n) if u is None else u
+    return np.array([monitor_step(mc, ms, float(z[k]), float(r[k]), float(est[k]), float(u[k]), supply, True)
+                     for k in range(n)])
+
+
+def first(events, bit):
+    idx = np.nonzero(events & bit)[0]
+    return int(idx[0]) if len(idx) else None
+
+
+def test_a_stuck_valve_leaves_the_band_as_the_reference_valve_closes_in():
+    # target 50 deg, the valve stuck at 20 (driven open: no wrong direction). r_s starts at 20
+    # and is rate-limited (0.02276 x 30 deg = 0.68 > 0.4187 deg a step): after k steps it is at
+    # 20 + 0.4187 k; the error 30 deg exceeds 5 + (50 - r_s) once r_s > 25, i.e. from step
+    # k = ceil(5 / 0.4187) = 12 (index 11); +2 a step from there: 40 at the 20th failed step
+    n = 60
+    ev = run_monitor(bounds(), np.full(n, 20 * DEG), np.full(n, 50 * DEG), u=np.full(n, 11.0))
+    k_out = math.ceil(5.0 / STEP_SLEW_DEG) - 1
+    assert k_out == 11
+    assert first(ev, EV_TRACKING) == k_out + 19
+    assert first(ev, EV_WRONG_DIRECTION) is None and first(ev, EV_ESTIMATOR) is None
+
+
+def test_a_valve_following_the_reference_valve_itself_never_trips():
+    # the slowest acceptable valve: exactly r_s (hand-integrated here), 4.9 deg off on top
+    n = 600
+    r = np.where(np.arange(n) < 100, 20 * DEG, 70 * DEG)
+    rs = np.empty(n)
+    x = 20 * DEG
+    for k in range(n):
+        x += max(-SLEW_12V * DT, min(SLEW_12V * DT, (r[k] - x) * A_TAU))
+        rs[k] = x
+    ev = run_monitor(bounds(), rs + 4.9 * DEG, r, u=np.full(n, 6.0))
+    assert not ev.any()
+    ev = run_monitor(bounds(), rs - 5.2 * DEG, r, u=np.full(n, 6.0))     # just outside: confirms
+    assert first(ev, EV_TRACKING) is not None
+
+
+@pytest.mark.parametrize("pattern, fires_at", [((1, 0), 76), ((1, 1, 0, 0, 0), 181), ((1, 0, 0), None),
+                                              ((1, 0, 0, 0), None)])
+def test_the_up_down_counter_confirms_an_intermittent_fault_that_keeps_crossing(pattern, fires_at):
+    # 10 deg off in the steps marked 1, on target in the others (+2 out, -1 in, failed at 40,
+    # never below 0): more than 1/3 of the steps out confirms, however often the valve crosses.
+    # (1, 0): after the m-th step out c = m + 1 -> 40 at m = 39, index 2 x 38 = 76;
+    # (1, 1, 0, 0, 0): +1 a period, c = m + 4 after the 2nd step out of period m -> m = 36,
+    # index 5 x 36 + 1 = 181; exactly 1/3 and 1/4 never confirm.
+    # (P2101's counter needs 300 failures in a row: none of these would ever confirm it.)
+    # The valve is on target for the first 200 steps (r_s starts there; the monitor starts at
+    # the measurement), the pattern from step 200 on.
+    n = 600
+    k = np.arange(n)
+    z = np.where((np.array(pattern)[k % len(pattern)] == 1) & (k >= 200), 40 * DEG, 30 * DEG)
+    r = np.full(n, 30 * DEG)
+    ev = run_monitor(bounds(), z, r, u=np.full(n, 3.0))
+    assert first(ev, EV_TRACKING) == (None if fires_at is None else 200 + fires_at)
+
+
+def test_estimator_drift_fires_when_the_window_mean_passes_three_sigma():
+    # est - z = D k (a ramp from step 1): the exponential mean with a = 1/32 is, in closed form,
+    # m_k = D (k - (1 - a)/a (1 - (1 - a)^k)); the first k with m_k > 3 deg
+    D = 20.0 * DEG * DT                                       # 20 deg/s
+    a = 1.0 / 32.0
+    k = np.arange(1, 2000)
+    m = D * (k - (1 - a) / a * (1 - (1 - a) ** k))
+    expected = int(k[np.argmax(m > 3 * DEG)])                 # 181: 150 ms of drift + the mean's lag
+    n = 400
+    z = np.full(n, 30 * DEG)
+    est = z + D * np.arange(n)
+    ev = run_monitor(bounds(), z, z, est=est)
+    assert first(ev, EV_ESTIMATOR) == expected
+    assert 170 <= expected <= 190
+    ev = run_monitor(bounds(), z, z, est=np.where(np.arange(n) == 50, np.nan, z))   # a diverged filter
+    assert first(ev, EV_ESTIMATOR) == 50
+
+
+def test_wrong_direction_needs_three_time_constants_and_a_braking_law_passes():
+    n = 100
+    z, r = np.full(n, 30 * DEG), np.full(n, 50 * DEG)         # 20 deg short of the target
+    hold = (KSP * (30 - TH0) * DEG + TLH) * RA / (N * KT)     # 1.23 V hold the valve at 30 deg
+    ev = run_monitor(bounds(), z, r, u=np.full(n, -3.0))      # closing: away from the target
+    assert first(ev, EV_WRONG_DIRECTION) == 31 - 1
+    margin = FS * RA / (N * KT) + 0.2 * hold                  # 0.854 + 0.246 V
+    ev = run_monitor(bounds(), z, r, u=np.full(n, hold - 0.9 * margin))
+    assert first(ev, EV_WRONG_DIRECTION) is None
+    u = np.where(np.arange(n) % 25 < 20, -3.0, 11.0)          # braking 20 ms, then driving: a law
+    assert first(run_monitor(bounds(), z, r, u=u), EV_WRONG_DIRECTION) is None
+
+
+def test_oscillation_around_a_constant_target():
+    b = bounds()
+    n = 800
+    k = np.arange(n)
+    r = np.full(n, 30 * DEG)
+    for amp, fires in ((8.0, True), (4.0, False)):
+        # a 10 Hz square wave from step 100 (the target has held for response_90_s by then)
+        z = r + np.where(k < 100, 0.0, amp * DEG * np.sign(np.sin(2 * np.pi * 10 * (k - 100) * DT + 1e-9)))
+        ev = run_monitor(b, z, r, u=np.full(n, 1.5))
+        fired = first(ev, EV_OSCILLATION)
+        assert (fired is not None) == fires
+        if fires:
+            # swings: + at 100, - at 150, + at 200, - at 250, + at 300 (z_lp passes 5.2 deg
+            # within 2 steps of each edge): the 4th alternation is at 300
+            assert 300 <= fired <= 303
+    # the same swing while the target ramps is no oscillation (the band test watches that)
+    r2 = 30 * DEG + 0.5 * DEG * k
+    z = r2 + 8.0 * DEG * np.sign(np.sin(2 * np.pi * 10 * k * DT + 1e-9))
+    assert first(run_monitor(b, z, r2, u=np.full(n, 1.5)), EV_OSCILLATION) is None
+
+
+def test_injection_syntax_and_errors():
+    assert parse_inject("estimator-drift=20@1.5") == parse_inject("estimator-drift=20.0@1.5:inf")
+    inj = parse_inject("step-overrun=2@0.5:0.6")
+    assert (inj.name, inj.value, inj.start_s, inj.end_s) == ("step-overrun", 2.0, 0.5, 0.6)
+    for bad, needle in (("gain-scale", "needs a value"), ("nope=1", "unknown injection"),
+                        ("gain-scale=x", "expected NAME"), ("gain-scale=1@2:1", "0 <= START < END"),
+                        ("step-overrun=0", "(0, 1000] ms"), ("estimator-drift=nan", "finite")):
+        with pytest.raises(ValueError, match=None) as exc:
+            parse_inject(bad)
+        assert needle in str(exc.value) and "\n" not in str(exc.value)
+    # the shared syntax (the plant's --fault has it too)
+    assert parse_timed("crc=0.5@1:2", {"crc": 1.0}, "fault") == ("crc", 0.5, 1.0, 2.0)
+
+
+def test_injector_follows_the_ecu_step_time():
+    inj = Injector([parse_inject("estimator-drift=10@0.1:0.2"), parse_inject("gain-scale=2@0.15")], DT)
+    offsets, gains = [], []
+    for k in range(300):
+        inj.begin_step(k)
+        offsets.append(inj.offset)
+        gains.append(inj.gain_scale)
+    assert offsets[99] == 0.0 and offsets[100] == pytest.approx(10 * DEG * DT)
+    assert offsets[199] == pytest.approx(100 * 10 * DEG * DT) and offsets[200] == 0.0
+    assert gains[149] == 1.0 and gains[150] == 2.0 and gains[299] == 2.0
+
+
+class Clock:
+    def __init__(self):
+        self.t = 0
+
+    def __call__(self):
+        return self.t
+
+
+def test_flow_monitor_counts_and_confirms_p0606():
+    from ecu.safety import SafetyConfig
+
+    dtcs = SafetyConfig().memory()
+    wall, cpu = Clock(), Clock()
+    f = FlowMonitor(0.5e-3, 3, dtcs, wall=wall, cpu=cpu)
+
+    def step(wall_ns, cpu_ns, cps=(CP_INPUT, CP_TARGET, CP_CONTROL, CP_MONITOR, CP_OUTPUT)):
+        f.begin()
+        for cp in cps:
+            f.checkpoint(cp)
+        wall.t += wall_ns
+        cpu.t += cpu_ns
+        f.end()
+
+    for _ in range(5):
+        step(2_000_000, 50_000)                  # 2 ms wall, 50 us CPU: preempted, not counted
+    step(100_000, 100_000, (CP_INPUT, CP_TARGET, CP_MONITOR, CP_OUTPUT))   # motor off: allowed
+    assert (f.missed_budget, f.missed_sequence, f.failed) == (0, 0, False)
+    step(600_000, 600_000)
+    step(50_000, 50_000, (CP_INPUT, CP_CONTROL, CP_TARGET, CP_MONITOR, CP_OUTPUT))   # out of order
+    assert not dtcs.failed("P0606")
+    step(700_000, 700_000)
+    assert (f.missed_budget, f.missed_sequence) == (2, 1) and dtcs.failed("P0606")
+    for _ in range(3):
+        step(50_000, 50_000)
+    assert not dtcs.failed("P0606") and dtcs.failed_this_cycle("P0606")   # healed, the latch holds
+
+
+# -- the node: reactions in one process ----------------------------------------------------------
+
+@dataclasses.dataclass
+class Run:
+    core: EcuCore
+    true_deg: np.ndarray
+    target_deg: np.ndarray
+    state: np.ndarray
+    controller: list
+
+
+def lockstep(controller, scenario="step", duration=1.2, injects=(), overrides=None, seed=1, on_tick=None) -> Run:
+    """Plant and ECU in one process, frames encoded and decoded as on the bus."""
+    cal = calibration.load(overrides=overrides or {})
+    core = EcuCore(CODEC, cal, make(controller, cal, DT), injections=[parse_inject(i) for i in injects])
+    sc = dataclasses.replace(scenarios.get(scenario), duration_s=duration)
+    sim = PlantSim(sc, ThrottleParams(), seed=seed, dt=DT)
+    counters: dict[str, int] = {}
+    rows, names = [], []
+    for k in range(sim.n_ticks):
+        if on_tick:
+            on_tick(k, core)
+        status = cmd = None
+        for name, signals in sim.frames(k):
+            if name == dbc.TRUTH:
+                true_deg = signals["TrueAngle_deg"]
+                continue
+            c = k & 0xF if name == dbc.TPS else counters.get(name, 0)
+            if name != dbc.TPS:
+                counters[name] = (c + 1) & 0xF
+            for out, values, _ in core.handle(CODEC.spec(name).frame_id, CODEC.encode(name, signals, c)):
+                if out == dbc.STATUS:
+                    status = values
+                else:
+                    cmd = values
+        sim.advance(2.5e-4)
+        sim.command(cmd)
+        sim.advance(DT - 2.5e-4)
+        rows.append((true_deg, status["TargetAngle_deg"], status["EcuState"]))
+        names.append(core.controller.name)
+    a = np.array(rows)
+    return Run(core, a[:, 0], a[:, 1], a[:, 2], names)
+
+
+def did_0130(core) -> dict:
+    resp = core.diag_request(bytes((0x22, 0x01, 0x30)), 0.0)
+    assert resp[:3] == bytes((0x62, 0x01, 0x30)) and len(resp) == 3 + 21
+    v = struct.unpack(">BHhhhHHHHHH", resp[3:])
+    keys = ("status", "track_counter", "band", "error", "est_mean", "est_violations", "wd_run", "osc",
+            "over_budget", "bad_sequence", "longest_us")
+    return dict(zip(keys, v))
+
+
+def test_estimator_drift_reinitialises_then_the_fallback_controller_takes_over():
+    # 40 deg/s from 0.6 s (the step's plateau): the first violation re-initialises the KLF on the
+    # measurement and restarts the drift, the second hands over to bc on the raw measurement
+    run = lockstep("sbcklf", injects=["estimator-drift=40@0.6"], duration=1.2)
+    core = run.core
+    k_deg = int(np.argmax(run.state == STATE_DEGRADED))
+    assert run.state[k_deg] == STATE_DEGRADED and set(run.state[:k_deg]) == {STATE_NORMAL}
+    # each violation after about 3 deg / 40 deg/s = 75 ms of drift plus the mean's lag
+    assert 0.6 + 2 * 0.075 < k_deg * DT < 0.6 + 2 * 0.15
+    assert run.controller[k_deg - 2] == "sbcklf" and run.controller[-1] == "bc"
+    assert core.dtcs.failed_this_cycle("P1630") and core.dtcs.failed("P1631")
+    d = did_0130(core)
+    assert d["est_violations"] == 2 and d["status"] & 0b100
+    # Degraded: the target is limited to 30 deg, the valve follows it on the raw measurement
+    assert np.abs(run.true_deg[-100:] - 30.0).max() < 2.0
+    # ECUReset: a new operation cycle starts with the primary controller
+    assert core.diag_request(bytes((0x11, 0x01)), 0.0) == bytes((0x51, 0x01))
+    assert core.controller.name == "sbcklf" and core.fmon.est_violations == 0
+
+
+def test_gain_inversion_of_a_pid_confirms_p2119_and_opens_the_bridge():
+    run = lockstep("pid", injects=["gain-scale=-1@0.6"], duration=1.0)
+    k = int(np.argmax(run.state == STATE_LIMP_HOME))
+    assert run.state[k] == STATE_LIMP_HOME and set(run.state[:k]) == {STATE_NORMAL}
+    assert 0.6 < k * DT < 0.7 and run.core.dtcs.failed("P2119")
+    assert did_0130(run.core)["status"] & 1
+
+
+def test_step_overrun_confirms_p0606_at_the_third_step():
+    run = lockstep("pid", injects=["step-overrun=2@0.5:0.52"], duration=0.6)
+    k = int(np.argmax(run.state == STATE_LIMP_HOME))
+    assert k == 500 + 3                        # steps 500, 501, 502 over budget; LimpHome from 503
+    assert run.core.dtcs.failed_this_cycle("P0606")
+    d = did_0130(run.core)
+    assert d["over_budget"] == 3 and d["status"] & 0b100000 and d["longest_us"] >= 2000
+
+
+def test_clear_ends_the_latch_and_restores_the_primary_controller():
+    def on_tick(k, core):
+        if k == 1000:
+            assert core.diag_request(bytes((0x14, 0xFF, 0xFF, 0xFF)), 0.0) == b"\x54"
+
+    run = lockstep("sbcklf", injects=["estimator-drift=40@0.6:0.95"], duration=1.2, on_tick=on_tick)
+    assert STATE_DEGRADED in run.state[:1000]
+    assert run.controller[999] == "bc" and run.controller[-1] == "sbcklf"
+    assert set(run.state[1001:]) == {STATE_NORMAL}
+
+
+# -- no false trips ------------------------------------------------------------------------------
+
+CONTROLLERS = ("pid", "fuzzy-pid-ff", "bc", "stbc", "kf-stbc", "sbcklf", "sbcklf-ma")
+
+
+@pytest.fixture(scope="module")
+def fast():
+    from bench import fastpath
+
+    fastpath.warm_up()
+    return fastpath
+
+
+def test_default_experiment_runs_raise_no_monitor_fault(fast):
+    # seed 0, bimodal 1 deg (etc-bench's defaults), every controller on test 1, test 2 and the
+    # step, on the compiled path, which runs the node's monitor_step (tests/test_sweep.py: equal
+    # to the node code step for step); a run the monitor would act on is flagged or limps
+    cal = calibration.load()
+    for test in ("test1", "test2", "step"):
+        inp = fast.prepare(scenarios.get(test), ThrottleParams(), 0, "bimodal", 1.0, cal, DT, builtin=True)
+        for c in CONTROLLERS:
+            run = fast.run_controller(fast.compiled_controller(c), inp)
+            assert run.flags == 0 and run.limp_steps == 0 and not run.limp_home, (c, test)
+
+
+def test_a_seeded_sweep_sample_trips_only_where_the_valve_or_the_estimate_is_really_off(fast):
+    # 8 variants of seed 0 (the README's sweep, 20 % spread of every Table 1 parameter, 9-16 V,
+    # six noise models) x 7 controllers x 8 s of test 1, compiled. Judged against the TRUTH,
+    # which the monitor never sees: a limp-home needs the true valve outside the band
+    # (test_monitoring_e2e.out_of_band), an estimator event the estimate more than 3 deg (the
+    # bound, 3 x 1 deg) off the true angle; and a run whose estimate stays within 2 deg of the
+    # truth has no estimator event. (500 variants: docs/monitoring.md.)
+    from bench import sweep
+    from bench.variants import draw
+    from test_monitoring_e2e import out_of_band
+
+    from ecu.fast import FLAG_MONITOR
+
+    cal = calibration.load()
+    sc = sweep.scenario_for("test1", 8.0)
+    for i in range(8):
+        v = draw(0, i)
+        inp = fast.prepare(sc, v.params(), v.seed, v.noise, v.noise_level_deg, cal, DT, builtin=True)
+        for c in CONTROLLERS:
+            run = fast.run_controller(fast.compiled_controller(c), inp)
+            est_err = np.abs(run.est_deg - run.true_deg)[50:].max()
+            assert run.flags & ~FLAG_MONITOR == 0, (i, c)
+            if run.flags & FLAG_MONITOR:
+                assert est_err > 3.0, (i, c, est_err)
+            elif est_err < 2.0:
+                assert not run.flags
+            if run.limp_steps:
+                state = np.where(np.arange(inp.n) < inp.n - run.limp_steps, 1, 3)
+                assert out_of_band(run.true_deg, inp.target_deg, state).any(), (i, c)
+
+
+def test_a_bad_injection_is_a_one_line_error_of_ecu_and_etc_bench():
+    import subprocess
+    import sys
+
+    for cmd in (["ecu", "--inject", "gain-scale"], ["bench", "run", "--inject", "overrun=2"]):
+        proc = subprocess.run([sys.executable, "-m", *cmd], capture_output=True, text=True, timeout=60)
+        assert proc.returncode != 0 and "Traceback" not in proc.stderr
+        lines = [ln for ln in proc.stderr.splitlines() if "error" in ln]
+        assert len(lines) == 1 and ("needs a value" in lines[0] or "unknown injection" in lines[0]), proc.stderr

@@ -1,0 +1,89 @@
+"""Level 2/3 monitoring over the bus: the issue's repro and each ``ecu --inject`` fault, the ECU
+and the plant as two OS processes (bench.runner: a fresh udp_multicast group, hop_limit 0,
+lockstep), scored from the recorded log alone (bench.logs.read_log: the state of every step,
+the true angle, the target).
+
+The oracle of "out of the band" is written out here from the README's definition with the
+Table 1 numbers (tests/test_monitoring.py derives the same figures by hand): the reference
+valve r_s (first-order lag, 90 % in 0.1 s, at most 418.7 deg/s at 12 V) starting from the true
+angle, band = 5 deg + abs(target - r_s), judged on the TRUE angle (the ECU only sees the noisy
+TPS). For every run: the ECU leaves Normal within 100 ms of the valve first being out of the
+band while Normal, the valve is out of the band for at most 0.5 s in total while Normal, and
+the right DTC is stored (the ``ecu`` process's last line lists the stored DTCs)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from bench import runner
+from bench.logs import read_log
+
+pytestmark = pytest.mark.slow
+
+NORMAL, DEGRADED, LIMP_HOME = 1, 2, 3
+SLEW_DEG_PER_STEP = 0.41866959615361593      # tests/test_monitoring.py: 0.5 (b 0.95 12 V - load) / alpha
+A_TAU = 1.0 - math.exp(-1e-3 * math.log(10.0) / 0.1)
+
+
+def out_of_band(true_deg: np.ndarray, target_deg: np.ndarray, state: np.ndarray) -> np.ndarray:
+    rs = true_deg[0]
+    out = np.zeros(len(true_deg), dtype=bool)
+    for k in range(len(true_deg)):
+        if state[k] not in (NORMAL, DEGRADED):
+            rs = true_deg[k]                  # the motor is off: the reference valve restarts with it
+            continue
+        rs += max(-SLEW_DEG_PER_STEP, min(SLEW_DEG_PER_STEP, (target_deg[k] - rs) * A_TAU))
+        out[k] = abs(true_deg[k] - target_deg[k]) > 5.0 + abs(target_deg[k] - rs)
+    return out
+
+
+def run_and_judge(tmp_path, dtcs: set[str], leaves_to: int, **spec) -> tuple[np.ndarray, np.ndarray, int | None]:
+    result = runner.run(runner.RunSpec(**spec), tmp_path)
+    log = read_log(result.log)
+    state = log.state.astype(int)
+    assert len(log) == int(round(spec["duration_s"] * 1000)) and np.isfinite(log.true_deg).all()
+    out = out_of_band(log.true_deg, log.target_deg, state)
+    normal = state == NORMAL
+    bad = np.nonzero(out & normal)[0]
+    left = np.nonzero(~normal & (np.arange(len(state)) > 0))[0]
+    k_left = int(left[0]) if len(left) else None
+    assert k_left is not None, "the ECU never left Normal"
+    assert state[k_left] == leaves_to, (k_left, state[k_left])
+    if len(bad):
+        assert k_left - bad[0] <= 100, (int(bad[0]), k_left)        # within 100 ms of the first
+    assert len(bad) <= 500                                            # <= 0.5 s in total
+    stored = result.ecu_report.partition("DTCs:")[2]
+    assert all(code in stored for code in dtcs), result.ecu_report
+    return out, state, (int(bad[0]) if len(bad) else None)
+
+
+def test_the_repro_a_model_free_filter_with_the_model_aided_gains(tmp_path):
+    # the issue's repro: the KLF of sbcklf-ma without its model input loses the valve; the loop
+    # oscillates around the 10 deg target with a growing amplitude from about 0.1 s
+    out, state, first_out = run_and_judge(tmp_path, {"P2119"}, LIMP_HOME, controller="sbcklf-ma", scenario="test1",
+                                          duration_s=1.0, ecu_set=["klf-ma.model_input=false"])
+    assert first_out is not None and first_out < 250                # the valve really wandered off
+    assert (state[400:] == LIMP_HOME).all()                         # latched: the spring holds the valve
+
+
+def test_estimator_drift_reinitialises_then_degrades(tmp_path):
+    out, state, first_out = run_and_judge(tmp_path, {"P1630", "P1631"}, DEGRADED, controller="sbcklf",
+                                          scenario="step", duration_s=1.5, injects=["estimator-drift=20@0.6"])
+    k = int(np.argmax(state == DEGRADED))
+    assert 0.6 + 2 * 0.15 < k * 1e-3 < 0.6 + 2 * 0.25              # two violations of ~180 ms each
+    assert first_out is None                                         # re-initialised before the band
+
+
+def test_inverted_gains_open_the_bridge(tmp_path):
+    out, state, first_out = run_and_judge(tmp_path, {"P2119"}, LIMP_HOME, controller="pid", scenario="step",
+                                          duration_s=1.0, injects=["gain-scale=-1@0.6"])
+    assert first_out is not None and 600 <= first_out
+
+
+def test_step_overrun_is_a_level_3_fault(tmp_path):
+    out, state, first_out = run_and_judge(tmp_path, {"P0606"}, LIMP_HOME, controller="pid", scenario="step",
+                                          duration_s=1.0, injects=["step-overrun=2@0.6:0.65"])
+    assert int(np.argmax(state == LIMP_HOME)) == 603                 # 600, 601, 602 over budget
