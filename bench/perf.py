@@ -8,7 +8,10 @@ timed per step with ``time.perf_counter_ns``:
   figure the 25 us goal is about;
 * ``frame_us``: the ECU's whole handling of one ETC_TPS frame (``EcuCore.handle``: E2E check
   and decode, sensing, target, controller step, status and command signals), the share of the
-  1 ms period the ECU spends per step before the bus.
+  1 ms period the ECU spends per step before the bus;
+* ``monitor_us``: what the level 2 and 3 monitoring adds to a step (the function monitor and
+  the program-flow monitor's begin, checkpoints and end), replayed on the inputs the run's steps
+  gave the monitor, in blocks of 500 steps (:func:`monitor_cost`; the goal: <= 2 us).
 
 Reported as median and 99th percentile over all steps after the first 100 (warm-up) of every
 round; the controllers are measured in interleaved rounds (see :func:`run`), and the lowest
@@ -27,6 +30,8 @@ import dbc
 from dbc.codec import Codec
 from ecu import calibration
 from ecu.controllers import CONTROLLERS, make
+from ecu.flow import FlowMonitor
+from ecu.monitoring import FunctionMonitor
 from ecu.node import EcuCore
 from plant.node import PlantSim
 from plant.params import ThrottleParams
@@ -58,6 +63,7 @@ def measure(controller: str, seconds: float = 12.0, seed: int = 0, codec: Codec 
         return u
 
     ctrl.step = timed_step
+    inputs = []                                # the monitor's inputs of every step, for the replay
     counters = {dbc.PEDAL: 0, dbc.SUPPLY: 0}
     tps_id = codec.spec(dbc.TPS).frame_id
     try:
@@ -79,6 +85,10 @@ def measure(controller: str, seconds: float = 12.0, seed: int = 0, codec: Codec 
                 out = core.handle(spec.frame_id, data)
                 if spec.frame_id == tps_id:
                     frame_ns[k] = clock() - t0
+                    cmd_now = core._last_cmd
+                    inputs.append((core.z, core.target_angle, core.controller.estimate,
+                                   cmd_now["DutyCycle_pct"] * 0.01 * core.supply_V, core.supply_V,
+                                   bool(cmd_now["MotorEnable"])))
                 for out_name, out_signals, _ in out:
                     if out_name == dbc.MOTOR_CMD:
                         cmd = out_signals
@@ -91,12 +101,46 @@ def measure(controller: str, seconds: float = 12.0, seed: int = 0, codec: Codec 
     s = step_ns[100:]
     s = s[~np.isnan(s)] / 1e3
     f = frame_ns[100:] / 1e3
+    m = monitor_cost(core, inputs[100:])
     r = {"step_us_median": float(np.median(s)), "step_us_p99": float(np.percentile(s, 99)),
          "frame_us_median": float(np.median(f)), "frame_us_p99": float(np.percentile(f, 99)),
+         "monitor_us_median": float(np.median(m)), "monitor_us_p99": float(np.percentile(m, 99)),
          "steps": int(len(s))}
     if keep_samples:
-        r["_step_us"], r["_frame_us"] = s, f
+        r["_step_us"], r["_frame_us"], r["_monitor_us"] = s, f, m
     return r
+
+
+def monitor_cost(core: EcuCore, inputs: list[tuple], block: int = 500) -> np.ndarray:
+    """What the level 2 and 3 monitoring costs a step (us), replayed on the inputs the run's
+    steps gave it: a fresh FunctionMonitor (the node's monitor_step and its DTC reports) and
+    the flow monitor's begin, five checkpoints and end, in blocks of ``block`` steps; one cost
+    per block (block time / steps, minus the empty loop's), so single timings' clock reads and
+    a preemption do not dominate (the median of the blocks is the figure)."""
+    fm = FunctionMonitor(core.mon_bounds, core.safety_cfg.memory())
+    flow = FlowMonitor(core.mon_cfg.step_budget_fraction * core.dt, int(core.mon_cfg.flow_confirm),
+                       core.safety_cfg.memory())
+    step, begin, cp, end = fm.step, flow.begin, flow.checkpoint, flow.end
+    clock = time.perf_counter_ns
+    costs = []
+    for i in range(0, len(inputs) - block + 1, block):
+        chunk = inputs[i:i + block]
+        t0 = clock()
+        for args in chunk:
+            pass
+        t1 = clock()
+        for args in chunk:
+            begin()
+            cp(1)
+            cp(2)
+            cp(3)
+            step(*args)
+            cp(4)
+            cp(5)
+            end()
+        t2 = clock()
+        costs.append(((t2 - t1) - (t1 - t0)) / len(chunk) / 1e3)
+    return np.array(costs)
 
 
 def run(controllers: list[str], seconds: float, json_path: str | None, rounds: int = 3) -> dict:
@@ -113,20 +157,23 @@ def run(controllers: list[str], seconds: float, json_path: str | None, rounds: i
         for name in controllers:
             per_round[name].append(measure(name, seconds, codec=codec, keep_samples=True))
     print(f"{'controller':<14} {'step median':>11} {'step p99':>9} {'frame median':>12} {'frame p99':>9}"
-          f" {'best round':>10}  round medians")
+          f" {'monitor median':>14} {'monitor p99':>11} {'best round':>10}  round medians")
     results = {}
     for name in controllers:
         rs = per_round[name]
         s = np.concatenate([r.pop("_step_us") for r in rs])
         f = np.concatenate([r.pop("_frame_us") for r in rs])
+        m = np.concatenate([r.pop("_monitor_us") for r in rs])
         r = {"step_us_median": float(np.median(s)), "step_us_p99": float(np.percentile(s, 99)),
              "frame_us_median": float(np.median(f)), "frame_us_p99": float(np.percentile(f, 99)),
+             "monitor_us_median": float(np.median(m)), "monitor_us_p99": float(np.percentile(m, 99)),
              "steps": int(len(s)), "round_step_us_median": [round(x["step_us_median"], 2) for x in rs],
              "step_us_best_round": min(x["step_us_median"] for x in rs)}
         results[name] = r
         spread = " ".join(f"{x:.1f}" for x in r["round_step_us_median"])
         print(f"{name:<14} {r['step_us_median']:>11.1f} {r['step_us_p99']:>9.1f} "
-              f"{r['frame_us_median']:>12.1f} {r['frame_us_p99']:>9.1f} {r['step_us_best_round']:>10.1f}  {spread}")
+              f"{r['frame_us_median']:>12.1f} {r['frame_us_p99']:>9.1f} {r['monitor_us_median']:>14.2f} "
+              f"{r['monitor_us_p99']:>11.2f} {r['step_us_best_round']:>10.1f}  {spread}")
     out = {"controllers": results, "seconds": seconds, "rounds": rounds, "unit": "us"}
     if json_path:
         Path(json_path).write_text(json.dumps(out, indent=2) + "\n")

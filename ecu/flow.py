@@ -13,14 +13,16 @@ step (:meth:`ecu.node.EcuCore._control_step`) passes its checkpoints, in this or
 (with or without CP_CONTROL) and that it finished within the step budget,
 ``[monitoring] step_budget_fraction`` of the control period (0.5 ms of the 1 ms: the rest is
 the node's receive, send and diagnostics). The time is the step's wall time
-(``time.perf_counter_ns``, 0.1 us a read); a step over the budget is confirmed with the
-thread's CPU time over the step (``time.thread_time_ns``, 0.5 us a read, the second read only
-for a step over the wall budget): a step the operating system merely preempted (a loaded host)
-used no more CPU than usual and is not counted. A step that misses either check is counted
-(:attr:`missed_budget`, :attr:`missed_sequence`, UDS DID 0x0130); ``flow_confirm`` such steps
-in a row confirm P0606 and the ECU goes to LimpHome (the bridge open: the computer can no
-longer be trusted to drive it); ``flow_confirm`` good steps in a row heal it (the latch holds
-for the operation cycle, as every plausibility fault).
+(``time.perf_counter_ns``, 0.1 us a read), counted in :attr:`missed_budget` when over. A step
+the operating system merely preempted (a loaded host) must not condemn the computer, so after
+a step over the budget the following steps also read the thread's CPU time
+(``time.thread_time_ns``, 0.5 us a read, so not in every step): one of them over the wall
+budget but not over it in CPU time is a preemption, and ends the run of bad steps. A wrong
+checkpoint sequence is counted in :attr:`missed_sequence`. ``flow_confirm`` bad steps in a
+row (the first over budget, the rest confirmed in CPU time, or out of sequence) confirm P0606
+and the ECU goes to LimpHome (the bridge open: the computer can no longer be trusted to drive
+it); ``flow_confirm`` good steps in a row heal it (the latch holds for the operation cycle,
+as every plausibility fault). The counts are UDS DID 0x0130.
 """
 
 from __future__ import annotations
@@ -62,7 +64,7 @@ class FlowMonitor:
         self._bad_run = 0
         self._good_run = 0
         self.failed = False
-        #: steps over the budget (CPU time confirmed) and steps with a wrong checkpoint sequence
+        #: steps over the budget (wall time) and steps with a wrong checkpoint sequence
         self.missed_budget = 0
         self.missed_sequence = 0
         #: the longest step seen, ns (wall)
@@ -70,7 +72,8 @@ class FlowMonitor:
 
     def begin(self) -> None:
         self._sig = 0
-        self._cpu0 = self._cpu()
+        if self._bad_run:
+            self._cpu0 = self._cpu()
         self._t0 = self._wall()
 
     def checkpoint(self, cp: int) -> None:
@@ -85,9 +88,11 @@ class FlowMonitor:
         if self._sig != SIG_RUN and self._sig != SIG_OFF:
             self.missed_sequence += 1
             bad = True
-        if wall > self.budget_ns and self._cpu() - self._cpu0 > self.budget_ns:
+        if wall > self.budget_ns:
             self.missed_budget += 1
-            bad = True
+            # the first step over budget is bad on its wall time; the following ones read the
+            # CPU time too, and one the scheduler only held up ends the run
+            bad = bad or not self._bad_run or self._cpu() - self._cpu0 > self.budget_ns
         if bad:
             self._good_run = 0
             self._bad_run += 1

@@ -50,8 +50,10 @@ a number (a diverged filter) fails too. Every controller's estimate is checked: 
 KF's, and the raw measurement of the laws without a filter (which can fail only by a software
 fault, such as ``ecu --inject estimator-drift``).
 
-Controller plausibility (P1632, P1633), on z_lp, z through a first-order low-pass at
-``controller_filter_hz``:
+Controller plausibility (P1632, P1633), on z_lp, z through a first-order low-pass at the
+valve's mechanical corner alpha / (2 pi) (15.5 Hz for Table 1): faster than the valve can
+swing it passes what it does, and it takes a single noise impulse (an impulsive sensor's
+12 deg spike) down to a tenth:
 
 * wrong direction: the error e = r - z_lp is beyond the band's static part and the drive
   u - u_hold(z_lp) (u_hold: the voltage that holds the valve at rest there against spring and
@@ -230,7 +232,6 @@ class MonitorConfig:
     estimator_sigmas: float = 3.0
     estimator_degrade_count: float = 2.0
     fallback_controller: str = "bc"
-    controller_filter_hz: float = 100.0
     model_spread: float = 0.2
     wrong_direction_time_constants: float = 3.0
     steady_band_deg: float = 0.25
@@ -321,7 +322,7 @@ class MonitorBounds:
         travel = math.radians(float(sensing["wide_open_deg"])) - model.theta0
         load = (model.ksp * travel + model.TLH + model.Fs) / model.J
         W = cfg.estimator_window_steps
-        lp_a = 1.0 - math.exp(-2.0 * math.pi * cfg.controller_filter_hz * dt)
+        lp_a = 1.0 - math.exp(-model.alpha * dt)           # corner alpha / (2 pi)
         lp_noise = noise * math.sqrt(lp_a / (2.0 - lp_a))
         detent_band = math.radians(float(section(cal, "bc").get("detent_band_deg", 0.5)))
         return cls(
@@ -373,29 +374,28 @@ class FunctionMonitor:
         self.ms = [0.0] * N_S
         #: P1630 violations (estimator re-initialisations) in this operation cycle
         self.est_violations = 0
-        self._est_failed = False
+        self.est_failed = False
         self.fallback_active = False
 
     def step(self, z: float, r: float, est: float, u: float, supply_V: float, running: bool) -> int:
         """:func:`monitor_step` for this control step, with its DTC reports; the events."""
-        if not running:
-            self.ms[S_ON] = 0.0
-            return 0
-        ev = monitor_step(self.mc, self.ms, z, r, est, u, supply_V, True)
-        if self._est_failed and not ev & EV_ESTIMATOR:
-            self._est_failed = False
-            self.dtcs.report("P1630", False)
-        if ev:
-            self._report(ev)
+        ev = monitor_step(self.mc, self.ms, z, r, est, u, supply_V, running)
+        if ev or self.est_failed:
+            self.report(ev)
         return ev
 
-    def _report(self, ev: int) -> None:
+    def report(self, ev: int) -> None:
+        """The DTC reports of this step's events ``ev`` (called when there are events, or
+        while P1630 is failed: the first step without a violation heals it)."""
         rep = self.dtcs.report
+        if self.est_failed and not ev & EV_ESTIMATOR:
+            self.est_failed = False
+            rep("P1630", False)
         if ev & EV_TRACKING:
             rep("P2119", True)
         if ev & EV_ESTIMATOR:
             self.est_violations += 1
-            self._est_failed = True
+            self.est_failed = True
             rep("P1630", True)
             if self.est_violations >= self.bounds.degrade_count and not self.fallback_active:
                 rep("P1631", True)

@@ -74,7 +74,7 @@ from ecu.controllers import CONTROLLERS, Controller, make
 from ecu.controllers.backstepping import nominal_model
 from ecu.flow import CP_CONTROL, CP_INPUT, CP_MONITOR, CP_OUTPUT, CP_TARGET, FlowMonitor
 from ecu.inject import Injection, Injector
-from ecu.monitoring import EV_ESTIMATOR, FunctionMonitor, MonitorBounds, MonitorConfig
+from ecu.monitoring import EV_ESTIMATOR, FunctionMonitor, MonitorBounds, MonitorConfig, monitor_step
 from ecu.safety import (STATE_DEGRADED, STATE_INIT, STATE_LIMP_HOME, STATE_NAMES, STATE_NORMAL,
                         SafetyConfig, SafetyMonitor)
 from ecu.sensing import PedalTarget, TpsDecoder
@@ -381,9 +381,13 @@ class EcuCore:
         volts = duty * 0.01 * supply
         mon.after_step(z, r, volts, run)
         c = self.controller
-        if self.fmon.step(self.z, r, c.estimate, volts, supply, run) & EV_ESTIMATOR:
-            self._estimator_implausible()
-            c = self.controller
+        fmon = self.fmon
+        ev = monitor_step(fmon.mc, fmon.ms, self.z, r, c.estimate, volts, supply, run)   # FunctionMonitor.step, inlined
+        if ev or fmon.est_failed:
+            fmon.report(ev)
+            if ev & EV_ESTIMATOR:
+                self._estimator_implausible()
+                c = self.controller
         flow.checkpoint(CP_MONITOR)
         self.steps += 1
         est = c.estimate if run else (0.0 if math.isnan(self.z) else self.z)

@@ -32,6 +32,11 @@ U0109    ETC_SUPPLY silent for supply_timeout_cycles          every step        
 U0409    ETC_SUPPLY frame fails E2E                           every supply frame  (as its timeout)
 =======  ===================================================  ==================  ===================
 
+The E-Gas level 2 and 3 monitors (ecu/monitoring.py: P2119 tracking band, P1630/P1631
+estimator, P1632/P1633 controller; ecu/flow.py: P0606 program flow) report their own DTCs
+from :class:`~ecu.node.EcuCore`; their reactions latch here like the plausibility faults:
+``MONITOR_LIMP`` to LIMP_HOME, ``MONITOR_DEGRADED`` (the fallback controller) to DEGRADED.
+
 A track out of its electrical band is never used, from the first such sample (no debounce is
 needed to ignore a voltage that is no angle); the debounce decides the DTC and the state.
 
@@ -53,9 +58,9 @@ so over exactly those samples the *live* track is the one far from the estimate.
 **State machine** (``state()``, evaluated every step; EcuState in ETC_ECU_STATUS)::
 
       INIT --(TPS sample, pedal sample, supply >= min)--> NORMAL
-      NORMAL --(one TPS track or one APP track out, P2138, ETC_SUPPLY lost)--> DEGRADED
-      NORMAL, DEGRADED --(both tracks out, P2135 unresolved, P2101, TPS or pedal
-                          unavailable, supply < supply_min_control_V)--> LIMP_HOME
+      NORMAL --(one TPS track or one APP track out, P2138, ETC_SUPPLY lost, P1631)--> DEGRADED
+      NORMAL, DEGRADED --(both tracks out, P2135 unresolved, P2101, P2119, P1632, P1633,
+                          P0606, TPS or pedal unavailable, supply < supply_min_control_V)--> LIMP_HOME
       DEGRADED, LIMP_HOME --(recovery, below)--> NORMAL
 
 * NORMAL: the mean of both TPS tracks, APP1, full target range.

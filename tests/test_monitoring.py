@@ -55,9 +55,10 @@ def test_bounds_are_derived_from_the_calibration_by_hand():
     assert b.slew(2.0) == 0.0             # 158.4 x 0.95 x 2 V = 301 < 380 rad/s^2: it cannot hold it open
     assert b.est_bound / DEG == pytest.approx(3.0)                            # 3 x noise_rms
     assert b.est_noise / DEG == pytest.approx(1.0 / math.sqrt(63.0))          # 0.126 deg: 24 x below
-    lp_a = 1.0 - math.exp(-2.0 * math.pi * 100.0 * DT)                        # 0.4665
-    assert b.lp_noise / DEG == pytest.approx(math.sqrt(lp_a / (2.0 - lp_a)))  # 0.5516 deg
-    assert b.osc_band / DEG == pytest.approx(3.0 + 4.0 * 0.55156, abs=1e-4)   # 5.206 deg
+    lp_a = 1.0 - math.exp(-ALPHA * DT)                                       # 0.09296: 15.5 Hz
+    assert b.lp_a == pytest.approx(lp_a) and lp_a == pytest.approx(0.09296, abs=1e-5)
+    assert b.lp_noise / DEG == pytest.approx(math.sqrt(lp_a / (2.0 - lp_a)))  # 0.2208 deg (x 1 deg)
+    assert b.osc_band / DEG == pytest.approx(3.0 + 4.0 * 0.220773, abs=1e-5)  # 3.883 deg
     assert b.wd_confirm == math.ceil(3.0 / (ALPHA * DT)) == 31                # 3 / alpha = 30.75 ms
     assert b.friction_V == pytest.approx(FS * RA / (N * KT))                  # 0.854 V
     assert (b.settle, b.osc_gap, b.confirm, b.degrade_count, b.fallback) == (100, 250, 40, 2, "bc")
@@ -165,16 +166,20 @@ def test_oscillation_around_a_constant_target():
     n = 800
     k = np.arange(n)
     r = np.full(n, 30 * DEG)
-    for amp, fires in ((8.0, True), (4.0, False)):
+    a = 1.0 - math.exp(-ALPHA * DT)
+    h = 3.0 + 4.0 * math.sqrt(a / (2.0 - a))                  # 3.883 deg
+    # z_lp from -8 towards +8: below -h ... above +h after n steps, 8 - 16 (1 - a)^n > h
+    n_swing = math.ceil(math.log((8.0 - h) / 16.0) / math.log(1.0 - a))      # 14
+    for amp, fires in ((8.0, True), (3.0, False)):
         # a 10 Hz square wave from step 100 (the target has held for response_90_s by then)
         z = r + np.where(k < 100, 0.0, amp * DEG * np.sign(np.sin(2 * np.pi * 10 * (k - 100) * DT + 1e-9)))
         ev = run_monitor(b, z, r, u=np.full(n, 1.5))
         fired = first(ev, EV_OSCILLATION)
         assert (fired is not None) == fires
         if fires:
-            # swings: + at 100, - at 150, + at 200, - at 250, + at 300 (z_lp passes 5.2 deg
-            # within 2 steps of each edge): the 4th alternation is at 300
-            assert 300 <= fired <= 303
+            # swings: + at 100, - at 150, + at 200, - at 250, + at 300; z_lp passes the band
+            # n_swing steps after each edge: the 4th alternation is at 300 + n_swing - 1
+            assert fired == 300 + n_swing - 1
     # the same swing while the target ramps is no oscillation (the band test watches that)
     r2 = 30 * DEG + 0.5 * DEG * k
     z = r2 + 8.0 * DEG * np.sign(np.sin(2 * np.pi * 10 * k * DT + 1e-9))
@@ -231,14 +236,16 @@ def test_flow_monitor_counts_and_confirms_p0606():
         f.end()
 
     for _ in range(5):
-        step(2_000_000, 50_000)                  # 2 ms wall, 50 us CPU: preempted, not counted
+        step(2_000_000, 50_000)                  # 2 ms wall, 50 us CPU: preempted
     step(100_000, 100_000, (CP_INPUT, CP_TARGET, CP_MONITOR, CP_OUTPUT))   # motor off: allowed
-    assert (f.missed_budget, f.missed_sequence, f.failed) == (0, 0, False)
+    # every preempted step is a late one (counted), but the second of a run, measured in CPU
+    # time, shows the preemption and ends the run: no P0606
+    assert (f.missed_budget, f.missed_sequence, f.failed) == (5, 0, False)
     step(600_000, 600_000)
     step(50_000, 50_000, (CP_INPUT, CP_CONTROL, CP_TARGET, CP_MONITOR, CP_OUTPUT))   # out of order
     assert not dtcs.failed("P0606")
-    step(700_000, 700_000)
-    assert (f.missed_budget, f.missed_sequence) == (2, 1) and dtcs.failed("P0606")
+    step(700_000, 700_000)                   # the third bad step in a row, 0.7 ms of CPU
+    assert (f.missed_budget, f.missed_sequence) == (7, 1) and dtcs.failed("P0606")
     for _ in range(3):
         step(50_000, 50_000)
     assert not dtcs.failed("P0606") and dtcs.failed_this_cycle("P0606")   # healed, the latch holds
@@ -331,7 +338,8 @@ def test_step_overrun_confirms_p0606_at_the_third_step():
     assert k == 500 + 3                        # steps 500, 501, 502 over budget; LimpHome from 503
     assert run.core.dtcs.failed_this_cycle("P0606")
     d = did_0130(run.core)
-    assert d["over_budget"] == 3 and d["status"] & 0b100000 and d["longest_us"] >= 2000
+    # (over_budget also counts steps the host merely preempted: late all the same)
+    assert d["over_budget"] >= 3 and d["status"] & 0b100000 and d["longest_us"] >= 2000
 
 
 def test_clear_ends_the_latch_and_restores_the_primary_controller():

@@ -1,0 +1,136 @@
+"""Where the level 2 monitor acts over a sweep, judged against the truth it never sees.
+
+    python -m bench.monitor_sweep --n 500 [--seed 0] [--calibration FILE] [--jobs 2] [--json FILE]
+
+The variants of ``etc-bench sweep`` (bench.variants, sample i of seed S), every controller on
+test 1 and test 2, on the compiled path (bench.fastpath), which runs the node's
+:func:`ecu.monitoring.monitor_step` and its limp-home latches and flags an estimator event
+(P1630: the node would re-initialise its estimator). ``etc-bench sweep`` reruns such runs on
+the scalar path to score them; this tool only needs to know where and why the monitor acted,
+so it stays on the compiled path. Per run that the monitor acts on, it records which test fired
+(P2119, P1632, P1633, P2101, P1630) and the two explanations a trip can have, both from the
+bench-only truth: the true valve outside the band (the monitor's band rebuilt on the true
+angle), and the estimate more than the estimator bound off the true angle. Printed: the counts
+per controller and test, and the trips no explanation covers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import math
+import sys
+
+import numpy as np
+
+CONTROLLERS = ("pid", "fuzzy-pid-ff", "bc", "stbc", "kf-stbc", "sbcklf", "sbcklf-ma")
+TESTS = ("test1", "test2")
+
+
+def out_of_band_steps(bounds, true_deg: np.ndarray, target_deg: np.ndarray, supply_V: float, n_run: int) -> int:
+    """Steps (of the first ``n_run``, the motor on) with the TRUE angle outside the band."""
+    slew = bounds.slew(supply_V) * bounds.dt
+    true = np.radians(true_deg[:n_run])
+    target = np.radians(target_deg[:n_run])
+    rs = true[0] if n_run else 0.0
+    out = 0
+    for k in range(n_run):
+        rs += max(-slew, min(slew, (target[k] - rs) * bounds.a_tau))
+        out += abs(true[k] - target[k]) > bounds.static_band + abs(target[k] - rs)
+    return int(out)
+
+
+def run_samples(indices, seed: int, cal_path: str | None) -> list[dict]:
+    from bench import fastpath, sweep
+    from bench.variants import draw
+    from ecu import calibration
+    from ecu import fast as efast
+    from ecu import monitoring as mon
+
+    cal = calibration.load(cal_path)
+    dt = float(cal["actuator"]["control_period_s"])
+    compiled = {c: fastpath.compiled_controller(c, None, dt, cal_path) for c in CONTROLLERS}
+    bounds = {c: mon.MonitorBounds.derive(cal, c) for c in CONTROLLERS}
+    p2101 = efast.ecu_constants(cal, dt)[efast.E_C_P2101]
+    out = []
+    for i in indices:
+        v = draw(seed, i)
+        for test in TESTS:
+            inp = fastpath.prepare(sweep.scenario_for(test), v.params(), v.seed, v.noise, v.noise_level_deg,
+                                   cal, dt, builtin=True)
+            for c in CONTROLLERS:
+                k = compiled[c]
+                true, duty, est = np.empty(inp.n), np.empty(inp.n), np.empty(inp.n)
+                ss = fastpath.closed_loop(inp.bc, inp.s0.copy(), inp.ec, k.kind, k.p, k.gm, k.k1, k.k2, k.kp,
+                                          k.centres, k.n_cells, k.n_taps, inp.common, inp.tps_el, inp.supply_V,
+                                          inp.r, inp.dr, inp.ddr, fastpath.LATENCY_S, dt - fastpath.LATENCY_S,
+                                          true, duty, est)
+                flags = int(ss[efast.SS_FLAGS]) | inp.flags
+                limp = bool(ss[efast.SS_LIMP])
+                m = ss[efast.SS_MON:]
+                fired = [code for code, on in (("P2119", m[mon.S_TRACK] and limp), ("P1632", m[mon.S_WDQ]),
+                                                ("P1633", m[mon.S_OSC]), ("P2101", ss[efast.SS_P2101] >= p2101),
+                                                ("P1630", flags & efast.FLAG_MONITOR)) if on]
+                rec = {"sample": i, "test": test, "controller": c, "flags": flags, "limp_home": limp,
+                       "fired": fired}
+                if fired:
+                    n_run = inp.n - int(ss[efast.SS_LIMP_STEPS]) if limp else inp.n
+                    rec["valve_out_of_band_steps"] = out_of_band_steps(bounds[c], true, inp.target_deg,
+                                                                        inp.supply_V, n_run)
+                    rec["estimate_error_max_deg"] = float(np.abs(est - true)[50:].max())
+                    rec["estimator_bound_deg"] = math.degrees(bounds[c].est_bound)
+                    rec["noise"], rec["noise_level_deg"] = v.noise, v.noise_level_deg
+                out.append(rec)
+    return out
+
+
+def _task(args):
+    return run_samples(*args)
+
+
+def explained(rec: dict) -> bool:
+    """A trip is explained by the truth: the valve outside the band (any test), or, for an
+    estimator event, the estimate more than the bound off the true angle."""
+    if rec.get("valve_out_of_band_steps", 0) > 0:
+        return True
+    return rec["fired"] == ["P1630"] and rec["estimate_error_max_deg"] > rec["estimator_bound_deg"]
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m bench.monitor_sweep", description=__doc__.splitlines()[0])
+    p.add_argument("--n", type=int, default=500)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--calibration", default=None, metavar="FILE")
+    p.add_argument("--jobs", type=int, default=2)
+    p.add_argument("--json", default=None, metavar="FILE")
+    args = p.parse_args(argv)
+    if args.n < 1 or args.jobs < 1:
+        print("python -m bench.monitor_sweep: error: --n and --jobs must be at least 1", file=sys.stderr)
+        return 2
+    from bench.sweep import worker_context
+
+    chunks = [(list(range(k, min(k + 10, args.n))), args.seed, args.calibration) for k in range(0, args.n, 10)]
+    with worker_context().Pool(args.jobs) as pool:
+        records = [r for part in pool.imap(_task, chunks) for r in part]
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(records, f)
+    acted = [r for r in records if r["fired"]]
+    print(f"{args.n} variants (seed {args.seed}), {len(records)} runs, calibration "
+          f"{args.calibration or 'packaged'}: the monitor acts on {len(acted)}")
+    counts = collections.Counter((r["controller"], r["test"], "+".join(r["fired"])) for r in acted)
+    for (c, t, fired), n in sorted(counts.items()):
+        n_ok = sum(explained(r) for r in acted if (r["controller"], r["test"], "+".join(r["fired"])) == (c, t, fired))
+        print(f"  {c:<13} {t:<6} {fired:<12} {n:4d} runs, {n_ok} explained by the truth")
+    bad = [r for r in acted if not explained(r)]
+    print(f"unexplained: {len(bad)}")
+    for r in bad:
+        print(f"  sample {r['sample']} {r['test']} {r['controller']}: {'+'.join(r['fired'])}, estimate off the "
+              f"truth by {r['estimate_error_max_deg']:.2f} deg at most, noise {r['noise']} "
+              f"{r['noise_level_deg']:.2f} deg")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
