@@ -238,7 +238,7 @@ class MonitorConfig:
     oscillation_sigmas: float = 4.0
     oscillation_half_cycles: float = 4.0
     oscillation_max_half_period_s: float = 0.25
-    step_budget_fraction: float = 0.5
+    step_budget_fraction: float = 1.0
     flow_confirm: float = 3.0
 
     @classmethod
