@@ -324,7 +324,9 @@ class MonitorBounds:
         W = cfg.estimator_window_steps
         lp_a = 1.0 - math.exp(-model.alpha * dt)           # corner alpha / (2 pi)
         lp_noise = noise * math.sqrt(lp_a / (2.0 - lp_a))
-        detent_band = math.radians(float(section(cal, "bc").get("detent_band_deg", 0.5)))
+        # the detent's boundary layer of the controller's own law (bc's for the laws without one)
+        own = cal.get(controller, {})
+        detent_band = math.radians(float(own.get("detent_band_deg", section(cal, "bc")["detent_band_deg"])))
         return cls(
             dt=dt, noise_rms=noise, static_band=static, tau=tau, a_tau=1.0 - math.exp(-dt / tau),
             slew_per_V=cfg.slew_fraction * model.b * duty_limit / model.alpha,

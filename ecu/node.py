@@ -16,7 +16,9 @@ Per ETC_TPS frame (``GenMsgCycleTime`` 1 ms):
 3. pedal samples -> target with slope (ecu.sensing), limited in Degraded;
 4. controller step -> armature voltage -> duty = u / supply voltage, within the duty limit;
    MotorEnable 0 and duty 0 outside Normal and Degraded;
-5. send ETC_ECU_STATUS, then ETC_MOTOR_CMD.
+5. E-Gas level 2 monitoring of the step (ecu.monitoring) and its reactions; level 3 (ecu.flow)
+   checks the step's checkpoints and time;
+6. send ETC_ECU_STATUS, then ETC_MOTOR_CMD.
 
 Both answers carry, as their E2E alive counter, the counter of the ETC_TPS frame that triggered
 the step (after a TPS frame with a bad CRC: the last good counter + 1). The counter still

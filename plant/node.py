@@ -56,6 +56,7 @@ import dbc
 from dbc import cycle_ticks
 from dbc.bus import Recorder, UsageError
 from dbc.codec import AliveCounter, Codec, FrameError
+from dbc.timed import parse_timed
 from plant.body import ThrottleBody
 from plant.noise import make_noise
 from plant.params import ThrottleParams
@@ -96,35 +97,16 @@ class Fault:
 
 
 def parse_fault(text: str) -> Fault:
-    """``NAME[=VALUE][@START[:END]]`` -> :class:`Fault` (ValueError with a one-line reason).
+    """``NAME[=VALUE][@START[:END]]`` -> :class:`Fault` (ValueError with a one-line reason;
+    the syntax is dbc.timed's, shared with ``ecu --inject``).
 
     >>> parse_fault("tps2-drift=5.0@1.0")
     Fault(name='tps2-drift', value=5.0, start_s=1.0, end_s=inf)
     >>> parse_fault("pedal-drop@0.5:0.8").end_s
     0.8
     """
-    spec, _, when = text.strip().partition("@")
-    name, sep, value = spec.partition("=")
-    name = name.strip()
-    if name not in FAULTS:
-        raise ValueError(f"unknown fault {name!r} (choose from {', '.join(FAULTS)})")
-    default = FAULTS[name][0]
-    try:
-        if sep:
-            if name == "pedal-drop":
-                raise ValueError
-            v = float(value)
-        else:
-            v = default
-        start, _, end = when.partition(":")
-        start_s = float(start) if start.strip() else 0.0
-        end_s = float(end) if end.strip() else math.inf
-    except ValueError:
-        raise ValueError(f"bad fault {text!r}: expected NAME[=VALUE][@START[:END]], e.g. tps2-drift=5.0@1.0") from None
-    if v is not None and not math.isfinite(v):
-        raise ValueError(f"bad fault {text!r}: the value must be a finite number")
-    if not (math.isfinite(start_s) and start_s >= 0.0 and end_s > start_s):
-        raise ValueError(f"bad fault {text!r}: need 0 <= START < END")
+    name, v, start_s, end_s = parse_timed(text, {n: d for n, (d, _, _) in FAULTS.items()}, "fault",
+                                          example="tps2-drift=5.0@1.0", valueless=("pedal-drop",))
     if name == "crc" and not 0.0 < v <= 1.0:
         raise ValueError(f"bad fault {text!r}: the crc fraction must be in (0, 1]")
     if name == "supply-sag" and not 0.0 <= v <= 40.95:

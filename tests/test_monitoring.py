@@ -418,3 +418,15 @@ def test_a_bad_injection_is_a_one_line_error_of_ecu_and_etc_bench():
         assert proc.returncode != 0 and "Traceback" not in proc.stderr
         lines = [ln for ln in proc.stderr.splitlines() if "error" in ln]
         assert len(lines) == 1 and ("needs a value" in lines[0] or "unknown injection" in lines[0]), proc.stderr
+
+
+def test_monitor_sweep_records_where_and_why(fast):
+    from bench import monitor_sweep
+
+    recs = monitor_sweep.run_samples([0], 0, None)
+    assert len(recs) == 2 * len(CONTROLLERS)
+    acted = [r for r in recs if r["fired"]]
+    # sample 0 of seed 0: only kf-stbc's model-trusting filter, more than 3 deg off the truth
+    assert acted and {r["controller"] for r in acted} == {"kf-stbc"}
+    assert all(r["fired"] == ["P1630"] and r["estimate_error_max_deg"] > 3.0 and monitor_sweep.explained(r)
+               for r in acted)
