@@ -86,11 +86,17 @@ def cmd_run(args: argparse.Namespace) -> int:
     from bench import runner
     from bench.logs import read_log
     from bench.metrics import score
+    from ecu.inject import parse_inject
 
+    for text in args.inject:                  # a bad one: a one-line error before any node starts
+        try:
+            parse_inject(text)
+        except ValueError as exc:
+            raise UsageError(f"--inject: {exc}") from None
     spec = runner.RunSpec(controller=args.controller, scenario=args.scenario, seed=args.seed,
                           noise=args.noise, noise_level_deg=args.noise_level, mode=args.mode,
                           duration_s=args.duration, plant=plant_name(args.plant), plant_set=args.plant_set,
-                          ecu_set=args.ecu_set, faults=args.fault, bus_args=_bus_args(args),
+                          ecu_set=args.ecu_set, faults=args.fault, injects=args.inject, bus_args=_bus_args(args),
                           log_format=args.log_format)
     print(f"{PROG}: running {spec.controller} on {spec.scenario} ({spec.mode}, seed {spec.seed}, "
           f"plant {spec.plant}" + (f" with {' '.join(spec.plant_set)}" if spec.plant_set else "")
@@ -102,6 +108,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     print(f"{spec.controller} on {spec.scenario}, plant {spec.plant}: {len(run)} steps in {result.wall_s:.2f} s wall")
     print(format_score(score(run)))
     print(f"log: {result.log}   ({result.plant_report.removeprefix('plant: ')})")
+    if result.ecu_report:
+        print(result.ecu_report)              # "ecu: state ...; DTCs: ..." (its stored DTCs)
     return 0
 
 
@@ -238,6 +246,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--ecu-set", action="append", default=[], metavar="SECTION.KEY=VALUE")
     r.add_argument("--fault", action="append", default=[], metavar="NAME[=VALUE][@START[:END]]",
                    help="inject a plant fault (repeatable), e.g. --fault tps2-drift=5@1.0 (see plant --help)")
+    r.add_argument("--inject", action="append", default=[], metavar="NAME=VALUE[@START[:END]]",
+                   help="inject an ECU software fault (repeatable), e.g. --inject gain-scale=-1@1.0 "
+                        "(see ecu --help)")
     r.add_argument("--out", default="results", metavar="DIR")
     add_log_format(r)
     add_bus_arguments(r)

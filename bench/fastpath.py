@@ -56,6 +56,7 @@ from bench.metrics import errors, scoring_start, steady_mask
 from ecu import calibration
 from ecu import fast as efast
 from ecu import fast_klf
+from ecu import monitoring
 from plant import fast as pfast
 from plant.noise import GaussMarkovNoise, make_noise
 from plant.params import ThrottleParams
@@ -113,7 +114,7 @@ def _targets(ec, pedal, pedal_el, n_ticks, pedal_every, r, dr, ddr, target_out, 
 def _fingerprint() -> str:
     """SHA-256 of every source the compiled kernels take code or constants from."""
     h = hashlib.sha256()
-    for mod in (pfast, efast, fast_klf, transfer):
+    for mod in (pfast, efast, fast_klf, monitoring, transfer):
         h.update(Path(mod.__file__).read_bytes())
     return h.hexdigest()
 

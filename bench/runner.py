@@ -37,6 +37,7 @@ class RunSpec:
     plant_set: list[str] = field(default_factory=list)
     ecu_set: list[str] = field(default_factory=list)
     faults: list[str] = field(default_factory=list)      # plant --fault NAME[=VALUE][@START[:END]]
+    injects: list[str] = field(default_factory=list)     # ecu --inject NAME=VALUE[@START[:END]]
     bus_args: list[str] | None = None      # None: a fresh udp_multicast group for this run
     log_format: str = "blf"                # the plant's log: blf, asc, log or mf4 (ASAM MDF4)
 
@@ -80,6 +81,8 @@ def run(spec: RunSpec, out_dir: str | Path, timeout_s: float = 600.0) -> RunResu
         ecu_cmd += ["--set", f"{key}={value}"]
     for item in spec.ecu_set:                      # after the protocol: the user's own win
         ecu_cmd += ["--set", item]
+    for item in spec.injects:
+        ecu_cmd += ["--inject", item]
     plant_cmd = py + ["plant", *bus_args, "--scenario", spec.scenario, "--mode", spec.mode,
                       "--seed", str(spec.seed), "--noise", spec.noise,
                       "--noise-level", str(spec.noise_level_deg), "--plant", spec.plant, "--log", str(log)]

@@ -4,6 +4,7 @@
     ecu -i socketcan -c vcan0 --controller pid    # SocketCAN
     ecu -i pcan -c PCAN_USBBUS1 -b 1000000 ...    # a real adapter: same code
     ecu --dtc-file dtc.json                       # DTC memory kept over restarts
+    ecu --inject estimator-drift=20@1.0           # a software fault from 1 s of step time on
 
 UDS (ISO 14229-1 over ISO-TP, can-isotp) answers on request ID 0x7E0 with response ID 0x7E8
 (standard 11-bit IDs; ``[uds]`` in the calibration), on the same bus as the control traffic.
@@ -25,6 +26,7 @@ from dbc.bus import (BusError, Recorder, UsageError, add_bus_arguments, bus_conf
 from ecu import calibration
 from ecu.controllers import CONTROLLERS, make
 from ecu.dtc import CDTC, PDTC, dtc_code
+from ecu.inject import INJECTIONS, parse_inject
 from ecu.node import STATE_NAMES, EcuCore, EcuNode
 
 PROG = "ecu"
@@ -57,6 +59,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--write-a2l", default=None, metavar="FILE",
                    help="write the A2L of this calibration (XCP: characteristics, measurements, CAN IDs) "
                         "to FILE and exit; the packaged ecu/etc.a2l is this for the packaged calibration")
+    p.add_argument("--inject", action="append", default=[], metavar="NAME=VALUE[@START[:END]]",
+                   help="inject a software fault (repeatable; START, END in s of the ECU's step count x "
+                        "control period, simulated time in lockstep): "
+                        + ", ".join(f"{n}={u or 'K'} ({h})" for n, (u, h) in INJECTIONS.items()))
     p.add_argument("-v", "--verbose", action="store_true", help="log at INFO")
     add_bus_arguments(p)
     return p
@@ -86,6 +92,7 @@ def _run(args: argparse.Namespace) -> int:
         set_rt_priority(PROG, args.rt_priority)
     db = dbc.load(args.dbc)
     try:
+        injections = [parse_inject(text) for text in args.inject]
         cal = calibration.load(args.calibration, parse_assignments(args.set, "--set"))
         if args.write_a2l:
             from ecu.dids import software_version
@@ -99,7 +106,8 @@ def _run(args: argparse.Namespace) -> int:
                 raise UsageError(f"cannot write {args.write_a2l}: {exc.strerror or exc}") from None
             print(f"{PROG}: wrote {args.write_a2l}", file=sys.stderr)
             return 0
-        core = EcuCore(dbc.Codec(db), cal, make(args.controller, cal, float(cal["actuator"]["control_period_s"])))
+        core = EcuCore(dbc.Codec(db), cal, make(args.controller, cal, float(cal["actuator"]["control_period_s"])),
+                       injections=injections)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     config = bus_config(args, default_bitrate=dbc.bitrate(db))
@@ -122,6 +130,8 @@ def _run(args: argparse.Namespace) -> int:
     if core.xcp_secret_source == "development":
         print(f"{PROG}: WARNING: XCP seed & key uses the built-in development secret: anyone can calibrate "
               f"this ECU. Set ETC_XCP_SECRET or --set xcp.secret_file=FILE.", file=sys.stderr)
+    for inj in injections:
+        print(f"{PROG}: injecting {inj.describe()}", file=sys.stderr)
     try:
         node.run()
     finally:

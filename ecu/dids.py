@@ -29,6 +29,20 @@ DID      name                         len   encoding                            
                                             write: kp in [0, 1000], ki in [0, 10000],
                                             kd in [0, 10], active controller pid or
                                             fuzzy-pid-ff
+0x0130   level 2/3 monitoring         21    uint8: bit n set when that DTC failed this   R
+                                            operation cycle (0 P2119 tracking, 1 P1630
+                                            estimator, 2 P1631 fallback controller,
+                                            3 P1632 wrong direction, 4 P1633
+                                            oscillation, 5 P0606 program flow);
+                                            uint16 tracking up/down counter; int16
+                                            band, int16 raw TPS - target, int16 mean of
+                                            estimate - raw TPS (0.01 deg each); uint16
+                                            estimator re-initialisations this cycle,
+                                            wrong-direction run (steps), oscillation
+                                            half cycles, steps over the time budget,
+                                            steps with a wrong checkpoint sequence,
+                                            longest step (us) (ecu/monitoring.py,
+                                            ecu/flow.py)
 =======  ===========================  ====  ==========================================  =====
 
 Writes (WriteDataByIdentifier, extended session after SecurityAccess level 1) change the live
@@ -43,6 +57,10 @@ import math
 import struct
 from typing import Any
 
+from ecu.monitoring import S_BAND, S_CNT, S_EMA, S_ERR, S_NOSC, S_WD
+
+#: DID 0x0130's status bits: the DTC's reaction latched in this operation cycle (TFTOC).
+MONITOR_CODES = ("P2119", "P1630", "P1631", "P1632", "P1633", "P0606")
 from ecu.uds import CONDITIONS_NOT_CORRECT, REQUEST_OUT_OF_RANGE, Did
 
 SW_VERSION_LEN = 16
@@ -141,6 +159,16 @@ def build(core: Any) -> dict[int, Did]:
         core.set_gains(core.controller.name, dict(zip(("kp", "ki", "kd"), values)))
         return None
 
+    def monitoring() -> bytes:
+        fm, fl = core.fmon, core.flow
+        ms = fm.ms
+        status = 0
+        for bit, code in enumerate(MONITOR_CODES):
+            status |= int(core.dtcs.failed_this_cycle(code)) << bit
+        return (bytes((status,)) + u16(ms[S_CNT]) + angle(ms[S_BAND]) + angle(ms[S_ERR]) + angle(ms[S_EMA])
+                + b"".join(u16(v) for v in (fm.est_violations, ms[S_WD], ms[S_NOSC], fl.missed_budget,
+                                            fl.missed_sequence, fl.longest_ns // 1000)))
+
     table = [
         Did(0xF195, "software version", lambda: version),
         Did(0xF190, "VIN", lambda: vin.encode("ascii")),
@@ -154,5 +182,6 @@ def build(core: Any) -> dict[int, Did]:
         Did(0x0111, "k1, k2 now", k_now),
         Did(0x0120, "bc gains k1, k2", bc_read, bc_write, 8),
         Did(0x0121, "PID gains kp, ki, kd", pid_read, pid_write, 12),
+        Did(0x0130, "level 2/3 monitoring", monitoring),
     ]
     return {d.did: d for d in table}

@@ -21,6 +21,8 @@ class Controller:
     #: Keys of its own section that it reads from an attribute of that name every step, so a
     #: calibration write can set them in place (the others rebuild the controller).
     live_parameters: ClassVar[tuple[str, ...]] = ()
+    #: The gains times this factor (1: as calibrated); the fault injection ``gain-scale``.
+    gain_scale: float = 1.0
 
     def __init__(self, cal: Calibration, dt: float):
         self.dt = float(dt)
