@@ -420,13 +420,17 @@ def test_a_bad_injection_is_a_one_line_error_of_ecu_and_etc_bench():
         assert len(lines) == 1 and ("needs a value" in lines[0] or "unknown injection" in lines[0]), proc.stderr
 
 
-def test_monitor_sweep_records_where_and_why(fast):
+def test_monitor_sweep_records_where_and_why(fast, tmp_path):
     from bench import monitor_sweep
+    from ecu import calibration
 
-    recs = monitor_sweep.run_samples([0], 0, None)
+    # a Kalman filter that trusts its model fully (accel_psd 1) on sample 0 of seed 0, a unit
+    # the model does not match: its estimate leaves the truth by more than 3 deg
+    path = tmp_path / "kf-trusting.toml"
+    path.write_text(calibration.dump(calibration.load(overrides={"kf.accel_psd": "1.0"})))
+    recs = monitor_sweep.run_samples([0], 0, str(path))
     assert len(recs) == 2 * len(CONTROLLERS)
     acted = [r for r in recs if r["fired"]]
-    # sample 0 of seed 0: only kf-stbc's model-trusting filter, more than 3 deg off the truth
     assert acted and {r["controller"] for r in acted} == {"kf-stbc"}
     assert all(r["fired"] == ["P1630"] and r["estimate_error_max_deg"] > 3.0 and monitor_sweep.explained(r)
                for r in acted)
