@@ -139,30 +139,40 @@ def close_table(records) -> str:
     return "\n".join(out)
 
 
-GOAL_KEYS = {"test1": ("max_deg", "rms_deg", "sseb_deg", "teb_deg", "response_s"),
-             "test2": ("max_deg", "rms_deg")}
+#: Table 4's figures, the ones the goals of the honest benchmark refer to
+GOAL_KEYS = ("max_deg", "rms_deg")
+REPRODUCTION_BAND = 0.25     # sbcklf as printed, vs the ECU target: within +-25 % of the paper
+VARIANT_FRACTION = 0.7       # sbcklf-ma, vs the driver's demand: at most 70 % of the paper
 
 
 def goals(records) -> str:
-    """SBCKLF against the paper's SBCKLF (floor: below it; goal: 30 % below it), against each
-    reference. The response is the paper's measure (from the moment the demand starts to
-    rise), so it appears under the demand only."""
-    lines = ["SBCKLF against the paper's SBCKLF (floor: below it; goal: 30 % below it)"]
-    for test, keys in GOAL_KEYS.items():
-        r = next((x for x in records if x["controller"] == "sbcklf" and x["test"] == test), None)
-        if r is None:
-            lines.append(f"  {test}: not run (the goals refer to the full tests, not --quick)")
-            continue
-        for ref, prefix in (("vs ECU target", ""), ("vs driver demand", "demand_")):
-            for key in keys:
-                if key == "response_s" and not prefix:
-                    continue                  # the lag at 90 % behind the target is not the paper's measure
+    """The two goals against the paper's Table 4 (SBCKLF, MAX and RMS, tests 1 and 2):
+
+    * reproduction: ``sbcklf``, the paper's algorithm as printed, scored against the ECU's
+      target (the paper's metric), within +-25 % of the paper's figure;
+    * contribution: ``sbcklf-ma``, this project's variant, scored against the driver's demand
+      (pedal to valve), at most 70 % of the paper's figure."""
+    lines = ["Against the paper's SBCKLF (Table 4): sbcklf as printed vs the ECU target within "
+             f"+-{REPRODUCTION_BAND:.0%}; the variant sbcklf-ma vs the driver's demand <= {VARIANT_FRACTION:.0%}"]
+    for test in ("test1", "test2"):
+        for controller, prefix, ref in (("sbcklf", "", "vs ECU target"), ("sbcklf-ma", "demand_", "vs driver demand")):
+            r = next((x for x in records if x["controller"] == controller and x["test"] == test), None)
+            if r is None:
+                lines.append(f"  {test} {controller}: not run (the goals refer to the full tests, not --quick)")
+                continue
+            for key in GOAL_KEYS:
                 ours, theirs = _g(r, prefix + key), paper("sbcklf", test, key)
                 if not (math.isfinite(ours) and math.isfinite(theirs)):
                     continue
-                verdict = "goal met" if ours <= 0.7 * theirs else "floor met" if ours < theirs else "NOT met"
-                lines.append(f"  {test} {ref:<16} {key:<11} {ours:8.4f} vs paper {theirs:7.4f} "
-                             f"({ours / theirs * 100:5.1f} %): {verdict}")
+                ratio = ours / theirs
+                if controller == "sbcklf":
+                    ok = abs(ratio - 1.0) <= REPRODUCTION_BAND
+                    verdict = "reproduced" if ok else f"NOT reproduced (outside +-{REPRODUCTION_BAND:.0%})"
+                else:
+                    ok = ratio <= VARIANT_FRACTION
+                    verdict = "goal met" if ok else f"goal missed by {ours - VARIANT_FRACTION * theirs:.3f} deg"
+                lines.append(f"  {test} {controller:<10} {ref:<16} {key:<8} {ours:8.4f} vs paper {theirs:7.4f} "
+                             f"({ratio * 100:5.1f} %): {verdict}")
     return "\n".join(lines)
 
 
