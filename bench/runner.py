@@ -65,6 +65,17 @@ def _last_line(text: str) -> str:
     return lines[-1] if lines else ""
 
 
+def _first_line(proc: subprocess.Popen, timeout_s: float) -> str:
+    """The first line ``proc`` writes to stderr, or "" after ``timeout_s`` or at its exit."""
+    import threading
+
+    line: list[str] = []
+    reader = threading.Thread(target=lambda: line.append(proc.stderr.readline()), daemon=True)
+    reader.start()
+    reader.join(timeout_s)
+    return line[0] if line else ""
+
+
 def run(spec: RunSpec, out_dir: str | Path, timeout_s: float = 600.0) -> RunResult:
     """Run one scenario over the bus; returns where the log is. Raises RunError if a node fails."""
     out_dir = Path(out_dir)
@@ -95,7 +106,12 @@ def run(spec: RunSpec, out_dir: str | Path, timeout_s: float = 600.0) -> RunResu
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     start = time.perf_counter()
     ecu = subprocess.Popen(ecu_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
+    # the plant starts once the ECU is on the bus (its first stderr line is printed when the bus
+    # is open): a loaded host may take longer to start the ECU than the plant's 5 s handshake
+    banner = _first_line(ecu, timeout_s=120.0)
     try:
+        if ecu.poll() is not None:
+            raise RunError(f"{spec.label}: the ECU did not start: {banner.strip() or 'no output'}")
         plant = subprocess.run(plant_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                                env=env, timeout=timeout_s)
     except subprocess.TimeoutExpired:
@@ -105,6 +121,7 @@ def run(spec: RunSpec, out_dir: str | Path, timeout_s: float = 600.0) -> RunResu
             ecu.send_signal(signal.SIGTERM)
         try:
             _, ecu_err = ecu.communicate(timeout=10)
+            ecu_err = banner + ecu_err
         except subprocess.TimeoutExpired:
             ecu.kill()
             _, ecu_err = ecu.communicate()

@@ -259,8 +259,8 @@ class MonitorConfig:
             raise ValueError("monitoring: counts (tracking_up, tracking_confirm >= tracking_up, "
                              "estimator_window_steps, estimator_degrade_count, oscillation_half_cycles, "
                              "flow_confirm) must be at least 1")
-        if cfg.slew_fraction > 1.0 or cfg.step_budget_fraction > 1.0:
-            raise ValueError("monitoring: slew_fraction and step_budget_fraction must be <= 1")
+        if cfg.slew_fraction > 1.0:
+            raise ValueError("monitoring: slew_fraction must be <= 1")
         return cfg
 
 

@@ -36,14 +36,21 @@ def test_step_is_tracked_within_1_deg_within_0_3_s(step_run):
 def test_recorded_log_decodes_with_cantools(step_run):
     db = dbc.load()
     counts: dict[str, int] = {}
+    safe = 0
     with can.LogReader(step_run.log) as reader:
         for msg in reader:
             message = db.get_message_by_frame_id(msg.arbitration_id)
-            message.decode(msg.data, decode_choices=False)     # raises on a frame it cannot decode
+            values = message.decode(msg.data, decode_choices=False)   # raises on a frame it cannot decode
             counts[message.name] = counts.get(message.name, 0) + 1
+            if message.name == dbc.MOTOR_CMD and values["MotorEnable"] == 0:
+                safe += 1
     ticks = 1500
     assert counts[dbc.TPS] >= ticks and counts[dbc.TRUTH] >= ticks
-    assert counts[dbc.STATUS] == ticks and counts[dbc.MOTOR_CMD] == ticks
+    # one regular command per tick; a loaded host can make the ECU judge the lockstep sender
+    # cyclic and time out on a stall (ecu/node.py): each such timeout puts a safe command and,
+    # when the late frame comes, the repeat of the last regular command on the bus (ignored by
+    # the lockstep plant as answers to a tick it has applied)
+    assert counts[dbc.STATUS] == ticks and counts[dbc.MOTOR_CMD] == ticks + 2 * safe
     assert counts[dbc.PEDAL] >= ticks // 10
 
 

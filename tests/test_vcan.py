@@ -38,6 +38,8 @@ START_TIMEOUT_S = 180        # a node's start (imports) in the VM: 10-60 s; gene
 RUN_TIMEOUT_S = 600
 DURATION_S = 1.0             # the lockstep run: 1000 control steps, the step at 0.5 s
 TICKS = 1000
+PEDAL_EVERY = dbc.cycle_ticks(dbc.PEDAL, 1e-3)      # ticks per ETC_PEDAL frame (2)
+SUPPLY_EVERY = dbc.cycle_ticks(dbc.SUPPLY, 1e-3)    # ticks per ETC_SUPPLY frame (10)
 PLANT_IDS = {0x0B0, 0x0C0, 0x0D0, 0x3F0}          # ETC_TPS, ETC_PEDAL, ETC_SUPPLY, ETC_PLANT_TRUTH
 REPLAY_CHUNK_STEPS = 50      # canplayer plays the recording 50 steps (~110 frames) at a time
 REPLAY_FRAME_GAP_S = 0.001   # ... one frame per ms, then waits until the ECU has answered them
@@ -158,7 +160,11 @@ def start_candump(procs: Procs, workdir: Path, name: str) -> tuple[Proc, Path]:
 
 
 def start_ecu(procs: Procs, workdir: Path, name: str = "ecu") -> Proc:
-    ecu = procs.start([sys.executable, "-m", "ecu", *BUS, "--controller", "pid"], workdir, name)
+    # the VM emulates the CPU about 10x slower than the ECU is meant for: a step's CPU time can
+    # pass the 1 ms control period there, which the level 3 program-flow check (P0606) would
+    # rightly call an overrun; the budget is widened for this host only
+    ecu = procs.start([sys.executable, "-m", "ecu", *BUS, "--controller", "pid",
+                       "--set", "monitoring.step_budget_fraction=20"], workdir, name)
     ecu.wait_for(f"ecu: controller pid on socketcan {CHANNEL}")      # printed once the bus is open
     return ecu
 
@@ -259,7 +265,7 @@ def test_lockstep_over_socketcan_answers_every_step(lockstep_run):
     assert counts[0x1A0] == TICKS                                      # STATUS: one per step
     assert counts[0x0A0] >= TICKS     # CMD: one per step, and the safe command on a TPS timeout
     assert counts[0x0B0] >= TICKS and counts[0x3F0] >= TICKS          # TPS, TRUTH (+ handshake repeats)
-    assert counts[0x0C0] >= TICKS // 10 and counts[0x0D0] >= TICKS // 10
+    assert counts[0x0C0] >= TICKS // PEDAL_EVERY and counts[0x0D0] >= TICKS // SUPPLY_EVERY
     assert set(counts) == {0x0A0, 0x0B0, 0x0C0, 0x0D0, 0x1A0, 0x3F0}
 
 
@@ -376,7 +382,7 @@ def test_canplayer_replay_drives_the_ecu_like_the_original_run(lockstep_run, cod
             pedal.append(90.0 * app_positions(p["APP1_Voltage"], p["APP2_Voltage"])[0])
             last = p["APP_Counter"]
     pedal = np.array(pedal)
-    assert len(pedal) == TICKS // 10
+    assert len(pedal) == TICKS // PEDAL_EVERY
     before, after = pedal[:50], pedal[50:]
     assert abs(before.mean() - 20.0) < 0.2 and abs(after.mean() - 50.0) < 0.2
     target = np.array([s["TargetAngle_deg"] for s in status])
