@@ -304,8 +304,9 @@ def test_candump_capture_scores_like_the_plants_own_recording(lockstep_run, caps
     candump, own = analyze(lockstep_run["capture"]), analyze(lockstep_run["blf"])
     assert candump == own
     assert candump[0].startswith(f"{TICKS} steps (")
-    metrics = next(ln for ln in candump[1] if ln.startswith("MAX"))
-    assert re.match(r"MAX \d+\.\d+ deg +RMS \d+\.\d+ deg", metrics), metrics
+    for ref in ("vs ECU target:", "vs driver demand:"):            # both references scored
+        metrics = next(ln for ln in candump[1] if ln.startswith(ref))
+        assert re.match(ref + r" +MAX \d+\.\d+ deg +RMS \d+\.\d+ deg", metrics), metrics
 
 
 def test_timing_report_of_the_candump_capture(lockstep_run):
@@ -383,7 +384,7 @@ def test_canplayer_replay_drives_the_ecu_like_the_original_run(lockstep_run, cod
             last = p["APP_Counter"]
     pedal = np.array(pedal)
     assert len(pedal) == TICKS // PEDAL_EVERY
-    before, after = pedal[:50], pedal[50:]
+    before, after = pedal[:500 // PEDAL_EVERY], pedal[500 // PEDAL_EVERY:]
     assert abs(before.mean() - 20.0) < 0.2 and abs(after.mean() - 50.0) < 0.2
     target = np.array([s["TargetAngle_deg"] for s in status])
     q = 0.01                                       # TargetAngle_deg resolution
