@@ -11,6 +11,13 @@ Layout convention of every cyclic message in ``etc.dbc`` (E2E profile 2):
   reference;
 * the low nibble of byte 1 is the 4-bit alive counter, +1 per frame modulo 16.
 
+Messages authenticated by SecOC (dbc/secoc.py) also carry a truncated freshness value
+(``*_FV``) and a truncated MAC (``*_MAC``): :meth:`Codec.encode` writes them as 0 (they are not
+data the caller gives), and :class:`dbc.secoc.Endpoint` fills them in before the frame is sent.
+The codec checks no MAC (a log reader has no key). The SecOC synchronisation messages carry no
+E2E protection (their MAC protects them) and are not handled by the codec
+(:meth:`Codec.spec_by_id` is None for them): :mod:`dbc.secoc` encodes and decodes them.
+
 The receiver checks length, then CRC, then (per message, in :class:`AliveCounter`) the counter.
 Each message is looked up once at construction; the per-frame path is a dict lookup, one
 ``cantools`` encode or decode, and one CRC.
@@ -61,6 +68,7 @@ class FrameSpec:
     message: cantools.database.can.Message
     ranges: tuple[tuple[str, float, float], ...]   # (signal, min, max) of the data signals
     data_id_byte: bytes = b"\x00"                     # bytes((data_id,)), resolved once
+    security_signals: tuple[str, ...] = ()             # SecOC *_FV and *_MAC: encoded as 0
 
     def crc(self, payload: bytes | bytearray) -> int:
         """E2E profile 2 CRC8 of a payload: CRC-8/AUTOSAR over bytes 1..n-1 and the DataID
@@ -86,13 +94,19 @@ def _spec(message: cantools.database.can.Message) -> FrameSpec:
     if attr is None:
         raise ValueError(f"message {message.name} has no E2EDataID attribute")
     cycle = message.cycle_time / 1000.0 if message.cycle_time else None
+    security = tuple(s.name for s in message.signals if s.name.endswith(("_FV", "_MAC")))
     ranges = tuple((s.name, float(s.minimum), float(s.maximum)) for s in message.signals
-                   if s.name not in (counters[0], crcs[0]))
+                   if s.name not in (counters[0], crcs[0]) and s.name not in security)
     data_id = int(attr.value)
     if not 0 <= data_id <= 0xFF:
         raise ValueError(f"message {message.name}: E2EDataID {data_id} is not one byte (0..255)")
     return FrameSpec(message.name, message.frame_id, message.length, cycle, data_id,
-                     counters[0], crcs[0], message, ranges, bytes((data_id,)))
+                     counters[0], crcs[0], message, ranges, bytes((data_id,)), security)
+
+
+def is_e2e_protected(message: cantools.database.can.Message) -> bool:
+    """Whether a message carries E2E profile 2 protection (a ``*_CRC`` signal)."""
+    return any(s.name.endswith("_CRC") for s in message.signals)
 
 
 class Codec:
@@ -108,7 +122,7 @@ class Codec:
 
     def __init__(self, db: cantools.database.can.Database):
         self.db = db
-        self._by_name = {m.name: _spec(m) for m in db.messages}
+        self._by_name = {m.name: _spec(m) for m in db.messages if is_e2e_protected(m)}
         self._by_id = {s.frame_id: s for s in self._by_name.values()}
 
     def spec(self, name: str) -> FrameSpec:
@@ -139,6 +153,8 @@ class Codec:
         values = dict(signals)
         values[spec.counter_signal] = counter & 0xF
         values[spec.crc_signal] = 0
+        for sig in spec.security_signals:
+            values[sig] = 0
         payload = bytearray(spec.message.encode(values, scaling=True, strict=False))
         payload[0] = spec.crc(payload)
         return bytes(payload)

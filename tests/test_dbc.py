@@ -42,7 +42,7 @@ def test_reference_crc_matches_catalogue_check_value():
 def random_values(message, rnd):
     values = {}
     for sig in message.signals:
-        if sig.name.endswith(("_CRC", "_Counter")):
+        if sig.name.endswith(("_CRC", "_Counter", "_FV", "_MAC")):
             continue
         lo, hi = sig.minimum, sig.maximum
         raw = rnd.uniform(lo, hi)
@@ -54,6 +54,11 @@ def random_values(message, rnd):
 def test_every_message_round_trips_strictly_with_counter_and_crc(db, codec):
     rnd = random.Random(1)
     for message in db.messages:
+        if not message.name.startswith("ETC_SECOC_"):       # the sync messages carry no E2E
+            assert codec.spec_by_id(message.frame_id) is not None
+        else:
+            assert codec.spec_by_id(message.frame_id) is None
+            continue
         spec = codec.spec(message.name)
         for counter in range(16):
             values = random_values(message, rnd)
@@ -108,8 +113,12 @@ def test_alive_counter_states():
 def test_contract_cycle_times_counters_and_bitrate(db):
     assert dbc.bitrate(db) == 1_000_000
     for message in db.messages:
-        assert message.cycle_time, message.name
         names = [s.name for s in message.signals]
+        if message.name.startswith("ETC_SECOC_"):            # event-driven sync, MAC-protected
+            assert not message.cycle_time and not any(n.endswith(("_Counter", "_CRC")) for n in names)
+            assert [n.split("_", 1)[1] for n in names] == ["Kind", "Stream", "Value", "MAC"]
+            continue
+        assert message.cycle_time, message.name
         assert sum(n.endswith("_Counter") for n in names) == 1
         assert sum(n.endswith("_CRC") for n in names) == 1
     truth = db.get_message_by_name(dbc.TRUTH)
@@ -193,13 +202,26 @@ def test_worst_case_bound_holds_and_is_tight_enough():
         assert busload.worst_case_bits(dlc) == 47 + 8 * dlc + (34 + 8 * dlc - 1) // 4
 
 
-def test_schedule_load_under_half_the_bitrate(db):
+def test_schedule_load_within_the_budget(db):
     rows, rate = busload.schedule_load(db)
     total = sum(r.load_pct for r in rows)
     # by hand: sum over messages of worst-case bits / cycle time / bitrate
-    hand = sum(busload.worst_case_bits(m.length) * 1000.0 / m.cycle_time for m in db.messages) / rate * 100
+    hand = sum(busload.worst_case_bits(m.length) * 1000.0 / m.cycle_time for m in db.messages
+               if m.cycle_time) / rate * 100
     assert total == pytest.approx(hand)
-    assert total <= 50.0
+    assert total <= 60.0                     # the budget with SecOC (issue 15)
+
+
+def test_secured_messages_fit_classic_frames_with_24_bit_macs(db):
+    for name, fv_bits in ((dbc.MOTOR_CMD, 8), (dbc.TPS, 4), (dbc.PEDAL, 4)):
+        m = db.get_message_by_name(name)
+        assert m.length == 8 and m.dbc.attributes["SecOCDataID"].value in range(1, 8)
+        fv = [s for s in m.signals if s.name.endswith("_FV")]
+        mac = [s for s in m.signals if s.name.endswith("_MAC")]
+        assert len(fv) == len(mac) == 1 and fv[0].length == fv_bits
+        assert (mac[0].start, mac[0].length) == (40, 24)    # frame bytes 5, 6, 7
+        ends = sorted((s.start, s.start + s.length) for s in m.signals)
+        assert all(a[1] <= b[0] for a, b in zip(ends, ends[1:])) and ends[-1][1] <= 64   # no overlap
 
 
 def test_busload_command_prints_the_table():

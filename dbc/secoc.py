@@ -1,0 +1,451 @@
+"""Authenticated frames, AUTOSAR SecOC style: truncated AES-128 CMAC and freshness, keys, sync.
+
+Pure (no bus; the clock is a parameter): the ECU, the plant, the in-process bench and the
+attacker all use this one module, so the MAC and the freshness rule exist once.
+
+**Secured messages** (``etc.dbc``: ETC_MOTOR_CMD, ETC_TPS, ETC_PEDAL, each with a
+``SecOCDataID`` attribute, a ``*_FV`` and a ``*_MAC`` signal). Per message and sender there is
+one full freshness value FV = (R, M): R the sender's *epoch* (36 bits), M the message counter
+within it (32 bits), ordered as the pair. Every frame takes the next FV (M + 1), so no FV is
+ever used twice. The frame carries the low ``len(*_FV)`` bits of M (8 for the command, 4 for
+the sensors) and the MAC::
+
+    MAC = AES-128-CMAC(K, SecOCDataID (2 bytes, big-endian)
+                          || the 8 frame bytes with the E2E CRC byte, *_FV and *_MAC zeroed
+                          || R (8 bytes, big-endian) || M (4 bytes, big-endian))
+
+truncated to its first 3 bytes (24 bits), which travel in frame bytes 5, 6, 7 in that order
+(the Intel signal ``*_MAC`` = tag[0] + 256 tag[1] + 65536 tag[2]). Then the E2E profile 2 CRC
+is computed over the finished frame, as for every frame (dbc/codec.py).
+
+**Receiver rule.** The receiver keeps the last accepted FV (R, M_last) per message. A frame
+whose low bits are L is checked against the *smallest* M > M_last whose low bits are L, and
+against the next ones 2^bits apart, up to ``ACCEPT_WINDOW`` (64) frames beyond M_last (the
+command's 8 bits: 256). The first candidate whose MAC verifies is accepted and becomes M_last;
+if none does, the frame is dropped (FAILED). So a lost frame, or up to 63 in a row, costs
+nothing; a frame whose FV is not above M_last can never verify (a replay, a reordered frame
+that arrived after a later one, a duplicate): nothing is applied twice.
+
+**Synchronisation** (a receiver that starts, or a sender that restarted, or more than the
+window lost). Each node sends ETC_SECOC_ECU or ETC_SECOC_PLANT (no E2E, event-driven):
+
+* request (Kind 0): Stream = SecOCDataID of a message the node receives (1..7), Value = a fresh
+  random 32-bit nonce (``os.urandom``). A receiver sends one when it has no FV for the
+  stream, or after ``RESYNC_AFTER_FAILURES`` failed frames in a row, at most every
+  ``SYNC_RETRY_S``;
+* response (Kind 1), by the sender of the stream: it starts a new epoch,
+  R = max(R + 1, epoch clock), M = 0, and sends Value = R with
+  MAC = CMAC(K, SecOCDataID of its sync message (2 bytes) || Stream (1) || nonce (4) || R (8))
+  truncated to 24 bits. It answers only while R is not ahead of its epoch clock (one answer
+  per ``EPOCH_TICK_S``, 1/64 s, and stream; a request refused is asked again after
+  ``SYNC_RETRY_S``), so R never runs more than one tick ahead of the clock.
+
+Every receiver of the stream notes the nonces of the requests it sees on the bus (its own
+and others'); it accepts a response whose MAC verifies with one of them if R is above its
+current epoch, or, whatever R, if the nonce is its own (only the sender can have answered it
+since it was drawn); a receiver without freshness takes only answers to its own nonces. It then expects (R, M >= 0), and still accepts frames of the previous
+epoch above its M_last until the first frame of the new one verifies (frames that were on the
+way; never one it accepted before). An old response replayed is refused (R not above, nonce
+not its own), a forged one fails the MAC.
+
+**The epoch clock.** The clock counts 1/64 s ticks since ``EPOCH_UNIX_S`` (2023-11-14,
+Unix 1.7e9; 36 bits last 34 years). A sender starts at R = the tick after waiting for two tick
+boundaries (``wait_for_fresh_epoch``, at most 31 ms), and R never runs more than one tick ahead
+of the clock: everything a sender that ran before used is at most its last tick + 1, which is
+below the new start. A restarted sender is therefore above every FV it used before, as long as
+the host clock does not step back. M wrapping (2^32 frames, 49 days at 1 kHz) starts a new epoch; the receivers
+then resynchronise.
+
+**Keys.** One AES-128 key per pairing (ECU and plant of one bench), from a key file:
+``--key-file PATH`` or the environment variable ``ETC_SECOC_KEY_FILE``; the file holds 32 hex
+digits (``#`` comments and blank lines allowed), e.g.
+``python -c "import os; print(os.urandom(16).hex())" > etc.key``. A named file that is missing
+or malformed is a one-line error naming it. With neither, the nodes use ``DEV_KEY``, the
+documented *development key of the bench*, and print a one-line warning: anyone with this
+repository can forge frames under it. The UDS SecurityAccess secret is derived from the same key
+and the ECU's VIN (:func:`uds_secret`).
+
+>>> mac = Mac(bytes.fromhex("2b7e151628aed2a6abf7158809cf4f3c"))   # RFC 4493 key
+>>> mac.tag(b"").hex()
+'bb1d6929e95937287fa37d129b756746'
+"""
+
+from __future__ import annotations
+
+import collections
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Mapping
+
+from cryptography.hazmat.primitives import cmac
+from cryptography.hazmat.primitives.ciphers import algorithms
+
+#: Environment variable naming the key file (when no --key-file is given).
+KEY_ENV = "ETC_SECOC_KEY_FILE"
+#: The bench's development key (16 ASCII bytes "ETC-BENCH-DEVKEY"): documented, public, for the
+#: bench only. Nodes that use it say so on stderr.
+DEV_KEY = b"ETC-BENCH-DEVKEY"
+#: Start of the epoch clock (Unix seconds) and its tick.
+EPOCH_UNIX_S = 1_700_000_000
+EPOCH_TICK_S = 1.0 / 64.0
+#: The epoch's width in bits (the sync messages' Value).
+EPOCH_BITS = 36
+#: Frames beyond the last accepted FV a receiver still accepts (at least one FV wrap).
+ACCEPT_WINDOW = 64
+#: Failed frames in a row after which a synchronised receiver asks for a new epoch.
+RESYNC_AFTER_FAILURES = 3
+#: Least time between two sync requests of one receiver for one stream.
+SYNC_RETRY_S = 0.2
+#: Nonces of seen requests a receiver remembers per stream.
+NONCES_KEPT = 4
+
+#: Sync message of each node (the node that sends it).
+SYNC_MESSAGES = {"ECU": "ETC_SECOC_ECU", "PLANT": "ETC_SECOC_PLANT"}
+
+OK, FAILED, UNSYNCED = "OK", "FAILED", "UNSYNCED"
+
+_M_MAX = 0xFFFFFFFF
+
+
+class SecOCKeyError(Exception):
+    """A key file that is missing, unreadable or malformed (one-line message naming it)."""
+
+
+@dataclass(frozen=True)
+class Key:
+    key: bytes
+    source: str            # the file, or "development key"
+    development: bool
+
+    def warning(self, prog: str) -> str | None:
+        """The one-line warning a node prints when it runs on the development key."""
+        if not self.development:
+            return None
+        return (f"{prog}: WARNING: SecOC DEVELOPMENT KEY in use (no --key-file, no {KEY_ENV}): "
+                "bench only, anyone with this repository can forge frames")
+
+
+def load_key_file(path: str | Path) -> bytes:
+    """The AES-128 key in a key file: 32 hex digits on one line (comments with #)."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="ascii")
+    except FileNotFoundError:
+        raise SecOCKeyError(f"SecOC key file not found: {path}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SecOCKeyError(f"cannot read SecOC key file {path}: {getattr(exc, 'strerror', None) or exc}") from None
+    lines = [ln.split("#", 1)[0].strip() for ln in text.splitlines()]
+    lines = [ln for ln in lines if ln]
+    if len(lines) != 1:
+        raise SecOCKeyError(f"malformed SecOC key file {path}: expected one line of 32 hex digits, "
+                            f"found {len(lines)} non-comment lines")
+    digits = lines[0].removeprefix("0x")
+    try:
+        key = bytes.fromhex(digits)
+    except ValueError:
+        raise SecOCKeyError(f"malformed SecOC key file {path}: not hex digits") from None
+    if len(key) != 16:
+        raise SecOCKeyError(f"malformed SecOC key file {path}: {len(key) * 8}-bit key, AES-128 needs 32 hex digits")
+    return key
+
+
+def resolve_key(path: str | Path | None = None, environ: Mapping[str, str] | None = None) -> Key:
+    """The key of this node: ``path``, else the file ``$ETC_SECOC_KEY_FILE``, else DEV_KEY."""
+    environ = os.environ if environ is None else environ
+    path = path or environ.get(KEY_ENV) or None
+    if path:
+        return Key(load_key_file(path), str(path), False)
+    return Key(DEV_KEY, "development key", True)
+
+
+class Mac:
+    """AES-128 CMAC (RFC 4493) under one key; the cipher context is made once and copied."""
+
+    def __init__(self, key: bytes):
+        if len(key) != 16:
+            raise ValueError("AES-128 needs a 16-byte key")
+        self._base = cmac.CMAC(algorithms.AES(key))
+
+    def tag(self, data: bytes) -> bytes:
+        c = self._base.copy()
+        c.update(data)
+        return c.finalize()
+
+
+def uds_secret(key: bytes, vin: str) -> int:
+    """The ECU's SecurityAccess secret: the first 4 bytes (big-endian) of
+    CMAC(K, "ETC-UDS-SA-L1" || VIN)."""
+    return int.from_bytes(Mac(key).tag(b"ETC-UDS-SA-L1" + vin.encode("ascii"))[:4], "big")
+
+
+def epoch_tick(now_s: float) -> int:
+    return int((now_s - EPOCH_UNIX_S) // EPOCH_TICK_S)
+
+
+def wait_for_fresh_epoch(clock: Callable[[], float] = time.time, sleep=time.sleep) -> None:
+    """Sleep past the second epoch tick boundary from now, so that this sender's first epoch is
+    above every epoch of a sender that ran before it on this host (module documentation)."""
+    now = clock()
+    sleep(max(0.0, (epoch_tick(now) + 2) * EPOCH_TICK_S + EPOCH_UNIX_S - now) + 1e-4)
+
+
+@dataclass(frozen=True)
+class SecuredSpec:
+    """Where SecOC puts its fields in one message, resolved once from the DBC."""
+
+    name: str
+    frame_id: int
+    length: int
+    data_id: int
+    fv_start: int
+    fv_bits: int
+    mac_start: int
+    mac_bytes: int
+    keep_mask: int           # clears the CRC byte, the FV and the MAC bits (little-endian int)
+    crc: Callable            # E2E profile 2 CRC of the finished frame (dbc.codec.FrameSpec.crc)
+    sender: str
+    receivers: frozenset
+
+    @property
+    def fv_mask(self) -> int:
+        return (1 << self.fv_bits) - 1
+
+    @property
+    def window(self) -> int:
+        return max(ACCEPT_WINDOW, 1 << self.fv_bits)
+
+
+def _signal(message, suffix):
+    found = [s for s in message.signals if s.name.endswith(suffix)]
+    return found[0] if len(found) == 1 else None
+
+
+def secured_specs(codec) -> dict[int, SecuredSpec]:
+    """The secured messages of a codec's database (those with a SecOCDataID and *_FV, *_MAC)."""
+    out = {}
+    for spec in codec.specs:
+        m = spec.message
+        attr = m.dbc.attributes.get("SecOCDataID") if m.dbc else None
+        fv, mac = _signal(m, "_FV"), _signal(m, "_MAC")
+        if attr is None or fv is None or mac is None:
+            continue
+        if mac.length % 8 or mac.start % 8 or mac.length < 24 or mac.byte_order != "little_endian" \
+                or fv.byte_order != "little_endian":
+            raise ValueError(f"{m.name}: the MAC must be >= 24 whole bytes, Intel byte order")
+        bits = 8 * m.length
+        keep = ((1 << bits) - 1) & ~0xFF & ~(((1 << fv.length) - 1) << fv.start) \
+            & ~(((1 << mac.length) - 1) << mac.start)
+        receivers = frozenset(r for s in m.signals for r in s.receivers)
+        out[m.frame_id] = SecuredSpec(m.name, m.frame_id, m.length, int(attr.value), fv.start, fv.length,
+                                      mac.start, mac.length // 8, keep, spec.crc, m.senders[0], receivers)
+    return out
+
+
+@dataclass
+class TxStream:
+    spec: SecuredSpec
+    R: int
+    M: int = 0
+
+
+@dataclass
+class RxStream:
+    spec: SecuredSpec
+    R: int | None = None                   # None: no freshness yet (unsynchronised)
+    last: int = -1                         # M of the last accepted frame (-1: none in R yet)
+    prev: tuple[int, int] | None = None    # (R, last) of the previous epoch, until R verifies
+    nonces: collections.deque = field(default_factory=lambda: collections.deque(maxlen=NONCES_KEPT))
+    failures: int = 0                      # failed frames in a row
+    requested_s: float | None = None       # when this node last asked
+
+
+@dataclass
+class SecOCStats:
+    accepted: int = 0
+    failed: int = 0          # MAC or freshness did not verify (dropped)
+    unsynced: int = 0        # dropped before the first synchronisation
+    requests_sent: int = 0
+    responses_sent: int = 0
+    syncs_accepted: int = 0
+    syncs_refused: int = 0   # responses that did not verify or were not fresh
+    requests_ignored: int = 0  # requests answered too often (rate limit)
+
+
+class Endpoint:
+    """SecOC for one node (``"ECU"`` or ``"PLANT"``): protects the secured messages it sends,
+    verifies those it receives, and runs the synchronisation (see the module documentation).
+
+    ``clock`` gives the epoch clock (Unix seconds); ``nonce`` draws request nonces."""
+
+    def __init__(self, codec, key: bytes, node: str, clock: Callable[[], float] = time.time,
+                 nonce: Callable[[], int] = lambda: int.from_bytes(os.urandom(4), "big")):
+        if node not in SYNC_MESSAGES:
+            raise ValueError(f"unknown node {node!r}")
+        self.node = node
+        self.mac = Mac(key)
+        self.clock = clock
+        self._nonce = nonce
+        specs = secured_specs(codec)
+        now_tick = epoch_tick(clock())
+        self.tx = {fid: TxStream(s, now_tick) for fid, s in specs.items() if s.sender == node}
+        self.rx = {fid: RxStream(s) for fid, s in specs.items() if node in s.receivers}
+        self._tx_by_data_id = {t.spec.data_id: t for t in self.tx.values()}
+        self._rx_by_data_id = {r.spec.data_id: r for r in self.rx.values()}
+        db = codec.db
+        self._sync = {n: db.get_message_by_name(name) for n, name in SYNC_MESSAGES.items()}
+        self._sync_by_id = {m.frame_id: m for m in self._sync.values()}
+        self._sync_data_id = {m.frame_id: int(m.dbc.attributes["SecOCDataID"].value) for m in self._sync.values()}
+        self.own_sync_id = self._sync[node].frame_id
+        self.stats = SecOCStats()
+
+    # -- properties ----------------------------------------------------------------------
+    @property
+    def sync_ids(self) -> frozenset:
+        return frozenset(self._sync_by_id)
+
+    @property
+    def synced(self) -> bool:
+        """Every stream this node receives has a freshness value."""
+        return all(r.R is not None for r in self.rx.values())
+
+    def is_synced(self, frame_id: int) -> bool:
+        r = self.rx.get(frame_id)
+        return r is not None and r.R is not None
+
+    # -- the MAC -------------------------------------------------------------------------
+    def _tag(self, spec: SecuredSpec, masked: int, R: int, M: int) -> int:
+        data = (spec.data_id.to_bytes(2, "big") + masked.to_bytes(spec.length, "little")
+                + R.to_bytes(8, "big") + M.to_bytes(4, "big"))
+        return int.from_bytes(self.mac.tag(data)[:spec.mac_bytes], "little")
+
+    def protect(self, frame_id: int, payload: bytes) -> bytes:
+        """A frame of a secured message this node sends: the next FV, the MAC, the E2E CRC again.
+        Other frames come back unchanged."""
+        t = self.tx.get(frame_id)
+        if t is None:
+            return payload
+        s = t.spec
+        if t.M > _M_MAX:                              # counter exhausted: a new epoch
+            t.R, t.M = max(t.R + 1, epoch_tick(self.clock())), 0   # (receivers resynchronise)
+        M = t.M
+        t.M += 1
+        v = int.from_bytes(payload, "little") & s.keep_mask
+        v |= ((M & s.fv_mask) << s.fv_start) | (self._tag(s, v, t.R, M) << s.mac_start)
+        out = bytearray(v.to_bytes(s.length, "little"))
+        out[0] = s.crc(out)
+        return bytes(out)
+
+    def verify(self, frame_id: int, data: bytes) -> str:
+        """OK (accepted, its FV now the last), FAILED or UNSYNCED for a received secured frame
+        (the E2E check has passed). Frames of other messages are OK."""
+        r = self.rx.get(frame_id)
+        if r is None:
+            return OK
+        if r.R is None:
+            self.stats.unsynced += 1
+            return UNSYNCED
+        s = r.spec
+        v = int.from_bytes(data, "little")
+        low = (v >> s.fv_start) & s.fv_mask
+        tag = (v >> s.mac_start) & ((1 << (8 * s.mac_bytes)) - 1)
+        masked = v & s.keep_mask
+        step = 1 << s.fv_bits
+        epochs = [(r.R, r.last)] + ([r.prev] if r.prev is not None else [])
+        for i, (R, last) in enumerate(epochs):
+            M = last + 1 + ((low - (last + 1)) & s.fv_mask)
+            while M - last <= s.window and M <= _M_MAX:
+                if self._tag(s, masked, R, M) == tag:
+                    if i == 0:
+                        r.last, r.prev = M, None
+                    else:
+                        r.prev = (R, M)
+                    r.failures = 0
+                    self.stats.accepted += 1
+                    return OK
+                M += step
+        r.failures += 1
+        self.stats.failed += 1
+        return FAILED
+
+    # -- synchronisation -----------------------------------------------------------------
+    def _sync_frame(self, kind: int, stream: int, value: int, mac: int) -> tuple[int, bytes]:
+        m = self._sync[self.node]
+        names = [s.name for s in m.signals]          # Kind, Stream, Value, MAC (etc.dbc order)
+        data = m.encode(dict(zip(names, (kind, stream, value, mac))), strict=True)
+        return m.frame_id, bytes(data)
+
+    def _decode_sync(self, frame_id: int, data: bytes) -> tuple[int, int, int, int] | None:
+        m = self._sync_by_id[frame_id]
+        if len(data) != m.length:
+            return None
+        try:
+            v = m.decode(bytes(data), decode_choices=False, scaling=False)
+        except Exception:
+            return None
+        return tuple(int(v[s.name]) for s in m.signals)    # kind, stream, value, mac
+
+    def _response_mac(self, sync_frame_id: int, stream: int, nonce: int, R: int) -> int:
+        data = (self._sync_data_id[sync_frame_id].to_bytes(2, "big") + bytes((stream,))
+                + nonce.to_bytes(4, "big") + R.to_bytes(8, "big"))
+        return int.from_bytes(self.mac.tag(data)[:3], "little")
+
+    def requests(self, now_s: float | None = None) -> list[tuple[int, bytes]]:
+        """Sync requests due now: for every stream without freshness, or with
+        RESYNC_AFTER_FAILURES failures in a row, at most every SYNC_RETRY_S."""
+        out = []
+        for r in self.rx.values():
+            if r.R is not None and r.failures < RESYNC_AFTER_FAILURES:
+                continue
+            if now_s is not None and r.requested_s is not None and now_s - r.requested_s < SYNC_RETRY_S:
+                continue
+            nonce = self._nonce() & 0xFFFFFFFF
+            r.nonces.append((nonce, True))
+            r.requested_s = now_s
+            r.failures = 0
+            self.stats.requests_sent += 1
+            out.append(self._sync_frame(0, r.spec.data_id, nonce, 0))
+        return out
+
+    def on_sync(self, frame_id: int, data: bytes) -> list[tuple[int, bytes]]:
+        """A sync frame from the bus (from another node): notes requests, answers those for
+        the streams this node sends, takes responses for those it receives. Returns the frames
+        to send. Malformed frames are ignored (counted as refused)."""
+        if frame_id not in self._sync_by_id:
+            return []
+        fields_ = self._decode_sync(frame_id, data)
+        if fields_ is None:
+            self.stats.syncs_refused += 1
+            return []
+        kind, stream, value, mac = fields_
+        if kind == 0:
+            rx = self._rx_by_data_id.get(stream)
+            if rx is not None and frame_id != self.own_sync_id:
+                rx.nonces.append((value, False))           # someone else asked: its answer counts
+            t = self._tx_by_data_id.get(stream)
+            if t is None:
+                return []
+            tick = epoch_tick(self.clock())
+            if t.R > tick:
+                self.stats.requests_ignored += 1           # R one tick ahead: not before the next
+                return []
+            t.R, t.M = max(t.R + 1, tick), 0
+            self.stats.responses_sent += 1
+            return [self._sync_frame(1, stream, t.R, self._response_mac(self.own_sync_id, stream, value, t.R))]
+        r = self._rx_by_data_id.get(stream)
+        if r is None or frame_id == self.own_sync_id:
+            return []
+        for i, (nonce, own) in enumerate(r.nonces):
+            if self._response_mac(frame_id, stream, nonce, value) != mac:
+                continue
+            if own or (r.R is not None and value > r.R):
+                if r.R is not None:
+                    r.prev = (r.R, r.last)
+                r.R, r.last, r.failures = value, -1, 0
+                del r.nonces[i]
+                self.stats.syncs_accepted += 1
+                return []
+            break
+        self.stats.syncs_refused += 1
+        return []

@@ -1,0 +1,286 @@
+"""SecOC (dbc/secoc.py): the CMAC against RFC 4493, one frame laid out by hand, the freshness
+rule (lost, reordered, replayed frames, restarts of either side), the sync exchange, keys."""
+
+from __future__ import annotations
+
+import pytest
+from cantools.autosar.end_to_end import compute_profile2_crc
+from cryptography.hazmat.primitives import cmac
+from cryptography.hazmat.primitives.ciphers import algorithms
+
+import dbc
+from dbc import secoc
+from dbc.codec import Codec
+
+CODEC = Codec(dbc.load())
+TPS_ID = CODEC.spec(dbc.TPS).frame_id
+CMD_ID = CODEC.spec(dbc.MOTOR_CMD).frame_id
+PEDAL_ID = CODEC.spec(dbc.PEDAL).frame_id
+KEY = bytes(range(16))
+
+# RFC 4493 section 4: key and the four examples
+RFC_KEY = bytes.fromhex("2b7e151628aed2a6abf7158809cf4f3c")
+RFC_MSG = bytes.fromhex("6bc1bee22e409f96e93d7e117393172a" "ae2d8a571e03ac9c9eb76fac45af8e51"
+                        "30c81c46a35ce411e5fbc1191a0a52ef" "f69f2445df4f9b17ad2b417be66c3710")
+RFC_TAGS = {0: "bb1d6929e95937287fa37d129b756746", 16: "070a16b46b4d4144f79bdd9dd04a287c",
+            40: "dfa66747de9ae63030ca32611497c827", 64: "51f0bebf7e3b9d92fc49741779363cfe"}
+
+
+class Clock:
+    def __init__(self, t=1_800_000_000.0):
+        self.t = t
+
+    def __call__(self):
+        return self.t
+
+
+@pytest.mark.parametrize("n", sorted(RFC_TAGS))
+def test_cmac_matches_rfc_4493(n):
+    assert secoc.Mac(RFC_KEY).tag(RFC_MSG[:n]).hex() == RFC_TAGS[n]
+    again = secoc.Mac(RFC_KEY)                     # the copied context keeps no state between tags
+    again.tag(b"something else")
+    assert again.tag(RFC_MSG[:n]).hex() == RFC_TAGS[n]
+
+
+def pair(clock=None):
+    clock = clock or Clock()
+    plant = secoc.Endpoint(CODEC, KEY, "PLANT", clock=clock)
+    ecu = secoc.Endpoint(CODEC, KEY, "ECU", clock=clock)
+    return plant, ecu, clock
+
+
+def sync(receiver, sender):
+    """One request/response exchange, as the bus would carry it; returns the responses."""
+    out = []
+    for fid, data in receiver.requests(None):
+        for rfid, rdata in sender.on_sync(fid, data):
+            out.append((rfid, rdata))
+            receiver.on_sync(rfid, rdata)
+    return out
+
+
+def fail_tps(ecu):
+    """RESYNC_AFTER_FAILURES frames in a row that fail: the receiver then asks for a sync."""
+    for _ in range(secoc.RESYNC_AFTER_FAILURES):
+        assert ecu.verify(TPS_ID, bytes(8)) == secoc.FAILED
+
+
+def tps(counter=5, v1=2.5, v2=1.25):
+    return CODEC.encode(dbc.TPS, {"TPS1_Voltage": v1, "TPS2_Voltage": v2}, counter)
+
+
+def test_one_frame_laid_out_by_hand():
+    plant, ecu, clock = pair()
+    R = plant.tx[TPS_ID].R
+    frame = plant.protect(TPS_ID, tps())                 # the first frame of the epoch: M = 0
+    # TPS1 2.5 V = raw 0x800 (bits 12..23), TPS2 1.25 V = raw 0x400 (bits 24..35), counter 5
+    authentic = bytes([0x00, 0x05, 0x80, 0x00, 0x04, 0x00, 0x00, 0x00])   # CRC, FV, MAC zero
+    mac_input = bytes([0x00, 0x02]) + authentic + R.to_bytes(8, "big") + (0).to_bytes(4, "big")
+    c = cmac.CMAC(algorithms.AES(KEY))
+    c.update(mac_input)
+    tag = c.finalize()
+    expected = bytearray(authentic)
+    expected[4] |= 0 << 4                                 # FV low 4 bits of M = 0
+    expected[5:8] = tag[:3]                               # MAC: the first 3 bytes, in order
+    expected[0] = compute_profile2_crc(bytes(expected), 34)   # E2E CRC last, over the MAC too
+    assert frame == bytes(expected)
+    # the second frame: M = 1 in the FV nibble, another MAC
+    second = plant.protect(TPS_ID, tps())
+    assert second[4] >> 4 == 1 and second[5:] != frame[5:]
+    # cantools decodes the SecOC signals where the DBC declares them
+    v = CODEC.db.decode_message(TPS_ID, frame, decode_choices=False)
+    assert v["TPS_MAC"] == tag[0] | tag[1] << 8 | tag[2] << 16 and v["TPS_FV"] == 0
+
+
+def test_unsynced_receiver_accepts_nothing_until_sync():
+    plant, ecu, _ = pair()
+    frame = plant.protect(TPS_ID, tps())
+    assert ecu.verify(TPS_ID, frame) == secoc.UNSYNCED
+    assert len(sync(ecu, plant)) == 2                     # TPS and PEDAL
+    assert ecu.verify(TPS_ID, frame) == secoc.FAILED      # from before the new epoch
+    assert ecu.verify(TPS_ID, plant.protect(TPS_ID, tps())) == secoc.OK
+
+
+def synced_pair():
+    plant, ecu, clock = pair()
+    sync(ecu, plant)
+    sync(plant, ecu)
+    assert ecu.synced and plant.synced
+    return plant, ecu, clock
+
+
+def test_lost_frames_within_the_window_cost_nothing():
+    plant, ecu, clock = synced_pair()
+    frames = [plant.protect(TPS_ID, tps(counter=k & 0xF)) for k in range(200)]
+    accepted = [k for k in (0, 1, 5, 20, 21, 60, 61) if ecu.verify(TPS_ID, frames[k]) == secoc.OK]
+    assert accepted == [0, 1, 5, 20, 21, 60, 61]          # gaps of 3, 14, 38 and 38 frames
+    # more than the window (64) lost: no candidate verifies; a sync request follows the failures
+    assert [ecu.verify(TPS_ID, frames[k]) for k in (130, 131, 132)] == [secoc.FAILED] * 3
+    clock.t += secoc.EPOCH_TICK_S                           # the sender answers once per tick
+    assert len(sync(ecu, plant)) == 1                     # only the failing stream asks
+    assert ecu.verify(TPS_ID, plant.protect(TPS_ID, tps())) == secoc.OK
+
+
+def test_replayed_reordered_and_duplicate_frames_are_never_applied_twice():
+    plant, ecu, _ = synced_pair()
+    frames = [plant.protect(TPS_ID, tps(counter=k & 0xF)) for k in range(40)]
+    assert ecu.verify(TPS_ID, frames[0]) == secoc.OK
+    assert ecu.verify(TPS_ID, frames[2]) == secoc.OK
+    assert ecu.verify(TPS_ID, frames[1]) == secoc.FAILED  # reordered: older than the last accepted
+    assert ecu.verify(TPS_ID, frames[2]) == secoc.FAILED  # duplicate
+    applied = [k for k in range(3, 40) if ecu.verify(TPS_ID, frames[k]) == secoc.OK]
+    assert applied == list(range(3, 40))
+    # replay of the whole recording: nothing passes, 10,000 attempts
+    fails = sum(ecu.verify(TPS_ID, frames[i % 40]) != secoc.OK for i in range(10_000))
+    assert fails == 10_000
+    # a tampered frame (one data bit) fails, the next genuine one passes
+    bad = bytearray(plant.protect(TPS_ID, tps()))
+    bad[2] ^= 0x01
+    bad[0] = compute_profile2_crc(bytes(bad), 34)          # a valid E2E CRC: only the MAC catches it
+    assert ecu.verify(TPS_ID, bytes(bad)) == secoc.FAILED
+    assert ecu.verify(TPS_ID, plant.protect(TPS_ID, tps())) == secoc.OK
+
+
+def test_sender_restart_resynchronises_and_old_frames_stay_dead():
+    plant, ecu, clock = synced_pair()
+    recorded = [plant.protect(TPS_ID, tps(counter=k & 0xF)) for k in range(50)]
+    for f in recorded:
+        assert ecu.verify(TPS_ID, f) == secoc.OK
+    # the plant restarts: a new process, after its start-up wait (two tick boundaries)
+    clock.t += 2 * secoc.EPOCH_TICK_S
+    plant2 = secoc.Endpoint(CODEC, KEY, "PLANT", clock=clock)
+    assert plant2.tx[TPS_ID].R > plant.tx[TPS_ID].R
+    fresh = [plant2.protect(TPS_ID, tps(counter=k & 0xF)) for k in range(3)]
+    assert [ecu.verify(TPS_ID, f) for f in fresh] == [secoc.FAILED] * 3
+    assert len(sync(ecu, plant2)) == 1
+    assert ecu.verify(TPS_ID, plant2.protect(TPS_ID, tps())) == secoc.OK
+    # the previous run's frames, replayed: none verifies
+    assert all(ecu.verify(TPS_ID, f) == secoc.FAILED for f in recorded)
+
+
+def test_receiver_restart_resynchronises():
+    plant, ecu, clock = synced_pair()
+    for k in range(30):
+        assert ecu.verify(TPS_ID, plant.protect(TPS_ID, tps(counter=k & 0xF))) == secoc.OK
+    recorded = plant.protect(TPS_ID, tps())
+    ecu2 = secoc.Endpoint(CODEC, KEY, "ECU", clock=clock)
+    assert ecu2.verify(TPS_ID, recorded) == secoc.UNSYNCED
+    clock.t += secoc.EPOCH_TICK_S                           # the sender answers once per tick
+    sync(ecu2, plant)
+    assert ecu2.verify(TPS_ID, recorded) == secoc.FAILED    # sent before the new epoch
+    assert ecu2.verify(TPS_ID, plant.protect(TPS_ID, tps())) == secoc.OK
+
+
+def test_frames_on_the_way_during_a_resync_are_accepted_once():
+    plant, ecu, clock = synced_pair()
+    assert ecu.verify(TPS_ID, plant.protect(TPS_ID, tps())) == secoc.OK
+    in_flight = plant.protect(TPS_ID, tps())               # sent before the request is answered
+    clock.t += secoc.EPOCH_TICK_S
+    fail_tps(ecu)
+    (fid, data), = ecu.requests(None)
+    responses = plant.on_sync(fid, data)
+    after = plant.protect(TPS_ID, tps())
+    for fid, data in responses:
+        ecu.on_sync(fid, data)
+    assert ecu.verify(TPS_ID, in_flight) == secoc.OK        # previous epoch, above its last
+    assert ecu.verify(TPS_ID, in_flight) == secoc.FAILED
+    assert ecu.verify(TPS_ID, after) == secoc.OK
+    assert ecu.verify(TPS_ID, in_flight) == secoc.FAILED    # the old epoch is gone now
+
+
+def test_sync_responses_replayed_or_forged_are_refused():
+    plant, ecu, clock = synced_pair()
+    clock.t += secoc.EPOCH_TICK_S
+    fail_tps(ecu)
+    (req_id, req), = ecu.requests(None)
+    (resp_id, resp), = plant.on_sync(req_id, req)
+    assert ecu.on_sync(resp_id, resp) == [] and ecu.stats.syncs_accepted == 3
+    R_now = ecu.rx[TPS_ID].R
+    # the same response again (its nonce used up) and a recorded request + response replayed
+    ecu.on_sync(resp_id, resp)
+    ecu.on_sync(req_id, req)          # someone else's request (not its own): noted, not own
+    ecu.on_sync(resp_id, resp)
+    assert ecu.rx[TPS_ID].R == R_now and ecu.stats.syncs_refused >= 2
+    # a forged response with a higher epoch: wrong MAC
+    forged = bytearray(resp)
+    forged[1] ^= 0x10                                        # a higher R
+    ecu.on_sync(req_id, req)
+    ecu.on_sync(resp_id, bytes(forged))
+    assert ecu.rx[TPS_ID].R == R_now
+    # a restarted receiver takes only answers to its own nonces
+    ecu2 = secoc.Endpoint(CODEC, KEY, "ECU", clock=clock)
+    ecu2.on_sync(req_id, req)
+    ecu2.on_sync(resp_id, resp)
+    assert not ecu2.is_synced(TPS_ID)
+    # and a key that differs verifies nothing
+    other = secoc.Endpoint(CODEC, bytes(16), "ECU", clock=clock)
+    sync(other, plant)
+    assert not other.is_synced(TPS_ID)
+
+
+def test_sender_answers_at_most_once_per_tick():
+    plant, ecu, clock = synced_pair()
+    R = plant.tx[TPS_ID].R
+    answers = 0
+    for _ in range(10):
+        fail_tps(ecu)
+        for fid, data in ecu.requests(None):
+            answers += len(plant.on_sync(fid, data))
+    assert answers <= 1 and plant.tx[TPS_ID].R <= secoc.epoch_tick(clock()) + 1
+    assert plant.tx[TPS_ID].R >= R
+
+
+def test_restarted_sender_starts_above_everything_it_used(monkeypatch):
+    clock = Clock()
+    sleeps = []
+    plant = secoc.Endpoint(CODEC, KEY, "PLANT", clock=clock)
+    ecu = secoc.Endpoint(CODEC, KEY, "ECU", clock=clock)
+    for _ in range(3):                                      # bumped as far as the clock allows
+        for fid, data in ecu.requests(None):
+            plant.on_sync(fid, data)
+    used = plant.tx[TPS_ID].R
+    secoc.wait_for_fresh_epoch(clock, lambda s: (sleeps.append(s), setattr(clock, "t", clock.t + s)))
+    assert 0 < sleeps[0] <= 2 * secoc.EPOCH_TICK_S + 1e-3
+    assert secoc.Endpoint(CODEC, KEY, "PLANT", clock=clock).tx[TPS_ID].R > used
+
+
+def test_command_stream_runs_the_other_way():
+    plant, ecu, _ = synced_pair()
+    assert CMD_ID in ecu.tx and CMD_ID not in ecu.rx and CMD_ID in plant.rx and TPS_ID not in plant.rx
+    frames = [ecu.protect(CMD_ID, CODEC.encode(dbc.MOTOR_CMD, {"MotorEnable": 1, "DutyCycle_pct": 10.0}, k & 0xF))
+              for k in range(300)]
+    assert [f[4] for f in frames[:3]] == [0, 1, 2]          # 8 FV bits: byte 4 is M mod 256
+    assert all(plant.verify(CMD_ID, f) == secoc.OK for f in frames[::7])   # 6 lost between each
+    assert plant.protect(TPS_ID, b"x") != b"x" and ecu.protect(TPS_ID, b"x") == b"x"
+
+
+# -- keys ------------------------------------------------------------------------------------
+
+def test_key_file_and_environment(tmp_path):
+    f = tmp_path / "etc.key"
+    f.write_text("# pairing key of bench 3\n00112233445566778899aabbccddeeff\n")
+    assert secoc.resolve_key(f).key == bytes.fromhex("00112233445566778899aabbccddeeff")
+    k = secoc.resolve_key(None, {secoc.KEY_ENV: str(f)})
+    assert not k.development and k.source == str(f) and k.warning("ecu") is None
+    dev = secoc.resolve_key(None, {})
+    assert dev.development and dev.key == b"ETC-BENCH-DEVKEY"
+    assert "DEVELOPMENT KEY" in dev.warning("ecu") and "\n" not in dev.warning("ecu")
+
+
+@pytest.mark.parametrize("text, needle", [(None, "not found"), ("0011", "128"), ("zz" * 16, "not hex"),
+                                          ("00" * 16 + "\n" + "11" * 16, "one line"), ("", "one line")])
+def test_bad_key_files_are_one_line_errors(tmp_path, text, needle):
+    f = tmp_path / "k.key"
+    if text is not None:
+        f.write_text(text)
+    with pytest.raises(secoc.SecOCKeyError) as exc:
+        secoc.resolve_key(f)
+    assert str(f) in str(exc.value) and needle in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_uds_secret_is_derived_per_ecu():
+    a = secoc.uds_secret(KEY, "1ETCEMU0000000001")
+    c = cmac.CMAC(algorithms.AES(KEY))
+    c.update(b"ETC-UDS-SA-L1" + b"1ETCEMU0000000001")
+    assert a == int.from_bytes(c.finalize()[:4], "big")
+    assert a != secoc.uds_secret(KEY, "1ETCEMU0000000002") != secoc.uds_secret(bytes(16), "1ETCEMU0000000002")
