@@ -1,7 +1,9 @@
 """The same run in one process, without a bus: PlantSim and EcuCore exchanging the same frames.
 
-Every frame is still encoded and decoded with the DBC codec (E2E counter and CRC included);
-only the bus is missing. This is the reference the bus runs are compared with: the lockstep
+Every frame is still encoded and decoded with the DBC codec (E2E counter and CRC included) and
+authenticated as the nodes do it (dbc.secoc: the plant's endpoint protects the sensor frames
+and verifies the commands, the ECU's the other way round, after the same freshness
+synchronisation exchange); only the bus is missing. This is the reference the bus runs are compared with: the lockstep
 protocol over a real bus must give identical results, and the speed ratio between the two
 shows what the bus costs.
 """
@@ -15,6 +17,7 @@ import numpy as np
 
 import dbc
 from bench.logs import RunLog
+from dbc import secoc
 from dbc.codec import Codec
 from dbc.transfer import tps_angles_deg
 from ecu import calibration
@@ -27,12 +30,14 @@ from plant.scenarios import Scenario
 
 def simulate(controller: str, scenario: Scenario, seed: int = 0, noise: str = "bimodal",
              noise_rms_deg: float = 1.0, plant_set: dict | None = None, ecu_set: dict | None = None,
-             latency_s: float = 2.5e-4, codec: Codec | None = None) -> tuple[RunLog, float]:
+             latency_s: float = 2.5e-4, codec: Codec | None = None,
+             key: bytes = secoc.DEV_KEY) -> tuple[RunLog, float]:
     """Run ``controller`` on ``scenario`` in lockstep in this process. Returns (log, wall seconds)."""
     codec = codec or Codec(dbc.load())
     cal = calibration.load(overrides=ecu_set or {})
     dt = float(cal["actuator"]["control_period_s"])
-    core = EcuCore(codec, cal, make(controller, cal, dt))
+    core, plant_ep = secured_pair(codec, cal, make(controller, cal, dt), key)
+    cmd_id = codec.spec(dbc.MOTOR_CMD).frame_id
     sim = PlantSim(scenario, ThrottleParams().with_overrides(plant_set or {}), seed=seed, noise=noise,
                    noise_rms_deg=noise_rms_deg, dt=dt)
     counters: dict[str, int] = {}
@@ -49,7 +54,7 @@ def simulate(controller: str, scenario: Scenario, seed: int = 0, noise: str = "b
                 c = counters.get(name, 0)
                 counters[name] = (c + 1) & 0xF
             spec = codec.spec(name)
-            data = codec.encode(name, signals, c)
+            data = plant_ep.protect(spec.frame_id, codec.encode(name, signals, c))
             if name == dbc.TRUTH:
                 _, v = codec.decode(spec.frame_id, data)
                 true_deg, velocity = v["TrueAngle_deg"], v["TrueVelocity_degps"]
@@ -59,7 +64,10 @@ def simulate(controller: str, scenario: Scenario, seed: int = 0, noise: str = "b
                 raw = 0.5 * sum(tps_angles_deg(v["TPS1_Voltage"], v["TPS2_Voltage"]))
             for out_name, out_signals, oc in core.handle(spec.frame_id, data):
                 out_spec = codec.spec(out_name)
-                _, decoded = codec.decode(out_spec.frame_id, codec.encode(out_name, out_signals, oc))
+                out_data = core.encode(out_name, out_signals, oc)
+                if out_spec.frame_id == cmd_id and plant_ep.verify(cmd_id, out_data) != secoc.OK:
+                    raise RuntimeError("the plant could not verify the ECU's command")
+                _, decoded = codec.decode(out_spec.frame_id, out_data)
                 if out_name == dbc.STATUS:
                     status = decoded
                 else:
@@ -75,3 +83,22 @@ def simulate(controller: str, scenario: Scenario, seed: int = 0, noise: str = "b
     wall = time.perf_counter() - start
     rows = rows[~np.isnan(rows[:, 0])]
     return RunLog(*(rows[:, i] for i in range(10)), frames=0), wall
+
+
+def secured_pair(codec: Codec, cal, controller, key: bytes = secoc.DEV_KEY) -> tuple[EcuCore, secoc.Endpoint]:
+    """An EcuCore and the plant's SecOC endpoint on ``key``, their freshness synchronised by the
+    same request/response frames the nodes exchange on the bus (plant first, then the ECU)."""
+    core = EcuCore(codec, cal, controller, secoc=secoc.Endpoint(codec, key, "ECU"))
+    plant = secoc.Endpoint(codec, key, "PLANT")
+    core.start_sync(None)                                  # both start: each asks for its streams
+    queue = [("plant", f) for f in plant.requests(None)] + [("ecu", f) for f in core.take_sync()]
+    while queue:
+        source, (fid, data) = queue.pop(0)
+        if source == "plant":
+            core.handle(fid, data)
+            queue += [("ecu", f) for f in core.take_sync()]
+        else:
+            queue += [("plant", f) for f in plant.on_sync(fid, data)]
+    if not (plant.synced and core.secoc.synced):
+        raise RuntimeError("SecOC freshness synchronisation failed")
+    return core, plant

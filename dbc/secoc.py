@@ -29,10 +29,13 @@ that arrived after a later one, a duplicate): nothing is applied twice.
 **Synchronisation** (a receiver that starts, or a sender that restarted, or more than the
 window lost). Each node sends ETC_SECOC_ECU or ETC_SECOC_PLANT (no E2E, event-driven):
 
-* request (Kind 0): Stream = SecOCDataID of a message the node receives (1..7), Value = a fresh
-  random 32-bit nonce (``os.urandom``). A receiver sends one when it has no FV for the
-  stream, or after ``RESYNC_AFTER_FAILURES`` failed frames in a row, at most every
-  ``SYNC_RETRY_S``;
+* request (Kind 0): Stream = SecOCDataID of a message the node receives (1..7), Value bits
+  0..31 = a fresh random 32-bit nonce (``os.urandom``), bit 32 = *start-up* (the requester has
+  no freshness for any stream yet: it has just started). A receiver sends one when it has no FV
+  for the stream, or after ``RESYNC_AFTER_FAILURES`` failed frames in a row, at most every
+  ``SYNC_RETRY_S``. A node that sees a start-up request for a stream it sends also asks the
+  requester at once for the streams it receives from it: a restarted sender is then known
+  before its first frame comes, and no frame of it fails;
 * response (Kind 1), by the sender of the stream: it starts a new epoch,
   R = max(R + 1, epoch clock), M = 0, and sends Value = R with
   MAC = CMAC(K, SecOCDataID of its sync message (2 bytes) || Stream (1) || nonce (4) || R (8))
@@ -299,6 +302,7 @@ class Endpoint:
         self._sync_data_id = {m.frame_id: int(m.dbc.attributes["SecOCDataID"].value) for m in self._sync.values()}
         self.own_sync_id = self._sync[node].frame_id
         self.stats = SecOCStats()
+        self._all_synced = False
 
     # -- properties ----------------------------------------------------------------------
     @property
@@ -307,8 +311,10 @@ class Endpoint:
 
     @property
     def synced(self) -> bool:
-        """Every stream this node receives has a freshness value."""
-        return all(r.R is not None for r in self.rx.values())
+        """Every stream this node receives has a freshness value (once true, true for good)."""
+        if not self._all_synced:
+            self._all_synced = all(r.R is not None for r in self.rx.values())
+        return self._all_synced
 
     def is_synced(self, frame_id: int) -> bool:
         r = self.rx.get(frame_id)
@@ -391,27 +397,34 @@ class Endpoint:
                 + nonce.to_bytes(4, "big") + R.to_bytes(8, "big"))
         return int.from_bytes(self.mac.tag(data)[:3], "little")
 
-    def requests(self, now_s: float | None = None) -> list[tuple[int, bytes]]:
+    def requests(self, now_s: float | None = None, peer: str | None = None) -> list[tuple[int, bytes]]:
         """Sync requests due now: for every stream without freshness, or with
-        RESYNC_AFTER_FAILURES failures in a row, at most every SYNC_RETRY_S."""
+        RESYNC_AFTER_FAILURES failures in a row, at most every SYNC_RETRY_S per stream; with
+        ``peer`` (a start-up request came from it): every stream that node sends, now."""
         out = []
+        startup = not any(r.R is not None for r in self.rx.values())
         for r in self.rx.values():
-            if r.R is not None and r.failures < RESYNC_AFTER_FAILURES:
+            if peer is not None:
+                if r.spec.sender != peer:
+                    continue
+            elif r.R is not None and r.failures < RESYNC_AFTER_FAILURES:
                 continue
-            if now_s is not None and r.requested_s is not None and now_s - r.requested_s < SYNC_RETRY_S:
-                continue
+            if peer is None and now_s is not None and r.requested_s is not None \
+                    and now_s - r.requested_s < SYNC_RETRY_S:
+                continue                                   # (asking back a peer that starts: now)
             nonce = self._nonce() & 0xFFFFFFFF
             r.nonces.append((nonce, True))
             r.requested_s = now_s
             r.failures = 0
             self.stats.requests_sent += 1
-            out.append(self._sync_frame(0, r.spec.data_id, nonce, 0))
+            out.append(self._sync_frame(0, r.spec.data_id, nonce | (startup << 32), 0))
         return out
 
-    def on_sync(self, frame_id: int, data: bytes) -> list[tuple[int, bytes]]:
+    def on_sync(self, frame_id: int, data: bytes, now_s: float | None = None) -> list[tuple[int, bytes]]:
         """A sync frame from the bus (from another node): notes requests, answers those for
-        the streams this node sends, takes responses for those it receives. Returns the frames
-        to send. Malformed frames are ignored (counted as refused)."""
+        the streams this node sends (and after a start-up request asks the requester for its
+        streams), takes responses for those it receives. Returns the frames to send.
+        Malformed frames are ignored (counted as refused)."""
         if frame_id not in self._sync_by_id:
             return []
         fields_ = self._decode_sync(frame_id, data)
@@ -420,19 +433,26 @@ class Endpoint:
             return []
         kind, stream, value, mac = fields_
         if kind == 0:
+            nonce, startup = value & 0xFFFFFFFF, bool(value >> 32 & 1)
             rx = self._rx_by_data_id.get(stream)
             if rx is not None and frame_id != self.own_sync_id:
-                rx.nonces.append((value, False))           # someone else asked: its answer counts
+                rx.nonces.append((nonce, False))           # someone else asked: its answer counts
             t = self._tx_by_data_id.get(stream)
-            if t is None:
+            if t is None or frame_id == self.own_sync_id:
                 return []
+            out = []
             tick = epoch_tick(self.clock())
             if t.R > tick:
                 self.stats.requests_ignored += 1           # R one tick ahead: not before the next
-                return []
-            t.R, t.M = max(t.R + 1, tick), 0
-            self.stats.responses_sent += 1
-            return [self._sync_frame(1, stream, t.R, self._response_mac(self.own_sync_id, stream, value, t.R))]
+            else:
+                t.R, t.M = max(t.R + 1, tick), 0
+                self.stats.responses_sent += 1
+                out.append(self._sync_frame(1, stream, t.R,
+                                            self._response_mac(self.own_sync_id, stream, nonce, t.R)))
+            if startup:
+                peer = next(n for n, m in self._sync.items() if m.frame_id == frame_id)
+                out += self.requests(now_s, peer=peer)
+            return out
         r = self._rx_by_data_id.get(stream)
         if r is None or frame_id == self.own_sync_id:
             return []

@@ -4,6 +4,7 @@
     ecu -i socketcan -c vcan0 --controller pid    # SocketCAN
     ecu -i pcan -c PCAN_USBBUS1 -b 1000000 ...    # a real adapter: same code
     ecu --dtc-file dtc.json                       # DTC memory kept over restarts
+    ecu --key-file etc.key                        # the SecOC key of this pairing
 
 UDS (ISO 14229-1 over ISO-TP, can-isotp) answers on request ID 0x7E0 with response ID 0x7E8
 (standard 11-bit IDs; ``[uds]`` in the calibration), on the same bus as the control traffic.
@@ -19,6 +20,7 @@ import logging
 import sys
 
 import dbc
+from dbc import secoc
 from dbc.bus import (BusError, Recorder, UsageError, add_bus_arguments, bus_config, describe,
                      install_signal_handlers, log_channel, open_bus, parse_assignments, run_main,
                      set_rt_priority)
@@ -45,6 +47,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dtc-file", default=None, metavar="FILE",
                    help="keep the DTC memory in this JSON file: read at start, written on changes "
                         "(at most once a second), after a clear or an ECUReset, and on exit")
+    p.add_argument("--key-file", default=None, metavar="FILE",
+                   help=f"SecOC key of this ECU/plant pairing: 32 hex digits (default: ${secoc.KEY_ENV}; "
+                        "without either the bench's development key, with a warning)")
     p.add_argument("--peer-timeout", type=float, default=None, metavar="S",
                    help="exit with an error when no ETC_TPS frame arrives for S seconds (default: wait forever)")
     p.add_argument("--rt-priority", type=int, default=None, metavar="N",
@@ -69,8 +74,16 @@ def _run(args: argparse.Namespace) -> int:
         set_rt_priority(PROG, args.rt_priority)
     db = dbc.load(args.dbc)
     try:
+        key = secoc.resolve_key(args.key_file)
+    except secoc.SecOCKeyError as exc:
+        raise UsageError(str(exc)) from None
+    codec = dbc.Codec(db)
+    try:
         cal = calibration.load(args.calibration, parse_assignments(args.set, "--set"))
-        core = EcuCore(dbc.Codec(db), cal, make(args.controller, cal, float(cal["actuator"]["control_period_s"])))
+        vin = str(cal.get("uds", {}).get("vin", "1ETCEMU0000000001"))
+        secoc.wait_for_fresh_epoch()
+        core = EcuCore(codec, cal, make(args.controller, cal, float(cal["actuator"]["control_period_s"])),
+                       secoc=secoc.Endpoint(codec, key.key, "ECU"), uds_secret=secoc.uds_secret(key.key, vin))
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     config = bus_config(args, default_bitrate=dbc.bitrate(db))
@@ -89,7 +102,9 @@ def _run(args: argparse.Namespace) -> int:
             recorder.stop()
         raise
     print(f"{PROG}: controller {args.controller} on {describe(config)}; UDS 0x{core.uds_request_id:03X}/"
-          f"0x{core.uds_response_id:03X}", file=sys.stderr)
+          f"0x{core.uds_response_id:03X}; SecOC key {key.source}", file=sys.stderr)
+    if key.development:
+        print(key.warning(PROG), file=sys.stderr)
     try:
         node.run()
     finally:
@@ -102,7 +117,7 @@ def _run(args: argparse.Namespace) -> int:
         f = core.faults
         print(f"{PROG}: {core.steps} control steps; faults: crc {f.checksum}, length {f.length}, "
               f"unknown id {f.unknown_id}, sequence {f.sequence}, repeated {f.repeated}, "
-              f"timeouts {f.timeout}, tx {f.tx_error}", file=sys.stderr)
+              f"timeouts {f.timeout}, tx {f.tx_error}, auth {f.auth}, unsynced {f.unsynced}", file=sys.stderr)
         stored = [(dtc_code(n), s) for n, s in core.dtcs.by_status_mask(CDTC | PDTC)]
         print(f"{PROG}: state {STATE_NAMES[core.state]}; DTCs: "
               + (", ".join(f"{code} 0x{s:02X}" for code, s in stored) if stored else "none"), file=sys.stderr)

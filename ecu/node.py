@@ -18,6 +18,19 @@ Per ETC_TPS frame (``GenMsgCycleTime`` 1 ms):
    MotorEnable 0 and duty 0 outside Normal and Degraded;
 5. send ETC_ECU_STATUS, then ETC_MOTOR_CMD.
 
+**Authentication** (dbc/secoc.py; ``EcuCore(secoc=Endpoint)``, what the ``ecu`` command always
+runs with). After the E2E check, every ETC_TPS and ETC_PEDAL frame must verify its MAC and
+freshness. One that does not is dropped (no step, no answer, the alive counter untouched) and
+counted (``Faults.auth``; before the first synchronisation ``Faults.unsynced``); it reports
+U1107 (ETC_TPS) or U1108 (ETC_PEDAL) failed, and a verified frame reports it passed only after
+``AUTH_CLEAN_FRAMES`` verified frames in a row, so forged frames interleaved with genuine ones
+still confirm it. ``[safety] tps_invalid_frames`` (3) unauthentic ETC_TPS frames in a row are
+handled as a TPS timeout: the safe command at once, limp-home until a genuine frame comes; a
+pedal that only sends unauthentic frames times out (U0108, limp-home). Until every stream it
+receives is synchronised the ECU runs no step. Sync requests it has to send and the responses
+to the plant's requests collect in :attr:`EcuCore.sync_out` (raw frames) for the node to send.
+Without an endpoint (``secoc=None``: the control-logic unit tests) nothing is authenticated.
+
 Both answers carry, as their E2E alive counter, the counter of the ETC_TPS frame that triggered
 the step (after a TPS frame with a bad CRC: the last good counter + 1). The counter still
 advances by one per frame in normal operation, a skipped step shows as a jump of two, and
@@ -56,6 +69,7 @@ starts afresh from the new measurement.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import logging
 import math
 import time
@@ -67,6 +81,7 @@ import isotp
 
 import dbc
 from dbc.bus import Recorder, UsageError
+from dbc import secoc as sec
 from dbc.codec import AliveCounter, Codec, FrameError
 from ecu import dids, dtc
 from ecu.calibration import Calibration, section
@@ -91,6 +106,9 @@ CYCLIC_WINDOW = 32
 CYCLIC_MEAN_TOLERANCE = 0.1
 CYCLIC_MEDIAN_TOLERANCE = 0.25
 
+#: Verified frames in a row after which an authentication DTC (U1107, U1108) reports passed.
+AUTH_CLEAN_FRAMES = 100
+
 #: What the ECU commands when it may not drive the motor.
 SAFE_COMMAND = {"MotorEnable": 0, "DutyCycle_pct": 0.0}
 
@@ -108,6 +126,8 @@ class Faults:
     tx_error: int = 0
     bus_error: int = 0
     isotp: int = 0            # ISO-TP protocol errors on the diagnostic link
+    auth: int = 0             # SecOC: MAC or freshness failed (dropped)
+    unsynced: int = 0         # SecOC: dropped before the freshness was synchronised
 
     def total(self) -> int:
         return sum(getattr(self, f.name) for f in fields(self))
@@ -121,8 +141,15 @@ class EcuCore:
     """
 
     def __init__(self, codec: Codec, cal: Calibration, controller: Controller,
-                 faults: Faults | None = None, dtcs: dtc.DtcMemory | None = None):
+                 faults: Faults | None = None, dtcs: dtc.DtcMemory | None = None,
+                 secoc: sec.Endpoint | None = None, uds_secret: int | None = None):
         self.codec = codec
+        self.secoc = secoc
+        #: Raw frames (frame ID, data) to send: SecOC sync requests and responses.
+        self.sync_out: list[tuple[int, bytes]] = []
+        self._frame_ids = {s.name: s.frame_id for s in codec.specs}
+        self._auth_run = 0                       # unauthentic ETC_TPS frames in a row
+        self._auth_clean = {}                    # frame ID -> verified frames since the last failure
         self.cal = cal
         self.controller = controller
         self.faults = faults if faults is not None else Faults()
@@ -151,7 +178,11 @@ class EcuCore:
         self._k_max = sts.limits("GainK1")[1]
         self._angle_lim = sts.limits("TargetAngle_deg")
         self.steps = 0
-        self.uds = UdsServer(UdsConfig.from_calibration(uds), dids.build(self), self.dtcs,
+        uds_cfg = UdsConfig.from_calibration(uds)
+        if uds_secret is None:        # no key given: the development key's, as the ecu command would
+            uds_secret = sec.uds_secret(sec.DEV_KEY, str(uds.get("vin", "1ETCEMU0000000001")))
+        uds_cfg = dataclasses.replace(uds_cfg, security_secret=uds_secret)
+        self.uds = UdsServer(uds_cfg, dids.build(self), self.dtcs,
                              on_reset=self._on_ecu_reset, on_clear=self._on_clear)
         #: Set when the fault memory should be written now (after a clear or a reset).
         self.nvm_request = False
@@ -191,6 +222,10 @@ class EcuCore:
         order. ``now_s`` (monotonic seconds) arms the ETC_TPS timeout (see :meth:`tick`)."""
         if frame_id in self._ignored:
             return []
+        ep = self.secoc
+        if ep is not None and frame_id in ep.sync_ids:
+            self.sync_out += ep.on_sync(frame_id, data, now_s)
+            return []
         mon = self.monitor
         try:
             spec, values = self.codec.decode(frame_id, data)
@@ -208,6 +243,16 @@ class EcuCore:
             else:
                 mon.supply_invalid()
             return []
+        if ep is not None and frame_id in ep.rx:
+            verdict = ep.verify(frame_id, data)
+            if verdict != sec.OK or not ep.synced:
+                return self._unauthentic(frame_id, verdict, now_s)
+            clean = self._auth_clean.get(frame_id, 0) + 1
+            self._auth_clean[frame_id] = clean
+            if clean == AUTH_CLEAN_FRAMES:
+                self.dtcs.report("U1107" if frame_id == self._tps_id else "U1108", False)
+            if frame_id == self._tps_id:
+                self._auth_run = 0
         counter = values[spec.counter_signal]
         status = self._alive[frame_id].check(counter)
         if status == AliveCounter.REPEATED:
@@ -237,6 +282,44 @@ class EcuCore:
         else:
             mon.supply_frame(values["SupplyVoltage_V"])
         return []
+
+    def _unauthentic(self, frame_id: int, verdict: str, now_s: float | None) -> list[tuple[str, dict, int]]:
+        """A frame that failed SecOC (or came before every stream was synchronised): dropped,
+        counted, reported; the safe command after a run on ETC_TPS (see the module docs)."""
+        out: list[tuple[str, dict, int]] = []
+        if verdict != sec.FAILED:
+            self.faults.unsynced += 1
+        else:
+            self.faults.auth += 1
+            self._auth_clean[frame_id] = 0
+            if frame_id == self._tps_id:
+                self.dtcs.report("U1107", True)
+                self._auth_run += 1
+                if self._auth_run >= self.safety_cfg.tps_invalid_frames and not self._timed_out:
+                    self._timed_out = True                 # as on a timeout: safe command, limp-home
+                    self.monitor.state = STATE_LIMP_HOME
+                    out.append((dbc.MOTOR_CMD, dict(SAFE_COMMAND), self.step_counter))
+            else:
+                self.dtcs.report("U1108", True)
+        self.sync_out += self.secoc.requests(now_s)
+        return out
+
+    def start_sync(self, now_s: float | None) -> None:
+        """Ask for the freshness of every stream not yet synchronised (the node calls this at
+        start and from :meth:`tick`; SYNC_RETRY_S apart)."""
+        if self.secoc is not None:
+            self.sync_out += self.secoc.requests(now_s)
+
+    def take_sync(self) -> list[tuple[int, bytes]]:
+        out, self.sync_out = self.sync_out, []
+        return out
+
+    def encode(self, name: str, signals: dict, counter: int) -> bytes:
+        """A frame this ECU sends: the codec's encoding, authenticated where the DBC says so."""
+        data = self.codec.encode(name, signals, counter)
+        if self.secoc is not None:
+            data = self.secoc.protect(self._frame_ids[name], data)
+        return data
 
     def _tps_arrival(self, now_s: float | None, counter: int) -> list[tuple[str, dict, int]]:
         """A frame on the ETC_TPS ID: restarts the timeout; after a timeout, either repeats the
@@ -287,6 +370,8 @@ class EcuCore:
         """Timers at ``now_s``: the UDS S3 timer and the ETC_TPS timeout. Returns the safe
         command when the timeout has just expired, [] otherwise."""
         self.uds.tick(now_s)
+        if self.secoc is not None and not self.secoc.synced:
+            self.sync_out += self.secoc.requests(now_s)
         limit = self.tps_timeout_s()
         if self._tps_last_s is None or limit is None:
             return []
@@ -466,6 +551,8 @@ class EcuNode:
         codec = core.codec
         self._own = {codec.spec(dbc.MOTOR_CMD).frame_id, codec.spec(dbc.STATUS).frame_id,
                      core.uds_response_id}
+        if core.secoc is not None:
+            self._own.add(core.secoc.own_sync_id)
         self._tps_id = codec.spec(dbc.TPS).frame_id
         self._tx_error_reported = False
         padding = core.cal.get("uds", {}).get("tx_padding", 0xCC)
@@ -493,6 +580,8 @@ class EcuNode:
     def run(self, max_steps: int | None = None) -> None:
         core, bus, rec = self.core, self.bus, self.recorder
         last_tps = time.monotonic()
+        core.start_sync(last_tps)
+        self._send_sync()
         diag_active = False          # an ISO-TP exchange is under way (checked only then)
         while not self._stop and (max_steps is None or core.steps < max_steps):
             now = time.monotonic()
@@ -527,6 +616,8 @@ class EcuNode:
                         answers = core.handle(msg.arbitration_id, msg.data, arrival)
                         for name, signals, counter in answers:
                             self._send(name, signals, counter)
+                        if core.sync_out:
+                            self._send_sync()
                         if msg.arbitration_id == self._tps_id:
                             last_tps = now
             elif self.peer_timeout_s and now - last_tps > self.peer_timeout_s:
@@ -536,6 +627,8 @@ class EcuNode:
             if deadline is None or now >= deadline:
                 for name, signals, counter in core.tick(now):
                     self._send(name, signals, counter)
+                if core.sync_out:
+                    self._send_sync()
             if diag_active:
                 if self.diag.busy:
                     self._diagnostics(now)
@@ -594,4 +687,10 @@ class EcuNode:
             self.recorder.record(out)
 
     def _send(self, name: str, signals: dict, counter: int) -> None:
-        self._send_raw(self.core.codec.frame(name, signals, counter))
+        data = self.core.encode(name, signals, counter)
+        self._send_raw(can.Message(arbitration_id=self.core._frame_ids[name], is_extended_id=False,
+                                   dlc=len(data), data=data))
+
+    def _send_sync(self) -> None:
+        for frame_id, data in self.core.take_sync():
+            self._send_raw(can.Message(arbitration_id=frame_id, is_extended_id=False, dlc=len(data), data=data))

@@ -30,6 +30,13 @@ U0408    ETC_PEDAL frame fails E2E                            every pedal frame 
 U0109    ETC_SUPPLY silent for supply_timeout_cycles          every step          degraded, nominal
                                                                                   supply assumed
 U0409    ETC_SUPPLY frame fails E2E                           every supply frame  (as its timeout)
+U1107    ETC_TPS frame fails SecOC (MAC or freshness)         every TPS frame     dropped; limp-home
+                                                                                  after
+                                                                                  tps_invalid_frames
+                                                                                  in a row
+U1108    ETC_PEDAL frame fails SecOC                          every pedal frame   dropped (a pedal
+                                                                                  timeout if no
+                                                                                  genuine frame)
 =======  ===================================================  ==================  ===================
 
 A track out of its electrical band is never used, from the first such sample (no debounce is
@@ -115,6 +122,9 @@ DTCS = (
     ("U0408", "Invalid data received from pedal module (ETC_PEDAL)", True, (3, 10)),
     ("U0109", "Lost communication with supply monitor (ETC_SUPPLY)", False, (10, 100)),
     ("U0409", "Invalid data received from supply monitor (ETC_SUPPLY)", False, (3, 10)),
+    # SecOC (ecu/node.py): a failure per unauthentic frame, a pass after 100 verified in a row
+    ("U1107", "ETC_TPS authentication failed (SecOC MAC or freshness)", True, (3, 1)),
+    ("U1108", "ETC_PEDAL authentication failed (SecOC MAC or freshness)", True, (3, 1)),
 )
 
 

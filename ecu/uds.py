@@ -41,7 +41,10 @@ requestSequenceError (sendKey without a seed), 0x35 invalidKey, 0x36 exceededNum
 
     key = ROTL32(seed XOR secret, 7)        (32-bit, big-endian on the wire)
 
-with ``secret`` = ``[uds] security_secret`` (default 0x5A3C96E1). An unlocked ECU answers a
+with ``secret`` the ECU's own 32-bit secret, derived from its SecOC key and VIN
+(:func:`dbc.secoc.uds_secret`; ``EcuCore(uds_secret=...)``): every ECU provisioned with its
+own key has its own secret, and none is in the repository (``[uds] security_secret`` is
+refused). An unlocked ECU answers a
 requestSeed with the seed 00 00 00 00. A wrong key counts an attempt; the ``max_attempts``-th
 (default 3) answers 0x36 and starts a delay of ``security_delay_s`` (default 10 s) during which
 requestSeed answers 0x37; after it the count starts again. The count survives an ECUReset (and
@@ -127,8 +130,8 @@ def rotl32(x: int, n: int) -> int:
 def security_key(seed: int, secret: int) -> int:
     """The level-1 key of a 32-bit seed: ROTL32(seed XOR secret, 7).
 
-    >>> hex(security_key(0x12345678, 0x5A3C96E1))
-    '0x4604ca4'
+    >>> hex(security_key(0x12345678, 0x11223344))
+    '0x8b329e01'
     """
     return rotl32(seed ^ secret, 7)
 
@@ -140,18 +143,19 @@ class UdsConfig:
     p2_ms: int = 50
     p2_star_ms: int = 5000
     s3_timeout_s: float = 5.0
-    security_secret: int = 0x5A3C96E1
+    security_secret: int = 0          # set by the ECU from its key (dbc.secoc.uds_secret)
     max_attempts: int = 3
     security_delay_s: float = 10.0
     rng_seed: int = 0
 
     @classmethod
     def from_calibration(cls, sec: Mapping[str, Any]) -> "UdsConfig":
+        if "security_secret" in sec:
+            raise ValueError("calibration [uds] security_secret is not used any more: the SecurityAccess "
+                             "secret is derived from the ECU's SecOC key (README, UDS)")
         try:
-            secret = sec.get("security_secret", cls.security_secret)
-            secret = int(secret, 0) if isinstance(secret, str) else int(secret)
             cfg = cls(p2_ms=int(sec.get("p2_ms", cls.p2_ms)), p2_star_ms=int(sec.get("p2_star_ms", cls.p2_star_ms)),
-                      s3_timeout_s=float(sec.get("s3_timeout_s", cls.s3_timeout_s)), security_secret=secret,
+                      s3_timeout_s=float(sec.get("s3_timeout_s", cls.s3_timeout_s)),
                       max_attempts=int(sec.get("security_max_attempts", cls.max_attempts)),
                       security_delay_s=float(sec.get("security_delay_s", cls.security_delay_s)),
                       rng_seed=int(sec.get("rng_seed", cls.rng_seed)))

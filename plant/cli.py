@@ -17,6 +17,7 @@ import logging
 import sys
 
 import dbc
+from dbc import secoc
 from dbc.bus import (BusError, Recorder, UsageError, add_bus_arguments, bus_config, describe,
                      install_signal_handlers, log_channel, open_bus, parse_assignments, run_main,
                      set_rt_priority)
@@ -55,6 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="give up when the ECU has not answered for S seconds (default 5)")
     p.add_argument("--log", default=None, metavar="FILE",
                    help="record every frame on the bus, own transmissions included (.blf, .asc, .log)")
+    p.add_argument("--key-file", default=None, metavar="FILE",
+                   help=f"SecOC key of this ECU/plant pairing: 32 hex digits (default: ${secoc.KEY_ENV}; "
+                        "without either the bench's development key, with a warning)")
     p.add_argument("--dbc", default=None, metavar="FILE", help="bus database (default: the packaged etc.dbc)")
     p.add_argument("--rt-priority", type=int, default=None, metavar="N",
                    help="run under the SCHED_FIFO real-time policy at priority N (1-99; needs root or "
@@ -88,6 +92,13 @@ def _run(args: argparse.Namespace) -> int:
                        faults=faults)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    try:
+        key = secoc.resolve_key(args.key_file)
+    except secoc.SecOCKeyError as exc:
+        raise UsageError(str(exc)) from None
+    codec = dbc.Codec(db)
+    secoc.wait_for_fresh_epoch()
+    endpoint = secoc.Endpoint(codec, key.key, "PLANT")
     config = bus_config(args, default_bitrate=dbc.bitrate(db))
     recorder = Recorder(args.log, log_channel(config)) if args.log else None
     try:
@@ -96,11 +107,13 @@ def _run(args: argparse.Namespace) -> int:
         if recorder:
             recorder.stop()
         raise
-    node = PlantNode(bus, dbc.Codec(db), sim, args.mode, recorder, latency_s=args.latency_ms / 1e3,
-                     peer_timeout_s=args.peer_timeout)
+    node = PlantNode(bus, codec, sim, args.mode, recorder, latency_s=args.latency_ms / 1e3,
+                     peer_timeout_s=args.peer_timeout, secoc=endpoint)
     print(f"{PROG}: {scenario.name} ({scenario.duration_s:g} s, {args.mode}) on {describe(config)}; "
           f"noise {sim.noise.describe()}, seed {args.seed}"
-          + "".join(f"; fault {f.describe()}" for f in sim.faults), file=sys.stderr)
+          + "".join(f"; fault {f.describe()}" for f in sim.faults) + f"; SecOC key {key.source}", file=sys.stderr)
+    if key.development:
+        print(key.warning(PROG), file=sys.stderr)
     try:
         node.run()
     finally:
@@ -112,6 +125,7 @@ def _run(args: argparse.Namespace) -> int:
         f = node.faults
         print(f"{PROG}: {node.ticks} ticks, {sim_s:.3f} s simulated in {node.wall_s:.2f} s wall "
               f"({speed:.2f}x real time); faults: crc {f.checksum}, sequence {f.sequence}, "
-              f"late {f.late_commands}, overruns {f.overruns}, tx {f.tx_error}"
+              f"late {f.late_commands}, overruns {f.overruns}, tx {f.tx_error}, auth {f.auth}, "
+              f"bridge opened {f.bridge_opened}"
               + (f"; log {recorder.path} ({recorder.count} frames)" if recorder else ""), file=sys.stderr)
     return 0

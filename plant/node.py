@@ -41,6 +41,17 @@ acts from simulated time START (default 0) until END (default: the end of the ru
 
 The sensor faults go through the hooks of :class:`plant.sensors.TpsSensor`, so the noise
 streams are drawn as in a healthy run.
+
+**Authentication** (dbc/secoc.py, ``PlantNode(secoc=Endpoint)``, what the ``plant`` command
+always runs with). ETC_TPS and ETC_PEDAL carry a MAC and freshness; a motor command is applied
+only when its MAC and freshness verify. One that does not is dropped and counted
+(``PlantFaults.auth``) and is no answer (lockstep keeps waiting for the genuine one);
+``AUTH_FAIL_LIMIT`` of them in a row open the H-bridge (MotorEnable 0: the spring holds
+limp-home) until a genuine command comes, as the ECU does on a TPS timeout. Before the first
+tick the plant synchronises the freshness of ETC_MOTOR_CMD with the ECU (a request every
+SYNC_RETRY_S until the ECU answers, within the peer timeout) and answers the ECU's requests for
+its own streams at any time; during the tick-0 handshake an answer makes it send tick 0 again
+at once (same E2E counters, fresh freshness), so the start costs no retry interval.
 """
 
 from __future__ import annotations
@@ -53,6 +64,7 @@ from dataclasses import dataclass
 import can
 
 import dbc
+from dbc import secoc as sec
 from dbc.bus import Recorder, UsageError
 from dbc.codec import AliveCounter, Codec, FrameError
 from plant.body import ThrottleBody
@@ -64,6 +76,11 @@ from plant.sensors import PedalSensor, TpsSensor
 log = logging.getLogger(__name__)
 
 MODES = ("lockstep", "realtime")
+
+#: Unauthentic motor commands in a row that open the H-bridge (the ECU's tps_invalid_frames).
+AUTH_FAIL_LIMIT = 3
+#: What an open H-bridge is, as a command.
+BRIDGE_OPEN = {"MotorEnable": 0, "DutyCycle_pct": 0.0}
 
 #: Fault name -> (default value, unit, help).
 FAULTS = {
@@ -143,6 +160,8 @@ class PlantFaults:
     late_commands: int = 0     # realtime: tick deadlines passed while no command had arrived
     overruns: int = 0          # realtime: ticks sent later than one period after their deadline
     tx_error: int = 0
+    auth: int = 0              # motor commands whose MAC or freshness failed (dropped)
+    bridge_opened: int = 0     # runs of AUTH_FAIL_LIMIT unauthentic commands (H-bridge opened)
 
 
 class PlantSim:
@@ -238,7 +257,8 @@ class PlantNode:
 
     def __init__(self, bus: can.BusABC, codec: Codec, sim: PlantSim, mode: str = "lockstep",
                  recorder: Recorder | None = None, latency_s: float = 2.5e-4,
-                 peer_timeout_s: float = 5.0, handshake_interval_s: float = 0.2):
+                 peer_timeout_s: float = 5.0, handshake_interval_s: float = 0.2,
+                 secoc: sec.Endpoint | None = None):
         if mode not in MODES:
             raise UsageError(f"unknown time mode {mode!r} (choose from {', '.join(MODES)})")
         if not 0.0 <= latency_s < sim.dt:
@@ -251,6 +271,11 @@ class PlantNode:
         self.faults = PlantFaults()
         self._slow_counter = {dbc.PEDAL: 0, dbc.SUPPLY: 0}   # TRUTH and TPS count ticks
         self._own = {self.codec.spec(n).frame_id for n in (dbc.TRUTH, dbc.PEDAL, dbc.SUPPLY, dbc.TPS)}
+        self.secoc = secoc
+        if secoc is not None:
+            self._own.add(secoc.own_sync_id)
+        self._auth_run = 0
+        self._answered_sync = False         # a sync response sent since the flag was cleared
         self._cmd_id = self.codec.spec(dbc.MOTOR_CMD).frame_id
         self._cmd_counter = self.codec.spec(dbc.MOTOR_CMD).counter_signal
         self._cmd_alive = AliveCounter(max_delta=2)
@@ -260,7 +285,8 @@ class PlantNode:
         self._tx_error_reported = False
 
     # -- frames --------------------------------------------------------------------------
-    def _encode(self, k: int) -> list[can.Message]:
+    def _frames(self, k: int) -> list[tuple[str, dict, int]]:
+        """The frames of tick k as (name, signals, alive counter)."""
         out = []
         for name, signals in self.sim.frames(k):
             if name in self._slow_counter:
@@ -268,11 +294,27 @@ class PlantNode:
                 self._slow_counter[name] = (c + 1) & 0xF
             else:
                 c = k & 0xF
+            out.append((name, signals, c))
+        return out
+
+    def _messages(self, k: int, frames: list[tuple[str, dict, int]]) -> list[can.Message]:
+        """Encode (and authenticate) the frames of tick k; every call takes fresh freshness."""
+        out = []
+        for name, signals, c in frames:
             msg = self.codec.frame(name, signals, c)
+            if self.secoc is not None:
+                msg.data = bytearray(self.secoc.protect(msg.arbitration_id, bytes(msg.data)))
             if name == dbc.TPS and self.sim.faults and self.sim.corrupt(k):
                 msg.data[0] ^= 0xFF           # fault injection: a wrong E2E CRC
             out.append(msg)
         return out
+
+    def _encode(self, k: int) -> list[can.Message]:
+        return self._messages(k, self._frames(k))
+
+    def _send_raw(self, frames: list[tuple[int, bytes]], stamp: float | None) -> None:
+        self._send([can.Message(arbitration_id=fid, is_extended_id=False, dlc=len(d), data=d)
+                    for fid, d in frames], stamp)
 
     def _send(self, frames: list[can.Message], stamp: float | None) -> None:
         for msg in frames:
@@ -298,6 +340,13 @@ class PlantNode:
             msg.timestamp = stamp
         if self.recorder:
             self.recorder.record(msg)
+        ep = self.secoc
+        if ep is not None and msg.arbitration_id in ep.sync_ids and not msg.is_error_frame:
+            answers = ep.on_sync(msg.arbitration_id, bytes(msg.data), time.monotonic())
+            if answers:
+                self._send_raw(answers, stamp)
+                self._answered_sync = True
+            return None
         if msg.arbitration_id != self._cmd_id or msg.is_error_frame:
             return None
         try:
@@ -305,6 +354,15 @@ class PlantNode:
         except FrameError as exc:
             setattr(self.faults, exc.kind, getattr(self.faults, exc.kind, 0) + 1)
             return {}                         # a command arrived, if a bad one: keep the last
+        if ep is not None and ep.verify(msg.arbitration_id, bytes(msg.data)) != sec.OK:
+            self.faults.auth += 1
+            self._auth_run += 1
+            if self._auth_run == AUTH_FAIL_LIMIT:
+                self.faults.bridge_opened += 1
+                self.sim.command(BRIDGE_OPEN)  # the spring takes the valve to limp-home
+            self._send_raw(ep.requests(time.monotonic()), stamp)
+            return None                       # no command: not applied, not an answer
+        self._auth_run = 0
         status = self._cmd_alive.check(values[spec.counter_signal])
         if status == AliveCounter.REPEATED:
             self.faults.repeated += 1
@@ -323,8 +381,10 @@ class PlantNode:
         finally:
             self.wall_s = time.perf_counter() - start
 
-    def _wait_command(self, k: int, timeout_s: float, stamp: float | None) -> dict | None:
-        """Wait for the motor command answering tick k ({} if it arrived with a bad CRC)."""
+    def _wait_command(self, k: int, timeout_s: float, stamp: float | None,
+                      until_sync: bool = False) -> dict | None:
+        """Wait for the motor command answering tick k ({} if it arrived with a bad CRC);
+        with ``until_sync`` also return (None) as soon as a sync response has been sent."""
         deadline = time.monotonic() + timeout_s
         while True:
             remaining = deadline - time.monotonic()
@@ -333,6 +393,8 @@ class PlantNode:
             msg = self.bus.recv(remaining)
             if msg is not None:
                 cmd = self._take(msg, stamp)
+                if until_sync and self._answered_sync:
+                    return None
                 if cmd is None:
                     continue
                 if cmd and cmd[self._cmd_counter] != k & 0xF:
@@ -342,18 +404,39 @@ class PlantNode:
 
     def _handshake(self, stamp: float | None, cmd_stamp: float | None) -> dict:
         """Repeat tick 0 until the ECU answers it (its start-up may take a while); returns the
-        tick-0 command. The ECU sees the repeats as REPEATED frames and answers only once."""
-        frames = self._encode(0)
+        tick-0 command. The ECU sees the repeats as REPEATED frames and answers only once
+        (each repeat carries the same E2E counters and fresh SecOC freshness)."""
+        self._sync_command_stream(stamp)
+        frames = self._frames(0)
         waited = 0.0
         while True:
-            self._send(frames, stamp)
-            cmd = self._wait_command(0, self.handshake_interval_s, cmd_stamp)
+            self._answered_sync = False
+            self._send(self._messages(0, frames), stamp)
+            t0 = time.monotonic()
+            cmd = self._wait_command(0, self.handshake_interval_s, cmd_stamp, until_sync=True)
             if cmd is not None:
                 return cmd
-            waited += self.handshake_interval_s
+            waited += time.monotonic() - t0
             if waited >= self.peer_timeout_s:
                 raise UsageError(f"no {dbc.MOTOR_CMD} within {self.peer_timeout_s:g} s: "
                                  "is the ECU running on this bus?")
+
+    def _sync_command_stream(self, stamp: float | None) -> None:
+        """Obtain the freshness of ETC_MOTOR_CMD from the ECU before the first tick (the frames
+        logged at ``stamp``: lockstep's simulated start)."""
+        ep = self.secoc
+        if ep is None:
+            return
+        give_up = time.monotonic() + self.peer_timeout_s
+        while not ep.synced:
+            now = time.monotonic()
+            if now >= give_up:
+                raise UsageError(f"no SecOC freshness sync for {dbc.MOTOR_CMD} within {self.peer_timeout_s:g} s: "
+                                 "is the ECU running on this bus? (and on the same SecOC key)")
+            self._send_raw(ep.requests(now), stamp)
+            msg = self.bus.recv(min(sec.SYNC_RETRY_S, give_up - now))
+            if msg is not None:
+                self._take(msg, stamp)
 
     def _run_lockstep(self) -> None:
         sim, dt, lat = self.sim, self.sim.dt, self.latency_s

@@ -77,10 +77,12 @@ def test_plant_whose_ecu_never_answers(tmp_path):
     log = tmp_path / "silent.blf"
     proc = run("plant", *fresh_bus(), "--peer-timeout", "0.6", "--log", str(log))
     assert_one_line_error(proc, "is the ECU running on this bus?")
-    # the log is complete up to that point: the repeated tick-0 frames are all there
+    # the log is complete up to that point: the plant's SecOC sync requests for ETC_MOTOR_CMD,
+    # one per 0.2 s (it sends no tick before the ECU has answered one)
     with can.LogReader(log) as reader:
         frames = list(reader)
-    assert len(frames) >= 4 and {m.arbitration_id for m in frames} >= {0xB0, 0x3F0}
+    assert len(frames) >= 3 and {m.arbitration_id for m in frames} == {0x3E8}
+    assert all(m.data[0] & 1 == 0 for m in frames)          # Kind 0: requests
 
 
 def test_ecu_whose_plant_never_sends():

@@ -3,6 +3,9 @@ rule (lost, reordered, replayed frames, restarts of either side), the sync excha
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import pytest
 from cantools.autosar.end_to_end import compute_profile2_crc
 from cryptography.hazmat.primitives import cmac
@@ -10,6 +13,7 @@ from cryptography.hazmat.primitives.ciphers import algorithms
 
 import dbc
 from dbc import secoc
+from dbc.bus import fresh_udp_group
 from dbc.codec import Codec
 
 CODEC = Codec(dbc.load())
@@ -54,9 +58,26 @@ def sync(receiver, sender):
     out = []
     for fid, data in receiver.requests(None):
         for rfid, rdata in sender.on_sync(fid, data):
-            out.append((rfid, rdata))
-            receiver.on_sync(rfid, rdata)
+            if rdata[0] & 1:                                # Kind 1: a response
+                out.append((rfid, rdata))
+                receiver.on_sync(rfid, rdata)
     return out
+
+
+def test_a_start_up_request_makes_the_peer_ask_back():
+    plant, ecu, clock = pair()
+    (fid, req), _ = ecu.requests(None)                     # the ECU starts: no freshness at all
+    assert req[4] >> 4 & 1 == 1                             # Value bit 32: start-up
+    frames = plant.on_sync(fid, req)
+    kinds = sorted(d[0] & 1 for _, d in frames)
+    assert kinds == [0, 1]                                  # its answer, and its own request (CMD)
+    # the ECU takes its answer and answers the plant's request: both synchronised, nothing failed
+    frames = [f for fid_, d in frames for f in ecu.on_sync(fid_, d)]
+    for fid_, d in frames:
+        plant.on_sync(fid_, d)
+    assert ecu.is_synced(TPS_ID) and plant.synced
+    assert ecu.verify(TPS_ID, plant.protect(TPS_ID, tps())) == secoc.OK
+    assert ecu.stats.failed == plant.stats.failed == 0
 
 
 def fail_tps(ecu):
@@ -284,3 +305,14 @@ def test_uds_secret_is_derived_per_ecu():
     c.update(b"ETC-UDS-SA-L1" + b"1ETCEMU0000000001")
     assert a == int.from_bytes(c.finalize()[:4], "big")
     assert a != secoc.uds_secret(KEY, "1ETCEMU0000000002") != secoc.uds_secret(bytes(16), "1ETCEMU0000000002")
+@pytest.mark.parametrize("prog", ["ecu", "plant"])
+def test_nodes_name_a_missing_key_file_in_one_line(tmp_path, prog):
+    missing = tmp_path / "absent.key"
+    group, port = fresh_udp_group()
+    p = subprocess.run([sys.executable, "-m", prog, "-i", "udp_multicast", "-c", group, "--port", str(port),
+                        "--key-file", str(missing)], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 1 and "Traceback" not in p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert lines == [f"{prog}: error: SecOC key file not found: {missing}"], p.stderr
+
+

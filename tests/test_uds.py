@@ -18,7 +18,7 @@ from ecu.controllers import make
 from ecu.dtc import CDTC, TFTOC, dtc_number
 from ecu.node import EcuCore, EcuNode
 from ecu.uds import is_valid_response
-from uds_tester import SECRET, key_of, nrc, raw, uds_client
+from uds_tester import secret_of, SECRET, key_of, nrc, raw, uds_client
 
 CODEC = Codec(dbc.load())
 
@@ -247,7 +247,9 @@ def test_seed_rules():
     for c in (a, b):
         c.diag_request(b"\x10\x03", 0)
     assert a.diag_request(b"\x27\x01", 0) == b.diag_request(b"\x27\x01", 0)   # seeded per start
-    assert key_of(0x12345678) == 0x04604CA4 and SECRET == 0x5A3C96E1
+    assert key_of(0x12345678, 0x5A3C96E1) == 0x04604CA4          # the README's algorithm
+    assert ask(core, "1003") and ask(core, "2701")[:4] == "6701"
+    assert SECRET != secret_of(vin="1ETCEMU0000000002")          # per ECU (VIN), per key
 
 
 def test_suppressed_positive_responses():

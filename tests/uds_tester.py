@@ -2,7 +2,9 @@
 
 The DID codecs and the key algorithm are written here from the README's description of the
 ECU's identifiers and of SecurityAccess level 1, not imported from the ECU, so the tests check
-the ECU against its documentation.
+the ECU against its documentation. The secret is that of an ECU on the bench's development key
+(README: the first 4 bytes of AES-CMAC(key, "ETC-UDS-SA-L1" || VIN), computed here with the
+crypto library directly).
 """
 
 from __future__ import annotations
@@ -13,11 +15,23 @@ import struct
 import can
 import isotp
 import udsoncan
+from cryptography.hazmat.primitives import cmac
+from cryptography.hazmat.primitives.ciphers import algorithms
 from udsoncan.client import Client
 from udsoncan.connections import PythonIsoTpConnection
 
 REQUEST_ID, RESPONSE_ID = 0x7E0, 0x7E8
-SECRET = 0x5A3C96E1
+DEV_KEY = b"ETC-BENCH-DEVKEY"          # README: the documented development key
+VIN = "1ETCEMU0000000001"
+
+
+def secret_of(key: bytes = DEV_KEY, vin: str = VIN) -> int:
+    c = cmac.CMAC(algorithms.AES(key))
+    c.update(b"ETC-UDS-SA-L1" + vin.encode("ascii"))
+    return int.from_bytes(c.finalize()[:4], "big")
+
+
+SECRET = secret_of()
 
 
 def key_of(seed: int, secret: int = SECRET) -> int:
