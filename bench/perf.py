@@ -6,9 +6,11 @@ timed per step with ``time.perf_counter_ns``:
 
 * ``step_us``: ``Controller.step`` alone (filter + fuzzy map + control law + saturation), the
   figure the 25 us goal is about;
-* ``frame_us``: the ECU's whole handling of one ETC_TPS frame (``EcuCore.handle``: E2E check
-  and decode, sensing, target, controller step, status and command signals), the share of the
-  1 ms period the ECU spends per step before the bus.
+* ``frame_us``: the ECU's whole handling of one ETC_TPS frame (``EcuCore.handle``: E2E check,
+  SecOC verification and decode, sensing, target, controller step, status and command
+  signals), the share of the 1 ms period the ECU spends per step before the bus;
+* ``mac_us``: SecOC per frame, generation plus check: the plant's ``Endpoint.protect`` of the
+  ETC_TPS frame plus the ECU's ``Endpoint.verify`` of it (dbc/secoc.py; the goal is 10 us).
 
 Reported as median and 99th percentile over all steps after the first 100 (warm-up) of every
 round; the controllers are measured in interleaved rounds (see :func:`run`), and the lowest
@@ -27,7 +29,7 @@ import dbc
 from dbc.codec import Codec
 from ecu import calibration
 from ecu.controllers import CONTROLLERS, make
-from ecu.node import EcuCore
+from bench.inprocess import secured_pair
 from plant.node import PlantSim
 from plant.params import ThrottleParams
 from plant.scenarios import get as get_scenario
@@ -40,7 +42,7 @@ def measure(controller: str, seconds: float = 12.0, seed: int = 0, codec: Codec 
     codec = codec or Codec(dbc.load())
     cal = calibration.load()
     dt = float(cal["actuator"]["control_period_s"])
-    core = EcuCore(codec, cal, make(controller, cal, dt))
+    core, plant_ep = secured_pair(codec, cal, make(controller, cal, dt))
     scenario = get_scenario("test1")
     sim = PlantSim(scenario, ThrottleParams(), seed=seed)
     n = int(round(seconds / dt))
@@ -48,8 +50,20 @@ def measure(controller: str, seconds: float = 12.0, seed: int = 0, codec: Codec 
     inner = ctrl.step
     step_ns = np.empty(n)
     frame_ns = np.empty(n)
+    mac_ns = np.empty(n)
     clock = time.perf_counter_ns
     k_now = [0]
+    ep = core.secoc
+    verify = ep.verify
+
+    def timed_verify(frame_id, data):
+        t0 = clock()
+        r = verify(frame_id, data)
+        if frame_id == tps_id:
+            mac_ns[k_now[0]] += clock() - t0
+        return r
+
+    ep.verify = timed_verify
 
     def timed_step(*args):
         t0 = clock()
@@ -76,6 +90,10 @@ def measure(controller: str, seconds: float = 12.0, seed: int = 0, codec: Codec 
                 spec = codec.spec(name)
                 data = codec.encode(name, signals, c)
                 t0 = clock()
+                data = plant_ep.protect(spec.frame_id, data)
+                if spec.frame_id == tps_id:
+                    mac_ns[k] = clock() - t0
+                t0 = clock()
                 out = core.handle(spec.frame_id, data)
                 if spec.frame_id == tps_id:
                     frame_ns[k] = clock() - t0
@@ -88,14 +106,17 @@ def measure(controller: str, seconds: float = 12.0, seed: int = 0, codec: Codec 
             sim.advance(dt - 2.5e-4)
     finally:
         ctrl.step = inner
+        ep.verify = verify
     s = step_ns[100:]
     s = s[~np.isnan(s)] / 1e3
     f = frame_ns[100:] / 1e3
+    m = mac_ns[100:] / 1e3
     r = {"step_us_median": float(np.median(s)), "step_us_p99": float(np.percentile(s, 99)),
          "frame_us_median": float(np.median(f)), "frame_us_p99": float(np.percentile(f, 99)),
+         "mac_us_median": float(np.median(m)), "mac_us_p99": float(np.percentile(m, 99)),
          "steps": int(len(s))}
     if keep_samples:
-        r["_step_us"], r["_frame_us"] = s, f
+        r["_step_us"], r["_frame_us"], r["_mac_us"] = s, f, m
     return r
 
 
@@ -113,20 +134,26 @@ def run(controllers: list[str], seconds: float, json_path: str | None, rounds: i
         for name in controllers:
             per_round[name].append(measure(name, seconds, codec=codec, keep_samples=True))
     print(f"{'controller':<14} {'step median':>11} {'step p99':>9} {'frame median':>12} {'frame p99':>9}"
-          f" {'best round':>10}  round medians")
+          f" {'MAC gen+check':>13} {'best round':>10}  round medians")
     results = {}
     for name in controllers:
         rs = per_round[name]
         s = np.concatenate([r.pop("_step_us") for r in rs])
         f = np.concatenate([r.pop("_frame_us") for r in rs])
+        m = np.concatenate([r.pop("_mac_us") for r in rs])
         r = {"step_us_median": float(np.median(s)), "step_us_p99": float(np.percentile(s, 99)),
              "frame_us_median": float(np.median(f)), "frame_us_p99": float(np.percentile(f, 99)),
+             "mac_us_median": float(np.median(m)), "mac_us_p99": float(np.percentile(m, 99)),
              "steps": int(len(s)), "round_step_us_median": [round(x["step_us_median"], 2) for x in rs],
              "step_us_best_round": min(x["step_us_median"] for x in rs)}
         results[name] = r
         spread = " ".join(f"{x:.1f}" for x in r["round_step_us_median"])
         print(f"{name:<14} {r['step_us_median']:>11.1f} {r['step_us_p99']:>9.1f} "
-              f"{r['frame_us_median']:>12.1f} {r['frame_us_p99']:>9.1f} {r['step_us_best_round']:>10.1f}  {spread}")
+              f"{r['frame_us_median']:>12.1f} {r['frame_us_p99']:>9.1f} {r['mac_us_median']:>13.1f} "
+              f"{r['step_us_best_round']:>10.1f}  {spread}")
+    pooled = np.concatenate([np.array([results[n]["mac_us_median"]]) for n in controllers])
+    print(f"SecOC per ETC_TPS frame (AES-128 CMAC, 24-bit MAC: the plant's generation + the ECU's "
+          f"check): median {float(np.median(pooled)):.1f} us (goal <= 10 us)")
     out = {"controllers": results, "seconds": seconds, "rounds": rounds, "unit": "us"}
     if json_path:
         Path(json_path).write_text(json.dumps(out, indent=2) + "\n")

@@ -210,14 +210,16 @@ class SecuredSpec:
     crc: Callable            # E2E profile 2 CRC of the finished frame (dbc.codec.FrameSpec.crc)
     sender: str
     receivers: frozenset
+    fv_mask: int = 0         # derived in __post_init__ (resolved once: the per-frame path is lean)
+    mac_mask: int = 0
+    window: int = 0
+    prefix: bytes = b""      # SecOCDataID, 2 bytes big-endian: the MAC input's start
 
-    @property
-    def fv_mask(self) -> int:
-        return (1 << self.fv_bits) - 1
-
-    @property
-    def window(self) -> int:
-        return max(ACCEPT_WINDOW, 1 << self.fv_bits)
+    def __post_init__(self):
+        object.__setattr__(self, "fv_mask", (1 << self.fv_bits) - 1)
+        object.__setattr__(self, "mac_mask", (1 << (8 * self.mac_bytes)) - 1)
+        object.__setattr__(self, "window", max(ACCEPT_WINDOW, 1 << self.fv_bits))
+        object.__setattr__(self, "prefix", self.data_id.to_bytes(2, "big"))
 
 
 def _signal(message, suffix):
@@ -322,7 +324,7 @@ class Endpoint:
 
     # -- the MAC -------------------------------------------------------------------------
     def _tag(self, spec: SecuredSpec, masked: int, R: int, M: int) -> int:
-        data = (spec.data_id.to_bytes(2, "big") + masked.to_bytes(spec.length, "little")
+        data = (spec.prefix + masked.to_bytes(spec.length, "little")
                 + R.to_bytes(8, "big") + M.to_bytes(4, "big"))
         return int.from_bytes(self.mac.tag(data)[:spec.mac_bytes], "little")
 
@@ -337,9 +339,12 @@ class Endpoint:
             t.R, t.M = max(t.R + 1, epoch_tick(self.clock())), 0   # (receivers resynchronise)
         M = t.M
         t.M += 1
+        n = s.length
         v = int.from_bytes(payload, "little") & s.keep_mask
-        v |= ((M & s.fv_mask) << s.fv_start) | (self._tag(s, v, t.R, M) << s.mac_start)
-        out = bytearray(v.to_bytes(s.length, "little"))
+        c = self.mac._base.copy()                     # _tag(), inlined: the 1 kHz path
+        c.update(s.prefix + v.to_bytes(n, "little") + t.R.to_bytes(8, "big") + M.to_bytes(4, "big"))
+        tag = int.from_bytes(c.finalize()[:s.mac_bytes], "little")
+        out = bytearray((v | ((M & s.fv_mask) << s.fv_start) | (tag << s.mac_start)).to_bytes(n, "little"))
         out[0] = s.crc(out)
         return bytes(out)
 
@@ -355,7 +360,7 @@ class Endpoint:
         s = r.spec
         v = int.from_bytes(data, "little")
         low = (v >> s.fv_start) & s.fv_mask
-        tag = (v >> s.mac_start) & ((1 << (8 * s.mac_bytes)) - 1)
+        tag = (v >> s.mac_start) & s.mac_mask
         masked = v & s.keep_mask
         step = 1 << s.fv_bits
         epochs = [(r.R, r.last)] + ([r.prev] if r.prev is not None else [])

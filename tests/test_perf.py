@@ -16,7 +16,8 @@ def test_perf_json_schema_and_pooling(tmp_path, monkeypatch):
     def fake_measure(name, seconds, codec=None, keep_samples=False):
         s = next(samples)
         return {"step_us_median": float(np.median(s)), "step_us_p99": 0.0, "frame_us_median": 0.0,
-                "frame_us_p99": 0.0, "steps": len(s), "_step_us": s, "_frame_us": s + 100.0}
+                "frame_us_p99": 0.0, "steps": len(s), "_step_us": s, "_frame_us": s + 100.0,
+                "mac_us_median": 0.0, "mac_us_p99": 0.0, "_mac_us": s / 10.0}
 
     monkeypatch.setattr(perf, "measure", fake_measure)
     out = perf.run(["pid"], 10.0, str(tmp_path / "p.json"), rounds=2)
@@ -25,6 +26,7 @@ def test_perf_json_schema_and_pooling(tmp_path, monkeypatch):
     assert r["step_us_best_round"] == 2.0
     assert r["round_step_us_median"] == [2.0, 11.0]
     assert r["frame_us_median"] == 106.5
+    assert r["mac_us_median"] == 0.65
     assert r["steps"] == 6
     assert out["controllers"]["pid"] == r
 
@@ -35,6 +37,8 @@ def test_perf_real_run_measures_every_step(tmp_path):
     assert len(r["_step_us"]) == 900 and np.all(r["_step_us"] > 0)
     # the whole frame handling contains the controller step
     assert r["frame_us_median"] > r["step_us_median"]
+    # SecOC was timed on every frame: generation and check, each at least one AES-CMAC
+    assert len(r["_mac_us"]) == 900 and np.all(r["_mac_us"] > 0) and r["frame_us_median"] > r["mac_us_median"] / 2
 
 
 def test_perf_refuses_too_few_steps():
