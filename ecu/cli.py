@@ -118,6 +118,9 @@ def _run(args: argparse.Namespace) -> int:
         print(f"{PROG}: {core.steps} control steps; faults: crc {f.checksum}, length {f.length}, "
               f"unknown id {f.unknown_id}, sequence {f.sequence}, repeated {f.repeated}, "
               f"timeouts {f.timeout}, tx {f.tx_error}, auth {f.auth}, unsynced {f.unsynced}", file=sys.stderr)
+        c = core.ids.counters
+        print(f"{PROG}: intrusion detection: second sender {c.second_sender}, rate anomalies {c.rate_anomalies}, "
+              f"high-priority flood frames {c.flood_frames} ({c.floods} floods)", file=sys.stderr)
         stored = [(dtc_code(n), s) for n, s in core.dtcs.by_status_mask(CDTC | PDTC)]
         print(f"{PROG}: state {STATE_NAMES[core.state]}; DTCs: "
               + (", ".join(f"{code} 0x{s:02X}" for code, s in stored) if stored else "none"), file=sys.stderr)

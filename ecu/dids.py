@@ -21,6 +21,12 @@ DID      name                         len   encoding                            
                                             length, checksum, alive-counter sequence,
                                             repeated counter, ETC_TPS timeouts
 0x0105   supply voltage in use        2     uint16, 0.01 V                              R
+0x0106   security counters            16    8 x uint16 (saturating): SecOC failed       R
+                                            frames, SecOC drops before the sync, second-
+                                            sender frames, rate anomalies, high-priority
+                                            flood frames, floods (ecu/ids.py), sync
+                                            responses refused, sync requests not
+                                            answered (rate limit)
 0x0110   active controller            12    ASCII, space padded ("sbcklf", ...)         R
 0x0111   k1, k2 now                   8     2 x float32, 1/s (0 for laws without them)  R
 0x0120   bc gains k1, k2              8     2 x float32, 1/s; write: each in            R/W
@@ -106,6 +112,14 @@ def build(core: Any) -> dict[int, Did]:
         f = core.faults
         return b"".join(u16(v) for v in (f.unknown_id, f.length, f.checksum, f.sequence, f.repeated, f.timeout))
 
+    def security() -> bytes:
+        f, c = core.faults, core.ids.counters
+        st = core.secoc.stats if core.secoc is not None else None
+        refused = st.syncs_refused if st else 0
+        ignored = st.requests_ignored if st else 0
+        return b"".join(u16(v) for v in (f.auth, f.unsynced, c.second_sender, c.rate_anomalies,
+                                         c.flood_frames, c.floods, refused, ignored))
+
     def k_now() -> bytes:
         c = core.controller
         return floats(c.k1, c.k2)
@@ -150,6 +164,7 @@ def build(core: Any) -> dict[int, Did]:
         Did(0x0103, "safety detail", safety_detail),
         Did(0x0104, "receive error counters", counters),
         Did(0x0105, "supply voltage in use", lambda: u16(round(core.supply_V * 100.0))),
+        Did(0x0106, "security counters", security),
         Did(0x0110, "active controller", lambda: ascii_field(core.controller.name, NAME_LEN)),
         Did(0x0111, "k1, k2 now", k_now),
         Did(0x0120, "bc gains k1, k2", bc_read, bc_write, 8),

@@ -84,6 +84,7 @@ from dbc.bus import Recorder, UsageError
 from dbc import secoc as sec
 from dbc.codec import AliveCounter, Codec, FrameError
 from ecu import dids, dtc
+from ecu.ids import IntrusionDetector
 from ecu.calibration import Calibration, section
 from ecu.controllers import Controller, make
 from ecu.controllers.backstepping import nominal_model
@@ -178,6 +179,8 @@ class EcuCore:
         self._k_max = sts.limits("GainK1")[1]
         self._angle_lim = sts.limits("TargetAngle_deg")
         self.steps = 0
+        #: intrusion detection (ecu/ids.py): its counters survive an ECUReset, as the DTCs do
+        self.ids = IntrusionDetector(codec, self.dtcs, extra_event_ids=(self.uds_request_id,))
         uds_cfg = UdsConfig.from_calibration(uds)
         if uds_secret is None:        # no key given: the development key's, as the ecu command would
             uds_secret = sec.uds_secret(sec.DEV_KEY, str(uds.get("vin", "1ETCEMU0000000001")))
@@ -220,6 +223,7 @@ class EcuCore:
     def handle(self, frame_id: int, data: bytes, now_s: float | None = None) -> list[tuple[str, dict, int]]:
         """Process one received frame; return the frames (name, signals, counter) to send, in
         order. ``now_s`` (monotonic seconds) arms the ETC_TPS timeout (see :meth:`tick`)."""
+        self.ids.frame(frame_id, now_s)
         if frame_id in self._ignored:
             return []
         ep = self.secoc
@@ -370,6 +374,7 @@ class EcuCore:
         """Timers at ``now_s``: the UDS S3 timer and the ETC_TPS timeout. Returns the safe
         command when the timeout has just expired, [] otherwise."""
         self.uds.tick(now_s)
+        self.ids.tick(now_s)
         if self.secoc is not None and not self.secoc.synced:
             self.sync_out += self.secoc.requests(now_s)
         limit = self.tps_timeout_s()
@@ -427,6 +432,7 @@ class EcuCore:
                 duty = max(-self.duty_limit_pct, min(self.duty_limit_pct, duty))
         mon.after_step(z, r, duty * 0.01 * supply, run)
         self.steps += 1
+        self.ids.step()
         c = self.controller
         est = c.estimate if run else (0.0 if math.isnan(self.z) else self.z)
         if not math.isfinite(est):
@@ -555,6 +561,9 @@ class EcuNode:
             self._own.add(core.secoc.own_sync_id)
         self._tps_id = codec.spec(dbc.TPS).frame_id
         self._tx_error_reported = False
+        #: frames sent on own IDs, not yet seen echoed: (ID, data) -> count, oldest first
+        self._sent: dict[tuple[int, bytes], int] = {}
+        self._sent_order: collections.deque = collections.deque()
         padding = core.cal.get("uds", {}).get("tx_padding", 0xCC)
         self.diag = DiagLink(self._send_raw, core.uds_request_id, core.uds_response_id,
                              None if padding is None or int(padding) < 0 else int(padding))
@@ -598,10 +607,13 @@ class EcuNode:
                     core.faults.bus_error += 1
                     if rec:
                         rec.record(msg)
-                elif msg.arbitration_id not in self._own:   # our own frames echoed by udp_multicast
+                elif msg.arbitration_id in self._own:
+                    self._own_id_frame(msg)
+                else:
                     if rec:
                         rec.record(msg)
                     if msg.arbitration_id == core.uds_request_id:
+                        core.ids.frame(msg.arbitration_id, now)
                         self.diag.feed(msg)
                         self._diagnostics(now)
                         diag_active = True
@@ -636,6 +648,36 @@ class EcuNode:
                     diag_active = False
             if self.dtc_file is not None:
                 self._save_nvm(now)
+
+    #: Sent frames remembered for the echo match (a bus that echoes nothing: the oldest go).
+    SENT_KEPT = 512
+
+    def _own_id_frame(self, msg: can.Message) -> None:
+        """A frame on one of the ECU's transmit IDs: its own, echoed back (udp_multicast), or a
+        second sender's (intrusion detection; logged as received)."""
+        key = (msg.arbitration_id, bytes(msg.data))
+        n = self._sent.get(key, 0)
+        if n:
+            if n == 1:
+                del self._sent[key]
+            else:
+                self._sent[key] = n - 1
+            return
+        self.core.ids.second_sender(msg.arbitration_id)
+        if self.recorder:
+            self.recorder.record(msg)
+
+    def _remember_sent(self, out: can.Message) -> None:
+        key = (out.arbitration_id, bytes(out.data))
+        self._sent[key] = self._sent.get(key, 0) + 1
+        self._sent_order.append(key)
+        if len(self._sent_order) > self.SENT_KEPT:
+            old = self._sent_order.popleft()
+            n = self._sent.get(old, 0)
+            if n > 1:
+                self._sent[old] = n - 1
+            elif n:
+                del self._sent[old]
 
     def _diagnostics(self, now: float) -> None:
         core = self.core
@@ -674,6 +716,7 @@ class EcuNode:
     def _send_raw(self, out: can.Message) -> None:
         out.timestamp = time.time()
         out.is_rx = False
+        self._remember_sent(out)
         try:
             self.bus.send(out)
         except can.CanError as exc:

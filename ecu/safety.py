@@ -37,6 +37,8 @@ U1107    ETC_TPS frame fails SecOC (MAC or freshness)         every TPS frame   
 U1108    ETC_PEDAL frame fails SecOC                          every pedal frame   dropped (a pedal
                                                                                   timeout if no
                                                                                   genuine frame)
+U1410/   second sender, frame-rate anomaly, high-priority     every IDS window    event only
+U1412    flood (ecu/ids.py)                                   (100 TPS / 0.1 s)
 =======  ===================================================  ==================  ===================
 
 A track out of its electrical band is never used, from the first such sample (no debounce is
@@ -125,6 +127,10 @@ DTCS = (
     # SecOC (ecu/node.py): a failure per unauthentic frame, a pass after 100 verified in a row
     ("U1107", "ETC_TPS authentication failed (SecOC MAC or freshness)", True, (3, 1)),
     ("U1108", "ETC_PEDAL authentication failed (SecOC MAC or freshness)", True, (3, 1)),
+    # intrusion detection (ecu/ids.py): one check per IDS window (100 TPS frames or 0.1 s)
+    ("U1410", "Second sender on an ECU transmit ID (intrusion)", False, (1, 10)),
+    ("U1411", "Frame rate above the DBC cycle time (intrusion)", False, (1, 10)),
+    ("U1412", "Flood of high-priority unknown frames (intrusion)", False, (1, 10)),
 )
 
 

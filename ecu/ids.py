@@ -1,0 +1,145 @@
+"""Intrusion detection in the ECU: a second sender on its own IDs, frame-rate anomalies, floods.
+
+Pure logic (no bus; time comes in as ``now_s``): :class:`~ecu.node.EcuCore` feeds it every frame
+it receives (:meth:`IntrusionDetector.frame`), the node reports frames on the ECU's own
+transmit IDs that it did not send (:meth:`IntrusionDetector.second_sender`: udp_multicast echoes
+each frame back to its sender, so the node matches every received own-ID frame against what it
+sent; on SocketCAN nothing is echoed and every such frame is foreign). Per frame the cost is a
+dictionary increment; the checks run once per window.
+
+**Windows.** A window closes after ``WINDOW_TPS_FRAMES`` (100) ETC_TPS frames, or ``WINDOW_S``
+(0.1 s) of the node's clock, whichever comes first. Rates are judged against the *pace* of
+the bus, not the wall clock: a lockstep plant sends its frames faster than real time (ecu/node.py,
+``tps_deadline``), and a rate check on the wall clock would trip on every lockstep run.
+
+* **Frame-rate anomaly** (per ID, U1411): a cyclic DBC message other than ETC_TPS arriving more
+  often than its cycle time allows at the window's pace: more than
+  ``RATE_FACTOR`` (1.5) x (ETC_TPS frames in the window x ETC_TPS cycle / its cycle) +
+  ``RATE_SLACK`` (2) frames. ETC_TPS itself, the pace, is judged against the ECU's control
+  steps: every genuine ETC_TPS frame is answered, so more than RATE_FACTOR x steps + RATE_SLACK
+  ETC_TPS frames is an anomaly (a second sender, forged frames that fail SecOC). The SecOC sync
+  messages and the UDS request: more than ``EVENT_LIMIT`` (20) per window.
+* **Flood of high-priority IDs** (U1412): frames of IDs below the highest-priority message of
+  the DBC (0x0A0, ETC_MOTOR_CMD) that the DBC does not know: they win arbitration against all
+  control traffic. ``FLOOD_LIMIT`` (20) of them in a window is a flood.
+* **Second sender** (U1410): any frame on an ECU transmit ID that the ECU did not send.
+
+Each event is counted (``IdsCounters``, UDS DID 0x0106) and reported to its DTC once per window
+(failed in a window with the event, passed in one without: debounce [1, 10], so a DTC confirms
+in the window of the attack and heals after ten clean windows).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import dbc
+
+WINDOW_TPS_FRAMES = 100
+WINDOW_S = 0.1
+RATE_FACTOR = 1.5
+RATE_SLACK = 2
+EVENT_LIMIT = 20
+FLOOD_LIMIT = 20
+
+DTC_SECOND_SENDER = "U1410"
+DTC_RATE = "U1411"
+DTC_FLOOD = "U1412"
+
+
+@dataclass
+class IdsCounters:
+    """What the detector has seen (saturating at 65535 when read over UDS)."""
+
+    second_sender: int = 0     # frames on the ECU's transmit IDs it did not send
+    rate_anomalies: int = 0    # (window, ID) pairs over their rate
+    flood_frames: int = 0      # unknown frames of IDs above every DBC message in priority
+    floods: int = 0            # windows with FLOOD_LIMIT of them or more
+    windows: int = 0           # windows closed
+
+    def as_tuple(self) -> tuple[int, ...]:
+        return tuple(getattr(self, f.name) for f in fields(self))
+
+
+class IntrusionDetector:
+    """See the module documentation. ``dtcs`` is the ECU's fault memory (None: no DTCs)."""
+
+    def __init__(self, codec, dtcs=None, extra_event_ids: tuple[int, ...] = ()):
+        self.dtcs = dtcs
+        self.counters = IdsCounters()
+        self._tps_id = codec.spec(dbc.TPS).frame_id
+        self._tps_cycle = codec.spec(dbc.TPS).cycle_time_s or 1e-3
+        ids = [m.frame_id for m in codec.db.messages]
+        self._known = set(ids) | set(extra_event_ids)
+        self._top_priority = min(ids)
+        own = {codec.spec(n).frame_id for n in (dbc.MOTOR_CMD, dbc.STATUS)}
+        #: cyclic messages the ECU receives, judged against the pace: ID -> its cycle (s)
+        self._cyclic = {s.frame_id: s.cycle_time_s for s in codec.specs
+                        if s.cycle_time_s and s.frame_id not in own and s.frame_id != self._tps_id}
+        self._events = {m.frame_id for m in codec.db.messages if not m.cycle_time} | set(extra_event_ids)
+        self._counts: dict[int, int] = {}
+        self._flood = 0
+        self._second = 0
+        self._steps = 0
+        self._tps = 0
+        self._start_s: float | None = None
+        #: what the last window found (for the node's log): (second sender, rate IDs, flood)
+        self.last_window: tuple[int, tuple[int, ...], int] = (0, (), 0)
+
+    def frame(self, frame_id: int, now_s: float | None) -> None:
+        """Every frame the ECU receives (not its own echoes)."""
+        if frame_id not in self._known and frame_id < self._top_priority:
+            self._flood += 1
+            self.counters.flood_frames += 1
+        else:
+            self._counts[frame_id] = self._counts.get(frame_id, 0) + 1
+        if frame_id == self._tps_id:
+            self._tps += 1
+        if self._start_s is None:
+            self._start_s = now_s
+        if self._tps >= WINDOW_TPS_FRAMES or (now_s is not None and self._start_s is not None
+                                              and now_s - self._start_s >= WINDOW_S):
+            self.close_window(now_s)
+
+    def step(self) -> None:
+        """One control step ran (a genuine ETC_TPS frame was answered)."""
+        self._steps += 1
+
+    def second_sender(self, frame_id: int) -> None:
+        self._second += 1
+        self.counters.second_sender += 1
+
+    def tick(self, now_s: float) -> None:
+        """The node's clock: closes a window that has lasted WINDOW_S (no frames need to come)."""
+        if self._start_s is not None and now_s - self._start_s >= WINDOW_S:
+            self.close_window(now_s)
+        elif self._start_s is None and self._second:
+            self.close_window(now_s)
+
+    def close_window(self, now_s: float | None) -> None:
+        c = self.counters
+        c.windows += 1
+        pace = self._tps * self._tps_cycle
+        over = []
+        for fid, n in self._counts.items():
+            if fid == self._tps_id:
+                limit = RATE_FACTOR * self._steps + RATE_SLACK
+            elif fid in self._cyclic:
+                limit = RATE_FACTOR * pace / self._cyclic[fid] + RATE_SLACK
+            elif fid in self._events:
+                limit = EVENT_LIMIT
+            else:
+                continue                      # unknown low-priority IDs: the unknown-ID count
+            if n > limit:
+                over.append(fid)
+        c.rate_anomalies += len(over)
+        flood = self._flood >= FLOOD_LIMIT
+        c.floods += flood
+        if self.dtcs is not None:
+            self.dtcs.report(DTC_SECOND_SENDER, self._second > 0)
+            self.dtcs.report(DTC_RATE, bool(over))
+            self.dtcs.report(DTC_FLOOD, flood)
+        self.last_window = (self._second, tuple(over), self._flood)
+        self._counts = {}
+        self._flood = self._second = self._steps = self._tps = 0
+        self._start_s = now_s

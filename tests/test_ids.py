@@ -1,0 +1,137 @@
+"""Intrusion detection (ecu/ids.py) in one process: EcuCore and the plant's SecOC endpoint
+exchanging real frames (bench.inprocess.secured_pair), lockstep paced faster than real time and
+realtime paced, then the anomalies injected by hand."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+
+import dbc
+from bench.inprocess import secured_pair
+from dbc.codec import Codec
+from ecu import calibration
+from ecu.controllers import make
+from ecu.dtc import TF
+from ecu.ids import FLOOD_LIMIT, WINDOW_TPS_FRAMES
+from plant import scenarios
+from plant.node import PlantSim
+from plant.params import ThrottleParams
+
+CODEC = Codec(dbc.load())
+PEDAL_ID = CODEC.spec(dbc.PEDAL).frame_id
+
+
+class Loop:
+    """Plant frames into the ECU, tick by tick; ``period_s`` is the pace on the node clock."""
+
+    def __init__(self, period_s: float):
+        cal = calibration.load()
+        self.core, self.plant = secured_pair(CODEC, cal, make("pid", cal, 1e-3))
+        sc = dataclasses.replace(scenarios.get("step"), duration_s=3.0)
+        self.sim = PlantSim(sc, ThrottleParams(), seed=1)
+        self.period_s = period_s
+        self.k = 0
+        self.counters = {}
+        self.sent: list[tuple[int, bytes]] = []
+
+    def run(self, ticks: int, extra=None) -> None:
+        core = self.core
+        for _ in range(ticks):
+            k, now = self.k, self.k * self.period_s
+            cmd = None
+            for name, signals in self.sim.frames(k):
+                if name in (dbc.TRUTH, dbc.TPS):
+                    c = k & 0xF
+                else:
+                    c = self.counters.get(name, 0)
+                    self.counters[name] = (c + 1) & 0xF
+                fid = CODEC.spec(name).frame_id
+                data = self.plant.protect(fid, CODEC.encode(name, signals, c))
+                self.sent.append((fid, data))
+                for out, sig, _ in core.handle(fid, data, now):
+                    if out == dbc.MOTOR_CMD:
+                        cmd = sig
+            if extra is not None:
+                extra(self, now)
+            core.tick(now)
+            self.sim.advance(2.5e-4)
+            if cmd:
+                self.sim.command(cmd)
+            self.sim.advance(1e-3 - 2.5e-4)
+            self.k += 1
+
+
+def dtc_failed(core, code) -> bool:
+    return bool(core.dtcs.status(code) & TF)
+
+
+@pytest.mark.parametrize("period_s", [1e-3, 0.2e-3, 2e-3])   # realtime, lockstep 5x fast, a slow host
+def test_a_healthy_run_trips_nothing(period_s):
+    loop = Loop(period_s)
+    loop.run(2000)
+    c = loop.core.ids.counters
+    assert c.windows >= 2000 // WINDOW_TPS_FRAMES
+    assert (c.second_sender, c.rate_anomalies, c.flood_frames, c.floods) == (0, 0, 0, 0)
+    assert not any(dtc_failed(loop.core, code) for code in ("U1410", "U1411", "U1412", "U1107", "U1108"))
+
+
+def test_replayed_pedal_frames_are_a_rate_anomaly_and_are_not_applied():
+    loop = Loop(1e-3)
+    loop.run(300)
+    recorded = [f for f in loop.sent if f[0] == PEDAL_ID]
+
+    def replay(lp, now):
+        for fid, data in recorded[:5]:                     # 5 old pedal frames per tick
+            lp.core.handle(fid, data, now)
+
+    before = loop.core.faults.auth
+    loop.run(200, replay)
+    c = loop.core.ids.counters
+    assert c.rate_anomalies >= 1 and dtc_failed(loop.core, "U1411")
+    assert loop.core.faults.auth - before == 5 * 200           # every replayed frame dropped
+    assert dtc_failed(loop.core, "U1108")                      # and reported as unauthentic
+    # after the attack: ten clean windows heal U1411
+    loop.run(1200)
+    assert not dtc_failed(loop.core, "U1411")
+
+
+def test_flood_of_id_0_is_counted_and_reported():
+    loop = Loop(1e-3)
+    loop.run(200)
+
+    def flood(lp, now):
+        for _ in range(3):
+            lp.core.handle(0x000, bytes(8), now)
+
+    steps = loop.core.steps
+    loop.run(100, flood)
+    c = loop.core.ids.counters
+    assert c.flood_frames == 300 and c.floods >= 1 and dtc_failed(loop.core, "U1412")
+    assert loop.core.steps - steps == 100                       # every control step still ran
+    assert FLOOD_LIMIT <= 300
+
+
+def test_second_sender_is_counted_and_reported():
+    loop = Loop(1e-3)
+    loop.run(150)
+    loop.core.ids.second_sender(CODEC.spec(dbc.MOTOR_CMD).frame_id)
+    loop.run(150)
+    assert loop.core.ids.counters.second_sender == 1 and dtc_failed(loop.core, "U1410")
+
+
+def test_forged_tps_frames_are_dropped_and_a_run_is_a_timeout():
+    loop = Loop(1e-3)
+    loop.run(300)
+    core = loop.core
+    tps_id = CODEC.spec(dbc.TPS).frame_id
+    steps = core.steps
+    forged = CODEC.encode(dbc.TPS, {"TPS1_Voltage": 4.4, "TPS2_Voltage": 0.6}, (loop.k) & 0xF)
+    outs = [core.handle(tps_id, forged, loop.k * 1e-3) for _ in range(3)]
+    assert core.steps == steps                                  # no step on a forged frame
+    assert outs[:2] == [[], []]
+    assert outs[2] and outs[2][0][0] == dbc.MOTOR_CMD and outs[2][0][1]["MotorEnable"] == 0   # safe command
+    assert core.faults.auth == 3 and dtc_failed(core, "U1107")
+    loop.run(50)                                                # genuine frames again: it recovers
+    assert core.state in (1, 2) and core.steps == steps + 50
