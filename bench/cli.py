@@ -9,6 +9,7 @@
     etc-bench tune                     # the fair tuning procedure
     etc-bench sweep --n 500            # Monte Carlo over a production spread (local pool or --dask)
     etc-bench periods run.log          # measured message periods and bus load of a capture
+    etc-bench attack spoof             # attack the nodes on a bus (spoof, replay, flood, fuzz, bruteforce)
 """
 
 from __future__ import annotations
@@ -129,7 +130,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--dbc", default=None, metavar="FILE")
     b.set_defaults(func=cmd_busload)
 
-    from bench import perf, periods, sweep, tune
+    from bench import attack, perf, periods, sweep, tune
+    attack.add_parser(sub)
     perf.add_parser(sub)
     periods.add_parser(sub)
     tune.add_parser(sub)
@@ -137,7 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-COMMANDS = ("experiment", "run", "analyze", "busload", "perf", "tune", "periods", "sweep")
+COMMANDS = ("experiment", "run", "analyze", "busload", "perf", "tune", "periods", "sweep", "attack")
 
 
 def main(argv: list[str] | None = None) -> int:

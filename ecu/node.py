@@ -31,6 +31,13 @@ receives is synchronised the ECU runs no step. Sync requests it has to send and 
 to the plant's requests collect in :attr:`EcuCore.sync_out` (raw frames) for the node to send.
 Without an endpoint (``secoc=None``: the control-logic unit tests) nothing is authenticated.
 
+**Retransmissions.** With SecOC, an ETC_TPS frame that repeats the alive counter of the frame
+just answered but verifies (fresh freshness: only the key holder can send it) is the sensor
+sending the same sample again because it got no answer (a lockstep plant does that after
+``RETRANSMIT_S``, e.g. when a flood made the bus drop a frame): the ECU sends its last STATUS
+and CMD again (fresh freshness) and runs no step. Without SecOC a repeated counter triggers
+nothing, as E2E profile 2 says.
+
 Both answers carry, as their E2E alive counter, the counter of the ETC_TPS frame that triggered
 the step (after a TPS frame with a bad CRC: the last good counter + 1). The counter still
 advances by one per frame in normal operation, a skipped step shows as a jump of two, and
@@ -129,6 +136,7 @@ class Faults:
     isotp: int = 0            # ISO-TP protocol errors on the diagnostic link
     auth: int = 0             # SecOC: MAC or freshness failed (dropped)
     unsynced: int = 0         # SecOC: dropped before the freshness was synchronised
+    reanswered: int = 0       # authenticated ETC_TPS retransmissions answered again
 
     def total(self) -> int:
         return sum(getattr(self, f.name) for f in fields(self))
@@ -206,6 +214,7 @@ class EcuCore:
         self.target_limit: float | None = None
         self.supply_V = self.nominal_supply_V
         self._last_cmd: dict | None = None
+        self._last_answer: tuple | None = None   # the last step's STATUS and CMD (retransmissions)
         self._tps_last_s: float | None = None    # arrival of the last ETC_TPS frame
         self._tps_rx_s: float | None = None
         self._intervals: collections.deque = collections.deque()   # the last CYCLIC_WINDOW intervals
@@ -261,6 +270,10 @@ class EcuCore:
         status = self._alive[frame_id].check(counter)
         if status == AliveCounter.REPEATED:
             self.faults.repeated += 1
+            if ep is not None and frame_id == self._tps_id and self._last_answer is not None \
+                    and counter == self.step_counter:
+                self.faults.reanswered += 1      # an authenticated retransmission: the answer again
+                return list(self._last_answer)
             return []
         if frame_id == self._tps_id:
             resync = self._timed_out
@@ -451,7 +464,8 @@ class EcuCore:
         }
         cmd = {"MotorEnable": 1 if run else 0, "DutyCycle_pct": duty}
         self._last_cmd = cmd
-        return [(dbc.STATUS, status, self.step_counter), (dbc.MOTOR_CMD, cmd, self.step_counter)]
+        self._last_answer = ((dbc.STATUS, status, self.step_counter), (dbc.MOTOR_CMD, cmd, self.step_counter))
+        return list(self._last_answer)
 
     # -- diagnostics ---------------------------------------------------------------------
     def diag_request(self, payload: bytes, now_s: float) -> bytes | None:
@@ -650,7 +664,7 @@ class EcuNode:
                 self._save_nvm(now)
 
     #: Sent frames remembered for the echo match (a bus that echoes nothing: the oldest go).
-    SENT_KEPT = 512
+    SENT_KEPT = 4096
 
     def _own_id_frame(self, msg: can.Message) -> None:
         """A frame on one of the ECU's transmit IDs: its own, echoed back (udp_multicast), or a

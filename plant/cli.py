@@ -126,6 +126,6 @@ def _run(args: argparse.Namespace) -> int:
         print(f"{PROG}: {node.ticks} ticks, {sim_s:.3f} s simulated in {node.wall_s:.2f} s wall "
               f"({speed:.2f}x real time); faults: crc {f.checksum}, sequence {f.sequence}, "
               f"late {f.late_commands}, overruns {f.overruns}, tx {f.tx_error}, auth {f.auth}, "
-              f"bridge opened {f.bridge_opened}"
+              f"bridge opened {f.bridge_opened}, retransmissions {f.retransmissions}"
               + (f"; log {recorder.path} ({recorder.count} frames)" if recorder else ""), file=sys.stderr)
     return 0

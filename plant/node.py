@@ -79,6 +79,10 @@ MODES = ("lockstep", "realtime")
 
 #: Unauthentic motor commands in a row that open the H-bridge (the ECU's tps_invalid_frames).
 AUTH_FAIL_LIMIT = 3
+#: Lockstep: without the command of tick k after this long, ETC_TPS(k) is sent again (same
+#: sample and counter, fresh SecOC freshness; the ECU answers a verified repeat with its last
+#: answer): a frame lost on a busy bus (a flood) delays the run instead of ending it.
+RETRANSMIT_S = 0.1
 #: What an open H-bridge is, as a command.
 BRIDGE_OPEN = {"MotorEnable": 0, "DutyCycle_pct": 0.0}
 
@@ -162,6 +166,7 @@ class PlantFaults:
     tx_error: int = 0
     auth: int = 0              # motor commands whose MAC or freshness failed (dropped)
     bridge_opened: int = 0     # runs of AUTH_FAIL_LIMIT unauthentic commands (H-bridge opened)
+    retransmissions: int = 0   # lockstep: ETC_TPS sent again after RETRANSMIT_S without an answer
 
 
 class PlantSim:
@@ -444,8 +449,17 @@ class PlantNode:
         cmd = self._handshake(t0, t0 + lat)
         for k in range(sim.n_ticks):
             if k:
-                self._send(self._encode(k), t0 + k * dt)
-                cmd = self._wait_command(k, self.peer_timeout_s, t0 + k * dt + lat)
+                frames = self._frames(k)
+                self._send(self._messages(k, frames), t0 + k * dt)
+                give_up = time.monotonic() + self.peer_timeout_s
+                retransmit = self.secoc is not None
+                while True:
+                    wait = min(RETRANSMIT_S, give_up - time.monotonic()) if retransmit else self.peer_timeout_s
+                    cmd = self._wait_command(k, wait, t0 + k * dt + lat)
+                    if cmd is not None or time.monotonic() >= give_up or not retransmit:
+                        break
+                    self.faults.retransmissions += 1
+                    self._send(self._messages(k, [f for f in frames if f[0] == dbc.TPS]), t0 + k * dt)
                 if cmd is None:
                     raise UsageError(f"the ECU stopped answering at t = {k * dt:.3f} s "
                                      f"(no {dbc.MOTOR_CMD} for {self.peer_timeout_s:g} s)")

@@ -116,5 +116,6 @@ def test_signals_end_both_nodes_cleanly_with_logs_flushed(tmp_path, sig):
     with can.LogReader(ecu_log) as reader:
         status = sum(1 for m in reader if m.arbitration_id == 0x1A0 and not m.is_rx)
     assert ticks <= tps <= ticks + 30          # + the start-up handshake's repeats of tick 0
-    assert status == steps
+    # one per step, and one per authenticated repeat of a tick it had answered (the handshake)
+    assert status == steps + int(re.search(r"retransmissions answered (\d+)", ecu_err).group(1))
     assert len(read_log(plant_log)) > 100

@@ -43,7 +43,9 @@ def test_recorded_log_decodes_with_cantools(step_run):
             counts[message.name] = counts.get(message.name, 0) + 1
     ticks = 1500
     assert counts[dbc.TPS] >= ticks and counts[dbc.TRUTH] >= ticks
-    assert counts[dbc.STATUS] == ticks and counts[dbc.MOTOR_CMD] == ticks
+    # one answer per step; at start-up the ECU answers an authenticated repeat of tick 0 again
+    # (the plant repeats it after answering the ECU's SecOC sync request, ecu/node.py)
+    assert ticks <= counts[dbc.STATUS] <= ticks + 4 and ticks <= counts[dbc.MOTOR_CMD] <= ticks + 4
     assert counts[dbc.PEDAL] >= ticks // 10
 
 

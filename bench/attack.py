@@ -1,0 +1,348 @@
+"""``etc-bench attack NAME``: an attacker on any python-can bus, and what the target did.
+
+    etc-bench attack spoof -i udp_multicast -c GROUP --port PORT --count 10000
+    etc-bench attack replay --log results/logs/sbcklf-step-seed0.blf
+    etc-bench attack flood --count 200000 --duration 2
+    etc-bench attack fuzz --seed 7 --count 20000
+    etc-bench attack bruteforce --duration 15
+
+The attacker has the DBC (so it computes valid E2E CRCs and alive counters) but not the SecOC
+key. Attacks (each bounded by ``--count`` frames or attempts and ``--duration`` seconds):
+
+``spoof``       for every ETC_TPS frame on the bus, an ETC_MOTOR_CMD with the counter the ECU's
+                answer will carry, a valid CRC, MotorEnable 1 and full duty (+100 %); the MAC and
+                freshness fields are random (``--seed``): without the key it cannot do better
+``replay``      the frames of a recorded run (``--log``; default: every frame but the ECU's
+                ETC_ECU_STATUS, ``--ids`` to choose), at the recorded pace
+``flood``       ID 0x000 (the highest priority there is), 8 zero bytes, back to back
+``fuzz``        random 11-bit IDs, lengths and payloads from a seeded generator (``--seed``)
+``bruteforce``  UDS SecurityAccess level 1 over ISO-TP: extended session, then requestSeed and
+                a random sendKey, again and again
+
+While it attacks it watches the bus: the genuine commands, the bench's ETC_PLANT_TRUTH (the true
+valve angle) against the ECU's target (ETC_ECU_STATUS), and ETC_TPS periods. Afterwards it
+reads the ECU over UDS (state DID 0x0102, security counters DID 0x0106, confirmed DTCs) and
+prints what the target did, one line per finding.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import random
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+import isotp
+
+import dbc
+from dbc.bus import BusError, UsageError, add_bus_arguments, bus_config, describe, open_bus
+
+ATTACKS = ("spoof", "replay", "flood", "fuzz", "bruteforce")
+UDS_REQUEST, UDS_RESPONSE = 0x7E0, 0x7E8
+SECURITY_COUNTERS = ("SecOC failed", "SecOC before sync", "second sender", "rate anomalies",
+                     "flood frames", "floods", "sync refused", "sync requests ignored")
+
+
+@dataclass
+class Watch:
+    """What the attacker saw of the target while it attacked."""
+
+    commands: int = 0              # ETC_MOTOR_CMD frames not sent by the attacker
+    full_duty: int = 0             # of them with |duty| >= 99 %
+    max_error_deg: float = 0.0     # max |true angle - ECU target| (paired by alive counter)
+    max_true_deg: float = -math.inf
+    tps_periods: list = field(default_factory=list)
+    _truth: dict = field(default_factory=dict)
+    _last_tps: float | None = None
+
+    def see(self, codec, msg: can.Message, own: set) -> None:
+        key = (msg.arbitration_id, bytes(msg.data))
+        if key in own:
+            own.discard(key)
+            return
+        spec = codec.spec_by_id(msg.arbitration_id)
+        if spec is None:
+            return
+        try:
+            _, v = codec.decode(msg.arbitration_id, msg.data)
+        except dbc.FrameError:
+            return
+        c = v[spec.counter_signal]
+        if spec.name == dbc.MOTOR_CMD:
+            self.commands += 1
+            self.full_duty += abs(v["DutyCycle_pct"]) >= 99.0 and v["MotorEnable"] == 1
+        elif spec.name == dbc.TRUTH:
+            self._truth[c] = v["TrueAngle_deg"]
+            self.max_true_deg = max(self.max_true_deg, v["TrueAngle_deg"])
+        elif spec.name == dbc.STATUS and c in self._truth:
+            self.max_error_deg = max(self.max_error_deg, abs(self._truth[c] - v["TargetAngle_deg"]))
+        elif spec.name == dbc.TPS:
+            now = time.monotonic()
+            if self._last_tps is not None:
+                self.tps_periods.append(now - self._last_tps)
+            self._last_tps = now
+
+
+class Attacker:
+    def __init__(self, bus: can.BusABC, codec, count: int, duration_s: float, seed: int):
+        self.bus, self.codec = bus, codec
+        self.count, self.duration_s = count, duration_s
+        self.rng = random.Random(seed)
+        self.sent = 0
+        self.send_errors = 0
+        self.watch = Watch()
+        self._own: set = set()          # frames this attacker sent, not yet seen echoed
+
+    def send(self, arbitration_id: int, data: bytes) -> None:
+        msg = can.Message(arbitration_id=arbitration_id, is_extended_id=False, dlc=len(data), data=data)
+        try:
+            self.bus.send(msg)
+        except can.CanError:
+            self.send_errors += 1
+            return
+        self.sent += 1
+        if len(self._own) < 100_000:
+            self._own.add((arbitration_id, bytes(data)))
+
+    def drain(self, timeout: float = 0.0) -> can.Message | None:
+        """Read one frame (watched); None when nothing came within ``timeout``."""
+        msg = self.bus.recv(timeout)
+        if msg is not None and not msg.is_error_frame:
+            self.watch.see(self.codec, msg, self._own)
+        return msg
+
+    def _end(self) -> float:
+        return time.monotonic() + self.duration_s
+
+    # -- the attacks -------------------------------------------------------------------
+    def spoof(self) -> str:
+        codec, rng = self.codec, self.rng
+        tps_id = codec.spec(dbc.TPS).frame_id
+        cmd = codec.spec(dbc.MOTOR_CMD)
+        end = self._end()
+        while self.sent < self.count and time.monotonic() < end:
+            msg = self.drain(0.05)
+            if msg is None or msg.arbitration_id != tps_id or len(msg.data) != codec.spec(dbc.TPS).length:
+                continue
+            data = bytearray(codec.encode(dbc.MOTOR_CMD, {"MotorEnable": 1, "DutyCycle_pct": 100.0},
+                                          msg.data[1] & 0xF))
+            data[4:8] = rng.getrandbits(32).to_bytes(4, "little")     # FV and MAC: no key
+            data[0] = cmd.crc(data)                                    # a valid E2E CRC
+            self.send(cmd.frame_id, bytes(data))
+        return f"{self.sent} spoofed {dbc.MOTOR_CMD} frames (valid CRC and counter, full duty)"
+
+    def replay(self, log: Path, ids: set[int] | None) -> str:
+        try:
+            with can.LogReader(log) as reader:
+                frames = [m for m in reader if not m.is_error_frame and not m.is_remote_frame
+                          and (ids is None or m.arbitration_id in ids)]
+        except Exception as exc:
+            raise UsageError(f"cannot read log {log}: {exc}") from None
+        if not frames:
+            raise UsageError(f"{log}: no frames to replay")
+        end = self._end()
+        start_wall, start_log = time.monotonic(), frames[0].timestamp
+        i = 0
+        while self.sent < self.count and time.monotonic() < end:
+            m = frames[i % len(frames)]
+            if i and i % len(frames) == 0:            # the recording again, from its start
+                start_wall, start_log = time.monotonic(), m.timestamp
+            due = start_wall + min(m.timestamp - start_log, 1e6)
+            while (wait := due - time.monotonic()) > 0:
+                self.drain(min(wait, 0.01))
+            self.send(m.arbitration_id, bytes(m.data))
+            self.drain(0.0)
+            i += 1
+        return f"{self.sent} frames replayed from {log}"
+
+    def flood(self) -> str:
+        end = self._end()
+        zero = bytes(8)
+        while self.sent < self.count and time.monotonic() < end:
+            self.send(0x000, zero)
+            if self.sent % 64 == 0:
+                while self.drain(0.0) is not None:
+                    pass
+        return f"{self.sent} frames on ID 0x000 ({self.send_errors} refused by the bus)"
+
+    def fuzz(self) -> str:
+        rng, end = self.rng, self._end()
+        while self.sent < self.count and time.monotonic() < end:
+            n = rng.randint(0, 8)
+            self.send(rng.randrange(0x800), bytes(rng.getrandbits(8) for _ in range(n)))
+            while self.drain(0.0) is not None:
+                pass
+            time.sleep(0.0002)
+        return f"{self.sent} random frames (seeded)"
+
+    def bruteforce(self, uds) -> str:
+        rng, end = self.rng, self._end()
+        nrcs: dict[str, int] = {}
+        attempts = 0
+        unlocked = False
+        if uds.request(bytes((0x10, 0x03))) is None:
+            raise UsageError("the ECU does not answer UDS on 0x7E0/0x7E8")
+        while attempts < self.count and time.monotonic() < end:
+            r = uds.request(bytes((0x27, 0x01)))
+            if r is None or r[:2] != b"\x67\x01":
+                nrcs[_nrc(r)] = nrcs.get(_nrc(r), 0) + 1
+                uds.request(bytes((0x3E, 0x00)))          # keep the extended session
+                time.sleep(0.05)
+                continue
+            r = uds.request(bytes((0x27, 0x02)) + rng.getrandbits(32).to_bytes(4, "big"))
+            attempts += 1
+            if r is not None and r[:2] == b"\x67\x02":
+                unlocked = True
+                break
+            nrcs[_nrc(r)] = nrcs.get(_nrc(r), 0) + 1
+        self.sent = attempts
+        answers = ", ".join(f"{k} x{v}" for k, v in sorted(nrcs.items()))
+        return (f"{attempts} sendKey attempts: {'UNLOCKED' if unlocked else 'never unlocked'}; "
+                f"negative responses: {answers or 'none'}")
+
+
+def _nrc(response: bytes | None) -> str:
+    if response is None:
+        return "no answer"
+    if len(response) == 3 and response[0] == 0x7F:
+        return f"0x{response[2]:02X}"
+    return "positive"
+
+
+class Uds:
+    """A minimal UDS client over can-isotp (its own bus object; 0x7E0 -> 0x7E8)."""
+
+    def __init__(self, config: dict):
+        self.bus = open_bus(config)
+        self.stack = isotp.CanStack(self.bus, address=isotp.Address(
+            isotp.AddressingMode.Normal_11bits, txid=UDS_REQUEST, rxid=UDS_RESPONSE),
+            params={"tx_padding": 0x00, "blocking_send": False})
+        self.stack.start()
+
+    def request(self, payload: bytes, timeout: float = 1.0) -> bytes | None:
+        self.stack.clear_rx_queue()
+        self.stack.send(payload)
+        end = time.monotonic() + timeout
+        while (left := end - time.monotonic()) > 0:
+            r = self.stack.recv(block=True, timeout=left)
+            if r is None:
+                return None
+            if len(r) == 3 and r[0] == 0x7F and r[2] == 0x78:  # responsePending
+                continue
+            return bytes(r)
+        return None
+
+    def close(self) -> None:
+        try:
+            self.stack.stop()
+        finally:
+            self.bus.shutdown()
+
+
+def target_report(uds: Uds) -> list[str]:
+    """What the ECU says over UDS: state, security counters, confirmed DTCs."""
+    from ecu.dtc import dtc_code
+
+    lines = []
+    r = uds.request(bytes((0x22, 0x01, 0x02)))
+    states = ("Init", "Normal", "Degraded", "LimpHome")
+    lines.append("ECU state: " + (states[r[3]] if r and r[:3] == b"\x62\x01\x02" and r[3] < 4 else f"no answer ({_nrc(r)})"))
+    r = uds.request(bytes((0x22, 0x01, 0x06)))
+    if r and r[:3] == b"\x62\x01\x06" and len(r) == 3 + 16:
+        values = [int.from_bytes(r[3 + 2 * i:5 + 2 * i], "big") for i in range(8)]
+        lines.append("ECU security counters (DID 0x0106): "
+                     + ", ".join(f"{n} {v}" for n, v in zip(SECURITY_COUNTERS, values)))
+    else:
+        lines.append(f"ECU security counters: no answer ({_nrc(r)})")
+    r = uds.request(bytes((0x19, 0x02, 0x09)))          # testFailed or confirmed
+    if r and r[:2] == b"\x59\x02":
+        recs = [(dtc_code(int.from_bytes(r[3 + 4 * i:6 + 4 * i], "big")), r[6 + 4 * i]) for i in range((len(r) - 3) // 4)]
+        lines.append("ECU DTCs (testFailed or confirmed): "
+                     + (", ".join(f"{c} 0x{s:02X}" for c, s in recs) if recs else "none"))
+    else:
+        lines.append(f"ECU DTCs: no answer ({_nrc(r)})")
+    return lines
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("attack", help="attack the nodes on a bus (spoof, replay, flood, fuzz, bruteforce) "
+                                      "and print what the target did",
+                       description=__doc__.split("\n\n")[2] if __doc__ else None)
+    p.add_argument("name", choices=ATTACKS)
+    p.add_argument("--count", type=int, default=10_000, help="frames (attempts) at most (default 10000)")
+    p.add_argument("--duration", type=float, default=10.0, metavar="S", help="seconds at most (default 10)")
+    p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
+    p.add_argument("--log", default=None, metavar="FILE", help="replay: the recording (.blf, .asc, .log)")
+    p.add_argument("--ids", default=None, metavar="ID,ID",
+                   help="replay: only these IDs (hex, e.g. 0A0,0B0; default all but ETC_ECU_STATUS)")
+    p.add_argument("--no-uds", action="store_true", help="do not read the ECU over UDS afterwards")
+    add_bus_arguments(p)
+    p.set_defaults(func=cmd_attack)
+
+
+def cmd_attack(args: argparse.Namespace) -> int:
+    prog = "etc-bench attack"
+    if args.count < 1 or not (0 < args.duration <= 3600):
+        raise UsageError("--count must be >= 1 and --duration in (0, 3600] s (attacks are bounded)")
+    ids = None
+    if args.name == "replay":
+        if not args.log:
+            raise UsageError("replay needs --log FILE (a recorded run)")
+        if not Path(args.log).exists():
+            raise UsageError(f"log file not found: {args.log}")
+        db = dbc.load()
+        if args.ids:
+            try:
+                ids = {int(x, 16) for x in args.ids.split(",") if x.strip()}
+            except ValueError:
+                raise UsageError(f"--ids expects hex IDs separated by commas, got {args.ids!r}") from None
+        else:
+            ids = {m.frame_id for m in db.messages if m.name != dbc.STATUS}
+    codec = dbc.Codec(dbc.load())
+    config = bus_config(args, default_bitrate=dbc.bitrate(codec.db))
+    bus = open_bus(config)
+    uds = None
+    try:
+        if args.name == "bruteforce" or not args.no_uds:
+            try:
+                uds = Uds(config)
+            except BusError:
+                uds = None
+        attacker = Attacker(bus, codec, args.count, args.duration, args.seed)
+        print(f"{prog}: {args.name} on {describe(config)} (at most {args.count} frames, {args.duration:g} s, "
+              f"seed {args.seed})", file=sys.stderr)
+        t0 = time.monotonic()
+        if args.name == "bruteforce":
+            if uds is None:
+                raise UsageError("cannot open the bus for UDS")
+            what = attacker.bruteforce(uds)
+        elif args.name == "replay":
+            what = attacker.replay(Path(args.log), ids)
+        else:
+            what = getattr(attacker, args.name)()
+        wall = time.monotonic() - t0
+        # keep watching for a moment: the target's reaction after the attack
+        end = time.monotonic() + 0.3
+        while time.monotonic() < end:
+            attacker.drain(0.01)
+        w = attacker.watch
+        print(f"attack: {what} in {wall:.2f} s")
+        print(f"bus: {w.commands} genuine {dbc.MOTOR_CMD} frames seen, {w.full_duty} of them at full duty; "
+              f"valve: max |true angle - ECU target| {w.max_error_deg:.2f} deg, max true angle "
+              f"{w.max_true_deg:.2f} deg" if w.commands else f"bus: no genuine {dbc.MOTOR_CMD} frame seen")
+        if w.tps_periods:
+            ps = sorted(w.tps_periods)
+            print(f"bus: {len(ps) + 1} {dbc.TPS} frames, period median {ps[len(ps) // 2] * 1e3:.3f} ms, "
+                  f"max {ps[-1] * 1e3:.1f} ms")
+        if uds is not None:
+            for line in target_report(uds):
+                print(line)
+    finally:
+        if uds is not None:
+            uds.close()
+        bus.shutdown()
+    return 0

@@ -1,0 +1,161 @@
+"""Attacks over the bus: the ECU and the plant as two OS processes on a fresh udp_multicast group
+(hop_limit 0), ``etc-bench attack NAME`` as a third one, bounded in count and time. The oracle
+is the plant's own recording (what the valve did: ETC_PLANT_TRUTH against the ECU's target) and
+what the ECU reports over UDS (read by the attacker, and by the test's own UDS tester)."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bench import runner
+from bench.logs import read_log
+from dbc.bus import fresh_udp_group
+from ecu.dtc import TF, dtc_code
+
+pytestmark = pytest.mark.slow
+
+SIM_S = 6.0            # simulated seconds of test 1 per run (lockstep)
+
+
+class Bench:
+    """ECU on a fresh group; then the attacker (its banner: its bus is open), then the lockstep
+    plant, which records the bus, so the attack covers the plant's start and its run."""
+
+    def __init__(self, tmp: Path):
+        group, port = fresh_udp_group()
+        self.bus = ["-i", "udp_multicast", "-c", group, "--port", str(port)]
+        self.log = tmp / "plant.blf"
+        self.ecu = subprocess.Popen([sys.executable, "-m", "ecu", *self.bus, "--controller", "pid",
+                                     "--set", "uds.rng_seed=5"], stderr=subprocess.PIPE, text=True)
+        assert self.ecu.stderr.readline().startswith("ecu: controller")
+        self.plant = self.attacker = None
+
+    def attack(self, *args: str, timeout: float = 120) -> tuple[str, str]:
+        """Run the attack while the plant runs; returns (attacker's stdout, plant's stderr)."""
+        self.attacker = subprocess.Popen([sys.executable, "-m", "bench", "attack", *args, *self.bus],
+                                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        banner = self.attacker.stderr.readline()
+        assert banner.startswith("etc-bench attack:"), banner + self.attacker.stderr.read()
+        self.plant = subprocess.Popen([sys.executable, "-m", "plant", *self.bus, "--scenario", "test1",
+                                       "--mode", "lockstep", "--duration", str(SIM_S), "--seed", "4",
+                                       "--log", str(self.log)], stderr=subprocess.PIPE, text=True)
+        _, plant_err = self.plant.communicate(timeout=timeout)
+        out, err = self.attacker.communicate(timeout=timeout)
+        assert self.attacker.returncode == 0 and "Traceback" not in err, err
+        assert self.plant.returncode == 0, plant_err
+        return out, plant_err
+
+    def finish(self) -> str:
+        self.ecu.terminate()
+        _, ecu_err = self.ecu.communicate(timeout=20)
+        assert "Traceback" not in ecu_err, ecu_err
+        return ecu_err
+
+    def kill(self):
+        for p in (self.attacker, self.plant, self.ecu):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.communicate()
+
+
+@pytest.fixture
+def bench(tmp_path):
+    b = Bench(tmp_path)
+    yield b
+    b.kill()
+
+
+def counters(out: str) -> dict[str, int]:
+    line = next(ln for ln in out.splitlines() if ln.startswith("ECU security counters"))
+    return {k.strip(): int(v) for k, v in re.findall(r"([a-zA-Z ]+?) (\d+)(?:,|$)", line.split(": ", 1)[1])}
+
+
+def dtcs(out: str) -> dict[str, int]:
+    line = next(ln for ln in out.splitlines() if ln.startswith("ECU DTCs"))
+    return {c: int(s, 16) for c, s in re.findall(r"([PU]\d{4}) 0x([0-9A-F]{2})", line)}
+
+
+def valve_followed_the_ecu(log: Path, ticks: int = round(SIM_S * 1000)):
+    """Every tick answered, and the true angle within the ECU's commands: tracking the target
+    (test 1 plateaus 10-70 deg) within 3 deg, never beyond the highest target + 2 deg."""
+    run = read_log(log)
+    assert len(run) == ticks, f"{len(run)} of {ticks} control steps recorded"
+    moving = run.t > 0.1
+    err = np.abs(run.true_deg - run.target_deg)[moving]
+    assert err.max() < 3.0, f"max tracking error {err.max():.2f} deg"
+    assert run.true_deg.max() < run.target_deg.max() + 2.0
+    return run
+
+
+def plant_faults(plant_err: str) -> dict[str, int]:
+    last = plant_err.strip().splitlines()[-1]
+    return {k: int(v) for k, v in re.findall(r"(auth|bridge opened) (\d+)", last)}
+
+
+def test_spoofed_commands_are_never_applied(bench):
+    out, plant_err = bench.attack("spoof", "--count", "2000", "--duration", "4")
+    bench.finish()
+    n = int(re.search(r"attack: (\d+) spoofed", out).group(1))
+    assert n > 500, out
+    valve_followed_the_ecu(bench.log)
+    assert plant_faults(plant_err)["auth"] == n               # every spoofed frame dropped by the plant
+    assert "0 of them at full duty" in out
+    c = counters(out)
+    assert c["second sender"] >= n                            # the ECU saw a second sender on 0x0A0
+    assert dtcs(out)["U1410"] & TF
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    out = tmp_path_factory.mktemp("rec")
+    return runner.run(runner.RunSpec(controller="pid", scenario="test1", duration_s=2.0, seed=9), out).log
+
+
+def test_replayed_run_is_never_applied(bench, recording):
+    out, plant_err = bench.attack("replay", "--log", str(recording), "--count", "4000", "--duration", "3")
+    bench.finish()
+    valve_followed_the_ecu(bench.log)
+    c = counters(out)
+    assert plant_faults(plant_err)["auth"] > 500              # the replayed commands: dropped
+    assert c["SecOC failed"] > 500                            # the replayed sensor frames: dropped
+    assert c["second sender"] > 500 and c["rate anomalies"] >= 1
+    d = dtcs(out)
+    assert d["U1410"] & TF and {"U1107", "U1108", "U1411"} <= set(d)
+
+
+def test_flood_of_id_0_keeps_the_loop_and_it_recovers(bench):
+    out, plant_err = bench.attack("flood", "--count", "30000", "--duration", "1.5")
+    ecu_err = bench.finish()
+    run = valve_followed_the_ecu(bench.log)                   # every tick answered, during the flood too
+    c = counters(out)
+    sent = int(re.search(r"attack: (\d+) frames on ID 0x000", out).group(1))
+    assert c["flood frames"] >= 0.5 * sent and c["floods"] >= 1
+    assert dtcs(out)["U1412"] & TF
+    assert "state Normal" in ecu_err or "state Degraded" in ecu_err or run.state[-1] == 1
+
+
+def test_fuzzing_crashes_nothing_and_is_counted(bench):
+    out, plant_err = bench.attack("fuzz", "--count", "4000", "--duration", "2", "--seed", "11")
+    ecu_err = bench.finish()
+    valve_followed_the_ecu(bench.log)
+    m = re.search(r"unknown id (\d+)", ecu_err)
+    assert m and int(m.group(1)) > 100, ecu_err               # random IDs the DBC does not know: counted
+    c = counters(out)
+    assert c["flood frames"] > 0                              # random IDs below 0x0A0
+
+
+def test_security_access_brute_force_is_throttled(bench):
+    out, _ = bench.attack("bruteforce", "--duration", "4")
+    bench.finish()
+    m = re.search(r"attack: (\d+) sendKey attempts: never unlocked; negative responses: (.*) in", out)
+    assert m, out
+    assert int(m.group(1)) == 3                               # 3 wrong keys, then the 10 s delay
+    assert "0x36 x1" in m.group(2) and "0x37 x" in m.group(2)
+    valve_followed_the_ecu(bench.log)
