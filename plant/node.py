@@ -51,7 +51,8 @@ limp-home) until a genuine command comes, as the ECU does on a TPS timeout. Befo
 tick the plant synchronises the freshness of ETC_MOTOR_CMD with the ECU (a request every
 SYNC_RETRY_S until the ECU answers, within the peer timeout) and answers the ECU's requests for
 its own streams at any time; during the tick-0 handshake an answer makes it send tick 0 again
-at once (same E2E counters, fresh freshness), so the start costs no retry interval.
+after SYNC_ANSWER_WAIT_S without the command (same E2E counters, fresh freshness), so the
+start costs no retry interval.
 """
 
 from __future__ import annotations
@@ -83,6 +84,9 @@ AUTH_FAIL_LIMIT = 3
 #: sample and counter, fresh SecOC freshness; the ECU answers a verified repeat with its last
 #: answer): a frame lost on a busy bus (a flood) delays the run instead of ending it.
 RETRANSMIT_S = 0.1
+#: Handshake: after answering a sync request, how long to wait for the tick-0 command before
+#: sending tick 0 again.
+SYNC_ANSWER_WAIT_S = 0.02
 #: What an open H-bridge is, as a command.
 BRIDGE_OPEN = {"MotorEnable": 0, "DutyCycle_pct": 0.0}
 
@@ -389,7 +393,7 @@ class PlantNode:
     def _wait_command(self, k: int, timeout_s: float, stamp: float | None,
                       until_sync: bool = False) -> dict | None:
         """Wait for the motor command answering tick k ({} if it arrived with a bad CRC);
-        with ``until_sync`` also return (None) as soon as a sync response has been sent."""
+        with ``until_sync`` give up SYNC_ANSWER_WAIT_S after a sync response has been sent."""
         deadline = time.monotonic() + timeout_s
         while True:
             remaining = deadline - time.monotonic()
@@ -399,7 +403,10 @@ class PlantNode:
             if msg is not None:
                 cmd = self._take(msg, stamp)
                 if until_sync and self._answered_sync:
-                    return None
+                    # the ECU may not have had our freshness for this tick: ask again soon,
+                    # unless its answer comes in the meantime
+                    until_sync = False
+                    deadline = min(deadline, time.monotonic() + SYNC_ANSWER_WAIT_S)
                 if cmd is None:
                     continue
                 if cmd and cmd[self._cmd_counter] != k & 0xF:
