@@ -614,7 +614,11 @@ class EcuNode:
                 wait = min(wait, max(0.0, deadline - now))
             if diag_active:
                 wait = min(wait, 0.001)
-            msg = bus.recv(wait)
+            try:
+                msg = bus.recv(wait)
+            except can.CanOperationError:      # a frame the interface cannot unpack (forged
+                core.faults.bus_error += 1     # datagram): counted, the loop goes on
+                msg = None
             now = time.monotonic()
             if msg is not None:
                 if msg.is_error_frame:

@@ -171,6 +171,7 @@ class PlantFaults:
     auth: int = 0              # motor commands whose MAC or freshness failed (dropped)
     bridge_opened: int = 0     # runs of AUTH_FAIL_LIMIT unauthentic commands (H-bridge opened)
     retransmissions: int = 0   # lockstep: ETC_TPS sent again after RETRANSMIT_S without an answer
+    bus_error: int = 0         # frames the interface could not unpack (skipped)
 
 
 class PlantSim:
@@ -321,6 +322,15 @@ class PlantNode:
     def _encode(self, k: int) -> list[can.Message]:
         return self._messages(k, self._frames(k))
 
+    def _recv(self, timeout: float) -> can.Message | None:
+        """bus.recv; a frame the interface cannot unpack (e.g. a forged udp_multicast datagram)
+        is counted and skipped, never a crash."""
+        try:
+            return self.bus.recv(timeout)
+        except can.CanOperationError:
+            self.faults.bus_error += 1
+            return None
+
     def _send_raw(self, frames: list[tuple[int, bytes]], stamp: float | None) -> None:
         self._send([can.Message(arbitration_id=fid, is_extended_id=False, dlc=len(d), data=d)
                     for fid, d in frames], stamp)
@@ -399,7 +409,7 @@ class PlantNode:
             remaining = deadline - time.monotonic()
             if remaining <= 0.0:
                 return None
-            msg = self.bus.recv(remaining)
+            msg = self._recv(remaining)
             if msg is not None:
                 cmd = self._take(msg, stamp)
                 if until_sync and self._answered_sync:
@@ -446,7 +456,7 @@ class PlantNode:
                 raise UsageError(f"no SecOC freshness sync for {dbc.MOTOR_CMD} within {self.peer_timeout_s:g} s: "
                                  "is the ECU running on this bus? (and on the same SecOC key)")
             self._send_raw(ep.requests(now), stamp)
-            msg = self.bus.recv(min(sec.SYNC_RETRY_S, give_up - now))
+            msg = self._recv(min(sec.SYNC_RETRY_S, give_up - now))
             if msg is not None:
                 self._take(msg, stamp)
 
@@ -509,12 +519,12 @@ class PlantNode:
                 remaining = deadline - clock()
                 if remaining <= 0.0:
                     break
-                msg = self.bus.recv(remaining - spin_s if remaining > spin_s else 0.0)
+                msg = self._recv(remaining - spin_s if remaining > spin_s else 0.0)
                 if msg is not None:
                     on_frame(msg)
             # take what has arrived even when late (catching up after a stall), so commands
             # apply and the log keeps the bus order
-            while (msg := self.bus.recv(0.0)) is not None:
+            while (msg := self._recv(0.0)) is not None:
                 on_frame(msg)
             if k == sim.n_ticks:
                 break
