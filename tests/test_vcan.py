@@ -24,13 +24,12 @@ from collections import Counter
 from pathlib import Path
 
 import can
-import numpy as np
 import pytest
 
 import dbc
-from bench.logs import read_log
+from dbc import secoc
 from dbc.codec import Codec, FrameError
-from dbc.transfer import app_positions, tps_voltages
+from dbc.transfer import tps_voltages
 
 CHANNEL = "vcan0"
 TOOLS = ("candump", "cansend", "canplayer")
@@ -39,8 +38,7 @@ RUN_TIMEOUT_S = 600
 DURATION_S = 1.0             # the lockstep run: 1000 control steps, the step at 0.5 s
 TICKS = 1000
 PLANT_IDS = {0x0B0, 0x0C0, 0x0D0, 0x3F0}          # ETC_TPS, ETC_PEDAL, ETC_SUPPLY, ETC_PLANT_TRUTH
-REPLAY_CHUNK_STEPS = 50      # canplayer plays the recording 50 steps (~110 frames) at a time
-REPLAY_FRAME_GAP_S = 0.001   # ... one frame per ms, then waits until the ECU has answered them
+REPLAY_FRAME_GAP_S = 0.001   # canplayer plays one frame per ms
 CANDUMP_RCVBUF = 4 << 20     # candump -r: room for seconds of frames should the VM stall it
 
 
@@ -210,16 +208,6 @@ def ecu_exit_line(stderr: str) -> dict[str, int]:
     return dict(zip(("steps", "crc", "length", "unknown_id"), map(int, m.groups())))
 
 
-def decode_all(codec: Codec, path: Path, frame_id: int) -> list[dict]:
-    """The E2E-checked signals of every frame of one ID in a capture, in capture order."""
-    out = []
-    with can.LogReader(path) as reader:
-        for msg in reader:
-            if msg.arbitration_id == frame_id:
-                out.append(codec.decode(msg.arbitration_id, msg.data)[1])
-    return out
-
-
 @pytest.fixture(scope="module")
 def codec():
     return Codec(dbc.load())
@@ -260,7 +248,7 @@ def test_lockstep_over_socketcan_answers_every_step(lockstep_run):
     assert counts[0x0A0] >= TICKS     # CMD: one per step, and the safe command on a TPS timeout
     assert counts[0x0B0] >= TICKS and counts[0x3F0] >= TICKS          # TPS, TRUTH (+ handshake repeats)
     assert counts[0x0C0] >= TICKS // 10 and counts[0x0D0] >= TICKS // 10
-    assert set(counts) == {0x0A0, 0x0B0, 0x0C0, 0x0D0, 0x1A0, 0x3F0}
+    assert set(counts) == {0x0A0, 0x0B0, 0x0C0, 0x0D0, 0x1A0, 0x3E0, 0x3E8, 0x3F0}   # + SecOC sync
 
 
 def test_every_captured_frame_decodes_with_the_cantools_cli(lockstep_run, codec):
@@ -278,6 +266,8 @@ def test_every_captured_frame_decodes_with_the_cantools_cli(lockstep_run, codec)
     # and every frame passes the E2E check (length and CRC) of the bus contract
     with can.LogReader(capture) as reader:
         for msg in reader:
+            if msg.arbitration_id in (0x3E0, 0x3E8):       # SecOC sync: no E2E, its MAC protects it
+                continue
             try:
                 codec.decode(msg.arbitration_id, msg.data)
             except FrameError as exc:
@@ -312,81 +302,30 @@ def test_timing_report_of_the_candump_capture(lockstep_run):
     assert report.row(dbc.TPS).median_ms > 0 and 0 < report.load_pct < 47
 
 
-# -- 2. canplayer replays a recorded pedal into a running ECU --------------------------------
-def replay_chunks(original: Path) -> list[tuple[list[str], int]]:
-    """The plant's frames of a lockstep capture in chunks of whole steps, each with the number of
-    ETC_ECU_STATUS answers the ECU had given in the original run once it had them all."""
-    chunks, frames, answered = [], [], 0
-    for _, fid, frame in capture_lines(original):
-        if fid == 0x1A0:
-            answered += 1
-        elif fid in PLANT_IDS:
-            # ETC_PLANT_TRUTH opens a tick; in lockstep the answers of all earlier ones are in
-            closed = chunks[-1][1] if chunks else 0
-            if fid == 0x3F0 and answered - closed >= REPLAY_CHUNK_STEPS:
-                chunks.append((frames, answered))
-                frames = []
-            frames.append(frame)
-    chunks.append((frames, answered))
-    return chunks
-
-
-def test_canplayer_replay_drives_the_ecu_like_the_original_run(lockstep_run, codec, procs, tmp_path):
-    # The plant's frames of the lockstep capture (ETC_TPS, ETC_PEDAL, ETC_SUPPLY, ETC_PLANT_TRUTH),
-    # replayed by canplayer into a fresh ECU. In the VM the ECU is slower than the 1 kHz
-    # schedule, so the recording is replayed in slow motion, 50 steps at a time, each chunk
-    # only once the ECU has answered the previous one: no frame waits long enough in a socket
-    # queue to be dropped, however slow the machine.
-    chunks = replay_chunks(lockstep_run["capture"])
-    assert sum(len(f) for f, _ in chunks) == sum(1 for _, fid, _ in capture_lines(lockstep_run["capture"])
-                                                 if fid in PLANT_IDS)
+# -- 2. canplayer replays a recorded run into a fresh ECU: SecOC refuses all of it --------------------------------
+def test_canplayer_replay_of_a_recorded_run_drives_nothing(lockstep_run, codec, procs, tmp_path):
+    # The plant's frames of the lockstep capture (ETC_TPS, ETC_PEDAL, ETC_SUPPLY, ETC_PLANT_TRUTH)
+    # and its SecOC sync answers, replayed by canplayer into a fresh ECU, in slow motion (the VM
+    # is slow): the ECU never gets a freshness it can verify (the recorded sync answers were for
+    # another ECU's nonces), so it runs no step and answers nothing; it counts the frames.
+    frames = [frame for _, fid, frame in capture_lines(lockstep_run["capture"]) if fid in PLANT_IDS | {0x3E8}]
+    frames = frames[:600]
     dump, capture = start_candump(procs, tmp_path, "replay-candump")
     ecu = start_ecu(procs, tmp_path)
-    answers = CaptureCounter(capture)
-    for j, (frames, expected) in enumerate(chunks):
-        replay = tmp_path / f"replay-{j:02d}.log"       # candump -L format, as canplayer reads it
-        replay.write_text("".join(f"({1.0 + i * REPLAY_FRAME_GAP_S:.6f}) {CHANNEL} {frame}\n"
-                                  for i, frame in enumerate(frames)))
-        player = subprocess.run(["canplayer", "-I", str(replay), f"{CHANNEL}={CHANNEL}"],
-                                capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
-        assert player.returncode == 0, player.stderr
-        n = answers.wait_for(0x1A0, expected, timeout_s=START_TIMEOUT_S)
-        assert n == expected, f"after chunk {j} the ECU had answered {n} of {expected} steps:\n{ecu.stderr}"
+    replay = tmp_path / "replay.log"                 # candump -L format, as canplayer reads it
+    replay.write_text("".join(f"({1.0 + i * REPLAY_FRAME_GAP_S:.6f}) {CHANNEL} {frame}\n"
+                              for i, frame in enumerate(frames)))
+    player = subprocess.run(["canplayer", "-I", str(replay), f"{CHANNEL}={CHANNEL}"],
+                            capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
+    assert player.returncode == 0, player.stderr
+    time.sleep(2.0)
     assert ecu.stop() == 0, ecu.stderr
     dump.stop()
-    original_status = decode_all(codec, lockstep_run["capture"], 0x1A0)
-    assert len(original_status) == TICKS and answers.update()[0x1A0] == TICKS
-
     replayed = Counter(fid for _, fid, _ in capture_lines(capture))
-    assert {fid: replayed[fid] for fid in PLANT_IDS} == Counter(
-        fid for _, fid, _ in capture_lines(lockstep_run["capture"]) if fid in PLANT_IDS)
-
-    # the same frames in the same order: the ECU computes step for step the targets it computed
-    # in the run (its state and DTCs may differ: its TPS timeout runs on the wall clock)
-    status = decode_all(codec, capture, 0x1A0)
-    assert [s["STS_Counter"] for s in status] == [s["STS_Counter"] for s in original_status]
-    assert [s["TargetAngle_deg"] for s in status] == [s["TargetAngle_deg"] for s in original_status]
-
-    # and the target is the replayed pedal: the pedal frame of tick k is the (k/10)-th new one
-    # (the start-up handshake repeats tick 0's); the target, a B-spline of the last four pedal
-    # samples, stays within their range: 20 deg until the step at tick 500, then 50 deg
-    pedal, last = [], None
-    for p in decode_all(codec, capture, 0x0C0):
-        if p["APP_Counter"] != last:
-            pedal.append(90.0 * app_positions(p["APP1_Voltage"], p["APP2_Voltage"])[0])
-            last = p["APP_Counter"]
-    pedal = np.array(pedal)
-    assert len(pedal) == TICKS // 10
-    before, after = pedal[:50], pedal[50:]
-    assert abs(before.mean() - 20.0) < 0.2 and abs(after.mean() - 50.0) < 0.2
-    target = np.array([s["TargetAngle_deg"] for s in status])
-    q = 0.01                                       # TargetAngle_deg resolution
-    assert before.min() - q <= target[:500].min() and target[:500].max() <= before.max() + q
-    assert after.min() - q <= target[540:].min() and target[540:].max() <= after.max() + q
-    first_up = int(np.argmax(target > 35.0))
-    assert 500 <= first_up < 530                   # follows the step within the spline's lag
-    # read_log pairs the original's STATUS with TRUTH: the same targets, tick by tick
-    assert np.array_equal(read_log(lockstep_run["capture"]).target_deg, target)
+    assert replayed[0x0A0] == 0 and replayed[0x1A0] == 0           # not one answer
+    assert re.search(r"ecu: 0 control steps", ecu.stderr), ecu.stderr
+    m = re.search(r"unsynced (\d+)", ecu.stderr)
+    assert m and int(m.group(1)) >= sum(1 for f in frames if f.startswith(("0B0", "0C0"))) // 2, ecu.stderr
 
 
 # -- 3. cansend: bad frames are counted and ignored, the ECU keeps answering -----------------
@@ -399,12 +338,22 @@ def test_cansend_bad_frames_are_counted_and_the_ecu_keeps_running(codec, procs, 
     ecu = start_ecu(procs, tmp_path)
     answers = can.Bus(interface="socketcan", channel=CHANNEL, receive_own_messages=False,
                       can_filters=[{"can_id": 0x1A0, "can_mask": 0x7FF}, {"can_id": 0x0A0, "can_mask": 0x7FF}])
+    sync = can.Bus(interface="socketcan", channel=CHANNEL, receive_own_messages=False,
+                   can_filters=[{"can_id": 0x3E0, "can_mask": 0x7FF}])
+    plant = secoc.Endpoint(codec, secoc.DEV_KEY, "PLANT")      # this test is the ECU's sensor
     try:
+        deadline = time.monotonic() + START_TIMEOUT_S             # answer the ECU's sync requests
+        while plant.stats.responses_sent < 2 and time.monotonic() < deadline:    # TPS and PEDAL
+            msg = sync.recv(1.0)
+            if msg is not None:
+                for fid, data in plant.on_sync(msg.arbitration_id, bytes(msg.data)):
+                    sync.send(can.Message(arbitration_id=fid, is_extended_id=False, data=data))
+        assert plant.stats.responses_sent >= 2, ecu.stderr
         v1, v2 = tps_voltages(30.0)
-        good = codec.encode(dbc.TPS, {"TPS1_Voltage": v1, "TPS2_Voltage": v2}, counter=5)
+        good = plant.protect(0x0B0, codec.encode(dbc.TPS, {"TPS1_Voltage": v1, "TPS2_Voltage": v2}, counter=5))
         bad_crc = bytes([good[0] ^ 0x5A]) + good[1:]
         cansend(f"0B0#{bad_crc.hex().upper()}")            # checksum: counted (a step on the last sample)
-        cansend("0B0#0102")                                # length 2, ETC_TPS has 5: counted, ignored
+        cansend("0B0#0102")                                # length 2, ETC_TPS has 8: counted, ignored
         cansend("123#DEADBEEF")                            # not in the DBC: counted, ignored
         cansend(f"0B0#{good.hex().upper()}")               # a good frame afterwards ...
         seen: list[tuple[int, int]] = []
@@ -418,6 +367,7 @@ def test_cansend_bad_frames_are_counted_and_the_ecu_keeps_running(codec, procs, 
         assert ecu.proc.poll() is None, ecu.stderr
     finally:
         answers.shutdown()
+        sync.shutdown()
     rc = ecu.stop()
     assert rc == 0 and "Traceback" not in ecu.stderr, ecu.stderr
     faults = ecu_exit_line(ecu.stderr)
