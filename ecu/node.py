@@ -575,9 +575,10 @@ class EcuNode:
             self._own.add(core.secoc.own_sync_id)
         self._tps_id = codec.spec(dbc.TPS).frame_id
         self._tx_error_reported = False
-        #: frames sent on own IDs, not yet seen echoed: (ID, data) -> count, oldest first
-        self._sent: dict[tuple[int, bytes], int] = {}
-        self._sent_order: collections.deque = collections.deque()
+        #: frames sent, not yet seen echoed: (ID, data) -> their send numbers, oldest first
+        self._sent: dict[tuple[int, bytes], collections.deque] = {}
+        self._sent_order: collections.deque = collections.deque()   # (send number, key)
+        self._sent_n = 0
         padding = core.cal.get("uds", {}).get("tx_padding", 0xCC)
         self.diag = DiagLink(self._send_raw, core.uds_request_id, core.uds_response_id,
                              None if padding is None or int(padding) < 0 else int(padding))
@@ -674,12 +675,11 @@ class EcuNode:
         """A frame on one of the ECU's transmit IDs: its own, echoed back (udp_multicast), or a
         second sender's (intrusion detection; logged as received)."""
         key = (msg.arbitration_id, bytes(msg.data))
-        n = self._sent.get(key, 0)
-        if n:
-            if n == 1:
+        pending = self._sent.get(key)
+        if pending:
+            pending.popleft()                  # the echo of the oldest such frame sent
+            if not pending:
                 del self._sent[key]
-            else:
-                self._sent[key] = n - 1
             return
         self.core.ids.second_sender(msg.arbitration_id)
         if self.recorder:
@@ -687,15 +687,16 @@ class EcuNode:
 
     def _remember_sent(self, out: can.Message) -> None:
         key = (out.arbitration_id, bytes(out.data))
-        self._sent[key] = self._sent.get(key, 0) + 1
-        self._sent_order.append(key)
-        if len(self._sent_order) > self.SENT_KEPT:
-            old = self._sent_order.popleft()
-            n = self._sent.get(old, 0)
-            if n > 1:
-                self._sent[old] = n - 1
-            elif n:
-                del self._sent[old]
+        self._sent_n += 1
+        self._sent.setdefault(key, collections.deque()).append(self._sent_n)
+        self._sent_order.append((self._sent_n, key))
+        if len(self._sent_order) > self.SENT_KEPT:    # forget the oldest send if still unechoed
+            n, old = self._sent_order.popleft()
+            pending = self._sent.get(old)
+            if pending and pending[0] == n:
+                pending.popleft()
+                if not pending:
+                    del self._sent[old]
 
     def _diagnostics(self, now: float) -> None:
         core = self.core

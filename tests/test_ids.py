@@ -135,3 +135,29 @@ def test_forged_tps_frames_are_dropped_and_a_run_is_a_timeout():
     assert core.faults.auth == 3 and dtc_failed(core, "U1107")
     loop.run(50)                                                # genuine frames again: it recovers
     assert core.state in (1, 2) and core.steps == steps + 50
+
+
+def test_the_node_tells_its_own_echoes_from_a_second_sender():
+    import can
+
+    from ecu.node import EcuNode
+
+    loop = Loop(1e-3)
+    node = EcuNode(None, loop.core)
+    repeated = can.Message(arbitration_id=0x7E8, is_extended_id=False, data=bytes.fromhex("037f2737cccccccc"))
+    sent = []
+    for k in range(3 * EcuNode.SENT_KEPT):              # more than it remembers, many identical
+        msg = repeated if k % 3 == 0 else can.Message(arbitration_id=0x0A0, is_extended_id=False,
+                                                      data=k.to_bytes(8, "little"))
+        node._remember_sent(msg)
+        sent.append(msg)
+        if k % 2 == 0:                                  # echoes come back, late and in bursts
+            for m in sent:
+                node._own_id_frame(m)
+            sent = []
+    for m in sent:
+        node._own_id_frame(m)
+    assert loop.core.ids.counters.second_sender == 0
+    node._own_id_frame(can.Message(arbitration_id=0x0A0, is_extended_id=False, data=bytes(8)))
+    node._own_id_frame(repeated)                        # one more than it sent
+    assert loop.core.ids.counters.second_sender == 2
