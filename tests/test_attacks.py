@@ -119,13 +119,14 @@ def recording(tmp_path_factory):
 
 
 def test_replayed_run_is_never_applied(bench, recording):
-    out, plant_err = bench.attack("replay", "--log", str(recording), "--count", "4000", "--duration", "3")
+    out, plant_err = bench.attack("replay", "--log", str(recording), "--count", "20000", "--duration", "6")
     bench.finish()
     valve_followed_the_ecu(bench.log)
     c = counters(out)
-    assert plant_faults(plant_err)["auth"] > 500              # the replayed commands: dropped
-    assert c["SecOC failed"] > 500                            # the replayed sensor frames: dropped
-    assert c["second sender"] > 500 and c["rate anomalies"] >= 1
+    # what overlapped the plant's run (the attack starts before it, at the recording's pace)
+    assert plant_faults(plant_err)["auth"] > 100              # the replayed commands: dropped
+    assert c["SecOC failed"] > 100                            # the replayed sensor frames: dropped
+    assert c["second sender"] > 100 and c["rate anomalies"] >= 1
     d = dtcs(out)
     assert d["U1410"] & TF and {"U1107", "U1108", "U1411"} <= set(d)
 

@@ -84,5 +84,6 @@ def test_other_log_formats_decode_with_cantools_cli(tmp_path, suffix):
         out = subprocess.run([sys.executable, "-m", "cantools", "decode", str(dbc.DBC_PATH)],
                              stdin=open(log), capture_output=True, text=True, timeout=60)
         assert out.returncode == 0, out.stderr
-        assert out.stdout.count("ETC_ECU_STATUS(") == 100
+        # one per step (+ at most 2 answers again to authenticated repeats of tick 0 at start-up)
+        assert 100 <= out.stdout.count("ETC_ECU_STATUS(") <= 102
         assert "Unknown frame" not in out.stdout
