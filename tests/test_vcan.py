@@ -244,7 +244,10 @@ def test_lockstep_over_socketcan_answers_every_step(lockstep_run):
     line = ecu_exit_line(lockstep_run["ecu"])
     assert line == {"steps": TICKS, "crc": 0, "length": 0, "unknown_id": 0}, lockstep_run["ecu"]
     counts = Counter(fid for _, fid, _ in capture_lines(lockstep_run["capture"]))
-    assert counts[0x1A0] == TICKS                                      # STATUS: one per step
+    # STATUS: one per step, and one per authenticated ETC_TPS repeat it answered again (the
+    # lockstep plant repeats a tick after 0.1 s without an answer: in the VM the ECU is that slow)
+    again = int(re.search(r"retransmissions answered (\d+)", lockstep_run["ecu"]).group(1))
+    assert counts[0x1A0] == TICKS + again
     assert counts[0x0A0] >= TICKS     # CMD: one per step, and the safe command on a TPS timeout
     assert counts[0x0B0] >= TICKS and counts[0x3F0] >= TICKS          # TPS, TRUTH (+ handshake repeats)
     assert counts[0x0C0] >= TICKS // 10 and counts[0x0D0] >= TICKS // 10
