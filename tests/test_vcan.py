@@ -237,6 +237,12 @@ def lockstep_run(tmp_path_factory):
         procs.kill_all()
 
 
+def answered_again(run) -> int:
+    """ETC_TPS repeats (same tick, fresh SecOC freshness) the ECU answered once more: the lockstep
+    plant repeats a tick after 0.1 s without an answer, and in the VM the ECU can be that slow."""
+    return int(re.search(r"retransmissions answered (\d+)", run["ecu"]).group(1))
+
+
 def test_lockstep_over_socketcan_answers_every_step(lockstep_run):
     assert lockstep_run["ecu_rc"] == 0, lockstep_run["ecu"]
     assert "Traceback" not in lockstep_run["ecu"]
@@ -244,10 +250,8 @@ def test_lockstep_over_socketcan_answers_every_step(lockstep_run):
     line = ecu_exit_line(lockstep_run["ecu"])
     assert line == {"steps": TICKS, "crc": 0, "length": 0, "unknown_id": 0}, lockstep_run["ecu"]
     counts = Counter(fid for _, fid, _ in capture_lines(lockstep_run["capture"]))
-    # STATUS: one per step, and one per authenticated ETC_TPS repeat it answered again (the
-    # lockstep plant repeats a tick after 0.1 s without an answer: in the VM the ECU is that slow)
-    again = int(re.search(r"retransmissions answered (\d+)", lockstep_run["ecu"]).group(1))
-    assert counts[0x1A0] == TICKS + again
+    # STATUS: one per step, and one per authenticated ETC_TPS repeat it answered again
+    assert counts[0x1A0] == TICKS + answered_again(lockstep_run)
     assert counts[0x0A0] >= TICKS     # CMD: one per step, and the safe command on a TPS timeout
     assert counts[0x0B0] >= TICKS and counts[0x3F0] >= TICKS          # TPS, TRUTH (+ handshake repeats)
     assert counts[0x0C0] >= TICKS // 10 and counts[0x0D0] >= TICKS // 10
@@ -265,7 +269,7 @@ def test_every_captured_frame_decodes_with_the_cantools_cli(lockstep_run, codec)
     assert "Unknown" not in out.stdout
     assert len(decoded) == len(frames)
     assert all(re.search(r" :: ETC_[A-Z_]+\(", ln) for ln in decoded)
-    assert sum(" :: ETC_ECU_STATUS(" in ln for ln in decoded) == TICKS
+    assert sum(" :: ETC_ECU_STATUS(" in ln for ln in decoded) == TICKS + answered_again(lockstep_run)
     # and every frame passes the E2E check (length and CRC) of the bus contract
     with can.LogReader(capture) as reader:
         for msg in reader:
@@ -299,7 +303,8 @@ def test_timing_report_of_the_candump_capture(lockstep_run):
     from bench.periods import analyze_periods
 
     report = analyze_periods(lockstep_run["capture"], dbc.load())
-    assert report.row(dbc.STATUS).count == TICKS and report.row(dbc.MOTOR_CMD).count >= TICKS
+    assert report.row(dbc.STATUS).count == TICKS + answered_again(lockstep_run)
+    assert report.row(dbc.MOTOR_CMD).count >= TICKS
     assert report.bitrate == 1_000_000
     # wall-clock stamps of a lockstep run: positive periods, a load far below the 1 kHz schedule's
     assert report.row(dbc.TPS).median_ms > 0 and 0 < report.load_pct < 47
