@@ -5,12 +5,14 @@ Per tick k (period dt = 1 ms), exactly what the plant node and the ECU do in loc
 the frames:
 
 1. TRUTH: the true angle at t_k, as the frame carries it (0.002 deg, offset -20);
-2. PEDAL (every 10th tick, before the TPS frame): APP voltages from the scenario's pedal and
-   the pedal noise, 12-bit ADC; the ECU's target r, r', r'' (cubic B-spline of the 10 ms
+2. PEDAL (every 2nd tick, before the TPS frame): APP voltages from the scenario's pedal and
+   the pedal noise, 12-bit ADC; the ECU's target r, r', r'' (the led cubic B-spline of the 2 ms
    samples) depends on these frames only, so it is computed once per run
    (ecu.fast.target_series) and shared by the controllers; SUPPLY: round(supply, 2) V;
-3. TPS: one common and two electrical noise draws, both tracks through the 12-bit ADC; the
-   ECU's safety monitor picks the measurement (ecu.fast.ecu_step); one controller step;
+3. TPS: one common (white plus the unit's coloured term, plant.fast.noise_streams) and two
+   electrical noise draws, each track through the unit's end-of-line gain and offset and the
+   12-bit ADC; the ECU's safety monitor picks the measurement (ecu.fast.ecu_step); one
+   controller step;
    duty = 100 u / supply within the duty limit, as the DutyCycle_pct signal decodes
    (0.01 %); the status target as TargetAngle decodes (0.01 deg);
 4. the plant integrates [t_k, t_k + 0.25 ms] under the previous command and the rest of the
@@ -22,9 +24,9 @@ frame equals bench.inprocess.simulate's; sbcklf's KLF sums its matrix products i
 order than BLAS, and the frames have still been equal in every run compared (the bound and
 the measurements are in tests/test_sweep.py).
 
-Scores: :func:`quick_score` gives RMS, MAX, SSEB and TEB with bench.metrics' own definitions
-and numpy calls (the steady mask is computed once per run's target, which the controllers
-share); :func:`simulate_fast` returns a :class:`bench.logs.RunLog` that bench.metrics.score
+Scores: :func:`quick_score` gives RMS, MAX, SSEB and TEB against the ECU's target and RMS and
+MAX against the driver's demand through bench.metrics.errors, the scorer's own function (the
+steady masks are computed once per run's target and demand, which the controllers share); :func:`simulate_fast` returns a :class:`bench.logs.RunLog` that bench.metrics.score
 takes, for the comparisons with the scalar path.
 
 Compilation: the kernels are compiled on first use and cached on disk by numba (``cache=True``
@@ -47,23 +49,25 @@ import numpy as np
 from numba import njit
 
 import dbc
-from bench.logs import RunLog
+from bench.logs import RunLog, demand_on_steps
+from bench.paper import with_protocol
 from dbc import transfer
-from bench.metrics import max_error, rms_error, scoring_start, steady_mask
+from bench.metrics import errors, scoring_start, steady_mask
 from ecu import calibration
 from ecu import fast as efast
 from ecu import fast_klf
+from ecu import monitoring
 from plant import fast as pfast
-from plant.noise import make_noise
+from plant.noise import GaussMarkovNoise, make_noise
 from plant.params import ThrottleParams
-from plant import scenarios
+from plant import scenarios, units
 from plant.scenarios import Scenario
 
 __all__ = ["RunInputs", "FastRun", "UnsupportedRun", "prepare", "run_controller", "quick_score",
            "simulate_fast", "compiled_controller", "warm_up"]
 
 LATENCY_S = 2.5e-4
-PEDAL_EVERY = 10
+PEDAL_EVERY = dbc.cycle_ticks(dbc.PEDAL, 1e-3)   # ticks per ETC_PEDAL frame (DBC cycle time)
 
 
 @njit(cache=True)
@@ -85,7 +89,7 @@ def closed_loop(bc, s, ec, kind, p, gm, t1, t2, kp, centres, n_cells, n_taps, co
     for k in range(true_out.shape[0]):
         angle = s[0] * efast.RAD_TO_DEG      # body.angle_deg
         true_out[k] = efast.quantise(angle, 0.002, -20.0)
-        v1, v2 = pfast.tps_read(angle, common[k], tps_el[2 * k], tps_el[2 * k + 1])
+        v1, v2 = pfast.tps_read(angle, common[k], tps_el[2 * k], tps_el[2 * k + 1], bc)
         run, duty_pct, est = efast.ecu_step(ec, ss, kind, p, gm, t1, t2, kp, centres, st, x, P, T,
                                             xp, vec, kern, v1, v2, r[k], dr[k], ddr[k], supply_V)
         duty_out[k] = duty_pct
@@ -110,7 +114,7 @@ def _targets(ec, pedal, pedal_el, n_ticks, pedal_every, r, dr, ddr, target_out, 
 def _fingerprint() -> str:
     """SHA-256 of every source the compiled kernels take code or constants from."""
     h = hashlib.sha256()
-    for mod in (pfast, efast, fast_klf, transfer):
+    for mod in (pfast, efast, fast_klf, monitoring, transfer):
         h.update(Path(mod.__file__).read_bytes())
     return h.hexdigest()
 
@@ -184,6 +188,8 @@ class RunInputs(NamedTuple):
     steady: np.ndarray      # bench.metrics.steady_mask of that target
     ec: np.ndarray
     flags: int              # pedal branches of the safety monitor the compiled path lacks
+    demand_deg: np.ndarray | None = None     # the driver's demand (bench.logs.demand_on_steps)
+    demand_steady: np.ndarray | None = None  # bench.metrics.steady_mask of the demand
 
 
 def prepare(scenario: Scenario, params: ThrottleParams, seed: int, noise: str, noise_rms_deg: float,
@@ -195,15 +201,22 @@ def prepare(scenario: Scenario, params: ThrottleParams, seed: int, noise: str, n
         raise ValueError(f"{scenario.name!r} is not a built-in scenario")
     n = int(round(scenario.duration_s / dt))
     ec = efast.ecu_constants(cal, dt)
-    common, tps_el, pedal_el = pfast.noise_streams(seed, make_noise(noise, noise_rms_deg), n, PEDAL_EVERY)
+    coloured = (GaussMarkovNoise(params.tps_gm_rms_deg, params.tps_gm_tau_s, dt)
+                if params.tps_gm_rms_deg > 0.0 else None)
+    common, tps_el, pedal_el = pfast.noise_streams(seed, make_noise(noise, noise_rms_deg), n, PEDAL_EVERY,
+                                                   coloured=coloured)
     pedal = _pedal_positions(scenario, n, dt, builtin)
     r, dr, ddr, target = (np.zeros(n) for _ in range(4))
     app1, app2 = np.zeros(len(pedal)), np.zeros(len(pedal))
     _targets(ec, pedal, pedal_el, n, PEDAL_EVERY, r, dr, ddr, target, app1, app2)
     t = np.arange(n) * dt
+    demand = demand_on_steps(np.arange(len(pedal)) * PEDAL_EVERY, app1, np.arange(n))
+    ok = np.isfinite(demand)
+    demand_steady = np.zeros(n, dtype=bool)
+    demand_steady[ok] = steady_mask(t[ok], demand[ok])
     return RunInputs(n, t, pfast.body_constants(params), pfast.initial_state(params), common, tps_el,
                      supply_as_received(params.supply_V), r, dr, ddr, target, steady_mask(t, target), ec,
-                     efast.pedal_flags(ec, app1, app2))
+                     efast.pedal_flags(ec, app1, app2), demand, demand_steady)
 
 
 _COMPILED: dict[tuple, efast.CompiledController] = {}
@@ -255,28 +268,34 @@ class QuickScore(NamedTuple):
     max_deg: float
     sseb_deg: float
     teb_deg: float
+    demand_rms_deg: float = math.nan
+    demand_max_deg: float = math.nan
 
 
 def quick_score(t: np.ndarray, true_deg: np.ndarray, target_deg: np.ndarray,
-                steady: np.ndarray) -> QuickScore:
-    """RMS, MAX, SSEB, TEB of bench.metrics.score with its window, mask and numpy calls."""
-    t0 = scoring_start(t, target_deg)
-    sel = t >= t0
-    eps = true_deg[sel] - target_deg[sel]
-    st = steady[sel]
-    return QuickScore(rms_error(eps), max_error(eps),
-                      max_error(eps[st]) if st.any() else math.nan,
-                      max_error(eps[~st]) if (~st).any() else math.nan)
+                steady: np.ndarray, demand_deg: np.ndarray | None = None,
+                demand_steady: np.ndarray | None = None) -> QuickScore:
+    """RMS, MAX, SSEB, TEB against the ECU's target and RMS, MAX against the demand, through
+    bench.metrics.errors with bench.metrics.score's windows and masks."""
+    target = errors(t, true_deg, target_deg, steady, scoring_start(t, target_deg))
+    if demand_deg is None:
+        return QuickScore(*target)
+    ok = np.isfinite(demand_deg)
+    d = errors(t[ok], true_deg[ok], demand_deg[ok], demand_steady[ok], scoring_start(t[ok], demand_deg[ok]))
+    return QuickScore(*target, d[0], d[1])
 
 
 def simulate_fast(controller: str, scenario: Scenario, seed: int = 0, noise: str = "bimodal",
                   noise_rms_deg: float = 1.0, plant_set: dict | None = None, ecu_set: dict | None = None,
-                  latency_s: float = LATENCY_S) -> tuple[RunLog, float]:
+                  latency_s: float = LATENCY_S, plant: str | ThrottleParams | units.Plant | None = None
+                  ) -> tuple[RunLog, float]:
     """bench.inprocess.simulate on the fast path: (log, wall seconds). The log has the signals
-    the scores use (t, true, target, estimate, duty); the others are NaN."""
-    cal = calibration.load(overrides=ecu_set or {})
+    the scores use (t, true, target, estimate, duty); the others are NaN. ``plant`` as there
+    (default the bench unit)."""
+    ecu_set = with_protocol(controller, scenario.name, ecu_set)
+    cal = calibration.load(overrides=ecu_set)
     dt = float(cal["actuator"]["control_period_s"])
-    params = ThrottleParams().with_overrides(plant_set or {})
+    params = units.load(plant).params.with_overrides(plant_set or {})
     start = time.perf_counter()
     inp = prepare(scenario, params, seed, noise, noise_rms_deg, cal, dt)
     c = compiled_controller(controller, ecu_set, dt)
@@ -286,7 +305,7 @@ def simulate_fast(controller: str, scenario: Scenario, seed: int = 0, noise: str
         raise UnsupportedRun(run.flags)
     nan = np.full(inp.n, np.nan)
     return RunLog(inp.t, run.true_deg, inp.target_deg, run.est_deg, nan, nan, nan, nan, nan,
-                  run.duty_pct), wall
+                  run.duty_pct, demand_deg=inp.demand_deg), wall
 
 
 def warm_up() -> float:

@@ -16,13 +16,15 @@ import time
 import numpy as np
 
 import dbc
-from bench.logs import RunLog
+from bench.logs import RunLog, demand_on_steps
+from bench.paper import with_protocol
 from dbc import secoc
 from dbc.codec import Codec
 from dbc.transfer import tps_angles_deg
 from ecu import calibration
 from ecu.controllers import make
 from ecu.node import EcuCore
+from plant import units
 from plant.node import PlantSim
 from plant.params import ThrottleParams
 from plant.scenarios import Scenario
@@ -31,18 +33,25 @@ from plant.scenarios import Scenario
 def simulate(controller: str, scenario: Scenario, seed: int = 0, noise: str = "bimodal",
              noise_rms_deg: float = 1.0, plant_set: dict | None = None, ecu_set: dict | None = None,
              latency_s: float = 2.5e-4, codec: Codec | None = None,
+             plant: str | ThrottleParams | units.Plant | None = None,
              key: bytes = secoc.DEV_KEY) -> tuple[RunLog, float]:
-    """Run ``controller`` on ``scenario`` in lockstep in this process. Returns (log, wall seconds)."""
+    """Run ``controller`` on ``scenario`` in lockstep in this process. Returns (log, wall seconds).
+
+    ``plant``: a plant name or file (plant.units; default the bench unit) or ThrottleParams;
+    ``plant_set`` overrides parameters on top of it (a sweep variant: ``plant="nominal"``,
+    ``plant_set=variant.plant``). Every frame is authenticated with ``key`` (SecOC), as on the bus."""
     codec = codec or Codec(dbc.load())
-    cal = calibration.load(overrides=ecu_set or {})
+    ecu_set = with_protocol(controller, scenario.name, ecu_set)
+    cal = calibration.load(overrides=ecu_set)
     dt = float(cal["actuator"]["control_period_s"])
     core, plant_ep = secured_pair(codec, cal, make(controller, cal, dt), key)
     cmd_id = codec.spec(dbc.MOTOR_CMD).frame_id
-    sim = PlantSim(scenario, ThrottleParams().with_overrides(plant_set or {}), seed=seed, noise=noise,
+    sim = PlantSim(scenario, units.load(plant).params.with_overrides(plant_set or {}), seed=seed, noise=noise,
                    noise_rms_deg=noise_rms_deg, dt=dt)
     counters: dict[str, int] = {}
     n = sim.n_ticks
     rows = np.full((n, 10), np.nan)
+    pedal_k, pedal_v = [], []               # the ETC_PEDAL frames: step sent, APP1 as decoded
     start = time.perf_counter()
     for k in range(n):
         true_deg = velocity = raw = math.nan
@@ -57,11 +66,15 @@ def simulate(controller: str, scenario: Scenario, seed: int = 0, noise: str = "b
             data = plant_ep.protect(spec.frame_id, codec.encode(name, signals, c))
             if name == dbc.TRUTH:
                 _, v = codec.decode(spec.frame_id, data)
-                true_deg, velocity = v["TrueAngle_deg"], v["TrueVelocity_degps"]
+                true_deg = v["TrueAngle_deg"]
                 continue
             if name == dbc.TPS:
                 _, v = codec.decode(spec.frame_id, data)
                 raw = 0.5 * sum(tps_angles_deg(v["TPS1_Voltage"], v["TPS2_Voltage"]))
+            elif name == dbc.PEDAL:
+                _, v = codec.decode(spec.frame_id, data)
+                pedal_k.append(k)
+                pedal_v.append(v["APP1_Voltage"])
             for out_name, out_signals, oc in core.handle(spec.frame_id, data):
                 out_spec = codec.spec(out_name)
                 out_data = core.encode(out_name, out_signals, oc)
@@ -81,8 +94,10 @@ def simulate(controller: str, scenario: Scenario, seed: int = 0, noise: str = "b
                        velocity, status["GainK1"], status["GainK2"], status["EcuState"],
                        cmd["DutyCycle_pct"] if cmd else math.nan)
     wall = time.perf_counter() - start
-    rows = rows[~np.isnan(rows[:, 0])]
-    return RunLog(*(rows[:, i] for i in range(10)), frames=0), wall
+    kept = ~np.isnan(rows[:, 0])
+    rows = rows[kept]
+    demand = demand_on_steps(pedal_k, pedal_v, np.nonzero(kept)[0]) if pedal_k else None
+    return RunLog(*(rows[:, i] for i in range(10)), frames=0, demand_deg=demand), wall
 
 
 def secured_pair(codec: Codec, cal, controller, key: bytes = secoc.DEV_KEY) -> tuple[EcuCore, secoc.Endpoint]:

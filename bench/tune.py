@@ -23,6 +23,10 @@ Procedure, identical for all six:
 * optimiser: scipy's bounded Nelder-Mead from the calibration's current values, restarted from
   the best point whenever it converges, until the same budget of objective evaluations is spent
   for every controller (default 400);
+* plant: the ``nominal`` model (plant.units, :data:`TUNE_PLANT`), never the bench unit the
+  benchmark is scored on (``--plant bench``, the default of every run): tuning never sees the
+  unit it is evaluated on, so the benchmark's scores are out of sample for the plant as well
+  as for the scenarios and seeds;
 * runs: on the compiled fast path (bench.fastpath, the node code's maths, equal to
   bench.inprocess and so to the bus runs), falling back to bench.inprocess where a run leaves
   the fast path's scope.
@@ -34,8 +38,10 @@ the median or the 95th percentile of J over a fixed set of N plant variants (ben
 samples 0..N-1 of the sweep seed ``--sweep-seed``, default 101, so the set differs from the
 evaluation sweeps' default seed 0), each run once on the scenario ``--sweep-scenario``
 (default ``tune``: neither test 1 nor test 2, as above) with its own noise model, level and
-seed, on the compiled fast path of bench.sweep (the node code's maths). Same search space,
-bounded Nelder-Mead and evaluation budget; the calibration file is written the same way.
+seed, on the compiled fast path of bench.sweep (the node code's maths). The variants are their
+own plants (the nominal model x the production spread, bench.variants), none of them the
+bench unit (a frozen draw of another seed, plant/units/bench.toml). Same search space, bounded
+Nelder-Mead and evaluation budget; the calibration file is written the same way.
 """
 
 from __future__ import annotations
@@ -57,28 +63,46 @@ from ecu import calibration
 from plant import scenarios
 
 TUNE_SEEDS = (101, 102)
+#: The plant :func:`objective` runs on: the ECU's nominal model, explicitly, never the default
+#: bench unit (plant.units.DEFAULT_PLANT) that the benchmark evaluates on.
+TUNE_PLANT = "nominal"
 STEP_WEIGHT = 0.25      # deg per time-optimal response time beyond the time-optimal
 
 #: Per controller: (key, lower bound, upper bound). ``SECTION.KEY`` is a calibration value;
 #: ``SECTION@k1`` / ``SECTION@k2`` the PS peak of a fuzzy output and ``SECTION@k1/ratio`` its PB/PS
 #: ratio; ``SECTION@kp_pct/ratio`` the PB/PS ratio of a fuzzy PID schedule around 100 %.
+def _self_tuning(sec: str, filter_key: str | None) -> list[tuple[str, float, float]]:
+    """The space of a self-tuning backstepping controller: the fuzzy output sets (PS peak and
+    PB/PS ratio of k1 and k2), the fuzzy input ranges (the universes of e1 and e1' in Tables
+    2-3), the filter's noise PSD (or the raw differentiator's cut-off) and the friction band."""
+    space = [(f"{sec}@k1", 20.0, 300.0), (f"{sec}@k1/ratio", 1.05, 20.0), (f"{sec}@k2", 21.0, 500.0),
+             (f"{sec}@k2/ratio", 1.05, 20.0),
+             (f"{sec}.fuzzy_e1_range_deg", 0.2, 20.0), (f"{sec}.fuzzy_de1_range_deg_s", 10.0, 2000.0)]
+    space.append((filter_key, 1.0, 1e5) if filter_key else (f"{sec}.velocity_filter_hz", 5.0, 200.0))
+    space.append((f"{sec}.friction_band_rad_s", 0.005, 2.0))
+    return space
+
+
+#: Per controller: (key, lower bound, upper bound). ``SECTION.KEY`` is a calibration value;
+#: ``SECTION@k1`` / ``SECTION@k2`` the PS peak of a fuzzy output and ``SECTION@k1/ratio`` its PB/PS
+#: ratio; ``SECTION@kp_pct/ratio`` the PB/PS ratio of a fuzzy PID schedule around 100 %.
+#: Every parameter the paper leaves free is here but the boundary layer of the detent sign
+#: (``detent_band_deg``, 0.5 deg: a smoothing of the printed sgn, not a design parameter) and
+#: the KLF's grid (``N``, ``cell_width_deg``: set by the rule of ecu/klf.py from accel_psd).
 SPACES: dict[str, list[tuple[str, float, float]]] = {
     "pid": [("pid.kp", 5.0, 3000.0), ("pid.ki", 10.0, 100000.0), ("pid.kd", 0.01, 3.0),
             ("pid.derivative_filter_hz", 5.0, 200.0)],
     "fuzzy-pid-ff": [("fuzzy-pid-ff.kp", 5.0, 3000.0), ("fuzzy-pid-ff.ki", 10.0, 100000.0),
                      ("fuzzy-pid-ff.kd", 0.01, 3.0), ("fuzzy-pid-ff.derivative_filter_hz", 5.0, 200.0),
-                     ("fuzzy-pid-ff@kp_pct/ratio", 1.05, 20.0), ("fuzzy-pid-ff@kid_pct/ratio", 1.05, 20.0)],
+                     ("fuzzy-pid-ff@kp_pct/ratio", 1.05, 20.0), ("fuzzy-pid-ff@kid_pct/ratio", 1.05, 20.0),
+                     ("fuzzy-pid-ff.friction_sign_gain", 1.0, 1000.0),
+                     ("fuzzy-pid-ff.friction_band_rad_s", 0.005, 2.0)],
     "bc": [("bc.k1", 20.0, 300.0), ("bc.k2", 20.0, 500.0), ("bc.velocity_filter_hz", 5.0, 200.0),
            ("bc.friction_band_rad_s", 0.005, 2.0)],
-    "stbc": [("stbc@k1", 20.0, 300.0), ("stbc@k1/ratio", 1.05, 20.0), ("stbc@k2", 21.0, 500.0),
-             ("stbc@k2/ratio", 1.05, 20.0), ("stbc.velocity_filter_hz", 5.0, 200.0),
-             ("stbc.friction_band_rad_s", 0.005, 2.0)],
-    "kf-stbc": [("kf-stbc@k1", 20.0, 300.0), ("kf-stbc@k1/ratio", 1.05, 20.0), ("kf-stbc@k2", 21.0, 500.0),
-                ("kf-stbc@k2/ratio", 1.05, 20.0), ("kf.accel_psd", 1.0, 1e5),
-                ("kf-stbc.friction_band_rad_s", 0.005, 2.0)],
-    "sbcklf": [("sbcklf@k1", 20.0, 300.0), ("sbcklf@k1/ratio", 1.05, 20.0), ("sbcklf@k2", 21.0, 500.0),
-               ("sbcklf@k2/ratio", 1.05, 20.0), ("klf.accel_psd", 1.0, 1e5),
-               ("sbcklf.friction_band_rad_s", 0.005, 2.0)],
+    "stbc": _self_tuning("stbc", None),
+    "kf-stbc": _self_tuning("kf-stbc", "kf.accel_psd"),
+    "sbcklf": _self_tuning("sbcklf", "klf.accel_psd"),
+    "sbcklf-ma": _self_tuning("sbcklf-ma", "klf-ma.accel_psd"),
 }
 
 
@@ -124,18 +148,20 @@ def current_values(controller: str, cal: calibration.Calibration) -> dict[str, f
 
 
 def _run(controller: str, scenario, seed: int, ecu_set: dict):
+    """One tuning run, on :data:`TUNE_PLANT` (never the bench unit)."""
     from bench.fastpath import UnsupportedRun, simulate_fast
 
     try:
-        return simulate_fast(controller, scenario, seed=seed, ecu_set=ecu_set)[0]
+        return simulate_fast(controller, scenario, seed=seed, ecu_set=ecu_set, plant=TUNE_PLANT)[0]
     except UnsupportedRun:
-        return simulate(controller, scenario, seed=seed, ecu_set=ecu_set)[0]
+        return simulate(controller, scenario, seed=seed, ecu_set=ecu_set, plant=TUNE_PLANT)[0]
 
 
 def objective(controller: str, values: dict[str, float], seeds=TUNE_SEEDS) -> float:
-    """J of the module docstring (deg): tracking on 'tune' plus the step's excess response time."""
+    """J of the module docstring (deg): tracking on 'tune' plus the step's excess response time,
+    on the plant :data:`TUNE_PLANT` (the nominal model, not the bench unit)."""
     from bench.experiment import response_limits
-    from plant.params import ThrottleParams
+    from plant import units
 
     ecu_set = overrides(values)
     try:
@@ -148,7 +174,7 @@ def objective(controller: str, values: dict[str, float], seeds=TUNE_SEEDS) -> fl
         step = score(_run(controller, scenarios.get("step"), seeds[0], ecu_set))
     except ValueError:
         return 1e3                      # an invalid point of the space
-    limits = response_limits(step, ThrottleParams())
+    limits = response_limits(step, units.load(TUNE_PLANT).params)
     if not limits or not math.isfinite(step.response_s):
         return 1e3
     ratio = step.response_s / max(float(np.median(limits)), 1e-3)

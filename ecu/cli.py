@@ -5,6 +5,7 @@
     ecu -i pcan -c PCAN_USBBUS1 -b 1000000 ...    # a real adapter: same code
     ecu --dtc-file dtc.json                       # DTC memory kept over restarts
     ecu --key-file etc.key                        # the SecOC key of this pairing
+    ecu --inject estimator-drift=20@1.0           # a software fault from 1 s of step time on
 
 UDS (ISO 14229-1 over ISO-TP, can-isotp) answers on request ID 0x7E0 with response ID 0x7E8
 (standard 11-bit IDs; ``[uds]`` in the calibration), on the same bus as the control traffic.
@@ -27,6 +28,7 @@ from dbc.bus import (BusError, Recorder, UsageError, add_bus_arguments, bus_conf
 from ecu import calibration
 from ecu.controllers import CONTROLLERS, make
 from ecu.dtc import CDTC, PDTC, dtc_code
+from ecu.inject import INJECTIONS, parse_inject
 from ecu.node import STATE_NAMES, EcuCore, EcuNode
 
 PROG = "ecu"
@@ -43,7 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override one calibration value (repeatable), e.g. --set pid.kp=50")
     p.add_argument("--log", default=None, metavar="FILE",
-                   help="record every frame on the bus, own transmissions included (.blf, .asc, .log)")
+                   help="record every frame on the bus, own transmissions included (.blf, .asc, .log; .mf4 ASAM MDF4 with the [mdf] extra)")
     p.add_argument("--dtc-file", default=None, metavar="FILE",
                    help="keep the DTC memory in this JSON file: read at start, written on changes "
                         "(at most once a second), after a clear or an ECUReset, and on exit")
@@ -56,6 +58,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run under the SCHED_FIFO real-time policy at priority N (1-99; needs root or "
                         "CAP_SYS_NICE): on a loaded machine this is what keeps the 3 ms TPS-loss "
                         "reaction; without it the ECU takes whatever the scheduler gives")
+    p.add_argument("--save-calibration", default=None, metavar="FILE",
+                   help="on exit, write the XCP working page (every characteristic as calibrated) as a "
+                        "calibration TOML file that --calibration loads")
+    p.add_argument("--write-a2l", default=None, metavar="FILE",
+                   help="write the A2L of this calibration (XCP: characteristics, measurements, CAN IDs) "
+                        "to FILE and exit; the packaged ecu/etc.a2l is this for the packaged calibration")
+    p.add_argument("--inject", action="append", default=[], metavar="NAME=VALUE[@START[:END]]",
+                   help="inject a software fault (repeatable; START, END in s of the ECU's step count x "
+                        "control period, simulated time in lockstep): "
+                        + ", ".join(f"{n}={u or 'K'} ({h})" for n, (u, h) in INJECTIONS.items()))
     p.add_argument("-v", "--verbose", action="store_true", help="log at INFO")
     add_bus_arguments(p)
     return p
@@ -66,6 +78,17 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format=f"{PROG}: %(message)s")
     return run_main(PROG, lambda: _run(args))
+
+
+def _save_calibration(core: EcuCore, path: str) -> None:
+    try:
+        with open(path, "w", encoding="utf-8") as fh:
+            fh.write("# The XCP working page of an ecu run (ecu --save-calibration); load it with\n"
+                     "# ecu --calibration FILE.\n" + calibration.dump(core.working_calibration()))
+    except OSError as exc:
+        print(f"{PROG}: error: cannot write {path}: {exc.strerror or exc}", file=sys.stderr)
+        return
+    print(f"{PROG}: working page saved to {path}", file=sys.stderr)
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -79,10 +102,24 @@ def _run(args: argparse.Namespace) -> int:
         raise UsageError(str(exc)) from None
     codec = dbc.Codec(db)
     try:
+        injections = [parse_inject(text) for text in args.inject]
         cal = calibration.load(args.calibration, parse_assignments(args.set, "--set"))
+        if args.write_a2l:
+            from ecu.dids import software_version
+            from ecu.xcp import a2l
+
+            text = a2l.write(cal, software_version(), dbc.bitrate(db))
+            try:
+                with open(args.write_a2l, "w", encoding="ascii") as fh:
+                    fh.write(text)
+            except OSError as exc:
+                raise UsageError(f"cannot write {args.write_a2l}: {exc.strerror or exc}") from None
+            print(f"{PROG}: wrote {args.write_a2l}", file=sys.stderr)
+            return 0
         vin = str(cal.get("uds", {}).get("vin", "1ETCEMU0000000001"))
         secoc.wait_for_fresh_epoch()
         core = EcuCore(codec, cal, make(args.controller, cal, float(cal["actuator"]["control_period_s"])),
+                       injections=injections,
                        secoc=secoc.Endpoint(codec, key.key, "ECU"), uds_secret=secoc.uds_secret(key.key, vin))
     except ValueError as exc:
         raise UsageError(str(exc)) from None
@@ -102,14 +139,22 @@ def _run(args: argparse.Namespace) -> int:
             recorder.stop()
         raise
     print(f"{PROG}: controller {args.controller} on {describe(config)}; UDS 0x{core.uds_request_id:03X}/"
-          f"0x{core.uds_response_id:03X}; SecOC key {key.source}", file=sys.stderr)
+          f"0x{core.uds_response_id:03X}; XCP 0x{core.xcp_ids.cmd:03X}/0x{core.xcp_ids.res:03X}; "
+          f"SecOC key {key.source}", file=sys.stderr)
+    if core.xcp_secret_source == "development":
+        print(f"{PROG}: WARNING: XCP seed & key uses the built-in development secret: anyone can calibrate "
+              f"this ECU. Set ETC_XCP_SECRET or --set xcp.secret_file=FILE.", file=sys.stderr)
     if key.development:
         print(key.warning(PROG), file=sys.stderr)
+    for inj in injections:
+        print(f"{PROG}: injecting {inj.describe()}", file=sys.stderr)
     try:
         node.run()
     finally:
         try:
             node.close()
+            if args.save_calibration:
+                _save_calibration(core, args.save_calibration)
         finally:
             bus.shutdown()
             if recorder:

@@ -16,7 +16,9 @@ Per ETC_TPS frame (``GenMsgCycleTime`` 1 ms):
 3. pedal samples -> target with slope (ecu.sensing), limited in Degraded;
 4. controller step -> armature voltage -> duty = u / supply voltage, within the duty limit;
    MotorEnable 0 and duty 0 outside Normal and Degraded;
-5. send ETC_ECU_STATUS, then ETC_MOTOR_CMD.
+5. E-Gas level 2 monitoring of the step (ecu.monitoring) and its reactions; level 3 (ecu.flow)
+   checks the step's checkpoints and time;
+6. send ETC_ECU_STATUS, then ETC_MOTOR_CMD.
 
 **Authentication** (dbc/secoc.py; ``EcuCore(secoc=Endpoint)``, what the ``ecu`` command always
 runs with). After the E2E check, every ETC_TPS and ETC_PEDAL frame must verify its MAC and
@@ -76,6 +78,7 @@ starts afresh from the new measurement.
 from __future__ import annotations
 
 import collections
+import copy
 import dataclasses
 import logging
 import math
@@ -93,12 +96,19 @@ from dbc.codec import AliveCounter, Codec, FrameError
 from ecu import dids, dtc
 from ecu.ids import IntrusionDetector
 from ecu.calibration import Calibration, section
-from ecu.controllers import Controller, make
+from ecu.controllers import CONTROLLERS, Controller, make
 from ecu.controllers.backstepping import nominal_model
+from ecu.flow import CP_CONTROL, CP_INPUT, CP_MONITOR, CP_OUTPUT, CP_TARGET, FlowMonitor
+from ecu.inject import Injection, Injector
+from ecu.monitoring import EV_ESTIMATOR, FunctionMonitor, MonitorBounds, MonitorConfig, monitor_step
 from ecu.safety import (STATE_DEGRADED, STATE_INIT, STATE_LIMP_HOME, STATE_NAMES, STATE_NORMAL,
                         SafetyConfig, SafetyMonitor)
 from ecu.sensing import PedalTarget, TpsDecoder
 from ecu.uds import UdsConfig, UdsServer
+from ecu.xcp import XcpIds, attach
+from ecu.xcp import protocol as xcp_protocol
+from ecu.xcp.daq import MAX_DAQ
+from ecu.xcp.memory import WORKING_PAGE, Characteristic, a2l_name
 
 log = logging.getLogger(__name__)
 
@@ -147,11 +157,20 @@ class EcuCore:
 
     ``dtcs`` may be given to share a fault memory (it survives :meth:`reset`, as the DTC memory
     of a real ECU survives an ECUReset); by default one is built from ``[safety]``.
+    ``injections`` are software faults to inject (ecu.inject, ``ecu --inject``).
+
+    Level 2 and 3 monitoring (ecu/monitoring.py, ecu/flow.py) run in every control step: the
+    function monitor ``fmon`` on the raw measurement, the target, the estimate and the applied
+    voltage; the program-flow monitor ``flow`` over the step's checkpoints. On an implausible
+    estimate (P1630) the controller is re-initialised on the measurement; at the
+    ``[monitoring] estimator_degrade_count``-th time in the operation cycle (P1631) the
+    ``fallback_controller`` (raw measurement, no filter) takes over, Degraded.
     """
 
     def __init__(self, codec: Codec, cal: Calibration, controller: Controller,
                  faults: Faults | None = None, dtcs: dtc.DtcMemory | None = None,
-                 secoc: sec.Endpoint | None = None, uds_secret: int | None = None):
+                 secoc: sec.Endpoint | None = None, uds_secret: int | None = None,
+                 injections: tuple[Injection, ...] | list[Injection] = ()):
         self.codec = codec
         self.secoc = secoc
         #: Raw frames (frame ID, data) to send: SecOC sync requests and responses.
@@ -161,6 +180,7 @@ class EcuCore:
         self._auth_clean = {}                    # frame ID -> verified frames since the last failure
         self.cal = cal
         self.controller = controller
+        self.primary_name = controller.name
         self.faults = faults if faults is not None else Faults()
         act = section(self.cal, "actuator")
         self.dt = float(act["control_period_s"])
@@ -177,8 +197,10 @@ class EcuCore:
         self.uds_response_id = int(uds.get("response_id", 0x7E8))
         self._ignored = {codec.spec(n).frame_id for n in (dbc.MOTOR_CMD, dbc.STATUS, dbc.TRUTH)}
         self._ignored |= {self.uds_request_id, self.uds_response_id}   # diagnostics: known IDs
+        self.xcp_ids = XcpIds.from_calibration(cal.get("xcp", {}))
+        self._ignored |= {self.xcp_ids.cmd, self.xcp_ids.res} | set(range(self.xcp_ids.daq, self.xcp_ids.daq + MAX_DAQ))
         self._tps_cycle_s = codec.spec(dbc.TPS).cycle_time_s or self.dt
-        self._pedal_cycle_s = codec.spec(dbc.PEDAL).cycle_time_s or 0.01
+        self._pedal_cycle_s = codec.spec(dbc.PEDAL).cycle_time_s or 0.002
         self._supply_cycle_s = codec.spec(dbc.SUPPLY).cycle_time_s or 0.01
         self._tps_timeout_s = self.safety_cfg.tps_timeout_cycles * self._tps_cycle_s
         self._tps_backstop_s = self.safety_cfg.tps_backstop_s
@@ -188,7 +210,13 @@ class EcuCore:
         self._angle_lim = sts.limits("TargetAngle_deg")
         self.steps = 0
         #: intrusion detection (ecu/ids.py): its counters survive an ECUReset, as the DTCs do
+        #: (XCP commands are not rate-judged: a calibration tool's uploads come in bursts)
         self.ids = IntrusionDetector(codec, self.dtcs, extra_event_ids=(self.uds_request_id,))
+        self.mon_cfg = MonitorConfig.from_calibration(cal.get("monitoring", {}))
+        if self.mon_cfg.fallback_controller not in CONTROLLERS:
+            raise ValueError(f"monitoring.fallback_controller: unknown controller {self.mon_cfg.fallback_controller!r}")
+        self.mon_bounds = MonitorBounds.derive(cal, controller.name, self.mon_cfg)
+        self.injector = Injector(injections, self.dt) if injections else None
         uds_cfg = UdsConfig.from_calibration(uds)
         if uds_secret is None:        # no key given: the development key's, as the ecu command would
             uds_secret = sec.uds_secret(sec.DEV_KEY, str(uds.get("vin", "1ETCEMU0000000001")))
@@ -197,15 +225,25 @@ class EcuCore:
                              on_reset=self._on_ecu_reset, on_clear=self._on_clear)
         #: Set when the fault memory should be written now (after a clear or a reset).
         self.nvm_request = False
+        #: The calibration the ECU started with (the XCP reference page; ECUReset returns to it).
+        self.reference_cal = copy.deepcopy(cal)
+        #: Calibration changes waiting for the next control step (applied there, in order).
+        self._pending: list = []
+        #: DAQ frames of the last step: (CAN ID, None for the XCP RES ID; data). The node sends them.
+        self.xcp_tx: list[tuple[int | None, bytes]] = []
+        self.duty_pct = 0.0
+        self.xcp, self.xcp_secret_source = attach(self, dids.software_version())
+        self._daq_events = self.xcp.daq._by_event
         self._init_application()
 
     def _init_application(self) -> None:
         """What starts afresh at power-up and at every ECUReset (the fault memory does not)."""
         sensing = section(self.cal, "sensing")
         self.tps = TpsDecoder(sensing)
-        self.target = PedalTarget(sensing, self.dt)
+        self.target = PedalTarget(sensing, self.dt, self._pedal_cycle_s)
         self.monitor = SafetyMonitor(self.safety_cfg, self.dtcs, self.tps, self._model, self.dt,
                                      self.nominal_supply_V, self._pedal_cycle_s, self._supply_cycle_s)
+        self._init_monitoring()
         self.z = math.nan
         self._alive = {i: AliveCounter(max_delta=2) for i in (self._tps_id, self._pedal_id, self._supply_id)}
         self.step_counter = 15   # alive counter of the TPS frame being answered
@@ -223,6 +261,12 @@ class EcuCore:
         self.tps_cyclic = False
         self._timed_out = False
         self._silence_reports = 0
+
+    def _init_monitoring(self) -> None:
+        """Level 2 and 3 monitors for a new operation cycle (or after a clear)."""
+        self.fmon = FunctionMonitor(self.mon_bounds, self.dtcs)
+        self.flow = FlowMonitor(self.mon_cfg.step_budget_fraction * self.dt, int(self.mon_cfg.flow_confirm),
+                                self.dtcs)
 
     @property
     def state(self) -> int:
@@ -423,8 +467,17 @@ class EcuCore:
 
     # -- control -------------------------------------------------------------------------
     def _control_step(self) -> list[tuple[str, dict, int]]:
-        mon = self.monitor
+        if self._pending:                         # calibration writes since the last step
+            self._apply_pending()
+        mon, flow, inj = self.monitor, self.flow, self.injector
+        flow.begin()
+        primary = not self.fmon.fallback_active
+        if inj is not None:
+            inj.begin_step(self.steps)
+            if primary:
+                self.controller.gain_scale = inj.gain_scale
         d = mon.step()
+        flow.checkpoint(CP_INPUT)
         z = d.z
         if z is not None:
             if math.isnan(self.z):
@@ -435,18 +488,33 @@ class EcuCore:
             r, dr, ddr = d.target_max, 0.0, 0.0
         supply = d.supply_V
         run = d.state in (STATE_NORMAL, STATE_DEGRADED) and z is not None
+        flow.checkpoint(CP_TARGET)
         duty = 0.0
         if run:
-            u = self.controller.step(self.z, r, dr, ddr, supply)
+            if inj is not None and primary:
+                u = self.controller.step(self.z + inj.offset, r, dr, ddr, supply)
+                inj.overrun()
+            else:
+                u = self.controller.step(self.z, r, dr, ddr, supply)
+            flow.checkpoint(CP_CONTROL)
             duty = 100.0 * u / supply
             if duty != duty:                      # not a number: never drive on it
                 run, duty = False, 0.0
             else:
                 duty = max(-self.duty_limit_pct, min(self.duty_limit_pct, duty))
-        mon.after_step(z, r, duty * 0.01 * supply, run)
+        volts = duty * 0.01 * supply
+        mon.after_step(z, r, volts, run)
+        c = self.controller
+        fmon = self.fmon
+        ev = monitor_step(fmon.mc, fmon.ms, self.z, r, c.estimate, volts, supply, run)   # FunctionMonitor.step, inlined
+        if ev or fmon.est_failed:
+            fmon.report(ev)
+            if ev & EV_ESTIMATOR:
+                self._estimator_implausible()
+                c = self.controller
+        flow.checkpoint(CP_MONITOR)
         self.steps += 1
         self.ids.step()
-        c = self.controller
         est = c.estimate if run else (0.0 if math.isnan(self.z) else self.z)
         if not math.isfinite(est):
             est = 0.0
@@ -465,7 +533,29 @@ class EcuCore:
         cmd = {"MotorEnable": 1 if run else 0, "DutyCycle_pct": duty}
         self._last_cmd = cmd
         self._last_answer = ((dbc.STATUS, status, self.step_counter), (dbc.MOTOR_CMD, cmd, self.step_counter))
+        self.duty_pct = duty
+        ev_1ms, ev_10ms = self._daq_events
+        if ev_1ms or ev_10ms:                     # DAQ: the 1 ms event, every 10th step the 10 ms one
+            xcp = self.xcp
+            if ev_1ms:
+                xcp.event(0, self.steps, self.xcp_tx)
+            if ev_10ms and self.steps % 10 == 0:
+                xcp.event(1, self.steps, self.xcp_tx)
+        flow.checkpoint(CP_OUTPUT)
+        flow.end()
         return list(self._last_answer)
+
+    def _estimator_implausible(self) -> None:
+        """P1630 (ecu.monitoring): re-initialise the estimator on the measurement (the KLF's
+        window re-centred on it: a point mass at z); at the ``estimator_degrade_count``-th time
+        in the operation cycle the fallback controller takes over (P1631: Degraded)."""
+        if self.injector is not None:
+            self.injector.estimator_reset()
+        fmon = self.fmon
+        if fmon.est_violations >= fmon.bounds.degrade_count and not fmon.fallback_active:
+            self.controller = make(fmon.bounds.fallback, self.cal, self.dt)
+            fmon.fallback_active = True
+        self.controller.reset(self.z)
 
     # -- diagnostics ---------------------------------------------------------------------
     def diag_request(self, payload: bytes, now_s: float) -> bytes | None:
@@ -473,21 +563,131 @@ class EcuCore:
         return self.uds.handle(payload, now_s)
 
     def _on_ecu_reset(self, kind: int) -> None:
-        """ECUReset: a new operation cycle; the application restarts, the fault memory and
-        the calibration (with any gains written over UDS) survive."""
+        """ECUReset: a new operation cycle; the application restarts on the reference page
+        (the calibration the ECU started with: writes over XCP or UDS are undone), the fault
+        memory survives."""
         self.dtcs.start_operation_cycle()
-        self.controller = make(self.controller.name, self.cal, self.dt)
+        for name, table in self.reference_cal.items():
+            self.cal[name] = copy.deepcopy(table)
+        self.xcp.reset()
+        self._pending.clear()
+        self._use_safety(SafetyConfig.from_calibration(self.cal.get("safety", {})))
+        self.controller = make(self.primary_name, self.cal, self.dt)
         self._init_application()
         self.nvm_request = True
 
     def _on_clear(self) -> None:
+        """ClearDiagnosticInformation: the latched reactions end, so the level 2 and 3 monitors
+        start afresh and the primary controller takes over again from the fallback."""
+        if self.fmon.fallback_active:
+            self.controller = make(self.primary_name, self.cal, self.dt)
+            if not math.isnan(self.z):
+                self.controller.reset(self.z)
+        self._init_monitoring()
         self.nvm_request = True
 
     def set_gains(self, section_name: str, values: dict[str, float]) -> None:
-        """A calibration write: the live controller and the calibration (kept over a reset)."""
+        """A calibration write over UDS: the same path as an XCP write to the working page (and
+        undone by ECUReset), applied at once: a UDS read that follows sees it."""
         for key, value in values.items():
-            self.cal[section_name][key] = float(value)
-            setattr(self.controller, key, float(value))
+            char = self.xcp.pages.by_name(a2l_name(section_name, key))
+            if self.commit_characteristic(char, float(value)):
+                self.xcp.set_value(char, float(value))
+        self._apply_pending()
+
+    def _apply_pending(self) -> None:
+        for apply in self._pending:
+            apply()
+        self._pending.clear()
+
+    # -- calibration (XCP working page, UDS writes) ----------------------------------------
+    def commit_characteristic(self, char: Characteristic, value) -> bool:
+        """A complete characteristic written to the working page (inside its limits): checked
+        by building what uses it, applied at the next control step. False: refused (the
+        combination is invalid, e.g. a fault band with low >= high), nothing changes.
+
+        While the ECU runs on the reference page the value is only kept on the working page
+        (:meth:`select_page` applies it when the ECU returns to that page)."""
+        if self.xcp.ecu_page != WORKING_PAGE:
+            return True
+        table = self.cal[char.section]
+        old = table[char.key]
+        table[char.key] = value
+        try:
+            action = self._prepare(char.section, char.key)
+        except (ValueError, TypeError, ArithmeticError) as exc:
+            table[char.key] = old
+            log.info("XCP: %s = %r refused: %s", char.name, value, exc)
+            return False
+        if action is not None:
+            self._pending.append(action)
+        return True
+
+    def _prepare(self, section_name: str, key: str):
+        """What applies a changed calibration value at the next step (None: nothing runs on it now).
+
+        Keys a law reads from an attribute every step (``live_parameters``) are set in place;
+        any other key of the running controller's sections builds a new controller, which
+        starts from the current measurement. Building costs what starting the ECU costs (a
+        fuzzy gain map: about 0.1 s, in the node's thread): tune fuzzy sets and filter
+        structure with the plant in lockstep. Safety thresholds reconfigure the monitor and
+        the DTC debounce in place."""
+        c = self.controller
+        if section_name == "safety":
+            cfg = SafetyConfig.from_calibration(self.cal["safety"])
+            cfg.dtc_configs()
+            return lambda: self._use_safety(cfg)
+        if section_name not in c.sections:
+            return None
+        if section_name == c.name and key in c.live_parameters:
+            value = float(self.cal[section_name][key])
+            return lambda: setattr(self.controller, key, value)
+        new = make(c.name, self.cal, self.dt)
+        return lambda: self._swap_controller(new)
+
+    def _swap_controller(self, new: Controller) -> None:
+        if not math.isnan(self.z):
+            new.reset(self.z)
+        self.controller = new
+
+    def _use_safety(self, cfg: SafetyConfig) -> None:
+        self.safety_cfg = cfg
+        self.monitor.configure(cfg)
+        self.dtcs.reconfigure(cfg.dtc_configs(), int(cfg.aging_cycles), int(cfg.wir_off_cycles))
+        self._tps_timeout_s = cfg.tps_timeout_cycles * self._tps_cycle_s
+        self._tps_backstop_s = cfg.tps_backstop_s
+        self._deadline_mode = cfg.tps_deadline
+
+    def select_page(self, page: int) -> None:
+        """The ECU switches to calibration page ``page`` (SET_CAL_PAGE, COPY_CAL_PAGE): every
+        characteristic takes that page's value at the next control step."""
+        pages = self.xcp.pages
+        for char in pages.chars:
+            self.cal[char.section][char.key] = pages.value(char, page)
+        try:
+            safety = SafetyConfig.from_calibration(self.cal["safety"])
+            new = make(self.controller.name, self.cal, self.dt)
+        except (ValueError, TypeError, ArithmeticError) as exc:
+            log.error("XCP: calibration page %d unusable (%s); the ECU keeps its values", page, exc)
+            return
+        self._pending += [lambda: self._use_safety(safety), lambda: self._swap_controller(new)]
+
+    def working_calibration(self) -> Calibration:
+        """The calibration with every characteristic as the working page holds it (what
+        ``ecu --save-calibration`` writes and ``ecu --calibration`` loads)."""
+        cal = copy.deepcopy(self.reference_cal)
+        pages = self.xcp.pages
+        for char in pages.chars:
+            cal[char.section][char.key] = pages.value(char, WORKING_PAGE)
+        return cal
+
+    def xcp_request(self, data: bytes) -> list[bytes]:
+        """One XCP command (the data of a frame on the CMD identifier) -> the response CTOs."""
+        try:
+            return self.xcp.handle(bytes(data))
+        except Exception:                       # a defect must not stop the control loop
+            log.exception("XCP command %s failed", bytes(data).hex())
+            return [bytes((xcp_protocol.PID_ERR, xcp_protocol.ERR_GENERIC))]
 
     # -- fault memory image --------------------------------------------------------------
     def nvm_image(self) -> dict:
@@ -569,10 +769,13 @@ class EcuNode:
         self.peer_timeout_s = peer_timeout_s
         self.dtc_file = Path(dtc_file) if dtc_file else None
         codec = core.codec
+        ids = core.xcp_ids
         self._own = {codec.spec(dbc.MOTOR_CMD).frame_id, codec.spec(dbc.STATUS).frame_id,
-                     core.uds_response_id}
+                     core.uds_response_id, ids.res} | set(range(ids.daq, ids.daq + MAX_DAQ))
         if core.secoc is not None:
             self._own.add(core.secoc.own_sync_id)
+        self._xcp_cmd = ids.cmd
+        self._xcp_res = ids.res
         self._tps_id = codec.spec(dbc.TPS).frame_id
         self._tx_error_reported = False
         #: frames sent, not yet seen echoed: (ID, data) -> their send numbers, oldest first
@@ -636,6 +839,11 @@ class EcuNode:
                         self.diag.feed(msg)
                         self._diagnostics(now)
                         diag_active = True
+                    elif msg.arbitration_id == self._xcp_cmd:
+                        core.ids.frame(msg.arbitration_id, now)
+                        for data in core.xcp_request(msg.data):
+                            self._send_raw(can.Message(arbitration_id=self._xcp_res, is_extended_id=False,
+                                                       data=data))
                     else:
                         arrival = now
                         if msg.arbitration_id == self._tps_id:
@@ -649,6 +857,12 @@ class EcuNode:
                             self._send(name, signals, counter)
                         if core.sync_out:
                             self._send_sync()
+                        if core.xcp_tx:
+                            res = self._xcp_res
+                            for can_id, data in core.xcp_tx:
+                                self._send_raw(can.Message(arbitration_id=res if can_id is None else can_id,
+                                                           is_extended_id=False, data=data))
+                            core.xcp_tx.clear()
                         if msg.arbitration_id == self._tps_id:
                             last_tps = now
             elif self.peer_timeout_s and now - last_tps > self.peer_timeout_s:

@@ -41,6 +41,11 @@ U1410/   second sender, frame-rate anomaly, high-priority     every IDS window  
 U1412    flood (ecu/ids.py)                                   (100 TPS / 0.1 s)
 =======  ===================================================  ==================  ===================
 
+The E-Gas level 2 and 3 monitors (ecu/monitoring.py: P2119 tracking band, P1630/P1631
+estimator, P1632/P1633 controller; ecu/flow.py: P0606 program flow) report their own DTCs
+from :class:`~ecu.node.EcuCore`; their reactions latch here like the plausibility faults:
+``MONITOR_LIMP`` to LIMP_HOME, ``MONITOR_DEGRADED`` (the fallback controller) to DEGRADED.
+
 A track out of its electrical band is never used, from the first such sample (no debounce is
 needed to ignore a voltage that is no angle); the debounce decides the DTC and the state.
 
@@ -62,9 +67,9 @@ so over exactly those samples the *live* track is the one far from the estimate.
 **State machine** (``state()``, evaluated every step; EcuState in ETC_ECU_STATUS)::
 
       INIT --(TPS sample, pedal sample, supply >= min)--> NORMAL
-      NORMAL --(one TPS track or one APP track out, P2138, ETC_SUPPLY lost)--> DEGRADED
-      NORMAL, DEGRADED --(both tracks out, P2135 unresolved, P2101, TPS or pedal
-                          unavailable, supply < supply_min_control_V)--> LIMP_HOME
+      NORMAL --(one TPS track or one APP track out, P2138, ETC_SUPPLY lost, P1631)--> DEGRADED
+      NORMAL, DEGRADED --(both tracks out, P2135 unresolved, P2101, P2119, P1632, P1633,
+                          P0606, TPS or pedal unavailable, supply < supply_min_control_V)--> LIMP_HOME
       DEGRADED, LIMP_HOME --(recovery, below)--> NORMAL
 
 * NORMAL: the mean of both TPS tracks, APP1, full target range.
@@ -91,8 +96,10 @@ from typing import Any, Mapping
 
 from dbc.transfer import app_positions
 from ecu.dtc import DtcConfig, DtcMemory
+from ecu.flow import FLOW_DTCS
 from ecu.kalman import KFConfig, StandardKalmanFilter
 from ecu.model import NominalModel
+from ecu.monitoring import MONITOR_DTCS
 from ecu.sensing import TpsDecoder
 
 STATE_INIT, STATE_NORMAL, STATE_DEGRADED, STATE_LIMP_HOME = 0, 1, 2, 3
@@ -131,7 +138,11 @@ DTCS = (
     ("U1410", "Second sender on an ECU transmit ID (intrusion)", False, (1, 10)),
     ("U1411", "Frame rate above the DBC cycle time (intrusion)", False, (1, 10)),
     ("U1412", "Flood of high-priority unknown frames (intrusion)", False, (1, 10)),
-)
+) + MONITOR_DTCS + FLOW_DTCS   # level 2 and 3 monitoring (ecu/monitoring.py, ecu/flow.py)
+
+#: Level 2/3 DTCs whose reaction latches: LimpHome, and Degraded (the fallback controller).
+MONITOR_LIMP = ("P2119", "P1632", "P1633", "P0606")
+MONITOR_DEGRADED = ("P1631",)
 
 
 @dataclass(frozen=True)
@@ -226,22 +237,30 @@ class SafetyMonitor:
     times of ETC_PEDAL and ETC_SUPPLY (their timeouts are counted in control steps).
     """
 
-    def __init__(self, cfg: SafetyConfig, dtcs: DtcMemory, tps: TpsDecoder, model: NominalModel,
-                 dt: float, nominal_supply_V: float, pedal_cycle_s: float = 0.01,
-                 supply_cycle_s: float = 0.01):
+    def configure(self, cfg: SafetyConfig) -> None:
+        """Use these thresholds from the next check on (a calibration write; the state, the
+        debounce counters and the DTC memory carry on)."""
+        dt = self.dt
         self.cfg = cfg
-        self.dtcs = dtcs
-        self.tps = tps
-        self.dt = float(dt)
-        self.nominal_supply_V = float(nominal_supply_V)
         self._corr = math.radians(cfg.tps_correlation_deg)
         self._max_res = math.radians(cfg.observer_max_residual_deg)
         self._margin = math.radians(cfg.observer_margin_deg)
         self._track_err = math.radians(cfg.tracking_error_deg)
         self._limit = math.radians(cfg.degraded_max_deg)
-        self._pedal_timeout = int(math.ceil(cfg.pedal_timeout_cycles * pedal_cycle_s / dt - 1e-9))
-        self._supply_timeout = int(math.ceil(cfg.supply_timeout_cycles * supply_cycle_s / dt - 1e-9))
+        self._pedal_timeout = int(math.ceil(cfg.pedal_timeout_cycles * self._pedal_cycle_s / dt - 1e-9))
+        self._supply_timeout = int(math.ceil(cfg.supply_timeout_cycles * self._supply_cycle_s / dt - 1e-9))
         self._invalid_max = int(cfg.tps_invalid_frames)
+
+    def __init__(self, cfg: SafetyConfig, dtcs: DtcMemory, tps: TpsDecoder, model: NominalModel,
+                 dt: float, nominal_supply_V: float, pedal_cycle_s: float = 0.01,
+                 supply_cycle_s: float = 0.01):
+        self.dtcs = dtcs
+        self.tps = tps
+        self.dt = float(dt)
+        self.nominal_supply_V = float(nominal_supply_V)
+        self._pedal_cycle_s = pedal_cycle_s
+        self._supply_cycle_s = supply_cycle_s
+        self.configure(cfg)
         self.observer = StandardKalmanFilter(KFConfig(dt=dt), model)
         # TPS
         self.z: float | None = None      # measurement of this step (rad)
@@ -256,7 +275,7 @@ class SafetyMonitor:
         self.blame: int | None = None    # P2135: 1 or 2 = that track is wrong, 0 = cannot tell
         self._latch_rev = -1
         self._latch_blame: int | None = None
-        self._latch = (False,) * 6
+        self._latch = (False,) * 7
         # pedal
         self.pedal_tracks = 0
         self._pedal_age: int | None = None       # steps since the last valid pedal frame
@@ -346,8 +365,9 @@ class SafetyMonitor:
         else:
             self.blame = 0
 
-    def _latches(self) -> tuple[bool, bool, bool, bool, bool, bool]:
-        """(TPS1 out, TPS2 out, APP1 out, APP2 out, P2138, limp-home) from the faults latched in
+    def _latches(self) -> tuple[bool, bool, bool, bool, bool, bool, bool]:
+        """(TPS1 out, TPS2 out, APP1 out, APP2 out, P2138, limp-home, degraded by level 2
+        monitoring: MONITOR_DEGRADED) from the faults latched in
         this operation cycle (testFailedThisOperationCycle); recomputed only when a status changed."""
         rev = self.dtcs.revision
         if rev != self._latch_rev or self.blame != self._latch_blame:
@@ -360,7 +380,9 @@ class SafetyMonitor:
             app1 = f("P2122") or f("P2123")
             app2 = f("P2127") or f("P2128")
             limp = (bad1 and bad2) or (p2135 and self.blame == 0) or f("P2101") or (app1 and app2)
-            self._latch = (bad1, bad2, app1, app2, f("P2138"), limp)
+            limp = limp or any(f(code) for code in MONITOR_LIMP)
+            degraded = any(f(code) for code in MONITOR_DEGRADED)
+            self._latch = (bad1, bad2, app1, app2, f("P2138"), limp, degraded)
             self._latch_rev, self._latch_blame = rev, self.blame
         return self._latch
 
@@ -394,7 +416,7 @@ class SafetyMonitor:
         if in1 and in2:
             disagree = abs(p1 - p2) > cfg.app_correlation
             rep("P2138", disagree)
-        _, _, app_bad1, app_bad2, p2138, _ = self._latches()
+        _, _, app_bad1, app_bad2, p2138, _, _ = self._latches()
         use1, use2 = in1 and not app_bad1, in2 and not app_bad2
         if use1 and use2:
             if disagree or p2138:
@@ -450,8 +472,8 @@ class SafetyMonitor:
         supply = self.nominal_supply_V if supply_lost else self.supply_V
         z = self.z
         # present and latched faults -> state
-        bad1, bad2, app_bad1, app_bad2, p2138, limp = self._latches()
-        degraded = bad1 or bad2 or app_bad1 or app_bad2 or p2138
+        bad1, bad2, app_bad1, app_bad2, p2138, limp, function_degraded = self._latches()
+        degraded = bad1 or bad2 or app_bad1 or app_bad2 or p2138 or function_degraded
         if z is None and (self._tps_seen or self._tps_invalid_run >= self._invalid_max):
             limp = True                           # no position feedback
         if self._pedal_recovering or supply < cfg.supply_min_control_V:

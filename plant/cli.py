@@ -4,6 +4,7 @@
     plant -i socketcan -c vcan0 --scenario test1 --mode realtime --log run.blf
     plant --scenario pedal.csv --seed 7 --noise laplace --noise-level 0.8
     plant --scenario step --fault tps2-drift=5.0@1.0 --fault crc=0.1@0.5:0.7
+    plant --plant nominal --scenario test1               # the ECU's own model, not the bench unit
 
 Bus arguments are python-can's (see ``can.logger --help``); without any, python-can's config
 files and environment are consulted, then udp_multicast (hop_limit=0) is used.
@@ -21,10 +22,9 @@ from dbc import secoc
 from dbc.bus import (BusError, Recorder, UsageError, add_bus_arguments, bus_config, describe,
                      install_signal_handlers, log_channel, open_bus, parse_assignments, run_main,
                      set_rt_priority)
-from plant import scenarios
+from plant import scenarios, units
 from plant.node import FAULTS, MODES, PlantNode, PlantSim, parse_fault
 from plant.noise import NOISE_MODELS
-from plant.params import ThrottleParams
 
 PROG = "plant"
 
@@ -43,8 +43,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"sensor noise model: {', '.join(NOISE_MODELS)} (default bimodal)")
     p.add_argument("--noise-level", type=float, default=1.0, metavar="DEG",
                    help="RMS of the sensor angle noise, degrees (default 1.0)")
+    p.add_argument("--plant", default=units.DEFAULT_PLANT, metavar="NAME|FILE.toml",
+                   help=f"the throttle body: {', '.join(units.NAMES)} or a plant file (default "
+                        f"{units.DEFAULT_PLANT}: the frozen production unit, plant/units/bench.toml; "
+                        "nominal: the ECU's own model, Table 1 with perfect sensors)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                   help="override a throttle-body parameter (repeatable), e.g. --set Fs=0.3 --set supply_V=13.5")
+                   help="override a throttle-body parameter of that plant (repeatable), e.g. --set Fs=0.3 --set supply_V=13.5")
     p.add_argument("--fault", action="append", default=[], metavar="NAME[=VALUE][@START[:END]]",
                    help="inject a fault from simulated time START (s, default 0) until END (default: "
                         "the end), repeatable: " + "; ".join(
@@ -55,7 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--peer-timeout", type=float, default=5.0, metavar="S",
                    help="give up when the ECU has not answered for S seconds (default 5)")
     p.add_argument("--log", default=None, metavar="FILE",
-                   help="record every frame on the bus, own transmissions included (.blf, .asc, .log)")
+                   help="record every frame on the bus, own transmissions included (.blf, .asc, .log; .mf4 ASAM MDF4 with the [mdf] extra)")
     p.add_argument("--key-file", default=None, metavar="FILE",
                    help=f"SecOC key of this ECU/plant pairing: 32 hex digits (default: ${secoc.KEY_ENV}; "
                         "without either the bench's development key, with a warning)")
@@ -86,7 +90,8 @@ def _run(args: argparse.Namespace) -> int:
             if args.duration <= 0:
                 raise ValueError("--duration must be positive")
             scenario = dataclasses.replace(scenario, duration_s=args.duration)
-        params = ThrottleParams().with_overrides(parse_assignments(args.set, "--set"))
+        plant = units.load(args.plant).with_overrides(parse_assignments(args.set, "--set"))
+        params = plant.params
         faults = [parse_fault(text) for text in args.fault]
         sim = PlantSim(scenario, params, seed=args.seed, noise=args.noise, noise_rms_deg=args.noise_level,
                        faults=faults)
@@ -110,7 +115,8 @@ def _run(args: argparse.Namespace) -> int:
     node = PlantNode(bus, codec, sim, args.mode, recorder, latency_s=args.latency_ms / 1e3,
                      peer_timeout_s=args.peer_timeout, secoc=endpoint)
     print(f"{PROG}: {scenario.name} ({scenario.duration_s:g} s, {args.mode}) on {describe(config)}; "
-          f"noise {sim.noise.describe()}, seed {args.seed}"
+          f"plant {plant.name}" + (" (with --set)" if args.set else "")
+          + f"; noise {sim.noise.describe()}, seed {args.seed}"
           + "".join(f"; fault {f.describe()}" for f in sim.faults) + f"; SecOC key {key.source}", file=sys.stderr)
     if key.development:
         print(key.warning(PROG), file=sys.stderr)

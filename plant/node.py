@@ -4,8 +4,8 @@
 and advances the throttle body under the motor command. :class:`PlantNode` puts it on a bus.
 
 Per tick k (period 1 ms, t_k = k dt), the plant sends, in this order:
-ETC_PLANT_TRUTH (true angle at t_k), ETC_PEDAL and ETC_SUPPLY (every 10th tick, their DBC
-cycle), then ETC_TPS, which triggers the ECU's control step. TRUTH and TPS both carry
+ETC_PLANT_TRUTH (true angle at t_k), ETC_PEDAL (every 2nd tick) and ETC_SUPPLY (every 10th
+tick: their DBC cycle times), then ETC_TPS, which triggers the ECU's control step. TRUTH and TPS both carry
 k mod 16 as their alive counter; the ECU answers with ETC_ECU_STATUS and ETC_MOTOR_CMD carrying
 the same counter (ecu/node.py), which is how the plant knows the command of its own tick.
 
@@ -65,9 +65,11 @@ from dataclasses import dataclass
 import can
 
 import dbc
+from dbc import cycle_ticks
 from dbc import secoc as sec
 from dbc.bus import Recorder, UsageError
 from dbc.codec import AliveCounter, Codec, FrameError
+from dbc.timed import parse_timed
 from plant.body import ThrottleBody
 from plant.noise import make_noise
 from plant.params import ThrottleParams
@@ -120,35 +122,16 @@ class Fault:
 
 
 def parse_fault(text: str) -> Fault:
-    """``NAME[=VALUE][@START[:END]]`` -> :class:`Fault` (ValueError with a one-line reason).
+    """``NAME[=VALUE][@START[:END]]`` -> :class:`Fault` (ValueError with a one-line reason;
+    the syntax is dbc.timed's, shared with ``ecu --inject``).
 
     >>> parse_fault("tps2-drift=5.0@1.0")
     Fault(name='tps2-drift', value=5.0, start_s=1.0, end_s=inf)
     >>> parse_fault("pedal-drop@0.5:0.8").end_s
     0.8
     """
-    spec, _, when = text.strip().partition("@")
-    name, sep, value = spec.partition("=")
-    name = name.strip()
-    if name not in FAULTS:
-        raise ValueError(f"unknown fault {name!r} (choose from {', '.join(FAULTS)})")
-    default = FAULTS[name][0]
-    try:
-        if sep:
-            if name == "pedal-drop":
-                raise ValueError
-            v = float(value)
-        else:
-            v = default
-        start, _, end = when.partition(":")
-        start_s = float(start) if start.strip() else 0.0
-        end_s = float(end) if end.strip() else math.inf
-    except ValueError:
-        raise ValueError(f"bad fault {text!r}: expected NAME[=VALUE][@START[:END]], e.g. tps2-drift=5.0@1.0") from None
-    if v is not None and not math.isfinite(v):
-        raise ValueError(f"bad fault {text!r}: the value must be a finite number")
-    if not (math.isfinite(start_s) and start_s >= 0.0 and end_s > start_s):
-        raise ValueError(f"bad fault {text!r}: need 0 <= START < END")
+    name, v, start_s, end_s = parse_timed(text, {n: d for n, (d, _, _) in FAULTS.items()}, "fault",
+                                          example="tps2-drift=5.0@1.0", valueless=("pedal-drop",))
     if name == "crc" and not 0.0 < v <= 1.0:
         raise ValueError(f"bad fault {text!r}: the crc fraction must be in (0, 1]")
     if name == "supply-sag" and not 0.0 <= v <= 40.95:
@@ -186,11 +169,13 @@ class PlantSim:
         self.dt = dt
         self.noise = make_noise(noise, noise_rms_deg)
         self.body = ThrottleBody(params)
-        self.tps = TpsSensor.from_seed(seed, self.noise)
+        self.tps = TpsSensor.for_plant(seed, self.noise, params, dt)
         self.pedal_sensor = PedalSensor.from_seed(seed)
         self.duty = 0.0
         self.enable = False
-        self.pedal_every = 10
+        #: ticks between ETC_PEDAL frames and between ETC_SUPPLY frames (their DBC cycle times)
+        self.pedal_every = cycle_ticks(dbc.PEDAL, dt)
+        self.supply_every = cycle_ticks(dbc.SUPPLY, dt)
         self.faults = tuple(faults)
         self._frozen: dict[str, float] = {}     # stuck tracks frozen at their reading at START
 
@@ -239,11 +224,12 @@ class PlantSim:
         body = self.body
         drop, freeze = self._apply_faults(k * self.dt) if self.faults else (False, None)
         angle = body.angle_deg
-        out = [(dbc.TRUTH, {"TrueAngle_deg": angle, "TrueVelocity_degps": math.degrees(body.velocity_rad_s)})]
+        out = [(dbc.TRUTH, {"TrueAngle_deg": angle})]
         if k % self.pedal_every == 0:
             v1, v2 = self.pedal_sensor.read(self.scenario.pedal(k * self.dt))
             if not drop:
                 out.append((dbc.PEDAL, {"APP1_Voltage": v1, "APP2_Voltage": v2}))
+        if k % self.supply_every == 0:
             out.append((dbc.SUPPLY, {"SupplyVoltage_V": round(body.supply_V, 2)}))
         v1, v2 = self.tps.read(angle)
         if freeze:

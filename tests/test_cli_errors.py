@@ -119,3 +119,12 @@ def test_signals_end_both_nodes_cleanly_with_logs_flushed(tmp_path, sig):
     # one per step, and one per authenticated repeat of a tick it had answered (the handshake)
     assert status == steps + int(re.search(r"retransmissions answered (\d+)", ecu_err).group(1))
     assert len(read_log(plant_log)) > 100
+
+
+def test_analyze_bad_input_is_one_line(tmp_path):
+    assert_one_line_error(run("bench", "analyze", str(tmp_path / "none.blf")), "log file not found")
+    empty = tmp_path / "empty.asc"
+    with can.Logger(str(empty)) as w:
+        w.on_message_received(can.Message(arbitration_id=0x123, data=b"\x00", timestamp=1.0))
+    assert_one_line_error(run("bench", "analyze", str(empty)), "no control steps")
+    assert_one_line_error(run("bench", "analyze", str(empty), "--plant-set", "Fz=1"), "Fz")

@@ -25,10 +25,12 @@ import pytest
 from bench import fastpath, sweep, sweep_report
 from bench.inprocess import simulate
 from bench.metrics import score
+from bench.paper import with_protocol
 from bench.variants import VariantSpace, draw
 from plant import scenarios
 
-CONTROLLERS = ("pid", "fuzzy-pid-ff", "bc", "stbc", "kf-stbc", "sbcklf")
+CONTROLLERS = ("pid", "fuzzy-pid-ff", "bc", "stbc", "kf-stbc", "sbcklf", "sbcklf-ma")
+KLF_CONTROLLERS = ("sbcklf", "sbcklf-ma")
 SCORE_TOL_KLF = 5e-3      # deg; see the module docstring (expected: 0)
 
 
@@ -36,14 +38,17 @@ def _short(name: str, seconds: float):
     return dataclasses.replace(scenarios.get(name), duration_s=seconds)
 
 
-def _compare(controller, scenario, seed, noise, level, plant_set, ecu_set=None):
+def _compare(controller, scenario, seed, noise, level, plant_set, ecu_set=None, plant="nominal"):
+    """The same run on the node code and the fast path; ``plant_set`` on top of ``plant`` (a
+    sweep variant's overrides are relative to the nominal model)."""
     a, _ = simulate(controller, scenario, seed=seed, noise=noise, noise_rms_deg=level,
-                    plant_set=plant_set, ecu_set=ecu_set)
+                    plant_set=plant_set, ecu_set=ecu_set, plant=plant)
     b, _ = fastpath.simulate_fast(controller, scenario, seed=seed, noise=noise, noise_rms_deg=level,
-                                  plant_set=plant_set, ecu_set=ecu_set)
+                                  plant_set=plant_set, ecu_set=ecu_set, plant=plant)
     sa, sb = score(a), score(b)
     np.testing.assert_array_equal(a.target_deg, b.target_deg)
-    if controller != "sbcklf":
+    np.testing.assert_array_equal(a.demand_deg, b.demand_deg)     # the same ETC_PEDAL voltages
+    if controller not in KLF_CONTROLLERS:
         np.testing.assert_array_equal(a.true_deg, b.true_deg)
         np.testing.assert_array_equal(a.duty_pct, b.duty_pct)
         tol = 0.0
@@ -52,6 +57,9 @@ def _compare(controller, scenario, seed, noise, level, plant_set, ecu_set=None):
     for key in ("rms_deg", "max_deg", "sseb_deg", "teb_deg"):
         x, y = getattr(sa, key), getattr(sb, key)
         assert (math.isnan(x) and math.isnan(y)) or abs(x - y) <= tol, (controller, key, x, y)
+    for key in ("rms_deg", "max_deg"):
+        x, y = getattr(sa.demand, key), getattr(sb.demand, key)
+        assert abs(x - y) <= tol, (controller, "demand_" + key, x, y)
     return a, b
 
 
@@ -72,6 +80,21 @@ def test_fast_path_equals_node_code_on_sweep_samples(sample, test):
         _compare(c, _short(test, 1.6), v.seed, v.noise, v.noise_level_deg, v.plant)
 
 
+def test_fast_path_equals_node_code_on_the_bench_unit():
+    # the default plant: the frozen unit, with its TPS end-of-line errors and coloured noise
+    # (a run past the first 4096-sample noise block, so the coloured path's continuation too)
+    from plant import units
+
+    bench = units.load("bench").params
+    assert bench.tps1_gain != 1.0 and bench.tps_gm_rms_deg > 0.0
+    for c in CONTROLLERS:
+        _compare(c, _short("test1", 4.5), 0, "bimodal", 1.0, {}, plant="bench")
+    # a unit at the spread's corners: the largest gains, offsets and coloured level
+    corner = {"tps1_gain": 1.013, "tps2_gain": 1.007, "tps1_offset_deg": 0.65,
+              "tps2_offset_deg": 0.35, "tps_gm_rms_deg": 0.3, "tps_gm_tau_s": 0.02}
+    _compare("stbc", _short("test2", 1.5), 5, "impulsive", 1.5, corner)
+
+
 def test_fast_path_equals_node_code_in_the_safety_branches():
     # a plant too weak to follow: P2101 latches limp-home (motor off) for the backstepping laws
     # (bc with soft gains, so the branch is taken whatever the shipped calibration)
@@ -90,14 +113,33 @@ def test_fast_path_equals_node_code_in_the_safety_branches():
     # the KLF with one random-walk stage (accel_psd 100) as well as several (the calibration's)
     _compare("sbcklf", _short("test2", 1.5), 3, "bimodal", 1.0, {"backlash_deg": 0.5},
              {"klf.accel_psd": "100"})
-    # the model-aided KLF (the acceleration of Eq. 9 in its motion model) and the model-free one
-    # with its own settings (12 cells of 0.75 deg, q 3373: the model-free tuning)
-    model_free = {"klf.model_input": "false", "klf.accel_psd": "3373", "klf.N": "12", "klf.cell_width_deg": "0.75"}
-    for ecu_set in ({"klf.model_input": "true"}, model_free):
-        _compare("sbcklf", _short("test1", 1.5), 4, "laplace", 0.8, {"Fs": 0.3}, ecu_set)
+    # the model-free KLF of sbcklf (12 cells of 0.75 deg) and the model-aided one of sbcklf-ma
+    # (the acceleration of Eq. 9 in its motion model, 16 cells of 0.1 deg)
+    for c in KLF_CONTROLLERS:
+        _compare(c, _short("test1", 1.5), 4, "laplace", 0.8, {"Fs": 0.3})
 
 
-def test_quick_score_is_bench_metrics_score():
+def _steady_by_hand(target, w=300, tol=0.25):
+    """The steady mask of bench/metrics.py's docstring, one sample at a time."""
+    out = np.zeros(len(target), dtype=bool)
+    for i in range(w, len(target)):
+        win = target[i - w:i + 1]
+        out[i] = win.max() - target[i] <= tol and target[i] - win.min() <= tol
+    return out
+
+
+def _errors_by_hand(true, ref):
+    """RMS, MAX, SSEB, TEB by plain numpy on the raw arrays: window from the first sample
+    0.5 deg away from the first value, steady as the docstring defines it."""
+    i0 = int(np.argmax(np.abs(ref - ref[0]) > 0.5))
+    eps = (true - ref)[i0:]
+    st = _steady_by_hand(ref)[i0:]
+    return (math.sqrt(float(np.sum(eps * eps)) / len(eps)), float(np.abs(eps).max()),
+            float(np.abs(eps[st]).max()) if st.any() else math.nan,
+            float(np.abs(eps[~st]).max()) if (~st).any() else math.nan)
+
+
+def test_quick_score_against_numpy_by_hand_and_the_scenario():
     from ecu import calibration
 
     v = draw(2, 4)
@@ -105,24 +147,35 @@ def test_quick_score_is_bench_metrics_score():
         sc = _short(test, 4.0)
         inp = fastpath.prepare(sc, v.params(), v.seed, v.noise, v.noise_level_deg, calibration.load(),
                                builtin=True)
+        # the demand is the scenario's pedal (x 90 deg, clamped 2..88) at the pedal ticks (the
+        # ETC_PEDAL schedule), linearly interpolated, within the pedal's electrical noise
+        # (2 mV = 0.045 deg RMS, 5 sd)
+        k = np.arange(0, inp.n, fastpath.PEDAL_EVERY)
+        by_hand = np.interp(np.arange(inp.n), k, np.clip([90.0 * sc.pedal(i * 1e-3) for i in k], 2.0, 88.0))
+        assert np.abs(inp.demand_deg - by_hand).max() < 0.25
         for c in ("pid", "sbcklf"):
-            run = fastpath.run_controller(fastpath.compiled_controller(c), inp)
-            q = fastpath.quick_score(inp.t, run.true_deg, inp.target_deg, inp.steady)
-            s = score(fastpath.simulate_fast(c, sc, v.seed, v.noise, v.noise_level_deg, v.plant)[0])
-            assert q == pytest.approx((s.rms_deg, s.max_deg, s.sseb_deg, s.teb_deg), abs=0, rel=0,
-                                      nan_ok=True)
+            run = fastpath.run_controller(fastpath.compiled_controller(c, with_protocol(c, test, None)), inp)
+            q = fastpath.quick_score(inp.t, run.true_deg, inp.target_deg, inp.steady,
+                                     inp.demand_deg, inp.demand_steady)
+            assert tuple(q[:4]) == pytest.approx(_errors_by_hand(run.true_deg, inp.target_deg), rel=1e-12,
+                                                 nan_ok=True)
+            d = _errors_by_hand(run.true_deg, inp.demand_deg)
+            assert (q.demand_rms_deg, q.demand_max_deg) == pytest.approx(d[:2], rel=1e-12)
+            assert q.demand_rms_deg > q.rms_deg       # the target's lag behind the pedal costs
 
 
 def test_unimplemented_safety_branch_falls_back_to_the_scalar_path(tmp_path):
     # below supply_min_control_V the ECU never drives the motor: flagged, rerun on the scalar path
     space = VariantSpace(supply_V=(4.0, 5.0), noise_models=("gaussian",))
     with pytest.raises(fastpath.UnsupportedRun):
-        fastpath.simulate_fast("pid", _short("step", 0.6), plant_set={"supply_V": 4.5})
+        fastpath.simulate_fast("pid", _short("step", 0.6), plant_set={"supply_V": 4.5}, plant="nominal")
     rec = sweep.run_task(sweep.SweepTask(3, (0,), ("pid",), ("step",), space, 0.6))[0]
     assert rec["path"] == "scalar"
     v = draw(3, 0, space)
-    s = score(simulate("pid", _short("step", 0.6), v.seed, v.noise, v.noise_level_deg, v.plant)[0])
+    s = score(simulate("pid", _short("step", 0.6), v.seed, v.noise, v.noise_level_deg, v.plant, plant="nominal")[0])
     assert (rec["rms_deg"], rec["max_deg"]) == (s.rms_deg, s.max_deg)
+    assert (rec["demand_rms_deg"], rec["demand_max_deg"]) == (s.demand.rms_deg, s.demand.max_deg)
+    assert math.isfinite(rec["demand_rms_deg"])
 
 
 def test_sample_i_depends_on_seed_and_i_only():
@@ -180,10 +233,12 @@ def test_summary_quantiles_match_numpy():
     assert sweep_report.summary(range(1, 101)) == (50.5, 95.05, 100.0)
     assert all(math.isnan(v) for v in sweep_report.summary([None, float("nan")]))
     recs = [{"sample": i, "controller": "pid", "test": "test1", "rms_deg": float(i), "max_deg": 2.0 * i,
-             "sseb_deg": math.nan, "J_deg": 1.5 * i, "meets_paper_sbcklf": i < 25, "limp_home": i > 98}
+             "sseb_deg": math.nan, "J_deg": 1.5 * i, "meets_paper_sbcklf": i < 25, "limp_home": i > 98,
+             "demand_rms_deg": 3.0 * i, "demand_max_deg": 4.0 * i}
             for i in range(1, 101)]
     table = sweep_report.table(recs, 100, 0)
-    assert "pid           | 50.500 95.050 100.000 | 101.000 190.100 200.000 |      -      -      - |   24%     2" in table
+    assert ("pid           | 50.500 95.050 100.000 | 101.000 190.100 200.000 |      -      -      - "
+            "| 151.500 285.150 300.000 | 202.000 380.200 400.000 |   24%     2") in table
 
 
 def test_cli_writes_records_table_plots_and_a_worst_command_that_reproduces(tmp_path):
@@ -210,7 +265,8 @@ def test_cli_writes_records_table_plots_and_a_worst_command_that_reproduces(tmp_
         rec = max((r for r in records if r["controller"] == w["controller"]), key=lambda r: r["J_deg"])
         assert args["seed"] == rec["seed"] and args["noise_rms_deg"] == rec["noise_level_deg"]
         log, _ = simulate(args["controller"], _short(args["scenario"], args["duration_s"]), seed=args["seed"],
-                          noise=args["noise"], noise_rms_deg=args["noise_rms_deg"], plant_set=args["plant_set"])
+                          noise=args["noise"], noise_rms_deg=args["noise_rms_deg"], plant_set=args["plant_set"],
+                          plant=args["plant"])
         s = score(log)
         assert abs(s.rms_deg - w["rms_deg"]) <= SCORE_TOL_KLF and abs(s.max_deg - w["max_deg"]) <= SCORE_TOL_KLF
 

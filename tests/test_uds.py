@@ -4,6 +4,7 @@ in a thread), and the server's timers and NRC order on a simulated clock."""
 from __future__ import annotations
 
 import threading
+import tomllib
 import uuid
 
 import can
@@ -167,7 +168,9 @@ def test_ecu_reset_keeps_the_dtc_memory(ecu):
         assert [d.id for d in dtcs] == [dtc_number("P2135")]
         status = dtcs[0].status.get_byte_as_int()
         assert status & CDTC and not status & TFTOC                         # a new operation cycle
-        assert client.read_data_by_identifier_first(0x0111) == (25.0, 80.0)  # the calibration stays
+        # ECUReset returns to the reference page: the written gains are undone
+        bc = tomllib.loads(calibration.DEFAULT_PATH.read_text())["bc"]
+        assert client.read_data_by_identifier_first(0x0111) == pytest.approx((bc["k1"], bc["k2"]), rel=1e-6)
         assert client.read_data_by_identifier_first(0x0102) == (0,)
 
 

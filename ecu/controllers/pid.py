@@ -17,6 +17,8 @@ from ecu.controllers.base import Controller, lowpass_coefficient, params
 
 class PidController(Controller):
     name = "pid"
+    sections = ("pid",)
+    live_parameters = ("kp", "ki", "kd")
 
     def __init__(self, cal: Calibration, dt: float):
         super().__init__(cal, dt)
@@ -41,8 +43,9 @@ class PidController(Controller):
         self._z_prev = z
         self.estimate, self.velocity = z, self._dz
         e = r - z
-        u = self.kp * e + self.integral - self.kd * self._dz
+        g = self.gain_scale
+        u = self.kp * g * e + self.integral - self.kd * g * self._dz
         # conditional integration: integrate unless saturated and the error pushes further out
         if -u_max < u < u_max or (u >= u_max) != (e > 0.0):
-            self.integral += self.ki * e * self.dt
+            self.integral += self.ki * g * e * self.dt
         return u
