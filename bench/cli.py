@@ -9,6 +9,7 @@
     etc-bench tune                     # the fair tuning procedure
     etc-bench sweep --n 500            # Monte Carlo over a production spread (local pool or --dask)
     etc-bench periods run.log          # measured message periods and bus load of a capture
+    etc-bench attack spoof             # attack the nodes on a bus (spoof, replay, flood, fuzz, bruteforce)
 """
 
 from __future__ import annotations
@@ -283,7 +284,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--daq-pid", action="store_true", help="DTOs with a PID (one byte each, ODTs as pyxcp packs them)")
     b.set_defaults(func=cmd_busload)
 
-    from bench import perf, periods, sweep, tune, xcp
+    from bench import attack, perf, periods, sweep, tune, xcp
+    attack.add_parser(sub)
     perf.add_parser(sub)
     xcp.add_parser(sub)
     periods.add_parser(sub)
@@ -292,7 +294,8 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-COMMANDS = ("experiment", "run", "analyze", "busload", "perf", "tune", "periods", "sweep", "daq", "decode", "cal-latency")
+COMMANDS = ("experiment", "run", "analyze", "busload", "perf", "tune", "periods", "sweep", "daq", "decode", "cal-latency",
+            "attack")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -4,6 +4,7 @@
     ecu -i socketcan -c vcan0 --controller pid    # SocketCAN
     ecu -i pcan -c PCAN_USBBUS1 -b 1000000 ...    # a real adapter: same code
     ecu --dtc-file dtc.json                       # DTC memory kept over restarts
+    ecu --key-file etc.key                        # the SecOC key of this pairing
     ecu --inject estimator-drift=20@1.0           # a software fault from 1 s of step time on
 
 UDS (ISO 14229-1 over ISO-TP, can-isotp) answers on request ID 0x7E0 with response ID 0x7E8
@@ -20,6 +21,7 @@ import logging
 import sys
 
 import dbc
+from dbc import secoc
 from dbc.bus import (BusError, Recorder, UsageError, add_bus_arguments, bus_config, describe,
                      install_signal_handlers, log_channel, open_bus, parse_assignments, run_main,
                      set_rt_priority)
@@ -47,6 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dtc-file", default=None, metavar="FILE",
                    help="keep the DTC memory in this JSON file: read at start, written on changes "
                         "(at most once a second), after a clear or an ECUReset, and on exit")
+    p.add_argument("--key-file", default=None, metavar="FILE",
+                   help=f"SecOC key of this ECU/plant pairing: 32 hex digits (default: ${secoc.KEY_ENV}; "
+                        "without either the bench's development key, with a warning)")
     p.add_argument("--peer-timeout", type=float, default=None, metavar="S",
                    help="exit with an error when no ETC_TPS frame arrives for S seconds (default: wait forever)")
     p.add_argument("--rt-priority", type=int, default=None, metavar="N",
@@ -92,6 +97,11 @@ def _run(args: argparse.Namespace) -> int:
         set_rt_priority(PROG, args.rt_priority)
     db = dbc.load(args.dbc)
     try:
+        key = secoc.resolve_key(args.key_file)
+    except secoc.SecOCKeyError as exc:
+        raise UsageError(str(exc)) from None
+    codec = dbc.Codec(db)
+    try:
         injections = [parse_inject(text) for text in args.inject]
         cal = calibration.load(args.calibration, parse_assignments(args.set, "--set"))
         if args.write_a2l:
@@ -106,8 +116,11 @@ def _run(args: argparse.Namespace) -> int:
                 raise UsageError(f"cannot write {args.write_a2l}: {exc.strerror or exc}") from None
             print(f"{PROG}: wrote {args.write_a2l}", file=sys.stderr)
             return 0
-        core = EcuCore(dbc.Codec(db), cal, make(args.controller, cal, float(cal["actuator"]["control_period_s"])),
-                       injections=injections)
+        vin = str(cal.get("uds", {}).get("vin", "1ETCEMU0000000001"))
+        secoc.wait_for_fresh_epoch()
+        core = EcuCore(codec, cal, make(args.controller, cal, float(cal["actuator"]["control_period_s"])),
+                       injections=injections,
+                       secoc=secoc.Endpoint(codec, key.key, "ECU"), uds_secret=secoc.uds_secret(key.key, vin))
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     config = bus_config(args, default_bitrate=dbc.bitrate(db))
@@ -126,10 +139,13 @@ def _run(args: argparse.Namespace) -> int:
             recorder.stop()
         raise
     print(f"{PROG}: controller {args.controller} on {describe(config)}; UDS 0x{core.uds_request_id:03X}/"
-          f"0x{core.uds_response_id:03X}; XCP 0x{core.xcp_ids.cmd:03X}/0x{core.xcp_ids.res:03X}", file=sys.stderr)
+          f"0x{core.uds_response_id:03X}; XCP 0x{core.xcp_ids.cmd:03X}/0x{core.xcp_ids.res:03X}; "
+          f"SecOC key {key.source}", file=sys.stderr)
     if core.xcp_secret_source == "development":
         print(f"{PROG}: WARNING: XCP seed & key uses the built-in development secret: anyone can calibrate "
               f"this ECU. Set ETC_XCP_SECRET or --set xcp.secret_file=FILE.", file=sys.stderr)
+    if key.development:
+        print(key.warning(PROG), file=sys.stderr)
     for inj in injections:
         print(f"{PROG}: injecting {inj.describe()}", file=sys.stderr)
     try:
@@ -146,7 +162,10 @@ def _run(args: argparse.Namespace) -> int:
         f = core.faults
         print(f"{PROG}: {core.steps} control steps; faults: crc {f.checksum}, length {f.length}, "
               f"unknown id {f.unknown_id}, sequence {f.sequence}, repeated {f.repeated}, "
-              f"timeouts {f.timeout}, tx {f.tx_error}", file=sys.stderr)
+              f"timeouts {f.timeout}, tx {f.tx_error}, auth {f.auth}, unsynced {f.unsynced}, retransmissions answered {f.reanswered}", file=sys.stderr)
+        c = core.ids.counters
+        print(f"{PROG}: intrusion detection: second sender {c.second_sender}, rate anomalies {c.rate_anomalies}, "
+              f"high-priority flood frames {c.flood_frames} ({c.floods} floods)", file=sys.stderr)
         stored = [(dtc_code(n), s) for n, s in core.dtcs.by_status_mask(CDTC | PDTC)]
         print(f"{PROG}: state {STATE_NAMES[core.state]}; DTCs: "
               + (", ".join(f"{code} 0x{s:02X}" for code, s in stored) if stored else "none"), file=sys.stderr)

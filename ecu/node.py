@@ -20,6 +20,26 @@ Per ETC_TPS frame (``GenMsgCycleTime`` 1 ms):
    checks the step's checkpoints and time;
 6. send ETC_ECU_STATUS, then ETC_MOTOR_CMD.
 
+**Authentication** (dbc/secoc.py; ``EcuCore(secoc=Endpoint)``, what the ``ecu`` command always
+runs with). After the E2E check, every ETC_TPS and ETC_PEDAL frame must verify its MAC and
+freshness. One that does not is dropped (no step, no answer, the alive counter untouched) and
+counted (``Faults.auth``; before the first synchronisation ``Faults.unsynced``); it reports
+U1107 (ETC_TPS) or U1108 (ETC_PEDAL) failed, and a verified frame reports it passed only after
+``AUTH_CLEAN_FRAMES`` verified frames in a row, so forged frames interleaved with genuine ones
+still confirm it. ``[safety] tps_invalid_frames`` (3) unauthentic ETC_TPS frames in a row are
+handled as a TPS timeout: the safe command at once, limp-home until a genuine frame comes; a
+pedal that only sends unauthentic frames times out (U0108, limp-home). Until every stream it
+receives is synchronised the ECU runs no step. Sync requests it has to send and the responses
+to the plant's requests collect in :attr:`EcuCore.sync_out` (raw frames) for the node to send.
+Without an endpoint (``secoc=None``: the control-logic unit tests) nothing is authenticated.
+
+**Retransmissions.** With SecOC, an ETC_TPS frame that repeats the alive counter of the frame
+just answered but verifies (fresh freshness: only the key holder can send it) is the sensor
+sending the same sample again because it got no answer (a lockstep plant does that after
+``RETRANSMIT_S``, e.g. when a flood made the bus drop a frame): the ECU sends its last STATUS
+and CMD again (fresh freshness) and runs no step. Without SecOC a repeated counter triggers
+nothing, as E2E profile 2 says.
+
 Both answers carry, as their E2E alive counter, the counter of the ETC_TPS frame that triggered
 the step (after a TPS frame with a bad CRC: the last good counter + 1). The counter still
 advances by one per frame in normal operation, a skipped step shows as a jump of two, and
@@ -59,6 +79,7 @@ from __future__ import annotations
 
 import collections
 import copy
+import dataclasses
 import logging
 import math
 import time
@@ -70,8 +91,10 @@ import isotp
 
 import dbc
 from dbc.bus import Recorder, UsageError
+from dbc import secoc as sec
 from dbc.codec import AliveCounter, Codec, FrameError
 from ecu import dids, dtc
+from ecu.ids import IntrusionDetector
 from ecu.calibration import Calibration, section
 from ecu.controllers import CONTROLLERS, Controller, make
 from ecu.controllers.backstepping import nominal_model
@@ -101,6 +124,9 @@ CYCLIC_WINDOW = 32
 CYCLIC_MEAN_TOLERANCE = 0.1
 CYCLIC_MEDIAN_TOLERANCE = 0.25
 
+#: Verified frames in a row after which an authentication DTC (U1107, U1108) reports passed.
+AUTH_CLEAN_FRAMES = 100
+
 #: What the ECU commands when it may not drive the motor.
 SAFE_COMMAND = {"MotorEnable": 0, "DutyCycle_pct": 0.0}
 
@@ -118,6 +144,9 @@ class Faults:
     tx_error: int = 0
     bus_error: int = 0
     isotp: int = 0            # ISO-TP protocol errors on the diagnostic link
+    auth: int = 0             # SecOC: MAC or freshness failed (dropped)
+    unsynced: int = 0         # SecOC: dropped before the freshness was synchronised
+    reanswered: int = 0       # authenticated ETC_TPS retransmissions answered again
 
     def total(self) -> int:
         return sum(getattr(self, f.name) for f in fields(self))
@@ -140,8 +169,15 @@ class EcuCore:
 
     def __init__(self, codec: Codec, cal: Calibration, controller: Controller,
                  faults: Faults | None = None, dtcs: dtc.DtcMemory | None = None,
+                 secoc: sec.Endpoint | None = None, uds_secret: int | None = None,
                  injections: tuple[Injection, ...] | list[Injection] = ()):
         self.codec = codec
+        self.secoc = secoc
+        #: Raw frames (frame ID, data) to send: SecOC sync requests and responses.
+        self.sync_out: list[tuple[int, bytes]] = []
+        self._frame_ids = {s.name: s.frame_id for s in codec.specs}
+        self._auth_run = 0                       # unauthentic ETC_TPS frames in a row
+        self._auth_clean = {}                    # frame ID -> verified frames since the last failure
         self.cal = cal
         self.controller = controller
         self.primary_name = controller.name
@@ -173,12 +209,19 @@ class EcuCore:
         self._k_max = sts.limits("GainK1")[1]
         self._angle_lim = sts.limits("TargetAngle_deg")
         self.steps = 0
+        #: intrusion detection (ecu/ids.py): its counters survive an ECUReset, as the DTCs do
+        #: (XCP commands are not rate-judged: a calibration tool's uploads come in bursts)
+        self.ids = IntrusionDetector(codec, self.dtcs, extra_event_ids=(self.uds_request_id,))
         self.mon_cfg = MonitorConfig.from_calibration(cal.get("monitoring", {}))
         if self.mon_cfg.fallback_controller not in CONTROLLERS:
             raise ValueError(f"monitoring.fallback_controller: unknown controller {self.mon_cfg.fallback_controller!r}")
         self.mon_bounds = MonitorBounds.derive(cal, controller.name, self.mon_cfg)
         self.injector = Injector(injections, self.dt) if injections else None
-        self.uds = UdsServer(UdsConfig.from_calibration(uds), dids.build(self), self.dtcs,
+        uds_cfg = UdsConfig.from_calibration(uds)
+        if uds_secret is None:        # no key given: the development key's, as the ecu command would
+            uds_secret = sec.uds_secret(sec.DEV_KEY, str(uds.get("vin", "1ETCEMU0000000001")))
+        uds_cfg = dataclasses.replace(uds_cfg, security_secret=uds_secret)
+        self.uds = UdsServer(uds_cfg, dids.build(self), self.dtcs,
                              on_reset=self._on_ecu_reset, on_clear=self._on_clear)
         #: Set when the fault memory should be written now (after a clear or a reset).
         self.nvm_request = False
@@ -209,6 +252,7 @@ class EcuCore:
         self.target_limit: float | None = None
         self.supply_V = self.nominal_supply_V
         self._last_cmd: dict | None = None
+        self._last_answer: tuple | None = None   # the last step's STATUS and CMD (retransmissions)
         self._tps_last_s: float | None = None    # arrival of the last ETC_TPS frame
         self._tps_rx_s: float | None = None
         self._intervals: collections.deque = collections.deque()   # the last CYCLIC_WINDOW intervals
@@ -232,7 +276,12 @@ class EcuCore:
     def handle(self, frame_id: int, data: bytes, now_s: float | None = None) -> list[tuple[str, dict, int]]:
         """Process one received frame; return the frames (name, signals, counter) to send, in
         order. ``now_s`` (monotonic seconds) arms the ETC_TPS timeout (see :meth:`tick`)."""
+        self.ids.frame(frame_id, now_s)
         if frame_id in self._ignored:
+            return []
+        ep = self.secoc
+        if ep is not None and frame_id in ep.sync_ids:
+            self.sync_out += ep.on_sync(frame_id, data, now_s)
             return []
         mon = self.monitor
         try:
@@ -251,10 +300,24 @@ class EcuCore:
             else:
                 mon.supply_invalid()
             return []
+        if ep is not None and frame_id in ep.rx:
+            verdict = ep.verify(frame_id, data)
+            if verdict != sec.OK or not ep.synced:
+                return self._unauthentic(frame_id, verdict, now_s)
+            clean = self._auth_clean.get(frame_id, 0) + 1
+            self._auth_clean[frame_id] = clean
+            if clean == AUTH_CLEAN_FRAMES:
+                self.dtcs.report("U1107" if frame_id == self._tps_id else "U1108", False)
+            if frame_id == self._tps_id:
+                self._auth_run = 0
         counter = values[spec.counter_signal]
         status = self._alive[frame_id].check(counter)
         if status == AliveCounter.REPEATED:
             self.faults.repeated += 1
+            if ep is not None and frame_id == self._tps_id and self._last_answer is not None \
+                    and counter == self.step_counter:
+                self.faults.reanswered += 1      # an authenticated retransmission: the answer again
+                return list(self._last_answer)
             return []
         if frame_id == self._tps_id:
             resync = self._timed_out
@@ -280,6 +343,44 @@ class EcuCore:
         else:
             mon.supply_frame(values["SupplyVoltage_V"])
         return []
+
+    def _unauthentic(self, frame_id: int, verdict: str, now_s: float | None) -> list[tuple[str, dict, int]]:
+        """A frame that failed SecOC (or came before every stream was synchronised): dropped,
+        counted, reported; the safe command after a run on ETC_TPS (see the module docs)."""
+        out: list[tuple[str, dict, int]] = []
+        if verdict != sec.FAILED:
+            self.faults.unsynced += 1
+        else:
+            self.faults.auth += 1
+            self._auth_clean[frame_id] = 0
+            if frame_id == self._tps_id:
+                self.dtcs.report("U1107", True)
+                self._auth_run += 1
+                if self._auth_run >= self.safety_cfg.tps_invalid_frames and not self._timed_out:
+                    self._timed_out = True                 # as on a timeout: safe command, limp-home
+                    self.monitor.state = STATE_LIMP_HOME
+                    out.append((dbc.MOTOR_CMD, dict(SAFE_COMMAND), self.step_counter))
+            else:
+                self.dtcs.report("U1108", True)
+        self.sync_out += self.secoc.requests(now_s)
+        return out
+
+    def start_sync(self, now_s: float | None) -> None:
+        """Ask for the freshness of every stream not yet synchronised (the node calls this at
+        start and from :meth:`tick`; SYNC_RETRY_S apart)."""
+        if self.secoc is not None:
+            self.sync_out += self.secoc.requests(now_s)
+
+    def take_sync(self) -> list[tuple[int, bytes]]:
+        out, self.sync_out = self.sync_out, []
+        return out
+
+    def encode(self, name: str, signals: dict, counter: int) -> bytes:
+        """A frame this ECU sends: the codec's encoding, authenticated where the DBC says so."""
+        data = self.codec.encode(name, signals, counter)
+        if self.secoc is not None:
+            data = self.secoc.protect(self._frame_ids[name], data)
+        return data
 
     def _tps_arrival(self, now_s: float | None, counter: int) -> list[tuple[str, dict, int]]:
         """A frame on the ETC_TPS ID: restarts the timeout; after a timeout, either repeats the
@@ -330,6 +431,9 @@ class EcuCore:
         """Timers at ``now_s``: the UDS S3 timer and the ETC_TPS timeout. Returns the safe
         command when the timeout has just expired, [] otherwise."""
         self.uds.tick(now_s)
+        self.ids.tick(now_s)
+        if self.secoc is not None and not self.secoc.synced:
+            self.sync_out += self.secoc.requests(now_s)
         limit = self.tps_timeout_s()
         if self._tps_last_s is None or limit is None:
             return []
@@ -410,6 +514,7 @@ class EcuCore:
                 c = self.controller
         flow.checkpoint(CP_MONITOR)
         self.steps += 1
+        self.ids.step()
         est = c.estimate if run else (0.0 if math.isnan(self.z) else self.z)
         if not math.isfinite(est):
             est = 0.0
@@ -427,6 +532,7 @@ class EcuCore:
         }
         cmd = {"MotorEnable": 1 if run else 0, "DutyCycle_pct": duty}
         self._last_cmd = cmd
+        self._last_answer = ((dbc.STATUS, status, self.step_counter), (dbc.MOTOR_CMD, cmd, self.step_counter))
         self.duty_pct = duty
         ev_1ms, ev_10ms = self._daq_events
         if ev_1ms or ev_10ms:                     # DAQ: the 1 ms event, every 10th step the 10 ms one
@@ -437,7 +543,7 @@ class EcuCore:
                 xcp.event(1, self.steps, self.xcp_tx)
         flow.checkpoint(CP_OUTPUT)
         flow.end()
-        return [(dbc.STATUS, status, self.step_counter), (dbc.MOTOR_CMD, cmd, self.step_counter)]
+        return list(self._last_answer)
 
     def _estimator_implausible(self) -> None:
         """P1630 (ecu.monitoring): re-initialise the estimator on the measurement (the KLF's
@@ -666,10 +772,16 @@ class EcuNode:
         ids = core.xcp_ids
         self._own = {codec.spec(dbc.MOTOR_CMD).frame_id, codec.spec(dbc.STATUS).frame_id,
                      core.uds_response_id, ids.res} | set(range(ids.daq, ids.daq + MAX_DAQ))
+        if core.secoc is not None:
+            self._own.add(core.secoc.own_sync_id)
         self._xcp_cmd = ids.cmd
         self._xcp_res = ids.res
         self._tps_id = codec.spec(dbc.TPS).frame_id
         self._tx_error_reported = False
+        #: frames sent, not yet seen echoed: (ID, data) -> their send numbers, oldest first
+        self._sent: dict[tuple[int, bytes], collections.deque] = {}
+        self._sent_order: collections.deque = collections.deque()   # (send number, key)
+        self._sent_n = 0
         padding = core.cal.get("uds", {}).get("tx_padding", 0xCC)
         self.diag = DiagLink(self._send_raw, core.uds_request_id, core.uds_response_id,
                              None if padding is None or int(padding) < 0 else int(padding))
@@ -695,6 +807,8 @@ class EcuNode:
     def run(self, max_steps: int | None = None) -> None:
         core, bus, rec = self.core, self.bus, self.recorder
         last_tps = time.monotonic()
+        core.start_sync(last_tps)
+        self._send_sync()
         diag_active = False          # an ISO-TP exchange is under way (checked only then)
         while not self._stop and (max_steps is None or core.steps < max_steps):
             now = time.monotonic()
@@ -704,21 +818,29 @@ class EcuNode:
                 wait = min(wait, max(0.0, deadline - now))
             if diag_active:
                 wait = min(wait, 0.001)
-            msg = bus.recv(wait)
+            try:
+                msg = bus.recv(wait)
+            except can.CanOperationError:      # a frame the interface cannot unpack (forged
+                core.faults.bus_error += 1     # datagram): counted, the loop goes on
+                msg = None
             now = time.monotonic()
             if msg is not None:
                 if msg.is_error_frame:
                     core.faults.bus_error += 1
                     if rec:
                         rec.record(msg)
-                elif msg.arbitration_id not in self._own:   # our own frames echoed by udp_multicast
+                elif msg.arbitration_id in self._own:
+                    self._own_id_frame(msg)
+                else:
                     if rec:
                         rec.record(msg)
                     if msg.arbitration_id == core.uds_request_id:
+                        core.ids.frame(msg.arbitration_id, now)
                         self.diag.feed(msg)
                         self._diagnostics(now)
                         diag_active = True
                     elif msg.arbitration_id == self._xcp_cmd:
+                        core.ids.frame(msg.arbitration_id, now)
                         for data in core.xcp_request(msg.data):
                             self._send_raw(can.Message(arbitration_id=self._xcp_res, is_extended_id=False,
                                                        data=data))
@@ -733,6 +855,8 @@ class EcuNode:
                         answers = core.handle(msg.arbitration_id, msg.data, arrival)
                         for name, signals, counter in answers:
                             self._send(name, signals, counter)
+                        if core.sync_out:
+                            self._send_sync()
                         if core.xcp_tx:
                             res = self._xcp_res
                             for can_id, data in core.xcp_tx:
@@ -748,6 +872,8 @@ class EcuNode:
             if deadline is None or now >= deadline:
                 for name, signals, counter in core.tick(now):
                     self._send(name, signals, counter)
+                if core.sync_out:
+                    self._send_sync()
             if diag_active:
                 if self.diag.busy:
                     self._diagnostics(now)
@@ -755,6 +881,36 @@ class EcuNode:
                     diag_active = False
             if self.dtc_file is not None:
                 self._save_nvm(now)
+
+    #: Sent frames remembered for the echo match (a bus that echoes nothing: the oldest go).
+    SENT_KEPT = 4096
+
+    def _own_id_frame(self, msg: can.Message) -> None:
+        """A frame on one of the ECU's transmit IDs: its own, echoed back (udp_multicast), or a
+        second sender's (intrusion detection; logged as received)."""
+        key = (msg.arbitration_id, bytes(msg.data))
+        pending = self._sent.get(key)
+        if pending:
+            pending.popleft()                  # the echo of the oldest such frame sent
+            if not pending:
+                del self._sent[key]
+            return
+        self.core.ids.second_sender(msg.arbitration_id)
+        if self.recorder:
+            self.recorder.record(msg)
+
+    def _remember_sent(self, out: can.Message) -> None:
+        key = (out.arbitration_id, bytes(out.data))
+        self._sent_n += 1
+        self._sent.setdefault(key, collections.deque()).append(self._sent_n)
+        self._sent_order.append((self._sent_n, key))
+        if len(self._sent_order) > self.SENT_KEPT:    # forget the oldest send if still unechoed
+            n, old = self._sent_order.popleft()
+            pending = self._sent.get(old)
+            if pending and pending[0] == n:
+                pending.popleft()
+                if not pending:
+                    del self._sent[old]
 
     def _diagnostics(self, now: float) -> None:
         core = self.core
@@ -793,6 +949,7 @@ class EcuNode:
     def _send_raw(self, out: can.Message) -> None:
         out.timestamp = time.time()
         out.is_rx = False
+        self._remember_sent(out)
         try:
             self.bus.send(out)
         except can.CanError as exc:
@@ -806,4 +963,10 @@ class EcuNode:
             self.recorder.record(out)
 
     def _send(self, name: str, signals: dict, counter: int) -> None:
-        self._send_raw(self.core.codec.frame(name, signals, counter))
+        data = self.core.encode(name, signals, counter)
+        self._send_raw(can.Message(arbitration_id=self.core._frame_ids[name], is_extended_id=False,
+                                   dlc=len(data), data=data))
+
+    def _send_sync(self) -> None:
+        for frame_id, data in self.core.take_sync():
+            self._send_raw(can.Message(arbitration_id=frame_id, is_extended_id=False, dlc=len(data), data=data))

@@ -30,6 +30,15 @@ U0408    ETC_PEDAL frame fails E2E                            every pedal frame 
 U0109    ETC_SUPPLY silent for supply_timeout_cycles          every step          degraded, nominal
                                                                                   supply assumed
 U0409    ETC_SUPPLY frame fails E2E                           every supply frame  (as its timeout)
+U1107    ETC_TPS frame fails SecOC (MAC or freshness)         every TPS frame     dropped; limp-home
+                                                                                  after
+                                                                                  tps_invalid_frames
+                                                                                  in a row
+U1108    ETC_PEDAL frame fails SecOC                          every pedal frame   dropped (a pedal
+                                                                                  timeout if no
+                                                                                  genuine frame)
+U1410/   second sender, frame-rate anomaly, high-priority     every IDS window    event only
+U1412    flood (ecu/ids.py)                                   (100 TPS / 0.1 s)
 =======  ===================================================  ==================  ===================
 
 The E-Gas level 2 and 3 monitors (ecu/monitoring.py: P2119 tracking band, P1630/P1631
@@ -122,6 +131,13 @@ DTCS = (
     ("U0408", "Invalid data received from pedal module (ETC_PEDAL)", True, (3, 10)),
     ("U0109", "Lost communication with supply monitor (ETC_SUPPLY)", False, (10, 100)),
     ("U0409", "Invalid data received from supply monitor (ETC_SUPPLY)", False, (3, 10)),
+    # SecOC (ecu/node.py): a failure per unauthentic frame, a pass after 100 verified in a row
+    ("U1107", "ETC_TPS authentication failed (SecOC MAC or freshness)", True, (3, 1)),
+    ("U1108", "ETC_PEDAL authentication failed (SecOC MAC or freshness)", True, (3, 1)),
+    # intrusion detection (ecu/ids.py): one check per IDS window (100 TPS frames or 0.1 s)
+    ("U1410", "Second sender on an ECU transmit ID (intrusion)", False, (1, 10)),
+    ("U1411", "Frame rate above the DBC cycle time (intrusion)", False, (1, 10)),
+    ("U1412", "Flood of high-priority unknown frames (intrusion)", False, (1, 10)),
 ) + MONITOR_DTCS + FLOW_DTCS   # level 2 and 3 monitoring (ecu/monitoring.py, ecu/flow.py)
 
 #: Level 2/3 DTCs whose reaction latches: LimpHome, and Degraded (the fallback controller).

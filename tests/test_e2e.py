@@ -46,11 +46,12 @@ def test_recorded_log_decodes_with_cantools(step_run):
                 safe += 1
     ticks = 1500
     assert counts[dbc.TPS] >= ticks and counts[dbc.TRUTH] >= ticks
-    # one regular command per tick; a loaded host can make the ECU judge the lockstep sender
-    # cyclic and time out on a stall (ecu/node.py): each such timeout puts a safe command and,
-    # when the late frame comes, the repeat of the last regular command on the bus (ignored by
-    # the lockstep plant as answers to a tick it has applied)
-    assert counts[dbc.STATUS] == ticks and counts[dbc.MOTOR_CMD] == ticks + 2 * safe
+    # one answer per step; a loaded host can make the ECU judge the lockstep sender cyclic and
+    # time out on a stall (ecu/node.py): each such timeout puts a safe command and, when the late
+    # frame comes, the repeat of the last regular command on the bus; and at start-up the ECU
+    # answers an authenticated repeat of tick 0 again (after the SecOC sync, ecu/node.py)
+    assert ticks <= counts[dbc.STATUS] <= ticks + 4
+    assert ticks <= counts[dbc.MOTOR_CMD] - 2 * safe <= ticks + 4
     assert counts[dbc.PEDAL] >= ticks // 10
 
 
@@ -89,5 +90,6 @@ def test_other_log_formats_decode_with_cantools_cli(tmp_path, suffix):
         out = subprocess.run([sys.executable, "-m", "cantools", "decode", str(dbc.DBC_PATH)],
                              stdin=open(log), capture_output=True, text=True, timeout=60)
         assert out.returncode == 0, out.stderr
-        assert out.stdout.count("ETC_ECU_STATUS(") == 100
+        # one per step (+ at most 2 answers again to authenticated repeats of tick 0 at start-up)
+        assert 100 <= out.stdout.count("ETC_ECU_STATUS(") <= 102
         assert "Unknown frame" not in out.stdout
