@@ -337,8 +337,10 @@ def test_canplayer_replay_of_a_recorded_run_drives_nothing(lockstep_run, codec, 
     assert ecu.stop() == 0, ecu.stderr
     dump.stop()
     replayed = Counter(fid for _, fid, _ in capture_lines(capture))
-    assert counts[0x0C0] >= TICKS // PEDAL_EVERY and counts[0x0D0] >= TICKS // SUPPLY_EVERY
-    assert set(counts) == {0x0A0, 0x0B0, 0x0C0, 0x0D0, 0x1A0, 0x3E0, 0x3E8, 0x3F0}   # + SecOC sync
+    assert replayed[0x0A0] == 0 and replayed[0x1A0] == 0           # not one answer
+    assert re.search(r"ecu: 0 control steps", ecu.stderr), ecu.stderr
+    m = re.search(r"unsynced (\d+)", ecu.stderr)
+    assert m and int(m.group(1)) >= sum(1 for f in frames if f.startswith(("0B0", "0C0"))) // 2, ecu.stderr
 
 
 # -- 3. cansend: bad frames are counted and ignored, the ECU keeps answering -----------------
