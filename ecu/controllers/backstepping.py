@@ -300,11 +300,12 @@ class SbcklfController(StbcController):
 
     The paper's section 3.1 (difference 1 from the Kalman filter): the control input does not
     affect the KLF's state, so [klf] ``model_input = false``: phi is the valve's motion model
-    (constant velocity plus the matched random walk) and nothing else. The reference
-    derivatives: Remark 5 takes theta_r' = theta_r'' = 0 for the trapezium; an ECU cannot tell
-    a trapezium from any other pedal motion, so [sbcklf] ``reference_derivatives = false``
-    applies it to every reference (the paper is silent on the sine's). The corrections are the law's documented ones (module docstring: the restored signs, friction
-    and detent signs with their boundary layers), where the paper is silent or wrong.
+    (constant velocity plus the matched random walk) and nothing else. The law takes both
+    reference derivatives, as Eq. 24 prints it; Remark 5 (the trapezium's derivative
+    "considered to be 0") is a property of the paper's test 1, which an ECU cannot recognise,
+    so the bench applies it there (bench.paper.protocol: ``reference_feedforward = "first"``).
+    The corrections are the law's documented ones (module docstring: the restored signs,
+    friction and detent signs with their boundary layers), where the paper is silent or wrong.
     """
 
     name = "sbcklf"
