@@ -241,34 +241,37 @@ def rising_edges(t: np.ndarray, target_deg: np.ndarray, true_deg: np.ndarray,
     if steady is None:
         steady = steady_mask(t, target_deg)
     edges = []
+    for i, j, w, low, high in _level_changes(t, target_deg, steady):
+        if high - low >= min_edge_deg:
+            level = low + fraction * (high - low)
+            tc = np.nonzero(target_deg[i:j + 1] >= level)[0]
+            vc = np.nonzero(true_deg[i:] >= level)[0]
+            if len(tc):
+                start = rise_start(t[:j + 1], target_deg[:j + 1], max(0, i - w), low)
+                edges.append(RisingEdge(start if math.isfinite(start) else float(t[i]), low, high,
+                                        float(t[i + tc[0]]),
+                                        float(t[i + vc[0]]) if len(vc) else float("nan")))
+    return edges
+
+
+def _level_changes(t: np.ndarray, ref: np.ndarray, steady: np.ndarray):
+    """Each move of ``ref`` between two steady stretches: (i, j, w, before, after), i the last
+    steady sample before it, j the first steady one after it, w the samples of SETTLE_S, and
+    the levels as the medians of ``ref`` over w samples on either side."""
     n = len(t)
+    w = max(1, int(round(SETTLE_S / max(float(t[1] - t[0]), 1e-9)))) if n > 1 else 1
     i = 0
     while i < n - 1:
-        # end of a steady stretch followed by non-steady samples
-        if steady[i] and not steady[i + 1]:
+        if steady[i] and not steady[i + 1]:         # a steady stretch ends
             j = i + 1
             while j < n and not steady[j]:
                 j += 1
             if j >= n:
-                break
-            # the levels: medians of the target over the steady stretches before and after
-            w = max(1, int(round(SETTLE_S / max(float(t[1] - t[0]), 1e-9)))) if n > 1 else 1
-            low = float(np.median(target_deg[max(0, i - w):i + 1]))
-            high = float(np.median(target_deg[j:j + w]))
-            if high - low >= min_edge_deg:
-                level = low + fraction * (high - low)
-                seg = slice(i, j + 1)
-                tc = np.nonzero(target_deg[seg] >= level)[0]
-                vc = np.nonzero(true_deg[i:] >= level)[0]
-                if len(tc):
-                    start = rise_start(t[:j + 1], target_deg[:j + 1], max(0, i - w), low)
-                    edges.append(RisingEdge(start if math.isfinite(start) else float(t[i]), low, high,
-                                            float(t[i + tc[0]]),
-                                            float(t[i + vc[0]]) if len(vc) else float("nan")))
+                return
+            yield i, j, w, float(np.median(ref[max(0, i - w):i + 1])), float(np.median(ref[j:j + w]))
             i = j
         else:
             i += 1
-    return edges
 
 
 def response_time(edges: list[RisingEdge]) -> float:
@@ -282,36 +285,23 @@ def falling_edges(t: np.ndarray, ref: np.ndarray, true_deg: np.ndarray, steady: 
     """Falling edges between steady levels and the valve's settling time (module docstring)."""
     edges = []
     n = len(t)
-    i = 0
-    w = max(1, int(round(SETTLE_S / max(float(t[1] - t[0]), 1e-9)))) if n > 1 else 1
-    while i < n - 1:
-        if steady[i] and not steady[i + 1]:
-            j = i + 1
-            while j < n and not steady[j]:
-                j += 1
-            if j >= n:
-                break
-            high = float(np.median(ref[max(0, i - w):i + 1]))
-            low = float(np.median(ref[j:j + w]))
-            if high - low >= min_edge_deg:
-                start = rise_start(t[:j + 1], ref[:j + 1], max(0, i - w), high, sign=-1)
-                # until the reference leaves its new level again (or the run ends)
-                k = j
-                while k < n and steady[k]:
-                    k += 1
-                end = n if k >= n else max(j, k - w)
-                tol = fraction * (high - low)
-                out = np.nonzero(np.abs(true_deg[i:end] - low) > tol)[0]
-                if not len(out):
-                    settle = 0.0
-                elif i + out[-1] + 1 >= end:
-                    settle = float("nan")           # still outside at the end
-                else:
-                    settle = float(t[i + out[-1] + 1]) - start
-                edges.append(FallingEdge(start, high, low, settle, float(t[j])))
-            i = j
-        else:
-            i += 1
+    for i, j, w, high, low in _level_changes(t, ref, steady):
+        if high - low >= min_edge_deg:
+            start = rise_start(t[:j + 1], ref[:j + 1], max(0, i - w), high, sign=-1)
+            # until the reference leaves its new level again (or the run ends)
+            k = j
+            while k < n and steady[k]:
+                k += 1
+            end = n if k >= n else max(j, k - w)
+            tol = fraction * (high - low)
+            out = np.nonzero(np.abs(true_deg[i:end] - low) > tol)[0]
+            if not len(out):
+                settle = 0.0
+            elif i + out[-1] + 1 >= end:
+                settle = float("nan")           # still outside at the end
+            else:
+                settle = float(t[i + out[-1] + 1]) - start
+            edges.append(FallingEdge(start, high, low, settle, float(t[j])))
     return edges
 
 
