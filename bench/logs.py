@@ -326,7 +326,7 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
     # pass 2: pair as before, with the placed step of each TRUTH frame
     rows: dict[int, list] = {}          # step -> row
     truth_at: dict[int, tuple] = {}     # counter -> (step, angle, velocity) of the latest TRUTH
-    raw_at: dict[int, float] = {}       # counter -> raw angle of the latest TPS
+    raw_at: dict[int, tuple] = {}       # counter -> (step, raw angle) of the latest TPS
     pedal_k: list[int] = []
     pedal_v: list[float] = []
     # the next placed step after each TRUTH frame (None after the last)
@@ -356,9 +356,9 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
         if fid == pedal_id:
             pending.append(v["APP1_Voltage"])
         elif fid == tps_id:
-            raw_at[c] = 0.5 * sum(tps_angles_deg(v["TPS1_Voltage"], v["TPS2_Voltage"]))
+            k = _answered_step(step, next_step, c, known)
+            raw_at[c] = (k, 0.5 * sum(tps_angles_deg(v["TPS1_Voltage"], v["TPS2_Voltage"])))
             if pending:                   # the tick's TPS frame names its step (its TRUTH may be lost)
-                k = _answered_step(step, next_step, c, known)
                 pedal_k.extend([step if k is None else k] * len(pending))
                 pedal_v.extend(pending)
                 pending = []
@@ -366,8 +366,9 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
             k = _answered_step(step, next_step, c, known)
             if k == known:
                 _, angle, velocity = truth_at[c]
+                raw_k, raw = raw_at.get(c, (None, np.nan))
                 rows[k] = [k * dt, angle, v["TargetAngle_deg"], v["EstimatedAngle_deg"],
-                           raw_at.get(c, np.nan), velocity, v["GainK1"], v["GainK2"],
+                           raw if raw_k == k else np.nan, velocity, v["GainK1"], v["GainK2"],
                            v["EcuState"], np.nan]
         elif fid == cmd_id and known is not None:
             row = rows.get(known) if _answered_step(step, next_step, c, known) == known else None

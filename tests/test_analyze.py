@@ -27,6 +27,7 @@ from plant import units
 pytestmark = pytest.mark.slow
 
 TRUTH_ID = dbc.Codec(dbc.load()).spec(dbc.TRUTH).frame_id
+TPS_ID = dbc.Codec(dbc.load()).spec(dbc.TPS).frame_id
 
 
 @pytest.fixture(scope="module")
@@ -59,11 +60,13 @@ def _restamp(msgs, per_tick_s, seed=3):
     return out
 
 
-def _drop_ticks(msgs, orig_t0, first, last, only_truth=False):
-    """Remove the frames of simulated ticks first..last (all of them, or the TRUTH frames only)."""
+def _drop_ticks(msgs, orig_t0, first, last, only_truth=False, only=None):
+    """Remove the frames of simulated ticks first..last (all of them, the TRUTH frames only, or
+    the frames with arbitration id ``only``)."""
+    only = TRUTH_ID if only_truth else only
     def tick(m):
         return int(round((m.timestamp - orig_t0) / 1e-3))
-    return [m for m in msgs if not (first <= tick(m) <= last and (not only_truth or m.arbitration_id == TRUTH_ID))]
+    return [m for m in msgs if not (first <= tick(m) <= last and (only is None or m.arbitration_id == only))]
 
 
 def _same_placement(run, ref, demand_atol=0.0):
@@ -107,6 +110,19 @@ def test_dropped_frames_and_a_gap_longer_than_16_are_placed_and_counted(recorded
     # the pedal samples of ticks 3000-3030 are lost: across them the demand interpolates
     # between its neighbours, within the pedal's noise (2 mV = 0.045 deg RMS) on this plateau
     _same_placement(run, ref, demand_atol=0.2)
+
+
+def test_a_lost_tps_frame_leaves_its_step_without_raw_sensor_never_a_stale_one(recorded):
+    # the TPS frames of ticks 2000-2002 alone are lost: the ECU's answers of those steps are
+    # there, but their raw measurement is unknown (NaN, left out of the raw RMS), never the
+    # TPS frame with the same 4-bit counter 16 ticks before
+    out, _, msgs, ref = recorded
+    run = read_log(_write(out / "no-tps.blf", _drop_ticks(msgs, msgs[0].timestamp, 2000, 2002, only=TPS_ID)))
+    assert len(run) == len(ref) and run.missing_steps == 0
+    lost = np.isin(np.round(run.t / 1e-3).astype(int), [2000, 2001, 2002])
+    assert lost.sum() == 3 and np.isnan(run.raw_deg[lost]).all()
+    np.testing.assert_array_equal(run.raw_deg[~lost], ref.raw_deg[~lost])
+    np.testing.assert_array_equal(run.true_deg, ref.true_deg)
 
 
 def test_a_catch_up_burst_is_a_delay_not_a_loss(recorded):
