@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable, Iterator
+from typing import NamedTuple
 
 import numpy as np
 
@@ -19,20 +21,93 @@ import dbc
 from bench.logs import RunLog, demand_on_steps
 from bench.paper import with_protocol
 from dbc import secoc
-from dbc.codec import Codec
+from dbc.codec import Codec, FrameError
 from dbc.transfer import tps_angles_deg
 from ecu import calibration
 from ecu.controllers import make
 from ecu.node import EcuCore
 from plant import units
-from plant.node import PlantSim
+from plant.node import PlantFrames, PlantSim
 from plant.params import ThrottleParams
 from plant.scenarios import Scenario
 
 
+#: When the command of a tick reaches the plant, after its sensor frames (the bus runs' default).
+LATENCY_S = 2.5e-4
+
+
+class Tick(NamedTuple):
+    """One lockstep tick as the bus would carry it: the true angle and the raw sensor angle the
+    plant sent (both decoded from their frames), APP1 of the tick's ETC_PEDAL frame (NaN
+    without one), and the ECU's answer decoded (None where it did not answer)."""
+    k: int
+    true_deg: float
+    raw_deg: float
+    app1_V: float
+    status: dict | None
+    cmd: dict | None
+    tps_ns: int = 0          # with a timer: the time ``core.handle`` took for the ETC_TPS frame
+
+
+def lockstep(core: EcuCore, sim: PlantSim, codec: Codec, plant_ep: secoc.Endpoint | None = None,
+             latency_s: float = LATENCY_S, before: Callable[[int, EcuCore], None] | None = None,
+             timer: Callable[[], int] | None = None) -> Iterator[Tick]:
+    """The one in-process lockstep loop: each tick the plant's frames (plant.node.PlantFrames:
+    counters, E2E, SecOC with ``plant_ep``, the injected CRC fault) go through ``core.handle``;
+    its answers are encoded and decoded as on the bus (the command verified by the plant's
+    endpoint); the plant holds the command from ``latency_s`` after the tick. ``before(k, core)``
+    runs before tick k's frames (a test's intervention); ``timer`` (a ns clock such as
+    ``time.perf_counter_ns``) times the ECU's handling of each ETC_TPS frame. Yields a
+    :class:`Tick` per tick."""
+    tx = PlantFrames(sim, codec, plant_ep)
+    truth_id, tps_id, pedal_id, cmd_id = (codec.spec(n).frame_id for n in (dbc.TRUTH, dbc.TPS, dbc.PEDAL, dbc.MOTOR_CMD))
+    dt = sim.dt
+    for k in range(sim.n_ticks):
+        if before is not None:
+            before(k, core)
+        true_deg = raw = app1 = math.nan
+        cmd = status = None
+        tps_ns = 0
+        for msg in tx.encode(k):
+            fid, data = msg.arbitration_id, bytes(msg.data)
+            if fid == truth_id:
+                true_deg = codec.decode(fid, data)[1]["TrueAngle_deg"]
+                continue
+            if fid == tps_id or fid == pedal_id:
+                try:
+                    v = codec.decode(fid, data)[1]
+                except FrameError:            # the injected CRC fault: the ECU counts it
+                    v = None
+                if v is not None and fid == tps_id:
+                    raw = 0.5 * sum(tps_angles_deg(v["TPS1_Voltage"], v["TPS2_Voltage"]))
+                elif v is not None:
+                    app1 = v["APP1_Voltage"]
+            if timer is not None and fid == tps_id:
+                t0 = timer()
+                answers = core.handle(fid, data)
+                tps_ns = timer() - t0
+            else:
+                answers = core.handle(fid, data)
+            for out_name, out_signals, oc in answers:
+                out_id = codec.spec(out_name).frame_id
+                out_data = core.encode(out_name, out_signals, oc)
+                if out_id == cmd_id and plant_ep is not None and plant_ep.verify(cmd_id, out_data) != secoc.OK:
+                    raise RuntimeError("the plant could not verify the ECU's command")
+                decoded = codec.decode(out_id, out_data)[1]
+                if out_id == cmd_id:
+                    cmd = decoded
+                else:
+                    status = decoded
+        sim.advance(latency_s)
+        if cmd is not None:
+            sim.command(cmd)
+        sim.advance(dt - latency_s)
+        yield Tick(k, true_deg, raw, app1, status, cmd, tps_ns)
+
+
 def simulate(controller: str, scenario: Scenario, seed: int = 0, noise: str = "bimodal",
              noise_rms_deg: float = 1.0, plant_set: dict | None = None, ecu_set: dict | None = None,
-             latency_s: float = 2.5e-4, codec: Codec | None = None,
+             latency_s: float = LATENCY_S, codec: Codec | None = None,
              plant: str | ThrottleParams | units.Plant | None = None,
              key: bytes = secoc.DEV_KEY) -> tuple[RunLog, float]:
     """Run ``controller`` on ``scenario`` in lockstep in this process. Returns (log, wall seconds).
@@ -45,53 +120,19 @@ def simulate(controller: str, scenario: Scenario, seed: int = 0, noise: str = "b
     cal = calibration.load(overrides=ecu_set)
     dt = float(cal["actuator"]["control_period_s"])
     core, plant_ep = secured_pair(codec, cal, make(controller, cal, dt), key)
-    cmd_id = codec.spec(dbc.MOTOR_CMD).frame_id
     sim = PlantSim(scenario, units.load(plant).params.with_overrides(plant_set or {}), seed=seed, noise=noise,
                    noise_rms_deg=noise_rms_deg, dt=dt)
-    counters: dict[str, int] = {}
-    n = sim.n_ticks
-    rows = np.full((n, 10), np.nan)
+    rows = np.full((sim.n_ticks, 10), np.nan)
     pedal_k, pedal_v = [], []               # the ETC_PEDAL frames: step sent, APP1 as decoded
     start = time.perf_counter()
-    for k in range(n):
-        true_deg = velocity = raw = math.nan
-        cmd = status = None
-        for name, signals in sim.frames(k):
-            if name in (dbc.TRUTH, dbc.TPS):
-                c = k & 0xF             # as the plant node does: TRUTH and TPS count ticks
-            else:
-                c = counters.get(name, 0)
-                counters[name] = (c + 1) & 0xF
-            spec = codec.spec(name)
-            data = plant_ep.protect(spec.frame_id, codec.encode(name, signals, c))
-            if name == dbc.TRUTH:
-                _, v = codec.decode(spec.frame_id, data)
-                true_deg = v["TrueAngle_deg"]
-                continue
-            if name == dbc.TPS:
-                _, v = codec.decode(spec.frame_id, data)
-                raw = 0.5 * sum(tps_angles_deg(v["TPS1_Voltage"], v["TPS2_Voltage"]))
-            elif name == dbc.PEDAL:
-                _, v = codec.decode(spec.frame_id, data)
-                pedal_k.append(k)
-                pedal_v.append(v["APP1_Voltage"])
-            for out_name, out_signals, oc in core.handle(spec.frame_id, data):
-                out_spec = codec.spec(out_name)
-                out_data = core.encode(out_name, out_signals, oc)
-                if out_spec.frame_id == cmd_id and plant_ep.verify(cmd_id, out_data) != secoc.OK:
-                    raise RuntimeError("the plant could not verify the ECU's command")
-                _, decoded = codec.decode(out_spec.frame_id, out_data)
-                if out_name == dbc.STATUS:
-                    status = decoded
-                else:
-                    cmd = decoded
-        sim.advance(latency_s)
-        if cmd is not None:
-            sim.command(cmd)
-        sim.advance(dt - latency_s)
+    for tick in lockstep(core, sim, codec, plant_ep, latency_s):
+        k, status, cmd = tick.k, tick.status, tick.cmd
+        if tick.app1_V == tick.app1_V:
+            pedal_k.append(k)
+            pedal_v.append(tick.app1_V)
         if status is not None:
-            rows[k] = (k * dt, true_deg, status["TargetAngle_deg"], status["EstimatedAngle_deg"], raw,
-                       velocity, status["GainK1"], status["GainK2"], status["EcuState"],
+            rows[k] = (k * dt, tick.true_deg, status["TargetAngle_deg"], status["EstimatedAngle_deg"], tick.raw_deg,
+                       math.nan, status["GainK1"], status["GainK2"], status["EcuState"],
                        cmd["DutyCycle_pct"] if cmd else math.nan)
     wall = time.perf_counter() - start
     kept = ~np.isnan(rows[:, 0])

@@ -22,7 +22,9 @@ round median is printed beside the pooled one.
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import math
 import time
 from pathlib import Path
 
@@ -32,13 +34,49 @@ import dbc
 from dbc.codec import Codec
 from ecu import calibration
 from ecu.controllers import CONTROLLERS, make
-from bench.inprocess import secured_pair
-from ecu.flow import FlowMonitor
+from bench.inprocess import lockstep, secured_pair
+from dbc import secoc
+from ecu.flow import CP_CONTROL, CP_TARGET, FlowMonitor
 from ecu.monitoring import FunctionMonitor
 from ecu.node import EcuCore
 from plant.node import PlantSim
 from plant.params import ThrottleParams
 from plant.scenarios import get as get_scenario
+
+
+class StepClock(FlowMonitor):
+    """The ECU's program-flow monitor (ecu/flow.py) that also keeps the wall time between its
+    CP_TARGET and CP_CONTROL checkpoints: the controller step alone. The timing hook of
+    :func:`measure`, put in place of the core's own flow monitor with the same budget."""
+
+    def __init__(self, flow: FlowMonitor):
+        super().__init__(flow.budget_ns / 1e9, flow.confirm, flow.dtcs)
+        self.step_ns = math.nan
+        self._t_target = 0
+
+    def checkpoint(self, cp: int) -> None:
+        if cp == CP_CONTROL:
+            self.step_ns = time.perf_counter_ns() - self._t_target
+        super().checkpoint(cp)
+        if cp == CP_TARGET:
+            self._t_target = time.perf_counter_ns()
+
+
+def mac_cost(codec: Codec, n: int) -> np.ndarray:
+    """SecOC per ETC_TPS frame, ns: the plant's ``Endpoint.protect`` plus the ECU's
+    ``Endpoint.verify`` of it, on a synchronised pair (dbc/secoc.py), ``n`` frames."""
+    cal = calibration.load()
+    core, plant_ep = secured_pair(codec, cal, make("pid", cal, float(cal["actuator"]["control_period_s"])))
+    tps_id = codec.spec(dbc.TPS).frame_id
+    protect, verify, clock = plant_ep.protect, core.secoc.verify, time.perf_counter_ns
+    out = np.empty(n)
+    for k in range(n):
+        payload = codec.encode(dbc.TPS, {"TPS1_Voltage": 1.0 + k % 7 * 0.1, "TPS2_Voltage": 3.9 - k % 5 * 0.1}, k & 0xF)
+        t0 = clock()
+        if verify(tps_id, protect(tps_id, payload)) != secoc.OK:
+            raise RuntimeError("SecOC check failed on a synchronised pair")
+        out[k] = clock() - t0
+    return out
 
 
 def measure(controller: str, seconds: float = 12.0, seed: int = 0, codec: Codec | None = None,
@@ -49,79 +87,23 @@ def measure(controller: str, seconds: float = 12.0, seed: int = 0, codec: Codec 
     cal = calibration.load()
     dt = float(cal["actuator"]["control_period_s"])
     core, plant_ep = secured_pair(codec, cal, make(controller, cal, dt))
-    scenario = get_scenario("test1")
-    sim = PlantSim(scenario, ThrottleParams(), seed=seed)
-    n = int(round(seconds / dt))
-    ctrl = core.controller
-    inner = ctrl.step
-    step_ns = np.empty(n)
-    frame_ns = np.empty(n)
-    mac_ns = np.empty(n)
-    clock = time.perf_counter_ns
-    k_now = [0]
-    ep = core.secoc
-    verify = ep.verify
-
-    def timed_verify(frame_id, data):
-        t0 = clock()
-        r = verify(frame_id, data)
-        if frame_id == tps_id:
-            mac_ns[k_now[0]] += clock() - t0
-        return r
-
-    ep.verify = timed_verify
-
-    def timed_step(*args):
-        t0 = clock()
-        u = inner(*args)
-        step_ns[k_now[0]] = clock() - t0
-        return u
-
-    ctrl.step = timed_step
+    core.flow = clock = StepClock(core.flow)
+    sim = PlantSim(dataclasses.replace(get_scenario("test1"), duration_s=seconds), ThrottleParams(), seed=seed)
+    n = sim.n_ticks
+    step_ns, frame_ns = np.full(n, np.nan), np.empty(n)
     inputs = []                                # the monitor's inputs of every step, for the replay
-    counters = {dbc.PEDAL: 0, dbc.SUPPLY: 0}
-    tps_id = codec.spec(dbc.TPS).frame_id
-    try:
-        for k in range(n):
-            k_now[0] = k
-            step_ns[k] = np.nan
-            cmd = None
-            for name, signals in sim.frames(k):
-                if name == dbc.TRUTH:
-                    continue
-                if name in counters:
-                    c = counters[name]
-                    counters[name] = (c + 1) & 0xF
-                else:
-                    c = k & 0xF
-                spec = codec.spec(name)
-                data = codec.encode(name, signals, c)
-                t0 = clock()
-                data = plant_ep.protect(spec.frame_id, data)
-                if spec.frame_id == tps_id:
-                    mac_ns[k] = clock() - t0
-                t0 = clock()
-                out = core.handle(spec.frame_id, data)
-                if spec.frame_id == tps_id:
-                    frame_ns[k] = clock() - t0
-                    cmd_now = core._last_cmd
-                    inputs.append((core.z, core.target_angle, core.controller.estimate,
-                                   cmd_now["DutyCycle_pct"] * 0.01 * core.supply_V, core.supply_V,
-                                   bool(cmd_now["MotorEnable"])))
-                for out_name, out_signals, _ in out:
-                    if out_name == dbc.MOTOR_CMD:
-                        cmd = out_signals
-            sim.advance(2.5e-4)
-            if cmd is not None:
-                sim.command(cmd)
-            sim.advance(dt - 2.5e-4)
-    finally:
-        ctrl.step = inner
-        ep.verify = verify
+    for tick in lockstep(core, sim, codec, plant_ep, timer=time.perf_counter_ns):
+        k = tick.k
+        step_ns[k], frame_ns[k] = clock.step_ns, tick.tps_ns
+        clock.step_ns = math.nan
+        cmd_now = core._last_cmd
+        inputs.append((core.z, core.target_angle, core.controller.estimate,
+                       cmd_now["DutyCycle_pct"] * 0.01 * core.supply_V, core.supply_V,
+                       bool(cmd_now["MotorEnable"])))
     s = step_ns[100:]
     s = s[~np.isnan(s)] / 1e3
     f = frame_ns[100:] / 1e3
-    m = mac_ns[100:] / 1e3
+    m = mac_cost(codec, n)[100:] / 1e3
     mo = monitor_cost(core, inputs[100:])
     r = {"step_us_median": float(np.median(s)), "step_us_p99": float(np.percentile(s, 99)),
          "frame_us_median": float(np.median(f)), "frame_us_p99": float(np.percentile(f, 99)),

@@ -248,6 +248,45 @@ class PlantSim:
             self.body.advance(self.duty, duration_s, self.enable)
 
 
+class PlantFrames:
+    """What the plant puts on the bus at each tick, without the bus (the nodes and the
+    in-process loop of bench.inprocess share it): :meth:`PlantSim.frames` with their alive
+    counters (ETC_PLANT_TRUTH and ETC_TPS count ticks, the slower frames their own sends),
+    E2E-encoded, authenticated with the SecOC endpoint if there is one, and the injected CRC
+    fault applied."""
+
+    def __init__(self, sim: PlantSim, codec: Codec, secoc: sec.Endpoint | None = None):
+        self.sim, self.codec, self.secoc = sim, codec, secoc
+        self._slow_counter = {dbc.PEDAL: 0, dbc.SUPPLY: 0}
+
+    def counted(self, k: int) -> list[tuple[str, dict, int]]:
+        """The frames of tick k as (name, signals, alive counter)."""
+        out = []
+        for name, signals in self.sim.frames(k):
+            if name in self._slow_counter:
+                c = self._slow_counter[name]
+                self._slow_counter[name] = (c + 1) & 0xF
+            else:
+                c = k & 0xF
+            out.append((name, signals, c))
+        return out
+
+    def messages(self, k: int, frames: list[tuple[str, dict, int]]) -> list[can.Message]:
+        """Encode (and authenticate) the frames of tick k; every call takes fresh freshness."""
+        out = []
+        for name, signals, c in frames:
+            msg = self.codec.frame(name, signals, c)
+            if self.secoc is not None:
+                msg.data = bytearray(self.secoc.protect(msg.arbitration_id, bytes(msg.data)))
+            if name == dbc.TPS and self.sim.faults and self.sim.corrupt(k):
+                msg.data[0] ^= 0xFF           # fault injection: a wrong E2E CRC
+            out.append(msg)
+        return out
+
+    def encode(self, k: int) -> list[can.Message]:
+        return self.messages(k, self.counted(k))
+
+
 class PlantNode:
     """The plant on a python-can bus."""
 
@@ -265,7 +304,7 @@ class PlantNode:
         self.handshake_interval_s = handshake_interval_s
         self.codec = codec
         self.faults = PlantFaults()
-        self._slow_counter = {dbc.PEDAL: 0, dbc.SUPPLY: 0}   # TRUTH and TPS count ticks
+        self.tx = PlantFrames(sim, codec, secoc)
         self._own = {self.codec.spec(n).frame_id for n in (dbc.TRUTH, dbc.PEDAL, dbc.SUPPLY, dbc.TPS)}
         self.secoc = secoc
         if secoc is not None:
@@ -279,34 +318,6 @@ class PlantNode:
         self.wall_s = 0.0
         self._t_wall0 = time.time()
         self._tx_error_reported = False
-
-    # -- frames --------------------------------------------------------------------------
-    def _frames(self, k: int) -> list[tuple[str, dict, int]]:
-        """The frames of tick k as (name, signals, alive counter)."""
-        out = []
-        for name, signals in self.sim.frames(k):
-            if name in self._slow_counter:
-                c = self._slow_counter[name]
-                self._slow_counter[name] = (c + 1) & 0xF
-            else:
-                c = k & 0xF
-            out.append((name, signals, c))
-        return out
-
-    def _messages(self, k: int, frames: list[tuple[str, dict, int]]) -> list[can.Message]:
-        """Encode (and authenticate) the frames of tick k; every call takes fresh freshness."""
-        out = []
-        for name, signals, c in frames:
-            msg = self.codec.frame(name, signals, c)
-            if self.secoc is not None:
-                msg.data = bytearray(self.secoc.protect(msg.arbitration_id, bytes(msg.data)))
-            if name == dbc.TPS and self.sim.faults and self.sim.corrupt(k):
-                msg.data[0] ^= 0xFF           # fault injection: a wrong E2E CRC
-            out.append(msg)
-        return out
-
-    def _encode(self, k: int) -> list[can.Message]:
-        return self._messages(k, self._frames(k))
 
     def _recv(self, timeout: float) -> can.Message | None:
         """bus.recv; a frame the interface cannot unpack (e.g. a forged udp_multicast datagram)
@@ -415,11 +426,11 @@ class PlantNode:
         tick-0 command. The ECU sees the repeats as REPEATED frames and answers only once
         (each repeat carries the same E2E counters and fresh SecOC freshness)."""
         self._sync_command_stream(stamp)
-        frames = self._frames(0)
+        frames = self.tx.counted(0)
         waited = 0.0
         while True:
             self._answered_sync = False
-            self._send(self._messages(0, frames), stamp)
+            self._send(self.tx.messages(0, frames), stamp)
             t0 = time.monotonic()
             cmd = self._wait_command(0, self.handshake_interval_s, cmd_stamp, until_sync=True)
             if cmd is not None:
@@ -452,8 +463,8 @@ class PlantNode:
         cmd = self._handshake(t0, t0 + lat)
         for k in range(sim.n_ticks):
             if k:
-                frames = self._frames(k)
-                self._send(self._messages(k, frames), t0 + k * dt)
+                frames = self.tx.counted(k)
+                self._send(self.tx.messages(k, frames), t0 + k * dt)
                 give_up = time.monotonic() + self.peer_timeout_s
                 retransmit = self.secoc is not None
                 while True:
@@ -462,7 +473,7 @@ class PlantNode:
                     if cmd is not None or time.monotonic() >= give_up or not retransmit:
                         break
                     self.faults.retransmissions += 1
-                    self._send(self._messages(k, [f for f in frames if f[0] == dbc.TPS]), t0 + k * dt)
+                    self._send(self.tx.messages(k, [f for f in frames if f[0] == dbc.TPS]), t0 + k * dt)
                 if cmd is None:
                     raise UsageError(f"the ECU stopped answering at t = {k * dt:.3f} s "
                                      f"(no {dbc.MOTOR_CMD} for {self.peer_timeout_s:g} s)")
@@ -522,5 +533,5 @@ class PlantNode:
                 sim.advance(k * dt - t_done)
                 t_done = k * dt
             got_command = False
-            self._send(self._encode(k), None)
+            self._send(self.tx.encode(k), None)
             self.ticks = k + 1

@@ -24,6 +24,7 @@ from ecu.monitoring import (EV_ESTIMATOR, EV_OSCILLATION, EV_TRACKING, EV_WRONG_
                             MonitorBounds, monitor_step)
 from ecu.node import EcuCore
 from ecu.safety import STATE_DEGRADED, STATE_LIMP_HOME, STATE_NORMAL
+from bench import inprocess
 from plant import scenarios
 from plant.node import PlantSim
 from plant.params import ThrottleParams
@@ -263,33 +264,14 @@ class Run:
 
 
 def lockstep(controller, scenario="step", duration=1.2, injects=(), overrides=None, seed=1, on_tick=None) -> Run:
-    """Plant and ECU in one process, frames encoded and decoded as on the bus."""
+    """Plant and ECU in one process (bench.inprocess.lockstep), frames encoded and decoded as on the bus."""
     cal = calibration.load(overrides=overrides or {})
     core = EcuCore(CODEC, cal, make(controller, cal, DT), injections=[parse_inject(i) for i in injects])
     sc = dataclasses.replace(scenarios.get(scenario), duration_s=duration)
     sim = PlantSim(sc, ThrottleParams(), seed=seed, dt=DT)
-    counters: dict[str, int] = {}
     rows, names = [], []
-    for k in range(sim.n_ticks):
-        if on_tick:
-            on_tick(k, core)
-        status = cmd = None
-        for name, signals in sim.frames(k):
-            if name == dbc.TRUTH:
-                true_deg = signals["TrueAngle_deg"]
-                continue
-            c = k & 0xF if name == dbc.TPS else counters.get(name, 0)
-            if name != dbc.TPS:
-                counters[name] = (c + 1) & 0xF
-            for out, values, _ in core.handle(CODEC.spec(name).frame_id, CODEC.encode(name, signals, c)):
-                if out == dbc.STATUS:
-                    status = values
-                else:
-                    cmd = values
-        sim.advance(2.5e-4)
-        sim.command(cmd)
-        sim.advance(DT - 2.5e-4)
-        rows.append((true_deg, status["TargetAngle_deg"], status["EcuState"]))
+    for tick in inprocess.lockstep(core, sim, CODEC, before=on_tick):
+        rows.append((tick.true_deg, tick.status["TargetAngle_deg"], tick.status["EcuState"]))
         names.append(core.controller.name)
     a = np.array(rows)
     return Run(core, a[:, 0], a[:, 1], a[:, 2], names)

@@ -18,6 +18,7 @@ from ecu.controllers import make
 from ecu.dtc import CDTC, TF, TFTOC, dtc_code
 from ecu.node import SAFE_COMMAND, EcuCore
 from ecu.safety import (STATE_DEGRADED, STATE_INIT, STATE_LIMP_HOME, STATE_NORMAL, SafetyConfig)
+from bench.inprocess import lockstep
 from plant import scenarios
 from plant.node import PlantSim, parse_fault
 from plant.params import ThrottleParams
@@ -56,40 +57,16 @@ class Run:
 
 def simulate(faults=(), controller="pid", scenario="step", duration=1.2, seed=1, on_tick=None,
              overrides=None, plant_set=None) -> Run:
-    """Lockstep in one process, the frames encoded and decoded as on the bus (crc fault included)."""
+    """Lockstep in one process (bench.inprocess.lockstep), the frames encoded and decoded as on
+    the bus (the crc fault included)."""
     core = new_core(controller, overrides)
     sc = scenario if isinstance(scenario, scenarios.Scenario) else scenarios.get(scenario)
     sc = dataclasses.replace(sc, duration_s=duration)
     sim = PlantSim(sc, ThrottleParams().with_overrides(plant_set or {}), seed=seed, dt=DT,
                    faults=[parse_fault(f) for f in faults])
-    counters: dict[str, int] = {}
-    rows = []
-    for k in range(sim.n_ticks):
-        if on_tick is not None:
-            on_tick(k, core)
-        status = cmd = None
-        for name, signals in sim.frames(k):
-            if name == dbc.TRUTH:
-                true_deg = signals["TrueAngle_deg"]
-                continue
-            if name == dbc.TPS:
-                c = k & 0xF
-            else:
-                c = counters.get(name, 0)
-                counters[name] = (c + 1) & 0xF
-            data = bytearray(CODEC.encode(name, signals, c))
-            if name == dbc.TPS and sim.corrupt(k):
-                data[0] ^= 0xFF
-            for out, values, _ in core.handle(CODEC.spec(name).frame_id, bytes(data)):
-                if out == dbc.STATUS:
-                    status = values
-                else:
-                    cmd = values
-        sim.advance(2.5e-4)
-        sim.command(cmd)
-        sim.advance(DT - 2.5e-4)
-        rows.append((k * DT, true_deg, status["EcuState"], status["ActiveDtcCount"], status["TargetAngle_deg"],
-                     cmd["DutyCycle_pct"], cmd["MotorEnable"], core.monitor.tracks))
+    rows = [(tick.k * DT, tick.true_deg, tick.status["EcuState"], tick.status["ActiveDtcCount"],
+             tick.status["TargetAngle_deg"], tick.cmd["DutyCycle_pct"], tick.cmd["MotorEnable"], core.monitor.tracks)
+            for tick in lockstep(core, sim, CODEC, before=on_tick)]
     a = np.array(rows)
     return Run(core, *(a[:, i] for i in range(a.shape[1])))
 
