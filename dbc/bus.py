@@ -183,11 +183,18 @@ class Recorder:
         self._mf4.clear()
 
     def stop(self) -> None:
+        """Flush and close the log (once; later calls do nothing)."""
         if self.writer is not None:
             if self._mf4:
                 self._flush()
             self.writer.stop()
             self.writer = None
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
 
 
 class Terminate(Exception):

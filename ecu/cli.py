@@ -17,12 +17,13 @@ files and environment are consulted, then udp_multicast (hop_limit=0) is used.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import sys
 
 import dbc
 from dbc import secoc
-from dbc.bus import (BusError, Recorder, UsageError, add_bus_arguments, bus_config, describe,
+from dbc.bus import (Recorder, UsageError, add_bus_arguments, bus_config, describe,
                      install_signal_handlers, log_channel, open_bus, parse_assignments, run_main,
                      set_rt_priority)
 from ecu import calibration
@@ -124,49 +125,42 @@ def _run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     config = bus_config(args, default_bitrate=dbc.bitrate(db))
-    recorder = Recorder(args.log, log_channel(config)) if args.log else None
+    # closed in reverse order, each whatever the others do: the node (and the working page
+    # saved), then the bus, then the log
+    node = None
     try:
-        bus = open_bus(config)
-    except BusError:
-        if recorder:
-            recorder.stop()
-        raise
-    try:
-        node = EcuNode(bus, core, recorder, args.peer_timeout, args.dtc_file)
-    except BaseException:
-        bus.shutdown()
-        if recorder:
-            recorder.stop()
-        raise
-    print(f"{PROG}: controller {args.controller} on {describe(config)}; UDS 0x{core.uds_request_id:03X}/"
-          f"0x{core.uds_response_id:03X}; XCP 0x{core.xcp_ids.cmd:03X}/0x{core.xcp_ids.res:03X}; "
-          f"SecOC key {key.source}", file=sys.stderr)
-    if core.xcp_secret_source == "development":
-        print(f"{PROG}: WARNING: XCP seed & key uses the built-in development secret: anyone can calibrate "
-              f"this ECU. Set ETC_XCP_SECRET or --set xcp.secret_file=FILE.", file=sys.stderr)
-    if key.development:
-        print(key.warning(PROG), file=sys.stderr)
-    for inj in injections:
-        print(f"{PROG}: injecting {inj.describe()}", file=sys.stderr)
-    try:
-        node.run()
-    finally:
-        try:
-            node.close()
+        with contextlib.ExitStack() as stack:
+            recorder = stack.enter_context(Recorder(args.log, log_channel(config))) if args.log else None
+            bus = stack.enter_context(open_bus(config))
+            node = EcuNode(bus, core, recorder, args.peer_timeout, args.dtc_file)
             if args.save_calibration:
-                _save_calibration(core, args.save_calibration)
-        finally:
-            bus.shutdown()
-            if recorder:
-                recorder.stop()
-        f = core.faults
-        print(f"{PROG}: {core.steps} control steps; faults: crc {f.checksum}, length {f.length}, "
-              f"unknown id {f.unknown_id}, sequence {f.sequence}, repeated {f.repeated}, "
-              f"timeouts {f.timeout}, tx {f.tx_error}, auth {f.auth}, unsynced {f.unsynced}, retransmissions answered {f.reanswered}", file=sys.stderr)
-        c = core.ids.counters
-        print(f"{PROG}: intrusion detection: second sender {c.second_sender}, rate anomalies {c.rate_anomalies}, "
-              f"high-priority flood frames {c.flood_frames} ({c.floods} floods)", file=sys.stderr)
-        stored = [(dtc_code(n), s) for n, s in core.dtcs.by_status_mask(CDTC | PDTC)]
-        print(f"{PROG}: state {STATE_NAMES[core.state]}; DTCs: "
-              + (", ".join(f"{code} 0x{s:02X}" for code, s in stored) if stored else "none"), file=sys.stderr)
+                stack.callback(_save_calibration, core, args.save_calibration)
+            stack.callback(node.close)
+            print(f"{PROG}: controller {args.controller} on {describe(config)}; UDS 0x{core.uds_request_id:03X}/"
+                  f"0x{core.uds_response_id:03X}; XCP 0x{core.xcp_ids.cmd:03X}/0x{core.xcp_ids.res:03X}; "
+                  f"SecOC key {key.source}", file=sys.stderr)
+            if core.xcp_secret_source == "development":
+                print(f"{PROG}: WARNING: XCP seed & key uses the built-in development secret: anyone can calibrate "
+                      f"this ECU. Set ETC_XCP_SECRET or --set xcp.secret_file=FILE.", file=sys.stderr)
+            if key.development:
+                print(key.warning(PROG), file=sys.stderr)
+            for inj in injections:
+                print(f"{PROG}: injecting {inj.describe()}", file=sys.stderr)
+            node.run()
+    finally:                                       # also after a failure or SIGTERM: what was done
+        if node is not None:
+            _summary(core)
     return 0
+
+
+def _summary(core: EcuCore) -> None:
+    f = core.faults
+    print(f"{PROG}: {core.steps} control steps; faults: crc {f.checksum}, length {f.length}, "
+          f"unknown id {f.unknown_id}, sequence {f.sequence}, repeated {f.repeated}, "
+          f"timeouts {f.timeout}, tx {f.tx_error}, auth {f.auth}, unsynced {f.unsynced}, retransmissions answered {f.reanswered}", file=sys.stderr)
+    c = core.ids.counters
+    print(f"{PROG}: intrusion detection: second sender {c.second_sender}, rate anomalies {c.rate_anomalies}, "
+          f"high-priority flood frames {c.flood_frames} ({c.floods} floods)", file=sys.stderr)
+    stored = [(dtc_code(n), s) for n, s in core.dtcs.by_status_mask(CDTC | PDTC)]
+    print(f"{PROG}: state {STATE_NAMES[core.state]}; DTCs: "
+          + (", ".join(f"{code} 0x{s:02X}" for code, s in stored) if stored else "none"), file=sys.stderr)

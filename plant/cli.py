@@ -13,13 +13,14 @@ files and environment are consulted, then udp_multicast (hop_limit=0) is used.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import logging
 import sys
 
 import dbc
 from dbc import secoc
-from dbc.bus import (BusError, Recorder, UsageError, add_bus_arguments, bus_config, describe,
+from dbc.bus import (Recorder, UsageError, add_bus_arguments, bus_config, describe,
                      install_signal_handlers, log_channel, open_bus, parse_assignments, run_main,
                      set_rt_priority)
 from plant import scenarios, units
@@ -105,33 +106,33 @@ def _run(args: argparse.Namespace) -> int:
     secoc.wait_for_fresh_epoch()
     endpoint = secoc.Endpoint(codec, key.key, "PLANT")
     config = bus_config(args, default_bitrate=dbc.bitrate(db))
-    recorder = Recorder(args.log, log_channel(config)) if args.log else None
+    recorder = node = None
     try:
-        bus = open_bus(config)
-    except BusError:
-        if recorder:
-            recorder.stop()
-        raise
-    node = PlantNode(bus, codec, sim, args.mode, recorder, latency_s=args.latency_ms / 1e3,
-                     peer_timeout_s=args.peer_timeout, secoc=endpoint)
-    print(f"{PROG}: {scenario.name} ({scenario.duration_s:g} s, {args.mode}) on {describe(config)}; "
-          f"plant {plant.name}" + (" (with --set)" if args.set else "")
-          + f"; noise {sim.noise.describe()}, seed {args.seed}"
-          + "".join(f"; fault {f.describe()}" for f in sim.faults) + f"; SecOC key {key.source}", file=sys.stderr)
-    if key.development:
-        print(key.warning(PROG), file=sys.stderr)
-    try:
-        node.run()
-    finally:
-        bus.shutdown()
-        if recorder:
-            recorder.stop()
-        sim_s = node.ticks * sim.dt
-        speed = sim_s / node.wall_s if node.wall_s > 0 else float("nan")
-        f = node.faults
-        print(f"{PROG}: {node.ticks} ticks, {sim_s:.3f} s simulated in {node.wall_s:.2f} s wall "
-              f"({speed:.2f}x real time); faults: crc {f.checksum}, sequence {f.sequence}, "
-              f"late {f.late_commands}, overruns {f.overruns}, tx {f.tx_error}, auth {f.auth}, "
-              f"bridge opened {f.bridge_opened}, retransmissions {f.retransmissions}"
-              + (f"; log {recorder.path} ({recorder.count} frames)" if recorder else ""), file=sys.stderr)
+        with contextlib.ExitStack() as stack:     # the bus shut down first, then the log closed
+            recorder = stack.enter_context(Recorder(args.log, log_channel(config))) if args.log else None
+            bus = stack.enter_context(open_bus(config))
+            node = PlantNode(bus, codec, sim, args.mode, recorder, latency_s=args.latency_ms / 1e3,
+                             peer_timeout_s=args.peer_timeout, secoc=endpoint)
+            print(f"{PROG}: {scenario.name} ({scenario.duration_s:g} s, {args.mode}) on {describe(config)}; "
+                  f"plant {plant.name}" + (" (with --set)" if args.set else "")
+                  + f"; noise {sim.noise.describe()}, seed {args.seed}"
+                  + "".join(f"; fault {f.describe()}" for f in sim.faults) + f"; SecOC key {key.source}",
+                  file=sys.stderr)
+            if key.development:
+                print(key.warning(PROG), file=sys.stderr)
+            node.run()
+    finally:                                       # also after a failure or SIGTERM: what was done
+        if node is not None:
+            _summary(node, sim, recorder)
     return 0
+
+
+def _summary(node: PlantNode, sim: PlantSim, recorder: Recorder | None) -> None:
+    sim_s = node.ticks * sim.dt
+    speed = sim_s / node.wall_s if node.wall_s > 0 else float("nan")
+    f = node.faults
+    print(f"{PROG}: {node.ticks} ticks, {sim_s:.3f} s simulated in {node.wall_s:.2f} s wall "
+          f"({speed:.2f}x real time); faults: crc {f.checksum}, sequence {f.sequence}, "
+          f"late {f.late_commands}, overruns {f.overruns}, tx {f.tx_error}, auth {f.auth}, "
+          f"bridge opened {f.bridge_opened}, retransmissions {f.retransmissions}"
+          + (f"; log {recorder.path} ({recorder.count} frames)" if recorder else ""), file=sys.stderr)
