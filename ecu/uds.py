@@ -372,10 +372,6 @@ class UdsServer:
             return self._nrc(SECURITY, INVALID_KEY)
         return self._nrc(SECURITY, SUBFUNCTION_NOT_SUPPORTED)
 
-    @property
-    def delay_active(self) -> bool:
-        return self._delay_until is not None
-
     # -- 0x19 ReadDTCInformation ---------------------------------------------------------
     def _read_dtc(self, req: bytes, now_s: float) -> bytes:
         if self.dtcs is None:
