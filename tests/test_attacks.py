@@ -8,7 +8,6 @@ from __future__ import annotations
 import re
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +16,7 @@ import pytest
 from bench import runner
 from bench.logs import read_log
 from dbc.bus import fresh_udp_group
-from ecu.dtc import TF, dtc_code
+from ecu.dtc import TF
 
 pytestmark = pytest.mark.slow
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import struct
 
 import pytest
@@ -14,28 +15,34 @@ import udsoncan
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 import dbc
-from dbc.codec import Codec, FrameError
+from dbc.codec import FrameError
 from ecu import calibration, dids
-from ecu.controllers import make
 from ecu.node import DiagLink, EcuCore
 from ecu.uds import GENERAL_REJECT, NRC_NAMES, is_valid_response
 from uds_tester import key_of
 
-CODEC = Codec(dbc.load())
-CAL = calibration.load(overrides={"uds.rng_seed": "3"})
+from support import CODEC, make_core
+
+FUZZ_SEED = {"uds.rng_seed": "3"}
+CAL = calibration.load(overrides=FUZZ_SEED)
 SPEC = {n: CODEC.spec(n) for n in (dbc.TPS, dbc.PEDAL, dbc.SUPPLY, dbc.MOTOR_CMD, dbc.STATUS, dbc.TRUTH)}
 KNOWN_IDS = [s.frame_id for s in SPEC.values()] + [0x7E0, 0x7E8]
 #: What the ECU does not take as input: its own frames, the bench truth, its diagnostic IDs.
 IGNORED = {SPEC[n].frame_id for n in (dbc.MOTOR_CMD, dbc.STATUS, dbc.TRUTH)} | {0x7E0, 0x7E8}
 DUTY_LIMIT_PCT = 100.0 * CAL["actuator"]["duty_limit"]
-TEMPLATES = {c: EcuCore(CODEC, CAL, make(c, CAL, 1e-3)) for c in ("pid", "sbcklf", "fuzzy-pid-ff")}
+CONTROLLERS = ("pid", "sbcklf", "fuzzy-pid-ff")
 FUZZ = settings(derandomize=True, deadline=None, suppress_health_check=[HealthCheck.too_slow],
                 max_examples=300)
 
 
+@functools.cache
+def _template(controller: str) -> EcuCore:
+    return make_core(controller, FUZZ_SEED)
+
+
 def fresh(controller: str) -> EcuCore:
-    """A new ECU (a deep copy of a built one: building sbcklf's gain map takes 0.2 s)."""
-    core = copy.deepcopy(TEMPLATES[controller], {id(CODEC): CODEC})
+    """A new ECU (a deep copy of one built on first use: building sbcklf's gain map takes 0.2 s)."""
+    core = copy.deepcopy(_template(controller), {id(CODEC): CODEC})
     core.uds.dids = dids.build(core)              # the DID closures must see the copy
     return core
 
@@ -75,7 +82,7 @@ def check_outputs(out, core):
                 assert dbc.MOTOR_CMD in [n for n, _, _ in out]
 
 
-@pytest.mark.parametrize("controller", list(TEMPLATES))
+@pytest.mark.parametrize("controller", list(CONTROLLERS))
 @FUZZ
 @given(events=st.lists(event, min_size=1, max_size=80))
 def test_random_frames_ticks_and_requests_never_break_the_ecu(controller, events):

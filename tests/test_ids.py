@@ -10,7 +10,6 @@ import pytest
 
 import dbc
 from bench.inprocess import secured_pair
-from dbc.codec import Codec
 from ecu import calibration
 from ecu.controllers import make
 from ecu.dtc import TF
@@ -19,7 +18,8 @@ from plant import scenarios
 from plant.node import PlantSim
 from plant.params import ThrottleParams
 
-CODEC = Codec(dbc.load())
+from support import CODEC
+
 PEDAL_ID = CODEC.spec(dbc.PEDAL).frame_id
 
 

@@ -13,8 +13,6 @@ import struct
 import numpy as np
 import pytest
 
-import dbc
-from dbc.codec import Codec
 from dbc.timed import parse_timed
 from ecu import calibration
 from ecu.controllers import make
@@ -29,7 +27,8 @@ from plant import scenarios
 from plant.node import PlantSim
 from plant.params import ThrottleParams
 
-CODEC = Codec(dbc.load())
+from support import CODEC
+
 DT = 1e-3
 DEG = math.pi / 180.0
 

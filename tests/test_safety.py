@@ -11,10 +11,8 @@ import numpy as np
 import pytest
 
 import dbc
-from dbc.codec import Codec
 from dbc.transfer import app_voltages, tps_voltages
 from ecu import calibration
-from ecu.controllers import make
 from ecu.dtc import CDTC, TF, TFTOC, dtc_code
 from ecu.node import SAFE_COMMAND, EcuCore
 from ecu.safety import (STATE_DEGRADED, STATE_INIT, STATE_LIMP_HOME, STATE_NORMAL, SafetyConfig)
@@ -23,7 +21,8 @@ from plant import scenarios
 from plant.node import PlantSim, parse_fault
 from plant.params import ThrottleParams
 
-CODEC = Codec(dbc.load())
+from support import CODEC, make_core
+
 TPS_ID, PEDAL_ID, SUPPLY_ID = (CODEC.spec(n).frame_id for n in (dbc.TPS, dbc.PEDAL, dbc.SUPPLY))
 DT = 1e-3
 PEDAL_EVERY = dbc.cycle_ticks(dbc.PEDAL, DT)      # control steps per ETC_PEDAL frame (2)
@@ -31,8 +30,7 @@ SUPPLY_EVERY = dbc.cycle_ticks(dbc.SUPPLY, DT)    # and per ETC_SUPPLY frame (10
 
 
 def new_core(controller="pid", overrides=None) -> EcuCore:
-    cal = calibration.load(overrides=overrides or {})
-    return EcuCore(CODEC, cal, make(controller, cal, DT))
+    return make_core(controller, overrides, DT)
 
 
 @dataclasses.dataclass

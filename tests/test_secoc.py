@@ -14,9 +14,9 @@ from cryptography.hazmat.primitives.ciphers import algorithms
 import dbc
 from dbc import secoc
 from dbc.bus import fresh_udp_group
-from dbc.codec import Codec
 
-CODEC = Codec(dbc.load())
+from support import CODEC
+
 TPS_ID = CODEC.spec(dbc.TPS).frame_id
 CMD_ID = CODEC.spec(dbc.MOTOR_CMD).frame_id
 PEDAL_ID = CODEC.spec(dbc.PEDAL).frame_id

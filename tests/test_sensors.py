@@ -299,20 +299,12 @@ def test_no_corner_of_the_spread_has_a_p2135_mismatch_without_noise():
     assert worst < 0.5 * limit
 
 
-def test_healthy_unit_at_the_worst_corners_never_sets_p2135_over_the_travel():
+def test_healthy_unit_at_the_worst_corners_never_sets_p2135_over_the_travel(new_core):
     # the two corners of largest |mismatch| at wide open, with the default white noise at the
     # spread's top level and the coloured term at its largest, read by the ECU's own monitor
     # while the valve sweeps 0 -> 90 -> 0 deg
     from bench.variants import VariantSpace
     from plant.noise import GaussMarkovNoise
-    import dbc
-    from ecu import calibration
-    from ecu.controllers import make
-    from ecu.node import EcuCore
-
-    def new_core():
-        cal = calibration.load()
-        return EcuCore(dbc.Codec(dbc.load()), cal, make("pid", cal, 1e-3))
 
     sp = VariantSpace()
     g, o = sp.tps_track_gain, sp.tps_track_offset_deg

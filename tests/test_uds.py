@@ -12,21 +12,18 @@ import pytest
 import udsoncan
 from udsoncan.exceptions import NegativeResponseException
 
-import dbc
-from dbc.codec import Codec
 from ecu import calibration
-from ecu.controllers import make
 from ecu.dtc import CDTC, TFTOC, dtc_number
 from ecu.node import EcuCore, EcuNode
 from ecu.uds import is_valid_response
 from uds_tester import secret_of, SECRET, key_of, nrc, raw, uds_client
 
-CODEC = Codec(dbc.load())
+from support import make_core
+
 
 
 def new_core(controller="bc", **overrides) -> EcuCore:
-    cal = calibration.load(overrides={"uds.rng_seed": "7", **overrides})
-    return EcuCore(CODEC, cal, make(controller, cal, 1e-3))
+    return make_core(controller, {"uds.rng_seed": "7", **overrides})
 
 
 class NodeThread:

@@ -20,12 +20,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 import dbc
-from dbc.codec import Codec
 from ecu import calibration, dids
 from ecu.controllers import make
 from ecu.node import EcuCore
 
-CODEC = Codec(dbc.load())
+from support import CODEC, make_core
+
 TOML = tomllib.loads(Path(calibration.DEFAULT_PATH).read_text())
 SECRET = b"unit-test secret"
 ROOT = Path(__file__).resolve().parents[1]
@@ -35,8 +35,7 @@ K1_REF = TOML["bc"]["k1"]            # the packaged calibration's bc.k1
 
 
 def new_core(controller="bc", monkeypatch=None, **over):
-    cal = calibration.load(overrides={"xcp.rng_seed": "7", **over})
-    return EcuCore(CODEC, cal, make(controller, cal, 1e-3))
+    return make_core(controller, {"xcp.rng_seed": "7", **over})
 
 
 @pytest.fixture

@@ -1,0 +1,29 @@
+"""Fixtures shared by the test modules: the codec, the packaged calibration, an EcuCore factory.
+
+No ECU is built at import time: a module that needs one asks for ``new_core`` (or builds one
+in a fixture of its own from :func:`support.make_core`)."""
+
+from __future__ import annotations
+
+import pytest
+
+from ecu import calibration
+from support import CODEC, make_core
+
+
+@pytest.fixture(scope="session")
+def codec():
+    """The packaged DBC's codec."""
+    return CODEC
+
+
+@pytest.fixture
+def cal():
+    """The packaged calibration, freshly loaded (a test may change it)."""
+    return calibration.load()
+
+
+@pytest.fixture(scope="session")
+def new_core():
+    """``new_core(controller="pid", overrides=None, dt=1e-3, **kwargs)`` -> a fresh EcuCore."""
+    return make_core
