@@ -197,8 +197,12 @@ class Recorder:
         self.stop()
 
 
-class Terminate(Exception):
-    """Raised in the main thread by SIGTERM/SIGINT so the node loop unwinds and flushes its log."""
+class Terminate(BaseException):
+    """Raised in the main thread by SIGTERM/SIGINT so the node loop unwinds and flushes its log.
+
+    A BaseException, as KeyboardInterrupt is: the guards that keep a defect in one request
+    from taking the ECU down (``except Exception`` around an XCP or UDS handler) must not
+    swallow a signal that lands while they run."""
 
 
 def install_signal_handlers() -> None:

@@ -128,3 +128,21 @@ def test_analyze_bad_input_is_one_line(tmp_path):
         w.on_message_received(can.Message(arbitration_id=0x123, data=b"\x00", timestamp=1.0))
     assert_one_line_error(run("bench", "analyze", str(empty)), "no control steps")
     assert_one_line_error(run("bench", "analyze", str(empty), "--plant-set", "Fz=1"), "Fz")
+
+
+def test_a_signal_inside_a_guarded_handler_still_ends_the_node(new_core, monkeypatch):
+    # SIGTERM raises Terminate wherever the main thread is; inside the XCP or UDS handlers'
+    # defect guards (which answer ERR_GENERIC / NRC 0x10 to any Exception) it must go through
+    from dbc.bus import Terminate
+
+    core = new_core("pid")
+
+    def signalled(*_args):
+        raise Terminate("SIGTERM")
+
+    monkeypatch.setattr(core.xcp, "handle", signalled)
+    with pytest.raises(Terminate):
+        core.xcp_request(bytes((0xFF, 0x00)))
+    monkeypatch.setitem(core.uds._handlers, 0x22, signalled)
+    with pytest.raises(Terminate):
+        core.diag_request(bytes((0x22, 0xF1, 0x90)), 0.0)
