@@ -259,23 +259,3 @@ def _speed_table(records) -> None:
               + ("" if same is None else ("  (identical step for step)" if same else "  (DIFFERS from the bus run)")))
     print()
 
-
-def add_arguments(p) -> None:
-    from ecu.controllers import CONTROLLERS
-
-    p.add_argument("--controllers", default=",".join(CONTROLLERS), metavar="A,B", help="default: all six")
-    p.add_argument("--tests", default=",".join(DEFAULT_TESTS), metavar="T,..",
-                   help=f"of {', '.join(TESTS)} (default {','.join(DEFAULT_TESTS)})")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--noise", default="bimodal", metavar="MODEL")
-    p.add_argument("--noise-level", type=float, default=1.0, metavar="DEG")
-    p.add_argument("--plant-set", action="append", default=[], metavar="NAME=VALUE",
-                   help="any throttle-body parameter, e.g. --plant-set Fs=0.3 (repeatable)")
-    p.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"))
-    p.add_argument("--jobs", type=int, default=2, help="runs in parallel, each on its own bus (default 2)")
-    p.add_argument("--out", default="results", metavar="DIR")
-    p.add_argument("--log-format", default="blf", choices=("blf", "asc", "log", "mf4"),
-                   help="format of the recorded bus logs (mf4: ASAM MDF4, needs the [mdf] extra; default blf)")
-    p.add_argument("--json", default=None, metavar="FILE", help="results file (default OUT/results.json)")
-    p.add_argument("--quick", action="store_true", help="shortened scenarios (a smoke test)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")

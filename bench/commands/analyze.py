@@ -1,0 +1,61 @@
+"""``etc-bench analyze LOG``: score a recorded log (.blf, .asc, candump .log, .mf4)."""
+
+from __future__ import annotations
+
+import argparse
+
+import dbc
+from bench.commands.common import MAX_MISSING_PCT, check_losses, format_score
+from dbc.bus import UsageError
+
+
+def add_subparser(subparsers) -> None:
+    p = subparsers.add_parser("analyze", help="score a recorded log (.blf, .asc, candump .log, .mf4)")
+    p.add_argument("log")
+    p.add_argument("--start", type=float, default=None, metavar="S",
+                   help="score from S seconds (default: from the first move of each reference)")
+    p.add_argument("--json", default=None, metavar="FILE", help="write the score as one results.json record")
+    p.add_argument("--max-missing", type=float, default=MAX_MISSING_PCT, metavar="PCT",
+                   help=f"refuse a log with more than PCT %% of its steps missing (default {MAX_MISSING_PCT:g})")
+    p.add_argument("--plant", default=None, metavar="bench|nominal|FILE.toml",
+                   help="the plant the time-optimal limits are computed on (default: the bench unit)")
+    p.add_argument("--plant-set", action="append", default=[], metavar="NAME=VALUE",
+                   help="a throttle-body parameter of that plant (repeatable)")
+    p.set_defaults(func=_do_analyze)
+
+
+def _do_analyze(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from bench.experiment import score_record
+    from bench.logs import read_log
+    from bench.metrics import score
+    from bench.report import sanitize
+    from dbc.bus import parse_assignments
+    from plant import units
+
+    try:
+        plant = units.load(args.plant)
+        params = plant.params.with_overrides(parse_assignments(args.plant_set, "--plant-set"))
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    run = read_log(args.log)
+    if len(run) == 0:
+        raise UsageError(f"{args.log}: no control steps in this log (no {dbc.STATUS} frames answering a {dbc.TRUTH} frame)")
+    check_losses(run, args.log, args.max_missing)
+    s = score(run, args.start)
+    print(f"{args.log}: {len(run)} steps ({run.t[-1] - run.t[0] + 1e-3:.3f} s), scored from {s.start_s:.3f} s")
+    print(format_score(s))
+    if run.bad_frames:
+        print("rejected frames: " + ", ".join(f"{k} {v}" for k, v in sorted(run.bad_frames.items())))
+    if args.json:
+        rec = {"controller": None, "test": None, "seed": None, "noise": None, "noise_level_deg": None}
+        rec.update(score_record(run, params, args.start))
+        rec.update({"log": str(args.log), "plant": plant.name, "plant_set": list(args.plant_set),
+                    "bad_frames": dict(run.bad_frames)})
+        try:
+            Path(args.json).write_text(json.dumps(sanitize(rec), indent=2) + "\n")
+        except OSError as exc:
+            raise UsageError(f"cannot write {args.json}: {exc}") from None
+    return 0

@@ -1,0 +1,31 @@
+"""``etc-bench busload``: bus load of the DBC's cyclic schedule (worst-case bit stuffing),
+optionally with an XCP DAQ list at the 1 ms event."""
+
+from __future__ import annotations
+
+import argparse
+
+import dbc
+from dbc.busload import format_schedule, schedule_load
+
+
+def add_subparser(subparsers) -> None:
+    p = subparsers.add_parser("busload", help="bus load of the DBC's cyclic schedule (worst-case bit stuffing)")
+    p.add_argument("--dbc", default=None, metavar="FILE")
+    p.add_argument("--daq", nargs="?", const="", default=None, metavar="NAMES",
+                   help="add an XCP DAQ list at the 1 ms event (comma-separated measurements of ecu/etc.a2l; "
+                        "without NAMES the README's list), as its DTOs go on the bus: 2-byte timestamp, "
+                        "PID_OFF unless --daq-pid")
+    p.add_argument("--daq-pid", action="store_true", help="DTOs with a PID (one byte each, ODTs as pyxcp packs them)")
+    p.set_defaults(func=_do_busload)
+
+
+def _do_busload(args: argparse.Namespace) -> int:
+    rows, rate = schedule_load(dbc.load(args.dbc))
+    if args.daq is not None:
+        from bench.xcp import daq_frames
+
+        names = [n.strip() for n in args.daq.split(",") if n.strip()] if args.daq else None
+        rows += daq_frames(names, rate, pid_off=not args.daq_pid)
+    print(format_schedule(rows, rate))
+    return 0

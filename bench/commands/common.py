@@ -1,0 +1,96 @@
+"""What several ``etc-bench`` subcommands share: the program name, the bus arguments passed on
+to the nodes, the ``--plant`` and ``--log-format`` arguments, a run's score as text and the
+check for missing steps of a log."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from dbc.bus import UsageError
+
+PROG = "etc-bench"
+
+#: The bus log formats a run can record (python-can's writers, mf4 by asammdf).
+LOG_FORMATS = ("blf", "asc", "log", "mf4")
+
+#: analyze refuses a log with more than this percentage of its steps missing (see check_losses).
+MAX_MISSING_PCT = 1.0
+
+
+def bus_args(args: argparse.Namespace) -> list[str] | None:
+    """Explicit bus arguments to pass to the nodes, or None for a fresh udp_multicast group."""
+    out: list[str] = []
+    for key, flag in (("interface", "-i"), ("channel", "-c"), ("bitrate", "-b"), ("port", "--port")):
+        if key in args and getattr(args, key) is not None:
+            out += [flag, str(getattr(args, key))]
+    if "bus_kwargs" in args and args.bus_kwargs:
+        out += ["--bus-kwargs", *(f"{k}={v}" for k, v in args.bus_kwargs.items())]
+    return out or None
+
+
+def plant_name(spec: str) -> str:
+    """The plant ``spec`` checked (plant.units.load: a one-line error for an unknown name or a
+    bad file) and returned as the runs name it."""
+    from plant import units
+
+    try:
+        units.load(spec)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    return spec
+
+
+def add_plant_argument(p: argparse.ArgumentParser) -> None:
+    """``--plant NAME|FILE.toml`` (run, experiment)."""
+    from plant import units
+
+    p.add_argument("--plant", default=units.DEFAULT_PLANT, metavar="NAME|FILE.toml",
+                   help=f"the throttle body: {', '.join(units.NAMES)} or a plant file (default "
+                        f"{units.DEFAULT_PLANT}: the frozen production unit; nominal: the ECU's own "
+                        "model); --plant-set overrides parameters on top of it")
+
+
+def add_log_format(parser: argparse.ArgumentParser,
+                   help_text: str = "format of the recorded bus logs (mf4: ASAM MDF4, needs the [mdf] extra; "
+                                    "default blf)") -> None:
+    """``--log-format {blf,asc,log,mf4}``, default blf; ``help_text`` says which logs it formats."""
+    parser.add_argument("--log-format", default="blf", choices=LOG_FORMATS, help=help_text)
+
+
+def format_score(s) -> str:
+    """One paragraph of a run's metrics (bench.metrics.Score), each reference labelled."""
+    parts = "".join(f", TEB {k} {v:.4f}" for k, v in s.teb_parts.items())
+    resp = f"{s.response_s:.4f} s over {len(s.edges)} rising edge(s)" if s.edges else "- (no rising edge)"
+    out = (f"vs ECU target:    MAX {s.max_deg:.4f} deg   RMS {s.rms_deg:.4f} deg   SSEB {s.sseb_deg:.4f} deg   "
+           f"TEB {s.teb_deg:.4f} deg{parts}\n                  lag at 90 % {resp}\n")
+    d = s.demand
+    if d.samples:
+        dparts = "".join(f", TEB {k} {v:.4f}" for k, v in d.teb_parts.items())
+        dresp = (f"{d.rise_s:.4f} s from the start of the rise, over {len(d.edges)} rising edge(s)"
+                 if d.edges else "- (no rising edge)")
+        out += (f"vs driver demand: MAX {d.max_deg:.4f} deg   RMS {d.rms_deg:.4f} deg   SSEB {d.sseb_deg:.4f} deg   "
+                f"TEB {d.teb_deg:.4f} deg{dparts}\n                  response {dresp}\n"
+                f"target lag behind the demand {s.target_lag_s * 1e3:.2f} ms\n")
+    else:
+        out += "vs driver demand: - (no ETC_PEDAL frames in the log)\n"
+    return out + (f"raw sensor error RMS {s.raw_rms_deg:.4f} deg   estimate error RMS {s.est_rms_deg:.4f} deg")
+
+
+def check_losses(run, log, max_missing_pct: float = MAX_MISSING_PCT) -> None:
+    """Warn (one line on stderr, with the count) on any missing step; refuse (UsageError) above
+    ``max_missing_pct`` per cent of the steps. Why 1 %: a missing step can hold any error up to
+    MAX, so with a fraction f missing the RMS is uncertain by up to sqrt(RMS^2 + f MAX^2) - RMS,
+    and MAX itself may be the lost sample; at f = 1 % and today's test-1 figures (RMS 0.10,
+    MAX 0.36 deg) that bound is 6 % of the RMS, the same order as the difference between two
+    controllers worth ranking; above it the table would rank noise."""
+    missing, expected = run.missing_steps, max(run.steps_expected, len(run))
+    if not missing:
+        return
+    pct = 100.0 * missing / expected
+    longest = max((n for _, n in run.gaps), default=0)
+    print(f"{PROG}: warning: {log}: {missing} of {expected} steps missing ({pct:.2f} %; "
+          f"{len(run.gaps)} gap(s) of TRUTH frames, longest {longest} steps)", file=sys.stderr)
+    if pct > max_missing_pct:
+        raise UsageError(f"{log}: {missing} of {expected} steps missing ({pct:.2f} %), more than "
+                         f"{max_missing_pct:g} %: refusing to score (--max-missing PCT to change)")

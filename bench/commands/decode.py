@@ -1,0 +1,47 @@
+"""``etc-bench decode LOG.mf4``: an MDF4 bus log to an MDF4 of physical signals by the DBC
+(asammdf's ``extract_bus_logging``), for the asammdf GUI."""
+
+from __future__ import annotations
+
+import argparse
+
+import dbc
+from dbc.bus import UsageError
+
+
+def add_subparser(subparsers) -> None:
+    p = subparsers.add_parser("decode", help="MDF4 bus log -> MDF4 of physical signals by the DBC (asammdf), "
+                                             "for the asammdf GUI")
+    p.add_argument("log", help="an .mf4 bus log (ecu/plant --log FILE.mf4)")
+    p.add_argument("-o", "--output", default=None, metavar="FILE", help="default: LOG-decoded.mf4")
+    p.add_argument("--dbc", default=None, metavar="FILE")
+    p.set_defaults(func=_do_decode)
+
+
+def _do_decode(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    try:
+        from asammdf import MDF
+    except ImportError:
+        raise UsageError("decode needs asammdf: pip install 'etc-emulator[mdf]'") from None
+    src = Path(args.log)
+    if not src.exists():
+        raise UsageError(f"log file not found: {src}")
+    if src.suffix.lower() != ".mf4":
+        raise UsageError(f"{src}: decode reads an .mf4 bus log (record one with --log FILE.mf4)")
+    db_path = Path(args.dbc) if args.dbc else dbc.DBC_PATH
+    dbc.load(db_path)                          # a one-line error for a bad DBC
+    out = Path(args.output) if args.output else src.with_name(src.stem + "-decoded.mf4")
+    try:
+        with MDF(str(src)) as mdf:
+            decoded = mdf.extract_bus_logging({"CAN": [(str(db_path), 0)]})
+            decoded.save(str(out), overwrite=True)
+            n = sum(len(g.channels) for g in decoded.groups)
+            decoded.close()
+    except OSError as exc:
+        raise UsageError(f"cannot decode {src}: {exc.strerror or exc}") from None
+    except Exception as exc:                   # asammdf raises plain exceptions for a bad file
+        raise UsageError(f"cannot decode {src}: {exc}") from None
+    print(f"{out}: {n} channels, physical signals of {db_path.name}")
+    return 0

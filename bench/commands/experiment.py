@@ -1,0 +1,40 @@
+"""``etc-bench experiment`` (also without a command): the paper's experiment over the bus."""
+
+from __future__ import annotations
+
+import argparse
+
+from bench.commands.common import add_log_format, add_plant_argument, bus_args
+from dbc.bus import add_bus_arguments
+
+
+def add_subparser(subparsers) -> None:
+    from bench.experiment import DEFAULT_TESTS, TESTS
+    from ecu.controllers import CONTROLLERS
+
+    p = subparsers.add_parser("experiment", help="the paper's experiment over the bus (the default command)")
+    p.add_argument("--controllers", default=",".join(CONTROLLERS), metavar="A,B", help="default: all six")
+    p.add_argument("--tests", default=",".join(DEFAULT_TESTS), metavar="T,..",
+                   help=f"of {', '.join(TESTS)} (default {','.join(DEFAULT_TESTS)})")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--noise", default="bimodal", metavar="MODEL")
+    p.add_argument("--noise-level", type=float, default=1.0, metavar="DEG")
+    p.add_argument("--plant-set", action="append", default=[], metavar="NAME=VALUE",
+                   help="any throttle-body parameter, e.g. --plant-set Fs=0.3 (repeatable)")
+    p.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"))
+    p.add_argument("--jobs", type=int, default=2, help="runs in parallel, each on its own bus (default 2)")
+    p.add_argument("--out", default="results", metavar="DIR")
+    add_log_format(p)
+    p.add_argument("--json", default=None, metavar="FILE", help="results file (default OUT/results.json)")
+    p.add_argument("--quick", action="store_true", help="shortened scenarios (a smoke test)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_plant_argument(p)
+    add_bus_arguments(p)
+    p.set_defaults(func=_do_experiment)
+
+
+def _do_experiment(args: argparse.Namespace) -> int:
+    from bench import experiment
+
+    args.bus_args = bus_args(args)
+    return experiment.run_experiment(args)

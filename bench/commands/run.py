@@ -1,0 +1,63 @@
+"""``etc-bench run``: one controller on one scenario over the bus, scored from the log."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from bench.commands.common import PROG, add_log_format, add_plant_argument, bus_args, format_score, plant_name
+from dbc.bus import UsageError, add_bus_arguments
+
+
+def add_subparser(subparsers) -> None:
+    p = subparsers.add_parser("run", help="run one controller on one scenario over the bus and score it")
+    p.add_argument("--controller", default="sbcklf")
+    p.add_argument("--scenario", default="step", help="step, test1, test2 or a .csv pedal replay")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--noise", default="bimodal")
+    p.add_argument("--noise-level", type=float, default=1.0, metavar="DEG")
+    p.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"))
+    p.add_argument("--duration", type=float, default=None, metavar="S")
+    add_plant_argument(p)
+    p.add_argument("--plant-set", action="append", default=[], metavar="NAME=VALUE")
+    p.add_argument("--ecu-set", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    p.add_argument("--fault", action="append", default=[], metavar="NAME[=VALUE][@START[:END]]",
+                   help="inject a plant fault (repeatable), e.g. --fault tps2-drift=5@1.0 (see plant --help)")
+    p.add_argument("--inject", action="append", default=[], metavar="NAME=VALUE[@START[:END]]",
+                   help="inject an ECU software fault (repeatable), e.g. --inject gain-scale=-1@1.0 "
+                        "(see ecu --help)")
+    p.add_argument("--out", default="results", metavar="DIR")
+    add_log_format(p)
+    add_bus_arguments(p)
+    p.set_defaults(func=_do_run)
+
+
+def _do_run(args: argparse.Namespace) -> int:
+    from bench import runner
+    from bench.logs import read_log
+    from bench.metrics import score
+    from ecu.inject import parse_inject
+
+    for text in args.inject:                  # a bad one: a one-line error before any node starts
+        try:
+            parse_inject(text)
+        except ValueError as exc:
+            raise UsageError(f"--inject: {exc}") from None
+    spec = runner.RunSpec(controller=args.controller, scenario=args.scenario, seed=args.seed,
+                          noise=args.noise, noise_level_deg=args.noise_level, mode=args.mode,
+                          duration_s=args.duration, plant=plant_name(args.plant), plant_set=args.plant_set,
+                          ecu_set=args.ecu_set, faults=args.fault, injects=args.inject, bus_args=bus_args(args),
+                          log_format=args.log_format)
+    print(f"{PROG}: running {spec.controller} on {spec.scenario} ({spec.mode}, seed {spec.seed}, "
+          f"plant {spec.plant}" + (f" with {' '.join(spec.plant_set)}" if spec.plant_set else "")
+          + f", noise {spec.noise} {spec.noise_level_deg:g} deg RMS)", file=sys.stderr)
+    result = runner.run(spec, args.out)
+    run = read_log(result.log)
+    if len(run) == 0:
+        raise UsageError(f"{result.log}: no control steps recorded")
+    print(f"{spec.controller} on {spec.scenario}, plant {spec.plant}: {len(run)} steps in {result.wall_s:.2f} s wall")
+    print(format_score(score(run)))
+    print(f"log: {result.log}   ({result.plant_report.removeprefix('plant: ')})")
+    if result.ecu_report:
+        print(result.ecu_report)              # "ecu: state ...; DTCs: ..." (its stored DTCs)
+    return 0
