@@ -40,9 +40,8 @@ def _build() -> tuple[argparse.ArgumentParser, argparse.Action]:
         if hasattr(module, "add_subparser"):
             module.add_subparser(sub)
 
-    from bench import attack, perf, periods, sweep, tune, xcp
+    from bench import attack, periods, sweep, tune, xcp
     attack.add_parser(sub)
-    perf.add_parser(sub)
     xcp.add_parser(sub)
     periods.add_parser(sub)
     tune.add_parser(sub)

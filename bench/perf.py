@@ -33,7 +33,7 @@ import numpy as np
 import dbc
 from dbc.codec import Codec
 from ecu import calibration
-from ecu.controllers import CONTROLLERS, make
+from ecu.controllers import make
 from bench.inprocess import lockstep, secured_pair
 from dbc import secoc
 from ecu.flow import CP_CONTROL, CP_TARGET, FlowMonitor
@@ -189,24 +189,3 @@ def run(controllers: list[str], seconds: float, json_path: str | None, rounds: i
         Path(json_path).write_text(json.dumps(out, indent=2) + "\n")
     return out
 
-
-def add_parser(sub) -> None:
-    p = sub.add_parser("perf", help="cost of one control step per controller (median and p99, microseconds)")
-    p.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated (default: all six)")
-    p.add_argument("--seconds", type=float, default=12.0, help="closed-loop seconds per controller (default 12)")
-    p.add_argument("--rounds", type=int, default=3,
-                   help="interleaved rounds, steps pooled (default 3)")
-    p.add_argument("--json", default=None, metavar="FILE", help="also write the figures as JSON")
-    p.set_defaults(func=_cmd)
-
-
-def _cmd(args) -> int:
-    from dbc.bus import UsageError, parse_names
-
-    names = parse_names(args.controllers, CONTROLLERS, "controller")
-    if args.seconds * 1000 < 10_000:
-        raise UsageError("--seconds must give at least 10,000 steps (10 s)")
-    if args.rounds < 1:
-        raise UsageError("--rounds must be at least 1")
-    run(names, args.seconds, args.json, args.rounds)
-    return 0
