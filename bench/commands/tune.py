@@ -1,0 +1,39 @@
+"""``etc-bench tune``: the one fair tuning procedure (bench.tune); writes a calibration file."""
+
+from __future__ import annotations
+
+import argparse
+
+from bench import tune
+from dbc.bus import UsageError, parse_names
+from ecu.controllers import CONTROLLERS
+
+
+def add_subparser(subparsers) -> None:
+    p = subparsers.add_parser("tune", help="tune controllers with the one fair procedure; writes a calibration file")
+    p.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated (default: all six)")
+    p.add_argument("--budget", type=int, default=400, help="objective evaluations per controller (default 400)")
+    p.add_argument("--jobs", type=int, default=2, help="controllers tuned in parallel (default 2)")
+    p.add_argument("--out", default="tuned-calibration.toml", metavar="FILE")
+    p.add_argument("--sweep", type=int, default=0, metavar="N",
+                   help="tune for a quantile of J over N sweep variants instead (fast path; default off)")
+    p.add_argument("--quantile", default="median", choices=tune.QUANTILES, help="with --sweep: median or p95")
+    p.add_argument("--sweep-seed", type=int, default=101, metavar="S", help="with --sweep: the variants' seed")
+    p.add_argument("--sweep-scenario", default="tune", metavar="NAME", help="with --sweep: default 'tune'")
+    p.set_defaults(func=_do_tune)
+
+
+def _do_tune(args: argparse.Namespace) -> int:
+    names = parse_names(args.controllers, tune.SPACES, "controller")
+    if args.budget < 6:
+        raise UsageError("--budget must be at least 6 evaluations")
+    sweep = None
+    if getattr(args, "sweep", 0):
+        from bench.sweep import SWEEP_TESTS
+
+        if args.sweep < 1 or args.sweep_scenario not in SWEEP_TESTS:
+            raise UsageError(f"--sweep needs N >= 1 and --sweep-scenario one of {', '.join(SWEEP_TESTS)}")
+        sweep = {"n": args.sweep, "quantile": args.quantile, "seed": args.sweep_seed,
+                 "scenario": args.sweep_scenario}
+    tune.run(names, args.budget, args.out, args.jobs, sweep)
+    return 0
