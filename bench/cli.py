@@ -40,10 +40,9 @@ def _build() -> tuple[argparse.ArgumentParser, argparse.Action]:
         if hasattr(module, "add_subparser"):
             module.add_subparser(sub)
 
-    from bench import attack, periods, xcp
+    from bench import attack, xcp
     attack.add_parser(sub)
     xcp.add_parser(sub)
-    periods.add_parser(sub)
     return p, sub
 
 

@@ -12,7 +12,8 @@ import pytest
 
 import dbc
 from bench import periods
-from bench.periods import add_parser, analyze_periods, format_periods
+from bench.commands.periods import add_subparser
+from bench.periods import analyze_periods, format_periods
 from dbc.bus import UsageError, run_main
 from dbc.busload import frame_bits, schedule_load, worst_case_bits
 from dbc.transfer import app_voltages, tps_voltages
@@ -210,7 +211,7 @@ def test_format_lists_every_id_and_the_total(capture):
 
 def _cli(argv):
     parser = argparse.ArgumentParser(prog="etc-bench")
-    add_parser(parser.add_subparsers(dest="command"))
+    add_subparser(parser.add_subparsers(dest="command"))
     args = parser.parse_args(argv)
     return run_main("etc-bench", lambda: args.func(args))
 
