@@ -40,8 +40,7 @@ def _build() -> tuple[argparse.ArgumentParser, argparse.Action]:
         if hasattr(module, "add_subparser"):
             module.add_subparser(sub)
 
-    from bench import attack, xcp
-    attack.add_parser(sub)
+    from bench import xcp
     xcp.add_parser(sub)
     return p, sub
 

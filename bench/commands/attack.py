@@ -1,0 +1,93 @@
+"""``etc-bench attack NAME``: an attacker on any python-can bus (bench.attack), and what the
+target did."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import dbc
+from bench import attack
+from dbc.bus import BusError, UsageError, add_bus_arguments, bus_config, describe, open_bus
+
+
+def add_subparser(subparsers) -> None:
+    p = subparsers.add_parser("attack", help="attack the nodes on a bus (spoof, replay, flood, fuzz, bruteforce) "
+                                              "and print what the target did",
+                              description=attack.__doc__.split("\n\n")[2] if attack.__doc__ else None)
+    p.add_argument("name", choices=attack.ATTACKS)
+    p.add_argument("--count", type=int, default=10_000, help="frames (attempts) at most (default 10000)")
+    p.add_argument("--duration", type=float, default=10.0, metavar="S", help="seconds at most (default 10)")
+    p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
+    p.add_argument("--log", default=None, metavar="FILE", help="replay: the recording (.blf, .asc, .log)")
+    p.add_argument("--ids", default=None, metavar="ID,ID",
+                   help="replay: only these IDs (hex, e.g. 0A0,0B0; default all but ETC_ECU_STATUS)")
+    p.add_argument("--no-uds", action="store_true", help="do not read the ECU over UDS afterwards")
+    add_bus_arguments(p)
+    p.set_defaults(func=_do_attack)
+
+
+def _do_attack(args: argparse.Namespace) -> int:
+    prog = "etc-bench attack"
+    if args.count < 1 or not (0 < args.duration <= 3600):
+        raise UsageError("--count must be >= 1 and --duration in (0, 3600] s (attacks are bounded)")
+    ids = None
+    if args.name == "replay":
+        if not args.log:
+            raise UsageError("replay needs --log FILE (a recorded run)")
+        if not Path(args.log).exists():
+            raise UsageError(f"log file not found: {args.log}")
+        db = dbc.load()
+        if args.ids:
+            try:
+                ids = {int(x, 16) for x in args.ids.split(",") if x.strip()}
+            except ValueError:
+                raise UsageError(f"--ids expects hex IDs separated by commas, got {args.ids!r}") from None
+        else:
+            ids = {m.frame_id for m in db.messages if m.name != dbc.STATUS}
+    codec = dbc.Codec(dbc.load())
+    config = bus_config(args, default_bitrate=dbc.bitrate(codec.db))
+    bus = open_bus(config)
+    uds = None
+    try:
+        if args.name == "bruteforce" or not args.no_uds:
+            try:
+                uds = attack.Uds(config)
+            except BusError:
+                uds = None
+        attacker = attack.Attacker(bus, codec, args.count, args.duration, args.seed)
+        print(f"{prog}: {args.name} on {describe(config)} (at most {args.count} frames, {args.duration:g} s, "
+              f"seed {args.seed})", file=sys.stderr)
+        t0 = time.monotonic()
+        if args.name == "bruteforce":
+            if uds is None:
+                raise UsageError("cannot open the bus for UDS")
+            what = attacker.bruteforce(uds)
+        elif args.name == "replay":
+            what = attacker.replay(Path(args.log), ids)
+        else:
+            what = getattr(attacker, args.name)()
+        wall = time.monotonic() - t0
+        # keep watching for a moment: the target's reaction after the attack
+        end = time.monotonic() + 0.3
+        while time.monotonic() < end:
+            attacker.drain(0.01)
+        w = attacker.watch
+        print(f"attack: {what} in {wall:.2f} s")
+        print(f"bus: {w.commands} genuine {dbc.MOTOR_CMD} frames seen, {w.full_duty} of them at full duty; "
+              f"valve: max |true angle - ECU target| {w.max_error_deg:.2f} deg, max true angle "
+              f"{w.max_true_deg:.2f} deg" if w.commands else f"bus: no genuine {dbc.MOTOR_CMD} frame seen")
+        if w.tps_periods:
+            ps = sorted(w.tps_periods)
+            print(f"bus: {len(ps) + 1} {dbc.TPS} frames, period median {ps[len(ps) // 2] * 1e3:.3f} ms, "
+                  f"max {ps[-1] * 1e3:.1f} ms")
+        if uds is not None:
+            for line in attack.target_report(uds):
+                print(line)
+    finally:
+        if uds is not None:
+            uds.close()
+        bus.shutdown()
+    return 0
