@@ -39,13 +39,11 @@ def _build() -> tuple[argparse.ArgumentParser, argparse.Action]:
         module = importlib.import_module(f"{commands.__name__}.{info.name}")
         if hasattr(module, "add_subparser"):
             module.add_subparser(sub)
-
-    from bench import xcp
-    xcp.add_parser(sub)
     return p, sub
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``etc-bench`` parser with every subcommand registered."""
     return _build()[0]
 
 

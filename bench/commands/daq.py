@@ -1,0 +1,98 @@
+"""``etc-bench daq``: the DAQ goal. It runs the ECU and a realtime plant (test 1 by default)
+twice, the second time with the README's DAQ list at the 1 ms event for the whole run (pyxcp,
+bench.xcp), and prints the samples received against the control steps, gaps in the DAQ
+timestamp, and the measured message periods of the two runs' logs (``etc-bench periods``)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+from bench import xcp
+from bench.commands.common import add_log_format
+from bench.periods import analyze_periods, format_periods
+from dbc.bus import UsageError, fresh_udp_group
+
+
+def add_subparser(subparsers) -> None:
+    p = subparsers.add_parser("daq", help="DAQ goal: the README's DAQ list over a realtime run, samples lost and periods")
+    p.add_argument("--scenario", default="test1")
+    p.add_argument("--duration", type=float, default=60.0, metavar="S")
+    p.add_argument("--controller", default="sbcklf")
+    p.add_argument("--rt-priority", type=int, default=None, metavar="N")
+    p.add_argument("--out", default="results/daq", metavar="DIR")
+    add_log_format(p, "format of the two runs' bus logs (default blf)")
+    p.set_defaults(func=_do_daq)
+
+
+def _run_once(args, with_daq: bool, out_dir: Path) -> dict:
+    group, port = fresh_udp_group()
+    bus = ["-i", "udp_multicast", "-c", group, "--port", str(port)]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env.setdefault("ETC_XCP_SECRET", "etc-bench daq")
+    os.environ["ETC_XCP_SECRET"] = env["ETC_XCP_SECRET"]
+    prio = ["--rt-priority", str(args.rt_priority)] if args.rt_priority else []
+    log = out_dir / f"daq-{'on' if with_daq else 'off'}.{args.log_format}"
+    ecu = subprocess.Popen([sys.executable, "-m", "ecu", *bus, "--controller", args.controller, *prio],
+                           stderr=subprocess.PIPE, text=True, env=env)
+    banner = ecu.stderr.readline()
+    if not banner.startswith("ecu: controller"):
+        raise UsageError(f"ecu did not start: {banner.strip()}")
+    plant = None
+    result: dict = {}
+    try:
+        plant = subprocess.Popen([sys.executable, "-m", "plant", *bus, "--scenario", args.scenario, "--mode",
+                                  "realtime", "--duration", str(args.duration), "--log", str(log), *prio],
+                                 stderr=subprocess.PIPE, text=True, env=env)
+        if with_daq:
+            from pyxcp.master import Master
+
+            app = xcp.master_app(group, port, pid_off=True)      # before the DAQ processor: it reads it
+            capture = xcp.capture_class()([xcp.daq_list(xcp.README_DAQ)])
+            bus_x = xcp.master_bus(group, port)
+            with Master("can", config=app, policy=capture, transport_layer_interface=bus_x) as x:
+                xcp.retry(x.connect)
+                xcp.retry(x.cond_unlock)
+                xcp.retry(capture.setup)
+                xcp.retry(capture.start)
+                plant.wait(timeout=args.duration + 60)
+                xcp.retry(capture.stop)
+                xcp.retry(x.disconnect)
+            bus_x.shutdown()
+            result["samples"] = capture.samples
+        _, plant_err = plant.communicate(timeout=args.duration + 60)
+        if plant.returncode != 0:
+            raise UsageError(f"plant failed: {plant_err.strip().splitlines()[-1] if plant_err.strip() else plant.returncode}")
+    finally:
+        if plant is not None and plant.poll() is None:
+            plant.kill()
+        if ecu.poll() is None:
+            ecu.send_signal(signal.SIGTERM)
+        _, ecu_err = ecu.communicate(timeout=20)
+    result["ecu"] = ecu_err.strip().splitlines()[0] if ecu_err.strip() else ""
+    result["steps"] = int(result["ecu"].split()[1]) if result["ecu"].startswith("ecu: ") else 0
+    result["log"] = log
+    return result
+
+
+def _do_daq(args: argparse.Namespace) -> int:
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    runs = {}
+    for with_daq in (False, True):
+        runs[with_daq] = _run_once(args, with_daq, out_dir)
+    on = runs[True]
+    samples = on["samples"]
+    ts_gaps, _ = xcp.gaps(samples)
+    print(f"DAQ list {', '.join(xcp.README_DAQ)} (PID_OFF, 2-byte timestamp) at the 1 ms event, "
+          f"{args.duration:g} s of {args.scenario} in realtime:")
+    print(f"  control steps {on['steps']}, DAQ samples received {len(samples)}, lost {on['steps'] - len(samples)} "
+          f"(the samples before the list started and after it stopped included), timestamp gaps {ts_gaps}")
+    for with_daq in (False, True):
+        print("\nperiods with DAQ:" if with_daq else "\nperiods without DAQ:")
+        print(format_periods(analyze_periods(runs[with_daq]["log"])))
+    return 0
