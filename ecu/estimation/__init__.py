@@ -1,0 +1,68 @@
+"""The estimators' per-step maths, written once: numba kernels over plain data.
+
+- :mod:`ecu.estimation.kf_kernels`: the standard Kalman filter of ``kf-stbc`` (predict with the
+  applied voltage, update in Joseph form), on the 2 x 2 model of Eq. 9;
+- :mod:`ecu.estimation.klf_kernels`: the Kalman-like filter of ``sbcklf`` (paper section 3.1,
+  Eqs. 10-14): the chain's kernel, the window that follows the estimate, phi, the prediction,
+  the Joseph update, the projection onto probability vectors, the velocity tracker, and the
+  model-aided input of ``sbcklf-ma``.
+
+The node's filters (:class:`ecu.kalman.StandardKalmanFilter`, :class:`ecu.klf.KalmanLikeFilter`)
+are thin wrappers that call these kernels, and the compiled controller step of the sweeps
+(ecu/fast.py) calls the same functions, so node and sweep agree bit for bit by construction.
+
+Data: scalar constants and scalar state are one-element numpy record arrays with named fields
+(viewed as ``np.recarray``, so the same code runs compiled and as plain Python); vectors and
+matrices are float arrays with filterpy's names (``x``, ``P``, ``F``, ``Q``, ``K``, ``G``, ...).
+The constants are built from the filters' configurations (ecu/kalman.py, ecu/klf.py), never read
+off another object.
+
+Compilation: every entry point is ``njit(cache=True)``. :func:`warm_up` compiles (or loads from
+numba's on-disk cache) every entry point the node calls; the ECU calls it before it opens the
+bus. With a cold cache it prints one line to stderr while it compiles; with a warm one, nothing.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+from numba.core import event
+
+__all__ = ["record", "warm_up"]
+
+
+def record(dtype: np.dtype) -> np.recarray:
+    """A zeroed one-element record array of ``dtype`` (its fields by attribute, compiled or not)."""
+    return np.zeros(1, dtype).view(np.recarray)
+
+
+class _FirstCompile(event.Listener):
+    """Prints one line when numba starts its first real compilation (a cache miss)."""
+
+    def __init__(self, prog: str):
+        self.prog = prog
+        self.compiled = False
+
+    def on_start(self, event):
+        if not self.compiled:
+            self.compiled = True
+            print(f"{self.prog}: compiling the estimator kernels (numba, once; cached for the next start)",
+                  file=sys.stderr, flush=True)
+
+    def on_end(self, event):
+        pass
+
+
+def warm_up(prog: str = "ecu") -> float:
+    """Compile or load every estimator entry point the node calls; returns the seconds taken.
+    One line on stderr when something is actually compiled (a cold cache), none otherwise."""
+    from ecu.estimation import kf_kernels, klf_kernels
+
+    start = time.perf_counter()
+    listener = _FirstCompile(prog)
+    with event.install_listener("numba:compile", listener):
+        kf_kernels.exercise()
+        klf_kernels.exercise()
+    return time.perf_counter() - start
