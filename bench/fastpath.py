@@ -18,11 +18,9 @@ the frames:
 4. the plant integrates [t_k, t_k + 0.25 ms] under the previous command and the rest of the
    period under the new one (the lockstep latency).
 
-The maths is the node code's own, statement for statement (plant.fast, ecu.fast,
-ecu.fast_klf): for every controller but sbcklf the arithmetic is the same, so every decoded
-frame equals bench.inprocess.simulate's; sbcklf's KLF sums its matrix products in another
-order than BLAS, and the frames have still been equal in every run compared (the bound and
-the measurements are in tests/test_sweep.py).
+The maths is the node code's own (plant.fast, ecu.fast, and for the filters the very kernels
+the node calls, ecu.estimation): the arithmetic is the same for every controller, so every
+decoded frame equals bench.inprocess.simulate's (tests/test_sweep.py).
 
 Scores: :func:`quick_score` gives RMS, MAX, SSEB and TEB against the ECU's target and RMS and
 MAX against the driver's demand through bench.metrics.errors, the scorer's own function (the
@@ -55,8 +53,8 @@ from dbc import transfer
 from bench.metrics import errors, scoring_start, steady_mask
 from ecu import calibration
 from ecu import fast as efast
-from ecu import fast_klf
 from ecu import monitoring
+from ecu.estimation import kf_kernels, klf_kernels
 from plant import fast as pfast
 from plant.noise import GaussMarkovNoise, make_noise
 from plant.params import ThrottleParams
@@ -71,27 +69,22 @@ PEDAL_EVERY = dbc.cycle_ticks(dbc.PEDAL, 1e-3)   # ticks per ETC_PEDAL frame (DB
 
 
 @njit(cache=True)
-def closed_loop(bc, s, ec, kind, p, gm, t1, t2, kp, centres, n_cells, n_taps, common, tps_el,
+def closed_loop(bc, s, ec, kind, p, gm, t1, t2, kf, klf, common, tps_el,
                 supply_V, r, dr, ddr, latency_s, rest_s, true_out, duty_out, est_out):
     """One lockstep run of n = len(true_out) ticks; fills the decoded TRUTH angle, duty and
-    estimated angle per tick. ``s`` is the body state (changed in place). Returns the
+    estimated angle per tick. ``s`` is the body state (changed in place); ``kf``, ``klf`` the
+    run's own filter data (ecu.estimation KFData, KLFData: changed in place). Returns the
     safety-monitor state (its flags name branches this path does not implement)."""
     st = np.zeros(efast.N_ST)
     ss = np.zeros(efast.N_SS)
-    x = np.zeros(n_cells)
-    P = np.zeros((n_cells, n_cells))
-    T = np.zeros((n_cells, n_cells))
-    xp = np.zeros(n_cells)
-    vec = np.zeros(4 * n_cells + n_taps + 2)
-    kern = np.zeros(n_taps)
     duty = 0.0                               # PlantSim: no command yet, bridge off
     enable = False
     for k in range(true_out.shape[0]):
         angle = s[0] * efast.RAD_TO_DEG      # body.angle_deg
         true_out[k] = efast.quantise(angle, 0.002, -20.0)
         v1, v2 = pfast.tps_read(angle, common[k], tps_el[2 * k], tps_el[2 * k + 1], bc)
-        run, duty_pct, est = efast.ecu_step(ec, ss, kind, p, gm, t1, t2, kp, centres, st, x, P, T,
-                                            xp, vec, kern, v1, v2, r[k], dr[k], ddr[k], supply_V)
+        run, duty_pct, est = efast.ecu_step(ec, ss, kind, p, gm, t1, t2, kf, klf, st, v1, v2, r[k],
+                                            dr[k], ddr[k], supply_V)
         duty_out[k] = duty_pct
         est_out[k] = est
         pfast.advance(s, bc, duty, latency_s, enable)
@@ -114,7 +107,7 @@ def _targets(ec, pedal, pedal_el, n_ticks, pedal_every, r, dr, ddr, target_out, 
 def _fingerprint() -> str:
     """SHA-256 of every source the compiled kernels take code or constants from."""
     h = hashlib.sha256()
-    for mod in (pfast, efast, fast_klf, monitoring, transfer):
+    for mod in (pfast, efast, kf_kernels, klf_kernels, monitoring, transfer):
         h.update(Path(mod.__file__).read_bytes())
     return h.hexdigest()
 
@@ -247,8 +240,8 @@ def run_controller(c: efast.CompiledController, inp: RunInputs, latency_s: float
                    dt: float = 1e-3) -> FastRun:
     """One compiled run on prepared inputs."""
     true, duty, est = np.empty(inp.n), np.empty(inp.n), np.empty(inp.n)
-    ss = closed_loop(inp.bc, inp.s0.copy(), inp.ec, c.kind, c.p, c.gm, c.k1, c.k2, c.kp, c.centres,
-                     c.n_cells, c.n_taps, inp.common, inp.tps_el, inp.supply_V, inp.r, inp.dr, inp.ddr,
+    ss = closed_loop(inp.bc, inp.s0.copy(), inp.ec, c.kind, c.p, c.gm, c.k1, c.k2, c.kf.fresh(),
+                     c.klf.fresh(), inp.common, inp.tps_el, inp.supply_V, inp.r, inp.dr, inp.ddr,
                      latency_s, dt - latency_s, true, duty, est)
     return FastRun(true, duty, est, int(ss[efast.SS_FLAGS]) | inp.flags, int(ss[efast.SS_LIMP_STEPS]),
                    bool(ss[efast.SS_LIMP]))

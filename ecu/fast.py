@@ -10,8 +10,8 @@ Statement for statement the scalar code, so a compiled run equals the node code'
   laws (ecu/controllers): PID, the fuzzy PID with feedforward, bc, stbc, kf-stbc and sbcklf:
   the backstepping law of Eq. 24 with its boundary layers (:func:`law_voltage`), the fuzzy
   gain map's bilinear lookup (:func:`gain_lookup`, :meth:`ecu.fuzzy.GainMap.lookup`), the
-  raw differentiator, the standard KF (:func:`kf_step`, ecu/kalman.py) and the KLF
-  (ecu/fast_klf.py), and the supply saturation of the base class;
+  raw differentiator, the standard KF and the KLF (the estimator kernels of ecu/estimation,
+  the same functions the node's filters call), and the supply saturation of the base class;
 * :func:`ecu_step` is ``EcuCore._control_step`` with the part of its safety monitor
   (ecu/safety.py) that healthy sensors can reach: per-sample track selection by the TPS fault
   bands (a sample beyond them on both tracks is a step without measurement: limp-home, motor
@@ -27,11 +27,12 @@ Statement for statement the scalar code, so a compiled run equals the node code'
   caller reruns such a run on the scalar path (bench.fastpath.UnsupportedRun). The level 3
   program-flow monitor (ecu/flow.py) supervises the node's computer and has no part here.
 
-Every constant is read off the real objects (:func:`compile_controller` builds the scalar
+Every law constant is read off the real objects (:func:`compile_controller` builds the scalar
 controller with :func:`ecu.controllers.make` and copies its numbers), so the compiled laws use
-the calibration exactly as the ECU does. Arithmetic is identical (IEEE, no fast-math, same
-operation order) for PID, fuzzy PID, bc, stbc and kf-stbc; the KLF of sbcklf agrees to
-rounding (its scalar form multiplies through BLAS; see ecu/fast_klf.py).
+the calibration exactly as the ECU does; the filters' data are built from the calibration by
+the filters' own builders (ecu.kalman.kf_data, ecu.klf.klf_data). Arithmetic is identical
+(IEEE, no fast-math, same operation order) for every controller: the laws are written out
+statement for statement, and the estimators are the node's own kernels.
 """
 
 from __future__ import annotations
@@ -46,8 +47,12 @@ import dbc
 from dbc.transfer import APP1_HIGH_V, APP1_LOW_V, APP2_HIGH_V, APP2_LOW_V
 from ecu.calibration import Calibration, section
 from ecu.controllers import make
-from ecu.fast_klf import (N_KLF_CONSTANTS, ST_ANGLE, ST_OFF, ST_V, ST_YPRIOR, klf_constants,
-                          klf_reset, klf_step)
+from ecu.controllers.backstepping import input_model, kf_config, klf_config, nominal_model
+from ecu.estimation.kf_kernels import KFData, kf_reset, kf_step
+from ecu.estimation.klf_kernels import KLFData, klf_reset, klf_step, klf_step_input
+from ecu.kalman import KFConfig, kf_data
+from ecu.klf import KLFConfig, klf_data
+from ecu.model import NominalModel
 from ecu import monitoring as mon
 from ecu.fuzzy import GainMap
 from ecu.sensing import PedalTarget, TpsDecoder, bspline_target
@@ -65,20 +70,16 @@ P_DUTY_LIMIT, P_DT, P_KP, P_KI, P_KD, P_A = range(6)                 # common, P
 (F_VPN, F_KSP, F_TLH, F_FS, F_TH0, F_DB, F_FB, F_FG) = range(6, 14)  # fuzzy PID feedforward
 (L_INVB, L_SPRING, L_ALPHA, L_TH0, L_SOFF, L_FRIC, L_DET, L_DESIRED, L_FB, L_DB,
  L_K1, L_K2) = range(6, 18)                                           # backstepping law (Eq. 24)
-(KF_F11, KF_F12, KF_F21, KF_F22, KF_B1, KF_B2, KF_E1, KF_E2, KF_Q11, KF_Q12, KF_Q22, KF_R,
- KF_BETA, KF_KSP, KF_TH0, KF_FS, KF_TLH, KF_J, KF_SA, KF_SV) = range(18, 38)
-L_DTARGET = 38                                                        # detent side from the target
-L_AIDED = 39                                                          # sbcklf: model-aided KLF
-P_REFDERIV = 40                                                       # Controller.reference_derivatives
-P_MON = 41                                 # ecu.monitoring constants (mc) of this controller, N_C slots
+L_DTARGET = 18                                                        # detent side from the target
+L_AIDED = 19                                                          # sbcklf: model-aided KLF
+P_REFDERIV = 20                                                       # Controller.reference_derivatives
+P_MON = 21                                 # ecu.monitoring constants (mc) of this controller, N_C slots
 N_P = P_MON + mon.N_C
 # --- gain map constants (gm) ---------------------------------------------------------------
 G_E1R, G_DE1R, G_ES, G_DS, G_ELAST, G_DLAST, G_ND, G_ITOP, G_JTOP = range(9)
 # --- state (st) ------------------------------------------------------------------------------
-(ST_U, ST_EST, ST_VEL, ST_K1, ST_K2, ST_INT, ST_ZPREV, ST_DZ, ST_FRESH,
- ST_X1, ST_X2, ST_P11, ST_P12, ST_P22) = range(14)
-N_ST = 18
-assert (ST_OFF, ST_ANGLE, ST_V, ST_YPRIOR) == (14, 15, 16, 17)
+(ST_U, ST_EST, ST_VEL, ST_K1, ST_K2, ST_INT, ST_ZPREV, ST_DZ, ST_FRESH) = range(9)
+N_ST = 9
 # --- ECU constants (ec) ----------------------------------------------------------------------
 (E_CLOSED, E_LOW, E_HIGH, E_RPV, E_FULL, E_MIN, E_MAX, E_N, E_T, E_DERIVS, E_BSPLINE,
  E_DUTY_PCT, E_ANGLE_LO, E_ANGLE_HI,
@@ -113,10 +114,8 @@ class CompiledController(NamedTuple):
     gm: np.ndarray         # gain map constants (9,)
     k1: np.ndarray         # gain map grids, row-major as GainMap stores them
     k2: np.ndarray
-    kp: np.ndarray         # KLF constants (N_KLF_CONSTANTS,)
-    centres: np.ndarray    # KLF cell centres (rad)
-    n_cells: int           # KLF window N (1 when unused)
-    n_taps: int            # KLF kernel taps L (1 when unused)
+    kf: KFData             # the standard KF's kernel data (kf-stbc; a placeholder otherwise)
+    klf: KLFData           # the KLF's kernel data (sbcklf, sbcklf-ma; a placeholder otherwise)
 
 
 def _gain_map(gmap: GainMap) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -136,7 +135,8 @@ def compile_controller(name: str, cal: Calibration, dt: float) -> CompiledContro
     p[P_DUTY_LIMIT], p[P_DT] = c.duty_limit, c.dt
     p[P_REFDERIV] = float(c.reference_derivatives)
     gm, k1, k2 = np.zeros(9), np.zeros(4), np.zeros(4)
-    kp, centres, n_cells, n_taps = np.zeros(N_KLF_CONSTANTS), np.zeros(1), 1, 1
+    kf = kf_data(kf_config(cal, dt), nominal_model(cal)) if kind == KFSTBC else _PLACEHOLDER_KF
+    klf = _PLACEHOLDER_KLF
     if kind in (PID, FPID):
         p[P_KP], p[P_KI], p[P_KD], p[P_A] = c.kp, c.ki, c.kd, c._a
     if kind == FPID:
@@ -154,21 +154,16 @@ def compile_controller(name: str, cal: Calibration, dt: float) -> CompiledContro
         p[L_K1], p[L_K2] = c.k1, c.k2
     if kind >= STBC:
         gm, k1, k2 = _gain_map(c.gains.__self__)
-    if kind == KFSTBC:
-        kf = c.kf
-        p[KF_F11], p[KF_F12], p[KF_F21], p[KF_F22] = kf._f11, kf._f12, kf._f21, kf._f22
-        p[KF_B1], p[KF_B2], p[KF_E1], p[KF_E2] = kf._b1, kf._b2, kf._e1, kf._e2
-        p[KF_Q11], p[KF_Q12], p[KF_Q22], p[KF_R] = kf._q11, kf._q12, kf._q22, kf.R
-        p[KF_BETA] = float(kf.use_beta)
-        m = kf.model
-        p[KF_KSP], p[KF_TH0], p[KF_FS], p[KF_TLH], p[KF_J] = m.ksp, m.theta0, m.Fs, m.TLH, m.J
-        p[KF_SA], p[KF_SV] = math.radians(kf.config.P0_angle_deg), kf.config.P0_velocity
     p[P_MON:] = mon.MonitorBounds.derive(cal, name).constants()
     if kind == SBCKLF:
         p[L_AIDED] = float(c.model_input)
-        kp, centres = klf_constants(c.klf)
-        n_cells, n_taps = c.klf.chain.N, c.klf.chain.L
-    return CompiledController(name, kind, p, gm, k1, k2, kp, centres, n_cells, n_taps)
+        klf = klf_data(klf_config(cal, dt, c.klf_section), input_model(c.law) if c.model_input else None)
+    return CompiledController(name, kind, p, gm, k1, k2, kf, klf)
+
+
+#: The kernel data a controller without that filter carries (the same types, never stepped).
+_PLACEHOLDER_KF = kf_data(KFConfig(), NominalModel())
+_PLACEHOLDER_KLF = klf_data(KLFConfig(N=2, cell_width_deg=45.0))
 
 
 def ecu_constants(cal: Calibration, dt: float) -> np.ndarray:
@@ -334,70 +329,9 @@ def law_voltage(p, k1, k2, x1, x2, r, dr, ddr):
 
 
 @njit(cache=False)
-def model_acceleration(p, x1, x2, u, dt):
-    """ecu.controllers.backstepping.model_acceleration (the model-aided KLF's input)."""
-    a0 = (-p[L_SPRING] * x1 - p[L_ALPHA] * x2 + p[L_SOFF]
-          - p[L_DET] * sat(x1 - p[L_TH0], p[L_DB]) + u / p[L_INVB])
-    F = p[L_FRIC]
-    tau = dt
-    if x2 != 0.0:
-        s = 1.0 if x2 > 0.0 else -1.0
-        a1 = a0 - F * s
-        if a1 * s >= 0.0 or -x2 / a1 >= dt:
-            return a1
-        tau = dt + x2 / a1
-    if a0 > F:
-        v_end = (a0 - F) * tau
-    elif a0 < -F:
-        v_end = (a0 + F) * tau
-    else:
-        v_end = 0.0
-    return (v_end - x2) / dt
-
-
-@njit(cache=False)
-def kf_step(p, st, z, u_volts):
-    """StandardKalmanFilter.step(z, u): predict with the applied voltage (and beta), update."""
-    x1, x2 = st[ST_X1], st[ST_X2]
-    if p[KF_BETA] != 0.0:                     # NominalModel.beta(x1, x2), Eq. 9
-        s2 = _sgn(x2)
-        s1 = (1.0 if x1 > p[KF_TH0] else 0.0) - (1.0 if x1 < p[KF_TH0] else 0.0)
-        w = (p[KF_KSP] * p[KF_TH0] - p[KF_FS] * s2 - p[KF_TLH] * s1) / p[KF_J]
-    else:
-        w = 0.0
-    f11, f12, f21, f22 = p[KF_F11], p[KF_F12], p[KF_F21], p[KF_F22]
-    x1n = f11 * x1 + f12 * x2 + p[KF_B1] * u_volts + p[KF_E1] * w
-    x2n = f21 * x1 + f22 * x2 + p[KF_B2] * u_volts + p[KF_E2] * w
-    p11, p12, p22 = st[ST_P11], st[ST_P12], st[ST_P22]
-    a11 = f11 * p11 + f12 * p12
-    a12 = f11 * p12 + f12 * p22
-    a21 = f21 * p11 + f22 * p12
-    a22 = f21 * p12 + f22 * p22
-    p11 = a11 * f11 + a12 * f12 + p[KF_Q11]
-    p12 = a11 * f21 + a12 * f22 + p[KF_Q12]
-    p22 = a21 * f21 + a22 * f22 + p[KF_Q22]
-    R = p[KF_R]
-    y = z - x1n
-    S = p11 + R
-    g1 = p11 / S
-    g2 = p12 / S
-    x1n += g1 * y
-    x2n += g2 * y
-    m = 1.0 - g1
-    t11 = m * p11
-    t12 = m * p12
-    t21 = p12 - g2 * p11
-    t22 = p22 - g2 * p12
-    st[ST_P11] = t11 * m + R * g1 * g1
-    st[ST_P12] = -t11 * g2 + t12 + R * g1 * g2
-    st[ST_P22] = -t21 * g2 + t22 + R * g2 * g2
-    st[ST_X1], st[ST_X2] = x1n, x2n
-    return x1n, x2n
-
-
-@njit(cache=False)
-def ctl_reset(kind, p, kp, centres, st, x, P, angle):
-    """Controller.reset(angle) of each law (and its filter's reset)."""
+def ctl_reset(kind, p, kf, klf, st, angle):
+    """Controller.reset(angle) of each law (and its filter's reset; ``kf``, ``klf`` the filters'
+    kernel data, ecu.estimation)."""
     st[ST_EST] = angle
     st[ST_VEL] = 0.0
     st[ST_U] = 0.0
@@ -406,11 +340,9 @@ def ctl_reset(kind, p, kp, centres, st, x, P, angle):
     st[ST_DZ] = 0.0
     st[ST_ZPREV] = angle                      # _RawDifferentiator.reset
     if kind == KFSTBC:
-        st[ST_X1], st[ST_X2] = angle, 0.0
-        sa, sv = p[KF_SA], p[KF_SV]
-        st[ST_P11], st[ST_P12], st[ST_P22] = sa * sa, 0.0, sv * sv
+        kf_reset(kf.c, kf.x, kf.P, angle, 0.0)
     elif kind == SBCKLF:
-        klf_reset(kp, centres, st, x, P, angle)
+        klf_reset(klf.c, klf.s, klf.centres, klf.x, klf.P, klf.x_prior, klf.G, klf.work, angle, 0.0)
 
 
 @njit(cache=False)
@@ -424,8 +356,7 @@ def _pid_derivative(p, st, z):
 
 
 @njit(cache=False, inline='always')
-def ctl_step(kind, p, gm, t1, t2, kp, centres, st, x, P, T, xp, vec, kern, z, r, dr, ddr,
-             supply_V):
+def ctl_step(kind, p, gm, t1, t2, kf, klf, st, z, r, dr, ddr, supply_V):
     """Controller.step: the law's _step, then |u| <= duty_limit * supply_V. Returns u (V)."""
     u_max = p[P_DUTY_LIMIT] * supply_V
     if p[P_REFDERIV] < 2.0:
@@ -454,13 +385,14 @@ def ctl_step(kind, p, gm, t1, t2, kp, centres, st, x, P, T, xp, vec, kern, z, r,
             st[ST_DZ] += (1.0 - p[P_A]) * ((z - st[ST_ZPREV]) / p[P_DT] - st[ST_DZ])
             st[ST_ZPREV] = z
             x1, x2 = z, st[ST_DZ]
-        elif kind == KFSTBC:
-            x1, x2 = kf_step(p, st, z, st[ST_U])
+        elif kind == KFSTBC:                  # predicted with the voltage applied last
+            x1, x2 = kf_step(kf.c, kf.s, kf.F, kf.B, kf.B_beta, kf.Q, kf.x, kf.P, kf.K, z, st[ST_U])
+        elif p[L_AIDED] != 0.0:               # the model-aided KLF (sbcklf-ma)
+            x1, x2 = klf_step_input(klf.c, klf.s, klf.centres, klf.x, klf.P, klf.x_prior, klf.G,
+                                    klf.work, klf.model, z, st[ST_U])
         else:
-            a = 0.0
-            if p[L_AIDED] != 0.0:
-                a = model_acceleration(p, st[ST_ANGLE], st[ST_V], st[ST_U], p[P_DT])
-            x1, x2 = klf_step(kp, centres, st, x, P, T, xp, vec, kern, z, a)
+            x1, x2 = klf_step(klf.c, klf.s, klf.centres, klf.x, klf.P, klf.x_prior, klf.G, klf.work,
+                              z, 0.0)
         st[ST_EST], st[ST_VEL] = x1, x2
         if kind == BC:
             k1, k2 = p[L_K1], p[L_K2]
@@ -494,8 +426,7 @@ def _report(ss, idx, failed, confirm):
 
 
 @njit(cache=False, inline='always')
-def ecu_step(ec, ss, kind, p, gm, t1, t2, kp, centres, st, x, P, T, xp, vec, kern, v1, v2,
-             r, dr, ddr, supply_V):
+def ecu_step(ec, ss, kind, p, gm, t1, t2, kf, klf, st, v1, v2, r, dr, ddr, supply_V):
     """EcuCore._control_step for one TPS frame (TPS1, TPS2 volts as decoded), with the safety
     monitor's healthy-sensor part: per-sample track selection by the fault bands (both tracks:
     their mean; one: its angle; none: no measurement, limp-home for the step), the controller
@@ -533,13 +464,12 @@ def ecu_step(ec, ss, kind, p, gm, t1, t2, kp, centres, st, x, P, T, xp, vec, ker
         run = supply_V > 1.0
     if have:
         if ss[SS_HAVE_Z] == 0.0:
-            ctl_reset(kind, p, kp, centres, st, x, P, z)
+            ctl_reset(kind, p, kf, klf, st, z)
             ss[SS_HAVE_Z] = 1.0
         ss[SS_Z] = z
     duty = 0.0
     if run:
-        u = ctl_step(kind, p, gm, t1, t2, kp, centres, st, x, P, T, xp, vec, kern, ss[SS_Z], r, dr,
-                     ddr, supply_V)
+        u = ctl_step(kind, p, gm, t1, t2, kf, klf, st, ss[SS_Z], r, dr, ddr, supply_V)
         duty = 100.0 * u / supply_V
         if duty != duty:                      # not a number: never drive on it
             run, duty = False, 0.0

@@ -38,14 +38,11 @@ Recursion (filterpy's textbook form, Joseph covariance update)::
     update(z):   y = z - H x    S = H P H^T + R    K = P H^T S^-1
                  x = x + K y    P = (I - K H) P (I - K H)^T + K R K^T
 
-Measured: on a closed-loop simulation of Eq. 9 (RK4, the nominal model, 10-80 deg, 1 deg RMS
-noise) 0.25-0.27 deg and 0.19-0.20 rad/s RMS with beta, 0.74-0.78 deg and 1.5 rad/s without it
-(the spring's offset torque then goes unmodelled); ``step()`` median 2.2 us, p99 3-5 us.
-
 ``step(z, u_volts)`` is one control period: ``predict(u_volts)`` with the voltage applied over
 the period that ended at this measurement, then ``update(z)``; it returns (angle, velocity).
-The arithmetic inside ``predict``/``update`` is written out on floats for the 2 x 2 case (numpy
-calls cost about 0.5 us each here); ``x`` and ``P`` are numpy arrays refreshed every call.
+The per-step maths is written once, in :mod:`ecu.estimation.kf_kernels` (numba; the node and the
+compiled sweeps call it); this class builds its matrices and constants and wraps it. Measured
+accuracy and step costs: docs/kernels.md ("estimators").
 
 >>> kf = StandardKalmanFilter()
 >>> kf.reset(0.5)
@@ -62,10 +59,11 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import expm, solve_discrete_are
 
+from ecu.estimation import kf_kernels as kfk, record
 from ecu.model import NominalModel
 
 __all__ = ["KFConfig", "StandardKalmanFilter", "white_acceleration_q", "zoh_discretise",
-           "van_loan_q", "steady_state_gain"]
+           "van_loan_q", "steady_state_gain", "kf_constants", "kf_data", "continuous_model"]
 
 
 def white_acceleration_q(accel_psd: float, dt: float) -> np.ndarray:
@@ -137,122 +135,89 @@ class KFConfig:
                                  f"accel_psd and P0), got {value}")
 
 
+def kf_constants(config: KFConfig, model: NominalModel) -> np.recarray:
+    """The scalar constants of :data:`ecu.estimation.kf_kernels.KF_CONSTANTS` for ``config`` and
+    the nominal model (beta's parameters)."""
+    c = record(kfk.KF_CONSTANTS)
+    k = c[0]
+    k.R, k.use_beta = float(config.R), int(bool(config.use_beta))
+    k.ksp, k.theta0, k.Fs, k.TLH, k.J = model.ksp, model.theta0, model.Fs, model.TLH, model.J
+    k.P0_angle, k.P0_velocity = math.radians(config.P0_angle_deg), config.P0_velocity
+    return c
+
+
+def continuous_model(model: NominalModel) -> np.ndarray:
+    """A of Eq. 9, x' = A x + B u + E (beta + w): [[0, 1], [-ksp/J, -alpha]]."""
+    return np.array([[0.0, 1.0], [-model.spring_rate, -model.alpha]])
+
+
+def kf_data(config: KFConfig, model: NominalModel) -> kfk.KFData:
+    """The kernels' data of the filter (fresh state): constants, F, B, B_beta and Q of the
+    discretised model, x, P, K."""
+    dt = config.dt
+    # continuous model, Eq. 9: x' = A x + B u + E (beta + w)
+    A = continuous_model(model)
+    E = np.array([[0.0], [1.0]])
+    Bc = np.array([[0.0], [model.b]])
+    # F = e^{A dt}, [B_u, B_beta] = int_0^dt e^{A s} ds [B, E]   (ZOH, exact)
+    F, Bd = zoh_discretise(A, np.hstack([Bc, E]), dt)
+    # Q = int_0^dt e^{A s} E q E^T e^{A^T s} ds   (continuous white acceleration, Van Loan)
+    Q = van_loan_q(A, E, config.accel_psd, dt)
+    return kfk.KFData.new(kf_constants(config, model), F, Bd[:, :1], Bd[:, 1], Q)
+
+
 class StandardKalmanFilter:
-    """Discrete Kalman filter on [theta, theta'] with the armature voltage as control input.
+    """Discrete Kalman filter on [theta, theta'] with the armature voltage as control input: a
+    thin wrapper over :mod:`ecu.estimation.kf_kernels`.
 
     Attributes (filterpy names): ``x`` (2,), ``P`` (2, 2), ``F`` (2, 2), ``B`` (2, 1) for u,
     ``B_beta`` (2,) for beta, ``H`` (1, 2), ``Q`` (2, 2), ``R`` (float), ``K`` (2,) the last
-    gain, ``y`` the last innovation, ``S`` its variance.
+    gain, ``y`` the last innovation, ``S`` its variance; ``data`` the kernels' arguments
+    (:class:`ecu.estimation.kf_kernels.KFData`).
     """
 
     def __init__(self, config: KFConfig = KFConfig(), model: NominalModel = NominalModel()):
         self.config = config
         self.model = model
-        dt = config.dt
-        # continuous model, Eq. 9: x' = A x + B u + E (beta + w)
-        self.A = np.array([[0.0, 1.0], [-model.spring_rate, -model.alpha]])
-        E = np.array([[0.0], [1.0]])
-        Bc = np.array([[0.0], [model.b]])
-        # F = e^{A dt}, [B_u, B_beta] = int_0^dt e^{A s} ds [B, E]   (ZOH, exact)
-        self.F, Bd = zoh_discretise(self.A, np.hstack([Bc, E]), dt)
-        self.B = Bd[:, :1].copy()
-        self.B_beta = Bd[:, 1].copy()
-        # Q = int_0^dt e^{A s} E q E^T e^{A^T s} ds   (continuous white acceleration, Van Loan)
-        self.Q = van_loan_q(self.A, E, config.accel_psd, dt)
+        self.A = continuous_model(model)
+        self.data = d = kf_data(config, model)
+        self.F, self.B, self.B_beta, self.Q = d.F, d.B, d.B_beta, d.Q
         self.H = np.array([[1.0, 0.0]])
         self.R = float(config.R)
         self.use_beta = bool(config.use_beta)
-        self.x = np.zeros(2)
-        self.P = np.zeros((2, 2))
-        self.K = np.zeros(2)
-        self.y = 0.0
-        self.S = self.R
-        self._load_constants()
+        self.consts, self.state = d.c, d.s
+        self.x, self.P, self.K = d.x, d.P, d.K
+        self._model = (d.F, d.B, d.B_beta, d.Q)
         self.reset(model.theta0)
-
-    def _load_constants(self) -> None:
-        (self._f11, self._f12), (self._f21, self._f22) = self.F.tolist()
-        self._b1, self._b2 = self.B[:, 0].tolist()
-        self._e1, self._e2 = self.B_beta.tolist()
-        (self._q11, self._q12), (_, self._q22) = self.Q.tolist()
 
     def reset(self, angle_rad: float, velocity_rad_s: float = 0.0) -> None:
         """Start at ``angle_rad`` with the configured initial uncertainty."""
-        self._x1, self._x2 = float(angle_rad), float(velocity_rad_s)
-        sa = math.radians(self.config.P0_angle_deg)
-        sv = self.config.P0_velocity
-        self._p11, self._p12, self._p22 = sa * sa, 0.0, sv * sv
-        self._store()
-
-    def _store(self) -> None:
-        x, P = self.x, self.P
-        x[0] = self._x1
-        x[1] = self._x2
-        P[0, 0] = self._p11
-        P[0, 1] = P[1, 0] = self._p12
-        P[1, 1] = self._p22
+        kfk.kf_reset(self.consts, self.x, self.P, float(angle_rad), float(velocity_rad_s))
 
     def predict(self, u_volts: float = 0.0) -> None:
         """Time update over one period with the voltage ``u_volts`` held (ZOH)."""
-        u_volts = float(u_volts)
-        x1, x2 = self._x1, self._x2
-        f11, f12, f21, f22 = self._f11, self._f12, self._f21, self._f22
-        # x = F x + B u (+ B_beta beta(x(k|k)))
-        w = self.model.beta(x1, x2) if self.use_beta else 0.0
-        self._x1 = f11 * x1 + f12 * x2 + self._b1 * u_volts + self._e1 * w
-        self._x2 = f21 * x1 + f22 * x2 + self._b2 * u_volts + self._e2 * w
-        # P = F P F^T + Q
-        p11, p12, p22 = self._p11, self._p12, self._p22
-        a11 = f11 * p11 + f12 * p12          # (F P) entries
-        a12 = f11 * p12 + f12 * p22
-        a21 = f21 * p11 + f22 * p12
-        a22 = f21 * p12 + f22 * p22
-        self._p11 = a11 * f11 + a12 * f12 + self._q11
-        self._p12 = a11 * f21 + a12 * f22 + self._q12
-        self._p22 = a21 * f21 + a22 * f22 + self._q22
-        self._store()
+        kfk.kf_predict(self.consts, *self._model, self.x, self.P, float(u_volts))
 
     def update(self, z: float) -> None:
         """Measurement update with the measured angle ``z`` (rad), Joseph form."""
-        z = float(z)
-        if not math.isfinite(z):
-            raise ValueError(f"measurement must be finite, got {z!r}")
-        p11, p12, p22 = self._p11, self._p12, self._p22
-        R = self.R
-        # y = z - H x
-        y = z - self._x1
-        # S = H P H^T + R
-        S = p11 + R
-        # K = P H^T S^-1
-        k1 = p11 / S
-        k2 = p12 / S
-        # x = x + K y
-        self._x1 += k1 * y
-        self._x2 += k2 * y
-        # P = (I - K H) P (I - K H)^T + K R K^T,  I - K H = [[1 - k1, 0], [-k2, 1]]
-        m = 1.0 - k1
-        t11 = m * p11                        # ((I - K H) P) entries
-        t12 = m * p12
-        t21 = p12 - k2 * p11
-        t22 = p22 - k2 * p12
-        self._p11 = t11 * m + R * k1 * k1
-        self._p12 = -t11 * k2 + t12 + R * k1 * k2
-        self._p22 = -t21 * k2 + t22 + R * k2 * k2
-        self.y, self.S = y, S
-        self.K[0] = k1
-        self.K[1] = k2
-        self._store()
+        kfk.kf_update(self.consts, self.state, self.x, self.P, self.K, float(z))
 
     def step(self, z: float, u_volts: float) -> tuple[float, float]:
         """predict(u_volts) then update(z); returns (angle_rad, velocity_rad_s)."""
-        self.predict(u_volts)
-        self.update(z)
-        return self._x1, self._x2
+        return kfk.kf_step(*self.data, float(z), float(u_volts))
+
+    @property
+    def y(self) -> float:
+        return float(self.state[0].y)
+
+    @property
+    def S(self) -> float:
+        return float(self.state[0].S)
 
     @property
     def angle(self) -> float:
-        return self._x1
+        return float(self.x[0])
 
     @property
     def velocity(self) -> float:
-        return self._x2
+        return float(self.x[1])

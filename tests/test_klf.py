@@ -30,7 +30,6 @@ import numpy as np
 import pytest
 from scipy.linalg import expm, solve_discrete_are
 
-import ecu.klf as klf_module
 from ecu.hmm import ExactForwardFilter, gaussian_mixture_pdf, gaussian_pdf
 from ecu.klf import CellChain, KalmanLikeFilter, KLFConfig
 
@@ -487,28 +486,37 @@ def test_window_stops_at_the_ends_of_travel():
 
 # ----------------------------------------------------------------- the chain's phi itself
 
+def _phi_by_definition(kern, first, offset, mean, d, N, n_cells):
+    """phi from its definition, written here with numpy: F[i, j] = sum_t kern[t] [i = clip(j +
+    base + t)], base = offset - new + first, new = the window centred on mean + d (round half
+    to even, clamped to [0, n_cells - N])."""
+    new = int(min(max(np.rint(mean + d - 0.5 * (N - 1)), 0), n_cells - N))
+    base = offset - new + first
+    F = np.zeros((N, N))
+    cols = np.arange(N)
+    for t, k in enumerate(kern):
+        np.add.at(F, (np.clip(cols + base + t, 0, N - 1), cols), k)
+    return new, F
+
+
 @pytest.mark.parametrize("kw", [{}, {"diffusion_deg": 0.5}, {"N": 24, "motion_model": False}])
-def test_transition_and_propagate_are_the_same_phi(kw, monkeypatch):
-    cfg = KLFConfig(**kw)
-    chain = CellChain(cfg)
-    monkeypatch.setattr(klf_module, "_STACK_MAX_DOUBLES", 0)
-    slow = CellChain(cfg)                                      # the np.add.at path
-    assert chain._stack is not None and slow._stack is None
+def test_transition_and_propagate_are_phi_by_definition(kw):
+    chain = CellChain(KLFConfig(**kw))
     rng = np.random.default_rng(10)
     F1 = np.empty((chain.N, chain.N))
-    F2 = np.empty_like(F1)
     for _ in range(300):
         offset = int(rng.integers(0, chain.n_cells - chain.N + 1))
         mean = offset + rng.uniform(-5.0, chain.N + 5.0)
         d = float(rng.choice([rng.uniform(-3, 3), rng.uniform(-60, 60)]))
         x = rng.dirichlet(np.ones(chain.N))
+        first = chain.kernel(d)
+        new, F2 = _phi_by_definition(chain.kernel_buf.copy(), first, offset, mean, d, chain.N, chain.n_cells)
         o1 = chain.transition(offset, mean, d, F1)
-        o2 = slow.transition(offset, mean, d, F2)
         out = np.empty(chain.N)
         o3 = chain.propagate(x, offset, mean, d, out)
-        assert o1 == o2 == o3
+        assert o1 == o3 == new
         np.testing.assert_allclose(F1, F2, atol=1e-15)
-        np.testing.assert_allclose(F1 @ x, out, atol=1e-15)
+        np.testing.assert_allclose(F2 @ x, out, atol=1e-15)
         np.testing.assert_allclose(F1.sum(axis=0), 1.0, atol=1e-14)
 
 

@@ -1,15 +1,11 @@
 """Robustness sweeps (bench/sweep.py): the compiled fast path against the node code, sampling,
 executors (local pool, Dask LocalCluster, killed workers), outputs, the bus.
 
-Tolerance of the fast-path comparison. The compiled plant and the compiled PID, fuzzy PID, bc,
-stbc and kf-stbc do the scalar code's IEEE operations in the scalar code's order (no
-fast-math), so their runs are equal bit for bit: every decoded TRUTH angle, duty and target.
-The compiled KLF (sbcklf) sums its matrix products in another order than BLAS does, about
-1e-16 relative per step; the estimate reaches the plant only through the duty, quantised to
-0.01 % by the DutyCycle_pct signal, and a difference of ~1e-12 % changes a rounded duty with a
-probability of ~1e-10 per step (~1e-5 per 30 s run). So equality is expected there too, and a
-flip, should one ever happen, moves the scores by about one quantum of the TRUTH angle
-(0.002 deg); the scores are compared to ``SCORE_TOL_KLF``, every other run exactly.
+No tolerance in the fast-path comparison. The compiled plant and the compiled laws do the
+scalar code's IEEE operations in the scalar code's order (no fast-math), and both paths run the
+same estimator kernels (ecu/estimation: the node's filters call them, ecu/fast.py calls them),
+so every run is equal bit for bit: every decoded TRUTH angle, duty, estimate and target, and so
+every score.
 """
 
 from __future__ import annotations
@@ -31,7 +27,6 @@ from plant import scenarios
 
 CONTROLLERS = ("pid", "fuzzy-pid-ff", "bc", "stbc", "kf-stbc", "sbcklf", "sbcklf-ma")
 KLF_CONTROLLERS = ("sbcklf", "sbcklf-ma")
-SCORE_TOL_KLF = 5e-3      # deg; see the module docstring (expected: 0)
 
 
 def _short(name: str, seconds: float):
@@ -48,18 +43,15 @@ def _compare(controller, scenario, seed, noise, level, plant_set, ecu_set=None, 
     sa, sb = score(a), score(b)
     np.testing.assert_array_equal(a.target_deg, b.target_deg)
     np.testing.assert_array_equal(a.demand_deg, b.demand_deg)     # the same ETC_PEDAL voltages
-    if controller not in KLF_CONTROLLERS:
-        np.testing.assert_array_equal(a.true_deg, b.true_deg)
-        np.testing.assert_array_equal(a.duty_pct, b.duty_pct)
-        tol = 0.0
-    else:
-        tol = SCORE_TOL_KLF
+    np.testing.assert_array_equal(a.true_deg, b.true_deg)
+    np.testing.assert_array_equal(a.duty_pct, b.duty_pct)
+    np.testing.assert_array_equal(a.est_deg, b.est_deg)
     for key in ("rms_deg", "max_deg", "sseb_deg", "teb_deg"):
         x, y = getattr(sa, key), getattr(sb, key)
-        assert (math.isnan(x) and math.isnan(y)) or abs(x - y) <= tol, (controller, key, x, y)
+        assert (math.isnan(x) and math.isnan(y)) or x == y, (controller, key, x, y)
     for key in ("rms_deg", "max_deg"):
         x, y = getattr(sa.demand, key), getattr(sb.demand, key)
-        assert abs(x - y) <= tol, (controller, "demand_" + key, x, y)
+        assert x == y, (controller, "demand_" + key, x, y)
     return a, b
 
 
@@ -268,7 +260,7 @@ def test_cli_writes_records_table_plots_and_a_worst_command_that_reproduces(tmp_
                           noise=args["noise"], noise_rms_deg=args["noise_rms_deg"], plant_set=args["plant_set"],
                           plant=args["plant"])
         s = score(log)
-        assert abs(s.rms_deg - w["rms_deg"]) <= SCORE_TOL_KLF and abs(s.max_deg - w["max_deg"]) <= SCORE_TOL_KLF
+        assert (s.rms_deg, s.max_deg) == (w["rms_deg"], w["max_deg"])
 
 
 @pytest.mark.slow
@@ -286,7 +278,8 @@ def test_cache_fingerprint_covers_every_kernel_source():
     import inspect
 
     src = inspect.getsource(fastpath._fingerprint)
-    assert all(name in src for name in ("pfast", "efast", "fast_klf", "transfer"))
+    assert all(name in src for name in ("pfast", "efast", "kf_kernels", "klf_kernels", "monitoring",
+                                        "transfer"))
     assert len(fastpath._fingerprint()) == 64 and os.path.exists(fastpath.__file__)
 
 

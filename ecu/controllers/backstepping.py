@@ -62,8 +62,13 @@ from __future__ import annotations
 import math
 from typing import Any, Mapping
 
+import numpy as np
+
 from ecu.calibration import Calibration, section
 from ecu.controllers.base import Controller, lowpass_coefficient, params
+from ecu.estimation import record
+from ecu.estimation.klf_kernels import INPUT_MODEL
+from ecu.estimation.klf_kernels import model_acceleration as kernel_model_acceleration
 from ecu.fuzzy import FuzzyTuner, FuzzyTunerConfig
 from ecu.kalman import KFConfig, StandardKalmanFilter
 from ecu.klf import KalmanLikeFilter, KLFConfig
@@ -81,38 +86,31 @@ def sat(x: float, band: float) -> float:
     return float(x > 0.0) - float(x < 0.0)
 
 
+def input_model(law: "BacksteppingLaw") -> np.recarray:
+    """The nominal model of ``law`` as the model-aided KLF's input model (the record of
+    :data:`ecu.estimation.klf_kernels.INPUT_MODEL`)."""
+    m = record(INPUT_MODEL)
+    k = m[0]
+    k.spring, k.alpha, k.spring_offset, k.detent = law.spring, law.alpha, law.spring_offset, law.detent
+    k.theta0, k.detent_band, k.inv_b, k.friction = law.theta0, law.detent_band, law.inv_b, law.friction
+    return m
+
+
 def model_acceleration(law: "BacksteppingLaw", x1: float, x2: float, u: float, dt: float) -> float:
     """The mean acceleration (rad/s^2) of Eq. 9's valve over one period dt from velocity x2 at
     angle x1 under the armature voltage u, with Coulomb friction and stiction (the model-aided
-    KLF's input, ``[klf] model_input``).
+    KLF's input, ``[klf] model_input``): :func:`ecu.estimation.klf_kernels.model_acceleration`
+    on the law's model, which the filter calls itself every step (``KalmanLikeFilter.step_input``).
 
     a0 = -ksp/J x1 - alpha x2 + ksp theta0 / J - TLH/J sat((x1 - theta0) / detent_band) + b u is
-    the acceleration without friction, F = Fs / J. Moving (x2 != 0, s = sgn x2): a1 = a0 - F s;
-    if that stops the valve within the period (a1 s < 0, t_stop = -x2 / a1 < dt), it rests for
-    the remaining tau = dt - t_stop, stuck if |a0| <= F, else accelerating at a0 - F sgn(a0);
-    at rest (x2 = 0) the same with tau = dt. The result is (v_end - x2) / dt. It is continuous
-    in x2 (x2 -> 0 from either side gives the at-rest value), so the velocity update cannot
-    chatter at rest; the bare sgn(x2) of Eq. 9 would switch a by 2 F = 270 rad/s^2 on the sign
-    of an estimate's noise, and a boundary layer of 0.06 rad/s makes the update unstable
+    the acceleration without friction, F = Fs / J; moving, friction opposes the motion and may
+    stop the valve within the period, at rest it holds the valve while |a0| <= F. The result is
+    continuous in x2 (x2 -> 0 from either side gives the at-rest value), so the velocity update
+    cannot chatter at rest; the bare sgn(x2) of Eq. 9 would switch a by 2 F = 270 rad/s^2 on the
+    sign of an estimate's noise, and a boundary layer of 0.06 rad/s makes the update unstable
     (slope F dt / band > 2).
     """
-    a0 = (-law.spring * x1 - law.alpha * x2 + law.spring_offset
-          - law.detent * sat(x1 - law.theta0, law.detent_band) + u / law.inv_b)
-    F = law.friction
-    tau = dt
-    if x2 != 0.0:
-        s = 1.0 if x2 > 0.0 else -1.0
-        a1 = a0 - F * s
-        if a1 * s >= 0.0 or -x2 / a1 >= dt:
-            return a1                              # moves the whole period
-        tau = dt + x2 / a1                         # rests for dt - t_stop
-    if a0 > F:
-        v_end = (a0 - F) * tau
-    elif a0 < -F:
-        v_end = (a0 + F) * tau
-    else:
-        v_end = 0.0                                # stuck: friction holds the valve
-    return (v_end - x2) / dt
+    return kernel_model_acceleration(input_model(law), float(x1), float(x2), float(u), float(dt))
 
 
 def nominal_model(cal: Calibration) -> NominalModel:
@@ -318,13 +316,14 @@ class SbcklfController(StbcController):
 
     def __init__(self, cal: Calibration, dt: float):
         super().__init__(cal, dt)
-        self.klf = KalmanLikeFilter(klf_config(cal, dt, self.klf_section))
         self.model_input = bool(section(cal, self.klf_section)["model_input"])
+        self.klf = KalmanLikeFilter(klf_config(cal, dt, self.klf_section),
+                                    input_model(self.law) if self.model_input else None)
         self.states = self._aided_states if self.model_input else self.klf.step
 
     def _aided_states(self, z: float) -> tuple[float, float]:
-        klf = self.klf
-        return klf.step(z, model_acceleration(self.law, klf.angle, klf.velocity, self.u, self.dt))
+        # the known acceleration of Eq. 9 at the last estimate under the voltage applied last
+        return self.klf.step_input(z, self.u)
 
     def reset(self, angle: float) -> None:
         super().reset(angle)

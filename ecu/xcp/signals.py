@@ -22,7 +22,7 @@ def filter_variance_deg2(controller) -> float:
     Kalman-like filter's H P H^T; 0 for laws without a filter."""
     kf = getattr(controller, "kf", None)
     if kf is not None:
-        return math.degrees(1.0) ** 2 * float(kf._p11)
+        return math.degrees(1.0) ** 2 * float(kf.P[0, 0])
     klf = getattr(controller, "klf", None)
     if klf is not None:
         return math.degrees(1.0) ** 2 * float(klf.H @ klf.P @ klf.H)
