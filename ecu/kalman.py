@@ -59,7 +59,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import expm, solve_discrete_are
 
-from ecu.estimation import kf_kernels as kfk, record
+from ecu.estimation import fields, kf_kernels as kfk, record
 from ecu.model import NominalModel
 
 __all__ = ["KFConfig", "StandardKalmanFilter", "white_acceleration_q", "zoh_discretise",
@@ -139,7 +139,7 @@ def kf_constants(config: KFConfig, model: NominalModel) -> np.recarray:
     """The scalar constants of :data:`ecu.estimation.kf_kernels.KF_CONSTANTS` for ``config`` and
     the nominal model (beta's parameters)."""
     c = record(kfk.KF_CONSTANTS)
-    k = c[0]
+    k = fields(c)
     k.R, k.use_beta = float(config.R), int(bool(config.use_beta))
     k.ksp, k.theta0, k.Fs, k.TLH, k.J = model.ksp, model.theta0, model.Fs, model.TLH, model.J
     k.P0_angle, k.P0_velocity = math.radians(config.P0_angle_deg), config.P0_velocity
@@ -186,6 +186,7 @@ class StandardKalmanFilter:
         self.R = float(config.R)
         self.use_beta = bool(config.use_beta)
         self.consts, self.state = d.c, d.s
+        self._s = fields(d.s)
         self.x, self.P, self.K = d.x, d.P, d.K
         self._model = (d.F, d.B, d.B_beta, d.Q)
         self.reset(model.theta0)
@@ -208,11 +209,11 @@ class StandardKalmanFilter:
 
     @property
     def y(self) -> float:
-        return float(self.state[0].y)
+        return float(self._s.y)
 
     @property
     def S(self) -> float:
-        return float(self.state[0].S)
+        return float(self._s.S)
 
     @property
     def angle(self) -> float:

@@ -105,7 +105,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ecu.estimation import klf_kernels as kk
-from ecu.estimation import record
+from ecu.estimation import fields, record
 from ecu.kalman import steady_state_gain, white_acceleration_q
 
 __all__ = ["KLFConfig", "CellChain", "CellFilter", "KalmanLikeFilter", "matched_tracker",
@@ -188,7 +188,7 @@ def klf_constants(config: KLFConfig) -> tuple[np.recarray, np.ndarray]:
     """(constants, cell centres) of the filter ``config`` describes: the record of
     :data:`ecu.estimation.klf_kernels.KLF_CONSTANTS` and the global grid's centres (rad)."""
     c = record(kk.KLF_CONSTANTS)
-    k = c[0]
+    k = fields(c)
     w = math.radians(config.cell_width_deg)
     travel_min = math.radians(config.travel_min_deg)
     n_cells = int(round((config.travel_max_deg - config.travel_min_deg) / config.cell_width_deg))
@@ -202,7 +202,8 @@ def klf_constants(config: KLFConfig) -> tuple[np.recarray, np.ndarray]:
     k.n_fold, k.L, k.var_cells = n_fold, 2 * n_fold + 2, var_cells   # taps: [1-f, f] * the walk
     k.w, k.inv_w, k.travel_min, k.cell0 = w, 1.0 / w, travel_min, travel_min / w + 0.5
     k.dt, k.d_per_v = config.dt, (config.dt / w if config.motion_model else 0.0)
-    k.R, k.var_floor, k.clip = float(config.R), 0.5 * w ** 2, int(config.projection == "clip")
+    k.R, k.var_floor = float(config.R), 0.5 * w ** 2
+    k.projection_clip = int(config.projection == "clip")
     k.k1, k.k2, k.diffusion, k.velocity_gain = k1, k2, diffusion, k2 / k1
     return c, travel_min + (np.arange(n_cells) + 0.5) * w
 
@@ -225,7 +226,7 @@ class CellChain:
     def __init__(self, config: KLFConfig):
         self.config = config
         self.consts, self.centres = klf_constants(config)
-        k = self.consts[0]
+        k = fields(self.consts)
         self.cell_width, self.travel_min = float(k.w), float(k.travel_min)
         self.n_cells, self.N, self.L, self.n_fold = int(k.n_cells), int(k.N), int(k.L), int(k.n_fold)
         self.k1, self.k2, self.diffusion = float(k.k1), float(k.k2), float(k.diffusion)
@@ -288,7 +289,7 @@ class CellFilter:
         N = c.N
         self.dim_x = N
         self.state = record(kk.KLF_STATE)
-        self._s = self.state[0]
+        self._s = fields(self.state)
         self.x = np.zeros(N)
         self._x_spare = np.zeros(N)
         self.x_prior = self.x
@@ -406,7 +407,7 @@ class KalmanLikeFilter(CellFilter):
 
     def _allocate(self, N: int) -> None:
         self.data = d = kk.KLFData.new(self.consts, self.centres, self.input_model)
-        self.state, self._s = d.s, d.s[0]
+        self.state, self._s = d.s, fields(d.s)
         self.x, self.P, self.x_prior, self.G, self.work = d.x, d.P, d.x_prior, d.G, d.work
         self._x_filtered = d.work[:N]                    # X(k|k) of the last prediction
         self._kern = kk.work_views(d.work, N, self.chain.L)[5]

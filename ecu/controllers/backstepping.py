@@ -66,7 +66,7 @@ import numpy as np
 
 from ecu.calibration import Calibration, section
 from ecu.controllers.base import Controller, lowpass_coefficient, params
-from ecu.estimation import record
+from ecu.estimation import fields, record
 from ecu.estimation.klf_kernels import INPUT_MODEL
 from ecu.estimation.klf_kernels import model_acceleration as kernel_model_acceleration
 from ecu.fuzzy import FuzzyTuner, FuzzyTunerConfig
@@ -90,7 +90,7 @@ def input_model(law: "BacksteppingLaw") -> np.recarray:
     """The nominal model of ``law`` as the model-aided KLF's input model (the record of
     :data:`ecu.estimation.klf_kernels.INPUT_MODEL`)."""
     m = record(INPUT_MODEL)
-    k = m[0]
+    k = fields(m)
     k.spring, k.alpha, k.spring_offset, k.detent = law.spring, law.alpha, law.spring_offset, law.detent
     k.theta0, k.detent_band, k.inv_b, k.friction = law.theta0, law.detent_band, law.inv_b, law.friction
     return m

@@ -11,9 +11,12 @@ The node's filters (:class:`ecu.kalman.StandardKalmanFilter`, :class:`ecu.klf.Ka
 are thin wrappers that call these kernels, and the compiled controller step of the sweeps
 (ecu/fast.py) calls the same functions, so node and sweep agree bit for bit by construction.
 
-Data: scalar constants and scalar state are one-element numpy record arrays with named fields
-(viewed as ``np.recarray``, so the same code runs compiled and as plain Python); vectors and
-matrices are float arrays with filterpy's names (``x``, ``P``, ``F``, ``Q``, ``K``, ``G``, ...).
+Data: scalar constants and scalar state are one-element numpy structured arrays with named
+fields (:func:`record`; inside a kernel ``k = c[0]; k.R``, from Python :func:`fields`); vectors
+and matrices are float arrays with filterpy's names (``x``, ``P``, ``F``, ``Q``, ``K``, ``G``,
+...). A compiled kernel unboxes a plain structured array in about 0.3 us and an ``np.recarray``
+in about 4 us, so :func:`record` gives the plain array, or the recarray view (whose elements
+have attribute access in plain Python) when numba's JIT is disabled (``NUMBA_DISABLE_JIT=1``).
 The constants are built from the filters' configurations (ecu/kalman.py, ecu/klf.py), never read
 off another object.
 
@@ -27,15 +30,23 @@ from __future__ import annotations
 import sys
 import time
 
+import numba
 import numpy as np
 from numba.core import event
 
-__all__ = ["record", "warm_up"]
+__all__ = ["record", "fields", "warm_up"]
 
 
-def record(dtype: np.dtype) -> np.recarray:
-    """A zeroed one-element record array of ``dtype`` (its fields by attribute, compiled or not)."""
-    return np.zeros(1, dtype).view(np.recarray)
+def record(dtype: np.dtype) -> np.ndarray:
+    """A zeroed one-element structured array of ``dtype``: the kernels' argument (a recarray
+    view when numba's JIT is disabled, for the kernels' attribute access in plain Python)."""
+    a = np.zeros(1, dtype)
+    return a.view(np.recarray) if numba.config.DISABLE_JIT else a
+
+
+def fields(rec: np.ndarray) -> np.record:
+    """The element of a :func:`record` with its fields as attributes (a view: writes go through)."""
+    return rec.view(np.recarray)[0]
 
 
 class _FirstCompile(event.Listener):

@@ -19,7 +19,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from ecu.estimation import record
+from ecu.estimation import fields, record
 
 __all__ = ["KF_CONSTANTS", "KF_STATE", "KFData", "kf_beta", "kf_reset", "kf_predict", "kf_update",
            "kf_step", "exercise"]
@@ -51,7 +51,7 @@ class KFData(NamedTuple):
     def new(cls, c, F, B, B_beta, Q) -> "KFData":
         """Fresh state and arrays for the constants and the model matrices (S starts at R)."""
         s = record(KF_STATE)
-        s[0].S = c[0].R
+        fields(s).S = fields(c).R
         as_c = np.ascontiguousarray
         return cls(c, s, as_c(F, dtype=float), as_c(np.reshape(B, (2, 1)), dtype=float),
                    as_c(B_beta, dtype=float), as_c(Q, dtype=float), np.zeros(2), np.zeros((2, 2)),
@@ -157,7 +157,8 @@ def kf_step(c, s, F, B, B_beta, Q, x, P, K, z, u):
 def exercise() -> None:
     """Call every entry point once on small data (compiles them, or loads them from the cache)."""
     c, s = record(KF_CONSTANTS), record(KF_STATE)
-    c[0].R, c[0].J = 1e-4, 1.0
+    k = fields(c)
+    k.R, k.J = 1e-4, 1.0
     F, B, B_beta, Q = np.eye(2), np.zeros((2, 1)), np.zeros(2), np.zeros((2, 2))
     x, P, K = np.zeros(2), np.zeros((2, 2)), np.zeros(2)
     kf_reset(c, x, P, 0.0, 0.0)

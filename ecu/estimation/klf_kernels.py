@@ -28,7 +28,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from ecu.estimation import record
+from ecu.estimation import fields, record
 
 __all__ = ["KLF_CONSTANTS", "KLF_STATE", "INPUT_MODEL", "KLFData", "work_size", "work_views", "klf_kernel",
            "klf_window", "klf_transition", "klf_motion", "phi_rows", "klf_point_mass", "klf_reset", "klf_predict",
@@ -52,7 +52,7 @@ KLF_CONSTANTS = np.dtype([
     ("R", np.float64),            # measurement-noise variance, rad^2
     ("velocity_gain", np.float64),  # K2 / K1 of the matched tracker, 1/s
     ("var_floor", np.float64),    # the projection's smallest variance, rad^2 (0.5 w^2)
-    ("clip", np.int64),           # projection: 0 moments, 1 clip
+    ("projection_clip", np.int64),  # projection: 0 moments, 1 clip
     ("k1", np.float64),           # the matched tracker's steady-state gains K1, K2 (1/s)
     ("k2", np.float64),
     ("diffusion", np.float64),    # per-step standard deviation of the walk, rad
@@ -95,7 +95,7 @@ class KLFData(NamedTuple):
     @classmethod
     def new(cls, c: np.recarray, centres: np.ndarray, model: np.recarray | None = None) -> "KLFData":
         """Fresh (zero) state and arrays for the constants ``c`` and the grid ``centres``."""
-        N, L = int(c[0].N), int(c[0].L)
+        N, L = int(fields(c).N), int(fields(c).L)
         return cls(c, record(KLF_STATE), centres, np.zeros(N), np.zeros((N, N)), np.zeros(N),
                    np.zeros(N), np.zeros(work_size(N, L)), record(INPUT_MODEL) if model is None else model)
 
@@ -419,7 +419,7 @@ def klf_update(c, s, centres, x, P, x_prior, G, work, z):
     r.y = y
     cw = k.w
     H0 = centres[offset]
-    if k.clip != 0:
+    if k.projection_clip != 0:
         # x <- max(X(k+1|k+1), 0) renormalised, X(k+1|k+1) = X(k+1|k) + G y       (Eq. 11)
         m0 = 0.0
         m1 = 0.0
@@ -536,12 +536,12 @@ def klf_step_input(c, s, centres, x, P, x_prior, G, work, model, z, u):
 def exercise() -> None:
     """Call every entry point once on small data (compiles them, or loads them from the cache)."""
     c = record(KLF_CONSTANTS)
-    k = c[0]
+    k = fields(c)
     k.N, k.L, k.n_fold, k.n_cells, k.top, k.half = 4, 4, 1, 8, 4, 1.5
     k.var_cells, k.w, k.inv_w, k.cell0, k.dt, k.R, k.var_floor = 0.3, 0.01, 100.0, 0.5, 1e-3, 1e-4, 5e-5
     s = record(KLF_STATE)
     model = record(INPUT_MODEL)
-    model[0].inv_b = 1.0
+    fields(model).inv_b = 1.0
     centres = (np.arange(8) + 0.5) * 0.01
     x, x_prior, G, P = np.zeros(4), np.zeros(4), np.zeros(4), np.zeros((4, 4))
     work = np.zeros(work_size(4, 4))
