@@ -25,7 +25,7 @@ from dbc import secoc
 from dbc.bus import (BusError, Recorder, UsageError, add_bus_arguments, bus_config, describe,
                      install_signal_handlers, log_channel, open_bus, parse_assignments, run_main,
                      set_rt_priority)
-from ecu import calibration
+from ecu import calibration, estimation
 from ecu.controllers import CONTROLLERS, make
 from ecu.dtc import CDTC, PDTC, dtc_code
 from ecu.inject import INJECTIONS, parse_inject
@@ -117,6 +117,9 @@ def _run(args: argparse.Namespace) -> int:
             print(f"{PROG}: wrote {args.write_a2l}", file=sys.stderr)
             return 0
         vin = str(cal.get("uds", {}).get("vin", "1ETCEMU0000000001"))
+        # the estimator kernels (numba) are compiled, or loaded from the cache, before the
+        # filters are built and the bus opens: one line on stderr the first time, none after
+        estimation.warm_up(PROG)
         secoc.wait_for_fresh_epoch()
         core = EcuCore(codec, cal, make(args.controller, cal, float(cal["actuator"]["control_period_s"])),
                        injections=injections,
