@@ -534,7 +534,9 @@ def klf_step_input(c, s, centres, x, P, x_prior, G, work, model, z, u):
 
 
 def exercise() -> None:
-    """Call every entry point once on small data (compiles them, or loads them from the cache)."""
+    """Call the entry points the node's filter calls (reset, predict, update, step, step_input)
+    once on small data: compiles them, or loads them from the cache. The chain's helpers
+    (CellChain, ecu.hmm) compile on first use."""
     c = record(KLF_CONSTANTS)
     k = fields(c)
     k.N, k.L, k.n_fold, k.n_cells, k.top, k.half = 4, 4, 1, 8, 4, 1.5
@@ -550,12 +552,3 @@ def exercise() -> None:
     klf_update(c, s, centres, x, P, x_prior, G, work, 0.03)
     klf_step(c, s, centres, x, P, x_prior, G, work, 0.03, 0.0)
     klf_step_input(c, s, centres, x, P, x_prior, G, work, model, 0.03, 0.0)
-    kern = work_views(work, 4, 4)[5]
-    klf_transition(c, 0, 2.0, 0.1, kern, np.zeros(6))
-    klf_motion(c, s)
-    klf_track(c, s, 0.03)
-    klf_point_mass(c, 0.03, x)
-    out = np.zeros(16)
-    phi_rows(out, np.eye(4).reshape(16), kern, 0, 4, 4, 4)
-    phi_rows(out[:4], x, kern, 0, 4, 4, 1)
-    model_acceleration(model, 0.1, 0.0, 0.0, 1e-3)
