@@ -18,6 +18,7 @@ from pathlib import Path
 
 from bench.paper import protocol
 from dbc.bus import UsageError, fresh_udp_group
+from ecu.estimation import COMPILE_NOTICE
 
 
 @dataclass
@@ -65,12 +66,21 @@ def _last_line(text: str) -> str:
     return lines[-1] if lines else ""
 
 
+def ecu_banner_line(stderr) -> str:
+    """The ECU's first stderr line that is not the one-time notice of a cold kernel cache (the
+    node prints its banner once the bus is open), or "" at its exit."""
+    line = stderr.readline()
+    while line and COMPILE_NOTICE in line:
+        line = stderr.readline()
+    return line
+
+
 def _first_line(proc: subprocess.Popen, timeout_s: float) -> str:
-    """The first line ``proc`` writes to stderr, or "" after ``timeout_s`` or at its exit."""
+    """The ECU's banner (:func:`ecu_banner_line`), or "" after ``timeout_s`` or at its exit."""
     import threading
 
     line: list[str] = []
-    reader = threading.Thread(target=lambda: line.append(proc.stderr.readline()), daemon=True)
+    reader = threading.Thread(target=lambda: line.append(ecu_banner_line(proc.stderr)), daemon=True)
     reader.start()
     reader.join(timeout_s)
     return line[0] if line else ""

@@ -21,6 +21,7 @@ import sys
 import time
 from pathlib import Path
 
+from bench.runner import ecu_banner_line
 from dbc.bus import UsageError, fresh_udp_group
 
 #: The README's DAQ list (PID_OFF, one CAN frame per ms): 2-byte timestamp + 3 x int16.
@@ -188,7 +189,7 @@ def _run_once(args, with_daq: bool, out_dir: Path) -> dict:
     log = out_dir / f"daq-{'on' if with_daq else 'off'}.{args.log_format}"
     ecu = subprocess.Popen([sys.executable, "-m", "ecu", *bus, "--controller", args.controller, *prio],
                            stderr=subprocess.PIPE, text=True, env=env)
-    banner = ecu.stderr.readline()
+    banner = ecu_banner_line(ecu.stderr)
     if not banner.startswith("ecu: controller"):
         raise UsageError(f"ecu did not start: {banner.strip()}")
     plant = None
@@ -278,7 +279,7 @@ def cmd_cal_latency(args: argparse.Namespace) -> int:
     k1 = next(c for c in characteristics(calibration.load()) if c.name == "bc.k1").address
     ecu = subprocess.Popen([sys.executable, "-m", "ecu", *bus_args, "--controller", "bc"],
                            stderr=subprocess.PIPE, text=True, env=env)
-    if not ecu.stderr.readline().startswith("ecu: controller"):
+    if not ecu_banner_line(ecu.stderr).startswith("ecu: controller"):
         raise UsageError("ecu did not start")
     plant = subprocess.Popen([sys.executable, "-m", "plant", *bus_args, "--scenario", "test1", "--mode", "realtime",
                               "--duration", str(10 + args.writes)], stderr=subprocess.DEVNULL, env=env)

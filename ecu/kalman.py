@@ -135,7 +135,7 @@ class KFConfig:
                                  f"accel_psd and P0), got {value}")
 
 
-def kf_constants(config: KFConfig, model: NominalModel) -> np.recarray:
+def kf_constants(config: KFConfig, model: NominalModel) -> np.ndarray:
     """The scalar constants of :data:`ecu.estimation.kf_kernels.KF_CONSTANTS` for ``config`` and
     the nominal model (beta's parameters)."""
     c = record(kfk.KF_CONSTANTS)

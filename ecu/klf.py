@@ -184,7 +184,7 @@ class KLFConfig:
             raise ValueError(f"KLFConfig.N must be an integer in [2, {round(cells)}] or None, got {self.N!r}")
 
 
-def klf_constants(config: KLFConfig) -> tuple[np.recarray, np.ndarray]:
+def klf_constants(config: KLFConfig) -> tuple[np.ndarray, np.ndarray]:
     """(constants, cell centres) of the filter ``config`` describes: the record of
     :data:`ecu.estimation.klf_kernels.KLF_CONSTANTS` and the global grid's centres (rad)."""
     c = record(kk.KLF_CONSTANTS)
@@ -208,7 +208,7 @@ def klf_constants(config: KLFConfig) -> tuple[np.recarray, np.ndarray]:
     return c, travel_min + (np.arange(n_cells) + 0.5) * w
 
 
-def klf_data(config: KLFConfig, input_model: np.recarray | None = None) -> kk.KLFData:
+def klf_data(config: KLFConfig, input_model: np.ndarray | None = None) -> kk.KLFData:
     """The kernels' data of the filter ``config`` describes (fresh state); ``input_model`` the
     model-aided input's record, if any."""
     return kk.KLFData.new(*klf_constants(config), input_model)
@@ -401,7 +401,7 @@ class KalmanLikeFilter(CellFilter):
     behind :meth:`step_input` (the model-aided filter), or None.
     """
 
-    def __init__(self, config: KLFConfig = KLFConfig(), input_model: np.recarray | None = None):
+    def __init__(self, config: KLFConfig = KLFConfig(), input_model: np.ndarray | None = None):
         self.input_model = input_model
         super().__init__(config)
 

@@ -95,6 +95,10 @@ def test_signals_end_both_nodes_cleanly_with_logs_flushed(tmp_path, sig):
     ecu_log, plant_log = tmp_path / "ecu.asc", tmp_path / "plant.blf"
     ecu = subprocess.Popen([sys.executable, "-m", "ecu", *bus, "--log", str(ecu_log)],
                            stderr=subprocess.PIPE, text=True)
+    # the plant starts once the ECU is on the bus (its banner), as bench.runner starts them: the
+    # ECU's start-up (imports, the estimator kernels from numba's cache) can outlast the 2 s
+    ecu_first = ecu.stderr.readline()
+    assert ecu_first.startswith("ecu: controller"), ecu_first
     plant = subprocess.Popen([sys.executable, "-m", "plant", *bus, "--scenario", "test1", "--mode", "realtime",
                               "--log", str(plant_log)], stderr=subprocess.PIPE, text=True)
     first = plant.stderr.readline()            # the plant is up (handlers installed) ...
@@ -105,6 +109,7 @@ def test_signals_end_both_nodes_cleanly_with_logs_flushed(tmp_path, sig):
     plant_err = first + plant_err
     ecu.send_signal(sig)
     _, ecu_err = ecu.communicate(timeout=20)
+    ecu_err = ecu_first + ecu_err
     assert plant.returncode == 0 and ecu.returncode == 0, (plant_err, ecu_err)
     assert "Traceback" not in plant_err + ecu_err
     # flushed: every frame each node reports having sent is in its log

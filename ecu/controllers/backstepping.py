@@ -86,7 +86,7 @@ def sat(x: float, band: float) -> float:
     return float(x > 0.0) - float(x < 0.0)
 
 
-def input_model(law: "BacksteppingLaw") -> np.recarray:
+def input_model(law: "BacksteppingLaw") -> np.ndarray:
     """The nominal model of ``law`` as the model-aided KLF's input model (the record of
     :data:`ecu.estimation.klf_kernels.INPUT_MODEL`)."""
     m = record(INPUT_MODEL)

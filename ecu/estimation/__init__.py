@@ -34,7 +34,10 @@ import numba
 import numpy as np
 from numba.core import event
 
-__all__ = ["record", "fields", "warm_up"]
+__all__ = ["record", "fields", "warm_up", "COMPILE_NOTICE"]
+
+#: The one line a cold start prints (after "PROG: "), before the node's banner.
+COMPILE_NOTICE = "compiling the estimator kernels (numba, once; cached for the next start)"
 
 
 def record(dtype: np.dtype) -> np.ndarray:
@@ -59,8 +62,7 @@ class _FirstCompile(event.Listener):
     def on_start(self, event):
         if not self.compiled:
             self.compiled = True
-            print(f"{self.prog}: compiling the estimator kernels (numba, once; cached for the next start)",
-                  file=sys.stderr, flush=True)
+            print(f"{self.prog}: {COMPILE_NOTICE}", file=sys.stderr, flush=True)
 
     def on_end(self, event):
         pass

@@ -37,8 +37,8 @@ class KFData(NamedTuple):
     """Everything one filter's kernels take, in :func:`kf_step`'s argument order: the constants
     and the model matrices (shared), the outputs' record and the arrays (one filter's own)."""
 
-    c: np.recarray            # KF_CONSTANTS
-    s: np.recarray            # KF_STATE
+    c: np.ndarray             # KF_CONSTANTS
+    s: np.ndarray             # KF_STATE
     F: np.ndarray             # (2, 2)
     B: np.ndarray             # (2, 1)
     B_beta: np.ndarray        # (2,)

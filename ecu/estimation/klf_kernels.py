@@ -82,18 +82,18 @@ class KLFData(NamedTuple):
     a)``): the constants and the grid (shared), the state and arrays (one filter's own), and the
     input model of :func:`klf_step_input` (a zero record when the filter has none)."""
 
-    c: np.recarray            # KLF_CONSTANTS
-    s: np.recarray            # KLF_STATE
+    c: np.ndarray             # KLF_CONSTANTS
+    s: np.ndarray             # KLF_STATE
     centres: np.ndarray       # (n_cells,)
     x: np.ndarray             # (N,)
     P: np.ndarray             # (N, N)
     x_prior: np.ndarray       # (N,)
     G: np.ndarray             # (N,)
     work: np.ndarray          # (work_size(N, L),)
-    model: np.recarray        # INPUT_MODEL
+    model: np.ndarray         # INPUT_MODEL
 
     @classmethod
-    def new(cls, c: np.recarray, centres: np.ndarray, model: np.recarray | None = None) -> "KLFData":
+    def new(cls, c: np.ndarray, centres: np.ndarray, model: np.ndarray | None = None) -> "KLFData":
         """Fresh (zero) state and arrays for the constants ``c`` and the grid ``centres``."""
         N, L = int(fields(c).N), int(fields(c).L)
         return cls(c, record(KLF_STATE), centres, np.zeros(N), np.zeros((N, N)), np.zeros(N),
