@@ -1,4 +1,5 @@
-"""Fixtures shared by the test modules: the codec, the packaged calibration, an EcuCore factory.
+"""Fixtures shared by the test modules: the codec, the packaged calibration, an EcuCore factory,
+and the session's one compilation of the kernels.
 
 No ECU is built at import time: a module that needs one asks for ``new_core`` (or builds one
 in a fixture of its own from :func:`support.make_core`)."""
@@ -9,6 +10,17 @@ import pytest
 
 from ecu import calibration
 from support import CODEC, make_core
+
+
+@pytest.fixture(scope="session", autouse=True)
+def estimator_kernels_compiled():
+    """Compile the estimator kernels once, in this process, before any test starts an ``ecu``
+    process: numba's on-disk cache is then warm, so every ECU the tests start loads the kernels
+    (no compilation, no cold-cache notice before its banner) and is on the bus within its
+    normal start-up time."""
+    from ecu import estimation
+
+    estimation.warm_up("tests")
 
 
 @pytest.fixture(scope="session")

@@ -15,6 +15,7 @@ import time
 
 import dbc
 from bench import xcp
+from bench.runner import ecu_banner_line
 from dbc.bus import UsageError, fresh_udp_group
 
 
@@ -49,7 +50,7 @@ def _do_cal_latency(args: argparse.Namespace) -> int:
     k1 = next(c for c in characteristics(calibration.load()) if c.name == "bc.k1").address
     ecu = subprocess.Popen([sys.executable, "-m", "ecu", *bus_args, "--controller", "bc"],
                            stderr=subprocess.PIPE, text=True, env=env)
-    if not ecu.stderr.readline().startswith("ecu: controller"):
+    if not ecu_banner_line(ecu.stderr).startswith("ecu: controller"):
         raise UsageError("ecu did not start")
     plant = subprocess.Popen([sys.executable, "-m", "plant", *bus_args, "--scenario", "test1", "--mode", "realtime",
                               "--duration", str(10 + args.writes)], stderr=subprocess.DEVNULL, env=env)

@@ -15,6 +15,7 @@ from pathlib import Path
 from bench import xcp
 from bench.commands.common import add_log_format
 from bench.periods import analyze_periods, format_periods
+from bench.runner import ecu_banner_line
 from dbc.bus import UsageError, fresh_udp_group
 
 
@@ -39,7 +40,7 @@ def _run_once(args, with_daq: bool, out_dir: Path) -> dict:
     log = out_dir / f"daq-{'on' if with_daq else 'off'}.{args.log_format}"
     ecu = subprocess.Popen([sys.executable, "-m", "ecu", *bus, "--controller", args.controller, *prio],
                            stderr=subprocess.PIPE, text=True, env=env)
-    banner = ecu.stderr.readline()
+    banner = ecu_banner_line(ecu.stderr)
     if not banner.startswith("ecu: controller"):
         raise UsageError(f"ecu did not start: {banner.strip()}")
     plant = None
