@@ -18,8 +18,9 @@ the frames:
 4. the plant integrates [t_k, t_k + 0.25 ms] under the previous command and the rest of the
    period under the new one (the lockstep latency).
 
-The maths is the node code's own, statement for statement (plant.fast, ecu.fast,
-ecu.fast_klf): for every controller but sbcklf the arithmetic is the same, so every decoded
+The maths is the node code's own (plant.sensors' kernels) or statement for statement the node
+code's (plant.fast, ecu.fast, ecu.fast_klf): for every controller but sbcklf the arithmetic is
+the same, so every decoded
 frame equals bench.inprocess.simulate's; sbcklf's KLF sums its matrix products in another
 order than BLAS, and the frames have still been equal in every run compared (the bound and
 the measurements are in tests/test_sweep.py).
@@ -58,6 +59,7 @@ from ecu import fast as efast
 from ecu import fast_klf
 from ecu import monitoring
 from plant import fast as pfast
+from plant import sensors as psensors
 from plant.noise import GaussMarkovNoise, make_noise
 from plant.params import ThrottleParams
 from plant import scenarios, units
@@ -71,10 +73,11 @@ PEDAL_EVERY = dbc.cycle_ticks(dbc.PEDAL, 1e-3)   # ticks per ETC_PEDAL frame (DB
 
 
 @njit(cache=True)
-def closed_loop(bc, s, ec, kind, p, gm, t1, t2, kp, centres, n_cells, n_taps, common, tps_el,
+def closed_loop(bc, tc, s, ec, kind, p, gm, t1, t2, kp, centres, n_cells, n_taps, common, tps_el,
                 supply_V, r, dr, ddr, latency_s, rest_s, true_out, duty_out, est_out):
     """One lockstep run of n = len(true_out) ticks; fills the decoded TRUTH angle, duty and
-    estimated angle per tick. ``s`` is the body state (changed in place). Returns the
+    estimated angle per tick. ``bc``, ``s``: the body's constants and state (changed in place),
+    ``tc`` the TPS tracks (plant.sensors.TPS_TRACKS). Returns the
     safety-monitor state (its flags name branches this path does not implement)."""
     st = np.zeros(efast.N_ST)
     ss = np.zeros(efast.N_SS)
@@ -89,7 +92,7 @@ def closed_loop(bc, s, ec, kind, p, gm, t1, t2, kp, centres, n_cells, n_taps, co
     for k in range(true_out.shape[0]):
         angle = s[0] * efast.RAD_TO_DEG      # body.angle_deg
         true_out[k] = efast.quantise(angle, 0.002, -20.0)
-        v1, v2 = pfast.tps_read(angle, common[k], tps_el[2 * k], tps_el[2 * k + 1], bc)
+        v1, v2 = psensors.tps_read(angle, common[k], tps_el[2 * k], tps_el[2 * k + 1], tc, 0.0)
         run, duty_pct, est = efast.ecu_step(ec, ss, kind, p, gm, t1, t2, kp, centres, st, x, P, T,
                                             xp, vec, kern, v1, v2, r[k], dr[k], ddr[k], supply_V)
         duty_out[k] = duty_pct
@@ -114,7 +117,7 @@ def _targets(ec, pedal, pedal_el, n_ticks, pedal_every, r, dr, ddr, target_out, 
 def _fingerprint() -> str:
     """SHA-256 of every source the compiled kernels take code or constants from."""
     h = hashlib.sha256()
-    for mod in (pfast, efast, fast_klf, monitoring, transfer):
+    for mod in (psensors, pfast, efast, fast_klf, monitoring, transfer):
         h.update(Path(mod.__file__).read_bytes())
     return h.hexdigest()
 
@@ -177,6 +180,7 @@ class RunInputs(NamedTuple):
     n: int
     t: np.ndarray
     bc: np.ndarray          # body constants
+    tc: np.ndarray          # the TPS tracks (plant.sensors.TPS_TRACKS)
     s0: np.ndarray          # initial body state
     common: np.ndarray
     tps_el: np.ndarray
@@ -214,7 +218,9 @@ def prepare(scenario: Scenario, params: ThrottleParams, seed: int, noise: str, n
     ok = np.isfinite(demand)
     demand_steady = np.zeros(n, dtype=bool)
     demand_steady[ok] = steady_mask(t[ok], demand[ok])
-    return RunInputs(n, t, pfast.body_constants(params), pfast.initial_state(params), common, tps_el,
+    tc = psensors.tps_tracks((params.tps1_gain, params.tps2_gain),
+                             (params.tps1_offset_deg, params.tps2_offset_deg))
+    return RunInputs(n, t, pfast.body_constants(params), tc, pfast.initial_state(params), common, tps_el,
                      supply_as_received(params.supply_V), r, dr, ddr, target, steady_mask(t, target), ec,
                      efast.pedal_flags(ec, app1, app2), demand, demand_steady)
 
@@ -247,7 +253,7 @@ def run_controller(c: efast.CompiledController, inp: RunInputs, latency_s: float
                    dt: float = 1e-3) -> FastRun:
     """One compiled run on prepared inputs."""
     true, duty, est = np.empty(inp.n), np.empty(inp.n), np.empty(inp.n)
-    ss = closed_loop(inp.bc, inp.s0.copy(), inp.ec, c.kind, c.p, c.gm, c.k1, c.k2, c.kp, c.centres,
+    ss = closed_loop(inp.bc, inp.tc, inp.s0.copy(), inp.ec, c.kind, c.p, c.gm, c.k1, c.k2, c.kp, c.centres,
                      c.n_cells, c.n_taps, inp.common, inp.tps_el, inp.supply_V, inp.r, inp.dr, inp.ddr,
                      latency_s, dt - latency_s, true, duty, est)
     return FastRun(true, duty, est, int(ss[efast.SS_FLAGS]) | inp.flags, int(ss[efast.SS_LIMP_STEPS]),

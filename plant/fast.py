@@ -1,17 +1,15 @@
-"""Compiled twin of the plant's per-tick maths, for sweeps of thousands of runs (numba).
+"""Compiled twin of the plant body's per-tick maths, for sweeps of thousands of runs (numba).
 
 The same arithmetic as the scalar code, statement for statement, so that a compiled run equals
-the node code's run bit for bit (tests/test_sweep.py checks whole runs):
+the node code's run bit for bit (tests/test_sweep.py checks whole runs); the sensor reads are
+the node's own kernels (:func:`plant.sensors.tps_read`, :func:`plant.sensors.pedal_read`):
 
 * :func:`integrate` is :meth:`plant.body.ThrottleBody._integrate` (Moreau-Jean time-stepping,
   the set-valued friction, detent, stops and backlash decided by :func:`solve_valve`, which is
   :func:`plant.body._solve_valve`), with ``_step_constants`` computed in place;
 * :func:`advance` is :meth:`~plant.body.ThrottleBody.advance` for the averaged bridge (the
   compiled path has no ``pwm_ripple``: :func:`body_constants` refuses it);
-* :func:`tps_read` and :func:`pedal_read` are :meth:`plant.sensors.TpsSensor.read` (healthy
-  sensor: no fault offset, nothing stuck; the unit's end-of-line gains and offsets, which
-  :func:`body_constants` reads off the params, included) and
-  :meth:`plant.sensors.PedalSensor.read`, the 12-bit ADC of :func:`dbc.transfer.adc` included;
+* :func:`pedal_series` is :func:`plant.sensors.pedal_read` at every pedal sample of a run;
 * :func:`noise_streams` draws the run's noise streams with the very generators and block
   size the plant node uses (``rng_for(seed, name)``, ``NoiseStream`` / ``GaussMarkovStream``
   blocks of 4096), so the compiled run sees the same noise realisation number for number; the
@@ -31,32 +29,23 @@ import math
 import numpy as np
 from numba import njit
 
-from dbc.transfer import (ADC_BITS, ADC_LSB_V, APP1_HIGH_V, APP1_LOW_V, APP2_HIGH_V, APP2_LOW_V,
-                          CLOSED_DEG, TPS_HIGH_V, TPS_LOW_V, WIDE_OPEN_DEG)
 from plant.body import ThrottleBody
 from plant.noise import GaussMarkovNoise, NoiseModel, make_noise, rng_for
 from plant.params import ThrottleParams
 from plant.sensors import (DEFAULT_PEDAL_ELECTRICAL_RMS_V, DEFAULT_TPS_ELECTRICAL_RMS_DEG,
                            PEDAL_ELECTRICAL_STREAM, TPS_COLOURED_STREAM, TPS_COMMON_STREAM,
-                           TPS_ELECTRICAL_STREAM)
+                           TPS_ELECTRICAL_STREAM, pedal_read)
 
-__all__ = ["body_constants", "initial_state", "solve_valve", "integrate", "advance", "adc",
-           "tps_read", "pedal_read", "pedal_series", "noise_streams", "NOISE_BLOCK"]
+__all__ = ["body_constants", "initial_state", "solve_valve", "integrate", "advance",
+           "pedal_series", "noise_streams", "NOISE_BLOCK"]
 
 # indices of the constants vector (body_constants)
 (C_TH0, C_CLOSED, C_OPEN, C_G, C_J1, C_J2, C_B1M, C_BEMF, C_B2, C_TPV, C_E, C_DUTY_LIMIT,
- C_SUBSTEP, C_KSP, C_TD, C_FS, C_FB, C_TLH, C_SUPPLY, C_TPS1_GAIN, C_TPS1_OFFSET, C_TPS2_GAIN,
- C_TPS2_OFFSET) = range(23)
-N_CONSTANTS = 23
+ C_SUBSTEP, C_KSP, C_TD, C_FS, C_FB, C_TLH, C_SUPPLY) = range(19)
+N_CONSTANTS = 19
 
 #: Block size of the plant's noise streams (plant.sensors: NoiseStream(..., block=4096)).
 NOISE_BLOCK = 4096
-
-_ADC_TOP = float((1 << ADC_BITS) - 1)
-_TPS_SPAN_V = TPS_HIGH_V - TPS_LOW_V
-_TRAVEL_DEG = WIDE_OPEN_DEG - CLOSED_DEG
-_APP1_SPAN_V = APP1_HIGH_V - APP1_LOW_V
-_APP2_SPAN_V = APP2_HIGH_V - APP2_LOW_V
 
 
 def body_constants(params: ThrottleParams) -> np.ndarray:
@@ -84,11 +73,6 @@ def body_constants(params: ThrottleParams) -> np.ndarray:
     c[C_FB] = params.breakaway_Nm
     c[C_TLH] = params.TLH
     c[C_SUPPLY] = body.supply_V
-    # the integrated TPS's end-of-line characteristics (plant.sensors.TpsSensor)
-    c[C_TPS1_GAIN] = params.tps1_gain
-    c[C_TPS1_OFFSET] = params.tps1_offset_deg
-    c[C_TPS2_GAIN] = params.tps2_gain
-    c[C_TPS2_OFFSET] = params.tps2_offset_deg
     return c
 
 
@@ -211,38 +195,6 @@ def advance(s, c, duty, duration_s, enable):
         integrate(s, c, d * c[C_SUPPLY], True, duration_s)
 
 
-@njit(cache=False)
-def adc(volts):
-    """dbc.transfer.adc: round to the nearest 12-bit code (half to even, as round()), clip."""
-    code = np.rint(volts / ADC_LSB_V)
-    if code < 0.0:
-        code = 0.0
-    elif code > _ADC_TOP:
-        code = _ADC_TOP
-    return code * ADC_LSB_V
-
-
-@njit(cache=False)
-def tps_read(angle_deg, common, el1, el2, c):
-    """TpsSensor.read of a healthy sensor: (TPS1, TPS2) volts from one common draw (white plus
-    coloured, see noise_streams), two electrical draws and the tracks' end-of-line gains and
-    offsets in ``c`` (body_constants), through dbc.transfer.tps_voltages and the ADC."""
-    seen = angle_deg + common
-    x1 = seen * c[C_TPS1_GAIN] + c[C_TPS1_OFFSET] + el1
-    v1 = TPS_LOW_V + _TPS_SPAN_V * ((x1 - CLOSED_DEG) / _TRAVEL_DEG)
-    x2 = seen * c[C_TPS2_GAIN] + c[C_TPS2_OFFSET] + el2 + 0.0   # + track2_offset_deg (0: healthy)
-    v2 = TPS_HIGH_V - _TPS_SPAN_V * ((x2 - CLOSED_DEG) / _TRAVEL_DEG)
-    return adc(v1), adc(v2)
-
-
-@njit(cache=False)
-def pedal_read(pedal, el1, el2):
-    """PedalSensor.read: (APP1, APP2) volts (dbc.transfer.app_voltages + noise, then the ADC)."""
-    v1 = APP1_LOW_V + _APP1_SPAN_V * pedal
-    v2 = APP2_LOW_V + _APP2_SPAN_V * pedal
-    return adc(v1 + el1), adc(v2 + el2)
-
-
 def _blocks(model: NoiseModel, rng: np.random.Generator, count: int) -> np.ndarray:
     """``count`` draws exactly as a NoiseStream hands them out (consecutive blocks of 4096)."""
     n_blocks = max(1, -(-count // NOISE_BLOCK))
@@ -288,7 +240,8 @@ def noise_streams(seed: int, noise: NoiseModel, n_ticks: int, pedal_every: int,
 
 @njit(cache=False)
 def pedal_series(pedal, pedal_el, app1, app2):
-    """PedalSensor.read at every pedal sample m: positions ``pedal[m]`` (0..1) with the draws
-    ``pedal_el[2 m]`` (APP1) and ``pedal_el[2 m + 1]`` (APP2); fills app1, app2 (volts)."""
+    """:func:`plant.sensors.pedal_read` at every pedal sample m: positions ``pedal[m]`` (0..1)
+    with the draws ``pedal_el[2 m]`` (APP1) and ``pedal_el[2 m + 1]`` (APP2); fills app1, app2
+    (volts)."""
     for m in range(pedal.shape[0]):
         app1[m], app2[m] = pedal_read(pedal[m], pedal_el[2 * m], pedal_el[2 * m + 1])

@@ -60,10 +60,14 @@ voltage (still quantised). Noise is drawn either way, so a fault never shifts th
 **Pedal.** Two tracks (track 2 at half the slope) via :func:`dbc.transfer.app_voltages`, each
 with independent Gaussian electrical noise (default 2 mV RMS), quantised.
 
-Cost per ``read`` (CPython 3.11, measured on the dev machine): about 0.85 us for the TPS and
-0.6 us for the pedal, amortised over the noise blocks (plain floats, no numpy scalars); the
-end-of-line gains and offsets cost two multiply-adds, the coloured term one more stream step
-(its block recursion, about 0.15 us a sample, is paid once per 4096 reads).
+Code. One read of working tracks is written once, as the kernels :func:`tps_read` and
+:func:`pedal_read` over floats and the tracks' end-of-line record (:data:`TPS_TRACKS`), with the
+transfer functions and the ADC of :mod:`dbc.transfer` compiled into them (plant/jit.py); the
+sensor objects draw the noise, call them, and apply the stuck-track hooks; the sweeps' compiled
+closed loop (bench/fastpath.py) calls the same kernels on noise drawn ahead for the whole run.
+Cost per ``read``: docs/kernels.md (the noise streams' draws, about 0.1 us each, are plain
+floats amortised over blocks of 4096; the coloured term's block recursion, about 0.15 us a
+sample, is paid once per 4096 reads).
 
 >>> tps = TpsSensor.from_seed(1, make_noise("gaussian", 0.0), electrical_rms_deg=0.0)
 >>> tps.read(45.0)
@@ -78,7 +82,9 @@ import math
 
 import numpy as np
 
-from dbc.transfer import ADC_LSB_V, TPS_DEG_PER_V, adc, app_voltages, tps_voltages
+from dbc import transfer
+from dbc.transfer import ADC_LSB_V, TPS_DEG_PER_V, adc
+from plant.jit import drop_stale, inner, kernel
 from plant.noise import (DEFAULT_NOISE, DEFAULT_RMS_DEG, GaussMarkovNoise, GaussMarkovStream,
                          NoiseModel, NoiseStream, make_noise, rng_for)
 
@@ -86,7 +92,7 @@ __all__ = [
     "TPS_COMMON_STREAM", "TPS_ELECTRICAL_STREAM", "TPS_COLOURED_STREAM", "PEDAL_ELECTRICAL_STREAM",
     "EOL_TOLERANCES",
     "DEFAULT_TPS_ELECTRICAL_RMS_DEG", "DEFAULT_PEDAL_ELECTRICAL_RMS_V", "TPS_LSB_DEG",
-    "TpsSensor", "PedalSensor",
+    "TPS_TRACKS", "tps_tracks", "tps_read", "pedal_read", "TpsSensor", "PedalSensor",
 ]
 
 #: Names of the noise streams (for :func:`plant.noise.rng_for`).
@@ -107,6 +113,47 @@ EOL_TOLERANCES = {"common_gain": 0.010, "common_offset_deg": 0.5,
 #: One ADC step of one TPS track, in degrees of valve angle (0.0275 deg).
 TPS_LSB_DEG = ADC_LSB_V * TPS_DEG_PER_V
 
+#: The end-of-line characteristics of the two TPS tracks (g1, o1, g2, o2; one record).
+TPS_TRACKS = np.dtype([("gain1", "f8"), ("offset1_deg", "f8"), ("gain2", "f8"), ("offset2_deg", "f8")])
+
+
+def tps_tracks(gain: tuple[float, float] = (1.0, 1.0),
+               offset_deg: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+    """The tracks' gains (g1, g2) and offsets (o1, o2) as a 1-element array of :data:`TPS_TRACKS`."""
+    t = np.zeros(1, TPS_TRACKS)
+    t[0] = (float(gain[0]), float(offset_deg[0]), float(gain[1]), float(offset_deg[1]))
+    return t
+
+
+_tps_voltages = inner(transfer.tps_voltages)
+_app_voltages = inner(transfer.app_voltages)
+_adc = inner(transfer.adc)
+
+
+@kernel
+def tps_read(angle_deg, common, el1, el2, tracks, track2_offset_deg):
+    """One TPS read (the module docstring's formulas, tracks not stuck): the ADC'd (TPS1, TPS2)
+    volts at the true angle ``angle_deg`` with the common draw ``common`` (e + c, deg), the
+    tracks' electrical draws ``el1``, ``el2`` (deg), their end-of-line record ``tracks``
+    (:data:`TPS_TRACKS`) and the drift hook ``track2_offset_deg``."""
+    t = tracks[0]
+    seen = angle_deg + common
+    v1 = _tps_voltages(seen * t["gain1"] + t["offset1_deg"] + el1)[0]
+    v2 = _tps_voltages(seen * t["gain2"] + t["offset2_deg"] + el2 + track2_offset_deg)[1]
+    return _adc(v1), _adc(v2)
+
+
+@kernel
+def pedal_read(pedal, el1, el2):
+    """One pedal read: the ADC'd (APP1, APP2) volts at ``pedal`` (0..1) with the tracks'
+    electrical draws ``el1``, ``el2`` (V)."""
+    v1, v2 = _app_voltages(pedal)
+    return _adc(v1 + el1), _adc(v2 + el2)
+
+
+# the kernels take code from dbc/transfer.py, which numba's cache does not watch
+drop_stale((tps_read, pedal_read), (__file__, transfer.__file__), "sensors")
+
 
 class TpsSensor:
     """Two opposite-slope throttle-position tracks with common and per-track noise.
@@ -120,8 +167,7 @@ class TpsSensor:
     """
 
     __slots__ = ("noise", "electrical", "coloured", "gain", "offset_deg", "track2_offset_deg",
-                 "stuck1_v", "stuck2_v", "_common", "_electrical", "_coloured",
-                 "_g1", "_o1", "_g2", "_o2")
+                 "stuck1_v", "stuck2_v", "tracks", "_common", "_electrical", "_coloured")
 
     def __init__(self, common: NoiseStream, rng: np.random.Generator, *,
                  electrical_rms_deg: float = DEFAULT_TPS_ELECTRICAL_RMS_DEG,
@@ -139,7 +185,8 @@ class TpsSensor:
         #: End-of-line characteristics of the tracks: (g1, g2), (o1, o2) deg.
         self.gain = (g1, g2)
         self.offset_deg = (o1, o2)
-        self._g1, self._o1, self._g2, self._o2 = g1, o1, g2, o2
+        #: The same as the kernels' record (:data:`TPS_TRACKS`).
+        self.tracks = tps_tracks(self.gain, self.offset_deg)
         #: The coloured model (None: no coloured term).
         self.coloured = coloured.model if coloured is not None and coloured.model.rms > 0.0 else None
         self._coloured = coloured.next if self.coloured is not None else None
@@ -184,17 +231,16 @@ class TpsSensor:
     def read(self, angle_deg: float) -> tuple[float, float]:
         """TPS1 and TPS2 voltages (ADC-quantised) at the true valve angle ``angle_deg``."""
         if self._coloured is None:
-            seen = angle_deg + self._common()
+            common = self._common()
         else:                                   # white + coloured, then the angle (plant.fast)
-            seen = angle_deg + (self._common() + self._coloured())
-        v1 = tps_voltages(seen * self._g1 + self._o1 + self._electrical())[0]
-        v2 = tps_voltages(seen * self._g2 + self._o2 + self._electrical()
-                          + self.track2_offset_deg)[1]
+            common = self._common() + self._coloured()
+        v1, v2 = tps_read(float(angle_deg), common, self._electrical(), self._electrical(),
+                          self.tracks, float(self.track2_offset_deg))
         if self.stuck1_v is not None:
-            v1 = self.stuck1_v
+            v1 = adc(self.stuck1_v)
         if self.stuck2_v is not None:
-            v2 = self.stuck2_v
-        return adc(v1), adc(v2)
+            v2 = adc(self.stuck2_v)
+        return v1, v2
 
     @property
     def raw_error_rms_deg(self) -> float:
@@ -206,7 +252,8 @@ class TpsSensor:
 
     def mismatch_deg(self, angle_deg: float) -> float:
         """The noise-free track mismatch TPS1 - TPS2 (deg) the EOL errors give at an angle."""
-        return (self._g1 - self._g2) * angle_deg + (self._o1 - self._o2)
+        (g1, g2), (o1, o2) = self.gain, self.offset_deg
+        return (g1 - g2) * angle_deg + (o1 - o2)
 
     def describe(self) -> str:
         """Noise models, levels, end-of-line errors and active faults in one line."""
@@ -255,8 +302,7 @@ class PedalSensor:
 
     def read(self, pedal: float) -> tuple[float, float]:
         """APP1 and APP2 voltages (ADC-quantised) at pedal position ``pedal`` (0..1)."""
-        v1, v2 = app_voltages(pedal)
-        return adc(v1 + self._electrical()), adc(v2 + self._electrical())
+        return pedal_read(float(pedal), self._electrical(), self._electrical())
 
     def describe(self) -> str:
         return f"pedal: electrical gaussian {self.electrical_rms_v * 1e3:.1f} mV RMS per track"
