@@ -18,9 +18,9 @@ the frames:
 4. the plant integrates [t_k, t_k + 0.25 ms] under the previous command and the rest of the
    period under the new one (the lockstep latency).
 
-The maths is the node code's own (plant.sensors' kernels) or statement for statement the node
-code's (plant.fast, ecu.fast, ecu.fast_klf): for every controller but sbcklf the arithmetic is
-the same, so every decoded
+The plant's maths is the node's own kernels (plant.body, plant.sensors); the ECU's is the node
+code's, statement for statement (ecu.fast, ecu.fast_klf): for every controller but sbcklf the
+arithmetic is the same, so every decoded
 frame equals bench.inprocess.simulate's; sbcklf's KLF sums its matrix products in another
 order than BLAS, and the frames have still been equal in every run compared (the bound and
 the measurements are in tests/test_sweep.py).
@@ -58,6 +58,7 @@ from ecu import calibration
 from ecu import fast as efast
 from ecu import fast_klf
 from ecu import monitoring
+from plant import body as pbody
 from plant import fast as pfast
 from plant import sensors as psensors
 from plant.noise import GaussMarkovNoise, make_noise
@@ -76,8 +77,8 @@ PEDAL_EVERY = dbc.cycle_ticks(dbc.PEDAL, 1e-3)   # ticks per ETC_PEDAL frame (DB
 def closed_loop(bc, tc, s, ec, kind, p, gm, t1, t2, kp, centres, n_cells, n_taps, common, tps_el,
                 supply_V, r, dr, ddr, latency_s, rest_s, true_out, duty_out, est_out):
     """One lockstep run of n = len(true_out) ticks; fills the decoded TRUTH angle, duty and
-    estimated angle per tick. ``bc``, ``s``: the body's constants and state (changed in place),
-    ``tc`` the TPS tracks (plant.sensors.TPS_TRACKS). Returns the
+    estimated angle per tick. ``bc``, ``s``: the body's constants and state (plant.body; ``s``
+    changed in place), ``tc`` the TPS tracks (plant.sensors.TPS_TRACKS). Returns the
     safety-monitor state (its flags name branches this path does not implement)."""
     st = np.zeros(efast.N_ST)
     ss = np.zeros(efast.N_SS)
@@ -89,18 +90,19 @@ def closed_loop(bc, tc, s, ec, kind, p, gm, t1, t2, kp, centres, n_cells, n_taps
     kern = np.zeros(n_taps)
     duty = 0.0                               # PlantSim: no command yet, bridge off
     enable = False
+    plant_supply_V = bc[0]["supply_V"]
     for k in range(true_out.shape[0]):
-        angle = s[0] * efast.RAD_TO_DEG      # body.angle_deg
+        angle = s[0]["theta"] * efast.RAD_TO_DEG      # body.angle_deg
         true_out[k] = efast.quantise(angle, 0.002, -20.0)
         v1, v2 = psensors.tps_read(angle, common[k], tps_el[2 * k], tps_el[2 * k + 1], tc, 0.0)
         run, duty_pct, est = efast.ecu_step(ec, ss, kind, p, gm, t1, t2, kp, centres, st, x, P, T,
                                             xp, vec, kern, v1, v2, r[k], dr[k], ddr[k], supply_V)
         duty_out[k] = duty_pct
         est_out[k] = est
-        pfast.advance(s, bc, duty, latency_s, enable)
+        pbody.advance(s, bc, duty, plant_supply_V, latency_s, enable)
         enable = run                         # PlantSim.command
         duty = duty_pct / 100.0 if enable else 0.0
-        pfast.advance(s, bc, duty, rest_s, enable)
+        pbody.advance(s, bc, duty, plant_supply_V, rest_s, enable)
     return ss
 
 
@@ -117,7 +119,7 @@ def _targets(ec, pedal, pedal_el, n_ticks, pedal_every, r, dr, ddr, target_out, 
 def _fingerprint() -> str:
     """SHA-256 of every source the compiled kernels take code or constants from."""
     h = hashlib.sha256()
-    for mod in (psensors, pfast, efast, fast_klf, monitoring, transfer):
+    for mod in (pbody, psensors, pfast, efast, fast_klf, monitoring, transfer):
         h.update(Path(mod.__file__).read_bytes())
     return h.hexdigest()
 
@@ -179,9 +181,9 @@ class RunInputs(NamedTuple):
 
     n: int
     t: np.ndarray
-    bc: np.ndarray          # body constants
+    bc: np.ndarray          # body constants (plant.body.BODY_CONSTANTS)
     tc: np.ndarray          # the TPS tracks (plant.sensors.TPS_TRACKS)
-    s0: np.ndarray          # initial body state
+    s0: np.ndarray          # initial body state (plant.body.BODY_STATE)
     common: np.ndarray
     tps_el: np.ndarray
     supply_V: float         # as the ECU receives it
@@ -203,6 +205,8 @@ def prepare(scenario: Scenario, params: ThrottleParams, seed: int, noise: str, n
     may be cached by name and length."""
     if builtin and scenario.name not in scenarios.SCENARIOS:
         raise ValueError(f"{scenario.name!r} is not a built-in scenario")
+    if params.pwm_ripple:
+        raise ValueError("the compiled plant integrates the averaged bridge only (pwm_ripple=False)")
     n = int(round(scenario.duration_s / dt))
     ec = efast.ecu_constants(cal, dt)
     coloured = (GaussMarkovNoise(params.tps_gm_rms_deg, params.tps_gm_tau_s, dt)
@@ -220,7 +224,7 @@ def prepare(scenario: Scenario, params: ThrottleParams, seed: int, noise: str, n
     demand_steady[ok] = steady_mask(t[ok], demand[ok])
     tc = psensors.tps_tracks((params.tps1_gain, params.tps2_gain),
                              (params.tps1_offset_deg, params.tps2_offset_deg))
-    return RunInputs(n, t, pfast.body_constants(params), tc, pfast.initial_state(params), common, tps_el,
+    return RunInputs(n, t, pbody.body_constants(params), tc, pbody.rest_state(params), common, tps_el,
                      supply_as_received(params.supply_V), r, dr, ddr, target, steady_mask(t, target), ec,
                      efast.pedal_flags(ec, app1, app2), demand, demand_steady)
 

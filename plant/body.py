@@ -57,7 +57,7 @@ every set-valued law is implicit, evaluated at the *end-of-step* velocity or pos
 How the small complementarity problem is decided. With the stops, detent and friction all
 acting on the valve, R(w) is a maximal monotone graph, so "M w + R(w) contains y" has exactly
 one solution for any mass M > 0: it is piecewise linear in y with at most two interior
-breakpoints (w = 0 and w = w*) and two walls; ``_solve_valve`` walks them. The gear impulse P
+breakpoints (w = 0 and w = w*) and two walls; :func:`solve_valve` walks them. The gear impulse P
 enters the valve with a plus and the motor with a minus, so the gap rate nu+ - w decreases
 strictly with P. Hence: solve the valve alone (P = 0); if the gap stays in [-g, g] that is the
 answer (gear open); if it would exceed +g the answer has P > 0 and delta+ = +g, i.e. both
@@ -77,6 +77,17 @@ on-part (|duty| of the period at sign(duty) * supply_V) and an off-part (0 V wit
 shorted, so back-EMF braking continues), each integrated in its own equal substeps; the PWM
 phase carries over from one ``advance`` call to the next.
 
+Code. The maths above is written once, as kernels over plain data with named fields (plant/jit.py
+compiles them): :func:`integrate` (equal substeps at a constant armature voltage) with
+:func:`solve_valve`, and :func:`advance` (the averaged bridge, and the mean armature current);
+their state is a 1-element structured array of :data:`BODY_STATE` ``(theta, omega, gap, nu)``
+and their constants one of :data:`BODY_CONSTANTS`, which :func:`body_constants` derives from a
+:class:`~plant.params.ThrottleParams` (the valve-side split of Eqs. 7-9, the bridge's torque and
+back-EMF, the bounds of the set-valued laws). :class:`ThrottleBody` is the node's thin wrapper:
+it validates, keeps the supply, the PWM phase and the current, and cuts the PWM ripple mode into
+its on and off parts, each one :func:`integrate` call; the sweeps' compiled closed loop
+(bench/fastpath.py) calls :func:`advance` on its own state and constants.
+
 >>> from plant.params import ThrottleParams
 >>> body = ThrottleBody(ThrottleParams(), angle_deg=30.0)
 >>> body.advance(0.0, 2.0, enable=False)
@@ -89,11 +100,68 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+import numpy as np
+
+from plant.jit import kernel
 from plant.params import ThrottleParams
 
-__all__ = ["BodyState", "ThrottleBody"]
+__all__ = ["BodyState", "ThrottleBody", "BODY_CONSTANTS", "BODY_STATE", "body_constants",
+           "rest_state", "solve_valve", "integrate", "advance"]
 
 _EPS_SEGMENT_S = 1e-12
+
+#: The kernels' constants (valve side, SI; one record, :func:`body_constants`).
+BODY_CONSTANTS = np.dtype([
+    ("theta0", "f8"),            # limp-home angle (rad)
+    ("closed", "f8"),            # the stops (rad)
+    ("wide_open", "f8"),
+    ("g", "f8"),                 # half the backlash: the gap stays in [-g, g] (rad)
+    ("J1", "f8"),                # n^2 Jm, the motor's rotor at the valve (kg m^2)
+    ("J2", "f8"),                # Jg, valve plate and shaft (kg m^2)
+    ("B1_mech", "f8"),           # n^2 Bm (N m s/rad)
+    ("B_emf", "f8"),             # n^2 kb kt / Ra, while the bridge is on (N m s/rad)
+    ("B2", "f8"),                # Bt = B - n^2 Bm (N m s/rad)
+    ("torque_per_volt", "f8"),   # n kt / Ra (N m/V)
+    ("emf_per_rad_s", "f8"),     # n kb, back-EMF per valve-side rad/s of the motor (V s/rad)
+    ("Ra", "f8"),                # armature resistance (ohm)
+    ("ksp", "f8"),               # spring rate (N m/rad), Eq. 4
+    ("TLH", "f8"),               # limp-home offset torque (N m), Eq. 4
+    ("Fs", "f8"),                # Coulomb (kinetic) friction (N m), Eq. 5
+    ("Fb", "f8"),                # breakaway friction stiction_ratio * Fs (N m)
+    ("Td", "f8"),                # airflow torque (N m), Eq. 3
+    ("restitution", "f8"),       # e of the impact law at the stops
+    ("duty_limit", "f8"),        # largest |duty| the bridge applies
+    ("supply_V", "f8"),          # the unit's nominal supply (advance takes the actual one)
+    ("substep_s", "f8"),         # largest integration substep
+])
+
+#: The state the kernels integrate (valve side, SI; one record): valve angle and speed, gear
+#: gap phi - theta, motor speed referred to the valve.
+BODY_STATE = np.dtype([("theta", "f8"), ("omega", "f8"), ("gap", "f8"), ("nu", "f8")])
+
+
+def body_constants(params: ThrottleParams) -> np.ndarray:
+    """The kernels' constants of ``params``: a 1-element array of :data:`BODY_CONSTANTS`."""
+    p = params
+    values = {
+        "theta0": p.theta0_rad, "closed": p.closed_rad, "wide_open": p.wide_open_rad,
+        "g": 0.5 * p.backlash_rad, "J1": p.J_motor, "J2": p.J_valve, "B1_mech": p.B_motor,
+        "B_emf": p.B_emf, "B2": p.B_valve, "torque_per_volt": p.torque_per_volt,
+        "emf_per_rad_s": p.n * p.kb, "Ra": p.Ra, "ksp": p.ksp, "TLH": p.TLH, "Fs": p.Fs,
+        "Fb": p.breakaway_Nm, "Td": p.airflow_torque_Nm, "restitution": p.stop_restitution,
+        "duty_limit": p.duty_limit, "supply_V": p.supply_V, "substep_s": p.substep_s,
+    }
+    c = np.zeros(1, BODY_CONSTANTS)
+    c[0] = tuple(float(values[name]) for name in BODY_CONSTANTS.names)
+    return c
+
+
+def rest_state(params: ThrottleParams, angle_deg: float | None = None) -> np.ndarray:
+    """A body at rest at ``angle_deg`` (default theta0) with the motor centred in the backlash:
+    a 1-element array of :data:`BODY_STATE`."""
+    s = np.zeros(1, BODY_STATE)
+    s[0] = (params.theta0_rad if angle_deg is None else math.radians(angle_deg), 0.0, 0.0, 0.0)
+    return s
 
 
 class BodyState(NamedTuple):
@@ -107,7 +175,9 @@ class BodyState(NamedTuple):
     current_A: float
 
 
-def _solve_valve(y: float, M: float, a: float, c: float, p: float, lo: float, hi: float) -> float:
+# --- the kernels ------------------------------------------------------------------------
+@kernel
+def solve_valve(y, M, a, c, p, lo, hi):
     """The unique w with  M w + a Sgn(w) + c Sgn(w - p) + N_[lo, hi](w)  containing y.
 
     M > 0 is the (damped) mass, a = h Fb the friction impulse bound, c = h TLH the detent
@@ -142,43 +212,146 @@ def _solve_valve(y: float, M: float, a: float, c: float, p: float, lo: float, hi
     return w
 
 
+@kernel
+def integrate(s, c, volts, enabled, duration_s):
+    """The hot loop: ceil(duration_s / substep_s) equal substeps at the constant armature
+    voltage ``volts`` (the module docstring's scheme); updates the state ``s`` in place.
+    ``enabled``: the bridge is on (motor torque and back-EMF damping), else all switches open."""
+    k = c[0]
+    nsub = math.ceil(duration_s / k["substep_s"] - 1e-9)
+    if nsub < 1:
+        nsub = 1
+    h = duration_s / nsub
+    # per-substep constants: implicit viscous terms in the masses, impulse bounds over h
+    B1 = k["B1_mech"] + (k["B_emf"] if enabled else 0.0)
+    J1, J2 = k["J1"], k["J2"]
+    M1 = J1 + h * B1
+    M2 = J2 + h * k["B2"]
+    ih = 1.0 / h
+    M = M1 + M2
+    iM1 = 1.0 / M1
+    hk = h * k["ksp"]
+    hTd = h * k["Td"]
+    aF = h * k["Fs"]
+    aB = h * k["Fb"]
+    aT = h * k["TLH"]
+    hTm = h * k["torque_per_volt"] * volts if enabled else 0.0
+    th0, thc, tho, g, e = k["theta0"], k["closed"], k["wide_open"], k["g"], k["restitution"]
+    st = s[0]
+    th, om, gap, nu = st["theta"], st["omega"], st["gap"], st["nu"]
+    for _ in range(nsub):
+        # free motor speed: M1 nu_f = J1 nu + h Tm (implicit damping, Eqs. 1-2)
+        nf = (J1 * nu + hTm) * iM1
+        # valve impulse without the set-valued laws (Eq. 3, spring's linear part explicit)
+        yv = J2 * om - hk * (th - th0) - hTd
+        ws = (th0 - th) * ih       # speed that ends the step on theta0 (detent, Eq. 4)
+        lo = (thc - th) * ih       # speeds that keep the valve between the stops
+        hi = (tho - th) * ih
+        a = aB if om == 0.0 else aF  # breakaway bound if at rest (Eq. 5, stiction)
+        while True:
+            w = solve_valve(yv, M2, a, aT, ws, lo, hi)  # gear open: P = 0
+            gn = gap + h * (nf - w)
+            if gn > g:                             # gear closes at +g: P > 0
+                wc = (g - gap) * ih
+                w = solve_valve(yv + M1 * (nf - wc), M, a, aT, ws, lo, hi)
+                nun = w + wc
+                gn = g
+            elif gn < -g:                          # gear closes at -g: P < 0
+                wc = (-g - gap) * ih
+                w = solve_valve(yv + M1 * (nf - wc), M, a, aT, ws, lo, hi)
+                nun = w + wc
+                gn = -g
+            else:
+                nun = nf
+            if w == 0.0 or a == aF:
+                break
+            a = aF                                 # broke away: slide on kinetic Fs
+        # positions (semi-implicit Euler), snapped onto a breakpoint the solve landed on
+        if w == ws:
+            th = th0
+        elif w == lo:
+            if th != thc:                      # new impact on the closed stop
+                w = -e * (om if om < 0.0 else 0.0)
+                if gn == -g:                   # gear pressing: the train rebounds
+                    nun = w
+            th = thc
+        elif w == hi:
+            if th != tho:                      # new impact on the wide-open stop
+                w = -e * (om if om > 0.0 else 0.0)
+                if gn == g:
+                    nun = w
+            th = tho
+        else:
+            th += h * w
+        om = w
+        nu = nun
+        gap = gn
+    st["theta"] = th
+    st["omega"] = om
+    st["gap"] = gap
+    st["nu"] = nu
+
+
+@kernel
+def bridge_duty(c, duty):
+    """The duty the H-bridge applies: ``duty`` (-1..1) within +-duty_limit."""
+    lim = c[0]["duty_limit"]
+    return lim if duty > lim else (-lim if duty < -lim else duty)
+
+
+@kernel
+def advance(s, c, duty, supply_V, duration_s, enable):
+    """Integrate ``s`` for ``duration_s`` holding the bridge command ``duty`` (-1..1) on the
+    averaged bridge, V = bridge_duty(duty) * supply_V while ``enable``, else all switches open.
+    Returns the armature current averaged over the call, i = (V - kb n nu) / Ra (Eq. 2 with
+    inductance neglected), exact from the motor's net rotation (0 with the bridge off; NaN for
+    an empty interval, which leaves ``s`` as it is)."""
+    if duration_s == 0.0:
+        return math.nan
+    if not enable:
+        integrate(s, c, 0.0, False, duration_s)
+        return 0.0
+    k = c[0]
+    st = s[0]
+    volts = bridge_duty(c, duty) * supply_V
+    phi0 = st["theta"] + st["gap"]
+    integrate(s, c, volts, True, duration_s)
+    return (volts - k["emf_per_rad_s"] * (st["theta"] + st["gap"] - phi0) / duration_s) / k["Ra"]
+
+
+# --- the node's wrapper -----------------------------------------------------------------
 class ThrottleBody:
     """The throttle body's mechanics: motor, gear with backlash, spring, friction, stops.
 
     ``ThrottleBody(params, angle_deg=None)`` starts at rest at ``angle_deg`` (default the
     limp-home angle theta0) with the motor centred in the backlash. ``advance(duty, duration_s,
     enable=True)`` integrates. ``supply_V`` may be changed between calls (supply sag).
+    ``constants`` and ``kernel_state`` are the kernels' records (read them, do not write).
     """
 
     def __init__(self, params: ThrottleParams, angle_deg: float | None = None) -> None:
         self.params = params
-        p = params
-        self.supply_V = float(p.supply_V)
-        self._substep = p.substep_s
-        self._theta0 = p.theta0_rad
-        self._closed = p.closed_rad
-        self._open = p.wide_open_rad
-        self._g = 0.5 * p.backlash_rad
-        self._J1 = p.J_motor
-        self._J2 = p.J_valve
-        self._B1_mech = p.B_motor
-        self._B_emf = p.B_emf
-        self._B2 = p.B_valve
-        self._tpv = p.torque_per_volt
-        self._e = p.stop_restitution
-        self._duty_limit = p.duty_limit
-        self._period = p.pwm_period_s
-        self._ripple = p.pwm_ripple
-        self._emf_per_rad_s = p.n * p.kb  # V per (valve-side rad/s of the motor)
-        self._Ra = p.Ra
-        self._consts: dict[tuple[float, bool], tuple[float, ...]] = {}
-        theta = self._theta0 if angle_deg is None else math.radians(angle_deg)
-        self.restore(BodyState(theta, 0.0, 0.0, 0.0, 0.0, 0.0))
+        self.supply_V = float(params.supply_V)
+        self.constants = body_constants(params)
+        c = self.constants[0].item()
+        consts = dict(zip(BODY_CONSTANTS.names, c))
+        self._closed, self._open, self._g = consts["closed"], consts["wide_open"], consts["g"]
+        self._emf_per_rad_s, self._Ra = consts["emf_per_rad_s"], consts["Ra"]
+        self._period = params.pwm_period_s
+        self._ripple = params.pwm_ripple
+        self.kernel_state = rest_state(params, angle_deg)
+        s = self.kernel_state
+        # named views of the state's fields, for cheap reads (.item(0) is a Python float)
+        self._theta, self._omega, self._gap, self._nu = s["theta"], s["omega"], s["gap"], s["nu"]
+        self._phase = 0.0
+        self._current = 0.0
+        self.restore(BodyState(*s.item(0), 0.0, 0.0))
 
     # --- state ------------------------------------------------------------------------
     @property
     def state(self) -> BodyState:
-        return BodyState(self._th, self._om, self._gap, self._nu, self._phase, self._current)
+        return BodyState(self._theta.item(0), self._omega.item(0), self._gap.item(0),
+                         self._nu.item(0), self._phase, self._current)
 
     @state.setter
     def state(self, value: BodyState) -> None:
@@ -197,37 +370,36 @@ class ThrottleBody:
                              f"[{self.params.closed_deg}, {self.params.wide_open_deg}]")
         if abs(gap) > self._g * (1.0 + 1e-12):
             raise ValueError(f"gear gap {gap:.3g} rad exceeds half the backlash ({self._g:.3g})")
-        self._th, self._om, self._nu = th, om, nu
-        self._gap = max(-self._g, min(self._g, gap))
+        self.kernel_state[0] = (th, om, max(-self._g, min(self._g, gap)), nu)
         self._phase = phase % self._period
         self._current = current
 
     @property
     def angle_rad(self) -> float:
-        return self._th
+        return self._theta.item(0)
 
     @property
     def angle_deg(self) -> float:
-        return math.degrees(self._th)
+        return math.degrees(self._theta.item(0))
 
     @property
     def velocity_rad_s(self) -> float:
-        return self._om
+        return self._omega.item(0)
 
     @property
     def motor_angle_rad(self) -> float:
         """Motor angle referred to the valve side, phi = theta_m / n (rad)."""
-        return self._th + self._gap
+        return self._theta.item(0) + self._gap.item(0)
 
     @property
     def motor_velocity_rad_s(self) -> float:
         """Motor speed referred to the valve side, nu = theta_m' / n (rad/s)."""
-        return self._nu
+        return self._nu.item(0)
 
     @property
     def gap_rad(self) -> float:
         """Gear gap phi - theta, in [-backlash/2, +backlash/2]."""
-        return self._gap
+        return self._gap.item(0)
 
     @property
     def motor_current_A(self) -> float:
@@ -242,9 +414,9 @@ class ThrottleBody:
     def advance(self, duty: float, duration_s: float, enable: bool = True) -> None:
         """Integrate for ``duration_s`` holding the bridge command ``duty`` (-1..1).
 
-        Averaged bridge: ceil(duration_s / substep_s) equal substeps at the mean voltage.
-        With ``pwm_ripple`` the interval is cut at the PWM edges and each piece gets its own
-        equal substeps.
+        Averaged bridge: ceil(duration_s / substep_s) equal substeps at the mean voltage
+        (:func:`advance`). With ``pwm_ripple`` the interval is cut at the PWM edges and each
+        piece gets its own equal substeps (:func:`integrate`).
         """
         if not duration_s >= 0.0:
             raise ValueError(f"duration_s must be >= 0, got {duration_s}")
@@ -252,29 +424,22 @@ class ThrottleBody:
             raise ValueError("duty is NaN")
         if duration_s == 0.0:
             return
-        lim = self._duty_limit
-        d = lim if duty > lim else (-lim if duty < -lim else duty)
-        phi0 = self._th + self._gap
-        if not enable:
-            self._integrate(0.0, False, duration_s)
-            self._current = 0.0
-            self._phase = (self._phase + duration_s) % self._period
-        elif not self._ripple:
-            volts = d * self.supply_V
-            self._integrate(volts, True, duration_s)
-            self._current = (volts - self._emf_per_rad_s
-                             * (self._th + self._gap - phi0) / duration_s) / self._Ra
-            self._phase = (self._phase + duration_s) % self._period
-        else:
-            volts_time = self._integrate_pwm(d, duration_s)
+        duty, duration_s, enable = float(duty), float(duration_s), bool(enable)
+        if enable and self._ripple:
+            phi0 = self.motor_angle_rad
+            volts_time = self._integrate_pwm(bridge_duty(self.constants, duty), duration_s)
             self._current = (volts_time - self._emf_per_rad_s
-                             * (self._th + self._gap - phi0)) / (duration_s * self._Ra)
+                             * (self.motor_angle_rad - phi0)) / (duration_s * self._Ra)
+        else:
+            self._current = advance(self.kernel_state, self.constants, duty, float(self.supply_V),
+                                    duration_s, enable)
+            self._phase = (self._phase + duration_s) % self._period
 
     def _integrate_pwm(self, d: float, duration_s: float) -> float:
         """Ripple mode: on-part at sign(d)*supply, off-part at 0 V shorted. Returns int V dt."""
         period = self._period
         on_len = abs(d) * period
-        v_on = math.copysign(self.supply_V, d)
+        v_on = math.copysign(float(self.supply_V), d)
         phase = self._phase
         left = duration_s
         volts_time = 0.0
@@ -286,7 +451,7 @@ class ThrottleBody:
                 seg = min(period - phase, left)
                 volts = 0.0
             if seg > _EPS_SEGMENT_S:
-                self._integrate(volts, True, seg)
+                integrate(self.kernel_state, self.constants, volts, True, seg)
                 volts_time += volts * seg
             left -= seg
             phase += seg
@@ -294,79 +459,3 @@ class ThrottleBody:
                 phase = 0.0
         self._phase = phase
         return volts_time
-
-    def _step_constants(self, h: float, enabled: bool) -> tuple[float, ...]:
-        key = (h, enabled)
-        k = self._consts.get(key)
-        if k is None:
-            p = self.params
-            B1 = self._B1_mech + (self._B_emf if enabled else 0.0)
-            M1 = self._J1 + h * B1
-            M2 = self._J2 + h * self._B2
-            k = (1.0 / h, M1, M2, M1 + M2, 1.0 / M1, h * p.ksp, h * p.airflow_torque_Nm,
-                 h * p.Fs, h * p.breakaway_Nm, h * p.TLH)
-            if len(self._consts) > 64:
-                self._consts.clear()
-            self._consts[key] = k
-        return k
-
-    def _integrate(self, volts: float, enabled: bool, duration_s: float) -> None:
-        """The hot loop: equal substeps at constant armature voltage (see module docstring)."""
-        nsub = math.ceil(duration_s / self._substep - 1e-9)
-        if nsub < 1:
-            nsub = 1
-        h = duration_s / nsub
-        ih, M1, M2, M, iM1, hk, hTd, aF, aB, aT = self._step_constants(h, enabled)
-        hTm = h * self._tpv * volts if enabled else 0.0
-        J1, J2 = self._J1, self._J2
-        th0, thc, tho, g, e = self._theta0, self._closed, self._open, self._g, self._e
-        solve = _solve_valve
-        th, om, gap, nu = self._th, self._om, self._gap, self._nu
-        for _ in range(nsub):
-            # free motor speed: M1 nu_f = J1 nu + h Tm (implicit damping, Eqs. 1-2)
-            nf = (J1 * nu + hTm) * iM1
-            # valve impulse without the set-valued laws (Eq. 3, spring's linear part explicit)
-            yv = J2 * om - hk * (th - th0) - hTd
-            ws = (th0 - th) * ih       # speed that ends the step on theta0 (detent, Eq. 4)
-            lo = (thc - th) * ih       # speeds that keep the valve between the stops
-            hi = (tho - th) * ih
-            a = aB if om == 0.0 else aF  # breakaway bound if at rest (Eq. 5, stiction)
-            while True:
-                w = solve(yv, M2, a, aT, ws, lo, hi)  # gear open: P = 0
-                gn = gap + h * (nf - w)
-                if gn > g:                             # gear closes at +g: P > 0
-                    wc = (g - gap) * ih
-                    w = solve(yv + M1 * (nf - wc), M, a, aT, ws, lo, hi)
-                    nun = w + wc
-                    gn = g
-                elif gn < -g:                          # gear closes at -g: P < 0
-                    wc = (-g - gap) * ih
-                    w = solve(yv + M1 * (nf - wc), M, a, aT, ws, lo, hi)
-                    nun = w + wc
-                    gn = -g
-                else:
-                    nun = nf
-                if w == 0.0 or a == aF:
-                    break
-                a = aF                                 # broke away: slide on kinetic Fs
-            # positions (semi-implicit Euler), snapped onto a breakpoint the solve landed on
-            if w == ws:
-                th = th0
-            elif w == lo:
-                if th != thc:                      # new impact on the closed stop
-                    w = -e * (om if om < 0.0 else 0.0)
-                    if gn == -g:                   # gear pressing: the train rebounds
-                        nun = w
-                th = thc
-            elif w == hi:
-                if th != tho:                      # new impact on the wide-open stop
-                    w = -e * (om if om > 0.0 else 0.0)
-                    if gn == g:
-                        nun = w
-                th = tho
-            else:
-                th += h * w
-            om = w
-            nu = nun
-            gap = gn
-        self._th, self._om, self._gap, self._nu = th, om, gap, nu
