@@ -102,7 +102,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from plant.jit import kernel
+from plant.jit import drop_stale, kernel
 from plant.params import ThrottleParams
 
 __all__ = ["BodyState", "ThrottleBody", "BODY_CONSTANTS", "BODY_STATE", "body_constants",
@@ -317,6 +317,10 @@ def advance(s, c, duty, supply_V, duration_s, enable):
     phi0 = st["theta"] + st["gap"]
     integrate(s, c, volts, True, duration_s)
     return (volts - k["emf_per_rad_s"] * (st["theta"] + st["gap"] - phi0) / duration_s) / k["Ra"]
+
+
+# numba's cache key leaves out the compile options (plant/jit.py)
+drop_stale((solve_valve, integrate, bridge_duty, advance), (__file__,), "body")
 
 
 # --- the node's wrapper -----------------------------------------------------------------

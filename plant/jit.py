@@ -11,8 +11,9 @@ the cost per tick, compiled and not, is in docs/kernels.md); the sweeps' compile
 
 Kernels are cached on disk (``cache=True``). numba checks only a kernel's own source file, so a
 kernel that calls a function of another file (the sensors call dbc.transfer's ADC) would keep
-its old code when only that file changes: :func:`drop_stale` fingerprints the sources a set of
-kernels take code from and empties their cache when one has changed. :func:`compile_notice`
+its old code when only that file changes, and its key leaves out the compile options set here:
+:func:`drop_stale` fingerprints the sources a set of kernels take code from, and this file, and
+empties their cache when one has changed. :func:`compile_notice`
 prints one line while numba really compiles (a cold or dropped cache), nothing when every
 kernel comes from the cache.
 """
@@ -46,12 +47,13 @@ def inner(fn: Callable) -> Callable:
 
 def drop_stale(kernels: Sequence, sources: Sequence[str], name: str) -> None:
     """Empty the disk cache of ``kernels`` when the files ``sources`` (every file they take code
-    or constants from) differ from those they were compiled from; ``name`` names the stamp."""
+    or constants from) or this one (the compile options, which numba's cache key leaves out)
+    differ from those they were compiled from; ``name`` names the stamp."""
     path = getattr(getattr(kernels[0], "_cache", None), "_cache_path", None)
     if path is None:                     # NUMBA_DISABLE_JIT: plain functions, nothing cached
         return
     h = hashlib.sha256()
-    for source in sources:
+    for source in (*sources, __file__):
         h.update(Path(source).read_bytes())
     current = h.hexdigest()
     stamp = Path(path) / f"{name}.kernels.sha256"
