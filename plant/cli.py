@@ -23,7 +23,8 @@ from dbc.bus import (BusError, Recorder, UsageError, add_bus_arguments, bus_conf
                      install_signal_handlers, log_channel, open_bus, parse_assignments, run_main,
                      set_rt_priority)
 from plant import scenarios, units
-from plant.node import FAULTS, MODES, PlantNode, PlantSim, parse_fault
+from plant.jit import compile_notice
+from plant.node import FAULTS, MODES, PlantNode, PlantSim, compile_kernels, parse_fault
 from plant.noise import NOISE_MODELS
 
 PROG = "plant"
@@ -101,6 +102,8 @@ def _run(args: argparse.Namespace) -> int:
         key = secoc.resolve_key(args.key_file)
     except secoc.SecOCKeyError as exc:
         raise UsageError(str(exc)) from None
+    with compile_notice(f"{PROG}: compiling the plant's kernels (first start only; numba caches them)"):
+        compile_kernels(params)
     codec = dbc.Codec(db)
     secoc.wait_for_fresh_epoch()
     endpoint = secoc.Endpoint(codec, key.key, "PLANT")

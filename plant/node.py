@@ -157,6 +157,16 @@ class PlantFaults:
     bus_error: int = 0         # frames the interface could not unpack (skipped)
 
 
+def compile_kernels(params: ThrottleParams) -> None:
+    """Compile (or load from numba's disk cache) the kernels a PlantSim of ``params`` calls, on
+    throwaway objects, so that no tick on the bus waits for the compiler (plant/jit.py)."""
+    body = ThrottleBody(params)
+    body.advance(0.5, 1e-3)                       # averaged bridge, or the ripple mode's parts
+    body.advance(0.0, 1e-3, enable=False)
+    TpsSensor.for_plant(0, make_noise("gaussian", 0.0), params).read(body.angle_deg)
+    PedalSensor.from_seed(0).read(0.5)
+
+
 class PlantSim:
     """Throttle body + sensors + pedal scenario, stepped tick by tick (no bus, no clock)."""
 
