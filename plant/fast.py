@@ -5,9 +5,10 @@ The per-tick maths is the node's own: the body's :func:`plant.body.advance` and 
 which bench/fastpath.py's compiled closed loop calls tick by tick. What the closed loop cannot
 do per tick is draw noise, so:
 
-* :func:`noise_streams` draws the run's noise streams with the very generators and block
-  size the plant node uses (``rng_for(seed, name)``, ``NoiseStream`` / ``GaussMarkovStream``
-  blocks of 4096), so the compiled run sees the same noise realisation number for number; the
+* :func:`noise_streams` draws the run's noise streams through the very stream objects,
+  generators and block size the plant node uses (``NoiseStream`` / ``GaussMarkovStream`` on
+  ``rng_for(seed, name)``, blocks of 4096; ``take`` hands out a whole run's draws at once), so
+  the compiled run sees the same noise realisation number for number; the
   coloured Gauss-Markov term is added to the white common draw there, once per run, as the
   node adds it (``angle + (white + coloured)``), so the per-tick kernel is unchanged by it;
 * :func:`pedal_series` reads the pedal at every pedal sample of a run (the ECU's target depends
@@ -21,7 +22,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from plant.noise import GaussMarkovNoise, NoiseModel, make_noise, rng_for
+from plant.noise import (GaussMarkovNoise, GaussMarkovStream, NoiseModel, NoiseStream, make_noise,
+                         rng_for)
 from plant.sensors import (DEFAULT_PEDAL_ELECTRICAL_RMS_V, DEFAULT_TPS_ELECTRICAL_RMS_DEG,
                            PEDAL_ELECTRICAL_STREAM, TPS_COLOURED_STREAM, TPS_COMMON_STREAM,
                            TPS_ELECTRICAL_STREAM, pedal_read)
@@ -30,24 +32,6 @@ __all__ = ["noise_streams", "pedal_series", "NOISE_BLOCK"]
 
 #: Block size of the plant's noise streams (plant.sensors: NoiseStream(..., block=4096)).
 NOISE_BLOCK = 4096
-
-
-def _blocks(model: NoiseModel, rng: np.random.Generator, count: int) -> np.ndarray:
-    """``count`` draws exactly as a NoiseStream hands them out (consecutive blocks of 4096)."""
-    n_blocks = max(1, -(-count // NOISE_BLOCK))
-    return np.concatenate([model.sample(rng, NOISE_BLOCK) for _ in range(n_blocks)])[:count]
-
-
-def _coloured_blocks(model: GaussMarkovNoise, rng: np.random.Generator, count: int) -> np.ndarray:
-    """``count`` samples exactly as a GaussMarkovStream hands them out (blocks of 4096, each
-    continuing from the last sample of the previous one)."""
-    n_blocks = max(1, -(-count // NOISE_BLOCK))
-    parts, last = [], None
-    for _ in range(n_blocks):
-        part = model.path(rng, NOISE_BLOCK, last)
-        last = float(part[-1])
-        parts.append(part)
-    return np.concatenate(parts)[:count]
 
 
 def noise_streams(seed: int, noise: NoiseModel, n_ticks: int, pedal_every: int,
@@ -65,13 +49,14 @@ def noise_streams(seed: int, noise: NoiseModel, n_ticks: int, pedal_every: int,
     by element (TpsSensor.read's ``white + coloured``).
     """
     n_pedal = -(-n_ticks // pedal_every)
-    common = _blocks(noise, rng_for(seed, TPS_COMMON_STREAM), n_ticks)
+    common = NoiseStream(noise, rng_for(seed, TPS_COMMON_STREAM), NOISE_BLOCK).take(n_ticks)
     if coloured is not None and coloured.rms > 0.0:
-        common = common + _coloured_blocks(coloured, rng_for(seed, TPS_COLOURED_STREAM), n_ticks)
-    tps_el = _blocks(make_noise("gaussian", tps_electrical_rms_deg),
-                     rng_for(seed, TPS_ELECTRICAL_STREAM), 2 * n_ticks)
-    pedal_el = _blocks(make_noise("gaussian", float(pedal_electrical_rms_v)),
-                       rng_for(seed, PEDAL_ELECTRICAL_STREAM), 2 * n_pedal)
+        common = common + GaussMarkovStream(coloured, rng_for(seed, TPS_COLOURED_STREAM),
+                                            NOISE_BLOCK).take(n_ticks)
+    tps_el = NoiseStream(make_noise("gaussian", tps_electrical_rms_deg),
+                         rng_for(seed, TPS_ELECTRICAL_STREAM), NOISE_BLOCK).take(2 * n_ticks)
+    pedal_el = NoiseStream(make_noise("gaussian", float(pedal_electrical_rms_v)),
+                           rng_for(seed, PEDAL_ELECTRICAL_STREAM), NOISE_BLOCK).take(2 * n_pedal)
     return common, tps_el, pedal_el
 
 

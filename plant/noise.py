@@ -58,6 +58,7 @@ from its seed alone and adding a stream never shifts the numbers of another.
 
 For the per-tick path, :class:`NoiseStream` hands out Python floats from pre-generated blocks
 (about 60 ns a call); its numbers are exactly those of consecutive ``sample(rng, block)`` calls.
+``take(n)`` hands out the next n as one array (the sweeps draw a whole run ahead with it).
 
 >>> noise = make_noise("bimodal", 1.0)
 >>> noise.describe(), noise.variance, round(noise.kurtosis, 4)
@@ -306,7 +307,50 @@ def make_noise(name: str, rms_deg: float) -> NoiseModel:
     return cls(rms_deg)
 
 
-class NoiseStream:
+class _BlockStream:
+    """Per-tick source that draws ``block`` numbers at a time (:meth:`_draw`, in subclasses) and
+    hands them out one by one (:meth:`next`, a Python float: a list-iterator step, not a numpy
+    scalar) or many at once (:meth:`take`, the same numbers as an array)."""
+
+    __slots__ = ("rng", "block", "_it")
+
+    def __init__(self, rng: np.random.Generator, block: int) -> None:
+        if not isinstance(block, int) or isinstance(block, bool) or block < 1:
+            raise ValueError(f"block must be a positive integer, got {block!r}")
+        self.rng = rng
+        self.block = block
+        self._it = iter(())
+
+    def _draw(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def next(self) -> float:
+        """The next draw (deg)."""
+        try:
+            return next(self._it)
+        except StopIteration:
+            self._it = iter(self._draw().tolist())
+            return next(self._it)
+
+    __next__ = next
+
+    def __iter__(self) -> _BlockStream:
+        return self
+
+    def take(self, count: int) -> np.ndarray:
+        """The next ``count`` draws as one array: the numbers ``count`` calls of :meth:`next`
+        would return (the sweeps draw a whole run's noise at once with it)."""
+        parts = [np.array(list(self._it), dtype=float)]
+        have = parts[0].size
+        while have < count:
+            parts.append(self._draw())
+            have += parts[-1].size
+        values = np.concatenate(parts)
+        self._it = iter(values[count:].tolist())
+        return values[:count]
+
+
+class NoiseStream(_BlockStream):
     """Per-tick noise source: ``next()`` returns one draw of ``model`` as a Python float.
 
     Draws ``block`` samples at a time with ``model.sample(rng, block)`` and converts them with
@@ -314,28 +358,14 @@ class NoiseStream:
     and a call costs a list-iterator step, not a numpy scalar.
     """
 
-    __slots__ = ("model", "rng", "block", "_it")
+    __slots__ = ("model",)
 
     def __init__(self, model: NoiseModel, rng: np.random.Generator, block: int = 4096) -> None:
-        if not isinstance(block, int) or isinstance(block, bool) or block < 1:
-            raise ValueError(f"block must be a positive integer, got {block!r}")
+        super().__init__(rng, block)
         self.model = model
-        self.rng = rng
-        self.block = block
-        self._it = iter(())
 
-    def next(self) -> float:
-        """The next draw (deg)."""
-        try:
-            return next(self._it)
-        except StopIteration:
-            self._it = iter(self.model.sample(self.rng, self.block).tolist())
-            return next(self._it)
-
-    __next__ = next
-
-    def __iter__(self) -> NoiseStream:
-        return self
+    def _draw(self) -> np.ndarray:
+        return self.model.sample(self.rng, self.block)
 
     def __repr__(self) -> str:
         return f"NoiseStream({self.model!r}, block={self.block})"
@@ -406,36 +436,22 @@ class GaussMarkovNoise:
         return hash((self.rms, self.tau_s, self.dt_s))
 
 
-class GaussMarkovStream:
+class GaussMarkovStream(_BlockStream):
     """Per-tick source of a :class:`GaussMarkovNoise` path: ``next()`` is one sample (float),
     drawn ``block`` at a time; the numbers are those of one ``path(rng, n)`` call cut into
     blocks (each block continues from the last sample of the previous one)."""
 
-    __slots__ = ("model", "rng", "block", "_it", "_last")
+    __slots__ = ("model", "_last")
 
     def __init__(self, model: GaussMarkovNoise, rng: np.random.Generator, block: int = 4096) -> None:
-        if not isinstance(block, int) or isinstance(block, bool) or block < 1:
-            raise ValueError(f"block must be a positive integer, got {block!r}")
+        super().__init__(rng, block)
         self.model = model
-        self.rng = rng
-        self.block = block
-        self._it = iter(())
         self._last: float | None = None
 
-    def next(self) -> float:
-        """The next sample (deg)."""
-        try:
-            return next(self._it)
-        except StopIteration:
-            values = self.model.path(self.rng, self.block, self._last).tolist()
-            self._last = values[-1]
-            self._it = iter(values)
-            return next(self._it)
-
-    __next__ = next
-
-    def __iter__(self) -> GaussMarkovStream:
-        return self
+    def _draw(self) -> np.ndarray:
+        values = self.model.path(self.rng, self.block, self._last)
+        self._last = float(values[-1])
+        return values
 
 
 def rng_for(seed: int, stream_name: str) -> np.random.Generator:
