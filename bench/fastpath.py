@@ -18,9 +18,10 @@ the frames:
 4. the plant integrates [t_k, t_k + 0.25 ms] under the previous command and the rest of the
    period under the new one (the lockstep latency).
 
-The maths is the node code's own (plant.fast, ecu.fast, and for the filters the very kernels
-the node calls, ecu.estimation): the arithmetic is the same for every controller, so every
-decoded frame equals bench.inprocess.simulate's (tests/test_sweep.py).
+The maths is the node code's own: the plant's kernels (plant.body, plant.sensors), ecu.fast,
+and for the filters the very kernels the node calls (ecu.estimation): the arithmetic is the
+same for every controller, so every decoded frame equals bench.inprocess.simulate's
+(tests/test_sweep.py).
 
 Scores: :func:`quick_score` gives RMS, MAX, SSEB and TEB against the ECU's target and RMS and
 MAX against the driver's demand through bench.metrics.errors, the scorer's own function (the
@@ -55,7 +56,10 @@ from ecu import calibration
 from ecu import fast as efast
 from ecu import monitoring
 from ecu.estimation import kf_kernels, klf_kernels
+from plant import body as pbody
 from plant import fast as pfast
+from plant import jit as pjit
+from plant import sensors as psensors
 from plant.noise import GaussMarkovNoise, make_noise
 from plant.params import ThrottleParams
 from plant import scenarios, units
@@ -69,28 +73,30 @@ PEDAL_EVERY = dbc.cycle_ticks(dbc.PEDAL, 1e-3)   # ticks per ETC_PEDAL frame (DB
 
 
 @njit(cache=True)
-def closed_loop(bc, s, ec, kind, p, gm, t1, t2, kf, klf, common, tps_el,
+def closed_loop(bc, tc, s, ec, kind, p, gm, t1, t2, kf, klf, common, tps_el,
                 supply_V, r, dr, ddr, latency_s, rest_s, true_out, duty_out, est_out):
     """One lockstep run of n = len(true_out) ticks; fills the decoded TRUTH angle, duty and
-    estimated angle per tick. ``s`` is the body state (changed in place); ``kf``, ``klf`` the
+    estimated angle per tick. ``bc``, ``s``: the body's constants and state (plant.body; ``s``
+    changed in place), ``tc`` the TPS tracks (plant.sensors.TPS_TRACKS); ``kf``, ``klf`` the
     run's own filter data (ecu.estimation KFData, KLFData: changed in place). Returns the
     safety-monitor state (its flags name branches this path does not implement)."""
     st = np.zeros(efast.N_ST)
     ss = np.zeros(efast.N_SS)
     duty = 0.0                               # PlantSim: no command yet, bridge off
     enable = False
+    plant_supply_V = bc[0]["supply_V"]
     for k in range(true_out.shape[0]):
-        angle = s[0] * efast.RAD_TO_DEG      # body.angle_deg
+        angle = s[0]["theta"] * efast.RAD_TO_DEG      # body.angle_deg
         true_out[k] = efast.quantise(angle, 0.002, -20.0)
-        v1, v2 = pfast.tps_read(angle, common[k], tps_el[2 * k], tps_el[2 * k + 1], bc)
+        v1, v2 = psensors.tps_read(angle, common[k], tps_el[2 * k], tps_el[2 * k + 1], tc, 0.0)
         run, duty_pct, est = efast.ecu_step(ec, ss, kind, p, gm, t1, t2, kf, klf, st, v1, v2, r[k],
                                             dr[k], ddr[k], supply_V)
         duty_out[k] = duty_pct
         est_out[k] = est
-        pfast.advance(s, bc, duty, latency_s, enable)
+        pbody.advance(s, bc, duty, plant_supply_V, latency_s, enable)
         enable = run                         # PlantSim.command
         duty = duty_pct / 100.0 if enable else 0.0
-        pfast.advance(s, bc, duty, rest_s, enable)
+        pbody.advance(s, bc, duty, plant_supply_V, rest_s, enable)
     return ss
 
 
@@ -107,7 +113,7 @@ def _targets(ec, pedal, pedal_el, n_ticks, pedal_every, r, dr, ddr, target_out, 
 def _fingerprint() -> str:
     """SHA-256 of every source the compiled kernels take code or constants from."""
     h = hashlib.sha256()
-    for mod in (pfast, efast, kf_kernels, klf_kernels, monitoring, transfer):
+    for mod in (pbody, psensors, pfast, pjit, efast, kf_kernels, klf_kernels, monitoring, transfer):
         h.update(Path(mod.__file__).read_bytes())
     return h.hexdigest()
 
@@ -169,8 +175,9 @@ class RunInputs(NamedTuple):
 
     n: int
     t: np.ndarray
-    bc: np.ndarray          # body constants
-    s0: np.ndarray          # initial body state
+    bc: np.ndarray          # body constants (plant.body.BODY_CONSTANTS)
+    tc: np.ndarray          # the TPS tracks (plant.sensors.TPS_TRACKS)
+    s0: np.ndarray          # initial body state (plant.body.BODY_STATE)
     common: np.ndarray
     tps_el: np.ndarray
     supply_V: float         # as the ECU receives it
@@ -192,6 +199,8 @@ def prepare(scenario: Scenario, params: ThrottleParams, seed: int, noise: str, n
     may be cached by name and length."""
     if builtin and scenario.name not in scenarios.SCENARIOS:
         raise ValueError(f"{scenario.name!r} is not a built-in scenario")
+    if params.pwm_ripple:
+        raise ValueError("the compiled plant integrates the averaged bridge only (pwm_ripple=False)")
     n = int(round(scenario.duration_s / dt))
     ec = efast.ecu_constants(cal, dt)
     coloured = (GaussMarkovNoise(params.tps_gm_rms_deg, params.tps_gm_tau_s, dt)
@@ -207,7 +216,9 @@ def prepare(scenario: Scenario, params: ThrottleParams, seed: int, noise: str, n
     ok = np.isfinite(demand)
     demand_steady = np.zeros(n, dtype=bool)
     demand_steady[ok] = steady_mask(t[ok], demand[ok])
-    return RunInputs(n, t, pfast.body_constants(params), pfast.initial_state(params), common, tps_el,
+    tc = psensors.tps_tracks((params.tps1_gain, params.tps2_gain),
+                             (params.tps1_offset_deg, params.tps2_offset_deg))
+    return RunInputs(n, t, pbody.body_constants(params), tc, pbody.rest_state(params), common, tps_el,
                      supply_as_received(params.supply_V), r, dr, ddr, target, steady_mask(t, target), ec,
                      efast.pedal_flags(ec, app1, app2), demand, demand_steady)
 
@@ -240,7 +251,7 @@ def run_controller(c: efast.CompiledController, inp: RunInputs, latency_s: float
                    dt: float = 1e-3) -> FastRun:
     """One compiled run on prepared inputs."""
     true, duty, est = np.empty(inp.n), np.empty(inp.n), np.empty(inp.n)
-    ss = closed_loop(inp.bc, inp.s0.copy(), inp.ec, c.kind, c.p, c.gm, c.k1, c.k2, c.kf.fresh(),
+    ss = closed_loop(inp.bc, inp.tc, inp.s0.copy(), inp.ec, c.kind, c.p, c.gm, c.k1, c.k2, c.kf.fresh(),
                      c.klf.fresh(), inp.common, inp.tps_el, inp.supply_V, inp.r, inp.dr, inp.ddr,
                      latency_s, dt - latency_s, true, duty, est)
     return FastRun(true, duty, est, int(ss[efast.SS_FLAGS]) | inp.flags, int(ss[efast.SS_LIMP_STEPS]),
