@@ -58,7 +58,7 @@ from ecu import monitoring
 from ecu.estimation import kf_kernels, klf_kernels
 from plant import body as pbody
 from plant import fast as pfast
-from plant import jit as pjit
+from dbc import jit as djit
 from plant import sensors as psensors
 from plant.noise import GaussMarkovNoise, make_noise
 from plant.params import ThrottleParams
@@ -113,7 +113,7 @@ def _targets(ec, pedal, pedal_el, n_ticks, pedal_every, r, dr, ddr, target_out, 
 def _fingerprint() -> str:
     """SHA-256 of every source the compiled kernels take code or constants from."""
     h = hashlib.sha256()
-    for mod in (pbody, psensors, pfast, pjit, efast, kf_kernels, klf_kernels, monitoring, transfer):
+    for mod in (pbody, psensors, pfast, djit, efast, kf_kernels, klf_kernels, monitoring, transfer):
         h.update(Path(mod.__file__).read_bytes())
     return h.hexdigest()
 

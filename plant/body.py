@@ -77,7 +77,7 @@ on-part (|duty| of the period at sign(duty) * supply_V) and an off-part (0 V wit
 shorted, so back-EMF braking continues), each integrated in its own equal substeps; the PWM
 phase carries over from one ``advance`` call to the next.
 
-Code. The maths above is written once, as kernels over plain data with named fields (plant/jit.py
+Code. The maths above is written once, as kernels over plain data with named fields (dbc/jit.py
 compiles them): :func:`integrate` (equal substeps at a constant armature voltage) with
 :func:`solve_valve`, and :func:`advance` (the averaged bridge, and the mean armature current);
 their state is a 1-element structured array of :data:`BODY_STATE` ``(theta, omega, gap, nu)``
@@ -102,7 +102,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from plant.jit import drop_stale, kernel
+from dbc.jit import drop_stale, kernel
 from plant.params import ThrottleParams
 
 __all__ = ["BodyState", "ThrottleBody", "BODY_CONSTANTS", "BODY_STATE", "body_constants",
@@ -319,7 +319,7 @@ def advance(s, c, duty, supply_V, duration_s, enable):
     return (volts - k["emf_per_rad_s"] * (st["theta"] + st["gap"] - phi0) / duration_s) / k["Ra"]
 
 
-# numba's cache key leaves out the compile options (plant/jit.py)
+# numba's cache key leaves out the compile options (dbc/jit.py)
 drop_stale((solve_valve, integrate, bridge_duty, advance), (__file__,), "body")
 
 

@@ -24,7 +24,7 @@ from dbc.bus import (Recorder, UsageError, add_bus_arguments, bus_config, descri
                      install_signal_handlers, log_channel, open_bus, parse_assignments, run_main,
                      set_rt_priority)
 from plant import scenarios, units
-from plant.jit import compile_notice
+from dbc.jit import compile_notice
 from plant.node import FAULTS, MODES, PlantNode, PlantSim, compile_kernels, parse_fault
 from plant.noise import NOISE_MODELS
 

@@ -1,7 +1,7 @@
 """What the sweeps need of the plant beyond the node's kernels: a whole run's noise, drawn ahead.
 
 The per-tick maths is the node's own: the body's :func:`plant.body.advance` and the sensors'
-:func:`plant.sensors.tps_read` and :func:`plant.sensors.pedal_read` (kernels, plant/jit.py),
+:func:`plant.sensors.tps_read` and :func:`plant.sensors.pedal_read` (kernels, dbc/jit.py),
 which bench/fastpath.py's compiled closed loop calls tick by tick. What the closed loop cannot
 do per tick is draw noise, so:
 

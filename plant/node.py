@@ -159,7 +159,7 @@ class PlantFaults:
 
 def compile_kernels(params: ThrottleParams) -> None:
     """Compile (or load from numba's disk cache) the kernels a PlantSim of ``params`` calls, on
-    throwaway objects, so that no tick on the bus waits for the compiler (plant/jit.py)."""
+    throwaway objects, so that no tick on the bus waits for the compiler (dbc/jit.py)."""
     body = ThrottleBody(params)
     body.advance(0.5, 1e-3)                       # averaged bridge, or the ripple mode's parts
     body.advance(0.0, 1e-3, enable=False)

@@ -62,7 +62,7 @@ with independent Gaussian electrical noise (default 2 mV RMS), quantised.
 
 Code. One read of working tracks is written once, as the kernels :func:`tps_read` and
 :func:`pedal_read` over floats and the tracks' end-of-line record (:data:`TPS_TRACKS`), with the
-transfer functions and the ADC of :mod:`dbc.transfer` compiled into them (plant/jit.py); the
+transfer functions and the ADC of :mod:`dbc.transfer` compiled into them (dbc/jit.py); the
 sensor objects draw the noise, call them, and apply the stuck-track hooks; the sweeps' compiled
 closed loop (bench/fastpath.py) calls the same kernels on noise drawn ahead for the whole run.
 Cost per ``read``: docs/kernels.md (the noise streams' draws, about 0.1 us each, are plain
@@ -84,7 +84,7 @@ import numpy as np
 
 from dbc import transfer
 from dbc.transfer import ADC_LSB_V, TPS_DEG_PER_V, adc
-from plant.jit import drop_stale, inner, kernel
+from dbc.jit import drop_stale, inner, kernel
 from plant.noise import (DEFAULT_NOISE, DEFAULT_RMS_DEG, GaussMarkovNoise, GaussMarkovStream,
                          NoiseModel, NoiseStream, make_noise, rng_for)
 

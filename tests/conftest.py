@@ -13,14 +13,17 @@ from support import CODEC, make_core
 
 
 @pytest.fixture(scope="session", autouse=True)
-def estimator_kernels_compiled():
-    """Compile the estimator kernels once, in this process, before any test starts an ``ecu``
-    process: numba's on-disk cache is then warm, so every ECU the tests start loads the kernels
-    (no compilation, no cold-cache notice before its banner) and is on the bus within its
-    normal start-up time."""
+def kernels_compiled():
+    """Compile the estimator and plant kernels once, in this process, before any test starts an
+    ``ecu`` or ``plant`` process: numba's on-disk cache is then warm, so every node the tests
+    start loads the kernels (no compilation, no cold-cache notice before its banner) and is on
+    the bus within its normal start-up time."""
     from ecu import estimation
+    from plant.node import compile_kernels
+    from plant.params import ThrottleParams
 
     estimation.warm_up("tests")
+    compile_kernels(ThrottleParams())
 
 
 @pytest.fixture(scope="session")

@@ -1,4 +1,4 @@
-"""The plant's kernels (plant/jit.py, plant/body.py, plant/sensors.py): their constants from the
+"""The plant's kernels (dbc/jit.py, plant/body.py, plant/sensors.py): their constants from the
 parameters by hand, reads by hand, compiled against the same functions run by CPython, the
 compile machinery (the start-up notice, the stale-cache check, the CLI's order), and the noise
 streams' ``take`` that the sweeps draw a run's noise with (plant/fast.py)."""
@@ -110,7 +110,7 @@ def test_compiled_kernels_equal_the_same_functions_run_by_cpython(tmp_path):
 
 def test_start_up_compile_prints_one_line_cold_and_nothing_warm(tmp_path):
     code = """
-        from plant.jit import compile_notice
+        from dbc.jit import compile_notice
         from plant.node import compile_kernels
         from plant import units
         with compile_notice("plant: compiling"):
@@ -129,7 +129,7 @@ def test_a_changed_source_of_another_file_empties_the_kernels_cache(tmp_path):
     (pkg / "__init__.py").write_text("")
     (pkg / "helper.py").write_text("def f(x):\n    return 2.0 * x\n")
     (pkg / "kern.py").write_text(textwrap.dedent("""
-        from plant.jit import drop_stale, inner, kernel
+        from dbc.jit import drop_stale, inner, kernel
         from pkg import helper
         _f = inner(helper.f)
 

@@ -27,12 +27,12 @@ bus. With a cold cache it prints one line to stderr while it compiles; with a wa
 
 from __future__ import annotations
 
-import sys
 import time
 
 import numba
 import numpy as np
-from numba.core import event
+
+from dbc.jit import compile_notice
 
 __all__ = ["record", "fields", "warm_up", "COMPILE_NOTICE"]
 
@@ -52,30 +52,13 @@ def fields(rec: np.ndarray) -> np.record:
     return rec.view(np.recarray)[0]
 
 
-class _FirstCompile(event.Listener):
-    """Prints one line when numba starts its first real compilation (a cache miss)."""
-
-    def __init__(self, prog: str):
-        self.prog = prog
-        self.compiled = False
-
-    def on_start(self, event):
-        if not self.compiled:
-            self.compiled = True
-            print(f"{self.prog}: {COMPILE_NOTICE}", file=sys.stderr, flush=True)
-
-    def on_end(self, event):
-        pass
-
-
 def warm_up(prog: str = "ecu") -> float:
     """Compile or load every estimator entry point the node calls; returns the seconds taken.
     One line on stderr when something is actually compiled (a cold cache), none otherwise."""
     from ecu.estimation import kf_kernels, klf_kernels
 
     start = time.perf_counter()
-    listener = _FirstCompile(prog)
-    with event.install_listener("numba:compile", listener):
+    with compile_notice(f"{prog}: {COMPILE_NOTICE}"):
         kf_kernels.exercise()
         klf_kernels.exercise()
     return time.perf_counter() - start

@@ -1,12 +1,13 @@
-"""How the plant's per-step maths is compiled: one decorator, a stale-cache check, a notice.
+"""How the per-step maths is compiled: one decorator, a stale-cache check, a notice.
 
-The maths of the throttle body (plant/body.py) and of its sensors (plant/sensors.py, with the
-transfer functions and the ADC of dbc/transfer.py) is written once, as plain functions over
-floats and 1-element numpy structured arrays (named fields), and :func:`kernel` compiles it
-with numba: nopython, no fast-math, so the IEEE operations run in the source's order and a
-compiled call gives exactly what CPython gives on the same functions. The plant node calls
-the compiled kernels through thin wrappers (``ThrottleBody``, ``TpsSensor``, ``PedalSensor``;
-the cost per tick, compiled and not, is in docs/kernels.md); the sweeps' compiled closed loop
+Shared by both nodes (the one thing besides the bus contract that ecu and plant have in
+common): the maths of the throttle body (plant/body.py) and of its sensors (plant/sensors.py,
+with the transfer functions and the ADC of dbc/transfer.py), and the ECU's estimators
+(ecu/estimation), are written once, as plain functions over floats and 1-element numpy
+structured arrays (named fields), and numba compiles them: nopython, no fast-math, so the IEEE
+operations run in the source's order and a compiled call gives exactly what CPython gives on
+the same functions. The nodes call the compiled kernels through thin wrappers (the cost per
+tick, compiled and not, is in docs/kernels.md); the sweeps' compiled closed loop
 (bench/fastpath.py) calls the same kernels. ``NUMBA_DISABLE_JIT=1`` runs it all as plain Python.
 
 Kernels are cached on disk (``cache=True``). numba checks only a kernel's own source file, so a
