@@ -53,7 +53,8 @@ from dbc import transfer
 from bench.metrics import errors, scoring_start, steady_mask
 from ecu import calibration
 from ecu import fast as efast
-from ecu import monitoring
+from ecu import monitoring, numerics
+from ecu.control import kernels as control_kernels
 from ecu.estimation import kf_kernels, klf_kernels
 from plant import fast as pfast
 from plant.noise import GaussMarkovNoise, make_noise
@@ -69,7 +70,7 @@ PEDAL_EVERY = dbc.cycle_ticks(dbc.PEDAL, 1e-3)   # ticks per ETC_PEDAL frame (DB
 
 
 @njit(cache=True)
-def closed_loop(bc, s, ec, kind, p, gm, t1, t2, kf, klf, common, tps_el,
+def closed_loop(bc, s, ec, kind, p, law, gmap, kf, klf, common, tps_el,
                 supply_V, r, dr, ddr, latency_s, rest_s, true_out, duty_out, est_out):
     """One lockstep run of n = len(true_out) ticks; fills the decoded TRUTH angle, duty and
     estimated angle per tick. ``s`` is the body state (changed in place); ``kf``, ``klf`` the
@@ -83,7 +84,7 @@ def closed_loop(bc, s, ec, kind, p, gm, t1, t2, kf, klf, common, tps_el,
         angle = s[0] * efast.RAD_TO_DEG      # body.angle_deg
         true_out[k] = efast.quantise(angle, 0.002, -20.0)
         v1, v2 = pfast.tps_read(angle, common[k], tps_el[2 * k], tps_el[2 * k + 1], bc)
-        run, duty_pct, est = efast.ecu_step(ec, ss, kind, p, gm, t1, t2, kf, klf, st, v1, v2, r[k],
+        run, duty_pct, est = efast.ecu_step(ec, ss, kind, p, law, gmap, kf, klf, st, v1, v2, r[k],
                                             dr[k], ddr[k], supply_V)
         duty_out[k] = duty_pct
         est_out[k] = est
@@ -107,7 +108,7 @@ def _targets(ec, pedal, pedal_el, n_ticks, pedal_every, r, dr, ddr, target_out, 
 def _fingerprint() -> str:
     """SHA-256 of every source the compiled kernels take code or constants from."""
     h = hashlib.sha256()
-    for mod in (pfast, efast, kf_kernels, klf_kernels, monitoring, transfer):
+    for mod in (pfast, efast, kf_kernels, klf_kernels, control_kernels, numerics, monitoring, transfer):
         h.update(Path(mod.__file__).read_bytes())
     return h.hexdigest()
 
@@ -240,7 +241,7 @@ def run_controller(c: efast.CompiledController, inp: RunInputs, latency_s: float
                    dt: float = 1e-3) -> FastRun:
     """One compiled run on prepared inputs."""
     true, duty, est = np.empty(inp.n), np.empty(inp.n), np.empty(inp.n)
-    ss = closed_loop(inp.bc, inp.s0.copy(), inp.ec, c.kind, c.p, c.gm, c.k1, c.k2, c.kf.fresh(),
+    ss = closed_loop(inp.bc, inp.s0.copy(), inp.ec, c.kind, c.p, c.law, c.gmap, c.kf.fresh(),
                      c.klf.fresh(), inp.common, inp.tps_el, inp.supply_V, inp.r, inp.dr, inp.ddr,
                      latency_s, dt - latency_s, true, duty, est)
     return FastRun(true, duty, est, int(ss[efast.SS_FLAGS]) | inp.flags, int(ss[efast.SS_LIMP_STEPS]),

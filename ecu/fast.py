@@ -7,11 +7,11 @@ Statement for statement the scalar code, so a compiled run equals the node code'
   cubic B-spline, :func:`ecu.sensing.bspline_target` compiled, or the linear hold; r, r', r'') over a whole run: the target depends on the pedal
   frames only, never on the loop, so one series serves every controller;
 * :func:`ctl_reset` / :func:`ctl_step` are ``Controller.reset`` / ``Controller.step`` of the six
-  laws (ecu/controllers): PID, the fuzzy PID with feedforward, bc, stbc, kf-stbc and sbcklf:
-  the backstepping law of Eq. 24 with its boundary layers (:func:`law_voltage`), the fuzzy
-  gain map's bilinear lookup (:func:`gain_lookup`, :meth:`ecu.fuzzy.GainMap.lookup`), the
-  raw differentiator, the standard KF and the KLF (the estimator kernels of ecu/estimation,
-  the same functions the node's filters call), and the supply saturation of the base class;
+  laws (ecu/controllers): PID, the fuzzy PID with feedforward, bc, stbc, kf-stbc and sbcklf.
+  The backstepping law of Eq. 24 with its boundary layers, the fuzzy gain map's bilinear
+  lookup and sat() are the kernels the node's controllers call (ecu/control/kernels.py,
+  ecu/numerics.py), as the standard KF and the KLF are the estimator kernels of
+  ecu/estimation; then the supply saturation of the base class;
 * :func:`ecu_step` is ``EcuCore._control_step`` with the part of its safety monitor
   (ecu/safety.py) that healthy sensors can reach: per-sample track selection by the TPS fault
   bands (a sample beyond them on both tracks is a step without measurement: limp-home, motor
@@ -27,12 +27,12 @@ Statement for statement the scalar code, so a compiled run equals the node code'
   caller reruns such a run on the scalar path (bench.fastpath.UnsupportedRun). The level 3
   program-flow monitor (ecu/flow.py) supervises the node's computer and has no part here.
 
-Every law constant is read off the real objects (:func:`compile_controller` builds the scalar
-controller with :func:`ecu.controllers.make` and copies its numbers), so the compiled laws use
-the calibration exactly as the ECU does; the filters' data are built from the calibration by
-the filters' own builders (ecu.kalman.kf_data, ecu.klf.klf_data). Arithmetic is identical
-(IEEE, no fast-math, same operation order) for every controller: the laws are written out
-statement for statement, and the estimators are the node's own kernels.
+The constants and the kernels' records are built from the calibration by the builders the
+node's controllers use (:func:`compile_controller`: ecu.controllers.backstepping.law_constants,
+the fuzzy tuners' gain maps, ecu.kalman.kf_data, ecu.klf.klf_data), so the compiled laws use
+the calibration exactly as the ECU does. Arithmetic is identical (IEEE, no fast-math, same
+operation order) for every controller: the backstepping family and the estimators run the
+node's own kernels, and the PIDs are written out statement for statement.
 """
 
 from __future__ import annotations
@@ -46,15 +46,21 @@ from numba import njit
 import dbc
 from dbc.transfer import APP1_HIGH_V, APP1_LOW_V, APP2_HIGH_V, APP2_LOW_V
 from ecu.calibration import Calibration, section
-from ecu.controllers import make
-from ecu.controllers.backstepping import input_model, kf_config, klf_config, nominal_model
+from ecu.control.kernels import GAIN_MAP, GainMapData, gain_lookup, law_voltage, tuned_voltage
+from ecu.estimation import record
+from ecu.controllers import CONTROLLERS
+from ecu.controllers.backstepping import (fuzzy_config, input_model, kf_config, klf_config, law_constants,
+                                          law_record, nominal_model)
+from ecu.controllers.base import lowpass_coefficient, reference_derivative_count
+from ecu.controllers.fuzzy_pid import schedule_config
 from ecu.estimation.kf_kernels import KFData, kf_reset, kf_step
 from ecu.estimation.klf_kernels import KLFData, klf_reset, klf_step, klf_step_input
 from ecu.kalman import KFConfig, kf_data
 from ecu.klf import KLFConfig, klf_data
 from ecu.model import NominalModel
 from ecu import monitoring as mon
-from ecu.fuzzy import GainMap
+from ecu.fuzzy import FuzzyTuner
+from ecu.numerics import sat
 from ecu.sensing import PedalTarget, TpsDecoder, bspline_target
 
 __all__ = ["KINDS", "CompiledController", "compile_controller", "ecu_constants", "tps_angle",
@@ -68,15 +74,11 @@ KIND_OF = {**{name: i for i, name in enumerate(KINDS)}, "sbcklf-ma": SBCKLF}
 # --- controller constants (p) --------------------------------------------------------------
 P_DUTY_LIMIT, P_DT, P_KP, P_KI, P_KD, P_A = range(6)                 # common, PID, filters
 (F_VPN, F_KSP, F_TLH, F_FS, F_TH0, F_DB, F_FB, F_FG) = range(6, 14)  # fuzzy PID feedforward
-(L_INVB, L_SPRING, L_ALPHA, L_TH0, L_SOFF, L_FRIC, L_DET, L_DESIRED, L_FB, L_DB,
- L_K1, L_K2) = range(6, 18)                                           # backstepping law (Eq. 24)
-L_DTARGET = 18                                                        # detent side from the target
-L_AIDED = 19                                                          # sbcklf: model-aided KLF
-P_REFDERIV = 20                                                       # Controller.reference_derivatives
-P_MON = 21                                 # ecu.monitoring constants (mc) of this controller, N_C slots
+L_K1, L_K2 = 14, 15                                                   # bc: the fixed gains
+L_AIDED = 16                                                          # sbcklf: model-aided KLF
+P_REFDERIV = 17                                                       # Controller.reference_derivatives
+P_MON = 18                                 # ecu.monitoring constants (mc) of this controller, N_C slots
 N_P = P_MON + mon.N_C
-# --- gain map constants (gm) ---------------------------------------------------------------
-G_E1R, G_DE1R, G_ES, G_DS, G_ELAST, G_DLAST, G_ND, G_ITOP, G_JTOP = range(9)
 # --- state (st) ------------------------------------------------------------------------------
 (ST_U, ST_EST, ST_VEL, ST_K1, ST_K2, ST_INT, ST_ZPREV, ST_DZ, ST_FRESH) = range(9)
 N_ST = 9
@@ -110,60 +112,58 @@ class CompiledController(NamedTuple):
 
     name: str
     kind: int
-    p: np.ndarray          # law constants (N_P,)
-    gm: np.ndarray         # gain map constants (9,)
-    k1: np.ndarray         # gain map grids, row-major as GainMap stores them
-    k2: np.ndarray
+    p: np.ndarray          # constants (N_P,): PID, feedforward, the fixed gains, the monitor's
+    law: np.ndarray        # the backstepping law's record (ecu.control.kernels.LAW; a zero one for the PIDs)
+    gmap: GainMapData      # the fuzzy gain map (stbc and on, fuzzy-pid-ff; a placeholder otherwise)
     kf: KFData             # the standard KF's kernel data (kf-stbc; a placeholder otherwise)
     klf: KLFData           # the KLF's kernel data (sbcklf, sbcklf-ma; a placeholder otherwise)
 
 
-def _gain_map(gmap: GainMap) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    gm = np.zeros(9)
-    gm[G_E1R], gm[G_DE1R] = gmap.e1_range, gmap.de1_range
-    gm[G_ES], gm[G_DS] = gmap._e_scale, gmap._d_scale
-    gm[G_ELAST], gm[G_DLAST] = gmap._e_last, gmap._d_last
-    gm[G_ND], gm[G_ITOP], gm[G_JTOP] = gmap._n_d, gmap._i_top, gmap._j_top
-    return gm, np.array(gmap._k1), np.array(gmap._k2)
-
-
 def compile_controller(name: str, cal: Calibration, dt: float) -> CompiledController:
-    """Build the scalar controller ``name`` from ``cal`` and copy its constants."""
-    c = make(name, cal, dt)
+    """The constants and kernel data of controller ``name``, built from ``cal`` by the same
+    builders the node's controllers use (ValueError for an unknown name)."""
+    if name not in KIND_OF:
+        raise ValueError(f"unknown controller {name!r} (choose from {', '.join(KIND_OF)})")
+    CONTROLLERS[name](cal, dt)                # the node's checks of the calibration, as make() does
     kind = KIND_OF[name]
+    sec = section(cal, name)
     p = np.zeros(N_P)
-    p[P_DUTY_LIMIT], p[P_DT] = c.duty_limit, c.dt
-    p[P_REFDERIV] = float(c.reference_derivatives)
-    gm, k1, k2 = np.zeros(9), np.zeros(4), np.zeros(4)
+    p[P_DUTY_LIMIT], p[P_DT] = float(section(cal, "actuator")["duty_limit"]), float(dt)
+    p[P_REFDERIV] = float(reference_derivative_count(sec["reference_feedforward"]))
+    law, gmap = _PLACEHOLDER_LAW, _PLACEHOLDER_MAP
     kf = kf_data(kf_config(cal, dt), nominal_model(cal)) if kind == KFSTBC else _PLACEHOLDER_KF
     klf = _PLACEHOLDER_KLF
     if kind in (PID, FPID):
-        p[P_KP], p[P_KI], p[P_KD], p[P_A] = c.kp, c.ki, c.kd, c._a
+        p[P_KP], p[P_KI], p[P_KD] = float(sec["kp"]), float(sec["ki"]), float(sec["kd"])
+        p[P_A] = lowpass_coefficient(float(sec["derivative_filter_hz"]), dt)
     if kind == FPID:
-        p[F_VPN], p[F_KSP], p[F_TLH], p[F_FS], p[F_TH0] = c.volts_per_Nm, c.ksp, c.TLH, c.Fs, c.theta0
-        p[F_DB], p[F_FB], p[F_FG] = c.detent_band, c.friction_band, c.friction_gain
-        gm, k1, k2 = _gain_map(c.schedule.__self__)
+        m = nominal_model(cal)
+        p[F_VPN], p[F_KSP], p[F_TLH], p[F_FS], p[F_TH0] = m.Ra / (m.n * m.kt), m.ksp, m.TLH, m.Fs, m.theta0
+        p[F_DB] = math.radians(float(sec["detent_band_deg"]))
+        p[F_FB], p[F_FG] = float(sec["friction_band_rad_s"]), float(sec["friction_sign_gain"])
+        gmap = FuzzyTuner(schedule_config(sec)).gain_map().data
     if kind >= BC:
-        law = c.law
-        p[L_INVB], p[L_SPRING], p[L_ALPHA], p[L_TH0] = law.inv_b, law.spring, law.alpha, law.theta0
-        p[L_SOFF], p[L_FRIC], p[L_DET] = law.spring_offset, law.friction, law.detent
-        p[L_DESIRED], p[L_FB], p[L_DB] = float(law.use_desired), law.friction_band, law.detent_band
-        p[L_DTARGET] = float(law.detent_from_target)
-        p[P_A] = c.diff.a
+        law = law_constants(cal, name)
+        p[P_A] = lowpass_coefficient(float(sec["velocity_filter_hz"]), dt) if kind <= STBC else 0.0
     if kind == BC:
-        p[L_K1], p[L_K2] = c.k1, c.k2
+        p[L_K1], p[L_K2] = float(sec["k1"]), float(sec["k2"])
     if kind >= STBC:
-        gm, k1, k2 = _gain_map(c.gains.__self__)
+        gmap = FuzzyTuner(fuzzy_config(sec)).gain_map().data
     p[P_MON:] = mon.MonitorBounds.derive(cal, name).constants()
     if kind == SBCKLF:
-        p[L_AIDED] = float(c.model_input)
-        klf = klf_data(klf_config(cal, dt, c.klf_section), input_model(c.law) if c.model_input else None)
-    return CompiledController(name, kind, p, gm, k1, k2, kf, klf)
+        klf_section = CONTROLLERS[name].klf_section
+        aided = bool(section(cal, klf_section)["model_input"])
+        p[L_AIDED] = float(aided)
+        klf = klf_data(klf_config(cal, dt, klf_section),
+                       input_model(law) if aided else None)
+    return CompiledController(name, kind, p, law, gmap, kf, klf)
 
 
 #: The kernel data a controller without that filter carries (the same types, never stepped).
 _PLACEHOLDER_KF = kf_data(KFConfig(), NominalModel())
 _PLACEHOLDER_KLF = klf_data(KLFConfig(N=2, cell_width_deg=45.0))
+_PLACEHOLDER_LAW = law_record(NominalModel())
+_PLACEHOLDER_MAP = GainMapData(record(GAIN_MAP), np.zeros(4), np.zeros(4))
 
 
 def ecu_constants(cal: Calibration, dt: float) -> np.ndarray:
@@ -272,63 +272,6 @@ def target_series(ec, app1, n_ticks, pedal_every, r, dr, ddr):
 
 
 @njit(cache=False)
-def _sgn(x):
-    """float(x > 0) - float(x < 0): the sign with sgn(0) = 0."""
-    return (1.0 if x > 0.0 else 0.0) - (1.0 if x < 0.0 else 0.0)
-
-
-@njit(cache=False)
-def sat(x, band):
-    """ecu.controllers.backstepping.sat: sat(x / band), the sign function for band 0."""
-    if band > 0.0:
-        y = x / band
-        return 1.0 if y > 1.0 else -1.0 if y < -1.0 else y
-    return _sgn(x)
-
-
-@njit(cache=False)
-def gain_lookup(gm, t1, t2, e1, de1):
-    """GainMap.lookup: bilinear (k1, k2) at (e1, de1), clamped at the grid edges."""
-    x = (e1 + gm[G_E1R]) * gm[G_ES]
-    if x <= 0.0:
-        i, fx = 0, 0.0
-    elif x >= gm[G_ELAST]:
-        i, fx = int(gm[G_ITOP]), 1.0
-    else:
-        i = int(x)
-        fx = x - i
-    y = (de1 + gm[G_DE1R]) * gm[G_DS]
-    if y <= 0.0:
-        j, fy = 0, 0.0
-    elif y >= gm[G_DLAST]:
-        j, fy = int(gm[G_JTOP]), 1.0
-    else:
-        j = int(y)
-        fy = y - j
-    n = int(gm[G_ND])
-    k = i * n + j
-    a, b, c, d = t1[k], t1[k + 1], t1[k + n], t1[k + n + 1]
-    lo = a + (b - a) * fy
-    k1 = lo + (c + (d - c) * fy - lo) * fx
-    a, b, c, d = t2[k], t2[k + 1], t2[k + n], t2[k + n + 1]
-    lo = a + (b - a) * fy
-    k2 = lo + (c + (d - c) * fy - lo) * fx
-    return k1, k2
-
-
-@njit(cache=False)
-def law_voltage(p, k1, k2, x1, x2, r, dr, ddr):
-    """BacksteppingLaw.voltage: u of Eq. 24 with the friction and detent boundary layers."""
-    e1 = x1 - r
-    v = (dr - k1 * e1) if p[L_DESIRED] != 0.0 else x2
-    side = (r if p[L_DTARGET] != 0.0 else x1) - p[L_TH0]
-    beta = (p[L_SOFF] - p[L_FRIC] * sat(v, p[L_FB]) - p[L_DET] * sat(side, p[L_DB]))
-    k12 = k1 * k2
-    return p[L_INVB] * ((p[L_SPRING] - 1.0 - k12) * x1 + (p[L_ALPHA] - k1 - k2) * x2 - beta
-                        + (1.0 + k12) * r + (k1 + k2) * dr + ddr)
-
-
-@njit(cache=False)
 def ctl_reset(kind, p, kf, klf, st, angle):
     """Controller.reset(angle) of each law (and its filter's reset; ``kf``, ``klf`` the filters'
     kernel data, ecu.estimation)."""
@@ -356,8 +299,9 @@ def _pid_derivative(p, st, z):
 
 
 @njit(cache=False, inline='always')
-def ctl_step(kind, p, gm, t1, t2, kf, klf, st, z, r, dr, ddr, supply_V):
-    """Controller.step: the law's _step, then |u| <= duty_limit * supply_V. Returns u (V)."""
+def ctl_step(kind, p, law, gmap, kf, klf, st, z, r, dr, ddr, supply_V):
+    """Controller.step: the law's _step, then |u| <= duty_limit * supply_V. Returns u (V).
+    ``law`` the backstepping law's record, ``gmap`` the fuzzy gain map (ecu.control.kernels)."""
     u_max = p[P_DUTY_LIMIT] * supply_V
     if p[P_REFDERIV] < 2.0:
         ddr = 0.0
@@ -371,7 +315,7 @@ def ctl_step(kind, p, gm, t1, t2, kf, klf, st, z, r, dr, ddr, supply_V):
             ki = p[P_KI]
             u = p[P_KP] * e + st[ST_INT] - p[P_KD] * dz
         else:
-            kp_pct, kid_pct = gain_lookup(gm, t1, t2, e, dr - dz)
+            kp_pct, kid_pct = gain_lookup(gmap.c, gmap.k1, gmap.k2, e, dr - dz)
             ki = p[P_KI] * kid_pct * 0.01
             x2d = dr + p[F_FG] * e                # FuzzyPidFfController.feedforward
             ff = p[F_VPN] * (p[F_KSP] * (r - p[F_TH0]) + p[F_TLH] * sat(r - p[F_TH0], p[F_DB])
@@ -394,12 +338,12 @@ def ctl_step(kind, p, gm, t1, t2, kf, klf, st, z, r, dr, ddr, supply_V):
             x1, x2 = klf_step(klf.c, klf.s, klf.centres, klf.x, klf.P, klf.x_prior, klf.G, klf.work,
                               z, 0.0)
         st[ST_EST], st[ST_VEL] = x1, x2
-        if kind == BC:
+        if kind == BC:                        # fixed gains, Eq. 24
             k1, k2 = p[L_K1], p[L_K2]
-        else:
-            k1, k2 = gain_lookup(gm, t1, t2, x1 - r, x2 - dr)
+            u = law_voltage(law, k1, k2, x1, x2, r, dr, ddr)
+        else:                                 # fuzzy gains, then Eq. 24 (gain scale 1)
+            u, k1, k2 = tuned_voltage(law, gmap.c, gmap.k1, gmap.k2, 1.0, x1, x2, r, dr, ddr)
         st[ST_K1], st[ST_K2] = k1, k2
-        u = law_voltage(p, k1, k2, x1, x2, r, dr, ddr)
     if u > u_max:
         u = u_max
     elif u < -u_max:
@@ -426,7 +370,7 @@ def _report(ss, idx, failed, confirm):
 
 
 @njit(cache=False, inline='always')
-def ecu_step(ec, ss, kind, p, gm, t1, t2, kf, klf, st, v1, v2, r, dr, ddr, supply_V):
+def ecu_step(ec, ss, kind, p, law, gmap, kf, klf, st, v1, v2, r, dr, ddr, supply_V):
     """EcuCore._control_step for one TPS frame (TPS1, TPS2 volts as decoded), with the safety
     monitor's healthy-sensor part: per-sample track selection by the fault bands (both tracks:
     their mean; one: its angle; none: no measurement, limp-home for the step), the controller
@@ -469,7 +413,7 @@ def ecu_step(ec, ss, kind, p, gm, t1, t2, kf, klf, st, v1, v2, r, dr, ddr, suppl
         ss[SS_Z] = z
     duty = 0.0
     if run:
-        u = ctl_step(kind, p, gm, t1, t2, kf, klf, st, ss[SS_Z], r, dr, ddr, supply_V)
+        u = ctl_step(kind, p, law, gmap, kf, klf, st, ss[SS_Z], r, dr, ddr, supply_V)
         duty = 100.0 * u / supply_V
         if duty != duty:                      # not a number: never drive on it
             run, duty = False, 0.0

@@ -58,11 +58,11 @@ Default universes, tied to the plant (paper section 4 and Remark 4):
 
 The hot path (:class:`GainMap`): the exact inference above is precomputed on a 2D grid over
 ``[-e1_range, e1_range] x [-de1_range, de1_range]`` (default 81 x 81 nodes) and evaluated with
-bilinear interpolation in plain Python floats, clamping the inputs at the grid edges (exact,
-since beyond the universe the memberships do not change). This is what a production ECU does
-with a calibration map. With the defaults the map is within about 0.01 of the exact inference
-(first order in the node spacing: the surfaces have corners that do not lie on grid lines), and
-a lookup costs about 1 us in CPython.
+bilinear interpolation, clamping the inputs at the grid edges (exact, since beyond the universe
+the memberships do not change): the kernel :func:`ecu.control.kernels.gain_lookup`, which the
+controllers and the compiled sweeps call. This is what a production ECU does with a
+calibration map. With the defaults the map is within about 0.01 of the exact inference (first
+order in the node spacing: the surfaces have corners that do not lie on grid lines).
 
 >>> tuner = FuzzyTuner()
 >>> k1, k2 = tuner.infer(0.0, 0.0)
@@ -80,6 +80,9 @@ from dataclasses import dataclass, fields, replace
 from typing import NamedTuple
 
 import numpy as np
+
+from ecu.control.kernels import GAIN_MAP, GainMapData, gain_lookup
+from ecu.estimation import fields as record_fields, record
 
 LABELS_IN = ("NB", "NS", "ZO", "PS", "PB")
 LABELS_OUT = ("PS", "PM", "PB")
@@ -328,66 +331,52 @@ class FuzzyTuner:
         return GainMap(self.config.e1_range, self.config.de1_range, s.k1.T, s.k2.T)
 
 
+def gain_map_data(e1_range: float, de1_range: float, k1_grid, k2_grid) -> GainMapData:
+    """The kernels' form of a gain map (:class:`ecu.control.kernels.GainMapData`): k1_grid[i][j]
+    and k2_grid[i][j] the gains at e1 node i, de1 node j of an even grid over [-e1_range,
+    e1_range] x [-de1_range, de1_range]. ValueError for grids that are not equal, finite and at
+    least 2 x 2, or ranges that are not positive and finite."""
+    k1_grid = np.asarray(k1_grid, dtype=float)
+    k2_grid = np.asarray(k2_grid, dtype=float)
+    if k1_grid.ndim != 2 or k1_grid.shape != k2_grid.shape or min(k1_grid.shape) < 2:
+        raise ValueError(f"k1_grid and k2_grid must be equal 2D grids of at least 2 x 2, "
+                         f"got {k1_grid.shape} and {k2_grid.shape}")
+    if not (np.all(np.isfinite(k1_grid)) and np.all(np.isfinite(k2_grid))):
+        raise ValueError("gain grids must be finite")
+    if not (math.isfinite(e1_range) and e1_range > 0.0 and math.isfinite(de1_range) and de1_range > 0.0):
+        raise ValueError("e1_range and de1_range must be positive finite numbers")
+    n_e, n_d = k1_grid.shape
+    c = record(GAIN_MAP)
+    m = record_fields(c)
+    m.e1_range, m.de1_range = float(e1_range), float(de1_range)
+    m.e_scale = (n_e - 1) / (2.0 * e1_range)      # grid cells per rad
+    m.d_scale = (n_d - 1) / (2.0 * de1_range)     # grid cells per rad/s
+    m.e_last, m.d_last = float(n_e - 1), float(n_d - 1)
+    m.n_d, m.i_top, m.j_top = n_d, n_e - 2, n_d - 2
+    return GainMapData(c, np.ascontiguousarray(k1_grid.ravel()), np.ascontiguousarray(k2_grid.ravel()))
+
+
 class GainMap:
     """Bilinear lookup of (k1, k2) on a grid over [-e1_range, e1_range] x [-de1_range, de1_range].
 
     ``k1_grid[i][j]`` is k1 at ``e1 = -e1_range + i * step_e1`` and ``de1 = -de1_range +
-    j * step_de1``. Inputs outside the grid are clamped to its edge. Plain Python floats only, for
-    the 1 kHz control step. A NaN input raises ValueError.
+    j * step_de1``. Inputs outside the grid are clamped to its edge. The lookup is the kernel
+    :func:`ecu.control.kernels.gain_lookup` on :attr:`data` (:func:`gain_map_data`), the one
+    the controllers and the sweeps call. A NaN input raises ValueError.
     """
 
     def __init__(self, e1_range: float, de1_range: float, k1_grid, k2_grid):
-        k1_grid = np.asarray(k1_grid, dtype=float)
-        k2_grid = np.asarray(k2_grid, dtype=float)
-        if k1_grid.ndim != 2 or k1_grid.shape != k2_grid.shape or min(k1_grid.shape) < 2:
-            raise ValueError(f"k1_grid and k2_grid must be equal 2D grids of at least 2 x 2, "
-                             f"got {k1_grid.shape} and {k2_grid.shape}")
-        if not (np.all(np.isfinite(k1_grid)) and np.all(np.isfinite(k2_grid))):
-            raise ValueError("gain grids must be finite")
-        if not (math.isfinite(e1_range) and e1_range > 0.0 and math.isfinite(de1_range) and de1_range > 0.0):
-            raise ValueError("e1_range and de1_range must be positive finite numbers")
-        self.shape = k1_grid.shape
-        n_e, n_d = self.shape
+        self.data = gain_map_data(e1_range, de1_range, k1_grid, k2_grid)
+        self.shape = np.shape(k1_grid)
         self.e1_range = float(e1_range)
         self.de1_range = float(de1_range)
-        self._e_scale = (n_e - 1) / (2.0 * e1_range)      # grid cells per rad
-        self._d_scale = (n_d - 1) / (2.0 * de1_range)     # grid cells per rad/s
-        self._e_last = float(n_e - 1)
-        self._d_last = float(n_d - 1)
-        self._n_d = n_d
-        self._i_top = n_e - 2                              # last cell along e1
-        self._j_top = n_d - 2                              # last cell along de1
-        self._k1 = [float(v) for v in k1_grid.ravel()]    # row-major: index i * n_d + j
-        self._k2 = [float(v) for v in k2_grid.ravel()]
 
     def lookup(self, e1: float, de1: float) -> tuple[float, float]:
         """(k1, k2) at e1 (rad), de1 (rad/s) by bilinear interpolation, clamped at the edges."""
-        x = (e1 + self.e1_range) * self._e_scale
-        if x <= 0.0:
-            i, fx = 0, 0.0
-        elif x >= self._e_last:
-            i, fx = self._i_top, 1.0
-        else:
-            i = int(x)
-            fx = x - i
-        y = (de1 + self.de1_range) * self._d_scale
-        if y <= 0.0:
-            j, fy = 0, 0.0
-        elif y >= self._d_last:
-            j, fy = self._j_top, 1.0
-        else:
-            j = int(y)
-            fy = y - j
-        n = self._n_d
-        k = i * n + j
-        t = self._k1
-        a, b, c, d = t[k], t[k + 1], t[k + n], t[k + n + 1]
-        lo = a + (b - a) * fy
-        k1 = lo + (c + (d - c) * fy - lo) * fx
-        t = self._k2
-        a, b, c, d = t[k], t[k + 1], t[k + n], t[k + n + 1]
-        lo = a + (b - a) * fy
-        k2 = lo + (c + (d - c) * fy - lo) * fx
+        d = self.data
+        k1, k2 = gain_lookup(d.c, d.k1, d.k2, e1, de1)
+        if k1 != k1:                          # the grids are finite: a NaN input
+            raise ValueError(f"gain map lookup at a NaN input (e1 {e1!r}, de1 {de1!r})")
         return k1, k2
 
     __call__ = lookup

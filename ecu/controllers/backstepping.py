@@ -66,6 +66,7 @@ import numpy as np
 
 from ecu.calibration import Calibration, section
 from ecu.controllers.base import Controller, lowpass_coefficient, params
+from ecu.control.kernels import LAW, law_voltage, tuned_voltage
 from ecu.estimation import fields, record
 from ecu.estimation.klf_kernels import INPUT_MODEL
 from ecu.estimation.klf_kernels import model_acceleration as kernel_model_acceleration
@@ -73,26 +74,23 @@ from ecu.fuzzy import FuzzyTuner, FuzzyTunerConfig
 from ecu.kalman import KFConfig, StandardKalmanFilter
 from ecu.klf import KalmanLikeFilter, KLFConfig
 from ecu.model import NominalModel
+from ecu.numerics import sat
+
+__all__ = ["sat", "input_model", "model_acceleration", "nominal_model", "law_record", "law_constants",
+           "BacksteppingLaw", "law_from", "fuzzy_config", "BcController", "StbcController",
+           "KfStbcController", "SbcklfController", "SbcklfMaController", "klf_config", "kf_config"]
 
 FRICTION_SIGNS = ("desired", "estimate")
 DETENT_SIGNS = ("target", "estimate")
 
 
-def sat(x: float, band: float) -> float:
-    """sat(x / band) in [-1, 1]; the sign function when band is 0."""
-    if band > 0.0:
-        y = x / band
-        return 1.0 if y > 1.0 else -1.0 if y < -1.0 else y
-    return float(x > 0.0) - float(x < 0.0)
-
-
-def input_model(law: "BacksteppingLaw") -> np.ndarray:
-    """The nominal model of ``law`` as the model-aided KLF's input model (the record of
-    :data:`ecu.estimation.klf_kernels.INPUT_MODEL`)."""
+def input_model(law: "BacksteppingLaw | np.ndarray") -> np.ndarray:
+    """The nominal model of ``law`` (a law or its :data:`ecu.control.kernels.LAW` record) as the
+    model-aided KLF's input model (the record of :data:`ecu.estimation.klf_kernels.INPUT_MODEL`)."""
     m = record(INPUT_MODEL)
-    k = fields(m)
-    k.spring, k.alpha, k.spring_offset, k.detent = law.spring, law.alpha, law.spring_offset, law.detent
-    k.theta0, k.detent_band, k.inv_b, k.friction = law.theta0, law.detent_band, law.inv_b, law.friction
+    k, c = fields(m), fields(law.c if isinstance(law, BacksteppingLaw) else law)
+    k.spring, k.alpha, k.spring_offset, k.detent = c.spring, c.alpha, c.spring_offset, c.detent
+    k.theta0, k.detent_band, k.inv_b, k.friction = c.theta0, c.detent_band, c.inv_b, c.friction
     return m
 
 
@@ -117,51 +115,62 @@ def nominal_model(cal: Calibration) -> NominalModel:
     return NominalModel().with_overrides(dict(section(cal, "model")))
 
 
+def law_record(model: NominalModel, friction_sign: str = "desired", friction_band_rad_s: float = 0.0,
+               detent_band_rad: float = 0.0, detent_sign: str = "estimate") -> np.ndarray:
+    """The constants of Eq. 24 on ``model`` with the three documented corrections: the record
+    (:data:`ecu.control.kernels.LAW`) that :func:`ecu.control.kernels.law_voltage` takes."""
+    if friction_sign not in FRICTION_SIGNS:
+        raise ValueError(f"friction_sign must be one of {', '.join(FRICTION_SIGNS)}, got {friction_sign!r}")
+    if detent_sign not in DETENT_SIGNS:
+        raise ValueError(f"detent_sign must be one of {', '.join(DETENT_SIGNS)}, got {detent_sign!r}")
+    if friction_band_rad_s < 0 or detent_band_rad < 0:
+        raise ValueError("friction and detent bands must be >= 0")
+    c = record(LAW)
+    k = fields(c)
+    k.inv_b = 1.0 / model.b                     # J Ra / (n kt), V per rad/s^2
+    k.spring = model.spring_rate                # ksp / J
+    k.alpha = model.alpha
+    k.theta0 = model.theta0
+    k.spring_offset = model.ksp * model.theta0 / model.J
+    k.friction = model.Fs / model.J
+    k.detent = model.TLH / model.J
+    k.use_desired = int(friction_sign == "desired")
+    k.friction_band = friction_band_rad_s
+    k.detent_band = detent_band_rad
+    k.detent_from_target = int(detent_sign == "target")
+    return c
+
+
 class BacksteppingLaw:
-    """Eq. 24 on the nominal model, with the three documented corrections."""
+    """Eq. 24 on the nominal model, with the three documented corrections: the kernel
+    :func:`ecu.control.kernels.law_voltage` on the record :attr:`c` (:func:`law_record`)."""
 
     def __init__(self, model: NominalModel, friction_sign: str = "desired",
                  friction_band_rad_s: float = 0.0, detent_band_rad: float = 0.0,
                  detent_sign: str = "estimate"):
-        if friction_sign not in FRICTION_SIGNS:
-            raise ValueError(f"friction_sign must be one of {', '.join(FRICTION_SIGNS)}, got {friction_sign!r}")
-        if detent_sign not in DETENT_SIGNS:
-            raise ValueError(f"detent_sign must be one of {', '.join(DETENT_SIGNS)}, got {detent_sign!r}")
-        if friction_band_rad_s < 0 or detent_band_rad < 0:
-            raise ValueError("friction and detent bands must be >= 0")
+        self.c = law_record(model, friction_sign, friction_band_rad_s, detent_band_rad, detent_sign)
         self.model = model
-        self.inv_b = 1.0 / model.b                  # J Ra / (n kt), V per rad/s^2
-        self.spring = model.spring_rate             # ksp / J
-        self.alpha = model.alpha
-        self.theta0 = model.theta0
-        self.spring_offset = model.ksp * model.theta0 / model.J
-        self.friction = model.Fs / model.J
-        self.detent = model.TLH / model.J
-        self.use_desired = friction_sign == "desired"
-        self.friction_band = friction_band_rad_s
-        self.detent_band = detent_band_rad
-        self.detent_from_target = detent_sign == "target"
 
     def voltage(self, k1: float, k2: float, x1: float, x2: float,
                 r: float, dr: float, ddr: float) -> float:
         """u of Eq. 24 (volts, before saturation)."""
-        e1 = x1 - r
-        v = (dr - k1 * e1) if self.use_desired else x2          # x2d of Eq. 18, or x2
-        # beta(x1, x2) of Eq. 9 with the boundary layers; the detent's side of theta0 from the
-        # target or the estimate
-        side = (r if self.detent_from_target else x1) - self.theta0
-        beta = (self.spring_offset - self.friction * sat(v, self.friction_band)
-                - self.detent * sat(side, self.detent_band))
-        k12 = k1 * k2
-        return self.inv_b * ((self.spring - 1.0 - k12) * x1 + (self.alpha - k1 - k2) * x2 - beta
-                             + (1.0 + k12) * r + (k1 + k2) * dr + ddr)
+        return law_voltage(self.c, k1, k2, x1, x2, r, dr, ddr)
+
+
+def _law_args(cal: Calibration, name: str) -> tuple:
+    p = params(cal, name, ("friction_sign", "friction_band_rad_s", "detent_sign", "detent_band_deg"))
+    return (nominal_model(cal), str(p["friction_sign"]), float(p["friction_band_rad_s"]),
+            math.radians(float(p["detent_band_deg"])), str(p["detent_sign"]))
 
 
 def law_from(cal: Calibration, name: str) -> BacksteppingLaw:
     """The law with the corrections the calibration section ``name`` chooses."""
-    p = params(cal, name, ("friction_sign", "friction_band_rad_s", "detent_sign", "detent_band_deg"))
-    return BacksteppingLaw(nominal_model(cal), str(p["friction_sign"]), float(p["friction_band_rad_s"]),
-                           math.radians(float(p["detent_band_deg"])), str(p["detent_sign"]))
+    return BacksteppingLaw(*_law_args(cal, name))
+
+
+def law_constants(cal: Calibration, name: str) -> np.ndarray:
+    """The :data:`ecu.control.kernels.LAW` record of the law that section ``name`` chooses."""
+    return law_record(*_law_args(cal, name))
 
 
 def fuzzy_config(sec: Mapping[str, Any]) -> FuzzyTunerConfig:
@@ -182,19 +191,16 @@ class _Backstepping(Controller):
         self.sec = section(cal, self.name)
         self.law = law_from(cal, self.name)
 
-    def gains(self, e1: float, de1: float) -> tuple[float, float]:
-        return self.k1, self.k2
-
     def states(self, z: float) -> tuple[float, float]:
         raise NotImplementedError
 
     def _step(self, z, r, dr, ddr, u_max):
+        # fixed gains (bc): k1, k2 are the controller's own attributes (live parameters)
         x1, x2 = self.states(z)
         self.estimate, self.velocity = x1, x2
-        k1, k2 = self.gains(x1 - r, x2 - dr)
         g = self.gain_scale
-        self.k1, self.k2 = k1 * g, k2 * g
-        return self.law.voltage(self.k1, self.k2, x1, x2, r, dr, ddr)
+        self.k1, self.k2 = self.k1 * g, self.k2 * g
+        return law_voltage(self.law.c, self.k1, self.k2, x1, x2, r, dr, ddr)
 
 
 class _RawDifferentiator:
@@ -244,7 +250,8 @@ class StbcController(_Backstepping):
     def __init__(self, cal: Calibration, dt: float):
         super().__init__(cal, dt)
         self.tuner = FuzzyTuner(fuzzy_config(self.sec))
-        self.gains = self.tuner.gain_map().lookup
+        self.gain_map = self.tuner.gain_map()
+        self.gains = self.gain_map.lookup
         self.k1, self.k2 = self.gains(0.0, 0.0)
         self.diff = _RawDifferentiator(float(self.sec["velocity_filter_hz"]), dt)
         self.states = self.diff
@@ -252,6 +259,16 @@ class StbcController(_Backstepping):
     def reset(self, angle: float) -> None:
         super().reset(angle)
         self.diff.reset(angle)
+
+    def _step(self, z, r, dr, ddr, u_max):
+        # the fuzzy gains at (x1 - r, x2 - r') times the gain scale, then Eq. 24: one kernel
+        x1, x2 = self.states(z)
+        self.estimate, self.velocity = x1, x2
+        m = self.gain_map.data
+        u, self.k1, self.k2 = tuned_voltage(self.law.c, m.c, m.k1, m.k2, self.gain_scale, x1, x2, r, dr, ddr)
+        if self.k1 != self.k1:                # the map's grids are finite: a NaN input, as GainMap.lookup
+            raise ValueError(f"{self.name}: gain map lookup at a NaN input (x1 {x1!r}, r {r!r}, x2 {x2!r}, dr {dr!r})")
+        return u
 
 
 def klf_config(cal: Calibration, dt: float, name: str = "klf") -> KLFConfig:

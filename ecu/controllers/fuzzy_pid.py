@@ -28,15 +28,29 @@ measurement; conditional-integration anti-windup as the plain PID.
 from __future__ import annotations
 
 import math
+from typing import Any, Mapping
 
 from ecu.calibration import Calibration, section
-from ecu.controllers.backstepping import nominal_model, sat
+from ecu.controllers.backstepping import nominal_model
 from ecu.controllers.base import Controller, lowpass_coefficient
 from ecu.fuzzy import FuzzyTuner, FuzzyTunerConfig
+from ecu.numerics import sat
 
 #: kp % rises with |e| (the pattern of Table 3), kid % falls with it.
 KP_TABLE = (("PB", "PM", "PS", "PM", "PB"),) * 5
 KID_TABLE = (("PS", "PM", "PB", "PM", "PS"),) * 5
+
+
+def schedule_config(sec: Mapping[str, Any]) -> FuzzyTunerConfig:
+    """The gain schedule's fuzzy system (kp %, kid %) from the [fuzzy-pid-ff] section."""
+    return FuzzyTunerConfig().with_overrides({
+        "e1_range_deg": float(sec["fuzzy_e_range_deg"]),
+        "de1_range_deg_s": float(sec["fuzzy_de_range_deg_s"]),
+        "k1_peaks": tuple(sec["fuzzy_kp_pct"]),
+        "k2_peaks": tuple(sec["fuzzy_kid_pct"]),
+        "k1_table": KP_TABLE,
+        "k2_table": KID_TABLE,
+    })
 
 
 class FuzzyPidFfController(Controller):
@@ -49,15 +63,7 @@ class FuzzyPidFfController(Controller):
         p = section(cal, self.name)
         self.kp, self.ki, self.kd = float(p["kp"]), float(p["ki"]), float(p["kd"])
         self._a = lowpass_coefficient(float(p["derivative_filter_hz"]), dt)
-        config = FuzzyTunerConfig().with_overrides({
-            "e1_range_deg": float(p["fuzzy_e_range_deg"]),
-            "de1_range_deg_s": float(p["fuzzy_de_range_deg_s"]),
-            "k1_peaks": tuple(p["fuzzy_kp_pct"]),
-            "k2_peaks": tuple(p["fuzzy_kid_pct"]),
-            "k1_table": KP_TABLE,
-            "k2_table": KID_TABLE,
-        })
-        self.schedule = FuzzyTuner(config).gain_map().lookup
+        self.schedule = FuzzyTuner(schedule_config(p)).gain_map().lookup
         m = nominal_model(cal)
         self.volts_per_Nm = m.Ra / (m.n * m.kt)
         self.ksp, self.TLH, self.Fs, self.theta0 = m.ksp, m.TLH, m.Fs, m.theta0

@@ -69,8 +69,10 @@ class _FirstCompile(event.Listener):
 
 
 def warm_up(prog: str = "ecu") -> float:
-    """Compile or load every estimator entry point the node calls; returns the seconds taken.
-    One line on stderr when something is actually compiled (a cold cache), none otherwise."""
+    """Compile or load every estimator and control-law entry point the node calls
+    (ecu.estimation, ecu.control); returns the seconds taken. One line on stderr when
+    something is actually compiled (a cold cache), none otherwise."""
+    from ecu.control import kernels as control_kernels
     from ecu.estimation import kf_kernels, klf_kernels
 
     start = time.perf_counter()
@@ -78,4 +80,5 @@ def warm_up(prog: str = "ecu") -> float:
     with event.install_listener("numba:compile", listener):
         kf_kernels.exercise()
         klf_kernels.exercise()
+        control_kernels.exercise()
     return time.perf_counter() - start

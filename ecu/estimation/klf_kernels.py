@@ -29,6 +29,7 @@ import numpy as np
 from numba import njit
 
 from ecu.estimation import fields, record
+from ecu.numerics import sat
 
 __all__ = ["KLF_CONSTANTS", "KLF_STATE", "INPUT_MODEL", "KLFData", "work_size", "work_views", "klf_kernel",
            "klf_window", "klf_transition", "klf_motion", "phi_rows", "klf_point_mass", "klf_reset", "klf_predict",
@@ -483,15 +484,6 @@ def klf_step(c, s, centres, x, P, x_prior, G, work, z, a):
 # ------------------------------------------------------------- the model-aided input
 
 @njit(cache=True)
-def _sat(x, band):
-    """sat(x / band) in [-1, 1]; the sign function for band 0."""
-    if band > 0.0:
-        y = x / band
-        return 1.0 if y > 1.0 else -1.0 if y < -1.0 else y
-    return (1.0 if x > 0.0 else 0.0) - (1.0 if x < 0.0 else 0.0)
-
-
-@njit(cache=True)
 def model_acceleration(model, x1, x2, u, dt):
     """The mean acceleration (rad/s^2) of Eq. 9's valve over one period dt from velocity x2 at
     angle x1 under the armature voltage u, with Coulomb friction and stiction; ``model`` a
@@ -505,7 +497,7 @@ def model_acceleration(model, x1, x2, u, dt):
     """
     m = model[0]
     a0 = (-m.spring * x1 - m.alpha * x2 + m.spring_offset
-          - m.detent * _sat(x1 - m.theta0, m.detent_band) + u / m.inv_b)
+          - m.detent * sat(x1 - m.theta0, m.detent_band) + u / m.inv_b)
     F = m.friction
     tau = dt
     if x2 != 0.0:
