@@ -70,13 +70,13 @@ PEDAL_EVERY = dbc.cycle_ticks(dbc.PEDAL, 1e-3)   # ticks per ETC_PEDAL frame (DB
 
 
 @njit(cache=True)
-def closed_loop(bc, s, ec, kind, p, law, gmap, kf, klf, common, tps_el,
+def closed_loop(bc, s, ec, d, st, common, tps_el,
                 supply_V, r, dr, ddr, latency_s, rest_s, true_out, duty_out, est_out):
     """One lockstep run of n = len(true_out) ticks; fills the decoded TRUTH angle, duty and
-    estimated angle per tick. ``s`` is the body state (changed in place); ``kf``, ``klf`` the
-    run's own filter data (ecu.estimation KFData, KLFData: changed in place). Returns the
-    safety-monitor state (its flags name branches this path does not implement)."""
-    st = np.zeros(efast.N_ST)
+    estimated angle per tick. ``s`` is the body state (changed in place); ``d`` the
+    controller's ecu.fast.StepData with the run's own filter data (changed in place), ``st``
+    its state (ecu.fast.new_state()). Returns the safety-monitor state (its flags name
+    branches this path does not implement)."""
     ss = np.zeros(efast.N_SS)
     duty = 0.0                               # PlantSim: no command yet, bridge off
     enable = False
@@ -84,7 +84,7 @@ def closed_loop(bc, s, ec, kind, p, law, gmap, kf, klf, common, tps_el,
         angle = s[0] * efast.RAD_TO_DEG      # body.angle_deg
         true_out[k] = efast.quantise(angle, 0.002, -20.0)
         v1, v2 = pfast.tps_read(angle, common[k], tps_el[2 * k], tps_el[2 * k + 1], bc)
-        run, duty_pct, est = efast.ecu_step(ec, ss, kind, p, law, gmap, kf, klf, st, v1, v2, r[k],
+        run, duty_pct, est = efast.ecu_step(ec, ss, d, st, v1, v2, r[k],
                                             dr[k], ddr[k], supply_V)
         duty_out[k] = duty_pct
         est_out[k] = est
@@ -241,9 +241,8 @@ def run_controller(c: efast.CompiledController, inp: RunInputs, latency_s: float
                    dt: float = 1e-3) -> FastRun:
     """One compiled run on prepared inputs."""
     true, duty, est = np.empty(inp.n), np.empty(inp.n), np.empty(inp.n)
-    ss = closed_loop(inp.bc, inp.s0.copy(), inp.ec, c.kind, c.p, c.law, c.gmap, c.kf.fresh(),
-                     c.klf.fresh(), inp.common, inp.tps_el, inp.supply_V, inp.r, inp.dr, inp.ddr,
-                     latency_s, dt - latency_s, true, duty, est)
+    ss = closed_loop(inp.bc, inp.s0.copy(), inp.ec, c.fresh(), efast.new_state(), inp.common, inp.tps_el,
+                     inp.supply_V, inp.r, inp.dr, inp.ddr, latency_s, dt - latency_s, true, duty, est)
     return FastRun(true, duty, est, int(ss[efast.SS_FLAGS]) | inp.flags, int(ss[efast.SS_LIMP_STEPS]),
                    bool(ss[efast.SS_LIMP]))
 

@@ -62,8 +62,8 @@ def run_samples(indices, seed: int, cal_path: str | None) -> list[dict]:
             for c in CONTROLLERS:
                 k = compiled[c]
                 true, duty, est = np.empty(inp.n), np.empty(inp.n), np.empty(inp.n)
-                ss = fastpath.closed_loop(inp.bc, inp.s0.copy(), inp.ec, k.kind, k.p, k.law, k.gmap,
-                                          k.kf.fresh(), k.klf.fresh(), inp.common, inp.tps_el, inp.supply_V,
+                ss = fastpath.closed_loop(inp.bc, inp.s0.copy(), inp.ec, k.fresh(), efast.new_state(),
+                                          inp.common, inp.tps_el, inp.supply_V,
                                           inp.r, inp.dr, inp.ddr, fastpath.LATENCY_S, dt - fastpath.LATENCY_S,
                                           true, duty, est)
                 flags = int(ss[efast.SS_FLAGS]) | inp.flags

@@ -7,11 +7,11 @@ Statement for statement the scalar code, so a compiled run equals the node code'
   cubic B-spline, :func:`ecu.sensing.bspline_target` compiled, or the linear hold; r, r', r'') over a whole run: the target depends on the pedal
   frames only, never on the loop, so one series serves every controller;
 * :func:`ctl_reset` / :func:`ctl_step` are ``Controller.reset`` / ``Controller.step`` of the six
-  laws (ecu/controllers): PID, the fuzzy PID with feedforward, bc, stbc, kf-stbc and sbcklf.
-  The backstepping law of Eq. 24 with its boundary layers, the fuzzy gain map's bilinear
-  lookup and sat() are the kernels the node's controllers call (ecu/control/kernels.py,
-  ecu/numerics.py), as the standard KF and the KLF are the estimator kernels of
-  ecu/estimation; then the supply saturation of the base class;
+  laws (ecu/controllers): PID, the fuzzy PID with feedforward, bc, stbc, kf-stbc and sbcklf,
+  on a controller's :class:`StepData` and its state record: the kernels the node's
+  controllers call (ecu/control/kernels.py: the PID steps, the backstepping law of Eq. 24
+  with its boundary layers, the fuzzy gain map's lookup, the raw measurement's velocity, the
+  supply limit; ecu/estimation: the standard KF and the KLF);
 * :func:`ecu_step` is ``EcuCore._control_step`` with the part of its safety monitor
   (ecu/safety.py) that healthy sensors can reach: per-sample track selection by the TPS fault
   bands (a sample beyond them on both tracks is a step without measurement: limp-home, motor
@@ -27,12 +27,11 @@ Statement for statement the scalar code, so a compiled run equals the node code'
   caller reruns such a run on the scalar path (bench.fastpath.UnsupportedRun). The level 3
   program-flow monitor (ecu/flow.py) supervises the node's computer and has no part here.
 
-The constants and the kernels' records are built from the calibration by the builders the
-node's controllers use (:func:`compile_controller`: ecu.controllers.backstepping.law_constants,
-the fuzzy tuners' gain maps, ecu.kalman.kf_data, ecu.klf.klf_data), so the compiled laws use
-the calibration exactly as the ECU does. Arithmetic is identical (IEEE, no fast-math, same
-operation order) for every controller: the backstepping family and the estimators run the
-node's own kernels, and the PIDs are written out statement for statement.
+The controllers' constants are built from the calibration by the builders the node's
+controllers use (:func:`compile_controller`: ``Controller.kernel_data``, ecu.kalman.kf_data,
+ecu.klf.klf_data), and every control step is the node's own kernels (:func:`ctl_step`), so the
+compiled laws use the calibration exactly as the ECU does and compute the same IEEE operations
+in the same order, for every controller.
 """
 
 from __future__ import annotations
@@ -46,24 +45,20 @@ from numba import njit
 import dbc
 from dbc.transfer import APP1_HIGH_V, APP1_LOW_V, APP2_HIGH_V, APP2_LOW_V
 from ecu.calibration import Calibration, section
-from ecu.control.kernels import GAIN_MAP, GainMapData, gain_lookup, law_voltage, tuned_voltage
-from ecu.estimation import record
+from ecu.control.kernels import (CONTROL_STATE, GainMapData, backstepping_step, control_reset, fuzzy_pid_step,
+                                 pid_step, raw_backstepping_step)
 from ecu.controllers import CONTROLLERS
-from ecu.controllers.backstepping import (fuzzy_config, input_model, kf_config, klf_config, law_constants,
-                                          law_record, nominal_model)
-from ecu.controllers.base import lowpass_coefficient, reference_derivative_count
-from ecu.controllers.fuzzy_pid import schedule_config
+from ecu.controllers.backstepping import input_model, kf_config, klf_config, nominal_model
+from ecu.estimation import record
 from ecu.estimation.kf_kernels import KFData, kf_reset, kf_step
 from ecu.estimation.klf_kernels import KLFData, klf_reset, klf_step, klf_step_input
 from ecu.kalman import KFConfig, kf_data
 from ecu.klf import KLFConfig, klf_data
 from ecu.model import NominalModel
 from ecu import monitoring as mon
-from ecu.fuzzy import FuzzyTuner
-from ecu.numerics import sat
 from ecu.sensing import PedalTarget, TpsDecoder, bspline_target
 
-__all__ = ["KINDS", "CompiledController", "compile_controller", "ecu_constants", "tps_angle",
+__all__ = ["KINDS", "StepData", "CompiledController", "compile_controller", "ecu_constants", "tps_angle",
            "target_series", "ctl_reset", "ctl_step", "ecu_step", "new_state"]
 
 KINDS = ("pid", "fuzzy-pid-ff", "bc", "stbc", "kf-stbc", "sbcklf")
@@ -71,17 +66,6 @@ PID, FPID, BC, STBC, KFSTBC, SBCKLF = range(6)
 #: controller name -> kind (the variant sbcklf-ma is the sbcklf kind with its own sections)
 KIND_OF = {**{name: i for i, name in enumerate(KINDS)}, "sbcklf-ma": SBCKLF}
 
-# --- controller constants (p) --------------------------------------------------------------
-P_DUTY_LIMIT, P_DT, P_KP, P_KI, P_KD, P_A = range(6)                 # common, PID, filters
-(F_VPN, F_KSP, F_TLH, F_FS, F_TH0, F_DB, F_FB, F_FG) = range(6, 14)  # fuzzy PID feedforward
-L_K1, L_K2 = 14, 15                                                   # bc: the fixed gains
-L_AIDED = 16                                                          # sbcklf: model-aided KLF
-P_REFDERIV = 17                                                       # Controller.reference_derivatives
-P_MON = 18                                 # ecu.monitoring constants (mc) of this controller, N_C slots
-N_P = P_MON + mon.N_C
-# --- state (st) ------------------------------------------------------------------------------
-(ST_U, ST_EST, ST_VEL, ST_K1, ST_K2, ST_INT, ST_ZPREV, ST_DZ, ST_FRESH) = range(9)
-N_ST = 9
 # --- ECU constants (ec) ----------------------------------------------------------------------
 (E_CLOSED, E_LOW, E_HIGH, E_RPV, E_FULL, E_MIN, E_MAX, E_N, E_T, E_DERIVS, E_BSPLINE,
  E_DUTY_PCT, E_ANGLE_LO, E_ANGLE_HI,
@@ -107,63 +91,56 @@ _APP1_SPAN_V = APP1_HIGH_V - APP1_LOW_V
 RAD_TO_DEG = 180.0 / math.pi
 
 
-class CompiledController(NamedTuple):
-    """Everything :func:`ctl_step` needs for one controller and calibration."""
+class StepData(NamedTuple):
+    """What :func:`ctl_step` takes for one controller: its kind, its kernels' constants (the
+    node's: ``Controller.kernel_data``), the level 2 monitor's constants and the filters' data
+    (those of one run: :meth:`CompiledController.fresh`)."""
 
-    name: str
     kind: int
-    p: np.ndarray          # constants (N_P,): PID, feedforward, the fixed gains, the monitor's
-    law: np.ndarray        # the backstepping law's record (ecu.control.kernels.LAW; a zero one for the PIDs)
-    gmap: GainMapData      # the fuzzy gain map (stbc and on, fuzzy-pid-ff; a placeholder otherwise)
+    c: np.ndarray          # ecu.control.kernels.CONTROL
+    law: np.ndarray        # ecu.control.kernels.LAW (a placeholder for the PIDs)
+    gmap: GainMapData      # the fuzzy gain map (a placeholder without one)
+    mc: np.ndarray         # ecu.monitoring constants of this controller (N_C,)
     kf: KFData             # the standard KF's kernel data (kf-stbc; a placeholder otherwise)
     klf: KLFData           # the KLF's kernel data (sbcklf, sbcklf-ma; a placeholder otherwise)
 
 
+class CompiledController(NamedTuple):
+    """Everything :func:`ctl_step` needs for one controller and calibration."""
+
+    name: str
+    data: StepData
+
+    @property
+    def kind(self) -> int:
+        return self.data.kind
+
+    def fresh(self) -> StepData:
+        """The step data with fresh filter state (one run's own)."""
+        return self.data._replace(kf=self.data.kf.fresh(), klf=self.data.klf.fresh())
+
+
 def compile_controller(name: str, cal: Calibration, dt: float) -> CompiledController:
-    """The constants and kernel data of controller ``name``, built from ``cal`` by the same
-    builders the node's controllers use (ValueError for an unknown name)."""
+    """The kernels' data of controller ``name``, built from ``cal`` by the node's builders
+    (``Controller.kernel_data``, the filters' kf_data and klf_data; ValueError for an unknown
+    name or an invalid calibration)."""
     if name not in KIND_OF:
         raise ValueError(f"unknown controller {name!r} (choose from {', '.join(KIND_OF)})")
-    CONTROLLERS[name](cal, dt)                # the node's checks of the calibration, as make() does
+    cls = CONTROLLERS[name]
     kind = KIND_OF[name]
-    sec = section(cal, name)
-    p = np.zeros(N_P)
-    p[P_DUTY_LIMIT], p[P_DT] = float(section(cal, "actuator")["duty_limit"]), float(dt)
-    p[P_REFDERIV] = float(reference_derivative_count(sec["reference_feedforward"]))
-    law, gmap = _PLACEHOLDER_LAW, _PLACEHOLDER_MAP
+    k = cls.kernel_data(cal, dt)
     kf = kf_data(kf_config(cal, dt), nominal_model(cal)) if kind == KFSTBC else _PLACEHOLDER_KF
     klf = _PLACEHOLDER_KLF
-    if kind in (PID, FPID):
-        p[P_KP], p[P_KI], p[P_KD] = float(sec["kp"]), float(sec["ki"]), float(sec["kd"])
-        p[P_A] = lowpass_coefficient(float(sec["derivative_filter_hz"]), dt)
-    if kind == FPID:
-        m = nominal_model(cal)
-        p[F_VPN], p[F_KSP], p[F_TLH], p[F_FS], p[F_TH0] = m.Ra / (m.n * m.kt), m.ksp, m.TLH, m.Fs, m.theta0
-        p[F_DB] = math.radians(float(sec["detent_band_deg"]))
-        p[F_FB], p[F_FG] = float(sec["friction_band_rad_s"]), float(sec["friction_sign_gain"])
-        gmap = FuzzyTuner(schedule_config(sec)).gain_map().data
-    if kind >= BC:
-        law = law_constants(cal, name)
-        p[P_A] = lowpass_coefficient(float(sec["velocity_filter_hz"]), dt) if kind <= STBC else 0.0
-    if kind == BC:
-        p[L_K1], p[L_K2] = float(sec["k1"]), float(sec["k2"])
-    if kind >= STBC:
-        gmap = FuzzyTuner(fuzzy_config(sec)).gain_map().data
-    p[P_MON:] = mon.MonitorBounds.derive(cal, name).constants()
     if kind == SBCKLF:
-        klf_section = CONTROLLERS[name].klf_section
-        aided = bool(section(cal, klf_section)["model_input"])
-        p[L_AIDED] = float(aided)
-        klf = klf_data(klf_config(cal, dt, klf_section),
-                       input_model(law) if aided else None)
-    return CompiledController(name, kind, p, law, gmap, kf, klf)
+        aided = bool(k.c["model_input"][0])
+        klf = klf_data(klf_config(cal, dt, cls.klf_section), input_model(k.law) if aided else None)
+    mc = np.ascontiguousarray(mon.MonitorBounds.derive(cal, name).constants(), dtype=float)
+    return CompiledController(name, StepData(kind, k.c, k.law, k.gmap, mc, kf, klf))
 
 
 #: The kernel data a controller without that filter carries (the same types, never stepped).
 _PLACEHOLDER_KF = kf_data(KFConfig(), NominalModel())
 _PLACEHOLDER_KLF = klf_data(KLFConfig(N=2, cell_width_deg=45.0))
-_PLACEHOLDER_LAW = law_record(NominalModel())
-_PLACEHOLDER_MAP = GainMapData(record(GAIN_MAP), np.zeros(4), np.zeros(4))
 
 
 def ecu_constants(cal: Calibration, dt: float) -> np.ndarray:
@@ -206,7 +183,8 @@ def _safety_constants(cal: Calibration, ec: np.ndarray) -> None:
 
 
 def new_state() -> np.ndarray:
-    return np.zeros(N_ST)
+    """A controller's state for :func:`ctl_step` (ecu.control.kernels.CONTROL_STATE)."""
+    return record(CONTROL_STATE)
 
 
 def pedal_flags(ec: np.ndarray, app1: np.ndarray, app2: np.ndarray) -> int:
@@ -272,83 +250,46 @@ def target_series(ec, app1, n_ticks, pedal_every, r, dr, ddr):
 
 
 @njit(cache=False)
-def ctl_reset(kind, p, kf, klf, st, angle):
-    """Controller.reset(angle) of each law (and its filter's reset; ``kf``, ``klf`` the filters'
-    kernel data, ecu.estimation)."""
-    st[ST_EST] = angle
-    st[ST_VEL] = 0.0
-    st[ST_U] = 0.0
-    st[ST_INT] = 0.0
-    st[ST_FRESH] = 1.0                        # PID: z_prev is None
-    st[ST_DZ] = 0.0
-    st[ST_ZPREV] = angle                      # _RawDifferentiator.reset
-    if kind == KFSTBC:
+def ctl_reset(d, s, angle):
+    """Controller.reset(angle) of each law (the kernels' ``control_reset``) and its filter's
+    reset; ``d`` the :class:`StepData`, ``s`` the controller's state."""
+    control_reset(d.c, s, angle)
+    if d.kind == KFSTBC:
+        kf = d.kf
         kf_reset(kf.c, kf.x, kf.P, angle, 0.0)
-    elif kind == SBCKLF:
+    elif d.kind == SBCKLF:
+        klf = d.klf
         klf_reset(klf.c, klf.s, klf.centres, klf.x, klf.P, klf.x_prior, klf.G, klf.work, angle, 0.0)
 
 
-@njit(cache=False)
-def _pid_derivative(p, st, z):
-    if st[ST_FRESH] != 0.0:
-        st[ST_ZPREV] = z
-        st[ST_FRESH] = 0.0
-    st[ST_DZ] += (1.0 - p[P_A]) * ((z - st[ST_ZPREV]) / p[P_DT] - st[ST_DZ])
-    st[ST_ZPREV] = z
-    return st[ST_DZ]
-
-
 @njit(cache=False, inline='always')
-def ctl_step(kind, p, law, gmap, kf, klf, st, z, r, dr, ddr, supply_V):
-    """Controller.step: the law's _step, then |u| <= duty_limit * supply_V. Returns u (V).
-    ``law`` the backstepping law's record, ``gmap`` the fuzzy gain map (ecu.control.kernels)."""
-    u_max = p[P_DUTY_LIMIT] * supply_V
-    if p[P_REFDERIV] < 2.0:
-        ddr = 0.0
-        if p[P_REFDERIV] < 1.0:
-            dr = 0.0
-    if kind == PID or kind == FPID:
-        dz = _pid_derivative(p, st, z)
-        st[ST_EST], st[ST_VEL] = z, dz
-        e = r - z
-        if kind == PID:
-            ki = p[P_KI]
-            u = p[P_KP] * e + st[ST_INT] - p[P_KD] * dz
-        else:
-            kp_pct, kid_pct = gain_lookup(gmap.c, gmap.k1, gmap.k2, e, dr - dz)
-            ki = p[P_KI] * kid_pct * 0.01
-            x2d = dr + p[F_FG] * e                # FuzzyPidFfController.feedforward
-            ff = p[F_VPN] * (p[F_KSP] * (r - p[F_TH0]) + p[F_TLH] * sat(r - p[F_TH0], p[F_DB])
-                             + p[F_FS] * sat(x2d, p[F_FB]))
-            u = (ff + p[P_KP] * kp_pct * 0.01 * e + st[ST_INT] - p[P_KD] * kid_pct * 0.01 * dz)
-        # conditional integration
-        if -u_max < u < u_max or (u >= u_max) != (e > 0.0):
-            st[ST_INT] += ki * e * p[P_DT]
+def ctl_step(d, s, z, r, dr, ddr, supply_V):
+    """Controller.step of each law: the node's kernels (ecu/control/kernels.py: the law, the
+    gains, the supply limit; ecu/estimation: the filters) at gain scale 1. Returns u (V)."""
+    kind = d.kind
+    g = d.gmap
+    if kind == PID:
+        u, _ = pid_step(d.c, s, 1.0, z, r, supply_V)
+    elif kind == FPID:
+        u, _, _ = fuzzy_pid_step(d.c, g.c, g.k1, g.k2, s, 1.0, z, r, dr, supply_V)
+    elif kind == BC or kind == STBC:          # the states from the raw measurement
+        c = d.c[0]
+        u, _, _, _ = raw_backstepping_step(d.c, d.law, g.c, g.k1, g.k2, s, 1.0, c.k1, c.k2, z, r, dr, ddr,
+                                           supply_V)
     else:
-        if kind == BC or kind == STBC:        # _RawDifferentiator
-            st[ST_DZ] += (1.0 - p[P_A]) * ((z - st[ST_ZPREV]) / p[P_DT] - st[ST_DZ])
-            st[ST_ZPREV] = z
-            x1, x2 = z, st[ST_DZ]
-        elif kind == KFSTBC:                  # predicted with the voltage applied last
-            x1, x2 = kf_step(kf.c, kf.s, kf.F, kf.B, kf.B_beta, kf.Q, kf.x, kf.P, kf.K, z, st[ST_U])
-        elif p[L_AIDED] != 0.0:               # the model-aided KLF (sbcklf-ma)
+        if kind == KFSTBC:                    # predicted with the voltage applied last
+            kf = d.kf
+            x1, x2 = kf_step(kf.c, kf.s, kf.F, kf.B, kf.B_beta, kf.Q, kf.x, kf.P, kf.K, z, s[0].u)
+        elif d.c[0].model_input != 0:         # the model-aided KLF (sbcklf-ma)
+            klf = d.klf
             x1, x2 = klf_step_input(klf.c, klf.s, klf.centres, klf.x, klf.P, klf.x_prior, klf.G,
-                                    klf.work, klf.model, z, st[ST_U])
+                                    klf.work, klf.model, z, s[0].u)
         else:
+            klf = d.klf
             x1, x2 = klf_step(klf.c, klf.s, klf.centres, klf.x, klf.P, klf.x_prior, klf.G, klf.work,
                               z, 0.0)
-        st[ST_EST], st[ST_VEL] = x1, x2
-        if kind == BC:                        # fixed gains, Eq. 24
-            k1, k2 = p[L_K1], p[L_K2]
-            u = law_voltage(law, k1, k2, x1, x2, r, dr, ddr)
-        else:                                 # fuzzy gains, then Eq. 24 (gain scale 1)
-            u, k1, k2 = tuned_voltage(law, gmap.c, gmap.k1, gmap.k2, 1.0, x1, x2, r, dr, ddr)
-        st[ST_K1], st[ST_K2] = k1, k2
-    if u > u_max:
-        u = u_max
-    elif u < -u_max:
-        u = -u_max
-    st[ST_U] = u
+        u, _, _ = backstepping_step(d.c, d.law, g.c, g.k1, g.k2, s, 1.0, 0.0, 0.0, x1, x2, r, dr, ddr,
+                                    supply_V)
     return u
 
 
@@ -370,7 +311,7 @@ def _report(ss, idx, failed, confirm):
 
 
 @njit(cache=False, inline='always')
-def ecu_step(ec, ss, kind, p, law, gmap, kf, klf, st, v1, v2, r, dr, ddr, supply_V):
+def ecu_step(ec, ss, d, st, v1, v2, r, dr, ddr, supply_V):
     """EcuCore._control_step for one TPS frame (TPS1, TPS2 volts as decoded), with the safety
     monitor's healthy-sensor part: per-sample track selection by the fault bands (both tracks:
     their mean; one: its angle; none: no measurement, limp-home for the step), the controller
@@ -408,12 +349,12 @@ def ecu_step(ec, ss, kind, p, law, gmap, kf, klf, st, v1, v2, r, dr, ddr, supply
         run = supply_V > 1.0
     if have:
         if ss[SS_HAVE_Z] == 0.0:
-            ctl_reset(kind, p, kf, klf, st, z)
+            ctl_reset(d, st, z)
             ss[SS_HAVE_Z] = 1.0
         ss[SS_Z] = z
     duty = 0.0
     if run:
-        u = ctl_step(kind, p, law, gmap, kf, klf, st, ss[SS_Z], r, dr, ddr, supply_V)
+        u = ctl_step(d, st, ss[SS_Z], r, dr, ddr, supply_V)
         duty = 100.0 * u / supply_V
         if duty != duty:                      # not a number: never drive on it
             run, duty = False, 0.0
@@ -425,7 +366,7 @@ def ecu_step(ec, ss, kind, p, law, gmap, kf, klf, st, v1, v2, r, dr, ddr, supply
             if _report(ss, SS_P2101, abs(z - r) > ec[E_TRACK_ERR], ec[E_C_P2101]):
                 ss[SS_LIMP] = 1.0
         if run:                               # EcuCore: the level 2 function monitor
-            ev = _monitor_step(p[P_MON:], ss[SS_MON:], ss[SS_Z], r, st[ST_EST], duty * 0.01 * supply_V,
+            ev = _monitor_step(d.mc, ss[SS_MON:], ss[SS_Z], r, st[0].estimate, duty * 0.01 * supply_V,
                                supply_V, True)
             if ev & _MON_LIMP:
                 ss[SS_LIMP] = 1.0
@@ -436,7 +377,7 @@ def ecu_step(ec, ss, kind, p, law, gmap, kf, klf, st, v1, v2, r, dr, ddr, supply
         if not run:
             ss[SS_LIMP_STEPS] += 1.0
     if run:
-        est = st[ST_EST]
+        est = st[0].estimate
     else:
         est = ss[SS_Z] if ss[SS_HAVE_Z] != 0.0 else 0.0
     if not math.isfinite(est):

@@ -8,15 +8,20 @@ same functions on the same data, so node and sweep agree bit for bit by construc
   inference of Eq. 37 and Tables 2-3, precomputed on a grid), clamped at the grid's edges;
 - :func:`law_voltage`: the backstepping law of Eq. 24 with the friction and detent boundary
   layers (ecu/controllers/backstepping.py's docstring has the derivation and the corrections);
-- :func:`tuned_voltage`: the self-tuning step of stbc, kf-stbc, sbcklf and sbcklf-ma: gains
-  from the map at (e1, de1) = (x1 - r, x2 - r'), times the fault injection's gain scale, then
-  Eq. 24.
+- the whole control step of each law, the supply limit |u| <= duty_limit * supply_V included:
+  :func:`pid_step`, :func:`fuzzy_pid_step`, :func:`backstepping_step` (bc's fixed gains or the
+  fuzzy gains of stbc, kf-stbc, sbcklf and sbcklf-ma at (e1, de1) = (x1 - r, x2 - r'), times
+  the fault injection's gain scale, then Eq. 24) on the states a filter gave, and
+  :func:`raw_backstepping_step` (bc, stbc: the states from the raw measurement,
+  :func:`measured_derivative`); :func:`control_reset`.
 
 Data, as ecu/estimation's (docs/kernels.md): scalar constants are one-element structured
-arrays with named fields (:func:`ecu.estimation.record`; :data:`LAW` and :data:`GAIN_MAP`),
-the map's grids plain float arrays (:class:`GainMapData`). The records are built from the
-calibration (:func:`ecu.controllers.backstepping.law_constants`,
-:func:`ecu.fuzzy.gain_map_data`), never read off another object. The saturation sat() is
+arrays with named fields (:func:`ecu.estimation.record`; :data:`CONTROL`, :data:`LAW`,
+:data:`GAIN_MAP`, and the state :data:`CONTROL_STATE`), the map's grids plain float arrays
+(:class:`GainMapData`). The records are built from the calibration
+(``Controller.kernel_data``: :func:`ecu.controllers.base.control_record`,
+:func:`ecu.controllers.backstepping.law_constants`, :func:`ecu.fuzzy.gain_map_data`), never
+read off another object. The saturation sat() is
 :func:`ecu.numerics.sat`, the one the estimators' model also uses.
 """
 
@@ -31,7 +36,9 @@ from numba import njit
 from ecu.estimation import fields, record
 from ecu.numerics import sat
 
-__all__ = ["LAW", "GAIN_MAP", "GainMapData", "gain_lookup", "law_voltage", "tuned_voltage", "exercise"]
+__all__ = ["LAW", "GAIN_MAP", "CONTROL", "CONTROL_STATE", "GainMapData", "gain_lookup", "law_voltage",
+           "reference_feedforward", "supply_limit", "measured_derivative", "control_reset",
+           "pid_step", "fuzzy_pid_step", "backstepping_step", "raw_backstepping_step", "exercise"]
 
 #: Constants of the backstepping law (Eq. 24) on the nominal model (Eq. 9).
 LAW = np.dtype([
@@ -60,6 +67,41 @@ GAIN_MAP = np.dtype([
     ("n_d", np.int64),              # nodes along de1 (the row length of the grids)
     ("i_top", np.int64),            # the last cell along e1, n_e - 2
     ("j_top", np.int64),            # the last cell along de1, n_d - 2
+])
+
+
+#: Constants of one controller's step besides the law: the supply limit, the reference
+#: feed-forward, the measurement's derivative filter, the fixed or fuzzy gains, and the PIDs'
+#: gains and feedforward (ecu.controllers builds it from the calibration: control_constants).
+CONTROL = np.dtype([
+    ("duty_limit", np.float64),     # |u| <= duty_limit * supply_V
+    ("dt", np.float64),             # control period, s
+    ("reference_derivatives", np.int64),  # theta_r', theta_r'' fed forward: 2, 1 (theta_r') or 0
+    ("a", np.float64),              # pole of the measurement's derivative low-pass (PIDs, bc, stbc)
+    ("fresh_start", np.int64),      # 1: the derivative's first sample after reset is its own predecessor (PIDs)
+    ("tuned", np.int64),            # backstepping: fuzzy gains from the map (1) or fixed k1, k2 (0)
+    ("k1", np.float64),             # bc: the calibrated fixed gains (the node passes its live ones)
+    ("k2", np.float64),
+    ("model_input", np.int64),      # sbcklf: the model-aided KLF (sbcklf-ma)
+    ("kp", np.float64),             # PIDs: gains, V/rad, V/(rad s), V s/rad
+    ("ki", np.float64),
+    ("kd", np.float64),
+    ("volts_per_Nm", np.float64),   # fuzzy PID feedforward: Ra / (n kt)
+    ("ksp", np.float64),            # N m/rad
+    ("TLH", np.float64),            # N m
+    ("Fs", np.float64),             # N m
+    ("theta0", np.float64),         # rad
+    ("detent_band", np.float64),    # rad
+    ("friction_band", np.float64),  # rad/s
+    ("friction_gain", np.float64),  # x2d = theta_r' + friction_gain e, 1/s
+])
+
+#: A controller's state: the output applied last (after the supply limit), the angle and
+#: velocity the law used, the gains in use, the PIDs' integral, the derivative filter's state.
+CONTROL_STATE = np.dtype([
+    ("u", np.float64), ("estimate", np.float64), ("velocity", np.float64), ("k1", np.float64),
+    ("k2", np.float64), ("integral", np.float64), ("z_prev", np.float64), ("dz", np.float64),
+    ("fresh", np.int64),
 ])
 
 
@@ -130,14 +172,147 @@ def law_voltage(law, k1, k2, x1, x2, r, dr, ddr):
                       + (1.0 + k12) * r + (k1 + k2) * dr + ddr)
 
 
+# ------------------------------------------------------------------ the whole control step
+
 @njit(cache=True)
-def tuned_voltage(law, g, t1, t2, gain_scale, x1, x2, r, dr, ddr):
-    """The self-tuning step: (k1, k2) from the map at (x1 - r, x2 - r') times ``gain_scale``
-    (1: as calibrated), then u of Eq. 24. Returns (u, k1, k2)."""
-    k1, k2 = gain_lookup(g, t1, t2, x1 - r, x2 - dr)
+def reference_feedforward(c, dr, ddr):
+    """theta_r', theta_r'' as the law gets them: both (reference_derivatives 2), theta_r' only
+    (1: the paper's Remark 5 on the trapezium) or neither (0)."""
+    m = c[0]
+    if m.reference_derivatives < 2:
+        ddr = 0.0
+        if m.reference_derivatives < 1:
+            dr = 0.0
+    return dr, ddr
+
+
+@njit(cache=True)
+def supply_limit(u, u_max):
+    """|u| <= u_max = duty_limit * supply_V: what the H-bridge can apply."""
+    if u > u_max:
+        return u_max
+    if u < -u_max:
+        return -u_max
+    return u
+
+
+@njit(cache=True)
+def measured_derivative(c, s, z):
+    """d(theta)/dt of the measurement: the finite difference through a first-order low-pass,
+    dz += (1 - a) ((z - z_prev) / dt - dz), a = exp(-2 pi f dt) (the PIDs' derivative, and x2
+    of bc and stbc, which have no filter). With ``fresh`` set (a PID after reset) the first
+    sample is its own predecessor."""
+    r = s[0]
+    if r.fresh != 0:
+        r.z_prev = z
+        r.fresh = 0
+    r.dz += (1.0 - c[0].a) * ((z - r.z_prev) / c[0].dt - r.dz)
+    r.z_prev = z
+    return r.dz
+
+
+@njit(cache=True)
+def control_reset(c, s, angle):
+    """Controller.reset: at rest at ``angle`` (rad), no output, no integral; the derivative's
+    predecessor is the angle, or (PIDs) the first sample."""
+    r = s[0]
+    r.u = 0.0
+    r.estimate = angle
+    r.velocity = 0.0
+    r.integral = 0.0
+    r.dz = 0.0
+    r.z_prev = angle
+    r.fresh = c[0].fresh_start
+
+
+@njit(cache=True)
+def _integrate(c, s, u, u_max, e, ki):
+    # conditional integration: integrate unless saturated with the error pushing further out
+    if -u_max < u < u_max or (u >= u_max) != (e > 0.0):
+        s[0].integral += ki * e * c[0].dt
+
+
+@njit(cache=True)
+def pid_step(c, s, gain_scale, z, r, supply_V):
+    """The PID step (ecu/controllers/pid.py): e = theta_r - theta,
+    u = kp e + ki integral(e) dt - kd d(theta)/dt, the gains times ``gain_scale``, then the
+    supply limit. Returns (u, d(theta)/dt)."""
+    m = c[0]
+    u_max = m.duty_limit * supply_V
+    dz = measured_derivative(c, s, z)
+    st = s[0]
+    st.estimate = z
+    st.velocity = dz
+    e = r - z
+    g = gain_scale
+    u = m.kp * g * e + st.integral - m.kd * g * dz
+    _integrate(c, s, u, u_max, e, m.ki * g)
+    u = supply_limit(u, u_max)
+    st.u = u
+    return u, dz
+
+
+@njit(cache=True)
+def fuzzy_pid_step(c, g, t1, t2, s, gain_scale, z, r, dr, supply_V):
+    """The fuzzy PID with feedforward (ecu/controllers/fuzzy_pid.py): kp %, kid % from the gain
+    map at (e, theta_r' - d(theta)/dt),
+
+        u = u_ff + (kp% Kp) e + (kid% Ki) integral(e) dt - (kid% Kd) d(theta)/dt
+        u_ff = (Ra / (n kt)) [ksp (theta_r - theta0) + TLH sat((theta_r - theta0) / detent_band)
+                              + Fs sat(x2d / friction_band)],  x2d = theta_r' + friction_gain e
+
+    the gains times ``gain_scale``, then the supply limit. Returns (u, d(theta)/dt, kp %), kp %
+    NaN for a NaN input of the map."""
+    m = c[0]
+    u_max = m.duty_limit * supply_V
+    dr, _ = reference_feedforward(c, dr, 0.0)
+    dz = measured_derivative(c, s, z)
+    st = s[0]
+    st.estimate = z
+    st.velocity = dz
+    e = r - z
+    kp_pct, kid_pct = gain_lookup(g, t1, t2, e, dr - dz)
+    gs = gain_scale
+    ki = m.ki * gs * kid_pct * 0.01
+    x2d = dr + m.friction_gain * e
+    ff = m.volts_per_Nm * (m.ksp * (r - m.theta0) + m.TLH * sat(r - m.theta0, m.detent_band)
+                           + m.Fs * sat(x2d, m.friction_band))
+    u = ff + m.kp * gs * kp_pct * 0.01 * e + st.integral - m.kd * gs * kid_pct * 0.01 * dz
+    _integrate(c, s, u, u_max, e, ki)
+    u = supply_limit(u, u_max)
+    st.u = u
+    return u, dz, kp_pct
+
+
+@njit(cache=True)
+def backstepping_step(c, law, g, t1, t2, s, gain_scale, k1, k2, x1, x2, r, dr, ddr, supply_V):
+    """The backstepping step on the states x1, x2: the gains (fuzzy from the map at
+    (x1 - r, x2 - r') when ``tuned``, else k1, k2), times ``gain_scale``, u of Eq. 24, the supply
+    limit. Returns (u, k1, k2); k1 NaN for a NaN input of the map."""
+    m = c[0]
+    u_max = m.duty_limit * supply_V
+    dr, ddr = reference_feedforward(c, dr, ddr)
+    st = s[0]
+    st.estimate = x1
+    st.velocity = x2
+    if m.tuned != 0:
+        k1, k2 = gain_lookup(g, t1, t2, x1 - r, x2 - dr)
     k1 = k1 * gain_scale
     k2 = k2 * gain_scale
-    return law_voltage(law, k1, k2, x1, x2, r, dr, ddr), k1, k2
+    u = supply_limit(law_voltage(law, k1, k2, x1, x2, r, dr, ddr), u_max)
+    st.u = u
+    st.k1 = k1
+    st.k2 = k2
+    return u, k1, k2
+
+
+@njit(cache=True)
+def raw_backstepping_step(c, law, g, t1, t2, s, gain_scale, k1, k2, z, r, dr, ddr, supply_V):
+    """bc and stbc: x1 = z, x2 its :func:`measured_derivative`, then :func:`backstepping_step`.
+    Returns (u, x2, k1, k2)."""
+    x2 = measured_derivative(c, s, z)
+    u, k1, k2 = backstepping_step(c, law, g, t1, t2, s, gain_scale, k1, k2, z, x2, r, dr, ddr, supply_V)
+    return u, x2, k1, k2
 
 
 def exercise() -> None:
@@ -152,5 +327,13 @@ def exercise() -> None:
     t = np.ones(4)
     gain_lookup(g, t, t, 0.1, 0.1)
     law_voltage(law, 1.0, 1.0, 0.1, 0.0, 0.2, 0.0, 0.0)
-    tuned_voltage(law, g, t, t, 1.0, 0.1, 0.0, 0.2, 0.0, 0.0)
+    c = record(CONTROL)
+    k = fields(c)
+    k.duty_limit, k.dt, k.reference_derivatives = 0.95, 1e-3, 2
+    st = record(CONTROL_STATE)
+    control_reset(c, st, 0.1)
+    pid_step(c, st, 1.0, 0.1, 0.2, 13.5)
+    fuzzy_pid_step(c, g, t, t, st, 1.0, 0.1, 0.2, 0.0, 13.5)
+    backstepping_step(c, law, g, t, t, st, 1.0, 1.0, 1.0, 0.1, 0.0, 0.2, 0.0, 0.0, 13.5)
+    raw_backstepping_step(c, law, g, t, t, st, 1.0, 1.0, 1.0, 0.1, 0.2, 0.0, 0.0, 13.5)
     sat(0.1, 0.0)

@@ -53,8 +53,12 @@ Velocity: the law needs x2. ``bc`` and ``stbc`` (no filter) differentiate the ra
 through a first-order low-pass (``velocity_filter_hz``); ``kf-stbc`` and ``sbcklf`` take x1 and
 x2 from their filters.
 
-Saturation and anti-windup: the law has no integrator to wind up; the base class clips u to
-the supply, and the Kalman filter of ``kf-stbc`` is predicted with the clipped (applied) voltage.
+Saturation and anti-windup: the law has no integrator to wind up; the step clips u to the
+supply, and the Kalman filter of ``kf-stbc`` is predicted with the clipped (applied) voltage.
+
+The per-step maths (the law, the gains, the raw measurement's velocity, the supply limit) is
+the kernels' of ecu/control/kernels.py, which ecu/fast.py's sweeps call too; the classes here
+build the kernels' records from the calibration and keep the public state for the node.
 """
 
 from __future__ import annotations
@@ -65,8 +69,8 @@ from typing import Any, Mapping
 import numpy as np
 
 from ecu.calibration import Calibration, section
-from ecu.controllers.base import Controller, lowpass_coefficient, params
-from ecu.control.kernels import LAW, law_voltage, tuned_voltage
+from ecu.control.kernels import LAW, backstepping_step, gain_lookup, law_voltage, raw_backstepping_step
+from ecu.controllers.base import NO_MAP, Controller, KernelData, control_record, lowpass_coefficient, params
 from ecu.estimation import fields, record
 from ecu.estimation.klf_kernels import INPUT_MODEL
 from ecu.estimation.klf_kernels import model_acceleration as kernel_model_acceleration
@@ -184,64 +188,84 @@ def fuzzy_config(sec: Mapping[str, Any]) -> FuzzyTunerConfig:
 
 
 class _Backstepping(Controller):
-    """Common part: the law, its gains, and the raw-measurement velocity estimate."""
+    """Common part: the law's record (Eq. 24) and the step on the states a filter gives
+    (:func:`ecu.control.kernels.backstepping_step`); bc and stbc take the states from the raw
+    measurement (:func:`ecu.control.kernels.raw_backstepping_step`: x1 = z, x2 its low-passed
+    finite difference at ``velocity_filter_hz``)."""
+
+    #: fuzzy gains from the map (stbc and on) or fixed k1, k2 (bc)
+    tuned: bool = True
+
+    @classmethod
+    def kernel_data(cls, cal: Calibration, dt: float) -> KernelData:
+        sec = section(cal, cls.name)
+        values = dict(a=lowpass_coefficient(float(sec["velocity_filter_hz"]), dt), tuned=int(cls.tuned))
+        gmap = NO_MAP
+        if cls.tuned:
+            gmap = FuzzyTuner(fuzzy_config(sec)).gain_map().data
+        else:
+            values.update(k1=float(sec["k1"]), k2=float(sec["k2"]))
+            if values["k1"] <= 0 or values["k2"] <= 0:
+                raise ValueError(f"{cls.name}: k1 and k2 must be positive (Eqs. 25-26 are Hurwitz only then)")
+        values.update(cls._more_constants(cal))
+        return KernelData(control_record(cal, cls.name, dt, **values), law_constants(cal, cls.name), gmap)
+
+    @classmethod
+    def _more_constants(cls, cal: Calibration) -> dict:
+        return {}
 
     def __init__(self, cal: Calibration, dt: float):
         super().__init__(cal, dt)
         self.sec = section(cal, self.name)
         self.law = law_from(cal, self.name)
+        m = self.data.gmap
+        self._map = (self.data.law, m.c, m.k1, m.k2)
+        if self.tuned:
+            self.k1, self.k2 = gain_lookup(m.c, m.k1, m.k2, 0.0, 0.0)
 
     def states(self, z: float) -> tuple[float, float]:
         raise NotImplementedError
 
-    def _step(self, z, r, dr, ddr, u_max):
-        # fixed gains (bc): k1, k2 are the controller's own attributes (live parameters)
+    def step(self, z, r, dr, ddr, supply_V):
         x1, x2 = self.states(z)
         self.estimate, self.velocity = x1, x2
-        g = self.gain_scale
-        self.k1, self.k2 = self.k1 * g, self.k2 * g
-        return law_voltage(self.law.c, self.k1, self.k2, x1, x2, r, dr, ddr)
+        law, g, t1, t2 = self._map
+        u, self.k1, self.k2 = backstepping_step(self.c, law, g, t1, t2, self.s, self.gain_scale, self.k1,
+                                                self.k2, x1, x2, r, dr, ddr, supply_V)
+        if self.k1 != self.k1 and self.tuned:   # the map's grids are finite: a NaN input, as GainMap.lookup
+            raise ValueError(f"{self.name}: gain map lookup at a NaN input (x1 {x1!r}, r {r!r}, x2 {x2!r}, dr {dr!r})")
+        self.u = u
+        return u
 
 
-class _RawDifferentiator:
-    """x1 = z, x2 = first-order low-passed finite difference of z (bc, stbc: no filter)."""
+class _RawBackstepping(_Backstepping):
+    """bc and stbc: the states from the raw measurement, in the same kernel as the law."""
 
-    def __init__(self, cutoff_hz: float, dt: float):
-        self.a = lowpass_coefficient(cutoff_hz, dt)
-        self.dt = dt
-        self.reset(0.0)
-
-    def reset(self, angle: float) -> None:
-        self.z_prev = angle
-        self.v = 0.0
-
-    def __call__(self, z: float) -> tuple[float, float]:
-        self.v += (1.0 - self.a) * ((z - self.z_prev) / self.dt - self.v)
-        self.z_prev = z
-        return z, self.v
+    def step(self, z, r, dr, ddr, supply_V):
+        law, g, t1, t2 = self._map
+        u, self.velocity, self.k1, self.k2 = raw_backstepping_step(
+            self.c, law, g, t1, t2, self.s, self.gain_scale, self.k1, self.k2, z, r, dr, ddr, supply_V)
+        if self.k1 != self.k1 and self.tuned:   # as GainMap.lookup
+            raise ValueError(f"{self.name}: gain map lookup at a NaN input (z {z!r}, r {r!r}, dr {dr!r})")
+        self.estimate = z
+        self.u = u
+        return u
 
 
-class BcController(_Backstepping):
+class BcController(_RawBackstepping):
     """Traditional backstepping: fixed k1, k2, raw measurement."""
 
     name = "bc"
     sections = ("bc",)
     live_parameters = ("k1", "k2")
+    tuned = False
 
     def __init__(self, cal: Calibration, dt: float):
         super().__init__(cal, dt)
         self.k1, self.k2 = float(self.sec["k1"]), float(self.sec["k2"])
-        if self.k1 <= 0 or self.k2 <= 0:
-            raise ValueError("bc: k1 and k2 must be positive (Eqs. 25-26 are Hurwitz only then)")
-        self.diff = _RawDifferentiator(float(self.sec["velocity_filter_hz"]), dt)
-        self.states = self.diff
-
-    def reset(self, angle: float) -> None:
-        super().reset(angle)
-        self.diff.reset(angle)
 
 
-class StbcController(_Backstepping):
+class StbcController(_RawBackstepping):
     """Self-tuning backstepping: fuzzy k1, k2 from (e1, de1), raw measurement."""
 
     name = "stbc"
@@ -250,25 +274,6 @@ class StbcController(_Backstepping):
     def __init__(self, cal: Calibration, dt: float):
         super().__init__(cal, dt)
         self.tuner = FuzzyTuner(fuzzy_config(self.sec))
-        self.gain_map = self.tuner.gain_map()
-        self.gains = self.gain_map.lookup
-        self.k1, self.k2 = self.gains(0.0, 0.0)
-        self.diff = _RawDifferentiator(float(self.sec["velocity_filter_hz"]), dt)
-        self.states = self.diff
-
-    def reset(self, angle: float) -> None:
-        super().reset(angle)
-        self.diff.reset(angle)
-
-    def _step(self, z, r, dr, ddr, u_max):
-        # the fuzzy gains at (x1 - r, x2 - r') times the gain scale, then Eq. 24: one kernel
-        x1, x2 = self.states(z)
-        self.estimate, self.velocity = x1, x2
-        m = self.gain_map.data
-        u, self.k1, self.k2 = tuned_voltage(self.law.c, m.c, m.k1, m.k2, self.gain_scale, x1, x2, r, dr, ddr)
-        if self.k1 != self.k1:                # the map's grids are finite: a NaN input, as GainMap.lookup
-            raise ValueError(f"{self.name}: gain map lookup at a NaN input (x1 {x1!r}, r {r!r}, x2 {x2!r}, dr {dr!r})")
-        return u
 
 
 def klf_config(cal: Calibration, dt: float, name: str = "klf") -> KLFConfig:
@@ -289,7 +294,7 @@ def kf_config(cal: Calibration, dt: float) -> KFConfig:
                     dt=dt, use_beta=bool(p["use_beta"]))
 
 
-class KfStbcController(StbcController):
+class KfStbcController(_Backstepping):
     """Kalman filter + self-tuning backstepping: x1, x2 from the standard KF (ecu/kalman.py),
     predicted with the voltage the previous step applied (after saturation)."""
 
@@ -298,6 +303,7 @@ class KfStbcController(StbcController):
 
     def __init__(self, cal: Calibration, dt: float):
         super().__init__(cal, dt)
+        self.tuner = FuzzyTuner(fuzzy_config(self.sec))
         self.kf = StandardKalmanFilter(kf_config(cal, dt), nominal_model(cal))
         self.states = self._kf_states
 
@@ -309,7 +315,7 @@ class KfStbcController(StbcController):
         return self.kf.step(z, self.u)
 
 
-class SbcklfController(StbcController):
+class SbcklfController(_Backstepping):
     """SBCKLF as the paper prints it: x1, x2 from the Kalman-like filter (ecu/klf.py, Eqs.
     10-14), fuzzy k1, k2 (Tables 2-3, Eq. 37), the backstepping law of Eq. 24.
 
@@ -331,8 +337,13 @@ class SbcklfController(StbcController):
     def sections(self) -> tuple[str, ...]:
         return (self.name, self.klf_section)
 
+    @classmethod
+    def _more_constants(cls, cal: Calibration) -> dict:
+        return {"model_input": int(bool(section(cal, cls.klf_section)["model_input"]))}
+
     def __init__(self, cal: Calibration, dt: float):
         super().__init__(cal, dt)
+        self.tuner = FuzzyTuner(fuzzy_config(self.sec))
         self.model_input = bool(section(cal, self.klf_section)["model_input"])
         self.klf = KalmanLikeFilter(klf_config(cal, dt, self.klf_section),
                                     input_model(self.law) if self.model_input else None)

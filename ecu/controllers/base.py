@@ -3,16 +3,33 @@
 from __future__ import annotations
 
 import math
-from typing import Any, ClassVar, Mapping
+from typing import Any, ClassVar, Mapping, NamedTuple
+
+import numpy as np
 
 from ecu.calibration import Calibration, section
+from ecu.control.kernels import CONTROL, CONTROL_STATE, GAIN_MAP, LAW, GainMapData, control_reset
+from ecu.estimation import fields, record
+
+
+class KernelData(NamedTuple):
+    """A controller's constants as the kernels (ecu/control/kernels.py) take them, built from the
+    calibration by ``Controller.kernel_data``: the node's controller and the compiled sweep
+    step (ecu/fast.py) use the same."""
+
+    c: np.ndarray          # CONTROL
+    law: np.ndarray        # LAW (the backstepping law; a placeholder for the PIDs)
+    gmap: GainMapData      # the fuzzy gain map (a placeholder without one)
 
 
 class Controller:
-    """Base class. ``step`` takes the raw measured angle and the reference and returns volts.
+    """Base class. ``step`` takes the raw measured angle and the reference and returns volts,
+    within the supply limit |u| <= duty_limit * supply_V.
 
-    Subclasses set ``name`` and implement ``_step``; the base class owns the supply-voltage
-    saturation (|u| <= duty_limit * supply_V) that every controller shares.
+    Subclasses set ``name``, build their kernels' data from the calibration
+    (:meth:`kernel_data`) and implement ``step`` with the kernels of ecu/control/kernels.py,
+    which hold the maths (the supply limit included); the wrappers keep the public state
+    (``estimate``, ``velocity``, ``k1``, ``k2``, ``u``) as plain floats for the node.
     """
 
     name: ClassVar[str] = ""
@@ -32,35 +49,62 @@ class Controller:
         #: section's ``reference_feedforward`` = "both" / "first" / "none"; [sensing]
         #: reference_derivatives = false still zeroes both for every controller
         self.reference_derivatives = reference_derivative_count(section(cal, self.name)["reference_feedforward"])
+        self.data = self.kernel_data(cal, dt)
+        self.c = self.data.c
+        self.s = record(CONTROL_STATE)       # the kernels' state
+        control_reset(self.c, self.s, 0.0)
         self.estimate = 0.0      # the angle (rad) the law used: filter estimate or raw
         self.velocity = 0.0      # the velocity (rad/s) the law used, where it uses one
         self.k1 = 0.0            # backstepping gains in use (0 where the law has none)
         self.k2 = 0.0
         self.u = 0.0             # last output, volts (after saturation)
 
+    @classmethod
+    def kernel_data(cls, cal: Calibration, dt: float) -> KernelData:
+        """The kernels' constants of this controller from the calibration (no instance needed:
+        ecu/fast.py builds the compiled step's data with it)."""
+        return KernelData(control_record(cal, cls.name, dt), NO_LAW, NO_MAP)
+
     def reset(self, angle: float) -> None:
         """Start from rest at ``angle`` (rad)."""
+        control_reset(self.c, self.s, angle)
         self.estimate = angle
         self.velocity = 0.0
         self.u = 0.0
 
     def step(self, z: float, r: float, dr: float, ddr: float, supply_V: float) -> float:
         """One control step: measurement z (rad), reference r, r', r'' -> armature voltage (V)."""
-        u_max = self.duty_limit * supply_V
-        if self.reference_derivatives < 2:
-            ddr = 0.0
-            if self.reference_derivatives < 1:
-                dr = 0.0
-        u = self._step(z, r, dr, ddr, u_max)
-        if u > u_max:
-            u = u_max
-        elif u < -u_max:
-            u = -u_max
-        self.u = u
-        return u
-
-    def _step(self, z: float, r: float, dr: float, ddr: float, u_max: float) -> float:
         raise NotImplementedError
+
+
+def control_record(cal: Calibration, name: str, dt: float, **values: float) -> np.ndarray:
+    """The :data:`ecu.control.kernels.CONTROL` record of controller ``name``: the supply limit
+    ([actuator] duty_limit), the period, the section's ``reference_feedforward``, and
+    ``values`` for the controller's own fields."""
+    c = record(CONTROL)
+    k = fields(c)
+    k.duty_limit = float(section(cal, "actuator")["duty_limit"])
+    k.dt = float(dt)
+    k.reference_derivatives = reference_derivative_count(section(cal, name)["reference_feedforward"])
+    for key, value in values.items():
+        setattr(k, key, value)
+    return c
+
+
+class LiveConstant:
+    """A constant the kernels read from the controller's CONTROL record every step, exposed as
+    an attribute so a calibration write (``live_parameters``) sets it in place."""
+
+    def __set_name__(self, owner, name: str) -> None:
+        self.name = name
+
+    def __get__(self, obj, owner=None):
+        if obj is None:
+            return self
+        return float(obj.c[self.name][0])
+
+    def __set__(self, obj, value: float) -> None:
+        obj.c[self.name][0] = float(value)
 
 
 #: ``reference_feedforward`` settings and how many of theta_r', theta_r'' each passes
@@ -86,3 +130,8 @@ def params(cal: Calibration, name: str, keys: tuple[str, ...]) -> Mapping[str, A
     if missing:
         raise ValueError(f"calibration [{name}] lacks {', '.join(missing)}")
     return sec
+
+
+#: The kernel data of a controller without a law or a map (the same types, never read).
+NO_LAW = record(LAW)
+NO_MAP = GainMapData(record(GAIN_MAP), np.zeros(4), np.zeros(4))

@@ -32,9 +32,9 @@ from typing import Any, Mapping
 
 from ecu.calibration import Calibration, section
 from ecu.controllers.backstepping import nominal_model
-from ecu.controllers.base import Controller, lowpass_coefficient
+from ecu.control.kernels import fuzzy_pid_step
+from ecu.controllers.base import Controller, KernelData, LiveConstant, control_record, lowpass_coefficient
 from ecu.fuzzy import FuzzyTuner, FuzzyTunerConfig
-from ecu.numerics import sat
 
 #: kp % rises with |e| (the pattern of Table 3), kid % falls with it.
 KP_TABLE = (("PB", "PM", "PS", "PM", "PB"),) * 5
@@ -54,52 +54,39 @@ def schedule_config(sec: Mapping[str, Any]) -> FuzzyTunerConfig:
 
 
 class FuzzyPidFfController(Controller):
+    """The fuzzy PID with feedforward: the kernel :func:`ecu.control.kernels.fuzzy_pid_step` on
+    the [fuzzy-pid-ff] constants and its gain schedule's map."""
+
     name = "fuzzy-pid-ff"
     sections = ("fuzzy-pid-ff",)
     live_parameters = ("kp", "ki", "kd")
+    kp = LiveConstant()
+    ki = LiveConstant()
+    kd = LiveConstant()
+
+    @classmethod
+    def kernel_data(cls, cal: Calibration, dt: float) -> KernelData:
+        p = section(cal, cls.name)
+        m = nominal_model(cal)
+        c = control_record(cal, cls.name, dt, kp=float(p["kp"]), ki=float(p["ki"]), kd=float(p["kd"]),
+                           a=lowpass_coefficient(float(p["derivative_filter_hz"]), dt), fresh_start=1,
+                           volts_per_Nm=m.Ra / (m.n * m.kt), ksp=m.ksp, TLH=m.TLH, Fs=m.Fs, theta0=m.theta0,
+                           detent_band=math.radians(float(p["detent_band_deg"])),
+                           friction_band=float(p["friction_band_rad_s"]),
+                           friction_gain=float(p["friction_sign_gain"]))
+        gmap = FuzzyTuner(schedule_config(p)).gain_map().data
+        return super().kernel_data(cal, dt)._replace(c=c, gmap=gmap)
 
     def __init__(self, cal: Calibration, dt: float):
         super().__init__(cal, dt)
-        p = section(cal, self.name)
-        self.kp, self.ki, self.kd = float(p["kp"]), float(p["ki"]), float(p["kd"])
-        self._a = lowpass_coefficient(float(p["derivative_filter_hz"]), dt)
-        self.schedule = FuzzyTuner(schedule_config(p)).gain_map().lookup
-        m = nominal_model(cal)
-        self.volts_per_Nm = m.Ra / (m.n * m.kt)
-        self.ksp, self.TLH, self.Fs, self.theta0 = m.ksp, m.TLH, m.Fs, m.theta0
-        self.detent_band = math.radians(float(p["detent_band_deg"]))
-        self.friction_band = float(p["friction_band_rad_s"])
-        self.friction_gain = float(p["friction_sign_gain"])
-        self.integral = 0.0
-        self._z_prev: float | None = None
-        self._dz = 0.0
+        m = self.data.gmap
+        self._map = (m.c, m.k1, m.k2)
 
-    def reset(self, angle: float) -> None:
-        super().reset(angle)
-        self.integral = 0.0
-        self._z_prev = None
-        self._dz = 0.0
-
-    def feedforward(self, r: float, dr: float, e: float) -> float:
-        """u_ff in volts: spring, limp-home offset and friction torques at the target."""
-        x2d = dr + self.friction_gain * e
-        return self.volts_per_Nm * (self.ksp * (r - self.theta0)
-                                    + self.TLH * sat(r - self.theta0, self.detent_band)
-                                    + self.Fs * sat(x2d, self.friction_band))
-
-    def _step(self, z, r, dr, ddr, u_max):
-        if self._z_prev is None:
-            self._z_prev = z
-        self._dz += (1.0 - self._a) * ((z - self._z_prev) / self.dt - self._dz)
-        self._z_prev = z
-        self.estimate, self.velocity = z, self._dz
-        e = r - z
-        kp_pct, kid_pct = self.schedule(e, dr - self._dz)
-        self.k1, self.k2 = 0.0, 0.0
-        g = self.gain_scale
-        ki = self.ki * g * kid_pct * 0.01
-        u = (self.feedforward(r, dr, e) + self.kp * g * kp_pct * 0.01 * e + self.integral
-             - self.kd * g * kid_pct * 0.01 * self._dz)
-        if -u_max < u < u_max or (u >= u_max) != (e > 0.0):
-            self.integral += ki * e * self.dt
+    def step(self, z, r, dr, ddr, supply_V):
+        g, t1, t2 = self._map
+        u, self.velocity, kp_pct = fuzzy_pid_step(self.c, g, t1, t2, self.s, self.gain_scale, z, r, dr, supply_V)
+        if kp_pct != kp_pct:                  # the map's grids are finite: a NaN input
+            raise ValueError(f"{self.name}: gain schedule lookup at a NaN input (z {z!r}, r {r!r}, dr {dr!r})")
+        self.estimate = z
+        self.u = u
         return u

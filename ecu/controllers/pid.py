@@ -12,40 +12,29 @@ anti-windup every controller here has.
 from __future__ import annotations
 
 from ecu.calibration import Calibration
-from ecu.controllers.base import Controller, lowpass_coefficient, params
+from ecu.control.kernels import pid_step
+from ecu.controllers.base import Controller, KernelData, LiveConstant, control_record, lowpass_coefficient, params
 
 
 class PidController(Controller):
+    """The PID law: the kernel :func:`ecu.control.kernels.pid_step` on the [pid] constants."""
+
     name = "pid"
     sections = ("pid",)
     live_parameters = ("kp", "ki", "kd")
+    kp = LiveConstant()
+    ki = LiveConstant()
+    kd = LiveConstant()
 
-    def __init__(self, cal: Calibration, dt: float):
-        super().__init__(cal, dt)
+    @classmethod
+    def kernel_data(cls, cal: Calibration, dt: float) -> KernelData:
         p = params(cal, "pid", ("kp", "ki", "kd", "derivative_filter_hz"))
-        self.kp, self.ki, self.kd = float(p["kp"]), float(p["ki"]), float(p["kd"])
-        self._a = lowpass_coefficient(float(p["derivative_filter_hz"]), dt)
-        self.integral = 0.0
-        self._z_prev: float | None = None
-        self._dz = 0.0
+        c = control_record(cal, cls.name, dt, kp=float(p["kp"]), ki=float(p["ki"]), kd=float(p["kd"]),
+                           a=lowpass_coefficient(float(p["derivative_filter_hz"]), dt), fresh_start=1)
+        return super().kernel_data(cal, dt)._replace(c=c)
 
-    def reset(self, angle: float) -> None:
-        super().reset(angle)
-        self.integral = 0.0
-        self._z_prev = None
-        self._dz = 0.0
-
-    def _step(self, z, r, dr, ddr, u_max):
-        if self._z_prev is None:
-            self._z_prev = z
-        # first-order filtered derivative of the measurement
-        self._dz += (1.0 - self._a) * ((z - self._z_prev) / self.dt - self._dz)
-        self._z_prev = z
-        self.estimate, self.velocity = z, self._dz
-        e = r - z
-        g = self.gain_scale
-        u = self.kp * g * e + self.integral - self.kd * g * self._dz
-        # conditional integration: integrate unless saturated and the error pushes further out
-        if -u_max < u < u_max or (u >= u_max) != (e > 0.0):
-            self.integral += self.ki * g * e * self.dt
+    def step(self, z, r, dr, ddr, supply_V):
+        u, self.velocity = pid_step(self.c, self.s, self.gain_scale, z, r, supply_V)
+        self.estimate = z
+        self.u = u
         return u
