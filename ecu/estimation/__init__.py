@@ -37,7 +37,7 @@ from numba.core import event
 __all__ = ["record", "fields", "warm_up", "COMPILE_NOTICE"]
 
 #: The one line a cold start prints (after "PROG: "), before the node's banner.
-COMPILE_NOTICE = "compiling the estimator kernels (numba, once; cached for the next start)"
+COMPILE_NOTICE = "compiling the estimator and control kernels (numba, once; cached for the next start)"
 
 
 def record(dtype: np.dtype) -> np.ndarray:
