@@ -54,7 +54,8 @@ from dbc import transfer
 from bench.metrics import errors, scoring_start, steady_mask
 from ecu import calibration
 from ecu import fast as efast
-from ecu import monitoring
+from ecu import monitoring, numerics
+from ecu.control import kernels as control_kernels
 from ecu.estimation import kf_kernels, klf_kernels
 from plant import body as pbody
 from plant import fast as pfast
@@ -73,14 +74,14 @@ PEDAL_EVERY = dbc.cycle_ticks(dbc.PEDAL, 1e-3)   # ticks per ETC_PEDAL frame (DB
 
 
 @njit(cache=True)
-def closed_loop(bc, tc, s, ec, kind, p, gm, t1, t2, kf, klf, common, tps_el,
+def closed_loop(bc, tc, s, ec, d, st, common, tps_el,
                 supply_V, r, dr, ddr, latency_s, rest_s, true_out, duty_out, est_out):
     """One lockstep run of n = len(true_out) ticks; fills the decoded TRUTH angle, duty and
     estimated angle per tick. ``bc``, ``s``: the body's constants and state (plant.body; ``s``
-    changed in place), ``tc`` the TPS tracks (plant.sensors.TPS_TRACKS); ``kf``, ``klf`` the
-    run's own filter data (ecu.estimation KFData, KLFData: changed in place). Returns the
-    safety-monitor state (its flags name branches this path does not implement)."""
-    st = np.zeros(efast.N_ST)
+    changed in place), ``tc`` the TPS tracks (plant.sensors.TPS_TRACKS); ``d`` the
+    controller's ecu.fast.StepData with the run's own filter data (changed in place), ``st``
+    its state (ecu.fast.new_state()). Returns the safety-monitor state (its flags name
+    branches this path does not implement)."""
     ss = np.zeros(efast.N_SS)
     duty = 0.0                               # PlantSim: no command yet, bridge off
     enable = False
@@ -89,7 +90,7 @@ def closed_loop(bc, tc, s, ec, kind, p, gm, t1, t2, kf, klf, common, tps_el,
         angle = s[0]["theta"] * efast.RAD_TO_DEG      # body.angle_deg
         true_out[k] = efast.quantise(angle, 0.002, -20.0)
         v1, v2 = psensors.tps_read(angle, common[k], tps_el[2 * k], tps_el[2 * k + 1], tc, 0.0)
-        run, duty_pct, est = efast.ecu_step(ec, ss, kind, p, gm, t1, t2, kf, klf, st, v1, v2, r[k],
+        run, duty_pct, est = efast.ecu_step(ec, ss, d, st, v1, v2, r[k],
                                             dr[k], ddr[k], supply_V)
         duty_out[k] = duty_pct
         est_out[k] = est
@@ -113,7 +114,8 @@ def _targets(ec, pedal, pedal_el, n_ticks, pedal_every, r, dr, ddr, target_out, 
 def _fingerprint() -> str:
     """SHA-256 of every source the compiled kernels take code or constants from."""
     h = hashlib.sha256()
-    for mod in (pbody, psensors, pfast, djit, efast, kf_kernels, klf_kernels, monitoring, transfer):
+    for mod in (pbody, psensors, pfast, djit, efast, kf_kernels, klf_kernels, control_kernels, numerics,
+                monitoring, transfer):
         h.update(Path(mod.__file__).read_bytes())
     return h.hexdigest()
 
@@ -251,9 +253,8 @@ def run_controller(c: efast.CompiledController, inp: RunInputs, latency_s: float
                    dt: float = 1e-3) -> FastRun:
     """One compiled run on prepared inputs."""
     true, duty, est = np.empty(inp.n), np.empty(inp.n), np.empty(inp.n)
-    ss = closed_loop(inp.bc, inp.tc, inp.s0.copy(), inp.ec, c.kind, c.p, c.gm, c.k1, c.k2, c.kf.fresh(),
-                     c.klf.fresh(), inp.common, inp.tps_el, inp.supply_V, inp.r, inp.dr, inp.ddr,
-                     latency_s, dt - latency_s, true, duty, est)
+    ss = closed_loop(inp.bc, inp.tc, inp.s0.copy(), inp.ec, c.fresh(), efast.new_state(), inp.common,
+                     inp.tps_el, inp.supply_V, inp.r, inp.dr, inp.ddr, latency_s, dt - latency_s, true, duty, est)
     return FastRun(true, duty, est, int(ss[efast.SS_FLAGS]) | inp.flags, int(ss[efast.SS_LIMP_STEPS]),
                    bool(ss[efast.SS_LIMP]))
 

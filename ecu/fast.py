@@ -7,11 +7,11 @@ Statement for statement the scalar code, so a compiled run equals the node code'
   cubic B-spline, :func:`ecu.sensing.bspline_target` compiled, or the linear hold; r, r', r'') over a whole run: the target depends on the pedal
   frames only, never on the loop, so one series serves every controller;
 * :func:`ctl_reset` / :func:`ctl_step` are ``Controller.reset`` / ``Controller.step`` of the six
-  laws (ecu/controllers): PID, the fuzzy PID with feedforward, bc, stbc, kf-stbc and sbcklf:
-  the backstepping law of Eq. 24 with its boundary layers (:func:`law_voltage`), the fuzzy
-  gain map's bilinear lookup (:func:`gain_lookup`, :meth:`ecu.fuzzy.GainMap.lookup`), the
-  raw differentiator, the standard KF and the KLF (the estimator kernels of ecu/estimation,
-  the same functions the node's filters call), and the supply saturation of the base class;
+  laws (ecu/controllers): PID, the fuzzy PID with feedforward, bc, stbc, kf-stbc and sbcklf,
+  on a controller's :class:`StepData` and its state record: the kernels the node's
+  controllers call (ecu/control/kernels.py: the PID steps, the backstepping law of Eq. 24
+  with its boundary layers, the fuzzy gain map's lookup, the raw measurement's velocity, the
+  supply limit; ecu/estimation: the standard KF and the KLF);
 * :func:`ecu_step` is ``EcuCore._control_step`` with the part of its safety monitor
   (ecu/safety.py) that healthy sensors can reach: per-sample track selection by the TPS fault
   bands (a sample beyond them on both tracks is a step without measurement: limp-home, motor
@@ -27,12 +27,11 @@ Statement for statement the scalar code, so a compiled run equals the node code'
   caller reruns such a run on the scalar path (bench.fastpath.UnsupportedRun). The level 3
   program-flow monitor (ecu/flow.py) supervises the node's computer and has no part here.
 
-Every law constant is read off the real objects (:func:`compile_controller` builds the scalar
-controller with :func:`ecu.controllers.make` and copies its numbers), so the compiled laws use
-the calibration exactly as the ECU does; the filters' data are built from the calibration by
-the filters' own builders (ecu.kalman.kf_data, ecu.klf.klf_data). Arithmetic is identical
-(IEEE, no fast-math, same operation order) for every controller: the laws are written out
-statement for statement, and the estimators are the node's own kernels.
+The controllers' constants are built from the calibration by the builders the node's
+controllers use (:func:`compile_controller`: ``Controller.kernel_data``, ecu.kalman.kf_data,
+ecu.klf.klf_data), and every control step is the node's own kernels (:func:`ctl_step`), so the
+compiled laws use the calibration exactly as the ECU does and compute the same IEEE operations
+in the same order, for every controller.
 """
 
 from __future__ import annotations
@@ -46,18 +45,20 @@ from numba import njit
 import dbc
 from dbc.transfer import APP1_HIGH_V, APP1_LOW_V, APP2_HIGH_V, APP2_LOW_V
 from ecu.calibration import Calibration, section
-from ecu.controllers import make
+from ecu.control.kernels import (CONTROL_STATE, GainMapData, backstepping_step, control_reset, fuzzy_pid_step,
+                                 pid_step, raw_backstepping_step)
+from ecu.controllers import CONTROLLERS
 from ecu.controllers.backstepping import input_model, kf_config, klf_config, nominal_model
+from ecu.estimation import record
 from ecu.estimation.kf_kernels import KFData, kf_reset, kf_step
 from ecu.estimation.klf_kernels import KLFData, klf_reset, klf_step, klf_step_input
 from ecu.kalman import KFConfig, kf_data
 from ecu.klf import KLFConfig, klf_data
 from ecu.model import NominalModel
 from ecu import monitoring as mon
-from ecu.fuzzy import GainMap
 from ecu.sensing import PedalTarget, TpsDecoder, bspline_target
 
-__all__ = ["KINDS", "CompiledController", "compile_controller", "ecu_constants", "tps_angle",
+__all__ = ["KINDS", "StepData", "CompiledController", "compile_controller", "ecu_constants", "tps_angle",
            "target_series", "ctl_reset", "ctl_step", "ecu_step", "new_state"]
 
 KINDS = ("pid", "fuzzy-pid-ff", "bc", "stbc", "kf-stbc", "sbcklf")
@@ -65,21 +66,6 @@ PID, FPID, BC, STBC, KFSTBC, SBCKLF = range(6)
 #: controller name -> kind (the variant sbcklf-ma is the sbcklf kind with its own sections)
 KIND_OF = {**{name: i for i, name in enumerate(KINDS)}, "sbcklf-ma": SBCKLF}
 
-# --- controller constants (p) --------------------------------------------------------------
-P_DUTY_LIMIT, P_DT, P_KP, P_KI, P_KD, P_A = range(6)                 # common, PID, filters
-(F_VPN, F_KSP, F_TLH, F_FS, F_TH0, F_DB, F_FB, F_FG) = range(6, 14)  # fuzzy PID feedforward
-(L_INVB, L_SPRING, L_ALPHA, L_TH0, L_SOFF, L_FRIC, L_DET, L_DESIRED, L_FB, L_DB,
- L_K1, L_K2) = range(6, 18)                                           # backstepping law (Eq. 24)
-L_DTARGET = 18                                                        # detent side from the target
-L_AIDED = 19                                                          # sbcklf: model-aided KLF
-P_REFDERIV = 20                                                       # Controller.reference_derivatives
-P_MON = 21                                 # ecu.monitoring constants (mc) of this controller, N_C slots
-N_P = P_MON + mon.N_C
-# --- gain map constants (gm) ---------------------------------------------------------------
-G_E1R, G_DE1R, G_ES, G_DS, G_ELAST, G_DLAST, G_ND, G_ITOP, G_JTOP = range(9)
-# --- state (st) ------------------------------------------------------------------------------
-(ST_U, ST_EST, ST_VEL, ST_K1, ST_K2, ST_INT, ST_ZPREV, ST_DZ, ST_FRESH) = range(9)
-N_ST = 9
 # --- ECU constants (ec) ----------------------------------------------------------------------
 (E_CLOSED, E_LOW, E_HIGH, E_RPV, E_FULL, E_MIN, E_MAX, E_N, E_T, E_DERIVS, E_BSPLINE,
  E_DUTY_PCT, E_ANGLE_LO, E_ANGLE_HI,
@@ -105,60 +91,51 @@ _APP1_SPAN_V = APP1_HIGH_V - APP1_LOW_V
 RAD_TO_DEG = 180.0 / math.pi
 
 
-class CompiledController(NamedTuple):
-    """Everything :func:`ctl_step` needs for one controller and calibration."""
+class StepData(NamedTuple):
+    """What :func:`ctl_step` takes for one controller: its kind, its kernels' constants (the
+    node's: ``Controller.kernel_data``), the level 2 monitor's constants and the filters' data
+    (those of one run: :meth:`CompiledController.fresh`)."""
 
-    name: str
     kind: int
-    p: np.ndarray          # law constants (N_P,)
-    gm: np.ndarray         # gain map constants (9,)
-    k1: np.ndarray         # gain map grids, row-major as GainMap stores them
-    k2: np.ndarray
+    c: np.ndarray          # ecu.control.kernels.CONTROL
+    law: np.ndarray        # ecu.control.kernels.LAW (a placeholder for the PIDs)
+    gmap: GainMapData      # the fuzzy gain map (a placeholder without one)
+    mc: np.ndarray         # ecu.monitoring constants of this controller (N_C,)
     kf: KFData             # the standard KF's kernel data (kf-stbc; a placeholder otherwise)
     klf: KLFData           # the KLF's kernel data (sbcklf, sbcklf-ma; a placeholder otherwise)
 
 
-def _gain_map(gmap: GainMap) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    gm = np.zeros(9)
-    gm[G_E1R], gm[G_DE1R] = gmap.e1_range, gmap.de1_range
-    gm[G_ES], gm[G_DS] = gmap._e_scale, gmap._d_scale
-    gm[G_ELAST], gm[G_DLAST] = gmap._e_last, gmap._d_last
-    gm[G_ND], gm[G_ITOP], gm[G_JTOP] = gmap._n_d, gmap._i_top, gmap._j_top
-    return gm, np.array(gmap._k1), np.array(gmap._k2)
+class CompiledController(NamedTuple):
+    """Everything :func:`ctl_step` needs for one controller and calibration."""
+
+    name: str
+    data: StepData
+
+    @property
+    def kind(self) -> int:
+        return self.data.kind
+
+    def fresh(self) -> StepData:
+        """The step data with fresh filter state (one run's own)."""
+        return self.data._replace(kf=self.data.kf.fresh(), klf=self.data.klf.fresh())
 
 
 def compile_controller(name: str, cal: Calibration, dt: float) -> CompiledController:
-    """Build the scalar controller ``name`` from ``cal`` and copy its constants."""
-    c = make(name, cal, dt)
+    """The kernels' data of controller ``name``, built from ``cal`` by the node's builders
+    (``Controller.kernel_data``, the filters' kf_data and klf_data; ValueError for an unknown
+    name or an invalid calibration)."""
+    if name not in KIND_OF:
+        raise ValueError(f"unknown controller {name!r} (choose from {', '.join(KIND_OF)})")
+    cls = CONTROLLERS[name]
     kind = KIND_OF[name]
-    p = np.zeros(N_P)
-    p[P_DUTY_LIMIT], p[P_DT] = c.duty_limit, c.dt
-    p[P_REFDERIV] = float(c.reference_derivatives)
-    gm, k1, k2 = np.zeros(9), np.zeros(4), np.zeros(4)
+    k = cls.kernel_data(cal, dt)
     kf = kf_data(kf_config(cal, dt), nominal_model(cal)) if kind == KFSTBC else _PLACEHOLDER_KF
     klf = _PLACEHOLDER_KLF
-    if kind in (PID, FPID):
-        p[P_KP], p[P_KI], p[P_KD], p[P_A] = c.kp, c.ki, c.kd, c._a
-    if kind == FPID:
-        p[F_VPN], p[F_KSP], p[F_TLH], p[F_FS], p[F_TH0] = c.volts_per_Nm, c.ksp, c.TLH, c.Fs, c.theta0
-        p[F_DB], p[F_FB], p[F_FG] = c.detent_band, c.friction_band, c.friction_gain
-        gm, k1, k2 = _gain_map(c.schedule.__self__)
-    if kind >= BC:
-        law = c.law
-        p[L_INVB], p[L_SPRING], p[L_ALPHA], p[L_TH0] = law.inv_b, law.spring, law.alpha, law.theta0
-        p[L_SOFF], p[L_FRIC], p[L_DET] = law.spring_offset, law.friction, law.detent
-        p[L_DESIRED], p[L_FB], p[L_DB] = float(law.use_desired), law.friction_band, law.detent_band
-        p[L_DTARGET] = float(law.detent_from_target)
-        p[P_A] = c.diff.a
-    if kind == BC:
-        p[L_K1], p[L_K2] = c.k1, c.k2
-    if kind >= STBC:
-        gm, k1, k2 = _gain_map(c.gains.__self__)
-    p[P_MON:] = mon.MonitorBounds.derive(cal, name).constants()
     if kind == SBCKLF:
-        p[L_AIDED] = float(c.model_input)
-        klf = klf_data(klf_config(cal, dt, c.klf_section), input_model(c.law) if c.model_input else None)
-    return CompiledController(name, kind, p, gm, k1, k2, kf, klf)
+        aided = bool(k.c["model_input"][0])
+        klf = klf_data(klf_config(cal, dt, cls.klf_section), input_model(k.law) if aided else None)
+    mc = np.ascontiguousarray(mon.MonitorBounds.derive(cal, name).constants(), dtype=float)
+    return CompiledController(name, StepData(kind, k.c, k.law, k.gmap, mc, kf, klf))
 
 
 #: The kernel data a controller without that filter carries (the same types, never stepped).
@@ -206,7 +183,8 @@ def _safety_constants(cal: Calibration, ec: np.ndarray) -> None:
 
 
 def new_state() -> np.ndarray:
-    return np.zeros(N_ST)
+    """A controller's state for :func:`ctl_step` (ecu.control.kernels.CONTROL_STATE)."""
+    return record(CONTROL_STATE)
 
 
 def pedal_flags(ec: np.ndarray, app1: np.ndarray, app2: np.ndarray) -> int:
@@ -272,139 +250,46 @@ def target_series(ec, app1, n_ticks, pedal_every, r, dr, ddr):
 
 
 @njit(cache=False)
-def _sgn(x):
-    """float(x > 0) - float(x < 0): the sign with sgn(0) = 0."""
-    return (1.0 if x > 0.0 else 0.0) - (1.0 if x < 0.0 else 0.0)
-
-
-@njit(cache=False)
-def sat(x, band):
-    """ecu.controllers.backstepping.sat: sat(x / band), the sign function for band 0."""
-    if band > 0.0:
-        y = x / band
-        return 1.0 if y > 1.0 else -1.0 if y < -1.0 else y
-    return _sgn(x)
-
-
-@njit(cache=False)
-def gain_lookup(gm, t1, t2, e1, de1):
-    """GainMap.lookup: bilinear (k1, k2) at (e1, de1), clamped at the grid edges."""
-    x = (e1 + gm[G_E1R]) * gm[G_ES]
-    if x <= 0.0:
-        i, fx = 0, 0.0
-    elif x >= gm[G_ELAST]:
-        i, fx = int(gm[G_ITOP]), 1.0
-    else:
-        i = int(x)
-        fx = x - i
-    y = (de1 + gm[G_DE1R]) * gm[G_DS]
-    if y <= 0.0:
-        j, fy = 0, 0.0
-    elif y >= gm[G_DLAST]:
-        j, fy = int(gm[G_JTOP]), 1.0
-    else:
-        j = int(y)
-        fy = y - j
-    n = int(gm[G_ND])
-    k = i * n + j
-    a, b, c, d = t1[k], t1[k + 1], t1[k + n], t1[k + n + 1]
-    lo = a + (b - a) * fy
-    k1 = lo + (c + (d - c) * fy - lo) * fx
-    a, b, c, d = t2[k], t2[k + 1], t2[k + n], t2[k + n + 1]
-    lo = a + (b - a) * fy
-    k2 = lo + (c + (d - c) * fy - lo) * fx
-    return k1, k2
-
-
-@njit(cache=False)
-def law_voltage(p, k1, k2, x1, x2, r, dr, ddr):
-    """BacksteppingLaw.voltage: u of Eq. 24 with the friction and detent boundary layers."""
-    e1 = x1 - r
-    v = (dr - k1 * e1) if p[L_DESIRED] != 0.0 else x2
-    side = (r if p[L_DTARGET] != 0.0 else x1) - p[L_TH0]
-    beta = (p[L_SOFF] - p[L_FRIC] * sat(v, p[L_FB]) - p[L_DET] * sat(side, p[L_DB]))
-    k12 = k1 * k2
-    return p[L_INVB] * ((p[L_SPRING] - 1.0 - k12) * x1 + (p[L_ALPHA] - k1 - k2) * x2 - beta
-                        + (1.0 + k12) * r + (k1 + k2) * dr + ddr)
-
-
-@njit(cache=False)
-def ctl_reset(kind, p, kf, klf, st, angle):
-    """Controller.reset(angle) of each law (and its filter's reset; ``kf``, ``klf`` the filters'
-    kernel data, ecu.estimation)."""
-    st[ST_EST] = angle
-    st[ST_VEL] = 0.0
-    st[ST_U] = 0.0
-    st[ST_INT] = 0.0
-    st[ST_FRESH] = 1.0                        # PID: z_prev is None
-    st[ST_DZ] = 0.0
-    st[ST_ZPREV] = angle                      # _RawDifferentiator.reset
-    if kind == KFSTBC:
+def ctl_reset(d, s, angle):
+    """Controller.reset(angle) of each law (the kernels' ``control_reset``) and its filter's
+    reset; ``d`` the :class:`StepData`, ``s`` the controller's state."""
+    control_reset(d.c, s, angle)
+    if d.kind == KFSTBC:
+        kf = d.kf
         kf_reset(kf.c, kf.x, kf.P, angle, 0.0)
-    elif kind == SBCKLF:
+    elif d.kind == SBCKLF:
+        klf = d.klf
         klf_reset(klf.c, klf.s, klf.centres, klf.x, klf.P, klf.x_prior, klf.G, klf.work, angle, 0.0)
 
 
-@njit(cache=False)
-def _pid_derivative(p, st, z):
-    if st[ST_FRESH] != 0.0:
-        st[ST_ZPREV] = z
-        st[ST_FRESH] = 0.0
-    st[ST_DZ] += (1.0 - p[P_A]) * ((z - st[ST_ZPREV]) / p[P_DT] - st[ST_DZ])
-    st[ST_ZPREV] = z
-    return st[ST_DZ]
-
-
 @njit(cache=False, inline='always')
-def ctl_step(kind, p, gm, t1, t2, kf, klf, st, z, r, dr, ddr, supply_V):
-    """Controller.step: the law's _step, then |u| <= duty_limit * supply_V. Returns u (V)."""
-    u_max = p[P_DUTY_LIMIT] * supply_V
-    if p[P_REFDERIV] < 2.0:
-        ddr = 0.0
-        if p[P_REFDERIV] < 1.0:
-            dr = 0.0
-    if kind == PID or kind == FPID:
-        dz = _pid_derivative(p, st, z)
-        st[ST_EST], st[ST_VEL] = z, dz
-        e = r - z
-        if kind == PID:
-            ki = p[P_KI]
-            u = p[P_KP] * e + st[ST_INT] - p[P_KD] * dz
-        else:
-            kp_pct, kid_pct = gain_lookup(gm, t1, t2, e, dr - dz)
-            ki = p[P_KI] * kid_pct * 0.01
-            x2d = dr + p[F_FG] * e                # FuzzyPidFfController.feedforward
-            ff = p[F_VPN] * (p[F_KSP] * (r - p[F_TH0]) + p[F_TLH] * sat(r - p[F_TH0], p[F_DB])
-                             + p[F_FS] * sat(x2d, p[F_FB]))
-            u = (ff + p[P_KP] * kp_pct * 0.01 * e + st[ST_INT] - p[P_KD] * kid_pct * 0.01 * dz)
-        # conditional integration
-        if -u_max < u < u_max or (u >= u_max) != (e > 0.0):
-            st[ST_INT] += ki * e * p[P_DT]
+def ctl_step(d, s, z, r, dr, ddr, supply_V):
+    """Controller.step of each law: the node's kernels (ecu/control/kernels.py: the law, the
+    gains, the supply limit; ecu/estimation: the filters) at gain scale 1. Returns u (V)."""
+    kind = d.kind
+    g = d.gmap
+    if kind == PID:
+        u, _ = pid_step(d.c, s, 1.0, z, r, supply_V)
+    elif kind == FPID:
+        u, _, _ = fuzzy_pid_step(d.c, g.c, g.k1, g.k2, s, 1.0, z, r, dr, supply_V)
+    elif kind == BC or kind == STBC:          # the states from the raw measurement
+        c = d.c[0]
+        u, _, _, _ = raw_backstepping_step(d.c, d.law, g.c, g.k1, g.k2, s, 1.0, c.k1, c.k2, z, r, dr, ddr,
+                                           supply_V)
     else:
-        if kind == BC or kind == STBC:        # _RawDifferentiator
-            st[ST_DZ] += (1.0 - p[P_A]) * ((z - st[ST_ZPREV]) / p[P_DT] - st[ST_DZ])
-            st[ST_ZPREV] = z
-            x1, x2 = z, st[ST_DZ]
-        elif kind == KFSTBC:                  # predicted with the voltage applied last
-            x1, x2 = kf_step(kf.c, kf.s, kf.F, kf.B, kf.B_beta, kf.Q, kf.x, kf.P, kf.K, z, st[ST_U])
-        elif p[L_AIDED] != 0.0:               # the model-aided KLF (sbcklf-ma)
+        if kind == KFSTBC:                    # predicted with the voltage applied last
+            kf = d.kf
+            x1, x2 = kf_step(kf.c, kf.s, kf.F, kf.B, kf.B_beta, kf.Q, kf.x, kf.P, kf.K, z, s[0].u)
+        elif d.c[0].model_input != 0:         # the model-aided KLF (sbcklf-ma)
+            klf = d.klf
             x1, x2 = klf_step_input(klf.c, klf.s, klf.centres, klf.x, klf.P, klf.x_prior, klf.G,
-                                    klf.work, klf.model, z, st[ST_U])
+                                    klf.work, klf.model, z, s[0].u)
         else:
+            klf = d.klf
             x1, x2 = klf_step(klf.c, klf.s, klf.centres, klf.x, klf.P, klf.x_prior, klf.G, klf.work,
                               z, 0.0)
-        st[ST_EST], st[ST_VEL] = x1, x2
-        if kind == BC:
-            k1, k2 = p[L_K1], p[L_K2]
-        else:
-            k1, k2 = gain_lookup(gm, t1, t2, x1 - r, x2 - dr)
-        st[ST_K1], st[ST_K2] = k1, k2
-        u = law_voltage(p, k1, k2, x1, x2, r, dr, ddr)
-    if u > u_max:
-        u = u_max
-    elif u < -u_max:
-        u = -u_max
-    st[ST_U] = u
+        u, _, _ = backstepping_step(d.c, d.law, g.c, g.k1, g.k2, s, 1.0, 0.0, 0.0, x1, x2, r, dr, ddr,
+                                    supply_V)
     return u
 
 
@@ -426,7 +311,7 @@ def _report(ss, idx, failed, confirm):
 
 
 @njit(cache=False, inline='always')
-def ecu_step(ec, ss, kind, p, gm, t1, t2, kf, klf, st, v1, v2, r, dr, ddr, supply_V):
+def ecu_step(ec, ss, d, st, v1, v2, r, dr, ddr, supply_V):
     """EcuCore._control_step for one TPS frame (TPS1, TPS2 volts as decoded), with the safety
     monitor's healthy-sensor part: per-sample track selection by the fault bands (both tracks:
     their mean; one: its angle; none: no measurement, limp-home for the step), the controller
@@ -464,12 +349,12 @@ def ecu_step(ec, ss, kind, p, gm, t1, t2, kf, klf, st, v1, v2, r, dr, ddr, suppl
         run = supply_V > 1.0
     if have:
         if ss[SS_HAVE_Z] == 0.0:
-            ctl_reset(kind, p, kf, klf, st, z)
+            ctl_reset(d, st, z)
             ss[SS_HAVE_Z] = 1.0
         ss[SS_Z] = z
     duty = 0.0
     if run:
-        u = ctl_step(kind, p, gm, t1, t2, kf, klf, st, ss[SS_Z], r, dr, ddr, supply_V)
+        u = ctl_step(d, st, ss[SS_Z], r, dr, ddr, supply_V)
         duty = 100.0 * u / supply_V
         if duty != duty:                      # not a number: never drive on it
             run, duty = False, 0.0
@@ -481,7 +366,7 @@ def ecu_step(ec, ss, kind, p, gm, t1, t2, kf, klf, st, v1, v2, r, dr, ddr, suppl
             if _report(ss, SS_P2101, abs(z - r) > ec[E_TRACK_ERR], ec[E_C_P2101]):
                 ss[SS_LIMP] = 1.0
         if run:                               # EcuCore: the level 2 function monitor
-            ev = _monitor_step(p[P_MON:], ss[SS_MON:], ss[SS_Z], r, st[ST_EST], duty * 0.01 * supply_V,
+            ev = _monitor_step(d.mc, ss[SS_MON:], ss[SS_Z], r, st[0].estimate, duty * 0.01 * supply_V,
                                supply_V, True)
             if ev & _MON_LIMP:
                 ss[SS_LIMP] = 1.0
@@ -492,7 +377,7 @@ def ecu_step(ec, ss, kind, p, gm, t1, t2, kf, klf, st, v1, v2, r, dr, ddr, suppl
         if not run:
             ss[SS_LIMP_STEPS] += 1.0
     if run:
-        est = st[ST_EST]
+        est = st[0].estimate
     else:
         est = ss[SS_Z] if ss[SS_HAVE_Z] != 0.0 else 0.0
     if not math.isfinite(est):

@@ -53,8 +53,12 @@ Velocity: the law needs x2. ``bc`` and ``stbc`` (no filter) differentiate the ra
 through a first-order low-pass (``velocity_filter_hz``); ``kf-stbc`` and ``sbcklf`` take x1 and
 x2 from their filters.
 
-Saturation and anti-windup: the law has no integrator to wind up; the base class clips u to
-the supply, and the Kalman filter of ``kf-stbc`` is predicted with the clipped (applied) voltage.
+Saturation and anti-windup: the law has no integrator to wind up; the step clips u to the
+supply, and the Kalman filter of ``kf-stbc`` is predicted with the clipped (applied) voltage.
+
+The per-step maths (the law, the gains, the raw measurement's velocity, the supply limit) is
+the kernels' of ecu/control/kernels.py, which ecu/fast.py's sweeps call too; the classes here
+build the kernels' records from the calibration and keep the public state for the node.
 """
 
 from __future__ import annotations
@@ -65,7 +69,8 @@ from typing import Any, Mapping
 import numpy as np
 
 from ecu.calibration import Calibration, section
-from ecu.controllers.base import Controller, lowpass_coefficient, params
+from ecu.control.kernels import LAW, backstepping_step, gain_lookup, law_voltage, raw_backstepping_step
+from ecu.controllers.base import NO_MAP, Controller, KernelData, control_record, lowpass_coefficient, params
 from ecu.estimation import fields, record
 from ecu.estimation.klf_kernels import INPUT_MODEL
 from ecu.estimation.klf_kernels import model_acceleration as kernel_model_acceleration
@@ -73,26 +78,23 @@ from ecu.fuzzy import FuzzyTuner, FuzzyTunerConfig
 from ecu.kalman import KFConfig, StandardKalmanFilter
 from ecu.klf import KalmanLikeFilter, KLFConfig
 from ecu.model import NominalModel
+from ecu.numerics import sat
+
+__all__ = ["sat", "input_model", "model_acceleration", "nominal_model", "law_record", "law_constants",
+           "BacksteppingLaw", "law_from", "fuzzy_config", "BcController", "StbcController",
+           "KfStbcController", "SbcklfController", "SbcklfMaController", "klf_config", "kf_config"]
 
 FRICTION_SIGNS = ("desired", "estimate")
 DETENT_SIGNS = ("target", "estimate")
 
 
-def sat(x: float, band: float) -> float:
-    """sat(x / band) in [-1, 1]; the sign function when band is 0."""
-    if band > 0.0:
-        y = x / band
-        return 1.0 if y > 1.0 else -1.0 if y < -1.0 else y
-    return float(x > 0.0) - float(x < 0.0)
-
-
-def input_model(law: "BacksteppingLaw") -> np.ndarray:
-    """The nominal model of ``law`` as the model-aided KLF's input model (the record of
-    :data:`ecu.estimation.klf_kernels.INPUT_MODEL`)."""
+def input_model(law: "BacksteppingLaw | np.ndarray") -> np.ndarray:
+    """The nominal model of ``law`` (a law or its :data:`ecu.control.kernels.LAW` record) as the
+    model-aided KLF's input model (the record of :data:`ecu.estimation.klf_kernels.INPUT_MODEL`)."""
     m = record(INPUT_MODEL)
-    k = fields(m)
-    k.spring, k.alpha, k.spring_offset, k.detent = law.spring, law.alpha, law.spring_offset, law.detent
-    k.theta0, k.detent_band, k.inv_b, k.friction = law.theta0, law.detent_band, law.inv_b, law.friction
+    k, c = fields(m), fields(law.c if isinstance(law, BacksteppingLaw) else law)
+    k.spring, k.alpha, k.spring_offset, k.detent = c.spring, c.alpha, c.spring_offset, c.detent
+    k.theta0, k.detent_band, k.inv_b, k.friction = c.theta0, c.detent_band, c.inv_b, c.friction
     return m
 
 
@@ -117,51 +119,62 @@ def nominal_model(cal: Calibration) -> NominalModel:
     return NominalModel().with_overrides(dict(section(cal, "model")))
 
 
+def law_record(model: NominalModel, friction_sign: str = "desired", friction_band_rad_s: float = 0.0,
+               detent_band_rad: float = 0.0, detent_sign: str = "estimate") -> np.ndarray:
+    """The constants of Eq. 24 on ``model`` with the three documented corrections: the record
+    (:data:`ecu.control.kernels.LAW`) that :func:`ecu.control.kernels.law_voltage` takes."""
+    if friction_sign not in FRICTION_SIGNS:
+        raise ValueError(f"friction_sign must be one of {', '.join(FRICTION_SIGNS)}, got {friction_sign!r}")
+    if detent_sign not in DETENT_SIGNS:
+        raise ValueError(f"detent_sign must be one of {', '.join(DETENT_SIGNS)}, got {detent_sign!r}")
+    if friction_band_rad_s < 0 or detent_band_rad < 0:
+        raise ValueError("friction and detent bands must be >= 0")
+    c = record(LAW)
+    k = fields(c)
+    k.inv_b = 1.0 / model.b                     # J Ra / (n kt), V per rad/s^2
+    k.spring = model.spring_rate                # ksp / J
+    k.alpha = model.alpha
+    k.theta0 = model.theta0
+    k.spring_offset = model.ksp * model.theta0 / model.J
+    k.friction = model.Fs / model.J
+    k.detent = model.TLH / model.J
+    k.use_desired = int(friction_sign == "desired")
+    k.friction_band = friction_band_rad_s
+    k.detent_band = detent_band_rad
+    k.detent_from_target = int(detent_sign == "target")
+    return c
+
+
 class BacksteppingLaw:
-    """Eq. 24 on the nominal model, with the three documented corrections."""
+    """Eq. 24 on the nominal model, with the three documented corrections: the kernel
+    :func:`ecu.control.kernels.law_voltage` on the record :attr:`c` (:func:`law_record`)."""
 
     def __init__(self, model: NominalModel, friction_sign: str = "desired",
                  friction_band_rad_s: float = 0.0, detent_band_rad: float = 0.0,
                  detent_sign: str = "estimate"):
-        if friction_sign not in FRICTION_SIGNS:
-            raise ValueError(f"friction_sign must be one of {', '.join(FRICTION_SIGNS)}, got {friction_sign!r}")
-        if detent_sign not in DETENT_SIGNS:
-            raise ValueError(f"detent_sign must be one of {', '.join(DETENT_SIGNS)}, got {detent_sign!r}")
-        if friction_band_rad_s < 0 or detent_band_rad < 0:
-            raise ValueError("friction and detent bands must be >= 0")
+        self.c = law_record(model, friction_sign, friction_band_rad_s, detent_band_rad, detent_sign)
         self.model = model
-        self.inv_b = 1.0 / model.b                  # J Ra / (n kt), V per rad/s^2
-        self.spring = model.spring_rate             # ksp / J
-        self.alpha = model.alpha
-        self.theta0 = model.theta0
-        self.spring_offset = model.ksp * model.theta0 / model.J
-        self.friction = model.Fs / model.J
-        self.detent = model.TLH / model.J
-        self.use_desired = friction_sign == "desired"
-        self.friction_band = friction_band_rad_s
-        self.detent_band = detent_band_rad
-        self.detent_from_target = detent_sign == "target"
 
     def voltage(self, k1: float, k2: float, x1: float, x2: float,
                 r: float, dr: float, ddr: float) -> float:
         """u of Eq. 24 (volts, before saturation)."""
-        e1 = x1 - r
-        v = (dr - k1 * e1) if self.use_desired else x2          # x2d of Eq. 18, or x2
-        # beta(x1, x2) of Eq. 9 with the boundary layers; the detent's side of theta0 from the
-        # target or the estimate
-        side = (r if self.detent_from_target else x1) - self.theta0
-        beta = (self.spring_offset - self.friction * sat(v, self.friction_band)
-                - self.detent * sat(side, self.detent_band))
-        k12 = k1 * k2
-        return self.inv_b * ((self.spring - 1.0 - k12) * x1 + (self.alpha - k1 - k2) * x2 - beta
-                             + (1.0 + k12) * r + (k1 + k2) * dr + ddr)
+        return law_voltage(self.c, k1, k2, x1, x2, r, dr, ddr)
+
+
+def _law_args(cal: Calibration, name: str) -> tuple:
+    p = params(cal, name, ("friction_sign", "friction_band_rad_s", "detent_sign", "detent_band_deg"))
+    return (nominal_model(cal), str(p["friction_sign"]), float(p["friction_band_rad_s"]),
+            math.radians(float(p["detent_band_deg"])), str(p["detent_sign"]))
 
 
 def law_from(cal: Calibration, name: str) -> BacksteppingLaw:
     """The law with the corrections the calibration section ``name`` chooses."""
-    p = params(cal, name, ("friction_sign", "friction_band_rad_s", "detent_sign", "detent_band_deg"))
-    return BacksteppingLaw(nominal_model(cal), str(p["friction_sign"]), float(p["friction_band_rad_s"]),
-                           math.radians(float(p["detent_band_deg"])), str(p["detent_sign"]))
+    return BacksteppingLaw(*_law_args(cal, name))
+
+
+def law_constants(cal: Calibration, name: str) -> np.ndarray:
+    """The :data:`ecu.control.kernels.LAW` record of the law that section ``name`` chooses."""
+    return law_record(*_law_args(cal, name))
 
 
 def fuzzy_config(sec: Mapping[str, Any]) -> FuzzyTunerConfig:
@@ -175,67 +188,84 @@ def fuzzy_config(sec: Mapping[str, Any]) -> FuzzyTunerConfig:
 
 
 class _Backstepping(Controller):
-    """Common part: the law, its gains, and the raw-measurement velocity estimate."""
+    """Common part: the law's record (Eq. 24) and the step on the states a filter gives
+    (:func:`ecu.control.kernels.backstepping_step`); bc and stbc take the states from the raw
+    measurement (:func:`ecu.control.kernels.raw_backstepping_step`: x1 = z, x2 its low-passed
+    finite difference at ``velocity_filter_hz``)."""
+
+    #: fuzzy gains from the map (stbc and on) or fixed k1, k2 (bc)
+    tuned: bool = True
+
+    @classmethod
+    def kernel_data(cls, cal: Calibration, dt: float) -> KernelData:
+        sec = section(cal, cls.name)
+        values = dict(a=lowpass_coefficient(float(sec["velocity_filter_hz"]), dt), tuned=int(cls.tuned))
+        gmap = NO_MAP
+        if cls.tuned:
+            gmap = FuzzyTuner(fuzzy_config(sec)).gain_map().data
+        else:
+            values.update(k1=float(sec["k1"]), k2=float(sec["k2"]))
+            if values["k1"] <= 0 or values["k2"] <= 0:
+                raise ValueError(f"{cls.name}: k1 and k2 must be positive (Eqs. 25-26 are Hurwitz only then)")
+        values.update(cls._more_constants(cal))
+        return KernelData(control_record(cal, cls.name, dt, **values), law_constants(cal, cls.name), gmap)
+
+    @classmethod
+    def _more_constants(cls, cal: Calibration) -> dict:
+        return {}
 
     def __init__(self, cal: Calibration, dt: float):
         super().__init__(cal, dt)
         self.sec = section(cal, self.name)
         self.law = law_from(cal, self.name)
-
-    def gains(self, e1: float, de1: float) -> tuple[float, float]:
-        return self.k1, self.k2
+        m = self.data.gmap
+        self._map = (self.data.law, m.c, m.k1, m.k2)
+        if self.tuned:
+            self.k1, self.k2 = gain_lookup(m.c, m.k1, m.k2, 0.0, 0.0)
 
     def states(self, z: float) -> tuple[float, float]:
         raise NotImplementedError
 
-    def _step(self, z, r, dr, ddr, u_max):
+    def step(self, z, r, dr, ddr, supply_V):
         x1, x2 = self.states(z)
         self.estimate, self.velocity = x1, x2
-        k1, k2 = self.gains(x1 - r, x2 - dr)
-        g = self.gain_scale
-        self.k1, self.k2 = k1 * g, k2 * g
-        return self.law.voltage(self.k1, self.k2, x1, x2, r, dr, ddr)
+        law, g, t1, t2 = self._map
+        u, self.k1, self.k2 = backstepping_step(self.c, law, g, t1, t2, self.s, self.gain_scale, self.k1,
+                                                self.k2, x1, x2, r, dr, ddr, supply_V)
+        if self.k1 != self.k1 and self.tuned:   # the map's grids are finite: a NaN input, as GainMap.lookup
+            raise ValueError(f"{self.name}: gain map lookup at a NaN input (x1 {x1!r}, r {r!r}, x2 {x2!r}, dr {dr!r})")
+        self.u = u
+        return u
 
 
-class _RawDifferentiator:
-    """x1 = z, x2 = first-order low-passed finite difference of z (bc, stbc: no filter)."""
+class _RawBackstepping(_Backstepping):
+    """bc and stbc: the states from the raw measurement, in the same kernel as the law."""
 
-    def __init__(self, cutoff_hz: float, dt: float):
-        self.a = lowpass_coefficient(cutoff_hz, dt)
-        self.dt = dt
-        self.reset(0.0)
-
-    def reset(self, angle: float) -> None:
-        self.z_prev = angle
-        self.v = 0.0
-
-    def __call__(self, z: float) -> tuple[float, float]:
-        self.v += (1.0 - self.a) * ((z - self.z_prev) / self.dt - self.v)
-        self.z_prev = z
-        return z, self.v
+    def step(self, z, r, dr, ddr, supply_V):
+        law, g, t1, t2 = self._map
+        u, self.velocity, self.k1, self.k2 = raw_backstepping_step(
+            self.c, law, g, t1, t2, self.s, self.gain_scale, self.k1, self.k2, z, r, dr, ddr, supply_V)
+        if self.k1 != self.k1 and self.tuned:   # as GainMap.lookup
+            raise ValueError(f"{self.name}: gain map lookup at a NaN input (z {z!r}, r {r!r}, dr {dr!r})")
+        self.estimate = z
+        self.u = u
+        return u
 
 
-class BcController(_Backstepping):
+class BcController(_RawBackstepping):
     """Traditional backstepping: fixed k1, k2, raw measurement."""
 
     name = "bc"
     sections = ("bc",)
     live_parameters = ("k1", "k2")
+    tuned = False
 
     def __init__(self, cal: Calibration, dt: float):
         super().__init__(cal, dt)
         self.k1, self.k2 = float(self.sec["k1"]), float(self.sec["k2"])
-        if self.k1 <= 0 or self.k2 <= 0:
-            raise ValueError("bc: k1 and k2 must be positive (Eqs. 25-26 are Hurwitz only then)")
-        self.diff = _RawDifferentiator(float(self.sec["velocity_filter_hz"]), dt)
-        self.states = self.diff
-
-    def reset(self, angle: float) -> None:
-        super().reset(angle)
-        self.diff.reset(angle)
 
 
-class StbcController(_Backstepping):
+class StbcController(_RawBackstepping):
     """Self-tuning backstepping: fuzzy k1, k2 from (e1, de1), raw measurement."""
 
     name = "stbc"
@@ -244,14 +274,6 @@ class StbcController(_Backstepping):
     def __init__(self, cal: Calibration, dt: float):
         super().__init__(cal, dt)
         self.tuner = FuzzyTuner(fuzzy_config(self.sec))
-        self.gains = self.tuner.gain_map().lookup
-        self.k1, self.k2 = self.gains(0.0, 0.0)
-        self.diff = _RawDifferentiator(float(self.sec["velocity_filter_hz"]), dt)
-        self.states = self.diff
-
-    def reset(self, angle: float) -> None:
-        super().reset(angle)
-        self.diff.reset(angle)
 
 
 def klf_config(cal: Calibration, dt: float, name: str = "klf") -> KLFConfig:
@@ -272,7 +294,7 @@ def kf_config(cal: Calibration, dt: float) -> KFConfig:
                     dt=dt, use_beta=bool(p["use_beta"]))
 
 
-class KfStbcController(StbcController):
+class KfStbcController(_Backstepping):
     """Kalman filter + self-tuning backstepping: x1, x2 from the standard KF (ecu/kalman.py),
     predicted with the voltage the previous step applied (after saturation)."""
 
@@ -281,6 +303,7 @@ class KfStbcController(StbcController):
 
     def __init__(self, cal: Calibration, dt: float):
         super().__init__(cal, dt)
+        self.tuner = FuzzyTuner(fuzzy_config(self.sec))
         self.kf = StandardKalmanFilter(kf_config(cal, dt), nominal_model(cal))
         self.states = self._kf_states
 
@@ -292,7 +315,7 @@ class KfStbcController(StbcController):
         return self.kf.step(z, self.u)
 
 
-class SbcklfController(StbcController):
+class SbcklfController(_Backstepping):
     """SBCKLF as the paper prints it: x1, x2 from the Kalman-like filter (ecu/klf.py, Eqs.
     10-14), fuzzy k1, k2 (Tables 2-3, Eq. 37), the backstepping law of Eq. 24.
 
@@ -314,8 +337,13 @@ class SbcklfController(StbcController):
     def sections(self) -> tuple[str, ...]:
         return (self.name, self.klf_section)
 
+    @classmethod
+    def _more_constants(cls, cal: Calibration) -> dict:
+        return {"model_input": int(bool(section(cal, cls.klf_section)["model_input"]))}
+
     def __init__(self, cal: Calibration, dt: float):
         super().__init__(cal, dt)
+        self.tuner = FuzzyTuner(fuzzy_config(self.sec))
         self.model_input = bool(section(cal, self.klf_section)["model_input"])
         self.klf = KalmanLikeFilter(klf_config(cal, dt, self.klf_section),
                                     input_model(self.law) if self.model_input else None)

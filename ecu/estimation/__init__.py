@@ -32,12 +32,12 @@ import time
 import numba
 import numpy as np
 
-from dbc.jit import compile_notice
+from dbc.jit import compile_notice, drop_stale
 
 __all__ = ["record", "fields", "warm_up", "COMPILE_NOTICE"]
 
 #: The one line a cold start prints (after "PROG: "), before the node's banner.
-COMPILE_NOTICE = "compiling the estimator kernels (numba, once; cached for the next start)"
+COMPILE_NOTICE = "compiling the estimator and control kernels (numba, once; cached for the next start)"
 
 
 def record(dtype: np.dtype) -> np.ndarray:
@@ -53,12 +53,26 @@ def fields(rec: np.ndarray) -> np.record:
 
 
 def warm_up(prog: str = "ecu") -> float:
-    """Compile or load every estimator entry point the node calls; returns the seconds taken.
-    One line on stderr when something is actually compiled (a cold cache), none otherwise."""
+    """Compile or load every estimator and control-law entry point the node calls
+    (ecu.estimation, ecu.control); returns the seconds taken. One line on stderr when
+    something is actually compiled (a cold cache), none otherwise."""
+    from numba.core.registry import CPUDispatcher
+
+    from ecu import numerics
+    from ecu.control import kernels as control_kernels
     from ecu.estimation import kf_kernels, klf_kernels
 
     start = time.perf_counter()
+    # numba's cache checks a kernel's own file only: a change to a shared helper (ecu/numerics)
+    # or to another kernel module must recompile them all
+    modules = (numerics, kf_kernels, klf_kernels, control_kernels)
+    sources = [m.__file__ for m in modules]
+    for m in modules:
+        kernels = [v for v in vars(m).values() if isinstance(v, CPUDispatcher)]
+        if kernels:
+            drop_stale(kernels, sources, m.__name__)
     with compile_notice(f"{prog}: {COMPILE_NOTICE}"):
         kf_kernels.exercise()
         klf_kernels.exercise()
+        control_kernels.exercise()
     return time.perf_counter() - start
