@@ -152,7 +152,7 @@ class _Branch:
                 raise ValueError("bang-bang: the target is not reached at this voltage "
                                  f"(status {sol.status}: {sol.message})")
             t_end = float(sol.t[-1])
-            th_a, th_b = float(sol.y[0, 0]), float(sol.y[0, -1])
+            th_a = float(sol.y[0, 0])
             if sol.t_events[1].size:
                 raise ValueError("bang-bang: the valve stalls before the target at this voltage")
             if sol.t_events[0].size:
