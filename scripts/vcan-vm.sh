@@ -264,6 +264,12 @@ case ${VCAN_VM_ACCEL:-tcg} in
 esac
 if [[ $(id -u) -eq 0 ]]; then fsmodel=passthrough; else fsmodel=none; fi
 
+# QEMU's 9p server closes (and later reopens by path) the host files of the guest's open fids
+# once it holds more than about a third of its file-descriptor limit; an unlinked file (such as
+# pytest's capture file) cannot be reopened, and the guest sees ENOENT. Give it room: the
+# guest's Python processes (numba, scipy, asammdf imports, cache=loose) hold thousands of fids.
+ulimit -n "$(ulimit -Hn)" 2>/dev/null || true
+if [[ $(id -u) -eq 0 ]]; then ulimit -n 1048576 2>/dev/null || true; fi
 timeout -k 10 "$timeout_s" qemu-system-x86_64 "${accel[@]}" -smp "$cpus" -m "$mem" \
   -nographic -no-reboot -nodefaults -serial "file:$job/console" \
   -kernel "$build/vmlinuz" -initrd "$build/initrd.gz" \
