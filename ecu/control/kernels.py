@@ -114,6 +114,18 @@ class GainMapData(NamedTuple):
     k2: np.ndarray     # (n_e * n_d,)
 
 
+@njit(cache=True, inline="always")
+def _grid_cell(x, last, top):
+    """The cell of grid coordinate ``x`` and the fraction within it, clamped to the grid:
+    (0, 0) below it, (top, 1) at or beyond ``last``."""
+    if x <= 0.0:
+        return 0, 0.0
+    if x >= last:
+        return top, 1.0
+    i = int(x)
+    return i, x - i
+
+
 @njit(cache=True)
 def gain_lookup(g, t1, t2, e1, de1):
     """(k1, k2) at e1 (rad), de1 (rad/s) by bilinear interpolation on the grids t1, t2 (``g``
@@ -123,22 +135,8 @@ def gain_lookup(g, t1, t2, e1, de1):
     if e1 != e1 or de1 != de1:
         return math.nan, math.nan
     # grid coordinates: x = (e1 + R_e) (n_e - 1) / (2 R_e), y likewise for de1
-    x = (e1 + m.e1_range) * m.e_scale
-    if x <= 0.0:
-        i, fx = 0, 0.0
-    elif x >= m.e_last:
-        i, fx = m.i_top, 1.0
-    else:
-        i = int(x)
-        fx = x - i
-    y = (de1 + m.de1_range) * m.d_scale
-    if y <= 0.0:
-        j, fy = 0, 0.0
-    elif y >= m.d_last:
-        j, fy = m.j_top, 1.0
-    else:
-        j = int(y)
-        fy = y - j
+    i, fx = _grid_cell((e1 + m.e1_range) * m.e_scale, m.e_last, m.i_top)
+    j, fy = _grid_cell((de1 + m.de1_range) * m.d_scale, m.d_last, m.j_top)
     n = m.n_d
     k = i * n + j
     # bilinear: along de1 on the rows i and i + 1, then along e1

@@ -135,3 +135,13 @@ def params(cal: Calibration, name: str, keys: tuple[str, ...]) -> Mapping[str, A
 #: The kernel data of a controller without a law or a map (the same types, never read).
 NO_LAW = record(LAW)
 NO_MAP = GainMapData(record(GAIN_MAP), np.zeros(4), np.zeros(4))
+
+
+class PidGains(Controller):
+    """The PIDs' kp, ki, kd: live constants of the CONTROL record, each a calibration write's
+    target (``live_parameters``)."""
+
+    live_parameters = ("kp", "ki", "kd")
+    kp = LiveConstant()
+    ki = LiveConstant()
+    kd = LiveConstant()

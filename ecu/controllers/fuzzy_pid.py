@@ -33,7 +33,7 @@ from typing import Any, Mapping
 from ecu.calibration import Calibration, section
 from ecu.controllers.backstepping import nominal_model
 from ecu.control.kernels import fuzzy_pid_step
-from ecu.controllers.base import Controller, KernelData, LiveConstant, control_record, lowpass_coefficient
+from ecu.controllers.base import KernelData, PidGains, control_record, lowpass_coefficient
 from ecu.fuzzy import FuzzyTuner, FuzzyTunerConfig
 
 #: kp % rises with |e| (the pattern of Table 3), kid % falls with it.
@@ -53,16 +53,12 @@ def schedule_config(sec: Mapping[str, Any]) -> FuzzyTunerConfig:
     })
 
 
-class FuzzyPidFfController(Controller):
+class FuzzyPidFfController(PidGains):
     """The fuzzy PID with feedforward: the kernel :func:`ecu.control.kernels.fuzzy_pid_step` on
     the [fuzzy-pid-ff] constants and its gain schedule's map."""
 
     name = "fuzzy-pid-ff"
     sections = ("fuzzy-pid-ff",)
-    live_parameters = ("kp", "ki", "kd")
-    kp = LiveConstant()
-    ki = LiveConstant()
-    kd = LiveConstant()
 
     @classmethod
     def kernel_data(cls, cal: Calibration, dt: float) -> KernelData:

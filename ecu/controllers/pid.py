@@ -13,18 +13,14 @@ from __future__ import annotations
 
 from ecu.calibration import Calibration
 from ecu.control.kernels import pid_step
-from ecu.controllers.base import Controller, KernelData, LiveConstant, control_record, lowpass_coefficient, params
+from ecu.controllers.base import KernelData, PidGains, control_record, lowpass_coefficient, params
 
 
-class PidController(Controller):
+class PidController(PidGains):
     """The PID law: the kernel :func:`ecu.control.kernels.pid_step` on the [pid] constants."""
 
     name = "pid"
     sections = ("pid",)
-    live_parameters = ("kp", "ki", "kd")
-    kp = LiveConstant()
-    ki = LiveConstant()
-    kd = LiveConstant()
 
     @classmethod
     def kernel_data(cls, cal: Calibration, dt: float) -> KernelData:
