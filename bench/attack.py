@@ -243,7 +243,7 @@ class Uds:
 
 def target_report(uds: Uds) -> list[str]:
     """What the ECU says over UDS: state, security counters, confirmed DTCs."""
-    from ecu.dtc import dtc_code
+    from ecu.diagnostics.dtc import dtc_code
 
     lines = []
     r = uds.request(bytes((0x22, 0x01, 0x02)))

@@ -149,7 +149,7 @@ def run_experiment(args) -> int:
     from tqdm import tqdm
 
     start = time.perf_counter()
-    from ecu.controllers import CONTROLLERS
+    from ecu.control.registry import CONTROLLERS
     controllers = parse_names(args.controllers, CONTROLLERS, "controller")
     tests = parse_names(args.tests, TESTS, "test")
     plant_set = parse_assignments(args.plant_set, "--plant-set")

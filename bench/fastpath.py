@@ -1,7 +1,7 @@
 """The fast path of sweeps: bench.inprocess.simulate's lockstep run, compiled (numba).
 
 Per tick k (period dt = 1 ms), exactly what the plant node and the ECU do in lockstep
-(plant/node.py, ecu/node.py, bench/inprocess.py), with the frames' quantisation and without
+(plant/node.py, ecu/node/core.py, bench/inprocess.py), with the frames' quantisation and without
 the frames:
 
 1. TRUTH: the true angle at t_k, as the frame carries it (0.002 deg, offset -20);
@@ -54,7 +54,8 @@ from dbc import transfer
 from bench.metrics import errors, scoring_start, steady_mask
 from ecu import calibration
 from ecu import fast as efast
-from ecu import monitoring, numerics
+from ecu.diagnostics import monitoring
+from ecu import numerics
 from ecu.control import kernels as control_kernels
 from ecu.estimation import kf_kernels, klf_kernels
 from plant import body as pbody

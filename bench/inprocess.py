@@ -24,7 +24,7 @@ from dbc import secoc
 from dbc.codec import Codec, FrameError
 from dbc.transfer import tps_angles_deg
 from ecu import calibration
-from ecu.controllers import make
+from ecu.control.registry import make
 from ecu.node import EcuCore
 from plant import units
 from plant.node import PlantFrames, PlantSim

@@ -4,7 +4,7 @@
 
 The variants of ``etc-bench sweep`` (bench.variants, sample i of seed S), every controller on
 test 1 and test 2, on the compiled path (bench.fastpath), which runs the node's
-:func:`ecu.monitoring.monitor_step` and its limp-home latches and flags an estimator event
+:func:`ecu.diagnostics.monitoring.monitor_step` and its limp-home latches and flags an estimator event
 (P1630: the node would re-initialise its estimator). ``etc-bench sweep`` reruns such runs on
 the scalar path to score them; this tool only needs to know where and why the monitor acted,
 so it stays on the compiled path. Per run that the monitor acts on, it records which test fired
@@ -46,7 +46,7 @@ def run_samples(indices, seed: int, cal_path: str | None) -> list[dict]:
     from bench.variants import draw
     from ecu import calibration
     from ecu import fast as efast
-    from ecu import monitoring as mon
+    from ecu.diagnostics import monitoring as mon
 
     cal = calibration.load(cal_path)
     dt = float(cal["actuator"]["control_period_s"])

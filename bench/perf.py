@@ -33,11 +33,11 @@ import numpy as np
 import dbc
 from dbc.codec import Codec
 from ecu import calibration
-from ecu.controllers import make
+from ecu.control.registry import make
 from bench.inprocess import lockstep, secured_pair
 from dbc import secoc
-from ecu.flow import CP_CONTROL, CP_TARGET, FlowMonitor
-from ecu.monitoring import FunctionMonitor
+from ecu.diagnostics.flow import CP_CONTROL, CP_TARGET, FlowMonitor
+from ecu.diagnostics.monitoring import FunctionMonitor
 from ecu.node import EcuCore
 from plant.node import PlantSim
 from plant.params import ThrottleParams
@@ -45,7 +45,7 @@ from plant.scenarios import get as get_scenario
 
 
 class StepClock(FlowMonitor):
-    """The ECU's program-flow monitor (ecu/flow.py) that also keeps the wall time between its
+    """The ECU's program-flow monitor (ecu/diagnostics/flow.py) that also keeps the wall time between its
     CP_TARGET and CP_CONTROL checkpoints: the controller step alone. The timing hook of
     :func:`measure`, put in place of the core's own flow monitor with the same budget."""
 

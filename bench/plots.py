@@ -66,8 +66,8 @@ def run_figure(record: dict, run, path: Path) -> None:
 
 
 def fuzzy_surfaces(cal, path: Path) -> None:
-    from ecu.controllers.backstepping import fuzzy_config
-    from ecu.fuzzy import FuzzyTuner
+    from ecu.control.backstepping import fuzzy_config
+    from ecu.control.fuzzy import FuzzyTuner
 
     s = FuzzyTuner(fuzzy_config(cal["sbcklf"])).surfaces(41, 41, span=1.2)
     e, de = np.meshgrid(np.degrees(s.e1), np.degrees(s.de1))

@@ -124,7 +124,7 @@ def _per_controller(seed: int, space: VariantSpace, ecu_set: dict) -> dict[str, 
     from bench import fastpath
     from bench.sweep import scenario_for
     from ecu import calibration
-    from ecu.controllers import CONTROLLERS
+    from ecu.control.registry import CONTROLLERS
 
     fastpath.warm_up()
     cal = calibration.load(overrides=ecu_set)
@@ -145,7 +145,7 @@ def _per_controller(seed: int, space: VariantSpace, ecu_set: dict) -> dict[str, 
 
 def benchmark(seed: int, space: VariantSpace, ecu_set: dict, n: int, out: Path, rounds: int = 3) -> dict:
     from bench.sweep import make_tasks, run_task, worker_context
-    from ecu.controllers import CONTROLLERS
+    from ecu.control.registry import CONTROLLERS
 
     tasks = make_tasks(n, seed, list(CONTROLLERS), ["test1"], 1, space, None, ecu_set)
     runs = n * len(CONTROLLERS)

@@ -88,7 +88,7 @@ def _self_tuning(sec: str, filter_key: str | None) -> list[tuple[str, float, flo
 #: ratio; ``SECTION@kp_pct/ratio`` the PB/PS ratio of a fuzzy PID schedule around 100 %.
 #: Every parameter the paper leaves free is here but the boundary layer of the detent sign
 #: (``detent_band_deg``, 0.5 deg: a smoothing of the printed sgn, not a design parameter) and
-#: the KLF's grid (``N``, ``cell_width_deg``: set by the rule of ecu/klf.py from accel_psd).
+#: the KLF's grid (``N``, ``cell_width_deg``: set by the rule of ecu/estimation/klf.py from accel_psd).
 SPACES: dict[str, list[tuple[str, float, float]]] = {
     "pid": [("pid.kp", 5.0, 3000.0), ("pid.ki", 10.0, 100000.0), ("pid.kd", 0.01, 3.0),
             ("pid.derivative_filter_hz", 5.0, 200.0)],

@@ -27,9 +27,9 @@ from dbc.bus import (Recorder, UsageError, add_bus_arguments, bus_config, descri
                      install_signal_handlers, log_channel, open_bus, parse_assignments, run_main,
                      set_rt_priority)
 from ecu import calibration, estimation
-from ecu.controllers import CONTROLLERS, make
-from ecu.dtc import CDTC, PDTC, dtc_code
-from ecu.inject import INJECTIONS, parse_inject
+from ecu.control.registry import CONTROLLERS, make
+from ecu.diagnostics.dtc import CDTC, PDTC, dtc_code
+from ecu.diagnostics.inject import INJECTIONS, parse_inject
 from ecu.node import STATE_NAMES, EcuCore, EcuNode
 
 PROG = "ecu"
@@ -106,7 +106,7 @@ def _run(args: argparse.Namespace) -> int:
         injections = [parse_inject(text) for text in args.inject]
         cal = calibration.load(args.calibration, parse_assignments(args.set, "--set"))
         if args.write_a2l:
-            from ecu.dids import software_version
+            from ecu.diagnostics.dids import software_version
             from ecu.xcp import a2l
 
             text = a2l.write(cal, software_version(), dbc.bitrate(db))

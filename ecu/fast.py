@@ -7,17 +7,17 @@ Statement for statement the scalar code, so a compiled run equals the node code'
   cubic B-spline, :func:`ecu.sensing.bspline_target` compiled, or the linear hold; r, r', r'') over a whole run: the target depends on the pedal
   frames only, never on the loop, so one series serves every controller;
 * :func:`ctl_reset` / :func:`ctl_step` are ``Controller.reset`` / ``Controller.step`` of the six
-  laws (ecu/controllers): PID, the fuzzy PID with feedforward, bc, stbc, kf-stbc and sbcklf,
+  laws (ecu/control): PID, the fuzzy PID with feedforward, bc, stbc, kf-stbc and sbcklf,
   on a controller's :class:`StepData` and its state record: the kernels the node's
   controllers call (ecu/control/kernels.py: the PID steps, the backstepping law of Eq. 24
   with its boundary layers, the fuzzy gain map's lookup, the raw measurement's velocity, the
   supply limit; ecu/estimation: the standard KF and the KLF);
 * :func:`ecu_step` is ``EcuCore._control_step`` with the part of its safety monitor
-  (ecu/safety.py) that healthy sensors can reach: per-sample track selection by the TPS fault
+  (ecu/diagnostics/safety.py) that healthy sensors can reach: per-sample track selection by the TPS fault
   bands (a sample beyond them on both tracks is a step without measurement: limp-home, motor
   off, for that step), the controller reset on the first measurement, P2101 (tracking error
   above ``tracking_error_deg`` for its debounce count: limp-home for the rest of the run),
-  the level 2 function monitor (ecu/monitoring.py's :func:`~ecu.monitoring.monitor_step`
+  the level 2 function monitor (ecu/diagnostics/monitoring.py's :func:`~ecu.diagnostics.monitoring.monitor_step`
   itself, compiled here: tracking, wrong direction and oscillation latch limp-home as in the
   node); then the controller step, duty = 100 u / supply within the duty limit, and the frame
   quantisation of the answer (DutyCycle_pct 0.01 %, EstimatedAngle 0.01 deg, as cantools
@@ -25,11 +25,11 @@ Statement for statement the scalar code, so a compiled run equals the node code'
   qualifying, a pedal fault, a supply below ``supply_min_control_V``, an implausible estimate:
   the node re-initialises its estimator and may change controller) are flagged, and the
   caller reruns such a run on the scalar path (bench.fastpath.UnsupportedRun). The level 3
-  program-flow monitor (ecu/flow.py) supervises the node's computer and has no part here.
+  program-flow monitor (ecu/diagnostics/flow.py) supervises the node's computer and has no part here.
 
 The controllers' constants are built from the calibration by the builders the node's
-controllers use (:func:`compile_controller`: ``Controller.kernel_data``, ecu.kalman.kf_data,
-ecu.klf.klf_data), and every control step is the node's own kernels (:func:`ctl_step`), so the
+controllers use (:func:`compile_controller`: ``Controller.kernel_data``, ecu.estimation.kalman.kf_data,
+ecu.estimation.klf.klf_data), and every control step is the node's own kernels (:func:`ctl_step`), so the
 compiled laws use the calibration exactly as the ECU does and compute the same IEEE operations
 in the same order, for every controller.
 """
@@ -47,15 +47,15 @@ from dbc.transfer import APP1_HIGH_V, APP1_LOW_V, APP2_HIGH_V, APP2_LOW_V
 from ecu.calibration import Calibration, section
 from ecu.control.kernels import (CONTROL_STATE, GainMapData, backstepping_step, control_reset, fuzzy_pid_step,
                                  pid_step, raw_backstepping_step)
-from ecu.controllers import CONTROLLERS
-from ecu.controllers.backstepping import input_model, kf_config, klf_config, nominal_model
+from ecu.control.registry import CONTROLLERS
+from ecu.control.backstepping import input_model, kf_config, klf_config, nominal_model
 from ecu.estimation import record
 from ecu.estimation.kf_kernels import KFData, kf_reset, kf_step
 from ecu.estimation.klf_kernels import KLFData, klf_reset, klf_step, klf_step_input
-from ecu.kalman import KFConfig, kf_data
-from ecu.klf import KLFConfig, klf_data
+from ecu.estimation.kalman import KFConfig, kf_data
+from ecu.estimation.klf import KLFConfig, klf_data
 from ecu.model import NominalModel
-from ecu import monitoring as mon
+from ecu.diagnostics import monitoring as mon
 from ecu.sensing import PedalTarget, TpsDecoder, bspline_target
 
 __all__ = ["KINDS", "StepData", "CompiledController", "compile_controller", "ecu_constants", "tps_angle",
@@ -69,7 +69,7 @@ KIND_OF = {**{name: i for i, name in enumerate(KINDS)}, "sbcklf-ma": SBCKLF}
 # --- ECU constants (ec) ----------------------------------------------------------------------
 (E_CLOSED, E_LOW, E_HIGH, E_RPV, E_FULL, E_MIN, E_MAX, E_N, E_T, E_DERIVS, E_BSPLINE,
  E_DUTY_PCT, E_ANGLE_LO, E_ANGLE_HI,
- # the safety monitor's healthy-sensor part (ecu/safety.py, calibration [safety])
+ # the safety monitor's healthy-sensor part (ecu/diagnostics/safety.py, calibration [safety])
  E_SAFETY, E_TPS_LO_V, E_TPS_HI_V, E_CORR, E_TRACK_ERR, E_SUPPLY_MIN, E_APP1_LO_V, E_APP1_HI_V,
  E_APP2_LO_V, E_APP2_HI_V, E_APP_CORR, E_C_P0122, E_C_P0123, E_C_P0222, E_C_P0223, E_C_P2135,
  E_C_P2101, E_LEAD) = range(32)
@@ -77,7 +77,7 @@ N_E = 32
 # --- safety monitor state (ss) and the branches the compiled path does not take (flags) --------
 (SS_HAVE_Z, SS_Z, SS_P0122, SS_P0123, SS_P0222, SS_P0223, SS_P2135, SS_P2101, SS_LIMP,
  SS_FLAGS, SS_LIMP_STEPS) = range(11)
-SS_MON = 11                                # ecu.monitoring state (ms), N_S slots
+SS_MON = 11                                # ecu.diagnostics.monitoring state (ms), N_S slots
 N_SS = SS_MON + mon.N_S
 #: Flags: the scalar ECU would take a branch of its safety monitor that the compiled path does
 #: not implement (a TPS range or correlation DTC qualifying, a pedal fault, a supply too low to
@@ -100,7 +100,7 @@ class StepData(NamedTuple):
     c: np.ndarray          # ecu.control.kernels.CONTROL
     law: np.ndarray        # ecu.control.kernels.LAW (a placeholder for the PIDs)
     gmap: GainMapData      # the fuzzy gain map (a placeholder without one)
-    mc: np.ndarray         # ecu.monitoring constants of this controller (N_C,)
+    mc: np.ndarray         # ecu.diagnostics.monitoring constants of this controller (N_C,)
     kf: KFData             # the standard KF's kernel data (kf-stbc; a placeholder otherwise)
     klf: KLFData           # the KLF's kernel data (sbcklf, sbcklf-ma; a placeholder otherwise)
 
@@ -163,7 +163,7 @@ def ecu_constants(cal: Calibration, dt: float) -> np.ndarray:
 def _safety_constants(cal: Calibration, ec: np.ndarray) -> None:
     """The [safety] limits and debounce counts the healthy-sensor path needs (SafetyConfig's)."""
     try:
-        from ecu.safety import SafetyConfig
+        from ecu.diagnostics.safety import SafetyConfig
     except ImportError:                       # an ECU without a safety monitor
         ec[E_SAFETY] = 0.0
         return
@@ -301,7 +301,7 @@ def quantise(value, scale, offset):
 
 @njit(cache=False)
 def _report(ss, idx, failed, confirm):
-    """A DTC's test result (ecu.dtc debounce): the run of consecutive failed checks; True when
+    """A DTC's test result (ecu.diagnostics.dtc debounce): the run of consecutive failed checks; True when
     it reaches the confirm count (the DTC qualifies, its reaction latches for the cycle)."""
     if failed:
         ss[idx] = ss[idx] + 1.0 if ss[idx] > 0.0 else 1.0

@@ -7,7 +7,7 @@ Per tick k (period 1 ms, t_k = k dt), the plant sends, in this order:
 ETC_PLANT_TRUTH (true angle at t_k), ETC_PEDAL (every 2nd tick) and ETC_SUPPLY (every 10th
 tick: their DBC cycle times), then ETC_TPS, which triggers the ECU's control step. TRUTH and TPS both carry
 k mod 16 as their alive counter; the ECU answers with ETC_ECU_STATUS and ETC_MOTOR_CMD carrying
-the same counter (ecu/node.py), which is how the plant knows the command of its own tick.
+the same counter (ecu/node/core.py), which is how the plant knows the command of its own tick.
 
 Time modes (DESIGN.md):
 

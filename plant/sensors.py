@@ -33,7 +33,7 @@ per-track part (gd +- 0.3 %, od +- 0.15 deg), uniform. Why these:
   1.5 % of the 90 deg span, the order of the "+-1.5-2 % of span" absolute accuracy usually
   quoted for throttle position sensors;
 * the per-track part gives a worst-case track mismatch of 2 x 0.15 + 2 x 0.003 x 90 = 0.84 deg
-  at wide open, well under the ECU's P2135 threshold (|TPS1 - TPS2| > 2 deg, ecu/safety.py):
+  at wide open, well under the ECU's P2135 threshold (|TPS1 - TPS2| > 2 deg, ecu/diagnostics/safety.py):
   the remaining 1.16 deg is 16 standard deviations of the mismatch's electrical noise
   (sqrt(2) x 0.05 deg) plus ADC rounding, so a healthy unit never sets P2135 anywhere in the
   travel (tests/test_sensors.py checks the corners of the spread). Correlation thresholds are

@@ -6,7 +6,7 @@ from __future__ import annotations
 import dbc
 from dbc.codec import Codec
 from ecu import calibration
-from ecu.controllers import make
+from ecu.control.registry import make
 from ecu.node import EcuCore
 
 #: The packaged DBC's codec (immutable once built; cantools' database is read-only here).

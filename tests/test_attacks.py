@@ -16,7 +16,7 @@ import pytest
 from bench import runner
 from bench.logs import read_log
 from dbc.bus import fresh_udp_group
-from ecu.dtc import TF
+from ecu.diagnostics.dtc import TF
 
 pytestmark = pytest.mark.slow
 

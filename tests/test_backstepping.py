@@ -7,7 +7,7 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 
-from ecu.controllers.backstepping import BacksteppingLaw, sat
+from ecu.control.backstepping import BacksteppingLaw, sat
 from ecu.model import NominalModel
 from plant.body import ThrottleBody
 from plant.params import ThrottleParams
@@ -120,7 +120,7 @@ def _a0_hand(x1, x2, u):
 
 
 def test_model_acceleration_coulomb_and_stiction_by_hand():
-    from ecu.controllers.backstepping import model_acceleration
+    from ecu.control.backstepping import model_acceleration
 
     law = BacksteppingLaw(M, detent_band_rad=math.radians(0.5))
     dt, F = 1e-3, 0.284 / 0.0021                    # Fs / J = 135.2 rad/s^2

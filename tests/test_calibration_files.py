@@ -7,7 +7,7 @@ import pytest
 
 import ecu
 from ecu import calibration
-from ecu.controllers import CONTROLLERS, make
+from ecu.control.registry import CONTROLLERS, make
 
 FILES = sorted(Path(ecu.__file__).parent.glob("calibration*.toml"))
 

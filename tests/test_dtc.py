@@ -2,7 +2,7 @@
 
 The reference below is written from the standard's definitions of the eight status bits (and
 the debounce the ECU documents), as plain bookkeeping of what happened: which qualified results
-occurred in which operation cycle and since which clear. It shares no code with ecu.dtc; the
+occurred in which operation cycle and since which clear. It shares no code with ecu.diagnostics.dtc; the
 property test drives both with the same random histories and compares every status byte.
 """
 
@@ -11,7 +11,7 @@ from __future__ import annotations
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from ecu.dtc import (CDTC, INITIAL_STATUS, PDTC, TF, TFSLC, TFTOC, TNCSLC, TNCTOC, WIR, DtcConfig,
+from ecu.diagnostics.dtc import (CDTC, INITIAL_STATUS, PDTC, TF, TFSLC, TFTOC, TNCSLC, TNCTOC, WIR, DtcConfig,
                      DtcMemory, dtc_code, dtc_number)
 
 N, M = 3, 2            # confirm after N consecutive failed checks, heal after M passed ones

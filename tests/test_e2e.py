@@ -47,9 +47,9 @@ def test_recorded_log_decodes_with_cantools(step_run):
     ticks = 1500
     assert counts[dbc.TPS] >= ticks and counts[dbc.TRUTH] >= ticks
     # one answer per step; a loaded host can make the ECU judge the lockstep sender cyclic and
-    # time out on a stall (ecu/node.py): each such timeout puts a safe command and, when the late
+    # time out on a stall (ecu/node/core.py): each such timeout puts a safe command and, when the late
     # frame comes, the repeat of the last regular command on the bus; and at start-up the ECU
-    # answers an authenticated repeat of tick 0 again (after the SecOC sync, ecu/node.py)
+    # answers an authenticated repeat of tick 0 again (after the SecOC sync, ecu/node/core.py)
     assert ticks <= counts[dbc.STATUS] <= ticks + 4
     assert ticks <= counts[dbc.MOTOR_CMD] - 2 * safe <= ticks + 4
     assert counts[dbc.PEDAL] >= ticks // 10

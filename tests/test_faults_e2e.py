@@ -21,8 +21,8 @@ import pytest
 import dbc
 from bench.logs import read_log
 from dbc.bus import fresh_udp_group
-from ecu.dtc import CDTC, TF, TFTOC, dtc_code
-from ecu.safety import STATE_DEGRADED, STATE_LIMP_HOME, STATE_NORMAL
+from ecu.diagnostics.dtc import CDTC, TF, TFTOC, dtc_code
+from ecu.diagnostics.safety import STATE_DEGRADED, STATE_LIMP_HOME, STATE_NORMAL
 from plant import scenarios
 from plant.node import Fault, PlantSim, parse_fault
 from plant.params import ThrottleParams
@@ -206,9 +206,9 @@ def reaction_after_kill(log: Path) -> tuple[float, int, int]:
 
 def sender_was_cyclic(log: Path) -> bool:
     """Whether the last ETC_TPS intervals before the kill meet the ECU's rule for a cyclic sender
-    (ecu/node.py: over the last CYCLIC_WINDOW intervals, the mean within CYCLIC_MEAN_TOLERANCE
+    (ecu/node/watchdog.py: over the last CYCLIC_WINDOW intervals, the mean within CYCLIC_MEAN_TOLERANCE
     and the median within CYCLIC_MEDIAN_TOLERANCE of the 1 ms cycle), from the ECU's own log."""
-    from ecu.node import CYCLIC_MEAN_TOLERANCE, CYCLIC_MEDIAN_TOLERANCE, CYCLIC_WINDOW
+    from ecu.node.watchdog import CYCLIC_MEAN_TOLERANCE, CYCLIC_MEDIAN_TOLERANCE, CYCLIC_WINDOW
 
     with can.LogReader(log) as reader:
         t = np.array([m.timestamp for m in reader if m.arbitration_id == 0x0B0])
@@ -247,7 +247,7 @@ def test_killed_plant_motor_off_within_3_ms(tmp_path, mode, extra):
     rt = "real-time priority" not in err                       # the ECU got SCHED_FIFO
     if mode == "realtime" and not sender_was_cyclic(log):
         # the default deadline ("cyclic") holds a sender to 2 ms only while its frames keep
-        # their 1 ms cycle (ecu/node.py); on a host too loaded for the realtime plant to keep it,
+        # their 1 ms cycle (ecu/node/core.py); on a host too loaded for the realtime plant to keep it,
         # the ECU rightly used the 1 s backstop
         assert reaction <= 1.0 + 0.010, f"{reaction * 1e3:.3f} ms ({mode}, sender off its cycle)"
     else:

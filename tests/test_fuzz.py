@@ -16,9 +16,10 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 
 import dbc
 from dbc.codec import FrameError
-from ecu import calibration, dids
+from ecu import calibration
+from ecu.diagnostics import dids
 from ecu.node import DiagLink, EcuCore
-from ecu.uds import GENERAL_REJECT, NRC_NAMES, is_valid_response
+from ecu.diagnostics.uds import GENERAL_REJECT, NRC_NAMES, is_valid_response
 from uds_tester import key_of
 
 from support import CODEC, make_core

@@ -1,4 +1,4 @@
-"""Tests of the fuzzy gain tuner (ecu/fuzzy.py): against scikit-fuzzy, the lookup map against the
+"""Tests of the fuzzy gain tuner (ecu/control/fuzzy.py): against scikit-fuzzy, the lookup map against the
 exact inference, hand checks that follow from the paper's tables, and configuration errors.
 
 References are independent of the module: scikit-fuzzy builds the same Mamdani system from its
@@ -32,7 +32,7 @@ import math
 import numpy as np
 import pytest
 
-from ecu.fuzzy import (
+from ecu.control.fuzzy import (
     LABELS_IN,
     LABELS_OUT,
     MIN_GAIN,

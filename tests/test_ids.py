@@ -1,4 +1,4 @@
-"""Intrusion detection (ecu/ids.py) in one process: EcuCore and the plant's SecOC endpoint
+"""Intrusion detection (ecu/diagnostics/ids.py) in one process: EcuCore and the plant's SecOC endpoint
 exchanging real frames (bench.inprocess.secured_pair), lockstep paced faster than real time and
 realtime paced, then the anomalies injected by hand."""
 
@@ -11,9 +11,9 @@ import pytest
 import dbc
 from bench.inprocess import secured_pair
 from ecu import calibration
-from ecu.controllers import make
-from ecu.dtc import TF
-from ecu.ids import FLOOD_LIMIT, WINDOW_TPS_FRAMES
+from ecu.control.registry import make
+from ecu.diagnostics.dtc import TF
+from ecu.diagnostics.ids import FLOOD_LIMIT, WINDOW_TPS_FRAMES
 from plant import scenarios
 from plant.node import PlantSim
 from plant.params import ThrottleParams

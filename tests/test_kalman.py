@@ -1,4 +1,4 @@
-"""Tests of the standard Kalman filter (ecu.kalman) against independent references.
+"""Tests of the standard Kalman filter (ecu.estimation.kalman) against independent references.
 
 References: filterpy's KalmanFilter (the textbook recursion, Joseph form), scipy.signal's
 cont2discrete (ZOH), scipy.linalg.solve_discrete_are (steady state), scipy.integrate.quad_vec
@@ -17,7 +17,7 @@ from scipy.integrate import quad_vec
 from scipy.linalg import expm, solve_discrete_are
 from scipy.signal import cont2discrete
 
-from ecu.kalman import KFConfig, StandardKalmanFilter, white_acceleration_q
+from ecu.estimation.kalman import KFConfig, StandardKalmanFilter, white_acceleration_q
 from ecu.model import NominalModel
 
 DEG = math.pi / 180.0

@@ -1,4 +1,4 @@
-"""Tests of the Kalman-like filter (ecu.klf) and of the exact forward filter (ecu.hmm).
+"""Tests of the Kalman-like filter (ecu.estimation.klf) and of the exact forward filter (ecu.estimation.hmm).
 
 Independent references: hand arithmetic and the explicit textbook formulas on a 4-cell chain;
 trajectories sampled from the chain itself with a sampler written here; the exact forward
@@ -30,8 +30,8 @@ import numpy as np
 import pytest
 from scipy.linalg import expm, solve_discrete_are
 
-from ecu.hmm import ExactForwardFilter, gaussian_mixture_pdf, gaussian_pdf
-from ecu.klf import CellChain, KalmanLikeFilter, KLFConfig
+from ecu.estimation.hmm import ExactForwardFilter, gaussian_mixture_pdf, gaussian_pdf
+from ecu.estimation.klf import CellChain, KalmanLikeFilter, KLFConfig
 
 DEG = math.pi / 180.0
 DT = 1e-3
@@ -403,7 +403,7 @@ def test_equals_the_matched_alpha_beta_tracker_in_the_interior():
 def test_known_acceleration_gives_the_alpha_beta_tracker_with_input():
     """With a known acceleration the whole-grid KLF is the steady-state tracker of the double
     integrator with that input (predict p = a + v dt + u dt^2/2, v + u dt; correct with K1,
-    K2), written out here from the model, not from ecu.klf; and accel = 0 is the model-free
+    K2), written out here from the model, not from ecu.estimation.klf; and accel = 0 is the model-free
     filter bit for bit."""
     k1, k2 = _dare_tracker_gains(100.0)
     n = 2000

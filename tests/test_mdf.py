@@ -58,7 +58,7 @@ def test_asammdf_reads_the_nodes_mf4(logs):
     status = db.get_message_by_name(dbc.STATUS).frame_id
     # 0.8 s of 1 ms ticks: 800 sensor frames, each answered by one status frame; the start-up
     # handshake may repeat tick 0 (authenticated, after the SecOC sync) and the ECU answers it
-    # again if its first answer was not yet out (ecu/node.py)
+    # again if its first answer was not yet out (ecu/node/core.py)
     n_tps, n_status = np.count_nonzero(ids == tps), np.count_nonzero(ids == status)
     assert 800 <= n_tps <= 804 and 800 <= n_status <= n_tps
 

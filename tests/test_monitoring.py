@@ -1,5 +1,5 @@
-"""E-Gas level 2 and 3 monitoring (ecu/monitoring.py, ecu/flow.py) and the ECU's software fault
-injection (ecu/inject.py): the bounds by hand from the calibration, each check on hand-made
+"""E-Gas level 2 and 3 monitoring (ecu/diagnostics/monitoring.py, ecu/diagnostics/flow.py) and the ECU's software fault
+injection (ecu/diagnostics/inject.py): the bounds by hand from the calibration, each check on hand-made
 signals with the step it must fire at worked out here, the node's reactions in one process,
 and no false trip on the default experiment's runs and a seeded sweep sample (the compiled path
 runs the same monitor_step). The runs over the bus are in tests/test_monitoring_e2e.py."""
@@ -15,13 +15,13 @@ import pytest
 
 from dbc.timed import parse_timed
 from ecu import calibration
-from ecu.controllers import make
-from ecu.flow import CP_CONTROL, CP_INPUT, CP_MONITOR, CP_OUTPUT, CP_TARGET, FlowMonitor
-from ecu.inject import Injector, parse_inject
-from ecu.monitoring import (EV_ESTIMATOR, EV_OSCILLATION, EV_TRACKING, EV_WRONG_DIRECTION, N_S,
+from ecu.control.registry import make
+from ecu.diagnostics.flow import CP_CONTROL, CP_INPUT, CP_MONITOR, CP_OUTPUT, CP_TARGET, FlowMonitor
+from ecu.diagnostics.inject import Injector, parse_inject
+from ecu.diagnostics.monitoring import (EV_ESTIMATOR, EV_OSCILLATION, EV_TRACKING, EV_WRONG_DIRECTION, N_S,
                             MonitorBounds, monitor_step)
 from ecu.node import EcuCore
-from ecu.safety import STATE_DEGRADED, STATE_LIMP_HOME, STATE_NORMAL
+from ecu.diagnostics.safety import STATE_DEGRADED, STATE_LIMP_HOME, STATE_NORMAL
 from bench import inprocess
 from plant import scenarios
 from plant.node import PlantSim
@@ -221,7 +221,7 @@ class Clock:
 
 
 def test_flow_monitor_counts_and_confirms_p0606():
-    from ecu.safety import SafetyConfig
+    from ecu.diagnostics.safety import SafetyConfig
 
     dtcs = SafetyConfig().memory()
     wall, cpu = Clock(), Clock()

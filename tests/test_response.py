@@ -1,6 +1,6 @@
 """No controller beats the time-optimal limit: on the 20 -> 50 deg step (the paper's response
 time, from the moment the demand starts to rise) and on the closing move 88 -> 2 deg (the
-paper's minimum objective). Every controller in ecu.controllers.CONTROLLERS, in one process
+paper's minimum objective). Every controller in ecu.control.registry.CONTROLLERS, in one process
 (bench.inprocess: the bus run's frames without the bus), on the bench unit and on the nominal
 plant, each against its own limits. A result faster than the bang-bang
 motion of the same plant from the same start would be a bug in the metric, not a controller."""
@@ -13,7 +13,7 @@ import pytest
 
 from bench.experiment import score_record
 from bench.inprocess import simulate
-from ecu.controllers import CONTROLLERS
+from ecu.control.registry import CONTROLLERS
 from plant import scenarios, units
 from plant.dynamics import bang_bang_time
 

@@ -13,9 +13,9 @@ import pytest
 import dbc
 from dbc.transfer import app_voltages, tps_voltages
 from ecu import calibration
-from ecu.dtc import CDTC, TF, TFTOC, dtc_code
+from ecu.diagnostics.dtc import CDTC, TF, TFTOC, dtc_code
 from ecu.node import SAFE_COMMAND, EcuCore
-from ecu.safety import (STATE_DEGRADED, STATE_INIT, STATE_LIMP_HOME, STATE_NORMAL, SafetyConfig)
+from ecu.diagnostics.safety import (STATE_DEGRADED, STATE_INIT, STATE_LIMP_HOME, STATE_NORMAL, SafetyConfig)
 from bench.inprocess import lockstep
 from plant import scenarios
 from plant.node import PlantSim, parse_fault
@@ -387,7 +387,7 @@ def test_bad_safety_sections_are_refused(section, message):
 
 
 def test_calibration_file_and_defaults_agree():
-    """The defaults in ecu/safety.py are what ecu/calibration.toml says (one source of truth
+    """The defaults in ecu/diagnostics/safety.py are what ecu/calibration.toml says (one source of truth
     for a calibration without a [safety] section)."""
     from_file = SafetyConfig.from_calibration(calibration.load()["safety"])
     defaults = SafetyConfig()

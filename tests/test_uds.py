@@ -13,9 +13,9 @@ import udsoncan
 from udsoncan.exceptions import NegativeResponseException
 
 from ecu import calibration
-from ecu.dtc import CDTC, TFTOC, dtc_number
+from ecu.diagnostics.dtc import CDTC, TFTOC, dtc_number
 from ecu.node import EcuCore, EcuNode
-from ecu.uds import is_valid_response
+from ecu.diagnostics.uds import is_valid_response
 from uds_tester import secret_of, SECRET, key_of, nrc, raw, uds_client
 
 from support import make_core

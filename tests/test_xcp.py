@@ -20,8 +20,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 import dbc
-from ecu import calibration, dids
-from ecu.controllers import make
+from ecu import calibration
+from ecu.diagnostics import dids
+from ecu.control.registry import make
 from ecu.node import EcuCore
 
 from support import CODEC, make_core
@@ -339,7 +340,7 @@ def test_random_packets_never_crash_nor_miss_a_step(core, packets):
 
 # -- the A2L, read by pya2l ---------------------------------------------------------------------
 def test_shipped_a2l_is_current():
-    from ecu.dids import software_version
+    from ecu.diagnostics.dids import software_version
     from ecu.xcp import a2l
 
     shipped = (ROOT / "ecu" / "etc.a2l").read_text()

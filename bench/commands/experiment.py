@@ -10,7 +10,7 @@ from dbc.bus import add_bus_arguments
 
 def add_subparser(subparsers) -> None:
     from bench.experiment import DEFAULT_TESTS, TESTS
-    from ecu.controllers import CONTROLLERS
+    from ecu.control.registry import CONTROLLERS
 
     p = subparsers.add_parser("experiment", help="the paper's experiment over the bus (the default command)")
     p.add_argument("--controllers", default=",".join(CONTROLLERS), metavar="A,B", help="default: all six")

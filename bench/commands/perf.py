@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from dbc.bus import UsageError, parse_names
-from ecu.controllers import CONTROLLERS
+from ecu.control.registry import CONTROLLERS
 
 
 def add_subparser(subparsers) -> None:

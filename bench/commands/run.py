@@ -36,7 +36,7 @@ def _do_run(args: argparse.Namespace) -> int:
     from bench import runner
     from bench.logs import read_log
     from bench.metrics import score
-    from ecu.inject import parse_inject
+    from ecu.diagnostics.inject import parse_inject
 
     for text in args.inject:                  # a bad one: a one-line error before any node starts
         try:

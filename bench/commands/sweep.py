@@ -13,7 +13,7 @@ from pathlib import Path
 from bench.commands.common import add_log_format
 from bench.sweep import SWEEP_TESTS, TESTS
 from dbc.bus import UsageError, parse_assignments, parse_names
-from ecu.controllers import CONTROLLERS
+from ecu.control.registry import CONTROLLERS
 
 
 def _pair(text: str, name: str) -> tuple[float, float]:

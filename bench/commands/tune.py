@@ -6,7 +6,7 @@ import argparse
 
 from bench import tune
 from dbc.bus import UsageError, parse_names
-from ecu.controllers import CONTROLLERS
+from ecu.control.registry import CONTROLLERS
 
 
 def add_subparser(subparsers) -> None:

@@ -1,13 +1,13 @@
 """Per-step kernels of the control laws, written once: numba over plain data.
 
-The node's controllers (ecu/controllers/backstepping.py, ecu/fuzzy.py's :class:`GainMap`) are
+The node's controllers (ecu/control/backstepping.py, ecu/control/fuzzy.py's :class:`GainMap`) are
 thin wrappers that call these kernels, and the compiled sweep step (ecu/fast.py) calls the
 same functions on the same data, so node and sweep agree bit for bit by construction.
 
-- :func:`gain_lookup`: the fuzzy gain map's bilinear lookup (ecu/fuzzy.py: the exact Mamdani
+- :func:`gain_lookup`: the fuzzy gain map's bilinear lookup (ecu/control/fuzzy.py: the exact Mamdani
   inference of Eq. 37 and Tables 2-3, precomputed on a grid), clamped at the grid's edges;
 - :func:`law_voltage`: the backstepping law of Eq. 24 with the friction and detent boundary
-  layers (ecu/controllers/backstepping.py's docstring has the derivation and the corrections);
+  layers (ecu/control/backstepping.py's docstring has the derivation and the corrections);
 - the whole control step of each law, the supply limit |u| <= duty_limit * supply_V included:
   :func:`pid_step`, :func:`fuzzy_pid_step`, :func:`backstepping_step` (bc's fixed gains or the
   fuzzy gains of stbc, kf-stbc, sbcklf and sbcklf-ma at (e1, de1) = (x1 - r, x2 - r'), times
@@ -19,8 +19,8 @@ Data, as ecu/estimation's (docs/kernels.md): scalar constants are one-element st
 arrays with named fields (:func:`ecu.estimation.record`; :data:`CONTROL`, :data:`LAW`,
 :data:`GAIN_MAP`, and the state :data:`CONTROL_STATE`), the map's grids plain float arrays
 (:class:`GainMapData`). The records are built from the calibration
-(``Controller.kernel_data``: :func:`ecu.controllers.base.control_record`,
-:func:`ecu.controllers.backstepping.law_constants`, :func:`ecu.fuzzy.gain_map_data`), never
+(``Controller.kernel_data``: :func:`ecu.control.base.control_record`,
+:func:`ecu.control.backstepping.law_constants`, :func:`ecu.control.fuzzy.gain_map_data`), never
 read off another object. The saturation sat() is
 :func:`ecu.numerics.sat`, the one the estimators' model also uses.
 """
@@ -72,7 +72,7 @@ GAIN_MAP = np.dtype([
 
 #: Constants of one controller's step besides the law: the supply limit, the reference
 #: feed-forward, the measurement's derivative filter, the fixed or fuzzy gains, and the PIDs'
-#: gains and feedforward (ecu.controllers builds it from the calibration: control_constants).
+#: gains and feedforward (ecu.control.registry builds it from the calibration: control_constants).
 CONTROL = np.dtype([
     ("duty_limit", np.float64),     # |u| <= duty_limit * supply_V
     ("dt", np.float64),             # control period, s
@@ -232,7 +232,7 @@ def _integrate(c, s, u, u_max, e, ki):
 
 @njit(cache=True)
 def pid_step(c, s, gain_scale, z, r, supply_V):
-    """The PID step (ecu/controllers/pid.py): e = theta_r - theta,
+    """The PID step (ecu/control/pid.py): e = theta_r - theta,
     u = kp e + ki integral(e) dt - kd d(theta)/dt, the gains times ``gain_scale``, then the
     supply limit. Returns (u, d(theta)/dt)."""
     m = c[0]
@@ -252,7 +252,7 @@ def pid_step(c, s, gain_scale, z, r, supply_V):
 
 @njit(cache=True)
 def fuzzy_pid_step(c, g, t1, t2, s, gain_scale, z, r, dr, supply_V):
-    """The fuzzy PID with feedforward (ecu/controllers/fuzzy_pid.py): kp %, kid % from the gain
+    """The fuzzy PID with feedforward (ecu/control/fuzzy_pid.py): kp %, kid % from the gain
     map at (e, theta_r' - d(theta)/dt),
 
         u = u_ff + (kp% Kp) e + (kid% Ki) integral(e) dt - (kid% Kd) d(theta)/dt

@@ -7,7 +7,7 @@
   the Joseph update, the projection onto probability vectors, the velocity tracker, and the
   model-aided input of ``sbcklf-ma``.
 
-The node's filters (:class:`ecu.kalman.StandardKalmanFilter`, :class:`ecu.klf.KalmanLikeFilter`)
+The node's filters (:class:`ecu.estimation.kalman.StandardKalmanFilter`, :class:`ecu.estimation.klf.KalmanLikeFilter`)
 are thin wrappers that call these kernels, and the compiled controller step of the sweeps
 (ecu/fast.py) calls the same functions, so node and sweep agree bit for bit by construction.
 
@@ -17,7 +17,7 @@ and matrices are float arrays with filterpy's names (``x``, ``P``, ``F``, ``Q``,
 ...). A compiled kernel unboxes a plain structured array in about 0.3 us and an ``np.recarray``
 in about 4 us, so :func:`record` gives the plain array, or the recarray view (whose elements
 have attribute access in plain Python) when numba's JIT is disabled (``NUMBA_DISABLE_JIT=1``).
-The constants are built from the filters' configurations (ecu/kalman.py, ecu/klf.py), never read
+The constants are built from the filters' configurations (ecu/estimation/kalman.py, ecu/estimation/klf.py), never read
 off another object.
 
 Compilation: every entry point is ``njit(cache=True)``. :func:`warm_up` compiles (or loads from

@@ -1,7 +1,7 @@
-"""Per-step kernels of the standard Kalman filter of ``kf-stbc`` (ecu/kalman.py), numba.
+"""Per-step kernels of the standard Kalman filter of ``kf-stbc`` (ecu/estimation/kalman.py), numba.
 
 State x = [theta, theta'] (rad, rad/s), measurement z = H x + v with H = [1, 0]. Discrete model
-(built by :class:`ecu.kalman.StandardKalmanFilter` from Eq. 9, ZOH and Van Loan):
+(built by :class:`ecu.estimation.kalman.StandardKalmanFilter` from Eq. 9, ZOH and Van Loan):
 ``x(k+1) = F x(k) + B u + B_beta beta(x(k)) + w``, ``E[w w^T] = Q``, ``E[v^2] = R``.
 
 Arguments (filterpy names): ``c`` the constants (one-element record array of

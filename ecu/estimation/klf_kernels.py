@@ -1,6 +1,6 @@
 """Per-step kernels of the Kalman-like filter (KLF) of ``sbcklf``: paper section 3.1, Eqs. 10-14.
 
-The model (ecu/klf.py's docstring has the derivation and the choices): a fixed global grid of
+The model (ecu/estimation/klf.py's docstring has the derivation and the choices): a fixed global grid of
 ``n_cells`` cells of width ``w`` (centres ``centres``, rad); the filter keeps a window of N cells
 ``offset .. offset + N - 1`` that follows the estimate; x (N,) are the cell probabilities and
 H = centres[offset:offset + N]. phi is column-stochastic, phi[i, j] = Pr(new-window cell i | old
@@ -35,7 +35,7 @@ __all__ = ["KLF_CONSTANTS", "KLF_STATE", "INPUT_MODEL", "KLFData", "work_size", 
            "klf_window", "klf_transition", "klf_motion", "phi_rows", "klf_point_mass", "klf_reset", "klf_predict",
            "klf_update", "klf_track", "klf_step", "model_acceleration", "klf_step_input", "exercise"]
 
-#: Scalar constants of one filter (ecu.klf.klf_constants builds them from a KLFConfig).
+#: Scalar constants of one filter (ecu.estimation.klf.klf_constants builds them from a KLFConfig).
 KLF_CONSTANTS = np.dtype([
     ("N", np.int64),              # cells in the window
     ("L", np.int64),              # kernel taps, 2 n_fold + 2
@@ -66,7 +66,7 @@ KLF_STATE = np.dtype([("offset", np.int64), ("shift", np.int64), ("angle", np.fl
                       ("v", np.float64), ("a", np.float64), ("y_prior", np.float64),
                       ("y", np.float64), ("S", np.float64), ("clipped", np.int64)])
 #: The nominal model (Eq. 9) behind the model-aided input of sbcklf-ma, in the law's terms
-#: (ecu.controllers.backstepping.input_model builds it from a BacksteppingLaw): ksp/J, alpha,
+#: (ecu.control.backstepping.input_model builds it from a BacksteppingLaw): ksp/J, alpha,
 #: ksp theta0 / J, TLH / J, theta0, the detent's boundary layer (rad), J Ra / (n kt), Fs / J.
 INPUT_MODEL = np.dtype([("spring", np.float64), ("alpha", np.float64), ("spring_offset", np.float64),
                         ("detent", np.float64), ("theta0", np.float64), ("detent_band", np.float64),
@@ -528,7 +528,7 @@ def klf_step_input(c, s, centres, x, P, x_prior, G, work, model, z, u):
 def exercise() -> None:
     """Call the entry points the node's filter calls (reset, predict, update, step, step_input)
     once on small data: compiles them, or loads them from the cache. The chain's helpers
-    (CellChain, ecu.hmm) compile on first use."""
+    (CellChain, ecu.estimation.hmm) compile on first use."""
     c = record(KLF_CONSTANTS)
     k = fields(c)
     k.N, k.L, k.n_fold, k.n_cells, k.top, k.half = 4, 4, 1, 8, 4, 1.5

@@ -1,4 +1,4 @@
-"""The XCP slave: a core with no bus and no clock, fed one CTO at a time (like ecu.uds).
+"""The XCP slave: a core with no bus and no clock, fed one CTO at a time (like ecu.diagnostics.uds).
 
 :meth:`XcpSlave.handle` takes the data of one frame on the CMD identifier and returns the
 response CTOs (``FF ...`` positive, ``FE code`` error; none to a command while disconnected,

@@ -3,20 +3,20 @@
 :class:`EcuCore` is the ECU without a bus: ``handle(frame_id, data)`` takes one received frame
 and returns the frames to send, ``tick(now_s)`` runs the receive timeouts on a clock the caller
 owns, ``diag_request(payload, now_s)`` answers one UDS request; tests and fuzzers drive it
-directly. :class:`EcuNode` puts it on a python-can bus, with ISO-TP (can-isotp) for UDS, in
-one thread.
+directly. :class:`ecu.node.io.EcuNode` puts it on a python-can bus, with ISO-TP (can-isotp) for
+UDS, in one thread.
 
 Per ETC_TPS frame (``GenMsgCycleTime`` 1 ms):
 
 1. check length, CRC and alive counter (dbc.codec); a repeated counter is no new data and
    triggers nothing; a frame failing the check is counted and the step runs on the last good
-   measurement (ecu.safety bridges ``tps_invalid_frames - 1`` of them, then limp-home);
-2. the safety monitor (ecu.safety): range and correlation checks, DTC reports, which tracks to
+   measurement (ecu.diagnostics.safety bridges ``tps_invalid_frames - 1`` of them, then limp-home);
+2. the safety monitor (ecu.diagnostics.safety): range and correlation checks, DTC reports, which tracks to
    use, the state (Init, Normal, Degraded, LimpHome);
 3. pedal samples -> target with slope (ecu.sensing), limited in Degraded;
 4. controller step -> armature voltage -> duty = u / supply voltage, within the duty limit;
    MotorEnable 0 and duty 0 outside Normal and Degraded;
-5. E-Gas level 2 monitoring of the step (ecu.monitoring) and its reactions; level 3 (ecu.flow)
+5. E-Gas level 2 monitoring of the step (ecu.diagnostics.monitoring) and its reactions; level 3 (ecu.diagnostics.flow)
    checks the step's checkpoints and time;
 6. send ETC_ECU_STATUS, then ETC_MOTOR_CMD.
 
@@ -47,23 +47,7 @@ whoever reads the bus can pair each answer with the sensor frame it answers: the
 waits for the command of its own tick, and the log reader pairs STATUS(k) with TRUTH(k) however
 late the answer came.
 
-**TPS timeout** (``tick``, on the node's clock). After ``[safety] tps_timeout_cycles`` cycle
-times (2 ms) without an ETC_TPS frame, counted from the arrival of the last one (the kernel's
-receive timestamp where the interface gives one), ``tick`` returns the safe
-command, ETC_MOTOR_CMD with MotorEnable 0 and duty 0, and the ECU is in limp-home; U0107 then
-gets one failed check per further cycle time of silence (confirmed after its debounce). Waking
-up and sending take 0.1-0.5 ms here, so the safe command is on the bus within three cycle times
-(3 ms) of the last frame.
-
-That deadline is a wall-clock one, and it supervises a *cyclic* sender: with the default
-``tps_deadline = "cyclic"`` it is in force while the frames keep their cycle (over the last 32
-intervals the mean within 10 % and the median within 25 % of GenMsgCycleTime), which a realtime
-plant or a real sensor does, however much single frames jitter. A lockstep plant paces its frames by the ECU's answers (here 0.1-0.3 ms apart, faster
-than real time) and pauses whenever the operating system or its own log writer holds it up
-(a .blf container flush takes 4-5 ms, every ~800 ticks): such a sender is only held to the
-backstop ``tps_backstop_s`` (1 s), so a pause of the simulation does not read as a lost
-sensor. ``tps_deadline = "always"`` holds any sender to the 2 ms deadline (a killed
-lockstep plant then gets its safe command within 3 ms too), ``"off"`` to none.
+**TPS timeout**: the ETC_TPS deadline and which sender it supervises are :mod:`ecu.node.watchdog`; ``tick`` sends the safe command when it expires.
 
 The safe command repeats the alive counter of the last step, so a lockstep plant that is only
 slow ignores it as the answer to a tick it has already applied, while a realtime plant, which
@@ -77,34 +61,28 @@ starts afresh from the new measurement.
 
 from __future__ import annotations
 
-import collections
 import copy
 import dataclasses
 import logging
 import math
-import time
 from dataclasses import dataclass, fields
-from pathlib import Path
-
-import can
-import isotp
 
 import dbc
-from dbc.bus import Recorder, UsageError
 from dbc import secoc as sec
 from dbc.codec import AliveCounter, Codec, FrameError
-from ecu import dids, dtc
-from ecu.ids import IntrusionDetector
+from ecu.diagnostics import dids, dtc
+from ecu.diagnostics.ids import IntrusionDetector
 from ecu.calibration import Calibration, section
-from ecu.controllers import CONTROLLERS, Controller, make
-from ecu.controllers.backstepping import nominal_model
-from ecu.flow import CP_CONTROL, CP_INPUT, CP_MONITOR, CP_OUTPUT, CP_TARGET, FlowMonitor
-from ecu.inject import Injection, Injector
-from ecu.monitoring import EV_ESTIMATOR, FunctionMonitor, MonitorBounds, MonitorConfig, monitor_step
-from ecu.safety import (STATE_DEGRADED, STATE_INIT, STATE_LIMP_HOME, STATE_NAMES, STATE_NORMAL,
+from ecu.control.registry import CONTROLLERS, Controller, make
+from ecu.control.backstepping import nominal_model
+from ecu.diagnostics.flow import CP_CONTROL, CP_INPUT, CP_MONITOR, CP_OUTPUT, CP_TARGET, FlowMonitor
+from ecu.diagnostics.inject import Injection, Injector
+from ecu.diagnostics.monitoring import EV_ESTIMATOR, FunctionMonitor, MonitorBounds, MonitorConfig, monitor_step
+from ecu.diagnostics.safety import (STATE_DEGRADED, STATE_INIT, STATE_LIMP_HOME, STATE_NAMES, STATE_NORMAL,
                         SafetyConfig, SafetyMonitor)
 from ecu.sensing import PedalTarget, TpsDecoder
-from ecu.uds import UdsConfig, UdsServer
+from ecu.diagnostics.uds import UdsConfig, UdsServer
+from ecu.node.watchdog import TpsWatchdog
 from ecu.xcp import XcpIds, attach
 from ecu.xcp import protocol as xcp_protocol
 from ecu.xcp.daq import MAX_DAQ
@@ -113,16 +91,7 @@ from ecu.xcp.memory import WORKING_PAGE, Characteristic, a2l_name
 log = logging.getLogger(__name__)
 
 __all__ = ["STATE_INIT", "STATE_NORMAL", "STATE_DEGRADED", "STATE_LIMP_HOME", "STATE_NAMES",
-           "Faults", "EcuCore", "EcuNode", "DiagLink", "SAFE_COMMAND"]
-
-#: The ETC_TPS frames count as cyclic when, over the last CYCLIC_WINDOW intervals, the mean is
-#: within CYCLIC_MEAN_TOLERANCE of their cycle time and the median within
-#: CYCLIC_MEDIAN_TOLERANCE (see EcuCore.tps_timeout_s). A sender on the wall clock keeps its
-#: mean exactly however much single frames jitter or bunch up after a delay; the median keeps
-#: one long pause of a faster-than-real-time lockstep plant from pulling its mean into the band.
-CYCLIC_WINDOW = 32
-CYCLIC_MEAN_TOLERANCE = 0.1
-CYCLIC_MEDIAN_TOLERANCE = 0.25
+           "Faults", "EcuCore", "SAFE_COMMAND"]
 
 #: Verified frames in a row after which an authentication DTC (U1107, U1108) reports passed.
 AUTH_CLEAN_FRAMES = 100
@@ -157,9 +126,9 @@ class EcuCore:
 
     ``dtcs`` may be given to share a fault memory (it survives :meth:`reset`, as the DTC memory
     of a real ECU survives an ECUReset); by default one is built from ``[safety]``.
-    ``injections`` are software faults to inject (ecu.inject, ``ecu --inject``).
+    ``injections`` are software faults to inject (ecu.diagnostics.inject, ``ecu --inject``).
 
-    Level 2 and 3 monitoring (ecu/monitoring.py, ecu/flow.py) run in every control step: the
+    Level 2 and 3 monitoring (ecu/diagnostics/monitoring.py, ecu/diagnostics/flow.py) run in every control step: the
     function monitor ``fmon`` on the raw measurement, the target, the estimate and the applied
     voltage; the program-flow monitor ``flow`` over the step's checkpoints. On an implausible
     estimate (P1630) the controller is re-initialised on the measurement; at the
@@ -202,14 +171,14 @@ class EcuCore:
         self._tps_cycle_s = codec.spec(dbc.TPS).cycle_time_s or self.dt
         self._pedal_cycle_s = codec.spec(dbc.PEDAL).cycle_time_s or 0.002
         self._supply_cycle_s = codec.spec(dbc.SUPPLY).cycle_time_s or 0.01
-        self._tps_timeout_s = self.safety_cfg.tps_timeout_cycles * self._tps_cycle_s
-        self._tps_backstop_s = self.safety_cfg.tps_backstop_s
-        self._deadline_mode = self.safety_cfg.tps_deadline
+        cfg = self.safety_cfg
+        self.watchdog = TpsWatchdog(self._tps_cycle_s, cfg.tps_timeout_cycles * self._tps_cycle_s,
+                                    cfg.tps_backstop_s, cfg.tps_deadline)
         sts = codec.spec(dbc.STATUS)
         self._k_max = sts.limits("GainK1")[1]
         self._angle_lim = sts.limits("TargetAngle_deg")
         self.steps = 0
-        #: intrusion detection (ecu/ids.py): its counters survive an ECUReset, as the DTCs do
+        #: intrusion detection (ecu/diagnostics/ids.py): its counters survive an ECUReset, as the DTCs do
         #: (XCP commands are not rate-judged: a calibration tool's uploads come in bursts)
         self.ids = IntrusionDetector(codec, self.dtcs, extra_event_ids=(self.uds_request_id,))
         self.mon_cfg = MonitorConfig.from_calibration(cal.get("monitoring", {}))
@@ -253,14 +222,7 @@ class EcuCore:
         self.supply_V = self.nominal_supply_V
         self._last_cmd: dict | None = None
         self._last_answer: tuple | None = None   # the last step's STATUS and CMD (retransmissions)
-        self._tps_last_s: float | None = None    # arrival of the last ETC_TPS frame
-        self._tps_rx_s: float | None = None
-        self._intervals: collections.deque = collections.deque()   # the last CYCLIC_WINDOW intervals
-        self._interval_sum = 0.0
-        #: The ETC_TPS frames keep their cycle (see CYCLIC_WINDOW above).
-        self.tps_cyclic = False
-        self._timed_out = False
-        self._silence_reports = 0
+        self.watchdog.restart()
 
     def _init_monitoring(self) -> None:
         """Level 2 and 3 monitors for a new operation cycle (or after a clear)."""
@@ -271,6 +233,11 @@ class EcuCore:
     @property
     def state(self) -> int:
         return self.monitor.state
+
+    @property
+    def tps_cyclic(self) -> bool:
+        """The ETC_TPS frames keep their cycle (:data:`ecu.node.watchdog.CYCLIC_WINDOW`)."""
+        return self.watchdog.cyclic
 
     # -- receive -------------------------------------------------------------------------
     def handle(self, frame_id: int, data: bytes, now_s: float | None = None) -> list[tuple[str, dict, int]]:
@@ -320,7 +287,7 @@ class EcuCore:
                 return list(self._last_answer)
             return []
         if frame_id == self._tps_id:
-            resync = self._timed_out
+            resync = self.watchdog.timed_out
             out = self._tps_arrival(now_s, counter)
             self.step_counter = counter
             if status == AliveCounter.WRONG_SEQUENCE and not resync:
@@ -356,8 +323,8 @@ class EcuCore:
             if frame_id == self._tps_id:
                 self.dtcs.report("U1107", True)
                 self._auth_run += 1
-                if self._auth_run >= self.safety_cfg.tps_invalid_frames and not self._timed_out:
-                    self._timed_out = True                 # as on a timeout: safe command, limp-home
+                if self._auth_run >= self.safety_cfg.tps_invalid_frames and self.watchdog.trip():
+                    # as on a timeout: safe command, limp-home
                     self.monitor.state = STATE_LIMP_HOME
                     out.append((dbc.MOTOR_CMD, dict(SAFE_COMMAND), self.step_counter))
             else:
@@ -383,27 +350,11 @@ class EcuCore:
         return data
 
     def _tps_arrival(self, now_s: float | None, counter: int) -> list[tuple[str, dict, int]]:
-        """A frame on the ETC_TPS ID: restarts the timeout; after a timeout, either repeats the
+        """A frame on the ETC_TPS ID: restarts the watchdog; after a timeout, either repeats the
         last regular command (the frame is the next one: it was late, not lost) or makes the
         controller start afresh (frames were lost)."""
-        if now_s is not None:
-            if self._tps_rx_s is not None:
-                self._intervals.append(now_s - self._tps_rx_s)
-                self._interval_sum += now_s - self._tps_rx_s
-                if len(self._intervals) > CYCLIC_WINDOW:
-                    self._interval_sum -= self._intervals.popleft()
-                if len(self._intervals) == CYCLIC_WINDOW:
-                    cycle = self._tps_cycle_s
-                    cyclic = abs(self._interval_sum / CYCLIC_WINDOW - cycle) <= CYCLIC_MEAN_TOLERANCE * cycle
-                    if cyclic:
-                        median = sorted(self._intervals)[CYCLIC_WINDOW // 2]
-                        cyclic = abs(median - cycle) <= CYCLIC_MEDIAN_TOLERANCE * cycle
-                    self.tps_cyclic = cyclic
-            self._tps_rx_s = self._tps_last_s = now_s
         out: list[tuple[str, dict, int]] = []
-        if self._timed_out:
-            self._timed_out = False
-            self._silence_reports = 0
+        if self.watchdog.arrival(now_s):
             if counter == (self.step_counter + 1) & 0xF and self._last_cmd is not None:
                 out.append((dbc.MOTOR_CMD, self._last_cmd, self.step_counter))
             else:
@@ -411,21 +362,10 @@ class EcuCore:
         return out
 
     # -- the clock -----------------------------------------------------------------------
-    def _deadline(self, limit: float) -> float:
-        return self._tps_last_s + limit
-
     def tps_timeout_s(self) -> float | None:
-        """The ETC_TPS deadline in force (s after the arrival of the last frame), None: none.
-
-        ``[safety] tps_deadline``: "always" supervises ``tps_timeout_cycles`` cycle times;
-        "cyclic" (default) does so while the frames keep their cycle and otherwise only the
-        backstop ``tps_backstop_s``; "off" supervises nothing."""
-        mode = self._deadline_mode
-        if mode == "off":
-            return None
-        if mode == "always" or self.tps_cyclic:
-            return self._tps_timeout_s
-        return self._tps_backstop_s
+        """The ETC_TPS deadline in force (s after the arrival of the last frame), None: none
+        (``[safety] tps_deadline``, :mod:`ecu.node.watchdog`)."""
+        return self.watchdog.limit_s()
 
     def tick(self, now_s: float) -> list[tuple[str, dict, int]]:
         """Timers at ``now_s``: the UDS S3 timer and the ETC_TPS timeout. Returns the safe
@@ -434,36 +374,21 @@ class EcuCore:
         self.ids.tick(now_s)
         if self.secoc is not None and not self.secoc.synced:
             self.sync_out += self.secoc.requests(now_s)
-        limit = self.tps_timeout_s()
-        if self._tps_last_s is None or limit is None:
-            return []
-        deadline = self._deadline(limit)
-        if now_s < deadline:
-            return []
+        # one failed U0107 check per cycle time of silence after the timeout (catching up)
+        expired, silent = self.watchdog.expire(now_s, self.dtcs.config("U0107").confirm_count)
         out: list[tuple[str, dict, int]] = []
-        if not self._timed_out:
-            self._timed_out = True
+        if expired:
             self.faults.timeout += 1
             out.append((dbc.MOTOR_CMD, dict(SAFE_COMMAND), self.step_counter))
-        # one failed U0107 check per cycle time of silence after the timeout (catching up)
-        due = int((now_s - deadline) / self._tps_cycle_s) + 1
-        cap = self.dtcs.config("U0107").confirm_count
-        n = min(due - self._silence_reports, cap)
-        if n > 0:
-            self.monitor.tps_silent(n)
-        self._silence_reports = max(self._silence_reports, due)
+        if silent:
+            self.monitor.tps_silent(silent)
         return out
 
     def next_deadline(self) -> float | None:
         """When :meth:`tick` has something to do next (monotonic s), None if nothing is due."""
-        limit = self.tps_timeout_s()
-        if self._tps_last_s is None or limit is None:
+        if self.watchdog.timed_out and self.dtcs.failed("U0107"):
             return None
-        if not self._timed_out:
-            return self._deadline(limit)
-        if self.dtcs.failed("U0107"):
-            return None
-        return self._deadline(limit) + self._silence_reports * self._tps_cycle_s
+        return self.watchdog.next_deadline()
 
     # -- control -------------------------------------------------------------------------
     def _control_step(self) -> list[tuple[str, dict, int]]:
@@ -546,7 +471,7 @@ class EcuCore:
         return list(self._last_answer)
 
     def _estimator_implausible(self) -> None:
-        """P1630 (ecu.monitoring): re-initialise the estimator on the measurement (the KLF's
+        """P1630 (ecu.diagnostics.monitoring): re-initialise the estimator on the measurement (the KLF's
         window re-centred on it: a point mass at z); at the ``estimator_degrade_count``-th time
         in the operation cycle the fallback controller takes over (P1631: Degraded)."""
         if self.injector is not None:
@@ -654,9 +579,8 @@ class EcuCore:
         self.safety_cfg = cfg
         self.monitor.configure(cfg)
         self.dtcs.reconfigure(cfg.dtc_configs(), int(cfg.aging_cycles), int(cfg.wir_off_cycles))
-        self._tps_timeout_s = cfg.tps_timeout_cycles * self._tps_cycle_s
-        self._tps_backstop_s = cfg.tps_backstop_s
-        self._deadline_mode = cfg.tps_deadline
+        self.watchdog.configure(cfg.tps_timeout_cycles * self._tps_cycle_s, cfg.tps_backstop_s,
+                                cfg.tps_deadline)
 
     def select_page(self, page: int) -> None:
         """The ECU switches to calibration page ``page`` (SET_CAL_PAGE, COPY_CAL_PAGE): every
@@ -701,272 +625,3 @@ class EcuCore:
         self.dtcs.start_operation_cycle()
         self.uds.attempts = max(0, int(image.get("security_attempts", 0)))
         self.uds.reset(now_s)
-
-
-class DiagLink:
-    """ISO-TP between the node's bus loop and the UDS server, without threads.
-
-    A can-isotp :class:`isotp.TransportLayerLogic` whose receive function pops the frames the
-    node loop pushed (``feed``) and whose transmit function sends through the node; the node
-    calls :meth:`process` after feeding a frame and while a transfer is in progress.
-    """
-
-    def __init__(self, send, rx_id: int, tx_id: int, padding: int | None = 0xCC):
-        self._send = send
-        self._rx: collections.deque = collections.deque()
-        self.errors = 0
-        params = {"stmin": 0, "blocksize": 0, "tx_padding": padding, "logger_name": "ecu.isotp"}
-        logging.getLogger("ecu.isotp").setLevel(logging.ERROR)
-        self.layer = isotp.TransportLayerLogic(
-            rxfn=self._rxfn, txfn=self._txfn,
-            address=isotp.Address(isotp.AddressingMode.Normal_11bits, rxid=rx_id, txid=tx_id),
-            error_handler=self._error, params=params)
-
-    def _rxfn(self, timeout: float) -> isotp.CanMessage | None:
-        return self._rx.popleft() if self._rx else None
-
-    def _txfn(self, msg: isotp.CanMessage) -> None:
-        self._send(can.Message(arbitration_id=msg.arbitration_id, is_extended_id=False,
-                               dlc=msg.dlc, data=bytes(msg.data)))
-
-    def _error(self, error: Exception) -> None:
-        self.errors += 1
-
-    def feed(self, msg: can.Message) -> None:
-        self._rx.append(isotp.CanMessage(arbitration_id=msg.arbitration_id, dlc=len(msg.data),
-                                         data=bytes(msg.data), extended_id=False))
-
-    def process(self) -> list[bytes]:
-        """Run the ISO-TP state machines; returns the requests completed."""
-        self.layer.process()
-        out = []
-        while (payload := self.layer.recv()) is not None:
-            out.append(bytes(payload))
-        return out
-
-    def send(self, payload: bytes) -> None:
-        self.layer.send(payload)
-        self.layer.process()
-
-    @property
-    def busy(self) -> bool:
-        return self.layer.transmitting() or self.layer.is_rx_active()
-
-
-class EcuNode:
-    """The ECU on a python-can bus: the receive loop, the clock, UDS over ISO-TP, the NVM file."""
-
-    #: Longest wait in the receive loop (for the peer timeout and the UDS timers).
-    IDLE_WAIT_S = 0.1
-    #: Fewest seconds between two writes of the fault memory while running.
-    NVM_INTERVAL_S = 1.0
-
-    def __init__(self, bus: can.BusABC, core: EcuCore, recorder: Recorder | None = None,
-                 peer_timeout_s: float | None = None, dtc_file: str | Path | None = None):
-        self.bus = bus
-        self.core = core
-        self.recorder = recorder
-        self.peer_timeout_s = peer_timeout_s
-        self.dtc_file = Path(dtc_file) if dtc_file else None
-        codec = core.codec
-        ids = core.xcp_ids
-        self._own = {codec.spec(dbc.MOTOR_CMD).frame_id, codec.spec(dbc.STATUS).frame_id,
-                     core.uds_response_id, ids.res} | set(range(ids.daq, ids.daq + MAX_DAQ))
-        if core.secoc is not None:
-            self._own.add(core.secoc.own_sync_id)
-        self._xcp_cmd = ids.cmd
-        self._xcp_res = ids.res
-        self._tps_id = codec.spec(dbc.TPS).frame_id
-        self._tx_error_reported = False
-        #: frames sent, not yet seen echoed: (ID, data) -> their send numbers, oldest first
-        self._sent: dict[tuple[int, bytes], collections.deque] = {}
-        self._sent_order: collections.deque = collections.deque()   # (send number, key)
-        self._sent_n = 0
-        padding = core.cal.get("uds", {}).get("tx_padding", 0xCC)
-        self.diag = DiagLink(self._send_raw, core.uds_request_id, core.uds_response_id,
-                             None if padding is None or int(padding) < 0 else int(padding))
-        self._stop = False
-        self._nvm_revision = -1
-        self._nvm_saved_s = -math.inf
-        if self.dtc_file is not None:
-            try:
-                image = dtc.load(self.dtc_file)
-            except ValueError as exc:
-                log.warning("%s; starting with an empty fault memory", exc)
-                image = None
-            if image is not None:
-                try:
-                    core.load_nvm_image(image, time.monotonic())
-                except (ValueError, TypeError) as exc:
-                    log.warning("DTC memory %s unusable (%s); starting with an empty one", self.dtc_file, exc)
-
-    def stop(self) -> None:
-        """Ask :meth:`run` to return (from another thread; within IDLE_WAIT_S)."""
-        self._stop = True
-
-    def run(self, max_steps: int | None = None) -> None:
-        core, bus, rec = self.core, self.bus, self.recorder
-        last_tps = time.monotonic()
-        core.start_sync(last_tps)
-        self._send_sync()
-        diag_active = False          # an ISO-TP exchange is under way (checked only then)
-        while not self._stop and (max_steps is None or core.steps < max_steps):
-            now = time.monotonic()
-            wait = self.IDLE_WAIT_S
-            deadline = core.next_deadline()
-            if deadline is not None:
-                wait = min(wait, max(0.0, deadline - now))
-            if diag_active:
-                wait = min(wait, 0.001)
-            try:
-                msg = bus.recv(wait)
-            except can.CanOperationError:      # a frame the interface cannot unpack (forged
-                core.faults.bus_error += 1     # datagram): counted, the loop goes on
-                msg = None
-            now = time.monotonic()
-            if msg is not None:
-                if msg.is_error_frame:
-                    core.faults.bus_error += 1
-                    if rec:
-                        rec.record(msg)
-                elif msg.arbitration_id in self._own:
-                    self._own_id_frame(msg)
-                else:
-                    if rec:
-                        rec.record(msg)
-                    if msg.arbitration_id == core.uds_request_id:
-                        core.ids.frame(msg.arbitration_id, now)
-                        self.diag.feed(msg)
-                        self._diagnostics(now)
-                        diag_active = True
-                    elif msg.arbitration_id == self._xcp_cmd:
-                        core.ids.frame(msg.arbitration_id, now)
-                        for data in core.xcp_request(msg.data):
-                            self._send_raw(can.Message(arbitration_id=self._xcp_res, is_extended_id=False,
-                                                       data=data))
-                    else:
-                        arrival = now
-                        if msg.arbitration_id == self._tps_id:
-                            # the kernel's receive timestamp (host clock) where the interface
-                            # gives one: the frame's arrival, not when this loop got to it
-                            lag = time.time() - msg.timestamp
-                            if 0.0 < lag < 0.05:
-                                arrival = now - lag
-                        answers = core.handle(msg.arbitration_id, msg.data, arrival)
-                        for name, signals, counter in answers:
-                            self._send(name, signals, counter)
-                        if core.sync_out:
-                            self._send_sync()
-                        if core.xcp_tx:
-                            res = self._xcp_res
-                            for can_id, data in core.xcp_tx:
-                                self._send_raw(can.Message(arbitration_id=res if can_id is None else can_id,
-                                                           is_extended_id=False, data=data))
-                            core.xcp_tx.clear()
-                        if msg.arbitration_id == self._tps_id:
-                            last_tps = now
-            elif self.peer_timeout_s and now - last_tps > self.peer_timeout_s:
-                raise UsageError(f"no {dbc.TPS} frame for {self.peer_timeout_s:g} s: is the plant running on this bus?")
-            # the deadline from the top of the loop: a TPS frame handled since only moves it
-            # later, and tick() checks the one in force
-            if deadline is None or now >= deadline:
-                for name, signals, counter in core.tick(now):
-                    self._send(name, signals, counter)
-                if core.sync_out:
-                    self._send_sync()
-            if diag_active:
-                if self.diag.busy:
-                    self._diagnostics(now)
-                else:
-                    diag_active = False
-            if self.dtc_file is not None:
-                self._save_nvm(now)
-
-    #: Sent frames remembered for the echo match (a bus that echoes nothing: the oldest go).
-    SENT_KEPT = 4096
-
-    def _own_id_frame(self, msg: can.Message) -> None:
-        """A frame on one of the ECU's transmit IDs: its own, echoed back (udp_multicast), or a
-        second sender's (intrusion detection; logged as received)."""
-        key = (msg.arbitration_id, bytes(msg.data))
-        pending = self._sent.get(key)
-        if pending:
-            pending.popleft()                  # the echo of the oldest such frame sent
-            if not pending:
-                del self._sent[key]
-            return
-        self.core.ids.second_sender(msg.arbitration_id)
-        if self.recorder:
-            self.recorder.record(msg)
-
-    def _remember_sent(self, out: can.Message) -> None:
-        key = (out.arbitration_id, bytes(out.data))
-        self._sent_n += 1
-        self._sent.setdefault(key, collections.deque()).append(self._sent_n)
-        self._sent_order.append((self._sent_n, key))
-        if len(self._sent_order) > self.SENT_KEPT:    # forget the oldest send if still unechoed
-            n, old = self._sent_order.popleft()
-            pending = self._sent.get(old)
-            if pending and pending[0] == n:
-                pending.popleft()
-                if not pending:
-                    del self._sent[old]
-
-    def _diagnostics(self, now: float) -> None:
-        core = self.core
-        for request in self.diag.process():
-            response = core.diag_request(request, now)
-            if response is not None:
-                try:
-                    self.diag.send(response)
-                except (ValueError, RuntimeError) as exc:
-                    core.faults.isotp += 1
-                    log.error("UDS response not sent: %s", exc)
-        core.faults.isotp = self.diag.errors
-
-    def _save_nvm(self, now: float, force: bool = False) -> None:
-        core = self.core
-        if self.dtc_file is None:
-            return
-        rev = core.dtcs.stored_revision
-        if not force:
-            if rev == self._nvm_revision and not core.nvm_request:
-                return
-            if not core.nvm_request and now - self._nvm_saved_s < self.NVM_INTERVAL_S:
-                return
-        try:
-            dtc.save(core.nvm_image(), self.dtc_file)
-        except OSError as exc:
-            log.error("cannot write DTC memory %s: %s", self.dtc_file, exc)
-        self._nvm_revision = rev
-        self._nvm_saved_s = now
-        core.nvm_request = False
-
-    def close(self) -> None:
-        """Write the fault memory one last time (the CLI calls this on exit and on signals)."""
-        self._save_nvm(time.monotonic(), force=True)
-
-    def _send_raw(self, out: can.Message) -> None:
-        out.timestamp = time.time()
-        out.is_rx = False
-        self._remember_sent(out)
-        try:
-            self.bus.send(out)
-        except can.CanError as exc:
-            self.core.faults.tx_error += 1
-            if not self._tx_error_reported:
-                log.error("send of 0x%03X failed: %s (counted; further failures are counted silently)",
-                          out.arbitration_id, exc)
-                self._tx_error_reported = True
-            return
-        if self.recorder:
-            self.recorder.record(out)
-
-    def _send(self, name: str, signals: dict, counter: int) -> None:
-        data = self.core.encode(name, signals, counter)
-        self._send_raw(can.Message(arbitration_id=self.core._frame_ids[name], is_extended_id=False,
-                                   dlc=len(data), data=data))
-
-    def _send_sync(self) -> None:
-        for frame_id, data in self.core.take_sync():
-            self._send_raw(can.Message(arbitration_id=frame_id, is_extended_id=False, dlc=len(data), data=data))

@@ -7,8 +7,8 @@ Its per-step maths is one plain function, :func:`monitor_step`, over two float a
 constants, ``ms`` state; plain Python lists work as well): the node calls it as it is, the
 compiled sweep path (ecu/fast.py) compiles the same source with numba, so there is one copy.
 
-Checks, their DTCs and reactions (the DTCs are debounced here, so their ecu.dtc debounce is
-[1, 1]; reactions latch for the operation cycle, as every plausibility fault, ecu/safety.py):
+Checks, their DTCs and reactions (the DTCs are debounced here, so their ecu.diagnostics.dtc debounce is
+[1, 1]; reactions latch for the operation cycle, as every plausibility fault, ecu/diagnostics/safety.py):
 
 =======  =====================================================  ===================================
 DTC      check                                                  reaction
@@ -77,7 +77,7 @@ from dataclasses import dataclass, fields
 from typing import Any, Mapping
 
 #: (code, description, warning lamp, [confirm, heal]) of the DTCs this module reports
-#: (debounced here, hence [1, 1]); ecu.safety adds them to the ECU's fault memory.
+#: (debounced here, hence [1, 1]); ecu.diagnostics.safety adds them to the ECU's fault memory.
 MONITOR_DTCS = (
     ("P2119", "Throttle actuator control throttle body range/performance (tracking band)", True, (1, 1)),
     ("P1630", "Throttle position estimate implausible against the measurement", True, (1, 1)),
@@ -308,7 +308,7 @@ class MonitorBounds:
     def derive(cls, cal: Mapping[str, Any], controller: str, cfg: MonitorConfig | None = None) -> "MonitorBounds":
         """The bounds for ``controller`` under calibration ``cal`` (the module docstring's formulas)."""
         from ecu.calibration import section
-        from ecu.controllers.backstepping import nominal_model
+        from ecu.control.backstepping import nominal_model
 
         cfg = cfg or MonitorConfig.from_calibration(cal.get("monitoring", {}))
         model = nominal_model(cal)

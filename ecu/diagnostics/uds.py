@@ -68,7 +68,7 @@ import struct
 from dataclasses import dataclass
 from typing import Any, Callable, Mapping
 
-from ecu.dtc import AVAILABILITY_MASK, DTC_FORMAT, DtcMemory
+from ecu.diagnostics.dtc import AVAILABILITY_MASK, DTC_FORMAT, DtcMemory
 
 log = logging.getLogger(__name__)
 

@@ -1,4 +1,4 @@
-"""The ECU's UDS data identifiers: encodings, and the table :class:`ecu.uds.UdsServer` serves.
+"""The ECU's UDS data identifiers: encodings, and the table :class:`ecu.diagnostics.uds.UdsServer` serves.
 
 All multi-byte values are big-endian. Angles are signed 16-bit in 0.01 deg; gains IEEE 754
 float32 (the status frame's GainK1/K2 saturate at 127.5, UDS has full precision).
@@ -24,7 +24,7 @@ DID      name                         len   encoding                            
 0x0106   security counters            16    8 x uint16 (saturating): SecOC failed       R
                                             frames, SecOC drops before the sync, second-
                                             sender frames, rate anomalies, high-priority
-                                            flood frames, floods (ecu/ids.py), sync
+                                            flood frames, floods (ecu/diagnostics/ids.py), sync
                                             responses refused, sync requests not
                                             answered (rate limit)
 0x0110   active controller            12    ASCII, space padded ("sbcklf", ...)         R
@@ -47,8 +47,8 @@ DID      name                         len   encoding                            
                                             wrong-direction run (steps), oscillation
                                             half cycles, steps over the time budget,
                                             steps with a wrong checkpoint sequence,
-                                            longest step (us) (ecu/monitoring.py,
-                                            ecu/flow.py)
+                                            longest step (us) (ecu/diagnostics/monitoring.py,
+                                            ecu/diagnostics/flow.py)
 =======  ===========================  ====  ==========================================  =====
 
 Writes (WriteDataByIdentifier, extended session after SecurityAccess level 1) change the live
@@ -63,11 +63,11 @@ import math
 import struct
 from typing import Any
 
-from ecu.monitoring import S_BAND, S_CNT, S_EMA, S_ERR, S_NOSC, S_WD
+from ecu.diagnostics.monitoring import S_BAND, S_CNT, S_EMA, S_ERR, S_NOSC, S_WD
 
 #: DID 0x0130's status bits: the DTC's reaction latched in this operation cycle (TFTOC).
 MONITOR_CODES = ("P2119", "P1630", "P1631", "P1632", "P1633", "P0606")
-from ecu.uds import CONDITIONS_NOT_CORRECT, REQUEST_OUT_OF_RANGE, Did
+from ecu.diagnostics.uds import CONDITIONS_NOT_CORRECT, REQUEST_OUT_OF_RANGE, Did
 
 SW_VERSION_LEN = 16
 VIN_LEN = 17

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 from ecu.calibration import Calibration
-from ecu.controllers.base import Controller
-from ecu.controllers.backstepping import (BcController, KfStbcController, SbcklfController,
+from ecu.control.base import Controller
+from ecu.control.backstepping import (BcController, KfStbcController, SbcklfController,
                                          SbcklfMaController, StbcController)
-from ecu.controllers.fuzzy_pid import FuzzyPidFfController
-from ecu.controllers.pid import PidController
+from ecu.control.fuzzy_pid import FuzzyPidFfController
+from ecu.control.pid import PidController
 
 CONTROLLERS: dict[str, type[Controller]] = {
     c.name: c for c in (SbcklfController, SbcklfMaController, KfStbcController, StbcController,

@@ -106,7 +106,7 @@ import numpy as np
 
 from ecu.estimation import klf_kernels as kk
 from ecu.estimation import fields, record
-from ecu.kalman import steady_state_gain, white_acceleration_q
+from ecu.estimation.kalman import steady_state_gain, white_acceleration_q
 
 __all__ = ["KLFConfig", "CellChain", "CellFilter", "KalmanLikeFilter", "matched_tracker",
            "klf_constants", "klf_data"]
@@ -132,7 +132,7 @@ def matched_tracker(accel_psd: float, R: float, dt: float) -> tuple[float, float
 
 @dataclass(frozen=True)
 class KLFConfig:
-    """Settings of the Kalman-like filter and of the exact forward filter (``ecu.hmm``).
+    """Settings of the Kalman-like filter and of the exact forward filter (``ecu.estimation.hmm``).
 
     Defaults are tuned for 1 deg RMS white noise at 1 kHz (docs/kernels.md, "estimators"):
 
@@ -215,7 +215,7 @@ def klf_data(config: KLFConfig, input_model: np.ndarray | None = None) -> kk.KLF
 
 
 class CellChain:
-    """The cell grid and the transition matrix phi, shared by the KLF and ``ecu.hmm``.
+    """The cell grid and the transition matrix phi, shared by the KLF and ``ecu.estimation.hmm``.
 
     Global cells k = 0 .. n_cells - 1 with centres ``centres[k]`` (rad). A window is the N cells
     ``offset .. offset + N - 1``. :meth:`transition` fills phi mapping a window at ``offset``
@@ -279,7 +279,7 @@ class CellFilter:
     """What the KLF and the exact forward filter share: the chain and its window, the state
     record (:data:`ecu.estimation.klf_kernels.KLF_STATE`: offset, angle, velocity, the known
     acceleration), the velocity tracker and the ``step`` loop. Subclasses implement
-    ``predict()`` and ``update(z)``; the exact filter (``ecu.hmm``) uses :meth:`_predict_args`,
+    ``predict()`` and ``update(z)``; the exact filter (``ecu.estimation.hmm``) uses :meth:`_predict_args`,
     :meth:`_rotate` and :meth:`_finish_update`."""
 
     def __init__(self, config: KLFConfig = KLFConfig()):

@@ -1,8 +1,8 @@
 """The exact forward filter of the Kalman-like filter's hidden Markov chain (the reference).
 
 Pure maths (no bus, no clock). Same cell grid, same window rule and same transition matrix phi
-as ``ecu.klf`` (it uses :class:`ecu.klf.CellChain`, the motion model and the velocity tracker of
-:class:`ecu.klf.CellFilter`); the difference is the measurement update, which here is Bayes'
+as ``ecu.estimation.klf`` (it uses :class:`ecu.estimation.klf.CellChain`, the motion model and the velocity tracker of
+:class:`ecu.estimation.klf.CellFilter`); the difference is the measurement update, which here is Bayes'
 rule with ANY measurement likelihood instead of the linear update of Eq. 11::
 
     prior      X(k+1|k)   = phi X(k|k)          (phi column-stochastic, so this is the
@@ -17,7 +17,7 @@ so no estimator, the KLF included, has a smaller mean-square error: this is the 
 tests hold the KLF against, for Gaussian and non-Gaussian noise.
 
 Default configuration: the whole travel (``KLFConfig(N=None)``, 360 cells of 0.25 deg). The
-prediction is computed as a convolution (:meth:`ecu.klf.CellChain.propagate`, the same phi
+prediction is computed as a convolution (:meth:`ecu.estimation.klf.CellChain.propagate`, the same phi
 without forming the 360 x 360 matrix; ``phi()`` forms it for inspection). A window (``N`` set)
 also works and follows the estimate as in the KLF; the exact posterior is narrow, so its edge
 cells hold next to nothing.
@@ -47,7 +47,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from ecu.klf import CellFilter, KLFConfig
+from ecu.estimation.klf import CellFilter, KLFConfig
 
 __all__ = ["ExactForwardFilter", "gaussian_pdf", "gaussian_mixture_pdf"]
 

@@ -9,7 +9,7 @@ dictionary increment; the checks run once per window.
 
 **Windows.** A window closes after ``WINDOW_TPS_FRAMES`` (100) ETC_TPS frames, or ``WINDOW_S``
 (0.1 s) of the node's clock, whichever comes first. Rates are judged against the *pace* of
-the bus, not the wall clock: a lockstep plant sends its frames faster than real time (ecu/node.py,
+the bus, not the wall clock: a lockstep plant sends its frames faster than real time (ecu/node/core.py,
 ``tps_deadline``), and a rate check on the wall clock would trip on every lockstep run.
 
 * **Frame-rate anomaly** (per ID, U1411): a cyclic DBC message other than ETC_TPS arriving more

@@ -9,7 +9,7 @@ long as no frame is lost). The syntax is the plant's ``--fault`` one (dbc.timed)
 ``estimator-drift=D``     the estimator's angle drifts away from the truth at D deg/s: the
                           controller's input carries an offset growing by D deg per second
                           (the controller's estimate, filter or raw, follows it); a
-                          re-initialisation of the estimator (ecu.monitoring, P1630) starts
+                          re-initialisation of the estimator (ecu.diagnostics.monitoring, P1630) starts
                           the drift again from zero
 ``gain-scale=K``          the controller's gains times K (the backstepping k1, k2 after the
                           fuzzy map; the PID's kp, ki, kd): K = 1 is the healthy controller
@@ -19,7 +19,7 @@ long as no frame is lost). The syntax is the plant's ``--fault`` one (dbc.timed)
 ========================  =====================================================================
 
 The injections act on the controller running at START (the primary one); the fallback
-controller of ecu.monitoring is another software path and has none of them.
+controller of ecu.diagnostics.monitoring is another software path and has none of them.
 """
 
 from __future__ import annotations

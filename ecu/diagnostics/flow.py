@@ -1,6 +1,6 @@
 """E-Gas level 3, the computer: program flow and the time budget of each control step.
 
-Level 2 (ecu/monitoring.py) is only worth what the computer running it is worth. Each control
+Level 2 (ecu/diagnostics/monitoring.py) is only worth what the computer running it is worth. Each control
 step (:meth:`ecu.node.EcuCore._control_step`) passes its checkpoints, in this order::
 
     CP_INPUT    the safety monitor's decision (measurement, state)

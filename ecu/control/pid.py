@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from ecu.calibration import Calibration
 from ecu.control.kernels import pid_step
-from ecu.controllers.base import KernelData, PidGains, control_record, lowpass_coefficient, params
+from ecu.control.base import KernelData, PidGains, control_record, lowpass_coefficient, params
 
 
 class PidController(PidGains):

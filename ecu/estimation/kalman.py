@@ -1,6 +1,6 @@
 """A standard discrete Kalman filter on x = [theta, theta'] for the ``kf-stbc`` controller.
 
-Pure maths (no bus, no clock). Unlike the Kalman-like filter (``ecu.klf``), here "the control
+Pure maths (no bus, no clock). Unlike the Kalman-like filter (``ecu.estimation.klf``), here "the control
 quantity will affect the state variation" (paper, section 3.1, difference 1): the prediction
 runs the ECU's nominal model of the throttle (``ecu.model.NominalModel``, Eq. 9) with the
 armature voltage that was applied.
@@ -28,7 +28,7 @@ Discretisation (exact, at construction only, with ``scipy.linalg.expm``):
   back-EMF damping (alpha dt = 0.098) makes it 7-9 % smaller, entry by entry, than the
   double-integrator form q [[dt^3/3, dt^2/2], [dt^2/2, dt]] (:func:`white_acceleration_q`), which
   the Kalman-like filter, having no model, uses for its velocity gain.
-  Default q = 100 rad^2/s^3: the same level as the Kalman-like filter (``ecu.klf``), where a
+  Default q = 100 rad^2/s^3: the same level as the Kalman-like filter (``ecu.estimation.klf``), where a
   sweep on a throttle trajectory put the position optimum between 100 and 300; it stands for the
   disturbance D and the plant's departures from the nominal model (backlash, friction spread).
 

@@ -2,7 +2,7 @@
 
 The paper names this controller but gives neither its rules nor its gains, so this is our
 design, in the style of fuzzy gain scheduling of PID controllers (Zhao, Tomizuka and Isaka,
-IEEE SMC 1993): the same Mamdani machinery as the self-tuning backstepping (ecu/fuzzy.py,
+IEEE SMC 1993): the same Mamdani machinery as the self-tuning backstepping (ecu/control/fuzzy.py,
 triangular sets NB..PB on e and de, PS/PM/PB outputs, Eq. 37 defuzzification) schedules two
 gain factors, in percent of the nominal gains:
 
@@ -31,10 +31,10 @@ import math
 from typing import Any, Mapping
 
 from ecu.calibration import Calibration, section
-from ecu.controllers.backstepping import nominal_model
+from ecu.control.backstepping import nominal_model
 from ecu.control.kernels import fuzzy_pid_step
-from ecu.controllers.base import KernelData, PidGains, control_record, lowpass_coefficient
-from ecu.fuzzy import FuzzyTuner, FuzzyTunerConfig
+from ecu.control.base import KernelData, PidGains, control_record, lowpass_coefficient
+from ecu.control.fuzzy import FuzzyTuner, FuzzyTunerConfig
 
 #: kp % rises with |e| (the pattern of Table 3), kid % falls with it.
 KP_TABLE = (("PB", "PM", "PS", "PM", "PB"),) * 5

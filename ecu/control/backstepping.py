@@ -70,13 +70,13 @@ import numpy as np
 
 from ecu.calibration import Calibration, section
 from ecu.control.kernels import LAW, backstepping_step, gain_lookup, law_voltage, raw_backstepping_step
-from ecu.controllers.base import NO_MAP, Controller, KernelData, control_record, lowpass_coefficient, params
+from ecu.control.base import NO_MAP, Controller, KernelData, control_record, lowpass_coefficient, params
 from ecu.estimation import fields, record
 from ecu.estimation.klf_kernels import INPUT_MODEL
 from ecu.estimation.klf_kernels import model_acceleration as kernel_model_acceleration
-from ecu.fuzzy import FuzzyTuner, FuzzyTunerConfig
-from ecu.kalman import KFConfig, StandardKalmanFilter
-from ecu.klf import KalmanLikeFilter, KLFConfig
+from ecu.control.fuzzy import FuzzyTuner, FuzzyTunerConfig
+from ecu.estimation.kalman import KFConfig, StandardKalmanFilter
+from ecu.estimation.klf import KalmanLikeFilter, KLFConfig
 from ecu.model import NominalModel
 from ecu.numerics import sat
 
@@ -295,7 +295,7 @@ def kf_config(cal: Calibration, dt: float) -> KFConfig:
 
 
 class KfStbcController(_Backstepping):
-    """Kalman filter + self-tuning backstepping: x1, x2 from the standard KF (ecu/kalman.py),
+    """Kalman filter + self-tuning backstepping: x1, x2 from the standard KF (ecu/estimation/kalman.py),
     predicted with the voltage the previous step applied (after saturation)."""
 
     name = "kf-stbc"
@@ -316,7 +316,7 @@ class KfStbcController(_Backstepping):
 
 
 class SbcklfController(_Backstepping):
-    """SBCKLF as the paper prints it: x1, x2 from the Kalman-like filter (ecu/klf.py, Eqs.
+    """SBCKLF as the paper prints it: x1, x2 from the Kalman-like filter (ecu/estimation/klf.py, Eqs.
     10-14), fuzzy k1, k2 (Tables 2-3, Eq. 37), the backstepping law of Eq. 24.
 
     The paper's section 3.1 (difference 1 from the Kalman filter): the control input does not

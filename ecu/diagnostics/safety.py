@@ -5,7 +5,7 @@ asks it, once per control step, which measurement to use and in which state to r
 debounce and healing counts come from the calibration's ``[safety]`` section (the comments
 there justify each value).
 
-Checks and the DTCs they report (``confirm``/``heal``: consecutive bad/good checks, ecu.dtc):
+Checks and the DTCs they report (``confirm``/``heal``: consecutive bad/good checks, ecu.diagnostics.dtc):
 
 =======  ===================================================  ==================  ===================
 DTC      check                                                checked             reaction
@@ -38,11 +38,11 @@ U1108    ETC_PEDAL frame fails SecOC                          every pedal frame 
                                                                                   timeout if no
                                                                                   genuine frame)
 U1410/   second sender, frame-rate anomaly, high-priority     every IDS window    event only
-U1412    flood (ecu/ids.py)                                   (100 TPS / 0.1 s)
+U1412    flood (ecu/diagnostics/ids.py)                                   (100 TPS / 0.1 s)
 =======  ===================================================  ==================  ===================
 
-The E-Gas level 2 and 3 monitors (ecu/monitoring.py: P2119 tracking band, P1630/P1631
-estimator, P1632/P1633 controller; ecu/flow.py: P0606 program flow) report their own DTCs
+The E-Gas level 2 and 3 monitors (ecu/diagnostics/monitoring.py: P2119 tracking band, P1630/P1631
+estimator, P1632/P1633 controller; ecu/diagnostics/flow.py: P0606 program flow) report their own DTCs
 from :class:`~ecu.node.EcuCore`; their reactions latch here like the plausibility faults:
 ``MONITOR_LIMP`` to LIMP_HOME, ``MONITOR_DEGRADED`` (the fallback controller) to DEGRADED.
 
@@ -52,7 +52,7 @@ needed to ignore a voltage that is no angle); the debounce decides the DTC and t
 **Which TPS track is right** when both are in range but disagree (P2135): the controller's own
 estimate cannot tell, since it is fed the mean of the two tracks and sits halfway between them.
 The monitor therefore keeps its own model-based observer, a standard Kalman filter on the
-ECU's nominal throttle model (ecu.kalman, driven by the armature voltage actually applied),
+ECU's nominal throttle model (ecu.estimation.kalman, driven by the armature voltage actually applied),
 updated only with samples whose tracks agree. From the first disagreeing sample it runs on the
 model alone, and the mean residual of each track against it is accumulated over the
 disagreement (the common noise averages out: 1 deg RMS over 10 samples is 0.3 deg). When P2135
@@ -95,11 +95,11 @@ from dataclasses import dataclass, fields
 from typing import Any, Mapping
 
 from dbc.transfer import app_positions
-from ecu.dtc import DtcConfig, DtcMemory
-from ecu.flow import FLOW_DTCS
-from ecu.kalman import KFConfig, StandardKalmanFilter
+from ecu.diagnostics.dtc import DtcConfig, DtcMemory
+from ecu.diagnostics.flow import FLOW_DTCS
+from ecu.estimation.kalman import KFConfig, StandardKalmanFilter
 from ecu.model import NominalModel
-from ecu.monitoring import MONITOR_DTCS
+from ecu.diagnostics.monitoring import MONITOR_DTCS
 from ecu.sensing import TpsDecoder
 
 STATE_INIT, STATE_NORMAL, STATE_DEGRADED, STATE_LIMP_HOME = 0, 1, 2, 3
@@ -131,14 +131,14 @@ DTCS = (
     ("U0408", "Invalid data received from pedal module (ETC_PEDAL)", True, (3, 10)),
     ("U0109", "Lost communication with supply monitor (ETC_SUPPLY)", False, (10, 100)),
     ("U0409", "Invalid data received from supply monitor (ETC_SUPPLY)", False, (3, 10)),
-    # SecOC (ecu/node.py): a failure per unauthentic frame, a pass after 100 verified in a row
+    # SecOC (ecu/node/core.py): a failure per unauthentic frame, a pass after 100 verified in a row
     ("U1107", "ETC_TPS authentication failed (SecOC MAC or freshness)", True, (3, 1)),
     ("U1108", "ETC_PEDAL authentication failed (SecOC MAC or freshness)", True, (3, 1)),
-    # intrusion detection (ecu/ids.py): one check per IDS window (100 TPS frames or 0.1 s)
+    # intrusion detection (ecu/diagnostics/ids.py): one check per IDS window (100 TPS frames or 0.1 s)
     ("U1410", "Second sender on an ECU transmit ID (intrusion)", False, (1, 10)),
     ("U1411", "Frame rate above the DBC cycle time (intrusion)", False, (1, 10)),
     ("U1412", "Flood of high-priority unknown frames (intrusion)", False, (1, 10)),
-) + MONITOR_DTCS + FLOW_DTCS   # level 2 and 3 monitoring (ecu/monitoring.py, ecu/flow.py)
+) + MONITOR_DTCS + FLOW_DTCS   # level 2 and 3 monitoring (ecu/diagnostics/monitoring.py, ecu/diagnostics/flow.py)
 
 #: Level 2/3 DTCs whose reaction latches: LimpHome, and Degraded (the fallback controller).
 MONITOR_LIMP = ("P2119", "P1632", "P1633", "P0606")

@@ -1,0 +1,293 @@
+"""The ECU node's I/O: :class:`EcuNode` runs an :class:`~ecu.node.core.EcuCore` on a python-can
+bus (the receive loop, the clock, the send path and its echo check, the NVM file), and
+:class:`DiagLink` carries UDS over ISO-TP (can-isotp) in the same thread."""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import time
+from pathlib import Path
+
+import can
+import isotp
+
+import dbc
+from dbc.bus import Recorder, UsageError
+from ecu.diagnostics import dtc
+from ecu.node.core import EcuCore
+from ecu.xcp.daq import MAX_DAQ
+
+log = logging.getLogger(__name__)
+
+__all__ = ["EcuNode", "DiagLink"]
+
+
+class DiagLink:
+    """ISO-TP between the node's bus loop and the UDS server, without threads.
+
+    A can-isotp :class:`isotp.TransportLayerLogic` whose receive function pops the frames the
+    node loop pushed (``feed``) and whose transmit function sends through the node; the node
+    calls :meth:`process` after feeding a frame and while a transfer is in progress.
+    """
+
+    def __init__(self, send, rx_id: int, tx_id: int, padding: int | None = 0xCC):
+        self._send = send
+        self._rx: collections.deque = collections.deque()
+        self.errors = 0
+        params = {"stmin": 0, "blocksize": 0, "tx_padding": padding, "logger_name": "ecu.isotp"}
+        logging.getLogger("ecu.isotp").setLevel(logging.ERROR)
+        self.layer = isotp.TransportLayerLogic(
+            rxfn=self._rxfn, txfn=self._txfn,
+            address=isotp.Address(isotp.AddressingMode.Normal_11bits, rxid=rx_id, txid=tx_id),
+            error_handler=self._error, params=params)
+
+    def _rxfn(self, timeout: float) -> isotp.CanMessage | None:
+        return self._rx.popleft() if self._rx else None
+
+    def _txfn(self, msg: isotp.CanMessage) -> None:
+        self._send(can.Message(arbitration_id=msg.arbitration_id, is_extended_id=False,
+                               dlc=msg.dlc, data=bytes(msg.data)))
+
+    def _error(self, error: Exception) -> None:
+        self.errors += 1
+
+    def feed(self, msg: can.Message) -> None:
+        self._rx.append(isotp.CanMessage(arbitration_id=msg.arbitration_id, dlc=len(msg.data),
+                                         data=bytes(msg.data), extended_id=False))
+
+    def process(self) -> list[bytes]:
+        """Run the ISO-TP state machines; returns the requests completed."""
+        self.layer.process()
+        out = []
+        while (payload := self.layer.recv()) is not None:
+            out.append(bytes(payload))
+        return out
+
+    def send(self, payload: bytes) -> None:
+        self.layer.send(payload)
+        self.layer.process()
+
+    @property
+    def busy(self) -> bool:
+        return self.layer.transmitting() or self.layer.is_rx_active()
+
+
+class EcuNode:
+    """The ECU on a python-can bus: the receive loop, the clock, UDS over ISO-TP, the NVM file."""
+
+    #: Longest wait in the receive loop (for the peer timeout and the UDS timers).
+    IDLE_WAIT_S = 0.1
+    #: Fewest seconds between two writes of the fault memory while running.
+    NVM_INTERVAL_S = 1.0
+
+    def __init__(self, bus: can.BusABC, core: EcuCore, recorder: Recorder | None = None,
+                 peer_timeout_s: float | None = None, dtc_file: str | Path | None = None):
+        self.bus = bus
+        self.core = core
+        self.recorder = recorder
+        self.peer_timeout_s = peer_timeout_s
+        self.dtc_file = Path(dtc_file) if dtc_file else None
+        codec = core.codec
+        ids = core.xcp_ids
+        self._own = {codec.spec(dbc.MOTOR_CMD).frame_id, codec.spec(dbc.STATUS).frame_id,
+                     core.uds_response_id, ids.res} | set(range(ids.daq, ids.daq + MAX_DAQ))
+        if core.secoc is not None:
+            self._own.add(core.secoc.own_sync_id)
+        self._xcp_cmd = ids.cmd
+        self._xcp_res = ids.res
+        self._tps_id = codec.spec(dbc.TPS).frame_id
+        self._tx_error_reported = False
+        #: frames sent, not yet seen echoed: (ID, data) -> their send numbers, oldest first
+        self._sent: dict[tuple[int, bytes], collections.deque] = {}
+        self._sent_order: collections.deque = collections.deque()   # (send number, key)
+        self._sent_n = 0
+        padding = core.cal.get("uds", {}).get("tx_padding", 0xCC)
+        self.diag = DiagLink(self._send_raw, core.uds_request_id, core.uds_response_id,
+                             None if padding is None or int(padding) < 0 else int(padding))
+        self._stop = False
+        self._nvm_revision = -1
+        self._nvm_saved_s = -math.inf
+        if self.dtc_file is not None:
+            try:
+                image = dtc.load(self.dtc_file)
+            except ValueError as exc:
+                log.warning("%s; starting with an empty fault memory", exc)
+                image = None
+            if image is not None:
+                try:
+                    core.load_nvm_image(image, time.monotonic())
+                except (ValueError, TypeError) as exc:
+                    log.warning("DTC memory %s unusable (%s); starting with an empty one", self.dtc_file, exc)
+
+    def stop(self) -> None:
+        """Ask :meth:`run` to return (from another thread; within IDLE_WAIT_S)."""
+        self._stop = True
+
+    def run(self, max_steps: int | None = None) -> None:
+        core, bus, rec = self.core, self.bus, self.recorder
+        last_tps = time.monotonic()
+        core.start_sync(last_tps)
+        self._send_sync()
+        diag_active = False          # an ISO-TP exchange is under way (checked only then)
+        while not self._stop and (max_steps is None or core.steps < max_steps):
+            now = time.monotonic()
+            wait = self.IDLE_WAIT_S
+            deadline = core.next_deadline()
+            if deadline is not None:
+                wait = min(wait, max(0.0, deadline - now))
+            if diag_active:
+                wait = min(wait, 0.001)
+            try:
+                msg = bus.recv(wait)
+            except can.CanOperationError:      # a frame the interface cannot unpack (forged
+                core.faults.bus_error += 1     # datagram): counted, the loop goes on
+                msg = None
+            now = time.monotonic()
+            if msg is not None:
+                if msg.is_error_frame:
+                    core.faults.bus_error += 1
+                    if rec:
+                        rec.record(msg)
+                elif msg.arbitration_id in self._own:
+                    self._own_id_frame(msg)
+                else:
+                    if rec:
+                        rec.record(msg)
+                    if msg.arbitration_id == core.uds_request_id:
+                        core.ids.frame(msg.arbitration_id, now)
+                        self.diag.feed(msg)
+                        self._diagnostics(now)
+                        diag_active = True
+                    elif msg.arbitration_id == self._xcp_cmd:
+                        core.ids.frame(msg.arbitration_id, now)
+                        for data in core.xcp_request(msg.data):
+                            self._send_raw(can.Message(arbitration_id=self._xcp_res, is_extended_id=False,
+                                                       data=data))
+                    else:
+                        arrival = now
+                        if msg.arbitration_id == self._tps_id:
+                            # the kernel's receive timestamp (host clock) where the interface
+                            # gives one: the frame's arrival, not when this loop got to it
+                            lag = time.time() - msg.timestamp
+                            if 0.0 < lag < 0.05:
+                                arrival = now - lag
+                        answers = core.handle(msg.arbitration_id, msg.data, arrival)
+                        for name, signals, counter in answers:
+                            self._send(name, signals, counter)
+                        if core.sync_out:
+                            self._send_sync()
+                        if core.xcp_tx:
+                            res = self._xcp_res
+                            for can_id, data in core.xcp_tx:
+                                self._send_raw(can.Message(arbitration_id=res if can_id is None else can_id,
+                                                           is_extended_id=False, data=data))
+                            core.xcp_tx.clear()
+                        if msg.arbitration_id == self._tps_id:
+                            last_tps = now
+            elif self.peer_timeout_s and now - last_tps > self.peer_timeout_s:
+                raise UsageError(f"no {dbc.TPS} frame for {self.peer_timeout_s:g} s: is the plant running on this bus?")
+            # the deadline from the top of the loop: a TPS frame handled since only moves it
+            # later, and tick() checks the one in force
+            if deadline is None or now >= deadline:
+                for name, signals, counter in core.tick(now):
+                    self._send(name, signals, counter)
+                if core.sync_out:
+                    self._send_sync()
+            if diag_active:
+                if self.diag.busy:
+                    self._diagnostics(now)
+                else:
+                    diag_active = False
+            if self.dtc_file is not None:
+                self._save_nvm(now)
+
+    #: Sent frames remembered for the echo match (a bus that echoes nothing: the oldest go).
+    SENT_KEPT = 4096
+
+    def _own_id_frame(self, msg: can.Message) -> None:
+        """A frame on one of the ECU's transmit IDs: its own, echoed back (udp_multicast), or a
+        second sender's (intrusion detection; logged as received)."""
+        key = (msg.arbitration_id, bytes(msg.data))
+        pending = self._sent.get(key)
+        if pending:
+            pending.popleft()                  # the echo of the oldest such frame sent
+            if not pending:
+                del self._sent[key]
+            return
+        self.core.ids.second_sender(msg.arbitration_id)
+        if self.recorder:
+            self.recorder.record(msg)
+
+    def _remember_sent(self, out: can.Message) -> None:
+        key = (out.arbitration_id, bytes(out.data))
+        self._sent_n += 1
+        self._sent.setdefault(key, collections.deque()).append(self._sent_n)
+        self._sent_order.append((self._sent_n, key))
+        if len(self._sent_order) > self.SENT_KEPT:    # forget the oldest send if still unechoed
+            n, old = self._sent_order.popleft()
+            pending = self._sent.get(old)
+            if pending and pending[0] == n:
+                pending.popleft()
+                if not pending:
+                    del self._sent[old]
+
+    def _diagnostics(self, now: float) -> None:
+        core = self.core
+        for request in self.diag.process():
+            response = core.diag_request(request, now)
+            if response is not None:
+                try:
+                    self.diag.send(response)
+                except (ValueError, RuntimeError) as exc:
+                    core.faults.isotp += 1
+                    log.error("UDS response not sent: %s", exc)
+        core.faults.isotp = self.diag.errors
+
+    def _save_nvm(self, now: float, force: bool = False) -> None:
+        core = self.core
+        if self.dtc_file is None:
+            return
+        rev = core.dtcs.stored_revision
+        if not force:
+            if rev == self._nvm_revision and not core.nvm_request:
+                return
+            if not core.nvm_request and now - self._nvm_saved_s < self.NVM_INTERVAL_S:
+                return
+        try:
+            dtc.save(core.nvm_image(), self.dtc_file)
+        except OSError as exc:
+            log.error("cannot write DTC memory %s: %s", self.dtc_file, exc)
+        self._nvm_revision = rev
+        self._nvm_saved_s = now
+        core.nvm_request = False
+
+    def close(self) -> None:
+        """Write the fault memory one last time (the CLI calls this on exit and on signals)."""
+        self._save_nvm(time.monotonic(), force=True)
+
+    def _send_raw(self, out: can.Message) -> None:
+        out.timestamp = time.time()
+        out.is_rx = False
+        self._remember_sent(out)
+        try:
+            self.bus.send(out)
+        except can.CanError as exc:
+            self.core.faults.tx_error += 1
+            if not self._tx_error_reported:
+                log.error("send of 0x%03X failed: %s (counted; further failures are counted silently)",
+                          out.arbitration_id, exc)
+                self._tx_error_reported = True
+            return
+        if self.recorder:
+            self.recorder.record(out)
+
+    def _send(self, name: str, signals: dict, counter: int) -> None:
+        data = self.core.encode(name, signals, counter)
+        self._send_raw(can.Message(arbitration_id=self.core._frame_ids[name], is_extended_id=False,
+                                   dlc=len(data), data=data))
+
+    def _send_sync(self) -> None:
+        for frame_id, data in self.core.take_sync():
+            self._send_raw(can.Message(arbitration_id=frame_id, is_extended_id=False, dlc=len(data), data=data))
