@@ -37,7 +37,8 @@ import can
 import isotp
 
 import dbc
-from dbc.bus import UsageError, open_bus
+from dbc.bus import open_bus
+from dbc.cli import UsageError
 
 ATTACKS = ("spoof", "replay", "flood", "fuzz", "bruteforce")
 UDS_REQUEST, UDS_RESPONSE = 0x7E0, 0x7E8

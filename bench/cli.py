@@ -23,7 +23,7 @@ import sys
 
 from bench import commands
 from bench.commands.common import PROG
-from dbc.bus import run_main
+from dbc.cli import run_main
 
 #: The subcommand run when the command line names none.
 DEFAULT_COMMAND = "experiment"

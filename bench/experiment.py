@@ -29,7 +29,7 @@ from bench import plots, report, runner
 from bench.inprocess import simulate
 from bench.logs import read_log
 from bench.metrics import RISE_FRACTION, SETTLE_FRACTION, SETTLE_LIMIT_S, score
-from dbc.bus import UsageError, parse_assignments, parse_names
+from dbc.cli import UsageError, parse_assignments, parse_names
 from plant import scenarios, units
 from plant.dynamics import bang_bang_time
 from plant.params import ThrottleParams

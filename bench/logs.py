@@ -71,7 +71,7 @@ import can
 import numpy as np
 
 import dbc
-from dbc.bus import UsageError
+from dbc.cli import UsageError
 from dbc.codec import Codec, FrameError
 from dbc.transfer import PEDAL_FULL_DEG, app_positions, tps_angles_deg
 

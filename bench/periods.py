@@ -30,7 +30,7 @@ import can
 import numpy as np
 
 import dbc
-from dbc.bus import UsageError
+from dbc.cli import UsageError
 from dbc.busload import frame_bits
 
 #: A period longer than this many cycle times counts as a gap.
@@ -104,7 +104,7 @@ def analyze_periods(path: str | Path, db=None, *, bitrate: int | None = None,
     """Measure the periods and the exact bus load of every message ID in a capture.
 
     ``db`` is the bus database (default: the packaged ``etc.dbc``); ``bitrate`` overrides the
-    DBC's declared one. Raises :class:`dbc.bus.UsageError` (one line) for a missing or
+    DBC's declared one. Raises :class:`dbc.cli.UsageError` (one line) for a missing or
     unreadable file, a capture without frames, or a CAN FD frame (classic CAN only).
     """
     path = Path(path)

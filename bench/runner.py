@@ -17,7 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from bench.paper import protocol
-from dbc.bus import UsageError, fresh_udp_group
+from dbc.bus import fresh_udp_group
+from dbc.cli import UsageError
 from ecu.estimation import COMPILE_NOTICE
 
 

@@ -199,7 +199,7 @@ def iter_local(tasks: list[SweepTask], jobs: int, retries: int = 2,
 def iter_dask(tasks: list[SweepTask], address, retries: int = 2,
               fn: Callable = run_task) -> Iterator[list[dict]]:
     """Results of ``tasks`` on the Dask scheduler at ``address``, as they finish."""
-    from dbc.bus import UsageError
+    from dbc.cli import UsageError
 
     try:
         from dask.distributed import Client

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import sys
 
-from dbc.bus import UsageError
+from dbc.cli import UsageError
 
 #: The README's DAQ list (PID_OFF, one CAN frame per ms): 2-byte timestamp + 3 x int16.
 README_DAQ = ("target_deg", "estimate_deg", "duty_pct")

@@ -1,5 +1,5 @@
-"""Getting a node onto the bus: python-can's own CLI arguments, safe udp_multicast defaults,
-a recorder that logs every frame in python-can formats, and one-line fatal errors.
+"""Getting a node onto the bus: python-can's own CLI arguments and configuration, the safe
+udp_multicast defaults, and a bus that fails with one line of reason.
 
 Both nodes (``ecu``, ``plant``) and the bench use this, so all three accept the same bus
 arguments as ``can.logger`` and ``cantools monitor``: ``-i/--interface``, ``-c/--channel``,
@@ -16,16 +16,14 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
-import signal
 import socket
-import sys
-from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any
 
 import can
 import can.cli
 import can.util
+
+from dbc.cli import UsageError
 
 log = logging.getLogger(__name__)
 
@@ -34,10 +32,6 @@ DEFAULT_INTERFACE = "udp_multicast"
 #: Our default udp_multicast group and port (organisation-local IPv4 scope, never routed).
 DEFAULT_GROUP = "239.255.76.67"
 DEFAULT_PORT = 43113
-
-
-class UsageError(Exception):
-    """A user mistake (bad option, unknown name, unreadable file): one line on stderr, exit 1."""
 
 
 class BusError(UsageError):
@@ -130,137 +124,3 @@ def fresh_udp_group(seed: int | None = None) -> tuple[str, int]:
         s.bind(("", 0))
         port = s.getsockname()[1]
     return f"239.255.{rnd.randrange(1, 255)}.{rnd.randrange(1, 255)}", port
-
-
-#: Log formats by suffix (python-can's writers).
-LOG_SUFFIXES = (".blf", ".asc", ".log", ".mf4", ".csv", ".trc", ".blf.gz", ".asc.gz", ".log.gz")
-
-
-class Recorder:
-    """Writes frames to a python-can log whose format the suffix names (.blf, .asc, .log, .mf4, ...).
-
-    ``record(msg)`` is called for every frame the node sends and every frame it receives, so the
-    log holds the whole bus as this node saw it, its own transmissions included.
-
-    ASAM MDF4 (.mf4, python-can's writer on asammdf: ``pip install etc-emulator[mdf]``) costs
-    about 0.1 ms per frame and stalls of tens of ms in its writer, more than a 1 ms control
-    step can carry; the recorder keeps the frames in memory and writes them in blocks of
-    :data:`MF4_BLOCK` frames (about 40 s of this bus) and at :meth:`stop`.
-    """
-
-    MF4_BLOCK = 200_000
-
-    def __init__(self, path: str | Path, channel: str = "can0"):
-        path = Path(path)
-        suffix = ("".join(path.suffixes[-2:]) if path.suffix == ".gz" else path.suffix).lower()
-        if suffix not in LOG_SUFFIXES:
-            raise BusError(f"unknown log format {path.suffix!r} for {path} (use .blf, .asc, .log or .mf4)")
-        self._mf4: list[can.Message] | None = [] if suffix == ".mf4" else None
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            kwargs = {"channel": channel} if suffix.startswith(".log") else {}
-            self.writer = can.Logger(path, **kwargs)
-        except ImportError as exc:
-            raise BusError(f"writing {path.name} needs asammdf ({exc}): pip install 'etc-emulator[mdf]'") from None
-        except OSError as exc:
-            raise BusError(f"cannot write log {path}: {exc.strerror or exc}") from None
-        self.path = path
-        self.count = 0
-
-    def record(self, msg: can.Message) -> None:
-        """Write one frame (set ``msg.is_rx = False`` on frames the node sent itself)."""
-        if self._mf4 is not None:
-            self._mf4.append(msg)
-            if len(self._mf4) >= self.MF4_BLOCK:
-                self._flush()
-        else:
-            self.writer.on_message_received(msg)
-        self.count += 1
-
-    def _flush(self) -> None:
-        for msg in self._mf4:
-            self.writer.on_message_received(msg)
-        self._mf4.clear()
-
-    def stop(self) -> None:
-        """Flush and close the log (once; later calls do nothing)."""
-        if self.writer is not None:
-            if self._mf4:
-                self._flush()
-            self.writer.stop()
-            self.writer = None
-
-    def __enter__(self) -> Recorder:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
-
-
-class Terminate(BaseException):
-    """Raised in the main thread by SIGTERM/SIGINT so the node loop unwinds and flushes its log.
-
-    A BaseException, as KeyboardInterrupt is: the guards that keep a defect in one request
-    from taking the ECU down (``except Exception`` around an XCP or UDS handler) must not
-    swallow a signal that lands while they run."""
-
-
-def install_signal_handlers() -> None:
-    def handler(signum, _frame):
-        raise Terminate(signal.Signals(signum).name)
-
-    signal.signal(signal.SIGTERM, handler)
-    signal.signal(signal.SIGINT, handler)
-
-
-def set_rt_priority(prog: str, priority: int) -> None:
-    """Run this process under SCHED_FIFO at ``priority`` (1-99); a one-line warning where the
-    host refuses (no root or CAP_SYS_NICE), and the node runs at normal priority."""
-    if not 1 <= priority <= 99:
-        raise UsageError(f"--rt-priority must be in 1..99, got {priority}")
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (AttributeError, OSError) as exc:
-        print(f"{prog}: warning: cannot run at real-time priority {priority} "
-              f"({getattr(exc, 'strerror', None) or exc}); running at normal priority", file=sys.stderr)
-
-
-def fatal(prog: str, message: str, code: int = 1) -> None:
-    """Print ``prog: error: message`` on stderr and exit (no traceback for user mistakes)."""
-    print(f"{prog}: error: {message}", file=sys.stderr)
-    raise SystemExit(code)
-
-
-def parse_names(text: str, known: Iterable[str], what: str) -> list[str]:
-    """Split a comma-separated option (``--controllers a,b``) and check every name against
-    ``known``, with a one-line error naming the unknown ones and the choices."""
-    known = tuple(known)
-    names = [n.strip() for n in text.split(",") if n.strip()]
-    bad = [n for n in names if n not in known]
-    if bad:
-        raise UsageError(f"unknown {what}(s) {', '.join(bad)} (choose from {', '.join(known)})")
-    return names
-
-
-def parse_assignments(items: Iterable[str], what: str) -> dict[str, str]:
-    """Split ``NAME=VALUE`` strings into a dict, with a one-line error for a malformed one."""
-    out: dict[str, str] = {}
-    for item in items or ():
-        name, sep, value = item.partition("=")
-        if not sep or not name.strip():
-            raise UsageError(f"{what} expects NAME=VALUE, got {item!r}")
-        out[name.strip()] = value.strip()
-    return out
-
-
-def run_main(prog: str, body: Callable[[], int]) -> int:
-    """Run a CLI body: known errors become one line on stderr and exit code 1, signals exit 0."""
-    from dbc import DbcError
-
-    try:
-        return body()
-    except Terminate:
-        return 0
-    except (UsageError, DbcError) as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
-        return 1

@@ -20,9 +20,9 @@ import sys
 
 import dbc
 from dbc import secoc
-from dbc.bus import (Recorder, UsageError, add_bus_arguments, bus_config, describe,
-                     install_signal_handlers, log_channel, open_bus, parse_assignments, run_main,
-                     set_rt_priority)
+from dbc.bus import add_bus_arguments, bus_config, describe, log_channel, open_bus
+from dbc.cli import UsageError, install_signal_handlers, parse_assignments, run_main, set_rt_priority
+from dbc.recorder import Recorder
 from plant import scenarios, units
 from dbc.jit import compile_notice
 from plant.node import FAULTS, MODES, PlantNode, PlantSim, compile_kernels, parse_fault

@@ -67,7 +67,8 @@ import can
 import dbc
 from dbc import cycle_ticks
 from dbc import secoc as sec
-from dbc.bus import Recorder, UsageError
+from dbc.cli import UsageError
+from dbc.recorder import Recorder
 from dbc.codec import AliveCounter, Codec, FrameError
 from dbc.timed import parse_timed
 from plant.body import ThrottleBody

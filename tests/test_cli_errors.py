@@ -138,7 +138,7 @@ def test_analyze_bad_input_is_one_line(tmp_path):
 def test_a_signal_inside_a_guarded_handler_still_ends_the_node(new_core, monkeypatch):
     # SIGTERM raises Terminate wherever the main thread is; inside the XCP or UDS handlers'
     # defect guards (which answer ERR_GENERIC / NRC 0x10 to any Exception) it must go through
-    from dbc.bus import Terminate
+    from dbc.cli import Terminate
 
     core = new_core("pid")
 

@@ -14,7 +14,7 @@ import dbc
 from bench import periods
 from bench.commands.periods import add_subparser
 from bench.periods import analyze_periods, format_periods
-from dbc.bus import UsageError, run_main
+from dbc.cli import UsageError, run_main
 from dbc.busload import frame_bits, schedule_load, worst_case_bits
 from dbc.transfer import app_voltages, tps_voltages
 

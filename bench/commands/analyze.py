@@ -6,7 +6,7 @@ import argparse
 
 import dbc
 from bench.commands.common import MAX_MISSING_PCT, check_losses, format_score
-from dbc.bus import UsageError
+from dbc.cli import UsageError
 
 
 def add_subparser(subparsers) -> None:
@@ -32,7 +32,7 @@ def _do_analyze(args: argparse.Namespace) -> int:
     from bench.logs import read_log
     from bench.metrics import score
     from bench.report import sanitize
-    from dbc.bus import parse_assignments
+    from dbc.cli import parse_assignments
     from plant import units
 
     try:

@@ -10,7 +10,8 @@ from pathlib import Path
 
 import dbc
 from bench import attack
-from dbc.bus import BusError, UsageError, add_bus_arguments, bus_config, describe, open_bus
+from dbc.bus import BusError, add_bus_arguments, bus_config, describe, open_bus
+from dbc.cli import UsageError
 
 
 def add_subparser(subparsers) -> None:

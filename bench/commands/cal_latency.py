@@ -16,7 +16,8 @@ import time
 import dbc
 from bench import xcp
 from bench.runner import ecu_banner_line
-from dbc.bus import UsageError, fresh_udp_group
+from dbc.bus import fresh_udp_group
+from dbc.cli import UsageError
 
 
 def add_subparser(subparsers) -> None:

@@ -7,7 +7,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from dbc.bus import UsageError
+from dbc.cli import UsageError
 
 PROG = "etc-bench"
 

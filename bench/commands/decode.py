@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 
 import dbc
-from dbc.bus import UsageError
+from dbc.cli import UsageError
 
 
 def add_subparser(subparsers) -> None:

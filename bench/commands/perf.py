@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from dbc.bus import UsageError, parse_names
+from dbc.cli import UsageError, parse_names
 from ecu.control.registry import CONTROLLERS
 
 

@@ -6,7 +6,8 @@ import argparse
 import sys
 
 from bench.commands.common import PROG, add_log_format, add_plant_argument, bus_args, format_score, plant_name
-from dbc.bus import UsageError, add_bus_arguments
+from dbc.bus import add_bus_arguments
+from dbc.cli import UsageError
 
 
 def add_subparser(subparsers) -> None:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from bench.commands.common import add_log_format
 from bench.sweep import SWEEP_TESTS, TESTS
-from dbc.bus import UsageError, parse_assignments, parse_names
+from dbc.cli import UsageError, parse_assignments, parse_names
 from ecu.control.registry import CONTROLLERS
 
 

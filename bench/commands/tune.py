@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from bench import tune
-from dbc.bus import UsageError, parse_names
+from dbc.cli import UsageError, parse_names
 from ecu.control.registry import CONTROLLERS
 
 

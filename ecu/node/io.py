@@ -14,7 +14,8 @@ import can
 import isotp
 
 import dbc
-from dbc.bus import Recorder, UsageError
+from dbc.cli import UsageError
+from dbc.recorder import Recorder
 from ecu.diagnostics import dtc
 from ecu.node.core import EcuCore
 from ecu.xcp.daq import MAX_DAQ

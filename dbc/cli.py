@@ -1,0 +1,84 @@
+"""What every command of the project (``ecu``, ``plant``, ``etc-bench``) does the same way: a
+user mistake is one line on stderr and exit 1, SIGTERM/SIGINT unwind the node loop so its log
+is flushed, comma lists and NAME=VALUE options are checked with one-line errors, and a node
+may ask for real-time priority."""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+from typing import Callable, Iterable
+
+
+class UsageError(Exception):
+    """A user mistake (bad option, unknown name, unreadable file): one line on stderr, exit 1."""
+
+
+class Terminate(BaseException):
+    """Raised in the main thread by SIGTERM/SIGINT so the node loop unwinds and flushes its log.
+
+    A BaseException, as KeyboardInterrupt is: the guards that keep a defect in one request
+    from taking the ECU down (``except Exception`` around an XCP or UDS handler) must not
+    swallow a signal that lands while they run."""
+
+
+def install_signal_handlers() -> None:
+    def handler(signum, _frame):
+        raise Terminate(signal.Signals(signum).name)
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+
+
+def set_rt_priority(prog: str, priority: int) -> None:
+    """Run this process under SCHED_FIFO at ``priority`` (1-99); a one-line warning where the
+    host refuses (no root or CAP_SYS_NICE), and the node runs at normal priority."""
+    if not 1 <= priority <= 99:
+        raise UsageError(f"--rt-priority must be in 1..99, got {priority}")
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, OSError) as exc:
+        print(f"{prog}: warning: cannot run at real-time priority {priority} "
+              f"({getattr(exc, 'strerror', None) or exc}); running at normal priority", file=sys.stderr)
+
+
+def fatal(prog: str, message: str, code: int = 1) -> None:
+    """Print ``prog: error: message`` on stderr and exit (no traceback for user mistakes)."""
+    print(f"{prog}: error: {message}", file=sys.stderr)
+    raise SystemExit(code)
+
+
+def parse_names(text: str, known: Iterable[str], what: str) -> list[str]:
+    """Split a comma-separated option (``--controllers a,b``) and check every name against
+    ``known``, with a one-line error naming the unknown ones and the choices."""
+    known = tuple(known)
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    bad = [n for n in names if n not in known]
+    if bad:
+        raise UsageError(f"unknown {what}(s) {', '.join(bad)} (choose from {', '.join(known)})")
+    return names
+
+
+def parse_assignments(items: Iterable[str], what: str) -> dict[str, str]:
+    """Split ``NAME=VALUE`` strings into a dict, with a one-line error for a malformed one."""
+    out: dict[str, str] = {}
+    for item in items or ():
+        name, sep, value = item.partition("=")
+        if not sep or not name.strip():
+            raise UsageError(f"{what} expects NAME=VALUE, got {item!r}")
+        out[name.strip()] = value.strip()
+    return out
+
+
+def run_main(prog: str, body: Callable[[], int]) -> int:
+    """Run a CLI body: known errors become one line on stderr and exit code 1, signals exit 0."""
+    from dbc import DbcError
+
+    try:
+        return body()
+    except Terminate:
+        return 0
+    except (UsageError, DbcError) as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 1
