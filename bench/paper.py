@@ -46,10 +46,8 @@ def protocol(controller: str, scenario: str) -> dict[str, str]:
     corners, where the reconstruction's theta_r'' lives (ecu/sensing.py: the spline rounds each
     corner over two pedal periods); so on the trapezium tests the paper's controllers get
     theta_r' and not theta_r'' (``reference_feedforward = "first"``). On the sine the paper says
-    nothing, and Eq. 24 takes both. Measured with sbcklf on the bench unit (seed 0, test 1,
-    fast path, docs/results.md): "first" MAX 1.73 / RMS 0.43 deg, "both" 1.28 / 0.45, "none"
-    (the other reading, theta_r' = 0 on the ramps too) 4.96 / 1.15: only "first" is near the
-    paper's 1.745 / 0.411. An ECU cannot tell a trapezium from other pedal motion, so this is
+    nothing, and Eq. 24 takes both. Of the three readings (the other: theta_r' = 0 on the ramps
+    too) only "first" lands near the paper's figures (docs/interpretations.md). An ECU cannot tell a trapezium from other pedal motion, so this is
     the bench's protocol, not ECU behaviour; the variant sbcklf-ma is outside the paper's
     experiment and always takes both.
     """

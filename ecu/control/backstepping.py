@@ -40,11 +40,7 @@ calibration choice (``friction_sign``, ``friction_band_rad_s``, ``detent_sign``,
   with ``sbcklf``. ``detent_sign = "target"`` takes the side of theta0 from the target,
   sat((theta_r - theta0) / detent_band), the detent feedforward fuzzy-pid-ff uses: the
   compensation already points over the well when the target has left it. ``"estimate"`` keeps
-  the printed sgn(x1 - theta0). Measured (bench.inprocess, seed 0, test 1 MAX, estimate ->
-  target; sbcklf then model-free): sbcklf 1.600 -> 0.638 deg, bc 0.916 -> 0.824, stbc 0.882
-  -> 0.882, kf-stbc 0.370 -> 0.370 (its model-based filter had the valve over the well
-  already); the tuning scenario ('tune', seed 101) scores the same to 1e-3 deg either way, so
-  the gains stood.
+  the printed sgn(x1 - theta0). What each choice scores: docs/interpretations.md.
 
 All three are exact (the printed law) with bands of 0, ``friction_sign = "estimate"`` and
 ``detent_sign = "estimate"``.

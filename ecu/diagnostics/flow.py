@@ -12,7 +12,7 @@ step (:meth:`ecu.node.EcuCore._control_step`) passes its checkpoints, in this or
 :meth:`FlowMonitor.end` checks that the step passed exactly one of the two allowed sequences
 (with or without CP_CONTROL) and that it finished within the step budget,
 ``[monitoring] step_budget_fraction`` of the control period (1: the whole 1 ms, when the next
-ETC_TPS frame is due; a step takes 30-100 us here). The time is the step's wall time
+ETC_TPS frame is due; ``etc-bench perf`` prints what a step takes). The time is the step's wall time
 (``time.perf_counter_ns``, 0.1 us a read), counted in :attr:`missed_budget` when over. A step
 the operating system merely preempted (a loaded host) must not condemn the computer, so after
 a step over the budget the following steps also read the thread's CPU time

@@ -22,11 +22,7 @@ without forming the 360 x 360 matrix; ``phi()`` forms it for inspection). A wind
 also works and follows the estimate as in the KLF; the exact posterior is narrow, so its edge
 cells hold next to nothing.
 
-Measured (1 deg RMS noise): on chain samples its MSE is 0.98-0.99 of the KLF's with Gaussian
-noise and 0.78-0.87 of it with bimodal or impulsive noise and the true density; on the throttle
-trajectory of ``tests/test_klf.py`` (motion model, velocity tracker of the KLF) 0.45 / 0.37 /
-0.40 deg RMS for Gaussian / bimodal / impulsive noise, against the KLF's 0.46-0.47. ``step()``
-on the whole travel: median 20 us, p99 40-50 us.
+How close the KLF comes to it, for Gaussian and non-Gaussian noise: docs/interpretations.md.
 
 If the likelihood is zero (or underflows) on every cell, the measurement is impossible under the
 model (e.g. uniform noise and an outlier): the update is skipped, the prior kept, and
