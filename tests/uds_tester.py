@@ -64,8 +64,11 @@ DIDS = {
 
 def config(**overrides) -> dict:
     cfg = dict(udsoncan.configs.default_client_config)
+    # use_server_timing False: udsoncan would otherwise adopt the P2 the server announces in its
+    # DiagnosticSessionControl answer (50 ms), a real-time limit a loaded 2-core test host misses
+    # (tests/test_uds.py checks the announced value itself)
     cfg.update({"data_identifiers": DIDS, "security_algo": security_algo, "request_timeout": 5,
-                "p2_timeout": 2, "exception_on_negative_response": True})
+                "p2_timeout": 2, "use_server_timing": False, "exception_on_negative_response": True})
     cfg.update(overrides)
     return cfg
 
