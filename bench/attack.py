@@ -40,7 +40,6 @@ import dbc
 from dbc.bus import open_bus
 from dbc.cli import UsageError
 
-ATTACKS = ("spoof", "replay", "flood", "fuzz", "bruteforce")
 UDS_REQUEST, UDS_RESPONSE = 0x7E0, 0x7E8
 SECURITY_COUNTERS = ("SecOC failed", "SecOC before sync", "second sender", "rate anomalies",
                      "flood frames", "floods", "sync refused", "sync requests ignored")

@@ -28,14 +28,13 @@ import numpy as np
 from bench import plots, report, runner
 from bench.inprocess import simulate
 from bench.logs import read_log
+from bench.names import EXPERIMENT_TESTS as TESTS
 from bench.metrics import RISE_FRACTION, SETTLE_FRACTION, SETTLE_LIMIT_S, score
 from dbc.cli import UsageError, parse_assignments, parse_names
 from plant import scenarios, units
 from plant.dynamics import bang_bang_time
 from plant.params import ThrottleParams
 
-TESTS = ("test1", "test2", "step", "close")
-DEFAULT_TESTS = ("test1", "test2")
 INPROCESS_S = 1.0
 
 

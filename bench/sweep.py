@@ -42,12 +42,11 @@ from dataclasses import dataclass
 from typing import Callable, Iterable, Iterator
 
 from bench.paper import with_protocol
+from bench.names import SWEEP_TESTS
 from bench.report import sanitize  # noqa: F401 (re-exported: the records as sweep.json has them)
 from bench.variants import BASE_PLANT, VariantSpace, draw
 from ecu import calibration
 
-TESTS = ("test1", "test2")
-SWEEP_TESTS = ("test1", "test2", "tune", "step", "test1-quick", "test2-quick")
 #: The paper's SBCKLF figures (Table 4, Table 5) a variant is held against, per test.
 PAPER_SBCKLF = {"test1": {"rms_deg": 0.4108, "max_deg": 1.7446, "sseb_deg": 0.9},
                 "test2": {"rms_deg": 0.5158, "max_deg": 2.3497}}

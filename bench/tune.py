@@ -59,6 +59,7 @@ from scipy.optimize import minimize
 
 from bench.inprocess import simulate
 from bench.metrics import score
+from bench.names import QUANTILES
 from ecu import calibration
 from plant import scenarios
 
@@ -179,9 +180,6 @@ def objective(controller: str, values: dict[str, float], seeds=TUNE_SEEDS) -> fl
         return 1e3
     ratio = step.response_s / max(float(np.median(limits)), 1e-3)
     return float(np.mean(js)) + STEP_WEIGHT * max(0.0, ratio - 1.0)
-
-
-QUANTILES = ("median", "p95")
 
 
 def sweep_objective(controller: str, values: dict[str, float], n: int = 20, quantile: str = "median",

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import dbc
 from bench import attack
+from bench.names import ATTACKS
 from dbc.bus import BusError, add_bus_arguments, bus_config, describe, open_bus
 from dbc.cli import UsageError
 
@@ -18,7 +19,7 @@ def add_subparser(subparsers) -> None:
     p = subparsers.add_parser("attack", help="attack the nodes on a bus (spoof, replay, flood, fuzz, bruteforce) "
                                               "and print what the target did",
                               description=attack.__doc__.split("\n\n")[2] if attack.__doc__ else None)
-    p.add_argument("name", choices=attack.ATTACKS)
+    p.add_argument("name", choices=ATTACKS)
     p.add_argument("--count", type=int, default=10_000, help="frames (attempts) at most (default 10000)")
     p.add_argument("--duration", type=float, default=10.0, metavar="S", help="seconds at most (default 10)")
     p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")

@@ -9,7 +9,7 @@ from dbc.bus import add_bus_arguments
 
 
 def add_subparser(subparsers) -> None:
-    from bench.experiment import DEFAULT_TESTS, TESTS
+    from bench.names import EXPERIMENT_DEFAULT_TESTS as DEFAULT_TESTS, EXPERIMENT_TESTS as TESTS
     from ecu.control.registry import CONTROLLERS
 
     p = subparsers.add_parser("experiment", help="the paper's experiment over the bus (the default command)")

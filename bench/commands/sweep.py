@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 from bench.commands.common import add_log_format
-from bench.sweep import SWEEP_TESTS, TESTS
+from bench.names import SWEEP_DEFAULT_TESTS as TESTS, SWEEP_TESTS
 from dbc.cli import UsageError, parse_assignments, parse_names
 from ecu.control.registry import CONTROLLERS
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from bench import tune
+from bench.names import QUANTILES, SWEEP_TESTS
 from dbc.cli import UsageError, parse_names
 from ecu.control.registry import CONTROLLERS
 
@@ -17,20 +17,20 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--out", default="tuned-calibration.toml", metavar="FILE")
     p.add_argument("--sweep", type=int, default=0, metavar="N",
                    help="tune for a quantile of J over N sweep variants instead (fast path; default off)")
-    p.add_argument("--quantile", default="median", choices=tune.QUANTILES, help="with --sweep: median or p95")
+    p.add_argument("--quantile", default="median", choices=QUANTILES, help="with --sweep: median or p95")
     p.add_argument("--sweep-seed", type=int, default=101, metavar="S", help="with --sweep: the variants' seed")
     p.add_argument("--sweep-scenario", default="tune", metavar="NAME", help="with --sweep: default 'tune'")
     p.set_defaults(func=_do_tune)
 
 
 def _do_tune(args: argparse.Namespace) -> int:
+    from bench import tune
+
     names = parse_names(args.controllers, tune.SPACES, "controller")
     if args.budget < 6:
         raise UsageError("--budget must be at least 6 evaluations")
     sweep = None
     if getattr(args, "sweep", 0):
-        from bench.sweep import SWEEP_TESTS
-
         if args.sweep < 1 or args.sweep_scenario not in SWEEP_TESTS:
             raise UsageError(f"--sweep needs N >= 1 and --sweep-scenario one of {', '.join(SWEEP_TESTS)}")
         sweep = {"n": args.sweep, "quantile": args.quantile, "seed": args.sweep_seed,

@@ -1,18 +1,52 @@
-"""The controllers the ECU can run, selected by name (``ecu --controller NAME``)."""
+"""The controllers the ECU can run, selected by name (``ecu --controller NAME``).
+
+As python-can's interface registry (``can.interfaces.BACKENDS``) does, the registry names each
+controller's module and class, and imports a class only when it is looked up: a command that
+only lists or checks names (``--help``, a one-line error for an unknown name) does not load the
+filters and their compiled kernels.
+"""
 
 from __future__ import annotations
 
-from ecu.calibration import Calibration
-from ecu.control.base import Controller
-from ecu.control.backstepping import (BcController, KfStbcController, SbcklfController,
-                                         SbcklfMaController, StbcController)
-from ecu.control.fuzzy_pid import FuzzyPidFfController
-from ecu.control.pid import PidController
+import importlib
+from collections.abc import Iterator, Mapping
+from typing import TYPE_CHECKING
 
-CONTROLLERS: dict[str, type[Controller]] = {
-    c.name: c for c in (SbcklfController, SbcklfMaController, KfStbcController, StbcController,
-                          BcController, FuzzyPidFfController, PidController)
+if TYPE_CHECKING:
+    from ecu.calibration import Calibration
+    from ecu.control.base import Controller
+
+#: name -> (module, class), in the order the tables list them.
+BACKENDS: dict[str, tuple[str, str]] = {
+    "sbcklf": ("ecu.control.backstepping", "SbcklfController"),
+    "sbcklf-ma": ("ecu.control.backstepping", "SbcklfMaController"),
+    "kf-stbc": ("ecu.control.backstepping", "KfStbcController"),
+    "stbc": ("ecu.control.backstepping", "StbcController"),
+    "bc": ("ecu.control.backstepping", "BcController"),
+    "fuzzy-pid-ff": ("ecu.control.fuzzy_pid", "FuzzyPidFfController"),
+    "pid": ("ecu.control.pid", "PidController"),
 }
+
+
+class _Registry(Mapping):
+    """name -> controller class, each imported on first lookup."""
+
+    def __getitem__(self, name: str) -> type[Controller]:
+        module, cls = BACKENDS[name]
+        return getattr(importlib.import_module(module), cls)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(BACKENDS)
+
+    def __len__(self) -> int:
+        return len(BACKENDS)
+
+    def __contains__(self, name: object) -> bool:
+        return name in BACKENDS
+
+
+#: The controllers by name (a read-only mapping; iterating it gives the names).
+CONTROLLERS: Mapping[str, type[Controller]] = _Registry()
 
 
 def make(name: str, cal: Calibration, dt: float) -> Controller:

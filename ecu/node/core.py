@@ -73,7 +73,8 @@ from dbc.codec import AliveCounter, Codec, FrameError
 from ecu.diagnostics import dids, dtc
 from ecu.diagnostics.ids import IntrusionDetector
 from ecu.calibration import Calibration, section
-from ecu.control.registry import CONTROLLERS, Controller, make
+from ecu.control.base import Controller
+from ecu.control.registry import CONTROLLERS, make
 from ecu.control.backstepping import nominal_model
 from ecu.diagnostics.flow import CP_CONTROL, CP_INPUT, CP_MONITOR, CP_OUTPUT, CP_TARGET, FlowMonitor
 from ecu.diagnostics.inject import Injection, Injector
