@@ -347,15 +347,22 @@ def fast():
     return fastpath
 
 
-def test_default_experiment_runs_raise_no_monitor_fault(fast):
+@pytest.mark.parametrize("plant", ["bench", "nominal"])
+def test_default_experiment_runs_raise_no_monitor_fault(fast, plant):
     # seed 0, bimodal 1 deg (etc-bench's defaults), every controller on test 1, test 2 and the
-    # step, on the compiled path, which runs the node's monitor_step (tests/test_sweep.py: equal
-    # to the node code step for step); a run the monitor would act on is flagged or limps
+    # step as the experiment runs them (the paper's protocol on test 1), on both plants: the
+    # bench unit (the default, with its sensor errors) and the nominal model. On the compiled
+    # path, which runs the node's monitor_step (tests/test_sweep.py: equal to the node code step
+    # for step); a run the monitor would act on is flagged or limps
+    from bench.paper import with_protocol
+    from plant import units
+
     cal = calibration.load()
+    params = units.load(plant).params
     for test in ("test1", "test2", "step"):
-        inp = fast.prepare(scenarios.get(test), ThrottleParams(), 0, "bimodal", 1.0, cal, DT, builtin=True)
+        inp = fast.prepare(scenarios.get(test), params, 0, "bimodal", 1.0, cal, DT, builtin=True)
         for c in CONTROLLERS:
-            run = fast.run_controller(fast.compiled_controller(c), inp)
+            run = fast.run_controller(fast.compiled_controller(c, with_protocol(c, test, {})), inp)
             assert run.flags == 0 and run.limp_steps == 0 and not run.limp_home, (c, test)
 
 
