@@ -13,6 +13,7 @@ import hashlib
 import hmac
 import math
 import struct
+import threading
 import tomllib
 from pathlib import Path
 
@@ -45,9 +46,12 @@ def core(monkeypatch):
     return new_core()
 
 
-def cmd(core, *parts) -> bytes:
+def cmd(core, *parts, wait=True) -> bytes:
+    """The response to one command; ``wait``: also when it waits for a controller's build."""
     data = b"".join(p if isinstance(p, bytes) else bytes((p,)) for p in parts)
     out = core.xcp_request(data)
+    if not out and wait and core.rebuilding:
+        out = core.calibration_responses(wait_s=None)
     assert len(out) <= 1
     return out[0] if out else None
 
@@ -221,6 +225,162 @@ def test_uds_gain_write_goes_to_the_working_page(core):
     connect_unlocked(core)
     core.set_gains("bc", {"k1": 33.0, "k2": 99.0})
     assert struct.unpack("<2d", upload(core, address_of(core, "bc.k1"), 16)) == (33.0, 99.0)
+
+
+# -- structural writes: the controller is built off the control thread --------------------------
+class GatedBuild:
+    """The ECU's controller build (ecu.control.registry.make) held until the test opens the gate:
+    a build as slow as the test wants, with no timing in the test."""
+
+    def __init__(self):
+        self.gate = threading.Event()
+        self.built = []               # (the calibration the build got, the controller)
+
+    def __call__(self, name, cal, dt):
+        assert self.gate.wait(60), "the test never opened the gate"
+        controller = make(name, cal, dt)
+        self.built.append((cal, controller))
+        return controller
+
+
+@pytest.fixture
+def gated(monkeypatch):
+    """An stbc ECU (the fuzzy gain map: a structural write rebuilds it), connected, unlocked."""
+    monkeypatch.setenv("ETC_XCP_SECRET", SECRET.decode())
+    core = new_core("stbc")
+    core.builder.build = GatedBuild()
+    connect_unlocked(core)
+    return core
+
+
+PEAKS_REF = TOML["stbc"]["fuzzy_k1_peaks"]
+
+
+def write_pending(core, name, data):
+    """SET_MTA and the DOWNLOADs of one characteristic: every one but the completing one is
+    answered at once; the completing one is not (the response waits for the build)."""
+    assert cmd(core, 0xF6, 0, 0, 0, u32(address_of(core, name))) == b"\xff"
+    parts = [data[k:k + 6] for k in range(0, len(data), 6)]
+    for part in parts[:-1]:
+        assert cmd(core, 0xF0, len(part), part, wait=False) == b"\xff"
+    assert cmd(core, 0xF0, len(parts[-1]), parts[-1], wait=False) is None
+    assert core.rebuilding
+
+
+def test_a_structural_write_is_answered_once_its_controller_is_built_and_steps_never_wait(gated):
+    core = gated
+    old = core.controller
+    # at e1 = de1 = 0 only the rule ZO/ZO fires (Table 2: PS); the centroid of the symmetric PS
+    # triangle is its peak, so the status carries the first peak of the set in use
+    status, _ = step(core, 0)
+    assert status[1]["GainK1"] == pytest.approx(PEAKS_REF[0], abs=0.01)
+    write_pending(core, "stbc.fuzzy_k1_peaks", struct.pack("<3d", 40.0, 50.0, 60.0))
+    # another command meanwhile: ERR_CMD_BUSY, not executed (XCP is request/response)
+    assert cmd(core, 0xFD, wait=False) == b"\xfe\x10"
+    assert cmd(core, 0xF4, 8, 0, 0, u32(address_of(core, "stbc.fuzzy_k1_peaks")), wait=False) == b"\xfe\x10"
+    assert cmd(core, 0xFE, wait=False) == b"\xfe\x10"                # not even DISCONNECT
+    # every TPS frame is answered, by the old controller, while the build is held
+    for k in range(1, 8):
+        answers = step(core, k)
+        assert [name for name, _, _ in answers] == [dbc.STATUS, dbc.MOTOR_CMD]
+        assert core.controller is old
+        assert answers[0][1]["GainK1"] == pytest.approx(PEAKS_REF[0], abs=0.01)
+    assert core.calibration_responses() == []                         # still building
+    core.builder.build.gate.set()
+    assert core.calibration_responses(wait_s=None) == [b"\xff"]        # the positive response now
+    assert core.controller is old                                     # applied at the next step
+    status, _ = step(core, 8)
+    (cal, new), = core.builder.build.built
+    assert cal["stbc"]["fuzzy_k1_peaks"] == [40.0, 50.0, 60.0]        # built from the written value
+    assert core.controller is new and new.tuner.config.k1_peaks == (40.0, 50.0, 60.0)
+    assert status[1]["GainK1"] == pytest.approx(40.0, abs=0.01)
+    assert cmd(core, 0xFD)[0] == 0xFF                                 # the slave is free again
+    assert struct.unpack("<3d", upload(core, address_of(core, "stbc.fuzzy_k1_peaks"), 24)) == (40.0, 50.0, 60.0)
+
+
+def test_a_structural_value_the_build_refuses_is_answered_out_of_range_and_undone(gated):
+    core = gated
+    old = core.controller
+    # inside the characteristic's limits, but PS < PM < PB does not hold: the fuzzy tuner refuses it
+    write_pending(core, "stbc.fuzzy_k1_peaks", struct.pack("<3d", 50.0, 45.0, 60.0))
+    step(core, 0)
+    core.builder.build.gate.set()
+    assert core.calibration_responses(wait_s=None) == [b"\xfe\x22"]   # ERR_OUT_OF_RANGE
+    step(core, 1)
+    assert core.controller is old
+    assert core.cal["stbc"]["fuzzy_k1_peaks"] == PEAKS_REF
+    assert struct.unpack("<3d", upload(core, address_of(core, "stbc.fuzzy_k1_peaks"), 24)) == tuple(PEAKS_REF)
+    assert core.working_calibration()["stbc"]["fuzzy_k1_peaks"] == PEAKS_REF
+
+
+def test_a_page_switch_waits_for_its_controller_and_an_unusable_page_is_refused(gated):
+    core = gated
+    gate = core.builder.build.gate
+    gate.set()
+    peaks = address_of(core, "stbc.fuzzy_k1_peaks")
+    assert download(core, peaks, struct.pack("<3d", 40.0, 50.0, 60.0)) == b"\xff"
+    step(core, 0)
+    assert core.controller.tuner.config.k1_peaks == (40.0, 50.0, 60.0)
+    gate.clear()
+    # the ECU onto the reference page: no answer until the controller of that page is built
+    assert cmd(core, 0xEB, 0x01, 0, 0, wait=False) is None
+    running = core.controller
+    step(core, 1)
+    assert core.controller is running
+    assert cmd(core, 0xEA, 0x01, 0, wait=False) == b"\xfe\x10"
+    gate.set()
+    assert core.calibration_responses(wait_s=None) == [b"\xff"]
+    assert cmd(core, 0xEA, 0x01, 0) == b"\xff\x00\x00\x00"         # the ECU on page 0 now
+    status, _ = step(core, 2)
+    assert core.controller.tuner.config.k1_peaks == tuple(PEAKS_REF)
+    assert status[1]["GainK1"] == pytest.approx(PEAKS_REF[0], abs=0.01)
+    # on the reference page a write to the working page is only stored, not checked: a set the
+    # tuner refuses makes the working page unusable, and switching the ECU to it is refused
+    assert download(core, peaks, struct.pack("<3d", 50.0, 45.0, 60.0)) == b"\xff"
+    assert cmd(core, 0xEB, 0x01, 0, 1) == b"\xfe\x26"                # ERR_PAGE_NOT_VALID
+    assert cmd(core, 0xEA, 0x01, 0) == b"\xff\x00\x00\x00"         # still on the reference page
+    step(core, 3)
+    assert core.controller.tuner.config.k1_peaks == tuple(PEAKS_REF)
+    # COPY_CAL_PAGE 0 -> 1 repairs the working page (the ECU is not on it: nothing to build)
+    assert cmd(core, 0xE4, 0, 0, 0, 1) == b"\xff"
+    assert cmd(core, 0xEB, 0x01, 0, 1) == b"\xff"
+    step(core, 4)
+    assert core.cal["stbc"]["fuzzy_k1_peaks"] == PEAKS_REF
+
+
+def test_ecu_reset_during_a_build_drops_it_and_its_answer(gated):
+    core = gated
+    old = core.controller
+    write_pending(core, "stbc.fuzzy_k1_peaks", struct.pack("<3d", 40.0, 50.0, 60.0))
+    assert core.diag_request(b"\x11\x01", 0.0) == b"\x51\x01"     # ECUReset: the session ends
+    assert not core.rebuilding and not core.xcp.connected
+    core.builder.build.gate.set()
+    assert core.calibration_responses(wait_s=1.0) == []
+    step(core, 0)
+    assert core.controller is not old                                 # ECUReset's own controller
+    assert core.controller.tuner.config.k1_peaks == tuple(PEAKS_REF)
+    connect_unlocked(core)
+    assert struct.unpack("<3d", upload(core, address_of(core, "stbc.fuzzy_k1_peaks"), 24)) == tuple(PEAKS_REF)
+
+
+def test_a_uds_gain_write_during_a_build_survives_the_new_controller(core):
+    """bc: a structural key (the velocity filter) rebuilds it; a UDS write of k1 (a gain the law
+    reads every step) while that build runs is still in force after the swap."""
+    core.builder.build = GatedBuild()
+    connect_unlocked(core)
+    write_pending(core, "bc.velocity_filter_hz", struct.pack("<d", 30.0))
+    core.set_gains("bc", {"k1": 33.0, "k2": 99.0})                    # what DID 0x0120 does
+    step(core, 0)
+    assert core.controller.k1 == 33.0
+    core.builder.build.gate.set()
+    assert core.calibration_responses(wait_s=None) == [b"\xff"]
+    status, _ = step(core, 1)
+    (cal, new), = core.builder.build.built
+    assert cal["bc"]["velocity_filter_hz"] == 30.0 and cal["bc"]["k1"] == K1_REF   # built before the UDS write
+    assert core.controller is new and new.k1 == 33.0 and new.k2 == 99.0
+    assert status[1]["GainK1"] == 33.0
+    with pytest.raises(ValueError):                                   # a DID may write live gains only
+        core.set_gains("bc", {"velocity_filter_hz": 20.0})
 
 
 def test_build_checksum_is_crc32_of_the_page(core):

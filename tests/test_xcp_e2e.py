@@ -1,7 +1,9 @@
 """pyxcp, the real XCP master, against a running ``ecu`` process over udp_multicast (a fresh
 group, hop_limit 0) with a realtime plant: connect, GET_ID, a locked resource before UNLOCK,
 upload and download of a characteristic that changes the next step's k1 (seen in
-ETC_ECU_STATUS on the bus), a refused out-of-range value, and a DAQ list of 8 measurements at
+ETC_ECU_STATUS on the bus), a refused out-of-range value, a structural characteristic (the
+response comes once the ECU has built the new controller, the control steps going on
+meanwhile), and a DAQ list of 8 measurements at
 the 1 ms event for 10 s of control steps without a gap in its counter or its timestamps.
 
 On a host loaded far beyond its cores (load average 10 on 2) the master's Python receive thread
@@ -104,7 +106,8 @@ def _calibrate(app, bus, watch):
     from ecu import calibration
     from ecu.xcp.memory import characteristics
 
-    k1 = next(c for c in characteristics(calibration.load()) if c.name == "bc.k1").address
+    chars = {c.name: c.address for c in characteristics(calibration.load())}
+    k1, velocity_filter = chars["bc.k1"], chars["bc.velocity_filter_hz"]
     status_id = dbc.load().get_message_by_name(dbc.STATUS).frame_id
     deadline = time.monotonic() + 15.0                          # the plant is running
     while not any(fid == status_id for fid, _ in watch.frames[-50:]) and time.monotonic() < deadline:
@@ -113,9 +116,9 @@ def _calibrate(app, bus, watch):
     def read_k1(x) -> float:                                     # SHORT_UPLOAD: idempotent
         return struct.unpack("<d", retry(x.shortUpload, 7, k1) + retry(x.shortUpload, 1, k1 + 7))[0]
 
-    def write(x, data: bytes) -> None:                           # SET_MTA + DOWNLOADs, repeatable
+    def write(x, data: bytes, address: int = k1) -> None:        # SET_MTA + DOWNLOADs, repeatable
         def once():
-            x.setMta(k1)
+            x.setMta(address)
             x.download(data[:6])
             x.download(data[6:])
         retry(once)
@@ -150,6 +153,16 @@ def _calibrate(app, bus, watch):
             write(x, value)
         assert str(err.value.get_error_code()) == "ERR_OUT_OF_RANGE"       # 0x22
         assert read_k1(x) == 55.0
+        # bc's velocity filter is no live parameter: a new controller, built off the control thread
+        mark = len(watch.frames)
+        write(x, struct.pack("<d", 30.0), velocity_filter)
+        time.sleep(0.2)
+        assert struct.unpack("<d", retry(x.shortUpload, 7, velocity_filter)
+                             + retry(x.shortUpload, 1, velocity_filter + 7))[0] == 30.0
+        frames = watch.frames[mark:]
+        res = max(i for i, (fid, data) in enumerate(frames) if fid == 0x601 and data[:1] == b"\xff")
+        after = [data for fid, data in frames[res:] if fid == status_id]
+        assert after and db.decode_message(status_id, after[-1])["GainK1"] == 55.0   # the new one keeps k1
         retry(x.disconnect)
     bus.shutdown()
 

@@ -82,8 +82,9 @@ from ecu.diagnostics.safety import (STATE_DEGRADED, STATE_INIT, STATE_LIMP_HOME,
                         SafetyConfig, SafetyMonitor)
 from ecu.sensing import PedalTarget, TpsDecoder
 from ecu.diagnostics.uds import UdsConfig, UdsServer
+from ecu.node.builder import ControllerBuilder
 from ecu.node.watchdog import TpsWatchdog
-from ecu.xcp import XcpIds, attach
+from ecu.xcp import PENDING, XcpIds, attach
 from ecu.xcp import protocol as xcp_protocol
 from ecu.xcp.daq import MAX_DAQ
 from ecu.xcp.memory import WORKING_PAGE, Characteristic, a2l_name
@@ -198,6 +199,10 @@ class EcuCore:
         self.reference_cal = copy.deepcopy(cal)
         #: Calibration changes waiting for the next control step (applied there, in order).
         self._pending: list = []
+        #: Builds the controllers that structural calibration changes need, off this thread.
+        self.builder = ControllerBuilder()
+        self._staged: list = []               # structural changes of the XCP command being handled
+        self._rebuild: tuple | None = None    # (accept(new), undo()) of the build under way
         #: DAQ frames of the last step: (CAN ID, None for the XCP RES ID; data). The node sends them.
         self.xcp_tx: list[tuple[int | None, bytes]] = []
         self.duty_pct = 0.0
@@ -492,6 +497,9 @@ class EcuCore:
         (the calibration the ECU started with: writes over XCP or UDS are undone), the fault
         memory survives."""
         self.dtcs.start_operation_cycle()
+        self.builder.cancel()                   # its controller is never used
+        self._rebuild = None
+        self._staged.clear()
         for name, table in self.reference_cal.items():
             self.cal[name] = copy.deepcopy(table)
         self.xcp.reset()
@@ -513,9 +521,13 @@ class EcuCore:
 
     def set_gains(self, section_name: str, values: dict[str, float]) -> None:
         """A calibration write over UDS: the same path as an XCP write to the working page (and
-        undone by ECUReset), applied at once: a UDS read that follows sees it."""
+        undone by ECUReset), applied at once: a UDS read that follows sees it. The gain DIDs
+        write only gains the running law reads every step (``live_parameters``), which need no
+        new controller: a key that would is a ValueError (a DID table defect)."""
         for key, value in values.items():
             char = self.xcp.pages.by_name(a2l_name(section_name, key))
+            if self.xcp.ecu_page == WORKING_PAGE and self._rebuilds(section_name, key):
+                raise ValueError(f"{char.name} is no live gain of {self.controller.name}: not a UDS write")
             if self.commit_characteristic(char, float(value)):
                 self.xcp.set_value(char, float(value))
         self._apply_pending()
@@ -526,10 +538,12 @@ class EcuCore:
         self._pending.clear()
 
     # -- calibration (XCP working page, UDS writes) ----------------------------------------
-    def commit_characteristic(self, char: Characteristic, value) -> bool:
+    def commit_characteristic(self, char: Characteristic, value):
         """A complete characteristic written to the working page (inside its limits): checked
         by building what uses it, applied at the next control step. False: refused (the
         combination is invalid, e.g. a fault band with low >= high), nothing changes.
+        :data:`ecu.xcp.PENDING`: it needs a new controller, which :meth:`xcp_request` has
+        built off the control thread (see :meth:`calibration_responses`).
 
         While the ECU runs on the reference page the value is only kept on the working page
         (:meth:`select_page` applies it when the ECU returns to that page)."""
@@ -538,6 +552,9 @@ class EcuCore:
         table = self.cal[char.section]
         old = table[char.key]
         table[char.key] = value
+        if self._rebuilds(char.section, char.key):
+            self._staged.append((table, char.key, old))
+            return PENDING
         try:
             action = self._prepare(char.section, char.key)
         except (ValueError, TypeError, ArithmeticError) as exc:
@@ -548,29 +565,77 @@ class EcuCore:
             self._pending.append(action)
         return True
 
-    def _prepare(self, section_name: str, key: str):
-        """What applies a changed calibration value at the next step (None: nothing runs on it now).
-
-        Keys a law reads from an attribute every step (``live_parameters``) are set in place;
-        any other key of the running controller's sections builds a new controller, which
-        starts from the current measurement. Building costs what starting the ECU costs (a
-        fuzzy gain map: about 0.1 s, in the node's thread): tune fuzzy sets and filter
-        structure with the plant in lockstep. Safety thresholds reconfigure the monitor and
-        the DTC debounce in place."""
+    def _rebuilds(self, section_name: str, key: str) -> bool:
+        """Whether a change of this key needs a new controller: any key of the running
+        controller's sections but the ones its law reads every step (``live_parameters``)."""
         c = self.controller
+        return section_name in c.sections and not (section_name == c.name and key in c.live_parameters)
+
+    def _prepare(self, section_name: str, key: str):
+        """What applies a changed calibration value at the next step (None: nothing runs on it
+        now): keys a law reads from an attribute every step (``live_parameters``) are set in
+        place, safety thresholds reconfigure the monitor and the DTC debounce in place. (The
+        running controller's other keys build a new controller: :meth:`_rebuilds`.)"""
         if section_name == "safety":
             cfg = SafetyConfig.from_calibration(self.cal["safety"])
             cfg.dtc_configs()
             return lambda: self._use_safety(cfg)
-        if section_name not in c.sections:
-            return None
+        c = self.controller
         if section_name == c.name and key in c.live_parameters:
             value = float(self.cal[section_name][key])
             return lambda: setattr(self.controller, key, value)
-        new = make(c.name, self.cal, self.dt)
-        return lambda: self._swap_controller(new)
+        return None
 
-    def _swap_controller(self, new: Controller) -> None:
+    def _start_rebuild(self, cal: Calibration, accept, undo) -> None:
+        """Build the running controller anew from ``cal`` (a copy) in the builder's thread;
+        :meth:`calibration_responses` calls ``accept(new)`` or ``undo()`` when it has ended."""
+        target = self.controller
+        self.builder.submit(target.name, cal, self.dt)
+
+        def accepted(new: Controller) -> None:
+            accept(new)
+            self._pending.append(lambda: self._swap_controller(new, target))
+        self._rebuild = (accepted, undo)
+
+    @property
+    def rebuilding(self) -> bool:
+        """A controller is being built for a calibration change (its XCP response waits)."""
+        return self._rebuild is not None
+
+    def calibration_responses(self, wait_s: float | None = 0.0) -> list[bytes]:
+        """When the build for a calibration change has ended (waiting up to ``wait_s`` for it;
+        None: as long as it takes): the change kept (the new controller runs from the next
+        control step) or, if the build refused it, the old values back; returns the XCP
+        response of the command that made it. [] while the build runs, or when none does.
+
+        The node calls this between frames (``wait_s`` 0); the ECU goes on stepping the old
+        controller until then, so a structural write never delays a control step."""
+        if self._rebuild is None or not self.builder.done(wait_s):
+            return []
+        accept, undo = self._rebuild
+        self._rebuild = None
+        try:
+            new = self.builder.result()
+        except (ValueError, TypeError, ArithmeticError) as exc:
+            undo()
+            log.info("XCP: calibration change refused: %s", exc)
+            return self.xcp.resolve(False)
+        except Exception:                       # a defect must not stop the control loop
+            undo()
+            log.exception("XCP: building the controller failed")
+            return self.xcp.resolve(False, defect=True)
+        accept(new)
+        return self.xcp.resolve(True)
+
+    def _swap_controller(self, new: Controller, target: Controller | None = None) -> None:
+        """``new`` runs from this step, started at the measurement, unless the controller it
+        replaces (``target``) has gone meanwhile (the fallback took over, a clear brought the
+        primary back: those are built from the calibration, which holds the change). The gains
+        the law reads every step take their values now: a UDS write during the build set them."""
+        if target is not None and self.controller is not target:
+            return
+        for key in new.live_parameters:
+            setattr(new, key, float(self.cal[new.name][key]))
         if not math.isnan(self.z):
             new.reset(self.z)
         self.controller = new
@@ -582,19 +647,28 @@ class EcuCore:
         self.watchdog.configure(cfg.tps_timeout_cycles * self._tps_cycle_s, cfg.tps_backstop_s,
                                 cfg.tps_deadline)
 
-    def select_page(self, page: int) -> None:
+    def select_page(self, page: int):
         """The ECU switches to calibration page ``page`` (SET_CAL_PAGE, COPY_CAL_PAGE): every
-        characteristic takes that page's value at the next control step."""
+        characteristic takes that page's value at the next control step after the running
+        controller has been built from them (off the control thread: :data:`ecu.xcp.PENDING`).
+        False: the page's safety thresholds are unusable; the ECU keeps its values."""
         pages = self.xcp.pages
+        cal = copy.deepcopy(self.cal)
         for char in pages.chars:
-            self.cal[char.section][char.key] = pages.value(char, page)
+            cal[char.section][char.key] = pages.value(char, page)
         try:
-            safety = SafetyConfig.from_calibration(self.cal["safety"])
-            new = make(self.controller.name, self.cal, self.dt)
+            safety = SafetyConfig.from_calibration(cal["safety"])
+            safety.dtc_configs()
         except (ValueError, TypeError, ArithmeticError) as exc:
             log.error("XCP: calibration page %d unusable (%s); the ECU keeps its values", page, exc)
-            return
-        self._pending += [lambda: self._use_safety(safety), lambda: self._swap_controller(new)]
+            return False
+
+        def accept(new: Controller) -> None:
+            for char in pages.chars:            # the page as it is now (a UDS write meanwhile)
+                self.cal[char.section][char.key] = pages.value(char, page)
+            self._pending.append(lambda: self._use_safety(safety))
+        self._start_rebuild(cal, accept, lambda: None)
+        return PENDING
 
     def working_calibration(self) -> Calibration:
         """The calibration with every characteristic as the working page holds it (what
@@ -606,12 +680,26 @@ class EcuCore:
         return cal
 
     def xcp_request(self, data: bytes) -> list[bytes]:
-        """One XCP command (the data of a frame on the CMD identifier) -> the response CTOs."""
+        """One XCP command (the data of a frame on the CMD identifier) -> the response CTOs.
+        A structural change (see :meth:`commit_characteristic`) starts the controller's build
+        and answers nothing yet: :meth:`calibration_responses` gives the response."""
         try:
-            return self.xcp.handle(bytes(data))
+            out = self.xcp.handle(bytes(data))
         except Exception:                       # a defect must not stop the control loop
             log.exception("XCP command %s failed", bytes(data).hex())
+            for table, key, old in reversed(self._staged):
+                table[key] = old
+            self._staged.clear()
+            self.xcp.resolve(False)
             return [bytes((xcp_protocol.PID_ERR, xcp_protocol.ERR_GENERIC))]
+        if self._staged:
+            staged, self._staged = self._staged, []
+
+            def undo() -> None:
+                for table, key, old in reversed(staged):
+                    table[key] = old
+            self._start_rebuild(copy.deepcopy(self.cal), lambda new: None, undo)
+        return out
 
     # -- fault memory image --------------------------------------------------------------
     def nvm_image(self) -> dict:

@@ -137,7 +137,7 @@ class EcuNode:
             deadline = core.next_deadline()
             if deadline is not None:
                 wait = min(wait, max(0.0, deadline - now))
-            if diag_active:
+            if diag_active or core.rebuilding:
                 wait = min(wait, 0.001)
             try:
                 msg = bus.recv(wait)
@@ -145,6 +145,8 @@ class EcuNode:
                 core.faults.bus_error += 1     # datagram): counted, the loop goes on
                 msg = None
             now = time.monotonic()
+            if core.rebuilding:                # a calibration change's controller: built yet?
+                self._send_xcp(core.calibration_responses())
             if msg is not None:
                 if msg.is_error_frame:
                     core.faults.bus_error += 1
@@ -162,9 +164,7 @@ class EcuNode:
                         diag_active = True
                     elif msg.arbitration_id == self._xcp_cmd:
                         core.ids.frame(msg.arbitration_id, now)
-                        for data in core.xcp_request(msg.data):
-                            self._send_raw(can.Message(arbitration_id=self._xcp_res, is_extended_id=False,
-                                                       data=data))
+                        self._send_xcp(core.xcp_request(msg.data))
                     else:
                         arrival = now
                         if msg.arbitration_id == self._tps_id:
@@ -282,6 +282,10 @@ class EcuNode:
             return
         if self.recorder:
             self.recorder.record(out)
+
+    def _send_xcp(self, responses: list[bytes]) -> None:
+        for data in responses:
+            self._send_raw(can.Message(arbitration_id=self._xcp_res, is_extended_id=False, data=data))
 
     def _send(self, name: str, signals: dict, counter: int) -> None:
         data = self.core.encode(name, signals, counter)

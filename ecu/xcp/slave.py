@@ -16,6 +16,13 @@ calibration segment (two pages: 0 reference, read-only; 1 working, RAM) and the 
 region. DOWNLOAD writes the working page; a characteristic whose last byte has arrived is
 checked against its limits and handed to ``commit`` (the ECU applies it at its next control
 step); a refused one is restored and answered ERR_OUT_OF_RANGE.
+
+**Responses that wait.** ``commit`` and ``ecu_page`` may answer :data:`PENDING`: the ECU checks
+the change off its control thread (it builds a new controller). The command then gets no
+response yet; :meth:`XcpSlave.resolve` gives it once the ECU knows: positive, or the command's
+error with the old values back (DOWNLOAD: ERR_OUT_OF_RANGE; SET_CAL_PAGE, COPY_CAL_PAGE:
+ERR_PAGE_NOT_VALID; a defect: ERR_GENERIC). XCP is request/response, so the master waits (up
+to its timeout); a command that comes meanwhile is answered ERR_CMD_BUSY and not executed.
 """
 
 from __future__ import annotations
@@ -55,6 +62,29 @@ class _Refused(Exception):
         self.code, self.extra = code, extra
 
 
+class _Pending:
+    """The answer ``commit`` or ``ecu_page`` gives when the ECU decides later (:data:`PENDING`).
+    It is neither true nor false: a caller must test ``is PENDING``."""
+
+    __slots__ = ()
+
+    def __repr__(self) -> str:
+        return "PENDING"
+
+    def __bool__(self) -> bool:
+        raise TypeError("PENDING is neither accepted nor refused: test `is PENDING`")
+
+
+PENDING = _Pending()
+
+
+class _Waiting(Exception):
+    """Raised by a handler whose response waits: what to do when the ECU has decided."""
+
+    def __init__(self, accept: Callable[[], None], refuse: Callable[[], None], code: int, refused: bool = False):
+        self.accept, self.refuse, self.code, self.refused = accept, refuse, code, refused
+
+
 @dataclass(frozen=True)
 class SlaveConfig:
     """What the slave says about itself."""
@@ -67,10 +97,11 @@ class SlaveConfig:
 
 class XcpSlave:
     """One XCP slave. ``commit(char, value)`` applies a complete characteristic written to the
-    working page (False: refused); ``ecu_page(page)`` switches the page the ECU runs on."""
+    working page (False: refused); ``ecu_page(page)`` switches the page the ECU runs on (False:
+    that page is unusable); either may answer :data:`PENDING` (see the module docs)."""
 
     def __init__(self, config: SlaveConfig, pages: CalibrationPages, daq: D.DaqProcessor,
-                 commit: Callable[[Characteristic, object], bool], ecu_page: Callable[[int], None],
+                 commit: Callable[[Characteristic, object], object], ecu_page: Callable[[int], object],
                  clock: Callable[[], int] = lambda: 0):
         self.config = config
         self.pages = pages
@@ -87,6 +118,7 @@ class XcpSlave:
         self.ecu_page = WORKING_PAGE
         self._seed: tuple[int, bytes] | None = None
         self._key_rx = b""
+        self._waiting: _Waiting | None = None   # the command whose response waits
         # information region: GET_ID texts and event channel names
         texts = [config.ident.encode("ascii", "replace"), config.a2l_name.encode("ascii", "replace")]
         texts += [name.encode("ascii") for name, _, _ in D.EVENTS]
@@ -106,6 +138,9 @@ class XcpSlave:
         cmd = data[0]
         if not self.connected and cmd != P.CONNECT:
             return []
+        if self._waiting is not None:
+            self.errors += 1
+            return [bytes((P.PID_ERR, P.ERR_CMD_BUSY))]
         try:
             if len(data) < _MIN_LEN.get(cmd, 1):
                 raise _Refused(P.ERR_CMD_SYNTAX)
@@ -117,6 +152,9 @@ class XcpSlave:
             if handler is None:
                 raise _Refused(P.ERR_CMD_UNKNOWN)
             return [handler(self, data)]
+        except _Waiting as waiting:
+            self._waiting = waiting
+            return []
         except _Refused as exc:
             self.errors += 1
             return [bytes((P.PID_ERR, exc.code)) + exc.extra]
@@ -127,6 +165,29 @@ class XcpSlave:
             self.errors += 1
             return [bytes((P.PID_ERR, P.ERR_CMD_SYNTAX))]
 
+    @property
+    def waiting(self) -> bool:
+        """A command's response waits for :meth:`resolve`."""
+        return self._waiting is not None
+
+    def resolve(self, ok: bool, defect: bool = False) -> list[bytes]:
+        """The ECU has decided on the change the waiting command made: ``ok`` keeps it, else
+        the old values come back. Returns that command's response ([] if none waits: the
+        session ended meanwhile)."""
+        waiting, self._waiting = self._waiting, None
+        if waiting is None:
+            return []
+        if ok:
+            waiting.accept()
+            if not waiting.refused:
+                return [bytes((P.PID_RES,))]
+            code = P.ERR_OUT_OF_RANGE           # another characteristic of the same DOWNLOAD was
+        else:
+            waiting.refuse()
+            code = P.ERR_GENERIC if defect else waiting.code
+        self.errors += 1
+        return [bytes((P.PID_ERR, code))]
+
     def event(self, channel: int, ticks: int, out: list) -> None:
         """Sample the DAQ lists of ``channel`` at time ``ticks`` (ms); DTOs appended to ``out``."""
         self.daq.event(channel, ticks, out)
@@ -135,6 +196,7 @@ class XcpSlave:
         """ECUReset: the working page becomes the reference page again, both page pointers
         point at the working page, DAQ stops, the session ends."""
         self.daq.free()
+        self._waiting = None                    # never answered: the session ends
         self.pages.working[:] = self.pages.reference
         self._committed[:] = self.pages.reference
         self.xcp_page = self.ecu_page = WORKING_PAGE
@@ -273,14 +335,27 @@ class XcpSlave:
         off = address - pages.base
         pages.working[off:off + len(payload)] = payload
         refused = False
+        waiting: list[tuple[int, int, bytes]] = []
         for char in pages.completed(address, len(payload)):
             a, b = char.address - pages.base, char.address - pages.base + char.size
             raw = bytes(pages.working[a:b])
-            if char.check(raw) and self._commit(char, char.decode(raw)):
+            verdict = self._commit(char, char.decode(raw)) if char.check(raw) else False
+            if verdict is PENDING:
+                waiting.append((a, b, raw))
+            elif verdict:
                 self._committed[a:b] = raw
             else:
                 pages.working[a:b] = self._committed[a:b]
                 refused = True
+        if waiting:
+            def accept() -> None:
+                for a, b, raw in waiting:
+                    self._committed[a:b] = raw
+
+            def refuse() -> None:
+                for a, b, _ in waiting:
+                    pages.working[a:b] = self._committed[a:b]
+            raise _Waiting(accept, refuse, P.ERR_OUT_OF_RANGE, refused)
         if refused:
             raise _Refused(P.ERR_OUT_OF_RANGE)
 
@@ -315,11 +390,19 @@ class XcpSlave:
         self._check_page(segment, page)
         if not mode & (P.PAG_ECU | P.PAG_XCP) or mode & ~(P.PAG_ECU | P.PAG_XCP | P.PAG_ALL):
             raise _Refused(P.ERR_MODE_NOT_VALID)
-        if mode & P.PAG_XCP:
-            self.xcp_page = page
+
+        def switch() -> None:                   # all or nothing
+            if mode & P.PAG_XCP:
+                self.xcp_page = page
+            if mode & P.PAG_ECU:
+                self.ecu_page = page
         if mode & P.PAG_ECU and page != self.ecu_page:
-            self.ecu_page = page
-            self._ecu_page_cb(page)
+            verdict = self._ecu_page_cb(page)
+            if verdict is PENDING:
+                raise _Waiting(switch, lambda: None, P.ERR_PAGE_NOT_VALID)
+            if not verdict:
+                raise _Refused(P.ERR_PAGE_NOT_VALID)
+        switch()
         return bytes((P.PID_RES,))
 
     def _get_cal_page(self, data: bytes) -> bytes:
@@ -341,10 +424,20 @@ class XcpSlave:
             raise _Refused(P.ERR_WRITE_PROTECTED)
         if src == dst:
             return bytes((P.PID_RES,))
+        working, committed = bytes(self.pages.working), bytes(self._committed)
+
+        def restore() -> None:
+            self.pages.working[:] = working
+            self._committed[:] = committed
         self.pages.working[:] = self.pages.reference
         self._committed[:] = self.pages.reference
         if self.ecu_page == WORKING_PAGE:
-            self._ecu_page_cb(WORKING_PAGE)         # the ECU runs the copied values from now
+            verdict = self._ecu_page_cb(WORKING_PAGE)   # the ECU runs the copied values from now
+            if verdict is PENDING:
+                raise _Waiting(lambda: None, restore, P.ERR_PAGE_NOT_VALID)
+            if not verdict:
+                restore()
+                raise _Refused(P.ERR_PAGE_NOT_VALID)
         return bytes((P.PID_RES,))
 
     # -- DAQ -------------------------------------------------------------------------------
