@@ -15,8 +15,9 @@ import sys
 
 from dbc.bus import UsageError
 
-#: The README's DAQ list (PID_OFF, one CAN frame per ms): 2-byte timestamp + 3 x int16.
-README_DAQ = ("target_deg", "estimate_deg", "duty_pct")
+#: The README's DAQ list (PID_OFF, one 6-byte CAN frame per ms): 2-byte timestamp + 2 x int16,
+#: the tracking pair (the bus load with it stays within 70 %: README, "XCP", "Measured").
+README_DAQ = ("target_deg", "estimate_deg")
 
 _TYPES = {"SWORD": "I16", "UWORD": "U16", "UBYTE": "U8", "SBYTE": "I8", "ULONG": "U32", "FLOAT32_IEEE": "F32"}
 

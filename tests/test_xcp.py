@@ -572,12 +572,16 @@ def test_busload_with_the_readme_daq_list(capsys):
     base = sum(r.load_pct for r in rows)
     assert main(["busload", "--daq"]) == 0
     out = capsys.readouterr().out
-    # one 8-byte frame per ms (2-byte timestamp + 3 x int16, PID_OFF on 0x602):
-    # 34 + 64 + 13 + floor(97 / 4) = 135 bits per ms of 1 Mbit/s = 13.5 %
+    # one 6-byte frame per ms (2-byte timestamp + 2 x int16, PID_OFF on 0x602):
+    # 34 + 48 + 13 + floor(81 / 4) = 115 bits per ms of 1 Mbit/s = 11.5 %
     row = next(line for line in out.splitlines() if line.startswith("XCP DAQ ODT0"))
-    assert "0x602" in row and row.split()[-1] == "13.50%"
+    assert row.split()[3:5] == ["0x602", "6"] and row.split()[-1] == "11.50%"
     total = float(next(line for line in out.splitlines() if line.startswith("total")).split()[-1].rstrip("%"))
-    assert total == pytest.approx(base + 13.5, abs=0.01)
+    assert total == pytest.approx(base + 11.5, abs=0.01)
+    assert total <= 70.0                                           # the goal, worst-case stuffing
+    # every frame of the schedule is in the table: the DBC's cyclic messages, each at its cycle
+    cyclic = {m.name for m in dbc.load().messages if m.cycle_time}
+    assert {line.split()[0] for line in out.splitlines()[2:-1]} == cyclic | {"XCP"}
     assert main(["busload", "--daq", "angle_deg,target_deg,estimate_deg,k1"]) == 1   # 8 bytes: no PID_OFF frame
     assert "use --daq-pid" in capsys.readouterr().err
 

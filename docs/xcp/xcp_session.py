@@ -17,8 +17,7 @@ from pyxcp.daq_stim import DaqList, DaqToCsv
 BC_K1 = 0x10020                                    # FLOAT64, 1/s, limits 0.001 .. 200
 daq = DaqList(name="daq", event_num=0, stim=False, enable_timestamps=True, priority=0, prescaler=1,
               measurements=[("target_deg", 0x20002, 0, "I16"),      # SWORD, 0.01 deg
-                            ("estimate_deg", 0x20004, 0, "I16"),
-                            ("duty_pct", 0x2000A, 0, "I16")])        # SWORD, 0.01 %
+                            ("estimate_deg", 0x20004, 0, "I16")])    # one 6-byte DTO per ms
 recorder = DaqToCsv([daq])                         # writes daq.csv
 
 with ArgumentParser(description="ETC ECU session").run(policy=recorder) as x:
@@ -45,12 +44,14 @@ with open("daq.csv") as fh:
 names = [h.strip() for h in header.split(",")[2:]]
 rows = [line.split(",") for line in lines]
 t = [(int(r[1]) - int(rows[0][1])) * 1e-9 for r in rows]          # DAQ timestamp (ns)
-fig, (angles, duty) = plt.subplots(2, 1, sharex=True)
-for k, name in enumerate(names):                   # raw x 0.01: deg, %
-    (duty if name == "duty_pct" else angles).plot(t, [int(r[2 + k]) * 0.01 for r in rows], label=name)
+deg = {name: [int(r[2 + k]) * 0.01 for r in rows] for k, name in enumerate(names)}   # raw x 0.01 deg
+fig, (angles, error) = plt.subplots(2, 1, sharex=True)
+for name, values in deg.items():
+    angles.plot(t, values, label=name)
 angles.set_ylabel("deg")
 angles.legend()
-duty.set_ylabel("duty %")
-duty.set_xlabel("s (DAQ timestamp)")
+error.plot(t, [a - b for a, b in zip(deg["target_deg"], deg["estimate_deg"])])
+error.set_ylabel("target - estimate, deg")
+error.set_xlabel("s (DAQ timestamp)")
 fig.savefig("daq.png")
 print(f"{len(rows)} samples at the 1 ms event -> daq.png")
