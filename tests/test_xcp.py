@@ -140,6 +140,8 @@ def test_malformed_and_unknown_commands(core):
     assert cmd(core, 0xF5, 8) == b"\xfe\x22"
     assert cmd(core, 0xF5, 0) == b"\xfe\x22"
     assert cmd(core, 0xC0) == b"\xfe\x20"                          # ERR_CMD_UNKNOWN
+    # SHORT_DOWNLOAD on classic CAN: its 8-byte header fills the frame, no room for data
+    assert cmd(core, 0xED, 1, 0, 0, u32(0x10020), b"\x00") == b"\xfe\x22"
     assert cmd(core, 0xFA, 0x07) == b"\xfe\x22"
     assert cmd(core, 0xF4, 4, 0, 0, u32(0x7000_0000)) == b"\xfe\x24"   # unmapped: ACCESS_DENIED
     assert cmd(core, 0xF8, 0, 0x10) == b"\xfe\x22"                 # PGM: no such resource
@@ -158,6 +160,7 @@ def test_upload_download_limits_and_the_next_step(core):
     value = struct.pack("<d", 55.0)
     assert cmd(core, 0xF0, 6, value[:6]) == b"\xff"
     assert core.controller.k1 == K1_REF and not core._pending
+    assert core.working_calibration()["bc"]["k1"] == K1_REF         # half a FLOAT64 is not saved
     assert cmd(core, 0xF0, 2, value[6:]) == b"\xff"
     assert core.controller.k1 == K1_REF                            # not before the next step
     status, _ = step(core, 1)
@@ -202,9 +205,11 @@ def test_pages_copy_and_ecu_reset(core, tmp_path):
     assert cmd(core, 0xEB, 0x01, 0, 1) == b"\xff"
     step(core, 2)
     assert core.controller.k1 == 40.0
-    # the working page saved as a calibration file loads as such
+    # the working page saved as a calibration file (what ecu --save-calibration does on exit)
+    from ecu.cli import _save_calibration
+
     saved = tmp_path / "working.toml"
-    saved.write_text(calibration.dump(core.working_calibration()))
+    _save_calibration(core, str(saved))
     loaded = calibration.load(saved)                               # what ecu --calibration reads
     assert loaded["bc"]["k1"] == 40.0 and loaded["bc"]["k2"] == TOML["bc"]["k2"]
     EcuCore(CODEC, loaded, make("bc", loaded, 1e-3))               # and runs
@@ -286,6 +291,7 @@ def test_a_structural_write_is_answered_once_its_controller_is_built_and_steps_n
         assert core.controller is old
         assert answers[0][1]["GainK1"] == pytest.approx(PEAKS_REF[0], abs=0.01)
     assert core.calibration_responses() == []                         # still building
+    assert core.working_calibration()["stbc"]["fuzzy_k1_peaks"] == PEAKS_REF   # not saved unchecked
     core.builder.build.gate.set()
     assert core.calibration_responses(wait_s=None) == [b"\xff"]        # the positive response now
     assert core.controller is old                                     # applied at the next step
@@ -296,6 +302,7 @@ def test_a_structural_write_is_answered_once_its_controller_is_built_and_steps_n
     assert status[1]["GainK1"] == pytest.approx(40.0, abs=0.01)
     assert cmd(core, 0xFD)[0] == 0xFF                                 # the slave is free again
     assert struct.unpack("<3d", upload(core, address_of(core, "stbc.fuzzy_k1_peaks"), 24)) == (40.0, 50.0, 60.0)
+    assert core.working_calibration()["stbc"]["fuzzy_k1_peaks"] == [40.0, 50.0, 60.0]
 
 
 def test_a_structural_value_the_build_refuses_is_answered_out_of_range_and_undone(gated):

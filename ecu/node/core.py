@@ -674,9 +674,9 @@ class EcuCore:
         """The calibration with every characteristic as the working page holds it (what
         ``ecu --save-calibration`` writes and ``ecu --calibration`` loads)."""
         cal = copy.deepcopy(self.reference_cal)
-        pages = self.xcp.pages
-        for char in pages.chars:
-            cal[char.section][char.key] = pages.value(char, WORKING_PAGE)
+        xcp = self.xcp
+        for char in xcp.pages.chars:              # as accepted: no half-written or unchecked value
+            cal[char.section][char.key] = xcp.committed_value(char)
         return cal
 
     def xcp_request(self, data: bytes) -> list[bytes]:

@@ -202,6 +202,12 @@ class XcpSlave:
         self.xcp_page = self.ecu_page = WORKING_PAGE
         self._disconnect()
 
+    def committed_value(self, char: Characteristic):
+        """A characteristic's value on the working page as the ECU accepted it: not the bytes
+        of a write still incomplete (a FLOAT64's first DOWNLOAD) or still being checked."""
+        off = char.address - self.pages.base
+        return char.decode(bytes(self._committed[off:off + char.size]))
+
     def set_value(self, char: Characteristic, value) -> None:
         """A value that reached the ECU another way (UDS): onto the working page."""
         self.pages.set_value(char, value)
