@@ -653,7 +653,7 @@ class EcuCore:
         controller has been built from them (off the control thread: :data:`ecu.xcp.PENDING`).
         False: the page's safety thresholds are unusable; the ECU keeps its values."""
         pages = self.xcp.pages
-        cal = copy.deepcopy(self.cal)
+        cal = self._snapshot()
         for char in pages.chars:
             cal[char.section][char.key] = pages.value(char, page)
         try:
@@ -690,6 +690,8 @@ class EcuCore:
             for table, key, old in reversed(self._staged):
                 table[key] = old
             self._staged.clear()
+            self.builder.cancel()
+            self._rebuild = None
             self.xcp.resolve(False)
             return [bytes((xcp_protocol.PID_ERR, xcp_protocol.ERR_GENERIC))]
         if self._staged:
@@ -698,8 +700,14 @@ class EcuCore:
             def undo() -> None:
                 for table, key, old in reversed(staged):
                     table[key] = old
-            self._start_rebuild(copy.deepcopy(self.cal), lambda new: None, undo)
+            self._start_rebuild(self._snapshot(), lambda new: None, undo)
         return out
+
+    def _snapshot(self) -> Calibration:
+        """A copy of the calibration for a build in the builder's thread: each section copied
+        (the ECU replaces values, it never changes a list or a table in place), no deep copy
+        in the node's thread."""
+        return {name: dict(table) for name, table in self.cal.items()}
 
     # -- fault memory image --------------------------------------------------------------
     def nvm_image(self) -> dict:
