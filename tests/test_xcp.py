@@ -13,7 +13,6 @@ import hashlib
 import hmac
 import math
 import struct
-import threading
 import tomllib
 from pathlib import Path
 
@@ -43,7 +42,9 @@ def new_core(controller="bc", monkeypatch=None, **over):
 @pytest.fixture
 def core(monkeypatch):
     monkeypatch.setenv("ETC_XCP_SECRET", SECRET.decode())
-    return new_core()
+    core = new_core()
+    yield core
+    core.builder.close()                  # its worker process, if a test started one
 
 
 def cmd(core, *parts, wait=True) -> bytes:
@@ -232,30 +233,18 @@ def test_uds_gain_write_goes_to_the_working_page(core):
     assert struct.unpack("<2d", upload(core, address_of(core, "bc.k1"), 16)) == (33.0, 99.0)
 
 
-# -- structural writes: the controller is built off the control thread --------------------------
-class GatedBuild:
-    """The ECU's controller build (ecu.control.registry.make) held until the test opens the gate:
-    a build as slow as the test wants, with no timing in the test."""
-
-    def __init__(self):
-        self.gate = threading.Event()
-        self.built = []               # (the calibration the build got, the controller)
-
-    def __call__(self, name, cal, dt):
-        assert self.gate.wait(60), "the test never opened the gate"
-        controller = make(name, cal, dt)
-        self.built.append((cal, controller))
-        return controller
-
-
+# -- structural writes: the controller is built off the control loop ---------------------------
+# The build runs in the builder's worker process; the ECU takes its result only when
+# calibration_responses() is called (the node does it between frames), so whatever the worker's
+# speed, until then every step runs the old controller and the command has no response.
 @pytest.fixture
-def gated(monkeypatch):
+def stbc(monkeypatch):
     """An stbc ECU (the fuzzy gain map: a structural write rebuilds it), connected, unlocked."""
     monkeypatch.setenv("ETC_XCP_SECRET", SECRET.decode())
     core = new_core("stbc")
-    core.builder.build = GatedBuild()
     connect_unlocked(core)
-    return core
+    yield core
+    core.builder.close()
 
 
 PEAKS_REF = TOML["stbc"]["fuzzy_k1_peaks"]
@@ -272,8 +261,8 @@ def write_pending(core, name, data):
     assert core.rebuilding
 
 
-def test_a_structural_write_is_answered_once_its_controller_is_built_and_steps_never_wait(gated):
-    core = gated
+def test_a_structural_write_is_answered_once_its_controller_is_built_and_steps_never_wait(stbc):
+    core = stbc
     old = core.controller
     # at e1 = de1 = 0 only the rule ZO/ZO fires (Table 2: PS); the centroid of the symmetric PS
     # triangle is its peak, so the status carries the first peak of the set in use
@@ -284,34 +273,30 @@ def test_a_structural_write_is_answered_once_its_controller_is_built_and_steps_n
     assert cmd(core, 0xFD, wait=False) == b"\xfe\x10"
     assert cmd(core, 0xF4, 8, 0, 0, u32(address_of(core, "stbc.fuzzy_k1_peaks")), wait=False) == b"\xfe\x10"
     assert cmd(core, 0xFE, wait=False) == b"\xfe\x10"                # not even DISCONNECT
-    # every TPS frame is answered, by the old controller, while the build is held
+    # every TPS frame is answered, by the old controller, until the ECU takes the build
     for k in range(1, 8):
         answers = step(core, k)
         assert [name for name, _, _ in answers] == [dbc.STATUS, dbc.MOTOR_CMD]
         assert core.controller is old
         assert answers[0][1]["GainK1"] == pytest.approx(PEAKS_REF[0], abs=0.01)
-    assert core.calibration_responses() == []                         # still building
     assert core.working_calibration()["stbc"]["fuzzy_k1_peaks"] == PEAKS_REF   # not saved unchecked
-    core.builder.build.gate.set()
     assert core.calibration_responses(wait_s=None) == [b"\xff"]        # the positive response now
     assert core.controller is old                                     # applied at the next step
     status, _ = step(core, 8)
-    (cal, new), = core.builder.build.built
-    assert cal["stbc"]["fuzzy_k1_peaks"] == [40.0, 50.0, 60.0]        # built from the written value
-    assert core.controller is new and new.tuner.config.k1_peaks == (40.0, 50.0, 60.0)
+    new = core.controller
+    assert new is not old and new.tuner.config.k1_peaks == (40.0, 50.0, 60.0)
     assert status[1]["GainK1"] == pytest.approx(40.0, abs=0.01)
     assert cmd(core, 0xFD)[0] == 0xFF                                 # the slave is free again
     assert struct.unpack("<3d", upload(core, address_of(core, "stbc.fuzzy_k1_peaks"), 24)) == (40.0, 50.0, 60.0)
     assert core.working_calibration()["stbc"]["fuzzy_k1_peaks"] == [40.0, 50.0, 60.0]
 
 
-def test_a_structural_value_the_build_refuses_is_answered_out_of_range_and_undone(gated):
-    core = gated
+def test_a_structural_value_the_build_refuses_is_answered_out_of_range_and_undone(stbc):
+    core = stbc
     old = core.controller
     # inside the characteristic's limits, but PS < PM < PB does not hold: the fuzzy tuner refuses it
     write_pending(core, "stbc.fuzzy_k1_peaks", struct.pack("<3d", 50.0, 45.0, 60.0))
     step(core, 0)
-    core.builder.build.gate.set()
     assert core.calibration_responses(wait_s=None) == [b"\xfe\x22"]   # ERR_OUT_OF_RANGE
     step(core, 1)
     assert core.controller is old
@@ -320,22 +305,18 @@ def test_a_structural_value_the_build_refuses_is_answered_out_of_range_and_undon
     assert core.working_calibration()["stbc"]["fuzzy_k1_peaks"] == PEAKS_REF
 
 
-def test_a_page_switch_waits_for_its_controller_and_an_unusable_page_is_refused(gated):
-    core = gated
-    gate = core.builder.build.gate
-    gate.set()
+def test_a_page_switch_waits_for_its_controller_and_an_unusable_page_is_refused(stbc):
+    core = stbc
     peaks = address_of(core, "stbc.fuzzy_k1_peaks")
     assert download(core, peaks, struct.pack("<3d", 40.0, 50.0, 60.0)) == b"\xff"
     step(core, 0)
     assert core.controller.tuner.config.k1_peaks == (40.0, 50.0, 60.0)
-    gate.clear()
     # the ECU onto the reference page: no answer until the controller of that page is built
     assert cmd(core, 0xEB, 0x01, 0, 0, wait=False) is None
     running = core.controller
     step(core, 1)
     assert core.controller is running
     assert cmd(core, 0xEA, 0x01, 0, wait=False) == b"\xfe\x10"
-    gate.set()
     assert core.calibration_responses(wait_s=None) == [b"\xff"]
     assert cmd(core, 0xEA, 0x01, 0) == b"\xff\x00\x00\x00"         # the ECU on page 0 now
     status, _ = step(core, 2)
@@ -355,14 +336,13 @@ def test_a_page_switch_waits_for_its_controller_and_an_unusable_page_is_refused(
     assert core.cal["stbc"]["fuzzy_k1_peaks"] == PEAKS_REF
 
 
-def test_ecu_reset_during_a_build_drops_it_and_its_answer(gated):
-    core = gated
+def test_ecu_reset_during_a_build_drops_it_and_its_answer(stbc):
+    core = stbc
     old = core.controller
     write_pending(core, "stbc.fuzzy_k1_peaks", struct.pack("<3d", 40.0, 50.0, 60.0))
     assert core.diag_request(b"\x11\x01", 0.0) == b"\x51\x01"     # ECUReset: the session ends
     assert not core.rebuilding and not core.xcp.connected
-    core.builder.build.gate.set()
-    assert core.calibration_responses(wait_s=1.0) == []
+    assert core.calibration_responses(wait_s=None) == []
     step(core, 0)
     assert core.controller is not old                                 # ECUReset's own controller
     assert core.controller.tuner.config.k1_peaks == tuple(PEAKS_REF)
@@ -371,23 +351,39 @@ def test_ecu_reset_during_a_build_drops_it_and_its_answer(gated):
 
 
 def test_a_uds_gain_write_during_a_build_survives_the_new_controller(core):
-    """bc: a structural key (the velocity filter) rebuilds it; a UDS write of k1 (a gain the law
-    reads every step) while that build runs is still in force after the swap."""
-    core.builder.build = GatedBuild()
+    """bc: a structural key (the velocity filter) rebuilds it, from the calibration as it was
+    then; a UDS write of k1 (a gain the law reads every step) meanwhile is in force after the swap."""
     connect_unlocked(core)
+    old = core.controller
     write_pending(core, "bc.velocity_filter_hz", struct.pack("<d", 30.0))
     core.set_gains("bc", {"k1": 33.0, "k2": 99.0})                    # what DID 0x0120 does
     step(core, 0)
-    assert core.controller.k1 == 33.0
-    core.builder.build.gate.set()
+    assert core.controller is old and old.k1 == 33.0
     assert core.calibration_responses(wait_s=None) == [b"\xff"]
     status, _ = step(core, 1)
-    (cal, new), = core.builder.build.built
-    assert cal["bc"]["velocity_filter_hz"] == 30.0 and cal["bc"]["k1"] == K1_REF   # built before the UDS write
-    assert core.controller is new and new.k1 == 33.0 and new.k2 == 99.0
+    new = core.controller
+    assert new is not old and new.k1 == 33.0 and new.k2 == 99.0
     assert status[1]["GainK1"] == 33.0
+    assert core.cal["bc"]["velocity_filter_hz"] == 30.0
     with pytest.raises(ValueError):                                   # a DID may write live gains only
         core.set_gains("bc", {"velocity_filter_hz": 20.0})
+
+
+def test_a_pickled_controller_steps_as_the_one_it_was_built_as():
+    """The worker's controller reaches the ECU pickled: the copy's steps are bit for bit the
+    original's (every controller, the same inputs)."""
+    import pickle
+
+    cal = calibration.load()
+    for name in ("sbcklf", "sbcklf-ma", "kf-stbc", "stbc", "bc", "fuzzy-pid-ff", "pid"):
+        a = make(name, cal, 1e-3)
+        b = pickle.loads(pickle.dumps(a))
+        for c in (a, b):
+            c.reset(0.2)
+        for k in range(300):
+            z, r = 0.2 + 1e-3 * math.sin(0.05 * k), 0.3 + 1e-4 * k
+            assert a.step(z, r, 0.1, 0.0, 13.5) == b.step(z, r, 0.1, 0.0, 13.5), (name, k)
+        assert (a.estimate, a.k1, a.k2) == (b.estimate, b.k1, b.k2), name
 
 
 def test_build_checksum_is_crc32_of_the_page(core):

@@ -191,7 +191,7 @@ def _report(args, char, controller, check_k1, values, frames, writes, status_id,
               f"refused {sum(1 for *_, r in done if r)}, no response seen {answered.count(None)}")
         t0, t1 = done[0][0], done[-1][1]
         stamps = [t for t, fid, _ in frames if fid == status_id and t0 <= t <= t1]
-        states = [db.decode_message(status_id, d)["EcuState"] for t, fid, d in frames
+        states = [db.decode_message(status_id, d, decode_choices=False)["EcuState"] for t, fid, d in frames
                   if fid == status_id and t0 <= t <= t1]
         periods = sorted((b - a) * 1e3 for a, b in zip(stamps, stamps[1:]))
         if periods:

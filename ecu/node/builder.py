@@ -1,51 +1,66 @@
-"""Controllers built off the control thread.
+"""Controllers built off the control loop, in a worker process.
 
 A calibration write that changes a controller's structure (a fuzzy set, a filter setting, a
 calibration page switch) needs a new controller, and building one costs what starting the ECU
-costs: the fuzzy gain map alone is 0.1-0.3 s of numpy. :class:`ControllerBuilder` builds it
-in one worker thread (started at the first build, one build at a time), so the node's thread
-goes on answering ETC_TPS frames with the old controller meanwhile and picks the new one up
-when :meth:`ControllerBuilder.done` says so.
+costs (the fuzzy gain map is a large numpy computation). :class:`ControllerBuilder` builds it
+in one worker process, one build at a time, so the node goes on answering ETC_TPS frames with
+the old controller meanwhile and picks the new one up, unpickled, when
+:meth:`ControllerBuilder.done` says so.
 
-numpy releases the GIL in its loops; the build's Python-level code holds it. While a build
-runs, the interpreter's switch interval (how long a thread that wants the GIL waits before
-asking the holder to drop it, 5 ms by default) is lowered to :data:`SWITCH_INTERVAL_S`, so a
-control step waits at most about that long for the GIL; it is restored when the last build has
-ended. The worker inherits the node's scheduling (``ecu --rt-priority``: SCHED_FIFO), so on a
-loaded host it is not preempted while it holds the GIL.
+Why a process and not a thread: a thread shares the interpreter's lock with the control loop,
+and a build holds it through whole C calls (LAPACK calls without GIL release behind the
+filters' steady-state gains, the garbage collector in a large heap); in a thread the build
+still stalled the realtime loop (README, "XCP", "Measured"). A process shares nothing.
+
+The worker is spawned (a fresh interpreter, not a copy of the node's heap) at
+:meth:`ControllerBuilder.start`, which ``ecu`` calls at start-up (the worker's imports take a
+while), or at the first build. It inherits, from the moment it exists, one BLAS thread (the
+matrices are tiny: OpenBLAS's thread pool only costs time on a loaded host) and, under a
+real-time policy (``ecu --rt-priority N``: SCHED_FIFO), one priority below the node (a normal
+process below priority 2): the node and the plant preempt it whenever they have work, and
+normal processes wait for it. It ignores SIGINT: the node ends it.
 """
 
 from __future__ import annotations
 
-import sys
-import threading
-from concurrent.futures import Future, ThreadPoolExecutor, wait
-from typing import Callable
+import contextlib
+import multiprocessing
+import os
+import signal
+from concurrent.futures import Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from typing import Callable, Iterator
 
 from ecu.calibration import Calibration
 from ecu.control.base import Controller
 from ecu.control.registry import make
 
-#: The switch interval while a build runs (s).
-SWITCH_INTERVAL_S = 0.0005
-
 Build = Callable[[str, Calibration, float], Controller]
+
+#: The worker's environment: one thread for every BLAS the wheels may bring.
+WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 class ControllerBuilder:
-    """Builds ``build(name, cal, dt)`` (default :func:`ecu.control.registry.make`) in a worker
-    thread. ``cal`` must be the builder's own copy: the build reads it while the caller runs on."""
+    """Builds ``build(name, cal, dt)`` (default :func:`ecu.control.registry.make`; a picklable,
+    module-level function) in the worker process; the controller comes back pickled."""
 
     def __init__(self, build: Build = make):
         self.build = build
-        self._executor: ThreadPoolExecutor | None = None
+        self._executor: ProcessPoolExecutor | None = None
         self._future: Future | None = None
-        self._lock = threading.Lock()
-        self._running = 0                     # builds not yet ended (cancelled ones included)
-        self._saved_interval: float | None = None
 
     def __deepcopy__(self, memo) -> "ControllerBuilder":
         return ControllerBuilder(self.build)  # a copy of an ECU builds on its own, nothing under way
+
+    def start(self) -> None:
+        """Start the worker process now (it spawns at its first task, and imports the ECU),
+        so that the first build does not wait for it."""
+        if self._executor is None:
+            self._executor = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
+                                                 initializer=signal.signal, initargs=(signal.SIGINT, signal.SIG_IGN))
+            with _spawning():
+                self._executor.submit(_warm)
 
     @property
     def busy(self) -> bool:
@@ -55,22 +70,13 @@ class ControllerBuilder:
     def submit(self, name: str, cal: Calibration, dt: float) -> None:
         if self._future is not None:
             raise RuntimeError("a controller build is already under way")
-        if self._executor is None:
-            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ecu-build")
-        with self._lock:
-            if self._running == 0:
-                self._saved_interval = sys.getswitchinterval()
-                sys.setswitchinterval(min(self._saved_interval, SWITCH_INTERVAL_S))
-            self._running += 1
-        self._future = self._executor.submit(self.build, name, cal, dt)
-        self._future.add_done_callback(self._ended)
-
-    def _ended(self, _future: Future) -> None:
-        with self._lock:
-            self._running -= 1
-            if self._running == 0 and self._saved_interval is not None:
-                sys.setswitchinterval(self._saved_interval)
-                self._saved_interval = None
+        self.start()
+        try:
+            self._future = self._executor.submit(self.build, name, cal, dt)
+        except BrokenProcessPool:             # the worker died: a new one for this build
+            self._executor = None
+            self.start()
+            self._future = self._executor.submit(self.build, name, cal, dt)
 
     def done(self, timeout_s: float | None = 0.0) -> bool:
         """Whether the build has ended (waiting up to ``timeout_s``; None: until it does)."""
@@ -81,13 +87,63 @@ class ControllerBuilder:
         return bool(wait([self._future], timeout_s).done)
 
     def result(self) -> Controller:
-        """The built controller of an ended build (raises what the build raised); the builder
-        is free again."""
+        """The built controller of an ended build (raises what the build raised, or
+        BrokenProcessPool if the worker died); the builder is free again."""
         future, self._future = self._future, None
         if future is None or not future.done():
             raise RuntimeError("no ended controller build")
-        return future.result()
+        try:
+            return future.result()
+        except BrokenProcessPool:
+            self._executor = None             # the next build starts a new worker
+            raise
 
     def cancel(self) -> None:
         """Forget the build under way: its controller, when it ends, is never used."""
         self._future = None
+
+    def close(self) -> None:
+        """End the worker process (a build under way is abandoned)."""
+        self._future = None
+        if self._executor is not None:
+            self._executor.shutdown(wait=False, cancel_futures=True)
+            self._executor = None
+
+
+def _warm() -> None:
+    """The worker's first task: unpickling it imported this module, hence the controllers."""
+
+
+_REALTIME = tuple(getattr(os, name) for name in ("SCHED_FIFO", "SCHED_RR") if hasattr(os, name))
+
+
+@contextlib.contextmanager
+def _spawning() -> Iterator[None]:
+    """What a process spawned meanwhile inherits: :data:`WORKER_ENV`, and the calling thread's
+    real-time priority minus one (a normal process below 2); both restored after."""
+    saved_env = {name: os.environ.get(name) for name in WORKER_ENV}
+    os.environ.update(WORKER_ENV)
+    try:
+        policy, priority = os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+    except (AttributeError, OSError):
+        policy = priority = None
+    lowered = False
+    if policy in _REALTIME:
+        try:
+            if priority > 1:
+                os.sched_setscheduler(0, policy, os.sched_param(priority - 1))
+            else:
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            lowered = True
+        except OSError:
+            pass
+    try:
+        yield
+    finally:
+        if lowered:
+            os.sched_setscheduler(0, policy, os.sched_param(priority))
+        for name, value in saved_env.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value

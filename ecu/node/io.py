@@ -264,8 +264,10 @@ class EcuNode:
         core.nvm_request = False
 
     def close(self) -> None:
-        """Write the fault memory one last time (the CLI calls this on exit and on signals)."""
+        """Write the fault memory one last time and end the controller builder's worker (the
+        CLI calls this on exit and on signals)."""
         self._save_nvm(time.monotonic(), force=True)
+        self.core.builder.close()
 
     def _send_raw(self, out: can.Message) -> None:
         out.timestamp = time.time()
