@@ -57,9 +57,10 @@ class ControllerBuilder:
         """Start the worker process now (it spawns at its first task, and imports the ECU),
         so that the first build does not wait for it."""
         if self._executor is None:
-            self._executor = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
-                                                 initializer=signal.signal, initargs=(signal.SIGINT, signal.SIG_IGN))
-            with _spawning():
+            with _spawning():                 # multiprocessing's resource tracker starts here too
+                self._executor = ProcessPoolExecutor(
+                    max_workers=1, mp_context=multiprocessing.get_context("spawn"),
+                    initializer=signal.signal, initargs=(signal.SIGINT, signal.SIG_IGN))
                 self._executor.submit(_warm)
 
     @property
