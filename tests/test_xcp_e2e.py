@@ -157,9 +157,9 @@ def _calibrate(app, bus, watch):
         mark = len(watch.frames)
         write(x, struct.pack("<d", 30.0), velocity_filter)
         time.sleep(0.2)
+        frames = watch.frames[mark:]
         assert struct.unpack("<d", retry(x.shortUpload, 7, velocity_filter)
                              + retry(x.shortUpload, 1, velocity_filter + 7))[0] == 30.0
-        frames = watch.frames[mark:]
         res = max(i for i, (fid, data) in enumerate(frames) if fid == 0x601 and data[:1] == b"\xff")
         after = [data for fid, data in frames[res:] if fid == status_id]
         assert after and db.decode_message(status_id, after[-1])["GainK1"] == 55.0   # the new one keeps k1
