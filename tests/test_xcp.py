@@ -42,12 +42,17 @@ def new_core(controller="bc", monkeypatch=None, **over):
 @pytest.fixture
 def core(monkeypatch):
     monkeypatch.setenv("ETC_XCP_SECRET", SECRET.decode())
-    return new_core()
+    core = new_core()
+    yield core
+    core.builder.close()                  # its worker process, if a test started one
 
 
-def cmd(core, *parts) -> bytes:
+def cmd(core, *parts, wait=True) -> bytes:
+    """The response to one command; ``wait``: also when it waits for a controller's build."""
     data = b"".join(p if isinstance(p, bytes) else bytes((p,)) for p in parts)
     out = core.xcp_request(data)
+    if not out and wait and core.rebuilding:
+        out = core.calibration_responses(wait_s=None)
     assert len(out) <= 1
     return out[0] if out else None
 
@@ -136,6 +141,8 @@ def test_malformed_and_unknown_commands(core):
     assert cmd(core, 0xF5, 8) == b"\xfe\x22"
     assert cmd(core, 0xF5, 0) == b"\xfe\x22"
     assert cmd(core, 0xC0) == b"\xfe\x20"                          # ERR_CMD_UNKNOWN
+    # SHORT_DOWNLOAD on classic CAN: its 8-byte header fills the frame, no room for data
+    assert cmd(core, 0xED, 1, 0, 0, u32(0x10020), b"\x00") == b"\xfe\x22"
     assert cmd(core, 0xFA, 0x07) == b"\xfe\x22"
     assert cmd(core, 0xF4, 4, 0, 0, u32(0x7000_0000)) == b"\xfe\x24"   # unmapped: ACCESS_DENIED
     assert cmd(core, 0xF8, 0, 0x10) == b"\xfe\x22"                 # PGM: no such resource
@@ -154,6 +161,7 @@ def test_upload_download_limits_and_the_next_step(core):
     value = struct.pack("<d", 55.0)
     assert cmd(core, 0xF0, 6, value[:6]) == b"\xff"
     assert core.controller.k1 == K1_REF and not core._pending
+    assert core.working_calibration()["bc"]["k1"] == K1_REF         # half a FLOAT64 is not saved
     assert cmd(core, 0xF0, 2, value[6:]) == b"\xff"
     assert core.controller.k1 == K1_REF                            # not before the next step
     status, _ = step(core, 1)
@@ -198,9 +206,11 @@ def test_pages_copy_and_ecu_reset(core, tmp_path):
     assert cmd(core, 0xEB, 0x01, 0, 1) == b"\xff"
     step(core, 2)
     assert core.controller.k1 == 40.0
-    # the working page saved as a calibration file loads as such
+    # the working page saved as a calibration file (what ecu --save-calibration does on exit)
+    from ecu.cli import _save_calibration
+
     saved = tmp_path / "working.toml"
-    saved.write_text(calibration.dump(core.working_calibration()))
+    _save_calibration(core, str(saved))
     loaded = calibration.load(saved)                               # what ecu --calibration reads
     assert loaded["bc"]["k1"] == 40.0 and loaded["bc"]["k2"] == TOML["bc"]["k2"]
     EcuCore(CODEC, loaded, make("bc", loaded, 1e-3))               # and runs
@@ -221,6 +231,159 @@ def test_uds_gain_write_goes_to_the_working_page(core):
     connect_unlocked(core)
     core.set_gains("bc", {"k1": 33.0, "k2": 99.0})
     assert struct.unpack("<2d", upload(core, address_of(core, "bc.k1"), 16)) == (33.0, 99.0)
+
+
+# -- structural writes: the controller is built off the control loop ---------------------------
+# The build runs in the builder's worker process; the ECU takes its result only when
+# calibration_responses() is called (the node does it between frames), so whatever the worker's
+# speed, until then every step runs the old controller and the command has no response.
+@pytest.fixture
+def stbc(monkeypatch):
+    """An stbc ECU (the fuzzy gain map: a structural write rebuilds it), connected, unlocked."""
+    monkeypatch.setenv("ETC_XCP_SECRET", SECRET.decode())
+    core = new_core("stbc")
+    connect_unlocked(core)
+    yield core
+    core.builder.close()
+
+
+PEAKS_REF = TOML["stbc"]["fuzzy_k1_peaks"]
+
+
+def write_pending(core, name, data):
+    """SET_MTA and the DOWNLOADs of one characteristic: every one but the completing one is
+    answered at once; the completing one is not (the response waits for the build)."""
+    assert cmd(core, 0xF6, 0, 0, 0, u32(address_of(core, name))) == b"\xff"
+    parts = [data[k:k + 6] for k in range(0, len(data), 6)]
+    for part in parts[:-1]:
+        assert cmd(core, 0xF0, len(part), part, wait=False) == b"\xff"
+    assert cmd(core, 0xF0, len(parts[-1]), parts[-1], wait=False) is None
+    assert core.rebuilding
+
+
+def test_a_structural_write_is_answered_once_its_controller_is_built_and_steps_never_wait(stbc):
+    core = stbc
+    old = core.controller
+    # at e1 = de1 = 0 only the rule ZO/ZO fires (Table 2: PS); the centroid of the symmetric PS
+    # triangle is its peak, so the status carries the first peak of the set in use
+    status, _ = step(core, 0)
+    assert status[1]["GainK1"] == pytest.approx(PEAKS_REF[0], abs=0.01)
+    write_pending(core, "stbc.fuzzy_k1_peaks", struct.pack("<3d", 40.0, 50.0, 60.0))
+    # another command meanwhile: ERR_CMD_BUSY, not executed (XCP is request/response)
+    assert cmd(core, 0xFD, wait=False) == b"\xfe\x10"
+    assert cmd(core, 0xF4, 8, 0, 0, u32(address_of(core, "stbc.fuzzy_k1_peaks")), wait=False) == b"\xfe\x10"
+    assert cmd(core, 0xFE, wait=False) == b"\xfe\x10"                # not even DISCONNECT
+    # every TPS frame is answered, by the old controller, until the ECU takes the build
+    for k in range(1, 8):
+        answers = step(core, k)
+        assert [name for name, _, _ in answers] == [dbc.STATUS, dbc.MOTOR_CMD]
+        assert core.controller is old
+        assert answers[0][1]["GainK1"] == pytest.approx(PEAKS_REF[0], abs=0.01)
+    assert core.working_calibration()["stbc"]["fuzzy_k1_peaks"] == PEAKS_REF   # not saved unchecked
+    assert core.calibration_responses(wait_s=None) == [b"\xff"]        # the positive response now
+    assert core.controller is old                                     # applied at the next step
+    status, _ = step(core, 8)
+    new = core.controller
+    assert new is not old and new.tuner.config.k1_peaks == (40.0, 50.0, 60.0)
+    assert status[1]["GainK1"] == pytest.approx(40.0, abs=0.01)
+    assert cmd(core, 0xFD)[0] == 0xFF                                 # the slave is free again
+    assert struct.unpack("<3d", upload(core, address_of(core, "stbc.fuzzy_k1_peaks"), 24)) == (40.0, 50.0, 60.0)
+    assert core.working_calibration()["stbc"]["fuzzy_k1_peaks"] == [40.0, 50.0, 60.0]
+
+
+def test_a_structural_value_the_build_refuses_is_answered_out_of_range_and_undone(stbc):
+    core = stbc
+    old = core.controller
+    # inside the characteristic's limits, but PS < PM < PB does not hold: the fuzzy tuner refuses it
+    write_pending(core, "stbc.fuzzy_k1_peaks", struct.pack("<3d", 50.0, 45.0, 60.0))
+    step(core, 0)
+    assert core.calibration_responses(wait_s=None) == [b"\xfe\x22"]   # ERR_OUT_OF_RANGE
+    step(core, 1)
+    assert core.controller is old
+    assert core.cal["stbc"]["fuzzy_k1_peaks"] == PEAKS_REF
+    assert struct.unpack("<3d", upload(core, address_of(core, "stbc.fuzzy_k1_peaks"), 24)) == tuple(PEAKS_REF)
+    assert core.working_calibration()["stbc"]["fuzzy_k1_peaks"] == PEAKS_REF
+
+
+def test_a_page_switch_waits_for_its_controller_and_an_unusable_page_is_refused(stbc):
+    core = stbc
+    peaks = address_of(core, "stbc.fuzzy_k1_peaks")
+    assert download(core, peaks, struct.pack("<3d", 40.0, 50.0, 60.0)) == b"\xff"
+    step(core, 0)
+    assert core.controller.tuner.config.k1_peaks == (40.0, 50.0, 60.0)
+    # the ECU onto the reference page: no answer until the controller of that page is built
+    assert cmd(core, 0xEB, 0x01, 0, 0, wait=False) is None
+    running = core.controller
+    step(core, 1)
+    assert core.controller is running
+    assert cmd(core, 0xEA, 0x01, 0, wait=False) == b"\xfe\x10"
+    assert core.calibration_responses(wait_s=None) == [b"\xff"]
+    assert cmd(core, 0xEA, 0x01, 0) == b"\xff\x00\x00\x00"         # the ECU on page 0 now
+    status, _ = step(core, 2)
+    assert core.controller.tuner.config.k1_peaks == tuple(PEAKS_REF)
+    assert status[1]["GainK1"] == pytest.approx(PEAKS_REF[0], abs=0.01)
+    # on the reference page a write to the working page is only stored, not checked: a set the
+    # tuner refuses makes the working page unusable, and switching the ECU to it is refused
+    assert download(core, peaks, struct.pack("<3d", 50.0, 45.0, 60.0)) == b"\xff"
+    assert cmd(core, 0xEB, 0x01, 0, 1) == b"\xfe\x26"                # ERR_PAGE_NOT_VALID
+    assert cmd(core, 0xEA, 0x01, 0) == b"\xff\x00\x00\x00"         # still on the reference page
+    step(core, 3)
+    assert core.controller.tuner.config.k1_peaks == tuple(PEAKS_REF)
+    # COPY_CAL_PAGE 0 -> 1 repairs the working page (the ECU is not on it: nothing to build)
+    assert cmd(core, 0xE4, 0, 0, 0, 1) == b"\xff"
+    assert cmd(core, 0xEB, 0x01, 0, 1) == b"\xff"
+    step(core, 4)
+    assert core.cal["stbc"]["fuzzy_k1_peaks"] == PEAKS_REF
+
+
+def test_ecu_reset_during_a_build_drops_it_and_its_answer(stbc):
+    core = stbc
+    old = core.controller
+    write_pending(core, "stbc.fuzzy_k1_peaks", struct.pack("<3d", 40.0, 50.0, 60.0))
+    assert core.diag_request(b"\x11\x01", 0.0) == b"\x51\x01"     # ECUReset: the session ends
+    assert not core.rebuilding and not core.xcp.connected
+    assert core.calibration_responses(wait_s=None) == []
+    step(core, 0)
+    assert core.controller is not old                                 # ECUReset's own controller
+    assert core.controller.tuner.config.k1_peaks == tuple(PEAKS_REF)
+    connect_unlocked(core)
+    assert struct.unpack("<3d", upload(core, address_of(core, "stbc.fuzzy_k1_peaks"), 24)) == tuple(PEAKS_REF)
+
+
+def test_a_uds_gain_write_during_a_build_survives_the_new_controller(core):
+    """bc: a structural key (the velocity filter) rebuilds it, from the calibration as it was
+    then; a UDS write of k1 (a gain the law reads every step) meanwhile is in force after the swap."""
+    connect_unlocked(core)
+    old = core.controller
+    write_pending(core, "bc.velocity_filter_hz", struct.pack("<d", 30.0))
+    core.set_gains("bc", {"k1": 33.0, "k2": 99.0})                    # what DID 0x0120 does
+    step(core, 0)
+    assert core.controller is old and old.k1 == 33.0
+    assert core.calibration_responses(wait_s=None) == [b"\xff"]
+    status, _ = step(core, 1)
+    new = core.controller
+    assert new is not old and new.k1 == 33.0 and new.k2 == 99.0
+    assert status[1]["GainK1"] == 33.0
+    assert core.cal["bc"]["velocity_filter_hz"] == 30.0
+    with pytest.raises(ValueError):                                   # a DID may write live gains only
+        core.set_gains("bc", {"velocity_filter_hz": 20.0})
+
+
+def test_a_pickled_controller_steps_as_the_one_it_was_built_as():
+    """The worker's controller reaches the ECU pickled: the copy's steps are bit for bit the
+    original's (every controller, the same inputs)."""
+    import pickle
+
+    cal = calibration.load()
+    for name in ("sbcklf", "sbcklf-ma", "kf-stbc", "stbc", "bc", "fuzzy-pid-ff", "pid"):
+        a = make(name, cal, 1e-3)
+        b = pickle.loads(pickle.dumps(a))
+        for c in (a, b):
+            c.reset(0.2)
+        for k in range(300):
+            z, r = 0.2 + 1e-3 * math.sin(0.05 * k), 0.3 + 1e-4 * k
+            assert a.step(z, r, 0.1, 0.0, 13.5) == b.step(z, r, 0.1, 0.0, 13.5), (name, k)
+        assert (a.estimate, a.k1, a.k2) == (b.estimate, b.k1, b.k2), name
 
 
 def test_build_checksum_is_crc32_of_the_page(core):
@@ -412,12 +575,16 @@ def test_busload_with_the_readme_daq_list(capsys):
     base = sum(r.load_pct for r in rows)
     assert main(["busload", "--daq"]) == 0
     out = capsys.readouterr().out
-    # one 8-byte frame per ms (2-byte timestamp + 3 x int16, PID_OFF on 0x602):
-    # 34 + 64 + 13 + floor(97 / 4) = 135 bits per ms of 1 Mbit/s = 13.5 %
+    # one 6-byte frame per ms (2-byte timestamp + 2 x int16, PID_OFF on 0x602):
+    # 34 + 48 + 13 + floor(81 / 4) = 115 bits per ms of 1 Mbit/s = 11.5 %
     row = next(line for line in out.splitlines() if line.startswith("XCP DAQ ODT0"))
-    assert "0x602" in row and row.split()[-1] == "13.50%"
+    assert row.split()[3:5] == ["0x602", "6"] and row.split()[-1] == "11.50%"
     total = float(next(line for line in out.splitlines() if line.startswith("total")).split()[-1].rstrip("%"))
-    assert total == pytest.approx(base + 13.5, abs=0.01)
+    assert total == pytest.approx(base + 11.5, abs=0.01)
+    assert total <= 70.0                                           # the issue's goal, worst-case stuffing
+    # every frame of the schedule is in the table: the DBC's cyclic messages, each at its cycle
+    cyclic = {m.name for m in dbc.load().messages if m.cycle_time}
+    assert {line.split()[0] for line in out.splitlines()[2:-1]} == cyclic | {"XCP"}
     assert main(["busload", "--daq", "angle_deg,target_deg,estimate_deg,k1"]) == 1   # 8 bytes: no PID_OFF frame
     assert "use --daq-pid" in capsys.readouterr().err
 
