@@ -15,7 +15,7 @@ from ecu.xcp.daq import DaqProcessor, MeasurementReader
 from ecu.xcp.memory import CalibrationPages, characteristics
 from ecu.xcp.security import load_secret
 from ecu.xcp.signals import MEASUREMENTS
-from ecu.xcp.slave import PENDING, SlaveConfig, XcpSlave
+from ecu.xcp.slave import PENDING, SlaveConfig, XcpSlave  # noqa: F401 (PENDING: what a commit hook returns)
 
 #: GET_ID type 1 and the shipped A2L's file name (ecu/etc.a2l).
 A2L_NAME = "etc"
