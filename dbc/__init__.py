@@ -38,7 +38,8 @@ class DbcError(Exception):
 
 
 def load(path: str | Path | None = None) -> cantools.database.can.Database:
-    """Load a DBC with cantools in strict mode and check it holds the ETC messages.
+    """Load a DBC with cantools in strict mode and check it holds the ETC messages, laid out as
+    the codec needs them.
 
     Raises :class:`DbcError` with a one-line reason for a missing or malformed file.
     """
@@ -58,6 +59,10 @@ def load(path: str | Path | None = None) -> cantools.database.can.Database:
         raise DbcError(f"DBC file {path} lacks message(s): {', '.join(missing)}")
     if bitrate(db) is None:
         raise DbcError(f"DBC file {path} declares no bitrate (BA_ \"Baudrate\")")
+    try:
+        Codec(db)                        # the E2E layout and the signals' ranges (dbc.codec)
+    except ValueError as exc:
+        raise DbcError(f"DBC file {path}: {exc}") from None
     return db
 
 

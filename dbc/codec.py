@@ -19,8 +19,19 @@ E2E protection (their MAC protects them) and are not handled by the codec
 (:meth:`Codec.spec_by_id` is None for them): :mod:`dbc.secoc` encodes and decodes them.
 
 The receiver checks length, then CRC, then (per message, in :class:`AliveCounter`) the counter.
-Each message is looked up once at construction; the per-frame path is a dict lookup, one
-``cantools`` encode or decode, and one CRC.
+
+**The per-frame path.** cantools is the single source of every message's layout, but its
+generic ``Message.encode``/``decode`` cost a few microseconds of Python per call, several times
+per 1 ms tick in each node. So the codec compiles each message once, at construction, from
+cantools' own ``Message``/``Signal`` objects into a :class:`Layout`: per signal its bit offset
+and mask in the payload read as one integer (Intel signals in the little-endian integer,
+Motorola ones in the big-endian one, where both are contiguous), its sign bit, and cantools'
+numeric conversion (the ``scale`` and ``offset`` of the signal's ``conversion``). Encoding is
+then a few integer operations and ``round((value - offset) / scale)`` per signal, which is what
+cantools' conversions compute; decoding ``raw * scale + offset``. tests/test_codec.py checks
+both against cantools itself (random values over every range, random payloads, the
+quantisation boundaries, signed and Motorola signals of a test database). A message with a
+layout this cannot express (float or multiplexed signals) keeps cantools' encode and decode.
 """
 
 from __future__ import annotations
@@ -31,6 +42,7 @@ from typing import Mapping
 import can
 import cantools
 import fastcrc
+from cantools.database.conversion import BaseConversion, IdentityConversion, LinearConversion
 
 
 _crc8_autosar = fastcrc.crc8.autosar
@@ -54,6 +66,98 @@ class BadChecksum(FrameError):
     kind = "checksum"
 
 
+#: How one signal's raw value comes from its physical value (cantools' numeric conversions).
+_IDENTITY, _LINEAR, _CANTOOLS = 0, 1, 2
+
+
+@dataclass(frozen=True, slots=True)
+class Layout:
+    """One message's signals, compiled once from cantools' ``Message`` for the per-frame path.
+
+    ``fields`` has one tuple per signal, in the message's order::
+
+        (name, big_endian, shift, mask, sign, kind, scale, offset, to_raw)
+
+    The raw value of a signal is ``(payload >> shift) & mask``, the payload read as one integer,
+    little-endian (Intel signals) or big-endian (Motorola: ``shift`` is the position of its
+    least significant bit there); ``sign`` is its sign bit (0: unsigned). ``scale`` and
+    ``offset`` are those of the signal's numeric conversion in cantools (a signal with choices
+    wraps the same one), ``to_raw`` its ``numeric_scaled_to_raw``; ``kind`` says which
+    conversion that is: ``_IDENTITY`` (raw = round(value)), ``_LINEAR`` (raw = round((value -
+    offset) / scale)), ``_CANTOOLS`` (any other: ``to_raw`` itself is called)."""
+
+    name: str
+    length: int
+    fields: tuple[tuple, ...]
+    big_endian: bool                  # any Motorola signal (the big-endian integer is needed)
+
+    @classmethod
+    def of(cls, message: cantools.database.can.Message) -> Layout | None:
+        """The layout of ``message``, or None when it has float or multiplexed signals (those
+        messages keep cantools' encode and decode). Raises ValueError when a signal's DBC range
+        does not fit its bits (cantools would fail to pack values the range allows)."""
+        if message.is_multiplexed() or message.is_container:
+            return None
+        n = message.length
+        fields = []
+        for sig in message.signals:
+            conv = sig.conversion
+            if conv.is_float:
+                return None
+            num = BaseConversion.factory(scale=conv.scale, offset=conv.offset, choices=None, is_float=False)
+            kind = (_IDENTITY if isinstance(num, IdentityConversion)
+                    else _LINEAR if isinstance(num, LinearConversion) else _CANTOOLS)
+            big = sig.byte_order == "big_endian"
+            if big:   # cantools' start: the MSB, in the DBC's sawtooth bit numbering
+                shift = 8 * (n - 1 - sig.start // 8) + sig.start % 8 - sig.length + 1
+            else:
+                shift = sig.start
+            if shift < 0 or shift + sig.length > 8 * n:
+                raise ValueError(f"message {message.name}: signal {sig.name} lies outside its {n} bytes")
+            sign = 1 << (sig.length - 1) if sig.is_signed else 0
+            if sig.minimum is not None and sig.maximum is not None:
+                lo, hi = sorted(num.numeric_scaled_to_raw(v) for v in (sig.minimum, sig.maximum))
+                if lo < (-sign if sign else 0) or hi > ((sign - 1) if sign else (1 << sig.length) - 1):
+                    raise ValueError(f"message {message.name}: the range of {sig.name} does not fit "
+                                     f"its {sig.length} bits")
+            fields.append((sig.name, big, shift, (1 << sig.length) - 1, sign, kind, num.scale, num.offset,
+                           num.numeric_scaled_to_raw))
+        return cls(message.name, n, tuple(fields), any(f[1] for f in fields))
+
+    def pack(self, values: Mapping[str, float], checked: tuple[tuple, ...], v: int = 0) -> int:
+        """The payload, as a little-endian integer: ``v`` (the bits set already) with the
+        signals of ``checked`` (``(field, minimum, maximum)`` each) converted from ``values``
+        as cantools converts them, each first checked against its range (else
+        :class:`FrameError`)."""
+        vb = 0
+        for f, lo, hi in checked:
+            x = values[f[0]]
+            if not lo <= x <= hi:
+                raise FrameError(f"{self.name}.{f[0]} = {x!r} is outside [{lo:g}, {hi:g}]")
+            kind = f[5]
+            raw = round((x - f[7]) / f[6]) if kind == _LINEAR else round(x) if kind == _IDENTITY else f[8](x)
+            if f[1]:
+                vb |= (raw & f[3]) << f[2]
+            else:
+                v |= (raw & f[3]) << f[2]
+        if vb:
+            v |= int.from_bytes(vb.to_bytes(self.length, "big"), "little")
+        return v
+
+    def decode(self, data: bytes | bytearray) -> dict:
+        """Every signal of a payload of the right length, scaled, without choices: what
+        ``Message.decode(data, decode_choices=False, scaling=True)`` gives."""
+        v = int.from_bytes(data, "little")
+        vb = int.from_bytes(data, "big") if self.big_endian else 0
+        out = {}
+        for name, big, shift, mask, sign, kind, scale, offset, _ in self.fields:
+            raw = ((vb if big else v) >> shift) & mask
+            if raw & sign:
+                raw -= sign << 1
+            out[name] = raw if kind == _IDENTITY else raw * scale + offset
+        return out
+
+
 @dataclass(frozen=True, slots=True)
 class FrameSpec:
     """What the codec needs to know about one message, resolved once from the DBC."""
@@ -69,6 +173,9 @@ class FrameSpec:
     ranges: tuple[tuple[str, float, float], ...]   # (signal, min, max) of the data signals
     data_id_byte: bytes = b"\x00"                     # bytes((data_id,)), resolved once
     security_signals: tuple[str, ...] = ()             # SecOC *_FV and *_MAC: encoded as 0
+    layout: Layout | None = None                       # None: cantools encodes and decodes
+    data_fields: tuple[tuple, ...] = ()                # the layout's fields of the data signals, with
+                                                       # their ranges: (field, min, max)
 
     def crc(self, payload: bytes | bytearray) -> int:
         """E2E profile 2 CRC8 of a payload: CRC-8/AUTOSAR over bytes 1..n-1 and the DataID
@@ -88,7 +195,8 @@ def _spec(message: cantools.database.can.Message) -> FrameSpec:
         raise ValueError(f"message {message.name} needs exactly one *_Counter and one *_CRC signal")
     crc_sig = message.get_signal_by_name(crcs[0])
     cnt_sig = message.get_signal_by_name(counters[0])
-    if crc_sig.start != 0 or crc_sig.length != 8 or cnt_sig.start != 8 or cnt_sig.length != 4:
+    if crc_sig.start != 0 or crc_sig.length != 8 or cnt_sig.start != 8 or cnt_sig.length != 4 \
+            or crc_sig.byte_order != "little_endian" or cnt_sig.byte_order != "little_endian":
         raise ValueError(f"message {message.name}: CRC must be byte 0 and the counter the low nibble of byte 1")
     attr = message.dbc.attributes.get("E2EDataID") if message.dbc else None
     if attr is None:
@@ -100,8 +208,13 @@ def _spec(message: cantools.database.can.Message) -> FrameSpec:
     data_id = int(attr.value)
     if not 0 <= data_id <= 0xFF:
         raise ValueError(f"message {message.name}: E2EDataID {data_id} is not one byte (0..255)")
+    layout = Layout.of(message)
+    data_fields = ()
+    if layout is not None:
+        by_name = {f[0]: f for f in layout.fields}
+        data_fields = tuple((by_name[name], lo, hi) for name, lo, hi in ranges)
     return FrameSpec(message.name, message.frame_id, message.length, cycle, data_id,
-                     counters[0], crcs[0], message, ranges, bytes((data_id,)), security)
+                     counters[0], crcs[0], message, ranges, bytes((data_id,)), security, layout, data_fields)
 
 
 def is_e2e_protected(message: cantools.database.can.Message) -> bool:
@@ -146,6 +259,10 @@ class Codec:
         which costs a third of cantools' generic check on the 1 kHz path.
         """
         spec = self._by_name[name]
+        layout = spec.layout
+        if layout is not None:      # the counter in the low nibble of byte 1; CRC, FV, MAC 0
+            payload = layout.pack(signals, spec.data_fields, (counter & 0xF) << 8).to_bytes(spec.length, "little")
+            return bytes((_crc8_autosar(payload[1:] + spec.data_id_byte),)) + payload[1:]
         for sig, lo, hi in spec.ranges:
             v = signals[sig]
             if not lo <= v <= hi:
@@ -175,6 +292,8 @@ class Codec:
             raise BadLength(f"{spec.name}: length {len(data)}, expected {spec.length}")
         if spec.crc(data) != data[0]:
             raise BadChecksum(f"{spec.name}: CRC mismatch")
+        if spec.layout is not None:
+            return spec, spec.layout.decode(data)
         return spec, spec.message.decode(bytes(data), decode_choices=False, scaling=True)
 
 
