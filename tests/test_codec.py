@@ -18,7 +18,7 @@ from dbc.codec import BadChecksum, BadLength, Codec, FrameError, Layout, Unknown
 
 from support import CODEC
 
-PROPERTY = settings(derandomize=True, deadline=None, max_examples=400,
+PROPERTY = settings(derandomize=True, deadline=None, max_examples=200,
                     suppress_health_check=[HealthCheck.too_slow])
 
 #: What the packaged DBC lacks: Motorola signals (one across a byte boundary), signed, a

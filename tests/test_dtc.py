@@ -8,6 +8,8 @@ property test drives both with the same random histories and compares every stat
 
 from __future__ import annotations
 
+import random
+
 import pytest
 from hypothesis import given, settings, strategies as st
 
@@ -209,3 +211,35 @@ def test_status_byte_follows_the_iso_definitions(events, lamp):
             ref.clear()
         assert m.status("P2135") == ref.status, f"after event {i} {kind} {value}: " \
             f"0x{m.status('P2135'):02X} != 0x{ref.status:02X}"
+
+
+def test_active_count_follows_every_status_change():
+    """Asked after every operation (the ECU asks once a step; the count is kept between status
+    changes), it equals the count of the DTCs whose status reads confirmed and failed."""
+    configs = [DtcConfig(code, code, 2, 2) for code in ("P0122", "P0123", "P2135")]
+    m = DtcMemory(configs, AGING, WIR_OFF)
+    rnd = random.Random(4)
+    ops = []
+    for _ in range(400):
+        r = rnd.random()
+        if r < 0.85:
+            ops.append(("report", rnd.choice(m.codes), rnd.random() < 0.5))
+        elif r < 0.92:
+            ops.append(("cycle",))
+        elif r < 0.96:
+            ops.append(("clear",))
+        else:
+            ops.append(("load",))
+    for op in ops:
+        if op[0] == "report":
+            m.report(op[1], op[2])
+        elif op[0] == "cycle":
+            m.start_operation_cycle()
+        elif op[0] == "clear":
+            m.clear()
+        else:
+            image = m.to_dict()
+            for rec in image["dtcs"].values():
+                rec["status"] = TF | CDTC
+            m.load_dict(image)
+        assert m.active_count() == sum(m.status(c) & (TF | CDTC) == TF | CDTC for c in m.codes)

@@ -157,6 +157,7 @@ class DtcMemory:
         #: Incremented when what a power cycle must keep changed (pending, confirmed, failed
         #: since clear, warning lamp, occurrence count): when the node writes its file.
         self.stored_revision = 0
+        self._active = (-1, 0)           # (revision, active_count() at it)
 
     # -- monitor side --------------------------------------------------------------------
     def report(self, code: str, failed: bool) -> None:
@@ -235,8 +236,14 @@ class DtcMemory:
         return [(e.cfg.number, e.status) for e in self._entries.values()]
 
     def active_count(self) -> int:
-        """DTCs that are confirmed and currently failed (the status frame's ActiveDtcCount)."""
-        return sum(1 for e in self._entries.values() if e.status & (TF | CDTC) == TF | CDTC)
+        """DTCs that are confirmed and currently failed (the status frame's ActiveDtcCount).
+
+        Counted again only after a status change (every change increments :attr:`revision`):
+        the ECU asks once per control step."""
+        if self._active[0] != self.revision:
+            self._active = (self.revision,
+                            sum(1 for e in self._entries.values() if e.status & (TF | CDTC) == TF | CDTC))
+        return self._active[1]
 
     def occurrences(self, code: str) -> int:
         return self._entries[code].occurrences
