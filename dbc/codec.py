@@ -279,9 +279,13 @@ class Codec:
     def frame(self, name: str, signals: Mapping[str, float], counter: int,
               timestamp: float = 0.0) -> can.Message:
         """A :class:`can.Message` carrying the encoded frame (standard 11-bit ID, classic CAN)."""
-        spec = self._by_name[name]
-        return can.Message(timestamp=timestamp, arbitration_id=spec.frame_id, is_extended_id=False,
-                           dlc=spec.length, data=self.encode(name, signals, counter))
+        return self.message(name, self.encode(name, signals, counter), timestamp)
+
+    def message(self, name: str, data: bytes, timestamp: float = 0.0) -> can.Message:
+        """A :class:`can.Message` of message ``name`` carrying ``data`` as it is (a frame
+        encoded, then authenticated: dbc.secoc)."""
+        return can.Message(timestamp=timestamp, arbitration_id=self._by_name[name].frame_id, is_extended_id=False,
+                           dlc=len(data), data=data)
 
     def decode(self, frame_id: int, data: bytes | bytearray) -> tuple[FrameSpec, dict]:
         """Check length and CRC, then decode. Raises :class:`FrameError` for a bad frame."""

@@ -323,10 +323,17 @@ class Endpoint:
         return r is not None and r.R is not None
 
     # -- the MAC -------------------------------------------------------------------------
-    def _tag(self, spec: SecuredSpec, masked: int, R: int, M: int) -> int:
-        data = (spec.prefix + masked.to_bytes(spec.length, "little")
-                + R.to_bytes(8, "big") + M.to_bytes(4, "big"))
-        return int.from_bytes(self.mac.tag(data)[:spec.mac_bytes], "little")
+    def _tag(self, spec: SecuredSpec, head: bytes, R_bytes: bytes, M: int) -> int:
+        """The truncated MAC (as the Intel ``*_MAC`` value) over ``head`` (SecOCDataID and the
+        masked frame, :meth:`_head`), R (8 bytes, big-endian) and M."""
+        c = self.mac._base.copy()
+        c.update(head + R_bytes + M.to_bytes(4, "big"))
+        return int.from_bytes(c.finalize()[:spec.mac_bytes], "little")
+
+    @staticmethod
+    def _head(spec: SecuredSpec, masked: int) -> bytes:
+        """The MAC input's start: SecOCDataID (2 bytes) and the frame with CRC, FV and MAC 0."""
+        return spec.prefix + masked.to_bytes(spec.length, "little")
 
     def protect(self, frame_id: int, payload: bytes) -> bytes:
         """A frame of a secured message this node sends: the next FV, the MAC, the E2E CRC again.
@@ -339,12 +346,9 @@ class Endpoint:
             t.R, t.M = max(t.R + 1, epoch_tick(self.clock())), 0   # (receivers resynchronise)
         M = t.M
         t.M += 1
-        n = s.length
         v = int.from_bytes(payload, "little") & s.keep_mask
-        c = self.mac._base.copy()                     # _tag(), inlined: the 1 kHz path
-        c.update(s.prefix + v.to_bytes(n, "little") + t.R.to_bytes(8, "big") + M.to_bytes(4, "big"))
-        tag = int.from_bytes(c.finalize()[:s.mac_bytes], "little")
-        out = bytearray((v | ((M & s.fv_mask) << s.fv_start) | (tag << s.mac_start)).to_bytes(n, "little"))
+        tag = self._tag(s, self._head(s, v), t.R.to_bytes(8, "big"), M)
+        out = bytearray((v | ((M & s.fv_mask) << s.fv_start) | (tag << s.mac_start)).to_bytes(s.length, "little"))
         out[0] = s.crc(out)
         return bytes(out)
 
@@ -361,13 +365,14 @@ class Endpoint:
         v = int.from_bytes(data, "little")
         low = (v >> s.fv_start) & s.fv_mask
         tag = (v >> s.mac_start) & s.mac_mask
-        masked = v & s.keep_mask
+        head = self._head(s, v & s.keep_mask)
         step = 1 << s.fv_bits
-        epochs = [(r.R, r.last)] + ([r.prev] if r.prev is not None else [])
+        epochs = ((r.R, r.last),) if r.prev is None else ((r.R, r.last), r.prev)
         for i, (R, last) in enumerate(epochs):
             M = last + 1 + ((low - (last + 1)) & s.fv_mask)
+            R_bytes = R.to_bytes(8, "big")
             while M - last <= s.window and M <= _M_MAX:
-                if self._tag(s, masked, R, M) == tag:
+                if self._tag(s, head, R_bytes, M) == tag:
                     if i == 0:
                         r.last, r.prev = M, None
                     else:

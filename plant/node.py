@@ -268,6 +268,7 @@ class PlantFrames:
     def __init__(self, sim: PlantSim, codec: Codec, secoc: sec.Endpoint | None = None):
         self.sim, self.codec, self.secoc = sim, codec, secoc
         self._slow_counter = {dbc.PEDAL: 0, dbc.SUPPLY: 0}
+        self._ids = {s.name: s.frame_id for s in codec.specs}
 
     def counted(self, k: int) -> list[tuple[str, dict, int]]:
         """The frames of tick k as (name, signals, alive counter)."""
@@ -284,13 +285,14 @@ class PlantFrames:
     def messages(self, k: int, frames: list[tuple[str, dict, int]]) -> list[can.Message]:
         """Encode (and authenticate) the frames of tick k; every call takes fresh freshness."""
         out = []
+        codec, ep, ids = self.codec, self.secoc, self._ids
         for name, signals, c in frames:
-            msg = self.codec.frame(name, signals, c)
-            if self.secoc is not None:
-                msg.data = bytearray(self.secoc.protect(msg.arbitration_id, bytes(msg.data)))
+            data = codec.encode(name, signals, c)
+            if ep is not None:
+                data = ep.protect(ids[name], data)
             if name == dbc.TPS and self.sim.faults and self.sim.corrupt(k):
-                msg.data[0] ^= 0xFF           # fault injection: a wrong E2E CRC
-            out.append(msg)
+                data = bytes((data[0] ^ 0xFF,)) + data[1:]    # fault injection: a wrong E2E CRC
+            out.append(codec.message(name, data))
         return out
 
     def encode(self, k: int) -> list[can.Message]:

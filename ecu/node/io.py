@@ -284,9 +284,8 @@ class EcuNode:
             self.recorder.record(out)
 
     def _send(self, name: str, signals: dict, counter: int) -> None:
-        data = self.core.encode(name, signals, counter)
-        self._send_raw(can.Message(arbitration_id=self.core._frame_ids[name], is_extended_id=False,
-                                   dlc=len(data), data=data))
+        core = self.core
+        self._send_raw(core.codec.message(name, core.encode(name, signals, counter)))
 
     def _send_sync(self) -> None:
         for frame_id, data in self.core.take_sync():
