@@ -5,7 +5,7 @@
     etc-bench run --controller pid --scenario step      # one run
     etc-bench analyze results/logs/sbcklf-test1-seed0.blf
     etc-bench busload                  # bus load of the DBC schedule
-    etc-bench perf                     # cost of one control step per controller
+    etc-bench perf                     # cost of one control step per controller (--codec, --inprocess)
     etc-bench tune                     # the fair tuning procedure
     etc-bench sweep --n 500            # Monte Carlo over a production spread (local pool or --dask)
     etc-bench periods run.log          # measured message periods and bus load of a capture

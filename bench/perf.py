@@ -18,6 +18,11 @@ timed per step with ``time.perf_counter_ns``:
 Reported as median and 99th percentile over all steps after the first 100 (warm-up) of every
 round; the controllers are measured in interleaved rounds (see :func:`run`), and the lowest
 round median is printed beside the pooled one.
+
+Two more benchmarks (``etc-bench perf --codec``, ``--inprocess``): :func:`codec_cost`, the
+DBC codec's encode and decode of each cyclic frame against cantools' generic ones, and
+:func:`inprocess_speed`, whole in-process lockstep runs of test 1 as multiples of real time.
+The figures, and the commands, are in docs/speed.md.
 """
 
 from __future__ import annotations
@@ -34,7 +39,7 @@ import dbc
 from dbc.codec import Codec
 from ecu import calibration
 from ecu.control.registry import make
-from bench.inprocess import lockstep, secured_pair
+from bench.inprocess import lockstep, secured_pair, simulate
 from dbc import secoc
 from ecu.diagnostics.flow import CP_CONTROL, CP_TARGET, FlowMonitor
 from ecu.diagnostics.monitoring import FunctionMonitor
@@ -185,7 +190,90 @@ def run(controllers: list[str], seconds: float, json_path: str | None, rounds: i
     print(f"SecOC per ETC_TPS frame (AES-128 CMAC, 24-bit MAC: the plant's generation + the ECU's "
           f"check): median {float(np.median(pooled)):.1f} us (goal <= 10 us)")
     out = {"controllers": results, "seconds": seconds, "rounds": rounds, "unit": "us"}
-    if json_path:
-        Path(json_path).write_text(json.dumps(out, indent=2) + "\n")
+    write_json(json_path, out)
     return out
 
+
+def write_json(path: str | None, figures: dict) -> None:
+    """Write ``figures`` as JSON to ``path`` (nothing without one)."""
+    if path:
+        Path(path).write_text(json.dumps(figures, indent=2) + "\n")
+
+
+
+#: Physical values of each cyclic frame for :func:`codec_cost` (mid-range, nothing special).
+CODEC_SAMPLES = {
+    dbc.TPS: {"TPS1_Voltage": 1.5, "TPS2_Voltage": 3.5},
+    dbc.PEDAL: {"APP1_Voltage": 1.2, "APP2_Voltage": 0.6},
+    dbc.SUPPLY: {"SupplyVoltage_V": 13.5},
+    dbc.TRUTH: {"TrueAngle_deg": 12.3},
+    dbc.MOTOR_CMD: {"MotorEnable": 1, "DutyCycle_pct": 23.45},
+    dbc.STATUS: {"EcuState": 1, "ActiveDtcCount": 0, "TargetAngle_deg": 30.0, "EstimatedAngle_deg": 29.5,
+                 "GainK1": 40.0, "GainK2": 60.0},
+}
+
+
+def codec_cost(number: int = 20_000, repeat: int = 7) -> dict:
+    """Per-frame cost (us, best of ``repeat`` rounds of ``number`` calls) of the codec's encode
+    and decode of each cyclic frame, against cantools' generic ``Message.encode``/``decode``
+    doing the same E2E work (range check, counter, CRC): what the codec did before its layouts."""
+    import timeit
+
+    codec = Codec(dbc.load())
+
+    def cantools_encode(spec, values, counter):
+        for sig, lo, hi in spec.ranges:
+            if not lo <= values[sig] <= hi:
+                raise ValueError(sig)
+        full = {**values, spec.counter_signal: counter, spec.crc_signal: 0, **dict.fromkeys(spec.security_signals, 0)}
+        data = bytearray(spec.message.encode(full, scaling=True, strict=False))
+        data[0] = spec.crc(data)
+        return bytes(data)
+
+    def cantools_decode(spec, data):
+        if len(data) != spec.length or spec.crc(data) != data[0]:
+            raise ValueError(spec.name)
+        return spec.message.decode(bytes(data), decode_choices=False, scaling=True)
+
+    def best(fn):
+        return min(timeit.repeat(fn, number=number, repeat=repeat)) / number * 1e6
+
+    out = {}
+    for name, values in CODEC_SAMPLES.items():
+        spec = codec.spec(name)
+        data = codec.encode(name, values, 5)
+        if data != cantools_encode(spec, values, 5) or codec.decode(spec.frame_id, data)[1] != cantools_decode(spec, data):
+            raise RuntimeError(f"{name}: the codec and cantools disagree")
+        fid = spec.frame_id
+        out[name] = {"encode_us": best(lambda: codec.encode(name, values, 5)),
+                     "cantools_encode_us": best(lambda: cantools_encode(spec, values, 5)),
+                     "decode_us": best(lambda: codec.decode(fid, data)),
+                     "cantools_decode_us": best(lambda: cantools_decode(spec, data))}
+    return out
+
+
+def print_codec_cost() -> dict:
+    r = codec_cost()
+    print("codec per frame, E2E included (best of 7 rounds of 20,000 calls), microseconds")
+    print(f"{'message':<16} {'encode':>7} {'cantools':>9} {'decode':>7} {'cantools':>9}")
+    for name, c in r.items():
+        print(f"{name:<16} {c['encode_us']:>7.2f} {c['cantools_encode_us']:>9.2f} {c['decode_us']:>7.2f} "
+              f"{c['cantools_decode_us']:>9.2f}")
+    return r
+
+
+def inprocess_speed(controllers: list[str], rounds: int = 2, scenario: str = "test1") -> dict:
+    """Wall time of a whole in-process lockstep run (bench.inprocess.simulate: both nodes'
+    frame handling, E2E and SecOC, no bus) of ``scenario`` per controller, best of ``rounds``
+    after a 1 s warm-up run; printed as multiples of real time."""
+    sc = get_scenario(scenario)
+    codec = Codec(dbc.load())
+    out = {}
+    print(f"in-process lockstep, {scenario} ({sc.duration_s:g} s simulated), best of {rounds} run(s)")
+    for name in controllers:
+        simulate(name, dataclasses.replace(sc, duration_s=1.0), codec=codec)
+        walls = [simulate(name, sc, codec=codec)[1] for _ in range(rounds)]
+        out[name] = {"wall_s": min(walls), "x_real_time": sc.duration_s / min(walls), "walls_s": walls}
+        print(f"{name:<14} {min(walls):6.2f} s wall  {sc.duration_s / min(walls):6.1f}x real time"
+              f"   (rounds: {', '.join(f'{w:.2f}' for w in walls)} s)")
+    return out

@@ -48,3 +48,11 @@ def test_perf_refuses_too_few_steps():
     p = subprocess.run([sys.executable, "-m", "bench", "perf", "--seconds", "2"], capture_output=True, text=True)
     assert p.returncode != 0 and "Traceback" not in p.stderr
     assert "10,000 steps" in p.stderr
+
+
+def test_codec_cost_times_every_cyclic_frame_both_ways():
+    r = perf.codec_cost(number=20, repeat=1)
+    assert set(r) == {"ETC_TPS", "ETC_PEDAL", "ETC_SUPPLY", "ETC_PLANT_TRUTH", "ETC_MOTOR_CMD", "ETC_ECU_STATUS"}
+    for costs in r.values():
+        assert set(costs) == {"encode_us", "cantools_encode_us", "decode_us", "cantools_decode_us"}
+        assert all(v > 0 for v in costs.values())

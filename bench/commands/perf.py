@@ -1,4 +1,5 @@
-"""``etc-bench perf``: the cost of one control step per controller (bench.perf)."""
+"""``etc-bench perf``: the cost of one control step per controller (bench.perf); with
+``--codec`` the DBC codec's cost per frame, with ``--inprocess`` whole in-process runs."""
 
 from __future__ import annotations
 
@@ -10,21 +11,33 @@ from ecu.control.registry import CONTROLLERS
 
 def add_subparser(subparsers) -> None:
     p = subparsers.add_parser("perf", help="cost of one control step per controller (median and p99, microseconds)")
-    p.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated (default: all six)")
+    p.add_argument("--controllers", default=None, help="comma-separated (default: all six; with --inprocess sbcklf)")
     p.add_argument("--seconds", type=float, default=12.0, help="closed-loop seconds per controller (default 12)")
     p.add_argument("--rounds", type=int, default=3,
                    help="interleaved rounds, steps pooled (default 3)")
     p.add_argument("--json", default=None, metavar="FILE", help="also write the figures as JSON")
+    p.add_argument("--codec", action="store_true",
+                   help="instead: the per-frame cost of the DBC codec's encode and decode, against cantools'")
+    p.add_argument("--inprocess", action="store_true",
+                   help="instead: whole in-process lockstep runs of test 1 (both nodes, no bus), as x real time "
+                        "(--rounds runs per controller, default controller sbcklf)")
     p.set_defaults(func=_do_perf)
 
 
 def _do_perf(args: argparse.Namespace) -> int:
     from bench import perf
 
-    names = parse_names(args.controllers, CONTROLLERS, "controller")
-    if args.seconds * 1000 < 10_000:
-        raise UsageError("--seconds must give at least 10,000 steps (10 s)")
+    if args.codec:
+        perf.write_json(args.json, {"codec": perf.print_codec_cost(), "unit": "us"})
+        return 0
     if args.rounds < 1:
         raise UsageError("--rounds must be at least 1")
+    default = "sbcklf" if args.inprocess else ",".join(CONTROLLERS)
+    names = parse_names(args.controllers or default, CONTROLLERS, "controller")
+    if args.inprocess:
+        perf.write_json(args.json, {"inprocess": perf.inprocess_speed(names, args.rounds)})
+        return 0
+    if args.seconds * 1000 < 10_000:
+        raise UsageError("--seconds must give at least 10,000 steps (10 s)")
     perf.run(names, args.seconds, args.json, args.rounds)
     return 0
