@@ -255,14 +255,15 @@ class Codec:
         """Encode ``signals`` (without counter and CRC), then apply the counter and CRC.
 
         As strict as ``cantools`` ``strict=True`` (every data signal present and within its DBC
-        range, else :class:`FrameError`), but checked here against the ranges resolved once,
-        which costs a third of cantools' generic check on the 1 kHz path.
+        range, else :class:`FrameError`; a missing one is a KeyError), checked against the
+        ranges resolved once, then converted and packed by the message's :class:`Layout`
+        (cantools' own encode for a message without one).
         """
         spec = self._by_name[name]
         layout = spec.layout
         if layout is not None:      # the counter in the low nibble of byte 1; CRC, FV, MAC 0
             payload = layout.pack(signals, spec.data_fields, (counter & 0xF) << 8).to_bytes(spec.length, "little")
-            return bytes((_crc8_autosar(payload[1:] + spec.data_id_byte),)) + payload[1:]
+            return bytes((spec.crc(payload),)) + payload[1:]
         for sig, lo, hi in spec.ranges:
             v = signals[sig]
             if not lo <= v <= hi:
