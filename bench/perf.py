@@ -263,17 +263,24 @@ def print_codec_cost() -> dict:
 
 
 def inprocess_speed(controllers: list[str], rounds: int = 2, scenario: str = "test1") -> dict:
-    """Wall time of a whole in-process lockstep run (bench.inprocess.simulate: both nodes'
-    frame handling, E2E and SecOC, no bus) of ``scenario`` per controller, best of ``rounds``
-    after a 1 s warm-up run; printed as multiples of real time."""
+    """Wall and CPU time (``time.process_time``: what a loaded host disturbs less) of a whole
+    in-process lockstep run (bench.inprocess.simulate: both nodes' frame handling, E2E and
+    SecOC, no bus) of ``scenario`` per controller, best of ``rounds`` after a 1 s warm-up run;
+    printed as multiples of real time."""
     sc = get_scenario(scenario)
     codec = Codec(dbc.load())
     out = {}
     print(f"in-process lockstep, {scenario} ({sc.duration_s:g} s simulated), best of {rounds} run(s)")
     for name in controllers:
         simulate(name, dataclasses.replace(sc, duration_s=1.0), codec=codec)
-        walls = [simulate(name, sc, codec=codec)[1] for _ in range(rounds)]
-        out[name] = {"wall_s": min(walls), "x_real_time": sc.duration_s / min(walls), "walls_s": walls}
-        print(f"{name:<14} {min(walls):6.2f} s wall  {sc.duration_s / min(walls):6.1f}x real time"
-              f"   (rounds: {', '.join(f'{w:.2f}' for w in walls)} s)")
+        walls, cpus = [], []
+        for _ in range(rounds):
+            c0 = time.process_time()
+            walls.append(simulate(name, sc, codec=codec)[1])
+            cpus.append(time.process_time() - c0)
+        out[name] = {"wall_s": min(walls), "cpu_s": min(cpus), "x_real_time": sc.duration_s / min(walls),
+                     "x_real_time_cpu": sc.duration_s / min(cpus), "walls_s": walls, "cpus_s": cpus}
+        print(f"{name:<14} {min(walls):6.2f} s wall {sc.duration_s / min(walls):6.1f}x real time;"
+              f"  {min(cpus):6.2f} s CPU {sc.duration_s / min(cpus):6.1f}x"
+              f"   (rounds: {', '.join(f'{w:.2f}' for w in walls)} s wall)")
     return out
