@@ -232,16 +232,8 @@ class _Output:
         return np.max(np.where(self.masks[None], w[:, None], 0.0), axis=(2, 3))   # (N, 3)
 
     def aggregate(self, act: np.ndarray) -> np.ndarray:
-        """max over sets of min(set, activation): the aggregated output set, (N, S).
-
-        One set at a time into one (N, S) array (max and min are exact, so this is the
-        reduction over a (N, 3, S) array, at a third of its memory traffic: the ECU builds
-        its gain map at start-up)."""
-        mf = self.mf
-        out = np.minimum(mf[0][None], act[:, 0, None])
-        for i in range(1, len(mf)):
-            np.maximum(out, np.minimum(mf[i][None], act[:, i, None]), out=out)
-        return out
+        """max over sets of min(set, activation): the aggregated output set, (N, S)."""
+        return np.max(np.minimum(self.mf[None], act[:, :, None]), axis=1)
 
     def defuzzify(self, mu: np.ndarray) -> np.ndarray:
         # Eq. 37: rho = sum x_i mu(x_i) / sum mu(x_i)
