@@ -77,7 +77,7 @@ def physical_values(spec):
     fields = {}
     for name, lo, hi in spec.ranges:
         sig = spec.message.get_signal_by_name(name)
-        scale, offset = float(sig.scale), float(sig.offset)
+        scale = float(sig.scale)
         if sig.conversion.is_float:
             fields[name] = st.floats(lo, hi, allow_nan=False)
             continue
