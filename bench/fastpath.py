@@ -66,21 +66,23 @@ from plant.params import ThrottleParams
 from plant import scenarios, units
 from plant.scenarios import Scenario
 
-__all__ = ["RunInputs", "FastRun", "UnsupportedRun", "prepare", "run_controller", "quick_score",
-           "simulate_fast", "compiled_controller", "warm_up"]
+__all__ = ["RunInputs", "FastRun", "UnsupportedRun", "prepare", "run_loop", "run_controller", "quick_score",
+           "score_run", "simulate_fast", "compiled_controller", "warm_up"]
 
 LATENCY_S = 2.5e-4
 PEDAL_EVERY = dbc.cycle_ticks(dbc.PEDAL, 1e-3)   # ticks per ETC_PEDAL frame (DBC cycle time)
 
 
 @njit(cache=True)
-def closed_loop(bc, tc, s, ec, d, st, common, tps_el,
-                supply_V, r, dr, ddr, latency_s, rest_s, true_out, duty_out, est_out):
+def closed_loop(bc, tc, s, ec, d, st, fb, sfb, common, tps_el,
+                supply_V, r, dr, ddr, latency_s, rest_s, true_out, duty_out, est_out, target_out):
     """One lockstep run of n = len(true_out) ticks; fills the decoded TRUTH angle, duty and
-    estimated angle per tick. ``bc``, ``s``: the body's constants and state (plant.body; ``s``
-    changed in place), ``tc`` the TPS tracks (plant.sensors.TPS_TRACKS); ``d`` the
-    controller's ecu.fast.StepData with the run's own filter data (changed in place), ``st``
-    its state (ecu.fast.new_state()). Returns the safety-monitor state (its flags name
+    estimated angle per tick, and overwrites ``target_out`` (the target as decoded, filled by
+    the caller) where the ECU limited it (Degraded). ``bc``, ``s``: the body's constants and
+    state (plant.body; ``s`` changed in place), ``tc`` the TPS tracks
+    (plant.sensors.TPS_TRACKS); ``d`` the controller's ecu.fast.StepData with the run's own
+    filter data (changed in place), ``st`` its state (ecu.fast.new_state()), ``fb``, ``sfb``
+    those of the fallback controller (P1631). Returns the safety-monitor state (its flags name
     branches this path does not implement)."""
     ss = np.zeros(efast.N_SS)
     duty = 0.0                               # PlantSim: no command yet, bridge off
@@ -90,10 +92,12 @@ def closed_loop(bc, tc, s, ec, d, st, common, tps_el,
         angle = s[0]["theta"] * efast.RAD_TO_DEG      # body.angle_deg
         true_out[k] = efast.quantise(angle, 0.002, -20.0)
         v1, v2 = psensors.tps_read(angle, common[k], tps_el[2 * k], tps_el[2 * k + 1], tc, 0.0)
-        run, duty_pct, est = efast.ecu_step(ec, ss, d, st, v1, v2, r[k],
-                                            dr[k], ddr[k], supply_V)
+        run, duty_pct, est, r_used = efast.ecu_step(ec, ss, d, st, fb, sfb, v1, v2, r[k],
+                                                    dr[k], ddr[k], supply_V)
         duty_out[k] = duty_pct
         est_out[k] = est
+        if r_used != r[k]:
+            target_out[k] = efast.target_frame(ec, r_used)
         pbody.advance(s, bc, duty, plant_supply_V, latency_s, enable)
         enable = run                         # PlantSim.command
         duty = duty_pct / 100.0 if enable else 0.0
@@ -105,9 +109,8 @@ def closed_loop(bc, tc, s, ec, d, st, common, tps_el,
 def _targets(ec, pedal, pedal_el, n_ticks, pedal_every, r, dr, ddr, target_out, app1, app2):
     pfast.pedal_series(pedal, pedal_el, app1, app2)
     efast.target_series(ec, app1, n_ticks, pedal_every, r, dr, ddr)
-    lo, hi = ec[efast.E_ANGLE_LO], ec[efast.E_ANGLE_HI]
     for k in range(n_ticks):
-        target_out[k] = efast.quantise(min(hi, max(lo, r[k] * efast.RAD_TO_DEG)), 0.01, -20.0)
+        target_out[k] = efast.target_frame(ec, r[k])
 
 
 # --- numba's cache knows only this file: drop it when a kernel source changed ---------------
@@ -246,17 +249,41 @@ class FastRun(NamedTuple):
     est_deg: np.ndarray      # as ETC_ECU_STATUS decodes
     flags: int               # ecu.fast FLAG_*: branches the compiled ECU does not implement
     limp_steps: int          # steps the safety monitor held the motor off
-    limp_home: bool          # P2101 latched: limp-home for the rest of the run
+    limp_home: bool          # a limp-home reaction latched (P2101, P2119, P1632, P1633)
+    target_deg: np.ndarray   # as ETC_ECU_STATUS decodes (limited from P1631 on)
+    estimator_resets: int    # P1630 events: the estimator re-initialised on the measurement
+    first_reset_tick: int    # the tick of the first (-1: none)
+    fallback_tick: int       # P1631: the tick the fallback controller took over at (Degraded
+                             # from the next one, the target limited); -1: it did not
+
+    @property
+    def degraded(self) -> bool:
+        return self.fallback_tick >= 0
+
+
+def run_outputs(ss: np.ndarray, inp: RunInputs, true: np.ndarray, duty: np.ndarray, est: np.ndarray,
+                target: np.ndarray) -> FastRun:
+    """A :class:`FastRun` from :func:`closed_loop`'s series and returned state."""
+    return FastRun(true, duty, est, int(ss[efast.SS_FLAGS]) | inp.flags, int(ss[efast.SS_LIMP_STEPS]),
+                   bool(ss[efast.SS_LIMP]), target, int(ss[efast.SS_EST_N]), int(ss[efast.SS_EST_FIRST]) - 1,
+                   int(ss[efast.SS_FALLBACK]) - 1)
+
+
+def run_loop(c: efast.CompiledController, inp: RunInputs, latency_s: float = LATENCY_S,
+             dt: float = 1e-3) -> tuple[np.ndarray, FastRun]:
+    """One compiled run on prepared inputs: (the safety monitor's final state, the run)."""
+    true, duty, est = np.empty(inp.n), np.empty(inp.n), np.empty(inp.n)
+    target = inp.target_deg.copy()
+    ss = closed_loop(inp.bc, inp.tc, inp.s0.copy(), inp.ec, c.fresh(), efast.new_state(), c.fresh_fallback(),
+                     efast.new_state(), inp.common, inp.tps_el, inp.supply_V, inp.r, inp.dr, inp.ddr, latency_s,
+                     dt - latency_s, true, duty, est, target)
+    return ss, run_outputs(ss, inp, true, duty, est, target)
 
 
 def run_controller(c: efast.CompiledController, inp: RunInputs, latency_s: float = LATENCY_S,
                    dt: float = 1e-3) -> FastRun:
     """One compiled run on prepared inputs."""
-    true, duty, est = np.empty(inp.n), np.empty(inp.n), np.empty(inp.n)
-    ss = closed_loop(inp.bc, inp.tc, inp.s0.copy(), inp.ec, c.fresh(), efast.new_state(), inp.common,
-                     inp.tps_el, inp.supply_V, inp.r, inp.dr, inp.ddr, latency_s, dt - latency_s, true, duty, est)
-    return FastRun(true, duty, est, int(ss[efast.SS_FLAGS]) | inp.flags, int(ss[efast.SS_LIMP_STEPS]),
-                   bool(ss[efast.SS_LIMP]))
+    return run_loop(c, inp, latency_s, dt)[1]
 
 
 class UnsupportedRun(RuntimeError):
@@ -266,6 +293,13 @@ class UnsupportedRun(RuntimeError):
         super().__init__(f"the compiled path does not implement this run's safety-monitor branch "
                          f"(flags {flags:#x}): rerun it on the scalar path")
         self.flags = flags
+
+
+def score_run(inp: RunInputs, run: FastRun) -> "QuickScore":
+    """:func:`quick_score` of a run against the target the ECU reported (the Degraded limit
+    included: the steady mask is then that of the limited target) and the driver's demand."""
+    steady = steady_mask(inp.t, run.target_deg) if run.degraded else inp.steady
+    return quick_score(inp.t, run.true_deg, run.target_deg, steady, inp.demand_deg, inp.demand_steady)
 
 
 class QuickScore(NamedTuple):
@@ -309,7 +343,7 @@ def simulate_fast(controller: str, scenario: Scenario, seed: int = 0, noise: str
     if run.flags:
         raise UnsupportedRun(run.flags)
     nan = np.full(inp.n, np.nan)
-    return RunLog(inp.t, run.true_deg, inp.target_deg, run.est_deg, nan, nan, nan, nan, nan,
+    return RunLog(inp.t, run.true_deg, run.target_deg, run.est_deg, nan, nan, nan, nan, nan,
                   run.duty_pct, demand_deg=inp.demand_deg), wall
 
 

@@ -4,14 +4,17 @@
 
 The variants of ``etc-bench sweep`` (bench.variants, sample i of seed S), every controller on
 test 1 and test 2, on the compiled path (bench.fastpath), which runs the node's
-:func:`ecu.monitoring.monitor_step` and its limp-home latches and flags an estimator event
-(P1630: the node would re-initialise its estimator). ``etc-bench sweep`` reruns such runs on
-the scalar path to score them; this tool only needs to know where and why the monitor acted,
-so it stays on the compiled path. Per run that the monitor acts on, it records which test fired
-(P2119, P1632, P1633, P2101, P1630) and the two explanations a trip can have, both from the
-bench-only truth: the true valve outside the band (the monitor's band rebuilt on the true
-angle), and the estimate more than the estimator bound off the true angle. Printed: the counts
-per controller and test, and the trips no explanation covers.
+:func:`ecu.monitoring.monitor_step` and its reactions: the limp-home latches, and on an
+estimator event (P1630) the node's re-initialisation of the filter on the measurement, at the
+2nd in the run the fallback controller (P1631, Degraded). Per run that the monitor acts on, it
+records which test fired (P2119, P1632, P1633, P2101, P1630, P1631), how often P1630 fired,
+and the two explanations a trip can have, both from the bench-only truth: the true valve
+outside the band (the monitor's band rebuilt on the true angle and the target the ECU used),
+and the filter's estimate more than the estimator bound off the true angle: before the first
+P1630 for that one, and between the re-initialisation and the handover for P1631 (the estimate
+of the re-initialising step is the measurement itself, that of the fallback the raw
+measurement: neither counts). Printed: the counts per controller and test, and the trips no
+explanation covers.
 """
 
 from __future__ import annotations
@@ -60,29 +63,31 @@ def run_samples(indices, seed: int, cal_path: str | None) -> list[dict]:
             inp = fastpath.prepare(sweep.scenario_for(test), v.params(), v.seed, v.noise, v.noise_level_deg,
                                    cal, dt, builtin=True)
             for c in CONTROLLERS:
-                k = compiled[c]
-                true, duty, est = np.empty(inp.n), np.empty(inp.n), np.empty(inp.n)
-                ss = fastpath.closed_loop(inp.bc, inp.tc, inp.s0.copy(), inp.ec, k.fresh(), efast.new_state(),
-                                          inp.common, inp.tps_el, inp.supply_V,
-                                          inp.r, inp.dr, inp.ddr, fastpath.LATENCY_S, dt - fastpath.LATENCY_S,
-                                          true, duty, est)
-                flags = int(ss[efast.SS_FLAGS]) | inp.flags
-                limp = bool(ss[efast.SS_LIMP])
+                ss, run = fastpath.run_loop(compiled[c], inp, fastpath.LATENCY_S, dt)
+                limp = run.limp_home
                 m = ss[efast.SS_MON:]
                 fired = [code for code, on in (("P2119", m[mon.S_TRACK] and limp), ("P1632", m[mon.S_WDQ]),
                                                 ("P1633", m[mon.S_OSC]), ("P2101", ss[efast.SS_P2101] >= p2101),
-                                                ("P1630", flags & efast.FLAG_MONITOR)) if on]
-                rec = {"sample": i, "test": test, "controller": c, "flags": flags, "limp_home": limp,
-                       "fired": fired}
+                                                ("P1630", run.estimator_resets), ("P1631", run.degraded)) if on]
+                rec = {"sample": i, "test": test, "controller": c, "flags": run.flags, "limp_home": limp,
+                       "fired": fired, "estimator_resets": run.estimator_resets}
                 if fired:
-                    n_run = inp.n - int(ss[efast.SS_LIMP_STEPS]) if limp else inp.n
-                    rec["valve_out_of_band_steps"] = out_of_band_steps(bounds[c], true, inp.target_deg,
+                    n_run = inp.n - run.limp_steps if limp else inp.n
+                    rec["valve_out_of_band_steps"] = out_of_band_steps(bounds[c], run.true_deg, run.target_deg,
                                                                         inp.supply_V, n_run)
-                    rec["estimate_error_max_deg"] = float(np.abs(est - true)[50:].max())
+                    err = np.abs(run.est_deg - run.true_deg)
+                    first = run.first_reset_tick if run.estimator_resets else inp.n
+                    end = run.fallback_tick if run.degraded else inp.n
+                    rec["estimate_error_max_deg"] = _max(err[50:first])
+                    rec["estimate_error_after_reset_max_deg"] = _max(err[first + 1:end])
                     rec["estimator_bound_deg"] = math.degrees(bounds[c].est_bound)
                     rec["noise"], rec["noise_level_deg"] = v.noise, v.noise_level_deg
                 out.append(rec)
     return out
+
+
+def _max(x: np.ndarray) -> float:
+    return float(x.max()) if x.size else 0.0
 
 
 def _task(args):
@@ -90,11 +95,16 @@ def _task(args):
 
 
 def explained(rec: dict) -> bool:
-    """A trip is explained by the truth: the valve outside the band (any test), or, for an
-    estimator event, the estimate more than the bound off the true angle."""
+    """A trip is explained by the truth: the valve outside the band (any test), or, for
+    estimator events only, the estimate more than the bound off the true angle before the
+    first P1630, and (P1631) again after its re-initialisation."""
     if rec.get("valve_out_of_band_steps", 0) > 0:
         return True
-    return rec["fired"] == ["P1630"] and rec["estimate_error_max_deg"] > rec["estimator_bound_deg"]
+    bound = rec["estimator_bound_deg"]
+    fired = set(rec["fired"])
+    if not fired <= {"P1630", "P1631"} or rec["estimate_error_max_deg"] <= bound:
+        return False
+    return "P1631" not in fired or rec["estimate_error_after_reset_max_deg"] > bound
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -127,8 +137,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"unexplained: {len(bad)}")
     for r in bad:
         print(f"  sample {r['sample']} {r['test']} {r['controller']}: {'+'.join(r['fired'])}, estimate off the "
-              f"truth by {r['estimate_error_max_deg']:.2f} deg at most, noise {r['noise']} "
-              f"{r['noise_level_deg']:.2f} deg")
+              f"truth by {r['estimate_error_max_deg']:.2f} deg at most before the first P1630, "
+              f"{r['estimate_error_after_reset_max_deg']:.2f} after it, valve out of band "
+              f"{r['valve_out_of_band_steps']} steps, noise {r['noise']} {r['noise_level_deg']:.2f} deg")
     return 0
 
 

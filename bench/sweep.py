@@ -128,9 +128,7 @@ def run_task(task: SweepTask) -> list[dict]:
                     limp, path = int((log.state == 3).sum()), "scalar"
                     gave_up = bool(len(log) and log.state[-1] == 3)
                 else:
-                    q = fastpath.quick_score(inp.t, run.true_deg, inp.target_deg, inp.steady,
-                                             inp.demand_deg, inp.demand_steady)
-                    rms, mx, sseb, teb, d_rms, d_max = q
+                    rms, mx, sseb, teb, d_rms, d_max = fastpath.score_run(inp, run)
                     limp, path, gave_up = run.limp_steps, "compiled", run.limp_home
                 rec = {"sample": i, "controller": c, "test": test, "rms_deg": rms, "max_deg": mx,
                        "sseb_deg": sseb, "teb_deg": teb, "J_deg": rms + J_MAX_WEIGHT * mx,

@@ -19,13 +19,18 @@ Statement for statement the scalar code, so a compiled run equals the node code'
   above ``tracking_error_deg`` for its debounce count: limp-home for the rest of the run),
   the level 2 function monitor (ecu/monitoring.py's :func:`~ecu.monitoring.monitor_step`
   itself, compiled here: tracking, wrong direction and oscillation latch limp-home as in the
-  node); then the controller step, duty = 100 u / supply within the duty limit, and the frame
-  quantisation of the answer (DutyCycle_pct 0.01 %, EstimatedAngle 0.01 deg, as cantools
-  encodes and decodes them). Branches it does not implement (a TPS range or correlation DTC
-  qualifying, a pedal fault, a supply below ``supply_min_control_V``, an implausible estimate:
-  the node re-initialises its estimator and may change controller) are flagged, and the
-  caller reruns such a run on the scalar path (bench.fastpath.UnsupportedRun). The level 3
-  program-flow monitor (ecu/flow.py) supervises the node's computer and has no part here.
+  node) and its estimator reaction (EcuCore._estimator_implausible: on P1630 the running
+  controller re-initialised on the measurement by :func:`ctl_reset`, the kernels
+  ``Controller.reset`` calls; at the ``estimator_degrade_count``-th time the
+  ``fallback_controller`` takes over, fresh and reset on the measurement, and the ECU is
+  Degraded, the target limited to ``degraded_max_deg``); then the controller step, duty =
+  100 u / supply within the duty limit, and the frame quantisation of the answer
+  (DutyCycle_pct 0.01 %, EstimatedAngle 0.01 deg, TargetAngle 0.01 deg, as cantools encodes and
+  decodes them). Branches it does not implement (a TPS range or correlation DTC qualifying, a
+  pedal fault, a supply below ``supply_min_control_V``) are flagged, and the caller reruns
+  such a run on the scalar path (bench.fastpath.UnsupportedRun). The level 3 program-flow
+  monitor (ecu/flow.py) supervises the node's computer and has no part here; neither do the
+  ECU's software fault injections (ecu/inject.py).
 
 The controllers' constants are built from the calibration by the builders the node's
 controllers use (:func:`compile_controller`: ``Controller.kernel_data``, ecu.kalman.kf_data,
@@ -59,7 +64,7 @@ from ecu import monitoring as mon
 from ecu.sensing import PedalTarget, TpsDecoder, bspline_target
 
 __all__ = ["KINDS", "StepData", "CompiledController", "compile_controller", "ecu_constants", "tps_angle",
-           "target_series", "ctl_reset", "ctl_step", "ecu_step", "new_state"]
+           "target_series", "target_frame", "ctl_reset", "ctl_step", "ecu_step", "new_state"]
 
 KINDS = ("pid", "fuzzy-pid-ff", "bc", "stbc", "kf-stbc", "sbcklf")
 PID, FPID, BC, STBC, KFSTBC, SBCKLF = range(6)
@@ -72,18 +77,24 @@ KIND_OF = {**{name: i for i, name in enumerate(KINDS)}, "sbcklf-ma": SBCKLF}
  # the safety monitor's healthy-sensor part (ecu/safety.py, calibration [safety])
  E_SAFETY, E_TPS_LO_V, E_TPS_HI_V, E_CORR, E_TRACK_ERR, E_SUPPLY_MIN, E_APP1_LO_V, E_APP1_HI_V,
  E_APP2_LO_V, E_APP2_HI_V, E_APP_CORR, E_C_P0122, E_C_P0123, E_C_P0222, E_C_P0223, E_C_P2135,
- E_C_P2101, E_LEAD) = range(32)
-N_E = 32
+ E_C_P2101, E_LEAD,
+ # the level 2 monitor's reaction to P1630 (calibration [monitoring], [safety])
+ E_DEGRADE_COUNT, E_DEGRADED_MAX) = range(34)
+N_E = 34
 # --- safety monitor state (ss) and the branches the compiled path does not take (flags) --------
 (SS_HAVE_Z, SS_Z, SS_P0122, SS_P0123, SS_P0222, SS_P0223, SS_P2135, SS_P2101, SS_LIMP,
- SS_FLAGS, SS_LIMP_STEPS) = range(11)
-SS_MON = 11                                # ecu.monitoring state (ms), N_S slots
+ SS_FLAGS, SS_LIMP_STEPS,
+ # steps so far; P1630: estimator re-initialisations in the run and the step (1-based) of the
+ # first; P1631: the step at which the fallback controller took over (Degraded from the next
+ # one); 0: none
+ SS_STEPS, SS_EST_N, SS_EST_FIRST, SS_FALLBACK) = range(15)
+SS_MON = 15                                # ecu.monitoring state (ms), N_S slots
 N_SS = SS_MON + mon.N_S
 #: Flags: the scalar ECU would take a branch of its safety monitor that the compiled path does
 #: not implement (a TPS range or correlation DTC qualifying, a pedal fault, a supply too low to
 #: drive); a run with a flag must be rerun on the scalar path (bench.fastpath does).
-FLAG_TPS_RANGE, FLAG_TPS_CORRELATION, FLAG_PEDAL, FLAG_SUPPLY, FLAG_MONITOR = 1, 2, 4, 8, 16
-#: Level 2 events that latch limp-home (P2119, P1632, P1633); P1630 is FLAG_MONITOR.
+FLAG_TPS_RANGE, FLAG_TPS_CORRELATION, FLAG_PEDAL, FLAG_SUPPLY = 1, 2, 4, 8
+#: Level 2 events that latch limp-home (P2119, P1632, P1633); P1630 re-initialises (ecu_step).
 _MON_LIMP = mon.EV_TRACKING | mon.EV_WRONG_DIRECTION | mon.EV_OSCILLATION
 
 _APP1_SPAN_V = APP1_HIGH_V - APP1_LOW_V
@@ -106,10 +117,14 @@ class StepData(NamedTuple):
 
 
 class CompiledController(NamedTuple):
-    """Everything :func:`ctl_step` needs for one controller and calibration."""
+    """Everything :func:`ecu_step` needs for one controller and calibration: the controller's
+    step data and that of the ``[monitoring] fallback_controller`` (P1631: the node's
+    ``make(fallback)``; it carries the primary's monitor constants, as the node's monitor keeps
+    them)."""
 
     name: str
     data: StepData
+    fallback: StepData
 
     @property
     def kind(self) -> int:
@@ -117,13 +132,27 @@ class CompiledController(NamedTuple):
 
     def fresh(self) -> StepData:
         """The step data with fresh filter state (one run's own)."""
-        return self.data._replace(kf=self.data.kf.fresh(), klf=self.data.klf.fresh())
+        return _fresh(self.data)
+
+    def fresh_fallback(self) -> StepData:
+        """The fallback's step data with fresh filter state (one run's own)."""
+        return _fresh(self.fallback)
+
+
+def _fresh(d: StepData) -> StepData:
+    return d._replace(kf=d.kf.fresh(), klf=d.klf.fresh())
 
 
 def compile_controller(name: str, cal: Calibration, dt: float) -> CompiledController:
     """The kernels' data of controller ``name``, built from ``cal`` by the node's builders
     (``Controller.kernel_data``, the filters' kf_data and klf_data; ValueError for an unknown
     name or an invalid calibration)."""
+    mc = np.ascontiguousarray(mon.MonitorBounds.derive(cal, name).constants(), dtype=float)
+    fallback = mon.MonitorConfig.from_calibration(cal.get("monitoring", {})).fallback_controller
+    return CompiledController(name, _step_data(name, cal, dt, mc), _step_data(fallback, cal, dt, mc))
+
+
+def _step_data(name: str, cal: Calibration, dt: float, mc: np.ndarray) -> StepData:
     if name not in KIND_OF:
         raise ValueError(f"unknown controller {name!r} (choose from {', '.join(KIND_OF)})")
     cls = CONTROLLERS[name]
@@ -134,8 +163,7 @@ def compile_controller(name: str, cal: Calibration, dt: float) -> CompiledContro
     if kind == SBCKLF:
         aided = bool(k.c["model_input"][0])
         klf = klf_data(klf_config(cal, dt, cls.klf_section), input_model(k.law) if aided else None)
-    mc = np.ascontiguousarray(mon.MonitorBounds.derive(cal, name).constants(), dtype=float)
-    return CompiledController(name, StepData(kind, k.c, k.law, k.gmap, mc, kf, klf))
+    return StepData(kind, k.c, k.law, k.gmap, mc, kf, klf)
 
 
 #: The kernel data a controller without that filter carries (the same types, never stepped).
@@ -177,6 +205,9 @@ def _safety_constants(cal: Calibration, ec: np.ndarray) -> None:
     ec[E_APP1_LO_V], ec[E_APP1_HI_V] = cfg.app1_fault_low_V, cfg.app1_fault_high_V
     ec[E_APP2_LO_V], ec[E_APP2_HI_V] = cfg.app2_fault_low_V, cfg.app2_fault_high_V
     ec[E_APP_CORR] = cfg.app_correlation
+    ec[E_DEGRADED_MAX] = math.radians(cfg.degraded_max_deg)        # SafetyMonitor's Degraded limit
+    # MonitorBounds.degrade_count: P1631 at this many P1630 events in the operation cycle
+    ec[E_DEGRADE_COUNT] = int(mon.MonitorConfig.from_calibration(cal.get("monitoring", {})).estimator_degrade_count)
     for idx, code in ((E_C_P0122, "P0122"), (E_C_P0123, "P0123"), (E_C_P0222, "P0222"),
                       (E_C_P0223, "P0223"), (E_C_P2135, "P2135"), (E_C_P2101, "P2101")):
         ec[idx] = confirm[code]
@@ -300,6 +331,13 @@ def quantise(value, scale, offset):
 
 
 @njit(cache=False)
+def target_frame(ec, r):
+    """The target r (rad) as ETC_ECU_STATUS carries it: TargetAngle_deg within the signal's
+    range, decoded (0.01 deg)."""
+    return quantise(min(ec[E_ANGLE_HI], max(ec[E_ANGLE_LO], r * RAD_TO_DEG)), 0.01, -20.0)
+
+
+@njit(cache=False)
 def _report(ss, idx, failed, confirm):
     """A DTC's test result (ecu.dtc debounce): the run of consecutive failed checks; True when
     it reaches the confirm count (the DTC qualifies, its reaction latches for the cycle)."""
@@ -311,15 +349,22 @@ def _report(ss, idx, failed, confirm):
 
 
 @njit(cache=False, inline='always')
-def ecu_step(ec, ss, d, st, v1, v2, r, dr, ddr, supply_V):
+def ecu_step(ec, ss, d, st, fb, sfb, v1, v2, r, dr, ddr, supply_V):
     """EcuCore._control_step for one TPS frame (TPS1, TPS2 volts as decoded), with the safety
     monitor's healthy-sensor part: per-sample track selection by the fault bands (both tracks:
     their mean; one: its angle; none: no measurement, limp-home for the step), the controller
-    reset on the first measurement, P2101 (tracking error, latching limp-home) and the supply
-    floor. Returns (MotorEnable, DutyCycle_pct and EstimatedAngle_deg as decoded); branches it
-    does not implement set ss[SS_FLAGS]."""
+    reset on the first measurement, P2101 (tracking error, latching limp-home), the supply
+    floor, and the level 2 monitor with its reactions (EcuCore._estimator_implausible on P1630:
+    the running controller re-initialised on the measurement by ``ctl_reset``, the kernels of
+    ``Controller.reset``; at the ``estimator_degrade_count``-th time the fallback ``fb`` with
+    its fresh state ``sfb`` takes over, reset on the measurement, and from the next step on the
+    ECU is Degraded: the target limited to ``degraded_max_deg``). ``d``, ``st`` the
+    controller's step data and state. Returns (MotorEnable, DutyCycle_pct and
+    EstimatedAngle_deg as decoded, the target r used); branches it does not implement set
+    ss[SS_FLAGS]."""
     z = 0.0
     have = True
+    ss[SS_STEPS] += 1.0
     if ec[E_SAFETY] != 0.0:
         # SafetyMonitor.tps_frame: range checks (P0122/3, P0222/3), correlation (P2135)
         lo, hi = ec[E_TPS_LO_V], ec[E_TPS_HI_V]
@@ -347,6 +392,10 @@ def ecu_step(ec, ss, d, st, v1, v2, r, dr, ddr, supply_V):
     else:
         z = tps_angle(ec, v1, v2)
         run = supply_V > 1.0
+    if ss[SS_FALLBACK] != 0.0:                # Degraded (P1631): the fallback controller runs
+        d, st = fb, sfb
+        if run and r > ec[E_DEGRADED_MAX]:    # SafetyMonitor's Decision.target_max, EcuCore's limit
+            r, dr, ddr = ec[E_DEGRADED_MAX], 0.0, 0.0
     if have:
         if ss[SS_HAVE_Z] == 0.0:
             ctl_reset(d, st, z)
@@ -370,8 +419,14 @@ def ecu_step(ec, ss, d, st, v1, v2, r, dr, ddr, supply_V):
                                supply_V, True)
             if ev & _MON_LIMP:
                 ss[SS_LIMP] = 1.0
-            if ev & mon.EV_ESTIMATOR:
-                ss[SS_FLAGS] = float(int(ss[SS_FLAGS]) | FLAG_MONITOR)
+            if ev & mon.EV_ESTIMATOR:         # P1630: EcuCore._estimator_implausible
+                ss[SS_EST_N] += 1.0
+                if ss[SS_EST_FIRST] == 0.0:
+                    ss[SS_EST_FIRST] = ss[SS_STEPS]
+                if ss[SS_EST_N] >= ec[E_DEGRADE_COUNT] and ss[SS_FALLBACK] == 0.0:
+                    d, st = fb, sfb           # P1631: make(fallback), Degraded from the next step
+                    ss[SS_FALLBACK] = ss[SS_STEPS]
+                ctl_reset(d, st, ss[SS_Z])
         else:
             ss[SS_MON + mon.S_ON] = 0.0
         if not run:
@@ -383,4 +438,4 @@ def ecu_step(ec, ss, d, st, v1, v2, r, dr, ddr, supply_V):
     if not math.isfinite(est):
         est = 0.0
     est_deg = min(ec[E_ANGLE_HI], max(ec[E_ANGLE_LO], est * RAD_TO_DEG))
-    return run, quantise(duty, 0.01, 0.0), quantise(est_deg, 0.01, -20.0)
+    return run, quantise(duty, 0.01, 0.0), quantise(est_deg, 0.01, -20.0), r

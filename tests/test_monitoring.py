@@ -361,16 +361,14 @@ def test_default_experiment_runs_raise_no_monitor_fault(fast):
 
 def test_a_seeded_sweep_sample_trips_only_where_the_valve_or_the_estimate_is_really_off(fast):
     # 8 variants of seed 0 (the README's sweep, 20 % spread of every Table 1 parameter, 9-16 V,
-    # six noise models) x 7 controllers x 8 s of test 1, compiled. Judged against the TRUTH,
-    # which the monitor never sees: a limp-home needs the true valve outside the band
-    # (test_monitoring_e2e.out_of_band), an estimator event the estimate more than 3 deg (the
-    # bound, 3 x 1 deg) off the true angle; and a run whose estimate stays within 2 deg of the
-    # truth has no estimator event. (500 variants: docs/monitoring.md.)
+    # six noise models) x 7 controllers x 8 s of test 1, compiled (with the node's reactions:
+    # re-initialisation, the fallback). Judged against the TRUTH, which the monitor never sees:
+    # a limp-home needs the true valve outside the band (test_monitoring_e2e.out_of_band), an
+    # estimator event the estimate more than 3 deg (the bound, 3 x 1 deg) off the true angle
+    # before it. (500 variants: docs/monitoring.md.)
     from bench import sweep
     from bench.variants import draw
     from test_monitoring_e2e import out_of_band
-
-    from ecu.fast import FLAG_MONITOR
 
     cal = calibration.load()
     sc = sweep.scenario_for("test1", 8.0)
@@ -379,15 +377,14 @@ def test_a_seeded_sweep_sample_trips_only_where_the_valve_or_the_estimate_is_rea
         inp = fast.prepare(sc, v.params(), v.seed, v.noise, v.noise_level_deg, cal, DT, builtin=True)
         for c in CONTROLLERS:
             run = fast.run_controller(fast.compiled_controller(c), inp)
-            est_err = np.abs(run.est_deg - run.true_deg)[50:].max()
-            assert run.flags & ~FLAG_MONITOR == 0, (i, c)
-            if run.flags & FLAG_MONITOR:
+            assert run.flags == 0, (i, c)
+            first = run.first_reset_tick if run.estimator_resets else inp.n
+            est_err = np.abs(run.est_deg - run.true_deg)[50:first].max()
+            if run.estimator_resets:
                 assert est_err > 3.0, (i, c, est_err)
-            elif est_err < 2.0:
-                assert not run.flags
             if run.limp_steps:
                 state = np.where(np.arange(inp.n) < inp.n - run.limp_steps, 1, 3)
-                assert out_of_band(run.true_deg, inp.target_deg, state).any(), (i, c)
+                assert out_of_band(run.true_deg, run.target_deg, state).any(), (i, c)
 
 
 def test_a_bad_injection_is_a_one_line_error_of_ecu_and_etc_bench():
@@ -413,5 +410,5 @@ def test_monitor_sweep_records_where_and_why(fast, tmp_path):
     assert len(recs) == 2 * len(CONTROLLERS)
     acted = [r for r in recs if r["fired"]]
     assert acted and {r["controller"] for r in acted} == {"kf-stbc"}
-    assert all(r["fired"] == ["P1630"] and r["estimate_error_max_deg"] > 3.0 and monitor_sweep.explained(r)
-               for r in acted)
+    assert all(set(r["fired"]) <= {"P1630", "P1631"} and r["estimate_error_max_deg"] > 3.0
+               and monitor_sweep.explained(r) for r in acted)

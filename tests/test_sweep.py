@@ -23,6 +23,7 @@ from bench.inprocess import simulate
 from bench.metrics import score
 from bench.paper import with_protocol
 from bench.variants import VariantSpace, draw
+from ecu import calibration
 from plant import scenarios
 
 CONTROLLERS = ("pid", "fuzzy-pid-ff", "bc", "stbc", "kf-stbc", "sbcklf", "sbcklf-ma")
@@ -109,6 +110,54 @@ def test_fast_path_equals_node_code_in_the_safety_branches():
     # (the acceleration of Eq. 9 in its motion model, 16 cells of 0.1 deg)
     for c in KLF_CONTROLLERS:
         _compare(c, _short("test1", 1.5), 4, "laplace", 0.8, {"Fs": 0.3})
+
+
+@pytest.mark.parametrize("controller, ecu_set, test, seconds, sample, resets", [
+    # a Kalman filter that trusts its model (accel_psd 1) and a model-aided KLF that trusts it
+    # more than the calibration (accel_psd 0.1), on sweep units the model does not match
+    ("kf-stbc", {"kf.accel_psd": "1.0"}, "step", 3.0, 0, 1),
+    ("kf-stbc", {"kf.accel_psd": "1.0"}, "step", 3.0, 14, 2),
+    ("sbcklf-ma", {"klf-ma.accel_psd": "0.1"}, "step", 2.0, 9, 1),
+    ("sbcklf-ma", {"klf-ma.accel_psd": "0.1"}, "test2", 2.0, 9, 2),
+])
+def test_fast_path_equals_node_code_when_the_estimator_monitor_acts(monkeypatch, controller, ecu_set, test,
+                                                                   seconds, sample, resets):
+    # P1630: the node re-initialises the filter on the measurement (EcuCore._estimator_implausible);
+    # the 2nd time (P1631) bc takes over and the ECU is Degraded, its target limited to 30 deg.
+    # The compiled path must do the same, step for step (it flagged such runs for the scalar
+    # path before).
+    from bench import inprocess
+    from ecu.safety import STATE_DEGRADED, STATE_NORMAL
+
+    cores = []
+    pair = inprocess.secured_pair
+
+    def keep_core(*args, **kw):                          # the node's EcuCore, for its counts
+        core, ep = pair(*args, **kw)
+        cores.append(core)
+        return core, ep
+
+    monkeypatch.setattr(inprocess, "secured_pair", keep_core)
+    v = draw(0, sample)
+    a, _ = _compare(controller, _short(test, seconds), v.seed, v.noise, v.noise_level_deg, v.plant, ecu_set)
+    core = cores[-1]
+    assert core.fmon.est_violations == resets                 # the branch is taken on the node
+    assert core.dtcs.failed_this_cycle("P1630")
+    if resets == 1:
+        assert set(a.state) == {STATE_NORMAL} and core.controller.name == controller
+    else:
+        k = int(np.argmax(a.state == STATE_DEGRADED))
+        assert k > 0 and set(a.state[:k]) == {STATE_NORMAL} and set(a.state[k:]) == {STATE_DEGRADED}
+        assert core.controller.name == "bc" and core.dtcs.failed("P1631")
+        assert a.target_deg[k:].max() <= 30.0                 # safety.degraded_max_deg
+    # and the compiled run counts what the node did
+    es = with_protocol(controller, test, ecu_set)
+    inp = fastpath.prepare(_short(test, seconds), v.params(), v.seed, v.noise, v.noise_level_deg,
+                           calibration.load(overrides=es))
+    run = fastpath.run_controller(fastpath.compiled_controller(controller, es), inp)
+    assert (run.estimator_resets, run.degraded) == (resets, resets == 2)
+    if run.degraded:
+        assert run.fallback_tick + 1 == k                    # Degraded from the step after the handover
 
 
 def _steady_by_hand(target, w=300, tol=0.25):
