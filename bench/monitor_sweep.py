@@ -78,8 +78,9 @@ def run_samples(indices, seed: int, cal_path: str | None) -> list[dict]:
                     err = np.abs(run.est_deg - run.true_deg)
                     first = run.first_reset_tick if run.estimator_resets else inp.n
                     end = run.fallback_tick if run.degraded else inp.n
-                    rec["estimate_error_max_deg"] = _max(err[50:first])
+                    rec["estimate_error_max_deg"] = _max(err[:first])
                     rec["estimate_error_after_reset_max_deg"] = _max(err[first + 1:end])
+                    rec["p1630_first_step"], rec["p1631_step"] = run.first_reset_tick, run.fallback_tick
                     rec["estimator_bound_deg"] = math.degrees(bounds[c].est_bound)
                     rec["noise"], rec["noise_level_deg"] = v.noise, v.noise_level_deg
                 out.append(rec)

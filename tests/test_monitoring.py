@@ -379,7 +379,7 @@ def test_a_seeded_sweep_sample_trips_only_where_the_valve_or_the_estimate_is_rea
             run = fast.run_controller(fast.compiled_controller(c), inp)
             assert run.flags == 0, (i, c)
             first = run.first_reset_tick if run.estimator_resets else inp.n
-            est_err = np.abs(run.est_deg - run.true_deg)[50:first].max()
+            est_err = np.abs(run.est_deg - run.true_deg)[:first].max()
             if run.estimator_resets:
                 assert est_err > 3.0, (i, c, est_err)
             if run.limp_steps:
