@@ -1,6 +1,7 @@
 """Where the level 2 monitor acts over a sweep, judged against the truth it never sees.
 
-    python -m bench.monitor_sweep --n 500 [--seed 0] [--calibration FILE] [--jobs 2] [--json FILE]
+    python -m bench.monitor_sweep --n 500 [--seed 0] [--calibration FILE] [--jobs 2] [--json FILE] [--node]
+    python -m bench.monitor_sweep --records FILE [--node]      # the records of an earlier --json
 
 The variants of ``etc-bench sweep`` (bench.variants, sample i of seed S), every controller on
 test 1 and test 2, on the compiled path (bench.fastpath), which runs the node's
@@ -14,7 +15,12 @@ and the filter's estimate more than the estimator bound off the true angle: befo
 P1630 for that one, and between the re-initialisation and the handover for P1631 (the estimate
 of the re-initialising step is the measurement itself, that of the fallback the raw
 measurement: neither counts). Printed: the counts per controller and test, and the trips no
-explanation covers.
+explanation covers. ``--node`` reruns each of those on the node code (bench.inprocess.lockstep,
+the EcuCore the ECU runs) and prints, at each P1630, the monitor's mean of (estimate - z) the
+step before and the same exponential mean of (estimate - true) and of (z - true): est - z is
+(est - true) - (z - true), so the split shows how much of what the monitor saw was the filter
+and how much the measurement's own error (the TPS end-of-line offset, coloured noise); with
+the node's count of P1630, its state and controller at the end (a check on the compiled path).
 """
 
 from __future__ import annotations
@@ -108,6 +114,52 @@ def explained(rec: dict) -> bool:
     return "P1631" not in fired or rec["estimate_error_after_reset_max_deg"] > bound
 
 
+def node_rerun(rec: dict, seed: int, cal_path: str | None) -> dict:
+    """``rec``'s run on the node code: its P1630 count, state and controller at the end, and
+    per P1630 (step, mean of est - z, mean of est - true, mean of z - true, max |est - true|
+    over the 32 steps before and since the start or the last re-initialisation), degrees."""
+    import dbc
+    from bench import inprocess, sweep
+    from bench.variants import BASE_PLANT, draw
+    from ecu import calibration
+    from ecu.controllers import make
+    from ecu.monitoring import S_EMA
+    from plant import units
+    from plant.node import PlantSim
+
+    codec = dbc.Codec(dbc.load())
+    cal = calibration.load(cal_path)
+    dt = float(cal["actuator"]["control_period_s"])
+    v = draw(seed, rec["sample"])
+    core, ep = inprocess.secured_pair(codec, cal, make(rec["controller"], cal, dt))
+    sim = PlantSim(sweep.scenario_for(rec["test"]), units.load(BASE_PLANT).params.with_overrides(v.plant),
+                   seed=v.seed, noise=v.noise, noise_rms_deg=v.noise_level_deg, dt=dt)
+    a = core.fmon.bounds.est_a
+    m_t = m_zt = 0.0
+    before = (0.0, 0.0, 0.0)
+    errs: list[float] = []
+    events = []
+    for tick in inprocess.lockstep(core, sim, codec, ep):
+        fm = core.fmon
+        if fm.est_violations > len(events):      # this step fired: the means up to the step before
+            events.append((tick.k, *before, max(errs[-32:], default=0.0), max(errs, default=0.0)))
+            m_t = m_zt = 0.0
+            errs = []
+            before = (0.0, 0.0, 0.0)
+            continue
+        if not fm.ms[0]:                         # the monitor holds with the motor off
+            continue
+        est, z = math.degrees(core.controller.estimate), math.degrees(core.z)
+        m_t += a * ((est - tick.true_deg) - m_t)
+        m_zt += a * ((z - tick.true_deg) - m_zt)
+        errs.append(abs(est - tick.true_deg))
+        before = (math.degrees(fm.ms[S_EMA]), m_t, m_zt)
+    from ecu.safety import STATE_NAMES
+
+    return {"resets": core.fmon.est_violations, "state": STATE_NAMES[core.state],
+            "controller": core.controller.name, "events": events}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.monitor_sweep", description=__doc__.splitlines()[0])
     p.add_argument("--n", type=int, default=500)
@@ -115,20 +167,34 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--calibration", default=None, metavar="FILE")
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--json", default=None, metavar="FILE")
+    p.add_argument("--records", default=None, metavar="FILE",
+                   help="the records of an earlier --json instead of sweeping (with the same --seed, --calibration)")
+    p.add_argument("--node", action="store_true", help="rerun the unexplained runs on the node code")
     args = p.parse_args(argv)
+    prog = "python -m bench.monitor_sweep"
     if args.n < 1 or args.jobs < 1:
-        print("python -m bench.monitor_sweep: error: --n and --jobs must be at least 1", file=sys.stderr)
+        print(f"{prog}: error: --n and --jobs must be at least 1", file=sys.stderr)
         return 2
-    from bench.sweep import worker_context
+    if args.records:
+        try:
+            with open(args.records) as f:
+                records = json.load(f)
+            n = len({r["sample"] for r in records})
+        except (OSError, ValueError, TypeError, KeyError) as exc:
+            print(f"{prog}: error: --records {args.records}: {exc}", file=sys.stderr)
+            return 2
+    else:
+        from bench.sweep import worker_context
 
-    chunks = [(list(range(k, min(k + 10, args.n))), args.seed, args.calibration) for k in range(0, args.n, 10)]
-    with worker_context().Pool(args.jobs) as pool:
-        records = [r for part in pool.imap(_task, chunks) for r in part]
+        n = args.n
+        chunks = [(list(range(k, min(k + 10, n))), args.seed, args.calibration) for k in range(0, n, 10)]
+        with worker_context().Pool(args.jobs) as pool:
+            records = [r for part in pool.imap(_task, chunks) for r in part]
     if args.json:
         with open(args.json, "w") as f:
             json.dump(records, f)
     acted = [r for r in records if r["fired"]]
-    print(f"{args.n} variants (seed {args.seed}), {len(records)} runs, calibration "
+    print(f"{n} variants (seed {args.seed}), {len(records)} runs, calibration "
           f"{args.calibration or 'packaged'}: the monitor acts on {len(acted)}")
     counts = collections.Counter((r["controller"], r["test"], "+".join(r["fired"])) for r in acted)
     for (c, t, fired), n in sorted(counts.items()):
@@ -141,6 +207,13 @@ def main(argv: list[str] | None = None) -> int:
               f"truth by {r['estimate_error_max_deg']:.2f} deg at most before the first P1630, "
               f"{r['estimate_error_after_reset_max_deg']:.2f} after it, valve out of band "
               f"{r['valve_out_of_band_steps']} steps, noise {r['noise']} {r['noise_level_deg']:.2f} deg")
+        if args.node:
+            node = node_rerun(r, args.seed, args.calibration)
+            print(f"    node: P1630 x{node['resets']}, {node['state']} on {node['controller']} at the end")
+            for k, mz, mt, mzt, mx32, mx in node["events"]:
+                print(f"    P1630 at step {k}: mean(est - z) {mz:+.2f} = mean(est - true) {mt:+.2f} - mean(z - true) "
+                      f"{mzt:+.2f} deg; |est - true| at most {mx32:.2f} over the 32 steps before, {mx:.2f} since "
+                      f"the start or the re-initialisation")
     return 0
 
 

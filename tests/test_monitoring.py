@@ -412,3 +412,11 @@ def test_monitor_sweep_records_where_and_why(fast, tmp_path):
     assert acted and {r["controller"] for r in acted} == {"kf-stbc"}
     assert all(set(r["fired"]) <= {"P1630", "P1631"} and r["estimate_error_max_deg"] > 3.0
                and monitor_sweep.explained(r) for r in acted)
+    # the same run on the node code: the same P1630s at the same steps, and the monitor's own
+    # mean of (estimate - z) is the split into (estimate - true) - (z - true) rebuilt outside it
+    r = acted[0]
+    node = monitor_sweep.node_rerun(r, 0, str(path))
+    assert node["resets"] == r["estimator_resets"] and node["events"][0][0] == r["p1630_first_step"]
+    assert node["state"] == ("Degraded" if "P1631" in r["fired"] else "Normal")
+    for _, mz, mt, mzt, _, _ in node["events"]:
+        assert abs(mz - (mt - mzt)) < 1e-9 and abs(mz) > 2.0
