@@ -11,11 +11,11 @@ estimator event (P1630) the node's re-initialisation of the filter on the measur
 records which test fired (P2119, P1632, P1633, P2101, P1630, P1631), how often P1630 fired,
 and the two explanations a trip can have, both from the bench-only truth: the true valve
 outside the band (the monitor's band rebuilt on the true angle and the target the ECU used),
-and the filter's estimate more than the estimator bound off the true angle: before the first
-P1630 for that one, and between the re-initialisation and the handover for P1631 (the estimate
-of the re-initialising step is the measurement itself, that of the fallback the raw
-measurement: neither counts). Printed: the counts per controller and test, and the trips no
-explanation covers. ``--node`` reruns each of those on the node code (bench.inprocess.lockstep,
+and the filter's estimate more than the estimator bound off the true angle in the
+``EXPLAIN_WINDOWS`` x W steps before a P1630 (W the monitor's ``estimator_window_steps``: the
+steps its mean is made of, the older ones weigh under 5 %), before the first P1630 for that
+one and before the second (the handover) for P1631. Printed: the counts per controller and
+test, and the trips no explanation covers. ``--node`` reruns each of those on the node code (bench.inprocess.lockstep,
 the EcuCore the ECU runs) and prints, at each P1630, the monitor's mean of (estimate - z) the
 step before and the same exponential mean of (estimate - true) and of (z - true): est - z is
 (est - true) - (z - true), so the split shows how much of what the monitor saw was the filter
@@ -35,6 +35,8 @@ import numpy as np
 
 CONTROLLERS = ("pid", "fuzzy-pid-ff", "bc", "stbc", "kf-stbc", "sbcklf", "sbcklf-ma")
 TESTS = ("test1", "test2")
+#: The estimate is judged against the truth over this many of the monitor's windows before a P1630.
+EXPLAIN_WINDOWS = 3
 
 
 def out_of_band_steps(bounds, true_deg: np.ndarray, target_deg: np.ndarray, supply_V: float, n_run: int) -> int:
@@ -81,11 +83,14 @@ def run_samples(indices, seed: int, cal_path: str | None) -> list[dict]:
                     n_run = inp.n - run.limp_steps if limp else inp.n
                     rec["valve_out_of_band_steps"] = out_of_band_steps(bounds[c], run.true_deg, run.target_deg,
                                                                         inp.supply_V, n_run)
+                    # the filter's estimate before each P1630 (that of the re-initialising step is
+                    # the measurement itself, that of the fallback the raw measurement)
                     err = np.abs(run.est_deg - run.true_deg)
+                    span = int(round(EXPLAIN_WINDOWS / bounds[c].est_a))
                     first = run.first_reset_tick if run.estimator_resets else inp.n
-                    end = run.fallback_tick if run.degraded else inp.n
-                    rec["estimate_error_max_deg"] = _max(err[:first])
-                    rec["estimate_error_after_reset_max_deg"] = _max(err[first + 1:end])
+                    second = run.fallback_tick if run.degraded else inp.n
+                    rec["estimate_error_max_deg"] = _max(err[max(0, first - span):first])
+                    rec["estimate_error_2nd_max_deg"] = _max(err[max(first + 1, second - span):second])
                     rec["p1630_first_step"], rec["p1631_step"] = run.first_reset_tick, run.fallback_tick
                     rec["estimator_bound_deg"] = math.degrees(bounds[c].est_bound)
                     rec["noise"], rec["noise_level_deg"] = v.noise, v.noise_level_deg
@@ -104,20 +109,21 @@ def _task(args):
 def explained(rec: dict) -> bool:
     """A trip is explained by the truth: the valve outside the band (any test), or, for
     estimator events only, the estimate more than the bound off the true angle before the
-    first P1630, and (P1631) again after its re-initialisation."""
+    first P1630, and (P1631) again before the second."""
     if rec.get("valve_out_of_band_steps", 0) > 0:
         return True
     bound = rec["estimator_bound_deg"]
     fired = set(rec["fired"])
     if not fired <= {"P1630", "P1631"} or rec["estimate_error_max_deg"] <= bound:
         return False
-    return "P1631" not in fired or rec["estimate_error_after_reset_max_deg"] > bound
+    return "P1631" not in fired or rec["estimate_error_2nd_max_deg"] > bound
 
 
 def node_rerun(rec: dict, seed: int, cal_path: str | None) -> dict:
     """``rec``'s run on the node code: its P1630 count, state and controller at the end, and
     per P1630 (step, mean of est - z, mean of est - true, mean of z - true, max |est - true|
-    over the 32 steps before and since the start or the last re-initialisation), degrees."""
+    over the W and the EXPLAIN_WINDOWS x W steps before, after the start or the last
+    re-initialisation), degrees."""
     import dbc
     from bench import inprocess, sweep
     from bench.variants import BASE_PLANT, draw
@@ -135,6 +141,7 @@ def node_rerun(rec: dict, seed: int, cal_path: str | None) -> dict:
     sim = PlantSim(sweep.scenario_for(rec["test"]), units.load(BASE_PLANT).params.with_overrides(v.plant),
                    seed=v.seed, noise=v.noise, noise_rms_deg=v.noise_level_deg, dt=dt)
     a = core.fmon.bounds.est_a
+    w = int(round(1.0 / a))
     m_t = m_zt = 0.0
     before = (0.0, 0.0, 0.0)
     errs: list[float] = []
@@ -142,7 +149,7 @@ def node_rerun(rec: dict, seed: int, cal_path: str | None) -> dict:
     for tick in inprocess.lockstep(core, sim, codec, ep):
         fm = core.fmon
         if fm.est_violations > len(events):      # this step fired: the means up to the step before
-            events.append((tick.k, *before, max(errs[-32:], default=0.0), max(errs, default=0.0)))
+            events.append((tick.k, *before, max(errs[-w:], default=0.0), max(errs[-EXPLAIN_WINDOWS * w:], default=0.0)))
             m_t = m_zt = 0.0
             errs = []
             before = (0.0, 0.0, 0.0)
@@ -205,15 +212,15 @@ def main(argv: list[str] | None = None) -> int:
     for r in bad:
         print(f"  sample {r['sample']} {r['test']} {r['controller']}: {'+'.join(r['fired'])}, estimate off the "
               f"truth by {r['estimate_error_max_deg']:.2f} deg at most before the first P1630, "
-              f"{r['estimate_error_after_reset_max_deg']:.2f} after it, valve out of band "
+              f"{r['estimate_error_2nd_max_deg']:.2f} before the second, valve out of band "
               f"{r['valve_out_of_band_steps']} steps, noise {r['noise']} {r['noise_level_deg']:.2f} deg")
         if args.node:
             node = node_rerun(r, args.seed, args.calibration)
             print(f"    node: P1630 x{node['resets']}, {node['state']} on {node['controller']} at the end")
             for k, mz, mt, mzt, mx32, mx in node["events"]:
                 print(f"    P1630 at step {k}: mean(est - z) {mz:+.2f} = mean(est - true) {mt:+.2f} - mean(z - true) "
-                      f"{mzt:+.2f} deg; |est - true| at most {mx32:.2f} over the 32 steps before, {mx:.2f} since "
-                      f"the start or the re-initialisation")
+                      f"{mzt:+.2f} deg; |est - true| at most {mx32:.2f} over the window before, {mx:.2f} over "
+                      f"{EXPLAIN_WINDOWS} windows")
     return 0
 
 

@@ -365,7 +365,8 @@ def test_a_seeded_sweep_sample_trips_only_where_the_valve_or_the_estimate_is_rea
     # re-initialisation, the fallback). Judged against the TRUTH, which the monitor never sees:
     # a limp-home needs the true valve outside the band (test_monitoring_e2e.out_of_band), an
     # estimator event the estimate more than 3 deg (the bound, 3 x 1 deg) off the true angle
-    # before it. (500 variants: docs/monitoring.md.)
+    # in the 96 steps before it (3 of the monitor's 32-step windows). (500 variants:
+    # docs/monitoring.md.)
     from bench import sweep
     from bench.variants import draw
     from test_monitoring_e2e import out_of_band
@@ -379,7 +380,7 @@ def test_a_seeded_sweep_sample_trips_only_where_the_valve_or_the_estimate_is_rea
             run = fast.run_controller(fast.compiled_controller(c), inp)
             assert run.flags == 0, (i, c)
             first = run.first_reset_tick if run.estimator_resets else inp.n
-            est_err = np.abs(run.est_deg - run.true_deg)[:first].max()
+            est_err = np.abs(run.est_deg - run.true_deg)[max(0, first - 96):first].max()
             if run.estimator_resets:
                 assert est_err > 3.0, (i, c, est_err)
             if run.limp_steps:
