@@ -82,18 +82,35 @@ def closed_loop(bc, tc, s, ec, d, st, fb, sfb, common, tps_el,
     state (plant.body; ``s`` changed in place), ``tc`` the TPS tracks
     (plant.sensors.TPS_TRACKS); ``d`` the controller's ecu.fast.StepData with the run's own
     filter data (changed in place), ``st`` its state (ecu.fast.new_state()), ``fb``, ``sfb``
-    those of the fallback controller (P1631). Returns the safety-monitor state (its flags name
-    branches this path does not implement)."""
+    those of the fallback controller, which takes over at P1631 (the ticks from there run with
+    it). Returns the safety-monitor state (its flags name branches this path does not
+    implement)."""
     ss = np.zeros(efast.N_SS)
-    duty = 0.0                               # PlantSim: no command yet, bridge off
-    enable = False
+    cmd = np.zeros(2)                        # PlantSim: no command yet, bridge off
+    k = _ticks(0, d, st, bc, tc, s, ec, ss, common, tps_el, supply_V, r, dr, ddr, latency_s, rest_s, true_out,
+               duty_out, est_out, target_out, cmd)
+    if ss[efast.SS_FALLBACK] != 0.0:         # P1631 at tick k - 1
+        est_out[k - 1] = efast.handover(ec, ss, fb, sfb)
+        _ticks(k, fb, sfb, bc, tc, s, ec, ss, common, tps_el, supply_V, r, dr, ddr, latency_s, rest_s, true_out,
+               duty_out, est_out, target_out, cmd)
+    return ss
+
+
+@njit(cache=True)
+def _ticks(k, d, st, bc, tc, s, ec, ss, common, tps_el, supply_V, r, dr, ddr, latency_s, rest_s, true_out,
+           duty_out, est_out, target_out, cmd):
+    """Ticks k.. of :func:`closed_loop` with the controller ``d``, ``st``, up to the end of the
+    run or the tick at which the fallback takes over (P1631); returns the next tick. ``cmd``
+    carries the command the plant holds (duty, enable)."""
+    duty, enable = cmd[0], cmd[1] != 0.0
+    watch = ss[efast.SS_FALLBACK] == 0.0
     plant_supply_V = bc[0]["supply_V"]
-    for k in range(true_out.shape[0]):
+    n = true_out.shape[0]
+    while k < n:
         angle = s[0]["theta"] * efast.RAD_TO_DEG      # body.angle_deg
         true_out[k] = efast.quantise(angle, 0.002, -20.0)
         v1, v2 = psensors.tps_read(angle, common[k], tps_el[2 * k], tps_el[2 * k + 1], tc, 0.0)
-        run, duty_pct, est, r_used = efast.ecu_step(ec, ss, d, st, fb, sfb, v1, v2, r[k],
-                                                    dr[k], ddr[k], supply_V)
+        run, duty_pct, est, r_used = efast.ecu_step(ec, ss, d, st, v1, v2, r[k], dr[k], ddr[k], supply_V)
         duty_out[k] = duty_pct
         est_out[k] = est
         if r_used != r[k]:
@@ -102,7 +119,11 @@ def closed_loop(bc, tc, s, ec, d, st, fb, sfb, common, tps_el,
         enable = run                         # PlantSim.command
         duty = duty_pct / 100.0 if enable else 0.0
         pbody.advance(s, bc, duty, plant_supply_V, rest_s, enable)
-    return ss
+        k += 1
+        if watch and ss[efast.SS_FALLBACK] != 0.0:
+            break
+    cmd[0], cmd[1] = duty, 1.0 if enable else 0.0
+    return k
 
 
 @njit(cache=True)
@@ -133,7 +154,7 @@ def _check_cache() -> None:
     try:
         if stamp.exists() and stamp.read_text().strip() == current:
             return
-        for fn in (closed_loop, _targets):
+        for fn in (closed_loop, _ticks, _targets):
             fn._cache.flush()
         stamp.parent.mkdir(parents=True, exist_ok=True)
         stamp.write_text(current + "\n")

@@ -64,7 +64,8 @@ from ecu import monitoring as mon
 from ecu.sensing import PedalTarget, TpsDecoder, bspline_target
 
 __all__ = ["KINDS", "StepData", "CompiledController", "compile_controller", "ecu_constants", "tps_angle",
-           "target_series", "target_frame", "ctl_reset", "ctl_step", "ecu_step", "new_state"]
+           "target_series", "target_frame", "estimate_frame", "ctl_reset", "ctl_step", "ecu_step", "handover",
+           "new_state"]
 
 KINDS = ("pid", "fuzzy-pid-ff", "bc", "stbc", "kf-stbc", "sbcklf")
 PID, FPID, BC, STBC, KFSTBC, SBCKLF = range(6)
@@ -349,19 +350,19 @@ def _report(ss, idx, failed, confirm):
 
 
 @njit(cache=False, inline='always')
-def ecu_step(ec, ss, d, st, fb, sfb, v1, v2, r, dr, ddr, supply_V):
+def ecu_step(ec, ss, d, st, v1, v2, r, dr, ddr, supply_V):
     """EcuCore._control_step for one TPS frame (TPS1, TPS2 volts as decoded), with the safety
     monitor's healthy-sensor part: per-sample track selection by the fault bands (both tracks:
     their mean; one: its angle; none: no measurement, limp-home for the step), the controller
     reset on the first measurement, P2101 (tracking error, latching limp-home), the supply
     floor, and the level 2 monitor with its reactions (EcuCore._estimator_implausible on P1630:
     the running controller re-initialised on the measurement by ``ctl_reset``, the kernels of
-    ``Controller.reset``; at the ``estimator_degrade_count``-th time the fallback ``fb`` with
-    its fresh state ``sfb`` takes over, reset on the measurement, and from the next step on the
-    ECU is Degraded: the target limited to ``degraded_max_deg``). ``d``, ``st`` the
-    controller's step data and state. Returns (MotorEnable, DutyCycle_pct and
-    EstimatedAngle_deg as decoded, the target r used); branches it does not implement set
-    ss[SS_FLAGS]."""
+    ``Controller.reset``; at the ``estimator_degrade_count``-th time ss[SS_FALLBACK] is set:
+    the caller hands over to the fallback controller, reset on the measurement
+    (:func:`handover`), and from the next step on the ECU is Degraded, the target limited to
+    ``degraded_max_deg``). ``d``, ``st`` the running controller's step data and state. Returns
+    (MotorEnable, DutyCycle_pct and EstimatedAngle_deg as decoded, the target r used);
+    branches it does not implement set ss[SS_FLAGS]."""
     z = 0.0
     have = True
     ss[SS_STEPS] += 1.0
@@ -392,10 +393,8 @@ def ecu_step(ec, ss, d, st, fb, sfb, v1, v2, r, dr, ddr, supply_V):
     else:
         z = tps_angle(ec, v1, v2)
         run = supply_V > 1.0
-    if ss[SS_FALLBACK] != 0.0:                # Degraded (P1631): the fallback controller runs
-        d, st = fb, sfb
-        if run and r > ec[E_DEGRADED_MAX]:    # SafetyMonitor's Decision.target_max, EcuCore's limit
-            r, dr, ddr = ec[E_DEGRADED_MAX], 0.0, 0.0
+    if ss[SS_FALLBACK] != 0.0 and run and r > ec[E_DEGRADED_MAX]:
+        r, dr, ddr = ec[E_DEGRADED_MAX], 0.0, 0.0   # Degraded: SafetyMonitor's Decision.target_max
     if have:
         if ss[SS_HAVE_Z] == 0.0:
             ctl_reset(d, st, z)
@@ -424,8 +423,7 @@ def ecu_step(ec, ss, d, st, fb, sfb, v1, v2, r, dr, ddr, supply_V):
                 if ss[SS_EST_FIRST] == 0.0:
                     ss[SS_EST_FIRST] = ss[SS_STEPS]
                 if ss[SS_EST_N] >= ec[E_DEGRADE_COUNT] and ss[SS_FALLBACK] == 0.0:
-                    d, st = fb, sfb           # P1631: make(fallback), Degraded from the next step
-                    ss[SS_FALLBACK] = ss[SS_STEPS]
+                    ss[SS_FALLBACK] = ss[SS_STEPS]   # P1631: the caller's handover()
                 ctl_reset(d, st, ss[SS_Z])
         else:
             ss[SS_MON + mon.S_ON] = 0.0
@@ -435,7 +433,22 @@ def ecu_step(ec, ss, d, st, fb, sfb, v1, v2, r, dr, ddr, supply_V):
         est = st[0].estimate
     else:
         est = ss[SS_Z] if ss[SS_HAVE_Z] != 0.0 else 0.0
+    return run, quantise(duty, 0.01, 0.0), estimate_frame(ec, est), r
+
+
+@njit(cache=False)
+def estimate_frame(ec, est):
+    """The estimate (rad) as ETC_ECU_STATUS carries it: EstimatedAngle_deg (0 for a value that
+    is not finite) within the signal's range, decoded (0.01 deg)."""
     if not math.isfinite(est):
         est = 0.0
-    est_deg = min(ec[E_ANGLE_HI], max(ec[E_ANGLE_LO], est * RAD_TO_DEG))
-    return run, quantise(duty, 0.01, 0.0), quantise(est_deg, 0.01, -20.0), r
+    return quantise(min(ec[E_ANGLE_HI], max(ec[E_ANGLE_LO], est * RAD_TO_DEG)), 0.01, -20.0)
+
+
+@njit(cache=False)
+def handover(ec, ss, fb, sfb):
+    """P1631 (EcuCore._estimator_implausible): the fallback controller ``fb`` (its fresh state
+    ``sfb``: the node's ``make(fallback)``) reset on the measurement; returns the estimate the
+    step reports, as decoded (the new controller's)."""
+    ctl_reset(fb, sfb, ss[SS_Z])
+    return estimate_frame(ec, sfb[0].estimate)
