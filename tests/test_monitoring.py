@@ -428,3 +428,35 @@ def test_monitor_sweep_records_where_and_why(fast, tmp_path):
     assert node["state"] == ("Degraded" if "P1631" in r["fired"] else "Normal")
     for _, mz, mt, mzt, _, _ in node["events"]:
         assert abs(mz - (mt - mzt)) < 1e-9 and abs(mz) > 2.0
+
+
+@pytest.mark.parametrize("controller", ["bc", "stbc", "sbcklf"])
+@pytest.mark.parametrize("scale", [3.0, 0.5, -1.0])
+def test_gain_scale_is_the_gains_times_k_at_every_step(controller, scale):
+    # `--inject gain-scale=K` is the controller's gains times K: for bc the same law as a
+    # calibration with k1, k2 times K, at every step (it once compounded, K^n after n steps);
+    # for the self-tuning laws the map's gains times K, reported as the gains in use
+    cal = calibration.load()
+    k1, k2 = cal["bc"]["k1"], cal["bc"]["k2"]
+    # (the calibration refuses gains <= 0, so K < 0 is checked on the gains alone)
+    by_cal = controller == "bc" and scale > 0
+    ref_cal = calibration.load(overrides={"bc.k1": str(scale * k1), "bc.k2": str(scale * k2)}) if by_cal else cal
+    a, ref = make(controller, cal, DT), make(controller, ref_cal, DT)
+    a.gain_scale = scale
+    rng = np.random.default_rng(3)
+    z0 = math.radians(12.0)
+    a.reset(z0)
+    ref.reset(z0)
+    for k in range(400):
+        r = math.radians(12.0 + 20.0 * min(1.0, k / 200.0))
+        z = z0 + 0.3 * (r - z0) + math.radians(0.5) * rng.standard_normal()
+        u = a.step(z, r, 0.0, 0.0, 12.0)
+        u_ref = ref.step(z, r, 0.0, 0.0, 12.0)
+        if controller == "bc":
+            assert (a.k1_used, a.k2_used) == (scale * k1, scale * k2), k
+            assert (a.k1, a.k2) == (k1, k2)                                  # the calibrated gains kept
+            if by_cal:
+                assert u == u_ref, k
+        else:
+            assert a.k1_used == pytest.approx(scale * ref.k1_used, rel=1e-12)
+            assert a.k2_used == pytest.approx(scale * ref.k2_used, rel=1e-12)

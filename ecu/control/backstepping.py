@@ -222,13 +222,21 @@ class _Backstepping(Controller):
     def states(self, z: float) -> tuple[float, float]:
         raise NotImplementedError
 
+    def _gains(self, k1: float, k2: float) -> None:
+        """The gains the kernel applied (times ``gain_scale``): a self-tuning law keeps the
+        map's (it looks them up afresh every step), a fixed-gain one its calibrated k1, k2, the
+        kernel's input at the next step (storing the scaled ones would compound the scale)."""
+        if self.tuned:
+            self.k1, self.k2 = k1, k2
+
     def step(self, z, r, dr, ddr, supply_V):
         x1, x2 = self.states(z)
         self.estimate, self.velocity = x1, x2
         law, g, t1, t2 = self._map
-        u, self.k1, self.k2 = backstepping_step(self.c, law, g, t1, t2, self.s, self.gain_scale, self.k1,
-                                                self.k2, x1, x2, r, dr, ddr, supply_V)
-        if self.k1 != self.k1 and self.tuned:   # the map's grids are finite: a NaN input, as GainMap.lookup
+        u, k1, k2 = backstepping_step(self.c, law, g, t1, t2, self.s, self.gain_scale, self.k1,
+                                      self.k2, x1, x2, r, dr, ddr, supply_V)
+        self._gains(k1, k2)
+        if k1 != k1 and self.tuned:             # the map's grids are finite: a NaN input, as GainMap.lookup
             raise ValueError(f"{self.name}: gain map lookup at a NaN input (x1 {x1!r}, r {r!r}, x2 {x2!r}, dr {dr!r})")
         self.u = u
         return u
@@ -239,9 +247,10 @@ class _RawBackstepping(_Backstepping):
 
     def step(self, z, r, dr, ddr, supply_V):
         law, g, t1, t2 = self._map
-        u, self.velocity, self.k1, self.k2 = raw_backstepping_step(
+        u, self.velocity, k1, k2 = raw_backstepping_step(
             self.c, law, g, t1, t2, self.s, self.gain_scale, self.k1, self.k2, z, r, dr, ddr, supply_V)
-        if self.k1 != self.k1 and self.tuned:   # as GainMap.lookup
+        self._gains(k1, k2)
+        if k1 != k1 and self.tuned:             # as GainMap.lookup
             raise ValueError(f"{self.name}: gain map lookup at a NaN input (z {z!r}, r {r!r}, dr {dr!r})")
         self.estimate = z
         self.u = u

@@ -55,9 +55,25 @@ class Controller:
         control_reset(self.c, self.s, 0.0)
         self.estimate = 0.0      # the angle (rad) the law used: filter estimate or raw
         self.velocity = 0.0      # the velocity (rad/s) the law used, where it uses one
-        self.k1 = 0.0            # backstepping gains in use (0 where the law has none)
+        #: the backstepping law's gains: bc's calibrated (live) k1, k2; the fuzzy map's last
+        #: output (times ``gain_scale``) for the self-tuning laws; 0 where the law has none
+        self.k1 = 0.0
         self.k2 = 0.0
         self.u = 0.0             # last output, volts (after saturation)
+
+    #: The law looks its gains up every step (self-tuning): k1, k2 hold the applied ones.
+    tuned: ClassVar[bool] = False
+
+    @property
+    def k1_used(self) -> float:
+        """The k1 the law applies (what ETC_ECU_STATUS, the live-gain DID and the XCP
+        measurement report): k1 times an injected ``gain_scale``."""
+        return self.k1 if self.tuned else self.k1 * self.gain_scale
+
+    @property
+    def k2_used(self) -> float:
+        """The k2 the law applies (see :attr:`k1_used`)."""
+        return self.k2 if self.tuned else self.k2 * self.gain_scale
 
     @classmethod
     def kernel_data(cls, cal: Calibration, dt: float) -> KernelData:

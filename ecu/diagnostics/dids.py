@@ -140,7 +140,7 @@ def build(core: Any) -> dict[int, Did]:
 
     def k_now() -> bytes:
         c = core.controller
-        return floats(c.k1, c.k2)
+        return floats(c.k1_used, c.k2_used)
 
     def bc_read() -> bytes:
         c = core.controller

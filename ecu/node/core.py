@@ -451,8 +451,8 @@ class EcuCore:
             est = 0.0
         self.estimate, self.target_angle, self.target_limit, self.supply_V = est, r, d.target_max, supply
         lo, hi = self._angle_lim
-        k1 = c.k1 if math.isfinite(c.k1) else 0.0
-        k2 = c.k2 if math.isfinite(c.k2) else 0.0
+        k1 = c.k1_used if math.isfinite(c.k1_used) else 0.0
+        k2 = c.k2_used if math.isfinite(c.k2_used) else 0.0
         status = {
             "EcuState": d.state,
             "ActiveDtcCount": min(31, self.dtcs.active_count()),
