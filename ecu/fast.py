@@ -277,18 +277,20 @@ def ctl_step(d, s, z, r, dr, ddr, supply_V):
         u, _, _, _ = raw_backstepping_step(d.c, d.law, g.c, g.k1, g.k2, s, 1.0, c.k1, c.k2, z, r, dr, ddr,
                                            supply_V)
     else:
+        dist = 0.0
         if kind == KFSTBC:                    # predicted with the voltage applied last
             kf = d.kf
             x1, x2 = kf_step(kf.c, kf.s, kf.F, kf.B, kf.B_beta, kf.Q, kf.x, kf.P, kf.K, z, s[0].u)
-        elif d.c[0].model_input != 0:         # the model-aided KLF (sbcklf-ma)
+        elif d.c[0].model_input != 0:         # the model-aided KLF (sbcklf-ma), its disturbance estimate
             klf = d.klf
             x1, x2 = klf_step_input(klf.c, klf.s, klf.centres, klf.x, klf.P, klf.x_prior, klf.G,
                                     klf.work, klf.model, z, s[0].u)
+            dist = klf.s[0].d
         else:
             klf = d.klf
             x1, x2 = klf_step(klf.c, klf.s, klf.centres, klf.x, klf.P, klf.x_prior, klf.G, klf.work,
                               z, 0.0)
-        u, _, _ = backstepping_step(d.c, d.law, g.c, g.k1, g.k2, s, 1.0, 0.0, 0.0, x1, x2, r, dr, ddr,
+        u, _, _ = backstepping_step(d.c, d.law, g.c, g.k1, g.k2, s, 1.0, 0.0, 0.0, x1, x2, dist, r, dr, ddr,
                                     supply_V)
     return u
 

@@ -85,6 +85,28 @@ Model-aided motion model (``step(z, accel)``)
     passes the acceleration of the nominal model (Eq. 9) at the last estimate and the applied
     voltage (:meth:`KalmanLikeFilter.step_input`); a = 0 is the model-free filter, bit for bit.
 
+Disturbance observer (``disturbance_psd``, the model-aided filter only)
+    A unit is never its model: its spring, limp-home and friction torques, damping and motor
+    constant differ by up to 20 % (bench.variants), so the model-aided prediction carries an
+    acceleration error D of Eq. 9 that the white acceleration q cannot explain, and a filter that
+    trusts the model (small q) lags by it: an alpha-beta tracker with a constant acceleration
+    error D settles at an angle bias D dt^2 (1 - K1) / (K2 dt). D enters where u does (matched),
+    so it is estimated as one lumped input disturbance d, a random walk driven by white noise of
+    PSD q_d = ``disturbance_psd`` (rad^2/s^5)::
+
+        [angle, v, d](k+1) = F [angle, v, d](k) + [dt^2/2, dt, 0] a_model(k) + w(k)
+        F = [[1, dt, dt^2/2], [0, 1, dt], [0, 0, 1]]
+        Q = q [[dt^3/3, dt^2/2, 0], [dt^2/2, dt, 0], [0, 0, 0]]
+            + q_d [[dt^5/20, dt^4/8, dt^3/6], [dt^4/8, dt^3/3, dt^2/2], [dt^3/6, dt^2/2, dt]]
+
+    (the exact discrete covariances of white acceleration and of white jerk noise entering d).
+    [K1, K2, K3] is that system's steady-state Kalman gain (:func:`disturbance_tracker`); the
+    chain's diffusion is matched to its K1 as above, the velocity gain is K2 / K1, and d
+    follows the angle's correction with K3 / K1 (:func:`ecu.estimation.klf_kernels.klf_step_input`).
+    A constant d is then estimated without error and leaves no bias (the tracker is of type 3),
+    and the backstepping law compensates it (ecu/controllers/backstepping.py). ``disturbance_psd
+    = 0`` is the filter without it, bit for bit.
+
 Calibration (ecu/calibration.toml [klf], [klf-ma]): the grid follows q
     The tuning (bench/tune.py) sets q with the gains, and the grid follows by one rule: cell
     width in [1.22, 2] x the matched diffusion (one 3-tap walk suffices and the interpolation
@@ -108,7 +130,7 @@ from ecu.estimation import klf_kernels as kk
 from ecu.estimation import fields, record
 from ecu.kalman import steady_state_gain, white_acceleration_q
 
-__all__ = ["KLFConfig", "CellChain", "CellFilter", "KalmanLikeFilter", "matched_tracker",
+__all__ = ["KLFConfig", "CellChain", "CellFilter", "KalmanLikeFilter", "matched_tracker", "disturbance_tracker",
            "klf_constants", "klf_data"]
 
 # The largest variance (cells^2) one [a, 1 - 2a, a] stage may carry: a <= 1/3 keeps the kernel
@@ -130,6 +152,23 @@ def matched_tracker(accel_psd: float, R: float, dt: float) -> tuple[float, float
     return k1, k2, math.sqrt(k1 * k1 * R / (1.0 - k1))
 
 
+def disturbance_tracker(accel_psd: float, disturbance_psd: float, R: float,
+                        dt: float) -> tuple[float, float, float, float]:
+    """(K1, K2, K3, diffusion): the steady-state gain of [angle, velocity, disturbance] (the
+    module docstring's "Disturbance observer": white acceleration of PSD ``accel_psd``, the
+    disturbance a random walk of PSD ``disturbance_psd``) and the chain diffusion that gives
+    the KLF the same angle gain K1 (as :func:`matched_tracker`)."""
+    F = np.array([[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
+    Q = np.zeros((3, 3))
+    Q[:2, :2] = white_acceleration_q(accel_psd, dt)
+    Q += disturbance_psd * np.array([[dt ** 5 / 20.0, dt ** 4 / 8.0, dt ** 3 / 6.0],
+                                     [dt ** 4 / 8.0, dt ** 3 / 3.0, dt ** 2 / 2.0],
+                                     [dt ** 3 / 6.0, dt ** 2 / 2.0, dt]])
+    K = steady_state_gain(F, np.array([[1.0, 0.0, 0.0]]), Q, R)
+    k1, k2, k3 = float(K[0]), float(K[1]), float(K[2])
+    return k1, k2, k3, math.sqrt(k1 * k1 * R / (1.0 - k1))
+
+
 @dataclass(frozen=True)
 class KLFConfig:
     """Settings of the Kalman-like filter and of the exact forward filter (``ecu.hmm``).
@@ -144,6 +183,9 @@ class KLFConfig:
     - ``diffusion_deg``: per-step standard deviation of the chain's random walk, deg; None: matched
       to ``accel_psd`` and ``R``;
     - ``motion_model``: shift the mass by v dt in phi (True) or a plain random walk (False);
+    - ``disturbance_psd``: PSD q_d (rad^2/s^5) of the random walk of the lumped input
+      disturbance the model-aided filter estimates (module docstring, "Disturbance observer");
+      0: no disturbance state (the model-free filter ignores it);
     - ``projection``: how x is made a probability vector after the linear update: "moments"
       (the default; the maximum-entropy vector with the linear update's mean and the filter's
       posterior variance) or "clip" (negative cells to 0, renormalise; for comparison);
@@ -157,6 +199,7 @@ class KLFConfig:
     accel_psd: float = 100.0
     diffusion_deg: float | None = None
     motion_model: bool = True
+    disturbance_psd: float = 0.0
     projection: str = "moments"
     dt: float = 1e-3
     travel_min_deg: float = 0.0
@@ -171,6 +214,9 @@ class KLFConfig:
             positive(name, getattr(self, name))
         if self.diffusion_deg is not None:
             positive("diffusion_deg", self.diffusion_deg)
+        if not (isinstance(self.disturbance_psd, (int, float)) and math.isfinite(self.disturbance_psd)
+                and self.disturbance_psd >= 0.0):
+            raise ValueError(f"KLFConfig.disturbance_psd must be a finite number >= 0, got {self.disturbance_psd!r}")
         if not (math.isfinite(self.travel_min_deg) and math.isfinite(self.travel_max_deg)
                 and self.travel_max_deg > self.travel_min_deg):
             raise ValueError("KLFConfig: travel_max_deg must exceed travel_min_deg (both finite)")
@@ -193,7 +239,10 @@ def klf_constants(config: KLFConfig) -> tuple[np.ndarray, np.ndarray]:
     travel_min = math.radians(config.travel_min_deg)
     n_cells = int(round((config.travel_max_deg - config.travel_min_deg) / config.cell_width_deg))
     N = n_cells if config.N is None else int(config.N)
-    k1, k2, matched = matched_tracker(config.accel_psd, config.R, config.dt)
+    if config.disturbance_psd > 0.0:
+        k1, k2, k3, matched = disturbance_tracker(config.accel_psd, config.disturbance_psd, config.R, config.dt)
+    else:
+        (k1, k2, matched), k3 = matched_tracker(config.accel_psd, config.R, config.dt), 0.0
     diffusion = matched if config.diffusion_deg is None else math.radians(config.diffusion_deg)
     # per-step variance of the walk in cells^2, split into n_fold [a, 1-2a, a] stages
     var_cells = (diffusion / w) ** 2
@@ -205,6 +254,7 @@ def klf_constants(config: KLFConfig) -> tuple[np.ndarray, np.ndarray]:
     k.R, k.var_floor = float(config.R), 0.5 * w ** 2
     k.projection_clip = int(config.projection == "clip")
     k.k1, k.k2, k.diffusion, k.velocity_gain = k1, k2, diffusion, k2 / k1
+    k.disturbance_gain = k3 / k1
     return c, travel_min + (np.arange(n_cells) + 0.5) * w
 
 
@@ -373,6 +423,12 @@ class CellFilter:
         return float(self._s.v)
 
     @property
+    def disturbance(self) -> float:
+        """The model-aided filter's estimate of the lumped input disturbance d (rad/s^2; 0
+        without the disturbance observer or with the model-free filter)."""
+        return float(self._s.d)
+
+    @property
     def edge_mass(self) -> float:
         """Probability in the two edge cells of the window (diagnostic of the window size)."""
         return float(self.x[0] + self.x[-1])
@@ -434,7 +490,8 @@ class KalmanLikeFilter(CellFilter):
     def step_input(self, z: float, u_volts: float) -> tuple[float, float]:
         """One period of the model-aided filter: the known acceleration is the input model's
         (Eq. 9, :func:`ecu.estimation.klf_kernels.model_acceleration`) at the last estimate under
-        the voltage ``u_volts`` applied over the period."""
+        the voltage ``u_volts`` applied over the period, plus the disturbance estimate
+        (:attr:`disturbance`, updated here when ``disturbance_psd`` > 0)."""
         if self.input_model is None:
             raise ValueError("step_input needs the filter's input_model")
         return kk.klf_step_input(*self.data, float(z), float(u_volts))

@@ -83,6 +83,8 @@ CONTROL = np.dtype([
     ("k1", np.float64),             # bc: the calibrated fixed gains (the node passes its live ones)
     ("k2", np.float64),
     ("model_input", np.int64),      # sbcklf: the model-aided KLF (sbcklf-ma)
+    ("disturbance_compensation", np.int64),  # sbcklf-ma: the law cancels the filter's d (1) or not (0)
+    ("integral_gain", np.float64),  # lambda of integral backstepping, 1/s (0: Eq. 24 as printed)
     ("kp", np.float64),             # PIDs: gains, V/rad, V/(rad s), V s/rad
     ("ki", np.float64),
     ("kd", np.float64),
@@ -150,21 +152,23 @@ def gain_lookup(g, t1, t2, e1, de1):
 
 
 @njit(cache=True)
-def law_voltage(law, k1, k2, x1, x2, r, dr, ddr):
-    """u of Eq. 24 (volts, before the supply saturation) for gains k1, k2, states x1, x2 and the
-    target r, r', r''; ``law`` the :data:`LAW` record."""
+def law_voltage(law, k1, k2, x1, x2, r, dr, ddr, w):
+    """u of Eq. 24 (volts, before the supply saturation) for gains k1, k2, states x1, x2, the
+    target r, r', r'' and an acceleration ``w`` (rad/s^2) the law cancels besides the model's
+    beta (0: Eq. 24 as printed; :func:`backstepping_step` passes the disturbance estimate and
+    the integral action); ``law`` the :data:`LAW` record."""
     m = law[0]
     # eps1 = x1 - theta_r                                                        (15)
     e1 = x1 - r
     # the friction's sign: of x2d = -k1 eps1 + theta_r' (18), or of x2 as Eq. 9 prints it
     v = (dr - k1 * e1) if m.use_desired != 0 else x2
     # beta(x1, x2) of Eq. 9 with the boundary layers; the detent's side of theta0 from the
-    # target or the estimate
+    # target or the estimate; plus w
     side = (r if m.detent_from_target != 0 else x1) - m.theta0
     beta = (m.spring_offset - m.friction * sat(v, m.friction_band)
-            - m.detent * sat(side, m.detent_band))
+            - m.detent * sat(side, m.detent_band)) + w
     k12 = k1 * k2
-    # u = (1/b) [(ksp/J - 1 - k1 k2) x1 + (alpha - k1 - k2) x2 - beta
+    # u = (1/b) [(ksp/J - 1 - k1 k2) x1 + (alpha - k1 - k2) x2 - (beta + w)
     #            + (1 + k1 k2) theta_r + (k1 + k2) theta_r' + theta_r'']         (24)
     return m.inv_b * ((m.spring - 1.0 - k12) * x1 + (m.alpha - k1 - k2) * x2 - beta
                       + (1.0 + k12) * r + (k1 + k2) * dr + ddr)
@@ -283,10 +287,27 @@ def fuzzy_pid_step(c, g, t1, t2, s, gain_scale, z, r, dr, supply_V):
 
 
 @njit(cache=True)
-def backstepping_step(c, law, g, t1, t2, s, gain_scale, k1, k2, x1, x2, r, dr, ddr, supply_V):
+def backstepping_step(c, law, g, t1, t2, s, gain_scale, k1, k2, x1, x2, d, r, dr, ddr, supply_V):
     """The backstepping step on the states x1, x2: the gains (fuzzy from the map at
     (x1 - r, x2 - r') when ``tuned``, else k1, k2), times ``gain_scale``, u of Eq. 24, the supply
-    limit. Returns (u, k1, k2); k1 NaN for a NaN input of the map."""
+    limit. Returns (u, k1, k2); k1 NaN for a NaN input of the map.
+
+    Two additions for a plant that is not the model (sbcklf-ma; both off for the others, which
+    then compute Eq. 24 bit for bit):
+
+    * ``disturbance_compensation``: the filter's estimate ``d`` (rad/s^2) of the lumped input
+      disturbance D of Eq. 9 (ecu/klf.py, "Disturbance observer") is cancelled with the model's
+      beta: the error dynamics (25)-(26) become eps2' = -eps1 - k2 eps2 + (D - d);
+    * integral backstepping (``integral_gain`` lambda > 0): with chi' = eps1 and the virtual
+      control x2d = theta_r' - k1 eps1 - lambda chi, V = (eps1^2 + lambda chi^2 + eps2^2) / 2
+      gives V' = -k1 eps1^2 - k2 eps2^2 + eps2 D for
+
+          u = u(24) - (lambda / b) (eps1 + k2 chi)
+
+      and a constant D then leaves eps1 = 0 (chi = D / (lambda k2)) instead of
+      eps1 = D / (1 + k1 k2). chi integrates after the step (chi += eps1 dt), and not while
+      u is at the supply limit with eps1 driving it further (conditional anti-windup).
+    """
     m = c[0]
     u_max = m.duty_limit * supply_V
     dr, ddr = reference_feedforward(c, dr, ddr)
@@ -297,7 +318,15 @@ def backstepping_step(c, law, g, t1, t2, s, gain_scale, k1, k2, x1, x2, r, dr, d
         k1, k2 = gain_lookup(g, t1, t2, x1 - r, x2 - dr)
     k1 = k1 * gain_scale
     k2 = k2 * gain_scale
-    u = supply_limit(law_voltage(law, k1, k2, x1, x2, r, dr, ddr), u_max)
+    w = d if m.disturbance_compensation != 0 else 0.0
+    lam = m.integral_gain
+    e1 = x1 - r
+    if lam > 0.0:
+        w += lam * (e1 + k2 * st.integral)
+    u = law_voltage(law, k1, k2, x1, x2, r, dr, ddr, w)
+    if lam > 0.0 and (-u_max < u < u_max or (u >= u_max) == (e1 > 0.0)):
+        st.integral += e1 * m.dt              # chi' = eps1, conditional integration
+    u = supply_limit(u, u_max)
     st.u = u
     st.k1 = k1
     st.k2 = k2
@@ -306,10 +335,10 @@ def backstepping_step(c, law, g, t1, t2, s, gain_scale, k1, k2, x1, x2, r, dr, d
 
 @njit(cache=True)
 def raw_backstepping_step(c, law, g, t1, t2, s, gain_scale, k1, k2, z, r, dr, ddr, supply_V):
-    """bc and stbc: x1 = z, x2 its :func:`measured_derivative`, then :func:`backstepping_step`.
-    Returns (u, x2, k1, k2)."""
+    """bc and stbc: x1 = z, x2 its :func:`measured_derivative`, then :func:`backstepping_step`
+    (no disturbance estimate). Returns (u, x2, k1, k2)."""
     x2 = measured_derivative(c, s, z)
-    u, k1, k2 = backstepping_step(c, law, g, t1, t2, s, gain_scale, k1, k2, z, x2, r, dr, ddr, supply_V)
+    u, k1, k2 = backstepping_step(c, law, g, t1, t2, s, gain_scale, k1, k2, z, x2, 0.0, r, dr, ddr, supply_V)
     return u, x2, k1, k2
 
 
@@ -324,7 +353,7 @@ def exercise() -> None:
     m.n_d = 2
     t = np.ones(4)
     gain_lookup(g, t, t, 0.1, 0.1)
-    law_voltage(law, 1.0, 1.0, 0.1, 0.0, 0.2, 0.0, 0.0)
+    law_voltage(law, 1.0, 1.0, 0.1, 0.0, 0.2, 0.0, 0.0, 0.0)
     c = record(CONTROL)
     k = fields(c)
     k.duty_limit, k.dt, k.reference_derivatives = 0.95, 1e-3, 2
@@ -332,6 +361,6 @@ def exercise() -> None:
     control_reset(c, st, 0.1)
     pid_step(c, st, 1.0, 0.1, 0.2, 13.5)
     fuzzy_pid_step(c, g, t, t, st, 1.0, 0.1, 0.2, 0.0, 13.5)
-    backstepping_step(c, law, g, t, t, st, 1.0, 1.0, 1.0, 0.1, 0.0, 0.2, 0.0, 0.0, 13.5)
+    backstepping_step(c, law, g, t, t, st, 1.0, 1.0, 1.0, 0.1, 0.0, 0.0, 0.2, 0.0, 0.0, 13.5)
     raw_backstepping_step(c, law, g, t, t, st, 1.0, 1.0, 1.0, 0.1, 0.2, 0.0, 0.0, 13.5)
     sat(0.1, 0.0)

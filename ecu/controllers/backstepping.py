@@ -158,7 +158,7 @@ class BacksteppingLaw:
     def voltage(self, k1: float, k2: float, x1: float, x2: float,
                 r: float, dr: float, ddr: float) -> float:
         """u of Eq. 24 (volts, before saturation)."""
-        return law_voltage(self.c, k1, k2, x1, x2, r, dr, ddr)
+        return law_voltage(self.c, k1, k2, x1, x2, r, dr, ddr, 0.0)
 
 
 def _law_args(cal: Calibration, name: str) -> tuple:
@@ -226,12 +226,17 @@ class _Backstepping(Controller):
     def states(self, z: float) -> tuple[float, float]:
         raise NotImplementedError
 
+    def disturbance(self) -> float:
+        """The filter's estimate of the lumped input disturbance (rad/s^2) the law may cancel
+        (``disturbance_compensation``); 0 without a disturbance observer."""
+        return 0.0
+
     def step(self, z, r, dr, ddr, supply_V):
         x1, x2 = self.states(z)
         self.estimate, self.velocity = x1, x2
         law, g, t1, t2 = self._map
         u, self.k1, self.k2 = backstepping_step(self.c, law, g, t1, t2, self.s, self.gain_scale, self.k1,
-                                                self.k2, x1, x2, r, dr, ddr, supply_V)
+                                                self.k2, x1, x2, self.disturbance(), r, dr, ddr, supply_V)
         if self.k1 != self.k1 and self.tuned:   # the map's grids are finite: a NaN input, as GainMap.lookup
             raise ValueError(f"{self.name}: gain map lookup at a NaN input (x1 {x1!r}, r {r!r}, x2 {x2!r}, dr {dr!r})")
         self.u = u
@@ -283,6 +288,7 @@ def klf_config(cal: Calibration, dt: float, name: str = "klf") -> KLFConfig:
     return KLFConfig(N=int(p["N"]), cell_width_deg=float(p["cell_width_deg"]),
                      R=math.radians(float(p["noise_rms_deg"])) ** 2, accel_psd=float(p["accel_psd"]),
                      motion_model=bool(p["motion_model"]), projection=str(p["projection"]), dt=dt,
+                     disturbance_psd=float(p.get("disturbance_psd", 0.0)),
                      travel_min_deg=float(section(cal, "sensing")["closed_deg"]),
                      travel_max_deg=float(section(cal, "sensing")["wide_open_deg"]))
 
@@ -339,7 +345,13 @@ class SbcklfController(_Backstepping):
 
     @classmethod
     def _more_constants(cls, cal: Calibration) -> dict:
-        return {"model_input": int(bool(section(cal, cls.klf_section)["model_input"]))}
+        sec = section(cal, cls.name)
+        lam = float(sec.get("integral_gain", 0.0))
+        if not (math.isfinite(lam) and lam >= 0.0):
+            raise ValueError(f"{cls.name}: integral_gain must be a finite number >= 0, got {lam!r}")
+        return {"model_input": int(bool(section(cal, cls.klf_section)["model_input"])),
+                "disturbance_compensation": int(bool(sec.get("disturbance_compensation", False))),
+                "integral_gain": lam}
 
     def __init__(self, cal: Calibration, dt: float):
         super().__init__(cal, dt)
@@ -348,10 +360,15 @@ class SbcklfController(_Backstepping):
         self.klf = KalmanLikeFilter(klf_config(cal, dt, self.klf_section),
                                     input_model(self.law) if self.model_input else None)
         self.states = self._aided_states if self.model_input else self.klf.step
+        if self.model_input:
+            self.disturbance = self._klf_disturbance
 
     def _aided_states(self, z: float) -> tuple[float, float]:
         # the known acceleration of Eq. 9 at the last estimate under the voltage applied last
         return self.klf.step_input(z, self.u)
+
+    def _klf_disturbance(self) -> float:
+        return self.klf.disturbance
 
     def reset(self, angle: float) -> None:
         super().reset(angle)

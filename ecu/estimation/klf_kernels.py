@@ -57,14 +57,18 @@ KLF_CONSTANTS = np.dtype([
     ("k1", np.float64),           # the matched tracker's steady-state gains K1, K2 (1/s)
     ("k2", np.float64),
     ("diffusion", np.float64),    # per-step standard deviation of the walk, rad
+    ("disturbance_gain", np.float64),  # K3 / K1 of the disturbance observer, 1/s^2 (0: none)
 ])
 #: Scalar state: the window's offset, phi's first-tap shift ``shift`` of the last prediction
 #: (window coordinates; with the taps in ``work`` it defines phi), the angle and velocity
 #: estimates, the known acceleration ``a`` over the coming period, y(k+1|k) ``y_prior``, the
-#: innovation ``y`` and its variance ``S``, and ``clipped``: updates the clip projection clipped.
+#: innovation ``y`` and its variance ``S``, ``clipped``: updates the clip projection clipped, and
+#: ``d``: the model-aided filter's estimate of the lumped input disturbance (rad/s^2, 0 without
+#: the disturbance observer; :func:`klf_step_input`).
 KLF_STATE = np.dtype([("offset", np.int64), ("shift", np.int64), ("angle", np.float64),
                       ("v", np.float64), ("a", np.float64), ("y_prior", np.float64),
-                      ("y", np.float64), ("S", np.float64), ("clipped", np.int64)])
+                      ("y", np.float64), ("S", np.float64), ("clipped", np.int64),
+                      ("d", np.float64)])
 #: The nominal model (Eq. 9) behind the model-aided input of sbcklf-ma, in the law's terms
 #: (ecu.controllers.backstepping.input_model builds it from a BacksteppingLaw): ksp/J, alpha,
 #: ksp theta0 / J, TLH / J, theta0, the detent's boundary layer (rad), J Ra / (n kt), Fs / J.
@@ -313,6 +317,7 @@ def klf_reset(c, s, centres, x, P, x_prior, G, work, angle, velocity):
     r.a = 0.0
     r.y = 0.0
     r.clipped = 0
+    r.d = 0.0
 
 
 @njit(cache=True)
@@ -517,12 +522,31 @@ def model_acceleration(model, x1, x2, u, dt):
 
 @njit(cache=True)
 def klf_step_input(c, s, centres, x, P, x_prior, G, work, model, z, u):
-    """One period of the model-aided filter (sbcklf-ma): the known acceleration is
-    :func:`model_acceleration` at the last estimate under the voltage ``u`` applied over the
-    period; then :func:`klf_step`."""
+    """One period of the model-aided filter (sbcklf-ma) with its disturbance observer.
+
+    The valve's acceleration is the nominal model's plus a lumped input disturbance d: what
+    the model gets wrong (spring, limp-home and friction torques, damping, motor constant of a
+    unit that is not the model), modelled as a random walk (ecu/klf.py, "Disturbance
+    observer")::
+
+        a(k)     = model_acceleration(x1(k|k), x2(k|k), u(k)) + d(k|k)    the known acceleration
+        c(k+1)   = angle(k+1|k+1) - angle(k|k) - v(k|k) dt - a(k) dt^2 / 2  the angle's correction
+        v(k+1|k+1) = v(k|k) + a(k) dt + (K2 / K1) c(k+1)                   (:func:`klf_track`)
+        d(k+1|k+1) = d(k|k) + (K3 / K1) c(k+1)
+
+    [K1, K2, K3] the steady-state gain of [angle, velocity, d] (ecu.klf.disturbance_tracker);
+    in the window's interior c = K1 (z - y(k+1|k)), so this is that filter's update. With
+    ``disturbance_gain`` 0, d stays 0 and the step is the model-aided filter without it, bit
+    for bit. ``u`` is the voltage applied over the period; returns (angle, velocity)."""
+    k = c[0]
     r = s[0]
-    a = model_acceleration(model, r.angle, r.v, u, c[0].dt)
-    return klf_step(c, s, centres, x, P, x_prior, G, work, z, a)
+    dt = k.dt
+    a = model_acceleration(model, r.angle, r.v, u, dt) + r.d
+    angle0 = r.angle
+    v0 = r.v
+    angle, v = klf_step(c, s, centres, x, P, x_prior, G, work, z, a)
+    r.d += k.disturbance_gain * (angle - angle0 - v0 * dt - 0.5 * a * dt * dt)
+    return angle, v
 
 
 def exercise() -> None:
