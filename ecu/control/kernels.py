@@ -84,7 +84,6 @@ CONTROL = np.dtype([
     ("k2", np.float64),
     ("model_input", np.int64),      # sbcklf: the model-aided KLF (sbcklf-ma)
     ("disturbance_compensation", np.int64),  # sbcklf-ma: the law cancels the filter's d (1) or not (0)
-    ("integral_gain", np.float64),  # lambda of integral backstepping, 1/s (0: Eq. 24 as printed)
     ("kp", np.float64),             # PIDs: gains, V/rad, V/(rad s), V s/rad
     ("ki", np.float64),
     ("kd", np.float64),
@@ -155,8 +154,8 @@ def gain_lookup(g, t1, t2, e1, de1):
 def law_voltage(law, k1, k2, x1, x2, r, dr, ddr, w):
     """u of Eq. 24 (volts, before the supply saturation) for gains k1, k2, states x1, x2, the
     target r, r', r'' and an acceleration ``w`` (rad/s^2) the law cancels besides the model's
-    beta (0: Eq. 24 as printed; :func:`backstepping_step` passes the disturbance estimate and
-    the integral action); ``law`` the :data:`LAW` record."""
+    beta (0: Eq. 24 as printed; :func:`backstepping_step` passes the disturbance estimate);
+    ``law`` the :data:`LAW` record."""
     m = law[0]
     # eps1 = x1 - theta_r                                                        (15)
     e1 = x1 - r
@@ -292,21 +291,15 @@ def backstepping_step(c, law, g, t1, t2, s, gain_scale, k1, k2, x1, x2, d, r, dr
     (x1 - r, x2 - r') when ``tuned``, else k1, k2), times ``gain_scale``, u of Eq. 24, the supply
     limit. Returns (u, k1, k2); k1 NaN for a NaN input of the map.
 
-    Two additions for a plant that is not the model (sbcklf-ma; both off for the others, which
-    then compute Eq. 24 bit for bit):
+    With ``disturbance_compensation`` (sbcklf-ma) the law also cancels ``d`` (rad/s^2), the
+    filter's estimate of the lumped input disturbance D of Eq. 9 (ecu/klf.py, "Disturbance
+    observer"): x2' = -(ksp/J) x1 - alpha x2 + beta + b u + D with u of Eq. 24 for beta + d gives
+    the error dynamics (25)-(26) with D - d in place of D,
 
-    * ``disturbance_compensation``: the filter's estimate ``d`` (rad/s^2) of the lumped input
-      disturbance D of Eq. 9 (ecu/klf.py, "Disturbance observer") is cancelled with the model's
-      beta: the error dynamics (25)-(26) become eps2' = -eps1 - k2 eps2 + (D - d);
-    * integral backstepping (``integral_gain`` lambda > 0): with chi' = eps1 and the virtual
-      control x2d = theta_r' - k1 eps1 - lambda chi, V = (eps1^2 + lambda chi^2 + eps2^2) / 2
-      gives V' = -k1 eps1^2 - k2 eps2^2 + eps2 D for
+        eps1' = -k1 eps1 + eps2,    eps2' = -eps1 - k2 eps2 + (D - d),
 
-          u = u(24) - (lambda / b) (eps1 + k2 chi)
-
-      and a constant D then leaves eps1 = 0 (chi = D / (lambda k2)) instead of
-      eps1 = D / (1 + k1 k2). chi integrates after the step (chi += eps1 dt), and not while
-      u is at the supply limit with eps1 driving it further (conditional anti-windup).
+    so a constant D, once estimated, leaves no steady error (eps1 = (D - d) / (1 + k1 k2)).
+    Without it (every other controller) ``d`` is ignored and the step is Eq. 24 bit for bit.
     """
     m = c[0]
     u_max = m.duty_limit * supply_V
@@ -319,14 +312,7 @@ def backstepping_step(c, law, g, t1, t2, s, gain_scale, k1, k2, x1, x2, d, r, dr
     k1 = k1 * gain_scale
     k2 = k2 * gain_scale
     w = d if m.disturbance_compensation != 0 else 0.0
-    lam = m.integral_gain
-    e1 = x1 - r
-    if lam > 0.0:
-        w += lam * (e1 + k2 * st.integral)
-    u = law_voltage(law, k1, k2, x1, x2, r, dr, ddr, w)
-    if lam > 0.0 and (-u_max < u < u_max or (u >= u_max) == (e1 > 0.0)):
-        st.integral += e1 * m.dt              # chi' = eps1, conditional integration
-    u = supply_limit(u, u_max)
+    u = supply_limit(law_voltage(law, k1, k2, x1, x2, r, dr, ddr, w), u_max)
     st.u = u
     st.k1 = k1
     st.k2 = k2

@@ -345,13 +345,8 @@ class SbcklfController(_Backstepping):
 
     @classmethod
     def _more_constants(cls, cal: Calibration) -> dict:
-        sec = section(cal, cls.name)
-        lam = float(sec.get("integral_gain", 0.0))
-        if not (math.isfinite(lam) and lam >= 0.0):
-            raise ValueError(f"{cls.name}: integral_gain must be a finite number >= 0, got {lam!r}")
         return {"model_input": int(bool(section(cal, cls.klf_section)["model_input"])),
-                "disturbance_compensation": int(bool(sec.get("disturbance_compensation", False))),
-                "integral_gain": lam}
+                "disturbance_compensation": int(bool(section(cal, cls.name).get("disturbance_compensation", False)))}
 
     def __init__(self, cal: Calibration, dt: float):
         super().__init__(cal, dt)

@@ -68,7 +68,6 @@ LIMITS: tuple[tuple[str, float, float, str], ...] = (
     ("*.noise_rms_deg", 0.001, 10.0, "deg"),
     ("*.accel_psd", 1e-6, 1e6, "rad^2/s^3"),
     ("*.disturbance_psd", 0.0, 1e12, "rad^2/s^5"),
-    ("*.integral_gain", 0.0, 1000.0, "1/s"),
     ("safety.tps_timeout_cycles", 1.0, 100.0, "cycles"),
     ("safety.tps_backstop_s", 0.01, 60.0, "s"),
     ("safety.tps_invalid_frames", 1.0, 100.0, "frames"),
