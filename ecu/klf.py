@@ -107,10 +107,14 @@ Disturbance observer (``disturbance_psd``, the model-aided filter only)
     and the backstepping law compensates it (ecu/controllers/backstepping.py). ``disturbance_psd
     = 0`` is the filter without it, bit for bit.
 
-Calibration (ecu/calibration.toml [klf], [klf-ma]): the grid follows q
+Calibration (ecu/calibration.toml [klf], [klf-ma]): the grid follows q (and q_d)
     The tuning (bench/tune.py) sets q with the gains, and the grid follows by one rule: cell
     width in [1.22, 2] x the matched diffusion (one 3-tap walk suffices and the interpolation
     never exceeds the diffusion), window about +-3 or more posterior standard deviations.
+    q_d is a design choice, not tuned: on the nominal plant there is no model error to
+    estimate, so a tuning there can only see the observer's noise and would switch it off; it
+    is set from the demand's bandwidth (poles of the observer about three times the fastest
+    motion the driver asks for) and checked on production variants (README, "The controllers").
 
 >>> klf = KalmanLikeFilter()
 >>> klf.reset(math.radians(30.0))

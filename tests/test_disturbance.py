@@ -262,7 +262,8 @@ def _ramp_error(cal, D, steps=900):
 def test_sbcklf_ma_tracks_a_plant_its_model_gets_wrong():
     """The shipped sbcklf-ma (observer and compensation on) against the same controller
     without them, on a plant whose acceleration is D = 40 rad/s^2 off its model: the observer
-    finds D and the steady tracking error along the ramp shrinks tenfold and more."""
+    finds D, and the steady tracking error along the ramp (1.1 deg without) is gone (measured
+    1e-4 deg)."""
     cal = calibration.load()
     assert cal["klf-ma"]["disturbance_psd"] > 0 and cal["sbcklf-ma"]["disturbance_compensation"]
     off = calibration.load(overrides={"klf-ma.disturbance_psd": "0",
@@ -270,6 +271,6 @@ def test_sbcklf_ma_tracks_a_plant_its_model_gets_wrong():
     e_on, c_on = _ramp_error(cal, D_PLANT)
     e_off, c_off = _ramp_error(off, D_PLANT)
     assert abs(np.mean(e_off)) > 0.3
-    assert abs(np.mean(e_on)) < 0.1 * abs(np.mean(e_off))
+    assert abs(np.mean(e_on)) < 0.01
     assert c_on.disturbance() == pytest.approx(D_PLANT, rel=0.15)
     assert c_off.disturbance() == 0.0

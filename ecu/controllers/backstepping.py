@@ -379,6 +379,15 @@ class SbcklfMaController(SbcklfController):
     controlled Markov chain, so the KLF knows what the Kalman filter of ``kf-stbc`` knows
     (model and applied voltage). The reference derivatives are always fed forward. Gains in
     [sbcklf-ma], tuned by the same procedure and budget as every controller.
+
+    A unit is never its model. [klf-ma] ``disturbance_psd`` > 0 adds a disturbance observer:
+    the filter estimates the lumped input disturbance d (rad/s^2: the spring, limp-home,
+    friction, damping and motor-constant errors of the unit, where u enters Eq. 9) as a random
+    walk beside the angle and velocity (ecu/klf.py, "Disturbance observer"), and with
+    [sbcklf-ma] ``disturbance_compensation`` the law cancels it, u of Eq. 24 with beta + d
+    (ecu/control/kernels.py ``backstepping_step``): the model-aided prediction follows the valve,
+    not the model, and a steady model error leaves no steady error. (Integral backstepping was
+    measured as the alternative and dropped: README, "The controllers".)
     """
 
     name = "sbcklf-ma"
