@@ -283,9 +283,8 @@ def ctl_step(d, s, z, r, dr, ddr, supply_V):
             x1, x2 = kf_step(kf.c, kf.s, kf.F, kf.B, kf.B_beta, kf.Q, kf.x, kf.P, kf.K, z, s[0].u)
         elif d.c[0].model_input != 0:         # the model-aided KLF (sbcklf-ma), its disturbance estimate
             klf = d.klf
-            x1, x2 = klf_step_input(klf.c, klf.s, klf.centres, klf.x, klf.P, klf.x_prior, klf.G,
-                                    klf.work, klf.model, z, s[0].u)
-            dist = klf.s[0].d
+            x1, x2, dist = klf_step_input(klf.c, klf.s, klf.centres, klf.x, klf.P, klf.x_prior, klf.G,
+                                          klf.work, klf.model, z, s[0].u)
         else:
             klf = d.klf
             x1, x2 = klf_step(klf.c, klf.s, klf.centres, klf.x, klf.P, klf.x_prior, klf.G, klf.work,

@@ -491,11 +491,12 @@ class KalmanLikeFilter(CellFilter):
         returns (angle_rad, velocity_rad_s)."""
         return kk.klf_step(*self._args, float(z), float(accel))
 
-    def step_input(self, z: float, u_volts: float) -> tuple[float, float]:
+    def step_input(self, z: float, u_volts: float) -> tuple[float, float, float]:
         """One period of the model-aided filter: the known acceleration is the input model's
         (Eq. 9, :func:`ecu.estimation.klf_kernels.model_acceleration`) at the last estimate under
         the voltage ``u_volts`` applied over the period, plus the disturbance estimate
-        (:attr:`disturbance`, updated here when ``disturbance_psd`` > 0)."""
+        (:attr:`disturbance`, updated here when ``disturbance_psd`` > 0). Returns (angle_rad,
+        velocity_rad_s, disturbance_rad_s2)."""
         if self.input_model is None:
             raise ValueError("step_input needs the filter's input_model")
         return kk.klf_step_input(*self.data, float(z), float(u_volts))

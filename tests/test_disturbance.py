@@ -68,8 +68,8 @@ def _run_klf(f: KalmanLikeFilter, z, known):
     f.reset(float(z[0]))
     out = np.empty((len(z), 3))
     for k in range(len(z)):
-        a, v = f.step_input(float(z[k]), float(known[k - 1]) if k else 0.0)
-        out[k] = a, v, f.disturbance
+        out[k] = f.step_input(float(z[k]), float(known[k - 1]) if k else 0.0)
+        assert out[k, 2] == f.disturbance
     return out
 
 

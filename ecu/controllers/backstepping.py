@@ -355,19 +355,22 @@ class SbcklfController(_Backstepping):
         self.klf = KalmanLikeFilter(klf_config(cal, dt, self.klf_section),
                                     input_model(self.law) if self.model_input else None)
         self.states = self._aided_states if self.model_input else self.klf.step
+        self._d = 0.0                         # the filter's disturbance estimate, rad/s^2
         if self.model_input:
             self.disturbance = self._klf_disturbance
 
     def _aided_states(self, z: float) -> tuple[float, float]:
         # the known acceleration of Eq. 9 at the last estimate under the voltage applied last
-        return self.klf.step_input(z, self.u)
+        x1, x2, self._d = self.klf.step_input(z, self.u)
+        return x1, x2
 
     def _klf_disturbance(self) -> float:
-        return self.klf.disturbance
+        return self._d
 
     def reset(self, angle: float) -> None:
         super().reset(angle)
         self.klf.reset(angle)
+        self._d = 0.0
 
 
 class SbcklfMaController(SbcklfController):

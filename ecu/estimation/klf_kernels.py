@@ -537,7 +537,7 @@ def klf_step_input(c, s, centres, x, P, x_prior, G, work, model, z, u):
     [K1, K2, K3] the steady-state gain of [angle, velocity, d] (ecu.klf.disturbance_tracker);
     in the window's interior c = K1 (z - y(k+1|k)), so this is that filter's update. With
     ``disturbance_gain`` 0, d stays 0 and the step is the model-aided filter without it, bit
-    for bit. ``u`` is the voltage applied over the period; returns (angle, velocity)."""
+    for bit. ``u`` is the voltage applied over the period; returns (angle, velocity, d)."""
     k = c[0]
     r = s[0]
     dt = k.dt
@@ -546,7 +546,7 @@ def klf_step_input(c, s, centres, x, P, x_prior, G, work, model, z, u):
     v0 = r.v
     angle, v = klf_step(c, s, centres, x, P, x_prior, G, work, z, a)
     r.d += k.disturbance_gain * (angle - angle0 - v0 * dt - 0.5 * a * dt * dt)
-    return angle, v
+    return angle, v, r.d
 
 
 def exercise() -> None:
