@@ -60,11 +60,19 @@ def run_and_judge(tmp_path, dtcs: set[str], leaves_to: int, **spec) -> tuple[np.
     return out, state, (int(bad[0]) if len(bad) else None)
 
 
+#: sbcklf-ma's calibration before its disturbance observer (the issue's repro was found with
+#: it; the observer's gains and grid keep the model-free filter on the valve)
+BEFORE_OBSERVER = ["klf-ma.disturbance_psd=0", "klf-ma.N=16", "klf-ma.cell_width_deg=0.1", "klf-ma.accel_psd=1.0002",
+                   "sbcklf-ma.disturbance_compensation=false", "sbcklf-ma.friction_band_rad_s=0.10217",
+                   "sbcklf-ma.fuzzy_e1_range_deg=1.9204", "sbcklf-ma.fuzzy_de1_range_deg_s=119.92",
+                   "sbcklf-ma.fuzzy_k1_peaks=22.531,59.896,159.23", "sbcklf-ma.fuzzy_k2_peaks=68.985,162.25,381.6"]
+
+
 def test_the_repro_a_model_free_filter_with_the_model_aided_gains(tmp_path):
     # the repro: the KLF of sbcklf-ma without its model input loses the valve; the loop
     # oscillates around the 10 deg target with a growing amplitude from about 0.1 s
     out, state, first_out = run_and_judge(tmp_path, {"P2119"}, LIMP_HOME, controller="sbcklf-ma", scenario="test1",
-                                          duration_s=1.0, ecu_set=["klf-ma.model_input=false"])
+                                          duration_s=1.0, ecu_set=["klf-ma.model_input=false", *BEFORE_OBSERVER])
     assert first_out is not None and first_out < 250                # the valve really wandered off
     assert (state[400:] == LIMP_HOME).all()                         # latched: the spring holds the valve
 
