@@ -112,13 +112,19 @@ def test_fast_path_equals_node_code_in_the_safety_branches():
         _compare(c, _short("test1", 1.5), 4, "laplace", 0.8, {"Fs": 0.3})
 
 
+#: sbcklf-ma without its disturbance observer, on the grid it had then (the observer keeps the
+#: filter on the valve on these units, so the monitor would have nothing to act on)
+NO_OBSERVER = {"klf-ma.disturbance_psd": "0", "klf-ma.N": "16", "klf-ma.cell_width_deg": "0.1",
+               "sbcklf-ma.disturbance_compensation": "false"}
+
+
 @pytest.mark.parametrize("controller, ecu_set, test, seconds, sample, resets", [
     # a Kalman filter that trusts its model (accel_psd 1) and a model-aided KLF that trusts it
     # more than the calibration (accel_psd 0.1), on sweep units the model does not match
     ("kf-stbc", {"kf.accel_psd": "1.0"}, "step", 3.0, 0, 1),
     ("kf-stbc", {"kf.accel_psd": "1.0"}, "step", 3.0, 14, 2),
-    ("sbcklf-ma", {"klf-ma.accel_psd": "0.1"}, "step", 2.0, 9, 1),
-    ("sbcklf-ma", {"klf-ma.accel_psd": "0.1"}, "test2", 2.0, 9, 2),
+    ("sbcklf-ma", {"klf-ma.accel_psd": "0.1", **NO_OBSERVER}, "test2", 1.0, 9, 1),
+    ("sbcklf-ma", {"klf-ma.accel_psd": "0.1", **NO_OBSERVER}, "test2", 2.0, 9, 2),
 ])
 def test_fast_path_equals_node_code_when_the_estimator_monitor_acts(monkeypatch, controller, ecu_set, test,
                                                                    seconds, sample, resets):

@@ -154,7 +154,7 @@ class BacksteppingLaw:
     def voltage(self, k1: float, k2: float, x1: float, x2: float,
                 r: float, dr: float, ddr: float) -> float:
         """u of Eq. 24 (volts, before saturation)."""
-        return law_voltage(self.c, k1, k2, x1, x2, r, dr, ddr)
+        return law_voltage(self.c, k1, k2, x1, x2, r, dr, ddr, 0.0)
 
 
 def _law_args(cal: Calibration, name: str) -> tuple:
@@ -229,12 +229,17 @@ class _Backstepping(Controller):
         if self.tuned:
             self.k1, self.k2 = k1, k2
 
+    def disturbance(self) -> float:
+        """The filter's estimate of the lumped input disturbance (rad/s^2) the law may cancel
+        (``disturbance_compensation``); 0 without a disturbance observer."""
+        return 0.0
+
     def step(self, z, r, dr, ddr, supply_V):
         x1, x2 = self.states(z)
         self.estimate, self.velocity = x1, x2
         law, g, t1, t2 = self._map
         u, k1, k2 = backstepping_step(self.c, law, g, t1, t2, self.s, self.gain_scale, self.k1,
-                                      self.k2, x1, x2, r, dr, ddr, supply_V)
+                                      self.k2, x1, x2, self.disturbance(), r, dr, ddr, supply_V)
         self._gains(k1, k2)
         if k1 != k1 and self.tuned:             # the map's grids are finite: a NaN input, as GainMap.lookup
             raise ValueError(f"{self.name}: gain map lookup at a NaN input (x1 {x1!r}, r {r!r}, x2 {x2!r}, dr {dr!r})")
@@ -288,6 +293,7 @@ def klf_config(cal: Calibration, dt: float, name: str = "klf") -> KLFConfig:
     return KLFConfig(N=int(p["N"]), cell_width_deg=float(p["cell_width_deg"]),
                      R=math.radians(float(p["noise_rms_deg"])) ** 2, accel_psd=float(p["accel_psd"]),
                      motion_model=bool(p["motion_model"]), projection=str(p["projection"]), dt=dt,
+                     disturbance_psd=float(p.get("disturbance_psd", 0.0)),
                      travel_min_deg=float(section(cal, "sensing")["closed_deg"]),
                      travel_max_deg=float(section(cal, "sensing")["wide_open_deg"]))
 
@@ -344,7 +350,8 @@ class SbcklfController(_Backstepping):
 
     @classmethod
     def _more_constants(cls, cal: Calibration) -> dict:
-        return {"model_input": int(bool(section(cal, cls.klf_section)["model_input"]))}
+        return {"model_input": int(bool(section(cal, cls.klf_section)["model_input"])),
+                "disturbance_compensation": int(bool(section(cal, cls.name).get("disturbance_compensation", False)))}
 
     def __init__(self, cal: Calibration, dt: float):
         super().__init__(cal, dt)
@@ -353,14 +360,22 @@ class SbcklfController(_Backstepping):
         self.klf = KalmanLikeFilter(klf_config(cal, dt, self.klf_section),
                                     input_model(self.law) if self.model_input else None)
         self.states = self._aided_states if self.model_input else self.klf.step
+        self._d = 0.0                         # the filter's disturbance estimate, rad/s^2
+        if self.model_input:
+            self.disturbance = self._klf_disturbance
 
     def _aided_states(self, z: float) -> tuple[float, float]:
         # the known acceleration of Eq. 9 at the last estimate under the voltage applied last
-        return self.klf.step_input(z, self.u)
+        x1, x2, self._d = self.klf.step_input(z, self.u)
+        return x1, x2
+
+    def _klf_disturbance(self) -> float:
+        return self._d
 
     def reset(self, angle: float) -> None:
         super().reset(angle)
         self.klf.reset(angle)
+        self._d = 0.0
 
 
 class SbcklfMaController(SbcklfController):
@@ -372,6 +387,15 @@ class SbcklfMaController(SbcklfController):
     controlled Markov chain, so the KLF knows what the Kalman filter of ``kf-stbc`` knows
     (model and applied voltage). The reference derivatives are always fed forward. Gains in
     [sbcklf-ma], tuned by the same procedure and budget as every controller.
+
+    A unit is never its model. [klf-ma] ``disturbance_psd`` > 0 adds a disturbance observer:
+    the filter estimates the lumped input disturbance d (rad/s^2: the spring, limp-home,
+    friction, damping and motor-constant errors of the unit, where u enters Eq. 9) as a random
+    walk beside the angle and velocity (ecu/estimation/klf.py, "Disturbance observer"), and with
+    [sbcklf-ma] ``disturbance_compensation`` the law cancels it, u of Eq. 24 with beta + d
+    (ecu/control/kernels.py ``backstepping_step``): the model-aided prediction follows the valve,
+    not the model, and a steady model error leaves no steady error. (Integral backstepping was
+    measured as the alternative and dropped: README, "The controllers".)
     """
 
     name = "sbcklf-ma"
