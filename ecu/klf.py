@@ -112,9 +112,10 @@ Calibration (ecu/calibration.toml [klf], [klf-ma]): the grid follows q (and q_d)
     width in [1.22, 2] x the matched diffusion (one 3-tap walk suffices and the interpolation
     never exceeds the diffusion), window about +-3 or more posterior standard deviations.
     q_d is a design choice, not tuned: on the nominal plant there is no model error to
-    estimate, so a tuning there can only see the observer's noise and would switch it off; it
-    is set from the demand's bandwidth (poles of the observer about three times the fastest
-    motion the driver asks for) and checked on production variants (README, "The controllers").
+    estimate, so a tuning there can only see the observer's noise and would switch it off. It
+    was chosen on production variants that are neither the bench unit nor the evaluation sweep,
+    each candidate with its gains tuned on the nominal plant (README, "What to expect"); the
+    shipped 1e6 puts the observer's poles at 19 Hz, six times test 2's 3 Hz.
 
 >>> klf = KalmanLikeFilter()
 >>> klf.reset(math.radians(30.0))
@@ -189,7 +190,8 @@ class KLFConfig:
     - ``motion_model``: shift the mass by v dt in phi (True) or a plain random walk (False);
     - ``disturbance_psd``: PSD q_d (rad^2/s^5) of the random walk of the lumped input
       disturbance the model-aided filter estimates (module docstring, "Disturbance observer");
-      0: no disturbance state (the model-free filter ignores it);
+      0: no disturbance state. Only :meth:`KalmanLikeFilter.step_input` estimates d; ``step``
+      runs with the three-state model's K1, K2 all the same;
     - ``projection``: how x is made a probability vector after the linear update: "moments"
       (the default; the maximum-entropy vector with the linear update's mean and the filter's
       posterior variance) or "clip" (negative cells to 0, renormalise; for comparison);

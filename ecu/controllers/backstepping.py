@@ -390,7 +390,7 @@ class SbcklfMaController(SbcklfController):
     [sbcklf-ma] ``disturbance_compensation`` the law cancels it, u of Eq. 24 with beta + d
     (ecu/control/kernels.py ``backstepping_step``): the model-aided prediction follows the valve,
     not the model, and a steady model error leaves no steady error. (Integral backstepping was
-    measured as the alternative and dropped: README, "The controllers".)
+    measured as the alternative and dropped: README, "What to expect".)
     """
 
     name = "sbcklf-ma"
