@@ -91,8 +91,9 @@ def _self_tuning(sec: str, filter_key: str | None) -> list[tuple[str, float, flo
 #: the KLF's grid (``N``, ``cell_width_deg``: set by the rule of ecu/klf.py from accel_psd).
 #: sbcklf-ma's disturbance observer (``klf-ma.disturbance_psd``, not the paper's) is not
 #: either: the plant tuned on is the model itself, where the observer has nothing to find and
-#: only passes noise, so this tuning would switch it off; it is a design choice for units that
-#: are not the model (ecu/klf.py, "Calibration"; README, "What to expect").
+#: only passes noise (the tuned J rises with its PSD), so this tuning would switch it off; it
+#: is a design choice for units that are not the model (ecu/klf.py, "Calibration"; README,
+#: "What to expect").
 SPACES: dict[str, list[tuple[str, float, float]]] = {
     "pid": [("pid.kp", 5.0, 3000.0), ("pid.ki", 10.0, 100000.0), ("pid.kd", 0.01, 3.0),
             ("pid.derivative_filter_hz", 5.0, 200.0)],
