@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from filterpy.kalman import KalmanFilter
 from scipy.integrate import solve_ivp
-from scipy.linalg import expm, solve_discrete_are
+from scipy.linalg import expm
 
 from ecu import calibration
 from ecu.control.kernels import CONTROL, CONTROL_STATE, backstepping_step, control_reset
@@ -29,6 +29,7 @@ from ecu.estimation import fields, record
 from ecu.estimation.klf_kernels import INPUT_MODEL, model_acceleration
 from ecu.estimation.klf import KalmanLikeFilter, KLFConfig, disturbance_tracker
 from ecu.model import NominalModel
+from test_klf import _dare_tracker_gains
 
 DEG = math.pi / 180.0
 DT = 1e-3
@@ -115,15 +116,6 @@ def test_observer_is_the_three_state_kalman_filter(q, qd):
     assert np.abs(out[s, 2] - ref[s, 2]).max() < 1.0                  # rad/s^2, of D = 40
     # and the estimate is D's, to the noise the observer lets through
     assert np.mean(out[s, 2]) == pytest.approx(D, abs=0.1 * D)
-
-
-def _dare_tracker_gains(q: float) -> tuple[float, float]:
-    F = np.array([[1.0, DT], [0.0, 1.0]])
-    Q = q * np.array([[DT ** 3 / 3, DT ** 2 / 2], [DT ** 2 / 2, DT]])
-    H = np.array([[1.0, 0.0]])
-    P = solve_discrete_are(F.T, H.T, Q, np.array([[R1]]))
-    k1, k2 = (P @ H.T / (H @ P @ H.T + R1)).ravel()
-    return float(k1), float(k2)
 
 
 def test_constant_model_error_biases_the_filter_and_the_observer_removes_it():
