@@ -588,7 +588,7 @@ class EcuCore:
         return None
 
     def _start_rebuild(self, cal: Calibration, accept, undo) -> None:
-        """Build the running controller anew from ``cal`` (a copy) in the builder's thread;
+        """Build the running controller anew from ``cal`` (a copy) in the builder's worker process;
         :meth:`calibration_responses` calls ``accept(new)`` or ``undo()`` when it has ended."""
         target = self.controller
         self.builder.submit(target.name, cal, self.dt)
@@ -705,7 +705,7 @@ class EcuCore:
         return out
 
     def _snapshot(self) -> Calibration:
-        """A copy of the calibration for a build in the builder's thread: each section copied
+        """A copy of the calibration for a build in the builder's worker process: each section copied
         (the ECU replaces values, it never changes a list or a table in place), no deep copy
         in the node's thread."""
         return {name: dict(table) for name, table in self.cal.items()}
