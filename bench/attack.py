@@ -62,12 +62,9 @@ class Watch:
         if key in own:
             own.discard(key)
             return
-        spec = codec.spec_by_id(msg.arbitration_id)
-        if spec is None:
-            return
         try:
-            _, v = codec.decode(msg.arbitration_id, msg.data)
-        except dbc.FrameError:
+            spec, v = codec.decode(msg.arbitration_id, msg.data)
+        except dbc.FrameError:           # the SecOC sync messages, a forged or broken frame
             return
         c = v[spec.counter_signal]
         if spec.name == dbc.MOTOR_CMD:

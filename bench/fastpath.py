@@ -167,21 +167,18 @@ _check_cache()
 
 
 # --- inputs of one run --------------------------------------------------------------------
-_PEDAL_CACHE: dict[tuple, np.ndarray] = {}
-
-
 def _pedal_positions(scenario: Scenario, n_ticks: int, dt: float, cache: bool) -> np.ndarray:
     """scenario.pedal(k dt) at every pedal tick, exactly as PlantSim.frames calls it. With
     ``cache`` (a built-in scenario, by name and length) the values are kept for the next run."""
-    key = (scenario.name, scenario.duration_s, n_ticks, dt)
-    if cache and key in _PEDAL_CACHE:
-        return _PEDAL_CACHE[key]
-    out = np.array([scenario.pedal(k * dt) for k in range(0, n_ticks, PEDAL_EVERY)])
     if cache:
-        if len(_PEDAL_CACHE) > 32:
-            _PEDAL_CACHE.clear()
-        _PEDAL_CACHE[key] = out
-    return out
+        return _builtin_pedal_positions(scenario.name, scenario.duration_s, n_ticks, dt)
+    return np.array([scenario.pedal(k * dt) for k in range(0, n_ticks, PEDAL_EVERY)])
+
+
+@functools.lru_cache(maxsize=32)
+def _builtin_pedal_positions(name: str, duration_s: float, n_ticks: int, dt: float) -> np.ndarray:
+    scenario = dataclasses.replace(scenarios.get(name), duration_s=duration_s)
+    return _pedal_positions(scenario, n_ticks, dt, cache=False)
 
 
 @functools.lru_cache(maxsize=1)
@@ -250,19 +247,15 @@ def prepare(scenario: Scenario, params: ThrottleParams, seed: int, noise: str, n
                      efast.pedal_flags(ec, app1, app2), demand, demand_steady)
 
 
-_COMPILED: dict[tuple, efast.CompiledController] = {}
-
-
 def compiled_controller(name: str, ecu_set: dict | None = None, dt: float = 1e-3,
                         cal_path: str | None = None) -> efast.CompiledController:
     """The compiled constants of controller ``name`` under the calibration overrides (cached)."""
-    key = (name, tuple(sorted((ecu_set or {}).items())), dt, cal_path)
-    c = _COMPILED.get(key)
-    if c is None:
-        if len(_COMPILED) > 64:
-            _COMPILED.clear()
-        c = _COMPILED[key] = efast.compile_controller(name, calibration.load(cal_path, ecu_set or {}), dt)
-    return c
+    return _compiled_controller(name, tuple(sorted((ecu_set or {}).items())), dt, cal_path)
+
+
+@functools.lru_cache(maxsize=64)
+def _compiled_controller(name: str, ecu_set: tuple, dt: float, cal_path: str | None) -> efast.CompiledController:
+    return efast.compile_controller(name, calibration.load(cal_path, dict(ecu_set)), dt)
 
 
 class FastRun(NamedTuple):

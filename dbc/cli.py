@@ -5,6 +5,8 @@ may ask for real-time priority."""
 
 from __future__ import annotations
 
+import argparse
+import logging
 import os
 import signal
 import sys
@@ -69,6 +71,15 @@ def parse_assignments(items: Iterable[str], what: str) -> dict[str, str]:
             raise UsageError(f"{what} expects NAME=VALUE, got {item!r}")
         out[name.strip()] = value.strip()
     return out
+
+
+def node_main(prog: str, parser: argparse.ArgumentParser, run: Callable[[argparse.Namespace], int],
+              argv: list[str] | None = None) -> int:
+    """A node's entry point: parse ``argv`` with ``parser`` (which has a ``-v/--verbose`` flag), log
+    at INFO or WARNING with the node's name, then :func:`run_main` ``run(args)``."""
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format=f"{prog}: %(message)s")
+    return run_main(prog, lambda: run(args))
 
 
 def run_main(prog: str, body: Callable[[], int]) -> int:

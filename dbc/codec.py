@@ -16,7 +16,7 @@ Messages authenticated by SecOC (dbc/secoc.py) also carry a truncated freshness 
 data the caller gives), and :class:`dbc.secoc.Endpoint` fills them in before the frame is sent.
 The codec checks no MAC (a log reader has no key). The SecOC synchronisation messages carry no
 E2E protection (their MAC protects them) and are not handled by the codec
-(:meth:`Codec.spec_by_id` is None for them): :mod:`dbc.secoc` encodes and decodes them.
+(:meth:`Codec.decode` calls them unknown): :mod:`dbc.secoc` encodes and decodes them.
 
 The receiver checks length, then CRC, then (per message, in :class:`AliveCounter`) the counter.
 
@@ -243,9 +243,6 @@ class Codec:
             return self._by_name[name]
         except KeyError:
             raise KeyError(f"no message named {name!r} in the DBC") from None
-
-    def spec_by_id(self, frame_id: int) -> FrameSpec | None:
-        return self._by_id.get(frame_id)
 
     @property
     def specs(self) -> tuple[FrameSpec, ...]:

@@ -15,13 +15,12 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
-import logging
 import sys
 
 import dbc
 from dbc import secoc
 from dbc.bus import add_bus_arguments, bus_config, describe, log_channel, open_bus
-from dbc.cli import UsageError, install_signal_handlers, parse_assignments, run_main, set_rt_priority
+from dbc.cli import UsageError, install_signal_handlers, node_main, parse_assignments, set_rt_priority
 from dbc.recorder import Recorder
 from plant import scenarios, units
 from dbc.jit import compile_notice
@@ -75,10 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
-                        format=f"{PROG}: %(message)s")
-    return run_main(PROG, lambda: _run(args))
+    return node_main(PROG, build_parser(), _run, argv)
 
 
 def _run(args: argparse.Namespace) -> int:

@@ -54,10 +54,11 @@ def random_values(message, rnd):
 def test_every_message_round_trips_strictly_with_counter_and_crc(db, codec):
     rnd = random.Random(1)
     for message in db.messages:
-        if not message.name.startswith("ETC_SECOC_"):       # the sync messages carry no E2E
-            assert codec.spec_by_id(message.frame_id) is not None
-        else:
-            assert codec.spec_by_id(message.frame_id) is None
+        if message.name.startswith("ETC_SECOC_"):           # the sync messages carry no E2E
+            with pytest.raises(UnknownFrame):
+                codec.decode(message.frame_id, bytes(message.length))
+            with pytest.raises(KeyError):
+                codec.spec(message.name)
             continue
         spec = codec.spec(message.name)
         for counter in range(16):
