@@ -24,14 +24,14 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import sys
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import TextIO
 
 from numba import njit
 from numba.core import event
 
-__all__ = ["kernel", "inner", "drop_stale", "compile_notice"]
+__all__ = ["kernel", "inner", "drop_stale", "warm", "compile_notice"]
 
 
 def kernel(fn: Callable) -> Callable:
@@ -67,6 +67,22 @@ def drop_stale(kernels: Sequence, sources: Sequence[str], name: str) -> None:
         stamp.write_text(current + "\n")
     except OSError:
         pass                             # a read-only cache: numba compiles in memory
+
+
+def warm(kernels: Iterable, exercise: Callable[[], object]) -> None:
+    """Call ``exercise``, which calls the kernels ``kernels`` (so that numba loads or compiles
+    them now, not on the bus). numba raises from a call whose on-disk cache it cannot read (an
+    index cut short by a full disk or a writer killed mid-write, or written by another numba);
+    the cache of ``kernels`` is then emptied and ``exercise`` called once more, which compiles
+    them afresh. A second failure is a real one and propagates."""
+    try:
+        exercise()
+    except Exception:
+        for fn in kernels:
+            cache = getattr(fn, "_cache", None)
+            if cache is not None:
+                cache.flush()
+        exercise()
 
 
 @contextlib.contextmanager

@@ -320,7 +320,8 @@ def advance(s, c, duty, supply_V, duration_s, enable):
 
 
 # numba's cache key leaves out the compile options (dbc/jit.py)
-drop_stale((solve_valve, integrate, bridge_duty, advance), (__file__,), "body")
+KERNELS = (solve_valve, integrate, bridge_duty, advance)   # this module's cached kernels
+drop_stale(KERNELS, (__file__,), "body")
 
 
 # --- the node's wrapper -----------------------------------------------------------------

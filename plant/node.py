@@ -70,7 +70,10 @@ from dbc import secoc as sec
 from dbc.cli import UsageError
 from dbc.recorder import Recorder
 from dbc.codec import AliveCounter, Codec, FrameError
+from dbc.jit import warm
 from dbc.timed import parse_timed
+from plant import body as pbody
+from plant import sensors as psensors
 from plant.body import ThrottleBody
 from plant.noise import make_noise
 from plant.params import ThrottleParams
@@ -161,11 +164,14 @@ class PlantFaults:
 def compile_kernels(params: ThrottleParams) -> None:
     """Compile (or load from numba's disk cache) the kernels a PlantSim of ``params`` calls, on
     throwaway objects, so that no tick on the bus waits for the compiler (dbc/jit.py)."""
-    body = ThrottleBody(params)
-    body.advance(0.5, 1e-3)                       # averaged bridge, or the ripple mode's parts
-    body.advance(0.0, 1e-3, enable=False)
-    TpsSensor.for_plant(0, make_noise("gaussian", 0.0), params).read(body.angle_deg)
-    PedalSensor.from_seed(0).read(0.5)
+    def exercise() -> None:
+        body = ThrottleBody(params)
+        body.advance(0.5, 1e-3)                   # averaged bridge, or the ripple mode's parts
+        body.advance(0.0, 1e-3, enable=False)
+        TpsSensor.for_plant(0, make_noise("gaussian", 0.0), params).read(body.angle_deg)
+        PedalSensor.from_seed(0).read(0.5)
+
+    warm(pbody.KERNELS + psensors.KERNELS, exercise)
 
 
 class PlantSim:

@@ -152,7 +152,8 @@ def pedal_read(pedal, el1, el2):
 
 
 # the kernels take code from dbc/transfer.py, which numba's cache does not watch
-drop_stale((tps_read, pedal_read), (__file__, transfer.__file__), "sensors")
+KERNELS = (tps_read, pedal_read)     # this module's cached kernels
+drop_stale(KERNELS, (__file__, transfer.__file__), "sensors")
 
 
 class TpsSensor:

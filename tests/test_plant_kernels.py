@@ -147,6 +147,31 @@ def test_a_changed_source_of_another_file_empties_the_kernels_cache(tmp_path):
     assert _python(code, tmp_path, **env).stdout == "3.0\n"
 
 
+def test_an_unreadable_kernel_cache_is_compiled_afresh_not_a_traceback(tmp_path):
+    # a disk that filled up, or a writer killed mid-write, can leave numba's index cut short;
+    # numba then raises from the call, and a node would die at start with a traceback
+    pkg = tmp_path / "pkg"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "kern.py").write_text(textwrap.dedent("""
+        from dbc.jit import kernel
+
+        @kernel
+        def k(x):
+            return 2.0 * x
+    """))
+    env = {"PYTHONPATH": f"{ROOT}{os.pathsep}{tmp_path}"}
+    assert _python("from pkg.kern import k; print(k(1.0))", tmp_path, **env).stdout == "2.0\n"
+    (index,) = (tmp_path / "numba").rglob("*.nbi")
+    index.write_bytes(b"")
+    plain = _python("from pkg.kern import k; print(k(1.0))", tmp_path, **env)
+    assert plain.returncode != 0 and "EOFError" in plain.stderr          # numba alone: a traceback
+    warmed = _python("from dbc.jit import warm; from pkg.kern import k; warm([k], lambda: k(1.0)); print(k(1.0))",
+                     tmp_path, **env)
+    assert warmed.returncode == 0 and warmed.stdout == "2.0\n", warmed.stderr
+    assert index.stat().st_size > 0                                      # and the cache is whole again
+
+
 def test_the_plant_cli_compiles_before_it_opens_the_bus(monkeypatch, capsys):
     from dbc.bus import BusError
     from plant import cli

@@ -32,7 +32,7 @@ import time
 import numba
 import numpy as np
 
-from dbc.jit import compile_notice, drop_stale
+from dbc.jit import compile_notice, drop_stale, warm
 
 __all__ = ["record", "fields", "warm_up", "COMPILE_NOTICE"]
 
@@ -67,12 +67,18 @@ def warm_up(prog: str = "ecu") -> float:
     # or to another kernel module must recompile them all
     modules = (numerics, kf_kernels, klf_kernels, control_kernels)
     sources = [m.__file__ for m in modules]
+    every = []
     for m in modules:
         kernels = [v for v in vars(m).values() if isinstance(v, CPUDispatcher)]
         if kernels:
             drop_stale(kernels, sources, m.__name__)
-    with compile_notice(f"{prog}: {COMPILE_NOTICE}"):
+        every += kernels
+
+    def exercise() -> None:
         kf_kernels.exercise()
         klf_kernels.exercise()
         control_kernels.exercise()
+
+    with compile_notice(f"{prog}: {COMPILE_NOTICE}"):
+        warm(every, exercise)
     return time.perf_counter() - start
