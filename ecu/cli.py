@@ -123,7 +123,6 @@ def _run(args: argparse.Namespace) -> int:
                        secoc=secoc.Endpoint(codec, key.key, "ECU"), uds_secret=secoc.uds_secret(key.key, vin))
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    core.builder.start()          # the worker that builds controllers for calibration changes
     config = bus_config(args, default_bitrate=dbc.bitrate(db))
     # closed in reverse order, each whatever the others do: the node (and the working page
     # saved), then the bus, then the log

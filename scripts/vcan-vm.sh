@@ -25,7 +25,10 @@
 #                    exists inside a VM without working nesting (as on our dev machines and
 #                    CI), a KVM guest hangs in early boot instead of failing
 #   VCAN_VM_MEM      guest memory in MiB (default 2048); VCAN_VM_CPUS (default: host cores, max 4)
-#   VCAN_VM_ENV      extra variable names to pass into the VM
+#   VCAN_VM_ENV      extra variable names to pass into the VM (NUMBA_CPU_NAME, NUMBA_CPU_FEATURES
+#                    and NUMBA_CACHE_DIR always pass: with NUMBA_CPU_NAME=generic on both sides the
+#                    guest loads the kernels the host compiled instead of compiling them again,
+#                    ten times slower, for its emulated CPU)
 #   VCAN_VM_9P_CACHE 9p cache mode of the host root in the guest: loose (default: Python starts
 #                    twice as fast; host-side changes made during the run may go unseen) or
 #                    none. The job directory (output, exit code) is always uncached.
@@ -215,7 +218,7 @@ args=("$@")
 declare -p args >"$job/args"
 {
   for v in PATH HOME LANG LC_ALL TZ TERM USER LOGNAME TMPDIR VIRTUAL_ENV PYTHONPATH PYTHONUNBUFFERED \
-           PYTHONDONTWRITEBYTECODE CI ${VCAN_VM_ENV:-}; do
+           PYTHONDONTWRITEBYTECODE CI NUMBA_CPU_NAME NUMBA_CPU_FEATURES NUMBA_CACHE_DIR ${VCAN_VM_ENV:-}; do
     if [[ -v $v ]]; then declare -p "$v" | sed 's/^declare -[-a-zA-Z]* /declare -x /'; fi
   done
 } >"$job/env"

@@ -273,6 +273,9 @@ def test_a_structural_write_is_answered_once_its_controller_is_built_and_steps_n
     assert cmd(core, 0xFD, wait=False) == b"\xfe\x10"
     assert cmd(core, 0xF4, 8, 0, 0, u32(address_of(core, "stbc.fuzzy_k1_peaks")), wait=False) == b"\xfe\x10"
     assert cmd(core, 0xFE, wait=False) == b"\xfe\x10"                # not even DISCONNECT
+    # what the node sends every 0.2 s meanwhile: EV_CMD_PENDING (0xFD 0x05), the master restarts
+    # its time-out (the first build can wait for the worker's start: it starts at CONNECT)
+    assert core.xcp.pending_event() == [b"\xfd\x05"]
     # every TPS frame is answered, by the old controller, until the ECU takes the build
     for k in range(1, 8):
         answers = step(core, k)
@@ -287,6 +290,7 @@ def test_a_structural_write_is_answered_once_its_controller_is_built_and_steps_n
     assert new is not old and new.tuner.config.k1_peaks == (40.0, 50.0, 60.0)
     assert status[1]["GainK1"] == pytest.approx(40.0, abs=0.01)
     assert cmd(core, 0xFD)[0] == 0xFF                                 # the slave is free again
+    assert core.xcp.pending_event() == []
     assert struct.unpack("<3d", upload(core, address_of(core, "stbc.fuzzy_k1_peaks"), 24)) == (40.0, 50.0, 60.0)
     assert core.working_calibration()["stbc"]["fuzzy_k1_peaks"] == [40.0, 50.0, 60.0]
 

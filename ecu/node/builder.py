@@ -13,8 +13,10 @@ filters' steady-state gains, the garbage collector in a large heap); in a thread
 still stalled the realtime loop (README, "XCP", "Measured"). A process shares nothing.
 
 The worker is spawned (a fresh interpreter, not a copy of the node's heap) at
-:meth:`ControllerBuilder.start`, which ``ecu`` calls at start-up (the worker's imports take a
-while), or at the first build. It inherits, from the moment it exists, one BLAS thread (the
+:meth:`ControllerBuilder.start`, which the ECU node calls when an XCP master connects (the worker's
+imports take a while, so it starts before the first calibration write that needs it, not at every
+start of an ECU that no tool may ever calibrate: a second interpreter importing the ECU would
+double the CPU of every start), or at the first build. It inherits, from the moment it exists, one BLAS thread (the
 matrices are tiny: OpenBLAS's thread pool only costs time on a loaded host) and, under a
 real-time policy (``ecu --rt-priority N``: SCHED_FIFO), one priority below the node (a normal
 process below priority 2): the node and the plant preempt it whenever they have work, and

@@ -19,6 +19,7 @@ from dbc.recorder import Recorder
 from ecu.diagnostics import dtc
 from ecu.node.core import EcuCore
 from ecu.xcp.daq import MAX_DAQ
+from ecu.xcp.slave import PENDING_EVENT_S
 
 log = logging.getLogger(__name__)
 
@@ -90,6 +91,9 @@ class EcuNode:
         self.recorder = recorder
         self.peer_timeout_s = peer_timeout_s
         self.dtc_file = Path(dtc_file) if dtc_file else None
+        # the controller builder's worker starts when a calibration tool connects, so that it is
+        # ready by the first structural write (not at every start: ecu/node/builder.py)
+        core.xcp.on_connect = core.builder.start
         codec = core.codec
         ids = core.xcp_ids
         self._own = {codec.spec(dbc.MOTOR_CMD).frame_id, codec.spec(dbc.STATUS).frame_id,
@@ -100,6 +104,7 @@ class EcuNode:
         self._xcp_res = ids.res
         self._tps_id = codec.spec(dbc.TPS).frame_id
         self._tx_error_reported = False
+        self._pending_sent = 0.0       # when the last XCP command or EV_CMD_PENDING went
         #: frames sent, not yet seen echoed: (ID, data) -> their send numbers, oldest first
         self._sent: dict[tuple[int, bytes], collections.deque] = {}
         self._sent_order: collections.deque = collections.deque()   # (send number, key)
@@ -147,7 +152,12 @@ class EcuNode:
                 msg = None
             now = time.monotonic()
             if core.rebuilding:                # a calibration change's controller: built yet?
-                self._send_xcp(core.calibration_responses())
+                answers = core.calibration_responses()
+                if answers:
+                    self._send_xcp(answers)
+                elif now - self._pending_sent >= PENDING_EVENT_S:
+                    self._pending_sent = now   # not built yet: the master restarts its time-out
+                    self._send_xcp(core.xcp.pending_event())
             if msg is not None:
                 if msg.is_error_frame:
                     core.faults.bus_error += 1
@@ -166,6 +176,7 @@ class EcuNode:
                     elif msg.arbitration_id == self._xcp_cmd:
                         core.ids.frame(msg.arbitration_id, now)
                         self._send_xcp(core.xcp_request(msg.data))
+                        self._pending_sent = now
                     else:
                         arrival = now
                         if msg.arbitration_id == self._tps_id:

@@ -11,6 +11,9 @@ PID_ERR = 0xFE          # error
 PID_EV = 0xFD           # event
 PID_SERV = 0xFC         # service request
 
+# -- event codes (the byte after PID_EV) ---------------------------------------------------------
+EV_CMD_PENDING = 0x05   # the slave asks the master to restart its time-out of the pending command
+
 # -- commands (master -> slave) -----------------------------------------------------------------
 CONNECT = 0xFF
 DISCONNECT = 0xFE

@@ -43,6 +43,9 @@ MAX_CHECKSUM_BLOCK = 0x10000
 PROTOCOL_VERSION = 0x01
 TRANSPORT_VERSION = 0x01
 DRIVER_VERSION = 0x10
+#: seconds between two EV_CMD_PENDING of a waiting command: well inside the masters' usual
+#: command time-out (pyxcp's default is 2 s)
+PENDING_EVENT_S = 0.2
 
 _MIN_LEN = {
     P.CONNECT: 2, P.GET_ID: 2, P.GET_SEED: 3, P.UNLOCK: 2, P.SET_MTA: 8, P.UPLOAD: 2,
@@ -98,12 +101,15 @@ class SlaveConfig:
 class XcpSlave:
     """One XCP slave. ``commit(char, value)`` applies a complete characteristic written to the
     working page (False: refused); ``ecu_page(page)`` switches the page the ECU runs on (False:
-    that page is unusable); either may answer :data:`PENDING` (see the module docs)."""
+    that page is unusable); either may answer :data:`PENDING` (see the module docs).
+    ``on_connect()`` is called at each CONNECT of a master that was not connected (the ECU starts
+    its controller builder there, before the first calibration write can need it)."""
 
     def __init__(self, config: SlaveConfig, pages: CalibrationPages, daq: D.DaqProcessor,
                  commit: Callable[[Characteristic, object], object], ecu_page: Callable[[int], object],
-                 clock: Callable[[], int] = lambda: 0):
+                 clock: Callable[[], int] = lambda: 0, on_connect: Callable[[], None] = lambda: None):
         self.config = config
+        self.on_connect = on_connect
         self.pages = pages
         self.daq = daq
         self._commit = commit
@@ -170,6 +176,12 @@ class XcpSlave:
         """A command's response waits for :meth:`resolve`."""
         return self._waiting is not None
 
+    def pending_event(self) -> list[bytes]:
+        """EV_CMD_PENDING while a command's response waits ([] when none does): the standard's way
+        of asking the master to restart its time-out for that command. The ECU sends it every
+        :data:`PENDING_EVENT_S` while a structural change's controller is being built."""
+        return [bytes((P.PID_EV, P.EV_CMD_PENDING))] if self._waiting is not None else []
+
     def resolve(self, ok: bool, defect: bool = False) -> list[bytes]:
         """The ECU has decided on the change the waiting command made: ``ok`` keeps it, else
         the old values come back. Returns that command's response ([] if none waits: the
@@ -226,6 +238,7 @@ class XcpSlave:
             raise _Refused(P.ERR_OUT_OF_RANGE)
         if not self.connected:
             self.protection = P.RES_CAL_PAG | P.RES_DAQ
+            self.on_connect()
         self.connected = True
         comm_mode_basic = 0x80          # Intel, byte granularity, no slave block mode, optional info
         return struct.pack("<BBBBHBB", P.PID_RES, P.RES_CAL_PAG | P.RES_DAQ, comm_mode_basic, MAX_CTO,
