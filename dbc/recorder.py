@@ -37,8 +37,8 @@ class Recorder:
             path.parent.mkdir(parents=True, exist_ok=True)
             kwargs = {"channel": channel} if suffix.startswith(".log") else {}
             self.writer = can.Logger(path, **kwargs)
-        except ImportError as exc:
-            raise BusError(f"writing {path.name} needs asammdf ({exc}): pip install 'etc-emulator[mdf]'") from None
+        except (ImportError, NotImplementedError):     # python-can says NotImplementedError
+            raise BusError(f"writing {path.name} needs asammdf: pip install 'etc-emulator[mdf]'") from None
         except OSError as exc:
             raise BusError(f"cannot write log {path}: {exc.strerror or exc}") from None
         self.path = path

@@ -98,3 +98,13 @@ def test_bad_decode_input_is_a_one_line_error(tmp_path, capsys, logs):
     assert code == 1 and err.count("\n") == 1 and "not found" in err
     code, _, err = bench(capsys, "decode", str(logs[1]))
     assert code == 1 and err.count("\n") == 1 and "reads an .mf4" in err
+
+
+def test_an_mf4_log_without_asammdf_is_a_one_line_error(tmp_path):
+    # asammdf is the [mdf] extra: a plant asked for an .mf4 log in an environment without it
+    code = ("import sys; sys.modules['asammdf'] = None\n"         # as if it were not installed
+            "from plant.cli import main\n"
+            f"sys.exit(main(['-i', 'virtual', '-c', 'x', '--log', {str(tmp_path / 'run.mf4')!r}]))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1, proc.stderr
+    assert proc.stderr.count("\n") == 1 and "needs asammdf" in proc.stderr and "Traceback" not in proc.stderr
