@@ -75,11 +75,18 @@ def parse_assignments(items: Iterable[str], what: str) -> dict[str, str]:
 
 def node_main(prog: str, parser: argparse.ArgumentParser, run: Callable[[argparse.Namespace], int],
               argv: list[str] | None = None) -> int:
-    """A node's entry point: parse ``argv`` with ``parser`` (which has a ``-v/--verbose`` flag), log
-    at INFO or WARNING with the node's name, then :func:`run_main` ``run(args)``."""
+    """A node's entry point: parse ``argv`` with ``parser`` (which has ``-v/--verbose`` and
+    ``--rt-priority``), log at INFO or WARNING with the node's name, then, under :func:`run_main`,
+    install the signal handlers, take the real-time priority asked for and ``run(args)``."""
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format=f"{prog}: %(message)s")
-    return run_main(prog, lambda: run(args))
+
+    def body() -> int:
+        install_signal_handlers()
+        if args.rt_priority is not None:
+            set_rt_priority(prog, args.rt_priority)
+        return run(args)
+    return run_main(prog, body)
 
 
 def run_main(prog: str, body: Callable[[], int]) -> int:

@@ -23,7 +23,7 @@ import sys
 import dbc
 from dbc import secoc
 from dbc.bus import add_bus_arguments, bus_config, describe, log_channel, open_bus
-from dbc.cli import UsageError, install_signal_handlers, node_main, parse_assignments, set_rt_priority
+from dbc.cli import UsageError, node_main, parse_assignments
 from dbc.recorder import Recorder
 from ecu import calibration, estimation
 from ecu.control.registry import CONTROLLERS, make
@@ -89,9 +89,6 @@ def _save_calibration(core: EcuCore, path: str) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    install_signal_handlers()
-    if args.rt_priority is not None:
-        set_rt_priority(PROG, args.rt_priority)
     db = dbc.load(args.dbc)
     try:
         key = secoc.resolve_key(args.key_file)

@@ -20,7 +20,7 @@ import sys
 import dbc
 from dbc import secoc
 from dbc.bus import add_bus_arguments, bus_config, describe, log_channel, open_bus
-from dbc.cli import UsageError, install_signal_handlers, node_main, parse_assignments, set_rt_priority
+from dbc.cli import UsageError, node_main, parse_assignments
 from dbc.recorder import Recorder
 from plant import scenarios, units
 from dbc.jit import compile_notice
@@ -78,9 +78,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    install_signal_handlers()
-    if args.rt_priority is not None:
-        set_rt_priority(PROG, args.rt_priority)
     db = dbc.load(args.dbc)
     try:
         scenario = scenarios.get(args.scenario)
