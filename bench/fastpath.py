@@ -88,7 +88,8 @@ def closed_loop(bc, tc, s, ec, d, st, fb, sfb, common, tps_el,
     implement)."""
     ss = np.zeros(efast.N_SS)
     cmd = np.zeros(2)                        # PlantSim: no command yet, bridge off
-    k = _ticks(0, d, st, bc, tc, s, ec, ss, common, tps_el, supply_V, r, dr, ddr, latency_s, rest_s, true_out,
+    # np.int64(0), not 0: a literal 0 would compile _ticks once more for its own Literal[int] type
+    k = _ticks(np.int64(0), d, st, bc, tc, s, ec, ss, common, tps_el, supply_V, r, dr, ddr, latency_s, rest_s, true_out,
                duty_out, est_out, target_out, cmd)
     if ss[efast.SS_FALLBACK] != 0.0:         # P1631 at tick k - 1
         est_out[k - 1] = efast.handover(ec, ss, fb, sfb)
