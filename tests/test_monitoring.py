@@ -323,15 +323,52 @@ def test_step_overrun_confirms_p0606_at_the_third_step():
     assert d["over_budget"] >= 3 and d["status"] & 0b100000 and d["longest_us"] >= 2000
 
 
-def test_clear_ends_the_latch_and_restores_the_primary_controller():
+@pytest.mark.parametrize("change", [None, "fuzzy_k1_peaks"])
+def test_clear_ends_the_latch_and_restores_the_primary_controller(change):
+    seen = {}
+
     def on_tick(k, core):
+        if k == 500:
+            seen["primary"] = core.controller
+        if k == 990 and change:            # a calibration write to the primary while bc runs
+            char = core.xcp.pages.by_name(f"sbcklf.{change}")
+            assert core.commit_characteristic(char, [30.0, 45.0, 70.0]) is True
         if k == 1000:
             assert core.diag_request(bytes((0x14, 0xFF, 0xFF, 0xFF)), 0.0) == b"\x54"
+            seen["restored"] = core.controller
 
     run = lockstep("sbcklf", injects=["estimator-drift=40@0.6:0.95"], duration=1.2, on_tick=on_tick)
     assert STATE_DEGRADED in run.state[:1000]
     assert run.controller[999] == "bc" and run.controller[-1] == "sbcklf"
     assert set(run.state[1001:]) == {STATE_NORMAL}
+    if change is None:       # the one the fallback replaced, re-initialised: nothing is built
+        assert seen["restored"] is seen["primary"]
+    else:                    # built anew from the calibration as it is now
+        assert seen["restored"] is not seen["primary"]
+        assert seen["restored"].tuner.config.k1_peaks == (30.0, 45.0, 70.0)
+
+
+@pytest.mark.parametrize("name", ["pid", "fuzzy-pid-ff", "bc", "stbc", "kf-stbc", "sbcklf", "sbcklf-ma"])
+def test_a_controller_reset_after_running_steps_as_one_built_afresh(name):
+    # what lets a clear bring the parked primary back instead of building it in the node's
+    # thread: reset(z) leaves no state of the run before it (filter, window, observer,
+    # integrators, the velocity filter), so the two give the same voltages to the bit
+    cal = calibration.load()
+    rng = np.random.default_rng(5)
+    used, fresh = make(name, cal, DT), make(name, cal, DT)
+    used.reset(0.3)
+    t = np.arange(600) * DT
+    r = 0.5 + 0.3 * np.sin(2 * np.pi * 2.0 * t)
+    for k in range(600):                                   # a run, with noise and a moving target
+        used.step(r[k] + rng.normal(0.0, 0.02), r[k], 0.0, 0.0, 13.5)
+    z0 = 0.62
+    used.reset(z0)
+    fresh.reset(z0)
+    z = z0 + np.cumsum(rng.normal(0.0, 0.003, 400))
+    a = [used.step(z[k], 0.8, 0.0, 0.0, 13.5) for k in range(400)]
+    b = [fresh.step(z[k], 0.8, 0.0, 0.0, 13.5) for k in range(400)]
+    assert a == b
+    assert used.estimate == fresh.estimate and used.velocity == fresh.velocity
 
 
 # -- no false trips ------------------------------------------------------------------------------

@@ -219,6 +219,10 @@ class EcuCore:
         self.monitor = SafetyMonitor(self.safety_cfg, self.dtcs, self.tps, self._model, self.dt,
                                      self.nominal_supply_V, self._pedal_cycle_s, self._supply_cycle_s)
         self._init_monitoring()
+        #: The primary controller while the fallback runs (Degraded): a clear brings it back
+        #: re-initialised, so that no controller is built in the node's thread. None once a
+        #: calibration change of its sections or a page switch means it must be built anew.
+        self._parked: Controller | None = None
         self.z = math.nan
         self._alive = {i: AliveCounter(max_delta=2) for i in (self._tps_id, self._pedal_id, self._supply_id)}
         self.step_counter = 15   # alive counter of the TPS frame being answered
@@ -484,6 +488,7 @@ class EcuCore:
             self.injector.estimator_reset()
         fmon = self.fmon
         if fmon.est_violations >= fmon.bounds.degrade_count and not fmon.fallback_active:
+            self._parked = self.controller
             self.controller = make(fmon.bounds.fallback, self.cal, self.dt)
             fmon.fallback_active = True
         self.controller.reset(self.z)
@@ -512,9 +517,18 @@ class EcuCore:
 
     def _on_clear(self) -> None:
         """ClearDiagnosticInformation: the latched reactions end, so the level 2 and 3 monitors
-        start afresh and the primary controller takes over again from the fallback."""
+        start afresh and the primary controller takes over again from the fallback: the one the
+        fallback replaced, re-initialised on the measurement (``reset`` leaves nothing of its run
+        before: tests/test_monitoring.py), unless its calibration changed meanwhile; then (and
+        without a measurement) it is built anew from the calibration, in this thread."""
         if self.fmon.fallback_active:
-            self.controller = make(self.primary_name, self.cal, self.dt)
+            primary, self._parked = self._parked, None
+            if primary is None or math.isnan(self.z):
+                self.controller = make(self.primary_name, self.cal, self.dt)
+            else:
+                for key in primary.live_parameters:     # a UDS or XCP write meanwhile
+                    setattr(primary, key, float(self.cal[primary.name][key]))
+                self.controller = primary
             if not math.isnan(self.z):
                 self.controller.reset(self.z)
         self._init_monitoring()
@@ -553,6 +567,8 @@ class EcuCore:
         table = self.cal[char.section]
         old = table[char.key]
         table[char.key] = value
+        if self._parked is not None and char.section in self._parked.sections:
+            self._parked = None                   # the primary comes back built from the change
         if self._rebuilds(char.section, char.key):
             self._staged.append((table, char.key, old))
             return PENDING
@@ -665,6 +681,7 @@ class EcuCore:
             return False
 
         def accept(new: Controller) -> None:
+            self._parked = None                 # the primary comes back built from the page
             for char in pages.chars:            # the page as it is now (a UDS write meanwhile)
                 self.cal[char.section][char.key] = pages.value(char, page)
             self._pending.append(lambda: self._use_safety(safety))
