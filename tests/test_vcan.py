@@ -59,7 +59,7 @@ def _prerequisite_missing() -> str | None:
 MISSING = _prerequisite_missing()
 REQUIRED = os.environ.get("ETC_REQUIRE_VCAN") == "1"
 
-pytestmark = [pytest.mark.vcan, pytest.mark.slow, pytest.mark.xdist_group("vcan"),
+pytestmark = [pytest.mark.vcan, pytest.mark.slow,
               pytest.mark.skipif(MISSING is not None and not REQUIRED, reason=MISSING or "")]
 
 
