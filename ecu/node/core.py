@@ -526,8 +526,7 @@ class EcuCore:
             if primary is None or math.isnan(self.z):
                 self.controller = make(self.primary_name, self.cal, self.dt)
             else:
-                for key in primary.live_parameters:     # a UDS or XCP write meanwhile
-                    setattr(primary, key, float(self.cal[primary.name][key]))
+                self._live_from_calibration(primary)   # a UDS or XCP write meanwhile
                 self.controller = primary
             if not math.isnan(self.z):
                 self.controller.reset(self.z)
@@ -644,6 +643,11 @@ class EcuCore:
         accept(new)
         return self.xcp.resolve(True)
 
+    def _live_from_calibration(self, c: Controller) -> None:
+        """The gains ``c``'s law reads every step (``live_parameters``) as the calibration holds them."""
+        for key in c.live_parameters:
+            setattr(c, key, float(self.cal[c.name][key]))
+
     def _swap_controller(self, new: Controller, target: Controller | None = None) -> None:
         """``new`` runs from this step, started at the measurement, unless the controller it
         replaces (``target``) has gone meanwhile (the fallback took over, a clear brought the
@@ -651,8 +655,7 @@ class EcuCore:
         the law reads every step take their values now: a UDS write during the build set them."""
         if target is not None and self.controller is not target:
             return
-        for key in new.live_parameters:
-            setattr(new, key, float(self.cal[new.name][key]))
+        self._live_from_calibration(new)
         if not math.isnan(self.z):
             new.reset(self.z)
         self.controller = new
