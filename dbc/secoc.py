@@ -44,7 +44,9 @@ window lost). Each node sends ETC_SECOC_ECU or ETC_SECOC_PLANT (no E2E, event-dr
   ``SYNC_RETRY_S``), so R never runs more than one tick ahead of the clock.
 
 Every receiver of the stream notes the nonces of the requests it sees on the bus (its own
-and others'); it accepts a response whose MAC verifies with one of them if R is above its
+and others', and those on its own sync message that it never sent: a request forged or
+replayed in its name is answered by the sender with a new epoch, which the receiver must take,
+or every genuine frame after it fails until its own resync); it accepts a response whose MAC verifies with one of them if R is above its
 current epoch, or, whatever R, if the nonce is its own (only the sender can have answered it
 since it was drawn); a receiver without freshness takes only answers to its own nonces. It then expects (R, M >= 0), and still accepts frames of the previous
 epoch above its M_last until the first frame of the new one verifies (frames that were on the
@@ -431,9 +433,11 @@ class Endpoint:
         return out
 
     def on_sync(self, frame_id: int, data: bytes, now_s: float | None = None) -> list[tuple[int, bytes]]:
-        """A sync frame from the bus (from another node): notes requests, answers those for
-        the streams this node sends (and after a start-up request asks the requester for its
-        streams), takes responses for those it receives. Returns the frames to send.
+        """A sync frame from the bus: notes requests, answers those of another node for the
+        streams this node sends (and after a start-up request asks the requester for its
+        streams), takes responses for those it receives. A frame on this node's own sync
+        message (its echo, or one in its name it did not send) is only noted. Returns the
+        frames to send.
         Malformed frames are ignored (counted as refused)."""
         if frame_id not in self._sync_by_id:
             return []
@@ -445,8 +449,11 @@ class Endpoint:
         if kind == 0:
             nonce, startup = value & 0xFFFFFFFF, bool(value >> 32 & 1)
             rx = self._rx_by_data_id.get(stream)
-            if rx is not None and frame_id != self.own_sync_id:
-                rx.nonces.append((nonce, False))           # someone else asked: its answer counts
+            if rx is not None and all(n != nonce for n, _ in rx.nonces):
+                # someone else asked, its answer counts: another node, or a request in this
+                # node's own name that it never sent (forged or replayed; the sender answers
+                # it with a new epoch all the same, which this node must then follow)
+                rx.nonces.append((nonce, False))
             t = self._tx_by_data_id.get(stream)
             if t is None or frame_id == self.own_sync_id:
                 return []

@@ -369,13 +369,17 @@ class PlantNode:
     def _take(self, msg: can.Message, stamp: float | None) -> dict | None:
         """Log a received frame. Returns the signals of a motor command ({} for a rejected one),
         None for any other frame."""
+        ep = self.secoc
         if msg.arbitration_id in self._own:
+            if ep is not None and msg.arbitration_id == ep.own_sync_id and not msg.is_error_frame:
+                # our echo, or a request in our name we never sent (forged, replayed), whose
+                # answer (a new epoch) we must follow: the Endpoint tells them apart
+                ep.on_sync(msg.arbitration_id, bytes(msg.data), time.monotonic())
             return None                       # our own frame echoed back (udp_multicast)
         if stamp is not None:
             msg.timestamp = stamp
         if self.recorder:
             self.recorder.record(msg)
-        ep = self.secoc
         if ep is not None and msg.arbitration_id in ep.sync_ids and not msg.is_error_frame:
             answers = ep.on_sync(msg.arbitration_id, bytes(msg.data), time.monotonic())
             if answers:

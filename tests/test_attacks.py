@@ -130,6 +130,9 @@ def test_replayed_run_is_never_applied(bench, recording):
     assert c["second sender"] > 100 and c["rate anomalies"] >= 1
     d = dtcs(out)
     assert d["U1410"] & TF and {"U1107", "U1108", "U1411"} <= set(d)
+    # the replayed sync requests in the ECU's name make the plant start new epochs, which the
+    # ECU follows: its pedal stream never desynchronises into a pedal timeout (limp-home)
+    assert "U0108" not in d
 
 
 def test_flood_of_id_0_keeps_the_loop_and_it_recovers(bench):

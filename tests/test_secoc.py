@@ -90,6 +90,10 @@ def tps(counter=5, v1=2.5, v2=1.25):
     return CODEC.encode(dbc.TPS, {"TPS1_Voltage": v1, "TPS2_Voltage": v2}, counter)
 
 
+def cmd(counter=5):
+    return CODEC.encode(dbc.MOTOR_CMD, {"MotorEnable": 1, "DutyCycle_pct": 10.0}, counter)
+
+
 def test_one_frame_laid_out_by_hand():
     plant, ecu, clock = pair()
     R = plant.tx[TPS_ID].R
@@ -123,7 +127,11 @@ def test_unsynced_receiver_accepts_nothing_until_sync():
 
 
 def synced_pair():
-    plant, ecu, clock = pair()
+    return synced_pair_at(Clock())
+
+
+def synced_pair_at(clock):
+    plant, ecu, clock = pair(clock)
     sync(ecu, plant)
     sync(plant, ecu)
     assert ecu.synced and plant.synced
@@ -237,6 +245,48 @@ def test_sync_responses_replayed_or_forged_are_refused():
     other = secoc.Endpoint(CODEC, bytes(16), "ECU", clock=clock)
     sync(other, plant)
     assert not other.is_synced(TPS_ID)
+
+
+def test_a_request_replayed_in_the_receivers_name_is_followed_not_a_desync():
+    """A recorded start-up request of an ECU, replayed later: the plant answers it with new
+    epochs for TPS and PEDAL. The ECU sees the request on its own sync message (it did not send
+    it) and must take those answers, or every genuine frame after them fails until its own
+    resync (a pedal timeout, limp-home, in the bus test of the replay attack)."""
+    clock = Clock()
+    recorded = secoc.Endpoint(CODEC, KEY, "ECU", clock=clock).requests(None)   # an earlier run's start
+    clock.t += 10.0
+    plant, ecu, _ = synced_pair_at(clock)
+    assert ecu.requests(None) == []                       # synchronised: nothing due
+    clock.t += secoc.EPOCH_TICK_S
+    for fid, data in recorded:                             # the replay, on the bus
+        ecu.on_sync(fid, data)                             # the ECU's node passes it on (not its echo)
+        for rfid, rdata in plant.on_sync(fid, data):       # new epochs, and the plant asks back
+            for afid, adata in ecu.on_sync(rfid, rdata):
+                plant.on_sync(afid, adata)
+    for fid in (TPS_ID, PEDAL_ID):
+        assert ecu.rx[fid].R == plant.tx[fid].R            # the ECU followed both new epochs
+    assert ecu.verify(TPS_ID, plant.protect(TPS_ID, tps())) == secoc.OK
+    assert plant.verify(CMD_ID, ecu.protect(CMD_ID, cmd())) == secoc.OK
+    assert ecu.stats.failed == plant.stats.failed == 0
+    # the same request replayed again is answered once more, and followed again
+    clock.t += secoc.EPOCH_TICK_S
+    for fid, data in recorded:
+        ecu.on_sync(fid, data)
+        for rfid, rdata in plant.on_sync(fid, data):
+            ecu.on_sync(rfid, rdata)
+    assert ecu.verify(TPS_ID, plant.protect(TPS_ID, tps())) == secoc.OK
+
+
+def test_a_nodes_own_echoed_request_is_not_a_foreign_nonce():
+    plant, ecu, clock = synced_pair()
+    clock.t += secoc.EPOCH_TICK_S
+    fail_tps(ecu)
+    (fid, req), = ecu.requests(None)
+    ecu.on_sync(fid, req)                                  # its own request, echoed back
+    assert [own for _, own in ecu.rx[TPS_ID].nonces].count(False) == 0
+    (rfid, resp), = plant.on_sync(fid, req)
+    ecu.on_sync(rfid, resp)
+    assert ecu.verify(TPS_ID, plant.protect(TPS_ID, tps())) == secoc.OK
 
 
 def test_sender_answers_at_most_once_per_tick():

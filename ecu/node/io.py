@@ -231,6 +231,11 @@ class EcuNode:
         self.core.ids.second_sender(msg.arbitration_id)
         if self.recorder:
             self.recorder.record(msg)
+        secoc = self.core.secoc
+        if secoc is not None and msg.arbitration_id == secoc.own_sync_id:
+            # a sync request in the ECU's name (forged or replayed): the plant answers it with
+            # a new epoch, which the ECU must note to follow (dbc/secoc.py)
+            self.core.handle(msg.arbitration_id, bytes(msg.data), time.monotonic())
 
     def _remember_sent(self, out: can.Message) -> None:
         key = (out.arbitration_id, bytes(out.data))
