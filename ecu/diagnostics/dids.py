@@ -59,6 +59,7 @@ range or not finite 0x31 requestOutOfRange; a wrong length 0x13.
 
 from __future__ import annotations
 
+import functools
 import math
 import struct
 from typing import Any
@@ -78,7 +79,10 @@ PID_LIMITS = ((0.0, 1000.0), (0.0, 10000.0), (0.0, 10.0))
 PID_CONTROLLERS = ("pid", "fuzzy-pid-ff")
 
 
+@functools.lru_cache(maxsize=1)
 def software_version() -> str:
+    """The installed distribution's version (looked up once per process: importlib.metadata
+    scans sys.path, milliseconds per call)."""
     try:
         from importlib.metadata import version
 
