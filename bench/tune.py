@@ -11,7 +11,7 @@ Procedure, identical for all six:
           + 0.25 * max(0, response / limit - 1) on 'step'
 
   (scoring as in bench/metrics.py; response is the lag at 90 % of the 20 -> 50 deg step,
-  limit the time-optimal one, bench.experiment.response_limits): accuracy on tracking plus a
+  limit the time-optimal one, bench.scoring.response_limits): accuracy on tracking plus a
   quarter of a degree for every time-optimal response time the step takes beyond the
   time-optimal, since a throttle must also follow a driver's tip-in;
 * search space (:data:`SPACES`), bounded and searched in log scale: four parameters for the
@@ -166,7 +166,7 @@ def _run(controller: str, scenario, seed: int, ecu_set: dict):
 def objective(controller: str, values: dict[str, float], seeds=TUNE_SEEDS) -> float:
     """J of the module docstring (deg): tracking on 'tune' plus the step's excess response time,
     on the plant :data:`TUNE_PLANT` (the nominal model, not the bench unit)."""
-    from bench.experiment import response_limits
+    from bench.scoring import response_limits
     from plant import units
 
     ecu_set = overrides(values)

@@ -18,7 +18,7 @@ import pytest
 
 import dbc
 from bench import runner
-from bench.experiment import score_record
+from bench.scoring import score_record
 from bench.logs import place_steps, read_log
 from bench.metrics import score
 from bench.report import sanitize

@@ -11,7 +11,7 @@ import math
 
 import pytest
 
-from bench.experiment import score_record
+from bench.scoring import score_record
 from bench.inprocess import simulate
 from ecu.control.registry import CONTROLLERS
 from plant import scenarios, units

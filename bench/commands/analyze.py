@@ -28,7 +28,6 @@ def _do_analyze(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
-    from bench.experiment import score_record
     from bench.logs import read_log
     from bench.metrics import score
     from bench.report import sanitize
@@ -50,6 +49,8 @@ def _do_analyze(args: argparse.Namespace) -> int:
     if run.bad_frames:
         print("rejected frames: " + ", ".join(f"{k} {v}" for k, v in sorted(run.bad_frames.items())))
     if args.json:
+        from bench.scoring import score_record    # (the time-optimal limits: scipy's integrator)
+
         rec = {"controller": None, "test": None, "seed": None, "noise": None, "noise_level_deg": None}
         rec.update(score_record(run, params, args.start))
         rec.update({"log": str(args.log), "plant": plant.name, "plant_set": list(args.plant_set),
