@@ -19,7 +19,6 @@ from pathlib import Path
 from bench.paper import protocol
 from dbc.bus import fresh_udp_group
 from dbc.cli import UsageError
-from ecu.estimation import COMPILE_NOTICE
 
 
 @dataclass
@@ -67,9 +66,15 @@ def _last_line(text: str) -> str:
     return lines[-1] if lines else ""
 
 
+#: How the ECU's banner begins (ecu/cli.py), printed once its bus is open.
+ECU_BANNER = "ecu: controller "
+
+
 def ecu_banner_line(stderr) -> str:
     """The ECU's first stderr line that is not the one-time notice of a cold kernel cache (the
     node prints its banner once the bus is open), or "" at its exit."""
+    from ecu.estimation import COMPILE_NOTICE      # (imports numba: only where a node is read)
+
     line = stderr.readline()
     while line and COMPILE_NOTICE in line:
         line = stderr.readline()
@@ -120,9 +125,14 @@ def run(spec: RunSpec, out_dir: str | Path, timeout_s: float = 600.0) -> RunResu
     # the plant starts once the ECU is on the bus (its first stderr line is printed when the bus
     # is open): a loaded host may take longer to start the ECU than the plant's 5 s handshake
     banner = _first_line(ecu, timeout_s=120.0)
+    if not banner.startswith(ECU_BANNER):         # an error line (it exits), or no banner at all
+        try:
+            ecu.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            ecu.kill()
+            ecu.wait()
+        raise RunError(f"{spec.label}: the ECU did not start: {banner.strip() or 'no output'}")
     try:
-        if ecu.poll() is not None:
-            raise RunError(f"{spec.label}: the ECU did not start: {banner.strip() or 'no output'}")
         plant = subprocess.run(plant_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                                env=env, timeout=timeout_s)
     except subprocess.TimeoutExpired:

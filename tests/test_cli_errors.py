@@ -36,6 +36,16 @@ def test_unknown_controller():
     assert_one_line_error(run("ecu", *fresh_bus(), "--controller", "nope"), "unknown controller 'nope'")
 
 
+def test_a_run_whose_ecu_refuses_to_start_is_its_error_and_no_plant_starts(tmp_path):
+    from bench import runner
+
+    spec = runner.RunSpec(controller="nope", scenario="step")
+    with pytest.raises(runner.RunError) as err:
+        runner.run(spec, tmp_path)
+    assert "the ECU did not start" in str(err.value) and "unknown controller 'nope'" in str(err.value)
+    assert not list(tmp_path.iterdir())                 # no plant ran: it would have written the log
+
+
 def test_unknown_scenario():
     assert_one_line_error(run("plant", *fresh_bus(), "--scenario", "nope"), "unknown scenario 'nope'")
 
