@@ -2,9 +2,11 @@
 
 Statement for statement the scalar code, so a compiled run equals the node code's:
 
-* :func:`tps_angle` is :meth:`ecu.sensing.TpsDecoder.angle`; :func:`target_series` runs
-  :class:`ecu.sensing.PedalTarget` (pedal samples every 2 ms to the 1 kHz target with the led
-  cubic B-spline, :func:`ecu.sensing.bspline_target` compiled, or the linear hold; r, r', r'') over a whole run: the target depends on the pedal
+* :func:`tps_angle` is :meth:`ecu.sensing.TpsDecoder.angle` (its function, compiled);
+  :func:`target_series` runs :class:`ecu.sensing.PedalTarget` (pedal samples every 2 ms to the
+  1 kHz target with the led cubic B-spline or the linear hold: its functions
+  :func:`ecu.sensing.pedal_sample` and :func:`ecu.sensing.target_at`, compiled; r, r', r'')
+  over a whole run: the target depends on the pedal
   frames only, never on the loop, so one series serves every controller;
 * :func:`ctl_reset` / :func:`ctl_step` are ``Controller.reset`` / ``Controller.step`` of the six
   laws (ecu/control): PID, the fuzzy PID with feedforward, bc, stbc, kf-stbc and sbcklf,
@@ -61,7 +63,7 @@ from ecu.estimation.kalman import KFConfig, kf_data
 from ecu.estimation.klf import KLFConfig, klf_data
 from ecu.model import NominalModel
 from ecu.diagnostics import monitoring as mon
-from ecu.sensing import PedalTarget, TpsDecoder, bspline_target
+from ecu.sensing import PedalTarget, TpsDecoder, mean_track_angle, pedal_sample, target_at, track_angles
 
 __all__ = ["KINDS", "StepData", "CompiledController", "compile_controller", "ecu_constants", "tps_angle",
            "target_series", "target_frame", "estimate_frame", "ctl_reset", "ctl_step", "ecu_step", "handover",
@@ -232,24 +234,30 @@ def pedal_flags(ec: np.ndarray, app1: np.ndarray, app2: np.ndarray) -> int:
 
 
 # ============================================================================================
+_mean_track_angle = njit(cache=False)(mean_track_angle)
+_track_angles = njit(cache=False)(track_angles)
+
+
 @njit(cache=False)
 def tps_angle(ec, v1, v2):
-    """TpsDecoder.angle: the mean of the two track angles (rad)."""
-    return ec[E_CLOSED] + ((v1 - ec[E_LOW]) + (ec[E_HIGH] - v2)) * 0.5 * ec[E_RPV]
+    """TpsDecoder.angle (ecu.sensing.mean_track_angle): the mean of the two track angles (rad)."""
+    return _mean_track_angle(ec[E_CLOSED], ec[E_LOW], ec[E_HIGH], ec[E_RPV], v1, v2)
 
 
-_bspline_target = njit(cache=False)(bspline_target)
+_pedal_sample = njit(cache=False)(pedal_sample)
+_target_at = njit(cache=False)(target_at)
 _monitor_step = njit(cache=False)(mon.monitor_step)
 
 
 @njit(cache=False)
 def target_series(ec, app1, n_ticks, pedal_every, r, dr, ddr):
-    """PedalTarget over a run: pedal sample m (APP1 volts ``app1[m]``) arrives before the
-    control step of tick m * pedal_every; fills r, r', r'' (rad, rad/s, rad/s^2) per tick."""
+    """PedalTarget over a run (its own functions, ecu.sensing.pedal_sample and target_at):
+    pedal sample m (APP1 volts ``app1[m]``) arrives before the control step of tick
+    m * pedal_every; fills r, r', r'' (rad, rad/s, rad/s^2) per tick."""
     p = np.zeros(4)
     since = 0
-    n = ec[E_N]
-    T = ec[E_T]
+    linear = ec[E_BSPLINE] == 0.0
+    derivatives = ec[E_DERIVS] != 0.0
     target = ec[E_MIN]
     for k in range(n_ticks):
         if k % pedal_every == 0:
@@ -258,27 +266,12 @@ def target_series(ec, app1, n_ticks, pedal_every, r, dr, ddr):
             if k == 0:
                 p[:] = angle
                 target = angle
-            elif ec[E_BSPLINE] == 0.0:
-                p[2], p[3] = target, angle
             else:
-                p[0], p[1], p[2], p[3] = p[1], p[2], p[3], angle
+                _pedal_sample(p, angle, target, linear)
             since = 0
         since += 1
-        if since > n:
-            s, moving = 1.0, False
-        else:
-            s, moving = since / n, True
-        if ec[E_BSPLINE] == 0.0:
-            a, b = p[2], p[3]
-            target = a + (b - a) * s
-            d1, d2 = (b - a) / T, 0.0
-        else:
-            target, d1, d2 = _bspline_target(p[0], p[1], p[2], p[3], s, T, ec[E_LEAD])
+        target, dr[k], ddr[k] = _target_at(p, since, ec[E_N], ec[E_T], ec[E_LEAD], linear, derivatives)
         r[k] = target
-        if moving and ec[E_DERIVS] != 0.0:
-            dr[k], ddr[k] = d1, d2
-        else:
-            dr[k], ddr[k] = 0.0, 0.0
 
 
 @njit(cache=False)
@@ -374,8 +367,7 @@ def ecu_step(ec, ss, d, st, v1, v2, r, dr, ddr, supply_V):
         if (_report(ss, SS_P0122, low1, ec[E_C_P0122]) | _report(ss, SS_P0123, high1, ec[E_C_P0123])
                 | _report(ss, SS_P0222, low2, ec[E_C_P0222]) | _report(ss, SS_P0223, high2, ec[E_C_P0223])):
             ss[SS_FLAGS] = float(int(ss[SS_FLAGS]) | FLAG_TPS_RANGE)
-        a1 = ec[E_CLOSED] + (v1 - ec[E_LOW]) * ec[E_RPV]        # TpsDecoder.angles
-        a2 = ec[E_CLOSED] + (ec[E_HIGH] - v2) * ec[E_RPV]
+        a1, a2 = _track_angles(ec[E_CLOSED], ec[E_LOW], ec[E_HIGH], ec[E_RPV], v1, v2)   # TpsDecoder.angles
         in1 = not (low1 or high1)
         in2 = not (low2 or high2)
         if in1 and in2:

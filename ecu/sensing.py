@@ -61,6 +61,21 @@ import math
 from typing import Any, Mapping
 
 
+def track_angles(closed: float, low_V: float, high_V: float, rad_per_V: float, v1: float,
+                 v2: float) -> tuple[float, float]:
+    """The angle (rad) each track indicates: track 1 rising from ``low_V`` at ``closed``, track
+    2 falling from ``high_V``, ``rad_per_V`` each (TpsDecoder.angles; compiled in ecu.fast)."""
+    return closed + (v1 - low_V) * rad_per_V, closed + (high_V - v2) * rad_per_V
+
+
+def mean_track_angle(closed: float, low_V: float, high_V: float, rad_per_V: float, v1: float,
+                     v2: float) -> float:
+    """The raw measurement (rad): the mean of the angles of track 1 (rising from ``low_V`` at
+    ``closed``) and track 2 (falling from ``high_V``), ``rad_per_V`` each. Plain arithmetic:
+    TpsDecoder.angle, and compiled in ecu.fast.tps_angle."""
+    return closed + ((v1 - low_V) + (high_V - v2)) * 0.5 * rad_per_V
+
+
 class TpsDecoder:
     """TPS voltages to valve angle (rad), per the calibration's [sensing] section."""
 
@@ -75,27 +90,56 @@ class TpsDecoder:
 
     def angles(self, v1: float, v2: float) -> tuple[float, float]:
         """The angle (rad) each track indicates."""
-        return (self._closed + (v1 - self._low) * self._rad_per_V,
-                self._closed + (self._high - v2) * self._rad_per_V)
+        return track_angles(self._closed, self._low, self._high, self._rad_per_V, v1, v2)
 
     def angle(self, v1: float, v2: float) -> float:
         """The raw measurement: the mean of the two track angles (rad)."""
-        return self._closed + ((v1 - self._low) + (self._high - v2)) * 0.5 * self._rad_per_V
+        return mean_track_angle(self._closed, self._low, self._high, self._rad_per_V, v1, v2)
 
 
-def bspline_target(p0: float, p1: float, p2: float, p3: float, s: float, T: float,
-                   h: float) -> tuple[float, float, float]:
-    """The led B-spline target of the module docstring at parameter s in (0, 1]:
-    (theta_r, theta_r', theta_r''). Plain arithmetic, so numba compiles it for the fast path."""
-    u = 1.0 - s
-    s2 = s * s
-    s3 = s2 * s
-    b = (u * u * u * p0 + (3.0 * s3 - 6.0 * s2 + 4.0) * p1
-         + (-3.0 * s3 + 3.0 * s2 + 3.0 * s + 1.0) * p2 + s3 * p3) / 6.0
-    d1 = (-3.0 * u * u * p0 + (9.0 * s2 - 12.0 * s) * p1 + (-9.0 * s2 + 6.0 * s + 3.0) * p2
-          + 3.0 * s2 * p3) / (6.0 * T)
-    d2 = (u * p0 + (3.0 * s - 2.0) * p1 + (1.0 - 3.0 * s) * p2 + s * p3) / (T * T)
-    return b + h * d1 + 0.5 * h * h * d2, d1 + h * d2, d2
+def pedal_sample(p, angle: float, target: float, linear: bool) -> None:
+    """A pedal sample's target angle into ``p``, the last four samples, oldest first (a list
+    in the node, an array in the sweeps): shifted in, or in the linear mode the segment from
+    where the target is now (so it stays continuous if a sample is early) to the sample."""
+    if linear:
+        p[2] = target
+        p[3] = angle
+    else:
+        p[0] = p[1]
+        p[1] = p[2]
+        p[2] = p[3]
+        p[3] = angle
+
+
+def target_at(p, since: int, n: float, T: float, lead_s: float, linear: bool,
+              derivatives: bool) -> tuple[float, float, float]:
+    """The target ``since`` control steps after the last sample, ``n`` steps per pedal period
+    ``T``: (theta_r, theta_r', theta_r''), the derivatives 0 without ``derivatives`` or once the
+    next sample is late (the target holds at the segment's end). The B-spline is the led one of
+    the module docstring at s in (0, 1], h = ``lead_s``. Plain arithmetic on ``p``, so numba
+    compiles it for the sweeps (ecu.fast.target_series)."""
+    if since > n:                              # the next sample is late: hold
+        s, moving = 1.0, False
+    else:
+        s, moving = since / n, True
+    if linear:
+        a, b = p[2], p[3]
+        target = a + (b - a) * s
+        d1, d2 = (b - a) / T, 0.0
+    else:
+        p0, p1, p2, p3, h = p[0], p[1], p[2], p[3], lead_s
+        u = 1.0 - s
+        s2 = s * s
+        s3 = s2 * s
+        b = (u * u * u * p0 + (3.0 * s3 - 6.0 * s2 + 4.0) * p1
+             + (-3.0 * s3 + 3.0 * s2 + 3.0 * s + 1.0) * p2 + s3 * p3) / 6.0
+        d1 = (-3.0 * u * u * p0 + (9.0 * s2 - 12.0 * s) * p1 + (-9.0 * s2 + 6.0 * s + 3.0) * p2
+              + 3.0 * s2 * p3) / (6.0 * T)
+        d2 = (u * p0 + (3.0 * s - 2.0) * p1 + (1.0 - 3.0 * s) * p2 + s * p3) / (T * T)
+        target, d1 = b + h * d1 + 0.5 * h * h * d2, d1 + h * d2
+    if moving and derivatives:
+        return target, d1, d2
+    return target, 0.0, 0.0
 
 
 class PedalTarget:
@@ -128,6 +172,7 @@ class PedalTarget:
         self._n = period / dt                 # control steps per pedal sample
         self._T = period
         self._derivs = bool(sensing["reference_derivatives"])
+        self._linear = self.mode == "linear"
         self._p: list[float] = []             # the last four samples, oldest first
         self._since = 0
         self.target = self._min
@@ -144,12 +189,8 @@ class PedalTarget:
         if not p:
             p.extend((angle,) * 4)
             self.target = angle
-        elif self.mode == "linear":
-            # restart from where the target is now, so it stays continuous if a sample is early
-            p[2], p[3] = self.target, angle
         else:
-            del p[0]
-            p.append(angle)
+            pedal_sample(p, angle, self.target, self._linear)
         self._since = 0
 
     def step(self) -> tuple[float, float, float]:
@@ -158,16 +199,6 @@ class PedalTarget:
         if not p:
             return self.target, 0.0, 0.0
         self._since += 1
-        if self._since > self._n:             # the next sample is late: hold
-            s, moving = 1.0, False
-        else:
-            s, moving = self._since / self._n, True
-        if self.mode == "linear":
-            a, b = p[2], p[3]
-            self.target = a + (b - a) * s
-            d1, d2 = (b - a) / self._T, 0.0
-        else:
-            self.target, d1, d2 = bspline_target(p[0], p[1], p[2], p[3], s, self._T, self.lead_s)
-        if not (moving and self._derivs):
-            return self.target, 0.0, 0.0
-        return self.target, d1, d2
+        out = target_at(p, self._since, self._n, self._T, self.lead_s, self._linear, self._derivs)
+        self.target = out[0]
+        return out
