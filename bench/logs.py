@@ -131,13 +131,6 @@ class RunLog:
         """Tracking error: true angle minus target."""
         return self.true_deg - self.target_deg
 
-    @property
-    def demand_error_deg(self) -> np.ndarray:
-        """Error against the driver's demand: true angle minus demand."""
-        if self.demand_deg is None:
-            return np.full(len(self.t), np.nan)
-        return self.true_deg - self.demand_deg
-
     def __len__(self) -> int:
         return len(self.t)
 

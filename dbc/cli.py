@@ -45,12 +45,6 @@ def set_rt_priority(prog: str, priority: int) -> None:
               f"({getattr(exc, 'strerror', None) or exc}); running at normal priority", file=sys.stderr)
 
 
-def fatal(prog: str, message: str, code: int = 1) -> None:
-    """Print ``prog: error: message`` on stderr and exit (no traceback for user mistakes)."""
-    print(f"{prog}: error: {message}", file=sys.stderr)
-    raise SystemExit(code)
-
-
 def parse_names(text: str, known: Iterable[str], what: str) -> list[str]:
     """Split a comma-separated option (``--controllers a,b``) and check every name against
     ``known``, with a one-line error naming the unknown ones and the choices."""

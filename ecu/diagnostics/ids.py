@@ -31,7 +31,7 @@ in the window of the attack and heals after ten clean windows).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import dbc
 
@@ -56,9 +56,6 @@ class IdsCounters:
     flood_frames: int = 0      # unknown frames of IDs above every DBC message in priority
     floods: int = 0            # windows with FLOOD_LIMIT of them or more
     windows: int = 0           # windows closed
-
-    def as_tuple(self) -> tuple[int, ...]:
-        return tuple(getattr(self, f.name) for f in fields(self))
 
 
 class IntrusionDetector:

@@ -301,10 +301,6 @@ class CellChain:
         """
         return kk.klf_kernel(self.consts, float(d_cells), self.kernel_buf, self._scratch)
 
-    def window_offset(self, mean_cells: float) -> int:
-        """Offset of the window centred on ``mean_cells`` (global cell coordinates), clamped."""
-        return kk.klf_window(self.consts, float(mean_cells))
-
     def transition(self, offset: int, mean_cells: float, d_cells: float, F: np.ndarray) -> int:
         """Fill ``F`` (N x N, C-contiguous) with phi; return the new window offset.
 

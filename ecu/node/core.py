@@ -372,11 +372,6 @@ class EcuCore:
         return out
 
     # -- the clock -----------------------------------------------------------------------
-    def tps_timeout_s(self) -> float | None:
-        """The ETC_TPS deadline in force (s after the arrival of the last frame), None: none
-        (``[safety] tps_deadline``, :mod:`ecu.node.watchdog`)."""
-        return self.watchdog.limit_s()
-
     def tick(self, now_s: float) -> list[tuple[str, dict, int]]:
         """Timers at ``now_s``: the UDS S3 timer and the ETC_TPS timeout. Returns the safe
         command when the timeout has just expired, [] otherwise."""
