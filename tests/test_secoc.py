@@ -366,3 +366,37 @@ def test_nodes_name_a_missing_key_file_in_one_line(tmp_path, prog):
     assert lines == [f"{prog}: error: SecOC key file not found: {missing}"], p.stderr
 
 
+
+
+def test_both_nodes_hand_a_request_in_their_own_name_to_their_endpoint():
+    """The node layer: the ECU passes a second sender's frame on its sync message to its
+    endpoint, the plant every frame on its own (its echoes and others'); the request's nonce is
+    then one a fresh answer may be taken for. Their own echoes are not."""
+    import can
+
+    from ecu.node import EcuNode
+    from plant import scenarios
+    from plant.node import PlantNode, PlantSim
+    from plant.params import ThrottleParams
+    from support import make_core
+
+    def frame(fid, data):
+        return can.Message(arbitration_id=fid, is_extended_id=False, data=data)
+
+    core = make_core("pid", secoc=secoc.Endpoint(CODEC, KEY, "ECU"))
+    ecu_node = EcuNode(None, core)
+    (fid, req), *_ = secoc.Endpoint(CODEC, KEY, "ECU").requests(None)     # someone else's, in the ECU's name
+    before = {n for r in core.secoc.rx.values() for n, _ in r.nonces}
+    ecu_node._own_id_frame(frame(fid, req))
+    noted = {n for r in core.secoc.rx.values() for n, own in r.nonces if not own} - before
+    assert len(noted) == 1
+
+    plant_ep = secoc.Endpoint(CODEC, KEY, "PLANT")
+    plant = PlantNode(None, CODEC, PlantSim(scenarios.get("step"), ThrottleParams(), seed=1), secoc=plant_ep)
+    own = plant_ep.requests(None)                                        # the plant's own request ...
+    for f in own:
+        plant._take(frame(*f), None)                                     # ... echoed back: still its own
+    assert all(own_flag for n, own_flag in plant_ep.rx[CMD_ID].nonces)
+    (pfid, preq), = secoc.Endpoint(CODEC, KEY, "PLANT").requests(None)  # another plant's, replayed
+    plant._take(frame(pfid, preq), None)
+    assert [own_flag for _, own_flag in plant_ep.rx[CMD_ID].nonces].count(False) == 1
