@@ -13,10 +13,11 @@ step (:meth:`ecu.node.EcuCore._control_step`) passes its checkpoints, in this or
 (with or without CP_CONTROL) and that it finished within the step budget,
 ``[monitoring] step_budget_fraction`` of the control period (1: the whole 1 ms, when the next
 ETC_TPS frame is due; ``etc-bench perf`` prints what a step takes). The time is the step's wall time
-(``time.perf_counter_ns``, 0.1 us a read), counted in :attr:`missed_budget` when over. A step
-the operating system merely preempted (a loaded host) must not condemn the computer, so after
-a step over the budget the following steps also read the thread's CPU time
-(``time.thread_time_ns``, 0.5 us a read, so not in every step): one of them over the wall
+(``time.perf_counter_ns``, the cheaper clock), counted in :attr:`missed_budget` when over. A
+step the operating system merely preempted (a loaded host) must not condemn the computer, so
+after a step over the budget the following steps also read the thread's CPU time
+(``time.thread_time_ns``, a system call, several times dearer: not in every step; the two
+reads are measured in docs/kernels.md): one of them over the wall
 budget but not over it in CPU time is a preemption, and ends the run of bad steps. A wrong
 checkpoint sequence is counted in :attr:`missed_sequence`. ``flow_confirm`` bad steps in a
 row (the first over budget, the rest confirmed in CPU time, or out of sequence) confirm P0606

@@ -364,8 +364,8 @@ class MonitorBounds:
 
 class FunctionMonitor:
     """The level 2 monitor of one operation cycle: :func:`monitor_step` on Python lists (the
-    node runs it interpreted: about 1.3 us a step in band, the same as numba's call from Python
-    costs, and no compiler in the ECU's start-up; ``etc-bench perf`` prints it), the DTC
+    node runs it interpreted: in band it costs what numba's call from Python would, and needs no
+    compiler in the ECU's start-up; ``etc-bench perf`` prints its cost, ``monitor_us``), the DTC
     reports, and the counts the DID shows. :meth:`step` returns the events; the node reacts
     (re-initialises the estimator, changes to the fallback controller)."""
 

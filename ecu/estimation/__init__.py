@@ -14,9 +14,10 @@ are thin wrappers that call these kernels, and the compiled controller step of t
 Data: scalar constants and scalar state are one-element numpy structured arrays with named
 fields (:func:`record`; inside a kernel ``k = c[0]; k.R``, from Python :func:`fields`); vectors
 and matrices are float arrays with filterpy's names (``x``, ``P``, ``F``, ``Q``, ``K``, ``G``,
-...). A compiled kernel unboxes a plain structured array in about 0.3 us and an ``np.recarray``
-in about 4 us, so :func:`record` gives the plain array, or the recarray view (whose elements
-have attribute access in plain Python) when numba's JIT is disabled (``NUMBA_DISABLE_JIT=1``).
+...). A compiled kernel unboxes a plain structured array an order of magnitude faster than an
+``np.recarray`` (docs/kernels.md measures both), so :func:`record` gives the plain array, or the
+recarray view (whose elements have attribute access in plain Python) when numba's JIT is
+disabled (``NUMBA_DISABLE_JIT=1``).
 The constants are built from the filters' configurations (ecu/estimation/kalman.py, ecu/estimation/klf.py), never read
 off another object.
 
