@@ -26,7 +26,7 @@ from dbc.bus import add_bus_arguments, bus_config, describe, log_channel, open_b
 from dbc.cli import UsageError, node_main, parse_assignments
 from dbc.recorder import Recorder
 from ecu import calibration, estimation
-from ecu.control.registry import CONTROLLERS, make
+from ecu.control.registry import CONTROLLERS, controller_class, make
 from ecu.diagnostics.dtc import CDTC, PDTC, dtc_code
 from ecu.diagnostics.inject import INJECTIONS, parse_inject
 from ecu.node import STATE_NAMES, EcuCore, EcuNode
@@ -96,6 +96,7 @@ def _run(args: argparse.Namespace) -> int:
         raise UsageError(str(exc)) from None
     codec = dbc.Codec(db)
     try:
+        controller_class(args.controller)      # a typo: its one-line error before the kernels load
         injections = [parse_inject(text) for text in args.inject]
         cal = calibration.load(args.calibration, parse_assignments(args.set, "--set"))
         if args.write_a2l:

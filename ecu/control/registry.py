@@ -49,10 +49,14 @@ class _Registry(Mapping):
 CONTROLLERS: Mapping[str, type[Controller]] = _Registry()
 
 
-def make(name: str, cal: Calibration, dt: float) -> Controller:
-    """Instantiate the controller ``name`` from the calibration (ValueError for an unknown name)."""
+def controller_class(name: str) -> type[Controller]:
+    """The class of the controller ``name`` (ValueError for an unknown name)."""
     try:
-        cls = CONTROLLERS[name]
+        return CONTROLLERS[name]
     except KeyError:
         raise ValueError(f"unknown controller {name!r} (choose from {', '.join(CONTROLLERS)})") from None
-    return cls(cal, dt)
+
+
+def make(name: str, cal: Calibration, dt: float) -> Controller:
+    """Instantiate the controller ``name`` from the calibration (ValueError for an unknown name)."""
+    return controller_class(name)(cal, dt)
