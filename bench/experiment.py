@@ -69,7 +69,6 @@ def inprocess_check(spec: runner.RunSpec, run, plant_set: dict) -> tuple[float, 
 
 
 def run_experiment(args) -> int:
-
     start = time.perf_counter()
     from ecu.control.registry import CONTROLLERS
     controllers = parse_names(args.controllers, CONTROLLERS, "controller")

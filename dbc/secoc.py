@@ -46,9 +46,10 @@ window lost). Each node sends ETC_SECOC_ECU or ETC_SECOC_PLANT (no E2E, event-dr
 Every receiver of the stream notes the nonces of the requests it sees on the bus (its own
 and others', and those on its own sync message that it never sent: a request forged or
 replayed in its name is answered by the sender with a new epoch, which the receiver must take,
-or every genuine frame after it fails until its own resync); it accepts a response whose MAC verifies with one of them if R is above its
-current epoch, or, whatever R, if the nonce is its own (only the sender can have answered it
-since it was drawn); a receiver without freshness takes only answers to its own nonces. It then expects (R, M >= 0), and still accepts frames of the previous
+or every genuine frame after it fails until its own resync); it accepts a response whose MAC
+verifies with one of them if R is above its current epoch, or, whatever R, if the nonce is its
+own (only the sender can have answered it since it was drawn); a receiver without freshness
+takes only answers to its own nonces. It then expects (R, M >= 0), and still accepts frames of the previous
 epoch above its M_last until the first frame of the new one verifies (frames that were on the
 way; never one it accepted before). An old response replayed is refused (R not above, nonce
 not its own), a forged one fails the MAC.
