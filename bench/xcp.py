@@ -64,17 +64,10 @@ RCVBUF_BYTES = 4 << 20
 def master_bus(group: str, port: int):
     """The master's own python-can bus (hop_limit 0) with a large receive buffer, for pyxcp's
     ``transport_layer_interface``."""
-    import socket
+    from dbc.bus import open_bus
 
-    import can
-
-    bus = can.Bus(interface="udp_multicast", channel=group, port=port, hop_limit=0)
-    sock = socket.fromfd(bus.fileno(), socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
-    finally:
-        sock.close()                          # a duplicate: the bus keeps its socket
-    return bus
+    return open_bus({"interface": "udp_multicast", "channel": group, "port": port, "hop_limit": 0},
+                    receive_queue=RCVBUF_BYTES)
 
 
 def retry(command, *args, attempts: int = 3, **kwargs):

@@ -9,7 +9,12 @@ arguments as ``can.logger`` and ``cantools monitor``: ``-i/--interface``, ``-c/-
 
 udp_multicast (a cross-process bus with no root and no kernel CAN support) is always opened with
 ``hop_limit=0`` unless the user sets it: python-can's default of 1 sends every frame out of the
-host's network interface onto the LAN; with 0 the frames stay on this host.
+host's network interface onto the LAN; with 0 the frames stay on this host. Its sockets also get
+a receive queue of :data:`UDP_RECEIVE_QUEUE` bytes (the kernel caps it at net.core.rmem_max):
+the kernel's default of 208 KiB holds 256 frames, about 55 ms of this bus (its sender's echoes
+included), and a node that a busy host does not schedule for longer, or that an attacker's
+flood outruns, loses frames; 1 MiB (which the kernel doubles) holds about 2,500. Deeper would only queue a flood's
+frames ahead of the next genuine one for longer.
 """
 
 from __future__ import annotations
@@ -32,6 +37,8 @@ DEFAULT_INTERFACE = "udp_multicast"
 #: Our default udp_multicast group and port (organisation-local IPv4 scope, never routed).
 DEFAULT_GROUP = "239.255.76.67"
 DEFAULT_PORT = 43113
+#: udp_multicast: the receive queue a node's socket asks the kernel for (SO_RCVBUF, bytes)
+UDP_RECEIVE_QUEUE = 1 << 20
 
 
 class BusError(UsageError):
@@ -95,20 +102,26 @@ def log_channel(config: dict[str, Any]) -> str:
     return "can0"
 
 
-def open_bus(config: dict[str, Any]) -> can.BusABC:
-    """Open the bus, turning every failure into a :class:`BusError` with one line of reason."""
+def open_bus(config: dict[str, Any], receive_queue: int = UDP_RECEIVE_QUEUE) -> can.BusABC:
+    """Open the bus, turning every failure into a :class:`BusError` with one line of reason;
+    a udp_multicast socket gets a receive queue of ``receive_queue`` bytes."""
     interface = config.get("interface")
     if interface not in can.VALID_INTERFACES:
         raise BusError(f"unknown CAN interface {interface!r} (python-can knows: "
                        f"{', '.join(sorted(can.VALID_INTERFACES))})")
     try:
-        return can.Bus(**config)
+        bus = can.Bus(**config)
     except Exception as exc:
         reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         cause = exc.__cause__
         if cause is not None and str(cause):
             reason += f" ({cause})"
         raise BusError(f"cannot open {describe(config)}: {reason}") from None
+    if interface == "udp_multicast":
+        # python-can's socket, through its public fileno(); the duplicate shares the socket
+        with socket.fromfd(bus.fileno(), socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, receive_queue)
+    return bus
 
 
 def fresh_udp_group(seed: int | None = None) -> tuple[str, int]:
