@@ -42,3 +42,10 @@ def cal():
 def new_core():
     """``new_core(controller="pid", overrides=None, dt=1e-3, **kwargs)`` -> a fresh EcuCore."""
     return make_core
+
+
+def pytest_collection_modifyitems(config, items):
+    """The modules marked ``slow`` (runs over a bus, seconds each) first: pytest-xdist's
+    ``--dist loadfile`` (the default, pyproject.toml) hands whole modules to its workers in this
+    order, so the long ones start at once and the short ones fill the end of the run."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
