@@ -37,6 +37,7 @@ import can
 import isotp
 
 import dbc
+from dbc import mdf
 from dbc.bus import open_bus
 from dbc.cli import UsageError
 
@@ -131,6 +132,7 @@ class Attacker:
         return f"{self.sent} spoofed {dbc.MOTOR_CMD} frames (valid CRC and counter, full duty)"
 
     def replay(self, log: Path, ids: set[int] | None) -> str:
+        mdf.need(log)
         try:
             with can.LogReader(log) as reader:
                 frames = [m for m in reader if not m.is_error_frame and not m.is_remote_frame

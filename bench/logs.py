@@ -71,6 +71,7 @@ import can
 import numpy as np
 
 import dbc
+from dbc import mdf
 from dbc.cli import UsageError
 from dbc.codec import Codec, FrameError
 from dbc.transfer import PEDAL_FULL_DEG, app_positions, tps_angles_deg
@@ -284,6 +285,7 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
     last_truth = None
     bad: dict[str, int] = {}
     frames = 0
+    mdf.need(path)
     try:
         reader = can.LogReader(path)
     except Exception as exc:

@@ -30,6 +30,7 @@ import can
 import numpy as np
 
 import dbc
+from dbc import mdf
 from dbc.cli import UsageError
 from dbc.busload import frame_bits
 
@@ -91,6 +92,7 @@ def _read(path: Path) -> list[can.Message]:
         raise UsageError(f"log file not found: {path}")
     if path.is_dir():
         raise UsageError(f"cannot read log {path}: it is a directory")
+    mdf.need(path)
     try:
         with can.LogReader(path) as reader:
             return list(reader)

@@ -15,9 +15,10 @@ from __future__ import annotations
 import functools
 from importlib import resources
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import cantools
-import cantools.database
+if TYPE_CHECKING:
+    import cantools.database
 
 #: The DBC shipped with the package.
 DBC_PATH = Path(str(resources.files(__package__).joinpath("etc.dbc")))
@@ -43,6 +44,8 @@ def load(path: str | Path | None = None) -> cantools.database.can.Database:
 
     Raises :class:`DbcError` with a one-line reason for a missing or malformed file.
     """
+    import cantools.database    # here, not at import: dbc.mdf must be importable before python-can
+
     path = Path(path) if path is not None else DBC_PATH
     try:
         db = cantools.database.load_file(str(path), database_format="dbc", strict=True)
@@ -59,6 +62,8 @@ def load(path: str | Path | None = None) -> cantools.database.can.Database:
         raise DbcError(f"DBC file {path} lacks message(s): {', '.join(missing)}")
     if bitrate(db) is None:
         raise DbcError(f"DBC file {path} declares no bitrate (BA_ \"Baudrate\")")
+    from dbc.codec import Codec
+
     try:
         Codec(db)                        # the E2E layout and the signals' ranges (dbc.codec)
     except ValueError as exc:
@@ -92,7 +97,14 @@ def cycle_ticks(name: str, dt: float) -> int:
     return max(1, int(round(cycle_ms * 1e-3 / dt)))
 
 
-from dbc.codec import Codec, FrameError  # noqa: E402  (re-exported)
+def __getattr__(name: str):
+    """``dbc.Codec`` and ``dbc.FrameError`` (dbc.codec's), imported on first use."""
+    if name in ("Codec", "FrameError"):
+        from dbc import codec
+
+        return getattr(codec, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 __all__ = [
     "DBC_PATH", "MOTOR_CMD", "TPS", "PEDAL", "SUPPLY", "STATUS", "TRUTH", "REQUIRED_MESSAGES",

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import can
 
+from dbc import mdf
 from dbc.bus import BusError
 
 
@@ -33,6 +34,7 @@ class Recorder:
         if suffix not in LOG_SUFFIXES:
             raise BusError(f"unknown log format {path.suffix!r} for {path} (use .blf, .asc, .log or .mf4)")
         self._mf4: list[can.Message] | None = [] if suffix == ".mf4" else None
+        mdf.need(path)
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             kwargs = {"channel": channel} if suffix.startswith(".log") else {}

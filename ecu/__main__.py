@@ -1,3 +1,10 @@
-from ecu.cli import main
+"""``python -m ecu`` and the console script: python-can's MF4 support deferred (dbc.mdf), then the CLI."""
 
-raise SystemExit(main())
+from dbc import mdf
+
+mdf.defer()
+
+from ecu.cli import main  # noqa: E402  (after the deferral: it imports python-can)
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -108,3 +108,20 @@ def test_an_mf4_log_without_asammdf_is_a_one_line_error(tmp_path):
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 1, proc.stderr
     assert proc.stderr.count("\n") == 1 and "needs asammdf" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_the_commands_start_without_mdf_and_load_it_for_an_mf4_log(logs, capsys):
+    # python-can imports asammdf (and through it pandas and canmatrix) for its MF4 support;
+    # the command-line entry points leave it out until a log is .mf4 (dbc.mdf)
+    heavy = ("asammdf", "pandas", "canmatrix")
+    code = ("import sys\nimport ecu.__main__, plant.__main__, bench.__main__\nimport can\n"
+            f"print(sorted(m for m in {heavy!r} if m in sys.modules))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and proc.stdout.strip() == "[]", proc.stdout + proc.stderr
+    # a deferred process reads an .mf4 log (the plant above wrote it deferred): scored as this
+    # process, which imported python-can whole, scores it
+    mf4, _ = logs
+    proc = subprocess.run([sys.executable, "-m", "bench", "analyze", str(mf4)], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.splitlines()[1:] == analyze(capsys, mf4)[1:]
