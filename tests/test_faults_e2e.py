@@ -218,8 +218,10 @@ def sender_was_cyclic(log: Path) -> bool:
 
 
 def kill_plant(ecu: Ecu, mode: str) -> None:
-    plant = subprocess.Popen([sys.executable, "-m", "plant", *ecu.bus_args, "--scenario", "test1", "--mode", mode],
-                             stderr=subprocess.PIPE, text=True)
+    # SCHED_FIFO, as the ECU's: the other tests running beside this one (pytest-xdist) do not
+    # delay the realtime plant's ticks, which would make the valve follow late commands
+    plant = subprocess.Popen([sys.executable, "-m", "plant", *ecu.bus_args, "--scenario", "test1", "--mode", mode,
+                              "--rt-priority", "20"], stderr=subprocess.PIPE, text=True)
     assert plant.stderr.readline().startswith("plant: test1")
     time.sleep(1.0)                                            # running
     assert plant.poll() is None
