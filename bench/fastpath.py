@@ -54,6 +54,7 @@ from dbc import transfer
 from bench.metrics import errors, scoring_start, steady_mask
 from ecu import calibration
 from ecu import fast as efast
+from ecu.estimation import fields
 from ecu.diagnostics import monitoring
 from ecu import numerics
 from ecu.control import kernels as control_kernels
@@ -75,7 +76,7 @@ PEDAL_EVERY = dbc.cycle_ticks(dbc.PEDAL, 1e-3)   # ticks per ETC_PEDAL frame (DB
 
 
 @njit(cache=True)
-def closed_loop(bc, tc, s, ec, d, st, fb, sfb, common, tps_el,
+def closed_loop(bc, tc, s, ec, ss, d, st, fb, sfb, common, tps_el,
                 supply_V, r, dr, ddr, latency_s, rest_s, true_out, duty_out, est_out, target_out):
     """One lockstep run of n = len(true_out) ticks; fills the decoded TRUTH angle, duty and
     estimated angle per tick, and overwrites ``target_out`` (the target as decoded, filled by
@@ -84,18 +85,16 @@ def closed_loop(bc, tc, s, ec, d, st, fb, sfb, common, tps_el,
     (plant.sensors.TPS_TRACKS); ``d`` the controller's ecu.fast.StepData with the run's own
     filter data (changed in place), ``st`` its state (ecu.fast.new_state()), ``fb``, ``sfb``
     those of the fallback controller, which takes over at P1631 (the ticks from there run with
-    it). Returns the safety-monitor state (its flags name branches this path does not
-    implement)."""
-    ss = np.zeros(efast.N_SS)
+    it). ``ss`` is the safety monitor's state (ecu.fast.new_safety_state(), filled in place:
+    its ``unsupported`` names branches this path does not implement)."""
     cmd = np.zeros(2)                        # PlantSim: no command yet, bridge off
     # np.int64(0), not 0: a literal 0 would compile _ticks once more for its own Literal[int] type
     k = _ticks(np.int64(0), d, st, bc, tc, s, ec, ss, common, tps_el, supply_V, r, dr, ddr, latency_s, rest_s, true_out,
                duty_out, est_out, target_out, cmd)
-    if ss[efast.SS_FALLBACK] != 0.0:         # P1631 at tick k - 1
+    if ss[0].fallback != 0:                  # P1631 at tick k - 1
         est_out[k - 1] = efast.handover(ec, ss, fb, sfb)
         _ticks(k, fb, sfb, bc, tc, s, ec, ss, common, tps_el, supply_V, r, dr, ddr, latency_s, rest_s, true_out,
                duty_out, est_out, target_out, cmd)
-    return ss
 
 
 @njit(cache=True)
@@ -105,7 +104,7 @@ def _ticks(k, d, st, bc, tc, s, ec, ss, common, tps_el, supply_V, r, dr, ddr, la
     run or the tick at which the fallback takes over (P1631); returns the next tick. ``cmd``
     carries the command the plant holds (duty, enable)."""
     duty, enable = cmd[0], cmd[1] != 0.0
-    watch = ss[efast.SS_FALLBACK] == 0.0
+    watch = ss[0].fallback == 0
     plant_supply_V = bc[0]["supply_V"]
     n = true_out.shape[0]
     while k < n:
@@ -122,7 +121,7 @@ def _ticks(k, d, st, bc, tc, s, ec, ss, common, tps_el, supply_V, r, dr, ddr, la
         duty = duty_pct / 100.0 if enable else 0.0
         pbody.advance(s, bc, duty, plant_supply_V, rest_s, enable)
         k += 1
-        if watch and ss[efast.SS_FALLBACK] != 0.0:
+        if watch and ss[0].fallback != 0:
             break
     cmd[0], cmd[1] = duty, 1.0 if enable else 0.0
     return k
@@ -280,9 +279,9 @@ class FastRun(NamedTuple):
 def run_outputs(ss: np.ndarray, inp: RunInputs, true: np.ndarray, duty: np.ndarray, est: np.ndarray,
                 target: np.ndarray) -> FastRun:
     """A :class:`FastRun` from :func:`closed_loop`'s series and returned state."""
-    return FastRun(true, duty, est, int(ss[efast.SS_FLAGS]) | inp.flags, int(ss[efast.SS_LIMP_STEPS]),
-                   bool(ss[efast.SS_LIMP]), target, int(ss[efast.SS_EST_N]), int(ss[efast.SS_EST_FIRST]) - 1,
-                   int(ss[efast.SS_FALLBACK]) - 1)
+    m = fields(ss)
+    return FastRun(true, duty, est, int(m.unsupported) | inp.flags, int(m.limp_steps), bool(m.limp), target,
+                   int(m.est_n), int(m.est_first) - 1, int(m.fallback) - 1)
 
 
 def run_loop(c: efast.CompiledController, inp: RunInputs, latency_s: float = LATENCY_S,
@@ -290,9 +289,10 @@ def run_loop(c: efast.CompiledController, inp: RunInputs, latency_s: float = LAT
     """One compiled run on prepared inputs: (the safety monitor's final state, the run)."""
     true, duty, est = np.empty(inp.n), np.empty(inp.n), np.empty(inp.n)
     target = inp.target_deg.copy()
-    ss = closed_loop(inp.bc, inp.tc, inp.s0.copy(), inp.ec, c.fresh(), efast.new_state(), c.fresh_fallback(),
-                     efast.new_state(), inp.common, inp.tps_el, inp.supply_V, inp.r, inp.dr, inp.ddr, latency_s,
-                     dt - latency_s, true, duty, est, target)
+    ss = efast.new_safety_state()
+    closed_loop(inp.bc, inp.tc, inp.s0.copy(), inp.ec, ss, c.fresh(), efast.new_state(), c.fresh_fallback(),
+                efast.new_state(), inp.common, inp.tps_el, inp.supply_V, inp.r, inp.dr, inp.ddr, latency_s,
+                dt - latency_s, true, duty, est, target)
     return ss, run_outputs(ss, inp, true, duty, est, target)
 
 

@@ -63,7 +63,7 @@ def run_samples(indices, seed: int, cal_path: str | None) -> list[dict]:
     dt = float(cal["actuator"]["control_period_s"])
     compiled = {c: fastpath.compiled_controller(c, None, dt, cal_path) for c in CONTROLLERS}
     bounds = {c: mon.MonitorBounds.derive(cal, c) for c in CONTROLLERS}
-    p2101 = efast.ecu_constants(cal, dt)[efast.E_C_P2101]
+    p2101 = int(efast.ecu_constants(cal, dt)[0]["confirm_p2101"])
     out = []
     for i in indices:
         v = draw(seed, i)
@@ -73,9 +73,9 @@ def run_samples(indices, seed: int, cal_path: str | None) -> list[dict]:
             for c in CONTROLLERS:
                 ss, run = fastpath.run_loop(compiled[c], inp, fastpath.LATENCY_S, dt)
                 limp = run.limp_home
-                m = ss[efast.SS_MON:]
+                m = ss[0]["mon"]
                 fired = [code for code, on in (("P2119", m[mon.S_TRACK] and limp), ("P1632", m[mon.S_WDQ]),
-                                                ("P1633", m[mon.S_OSC]), ("P2101", ss[efast.SS_P2101] >= p2101),
+                                                ("P1633", m[mon.S_OSC]), ("P2101", ss[0]["p2101"] >= p2101),
                                                 ("P1630", run.estimator_resets), ("P1631", run.degraded)) if on]
                 rec = {"sample": i, "test": test, "controller": c, "flags": run.flags, "limp_home": limp,
                        "fired": fired, "estimator_resets": run.estimator_resets}

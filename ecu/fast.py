@@ -56,7 +56,7 @@ from ecu.control.kernels import (CONTROL_STATE, GainMapData, backstepping_step, 
                                  pid_step, raw_backstepping_step)
 from ecu.control.registry import CONTROLLERS
 from ecu.control.backstepping import input_model, kf_config, klf_config, nominal_model
-from ecu.estimation import record
+from ecu.estimation import fields, record
 from ecu.estimation.kf_kernels import KFData, kf_reset, kf_step
 from ecu.estimation.klf_kernels import KLFData, klf_reset, klf_step, klf_step_input
 from ecu.estimation.kalman import KFConfig, kf_data
@@ -65,34 +65,55 @@ from ecu.model import NominalModel
 from ecu.diagnostics import monitoring as mon
 from ecu.sensing import PedalTarget, TpsDecoder, mean_track_angle, pedal_sample, target_at, track_angles
 
-__all__ = ["KINDS", "StepData", "CompiledController", "compile_controller", "ecu_constants", "tps_angle",
-           "target_series", "target_frame", "estimate_frame", "ctl_reset", "ctl_step", "ecu_step", "handover",
-           "new_state"]
+__all__ = ["KINDS", "StepData", "CompiledController", "compile_controller", "ECU_CONSTANTS", "SAFETY_STATE",
+           "ecu_constants", "tps_angle", "target_series", "target_frame", "estimate_frame", "ctl_reset", "ctl_step",
+           "ecu_step", "handover", "new_state", "new_safety_state"]
 
 KINDS = ("pid", "fuzzy-pid-ff", "bc", "stbc", "kf-stbc", "sbcklf")
 PID, FPID, BC, STBC, KFSTBC, SBCKLF = range(6)
 #: controller name -> kind (the variant sbcklf-ma is the sbcklf kind with its own sections)
 KIND_OF = {**{name: i for i, name in enumerate(KINDS)}, "sbcklf-ma": SBCKLF}
 
-# --- ECU constants (ec) ----------------------------------------------------------------------
-(E_CLOSED, E_LOW, E_HIGH, E_RPV, E_FULL, E_MIN, E_MAX, E_N, E_T, E_DERIVS, E_BSPLINE,
- E_DUTY_PCT, E_ANGLE_LO, E_ANGLE_HI,
- # the safety monitor's healthy-sensor part (ecu/diagnostics/safety.py, calibration [safety])
- E_SAFETY, E_TPS_LO_V, E_TPS_HI_V, E_CORR, E_TRACK_ERR, E_SUPPLY_MIN, E_APP1_LO_V, E_APP1_HI_V,
- E_APP2_LO_V, E_APP2_HI_V, E_APP_CORR, E_C_P0122, E_C_P0123, E_C_P0222, E_C_P0223, E_C_P2135,
- E_C_P2101, E_LEAD,
- # the level 2 monitor's reaction to P1630 (calibration [monitoring], [safety])
- E_DEGRADE_COUNT, E_DEGRADED_MAX) = range(34)
-N_E = 34
-# --- safety monitor state (ss) and the branches the compiled path does not take (flags) --------
-(SS_HAVE_Z, SS_Z, SS_P0122, SS_P0123, SS_P0222, SS_P0223, SS_P2135, SS_P2101, SS_LIMP,
- SS_FLAGS, SS_LIMP_STEPS,
- # steps so far; P1630: estimator re-initialisations in the run and the step (1-based) of the
- # first; P1631: the step at which the fallback controller took over (Degraded from the next
- # one); 0: none
- SS_STEPS, SS_EST_N, SS_EST_FIRST, SS_FALLBACK) = range(15)
-SS_MON = 15                                # ecu.diagnostics.monitoring state (ms), N_S slots
-N_SS = SS_MON + mon.N_S
+f8, i8 = np.float64, np.int64
+#: The ECU's constants (:func:`ecu_constants`): sensing, target, actuator, and the safety
+#: monitor's healthy-sensor part.
+ECU_CONSTANTS = np.dtype([
+    # ecu.sensing.TpsDecoder: the tracks' angle at the closed stop, their voltage ends, rad per V
+    ("closed", f8), ("low_V", f8), ("high_V", f8), ("rad_per_V", f8),
+    # ecu.sensing.PedalTarget: the pedal's full-travel angle, the target's range (rad), control
+    # steps per pedal sample and its period, the derivatives on (1), the B-spline (1) or the
+    # linear hold (0), the B-spline's lead (s)
+    ("pedal_full", f8), ("target_min", f8), ("target_max", f8), ("steps_per_sample", f8), ("period_s", f8),
+    ("derivatives", i8), ("bspline", i8), ("lead_s", f8),
+    # the duty limit (%), ETC_ECU_STATUS's angle range (deg)
+    ("duty_pct", f8), ("angle_lo", f8), ("angle_hi", f8),
+    # calibration [safety] (SafetyConfig): 0 for an ECU without a safety monitor; the TPS fault
+    # bands (V), the tracks' correlation limit and the tracking error (rad), the supply floor
+    # (V), the pedal's fault bands (V) and correlation limit (pedal fraction), the debounce
+    # counts of the DTCs, the Degraded target limit (rad)
+    ("safety", i8), ("tps_low_V", f8), ("tps_high_V", f8), ("tps_correlation", f8),
+    ("tracking_error", f8), ("supply_min_V", f8), ("app1_low_V", f8), ("app1_high_V", f8),
+    ("app2_low_V", f8), ("app2_high_V", f8), ("app_correlation", f8),
+    ("confirm_p0122", i8), ("confirm_p0123", i8), ("confirm_p0222", i8), ("confirm_p0223", i8),
+    ("confirm_p2135", i8), ("confirm_p2101", i8), ("degraded_max", f8),
+    # calibration [monitoring]: P1631 at this many P1630 events in the operation cycle
+    ("degrade_count", i8),
+])
+#: The safety monitor's state in :func:`ecu_step` (:func:`new_safety_state`).
+SAFETY_STATE = np.dtype([
+    # a measurement seen (1) and the last one (rad)
+    ("have_z", i8), ("z", f8),
+    # the debounce counts of the DTCs' failed checks in a row (ecu.diagnostics.dtc)
+    ("p0122", i8), ("p0123", i8), ("p0222", i8), ("p0223", i8), ("p2135", i8), ("p2101", i8),
+    # limp-home latched (1); the FLAG_* branches met; the steps without the motor driven
+    ("limp", i8), ("unsupported", i8), ("limp_steps", i8),
+    # steps so far; P1630: estimator re-initialisations in the run and the step (1-based) of
+    # the first; P1631: the step at which the fallback controller took over (Degraded from the
+    # next one); 0: none
+    ("steps", i8), ("est_n", i8), ("est_first", i8), ("fallback", i8),
+    # ecu.diagnostics.monitoring's state (its slots)
+    ("mon", f8, (mon.N_S,)),
+])
 #: Flags: the scalar ECU would take a branch of its safety monitor that the compiled path does
 #: not implement (a TPS range or correlation DTC qualifying, a pedal fault, a supply too low to
 #: drive); a run with a flag must be rerun on the scalar path (bench.fastpath does).
@@ -175,45 +196,44 @@ _PLACEHOLDER_KLF = klf_data(KLFConfig(N=2, cell_width_deg=45.0))
 
 
 def ecu_constants(cal: Calibration, dt: float) -> np.ndarray:
-    """Sensing, target and actuator constants of the calibration, read off the ECU's objects."""
+    """The :data:`ECU_CONSTANTS` record of the calibration, read off the ECU's own objects."""
     sensing = section(cal, "sensing")
     tps = TpsDecoder(sensing)
     target = PedalTarget(sensing, dt, dbc.cycle_ticks(dbc.PEDAL, dt) * dt)
-    ec = np.zeros(N_E)
-    ec[E_CLOSED], ec[E_LOW], ec[E_HIGH], ec[E_RPV] = tps._closed, tps._low, tps._high, tps._rad_per_V
-    ec[E_FULL], ec[E_MIN], ec[E_MAX] = target._full, target._min, target._max
-    ec[E_N], ec[E_T] = target._n, target._T
-    ec[E_DERIVS], ec[E_BSPLINE] = float(target._derivs), float(target.mode == "bspline")
-    ec[E_LEAD] = target.lead_s
-    ec[E_DUTY_PCT] = 100.0 * float(section(cal, "actuator")["duty_limit"])
-    ec[E_ANGLE_LO], ec[E_ANGLE_HI] = -20.0, 143.83          # ETC_ECU_STATUS angle range (DBC)
-    _safety_constants(cal, ec)
+    ec = record(ECU_CONSTANTS)
+    e = fields(ec)
+    e.closed, e.low_V, e.high_V, e.rad_per_V = tps._closed, tps._low, tps._high, tps._rad_per_V
+    e.pedal_full, e.target_min, e.target_max = target._full, target._min, target._max
+    e.steps_per_sample, e.period_s, e.lead_s = target._n, target._T, target.lead_s
+    e.derivatives, e.bspline = int(target._derivs), int(target.mode == "bspline")
+    e.duty_pct = 100.0 * float(section(cal, "actuator")["duty_limit"])
+    e.angle_lo, e.angle_hi = -20.0, 143.83          # ETC_ECU_STATUS angle range (DBC)
+    _safety_constants(cal, e)
     return ec
 
 
-def _safety_constants(cal: Calibration, ec: np.ndarray) -> None:
+def _safety_constants(cal: Calibration, e) -> None:
     """The [safety] limits and debounce counts the healthy-sensor path needs (SafetyConfig's)."""
     try:
         from ecu.diagnostics.safety import SafetyConfig
     except ImportError:                       # an ECU without a safety monitor
-        ec[E_SAFETY] = 0.0
+        e.safety = 0
         return
     cfg = SafetyConfig.from_calibration(cal.get("safety", {}))
     confirm = {c.code: c.confirm_count for c in cfg.dtc_configs()}
-    ec[E_SAFETY] = 1.0
-    ec[E_TPS_LO_V], ec[E_TPS_HI_V] = cfg.tps_fault_low_V, cfg.tps_fault_high_V
-    ec[E_CORR] = math.radians(cfg.tps_correlation_deg)
-    ec[E_TRACK_ERR] = math.radians(cfg.tracking_error_deg)
-    ec[E_SUPPLY_MIN] = cfg.supply_min_control_V
-    ec[E_APP1_LO_V], ec[E_APP1_HI_V] = cfg.app1_fault_low_V, cfg.app1_fault_high_V
-    ec[E_APP2_LO_V], ec[E_APP2_HI_V] = cfg.app2_fault_low_V, cfg.app2_fault_high_V
-    ec[E_APP_CORR] = cfg.app_correlation
-    ec[E_DEGRADED_MAX] = math.radians(cfg.degraded_max_deg)        # SafetyMonitor's Degraded limit
+    e.safety = 1
+    e.tps_low_V, e.tps_high_V = cfg.tps_fault_low_V, cfg.tps_fault_high_V
+    e.tps_correlation = math.radians(cfg.tps_correlation_deg)
+    e.tracking_error = math.radians(cfg.tracking_error_deg)
+    e.supply_min_V = cfg.supply_min_control_V
+    e.app1_low_V, e.app1_high_V = cfg.app1_fault_low_V, cfg.app1_fault_high_V
+    e.app2_low_V, e.app2_high_V = cfg.app2_fault_low_V, cfg.app2_fault_high_V
+    e.app_correlation = cfg.app_correlation
+    e.degraded_max = math.radians(cfg.degraded_max_deg)        # SafetyMonitor's Degraded limit
     # MonitorBounds.degrade_count: P1631 at this many P1630 events in the operation cycle
-    ec[E_DEGRADE_COUNT] = int(mon.MonitorConfig.from_calibration(cal.get("monitoring", {})).estimator_degrade_count)
-    for idx, code in ((E_C_P0122, "P0122"), (E_C_P0123, "P0123"), (E_C_P0222, "P0222"),
-                      (E_C_P0223, "P0223"), (E_C_P2135, "P2135"), (E_C_P2101, "P2101")):
-        ec[idx] = confirm[code]
+    e.degrade_count = int(mon.MonitorConfig.from_calibration(cal.get("monitoring", {})).estimator_degrade_count)
+    for code in ("P0122", "P0123", "P0222", "P0223", "P2135", "P2101"):
+        setattr(e, f"confirm_{code.lower()}", confirm[code])
 
 
 def new_state() -> np.ndarray:
@@ -221,15 +241,21 @@ def new_state() -> np.ndarray:
     return record(CONTROL_STATE)
 
 
+def new_safety_state() -> np.ndarray:
+    """The safety monitor's state for :func:`ecu_step` at the start of a run (SAFETY_STATE)."""
+    return record(SAFETY_STATE)
+
+
 def pedal_flags(ec: np.ndarray, app1: np.ndarray, app2: np.ndarray) -> int:
     """FLAG_PEDAL if any pedal sample would trip a pedal check of the safety monitor (range
     P2122-P2128, correlation P2138): the compiled target assumes APP1 is used throughout."""
-    if ec[E_SAFETY] == 0.0:
+    e = fields(ec)
+    if e.safety == 0:
         return 0
     p1 = (app1 - APP1_LOW_V) / _APP1_SPAN_V
     p2 = (app2 - APP2_LOW_V) / (APP2_HIGH_V - APP2_LOW_V)
-    bad = ((app1 < ec[E_APP1_LO_V]) | (app1 > ec[E_APP1_HI_V]) | (app2 < ec[E_APP2_LO_V])
-           | (app2 > ec[E_APP2_HI_V]) | (np.abs(p1 - p2) > ec[E_APP_CORR]))
+    bad = ((app1 < e.app1_low_V) | (app1 > e.app1_high_V) | (app2 < e.app2_low_V)
+           | (app2 > e.app2_high_V) | (np.abs(p1 - p2) > e.app_correlation))
     return FLAG_PEDAL if bool(bad.any()) else 0
 
 
@@ -241,7 +267,8 @@ _track_angles = njit(cache=False)(track_angles)
 @njit(cache=False)
 def tps_angle(ec, v1, v2):
     """TpsDecoder.angle (ecu.sensing.mean_track_angle): the mean of the two track angles (rad)."""
-    return _mean_track_angle(ec[E_CLOSED], ec[E_LOW], ec[E_HIGH], ec[E_RPV], v1, v2)
+    e = ec[0]
+    return _mean_track_angle(e.closed, e.low_V, e.high_V, e.rad_per_V, v1, v2)
 
 
 _pedal_sample = njit(cache=False)(pedal_sample)
@@ -254,15 +281,16 @@ def target_series(ec, app1, n_ticks, pedal_every, r, dr, ddr):
     """PedalTarget over a run (its own functions, ecu.sensing.pedal_sample and target_at):
     pedal sample m (APP1 volts ``app1[m]``) arrives before the control step of tick
     m * pedal_every; fills r, r', r'' (rad, rad/s, rad/s^2) per tick."""
+    e = ec[0]
     p = np.zeros(4)
     since = 0
-    linear = ec[E_BSPLINE] == 0.0
-    derivatives = ec[E_DERIVS] != 0.0
-    target = ec[E_MIN]
+    linear = e.bspline == 0
+    derivatives = e.derivatives != 0
+    target = e.target_min
     for k in range(n_ticks):
         if k % pedal_every == 0:
             position = (app1[k // pedal_every] - APP1_LOW_V) / _APP1_SPAN_V   # app_positions()[0]
-            angle = min(ec[E_MAX], max(ec[E_MIN], position * ec[E_FULL]))
+            angle = min(e.target_max, max(e.target_min, position * e.pedal_full))
             if k == 0:
                 p[:] = angle
                 target = angle
@@ -270,7 +298,7 @@ def target_series(ec, app1, n_ticks, pedal_every, r, dr, ddr):
                 _pedal_sample(p, angle, target, linear)
             since = 0
         since += 1
-        target, dr[k], ddr[k] = _target_at(p, since, ec[E_N], ec[E_T], ec[E_LEAD], linear, derivatives)
+        target, dr[k], ddr[k] = _target_at(p, since, e.steps_per_sample, e.period_s, e.lead_s, linear, derivatives)
         r[k] = target
 
 
@@ -329,18 +357,18 @@ def quantise(value, scale, offset):
 def target_frame(ec, r):
     """The target r (rad) as ETC_ECU_STATUS carries it: TargetAngle_deg within the signal's
     range, decoded (0.01 deg)."""
-    return quantise(min(ec[E_ANGLE_HI], max(ec[E_ANGLE_LO], r * RAD_TO_DEG)), 0.01, -20.0)
+    e = ec[0]
+    return quantise(min(e.angle_hi, max(e.angle_lo, r * RAD_TO_DEG)), 0.01, -20.0)
 
 
 @njit(cache=False)
-def _report(ss, idx, failed, confirm):
-    """A DTC's test result (ecu.diagnostics.dtc debounce): the run of consecutive failed checks; True when
-    it reaches the confirm count (the DTC qualifies, its reaction latches for the cycle)."""
+def _debounce(count, failed):
+    """A DTC's test result (ecu.diagnostics.dtc debounce): the run of consecutive failed checks
+    after this one (the DTC qualifies when it reaches the confirm count; its reaction latches
+    for the cycle)."""
     if failed:
-        ss[idx] = ss[idx] + 1.0 if ss[idx] > 0.0 else 1.0
-        return ss[idx] >= confirm
-    ss[idx] = 0.0
-    return False
+        return count + 1 if count > 0 else 1
+    return 0
 
 
 @njit(cache=False, inline='always')
@@ -351,28 +379,33 @@ def ecu_step(ec, ss, d, st, v1, v2, r, dr, ddr, supply_V):
     reset on the first measurement, P2101 (tracking error, latching limp-home), the supply
     floor, and the level 2 monitor with its reactions (EcuCore._estimator_implausible on P1630:
     the running controller re-initialised on the measurement by ``ctl_reset``, the kernels of
-    ``Controller.reset``; at the ``estimator_degrade_count``-th time ss[SS_FALLBACK] is set:
+    ``Controller.reset``; at the ``estimator_degrade_count``-th time the state's ``fallback`` is set:
     the caller hands over to the fallback controller, reset on the measurement
     (:func:`handover`), and from the next step on the ECU is Degraded, the target limited to
     ``degraded_max_deg``). ``d``, ``st`` the running controller's step data and state. Returns
     (MotorEnable, DutyCycle_pct and EstimatedAngle_deg as decoded, the target r used);
-    branches it does not implement set ss[SS_FLAGS]."""
+    branches it does not implement set the state's ``unsupported`` (FLAG_* bits)."""
+    e = ec[0]
+    m = ss[0]
     z = 0.0
     have = True
-    ss[SS_STEPS] += 1.0
-    if ec[E_SAFETY] != 0.0:
+    m.steps += 1
+    if e.safety != 0:
         # SafetyMonitor.tps_frame: range checks (P0122/3, P0222/3), correlation (P2135)
-        lo, hi = ec[E_TPS_LO_V], ec[E_TPS_HI_V]
+        lo, hi = e.tps_low_V, e.tps_high_V
         low1, high1, low2, high2 = v1 < lo, v1 > hi, v2 < lo, v2 > hi
-        if (_report(ss, SS_P0122, low1, ec[E_C_P0122]) | _report(ss, SS_P0123, high1, ec[E_C_P0123])
-                | _report(ss, SS_P0222, low2, ec[E_C_P0222]) | _report(ss, SS_P0223, high2, ec[E_C_P0223])):
-            ss[SS_FLAGS] = float(int(ss[SS_FLAGS]) | FLAG_TPS_RANGE)
-        a1, a2 = _track_angles(ec[E_CLOSED], ec[E_LOW], ec[E_HIGH], ec[E_RPV], v1, v2)   # TpsDecoder.angles
+        m.p0122, m.p0123 = _debounce(m.p0122, low1), _debounce(m.p0123, high1)
+        m.p0222, m.p0223 = _debounce(m.p0222, low2), _debounce(m.p0223, high2)
+        if (m.p0122 >= e.confirm_p0122 or m.p0123 >= e.confirm_p0123 or m.p0222 >= e.confirm_p0222
+                or m.p0223 >= e.confirm_p0223):
+            m.unsupported |= FLAG_TPS_RANGE
+        a1, a2 = _track_angles(e.closed, e.low_V, e.high_V, e.rad_per_V, v1, v2)   # TpsDecoder.angles
         in1 = not (low1 or high1)
         in2 = not (low2 or high2)
         if in1 and in2:
-            if _report(ss, SS_P2135, abs(a1 - a2) > ec[E_CORR], ec[E_C_P2135]):
-                ss[SS_FLAGS] = float(int(ss[SS_FLAGS]) | FLAG_TPS_CORRELATION)
+            m.p2135 = _debounce(m.p2135, abs(a1 - a2) > e.tps_correlation)
+            if m.p2135 >= e.confirm_p2135:
+                m.unsupported |= FLAG_TPS_CORRELATION
             z = tps_angle(ec, v1, v2)
         elif in1:
             z = a1
@@ -380,52 +413,52 @@ def ecu_step(ec, ss, d, st, v1, v2, r, dr, ddr, supply_V):
             z = a2
         else:
             have = False
-        if supply_V < ec[E_SUPPLY_MIN]:
-            ss[SS_FLAGS] = float(int(ss[SS_FLAGS]) | FLAG_SUPPLY)
-        run = have and ss[SS_LIMP] == 0.0                       # SafetyMonitor.step
+        if supply_V < e.supply_min_V:
+            m.unsupported |= FLAG_SUPPLY
+        run = have and m.limp == 0                              # SafetyMonitor.step
     else:
         z = tps_angle(ec, v1, v2)
         run = supply_V > 1.0
-    if ss[SS_FALLBACK] != 0.0 and run and r > ec[E_DEGRADED_MAX]:
-        r, dr, ddr = ec[E_DEGRADED_MAX], 0.0, 0.0   # Degraded: SafetyMonitor's Decision.target_max
+    if m.fallback != 0 and run and r > e.degraded_max:
+        r, dr, ddr = e.degraded_max, 0.0, 0.0   # Degraded: SafetyMonitor's Decision.target_max
     if have:
-        if ss[SS_HAVE_Z] == 0.0:
+        if m.have_z == 0:
             ctl_reset(d, st, z)
-            ss[SS_HAVE_Z] = 1.0
-        ss[SS_Z] = z
+            m.have_z = 1
+        m.z = z
     duty = 0.0
     if run:
-        u = ctl_step(d, st, ss[SS_Z], r, dr, ddr, supply_V)
+        u = ctl_step(d, st, m.z, r, dr, ddr, supply_V)
         duty = 100.0 * u / supply_V
         if duty != duty:                      # not a number: never drive on it
             run, duty = False, 0.0
         else:
-            lim = ec[E_DUTY_PCT]
+            lim = e.duty_pct
             duty = max(-lim, min(lim, duty))
-    if ec[E_SAFETY] != 0.0:
+    if e.safety != 0:
         if run and have:                      # SafetyMonitor.after_step: P2101
-            if _report(ss, SS_P2101, abs(z - r) > ec[E_TRACK_ERR], ec[E_C_P2101]):
-                ss[SS_LIMP] = 1.0
+            m.p2101 = _debounce(m.p2101, abs(z - r) > e.tracking_error)
+            if m.p2101 >= e.confirm_p2101:
+                m.limp = 1
         if run:                               # EcuCore: the level 2 function monitor
-            ev = _monitor_step(d.mc, ss[SS_MON:], ss[SS_Z], r, st[0].estimate, duty * 0.01 * supply_V,
-                               supply_V, True)
+            ev = _monitor_step(d.mc, m.mon, m.z, r, st[0].estimate, duty * 0.01 * supply_V, supply_V, True)
             if ev & _MON_LIMP:
-                ss[SS_LIMP] = 1.0
+                m.limp = 1
             if ev & mon.EV_ESTIMATOR:         # P1630: EcuCore._estimator_implausible
-                ss[SS_EST_N] += 1.0
-                if ss[SS_EST_FIRST] == 0.0:
-                    ss[SS_EST_FIRST] = ss[SS_STEPS]
-                if ss[SS_EST_N] >= ec[E_DEGRADE_COUNT] and ss[SS_FALLBACK] == 0.0:
-                    ss[SS_FALLBACK] = ss[SS_STEPS]   # P1631: the caller's handover()
-                ctl_reset(d, st, ss[SS_Z])
+                m.est_n += 1
+                if m.est_first == 0:
+                    m.est_first = m.steps
+                if m.est_n >= e.degrade_count and m.fallback == 0:
+                    m.fallback = m.steps      # P1631: the caller's handover()
+                ctl_reset(d, st, m.z)
         else:
-            ss[SS_MON + mon.S_ON] = 0.0
+            m.mon[mon.S_ON] = 0.0
         if not run:
-            ss[SS_LIMP_STEPS] += 1.0
+            m.limp_steps += 1
     if run:
         est = st[0].estimate
     else:
-        est = ss[SS_Z] if ss[SS_HAVE_Z] != 0.0 else 0.0
+        est = m.z if m.have_z != 0 else 0.0
     return run, quantise(duty, 0.01, 0.0), estimate_frame(ec, est), r
 
 
@@ -435,7 +468,8 @@ def estimate_frame(ec, est):
     is not finite) within the signal's range, decoded (0.01 deg)."""
     if not math.isfinite(est):
         est = 0.0
-    return quantise(min(ec[E_ANGLE_HI], max(ec[E_ANGLE_LO], est * RAD_TO_DEG)), 0.01, -20.0)
+    e = ec[0]
+    return quantise(min(e.angle_hi, max(e.angle_lo, est * RAD_TO_DEG)), 0.01, -20.0)
 
 
 @njit(cache=False)
@@ -443,5 +477,5 @@ def handover(ec, ss, fb, sfb):
     """P1631 (EcuCore._estimator_implausible): the fallback controller ``fb`` (its fresh state
     ``sfb``: the node's ``make(fallback)``) reset on the measurement; returns the estimate the
     step reports, as decoded (the new controller's)."""
-    ctl_reset(fb, sfb, ss[SS_Z])
+    ctl_reset(fb, sfb, ss[0].z)
     return estimate_frame(ec, sfb[0].estimate)
