@@ -62,6 +62,7 @@ from ecu.estimation.klf_kernels import KLFData, klf_reset, klf_step, klf_step_in
 from ecu.estimation.kalman import KFConfig, kf_data
 from ecu.estimation.klf import KLFConfig, klf_data
 from ecu.model import NominalModel
+from ecu.diagnostics import dtc
 from ecu.diagnostics import monitoring as mon
 from ecu.sensing import PedalTarget, TpsDecoder, mean_track_angle, pedal_sample, target_at, track_angles
 
@@ -89,13 +90,15 @@ ECU_CONSTANTS = np.dtype([
     ("duty_pct", f8), ("angle_lo", f8), ("angle_hi", f8),
     # calibration [safety] (SafetyConfig): 0 for an ECU without a safety monitor; the TPS fault
     # bands (V), the tracks' correlation limit and the tracking error (rad), the supply floor
-    # (V), the pedal's fault bands (V) and correlation limit (pedal fraction), the debounce
-    # counts of the DTCs, the Degraded target limit (rad)
+    # (V), the pedal's fault bands (V) and correlation limit (pedal fraction), the DTCs'
+    # debounce counts (confirm, heal), the Degraded target limit (rad)
     ("safety", i8), ("tps_low_V", f8), ("tps_high_V", f8), ("tps_correlation", f8),
     ("tracking_error", f8), ("supply_min_V", f8), ("app1_low_V", f8), ("app1_high_V", f8),
     ("app2_low_V", f8), ("app2_high_V", f8), ("app_correlation", f8),
     ("confirm_p0122", i8), ("confirm_p0123", i8), ("confirm_p0222", i8), ("confirm_p0223", i8),
-    ("confirm_p2135", i8), ("confirm_p2101", i8), ("degraded_max", f8),
+    ("confirm_p2135", i8), ("confirm_p2101", i8), ("heal_p0122", i8), ("heal_p0123", i8),
+    ("heal_p0222", i8), ("heal_p0223", i8), ("heal_p2135", i8), ("heal_p2101", i8),
+    ("degraded_max", f8),
     # calibration [monitoring]: P1631 at this many P1630 events in the operation cycle
     ("degrade_count", i8),
 ])
@@ -103,7 +106,7 @@ ECU_CONSTANTS = np.dtype([
 SAFETY_STATE = np.dtype([
     # a measurement seen (1) and the last one (rad)
     ("have_z", i8), ("z", f8),
-    # the debounce counts of the DTCs' failed checks in a row (ecu.diagnostics.dtc)
+    # the DTCs' debounce counters (ecu.diagnostics.dtc.debounce)
     ("p0122", i8), ("p0123", i8), ("p0222", i8), ("p0223", i8), ("p2135", i8), ("p2101", i8),
     # limp-home latched (1); the FLAG_* branches met; the steps without the motor driven
     ("limp", i8), ("unsupported", i8), ("limp_steps", i8),
@@ -220,7 +223,7 @@ def _safety_constants(cal: Calibration, e) -> None:
         e.safety = 0
         return
     cfg = SafetyConfig.from_calibration(cal.get("safety", {}))
-    confirm = {c.code: c.confirm_count for c in cfg.dtc_configs()}
+    dtcs = {c.code: c for c in cfg.dtc_configs()}
     e.safety = 1
     e.tps_low_V, e.tps_high_V = cfg.tps_fault_low_V, cfg.tps_fault_high_V
     e.tps_correlation = math.radians(cfg.tps_correlation_deg)
@@ -233,7 +236,8 @@ def _safety_constants(cal: Calibration, e) -> None:
     # MonitorBounds.degrade_count: P1631 at this many P1630 events in the operation cycle
     e.degrade_count = int(mon.MonitorConfig.from_calibration(cal.get("monitoring", {})).estimator_degrade_count)
     for code in ("P0122", "P0123", "P0222", "P0223", "P2135", "P2101"):
-        setattr(e, f"confirm_{code.lower()}", confirm[code])
+        setattr(e, f"confirm_{code.lower()}", dtcs[code].confirm_count)
+        setattr(e, f"heal_{code.lower()}", dtcs[code].heal_count)
 
 
 def new_state() -> np.ndarray:
@@ -361,14 +365,9 @@ def target_frame(ec, r):
     return quantise(min(e.angle_hi, max(e.angle_lo, r * RAD_TO_DEG)), 0.01, -20.0)
 
 
-@njit(cache=False)
-def _debounce(count, failed):
-    """A DTC's test result (ecu.diagnostics.dtc debounce): the run of consecutive failed checks
-    after this one (the DTC qualifies when it reaches the confirm count; its reaction latches
-    for the cycle)."""
-    if failed:
-        return count + 1 if count > 0 else 1
-    return 0
+#: A DTC's test result (ecu.diagnostics.dtc.debounce, compiled): the DTC qualifies when its
+#: counter reaches the confirm count, and its reaction here latches for the run.
+_debounce = njit(cache=False)(dtc.debounce)
 
 
 @njit(cache=False, inline='always')
@@ -394,8 +393,10 @@ def ecu_step(ec, ss, d, st, v1, v2, r, dr, ddr, supply_V):
         # SafetyMonitor.tps_frame: range checks (P0122/3, P0222/3), correlation (P2135)
         lo, hi = e.tps_low_V, e.tps_high_V
         low1, high1, low2, high2 = v1 < lo, v1 > hi, v2 < lo, v2 > hi
-        m.p0122, m.p0123 = _debounce(m.p0122, low1), _debounce(m.p0123, high1)
-        m.p0222, m.p0223 = _debounce(m.p0222, low2), _debounce(m.p0223, high2)
+        m.p0122 = _debounce(m.p0122, low1, e.confirm_p0122, e.heal_p0122)
+        m.p0123 = _debounce(m.p0123, high1, e.confirm_p0123, e.heal_p0123)
+        m.p0222 = _debounce(m.p0222, low2, e.confirm_p0222, e.heal_p0222)
+        m.p0223 = _debounce(m.p0223, high2, e.confirm_p0223, e.heal_p0223)
         if (m.p0122 >= e.confirm_p0122 or m.p0123 >= e.confirm_p0123 or m.p0222 >= e.confirm_p0222
                 or m.p0223 >= e.confirm_p0223):
             m.unsupported |= FLAG_TPS_RANGE
@@ -403,7 +404,7 @@ def ecu_step(ec, ss, d, st, v1, v2, r, dr, ddr, supply_V):
         in1 = not (low1 or high1)
         in2 = not (low2 or high2)
         if in1 and in2:
-            m.p2135 = _debounce(m.p2135, abs(a1 - a2) > e.tps_correlation)
+            m.p2135 = _debounce(m.p2135, abs(a1 - a2) > e.tps_correlation, e.confirm_p2135, e.heal_p2135)
             if m.p2135 >= e.confirm_p2135:
                 m.unsupported |= FLAG_TPS_CORRELATION
             z = tps_angle(ec, v1, v2)
@@ -437,7 +438,7 @@ def ecu_step(ec, ss, d, st, v1, v2, r, dr, ddr, supply_V):
             duty = max(-lim, min(lim, duty))
     if e.safety != 0:
         if run and have:                      # SafetyMonitor.after_step: P2101
-            m.p2101 = _debounce(m.p2101, abs(z - r) > e.tracking_error)
+            m.p2101 = _debounce(m.p2101, abs(z - r) > e.tracking_error, e.confirm_p2101, e.heal_p2101)
             if m.p2101 >= e.confirm_p2101:
                 m.limp = 1
         if run:                               # EcuCore: the level 2 function monitor

@@ -14,7 +14,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from ecu.diagnostics.dtc import (CDTC, INITIAL_STATUS, PDTC, TF, TFSLC, TFTOC, TNCSLC, TNCTOC, WIR, DtcConfig,
-                     DtcMemory, dtc_code, dtc_number)
+                     DtcMemory, debounce, dtc_code, dtc_number)
 
 N, M = 3, 2            # confirm after N consecutive failed checks, heal after M passed ones
 AGING, WIR_OFF = 4, 2  # operation cycles
@@ -121,6 +121,18 @@ def test_debounce_confirms_after_n_consecutive_failures_only():
     m.report("P2135", True)                  # the third in a row
     assert m.status("P2135") == TF | TFTOC | PDTC | CDTC | TFSLC | WIR == 0xAF
     assert m.active_count() == 1
+
+
+def test_debounce_counter_by_hand():
+    # confirm 3, heal 2 (module docstring): up from max(c, 0), down from min(c, 0), held at the ends
+    results = [True, True, False, True, True, True, True, False, False, False, True]
+    want = [1, 2, -1, 1, 2, 3, 3, -1, -2, -2, 1]
+    c, got = 0, []
+    for failed in results:
+        c = debounce(c, failed, 3, 2)
+        got.append(c)
+    assert got == want
+    assert debounce(7, True, 3, 2) == 3 and debounce(-7, False, 3, 2) == -2   # a lowered count
 
 
 def test_healing_after_m_passes_keeps_the_history_bits():

@@ -125,6 +125,17 @@ class DtcConfig:
         return dtc_number(self.code)
 
 
+def debounce(counter: int, failed: bool, confirm_count: int, heal_count: int) -> int:
+    """The debounce counter after one test result (module docstring): +``confirm_count`` is
+    qualified failed, -``heal_count`` qualified passed, where it stays. Plain arithmetic:
+    :meth:`DtcMemory.report` calls it, and ecu.fast compiles it for the sweeps' checks."""
+    if failed:
+        c = (counter if counter > 0 else 0) + 1
+        return confirm_count if c >= confirm_count else c
+    c = (counter if counter < 0 else 0) - 1
+    return -heal_count if c <= -heal_count else c
+
+
 class _Entry:
     __slots__ = ("cfg", "heal", "status", "counter", "aging", "wir_good", "occurrences")
 
@@ -166,25 +177,20 @@ class DtcMemory:
         if not failed and e.counter <= e.heal:
             return                    # healed already: a further pass changes nothing (fast path)
         before = e.status
+        cfg = e.cfg
+        c = e.counter = debounce(e.counter, failed, cfg.confirm_count, cfg.heal_count)
         if failed:
-            c = (e.counter if e.counter > 0 else 0) + 1
-            if c >= e.cfg.confirm_count:
-                c = e.cfg.confirm_count
+            if c == cfg.confirm_count:
                 if not e.status & TF or e.status & (TNCTOC | TNCSLC):
                     e.occurrences += 1
                 s = (e.status | TF | TFTOC | PDTC | CDTC | TFSLC) & ~(TNCSLC | TNCTOC)
-                if e.cfg.warning_indicator:
+                if cfg.warning_indicator:
                     s |= WIR
                 e.status = s
                 e.aging = 0
                 e.wir_good = 0
-            e.counter = c
-        else:
-            c = (e.counter if e.counter < 0 else 0) - 1
-            if c <= -e.cfg.heal_count:
-                c = -e.cfg.heal_count
-                e.status &= ~(TF | TNCSLC | TNCTOC)
-            e.counter = c
+        elif c == e.heal:
+            e.status &= ~(TF | TNCSLC | TNCTOC)
         if e.status != before:
             self.revision += 1
             if (e.status ^ before) & STORED_BITS or failed:
