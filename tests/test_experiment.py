@@ -106,3 +106,29 @@ def test_unknown_controller_and_test_are_one_line_errors():
         proc = subprocess.run([sys.executable, "-m", "bench", *args], capture_output=True, text=True, timeout=60)
         assert proc.returncode == 1 and "Traceback" not in proc.stderr
         assert proc.stderr.strip().count("\n") == 0 and "error" in proc.stderr
+
+
+def test_the_kernels_are_compiled_once_before_the_runs_start(tmp_path, monkeypatch, capsys):
+    # on a cold cache (a fresh checkout) the experiment's process compiles them, one line each,
+    # so that the nodes of its parallel runs load numba's cache instead of compiling side by side
+    from bench import runner
+    from bench.cli import main
+    from dbc.cli import UsageError
+    from ecu import estimation
+    import plant.node
+
+    order = []
+    monkeypatch.setattr(estimation, "warm_up", lambda prog: order.append(("ecu kernels", prog)))
+    monkeypatch.setattr(plant.node, "compile_kernels", lambda params: order.append(("plant kernels", params.J)))
+
+    def run(spec, logs):
+        order.append(("run", spec.controller))
+        raise UsageError("not run here")
+
+    monkeypatch.setattr(runner, "run", run)
+    code = main(["--controllers", "pid,bc", "--tests", "step", "--jobs", "1", "--out", str(tmp_path), "--no-progress"])
+    assert code == 1 and "not run here" in capsys.readouterr().err
+    from plant import units
+
+    assert order == [("ecu kernels", "etc-bench"), ("plant kernels", units.load("bench").params.J),
+                     ("run", "pid"), ("run", "bc")]
