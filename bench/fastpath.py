@@ -75,47 +75,78 @@ LATENCY_S = 2.5e-4
 PEDAL_EVERY = dbc.cycle_ticks(dbc.PEDAL, 1e-3)   # ticks per ETC_PEDAL frame (DBC cycle time)
 
 
+class LoopPlant(NamedTuple):
+    """The plant's side of :func:`closed_loop`: the body's constants and its state (plant.body;
+    ``state`` changed in place), the TPS tracks (plant.sensors.TPS_TRACKS), and the run's
+    noise: the common draw per tick and the two tracks' electrical draws (interleaved)."""
+
+    body: np.ndarray
+    state: np.ndarray
+    tracks: np.ndarray
+    common: np.ndarray
+    tps_el: np.ndarray
+
+
+class LoopEcu(NamedTuple):
+    """The ECU's side of :func:`closed_loop`: its constants (ecu.fast.ECU_CONSTANTS), its safety
+    monitor's state (ecu.fast.new_safety_state(), filled in place: ``unsupported`` names the
+    branches this path does not implement), the supply as it receives it, and its target per
+    tick (r, r', r'')."""
+
+    ec: np.ndarray
+    ss: np.ndarray
+    supply_V: float
+    r: np.ndarray
+    dr: np.ndarray
+    ddr: np.ndarray
+
+
+class LoopSeries(NamedTuple):
+    """What :func:`closed_loop` fills per tick: the angle as ETC_PLANT_TRUTH decodes it, the
+    duty and the estimated angle as ETC_MOTOR_CMD and ETC_ECU_STATUS do, and the target as
+    decoded, which the caller fills and the loop overwrites where the ECU limited it
+    (Degraded)."""
+
+    true: np.ndarray
+    duty: np.ndarray
+    est: np.ndarray
+    target: np.ndarray
+
+
 @njit(cache=True)
-def closed_loop(bc, tc, s, ec, ss, d, st, fb, sfb, common, tps_el,
-                supply_V, r, dr, ddr, latency_s, rest_s, true_out, duty_out, est_out, target_out):
-    """One lockstep run of n = len(true_out) ticks; fills the decoded TRUTH angle, duty and
-    estimated angle per tick, and overwrites ``target_out`` (the target as decoded, filled by
-    the caller) where the ECU limited it (Degraded). ``bc``, ``s``: the body's constants and
-    state (plant.body; ``s`` changed in place), ``tc`` the TPS tracks
-    (plant.sensors.TPS_TRACKS); ``d`` the controller's ecu.fast.StepData with the run's own
-    filter data (changed in place), ``st`` its state (ecu.fast.new_state()), ``fb``, ``sfb``
-    those of the fallback controller, which takes over at P1631 (the ticks from there run with
-    it). ``ss`` is the safety monitor's state (ecu.fast.new_safety_state(), filled in place:
-    its ``unsupported`` names branches this path does not implement)."""
+def closed_loop(plant, ecu, d, st, fb, sfb, latency_s, rest_s, out):
+    """One lockstep run of n = len(out.true) ticks (:class:`LoopPlant`, :class:`LoopEcu`,
+    :class:`LoopSeries`). ``d`` the controller's ecu.fast.StepData with the run's own filter
+    data (changed in place), ``st`` its state (ecu.fast.new_state()), ``fb``, ``sfb`` those of
+    the fallback controller, which takes over at P1631 (the ticks from there run with it)."""
     cmd = np.zeros(2)                        # PlantSim: no command yet, bridge off
     # np.int64(0), not 0: a literal 0 would compile _ticks once more for its own Literal[int] type
-    k = _ticks(np.int64(0), d, st, bc, tc, s, ec, ss, common, tps_el, supply_V, r, dr, ddr, latency_s, rest_s, true_out,
-               duty_out, est_out, target_out, cmd)
-    if ss[0].fallback != 0:                  # P1631 at tick k - 1
-        est_out[k - 1] = efast.handover(ec, ss, fb, sfb)
-        _ticks(k, fb, sfb, bc, tc, s, ec, ss, common, tps_el, supply_V, r, dr, ddr, latency_s, rest_s, true_out,
-               duty_out, est_out, target_out, cmd)
+    k = _ticks(np.int64(0), plant, ecu, d, st, latency_s, rest_s, out, cmd)
+    if ecu.ss[0].fallback != 0:              # P1631 at tick k - 1
+        out.est[k - 1] = efast.handover(ecu.ec, ecu.ss, fb, sfb)
+        _ticks(k, plant, ecu, fb, sfb, latency_s, rest_s, out, cmd)
 
 
 @njit(cache=True)
-def _ticks(k, d, st, bc, tc, s, ec, ss, common, tps_el, supply_V, r, dr, ddr, latency_s, rest_s, true_out,
-           duty_out, est_out, target_out, cmd):
+def _ticks(k, plant, ecu, d, st, latency_s, rest_s, out, cmd):
     """Ticks k.. of :func:`closed_loop` with the controller ``d``, ``st``, up to the end of the
     run or the tick at which the fallback takes over (P1631); returns the next tick. ``cmd``
     carries the command the plant holds (duty, enable)."""
+    bc, s, tc, common, tps_el = plant.body, plant.state, plant.tracks, plant.common, plant.tps_el
+    ec, ss, r, dr, ddr = ecu.ec, ecu.ss, ecu.r, ecu.dr, ecu.ddr
     duty, enable = cmd[0], cmd[1] != 0.0
     watch = ss[0].fallback == 0
     plant_supply_V = bc[0]["supply_V"]
-    n = true_out.shape[0]
+    n = out.true.shape[0]
     while k < n:
         angle = s[0]["theta"] * efast.RAD_TO_DEG      # body.angle_deg
-        true_out[k] = efast.quantise(angle, 0.002, -20.0)
+        out.true[k] = efast.quantise(angle, 0.002, -20.0)
         v1, v2 = psensors.tps_read(angle, common[k], tps_el[2 * k], tps_el[2 * k + 1], tc, 0.0)
-        run, duty_pct, est, r_used = efast.ecu_step(ec, ss, d, st, v1, v2, r[k], dr[k], ddr[k], supply_V)
-        duty_out[k] = duty_pct
-        est_out[k] = est
+        run, duty_pct, est, r_used = efast.ecu_step(ec, ss, d, st, v1, v2, r[k], dr[k], ddr[k], ecu.supply_V)
+        out.duty[k] = duty_pct
+        out.est[k] = est
         if r_used != r[k]:
-            target_out[k] = efast.target_frame(ec, r_used)
+            out.target[k] = efast.target_frame(ec, r_used)
         pbody.advance(s, bc, duty, plant_supply_V, latency_s, enable)
         enable = run                         # PlantSim.command
         duty = duty_pct / 100.0 if enable else 0.0
@@ -199,7 +230,7 @@ class RunInputs(NamedTuple):
 
     n: int
     t: np.ndarray
-    bc: np.ndarray          # body constants (plant.body.BODY_CONSTANTS)
+    bc: np.ndarray          # the body's constants (plant.body.BODY_CONSTANTS)
     tc: np.ndarray          # the TPS tracks (plant.sensors.TPS_TRACKS)
     s0: np.ndarray          # initial body state (plant.body.BODY_STATE)
     common: np.ndarray
@@ -290,9 +321,10 @@ def run_loop(c: efast.CompiledController, inp: RunInputs, latency_s: float = LAT
     true, duty, est = np.empty(inp.n), np.empty(inp.n), np.empty(inp.n)
     target = inp.target_deg.copy()
     ss = efast.new_safety_state()
-    closed_loop(inp.bc, inp.tc, inp.s0.copy(), inp.ec, ss, c.fresh(), efast.new_state(), c.fresh_fallback(),
-                efast.new_state(), inp.common, inp.tps_el, inp.supply_V, inp.r, inp.dr, inp.ddr, latency_s,
-                dt - latency_s, true, duty, est, target)
+    closed_loop(LoopPlant(inp.bc, inp.s0.copy(), inp.tc, inp.common, inp.tps_el),
+                LoopEcu(inp.ec, ss, inp.supply_V, inp.r, inp.dr, inp.ddr),
+                c.fresh(), efast.new_state(), c.fresh_fallback(), efast.new_state(), latency_s, dt - latency_s,
+                LoopSeries(true, duty, est, target))
     return ss, run_outputs(ss, inp, true, duty, est, target)
 
 
