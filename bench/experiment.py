@@ -25,7 +25,6 @@ from pathlib import Path
 import numpy as np
 
 from bench import report, runner
-from bench.commands.common import PROG
 from bench.logs import read_log
 from bench.names import EXPERIMENT_TESTS as TESTS
 from dbc.cli import UsageError, parse_assignments, parse_names
@@ -100,15 +99,8 @@ def run_experiment(args) -> int:
     from tqdm import tqdm
 
     from bench import plots
-    from dbc.jit import compile_notice
-    from ecu import estimation
-    from plant.node import compile_kernels
 
-    # the nodes' kernels compiled here, once, with one line on a cold cache (a fresh checkout):
-    # every run's ECU and plant then load numba's cache instead of compiling side by side
-    estimation.warm_up(PROG)
-    with compile_notice(f"{PROG}: compiling the plant's kernels (first run only; numba caches them)"):
-        compile_kernels(params)
+    runner.compile_node_kernels(params)
 
     records, runs, failures = [], {}, []
     with ThreadPoolExecutor(max_workers=jobs) as pool, \

@@ -92,6 +92,22 @@ def _first_line(proc: subprocess.Popen, timeout_s: float) -> str:
     return line[0] if line else ""
 
 
+def compile_node_kernels(params=None) -> None:
+    """The ECU's and the plant's kernels compiled (or loaded) in this process, one line each on
+    a cold cache (a fresh checkout; nothing on a warm one): the nodes that runs start then load
+    numba's cache instead of compiling, silently and, for parallel runs, side by side.
+    ``params``: the plant's (plant.params.ThrottleParams; Table 1 when None)."""
+    from bench.commands.common import PROG
+    from dbc.jit import compile_notice
+    from ecu import estimation
+    from plant.node import compile_kernels
+    from plant.params import ThrottleParams
+
+    estimation.warm_up(PROG)
+    with compile_notice(f"{PROG}: compiling the plant's kernels (first run only; numba caches them)"):
+        compile_kernels(params if params is not None else ThrottleParams())
+
+
 def run(spec: RunSpec, out_dir: str | Path, timeout_s: float = 600.0) -> RunResult:
     """Run one scenario over the bus; returns where the log is. Raises RunError if a node fails."""
     out_dir = Path(out_dir)

@@ -34,6 +34,10 @@ def assert_one_line_error(proc, needle):
 
 def test_unknown_controller():
     assert_one_line_error(run("ecu", *fresh_bus(), "--controller", "nope"), "unknown controller 'nope'")
+    # etc-bench run says so itself, before it loads the kernels or starts a node
+    proc = run("bench", "run", "--controller", "nope", *fresh_bus())
+    assert_one_line_error(proc, "unknown controller 'nope' (choose from sbcklf,")
+    assert "running" not in proc.stderr
 
 
 def test_a_run_whose_ecu_refuses_to_start_is_its_error_and_no_plant_starts(tmp_path):

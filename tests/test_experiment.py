@@ -132,3 +132,8 @@ def test_the_kernels_are_compiled_once_before_the_runs_start(tmp_path, monkeypat
 
     assert order == [("ecu kernels", "etc-bench"), ("plant kernels", units.load("bench").params.J),
                      ("run", "pid"), ("run", "bc")]
+    # etc-bench run as well (the plant's kernels for Table 1's unit: their types, not its values)
+    order.clear()
+    code = main(["run", "--controller", "pid", "--scenario", "step", "--out", str(tmp_path)])
+    assert code == 1 and "not run here" in capsys.readouterr().err
+    assert order == [("ecu kernels", "etc-bench"), ("plant kernels", 0.0021), ("run", "pid")]

@@ -39,6 +39,10 @@ def _do_run(args: argparse.Namespace) -> int:
     from bench.metrics import score
     from ecu.diagnostics.inject import parse_inject
 
+    from ecu.control.registry import CONTROLLERS
+
+    if args.controller not in CONTROLLERS:    # before the kernels load: a quick one-line error
+        raise UsageError(f"unknown controller {args.controller!r} (choose from {', '.join(CONTROLLERS)})")
     for text in args.inject:                  # a bad one: a one-line error before any node starts
         try:
             parse_inject(text)
@@ -52,6 +56,7 @@ def _do_run(args: argparse.Namespace) -> int:
     print(f"{PROG}: running {spec.controller} on {spec.scenario} ({spec.mode}, seed {spec.seed}, "
           f"plant {spec.plant}" + (f" with {' '.join(spec.plant_set)}" if spec.plant_set else "")
           + f", noise {spec.noise} {spec.noise_level_deg:g} deg RMS)", file=sys.stderr)
+    runner.compile_node_kernels()
     result = runner.run(spec, args.out)
     run = read_log(result.log)
     if len(run) == 0:
