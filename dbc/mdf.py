@@ -1,8 +1,8 @@
 """python-can without its MF4 support until a log needs it: the command-line nodes' start.
 
 python-can imports asammdf for its MF4 reader and writer as ``can`` is imported, and asammdf
-imports pandas and canmatrix: about 1 s of CPU at every ``ecu``, ``plant`` and ``etc-bench``
-start (docs/speed.md), for the one log format of five that needs it. The command-line entry
+imports pandas and canmatrix: 0.3-1 s of every ``ecu``, ``plant`` and ``etc-bench`` start
+(docs/speed.md), for the one log format of five that needs it. The command-line entry
 points call :func:`defer` before anything imports python-can (cantools does); whatever in this
 project reads or writes a log calls :func:`need` with its path first, which loads the MF4
 support for an .mf4 log.

@@ -37,9 +37,8 @@ def _do_run(args: argparse.Namespace) -> int:
     from bench import runner
     from bench.logs import read_log
     from bench.metrics import score
-    from ecu.diagnostics.inject import parse_inject
-
     from ecu.control.registry import CONTROLLERS
+    from ecu.diagnostics.inject import parse_inject
 
     if args.controller not in CONTROLLERS:    # before the kernels load: a quick one-line error
         raise UsageError(f"unknown controller {args.controller!r} (choose from {', '.join(CONTROLLERS)})")
