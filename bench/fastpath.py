@@ -309,7 +309,7 @@ class FastRun(NamedTuple):
 
 def run_outputs(ss: np.ndarray, inp: RunInputs, true: np.ndarray, duty: np.ndarray, est: np.ndarray,
                 target: np.ndarray) -> FastRun:
-    """A :class:`FastRun` from :func:`closed_loop`'s series and returned state."""
+    """A :class:`FastRun` from :func:`closed_loop`'s series and the safety state it filled."""
     m = fields(ss)
     return FastRun(true, duty, est, int(m.unsupported) | inp.flags, int(m.limp_steps), bool(m.limp), target,
                    int(m.est_n), int(m.est_first) - 1, int(m.fallback) - 1)

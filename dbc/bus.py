@@ -13,8 +13,8 @@ host's network interface onto the LAN; with 0 the frames stay on this host. Its 
 a receive queue of :data:`UDP_RECEIVE_QUEUE` bytes (the kernel caps it at net.core.rmem_max):
 the kernel's default of 208 KiB holds 256 frames, about 55 ms of this bus (its sender's echoes
 included), and a node that a busy host does not schedule for longer, or that an attacker's
-flood outruns, loses frames; 1 MiB (which the kernel doubles) holds about 2,500. Deeper would only queue a flood's
-frames ahead of the next genuine one for longer.
+flood outruns, loses frames; 1 MiB (which the kernel doubles) holds about 2,500. Deeper would
+only queue a flood's frames ahead of the next genuine one for longer.
 """
 
 from __future__ import annotations

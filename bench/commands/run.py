@@ -37,11 +37,13 @@ def _do_run(args: argparse.Namespace) -> int:
     from bench import runner
     from bench.logs import read_log
     from bench.metrics import score
-    from ecu.control.registry import CONTROLLERS
+    from ecu.control.registry import controller_class
     from ecu.diagnostics.inject import parse_inject
 
-    if args.controller not in CONTROLLERS:    # before the kernels load: a quick one-line error
-        raise UsageError(f"unknown controller {args.controller!r} (choose from {', '.join(CONTROLLERS)})")
+    try:
+        controller_class(args.controller)     # a typo: its one-line error before the kernels load
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
     for text in args.inject:                  # a bad one: a one-line error before any node starts
         try:
             parse_inject(text)
