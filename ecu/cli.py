@@ -19,17 +19,18 @@ from __future__ import annotations
 import argparse
 import contextlib
 import sys
+from typing import TYPE_CHECKING
 
 import dbc
 from dbc import secoc
 from dbc.bus import add_bus_arguments, bus_config, describe, log_channel, open_bus
 from dbc.cli import UsageError, node_main, parse_assignments
-from dbc.recorder import Recorder
-from ecu import calibration, estimation
+from ecu import calibration
 from ecu.control.registry import CONTROLLERS, controller_class, make
-from ecu.diagnostics.dtc import CDTC, PDTC, dtc_code
 from ecu.diagnostics.inject import INJECTIONS, parse_inject
-from ecu.node import STATE_NAMES, EcuCore, EcuNode
+
+if TYPE_CHECKING:
+    from ecu.node import EcuCore
 
 PROG = "ecu"
 
@@ -89,15 +90,22 @@ def _save_calibration(core: EcuCore, path: str) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
+    try:                                       # a typo: its one-line error before the node's modules load
+        controller_class(args.controller)
+        injections = [parse_inject(text) for text in args.inject]
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
     db = dbc.load(args.dbc)
     try:
         key = secoc.resolve_key(args.key_file)
     except secoc.SecOCKeyError as exc:
         raise UsageError(str(exc)) from None
     codec = dbc.Codec(db)
+    from dbc.recorder import Recorder
+    from ecu import estimation
+    from ecu.node import EcuCore, EcuNode
+
     try:
-        controller_class(args.controller)      # a typo: its one-line error before the kernels load
-        injections = [parse_inject(text) for text in args.inject]
         cal = calibration.load(args.calibration, parse_assignments(args.set, "--set"))
         if args.write_a2l:
             from ecu.diagnostics.dids import software_version
@@ -151,6 +159,9 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _summary(core: EcuCore) -> None:
+    from ecu.diagnostics.dtc import CDTC, PDTC, dtc_code
+    from ecu.node import STATE_NAMES
+
     f = core.faults
     print(f"{PROG}: {core.steps} control steps; faults: crc {f.checksum}, length {f.length}, "
           f"unknown id {f.unknown_id}, sequence {f.sequence}, repeated {f.repeated}, "
