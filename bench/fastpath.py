@@ -391,7 +391,7 @@ def simulate_fast(controller: str, scenario: Scenario, seed: int = 0, noise: str
     if run.flags:
         raise UnsupportedRun(run.flags)
     nan = np.full(inp.n, np.nan)
-    return RunLog(inp.t, run.true_deg, run.target_deg, run.est_deg, nan, nan, nan, nan, nan,
+    return RunLog(inp.t, run.true_deg, run.target_deg, run.est_deg, nan, nan, nan, nan,
                   run.duty_pct, demand_deg=inp.demand_deg), wall
 
 

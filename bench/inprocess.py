@@ -122,7 +122,7 @@ def simulate(controller: str, scenario: Scenario, seed: int = 0, noise: str = "b
     core, plant_ep = secured_pair(codec, cal, make(controller, cal, dt), key)
     sim = PlantSim(scenario, units.load(plant).params.with_overrides(plant_set or {}), seed=seed, noise=noise,
                    noise_rms_deg=noise_rms_deg, dt=dt)
-    rows = np.full((sim.n_ticks, 10), np.nan)
+    rows = np.full((sim.n_ticks, 9), np.nan)
     pedal_k, pedal_v = [], []               # the ETC_PEDAL frames: step sent, APP1 as decoded
     start = time.perf_counter()
     for tick in lockstep(core, sim, codec, plant_ep, latency_s):
@@ -132,13 +132,13 @@ def simulate(controller: str, scenario: Scenario, seed: int = 0, noise: str = "b
             pedal_v.append(tick.app1_V)
         if status is not None:
             rows[k] = (k * dt, tick.true_deg, status["TargetAngle_deg"], status["EstimatedAngle_deg"], tick.raw_deg,
-                       math.nan, status["GainK1"], status["GainK2"], status["EcuState"],
+                       status["GainK1"], status["GainK2"], status["EcuState"],
                        cmd["DutyCycle_pct"] if cmd else math.nan)
     wall = time.perf_counter() - start
     kept = ~np.isnan(rows[:, 0])
     rows = rows[kept]
     demand = demand_on_steps(pedal_k, pedal_v, np.nonzero(kept)[0]) if pedal_k else None
-    return RunLog(*(rows[:, i] for i in range(10)), frames=0, demand_deg=demand), wall
+    return RunLog(*(rows[:, i] for i in range(9)), frames=0, demand_deg=demand), wall
 
 
 def secured_pair(codec: Codec, cal, controller, key: bytes = secoc.DEV_KEY) -> tuple[EcuCore, secoc.Endpoint]:

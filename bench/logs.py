@@ -115,7 +115,6 @@ class RunLog:
     target_deg: np.ndarray    # the ECU's target
     est_deg: np.ndarray       # the angle the ECU's controller used
     raw_deg: np.ndarray       # raw sensor angle (mean of the two TPS tracks, nominal characteristic)
-    velocity_degps: np.ndarray
     k1: np.ndarray
     k2: np.ndarray
     state: np.ndarray
@@ -320,7 +319,7 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
 
     # pass 2: pair as before, with the placed step of each TRUTH frame
     rows: dict[int, list] = {}          # step -> row
-    truth_at: dict[int, tuple] = {}     # counter -> (step, angle, velocity) of the latest TRUTH
+    truth_at: dict[int, tuple] = {}     # counter -> (step, angle) of the latest TRUTH
     raw_at: dict[int, tuple] = {}       # counter -> (step, raw angle) of the latest TPS
     pedal_k: list[int] = []
     pedal_v: list[float] = []
@@ -343,7 +342,7 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
                 pedal_v.extend(pending)
             pending = []
             step, next_step = k, next_after[ti]
-            truth_at[c] = (k, v["TrueAngle_deg"], np.nan)     # TRUTH carries no velocity
+            truth_at[c] = (k, v["TrueAngle_deg"])
             continue
         if step < 0:
             continue
@@ -360,18 +359,17 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
         elif fid == status_id and known is not None:
             k = _answered_step(step, next_step, c, known)
             if k == known:
-                _, angle, velocity = truth_at[c]
+                angle = truth_at[c][1]
                 raw_k, raw = raw_at.get(c, (None, np.nan))
                 rows[k] = [k * dt, angle, v["TargetAngle_deg"], v["EstimatedAngle_deg"],
-                           raw if raw_k == k else np.nan, velocity, v["GainK1"], v["GainK2"],
+                           raw if raw_k == k else np.nan, v["GainK1"], v["GainK2"],
                            v["EcuState"], np.nan]
         elif fid == cmd_id and known is not None:
             row = rows.get(known) if _answered_step(step, next_step, c, known) == known else None
             if row is not None:
-                row[9] = v["DutyCycle_pct"]
+                row[8] = v["DutyCycle_pct"]
     keys = sorted(rows)
-    a = np.array([rows[k] for k in keys], dtype=float).reshape(-1, 10)
+    a = np.array([rows[k] for k in keys], dtype=float).reshape(-1, 9)
     demand = demand_on_steps(pedal_k, pedal_v, keys) if pedal_k else None
     expected = int(placed.steps.max()) + 1 if len(truth_c) else 0
-    return RunLog(a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4], a[:, 5], a[:, 6], a[:, 7], a[:, 8],
-                  a[:, 9], frames, bad, demand, expected, expected - len(keys), list(placed.gaps))
+    return RunLog(a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4], a[:, 5], a[:, 6], a[:, 7], a[:, 8], frames, bad, demand, expected, expected - len(keys), list(placed.gaps))

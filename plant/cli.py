@@ -128,7 +128,8 @@ def _summary(node: PlantNode, sim: PlantSim, recorder: Recorder | None) -> None:
     speed = sim_s / node.wall_s if node.wall_s > 0 else float("nan")
     f = node.faults
     print(f"{PROG}: {node.ticks} ticks, {sim_s:.3f} s simulated in {node.wall_s:.2f} s wall "
-          f"({speed:.2f}x real time); faults: crc {f.checksum}, sequence {f.sequence}, "
-          f"late {f.late_commands}, overruns {f.overruns}, tx {f.tx_error}, auth {f.auth}, "
-          f"bridge opened {f.bridge_opened}, retransmissions {f.retransmissions}"
+          f"({speed:.2f}x real time); faults: crc {f.checksum}, length {f.length}, sequence {f.sequence}, "
+          f"repeated {f.repeated}, stale {f.stale_commands}, late {f.late_commands}, overruns {f.overruns}, "
+          f"tx {f.tx_error}, bus {f.bus_error}, auth {f.auth}, bridge opened {f.bridge_opened}, "
+          f"retransmissions {f.retransmissions}"
           + (f"; log {recorder.path} ({recorder.count} frames)" if recorder else ""), file=sys.stderr)

@@ -165,3 +165,39 @@ def test_a_signal_inside_a_guarded_handler_still_ends_the_node(new_core, monkeyp
     monkeypatch.setitem(core.uds._handlers, 0x22, signalled)
     with pytest.raises(Terminate):
         core.diag_request(bytes((0x22, 0xF1, 0x90)), 0.0)
+
+
+def test_the_plant_summary_reports_every_fault_counter(capsys):
+    """Every counter of PlantFaults is on the plant's summary line, with its own value."""
+    import dataclasses
+    from types import SimpleNamespace
+
+    from plant import cli
+    from plant.node import PlantFaults
+
+    names = [f.name for f in dataclasses.fields(PlantFaults)]
+    faults = PlantFaults(**{n: 101 + i for i, n in enumerate(names)})
+    node = SimpleNamespace(ticks=10, wall_s=0.01, faults=faults)
+    cli._summary(node, SimpleNamespace(dt=1e-3), None)
+    line = capsys.readouterr().err
+    shown = sorted(int(v) for v in re.findall(r"\b(1\d\d)\b", line))
+    assert shown == [101 + i for i in range(len(names))], line
+
+
+def test_the_ecu_summary_reports_every_fault_counter(capsys):
+    """Every counter of the ECU's Faults is on its summary's first line, with its own value."""
+    import dataclasses
+    from types import SimpleNamespace
+
+    from ecu import cli
+    from ecu.diagnostics.ids import IdsCounters
+    from ecu.node.core import Faults
+
+    names = [f.name for f in dataclasses.fields(Faults)]
+    core = SimpleNamespace(steps=7, faults=Faults(**{n: 101 + i for i, n in enumerate(names)}),
+                           ids=SimpleNamespace(counters=IdsCounters()), state=0,
+                           dtcs=SimpleNamespace(by_status_mask=lambda mask: []))
+    cli._summary(core)
+    line = capsys.readouterr().err.splitlines()[0]
+    shown = sorted(int(v) for v in re.findall(r"\b(1\d\d)\b", line))
+    assert shown == [101 + i for i in range(len(names))], line

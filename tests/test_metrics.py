@@ -12,7 +12,7 @@ from bench.logs import RunLog
 def run_of(t, target, true, raw=None):
     n = len(t)
     nan = np.full(n, np.nan)
-    return RunLog(t, true, target, true, raw if raw is not None else nan, nan, nan, nan, nan, nan)
+    return RunLog(t, true, target, true, raw if raw is not None else nan, nan, nan, nan, nan)
 
 
 def test_max_and_rms_by_hand():
@@ -170,7 +170,7 @@ def test_score_has_both_references_labelled():
     t = np.arange(0, 4, dt)
     demand = np.interp(t, [0, 1, 1.4, 4], [10, 10, 40, 40])
     target = np.interp(t - 0.019, t, demand)             # the target 19 ms late
-    run = logs.RunLog(t, target.copy(), target, target, np.full_like(t, np.nan), *(np.full_like(t, np.nan),) * 5,
+    run = logs.RunLog(t, target.copy(), target, target, np.full_like(t, np.nan), *(np.full_like(t, np.nan),) * 4,
                       demand_deg=demand)
     s = metrics.score(run)
     assert s.max_deg == pytest.approx(0.0) and s.rms_deg == pytest.approx(0.0)

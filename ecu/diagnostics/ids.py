@@ -80,8 +80,6 @@ class IntrusionDetector:
         self._steps = 0
         self._tps = 0
         self._start_s: float | None = None
-        #: what the last window found (for the node's log): (second sender, rate IDs, flood)
-        self.last_window: tuple[int, tuple[int, ...], int] = (0, (), 0)
 
     def frame(self, frame_id: int, now_s: float | None) -> None:
         """Every frame the ECU receives (not its own echoes)."""
@@ -136,7 +134,6 @@ class IntrusionDetector:
             self.dtcs.report(DTC_SECOND_SENDER, self._second > 0)
             self.dtcs.report(DTC_RATE, bool(over))
             self.dtcs.report(DTC_FLOOD, flood)
-        self.last_window = (self._second, tuple(over), self._flood)
         self._counts = {}
         self._flood = self._second = self._steps = self._tps = 0
         self._start_s = now_s

@@ -79,7 +79,6 @@ class Injector:
         self.dt = float(dt)
         #: rad added to the controller's input now (estimator-drift)
         self.offset = 0.0
-        self._rate = 0.0
         self.gain_scale = 1.0
         self.overrun_s = 0.0
 
@@ -95,7 +94,7 @@ class Injector:
                     gain *= inj.value
                 else:
                     over += inj.value * 1e-3
-        self._rate, self.gain_scale, self.overrun_s = rate, gain, over
+        self.gain_scale, self.overrun_s = gain, over
         if rate:
             self.offset += rate * self.dt
         else:

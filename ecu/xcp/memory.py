@@ -253,7 +253,6 @@ class CalibrationPages:
             image[c.address - CAL_BASE:c.address - CAL_BASE + c.size] = c.encode(cal[c.section][c.key])
         self.reference = bytes(image)
         self.working = bytearray(image)
-        self._by_end = {c.address + c.size: c for c in chars}
         self._by_name = {c.name: c for c in chars}
 
     def contains(self, address: int, length: int) -> bool:
