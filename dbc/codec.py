@@ -5,8 +5,8 @@ Layout convention of every cyclic message in ``etc.dbc`` (E2E profile 2):
 * byte 0 is the CRC8 computed by :func:`cantools.autosar.end_to_end.compute_profile2_crc`
   (AUTOSAR CRC8, polynomial 0x2F) over bytes 1..n-1 followed by the message's ``E2EDataID``
   attribute (one DataID for all 16 counter values). The CRC is ``fastcrc.crc8.autosar`` (the
-  Rust ``crc`` crate's CRC-8/AUTOSAR): 0.07 us per 8-byte frame against 4.6 us for crccheck's
-  pure-Python one (what cantools' helper calls), which made the CRC the largest single cost of
+  Rust ``crc`` crate's CRC-8/AUTOSAR), tens of times faster than crccheck's pure-Python one
+  (what cantools' helper calls; docs/speed.md), which made the CRC the largest single cost of
   reading a log. tests/test_dbc.py checks every frame against cantools' helper and a bitwise
   reference;
 * the low nibble of byte 1 is the 4-bit alive counter, +1 per frame modulo 16.

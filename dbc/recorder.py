@@ -21,9 +21,10 @@ class Recorder:
     log holds the whole bus as this node saw it, its own transmissions included.
 
     ASAM MDF4 (.mf4, python-can's writer on asammdf: ``pip install etc-emulator[mdf]``) costs
-    about 0.1 ms per frame and stalls of tens of ms in its writer, more than a 1 ms control
-    step can carry; the recorder keeps the frames in memory and writes them in blocks of
-    :data:`MF4_BLOCK` frames (about 40 s of this bus) and at :meth:`stop`.
+    about a tenth of a millisecond per frame and stalls of tens of ms in its writer
+    (docs/speed.md), more than a 1 ms control step can carry; the recorder keeps the frames in
+    memory and writes them in blocks of :data:`MF4_BLOCK` frames (about 40 s of this bus) and at
+    :meth:`stop`.
     """
 
     MF4_BLOCK = 200_000
