@@ -5,7 +5,7 @@ Each controller runs closed loop in one process (bench.inprocess, no bus) on the
 timed per step with ``time.perf_counter_ns``:
 
 * ``step_us``: ``Controller.step`` alone (filter + fuzzy map + control law + saturation), the
-  figure the 25 us goal is about;
+  figure a step-cost goal is about (docs/kernels.md: the same step in a direct loop);
 * ``frame_us``: the ECU's whole handling of one ETC_TPS frame (``EcuCore.handle``: E2E check,
   SecOC verification and decode, sensing, target, controller step, monitoring, status and
   command signals), the share of the 1 ms period the ECU spends per step before the bus;
