@@ -36,6 +36,7 @@ compiled kernels and drops the cache when one has changed.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import hashlib
@@ -395,10 +396,15 @@ def simulate_fast(controller: str, scenario: Scenario, seed: int = 0, noise: str
                   run.duty_pct, demand_deg=inp.demand_deg), wall
 
 
-def warm_up() -> float:
-    """Compile (or load from the cache) the kernels; returns the seconds it took."""
+def warm_up(prog: str | None = None) -> float:
+    """Compile (or load from the cache) the kernels; returns the seconds it took. With ``prog``,
+    one line on stderr as the first of them compiles (a cold cache), none when all load."""
+    from dbc.jit import compile_notice
+
     start = time.perf_counter()
     sc = dataclasses.replace(scenarios.get("step"), duration_s=0.02)
-    for name in efast.KINDS:
-        simulate_fast(name, sc)
+    with compile_notice(f"{prog}: compiling the sweep kernels (numba, first run only; cached)") if prog \
+            else contextlib.nullcontext():
+        for name in efast.KINDS:
+            simulate_fast(name, sc)
     return time.perf_counter() - start

@@ -233,10 +233,7 @@ def run_sweep(tasks: list[SweepTask], jobs: int = 1, dask: str | None = None, re
     if not dask:
         from bench import fastpath
 
-        took = fastpath.warm_up()        # compile here once: the workers then load numba's cache
-        if took > 5.0 and progress:
-            print(f"etc-bench sweep: compiled the fast path in {took:.0f} s (numba caches it for the "
-                  "next runs)", file=sys.stderr)
+        fastpath.warm_up("etc-bench sweep")   # compiled here once: the workers load numba's cache
     source = iter_dask(tasks, dask, retries, fn) if dask else iter_local(tasks, jobs, retries, fn)
     records: list[dict] = []
     with tqdm(total=total, unit="run", file=sys.stderr, disable=not progress, smoothing=0.1) as bar:

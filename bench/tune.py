@@ -284,7 +284,7 @@ def run(controllers: list[str], budget: int, out: str, jobs: int, sweep: dict | 
     if sweep:
         from bench import fastpath
 
-        fastpath.warm_up()                  # compiled once here; the forked workers inherit it
+        fastpath.warm_up("etc-bench tune")  # compiled once here; the forked workers inherit it
         evaluate = partial(sweep_objective, **sweep)
         what = (f"the {sweep['quantile']} of J = RMS + 0.25 MAX over {sweep['n']} sweep variants "
                 f"(seed {sweep['seed']}, scenario '{sweep['scenario']}', fast path)")

@@ -357,3 +357,25 @@ def test_tune_for_a_sweep_quantile_writes_a_calibration_the_ecu_loads(tmp_path, 
                                                                "pid.derivative_filter_hz")}
     assert sweep_objective("pid", values, n=3, quantile="p95", seed=7, scenario="step") == \
         pytest.approx(best, rel=1e-3)
+
+
+def test_warm_up_says_one_line_while_it_compiles_and_nothing_when_all_loads(monkeypatch, capsys):
+    """fastpath.warm_up(prog): one line on stderr at the first numba compile, none without."""
+    import numba
+
+    def kernel():                              # never called before: its first call compiles it
+        return numba.njit(cache=False)(lambda x: x + 1.0)
+
+    calls = []
+    first = kernel()
+    monkeypatch.setattr(fastpath, "simulate_fast", lambda name, sc: calls.append(first(1.0)))
+    fastpath.warm_up("etc-bench sweep")
+    err = capsys.readouterr().err.splitlines()
+    assert len(calls) == len(fastpath.efast.KINDS) > 1
+    assert err == ["etc-bench sweep: compiling the sweep kernels (numba, first run only; cached)"]
+    fastpath.warm_up("etc-bench sweep")       # compiled now: silent
+    assert capsys.readouterr().err == ""
+    second = kernel()
+    monkeypatch.setattr(fastpath, "simulate_fast", lambda name, sc: calls.append(second(1.0)))
+    fastpath.warm_up()                         # no prog: silent, though it compiles
+    assert capsys.readouterr().err == "" and second.signatures
