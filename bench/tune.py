@@ -289,6 +289,9 @@ def run(controllers: list[str], budget: int, out: str, jobs: int, sweep: dict | 
         what = (f"the {sweep['quantile']} of J = RMS + 0.25 MAX over {sweep['n']} sweep variants "
                 f"(seed {sweep['seed']}, scenario '{sweep['scenario']}', fast path)")
     else:
+        from bench import runner
+
+        runner.compile_node_kernels()       # for the in-process runs; the forked workers inherit them
         what = (f"scenarios 'tune' and 'step', seeds {TUNE_SEEDS}, "
                 f"J = RMS + 0.25 MAX + {STEP_WEIGHT} (step response / time-optimal - 1)")
     print(f"tuning {', '.join(controllers)}: {what}, bounded Nelder-Mead, {budget} evaluations each")

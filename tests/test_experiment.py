@@ -137,3 +137,32 @@ def test_the_kernels_are_compiled_once_before_the_runs_start(tmp_path, monkeypat
     code = main(["run", "--controller", "pid", "--scenario", "step", "--out", str(tmp_path)])
     assert code == 1 and "not run here" in capsys.readouterr().err
     assert order == [("ecu kernels", "etc-bench"), ("plant kernels", 0.0021), ("run", "pid")]
+
+
+def test_perf_and_tune_compile_the_kernels_before_they_time_or_fork(tmp_path, monkeypatch, capsys):
+    # perf times in-process steps and tune forks workers that run in-process simulations: both
+    # compile (or load) the nodes' kernels first, with their one line on a cold cache
+    from bench import perf, tune
+    from bench.cli import main
+    from dbc.cli import UsageError
+    from ecu import estimation
+    import plant.node
+
+    order = []
+    monkeypatch.setattr(estimation, "warm_up", lambda prog: order.append(("ecu kernels", prog)))
+    monkeypatch.setattr(plant.node, "compile_kernels", lambda params: order.append(("plant kernels",)))
+
+    def stop(what):
+        def fn(*args, **kwargs):
+            order.append((what,))
+            raise UsageError("not run here")
+        return fn
+
+    monkeypatch.setattr(perf, "run", stop("perf"))
+    monkeypatch.setattr(perf, "inprocess_speed", stop("inprocess"))
+    monkeypatch.setattr(tune, "ProcessPoolExecutor", stop("tune's pool"))
+    for argv, last in ((["perf", "--controllers", "pid"], "perf"), (["perf", "--inprocess"], "inprocess"),
+                       (["tune", "--controllers", "pid", "--out", str(tmp_path / "t.toml")], "tune's pool")):
+        order.clear()
+        assert main(argv) == 1 and "not run here" in capsys.readouterr().err
+        assert order == [("ecu kernels", "etc-bench"), ("plant kernels",), (last,)], argv

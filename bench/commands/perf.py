@@ -34,10 +34,13 @@ def _do_perf(args: argparse.Namespace) -> int:
         raise UsageError("--rounds must be at least 1")
     default = "sbcklf" if args.inprocess else ",".join(CONTROLLERS)
     names = parse_names(args.controllers or default, CONTROLLERS, "controller")
+    if not args.inprocess and args.seconds * 1000 < 10_000:
+        raise UsageError("--seconds must give at least 10,000 steps (10 s)")
+    from bench import runner
+
+    runner.compile_node_kernels()      # before any timing: one line each on a cold cache
     if args.inprocess:
         perf.write_json(args.json, {"inprocess": perf.inprocess_speed(names, args.rounds)})
         return 0
-    if args.seconds * 1000 < 10_000:
-        raise UsageError("--seconds must give at least 10,000 steps (10 s)")
     perf.run(names, args.seconds, args.json, args.rounds)
     return 0
