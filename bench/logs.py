@@ -372,4 +372,5 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
     a = np.array([rows[k] for k in keys], dtype=float).reshape(-1, 9)
     demand = demand_on_steps(pedal_k, pedal_v, keys) if pedal_k else None
     expected = int(placed.steps.max()) + 1 if len(truth_c) else 0
-    return RunLog(a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4], a[:, 5], a[:, 6], a[:, 7], a[:, 8], frames, bad, demand, expected, expected - len(keys), list(placed.gaps))
+    return RunLog(*(a[:, i] for i in range(9)), frames, bad, demand, expected, expected - len(keys),
+                  list(placed.gaps))
