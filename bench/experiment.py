@@ -92,6 +92,7 @@ def run_experiment(args) -> int:
                              plant_set=list(args.plant_set),
                              bus_args=bus_args, log_format=getattr(args, "log_format", "blf")), t)
              for t in tests for c in controllers]
+    runner.check(specs[0][0])               # the noise the plant will refuse (every run has the same)
     print(f"etc-bench: {len(specs)} runs ({', '.join(controllers)} x {', '.join(scenario_of[t] for t in tests)}), "
           f"{args.mode}, plant {plant}, noise {args.noise} {args.noise_level:g} deg RMS, seed {args.seed}, {jobs} at a time, "
           f"logs in {logs}/", file=sys.stderr)
@@ -138,6 +139,9 @@ def run_experiment(args) -> int:
         print()
         print(report.goals(records))
         print()
+    if not records:                           # nothing to write: an earlier results.json stays
+        print(f"etc-bench: error: all {len(specs)} runs failed; nothing written to {out}", file=sys.stderr)
+        return 1
     figures = _figures(records, runs, out, args)
     _speed_table(records)
     out.mkdir(parents=True, exist_ok=True)

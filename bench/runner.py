@@ -92,6 +92,19 @@ def _first_line(proc: subprocess.Popen, timeout_s: float) -> str:
     return line[0] if line else ""
 
 
+def check(spec: RunSpec) -> None:
+    """A run's scenario and sensor noise checked as the plant will check them (plant.scenarios.get,
+    plant.noise.make_noise): a one-line UsageError before any node starts."""
+    from plant import scenarios
+    from plant.noise import make_noise
+
+    try:
+        scenarios.get(spec.scenario)
+        make_noise(spec.noise, spec.noise_level_deg)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+
+
 def compile_node_kernels(params=None) -> None:
     """The ECU's and the plant's kernels compiled (or loaded) in this process, one line each on
     a cold cache (a fresh checkout; nothing on a warm one): the nodes that runs start then load

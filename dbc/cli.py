@@ -47,12 +47,15 @@ def set_rt_priority(prog: str, priority: int) -> None:
 
 def parse_names(text: str, known: Iterable[str], what: str) -> list[str]:
     """Split a comma-separated option (``--controllers a,b``) and check every name against
-    ``known``, with a one-line error naming the unknown ones and the choices."""
+    ``known``, with a one-line error naming the unknown ones and the choices (or saying that
+    none was named)."""
     known = tuple(known)
     names = [n.strip() for n in text.split(",") if n.strip()]
     bad = [n for n in names if n not in known]
     if bad:
         raise UsageError(f"unknown {what}(s) {', '.join(bad)} (choose from {', '.join(known)})")
+    if not names:
+        raise UsageError(f"no {what} named in {text!r} (choose from {', '.join(known)})")
     return names
 
 

@@ -66,10 +66,25 @@ def load(path: str | Path | None = None, overrides: Mapping[str, str] | None = N
     for name, text in (overrides or {}).items():
         section, _, key = name.partition(".")
         if section not in cal or key not in cal[section]:
-            valid = ", ".join(f"{s}.{k}" for s in cal for k in cal[s])
-            raise CalibrationError(f"unknown calibration key {name!r}; valid keys: {valid}")
+            raise CalibrationError(_unknown_key(cal, name, section, key))
         cal[section][key] = _convert(text, cal[section][key], name)
     return cal
+
+
+def _unknown_key(cal: Calibration, name: str, section_name: str, key: str) -> str:
+    """The one-line error for an override of a key the calibration does not have: the closest
+    names, and the keys of its section (or the sections, for an unknown one)."""
+    import difflib
+
+    if section_name in cal:
+        close = [f"{section_name}.{k}" for k in difflib.get_close_matches(key, list(cal[section_name]), n=3)]
+        where = f"[{section_name}] has {', '.join(cal[section_name])}"
+    else:
+        close = [f"{s}.{key}" for s in difflib.get_close_matches(section_name, list(cal), n=3)
+                 if key in cal[s]]
+        where = f"sections: {', '.join(cal)}; a key is SECTION.KEY"
+    hint = f"; did you mean {' or '.join(close)}?" if close else ""
+    return f"unknown calibration key {name!r}{hint} ({where})"
 
 
 def section(cal: Calibration, name: str) -> dict[str, Any]:

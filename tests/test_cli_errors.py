@@ -59,6 +59,46 @@ def test_unknown_noise_model_and_plant_parameter():
     assert_one_line_error(run("plant", *fresh_bus(), "--set", "Fz=1"), "Fz")
 
 
+def test_the_bench_refuses_a_bad_scenario_or_noise_before_any_node_starts():
+    for args, needle in ((("run", "--scenario", "nope"), "unknown scenario 'nope'"),
+                         (("run", "--noise", "pink"), "unknown noise model 'pink'"),
+                         (("run", "--noise-level", "-1"), "noise level must be a finite number >= 0"),
+                         (("experiment", "--noise", "pink"), "unknown noise model 'pink'"),
+                         (("experiment", "--noise-level", "nan"), "got nan"),
+                         (("experiment", "--controllers", ","), "no controller named in ','"),
+                         (("sweep", "--tests", " , "), "no test named in ' , '")):
+        proc = run("bench", *args, *(fresh_bus() if args[0] != "sweep" else ()))
+        assert_one_line_error(proc, needle)
+        assert "running" not in proc.stderr and " runs (" not in proc.stderr    # no run announced
+
+
+def test_an_experiment_whose_every_run_fails_keeps_the_earlier_results(tmp_path):
+    (tmp_path / "results.json").write_text("[]\n")
+    proc = run("bench", "--controllers", "pid", "--tests", "step", "--out", str(tmp_path), "--no-progress",
+               "-i", "socketcan", "-c", "nosuchcan7")        # every node fails to open its bus
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr
+    assert "all 1 runs failed; nothing written" in proc.stderr
+    assert (tmp_path / "results.json").read_text() == "[]\n"
+    assert not list(tmp_path.glob("*.png"))
+
+
+def test_an_unknown_calibration_key_names_the_closest_and_its_section():
+    from ecu import calibration
+
+    with pytest.raises(calibration.CalibrationError) as err:
+        calibration.load(overrides={"klf.NN": "3"})
+    assert "'klf.NN'; did you mean klf.N? ([klf] has N, cell_width_deg," in str(err.value)
+    with pytest.raises(calibration.CalibrationError) as err:
+        calibration.load(overrides={"sbclf.velocity_filter_hz": "3"})     # a typo of the section
+    assert "did you mean sbcklf.velocity_filter_hz or " in str(err.value)
+    assert "(sections: model, sensing," in str(err.value)
+    with pytest.raises(calibration.CalibrationError) as err:
+        calibration.load(overrides={"nothing": "3"})
+    assert "did you mean" not in str(err.value) and "a key is SECTION.KEY" in str(err.value)
+    assert_one_line_error(run("ecu", *fresh_bus(), "--set", "safety.tps_timeout=3"),
+                          "did you mean safety.tps_timeout_cycles?")
+
+
 def test_unknown_interface_is_refused_by_the_argument_parser():
     proc = run("plant", "-i", "no_such_interface")
     assert proc.returncode == 2 and "Traceback" not in proc.stderr

@@ -54,6 +54,7 @@ def _do_run(args: argparse.Namespace) -> int:
                           duration_s=args.duration, plant=plant_name(args.plant), plant_set=args.plant_set,
                           ecu_set=args.ecu_set, faults=args.fault, injects=args.inject, bus_args=bus_args(args),
                           log_format=args.log_format)
+    runner.check(spec)
     print(f"{PROG}: running {spec.controller} on {spec.scenario} ({spec.mode}, seed {spec.seed}, "
           f"plant {spec.plant}" + (f" with {' '.join(spec.plant_set)}" if spec.plant_set else "")
           + f", noise {spec.noise} {spec.noise_level_deg:g} deg RMS)", file=sys.stderr)
