@@ -18,7 +18,7 @@ from pathlib import Path
 
 from bench.paper import protocol
 from dbc.bus import fresh_udp_group
-from dbc.cli import UsageError
+from dbc.cli import UsageError, check_seconds
 
 
 @dataclass
@@ -93,11 +93,13 @@ def _first_line(proc: subprocess.Popen, timeout_s: float) -> str:
 
 
 def check(spec: RunSpec) -> None:
-    """A run's scenario and sensor noise checked as the plant will check them (plant.scenarios.get,
-    plant.noise.make_noise): a one-line UsageError before any node starts."""
+    """A run's scenario, duration and sensor noise checked as the plant will check them
+    (plant.scenarios.get, dbc.cli.check_seconds, plant.noise.make_noise): a one-line UsageError
+    before any node starts."""
     from plant import scenarios
     from plant.noise import make_noise
 
+    check_seconds(spec.duration_s, "--duration")
     try:
         scenarios.get(spec.scenario)
         make_noise(spec.noise, spec.noise_level_deg)

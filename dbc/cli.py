@@ -1,15 +1,17 @@
 """What every command of the project (``ecu``, ``plant``, ``etc-bench``) does the same way: a
 user mistake is one line on stderr and exit 1, SIGTERM/SIGINT unwind the node loop so its log
-is flushed, comma lists and NAME=VALUE options are checked with one-line errors, and a node
-may ask for real-time priority."""
+is flushed, comma lists, NAME=VALUE options, times and files to write are checked with one-line
+errors, and a node may ask for real-time priority."""
 
 from __future__ import annotations
 
 import argparse
 import logging
+import math
 import os
 import signal
 import sys
+from pathlib import Path
 from typing import Callable, Iterable
 
 
@@ -57,6 +59,39 @@ def parse_names(text: str, known: Iterable[str], what: str) -> list[str]:
     if not names:
         raise UsageError(f"no {what} named in {text!r} (choose from {', '.join(known)})")
     return names
+
+
+def check_seconds(value: float | None, flag: str) -> None:
+    """A time option (``--duration``, ``--peer-timeout``): None (not given) or a finite number
+    of seconds above 0, else a one-line error."""
+    if value is not None and not (math.isfinite(value) and value > 0):
+        raise UsageError(f"{flag} must be a positive number of seconds, got {value:g}")
+
+
+def check_writable(path: str | Path | None, flag: str) -> None:
+    """A file the program writes later (on exit, or when something changes): a one-line error
+    now, not lost data then, if it could not be written: a folder, a file that cannot be opened
+    for writing, or a folder that cannot be created (created here, as the recorder creates a
+    log's). An existing file is left as it is."""
+    if path is None:
+        return
+    path = Path(path)
+    if path.is_dir():
+        raise UsageError(f"{flag} {path}: is a folder, not a file")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"{flag} {path}: cannot create its folder: {exc.strerror or exc}") from None
+    try:                                      # the real test (permission bits do not bind root)
+        if path.exists():
+            with open(path, "a"):             # opened for appending, nothing written
+                pass
+        else:
+            with open(path, "x"):
+                pass
+            path.unlink()
+    except OSError as exc:
+        raise UsageError(f"{flag} {path}: cannot write it: {exc.strerror or exc}") from None
 
 
 def parse_assignments(items: Iterable[str], what: str) -> dict[str, str]:

@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING
 import dbc
 from dbc import secoc
 from dbc.bus import add_bus_arguments, bus_config, describe, log_channel, open_bus
-from dbc.cli import UsageError, node_main, parse_assignments
+from dbc.cli import UsageError, check_seconds, check_writable, node_main, parse_assignments
 from ecu import calibration
 from ecu.control.registry import CONTROLLERS, controller_class, make
 from ecu.diagnostics.inject import INJECTIONS, parse_inject
@@ -95,6 +95,9 @@ def _run(args: argparse.Namespace) -> int:
         injections = [parse_inject(text) for text in args.inject]
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    check_seconds(args.peer_timeout, "--peer-timeout")
+    check_writable(args.save_calibration, "--save-calibration")   # written on exit: refused now, not then
+    check_writable(args.dtc_file, "--dtc-file")
     db = dbc.load(args.dbc)
     try:
         key = secoc.resolve_key(args.key_file)

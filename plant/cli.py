@@ -20,7 +20,7 @@ import sys
 import dbc
 from dbc import secoc
 from dbc.bus import add_bus_arguments, bus_config, describe, log_channel, open_bus
-from dbc.cli import UsageError, node_main, parse_assignments
+from dbc.cli import UsageError, check_seconds, node_main, parse_assignments
 from dbc.recorder import Recorder
 from plant import scenarios, units
 from dbc.jit import compile_notice
@@ -81,9 +81,9 @@ def _run(args: argparse.Namespace) -> int:
     db = dbc.load(args.dbc)
     try:
         scenario = scenarios.get(args.scenario)
+        check_seconds(args.duration, "--duration")
+        check_seconds(args.peer_timeout, "--peer-timeout")
         if args.duration is not None:
-            if args.duration <= 0:
-                raise ValueError("--duration must be positive")
             scenario = dataclasses.replace(scenario, duration_s=args.duration)
         plant = units.load(args.plant).with_overrides(parse_assignments(args.set, "--set"))
         params = plant.params

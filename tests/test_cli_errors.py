@@ -82,6 +82,28 @@ def test_an_experiment_whose_every_run_fails_keeps_the_earlier_results(tmp_path)
     assert not list(tmp_path.glob("*.png"))
 
 
+def test_times_and_files_to_write_are_checked_before_the_node_starts(tmp_path):
+    for module, args, needle in (
+            ("plant", ("--duration", "nan"), "--duration must be a positive number of seconds, got nan"),
+            ("plant", ("--duration", "inf"), "got inf"),
+            ("plant", ("--peer-timeout", "0"), "--peer-timeout must be a positive number of seconds, got 0"),
+            ("ecu", ("--peer-timeout", "-1"), "--peer-timeout must be a positive number of seconds, got -1"),
+            ("ecu", ("--save-calibration", str(tmp_path)), "is a folder, not a file"),
+            ("ecu", ("--dtc-file", "/proc/no/dtc.json"), "cannot create its folder"),
+            ("ecu", ("--save-calibration", "/proc/cal.toml"), "cannot write it"),   # root too
+            ("bench", ("run", "--duration", "nan"), "--duration must be a positive number of seconds")):
+        proc = run(module, *args, *fresh_bus())
+        assert_one_line_error(proc, needle)
+        assert "controller sbcklf on" not in proc.stderr and "running" not in proc.stderr
+    kept = tmp_path / "sub" / "dtc.json"
+    kept.parent.mkdir()
+    kept.write_text("{}")
+    proc = run("ecu", "--dtc-file", str(kept), "--save-calibration", str(tmp_path / "new" / "cal.toml"),
+               "--peer-timeout", "0.5", *fresh_bus())
+    assert "no ETC_TPS frame for 0.5 s" in proc.stderr        # it ran: both files are writable
+    assert (tmp_path / "new" / "cal.toml").read_text().startswith("# The XCP working page")
+
+
 def test_an_unknown_calibration_key_names_the_closest_and_its_section():
     from ecu import calibration
 
