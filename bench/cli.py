@@ -23,7 +23,7 @@ import sys
 
 from bench import commands
 from bench.commands.common import PROG
-from dbc.cli import run_main
+from dbc.cli import check_outputs, run_main
 
 #: The subcommand run when the command line names none.
 DEFAULT_COMMAND = "experiment"
@@ -53,4 +53,8 @@ def main(argv: list[str] | None = None) -> int:
     if not argv or (argv[0] not in sub.choices and argv[0] not in ("-h", "--help")):
         argv = [DEFAULT_COMMAND, *argv]
     args = parser.parse_args(argv)
-    return run_main(PROG, lambda: args.func(args))
+
+    def body() -> int:
+        check_outputs(args)                   # an unwritable --out or --json: refused before any run
+        return args.func(args)
+    return run_main(PROG, body)

@@ -94,6 +94,33 @@ def check_writable(path: str | Path | None, flag: str) -> None:
         raise UsageError(f"{flag} {path}: cannot write it: {exc.strerror or exc}") from None
 
 
+def check_folder(path: str | Path | None, flag: str) -> None:
+    """A folder the program writes into later (results, logs, figures): created now, and a
+    one-line error now if it cannot be created or written into."""
+    if path is None:
+        return
+    import tempfile
+
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"{flag} {path}: is a file, not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as exc:
+        raise UsageError(f"{flag} {path}: cannot write into it: {exc.strerror or exc}") from None
+
+
+def check_outputs(args: argparse.Namespace) -> None:
+    """The outputs a command declared (``set_defaults(outputs={"out": "folder", "json": "file"})``:
+    argument name -> what it names) checked with :func:`check_folder` and :func:`check_writable`
+    before the command runs, so that nothing is lost at its end."""
+    for name, kind in getattr(args, "outputs", {}).items():
+        flag = "--" + name.replace("_", "-")
+        (check_folder if kind == "folder" else check_writable)(getattr(args, name, None), flag)
+
+
 def parse_assignments(items: Iterable[str], what: str) -> dict[str, str]:
     """Split ``NAME=VALUE`` strings into a dict, with a one-line error for a malformed one."""
     out: dict[str, str] = {}

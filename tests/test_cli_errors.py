@@ -104,6 +104,25 @@ def test_times_and_files_to_write_are_checked_before_the_node_starts(tmp_path):
     assert (tmp_path / "new" / "cal.toml").read_text().startswith("# The XCP working page")
 
 
+def test_every_bench_output_is_checked_before_the_command_runs(tmp_path):
+    (tmp_path / "a-file").write_text("x")
+    for args, needle in ((("--out", "/proc/res", "--controllers", "pid", "--tests", "step"),
+                          "--out /proc/res: cannot write into it"),
+                         (("--json", "/proc/r.json", "--controllers", "pid"), "--json /proc/r.json: cannot write it"),
+                         (("run", "--out", str(tmp_path / "a-file")), "is a file, not a folder"),
+                         (("sweep", "--out", "/proc/sw", "--n", "2"), "cannot write into it"),
+                         (("tune", "--out", str(tmp_path)), "is a folder, not a file"),
+                         (("perf", "--codec", "--json", "/proc/p.json"), "cannot write it"),
+                         (("analyze", str(tmp_path / "a-file"), "--json", "/proc/a.json"), "cannot write it")):
+        proc = run("bench", *args)
+        assert_one_line_error(proc, needle)
+        assert " runs (" not in proc.stderr and "ETC_TPS frame, encode" not in proc.stdout
+    # a folder that does not exist yet is made, as the logs' is
+    from dbc.cli import check_folder
+    check_folder(tmp_path / "new" / "deeper", "--out")
+    assert (tmp_path / "new" / "deeper").is_dir() and not list((tmp_path / "new" / "deeper").iterdir())
+
+
 def test_an_unknown_calibration_key_names_the_closest_and_its_section():
     from ecu import calibration
 

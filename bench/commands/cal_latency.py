@@ -44,7 +44,7 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--rt-priority", type=int, default=None, metavar="N", help="both nodes SCHED_FIFO at N")
     p.add_argument("--out", default="results/cal-latency", metavar="DIR", help="where the plant's bus log goes")
     add_log_format(p, "format of the plant's bus log (default blf)")
-    p.set_defaults(func=_do_cal_latency)
+    p.set_defaults(func=_do_cal_latency, outputs={"out": "folder"})
 
 
 def _listen(bus, frames: list, stop: list) -> None:

@@ -28,7 +28,7 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--rt-priority", type=int, default=None, metavar="N")
     p.add_argument("--out", default="results/daq", metavar="DIR")
     add_log_format(p, "format of the two runs' bus logs (default blf)")
-    p.set_defaults(func=_do_daq)
+    p.set_defaults(func=_do_daq, outputs={"out": "folder"})
 
 
 def _run_once(args, with_daq: bool, out_dir: Path) -> dict:

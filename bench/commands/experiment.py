@@ -30,7 +30,7 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_plant_argument(p)
     add_bus_arguments(p)
-    p.set_defaults(func=_do_experiment)
+    p.set_defaults(func=_do_experiment, outputs={"out": "folder", "json": "file"})
 
 
 def _do_experiment(args: argparse.Namespace) -> int:

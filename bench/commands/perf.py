@@ -21,7 +21,7 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--inprocess", action="store_true",
                    help="instead: whole in-process lockstep runs of test 1 (both nodes, no bus), as x real time "
                         "(--rounds runs per controller, default controller sbcklf)")
-    p.set_defaults(func=_do_perf)
+    p.set_defaults(func=_do_perf, outputs={"json": "file"})
 
 
 def _do_perf(args: argparse.Namespace) -> int:

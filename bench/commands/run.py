@@ -30,7 +30,7 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--out", default="results", metavar="DIR")
     add_log_format(p)
     add_bus_arguments(p)
-    p.set_defaults(func=_do_run)
+    p.set_defaults(func=_do_run, outputs={"out": "folder"})
 
 
 def _do_run(args: argparse.Namespace) -> int:

@@ -61,7 +61,7 @@ def add_subparser(subparsers) -> None:
     add_log_format(p, "format of the --over-bus runs' logs (mf4: ASAM MDF4, the [mdf] extra; default blf)")
     p.add_argument("--bench", action="store_true", help="measure runs per second on 1 and 2 workers, then stop")
     p.add_argument("--no-progress", action="store_true")
-    p.set_defaults(func=_do_sweep)
+    p.set_defaults(func=_do_sweep, outputs={"out": "folder", "json": "file"})
 
 
 def _do_sweep(args: argparse.Namespace) -> int:

@@ -20,7 +20,7 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--quantile", default="median", choices=QUANTILES, help="with --sweep: median or p95")
     p.add_argument("--sweep-seed", type=int, default=101, metavar="S", help="with --sweep: the variants' seed")
     p.add_argument("--sweep-scenario", default="tune", metavar="NAME", help="with --sweep: default 'tune'")
-    p.set_defaults(func=_do_tune)
+    p.set_defaults(func=_do_tune, outputs={"out": "file"})
 
 
 def _do_tune(args: argparse.Namespace) -> int:
