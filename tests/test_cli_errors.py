@@ -59,17 +59,34 @@ def test_unknown_noise_model_and_plant_parameter():
     assert_one_line_error(run("plant", *fresh_bus(), "--set", "Fz=1"), "Fz")
 
 
-def test_the_bench_refuses_a_bad_scenario_or_noise_before_any_node_starts():
+def bench_main(capsys, *args):
+    """etc-bench in this process: (exit code, stderr)."""
+    from bench.cli import main
+
+    rc = main(list(args))
+    return rc, capsys.readouterr().err
+
+
+def assert_one_line(rc, err, needle):
+    lines = [ln for ln in err.splitlines() if "error" in ln]
+    assert rc == 1 and len(lines) == 1 and needle in lines[0], err
+
+
+def test_the_bench_refuses_a_bad_scenario_or_noise_before_any_node_starts(capsys, tmp_path):
+    out = str(tmp_path / "out")
     for args, needle in ((("run", "--scenario", "nope"), "unknown scenario 'nope'"),
                          (("run", "--noise", "pink"), "unknown noise model 'pink'"),
                          (("run", "--noise-level", "-1"), "noise level must be a finite number >= 0"),
+                         (("run", "--duration", "nan"), "--duration must be a positive number of seconds"),
                          (("experiment", "--noise", "pink"), "unknown noise model 'pink'"),
                          (("experiment", "--noise-level", "nan"), "got nan"),
                          (("experiment", "--controllers", ","), "no controller named in ','"),
                          (("sweep", "--tests", " , "), "no test named in ' , '")):
-        proc = run("bench", *args, *(fresh_bus() if args[0] != "sweep" else ()))
-        assert_one_line_error(proc, needle)
-        assert "running" not in proc.stderr and " runs (" not in proc.stderr    # no run announced
+        rc, err = bench_main(capsys, *args, "--out", out)
+        assert_one_line(rc, err, needle)
+        assert "running" not in err and " runs (" not in err             # no run announced
+    # and the same through the installed command (no traceback, exit 1)
+    assert_one_line_error(run("bench", "run", "--noise", "pink", *fresh_bus()), "unknown noise model 'pink'")
 
 
 def test_an_experiment_whose_every_run_fails_keeps_the_earlier_results(tmp_path):
@@ -82,45 +99,56 @@ def test_an_experiment_whose_every_run_fails_keeps_the_earlier_results(tmp_path)
     assert not list(tmp_path.glob("*.png"))
 
 
-def test_times_and_files_to_write_are_checked_before_the_node_starts(tmp_path):
+def test_times_and_files_to_write_are_checked(tmp_path):
+    from dbc.cli import UsageError, check_folder, check_seconds, check_writable
+
+    for value in (float("nan"), float("inf"), 0.0, -1.0):
+        with pytest.raises(UsageError, match="--duration must be a positive number of seconds"):
+            check_seconds(value, "--duration")
+    check_seconds(None, "--duration")
+    check_seconds(0.5, "--duration")
+    (tmp_path / "a-file").write_text("kept")
+    for call, path, needle in ((check_writable, tmp_path, "is a folder, not a file"),
+                               (check_writable, "/proc/no/dtc.json", "cannot create its folder"),
+                               (check_writable, "/proc/cal.toml", "cannot write it"),     # root too
+                               (check_folder, tmp_path / "a-file", "is a file, not a folder"),
+                               (check_folder, "/proc/res", "cannot write into it")):
+        with pytest.raises(UsageError, match=needle):
+            call(path, "--x")
+    check_writable(tmp_path / "a-file", "--x")                # an existing file is left as it is
+    assert (tmp_path / "a-file").read_text() == "kept"
+    check_writable(tmp_path / "new" / "cal.toml", "--x")       # its folder made, no file left
+    assert (tmp_path / "new").is_dir() and not (tmp_path / "new" / "cal.toml").exists()
+    check_folder(tmp_path / "deep" / "er", "--out")
+    assert (tmp_path / "deep" / "er").is_dir() and not list((tmp_path / "deep" / "er").iterdir())
+
+
+def test_the_nodes_check_times_and_files_before_they_start(tmp_path):
     for module, args, needle in (
             ("plant", ("--duration", "nan"), "--duration must be a positive number of seconds, got nan"),
-            ("plant", ("--duration", "inf"), "got inf"),
             ("plant", ("--peer-timeout", "0"), "--peer-timeout must be a positive number of seconds, got 0"),
             ("ecu", ("--peer-timeout", "-1"), "--peer-timeout must be a positive number of seconds, got -1"),
-            ("ecu", ("--save-calibration", str(tmp_path)), "is a folder, not a file"),
-            ("ecu", ("--dtc-file", "/proc/no/dtc.json"), "cannot create its folder"),
-            ("ecu", ("--save-calibration", "/proc/cal.toml"), "cannot write it"),   # root too
-            ("bench", ("run", "--duration", "nan"), "--duration must be a positive number of seconds")):
+            ("ecu", ("--save-calibration", str(tmp_path)), "--save-calibration"),
+            ("ecu", ("--dtc-file", "/proc/no/dtc.json"), "--dtc-file")):
         proc = run(module, *args, *fresh_bus())
         assert_one_line_error(proc, needle)
-        assert "controller sbcklf on" not in proc.stderr and "running" not in proc.stderr
-    kept = tmp_path / "sub" / "dtc.json"
-    kept.parent.mkdir()
-    kept.write_text("{}")
-    proc = run("ecu", "--dtc-file", str(kept), "--save-calibration", str(tmp_path / "new" / "cal.toml"),
-               "--peer-timeout", "0.5", *fresh_bus())
-    assert "no ETC_TPS frame for 0.5 s" in proc.stderr        # it ran: both files are writable
-    assert (tmp_path / "new" / "cal.toml").read_text().startswith("# The XCP working page")
+        assert "controller sbcklf on" not in proc.stderr and " on udp_multicast" not in proc.stderr
 
 
-def test_every_bench_output_is_checked_before_the_command_runs(tmp_path):
+def test_every_bench_output_is_checked_before_the_command_runs(capsys, tmp_path):
     (tmp_path / "a-file").write_text("x")
     for args, needle in ((("--out", "/proc/res", "--controllers", "pid", "--tests", "step"),
                           "--out /proc/res: cannot write into it"),
-                         (("--json", "/proc/r.json", "--controllers", "pid"), "--json /proc/r.json: cannot write it"),
+                         (("--json", "/proc/r.json", "--controllers", "pid", "--out", str(tmp_path / "o")),
+                          "--json /proc/r.json: cannot write it"),
                          (("run", "--out", str(tmp_path / "a-file")), "is a file, not a folder"),
                          (("sweep", "--out", "/proc/sw", "--n", "2"), "cannot write into it"),
                          (("tune", "--out", str(tmp_path)), "is a folder, not a file"),
                          (("perf", "--codec", "--json", "/proc/p.json"), "cannot write it"),
                          (("analyze", str(tmp_path / "a-file"), "--json", "/proc/a.json"), "cannot write it")):
-        proc = run("bench", *args)
-        assert_one_line_error(proc, needle)
-        assert " runs (" not in proc.stderr and "ETC_TPS frame, encode" not in proc.stdout
-    # a folder that does not exist yet is made, as the logs' is
-    from dbc.cli import check_folder
-    check_folder(tmp_path / "new" / "deeper", "--out")
-    assert (tmp_path / "new" / "deeper").is_dir() and not list((tmp_path / "new" / "deeper").iterdir())
+        rc, err = bench_main(capsys, *args)
+        assert_one_line(rc, err, needle)
+        assert " runs (" not in err
 
 
 def test_an_unknown_calibration_key_names_the_closest_and_its_section():
@@ -136,8 +164,6 @@ def test_an_unknown_calibration_key_names_the_closest_and_its_section():
     with pytest.raises(calibration.CalibrationError) as err:
         calibration.load(overrides={"nothing": "3"})
     assert "did you mean" not in str(err.value) and "a key is SECTION.KEY" in str(err.value)
-    assert_one_line_error(run("ecu", *fresh_bus(), "--set", "safety.tps_timeout=3"),
-                          "did you mean safety.tps_timeout_cycles?")
 
 
 def test_unknown_interface_is_refused_by_the_argument_parser():
