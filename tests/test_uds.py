@@ -171,6 +171,42 @@ def test_ecu_reset_keeps_the_dtc_memory(ecu):
         assert client.read_data_by_identifier_first(0x0102) == (0,)
 
 
+@pytest.mark.parametrize("name", ["sbcklf", "kf-stbc"])
+def test_ecu_reset_restarts_a_fresh_primary_without_building_one_in_the_loop(name, monkeypatch):
+    """The reset's controller is the reference page's, as a fresh build is (stepped side by side
+    with one), and the reset builds none: a fuzzy gain map's build takes longer than P2."""
+    import ecu.node.core as core_module
+    from ecu.control.registry import make
+
+    core = make_core(name)
+    old = core.controller
+    old.reset(0.3)
+    for k in range(300):                      # the running controller's state moves on
+        old.step(0.3 + 1e-4 * k, 0.5, 0.0, 0.0, 13.5)
+
+    def no_build(*args, **kwargs):
+        raise AssertionError("ECUReset built a controller in the control loop")
+    monkeypatch.setattr(core_module, "make", no_build)
+    assert core.diag_request(b"\x11\x01", 0.0) == b"\x51\x01"
+    monkeypatch.undo()
+    new, fresh = core.controller, make(name, calibration.load(), 1e-3)
+    assert new is not old
+    new.reset(0.2)
+    fresh.reset(0.2)
+    for k in range(300):
+        z, r = 0.2 + 2e-4 * k, 0.4 + 1e-4 * k
+        assert new.step(z, r, 0.1, 0.0, 13.0) == fresh.step(z, r, 0.1, 0.0, 13.0)
+    # and a second reset starts from the reference controller again, not from this run
+    assert core.diag_request(b"\x11\x01", 0.0) == b"\x51\x01"
+    again = core.controller
+    assert again is not new
+    again.reset(0.2)
+    fresh = make(name, calibration.load(), 1e-3)
+    fresh.reset(0.2)
+    assert [again.step(0.2, 0.4, 0.0, 0.0, 13.0) for _ in range(50)] == \
+        [fresh.step(0.2, 0.4, 0.0, 0.0, 13.0) for _ in range(50)]
+
+
 def test_unknown_service_and_malformed_requests(ecu):
     with uds_client(ecu.bus) as client:
         assert raw(client, b"\x85\x01") == b"\x7f\x85\x11"

@@ -152,6 +152,10 @@ class EcuCore:
         self.cal = cal
         self.controller = controller
         self.primary_name = controller.name
+        #: The primary controller as the reference page builds it, never stepped: an ECUReset
+        #: restarts from a copy of it, since building one (the fuzzy gain map) takes longer than
+        #: the P2 time within which the reset's positive response is due.
+        self._reference_controller = copy.deepcopy(controller)
         self.faults = faults if faults is not None else Faults()
         act = section(self.cal, "actuator")
         self.dt = float(act["control_period_s"])
@@ -506,7 +510,7 @@ class EcuCore:
         self.xcp.reset()
         self._pending.clear()
         self._use_safety(SafetyConfig.from_calibration(self.cal.get("safety", {})))
-        self.controller = make(self.primary_name, self.cal, self.dt)
+        self.controller = copy.deepcopy(self._reference_controller)
         self._init_application()
         self.nvm_request = True
 
