@@ -6,6 +6,7 @@ errors, and a node may ask for real-time priority."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import math
 import os
@@ -95,8 +96,9 @@ def check_writable(path: str | Path | None, flag: str) -> None:
 
 
 def check_folder(path: str | Path | None, flag: str) -> None:
-    """A folder the program writes into later (results, logs, figures): created now, and a
-    one-line error now if it cannot be created or written into."""
+    """A folder the program writes into later (results, logs, figures): a one-line error now if
+    it cannot be made or written into. A folder made for the test is removed again (the command
+    makes it when it writes), so a command line refused for another reason leaves nothing."""
     if path is None:
         return
     import tempfile
@@ -104,12 +106,17 @@ def check_folder(path: str | Path | None, flag: str) -> None:
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise UsageError(f"{flag} {path}: is a file, not a folder")
+    made = [p for p in (path, *path.parents) if not p.exists()]
     try:
         path.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryFile(dir=path):
             pass
     except OSError as exc:
         raise UsageError(f"{flag} {path}: cannot write into it: {exc.strerror or exc}") from None
+    finally:
+        for folder in made:                   # the deepest first
+            with contextlib.suppress(OSError):
+                folder.rmdir()
 
 
 def check_outputs(args: argparse.Namespace) -> None:

@@ -119,8 +119,11 @@ def test_times_and_files_to_write_are_checked(tmp_path):
     assert (tmp_path / "a-file").read_text() == "kept"
     check_writable(tmp_path / "new" / "cal.toml", "--x")       # its folder made, no file left
     assert (tmp_path / "new").is_dir() and not (tmp_path / "new" / "cal.toml").exists()
-    check_folder(tmp_path / "deep" / "er", "--out")
-    assert (tmp_path / "deep" / "er").is_dir() and not list((tmp_path / "deep" / "er").iterdir())
+    check_folder(tmp_path / "deep" / "er", "--out")          # writable, and nothing left behind
+    assert not (tmp_path / "deep").exists()
+    (tmp_path / "kept").mkdir()
+    check_folder(tmp_path / "kept", "--out")
+    assert (tmp_path / "kept").is_dir() and not list((tmp_path / "kept").iterdir())
 
 
 def test_the_nodes_check_times_and_files_before_they_start(tmp_path):
