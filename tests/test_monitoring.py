@@ -348,6 +348,33 @@ def test_clear_ends_the_latch_and_restores_the_primary_controller(change):
         assert seen["restored"].tuner.config.k1_peaks == (30.0, 45.0, 70.0)
 
 
+def test_a_clear_without_a_measurement_brings_the_parked_primary_back_unbuilt(monkeypatch):
+    # frames lost just before the clear (no measurement: EcuCore._tps_arrival's z = NaN): the
+    # primary the fallback replaced comes back, no controller is built in the node's thread,
+    # and the next measurement re-initialises it
+    import ecu.node.core as core_module
+    seen = {}
+
+    def on_tick(k, core):
+        if k == 500:
+            seen["primary"] = core.controller
+        if k == 1000:
+            core.z = math.nan
+
+            def no_build(*args, **kwargs):
+                raise AssertionError("the clear built a controller in the node's thread")
+            monkeypatch.setattr(core_module, "make", no_build)
+            assert core.diag_request(bytes((0x14, 0xFF, 0xFF, 0xFF)), 0.0) == b"\x54"
+            monkeypatch.undo()
+            seen["restored"] = core.controller
+
+    run = lockstep("sbcklf", injects=["estimator-drift=40@0.6:0.95"], duration=1.2, on_tick=on_tick)
+    assert run.controller[999] == "bc" and run.controller[-1] == "sbcklf"
+    assert seen["restored"] is seen["primary"]
+    assert set(run.state[1001:]) == {STATE_NORMAL}
+    assert np.abs(run.true_deg[-100:] - run.target_deg[-100:]).max() < 2.0    # tracking again
+
+
 @pytest.mark.parametrize("name", ["pid", "fuzzy-pid-ff", "bc", "stbc", "kf-stbc", "sbcklf", "sbcklf-ma"])
 def test_a_controller_reset_after_running_steps_as_one_built_afresh(name):
     # what lets a clear bring the parked primary back instead of building it in the node's

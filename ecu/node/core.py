@@ -518,11 +518,12 @@ class EcuCore:
         """ClearDiagnosticInformation: the latched reactions end, so the level 2 and 3 monitors
         start afresh and the primary controller takes over again from the fallback: the one the
         fallback replaced, re-initialised on the measurement (``reset`` leaves nothing of its run
-        before: tests/test_monitoring.py), unless its calibration changed meanwhile; then (and
-        without a measurement) it is built anew from the calibration, in this thread."""
+        before: tests/test_monitoring.py; without one, on the next, as after lost frames), unless
+        its calibration changed meanwhile; then it is built anew from the calibration, in this
+        thread."""
         if self.fmon.fallback_active:
             primary, self._parked = self._parked, None
-            if primary is None or math.isnan(self.z):
+            if primary is None:
                 self.controller = make(self.primary_name, self.cal, self.dt)
             else:
                 self._live_from_calibration(primary)   # a UDS or XCP write meanwhile
