@@ -41,68 +41,59 @@ def _g(r: dict, key: str) -> float:
     return float("nan") if v is None else v
 
 
-def test1_table(records) -> str:
-    rows = [r for r in records if r["test"].startswith("test1")]
-    if not rows:
-        return ""
-    noise = f"{rows[0]['noise']} {rows[0]['noise_level_deg']:.2f} deg RMS"
-    out = [f"Test 1 (trapezium), {rows[0]['test']}, noise {noise}, seed {rows[0]['seed']}: ours | paper",
-           "vs ECU target (controller tracking, the paper's metric):",
-           f"{'controller':<13} {'MAX deg':>13} {'RMS deg':>13} {'SSEB deg':>13} {'TEB deg':>13} "
-           f"{'lag@90% s':>9} {'raw RMS':>7} {'est RMS':>7} {'speed':>6}"]
-    for r in _sorted(rows):
-        c, t = r["controller"], "test1"
-        out.append(f"{c:<13} {_pair(r['max_deg'], paper(c, t, 'max_deg'))} {_pair(r['rms_deg'], paper(c, t, 'rms_deg'))} "
-                   f"{_pair(r['sseb_deg'], paper(c, t, 'sseb_deg'))} {_pair(r['teb_deg'], paper(c, t, 'teb_deg'))} "
-                   f"{_f(r['response_s'], 9)} {_f(r['raw_rms_deg'], 7)} "
-                   f"{_f(r['est_rms_deg'], 7)} {r['speed_x']:>5.1f}x")
-    out += ["vs driver demand (ETC_PEDAL, pedal to valve; response from the moment the demand starts to rise):",
-            f"{'controller':<13} {'MAX deg':>13} {'RMS deg':>13} {'SSEB deg':>13} {'TEB deg':>13} "
-            f"{'response s':>13} {'target lag ms':>13}"]
-    for r in _sorted(rows):
-        c, t = r["controller"], "test1"
-        out.append(f"{c:<13} {_pair(_g(r, 'demand_max_deg'), paper(c, t, 'max_deg'))} "
-                   f"{_pair(_g(r, 'demand_rms_deg'), paper(c, t, 'rms_deg'))} "
-                   f"{_pair(_g(r, 'demand_sseb_deg'), paper(c, t, 'sseb_deg'))} "
-                   f"{_pair(_g(r, 'demand_teb_deg'), paper(c, t, 'teb_deg'))} "
-                   f"{_pair(_g(r, 'demand_response_s'), paper(c, t, 'response_s'))} {_f(_g(r, 'target_lag_ms'), 13, 2)}")
-    return "\n".join(out)
-
-
 def _teb_med_high(parts: dict | None) -> tuple[float, float]:
     p = list((parts or {}).values())
     return (p[0] if p else float("nan")), (p[1] if len(p) > 1 else float("nan"))
 
 
-def test2_table(records) -> str:
-    rows = [r for r in records if r["test"].startswith("test2")]
+def _tracking_table(records, test: str, title: str, demand_note: str) -> str:
+    """Test 1 or test 2: ours beside the paper's figures, against the ECU's target and then
+    against the driver's demand. Test 1 has SSEB and TEB, test 2 TEB per part of its sine."""
+    rows = [r for r in records if r["test"].startswith(test)]
     if not rows:
         return ""
-    noise = f"{rows[0]['noise']} {rows[0]['noise_level_deg']:.2f} deg RMS"
-    out = [f"Test 2 (sine, medium then high frequency), {rows[0]['test']}, noise {noise}, seed {rows[0]['seed']}: ours | paper",
+
+    def paired(r: dict, prefix: str) -> list[tuple[float, str]]:
+        """The columns beside a paper figure: (ours, the paper's key)."""
+        cols = [(_g(r, prefix + "max_deg"), "max_deg"), (_g(r, prefix + "rms_deg"), "rms_deg")]
+        if test == "test1":
+            return cols + [(_g(r, prefix + "sseb_deg"), "sseb_deg"), (_g(r, prefix + "teb_deg"), "teb_deg")]
+        med, high = _teb_med_high(r.get(prefix + "teb_parts"))
+        return cols + [(med, "teb_medium_deg"), (high, "teb_high_deg")]
+
+    names = (["MAX deg", "RMS deg", "SSEB deg", "TEB deg"] if test == "test1"
+             else ["MAX deg", "RMS deg", "TEB med deg", "TEB high deg"])
+    head = f"{'controller':<13} " + " ".join(f"{n:>13}" for n in names)
+    r0 = rows[0]
+    noise = f"{r0['noise']} {r0['noise_level_deg']:.2f} deg RMS"
+    out = [f"{title}, {r0['test']}, noise {noise}, seed {r0['seed']}: ours | paper",
            "vs ECU target (controller tracking, the paper's metric):",
-           f"{'controller':<13} {'MAX deg':>13} {'RMS deg':>13} {'TEB med deg':>13} {'TEB high deg':>13} "
-           f"{'raw RMS':>7} {'est RMS':>7} {'speed':>6}"]
+           head + (f" {'lag@90% s':>9}" if test == "test1" else "") + f" {'raw RMS':>7} {'est RMS':>7} {'speed':>6}"]
     for r in _sorted(rows):
-        c, t = r["controller"], "test2"
-        med, high = _teb_med_high(r.get("teb_parts"))
-        out.append(f"{c:<13} {_pair(r['max_deg'], paper(c, t, 'max_deg'))} {_pair(r['rms_deg'], paper(c, t, 'rms_deg'))} "
-                   f"{_pair(med, paper(c, t, 'teb_medium_deg'))} {_pair(high, paper(c, t, 'teb_high_deg'))} "
-                   f"{_f(r['raw_rms_deg'], 7)} {_f(r['est_rms_deg'], 7)} {r['speed_x']:>5.1f}x")
-    out += ["vs driver demand (ETC_PEDAL, pedal to valve):",
-            f"{'controller':<13} {'MAX deg':>13} {'RMS deg':>13} {'TEB med deg':>13} {'TEB high deg':>13} "
-            f"{'target lag ms':>13}"]
+        c = r["controller"]
+        lag = f" {_f(r['response_s'], 9)}" if test == "test1" else ""
+        out.append(f"{c:<13} " + " ".join(_pair(v, paper(c, test, key)) for v, key in paired(r, ""))
+                   + f"{lag} {_f(r['raw_rms_deg'], 7)} {_f(r['est_rms_deg'], 7)} {r['speed_x']:>5.1f}x")
+    out += [f"vs driver demand (ETC_PEDAL, pedal to valve{demand_note}):",
+            head + (f" {'response s':>13}" if test == "test1" else "") + f" {'target lag ms':>13}"]
     for r in _sorted(rows):
-        c, t = r["controller"], "test2"
-        med, high = _teb_med_high(r.get("demand_teb_parts"))
-        out.append(f"{c:<13} {_pair(_g(r, 'demand_max_deg'), paper(c, t, 'max_deg'))} "
-                   f"{_pair(_g(r, 'demand_rms_deg'), paper(c, t, 'rms_deg'))} "
-                   f"{_pair(med, paper(c, t, 'teb_medium_deg'))} {_pair(high, paper(c, t, 'teb_high_deg'))} "
-                   f"{_f(_g(r, 'target_lag_ms'), 13, 2)}")
-    freqs = list(rows[0].get("teb_parts", {}))
+        c = r["controller"]
+        response = (f" {_pair(_g(r, 'demand_response_s'), paper(c, test, 'response_s'))}" if test == "test1" else "")
+        out.append(f"{c:<13} " + " ".join(_pair(v, paper(c, test, key)) for v, key in paired(r, "demand_"))
+                   + f"{response} {_f(_g(r, 'target_lag_ms'), 13, 2)}")
+    freqs = list(r0.get("teb_parts", {})) if test == "test2" else []
     if freqs:
         out.append(f"(parts found in the log: {', '.join(freqs)})")
     return "\n".join(out)
+
+
+def test1_table(records) -> str:
+    return _tracking_table(records, "test1", "Test 1 (trapezium)",
+                           "; response from the moment the demand starts to rise")
+
+
+def test2_table(records) -> str:
+    return _tracking_table(records, "test2", "Test 2 (sine, medium then high frequency)", "")
 
 
 def step_table(records) -> str:
