@@ -54,6 +54,7 @@ from dbc.transfer import APP1_HIGH_V, APP1_LOW_V, APP2_HIGH_V, APP2_LOW_V
 from ecu.calibration import Calibration, section
 from ecu.control.kernels import (CONTROL_STATE, GainMapData, backstepping_step, control_reset, fuzzy_pid_step,
                                  pid_step, raw_backstepping_step)
+from ecu.control.base import motor_duty
 from ecu.control.registry import CONTROLLERS
 from ecu.control.backstepping import input_model, kf_config, klf_config, nominal_model
 from ecu.estimation import fields, record
@@ -64,7 +65,8 @@ from ecu.estimation.klf import KLFConfig, klf_data
 from ecu.model import NominalModel
 from ecu.diagnostics import dtc
 from ecu.diagnostics import monitoring as mon
-from ecu.sensing import PedalTarget, TpsDecoder, mean_track_angle, pedal_sample, target_at, track_angles
+from ecu.sensing import (PedalTarget, TpsDecoder, mean_track_angle, pedal_sample, target_at, tps_measurement,
+                         track_angles)
 
 __all__ = ["KINDS", "StepData", "CompiledController", "compile_controller", "ECU_CONSTANTS", "SAFETY_STATE",
            "ecu_constants", "tps_angle", "target_series", "target_frame", "estimate_frame", "ctl_reset", "ctl_step",
@@ -276,6 +278,8 @@ def tps_angle(ec, v1, v2):
 
 
 _pedal_sample = njit(cache=False)(pedal_sample)
+_tps_measurement = njit(cache=False)(tps_measurement)
+_motor_duty = njit(cache=False)(motor_duty)
 _target_at = njit(cache=False)(target_at)
 _monitor_step = njit(cache=False)(mon.monitor_step)
 
@@ -407,13 +411,8 @@ def ecu_step(ec, ss, d, st, v1, v2, r, dr, ddr, supply_V):
             m.p2135 = _debounce(m.p2135, abs(a1 - a2) > e.tps_correlation, e.confirm_p2135, e.heal_p2135)
             if m.p2135 >= e.confirm_p2135:
                 m.unsupported |= FLAG_TPS_CORRELATION
-            z = tps_angle(ec, v1, v2)
-        elif in1:
-            z = a1
-        elif in2:
-            z = a2
-        else:
-            have = False
+        z, tracks = _tps_measurement(in1, in2, a1, a2, tps_angle(ec, v1, v2))
+        have = tracks != 0
         if supply_V < e.supply_min_V:
             m.unsupported |= FLAG_SUPPLY
         run = have and m.limp == 0                              # SafetyMonitor.step
@@ -429,13 +428,7 @@ def ecu_step(ec, ss, d, st, v1, v2, r, dr, ddr, supply_V):
         m.z = z
     duty = 0.0
     if run:
-        u = ctl_step(d, st, m.z, r, dr, ddr, supply_V)
-        duty = 100.0 * u / supply_V
-        if duty != duty:                      # not a number: never drive on it
-            run, duty = False, 0.0
-        else:
-            lim = e.duty_pct
-            duty = max(-lim, min(lim, duty))
+        run, duty = _motor_duty(ctl_step(d, st, m.z, r, dr, ddr, supply_V), supply_V, e.duty_pct)
     if e.safety != 0:
         if run and have:                      # SafetyMonitor.after_step: P2101
             m.p2101 = _debounce(m.p2101, abs(z - r) > e.tracking_error, e.confirm_p2101, e.heal_p2101)

@@ -76,6 +76,20 @@ def mean_track_angle(closed: float, low_V: float, high_V: float, rad_per_V: floa
     return closed + ((v1 - low_V) + (high_V - v2)) * 0.5 * rad_per_V
 
 
+def tps_measurement(use1: bool, use2: bool, a1: float, a2: float, mean: float) -> tuple[float, int]:
+    """The step's measurement from the TPS tracks the safety monitor uses: both, ``mean`` (the
+    raw measurement, :func:`mean_track_angle`); one, its angle; none, NaN (no measurement).
+    Returns (z, tracks): tracks 3, 1, 2 or 0. Plain arithmetic: SafetyMonitor.tps_frame, and
+    compiled in ecu.fast.ecu_step."""
+    if use1 and use2:
+        return mean, 3
+    if use1:
+        return a1, 1
+    if use2:
+        return a2, 2
+    return math.nan, 0
+
+
 class TpsDecoder:
     """TPS voltages to valve angle (rad), per the calibration's [sensing] section."""
 

@@ -395,3 +395,25 @@ def test_calibration_file_and_defaults_agree():
         == {f.name: getattr(defaults, f.name) for f in dataclasses.fields(SafetyConfig) if f.name != "debounce"}
     assert [(c.code, c.confirm_count, c.heal_count) for c in from_file.dtc_configs()] \
         == [(c.code, c.confirm_count, c.heal_count) for c in defaults.dtc_configs()]
+
+
+def test_the_step_measurement_and_the_duty_by_hand_in_the_node_and_compiled():
+    # the two decisions of a healthy step that the node and the sweep's compiled step share
+    # (ecu.sensing.tps_measurement, ecu.control.base.motor_duty; ecu.fast compiles them)
+    from ecu import fast
+    from ecu.control.base import motor_duty
+    from ecu.sensing import tps_measurement
+
+    for measure in (tps_measurement, fast._tps_measurement):
+        assert measure(True, True, 0.30, 0.32, 0.31) == (0.31, 3)        # both: their mean
+        assert measure(True, False, 0.30, 0.32, 0.31) == (0.30, 1)
+        assert measure(False, True, 0.30, 0.32, 0.31) == (0.32, 2)
+        z, tracks = measure(False, False, 0.30, 0.32, 0.31)
+        assert tracks == 0 and math.isnan(z)                              # no measurement
+    for duty in (motor_duty, fast._motor_duty):
+        assert duty(6.0, 12.0, 95.0) == (True, 50.0)                      # 100 * 6 / 12
+        assert duty(-3.0, 12.0, 95.0) == (True, -25.0)
+        assert duty(13.0, 12.0, 95.0) == (True, 95.0)                     # 108 % -> the limit
+        assert duty(-13.0, 12.0, 95.0) == (True, -95.0)
+        assert duty(math.nan, 12.0, 95.0) == (False, 0.0)                 # never drive on NaN
+        assert duty(math.inf, 12.0, 95.0) == (True, 95.0)

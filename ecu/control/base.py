@@ -12,6 +12,16 @@ from ecu.control.kernels import CONTROL, CONTROL_STATE, GAIN_MAP, LAW, GainMapDa
 from ecu.estimation import fields, record
 
 
+def motor_duty(u: float, supply_V: float, limit_pct: float) -> tuple[bool, float]:
+    """The command of a step's armature voltage ``u``: duty = 100 u / supply (%) within
+    +-``limit_pct``; (False, 0) for a duty that is not a number (never drive on it), else (True,
+    duty). Plain arithmetic: EcuCore._control_step, and compiled in ecu.fast.ecu_step."""
+    duty = 100.0 * u / supply_V
+    if duty != duty:
+        return False, 0.0
+    return True, max(-limit_pct, min(limit_pct, duty))
+
+
 class KernelData(NamedTuple):
     """A controller's constants as the kernels (ecu/control/kernels.py) take them, built from the
     calibration by ``Controller.kernel_data``: the node's controller and the compiled sweep

@@ -100,7 +100,7 @@ from ecu.diagnostics.flow import FLOW_DTCS
 from ecu.estimation.kalman import KFConfig, StandardKalmanFilter
 from ecu.model import NominalModel
 from ecu.diagnostics.monitoring import MONITOR_DTCS
-from ecu.sensing import TpsDecoder
+from ecu.sensing import TpsDecoder, tps_measurement
 
 STATE_INIT, STATE_NORMAL, STATE_DEGRADED, STATE_LIMP_HOME = 0, 1, 2, 3
 STATE_NAMES = ("Init", "Normal", "Degraded", "LimpHome")
@@ -314,20 +314,12 @@ class SafetyMonitor:
             if not agree and self.dtcs.failed("P2135") and self.blame is None:
                 self._decide_blame()
         bad1, bad2 = self._latches()[:2]
-        use1, use2 = in1 and not bad1, in2 and not bad2
-        if use1 and use2:
-            z = self.tps.angle(v1, v2)          # the raw measurement of ecu.sensing: the mean
-            self.tracks = 3
-        elif use1:
-            z, self.tracks = a1, 1
-        elif use2:
-            z, self.tracks = a2, 2
-        else:
-            z, self.tracks = None, 0
-        self.z = z
+        z, self.tracks = tps_measurement(in1 and not bad1, in2 and not bad2, a1, a2, self.tps.angle(v1, v2))
         # the observer: corrected only by samples that agree (or by the one trusted track)
-        if z is None:
+        if self.tracks == 0:
+            self.z = None
             return
+        self.z = z
         if not self._observer_ready:
             self.observer.reset(z)
             self._observer_ready = True

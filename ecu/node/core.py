@@ -73,7 +73,7 @@ from dbc.codec import AliveCounter, Codec, FrameError
 from ecu.diagnostics import dids, dtc
 from ecu.diagnostics.ids import IntrusionDetector
 from ecu.calibration import Calibration, section
-from ecu.control.base import Controller
+from ecu.control.base import Controller, motor_duty
 from ecu.control.registry import CONTROLLERS, make
 from ecu.control.backstepping import nominal_model
 from ecu.diagnostics.flow import CP_CONTROL, CP_INPUT, CP_MONITOR, CP_OUTPUT, CP_TARGET, FlowMonitor
@@ -431,11 +431,7 @@ class EcuCore:
             else:
                 u = self.controller.step(self.z, r, dr, ddr, supply)
             flow.checkpoint(CP_CONTROL)
-            duty = 100.0 * u / supply
-            if duty != duty:                      # not a number: never drive on it
-                run, duty = False, 0.0
-            else:
-                duty = max(-self.duty_limit_pct, min(self.duty_limit_pct, duty))
+            run, duty = motor_duty(u, supply, self.duty_limit_pct)
         volts = duty * 0.01 * supply
         mon.after_step(z, r, volts, run)
         c = self.controller
