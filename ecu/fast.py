@@ -15,7 +15,10 @@ Statement for statement the scalar code, so a compiled run equals the node code'
   with its boundary layers, the fuzzy gain map's lookup, the raw measurement's velocity, the
   supply limit; ecu/estimation: the standard KF and the KLF);
 * :func:`ecu_step` is ``EcuCore._control_step`` with the part of its safety monitor
-  (ecu/diagnostics/safety.py) that healthy sensors can reach: per-sample track selection by the TPS fault
+  (ecu/diagnostics/safety.py) that healthy sensors can reach, on the node's own functions where
+  the two take the same decision (ecu.sensing.tps_measurement, ecu.control.base.motor_duty,
+  ecu.diagnostics.dtc.debounce, ecu.diagnostics.monitoring.monitor_step; the node keeps its
+  DTCs in a DtcMemory, this step in counters): per-sample track selection by the TPS fault
   bands (a sample beyond them on both tracks is a step without measurement: limp-home, motor
   off, for that step), the controller reset on the first measurement, P2101 (tracking error
   above ``tracking_error_deg`` for its debounce count: limp-home for the rest of the run),
