@@ -86,11 +86,15 @@ def bus_config(namespace: argparse.Namespace | None = None, *, default_bitrate: 
 
 
 def describe(config: dict[str, Any]) -> str:
+    """The bus in a few words, for a node's banner and errors; python-can's ``virtual`` interface
+    says that it reaches no other process (a node on it sees only buses of its own process)."""
     text = f"{config['interface']} {config.get('channel')}"
     if config["interface"] == "udp_multicast":
         text += f" port {config['port']} hop_limit {config['hop_limit']}"
     elif config.get("bitrate"):
         text += f" {config['bitrate'] // 1000} kbit/s"
+    if config["interface"] == "virtual":
+        text += " (python-can's in-process bus: no other process is on it; udp_multicast or socketcan reach one)"
     return text
 
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import can
 import pytest
 
-from dbc.bus import add_bus_arguments, bus_config, fresh_udp_group, open_bus
+from dbc.bus import add_bus_arguments, bus_config, describe, fresh_udp_group, open_bus
 
 
 def test_udp_multicast_stays_on_this_host_unless_told():
@@ -18,6 +18,14 @@ def test_udp_multicast_stays_on_this_host_unless_told():
     assert config["hop_limit"] == 0
     config = bus_config(parser.parse_args(["-i", "udp_multicast", "--bus-kwargs", "hop_limit=1"]))
     assert config["hop_limit"] == 1
+
+
+def test_a_node_on_the_virtual_bus_says_it_reaches_no_other_process():
+    parser = argparse.ArgumentParser()
+    add_bus_arguments(parser)
+    text = describe(bus_config(parser.parse_args(["-i", "virtual", "-c", "x"])))
+    assert text.startswith("virtual x") and "no other process is on it" in text
+    assert "process" not in describe(bus_config(parser.parse_args(["-i", "udp_multicast"])))
 
 
 def test_a_node_socket_queues_about_ten_times_the_kernels_default():
