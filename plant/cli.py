@@ -16,16 +16,20 @@ import argparse
 import contextlib
 import dataclasses
 import sys
+from typing import TYPE_CHECKING
 
 import dbc
 from dbc import secoc
 from dbc.bus import add_bus_arguments, bus_config, describe, log_channel, open_bus
 from dbc.cli import UsageError, check_seconds, node_main, parse_assignments
-from dbc.recorder import Recorder
 from plant import scenarios, units
-from dbc.jit import compile_notice
-from plant.node import FAULTS, MODES, PlantNode, PlantSim, compile_kernels, parse_fault
-from plant.noise import NOISE_MODELS
+from plant.faults import FAULTS, parse_fault
+from plant.noise import NOISE_MODELS, make_noise
+from plant.scenarios import MODES
+
+if TYPE_CHECKING:
+    from dbc.recorder import Recorder
+    from plant.node import PlantNode, PlantSim
 
 PROG = "plant"
 
@@ -88,13 +92,22 @@ def _run(args: argparse.Namespace) -> int:
         plant = units.load(args.plant).with_overrides(parse_assignments(args.set, "--set"))
         params = plant.params
         faults = [parse_fault(text) for text in args.fault]
+        make_noise(args.noise, args.noise_level)
+        key = secoc.resolve_key(args.key_file)
+    except secoc.SecOCKeyError as exc:
+        raise UsageError(str(exc)) from None
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    # the node's modules (numba, the kernels) load once the command line is known good: a
+    # mistake is its one-line error at once
+    from dbc.jit import compile_notice
+    from dbc.recorder import Recorder
+    from plant.node import PlantNode, PlantSim, compile_kernels
+
+    try:
         sim = PlantSim(scenario, params, seed=args.seed, noise=args.noise, noise_rms_deg=args.noise_level,
                        faults=faults)
     except ValueError as exc:
-        raise UsageError(str(exc)) from None
-    try:
-        key = secoc.resolve_key(args.key_file)
-    except secoc.SecOCKeyError as exc:
         raise UsageError(str(exc)) from None
     with compile_notice(f"{PROG}: compiling the plant's kernels (first start only; numba caches them)"):
         compile_kernels(params)

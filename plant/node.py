@@ -28,7 +28,7 @@ Both modes start with the same handshake: tick 0 is repeated every 0.2 s until t
 answered it (a starting ECU may need a moment), so a run always begins with the ECU alive;
 ``peer_timeout_s`` without an answer is a one-line error.
 
-Fault injection (``plant --fault NAME[=VALUE][@START[:END]]``, :func:`parse_fault`): each fault
+Fault injection (``plant --fault NAME[=VALUE][@START[:END]]``, :func:`plant.faults.parse_fault`): each fault
 acts from simulated time START (default 0) until END (default: the end of the run):
 
 ``tps2-drift[=DEG]``     TPS track 2 reads DEG (default 5.0) degrees too far open
@@ -71,18 +71,16 @@ from dbc.cli import UsageError
 from dbc.recorder import Recorder
 from dbc.codec import AliveCounter, Codec, FrameError
 from dbc.jit import warm
-from dbc.timed import parse_timed
 from plant import body as pbody
 from plant import sensors as psensors
 from plant.body import ThrottleBody
 from plant.noise import make_noise
 from plant.params import ThrottleParams
-from plant.scenarios import Scenario
+from plant.faults import Fault
+from plant.scenarios import MODES, Scenario
 from plant.sensors import PedalSensor, TpsSensor
 
 log = logging.getLogger(__name__)
-
-MODES = ("lockstep", "realtime")
 
 #: Unauthentic motor commands in a row that open the H-bridge (the ECU's tps_invalid_frames).
 AUTH_FAIL_LIMIT = 3
@@ -95,55 +93,6 @@ RETRANSMIT_S = 0.1
 SYNC_ANSWER_WAIT_S = 0.02
 #: What an open H-bridge is, as a command.
 BRIDGE_OPEN = {"MotorEnable": 0, "DutyCycle_pct": 0.0}
-
-#: Fault name -> (default value, unit, help).
-FAULTS = {
-    "tps2-drift": (5.0, "deg", "TPS track 2 offset"),
-    "tps1-stuck": (None, "V", "TPS track 1 frozen (default: at its reading at START)"),
-    "tps2-stuck": (None, "V", "TPS track 2 frozen (default: at its reading at START)"),
-    "pedal-drop": (None, "", "no ETC_PEDAL frames"),
-    "crc": (1.0, "", "fraction of ETC_TPS frames with a wrong CRC"),
-    "supply-sag": (9.0, "V", "supply voltage"),
-}
-
-
-@dataclass(frozen=True)
-class Fault:
-    """One injected fault, active for start_s <= t < end_s (simulated time)."""
-
-    name: str
-    value: float | None = None
-    start_s: float = 0.0
-    end_s: float = math.inf
-
-    def active(self, t: float) -> bool:
-        return self.start_s <= t < self.end_s
-
-    def describe(self) -> str:
-        unit = FAULTS[self.name][1]
-        text = self.name + ("" if self.value is None else f"={self.value:g}{' ' + unit if unit else ''}")
-        return text + f" from {self.start_s:g} s" + ("" if math.isinf(self.end_s) else f" to {self.end_s:g} s")
-
-
-def parse_fault(text: str) -> Fault:
-    """``NAME[=VALUE][@START[:END]]`` -> :class:`Fault` (ValueError with a one-line reason;
-    the syntax is dbc.timed's, shared with ``ecu --inject``).
-
-    >>> parse_fault("tps2-drift=5.0@1.0")
-    Fault(name='tps2-drift', value=5.0, start_s=1.0, end_s=inf)
-    >>> parse_fault("pedal-drop@0.5:0.8").end_s
-    0.8
-    """
-    name, v, start_s, end_s = parse_timed(text, {n: d for n, (d, _, _) in FAULTS.items()}, "fault",
-                                          example="tps2-drift=5.0@1.0", valueless=("pedal-drop",))
-    if name == "crc" and not 0.0 < v <= 1.0:
-        raise ValueError(f"bad fault {text!r}: the crc fraction must be in (0, 1]")
-    if name == "supply-sag" and not 0.0 <= v <= 40.95:
-        raise ValueError(f"bad fault {text!r}: the supply must be within 0..40.95 V (the ETC_SUPPLY range)")
-    if name.endswith("-stuck") and v is not None and not 0.0 <= v <= 5.0:
-        raise ValueError(f"bad fault {text!r}: a stuck track reads 0..5 V")
-    return Fault(name, v, start_s, end_s)
-
 
 @dataclass
 class PlantFaults:

@@ -45,6 +45,9 @@ from typing import Callable
 
 from dbc.transfer import PEDAL_FULL_DEG
 
+#: How the plant plays a scenario: in lockstep with the ECU's commands, or against the wall clock.
+MODES = ("lockstep", "realtime")
+
 SCENARIOS = ("step", "test1", "test2", "tune", "close", "test1-quick", "test2-quick")
 
 

@@ -54,6 +54,17 @@ def test_unknown_scenario():
     assert_one_line_error(run("plant", *fresh_bus(), "--scenario", "nope"), "unknown scenario 'nope'")
 
 
+def test_a_plant_command_line_mistake_loads_no_kernel():
+    # the one-line error comes before the node's modules: numba and the plant's kernels
+    code = ("import sys; from plant.cli import main\n"
+            "for args in (['--scenario', 'nope'], ['--fault', 'nope'], ['--noise', 'pink'], ['--duration', '0']):\n"
+            "    assert main(args) == 1\n"
+            "print(sorted(m for m in ('numba', 'plant.node', 'plant.body') if m in sys.modules))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0 and proc.stdout.strip() == "[]", proc.stdout + proc.stderr
+    assert proc.stderr.count("plant: error:") == 4 and "Traceback" not in proc.stderr
+
+
 def test_unknown_noise_model_and_plant_parameter():
     assert_one_line_error(run("plant", *fresh_bus(), "--noise", "pink"), "pink")
     assert_one_line_error(run("plant", *fresh_bus(), "--set", "Fz=1"), "Fz")

@@ -24,7 +24,8 @@ from dbc.bus import fresh_udp_group
 from ecu.diagnostics.dtc import CDTC, TF, TFTOC, dtc_code
 from ecu.diagnostics.safety import STATE_DEGRADED, STATE_LIMP_HOME, STATE_NORMAL
 from plant import scenarios
-from plant.node import Fault, PlantSim, parse_fault
+from plant.faults import Fault, parse_fault
+from plant.node import PlantSim
 from plant.params import ThrottleParams
 from uds_tester import uds_client
 

@@ -175,9 +175,11 @@ def test_an_unreadable_kernel_cache_is_compiled_afresh_not_a_traceback(tmp_path)
 def test_the_plant_cli_compiles_before_it_opens_the_bus(monkeypatch, capsys):
     from dbc.bus import BusError
     from plant import cli
+    from plant import node as pnode
 
     order = []
-    monkeypatch.setattr(cli, "compile_kernels", lambda params: order.append("compile"))
+    # (the CLI imports the node's modules once its command line is checked: patched where they are)
+    monkeypatch.setattr(pnode, "compile_kernels", lambda params: order.append("compile"))
     monkeypatch.setattr(cli.secoc, "wait_for_fresh_epoch", lambda: None)
 
     def open_bus(config):

@@ -18,7 +18,8 @@ from ecu.node import SAFE_COMMAND, EcuCore
 from ecu.diagnostics.safety import (STATE_DEGRADED, STATE_INIT, STATE_LIMP_HOME, STATE_NORMAL, SafetyConfig)
 from bench.inprocess import lockstep
 from plant import scenarios
-from plant.node import PlantSim, parse_fault
+from plant.faults import parse_fault
+from plant.node import PlantSim
 from plant.params import ThrottleParams
 
 from support import CODEC, make_core

@@ -1,0 +1,60 @@
+"""The faults the plant can inject (``plant --fault``, ``etc-bench run --fault``): their names,
+defaults and units, and the parser of ``NAME[=VALUE][@START[:END]]``. Plain data: the plant's
+command line checks a fault before the node's modules (numba among them) load."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from dbc.timed import parse_timed
+
+__all__ = ["FAULTS", "Fault", "parse_fault"]
+
+#: Fault name -> (default value, unit, help).
+FAULTS = {
+    "tps2-drift": (5.0, "deg", "TPS track 2 offset"),
+    "tps1-stuck": (None, "V", "TPS track 1 frozen (default: at its reading at START)"),
+    "tps2-stuck": (None, "V", "TPS track 2 frozen (default: at its reading at START)"),
+    "pedal-drop": (None, "", "no ETC_PEDAL frames"),
+    "crc": (1.0, "", "fraction of ETC_TPS frames with a wrong CRC"),
+    "supply-sag": (9.0, "V", "supply voltage"),
+}
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One injected fault, active for start_s <= t < end_s (simulated time)."""
+
+    name: str
+    value: float | None = None
+    start_s: float = 0.0
+    end_s: float = math.inf
+
+    def active(self, t: float) -> bool:
+        return self.start_s <= t < self.end_s
+
+    def describe(self) -> str:
+        unit = FAULTS[self.name][1]
+        text = self.name + ("" if self.value is None else f"={self.value:g}{' ' + unit if unit else ''}")
+        return text + f" from {self.start_s:g} s" + ("" if math.isinf(self.end_s) else f" to {self.end_s:g} s")
+
+
+def parse_fault(text: str) -> Fault:
+    """``NAME[=VALUE][@START[:END]]`` -> :class:`Fault` (ValueError with a one-line reason;
+    the syntax is dbc.timed's, shared with ``ecu --inject``).
+
+    >>> parse_fault("tps2-drift=5.0@1.0")
+    Fault(name='tps2-drift', value=5.0, start_s=1.0, end_s=inf)
+    >>> parse_fault("pedal-drop@0.5:0.8").end_s
+    0.8
+    """
+    name, v, start_s, end_s = parse_timed(text, {n: d for n, (d, _, _) in FAULTS.items()}, "fault",
+                                          example="tps2-drift=5.0@1.0", valueless=("pedal-drop",))
+    if name == "crc" and not 0.0 < v <= 1.0:
+        raise ValueError(f"bad fault {text!r}: the crc fraction must be in (0, 1]")
+    if name == "supply-sag" and not 0.0 <= v <= 40.95:
+        raise ValueError(f"bad fault {text!r}: the supply must be within 0..40.95 V (the ETC_SUPPLY range)")
+    if name.endswith("-stuck") and v is not None and not 0.0 <= v <= 5.0:
+        raise ValueError(f"bad fault {text!r}: a stuck track reads 0..5 V")
+    return Fault(name, v, start_s, end_s)
