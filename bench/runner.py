@@ -93,18 +93,33 @@ def _first_line(proc: subprocess.Popen, timeout_s: float) -> str:
 
 
 def check(spec: RunSpec) -> None:
-    """A run's scenario, duration and sensor noise checked as the plant will check them
-    (plant.scenarios.get, dbc.cli.check_seconds, plant.noise.make_noise): a one-line UsageError
-    before any node starts."""
-    from plant import scenarios
+    """What a run asks of its nodes, checked as they will check it, before any node starts: the
+    scenario, duration and sensor noise (plant.scenarios.get, dbc.cli.check_seconds,
+    plant.noise.make_noise), the plant and its overrides (plant.units), its faults
+    (plant.faults.parse_fault), the ECU's calibration overrides (ecu.calibration.load) and
+    injections (ecu.diagnostics.inject.parse_inject). A one-line UsageError for the first wrong."""
+    from dbc.cli import parse_assignments
+    from ecu import calibration
+    from ecu.diagnostics.inject import parse_inject
+    from plant import scenarios, units
+    from plant.faults import parse_fault
     from plant.noise import make_noise
 
     check_seconds(spec.duration_s, "--duration")
     try:
         scenarios.get(spec.scenario)
         make_noise(spec.noise, spec.noise_level_deg)
+        units.load(spec.plant).with_overrides(parse_assignments(spec.plant_set, "--plant-set"))
+        for text in spec.faults:
+            parse_fault(text)
+        calibration.load(overrides=parse_assignments(spec.ecu_set, "--ecu-set"))
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    for text in spec.injects:
+        try:
+            parse_inject(text)
+        except ValueError as exc:
+            raise UsageError(f"--inject: {exc}") from None
 
 
 def compile_node_kernels(params=None) -> None:

@@ -38,23 +38,17 @@ def _do_run(args: argparse.Namespace) -> int:
     from bench.logs import read_log
     from bench.metrics import score
     from ecu.control.registry import controller_class
-    from ecu.diagnostics.inject import parse_inject
 
     try:
         controller_class(args.controller)     # a typo: its one-line error before the kernels load
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    for text in args.inject:                  # a bad one: a one-line error before any node starts
-        try:
-            parse_inject(text)
-        except ValueError as exc:
-            raise UsageError(f"--inject: {exc}") from None
     spec = runner.RunSpec(controller=args.controller, scenario=args.scenario, seed=args.seed,
                           noise=args.noise, noise_level_deg=args.noise_level, mode=args.mode,
                           duration_s=args.duration, plant=plant_name(args.plant), plant_set=args.plant_set,
                           ecu_set=args.ecu_set, faults=args.fault, injects=args.inject, bus_args=bus_args(args),
                           log_format=args.log_format)
-    runner.check(spec)
+    runner.check(spec)                        # a bad one: a one-line error before any node starts
     print(f"{PROG}: running {spec.controller} on {spec.scenario} ({spec.mode}, seed {spec.seed}, "
           f"plant {spec.plant}" + (f" with {' '.join(spec.plant_set)}" if spec.plant_set else "")
           + f", noise {spec.noise} {spec.noise_level_deg:g} deg RMS)", file=sys.stderr)
