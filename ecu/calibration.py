@@ -63,12 +63,44 @@ def load(path: str | Path | None = None, overrides: Mapping[str, str] | None = N
             raise CalibrationError(f"{path}: top-level key {section!r} must be a [section]")
         cal[section] = {k: (float(v) if isinstance(v, int) and not isinstance(v, bool) else v)
                         for k, v in table.items()}
+    if path != DEFAULT_PATH:
+        _check_like(cal, load(), path)
     for name, text in (overrides or {}).items():
         section, _, key = name.partition(".")
         if section not in cal or key not in cal[section]:
             raise CalibrationError(_unknown_key(cal, name, section, key))
         cal[section][key] = _convert(text, cal[section][key], name)
     return cal
+
+
+def _kind(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true or false"
+    if isinstance(value, (int, float)):
+        return "a number"
+    if isinstance(value, list):
+        return "a list"
+    return "a string"
+
+
+def _check_like(cal: Calibration, packaged: Calibration, path: Path) -> None:
+    """A calibration file has the packaged calibration's sections and keys, each value of the
+    same kind (the packaged file is the schema; ecu --save-calibration writes one): else a
+    one-line CalibrationError naming what is missing, unknown or of the wrong kind."""
+    missing = [f"[{s}]" for s in packaged if s not in cal]
+    missing += [f"{s}.{k}" for s in packaged if s in cal for k in packaged[s] if k not in cal[s]]
+    unknown = [f"[{s}]" for s in cal if s not in packaged]
+    unknown += [f"{s}.{k}" for s in cal if s in packaged for k in cal[s] if k not in packaged[s]]
+    wrong = [f"{s}.{k} must be {_kind(v)}" for s in packaged if s in cal for k, v in packaged[s].items()
+             if k in cal[s] and _kind(cal[s][k]) != _kind(v)]
+
+    def some(names: list[str]) -> str:
+        return ", ".join(names[:6]) + (f" and {len(names) - 6} more" if len(names) > 6 else "")
+    problems = ([f"missing {some(missing)}"] if missing else []) + ([f"unknown {some(unknown)}"] if unknown else []) \
+        + ([some(wrong)] if wrong else [])
+    if problems:
+        raise CalibrationError(f"calibration file {path}: {'; '.join(problems)} (ecu/calibration.toml has every "
+                               "key; ecu --save-calibration writes a complete file)")
 
 
 def _unknown_key(cal: Calibration, name: str, section_name: str, key: str) -> str:

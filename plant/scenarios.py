@@ -174,6 +174,9 @@ def from_csv(path: str | Path) -> Scenario:
             raise ScenarioError(f"{path}:{line}: not a number in time_s or {col}") from None
         if not (math.isfinite(t) and math.isfinite(v)):
             raise ScenarioError(f"{path}:{line}: not a finite number")
+        if not 0.0 <= v * to_deg <= PEDAL_FULL_DEG:          # beyond the pedal's travel
+            raise ScenarioError(f"{path}:{line}: {col} {v:g} is beyond the pedal's travel "
+                                f"({col} 0..{PEDAL_FULL_DEG / to_deg:g})")
         times.append(t)
         values.append(v * to_deg)
     if any(b < a for a, b in zip(times, times[1:])):

@@ -210,6 +210,38 @@ def test_missing_and_malformed_csv(tmp_path):
     nocol = tmp_path / "nocol.csv"
     nocol.write_text("t,x\n0,1\n")
     assert_one_line_error(run("plant", *fresh_bus(), "--scenario", str(nocol)), "no time_s column")
+    from plant.scenarios import ScenarioError, from_csv
+    for text, needle in (("time_s,pedal\n0,0.1\n1,1.2\n", ":3: pedal 1.2 is beyond the pedal's travel (pedal 0..1)"),
+                         ("time_s,pedal_pct\n0,-1\n", ":2: pedal_pct -1 is beyond the pedal's travel (pedal_pct 0..100)"),
+                         ("time_s,target_deg\n0,10\n2,91\n", "(target_deg 0..90)")):
+        (tmp_path / "far.csv").write_text(text)
+        with pytest.raises(ScenarioError, match=re.escape(needle)):
+            from_csv(tmp_path / "far.csv")
+    (tmp_path / "ends.csv").write_text("time_s,pedal\n0,0\n1,1\n")      # the travel's ends are fine
+    assert from_csv(tmp_path / "ends.csv").duration_s == 1.0
+
+
+def test_a_calibration_file_is_the_packaged_ones_shape(tmp_path):
+    from ecu import calibration
+
+    packaged = calibration.DEFAULT_PATH.read_text()
+    for edit, needle in ((lambda t: "[klf]\nN = 12.0\n", "missing [model], [sensing], [actuator]"),
+                         (lambda t: t.replace("N = 12", 'N = "twelve"', 1), "klf.N must be a number"),
+                         (lambda t: t + "\n[extra]\nx = 1\n", "unknown [extra]"),
+                         (lambda t: t.replace("[klf]\n", "[klf]\nNN = 3\n", 1), "unknown klf.NN"),
+                         (lambda t: t.replace("\nkp = ", "\nkp_old = ", 1), "missing pid.kp; unknown pid.kp_old")):
+        path = tmp_path / "cal.toml"
+        path.write_text(edit(packaged))
+        with pytest.raises(calibration.CalibrationError, match=re.escape(needle)):
+            calibration.load(path)
+    path.write_text(packaged)
+    assert calibration.load(path) == calibration.load()          # a complete file loads as it is
+    with pytest.raises(ValueError, match=r"klf.N must be a whole number of cells, got 2.5"):
+        from ecu.control.registry import make
+        make("sbcklf", calibration.load(overrides={"klf.N": "2.5"}), 1e-3)
+    assert_one_line_error(run("ecu", *fresh_bus(), "--calibration", str(tmp_path / "part.toml")), "not found")
+    (tmp_path / "part.toml").write_text("[klf]\nN = 12.0\n")
+    assert_one_line_error(run("ecu", *fresh_bus(), "--calibration", str(tmp_path / "part.toml")), "missing [model]")
 
 
 def test_plant_whose_ecu_never_answers(tmp_path):

@@ -290,6 +290,8 @@ def klf_config(cal: Calibration, dt: float, name: str = "klf") -> KLFConfig:
     """The Kalman-like filter's settings from the calibration section ``name`` ([klf] for
     sbcklf, [klf-ma] for sbcklf-ma)."""
     p = section(cal, name)
+    if float(p["N"]) != int(p["N"]):
+        raise ValueError(f"{name}.N must be a whole number of cells, got {p['N']!r}")
     return KLFConfig(N=int(p["N"]), cell_width_deg=float(p["cell_width_deg"]),
                      R=math.radians(float(p["noise_rms_deg"])) ** 2, accel_psd=float(p["accel_psd"]),
                      motion_model=bool(p["motion_model"]), projection=str(p["projection"]), dt=dt,
