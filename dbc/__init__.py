@@ -39,8 +39,8 @@ class DbcError(Exception):
 
 
 def load(path: str | Path | None = None) -> cantools.database.can.Database:
-    """Load a DBC with cantools in strict mode and check it holds the ETC messages, laid out as
-    the codec needs them.
+    """Load a DBC with cantools in strict mode and check it holds the ETC messages with the
+    shipped file's signals (IDs and layouts may differ), laid out as the codec needs them.
 
     Raises :class:`DbcError` with a one-line reason for a missing or malformed file.
     """
@@ -60,6 +60,13 @@ def load(path: str | Path | None = None) -> cantools.database.can.Database:
     missing = [n for n in REQUIRED_MESSAGES if n not in names]
     if missing:
         raise DbcError(f"DBC file {path} lacks message(s): {', '.join(missing)}")
+    if path != DBC_PATH:                 # the signals the nodes read and write: the shipped file's
+        shipped = _shipped()
+        lacking = [f"{n}.{sig.name}" for n in REQUIRED_MESSAGES
+                   for sig in shipped.get_message_by_name(n).signals
+                   if sig.name not in {s.name for s in db.get_message_by_name(n).signals}]
+        if lacking:
+            raise DbcError(f"DBC file {path} lacks signal(s): {', '.join(lacking)}")
     if bitrate(db) is None:
         raise DbcError(f"DBC file {path} declares no bitrate (BA_ \"Baudrate\")")
     from dbc.codec import Codec

@@ -154,6 +154,14 @@ def test_loader_errors_are_one_line(tmp_path):
     partial.write_text(text.replace("BO_ 1008 ETC_PLANT_TRUTH", "BO_ 1008 SOMETHING_ELSE"))
     with pytest.raises(dbc.DbcError, match="lacks"):
         dbc.load(partial)
+    renamed = tmp_path / "renamed.dbc"                     # a signal the ECU reads, renamed
+    renamed.write_text(text.replace("TPS1_Voltage", "TPS1_Volt"))
+    with pytest.raises(dbc.DbcError, match=r"lacks signal\(s\): ETC_TPS.TPS1_Voltage$"):
+        dbc.load(renamed)
+    moved = tmp_path / "moved.dbc"                         # another ID is the user's to choose
+    moved.write_text(text.replace("BO_ 1008 ETC_PLANT_TRUTH", "BO_ 1009 ETC_PLANT_TRUTH")
+                     .replace("BO_TX_BU_ 1008 ", "BO_TX_BU_ 1009 ").replace(" 1008 ", " 1009 "))
+    assert dbc.load(moved).get_message_by_name(dbc.TRUTH).frame_id == 1009
 
 
 # -- bus load -----------------------------------------------------------------------------
