@@ -267,7 +267,6 @@ class SafetyMonitor:
         self.tracks = 0                  # bit 0: track 1 in use, bit 1: track 2
         self._tps_seen = False
         self._tps_invalid_run = 0        # consecutive invalid TPS frames
-        self.tps_timed_out = False
         self._observer_ready = False
         self._res = [0.0, 0.0, 0]        # residual sums of track 1, 2 and their count
         self._window_v = (0.0, 0.0)      # the voltages at the start of the disagreement
@@ -301,7 +300,6 @@ class SafetyMonitor:
         cfg, rep = self.cfg, self.dtcs.report
         self._tps_seen = True
         self._tps_invalid_run = 0
-        self.tps_timed_out = False
         rep("U0407", False)
         rep("U0107", False)
         in1 = self._in_range(v1, cfg.tps_fault_low_V, cfg.tps_fault_high_V, "P0122", "P0123")
@@ -381,7 +379,6 @@ class SafetyMonitor:
     def tps_invalid(self) -> None:
         """An ETC_TPS frame that failed the E2E check: the last good sample is bridged for
         ``tps_invalid_frames - 1`` frames, then there is no measurement."""
-        self.tps_timed_out = False
         self._tps_invalid_run += 1
         self.dtcs.report("U0407", True)
         if self._tps_invalid_run >= self._invalid_max:
@@ -390,7 +387,6 @@ class SafetyMonitor:
 
     def tps_silent(self, reports: int = 1) -> None:
         """The node clock: ETC_TPS silent beyond its timeout; ``reports`` U0107 checks failed."""
-        self.tps_timed_out = True
         for _ in range(reports):
             self.dtcs.report("U0107", True)
         self.state = STATE_LIMP_HOME
