@@ -13,6 +13,7 @@ The two nodes never import each other, so the syntax lives here, beside the bus 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Mapping
 
 
@@ -43,3 +44,21 @@ def parse_timed(text: str, defaults: Mapping[str, float | None], what: str,
     if not (math.isfinite(start_s) and start_s >= 0.0 and end_s > start_s):
         raise ValueError(f"bad {what} {text!r}: need 0 <= START < END")
     return name, v, start_s, end_s
+
+
+@dataclass(frozen=True)
+class Timed:
+    """One timed fault as parsed: ``name``, ``value`` (None: none), active for start_s <= t < end_s."""
+
+    name: str
+    value: float | None = None
+    start_s: float = 0.0
+    end_s: float = math.inf
+
+    def active(self, t: float) -> bool:
+        return self.start_s <= t < self.end_s
+
+    def _describe(self, unit: str) -> str:
+        """``name[=value unit] from START s[ to END s]``."""
+        text = self.name + ("" if self.value is None else f"={self.value:g}{' ' + unit if unit else ''}")
+        return text + f" from {self.start_s:g} s" + ("" if math.isinf(self.end_s) else f" to {self.end_s:g} s")

@@ -4,10 +4,9 @@ command line checks a fault before the node's modules (numba among them) load.""
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
-from dbc.timed import parse_timed
+from dbc.timed import Timed, parse_timed
 
 __all__ = ["FAULTS", "Fault", "parse_fault"]
 
@@ -23,21 +22,11 @@ FAULTS = {
 
 
 @dataclass(frozen=True)
-class Fault:
+class Fault(Timed):
     """One injected fault, active for start_s <= t < end_s (simulated time)."""
 
-    name: str
-    value: float | None = None
-    start_s: float = 0.0
-    end_s: float = math.inf
-
-    def active(self, t: float) -> bool:
-        return self.start_s <= t < self.end_s
-
     def describe(self) -> str:
-        unit = FAULTS[self.name][1]
-        text = self.name + ("" if self.value is None else f"={self.value:g}{' ' + unit if unit else ''}")
-        return text + f" from {self.start_s:g} s" + ("" if math.isinf(self.end_s) else f" to {self.end_s:g} s")
+        return self._describe(FAULTS[self.name][1])
 
 
 def parse_fault(text: str) -> Fault:

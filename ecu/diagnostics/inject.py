@@ -28,7 +28,7 @@ import math
 import time
 from dataclasses import dataclass
 
-from dbc.timed import parse_timed
+from dbc.timed import Timed, parse_timed
 
 #: name -> (unit, help)
 INJECTIONS = {
@@ -39,21 +39,12 @@ INJECTIONS = {
 
 
 @dataclass(frozen=True)
-class Injection:
-    """One injected software fault, active for start_s <= t < end_s (the ECU's step time)."""
-
-    name: str
-    value: float
-    start_s: float = 0.0
-    end_s: float = math.inf
-
-    def active(self, t: float) -> bool:
-        return self.start_s <= t < self.end_s
+class Injection(Timed):
+    """One injected software fault, active for start_s <= t < end_s (the ECU's step time); its
+    value is always given (``NAME=VALUE``)."""
 
     def describe(self) -> str:
-        unit = INJECTIONS[self.name][0]
-        text = f"{self.name}={self.value:g}{' ' + unit if unit else ''} from {self.start_s:g} s"
-        return text + ("" if math.isinf(self.end_s) else f" to {self.end_s:g} s")
+        return self._describe(INJECTIONS[self.name][0])
 
 
 def parse_inject(text: str) -> Injection:
