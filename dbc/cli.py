@@ -69,16 +69,20 @@ def check_seconds(value: float | None, flag: str) -> None:
         raise UsageError(f"{flag} must be a positive number of seconds, got {value:g}")
 
 
-def check_writable(path: str | Path | None, flag: str) -> None:
+def check_writable(path: str | Path | None, flag: str, replaced: bool = False) -> None:
     """A file the program writes later (on exit, or when something changes): a one-line error
     now, not lost data then, if it could not be written: a folder, a file that cannot be opened
     for writing, or a folder that cannot be created (created here, as the recorder creates a
-    log's). An existing file is left as it is."""
+    log's). An existing file is left as it is. ``replaced``: the program writes a new file
+    beside it and renames it over the old (an atomic write), so it must be a regular file (a
+    device such as /dev/null would be replaced by a file)."""
     if path is None:
         return
     path = Path(path)
     if path.is_dir():
         raise UsageError(f"{flag} {path}: is a folder, not a file")
+    if replaced and path.exists() and not path.is_file():
+        raise UsageError(f"{flag} {path}: not a regular file (it is written beside it and renamed over it)")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

@@ -97,7 +97,7 @@ def _run(args: argparse.Namespace) -> int:
         raise UsageError(str(exc)) from None
     check_seconds(args.peer_timeout, "--peer-timeout")
     check_writable(args.save_calibration, "--save-calibration")   # written on exit: refused now, not then
-    check_writable(args.dtc_file, "--dtc-file")
+    check_writable(args.dtc_file, "--dtc-file", replaced=True)              # dtc.save renames over it
     db = dbc.load(args.dbc)
     try:
         key = secoc.resolve_key(args.key_file)

@@ -130,6 +130,9 @@ def test_times_and_files_to_write_are_checked(tmp_path):
                                (check_folder, "/proc/res", "cannot write into it")):
         with pytest.raises(UsageError, match=needle):
             call(path, "--x")
+    with pytest.raises(UsageError, match="not a regular file"):   # renamed over: /dev/null would go
+        check_writable("/dev/null", "--dtc-file", replaced=True)
+    check_writable("/dev/null", "--save-calibration")            # written into: fine
     check_writable(tmp_path / "a-file", "--x")                # an existing file is left as it is
     assert (tmp_path / "a-file").read_text() == "kept"
     check_writable(tmp_path / "new" / "cal.toml", "--x")       # its folder made, no file left
@@ -147,7 +150,8 @@ def test_the_nodes_check_times_and_files_before_they_start(tmp_path):
             ("plant", ("--peer-timeout", "0"), "--peer-timeout must be a positive number of seconds, got 0"),
             ("ecu", ("--peer-timeout", "-1"), "--peer-timeout must be a positive number of seconds, got -1"),
             ("ecu", ("--save-calibration", str(tmp_path)), "--save-calibration"),
-            ("ecu", ("--dtc-file", "/proc/no/dtc.json"), "--dtc-file")):
+            ("ecu", ("--dtc-file", "/proc/no/dtc.json"), "--dtc-file"),
+            ("ecu", ("--dtc-file", "/dev/null"), "/dev/null: not a regular file")):
         proc = run(module, *args, *fresh_bus())
         assert_one_line_error(proc, needle)
         assert "controller sbcklf on" not in proc.stderr and " on udp_multicast" not in proc.stderr
