@@ -96,8 +96,9 @@ def _run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     check_seconds(args.peer_timeout, "--peer-timeout")
-    check_writable(args.save_calibration, "--save-calibration")   # written on exit: refused now, not then
-    check_writable(args.dtc_file, "--dtc-file", replaced=True)              # dtc.save renames over it
+    # the files written later (on exit, on changes): refused now, not then
+    check_writable(args.save_calibration, "--save-calibration")
+    check_writable(args.dtc_file, "--dtc-file", replaced=True)     # dtc.save renames over it
     db = dbc.load(args.dbc)
     try:
         key = secoc.resolve_key(args.key_file)
