@@ -29,18 +29,6 @@ def bus_args(args: argparse.Namespace) -> list[str] | None:
     return out or None
 
 
-def plant_name(spec: str) -> str:
-    """The plant ``spec`` checked (plant.units.load: a one-line error for an unknown name or a
-    bad file) and returned as the runs name it."""
-    from plant import units
-
-    try:
-        units.load(spec)
-    except ValueError as exc:
-        raise UsageError(str(exc)) from None
-    return spec
-
-
 def add_plant_argument(p: argparse.ArgumentParser) -> None:
     """``--plant NAME|FILE.toml`` (run, experiment)."""
     from plant import units

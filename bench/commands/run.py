@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from bench.commands.common import PROG, add_log_format, add_plant_argument, bus_args, format_score, plant_name
+from bench.commands.common import PROG, add_log_format, add_plant_argument, bus_args, format_score
 from dbc.bus import add_bus_arguments
 from dbc.cli import UsageError
 
@@ -45,7 +45,7 @@ def _do_run(args: argparse.Namespace) -> int:
         raise UsageError(str(exc)) from None
     spec = runner.RunSpec(controller=args.controller, scenario=args.scenario, seed=args.seed,
                           noise=args.noise, noise_level_deg=args.noise_level, mode=args.mode,
-                          duration_s=args.duration, plant=plant_name(args.plant), plant_set=args.plant_set,
+                          duration_s=args.duration, plant=args.plant, plant_set=args.plant_set,
                           ecu_set=args.ecu_set, faults=args.fault, injects=args.inject, bus_args=bus_args(args),
                           log_format=args.log_format)
     runner.check(spec)                        # a bad one: a one-line error before any node starts
