@@ -62,9 +62,10 @@ def load(path: str | Path | None = None) -> cantools.database.can.Database:
         raise DbcError(f"DBC file {path} lacks message(s): {', '.join(missing)}")
     if path != DBC_PATH:                 # the signals the nodes read and write: the shipped file's
         shipped = _shipped()
-        lacking = [f"{n}.{sig.name}" for n in REQUIRED_MESSAGES
-                   for sig in shipped.get_message_by_name(n).signals
-                   if sig.name not in {s.name for s in db.get_message_by_name(n).signals}]
+        lacking = []
+        for n in REQUIRED_MESSAGES:
+            have = {sig.name for sig in db.get_message_by_name(n).signals}
+            lacking += [f"{n}.{sig.name}" for sig in shipped.get_message_by_name(n).signals if sig.name not in have]
         if lacking:
             raise DbcError(f"DBC file {path} lacks signal(s): {', '.join(lacking)}")
     if bitrate(db) is None:
