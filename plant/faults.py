@@ -4,7 +4,6 @@ command line checks a fault before the node's modules (numba among them) load.""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 
 from dbc.timed import Timed, parse_timed
 
@@ -21,7 +20,6 @@ FAULTS = {
 }
 
 
-@dataclass(frozen=True)
 class Fault(Timed):
     """One injected fault, active for start_s <= t < end_s (simulated time)."""
 

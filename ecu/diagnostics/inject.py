@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
 
 from dbc.timed import Timed, parse_timed
 
@@ -38,7 +37,6 @@ INJECTIONS = {
 }
 
 
-@dataclass(frozen=True)
 class Injection(Timed):
     """One injected software fault, active for start_s <= t < end_s (the ECU's step time); its
     value is always given (``NAME=VALUE``)."""
