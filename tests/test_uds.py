@@ -3,6 +3,7 @@ in a thread), and the server's timers and NRC order on a simulated clock."""
 
 from __future__ import annotations
 
+import logging
 import threading
 import tomllib
 import uuid
@@ -12,13 +13,17 @@ import pytest
 import udsoncan
 from udsoncan.exceptions import NegativeResponseException
 
+import dbc
 from ecu import calibration
 from ecu.diagnostics.dtc import CDTC, TFTOC, dtc_number
-from ecu.node import EcuCore, EcuNode
+from ecu.node import STATE_LIMP_HOME, STATE_NORMAL, EcuCore, EcuNode
 from ecu.diagnostics.uds import is_valid_response
 from uds_tester import secret_of, SECRET, key_of, nrc, raw, uds_client
 
-from support import make_core
+from plant import units
+from plant.node import PlantFrames, PlantSim
+from plant.scenarios import get
+from support import CODEC, make_core
 
 
 
@@ -30,7 +35,7 @@ class NodeThread:
     """An EcuNode on one end of a virtual bus, run in a thread; the test holds the other end."""
 
     def __init__(self, core: EcuCore):
-        channel = f"uds-{uuid.uuid4().hex}"
+        self.channel = channel = f"uds-{uuid.uuid4().hex}"
         self.ecu_bus = can.Bus(interface="virtual", channel=channel)
         self.bus = can.Bus(interface="virtual", channel=channel)
         self.core = core
@@ -169,6 +174,64 @@ def test_ecu_reset_keeps_the_dtc_memory(ecu):
         bc = tomllib.loads(calibration.DEFAULT_PATH.read_text())["bc"]
         assert client.read_data_by_identifier_first(0x0111) == pytest.approx((bc["k1"], bc["k2"]), rel=1e-6)
         assert client.read_data_by_identifier_first(0x0102) == (0,)
+
+
+def test_a_defect_in_the_control_step_leaves_the_node_running_in_limp_home(caplog):
+    """An exception in the control step (here the controller's) must not end the node's loop:
+    the safe command answers the frame at once, P0606 is confirmed and LimpHome latched, UDS
+    still answers, and an ECUReset restarts a clean application (the DTC stays stored)."""
+    core = new_core("pid")
+    n = NodeThread(core)
+    plant_bus = can.Bus(interface="virtual", channel=n.channel)
+    sim = PlantSim(get("test1"), units.load(None).params, seed=0, dt=1e-3)
+    tx, cmd_id, sts_id = PlantFrames(sim, CODEC, None), CODEC.spec(dbc.MOTOR_CMD).frame_id, CODEC.spec(dbc.STATUS).frame_id
+    ticks = iter(range(sim.n_ticks))
+
+    def tick() -> tuple[dict, int]:
+        """One lockstep tick by hand: the plant's frames, then the ECU's command and state (None
+        when the command came without a status frame)."""
+        k = next(ticks)
+        for msg in tx.encode(k):
+            plant_bus.send(msg)
+        state = None
+        while True:
+            m = plant_bus.recv(5.0)
+            assert m is not None, f"no answer to tick {k}: the node's loop has ended"
+            if m.arbitration_id == sts_id:
+                state = CODEC.decode(sts_id, bytes(m.data))[1]["EcuState"]
+            elif m.arbitration_id == cmd_id:
+                cmd = CODEC.decode(cmd_id, bytes(m.data))[1]
+                sim.command(cmd)
+                sim.advance(1e-3)
+                return cmd, state
+
+    def boom(*args):
+        raise ZeroDivisionError("a defect")
+
+    try:
+        for _ in range(50):
+            cmd, state = tick()
+        assert state == STATE_NORMAL and cmd["MotorEnable"] == 1
+        core.controller.step = boom                    # the next step raises, as a defect would
+        with caplog.at_level(logging.ERROR, logger="ecu.node.io"):
+            cmd, state = tick()                        # the frame's answer: the safe command alone
+            assert (cmd["MotorEnable"], cmd["DutyCycle_pct"], state) == (0, 0.0, None)
+            for _ in range(20):
+                cmd, state = tick()
+                assert state == STATE_LIMP_HOME and cmd["MotorEnable"] == 0
+        assert n.thread.is_alive() and core.faults.software == 1
+        assert [r.exc_info[0] for r in caplog.records if r.exc_info] == [ZeroDivisionError]   # logged once
+        with uds_client(n.bus) as client:
+            dtcs = client.get_dtc_by_status_mask(CDTC).service_data.dtcs
+            assert dtc_number("P0606") in [d.id for d in dtcs]
+            client.ecu_reset(1)
+        for _ in range(50):
+            cmd, state = tick()
+        assert state == STATE_NORMAL and cmd["MotorEnable"] == 1   # the reset's controller is clean
+        assert core.dtcs.status("P0606") & CDTC and core.faults.software == 1
+    finally:
+        plant_bus.shutdown()
+        n.close()
 
 
 @pytest.mark.parametrize("name", ["sbcklf", "kf-stbc"])

@@ -118,6 +118,7 @@ class Faults:
     auth: int = 0             # SecOC: MAC or freshness failed (dropped)
     unsynced: int = 0         # SecOC: dropped before the freshness was synchronised
     reanswered: int = 0       # authenticated ETC_TPS retransmissions answered again
+    software: int = 0         # defects the node caught (EcuCore.software_fault)
 
     def total(self) -> int:
         return sum(getattr(self, f.name) for f in fields(self))
@@ -324,6 +325,18 @@ class EcuCore:
         else:
             mon.supply_frame(values["SupplyVoltage_V"])
         return []
+
+    def software_fault(self) -> list[tuple[str, dict, int]]:
+        """A defect (an exception) while the node handled a frame or its clock: the node
+        (ecu.node.io) catches it and calls this. Counted (``Faults.software``), P0606 confirmed
+        and LimpHome latched for the operation cycle, as for a confirmed level 3 fault: the
+        computer can no longer be trusted to drive the bridge. Returns the safe command, to send
+        at once. UDS and XCP keep answering, so a tester reads the DTC; an ECUReset restarts a
+        clean application (the fault memory keeps P0606)."""
+        self.faults.software += 1
+        self.dtcs.report("P0606", True)
+        self.monitor.state = STATE_LIMP_HOME
+        return [(dbc.MOTOR_CMD, dict(SAFE_COMMAND), self.step_counter)]
 
     def _unauthentic(self, frame_id: int, verdict: str, now_s: float | None) -> list[tuple[str, dict, int]]:
         """A frame that failed SecOC (or came before every stream was synchronised): dropped,

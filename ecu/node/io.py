@@ -138,85 +138,104 @@ class EcuNode:
         self._send_sync()
         diag_active = False          # an ISO-TP exchange is under way (checked only then)
         while not self._stop and (max_steps is None or core.steps < max_steps):
-            now = time.monotonic()
-            wait = self.IDLE_WAIT_S
-            deadline = core.next_deadline()
-            if deadline is not None:
-                wait = min(wait, max(0.0, deadline - now))
-            if diag_active or core.rebuilding:
-                wait = min(wait, 0.001)
             try:
-                msg = bus.recv(wait)
-            except can.CanOperationError:      # a frame the interface cannot unpack (forged
-                core.faults.bus_error += 1     # datagram): counted, the loop goes on
-                msg = None
-            now = time.monotonic()
-            if core.rebuilding:                # a calibration change's controller: built yet?
-                answers = core.calibration_responses()
-                if answers:
-                    self._send_xcp(answers)
-                elif now - self._pending_sent >= PENDING_EVENT_S:
-                    self._pending_sent = now   # not built yet: the master restarts its time-out
-                    self._send_xcp(core.xcp.pending_event())
-            if msg is not None:
-                if msg.is_error_frame:
-                    core.faults.bus_error += 1
-                    if rec:
-                        rec.record(msg)
-                elif msg.arbitration_id in self._own:
-                    self._own_id_frame(msg)
-                else:
-                    if rec:
-                        rec.record(msg)
-                    if msg.arbitration_id == core.uds_request_id:
-                        core.ids.frame(msg.arbitration_id, now)
-                        self.diag.feed(msg)
-                        self._diagnostics(now)
-                        diag_active = True
-                    elif msg.arbitration_id == self._xcp_cmd:
-                        core.ids.frame(msg.arbitration_id, now)
-                        self._send_xcp(core.xcp_request(msg.data))
-                        self._pending_sent = now
+                now = time.monotonic()
+                wait = self.IDLE_WAIT_S
+                deadline = core.next_deadline()
+                if deadline is not None:
+                    wait = min(wait, max(0.0, deadline - now))
+                if diag_active or core.rebuilding:
+                    wait = min(wait, 0.001)
+                try:
+                    msg = bus.recv(wait)
+                except can.CanOperationError:      # a frame the interface cannot unpack (forged
+                    core.faults.bus_error += 1     # datagram): counted, the loop goes on
+                    msg = None
+                now = time.monotonic()
+                if core.rebuilding:                # a calibration change's controller: built yet?
+                    answers = core.calibration_responses()
+                    if answers:
+                        self._send_xcp(answers)
+                    elif now - self._pending_sent >= PENDING_EVENT_S:
+                        self._pending_sent = now   # not built yet: the master restarts its time-out
+                        self._send_xcp(core.xcp.pending_event())
+                if msg is not None:
+                    if msg.is_error_frame:
+                        core.faults.bus_error += 1
+                        if rec:
+                            rec.record(msg)
+                    elif msg.arbitration_id in self._own:
+                        self._own_id_frame(msg)
                     else:
-                        arrival = now
-                        if msg.arbitration_id == self._tps_id:
-                            # the kernel's receive timestamp (host clock) where the interface
-                            # gives one: the frame's arrival, not when this loop got to it
-                            lag = time.time() - msg.timestamp
-                            if 0.0 < lag < 0.05:
-                                arrival = now - lag
-                        answers = core.handle(msg.arbitration_id, msg.data, arrival)
-                        for name, signals, counter in answers:
-                            self._send(name, signals, counter)
-                        if core.sync_out:
-                            self._send_sync()
-                        if core.xcp_tx:
-                            res = self._xcp_res
-                            for can_id, data in core.xcp_tx:
-                                self._send_raw(can.Message(arbitration_id=res if can_id is None else can_id,
-                                                           is_extended_id=False, data=data))
-                            core.xcp_tx.clear()
-                        if msg.arbitration_id == self._tps_id:
-                            last_tps = now
-            elif self.peer_timeout_s and now - last_tps > self.peer_timeout_s:
-                raise UsageError(f"no {dbc.TPS} frame for {self.peer_timeout_s:g} s: is the plant running on this bus?")
-            # the deadline from the top of the loop: a TPS frame handled since only moves it
-            # later, and tick() checks the one in force
-            if deadline is None or now >= deadline:
-                for name, signals, counter in core.tick(now):
-                    self._send(name, signals, counter)
-                if core.sync_out:
-                    self._send_sync()
-            if diag_active:
-                if self.diag.busy:
-                    self._diagnostics(now)
-                else:
-                    diag_active = False
-            if self.dtc_file is not None:
-                self._save_nvm(now)
+                        if rec:
+                            rec.record(msg)
+                        if msg.arbitration_id == core.uds_request_id:
+                            core.ids.frame(msg.arbitration_id, now)
+                            self.diag.feed(msg)
+                            self._diagnostics(now)
+                            diag_active = True
+                        elif msg.arbitration_id == self._xcp_cmd:
+                            core.ids.frame(msg.arbitration_id, now)
+                            self._send_xcp(core.xcp_request(msg.data))
+                            self._pending_sent = now
+                        else:
+                            arrival = now
+                            if msg.arbitration_id == self._tps_id:
+                                # the kernel's receive timestamp (host clock) where the interface
+                                # gives one: the frame's arrival, not when this loop got to it
+                                lag = time.time() - msg.timestamp
+                                if 0.0 < lag < 0.05:
+                                    arrival = now - lag
+                            answers = core.handle(msg.arbitration_id, msg.data, arrival)
+                            for name, signals, counter in answers:
+                                self._send(name, signals, counter)
+                            if core.sync_out:
+                                self._send_sync()
+                            if core.xcp_tx:
+                                res = self._xcp_res
+                                for can_id, data in core.xcp_tx:
+                                    self._send_raw(can.Message(arbitration_id=res if can_id is None else can_id,
+                                                               is_extended_id=False, data=data))
+                                core.xcp_tx.clear()
+                            if msg.arbitration_id == self._tps_id:
+                                last_tps = now
+                elif self.peer_timeout_s and now - last_tps > self.peer_timeout_s:
+                    raise UsageError(f"no {dbc.TPS} frame for {self.peer_timeout_s:g} s: is the plant running on this bus?")
+                # the deadline from the top of the loop: a TPS frame handled since only moves it
+                # later, and tick() checks the one in force
+                if deadline is None or now >= deadline:
+                    for name, signals, counter in core.tick(now):
+                        self._send(name, signals, counter)
+                    if core.sync_out:
+                        self._send_sync()
+                if diag_active:
+                    if self.diag.busy:
+                        self._diagnostics(now)
+                    else:
+                        diag_active = False
+                if self.dtc_file is not None:
+                    self._save_nvm(now)
+            except UsageError:                 # the peer is gone: the command's own error
+                raise
+            except Exception:                  # a defect must not end the control loop
+                self._software_fault()
 
     #: Sent frames remembered for the echo match (a bus that echoes nothing: the oldest go).
     SENT_KEPT = 4096
+
+    def _software_fault(self) -> None:
+        """A defect raised in the loop: the safe command at once, P0606 and LimpHome
+        (:meth:`EcuCore.software_fault`); the first is logged with its traceback, the rest
+        counted (the summary at exit and ``Faults.software``)."""
+        core = self.core
+        if not core.faults.software:
+            log.exception("software fault in the ECU loop: safe command, LimpHome, P0606 "
+                          "(counted; further faults are counted silently)")
+        try:
+            for name, signals, counter in core.software_fault():
+                self._send(name, signals, counter)
+        except Exception:                      # not even the safe command: the bus decides
+            core.faults.tx_error += 1
 
     def _own_id_frame(self, msg: can.Message) -> None:
         """A frame on one of the ECU's transmit IDs: its own, echoed back (udp_multicast), or a
