@@ -1,6 +1,9 @@
-"""Compiled twin of the ECU's per-step maths, for sweeps of thousands of runs (numba).
+"""The ECU's control step compiled in one loop (numba), for sweeps of thousands of runs.
 
-Statement for statement the scalar code, so a compiled run equals the node code's:
+Each computation is the node's own function or kernel, compiled here or called from here, so a
+compiled run equals the node code's. What this module writes itself is the order of the healthy
+step's decisions, the safety monitor's threshold comparisons (fault bands, correlation, tracking
+error) and DTC counters in place of a DtcMemory:
 
 * :func:`tps_angle` is :meth:`ecu.sensing.TpsDecoder.angle` (its function, compiled);
   :func:`target_series` runs :class:`ecu.sensing.PedalTarget` (pedal samples every 2 ms to the
