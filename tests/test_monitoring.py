@@ -27,7 +27,7 @@ from plant import scenarios
 from plant.node import PlantSim
 from plant.params import ThrottleParams
 
-from support import CODEC
+from support import CODEC, XCP_SECRET, address_of, connect_unlocked, download
 
 DT = 1e-3
 DEG = math.pi / 180.0
@@ -323,27 +323,50 @@ def test_step_overrun_confirms_p0606_at_the_third_step():
     assert d["over_budget"] >= 3 and d["status"] & 0b100000 and d["longest_us"] >= 2000
 
 
-@pytest.mark.parametrize("change", [None, "fuzzy_k1_peaks"])
-def test_clear_ends_the_latch_and_restores_the_primary_controller(change):
+@pytest.mark.parametrize("change", [False, True])
+def test_clear_ends_the_latch_and_restores_the_primary_controller(change, monkeypatch):
+    # change: XCP writes to the parked primary's fuzzy gain map while bc runs, a set the tuner
+    # refuses (PS < PM < PB does not hold), then a good one; the clear then builds nothing in the
+    # node's thread: the good set's controller was built off it and parked in the primary's place
+    import ecu.node.core as core_module
+    monkeypatch.setenv("ETC_XCP_SECRET", XCP_SECRET.decode())
     seen = {}
+    peaks = "sbcklf.fuzzy_k1_peaks"
+    ref_peaks = tuple(calibration.load()["sbcklf"]["fuzzy_k1_peaks"])
 
     def on_tick(k, core):
         if k == 500:
             seen["primary"] = core.controller
-        if k == 990 and change:            # a calibration write to the primary while bc runs
-            char = core.xcp.pages.by_name(f"sbcklf.{change}")
-            assert core.commit_characteristic(char, [30.0, 45.0, 70.0]) is True
+        if k == 980 and change:
+            connect_unlocked(core)
+            assert core.controller.name == "bc"
+            bad = download(core, address_of(core, peaks), struct.pack("<3d", 50.0, 45.0, 60.0))
+            assert bad == b"\xfe\x22"                                      # ERR_OUT_OF_RANGE
+            assert core.cal["sbcklf"]["fuzzy_k1_peaks"] == list(ref_peaks)  # undone
+            seen["after_bad"] = core._parked
+        if k == 990 and change:
+            good = download(core, address_of(core, peaks), struct.pack("<3d", 30.0, 45.0, 70.0))
+            assert good == b"\xff"
+            assert core.controller.name == "bc"
         if k == 1000:
+            def no_build(*args, **kwargs):
+                raise AssertionError("the clear built a controller in the node's thread")
+            monkeypatch.setattr(core_module, "make", no_build)
             assert core.diag_request(bytes((0x14, 0xFF, 0xFF, 0xFF)), 0.0) == b"\x54"
+            monkeypatch.undo()
             seen["restored"] = core.controller
 
     run = lockstep("sbcklf", injects=["estimator-drift=40@0.6:0.95"], duration=1.2, on_tick=on_tick)
+    run.core.builder.close()
     assert STATE_DEGRADED in run.state[:1000]
     assert run.controller[999] == "bc" and run.controller[-1] == "sbcklf"
     assert set(run.state[1001:]) == {STATE_NORMAL}
-    if change is None:       # the one the fallback replaced, re-initialised: nothing is built
+    assert np.abs(run.true_deg[-100:] - run.target_deg[-100:]).max() < 2.0    # tracking again
+    if not change:           # the one the fallback replaced, re-initialised: nothing is built
         assert seen["restored"] is seen["primary"]
-    else:                    # built anew from the calibration as it is now
+        assert seen["restored"].tuner.config.k1_peaks == ref_peaks
+    else:                    # the refused set left it parked as it was; the good one replaced it
+        assert seen["after_bad"] is seen["primary"]
         assert seen["restored"] is not seen["primary"]
         assert seen["restored"].tuner.config.k1_peaks == (30.0, 45.0, 70.0)
 

@@ -9,8 +9,6 @@ tomllib) and HMAC-SHA256, never taken from the code under test."""
 from __future__ import annotations
 
 import copy
-import hashlib
-import hmac
 import math
 import struct
 import tomllib
@@ -25,10 +23,9 @@ from ecu.diagnostics import dids
 from ecu.control.registry import make
 from ecu.node import EcuCore
 
-from support import CODEC, make_core
+from support import CODEC, XCP_SECRET as SECRET, address_of, cmd, connect_unlocked, download, make_core, u32
 
 TOML = tomllib.loads(Path(calibration.DEFAULT_PATH).read_text())
-SECRET = b"unit-test secret"
 ROOT = Path(__file__).resolve().parents[1]
 
 CAL_BASE = 0x10000
@@ -47,36 +44,14 @@ def core(monkeypatch):
     core.builder.close()                  # its worker process, if a test started one
 
 
-def cmd(core, *parts, wait=True) -> bytes:
-    """The response to one command; ``wait``: also when it waits for a controller's build."""
-    data = b"".join(p if isinstance(p, bytes) else bytes((p,)) for p in parts)
-    out = core.xcp_request(data)
-    if not out and wait and core.rebuilding:
-        out = core.calibration_responses(wait_s=None)
-    assert len(out) <= 1
-    return out[0] if out else None
-
-
-def u32(v): return struct.pack("<I", v)
 def u16(v): return struct.pack("<H", v)
 
 
-def connect_unlocked(core):
-    assert cmd(core, 0xFF, 0x00)[0] == 0xFF
-    for resource in (0x01, 0x04):
-        r = cmd(core, 0xF8, 0x00, resource)
-        seed = r[2:2 + r[1]]
-        key = hmac.new(SECRET, bytes((resource,)) + seed, hashlib.sha256).digest()[:6]
-        assert cmd(core, 0xF7, len(key), key)[0] == 0xFF
 
 
 def step(core, counter, angle_V=1.0):
     tps = CODEC.encode(dbc.TPS, {"TPS1_Voltage": angle_V, "TPS2_Voltage": 5.0 - angle_V}, counter & 0xF)
     return core.handle(CODEC.spec(dbc.TPS).frame_id, tps)
-
-
-def address_of(core, name):
-    return core.xcp.pages.by_name(name).address
 
 
 def upload(core, address, n):
@@ -89,17 +64,6 @@ def upload(core, address, n):
         address += k
         n -= k
     return out
-
-
-def download(core, address, data):
-    assert cmd(core, 0xF6, 0, 0, 0, u32(address)) == b"\xff"
-    r = None
-    while data:
-        part, data = data[:6], data[6:]
-        r = cmd(core, 0xF0, len(part), part)
-        if r[0] != 0xFF:
-            return r
-    return r
 
 
 # -- session, identification, protection -------------------------------------------------------
@@ -338,6 +302,28 @@ def test_a_page_switch_waits_for_its_controller_and_an_unusable_page_is_refused(
     assert cmd(core, 0xEB, 0x01, 0, 1) == b"\xff"
     step(core, 4)
     assert core.cal["stbc"]["fuzzy_k1_peaks"] == PEAKS_REF
+
+
+def test_a_build_the_fallback_overtakes_replaces_the_parked_primary(stbc):
+    """The estimator's second violation hands over to bc while stbc's build for a structural
+    write runs: the build, when it ends, takes the parked primary's place (bc keeps running),
+    and the clear brings it back, built from the write, without building in the node's thread."""
+    core = stbc
+    old = core.controller
+    step(core, 0)
+    write_pending(core, "stbc.fuzzy_k1_peaks", struct.pack("<3d", 40.0, 50.0, 60.0))
+    core.fmon.est_violations = core.fmon.bounds.degrade_count   # as after two P1630 events
+    core._estimator_implausible()
+    assert core.controller.name == "bc" and core._parked is old
+    assert core.calibration_responses(wait_s=None) == [b"\xff"]
+    step(core, 1)
+    assert core.controller.name == "bc"
+    built = core._parked
+    assert built is not old and built.tuner.config.k1_peaks == (40.0, 50.0, 60.0)
+    assert core.diag_request(bytes((0x14, 0xFF, 0xFF, 0xFF)), 0.0) == b"\x54"
+    assert core.controller is built
+    status, _ = step(core, 2)
+    assert status[1]["GainK1"] == pytest.approx(40.0, abs=0.01)
 
 
 def test_ecu_reset_during_a_build_drops_it_and_its_answer(stbc):

@@ -225,8 +225,9 @@ class EcuCore:
                                      self.nominal_supply_V, self._pedal_cycle_s, self._supply_cycle_s)
         self._init_monitoring()
         #: The primary controller while the fallback runs (Degraded): a clear brings it back
-        #: re-initialised, so that no controller is built in the node's thread. None once a
-        #: calibration change of its sections or a page switch means it must be built anew.
+        #: re-initialised, so that no controller is built in the node's thread. A structural
+        #: calibration write to it meanwhile has it built anew off this thread and parked in its
+        #: place; None once a page switch means it must be built anew at the clear.
         self._parked: Controller | None = None
         self.z = math.nan
         self._alive = {i: AliveCounter(max_delta=2) for i in (self._tps_id, self._pedal_id, self._supply_id)}
@@ -528,8 +529,9 @@ class EcuCore:
         start afresh and the primary controller takes over again from the fallback: the one the
         fallback replaced, re-initialised on the measurement (``reset`` leaves nothing of its run
         before: tests/test_monitoring.py; without one, on the next, as after lost frames), unless
-        its calibration changed meanwhile; then it is built anew from the calibration, in this
-        thread."""
+        a page switch meanwhile dropped it; then it is built anew from the calibration, in this
+        thread. (A structural calibration write to it while the fallback ran has already built
+        it off this thread: :meth:`commit_characteristic`.)"""
         if self.fmon.fallback_active:
             primary, self._parked = self._parked, None
             if primary is None:
@@ -549,7 +551,9 @@ class EcuCore:
         new controller: a key that would is a ValueError (a DID table defect)."""
         for key, value in values.items():
             char = self.xcp.pages.by_name(a2l_name(section_name, key))
-            if self.xcp.ecu_page == WORKING_PAGE and self._rebuilds(section_name, key):
+            if self.xcp.ecu_page == WORKING_PAGE and any(
+                    c is not None and self._rebuilds(section_name, key, c)
+                    for c in (self.controller, self._parked)):
                 raise ValueError(f"{char.name} is no live gain of {self.controller.name}: not a UDS write")
             if self.commit_characteristic(char, float(value)):
                 self.xcp.set_value(char, float(value))
@@ -566,7 +570,9 @@ class EcuCore:
         by building what uses it, applied at the next control step. False: refused (the
         combination is invalid, e.g. a fault band with low >= high), nothing changes.
         :data:`ecu.xcp.PENDING`: it needs a new controller, which :meth:`xcp_request` has
-        built off the control thread (see :meth:`calibration_responses`).
+        built off the control thread (see :meth:`calibration_responses`): the running one, or
+        while the fallback runs, the parked primary (the build takes its place, and the clear
+        that ends Degraded brings it back without building in the node's thread).
 
         While the ECU runs on the reference page the value is only kept on the working page
         (:meth:`select_page` applies it when the ECU returns to that page)."""
@@ -575,10 +581,10 @@ class EcuCore:
         table = self.cal[char.section]
         old = table[char.key]
         table[char.key] = value
-        if self._parked is not None and char.section in self._parked.sections:
-            self._parked = None                   # the primary comes back built from the change
-        if self._rebuilds(char.section, char.key):
-            self._staged.append((table, char.key, old))
+        rebuilt = tuple(c for c in (self.controller, self._parked)
+                        if c is not None and self._rebuilds(char.section, char.key, c))
+        if rebuilt:
+            self._staged.append((table, char.key, old, rebuilt))
             return PENDING
         try:
             action = self._prepare(char.section, char.key)
@@ -590,10 +596,10 @@ class EcuCore:
             self._pending.append(action)
         return True
 
-    def _rebuilds(self, section_name: str, key: str) -> bool:
-        """Whether a change of this key needs a new controller: any key of the running
-        controller's sections but the ones its law reads every step (``live_parameters``)."""
-        c = self.controller
+    def _rebuilds(self, section_name: str, key: str, c: Controller | None = None) -> bool:
+        """Whether a change of this key needs a new controller ``c`` (default: the running one):
+        any key of its sections but the ones its law reads every step (``live_parameters``)."""
+        c = self.controller if c is None else c
         return section_name in c.sections and not (section_name == c.name and key in c.live_parameters)
 
     def _prepare(self, section_name: str, key: str):
@@ -611,15 +617,20 @@ class EcuCore:
             return lambda: setattr(self.controller, key, value)
         return None
 
-    def _start_rebuild(self, cal: Calibration, accept, undo) -> None:
-        """Build the running controller anew from ``cal`` (a copy) in the builder's worker process;
-        :meth:`calibration_responses` calls ``accept(new)`` or ``undo()`` when it has ended."""
-        target = self.controller
+    def _start_rebuild(self, cal: Calibration, accept, undo, target: Controller | None = None) -> None:
+        """Build ``target`` (default: the running controller) anew from ``cal`` (a copy) in the
+        builder's worker process; :meth:`calibration_responses` calls ``accept(new)`` or
+        ``undo()`` when it has ended. The new one runs from the next step if ``target`` runs
+        then, or takes its place if the fallback has parked it meanwhile."""
+        target = self.controller if target is None else target
         self.builder.submit(target.name, cal, self.dt)
 
         def accepted(new: Controller) -> None:
             accept(new)
-            self._pending.append(lambda: self._swap_controller(new, target))
+            if target is self._parked:
+                self._parked = new
+            else:
+                self._pending.append(lambda: self._swap_controller(new, target))
         self._rebuild = (accepted, undo)
 
     @property
@@ -659,8 +670,8 @@ class EcuCore:
 
     def _swap_controller(self, new: Controller, target: Controller | None = None) -> None:
         """``new`` runs from this step, started at the measurement, unless the controller it
-        replaces (``target``) has gone meanwhile (the fallback took over, a clear brought the
-        primary back: those are built from the calibration, which holds the change). The gains
+        replaces (``target``) has gone meanwhile (an ECUReset, a page switch: their controller
+        is built from the calibration, which holds the change). The gains
         the law reads every step take their values now: a UDS write during the build set them."""
         if target is not None and self.controller is not target:
             return
@@ -717,7 +728,7 @@ class EcuCore:
             out = self.xcp.handle(bytes(data))
         except Exception:                       # a defect must not stop the control loop
             log.exception("XCP command %s failed", bytes(data).hex())
-            for table, key, old in reversed(self._staged):
+            for table, key, old, _ in reversed(self._staged):
                 table[key] = old
             self._staged.clear()
             self.builder.cancel()
@@ -728,9 +739,15 @@ class EcuCore:
             staged, self._staged = self._staged, []
 
             def undo() -> None:
-                for table, key, old in reversed(staged):
+                for table, key, old, _ in reversed(staged):
                     table[key] = old
-            self._start_rebuild(self._snapshot(), lambda new: None, undo)
+            targets = {id(c): c for *_, rebuilt in staged for c in rebuilt}
+            if len(targets) > 1:                # one write to both: the running one is built,
+                self._parked = None             # the primary at the clear, from the calibration
+                target = self.controller
+            else:
+                (target,) = targets.values()
+            self._start_rebuild(self._snapshot(), lambda new: None, undo, target)
         return out
 
     def _snapshot(self) -> Calibration:
