@@ -323,12 +323,24 @@ def test_step_overrun_confirms_p0606_at_the_third_step():
     assert d["over_budget"] >= 3 and d["status"] & 0b100000 and d["longest_us"] >= 2000
 
 
+def clear_building_nothing(core, monkeypatch):
+    """ClearDiagnosticInformation (all groups) with no controller built in the node's thread
+    (ecu.node.core.make raises meanwhile); the controller that runs after it."""
+    import ecu.node.core as core_module
+
+    def no_build(*args, **kwargs):
+        raise AssertionError("the clear built a controller in the node's thread")
+    with monkeypatch.context() as patch:
+        patch.setattr(core_module, "make", no_build)
+        assert core.diag_request(bytes((0x14, 0xFF, 0xFF, 0xFF)), 0.0) == b"\x54"
+    return core.controller
+
+
 @pytest.mark.parametrize("change", [False, True])
 def test_clear_ends_the_latch_and_restores_the_primary_controller(change, monkeypatch):
     # change: XCP writes to the parked primary's fuzzy gain map while bc runs, a set the tuner
     # refuses (PS < PM < PB does not hold), then a good one; the clear then builds nothing in the
     # node's thread: the good set's controller was built off it and parked in the primary's place
-    import ecu.node.core as core_module
     monkeypatch.setenv("ETC_XCP_SECRET", XCP_SECRET.decode())
     seen = {}
     peaks = "sbcklf.fuzzy_k1_peaks"
@@ -349,12 +361,7 @@ def test_clear_ends_the_latch_and_restores_the_primary_controller(change, monkey
             assert good == b"\xff"
             assert core.controller.name == "bc"
         if k == 1000:
-            def no_build(*args, **kwargs):
-                raise AssertionError("the clear built a controller in the node's thread")
-            monkeypatch.setattr(core_module, "make", no_build)
-            assert core.diag_request(bytes((0x14, 0xFF, 0xFF, 0xFF)), 0.0) == b"\x54"
-            monkeypatch.undo()
-            seen["restored"] = core.controller
+            seen["restored"] = clear_building_nothing(core, monkeypatch)
 
     run = lockstep("sbcklf", injects=["estimator-drift=40@0.6:0.95"], duration=1.2, on_tick=on_tick)
     run.core.builder.close()
@@ -375,7 +382,6 @@ def test_a_clear_without_a_measurement_brings_the_parked_primary_back_unbuilt(mo
     # frames lost just before the clear (no measurement: EcuCore._tps_arrival's z = NaN): the
     # primary the fallback replaced comes back, no controller is built in the node's thread,
     # and the next measurement re-initialises it
-    import ecu.node.core as core_module
     seen = {}
 
     def on_tick(k, core):
@@ -383,13 +389,7 @@ def test_a_clear_without_a_measurement_brings_the_parked_primary_back_unbuilt(mo
             seen["primary"] = core.controller
         if k == 1000:
             core.z = math.nan
-
-            def no_build(*args, **kwargs):
-                raise AssertionError("the clear built a controller in the node's thread")
-            monkeypatch.setattr(core_module, "make", no_build)
-            assert core.diag_request(bytes((0x14, 0xFF, 0xFF, 0xFF)), 0.0) == b"\x54"
-            monkeypatch.undo()
-            seen["restored"] = core.controller
+            seen["restored"] = clear_building_nothing(core, monkeypatch)
 
     run = lockstep("sbcklf", injects=["estimator-drift=40@0.6:0.95"], duration=1.2, on_tick=on_tick)
     assert run.controller[999] == "bc" and run.controller[-1] == "sbcklf"
