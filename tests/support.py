@@ -11,6 +11,7 @@ import struct
 import dbc
 from dbc.codec import Codec
 from ecu import calibration
+from ecu.control.base import Controller
 from ecu.control.registry import make
 from ecu.node import EcuCore
 
@@ -72,3 +73,17 @@ def download(core: EcuCore, address: int, data: bytes) -> bytes:
         if r[0] != 0xFF:
             return r
     return r
+
+
+def clear_building_nothing(core: EcuCore, monkeypatch) -> Controller:
+    """ClearDiagnosticInformation (all groups) with no controller built in the node's thread
+    (ecu.node.core.make raises meanwhile, through pytest's ``monkeypatch``); the controller
+    that runs after it."""
+    import ecu.node.core as core_module
+
+    def no_build(*args, **kwargs):
+        raise AssertionError("the clear built a controller in the node's thread")
+    with monkeypatch.context() as patch:
+        patch.setattr(core_module, "make", no_build)
+        assert core.diag_request(bytes((0x14, 0xFF, 0xFF, 0xFF)), 0.0) == b"\x54"
+    return core.controller

@@ -27,7 +27,7 @@ from plant import scenarios
 from plant.node import PlantSim
 from plant.params import ThrottleParams
 
-from support import CODEC, XCP_SECRET, address_of, connect_unlocked, download
+from support import CODEC, XCP_SECRET, address_of, clear_building_nothing, connect_unlocked, download
 
 DT = 1e-3
 DEG = math.pi / 180.0
@@ -321,19 +321,6 @@ def test_step_overrun_confirms_p0606_at_the_third_step():
     d = did_0130(run.core)
     # (over_budget also counts steps the host merely preempted: late all the same)
     assert d["over_budget"] >= 3 and d["status"] & 0b100000 and d["longest_us"] >= 2000
-
-
-def clear_building_nothing(core, monkeypatch):
-    """ClearDiagnosticInformation (all groups) with no controller built in the node's thread
-    (ecu.node.core.make raises meanwhile); the controller that runs after it."""
-    import ecu.node.core as core_module
-
-    def no_build(*args, **kwargs):
-        raise AssertionError("the clear built a controller in the node's thread")
-    with monkeypatch.context() as patch:
-        patch.setattr(core_module, "make", no_build)
-        assert core.diag_request(bytes((0x14, 0xFF, 0xFF, 0xFF)), 0.0) == b"\x54"
-    return core.controller
 
 
 @pytest.mark.parametrize("change", [False, True])

@@ -23,7 +23,8 @@ from ecu.diagnostics import dids
 from ecu.control.registry import make
 from ecu.node import EcuCore
 
-from support import CODEC, XCP_SECRET as SECRET, address_of, cmd, connect_unlocked, download, make_core, u32
+from support import (CODEC, XCP_SECRET as SECRET, address_of, clear_building_nothing, cmd, connect_unlocked,
+                     download, make_core, u32)
 
 TOML = tomllib.loads(Path(calibration.DEFAULT_PATH).read_text())
 ROOT = Path(__file__).resolve().parents[1]
@@ -304,7 +305,7 @@ def test_a_page_switch_waits_for_its_controller_and_an_unusable_page_is_refused(
     assert core.cal["stbc"]["fuzzy_k1_peaks"] == PEAKS_REF
 
 
-def test_a_build_the_fallback_overtakes_replaces_the_parked_primary(stbc):
+def test_a_build_the_fallback_overtakes_replaces_the_parked_primary(stbc, monkeypatch):
     """The estimator's second violation hands over to bc while stbc's build for a structural
     write runs: the build, when it ends, takes the parked primary's place (bc keeps running),
     and the clear brings it back, built from the write, without building in the node's thread."""
@@ -320,10 +321,31 @@ def test_a_build_the_fallback_overtakes_replaces_the_parked_primary(stbc):
     assert core.controller.name == "bc"
     built = core._parked
     assert built is not old and built.tuner.config.k1_peaks == (40.0, 50.0, 60.0)
-    assert core.diag_request(bytes((0x14, 0xFF, 0xFF, 0xFF)), 0.0) == b"\x54"
-    assert core.controller is built
+    assert clear_building_nothing(core, monkeypatch) is built
     status, _ = step(core, 2)
     assert status[1]["GainK1"] == pytest.approx(40.0, abs=0.01)
+
+
+def test_a_page_switch_while_the_fallback_runs_builds_the_parked_primary_too(stbc, monkeypatch):
+    """SET_CAL_PAGE while bc runs in stbc's place: one build makes both from the page, bc runs
+    the page's from the next step and the page's stbc is parked; the clear builds nothing."""
+    core = stbc
+    assert download(core, address_of(core, "stbc.fuzzy_k1_peaks"), struct.pack("<3d", 40.0, 50.0, 60.0)) == b"\xff"
+    step(core, 0)
+    old = core.controller
+    assert old.tuner.config.k1_peaks == (40.0, 50.0, 60.0)
+    core.fmon.est_violations = core.fmon.bounds.degrade_count   # as after two P1630 events
+    core._estimator_implausible()
+    fallback = core.controller
+    assert fallback.name == "bc" and core._parked is old
+    assert cmd(core, 0xEB, 0x01, 0, 0) == b"\xff"                 # the ECU onto the reference page
+    step(core, 1)
+    assert core.controller is not fallback and core.controller.name == "bc"
+    parked = core._parked
+    assert parked is not old and parked.tuner.config.k1_peaks == tuple(PEAKS_REF)
+    assert clear_building_nothing(core, monkeypatch) is parked
+    status, _ = step(core, 2)
+    assert status[1]["GainK1"] == pytest.approx(PEAKS_REF[0], abs=0.01)
 
 
 def test_ecu_reset_during_a_build_drops_it_and_its_answer(stbc):

@@ -3,7 +3,8 @@
 A calibration write that changes a controller's structure (a fuzzy set, a filter setting, a
 calibration page switch) needs a new controller, and building one costs what starting the ECU
 costs (the fuzzy gain map is a large numpy computation). :class:`ControllerBuilder` builds it
-in one worker process, one build at a time, so the node goes on answering ETC_TPS frames with
+in one worker process, one build at a time (of one controller, or of the running fallback and
+the primary it parked, from one calibration), so the node goes on answering ETC_TPS frames with
 the old controller meanwhile and picks the new one up, unpickled, when
 :meth:`ControllerBuilder.done` says so.
 
@@ -70,16 +71,17 @@ class ControllerBuilder:
         """A build was submitted and its result not yet taken."""
         return self._future is not None
 
-    def submit(self, name: str, cal: Calibration, dt: float) -> None:
+    def submit(self, names: tuple[str, ...], cal: Calibration, dt: float) -> None:
+        """Build the controllers ``names`` from ``cal``, in this order, in one task."""
         if self._future is not None:
             raise RuntimeError("a controller build is already under way")
         self.start()
         try:
-            self._future = self._executor.submit(self.build, name, cal, dt)
+            self._future = self._executor.submit(_build_each, self.build, tuple(names), cal, dt)
         except BrokenProcessPool:             # the worker died: a new one for this build
             self._executor = None
             self.start()
-            self._future = self._executor.submit(self.build, name, cal, dt)
+            self._future = self._executor.submit(_build_each, self.build, tuple(names), cal, dt)
 
     def done(self, timeout_s: float | None = 0.0) -> bool:
         """Whether the build has ended (waiting up to ``timeout_s``; None: until it does)."""
@@ -89,9 +91,9 @@ class ControllerBuilder:
             return self._future.done()
         return bool(wait([self._future], timeout_s).done)
 
-    def result(self) -> Controller:
-        """The built controller of an ended build (raises what the build raised, or
-        BrokenProcessPool if the worker died); the builder is free again."""
+    def result(self) -> tuple[Controller, ...]:
+        """The controllers of an ended build, in the order of ``names`` (raises what a build
+        raised, or BrokenProcessPool if the worker died); the builder is free again."""
         future, self._future = self._future, None
         if future is None or not future.done():
             raise RuntimeError("no ended controller build")
@@ -111,6 +113,10 @@ class ControllerBuilder:
         if self._executor is not None:
             self._executor.shutdown(wait=False, cancel_futures=True)
             self._executor = None
+
+
+def _build_each(build: Build, names: tuple[str, ...], cal: Calibration, dt: float) -> tuple[Controller, ...]:
+    return tuple(build(name, cal, dt) for name in names)
 
 
 def _warm() -> None:

@@ -226,8 +226,8 @@ class EcuCore:
         self._init_monitoring()
         #: The primary controller while the fallback runs (Degraded): a clear brings it back
         #: re-initialised, so that no controller is built in the node's thread. A structural
-        #: calibration write to it meanwhile has it built anew off this thread and parked in its
-        #: place; None once a page switch means it must be built anew at the clear.
+        #: calibration write to it or a page switch meanwhile has it built anew off this thread,
+        #: and the new one parked in its place.
         self._parked: Controller | None = None
         self.z = math.nan
         self._alive = {i: AliveCounter(max_delta=2) for i in (self._tps_id, self._pedal_id, self._supply_id)}
@@ -528,17 +528,13 @@ class EcuCore:
         """ClearDiagnosticInformation: the latched reactions end, so the level 2 and 3 monitors
         start afresh and the primary controller takes over again from the fallback: the one the
         fallback replaced, re-initialised on the measurement (``reset`` leaves nothing of its run
-        before: tests/test_monitoring.py; without one, on the next, as after lost frames), unless
-        a page switch meanwhile dropped it; then it is built anew from the calibration, in this
-        thread. (A structural calibration write to it while the fallback ran has already built
-        it off this thread: :meth:`commit_characteristic`.)"""
+        before: tests/test_monitoring.py; without one, on the next, as after lost frames). Nothing
+        is built here: a structural calibration write or a page switch while the fallback ran has
+        built it anew off this thread (:meth:`_start_rebuild`)."""
         if self.fmon.fallback_active:
             primary, self._parked = self._parked, None
-            if primary is None:
-                self.controller = make(self.primary_name, self.cal, self.dt)
-            else:
-                self._live_from_calibration(primary)   # a UDS or XCP write meanwhile
-                self.controller = primary
+            self._live_from_calibration(primary)   # a UDS or XCP write meanwhile
+            self.controller = primary
             if not math.isnan(self.z):
                 self.controller.reset(self.z)
         self._init_monitoring()
@@ -552,8 +548,7 @@ class EcuCore:
         for key, value in values.items():
             char = self.xcp.pages.by_name(a2l_name(section_name, key))
             if self.xcp.ecu_page == WORKING_PAGE and any(
-                    c is not None and self._rebuilds(section_name, key, c)
-                    for c in (self.controller, self._parked)):
+                    self._rebuilds(section_name, key, c) for c in self._rebuild_targets()):
                 raise ValueError(f"{char.name} is no live gain of {self.controller.name}: not a UDS write")
             if self.commit_characteristic(char, float(value)):
                 self.xcp.set_value(char, float(value))
@@ -581,8 +576,7 @@ class EcuCore:
         table = self.cal[char.section]
         old = table[char.key]
         table[char.key] = value
-        rebuilt = tuple(c for c in (self.controller, self._parked)
-                        if c is not None and self._rebuilds(char.section, char.key, c))
+        rebuilt = tuple(c for c in self._rebuild_targets() if self._rebuilds(char.section, char.key, c))
         if rebuilt:
             self._staged.append((table, char.key, old, rebuilt))
             return PENDING
@@ -617,21 +611,26 @@ class EcuCore:
             return lambda: setattr(self.controller, key, value)
         return None
 
-    def _start_rebuild(self, cal: Calibration, accept, undo, target: Controller | None = None) -> None:
-        """Build ``target`` (default: the running controller) anew from ``cal`` (a copy) in the
-        builder's worker process; :meth:`calibration_responses` calls ``accept(new)`` or
-        ``undo()`` when it has ended. The new one runs from the next step if ``target`` runs
-        then, or takes its place if the fallback has parked it meanwhile."""
-        target = self.controller if target is None else target
-        self.builder.submit(target.name, cal, self.dt)
+    def _start_rebuild(self, cal: Calibration, accept, undo, targets: tuple[Controller, ...]) -> None:
+        """Build ``targets`` (the running controller, the parked primary or both) anew from
+        ``cal`` (a copy) in the builder's worker process; :meth:`calibration_responses` calls
+        ``accept(new)`` (the new controllers, in order) or ``undo()`` when it has ended. Each new
+        one runs from the next step if its target runs then, or takes its target's place if
+        that is parked then (the fallback may have taken over meanwhile)."""
+        self.builder.submit(tuple(t.name for t in targets), cal, self.dt)
 
-        def accepted(new: Controller) -> None:
+        def accepted(new: tuple[Controller, ...]) -> None:
             accept(new)
-            if target is self._parked:
-                self._parked = new
-            else:
-                self._pending.append(lambda: self._swap_controller(new, target))
+            for target, built in zip(targets, new):
+                if target is self._parked:
+                    self._parked = built
+                else:
+                    self._pending.append(lambda b=built, t=target: self._swap_controller(b, t))
         self._rebuild = (accepted, undo)
+
+    def _rebuild_targets(self) -> tuple[Controller, ...]:
+        """The running controller, and the primary the fallback parked if there is one."""
+        return (self.controller,) if self._parked is None else (self.controller, self._parked)
 
     @property
     def rebuilding(self) -> bool:
@@ -668,12 +667,12 @@ class EcuCore:
         for key in c.live_parameters:
             setattr(c, key, float(self.cal[c.name][key]))
 
-    def _swap_controller(self, new: Controller, target: Controller | None = None) -> None:
+    def _swap_controller(self, new: Controller, target: Controller) -> None:
         """``new`` runs from this step, started at the measurement, unless the controller it
-        replaces (``target``) has gone meanwhile (an ECUReset, a page switch: their controller
-        is built from the calibration, which holds the change). The gains
-        the law reads every step take their values now: a UDS write during the build set them."""
-        if target is not None and self.controller is not target:
+        replaces (``target``) no longer runs (a clear ended the fallback it was built for). The
+        gains the law reads every step take their values now: a UDS write during the build set
+        them."""
+        if self.controller is not target:
             return
         self._live_from_calibration(new)
         if not math.isnan(self.z):
@@ -703,12 +702,11 @@ class EcuCore:
             log.error("XCP: calibration page %d unusable (%s); the ECU keeps its values", page, exc)
             return False
 
-        def accept(new: Controller) -> None:
-            self._parked = None                 # the primary comes back built from the page
+        def accept(new: tuple[Controller, ...]) -> None:
             for char in pages.chars:            # the page as it is now (a UDS write meanwhile)
                 self.cal[char.section][char.key] = pages.value(char, page)
             self._pending.append(lambda: self._use_safety(safety))
-        self._start_rebuild(cal, accept, lambda: None)
+        self._start_rebuild(cal, accept, lambda: None, self._rebuild_targets())
         return PENDING
 
     def working_calibration(self) -> Calibration:
@@ -741,13 +739,9 @@ class EcuCore:
             def undo() -> None:
                 for table, key, old, _ in reversed(staged):
                     table[key] = old
-            targets = {id(c): c for *_, rebuilt in staged for c in rebuilt}
-            if len(targets) > 1:                # one write to both: the running one is built,
-                self._parked = None             # the primary at the clear, from the calibration
-                target = self.controller
-            else:
-                (target,) = targets.values()
-            self._start_rebuild(self._snapshot(), lambda new: None, undo, target)
+            touched = {id(c) for *_, rebuilt in staged for c in rebuilt}
+            targets = tuple(c for c in self._rebuild_targets() if id(c) in touched)
+            self._start_rebuild(self._snapshot(), lambda new: None, undo, targets)
         return out
 
     def _snapshot(self) -> Calibration:
