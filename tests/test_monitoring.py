@@ -342,7 +342,7 @@ def test_clear_ends_the_latch_and_restores_the_primary_controller(change, monkey
             bad = download(core, address_of(core, peaks), struct.pack("<3d", 50.0, 45.0, 60.0))
             assert bad == b"\xfe\x22"                                      # ERR_OUT_OF_RANGE
             assert core.cal["sbcklf"]["fuzzy_k1_peaks"] == list(ref_peaks)  # undone
-            seen["after_bad"] = core._parked
+            seen["after_bad"] = core._standby
         if k == 990 and change:
             good = download(core, address_of(core, peaks), struct.pack("<3d", 30.0, 45.0, 70.0))
             assert good == b"\xff"
@@ -363,6 +363,29 @@ def test_clear_ends_the_latch_and_restores_the_primary_controller(change, monkey
         assert seen["after_bad"] is seen["primary"]
         assert seen["restored"] is not seen["primary"]
         assert seen["restored"].tuner.config.k1_peaks == (30.0, 45.0, 70.0)
+
+
+def test_p1631_hands_over_to_the_fallback_standing_by_and_builds_nothing(monkeypatch):
+    # a fuzzy fallback (stbc: its gain map takes tens of ms to build, longer than a step): the
+    # hand-over at P1631 builds nothing in the node's thread (ecu.node.core.make raises from
+    # 0.5 s on); the stbc that takes over is the one that stood by since the start
+    import ecu.node.core as core_module
+    seen = {}
+
+    def no_build(*args, **kwargs):
+        raise AssertionError("P1631 built a controller in the node's thread")
+
+    def on_tick(k, core):
+        if k == 500:
+            seen["standby"] = core._standby
+            monkeypatch.setattr(core_module, "make", no_build)
+
+    run = lockstep("sbcklf", injects=["estimator-drift=40@0.6"], duration=1.2, on_tick=on_tick,
+                   overrides={"monitoring.fallback_controller": "stbc"})
+    monkeypatch.undo()
+    assert STATE_DEGRADED in run.state and run.core.dtcs.failed("P1631")
+    assert run.controller[499] == "sbcklf" and run.controller[-1] == "stbc"
+    assert run.core.controller is seen["standby"]
 
 
 def test_a_clear_without_a_measurement_brings_the_parked_primary_back_unbuilt(monkeypatch):

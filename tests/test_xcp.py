@@ -315,11 +315,11 @@ def test_a_build_the_fallback_overtakes_replaces_the_parked_primary(stbc, monkey
     write_pending(core, "stbc.fuzzy_k1_peaks", struct.pack("<3d", 40.0, 50.0, 60.0))
     core.fmon.est_violations = core.fmon.bounds.degrade_count   # as after two P1630 events
     core._estimator_implausible()
-    assert core.controller.name == "bc" and core._parked is old
+    assert core.controller.name == "bc" and core._standby is old
     assert core.calibration_responses(wait_s=None) == [b"\xff"]
     step(core, 1)
     assert core.controller.name == "bc"
-    built = core._parked
+    built = core._standby
     assert built is not old and built.tuner.config.k1_peaks == (40.0, 50.0, 60.0)
     assert clear_building_nothing(core, monkeypatch) is built
     status, _ = step(core, 2)
@@ -337,11 +337,11 @@ def test_a_page_switch_while_the_fallback_runs_builds_the_parked_primary_too(stb
     core.fmon.est_violations = core.fmon.bounds.degrade_count   # as after two P1630 events
     core._estimator_implausible()
     fallback = core.controller
-    assert fallback.name == "bc" and core._parked is old
+    assert fallback.name == "bc" and core._standby is old
     assert cmd(core, 0xEB, 0x01, 0, 0) == b"\xff"                 # the ECU onto the reference page
     step(core, 1)
     assert core.controller is not fallback and core.controller.name == "bc"
-    parked = core._parked
+    parked = core._standby
     assert parked is not old and parked.tuner.config.k1_peaks == tuple(PEAKS_REF)
     assert clear_building_nothing(core, monkeypatch) is parked
     status, _ = step(core, 2)
@@ -360,6 +360,23 @@ def test_ecu_reset_during_a_build_drops_it_and_its_answer(stbc):
     assert core.controller.tuner.config.k1_peaks == tuple(PEAKS_REF)
     connect_unlocked(core)
     assert struct.unpack("<3d", upload(core, address_of(core, "stbc.fuzzy_k1_peaks"), 24)) == tuple(PEAKS_REF)
+
+
+def test_a_uds_gain_write_to_the_fallback_standing_by_is_in_force_when_it_takes_over(monkeypatch):
+    """sbcklf runs, bc stands by: a UDS write of bc's gains (DID 0x0120's path) builds nothing
+    and is in bc's law from the step it takes over (P1631)."""
+    monkeypatch.setenv("ETC_XCP_SECRET", SECRET.decode())
+    core = new_core("sbcklf")
+    step(core, 0)
+    standby = core._standby
+    core.set_gains("bc", {"k1": 33.0, "k2": 99.0})
+    assert not core.rebuilding and core._standby is standby
+    core.fmon.est_violations = core.fmon.bounds.degrade_count   # as after two P1630 events
+    core._estimator_implausible()
+    assert core.controller is standby and (standby.k1, standby.k2) == (33.0, 99.0)
+    status, _ = step(core, 1)
+    assert status[1]["GainK1"] == 33.0
+    core.builder.close()
 
 
 def test_a_uds_gain_write_during_a_build_survives_the_new_controller(core):

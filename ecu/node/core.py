@@ -191,6 +191,9 @@ class EcuCore:
         self.mon_cfg = MonitorConfig.from_calibration(cal.get("monitoring", {}))
         if self.mon_cfg.fallback_controller not in CONTROLLERS:
             raise ValueError(f"monitoring.fallback_controller: unknown controller {self.mon_cfg.fallback_controller!r}")
+        #: The fallback controller as the reference page builds it, never stepped: each operation
+        #: cycle starts with a copy of it standing by, so that P1631 builds nothing in the loop.
+        self._reference_fallback = make(self.mon_cfg.fallback_controller, cal, self.dt)
         self.mon_bounds = MonitorBounds.derive(cal, controller.name, self.mon_cfg)
         self.injector = Injector(injections, self.dt) if injections else None
         uds_cfg = UdsConfig.from_calibration(uds)
@@ -224,11 +227,12 @@ class EcuCore:
         self.monitor = SafetyMonitor(self.safety_cfg, self.dtcs, self.tps, self._model, self.dt,
                                      self.nominal_supply_V, self._pedal_cycle_s, self._supply_cycle_s)
         self._init_monitoring()
-        #: The primary controller while the fallback runs (Degraded): a clear brings it back
-        #: re-initialised, so that no controller is built in the node's thread. A structural
-        #: calibration write to it or a page switch meanwhile has it built anew off this thread,
-        #: and the new one parked in its place.
-        self._parked: Controller | None = None
+        #: The controller that does not run: the fallback while the primary does, the primary
+        #: while the fallback does (Degraded). P1631 and the clear that ends Degraded swap the
+        #: two, the one taking over re-initialised on the measurement, so that neither builds a
+        #: controller in the node's thread; a structural calibration write to it or a page
+        #: switch has it built anew off this thread, and the new one stands by in its place.
+        self._standby: Controller = copy.deepcopy(self._reference_fallback)
         self.z = math.nan
         self._alive = {i: AliveCounter(max_delta=2) for i in (self._tps_id, self._pedal_id, self._supply_id)}
         self.step_counter = 15   # alive counter of the TPS frame being answered
@@ -497,8 +501,8 @@ class EcuCore:
             self.injector.estimator_reset()
         fmon = self.fmon
         if fmon.est_violations >= fmon.bounds.degrade_count and not fmon.fallback_active:
-            self._parked = self.controller
-            self.controller = make(fmon.bounds.fallback, self.cal, self.dt)
+            self._standby, self.controller = self.controller, self._standby
+            self._live_from_calibration(self.controller)   # a UDS or XCP write meanwhile
             fmon.fallback_active = True
         self.controller.reset(self.z)
 
@@ -530,11 +534,10 @@ class EcuCore:
         fallback replaced, re-initialised on the measurement (``reset`` leaves nothing of its run
         before: tests/test_monitoring.py; without one, on the next, as after lost frames). Nothing
         is built here: a structural calibration write or a page switch while the fallback ran has
-        built it anew off this thread (:meth:`_start_rebuild`)."""
+        built it anew off this thread (:meth:`_start_rebuild`). The fallback stands by again."""
         if self.fmon.fallback_active:
-            primary, self._parked = self._parked, None
-            self._live_from_calibration(primary)   # a UDS or XCP write meanwhile
-            self.controller = primary
+            self._standby, self.controller = self.controller, self._standby
+            self._live_from_calibration(self.controller)   # a UDS or XCP write meanwhile
             if not math.isnan(self.z):
                 self.controller.reset(self.z)
         self._init_monitoring()
@@ -566,8 +569,8 @@ class EcuCore:
         combination is invalid, e.g. a fault band with low >= high), nothing changes.
         :data:`ecu.xcp.PENDING`: it needs a new controller, which :meth:`xcp_request` has
         built off the control thread (see :meth:`calibration_responses`): the running one, or
-        while the fallback runs, the parked primary (the build takes its place, and the clear
-        that ends Degraded brings it back without building in the node's thread).
+        the one standing by (the fallback, or while the fallback runs the primary: the build
+        takes its place, and the swap to it builds nothing in the node's thread).
 
         While the ECU runs on the reference page the value is only kept on the working page
         (:meth:`select_page` applies it when the ECU returns to that page)."""
@@ -590,10 +593,9 @@ class EcuCore:
             self._pending.append(action)
         return True
 
-    def _rebuilds(self, section_name: str, key: str, c: Controller | None = None) -> bool:
-        """Whether a change of this key needs a new controller ``c`` (default: the running one):
-        any key of its sections but the ones its law reads every step (``live_parameters``)."""
-        c = self.controller if c is None else c
+    def _rebuilds(self, section_name: str, key: str, c: Controller) -> bool:
+        """Whether a change of this key needs a new controller ``c``: any key of its sections
+        but the ones its law reads every step (``live_parameters``)."""
         return section_name in c.sections and not (section_name == c.name and key in c.live_parameters)
 
     def _prepare(self, section_name: str, key: str):
@@ -612,25 +614,25 @@ class EcuCore:
         return None
 
     def _start_rebuild(self, cal: Calibration, accept, undo, targets: tuple[Controller, ...]) -> None:
-        """Build ``targets`` (the running controller, the parked primary or both) anew from
+        """Build ``targets`` (the running controller, the one standing by or both) anew from
         ``cal`` (a copy) in the builder's worker process; :meth:`calibration_responses` calls
         ``accept(new)`` (the new controllers, in order) or ``undo()`` when it has ended. Each new
         one runs from the next step if its target runs then, or takes its target's place if
-        that is parked then (the fallback may have taken over meanwhile)."""
+        that stands by then (P1631 or a clear may have swapped the two meanwhile)."""
         self.builder.submit(tuple(t.name for t in targets), cal, self.dt)
 
         def accepted(new: tuple[Controller, ...]) -> None:
             accept(new)
             for target, built in zip(targets, new):
-                if target is self._parked:
-                    self._parked = built
+                if target is self._standby:
+                    self._standby = built
                 else:
                     self._pending.append(lambda b=built, t=target: self._swap_controller(b, t))
         self._rebuild = (accepted, undo)
 
-    def _rebuild_targets(self) -> tuple[Controller, ...]:
-        """The running controller, and the primary the fallback parked if there is one."""
-        return (self.controller,) if self._parked is None else (self.controller, self._parked)
+    def _rebuild_targets(self) -> tuple[Controller, Controller]:
+        """The running controller and the one standing by."""
+        return self.controller, self._standby
 
     @property
     def rebuilding(self) -> bool:
@@ -669,7 +671,7 @@ class EcuCore:
 
     def _swap_controller(self, new: Controller, target: Controller) -> None:
         """``new`` runs from this step, started at the measurement, unless the controller it
-        replaces (``target``) no longer runs (a clear ended the fallback it was built for). The
+        replaces (``target``) no longer runs (P1631 or a clear swapped it out meanwhile). The
         gains the law reads every step take their values now: a UDS write during the build set
         them."""
         if self.controller is not target:
