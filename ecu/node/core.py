@@ -152,7 +152,6 @@ class EcuCore:
         self._auth_clean = {}                    # frame ID -> verified frames since the last failure
         self.cal = cal
         self.controller = controller
-        self.primary_name = controller.name
         #: The primary controller as the reference page builds it, never stepped: an ECUReset
         #: restarts from a copy of it, since building one (the fuzzy gain map) takes longer than
         #: the P2 time within which the reset's positive response is due.
