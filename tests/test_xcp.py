@@ -379,6 +379,17 @@ def test_a_uds_gain_write_to_the_fallback_standing_by_is_in_force_when_it_takes_
     core.builder.close()
 
 
+def test_a_uds_write_of_a_structural_key_is_refused_for_the_standing_by_controller_too(monkeypatch):
+    """A gain DID may write only gains a law reads every step: bc's velocity filter (a new bc)
+    is a table defect whether bc runs or stands by; nothing is written."""
+    monkeypatch.setenv("ETC_XCP_SECRET", SECRET.decode())
+    core = new_core("sbcklf")
+    with pytest.raises(ValueError, match=r"bc\.velocity_filter_hz is no live gain of bc"):
+        core.set_gains("bc", {"velocity_filter_hz": 30.0})
+    assert core.cal["bc"]["velocity_filter_hz"] == TOML["bc"]["velocity_filter_hz"]
+    assert not core.rebuilding
+
+
 def test_a_uds_gain_write_during_a_build_survives_the_new_controller(core):
     """bc: a structural key (the velocity filter) rebuilds it, from the calibration as it was
     then; a UDS write of k1 (a gain the law reads every step) meanwhile is in force after the swap."""

@@ -549,9 +549,9 @@ class EcuCore:
         new controller: a key that would is a ValueError (a DID table defect)."""
         for key, value in values.items():
             char = self.xcp.pages.by_name(a2l_name(section_name, key))
-            if self.xcp.ecu_page == WORKING_PAGE and any(
-                    self._rebuilds(section_name, key, c) for c in self._rebuild_targets()):
-                raise ValueError(f"{char.name} is no live gain of {self.controller.name}: not a UDS write")
+            rebuilt = [c.name for c in self._rebuild_targets() if self._rebuilds(section_name, key, c)]
+            if self.xcp.ecu_page == WORKING_PAGE and rebuilt:
+                raise ValueError(f"{char.name} is no live gain of {rebuilt[0]}: not a UDS write")
             if self.commit_characteristic(char, float(value)):
                 self.xcp.set_value(char, float(value))
         self._apply_pending()
