@@ -280,6 +280,13 @@ class SecOCStats:
     syncs_refused: int = 0   # responses that did not verify or were not fresh
     requests_ignored: int = 0  # requests answered too often (rate limit)
 
+    def describe(self) -> str:
+        """The counters in one line (a node's exit summary)."""
+        return (f"frames verified {self.accepted}, failed {self.failed}, before the sync {self.unsynced}; "
+                f"sync requests sent {self.requests_sent}, answered {self.responses_sent}, "
+                f"ignored {self.requests_ignored}; responses accepted {self.syncs_accepted}, "
+                f"refused {self.syncs_refused}")
+
 
 class Endpoint:
     """SecOC for one node (``"ECU"`` or ``"PLANT"``): protects the secured messages it sends,

@@ -174,6 +174,8 @@ def _summary(core: EcuCore) -> None:
     c = core.ids.counters
     print(f"{PROG}: intrusion detection: second sender {c.second_sender}, rate anomalies {c.rate_anomalies}, "
           f"high-priority flood frames {c.flood_frames} ({c.floods} floods)", file=sys.stderr)
+    if core.secoc is not None:
+        print(f"{PROG}: SecOC: {core.secoc.stats.describe()}", file=sys.stderr)
     stored = [(dtc_code(n), s) for n, s in core.dtcs.by_status_mask(CDTC | PDTC)]
     print(f"{PROG}: state {STATE_NAMES[core.state]}; DTCs: "
           + (", ".join(f"{code} 0x{s:02X}" for code, s in stored) if stored else "none"), file=sys.stderr)

@@ -140,6 +140,8 @@ def _summary(node: PlantNode, sim: PlantSim, recorder: Recorder | None) -> None:
     sim_s = node.ticks * sim.dt
     speed = sim_s / node.wall_s if node.wall_s > 0 else float("nan")
     f = node.faults
+    if node.secoc is not None:                     # before the run's line, which stays the last
+        print(f"{PROG}: SecOC: {node.secoc.stats.describe()}", file=sys.stderr)
     print(f"{PROG}: {node.ticks} ticks, {sim_s:.3f} s simulated in {node.wall_s:.2f} s wall "
           f"({speed:.2f}x real time); faults: crc {f.checksum}, length {f.length}, sequence {f.sequence}, "
           f"repeated {f.repeated}, stale {f.stale_commands}, late {f.late_commands}, overruns {f.overruns}, "

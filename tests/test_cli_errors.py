@@ -338,11 +338,33 @@ def test_the_plant_summary_reports_every_fault_counter(capsys):
 
     names = [f.name for f in dataclasses.fields(PlantFaults)]
     faults = PlantFaults(**{n: 101 + i for i, n in enumerate(names)})
-    node = SimpleNamespace(ticks=10, wall_s=0.01, faults=faults)
+    node = SimpleNamespace(ticks=10, wall_s=0.01, faults=faults, secoc=secoc_with_counters())
     cli._summary(node, SimpleNamespace(dt=1e-3), None)
-    line = capsys.readouterr().err
+    secoc_line, line = capsys.readouterr().err.splitlines()      # the run's line stays the last
     shown = sorted(int(v) for v in re.findall(r"\b(1\d\d)\b", line))
     assert shown == [101 + i for i in range(len(names))], line
+    assert_every_secoc_counter(secoc_line, "plant")
+
+
+def secoc_with_counters():
+    """An endpoint stand-in whose SecOCStats counters are 201, 202, ... in field order."""
+    import dataclasses
+    from types import SimpleNamespace
+
+    from dbc.secoc import SecOCStats
+
+    names = [f.name for f in dataclasses.fields(SecOCStats)]
+    return SimpleNamespace(stats=SecOCStats(**{n: 201 + i for i, n in enumerate(names)}))
+
+
+def assert_every_secoc_counter(line: str, prog: str) -> None:
+    import dataclasses
+
+    from dbc.secoc import SecOCStats
+
+    assert line.startswith(f"{prog}: SecOC: "), line
+    shown = sorted(int(v) for v in re.findall(r"\b(2\d\d)\b", line))
+    assert shown == [201 + i for i in range(len(dataclasses.fields(SecOCStats)))], line
 
 
 def test_the_ecu_summary_reports_every_fault_counter(capsys):
@@ -357,8 +379,11 @@ def test_the_ecu_summary_reports_every_fault_counter(capsys):
     names = [f.name for f in dataclasses.fields(Faults)]
     core = SimpleNamespace(steps=7, faults=Faults(**{n: 101 + i for i, n in enumerate(names)}),
                            ids=SimpleNamespace(counters=IdsCounters()), state=0,
-                           dtcs=SimpleNamespace(by_status_mask=lambda mask: []))
+                           dtcs=SimpleNamespace(by_status_mask=lambda mask: []), secoc=secoc_with_counters())
     cli._summary(core)
-    line = capsys.readouterr().err.splitlines()[0]
+    lines = capsys.readouterr().err.splitlines()
+    line = lines[0]
     shown = sorted(int(v) for v in re.findall(r"\b(1\d\d)\b", line))
     assert shown == [101 + i for i in range(len(names))], line
+    assert_every_secoc_counter(lines[2], "ecu")
+    assert lines[-1].startswith("ecu: state ")

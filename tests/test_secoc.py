@@ -400,3 +400,38 @@ def test_both_nodes_hand_a_request_in_their_own_name_to_their_endpoint():
     (pfid, preq), = secoc.Endpoint(CODEC, KEY, "PLANT").requests(None)  # another plant's, replayed
     plant._take(frame(pfid, preq), None)
     assert [own_flag for _, own_flag in plant_ep.rx[CMD_ID].nonces].count(False) == 1
+
+
+def test_the_ecu_summary_counts_the_exchange(capsys):
+    """In one process (bench.inprocess: the sync exchange and the frames as on the bus): the ECU
+    asked for its two streams' freshness (ETC_TPS, ETC_PEDAL; at start and again each time the
+    plant's start-up request asked it back) and took one response for each, answered the plant's
+    request for ETC_MOTOR_CMD once (the rest came within the same epoch tick: ignored), and
+    verified every sensor frame the plant sent."""
+    import re
+
+    import dataclasses
+
+    from bench.inprocess import lockstep, secured_pair
+    from ecu import calibration
+    from ecu.cli import _summary
+    from ecu.control.registry import make
+    from plant import scenarios, units
+    from plant.node import PlantSim
+
+    cal = calibration.load()
+    core, plant_ep = secured_pair(CODEC, cal, make("pid", cal, 1e-3))
+    sim = PlantSim(dataclasses.replace(scenarios.get("step"), duration_s=0.05), units.load(None).params,
+                   seed=1, dt=1e-3)
+    ticks = list(lockstep(core, sim, CODEC, plant_ep))
+    pedal_frames = sum(t.app1_V == t.app1_V for t in ticks)          # ticks with an ETC_PEDAL frame
+    assert len(ticks) == 50 and pedal_frames == 25
+    _summary(core)
+    line = next(x for x in capsys.readouterr().err.splitlines() if x.startswith("ecu: SecOC: "))
+    m = re.fullmatch(r"ecu: SecOC: frames verified (\d+), failed (\d+), before the sync (\d+); sync requests "
+                     r"sent (\d+), answered (\d+), ignored (\d+); responses accepted (\d+), refused (\d+)", line)
+    assert m, line
+    verified, failed, unsynced, sent, answered, ignored, accepted, refused = map(int, m.groups())
+    assert (verified, failed, unsynced) == (len(ticks) + pedal_frames, 0, 0)
+    assert sent >= 2 and answered == 1 and accepted == 2 and refused == 0
+    assert plant_ep.stats.requests_sent == answered + ignored          # every plant request, counted once
