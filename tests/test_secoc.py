@@ -403,11 +403,12 @@ def test_both_nodes_hand_a_request_in_their_own_name_to_their_endpoint():
 
 
 def test_the_ecu_summary_counts_the_exchange(capsys):
-    """In one process (bench.inprocess: the sync exchange and the frames as on the bus): the ECU
-    asked for its two streams' freshness (ETC_TPS, ETC_PEDAL; at start and again each time the
-    plant's start-up request asked it back) and took one response for each, answered the plant's
-    request for ETC_MOTOR_CMD once (the rest came within the same epoch tick: ignored), and
-    verified every sensor frame the plant sent."""
+    """In one process (bench.inprocess: the sync exchange and the frames as on the bus): the
+    ECU's line against what the plant's endpoint counted of the same exchange. Every request of
+    one side is answered or ignored by the other (ignored: within the epoch tick of its last
+    answer, so how many depends on when the 1/64 s ticks fall), every response is accepted, at
+    least one per stream the ECU receives (ETC_TPS, ETC_PEDAL), and every sensor frame the
+    plant sent verified."""
     import re
 
     import dataclasses
@@ -432,6 +433,8 @@ def test_the_ecu_summary_counts_the_exchange(capsys):
                      r"sent (\d+), answered (\d+), ignored (\d+); responses accepted (\d+), refused (\d+)", line)
     assert m, line
     verified, failed, unsynced, sent, answered, ignored, accepted, refused = map(int, m.groups())
+    plant = plant_ep.stats
     assert (verified, failed, unsynced) == (len(ticks) + pedal_frames, 0, 0)
-    assert sent >= 2 and answered == 1 and accepted == 2 and refused == 0
-    assert plant_ep.stats.requests_sent == answered + ignored          # every plant request, counted once
+    assert plant.requests_sent == answered + ignored and sent == plant.responses_sent + plant.requests_ignored
+    assert accepted == plant.responses_sent >= 2 and plant.syncs_accepted == answered >= 1
+    assert refused == 0 == plant.syncs_refused
