@@ -105,6 +105,8 @@ class EcuNode:
         self._tps_id = codec.spec(dbc.TPS).frame_id
         self._tx_error_reported = False
         self._pending_sent = 0.0       # when the last XCP command or EV_CMD_PENDING went
+        self._last_tps = 0.0           # when the last ETC_TPS frame came (run: from its start)
+        self._diag_active = False      # an ISO-TP exchange is under way (checked only then)
         #: frames sent, not yet seen echoed: (ID, data) -> their send numbers, oldest first
         self._sent: dict[tuple[int, bytes], collections.deque] = {}
         self._sent_order: collections.deque = collections.deque()   # (send number, key)
@@ -132,93 +134,103 @@ class EcuNode:
         self._stop = True
 
     def run(self, max_steps: int | None = None) -> None:
-        core, bus, rec = self.core, self.bus, self.recorder
-        last_tps = time.monotonic()
-        core.start_sync(last_tps)
+        core = self.core
+        self._last_tps = time.monotonic()
+        core.start_sync(self._last_tps)
         self._send_sync()
-        diag_active = False          # an ISO-TP exchange is under way (checked only then)
+        self._diag_active = False
         while not self._stop and (max_steps is None or core.steps < max_steps):
             try:
-                now = time.monotonic()
-                wait = self.IDLE_WAIT_S
-                deadline = core.next_deadline()
-                if deadline is not None:
-                    wait = min(wait, max(0.0, deadline - now))
-                if diag_active or core.rebuilding:
-                    wait = min(wait, 0.001)
-                try:
-                    msg = bus.recv(wait)
-                except can.CanOperationError:      # a frame the interface cannot unpack (forged
-                    core.faults.bus_error += 1     # datagram): counted, the loop goes on
-                    msg = None
-                now = time.monotonic()
-                if core.rebuilding:                # a calibration change's controller: built yet?
-                    answers = core.calibration_responses()
-                    if answers:
-                        self._send_xcp(answers)
-                    elif now - self._pending_sent >= PENDING_EVENT_S:
-                        self._pending_sent = now   # not built yet: the master restarts its time-out
-                        self._send_xcp(core.xcp.pending_event())
-                if msg is not None:
-                    if msg.is_error_frame:
-                        core.faults.bus_error += 1
-                        if rec:
-                            rec.record(msg)
-                    elif msg.arbitration_id in self._own:
-                        self._own_id_frame(msg)
-                    else:
-                        if rec:
-                            rec.record(msg)
-                        if msg.arbitration_id == core.uds_request_id:
-                            core.ids.frame(msg.arbitration_id, now)
-                            self.diag.feed(msg)
-                            self._diagnostics(now)
-                            diag_active = True
-                        elif msg.arbitration_id == self._xcp_cmd:
-                            core.ids.frame(msg.arbitration_id, now)
-                            self._send_xcp(core.xcp_request(msg.data))
-                            self._pending_sent = now
-                        else:
-                            arrival = now
-                            if msg.arbitration_id == self._tps_id:
-                                # the kernel's receive timestamp (host clock) where the interface
-                                # gives one: the frame's arrival, not when this loop got to it
-                                lag = time.time() - msg.timestamp
-                                if 0.0 < lag < 0.05:
-                                    arrival = now - lag
-                            answers = core.handle(msg.arbitration_id, msg.data, arrival)
-                            for name, signals, counter in answers:
-                                self._send(name, signals, counter)
-                            if core.sync_out:
-                                self._send_sync()
-                            if core.xcp_tx:
-                                res = self._xcp_res
-                                for can_id, data in core.xcp_tx:
-                                    self._send_raw(can.Message(arbitration_id=res if can_id is None else can_id,
-                                                               is_extended_id=False, data=data))
-                                core.xcp_tx.clear()
-                            if msg.arbitration_id == self._tps_id:
-                                last_tps = now
-                elif self.peer_timeout_s and now - last_tps > self.peer_timeout_s:
-                    raise UsageError(f"no {dbc.TPS} frame for {self.peer_timeout_s:g} s: is the plant running on this bus?")
-                # the deadline from the top of the loop: a TPS frame handled since only moves it
-                # later, and tick() checks the one in force
-                if deadline is None or now >= deadline:
-                    for name, signals, counter in core.tick(now):
-                        self._send(name, signals, counter)
-                    if core.sync_out:
-                        self._send_sync()
-                if diag_active:
-                    if self.diag.busy:
-                        self._diagnostics(now)
-                    else:
-                        diag_active = False
-                if self.dtc_file is not None:
-                    self._save_nvm(now)
+                self._pass()
             except UsageError:                 # the peer is gone: the command's own error
                 raise
             except Exception:                  # a defect must not end the control loop
                 self._software_fault()
+
+    def _pass(self) -> None:
+        """One pass of the loop: a frame (or none, by the next deadline), a build's XCP answer,
+        the timers, the ISO-TP exchange under way and the fault memory."""
+        core = self.core
+        now = time.monotonic()
+        wait = self.IDLE_WAIT_S
+        deadline = core.next_deadline()
+        if deadline is not None:
+            wait = min(wait, max(0.0, deadline - now))
+        if self._diag_active or core.rebuilding:
+            wait = min(wait, 0.001)
+        try:
+            msg = self.bus.recv(wait)
+        except can.CanOperationError:          # a frame the interface cannot unpack (forged
+            core.faults.bus_error += 1         # datagram): counted, the loop goes on
+            msg = None
+        now = time.monotonic()
+        if core.rebuilding:                    # a calibration change's controller: built yet?
+            answers = core.calibration_responses()
+            if answers:
+                self._send_xcp(answers)
+            elif now - self._pending_sent >= PENDING_EVENT_S:
+                self._pending_sent = now       # not built yet: the master restarts its time-out
+                self._send_xcp(core.xcp.pending_event())
+        if msg is not None:
+            if msg.is_error_frame:
+                core.faults.bus_error += 1
+                if self.recorder:
+                    self.recorder.record(msg)
+            elif msg.arbitration_id in self._own:
+                self._own_id_frame(msg)
+            else:
+                if self.recorder:
+                    self.recorder.record(msg)
+                self._frame(msg, now)
+        elif self.peer_timeout_s and now - self._last_tps > self.peer_timeout_s:
+            raise UsageError(f"no {dbc.TPS} frame for {self.peer_timeout_s:g} s: is the plant running on this bus?")
+        # the deadline from the top of the loop: a TPS frame handled since only moves it
+        # later, and tick() checks the one in force
+        if deadline is None or now >= deadline:
+            for name, signals, counter in core.tick(now):
+                self._send(name, signals, counter)
+            if core.sync_out:
+                self._send_sync()
+        if self._diag_active:
+            if self.diag.busy:
+                self._diagnostics(now)
+            else:
+                self._diag_active = False
+        if self.dtc_file is not None:
+            self._save_nvm(now)
+
+    def _frame(self, msg: can.Message, now: float) -> None:
+        """A received frame of another node: a UDS request, an XCP command or one for the core."""
+        core, fid = self.core, msg.arbitration_id
+        if fid == core.uds_request_id:
+            core.ids.frame(fid, now)
+            self.diag.feed(msg)
+            self._diagnostics(now)
+            self._diag_active = True
+        elif fid == self._xcp_cmd:
+            core.ids.frame(fid, now)
+            self._send_xcp(core.xcp_request(msg.data))
+            self._pending_sent = now
+        else:
+            arrival = now
+            if fid == self._tps_id:
+                # the kernel's receive timestamp (host clock) where the interface gives one: the
+                # frame's arrival, not when this loop got to it
+                lag = time.time() - msg.timestamp
+                if 0.0 < lag < 0.05:
+                    arrival = now - lag
+            for name, signals, counter in core.handle(fid, msg.data, arrival):
+                self._send(name, signals, counter)
+            if core.sync_out:
+                self._send_sync()
+            if core.xcp_tx:
+                res = self._xcp_res
+                for can_id, data in core.xcp_tx:
+                    self._send_raw(can.Message(arbitration_id=res if can_id is None else can_id,
+                                               is_extended_id=False, data=data))
+                core.xcp_tx.clear()
+            if fid == self._tps_id:
+                self._last_tps = now
 
     #: Sent frames remembered for the echo match (a bus that echoes nothing: the oldest go).
     SENT_KEPT = 4096
