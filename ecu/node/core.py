@@ -500,8 +500,7 @@ class EcuCore:
             self.injector.estimator_reset()
         fmon = self.fmon
         if fmon.est_violations >= fmon.bounds.degrade_count and not fmon.fallback_active:
-            self._standby, self.controller = self.controller, self._standby
-            self._live_from_calibration(self.controller)   # a UDS or XCP write meanwhile
+            self._swap_standby()
             fmon.fallback_active = True
         self.controller.reset(self.z)
 
@@ -535,8 +534,7 @@ class EcuCore:
         is built here: a structural calibration write or a page switch while the fallback ran has
         built it anew off this thread (:meth:`_start_rebuild`). The fallback stands by again."""
         if self.fmon.fallback_active:
-            self._standby, self.controller = self.controller, self._standby
-            self._live_from_calibration(self.controller)   # a UDS or XCP write meanwhile
+            self._swap_standby()
             if not math.isnan(self.z):
                 self.controller.reset(self.z)
         self._init_monitoring()
@@ -549,9 +547,9 @@ class EcuCore:
         new controller: a key that would is a ValueError (a DID table defect)."""
         for key, value in values.items():
             char = self.xcp.pages.by_name(a2l_name(section_name, key))
-            rebuilt = [c.name for c in self._rebuild_targets() if self._rebuilds(section_name, key, c)]
+            rebuilt = self._rebuilt_by(section_name, key)
             if self.xcp.ecu_page == WORKING_PAGE and rebuilt:
-                raise ValueError(f"{char.name} is no live gain of {rebuilt[0]}: not a UDS write")
+                raise ValueError(f"{char.name} is no live gain of {rebuilt[0].name}: not a UDS write")
             if self.commit_characteristic(char, float(value)):
                 self.xcp.set_value(char, float(value))
         self._apply_pending()
@@ -578,7 +576,7 @@ class EcuCore:
         table = self.cal[char.section]
         old = table[char.key]
         table[char.key] = value
-        rebuilt = tuple(c for c in self._rebuild_targets() if self._rebuilds(char.section, char.key, c))
+        rebuilt = self._rebuilt_by(char.section, char.key)
         if rebuilt:
             self._staged.append((table, char.key, old, rebuilt))
             return PENDING
@@ -592,16 +590,18 @@ class EcuCore:
             self._pending.append(action)
         return True
 
-    def _rebuilds(self, section_name: str, key: str, c: Controller) -> bool:
-        """Whether a change of this key needs a new controller ``c``: any key of its sections
-        but the ones its law reads every step (``live_parameters``)."""
-        return section_name in c.sections and not (section_name == c.name and key in c.live_parameters)
+    def _rebuilt_by(self, section_name: str, key: str) -> tuple[Controller, ...]:
+        """The controllers (of the running one and the one standing by) a change of this key
+        needs built anew: those with the key in their sections but not among the ones their
+        law reads every step (``live_parameters``)."""
+        return tuple(c for c in self._rebuild_targets() if section_name in c.sections
+                     and not (section_name == c.name and key in c.live_parameters))
 
     def _prepare(self, section_name: str, key: str):
         """What applies a changed calibration value at the next step (None: nothing runs on it
         now): keys a law reads from an attribute every step (``live_parameters``) are set in
         place, safety thresholds reconfigure the monitor and the DTC debounce in place. (The
-        running controller's other keys build a new controller: :meth:`_rebuilds`.)"""
+        running controller's other keys build a new controller: :meth:`_rebuilt_by`.)"""
         if section_name == "safety":
             cfg = SafetyConfig.from_calibration(self.cal["safety"])
             cfg.dtc_configs()
@@ -662,6 +662,13 @@ class EcuCore:
             return self.xcp.resolve(False, defect=True)
         accept(new)
         return self.xcp.resolve(True)
+
+    def _swap_standby(self) -> None:
+        """The controller standing by runs from now (the caller re-initialises it), its live
+        gains as the calibration holds them (a UDS or XCP write meanwhile); the one that ran
+        stands by."""
+        self._standby, self.controller = self.controller, self._standby
+        self._live_from_calibration(self.controller)
 
     def _live_from_calibration(self, c: Controller) -> None:
         """The gains ``c``'s law reads every step (``live_parameters``) as the calibration holds them."""
