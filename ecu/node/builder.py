@@ -3,8 +3,8 @@
 A calibration write that changes a controller's structure (a fuzzy set, a filter setting, a
 calibration page switch) needs a new controller, and building one costs what starting the ECU
 costs (the fuzzy gain map is a large numpy computation). :class:`ControllerBuilder` builds it
-in one worker process, one build at a time (of one controller, or of the running fallback and
-the primary it parked, from one calibration), so the node goes on answering ETC_TPS frames with
+in one worker process, one build at a time (of one controller, or of the running one and the
+one standing by, from one calibration), so the node goes on answering ETC_TPS frames with
 the old controller meanwhile and picks the new one up, unpickled, when
 :meth:`ControllerBuilder.done` says so.
 
@@ -75,13 +75,14 @@ class ControllerBuilder:
         """Build the controllers ``names`` from ``cal``, in this order, in one task."""
         if self._future is not None:
             raise RuntimeError("a controller build is already under way")
+        task = (_build_each, self.build, tuple(names), cal, dt)
         self.start()
         try:
-            self._future = self._executor.submit(_build_each, self.build, tuple(names), cal, dt)
+            self._future = self._executor.submit(*task)
         except BrokenProcessPool:             # the worker died: a new one for this build
             self._executor = None
             self.start()
-            self._future = self._executor.submit(_build_each, self.build, tuple(names), cal, dt)
+            self._future = self._executor.submit(*task)
 
     def done(self, timeout_s: float | None = 0.0) -> bool:
         """Whether the build has ended (waiting up to ``timeout_s``; None: until it does)."""
