@@ -305,6 +305,12 @@ def test_a_page_switch_waits_for_its_controller_and_an_unusable_page_is_refused(
     assert core.cal["stbc"]["fuzzy_k1_peaks"] == PEAKS_REF
 
 
+def degrade(core):
+    """P1631 now: the estimator's violation that hands over to the fallback, as after two P1630."""
+    core.fmon.est_violations = core.fmon.bounds.degrade_count
+    core._estimator_implausible()
+
+
 def test_a_build_the_fallback_overtakes_replaces_the_parked_primary(stbc, monkeypatch):
     """The estimator's second violation hands over to bc while stbc's build for a structural
     write runs: the build, when it ends, takes the parked primary's place (bc keeps running),
@@ -313,8 +319,7 @@ def test_a_build_the_fallback_overtakes_replaces_the_parked_primary(stbc, monkey
     old = core.controller
     step(core, 0)
     write_pending(core, "stbc.fuzzy_k1_peaks", struct.pack("<3d", 40.0, 50.0, 60.0))
-    core.fmon.est_violations = core.fmon.bounds.degrade_count   # as after two P1630 events
-    core._estimator_implausible()
+    degrade(core)
     assert core.controller.name == "bc" and core._standby is old
     assert core.calibration_responses(wait_s=None) == [b"\xff"]
     step(core, 1)
@@ -334,8 +339,7 @@ def test_a_page_switch_while_the_fallback_runs_builds_the_parked_primary_too(stb
     step(core, 0)
     old = core.controller
     assert old.tuner.config.k1_peaks == (40.0, 50.0, 60.0)
-    core.fmon.est_violations = core.fmon.bounds.degrade_count   # as after two P1630 events
-    core._estimator_implausible()
+    degrade(core)
     fallback = core.controller
     assert fallback.name == "bc" and core._standby is old
     assert cmd(core, 0xEB, 0x01, 0, 0) == b"\xff"                 # the ECU onto the reference page
@@ -371,8 +375,7 @@ def test_a_uds_gain_write_to_the_fallback_standing_by_is_in_force_when_it_takes_
     standby = core._standby
     core.set_gains("bc", {"k1": 33.0, "k2": 99.0})
     assert not core.rebuilding and core._standby is standby
-    core.fmon.est_violations = core.fmon.bounds.degrade_count   # as after two P1630 events
-    core._estimator_implausible()
+    degrade(core)
     assert core.controller is standby and (standby.k1, standby.k2) == (33.0, 99.0)
     status, _ = step(core, 1)
     assert status[1]["GainK1"] == 33.0
