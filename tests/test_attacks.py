@@ -16,7 +16,7 @@ import pytest
 from bench import runner
 from bench.logs import read_log
 from dbc.bus import fresh_udp_group
-from ecu.diagnostics.dtc import TF
+from ecu.diagnostics.dtc import CDTC, TF
 
 pytestmark = pytest.mark.slow
 
@@ -110,7 +110,9 @@ def test_spoofed_commands_are_never_applied(bench):
     assert "0 of them at full duty" in out
     c = counters(out)
     assert c["second sender"] >= n                            # the ECU saw a second sender on 0x0A0
-    assert dtcs(out)["U1410"] & TF
+    # confirmed, not failing now: the count can run out before the plant's run does, and ten
+    # clean IDS windows after the last spoofed frame the test passes again (testFailed clears)
+    assert dtcs(out)["U1410"] & CDTC
 
 
 @pytest.fixture(scope="module")
