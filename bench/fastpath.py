@@ -141,7 +141,7 @@ def _ticks(k, plant, ecu, d, st, latency_s, rest_s, out, cmd):
     n = out.true.shape[0]
     while k < n:
         angle = s[0]["theta"] * efast.RAD_TO_DEG      # body.angle_deg
-        out.true[k] = efast.quantise(angle, 0.002, -20.0)
+        out.true[k] = efast.quantise(ec, efast.TRUE_ANGLE, angle)   # ETC_PLANT_TRUTH's
         v1, v2 = psensors.tps_read(angle, common[k], tps_el[2 * k], tps_el[2 * k + 1], tc, 0.0)
         run, duty_pct, est, r_used = efast.ecu_step(ec, ss, d, st, v1, v2, r[k], dr[k], ddr[k], ecu.supply_V)
         out.duty[k] = duty_pct

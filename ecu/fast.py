@@ -2,8 +2,8 @@
 
 Each computation is the node's own function or kernel, compiled here or called from here, so a
 compiled run equals the node code's. What this module writes itself is the order of the healthy
-step's decisions, the safety monitor's threshold comparisons (fault bands, correlation, tracking
-error) and DTC counters in place of a DtcMemory:
+step's decisions and DTC counters in place of a DtcMemory; the checks are the safety monitor's
+own (ecu.diagnostics.safety: band_faults, tracks_disagree, off_target, compiled):
 
 * :func:`tps_angle` is :meth:`ecu.sensing.TpsDecoder.angle` (its function, compiled);
   :func:`target_series` runs :class:`ecu.sensing.PedalTarget` (pedal samples every 2 ms to the
@@ -56,7 +56,7 @@ import numpy as np
 from numba import njit
 
 import dbc
-from dbc.transfer import APP1_HIGH_V, APP1_LOW_V, APP2_HIGH_V, APP2_LOW_V
+from dbc.transfer import app_positions
 from ecu.calibration import Calibration, section
 from ecu.control.kernels import (CONTROL_STATE, GainMapData, backstepping_step, control_reset, fuzzy_pid_step,
                                  pid_step, raw_backstepping_step)
@@ -71,6 +71,7 @@ from ecu.estimation.klf import KLFConfig, klf_data
 from ecu.model import NominalModel
 from ecu.diagnostics import dtc
 from ecu.diagnostics import monitoring as mon
+from ecu.diagnostics.safety import SafetyConfig, band_faults, off_target, tracks_disagree
 from ecu.sensing import (PedalTarget, TpsDecoder, mean_track_angle, pedal_sample, target_at, tps_measurement,
                          track_angles)
 
@@ -83,6 +84,12 @@ PID, FPID, BC, STBC, KFSTBC, SBCKLF = range(6)
 #: controller name -> kind (the variant sbcklf-ma is the sbcklf kind with its own sections)
 KIND_OF = {**{name: i for i, name in enumerate(KINDS)}, "sbcklf-ma": SBCKLF}
 
+#: The signals the compiled loop carries as the frames do (:func:`quantise`), a row each of
+#: ECU_CONSTANTS' ``frame``: (message, signal): the ECU's answer, and the plant's true angle.
+FRAME_SIGNALS = ((dbc.STATUS, "TargetAngle_deg"), (dbc.STATUS, "EstimatedAngle_deg"),
+                 (dbc.MOTOR_CMD, "DutyCycle_pct"), (dbc.TRUTH, "TrueAngle_deg"))
+_TARGET, _ESTIMATE, _DUTY, TRUE_ANGLE = range(4)
+
 f8, i8 = np.float64, np.int64
 #: The ECU's constants (:func:`ecu_constants`): sensing, target, actuator, and the safety
 #: monitor's healthy-sensor part.
@@ -94,13 +101,14 @@ ECU_CONSTANTS = np.dtype([
     # linear hold (0), the B-spline's lead (s)
     ("pedal_full", f8), ("target_min", f8), ("target_max", f8), ("steps_per_sample", f8), ("period_s", f8),
     ("derivatives", i8), ("bspline", i8), ("lead_s", f8),
-    # the duty limit (%), ETC_ECU_STATUS's angle range (deg)
-    ("duty_pct", f8), ("angle_lo", f8), ("angle_hi", f8),
-    # calibration [safety] (SafetyConfig): 0 for an ECU without a safety monitor; the TPS fault
-    # bands (V), the tracks' correlation limit and the tracking error (rad), the supply floor
-    # (V), the pedal's fault bands (V) and correlation limit (pedal fraction), the DTCs'
-    # debounce counts (confirm, heal), the Degraded target limit (rad)
-    ("safety", i8), ("tps_low_V", f8), ("tps_high_V", f8), ("tps_correlation", f8),
+    # the duty limit (%); the frame signals as the DBC defines them (:data:`FRAME_SIGNALS`, a
+    # row each: minimum, maximum, scale, offset)
+    ("duty_pct", f8), ("frame", f8, (len(FRAME_SIGNALS), 4)),
+    # calibration [safety] (SafetyConfig): the TPS fault bands (V), the tracks' correlation
+    # limit and the tracking error (rad), the supply floor (V), the pedal's fault bands (V) and
+    # correlation limit (pedal fraction), the DTCs' debounce counts (confirm, heal), the
+    # Degraded target limit (rad)
+    ("tps_low_V", f8), ("tps_high_V", f8), ("tps_correlation", f8),
     ("tracking_error", f8), ("supply_min_V", f8), ("app1_low_V", f8), ("app1_high_V", f8),
     ("app2_low_V", f8), ("app2_high_V", f8), ("app_correlation", f8),
     ("confirm_p0122", i8), ("confirm_p0123", i8), ("confirm_p0222", i8), ("confirm_p0223", i8),
@@ -132,7 +140,6 @@ FLAG_TPS_RANGE, FLAG_TPS_CORRELATION, FLAG_PEDAL, FLAG_SUPPLY = 1, 2, 4, 8
 #: Level 2 events that latch limp-home (P2119, P1632, P1633); P1630 re-initialises (ecu_step).
 _MON_LIMP = mon.EV_TRACKING | mon.EV_WRONG_DIRECTION | mon.EV_OSCILLATION
 
-_APP1_SPAN_V = APP1_HIGH_V - APP1_LOW_V
 #: math.degrees(x) is x * (180 / pi) in CPython; the same constant here
 RAD_TO_DEG = 180.0 / math.pi
 
@@ -218,21 +225,18 @@ def ecu_constants(cal: Calibration, dt: float) -> np.ndarray:
     e.steps_per_sample, e.period_s, e.lead_s = target._n, target._T, target.lead_s
     e.derivatives, e.bspline = int(target._derivs), int(target.mode == "bspline")
     e.duty_pct = 100.0 * float(section(cal, "actuator")["duty_limit"])
-    e.angle_lo, e.angle_hi = -20.0, 143.83          # ETC_ECU_STATUS angle range (DBC)
+    db = dbc.load()
+    for row, (message, signal) in enumerate(FRAME_SIGNALS):
+        sig = db.get_message_by_name(message).get_signal_by_name(signal)
+        e.frame[row] = (sig.minimum, sig.maximum, sig.scale, sig.offset)
     _safety_constants(cal, e)
     return ec
 
 
 def _safety_constants(cal: Calibration, e) -> None:
     """The [safety] limits and debounce counts the healthy-sensor path needs (SafetyConfig's)."""
-    try:
-        from ecu.diagnostics.safety import SafetyConfig
-    except ImportError:                       # an ECU without a safety monitor
-        e.safety = 0
-        return
     cfg = SafetyConfig.from_calibration(cal.get("safety", {}))
     dtcs = {c.code: c for c in cfg.dtc_configs()}
-    e.safety = 1
     e.tps_low_V, e.tps_high_V = cfg.tps_fault_low_V, cfg.tps_fault_high_V
     e.tps_correlation = math.radians(cfg.tps_correlation_deg)
     e.tracking_error = math.radians(cfg.tracking_error_deg)
@@ -262,12 +266,9 @@ def pedal_flags(ec: np.ndarray, app1: np.ndarray, app2: np.ndarray) -> int:
     """FLAG_PEDAL if any pedal sample would trip a pedal check of the safety monitor (range
     P2122-P2128, correlation P2138): the compiled target assumes APP1 is used throughout."""
     e = fields(ec)
-    if e.safety == 0:
-        return 0
-    p1 = (app1 - APP1_LOW_V) / _APP1_SPAN_V
-    p2 = (app2 - APP2_LOW_V) / (APP2_HIGH_V - APP2_LOW_V)
-    bad = ((app1 < e.app1_low_V) | (app1 > e.app1_high_V) | (app2 < e.app2_low_V)
-           | (app2 > e.app2_high_V) | (np.abs(p1 - p2) > e.app_correlation))
+    low1, high1 = band_faults(app1, e.app1_low_V, e.app1_high_V)
+    low2, high2 = band_faults(app2, e.app2_low_V, e.app2_high_V)
+    bad = low1 | high1 | low2 | high2 | tracks_disagree(*app_positions(app1, app2), e.app_correlation)
     return FLAG_PEDAL if bool(bad.any()) else 0
 
 
@@ -288,6 +289,10 @@ _tps_measurement = njit(cache=False)(tps_measurement)
 _motor_duty = njit(cache=False)(motor_duty)
 _target_at = njit(cache=False)(target_at)
 _monitor_step = njit(cache=False)(mon.monitor_step)
+_app_positions = njit(cache=False)(app_positions)
+_band_faults = njit(cache=False)(band_faults)
+_tracks_disagree = njit(cache=False)(tracks_disagree)
+_off_target = njit(cache=False)(off_target)
 
 
 @njit(cache=False)
@@ -303,7 +308,7 @@ def target_series(ec, app1, n_ticks, pedal_every, r, dr, ddr):
     target = e.target_min
     for k in range(n_ticks):
         if k % pedal_every == 0:
-            position = (app1[k // pedal_every] - APP1_LOW_V) / _APP1_SPAN_V   # app_positions()[0]
+            position, _ = _app_positions(app1[k // pedal_every], 0.0)   # APP1's (APP2 unused)
             angle = min(e.target_max, max(e.target_min, position * e.pedal_full))
             if k == 0:
                 p[:] = angle
@@ -362,17 +367,19 @@ def ctl_step(d, s, z, r, dr, ddr, supply_V):
 
 
 @njit(cache=False)
-def quantise(value, scale, offset):
-    """A DBC signal through cantools: raw = round((v - offset) / scale), v' = raw scale + offset."""
-    return np.rint((value - offset) / scale) * scale + offset
+def quantise(ec, row, value):
+    """A value of signal ``row`` (FRAME_SIGNALS) as its frame carries it: within
+    the signal's DBC range, then through cantools' linear conversion, raw = round((v - offset)
+    / scale), and back, v' = raw scale + offset (the codec's Layout computes the same)."""
+    f = ec[0].frame
+    scale, offset = f[row, 2], f[row, 3]
+    return np.rint((min(f[row, 1], max(f[row, 0], value)) - offset) / scale) * scale + offset
 
 
 @njit(cache=False)
 def target_frame(ec, r):
-    """The target r (rad) as ETC_ECU_STATUS carries it: TargetAngle_deg within the signal's
-    range, decoded (0.01 deg)."""
-    e = ec[0]
-    return quantise(min(e.angle_hi, max(e.angle_lo, r * RAD_TO_DEG)), 0.01, -20.0)
+    """The target r (rad) as ETC_ECU_STATUS carries it: TargetAngle_deg, decoded."""
+    return quantise(ec, _TARGET, r * RAD_TO_DEG)
 
 
 #: A DTC's test result (ecu.diagnostics.dtc.debounce, compiled): the DTC qualifies when its
@@ -396,35 +403,29 @@ def ecu_step(ec, ss, d, st, v1, v2, r, dr, ddr, supply_V):
     branches it does not implement set the state's ``unsupported`` (FLAG_* bits)."""
     e = ec[0]
     m = ss[0]
-    z = 0.0
-    have = True
     m.steps += 1
-    if e.safety != 0:
-        # SafetyMonitor.tps_frame: range checks (P0122/3, P0222/3), correlation (P2135)
-        lo, hi = e.tps_low_V, e.tps_high_V
-        low1, high1, low2, high2 = v1 < lo, v1 > hi, v2 < lo, v2 > hi
-        m.p0122 = _debounce(m.p0122, low1, e.confirm_p0122, e.heal_p0122)
-        m.p0123 = _debounce(m.p0123, high1, e.confirm_p0123, e.heal_p0123)
-        m.p0222 = _debounce(m.p0222, low2, e.confirm_p0222, e.heal_p0222)
-        m.p0223 = _debounce(m.p0223, high2, e.confirm_p0223, e.heal_p0223)
-        if (m.p0122 >= e.confirm_p0122 or m.p0123 >= e.confirm_p0123 or m.p0222 >= e.confirm_p0222
-                or m.p0223 >= e.confirm_p0223):
-            m.unsupported |= FLAG_TPS_RANGE
-        a1, a2 = _track_angles(e.closed, e.low_V, e.high_V, e.rad_per_V, v1, v2)   # TpsDecoder.angles
-        in1 = not (low1 or high1)
-        in2 = not (low2 or high2)
-        if in1 and in2:
-            m.p2135 = _debounce(m.p2135, abs(a1 - a2) > e.tps_correlation, e.confirm_p2135, e.heal_p2135)
-            if m.p2135 >= e.confirm_p2135:
-                m.unsupported |= FLAG_TPS_CORRELATION
-        z, tracks = _tps_measurement(in1, in2, a1, a2, tps_angle(ec, v1, v2))
-        have = tracks != 0
-        if supply_V < e.supply_min_V:
-            m.unsupported |= FLAG_SUPPLY
-        run = have and m.limp == 0                              # SafetyMonitor.step
-    else:
-        z = tps_angle(ec, v1, v2)
-        run = supply_V > 1.0
+    # SafetyMonitor.tps_frame: range checks (P0122/3, P0222/3), correlation (P2135)
+    low1, high1 = _band_faults(v1, e.tps_low_V, e.tps_high_V)
+    low2, high2 = _band_faults(v2, e.tps_low_V, e.tps_high_V)
+    m.p0122 = _debounce(m.p0122, low1, e.confirm_p0122, e.heal_p0122)
+    m.p0123 = _debounce(m.p0123, high1, e.confirm_p0123, e.heal_p0123)
+    m.p0222 = _debounce(m.p0222, low2, e.confirm_p0222, e.heal_p0222)
+    m.p0223 = _debounce(m.p0223, high2, e.confirm_p0223, e.heal_p0223)
+    if (m.p0122 >= e.confirm_p0122 or m.p0123 >= e.confirm_p0123 or m.p0222 >= e.confirm_p0222
+            or m.p0223 >= e.confirm_p0223):
+        m.unsupported |= FLAG_TPS_RANGE
+    a1, a2 = _track_angles(e.closed, e.low_V, e.high_V, e.rad_per_V, v1, v2)   # TpsDecoder.angles
+    in1 = not (low1 or high1)
+    in2 = not (low2 or high2)
+    if in1 and in2:
+        m.p2135 = _debounce(m.p2135, _tracks_disagree(a1, a2, e.tps_correlation), e.confirm_p2135, e.heal_p2135)
+        if m.p2135 >= e.confirm_p2135:
+            m.unsupported |= FLAG_TPS_CORRELATION
+    z, tracks = _tps_measurement(in1, in2, a1, a2, tps_angle(ec, v1, v2))
+    have = tracks != 0
+    if supply_V < e.supply_min_V:
+        m.unsupported |= FLAG_SUPPLY
+    run = have and m.limp == 0                                  # SafetyMonitor.step
     if m.fallback != 0 and run and r > e.degraded_max:
         r, dr, ddr = e.degraded_max, 0.0, 0.0   # Degraded: SafetyMonitor's Decision.target_max
     if have:
@@ -435,41 +436,38 @@ def ecu_step(ec, ss, d, st, v1, v2, r, dr, ddr, supply_V):
     duty = 0.0
     if run:
         run, duty = _motor_duty(ctl_step(d, st, m.z, r, dr, ddr, supply_V), supply_V, e.duty_pct)
-    if e.safety != 0:
-        if run and have:                      # SafetyMonitor.after_step: P2101
-            m.p2101 = _debounce(m.p2101, abs(z - r) > e.tracking_error, e.confirm_p2101, e.heal_p2101)
-            if m.p2101 >= e.confirm_p2101:
-                m.limp = 1
-        if run:                               # EcuCore: the level 2 function monitor
-            ev = _monitor_step(d.mc, m.mon, m.z, r, st[0].estimate, duty * 0.01 * supply_V, supply_V, True)
-            if ev & _MON_LIMP:
-                m.limp = 1
-            if ev & mon.EV_ESTIMATOR:         # P1630: EcuCore._estimator_implausible
-                m.est_n += 1
-                if m.est_first == 0:
-                    m.est_first = m.steps
-                if m.est_n >= e.degrade_count and m.fallback == 0:
-                    m.fallback = m.steps      # P1631: the caller's handover()
-                ctl_reset(d, st, m.z)
-        else:
-            m.mon[mon.S_ON] = 0.0
-        if not run:
-            m.limp_steps += 1
+    if run and have:                          # SafetyMonitor.after_step: P2101
+        m.p2101 = _debounce(m.p2101, _off_target(z, r, e.tracking_error), e.confirm_p2101, e.heal_p2101)
+        if m.p2101 >= e.confirm_p2101:
+            m.limp = 1
+    if run:                                   # EcuCore: the level 2 function monitor
+        ev = _monitor_step(d.mc, m.mon, m.z, r, st[0].estimate, duty * 0.01 * supply_V, supply_V, True)
+        if ev & _MON_LIMP:
+            m.limp = 1
+        if ev & mon.EV_ESTIMATOR:             # P1630: EcuCore._estimator_implausible
+            m.est_n += 1
+            if m.est_first == 0:
+                m.est_first = m.steps
+            if m.est_n >= e.degrade_count and m.fallback == 0:
+                m.fallback = m.steps          # P1631: the caller's handover()
+            ctl_reset(d, st, m.z)
+    else:
+        m.mon[mon.S_ON] = 0.0
+        m.limp_steps += 1
     if run:
         est = st[0].estimate
     else:
         est = m.z if m.have_z != 0 else 0.0
-    return run, quantise(duty, 0.01, 0.0), estimate_frame(ec, est), r
+    return run, quantise(ec, _DUTY, duty), estimate_frame(ec, est), r
 
 
 @njit(cache=False)
 def estimate_frame(ec, est):
     """The estimate (rad) as ETC_ECU_STATUS carries it: EstimatedAngle_deg (0 for a value that
-    is not finite) within the signal's range, decoded (0.01 deg)."""
+    is not finite), decoded."""
     if not math.isfinite(est):
         est = 0.0
-    e = ec[0]
-    return quantise(min(e.angle_hi, max(e.angle_lo, est * RAD_TO_DEG)), 0.01, -20.0)
+    return quantise(ec, _ESTIMATE, est * RAD_TO_DEG)
 
 
 @njit(cache=False)

@@ -145,6 +145,23 @@ MONITOR_LIMP = ("P2119", "P1632", "P1633", "P0606")
 MONITOR_DEGRADED = ("P1631",)
 
 
+# -- the checks, written once: SafetyMonitor's, and compiled in ecu.fast.ecu_step -----------
+def band_faults(v, low_V: float, high_V: float):
+    """(below, above) a sensor track's fault band: the test results of its range DTCs
+    (P0122/P0123, P0222/P0223, P2122/P2123, P2127/P2128). Elementwise on arrays."""
+    return v < low_V, v > high_V
+
+
+def tracks_disagree(x1, x2, limit: float):
+    """Two tracks' readings more than ``limit`` apart: P2135 (angles), P2138 (pedal positions)."""
+    return abs(x1 - x2) > limit
+
+
+def off_target(z: float, target: float, limit: float) -> bool:
+    """The measured angle more than ``limit`` from the target: P2101's test result."""
+    return abs(z - target) > limit
+
+
 @dataclass(frozen=True)
 class SafetyConfig:
     """The ``[safety]`` section (units in the names; debounce pairs are [confirm, heal])."""
@@ -289,7 +306,7 @@ class SafetyMonitor:
 
     def _in_range(self, v: float, low_V: float, high_V: float, code_low: str, code_high: str) -> bool:
         """One sensor track's out-of-range DTCs (below low_V, above high_V); True when in range."""
-        low, high = v < low_V, v > high_V
+        low, high = band_faults(v, low_V, high_V)
         self.dtcs.report(code_low, low)
         self.dtcs.report(code_high, high)
         return not (low or high)
@@ -307,7 +324,7 @@ class SafetyMonitor:
         a1, a2 = self.tps.angles(v1, v2)
         agree = True
         if in1 and in2:
-            agree = abs(a1 - a2) <= self._corr
+            agree = not tracks_disagree(a1, a2, self._corr)
             rep("P2135", not agree)
             if not agree and self.dtcs.failed("P2135") and self.blame is None:
                 self._decide_blame()
@@ -402,7 +419,7 @@ class SafetyMonitor:
         p1, p2 = app_positions(v1, v2)
         disagree = False
         if in1 and in2:
-            disagree = abs(p1 - p2) > cfg.app_correlation
+            disagree = tracks_disagree(p1, p2, cfg.app_correlation)
             rep("P2138", disagree)
         _, _, app_bad1, app_bad2, p2138, _, _ = self._latches()
         use1, use2 = in1 and not app_bad1, in2 and not app_bad2
@@ -483,6 +500,6 @@ class SafetyMonitor:
         """The step's outcome: P2101 (while the motor runs), and the observer's prediction
         with the voltage now applied over the next period."""
         if enabled and z is not None:
-            self.dtcs.report("P2101", abs(z - target) > self._track_err)
+            self.dtcs.report("P2101", off_target(z, target, self._track_err))
         if self._observer_ready:
             self.observer.predict(volts_applied if enabled else 0.0)
