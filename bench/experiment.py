@@ -27,7 +27,7 @@ import numpy as np
 from bench import report, runner
 from bench.logs import read_log
 from bench.names import EXPERIMENT_TESTS as TESTS
-from dbc.cli import UsageError, parse_assignments, parse_names
+from dbc.cli import UsageError, check_count, parse_assignments, parse_names
 from plant import scenarios, units
 from plant.params import ThrottleParams
 
@@ -82,7 +82,8 @@ def run_experiment(args) -> int:
     out = Path(args.out)
     logs = out / "logs"
     bus_args = args.bus_args
-    jobs = max(1, args.jobs)
+    check_count(args.jobs, "--jobs")
+    jobs = args.jobs
     if bus_args is not None and jobs > 1:
         print("etc-bench: explicit bus arguments: runs share that bus, so they run one at a time", file=sys.stderr)
         jobs = 1

@@ -51,6 +51,7 @@ from ecu import calibration
 PAPER_SBCKLF = {"test1": {"rms_deg": 0.4108, "max_deg": 1.7446, "sseb_deg": 0.9},
                 "test2": {"rms_deg": 0.5158, "max_deg": 2.3497}}
 J_MAX_WEIGHT = 0.25          # J = RMS + 0.25 MAX (bench/tune.py's objective)
+DASK_CONNECT_S = 10.0        # --dask: how long the scheduler may take to answer before a one-line error
 
 
 @dataclass(frozen=True)
@@ -205,7 +206,7 @@ def iter_dask(tasks: list[SweepTask], address, retries: int = 2,
         raise UsageError("--dask needs dask.distributed: pip install 'etc-emulator[sweep]'") from None
     tag = uuid.uuid4().hex[:8]
     try:
-        client = Client(address, set_as_default=False)
+        client = Client(address, set_as_default=False, timeout=DASK_CONNECT_S)
     except (OSError, ValueError) as exc:
         raise UsageError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
     with client:

@@ -100,6 +100,8 @@ class VariantSpace:
     def __post_init__(self):
         if not 0.0 <= self.spread < 1.0:
             raise ValueError(f"spread must be in [0, 1), got {self.spread}")
+        if not (math.isfinite(self.theta0_spread_deg) and self.theta0_spread_deg >= 0.0):
+            raise ValueError(f"theta0 spread must be a finite half-width >= 0 deg, got {self.theta0_spread_deg}")
         for name in ("backlash_deg", "stiction_ratio", "temperature_C", "supply_V", "noise_level_deg"):
             lo, hi = getattr(self, name)
             if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):

@@ -36,11 +36,16 @@ def install_signal_handlers() -> None:
     signal.signal(signal.SIGINT, handler)
 
 
+def check_rt_priority(priority: int | None) -> None:
+    """``--rt-priority``: None (not given) or a SCHED_FIFO priority, 1..99, else a one-line error."""
+    if priority is not None and not 1 <= priority <= 99:
+        raise UsageError(f"--rt-priority must be in 1..99, got {priority}")
+
+
 def set_rt_priority(prog: str, priority: int) -> None:
     """Run this process under SCHED_FIFO at ``priority`` (1-99); a one-line warning where the
     host refuses (no root or CAP_SYS_NICE), and the node runs at normal priority."""
-    if not 1 <= priority <= 99:
-        raise UsageError(f"--rt-priority must be in 1..99, got {priority}")
+    check_rt_priority(priority)
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except (AttributeError, OSError) as exc:
@@ -60,6 +65,13 @@ def parse_names(text: str, known: Iterable[str], what: str) -> list[str]:
     if not names:
         raise UsageError(f"no {what} named in {text!r} (choose from {', '.join(known)})")
     return names
+
+
+def check_count(value: int | None, flag: str, minimum: int = 1) -> None:
+    """A count option (``--jobs``, ``--bitrate``): None (not given) or at least ``minimum``,
+    else a one-line error."""
+    if value is not None and value < minimum:
+        raise UsageError(f"{flag} must be at least {minimum}, got {value}")
 
 
 def check_seconds(value: float | None, flag: str) -> None:

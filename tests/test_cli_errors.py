@@ -104,6 +104,35 @@ def test_the_bench_refuses_a_bad_scenario_or_noise_before_any_node_starts(capsys
     assert_one_line_error(run("bench", "run", "--noise", "pink", *fresh_bus()), "unknown noise model 'pink'")
 
 
+def test_counts_and_priorities_out_of_range_are_refused_not_clamped(capsys, tmp_path, monkeypatch):
+    """A count below 1 (--jobs, --bitrate), a priority outside 1..99 (0 was taken for "not
+    given"), a sweep option without --sweep, an empty list that fell back to the default, a
+    negative spread, a Dask scheduler that never answers: one-line errors, nothing run."""
+    import bench.sweep
+
+    monkeypatch.setattr(bench.sweep, "DASK_CONNECT_S", 0.5)
+    log = tmp_path / "x.blf"
+    log.write_bytes(b"")
+    for args, needle in ((("tune", "--jobs", "0"), "--jobs must be at least 1, got 0"),
+                         (("tune", "--sweep-seed", "5"), "--sweep-seed and --sweep-scenario need --sweep N"),
+                         (("tune", "--sweep", "3", "--sweep-seed", "-1"), "--sweep-seed >= 0"),
+                         (("experiment", "--jobs", "-2"), "--jobs must be at least 1, got -2"),
+                         (("perf", "--controllers", ""), "no controller named in ''"),
+                         (("periods", str(log), "--bitrate", "0"), "--bitrate must be at least 1, got 0"),
+                         (("daq", "--rt-priority", "0"), "--rt-priority must be in 1..99, got 0"),
+                         (("cal-latency", "--rt-priority", "0"), "--rt-priority must be in 1..99, got 0"),
+                         (("sweep", "--n", "1", "--theta0-spread", "-1"), "theta0 spread must be a finite"),
+                         (("sweep", "--n", "1", "--no-progress", "--dask", "127.0.0.1:1"),
+                          "cannot reach the Dask scheduler at 127.0.0.1:1")):
+        extra = ("--out", str(tmp_path / "out")) if args[0] in ("tune", "experiment", "daq", "cal-latency",
+                                                                 "sweep") else ()
+        if args[0] == "tune":
+            extra = ("--out", str(tmp_path / "t.toml"))
+        rc, err = bench_main(capsys, *args, *extra)
+        assert_one_line(rc, err, needle)
+        assert " runs (" not in err and "tuning" not in err
+
+
 def test_an_experiment_whose_every_run_fails_keeps_the_earlier_results(tmp_path):
     (tmp_path / "results.json").write_text("[]\n")
     proc = run("bench", "--controllers", "pid", "--tests", "step", "--out", str(tmp_path), "--no-progress",

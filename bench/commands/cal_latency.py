@@ -29,7 +29,7 @@ from bench.commands.common import add_log_format
 from bench.periods import GAP_FACTOR, analyze_periods
 from bench.runner import ecu_banner_line
 from dbc.bus import fresh_udp_group
-from dbc.cli import UsageError
+from dbc.cli import UsageError, check_rt_priority
 
 
 def add_subparser(subparsers) -> None:
@@ -80,6 +80,7 @@ def _do_cal_latency(args: argparse.Namespace) -> int:
 
     if args.writes < 1:
         raise UsageError("--writes must be >= 1")
+    check_rt_priority(args.rt_priority)
     cal = calibration.load()
     chars = {c.name: c for c in characteristics(cal)}
     char = chars.get(args.characteristic)
@@ -94,7 +95,7 @@ def _do_cal_latency(args: argparse.Namespace) -> int:
     log = out_dir / f"cal-latency-{char.name}.{args.log_format}"
     group, port = fresh_udp_group()
     bus_args = ["-i", "udp_multicast", "-c", group, "--port", str(port)]
-    prio = ["--rt-priority", str(args.rt_priority)] if args.rt_priority else []
+    prio = ["--rt-priority", str(args.rt_priority)] if args.rt_priority is not None else []
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     env.setdefault("ETC_XCP_SECRET", "etc-bench cal-latency")
     os.environ["ETC_XCP_SECRET"] = env["ETC_XCP_SECRET"]

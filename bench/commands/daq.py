@@ -17,7 +17,7 @@ from bench.commands.common import add_log_format
 from bench.periods import analyze_periods, format_periods
 from bench.runner import ecu_banner_line
 from dbc.bus import fresh_udp_group
-from dbc.cli import UsageError
+from dbc.cli import UsageError, check_rt_priority
 
 
 def add_subparser(subparsers) -> None:
@@ -37,7 +37,7 @@ def _run_once(args, with_daq: bool, out_dir: Path) -> dict:
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     env.setdefault("ETC_XCP_SECRET", "etc-bench daq")
     os.environ["ETC_XCP_SECRET"] = env["ETC_XCP_SECRET"]
-    prio = ["--rt-priority", str(args.rt_priority)] if args.rt_priority else []
+    prio = ["--rt-priority", str(args.rt_priority)] if args.rt_priority is not None else []
     log = out_dir / f"daq-{'on' if with_daq else 'off'}.{args.log_format}"
     ecu = subprocess.Popen([sys.executable, "-m", "ecu", *bus, "--controller", args.controller, *prio],
                            stderr=subprocess.PIPE, text=True, env=env)
@@ -82,6 +82,7 @@ def _run_once(args, with_daq: bool, out_dir: Path) -> dict:
 
 
 def _do_daq(args: argparse.Namespace) -> int:
+    check_rt_priority(args.rt_priority)
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     runs = {}

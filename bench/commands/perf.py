@@ -33,7 +33,7 @@ def _do_perf(args: argparse.Namespace) -> int:
     if args.rounds < 1:
         raise UsageError("--rounds must be at least 1")
     default = "sbcklf" if args.inprocess else ",".join(CONTROLLERS)
-    names = parse_names(args.controllers or default, CONTROLLERS, "controller")
+    names = parse_names(default if args.controllers is None else args.controllers, CONTROLLERS, "controller")
     if not args.inprocess and args.seconds * 1000 < 10_000:
         raise UsageError("--seconds must give at least 10,000 steps (10 s)")
     from bench import runner

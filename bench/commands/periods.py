@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 
 import dbc
+from dbc.cli import check_count
 from bench.periods import GAP_FACTOR, analyze_periods, format_periods
 
 
@@ -27,6 +28,7 @@ def add_subparser(subparsers) -> argparse.ArgumentParser:
 
 def _do_periods(args: argparse.Namespace) -> int:
     """``etc-bench periods LOG``: print the timing report of a capture."""
+    check_count(args.bitrate, "--bitrate")
     db = dbc.load(args.dbc)
     print(format_periods(analyze_periods(args.log, db, bitrate=args.bitrate)))
     return 0

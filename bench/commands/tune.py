@@ -5,8 +5,11 @@ from __future__ import annotations
 import argparse
 
 from bench.names import QUANTILES, SWEEP_TESTS
-from dbc.cli import UsageError, parse_names
+from dbc.cli import UsageError, check_count, parse_names
 from ecu.control.registry import CONTROLLERS
+
+#: ``--sweep``'s variants: their seed and the scenario they are tuned on, unless given.
+SWEEP_SEED, SWEEP_SCENARIO = 101, "tune"
 
 
 def add_subparser(subparsers) -> None:
@@ -18,8 +21,9 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--sweep", type=int, default=0, metavar="N",
                    help="tune for a quantile of J over N sweep variants instead (fast path; default off)")
     p.add_argument("--quantile", default="median", choices=QUANTILES, help="with --sweep: median or p95")
-    p.add_argument("--sweep-seed", type=int, default=101, metavar="S", help="with --sweep: the variants' seed")
-    p.add_argument("--sweep-scenario", default="tune", metavar="NAME", help="with --sweep: default 'tune'")
+    p.add_argument("--sweep-seed", type=int, default=None, metavar="S", help="with --sweep: the variants' seed "
+                   f"(default {SWEEP_SEED})")
+    p.add_argument("--sweep-scenario", default=None, metavar="NAME", help=f"with --sweep: default {SWEEP_SCENARIO!r}")
     p.set_defaults(func=_do_tune, outputs={"out": "file"})
 
 
@@ -29,11 +33,16 @@ def _do_tune(args: argparse.Namespace) -> int:
     names = parse_names(args.controllers, tune.SPACES, "controller")
     if args.budget < 6:
         raise UsageError("--budget must be at least 6 evaluations")
+    check_count(args.jobs, "--jobs")
     sweep = None
-    if getattr(args, "sweep", 0):
-        if args.sweep < 1 or args.sweep_scenario not in SWEEP_TESTS:
-            raise UsageError(f"--sweep needs N >= 1 and --sweep-scenario one of {', '.join(SWEEP_TESTS)}")
-        sweep = {"n": args.sweep, "quantile": args.quantile, "seed": args.sweep_seed,
-                 "scenario": args.sweep_scenario}
+    if args.sweep:
+        scenario = SWEEP_SCENARIO if args.sweep_scenario is None else args.sweep_scenario
+        seed = SWEEP_SEED if args.sweep_seed is None else args.sweep_seed
+        if args.sweep < 1 or scenario not in SWEEP_TESTS or seed < 0:
+            raise UsageError(f"--sweep needs N >= 1, --sweep-scenario one of {', '.join(SWEEP_TESTS)} "
+                             "and --sweep-seed >= 0")
+        sweep = {"n": args.sweep, "quantile": args.quantile, "seed": seed, "scenario": scenario}
+    elif args.sweep_seed is not None or args.sweep_scenario is not None:
+        raise UsageError("--sweep-seed and --sweep-scenario need --sweep N")
     tune.run(names, args.budget, args.out, args.jobs, sweep)
     return 0
