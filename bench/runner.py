@@ -9,6 +9,7 @@ is stopped with SIGTERM once the plant has finished.
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -79,6 +80,12 @@ def ecu_banner_line(stderr) -> str:
     while line and COMPILE_NOTICE in line:
         line = stderr.readline()
     return line
+
+
+def ecu_steps_line(stderr_text: str) -> str:
+    """The ECU's exit line that counts its control steps (``ecu: N control steps; faults: ...``)
+    among its stderr lines (the banner, warnings and the other summary lines around it), or ""."""
+    return next((ln for ln in stderr_text.splitlines() if re.match(r"ecu: \d+ control steps", ln)), "")
 
 
 def _first_line(proc: subprocess.Popen, timeout_s: float) -> str:

@@ -9,6 +9,7 @@ import time
 import can
 import pytest
 
+from bench import runner
 from bench.logs import read_log
 from dbc.bus import fresh_udp_group
 
@@ -320,6 +321,9 @@ def test_signals_end_both_nodes_cleanly_with_logs_flushed(tmp_path, sig):
     ticks = int(re.search(r"plant: (\d+) ticks", plant_err).group(1))
     steps = int(re.search(r"ecu: (\d+) control steps", ecu_err).group(1))
     assert ticks > 100 and steps > 100
+    # the line the bench's daq and cal-latency read, found among the warnings (the SecOC
+    # development key's came first and was read as the count)
+    assert runner.ecu_steps_line(ecu_err).split()[1] == str(steps)
     with can.LogReader(plant_log) as reader:
         tps = sum(1 for m in reader if m.arbitration_id == 0xB0 and not m.is_rx)
     with can.LogReader(ecu_log) as reader:

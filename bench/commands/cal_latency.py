@@ -27,7 +27,7 @@ import dbc
 from bench import xcp
 from bench.commands.common import add_log_format
 from bench.periods import GAP_FACTOR, analyze_periods
-from bench.runner import ecu_banner_line
+from bench.runner import ecu_banner_line, ecu_steps_line
 from dbc.bus import fresh_udp_group
 from dbc.cli import UsageError, check_rt_priority
 
@@ -207,8 +207,8 @@ def _report(args, char, controller, check_k1, values, frames, writes, status_id,
               f"{row.median_ms:.3f} / p99 {row.p99_ms:.3f} / max {row.max_ms:.1f} ms, gaps {row.gaps}")
     except (UsageError, KeyError) as exc:
         print(f"  (no period report of {log}: {exc})")
-    if ecu_err.strip():
-        print(f"  {ecu_err.strip().splitlines()[0]}")
+    if ecu_steps_line(ecu_err):
+        print(f"  {ecu_steps_line(ecu_err)}")
     if check_k1:
         shown = [k for k in latencies if k is not None]
         print(f"  the first ETC_ECU_STATUS carrying the new GainK1 came {min(shown) if shown else '-'}.."

@@ -15,7 +15,7 @@ from pathlib import Path
 from bench import xcp
 from bench.commands.common import add_log_format
 from bench.periods import analyze_periods, format_periods
-from bench.runner import ecu_banner_line
+from bench.runner import ecu_banner_line, ecu_steps_line
 from dbc.bus import fresh_udp_group
 from dbc.cli import UsageError, check_rt_priority
 
@@ -75,8 +75,8 @@ def _run_once(args, with_daq: bool, out_dir: Path) -> dict:
         if ecu.poll() is None:
             ecu.send_signal(signal.SIGTERM)
         _, ecu_err = ecu.communicate(timeout=20)
-    result["ecu"] = ecu_err.strip().splitlines()[0] if ecu_err.strip() else ""
-    result["steps"] = int(result["ecu"].split()[1]) if result["ecu"].startswith("ecu: ") else 0
+    result["ecu"] = ecu_steps_line(ecu_err)
+    result["steps"] = int(result["ecu"].split()[1]) if result["ecu"] else 0
     result["log"] = log
     return result
 
