@@ -381,10 +381,33 @@ def test_no_tps_frames_yet_no_timeout():
                                               ({"tps_deadline": "sometimes"}, "tps_deadline"),
                                               ({"debounce_P9999": [1, 1]}, "no DTC"),
                                               ({"debounce_P2135": [1]}, "[confirm, heal]"),
-                                              ({"tps_fault_low_V": 5.0}, "low_V < high_V")])
+                                              ({"tps_fault_low_V": 5.0}, "low_V < high_V"),
+                                              # counts: whole numbers, never truncated
+                                              ({"debounce_P0122": [2.5, 50]}, "two whole numbers"),
+                                              ({"debounce_P0122": [2, math.inf]}, "two whole numbers"),
+                                              ({"aging_cycles": 1.5}, "aging_cycles must be a whole"),
+                                              ({"wir_off_cycles": 2.25}, "wir_off_cycles must be a whole"),
+                                              ({"tps_invalid_frames": 2.5}, "tps_invalid_frames must be a whole")])
 def test_bad_safety_sections_are_refused(section, message):
     with pytest.raises(ValueError, match=message.replace("[", r"\[")):
         SafetyConfig.from_calibration(section)
+
+
+def test_a_fractional_count_written_over_xcp_is_refused_and_the_ecu_keeps_its_value(monkeypatch):
+    """A reviewer's case: safety.aging_cycles = 1.5 was answered positively and run as 1."""
+    import struct
+
+    from support import XCP_SECRET, address_of, connect_unlocked, download
+
+    monkeypatch.setenv("ETC_XCP_SECRET", XCP_SECRET.decode())
+    core = make_core("pid", {"xcp.rng_seed": "7"})
+    connect_unlocked(core)
+    aging = address_of(core, "safety.aging_cycles")
+    assert download(core, aging, struct.pack("<d", 1.5)) == b"\xfe\x22"      # ERR_OUT_OF_RANGE
+    assert download(core, aging, struct.pack("<d", 7.0)) == b"\xff"
+    core.handle(CODEC.spec(dbc.TPS).frame_id,
+                CODEC.encode(dbc.TPS, dict(zip(("TPS1_Voltage", "TPS2_Voltage"), tps_voltages(10.0))), 0))
+    assert core.dtcs.aging_cycles == 7
 
 
 def test_calibration_file_and_defaults_agree():

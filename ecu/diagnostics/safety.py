@@ -162,6 +162,14 @@ def off_target(z: float, target: float, limit: float) -> bool:
     return abs(z - target) > limit
 
 
+#: [safety] keys that count frames or operation cycles: whole numbers (as the debounce counts).
+WHOLE_NUMBERS = ("tps_invalid_frames", "aging_cycles", "wir_off_cycles")
+
+
+def _whole(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and float(v).is_integer()
+
+
 @dataclass(frozen=True)
 class SafetyConfig:
     """The ``[safety]`` section (units in the names; debounce pairs are [confirm, heal])."""
@@ -202,8 +210,10 @@ class SafetyConfig:
                 code = key.removeprefix("debounce_")
                 if code not in {d[0] for d in DTCS}:
                     raise ValueError(f"safety.{key}: no DTC {code}")
-                if not isinstance(value, (list, tuple)) or len(value) != 2:
-                    raise ValueError(f"safety.{key} must be [confirm, heal]")
+                if not isinstance(value, (list, tuple)) or len(value) != 2 \
+                        or not all(_whole(v) for v in value):
+                    raise ValueError(f"safety.{key} must be [confirm, heal], two whole numbers of checks, "
+                                     f"got {value!r}")
                 debounce.append((code, int(value[0]), int(value[1])))
             elif key == "tps_deadline":
                 values[key] = str(value)
@@ -227,6 +237,9 @@ class SafetyConfig:
             raise ValueError("safety: each fault band needs low_V < high_V")
         if self.tps_timeout_cycles <= 0 or self.tps_backstop_s <= 0 or self.tps_invalid_frames < 1:
             raise ValueError("safety: tps_timeout_cycles > 0, tps_backstop_s > 0 and tps_invalid_frames >= 1 required")
+        for name in WHOLE_NUMBERS:               # counted, never truncated
+            if not _whole(getattr(self, name)):
+                raise ValueError(f"safety.{name} must be a whole number, got {getattr(self, name)!r}")
 
     def dtc_configs(self) -> list[DtcConfig]:
         counts = {code: (n, m) for code, n, m in self.debounce}
