@@ -87,3 +87,85 @@ def clear_building_nothing(core: EcuCore, monkeypatch) -> Controller:
         patch.setattr(core_module, "make", no_build)
         assert core.diag_request(bytes((0x14, 0xFF, 0xFF, 0xFF)), 0.0) == b"\x54"
     return core.controller
+
+
+# -- an EcuNode on a clock and a bus of the test's own (no sockets, no sleeping) ---------------
+class FakeClock:
+    """Stands in for the ``time`` module of ecu.node.io: ``monotonic`` and ``time`` are one
+    clock that only :class:`FakeBus` advances."""
+
+    def __init__(self, t: float = 1000.0):
+        self.t = t
+
+    def monotonic(self) -> float:
+        return self.t
+
+    def time(self) -> float:
+        return self.t
+
+
+class FakeBus:
+    """A python-can bus for one EcuNode: ``feed`` queues frames for ``recv``, which returns the
+    next one due or, when none is, advances the clock by its timeout; ``sent`` collects (clock
+    time, message) of every frame the node sends."""
+
+    def __init__(self, clock: FakeClock):
+        self.clock = clock
+        self.queue: list = []
+        self.sent: list = []
+
+    def feed(self, msg) -> None:
+        self.queue.append(msg)
+
+    def recv(self, timeout=None):
+        if self.queue:
+            return self.queue.pop(0)
+        self.clock.t += timeout if timeout else 0.001
+        return None
+
+    def send(self, msg, timeout=None) -> None:
+        self.sent.append((self.clock.t, msg))
+
+
+class InProcessBuilder:
+    """ecu.node.builder.ControllerBuilder's interface, building in this process at submit; the
+    build counts as ended ``build_s`` clock seconds after it was submitted (``clock``: a
+    FakeClock), or at once without a clock."""
+
+    def __init__(self, clock: FakeClock | None = None, build_s: float = 0.0):
+        self.clock, self.build_s = clock, build_s
+        self._result = None
+        self._ready_at = None
+        self.submitted = 0
+
+    def start(self) -> None:
+        pass
+
+    @property
+    def busy(self) -> bool:
+        return self._ready_at is not None
+
+    def submit(self, names, cal, dt) -> None:
+        try:
+            self._result = (True, tuple(make(name, cal, dt) for name in names))
+        except Exception as exc:             # raised by result(), as the worker's would be
+            self._result = (False, exc)
+        self._ready_at = (self.clock.t if self.clock else 0.0) + self.build_s
+        self.submitted += 1
+
+    def done(self, timeout_s=0.0) -> bool:
+        if self._ready_at is None:
+            return False
+        return timeout_s is None or self.clock is None or self.clock.t >= self._ready_at
+
+    def result(self):
+        ok, value = self._result
+        self._ready_at = self._result = None
+        if not ok:
+            raise value
+        return value
+
+    def cancel(self) -> None:
+        self._ready_at = self._result = None
+
+    close = cancel

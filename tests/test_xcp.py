@@ -238,7 +238,7 @@ def test_a_structural_write_is_answered_once_its_controller_is_built_and_steps_n
     assert cmd(core, 0xFD, wait=False) == b"\xfe\x10"
     assert cmd(core, 0xF4, 8, 0, 0, u32(address_of(core, "stbc.fuzzy_k1_peaks")), wait=False) == b"\xfe\x10"
     assert cmd(core, 0xFE, wait=False) == b"\xfe\x10"                # not even DISCONNECT
-    # what the node sends every 0.2 s meanwhile: EV_CMD_PENDING (0xFD 0x05), the master restarts
+    # what the node sends every T1/2 meanwhile: EV_CMD_PENDING (0xFD 0x05), the master restarts
     # its time-out (the first build can wait for the worker's start: it starts at CONNECT)
     assert core.xcp.pending_event() == [b"\xfd\x05"]
     # every TPS frame is answered, by the old controller, until the ECU takes the build
@@ -652,3 +652,92 @@ def test_an_unreadable_secret_file_is_a_one_line_error(tmp_path, capsys, monkeyp
     (tmp_path / "empty").write_text("\n")
     assert main(["-i", "virtual", "--set", f"xcp.secret_file={tmp_path / 'empty'}"]) == 1
     assert "is empty" in capsys.readouterr().err
+
+
+# -- the node: what a master sees on the bus while a response waits -----------------------------
+def a2l_tree():
+    from pya2l.parser import A2lParser
+
+    with A2lParser() as parser:
+        return parser.tree_from_a2l((ROOT / "ecu" / "etc.a2l").read_bytes())
+
+
+def if_data(params) -> list:
+    """pya2l's IF_DATA parameters (it parses them without an A2ML) as plain values: numbers,
+    names, strings, and (block name, [its values]) for a /begin ... /end block."""
+    out = []
+    for g in params:
+        if g.HasField("Generic"):
+            out.append((g.Generic.Name.Value, if_data(g.Generic.Element)))
+        else:
+            kind = next(k for k in ("Long", "Float", "Identifier", "String", "Tag") if g.HasField(k))
+            out.append(getattr(g, kind).Value)
+    return out
+
+
+def blocks(values: list, name: str) -> list[list]:
+    """The values of every block ``name`` among ``values``."""
+    return [v[1] for v in values if isinstance(v, tuple) and v[0] == name]
+
+
+def xcp_frame(*parts, extended=False):
+    import can
+
+    data = b"".join(p if isinstance(p, bytes) else bytes((p,)) for p in parts)
+    return can.Message(arbitration_id=0x600, is_extended_id=extended, data=data)
+
+
+@pytest.fixture
+def node_bus(monkeypatch):
+    """An stbc EcuNode on a FakeBus and a FakeClock; its controller builds take BUILD_S."""
+    import ecu.node.io as io
+    from support import FakeBus, FakeClock, InProcessBuilder
+
+    monkeypatch.setenv("ETC_XCP_SECRET", SECRET.decode())
+    clock = FakeClock()
+    monkeypatch.setattr(io, "time", clock)
+    bus = FakeBus(clock)
+    core = new_core("stbc")
+    core.builder = InProcessBuilder(clock, BUILD_S)
+    return io.EcuNode(bus, core), bus, clock
+
+
+BUILD_S = 1.0
+
+
+def res_frames(bus):
+    return [(t, bytes(m.data)) for t, m in bus.sent if m.arbitration_id == 0x601]
+
+
+def test_a_structural_write_sends_ev_cmd_pending_every_t1_half_until_its_response(node_bus):
+    """ASAM XCP: while a command's response waits, the slave sends EV_CMD_PENDING and the master
+    restarts its time-out T1 at each (T1 as the A2L declares it: what CANape and INCA use). A
+    build that takes 1 s (clock of the test's own): the first event and each next one come
+    T1/2 apart, so no gap from the command to its response reaches T1."""
+    node, bus, clock = node_bus
+    core = node.core
+    (xcp,) = [v for d in a2l_tree().PROJECT.MODULE[0].IF_DATA if d.Name.Value == "XCP" for v in [if_data(d.Blob)]]
+    t1 = blocks(xcp, "PROTOCOL_LAYER")[0][1] / 1000.0           # T1 follows the version (ms)
+    assert t1 < BUILD_S
+    connect_unlocked(core)
+    data = struct.pack("<3d", 40.0, 50.0, 60.0)
+    commands = [(0xF6, 0, 0, 0, u32(address_of(core, "stbc.fuzzy_k1_peaks")))]
+    commands += [(0xF0, len(data[k:k + 6]), data[k:k + 6]) for k in range(0, len(data), 6)]
+    for command in commands[:-1]:
+        bus.feed(xcp_frame(*command))
+        node._pass()
+    assert [d for _, d in res_frames(bus)] == [b"\xff"] * (len(commands) - 1)
+    bus.sent.clear()
+    t0 = clock.t
+    bus.feed(xcp_frame(*commands[-1]))                           # the completing DOWNLOAD
+    while not any(d[:1] in (b"\xff", b"\xfe") for _, d in res_frames(bus)) and clock.t < t0 + 5 * BUILD_S:
+        node._pass()
+    res = res_frames(bus)
+    assert res[-1][1] == b"\xff" and res[-1][0] - t0 >= BUILD_S  # answered when the build ended
+    events = [t for t, d in res[:-1]]
+    assert {d for _, d in res[:-1]} == {b"\xfd\x05"}            # EV_CMD_PENDING, nothing else
+    gaps = [b - a for a, b in zip([t0] + events, events + [res[-1][0]])]
+    assert max(gaps) < t1                                        # the master's time-out never expires
+    assert gaps[0] == pytest.approx(t1 / 2, abs=0.005)          # the first well inside T1
+    assert all(g == pytest.approx(t1 / 2, abs=0.005) for g in gaps[1:-1])   # then every T1/2
+    assert len(events) == pytest.approx(BUILD_S / (t1 / 2), abs=2)

@@ -18,7 +18,7 @@ from ecu.xcp import A2L_NAME, XcpIds
 from ecu.xcp import daq as D
 from ecu.xcp.memory import CAL_BASE, MEAS_BASE, Characteristic, Measurement, characteristics
 from ecu.xcp.signals import MEASUREMENTS
-from ecu.xcp.slave import MAX_CTO
+from ecu.xcp.slave import COMMAND_TIMEOUT_S, MAX_CTO
 
 
 def _q(text: str) -> str:
@@ -72,7 +72,7 @@ def write(cal: Calibration, version: str, bitrate: int) -> str:
     daq_ids = [f"        /begin DAQ_LIST_CAN_ID {n} FIXED 0x{ids.daq + n:X} /end DAQ_LIST_CAN_ID"
                for n in range(D.MAX_DAQ)]
     out += ["    /begin IF_DATA XCP",
-            "      /begin PROTOCOL_LAYER 0x0100 100 100 100 100 100 100 100",
+            f"      /begin PROTOCOL_LAYER 0x0100 {round(COMMAND_TIMEOUT_S * 1000)} 100 100 100 100 100 100",
             f"        {MAX_CTO} {D.MAX_DTO} BYTE_ORDER_MSB_LAST ADDRESS_GRANULARITY_BYTE",
             "        OPTIONAL_CMD GET_COMM_MODE_INFO OPTIONAL_CMD GET_ID OPTIONAL_CMD GET_SEED OPTIONAL_CMD UNLOCK",
             "        OPTIONAL_CMD SET_MTA OPTIONAL_CMD UPLOAD OPTIONAL_CMD SHORT_UPLOAD OPTIONAL_CMD BUILD_CHECKSUM",

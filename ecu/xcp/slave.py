@@ -43,9 +43,12 @@ MAX_CHECKSUM_BLOCK = 0x10000
 PROTOCOL_VERSION = 0x01
 TRANSPORT_VERSION = 0x01
 DRIVER_VERSION = 0x10
-#: seconds between two EV_CMD_PENDING of a waiting command: well inside the masters' usual
-#: command time-out (pyxcp's default is 2 s)
-PENDING_EVENT_S = 0.2
+#: T1, the command time-out the A2L declares (PROTOCOL_LAYER, ecu/xcp/a2l.py writes it from this):
+#: a master that takes it from the A2L (CANape, INCA) gives up on a response after T1
+COMMAND_TIMEOUT_S = 0.1
+#: seconds from a command whose response waits to its first EV_CMD_PENDING, and between two of
+#: them: T1/2, so that the master, which restarts its time-out at each, never reaches T1
+PENDING_EVENT_S = COMMAND_TIMEOUT_S / 2
 
 _MIN_LEN = {
     P.CONNECT: 2, P.GET_ID: 2, P.GET_SEED: 3, P.UNLOCK: 2, P.SET_MTA: 8, P.UPLOAD: 2,
