@@ -741,3 +741,28 @@ def test_a_structural_write_sends_ev_cmd_pending_every_t1_half_until_its_respons
     assert gaps[0] == pytest.approx(t1 / 2, abs=0.005)          # the first well inside T1
     assert all(g == pytest.approx(t1 / 2, abs=0.005) for g in gaps[1:-1])   # then every T1/2
     assert len(events) == pytest.approx(BUILD_S / (t1 / 2), abs=2)
+
+
+def test_xcp_and_uds_requests_on_29_bit_identifiers_are_not_executed(node_bus):
+    """The A2L's CAN_ID_MASTER 0x600 and UDS's 0x7E0 (ISO-TP normal addressing) are 11-bit
+    identifiers: a 29-bit frame with the same number is another frame, never executed."""
+    import can
+
+    node, bus, _ = node_bus
+    connect = (0xFF, 0x00)
+    bus.feed(xcp_frame(*connect, extended=True))
+    node._pass()
+    assert res_frames(bus) == [] and not node.core.xcp.connected
+    bus.feed(xcp_frame(*connect))
+    node._pass()
+    assert [d[:1] for _, d in res_frames(bus)] == [b"\xff"] and node.core.xcp.connected
+
+    def uds_answers():
+        return [bytes(m.data)[:3] for _, m in bus.sent if m.arbitration_id == 0x7E8]
+    tester_present = bytes((0x02, 0x3E, 0x00)) + b"\xcc" * 5
+    bus.feed(can.Message(arbitration_id=0x7E0, is_extended_id=True, data=tester_present))
+    node._pass()
+    assert uds_answers() == []
+    bus.feed(can.Message(arbitration_id=0x7E0, is_extended_id=False, data=tester_present))
+    node._pass()
+    assert uds_answers() == [bytes((0x02, 0x7E, 0x00))]

@@ -200,14 +200,17 @@ class EcuNode:
             self._save_nvm(now)
 
     def _frame(self, msg: can.Message, now: float) -> None:
-        """A received frame of another node: a UDS request, an XCP command or one for the core."""
+        """A received frame of another node: a UDS request, an XCP command or one for the core.
+        The diagnostic and XCP identifiers are 11-bit (ISO-TP's normal addressing, the A2L's
+        CAN_ID_MASTER): a 29-bit frame with the same number is neither (the core ignores it)."""
         core, fid = self.core, msg.arbitration_id
-        if fid == core.uds_request_id:
+        standard = not msg.is_extended_id
+        if fid == core.uds_request_id and standard:
             core.ids.frame(fid, now)
             self.diag.feed(msg)
             self._diagnostics(now)
             self._diag_active = True
-        elif fid == self._xcp_cmd:
+        elif fid == self._xcp_cmd and standard:
             core.ids.frame(fid, now)
             self._send_xcp(core.xcp_request(msg.data))
             self._pending_sent = now
