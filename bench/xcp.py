@@ -61,13 +61,31 @@ def _app(create, ids, group, pid_off, seed_n_key_function):
 RCVBUF_BYTES = 4 << 20
 
 
-def master_bus(group: str, port: int):
+def master_bus(group: str, port: int, pid_lists=None):
     """The master's own python-can bus (hop_limit 0) with a large receive buffer, for pyxcp's
-    ``transport_layer_interface``."""
-    from dbc.bus import open_bus
+    ``transport_layer_interface``.
 
-    return open_bus({"interface": "udp_multicast", "channel": group, "port": port, "hop_limit": 0},
-                    receive_queue=RCVBUF_BYTES)
+    ``pid_lists`` (the ECU's :class:`ecu.xcp.XcpIds`) for DAQ lists with a PID: the ECU sends
+    each list on its own identifier (the A2L's DAQ_LIST_CAN_ID), but pyxcp takes a frame on a
+    DAQ identifier (``daq_identifier``) for PID_OFF only (it puts the list number in front as
+    the PID) and drops any other identifier than RES; this bus hands it the DTOs of the DAQ
+    identifiers as if they came on RES, where it reads their PID."""
+    from dbc.bus import open_bus
+    from ecu.xcp.daq import MAX_DAQ
+
+    bus = open_bus({"interface": "udp_multicast", "channel": group, "port": port, "hop_limit": 0},
+                   receive_queue=RCVBUF_BYTES)
+    if pid_lists is not None:
+        daq_ids, res = range(pid_lists.daq, pid_lists.daq + MAX_DAQ), pid_lists.res
+        receive = bus._recv_internal             # before python-can's filters, which pyxcp sets
+
+        def _recv_internal(timeout):
+            msg, filtered = receive(timeout)
+            if msg is not None and not msg.is_extended_id and msg.arbitration_id in daq_ids:
+                msg.arbitration_id = res
+            return msg, filtered
+        bus._recv_internal = _recv_internal
+    return bus
 
 
 def retry(command, *args, attempts: int = 3, **kwargs):
@@ -101,9 +119,9 @@ def daq_list(names, event: int = 0, name: str = "daq"):
 
 
 def daq_frames(names, rate: int, pid_off: bool = True):
-    """Bus-load rows of a DAQ list at the 1 ms event: its DTOs as the ECU sends them (2-byte
-    timestamp in the first; with PID_OFF one frame on the list's own ID, else one PID byte
-    per ODT, ODTs filled in order up to 8 bytes)."""
+    """Bus-load rows of a DAQ list at the 1 ms event: its DTOs as the ECU sends them, on the
+    list's own ID (2-byte timestamp in the first; with PID_OFF one frame, else one PID byte per
+    ODT, ODTs filled in order up to 8 bytes)."""
     from dbc.busload import extra_row
     from ecu import calibration
     from ecu.xcp import XcpIds
@@ -128,7 +146,7 @@ def daq_frames(names, rate: int, pid_off: bool = True):
     if pid_off and len(odts) > 1:
         raise UsageError(f"{', '.join(names)}: {sum(sizes)} bytes need {len(odts)} frames; PID_OFF carries one "
                          f"(at most {MAX_DTO - TIMESTAMP_SIZE} bytes): use --daq-pid")
-    can_id = ids.daq if pid_off else ids.res
+    can_id = ids.daq                      # list 0's own identifier, PID or not (the A2L's DAQ_LIST_CAN_ID)
     return [extra_row(f"XCP DAQ ODT{k}", can_id, dlc, 1.0, rate) for k, dlc in enumerate(odts)]
 
 

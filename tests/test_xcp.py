@@ -494,8 +494,10 @@ def test_daq_dtos_with_pid_and_pid_off(core):
     for k in range(1, 11):
         step(core, k)
     frames = list(core.xcp_tx)
-    list0 = [d for i, d in frames if i is None]
-    list1 = [(i, d) for i, d in frames if i is not None]
+    # each list on its own identifier, daq_id + n, PID or not (the A2L's DAQ_LIST_CAN_ID n)
+    assert {i for i, _ in frames} == {0x602, 0x603}
+    list0 = [d for i, d in frames if i == 0x602]
+    list1 = [(i, d) for i, d in frames if i == 0x603]
     assert len(list0) == 10 and len(list1) == 1                    # 1 ms event, 10 ms event
     steps = core.steps
     raw_target = round(math.degrees(core.target_angle) * 100)
@@ -766,3 +768,37 @@ def test_xcp_and_uds_requests_on_29_bit_identifiers_are_not_executed(node_bus):
     bus.feed(can.Message(arbitration_id=0x7E0, is_extended_id=False, data=tester_present))
     node._pass()
     assert uds_answers() == [bytes((0x02, 0x7E, 0x00))]
+
+
+def test_each_daq_list_sends_on_the_can_id_the_a2l_declares_and_pid_off_is_declared(core):
+    """pya2l reads the A2L's XCP_ON_CAN DAQ_LIST_CAN_ID n FIXED id and DAQ's PID_OFF_SUPPORTED
+    (ASAM XCP's IF_DATA: a flag of the DAQ block, after TIMESTAMP_SUPPORTED); four lists of one
+    ODT, two with a PID and two PID_OFF, each go out on the identifier declared for it."""
+    tree = a2l_tree()
+    (xcp,) = [if_data(d.Blob) for d in tree.PROJECT.MODULE[0].IF_DATA if d.Name.Value == "XCP"]
+    (daq,) = blocks(xcp, "DAQ")
+    assert "PID_OFF_SUPPORTED" in daq
+    (on_can,) = blocks(xcp, "XCP_ON_CAN")
+    declared = {}
+    for entry in blocks(on_can, "DAQ_LIST_CAN_ID"):
+        number, kind, can_id = entry
+        assert kind == "FIXED"
+        declared[number] = can_id
+    assert sorted(declared) == [0, 1, 2, 3]
+    connect_unlocked(core)
+    assert cmd(core, 0xDA)[1] & 0x20                               # GET_DAQ_PROCESSOR_INFO: PID_OFF
+    s = meas(core, "state")
+    setup = [(0xD6,), (0xD5, 0, u16(4))] + [(0xD4, 0, u16(n), 1) for n in range(4)]
+    setup += [(0xD3, 0, u16(n), 0, 1) for n in range(4)]
+    for n in range(4):
+        setup += [(0xE2, 0, u16(n), 0, 0), (0xE1, 0xFF, 1, 0, u32(s.address)),
+                  (0xE0, 0x20 if n % 2 else 0x00, u16(n), u16(0), 1, 0), (0xDE, 2, u16(n))]
+    for command in setup + [(0xDD, 1)]:
+        assert cmd(core, *command)[0] == 0xFF, command
+    core.xcp_tx.clear()
+    step(core, 0)
+    state = bytes((core.state,))
+    # lists 0 and 2: PID (absolute ODT number: the list's one ODT) + state; 1 and 3: state alone
+    assert sorted(core.xcp_tx) == sorted([(declared[0], b"\x00" + state), (declared[1], state),
+                                          (declared[2], b"\x02" + state), (declared[3], state)])
+

@@ -171,12 +171,13 @@ def test_pyxcp_daq_list_at_the_1ms_event(session):
     from pyxcp.master import Master
 
     from bench.xcp import capture_class, daq_list, gaps
+    from ecu.xcp import XcpIds
 
     app, group_port = session
     # 6 measurements, 11 bytes: two DTOs per step (PID + timestamp + 5, PID + 6)
     names = ["angle_deg", "target_deg", "estimate_deg", "duty_pct", "state", "step_counter"]
     capture = capture_class()([daq_list(names)])
-    bus = master_bus(*group_port)
+    bus = master_bus(*group_port, pid_lists=XcpIds())            # DTOs with a PID, on 0x602
     with Master("can", config=app, policy=capture, transport_layer_interface=bus) as x:
         retry(x.connect)
         retry(x.cond_unlock)

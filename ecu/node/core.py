@@ -211,8 +211,8 @@ class EcuCore:
         self.builder = ControllerBuilder()
         self._staged: list = []               # structural changes of the XCP command being handled
         self._rebuild: tuple | None = None    # (accept(new), undo()) of the build under way
-        #: DAQ frames of the last step: (CAN ID, None for the XCP RES ID; data). The node sends them.
-        self.xcp_tx: list[tuple[int | None, bytes]] = []
+        #: DAQ frames of the last step: (CAN ID, data). The node sends them.
+        self.xcp_tx: list[tuple[int, bytes]] = []
         self.duty_pct = 0.0
         self.xcp, self.xcp_secret_source = attach(self, dids.software_version())
         self._daq_events = self.xcp.daq._by_event

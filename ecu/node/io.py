@@ -227,10 +227,8 @@ class EcuNode:
             if core.sync_out:
                 self._send_sync()
             if core.xcp_tx:
-                res = self._xcp_res
                 for can_id, data in core.xcp_tx:
-                    self._send_raw(can.Message(arbitration_id=res if can_id is None else can_id,
-                                               is_extended_id=False, data=data))
+                    self._send_raw(can.Message(arbitration_id=can_id, is_extended_id=False, data=data))
                 core.xcp_tx.clear()
             if fid == self._tps_id:
                 self._last_tps = now

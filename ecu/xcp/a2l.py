@@ -87,6 +87,7 @@ def write(cal: Calibration, version: str, bitrate: int) -> str:
             f"        IDENTIFICATION_FIELD_TYPE_ABSOLUTE GRANULARITY_ODT_ENTRY_SIZE_DAQ_BYTE {D.MAX_ODT_ENTRY_SIZE} NO_OVERLOAD_INDICATION",
             "        PRESCALER_SUPPORTED",
             "        /begin TIMESTAMP_SUPPORTED 0x1 SIZE_WORD UNIT_1MS /end TIMESTAMP_SUPPORTED",
+            "        PID_OFF_SUPPORTED",
             *events,
             "      /end DAQ",
             "      /begin XCP_ON_CAN 0x0100",

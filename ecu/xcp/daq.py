@@ -11,8 +11,9 @@ measurement). Sampling an event then costs, per ODT, one call per measurement, o
 the DTO's header; nothing else is allocated per step.
 
 DTO layout on CAN (MAX_DTO 8, identification field "absolute ODT number"):
-``PID | [TS] | data`` on the RES identifier; with PID_OFF (a list of one ODT only)
-``[TS] | data`` on the list's own identifier ``daq_can_id + list number``. The timestamp (2 bytes,
+``PID | [TS] | data``; with PID_OFF (a list of one ODT only) ``[TS] | data``. Every list sends
+on its own identifier, ``daq_can_id + list number``, PID or not: the A2L's DAQ_LIST_CAN_ID n
+FIXED (XCP on CAN, ecu/xcp/a2l.py), never on the RES identifier. The timestamp (2 bytes,
 Intel, 1 ms per tick) is the control step's time: steps since start times the 1 ms period, so
 it advances by exactly one tick per control step, in lockstep and in real time alike (wraps
 after 65.536 s).
@@ -68,7 +69,7 @@ class DaqList:
     first_pid: int = 0
     # compiled when started
     samplers: list[tuple[bytes, bool, Callable[[], bytes]]] = field(default_factory=list)
-    can_id: int | None = None
+    can_id: int = 0
     countdown: int = 0
 
 
@@ -305,7 +306,7 @@ class DaqProcessor:
             ranges = [(e.address, e.size) for e in entries if e.size]
             lst.samplers.append((header, k == 0 and bool(lst.mode & P.DAQ_MODE_TIMESTAMP),
                                  self.reader.compile(ranges)))
-        lst.can_id = self.daq_can_id + number if pid_off else None
+        lst.can_id = self.daq_can_id + number
         lst.countdown = 0
         if not lst.running:
             lst.running = True
@@ -318,7 +319,7 @@ class DaqProcessor:
 
     # -- the event -------------------------------------------------------------------------
     def event(self, channel: int, ticks: int, out: list) -> None:
-        """Sample the lists of event ``channel``; append (CAN ID or None for RES, DTO) to ``out``."""
+        """Sample the lists of event ``channel``; append (CAN ID, DTO) to ``out``."""
         lists = self._by_event[channel]
         if not lists:
             return
