@@ -802,3 +802,46 @@ def test_each_daq_list_sends_on_the_can_id_the_a2l_declares_and_pid_off_is_decla
     assert sorted(core.xcp_tx) == sorted([(declared[0], b"\x00" + state), (declared[1], state),
                                           (declared[2], b"\x02" + state), (declared[3], state)])
 
+
+#: ASAM XCP's PAGE access rules (IF_DATA XCP, SEGMENT/PAGE): whether the access is allowed
+#: when the other party (XCP for the ECU's access, the ECU for XCP's) is on the same page
+_PAGE_RULES = {"NOT_ALLOWED": {True: False, False: False}, "DONT_CARE": {True: True, False: True},
+               "WITH_XCP_ONLY": {True: True, False: False}, "WITHOUT_XCP_ONLY": {True: False, False: True},
+               "WITH_ECU_ONLY": {True: True, False: False}, "WITHOUT_ECU_ONLY": {True: False, False: True}}
+
+
+def _rule(text: str, prefix: str) -> dict:
+    assert text.startswith(prefix), text
+    return _PAGE_RULES[text[len(prefix):]]
+
+
+def test_the_a2l_page_access_rules_are_what_the_slave_does(core):
+    """pya2l reads the calibration segment's PAGE rules; the slave, with the ECU and XCP on every
+    combination of the two pages, allows exactly the ECU page switches, XCP reads and XCP writes
+    those rules allow."""
+    from support import InProcessBuilder
+
+    tree = a2l_tree()
+    (segment,) = [s for s in tree.PROJECT.MODULE[0].MOD_PAR.MEMORY_SEGMENT if s.Name.Value == "Calibration"]
+    (xcp,) = [if_data(d.Blob) for d in segment.IF_DATA if d.Name.Value == "XCP"]
+    (seg,) = blocks(xcp, "SEGMENT")
+    rules = {}
+    for page in blocks(seg, "PAGE"):
+        number, ecu, read, write = page[:4]
+        rules[number] = (_rule(ecu, "ECU_ACCESS_"), _rule(read, "XCP_READ_ACCESS_"), _rule(write, "XCP_WRITE_ACCESS_"))
+    assert sorted(rules) == [0, 1]
+    core.builder = InProcessBuilder()                 # page switches build in this process, at once
+    connect_unlocked(core)
+    k1 = address_of(core, "bc.k1")
+    for ecu_page in (0, 1):
+        for xcp_page in (0, 1):
+            same = ecu_page == xcp_page
+            assert cmd(core, 0xEB, 0x02, 0, xcp_page) == b"\xff"          # XCP onto its page
+            ecu_ok = cmd(core, 0xEB, 0x01, 0, ecu_page) == b"\xff"        # then the ECU onto its
+            assert ecu_ok == rules[ecu_page][0][same], (ecu_page, xcp_page)
+            assert cmd(core, 0xEA, 0x01, 0) == bytes((0xFF, 0, 0, ecu_page))
+            r = cmd(core, 0xF4, 7, 0, 0, u32(k1))
+            assert (r[0] == 0xFF) == rules[xcp_page][1][same], (ecu_page, xcp_page, r)
+            value = struct.pack("<d", K1_REF)
+            written = download(core, k1, value) == b"\xff"
+            assert written == rules[xcp_page][2][same], (ecu_page, xcp_page)

@@ -57,8 +57,10 @@ def write(cal: Calibration, version: str, bitrate: int) -> str:
             "        /begin IF_DATA XCP",
             "          /begin SEGMENT 0 2 0 0 0",
             "            /begin CHECKSUM XCP_CRC_32 MAX_BLOCK_SIZE 0x10000 /end CHECKSUM",
-            "            /begin PAGE 0 ECU_ACCESS_WITH_XCP_ONLY XCP_READ_ACCESS_WITH_ECU_ONLY XCP_WRITE_ACCESS_NOT_ALLOWED /end PAGE",
-            "            /begin PAGE 1 ECU_ACCESS_WITH_XCP_ONLY XCP_READ_ACCESS_WITH_ECU_ONLY XCP_WRITE_ACCESS_WITH_ECU_ONLY /end PAGE",
+            # the ECU and XCP each on either page, independently (ecu/xcp/slave.py: SET_CAL_PAGE);
+            # XCP writes the working page only, whichever page the ECU runs on
+            "            /begin PAGE 0 ECU_ACCESS_DONT_CARE XCP_READ_ACCESS_DONT_CARE XCP_WRITE_ACCESS_NOT_ALLOWED /end PAGE",
+            "            /begin PAGE 1 ECU_ACCESS_DONT_CARE XCP_READ_ACCESS_DONT_CARE XCP_WRITE_ACCESS_DONT_CARE /end PAGE",
             "          /end SEGMENT",
             "        /end IF_DATA",
             "      /end MEMORY_SEGMENT",
