@@ -130,10 +130,10 @@ class FakeBus:
 class InProcessBuilder:
     """ecu.node.builder.ControllerBuilder's interface, building in this process at submit; the
     build counts as ended ``build_s`` clock seconds after it was submitted (``clock``: a
-    FakeClock), or at once without a clock."""
+    FakeClock), or at once without a clock. ``refuse``: an exception every build raises."""
 
-    def __init__(self, clock: FakeClock | None = None, build_s: float = 0.0):
-        self.clock, self.build_s = clock, build_s
+    def __init__(self, clock: FakeClock | None = None, build_s: float = 0.0, refuse: Exception | None = None):
+        self.clock, self.build_s, self.refuse = clock, build_s, refuse
         self._result = None
         self._ready_at = None
         self.submitted = 0
@@ -147,6 +147,8 @@ class InProcessBuilder:
 
     def submit(self, names, cal, dt) -> None:
         try:
+            if self.refuse is not None:
+                raise self.refuse
             self._result = (True, tuple(make(name, cal, dt) for name in names))
         except Exception as exc:             # raised by result(), as the worker's would be
             self._result = (False, exc)

@@ -291,14 +291,21 @@ def test_a_page_switch_waits_for_its_controller_and_an_unusable_page_is_refused(
     status, _ = step(core, 2)
     assert core.controller.tuner.config.k1_peaks == tuple(PEAKS_REF)
     assert status[1]["GainK1"] == pytest.approx(PEAKS_REF[0], abs=0.01)
-    # on the reference page a write to the working page is only stored, not checked: a set the
-    # tuner refuses makes the working page unusable, and switching the ECU to it is refused
-    assert download(core, peaks, struct.pack("<3d", 50.0, 45.0, 60.0)) == b"\xff"
+    # on the reference page a write to the working page is only stored, checked as building from
+    # the working page would check it: a set the tuner refuses is refused now, the page unchanged
+    assert download(core, peaks, struct.pack("<3d", 50.0, 45.0, 60.0)) == b"\xfe\x22"
+    assert struct.unpack("<3d", upload(core, peaks, 24)) == (40.0, 50.0, 60.0)
+    # a page whose controller the build refuses: the switch is refused, the ECU keeps its page
+    from support import InProcessBuilder
+
+    core.builder.close()
+    core.builder = InProcessBuilder(refuse=ValueError("the build refuses the page"))
     assert cmd(core, 0xEB, 0x01, 0, 1) == b"\xfe\x26"                # ERR_PAGE_NOT_VALID
     assert cmd(core, 0xEA, 0x01, 0) == b"\xff\x00\x00\x00"         # still on the reference page
     step(core, 3)
     assert core.controller.tuner.config.k1_peaks == tuple(PEAKS_REF)
-    # COPY_CAL_PAGE 0 -> 1 repairs the working page (the ECU is not on it: nothing to build)
+    # COPY_CAL_PAGE 0 -> 1 resets the working page (the ECU is not on it: nothing to build)
+    core.builder = InProcessBuilder()
     assert cmd(core, 0xE4, 0, 0, 0, 1) == b"\xff"
     assert cmd(core, 0xEB, 0x01, 0, 1) == b"\xff"
     step(core, 4)
@@ -845,3 +852,38 @@ def test_the_a2l_page_access_rules_are_what_the_slave_does(core):
             value = struct.pack("<d", K1_REF)
             written = download(core, k1, value) == b"\xff"
             assert written == rules[xcp_page][2][same], (ecu_page, xcp_page)
+
+
+# -- writes to the controllers the ECU does not run are checked too ------------------------------
+def test_writes_to_a_controller_that_neither_runs_nor_stands_by_are_checked_and_the_saved_page_starts(
+        monkeypatch, tmp_path):
+    """sbcklf runs, bc stands by: a value of kf-stbc or sbcklf-ma that building that controller
+    refuses (fuzzy peaks not increasing, a KLF of half a cell) answers ERR_OUT_OF_RANGE and leaves
+    the working page as it was, on either page the ECU runs; values it accepts are stored. The
+    working page saved after it (ecu --save-calibration) starts the ECU with every controller."""
+    from ecu.cli import _save_calibration
+    from ecu.control.registry import CONTROLLERS
+
+    monkeypatch.setenv("ETC_XCP_SECRET", SECRET.decode())
+    core = new_core("sbcklf")
+    core.builder.close()
+    core.builder = __import__("support").InProcessBuilder()
+    connect_unlocked(core)
+    peaks, n = address_of(core, "kf_stbc.fuzzy_k1_peaks"), address_of(core, "klf_ma.N")
+    decreasing = struct.pack("<3d", 472.1, 128.19, 34.808)          # the file's set, reversed
+    for ecu_page in (1, 0):
+        assert cmd(core, 0xEB, 0x01, 0, ecu_page) == b"\xff"
+        assert download(core, peaks, decreasing) == b"\xfe\x22"
+        assert list(struct.unpack("<3d", upload(core, peaks, 24))) == TOML["kf-stbc"]["fuzzy_k1_peaks"]
+        assert download(core, n, struct.pack("<d", 7.5)) == b"\xfe\x22"
+        assert struct.unpack("<d", upload(core, n, 8))[0] == TOML["klf-ma"]["N"]
+        step(core, ecu_page)
+    assert download(core, peaks, struct.pack("<3d", 40.0, 50.0, 60.0)) == b"\xff"   # a valid set: stored
+    assert download(core, n, struct.pack("<d", 8.0)) == b"\xff"
+    assert cmd(core, 0xEB, 0x01, 0, 1) == b"\xff"
+    saved = tmp_path / "working.toml"
+    _save_calibration(core, str(saved))
+    loaded = calibration.load(saved)
+    assert loaded["kf-stbc"]["fuzzy_k1_peaks"] == [40.0, 50.0, 60.0] and loaded["klf-ma"]["N"] == 8.0
+    for name in CONTROLLERS:                                        # ecu --calibration FILE --controller NAME
+        EcuCore(CODEC, loaded, make(name, loaded, 1e-3))

@@ -193,12 +193,14 @@ class _Backstepping(Controller):
     tuned: bool = True
 
     @classmethod
-    def kernel_data(cls, cal: Calibration, dt: float) -> KernelData:
+    def kernel_data(cls, cal: Calibration, dt: float, gain_map: bool = True) -> KernelData:
         sec = section(cal, cls.name)
         values = dict(a=lowpass_coefficient(float(sec["velocity_filter_hz"]), dt), tuned=int(cls.tuned))
         gmap = NO_MAP
         if cls.tuned:
-            gmap = FuzzyTuner(fuzzy_config(sec)).gain_map().data
+            config = fuzzy_config(sec)
+            if gain_map:
+                gmap = FuzzyTuner(config).gain_map().data
         else:
             values.update(k1=float(sec["k1"]), k2=float(sec["k2"]))
             if values["k1"] <= 0 or values["k2"] <= 0:
@@ -314,6 +316,11 @@ class KfStbcController(_Backstepping):
     name = "kf-stbc"
     sections = ("kf-stbc", "kf")
 
+    @classmethod
+    def check(cls, cal: Calibration, dt: float) -> None:
+        super().check(cal, dt)
+        kf_config(cal, dt)
+
     def __init__(self, cal: Calibration, dt: float):
         super().__init__(cal, dt)
         self.tuner = FuzzyTuner(fuzzy_config(self.sec))
@@ -345,10 +352,12 @@ class SbcklfController(_Backstepping):
     name = "sbcklf"
     #: the calibration section of the filter
     klf_section = "klf"
+    sections = ("sbcklf", "klf")
 
-    @property
-    def sections(self) -> tuple[str, ...]:
-        return (self.name, self.klf_section)
+    @classmethod
+    def check(cls, cal: Calibration, dt: float) -> None:
+        super().check(cal, dt)
+        klf_config(cal, dt, cls.klf_section)
 
     @classmethod
     def _more_constants(cls, cal: Calibration) -> dict:
@@ -402,3 +411,4 @@ class SbcklfMaController(SbcklfController):
 
     name = "sbcklf-ma"
     klf_section = "klf-ma"
+    sections = ("sbcklf-ma", "klf-ma")

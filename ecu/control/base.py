@@ -86,10 +86,20 @@ class Controller:
         return self.k2 if self.tuned else self.k2 * self.gain_scale
 
     @classmethod
-    def kernel_data(cls, cal: Calibration, dt: float) -> KernelData:
+    def kernel_data(cls, cal: Calibration, dt: float, gain_map: bool = True) -> KernelData:
         """The kernels' constants of this controller from the calibration (no instance needed:
-        ecu/fast.py builds the compiled step's data with it)."""
+        ecu/fast.py builds the compiled step's data with it). ``gain_map`` False: a fuzzy
+        system's settings are checked but its map is not computed (NO_MAP in its place)."""
         return KernelData(control_record(cal, cls.name, dt), NO_LAW, NO_MAP)
+
+    @classmethod
+    def check(cls, cal: Calibration, dt: float) -> None:
+        """Raise (ValueError, TypeError, KeyError) what building this controller from ``cal``
+        raises on its settings, without building it: the same code builds its kernel constants
+        and its fuzzy systems' and filters' settings, but no gain map and no filter matrices, so
+        it is cheap. The ECU checks every calibration write with it (ecu/node/core.py), also
+        to a controller it runs not, so that a saved working page starts with each controller."""
+        cls.kernel_data(cal, dt, gain_map=False)
 
     def reset(self, angle: float) -> None:
         """Start from rest at ``angle`` (rad)."""

@@ -33,7 +33,7 @@ from typing import Any, Mapping
 from ecu.calibration import Calibration, section
 from ecu.control.backstepping import nominal_model
 from ecu.control.kernels import fuzzy_pid_step
-from ecu.control.base import KernelData, PidGains, control_record, lowpass_coefficient
+from ecu.control.base import NO_MAP, KernelData, PidGains, control_record, lowpass_coefficient
 from ecu.control.fuzzy import FuzzyTuner, FuzzyTunerConfig
 
 #: kp % rises with |e| (the pattern of Table 3), kid % falls with it.
@@ -61,7 +61,7 @@ class FuzzyPidFfController(PidGains):
     sections = ("fuzzy-pid-ff",)
 
     @classmethod
-    def kernel_data(cls, cal: Calibration, dt: float) -> KernelData:
+    def kernel_data(cls, cal: Calibration, dt: float, gain_map: bool = True) -> KernelData:
         p = section(cal, cls.name)
         m = nominal_model(cal)
         c = control_record(cal, cls.name, dt, kp=float(p["kp"]), ki=float(p["ki"]), kd=float(p["kd"]),
@@ -70,7 +70,8 @@ class FuzzyPidFfController(PidGains):
                            detent_band=math.radians(float(p["detent_band_deg"])),
                            friction_band=float(p["friction_band_rad_s"]),
                            friction_gain=float(p["friction_sign_gain"]))
-        gmap = FuzzyTuner(schedule_config(p)).gain_map().data
+        schedule = schedule_config(p)
+        gmap = FuzzyTuner(schedule).gain_map().data if gain_map else NO_MAP
         return super().kernel_data(cal, dt)._replace(c=c, gmap=gmap)
 
     def __init__(self, cal: Calibration, dt: float):

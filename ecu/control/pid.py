@@ -23,7 +23,7 @@ class PidController(PidGains):
     sections = ("pid",)
 
     @classmethod
-    def kernel_data(cls, cal: Calibration, dt: float) -> KernelData:
+    def kernel_data(cls, cal: Calibration, dt: float, gain_map: bool = True) -> KernelData:
         p = params(cal, "pid", ("kp", "ki", "kd", "derivative_filter_hz"))
         c = control_record(cal, cls.name, dt, kp=float(p["kp"]), ki=float(p["ki"]), kd=float(p["kd"]),
                            a=lowpass_coefficient(float(p["derivative_filter_hz"]), dt), fresh_start=1)

@@ -569,26 +569,59 @@ class EcuCore:
         the one standing by (the fallback, or while the fallback runs the primary: the build
         takes its place, and the swap to it builds nothing in the node's thread).
 
+        Every other controller whose sections hold the key is checked as building it from the
+        working page would check it (:meth:`Controller.check`: its settings, nothing built), so
+        that ``ecu --save-calibration`` never writes a calibration some ``--controller`` refuses.
         While the ECU runs on the reference page the value is only kept on the working page
-        (:meth:`select_page` applies it when the ECU returns to that page)."""
+        (:meth:`select_page` applies it when the ECU returns to that page), checked so too: every
+        controller that reads it, and the safety monitor."""
         if self.xcp.ecu_page != WORKING_PAGE:
+            cal = self._working_page()
+            cal[char.section][char.key] = value
+            try:
+                if char.section == "safety":
+                    SafetyConfig.from_calibration(cal["safety"]).dtc_configs()
+                self._check_readers(char.section, cal, ())
+            except (ValueError, TypeError, KeyError, ArithmeticError) as exc:
+                log.info("XCP: %s = %r refused: %s", char.name, value, exc)
+                return False
             return True
         table = self.cal[char.section]
         old = table[char.key]
         table[char.key] = value
         rebuilt = self._rebuilt_by(char.section, char.key)
-        if rebuilt:
-            self._staged.append((table, char.key, old, rebuilt))
-            return PENDING
         try:
-            action = self._prepare(char.section, char.key)
-        except (ValueError, TypeError, ArithmeticError) as exc:
+            self._check_readers(char.section, self.cal, rebuilt)
+            action = None if rebuilt else self._prepare(char.section, char.key)
+        except (ValueError, TypeError, KeyError, ArithmeticError) as exc:
             table[char.key] = old
             log.info("XCP: %s = %r refused: %s", char.name, value, exc)
             return False
+        if rebuilt:
+            self._staged.append((table, char.key, old, rebuilt))
+            return PENDING
         if action is not None:
             self._pending.append(action)
         return True
+
+    def _check_readers(self, section_name: str, cal: Calibration, built: tuple[Controller, ...]) -> None:
+        """Raise what building from ``cal`` any controller with ``section_name`` among its
+        sections raises on its settings (:meth:`Controller.check`), but for those in ``built``
+        (their build checks them)."""
+        skip = {c.name for c in built}
+        for name in CONTROLLERS:
+            cls = CONTROLLERS[name]
+            if section_name in cls.sections and name not in skip:
+                cls.check(cal, self.dt)
+
+    def _working_page(self) -> Calibration:
+        """A copy of the calibration (:meth:`_snapshot`) with every characteristic as the
+        working page holds it, accepted (the ECU runs the reference page meanwhile)."""
+        cal = self._snapshot()
+        xcp = self.xcp
+        for char in xcp.pages.chars:
+            cal[char.section][char.key] = xcp.committed_value(char)
+        return cal
 
     def _rebuilt_by(self, section_name: str, key: str) -> tuple[Controller, ...]:
         """The controllers (of the running one and the one standing by) a change of this key
