@@ -238,7 +238,7 @@ def test_a_structural_write_is_answered_once_its_controller_is_built_and_steps_n
     assert cmd(core, 0xFD, wait=False) == b"\xfe\x10"
     assert cmd(core, 0xF4, 8, 0, 0, u32(address_of(core, "stbc.fuzzy_k1_peaks")), wait=False) == b"\xfe\x10"
     assert cmd(core, 0xFE, wait=False) == b"\xfe\x10"                # not even DISCONNECT
-    # what the node sends every 0.2 s meanwhile: EV_CMD_PENDING (0xFD 0x05), the master restarts
+    # what the node sends every T1/2 meanwhile: EV_CMD_PENDING (0xFD 0x05), the master restarts
     # its time-out (the first build can wait for the worker's start: it starts at CONNECT)
     assert core.xcp.pending_event() == [b"\xfd\x05"]
     # every TPS frame is answered, by the old controller, until the ECU takes the build
@@ -291,14 +291,21 @@ def test_a_page_switch_waits_for_its_controller_and_an_unusable_page_is_refused(
     status, _ = step(core, 2)
     assert core.controller.tuner.config.k1_peaks == tuple(PEAKS_REF)
     assert status[1]["GainK1"] == pytest.approx(PEAKS_REF[0], abs=0.01)
-    # on the reference page a write to the working page is only stored, not checked: a set the
-    # tuner refuses makes the working page unusable, and switching the ECU to it is refused
-    assert download(core, peaks, struct.pack("<3d", 50.0, 45.0, 60.0)) == b"\xff"
+    # on the reference page a write to the working page is only stored, checked as building from
+    # the working page would check it: a set the tuner refuses is refused now, the page unchanged
+    assert download(core, peaks, struct.pack("<3d", 50.0, 45.0, 60.0)) == b"\xfe\x22"
+    assert struct.unpack("<3d", upload(core, peaks, 24)) == (40.0, 50.0, 60.0)
+    # a page whose controller the build refuses: the switch is refused, the ECU keeps its page
+    from support import InProcessBuilder
+
+    core.builder.close()
+    core.builder = InProcessBuilder(refuse=ValueError("the build refuses the page"))
     assert cmd(core, 0xEB, 0x01, 0, 1) == b"\xfe\x26"                # ERR_PAGE_NOT_VALID
     assert cmd(core, 0xEA, 0x01, 0) == b"\xff\x00\x00\x00"         # still on the reference page
     step(core, 3)
     assert core.controller.tuner.config.k1_peaks == tuple(PEAKS_REF)
-    # COPY_CAL_PAGE 0 -> 1 repairs the working page (the ECU is not on it: nothing to build)
+    # COPY_CAL_PAGE 0 -> 1 resets the working page (the ECU is not on it: nothing to build)
+    core.builder = InProcessBuilder()
     assert cmd(core, 0xE4, 0, 0, 0, 1) == b"\xff"
     assert cmd(core, 0xEB, 0x01, 0, 1) == b"\xff"
     step(core, 4)
@@ -494,8 +501,10 @@ def test_daq_dtos_with_pid_and_pid_off(core):
     for k in range(1, 11):
         step(core, k)
     frames = list(core.xcp_tx)
-    list0 = [d for i, d in frames if i is None]
-    list1 = [(i, d) for i, d in frames if i is not None]
+    # each list on its own identifier, daq_id + n, PID or not (the A2L's DAQ_LIST_CAN_ID n)
+    assert {i for i, _ in frames} == {0x602, 0x603}
+    list0 = [d for i, d in frames if i == 0x602]
+    list1 = [(i, d) for i, d in frames if i == 0x603]
     assert len(list0) == 10 and len(list1) == 1                    # 1 ms event, 10 ms event
     steps = core.steps
     raw_target = round(math.degrees(core.target_angle) * 100)
@@ -652,3 +661,229 @@ def test_an_unreadable_secret_file_is_a_one_line_error(tmp_path, capsys, monkeyp
     (tmp_path / "empty").write_text("\n")
     assert main(["-i", "virtual", "--set", f"xcp.secret_file={tmp_path / 'empty'}"]) == 1
     assert "is empty" in capsys.readouterr().err
+
+
+# -- the node: what a master sees on the bus while a response waits -----------------------------
+def a2l_tree():
+    from pya2l.parser import A2lParser
+
+    with A2lParser() as parser:
+        return parser.tree_from_a2l((ROOT / "ecu" / "etc.a2l").read_bytes())
+
+
+def if_data(params) -> list:
+    """pya2l's IF_DATA parameters (it parses them without an A2ML) as plain values: numbers,
+    names, strings, and (block name, [its values]) for a /begin ... /end block."""
+    out = []
+    for g in params:
+        if g.HasField("Generic"):
+            out.append((g.Generic.Name.Value, if_data(g.Generic.Element)))
+        else:
+            kind = next(k for k in ("Long", "Float", "Identifier", "String", "Tag") if g.HasField(k))
+            out.append(getattr(g, kind).Value)
+    return out
+
+
+def blocks(values: list, name: str) -> list[list]:
+    """The values of every block ``name`` among ``values``."""
+    return [v[1] for v in values if isinstance(v, tuple) and v[0] == name]
+
+
+def xcp_frame(*parts, extended=False):
+    import can
+
+    data = b"".join(p if isinstance(p, bytes) else bytes((p,)) for p in parts)
+    return can.Message(arbitration_id=0x600, is_extended_id=extended, data=data)
+
+
+@pytest.fixture
+def node_bus(monkeypatch):
+    """An stbc EcuNode on a FakeBus and a FakeClock; its controller builds take BUILD_S."""
+    import ecu.node.io as io
+    from support import FakeBus, FakeClock, InProcessBuilder
+
+    monkeypatch.setenv("ETC_XCP_SECRET", SECRET.decode())
+    clock = FakeClock()
+    monkeypatch.setattr(io, "time", clock)
+    bus = FakeBus(clock)
+    core = new_core("stbc")
+    core.builder = InProcessBuilder(clock, BUILD_S)
+    return io.EcuNode(bus, core), bus, clock
+
+
+BUILD_S = 1.0
+
+
+def res_frames(bus):
+    return [(t, bytes(m.data)) for t, m in bus.sent if m.arbitration_id == 0x601]
+
+
+def test_a_structural_write_sends_ev_cmd_pending_every_t1_half_until_its_response(node_bus):
+    """ASAM XCP: while a command's response waits, the slave sends EV_CMD_PENDING and the master
+    restarts its time-out T1 at each (T1 as the A2L declares it: what CANape and INCA use). A
+    build that takes 1 s (clock of the test's own): the first event and each next one come
+    T1/2 apart, so no gap from the command to its response reaches T1."""
+    node, bus, clock = node_bus
+    core = node.core
+    (xcp,) = [v for d in a2l_tree().PROJECT.MODULE[0].IF_DATA if d.Name.Value == "XCP" for v in [if_data(d.Blob)]]
+    t1 = blocks(xcp, "PROTOCOL_LAYER")[0][1] / 1000.0           # T1 follows the version (ms)
+    assert t1 < BUILD_S
+    connect_unlocked(core)
+    data = struct.pack("<3d", 40.0, 50.0, 60.0)
+    commands = [(0xF6, 0, 0, 0, u32(address_of(core, "stbc.fuzzy_k1_peaks")))]
+    commands += [(0xF0, len(data[k:k + 6]), data[k:k + 6]) for k in range(0, len(data), 6)]
+    for command in commands[:-1]:
+        bus.feed(xcp_frame(*command))
+        node._pass()
+    assert [d for _, d in res_frames(bus)] == [b"\xff"] * (len(commands) - 1)
+    bus.sent.clear()
+    t0 = clock.t
+    bus.feed(xcp_frame(*commands[-1]))                           # the completing DOWNLOAD
+    while not any(d[:1] in (b"\xff", b"\xfe") for _, d in res_frames(bus)) and clock.t < t0 + 5 * BUILD_S:
+        node._pass()
+    res = res_frames(bus)
+    assert res[-1][1] == b"\xff" and res[-1][0] - t0 >= BUILD_S  # answered when the build ended
+    events = [t for t, d in res[:-1]]
+    assert {d for _, d in res[:-1]} == {b"\xfd\x05"}            # EV_CMD_PENDING, nothing else
+    gaps = [b - a for a, b in zip([t0] + events, events + [res[-1][0]])]
+    assert max(gaps) < t1                                        # the master's time-out never expires
+    assert gaps[0] == pytest.approx(t1 / 2, abs=0.005)          # the first well inside T1
+    assert all(g == pytest.approx(t1 / 2, abs=0.005) for g in gaps[1:-1])   # then every T1/2
+    assert len(events) == pytest.approx(BUILD_S / (t1 / 2), abs=2)
+
+
+def test_xcp_and_uds_requests_on_29_bit_identifiers_are_not_executed(node_bus):
+    """The A2L's CAN_ID_MASTER 0x600 and UDS's 0x7E0 (ISO-TP normal addressing) are 11-bit
+    identifiers: a 29-bit frame with the same number is another frame, never executed."""
+    import can
+
+    node, bus, _ = node_bus
+    connect = (0xFF, 0x00)
+    bus.feed(xcp_frame(*connect, extended=True))
+    node._pass()
+    assert res_frames(bus) == [] and not node.core.xcp.connected
+    bus.feed(xcp_frame(*connect))
+    node._pass()
+    assert [d[:1] for _, d in res_frames(bus)] == [b"\xff"] and node.core.xcp.connected
+
+    def uds_answers():
+        return [bytes(m.data)[:3] for _, m in bus.sent if m.arbitration_id == 0x7E8]
+    tester_present = bytes((0x02, 0x3E, 0x00)) + b"\xcc" * 5
+    bus.feed(can.Message(arbitration_id=0x7E0, is_extended_id=True, data=tester_present))
+    node._pass()
+    assert uds_answers() == []
+    bus.feed(can.Message(arbitration_id=0x7E0, is_extended_id=False, data=tester_present))
+    node._pass()
+    assert uds_answers() == [bytes((0x02, 0x7E, 0x00))]
+
+
+def test_each_daq_list_sends_on_the_can_id_the_a2l_declares_and_pid_off_is_declared(core):
+    """pya2l reads the A2L's XCP_ON_CAN DAQ_LIST_CAN_ID n FIXED id and DAQ's PID_OFF_SUPPORTED
+    (ASAM XCP's IF_DATA: a flag of the DAQ block, after TIMESTAMP_SUPPORTED); four lists of one
+    ODT, two with a PID and two PID_OFF, each go out on the identifier declared for it."""
+    tree = a2l_tree()
+    (xcp,) = [if_data(d.Blob) for d in tree.PROJECT.MODULE[0].IF_DATA if d.Name.Value == "XCP"]
+    (daq,) = blocks(xcp, "DAQ")
+    assert "PID_OFF_SUPPORTED" in daq
+    (on_can,) = blocks(xcp, "XCP_ON_CAN")
+    declared = {}
+    for entry in blocks(on_can, "DAQ_LIST_CAN_ID"):
+        number, kind, can_id = entry
+        assert kind == "FIXED"
+        declared[number] = can_id
+    assert sorted(declared) == [0, 1, 2, 3]
+    connect_unlocked(core)
+    assert cmd(core, 0xDA)[1] & 0x20                               # GET_DAQ_PROCESSOR_INFO: PID_OFF
+    s = meas(core, "state")
+    setup = [(0xD6,), (0xD5, 0, u16(4))] + [(0xD4, 0, u16(n), 1) for n in range(4)]
+    setup += [(0xD3, 0, u16(n), 0, 1) for n in range(4)]
+    for n in range(4):
+        setup += [(0xE2, 0, u16(n), 0, 0), (0xE1, 0xFF, 1, 0, u32(s.address)),
+                  (0xE0, 0x20 if n % 2 else 0x00, u16(n), u16(0), 1, 0), (0xDE, 2, u16(n))]
+    for command in setup + [(0xDD, 1)]:
+        assert cmd(core, *command)[0] == 0xFF, command
+    core.xcp_tx.clear()
+    step(core, 0)
+    state = bytes((core.state,))
+    # lists 0 and 2: PID (absolute ODT number: the list's one ODT) + state; 1 and 3: state alone
+    assert sorted(core.xcp_tx) == sorted([(declared[0], b"\x00" + state), (declared[1], state),
+                                          (declared[2], b"\x02" + state), (declared[3], state)])
+
+
+#: ASAM XCP's PAGE access rules (IF_DATA XCP, SEGMENT/PAGE): whether the access is allowed
+#: when the other party (XCP for the ECU's access, the ECU for XCP's) is on the same page
+_PAGE_RULES = {"NOT_ALLOWED": {True: False, False: False}, "DONT_CARE": {True: True, False: True},
+               "WITH_XCP_ONLY": {True: True, False: False}, "WITHOUT_XCP_ONLY": {True: False, False: True},
+               "WITH_ECU_ONLY": {True: True, False: False}, "WITHOUT_ECU_ONLY": {True: False, False: True}}
+
+
+def _rule(text: str, prefix: str) -> dict:
+    assert text.startswith(prefix), text
+    return _PAGE_RULES[text[len(prefix):]]
+
+
+def test_the_a2l_page_access_rules_are_what_the_slave_does(core):
+    """pya2l reads the calibration segment's PAGE rules; the slave, with the ECU and XCP on every
+    combination of the two pages, allows exactly the ECU page switches, XCP reads and XCP writes
+    those rules allow."""
+    from support import InProcessBuilder
+
+    tree = a2l_tree()
+    (segment,) = [s for s in tree.PROJECT.MODULE[0].MOD_PAR.MEMORY_SEGMENT if s.Name.Value == "Calibration"]
+    (xcp,) = [if_data(d.Blob) for d in segment.IF_DATA if d.Name.Value == "XCP"]
+    (seg,) = blocks(xcp, "SEGMENT")
+    rules = {}
+    for page in blocks(seg, "PAGE"):
+        number, ecu, read, write = page[:4]
+        rules[number] = (_rule(ecu, "ECU_ACCESS_"), _rule(read, "XCP_READ_ACCESS_"), _rule(write, "XCP_WRITE_ACCESS_"))
+    assert sorted(rules) == [0, 1]
+    core.builder = InProcessBuilder()                 # page switches build in this process, at once
+    connect_unlocked(core)
+    k1 = address_of(core, "bc.k1")
+    for ecu_page in (0, 1):
+        for xcp_page in (0, 1):
+            same = ecu_page == xcp_page
+            assert cmd(core, 0xEB, 0x02, 0, xcp_page) == b"\xff"          # XCP onto its page
+            ecu_ok = cmd(core, 0xEB, 0x01, 0, ecu_page) == b"\xff"        # then the ECU onto its
+            assert ecu_ok == rules[ecu_page][0][same], (ecu_page, xcp_page)
+            assert cmd(core, 0xEA, 0x01, 0) == bytes((0xFF, 0, 0, ecu_page))
+            r = cmd(core, 0xF4, 7, 0, 0, u32(k1))
+            assert (r[0] == 0xFF) == rules[xcp_page][1][same], (ecu_page, xcp_page, r)
+            value = struct.pack("<d", K1_REF)
+            written = download(core, k1, value) == b"\xff"
+            assert written == rules[xcp_page][2][same], (ecu_page, xcp_page)
+
+
+# -- writes to the controllers the ECU does not run are checked too ------------------------------
+def test_writes_to_a_controller_that_neither_runs_nor_stands_by_are_checked_and_the_saved_page_starts(
+        monkeypatch, tmp_path):
+    """sbcklf runs, bc stands by: a value of kf-stbc or sbcklf-ma that building that controller
+    refuses (fuzzy peaks not increasing, a KLF of half a cell) answers ERR_OUT_OF_RANGE and leaves
+    the working page as it was, on either page the ECU runs; values it accepts are stored. The
+    working page saved after it (ecu --save-calibration) starts the ECU with every controller."""
+    from ecu.cli import _save_calibration
+    from ecu.control.registry import CONTROLLERS
+
+    monkeypatch.setenv("ETC_XCP_SECRET", SECRET.decode())
+    core = new_core("sbcklf")
+    core.builder.close()
+    core.builder = __import__("support").InProcessBuilder()
+    connect_unlocked(core)
+    peaks, n = address_of(core, "kf_stbc.fuzzy_k1_peaks"), address_of(core, "klf_ma.N")
+    decreasing = struct.pack("<3d", 472.1, 128.19, 34.808)          # the file's set, reversed
+    for ecu_page in (1, 0):
+        assert cmd(core, 0xEB, 0x01, 0, ecu_page) == b"\xff"
+        assert download(core, peaks, decreasing) == b"\xfe\x22"
+        assert list(struct.unpack("<3d", upload(core, peaks, 24))) == TOML["kf-stbc"]["fuzzy_k1_peaks"]
+        assert download(core, n, struct.pack("<d", 7.5)) == b"\xfe\x22"
+        assert struct.unpack("<d", upload(core, n, 8))[0] == TOML["klf-ma"]["N"]
+        step(core, ecu_page)
+    assert download(core, peaks, struct.pack("<3d", 40.0, 50.0, 60.0)) == b"\xff"   # a valid set: stored
+    assert download(core, n, struct.pack("<d", 8.0)) == b"\xff"
+    assert cmd(core, 0xEB, 0x01, 0, 1) == b"\xff"
+    saved = tmp_path / "working.toml"
+    _save_calibration(core, str(saved))
+    loaded = calibration.load(saved)
+    assert loaded["kf-stbc"]["fuzzy_k1_peaks"] == [40.0, 50.0, 60.0] and loaded["klf-ma"]["N"] == 8.0
+    for name in CONTROLLERS:                                        # ecu --calibration FILE --controller NAME
+        EcuCore(CODEC, loaded, make(name, loaded, 1e-3))

@@ -18,7 +18,7 @@ from ecu.xcp import A2L_NAME, XcpIds
 from ecu.xcp import daq as D
 from ecu.xcp.memory import CAL_BASE, MEAS_BASE, Characteristic, Measurement, characteristics
 from ecu.xcp.signals import MEASUREMENTS
-from ecu.xcp.slave import MAX_CTO
+from ecu.xcp.slave import COMMAND_TIMEOUT_S, MAX_CTO
 
 
 def _q(text: str) -> str:
@@ -57,8 +57,10 @@ def write(cal: Calibration, version: str, bitrate: int) -> str:
             "        /begin IF_DATA XCP",
             "          /begin SEGMENT 0 2 0 0 0",
             "            /begin CHECKSUM XCP_CRC_32 MAX_BLOCK_SIZE 0x10000 /end CHECKSUM",
-            "            /begin PAGE 0 ECU_ACCESS_WITH_XCP_ONLY XCP_READ_ACCESS_WITH_ECU_ONLY XCP_WRITE_ACCESS_NOT_ALLOWED /end PAGE",
-            "            /begin PAGE 1 ECU_ACCESS_WITH_XCP_ONLY XCP_READ_ACCESS_WITH_ECU_ONLY XCP_WRITE_ACCESS_WITH_ECU_ONLY /end PAGE",
+            # the ECU and XCP each on either page, independently (ecu/xcp/slave.py: SET_CAL_PAGE);
+            # XCP writes the working page only, whichever page the ECU runs on
+            "            /begin PAGE 0 ECU_ACCESS_DONT_CARE XCP_READ_ACCESS_DONT_CARE XCP_WRITE_ACCESS_NOT_ALLOWED /end PAGE",
+            "            /begin PAGE 1 ECU_ACCESS_DONT_CARE XCP_READ_ACCESS_DONT_CARE XCP_WRITE_ACCESS_DONT_CARE /end PAGE",
             "          /end SEGMENT",
             "        /end IF_DATA",
             "      /end MEMORY_SEGMENT",
@@ -72,7 +74,7 @@ def write(cal: Calibration, version: str, bitrate: int) -> str:
     daq_ids = [f"        /begin DAQ_LIST_CAN_ID {n} FIXED 0x{ids.daq + n:X} /end DAQ_LIST_CAN_ID"
                for n in range(D.MAX_DAQ)]
     out += ["    /begin IF_DATA XCP",
-            "      /begin PROTOCOL_LAYER 0x0100 100 100 100 100 100 100 100",
+            f"      /begin PROTOCOL_LAYER 0x0100 {round(COMMAND_TIMEOUT_S * 1000)} 100 100 100 100 100 100",
             f"        {MAX_CTO} {D.MAX_DTO} BYTE_ORDER_MSB_LAST ADDRESS_GRANULARITY_BYTE",
             "        OPTIONAL_CMD GET_COMM_MODE_INFO OPTIONAL_CMD GET_ID OPTIONAL_CMD GET_SEED OPTIONAL_CMD UNLOCK",
             "        OPTIONAL_CMD SET_MTA OPTIONAL_CMD UPLOAD OPTIONAL_CMD SHORT_UPLOAD OPTIONAL_CMD BUILD_CHECKSUM",
@@ -87,6 +89,7 @@ def write(cal: Calibration, version: str, bitrate: int) -> str:
             f"        IDENTIFICATION_FIELD_TYPE_ABSOLUTE GRANULARITY_ODT_ENTRY_SIZE_DAQ_BYTE {D.MAX_ODT_ENTRY_SIZE} NO_OVERLOAD_INDICATION",
             "        PRESCALER_SUPPORTED",
             "        /begin TIMESTAMP_SUPPORTED 0x1 SIZE_WORD UNIT_1MS /end TIMESTAMP_SUPPORTED",
+            "        PID_OFF_SUPPORTED",
             *events,
             "      /end DAQ",
             "      /begin XCP_ON_CAN 0x0100",
