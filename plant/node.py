@@ -329,6 +329,8 @@ class PlantNode:
             msg.timestamp = stamp
         if self.recorder:
             self.recorder.record(msg)
+        if msg.is_extended_id:
+            return None                       # the DBC's frames are 11-bit: a 29-bit one is none of them
         if ep is not None and msg.arbitration_id in ep.sync_ids and not msg.is_error_frame:
             answers = ep.on_sync(msg.arbitration_id, bytes(msg.data), time.monotonic())
             if answers:

@@ -775,6 +775,14 @@ def test_xcp_and_uds_requests_on_29_bit_identifiers_are_not_executed(node_bus):
     bus.feed(can.Message(arbitration_id=0x7E0, is_extended_id=False, data=tester_present))
     node._pass()
     assert uds_answers() == [bytes((0x02, 0x7E, 0x00))]
+    # nor is a 29-bit frame numbered as a DBC message: a well-formed ETC_TPS payload on 0x0B0
+    # extended is an unknown frame, and no control step answers it
+    tps = CODEC.encode(dbc.TPS, {"TPS1_Voltage": 1.0, "TPS2_Voltage": 4.0}, 0)
+    sent, unknown = len(bus.sent), node.core.faults.unknown_id
+    assert unknown == 2                       # the 29-bit CONNECT and TesterPresent above
+    bus.feed(can.Message(arbitration_id=0x0B0, is_extended_id=True, data=tps))
+    node._pass()
+    assert node.core.faults.unknown_id == 3 and len(bus.sent) == sent and node.core.steps == 0
 
 
 def test_each_daq_list_sends_on_the_can_id_the_a2l_declares_and_pid_off_is_declared(core):

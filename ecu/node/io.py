@@ -201,8 +201,9 @@ class EcuNode:
 
     def _frame(self, msg: can.Message, now: float) -> None:
         """A received frame of another node: a UDS request, an XCP command or one for the core.
-        The diagnostic and XCP identifiers are 11-bit (ISO-TP's normal addressing, the A2L's
-        CAN_ID_MASTER): a 29-bit frame with the same number is neither (the core ignores it)."""
+        The DBC's, the diagnostic and the XCP identifiers are 11-bit (ISO-TP's normal addressing,
+        the A2L's CAN_ID_MASTER): a 29-bit frame with the same number is none of them, an
+        unknown frame (counted)."""
         core, fid = self.core, msg.arbitration_id
         standard = not msg.is_extended_id
         if fid == core.uds_request_id and standard:
@@ -214,6 +215,8 @@ class EcuNode:
             core.ids.frame(fid, now)
             self._send_xcp(core.xcp_request(msg.data))
             self._pending_sent = now
+        elif not standard:
+            core.faults.unknown_id += 1
         else:
             arrival = now
             if fid == self._tps_id:
