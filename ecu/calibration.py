@@ -2,6 +2,10 @@
 
 A calibration is a mapping ``section -> {key: value}``. Overrides come from the command line as
 ``SECTION.KEY=VALUE`` and must name an existing key; the value is converted to that key's type.
+Every number, from the file or an override, and every number of a list, must be finite: NaN and
+infinity (TOML ``nan``, ``inf``; ``float()`` takes "nan", "inf", "infinity") are refused here, for
+every key at once, with a one-line :class:`CalibrationError` (a NaN gain compares false with
+every limit a controller checks, so it would start and command nothing).
 
 >>> cal = load(overrides={"pid.kp": "55"})
 >>> cal["pid"]["kp"], cal["model"]["n"]
@@ -10,6 +14,7 @@ A calibration is a mapping ``section -> {key: value}``. Overrides come from the 
 
 from __future__ import annotations
 
+import math
 import tomllib
 from importlib import resources
 from pathlib import Path
@@ -34,14 +39,20 @@ def _convert(text: str, like: Any, name: str) -> Any:
         raise CalibrationError(f"{name} expects true or false, got {text!r}")
     if isinstance(like, (int, float)):
         try:
-            return float(text)
+            value = float(text)
         except ValueError:
             raise CalibrationError(f"{name} expects a number, got {text!r}") from None
+        if not math.isfinite(value):
+            raise CalibrationError(f"{name} expects a finite number, got {text!r}")
+        return value
     if isinstance(like, list):
         try:
-            return [float(v) for v in text.strip("[]").split(",") if v.strip()]
+            values = [float(v) for v in text.strip("[]").split(",") if v.strip()]
         except ValueError:
             raise CalibrationError(f"{name} expects a comma-separated list of numbers, got {text!r}") from None
+        if not all(math.isfinite(v) for v in values):
+            raise CalibrationError(f"{name} expects a comma-separated list of finite numbers, got {text!r}")
+        return values
     return text
 
 
@@ -65,6 +76,7 @@ def load(path: str | Path | None = None, overrides: Mapping[str, str] | None = N
                         for k, v in table.items()}
     if path != DEFAULT_PATH:
         _check_like(cal, load(), path)
+    _check_finite(cal, path)
     for name, text in (overrides or {}).items():
         section, _, key = name.partition(".")
         if section not in cal or key not in cal[section]:
@@ -101,6 +113,18 @@ def _check_like(cal: Calibration, packaged: Calibration, path: Path) -> None:
     if problems:
         raise CalibrationError(f"calibration file {path}: {'; '.join(problems)} (ecu/calibration.toml has every "
                                "key; ecu --save-calibration writes a complete file)")
+
+
+def _check_finite(cal: Calibration, path: Path) -> None:
+    """Every number of a calibration file, alone or in a list, is finite: else a one-line
+    CalibrationError naming the first key that is not."""
+    for name, table in cal.items():
+        for key, value in table.items():
+            values = value if isinstance(value, list) else [value]
+            for v in values:
+                if isinstance(v, float) and not math.isfinite(v):
+                    raise CalibrationError(f"calibration file {path}: {name}.{key} must be a finite number, "
+                                           f"got {v!r}" + (f" in {value!r}" if isinstance(value, list) else ""))
 
 
 def _unknown_key(cal: Calibration, name: str, section_name: str, key: str) -> str:

@@ -248,6 +248,34 @@ def test_a_calibration_file_is_the_packaged_ones_shape(tmp_path):
     assert_one_line_error(run("ecu", *fresh_bus(), "--calibration", str(tmp_path / "part.toml")), "missing [model]")
 
 
+def test_a_calibration_number_that_is_not_finite_is_a_one_line_error(tmp_path):
+    from ecu import calibration
+
+    for name, text in (("bc.k1", "nan"), ("pid.kp", "inf"), ("uds.security_delay_s", "inf"),
+                       ("model.J", "-inf"), ("bc.k2", "-Infinity")):
+        with pytest.raises(calibration.CalibrationError, match=re.escape(f"{name} expects a finite number, got {text!r}")):
+            calibration.load(overrides={name: text})
+    with pytest.raises(calibration.CalibrationError, match=re.escape("stbc.fuzzy_k1_peaks expects a comma-separated "
+                                                                     "list of finite numbers, got '30,nan,60'")):
+        calibration.load(overrides={"stbc.fuzzy_k1_peaks": "30,nan,60"})
+    packaged = calibration.DEFAULT_PATH.read_text()
+    path = tmp_path / "cal.toml"
+    # the first k1 / kp / fuzzy_k1_peaks at a line's start are [bc]'s, [pid]'s, [stbc]'s
+    for line, value, needle in ((r"k1 = \S+", "k1 = nan", "bc.k1 must be a finite number, got nan"),
+                                (r"kp = \S+", "kp = inf", "pid.kp must be a finite number, got inf"),
+                                (r"security_delay_s = \S+", "security_delay_s = -inf",
+                                 "uds.security_delay_s must be a finite number, got -inf"),
+                                (r"fuzzy_k1_peaks = \[", "fuzzy_k1_peaks = [nan, ",
+                                 "stbc.fuzzy_k1_peaks must be a finite number, got nan in [nan, ")):
+        path.write_text(re.sub("(?m)^" + line, lambda m: value, packaged, count=1))
+        with pytest.raises(calibration.CalibrationError, match=re.escape(f"calibration file {path}: {needle}")):
+            calibration.load(path)
+    # and from the command line: the ECU does not start
+    assert_one_line_error(run("ecu", *fresh_bus(), "--controller", "bc", "--set", "bc.k1=nan"),
+                          "bc.k1 expects a finite number, got 'nan'")
+    assert_one_line_error(run("ecu", *fresh_bus(), "--calibration", str(path)), "stbc.fuzzy_k1_peaks must be a finite")
+
+
 def test_plant_whose_ecu_never_answers(tmp_path):
     log = tmp_path / "silent.blf"
     proc = run("plant", *fresh_bus(), "--peer-timeout", "0.6", "--log", str(log))
