@@ -357,3 +357,33 @@ def test_suppressed_positive_responses():
     assert ask(core, "3e80") is None
     assert ask(core, "1181") is None
     assert ask(core, "1003") == "5003003201f4"
+
+
+def test_a_write_for_a_controller_not_running_is_conditions_not_correct_whatever_its_data():
+    # ISO 14229-1's WriteDataByIdentifier order: conditionsNotCorrect (0x22) is checked before
+    # requestOutOfRange (0x31) for the data record
+    for running, other, running_bad, other_bad in (
+            ("bc", "0121", "0120" "00000000" "42b40000", "ff800000" "42b40000" "3f800000"),   # kp -inf
+            ("fuzzy-pid-ff", "0120", "0121" "ff800000" "42b40000" "3f800000", "00000000" "42b40000")):  # k1 0
+        core = new_core(running)
+        ask(core, "1003")
+        unlock(core)
+        assert ask(core, "2e" + other + other_bad) == "7f2e22", running
+        assert ask(core, "2e" + running_bad) == "7f2e31", running     # the running law's range: 0x31
+        assert ask(core, "2e" + other + "00") == "7f2e13", running     # the length still first
+
+
+def test_clear_takes_the_2020_memory_selection_of_the_primary_memory():
+    core = new_core()
+    for _ in range(core.dtcs.config("P2135").confirm_count):
+        core.dtcs.report("P2135", True)
+
+    def stored() -> str:                                               # confirmed DTC records
+        return ask(core, "190208")[6:]
+    assert stored()[:6] == f"{dtc_number('P2135'):06x}"
+    assert ask(core, "14ffffff01") == "7f1431"                         # a user-defined memory: none
+    assert ask(core, "14ffffff0000") == "7f1413"
+    assert stored()                                                    # nothing cleared
+    assert ask(core, "14ffffff00") == "54"                             # MemorySelection 0x00: primary
+    assert not stored()
+    assert ask(core, "14ffffff") == "54"                               # and without it, as before

@@ -53,8 +53,9 @@ DID      name                         len   encoding                            
 
 Writes (WriteDataByIdentifier, extended session after SecurityAccess level 1) change the live
 controller at once and the ECU's calibration, so they survive an ECUReset (not a restart). A
-write for a controller that is not running answers 0x22 conditionsNotCorrect; a value out of
-range or not finite 0x31 requestOutOfRange; a wrong length 0x13.
+write for a controller that is not running answers 0x22 conditionsNotCorrect, whatever the
+data; a value out of range or not finite 0x31 requestOutOfRange; a wrong length 0x13 (ISO
+14229-1's order: the length, then the conditions, then the data's range).
 """
 
 from __future__ import annotations
@@ -153,11 +154,11 @@ def build(core: Any) -> dict[int, Did]:
         return floats(float(core.cal["bc"]["k1"]), float(core.cal["bc"]["k2"]))
 
     def bc_write(data: bytes) -> int | None:
+        if core.controller.name != "bc":
+            return CONDITIONS_NOT_CORRECT
         k1, k2 = struct.unpack(">2f", data)
         if not all(math.isfinite(k) and 0.0 < k <= BC_GAIN_MAX for k in (k1, k2)):
             return REQUEST_OUT_OF_RANGE
-        if core.controller.name != "bc":
-            return CONDITIONS_NOT_CORRECT
         core.set_gains("bc", {"k1": k1, "k2": k2})
         return None
 
@@ -169,11 +170,11 @@ def build(core: Any) -> dict[int, Did]:
         return floats(float(sec["kp"]), float(sec["ki"]), float(sec["kd"]))
 
     def pid_write(data: bytes) -> int | None:
+        if core.controller.name not in PID_CONTROLLERS:
+            return CONDITIONS_NOT_CORRECT
         values = struct.unpack(">3f", data)
         if not all(math.isfinite(v) and lo <= v <= hi for v, (lo, hi) in zip(values, PID_LIMITS)):
             return REQUEST_OUT_OF_RANGE
-        if core.controller.name not in PID_CONTROLLERS:
-            return CONDITIONS_NOT_CORRECT
         core.set_gains(core.controller.name, dict(zip(("kp", "ki", "kd"), values)))
         return None
 

@@ -14,7 +14,9 @@ SID     service                        session  sub-functions / parameters
 0x10    DiagnosticSessionControl       D E      0x01 default, 0x03 extended; response carries
                                                 P2 (ms) and P2* (10 ms units)
 0x11    ECUReset                       D E      0x01 hard, 0x02 key off/on, 0x03 soft
-0x14    ClearDiagnosticInformation     D E      group 0xFFFFFF (all) or one DTC number
+0x14    ClearDiagnosticInformation     D E      group 0xFFFFFF (all) or one DTC number, and
+                                                the optional MemorySelection byte of
+                                                ISO 14229-1:2020 (0x00 primary memory only)
 0x19    ReadDTCInformation             D E      0x01 number by status mask, 0x02 DTCs by
                                                 status mask, 0x0A supported DTCs
 0x22    ReadDataByIdentifier           D E      up to ``MAX_DIDS`` identifiers per request
@@ -30,11 +32,12 @@ NRCs, checked in the order of ISO 14229-1's general and per-service flow charts:
 0x11 serviceNotSupported, 0x7F serviceNotSupportedInActiveSession, 0x13
 incorrectMessageLengthOrInvalidFormat (minimum length first, the exact length after the
 sub-function or identifier is known), 0x12 subFunctionNotSupported, 0x31 requestOutOfRange
-(unknown DID or DTC group, a value out of range), 0x33 securityAccessDenied (a write while
-locked), 0x22 conditionsNotCorrect (a write the ECU cannot take now), 0x24
-requestSequenceError (sendKey without a seed), 0x35 invalidKey, 0x36 exceededNumberOfAttempts
-(the ``max_attempts``-th wrong key; starts the delay), 0x37 requiredTimeDelayNotExpired
-(requestSeed during the delay).
+(unknown DID, DTC group or memory selection), 0x33 securityAccessDenied (a write while
+locked), 0x22 conditionsNotCorrect (a write the ECU cannot take now), 0x31 requestOutOfRange
+(a written value out of range: after 0x22, as the WriteDataByIdentifier chart checks the
+conditions before the data), 0x24 requestSequenceError (sendKey without a seed), 0x35
+invalidKey, 0x36 exceededNumberOfAttempts (the ``max_attempts``-th wrong key; starts the
+delay), 0x37 requiredTimeDelayNotExpired (requestSeed during the delay).
 
 **Security access, level 1.** The seed is 4 random bytes from a PRNG seeded once per ECU start
 (``[uds] rng_seed``; 0 seeds it from the operating system). The key is::
@@ -74,6 +77,8 @@ log = logging.getLogger(__name__)
 
 SESSION_DEFAULT = 0x01
 SESSION_EXTENDED = 0x03
+#: ClearDiagnosticInformation's MemorySelection (ISO 14229-1:2020) of the ECU's one DTC memory
+PRIMARY_MEMORY = 0x00
 
 # service identifiers
 DSC, ECU_RESET, CLEAR_DTC, READ_DTC, RDBI, SECURITY, WDBI, TESTER_PRESENT = (
@@ -400,8 +405,10 @@ class UdsServer:
     def _clear_dtc(self, req: bytes, now_s: float) -> bytes:
         if self.dtcs is None:
             return self._nrc(CLEAR_DTC, SERVICE_NOT_SUPPORTED)
-        if len(req) != 4:
+        if len(req) not in (4, 5):               # groupOfDTC [+ MemorySelection, ISO 14229-1:2020]
             return self._nrc(CLEAR_DTC, INCORRECT_LENGTH)
+        if len(req) == 5 and req[4] != PRIMARY_MEMORY:   # the ECU has no user-defined memory
+            return self._nrc(CLEAR_DTC, REQUEST_OUT_OF_RANGE)
         if not self.dtcs.clear(int.from_bytes(req[1:4], "big")):
             return self._nrc(CLEAR_DTC, REQUEST_OUT_OF_RANGE)
         if self.on_clear is not None:
