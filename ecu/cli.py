@@ -173,7 +173,8 @@ def _summary(core: EcuCore) -> None:
           f"unsynced {f.unsynced}, retransmissions answered {f.reanswered}, software {f.software}", file=sys.stderr)
     c = core.ids.counters
     print(f"{PROG}: intrusion detection: second sender {c.second_sender}, rate anomalies {c.rate_anomalies}, "
-          f"high-priority flood frames {c.flood_frames} ({c.floods} floods)", file=sys.stderr)
+          f"high-priority flood frames {c.flood_frames} ({c.floods} floods), UDS frames out of turn "
+          f"{c.diag_out_of_turn}", file=sys.stderr)
     if core.secoc is not None:
         print(f"{PROG}: SecOC: {core.secoc.stats.describe()}", file=sys.stderr)
     stored = [(dtc_code(n), s) for n, s in core.dtcs.by_status_mask(CDTC | PDTC)]

@@ -136,7 +136,7 @@ DTCS = (
     ("U1108", "ETC_PEDAL authentication failed (SecOC MAC or freshness)", True, (3, 1)),
     # intrusion detection (ecu/diagnostics/ids.py): one check per IDS window (100 TPS frames or 0.1 s)
     ("U1410", "Second sender on an ECU transmit ID (intrusion)", False, (1, 10)),
-    ("U1411", "Frame rate above the DBC cycle time (intrusion)", False, (1, 10)),
+    ("U1411", "Frame rate above the DBC cycle time, or UDS frames out of turn (intrusion)", False, (1, 10)),
     ("U1412", "Flood of high-priority unknown frames (intrusion)", False, (1, 10)),
 ) + MONITOR_DTCS + FLOW_DTCS   # level 2 and 3 monitoring (ecu/diagnostics/monitoring.py, ecu/diagnostics/flow.py)
 

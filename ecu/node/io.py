@@ -17,6 +17,7 @@ import dbc
 from dbc.cli import UsageError
 from dbc.recorder import Recorder
 from ecu.diagnostics import dtc
+from ecu.diagnostics.ids import ARRIVAL_MAX_LAG_S
 from ecu.node.core import EcuCore
 from ecu.xcp.daq import MAX_DAQ
 from ecu.xcp.slave import PENDING_EVENT_S
@@ -24,6 +25,13 @@ from ecu.xcp.slave import PENDING_EVENT_S
 log = logging.getLogger(__name__)
 
 __all__ = ["EcuNode", "DiagLink"]
+
+
+def _arrival_s(msg: can.Message) -> float:
+    """When a frame arrived, on the host clock (time.time()): its receive timestamp where the
+    interface gives one on that clock (udp_multicast, SocketCAN: the kernel's), else now."""
+    wall = time.time()
+    return msg.timestamp if 0.0 <= wall - msg.timestamp < ARRIVAL_MAX_LAG_S else wall
 
 
 class DiagLink:
@@ -38,6 +46,9 @@ class DiagLink:
         self._send = send
         self._rx: collections.deque = collections.deque()
         self.errors = 0
+        #: when the last frame went out (time.time(), just before the send): the intrusion
+        #: detector's end of a response (ecu/diagnostics/ids.py, the UDS request ID's turns)
+        self.sent_s = 0.0
         params = {"stmin": 0, "blocksize": 0, "tx_padding": padding, "logger_name": "ecu.isotp"}
         logging.getLogger("ecu.isotp").setLevel(logging.ERROR)
         self.layer = isotp.TransportLayerLogic(
@@ -49,6 +60,7 @@ class DiagLink:
         return self._rx.popleft() if self._rx else None
 
     def _txfn(self, msg: isotp.CanMessage) -> None:
+        self.sent_s = time.time()
         self._send(can.Message(arbitration_id=msg.arbitration_id, is_extended_id=False,
                                dlc=msg.dlc, data=bytes(msg.data)))
 
@@ -74,6 +86,17 @@ class DiagLink:
     @property
     def busy(self) -> bool:
         return self.layer.transmitting() or self.layer.is_rx_active()
+
+    @property
+    def receiving(self) -> bool:
+        """A segmented request is being received (the ECU waits for its consecutive frames)."""
+        return self.layer.is_rx_active()
+
+    @property
+    def sending(self) -> bool:
+        """A segmented response is being sent (the ECU waits for flow control or sends its
+        consecutive frames)."""
+        return self.layer.transmitting()
 
 
 class EcuNode:
@@ -107,6 +130,8 @@ class EcuNode:
         self._pending_sent = 0.0       # when the last XCP command or EV_CMD_PENDING went
         self._last_tps = 0.0           # when the last ETC_TPS frame came (run: from its start)
         self._diag_active = False      # an ISO-TP exchange is under way (checked only then)
+        self._diag_arrival = 0.0       # when the last frame on the UDS request ID arrived
+        self._answering = False        # a response is being sent (for the IDS: when it ends)
         #: frames sent, not yet seen echoed: (ID, data) -> their send numbers, oldest first
         self._sent: dict[tuple[int, bytes], collections.deque] = {}
         self._sent_order: collections.deque = collections.deque()   # (send number, key)
@@ -204,7 +229,10 @@ class EcuNode:
         core, fid = self.core, msg.arbitration_id
         if fid == core.uds_request_id:
             core.ids.frame(fid, now)
-            self.diag.feed(msg)
+            diag = self.diag
+            self._diag_arrival = arrival = _arrival_s(msg)
+            core.ids.diag_frame(msg.data[0] >> 4 if msg.data else -1, arrival, diag.receiving, diag.sending)
+            diag.feed(msg)
             self._diagnostics(now)
             self._diag_active = True
         elif fid == self._xcp_cmd:
@@ -283,15 +311,21 @@ class EcuNode:
 
     def _diagnostics(self, now: float) -> None:
         core = self.core
-        for request in self.diag.process():
+        diag = self.diag
+        for request in diag.process():
+            core.ids.diag_request(self._diag_arrival)
             response = core.diag_request(request, now)
             if response is not None:
                 try:
-                    self.diag.send(response)
+                    diag.send(response)
+                    self._answering = True
                 except (ValueError, RuntimeError) as exc:
                     core.faults.isotp += 1
                     log.error("UDS response not sent: %s", exc)
-        core.faults.isotp = self.diag.errors
+        if self._answering and not diag.sending:      # its last frame is out (or it was given up)
+            core.ids.diag_answered(diag.sent_s)
+            self._answering = False
+        core.faults.isotp = diag.errors
 
     def _save_nvm(self, now: float, force: bool = False) -> None:
         core = self.core
