@@ -438,3 +438,20 @@ def test_the_ecu_summary_counts_the_exchange(capsys):
     assert plant.requests_sent == answered + ignored and sent == plant.responses_sent + plant.requests_ignored
     assert accepted == plant.responses_sent >= 2 and plant.syncs_accepted == answered >= 1
     assert refused == 0 == plant.syncs_refused
+
+
+def test_a_29_bit_frame_numbered_as_the_command_is_no_command_to_the_plant():
+    """Without SecOC only the identifier tells a command: the DBC's ETC_MOTOR_CMD is 11-bit, so
+    the same payload on the 29-bit identifier 0x0A0 is logged and ignored, not applied."""
+    import can
+
+    from plant import scenarios
+    from plant.node import PlantNode, PlantSim
+    from plant.params import ThrottleParams
+
+    plant = PlantNode(None, CODEC, PlantSim(scenarios.get("step"), ThrottleParams(), seed=1))
+    data = CODEC.encode(dbc.MOTOR_CMD, {"MotorEnable": 1, "DutyCycle_pct": 40.0}, 0)
+    extended = can.Message(arbitration_id=CMD_ID, is_extended_id=True, data=data)
+    assert plant._take(extended, None) is None
+    cmd = plant._take(can.Message(arbitration_id=CMD_ID, is_extended_id=False, data=data), None)
+    assert cmd["DutyCycle_pct"] == 40.0 and cmd["MotorEnable"] == 1
