@@ -10,7 +10,9 @@ counter of the TPS frame they answer, so a STATUS frame is paired with the lates
 the same counter, however late it came (a realtime run on a loaded machine can answer after the
 next ticks' frames), if that is less than 16 steps old; but when the log has lost the TRUTH
 frames of the steps just ahead and one of them has the answer's counter, the answer is that
-step's and is dropped (it has no truth), not paired with an older TRUTH frame. Time is k times the TRUTH cycle time (``GenMsgCycleTime``, 1 ms), never the
+step's and is dropped (it has no truth), not paired with an older TRUTH frame; so is an answer
+with the counter of a TPS frame of a lost tick since the last placed TRUTH frame, and a second
+answer to a step (the first one is the step's). Time is k times the TRUTH cycle time (``GenMsgCycleTime``, 1 ms), never the
 timestamps themselves: in a lockstep run recorded by an outside tool (candump, can.logger) the
 wall-clock timestamps run faster or slower than 1 ms per tick, and the same run must score the
 same from any recording.
@@ -24,15 +26,24 @@ the timestamps tell how many whole wraps of 16 a gap lost.
    average out).
 2. Between two consecutive TRUTH frames with counters c0, c1, d_c = (c1 - c0) mod 16, and the
    clock's estimate of the steps elapsed is g = 1 + (s1 - s_last) / tau, s_last the timestamp of
-   the last frame of any kind before the new TRUTH frame (the previous tick's answer: so a
-   lockstep ECU that is slow to answer one tick, or to answer the first, is no gap). The step
-   advances by d = d_c + 16 m, m >= 0 the whole number nearest (g - d_c) / 16 (m >= 1 when
-   d_c = 0). d_c = 0 with g < 8, or with the same values as the frame before, is a repeated
+   the last frame of the previous tick: its ETC_TPS frame (counter c0) and the ECU's answer to it
+   (the STATUS frame with counter c0 after that TPS frame, or its CMD frame if the STATUS is
+   lost), so a lockstep ECU that is slow to answer one tick, or to answer the first, is no gap;
+   without those frames, the TRUTH frame's own. Only that tick's frames count: after TRUTH frame
+   c0 they end at the first TPS, STATUS or CMD frame with another counter (a late answer to an
+   older tick, or what is left of a tick whose TRUTH frame is lost: evidence of a gap, never an
+   excuse), at a second TPS frame, at an answer before the TPS frame and after the answer. The
+   TPS frames of lost ticks between the two TRUTH frames (counters other than c0) bound the
+   steps from below: from c0 through their counters in log order to c1, every change of counter
+   at least one step. The step advances by d = d_c + 16 m, m >= 0 the whole number nearest
+   (g - d_c) / 16 and at least that bound's (m >= 1 when d_c = 0). d_c = 0 with g < 8, or with
+   the same values as the frame before, and no TPS frame of a lost tick between, is a repeated
    frame (the plant's start-up handshake repeats tick 0): skipped.
 3. The ETC_PEDAL frames' own alive counter checks every gap: the number of pedal periods
    between the last pedal frame before the gap and the first after it is known modulo 16 (160
    steps at a 10 ms pedal period, 32 at 2 ms; the period is measured from the placed pedal
-   frames): m must agree with it. A catch-up is not a loss: a realtime plant that stalled sends
+   frames; a pedal frame followed by a TPS frame of a lost tick has no known step and is left
+   out): m must agree with it. A catch-up is not a loss: a realtime plant that stalled sends
    the ticks it owes in a burst (plant.node), so when the TRUTH frames after a long gap (up to
    8) come at under half the tick interval, or the gap is the log's last, it was a delay: m is
    the smallest value the pedal counter allows (0 if no pedal frame can tell: none within 32
@@ -43,7 +54,11 @@ the timestamps tell how many whole wraps of 16 a gap lost.
 
 Limits of the rule, stated: the timestamps only decide whole wraps, so an error of up to 8 ticks
 in the clock's estimate is harmless, and the pedal counter overrules the clock within its range
-(160 steps at 10 ms, 32 at 2 ms). Without a pedal frame to tell (a log without ETC_PEDAL, or a
+(160 steps at 10 ms, 32 at 2 ms). A lost burst whose kept frames before it end at a tick's TPS
+frame and whose kept frames after it begin with an answer carrying that tick's counter (1 in 16
+of the bursts cut at those two places) looks like that tick answered late: the clock sees no
+gap, and when d_c = 1 the burst reads as no loss. A lost TPS frame and an answer to it later
+than 8 tick intervals in a wall-clock recording of a lockstep run reads as lost wraps. Without a pedal frame to tell (a log without ETC_PEDAL, or a
 gap just before the log's end), a wall-clock recording of a lockstep run that paused for more
 than 8 of its own tick intervals between an answer and the next tick, without losing a frame,
 reads as lost wraps: warned and counted, never silent. Lockstep logs from the bench's own
@@ -54,8 +69,9 @@ voltage through dbc.transfer's pedal transfer function, times the bench conventi
 ``dbc.transfer.PEDAL_FULL_DEG`` (the ECU's default pedal map), clamped to the target limits of
 the ECU's default calibration (``DEMAND_MIN_DEG``..``DEMAND_MAX_DEG`` = 2..88 deg,
 [sensing] target_min_deg / target_max_deg; a test holds them equal). Each sample is placed at
-the step it was sent in: that of the ETC_TPS frame that follows it in the same tick (by its
-counter, so a lost TRUTH frame does not move it), else that of the TRUTH frame it followed. The
+the step it was sent in: that of the ETC_TPS frame that follows it in the same tick (a TPS frame
+after a lost TRUTH frame: the step the counters of the TPS frames since the last placed TRUTH
+frame reach, so a lost TRUTH frame does not move it), else that of the TRUTH frame it followed. The
 samples are linearly interpolated onto the steps; the pedal period comes from the frames, not
 from a constant. Before the first sample the demand is NaN, after the last it holds.
 
@@ -148,13 +164,17 @@ class Placement:
         return int(sum(n for _, n in self.gaps))
 
 
-def place_steps(counters, stamps, after_stamps=None, same_as_previous=None, pedal=None) -> Placement:
+def place_steps(counters, stamps, after_stamps=None, same_as_previous=None, pedal=None,
+                least=None) -> Placement:
     """Step indices of a log's TRUTH frames from their alive counters and timestamps (the rule
-    of the module docstring). ``after_stamps[i]``: the timestamp of the last frame of any kind
-    before TRUTH frame i (default: the previous TRUTH frame's); ``same_as_previous[i]``: frame i
-    carries the same values as the last placed TRUTH frame (a repeat, e.g. the handshake);
-    ``pedal``: (index of the TRUTH frame it followed, alive counter) of each ETC_PEDAL frame,
-    in log order, for the cross-check of step 3."""
+    of the module docstring). ``after_stamps[i]``: the timestamp of the last frame of the tick of
+    TRUTH frame i - 1 before TRUTH frame i (its TPS frame and the ECU's answer, read_log; default:
+    none, the clock runs from TRUTH frame i - 1); ``same_as_previous[i]``: frame i carries the
+    same values as the last placed TRUTH frame (a repeat, e.g. the handshake); ``pedal``: (index
+    of the TRUTH frame it followed, -1 if its tick is unknown, alive counter) of each ETC_PEDAL
+    frame, in log order, for the cross-check of step 3; ``least[i]``: the fewest steps from TRUTH
+    frame i - 1 to frame i that the TPS frames between them show (step 2; default: the counters'
+    own difference)."""
     c = np.asarray(counters, dtype=int)
     s = np.asarray(stamps, dtype=float)
     n = len(c)
@@ -197,24 +217,30 @@ def place_steps(counters, stamps, after_stamps=None, same_as_previous=None, peda
         if iv[i - 1] > 0:
             total, count = total - iv[i - 1], count - 1
         tau = total / count if count > 0 else tau_global
-        since = s[i] - (s[last] if after_stamps is None else max(s[last], after_stamps[i]))
-        # steps elapsed by the clock: from the previous TRUTH frame, or 1 + the time since the
-        # last frame of the previous tick (its answer), in tick intervals
-        g = (since / tau if after_stamps is None else 1.0 + since / tau) if tau > 0 else float(dc)
-        if dc == 0 and (g < 8 or (same_as_previous is not None and same_as_previous[i])):
+        # steps elapsed by the clock: 1 + the time since the last frame of the previous tick (its
+        # answer), in tick intervals; without those frames, the time since the previous TRUTH frame
+        if after_stamps is None:
+            g = (s[i] - s[last]) / tau if tau > 0 else float(dc)
+        else:
+            g = 1.0 + (s[i] - max(s[last], after_stamps[i])) / tau if tau > 0 else float(dc)
+        # the wraps the TPS frames of lost ticks show at least (least is dc + 16 m_least)
+        m_least = max(0, (int(least[i]) - dc) // 16) if least is not None else 0
+        if dc == 0 and not m_least and (g < 8 or (same_as_previous is not None and same_as_previous[i])):
             repeated += 1
             continue
-        m = max(0, int(round((g - dc) / 16.0)))
+        m = max(m_least, int(round((g - dc) / 16.0)))
         if dc == 0:
             m = max(1, m)
         if dc != 1 or m:
             allowed = _pedal_check(c, i, k + dc, m, dc == 0, ped_ti, ped_c, next_ped, last_ped, period)
+            if allowed is not None:
+                allowed = [mm for mm in allowed if mm >= m_least]
             # a delay, not a loss: a catch-up burst (the frames after the gap come at under half
             # the tick interval) or the log's last gap
             after = min(8, n - 1 - i)
             delay = bool(m and dc and (after == 0 or s[i + after] - s[i] < 0.5 * after * tau))
             if allowed is None:               # no pedal frame to tell
-                m = 0 if delay else m
+                m = m_least if delay else m
             elif allowed:
                 m = min(allowed) if delay else min(allowed, key=lambda mm: abs(mm - m))
         d = dc + 16 * m
@@ -232,20 +258,23 @@ def _pedal_check(c, i, k_no_wrap, m_clock, need_wrap, ped_ti, ped_c, next_ped, l
     ETC_PEDAL counter allows; None when the pedal frames cannot tell (module docstring, step 3)."""
     if last_ped is None or not period or next_ped >= len(ped_ti):
         return None
-    ti = int(ped_ti[next_ped])               # the first pedal frame at or after TRUTH frame i
-    if ti < i or ti - i > 32:
+    j = next_ped                             # the first pedal frame at or after TRUTH frame i
+    while j < len(ped_ti) and ped_ti[j] < i:  # (one in the gap, its tick unknown, cannot tell)
+        j += 1
+    if j >= len(ped_ti) or ped_ti[j] - i > 32:
         return None
+    ti = int(ped_ti[j])
     for q in range(i + 1, ti + 1):           # consecutive TRUTH frames up to it
         if (int(c[q]) - int(c[q - 1])) & 0xF != 1:
             return None
-    n_pedal = (ped_c[next_ped] - last_ped[1]) & 0xF
+    n_pedal = (ped_c[j] - last_ped[1]) & 0xF
     span = 16 * period
     return [mm for mm in range((1 if need_wrap else 0), m_clock + 12)
             if (k_no_wrap + 16 * mm + (ti - i) - last_ped[0] - n_pedal * period) % span == 0]
 
 
 def _answered_step(step: int, next_step: int | None, counter: int, known: int | None) -> int | None:
-    """The step an answer (STATUS, CMD, or the TPS frame after a pedal sample) with ``counter``
+    """The step an answer (STATUS, CMD) with ``counter``
     belongs to, ``step`` being the latest placed TRUTH frame's and ``next_step`` the next one's:
     ``known``, the latest TRUTH frame with that counter, if it is less than 16 steps old (an
     answer can come late), unless a step between ``step`` and ``next_step`` with that counter
@@ -277,11 +306,19 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
     events: list[tuple] = []            # (kind, truth index, values)
     truth_c: list[int] = []
     truth_s: list[float] = []
-    truth_after: list[float] = []       # timestamp of the frame before each TRUTH frame
+    truth_after: list[float] = []       # the last frame of the previous TRUTH frame's tick before it
+    truth_least: list[int] = []         # the fewest steps since the previous TRUTH frame (its TPS frames)
     truth_same: list[bool] = []         # same values as the TRUTH frame before (a repeat)
-    truth_pedal: list[tuple] = []       # (TRUTH frame it followed, counter) per ETC_PEDAL frame
-    last_stamp = -np.inf
+    truth_pedal: list[list] = []        # [TRUTH frame it followed or -1, counter] per ETC_PEDAL frame
     last_truth = None
+    # the tick of the latest TRUTH frame: its counter, the timestamp of its last frame so far (up to
+    # the ECU's answer: its STATUS frame, or CMD if that is lost), whether the frames since are all
+    # of its tick (no TPS, STATUS or CMD frame with another counter), whether its TPS frame (1)
+    # and its answer (2) came; the TPS
+    # frames of ticks whose TRUTH frame was lost: the steps they show since it and the counter of
+    # the latest; its pedal frames not yet followed by a TPS frame
+    tick_c, tick_end, own, seen, least, least_c = -1, -np.inf, False, 0, 0, -1
+    open_pedal: list[list] = []
     bad: dict[str, int] = {}
     frames = 0
     mdf.need(path)
@@ -300,22 +337,46 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
                 bad[exc.kind] = bad.get(exc.kind, 0) + 1
                 continue
             fid = msg.arbitration_id
-            if fid == pedal_id:
-                truth_pedal.append((len(truth_c) - 1, v[spec.counter_signal]))
+            cc = v[spec.counter_signal]
+            stamp = float(msg.timestamp)
             if fid == truth_id:
-                values = (v[spec.counter_signal], v["TrueAngle_deg"])
-                truth_c.append(values[0])
-                truth_s.append(float(msg.timestamp))
-                truth_after.append(last_stamp)
+                values = (cc, v["TrueAngle_deg"])
+                truth_c.append(cc)
+                truth_s.append(stamp)
+                truth_after.append(tick_end)
+                truth_least.append(least + ((cc - least_c) & 0xF))
                 truth_same.append(values == last_truth)
                 last_truth = values
-            last_stamp = float(msg.timestamp)
-            events.append((fid, len(truth_c) - 1, v[spec.counter_signal], v))
+                tick_c, tick_end, own, seen, least, least_c = cc, stamp, True, 0, 0, cc
+                open_pedal = []
+            elif fid == pedal_id:
+                entry = [len(truth_c) - 1 if least_c == tick_c else -1, cc]
+                truth_pedal.append(entry)
+                open_pedal.append(entry)
+            elif cc == tick_c:                  # TPS, STATUS or CMD of the latest TRUTH frame's tick
+                if fid == tps_id:               # (a second TPS frame is another tick's, and so
+                    own, open_pedal = own and not seen, []
+                    seen = 1
+                else:                           # is an answer before it or after the answer)
+                    own = own and seen == 1
+                    seen |= 2
+                if own:
+                    tick_end = stamp
+                own = own and seen == 1         # the ECU's answer ends the tick
+            else:                               # another tick's: a late answer, or a lost tick
+                own = False
+                if fid == tps_id:               # a tick whose TRUTH frame is lost
+                    least += (cc - least_c) & 0xF
+                    least_c = cc
+                    for entry in open_pedal:    # pedal frames of that tick: its step unknown
+                        entry[0] = -1
+                    open_pedal = []
+            events.append((fid, len(truth_c) - 1, cc, v))
     except Exception as exc:  # a truncated or corrupt file: keep what was read
         bad["unreadable"] = bad.get("unreadable", 0) + 1
         if not truth_c:
             raise UsageError(f"cannot read log {path}: {exc}") from None
-    placed = place_steps(truth_c, truth_s, truth_after, truth_same, truth_pedal)
+    placed = place_steps(truth_c, truth_s, truth_after, truth_same, truth_pedal, truth_least)
 
     # pass 2: pair as before, with the placed step of each TRUTH frame
     rows: dict[int, list] = {}          # step -> row
@@ -330,8 +391,9 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
         next_after[ti] = nxt
         if placed.steps[ti] >= 0:
             nxt = int(placed.steps[ti])
-    step, next_step = -1, None
+    step, next_step, step_c, path_c, path = -1, None, -1, -1, 0
     pending: list[float] = []           # pedal samples waiting for the TPS frame of their tick
+    lost_c: set[int] = set()            # counters of TPS frames of lost ticks since the last step
     for fid, ti, c, v in events:
         if fid == truth_id:
             k = int(placed.steps[ti])
@@ -341,8 +403,9 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
                 pedal_k.extend([step] * len(pending))
                 pedal_v.extend(pending)
             pending = []
-            step, next_step = k, next_after[ti]
+            step, next_step, step_c, path_c, path = k, next_after[ti], c, c, 0
             truth_at[c] = (k, v["TrueAngle_deg"])
+            lost_c = set()
             continue
         if step < 0:
             continue
@@ -350,23 +413,32 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
         if fid == pedal_id:
             pending.append(v["APP1_Voltage"])
         elif fid == tps_id:
-            k = _answered_step(step, next_step, c, known)
+            if c == step_c:
+                k = step
+            else:                         # a TPS frame is never late: a lost tick's, the steps
+                lost_c.add(c)             # from the last placed one through their counters
+                path += (c - path_c) & 0xF
+                path_c = c
+                k = step + path if next_step is None or step + path < next_step else None
             raw_at[c] = (k, 0.5 * sum(tps_angles_deg(v["TPS1_Voltage"], v["TPS2_Voltage"])))
             if pending:                   # the tick's TPS frame names its step (its TRUTH may be lost)
                 pedal_k.extend([step if k is None else k] * len(pending))
                 pedal_v.extend(pending)
                 pending = []
-        elif fid == status_id and known is not None:
+        elif c in lost_c or known is None:
+            continue                      # an answer to a lost tick's TPS frame
+        elif fid == status_id:
+            # the first answer only: a second one with the step's counter is a lost tick's
             k = _answered_step(step, next_step, c, known)
-            if k == known:
+            if k == known and k not in rows:
                 angle = truth_at[c][1]
                 raw_k, raw = raw_at.get(c, (None, np.nan))
                 rows[k] = [k * dt, angle, v["TargetAngle_deg"], v["EstimatedAngle_deg"],
                            raw if raw_k == k else np.nan, v["GainK1"], v["GainK2"],
                            v["EcuState"], np.nan]
-        elif fid == cmd_id and known is not None:
+        elif fid == cmd_id:
             row = rows.get(known) if _answered_step(step, next_step, c, known) == known else None
-            if row is not None:
+            if row is not None and np.isnan(row[8]):
                 row[8] = v["DutyCycle_pct"]
     keys = sorted(rows)
     a = np.array([rows[k] for k in keys], dtype=float).reshape(-1, 9)

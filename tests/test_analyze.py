@@ -28,6 +28,7 @@ pytestmark = pytest.mark.slow
 
 TRUTH_ID = dbc.Codec(dbc.load()).spec(dbc.TRUTH).frame_id
 TPS_ID = dbc.Codec(dbc.load()).spec(dbc.TPS).frame_id
+ANSWER_IDS = {dbc.Codec(dbc.load()).spec(n).frame_id for n in (dbc.STATUS, dbc.MOTOR_CMD)}
 
 
 @pytest.fixture(scope="module")
@@ -71,12 +72,14 @@ def _drop_ticks(msgs, orig_t0, first, last, only_truth=False, only=None):
 
 def _same_placement(run, ref, demand_atol=0.0):
     """Every step of ``run`` is a step of ``ref`` at the same time, with the same values (the
-    demand within ``demand_atol`` where pedal samples were lost and it interpolates across)."""
+    demand within ``demand_atol`` where pedal samples were lost and it interpolates across; not
+    compared with None)."""
     idx = np.searchsorted(ref.t, run.t)
     assert np.allclose(ref.t[idx], run.t, atol=1e-12)
     for name in ("true_deg", "target_deg", "duty_pct"):
         np.testing.assert_array_equal(getattr(run, name), getattr(ref, name)[idx], err_msg=name)
-    np.testing.assert_allclose(run.demand_deg, ref.demand_deg[idx], rtol=0, atol=demand_atol)
+    if demand_atol is not None:
+        np.testing.assert_allclose(run.demand_deg, ref.demand_deg[idx], rtol=0, atol=demand_atol)
 
 
 def test_a_clean_recording_has_no_missing_step(recorded):
@@ -110,6 +113,45 @@ def test_dropped_frames_and_a_gap_longer_than_16_are_placed_and_counted(recorded
     # the pedal samples of ticks 3000-3030 are lost: across them the demand interpolates
     # between its neighbours, within the pedal's noise (2 mV = 0.045 deg RMS) on this plateau
     _same_placement(run, ref, demand_atol=0.2)
+
+
+def _late_answers(msgs, lag_s=2.3e-3):
+    """The frames as a loaded realtime run logs them: every ECU answer (STATUS, CMD) 2.3 ticks
+    late, after the next ticks' TRUTH and TPS frames (log order by timestamp)."""
+    out = [can.Message(timestamp=m.timestamp + (lag_s if m.arbitration_id in ANSWER_IDS else 0.0),
+                       arbitration_id=m.arbitration_id, data=m.data, is_extended_id=m.is_extended_id,
+                       dlc=m.dlc) for m in msgs]
+    return sorted(out, key=lambda m: m.timestamp)
+
+
+@pytest.mark.parametrize("late", [False, True])
+@pytest.mark.parametrize("offset,length", [(1, 700), (2, 701), (3, 300), (4, 1502), (0, 350)])
+def test_a_lost_burst_cut_at_any_frame_is_counted_whole(recorded, late, offset, length):
+    # a burst of frames lost from an arbitrary frame on (not at a TRUTH frame): what is left of
+    # the tick the burst ends in (its TPS, STATUS, CMD frames) is evidence of the gap, not an
+    # answer to the tick before it; every TRUTH frame cut is a missing step, the time axis whole
+    out, _, msgs, ref = recorded
+    t0 = msgs[0].timestamp
+    msgs = _late_answers(msgs) if late else msgs
+    first = next(i for i, m in enumerate(msgs) if m.arbitration_id == TRUTH_ID
+                 and round((m.timestamp - t0) / 1e-3) == 3000) + offset
+    cut = msgs[first:first + length]
+    truth_cut = [round((m.timestamp - t0) / 1e-3) for m in cut if m.arbitration_id == TRUTH_ID]
+    run = read_log(_write(out / f"burst-{late}-{offset}-{length}.blf", msgs[:first] + msgs[first + length:]))
+    assert run.steps_expected == ref.steps_expected
+    assert run.gaps == [(truth_cut[0], len(truth_cut))]
+    assert run.missing_steps >= len(truth_cut)
+    _same_placement(run, ref, demand_atol=None)     # (the pedal samples of 60-300 ticks lost)
+
+
+def test_lost_truth_frames_of_50_ticks_are_50_missing_steps(recorded):
+    # the TRUTH frames alone of ticks 3000-3049 lost: their TPS frames and the ECU's answers are
+    # there (counters of other ticks: never the excuse of a slow answer) and show every step
+    out, _, msgs, ref = recorded
+    run = read_log(_write(out / "truth50.blf", _drop_ticks(msgs, msgs[0].timestamp, 3000, 3049, only_truth=True)))
+    assert run.steps_expected == ref.steps_expected
+    assert run.gaps == [(3000, 50)] and run.missing_steps == 50
+    _same_placement(run, ref)
 
 
 def test_a_lost_tps_frame_leaves_its_step_without_raw_sensor_never_a_stale_one(recorded):
