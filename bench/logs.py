@@ -51,6 +51,11 @@ the timestamps tell how many whole wraps of 16 a gap lost.
    clock's estimate.
 4. Every step between is missing: ``RunLog.missing_steps`` counts them, ``RunLog.gaps`` lists
    (step, length) per gap.
+5. A frame stamped more than half the local tick interval before the TRUTH frame of its tick
+   is out of order (a replayed or duplicated block): a TRUTH frame before the last placed one, a
+   TPS or pedal frame before the current step's TRUTH frame, an answer before the latest TRUTH
+   frame with its counter (an answer can be late, never early). It is skipped and counted
+   (``RunLog.bad_frames["out_of_order"]``), never placed as a new step nor taken as an answer.
 
 Limits of the rule, stated: the timestamps only decide whole wraps, so an error of up to 8 ticks
 in the clock's estimate is harmless, and the pedal counter overrules the clock within its range
@@ -153,11 +158,15 @@ class RunLog:
 
 @dataclass(frozen=True)
 class Placement:
-    """Step index of each TRUTH frame (-1: a repeated frame, skipped) and the gaps."""
+    """Step index of each TRUTH frame (-1: a repeated or out-of-order frame, skipped), the gaps,
+    and the earliest timestamp a frame after each placed TRUTH frame may have (half a tick
+    interval before it: an earlier one is out of order)."""
 
     steps: np.ndarray
     gaps: list
     repeated: int
+    out_of_order: int = 0
+    floor: np.ndarray | None = None
 
     @property
     def missing(self) -> int:
@@ -171,17 +180,18 @@ def place_steps(counters, stamps, after_stamps=None, same_as_previous=None, peda
     TRUTH frame i - 1 before TRUTH frame i (its TPS frame and the ECU's answer, read_log; default:
     none, the clock runs from TRUTH frame i - 1); ``same_as_previous[i]``: frame i carries the
     same values as the last placed TRUTH frame (a repeat, e.g. the handshake); ``pedal``: (index
-    of the TRUTH frame it followed, -1 if its tick is unknown, alive counter) of each ETC_PEDAL
-    frame, in log order, for the cross-check of step 3; ``least[i]``: the fewest steps from TRUTH
+    of the TRUTH frame it followed, -1 if its tick is unknown, alive counter[, timestamp]) of each
+    ETC_PEDAL frame, in log order, for the cross-check of step 3 (one out of order left out); ``least[i]``: the fewest steps from TRUTH
     frame i - 1 to frame i that the TPS frames between them show (step 2; default: the counters'
     own difference)."""
     c = np.asarray(counters, dtype=int)
     s = np.asarray(stamps, dtype=float)
     n = len(c)
     steps = np.full(n, -1, dtype=np.int64)
+    floor = np.full(n, np.nan)
     gaps: list[tuple[int, int]] = []
     if n == 0:
-        return Placement(steps, gaps, 0)
+        return Placement(steps, gaps, 0, 0, floor)
     iv = np.diff(s)
     pos = iv[iv > 0]
     tau_global = float(np.mean(pos)) if len(pos) else 1.0
@@ -190,18 +200,21 @@ def place_steps(counters, stamps, after_stamps=None, same_as_previous=None, peda
     ped = list(pedal or [])
     ped_ti = np.array([p[0] for p in ped], dtype=np.int64)
     ped_c = [p[1] for p in ped]
+    ped_s = [p[2] if len(p) > 2 else np.inf for p in ped]
     period = None                             # pedal period in steps, from placed pedal frames
     last_ped = None                           # (step, counter) of the last placed pedal frame
     next_ped = 0                              # index into ped of the next pedal frame to place
-    repeated = 0
+    repeated = out_of_order = 0
     steps[0] = k = 0
+    floor[0] = s[0] - 0.5 * tau_global
     last = 0                                  # index of the last placed frame
+    prev_ok = True                            # frame i - 1 placed or repeated, not out of order
 
     def place_pedals(upto: int) -> None:
         nonlocal next_ped, period, last_ped
         while next_ped < len(ped) and ped_ti[next_ped] <= upto:
             ti = ped_ti[next_ped]
-            if ti >= 0 and steps[ti] >= 0:
+            if ti >= 0 and steps[ti] >= 0 and ped_s[next_ped] >= floor[ti]:
                 ks, pc = int(steps[ti]), ped_c[next_ped]
                 if last_ped is not None and ((pc - last_ped[1]) & 0xF) == 1 and ks > last_ped[0]:
                     period = ks - last_ped[0]
@@ -217,14 +230,20 @@ def place_steps(counters, stamps, after_stamps=None, same_as_previous=None, peda
         if iv[i - 1] > 0:
             total, count = total - iv[i - 1], count - 1
         tau = total / count if count > 0 else tau_global
+        if s[i] < s[last] - 0.5 * tau:        # out of order (a replayed block): never a new step
+            out_of_order += 1
+            prev_ok = False
+            continue
         # steps elapsed by the clock: 1 + the time since the last frame of the previous tick (its
         # answer), in tick intervals; without those frames, the time since the previous TRUTH frame
-        if after_stamps is None:
+        # (after an out-of-order frame, the frames before frame i are not the last placed tick's)
+        if after_stamps is None or not prev_ok:
             g = (s[i] - s[last]) / tau if tau > 0 else float(dc)
         else:
             g = 1.0 + (s[i] - max(s[last], after_stamps[i])) / tau if tau > 0 else float(dc)
         # the wraps the TPS frames of lost ticks show at least (least is dc + 16 m_least)
-        m_least = max(0, (int(least[i]) - dc) // 16) if least is not None else 0
+        m_least = max(0, (int(least[i]) - dc) // 16) if least is not None and prev_ok else 0
+        prev_ok = True
         if dc == 0 and not m_least and (g < 8 or (same_as_previous is not None and same_as_previous[i])):
             repeated += 1
             continue
@@ -248,9 +267,10 @@ def place_steps(counters, stamps, after_stamps=None, same_as_previous=None, peda
             gaps.append((k + 1, d - 1))
         k += d
         steps[i] = k
+        floor[i] = s[i] - 0.5 * tau
         last = i
         place_pedals(i)
-    return Placement(steps, gaps, repeated)
+    return Placement(steps, gaps, repeated, out_of_order, floor)
 
 
 def _pedal_check(c, i, k_no_wrap, m_clock, need_wrap, ped_ti, ped_c, next_ped, last_ped, period):
@@ -309,7 +329,7 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
     truth_after: list[float] = []       # the last frame of the previous TRUTH frame's tick before it
     truth_least: list[int] = []         # the fewest steps since the previous TRUTH frame (its TPS frames)
     truth_same: list[bool] = []         # same values as the TRUTH frame before (a repeat)
-    truth_pedal: list[list] = []        # [TRUTH frame it followed or -1, counter] per ETC_PEDAL frame
+    truth_pedal: list[list] = []        # [TRUTH frame it followed or -1, counter, time] per ETC_PEDAL frame
     last_truth = None
     # the tick of the latest TRUTH frame: its counter, the timestamp of its last frame so far (up to
     # the ECU's answer: its STATUS frame, or CMD if that is lost), whether the frames since are all
@@ -350,7 +370,7 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
                 tick_c, tick_end, own, seen, least, least_c = cc, stamp, True, 0, 0, cc
                 open_pedal = []
             elif fid == pedal_id:
-                entry = [len(truth_c) - 1 if least_c == tick_c else -1, cc]
+                entry = [len(truth_c) - 1 if least_c == tick_c else -1, cc, stamp]
                 truth_pedal.append(entry)
                 open_pedal.append(entry)
             elif cc == tick_c:                  # TPS, STATUS or CMD of the latest TRUTH frame's tick
@@ -371,7 +391,7 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
                     for entry in open_pedal:    # pedal frames of that tick: its step unknown
                         entry[0] = -1
                     open_pedal = []
-            events.append((fid, len(truth_c) - 1, cc, v))
+            events.append((fid, len(truth_c) - 1, cc, v, stamp))
     except Exception as exc:  # a truncated or corrupt file: keep what was read
         bad["unreadable"] = bad.get("unreadable", 0) + 1
         if not truth_c:
@@ -394,22 +414,30 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
     step, next_step, step_c, path_c, path = -1, None, -1, -1, 0
     pending: list[float] = []           # pedal samples waiting for the TPS frame of their tick
     lost_c: set[int] = set()            # counters of TPS frames of lost ticks since the last step
-    for fid, ti, c, v in events:
+    floor = -np.inf                     # the current step's Placement.floor
+    late = 0                            # frames other than TRUTH out of order
+    for fid, ti, c, v, stamp in events:
         if fid == truth_id:
             k = int(placed.steps[ti])
             if k < 0:
-                continue                  # a repeated frame
+                continue                  # a repeated or out-of-order frame
             if pending and step >= 0:     # no TPS frame came after them: the TRUTH frame's step
                 pedal_k.extend([step] * len(pending))
                 pedal_v.extend(pending)
             pending = []
             step, next_step, step_c, path_c, path = k, next_after[ti], c, c, 0
-            truth_at[c] = (k, v["TrueAngle_deg"])
+            floor = placed.floor[ti]
+            truth_at[c] = (k, v["TrueAngle_deg"], floor)
             lost_c = set()
             continue
         if step < 0:
             continue
         known = truth_at[c][0] if c in truth_at else None
+        # before the TRUTH frame of the tick it belongs to: the current one (TPS, pedal) or the
+        # one it answers, however late (the same counter, STATUS, CMD)
+        if stamp < (floor if fid == tps_id or fid == pedal_id or known is None else truth_at[c][2]):
+            late += 1
+            continue
         if fid == pedal_id:
             pending.append(v["APP1_Voltage"])
         elif fid == tps_id:
@@ -440,6 +468,8 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
             row = rows.get(known) if _answered_step(step, next_step, c, known) == known else None
             if row is not None and np.isnan(row[8]):
                 row[8] = v["DutyCycle_pct"]
+    if placed.out_of_order or late:
+        bad["out_of_order"] = placed.out_of_order + late
     keys = sorted(rows)
     a = np.array([rows[k] for k in keys], dtype=float).reshape(-1, 9)
     demand = demand_on_steps(pedal_k, pedal_v, keys) if pedal_k else None

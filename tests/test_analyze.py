@@ -28,6 +28,7 @@ pytestmark = pytest.mark.slow
 
 TRUTH_ID = dbc.Codec(dbc.load()).spec(dbc.TRUTH).frame_id
 TPS_ID = dbc.Codec(dbc.load()).spec(dbc.TPS).frame_id
+PEDAL_ID = dbc.Codec(dbc.load()).spec(dbc.PEDAL).frame_id
 ANSWER_IDS = {dbc.Codec(dbc.load()).spec(n).frame_id for n in (dbc.STATUS, dbc.MOTOR_CMD)}
 
 
@@ -152,6 +153,36 @@ def test_lost_truth_frames_of_50_ticks_are_50_missing_steps(recorded):
     assert run.steps_expected == ref.steps_expected
     assert run.gaps == [(3000, 50)] and run.missing_steps == 50
     _same_placement(run, ref)
+
+
+def test_a_replayed_block_is_out_of_order_never_new_steps(recorded):
+    # 500 frames (about 108 ticks) logged twice, the copy after the original: its timestamps go
+    # back 0.1 s. Its TRUTH frames are no new steps and its answers overwrite no row: the run
+    # scores as the original, and analyze warns with the count of the frames skipped
+    out, _, msgs, ref = recorded
+    n = 20000
+    path = _write(out / "replay.blf", msgs[:n] + msgs[n - 500:n] + msgs[n:])
+    run = read_log(path)
+    assert run.steps_expected == ref.steps_expected and run.missing_steps == 0 and run.gaps == []
+    assert len(run) == len(ref)
+    _same_placement(run, ref)
+    assert score(run).rms_deg == score(ref).rms_deg and score(run).max_deg == score(ref).max_deg
+    # skipped: every replayed frame of a tick before the last original TRUTH frame's (tick K),
+    # and every replayed answer stamped before the latest TRUTH frame with its counter (ticks
+    # before K - 15: an answer to one of the last 16 ticks could be late); the rest is the
+    # replay of tick K and answers already read: duplicates
+    t0 = msgs[0].timestamp
+    def tick(m):
+        return round((m.timestamp - t0) / 1e-3)
+    last = max(tick(m) for m in msgs[:n] if m.arbitration_id == TRUTH_ID)
+    late = sum(1 for m in msgs[n - 500:n]
+               if (m.arbitration_id in (TRUTH_ID, TPS_ID, PEDAL_ID) and tick(m) < last)
+               or (m.arbitration_id in ANSWER_IDS and tick(m) < last - 15))
+    assert run.bad_frames == {"out_of_order": late}
+    proc = _analyze(path)
+    assert proc.returncode == 0, proc.stderr
+    warning = [ln for ln in proc.stderr.splitlines() if "warning" in ln]
+    assert len(warning) == 1 and f"{late} frames out of order" in warning[0]
 
 
 def test_a_lost_tps_frame_leaves_its_step_without_raw_sensor_never_a_stale_one(recorded):

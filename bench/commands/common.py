@@ -66,12 +66,16 @@ def format_score(s) -> str:
 
 
 def check_losses(run, log, max_missing_pct: float = MAX_MISSING_PCT) -> None:
-    """Warn (one line on stderr, with the count) on any missing step; refuse (UsageError) above
-    ``max_missing_pct`` per cent of the steps. Why 1 %: a missing step can hold any error up to
+    """Warn (one line on stderr, with the count) on frames out of order and on any missing step;
+    refuse (UsageError) above ``max_missing_pct`` per cent of the steps. Why 1 %: a missing step can hold any error up to
     MAX, so with a fraction f missing the RMS is uncertain by up to sqrt(RMS^2 + f MAX^2) - RMS,
     and MAX itself may be the lost sample; at f = 1 % and today's test-1 figures (RMS 0.10,
     MAX 0.36 deg) that bound is 6 % of the RMS, the same order as the difference between two
     controllers worth ranking; above it the table would rank noise."""
+    late = run.bad_frames.get("out_of_order", 0)
+    if late:
+        print(f"{PROG}: warning: {log}: {late} frames out of order (timestamps more than half a tick "
+              "before the last placed step's: a replayed or duplicated block?), skipped", file=sys.stderr)
     missing, expected = run.missing_steps, max(run.steps_expected, len(run))
     if not missing:
         return
