@@ -80,7 +80,10 @@ frame reach, so a lost TRUTH frame does not move it), else that of the TRUTH fra
 samples are linearly interpolated onto the steps; the pedal period comes from the frames, not
 from a constant. Before the first sample the demand is NaN, after the last it holds.
 
-Frames that fail the E2E check are counted and skipped.
+Frames that fail the E2E check are counted and skipped, and so are a text log's malformed lines
+(reading goes on after them); a BLF file shorter than its header states is truncated: the frames
+it lacks are counted (``bad_frames["truncated"]``) and the steps they held estimated
+(``RunLog.cut_steps``; :class:`LogFrames`).
 """
 
 from __future__ import annotations
@@ -104,6 +107,118 @@ DEMAND_MAX_DEG = 88.0
 
 #: TRUTH intervals around a gap from which the log's own tick interval is taken.
 TICK_WINDOW = 101
+
+
+class _Lines:
+    """A text log's lines served one by one to a python-can reader. python-can's text readers
+    cannot go on after a line they fail on (the generator ends with the exception), but the line
+    is consumed: a fresh reader on the same lines goes on from the next one, given again first
+    the lines before the log's first frame (a header: .asc's base and trigger lines)."""
+
+    def __init__(self, file):
+        self._file = file
+        self._again: list[str] = []       # lines to serve again before the file's next
+        self._head: list[str] = []        # the lines before the first frame (so far)
+        self._recording = True
+        self.broken = False               # the file itself failed (undecodable text)
+
+    def __iter__(self):
+        return self
+
+    def __next__(self) -> str:
+        if self._again:
+            return self._again.pop(0)
+        try:
+            line = next(self._file)
+        except StopIteration:
+            raise
+        except Exception:
+            self.broken = True
+            raise
+        if self._recording:
+            self._head.append(line)
+        return line
+
+    def first_frame(self) -> None:
+        """The reader has made its first frame, of the last line served: the header is complete."""
+        if self._recording:
+            self._head.pop()
+            self._recording = False
+
+    def restart(self) -> None:
+        """After the line last served failed: serve the header again (without that line)."""
+        if self._recording and self._head:
+            self._head.pop()
+        self._again = list(self._head)
+
+    def close(self) -> None:
+        self._file.close()
+
+
+class LogFrames:
+    """The frames of a log file, as python-can reads them, for every reader of logs here
+    (:func:`read_log`, bench.periods). A malformed line of a text log (.asc, candump .log) is
+    skipped and counted (``unreadable``) and reading goes on after it (:class:`_Lines`). A binary
+    log that breaks off (a corrupt object) counts one unreadable and ends there. A BLF file
+    shorter than its header states is truncated (``truncated``); for a BLF file that is
+    truncated or broke off, ``lost`` is the number of objects its header lists that were not read
+    (the frames after the cut). A text log cut at a line end cannot tell. UsageError for a file
+    python-can cannot open."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.frames = 0
+        self.unreadable = 0
+        self.truncated = False
+        self.lost = 0
+        self.error: str | None = None       # the first reason a frame could not be read
+        mdf.need(self.path)
+        try:
+            self._reader = can.LogReader(self.path)
+        except Exception as exc:   # python-can raises ValueError, OSError, struct errors, ...
+            raise UsageError(f"cannot read log {self.path}: {_reason(exc)}") from None
+
+    def __iter__(self):
+        reader = self._reader
+        lines = None
+        if isinstance(reader, can.io.generic.TextIOMessageReader):
+            lines = reader.file = _Lines(reader.file)
+        first = lines is not None
+        try:
+            while True:
+                try:
+                    for msg in reader:
+                        if first:
+                            lines.first_frame()
+                            first = False
+                        self.frames += 1
+                        yield msg
+                    break
+                except Exception as exc:
+                    self.unreadable += 1
+                    self.error = self.error or _reason(exc)
+                    if lines is None or lines.broken:
+                        break
+                    lines.restart()
+                    reader = type(reader)(lines)
+        finally:
+            if lines is not None:
+                lines.close()
+        self._check_size(reader)
+
+    def _check_size(self, reader) -> None:
+        if not isinstance(reader, can.BLFReader):
+            return
+        listed, size = reader.object_count, reader.file_size
+        self.truncated = bool(size) and self.path.stat().st_size < size
+        if (self.truncated or self.unreadable) and listed > self.frames:
+            self.lost = listed - self.frames
+
+
+def _reason(exc: Exception) -> str:
+    """The first line of an exception's message, else its type's name."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
 
 
 def demand_deg(app1_V) -> np.ndarray:
@@ -146,6 +261,8 @@ class RunLog:
     steps_expected: int = 0   # steps from the first to the last TRUTH frame (0: not from a log)
     missing_steps: int = 0    # of those, steps without a scored row (TRUTH or STATUS lost)
     gaps: list = field(default_factory=list)   # (first missing step, length) per gap of TRUTH frames
+    cut_steps: int = 0        # a truncated file's steps after the cut, estimated: the frames its
+                              # header lists and it lacks, at the frames per step of what was read
 
     @property
     def error_deg(self) -> np.ndarray:
@@ -340,62 +457,58 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
     tick_c, tick_end, own, seen, least, least_c = -1, -np.inf, False, 0, 0, -1
     open_pedal: list[list] = []
     bad: dict[str, int] = {}
-    frames = 0
-    mdf.need(path)
-    try:
-        reader = can.LogReader(path)
-    except Exception as exc:
-        raise UsageError(f"cannot read log {path}: {exc}") from None
-    try:
-        for msg in reader:
-            frames += 1
-            if msg.is_error_frame or msg.is_remote_frame or msg.arbitration_id not in wanted:
-                continue
-            try:
-                spec, v = codec.decode(msg.arbitration_id, msg.data)
-            except FrameError as exc:
-                bad[exc.kind] = bad.get(exc.kind, 0) + 1
-                continue
-            fid = msg.arbitration_id
-            cc = v[spec.counter_signal]
-            stamp = float(msg.timestamp)
-            if fid == truth_id:
-                values = (cc, v["TrueAngle_deg"])
-                truth_c.append(cc)
-                truth_s.append(stamp)
-                truth_after.append(tick_end)
-                truth_least.append(least + ((cc - least_c) & 0xF))
-                truth_same.append(values == last_truth)
-                last_truth = values
-                tick_c, tick_end, own, seen, least, least_c = cc, stamp, True, 0, 0, cc
+    source = LogFrames(path)
+    for msg in source:
+        if msg.is_error_frame or msg.is_remote_frame or msg.arbitration_id not in wanted:
+            continue
+        try:
+            spec, v = codec.decode(msg.arbitration_id, msg.data)
+        except FrameError as exc:
+            bad[exc.kind] = bad.get(exc.kind, 0) + 1
+            continue
+        fid = msg.arbitration_id
+        cc = v[spec.counter_signal]
+        stamp = float(msg.timestamp)
+        if fid == truth_id:
+            values = (cc, v["TrueAngle_deg"])
+            truth_c.append(cc)
+            truth_s.append(stamp)
+            truth_after.append(tick_end)
+            truth_least.append(least + ((cc - least_c) & 0xF))
+            truth_same.append(values == last_truth)
+            last_truth = values
+            tick_c, tick_end, own, seen, least, least_c = cc, stamp, True, 0, 0, cc
+            open_pedal = []
+        elif fid == pedal_id:
+            entry = [len(truth_c) - 1 if least_c == tick_c else -1, cc, stamp]
+            truth_pedal.append(entry)
+            open_pedal.append(entry)
+        elif cc == tick_c:                  # TPS, STATUS or CMD of the latest TRUTH frame's tick
+            if fid == tps_id:               # (a second TPS frame is another tick's, and so
+                own, open_pedal = own and not seen, []
+                seen = 1
+            else:                           # is an answer before it or after the answer)
+                own = own and seen == 1
+                seen |= 2
+            if own:
+                tick_end = stamp
+            own = own and seen == 1         # the ECU's answer ends the tick
+        else:                               # another tick's: a late answer, or a lost tick
+            own = False
+            if fid == tps_id:               # a tick whose TRUTH frame is lost
+                least += (cc - least_c) & 0xF
+                least_c = cc
+                for entry in open_pedal:    # pedal frames of that tick: its step unknown
+                    entry[0] = -1
                 open_pedal = []
-            elif fid == pedal_id:
-                entry = [len(truth_c) - 1 if least_c == tick_c else -1, cc, stamp]
-                truth_pedal.append(entry)
-                open_pedal.append(entry)
-            elif cc == tick_c:                  # TPS, STATUS or CMD of the latest TRUTH frame's tick
-                if fid == tps_id:               # (a second TPS frame is another tick's, and so
-                    own, open_pedal = own and not seen, []
-                    seen = 1
-                else:                           # is an answer before it or after the answer)
-                    own = own and seen == 1
-                    seen |= 2
-                if own:
-                    tick_end = stamp
-                own = own and seen == 1         # the ECU's answer ends the tick
-            else:                               # another tick's: a late answer, or a lost tick
-                own = False
-                if fid == tps_id:               # a tick whose TRUTH frame is lost
-                    least += (cc - least_c) & 0xF
-                    least_c = cc
-                    for entry in open_pedal:    # pedal frames of that tick: its step unknown
-                        entry[0] = -1
-                    open_pedal = []
-            events.append((fid, len(truth_c) - 1, cc, v, stamp))
-    except Exception as exc:  # a truncated or corrupt file: keep what was read
-        bad["unreadable"] = bad.get("unreadable", 0) + 1
+        events.append((fid, len(truth_c) - 1, cc, v, stamp))
+    frames = source.frames
+    if source.unreadable:               # a malformed line skipped, or a corrupt file: what was read
         if not truth_c:
-            raise UsageError(f"cannot read log {path}: {exc}") from None
+            raise UsageError(f"cannot read log {path}: {source.error}")
+        bad["unreadable"] = source.unreadable
+    if source.lost:                     # the frames a truncated BLF file lacks
+        bad["truncated"] = source.lost
     placed = place_steps(truth_c, truth_s, truth_after, truth_same, truth_pedal, truth_least)
 
     # pass 2: pair as before, with the placed step of each TRUTH frame
@@ -474,5 +587,6 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
     a = np.array([rows[k] for k in keys], dtype=float).reshape(-1, 9)
     demand = demand_on_steps(pedal_k, pedal_v, keys) if pedal_k else None
     expected = int(placed.steps.max()) + 1 if len(truth_c) else 0
+    cut = round(source.lost * expected / frames) if source.lost and frames else 0
     return RunLog(*(a[:, i] for i in range(9)), frames, bad, demand, expected, expected - len(keys),
-                  list(placed.gaps))
+                  list(placed.gaps), cut)

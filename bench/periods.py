@@ -1,7 +1,8 @@
 """Real-time timing report of a capture: measured periods per message ID and the exact bus load.
 
 What can-utils' ``canbusload`` shows for a live bus, from a recorded one (any log python-can
-reads: .blf, .asc, candump .log, ...), next to what the DBC declares:
+reads: .blf, .asc, candump .log, ...; a malformed line is skipped and counted, a truncated BLF
+file told, as for ``etc-bench analyze``: bench.logs.LogFrames), next to what the DBC declares:
 
 * per message ID: the frame count; the measured period, i.e. the median and the 99th percentile
   of the differences between consecutive timestamps of that ID, in ms; the DBC cycle time
@@ -26,11 +27,9 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-import can
 import numpy as np
 
 import dbc
-from dbc import mdf
 from dbc.cli import UsageError
 from dbc.busload import frame_bits
 
@@ -73,6 +72,8 @@ class PeriodsReport:
     bitrate: int                   # bit/s the load is computed against
     gap_factor: float
     rows: tuple[IdTiming, ...]     # ordered by identifier
+    unreadable: int = 0            # malformed lines (or a corrupt object) skipped
+    lost: int = 0                  # frames a truncated BLF file lacks (its header's count)
 
     @property
     def load_pct(self) -> float:
@@ -87,18 +88,20 @@ class PeriodsReport:
         raise KeyError(key)
 
 
-def _read(path: Path) -> list[can.Message]:
+def _read(path: Path):
+    """The capture's frames and its reader (bench.logs.LogFrames: malformed lines skipped and
+    counted, a truncated BLF file told)."""
+    from bench.logs import LogFrames
+
     if not path.exists():
         raise UsageError(f"log file not found: {path}")
     if path.is_dir():
         raise UsageError(f"cannot read log {path}: it is a directory")
-    mdf.need(path)
-    try:
-        with can.LogReader(path) as reader:
-            return list(reader)
-    except Exception as exc:   # python-can raises ValueError, OSError, struct errors, ...
-        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise UsageError(f"cannot read log {path}: {reason}") from None
+    source = LogFrames(path)
+    messages = list(source)
+    if source.unreadable and not messages:
+        raise UsageError(f"cannot read log {path}: {source.error}")
+    return messages, source
 
 
 def analyze_periods(path: str | Path, db=None, *, bitrate: int | None = None,
@@ -116,7 +119,7 @@ def analyze_periods(path: str | Path, db=None, *, bitrate: int | None = None,
     rate = bitrate or dbc.bitrate(db)
     if not rate or rate <= 0:
         raise UsageError("no bitrate: the DBC declares none and none was given")
-    messages = _read(path)
+    messages, source = _read(path)
 
     stamps: dict[tuple[int, bool], list[float]] = {}
     bits: dict[tuple[int, bool], int] = {}
@@ -163,7 +166,7 @@ def analyze_periods(path: str | Path, db=None, *, bitrate: int | None = None,
         rows.append(IdTiming(frame_id, extended, message.name if message is not None else None,
                              len(stamps[key]), cycle_ms, median, p99, longest, gaps, bits[key], load))
     return PeriodsReport(path, sum(len(s) for s in stamps.values()), errors, duration, int(rate),
-                         gap_factor, tuple(rows))
+                         gap_factor, tuple(rows), source.unreadable, source.lost)
 
 
 def _ms(value: float | None, width: int) -> str:
@@ -191,5 +194,9 @@ def format_periods(report: PeriodsReport) -> str:
                  f"{sum(g.gaps or 0 for g in r.rows):>5} {sum(g.bits for g in r.rows):>8} {r.load_pct:>7.2f}")
     lines.append(f"gaps: periods > {r.gap_factor:g} x the DBC cycle; load: exact frame lengths "
                  "(stuff bits counted), interframe space included, over the capture's duration")
+    if r.unreadable:
+        lines.append(f"unreadable: {r.unreadable} line(s) or object(s) skipped")
+    if r.lost:
+        lines.append(f"truncated: {r.lost} frames its header lists are missing (not in the report)")
     return "\n".join(lines)
 

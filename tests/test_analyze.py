@@ -21,6 +21,7 @@ from bench import runner
 from bench.scoring import score_record
 from bench.logs import place_steps, read_log
 from bench.metrics import score
+from bench.periods import analyze_periods
 from bench.report import sanitize
 from plant import units
 
@@ -183,6 +184,45 @@ def test_a_replayed_block_is_out_of_order_never_new_steps(recorded):
     assert proc.returncode == 0, proc.stderr
     warning = [ln for ln in proc.stderr.splitlines() if "warning" in ln]
     assert len(warning) == 1 and f"{late} frames out of order" in warning[0]
+
+
+def test_a_truncated_blf_is_told_and_its_lost_steps_refused(recorded):
+    # the recorded log cut at half its bytes: the BLF header lists every frame; the frames the
+    # file lacks are counted, the steps after the cut estimated and counted as missing
+    out, _, msgs, ref = recorded
+    whole = _write(out / "whole.blf", msgs)
+    data = whole.read_bytes()
+    path = out / "truncated.blf"
+    path.write_bytes(data[:len(data) // 2])
+    readable = len(list(can.LogReader(path)))          # what python-can itself reads of it
+    run = read_log(path)
+    assert run.bad_frames == {"truncated": len(msgs) - readable}
+    assert abs(run.steps_expected + run.cut_steps - ref.steps_expected) < 0.02 * ref.steps_expected
+    proc = _analyze(path)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr
+    assert "truncated" in proc.stderr and "refusing" in proc.stderr.splitlines()[-1]
+    proc = _analyze(path, "--max-missing", "100")       # scored on request, still warned
+    assert proc.returncode == 0 and f"truncated: {len(msgs) - readable} of the {len(msgs)} frames" in proc.stderr
+
+
+@pytest.mark.parametrize("suffix", ["log", "asc"])
+def test_a_malformed_line_is_skipped_and_reading_goes_on(recorded, suffix):
+    # one malformed line in the middle of a text log: skipped and counted, every frame after it
+    # read, by analyze and by periods alike (bench.logs.LogFrames)
+    out, _, msgs, ref = recorded
+    lines = _write(out / f"clean.{suffix}", msgs).read_text().splitlines(keepends=True)
+    bad = "(1.5) vcan0 ZZZ#GG\n" if suffix == "log" else " 3.500000 1  B0              Rx   d 8 ZZ 00\n"
+    at = len(lines) // 2
+    path = out / f"badline.{suffix}"
+    path.write_text("".join(lines[:at] + [bad] + lines[at:]))
+    run = read_log(path)
+    assert run.bad_frames == {"unreadable": 1} and run.frames == len(msgs)
+    assert len(run) == len(ref) and run.missing_steps == 0
+    _same_placement(run, ref)
+    report = analyze_periods(path)
+    assert report.unreadable == 1 and sum(r.count for r in report.rows) == len(msgs)
+    proc = _analyze(path)
+    assert proc.returncode == 0 and "1 unreadable line" in proc.stderr
 
 
 def test_a_lost_tps_frame_leaves_its_step_without_raw_sensor_never_a_stale_one(recorded):

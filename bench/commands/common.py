@@ -66,23 +66,36 @@ def format_score(s) -> str:
 
 
 def check_losses(run, log, max_missing_pct: float = MAX_MISSING_PCT) -> None:
-    """Warn (one line on stderr, with the count) on frames out of order and on any missing step;
-    refuse (UsageError) above ``max_missing_pct`` per cent of the steps. Why 1 %: a missing step can hold any error up to
-    MAX, so with a fraction f missing the RMS is uncertain by up to sqrt(RMS^2 + f MAX^2) - RMS,
-    and MAX itself may be the lost sample; at f = 1 % and today's test-1 figures (RMS 0.10,
-    MAX 0.36 deg) that bound is 6 % of the RMS, the same order as the difference between two
-    controllers worth ranking; above it the table would rank noise."""
-    late = run.bad_frames.get("out_of_order", 0)
-    if late:
-        print(f"{PROG}: warning: {log}: {late} frames out of order (timestamps more than half a tick "
-              "before the last placed step's: a replayed or duplicated block?), skipped", file=sys.stderr)
-    missing, expected = run.missing_steps, max(run.steps_expected, len(run))
+    """Warn (one line on stderr each, with the count) on unreadable lines or objects, on a
+    truncated file, on frames out of order and on any missing step; refuse (UsageError) above
+    ``max_missing_pct`` per cent of the steps missing, the steps a truncated file lost after its
+    cut (``run.cut_steps``, estimated from the frames its header lists) counted with them: they
+    are unknown. Why 1 %: a missing step can hold any error up to MAX, so with a fraction f
+    missing the RMS is uncertain by up to sqrt(RMS^2 + f MAX^2) - RMS, and MAX itself may be the
+    lost sample; at f = 1 % and today's test-1 figures (RMS 0.10, MAX 0.36 deg) that bound is 6 %
+    of the RMS, the same order as the difference between two controllers worth ranking; above
+    it the table would rank noise."""
+    bad = run.bad_frames
+    if bad.get("unreadable"):
+        print(f"{PROG}: warning: {log}: {bad['unreadable']} unreadable line(s) or object(s) skipped",
+              file=sys.stderr)
+    if bad.get("truncated"):
+        print(f"{PROG}: warning: {log}: truncated: {bad['truncated']} of the {run.frames + bad['truncated']} "
+              f"frames its header lists are missing, about {run.cut_steps} steps after the cut",
+              file=sys.stderr)
+    if bad.get("out_of_order"):
+        print(f"{PROG}: warning: {log}: {bad['out_of_order']} frames out of order (timestamps more than "
+              "half a tick before their tick's TRUTH frame: a replayed or duplicated block?), skipped",
+              file=sys.stderr)
+    cut = run.cut_steps
+    missing, expected = run.missing_steps + cut, max(run.steps_expected, len(run)) + cut
     if not missing:
         return
     pct = 100.0 * missing / expected
     longest = max((n for _, n in run.gaps), default=0)
+    after = f", {cut} of them after the cut" if cut else ""
     print(f"{PROG}: warning: {log}: {missing} of {expected} steps missing ({pct:.2f} %; "
-          f"{len(run.gaps)} gap(s) of TRUTH frames, longest {longest} steps)", file=sys.stderr)
+          f"{len(run.gaps)} gap(s) of TRUTH frames, longest {longest} steps{after})", file=sys.stderr)
     if pct > max_missing_pct:
         raise UsageError(f"{log}: {missing} of {expected} steps missing ({pct:.2f} %), more than "
                          f"{max_missing_pct:g} %: refusing to score (--max-missing PCT to change)")
