@@ -8,6 +8,7 @@ oracle for the step count and the placement."""
 
 from __future__ import annotations
 
+import argparse
 import json
 import subprocess
 import sys
@@ -19,10 +20,12 @@ import pytest
 import dbc
 from bench import runner
 from bench.scoring import score_record
+from bench.commands.analyze import add_subparser
 from bench.logs import place_steps, read_log
 from bench.metrics import score
 from bench.periods import analyze_periods
 from bench.report import sanitize
+from dbc.cli import run_main
 from plant import units
 
 pytestmark = pytest.mark.slow
@@ -296,6 +299,30 @@ def test_analyze_refuses_a_log_with_too_many_missing_steps(recorded):
     assert len(err) == 1 and "100 of 6800 steps missing" in err[0] and "refusing" in err[0]
     assert "MAX" not in proc.stdout                                # nothing was scored
     assert _analyze(path, "--max-missing", "2").returncode == 0
+
+
+def _analyze_in_process(argv):
+    parser = argparse.ArgumentParser(prog="etc-bench")
+    add_subparser(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["analyze", *map(str, argv)])
+    return run_main("etc-bench", lambda: args.func(args))
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--start", "nan"], "--start must be a time >= 0 s, got nan"),
+    (["--start", "-1"], "--start must be a time >= 0 s, got -1"),
+    (["--start", "100"], "--start 100 s is past the end: the log ends at 6.799 s (its last step)"),
+    (["--max-missing", "-1"], "--max-missing must be a percentage in 0..100, got -1"),
+    (["--max-missing", "200"], "--max-missing must be a percentage in 0..100, got 200"),
+    (["--max-missing", "nan"], "--max-missing must be a percentage in 0..100, got nan"),
+])
+def test_analyze_refuses_a_start_or_threshold_out_of_range(recorded, capsys, args, needle):
+    _, log, _, _ = recorded
+    assert _analyze_in_process([log, *args]) == 1
+    captured = capsys.readouterr()
+    err = captured.err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("etc-bench: error: ") and err[0].endswith(needle), err
+    assert "MAX" not in captured.out                             # nothing was scored
 
 
 def _pedal_of(steps):

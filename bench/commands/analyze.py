@@ -26,6 +26,7 @@ def add_subparser(subparsers) -> None:
 
 def _do_analyze(args: argparse.Namespace) -> int:
     import json
+    import math
     from pathlib import Path
 
     from bench.logs import read_log
@@ -34,6 +35,10 @@ def _do_analyze(args: argparse.Namespace) -> int:
     from dbc.cli import parse_assignments
     from plant import units
 
+    if args.start is not None and not (math.isfinite(args.start) and args.start >= 0):
+        raise UsageError(f"--start must be a time >= 0 s, got {args.start:g}")
+    if not (math.isfinite(args.max_missing) and 0 <= args.max_missing <= 100):
+        raise UsageError(f"--max-missing must be a percentage in 0..100, got {args.max_missing:g}")
     try:
         plant = units.load(args.plant)
         params = plant.params.with_overrides(parse_assignments(args.plant_set, "--plant-set"))
@@ -42,6 +47,10 @@ def _do_analyze(args: argparse.Namespace) -> int:
     run = read_log(args.log)
     if len(run) == 0:
         raise UsageError(f"{args.log}: no control steps in this log (no {dbc.STATUS} frames answering a {dbc.TRUTH} frame)")
+    end = float(run.t[-1])
+    if args.start is not None and args.start > end:
+        raise UsageError(f"{args.log}: --start {args.start:g} s is past the end: the log ends at {end:.3f} s "
+                         "(its last step)")
     check_losses(run, args.log, args.max_missing)
     s = score(run, args.start)
     print(f"{args.log}: {len(run)} steps ({run.t[-1] - run.t[0] + 1e-3:.3f} s), scored from {s.start_s:.3f} s")
