@@ -8,6 +8,7 @@ oracle for the step count and the placement."""
 
 from __future__ import annotations
 
+import argparse
 import json
 import subprocess
 import sys
@@ -19,15 +20,20 @@ import pytest
 import dbc
 from bench import runner
 from bench.scoring import score_record
+from bench.commands.analyze import add_subparser
 from bench.logs import place_steps, read_log
 from bench.metrics import score
+from bench.periods import analyze_periods
 from bench.report import sanitize
+from dbc.cli import run_main
 from plant import units
 
 pytestmark = pytest.mark.slow
 
 TRUTH_ID = dbc.Codec(dbc.load()).spec(dbc.TRUTH).frame_id
 TPS_ID = dbc.Codec(dbc.load()).spec(dbc.TPS).frame_id
+PEDAL_ID = dbc.Codec(dbc.load()).spec(dbc.PEDAL).frame_id
+ANSWER_IDS = {dbc.Codec(dbc.load()).spec(n).frame_id for n in (dbc.STATUS, dbc.MOTOR_CMD)}
 
 
 @pytest.fixture(scope="module")
@@ -71,12 +77,14 @@ def _drop_ticks(msgs, orig_t0, first, last, only_truth=False, only=None):
 
 def _same_placement(run, ref, demand_atol=0.0):
     """Every step of ``run`` is a step of ``ref`` at the same time, with the same values (the
-    demand within ``demand_atol`` where pedal samples were lost and it interpolates across)."""
+    demand within ``demand_atol`` where pedal samples were lost and it interpolates across; not
+    compared with None)."""
     idx = np.searchsorted(ref.t, run.t)
     assert np.allclose(ref.t[idx], run.t, atol=1e-12)
     for name in ("true_deg", "target_deg", "duty_pct"):
         np.testing.assert_array_equal(getattr(run, name), getattr(ref, name)[idx], err_msg=name)
-    np.testing.assert_allclose(run.demand_deg, ref.demand_deg[idx], rtol=0, atol=demand_atol)
+    if demand_atol is not None:
+        np.testing.assert_allclose(run.demand_deg, ref.demand_deg[idx], rtol=0, atol=demand_atol)
 
 
 def test_a_clean_recording_has_no_missing_step(recorded):
@@ -110,6 +118,114 @@ def test_dropped_frames_and_a_gap_longer_than_16_are_placed_and_counted(recorded
     # the pedal samples of ticks 3000-3030 are lost: across them the demand interpolates
     # between its neighbours, within the pedal's noise (2 mV = 0.045 deg RMS) on this plateau
     _same_placement(run, ref, demand_atol=0.2)
+
+
+def _late_answers(msgs, lag_s=2.3e-3):
+    """The frames as a loaded realtime run logs them: every ECU answer (STATUS, CMD) 2.3 ticks
+    late, after the next ticks' TRUTH and TPS frames (log order by timestamp)."""
+    out = [can.Message(timestamp=m.timestamp + (lag_s if m.arbitration_id in ANSWER_IDS else 0.0),
+                       arbitration_id=m.arbitration_id, data=m.data, is_extended_id=m.is_extended_id,
+                       dlc=m.dlc) for m in msgs]
+    return sorted(out, key=lambda m: m.timestamp)
+
+
+@pytest.mark.parametrize("late", [False, True])
+@pytest.mark.parametrize("offset,length", [(1, 700), (2, 701), (3, 300), (4, 1502), (0, 350)])
+def test_a_lost_burst_cut_at_any_frame_is_counted_whole(recorded, late, offset, length):
+    # a burst of frames lost from an arbitrary frame on (not at a TRUTH frame): what is left of
+    # the tick the burst ends in (its TPS, STATUS, CMD frames) is evidence of the gap, not an
+    # answer to the tick before it; every TRUTH frame cut is a missing step, the time axis whole
+    out, _, msgs, ref = recorded
+    t0 = msgs[0].timestamp
+    msgs = _late_answers(msgs) if late else msgs
+    first = next(i for i, m in enumerate(msgs) if m.arbitration_id == TRUTH_ID
+                 and round((m.timestamp - t0) / 1e-3) == 3000) + offset
+    cut = msgs[first:first + length]
+    truth_cut = [round((m.timestamp - t0) / 1e-3) for m in cut if m.arbitration_id == TRUTH_ID]
+    run = read_log(_write(out / f"burst-{late}-{offset}-{length}.blf", msgs[:first] + msgs[first + length:]))
+    assert run.steps_expected == ref.steps_expected
+    assert run.gaps == [(truth_cut[0], len(truth_cut))]
+    assert run.missing_steps >= len(truth_cut)
+    _same_placement(run, ref, demand_atol=None)     # (the pedal samples of 60-300 ticks lost)
+
+
+def test_lost_truth_frames_of_50_ticks_are_50_missing_steps(recorded):
+    # the TRUTH frames alone of ticks 3000-3049 lost: their TPS frames and the ECU's answers are
+    # there (counters of other ticks: never the excuse of a slow answer) and show every step
+    out, _, msgs, ref = recorded
+    run = read_log(_write(out / "truth50.blf", _drop_ticks(msgs, msgs[0].timestamp, 3000, 3049, only_truth=True)))
+    assert run.steps_expected == ref.steps_expected
+    assert run.gaps == [(3000, 50)] and run.missing_steps == 50
+    _same_placement(run, ref)
+
+
+def test_a_replayed_block_is_out_of_order_never_new_steps(recorded):
+    # 500 frames (about 108 ticks) logged twice, the copy after the original: its timestamps go
+    # back 0.1 s. Its TRUTH frames are no new steps and its answers overwrite no row: the run
+    # scores as the original, and analyze warns with the count of the frames skipped
+    out, _, msgs, ref = recorded
+    n = 20000
+    path = _write(out / "replay.blf", msgs[:n] + msgs[n - 500:n] + msgs[n:])
+    run = read_log(path)
+    assert run.steps_expected == ref.steps_expected and run.missing_steps == 0 and run.gaps == []
+    assert len(run) == len(ref)
+    _same_placement(run, ref)
+    assert score(run).rms_deg == score(ref).rms_deg and score(run).max_deg == score(ref).max_deg
+    # skipped: every replayed frame of a tick before the last original TRUTH frame's (tick K),
+    # and every replayed answer stamped before the latest TRUTH frame with its counter (ticks
+    # before K - 15: an answer to one of the last 16 ticks could be late); the rest is the
+    # replay of tick K and answers already read: duplicates
+    t0 = msgs[0].timestamp
+    def tick(m):
+        return round((m.timestamp - t0) / 1e-3)
+    last = max(tick(m) for m in msgs[:n] if m.arbitration_id == TRUTH_ID)
+    late = sum(1 for m in msgs[n - 500:n]
+               if (m.arbitration_id in (TRUTH_ID, TPS_ID, PEDAL_ID) and tick(m) < last)
+               or (m.arbitration_id in ANSWER_IDS and tick(m) < last - 15))
+    assert run.bad_frames == {"out_of_order": late}
+    proc = _analyze(path)
+    assert proc.returncode == 0, proc.stderr
+    warning = [ln for ln in proc.stderr.splitlines() if "warning" in ln]
+    assert len(warning) == 1 and f"{late} frames out of order" in warning[0]
+
+
+def test_a_truncated_blf_is_told_and_its_lost_steps_refused(recorded):
+    # the recorded log cut at half its bytes: the BLF header lists every frame; the frames the
+    # file lacks are counted, the steps after the cut estimated and counted as missing
+    out, _, msgs, ref = recorded
+    whole = _write(out / "whole.blf", msgs)
+    data = whole.read_bytes()
+    path = out / "truncated.blf"
+    path.write_bytes(data[:len(data) // 2])
+    readable = len(list(can.LogReader(path)))          # what python-can itself reads of it
+    run = read_log(path)
+    assert run.bad_frames == {"truncated": len(msgs) - readable}
+    assert abs(run.steps_expected + run.cut_steps - ref.steps_expected) < 0.02 * ref.steps_expected
+    proc = _analyze(path)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr
+    assert "truncated" in proc.stderr and "refusing" in proc.stderr.splitlines()[-1]
+    proc = _analyze(path, "--max-missing", "100")       # scored on request, still warned
+    assert proc.returncode == 0 and f"truncated: {len(msgs) - readable} of the {len(msgs)} frames" in proc.stderr
+
+
+@pytest.mark.parametrize("suffix", ["log", "asc"])
+def test_a_malformed_line_is_skipped_and_reading_goes_on(recorded, suffix):
+    # one malformed line in the middle of a text log: skipped and counted, every frame after it
+    # read, by analyze and by periods alike (bench.logs.LogFrames)
+    out, _, msgs, ref = recorded
+    lines = _write(out / f"clean.{suffix}", msgs).read_text().splitlines(keepends=True)
+    bad = "(1.5) vcan0 ZZZ#GG\n" if suffix == "log" else " 3.500000 1  B0              Rx   d 8 ZZ 00\n"
+    at = len(lines) // 2
+    path = out / f"badline.{suffix}"
+    path.write_text("".join(lines[:at] + [bad] + lines[at:]))
+    run = read_log(path)
+    assert run.bad_frames == {"unreadable": 1} and run.frames == len(msgs)
+    assert len(run) == len(ref) and run.missing_steps == 0
+    _same_placement(run, ref)
+    report = analyze_periods(path)
+    assert report.unreadable == 1 and sum(r.count for r in report.rows) == len(msgs)
+    proc = _analyze(path)
+    assert proc.returncode == 0 and "1 unreadable line" in proc.stderr
 
 
 def test_a_lost_tps_frame_leaves_its_step_without_raw_sensor_never_a_stale_one(recorded):
@@ -183,6 +299,30 @@ def test_analyze_refuses_a_log_with_too_many_missing_steps(recorded):
     assert len(err) == 1 and "100 of 6800 steps missing" in err[0] and "refusing" in err[0]
     assert "MAX" not in proc.stdout                                # nothing was scored
     assert _analyze(path, "--max-missing", "2").returncode == 0
+
+
+def _analyze_in_process(argv):
+    parser = argparse.ArgumentParser(prog="etc-bench")
+    add_subparser(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["analyze", *map(str, argv)])
+    return run_main("etc-bench", lambda: args.func(args))
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--start", "nan"], "--start must be a time >= 0 s, got nan"),
+    (["--start", "-1"], "--start must be a time >= 0 s, got -1"),
+    (["--start", "100"], "--start 100 s is past the end: the log ends at 6.799 s (its last step)"),
+    (["--max-missing", "-1"], "--max-missing must be a percentage in 0..100, got -1"),
+    (["--max-missing", "200"], "--max-missing must be a percentage in 0..100, got 200"),
+    (["--max-missing", "nan"], "--max-missing must be a percentage in 0..100, got nan"),
+])
+def test_analyze_refuses_a_start_or_threshold_out_of_range(recorded, capsys, args, needle):
+    _, log, _, _ = recorded
+    assert _analyze_in_process([log, *args]) == 1
+    captured = capsys.readouterr()
+    err = captured.err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("etc-bench: error: ") and err[0].endswith(needle), err
+    assert "MAX" not in captured.out                             # nothing was scored
 
 
 def _pedal_of(steps):
