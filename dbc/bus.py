@@ -106,6 +106,12 @@ def log_channel(config: dict[str, Any]) -> str:
     return "can0"
 
 
+def _half_built(record: logging.LogRecord) -> bool:
+    """python-can's warning that a bus was "not properly shut down", from the __del__ of one whose
+    __init__ raised: the open's one-line error already says so."""
+    return "not properly shut down" not in record.getMessage()
+
+
 def open_bus(config: dict[str, Any], receive_queue: int = UDP_RECEIVE_QUEUE) -> can.BusABC:
     """Open the bus, turning every failure into a :class:`BusError` with one line of reason;
     a udp_multicast socket gets a receive queue of ``receive_queue`` bytes."""
@@ -113,14 +119,23 @@ def open_bus(config: dict[str, Any], receive_queue: int = UDP_RECEIVE_QUEUE) -> 
     if interface not in can.VALID_INTERFACES:
         raise BusError(f"unknown CAN interface {interface!r} (python-can knows: "
                        f"{', '.join(sorted(can.VALID_INTERFACES))})")
+    error = None
+    can_log = logging.getLogger("can.bus")
+    can_log.addFilter(_half_built)
     try:
-        bus = can.Bus(**config)
-    except Exception as exc:
-        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        cause = exc.__cause__
-        if cause is not None and str(cause):
-            reason += f" ({cause})"
-        raise BusError(f"cannot open {describe(config)}: {reason}") from None
+        try:
+            bus = can.Bus(**config)
+        except Exception as exc:
+            reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            cause = exc.__cause__
+            if cause is not None and str(cause):
+                reason += f" ({cause})"
+            error = BusError(f"cannot open {describe(config)}: {reason}")
+        # (the exception gone, the half-built bus it held is freed: its __del__ warns)
+    finally:
+        can_log.removeFilter(_half_built)
+    if error is not None:
+        raise error
     if interface == "udp_multicast":
         # python-can's socket, through its public fileno(); the duplicate shares the socket
         with socket.fromfd(bus.fileno(), socket.AF_INET, socket.SOCK_DGRAM) as sock:

@@ -227,6 +227,12 @@ def test_unknown_interface_is_refused_by_the_argument_parser():
 def test_unusable_channel():
     proc = run("ecu", "-i", "socketcan", "-c", "nosuchcan7")
     assert_one_line_error(proc, "cannot open socketcan nosuchcan7")
+    # a group that is no address: the error line is all of stderr (python-can's "was not
+    # properly shut down", from the half-built bus, came after it)
+    for node in ("ecu", "plant"):
+        proc = run(node, "-i", "udp_multicast", "-c", "not-an-address", "--port", "40999")
+        assert_one_line_error(proc, "cannot open udp_multicast not-an-address")
+        assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
 
 
 def test_missing_and_malformed_dbc(tmp_path):
