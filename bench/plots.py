@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import math
+import textwrap
 from pathlib import Path
 
 import matplotlib
@@ -45,10 +46,10 @@ def run_figure(record: dict, run, path: Path) -> None:
         dsel = t >= (d0 if d0 is not None and math.isfinite(d0) else record["start_s"])
         a2.plot(t[dsel], (true - demand)[dsel], color="tab:grey", lw=0.7, alpha=0.8, label="true - demand")
     a2.plot(t[sel], (true - ref)[sel], color="tab:green", lw=0.7, label="true - target")
-    for b in (record["sseb_deg"],):
-        if b is not None and math.isfinite(b):
-            a2.axhline(b, color="grey", lw=0.6, ls=":")
-            a2.axhline(-b, color="grey", lw=0.6, ls=":")
+    b = record["sseb_deg"]
+    if b is not None and math.isfinite(b):
+        a2.axhline(b, color="grey", lw=0.6, ls=":", label=f"+-SSEB vs target ({b:.3f} deg)")
+        a2.axhline(-b, color="grey", lw=0.6, ls=":")
     a2.set_ylabel("error (deg)")
     a2.set_xlabel("time (s)")
     a2.legend(loc="upper right", fontsize=8)
@@ -94,7 +95,8 @@ def noise_density(errors_deg: np.ndarray, model, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(7, 4.2))
     ax.hist(x, bins=120, range=(grid[0], grid[-1]), density=True, color="tab:blue", alpha=0.45,
             label=f"measured raw sensor error ({len(x)} samples)")
-    ax.plot(grid, model.pdf(grid), color="tab:blue", lw=1.5, label=f"model: {model.describe()}")
+    ax.plot(grid, model.pdf(grid), color="tab:blue", lw=1.5,
+            label=f"white-noise model alone: {model.describe()} (the unit's track offsets and coloured noise not in it)")
     ax.plot(grid, stats.norm.pdf(grid, float(np.mean(x)), sd), color="tab:red", lw=1.2, ls="--",
             label=f"Gaussian of the same variance (sd {sd:.3f} deg)")
     k2, p = stats.normaltest(x)
@@ -136,8 +138,9 @@ def overview(records: list[dict], path: Path) -> None:
         ax.set_title(test)
         ax.grid(axis="y", alpha=0.3)
         ax.legend(fontsize=8)
-    fig.suptitle("Controllers over the CAN bus: bars ours vs the ECU target, dots ours vs the driver demand, "
-                 "black marks the paper (Table 4)", fontsize=10)
+    title = ("Controllers over the CAN bus: bars ours vs the ECU target, dots ours vs the driver demand, "
+             "black marks the paper (Table\u00a04)")
+    fig.suptitle(textwrap.fill(title, width=75 * len(tests)), fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

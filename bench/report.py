@@ -149,7 +149,7 @@ def goals(records) -> str:
         for controller, prefix, ref in (("sbcklf", "", "vs ECU target"), ("sbcklf-ma", "demand_", "vs driver demand")):
             r = next((x for x in records if x["controller"] == controller and x["test"] == test), None)
             if r is None:
-                lines.append(f"  {test} {controller}: not run (the goals refer to the full tests, not --quick)")
+                lines.append(f"  {test} {controller}: not run (the goal needs this run of the full {test})")
                 continue
             for key in GOAL_KEYS:
                 ours, theirs = _g(r, prefix + key), paper("sbcklf", test, key)
