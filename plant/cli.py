@@ -64,7 +64,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--peer-timeout", type=float, default=5.0, metavar="S",
                    help="give up when the ECU has not answered for S seconds (default 5)")
     p.add_argument("--log", default=None, metavar="FILE",
-                   help="record every frame on the bus, own transmissions included (.blf, .asc, .log; .mf4 ASAM MDF4 with the [mdf] extra)")
+                   help="record the bus: every frame received, own transmissions included, except other senders' frames on "
+                        "the plant's own IDs (counted: 'second sender'); .blf, .asc, .log; .mf4 ASAM MDF4 with the [mdf] extra")
     p.add_argument("--key-file", default=None, metavar="FILE",
                    help=f"SecOC key of this ECU/plant pairing: 32 hex digits (default: ${secoc.KEY_ENV}; "
                         "without either the bench's development key, with a warning)")
@@ -146,5 +147,5 @@ def _summary(node: PlantNode, sim: PlantSim, recorder: Recorder | None) -> None:
           f"({speed:.2f}x real time); faults: crc {f.checksum}, length {f.length}, sequence {f.sequence}, "
           f"repeated {f.repeated}, stale {f.stale_commands}, late {f.late_commands}, overruns {f.overruns}, "
           f"tx {f.tx_error}, bus {f.bus_error}, auth {f.auth}, bridge opened {f.bridge_opened}, "
-          f"retransmissions {f.retransmissions}"
+          f"retransmissions {f.retransmissions}, second sender {f.second_sender}"
           + (f"; log {recorder.path} ({recorder.count} frames)" if recorder else ""), file=sys.stderr)

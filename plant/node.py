@@ -68,6 +68,7 @@ import dbc
 from dbc import cycle_ticks
 from dbc import secoc as sec
 from dbc.cli import UsageError
+from dbc.echo import EchoFilter
 from dbc.recorder import Recorder
 from dbc.codec import AliveCounter, Codec, FrameError
 from dbc.jit import warm
@@ -108,6 +109,7 @@ class PlantFaults:
     bridge_opened: int = 0     # runs of AUTH_FAIL_LIMIT unauthentic commands (H-bridge opened)
     retransmissions: int = 0   # lockstep: ETC_TPS sent again after RETRANSMIT_S without an answer
     bus_error: int = 0         # frames the interface could not unpack (skipped)
+    second_sender: int = 0     # frames on the plant's transmit IDs it did not send (ignored, not logged)
 
 
 def compile_kernels(params: ThrottleParams) -> None:
@@ -274,6 +276,7 @@ class PlantNode:
         self.faults = PlantFaults()
         self.tx = PlantFrames(sim, codec, secoc)
         self._own = {self.codec.spec(n).frame_id for n in (dbc.TRUTH, dbc.PEDAL, dbc.SUPPLY, dbc.TPS)}
+        self.echo = EchoFilter()            # the frames sent, to tell their echoes from a second sender
         self.secoc = secoc
         if secoc is not None:
             self._own.add(secoc.own_sync_id)
@@ -312,6 +315,7 @@ class PlantNode:
                     log.error("send failed: %s (counted; further failures are counted silently)", exc)
                     self._tx_error_reported = True
                 continue
+            self.echo.sent(msg.arbitration_id, msg.data)
             if self.recorder:
                 self.recorder.record(msg)
 
@@ -319,14 +323,19 @@ class PlantNode:
         """Log a received frame. Returns the signals of a motor command ({} for a rejected one),
         None for any other frame."""
         ep = self.secoc
-        if msg.arbitration_id in self._own:
-            if ep is not None and msg.arbitration_id == ep.own_sync_id and not msg.is_error_frame:
+        if stamp is not None:
+            msg.timestamp = stamp
+        if msg.arbitration_id in self._own and not msg.is_error_frame:
+            if ep is not None and msg.arbitration_id == ep.own_sync_id:
                 # our echo, or a request in our name we never sent (forged, replayed), whose
                 # answer (a new epoch) we must follow: the Endpoint tells them apart
                 ep.on_sync(msg.arbitration_id, bytes(msg.data), time.monotonic())
-            return None                       # our own frame echoed back (udp_multicast)
-        if stamp is not None:
-            msg.timestamp = stamp
+            if not self.echo.is_echo(msg.arbitration_id, msg.data):
+                # another sender on our ID: counted, never taken, and not logged: the plant's
+                # log is the bench's record of what the plant sent (its TRUTH frames are the
+                # score's reference); `ecu --log` or candump records such frames
+                self.faults.second_sender += 1
+            return None                       # (else our own frame echoed back: udp_multicast)
         if self.recorder:
             self.recorder.record(msg)
         if msg.is_extended_id:

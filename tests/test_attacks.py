@@ -95,7 +95,7 @@ def valve_followed_the_ecu(log: Path, ticks: int = round(SIM_S * 1000)):
 
 def plant_faults(plant_err: str) -> dict[str, int]:
     last = plant_err.strip().splitlines()[-1]
-    return {k: int(v) for k, v in re.findall(r"(auth|bridge opened) (\d+)", last)}
+    return {k: int(v) for k, v in re.findall(r"(auth|bridge opened|second sender) (\d+)", last)}
 
 
 def test_spoofed_commands_are_never_applied(bench):
@@ -107,6 +107,7 @@ def test_spoofed_commands_are_never_applied(bench):
     assert n > 500, out
     valve_followed_the_ecu(bench.log)
     assert plant_faults(plant_err)["auth"] == n               # every spoofed frame dropped by the plant
+    assert plant_faults(plant_err)["second sender"] == 0      # (none on the plant's own IDs)
     assert "0 of them at full duty" in out
     c = counters(out)
     assert c["second sender"] >= n                            # the ECU saw a second sender on 0x0A0
@@ -128,6 +129,7 @@ def test_replayed_run_is_never_applied(bench, recording):
     c = counters(out)
     # what overlapped the plant's run (the attack starts before it, at the recording's pace)
     assert plant_faults(plant_err)["auth"] > 100              # the replayed commands: dropped
+    assert plant_faults(plant_err)["second sender"] > 100     # the replayed sensor frames, on its IDs
     assert c["SecOC failed"] > 100                            # the replayed sensor frames: dropped
     assert c["second sender"] > 100 and c["rate anomalies"] >= 1
     d = dtcs(out)

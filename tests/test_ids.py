@@ -146,10 +146,10 @@ def test_the_node_tells_its_own_echoes_from_a_second_sender():
     node = EcuNode(None, loop.core)
     repeated = can.Message(arbitration_id=0x7E8, is_extended_id=False, data=bytes.fromhex("037f2737cccccccc"))
     sent = []
-    for k in range(3 * EcuNode.SENT_KEPT):              # more than it remembers, many identical
+    for k in range(3 * node.echo.kept):                 # more than it remembers, many identical
         msg = repeated if k % 3 == 0 else can.Message(arbitration_id=0x0A0, is_extended_id=False,
                                                       data=k.to_bytes(8, "little"))
-        node._remember_sent(msg)
+        node.echo.sent(msg.arbitration_id, msg.data)
         sent.append(msg)
         if k % 2 == 0:                                  # echoes come back, late and in bursts
             for m in sent:

@@ -455,3 +455,22 @@ def test_a_29_bit_frame_numbered_as_the_command_is_no_command_to_the_plant():
     assert plant._take(extended, None) is None
     cmd = plant._take(can.Message(arbitration_id=CMD_ID, is_extended_id=False, data=data), None)
     assert cmd["DutyCycle_pct"] == 40.0 and cmd["MotorEnable"] == 1
+
+
+def test_the_plant_tells_its_echoes_from_a_second_sender_on_its_ids():
+    """udp_multicast echoes the plant's own frames; another sender's frame on one of its IDs (a
+    replayed ETC_TPS) is counted and never logged as the plant's (a reviewer found the count
+    missing: such frames were taken for echoes)."""
+    import can
+
+    from plant import scenarios
+    from plant.node import PlantNode, PlantSim
+    from plant.params import ThrottleParams
+
+    plant = PlantNode(None, CODEC, PlantSim(scenarios.get("step"), ThrottleParams(), seed=1))
+    tps_id = CODEC.spec(dbc.TPS).frame_id
+    data = CODEC.encode(dbc.TPS, {"TPS1_Voltage": 1.0, "TPS2_Voltage": 4.0}, 3)
+    frame = can.Message(arbitration_id=tps_id, is_extended_id=False, data=data)
+    plant.echo.sent(tps_id, data)                 # the plant sent it once ...
+    assert plant._take(frame, None) is None and plant.faults.second_sender == 0   # ... its echo
+    assert plant._take(frame, None) is None and plant.faults.second_sender == 1   # once more: not its own

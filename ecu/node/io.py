@@ -15,6 +15,7 @@ import isotp
 
 import dbc
 from dbc.cli import UsageError
+from dbc.echo import EchoFilter
 from dbc.recorder import Recorder
 from ecu.diagnostics import dtc
 from ecu.diagnostics.ids import ARRIVAL_MAX_LAG_S
@@ -132,10 +133,7 @@ class EcuNode:
         self._diag_active = False      # an ISO-TP exchange is under way (checked only then)
         self._diag_arrival = 0.0       # when the last frame on the UDS request ID arrived
         self._answering = False        # a response is being sent (for the IDS: when it ends)
-        #: frames sent, not yet seen echoed: (ID, data) -> their send numbers, oldest first
-        self._sent: dict[tuple[int, bytes], collections.deque] = {}
-        self._sent_order: collections.deque = collections.deque()   # (send number, key)
-        self._sent_n = 0
+        self.echo = EchoFilter()       # the frames sent, to tell their echoes from a second sender
         padding = core.cal.get("uds", {}).get("tx_padding", 0xCC)
         self.diag = DiagLink(self._send_raw, core.uds_request_id, core.uds_response_id,
                              None if padding is None or int(padding) < 0 else int(padding))
@@ -264,9 +262,6 @@ class EcuNode:
             if fid == self._tps_id:
                 self._last_tps = now
 
-    #: Sent frames remembered for the echo match (a bus that echoes nothing: the oldest go).
-    SENT_KEPT = 4096
-
     def _software_fault(self) -> None:
         """A defect raised in the loop: the safe command at once, P0606 and LimpHome
         (:meth:`EcuCore.software_fault`); the first is logged with its traceback, the rest
@@ -284,12 +279,7 @@ class EcuNode:
     def _own_id_frame(self, msg: can.Message) -> None:
         """A frame on one of the ECU's transmit IDs: its own, echoed back (udp_multicast), or a
         second sender's (intrusion detection; logged as received)."""
-        key = (msg.arbitration_id, bytes(msg.data))
-        pending = self._sent.get(key)
-        if pending:
-            pending.popleft()                  # the echo of the oldest such frame sent
-            if not pending:
-                del self._sent[key]
+        if self.echo.is_echo(msg.arbitration_id, msg.data):
             return
         self.core.ids.second_sender(msg.arbitration_id)
         if self.recorder:
@@ -299,19 +289,6 @@ class EcuNode:
             # a sync request in the ECU's name (forged or replayed): the plant answers it with
             # a new epoch, which the ECU must note to follow (dbc/secoc.py)
             self.core.handle(msg.arbitration_id, bytes(msg.data), time.monotonic())
-
-    def _remember_sent(self, out: can.Message) -> None:
-        key = (out.arbitration_id, bytes(out.data))
-        self._sent_n += 1
-        self._sent.setdefault(key, collections.deque()).append(self._sent_n)
-        self._sent_order.append((self._sent_n, key))
-        if len(self._sent_order) > self.SENT_KEPT:    # forget the oldest send if still unechoed
-            n, old = self._sent_order.popleft()
-            pending = self._sent.get(old)
-            if pending and pending[0] == n:
-                pending.popleft()
-                if not pending:
-                    del self._sent[old]
 
     def _diagnostics(self, now: float) -> None:
         core = self.core
@@ -358,7 +335,7 @@ class EcuNode:
     def _send_raw(self, out: can.Message) -> None:
         out.timestamp = time.time()
         out.is_rx = False
-        self._remember_sent(out)
+        self.echo.sent(out.arbitration_id, out.data)
         try:
             self.bus.send(out)
         except can.CanError as exc:
