@@ -215,7 +215,7 @@ def bang_bang_time(from_deg: float, to_deg: float, params: ThrottleParams,
     if th_a != th0:
         load += p.TLH * math.copysign(1.0, th_a - th0)
     else:
-        load -= s * p.TLH
+        load += s * p.TLH                     # leaving theta0 the detent resists, either way
     if s * (p.torque_per_volt * s * vmax - load) <= p.breakaway_Nm:
         raise ValueError(f"bang-bang: {vmax} V cannot break the valve away at {from_deg} deg")
     accel = _Branch(p, s * vmax, s, +1, th_a, th_b)

@@ -375,6 +375,16 @@ def test_bang_bang_time_edges():
         bang_bang_time(-5.0, 30.0, P)
     with pytest.raises(ValueError):       # 1 V cannot break away from the detent
         bang_bang_time(12.0, 30.0, P, voltage=1.0)
+    # just under the breakaway voltage at theta0, either way: the detent and the friction resist
+    # leaving it (TLH + Fs = 0.680 N m nominal, by hand: 2.044 V), so it cannot break away; a
+    # reviewer found the detent counted as a help here (the check then passed, and the message
+    # was the later "not reached")
+    for to, direction in ((30.0, 1), (5.0, -1)):
+        v_break = abs(breakaway_voltage(P, direction))
+        assert v_break == pytest.approx((P.TLH + P.breakaway_Nm) / P.torque_per_volt, rel=0.05)
+        with pytest.raises(ValueError, match="cannot break the valve away"):
+            bang_bang_time(P.theta0_deg, to, P, voltage=0.99 * v_break)
+        assert bang_bang_time(P.theta0_deg, P.theta0_deg + direction, P, voltage=1.01 * v_break) > 0.0
 
 
 # --- bridge, current, state -------------------------------------------------------------
