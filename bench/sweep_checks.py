@@ -31,7 +31,7 @@ from pathlib import Path
 
 from bench.variants import BASE_PLANT, VariantSpace, draw
 
-#: Bus and in-process scores must agree to this (deg); both are the same arithmetic.
+#: Bus and sweep (compiled path) scores must agree to this (deg); both are the same arithmetic.
 BUS_TOLERANCE_DEG = 1e-9
 
 
@@ -75,8 +75,8 @@ def over_bus(records: list[dict], seed: int, space: VariantSpace, k: int, contro
                             "sweep_max_deg": ref["max_deg"], "sweep_sseb_deg": ref["sseb_deg"],
                             "path": ref["path"], "max_abs_diff_deg": d})
     results.sort(key=lambda r: (r["sample"], r["test"], r["controller"]))
-    print(f"{'sample':>6} {'test':<8} {'controller':<13} {'RMS bus':>8} {'in-proc':>8} {'MAX bus':>8} "
-          f"{'in-proc':>8} {'|diff|':>8}")
+    print(f"{'sample':>6} {'test':<8} {'controller':<13} {'RMS bus':>8} {'sweep':>8} {'MAX bus':>8} "
+          f"{'sweep':>8} {'|diff|':>8}")
     for r in results:
         print(f"{r['sample']:>6} {r['test']:<8} {r['controller']:<13} {r['bus_rms_deg']:8.4f} "
               f"{r['sweep_rms_deg']:8.4f} {r['bus_max_deg']:8.4f} {r['sweep_max_deg']:8.4f} "

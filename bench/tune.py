@@ -25,8 +25,9 @@ Procedure, identical for all six:
   for every controller (default 400);
 * plant: the ``nominal`` model (plant.units, :data:`TUNE_PLANT`), never the bench unit the
   benchmark is scored on (``--plant bench``, the default of every run): tuning never sees the
-  unit it is evaluated on, so the benchmark's scores are out of sample for the plant as well
-  as for the scenarios and seeds;
+  unit it is evaluated on, so the benchmark's scores are out of sample for the plant and the
+  seeds, and for the scenarios test 1 and test 2 (the 20 -> 50 deg ``step`` it tunes on is also
+  the ``--tests step`` of etc-bench: that one is out of sample for the plant and the seed only);
 * runs: on the compiled fast path (bench.fastpath, the node code's maths, equal to
   bench.inprocess and so to the bus runs), falling back to bench.inprocess where a run leaves
   the fast path's scope.
@@ -253,7 +254,8 @@ def tune(controller: str, budget: int = 400, cal: calibration.Calibration | None
 
     # Nelder-Mead, restarted from the best point with a fresh simplex (factor 1.3, then wider
     # and narrower in turn) whenever it converges, until the budget is spent: every controller
-    # uses its whole budget
+    # uses its whole budget (scipy counts the restart's first vertex, the best point, which is
+    # cached: one evaluation more for it, or the last one of the budget was never made)
     steps = (1.3, 2.0, 1.1)
     restart = 0
     while len(cache) < budget:
@@ -261,7 +263,7 @@ def tune(controller: str, budget: int = 400, cal: calibration.Calibration | None
         left = budget - len(cache)
         evals_before = len(cache)
         minimize(f, best_x, method="Nelder-Mead", bounds=list(zip(lo, hi)),
-                 options={"maxfev": left, "initial_simplex": simplex_at(best_x, steps[restart % 3]),
+                 options={"maxfev": left + 1, "initial_simplex": simplex_at(best_x, steps[restart % 3]),
                           "xatol": 1e-3, "fatol": 1e-4})
         restart += 1
         if len(cache) == evals_before:      # nothing new to evaluate (all points cached)

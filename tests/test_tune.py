@@ -61,3 +61,18 @@ def test_a_start_on_a_bound_tunes_without_leaving_the_box():
             assert lo * (1 - 1e-12) <= v <= hi * (1 + 1e-12), (k, v)
     assert 145 <= r.evaluations <= 150          # the budget, less points the simplex revisits
     assert r.best_j < 0.05
+
+
+@pytest.mark.parametrize("budget", [6, 8, 20, 150])
+def test_the_whole_budget_is_spent(budget):
+    """Every controller gets exactly its budget of distinct evaluations (a reviewer found one
+    short each time: scipy counted each restart's cached first vertex against what was left)."""
+    seen = []
+    centre = {"pid.kp": 300.0, "pid.ki": 1000.0, "pid.kd": 0.1, "pid.derivative_filter_hz": 50.0}
+
+    def bowl(controller, values):
+        seen.append(values)
+        return sum(math.log(values[k] / centre[k]) ** 2 for k in centre)
+
+    r = tune.tune("pid", budget=budget, cal=calibration.load(), evaluate=bowl)
+    assert r.evaluations == budget and len(seen) == budget
