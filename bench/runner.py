@@ -42,6 +42,7 @@ class RunSpec:
     injects: list[str] = field(default_factory=list)     # ecu --inject NAME=VALUE[@START[:END]]
     bus_args: list[str] | None = None      # None: a fresh udp_multicast group for this run
     log_format: str = "blf"                # the plant's log: blf, asc, log or mf4 (ASAM MDF4)
+    rt_priority: int | None = None         # both nodes under SCHED_FIFO at this priority
 
     @property
     def label(self) -> str:
@@ -55,7 +56,8 @@ class RunResult:
     log: Path
     wall_s: float
     plant_report: str
-    ecu_report: str
+    ecu_report: str           # the ECU's last line: its state and DTCs at its exit
+    ecu_steps: str = ""       # its control-steps line (faults, timeouts; ecu_steps_line)
 
 
 class RunError(UsageError):
@@ -172,6 +174,9 @@ def run(spec: RunSpec, out_dir: str | Path, timeout_s: float = 600.0) -> RunResu
         plant_cmd += ["--set", item]
     for item in spec.faults:
         plant_cmd += ["--fault", item]
+    if spec.rt_priority is not None:
+        ecu_cmd += ["--rt-priority", str(spec.rt_priority)]
+        plant_cmd += ["--rt-priority", str(spec.rt_priority)]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     start = time.perf_counter()
     ecu = subprocess.Popen(ecu_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
@@ -204,4 +209,4 @@ def run(spec: RunSpec, out_dir: str | Path, timeout_s: float = 600.0) -> RunResu
         ecu_hint = _last_line(ecu_err) if ecu.returncode not in (0, -signal.SIGTERM) else ""
         raise RunError(f"{spec.label}: {_last_line(plant.stderr) or 'plant failed'}"
                        + (f" [{ecu_hint}]" if ecu_hint else ""))
-    return RunResult(spec, log, wall, _last_line(plant.stderr), _last_line(ecu_err))
+    return RunResult(spec, log, wall, _last_line(plant.stderr), _last_line(ecu_err), ecu_steps_line(ecu_err))

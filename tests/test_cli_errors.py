@@ -122,11 +122,12 @@ def test_counts_and_priorities_out_of_range_are_refused_not_clamped(capsys, tmp_
                          (("periods", str(log), "--bitrate", "0"), "--bitrate must be at least 1, got 0"),
                          (("daq", "--rt-priority", "0"), "--rt-priority must be in 1..99, got 0"),
                          (("cal-latency", "--rt-priority", "0"), "--rt-priority must be in 1..99, got 0"),
+                         (("run", "--rt-priority", "100"), "--rt-priority must be in 1..99, got 100"),
                          (("sweep", "--n", "1", "--theta0-spread", "-1"), "theta0 spread must be a finite"),
                          (("sweep", "--n", "1", "--no-progress", "--dask", "127.0.0.1:1"),
                           "cannot reach the Dask scheduler at 127.0.0.1:1")):
         extra = ("--out", str(tmp_path / "out")) if args[0] in ("tune", "experiment", "daq", "cal-latency",
-                                                                 "sweep") else ()
+                                                                 "sweep", "run") else ()
         if args[0] == "tune":
             extra = ("--out", str(tmp_path / "t.toml"))
         rc, err = bench_main(capsys, *args, *extra)

@@ -7,7 +7,7 @@ import sys
 
 from bench.commands.common import PROG, add_log_format, add_plant_argument, bus_args, format_score
 from dbc.bus import add_bus_arguments
-from dbc.cli import UsageError
+from dbc.cli import UsageError, check_rt_priority
 
 
 def add_subparser(subparsers) -> None:
@@ -27,6 +27,8 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--inject", action="append", default=[], metavar="NAME=VALUE[@START[:END]]",
                    help="inject an ECU software fault (repeatable), e.g. --inject gain-scale=-1@1.0 "
                         "(see ecu --help)")
+    p.add_argument("--rt-priority", type=int, default=None, metavar="N",
+                   help="run both nodes under SCHED_FIFO at N (1-99; realtime runs on a loaded host)")
     p.add_argument("--out", default="results", metavar="DIR")
     add_log_format(p)
     add_bus_arguments(p)
@@ -39,6 +41,7 @@ def _do_run(args: argparse.Namespace) -> int:
     from bench.metrics import score
     from ecu.control.registry import controller_class
 
+    check_rt_priority(args.rt_priority)
     try:
         controller_class(args.controller)     # a typo: its one-line error before the kernels load
     except ValueError as exc:
@@ -47,7 +50,7 @@ def _do_run(args: argparse.Namespace) -> int:
                           noise=args.noise, noise_level_deg=args.noise_level, mode=args.mode,
                           duration_s=args.duration, plant=args.plant, plant_set=args.plant_set,
                           ecu_set=args.ecu_set, faults=args.fault, injects=args.inject, bus_args=bus_args(args),
-                          log_format=args.log_format)
+                          log_format=args.log_format, rt_priority=args.rt_priority)
     runner.check(spec)                        # a bad one: a one-line error before any node starts
     print(f"{PROG}: running {spec.controller} on {spec.scenario} ({spec.mode}, seed {spec.seed}, "
           f"plant {spec.plant}" + (f" with {' '.join(spec.plant_set)}" if spec.plant_set else "")
@@ -60,6 +63,15 @@ def _do_run(args: argparse.Namespace) -> int:
     print(f"{spec.controller} on {spec.scenario}, plant {spec.plant}: {len(run)} steps in {result.wall_s:.2f} s wall")
     print(format_score(score(run)))
     print(f"log: {result.log}   ({result.plant_report.removeprefix('plant: ')})")
+    if result.ecu_steps:
+        print(result.ecu_steps)               # "ecu: N control steps; faults: ... timeouts N ..."
     if result.ecu_report:
         print(result.ecu_report)              # "ecu: state ...; DTCs: ..." (its stored DTCs)
+        if spec.mode == "realtime":
+            # the ECU is stopped after the plant: between the plant's last frame and the ECU's
+            # exit it is a sensor gone silent (TPS timeout, U0107, limp-home), as it should be
+            from ecu.diagnostics.safety import STATE_NAMES
+
+            print(f"  (realtime: the ECU ran on after the plant's last frame, so its exit state and a "
+                  f"U0107 include that end; in the log its last step was {STATE_NAMES[int(run.state[-1])]})")
     return 0
