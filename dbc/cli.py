@@ -36,6 +36,19 @@ def install_signal_handlers() -> None:
     signal.signal(signal.SIGINT, handler)
 
 
+def add_node_arguments(p: argparse.ArgumentParser, rt_priority_keeps: str) -> None:
+    """The options both nodes take alike: ``--key-file`` (the SecOC key of the pairing) and
+    ``--rt-priority`` (``rt_priority_keeps``: what real-time priority keeps for that node)."""
+    from dbc.secoc import KEY_ENV
+
+    p.add_argument("--key-file", default=None, metavar="FILE",
+                   help=f"SecOC key of this ECU/plant pairing: 32 hex digits (default: ${KEY_ENV}; "
+                        "without either the bench's development key, with a warning)")
+    p.add_argument("--rt-priority", type=int, default=None, metavar="N",
+                   help="run under the SCHED_FIFO real-time policy at priority N (1-99; needs root or "
+                        f"CAP_SYS_NICE): {rt_priority_keeps}")
+
+
 def check_rt_priority(priority: int | None) -> None:
     """``--rt-priority``: None (not given) or a SCHED_FIFO priority, 1..99, else a one-line error."""
     if priority is not None and not 1 <= priority <= 99:

@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING
 import dbc
 from dbc import secoc
 from dbc.bus import add_bus_arguments, bus_config, describe, log_channel, open_bus
-from dbc.cli import UsageError, check_seconds, check_writable, node_main, parse_assignments
+from dbc.cli import UsageError, add_node_arguments, check_seconds, check_writable, node_main, parse_assignments
 from ecu import calibration
 from ecu.control.registry import CONTROLLERS, controller_class, make
 from ecu.diagnostics.inject import INJECTIONS, parse_inject
@@ -50,15 +50,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dtc-file", default=None, metavar="FILE",
                    help="keep the DTC memory in this JSON file: read at start, written on changes "
                         "(at most once a second), after a clear or an ECUReset, and on exit")
-    p.add_argument("--key-file", default=None, metavar="FILE",
-                   help=f"SecOC key of this ECU/plant pairing: 32 hex digits (default: ${secoc.KEY_ENV}; "
-                        "without either the bench's development key, with a warning)")
     p.add_argument("--peer-timeout", type=float, default=None, metavar="S",
                    help="exit with an error when no ETC_TPS frame arrives for S seconds (default: wait forever)")
-    p.add_argument("--rt-priority", type=int, default=None, metavar="N",
-                   help="run under the SCHED_FIFO real-time policy at priority N (1-99; needs root or "
-                        "CAP_SYS_NICE): on a loaded machine this is what keeps the 3 ms TPS-loss "
-                        "reaction; without it the ECU takes whatever the scheduler gives")
+    add_node_arguments(p, "on a loaded machine this is what keeps the 3 ms TPS-loss reaction; without it "
+                          "the ECU takes whatever the scheduler gives")
     p.add_argument("--save-calibration", default=None, metavar="FILE",
                    help="on exit, write the XCP working page (every characteristic as calibrated) as a "
                         "calibration TOML file that --calibration loads")

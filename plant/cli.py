@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING
 import dbc
 from dbc import secoc
 from dbc.bus import add_bus_arguments, bus_config, describe, log_channel, open_bus
-from dbc.cli import UsageError, check_seconds, node_main, parse_assignments
+from dbc.cli import UsageError, add_node_arguments, check_seconds, node_main, parse_assignments
 from plant import scenarios, units
 from plant.faults import FAULTS, parse_fault
 from plant.noise import NOISE_MODELS, make_noise
@@ -66,13 +66,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log", default=None, metavar="FILE",
                    help="record the bus: every frame received, own transmissions included, except other senders' frames on "
                         "the plant's own IDs (counted: 'second sender'); .blf, .asc, .log; .mf4 ASAM MDF4 with the [mdf] extra")
-    p.add_argument("--key-file", default=None, metavar="FILE",
-                   help=f"SecOC key of this ECU/plant pairing: 32 hex digits (default: ${secoc.KEY_ENV}; "
-                        "without either the bench's development key, with a warning)")
     p.add_argument("--dbc", default=None, metavar="FILE", help="bus database (default: the packaged etc.dbc)")
-    p.add_argument("--rt-priority", type=int, default=None, metavar="N",
-                   help="run under the SCHED_FIFO real-time policy at priority N (1-99; needs root or "
-                        "CAP_SYS_NICE): in realtime mode it keeps the 1 ms frame cycle on a loaded host")
+    add_node_arguments(p, "in realtime mode it keeps the 1 ms frame cycle on a loaded host")
     p.add_argument("-v", "--verbose", action="store_true", help="log at INFO")
     add_bus_arguments(p)
     return p
