@@ -13,7 +13,7 @@ def add_subparser(subparsers) -> None:
     from ecu.control.registry import CONTROLLERS
 
     p = subparsers.add_parser("experiment", help="the paper's experiment over the bus (the default command)")
-    p.add_argument("--controllers", default=",".join(CONTROLLERS), metavar="A,B", help="default: all six")
+    p.add_argument("--controllers", default=",".join(CONTROLLERS), metavar="A,B", help="default: all seven")
     p.add_argument("--tests", default=",".join(DEFAULT_TESTS), metavar="T,..",
                    help=f"of {', '.join(TESTS)} (default {','.join(DEFAULT_TESTS)})")
     p.add_argument("--seed", type=int, default=0)

@@ -11,7 +11,7 @@ from ecu.control.registry import CONTROLLERS
 
 def add_subparser(subparsers) -> None:
     p = subparsers.add_parser("perf", help="cost of one control step per controller (median and p99, microseconds)")
-    p.add_argument("--controllers", default=None, help="comma-separated (default: all six; with --inprocess sbcklf)")
+    p.add_argument("--controllers", default=None, help="comma-separated (default: all seven; with --inprocess sbcklf)")
     p.add_argument("--seconds", type=float, default=12.0, help="closed-loop seconds per controller (default 12)")
     p.add_argument("--rounds", type=int, default=3,
                    help="interleaved rounds, steps pooled (default 3)")

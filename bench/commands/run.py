@@ -13,7 +13,7 @@ from dbc.cli import UsageError, check_rt_priority
 def add_subparser(subparsers) -> None:
     p = subparsers.add_parser("run", help="run one controller on one scenario over the bus and score it")
     p.add_argument("--controller", default="sbcklf")
-    p.add_argument("--scenario", default="step", help="step, test1, test2 or a .csv pedal replay")
+    p.add_argument("--scenario", default="step", help="step, close, test1, test2, test1-quick, test2-quick, tune or a .csv pedal replay")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--noise", default="bimodal")
     p.add_argument("--noise-level", type=float, default=1.0, metavar="DEG")

@@ -31,7 +31,7 @@ def add_subparser(subparsers) -> None:
                               "noise and supply (local pool or Dask)")
     p.add_argument("--n", type=int, default=None, help="plant variants (default 100; with --bench 48)")
     p.add_argument("--seed", type=int, default=0, help="sweep seed: sample i depends on it and i only")
-    p.add_argument("--controllers", default=",".join(CONTROLLERS), metavar="A,B", help="default: all six")
+    p.add_argument("--controllers", default=",".join(CONTROLLERS), metavar="A,B", help="default: all seven")
     p.add_argument("--tests", default=",".join(TESTS), metavar="T,..",
                    help=f"of {', '.join(SWEEP_TESTS)} (default {','.join(TESTS)})")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="shorten every test to S seconds")

@@ -14,7 +14,7 @@ SWEEP_SEED, SWEEP_SCENARIO = 101, "tune"
 
 def add_subparser(subparsers) -> None:
     p = subparsers.add_parser("tune", help="tune controllers with the one fair procedure; writes a calibration file")
-    p.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated (default: all six)")
+    p.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated (default: all seven)")
     p.add_argument("--budget", type=int, default=400, help="objective evaluations per controller (default 400)")
     p.add_argument("--jobs", type=int, default=2, help="controllers tuned in parallel (default 2)")
     p.add_argument("--out", default="tuned-calibration.toml", metavar="FILE")
