@@ -577,7 +577,7 @@ class EcuCore:
         (:meth:`select_page` applies it when the ECU returns to that page), checked so too: every
         controller that reads it, and the safety monitor."""
         if self.xcp.ecu_page != WORKING_PAGE:
-            cal = self._working_page()
+            cal = self.working_calibration()
             cal[char.section][char.key] = value
             try:
                 if char.section == "safety":
@@ -614,15 +614,6 @@ class EcuCore:
             cls = CONTROLLERS[name]
             if section_name in cls.sections and name not in skip:
                 cls.check(cal, self.dt)
-
-    def _working_page(self) -> Calibration:
-        """A copy of the calibration (:meth:`_snapshot`) with every characteristic as the
-        working page holds it, accepted (the ECU runs the reference page meanwhile)."""
-        cal = self._snapshot()
-        xcp = self.xcp
-        for char in xcp.pages.chars:
-            cal[char.section][char.key] = xcp.committed_value(char)
-        return cal
 
     def _rebuilt_by(self, section_name: str, key: str) -> tuple[Controller, ...]:
         """The controllers (of the running one and the one standing by) a change of this key
