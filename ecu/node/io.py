@@ -28,11 +28,12 @@ log = logging.getLogger(__name__)
 __all__ = ["EcuNode", "DiagLink"]
 
 
-def _arrival_s(msg: can.Message) -> float:
-    """When a frame arrived, on the host clock (time.time()): its receive timestamp where the
-    interface gives one on that clock (udp_multicast, SocketCAN: the kernel's), else now."""
-    wall = time.time()
-    return msg.timestamp if 0.0 <= wall - msg.timestamp < ARRIVAL_MAX_LAG_S else wall
+def _receive_lag(msg: can.Message, max_s: float) -> float:
+    """How long ago a frame arrived by its receive timestamp on the host clock (time.time():
+    udp_multicast's and SocketCAN's are the kernel's); 0 where the interface gives none on that
+    clock, i.e. a lag below 0 or from ``max_s`` on."""
+    lag = time.time() - msg.timestamp
+    return lag if 0.0 < lag < max_s else 0.0
 
 
 class DiagLink:
@@ -232,7 +233,7 @@ class EcuNode:
         if fid == core.uds_request_id and standard:
             core.ids.frame(fid, now)
             diag = self.diag
-            self._diag_arrival = arrival = _arrival_s(msg)
+            self._diag_arrival = arrival = msg.timestamp if _receive_lag(msg, ARRIVAL_MAX_LAG_S) else time.time()
             core.ids.diag_frame(msg.data[0] >> 4 if msg.data else -1, arrival, diag.receiving, diag.sending)
             diag.feed(msg)
             self._diagnostics(now)
@@ -244,13 +245,8 @@ class EcuNode:
         elif not standard:
             core.faults.unknown_id += 1
         else:
-            arrival = now
-            if fid == self._tps_id:
-                # the kernel's receive timestamp (host clock) where the interface gives one: the
-                # frame's arrival, not when this loop got to it
-                lag = time.time() - msg.timestamp
-                if 0.0 < lag < 0.05:
-                    arrival = now - lag
+            # a TPS frame's arrival, not when this loop got to it (on the node's monotonic clock)
+            arrival = now - _receive_lag(msg, 0.05) if fid == self._tps_id else now
             for name, signals, counter in core.handle(fid, msg.data, arrival):
                 self._send(name, signals, counter)
             if core.sync_out:
