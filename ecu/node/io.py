@@ -229,8 +229,9 @@ class EcuNode:
         the A2L's CAN_ID_MASTER): a 29-bit frame with the same number is none of them, an
         unknown frame (counted)."""
         core, fid = self.core, msg.arbitration_id
-        standard = not msg.is_extended_id
-        if fid == core.uds_request_id and standard:
+        if msg.is_extended_id:
+            core.faults.unknown_id += 1
+        elif fid == core.uds_request_id:
             core.ids.frame(fid, now)
             diag = self.diag
             self._diag_arrival = arrival = msg.timestamp if _receive_lag(msg, ARRIVAL_MAX_LAG_S) else time.time()
@@ -238,12 +239,10 @@ class EcuNode:
             diag.feed(msg)
             self._diagnostics(now)
             self._diag_active = True
-        elif fid == self._xcp_cmd and standard:
+        elif fid == self._xcp_cmd:
             core.ids.frame(fid, now)
             self._send_xcp(core.xcp_request(msg.data))
             self._pending_sent = now
-        elif not standard:
-            core.faults.unknown_id += 1
         else:
             # a TPS frame's arrival, not when this loop got to it (on the node's monotonic clock)
             arrival = now - _receive_lag(msg, 0.05) if fid == self._tps_id else now
