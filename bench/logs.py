@@ -96,7 +96,7 @@ import numpy as np
 
 import dbc
 from dbc import mdf
-from dbc.cli import UsageError
+from dbc.cli import UsageError, reason
 from dbc.codec import Codec, FrameError
 from dbc.transfer import PEDAL_FULL_DEG, app_positions, tps_angles_deg
 
@@ -176,7 +176,7 @@ class LogFrames:
         try:
             self._reader = can.LogReader(self.path)
         except Exception as exc:   # python-can raises ValueError, OSError, struct errors, ...
-            raise UsageError(f"cannot read log {self.path}: {_reason(exc)}") from None
+            raise UsageError(f"cannot read log {self.path}: {reason(exc)}") from None
 
     def __iter__(self):
         reader = self._reader
@@ -196,7 +196,7 @@ class LogFrames:
                     break
                 except Exception as exc:
                     self.unreadable += 1
-                    self.error = self.error or _reason(exc)
+                    self.error = self.error or reason(exc)
                     if lines is None or lines.broken:
                         break
                     lines.restart()
@@ -213,12 +213,6 @@ class LogFrames:
         self.truncated = bool(size) and self.path.stat().st_size < size
         if (self.truncated or self.unreadable) and listed > self.frames:
             self.lost = listed - self.frames
-
-
-def _reason(exc: Exception) -> str:
-    """The first line of an exception's message, else its type's name."""
-    text = str(exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__
 
 
 def demand_deg(app1_V) -> np.ndarray:

@@ -54,8 +54,9 @@ def load(path: str | Path | None = None) -> cantools.database.can.Database:
     except OSError as exc:
         raise DbcError(f"cannot read DBC file {path}: {exc.strerror or exc}") from None
     except Exception as exc:  # cantools raises several parser error types
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise DbcError(f"malformed DBC file {path}: {first}") from None
+        from dbc.cli import reason
+
+        raise DbcError(f"malformed DBC file {path}: {reason(exc)}") from None
     names = {m.name for m in db.messages}
     missing = [n for n in REQUIRED_MESSAGES if n not in names]
     if missing:

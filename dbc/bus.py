@@ -28,7 +28,7 @@ import can
 import can.cli
 import can.util
 
-from dbc.cli import UsageError
+from dbc.cli import UsageError, reason
 
 log = logging.getLogger(__name__)
 
@@ -126,11 +126,11 @@ def open_bus(config: dict[str, Any], receive_queue: int = UDP_RECEIVE_QUEUE) -> 
         try:
             bus = can.Bus(**config)
         except Exception as exc:
-            reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            why = reason(exc)
             cause = exc.__cause__
             if cause is not None and str(cause):
-                reason += f" ({cause})"
-            error = BusError(f"cannot open {describe(config)}: {reason}")
+                why += f" ({cause})"
+            error = BusError(f"cannot open {describe(config)}: {why}")
         # (the exception gone, the half-built bus it held is freed: its __del__ warns)
     finally:
         can_log.removeFilter(_half_built)

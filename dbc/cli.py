@@ -20,6 +20,13 @@ class UsageError(Exception):
     """A user mistake (bad option, unknown name, unreadable file): one line on stderr, exit 1."""
 
 
+def reason(exc: BaseException) -> str:
+    """A library's exception as the reason in a one-line error: its message's first line, else
+    its type's name."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
 class Terminate(BaseException):
     """Raised in the main thread by SIGTERM/SIGINT so the node loop unwinds and flushes its log.
 
