@@ -149,7 +149,9 @@ def test_flood_of_id_0_keeps_the_loop_and_it_recovers(bench):
     # datagrams before it can (a full receive buffer, as a CAN controller's overrun): a share of
     # them, never none
     assert c["flood frames"] >= 0.2 * sent and c["floods"] >= 1
-    assert dtcs(out)["U1412"] & TF
+    # confirmed, not failing now: the 30000 frames can be out well before the DTCs are read, and
+    # ten clean IDS windows later the test passes again (testFailed clears; seen once: 0x2E)
+    assert dtcs(out)["U1412"] & CDTC
     assert "state Normal" in ecu_err or "state Degraded" in ecu_err or run.state[-1] == 1
 
 
