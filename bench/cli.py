@@ -19,11 +19,13 @@ from __future__ import annotations
 import argparse
 import importlib
 import pkgutil
+import signal
 import sys
+import threading
 
 from bench import commands
 from bench.commands.common import PROG
-from dbc.cli import check_outputs, run_main
+from dbc.cli import Terminate, check_outputs, run_main
 
 #: The subcommand run when the command line names none.
 DEFAULT_COMMAND = "experiment"
@@ -56,9 +58,24 @@ def main(argv: list[str] | None = None) -> int:
 
     def body() -> int:
         check_outputs(args)                   # an unwritable --out or --json: refused before any run
+        main_thread = threading.current_thread() is threading.main_thread()   # (where signals go)
+        previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
         try:
             return args.func(args)
         except KeyboardInterrupt:             # a Ctrl-C: one line, the shell's 128 + SIGINT
             print(f"{PROG}: interrupted", file=sys.stderr)
             return 130
+        except Terminate:                     # SIGTERM (a CI job's time-out, kill): 128 + SIGTERM,
+            print(f"{PROG}: terminated", file=sys.stderr)     # after the nodes and files are cleaned up
+            return 143
+        finally:                              # (main() called from Python: its handler back)
+            if main_thread:
+                signal.signal(signal.SIGTERM, previous)
     return run_main(PROG, body)
+
+
+def _terminate(_signum, _frame) -> None:
+    """SIGTERM: unwind as a Ctrl-C does (the runs under way are ended, their nodes stopped and
+    their temporary files removed); a second SIGTERM meanwhile is ignored."""
+    signal.signal(signal.SIGTERM, lambda *_: None)
+    raise Terminate("SIGTERM")

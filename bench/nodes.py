@@ -20,7 +20,8 @@ interpreter's start (numba's ``NUMBA_*``, ``PYTHONHASHSEED``: one hash seed for 
 caller), and its command line in ``ps`` (the server's; its process name, ``ps -o comm``, ``top``
 and ``pkill ecu``, is the node's). A Ctrl-C to the terminal's process
 group reaches every node; the server blocks it (a node unblocks it once its handler is set, and
-one sent meanwhile is delivered then) and ends when its caller does.
+one sent meanwhile is delivered then) and ends when its caller does, stopping the nodes still
+running (SIGTERM, then SIGKILL 10 s later): a caller killed leaves no node behind.
 
 The protocol, one JSON object a line: requests ``{"id", "name", "argv", "stderr", "env", "cwd",
 "umask", "cpus", "nice", "rlimits"}`` on the server's stdin; answers ``{"id", "pid"}`` once
@@ -82,15 +83,18 @@ def serve() -> None:
     sel = selectors.DefaultSelector()
     sel.register(sys.stdin.buffer.raw, selectors.EVENT_READ)
     sel.register(wake_r, selectors.EVENT_READ)
-    pending = b""
+    pending, live = b"", set()                         # live: the children not yet reaped
     while True:
         for key, _ in sel.select():
             if key.fileobj == wake_r:
                 os.read(wake_r, 512)
-                _reap()
+                for pid, code in _reap():
+                    live.discard(pid)
+                    _answer({"pid": pid, "status": code})
                 continue
             chunk = os.read(sys.stdin.fileno(), 65536)
             if not chunk:                              # the caller is gone
+                _stop_children(live)
                 return
             *lines, pending = (pending + chunk).split(b"\n")
             for line in lines:
@@ -101,6 +105,7 @@ def serve() -> None:
                     for fd in (wake_r, wake_w):
                         os.close(fd)
                     _child(req)                        # (never returns)
+                live.add(pid)
                 _answer({"id": req["id"], "pid": pid})
 
 
@@ -109,15 +114,33 @@ def _answer(obj: dict) -> None:
     sys.stdout.flush()
 
 
-def _reap() -> None:
+def _reap() -> list[tuple[int, int]]:
+    """The children that have exited since the last call: (pid, exit code) each."""
+    done = []
     while True:
         try:
             pid, status = os.waitpid(-1, os.WNOHANG)
         except ChildProcessError:
-            return
+            return done
         if pid == 0:
+            return done
+        done.append((pid, os.waitstatus_to_exitcode(status)))
+
+
+def _stop_children(live: set[int], grace_s: float = 10.0) -> None:
+    """The caller is gone (its exit, a SIGTERM it did not handle, SIGKILL) and with it whoever
+    would stop the nodes it started: each one still running gets SIGTERM, its clean stop (its
+    log flushed, its summary written), and SIGKILL after ``grace_s``, as :meth:`Node.stop`."""
+    for sig, wait_s in ((signal.SIGTERM, grace_s), (signal.SIGKILL, grace_s)):
+        for pid in live:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, sig)
+        deadline = time.monotonic() + wait_s
+        while live and time.monotonic() < deadline:
+            live -= {pid for pid, _ in _reap()}
+            time.sleep(0.01)
+        if not live:
             return
-        _answer({"pid": pid, "status": os.waitstatus_to_exitcode(status)})
 
 
 def _child(req: dict) -> NoReturn:
@@ -179,6 +202,7 @@ class _Server:
         self._cond = threading.Condition()
         self._pids: dict[int, int] = {}              # request id -> pid
         self._status: dict[int, int] = {}            # pid -> exit code
+        self.running: set[int] = set()               # the pids started that have not exited
         threading.Thread(target=self._read, name="node-server", daemon=True).start()
 
     @classmethod
@@ -195,8 +219,10 @@ class _Server:
                 if "id" in msg:
                     self._pids[msg["id"]] = msg["pid"]
                     self._status.pop(msg["pid"], None)   # an earlier process's, with the same pid
+                    self.running.add(msg["pid"])
                 else:
                     self._status[msg["pid"]] = msg["status"]
+                    self.running.discard(msg["pid"])
                 self._cond.notify_all()
         self.proc.wait()                              # the server is gone (its output closes
         with self._cond:                              # a moment before it can be reaped)
@@ -222,6 +248,20 @@ class _Server:
                 raise RuntimeError(f"the node server (bench.nodes) exited ({self.proc.returncode}): "
                                    f"process {pid}'s exit is unknown")
             return self._status.get(pid)
+
+
+def stop_all() -> None:
+    """SIGTERM, their clean stop, to every node this process has started that still runs (the
+    caller ending on a signal the nodes did not get: etc-bench's SIGTERM). It does not wait:
+    whoever started a node stops and waits for it (:meth:`Node.stop`, with its SIGKILL)."""
+    server = _Server._instance
+    if server is None:
+        return
+    with server._cond:
+        pids = list(server.running)
+    for pid in pids:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGTERM)
 
 
 class Node:

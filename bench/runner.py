@@ -18,11 +18,11 @@ import signal
 import tempfile
 import time
 from collections.abc import Iterator
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from bench.nodes import Node
+from bench.nodes import Node, stop_all
 from bench.paper import protocol
 from dbc.bus import fresh_udp_group
 from dbc.cli import UsageError, check_seconds
@@ -112,16 +112,35 @@ def node_pair(ecu_args: list[str], plant_args: list[str], label: str,
                     node.stderr()                     # (kept: the file goes with the folder)
 
 
+class _Pool(ThreadPoolExecutor):
+    """A ThreadPoolExecutor that keeps the futures it was given."""
+
+    def __init__(self, jobs: int):
+        super().__init__(max_workers=max(1, jobs))
+        self.futures: list[Future] = []
+
+    def submit(self, fn, /, *args, **kwargs) -> Future:
+        fut = super().submit(fn, *args, **kwargs)
+        self.futures.append(fut)
+        return fut
+
+
 @contextlib.contextmanager
 def run_pool(jobs: int) -> Iterator[ThreadPoolExecutor]:
-    """A pool of ``jobs`` threads for :func:`run`. Left by an exception (a Ctrl-C), it cancels
-    the runs not yet started: only those under way end (their nodes had the Ctrl-C too), where
-    the plain executor's exit would start every queued run after the Ctrl-C."""
-    pool = ThreadPoolExecutor(max_workers=max(1, jobs))
+    """A pool of ``jobs`` threads for :func:`run`. Left by an exception (a Ctrl-C, etc-bench's
+    SIGTERM), it cancels the runs not yet started, where the plain executor's exit would start
+    every queued run, and ends those under way: their nodes get SIGTERM (bench.nodes.stop_all:
+    a SIGTERM to this process alone reaches no node), again until each run has returned, so a
+    node that one of them started meanwhile is stopped too."""
+    pool = _Pool(jobs)
     try:
         yield pool
     except BaseException:
-        pool.shutdown(wait=True, cancel_futures=True)
+        pool.shutdown(wait=False, cancel_futures=True)
+        while not all(fut.done() for fut in pool.futures):
+            stop_all()
+            wait(pool.futures, timeout=0.2)
+        pool.shutdown(wait=True)
         raise
     pool.shutdown(wait=True)
 

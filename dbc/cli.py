@@ -36,11 +36,21 @@ class Terminate(BaseException):
 
 
 def install_signal_handlers() -> None:
+    """SIGTERM and SIGINT raise :class:`Terminate` once. A later one is ignored: the node is
+    already stopping, and a second exception would cut short the log's flush in the ``finally``
+    blocks it unwinds through (a Ctrl-C to the terminal, then the bench's own SIGTERM to the
+    same node). SIGKILL remains for a stop that hangs."""
     def handler(signum, _frame):
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, _stopping)
         raise Terminate(signal.Signals(signum).name)
 
     signal.signal(signal.SIGTERM, handler)
     signal.signal(signal.SIGINT, handler)
+
+
+def _stopping(_signum, _frame) -> None:
+    """The handler after the first signal: nothing (see :func:`install_signal_handlers`)."""
 
 
 def add_node_arguments(p: argparse.ArgumentParser, rt_priority_keeps: str) -> None:

@@ -195,3 +195,39 @@ def test_a_ctrl_c_ends_the_experiment_without_starting_the_queued_runs(tmp_path)
     assert proc.returncode == 130 and err.splitlines()[-1] == "etc-bench: interrupted", err
     assert "Traceback" not in err
     assert len(list((out / "logs").glob("*.blf"))) == 2 and not (out / "results.json").exists()
+
+
+def test_a_sigterm_ends_the_experiment_and_its_nodes(tmp_path):
+    # SIGTERM to etc-bench alone (a CI job's time-out): its nodes do not get it, so the bench
+    # stops them; no node, no temporary folder is left, the runs under way are logged, 143
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out, tmp = tmp_path / "out", tmp_path / "tmp"
+    tmp.mkdir()
+    proc = subprocess.Popen([sys.executable, "-m", "bench", "--controllers", "pid,bc,stbc", "--tests", "test1",
+                             "--out", str(out), "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env={**os.environ, "TMPDIR": str(tmp)})
+    try:
+        deadline = time.monotonic() + 120
+        while len(list((out / "logs").glob("*.blf"))) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.5)
+        table = [line.split() for line in subprocess.run(["ps", "-eo", "pid,ppid,comm"], capture_output=True,
+                                                          text=True).stdout.splitlines()[1:]]
+        servers = {pid for pid, ppid, _ in table if ppid == str(proc.pid)}       # (bench.nodes)
+        nodes = [pid for pid, ppid, comm in table if ppid in servers and comm in ("ecu", "plant")]
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 143 and err.splitlines()[-1] == "etc-bench: terminated", err
+    assert "Traceback" not in err
+    assert len(nodes) >= 4
+    assert not any(os.path.exists(f"/proc/{pid}") for pid in nodes)
+    assert list(tmp.iterdir()) == []
+    assert len(list((out / "logs").glob("*.blf"))) == 2 and not (out / "results.json").exists()

@@ -183,3 +183,53 @@ def test_a_run_over_its_time_is_an_error_and_leaves_no_node_behind(tmp_path):
     while set(_server_children()) - before and time.monotonic() < deadline:      # (reaped by the server)
         time.sleep(0.05)
     assert set(_server_children()) - before == set()
+
+
+def test_a_caller_killed_leaves_no_node_behind(tmp_path):
+    # SIGKILL of the caller: nobody is left to stop its nodes but the server, which sees its
+    # stdin close; each node gets its clean stop (SIGTERM: the exit summary is written)
+    script = tmp_path / "script.py"
+    script.write_text("import sys, time\n"
+                      "from bench.nodes import Node\n"
+                      "from dbc.bus import fresh_udp_group\n"
+                      "group, port = fresh_udp_group()\n"
+                      "node = Node('ecu', ['-i', 'udp_multicast', '-c', group, '--port', str(port),\n"
+                      "                    '--controller', 'pid'], 'err')\n"
+                      "node.first_line(120.0, skip='compiling')\n"
+                      "print(node.pid, flush=True)\n"
+                      "time.sleep(600)\n")
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, cwd=tmp_path)
+    try:
+        pid = int(proc.stdout.readline())
+        proc.kill()
+        proc.wait(10)
+        deadline = time.monotonic() + 30
+        while Path(f"/proc/{pid}").exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not Path(f"/proc/{pid}").exists()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        with contextlib.suppress(NameError, ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
+    assert "ecu: 0 control steps" in (tmp_path / "err").read_text()
+
+
+def test_a_node_stopping_ignores_a_second_signal():
+    # the first SIGTERM or SIGINT unwinds the node; one more while it flushes its log must not
+    # raise again inside that flush (a Ctrl-C to the terminal, then the bench's SIGTERM)
+    code = ("import os, signal\n"
+            "from dbc.cli import Terminate, install_signal_handlers\n"
+            "install_signal_handlers()\n"
+            "try:\n"
+            "    os.kill(os.getpid(), signal.SIGINT)\n"
+            "    signal.pause()\n"
+            "except Terminate as exc:\n"
+            "    try:\n"
+            "        for sig in (signal.SIGTERM, signal.SIGINT):\n"
+            "            os.kill(os.getpid(), sig)\n"
+            "        print('flushed after', exc)\n"
+            "    except BaseException as again:\n"
+            "        print('cut short by', type(again).__name__)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.stdout == "flushed after SIGINT\n", out.stdout + out.stderr
