@@ -17,7 +17,9 @@ Each subcommand is a module of bench/commands/ that registers itself (``add_subp
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib
+import os
 import pkgutil
 import signal
 import sys
@@ -59,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     def body() -> int:
         check_outputs(args)                   # an unwritable --out or --json: refused before any run
         main_thread = threading.current_thread() is threading.main_thread()   # (where signals go)
-        previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
+        previous = signal.signal(signal.SIGTERM, functools.partial(_terminate, os.getpid())) if main_thread else None
         try:
             return args.func(args)
         except KeyboardInterrupt:             # a Ctrl-C: one line, the shell's 128 + SIGINT
@@ -74,8 +76,13 @@ def main(argv: list[str] | None = None) -> int:
     return run_main(PROG, body)
 
 
-def _terminate(_signum, _frame) -> None:
+def _terminate(pid: int, _signum, _frame) -> None:
     """SIGTERM: unwind as a Ctrl-C does (the runs under way are ended, their nodes stopped and
-    their temporary files removed); a second SIGTERM meanwhile is ignored."""
+    their temporary files removed); a second SIGTERM meanwhile is ignored. In a process forked
+    from this one (tune's worker pool), which inherits the handler, SIGTERM's default action."""
+    if os.getpid() != pid:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        os.kill(os.getpid(), signal.SIGTERM)
+        return
     signal.signal(signal.SIGTERM, lambda *_: None)
     raise Terminate("SIGTERM")

@@ -11,7 +11,9 @@ of the A2L; :class:`DaqCapture` keeps every decoded sample.
 
 from __future__ import annotations
 
+import contextlib
 import sys
+from collections.abc import Iterator
 
 from dbc.cli import UsageError
 
@@ -20,6 +22,27 @@ from dbc.cli import UsageError
 README_DAQ = ("target_deg", "estimate_deg")
 
 _TYPES = {"SWORD": "I16", "UWORD": "U16", "UBYTE": "U8", "SBYTE": "I8", "ULONG": "U32", "FLOAT32_IEEE": "F32"}
+
+
+@contextlib.contextmanager
+def session(*args, **kwargs) -> Iterator:
+    """``with pyxcp.master.Master(*args, **kwargs) as x``: the transport connected on entry and
+    the master closed on every exit, but without the traceback pyxcp's own ``__exit__`` logs for
+    any exception that leaves the block (a Ctrl-C, etc-bench's SIGTERM, the command's one-line
+    error): the exception goes on to the command, which reports it once. The transport's
+    listener thread is joined too (pyxcp's close only tells it to stop), so the bus the caller
+    shuts down next is not closed under its ``recv`` (pyxcp logged "Error in CAN listen thread:
+    Bad file descriptor" at the end of each ``etc-bench daq``)."""
+    from pyxcp.master import Master
+
+    x = Master(*args, **kwargs).__enter__()
+    try:
+        yield x
+    finally:
+        x.close()
+        listener = getattr(x.transport, "listener", None)
+        if listener is not None and listener.is_alive():
+            listener.join(2.0)                # (its recv returns within 0.1 s)
 
 
 def master_app(group: str, port: int, pid_off: bool = False, cal: dict | None = None):

@@ -76,3 +76,28 @@ def test_the_whole_budget_is_spent(budget):
 
     r = tune.tune("pid", budget=budget, cal=calibration.load(), evaluate=bowl)
     assert r.evaluations == budget and len(seen) == budget
+
+
+def test_a_sigterm_to_the_process_group_ends_tune_in_one_line(tmp_path):
+    # the worker pool is forked from etc-bench and inherits its SIGTERM handler; a group's
+    # SIGTERM (a CI time-out) must end the workers by its default action, not with a
+    # traceback each, and etc-bench with its one line and 143
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    proc = subprocess.Popen([sys.executable, "-m", "bench", "tune", "--controllers", "pid", "--out",
+                             str(tmp_path / "t.toml")], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        assert proc.stdout.readline().startswith("tuning pid")      # (the pool is at work)
+        time.sleep(1.0)
+        os.killpg(proc.pid, signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 143 and err.splitlines()[-1] == "etc-bench: terminated", err
+    assert "Traceback" not in err and not (tmp_path / "t.toml").exists()

@@ -201,3 +201,31 @@ def test_pyxcp_daq_list_at_the_1ms_event(session):
     first = samples[0][1]
     assert set(first) == set(names)
     assert {s[1]["state"] for s in samples} <= {0, 1, 2, 3}
+
+
+def test_a_session_left_by_an_exception_is_closed_without_pyxcp_logging_a_traceback():
+    # pyxcp's Master.__exit__ logs the traceback of whatever leaves its block; the commands'
+    # one-line errors, a Ctrl-C and etc-bench's SIGTERM leave it too (bench.xcp.session)
+    import logging
+
+    from bench.xcp import master_app, session
+    from dbc.cli import UsageError
+
+    group, port = fresh_udp_group()
+    records: list[logging.LogRecord] = []
+    handler = logging.Handler()
+    handler.emit = records.append
+    bus = master_bus(group, port)
+    try:
+        with pytest.raises(UsageError, match="the plant did not finish"):
+            with session("can", config=master_app(group, port), transport_layer_interface=bus) as x:
+                for logger in (x.logger, x.transport.logger):
+                    logger.addHandler(handler)
+                raise UsageError("the plant did not finish within 80 s")
+        bus.shutdown()                        # (as daq and cal-latency do after the block)
+        time.sleep(0.3)                       # (a listener still in its 0.1 s recv would log now)
+    finally:
+        for logger in (x.logger, x.transport.logger):
+            logger.removeHandler(handler)
+        bus.shutdown()
+    assert [r.getMessage() for r in records if r.levelno >= logging.ERROR] == []

@@ -104,12 +104,11 @@ def _do_cal_latency(args: argparse.Namespace) -> int:
         thread = threading.Thread(target=_listen, args=(watch_bus, frames, stop), daemon=True)
         thread.start()
         try:
-            from pyxcp.master import Master
             from pyxcp.types import XcpResponseError
 
             app = xcp.master_app(group, port)
             bus = xcp.master_bus(group, port)
-            with Master("can", config=app, transport_layer_interface=bus) as x:
+            with xcp.session("can", config=app, transport_layer_interface=bus) as x:
                 xcp.retry(x.connect)
                 xcp.retry(x.cond_unlock)
                 deadline = time.monotonic() + 20

@@ -39,12 +39,10 @@ def _run_once(args, with_daq: bool, out_dir: Path) -> dict:
                    [*bus, "--scenario", args.scenario, "--mode", "realtime", "--duration", str(args.duration),
                     "--log", str(log), *prio], "daq") as (ecu, plant):
         if with_daq:
-            from pyxcp.master import Master
-
             app = xcp.master_app(group, port, pid_off=True)      # before the DAQ processor: it reads it
             capture = xcp.capture_class()([xcp.daq_list(xcp.README_DAQ)])
             bus_x = xcp.master_bus(group, port)
-            with Master("can", config=app, policy=capture, transport_layer_interface=bus_x) as x:
+            with xcp.session("can", config=app, policy=capture, transport_layer_interface=bus_x) as x:
                 xcp.retry(x.connect)
                 xcp.retry(x.cond_unlock)
                 xcp.retry(capture.setup)
