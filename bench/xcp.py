@@ -1,8 +1,9 @@
 """The calibration-tool side of XCP: pyxcp (the open-source master) against a running ECU.
 
-:func:`master_app` is the pyxcp configuration for an ``ecu`` on a udp_multicast group
-(hop_limit 0, the ECU's XCP identifiers, seed & key from :mod:`ecu.xcp.security` with the
-secret in ``ETC_XCP_SECRET``); :func:`daq_list` builds a pyxcp DAQ list from measurement names
+:func:`master_app` is the pyxcp configuration for an ``ecu`` on a bus (python-can's
+configuration of it: a udp_multicast group with hop_limit 0, vcan0, a real interface; the ECU's
+XCP identifiers, seed & key from :mod:`ecu.xcp.security` with the secret in
+``ETC_XCP_SECRET``), :func:`master_bus` the master's python-can bus on it; :func:`daq_list` builds a pyxcp DAQ list from measurement names
 of the A2L; :class:`DaqCapture` keeps every decoded sample.
 
 ``etc-bench daq`` (bench/commands/daq.py) and ``etc-bench cal-latency``
@@ -12,6 +13,7 @@ of the A2L; :class:`DaqCapture` keeps every decoded sample.
 from __future__ import annotations
 
 import contextlib
+import logging
 import sys
 from collections.abc import Iterator
 
@@ -45,8 +47,10 @@ def session(*args, **kwargs) -> Iterator:
             listener.join(2.0)                # (its recv returns within 0.1 s)
 
 
-def master_app(group: str, port: int, pid_off: bool = False, cal: dict | None = None):
-    """A pyxcp application (configuration) for the ECU on this udp_multicast group."""
+def master_app(config: dict, pid_off: bool = False, cal: dict | None = None):
+    """A pyxcp application (configuration) for the ECU on the bus of python-can's ``config``
+    (the master's bus itself is :func:`master_bus`, given to pyxcp as its
+    ``transport_layer_interface``)."""
     from pyxcp.config import create_application_from_config, set_application
 
     from ecu import calibration
@@ -56,12 +60,13 @@ def master_app(group: str, port: int, pid_off: bool = False, cal: dict | None = 
     ids = XcpIds.from_calibration((cal or calibration.load()).get("xcp", {}))
     argv, sys.argv = sys.argv, sys.argv[:1]       # pyxcp would read this program's options as its own
     try:
-        app = _app(create_application_from_config, ids, group, pid_off, seed_n_key_function)
+        app = _app(create_application_from_config, ids, config, pid_off, seed_n_key_function)
     finally:
         sys.argv = argv
     app.transport.layer = "CAN"
-    app.transport.can.udp_multicast.port = port
-    app.transport.can.udp_multicast.hop_limit = 0
+    if config["interface"] == "udp_multicast":
+        app.transport.can.udp_multicast.port = config["port"]
+        app.transport.can.udp_multicast.hop_limit = config.get("hop_limit", 0)
     # pyxcp's DAQ processor reads PID_OFF from the configuration of the global application
     app.config.Transport.layer = "CAN"
     app.config.Transport.Can.pid_off = pid_off
@@ -69,13 +74,14 @@ def master_app(group: str, port: int, pid_off: bool = False, cal: dict | None = 
     return app
 
 
-def _app(create, ids, group, pid_off, seed_n_key_function):
+def _app(create, ids, config, pid_off, seed_n_key_function):
     return create({
-        "Transport": {"CAN": {"interface": "udp_multicast", "channel": group, "can_id_master": ids.cmd,
+        "Transport": {"CAN": {"interface": config["interface"], "channel": config.get("channel"),
+                              "can_id_master": ids.cmd,
                               "can_id_slave": ids.res, "daq_identifier": [ids.daq] if pid_off else [],
                               "pid_off": pid_off}},
         "General": {"seed_n_key_function": seed_n_key_function, "disable_error_handling": True},
-    })
+    }, log_level=logging.WARNING)    # (pyxcp's INFO lines went to this command's stdout, its report)
 
 
 #: Receive buffer of the master's udp_multicast socket: 4 MiB hold about 0.5 s of this bus (the
@@ -84,9 +90,9 @@ def _app(create, ids, group, pid_off, seed_n_key_function):
 RCVBUF_BYTES = 4 << 20
 
 
-def master_bus(group: str, port: int, pid_lists=None):
-    """The master's own python-can bus (hop_limit 0) with a large receive buffer, for pyxcp's
-    ``transport_layer_interface``.
+def master_bus(config: dict, pid_lists=None):
+    """The master's own python-can bus on the bus of ``config`` (udp_multicast: with a large
+    receive buffer), for pyxcp's ``transport_layer_interface``.
 
     ``pid_lists`` (the ECU's :class:`ecu.xcp.XcpIds`) for DAQ lists with a PID: the ECU sends
     each list on its own identifier (the A2L's DAQ_LIST_CAN_ID), but pyxcp takes a frame on a
@@ -96,8 +102,7 @@ def master_bus(group: str, port: int, pid_lists=None):
     from dbc.bus import open_bus
     from ecu.xcp.daq import MAX_DAQ
 
-    bus = open_bus({"interface": "udp_multicast", "channel": group, "port": port, "hop_limit": 0},
-                   receive_queue=RCVBUF_BYTES)
+    bus = open_bus(config, receive_queue=RCVBUF_BYTES)
     if pid_lists is not None:
         daq_ids, res = range(pid_lists.daq, pid_lists.daq + MAX_DAQ), pid_lists.res
         receive = bus._recv_internal             # before python-can's filters, which pyxcp sets

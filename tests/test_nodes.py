@@ -14,7 +14,7 @@ import pytest
 
 from bench.nodes import Node
 from bench.runner import ECU_BANNER
-from dbc.bus import fresh_udp_group
+from dbc.bus import bus_config, fresh_udp_group
 from ecu.estimation import COMPILE_NOTICE
 
 
@@ -148,8 +148,9 @@ def test_an_ecu_ends_the_builder_worker_an_xcp_connection_started(tmp_path, monk
     ecu = Node("ecu", ["-i", "udp_multicast", "-c", group, "--port", str(port), "--controller", "bc"],
                tmp_path / "err")
     assert ecu.first_line(120.0, skip=COMPILE_NOTICE).startswith(ECU_BANNER)
-    bus = master_bus(group, port)
-    with Master("can", config=master_app(group, port), transport_layer_interface=bus) as x:
+    config = bus_config(interface="udp_multicast", channel=group, port=port)
+    bus = master_bus(config)
+    with Master("can", config=master_app(config), transport_layer_interface=bus) as x:
         retry(x.connect)
         deadline, workers = time.monotonic() + 60, []
         while not workers and time.monotonic() < deadline:

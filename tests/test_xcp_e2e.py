@@ -12,6 +12,7 @@ can fall behind by more than its socket's 4 MiB and lose DTOs there: the ECU sen
 from __future__ import annotations
 
 import os
+import re
 import signal
 import struct
 import subprocess
@@ -24,7 +25,7 @@ import pytest
 
 import dbc
 from bench.xcp import master_bus, retry
-from dbc.bus import fresh_udp_group
+from dbc.bus import bus_config, fresh_udp_group
 from ecu import calibration
 
 pytestmark = pytest.mark.slow
@@ -40,10 +41,10 @@ WALL_LIMIT_S = 45.0
 class BusWatch:
     """Every frame on the bus as this process hears it, in order (ID, data)."""
 
-    def __init__(self, group: str, port: int):
+    def __init__(self, config: dict):
         from bench.xcp import master_bus
 
-        self.bus = master_bus(group, port)          # hop_limit 0, a large receive buffer
+        self.bus = master_bus(config)               # hop_limit 0, a large receive buffer
         self.frames: list[tuple[int, bytes]] = []
         self._stop = False
         self.thread = threading.Thread(target=self._run, daemon=True)
@@ -76,9 +77,10 @@ def session():
                               "--duration", "60"], stderr=subprocess.PIPE, text=True, env=env)
     from bench.xcp import master_app
 
-    app = master_app(group, port)
+    config = bus_config(interface="udp_multicast", channel=group, port=port)
+    app = master_app(config)
     try:
-        yield app, (group, port)
+        yield app, config
     finally:
         for proc in (plant, ecu):
             if proc.poll() is None:
@@ -91,10 +93,10 @@ def session():
 
 
 def test_pyxcp_calibrates_the_running_ecu(session):
-    app, (group, port) = session
-    watch = BusWatch(group, port)          # only here: it takes CPU from pyxcp's receive thread
+    app, config = session
+    watch = BusWatch(config)               # only here: it takes CPU from pyxcp's receive thread
     try:
-        _calibrate(app, master_bus(group, port), watch)
+        _calibrate(app, master_bus(config), watch)
     finally:
         watch.close()
 
@@ -173,11 +175,11 @@ def test_pyxcp_daq_list_at_the_1ms_event(session):
     from bench.xcp import capture_class, daq_list, gaps
     from ecu.xcp import XcpIds
 
-    app, group_port = session
+    app, config = session
     # 6 measurements, 11 bytes: two DTOs per step (PID + timestamp + 5, PID + 6)
     names = ["angle_deg", "target_deg", "estimate_deg", "duty_pct", "state", "step_counter"]
     capture = capture_class()([daq_list(names)])
-    bus = master_bus(*group_port, pid_lists=XcpIds())            # DTOs with a PID, on 0x602
+    bus = master_bus(config, pid_lists=XcpIds())            # DTOs with a PID, on 0x602
     with Master("can", config=app, policy=capture, transport_layer_interface=bus) as x:
         retry(x.connect)
         retry(x.cond_unlock)
@@ -212,13 +214,14 @@ def test_a_session_left_by_an_exception_is_closed_without_pyxcp_logging_a_traceb
     from dbc.cli import UsageError
 
     group, port = fresh_udp_group()
+    config = bus_config(interface="udp_multicast", channel=group, port=port)
     records: list[logging.LogRecord] = []
     handler = logging.Handler()
     handler.emit = records.append
-    bus = master_bus(group, port)
+    bus = master_bus(config)
     try:
         with pytest.raises(UsageError, match="the plant did not finish"):
-            with session("can", config=master_app(group, port), transport_layer_interface=bus) as x:
+            with session("can", config=master_app(config), transport_layer_interface=bus) as x:
                 for logger in (x.logger, x.transport.logger):
                     logger.addHandler(handler)
                 raise UsageError("the plant did not finish within 80 s")
@@ -229,3 +232,29 @@ def test_a_session_left_by_an_exception_is_closed_without_pyxcp_logging_a_traceb
             logger.removeHandler(handler)
         bus.shutdown()
     assert [r.getMessage() for r in records if r.levelno >= logging.ERROR] == []
+
+
+@pytest.mark.parametrize("command", [["cal-latency", "--writes", "2"], ["daq", "--duration", "2"]])
+def test_the_xcp_commands_run_on_the_bus_given(command, tmp_path):
+    # -i/-c/--port as for etc-bench run: the nodes and the master on that bus, which a listener
+    # of this test's own hears (a fresh group of the command's own would leave it silent)
+    group, port = fresh_udp_group()
+    config = bus_config(interface="udp_multicast", channel=group, port=port)
+    watch = BusWatch(config)
+    try:
+        out = subprocess.run([sys.executable, "-m", "bench", *command, "--out", str(tmp_path),
+                              "-i", "udp_multicast", "-c", group, "--port", str(port)],
+                             capture_output=True, text=True, timeout=180)
+    finally:
+        watch.close()
+    assert out.returncode == 0, out.stderr
+    assert "INFO" not in out.stdout and "Traceback" not in out.stdout + out.stderr    # (pyxcp's logging)
+    ids = {fid for fid, _ in watch.frames}
+    assert {0x600, 0x601, 0x0B0, 0x0A0} <= ids
+    if command[0] == "cal-latency":
+        assert "2 XCP writes of bc.k1" in out.stdout and "refused 0, no response seen 0" in out.stdout
+        assert "not seen within 0.3 s: 0" in out.stdout
+    else:
+        m = re.search(r"control steps (\d+), DAQ samples received (\d+)", out.stdout)
+        assert m and int(m.group(1)) > 0 and int(m.group(2)) > 0, out.stdout
+        assert (tmp_path / "daq-on.blf").exists() and (tmp_path / "daq-off.blf").exists()

@@ -22,10 +22,10 @@ from pathlib import Path
 
 import dbc
 from bench import xcp
-from bench.commands.common import add_log_format
+from bench.commands.common import add_log_format, session_bus
 from bench.periods import GAP_FACTOR, analyze_periods
 from bench.runner import ecu_steps_line, node_pair
-from dbc.bus import fresh_udp_group
+from dbc.bus import add_bus_arguments
 from dbc.cli import UsageError, check_rt_priority
 
 
@@ -41,6 +41,7 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--rt-priority", type=int, default=None, metavar="N", help="both nodes SCHED_FIFO at N")
     p.add_argument("--out", default="results/cal-latency", metavar="DIR", help="where the plant's bus log goes")
     add_log_format(p, "format of the plant's bus log (default blf)")
+    add_bus_arguments(p)          # (default: a fresh udp_multicast group)
     p.set_defaults(func=_do_cal_latency, outputs={"out": "folder"})
 
 
@@ -90,8 +91,7 @@ def _do_cal_latency(args: argparse.Namespace) -> int:
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     log = out_dir / f"cal-latency-{char.name}.{args.log_format}"
-    group, port = fresh_udp_group()
-    bus_args = ["-i", "udp_multicast", "-c", group, "--port", str(port)]
+    bus_args, config = session_bus(args)
     prio = ["--rt-priority", str(args.rt_priority)] if args.rt_priority is not None else []
     os.environ.setdefault("ETC_XCP_SECRET", "etc-bench cal-latency")   # (the nodes get this environment)
     db = dbc.load()
@@ -100,14 +100,14 @@ def _do_cal_latency(args: argparse.Namespace) -> int:
     with node_pair([*bus_args, "--controller", controller, *prio],
                    [*bus_args, "--scenario", "test1", "--mode", "realtime", "--duration", str(10 + args.writes),
                     "--log", str(log), *prio], "cal-latency") as (ecu, plant):
-        watch_bus, frames, stop = xcp.master_bus(group, port), [], []
+        watch_bus, frames, stop = xcp.master_bus(config), [], []
         thread = threading.Thread(target=_listen, args=(watch_bus, frames, stop), daemon=True)
         thread.start()
         try:
             from pyxcp.types import XcpResponseError
 
-            app = xcp.master_app(group, port)
-            bus = xcp.master_bus(group, port)
+            app = xcp.master_app(config)
+            bus = xcp.master_bus(config)
             with xcp.session("can", config=app, transport_layer_interface=bus) as x:
                 xcp.retry(x.connect)
                 xcp.retry(x.cond_unlock)

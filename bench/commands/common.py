@@ -29,6 +29,21 @@ def bus_args(args: argparse.Namespace) -> list[str] | None:
     return out or None
 
 
+def session_bus(args: argparse.Namespace) -> tuple[list[str], dict]:
+    """The bus of a command that runs a node pair and listens itself (daq, cal-latency): the
+    nodes' bus arguments and python-can's configuration of the same bus for this process's own
+    buses (the XCP master, a listener). The bus arguments given, or a fresh udp_multicast group
+    (hop_limit 0) of its own."""
+    from dbc.bus import bus_config, fresh_udp_group
+
+    given = bus_args(args)
+    if given is not None:
+        return given, bus_config(args)
+    group, port = fresh_udp_group()
+    return (["-i", "udp_multicast", "-c", group, "--port", str(port)],
+            bus_config(interface="udp_multicast", channel=group, port=port))
+
+
 def add_plant_argument(p: argparse.ArgumentParser) -> None:
     """``--plant NAME|FILE.toml`` (run, experiment)."""
     from plant import units

@@ -10,10 +10,10 @@ import os
 from pathlib import Path
 
 from bench import xcp
-from bench.commands.common import add_log_format
+from bench.commands.common import add_log_format, session_bus
 from bench.periods import analyze_periods, format_periods
 from bench.runner import last_line, ecu_steps_line, node_pair
-from dbc.bus import fresh_udp_group
+from dbc.bus import add_bus_arguments
 from dbc.cli import UsageError, check_rt_priority
 
 
@@ -25,12 +25,12 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--rt-priority", type=int, default=None, metavar="N")
     p.add_argument("--out", default="results/daq", metavar="DIR")
     add_log_format(p, "format of the two runs' bus logs (default blf)")
+    add_bus_arguments(p)          # (default: a fresh udp_multicast group for each run)
     p.set_defaults(func=_do_daq, outputs={"out": "folder"})
 
 
 def _run_once(args, with_daq: bool, out_dir: Path) -> dict:
-    group, port = fresh_udp_group()
-    bus = ["-i", "udp_multicast", "-c", group, "--port", str(port)]
+    bus, config = session_bus(args)
     os.environ.setdefault("ETC_XCP_SECRET", "etc-bench daq")       # (the nodes get this environment)
     prio = ["--rt-priority", str(args.rt_priority)] if args.rt_priority is not None else []
     log = out_dir / f"daq-{'on' if with_daq else 'off'}.{args.log_format}"
@@ -39,9 +39,9 @@ def _run_once(args, with_daq: bool, out_dir: Path) -> dict:
                    [*bus, "--scenario", args.scenario, "--mode", "realtime", "--duration", str(args.duration),
                     "--log", str(log), *prio], "daq") as (ecu, plant):
         if with_daq:
-            app = xcp.master_app(group, port, pid_off=True)      # before the DAQ processor: it reads it
+            app = xcp.master_app(config, pid_off=True)      # before the DAQ processor: it reads it
             capture = xcp.capture_class()([xcp.daq_list(xcp.README_DAQ)])
-            bus_x = xcp.master_bus(group, port)
+            bus_x = xcp.master_bus(config)
             with xcp.session("can", config=app, policy=capture, transport_layer_interface=bus_x) as x:
                 xcp.retry(x.connect)
                 xcp.retry(x.cond_unlock)
