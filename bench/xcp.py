@@ -31,15 +31,23 @@ def session(*args, **kwargs) -> Iterator:
     """``with pyxcp.master.Master(*args, **kwargs) as x``: the transport connected on entry and
     the master closed on every exit, but without the traceback pyxcp's own ``__exit__`` logs for
     any exception that leaves the block (a Ctrl-C, etc-bench's SIGTERM, the command's one-line
-    error): the exception goes on to the command, which reports it once. The transport's
+    error): the exception goes on to the command, which reports it once. An XCP error the ECU
+    answered, or its silence, becomes such a one-line error (UsageError: "XCP: the ECU answered
+    ERR_ACCESS_LOCKED to GET_DAQ_PROCESSOR_INFO"). The transport's
     listener thread is joined too (pyxcp's close only tells it to stop), so the bus the caller
     shuts down next is not closed under its ``recv`` (pyxcp logged "Error in CAN listen thread:
     Bad file descriptor" at the end of each ``etc-bench daq``)."""
     from pyxcp.master import Master
+    from pyxcp.types import XcpResponseError, XcpTimeoutError
 
     x = Master(*args, **kwargs).__enter__()
     try:
         yield x
+    except (XcpResponseError, XcpTimeoutError) as exc:   # the ECU's answer: one line, not a traceback
+        command = getattr(getattr(x.transport, "last_command_sent", None), "name", "a command")
+        why = (f"answered {exc.get_error_code()}" if isinstance(exc, XcpResponseError)
+               else "did not answer (XCP timeout)")
+        raise UsageError(f"XCP: the ECU {why} to {command}") from None
     finally:
         x.close()
         listener = getattr(x.transport, "listener", None)

@@ -258,3 +258,31 @@ def test_the_xcp_commands_run_on_the_bus_given(command, tmp_path):
         m = re.search(r"control steps (\d+), DAQ samples received (\d+)", out.stdout)
         assert m and int(m.group(1)) > 0 and int(m.group(2)) > 0, out.stdout
         assert (tmp_path / "daq-on.blf").exists() and (tmp_path / "daq-off.blf").exists()
+
+
+def test_an_xcp_error_of_the_ecu_leaves_a_session_as_one_line(session):
+    # DAQ before the seed & key: the ECU answers ERR_ACCESS_LOCKED (0x25); the commands built on
+    # bench.xcp.session report that in one line, not with pyxcp's exception and its traceback
+    from bench.xcp import session as xcp_session
+    from dbc.cli import UsageError
+
+    app, config = session
+    bus = master_bus(config)
+    try:
+        with pytest.raises(UsageError) as err:
+            with xcp_session("can", config=app, transport_layer_interface=bus) as x:
+                retry(x.connect)
+                x.freeDaq()
+    finally:
+        bus.shutdown()
+    assert str(err.value) == "XCP: the ECU answered ERR_ACCESS_LOCKED to FREE_DAQ"
+
+
+def test_daq_says_so_when_the_run_ended_before_its_list_started(tmp_path):
+    # (on a host slow enough for the master's set-up to outlast the run, it reported every
+    # sample "lost")
+    out = subprocess.run([sys.executable, "-m", "bench", "daq", "--duration", "0.05", "--out", str(tmp_path)],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 1
+    assert out.stderr.splitlines() == ["etc-bench: error: the plant's 0.05 s run ended before the DAQ list "
+                                       "started: give a longer --duration"], out.stderr

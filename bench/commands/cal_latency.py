@@ -107,8 +107,7 @@ def _do_cal_latency(args: argparse.Namespace) -> int:
             from pyxcp.types import XcpResponseError
 
             app = xcp.master_app(config)
-            bus = xcp.master_bus(config)
-            with xcp.session("can", config=app, transport_layer_interface=bus) as x:
+            with xcp.master_bus(config) as bus, xcp.session("can", config=app, transport_layer_interface=bus) as x:
                 xcp.retry(x.connect)
                 xcp.retry(x.cond_unlock)
                 deadline = time.monotonic() + 20
@@ -130,7 +129,6 @@ def _do_cal_latency(args: argparse.Namespace) -> int:
                     writes.append((mark, refused))
                     time.sleep(0.3)
                 xcp.retry(x.disconnect)
-            bus.shutdown()
         finally:
             stop.append(True)
             thread.join(2)

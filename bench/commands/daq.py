@@ -41,17 +41,19 @@ def _run_once(args, with_daq: bool, out_dir: Path) -> dict:
         if with_daq:
             app = xcp.master_app(config, pid_off=True)      # before the DAQ processor: it reads it
             capture = xcp.capture_class()([xcp.daq_list(xcp.README_DAQ)])
-            bus_x = xcp.master_bus(config)
-            with xcp.session("can", config=app, policy=capture, transport_layer_interface=bus_x) as x:
+            with xcp.master_bus(config) as bus_x, \
+                    xcp.session("can", config=app, policy=capture, transport_layer_interface=bus_x) as x:
                 xcp.retry(x.connect)
                 xcp.retry(x.cond_unlock)
                 xcp.retry(capture.setup)
                 xcp.retry(capture.start)
+                if plant.returncode is not None:      # (a host so slow that the set-up outlasted it)
+                    raise UsageError(f"the plant's {args.duration:g} s run ended before the DAQ list started: "
+                                     "give a longer --duration")
                 if plant.wait(args.duration + 60) is None:
                     raise UsageError(f"the plant did not finish within {args.duration + 60:g} s")
                 xcp.retry(capture.stop)
                 xcp.retry(x.disconnect)
-            bus_x.shutdown()
             result["samples"] = capture.samples
         if plant.wait(args.duration + 60) is None:
             raise UsageError(f"the plant did not finish within {args.duration + 60:g} s")
