@@ -286,3 +286,23 @@ def test_daq_says_so_when_the_run_ended_before_its_list_started(tmp_path):
     assert out.returncode == 1
     assert out.stderr.splitlines() == ["etc-bench: error: the plant's 0.05 s run ended before the DAQ list "
                                        "started: give a longer --duration"], out.stderr
+
+
+def test_daq_reports_pyxcps_failed_set_up_in_one_line(tmp_path, monkeypatch, capsys):
+    # pyxcp raises a bare RuntimeError when the ECU's DAQ processor info does not come (seen
+    # inside the VM, where the ECU answered too late); daq's set-up turns it into its one line
+    from bench import xcp
+    from bench.cli import main
+
+    real = xcp.capture_class
+
+    def failing():
+        class Failing(real()):
+            def setup(self, *args, **kwargs):
+                raise RuntimeError("DAQ info from slave is incomplete; provide daq_info_override")
+        return Failing
+    monkeypatch.setattr(xcp, "capture_class", failing)
+    assert main(["daq", "--duration", "1", "--out", str(tmp_path)]) == 1
+    err = capsys.readouterr().err
+    assert err.splitlines() == ["etc-bench: error: XCP: the DAQ set-up failed: DAQ info from slave is incomplete; "
+                                "provide daq_info_override"], err

@@ -45,7 +45,10 @@ def _run_once(args, with_daq: bool, out_dir: Path) -> dict:
                     xcp.session("can", config=app, policy=capture, transport_layer_interface=bus_x) as x:
                 xcp.retry(x.connect)
                 xcp.retry(x.cond_unlock)
-                xcp.retry(capture.setup)
+                try:
+                    xcp.retry(capture.setup)
+                except RuntimeError as exc:           # pyxcp's own for DAQ info the ECU did not give
+                    raise UsageError(f"XCP: the DAQ set-up failed: {exc}") from None
                 xcp.retry(capture.start)
                 if plant.returncode is not None:      # (a host so slow that the set-up outlasted it)
                     raise UsageError(f"the plant's {args.duration:g} s run ended before the DAQ list started: "
