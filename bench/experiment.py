@@ -27,7 +27,7 @@ import numpy as np
 from bench import report, runner
 from bench.logs import read_log
 from bench.names import EXPERIMENT_TESTS as TESTS
-from dbc.cli import UsageError, check_count, parse_assignments, parse_names
+from dbc.cli import UsageError, check_count, parse_assignments, parse_names, write_file
 from plant import scenarios, units
 from plant.params import ThrottleParams
 
@@ -147,7 +147,7 @@ def run_experiment(args) -> int:
     _speed_table(records)
     out.mkdir(parents=True, exist_ok=True)
     results_path = Path(args.json) if args.json else out / "results.json"
-    results_path.write_text(json.dumps(report.sanitize(records), indent=2) + "\n")
+    write_file(results_path, json.dumps(report.sanitize(records), indent=2) + "\n")
     wall = time.perf_counter() - start
     print(f"results: {results_path}; figures: {', '.join(str(f) for f in figures)}")
     print(f"wall time {wall:.1f} s for {len(records)} runs")

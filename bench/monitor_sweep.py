@@ -33,6 +33,8 @@ import sys
 
 import numpy as np
 
+from dbc.cli import write_file
+
 CONTROLLERS = ("pid", "fuzzy-pid-ff", "bc", "stbc", "kf-stbc", "sbcklf", "sbcklf-ma")
 TESTS = ("test1", "test2")
 #: The estimate is judged against the truth over this many of the monitor's windows before a P1630.
@@ -198,8 +200,7 @@ def main(argv: list[str] | None = None) -> int:
         with worker_context().Pool(args.jobs) as pool:
             records = [r for part in pool.imap(_task, chunks) for r in part]
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(records, f)
+        write_file(args.json, json.dumps(records))
     acted = [r for r in records if r["fired"]]
     print(f"{n} variants (seed {args.seed}), {len(records)} runs, calibration "
           f"{args.calibration or 'packaged'}: the monitor acts on {len(acted)}")

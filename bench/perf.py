@@ -31,7 +31,6 @@ import dataclasses
 import json
 import math
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -41,6 +40,7 @@ from ecu import calibration
 from ecu.control.registry import make
 from bench.inprocess import lockstep, secured_pair, simulate
 from dbc import secoc
+from dbc.cli import write_file
 from ecu.diagnostics.flow import CP_CONTROL, CP_TARGET, FlowMonitor
 from ecu.diagnostics.monitoring import FunctionMonitor
 from ecu.node import EcuCore
@@ -197,7 +197,7 @@ def run(controllers: list[str], seconds: float, json_path: str | None, rounds: i
 def write_json(path: str | None, figures: dict) -> None:
     """Write ``figures`` as JSON to ``path`` (nothing without one)."""
     if path:
-        Path(path).write_text(json.dumps(figures, indent=2) + "\n")
+        write_file(path, json.dumps(figures, indent=2) + "\n")
 
 
 

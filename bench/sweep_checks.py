@@ -30,6 +30,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 from bench.variants import BASE_PLANT, VariantSpace, draw
+from dbc.cli import write_file
 
 #: Bus and sweep (compiled path) scores must agree to this (deg); both are the same arithmetic.
 BUS_TOLERANCE_DEG = 1e-9
@@ -86,7 +87,7 @@ def over_bus(records: list[dict], seed: int, space: VariantSpace, k: int, contro
     print(f"over the bus: largest |score difference| {worst:.3g} deg ({verdict})")
     from bench.report import sanitize
 
-    (out / "over-bus.json").write_text(json.dumps(sanitize(results), indent=1) + "\n")
+    write_file(out / "over-bus.json", json.dumps(sanitize(results), indent=1) + "\n")
     return ok
 
 
@@ -192,5 +193,5 @@ def benchmark(seed: int, space: VariantSpace, ecu_set: dict, n: int, out: Path, 
               "x_real_time_per_worker": {j: 30.0 * r / j for j, r in rates.items()},
               "cpu_s_per_run": costs, "load_average": [load0, load1]}
     out.mkdir(parents=True, exist_ok=True)
-    (out / "bench.json").write_text(json.dumps(result, indent=1) + "\n")
+    write_file(out / "bench.json", json.dumps(result, indent=1) + "\n")
     return result

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.report import ORDER
+from dbc.cli import write_file
 
 METRICS = (("rms_deg", "RMS"), ("max_deg", "MAX"), ("sseb_deg", "SSEB"))
 #: The table's columns: the ECU-target metrics, then RMS and MAX against the driver's demand.
@@ -175,8 +176,8 @@ def worst_samples(records: list[dict], ecu_set: dict | None, duration_s: float |
         lines.append(f"# {w['controller']} {w['test']}: sample {w['sample']}, RMS {w['rms_deg']:.4f}, "
                      f"MAX {w['max_deg']:.4f} deg")
         lines.append(w["command"])
-    (out / "worst.sh").write_text("\n".join(lines) + "\n")
+    write_file(out / "worst.sh", "\n".join(lines) + "\n")
     from bench.report import sanitize
 
-    (out / "worst.json").write_text(json.dumps(sanitize(worst), indent=1) + "\n")
+    write_file(out / "worst.json", json.dumps(sanitize(worst), indent=1) + "\n")
     return worst

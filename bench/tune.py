@@ -52,7 +52,6 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from functools import partial
-from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -61,6 +60,7 @@ from scipy.optimize import minimize
 from bench.inprocess import simulate
 from bench.metrics import score
 from bench.names import QUANTILES
+from dbc.cli import write_file
 from ecu import calibration
 from plant import scenarios
 
@@ -319,7 +319,7 @@ def run(controllers: list[str], budget: int, out: str, jobs: int, sweep: dict | 
         header = ("# ETC ECU calibration written by `etc-bench tune` (bench/tune.py): scenario 'tune', "
                   f"seeds {TUNE_SEEDS},\n# J = RMS + 0.25 MAX on tune + {STEP_WEIGHT} (step response / time-optimal - 1), bounded Nelder-Mead, {budget} evaluations per controller.\n"
                   + "\n".join(lines) + "\n\n")
-    Path(out).write_text(header + calibration.dump(cal))
+    write_file(out, header + calibration.dump(cal))
     print(f"calibration written to {out} (use: ecu --calibration {out})")
     return results
 

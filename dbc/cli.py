@@ -141,6 +141,27 @@ def check_writable(path: str | Path | None, flag: str, replaced: bool = False) -
         raise UsageError(f"{flag} {path}: cannot write it: {exc.strerror or exc}") from None
 
 
+def write_file(path: str | Path, text: str) -> None:
+    """Write ``text`` to ``path`` so that an interruption (a Ctrl-C, a SIGTERM, a crash) never
+    leaves half a file: into a temporary file beside it, renamed over it (a symlink's target is
+    replaced, the link kept). A path that is not a regular file (``/dev/stdout``, a FIFO) is
+    written directly: a rename would replace the device itself. No fsync (see
+    ecu.diagnostics.dtc.save)."""
+    path = Path(path)
+    if path.exists() and not path.is_file():
+        with open(path, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        return
+    if path.is_symlink():
+        path = path.resolve()
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 def check_folder(path: str | Path | None, flag: str) -> None:
     """A folder the program writes into later (results, logs, figures): a one-line error now if
     it cannot be made or written into. A folder made for the test is removed again (the command

@@ -5,6 +5,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import can
 import pytest
@@ -455,3 +456,44 @@ def test_the_ecu_summary_reports_every_fault_counter(capsys):
     assert shown == [101 + i for i in range(len(names))], line
     assert_every_secoc_counter(lines[2], "ecu")
     assert lines[-1].startswith("ecu: state ")
+
+
+def test_an_output_file_is_never_left_half_written(tmp_path, monkeypatch):
+    # results.json, sweep.json, a tuned calibration, the DTC image: an interruption while the
+    # new one is written (a Ctrl-C, a SIGTERM) leaves the old one whole and no stray file
+    import os
+    import threading
+
+    from dbc.cli import write_file
+
+    path = tmp_path / "results.json"
+    path.write_text("the previous run's\n")
+    real = os.replace
+
+    def interrupted(src, dst):
+        assert Path(src).read_text() == "x" * 100_000        # (the whole new text, beside it)
+        raise KeyboardInterrupt
+    monkeypatch.setattr(os, "replace", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        write_file(path, "x" * 100_000)
+    assert path.read_text() == "the previous run's\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["results.json"]
+    monkeypatch.setattr(os, "replace", real)
+    write_file(path, "new\n")
+    assert path.read_text() == "new\n" and sorted(p.name for p in tmp_path.iterdir()) == ["results.json"]
+    # a symlink keeps pointing at its file, which gets the new text
+    target = tmp_path / "real.json"
+    target.write_text("old")
+    link = tmp_path / "link.json"
+    link.symlink_to(target)
+    write_file(link, "via the link")
+    assert link.is_symlink() and target.read_text() == "via the link"
+    # a FIFO (as /dev/stdout): written into, not replaced by a file
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    got = []
+    reader = threading.Thread(target=lambda: got.append(fifo.read_text()))
+    reader.start()
+    write_file(fifo, "through the pipe")
+    reader.join(10)
+    assert got == ["through the pipe"] and fifo.is_fifo()

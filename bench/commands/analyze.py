@@ -6,7 +6,7 @@ import argparse
 
 import dbc
 from bench.commands.common import MAX_MISSING_PCT, check_losses, format_score
-from dbc.cli import UsageError
+from dbc.cli import UsageError, write_file
 
 
 def add_subparser(subparsers) -> None:
@@ -27,7 +27,6 @@ def add_subparser(subparsers) -> None:
 def _do_analyze(args: argparse.Namespace) -> int:
     import json
     import math
-    from pathlib import Path
 
     from bench.logs import read_log
     from bench.metrics import score
@@ -65,7 +64,7 @@ def _do_analyze(args: argparse.Namespace) -> int:
         rec.update({"log": str(args.log), "plant": plant.name, "plant_set": list(args.plant_set),
                     "bad_frames": dict(run.bad_frames)})
         try:
-            Path(args.json).write_text(json.dumps(sanitize(rec), indent=2) + "\n")
+            write_file(args.json, json.dumps(sanitize(rec), indent=2) + "\n")
         except OSError as exc:
             raise UsageError(f"cannot write {args.json}: {exc}") from None
     return 0

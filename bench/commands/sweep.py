@@ -12,7 +12,7 @@ from pathlib import Path
 
 from bench.commands.common import add_log_format
 from bench.names import SWEEP_DEFAULT_TESTS as TESTS, SWEEP_TESTS
-from dbc.cli import UsageError, parse_assignments, parse_names
+from dbc.cli import UsageError, parse_assignments, parse_names, write_file
 from ecu.control.registry import CONTROLLERS
 
 
@@ -113,10 +113,10 @@ def _do_sweep(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     json_path = Path(args.json) if args.json else out / "sweep.json"
     json_path.parent.mkdir(parents=True, exist_ok=True)
-    json_path.write_text(json.dumps(sanitize(records), indent=1) + "\n")
+    write_file(json_path, json.dumps(sanitize(records), indent=1) + "\n")
     table = sweep_report.table(records, n, args.seed, space)
     print(table)
-    (out / "table.txt").write_text(table + "\n")
+    write_file(out / "table.txt", table + "\n")
     figures = sweep_report.box_plots(records, out)
     worst = sweep_report.worst_samples(records, ecu_set, args.duration, out)
     print("\nworst sample per controller and test (J = RMS + 0.25 MAX), rerun alone over the bus with:")

@@ -61,10 +61,11 @@ U 11) and a failure-type byte, 0x00 here. ``P2135`` is 0x213500, ``U0107`` 0xC10
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
+
+from dbc.cli import write_file
 
 TF = 0x01
 TFTOC = 0x02
@@ -320,14 +321,10 @@ class DtcMemory:
 
 
 def save(memory_image: dict, path: str | Path) -> None:
-    """Write an image atomically (temporary file, then rename), so a crash of the process never
-    leaves half a file. No fsync: it would stall the control loop for milliseconds, and an
-    emulator's NVM need not survive a power cut of its host."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", encoding="utf-8") as fh:
-        json.dump(memory_image, fh, indent=1, sort_keys=True)
-    os.replace(tmp, path)
+    """Write an image atomically (dbc.cli.write_file: a temporary file, then a rename), so a
+    crash of the process never leaves half a file. No fsync: it would stall the control loop
+    for milliseconds, and an emulator's NVM need not survive a power cut of its host."""
+    write_file(path, json.dumps(memory_image, indent=1, sort_keys=True))
 
 
 def load(path: str | Path) -> dict | None:
