@@ -145,18 +145,24 @@ def write_file(path: str | Path, text: str) -> None:
     """Write ``text`` to ``path`` so that an interruption (a Ctrl-C, a SIGTERM, a crash) never
     leaves half a file: into a temporary file beside it, renamed over it (a symlink's target is
     replaced, the link kept). A path that is not a regular file (``/dev/stdout``, a FIFO) is
-    written directly: a rename would replace the device itself. No fsync (see
-    ecu.diagnostics.dtc.save)."""
+    written directly: a rename would replace the device itself; so is a file whose folder takes
+    no new file (a writable file in a read-only folder: what check_writable accepted). No fsync
+    (see ecu.diagnostics.dtc.save)."""
     path = Path(path)
-    if path.exists() and not path.is_file():
-        with open(path, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        return
     if path.is_symlink():
         path = path.resolve()
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
-        tmp.write_text(text, encoding="utf-8")
+        if path.exists() and not path.is_file():
+            raise IsADirectoryError                 # (not a regular file: written in place below)
+        fh = open(tmp, "x", encoding="utf-8")
+    except OSError:
+        with open(path, "w", encoding="utf-8") as out:
+            out.write(text)
+        return
+    try:
+        with fh:
+            fh.write(text)
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)

@@ -497,3 +497,24 @@ def test_an_output_file_is_never_left_half_written(tmp_path, monkeypatch):
     write_file(fifo, "through the pipe")
     reader.join(10)
     assert got == ["through the pipe"] and fifo.is_fifo()
+
+
+def test_an_output_file_in_a_folder_that_takes_no_new_file_is_written_in_place(tmp_path, monkeypatch):
+    # a writable file in a read-only folder (which check_writable accepts): the atomic write's
+    # temporary file cannot be made there, so the file is written in place
+    import builtins
+
+    from dbc.cli import write_file
+
+    path = tmp_path / "results.json"
+    path.write_text("old")
+    real_open = builtins.open
+
+    def no_new_file(file, mode="r", *args, **kwargs):
+        if "x" in mode:
+            raise PermissionError(13, "Permission denied", str(file))
+        return real_open(file, mode, *args, **kwargs)
+    monkeypatch.setattr(builtins, "open", no_new_file)
+    write_file(path, "new")
+    monkeypatch.undo()
+    assert path.read_text() == "new" and sorted(p.name for p in tmp_path.iterdir()) == ["results.json"]
