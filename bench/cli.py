@@ -17,7 +17,6 @@ Each subcommand is a module of bench/commands/ that registers itself (``add_subp
 from __future__ import annotations
 
 import argparse
-import functools
 import importlib
 import os
 import pkgutil
@@ -25,7 +24,7 @@ import signal
 import sys
 import threading
 
-from bench import commands
+from bench import commands, pools
 from bench.commands.common import PROG
 from dbc.cli import Terminate, check_outputs, run_main
 
@@ -60,8 +59,12 @@ def main(argv: list[str] | None = None) -> int:
 
     def body() -> int:
         check_outputs(args)                   # an unwritable --out or --json: refused before any run
-        main_thread = threading.current_thread() is threading.main_thread()   # (where signals go)
-        previous = signal.signal(signal.SIGTERM, functools.partial(_terminate, os.getpid())) if main_thread else None
+        # SIGTERM unwinds as a Ctrl-C does; not where the caller (main() called from Python) has a
+        # handler of its own, and only in the main thread, where signals go
+        ours = threading.current_thread() is threading.main_thread() and \
+            signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+        if ours:
+            signal.signal(signal.SIGTERM, _Sigterm())
         try:
             return args.func(args)
         except KeyboardInterrupt:             # a Ctrl-C: one line, the shell's 128 + SIGINT
@@ -70,19 +73,29 @@ def main(argv: list[str] | None = None) -> int:
         except Terminate:                     # SIGTERM (a CI job's time-out, kill): 128 + SIGTERM,
             print(f"{PROG}: terminated", file=sys.stderr)     # after the nodes and files are cleaned up
             return 143
-        finally:                              # (main() called from Python: its handler back)
-            if main_thread:
-                signal.signal(signal.SIGTERM, previous)
+        finally:                              # (main() called from Python: the default back)
+            if ours:
+                signal.signal(signal.SIGTERM, signal.SIG_DFL)
     return run_main(PROG, body)
 
 
-def _terminate(pid: int, _signum, _frame) -> None:
-    """SIGTERM: unwind as a Ctrl-C does (the runs under way are ended, their nodes stopped and
-    their temporary files removed); a second SIGTERM meanwhile is ignored. In a process forked
-    from this one (tune's worker pool), which inherits the handler, SIGTERM's default action."""
-    if os.getpid() != pid:
-        signal.signal(signal.SIGTERM, signal.SIG_DFL)
-        os.kill(os.getpid(), signal.SIGTERM)
-        return
-    signal.signal(signal.SIGTERM, lambda *_: None)
-    raise Terminate("SIGTERM")
+class _Sigterm:
+    """etc-bench's SIGTERM handler: raise Terminate in the main thread, which unwinds as a Ctrl-C
+    does (the runs under way are ended, their nodes stopped, their temporary files removed); a
+    second SIGTERM meanwhile is ignored. While a process pool forks its workers the exception
+    waits until it has (bench.pools.defer). In a process forked from this one (tune's worker
+    pool), which inherits the handler, SIGTERM's default action: it ends the worker."""
+
+    def __init__(self):
+        self.pid, self.fired = os.getpid(), False
+
+    def __call__(self, _signum, _frame) -> None:
+        if os.getpid() != self.pid:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            os.kill(os.getpid(), signal.SIGTERM)
+            return
+        if self.fired:
+            return
+        self.fired = True
+        if not pools.defer(Terminate("SIGTERM")):
+            raise Terminate("SIGTERM")

@@ -36,12 +36,13 @@ import os
 import signal
 import sys
 import uuid
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Callable, Iterable, Iterator
 
 from bench.paper import with_protocol
+from bench.pools import process_pool
 from bench.names import SWEEP_TESTS
 from bench.report import sanitize  # noqa: F401 (re-exported: the records as sweep.json has them)
 from bench.variants import BASE_PLANT, VariantSpace, draw
@@ -174,7 +175,7 @@ def iter_local(tasks: list[SweepTask], jobs: int, retries: int = 2,
     while pending:
         done: set[int] = set()
         broken = False
-        with ProcessPoolExecutor(max_workers=max(1, jobs), mp_context=ctx) as pool:
+        with process_pool(jobs, ctx) as pool:
             futures = {pool.submit(fn, tasks[k]): k for k in pending}
             for fut in as_completed(futures):
                 try:

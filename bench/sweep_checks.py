@@ -26,9 +26,10 @@ import statistics
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from pathlib import Path
 
+from bench.pools import process_pool
 from bench.variants import BASE_PLANT, VariantSpace, draw
 from dbc.cli import write_file
 
@@ -109,7 +110,7 @@ def _burn(n: int) -> float:
 
 def _machine_speedup(ctx, n: int = 12_000_000) -> float:
     """Speedup of two copies of _burn on two processes over one, on this machine now."""
-    with ProcessPoolExecutor(max_workers=2, mp_context=ctx) as pool:
+    with process_pool(2, ctx) as pool:
         list(pool.map(_burn, [1000, 1000]))
         t0 = time.perf_counter()
         pool.submit(_burn, n).result()
@@ -156,8 +157,7 @@ def benchmark(seed: int, space: VariantSpace, ecu_set: dict, n: int, out: Path, 
           f"{load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f} on {os.cpu_count()} CPUs", file=sys.stderr)
     ctx = worker_context()
     walls: dict[int, list[float]] = {1: [], 2: []}
-    with ProcessPoolExecutor(max_workers=1, mp_context=ctx) as one, \
-            ProcessPoolExecutor(max_workers=2, mp_context=ctx) as two:
+    with process_pool(1, ctx) as one, process_pool(2, ctx) as two:
         pools = {1: one, 2: two}
         for jobs, pool in pools.items():
             list(pool.map(_warm, range(2 * jobs)))

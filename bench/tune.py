@@ -49,7 +49,6 @@ from __future__ import annotations
 
 import math
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from functools import partial
 from typing import Callable
@@ -60,6 +59,7 @@ from scipy.optimize import minimize
 from bench.inprocess import simulate
 from bench.metrics import score
 from bench.names import QUANTILES
+from bench.pools import process_pool
 from dbc.cli import write_file
 from ecu import calibration
 from plant import scenarios
@@ -297,7 +297,7 @@ def run(controllers: list[str], budget: int, out: str, jobs: int, sweep: dict | 
         what = (f"scenarios 'tune' and 'step', seeds {TUNE_SEEDS}, "
                 f"J = RMS + 0.25 MAX + {STEP_WEIGHT} (step response / time-optimal - 1)")
     print(f"tuning {', '.join(controllers)}: {what}, bounded Nelder-Mead, {budget} evaluations each")
-    with ProcessPoolExecutor(max_workers=max(1, jobs)) as pool:
+    with process_pool(jobs) as pool:
         results = list(pool.map(_tune_one, [(c, budget, cal) + ((evaluate,) if evaluate else ())
                                             for c in controllers]))
     lines = []

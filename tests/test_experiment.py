@@ -160,7 +160,7 @@ def test_perf_and_tune_compile_the_kernels_before_they_time_or_fork(tmp_path, mo
 
     monkeypatch.setattr(perf, "run", stop("perf"))
     monkeypatch.setattr(perf, "inprocess_speed", stop("inprocess"))
-    monkeypatch.setattr(tune, "ProcessPoolExecutor", stop("tune's pool"))
+    monkeypatch.setattr(tune, "process_pool", stop("tune's pool"))
     for argv, last in ((["perf", "--controllers", "pid"], "perf"), (["perf", "--inprocess"], "inprocess"),
                        (["tune", "--controllers", "pid", "--out", str(tmp_path / "t.toml")], "tune's pool")):
         order.clear()
