@@ -73,6 +73,9 @@ def serve() -> None:
     # a Ctrl-C ends the caller, whose exit ends us; blocked, not ignored: a child unblocks it
     # once its handler is in place, and one sent to it meanwhile is delivered then
     signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    # a SIGTERM to the process group (a CI job's time-out) reaches the caller and the nodes, which
+    # stop; the server stays to report their exits and, once the caller is gone, stop the rest
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     gc.disable()                 # (no freed holes in the pages the children will share)
     _preload()
     gc.freeze()                  # a child's collections then never write to these objects' pages
@@ -88,9 +91,13 @@ def serve() -> None:
         for key, _ in sel.select():
             if key.fileobj == wake_r:
                 os.read(wake_r, 512)
-                for pid, code in _reap():
-                    live.discard(pid)
-                    _answer({"pid": pid, "status": code})
+                try:
+                    for pid, code in _reap():
+                        live.discard(pid)
+                        _answer({"pid": pid, "status": code})
+                except BrokenPipeError:                # the caller is gone (as below)
+                    _stop_children(live)
+                    return
                 continue
             chunk = os.read(sys.stdin.fileno(), 65536)
             if not chunk:                              # the caller is gone
@@ -106,7 +113,11 @@ def serve() -> None:
                         os.close(fd)
                     _child(req)                        # (never returns)
                 live.add(pid)
-                _answer({"id": req["id"], "pid": pid})
+                try:
+                    _answer({"id": req["id"], "pid": pid})
+                except BrokenPipeError:
+                    _stop_children(live)
+                    return
 
 
 def _answer(obj: dict) -> None:
@@ -151,6 +162,7 @@ def _child(req: dict) -> NoReturn:
     gc.enable()
     signal.set_wakeup_fd(-1)
     signal.signal(signal.SIGCHLD, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     signal.signal(signal.SIGINT, signal.default_int_handler)
     for fd, path, flags in ((0, os.devnull, os.O_RDONLY), (1, os.devnull, os.O_WRONLY),
                             (2, req["stderr"], os.O_WRONLY | os.O_APPEND)):
@@ -176,11 +188,10 @@ def _child(req: dict) -> NoReturn:
 
 def _process_state() -> dict:
     """What a child inherits from its parent besides the environment and the working directory:
-    umask (read from /proc: os.umask would change it for the other threads meanwhile), CPU
-    affinity, niceness and resource limits."""
-    umask = next((int(line.split()[1], 8) for line in Path("/proc/self/status").read_text().splitlines()
-                  if line.startswith("Umask:")), 0o022)
-    return {"umask": umask, "cpus": sorted(os.sched_getaffinity(0)), "nice": os.getpriority(os.PRIO_PROCESS, 0),
+    umask (dbc.cli.current_umask), CPU affinity, niceness and resource limits."""
+    from dbc.cli import current_umask
+
+    return {"umask": current_umask(), "cpus": sorted(os.sched_getaffinity(0)), "nice": os.getpriority(os.PRIO_PROCESS, 0),
             "rlimits": {name: resource.getrlimit(getattr(resource, name))
                         for name in dir(resource) if name.startswith("RLIMIT_")}}
 
@@ -226,6 +237,7 @@ class _Server:
                 self._cond.notify_all()
         self.proc.wait()                              # the server is gone (its output closes
         with self._cond:                              # a moment before it can be reaped)
+            self.running.clear()                      # (their exits unknown: no pid kept to signal)
             self._cond.notify_all()
 
     def start(self, name: str, argv: list[str], stderr: Path) -> int:
@@ -250,16 +262,32 @@ class _Server:
             return self._status.get(pid)
 
 
-def stop_all() -> None:
-    """SIGTERM, their clean stop, to every node this process has started that still runs (the
-    caller ending on a signal the nodes did not get: etc-bench's SIGTERM). It does not wait:
+_started = threading.local()          # .pids: where this thread's nodes are noted (started_into)
+
+
+@contextlib.contextmanager
+def started_into(pids: set[int]):
+    """Note in ``pids`` the pid of every node this thread starts within the block (a pool's
+    runs: :func:`stop` can then end exactly those)."""
+    outer = getattr(_started, "pids", None)
+    _started.pids = pids
+    try:
+        yield pids
+    finally:
+        _started.pids = outer
+
+
+def stop(pids: set[int]) -> None:
+    """SIGTERM, their clean stop, to those of ``pids`` (nodes of this process) that still run:
+    the caller ending on a signal the nodes did not get (etc-bench's SIGTERM). It does not wait:
     whoever started a node stops and waits for it (:meth:`Node.stop`, with its SIGKILL)."""
     server = _Server._instance
     if server is None:
         return
+    candidates = list(pids)                  # (a copy: the pool's threads may add to it meanwhile)
     with server._cond:
-        pids = list(server.running)
-    for pid in pids:
+        running = [pid for pid in candidates if pid in server.running]
+    for pid in running:
         with contextlib.suppress(ProcessLookupError):
             os.kill(pid, signal.SIGTERM)
 
@@ -276,6 +304,9 @@ class Node:
         self._stderr: str | None = None
         self._server = _Server.get()
         self.pid = self._server.start(name, list(argv), self.stderr_path)
+        noted = getattr(_started, "pids", None)
+        if noted is not None:
+            noted.add(self.pid)
 
     @property
     def returncode(self) -> int | None:

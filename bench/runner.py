@@ -22,7 +22,7 @@ from concurrent.futures import Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from bench.nodes import Node, stop_all
+from bench.nodes import Node, started_into, stop
 from bench.paper import protocol
 from dbc.bus import fresh_udp_group
 from dbc.cli import UsageError, check_seconds
@@ -113,32 +113,38 @@ def node_pair(ecu_args: list[str], plant_args: list[str], label: str,
 
 
 class _Pool(ThreadPoolExecutor):
-    """A ThreadPoolExecutor that keeps the futures it was given."""
+    """A ThreadPoolExecutor that keeps the futures it was given and the pids of the nodes its
+    tasks start (bench.nodes.started_into)."""
 
     def __init__(self, jobs: int):
         super().__init__(max_workers=max(1, jobs))
         self.futures: list[Future] = []
+        self.nodes: set[int] = set()
 
     def submit(self, fn, /, *args, **kwargs) -> Future:
-        fut = super().submit(fn, *args, **kwargs)
+        fut = super().submit(self._noted, fn, *args, **kwargs)
         self.futures.append(fut)
         return fut
+
+    def _noted(self, fn, *args, **kwargs):
+        with started_into(self.nodes):
+            return fn(*args, **kwargs)
 
 
 @contextlib.contextmanager
 def run_pool(jobs: int) -> Iterator[ThreadPoolExecutor]:
     """A pool of ``jobs`` threads for :func:`run`. Left by an exception (a Ctrl-C, etc-bench's
     SIGTERM), it cancels the runs not yet started, where the plain executor's exit would start
-    every queued run, and ends those under way: their nodes get SIGTERM (bench.nodes.stop_all:
-    a SIGTERM to this process alone reaches no node), again until each run has returned, so a
-    node that one of them started meanwhile is stopped too."""
+    every queued run, and ends those under way: their nodes get SIGTERM (bench.nodes.stop: a
+    SIGTERM to this process alone reaches no node; the nodes of this pool's runs only), again
+    until each run has returned, so a node that one of them started meanwhile is stopped too."""
     pool = _Pool(jobs)
     try:
         yield pool
     except BaseException:
         pool.shutdown(wait=False, cancel_futures=True)
         while not all(fut.done() for fut in pool.futures):
-            stop_all()
+            stop(pool.nodes)
             wait(pool.futures, timeout=0.2)
         pool.shutdown(wait=True)
         raise

@@ -234,3 +234,70 @@ def test_a_node_stopping_ignores_a_second_signal():
             "        print('cut short by', type(again).__name__)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.stdout == "flushed after SIGINT\n", out.stdout + out.stderr
+
+
+def test_a_pool_left_by_an_exception_stops_only_its_own_nodes(tmp_path):
+    # (a library caller's own node, started outside the pool, runs on)
+    from bench.runner import run_pool
+
+    own = _ecu(tmp_path, "own")
+    try:
+        assert own.first_line(120.0, skip=COMPILE_NOTICE).startswith(ECU_BANNER)
+        with pytest.raises(ValueError):
+            with run_pool(1) as pool:
+                pool.submit(time.sleep, 0.5)
+                raise ValueError("the caller's own mistake")
+        assert own.wait(1.0) is None
+    finally:
+        own.stop()
+
+
+def test_the_server_outlives_a_sigterm_to_the_process_group(tmp_path):
+    # it stays to report the nodes' exits (and, once its caller is gone, to stop the rest)
+    from bench.nodes import _Server
+
+    node = _ecu(tmp_path, "err")
+    try:
+        assert node.first_line(120.0, skip=COMPILE_NOTICE).startswith(ECU_BANNER)
+        server = _Server.get().proc
+        os.kill(server.pid, signal.SIGTERM)
+        assert node.stop() == 0 and server.poll() is None       # the exit still reported
+    finally:
+        node.stop()
+
+
+def test_a_server_that_cannot_answer_its_caller_stops_its_nodes(tmp_path):
+    # the caller's end of the server's output closed (it is dying): the next exit to report
+    # fails with EPIPE, and the server stops the nodes still running, as when its input closes
+    import json
+
+    import bench.nodes
+    from bench.nodes import _process_state
+
+    root = str(Path(bench.nodes.__file__).resolve().parents[1])
+    server = subprocess.Popen([sys.executable, "-c", f"import sys; sys.path.insert(0, {root!r}); "
+                               "import bench.nodes; bench.nodes.serve()"], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE)
+    pids = []
+    try:
+        for i, extra in enumerate((["--peer-timeout", "2"], [])):     # the first ends by itself
+            group, port = fresh_udp_group()
+            req = {"id": i, "name": "ecu", "argv": ["-i", "udp_multicast", "-c", group, "--port", str(port),
+                                                   "--controller", "pid", *extra],
+                   "stderr": str(tmp_path / f"err{i}"), "env": dict(os.environ), "cwd": str(tmp_path),
+                   **_process_state()}
+            server.stdin.write((json.dumps(req) + "\n").encode())
+            server.stdin.flush()
+            pids.append(json.loads(server.stdout.readline())["pid"])
+        server.stdout.close()
+        assert server.wait(60) == 0
+        deadline = time.monotonic() + 30
+        while Path(f"/proc/{pids[1]}").exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not Path(f"/proc/{pids[1]}").exists()
+    finally:
+        for pid in pids:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        if server.poll() is None:
+            server.kill()
