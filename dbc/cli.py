@@ -143,29 +143,54 @@ def check_writable(path: str | Path | None, flag: str, replaced: bool = False) -
 
 def write_file(path: str | Path, text: str) -> None:
     """Write ``text`` to ``path`` so that an interruption (a Ctrl-C, a SIGTERM, a crash) never
-    leaves half a file: into a temporary file beside it, renamed over it (a symlink's target is
-    replaced, the link kept). A path that is not a regular file (``/dev/stdout``, a FIFO) is
-    written directly: a rename would replace the device itself; so is a file whose folder takes
-    no new file (a writable file in a read-only folder: what check_writable accepted). No fsync
+    leaves half a file: into a temporary file beside it, which gets the old file's mode, renamed
+    over it (a symlink's target is replaced, the link kept). Written in place instead: a path
+    that is not a regular file (``/dev/stdout``, a FIFO: a rename would replace the device), a
+    file with other hard links (they would keep the old text), and a file whose folder takes no
+    new file (a writable file in a read-only folder, which check_writable accepts). No fsync
     (see ecu.diagnostics.dtc.save)."""
+    import errno
+    import stat
+    import tempfile
+
     path = Path(path)
     if path.is_symlink():
         path = path.resolve()
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
-        if path.exists() and not path.is_file():
-            raise IsADirectoryError                 # (not a regular file: written in place below)
-        fh = open(tmp, "x", encoding="utf-8")
-    except OSError:
+        old = path.stat()
+    except FileNotFoundError:
+        old = None
+    if old is not None and (not stat.S_ISREG(old.st_mode) or old.st_nlink > 1):
+        fd = None
+    else:
+        try:
+            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        except OSError as exc:
+            if exc.errno not in (errno.EACCES, errno.EPERM, errno.EROFS):
+                raise
+            fd = None
+    if fd is None:
         with open(path, "w", encoding="utf-8") as out:
             out.write(text)
         return
     try:
-        with fh:
+        with open(fd, "w", encoding="utf-8") as fh:
             fh.write(text)
+        os.chmod(tmp, stat.S_IMODE(old.st_mode) if old is not None else 0o666 & ~current_umask())
         os.replace(tmp, path)
     finally:
-        tmp.unlink(missing_ok=True)
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+
+
+def current_umask() -> int:
+    """The process's umask, read from /proc without changing it (os.umask would change it for
+    the other threads meanwhile); 0o022 where there is no /proc."""
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    return 0o022
 
 
 def check_folder(path: str | Path | None, flag: str) -> None:

@@ -492,7 +492,7 @@ def test_an_output_file_is_never_left_half_written(tmp_path, monkeypatch):
     fifo = tmp_path / "fifo"
     os.mkfifo(fifo)
     got = []
-    reader = threading.Thread(target=lambda: got.append(fifo.read_text()))
+    reader = threading.Thread(target=lambda: got.append(fifo.read_text()), daemon=True)
     reader.start()
     write_file(fifo, "through the pipe")
     reader.join(10)
@@ -502,19 +502,38 @@ def test_an_output_file_is_never_left_half_written(tmp_path, monkeypatch):
 def test_an_output_file_in_a_folder_that_takes_no_new_file_is_written_in_place(tmp_path, monkeypatch):
     # a writable file in a read-only folder (which check_writable accepts): the atomic write's
     # temporary file cannot be made there, so the file is written in place
-    import builtins
+    import errno
+    import tempfile
 
     from dbc.cli import write_file
 
     path = tmp_path / "results.json"
     path.write_text("old")
-    real_open = builtins.open
 
-    def no_new_file(file, mode="r", *args, **kwargs):
-        if "x" in mode:
-            raise PermissionError(13, "Permission denied", str(file))
-        return real_open(file, mode, *args, **kwargs)
-    monkeypatch.setattr(builtins, "open", no_new_file)
+    def no_new_file(*args, **kwargs):
+        raise PermissionError(errno.EACCES, "Permission denied")
+    monkeypatch.setattr(tempfile, "mkstemp", no_new_file)
     write_file(path, "new")
     monkeypatch.undo()
     assert path.read_text() == "new" and sorted(p.name for p in tmp_path.iterdir()) == ["results.json"]
+
+
+def test_an_output_file_keeps_its_mode_and_its_hard_links(tmp_path):
+    import os
+    import stat
+
+    from dbc.cli import current_umask, write_file
+
+    script = tmp_path / "worst.sh"
+    script.write_text("old")
+    script.chmod(0o750)
+    write_file(script, "new")
+    assert stat.S_IMODE(script.stat().st_mode) == 0o750 and script.read_text() == "new"
+    linked = tmp_path / "linked.json"
+    linked.write_text("old")
+    os.link(linked, tmp_path / "other-name.json")
+    write_file(linked, "new")
+    assert (tmp_path / "other-name.json").read_text() == "new"       # written in place
+    fresh = tmp_path / "fresh.json"                                   # a new file: as open() makes it
+    write_file(fresh, "new")
+    assert stat.S_IMODE(fresh.stat().st_mode) == 0o666 & ~current_umask()

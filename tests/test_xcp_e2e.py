@@ -218,17 +218,18 @@ def test_a_session_left_by_an_exception_is_closed_without_pyxcp_logging_a_traceb
     records: list[logging.LogRecord] = []
     handler = logging.Handler()
     handler.emit = records.append
-    bus = master_bus(config)
+    bus, loggers = master_bus(config), []
     try:
         with pytest.raises(UsageError, match="the plant did not finish"):
             with session("can", config=master_app(config), transport_layer_interface=bus) as x:
-                for logger in (x.logger, x.transport.logger):
+                loggers += [x.logger, x.transport.logger]
+                for logger in loggers:
                     logger.addHandler(handler)
                 raise UsageError("the plant did not finish within 80 s")
         bus.shutdown()                        # (as daq and cal-latency do after the block)
         time.sleep(0.3)                       # (a listener still in its 0.1 s recv would log now)
     finally:
-        for logger in (x.logger, x.transport.logger):
+        for logger in loggers:
             logger.removeHandler(handler)
         bus.shutdown()
     assert [r.getMessage() for r in records if r.levelno >= logging.ERROR] == []

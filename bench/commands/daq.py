@@ -50,7 +50,7 @@ def _run_once(args, with_daq: bool, out_dir: Path) -> dict:
                 except RuntimeError as exc:           # pyxcp's own for DAQ info the ECU did not give
                     raise UsageError(f"XCP: the DAQ set-up failed: {exc}") from None
                 xcp.retry(capture.start)
-                if plant.returncode is not None:      # (a host so slow that the set-up outlasted it)
+                if plant.returncode == 0:             # (a host so slow that the set-up outlasted it)
                     raise UsageError(f"the plant's {args.duration:g} s run ended before the DAQ list started: "
                                      "give a longer --duration")
                 if plant.wait(args.duration + 60) is None:
