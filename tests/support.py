@@ -1,12 +1,17 @@
 """What the test modules share without being fixtures (conftest.py wraps them as fixtures): one
-codec of the packaged DBC for the whole session, the one way to build an EcuCore, and an XCP
-master's commands to an EcuCore without a bus."""
+codec of the packaged DBC for the whole session, the one way to build an EcuCore, an XCP
+master's commands to an EcuCore without a bus, and an etc-bench process to send signals to."""
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import hmac
+import os
+import signal
 import struct
+import subprocess
+import sys
 
 import dbc
 from dbc.codec import Codec
@@ -171,3 +176,25 @@ class InProcessBuilder:
         self._ready_at = self._result = None
 
     close = cancel
+
+
+@contextlib.contextmanager
+def bench_process(argv: list[str], *, group: bool = False, **popen):
+    """``python -m bench ARGV``, stdout and stderr piped (text), in a session of its own with
+    ``group`` (as a shell's job: its process group gets the signals); killed (its group) if it
+    still runs when the block ends."""
+    proc = subprocess.Popen([sys.executable, "-m", "bench", *argv], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=group, **popen)
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            (os.killpg if group else os.kill)(proc.pid, signal.SIGKILL)
+            proc.wait()
+
+
+def signalled(proc: subprocess.Popen, sig: int, *, group: bool = False, timeout_s: float = 60.0) -> str:
+    """Send ``sig`` to a :func:`bench_process` (its process group with ``group``) and wait up to
+    ``timeout_s`` for its exit; its stderr."""
+    (os.killpg if group else os.kill)(proc.pid, sig)
+    return proc.communicate(timeout=timeout_s)[1]

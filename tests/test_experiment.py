@@ -171,27 +171,19 @@ def test_perf_and_tune_compile_the_kernels_before_they_time_or_fork(tmp_path, mo
 def test_a_ctrl_c_ends_the_experiment_without_starting_the_queued_runs(tmp_path):
     # three runs, two at a time: a Ctrl-C to the terminal's process group once the first two
     # have started ends those two (their nodes have it too) and starts no third; one line, 130
-    import os
     import signal
-    import subprocess
-    import sys
     import time
 
+    from support import bench_process, signalled
+
     out = tmp_path / "out"
-    proc = subprocess.Popen([sys.executable, "-m", "bench", "--controllers", "pid,bc,stbc", "--tests", "test1",
-                             "--out", str(out), "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, start_new_session=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))   # (as a shell's job)
-    try:
-        deadline = time.monotonic() + 120
+    with bench_process(["--controllers", "pid,bc,stbc", "--tests", "test1", "--out", str(out), "--no-progress"],
+                       group=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL)) as proc:
+        deadline = time.monotonic() + 120                  # (SIGINT's default, as a shell's job)
         while len(list((out / "logs").glob("*.blf"))) < 2 and time.monotonic() < deadline:
             time.sleep(0.05)
         time.sleep(0.5)
-        os.killpg(proc.pid, signal.SIGINT)
-        _, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
+        err = signalled(proc, signal.SIGINT, group=True)
     assert proc.returncode == 130 and err.splitlines()[-1] == "etc-bench: interrupted", err
     assert "Traceback" not in err
     assert len(list((out / "logs").glob("*.blf"))) == 2 and not (out / "results.json").exists()
@@ -203,15 +195,14 @@ def test_a_sigterm_ends_the_experiment_and_its_nodes(tmp_path):
     import os
     import signal
     import subprocess
-    import sys
     import time
+
+    from support import bench_process, signalled
 
     out, tmp = tmp_path / "out", tmp_path / "tmp"
     tmp.mkdir()
-    proc = subprocess.Popen([sys.executable, "-m", "bench", "--controllers", "pid,bc,stbc", "--tests", "test1",
-                             "--out", str(out), "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env={**os.environ, "TMPDIR": str(tmp)})
-    try:
+    with bench_process(["--controllers", "pid,bc,stbc", "--tests", "test1", "--out", str(out), "--no-progress"],
+                       env={**os.environ, "TMPDIR": str(tmp)}) as proc:
         deadline = time.monotonic() + 120
         while len(list((out / "logs").glob("*.blf"))) < 2 and time.monotonic() < deadline:
             time.sleep(0.05)
@@ -220,11 +211,7 @@ def test_a_sigterm_ends_the_experiment_and_its_nodes(tmp_path):
                                                           text=True).stdout.splitlines()[1:]]
         servers = {pid for pid, ppid, _ in table if ppid == str(proc.pid)}       # (bench.nodes)
         nodes = [pid for pid, ppid, comm in table if ppid in servers and comm in ("ecu", "plant")]
-        proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+        err = signalled(proc, signal.SIGTERM)
     assert proc.returncode == 143 and err.splitlines()[-1] == "etc-bench: terminated", err
     assert "Traceback" not in err
     assert len(nodes) >= 4

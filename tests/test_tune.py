@@ -82,23 +82,15 @@ def test_a_sigterm_to_the_process_group_ends_tune_in_one_line(tmp_path):
     # the worker pool is forked from etc-bench and inherits its SIGTERM handler; a group's
     # SIGTERM (a CI time-out) must end the workers by its default action, not with a
     # traceback each, and etc-bench with its one line and 143
-    import os
     import signal
-    import subprocess
-    import sys
     import time
 
-    proc = subprocess.Popen([sys.executable, "-m", "bench", "tune", "--controllers", "pid", "--out",
-                             str(tmp_path / "t.toml")], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
-    try:
+    from support import bench_process, signalled
+
+    with bench_process(["tune", "--controllers", "pid", "--out", str(tmp_path / "t.toml")], group=True) as proc:
         assert proc.stdout.readline().startswith("tuning pid")      # (the pool is at work)
         time.sleep(1.0)
-        os.killpg(proc.pid, signal.SIGTERM)
-        _, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
+        err = signalled(proc, signal.SIGTERM, group=True)
     assert proc.returncode == 143 and err.splitlines()[-1] == "etc-bench: terminated", err
     assert "Traceback" not in err and not (tmp_path / "t.toml").exists()
 
@@ -109,23 +101,17 @@ def test_a_sigterm_to_etc_bench_alone_ends_tune_and_its_workers(tmp_path):
     import os
     import signal
     import subprocess
-    import sys
     import time
 
-    proc = subprocess.Popen([sys.executable, "-m", "bench", "tune", "--controllers", "pid", "--budget", "100000",
-                             "--out", str(tmp_path / "t.toml")], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
-    try:
+    from support import bench_process, signalled
+
+    with bench_process(["tune", "--controllers", "pid", "--budget", "100000", "--out", str(tmp_path / "t.toml")]) as proc:
         assert proc.stdout.readline().startswith("tuning pid")
         deadline, workers = time.monotonic() + 60, []
         while len(workers) < 2 and time.monotonic() < deadline:       # (--jobs 2: two workers)
             table = subprocess.run(["ps", "-eo", "pid,ppid"], capture_output=True, text=True).stdout.split()
             workers = [pid for pid, ppid in zip(table[2::2], table[3::2]) if ppid == str(proc.pid)]
             time.sleep(0.05)
-        proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+        err = signalled(proc, signal.SIGTERM)
     assert proc.returncode == 143 and err.splitlines()[-1] == "etc-bench: terminated", err
     assert workers and not any(os.path.exists(f"/proc/{pid}") for pid in workers)
