@@ -20,8 +20,9 @@ interpreter's start (numba's ``NUMBA_*``, ``PYTHONHASHSEED``: one hash seed for 
 caller), and its command line in ``ps`` (the server's; its process name, ``ps -o comm``, ``top``
 and ``pkill ecu``, is the node's). A Ctrl-C to the terminal's process
 group reaches every node; the server blocks it (a node unblocks it once its handler is set, and
-one sent meanwhile is delivered then) and ends when its caller does, stopping the nodes still
-running (SIGTERM, then SIGKILL 10 s later): a caller killed leaves no node behind.
+one sent meanwhile is delivered then) and ends when its caller does (its pipe closed, or the
+caller's exit seen by a pidfd), stopping the nodes still running (SIGTERM, then SIGKILL 10 s
+later): a caller killed leaves no node behind.
 
 The protocol, one JSON object a line: requests ``{"id", "name", "argv", "stderr", "env", "cwd",
 "umask", "cpus", "nice", "rlimits"}`` on the server's stdin; answers ``{"id", "pid"}`` once
@@ -86,9 +87,22 @@ def serve() -> None:
     sel = selectors.DefaultSelector()
     sel.register(sys.stdin.buffer.raw, selectors.EVENT_READ)
     sel.register(wake_r, selectors.EVENT_READ)
+    # the caller itself watched too: a process it forked after starting us (a fork-context pool)
+    # holds our pipes' other ends, and then its death closes neither
+    caller, caller_fd = os.getppid(), None
+    with contextlib.suppress(AttributeError, OSError):
+        caller_fd = os.pidfd_open(caller)
+        sel.register(caller_fd, selectors.EVENT_READ)
     pending, live = b"", set()                         # live: the children not yet reaped
     while True:
-        for key, _ in sel.select():
+        events = sel.select(None if caller_fd is not None else 1.0)
+        if caller_fd is None and os.getppid() != caller:
+            _stop_children(live)                       # (no pidfd: the parent's change seen)
+            return
+        for key, _ in events:
+            if key.fileobj == caller_fd:               # the caller has exited
+                _stop_children(live)
+                return
             if key.fileobj == wake_r:
                 os.read(wake_r, 512)
                 try:
@@ -109,8 +123,9 @@ def serve() -> None:
                 pid = os.fork()
                 if pid == 0:
                     sel.close()
-                    for fd in (wake_r, wake_w):
-                        os.close(fd)
+                    for fd in (wake_r, wake_w, caller_fd):
+                        if fd is not None:
+                            os.close(fd)
                     _child(req)                        # (never returns)
                 live.add(pid)
                 try:

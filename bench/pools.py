@@ -15,16 +15,17 @@ returns.
 from __future__ import annotations
 
 import contextlib
+import threading
 from collections.abc import Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
 
-_submitting = 0                        # pools of this process inside submit() now
+_submitting = 0                        # the main thread's submit() calls under way
 _deferred: list[BaseException] = []    # what a signal handler raised meanwhile
 
 
 def defer(exc: BaseException) -> bool:
-    """For a signal handler: True if a pool is submitting (forking workers) now; ``exc`` is then
-    raised as soon as it has returned, in the thread that called it."""
+    """For a signal handler (which runs in the main thread): True if the main thread is inside a
+    pool's submit (forking workers) now; ``exc`` is then raised as soon as that has returned."""
     if _submitting:
         _deferred.append(exc)
         return True
@@ -34,6 +35,8 @@ def defer(exc: BaseException) -> bool:
 class _Pool(ProcessPoolExecutor):
     def submit(self, fn, /, *args, **kwargs) -> Future:
         global _submitting
+        if threading.current_thread() is not threading.main_thread():   # (signals go to the main
+            return super().submit(fn, *args, **kwargs)                   # thread: only its count)
         _submitting += 1
         try:
             return super().submit(fn, *args, **kwargs)

@@ -146,41 +146,46 @@ def write_file(path: str | Path, text: str) -> None:
     leaves half a file: into a temporary file beside it, which gets the old file's mode, renamed
     over it (a symlink's target is replaced, the link kept). Written in place instead: a path
     that is not a regular file (``/dev/stdout``, a FIFO: a rename would replace the device), a
-    file with other hard links (they would keep the old text), and a file whose folder takes no
-    new file (a writable file in a read-only folder, which check_writable accepts). No fsync
-    (see ecu.diagnostics.dtc.save)."""
+    file with other hard links (they would keep the old text), and a file that check_writable
+    accepts but that cannot be replaced (a writable file in a read-only folder, or another
+    user's in a sticky one such as /tmp). No fsync (see ecu.diagnostics.dtc.save)."""
     import errno
     import stat
     import tempfile
 
     path = Path(path)
-    if path.is_symlink():
-        path = path.resolve()
+    with contextlib.suppress(RuntimeError):   # (a symlink loop: open() gives its OSError below)
+        if path.is_symlink():
+            path = path.resolve()
     try:
         old = path.stat()
-    except FileNotFoundError:
+    except OSError:
         old = None
-    if old is not None and (not stat.S_ISREG(old.st_mode) or old.st_nlink > 1):
-        fd = None
-    else:
+    denied = (errno.EACCES, errno.EPERM, errno.EROFS)
+    if old is None or (stat.S_ISREG(old.st_mode) and old.st_nlink == 1):
         try:
             fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        except FileNotFoundError:
+            raise FileNotFoundError(errno.ENOENT, "No such file or directory (its folder)", str(path)) from None
         except OSError as exc:
-            if exc.errno not in (errno.EACCES, errno.EPERM, errno.EROFS):
+            if exc.errno not in denied:
                 raise
-            fd = None
-    if fd is None:
-        with open(path, "w", encoding="utf-8") as out:
-            out.write(text)
-        return
-    try:
-        with open(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.chmod(tmp, stat.S_IMODE(old.st_mode) if old is not None else 0o666 & ~current_umask())
-        os.replace(tmp, path)
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
+        else:
+            try:
+                with contextlib.suppress(OSError):    # (best effort: vfat, some CIFS mounts refuse)
+                    os.fchmod(fd, stat.S_IMODE(old.st_mode) if old is not None else 0o666 & ~current_umask())
+                with open(fd, "w", encoding="utf-8") as fh:
+                    fh.write(text)
+                os.replace(tmp, path)
+                return
+            except OSError as exc:
+                if exc.errno not in denied:
+                    raise
+            finally:
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(tmp)
+    with open(path, "w", encoding="utf-8") as out:
+        out.write(text)
 
 
 def current_umask() -> int:

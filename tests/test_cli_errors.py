@@ -537,3 +537,29 @@ def test_an_output_file_keeps_its_mode_and_its_hard_links(tmp_path):
     fresh = tmp_path / "fresh.json"                                   # a new file: as open() makes it
     write_file(fresh, "new")
     assert stat.S_IMODE(fresh.stat().st_mode) == 0o666 & ~current_umask()
+
+
+def test_an_output_file_that_cannot_be_replaced_or_chmodded_is_still_written(tmp_path, monkeypatch):
+    # another user's writable file in a sticky folder (/tmp): the rename is refused (EPERM); a
+    # filesystem without modes (vfat) refuses the chmod: the text is written all the same
+    import errno
+    import os
+
+    from dbc.cli import write_file
+
+    path = tmp_path / "shared.txt"
+    path.write_text("old")
+    real_replace = os.replace
+
+    def refused(*args):
+        raise PermissionError(errno.EPERM, "Operation not permitted")
+    monkeypatch.setattr(os, "replace", refused)
+    write_file(path, "new")
+    assert path.read_text() == "new" and sorted(p.name for p in tmp_path.iterdir()) == ["shared.txt"]
+    monkeypatch.setattr(os, "replace", real_replace)
+    monkeypatch.setattr(os, "fchmod", refused)
+    write_file(path, "newer")
+    assert path.read_text() == "newer" and sorted(p.name for p in tmp_path.iterdir()) == ["shared.txt"]
+    with pytest.raises(FileNotFoundError) as err:
+        write_file(tmp_path / "no-such-folder" / "x.toml", "x")
+    assert err.value.filename == str(tmp_path / "no-such-folder" / "x.toml")

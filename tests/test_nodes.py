@@ -301,3 +301,39 @@ def test_a_server_that_cannot_answer_its_caller_stops_its_nodes(tmp_path):
                 os.kill(pid, signal.SIGKILL)
         if server.poll() is None:
             server.kill()
+
+
+def test_the_server_sees_its_caller_die_while_a_fork_of_it_holds_the_pipes(tmp_path):
+    # a process the caller forked after starting the server (a fork-context pool) inherits the
+    # pipes' other ends; the caller's SIGKILL then closes neither, but its exit is what counts
+    script = tmp_path / "script.py"
+    script.write_text("import os, time\n"
+                      "from bench.nodes import Node\n"
+                      "from dbc.bus import fresh_udp_group\n"
+                      "group, port = fresh_udp_group()\n"
+                      "node = Node('ecu', ['-i', 'udp_multicast', '-c', group, '--port', str(port),\n"
+                      "                    '--controller', 'pid'], 'err')\n"
+                      "node.first_line(120.0, skip='compiling')\n"
+                      "child = os.fork()\n"
+                      "if child == 0:\n"
+                      "    time.sleep(60)\n"
+                      "    os._exit(0)\n"
+                      "print(node.pid, child, flush=True)\n"
+                      "time.sleep(600)\n")
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, cwd=tmp_path)
+    pids = []
+    try:
+        pids = [int(p) for p in proc.stdout.readline().split()]
+        proc.kill()
+        proc.wait(10)
+        deadline = time.monotonic() + 30
+        while Path(f"/proc/{pids[0]}").exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not Path(f"/proc/{pids[0]}").exists()
+        assert Path(f"/proc/{pids[1]}").exists()                 # (the fork still holds the pipes)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        for pid in pids:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)

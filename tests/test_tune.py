@@ -115,3 +115,28 @@ def test_a_sigterm_to_etc_bench_alone_ends_tune_and_its_workers(tmp_path):
         err = signalled(proc, signal.SIGTERM)
     assert proc.returncode == 143 and err.splitlines()[-1] == "etc-bench: terminated", err
     assert workers and not any(os.path.exists(f"/proc/{pid}") for pid in workers)
+
+
+def test_a_pools_submit_in_another_thread_does_not_hold_the_main_threads_sigterm(monkeypatch):
+    # the handler runs in the main thread; only the main thread's own submit() may defer it
+    import threading
+    from concurrent.futures import ProcessPoolExecutor
+
+    from bench import pools
+
+    inside, release = threading.Event(), threading.Event()
+
+    def slow_submit(self, fn, *args, **kwargs):
+        inside.set()
+        release.wait(10)
+    monkeypatch.setattr(ProcessPoolExecutor, "submit", slow_submit)
+    pool = pools._Pool(max_workers=1)
+    thread = threading.Thread(target=pool.submit, args=(print,))
+    thread.start()
+    try:
+        assert inside.wait(10)
+        assert pools.defer(RuntimeError("SIGTERM")) is False
+    finally:
+        release.set()
+        thread.join(10)
+    assert pools._deferred == []
