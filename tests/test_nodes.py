@@ -186,36 +186,6 @@ def test_a_run_over_its_time_is_an_error_and_leaves_no_node_behind(tmp_path):
     assert set(_server_children()) - before == set()
 
 
-def test_a_caller_killed_leaves_no_node_behind(tmp_path):
-    # SIGKILL of the caller: nobody is left to stop its nodes but the server, which sees its
-    # stdin close; each node gets its clean stop (SIGTERM: the exit summary is written)
-    script = tmp_path / "script.py"
-    script.write_text("import sys, time\n"
-                      "from bench.nodes import Node\n"
-                      "from dbc.bus import fresh_udp_group\n"
-                      "group, port = fresh_udp_group()\n"
-                      "node = Node('ecu', ['-i', 'udp_multicast', '-c', group, '--port', str(port),\n"
-                      "                    '--controller', 'pid'], 'err')\n"
-                      "node.first_line(120.0, skip='compiling')\n"
-                      "print(node.pid, flush=True)\n"
-                      "time.sleep(600)\n")
-    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, cwd=tmp_path)
-    try:
-        pid = int(proc.stdout.readline())
-        proc.kill()
-        proc.wait(10)
-        deadline = time.monotonic() + 30
-        while Path(f"/proc/{pid}").exists() and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert not Path(f"/proc/{pid}").exists()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        with contextlib.suppress(NameError, ProcessLookupError):
-            os.kill(pid, signal.SIGKILL)
-    assert "ecu: 0 control steps" in (tmp_path / "err").read_text()
-
-
 def test_a_node_stopping_ignores_a_second_signal():
     # the first SIGTERM or SIGINT unwinds the node; one more while it flushes its log must not
     # raise again inside that flush (a Ctrl-C to the terminal, then the bench's SIGTERM)
@@ -303,9 +273,12 @@ def test_a_server_that_cannot_answer_its_caller_stops_its_nodes(tmp_path):
             server.kill()
 
 
-def test_the_server_sees_its_caller_die_while_a_fork_of_it_holds_the_pipes(tmp_path):
-    # a process the caller forked after starting the server (a fork-context pool) inherits the
-    # pipes' other ends; the caller's SIGKILL then closes neither, but its exit is what counts
+@pytest.mark.parametrize("fork_holds_the_pipes", [False, True])
+def test_a_caller_killed_leaves_no_node_behind(fork_holds_the_pipes, tmp_path):
+    # SIGKILL of the caller: nobody is left to stop its nodes but the server, which sees its
+    # stdin close or (when a process the caller forked after starting it, as a fork-context
+    # pool, holds the pipes' other ends) the caller's exit; each node gets its clean stop
+    # (SIGTERM: the exit summary is written)
     script = tmp_path / "script.py"
     script.write_text("import os, time\n"
                       "from bench.nodes import Node\n"
@@ -314,7 +287,7 @@ def test_the_server_sees_its_caller_die_while_a_fork_of_it_holds_the_pipes(tmp_p
                       "node = Node('ecu', ['-i', 'udp_multicast', '-c', group, '--port', str(port),\n"
                       "                    '--controller', 'pid'], 'err')\n"
                       "node.first_line(120.0, skip='compiling')\n"
-                      "child = os.fork()\n"
+                      f"child = os.fork() if {fork_holds_the_pipes} else 1\n"
                       "if child == 0:\n"
                       "    time.sleep(60)\n"
                       "    os._exit(0)\n"
@@ -323,17 +296,20 @@ def test_the_server_sees_its_caller_die_while_a_fork_of_it_holds_the_pipes(tmp_p
     proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, cwd=tmp_path)
     pids = []
     try:
-        pids = [int(p) for p in proc.stdout.readline().split()]
+        node, child = (int(p) for p in proc.stdout.readline().split())
+        pids = [node] + ([child] if fork_holds_the_pipes else [])
         proc.kill()
         proc.wait(10)
         deadline = time.monotonic() + 30
-        while Path(f"/proc/{pids[0]}").exists() and time.monotonic() < deadline:
+        while Path(f"/proc/{node}").exists() and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert not Path(f"/proc/{pids[0]}").exists()
-        assert Path(f"/proc/{pids[1]}").exists()                 # (the fork still holds the pipes)
+        assert not Path(f"/proc/{node}").exists()
+        if fork_holds_the_pipes:
+            assert Path(f"/proc/{child}").exists()               # (it still holds the pipes)
     finally:
         if proc.poll() is None:
             proc.kill()
         for pid in pids:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
+    assert "ecu: 0 control steps" in (tmp_path / "err").read_text()
