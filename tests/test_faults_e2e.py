@@ -99,10 +99,13 @@ def run_plant(ecu: Ecu, log: Path, *faults: str, mode="lockstep", scenario="step
     assert plant.returncode == 0, plant.stderr
     assert ecu.proc.poll() is None, "the ECU died"
     with ecu.tester() as client:
-        dtcs = confirmed(client)
+        # the state before the DTCs: if the plant's silence times out between the two reads
+        # (the 1 s backstop, on a loaded host), a LimpHome read comes with its U0107 (state_after);
+        # the other order read the DTCs before the timeout and LimpHome after it
         state = client.read_data_by_identifier_first(0x0102)[0]
         detail = client.read_data_by_identifier_first(0x0103)
         counters = client.read_data_by_identifier_first(0x0104)
+        dtcs = confirmed(client)
     return read_log(log), dtcs, state, detail, counters
 
 

@@ -235,7 +235,7 @@ def test_a_session_left_by_an_exception_is_closed_without_pyxcp_logging_a_traceb
     assert [r.getMessage() for r in records if r.levelno >= logging.ERROR] == []
 
 
-@pytest.mark.parametrize("command", [["cal-latency", "--writes", "2"], ["daq", "--duration", "2"]])
+@pytest.mark.parametrize("command", [["cal-latency", "--writes", "2"], ["daq", "--duration", "5"]])
 def test_the_xcp_commands_run_on_the_bus_given(command, tmp_path):
     # -i/-c/--port as for etc-bench run: the nodes and the master on that bus, which a listener
     # of this test's own hears (a fresh group of the command's own would leave it silent)
@@ -256,6 +256,7 @@ def test_the_xcp_commands_run_on_the_bus_given(command, tmp_path):
         assert "2 XCP writes of bc.k1" in out.stdout and "refused 0, no response seen 0" in out.stdout
         assert "not seen within 0.3 s: 0" in out.stdout
     else:
+        # (the master's set-up took about 2 s of a 2 s run on a loaded CI host: 0 samples)
         m = re.search(r"control steps (\d+), DAQ samples received (\d+)", out.stdout)
         assert m and int(m.group(1)) > 0 and int(m.group(2)) > 0, out.stdout
         assert (tmp_path / "daq-on.blf").exists() and (tmp_path / "daq-off.blf").exists()
