@@ -93,29 +93,33 @@ def serve() -> None:
     with contextlib.suppress(AttributeError, OSError):
         caller_fd = os.pidfd_open(caller)
         sel.register(caller_fd, selectors.EVENT_READ)
-    pending, live = b"", set()                         # live: the children not yet reaped
+    live: set[int] = set()                             # the children not yet reaped
+    try:
+        _serve(sel, wake_r, wake_w, caller, caller_fd, live)
+    except BrokenPipeError:                            # an answer to a caller that is gone
+        pass
+    _stop_children(live)
+
+
+def _serve(sel, wake_r: int, wake_w: int, caller: int, caller_fd: int | None, live: set[int]) -> None:
+    """Fork on each request and report each exit, until the caller is gone: its input closed,
+    its exit seen (the pidfd, or the parent changed), or (BrokenPipeError) its output closed."""
+    pending = b""
     while True:
         events = sel.select(None if caller_fd is not None else 1.0)
         if caller_fd is None and os.getppid() != caller:
-            _stop_children(live)                       # (no pidfd: the parent's change seen)
-            return
+            return                                     # (no pidfd: the parent's change seen)
         for key, _ in events:
             if key.fileobj == caller_fd:               # the caller has exited
-                _stop_children(live)
                 return
             if key.fileobj == wake_r:
                 os.read(wake_r, 512)
-                try:
-                    for pid, code in _reap():
-                        live.discard(pid)
-                        _answer({"pid": pid, "status": code})
-                except BrokenPipeError:                # the caller is gone (as below)
-                    _stop_children(live)
-                    return
+                for pid, code in _reap():
+                    live.discard(pid)
+                    _answer({"pid": pid, "status": code})
                 continue
             chunk = os.read(sys.stdin.fileno(), 65536)
-            if not chunk:                              # the caller is gone
-                _stop_children(live)
+            if not chunk:                              # its input closed
                 return
             *lines, pending = (pending + chunk).split(b"\n")
             for line in lines:
@@ -128,11 +132,7 @@ def serve() -> None:
                             os.close(fd)
                     _child(req)                        # (never returns)
                 live.add(pid)
-                try:
-                    _answer({"id": req["id"], "pid": pid})
-                except BrokenPipeError:
-                    _stop_children(live)
-                    return
+                _answer({"id": req["id"], "pid": pid})
 
 
 def _answer(obj: dict) -> None:
