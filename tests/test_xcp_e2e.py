@@ -234,21 +234,26 @@ def test_a_session_left_by_an_exception_is_closed_without_pyxcp_logging_a_traceb
     assert [r.getMessage() for r in records if r.levelno >= logging.ERROR] == []
 
 
+def _bench_on_a_group_of_its_own(argv: list[str], timeout_s: float = 180.0):
+    """``etc-bench ARGV -i udp_multicast -c GROUP --port PORT`` on a fresh group, with a listener
+    of this test's own on it: (the completed process, the IDs of the frames it heard)."""
+    group, port = fresh_udp_group()
+    watch = BusWatch(bus_config(interface="udp_multicast", channel=group, port=port))
+    try:
+        out = subprocess.run([sys.executable, "-m", "bench", *argv, "-i", "udp_multicast", "-c", group,
+                              "--port", str(port)], capture_output=True, text=True, timeout=timeout_s)
+    finally:
+        watch.close()
+    return out, {fid for fid, _ in watch.frames}
+
+
 def test_cal_latency_runs_on_the_bus_given(tmp_path):
     # -i/-c/--port as for etc-bench run: the nodes and the master on that bus, which a listener
     # of this test's own hears (a fresh group of the command's own would leave it silent)
-    group, port = fresh_udp_group()
-    config = bus_config(interface="udp_multicast", channel=group, port=port)
-    watch = BusWatch(config)
-    try:
-        out = subprocess.run([sys.executable, "-m", "bench", "cal-latency", "--writes", "2", "--out", str(tmp_path),
-                              "-i", "udp_multicast", "-c", group, "--port", str(port)],
-                             capture_output=True, text=True, timeout=180)
-    finally:
-        watch.close()
+    out, heard = _bench_on_a_group_of_its_own(["cal-latency", "--writes", "2", "--out", str(tmp_path)])
     assert out.returncode == 0, out.stderr
     assert "INFO" not in out.stdout and "Traceback" not in out.stdout + out.stderr    # (pyxcp's logging)
-    assert {0x600, 0x601, 0x0B0, 0x0A0} <= {fid for fid, _ in watch.frames}
+    assert {0x600, 0x601, 0x0B0, 0x0A0} <= heard
     assert "2 XCP writes of bc.k1" in out.stdout and "refused 0, no response seen 0" in out.stdout
     assert "not seen within 0.3 s: 0" in out.stdout
 
@@ -275,15 +280,8 @@ def test_daq_says_so_when_the_run_ended_before_its_list_started(tmp_path):
     # (on a host slow enough for the master's set-up to outlast the run, it reported every
     # sample "lost"); on the bus given (-i/-c/--port), where this test's listener hears the
     # nodes and the master (test_cal_latency_runs_on_the_bus_given checks a whole session so)
-    group, port = fresh_udp_group()
-    watch = BusWatch(bus_config(interface="udp_multicast", channel=group, port=port))
-    try:
-        out = subprocess.run([sys.executable, "-m", "bench", "daq", "--duration", "0.05", "--out", str(tmp_path),
-                              "-i", "udp_multicast", "-c", group, "--port", str(port)],
-                             capture_output=True, text=True, timeout=120)
-    finally:
-        watch.close()
-    assert {0x600, 0x601, 0x0B0, 0x0A0} <= {fid for fid, _ in watch.frames}
+    out, heard = _bench_on_a_group_of_its_own(["daq", "--duration", "0.05", "--out", str(tmp_path)])
+    assert {0x600, 0x601, 0x0B0, 0x0A0} <= heard
     assert out.returncode == 1
     assert out.stderr.splitlines() == ["etc-bench: error: the plant's 0.05 s run ended before the DAQ list "
                                        "started: give a longer --duration"], out.stderr
