@@ -149,9 +149,7 @@ def write_file(path: str | Path, text: str) -> None:
     file with other hard links (they would keep the old text), and a file that check_writable
     accepts but that cannot be replaced (a writable file in a read-only folder, or another
     user's in a sticky one such as /tmp). No fsync (see ecu.diagnostics.dtc.save)."""
-    import errno
     import stat
-    import tempfile
 
     path = Path(path)
     with contextlib.suppress(RuntimeError):   # (a symlink loop: open() gives its OSError below)
@@ -161,31 +159,44 @@ def write_file(path: str | Path, text: str) -> None:
         old = path.stat()
     except OSError:
         old = None
-    denied = (errno.EACCES, errno.EPERM, errno.EROFS)
     if old is None or (stat.S_ISREG(old.st_mode) and old.st_nlink == 1):
-        try:
-            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        except FileNotFoundError:
-            raise FileNotFoundError(errno.ENOENT, "No such file or directory (its folder)", str(path)) from None
-        except OSError as exc:
-            if exc.errno not in denied:
-                raise
-        else:
-            try:
-                with contextlib.suppress(OSError):    # (best effort: vfat, some CIFS mounts refuse)
-                    os.fchmod(fd, stat.S_IMODE(old.st_mode) if old is not None else 0o666 & ~current_umask())
-                with open(fd, "w", encoding="utf-8") as fh:
-                    fh.write(text)
-                os.replace(tmp, path)
-                return
-            except OSError as exc:
-                if exc.errno not in denied:
-                    raise
-            finally:
-                with contextlib.suppress(FileNotFoundError):
-                    os.unlink(tmp)
+        mode = stat.S_IMODE(old.st_mode) if old is not None else 0o666 & ~current_umask()
+        if _replaced(path, text, mode):
+            return
     with open(path, "w", encoding="utf-8") as out:
         out.write(text)
+
+
+def _replaced(path: Path, text: str, mode: int) -> bool:
+    """``text`` into a temporary file beside ``path`` (``mode`` best effort: vfat, some CIFS
+    mounts refuse it) renamed over it; False, nothing written, where the folder takes no new
+    file or the rename is refused (EACCES, EPERM, EROFS)."""
+    import errno
+    import tempfile
+
+    denied = (errno.EACCES, errno.EPERM, errno.EROFS)
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    except FileNotFoundError:
+        raise FileNotFoundError(errno.ENOENT, "No such file or directory (its folder)", str(path)) from None
+    except OSError as exc:
+        if exc.errno in denied:
+            return False
+        raise
+    try:
+        with contextlib.suppress(OSError):
+            os.fchmod(fd, mode)
+        with open(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+        return True
+    except OSError as exc:
+        if exc.errno in denied:
+            return False
+        raise
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
 
 
 def current_umask() -> int:
