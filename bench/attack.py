@@ -30,6 +30,7 @@ from __future__ import annotations
 import math
 import random
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -50,6 +51,7 @@ SECURITY_COUNTERS = ("SecOC failed", "SecOC before sync", "second sender", "rate
 class Watch:
     """What the attacker saw of the target while it attacked."""
 
+    heard: int = 0                 # frames of any ID not sent by the attacker
     commands: int = 0              # ETC_MOTOR_CMD frames not sent by the attacker
     full_duty: int = 0             # of them with |duty| >= 99 %
     max_error_deg: float = 0.0     # max |true angle - ECU target| (paired by alive counter)
@@ -58,11 +60,14 @@ class Watch:
     _truth: dict = field(default_factory=dict)
     _last_tps: float | None = None
 
-    def see(self, codec, msg: can.Message, own: set) -> None:
+    def see(self, codec, msg: can.Message, own: Counter) -> None:
         key = (msg.arbitration_id, bytes(msg.data))
-        if key in own:
-            own.discard(key)
+        if own[key]:                     # (udp_multicast hands the attacker its own frames too)
+            own[key] -= 1
+            if not own[key]:
+                del own[key]
             return
+        self.heard += 1
         try:
             spec, v = codec.decode(msg.arbitration_id, msg.data)
         except dbc.FrameError:           # the SecOC sync messages, a forged or broken frame
@@ -91,7 +96,7 @@ class Attacker:
         self.sent = 0
         self.send_errors = 0
         self.watch = Watch()
-        self._own: set = set()          # frames this attacker sent, not yet seen echoed
+        self._own: Counter = Counter()  # frames this attacker sent, not yet seen echoed (a flood's are alike)
 
     def send(self, arbitration_id: int, data: bytes) -> None:
         msg = can.Message(arbitration_id=arbitration_id, is_extended_id=False, dlc=len(data), data=data)
@@ -101,8 +106,9 @@ class Attacker:
             self.send_errors += 1
             return
         self.sent += 1
-        if len(self._own) < 100_000:
-            self._own.add((arbitration_id, bytes(data)))
+        key = (arbitration_id, bytes(data))
+        if key in self._own or len(self._own) < 100_000:
+            self._own[key] += 1
 
     def drain(self, timeout: float = 0.0) -> can.Message | None:
         """Read one frame (watched); None when nothing came within ``timeout``."""
@@ -240,15 +246,18 @@ class Uds:
             self.bus.shutdown()
 
 
-def target_report(uds: Uds) -> list[str]:
-    """What the ECU says over UDS: state, security counters, confirmed DTCs."""
+def target_report(uds: Uds) -> tuple[list[str], bool]:
+    """What the ECU says over UDS: state, security counters, confirmed DTCs (the report's lines),
+    and whether it answered any of the three requests at all (a negative response included)."""
     from ecu.diagnostics.dtc import dtc_code
 
-    lines = []
+    lines, answered = [], False
     r = uds.request(bytes((0x22, 0x01, 0x02)))
+    answered |= r is not None
     states = ("Init", "Normal", "Degraded", "LimpHome")
     lines.append("ECU state: " + (states[r[3]] if r and r[:3] == b"\x62\x01\x02" and r[3] < 4 else f"no answer ({_nrc(r)})"))
     r = uds.request(bytes((0x22, 0x01, 0x06)))
+    answered |= r is not None
     if r and r[:3] == b"\x62\x01\x06" and len(r) == 3 + 2 * len(SECURITY_COUNTERS):
         values = [int.from_bytes(r[3 + 2 * i:5 + 2 * i], "big") for i in range(len(SECURITY_COUNTERS))]
         lines.append("ECU security counters (DID 0x0106): "
@@ -256,11 +265,12 @@ def target_report(uds: Uds) -> list[str]:
     else:
         lines.append(f"ECU security counters: no answer ({_nrc(r)})")
     r = uds.request(bytes((0x19, 0x02, 0x09)))          # testFailed or confirmed
+    answered |= r is not None
     if r and r[:2] == b"\x59\x02":
         recs = [(dtc_code(int.from_bytes(r[3 + 4 * i:6 + 4 * i], "big")), r[6 + 4 * i]) for i in range((len(r) - 3) // 4)]
         lines.append("ECU DTCs (testFailed or confirmed): "
                      + (", ".join(f"{c} 0x{s:02X}" for c, s in recs) if recs else "none"))
     else:
         lines.append(f"ECU DTCs: no answer ({_nrc(r)})")
-    return lines
+    return lines, answered
 

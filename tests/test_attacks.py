@@ -173,3 +173,40 @@ def test_security_access_brute_force_is_throttled(bench):
     assert int(m.group(1)) == 3                               # 3 wrong keys, then the 10 s delay
     assert "0x36 x1" in m.group(2) and "0x37 x" in m.group(2)
     valve_followed_the_ecu(bench.log)
+
+
+def _attack_alone(bus: list[str], *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "bench", "attack", *args, *bus],
+                          capture_output=True, text=True, timeout=60)
+
+
+def test_an_attack_on_a_bus_where_no_node_answers_is_an_error():
+    # a wrong channel: the attacker hears only its own frames (udp_multicast hands them back, a
+    # flood's 400 all alike) and no UDS answer; before, it printed a report of nothing and exit 0
+    group, port = fresh_udp_group()
+    bus = ["-i", "udp_multicast", "-c", group, "--port", str(port)]
+    for args in (("flood", "--count", "400", "--duration", "1"),
+                 ("spoof", "--duration", "0.5", "--no-uds")):
+        p = _attack_alone(bus, *args)
+        assert p.returncode == 1, p.stdout + p.stderr
+        assert p.stdout == "" and "Traceback" not in p.stderr
+        uds = "" if "--no-uds" in args else " and no UDS answer"
+        assert re.fullmatch(rf"etc-bench: error: no other node on udp_multicast {group} port {port} hop_limit 0: "
+                            rf"nothing heard in \d+\.\d s of {args[0]}{uds} \(is the target on this bus\?\)",
+                            p.stderr.splitlines()[-1]), p.stderr
+
+
+def test_an_ecu_that_only_answers_uds_is_a_target():
+    # the ECU alone (no plant: it sends nothing by itself in lockstep) answers the UDS report
+    group, port = fresh_udp_group()
+    bus = ["-i", "udp_multicast", "-c", group, "--port", str(port)]
+    ecu = subprocess.Popen([sys.executable, "-m", "ecu", *bus, "--controller", "pid"],
+                           stderr=subprocess.PIPE, text=True)
+    try:
+        assert ecu.stderr.readline().startswith("ecu: controller")
+        p = _attack_alone(bus, "fuzz", "--count", "50", "--duration", "0.5", "--seed", "3")
+        assert p.returncode == 0, p.stderr
+        assert "ECU state: Init" in p.stdout.splitlines() and "no answer" not in p.stdout, p.stdout
+    finally:
+        ecu.terminate()
+        ecu.communicate(timeout=20)

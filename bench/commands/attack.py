@@ -77,6 +77,10 @@ def _do_attack(args: argparse.Namespace) -> int:
         while time.monotonic() < end:
             attacker.drain(0.01)
         w = attacker.watch
+        report, answered = attack.target_report(uds) if uds is not None else ([], False)
+        if not (w.heard or answered or args.name == "bruteforce"):      # (bruteforce: its own check)
+            raise UsageError(f"no other node on {describe(config)}: nothing heard in {wall:.1f} s of {args.name}"
+                             f"{'' if uds is None else ' and no UDS answer'} (is the target on this bus?)")
         print(f"attack: {what} in {wall:.2f} s")
         print(f"bus: {w.commands} genuine {dbc.MOTOR_CMD} frames seen, {w.full_duty} of them at full duty; "
               f"valve: max |true angle - ECU target| {w.max_error_deg:.2f} deg, max true angle "
@@ -85,9 +89,8 @@ def _do_attack(args: argparse.Namespace) -> int:
             ps = sorted(w.tps_periods)
             print(f"bus: {len(ps) + 1} {dbc.TPS} frames, period median {ps[len(ps) // 2] * 1e3:.3f} ms, "
                   f"max {ps[-1] * 1e3:.1f} ms")
-        if uds is not None:
-            for line in attack.target_report(uds):
-                print(line)
+        for line in report:
+            print(line)
     finally:
         if uds is not None:
             uds.close()
