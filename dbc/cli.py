@@ -104,11 +104,17 @@ def check_count(value: int | None, flag: str, minimum: int = 1) -> None:
         raise UsageError(f"{flag} must be at least {minimum}, got {value}")
 
 
+#: The longest time option: about 31 years (a run's ticks, duration / period, stay countable).
+MAX_SECONDS = 1e9
+
+
 def check_seconds(value: float | None, flag: str) -> None:
-    """A time option (``--duration``, ``--peer-timeout``): None (not given) or a finite number
-    of seconds above 0, else a one-line error."""
+    """A time option (``--duration``, ``--peer-timeout``): None (not given) or a number of
+    seconds above 0 and at most :data:`MAX_SECONDS`, else a one-line error."""
     if value is not None and not (math.isfinite(value) and value > 0):
         raise UsageError(f"{flag} must be a positive number of seconds, got {value:g}")
+    if value is not None and value > MAX_SECONDS:
+        raise UsageError(f"{flag} must be at most {MAX_SECONDS:g} s (about 31 years), got {value:g}")
 
 
 def check_writable(path: str | Path | None, flag: str, replaced: bool = False) -> None:

@@ -152,8 +152,12 @@ def test_times_and_files_to_write_are_checked(tmp_path):
     for value in (float("nan"), float("inf"), 0.0, -1.0):
         with pytest.raises(UsageError, match="--duration must be a positive number of seconds"):
             check_seconds(value, "--duration")
+    for value in (1e9 + 1, 1e308):   # (1e308 s: duration / 1 ms is infinite, no tick count)
+        with pytest.raises(UsageError, match=r"--duration must be at most 1e\+09 s \(about 31 years\), got "):
+            check_seconds(value, "--duration")
     check_seconds(None, "--duration")
     check_seconds(0.5, "--duration")
+    check_seconds(1e9, "--duration")
     (tmp_path / "a-file").write_text("kept")
     for call, path, needle in ((check_writable, tmp_path, "is a folder, not a file"),
                                (check_writable, "/proc/no/dtc.json", "cannot create its folder"),
@@ -180,6 +184,7 @@ def test_the_nodes_check_times_and_files_before_they_start(tmp_path):
     for module, args, needle in (
             ("plant", ("--duration", "nan"), "--duration must be a positive number of seconds, got nan"),
             ("plant", ("--peer-timeout", "0"), "--peer-timeout must be a positive number of seconds, got 0"),
+            ("plant", ("--duration", "1e308"), "--duration must be at most 1e+09 s (about 31 years), got 1e+308"),
             ("ecu", ("--peer-timeout", "-1"), "--peer-timeout must be a positive number of seconds, got -1"),
             ("ecu", ("--save-calibration", str(tmp_path)), "--save-calibration"),
             ("ecu", ("--dtc-file", "/proc/no/dtc.json"), "--dtc-file"),
