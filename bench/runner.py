@@ -159,8 +159,8 @@ def ecu_steps_line(stderr_text: str) -> str:
 
 def check(spec: RunSpec) -> None:
     """What a run asks of its nodes, checked as they will check it, before any node starts: the
-    scenario, duration and sensor noise (plant.scenarios.get, dbc.cli.check_seconds,
-    plant.noise.make_noise), the plant and its overrides (plant.units), its faults
+    seed, scenario, duration and sensor noise (plant.noise.rng_for, plant.scenarios.get,
+    dbc.cli.check_seconds, plant.noise.make_noise), the plant and its overrides (plant.units), its faults
     (plant.faults.parse_fault), the ECU's calibration overrides (ecu.calibration.load) and
     injections (ecu.diagnostics.inject.parse_inject). A one-line UsageError for the first wrong."""
     from dbc.cli import parse_assignments
@@ -168,10 +168,11 @@ def check(spec: RunSpec) -> None:
     from ecu.diagnostics.inject import parse_inject
     from plant import scenarios, units
     from plant.faults import parse_fault
-    from plant.noise import make_noise
+    from plant.noise import make_noise, rng_for
 
     check_seconds(spec.duration_s, "--duration")
     try:
+        rng_for(spec.seed, "check")
         scenarios.get(spec.scenario)
         make_noise(spec.noise, spec.noise_level_deg)
         units.load(spec.plant).with_overrides(parse_assignments(spec.plant_set, "--plant-set"))

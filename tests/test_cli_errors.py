@@ -91,6 +91,9 @@ def test_the_bench_refuses_a_bad_scenario_or_noise_before_any_node_starts(capsys
                          (("run", "--noise", "pink"), "unknown noise model 'pink'"),
                          (("run", "--noise-level", "-1"), "noise level must be a finite number >= 0"),
                          (("run", "--duration", "nan"), "--duration must be a positive number of seconds"),
+                         (("run", "--seed", "-5"), "seed must be a non-negative integer, got -5"),
+                         (("experiment", "--seed", "-1"), "seed must be a non-negative integer, got -1"),
+                         (("sweep", "--duration", "nan"), "--duration must be a positive number of seconds"),
                          (("run", "--fault", "nope"), "unknown fault 'nope'"),
                          (("run", "--plant-set", "Fz=1"), "unknown plant parameter 'Fz'"),
                          (("run", "--ecu-set", "klf.NN=2"), "did you mean klf.N?"),
@@ -102,6 +105,10 @@ def test_the_bench_refuses_a_bad_scenario_or_noise_before_any_node_starts(capsys
         rc, err = bench_main(capsys, *args, "--out", out)
         assert_one_line(rc, err, needle)
         assert "running" not in err and " runs (" not in err             # no run announced
+    for value, needle in (("nan", "--seconds must be a positive number of seconds"),
+                          ("1e308", "--seconds must be at most 1e+09 s")):       # (was a traceback)
+        rc, err = bench_main(capsys, "perf", "--seconds", value)
+        assert_one_line(rc, err, needle)
     # and the same through the installed command (no traceback, exit 1)
     assert_one_line_error(run("bench", "run", "--noise", "pink", *fresh_bus()), "unknown noise model 'pink'")
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-from dbc.cli import UsageError, parse_names
+from dbc.cli import UsageError, check_seconds, parse_names
 from ecu.control.registry import CONTROLLERS
 
 
@@ -35,6 +35,7 @@ def _do_perf(args: argparse.Namespace) -> int:
         raise UsageError("--rounds must be at least 1")
     default = "sbcklf" if args.inprocess else ",".join(CONTROLLERS)
     names = parse_names(default if args.controllers is None else args.controllers, CONTROLLERS, "controller")
+    check_seconds(args.seconds, "--seconds")
     if not args.inprocess and args.seconds * 1000 < 10_000:
         raise UsageError("--seconds must give at least 10,000 steps (10 s)")
     from bench import runner

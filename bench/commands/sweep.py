@@ -12,7 +12,7 @@ from pathlib import Path
 
 from bench.commands.common import add_log_format
 from bench.names import SWEEP_DEFAULT_TESTS as TESTS, SWEEP_TESTS
-from dbc.cli import UsageError, parse_assignments, parse_names, write_file
+from dbc.cli import UsageError, check_seconds, parse_assignments, parse_names, write_file
 from ecu.control.registry import CONTROLLERS
 
 
@@ -78,8 +78,7 @@ def _do_sweep(args: argparse.Namespace) -> int:
     n = args.n if args.n is not None else (48 if args.bench else 100)
     if n < 1 or args.jobs < 1 or args.batch < 1 or args.retries < 0 or args.over_bus < 0:
         raise UsageError("--n, --jobs and --batch must be >= 1; --retries and --over-bus >= 0")
-    if args.duration is not None and args.duration <= 0:
-        raise UsageError("--duration must be positive")
+    check_seconds(args.duration, "--duration")
     if args.over_bus > n:
         raise UsageError(f"--over-bus {args.over_bus} exceeds the {n} variants of the sweep")
     try:
