@@ -127,11 +127,11 @@ def open_bus(config: dict[str, Any], receive_queue: int = UDP_RECEIVE_QUEUE) -> 
             bus = can.Bus(**config)
         except Exception as exc:
             why = reason(exc)
-            cause = exc.__cause__
-            if cause is not None and str(cause):
-                why += f" ({cause})"
+            if exc.__cause__ is not None and str(exc.__cause__):
+                why += f" ({exc.__cause__})"
             error = BusError(f"cannot open {describe(config)}: {why}")
-        # (the exception gone, the half-built bus it held is freed: its __del__ warns)
+        # (the exception gone, the half-built bus it held is freed: its __del__ warns; no name
+        # may keep its cause, whose traceback's frames hold the half-built bus's __init__)
     finally:
         can_log.removeFilter(_half_built)
     if error is not None:

@@ -241,11 +241,13 @@ def test_unknown_interface_is_refused_by_the_argument_parser():
 def test_unusable_channel():
     proc = run("ecu", "-i", "socketcan", "-c", "nosuchcan7")
     assert_one_line_error(proc, "cannot open socketcan nosuchcan7")
-    # a group that is no address: the error line is all of stderr (python-can's "was not
-    # properly shut down", from the half-built bus, came after it)
-    for node in ("ecu", "plant"):
-        proc = run(node, "-i", "udp_multicast", "-c", "not-an-address", "--port", "40999")
-        assert_one_line_error(proc, "cannot open udp_multicast not-an-address")
+    # a group that is no address, or a unicast address (the socket refuses to join it: an
+    # OSError as the cause): the error line is all of stderr (python-can's "was not properly
+    # shut down", from the half-built bus, came after it)
+    for node, group, why in (("ecu", "not-an-address", ""), ("plant", "not-an-address", ""),
+                             ("ecu", "10.0.0.1", "could not create or configure socket ([Errno 22]")):
+        proc = run(node, "-i", "udp_multicast", "-c", group, "--port", "40999")
+        assert_one_line_error(proc, f"cannot open udp_multicast {group} port 40999 hop_limit 0: {why}")
         assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
 
 
