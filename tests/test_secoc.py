@@ -474,3 +474,46 @@ def test_the_plant_tells_its_echoes_from_a_second_sender_on_its_ids():
     plant.echo.sent(tps_id, data)                 # the plant sent it once ...
     assert plant._take(frame, None) is None and plant.faults.second_sender == 0   # ... its echo
     assert plant._take(frame, None) is None and plant.faults.second_sender == 1   # once more: not its own
+
+
+def test_junk_on_the_tps_id_makes_no_step_and_a_genuine_frame_with_a_wrong_crc_does():
+    """An ETC_TPS frame that fails the E2E check is a step on the last good sample only if its
+    MAC verifies (the MAC leaves the CRC byte out): before, any frame with a wrong CRC on the ID
+    (300 junk frames a second beside a lockstep run) made the ECU step, advance its counter and
+    sign an answer, and the run went to limp-home with the pedal and supply wrongly lost."""
+    import random
+
+    from bench.inprocess import secured_pair
+    from ecu import calibration
+    from ecu.control.registry import make
+    from ecu.node.core import STATE_LIMP_HOME
+
+    cal = calibration.load()
+    core, plant_ep = secured_pair(CODEC, cal, make("pid", cal, 1e-3))
+    spec, rng = CODEC.spec(dbc.TPS), random.Random(4)
+
+    def junk() -> bytes:                               # random bytes, the CRC byte surely wrong
+        data = bytearray(rng.getrandbits(8) for _ in range(spec.length))
+        data[0] = spec.crc(data) ^ 0x5A
+        return bytes(data)
+
+    def counters(answers):
+        return [(name, c) for name, _, c in answers]
+
+    assert counters(core.handle(TPS_ID, plant_ep.protect(TPS_ID, tps(1)))) == [(dbc.STATUS, 1), (dbc.MOTOR_CMD, 1)]
+    assert core.steps == 1
+    assert core.handle(TPS_ID, junk()) == [] and core.handle(TPS_ID, junk()[:3]) == []
+    assert (core.steps, core.faults.checksum, core.faults.length, core.faults.auth) == (1, 1, 1, 2)
+    # the next genuine frame is the next step, its counter not pushed on by the junk
+    assert counters(core.handle(TPS_ID, plant_ep.protect(TPS_ID, tps(2)))) == [(dbc.STATUS, 2), (dbc.MOTOR_CMD, 2)]
+    # the sender's frame with its CRC byte flipped after the MAC (plant --fault crc): a step on
+    # the last good sample, answered with the last good counter + 1, counted as a checksum fault
+    bad_crc = bytearray(plant_ep.protect(TPS_ID, tps(3)))
+    bad_crc[0] ^= 0xFF
+    assert counters(core.handle(TPS_ID, bytes(bad_crc))) == [(dbc.STATUS, 3), (dbc.MOTOR_CMD, 3)]
+    assert (core.steps, core.faults.checksum, core.faults.auth) == (3, 2, 2)
+    # junk 3 in a row, as 3 unauthentic frames: the safe command once, limp-home, no step
+    answers = [core.handle(TPS_ID, junk()) for _ in range(3)]
+    assert answers[:2] == [[], []]
+    assert answers[2] == [(dbc.MOTOR_CMD, {"MotorEnable": 0, "DutyCycle_pct": 0.0}, 3)]
+    assert core.state == STATE_LIMP_HOME and core.steps == 3

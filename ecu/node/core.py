@@ -11,6 +11,7 @@ Per ETC_TPS frame (``GenMsgCycleTime`` 1 ms):
 1. check length, CRC and alive counter (dbc.codec); a repeated counter is no new data and
    triggers nothing; a frame failing the check is counted and the step runs on the last good
    measurement (ecu.diagnostics.safety bridges ``tps_invalid_frames - 1`` of them, then limp-home);
+   with SecOC only if the frame is still the sender's (below);
 2. the safety monitor (ecu.diagnostics.safety): range and correlation checks, DTC reports, which tracks to
    use, the state (Init, Normal, Degraded, LimpHome);
 3. pedal samples -> target with slope (ecu.sensing), limited in Degraded;
@@ -31,6 +32,11 @@ handled as a TPS timeout: the safe command at once, limp-home until a genuine fr
 pedal that only sends unauthentic frames times out (U0108, limp-home). Until every stream it
 receives is synchronised the ECU runs no step. Sync requests it has to send and the responses
 to the plant's requests collect in :attr:`EcuCore.sync_out` (raw frames) for the node to send.
+An ETC_TPS frame that fails the E2E check is a step on the last good measurement (1. above)
+only if its MAC verifies: the MAC leaves the CRC byte out, so the sender's frame with a wrong CRC
+(``plant --fault crc``) still does; any other (a wrong length, junk on the ID) is counted as its
+E2E fault and then dropped as an unauthentic frame, so that nobody without the key makes the ECU
+step, advance its counter or answer.
 Without an endpoint (``secoc=None``: the control-logic unit tests) nothing is authenticated.
 
 **Retransmissions.** With SecOC, an ETC_TPS frame that repeats the alive counter of the frame
@@ -278,6 +284,13 @@ class EcuCore:
             if exc.kind == "unknown_id":
                 return []
             if frame_id == self._tps_id:
+                if ep is not None and frame_id in ep.rx:
+                    # a step only for the key holder's frame: the MAC leaves the CRC byte out, so
+                    # a genuine frame with a wrong CRC still verifies; junk on the ID does not
+                    verdict = ep.verify(frame_id, data) if exc.kind == "checksum" else sec.FAILED
+                    if verdict != sec.OK or not ep.synced:
+                        return self._unauthentic(frame_id, verdict, now_s)
+                    self._authentic(frame_id)
                 out = self._tps_arrival(now_s, (self.step_counter + 1) & 0xF)
                 self.step_counter = (self.step_counter + 1) & 0xF
                 mon.tps_invalid()
@@ -291,12 +304,7 @@ class EcuCore:
             verdict = ep.verify(frame_id, data)
             if verdict != sec.OK or not ep.synced:
                 return self._unauthentic(frame_id, verdict, now_s)
-            clean = self._auth_clean.get(frame_id, 0) + 1
-            self._auth_clean[frame_id] = clean
-            if clean == AUTH_CLEAN_FRAMES:
-                self.dtcs.report("U1107" if frame_id == self._tps_id else "U1108", False)
-            if frame_id == self._tps_id:
-                self._auth_run = 0
+            self._authentic(frame_id)
         counter = values[spec.counter_signal]
         status = self._alive[frame_id].check(counter)
         if status == AliveCounter.REPEATED:
@@ -342,6 +350,16 @@ class EcuCore:
         self.dtcs.report("P0606", True)
         self.monitor.state = STATE_LIMP_HOME
         return [(dbc.MOTOR_CMD, dict(SAFE_COMMAND), self.step_counter)]
+
+    def _authentic(self, frame_id: int) -> None:
+        """A frame that verified: one more in the run that reports U1107/U1108 passed, and the
+        run of unauthentic ETC_TPS frames ended."""
+        clean = self._auth_clean.get(frame_id, 0) + 1
+        self._auth_clean[frame_id] = clean
+        if clean == AUTH_CLEAN_FRAMES:
+            self.dtcs.report("U1107" if frame_id == self._tps_id else "U1108", False)
+        if frame_id == self._tps_id:
+            self._auth_run = 0
 
     def _unauthentic(self, frame_id: int, verdict: str, now_s: float | None) -> list[tuple[str, dict, int]]:
         """A frame that failed SecOC (or came before every stream was synchronised): dropped,
