@@ -517,3 +517,16 @@ def test_junk_on_the_tps_id_makes_no_step_and_a_genuine_frame_with_a_wrong_crc_d
     assert answers[:2] == [[], []]
     assert answers[2] == [(dbc.MOTOR_CMD, {"MotorEnable": 0, "DutyCycle_pct": 0.0}, 3)]
     assert core.state == STATE_LIMP_HOME and core.steps == 3
+    # the pedal the same: junk is unauthentic (U1108), not a bad sample (U0408); the sender's
+    # frame with a wrong CRC is a bad sample
+    pedal = CODEC.spec(dbc.PEDAL)
+    data = bytearray(rng.getrandbits(8) for _ in range(pedal.length))
+    data[0] = pedal.crc(data) ^ 0x5A
+    u1108, u0408 = core.dtcs.debounce("U1108"), core.dtcs.debounce("U0408")
+    assert core.handle(PEDAL_ID, bytes(data)) == []
+    assert (core.faults.checksum, core.faults.auth) == (6, 6)
+    assert core.dtcs.debounce("U1108") == u1108 + 1 and core.dtcs.debounce("U0408") == u0408
+    bad_crc = bytearray(plant_ep.protect(PEDAL_ID, CODEC.encode(dbc.PEDAL, {"APP1_Voltage": 0.5, "APP2_Voltage": 0.25}, 0)))
+    bad_crc[0] ^= 0xFF
+    assert core.handle(PEDAL_ID, bytes(bad_crc)) == [] and core.faults.auth == 6
+    assert core.dtcs.debounce("U0408") == u0408 + 1

@@ -32,11 +32,12 @@ handled as a TPS timeout: the safe command at once, limp-home until a genuine fr
 pedal that only sends unauthentic frames times out (U0108, limp-home). Until every stream it
 receives is synchronised the ECU runs no step. Sync requests it has to send and the responses
 to the plant's requests collect in :attr:`EcuCore.sync_out` (raw frames) for the node to send.
-An ETC_TPS frame that fails the E2E check is a step on the last good measurement (1. above)
-only if its MAC verifies: the MAC leaves the CRC byte out, so the sender's frame with a wrong CRC
-(``plant --fault crc``) still does; any other (a wrong length, junk on the ID) is counted as its
-E2E fault and then dropped as an unauthentic frame, so that nobody without the key makes the ECU
-step, advance its counter or answer.
+An ETC_TPS or ETC_PEDAL frame that fails the E2E check is a bad sample (for ETC_TPS the step on
+the last good measurement, 1. above) only if its MAC verifies: the MAC leaves the CRC byte out,
+so the sender's frame with a wrong CRC (``plant --fault crc``) still is; any other (a wrong
+length, junk on the ID) is counted as its E2E fault and then dropped as an unauthentic frame, so
+that nobody without the key makes the ECU step, advance its counter, answer or count a bad
+sensor sample.
 Without an endpoint (``secoc=None``: the control-logic unit tests) nothing is authenticated.
 
 **Retransmissions.** With SecOC, an ETC_TPS frame that repeats the alive counter of the frame
@@ -283,14 +284,14 @@ class EcuCore:
             setattr(self.faults, exc.kind, getattr(self.faults, exc.kind) + 1)
             if exc.kind == "unknown_id":
                 return []
+            if ep is not None and frame_id in ep.rx:
+                # a bad sample only from the key holder: the MAC leaves the CRC byte out, so the
+                # sender's frame with a wrong CRC still verifies; junk on the ID does not
+                verdict = ep.verify(frame_id, data) if exc.kind == "checksum" else sec.FAILED
+                if verdict != sec.OK or not ep.synced:
+                    return self._unauthentic(frame_id, verdict, now_s)
+                self._authentic(frame_id)
             if frame_id == self._tps_id:
-                if ep is not None and frame_id in ep.rx:
-                    # a step only for the key holder's frame: the MAC leaves the CRC byte out, so
-                    # a genuine frame with a wrong CRC still verifies; junk on the ID does not
-                    verdict = ep.verify(frame_id, data) if exc.kind == "checksum" else sec.FAILED
-                    if verdict != sec.OK or not ep.synced:
-                        return self._unauthentic(frame_id, verdict, now_s)
-                    self._authentic(frame_id)
                 out = self._tps_arrival(now_s, (self.step_counter + 1) & 0xF)
                 self.step_counter = (self.step_counter + 1) & 0xF
                 mon.tps_invalid()
