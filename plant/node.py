@@ -47,7 +47,10 @@ always runs with). ETC_TPS and ETC_PEDAL carry a MAC and freshness; a motor comm
 only when its MAC and freshness verify. One that does not is dropped and counted
 (``PlantFaults.auth``) and is no answer (lockstep keeps waiting for the genuine one);
 ``AUTH_FAIL_LIMIT`` of them in a row open the H-bridge (MotorEnable 0: the spring holds
-limp-home) until a genuine command comes, as the ECU does on a TPS timeout. Before the first
+limp-home) until a genuine command comes, as the ECU does on a TPS timeout. A command that fails
+the E2E check is the ECU's (an answer; the last command kept) only if its MAC verifies (the MAC
+leaves the CRC byte out); junk on the ID is unauthentic, so nobody without the key makes a
+lockstep plant advance a tick. Before the first
 tick the plant synchronises the freshness of ETC_MOTOR_CMD with the ECU (a request every
 SYNC_RETRY_S until the ECU answers, within the peer timeout) and answers the ECU's requests for
 its own streams at any time; during the tick-0 handshake an answer makes it send tick 0 again
@@ -352,15 +355,15 @@ class PlantNode:
             spec, values = self.codec.decode(msg.arbitration_id, msg.data)
         except FrameError as exc:
             setattr(self.faults, exc.kind, getattr(self.faults, exc.kind, 0) + 1)
-            return {}                         # a command arrived, if a bad one: keep the last
+            # the ECU's command, if a bad one (keep the last): with SecOC only if its MAC, which
+            # leaves the CRC byte out, verifies; junk on the ID is no answer to a tick
+            if ep is not None and (exc.kind != "checksum"
+                                   or ep.verify(msg.arbitration_id, bytes(msg.data)) != sec.OK):
+                return self._unauthentic(stamp)
+            self._auth_run = 0
+            return {}
         if ep is not None and ep.verify(msg.arbitration_id, bytes(msg.data)) != sec.OK:
-            self.faults.auth += 1
-            self._auth_run += 1
-            if self._auth_run == AUTH_FAIL_LIMIT:
-                self.faults.bridge_opened += 1
-                self.sim.command(BRIDGE_OPEN)  # the spring takes the valve to limp-home
-            self._send_raw(ep.requests(time.monotonic()), stamp)
-            return None                       # no command: not applied, not an answer
+            return self._unauthentic(stamp)
         self._auth_run = 0
         status = self._cmd_alive.check(values[spec.counter_signal])
         if status == AliveCounter.REPEATED:
@@ -368,6 +371,17 @@ class PlantNode:
         elif status == AliveCounter.WRONG_SEQUENCE:
             self.faults.sequence += 1
         return values
+
+    def _unauthentic(self, stamp: float | None) -> None:
+        """A command that failed SecOC: counted, never applied, no answer to a tick;
+        ``AUTH_FAIL_LIMIT`` in a row open the H-bridge; the plant asks for a resync."""
+        self.faults.auth += 1
+        self._auth_run += 1
+        if self._auth_run == AUTH_FAIL_LIMIT:
+            self.faults.bridge_opened += 1
+            self.sim.command(BRIDGE_OPEN)      # the spring takes the valve to limp-home
+        self._send_raw(self.secoc.requests(time.monotonic()), stamp)
+        return None
 
     # -- time modes ----------------------------------------------------------------------
     def run(self) -> None:
@@ -382,7 +396,7 @@ class PlantNode:
 
     def _wait_command(self, k: int, timeout_s: float, stamp: float | None,
                       until_sync: bool = False) -> dict | None:
-        """Wait for the motor command answering tick k ({} if it arrived with a bad CRC);
+        """Wait for the motor command answering tick k ({} if the ECU's arrived with a bad CRC);
         with ``until_sync`` give up SYNC_ANSWER_WAIT_S after a sync response has been sent."""
         deadline = time.monotonic() + timeout_s
         while True:

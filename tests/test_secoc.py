@@ -530,3 +530,40 @@ def test_junk_on_the_tps_id_makes_no_step_and_a_genuine_frame_with_a_wrong_crc_d
     bad_crc[0] ^= 0xFF
     assert core.handle(PEDAL_ID, bytes(bad_crc)) == [] and core.faults.auth == 6
     assert core.dtcs.debounce("U0408") == u0408 + 1
+
+
+def test_junk_on_the_command_id_is_no_answer_to_the_plant_and_the_ecus_bad_crc_is():
+    """The plant's side of the rule above: before, any frame with a wrong CRC on ETC_MOTOR_CMD
+    counted as the ECU's answer ({}: keep the last command), so junk made a lockstep plant
+    advance its ticks without the ECU (the 'stale' commands of a run beside a junk flood)."""
+    import random
+
+    import can
+
+    from bench.inprocess import secured_pair
+    from ecu import calibration
+    from ecu.control.registry import make
+    from plant import scenarios
+    from plant.node import PlantNode, PlantSim
+    from plant.params import ThrottleParams
+    from support import FakeBus, FakeClock
+
+    cal = calibration.load()
+    core, plant_ep = secured_pair(CODEC, cal, make("pid", cal, 1e-3))
+    plant = PlantNode(FakeBus(FakeClock()), CODEC, PlantSim(scenarios.get("step"), ThrottleParams(), seed=1),
+                      secoc=plant_ep)
+    spec, rng = CODEC.spec(dbc.MOTOR_CMD), random.Random(6)
+
+    def take(data: bytes):
+        return plant._take(can.Message(arbitration_id=CMD_ID, is_extended_id=False, data=data), None)
+
+    junk = bytearray(rng.getrandbits(8) for _ in range(spec.length))
+    junk[0] = spec.crc(junk) ^ 0x5A
+    assert take(bytes(junk)) is None and take(bytes(junk[:2])) is None           # no answer to a tick
+    assert (plant.faults.checksum, plant.faults.length, plant.faults.auth) == (1, 1, 2)
+    genuine = core.encode(dbc.MOTOR_CMD, {"MotorEnable": 1, "DutyCycle_pct": 20.0}, 1)
+    bad_crc = bytes((genuine[0] ^ 0xFF,)) + genuine[1:]
+    assert take(bad_crc) == {} and (plant.faults.checksum, plant.faults.auth) == (2, 2)   # the ECU's, kept
+    assert take(core.encode(dbc.MOTOR_CMD, {"MotorEnable": 1, "DutyCycle_pct": 20.0}, 2))["DutyCycle_pct"] == 20.0
+    junk[0] = spec.crc(junk) ^ 0x33
+    assert [take(bytes(junk)) for _ in range(3)] == [None] * 3 and plant.faults.bridge_opened == 1
