@@ -4,6 +4,7 @@
     etc-bench attack replay --log results/logs/sbcklf-step-seed0.blf
     etc-bench attack flood --count 200000 --duration 2
     etc-bench attack fuzz --seed 7 --count 20000
+    etc-bench attack garble --count 2000 --duration 10
     etc-bench attack bruteforce --duration 15
 
 The attacker has the DBC (so it computes valid E2E CRCs and alive counters) but not the SecOC
@@ -16,6 +17,9 @@ key. Attacks (each bounded by ``--count`` frames or attempts and ``--duration`` 
                 ETC_ECU_STATUS, ``--ids`` to choose), at the recorded pace
 ``flood``       ID 0x000 (the highest priority there is), 8 zero bytes, back to back
 ``fuzz``        random 11-bit IDs, lengths and payloads from a seeded generator (``--seed``)
+``garble``      frames on the IDs the nodes act on (ETC_TPS, ETC_PEDAL, ETC_SUPPLY,
+                ETC_MOTOR_CMD), each a random payload of its message's length with a wrong
+                E2E CRC (seeded), ``--count`` of them spread evenly over ``--duration``
 ``bruteforce``  UDS SecurityAccess level 1 over ISO-TP: extended session, then requestSeed and
                 a random sendKey, again and again
 
@@ -181,6 +185,20 @@ class Attacker:
                 pass
             time.sleep(0.0002)
         return f"{self.sent} random frames (seeded)"
+
+    def garble(self) -> str:
+        codec, rng = self.codec, self.rng
+        specs = [codec.spec(name) for name in (dbc.TPS, dbc.PEDAL, dbc.SUPPLY, dbc.MOTOR_CMD)]
+        start, period = time.monotonic(), self.duration_s / self.count
+        while self.sent < self.count and time.monotonic() < start + self.duration_s:
+            spec = rng.choice(specs)
+            data = bytearray(rng.getrandbits(8) for _ in range(spec.length))
+            data[0] = spec.crc(data) ^ rng.randrange(1, 256)          # never the right CRC
+            self.send(spec.frame_id, bytes(data))
+            due = start + (self.sent + 1) * period
+            while (wait := due - time.monotonic()) > 0:
+                self.drain(min(wait, 0.01))
+        return f"{self.sent} garbled frames on {', '.join(s.name for s in specs)} (random payloads, wrong E2E CRC)"
 
     def bruteforce(self, uds) -> str:
         rng, end = self.rng, self._end()

@@ -14,4 +14,4 @@ SWEEP_DEFAULT_TESTS = ("test1", "test2")
 QUANTILES = ("median", "p95")
 
 #: ``etc-bench attack NAME``.
-ATTACKS = ("spoof", "replay", "flood", "fuzz", "bruteforce")
+ATTACKS = ("spoof", "replay", "flood", "fuzz", "garble", "bruteforce")

@@ -165,6 +165,22 @@ def test_fuzzing_crashes_nothing_and_is_counted(bench):
     assert c["flood frames"] > 0                              # random IDs below 0x0A0
 
 
+def test_garbled_frames_on_the_nodes_ids_make_no_step_and_no_answer(bench):
+    # junk with a wrong CRC on the sensor and command IDs, from a sender without the key: before,
+    # each one on ETC_TPS was a control step (with an answer, the counter pushed on) and each one
+    # on ETC_MOTOR_CMD the lockstep plant's answer to its tick
+    out, plant_err = bench.attack("garble", "--count", "1200", "--duration", "6", "--seed", "2")
+    ecu_err = bench.finish()
+    valve_followed_the_ecu(bench.log)
+    sent = int(re.search(r"attack: (\d+) garbled frames", out).group(1))
+    assert sent > 600, out
+    steps = re.search(r"ecu: (\d+) control steps; faults: crc (\d+)", ecu_err)
+    assert int(steps.group(1)) == round(SIM_S * 1000), ecu_err            # one step per tick, no more
+    assert int(steps.group(2)) > 0.3 * 0.75 * sent, ecu_err               # the sensor IDs' junk: counted
+    assert plant_faults(plant_err)["auth"] > 0                            # the command ID's: unauthentic
+    assert counters(out)["SecOC failed"] > 0
+
+
 def test_security_access_brute_force_is_throttled(bench):
     out, _ = bench.attack("bruteforce", "--duration", "4")
     bench.finish()
