@@ -367,9 +367,12 @@ def test_cansend_bad_frames_are_counted_and_the_ecu_keeps_running(codec, procs, 
                     sync.send(can.Message(arbitration_id=fid, is_extended_id=False, data=data))
         assert plant.stats.responses_sent >= 2, ecu.stderr
         v1, v2 = tps_voltages(30.0)
-        good = plant.protect(0x0B0, codec.encode(dbc.TPS, {"TPS1_Voltage": v1, "TPS2_Voltage": v2}, counter=5))
-        bad_crc = bytes([good[0] ^ 0x5A]) + good[1:]
-        cansend(f"0B0#{bad_crc.hex().upper()}")            # checksum: counted (a step on the last sample)
+        frame = codec.encode(dbc.TPS, {"TPS1_Voltage": v1, "TPS2_Voltage": v2}, counter=5)
+        bad_crc = plant.protect(0x0B0, frame)
+        bad_crc = bytes([bad_crc[0] ^ 0x5A]) + bad_crc[1:]
+        good = plant.protect(0x0B0, frame)                 # (its own freshness: the bad one used one)
+        cansend(f"0B0#{bad_crc.hex().upper()}")            # checksum: counted (the sender's frame, its
+                                                           # MAC verifies: a step on the last sample)
         cansend("0B0#0102")                                # length 2, ETC_TPS has 8: counted, ignored
         cansend("123#DEADBEEF")                            # not in the DBC: counted, ignored
         cansend(f"0B0#{good.hex().upper()}")               # a good frame afterwards ...
