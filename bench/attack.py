@@ -269,26 +269,24 @@ def target_report(uds: Uds) -> tuple[list[str], bool]:
     and whether it answered any of the three requests at all (a negative response included)."""
     from ecu.diagnostics.dtc import dtc_code
 
-    lines, answered = [], False
-    r = uds.request(bytes((0x22, 0x01, 0x02)))
-    answered |= r is not None
+    # DID 0x0102, DID 0x0106, the DTCs testFailed or confirmed: in this order
+    state, counters, dtcs = (uds.request(bytes(req)) for req in
+                             ((0x22, 0x01, 0x02), (0x22, 0x01, 0x06), (0x19, 0x02, 0x09)))
     states = ("Init", "Normal", "Degraded", "LimpHome")
-    lines.append("ECU state: " + (states[r[3]] if r and r[:3] == b"\x62\x01\x02" and r[3] < 4 else f"no answer ({_nrc(r)})"))
-    r = uds.request(bytes((0x22, 0x01, 0x06)))
-    answered |= r is not None
-    if r and r[:3] == b"\x62\x01\x06" and len(r) == 3 + 2 * len(SECURITY_COUNTERS):
-        values = [int.from_bytes(r[3 + 2 * i:5 + 2 * i], "big") for i in range(len(SECURITY_COUNTERS))]
+    lines = ["ECU state: " + (states[state[3]] if state and state[:3] == b"\x62\x01\x02" and state[3] < 4
+                              else f"no answer ({_nrc(state)})")]
+    if counters and counters[:3] == b"\x62\x01\x06" and len(counters) == 3 + 2 * len(SECURITY_COUNTERS):
+        values = [int.from_bytes(counters[3 + 2 * i:5 + 2 * i], "big") for i in range(len(SECURITY_COUNTERS))]
         lines.append("ECU security counters (DID 0x0106): "
                      + ", ".join(f"{n} {v}" for n, v in zip(SECURITY_COUNTERS, values)))
     else:
-        lines.append(f"ECU security counters: no answer ({_nrc(r)})")
-    r = uds.request(bytes((0x19, 0x02, 0x09)))          # testFailed or confirmed
-    answered |= r is not None
-    if r and r[:2] == b"\x59\x02":
-        recs = [(dtc_code(int.from_bytes(r[3 + 4 * i:6 + 4 * i], "big")), r[6 + 4 * i]) for i in range((len(r) - 3) // 4)]
+        lines.append(f"ECU security counters: no answer ({_nrc(counters)})")
+    if dtcs and dtcs[:2] == b"\x59\x02":
+        recs = [(dtc_code(int.from_bytes(dtcs[3 + 4 * i:6 + 4 * i], "big")), dtcs[6 + 4 * i])
+                for i in range((len(dtcs) - 3) // 4)]
         lines.append("ECU DTCs (testFailed or confirmed): "
                      + (", ".join(f"{c} 0x{s:02X}" for c, s in recs) if recs else "none"))
     else:
-        lines.append(f"ECU DTCs: no answer ({_nrc(r)})")
-    return lines, answered
+        lines.append(f"ECU DTCs: no answer ({_nrc(dtcs)})")
+    return lines, any(r is not None for r in (state, counters, dtcs))
 

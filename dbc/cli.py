@@ -180,16 +180,9 @@ def _replaced(path: Path, text: str, mode: int) -> bool:
     import errno
     import tempfile
 
-    denied = (errno.EACCES, errno.EPERM, errno.EROFS)
+    tmp = None
     try:
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    except FileNotFoundError:
-        raise FileNotFoundError(errno.ENOENT, "No such file or directory (its folder)", str(path)) from None
-    except OSError as exc:
-        if exc.errno in denied:
-            return False
-        raise
-    try:
         with contextlib.suppress(OSError):
             os.fchmod(fd, mode)
         with open(fd, "w", encoding="utf-8") as fh:
@@ -197,12 +190,15 @@ def _replaced(path: Path, text: str, mode: int) -> bool:
         os.replace(tmp, path)
         return True
     except OSError as exc:
-        if exc.errno in denied:
+        if tmp is None and isinstance(exc, FileNotFoundError):        # (mkstemp's: the folder)
+            raise FileNotFoundError(errno.ENOENT, "No such file or directory (its folder)", str(path)) from None
+        if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
             return False
         raise
     finally:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
+        if tmp is not None:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
 
 
 def current_umask() -> int:

@@ -16,7 +16,7 @@ from dbc.cli import UsageError
 
 
 def add_subparser(subparsers) -> None:
-    p = subparsers.add_parser("attack", help="attack the nodes on a bus (spoof, replay, flood, fuzz, garble, bruteforce) "
+    p = subparsers.add_parser("attack", help=f"attack the nodes on a bus ({', '.join(ATTACKS)}) "
                                               "and print what the target did",
                               description=attack.__doc__.split("\n\n")[2] if attack.__doc__ else None)
     p.add_argument("name", choices=ATTACKS)
