@@ -24,7 +24,7 @@ import dbc
 from bench import xcp
 from bench.commands.common import add_log_format, session_bus
 from bench.periods import GAP_FACTOR, analyze_periods
-from bench.runner import ecu_steps_line, node_pair
+from bench.runner import RunSpec, check, ecu_steps_line, node_pair
 from dbc.bus import add_bus_arguments
 from dbc.cli import UsageError, check_rt_priority
 
@@ -88,6 +88,13 @@ def _do_cal_latency(args: argparse.Namespace) -> int:
                          "sbcklf.fuzzy_k1_peaks)")
     controller = args.controller or _RUNS.get(char.section, char.section)
     check_k1 = char.name == "bc.k1" and controller == "bc"
+    duration_s = 10 + args.writes                 # the plant's run: 10 s beside the writes' 0.3 s each
+    # the plant's arguments, checked as etc-bench run checks them (here only its duration can be
+    # wrong, from a --writes so large): one line before any node starts
+    try:
+        check(RunSpec(controller=controller, scenario="test1", mode="realtime", duration_s=duration_s))
+    except UsageError as exc:
+        raise UsageError(f"--writes {args.writes}: the plant's run of 10 + {args.writes} s: {exc}") from None
     values = _values(char, cal)
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -99,7 +106,7 @@ def _do_cal_latency(args: argparse.Namespace) -> int:
     status_id = db.get_message_by_name(dbc.STATUS).frame_id
     writes = []            # (mark, refused) per write: frames[mark:] begin before its SET_MTA
     with node_pair([*bus_args, "--controller", controller, *prio],
-                   [*bus_args, "--scenario", "test1", "--mode", "realtime", "--duration", str(10 + args.writes),
+                   [*bus_args, "--scenario", "test1", "--mode", "realtime", "--duration", str(duration_s),
                     "--log", str(log), *prio], "cal-latency") as (ecu, plant):
         watch_bus, frames, stop = xcp.master_bus(config), [], []
         thread = threading.Thread(target=_listen, args=(watch_bus, frames, stop), daemon=True)

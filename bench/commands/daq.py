@@ -9,7 +9,7 @@ import argparse
 import os
 from pathlib import Path
 
-from bench import xcp
+from bench import runner, xcp
 from bench.commands.common import add_log_format, session_bus
 from bench.periods import analyze_periods, format_periods
 from bench.runner import last_line, ecu_steps_line, node_pair
@@ -71,6 +71,9 @@ def _run_once(args, with_daq: bool, out_dir: Path) -> dict:
 
 def _do_daq(args: argparse.Namespace) -> int:
     check_rt_priority(args.rt_priority)
+    # the plant's arguments, checked as etc-bench run checks them: one line before any node starts
+    runner.check(runner.RunSpec(controller=args.controller, scenario=args.scenario, mode="realtime",
+                                duration_s=args.duration))
     xcp.ecu_ids()                 # the master's XCP IDs, checked as the ECU checks them: before any node
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,57 @@
+"""What etc-bench checks before it starts a node, for the subcommands beside ``run``."""
+
+import subprocess
+import sys
+
+import pytest
+
+from dbc.bus import fresh_udp_group
+
+
+def _no_node(*args, **kwargs):
+    raise AssertionError("a node was started")
+
+
+def _plant_error(*args):
+    """The plant's own one-line error for ARGS (its command line, a process of its own)."""
+    group, port = fresh_udp_group()
+    proc = subprocess.run([sys.executable, "-m", "plant", "-i", "udp_multicast", "-c", group, "--port", str(port),
+                           *args], capture_output=True, text=True, timeout=60)
+    assert proc.returncode != 0, proc.stderr
+    (line,) = proc.stderr.splitlines()
+    assert line.startswith("plant: error: "), line
+    return line.removeprefix("plant: error: ")
+
+
+@pytest.mark.parametrize("argv, plant_args", [
+    (["daq", "--scenario", "nope"], ["--scenario", "nope"]),
+    (["daq", "--duration", "0"], ["--duration", "0"]),
+    (["daq", "--duration", "nan"], ["--duration", "nan"]),
+])
+def test_daq_refuses_a_bad_plant_argument_with_the_plants_line_before_any_node(argv, plant_args, tmp_path,
+                                                                               monkeypatch, capsys):
+    """etc-bench daq passes --scenario and --duration to its plant: a bad one is the plant's own
+    one-line error (as the plant itself words it), and no node is started for it."""
+    from bench.cli import main
+    from bench.commands import daq
+
+    expected = _plant_error(*plant_args)
+    monkeypatch.setattr(daq, "node_pair", _no_node)
+    assert main([*argv, "--out", str(tmp_path / "daq")]) == 1
+    assert capsys.readouterr().err.splitlines() == [f"etc-bench: error: {expected}"]
+    assert not (tmp_path / "daq").exists()                 # nothing made for the run either
+
+
+def test_cal_latency_refuses_a_plant_run_too_long_for_the_plant_before_any_node(tmp_path, monkeypatch, capsys):
+    """cal-latency's plant runs 10 s + 1 s per write: a --writes whose run the plant would refuse
+    is refused here, in one line, before any node starts."""
+    from bench.cli import main
+    from bench.commands import cal_latency
+
+    writes = 2_000_000_000
+    expected = _plant_error("--duration", str(10 + writes))
+    monkeypatch.setattr(cal_latency, "node_pair", _no_node)
+    assert main(["cal-latency", "--writes", str(writes), "--out", str(tmp_path / "cal")]) == 1
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"etc-bench: error: --writes {writes}") \
+        and lines[0].endswith(expected), lines
