@@ -83,6 +83,20 @@ def set_rt_priority(prog: str, priority: int) -> None:
               f"({getattr(exc, 'strerror', None) or exc}); running at normal priority", file=sys.stderr)
 
 
+def warn_bitrate(prog: str, config: dict, db) -> None:
+    """One warning line on stderr when the bus's bitrate (``-b/--bitrate``, ``CAN_BITRATE`` or a
+    python-can config file's) is not the one the DBC declares (its ``BA_ "Baudrate"``): a node on
+    another rate than its peers hears nothing of theirs, but a user may run another rate on
+    purpose, so the node runs. Printed after the node's banner (the bench reads the banner as
+    the first line)."""
+    from dbc import bitrate
+
+    declared, rate = bitrate(db), config.get("bitrate")
+    if declared and rate and rate != declared:
+        print(f"{prog}: warning: bitrate {rate} bit/s is not the {declared} bit/s the DBC declares "
+              f"(BA_ \"Baudrate\"); every node on the bus must run the same rate", file=sys.stderr)
+
+
 def parse_names(text: str, known: Iterable[str], what: str) -> list[str]:
     """Split a comma-separated option (``--controllers a,b``) and check every name against
     ``known``, with a one-line error naming the unknown ones and the choices (or saying that

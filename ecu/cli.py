@@ -26,7 +26,7 @@ import dbc
 from dbc import secoc
 from dbc.bus import add_bus_arguments, bus_config, describe, log_channel, open_bus
 from dbc.cli import (UsageError, add_node_arguments, check_seconds, check_writable, node_main, parse_assignments,
-                     write_file)
+                     warn_bitrate, write_file)
 from ecu import calibration
 from ecu.control.registry import CONTROLLERS, controller_class, make
 from ecu.diagnostics.inject import INJECTIONS, parse_inject
@@ -149,6 +149,7 @@ def _run(args: argparse.Namespace) -> int:
             if core.xcp_secret_source == "development":
                 print(f"{PROG}: WARNING: XCP seed & key uses the built-in development secret: anyone can calibrate "
                       f"this ECU. Set ETC_XCP_SECRET or --set xcp.secret_file=FILE.", file=sys.stderr)
+            warn_bitrate(PROG, config, db)
             if key.development:
                 print(key.warning(PROG), file=sys.stderr)
             for inj in injections:

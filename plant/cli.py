@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING
 import dbc
 from dbc import secoc
 from dbc.bus import add_bus_arguments, bus_config, describe, log_channel, open_bus
-from dbc.cli import UsageError, add_node_arguments, check_seconds, node_main, parse_assignments
+from dbc.cli import UsageError, add_node_arguments, check_seconds, node_main, parse_assignments, warn_bitrate
 from plant import scenarios, units
 from plant.faults import FAULTS, parse_fault
 from plant.noise import NOISE_MODELS, make_noise
@@ -123,6 +123,7 @@ def _run(args: argparse.Namespace) -> int:
                   + f"; noise {sim.noise.describe()}, seed {args.seed}"
                   + "".join(f"; fault {f.describe()}" for f in sim.faults) + f"; SecOC key {key.source}",
                   file=sys.stderr)
+            warn_bitrate(PROG, config, db)
             if key.development:
                 print(key.warning(PROG), file=sys.stderr)
             node.run()

@@ -46,3 +46,41 @@ def test_a_node_socket_queues_about_ten_times_the_kernels_default():
                 held[name] += 1
     assert held["plain"] < 400                       # 256 on Linux's default of 208 KiB
     assert held["node"] >= 8 * held["plain"], held   # 2,520 in 1 MiB (the kernel doubles it)
+
+
+def test_a_node_on_another_bitrate_than_the_dbcs_says_so_in_one_warning_and_runs():
+    """-b/--bitrate or python-can's CAN_BITRATE other than the DBC's BA_ "Baudrate" (read here
+    from the file's text): one warning line naming both rates, after the banner, and the node
+    runs on (it waits for its peer, and gives up on it as it would at any rate); the DBC's own
+    rate, given explicitly, is no warning."""
+    import os
+    import re
+    import subprocess
+    import sys
+
+    import dbc
+
+    (declared,) = re.findall(r'^BA_ "Baudrate" (\d+);', dbc.DBC_PATH.read_text(), re.M)
+    other = int(declared) // 2
+
+    def start(module, *args, env=None):
+        group, port = fresh_udp_group()
+        return subprocess.Popen([sys.executable, "-m", module, "-i", "udp_multicast", "-c", group, "--port",
+                                 str(port), "--peer-timeout", "1", *args], stderr=subprocess.PIPE, text=True,
+                                env={**os.environ, **(env or {})})
+    procs = {"plant -b": start("plant", "-b", str(other)),
+             "ecu CAN_BITRATE": start("ecu", env={"CAN_BITRATE": str(other)}),
+             "plant -b declared": start("plant", "-b", declared),
+             "ecu -b declared": start("ecu", "-b", declared)}
+    for name, proc in procs.items():
+        err = proc.communicate(timeout=120)[1]
+        prog = name.split()[0]
+        warnings = [ln for ln in err.splitlines() if "bitrate" in ln]
+        lines = err.splitlines()
+        assert lines[0].startswith(f"{prog}: ") and "warning" not in lines[0], err       # the banner first
+        assert "is the " in lines[-1] and "running on this bus?" in lines[-1], err    # ran: gave up on its peer
+        if name.endswith("declared"):
+            assert warnings == [], err
+        else:
+            assert len(warnings) == 1 and warnings[0].startswith(f"{prog}: warning: ") \
+                and f"{other} bit/s" in warnings[0] and f"{declared} bit/s" in warnings[0], err
