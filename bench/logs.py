@@ -50,7 +50,10 @@ the timestamps tell how many whole wraps of 16 a gap lost.
    consecutive TRUTH frames after the gap). Otherwise m is the allowed value nearest the
    clock's estimate.
 4. Every step between is missing: ``RunLog.missing_steps`` counts them, ``RunLog.gaps`` lists
-   (step, length) per gap.
+   (step, length) per gap. A placed step whose own ETC_TPS frame is not in the log (its TRUTH
+   frame and the ECU's answer may be) is a missing TPS frame: ``RunLog.missing_tps`` counts
+   them, ``RunLog.tps_gaps`` lists (step, length) per run of them; such a step is scored, its
+   raw sensor angle unknown (NaN).
 5. A frame stamped more than half the local tick interval before the TRUTH frame of its tick
    is out of order (a replayed or duplicated block): a TRUTH frame before the last placed one, a
    TPS or pedal frame before the current step's TRUTH frame, an answer before the latest TRUTH
@@ -266,6 +269,13 @@ class RunLog:
     gaps: list = field(default_factory=list)   # (first missing step, length) per gap of TRUTH frames
     cut_steps: int = 0        # a truncated file's steps after the cut, estimated: the frames its
                               # header lists and it lacks, at the frames per step of what was read
+    tps_gaps: list = field(default_factory=list)   # (first step, length) per run of placed steps
+                              # (their TRUTH frame in the log) without their own ETC_TPS frame
+
+    @property
+    def missing_tps(self) -> int:
+        """Placed steps (their TRUTH frame in the log) whose ETC_TPS frame is not in it."""
+        return int(sum(n for _, n in self.tps_gaps))
 
     @property
     def error_deg(self) -> np.ndarray:
@@ -520,6 +530,7 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
     rows: dict[int, list] = {}          # step -> row
     truth_at: dict[int, tuple] = {}     # counter -> (step, angle) of the latest TRUTH
     raw_at: dict[int, tuple] = {}       # counter -> (step, raw angle) of the latest TPS
+    tps_steps: set[int] = set()         # the steps a TPS frame was placed at
     pedal_k: list[int] = []
     pedal_v: list[float] = []
     # the next placed step after each TRUTH frame (None after the last)
@@ -567,6 +578,8 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
                 path_c = c
                 k = step + path if next_step is None or step + path < next_step else None
             raw_at[c] = (k, 0.5 * sum(tps_angles_deg(v["TPS1_Voltage"], v["TPS2_Voltage"])))
+            if k is not None:
+                tps_steps.add(k)
             if pending:                   # the tick's TPS frame names its step (its TRUTH may be lost)
                 pedal_k.extend([step if k is None else k] * len(pending))
                 pedal_v.extend(pending)
@@ -594,4 +607,16 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
     expected = int(placed.steps.max()) + 1 if len(truth_c) else 0
     cut = round(source.lost * expected / frames) if source.lost and frames else 0
     return RunLog(*(a[:, i] for i in range(9)), frames, bad, demand, expected, expected - len(keys),
-                  list(placed.gaps), cut)
+                  list(placed.gaps), cut, _runs(k for k in placed.steps.tolist() if k >= 0 and k not in tps_steps))
+
+
+def _runs(steps) -> list[tuple[int, int]]:
+    """(first step, length) per run of consecutive steps among ``steps`` (ascending, repeats
+    ignored)."""
+    runs: list[list[int]] = []
+    for k in steps:
+        if runs and k == runs[-1][0] + runs[-1][1]:
+            runs[-1][1] += 1
+        elif not runs or k >= runs[-1][0] + runs[-1][1]:
+            runs.append([k, 1])
+    return [(k, n) for k, n in runs]

@@ -90,6 +90,7 @@ def _same_placement(run, ref, demand_atol=0.0):
 def test_a_clean_recording_has_no_missing_step(recorded):
     _, _, _, ref = recorded
     assert ref.missing_steps == 0 and ref.gaps == []
+    assert ref.missing_tps == 0 and ref.tps_gaps == []
     assert ref.steps_expected == len(ref) == 6800
 
 
@@ -242,6 +243,32 @@ def test_a_lost_tps_frame_leaves_its_step_without_raw_sensor_never_a_stale_one(r
     assert lost.sum() == 3 and np.isnan(run.raw_deg[lost]).all()
     np.testing.assert_array_equal(run.raw_deg[~lost], ref.raw_deg[~lost])
     np.testing.assert_array_equal(run.true_deg, ref.true_deg)
+
+
+def test_lost_tps_frames_beside_their_truth_frames_are_counted_and_placed(recorded):
+    # the TPS frames alone of ticks 2000-2002, 4500 and 5001-5010 removed (their TRUTH frames and
+    # the ECU's answers kept), and every frame of ticks 6000-6019 (missing steps, not missing TPS
+    # frames): the count is of the frames removed, the places those ticks
+    out, _, msgs, ref = recorded
+    t0 = msgs[0].timestamp
+    def tick(m):
+        return round((m.timestamp - t0) / 1e-3)
+    lost = {*range(2000, 2003), 4500, *range(5001, 5011)}
+    lossy = [m for m in msgs if not (m.arbitration_id == TPS_ID and tick(m) in lost)]
+    removed = len(msgs) - len(lossy)
+    assert removed == len(lost)                        # one TPS frame per tick in the original
+    lossy = _drop_ticks(lossy, t0, 6000, 6019)
+    path = _write(out / "tps-lost.blf", lossy)
+    run = read_log(path)
+    assert run.missing_tps == removed and run.tps_gaps == [(2000, 3), (4500, 1), (5001, 10)]
+    assert run.missing_steps == 20 and run.gaps == [(6000, 20)]
+    proc = _analyze(path, "--json", out / "tps-lost.json")
+    assert proc.returncode == 0, proc.stderr
+    warning = [ln for ln in proc.stderr.splitlines() if "ETC_TPS" in ln]
+    assert len(warning) == 1 and warning[0].startswith("etc-bench: warning: ")
+    assert f" {removed} ETC_TPS frame(s) missing" in warning[0] and "3 gap(s)" in warning[0]
+    assert "steps 2000-2002, step 4500, steps 5001-5010" in warning[0]
+    assert json.loads((out / "tps-lost.json").read_text())["missing_tps"] == removed
 
 
 def test_a_catch_up_burst_is_a_delay_not_a_loss(recorded):

@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+import dbc
 from dbc.cli import UsageError
 
 PROG = "etc-bench"
@@ -82,7 +83,9 @@ def format_score(s) -> str:
 
 def check_losses(run, log, max_missing_pct: float = MAX_MISSING_PCT) -> None:
     """Warn (one line on stderr each, with the count) on unreadable lines or objects, on a
-    truncated file, on frames out of order and on any missing step; refuse (UsageError) above
+    truncated file, on frames out of order, on ETC_TPS frames missing at steps that have
+    their TRUTH frame (count and where: such a step is scored, its raw angle unknown) and on
+    any missing step; refuse (UsageError) above
     ``max_missing_pct`` per cent of the steps missing, the steps a truncated file lost after its
     cut (``run.cut_steps``, estimated from the frames its header lists) counted with them: they
     are unknown. Why 1 %: a missing step can hold any error up to MAX, so with a fraction f
@@ -105,6 +108,10 @@ def check_losses(run, log, max_missing_pct: float = MAX_MISSING_PCT) -> None:
         print(f"{PROG}: warning: {log}: {bad['out_of_order']} frames out of order (timestamps more than "
               "half a tick before their tick's TRUTH frame: a replayed or duplicated block?), skipped",
               file=sys.stderr)
+    if run.missing_tps:
+        print(f"{PROG}: warning: {log}: {run.missing_tps} {dbc.TPS} frame(s) missing at steps that have their "
+              f"{dbc.TRUTH} frame ({len(run.tps_gaps)} gap(s), at {_where(run.tps_gaps)}): their raw sensor "
+              "angle is unknown, left out of the raw RMS", file=sys.stderr)
     cut = run.cut_steps
     missing, expected = run.missing_steps + cut, max(run.steps_expected, len(run)) + cut
     if not missing:
@@ -117,3 +124,10 @@ def check_losses(run, log, max_missing_pct: float = MAX_MISSING_PCT) -> None:
     if pct > max_missing_pct:
         raise UsageError(f"{log}: {missing} of {expected} steps missing ({pct:.2f} %), more than "
                          f"{max_missing_pct:g} %: refusing to score (--max-missing PCT to change)")
+
+
+def _where(gaps, shown: int = 5) -> str:
+    """The first ``shown`` of ``gaps`` ((first step, length) each) as steps, and how many more."""
+    parts = [f"step {k}" if n == 1 else f"steps {k}-{k + n - 1}" for k, n in gaps[:shown]]
+    more = f" and {len(gaps) - shown} more" if len(gaps) > shown else ""
+    return ", ".join(parts) + more
