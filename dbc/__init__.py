@@ -13,6 +13,7 @@ Everything that passes between the ECU and the plant is a frame of this database
 from __future__ import annotations
 
 import functools
+import logging
 from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -52,6 +53,8 @@ def load(path: str | Path | None = None) -> cantools.database.can.Database:
     from dbc.secoc import SYNC_MESSAGES, secured_specs
 
     path = Path(path) if path is not None else DBC_PATH
+    cantools_log = logging.getLogger("cantools.database.can.database")
+    cantools_log.addFilter(_not_overwriting)     # (the checks below say it in their one line)
     try:
         db = cantools.database.load_file(str(path), database_format="dbc", strict=True)
     except FileNotFoundError:
@@ -62,7 +65,12 @@ def load(path: str | Path | None = None) -> cantools.database.can.Database:
         from dbc.cli import reason
 
         raise DbcError(f"malformed DBC file {path}: {reason(exc)}") from None
+    finally:
+        cantools_log.removeFilter(_not_overwriting)
     names = {m.name for m in db.messages}
+    if len(names) < len(db.messages):    # (cantools keeps the last of two of one name, with a warning)
+        twice = sorted({m.name for m in db.messages if sum(o.name == m.name for o in db.messages) > 1})
+        raise DbcError(f"DBC file {path}: two messages named {', '.join(twice)}")
     seen: dict[tuple[int, bool], str] = {}
     for m in db.messages:                # (cantools keeps the last of two on one ID, with a warning)
         other = seen.setdefault((m.frame_id, bool(m.is_extended_frame)), m.name)
@@ -99,6 +107,12 @@ def load(path: str | Path | None = None) -> cantools.database.can.Database:
             raise DbcError(f"DBC file {path}: {', '.join(unsecured)} not secured (no SecOCDataID, *_FV or *_MAC): "
                            "the nodes would act on any frame there, authentic or not")
     return db
+
+
+def _not_overwriting(record: logging.LogRecord) -> bool:
+    """cantools' warning that a message it loads replaces one of the same name or frame ID in
+    its look-up tables: :func:`load` refuses such a file itself, in its one-line error."""
+    return not record.getMessage().startswith("Overwriting message ")
 
 
 def _sync_layout(db: cantools.database.can.Database, name: str) -> tuple:

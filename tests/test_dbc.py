@@ -200,6 +200,32 @@ def test_loader_refuses_two_messages_on_one_id(tmp_path):
     with pytest.raises(dbc.DbcError, match=re.escape(f"DBC file {path}: ETC_ECU_STATUS and ETC_PLANT_TRUTH "
                                                      "have the same ID 0x1A0")):
         dbc.load(path)
+    # and that error is all a node says: not cantools' own "Overwriting message ..." line before it
+    for node in ("plant", "ecu"):
+        proc = subprocess.run([sys.executable, "-m", node, "--dbc", str(path)], capture_output=True, text=True,
+                              timeout=60)
+        assert proc.returncode == 1
+        assert proc.stderr.splitlines() == [f"{node}: error: DBC file {path}: ETC_ECU_STATUS and ETC_PLANT_TRUTH "
+                                            "have the same ID 0x1A0"], proc.stderr
+
+
+def test_loader_refuses_two_messages_of_one_name_and_leaves_cantools_logging_as_it_was(tmp_path, caplog):
+    # a second ETC_ECU_STATUS (on ETC_PLANT_TRUTH's ID): cantools keeps the last of the name
+    path = tmp_path / "same-name.dbc"
+    path.write_text(dbc.DBC_PATH.read_text().replace("BO_ 1008 ETC_PLANT_TRUTH", "BO_ 1008 ETC_ECU_STATUS"))
+    proc = subprocess.run([sys.executable, "-m", "plant", "--dbc", str(path)], capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 1
+    assert proc.stderr.splitlines() == [f"plant: error: DBC file {path}: two messages named ETC_ECU_STATUS"]
+    # the silence is the loader's alone: cantools itself still warns, after a load here
+    import cantools
+
+    with pytest.raises(dbc.DbcError):
+        dbc.load(path)
+    with caplog.at_level("WARNING", logger="cantools"):
+        cantools.database.load_file(str(path), database_format="dbc", strict=True)
+    assert [r.getMessage() for r in caplog.records] == [
+        "Overwriting message 'ETC_ECU_STATUS' with 'ETC_ECU_STATUS' in the name to message dictionary."]
 
 
 # -- bus load -----------------------------------------------------------------------------
