@@ -24,7 +24,7 @@ import signal
 import sys
 import threading
 
-from bench import commands, pools
+from bench import commands, pools, tmpdirs
 from bench.commands.common import PROG
 from dbc.cli import Terminate, check_outputs, run_main
 
@@ -66,6 +66,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def body() -> int:
         check_outputs(args)                   # an unwritable --out or --json: refused before any run
+        tmpdirs.remove_stale(prog=PROG)       # what a SIGKILLed etc-bench left in the temporary folder
         # SIGTERM unwinds as a Ctrl-C does; not where the caller (main() called from Python) has a
         # handler of its own, and only in the main thread, where signals go
         ours = threading.current_thread() is threading.main_thread() and \

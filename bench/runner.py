@@ -15,7 +15,6 @@ from __future__ import annotations
 import contextlib
 import re
 import signal
-import tempfile
 import time
 from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor, wait
@@ -24,6 +23,7 @@ from pathlib import Path
 
 from bench.nodes import Node, started_into, stop
 from bench.paper import protocol
+from bench.tmpdirs import temp_folder
 from dbc.bus import fresh_udp_group
 from dbc.cli import UsageError, check_seconds
 
@@ -89,7 +89,7 @@ def node_pair(ecu_args: list[str], plant_args: list[str], label: str,
     if the ECU does not start: its one-line error, or no banner within ``ready_timeout_s``."""
     from ecu.estimation import COMPILE_NOTICE      # (imports numba: only where a node is run)
 
-    with tempfile.TemporaryDirectory(prefix="etc-bench-") as tmp:
+    with temp_folder() as tmp:                      # (etc-bench-PID-...: bench.tmpdirs)
         ecu = Node("ecu", ecu_args, Path(tmp) / "ecu.err")
         # the plant starts once the ECU is on the bus (its banner is printed when the bus is
         # open): a loaded host may take longer to start the ECU than the plant's 5 s handshake
