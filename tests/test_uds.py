@@ -74,7 +74,7 @@ def test_identification_and_live_data(ecu):
         values = client.read_data_by_identifier([0x0100, 0x0101, 0x0102, 0x0103, 0x0104, 0x0105, 0x0111]).service_data.values
         assert values[0x0102] == (0,)                         # Init: no plant on this bus
         assert values[0x0103] == (0, 0, 1, 0xFF)              # no tracks in use, 1 active DTC, no limit
-        assert values[0x0104] == (0,) * 6
+        assert values[0x0104] == (0,) * 7
         assert values[0x0105] == (1200,)                      # nominal 12.00 V until ETC_SUPPLY
         k1, k2 = values[0x0111]
         assert k1 == pytest.approx(cal["bc"]["k1"]) and k2 == pytest.approx(cal["bc"]["k2"])
@@ -626,6 +626,38 @@ def test_first_frames_iso_15765_2_has_the_receiver_ignore_are_ignored_and_counte
     ecu.bus.feed(can.Message(arbitration_id=0x7E0, is_extended_id=False, data=bytes.fromhex("100622f190cccccc")))
     ecu.node._pass()
     assert ecu.bus.sent == [] and ecu.core.faults.isotp == 1
+
+
+def test_did_0104_carries_the_iso_tp_errors_of_the_diagnostic_link(monkeypatch):
+    """Four ISO-TP errors on the physical request ID, each one by ISO 15765-2: a consecutive
+    frame and a flow control frame while nothing is under way, a segmented request whose
+    consecutive frame has sequence number 2 after its first frame (1 expected), and a first
+    frame with FF_DL 6 (a single frame carries it). DID 0x0104's seventh uint16 (big-endian,
+    decoded here with struct from the response's bytes, reassembled from its frames) counts
+    them; its six receive counters before it stay 0; the link serves on."""
+    import struct
+
+    ecu = FakeNode(monkeypatch)
+
+    def did_0104() -> tuple:
+        ecu.bus.sent.clear()
+        ecu.bus.feed(can.Message(arbitration_id=0x7E0, is_extended_id=False, data=bytes.fromhex("03220104cccccccc")))
+        ecu.node._pass()
+        reply = segmented_answer(ecu)                 # 17 bytes: a first frame and two consecutive
+        assert reply[:3] == b"\x62\x01\x04" and len(reply) == 3 + 7 * 2, reply.hex()
+        return struct.unpack(">7H", reply[3:])
+    assert did_0104() == (0,) * 7
+    for hexdata in ("210001cccccccccc",            # CF, nothing being received
+                    "300000cccccccccc",            # FC, nothing being sent
+                    "100822f190f18601",            # FF_DL 8 (the ECU's flow control answers it) ...
+                    "2201cccccccccccc",            # ... then SN 2, not 1
+                    "100622f190cccccc"):           # FF_DL 6
+        ecu.bus.feed(can.Message(arbitration_id=0x7E0, is_extended_id=False, data=bytes.fromhex(hexdata)))
+        ecu.node._pass()
+    assert not ecu.node.diag.busy
+    assert did_0104() == (0, 0, 0, 0, 0, 0, 4)
+    assert ecu.ask("22f186") == "62f18601"        # the link serves on
+    assert did_0104()[6] == 4
 
 
 # -- functional addressing on the node: 0x7DF in, single frames only, answers on 0x7E8 --------

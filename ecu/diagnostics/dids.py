@@ -17,9 +17,13 @@ DID      name                         len   encoding                            
                                             APP tracks in use (bit 0 APP1, bit 1 APP2),
                                             active DTC count, target limit in deg
                                             (0xFF: none)
-0x0104   receive error counters       12    6 x uint16 (saturating): unknown ID,        R
+0x0104   receive error counters       14    7 x uint16 (saturating): unknown ID,        R
                                             length, checksum, alive-counter sequence,
-                                            repeated counter, ETC_TPS timeouts
+                                            repeated counter, ETC_TPS timeouts, ISO-TP
+                                            errors of the diagnostic link (ecu/node/io.py:
+                                            can-isotp's protocol errors, first frames
+                                            ISO 15765-2 ignores, functional frames not
+                                            served; the summary's ``isotp``)
 0x0105   supply voltage in use        2     uint16, 0.01 V                              R
 0x0106   security counters            18    9 x uint16 (saturating): SecOC failed       R
                                             frames, SecOC drops before the sync, second-
@@ -145,7 +149,8 @@ def build(core: Any) -> dict[int, Did]:
 
     def counters() -> bytes:
         f = core.faults
-        return b"".join(u16(v) for v in (f.unknown_id, f.length, f.checksum, f.sequence, f.repeated, f.timeout))
+        return b"".join(u16(v) for v in (f.unknown_id, f.length, f.checksum, f.sequence, f.repeated, f.timeout,
+                                         f.isotp))
 
     def security() -> bytes:
         f, c = core.faults, core.ids.counters
