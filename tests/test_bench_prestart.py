@@ -55,3 +55,43 @@ def test_cal_latency_refuses_a_plant_run_too_long_for_the_plant_before_any_node(
     lines = capsys.readouterr().err.splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"etc-bench: error: --writes {writes}") \
         and lines[0].endswith(expected), lines
+
+
+def test_a_run_takes_no_bus_from_pythons_can_configuration(tmp_path, monkeypatch, capsys):
+    """etc-bench run starts its nodes on a fresh udp_multicast group of their own whatever
+    ~/.canrc and CAN_INTERFACE/CAN_CHANNEL say (concurrent runs must never share a bus), and its
+    --help says so; given -i/-c, the nodes get exactly those."""
+    import contextlib
+
+    from bench import runner
+    from bench.cli import main
+    from dbc.cli import UsageError
+
+    (tmp_path / ".canrc").write_text("[default]\ninterface = socketcan\nchannel = vcan7\n")
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.setenv("CAN_INTERFACE", "socketcan")
+    monkeypatch.setenv("CAN_CHANNEL", "vcan7")
+    started = []
+
+    @contextlib.contextmanager
+    def node_pair(ecu_args, plant_args, label, **kwargs):
+        started.append((ecu_args, plant_args))
+        raise UsageError("not started here")
+        yield
+
+    monkeypatch.setattr(runner, "node_pair", node_pair)
+    argv = ["run", "--controller", "pid", "--scenario", "step", "--out", str(tmp_path / "out")]
+    assert main(argv) == 1
+    assert main([*argv, "-i", "virtual", "-c", "x9"]) == 1
+    capsys.readouterr()
+    (ecu_args, plant_args), (given_ecu, given_plant) = started
+    for args in (ecu_args, plant_args):
+        assert args[:2] == ["-i", "udp_multicast"] and "vcan7" not in args
+        group = args[args.index("-c") + 1]
+        assert group.startswith(("239.", "ff")), group        # a multicast group, IPv4 or IPv6
+    for args in (given_ecu, given_plant):
+        assert args[:4] == ["-i", "virtual", "-c", "x9"]
+    with pytest.raises(SystemExit):
+        main(["run", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "fresh udp_multicast group" in text and "~/.canrc" in text

@@ -22,10 +22,9 @@ from pathlib import Path
 
 import dbc
 from bench import xcp
-from bench.commands.common import add_log_format, session_bus
+from bench.commands.common import add_log_format, add_run_bus_arguments, session_bus
 from bench.periods import GAP_FACTOR, analyze_periods
 from bench.runner import RunSpec, check, ecu_steps_line, node_pair
-from dbc.bus import add_bus_arguments
 from dbc.cli import UsageError, check_rt_priority
 
 
@@ -41,7 +40,7 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--rt-priority", type=int, default=None, metavar="N", help="both nodes SCHED_FIFO at N")
     p.add_argument("--out", default="results/cal-latency", metavar="DIR", help="where the plant's bus log goes")
     add_log_format(p, "format of the plant's bus log (default blf)")
-    add_bus_arguments(p)          # (default: a fresh udp_multicast group)
+    add_run_bus_arguments(p)          # (default: a fresh udp_multicast group)
     p.set_defaults(func=_do_cal_latency, outputs={"out": "folder"})
 
 

@@ -19,6 +19,24 @@ LOG_FORMATS = ("blf", "asc", "log", "mf4")
 MAX_MISSING_PCT = 1.0
 
 
+def add_run_bus_arguments(p: argparse.ArgumentParser) -> None:
+    """The bus arguments of a command that starts its own node pair (run, experiment, daq,
+    cal-latency), with help that says what happens without them: unlike the nodes' own
+    commands, such a run reads no python-can configuration (~/.canrc, CAN_INTERFACE), so that
+    concurrent runs never share a bus by accident."""
+    from dbc.bus import add_bus_arguments
+
+    add_bus_arguments(p)
+    group = next(g for g in p._action_groups if g.title == "bus arguments")
+    group.description = ("Without -i: each run on a fresh udp_multicast group of its own on this host "
+                         "(hop_limit 0): the bus is not taken from python-can's configuration (~/.canrc, "
+                         "CAN_INTERFACE, CAN_CHANNEL). With -i (and -c ...): the nodes run on that bus, one "
+                         "run at a time.")
+    for action in group._group_actions:
+        if action.dest == "interface":
+            action.help = "the python-can interface for the nodes (default: a fresh udp_multicast group)"
+
+
 def bus_args(args: argparse.Namespace) -> list[str] | None:
     """Explicit bus arguments to pass to the nodes, or None for a fresh udp_multicast group."""
     out: list[str] = []

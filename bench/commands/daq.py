@@ -10,10 +10,9 @@ import os
 from pathlib import Path
 
 from bench import runner, xcp
-from bench.commands.common import add_log_format, session_bus
+from bench.commands.common import add_log_format, add_run_bus_arguments, session_bus
 from bench.periods import analyze_periods, format_periods
 from bench.runner import last_line, ecu_steps_line, node_pair
-from dbc.bus import add_bus_arguments
 from dbc.cli import UsageError, check_rt_priority
 
 
@@ -25,7 +24,7 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--rt-priority", type=int, default=None, metavar="N")
     p.add_argument("--out", default="results/daq", metavar="DIR")
     add_log_format(p, "format of the two runs' bus logs (default blf)")
-    add_bus_arguments(p)          # (default: a fresh udp_multicast group for each run)
+    add_run_bus_arguments(p)          # (default: a fresh udp_multicast group for each run)
     p.set_defaults(func=_do_daq, outputs={"out": "folder"})
 
 

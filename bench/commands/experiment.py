@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from bench.commands.common import add_log_format, add_plant_argument, bus_args
-from dbc.bus import add_bus_arguments
+from bench.commands.common import add_log_format, add_plant_argument, add_run_bus_arguments, bus_args
 
 
 def add_subparser(subparsers) -> None:
@@ -29,7 +28,7 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--quick", action="store_true", help="shortened scenarios (a smoke test)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_plant_argument(p)
-    add_bus_arguments(p)
+    add_run_bus_arguments(p)
     p.set_defaults(func=_do_experiment, outputs={"out": "folder", "json": "file"})
 
 

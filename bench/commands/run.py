@@ -5,8 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from bench.commands.common import PROG, add_log_format, add_plant_argument, bus_args, format_score
-from dbc.bus import add_bus_arguments
+from bench.commands.common import PROG, add_log_format, add_plant_argument, add_run_bus_arguments, bus_args, format_score
 from dbc.cli import UsageError, check_rt_priority
 
 
@@ -31,7 +30,7 @@ def add_subparser(subparsers) -> None:
                    help="run both nodes under SCHED_FIFO at N (1-99; realtime runs on a loaded host)")
     p.add_argument("--out", default="results", metavar="DIR")
     add_log_format(p)
-    add_bus_arguments(p)
+    add_run_bus_arguments(p)
     p.set_defaults(func=_do_run, outputs={"out": "folder"})
 
 
