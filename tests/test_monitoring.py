@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 import struct
 
 import numpy as np
@@ -315,12 +316,16 @@ def test_gain_inversion_of_a_pid_confirms_p2119_and_opens_the_bridge():
 
 
 def test_step_overrun_confirms_p0606_at_the_third_step():
-    run = lockstep("pid", injects=["step-overrun=2@0.5:0.52"], duration=0.6)
+    # the step's time read on this thread's CPU clock: a step the host merely preempted before
+    # step 500 (at load 5 a 1 ms preemption happens) must not start the run of three early
+    def cpu_clock(k, core):
+        core.flow._wall = time.thread_time_ns
+
+    run = lockstep("pid", injects=["step-overrun=2@0.5:0.52"], duration=0.6, on_tick=cpu_clock)
     k = int(np.argmax(run.state == STATE_LIMP_HOME))
     assert k == 500 + 3                        # steps 500, 501, 502 over budget; LimpHome from 503
     assert run.core.dtcs.failed_this_cycle("P0606")
     d = did_0130(run.core)
-    # (over_budget also counts steps the host merely preempted: late all the same)
     assert d["over_budget"] >= 3 and d["status"] & 0b100000 and d["longest_us"] >= 2000
 
 
