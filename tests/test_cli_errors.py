@@ -1,6 +1,6 @@
 """What bad input gets: a one-line error, a non-zero exit, no traceback, logs complete so far."""
 
-import os
+import functools
 import re
 import signal
 import subprocess
@@ -22,18 +22,40 @@ def run(module, *args, timeout=60):
     return subprocess.run([sys.executable, "-m", module, *args], capture_output=True, text=True, timeout=timeout)
 
 
-def ecu_here(monkeypatch, capsys, *args):
-    """``ecu ARGS`` in this process (what fails before the bus opens, without an interpreter's
-    start-up each time), as a CompletedProcess for :func:`assert_one_line_error`."""
-    import signal
-
-    from ecu.cli import main
+@pytest.fixture
+def here(monkeypatch, capsys, caplog):
+    """``here(MODULE, *ARGS)``: ``python -m MODULE ARGS`` (ecu, plant, bench) run in this
+    process, for what fails before a node is on the bus (no interpreter start-up and imports
+    each time), as a CompletedProcess for :func:`assert_one_line_error`: argparse's usage
+    errors (SystemExit) are its exit code, and what the command logs at WARNING or above (the
+    nodes' logging.basicConfig: WARNING to stderr as "PROG: message"; python-can's "not
+    properly shut down" from a half-built bus) is on its stderr after what it printed. With
+    ``collect=True`` the garbage is collected before and after the call (0.1 s or more each in a
+    test process), so that a __del__ that warns does it within the call, as a process's would
+    by its exit."""
+    import gc
+    import importlib
+    import logging
 
     monkeypatch.setattr(signal, "signal", lambda *a: None)   # keep pytest's handlers (the CLI installs its own)
-    capsys.readouterr()
-    code = main(list(args))
-    out = capsys.readouterr()
-    return subprocess.CompletedProcess(["ecu", *args], code, out.out, out.err)
+
+    def call(module, *args, collect=False):
+        main = importlib.import_module(f"{module}.cli").main
+        if collect:
+            gc.collect()
+        capsys.readouterr()
+        caplog.clear()
+        try:
+            code = main(list(args))
+        except SystemExit as exc:                 # argparse: 2 for a usage error
+            code = exc.code
+        if collect:
+            gc.collect()
+        out = capsys.readouterr()
+        prefix = {"ecu": "ecu: ", "plant": "plant: "}.get(module, "")   # (etc-bench: python's last resort)
+        logged = "".join(f"{prefix}{r.getMessage()}\n" for r in caplog.records if r.levelno >= logging.WARNING)
+        return subprocess.CompletedProcess([module, *args], code, out.out, out.err + logged)
+    return call
 
 
 def fresh_bus():
@@ -49,10 +71,10 @@ def assert_one_line_error(proc, needle):
     assert needle in errors[0], proc.stderr
 
 
-def test_unknown_controller():
-    assert_one_line_error(run("ecu", *fresh_bus(), "--controller", "nope"), "unknown controller 'nope'")
+def test_unknown_controller(here):
+    assert_one_line_error(here("ecu", *fresh_bus(), "--controller", "nope"), "unknown controller 'nope'")
     # etc-bench run says so itself, before it loads the kernels or starts a node
-    proc = run("bench", "run", "--controller", "nope", *fresh_bus())
+    proc = here("bench", "run", "--controller", "nope", *fresh_bus())
     assert_one_line_error(proc, "unknown controller 'nope' (choose from sbcklf,")
     assert "running" not in proc.stderr
 
@@ -67,17 +89,17 @@ def test_a_run_whose_ecu_refuses_to_start_is_its_error_and_no_plant_starts(tmp_p
     assert not list(tmp_path.iterdir())                 # no plant ran: it would have written the log
 
 
-def test_a_mistyped_command_is_named_with_the_closest():
+def test_a_mistyped_command_is_named_with_the_closest(here):
     # 'etc-bench analyse LOG' was run as the experiment and refused as "unrecognized arguments:
     # analyse LOG", with no word of an unknown command
-    proc = run("bench", "analyse", "run.blf")
+    proc = here("bench", "analyse", "run.blf")
     assert_one_line_error(proc, "unknown command 'analyse'; did you mean analyze? (choose from analyze, attack,")
     assert proc.returncode == 2                               # argparse's, as for any usage error
-    assert_one_line_error(run("bench", "frobnicate"), "unknown command 'frobnicate' (choose from ")
+    assert_one_line_error(here("bench", "frobnicate"), "unknown command 'frobnicate' (choose from ")
 
 
-def test_unknown_scenario():
-    assert_one_line_error(run("plant", *fresh_bus(), "--scenario", "nope"), "unknown scenario 'nope'")
+def test_unknown_scenario(here):
+    assert_one_line_error(here("plant", *fresh_bus(), "--scenario", "nope"), "unknown scenario 'nope'")
 
 
 def test_a_plant_command_line_mistake_loads_no_kernel():
@@ -91,9 +113,9 @@ def test_a_plant_command_line_mistake_loads_no_kernel():
     assert proc.stderr.count("plant: error:") == 4 and "Traceback" not in proc.stderr
 
 
-def test_unknown_noise_model_and_plant_parameter():
-    assert_one_line_error(run("plant", *fresh_bus(), "--noise", "pink"), "pink")
-    assert_one_line_error(run("plant", *fresh_bus(), "--set", "Fz=1"), "Fz")
+def test_unknown_noise_model_and_plant_parameter(here):
+    assert_one_line_error(here("plant", *fresh_bus(), "--noise", "pink"), "pink")
+    assert_one_line_error(here("plant", *fresh_bus(), "--set", "Fz=1"), "Fz")
 
 
 def bench_main(capsys, *args):
@@ -188,9 +210,9 @@ def test_tune_sweep_0_and_a_quantile_without_a_sweep_are_refused(capsys, tmp_pat
     assert [c[4] for c in calls] == [{"n": 3, "quantile": "median", "seed": 101, "scenario": "tune"}, None]
 
 
-def test_an_experiment_whose_every_run_fails_keeps_the_earlier_results(tmp_path):
+def test_an_experiment_whose_every_run_fails_keeps_the_earlier_results(tmp_path, here):
     (tmp_path / "results.json").write_text("[]\n")
-    proc = run("bench", "--controllers", "pid", "--tests", "step", "--out", str(tmp_path), "--no-progress",
+    proc = here("bench", "--controllers", "pid", "--tests", "step", "--out", str(tmp_path), "--no-progress",
                "-i", "socketcan", "-c", "nosuchcan7")        # every node fails to open its bus
     assert proc.returncode == 1 and "Traceback" not in proc.stderr
     assert "all 1 runs failed; nothing written" in proc.stderr
@@ -252,16 +274,16 @@ def test_a_path_under_a_file_names_the_file_in_the_way(tmp_path):
     assert (tmp_path / "a-file").read_text() == "x"
 
 
-def test_a_log_format_python_can_cannot_write_is_one_line(tmp_path):
+def test_a_log_format_python_can_cannot_write_is_one_line(tmp_path, here):
     # .blf.gz was on the recorder's list of formats: python-can's "The file type .blf is currently
     # incompatible with gzip" came out of both nodes as a traceback
     for node in ("ecu", "plant"):
-        proc = run(node, *fresh_bus(), "--peer-timeout", "0.5", "--log", str(tmp_path / "run.blf.gz"))
+        proc = here(node, *fresh_bus(), "--peer-timeout", "0.5", "--log", str(tmp_path / "run.blf.gz"))
         assert_one_line_error(proc, f"unknown log format '.blf.gz' for {tmp_path / 'run.blf.gz'}")
     assert not list(tmp_path.iterdir())
 
 
-def test_the_nodes_check_times_and_files_before_they_start(tmp_path):
+def test_the_nodes_check_times_and_files_before_they_start(tmp_path, here):
     for module, args, needle in (
             ("plant", ("--duration", "nan"), "--duration must be a positive number of seconds, got nan"),
             ("plant", ("--peer-timeout", "0"), "--peer-timeout must be a positive number of seconds, got 0"),
@@ -270,7 +292,7 @@ def test_the_nodes_check_times_and_files_before_they_start(tmp_path):
             ("ecu", ("--save-calibration", str(tmp_path)), "--save-calibration"),
             ("ecu", ("--dtc-file", "/proc/no/dtc.json"), "--dtc-file"),
             ("ecu", ("--dtc-file", "/dev/null"), "/dev/null: not a regular file")):
-        proc = run(module, *args, *fresh_bus())
+        proc = here(module, *args, *fresh_bus())
         assert_one_line_error(proc, needle)
         assert "controller sbcklf on" not in proc.stderr and " on udp_multicast" not in proc.stderr
 
@@ -306,55 +328,63 @@ def test_an_unknown_calibration_key_names_the_closest_and_its_section():
     assert "did you mean" not in str(err.value) and "a key is SECTION.KEY" in str(err.value)
 
 
-def test_unknown_interface_is_refused_by_the_argument_parser():
-    proc = run("plant", "-i", "no_such_interface")
+def test_unknown_interface_is_refused_by_the_argument_parser(here):
+    proc = here("plant", "-i", "no_such_interface")
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert "invalid choice" in proc.stderr
 
 
-def test_unusable_channel():
-    proc = run("ecu", "-i", "socketcan", "-c", "nosuchcan7")
+def test_unusable_channel(here):
+    proc = here("ecu", "-i", "socketcan", "-c", "nosuchcan7")
     assert_one_line_error(proc, "cannot open socketcan nosuchcan7")
     # a group that is no address, or a unicast address (the socket refuses to join it: an
     # OSError as the cause): the error line is all of stderr (python-can's "was not properly
-    # shut down", from the half-built bus, came after it)
-    for node, group, why in (("ecu", "not-an-address", ""), ("plant", "not-an-address", ""),
-                             ("ecu", "10.0.0.1", "could not create or configure socket ([Errno 22]")):
-        proc = run(node, "-i", "udp_multicast", "-c", group, "--port", "40999")
+    # shut down", from the half-built bus, came after it); the last through a real process,
+    # whose exit would print a warning still pending
+    in_process = functools.partial(here, collect=True)
+    for node, group, why, start in (("ecu", "not-an-address", "", in_process),
+                                    ("plant", "not-an-address", "", in_process),
+                                    ("ecu", "10.0.0.1", "could not create or configure socket ([Errno 22]", run)):
+        proc = start(node, "-i", "udp_multicast", "-c", group, "--port", "40999")
         assert_one_line_error(proc, f"cannot open udp_multicast {group} port 40999 hop_limit 0: {why}")
         assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
 
 
-def test_a_malformed_canrc_is_one_line_naming_the_file(tmp_path):
-    # python-can's config file (~/.canrc, found through HOME): configparser's three-line message
-    # was printed as it was, the file and line on the second and third
+def test_a_malformed_canrc_is_one_line_naming_the_file(tmp_path, monkeypatch, here):
+    # python-can's config file (~/.canrc, found through HOME, when the bus is configured):
+    # configparser's three-line message was printed as it was, the file and line on the second
+    # and third
     (tmp_path / ".canrc").write_text("interface = udp_multicast\n")            # no [default]
-    proc = subprocess.run([sys.executable, "-m", "ecu", "--peer-timeout", "0.5"], capture_output=True, text=True,
-                          timeout=60, env={**os.environ, "HOME": str(tmp_path)})
+    for name in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path))
+    proc = here("ecu", "--peer-timeout", "0.5")
     assert_one_line_error(proc, "bad bus configuration: File contains no section headers. file: ")
     assert str(tmp_path / ".canrc") in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
 
 
-def test_a_bitrate_that_is_not_a_number_of_bits_is_one_line():
+def test_a_bitrate_that_is_not_a_number_of_bits_is_one_line(monkeypatch, here):
     # CAN_BITRATE=fast (or a config file's bitrate = 1M) stays text in python-can's configuration:
     # the ECU's bus description ('// 1000') was a TypeError traceback; -b 0 and -b -5 were taken
-    env = {**os.environ, "CAN_INTERFACE": "socketcan", "CAN_CHANNEL": "nosuchcan7", "CAN_BITRATE": "fast"}
-    proc = subprocess.run([sys.executable, "-m", "ecu", "--peer-timeout", "0.5"], capture_output=True, text=True,
-                          timeout=60, env=env)
+    with monkeypatch.context() as env:
+        env.setenv("CAN_INTERFACE", "socketcan")
+        env.setenv("CAN_CHANNEL", "nosuchcan7")
+        env.setenv("CAN_BITRATE", "fast")
+        proc = here("ecu", "--peer-timeout", "0.5")
     assert_one_line_error(proc, "bad bus configuration: bitrate 'fast' is not a number of bit/s >= 1")
     for node, value in (("ecu", "0"), ("plant", "-5")):
-        assert_one_line_error(run(node, *fresh_bus(), "-b", value, "--peer-timeout", "0.5"),
+        assert_one_line_error(here(node, *fresh_bus(), "-b", value, "--peer-timeout", "0.5"),
                               f"bad bus configuration: bitrate {value} is not a number of bit/s >= 1")
 
 
-def test_missing_and_malformed_dbc(tmp_path):
-    assert_one_line_error(run("ecu", *fresh_bus(), "--dbc", str(tmp_path / "no.dbc")), "DBC file not found")
+def test_missing_and_malformed_dbc(tmp_path, here):
+    assert_one_line_error(here("ecu", *fresh_bus(), "--dbc", str(tmp_path / "no.dbc")), "DBC file not found")
     bad = tmp_path / "bad.dbc"
     bad.write_text("BO_ x\n")
-    assert_one_line_error(run("plant", *fresh_bus(), "--dbc", str(bad)), "malformed DBC")
+    assert_one_line_error(here("plant", *fresh_bus(), "--dbc", str(bad)), "malformed DBC")
 
 
-def test_a_dbc_without_what_secoc_needs_is_one_line_at_either_node(tmp_path):
+def test_a_dbc_without_what_secoc_needs_is_one_line_at_either_node(tmp_path, here):
     # was a KeyError traceback at both nodes' start (no sync message) and, for a sync Value of
     # 32 bits, a traceback out of the ECU's loop at its first sync request
     text = Path(dbc_path()).read_text()
@@ -365,7 +395,7 @@ def test_a_dbc_without_what_secoc_needs_is_one_line_at_either_node(tmp_path):
     for node, path, needle in (("ecu", nosync, "lacks message(s): ETC_SECOC_ECU"),
                                ("plant", nosync, "lacks message(s): ETC_SECOC_ECU"),
                                ("ecu", narrow, "ETC_SECOC_ECU is not laid out as in etc.dbc")):
-        proc = run(node, *fresh_bus(), "--peer-timeout", "0.5", "--dbc", str(path))
+        proc = here(node, *fresh_bus(), "--peer-timeout", "0.5", "--dbc", str(path))
         assert_one_line_error(proc, needle)
         assert " on udp_multicast" not in proc.stderr            # refused before the bus
 
@@ -376,14 +406,14 @@ def dbc_path():
     return dbc.DBC_PATH
 
 
-def test_missing_and_malformed_csv(tmp_path):
-    assert_one_line_error(run("plant", *fresh_bus(), "--scenario", str(tmp_path / "none.csv")), "not found")
+def test_missing_and_malformed_csv(tmp_path, here):
+    assert_one_line_error(here("plant", *fresh_bus(), "--scenario", str(tmp_path / "none.csv")), "not found")
     bad = tmp_path / "bad.csv"
     bad.write_text("time_s,pedal\n0,0.1\n0.5,abc\n")
-    assert_one_line_error(run("plant", *fresh_bus(), "--scenario", str(bad)), "bad.csv:3")
+    assert_one_line_error(here("plant", *fresh_bus(), "--scenario", str(bad)), "bad.csv:3")
     nocol = tmp_path / "nocol.csv"
     nocol.write_text("t,x\n0,1\n")
-    assert_one_line_error(run("plant", *fresh_bus(), "--scenario", str(nocol)), "no time_s column")
+    assert_one_line_error(here("plant", *fresh_bus(), "--scenario", str(nocol)), "no time_s column")
     from plant.scenarios import ScenarioError, from_csv
     for text, needle in (("time_s,pedal\n0,0.1\n1,1.2\n", ":3: pedal 1.2 is beyond the pedal's travel (pedal 0..1)"),
                          ("time_s,pedal_pct\n0,-1\n", ":2: pedal_pct -1 is beyond the pedal's travel (pedal_pct 0..100)"),
@@ -395,7 +425,7 @@ def test_missing_and_malformed_csv(tmp_path):
     assert from_csv(tmp_path / "ends.csv").duration_s == 1.0
 
 
-def test_a_calibration_file_is_the_packaged_ones_shape(tmp_path):
+def test_a_calibration_file_is_the_packaged_ones_shape(tmp_path, here):
     from ecu import calibration
 
     packaged = calibration.DEFAULT_PATH.read_text()
@@ -413,12 +443,12 @@ def test_a_calibration_file_is_the_packaged_ones_shape(tmp_path):
     with pytest.raises(ValueError, match=r"klf.N must be a whole number of cells, got 12.5"):
         from ecu.control.registry import make
         make("sbcklf", calibration.load(overrides={"klf.N": "12.5"}), 1e-3)   # (within 4..64)
-    assert_one_line_error(run("ecu", *fresh_bus(), "--calibration", str(tmp_path / "part.toml")), "not found")
+    assert_one_line_error(here("ecu", *fresh_bus(), "--calibration", str(tmp_path / "part.toml")), "not found")
     (tmp_path / "part.toml").write_text("[klf]\nN = 12.0\n")
-    assert_one_line_error(run("ecu", *fresh_bus(), "--calibration", str(tmp_path / "part.toml")), "missing [model]")
+    assert_one_line_error(here("ecu", *fresh_bus(), "--calibration", str(tmp_path / "part.toml")), "missing [model]")
 
 
-def test_a_calibration_number_that_is_not_finite_is_a_one_line_error(tmp_path):
+def test_a_calibration_number_that_is_not_finite_is_a_one_line_error(tmp_path, here):
     from ecu import calibration
 
     for name, text in (("bc.k1", "nan"), ("pid.kp", "inf"), ("uds.security_delay_s", "inf"),
@@ -441,9 +471,9 @@ def test_a_calibration_number_that_is_not_finite_is_a_one_line_error(tmp_path):
         with pytest.raises(calibration.CalibrationError, match=re.escape(f"calibration file {path}: {needle}")):
             calibration.load(path)
     # and from the command line: the ECU does not start
-    assert_one_line_error(run("ecu", *fresh_bus(), "--controller", "bc", "--set", "bc.k1=nan"),
+    assert_one_line_error(here("ecu", *fresh_bus(), "--controller", "bc", "--set", "bc.k1=nan"),
                           "bc.k1 expects a finite number, got 'nan'")
-    assert_one_line_error(run("ecu", *fresh_bus(), "--calibration", str(path)), "stbc.fuzzy_k1_peaks must be a finite")
+    assert_one_line_error(here("ecu", *fresh_bus(), "--calibration", str(path)), "stbc.fuzzy_k1_peaks must be a finite")
 
 
 def _a2l_limits(name):
@@ -458,7 +488,7 @@ def _a2l_limits(name):
     return c.LowerLimit.Value, c.UpperLimit.Value
 
 
-def test_a_calibration_value_outside_its_a2l_limits_is_refused_at_start(tmp_path):
+def test_a_calibration_value_outside_its_a2l_limits_is_refused_at_start(tmp_path, here):
     """The reference page is the calibration the ECU starts from: a value of it outside the
     limits the packaged A2L gives a calibration tool (pya2l: bc.k1 0.001 .. 300 1/s, the first
     ``k1 =`` of ecu/calibration.toml being [bc]'s) stops the ECU before it is on the bus, with
@@ -472,11 +502,11 @@ def test_a_calibration_value_outside_its_a2l_limits_is_refused_at_start(tmp_path
     path = tmp_path / "cal.toml"
     for value in (300.5, 0.0):
         path.write_text(re.sub(r"(?m)^k1 = \S+", f"k1 = {value!r}", packaged, count=1))
-        proc = run("ecu", *fresh_bus(), "--controller", "bc", "--calibration", str(path), "--peer-timeout", "1")
+        proc = here("ecu", *fresh_bus(), "--controller", "bc", "--calibration", str(path), "--peer-timeout", "1")
         assert_one_line_error(proc, f"bc.k1 = {value!r} is outside its A2L limits [0.001, 300] 1/s")
         assert "ecu: controller" not in proc.stderr                  # never on the bus
     assert _a2l_limits("stbc.fuzzy_k1_peaks") == (0.1, 10000.0)
-    proc = run("ecu", *fresh_bus(), "--controller", "stbc", "--set", "stbc.fuzzy_k1_peaks=0.05,20,30",
+    proc = here("ecu", *fresh_bus(), "--controller", "stbc", "--set", "stbc.fuzzy_k1_peaks=0.05,20,30",
                "--peer-timeout", "1")
     assert_one_line_error(proc, "stbc.fuzzy_k1_peaks = [0.05, 20.0, 30.0] is outside its A2L limits [0.1, 10000] 1/s")
     path.write_text(re.sub(r"(?m)^k1 = \S+", "k1 = 300.0", packaged, count=1))
@@ -485,7 +515,7 @@ def test_a_calibration_value_outside_its_a2l_limits_is_refused_at_start(tmp_path
     assert_one_line_error(proc, "is the plant running on this bus?")
 
 
-def test_a_control_period_that_is_not_positive_is_a_one_line_error():
+def test_a_control_period_that_is_not_positive_is_a_one_line_error(here):
     # 0 was a ZeroDivisionError traceback (the monitor's bounds), -1 an OverflowError (a filter's
     # coefficient), at the ECU and through etc-bench run ("the ECU did not start: Traceback")
     from ecu import calibration
@@ -495,25 +525,25 @@ def test_a_control_period_that_is_not_positive_is_a_one_line_error():
         with pytest.raises(ValueError, match=re.escape("the control period (actuator.control_period_s) must be a "
                                                        f"positive number of seconds, got {float(value)!r}")):
             make("pid", calibration.load(overrides={"actuator.control_period_s": value}), float(value))
-    assert_one_line_error(run("ecu", *fresh_bus(), "--controller", "pid", "--set", "actuator.control_period_s=0"),
+    assert_one_line_error(here("ecu", *fresh_bus(), "--controller", "pid", "--set", "actuator.control_period_s=0"),
                           "the control period (actuator.control_period_s) must be a positive number of seconds")
 
 
-def refused_with_no_a2l(monkeypatch, capsys, out, cases):
+def refused_with_no_a2l(here, out, cases):
     """Each ``--set`` of ``cases`` ((setting, needle), ...) a one-line error of ``ecu --write-a2l
     OUT`` naming it, and nothing written."""
     for setting, needle in cases:
-        assert_one_line_error(ecu_here(monkeypatch, capsys, "--set", setting, "--write-a2l", str(out)), needle)
+        assert_one_line_error(here("ecu", "--set", setting, "--write-a2l", str(out)), needle)
         assert not out.exists(), setting
 
 
-def test_xcp_ids_are_11_bit_distinct_and_used_by_nothing_else(tmp_path, monkeypatch, capsys):
+def test_xcp_ids_are_11_bit_distinct_and_used_by_nothing_else(tmp_path, here):
     """Every XCP identifier (CMD, RES and each of the 4 DAQ lists' daq_id + n) is an 11-bit ID,
     all distinct, none the DBC's or UDS's: else a one-line error naming the key, nothing written.
     The IDs by hand: master 0x600 = 1536, ETC_TPS 0xB0 = 176 (dbc/etc.dbc), UDS 0x7E0 = 2016 and
     0x7E8 (ecu/calibration.toml [uds])."""
     out = tmp_path / "x.a2l"
-    refused_with_no_a2l(monkeypatch, capsys, out, (
+    refused_with_no_a2l(here, out, (
                             ("xcp.daq_id=2046", "xcp.daq_id 0x7FE: its 4 DAQ lists would use 0x7FE..0x801"),
                             ("xcp.cmd_id=2048", "xcp.cmd_id must be an 11-bit identifier"),
                             ("xcp.cmd_id=1536.5", "xcp.cmd_id must be an 11-bit identifier"),
@@ -524,9 +554,9 @@ def test_xcp_ids_are_11_bit_distinct_and_used_by_nothing_else(tmp_path, monkeypa
                             ("xcp.daq_id=2021", "clashes with uds.response_id on 0x7E8"),
                             ("xcp.res_id=176", "xcp.res_id 0xB0 clashes with the DBC's ETC_TPS on 0xB0")))
     # nor does the ECU start
-    assert_one_line_error(run("ecu", *fresh_bus(), "--set", "xcp.daq_id=1536"), "xcp.daq_id 0x600")
+    assert_one_line_error(here("ecu", *fresh_bus(), "--set", "xcp.daq_id=1536"), "xcp.daq_id 0x600")
     # the highest that fits: the last DAQ list on 0x7FF
-    proc = ecu_here(monkeypatch, capsys, "--set", "xcp.daq_id=2044", "--write-a2l", str(out))
+    proc = here("ecu", "--set", "xcp.daq_id=2044", "--write-a2l", str(out))
     assert proc.returncode == 0, proc.stderr
     assert "DAQ_LIST_CAN_ID 3 FIXED 0x7FF" in out.read_text()
 
@@ -535,7 +565,7 @@ def test_xcp_ids_are_11_bit_distinct_and_used_by_nothing_else(tmp_path, monkeypa
     ("res_id = 0xB0", "xcp.res_id 0xB0 clashes with the DBC's ETC_TPS on 0xB0"),          # dbc/etc.dbc
     ("cmd_id = 0x7E0", "xcp.cmd_id 0x7E0 clashes with uds.request_id on 0x7E0"),          # [uds]
 ])
-def test_the_bench_master_refuses_the_xcp_ids_the_ecu_refuses(tmp_path, monkeypatch, capsys, line, message):
+def test_the_bench_master_refuses_the_xcp_ids_the_ecu_refuses(tmp_path, monkeypatch, capsys, here, line, message):
     """A calibration whose [xcp] identifier clashes with the DBC's or UDS's: ``ecu`` does not
     start, with one line; etc-bench daq and cal-latency (whose ECU runs the packaged
     calibration, here that file) give the same line before any node starts, and busload
@@ -548,7 +578,7 @@ def test_the_bench_master_refuses_the_xcp_ids_the_ecu_refuses(tmp_path, monkeypa
     key = line.split()[0]
     path = tmp_path / "cal.toml"
     path.write_text(re.sub(rf"(?m)^{key} = \S+", line, packaged, count=1))
-    proc = run("ecu", *fresh_bus(), "--calibration", str(path), "--peer-timeout", "1")
+    proc = here("ecu", *fresh_bus(), "--calibration", str(path), "--peer-timeout", "1")
     assert_one_line_error(proc, message)
     (ecu_line,) = [ln for ln in proc.stderr.splitlines() if "error" in ln]
     assert ecu_line == f"ecu: error: {message}"
@@ -565,13 +595,13 @@ def test_the_bench_master_refuses_the_xcp_ids_the_ecu_refuses(tmp_path, monkeypa
     assert capsys.readouterr().err.splitlines() == [f"etc-bench: error: {message}"]
 
 
-def test_uds_ids_are_11_bit_distinct_and_used_by_nothing_else(tmp_path, monkeypatch, capsys):
+def test_uds_ids_are_11_bit_distinct_and_used_by_nothing_else(tmp_path, here):
     """The UDS identifiers (physical request, response, functional request) are checked as the
     XCP ones are: 11-bit, distinct, none the DBC's or XCP's; else a one-line error naming the
     key, nothing written, the ECU not started. The IDs by hand: functional 0x7DF = 2015,
     request 0x7E0 = 2016, response 0x7E8 = 2024, ETC_TPS 0xB0 = 176, XCP master 0x600 = 1536."""
     out = tmp_path / "x.a2l"
-    refused_with_no_a2l(monkeypatch, capsys, out, (
+    refused_with_no_a2l(here, out, (
                             ("uds.functional_id=2048", "uds.functional_id must be an 11-bit identifier"),
                             ("uds.functional_id=2015.5", "uds.functional_id must be an 11-bit identifier"),
                             ("uds.functional_id=2016", "uds.functional_id 0x7E0 clashes with uds.request_id on 0x7E0"),
@@ -581,9 +611,9 @@ def test_uds_ids_are_11_bit_distinct_and_used_by_nothing_else(tmp_path, monkeypa
                             ("xcp.res_id=2015", "xcp.res_id 0x7DF clashes with uds.functional_id on 0x7DF"),
                             ("uds.request_id=4096", "uds.request_id must be an 11-bit identifier"),
                             ("uds.response_id=176", "uds.response_id 0xB0 clashes with the DBC's ETC_TPS on 0xB0")))
-    assert_one_line_error(run("ecu", *fresh_bus(), "--set", "uds.functional_id=2016"),
+    assert_one_line_error(here("ecu", *fresh_bus(), "--set", "uds.functional_id=2016"),
                           "uds.functional_id 0x7E0 clashes with uds.request_id")
-    proc = ecu_here(monkeypatch, capsys, "--set", "uds.functional_id=2047", "--write-a2l", str(out))   # any other free one
+    proc = here("ecu", "--set", "uds.functional_id=2047", "--write-a2l", str(out))   # any other free one
     assert proc.returncode == 0, proc.stderr
 
 
@@ -650,13 +680,13 @@ def test_signals_end_both_nodes_cleanly_with_logs_flushed(tmp_path, sig):
     assert len(read_log(plant_log)) > 100
 
 
-def test_analyze_bad_input_is_one_line(tmp_path):
-    assert_one_line_error(run("bench", "analyze", str(tmp_path / "none.blf")), "log file not found")
+def test_analyze_bad_input_is_one_line(tmp_path, here):
+    assert_one_line_error(here("bench", "analyze", str(tmp_path / "none.blf")), "log file not found")
     empty = tmp_path / "empty.asc"
     with can.Logger(str(empty)) as w:
         w.on_message_received(can.Message(arbitration_id=0x123, data=b"\x00", timestamp=1.0))
-    assert_one_line_error(run("bench", "analyze", str(empty)), "no control steps")
-    assert_one_line_error(run("bench", "analyze", str(empty), "--plant-set", "Fz=1"), "Fz")
+    assert_one_line_error(here("bench", "analyze", str(empty)), "no control steps")
+    assert_one_line_error(here("bench", "analyze", str(empty), "--plant-set", "Fz=1"), "Fz")
 
 
 def test_a_truncated_mf4_log_is_one_line_and_nothing_else(tmp_path):
@@ -963,11 +993,11 @@ def test_a_working_page_that_cannot_be_saved_at_the_exit_is_an_error_and_a_non_z
             assert f"ecu: working page saved to {target}" in err.splitlines()
 
 
-def test_whole_numbers_of_uds_and_xcp_are_never_truncated(monkeypatch, capsys):
+def test_whole_numbers_of_uds_and_xcp_are_never_truncated(here):
     # uds.rng_seed = 1.5 ran on the seed 1, uds.security_max_attempts = 2.9 on 2 attempts
     for setting, needle in (("uds.rng_seed=1.5", "uds.rng_seed must be a whole number >= 0, got 1.5"),
                             ("uds.security_max_attempts=2.9", "uds.security_max_attempts must be a whole number"),
                             ("uds.p2_ms=-50", "uds.p2_ms must be a whole number >= 0, got -50.0"),
                             ("xcp.rng_seed=0.5", "xcp.rng_seed must be a whole number >= 0, got 0.5")):
-        assert_one_line_error(ecu_here(monkeypatch, capsys, "-i", "virtual", "--peer-timeout", "0.5", "--set", setting),
+        assert_one_line_error(here("ecu", "-i", "virtual", "--peer-timeout", "0.5", "--set", setting),
                               needle)
