@@ -1,5 +1,7 @@
 """Attacks over the bus: the ECU and the plant as two OS processes on a fresh udp_multicast group
-(hop_limit 0), ``etc-bench attack NAME`` as a third one, bounded in count and time. The oracle
+(hop_limit 0), forked by bench.nodes as the bench's runs have them (what ``python -m ecu`` and
+``python -m plant`` are, without an interpreter's start-up and imports each), ``etc-bench
+attack NAME`` as a third one, bounded in count and time. The oracle
 is the plant's own recording (what the valve did: ETC_PLANT_TRUTH against the ECU's target) and
 what the ECU reports over UDS (read by the attacker, and by the test's own UDS tester)."""
 
@@ -15,6 +17,7 @@ import pytest
 
 from bench import runner
 from bench.logs import read_log
+from bench.nodes import Node
 from dbc.bus import fresh_udp_group
 from ecu.diagnostics.dtc import CDTC, TF
 
@@ -29,12 +32,13 @@ class Bench:
 
     def __init__(self, tmp: Path):
         group, port = fresh_udp_group()
+        self.tmp = tmp
         self.bus = ["-i", "udp_multicast", "-c", group, "--port", str(port)]
         self.log = tmp / "plant.blf"
-        self.ecu = subprocess.Popen([sys.executable, "-m", "ecu", *self.bus, "--controller", "pid",
-                                     "--set", "uds.rng_seed=5"], stderr=subprocess.PIPE, text=True)
-        assert self.ecu.stderr.readline().startswith("ecu: controller")
         self.plant = self.attacker = None
+        self.ecu = Node("ecu", [*self.bus, "--controller", "pid", "--set", "uds.rng_seed=5"], tmp / "ecu.err")
+        first = self.ecu.first_line(120)
+        assert first.startswith("ecu: controller"), self.ecu.stderr()
 
     def attack(self, *args: str, timeout: float = 120) -> tuple[str, str]:
         """Run the attack while the plant runs; returns (attacker's stdout, plant's stderr)."""
@@ -42,26 +46,28 @@ class Bench:
                                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         banner = self.attacker.stderr.readline()
         assert banner.startswith("etc-bench attack:"), banner + self.attacker.stderr.read()
-        self.plant = subprocess.Popen([sys.executable, "-m", "plant", *self.bus, "--scenario", "test1",
-                                       "--mode", "lockstep", "--duration", str(SIM_S), "--seed", "4",
-                                       "--log", str(self.log)], stderr=subprocess.PIPE, text=True)
-        _, plant_err = self.plant.communicate(timeout=timeout)
+        self.plant = Node("plant", [*self.bus, "--scenario", "test1", "--mode", "lockstep", "--duration", str(SIM_S),
+                                    "--seed", "4", "--log", str(self.log)], self.tmp / "plant.err")
+        code = self.plant.wait(timeout)
+        plant_err = self.plant.stderr()
         out, err = self.attacker.communicate(timeout=timeout)
         assert self.attacker.returncode == 0 and "Traceback" not in err, err
-        assert self.plant.returncode == 0, plant_err
+        assert code == 0, plant_err
         return out, plant_err
 
     def finish(self) -> str:
-        self.ecu.terminate()
-        _, ecu_err = self.ecu.communicate(timeout=20)
-        assert "Traceback" not in ecu_err, ecu_err
+        code = self.ecu.stop(grace_s=20)
+        ecu_err = self.ecu.stderr()
+        assert code == 0 and "Traceback" not in ecu_err, ecu_err
         return ecu_err
 
     def kill(self):
-        for p in (self.attacker, self.plant, self.ecu):
-            if p is not None and p.poll() is None:
-                p.kill()
-                p.communicate()
+        if self.attacker is not None and self.attacker.poll() is None:
+            self.attacker.kill()
+            self.attacker.communicate()
+        for node in (self.plant, self.ecu):
+            if node is not None and node.returncode is None:
+                node.stop(grace_s=0)
 
 
 @pytest.fixture
@@ -219,17 +225,15 @@ def test_an_attack_on_a_bus_where_no_node_answers_is_an_error():
                             p.stderr.splitlines()[-1]), p.stderr
 
 
-def test_an_ecu_that_only_answers_uds_is_a_target():
+def test_an_ecu_that_only_answers_uds_is_a_target(tmp_path):
     # the ECU alone (no plant: it sends nothing by itself in lockstep) answers the UDS report
     group, port = fresh_udp_group()
     bus = ["-i", "udp_multicast", "-c", group, "--port", str(port)]
-    ecu = subprocess.Popen([sys.executable, "-m", "ecu", *bus, "--controller", "pid"],
-                           stderr=subprocess.PIPE, text=True)
+    ecu = Node("ecu", [*bus, "--controller", "pid"], tmp_path / "ecu.err")
     try:
-        assert ecu.stderr.readline().startswith("ecu: controller")
+        assert ecu.first_line(120).startswith("ecu: controller"), ecu.stderr()
         p = _attack_alone(bus, "fuzz", "--count", "50", "--duration", "0.5", "--seed", "3")
         assert p.returncode == 0, p.stderr
         assert "ECU state: Init" in p.stdout.splitlines() and "no answer" not in p.stdout, p.stdout
     finally:
-        ecu.terminate()
-        ecu.communicate(timeout=20)
+        ecu.stop(grace_s=20)
