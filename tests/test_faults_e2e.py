@@ -20,6 +20,7 @@ import pytest
 
 import dbc
 from bench.logs import read_log
+from bench.nodes import Node
 from dbc.bus import fresh_udp_group
 from ecu.diagnostics.dtc import CDTC, TF, TFTOC, dtc_code
 from ecu.diagnostics.safety import STATE_DEGRADED, STATE_LIMP_HOME, STATE_NORMAL
@@ -91,12 +92,17 @@ def run_plant(ecu: Ecu, log: Path, *faults: str, mode="lockstep", scenario="step
     with ecu.tester() as client:
         client.ecu_reset(1)
         client.clear_dtc()
-    cmd = [sys.executable, "-m", "plant", *ecu.bus_args, "--scenario", scenario, "--mode", mode, "--seed", "2",
-           "--duration", str(duration), "--log", str(log)]
+    # the plant forked by bench.nodes, as the bench's runs start it (what python -m plant is,
+    # without an interpreter's start-up and imports each run)
+    argv = [*ecu.bus_args, "--scenario", scenario, "--mode", mode, "--seed", "2", "--duration", str(duration),
+            "--log", str(log)]
     for f in faults:
-        cmd += ["--fault", f]
-    plant = subprocess.run(cmd, capture_output=True, text=True, timeout=180)
-    assert plant.returncode == 0, plant.stderr
+        argv += ["--fault", f]
+    plant = Node("plant", argv, log.with_name(log.name + ".err"))
+    code = plant.wait(180)
+    if code is None:
+        plant.stop(grace_s=0)
+    assert code == 0, plant.stderr()
     assert ecu.proc.poll() is None, "the ECU died"
     with ecu.tester() as client:
         # the state before the DTCs: if the plant's silence times out between the two reads
@@ -314,10 +320,19 @@ def test_crc_fraction_is_spread_evenly():
 
 
 @pytest.mark.parametrize("spec, needle", [("nope", "unknown fault 'nope'"), ("crc=2", "crc fraction")])
-def test_bad_fault_option_is_a_one_line_error(spec, needle):
+def test_bad_fault_option_is_a_one_line_error(spec, needle, monkeypatch, capsys, caplog):
+    # plant's main in this process: the option is refused before the bus opens; what it logs
+    # at WARNING is on its stderr as the node's logging.basicConfig prints it
+    import logging
+
+    from plant.cli import main
+
+    monkeypatch.setattr(signal, "signal", lambda *a: None)   # keep pytest's handlers (the CLI installs its own)
     group, port = fresh_udp_group()
-    proc = subprocess.run([sys.executable, "-m", "plant", "-i", "udp_multicast", "-c", group, "--port", str(port),
-                           "--fault", spec], capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 1 and "Traceback" not in proc.stderr
-    errors = [ln for ln in proc.stderr.splitlines() if "error" in ln]
-    assert len(errors) == 1 and needle in errors[0], proc.stderr
+    capsys.readouterr()
+    code = main(["-i", "udp_multicast", "-c", group, "--port", str(port), "--fault", spec])
+    stderr = capsys.readouterr().err + "".join(f"plant: {r.getMessage()}\n" for r in caplog.records
+                                               if r.levelno >= logging.WARNING)
+    assert code == 1 and "Traceback" not in stderr
+    errors = [ln for ln in stderr.splitlines() if "error" in ln]
+    assert len(errors) == 1 and needle in errors[0], stderr
