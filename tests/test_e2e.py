@@ -11,6 +11,7 @@ import dbc
 from bench import runner
 from bench.inprocess import simulate
 from bench.logs import read_log
+from bench.nodes import Node
 from plant import scenarios
 
 pytestmark = pytest.mark.slow
@@ -76,15 +77,18 @@ def test_other_log_formats_decode_with_cantools_cli(tmp_path, suffix):
     log = tmp_path / f"run{suffix}"
     group, port = dbc.bus.fresh_udp_group()
     bus = ["-i", "udp_multicast", "-c", group, "--port", str(port)]
-    ecu = subprocess.Popen([sys.executable, "-m", "ecu", *bus, "--peer-timeout", "20"],
-                           stderr=subprocess.PIPE, text=True)
+    # both nodes forked by bench.nodes, as the bench's runs start them (what python -m ecu and
+    # python -m plant are, without an interpreter's start-up and imports each)
+    ecu = Node("ecu", [*bus, "--peer-timeout", "20"], tmp_path / "ecu.err")
+    plant = None
     try:
-        plant = subprocess.run([sys.executable, "-m", "plant", *bus, "--duration", "0.1", "--log", str(log)],
-                               capture_output=True, text=True, timeout=60)
+        plant = Node("plant", [*bus, "--duration", "0.1", "--log", str(log)], tmp_path / "plant.err")
+        code = plant.wait(60)
     finally:
-        ecu.terminate()
-        ecu.communicate(timeout=10)
-    assert plant.returncode == 0, plant.stderr
+        if plant is not None and plant.returncode is None:
+            plant.stop(grace_s=0)
+        ecu.stop(grace_s=10)
+    assert code == 0, plant.stderr()
     assert len(read_log(log)) == 100
     if suffix == ".log":
         out = subprocess.run([sys.executable, "-m", "cantools", "decode", str(dbc.DBC_PATH)],
