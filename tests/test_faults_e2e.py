@@ -115,12 +115,20 @@ def run_plant(ecu: Ecu, log: Path, *faults: str, mode="lockstep", scenario="step
     return read_log(log), dtcs, state, detail, counters
 
 
-def status_signal(log: Path, name: str) -> np.ndarray:
-    """A signal of every ETC_ECU_STATUS in the log, in order (lockstep: one per tick)."""
+def status_signal(log: Path, name: str) -> dict[int, float]:
+    """A signal of ETC_ECU_STATUS by tick (lockstep: a log's timestamps are its start plus the
+    simulated time; an answer is stamped inside the tick it answers). By time, not by position:
+    an answer the ECU sent again to a retransmitted ETC_TPS frame (a loaded host) is a second
+    STATUS frame of the same tick."""
     codec = dbc.Codec(dbc.load())
+    out: dict[int, float] = {}
     with can.LogReader(log) as reader:
-        return np.array([codec.decode(m.arbitration_id, m.data)[1][name] for m in reader
-                         if m.arbitration_id == 0x1A0])
+        msgs = list(reader)
+    t0 = next(m.timestamp for m in msgs if m.arbitration_id == 0x3F0)    # tick 0's ETC_PLANT_TRUTH
+    for m in msgs:
+        if m.arbitration_id == 0x1A0:
+            out[int((m.timestamp - t0) / 1e-3 + 1e-6)] = codec.decode(m.arbitration_id, m.data)[1][name]
+    return out
 
 
 def first_t(run, mask) -> float:
@@ -188,7 +196,7 @@ def test_supply_sag_to_9_v(ecu, tmp_path):
     assert set(run.state[run.t > 0.01]) == {STATE_NORMAL}     # a warning: control goes on
     # P0562 after 5 supply frames below 10 V: the frames at 0.70 .. 0.74 s
     count = status_signal(tmp_path / "sag.blf", "ActiveDtcCount")
-    assert np.nonzero(count)[0][0] * 1e-3 == pytest.approx(FAULT_AT + 0.040)
+    assert min(k for k, n in count.items() if n) * 1e-3 == pytest.approx(FAULT_AT + 0.040)
     assert np.abs(run.true_deg[run.t > 0.9] - 50.0).max() < 2.0
     assert state_after(state, STATE_NORMAL, dtcs)
 
