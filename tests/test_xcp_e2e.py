@@ -1,10 +1,11 @@
-"""pyxcp, the real XCP master, against a running ``ecu`` process over udp_multicast (a fresh
-group, hop_limit 0) with a realtime plant: connect, GET_ID (the A2L name; the EPK, as the A2L
-and ADDR_EPK give it), a locked resource before UNLOCK, upload and download of a
-characteristic that changes the next step's k1 (seen in ETC_ECU_STATUS on the bus), a refused
-out-of-range value, a structural characteristic (the response comes once the ECU has built the
-new controller, the control steps going on meanwhile), and a DAQ list of 8 measurements at
-the 1 ms event for 10 s of control steps without a gap in its counter or its timestamps.
+"""pyxcp, the real XCP master, against a running ``ecu`` process (forked by bench.nodes, as the
+bench's runs start it) over udp_multicast (a fresh group, hop_limit 0) with a realtime plant:
+connect, GET_ID (the A2L name; the EPK, as the A2L and ADDR_EPK give it), a locked resource
+before UNLOCK, upload and download of a characteristic that changes the next step's k1 (seen in
+ETC_ECU_STATUS on the bus), a refused out-of-range value, a structural characteristic (the
+response comes once the ECU has built the new controller, the control steps going on
+meanwhile), and a DAQ list of 8 measurements at the 1 ms event for 10 s of control steps
+without a gap in its counter or its timestamps.
 
 On a host loaded far beyond its cores (load average 10 on 2) the master's Python receive thread
 can fall behind by more than its socket's 4 MiB and lose DTOs there: the ECU sends every one."""
@@ -12,7 +13,6 @@ can fall behind by more than its socket's 4 MiB and lose DTOs there: the ECU sen
 from __future__ import annotations
 
 import os
-import signal
 import struct
 import subprocess
 import sys
@@ -62,33 +62,154 @@ class BusWatch:
 
 
 @pytest.fixture(scope="module")
-def session():
+def session(tmp_path_factory):
+    # the ECU and the realtime plant forked by bench.nodes, as the bench's runs start them (what
+    # python -m ecu and python -m plant are, without an interpreter's start-up and imports each);
+    # whatever fails here or in the tests, both are stopped
+    from bench.nodes import Node
+
+    tmp = tmp_path_factory.mktemp("xcp-session")
     group, port = fresh_udp_group()
     bus = ["-i", "udp_multicast", "-c", group, "--port", str(port)]
-    os.environ["ETC_XCP_SECRET"] = SECRET
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    ecu = subprocess.Popen([sys.executable, "-m", "ecu", *bus, "--controller", "bc", "--set", "xcp.rng_seed=3"],
-                           stderr=subprocess.PIPE, text=True, env=env)
-    banner = ecu.stderr.readline()
-    assert banner.startswith("ecu: controller"), banner
-    assert "XCP 0x600/0x601" in banner
-    plant = subprocess.Popen([sys.executable, "-m", "plant", *bus, "--scenario", "test1", "--mode", "realtime",
-                              "--duration", "60"], stderr=subprocess.PIPE, text=True, env=env)
-    from bench.xcp import master_app
-
-    config = bus_config(interface="udp_multicast", channel=group, port=port)
-    app = master_app(config)
+    os.environ["ETC_XCP_SECRET"] = SECRET               # (a node gets this process's environment)
+    ecu = plant = None
     try:
+        ecu = Node("ecu", [*bus, "--controller", "bc", "--set", "xcp.rng_seed=3"], tmp / "ecu.err")
+        banner = ecu.first_line(120)
+        assert banner.startswith("ecu: controller"), ecu.stderr()
+        assert "XCP 0x600/0x601" in banner
+        plant = Node("plant", [*bus, "--scenario", "test1", "--mode", "realtime", "--duration", "60"],
+                     tmp / "plant.err")
+        from bench.xcp import master_app
+
+        config = bus_config(interface="udp_multicast", channel=group, port=port)
+        app = master_app(config)
         yield app, config
     finally:
-        for proc in (plant, ecu):
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-        plant.communicate(timeout=20)
-        ecu.communicate(timeout=20)
+        for node in (plant, ecu):
+            if node is not None:
+                node.stop(grace_s=20)
         from pyxcp.config import reset_application
 
         reset_application()
+
+
+def test_a_session_left_by_an_exception_is_closed_without_pyxcp_logging_a_traceback():
+    # pyxcp's Master.__exit__ logs the traceback of whatever leaves its block; the commands'
+    # one-line errors, a Ctrl-C and etc-bench's SIGTERM leave it too (bench.xcp.session)
+    import logging
+
+    from bench.xcp import master_app, session
+    from dbc.cli import UsageError
+
+    group, port = fresh_udp_group()
+    config = bus_config(interface="udp_multicast", channel=group, port=port)
+    records: list[logging.LogRecord] = []
+    handler = logging.Handler()
+    handler.emit = records.append
+    bus, loggers = master_bus(config), []
+    try:
+        with pytest.raises(UsageError, match="the plant did not finish"):
+            with session("can", config=master_app(config), transport_layer_interface=bus) as x:
+                loggers += [x.logger, x.transport.logger]
+                for logger in loggers:
+                    logger.addHandler(handler)
+                raise UsageError("the plant did not finish within 80 s")
+        bus.shutdown()                        # (as daq and cal-latency do after the block)
+        time.sleep(0.3)                       # (a listener still in its 0.1 s recv would log now)
+    finally:
+        for logger in loggers:
+            logger.removeHandler(handler)
+        bus.shutdown()
+    assert [r.getMessage() for r in records if r.levelno >= logging.ERROR] == []
+
+
+def _bench_on_a_group_of_its_own(argv: list[str], timeout_s: float = 180.0):
+    """``etc-bench ARGV -i udp_multicast -c GROUP --port PORT`` on a fresh group, with a listener
+    of this test's own on it: (the completed process, the IDs of the frames it heard)."""
+    group, port = fresh_udp_group()
+    watch = BusWatch(bus_config(interface="udp_multicast", channel=group, port=port))
+    try:
+        out = subprocess.run([sys.executable, "-m", "bench", *argv, "-i", "udp_multicast", "-c", group,
+                              "--port", str(port)], capture_output=True, text=True, timeout=timeout_s)
+    finally:
+        watch.close()
+    return out, {fid for fid, _ in watch.frames}
+
+
+def test_cal_latency_runs_on_the_bus_given(tmp_path):
+    # -i/-c/--port as for etc-bench run: the nodes and the master on that bus, which a listener
+    # of this test's own hears (a fresh group of the command's own would leave it silent)
+    out, heard = _bench_on_a_group_of_its_own(["cal-latency", "--writes", "2", "--out", str(tmp_path)])
+    assert out.returncode == 0, out.stderr
+    assert "INFO" not in out.stdout and "Traceback" not in out.stdout + out.stderr    # (pyxcp's logging)
+    assert {0x600, 0x601, 0x0B0, 0x0A0} <= heard
+    assert "2 XCP writes of bc.k1" in out.stdout and "refused 0, no response seen 0" in out.stdout
+    assert "not seen within 0.3 s: 0" in out.stdout
+
+
+def test_daq_runs_on_the_bus_given_and_never_reports_a_run_it_missed(tmp_path):
+    # on the bus given (-i/-c/--port), where this test's listener hears the nodes and the
+    # master. A 0.05 s run is shorter than the master's set-up on most hosts, not on all:
+    # either the list started within the run and samples came, or the command says the run
+    # ended first (before, a host slow enough for the set-up to outlast the run got every
+    # sample reported "lost")
+    out, heard = _bench_on_a_group_of_its_own(["daq", "--duration", "0.05", "--out", str(tmp_path)])
+    assert {0x600, 0x601, 0x0B0, 0x0A0} <= heard
+    if out.returncode == 0:
+        received = int(out.stdout.split("DAQ samples received ")[1].split(",")[0])
+        assert received > 0, out.stdout
+    else:
+        assert out.returncode == 1
+        assert out.stderr.splitlines() == [ENDED_FIRST], out.stderr
+
+
+ENDED_FIRST = ("etc-bench: error: the plant's 0.05 s run ended before the DAQ list started: "
+               "give a longer --duration")
+
+
+def test_daq_says_so_when_the_run_ended_before_its_list_started(tmp_path, monkeypatch, capsys):
+    # the set-up made to begin only once the plant has finished, whatever the host's speed
+    import contextlib
+
+    from bench.cli import main
+    from bench.commands import daq
+
+    real = daq.node_pair
+
+    @contextlib.contextmanager
+    def plant_done_first(*args, **kwargs):
+        with real(*args, **kwargs) as (ecu, plant):
+            assert plant.wait(120) == 0
+            yield ecu, plant
+    monkeypatch.setattr(daq, "node_pair", plant_done_first)
+    assert main(["daq", "--duration", "0.05", "--out", str(tmp_path)]) == 1
+    assert capsys.readouterr().err.splitlines() == [ENDED_FIRST]
+
+
+def test_daq_reports_pyxcps_failed_set_up_in_one_line(tmp_path, monkeypatch, capsys):
+    # pyxcp raises a bare RuntimeError when the ECU's DAQ processor info does not come (seen
+    # inside the VM, where the ECU answered too late); daq's set-up turns it into its one line
+    from bench import xcp
+    from bench.cli import main
+
+    real = xcp.capture_class
+
+    def failing():
+        class Failing(real()):
+            def setup(self, *args, **kwargs):
+                raise RuntimeError("DAQ info from slave is incomplete; provide daq_info_override")
+        return Failing
+    monkeypatch.setattr(xcp, "capture_class", failing)
+    assert main(["daq", "--duration", "1", "--out", str(tmp_path)]) == 1
+    err = capsys.readouterr().err
+    assert err.splitlines() == ["etc-bench: error: XCP: the DAQ set-up failed: DAQ info from slave is incomplete; "
+                                "provide daq_info_override"], err
+
+
+
+# -- on the module's ECU and realtime plant (the session fixture): these tests last, so
+# that the other tests do not share the 2 cores with those two nodes (~0.8 core)
 
 
 def test_pyxcp_calibrates_the_running_ecu(session):
@@ -235,60 +356,6 @@ def test_pyxcp_daq_list_at_the_1ms_event(session):
     assert {s[1]["state"] for s in samples} <= {0, 1, 2, 3}
 
 
-def test_a_session_left_by_an_exception_is_closed_without_pyxcp_logging_a_traceback():
-    # pyxcp's Master.__exit__ logs the traceback of whatever leaves its block; the commands'
-    # one-line errors, a Ctrl-C and etc-bench's SIGTERM leave it too (bench.xcp.session)
-    import logging
-
-    from bench.xcp import master_app, session
-    from dbc.cli import UsageError
-
-    group, port = fresh_udp_group()
-    config = bus_config(interface="udp_multicast", channel=group, port=port)
-    records: list[logging.LogRecord] = []
-    handler = logging.Handler()
-    handler.emit = records.append
-    bus, loggers = master_bus(config), []
-    try:
-        with pytest.raises(UsageError, match="the plant did not finish"):
-            with session("can", config=master_app(config), transport_layer_interface=bus) as x:
-                loggers += [x.logger, x.transport.logger]
-                for logger in loggers:
-                    logger.addHandler(handler)
-                raise UsageError("the plant did not finish within 80 s")
-        bus.shutdown()                        # (as daq and cal-latency do after the block)
-        time.sleep(0.3)                       # (a listener still in its 0.1 s recv would log now)
-    finally:
-        for logger in loggers:
-            logger.removeHandler(handler)
-        bus.shutdown()
-    assert [r.getMessage() for r in records if r.levelno >= logging.ERROR] == []
-
-
-def _bench_on_a_group_of_its_own(argv: list[str], timeout_s: float = 180.0):
-    """``etc-bench ARGV -i udp_multicast -c GROUP --port PORT`` on a fresh group, with a listener
-    of this test's own on it: (the completed process, the IDs of the frames it heard)."""
-    group, port = fresh_udp_group()
-    watch = BusWatch(bus_config(interface="udp_multicast", channel=group, port=port))
-    try:
-        out = subprocess.run([sys.executable, "-m", "bench", *argv, "-i", "udp_multicast", "-c", group,
-                              "--port", str(port)], capture_output=True, text=True, timeout=timeout_s)
-    finally:
-        watch.close()
-    return out, {fid for fid, _ in watch.frames}
-
-
-def test_cal_latency_runs_on_the_bus_given(tmp_path):
-    # -i/-c/--port as for etc-bench run: the nodes and the master on that bus, which a listener
-    # of this test's own hears (a fresh group of the command's own would leave it silent)
-    out, heard = _bench_on_a_group_of_its_own(["cal-latency", "--writes", "2", "--out", str(tmp_path)])
-    assert out.returncode == 0, out.stderr
-    assert "INFO" not in out.stdout and "Traceback" not in out.stdout + out.stderr    # (pyxcp's logging)
-    assert {0x600, 0x601, 0x0B0, 0x0A0} <= heard
-    assert "2 XCP writes of bc.k1" in out.stdout and "refused 0, no response seen 0" in out.stdout
-    assert "not seen within 0.3 s: 0" in out.stdout
-
-
 def test_an_xcp_error_of_the_ecu_leaves_a_session_as_one_line(session):
     # DAQ before the seed & key: the ECU answers ERR_ACCESS_LOCKED (0x25); the commands built on
     # bench.xcp.session report that in one line, not with pyxcp's exception and its traceback
@@ -305,62 +372,3 @@ def test_an_xcp_error_of_the_ecu_leaves_a_session_as_one_line(session):
     finally:
         bus.shutdown()
     assert str(err.value) == "XCP: the ECU answered ERR_ACCESS_LOCKED to FREE_DAQ"
-
-
-def test_daq_runs_on_the_bus_given_and_never_reports_a_run_it_missed(tmp_path):
-    # on the bus given (-i/-c/--port), where this test's listener hears the nodes and the
-    # master. A 0.05 s run is shorter than the master's set-up on most hosts, not on all:
-    # either the list started within the run and samples came, or the command says the run
-    # ended first (before, a host slow enough for the set-up to outlast the run got every
-    # sample reported "lost")
-    out, heard = _bench_on_a_group_of_its_own(["daq", "--duration", "0.05", "--out", str(tmp_path)])
-    assert {0x600, 0x601, 0x0B0, 0x0A0} <= heard
-    if out.returncode == 0:
-        received = int(out.stdout.split("DAQ samples received ")[1].split(",")[0])
-        assert received > 0, out.stdout
-    else:
-        assert out.returncode == 1
-        assert out.stderr.splitlines() == [ENDED_FIRST], out.stderr
-
-
-ENDED_FIRST = ("etc-bench: error: the plant's 0.05 s run ended before the DAQ list started: "
-               "give a longer --duration")
-
-
-def test_daq_says_so_when_the_run_ended_before_its_list_started(tmp_path, monkeypatch, capsys):
-    # the set-up made to begin only once the plant has finished, whatever the host's speed
-    import contextlib
-
-    from bench.cli import main
-    from bench.commands import daq
-
-    real = daq.node_pair
-
-    @contextlib.contextmanager
-    def plant_done_first(*args, **kwargs):
-        with real(*args, **kwargs) as (ecu, plant):
-            assert plant.wait(120) == 0
-            yield ecu, plant
-    monkeypatch.setattr(daq, "node_pair", plant_done_first)
-    assert main(["daq", "--duration", "0.05", "--out", str(tmp_path)]) == 1
-    assert capsys.readouterr().err.splitlines() == [ENDED_FIRST]
-
-
-def test_daq_reports_pyxcps_failed_set_up_in_one_line(tmp_path, monkeypatch, capsys):
-    # pyxcp raises a bare RuntimeError when the ECU's DAQ processor info does not come (seen
-    # inside the VM, where the ECU answered too late); daq's set-up turns it into its one line
-    from bench import xcp
-    from bench.cli import main
-
-    real = xcp.capture_class
-
-    def failing():
-        class Failing(real()):
-            def setup(self, *args, **kwargs):
-                raise RuntimeError("DAQ info from slave is incomplete; provide daq_info_override")
-        return Failing
-    monkeypatch.setattr(xcp, "capture_class", failing)
-    assert main(["daq", "--duration", "1", "--out", str(tmp_path)]) == 1
-    err = capsys.readouterr().err
-    assert err.splitlines() == ["etc-bench: error: XCP: the DAQ set-up failed: DAQ info from slave is incomplete; "
-                                "provide daq_info_override"], err
