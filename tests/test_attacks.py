@@ -8,6 +8,7 @@ what the ECU reports over UDS (read by the attacker, and by the test's own UDS t
 from __future__ import annotations
 
 import re
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -204,19 +205,32 @@ def test_security_access_brute_force_is_throttled(bench):
     valve_followed_the_ecu(bench.log)
 
 
-def _attack_alone(bus: list[str], *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "bench", "attack", *args, *bus],
-                          capture_output=True, text=True, timeout=60)
+@pytest.fixture
+def attack_alone(monkeypatch, capsys):
+    """``attack_alone(BUS, NAME, *ARGS)``: ``etc-bench attack NAME ARGS BUS`` in this process (its
+    command line's main(), without an interpreter's start-up and imports), as a CompletedProcess:
+    its exit code and what it printed. An exception it did not turn into its one-line error
+    fails the test where the process would have printed a traceback."""
+    from bench.cli import main
+
+    monkeypatch.setattr(signal, "signal", lambda *a: None)   # keep pytest's handlers (the CLI installs its own)
+
+    def call(bus: list[str], *args: str) -> subprocess.CompletedProcess:
+        capsys.readouterr()
+        code = main(["attack", *args, *bus])
+        out = capsys.readouterr()
+        return subprocess.CompletedProcess(["etc-bench", "attack", *args, *bus], code, out.out, out.err)
+    return call
 
 
-def test_an_attack_on_a_bus_where_no_node_answers_is_an_error():
+def test_an_attack_on_a_bus_where_no_node_answers_is_an_error(attack_alone):
     # a wrong channel: the attacker hears only its own frames (udp_multicast hands them back, a
     # flood's 400 all alike) and no UDS answer; before, it printed a report of nothing and exit 0
     group, port = fresh_udp_group()
     bus = ["-i", "udp_multicast", "-c", group, "--port", str(port)]
     for args in (("flood", "--count", "400", "--duration", "1"),
                  ("spoof", "--duration", "0.5", "--no-uds")):
-        p = _attack_alone(bus, *args)
+        p = attack_alone(bus, *args)
         assert p.returncode == 1, p.stdout + p.stderr
         assert p.stdout == "" and "Traceback" not in p.stderr
         uds = "" if "--no-uds" in args else " and no UDS answer"
@@ -225,14 +239,14 @@ def test_an_attack_on_a_bus_where_no_node_answers_is_an_error():
                             p.stderr.splitlines()[-1]), p.stderr
 
 
-def test_an_ecu_that_only_answers_uds_is_a_target(tmp_path):
+def test_an_ecu_that_only_answers_uds_is_a_target(tmp_path, attack_alone):
     # the ECU alone (no plant: it sends nothing by itself in lockstep) answers the UDS report
     group, port = fresh_udp_group()
     bus = ["-i", "udp_multicast", "-c", group, "--port", str(port)]
     ecu = Node("ecu", [*bus, "--controller", "pid"], tmp_path / "ecu.err")
     try:
         assert ecu.first_line(120).startswith("ecu: controller"), ecu.stderr()
-        p = _attack_alone(bus, "fuzz", "--count", "50", "--duration", "0.5", "--seed", "3")
+        p = attack_alone(bus, "fuzz", "--count", "50", "--duration", "0.5", "--seed", "3")
         assert p.returncode == 0, p.stderr
         assert "ECU state: Init" in p.stdout.splitlines() and "no answer" not in p.stdout, p.stdout
     finally:
