@@ -5,10 +5,12 @@ request gets a well-formed positive or negative response."""
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import functools
+import io
+import pickle
 import struct
+import types
 
 import pytest
 import udsoncan
@@ -19,6 +21,7 @@ from dbc.codec import FrameError
 from ecu import calibration
 from ecu.diagnostics import dids
 from ecu.node import DiagLink, EcuCore
+from ecu.node.builder import ControllerBuilder
 from ecu.diagnostics.uds import GENERAL_REJECT, NRC_NAMES, is_valid_response
 from uds_tester import key_of
 
@@ -36,16 +39,60 @@ FUZZ = settings(derandomize=True, deadline=None, suppress_health_check=[HealthCh
                 max_examples=300)
 
 
+class _Pickler(pickle.Pickler):
+    """Pickles an EcuCore as copy.deepcopy copies it: CODEC shared (deepcopy's memo had it), the
+    functions shared (deepcopy's atomic ones: the lambdas and closures pickle cannot name), the
+    DID table left out (its closures see the core they were built for: built again for the
+    copy), a ControllerBuilder as its __deepcopy__ (nothing under way)."""
+
+    def __init__(self, file, core: EcuCore):
+        super().__init__(file, protocol=4)          # (deepcopy's __reduce_ex__(4))
+        self.shared: list = []
+        self._dids = core.uds.dids
+
+    def persistent_id(self, obj):
+        if obj is CODEC or obj is self._dids or isinstance(obj, types.FunctionType):
+            self.shared.append(obj)
+            return len(self.shared) - 1
+        return None
+
+    def reducer_override(self, obj):
+        if type(obj) is ControllerBuilder:
+            assert not obj.busy
+            return ControllerBuilder, (obj.build,)
+        return NotImplemented
+
+
 @functools.cache
-def _template(controller: str) -> EcuCore:
-    return make_core(controller, FUZZ_SEED)
+def _template(controller: str) -> tuple[bytes, list]:
+    """One ECU of ``controller`` built on first use (building sbcklf's gain map takes 0.2 s),
+    pickled: (the bytes, the objects they share)."""
+    core, buf = make_core(controller, FUZZ_SEED), io.BytesIO()
+    pickler = _Pickler(buf, core)
+    pickler.dump(core)
+    return buf.getvalue(), pickler.shared
 
 
 def fresh(controller: str) -> EcuCore:
-    """A new ECU (a deep copy of one built on first use: building sbcklf's gain map takes 0.2 s)."""
-    core = copy.deepcopy(_template(controller), {id(CODEC): CODEC})
+    """A new ECU: the pickled one loaded, a deep copy of it as copy.deepcopy would make (~1 ms
+    where deepcopy took ~5: 2700 of them in this file)."""
+    blob, shared = _template(controller)
+    unpickler = pickle.Unpickler(io.BytesIO(blob))
+    unpickler.persistent_load = shared.__getitem__
+    core = unpickler.load()
     core.uds.dids = dids.build(core)              # the DID closures must see the copy
     return core
+
+
+def test_each_fresh_ecu_is_a_copy_of_its_own():
+    # what the properties rely on: no state of one example's ECU in the next one's, and its DIDs
+    # read itself (0xF186: the active session), not the ECU it was copied from
+    a, b = fresh("pid"), fresh("pid")
+    assert a.diag_request(b"\x10\x03", 0.0)[0] == 0x50
+    assert a.diag_request(b"\x22\xf1\x86", 0.0) == b"\x62\xf1\x86\x03"
+    assert b.diag_request(b"\x22\xf1\x86", 0.0) == b"\x62\xf1\x86\x01"
+    assert fresh("pid").diag_request(b"\x22\xf1\x86", 0.0) == b"\x62\xf1\x86\x01"
+    assert a.controller is not b.controller and a.uds.dtcs is not b.uds.dtcs and a.codec is b.codec is CODEC
 
 
 def valid_frame(name: str):
