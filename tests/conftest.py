@@ -9,7 +9,7 @@ from __future__ import annotations
 import pytest
 
 from ecu import calibration
-from support import CODEC, make_core
+from support import CODEC, make_core, reaped
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -49,3 +49,11 @@ def pytest_collection_modifyitems(config, items):
     ``--dist loadfile`` (the default, pyproject.toml) hands whole modules to its workers in this
     order, so the long ones start at once and the short ones fill the end of the run."""
     items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+
+
+@pytest.fixture
+def reap():
+    """``reap(subprocess.Popen(...))`` -> the process, killed and waited for at the test's end
+    if it still runs (an assertion failed before the test stopped it): no node left behind."""
+    with reaped() as reap:
+        yield reap

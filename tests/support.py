@@ -178,6 +178,33 @@ class InProcessBuilder:
     close = cancel
 
 
+def end(proc: subprocess.Popen) -> None:
+    """SIGKILL to ``proc`` if it still runs, then its exit waited for and its pipes closed."""
+    if proc.poll() is None:
+        proc.kill()
+    proc.wait()
+    for pipe in (proc.stdin, proc.stdout, proc.stderr):
+        if pipe is not None:
+            pipe.close()
+
+
+@contextlib.contextmanager
+def reaped():
+    """``with reaped() as reap: proc = reap(subprocess.Popen(...))``: every process given that
+    still runs when the block ends (an assertion failed before its stop) is killed and waited
+    for, so that a failing test leaves no node running (conftest's ``reap`` fixture: the test)."""
+    procs: list[subprocess.Popen] = []
+
+    def reap(proc: subprocess.Popen) -> subprocess.Popen:
+        procs.append(proc)
+        return proc
+    try:
+        yield reap
+    finally:
+        for proc in reversed(procs):
+            end(proc)
+
+
 @contextlib.contextmanager
 def bench_process(argv: list[str], *, group: bool = False, **popen):
     """``python -m bench ARGV``, stdout and stderr piped (text), in a session of its own with

@@ -39,7 +39,9 @@ class Bench:
         self.plant = self.attacker = None
         self.ecu = Node("ecu", [*self.bus, "--controller", "pid", "--set", "uds.rng_seed=5"], tmp / "ecu.err")
         first = self.ecu.first_line(120)
-        assert first.startswith("ecu: controller"), self.ecu.stderr()
+        if not first.startswith("ecu: controller"):
+            self.ecu.stop(grace_s=0)                   # (the fixture's teardown never comes)
+            raise AssertionError(self.ecu.stderr())
 
     def attack(self, *args: str, timeout: float = 120) -> tuple[str, str]:
         """Run the attack while the plant runs; returns (attacker's stdout, plant's stderr)."""

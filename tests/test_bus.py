@@ -48,7 +48,7 @@ def test_a_node_socket_queues_about_ten_times_the_kernels_default():
     assert held["node"] >= 8 * held["plain"], held   # 2,520 in 1 MiB (the kernel doubles it)
 
 
-def test_a_node_on_another_bitrate_than_the_dbcs_says_so_in_one_warning_and_runs():
+def test_a_node_on_another_bitrate_than_the_dbcs_says_so_in_one_warning_and_runs(reap):
     """-b/--bitrate or python-can's CAN_BITRATE other than the DBC's BA_ "Baudrate" (read here
     from the file's text): one warning line naming both rates, after the banner, and the node
     runs on (it waits for its peer, and gives up on it as it would at any rate); the DBC's own
@@ -65,9 +65,9 @@ def test_a_node_on_another_bitrate_than_the_dbcs_says_so_in_one_warning_and_runs
 
     def start(module, *args, env=None):
         group, port = fresh_udp_group()
-        return subprocess.Popen([sys.executable, "-m", module, "-i", "udp_multicast", "-c", group, "--port",
-                                 str(port), "--peer-timeout", "1", *args], stderr=subprocess.PIPE, text=True,
-                                env={**os.environ, **(env or {})})
+        return reap(subprocess.Popen([sys.executable, "-m", module, "-i", "udp_multicast", "-c", group, "--port",
+                                      str(port), "--peer-timeout", "1", *args], stderr=subprocess.PIPE, text=True,
+                                     env={**os.environ, **(env or {})}))
     procs = {"plant -b": start("plant", "-b", str(other)),
              "ecu CAN_BITRATE": start("ecu", env={"CAN_BITRATE": str(other)}),
              "plant -b declared": start("plant", "-b", declared),

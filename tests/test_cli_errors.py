@@ -641,17 +641,17 @@ def test_ecu_whose_plant_never_sends():
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_signals_end_both_nodes_cleanly_with_logs_flushed(tmp_path, sig):
+def test_signals_end_both_nodes_cleanly_with_logs_flushed(tmp_path, sig, reap):
     bus = fresh_bus()
     ecu_log, plant_log = tmp_path / "ecu.asc", tmp_path / "plant.blf"
-    ecu = subprocess.Popen([sys.executable, "-m", "ecu", *bus, "--log", str(ecu_log)],
-                           stderr=subprocess.PIPE, text=True)
+    ecu = reap(subprocess.Popen([sys.executable, "-m", "ecu", *bus, "--log", str(ecu_log)],
+                                stderr=subprocess.PIPE, text=True))
     # the plant starts once the ECU is on the bus (its banner), as bench.runner starts them: the
     # ECU's start-up (imports, the estimator kernels from numba's cache) can outlast the 2 s
     ecu_first = ecu.stderr.readline()
     assert ecu_first.startswith("ecu: controller"), ecu_first
-    plant = subprocess.Popen([sys.executable, "-m", "plant", *bus, "--scenario", "test1", "--mode", "realtime",
-                              "--log", str(plant_log)], stderr=subprocess.PIPE, text=True)
+    plant = reap(subprocess.Popen([sys.executable, "-m", "plant", *bus, "--scenario", "test1", "--mode", "realtime",
+                                   "--log", str(plant_log)], stderr=subprocess.PIPE, text=True))
     first = plant.stderr.readline()            # the plant is up (handlers installed) ...
     assert first.startswith("plant: test1")
     time.sleep(2.0)                            # ... and running
@@ -969,14 +969,14 @@ def test_an_output_file_that_cannot_be_replaced_or_chmodded_is_still_written(tmp
     assert err.value.filename == str(tmp_path / "no-such-folder" / "x.toml")
 
 
-def test_a_working_page_that_cannot_be_saved_at_the_exit_is_an_error_and_a_non_zero_exit(tmp_path):
+def test_a_working_page_that_cannot_be_saved_at_the_exit_is_an_error_and_a_non_zero_exit(tmp_path, reap):
     # the save runs at the stop (a SIGTERM, a clean exit 0 otherwise): its folder made a file in
     # the meantime, it was a line on stderr and exit 0, as if the page had been saved
     for broken in (False, True):
         folder = tmp_path / f"broken{broken}"
         target = folder / "cal.toml"
-        ecu = subprocess.Popen([sys.executable, "-m", "ecu", *fresh_bus(), "--save-calibration", str(target)],
-                               stderr=subprocess.PIPE, text=True)
+        ecu = reap(subprocess.Popen([sys.executable, "-m", "ecu", *fresh_bus(), "--save-calibration", str(target)],
+                                    stderr=subprocess.PIPE, text=True))
         assert ecu.stderr.readline().startswith("ecu: controller")
         if broken:
             folder.rmdir()                                    # (check_writable made it at the start)

@@ -28,6 +28,7 @@ from plant import scenarios
 from plant.faults import Fault, parse_fault
 from plant.node import PlantSim
 from plant.params import ThrottleParams
+from support import end, reaped
 from uds_tester import uds_client
 
 pytestmark = pytest.mark.slow
@@ -45,7 +46,9 @@ class Ecu:
         self.proc = subprocess.Popen([sys.executable, "-m", "ecu", *self.bus_args, "--set", "uds.rng_seed=11", *args],
                                      stderr=subprocess.PIPE, text=True)
         self.banner = self.proc.stderr.readline()       # printed once the bus is open
-        assert self.banner.startswith("ecu: controller"), self.banner
+        if not self.banner.startswith("ecu: controller"):
+            end(self.proc)                               # (no ECU left running)
+            raise AssertionError(self.banner)
         self.err = ""
 
     def tester(self):
@@ -55,7 +58,11 @@ class Ecu:
     def stop(self, sig=signal.SIGTERM) -> str:
         if self.proc.poll() is None:
             self.proc.send_signal(sig)
-        _, rest = self.proc.communicate(timeout=20)
+        try:
+            _, rest = self.proc.communicate(timeout=20)
+        except subprocess.TimeoutExpired:
+            end(self.proc)                               # (not left running)
+            raise
         self.err = self.banner + rest
         return self.err
 
@@ -238,14 +245,14 @@ def sender_was_cyclic(log: Path) -> bool:
 def kill_plant(ecu: Ecu, mode: str) -> None:
     # SCHED_FIFO, as the ECU's: the other tests running beside this one (pytest-xdist) do not
     # delay the realtime plant's ticks, which would make the valve follow late commands
-    plant = subprocess.Popen([sys.executable, "-m", "plant", *ecu.bus_args, "--scenario", "test1", "--mode", mode,
-                              "--rt-priority", "20"], stderr=subprocess.PIPE, text=True)
-    assert plant.stderr.readline().startswith("plant: test1")
-    time.sleep(1.0)                                            # running
-    assert plant.poll() is None
-    plant.kill()
-    plant.wait(timeout=10)
-    plant.stderr.close()
+    with reaped() as reap:                                     # (killed whatever fails)
+        plant = reap(subprocess.Popen([sys.executable, "-m", "plant", *ecu.bus_args, "--scenario", "test1",
+                                       "--mode", mode, "--rt-priority", "20"], stderr=subprocess.PIPE, text=True))
+        assert plant.stderr.readline().startswith("plant: test1")
+        time.sleep(1.0)                                        # running
+        assert plant.poll() is None
+        plant.kill()
+        plant.wait(timeout=10)
     time.sleep(1.3)                                            # past the 1 s backstop (see below)
 
 

@@ -13,6 +13,7 @@ import pytest
 
 import dbc
 from dbc.bus import fresh_udp_group
+from support import reaped
 
 pytestmark = pytest.mark.slow
 asammdf = pytest.importorskip("asammdf")
@@ -23,13 +24,14 @@ def logs(tmp_path_factory):
     out = tmp_path_factory.mktemp("mdf")
     group, port = fresh_udp_group()
     bus = ["-i", "udp_multicast", "-c", group, "--port", str(port)]
-    ecu = subprocess.Popen([sys.executable, "-m", "ecu", *bus, "--log", str(out / "run.blf")],
-                           stderr=subprocess.PIPE, text=True)
-    assert ecu.stderr.readline().startswith("ecu: controller")
-    plant = subprocess.run([sys.executable, "-m", "plant", *bus, "--scenario", "step", "--duration", "0.8",
-                            "--log", str(out / "run.mf4")], capture_output=True, text=True, timeout=120)
-    ecu.terminate()
-    ecu.communicate(timeout=20)
+    with reaped() as reap:                      # (the ECU killed whatever fails)
+        ecu = reap(subprocess.Popen([sys.executable, "-m", "ecu", *bus, "--log", str(out / "run.blf")],
+                                    stderr=subprocess.PIPE, text=True))
+        assert ecu.stderr.readline().startswith("ecu: controller")
+        plant = subprocess.run([sys.executable, "-m", "plant", *bus, "--scenario", "step", "--duration", "0.8",
+                                "--log", str(out / "run.mf4")], capture_output=True, text=True, timeout=120)
+        ecu.terminate()
+        ecu.communicate(timeout=20)
     assert plant.returncode == 0, plant.stderr
     (out / "plant.err").write_text(plant.stderr)
     return out / "run.mf4", out / "run.blf"

@@ -18,6 +18,7 @@ import can
 import pytest
 
 from dbc.bus import bus_config, fresh_udp_group, open_bus
+from support import end
 
 pytestmark = pytest.mark.slow
 
@@ -35,19 +36,23 @@ def tester():
     ecu = subprocess.Popen([sys.executable, "-m", "ecu", "-i", "udp_multicast", "-c", group, "--port", str(port),
                             "--controller", "bc", "--set", f"uds.s3_timeout_s={S3_S}"],
                            stderr=subprocess.PIPE, text=True, env=env)
-    banner = ecu.stderr.readline()
-    assert banner.startswith("ecu: controller"), banner
-    config = bus_config(interface="udp_multicast", channel=group, port=port)
-    assert config["hop_limit"] == 0
-    bus = open_bus(config)
-    t = RawTester(bus)
+    bus = None
     try:
-        yield t, ecu
+        banner = ecu.stderr.readline()
+        assert banner.startswith("ecu: controller"), banner
+        config = bus_config(interface="udp_multicast", channel=group, port=port)
+        assert config["hop_limit"] == 0
+        bus = open_bus(config)
+        yield RawTester(bus), ecu
     finally:
-        bus.shutdown()
+        if bus is not None:
+            bus.shutdown()
         if ecu.poll() is None:
             ecu.send_signal(signal.SIGTERM)
-        ecu.communicate(timeout=30)
+        try:
+            ecu.communicate(timeout=30)
+        finally:
+            end(ecu)                            # (killed if SIGTERM did not end it)
 
 
 class RawTester:
