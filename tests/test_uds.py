@@ -750,3 +750,18 @@ def test_while_a_segmented_answer_is_under_way_only_the_functional_keep_alive_is
     assert ecu.core.uds.session == 3
     ecu.core.uds.tick(start + 10.0)
     assert ecu.core.uds.session == 1
+
+
+@pytest.mark.parametrize("request_, response, valid", [
+    ("3e00", "7e00", True), ("3e00", "7e", False), ("3e00", "7e01", False),       # echo of the sub-function
+    ("1083", "5003003201f4", True), ("1003", "5001003201f4", False),          # ... without bit 7
+    ("1101", "5101", True), ("2701", "6701aabbccdd", True), ("2701", "6702aabbccdd", False),
+    ("22f186", "62f18601", True), ("22f186", "62f18701", False), ("22f186", "62", False),   # the DID
+    ("2ef19041", "6ef190", True), ("2ef19041", "6e", False),
+    ("14ffffff", "54", True), ("1902ff", "5902ff", True), ("1902ff", "5903ff", False),
+    ("3e00", "7f3e12", True), ("3e00", "7f1012", False), ("3e00", "7f3e99", False),  # 0x99: no such NRC
+])
+def test_a_valid_answer_is_told_by_iso_14229s_rules(request_, response, valid):
+    """is_valid_response, which the fuzz tests rely on, against hand-written ISO 14229-1 cases:
+    SID + 0x40, the echo of the sub-function or data identifier, 7F SID NRC."""
+    assert is_valid_response(bytes.fromhex(request_), bytes.fromhex(response)) is valid

@@ -546,4 +546,12 @@ def is_valid_response(request: bytes, response: bytes | None, functional: bool =
         return len(request) >= 2 and request[0] in (DSC, ECU_RESET, TESTER_PRESENT) and bool(request[1] & 0x80)
     if len(response) == 3 and response[0] == 0x7F:
         return response[1] == request[0] and response[2] in NRC_NAMES
-    return len(response) >= 1 and response[0] == (request[0] + 0x40) & 0xFF
+    if not request or len(response) < 1 or response[0] != (request[0] + 0x40) & 0xFF:
+        return False
+    # a positive response repeats the sub-function (its suppressPosRspMsgIndicationBit clear) or
+    # the first data identifier (ISO 14229-1: 10, 11, 19, 27, 3E; 22, 2E)
+    if request[0] in (DSC, ECU_RESET, READ_DTC, SECURITY, TESTER_PRESENT):
+        return len(request) >= 2 and len(response) >= 2 and response[1] == request[1] & 0x7F
+    if request[0] in (RDBI, WDBI):
+        return len(request) >= 3 and response[1:3] == request[1:3]
+    return True
