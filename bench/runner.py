@@ -161,15 +161,21 @@ def check(spec: RunSpec) -> None:
     """What a run asks of its nodes, checked as they will check it, before any node starts: the
     seed, scenario, duration and sensor noise (plant.noise.rng_for, plant.scenarios.get,
     dbc.cli.check_seconds, plant.noise.make_noise), the plant and its overrides (plant.units), its faults
-    (plant.faults.parse_fault), the ECU's calibration overrides (ecu.calibration.load) and
-    injections (ecu.diagnostics.inject.parse_inject). A one-line UsageError for the first wrong."""
+    (plant.faults.parse_fault), the ECU's controller (ecu.control.registry.controller_class),
+    calibration overrides (ecu.calibration.load) and injections
+    (ecu.diagnostics.inject.parse_inject). A one-line UsageError for the first wrong."""
     from dbc.cli import parse_assignments
     from ecu import calibration
+    from ecu.control.registry import controller_class
     from ecu.diagnostics.inject import parse_inject
     from plant import scenarios, units
     from plant.faults import parse_fault
     from plant.noise import make_noise, rng_for
 
+    try:
+        controller_class(spec.controller)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
     check_seconds(spec.duration_s, "--duration")
     try:
         rng_for(spec.seed, "check")

@@ -95,3 +95,22 @@ def test_a_run_takes_no_bus_from_pythons_can_configuration(tmp_path, monkeypatch
         main(["run", "--help"])
     text = " ".join(capsys.readouterr().out.split())
     assert "fresh udp_multicast group" in text and "~/.canrc" in text
+
+
+@pytest.mark.parametrize("command", ["daq", "cal-latency", "run"])
+def test_an_unknown_controller_is_the_ecus_line_before_any_node(command, tmp_path, monkeypatch, capsys):
+    """A --controller the ECU would refuse is refused in the ECU's own words (a real ``ecu``
+    process says them), before any node starts."""
+    from bench import runner
+    from bench.cli import main
+    from bench.commands import cal_latency, daq
+
+    group, port = fresh_udp_group()
+    proc = subprocess.run([sys.executable, "-m", "ecu", "-i", "udp_multicast", "-c", group, "--port", str(port),
+                           "--controller", "nope"], capture_output=True, text=True, timeout=60)
+    (line,) = proc.stderr.splitlines()
+    assert proc.returncode != 0 and line.startswith("ecu: error: "), proc.stderr
+    for module in (daq, cal_latency, runner):
+        monkeypatch.setattr(module, "node_pair", _no_node)
+    assert main([command, "--controller", "nope", "--out", str(tmp_path / "out")]) == 1
+    assert capsys.readouterr().err.splitlines() == [f"etc-bench: error: {line.removeprefix('ecu: error: ')}"]

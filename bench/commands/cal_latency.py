@@ -88,8 +88,9 @@ def _do_cal_latency(args: argparse.Namespace) -> int:
     controller = args.controller or _RUNS.get(char.section, char.section)
     check_k1 = char.name == "bc.k1" and controller == "bc"
     duration_s = 10 + args.writes                 # the plant's run: 10 s beside the writes' 0.3 s each
-    # the plant's arguments, checked as etc-bench run checks them (here only its duration can be
-    # wrong, from a --writes so large): one line before any node starts
+    # the nodes' arguments, checked as etc-bench run checks them, one line before any node
+    # starts: the controller, then the run's duration (wrong only from a --writes so large)
+    check(RunSpec(controller=controller, scenario="test1", mode="realtime"))
     try:
         check(RunSpec(controller=controller, scenario="test1", mode="realtime", duration_s=duration_s))
     except UsageError as exc:

@@ -38,13 +38,8 @@ def _do_run(args: argparse.Namespace) -> int:
     from bench import runner
     from bench.logs import read_log
     from bench.metrics import score
-    from ecu.control.registry import controller_class
 
     check_rt_priority(args.rt_priority)
-    try:
-        controller_class(args.controller)     # a typo: its one-line error before the kernels load
-    except ValueError as exc:
-        raise UsageError(str(exc)) from None
     spec = runner.RunSpec(controller=args.controller, scenario=args.scenario, seed=args.seed,
                           noise=args.noise, noise_level_deg=args.noise_level, mode=args.mode,
                           duration_s=args.duration, plant=args.plant, plant_set=args.plant_set,
