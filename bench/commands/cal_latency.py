@@ -25,7 +25,7 @@ from bench import xcp
 from bench.commands.common import add_log_format, add_run_bus_arguments, session_bus
 from bench.periods import GAP_FACTOR, analyze_periods
 from bench.runner import RunSpec, check, ecu_steps_line, node_pair
-from dbc.cli import UsageError, check_rt_priority
+from dbc.cli import UsageError, check_rt_priority, check_seconds
 
 
 def add_subparser(subparsers) -> None:
@@ -92,7 +92,7 @@ def _do_cal_latency(args: argparse.Namespace) -> int:
     # starts: the controller, then the run's duration (wrong only from a --writes so large)
     check(RunSpec(controller=controller, scenario="test1", mode="realtime"))
     try:
-        check(RunSpec(controller=controller, scenario="test1", mode="realtime", duration_s=duration_s))
+        check_seconds(duration_s, "--duration")
     except UsageError as exc:
         raise UsageError(f"--writes {args.writes}: the plant's run of 10 + {args.writes} s: {exc}") from None
     values = _values(char, cal)
