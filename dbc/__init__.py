@@ -12,6 +12,7 @@ Everything that passes between the ECU and the plant is a frame of this database
 
 from __future__ import annotations
 
+import collections
 import functools
 import logging
 from importlib import resources
@@ -67,9 +68,10 @@ def load(path: str | Path | None = None) -> cantools.database.can.Database:
         raise DbcError(f"malformed DBC file {path}: {reason(exc)}") from None
     finally:
         cantools_log.removeFilter(_not_overwriting)
-    names = {m.name for m in db.messages}
-    if len(names) < len(db.messages):    # (cantools keeps the last of two of one name, with a warning)
-        twice = sorted({m.name for m in db.messages if sum(o.name == m.name for o in db.messages) > 1})
+    counts = collections.Counter(m.name for m in db.messages)
+    names = set(counts)
+    twice = sorted(n for n, c in counts.items() if c > 1)
+    if twice:                            # (cantools keeps the last of two of one name, with a warning)
         raise DbcError(f"DBC file {path}: two messages named {', '.join(twice)}")
     seen: dict[tuple[int, bool], str] = {}
     for m in db.messages:                # (cantools keeps the last of two on one ID, with a warning)
