@@ -10,8 +10,9 @@
 The attacker has the DBC (so it computes valid E2E CRCs and alive counters) but not the SecOC
 key. Attacks (each bounded by ``--count`` frames or attempts and ``--duration`` seconds):
 
-``spoof``       for every ETC_TPS frame on the bus, an ETC_MOTOR_CMD with the counter the ECU's
-                answer will carry, a valid CRC, MotorEnable 1 and full duty (+100 %), and with
+``spoof``       for every ETC_TPS frame on the bus, an ETC_MOTOR_CMD with the step (CMD_Step) the
+                ECU's answer will carry, the alive counter after the last genuine command's, a
+                valid CRC, MotorEnable 1 and full duty (+100 %), and with
                 every 10th an ETC_SUPPLY of 5.5 V (the ECU's limp-home below 6 V) with a valid
                 CRC and the next counter; the MAC and freshness fields are random (``--seed``):
                 without the key it cannot do better
@@ -61,6 +62,7 @@ class Watch:
     full_duty: int = 0             # of them with |duty| >= 99 %
     max_error_deg: float = 0.0     # max |true angle - ECU target| (paired by alive counter)
     max_true_deg: float = -math.inf
+    cmd_counter: int = 15          # the alive counter of the last genuine ETC_MOTOR_CMD
     tps_periods: list = field(default_factory=list)
     _truth: dict = field(default_factory=dict)
     _last_tps: float | None = None
@@ -80,6 +82,7 @@ class Watch:
         c = v[spec.counter_signal]
         if spec.name == dbc.MOTOR_CMD:
             self.commands += 1
+            self.cmd_counter = c
             self.full_duty += abs(v["DutyCycle_pct"]) >= 99.0 and v["MotorEnable"] == 1
         elif spec.name == dbc.TRUTH:
             self._truth[c] = v["TrueAngle_deg"]
@@ -137,8 +140,8 @@ class Attacker:
             msg = self.drain(0.05)
             if msg is None or msg.arbitration_id != tps_id or len(msg.data) != codec.spec(dbc.TPS).length:
                 continue
-            frames = [(cmd, codec.encode(dbc.MOTOR_CMD, {"MotorEnable": 1, "DutyCycle_pct": 100.0},
-                                         msg.data[1] & 0xF))]
+            forged = {"MotorEnable": 1, "DutyCycle_pct": 100.0, cmd.step_signal: msg.data[1] & 0xF}
+            frames = [(cmd, codec.encode(dbc.MOTOR_CMD, forged, (self.watch.cmd_counter + 1) & 0xF))]
             if commands % 10 == 0:
                 frames.append((supply, codec.encode(dbc.SUPPLY, {"SupplyVoltage_V": 5.5}, supplies)))
             for spec, encoded in frames:

@@ -6,7 +6,8 @@ ecu/node):
     ETC_PLANT_TRUTH(k)  [ETC_PEDAL, ETC_SUPPLY]  ETC_TPS(k)  ETC_ECU_STATUS(k)  ETC_MOTOR_CMD(k)
 
 TRUTH and TPS carry k mod 16 as their alive counter and the ECU's STATUS and CMD carry the
-counter of the TPS frame they answer, so a STATUS frame is paired with the latest TRUTH frame of
+counter of the TPS frame they answer (STATUS as its alive counter, CMD as CMD_Step: the codec's
+``step_signal``; "counter" below means that), so a STATUS frame is paired with the latest TRUTH frame of
 the same counter, however late it came (a realtime run on a loaded machine can answer after the
 next ticks' frames), if that is less than 16 steps old; but when the log has lost the TRUTH
 frames of the steps just ahead and one of them has the answer's counter, the answer is that
@@ -480,7 +481,7 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
             bad[exc.kind] = bad.get(exc.kind, 0) + 1
             continue
         fid = msg.arbitration_id
-        cc = v[spec.counter_signal]
+        cc = v[spec.step_signal]            # (CMD: the step it answers, not its own alive counter)
         stamp = float(msg.timestamp)
         if fid == truth_id:
             values = (cc, v["TrueAngle_deg"])

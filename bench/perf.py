@@ -207,7 +207,7 @@ CODEC_SAMPLES = {
     dbc.PEDAL: {"APP1_Voltage": 1.2, "APP2_Voltage": 0.6},
     dbc.SUPPLY: {"SupplyVoltage_V": 13.5},
     dbc.TRUTH: {"TrueAngle_deg": 12.3},
-    dbc.MOTOR_CMD: {"MotorEnable": 1, "DutyCycle_pct": 23.45},
+    dbc.MOTOR_CMD: {"MotorEnable": 1, "DutyCycle_pct": 23.45, "CMD_Step": 5},
     dbc.STATUS: {"EcuState": 1, "ActiveDtcCount": 0, "TargetAngle_deg": 30.0, "EstimatedAngle_deg": 29.5,
                  "GainK1": 40.0, "GainK2": 60.0},
 }

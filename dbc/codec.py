@@ -176,6 +176,10 @@ class FrameSpec:
     layout: Layout | None = None                       # None: cantools encodes and decodes
     data_fields: tuple[tuple, ...] = ()                # the layout's fields of the data signals, with
                                                        # their ranges: (field, min, max)
+    #: The signal that says which control step a frame belongs to: a ``*_Step`` signal where the
+    #: message has one (ETC_MOTOR_CMD: its alive counter counts frames, not steps), else the
+    #: alive counter itself.
+    step_signal: str = ""
 
     def crc(self, payload: bytes | bytearray) -> int:
         """E2E profile 2 CRC8 of a payload: CRC-8/AUTOSAR over bytes 1..n-1 and the DataID
@@ -195,6 +199,10 @@ def _spec(message: cantools.database.can.Message) -> FrameSpec:
         raise ValueError(f"message {message.name} needs exactly one *_Counter and one *_CRC signal")
     crc_sig = message.get_signal_by_name(crcs[0])
     cnt_sig = message.get_signal_by_name(counters[0])
+    steps = [s for s in message.signals if s.name.endswith("_Step")]
+    if len(steps) > 1 or steps and (steps[0].length != 4 or steps[0].is_signed or steps[0].scale != 1
+                                    or steps[0].offset != 0):
+        raise ValueError(f"message {message.name}: at most one *_Step signal, 4 bits unsigned, raw")
     if crc_sig.start != 0 or crc_sig.length != 8 or cnt_sig.start != 8 or cnt_sig.length != 4 \
             or crc_sig.byte_order != "little_endian" or cnt_sig.byte_order != "little_endian":
         raise ValueError(f"message {message.name}: CRC must be byte 0 and the counter the low nibble of byte 1")
@@ -214,7 +222,8 @@ def _spec(message: cantools.database.can.Message) -> FrameSpec:
         by_name = {f[0]: f for f in layout.fields}
         data_fields = tuple((by_name[name], lo, hi) for name, lo, hi in ranges)
     return FrameSpec(message.name, message.frame_id, message.length, cycle, data_id,
-                     counters[0], crcs[0], message, ranges, bytes((data_id,)), security, layout, data_fields)
+                     counters[0], crcs[0], message, ranges, bytes((data_id,)), security, layout, data_fields,
+                     steps[0].name if steps else counters[0])
 
 
 def is_e2e_protected(message: cantools.database.can.Message) -> bool:

@@ -6,8 +6,9 @@ and advances the throttle body under the motor command. :class:`PlantNode` puts 
 Per tick k (period 1 ms, t_k = k dt), the plant sends, in this order:
 ETC_PLANT_TRUTH (true angle at t_k), ETC_PEDAL (every 2nd tick) and ETC_SUPPLY (every 10th
 tick: their DBC cycle times), then ETC_TPS, which triggers the ECU's control step. TRUTH and TPS both carry
-k mod 16 as their alive counter; the ECU answers with ETC_ECU_STATUS and ETC_MOTOR_CMD carrying
-the same counter (ecu/node/core.py), which is how the plant knows the command of its own tick.
+k mod 16 as their alive counter; the ECU answers with ETC_ECU_STATUS, which carries the same
+counter, and ETC_MOTOR_CMD, which carries it as CMD_Step (its own E2E alive counter counts its
+frames: ecu/node/core.py), which is how the plant knows the command of its own tick.
 
 Time modes (DESIGN.md):
 
@@ -286,7 +287,7 @@ class PlantNode:
         self._auth_run = 0
         self._answered_sync = False         # a sync response sent since the flag was cleared
         self._cmd_id = self.codec.spec(dbc.MOTOR_CMD).frame_id
-        self._cmd_counter = self.codec.spec(dbc.MOTOR_CMD).counter_signal
+        self._cmd_step = self.codec.spec(dbc.MOTOR_CMD).step_signal
         self._cmd_alive = AliveCounter(max_delta=2)
         self.ticks = 0
         self.wall_s = 0.0
@@ -413,7 +414,7 @@ class PlantNode:
                     deadline = min(deadline, time.monotonic() + SYNC_ANSWER_WAIT_S)
                 if cmd is None:
                     continue
-                if cmd and cmd[self._cmd_counter] != k & 0xF:
+                if cmd and cmd[self._cmd_step] != k & 0xF:
                     self.faults.stale_commands += 1
                     continue
                 return cmd

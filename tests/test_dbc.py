@@ -80,11 +80,11 @@ def test_every_message_round_trips_strictly_with_counter_and_crc(db, codec):
 
 def test_strict_encoding_rejects_out_of_range_and_missing_signals(codec):
     with pytest.raises(dbc.FrameError, match="DutyCycle_pct"):
-        codec.encode(dbc.MOTOR_CMD, {"MotorEnable": 1, "DutyCycle_pct": 150.0}, 0)
+        codec.encode(dbc.MOTOR_CMD, {"MotorEnable": 1, "DutyCycle_pct": 150.0, "CMD_Step": 0}, 0)
     with pytest.raises(dbc.FrameError, match="TrueAngle_deg"):
         codec.encode(dbc.TRUTH, {"TrueAngle_deg": -25.0, "TrueVelocity_degps": 0.0}, 0)
     with pytest.raises(KeyError):
-        codec.encode(dbc.MOTOR_CMD, {"MotorEnable": 1}, 0)
+        codec.encode(dbc.MOTOR_CMD, {"MotorEnable": 1, "CMD_Step": 0}, 0)
 
 
 def test_every_single_bit_error_is_detected(codec):
@@ -188,6 +188,31 @@ def test_loader_refuses_a_dbc_whose_secoc_the_nodes_cannot_run(tmp_path):
         assert "\n" not in str(err.value)
     (tmp_path / "copy.dbc").write_text(text)
     dbc.load(tmp_path / "copy.dbc")                        # the shipped file elsewhere: fine
+
+
+def test_the_command_says_its_step_in_cmd_step_and_only_a_4_bit_step_loads(tmp_path, codec):
+    """ETC_MOTOR_CMD's alive counter counts its frames, so the step it answers, by which the
+    plant and the log reader pair it with its ETC_TPS frame, is its 4-bit CMD_Step; the other
+    messages' step is their alive counter."""
+    assert {s.name: s.step_signal for s in codec.specs} == {
+        dbc.MOTOR_CMD: "CMD_Step", dbc.TPS: "TPS_Counter", dbc.PEDAL: "APP_Counter",
+        dbc.SUPPLY: "SUP_Counter", dbc.STATUS: "STS_Counter", dbc.TRUTH: "TRU_Counter"}
+    data = codec.encode(dbc.MOTOR_CMD, {"MotorEnable": 1, "DutyCycle_pct": -12.34, "CMD_Step": 9}, 4)
+    assert data[1] == 0x94                               # byte 1: step in the high nibble, counter low
+    text = dbc.DBC_PATH.read_text()
+    two = ('BO_ 1008 ETC_PLANT_TRUTH: 8 PLANT\n SG_ TRU_A_Step : 32|4@1+ (1,0) [0|15] "" BENCH\n'
+           ' SG_ TRU_B_Step : 36|4@1+ (1,0) [0|15] "" BENCH\n')
+    for name, edited, message in (
+            ("step3", text.replace("CMD_Step : 12|4@1+ (1,0) [0|15]", "CMD_Step : 12|3@1+ (1,0) [0|7]"), dbc.MOTOR_CMD),
+            ("two", text.replace("BO_ 1008 ETC_PLANT_TRUTH: 4 PLANT\n", two), dbc.TRUTH)):
+        path = tmp_path / f"{name}.dbc"
+        path.write_text(edited)
+        assert edited != text, name
+        with pytest.raises(dbc.DbcError, match=re.escape(f"{message}: at most one *_Step signal, 4 bits")):
+            dbc.load(path)
+    one = tmp_path / "one.dbc"                           # a step of its own on another message: fine
+    one.write_text(text.replace("BO_ 1008 ETC_PLANT_TRUTH: 4 PLANT\n", two.replace(' SG_ TRU_B_Step : 36|4@1+ (1,0) [0|15] "" BENCH\n', "")))
+    assert dbc.Codec(dbc.load(one)).spec(dbc.TRUTH).step_signal == "TRU_A_Step"
 
 
 def test_loader_refuses_two_messages_on_one_id(tmp_path):

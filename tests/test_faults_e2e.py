@@ -210,9 +210,10 @@ def test_supply_sag_to_9_v(ecu, tmp_path):
 
 # -- the plant killed -----------------------------------------------------------------------
 
-def reaction_after_kill(log: Path) -> tuple[float, int, int]:
+def reaction_after_kill(log: Path) -> tuple[float, tuple, tuple | None]:
     """(seconds from the last ETC_TPS frame to the first disabled motor command after it,
-    that command's alive counter, the counter of the last regular command)."""
+    that command's (CMD_Step, CMD_Counter), the last regular command's before it, None if
+    none came after that ETC_TPS frame)."""
     codec = dbc.Codec(dbc.load())
     with can.LogReader(log) as reader:
         msgs = list(reader)
@@ -224,8 +225,8 @@ def reaction_after_kill(log: Path) -> tuple[float, int, int]:
             continue
         _, v = codec.decode(m.arbitration_id, m.data)
         if v["MotorEnable"] == 0 and v["DutyCycle_pct"] == 0.0:
-            return m.timestamp - t_tps, v["CMD_Counter"], regular
-        regular = v["CMD_Counter"]
+            return m.timestamp - t_tps, (v["CMD_Step"], v["CMD_Counter"]), regular
+        regular = (v["CMD_Step"], v["CMD_Counter"])
     raise AssertionError("no safe command after the last ETC_TPS frame")
 
 
@@ -278,8 +279,10 @@ def kill_and_check(tmp_path, mode: str, extra: list[str], attempt: int) -> tuple
         err = ecu.stop()
     assert ecu.proc.returncode == 0 and "Traceback" not in err, err
     assert dtcs.keys() == {"U0107"} and dtcs["U0107"] & TF
-    reaction, counter, regular = reaction_after_kill(log)
-    assert regular is None or counter == regular               # the counter of the last step
+    reaction, safe, regular = reaction_after_kill(log)
+    # the safe command carries the last step, and is a new frame to an E2E receiver: its alive
+    # counter one after the last command's (E2E_P02Check would drop a repeated one)
+    assert regular is None or safe == (regular[0], (regular[1] + 1) % 16)
     assert re.search(r"timeouts [1-9]", err)
     # the DTC memory was written on SIGTERM and comes back after a restart
     image = json.loads(nvm.read_text())

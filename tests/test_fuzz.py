@@ -117,7 +117,7 @@ def check_outputs(out, core):
     for name, signals, counter in out:
         assert name in (dbc.STATUS, dbc.MOTOR_CMD)
         assert 0 <= counter <= 15
-        CODEC.encode(name, signals, counter)     # within the DBC ranges (raises otherwise)
+        core.encode(name, signals, counter)      # within the DBC ranges (raises otherwise)
         if name == dbc.MOTOR_CMD:
             assert abs(signals["DutyCycle_pct"]) <= DUTY_LIMIT_PCT
             assert signals["MotorEnable"] in (0, 1)

@@ -122,7 +122,7 @@ def tps(counter=5, v1=2.5, v2=1.25):
 
 
 def cmd(counter=5):
-    return CODEC.encode(dbc.MOTOR_CMD, {"MotorEnable": 1, "DutyCycle_pct": 10.0}, counter)
+    return CODEC.encode(dbc.MOTOR_CMD, {"MotorEnable": 1, "DutyCycle_pct": 10.0, "CMD_Step": counter}, counter)
 
 
 def test_one_frame_laid_out_by_hand():
@@ -349,7 +349,7 @@ def test_restarted_sender_starts_above_everything_it_used(monkeypatch):
 def test_command_stream_runs_the_other_way():
     plant, ecu, _ = synced_pair()
     assert CMD_ID in ecu.tx and CMD_ID not in ecu.rx and CMD_ID in plant.rx and TPS_ID not in plant.rx
-    frames = [ecu.protect(CMD_ID, CODEC.encode(dbc.MOTOR_CMD, {"MotorEnable": 1, "DutyCycle_pct": 10.0}, k & 0xF))
+    frames = [ecu.protect(CMD_ID, CODEC.encode(dbc.MOTOR_CMD, {"MotorEnable": 1, "DutyCycle_pct": 10.0, "CMD_Step": k & 0xF}, k & 0xF))
               for k in range(300)]
     assert [f[4] for f in frames[:3]] == [0, 1, 2]          # 8 FV bits: byte 4 is M mod 256
     assert all(plant.verify(CMD_ID, f) == secoc.OK for f in frames[::7])   # 6 lost between each
@@ -486,7 +486,7 @@ def test_a_29_bit_frame_numbered_as_the_command_is_no_command_to_the_plant():
     from plant.params import ThrottleParams
 
     plant = PlantNode(None, CODEC, PlantSim(scenarios.get("step"), ThrottleParams(), seed=1))
-    data = CODEC.encode(dbc.MOTOR_CMD, {"MotorEnable": 1, "DutyCycle_pct": 40.0}, 0)
+    data = CODEC.encode(dbc.MOTOR_CMD, {"MotorEnable": 1, "DutyCycle_pct": 40.0, "CMD_Step": 0}, 0)
     extended = can.Message(arbitration_id=CMD_ID, is_extended_id=True, data=data)
     assert plant._take(extended, None) is None
     cmd = plant._take(can.Message(arbitration_id=CMD_ID, is_extended_id=False, data=data), None)

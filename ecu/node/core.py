@@ -49,20 +49,23 @@ sending the same sample again because it got no answer (a lockstep plant does th
 and CMD again (fresh freshness) and runs no step. Without SecOC a repeated counter triggers
 nothing, as E2E profile 2 says.
 
-Both answers carry, as their E2E alive counter, the counter of the ETC_TPS frame that triggered
-the step (after a TPS frame with a bad CRC: the last good counter + 1). The counter still
-advances by one per frame in normal operation, a skipped step shows as a jump of two, and
-whoever reads the bus can pair each answer with the sensor frame it answers: the lockstep plant
-waits for the command of its own tick, and the log reader pairs STATUS(k) with TRUTH(k) however
-late the answer came.
+Both answers carry the counter of the ETC_TPS frame that triggered the step (after a TPS frame
+with a bad CRC: the last good counter + 1): STATUS as its E2E alive counter, CMD in CMD_Step.
+It advances by one per step, a skipped step shows as a jump of two, and whoever reads the bus
+can pair each answer with the sensor frame it answers: the lockstep plant waits for the command
+of its own tick, and the log reader pairs STATUS(k) with TRUTH(k) however late the answer came.
+CMD's own E2E alive counter counts its frames (:meth:`EcuCore.encode`), as E2E_P02Protect does:
+an answer sent again and the safe command are new frames to an E2E_P02Check receiver, never
+REPEATED ones that it would drop. A STATUS frame sent again repeats its counter: it is the same
+data again.
 
 **TPS timeout**: the ETC_TPS deadline and which sender it supervises are :mod:`ecu.node.watchdog`; ``tick`` sends the safe command when it expires.
 
-The safe command repeats the alive counter of the last step, so a lockstep plant that is only
-slow ignores it as the answer to a tick it has already applied, while a realtime plant, which
-takes every command as it comes, applies it at once. If the next ETC_TPS frame then arrives with
-the following counter (nothing was lost: the sender was late, not gone), the ECU first repeats
-its last regular command (same counter), so that the last command on the bus for every tick is
+The safe command carries the last step in CMD_Step, so a lockstep plant that is only slow
+ignores it as the answer to a tick it has already applied, while a realtime plant, which takes
+every command as it comes, applies it at once. If the next ETC_TPS frame then arrives with the
+following counter (nothing was lost: the sender was late, not gone), the ECU first repeats its
+last regular command (same CMD_Step), so that the last command on the bus for every tick is
 the one the plant applied, and then answers the new frame normally: a late frame ends
 limp-home at once (communication faults do not latch). If frames were lost, the controller
 starts afresh from the new measurement.
@@ -256,6 +259,9 @@ class EcuCore:
         self.z = math.nan
         self._alive = {i: AliveCounter(max_delta=2) for i in (self._tps_id, self._pedal_id, self._supply_id)}
         self.step_counter = 15   # alive counter of the TPS frame being answered
+        #: E2E alive counters the ECU counts per frame sent (messages with a *_Step signal): the
+        #: first frame after power-up or an ECUReset carries 0
+        self._tx_alive = {s.name: 15 for s in self.codec.specs if s.step_signal != s.counter_signal}
         self.estimate = 0.0
         self.target_angle = 0.0
         self.target_limit: float | None = None
@@ -404,9 +410,19 @@ class EcuCore:
         out, self.sync_out = self.sync_out, []
         return out
 
-    def encode(self, name: str, signals: dict, counter: int) -> bytes:
-        """A frame this ECU sends: the codec's encoding, authenticated where the DBC says so."""
-        data = self.codec.encode(name, signals, counter)
+    def encode(self, name: str, signals: dict, step: int) -> bytes:
+        """A frame this ECU sends (and counts as sent): the codec's encoding, authenticated where
+        the DBC says so. ``step`` is the alive counter of the ETC_TPS frame whose step the frame
+        carries. A message with a ``*_Step`` signal (ETC_MOTOR_CMD) carries it there, and its E2E
+        alive counter goes up by one for every frame, as E2E_P02Protect's does, whether the frame
+        answers a step, repeats an answer or is the safe command; other messages carry ``step``
+        as their alive counter (a STATUS frame sent again is the same data again)."""
+        last = self._tx_alive.get(name)
+        if last is None:
+            data = self.codec.encode(name, signals, step)
+        else:
+            counter = self._tx_alive[name] = (last + 1) & 0xF
+            data = self.codec.encode(name, {**signals, self.codec.spec(name).step_signal: step}, counter)
         if self.secoc is not None:
             data = self.secoc.protect(self._frame_ids[name], data)
         return data
