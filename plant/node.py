@@ -50,7 +50,9 @@ command is applied only when its MAC and freshness verify. One that does not is 
 ``AUTH_FAIL_LIMIT`` of them in a row open the H-bridge (MotorEnable 0: the spring holds
 limp-home) until a genuine command comes, as the ECU does on a TPS timeout. A command that fails
 the E2E check is the ECU's (an answer; the last command kept) only if its MAC verifies (the MAC
-leaves the CRC byte out); junk on the ID is unauthentic, so nobody without the key makes a
+leaves the CRC byte out); one whose alive counter repeats the last one's is no new data, as
+E2E_P02Check has it (REPEATED: counted, dropped, no answer; the ECU counts every frame it sends,
+its safe command too); junk on the ID is unauthentic, so nobody without the key makes a
 lockstep plant advance a tick. Before the first
 tick the plant synchronises the freshness of ETC_MOTOR_CMD with the ECU (a request every
 SYNC_RETRY_S until the ECU answers, within the peer timeout) and answers the ECU's requests for
@@ -104,7 +106,7 @@ class PlantFaults:
     checksum: int = 0
     length: int = 0
     sequence: int = 0
-    repeated: int = 0
+    repeated: int = 0          # motor commands with the alive counter of the one before (dropped)
     stale_commands: int = 0    # lockstep: commands answering another tick (ignored)
     late_commands: int = 0     # realtime: tick deadlines passed while no command had arrived
     overruns: int = 0          # realtime: ticks sent later than one period after their deadline
@@ -367,9 +369,10 @@ class PlantNode:
             return self._unauthentic(stamp)
         self._auth_run = 0
         status = self._cmd_alive.check(values[spec.counter_signal])
-        if status == AliveCounter.REPEATED:
+        if status == AliveCounter.REPEATED:   # no new data (E2E_P02Check): never applied, no answer
             self.faults.repeated += 1
-        elif status == AliveCounter.WRONG_SEQUENCE:
+            return None
+        if status == AliveCounter.WRONG_SEQUENCE:
             self.faults.sequence += 1
         return values
 

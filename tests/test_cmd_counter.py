@@ -116,3 +116,33 @@ def test_the_counter_starts_again_at_0_after_an_ecu_reset():
     b.tps(5, 10.02)
     assert [c["CMD_Counter"] for c in b.decoded()] == [0, 1, 2, 3, 4, 0]
     assert [c["CMD_Step"] for c in b.decoded()] == [0, 1, 2, 3, 4, 5]
+
+
+def test_the_plant_applies_the_safe_command_and_drops_a_repeated_one():
+    """The plant judges the command's alive counter as E2E_P02Check does: REPEATED is no new
+    data, dropped. Fed the ECU's own frames it applies every one, the safe command included
+    (which, when it repeated the counter of the command before it, it would have dropped)."""
+    import can
+
+    from plant import scenarios
+    from plant.node import PlantNode, PlantSim
+    from plant.params import ThrottleParams
+
+    b = Bench()
+    plant = PlantNode(None, CODEC, PlantSim(scenarios.get("step"), ThrottleParams(), seed=1), secoc=b.plant)
+    cmd_id = CODEC.spec(dbc.MOTOR_CMD).frame_id
+
+    def take(data: bytes):
+        return plant._take(can.Message(arbitration_id=cmd_id, is_extended_id=False, data=data), None)
+
+    for k in range(6):
+        b.tps(k, 10.0 + k * 1e-3)
+    b.tick(10.005 + 2e-3)                                   # silence: the safe command
+    taken = [take(data) for data in b.frames]
+    assert [(c["CMD_Step"], c["MotorEnable"]) for c in taken] == [(0, 1), (1, 1), (2, 1), (3, 1), (4, 1), (5, 1), (5, 0)]
+    assert plant.faults.repeated == plant.faults.sequence == plant.faults.auth == 0
+    # a genuine frame (the ECU's key, fresh freshness) with the counter of the one before
+    b.core._tx_alive[dbc.MOTOR_CMD] = (b.core._tx_alive[dbc.MOTOR_CMD] - 1) & 0xF
+    repeated = b.core.encode(dbc.MOTOR_CMD, {"MotorEnable": 1, "DutyCycle_pct": 50.0}, 6)
+    assert take(repeated) is None and plant.faults.repeated == 1 and plant.faults.auth == 0
+    assert take(b.core.encode(dbc.MOTOR_CMD, {"MotorEnable": 1, "DutyCycle_pct": 50.0}, 6))["DutyCycle_pct"] == 50.0
