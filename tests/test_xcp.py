@@ -522,6 +522,25 @@ def test_daq_dtos_with_pid_and_pid_off(core):
     assert core.xcp_tx == []
 
 
+def test_a_copied_core_keeps_its_own_daq_clock(core):
+    """GET_DAQ_CLOCK reads the step count of the core it belongs to: before, the slave's clock
+    was a closure over the core it was built for, so a copy (copy.deepcopy, as the fuzz tests
+    and the bench's sweeps copy cores) answered with the original's steps."""
+    import copy
+
+    for k in range(1, 4):
+        step(core, k)
+    twin = copy.deepcopy(core)
+    for k in range(4, 9):
+        step(twin, k)
+    assert (core.steps, twin.steps) == (3, 8)
+    connect_unlocked(twin)
+    connect_unlocked(core)
+    assert cmd(twin, 0xDC) == struct.pack("<BBBBI", 0xFF, 0, 0, 0, 8)      # GET_DAQ_CLOCK
+    assert cmd(core, 0xDC) == struct.pack("<BBBBI", 0xFF, 0, 0, 0, 3)
+    twin.builder.close()
+
+
 # -- bad input never crashes nor costs a control step --------------------------------------------
 COMMANDS = [0xFF, 0xFE, 0xFD, 0xFC, 0xFB, 0xFA, 0xF8, 0xF7, 0xF6, 0xF5, 0xF4, 0xF3, 0xF0, 0xED, 0xEB,
             0xEA, 0xE9, 0xE4, 0xE2, 0xE1, 0xE0, 0xDF, 0xDE, 0xDD, 0xDC, 0xDA, 0xD9, 0xD7, 0xD6, 0xD5,

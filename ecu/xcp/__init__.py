@@ -8,6 +8,7 @@ the A2L that describes the same address space.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any, Mapping
 
@@ -67,5 +68,8 @@ def attach(core: Any, ident: str) -> tuple[XcpSlave, str]:
     daq = DaqProcessor(MeasurementReader(MEASUREMENTS, core), ids.daq)
     config = SlaveConfig(A2L_NAME, ident, secret, whole_number("xcp", "rng_seed", sec.get("rng_seed", 0)),
                          epk(pages.chars, MEASUREMENTS))
-    slave = XcpSlave(config, pages, daq, core.commit_characteristic, core.select_page, clock=lambda: core.steps)
+    # the clock as a partial, not a closure: a copy of the core (copy.deepcopy, pickle) then
+    # reads its own step count, not the original's
+    slave = XcpSlave(config, pages, daq, core.commit_characteristic, core.select_page,
+                     clock=functools.partial(getattr, core, "steps"))
     return slave, source
