@@ -12,7 +12,6 @@ can fall behind by more than its socket's 4 MiB and lose DTOs there: the ECU sen
 
 from __future__ import annotations
 
-import os
 import struct
 import subprocess
 import sys
@@ -71,7 +70,8 @@ def session(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("xcp-session")
     group, port = fresh_udp_group()
     bus = ["-i", "udp_multicast", "-c", group, "--port", str(port)]
-    os.environ["ETC_XCP_SECRET"] = SECRET               # (a node gets this process's environment)
+    env = pytest.MonkeyPatch()                          # (a node gets this process's environment;
+    env.setenv("ETC_XCP_SECRET", SECRET)                # undone after the module's tests)
     ecu = plant = None
     try:
         ecu = Node("ecu", [*bus, "--controller", "bc", "--set", "xcp.rng_seed=3"], tmp / "ecu.err")
@@ -89,6 +89,7 @@ def session(tmp_path_factory):
         for node in (plant, ecu):
             if node is not None:
                 node.stop(grace_s=20)
+        env.undo()
         from pyxcp.config import reset_application
 
         reset_application()
