@@ -383,7 +383,7 @@ def test_cansend_bad_frames_are_counted_and_the_ecu_keeps_running(codec, procs, 
             msg = answers.recv(1.0)
             if msg is not None:
                 spec, values = codec.decode(msg.arbitration_id, msg.data)
-                seen.append((msg.arbitration_id, values[spec.counter_signal]))
+                seen.append((msg.arbitration_id, values[spec.step_signal]))
         assert (0x1A0, 5) in seen and (0x0A0, 5) in seen, f"... is answered; got {seen}"
         assert ecu.proc.poll() is None, ecu.stderr
     finally:
