@@ -138,11 +138,12 @@ def master_bus(config: dict, pid_lists=None):
     return bus
 
 
-def retry(command, *args, attempts: int = 3, **kwargs):
-    """Run a pyxcp command, repeating it after a timeout (the standard's remedy for a lost
-    frame; udp_multicast drops frames when a process on an overloaded host does not read its
-    socket in time). Only for commands that are idempotent, or groups of commands that are as
-    a whole (SET_MTA + UPLOAD/DOWNLOAD, the DAQ setup that starts with FREE_DAQ)."""
+def retry(x, command, *args, attempts: int = 3, **kwargs):
+    """Run a pyxcp command of the master ``x``, repeating it after a timeout, with SYNCH first
+    (:func:`synchronise`): the standard's remedy for a lost frame (udp_multicast drops frames
+    when a process on an overloaded host does not read its socket in time) or a late response.
+    Only for commands that are idempotent, or groups of commands that are as a whole (SET_MTA +
+    UPLOAD/DOWNLOAD, the DAQ setup that starts with FREE_DAQ)."""
     from pyxcp.types import XcpTimeoutError
 
     for attempt in range(attempts):
@@ -151,6 +152,53 @@ def retry(command, *args, attempts: int = 3, **kwargs):
         except XcpTimeoutError:
             if attempt == attempts - 1:
                 raise
+            synchronise(x)
+
+
+#: SYNCH frames :func:`synchronise` sends before it takes the slave for one that answers none
+SYNCH_ATTEMPTS = 3
+
+
+def synchronise(x) -> None:
+    """XCP's pre-action after a command timed out (ASAM MCD-1 XCP, the error handling of
+    timeout t1: SYNCH, then the command again). pyxcp hands each command the first response in
+    its queue, so a response that came after its command had timed out answered the next
+    command, and every later command got the response of the one before it. The slave handles
+    commands in order and answers SYNCH with ERR_CMD_SYNCH after every response it owed, so
+    everything up to that answer is dropped here: SYNCH goes again after each timeout without
+    one (a slave slower than one timeout, a lost frame), up to :data:`SYNCH_ATTEMPTS` times,
+    and the answers to all of them are awaited. A slave that answers none (not connected: its
+    CONNECT was lost) owes nothing: the queue is emptied and the command goes again. (pyxcp has
+    no call for this; it uses the transport's queue, lock and framing.)"""
+    from pyxcp.transport.base import EmptyFrameError
+    from pyxcp.types import Command
+
+    t = x.transport
+    synch_answer = bytes((0xFE, 0x00))                   # ERR_CMD_SYNCH
+
+    def answered() -> bool:
+        """Drop responses up to the next ERR_CMD_SYNCH: True, or False after a timeout."""
+        while True:
+            try:
+                if bytes(t.get())[:2] == synch_answer:
+                    return True
+            except EmptyFrameError:
+                return False
+
+    with t.command_lock:
+        with t.resQueue_condition:
+            t.resQueue.clear()
+        sent = seen = 0
+        while sent < SYNCH_ATTEMPTS and not seen:
+            t.send(t._prepare_request(Command.SYNCH))
+            sent += 1
+            seen += answered()
+        if not seen:
+            with t.resQueue_condition:
+                t.resQueue.clear()
+            return
+        while seen < sent and answered():                # the answers to the SYNCHs sent before
+            seen += 1
 
 
 def daq_list(names, event: int = 0, name: str = "daq"):

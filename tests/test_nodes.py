@@ -151,12 +151,12 @@ def test_an_ecu_ends_the_builder_worker_an_xcp_connection_started(tmp_path, monk
     config = bus_config(interface="udp_multicast", channel=group, port=port)
     bus = master_bus(config)
     with Master("can", config=master_app(config), transport_layer_interface=bus) as x:
-        retry(x.connect)
+        retry(x, x.connect)
         deadline, workers = time.monotonic() + 60, []
         while not workers and time.monotonic() < deadline:
             workers = open(f"/proc/{ecu.pid}/task/{ecu.pid}/children").read().split()
             time.sleep(0.1)
-        retry(x.disconnect)
+        retry(x, x.disconnect)
     bus.shutdown()
     assert workers, "no builder worker started"
     assert ecu.stop() == 0

@@ -237,27 +237,27 @@ def _calibrate(app, bus, watch):
         time.sleep(0.05)
 
     def read_k1(x) -> float:                                     # SHORT_UPLOAD: idempotent
-        return struct.unpack("<d", retry(x.shortUpload, 7, k1) + retry(x.shortUpload, 1, k1 + 7))[0]
+        return struct.unpack("<d", retry(x, x.shortUpload, 7, k1) + retry(x, x.shortUpload, 1, k1 + 7))[0]
 
     def write(x, data: bytes, address: int = k1) -> None:        # SET_MTA + DOWNLOADs, repeatable
         def once():
             x.setMta(address)
             x.download(data[:6])
             x.download(data[6:])
-        retry(once)
+        retry(x, once)
 
     with Master("can", config=app, transport_layer_interface=bus) as x:
-        retry(x.connect)
-        retry(x.getCommModeInfo)
+        retry(x, x.connect)
+        retry(x, x.getCommModeInfo)
         assert x.slaveProperties.supportsCalpag and x.slaveProperties.supportsDaq
-        assert retry(x.identifier, 1) == "etc"                   # GET_ID: the A2L name
+        assert retry(x, x.identifier, 1) == "etc"                   # GET_ID: the A2L name
         assert read_k1(x) == K1_REF                              # ecu/calibration.toml [bc] k1
-        assert retry(x.getCurrentProtectionStatus)["calpag"] is True
+        assert retry(x, x.getCurrentProtectionStatus)["calpag"] is True
         with pytest.raises(XcpResponseError) as err:             # locked before UNLOCK
             write(x, struct.pack("<d", 55.0))
         assert str(err.value.get_error_code()) == "ERR_ACCESS_LOCKED"      # 0x25
-        retry(x.cond_unlock)
-        assert retry(x.getCurrentProtectionStatus)["calpag"] is False
+        retry(x, x.cond_unlock)
+        assert retry(x, x.getCurrentProtectionStatus)["calpag"] is False
         mark = len(watch.frames)
         write(x, struct.pack("<d", 55.0))
         time.sleep(0.2)
@@ -281,12 +281,12 @@ def _calibrate(app, bus, watch):
         write(x, struct.pack("<d", 30.0), velocity_filter)
         time.sleep(0.2)
         frames = watch.frames[mark:]
-        assert struct.unpack("<d", retry(x.shortUpload, 7, velocity_filter)
-                             + retry(x.shortUpload, 1, velocity_filter + 7))[0] == 30.0
+        assert struct.unpack("<d", retry(x, x.shortUpload, 7, velocity_filter)
+                             + retry(x, x.shortUpload, 1, velocity_filter + 7))[0] == 30.0
         res = max(i for i, (fid, data) in enumerate(frames) if fid == 0x601 and data[:1] == b"\xff")
         after = [data for fid, data in frames[res:] if fid == status_id]
         assert after and db.decode_message(status_id, after[-1])["GainK1"] == 55.0   # the new one keeps k1
-        retry(x.disconnect)
+        retry(x, x.disconnect)
     bus.shutdown()
 
 
@@ -306,18 +306,18 @@ def test_pyxcp_get_id_gives_the_epk_of_the_a2l_and_of_addr_epk(session):
     epk, addr_epk = mod_par.EPK.Identifier.Value, mod_par.ADDR_EPK[0].Address.Value
     bus = master_bus(config)
     with Master("can", config=app, transport_layer_interface=bus) as x:
-        retry(x.connect)
-        assert retry(x.identifier, XcpGetIdType.EPK) == epk
-        at_addr_epk = b"".join(bytes(retry(x.shortUpload, min(7, len(epk) - k), addr_epk + k))
+        retry(x, x.connect)
+        assert retry(x, x.identifier, XcpGetIdType.EPK) == epk
+        at_addr_epk = b"".join(bytes(retry(x, x.shortUpload, min(7, len(epk) - k), addr_epk + k))
                                for k in range(0, len(epk), 7))
         assert at_addr_epk.decode("ascii") == epk
-        assert retry(x.identifier, XcpGetIdType.FILENAME) == "etc"
-        assert retry(x.identifier, XcpGetIdType.ASCII_TEXT)
+        assert retry(x, x.identifier, XcpGetIdType.FILENAME) == "etc"
+        assert retry(x, x.identifier, XcpGetIdType.ASCII_TEXT)
         for kind in set(XcpGetIdType) - {XcpGetIdType.ASCII_TEXT, XcpGetIdType.FILENAME, XcpGetIdType.EPK}:
             with pytest.raises(XcpResponseError) as err:
-                retry(x.identifier, kind)
+                retry(x, x.identifier, kind)
             assert str(err.value.get_error_code()) == "ERR_OUT_OF_RANGE", kind
-        retry(x.disconnect)
+        retry(x, x.disconnect)
     bus.shutdown()
 
 
@@ -333,18 +333,18 @@ def test_pyxcp_daq_list_at_the_1ms_event(session):
     capture = capture_class()([daq_list(names)])
     bus = master_bus(config, pid_lists=XcpIds())            # DTOs with a PID, on 0x602
     with Master("can", config=app, policy=capture, transport_layer_interface=bus) as x:
-        retry(x.connect)
-        retry(x.cond_unlock)
-        retry(capture.setup)                                     # starts with FREE_DAQ: repeatable
-        retry(capture.start)
+        retry(x, x.connect)
+        retry(x, x.cond_unlock)
+        retry(x, capture.setup)                                     # starts with FREE_DAQ: repeatable
+        retry(x, capture.start)
         start = time.monotonic()
         while time.monotonic() - start < WALL_LIMIT_S:
             time.sleep(0.2)
             s = capture.samples
             if len(s) > 1 and s[-1][0] - s[0][0] >= DAQ_STEPS * 1_000_000:
                 break
-        retry(capture.stop)
-        retry(x.disconnect)
+        retry(x, capture.stop)
+        retry(x, x.disconnect)
     bus.shutdown()
     samples = capture.samples
     assert samples, "no DAQ sample"
@@ -368,7 +368,7 @@ def test_an_xcp_error_of_the_ecu_leaves_a_session_as_one_line(session):
     try:
         with pytest.raises(UsageError) as err:
             with xcp_session("can", config=app, transport_layer_interface=bus) as x:
-                retry(x.connect)
+                retry(x, x.connect)
                 x.freeDaq()
     finally:
         bus.shutdown()

@@ -116,8 +116,8 @@ def _do_cal_latency(args: argparse.Namespace) -> int:
 
             app = xcp.master_app(config, cal=cal)
             with xcp.master_bus(config) as bus, xcp.session("can", config=app, transport_layer_interface=bus) as x:
-                xcp.retry(x.connect)
-                xcp.retry(x.cond_unlock)
+                xcp.retry(x, x.connect)
+                xcp.retry(x, x.cond_unlock)
                 deadline = time.monotonic() + 20
                 while not any(fid == status_id for _, fid, _ in frames[-50:]) and time.monotonic() < deadline:
                     time.sleep(0.05)
@@ -130,13 +130,13 @@ def _do_cal_latency(args: argparse.Namespace) -> int:
                         for k in range(0, len(data), 6):
                             x.download(data[k:k + 6])
                     try:
-                        xcp.retry(once)
+                        xcp.retry(x, once)
                         refused = False
                     except XcpResponseError:
                         refused = True
                     writes.append((mark, refused))
                     time.sleep(0.3)
-                xcp.retry(x.disconnect)
+                xcp.retry(x, x.disconnect)
         finally:
             stop.append(True)
             thread.join(2)

@@ -42,20 +42,20 @@ def _run_once(args, with_daq: bool, out_dir: Path) -> dict:
             capture = xcp.capture_class()([xcp.daq_list(xcp.README_DAQ)])
             with xcp.master_bus(config) as bus_x, \
                     xcp.session("can", config=app, policy=capture, transport_layer_interface=bus_x) as x:
-                xcp.retry(x.connect)
-                xcp.retry(x.cond_unlock)
+                xcp.retry(x, x.connect)
+                xcp.retry(x, x.cond_unlock)
                 try:
-                    xcp.retry(capture.setup)
+                    xcp.retry(x, capture.setup)
                 except RuntimeError as exc:           # pyxcp's own for DAQ info the ECU did not give
                     raise UsageError(f"XCP: the DAQ set-up failed: {exc}") from None
-                xcp.retry(capture.start)
+                xcp.retry(x, capture.start)
                 if plant.returncode == 0:             # (a host so slow that the set-up outlasted it)
                     raise UsageError(f"the plant's {args.duration:g} s run ended before the DAQ list started: "
                                      "give a longer --duration")
                 if plant.wait(args.duration + 60) is None:
                     raise UsageError(f"the plant did not finish within {args.duration + 60:g} s")
-                xcp.retry(capture.stop)
-                xcp.retry(x.disconnect)
+                xcp.retry(x, capture.stop)
+                xcp.retry(x, x.disconnect)
             result["samples"] = capture.samples
         if plant.wait(args.duration + 60) is None:
             raise UsageError(f"the plant did not finish within {args.duration + 60:g} s")
