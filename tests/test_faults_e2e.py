@@ -278,7 +278,7 @@ def kill_and_check(tmp_path, mode: str, extra: list[str], attempt: int) -> tuple
     finally:
         err = ecu.stop()
     assert ecu.proc.returncode == 0 and "Traceback" not in err, err
-    assert dtcs.keys() == {"U0107"} and dtcs["U0107"] & TF
+    assert dtcs.keys() == {"U0107"} and dtcs["U0107"] & TF, f"{dtcs} (log {log}); the ECU's stderr:\n{err}"
     reaction, safe, regular = reaction_after_kill(log)
     # the safe command carries the last step, and is a new frame to an E2E receiver: its alive
     # counter one after the last command's (E2E_P02Check would drop a repeated one)
