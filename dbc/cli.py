@@ -84,16 +84,21 @@ def set_rt_priority(prog: str, priority: int) -> None:
 
 
 def warn_bitrate(prog: str, config: dict, db) -> None:
-    """One warning line on stderr when the bus's bitrate (``-b/--bitrate``, ``CAN_BITRATE`` or a
-    python-can config file's) is not the one the DBC declares (its ``BA_ "Baudrate"``): a node on
-    another rate than its peers hears nothing of theirs, but a user may run another rate on
-    purpose, so the node runs. Printed after the node's banner (the bench reads the banner as
-    the first line)."""
+    """One warning line on stderr when the bus's bitrate is not the one the DBC declares (its
+    ``BA_ "Baudrate"``): a node on another rate than its peers hears nothing of theirs, but a
+    user may run another rate on purpose, so the node runs. The rate is the bit timing's
+    (``--timing``: python-can's BitTiming, or BitTimingFd's nominal rate), which an interface
+    uses instead of a bitrate, else ``-b/--bitrate``, ``CAN_BITRATE`` or a python-can config
+    file's. Printed after the node's banner (the bench reads the banner as the first line)."""
     from dbc import bitrate
 
-    declared, rate = bitrate(db), config.get("bitrate")
+    timing = config.get("timing")
+    rate = getattr(timing, "nom_bitrate", None) or getattr(timing, "bitrate", None)
+    source = " (--timing)" if rate else ""
+    rate = rate or config.get("bitrate")
+    declared = bitrate(db)
     if declared and rate and rate != declared:
-        print(f"{prog}: warning: bitrate {rate} bit/s is not the {declared} bit/s the DBC declares "
+        print(f"{prog}: warning: bitrate {rate} bit/s{source} is not the {declared} bit/s the DBC declares "
               f"(BA_ \"Baudrate\"); every node on the bus must run the same rate", file=sys.stderr)
 
 

@@ -68,10 +68,16 @@ def test_a_node_on_another_bitrate_than_the_dbcs_says_so_in_one_warning_and_runs
         return reap(subprocess.Popen([sys.executable, "-m", module, "-i", "udp_multicast", "-c", group, "--port",
                                       str(port), "--peer-timeout", "1", *args], stderr=subprocess.PIPE, text=True,
                                      env={**os.environ, **(env or {})}))
+    # a bit timing (python-can's --timing): 8 MHz / (brp (1 + tseg1 + tseg2)) bit/s, so brp 2 and
+    # 1 + 5 + 2 time quanta give 500 kbit/s, brp 1 1 Mbit/s; an interface takes it over a bitrate
+    assert int(declared) == 8_000_000 // (1 + 5 + 2)
+    timing = ["f_clock=8000000", "tseg1=5", "tseg2=2", "sjw=1", "nof_samples=1"]
     procs = {"plant -b": start("plant", "-b", str(other)),
              "ecu CAN_BITRATE": start("ecu", env={"CAN_BITRATE": str(other)}),
+             "ecu --timing": start("ecu", "--timing", "brp=2", *timing),
              "plant -b declared": start("plant", "-b", declared),
-             "ecu -b declared": start("ecu", "-b", declared)}
+             "ecu -b declared": start("ecu", "-b", declared),
+             "plant --timing declared": start("plant", "--timing", "brp=1", *timing)}
     for name, proc in procs.items():
         err = proc.communicate(timeout=120)[1]
         prog = name.split()[0]
