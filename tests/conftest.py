@@ -6,6 +6,8 @@ in a fixture of its own from :func:`support.make_core`)."""
 
 from __future__ import annotations
 
+import os
+
 import pytest
 
 from ecu import calibration
@@ -57,3 +59,17 @@ def reap():
     if it still runs (an assertion failed before the test stopped it): no node left behind."""
     with reaped() as reap:
         yield reap
+
+
+@pytest.fixture(autouse=True)
+def xcp_secret_restored():
+    """``ETC_XCP_SECRET`` as it was before each test: ``etc-bench daq`` and ``cal-latency`` set it
+    in ``os.environ`` for the nodes they start, so a test that runs one in this process left it to
+    the test files after it on the same xdist worker (a module may set it for its own tests: a
+    fixture of wider scope sets it before this one looks)."""
+    before = os.environ.get("ETC_XCP_SECRET")
+    yield
+    if before is None:
+        os.environ.pop("ETC_XCP_SECRET", None)
+    else:
+        os.environ["ETC_XCP_SECRET"] = before
