@@ -83,13 +83,19 @@ def set_rt_priority(prog: str, priority: int) -> None:
               f"({getattr(exc, 'strerror', None) or exc}); running at normal priority", file=sys.stderr)
 
 
+#: python-can interfaces that carry frames without a bit rate (a bitrate given to them is ignored)
+RATELESS_INTERFACES = ("udp_multicast", "virtual")
+
+
 def warn_bitrate(prog: str, config: dict, db) -> None:
     """One warning line on stderr when the bus's bitrate is not the one the DBC declares (its
     ``BA_ "Baudrate"``): a node on another rate than its peers hears nothing of theirs, but a
     user may run another rate on purpose, so the node runs. The rate is the bit timing's
     (``--timing``: python-can's BitTiming, or BitTimingFd's nominal rate), which an interface
     uses instead of a bitrate, else ``-b/--bitrate``, ``CAN_BITRATE`` or a python-can config
-    file's. Printed after the node's banner (the bench reads the banner as the first line)."""
+    file's. On an interface without a bit rate (:data:`RATELESS_INTERFACES`) the line says that
+    it is ignored there. Printed after the node's banner (the bench reads the banner as the first
+    line)."""
     from dbc import bitrate
 
     timing = config.get("timing")
@@ -98,8 +104,12 @@ def warn_bitrate(prog: str, config: dict, db) -> None:
     rate = rate or config.get("bitrate")
     declared = bitrate(db)
     if declared and rate and rate != declared:
+        interface = config.get("interface")
+        why = (f"python-can's {interface} interface has no bit rate and ignores it, but on a CAN bus every node "
+               "must run the DBC's" if interface in RATELESS_INTERFACES
+               else "every node on the bus must run the same rate")
         print(f"{prog}: warning: bitrate {rate} bit/s{source} is not the {declared} bit/s the DBC declares "
-              f"(BA_ \"Baudrate\"); every node on the bus must run the same rate", file=sys.stderr)
+              f"(BA_ \"Baudrate\"); {why}", file=sys.stderr)
 
 
 def parse_names(text: str, known: Iterable[str], what: str) -> list[str]:

@@ -90,3 +90,23 @@ def test_a_node_on_another_bitrate_than_the_dbcs_says_so_in_one_warning_and_runs
         else:
             assert len(warnings) == 1 and warnings[0].startswith(f"{prog}: warning: ") \
                 and f"{other} bit/s" in warnings[0] and f"{declared} bit/s" in warnings[0], err
+            # (udp_multicast has no bit rate: the line says the rate is ignored there)
+            assert "python-can's udp_multicast interface has no bit rate and ignores it" in warnings[0], err
+
+
+def test_the_bitrate_warning_on_an_interface_with_a_bit_rate_and_on_one_without(capsys):
+    """On a CAN interface (pcan here: no bus is opened) the rate matters to every node; on
+    udp_multicast and virtual it is ignored, and the line says so. The DBC's rate: no line."""
+    import dbc
+    from dbc.cli import warn_bitrate
+
+    db = dbc.load()
+    warn_bitrate("ecu", {"interface": "pcan", "channel": "PCAN_USBBUS1", "bitrate": 500_000}, db)
+    warn_bitrate("ecu", {"interface": "virtual", "channel": "x", "bitrate": 250_000}, db)
+    warn_bitrate("ecu", {"interface": "pcan", "channel": "PCAN_USBBUS1", "bitrate": 1_000_000}, db)
+    assert capsys.readouterr().err.splitlines() == [
+        'ecu: warning: bitrate 500000 bit/s is not the 1000000 bit/s the DBC declares (BA_ "Baudrate"); '
+        "every node on the bus must run the same rate",
+        'ecu: warning: bitrate 250000 bit/s is not the 1000000 bit/s the DBC declares (BA_ "Baudrate"); '
+        "python-can's virtual interface has no bit rate and ignores it, but on a CAN bus every node must run "
+        "the DBC's"]
