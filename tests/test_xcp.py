@@ -1130,3 +1130,47 @@ def test_write_daq_on_a_running_list_is_err_daq_active(core):
     assert cmd(core, 0xDE, 0, u16(0)) == b"\xff\x00"               # stopped: writable again
     assert cmd(core, 0xE2, 0, u16(0), 0, 1) == b"\xff"
     assert cmd(core, 0xE1, 0xFF, 1, 0, u32(0x2000C)) == b"\xff"
+
+
+# -- the session ends: no DTO afterwards ---------------------------------------------------------
+def _unlock_daq_only(core):
+    """CONNECT and UNLOCK of DAQ alone (CAL/PAG stays locked); the key by hmac, as connect_unlocked."""
+    import hashlib
+    import hmac
+
+    assert cmd(core, 0xFF, 0x00)[0] == 0xFF
+    r = cmd(core, 0xF8, 0x00, 0x04)
+    seed = r[2:2 + r[1]]
+    key = hmac.new(SECRET, b"\x04" + seed, hashlib.sha256).digest()[:6]
+    assert cmd(core, 0xF7, 6, key) == b"\xff\x01"              # CAL/PAG still protected
+
+
+def _start_one_list(core):
+    """One DAQ list, one ODT, target_deg, at the 1 ms event, running."""
+    t = meas(core, "target_deg")
+    for command in ((0xD6,), (0xD5, 0, u16(1)), (0xD4, 0, u16(0), 1), (0xD3, 0, u16(0), 0, 1),
+                    (0xE2, 0, u16(0), 0, 0), (0xE1, 0xFF, 2, 0, u32(t.address)),
+                    (0xE0, 0x00, u16(0), u16(0), 1, 0), (0xDE, 1, u16(0))):
+        assert cmd(core, *command)[0] == 0xFF, command
+
+
+@pytest.mark.parametrize("key", [bytes(6), bytes(5)], ids=["wrong key", "key of the wrong length"])
+def test_a_wrong_key_ends_the_session_and_its_daq_lists_stop(core, key):
+    """ASAM XCP: a wrong key answers ERR_ACCESS_LOCKED and the slave goes to the DISCONNECTED
+    state, as DISCONNECT does; a disconnected slave sends no DTOs (Vector's XCP basic driver:
+    the wrong key calls XcpDisconnect, which stops all DAQ lists). The ECU went on sending the
+    running list's DTOs after the session had ended, to a master it no longer answered."""
+    _unlock_daq_only(core)
+    _start_one_list(core)
+    core.xcp_tx.clear()
+    step(core, 0)
+    assert [i for i, _ in core.xcp_tx] == [0x602]                  # running
+    core.xcp_tx.clear()
+    assert cmd(core, 0xF8, 0x00, 0x01)[1] == 6                     # the seed of CAL/PAG
+    assert cmd(core, 0xF7, len(key), key) == b"\xfe\x25"           # ERR_ACCESS_LOCKED
+    assert cmd(core, 0xFD) is None                                 # disconnected: silent
+    for k in range(1, 4):
+        step(core, k)
+    assert core.xcp_tx == []                                       # and no DTO either
+    assert cmd(core, 0xFF, 0x00)[0] == 0xFF
+    assert cmd(core, 0xFD)[1] & 0x40 == 0                          # GET_STATUS: DAQ not running

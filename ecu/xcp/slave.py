@@ -245,6 +245,9 @@ class XcpSlave:
 
     # -- session ---------------------------------------------------------------------------
     def _disconnect(self) -> None:
+        """The DISCONNECTED state (DISCONNECT, a wrong key, ECUReset): the resources locked again,
+        every DAQ list stopped (a disconnected slave sends no DTOs), their configuration kept."""
+        self.daq.stop_all()
         self.connected = False
         self.protection = P.RES_CAL_PAG | P.RES_DAQ
         self._seed = None
@@ -262,7 +265,6 @@ class XcpSlave:
                            D.MAX_DTO, PROTOCOL_VERSION, TRANSPORT_VERSION)
 
     def _disconnect_cmd(self, data: bytes) -> bytes:
-        self.daq.stop_all()
         self._disconnect()
         return bytes((P.PID_RES,))
 
