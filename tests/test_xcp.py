@@ -1174,3 +1174,53 @@ def test_a_wrong_key_ends_the_session_and_its_daq_lists_stop(core, key):
     assert core.xcp_tx == []                                       # and no DTO either
     assert cmd(core, 0xFF, 0x00)[0] == 0xFF
     assert cmd(core, 0xFD)[1] & 0x40 == 0                          # GET_STATUS: DAQ not running
+
+
+# -- a refused DOWNLOAD takes none of its bytes --------------------------------------------------
+def _a2l_addresses():
+    return {c.Name.Value: c.Address.Value for c in _a2l_module().CHARACTERISTIC}
+
+
+def test_a_refused_download_leaves_the_next_characteristics_bytes_as_they_were(core):
+    """The README: a value outside the limits answers ERR_OUT_OF_RANGE and leaves the working page
+    as it was, and the MTA stays (the DOWNLOAD took no data). A DOWNLOAD that completes bc.k1 with
+    a value above its UpperLimit and carries on into bc.k2 (the next CHARACTERISTIC, 8 bytes on
+    in the A2L pya2l reads; a master merging neighbouring characteristics into one transfer, as
+    pyxcp's push does) was refused, but bc.k2's first bytes stayed written: UPLOAD and
+    BUILD_CHECKSUM (CRC-32 here by binascii) of the page read bytes no master had had accepted."""
+    import binascii
+
+    addresses = _a2l_addresses()
+    k1, k2 = addresses["bc.k1"], addresses["bc.k2"]
+    assert k2 == k1 + 8
+    connect_unlocked(core)
+    before = upload(core, k1, 16)
+    assert struct.unpack("<2d", before) == (K1_REF, TOML["bc"]["k2"])
+    bad = struct.pack("<d", 500.0)                                 # above bc.k1's 300
+    assert cmd(core, 0xF6, 0, 0, 0, u32(k1)) == b"\xff"
+    assert cmd(core, 0xF0, 6, bad[:6]) == b"\xff"
+    assert cmd(core, 0xF0, 6, bad[6:] + b"\x11\x22\x33\x44") == b"\xfe\x22"
+    assert upload(core, k1, 16) == before
+    assert cmd(core, 0xF6, 0, 0, 0, u32(k1)) == b"\xff"
+    assert cmd(core, 0xF3, 0, 0, 0, u32(16)) == struct.pack("<BBHI", 0xFF, 0x09, 0, binascii.crc32(before))
+
+
+def test_a_download_whose_build_is_refused_leaves_the_next_characteristics_bytes_as_they_were(core):
+    """The same when the completed characteristic is structural (bc.velocity_filter_hz: a new bc,
+    built off the control thread) and the build refuses it: the old value comes back, and so do
+    the bytes the same DOWNLOAD wrote into the next characteristic (bc.friction_band_rad_s)."""
+    from support import InProcessBuilder
+
+    addresses = _a2l_addresses()
+    vf, band = addresses["bc.velocity_filter_hz"], addresses["bc.friction_band_rad_s"]
+    assert band == vf + 8
+    core.builder.close()
+    core.builder = InProcessBuilder(refuse=ValueError("the build refuses it"))
+    connect_unlocked(core)
+    before = upload(core, vf, 16)
+    new = struct.pack("<d", 30.0)                                  # inside the limits [0, 500]
+    assert cmd(core, 0xF6, 0, 0, 0, u32(vf)) == b"\xff"
+    assert cmd(core, 0xF0, 6, new[:6]) == b"\xff"
+    assert cmd(core, 0xF0, 6, new[6:] + b"\x11\x22\x33\x44") == b"\xfe\x22"   # once the build ended
+    assert cmd(core, 0xF5, 1) == b"\xff" + before[6:7]             # the MTA stayed at vf + 6
+    assert upload(core, vf, 16) == before

@@ -374,11 +374,27 @@ class XcpSlave:
             raise _Refused(P.ERR_ACCESS_DENIED)
         if self.xcp_page == REFERENCE_PAGE:
             raise _Refused(P.ERR_WRITE_PROTECTED)
-        off = address - pages.base
-        pages.working[off:off + len(payload)] = payload
+        off, end = address - pages.base, address - pages.base + len(payload)
+        before = bytes(pages.working[off:end])
+        pages.working[off:end] = payload
         refused = False
         waiting: list[tuple[int, int, bytes]] = []
-        for char in pages.completed(address, len(payload)):
+        completed = pages.completed(address, len(payload))
+        # the payload's bytes outside the characteristics it completes (the next one's first
+        # bytes): a refused DOWNLOAD takes no data, so they go back with it
+        rest, pos = [], off
+        for char in completed:
+            a = char.address - pages.base
+            if a > pos:
+                rest.append((pos, a))
+            pos = max(pos, a + char.size)
+        if pos < end:
+            rest.append((pos, end))
+
+        def restore_rest() -> None:
+            for a, b in rest:
+                pages.working[a:b] = before[a - off:b - off]
+        for char in completed:
             a, b = char.address - pages.base, char.address - pages.base + char.size
             raw = bytes(pages.working[a:b])
             verdict = self._commit(char, char.decode(raw)) if char.check(raw) else False
@@ -397,8 +413,12 @@ class XcpSlave:
             def refuse() -> None:
                 for a, b, _ in waiting:
                     pages.working[a:b] = self._committed[a:b]
+                restore_rest()
+            if refused:                         # the response is ERR_OUT_OF_RANGE whatever the build
+                restore_rest()
             raise _Waiting(accept, refuse, P.ERR_OUT_OF_RANGE, refused)
         if refused:
+            restore_rest()
             raise _Refused(P.ERR_OUT_OF_RANGE)
 
     def _download(self, data: bytes) -> bytes:
