@@ -1224,3 +1224,32 @@ def test_a_download_whose_build_is_refused_leaves_the_next_characteristics_bytes
     assert cmd(core, 0xF0, 6, new[6:] + b"\x11\x22\x33\x44") == b"\xfe\x22"   # once the build ended
     assert cmd(core, 0xF5, 1) == b"\xff" + before[6:7]             # the MTA stayed at vf + 6
     assert upload(core, vf, 16) == before
+
+
+# -- one address space: address extension 0 -----------------------------------------------------
+def test_an_address_extension_the_a2l_does_not_declare_is_out_of_range(core):
+    """The A2L (pya2l) puts every CHARACTERISTIC and MEASUREMENT in address extension 0 (none has
+    an ECU_ADDRESS_EXTENSION) and the calibration SEGMENT in extension 0: the ECU has no other
+    address space. SET_MTA, SHORT_UPLOAD and WRITE_DAQ with another extension ignored it and
+    reached extension 0's memory (SHORT_UPLOAD at extension 5 read bc.k1). Now they answer
+    ERR_OUT_OF_RANGE (a parameter out of range) and leave the MTA and the DAQ entry alone."""
+    module = _a2l_module()
+    for item in list(module.CHARACTERISTIC) + list(module.MEASUREMENT):
+        assert not item.HasField("ECU_ADDRESS_EXTENSION"), item.Name.Value
+    (segment,) = [s for s in module.MOD_PAR.MEMORY_SEGMENT if s.Name.Value == "Calibration"]
+    (xcp,) = [if_data(d.Blob) for d in segment.IF_DATA if d.Name.Value == "XCP"]
+    (seg,) = blocks(xcp, "SEGMENT")
+    assert seg[2] == 0                                         # SEGMENT index pages ADDRESS_EXTENSION ...
+    k1 = {c.Name.Value: c.Address.Value for c in module.CHARACTERISTIC}["bc.k1"]
+    connect_unlocked(core)
+    assert cmd(core, 0xF6, 0, 0, 0, u32(k1)) == b"\xff"
+    for ext in (1, 5, 0xFF):
+        assert cmd(core, 0xF6, 0, 0, ext, u32(0x30000)) == b"\xfe\x22", ext     # SET_MTA
+        assert cmd(core, 0xF4, 4, 0, ext, u32(k1)) == b"\xfe\x22", ext          # SHORT_UPLOAD
+    assert cmd(core, 0xF5, 7) == b"\xff" + struct.pack("<d", K1_REF)[:7]        # the MTA still at k1
+    t = meas(core, "target_deg")
+    for command in ((0xD6,), (0xD5, 0, u16(1)), (0xD4, 0, u16(0), 1), (0xD3, 0, u16(0), 0, 1),
+                    (0xE2, 0, u16(0), 0, 0)):
+        assert cmd(core, *command) == b"\xff", command
+    assert cmd(core, 0xE1, 0xFF, 2, 1, u32(t.address)) == b"\xfe\x22"           # WRITE_DAQ
+    assert cmd(core, 0xE1, 0xFF, 2, 0, u32(t.address)) == b"\xff"               # extension 0: the entry

@@ -68,6 +68,13 @@ class _Refused(Exception):
         self.code, self.extra = code, extra
 
 
+def _address_extension(ext: int) -> None:
+    """The ECU has one address space, extension 0 (the A2L declares no other): any other
+    extension of SET_MTA, SHORT_UPLOAD or WRITE_DAQ is a parameter out of range."""
+    if ext != 0:
+        raise _Refused(P.ERR_OUT_OF_RANGE)
+
+
 class _Pending:
     """The answer ``commit`` or ``ecu_page`` gives when the ECU decides later (:data:`PENDING`).
     It is neither true nor false: a caller must test ``is PENDING``."""
@@ -340,6 +347,7 @@ class XcpSlave:
         raise _Refused(P.ERR_ACCESS_DENIED)
 
     def _set_mta(self, data: bytes) -> bytes:
+        _address_extension(data[3])
         self.mta = struct.unpack_from("<I", data, 4)[0]
         return bytes((P.PID_RES,))
 
@@ -355,6 +363,7 @@ class XcpSlave:
         n = data[1]
         if not 1 <= n <= MAX_CTO - 1:
             raise _Refused(P.ERR_OUT_OF_RANGE)
+        _address_extension(data[3])
         address = struct.unpack_from("<I", data, 4)[0]
         out = self._read(address, n)
         self.mta = address + n
@@ -554,6 +563,7 @@ class XcpSlave:
         return bytes((P.PID_RES,))
 
     def _write_daq(self, data: bytes) -> bytes:
+        _address_extension(data[3])
         self.daq.write(data[1], data[2], struct.unpack_from("<I", data, 4)[0])
         return bytes((P.PID_RES,))
 
