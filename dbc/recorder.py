@@ -62,6 +62,10 @@ class Recorder:
                 # is an error at the start, not at the end of a run
                 self._mf4 = _batched_mf4_writer(path, self.MF4_BATCH)
                 self.writer = can.BLFWriter(self.spool, **self.SPOOL)
+                # times from the epoch, not from the first frame's millisecond: python-can's BLF
+                # writer clamps a frame stamped before its start to the start, and a frame
+                # received before the first one recorded (recorded after it) is
+                self.writer.start_timestamp = 0.0
             else:
                 self.writer = can.Logger(path, **kwargs)
         except (ImportError, NotImplementedError):     # python-can says NotImplementedError

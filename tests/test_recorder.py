@@ -138,3 +138,32 @@ def test_an_earlier_spool_is_never_written_over(tmp_path):
                                        r"never reached its exit \(python -m can\.logconvert "):
         Recorder(tmp_path / "run.mf4")
     assert spool.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["run.mf4.blf"]
+
+
+def test_a_frame_stamped_before_the_first_one_recorded_keeps_its_timestamp(tmp_path):
+    """A node records a frame when its loop gets to it: a frame received (and stamped) before
+    the first one recorded, and recorded after it, is earlier than the log's first frame. python-
+    can's MF4 writer keeps its time; the spool's BLF writer measured every time from its first
+    frame's millisecond and clamped an earlier one to that (5 ms before it: 0.4 ms before, so the
+    converted .mf4 moved the frame by 4.6 ms). asammdf and python-can's reader see every frame at
+    the time it was stamped, to the microsecond."""
+    stamps = [T0, T0 - 5e-3, T0 + 1e-3, T0 - 2e-4, T0 - 1.5]
+    sent = [can.Message(timestamp=t, arbitration_id=0x100 + k, data=bytes((k,)), is_rx=True)
+            for k, t in enumerate(stamps)]
+    with Recorder(tmp_path / "run.mf4") as rec:
+        for msg in sent:
+            rec.record(msg)
+    direct = MF4Writer(tmp_path / "direct.mf4")
+    for msg in sent:
+        direct.on_message_received(msg)
+    direct.stop()
+    for path in (tmp_path / "run.mf4", tmp_path / "direct.mf4"):
+        got = {m.arbitration_id: m.timestamp for m in read(path)}
+        assert sorted(got) == [m.arbitration_id for m in sent], path.name
+        for msg in sent:
+            assert abs(got[msg.arbitration_id] - msg.timestamp) < 1e-6, (path.name, msg.arbitration_id)
+        with asammdf.MDF(str(path)) as mdf:
+            ids = mdf.get("CAN_DataFrame.ID").samples.astype(np.int64)
+            stamps_mdf = mdf.get("CAN_DataFrame.ID").timestamps + mdf.header.start_time.timestamp()
+        by_id = dict(zip(ids.tolist(), stamps_mdf.tolist()))
+        assert np.allclose([by_id[m.arbitration_id] for m in sent], stamps, rtol=0, atol=1e-6), path.name
