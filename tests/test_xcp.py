@@ -1130,3 +1130,126 @@ def test_write_daq_on_a_running_list_is_err_daq_active(core):
     assert cmd(core, 0xDE, 0, u16(0)) == b"\xff\x00"               # stopped: writable again
     assert cmd(core, 0xE2, 0, u16(0), 0, 1) == b"\xff"
     assert cmd(core, 0xE1, 0xFF, 1, 0, u32(0x2000C)) == b"\xff"
+
+
+# -- the session ends: no DTO afterwards ---------------------------------------------------------
+def _unlock_daq_only(core):
+    """CONNECT and UNLOCK of DAQ alone (CAL/PAG stays locked); the key by hmac, as connect_unlocked."""
+    import hashlib
+    import hmac
+
+    assert cmd(core, 0xFF, 0x00)[0] == 0xFF
+    r = cmd(core, 0xF8, 0x00, 0x04)
+    seed = r[2:2 + r[1]]
+    key = hmac.new(SECRET, b"\x04" + seed, hashlib.sha256).digest()[:6]
+    assert cmd(core, 0xF7, 6, key) == b"\xff\x01"              # CAL/PAG still protected
+
+
+def _start_one_list(core):
+    """One DAQ list, one ODT, target_deg, at the 1 ms event, running."""
+    t = meas(core, "target_deg")
+    for command in ((0xD6,), (0xD5, 0, u16(1)), (0xD4, 0, u16(0), 1), (0xD3, 0, u16(0), 0, 1),
+                    (0xE2, 0, u16(0), 0, 0), (0xE1, 0xFF, 2, 0, u32(t.address)),
+                    (0xE0, 0x00, u16(0), u16(0), 1, 0), (0xDE, 1, u16(0))):
+        assert cmd(core, *command)[0] == 0xFF, command
+
+
+@pytest.mark.parametrize("key", [bytes(6), bytes(5)], ids=["wrong key", "key of the wrong length"])
+def test_a_wrong_key_ends_the_session_and_its_daq_lists_stop(core, key):
+    """ASAM XCP: a wrong key answers ERR_ACCESS_LOCKED and the slave goes to the DISCONNECTED
+    state, as DISCONNECT does; a disconnected slave sends no DTOs (Vector's XCP basic driver:
+    the wrong key calls XcpDisconnect, which stops all DAQ lists). The ECU went on sending the
+    running list's DTOs after the session had ended, to a master it no longer answered."""
+    _unlock_daq_only(core)
+    _start_one_list(core)
+    core.xcp_tx.clear()
+    step(core, 0)
+    assert [i for i, _ in core.xcp_tx] == [0x602]                  # running
+    core.xcp_tx.clear()
+    assert cmd(core, 0xF8, 0x00, 0x01)[1] == 6                     # the seed of CAL/PAG
+    assert cmd(core, 0xF7, len(key), key) == b"\xfe\x25"           # ERR_ACCESS_LOCKED
+    assert cmd(core, 0xFD) is None                                 # disconnected: silent
+    for k in range(1, 4):
+        step(core, k)
+    assert core.xcp_tx == []                                       # and no DTO either
+    assert cmd(core, 0xFF, 0x00)[0] == 0xFF
+    assert cmd(core, 0xFD)[1] & 0x40 == 0                          # GET_STATUS: DAQ not running
+
+
+# -- a refused DOWNLOAD takes none of its bytes --------------------------------------------------
+def _a2l_addresses():
+    return {c.Name.Value: c.Address.Value for c in _a2l_module().CHARACTERISTIC}
+
+
+def test_a_refused_download_leaves_the_next_characteristics_bytes_as_they_were(core):
+    """The README: a value outside the limits answers ERR_OUT_OF_RANGE and leaves the working page
+    as it was, and the MTA stays (the DOWNLOAD took no data). A DOWNLOAD that completes bc.k1 with
+    a value above its UpperLimit and carries on into bc.k2 (the next CHARACTERISTIC, 8 bytes on
+    in the A2L pya2l reads; a master merging neighbouring characteristics into one transfer, as
+    pyxcp's push does) was refused, but bc.k2's first bytes stayed written: UPLOAD and
+    BUILD_CHECKSUM (CRC-32 here by binascii) of the page read bytes no master had had accepted."""
+    import binascii
+
+    addresses = _a2l_addresses()
+    k1, k2 = addresses["bc.k1"], addresses["bc.k2"]
+    assert k2 == k1 + 8
+    connect_unlocked(core)
+    before = upload(core, k1, 16)
+    assert struct.unpack("<2d", before) == (K1_REF, TOML["bc"]["k2"])
+    bad = struct.pack("<d", 500.0)                                 # above bc.k1's 300
+    assert cmd(core, 0xF6, 0, 0, 0, u32(k1)) == b"\xff"
+    assert cmd(core, 0xF0, 6, bad[:6]) == b"\xff"
+    assert cmd(core, 0xF0, 6, bad[6:] + b"\x11\x22\x33\x44") == b"\xfe\x22"
+    assert upload(core, k1, 16) == before
+    assert cmd(core, 0xF6, 0, 0, 0, u32(k1)) == b"\xff"
+    assert cmd(core, 0xF3, 0, 0, 0, u32(16)) == struct.pack("<BBHI", 0xFF, 0x09, 0, binascii.crc32(before))
+
+
+def test_a_download_whose_build_is_refused_leaves_the_next_characteristics_bytes_as_they_were(core):
+    """The same when the completed characteristic is structural (bc.velocity_filter_hz: a new bc,
+    built off the control thread) and the build refuses it: the old value comes back, and so do
+    the bytes the same DOWNLOAD wrote into the next characteristic (bc.friction_band_rad_s)."""
+    from support import InProcessBuilder
+
+    addresses = _a2l_addresses()
+    vf, band = addresses["bc.velocity_filter_hz"], addresses["bc.friction_band_rad_s"]
+    assert band == vf + 8
+    core.builder.close()
+    core.builder = InProcessBuilder(refuse=ValueError("the build refuses it"))
+    connect_unlocked(core)
+    before = upload(core, vf, 16)
+    new = struct.pack("<d", 30.0)                                  # inside the limits [0, 500]
+    assert cmd(core, 0xF6, 0, 0, 0, u32(vf)) == b"\xff"
+    assert cmd(core, 0xF0, 6, new[:6]) == b"\xff"
+    assert cmd(core, 0xF0, 6, new[6:] + b"\x11\x22\x33\x44") == b"\xfe\x22"   # once the build ended
+    assert cmd(core, 0xF5, 1) == b"\xff" + before[6:7]             # the MTA stayed at vf + 6
+    assert upload(core, vf, 16) == before
+
+
+# -- one address space: address extension 0 -----------------------------------------------------
+def test_an_address_extension_the_a2l_does_not_declare_is_out_of_range(core):
+    """The A2L (pya2l) puts every CHARACTERISTIC and MEASUREMENT in address extension 0 (none has
+    an ECU_ADDRESS_EXTENSION) and the calibration SEGMENT in extension 0: the ECU has no other
+    address space. SET_MTA, SHORT_UPLOAD and WRITE_DAQ with another extension ignored it and
+    reached extension 0's memory (SHORT_UPLOAD at extension 5 read bc.k1). Now they answer
+    ERR_OUT_OF_RANGE (a parameter out of range) and leave the MTA and the DAQ entry alone."""
+    module = _a2l_module()
+    for item in list(module.CHARACTERISTIC) + list(module.MEASUREMENT):
+        assert not item.HasField("ECU_ADDRESS_EXTENSION"), item.Name.Value
+    (segment,) = [s for s in module.MOD_PAR.MEMORY_SEGMENT if s.Name.Value == "Calibration"]
+    (xcp,) = [if_data(d.Blob) for d in segment.IF_DATA if d.Name.Value == "XCP"]
+    (seg,) = blocks(xcp, "SEGMENT")
+    assert seg[2] == 0                                         # SEGMENT index pages ADDRESS_EXTENSION ...
+    k1 = {c.Name.Value: c.Address.Value for c in module.CHARACTERISTIC}["bc.k1"]
+    connect_unlocked(core)
+    assert cmd(core, 0xF6, 0, 0, 0, u32(k1)) == b"\xff"
+    for ext in (1, 5, 0xFF):
+        assert cmd(core, 0xF6, 0, 0, ext, u32(0x30000)) == b"\xfe\x22", ext     # SET_MTA
+        assert cmd(core, 0xF4, 4, 0, ext, u32(k1)) == b"\xfe\x22", ext          # SHORT_UPLOAD
+    assert cmd(core, 0xF5, 7) == b"\xff" + struct.pack("<d", K1_REF)[:7]        # the MTA still at k1
+    t = meas(core, "target_deg")
+    for command in ((0xD6,), (0xD5, 0, u16(1)), (0xD4, 0, u16(0), 1), (0xD3, 0, u16(0), 0, 1),
+                    (0xE2, 0, u16(0), 0, 0)):
+        assert cmd(core, *command) == b"\xff", command
+    assert cmd(core, 0xE1, 0xFF, 2, 1, u32(t.address)) == b"\xfe\x22"           # WRITE_DAQ
+    assert cmd(core, 0xE1, 0xFF, 2, 0, u32(t.address)) == b"\xff"               # extension 0: the entry

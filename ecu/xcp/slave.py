@@ -68,6 +68,13 @@ class _Refused(Exception):
         self.code, self.extra = code, extra
 
 
+def _address_extension(ext: int) -> None:
+    """The ECU has one address space, extension 0 (the A2L declares no other): any other
+    extension of SET_MTA, SHORT_UPLOAD or WRITE_DAQ is a parameter out of range."""
+    if ext != 0:
+        raise _Refused(P.ERR_OUT_OF_RANGE)
+
+
 class _Pending:
     """The answer ``commit`` or ``ecu_page`` gives when the ECU decides later (:data:`PENDING`).
     It is neither true nor false: a caller must test ``is PENDING``."""
@@ -245,6 +252,9 @@ class XcpSlave:
 
     # -- session ---------------------------------------------------------------------------
     def _disconnect(self) -> None:
+        """The DISCONNECTED state (DISCONNECT, a wrong key, ECUReset): the resources locked again,
+        every DAQ list stopped (a disconnected slave sends no DTOs), their configuration kept."""
+        self.daq.stop_all()
         self.connected = False
         self.protection = P.RES_CAL_PAG | P.RES_DAQ
         self._seed = None
@@ -262,7 +272,6 @@ class XcpSlave:
                            D.MAX_DTO, PROTOCOL_VERSION, TRANSPORT_VERSION)
 
     def _disconnect_cmd(self, data: bytes) -> bytes:
-        self.daq.stop_all()
         self._disconnect()
         return bytes((P.PID_RES,))
 
@@ -338,6 +347,7 @@ class XcpSlave:
         raise _Refused(P.ERR_ACCESS_DENIED)
 
     def _set_mta(self, data: bytes) -> bytes:
+        _address_extension(data[3])
         self.mta = struct.unpack_from("<I", data, 4)[0]
         return bytes((P.PID_RES,))
 
@@ -353,6 +363,7 @@ class XcpSlave:
         n = data[1]
         if not 1 <= n <= MAX_CTO - 1:
             raise _Refused(P.ERR_OUT_OF_RANGE)
+        _address_extension(data[3])
         address = struct.unpack_from("<I", data, 4)[0]
         out = self._read(address, n)
         self.mta = address + n
@@ -372,11 +383,27 @@ class XcpSlave:
             raise _Refused(P.ERR_ACCESS_DENIED)
         if self.xcp_page == REFERENCE_PAGE:
             raise _Refused(P.ERR_WRITE_PROTECTED)
-        off = address - pages.base
-        pages.working[off:off + len(payload)] = payload
+        off, end = address - pages.base, address - pages.base + len(payload)
+        before = bytes(pages.working[off:end])
+        pages.working[off:end] = payload
         refused = False
         waiting: list[tuple[int, int, bytes]] = []
-        for char in pages.completed(address, len(payload)):
+        completed = pages.completed(address, len(payload))
+        # the payload's bytes outside the characteristics it completes (the next one's first
+        # bytes): a refused DOWNLOAD takes no data, so they go back with it
+        rest, pos = [], off
+        for char in completed:
+            a = char.address - pages.base
+            if a > pos:
+                rest.append((pos, a))
+            pos = max(pos, a + char.size)
+        if pos < end:
+            rest.append((pos, end))
+
+        def restore_rest() -> None:
+            for a, b in rest:
+                pages.working[a:b] = before[a - off:b - off]
+        for char in completed:
             a, b = char.address - pages.base, char.address - pages.base + char.size
             raw = bytes(pages.working[a:b])
             verdict = self._commit(char, char.decode(raw)) if char.check(raw) else False
@@ -395,8 +422,12 @@ class XcpSlave:
             def refuse() -> None:
                 for a, b, _ in waiting:
                     pages.working[a:b] = self._committed[a:b]
+                restore_rest()
+            if refused:                         # the response is ERR_OUT_OF_RANGE whatever the build
+                restore_rest()
             raise _Waiting(accept, refuse, P.ERR_OUT_OF_RANGE, refused)
         if refused:
+            restore_rest()
             raise _Refused(P.ERR_OUT_OF_RANGE)
 
     def _download(self, data: bytes) -> bytes:
@@ -532,6 +563,7 @@ class XcpSlave:
         return bytes((P.PID_RES,))
 
     def _write_daq(self, data: bytes) -> bytes:
+        _address_extension(data[3])
         self.daq.write(data[1], data[2], struct.unpack_from("<I", data, 4)[0])
         return bytes((P.PID_RES,))
 
