@@ -256,6 +256,32 @@ def test_a_power_cut_restores_what_a_clean_exit_would(events, lamp):
             (clean.status("P2135"), clean.occurrences("P2135")), f"after event {i} {kind} {value}"
 
 
+def test_a_test_completed_in_a_cycle_a_power_cut_ends_still_clears_pending():
+    """ISO 14229-1 D.2, pendingDTC: reset at the end of an operation cycle in which the test
+    completed and did not fail (a power cycle ends one). The test failed in cycle 1 (healed
+    there), so the DTC is pending in cycle 2; in cycle 2 the test completes and passes, which
+    changes no bit but testNotCompletedThisOperationCycle (1 -> 0). The node writes its image
+    when ``stored_revision`` changes; killed after that pass, the image it wrote must say the
+    test completed, so that power-up ends cycle 2 as a completed, passed one: pendingDTC 0,
+    and the cycle counted for aging and the lamp (here as a clean exit's image does)."""
+    m = memory()
+    for _ in range(N):
+        m.report("P2135", True)
+    for _ in range(M):
+        m.report("P2135", False)
+    m.start_operation_cycle()
+    assert m.status("P2135") == PDTC | CDTC | TFSLC | WIR | TNCTOC        # cycle 2: pending
+    written, revision = m.to_dict(), m.stored_revision
+    for _ in range(M):
+        m.report("P2135", False)                                          # completed, passed
+    assert m.status("P2135") == PDTC | CDTC | TFSLC | WIR
+    if m.stored_revision != revision:
+        written = m.to_dict()
+    after_cut = power_up(written, True).status("P2135")
+    assert not after_cut & PDTC, hex(after_cut)
+    assert after_cut == CDTC | TFSLC | WIR | TNCTOC == power_up(m.to_dict(), True).status("P2135")
+
+
 def test_active_count_follows_every_status_change():
     """Asked after every operation (the ECU asks once a step; the count is kept between status
     changes), it equals the count of the DTCs whose status reads confirmed and failed."""

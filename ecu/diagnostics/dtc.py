@@ -84,9 +84,12 @@ DTC_FORMAT = 0x00
 INITIAL_STATUS = TNCSLC | TNCTOC
 #: The bits a power cycle must keep (ISO 14229-1 D.2; the others restart with every operation cycle).
 STORED_BITS = PDTC | CDTC | TNCSLC | TFSLC | WIR
-#: The bits whose change the node's file must follow: those, and testFailed, which the image
-#: keeps too (the most recent result stands until the test runs again), a pass as well as a failure.
-WRITTEN_BITS = STORED_BITS | TF
+#: The bits whose change the node's file must follow: those; testFailed, which the image
+#: keeps too (the most recent result stands until the test runs again), a pass as well as a
+#: failure; and testNotCompletedThisOperationCycle, whose reset (the test completed) decides
+#: at the next power-up whether the cycle the power cycle ended clears pendingDTC and counts for
+#: aging and the lamp (ISO 14229-1 D.2): once per DTC and cycle.
+WRITTEN_BITS = STORED_BITS | TF | TNCTOC
 
 _SYSTEMS = "PCBU"
 
