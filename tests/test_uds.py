@@ -660,6 +660,85 @@ def test_did_0104_carries_the_iso_tp_errors_of_the_diagnostic_link(monkeypatch):
     assert did_0104()[6] == 4
 
 
+
+# -- ISO 15765-2 flow control, frame by frame (the ECU's ISO-TP timers on a simulated clock) ----
+
+class IsoTpPeer:
+    """The ECU's DiagLink (0x7E0 -> 0x7E8) and a tester's raw frames, can-isotp's timers
+    (N_Bs, N_Cr, STmin) on a clock the test advances. The ECU's frames on 0x7E8 are reassembled
+    by scapy's ISO-TP message builder, an independent decoder."""
+
+    N_BS = 1.0                                     # ISO 15765-2 N_Bs timeout (s)
+
+    def __init__(self, monkeypatch):
+        import isotp.tools
+        from ecu.node import DiagLink
+
+        class Clock:
+            t = 0.0
+
+            def perf_counter_ns(self):
+                return int(self.t * 1e9)
+        self.clock = Clock()
+        monkeypatch.setattr(isotp.tools, "time", self.clock)
+        self.out: list[tuple[float, bytes]] = []
+        self.link = DiagLink(lambda m: self.out.append((self.clock.t, bytes(m.data))), 0x7E0, 0x7E8)
+        self.requests: list[bytes] = []
+
+    def frame(self, hexdata: str) -> None:
+        self.link.feed(can.Message(arbitration_id=0x7E0, is_extended_id=False, data=bytes.fromhex(hexdata)))
+        self.requests += self.link.process()
+
+    def advance(self, seconds: float, step: float = 0.0005) -> None:
+        end = self.clock.t + seconds
+        while self.clock.t < end - 1e-12:
+            self.clock.t = min(end, self.clock.t + step)
+            self.requests += self.link.process()
+
+    def answer(self) -> bytes | None:
+        """The ECU's message on 0x7E8 reassembled from its frames (scapy), None if incomplete."""
+        from scapy.contrib.isotp.isotp_utils import ISOTPMessageBuilder
+        from scapy.layers.can import CAN
+
+        builder = ISOTPMessageBuilder(use_ext_address=False)
+        for _, data in self.out:
+            builder.feed(CAN(identifier=0x7E8, data=data))
+        msg = builder.pop()
+        return None if msg is None else bytes(msg.data)
+
+
+RESPONSE_20 = bytes(range(0x62, 0x62 + 20))     # a first frame and two consecutive frames
+
+
+def test_flow_control_wait_frames_restart_n_bs_and_the_response_goes_on(monkeypatch):
+    """ISO 15765-2 (9.6.5.1, FlowStatus WAIT): a sender receiving FC.WAIT keeps waiting for the
+    next flow control and restarts its N_Bs timer; N_WFTmax limits the receiver, which sends
+    the WAITs. A tester that sends WAIT every 0.8 s (within N_Bs, 1 s) three times and then
+    ContinueToSend gets the whole response, and a conforming WAIT is no protocol error. N_Bs
+    still runs after a WAIT: no flow control for more than 1 s then ends the transfer."""
+    peer = IsoTpPeer(monkeypatch)
+    peer.link.send(RESPONSE_20)
+    assert [d[0] >> 4 for _, d in peer.out] == [1]                 # the first frame
+    for _ in range(3):
+        peer.advance(0.8)
+        peer.frame("310000cccccccccc")                             # FC.WAIT
+        assert peer.link.sending
+    peer.advance(0.8)
+    peer.frame("300000cccccccccc")                                 # FC.CTS, BS 0, STmin 0
+    peer.advance(0.01)
+    assert peer.answer() == RESPONSE_20 and not peer.link.sending
+    assert peer.link.errors == 0
+    again = IsoTpPeer(monkeypatch)
+    again.link.send(RESPONSE_20)
+    again.advance(0.5)
+    again.frame("310000cccccccccc")
+    again.advance(IsoTpPeer.N_BS + 0.01)                           # N_Bs from the WAIT: over
+    assert not again.link.sending and again.link.errors == 1
+    again.frame("300000cccccccccc")                                # too late: nothing more sent
+    again.advance(0.01)
+    assert len(again.out) == 1 and again.answer() is None
+
+
 # -- functional addressing on the node: 0x7DF in, single frames only, answers on 0x7E8 --------
 
 def test_a_functional_request_is_answered_on_the_physical_response_id(monkeypatch):

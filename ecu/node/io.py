@@ -44,6 +44,12 @@ __all__ = ["EcuNode", "DiagLink"]
 
 #: TesterPresent with the suppressPosRspMsgIndicationBit: the functional keep-alive (ISO 14229-1)
 KEEP_ALIVE = b"\x3e\x80"
+#: FC.WAIT frames in a row the ECU, sending a segmented response, takes (can-isotp's wftmax).
+#: ISO 15765-2 has the sender wait on, restarting N_Bs, at each WAIT; N_WFTmax limits the
+#: receiver that sends them. can-isotp's default, 0, counted every WAIT as an error and let N_Bs
+#: run on from the first frame, so a tester's second WAIT came too late. A tester still
+#: waiting after this many (over 4 minutes at N_Bs apart) is taken as stuck: the transfer ends.
+WAIT_FRAMES_MAX = 255
 
 
 def _receive_lag(msg: can.Message, max_s: float) -> float:
@@ -69,7 +75,8 @@ class DiagLink:
         #: when the last frame went out (time.time(), just before the send): the intrusion
         #: detector's end of a response (ecu/diagnostics/ids.py, the UDS request ID's turns)
         self.sent_s = 0.0
-        params = {"stmin": 0, "blocksize": 0, "tx_padding": padding, "logger_name": "ecu.isotp"}
+        params = {"stmin": 0, "blocksize": 0, "tx_padding": padding, "wftmax": WAIT_FRAMES_MAX,
+                  "logger_name": "ecu.isotp"}
         logging.getLogger("ecu.isotp").setLevel(logging.ERROR)
         self.layer = isotp.TransportLayerLogic(
             rxfn=self._rxfn, txfn=self._txfn,
