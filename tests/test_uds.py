@@ -739,6 +739,22 @@ def test_flow_control_wait_frames_restart_n_bs_and_the_response_goes_on(monkeypa
     assert len(again.out) == 1 and again.answer() is None
 
 
+
+@pytest.mark.parametrize("stmin", [0x80, 0xF0, 0xFA, 0xFF])
+def test_a_reserved_stmin_is_taken_as_127_ms(monkeypatch, stmin):
+    """ISO 15765-2 (9.6.5, STmin): 0x00-0x7F are 0-127 ms, 0xF1-0xF9 100-900 us, the rest
+    reserved; a sender receiving a reserved STmin uses the longest, 0x7F (127 ms), for the
+    transfer. The ECU's consecutive frames then come at least 127 ms apart, and all of them."""
+    peer = IsoTpPeer(monkeypatch)
+    peer.link.send(RESPONSE_20)
+    peer.frame(f"3000{stmin:02x}cccccccccc")
+    peer.advance(0.5, step=0.001)
+    assert peer.answer() == RESPONSE_20, [d.hex() for _, d in peer.out]
+    cf_times = [t for t, d in peer.out if d[0] >> 4 == 2]
+    assert len(cf_times) == 2 and cf_times[1] - cf_times[0] >= 0.127 - 1e-9, cf_times
+    assert peer.link.errors == 0
+
+
 # -- functional addressing on the node: 0x7DF in, single frames only, answers on 0x7E8 --------
 
 def test_a_functional_request_is_answered_on_the_physical_response_id(monkeypatch):

@@ -97,11 +97,23 @@ class DiagLink:
     def feed(self, msg: can.Message) -> None:
         """Queue a frame for :meth:`process`; a first frame ISO 15765-2 has the receiver ignore
         (:meth:`ignored_first_frame`) is dropped here and counted in :attr:`errors`."""
-        if self.ignored_first_frame(msg.data):
+        data = msg.data
+        if self.ignored_first_frame(data):
             self.errors += 1
             return
-        self._rx.append(isotp.CanMessage(arbitration_id=msg.arbitration_id, dlc=len(msg.data),
-                                         data=bytes(msg.data), extended_id=False))
+        if data and data[0] >> 4 == 3:         # a flow control: for the response being sent
+            data = self._flow_control(data)
+        self._rx.append(isotp.CanMessage(arbitration_id=msg.arbitration_id, dlc=len(data),
+                                         data=bytes(data), extended_id=False))
+
+    @staticmethod
+    def _flow_control(data):
+        """A flow control frame as can-isotp 2.0.7 is to take it: a reserved STmin (0x80-0xF0,
+        0xFA-0xFF) replaced by 0x7F, the longest, as ISO 15765-2 has the sender use for the
+        transfer (can-isotp refuses such a frame and waits on until N_Bs ends the transfer)."""
+        if len(data) >= 3 and (0x80 <= data[2] <= 0xF0 or data[2] >= 0xFA):
+            return bytes(data[:2]) + b"\x7f" + bytes(data[3:])
+        return data
 
     def functional_request(self, data) -> bytes | None:
         """The request a frame on the functional request ID carries: a single frame's payload
