@@ -755,6 +755,25 @@ def test_a_reserved_stmin_is_taken_as_127_ms(monkeypatch, stmin):
     assert peer.link.errors == 0
 
 
+
+@pytest.mark.parametrize("fs", [0x3, 0x7, 0xF])
+def test_a_reserved_flow_status_aborts_the_segmented_response(monkeypatch, fs):
+    """ISO 15765-2 (9.6.5, FlowStatus): 0 ContinueToSend, 1 WAIT, 2 Overflow, 3-F reserved; a
+    flow control with a reserved FS aborts the transmission (N_INVALID_FS) at once: no
+    consecutive frame follows it, not even after a ContinueToSend that comes next, and the
+    link is free for the next request (counted as an ISO-TP error)."""
+    peer = IsoTpPeer(monkeypatch)
+    peer.link.send(RESPONSE_20)
+    peer.frame(f"3{fs:x}0000cccccccccc")
+    peer.advance(0.01)
+    assert not peer.link.sending and peer.link.errors == 1
+    peer.frame("300000cccccccccc")
+    peer.advance(0.01)
+    assert [d[0] >> 4 for _, d in peer.out] == [1]                 # the first frame only
+    peer.frame("023e00cccccccccc")
+    assert peer.requests == [b"\x3e\x00"]
+
+
 # -- functional addressing on the node: 0x7DF in, single frames only, answers on 0x7E8 --------
 
 def test_a_functional_request_is_answered_on_the_physical_response_id(monkeypatch):

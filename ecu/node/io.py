@@ -103,14 +103,22 @@ class DiagLink:
             return
         if data and data[0] >> 4 == 3:         # a flow control: for the response being sent
             data = self._flow_control(data)
+            if data is None:
+                return
         self._rx.append(isotp.CanMessage(arbitration_id=msg.arbitration_id, dlc=len(data),
                                          data=bytes(data), extended_id=False))
 
-    @staticmethod
-    def _flow_control(data):
-        """A flow control frame as can-isotp 2.0.7 is to take it: a reserved STmin (0x80-0xF0,
-        0xFA-0xFF) replaced by 0x7F, the longest, as ISO 15765-2 has the sender use for the
-        transfer (can-isotp refuses such a frame and waits on until N_Bs ends the transfer)."""
+    def _flow_control(self, data):
+        """A flow control frame as can-isotp 2.0.7 is to take it (None: taken here). ISO 15765-2
+        (9.6.5): a reserved FlowStatus (3-F) aborts the transmission (N_INVALID_FS; can-isotp
+        would ignore the frame and go on at a ContinueToSend after it), counted; a reserved
+        STmin (0x80-0xF0, 0xFA-0xFF) is replaced by 0x7F, the longest, which the sender is to
+        use for the transfer (can-isotp refuses such a frame and waits on until N_Bs ends it)."""
+        if data[0] & 0x0F > 2:
+            self.errors += 1
+            if self.layer.transmitting():
+                self.layer.stop_sending()
+            return None
         if len(data) >= 3 and (0x80 <= data[2] <= 0xF0 or data[2] >= 0xFA):
             return bytes(data[:2]) + b"\x7f" + bytes(data[3:])
         return data
