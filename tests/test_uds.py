@@ -774,6 +774,27 @@ def test_a_reserved_flow_status_aborts_the_segmented_response(monkeypatch, fs):
     assert peer.requests == [b"\x3e\x00"]
 
 
+
+def test_a_single_frame_with_sf_dl_0_and_a_short_first_frame_are_ignored_on_classic_can(monkeypatch):
+    """ISO 15765-2 on classic CAN (CAN_DL at most 8, normal addressing): SF_DL 0 is reserved
+    there (the escape to a length byte is CAN FD's, CAN_DL over 8) and a single frame with it is
+    ignored; a first frame uses the whole frame, CAN_DL 8, and one with a shorter CAN_DL is
+    ignored (the Linux kernel's isotp.c does both: ``if (!len ...) return 1`` for the single
+    frame, ``cf->len != padlen(cf->len)`` for the first frame). As the functional request ID
+    already has it for SF_DL 0: no request, no flow control, counted; the next request served."""
+    peer = IsoTpPeer(monkeypatch)
+    peer.frame("00023e00cccccccc")                 # SF_DL 0, a CAN FD escape length 2: 3E 00
+    peer.frame("0003223e00cccccc")
+    peer.frame("100a2e01204142")                   # FF_DL 10 in a 7-byte frame
+    peer.advance(0.01)
+    assert peer.requests == [] and peer.out == [] and not peer.link.receiving
+    assert peer.link.errors == 3
+    peer.frame("100a2e0120414243")                 # the same first frame, CAN_DL 8: taken
+    assert [d[:3] for _, d in peer.out] == [b"\x30\x00\x00"]
+    peer.frame("2144454647cccccc")
+    assert peer.requests == [bytes.fromhex("2e012041424344454647")] and peer.link.errors == 3
+
+
 # -- functional addressing on the node: 0x7DF in, single frames only, answers on 0x7E8 --------
 
 def test_a_functional_request_is_answered_on_the_physical_response_id(monkeypatch):

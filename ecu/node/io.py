@@ -95,10 +95,10 @@ class DiagLink:
         self.errors += 1
 
     def feed(self, msg: can.Message) -> None:
-        """Queue a frame for :meth:`process`; a first frame ISO 15765-2 has the receiver ignore
-        (:meth:`ignored_first_frame`) is dropped here and counted in :attr:`errors`."""
+        """Queue a frame for :meth:`process`; a single or first frame ISO 15765-2 has the
+        receiver ignore (:meth:`ignored_frame`) is dropped here and counted in :attr:`errors`."""
         data = msg.data
-        if self.ignored_first_frame(data):
+        if self.ignored_frame(data):
             self.errors += 1
             return
         if data and data[0] >> 4 == 3:         # a flow control: for the response being sent
@@ -135,13 +135,22 @@ class DiagLink:
         return None
 
     @staticmethod
-    def ignored_first_frame(data) -> bool:
-        """Whether ``data`` is a first frame that ISO 15765-2 has a receiver ignore on classic
-        CAN with normal addressing (can-isotp 2.0.7 takes them): FF_DL below 8, a message a
-        single frame carries, or the 32-bit FF_DL escape for a length up to 4095, which the
-        12-bit field carries."""
-        if len(data) < 2 or data[0] >> 4 != 1:
+    def ignored_frame(data) -> bool:
+        """Whether ``data`` is a single or first frame that ISO 15765-2 has a receiver ignore on
+        classic CAN with normal addressing (can-isotp 2.0.7 takes them): a single frame with
+        SF_DL 0 (reserved: the escape to a length byte is CAN FD's, for CAN_DL over 8); a first
+        frame with CAN_DL below 8 (a first frame fills its frame), with FF_DL below 8, a
+        message a single frame carries, or with the 32-bit FF_DL escape for a length up to
+        4095, which the 12-bit field carries."""
+        if not data:
             return False
+        pci = data[0] >> 4
+        if pci == 0:
+            return data[0] == 0 and len(data) <= 8
+        if pci != 1:
+            return False
+        if len(data) < 8:
+            return True
         ff_dl = ((data[0] & 0x0F) << 8) | data[1]
         if ff_dl:
             return ff_dl < 8
