@@ -795,6 +795,30 @@ def test_a_single_frame_with_sf_dl_0_and_a_short_first_frame_are_ignored_on_clas
     assert peer.requests == [bytes.fromhex("2e012041424344454647")] and peer.link.errors == 3
 
 
+
+@pytest.mark.parametrize("junk", ["",                          # an empty frame
+                                  "40112233cccccccc",          # N_PCI type 4: reserved
+                                  "f0",                        # type F
+                                  "0722f190",                  # SF_DL 7 in a 4-byte frame
+                                  "30", "3000",                # a flow control without BS, STmin
+                                  "330000cccccccccc",          # a flow control, FS reserved
+                                  "300080cccccccccc"])         # a flow control, STmin reserved
+def test_a_frame_the_receiver_ignores_leaves_a_segmented_request_under_way(monkeypatch, junk):
+    """ISO 15765-2: a frame of an unknown N_PCI type, one too short for its N_PCI, a single
+    frame whose SF_DL is beyond the frame are ignored, and a flow control concerns a sender
+    only: while the ECU receives a segmented request none of them ends the reception
+    (can-isotp 2.0.7 ends it on any frame it cannot parse). The request completes with its
+    remaining consecutive frames; the frame is counted."""
+    peer = IsoTpPeer(monkeypatch)
+    peer.frame("100c2e0120414243")                 # FF_DL 12: a first and a consecutive frame
+    assert [d[:3] for _, d in peer.out] == [b"\x30\x00\x00"]
+    peer.frame(junk)
+    assert peer.link.receiving and peer.link.errors == 1, junk
+    peer.frame("21444546474849cc")
+    assert peer.requests == [bytes.fromhex("2e0120414243444546474849")], junk
+    assert len(peer.out) == 1 and peer.link.errors == 1
+
+
 # -- functional addressing on the node: 0x7DF in, single frames only, answers on 0x7E8 --------
 
 def test_a_functional_request_is_answered_on_the_physical_response_id(monkeypatch):

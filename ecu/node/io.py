@@ -95,13 +95,14 @@ class DiagLink:
         self.errors += 1
 
     def feed(self, msg: can.Message) -> None:
-        """Queue a frame for :meth:`process`; a single or first frame ISO 15765-2 has the
-        receiver ignore (:meth:`ignored_frame`) is dropped here and counted in :attr:`errors`."""
+        """Queue a frame for :meth:`process`; a frame ISO 15765-2 has the receiver ignore
+        (:meth:`ignored_frame`) is dropped here and counted in :attr:`errors`: can-isotp 2.0.7
+        would take some of them, and end a reception under way on the others."""
         data = msg.data
         if self.ignored_frame(data):
             self.errors += 1
             return
-        if data and data[0] >> 4 == 3:         # a flow control: for the response being sent
+        if data[0] >> 4 == 3:                  # a flow control: for the response being sent
             data = self._flow_control(data)
             if data is None:
                 return
@@ -119,7 +120,7 @@ class DiagLink:
             if self.layer.transmitting():
                 self.layer.stop_sending()
             return None
-        if len(data) >= 3 and (0x80 <= data[2] <= 0xF0 or data[2] >= 0xFA):
+        if 0x80 <= data[2] <= 0xF0 or data[2] >= 0xFA:
             return bytes(data[:2]) + b"\x7f" + bytes(data[3:])
         return data
 
@@ -136,25 +137,26 @@ class DiagLink:
 
     @staticmethod
     def ignored_frame(data) -> bool:
-        """Whether ``data`` is a single or first frame that ISO 15765-2 has a receiver ignore on
-        classic CAN with normal addressing (can-isotp 2.0.7 takes them): a single frame with
-        SF_DL 0 (reserved: the escape to a length byte is CAN FD's, for CAN_DL over 8); a first
-        frame with CAN_DL below 8 (a first frame fills its frame), with FF_DL below 8, a
-        message a single frame carries, or with the 32-bit FF_DL escape for a length up to
-        4095, which the 12-bit field carries."""
+        """Whether ``data`` is a frame that ISO 15765-2 has a receiver ignore on classic CAN
+        with normal addressing: an empty frame, one of a reserved N_PCI type (4-F); a single
+        frame with SF_DL 0 (reserved: the escape to a length byte is CAN FD's, for CAN_DL over
+        8) or beyond its frame; a flow control without its BS and STmin bytes; a first frame
+        with CAN_DL below 8 (a first frame fills its frame), with FF_DL below 8, a message a
+        single frame carries, or with the 32-bit FF_DL escape for a length up to 4095, which
+        the 12-bit field carries."""
         if not data:
-            return False
+            return True
         pci = data[0] >> 4
         if pci == 0:
-            return data[0] == 0 and len(data) <= 8
+            return data[0] == 0 and len(data) <= 8 or data[0] > len(data) - 1
         if pci != 1:
-            return False
+            return pci > 3 or pci == 3 and len(data) < 3
         if len(data) < 8:
             return True
         ff_dl = ((data[0] & 0x0F) << 8) | data[1]
         if ff_dl:
             return ff_dl < 8
-        return len(data) >= 6 and int.from_bytes(data[2:6], "big") <= 0xFFF
+        return int.from_bytes(data[2:6], "big") <= 0xFFF
 
     def process(self) -> list[bytes]:
         """Run the ISO-TP state machines; returns the requests completed."""
