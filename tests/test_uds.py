@@ -911,6 +911,45 @@ def test_while_a_segmented_answer_is_under_way_only_the_functional_keep_alive_is
     assert ecu.core.uds.session == 1
 
 
+def test_s3_does_not_run_out_while_a_segmented_response_is_still_on_the_link(monkeypatch):
+    """ISO 14229-2, S3server: the timer is stopped when a request comes and started again when
+    its final response has been sent (the transport's confirmation), not while the response is
+    still being transmitted. A tester in the extended session asks for a segmented answer
+    (19 0A) and holds it with FC.WAIT (each within N_Bs, ISO 15765-2) for 6.3 s, longer than
+    S3 (5 s), then takes it; its next request, 10 ms after the last frame, still finds the
+    extended session (DID 0xF186 = 0x03), and S3 then runs from the end of that answer."""
+    import isotp.tools
+
+    ecu = FakeNode(monkeypatch)
+    clock = ecu.clock
+
+    class IsoTpClock:                                    # can-isotp's timers on the same clock
+        def perf_counter_ns(self):
+            return int(clock.t * 1e9)
+    monkeypatch.setattr(isotp.tools, "time", IsoTpClock())
+    assert ecu.ask("1003") == "5003003201f4"
+    ecu.bus.sent.clear()
+    ecu.bus.feed(can.Message(arbitration_id=0x7E0, is_extended_id=False, data=bytes.fromhex("02190acccccccccc")))
+    ecu.node._pass()
+    start = clock.t
+    for _ in range(7):                                   # FC.WAIT every 0.9 s: 6.3 s in all
+        for _ in range(900):
+            ecu.node._pass()                             # (1 ms of the clock a pass, no frame)
+        ecu.bus.feed(can.Message(arbitration_id=0x7E0, is_extended_id=False, data=bytes.fromhex("310000cccccccccc")))
+        ecu.node._pass()
+        assert ecu.node.diag.sending
+    assert clock.t - start > 6.0
+    answer = segmented_answer(ecu)
+    assert answer[:2] == b"\x59\x0a" and ecu.core.faults.isotp == 0
+    done = clock.t
+    clock.t += 0.01
+    assert ecu.ask("22f186") == "62f18603"               # still extended
+    ecu.core.uds.tick(done + 0.01 + 4.9)
+    assert ecu.core.uds.session == 3
+    ecu.core.uds.tick(done + 0.01 + 5.1)                 # 5.1 s after that request: S3 over
+    assert ecu.core.uds.session == 1
+
+
 @pytest.mark.parametrize("request_, response, valid", [
     ("3e00", "7e00", True), ("3e00", "7e", False), ("3e00", "7e01", False),       # echo of the sub-function
     ("1083", "5003003201f4", True), ("1003", "5001003201f4", False),          # ... without bit 7

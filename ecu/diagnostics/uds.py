@@ -87,7 +87,8 @@ requestSeed answers 0x37; after it the count starts again. The count survives an
 the delay restarts after one), and a power cycle: every change of it is written to the ECU's
 NVM at once (``on_attempts``), and at power-up a count at its limit starts the delay again; so
 neither resetting nor killing the ECU buys extra attempts. Any session
-change, an S3 timeout (``s3_timeout_s`` without a request outside the default session) and an
+change, an S3 timeout (``s3_timeout_s`` without a request outside the default session, counted from
+the end of the last response: :meth:`UdsServer.hold_s3`) and an
 ECUReset lock the ECU again.
 
 >>> srv = UdsServer(UdsConfig(rng_seed=1), {}, None)
@@ -304,6 +305,14 @@ class UdsServer:
         if self._delay_until is not None and now_s >= self._delay_until:
             self._delay_until = None
             self._set_attempts(0)
+
+    def hold_s3(self, now_s: float) -> None:
+        """A request or its response is on the link (a segmented transfer under way), or the
+        response's last frame has just gone: S3 starts again from ``now_s``. ISO 14229-2 stops
+        S3server when a request comes and starts it when the final response has been sent, so
+        a response a tester paces with its flow control (STmin, FC.WAIT) for longer than S3
+        does not end the session under it (the node calls this: ecu/node/io.py)."""
+        self._last_request_s = now_s
 
     def reset(self, now_s: float) -> None:
         """What an ECUReset does to the server: default session, locked; the attempt count is

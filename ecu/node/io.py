@@ -418,6 +418,9 @@ class EcuNode:
         if self._answering and not diag.sending:      # its last frame is out (or it was given up)
             core.ids.diag_answered(diag.sent_s)
             self._answering = False
+            core.uds.hold_s3(now)                      # S3 runs from the end of the response
+        elif diag.busy:
+            core.uds.hold_s3(now)                      # ... and not while a transfer is under way
         core.faults.isotp = diag.errors
 
     def _save_nvm(self, now: float, force: bool = False) -> None:
