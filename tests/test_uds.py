@@ -660,6 +660,165 @@ def test_did_0104_carries_the_iso_tp_errors_of_the_diagnostic_link(monkeypatch):
     assert did_0104()[6] == 4
 
 
+
+# -- ISO 15765-2 flow control, frame by frame (the ECU's ISO-TP timers on a simulated clock) ----
+
+class IsoTpPeer:
+    """The ECU's DiagLink (0x7E0 -> 0x7E8) and a tester's raw frames, can-isotp's timers
+    (N_Bs, N_Cr, STmin) on a clock the test advances. The ECU's frames on 0x7E8 are reassembled
+    by scapy's ISO-TP message builder, an independent decoder."""
+
+    N_BS = 1.0                                     # ISO 15765-2 N_Bs timeout (s)
+
+    def __init__(self, monkeypatch):
+        import isotp.tools
+        from ecu.node import DiagLink
+
+        class Clock:
+            t = 0.0
+
+            def perf_counter_ns(self):
+                return int(self.t * 1e9)
+        self.clock = Clock()
+        monkeypatch.setattr(isotp.tools, "time", self.clock)
+        self.out: list[tuple[float, bytes]] = []
+        self.link = DiagLink(lambda m: self.out.append((self.clock.t, bytes(m.data))), 0x7E0, 0x7E8)
+        self.requests: list[bytes] = []
+
+    def frame(self, hexdata: str) -> None:
+        self.link.feed(can.Message(arbitration_id=0x7E0, is_extended_id=False, data=bytes.fromhex(hexdata)))
+        self.requests += self.link.process()
+
+    def advance(self, seconds: float, step: float = 0.0005) -> None:
+        end = self.clock.t + seconds
+        while self.clock.t < end - 1e-12:
+            self.clock.t = min(end, self.clock.t + step)
+            self.requests += self.link.process()
+
+    def answer(self) -> bytes | None:
+        """The ECU's message on 0x7E8 reassembled from its frames (scapy), None if incomplete."""
+        from scapy.contrib.isotp.isotp_utils import ISOTPMessageBuilder
+        from scapy.layers.can import CAN
+
+        builder = ISOTPMessageBuilder(use_ext_address=False)
+        for _, data in self.out:
+            builder.feed(CAN(identifier=0x7E8, data=data))
+        msg = builder.pop()
+        return None if msg is None else bytes(msg.data)
+
+
+RESPONSE_20 = bytes(range(0x62, 0x62 + 20))     # a first frame and two consecutive frames
+
+
+def test_flow_control_wait_frames_restart_n_bs_and_the_response_goes_on(monkeypatch):
+    """ISO 15765-2 (9.6.5.1, FlowStatus WAIT): a sender receiving FC.WAIT keeps waiting for the
+    next flow control and restarts its N_Bs timer; N_WFTmax limits the receiver, which sends
+    the WAITs. A tester that sends WAIT every 0.8 s (within N_Bs, 1 s) three times and then
+    ContinueToSend gets the whole response, and a conforming WAIT is no protocol error. N_Bs
+    still runs after a WAIT: no flow control for more than 1 s then ends the transfer."""
+    peer = IsoTpPeer(monkeypatch)
+    peer.link.send(RESPONSE_20)
+    assert [d[0] >> 4 for _, d in peer.out] == [1]                 # the first frame
+    for _ in range(3):
+        peer.advance(0.8)
+        peer.frame("310000cccccccccc")                             # FC.WAIT
+        assert peer.link.sending
+    peer.advance(0.8)
+    peer.frame("300000cccccccccc")                                 # FC.CTS, BS 0, STmin 0
+    peer.advance(0.01)
+    assert peer.answer() == RESPONSE_20 and not peer.link.sending
+    assert peer.link.errors == 0
+    again = IsoTpPeer(monkeypatch)
+    again.link.send(RESPONSE_20)
+    again.advance(0.5)
+    again.frame("310000cccccccccc")
+    again.advance(IsoTpPeer.N_BS + 0.01)                           # N_Bs from the WAIT: over
+    assert not again.link.sending and again.link.errors == 1
+    again.frame("300000cccccccccc")                                # too late: nothing more sent
+    again.advance(0.01)
+    assert len(again.out) == 1 and again.answer() is None
+
+
+
+@pytest.mark.parametrize("stmin", [0x80, 0xF0, 0xFA, 0xFF])
+def test_a_reserved_stmin_is_taken_as_127_ms(monkeypatch, stmin):
+    """ISO 15765-2 (9.6.5, STmin): 0x00-0x7F are 0-127 ms, 0xF1-0xF9 100-900 us, the rest
+    reserved; a sender receiving a reserved STmin uses the longest, 0x7F (127 ms), for the
+    transfer. The ECU's consecutive frames then come at least 127 ms apart, and all of them."""
+    peer = IsoTpPeer(monkeypatch)
+    peer.link.send(RESPONSE_20)
+    peer.frame(f"3000{stmin:02x}cccccccccc")
+    peer.advance(0.5, step=0.001)
+    assert peer.answer() == RESPONSE_20, [d.hex() for _, d in peer.out]
+    cf_times = [t for t, d in peer.out if d[0] >> 4 == 2]
+    assert len(cf_times) == 2 and cf_times[1] - cf_times[0] >= 0.127 - 1e-9, cf_times
+    assert peer.link.errors == 0
+
+
+
+@pytest.mark.parametrize("fs", [0x3, 0x7, 0xF])
+def test_a_reserved_flow_status_aborts_the_segmented_response(monkeypatch, fs):
+    """ISO 15765-2 (9.6.5, FlowStatus): 0 ContinueToSend, 1 WAIT, 2 Overflow, 3-F reserved; a
+    flow control with a reserved FS aborts the transmission (N_INVALID_FS) at once: no
+    consecutive frame follows it, not even after a ContinueToSend that comes next, and the
+    link is free for the next request (counted as an ISO-TP error)."""
+    peer = IsoTpPeer(monkeypatch)
+    peer.link.send(RESPONSE_20)
+    peer.frame(f"3{fs:x}0000cccccccccc")
+    peer.advance(0.01)
+    assert not peer.link.sending and peer.link.errors == 1
+    peer.frame("300000cccccccccc")
+    peer.advance(0.01)
+    assert [d[0] >> 4 for _, d in peer.out] == [1]                 # the first frame only
+    peer.frame("023e00cccccccccc")
+    assert peer.requests == [b"\x3e\x00"]
+
+
+
+def test_a_single_frame_with_sf_dl_0_and_a_short_first_frame_are_ignored_on_classic_can(monkeypatch):
+    """ISO 15765-2 on classic CAN (CAN_DL at most 8, normal addressing): SF_DL 0 is reserved
+    there (the escape to a length byte is CAN FD's, CAN_DL over 8) and a single frame with it is
+    ignored; a first frame uses the whole frame, CAN_DL 8, and one with a shorter CAN_DL is
+    ignored (the Linux kernel's isotp.c does both: ``if (!len ...) return 1`` for the single
+    frame, ``cf->len != padlen(cf->len)`` for the first frame). As the functional request ID
+    already has it for SF_DL 0: no request, no flow control, counted; the next request served."""
+    peer = IsoTpPeer(monkeypatch)
+    peer.frame("00023e00cccccccc")                 # SF_DL 0, a CAN FD escape length 2: 3E 00
+    peer.frame("0003223e00cccccc")
+    peer.frame("100a2e01204142")                   # FF_DL 10 in a 7-byte frame
+    peer.advance(0.01)
+    assert peer.requests == [] and peer.out == [] and not peer.link.receiving
+    assert peer.link.errors == 3
+    peer.frame("100a2e0120414243")                 # the same first frame, CAN_DL 8: taken
+    assert [d[:3] for _, d in peer.out] == [b"\x30\x00\x00"]
+    peer.frame("2144454647cccccc")
+    assert peer.requests == [bytes.fromhex("2e012041424344454647")] and peer.link.errors == 3
+
+
+
+@pytest.mark.parametrize("junk", ["",                          # an empty frame
+                                  "40112233cccccccc",          # N_PCI type 4: reserved
+                                  "f0",                        # type F
+                                  "0722f190",                  # SF_DL 7 in a 4-byte frame
+                                  "30", "3000",                # a flow control without BS, STmin
+                                  "330000cccccccccc",          # a flow control, FS reserved
+                                  "300080cccccccccc"])         # a flow control, STmin reserved
+def test_a_frame_the_receiver_ignores_leaves_a_segmented_request_under_way(monkeypatch, junk):
+    """ISO 15765-2: a frame of an unknown N_PCI type, one too short for its N_PCI, a single
+    frame whose SF_DL is beyond the frame are ignored, and a flow control concerns a sender
+    only: while the ECU receives a segmented request none of them ends the reception
+    (can-isotp 2.0.7 ends it on any frame it cannot parse). The request completes with its
+    remaining consecutive frames; the frame is counted."""
+    peer = IsoTpPeer(monkeypatch)
+    peer.frame("100c2e0120414243")                 # FF_DL 12: a first and a consecutive frame
+    assert [d[:3] for _, d in peer.out] == [b"\x30\x00\x00"]
+    peer.frame(junk)
+    assert peer.link.receiving and peer.link.errors == 1, junk
+    peer.frame("21444546474849cc")
+    assert peer.requests == [bytes.fromhex("2e0120414243444546474849")], junk
+    assert len(peer.out) == 1 and peer.link.errors == 1
+
+
 # -- functional addressing on the node: 0x7DF in, single frames only, answers on 0x7E8 --------
 
 def test_a_functional_request_is_answered_on_the_physical_response_id(monkeypatch):
@@ -749,6 +908,45 @@ def test_while_a_segmented_answer_is_under_way_only_the_functional_keep_alive_is
     ecu.core.uds.tick(start + 9.8)                             # 4.9 s after the keep-alive
     assert ecu.core.uds.session == 3
     ecu.core.uds.tick(start + 10.0)
+    assert ecu.core.uds.session == 1
+
+
+def test_s3_does_not_run_out_while_a_segmented_response_is_still_on_the_link(monkeypatch):
+    """ISO 14229-2, S3server: the timer is stopped when a request comes and started again when
+    its final response has been sent (the transport's confirmation), not while the response is
+    still being transmitted. A tester in the extended session asks for a segmented answer
+    (19 0A) and holds it with FC.WAIT (each within N_Bs, ISO 15765-2) for 6.3 s, longer than
+    S3 (5 s), then takes it; its next request, 10 ms after the last frame, still finds the
+    extended session (DID 0xF186 = 0x03), and S3 then runs from the end of that answer."""
+    import isotp.tools
+
+    ecu = FakeNode(monkeypatch)
+    clock = ecu.clock
+
+    class IsoTpClock:                                    # can-isotp's timers on the same clock
+        def perf_counter_ns(self):
+            return int(clock.t * 1e9)
+    monkeypatch.setattr(isotp.tools, "time", IsoTpClock())
+    assert ecu.ask("1003") == "5003003201f4"
+    ecu.bus.sent.clear()
+    ecu.bus.feed(can.Message(arbitration_id=0x7E0, is_extended_id=False, data=bytes.fromhex("02190acccccccccc")))
+    ecu.node._pass()
+    start = clock.t
+    for _ in range(7):                                   # FC.WAIT every 0.9 s: 6.3 s in all
+        for _ in range(900):
+            ecu.node._pass()                             # (1 ms of the clock a pass, no frame)
+        ecu.bus.feed(can.Message(arbitration_id=0x7E0, is_extended_id=False, data=bytes.fromhex("310000cccccccccc")))
+        ecu.node._pass()
+        assert ecu.node.diag.sending
+    assert clock.t - start > 6.0
+    answer = segmented_answer(ecu)
+    assert answer[:2] == b"\x59\x0a" and ecu.core.faults.isotp == 0
+    done = clock.t
+    clock.t += 0.01
+    assert ecu.ask("22f186") == "62f18603"               # still extended
+    ecu.core.uds.tick(done + 0.01 + 4.9)
+    assert ecu.core.uds.session == 3
+    ecu.core.uds.tick(done + 0.01 + 5.1)                 # 5.1 s after that request: S3 over
     assert ecu.core.uds.session == 1
 
 

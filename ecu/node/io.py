@@ -44,6 +44,12 @@ __all__ = ["EcuNode", "DiagLink"]
 
 #: TesterPresent with the suppressPosRspMsgIndicationBit: the functional keep-alive (ISO 14229-1)
 KEEP_ALIVE = b"\x3e\x80"
+#: FC.WAIT frames in a row the ECU, sending a segmented response, takes (can-isotp's wftmax).
+#: ISO 15765-2 has the sender wait on, restarting N_Bs, at each WAIT; N_WFTmax limits the
+#: receiver that sends them. can-isotp's default, 0, counted every WAIT as an error and let N_Bs
+#: run on from the first frame, so a tester's second WAIT came too late. A tester still
+#: waiting after this many (over 4 minutes at N_Bs apart) is taken as stuck: the transfer ends.
+WAIT_FRAMES_MAX = 255
 
 
 def _receive_lag(msg: can.Message, max_s: float) -> float:
@@ -69,7 +75,8 @@ class DiagLink:
         #: when the last frame went out (time.time(), just before the send): the intrusion
         #: detector's end of a response (ecu/diagnostics/ids.py, the UDS request ID's turns)
         self.sent_s = 0.0
-        params = {"stmin": 0, "blocksize": 0, "tx_padding": padding, "logger_name": "ecu.isotp"}
+        params = {"stmin": 0, "blocksize": 0, "tx_padding": padding, "wftmax": WAIT_FRAMES_MAX,
+                  "logger_name": "ecu.isotp"}
         logging.getLogger("ecu.isotp").setLevel(logging.ERROR)
         self.layer = isotp.TransportLayerLogic(
             rxfn=self._rxfn, txfn=self._txfn,
@@ -88,13 +95,34 @@ class DiagLink:
         self.errors += 1
 
     def feed(self, msg: can.Message) -> None:
-        """Queue a frame for :meth:`process`; a first frame ISO 15765-2 has the receiver ignore
-        (:meth:`ignored_first_frame`) is dropped here and counted in :attr:`errors`."""
-        if self.ignored_first_frame(msg.data):
+        """Queue a frame for :meth:`process`; a frame ISO 15765-2 has the receiver ignore
+        (:meth:`ignored_frame`) is dropped here and counted in :attr:`errors`: can-isotp 2.0.7
+        would take some of them, and end a reception under way on the others."""
+        data = msg.data
+        if self.ignored_frame(data):
             self.errors += 1
             return
-        self._rx.append(isotp.CanMessage(arbitration_id=msg.arbitration_id, dlc=len(msg.data),
-                                         data=bytes(msg.data), extended_id=False))
+        if data[0] >> 4 == 3:                  # a flow control: for the response being sent
+            data = self._flow_control(data)
+            if data is None:
+                return
+        self._rx.append(isotp.CanMessage(arbitration_id=msg.arbitration_id, dlc=len(data),
+                                         data=bytes(data), extended_id=False))
+
+    def _flow_control(self, data):
+        """A flow control frame as can-isotp 2.0.7 is to take it (None: taken here). ISO 15765-2
+        (9.6.5): a reserved FlowStatus (3-F) aborts the transmission (N_INVALID_FS; can-isotp
+        would ignore the frame and go on at a ContinueToSend after it), counted; a reserved
+        STmin (0x80-0xF0, 0xFA-0xFF) is replaced by 0x7F, the longest, which the sender is to
+        use for the transfer (can-isotp refuses such a frame and waits on until N_Bs ends it)."""
+        if data[0] & 0x0F > 2:
+            self.errors += 1
+            if self.layer.transmitting():
+                self.layer.stop_sending()
+            return None
+        if 0x80 <= data[2] <= 0xF0 or data[2] >= 0xFA:
+            return bytes(data[:2]) + b"\x7f" + bytes(data[3:])
+        return data
 
     def functional_request(self, data) -> bytes | None:
         """The request a frame on the functional request ID carries: a single frame's payload
@@ -108,17 +136,27 @@ class DiagLink:
         return None
 
     @staticmethod
-    def ignored_first_frame(data) -> bool:
-        """Whether ``data`` is a first frame that ISO 15765-2 has a receiver ignore on classic
-        CAN with normal addressing (can-isotp 2.0.7 takes them): FF_DL below 8, a message a
-        single frame carries, or the 32-bit FF_DL escape for a length up to 4095, which the
-        12-bit field carries."""
-        if len(data) < 2 or data[0] >> 4 != 1:
-            return False
+    def ignored_frame(data) -> bool:
+        """Whether ``data`` is a frame that ISO 15765-2 has a receiver ignore on classic CAN
+        with normal addressing: an empty frame, one of a reserved N_PCI type (4-F); a single
+        frame with SF_DL 0 (reserved: the escape to a length byte is CAN FD's, for CAN_DL over
+        8) or beyond its frame; a flow control without its BS and STmin bytes; a first frame
+        with CAN_DL below 8 (a first frame fills its frame), with FF_DL below 8, a message a
+        single frame carries, or with the 32-bit FF_DL escape for a length up to 4095, which
+        the 12-bit field carries."""
+        if not data:
+            return True
+        pci = data[0] >> 4
+        if pci == 0:
+            return data[0] == 0 and len(data) <= 8 or data[0] > len(data) - 1
+        if pci != 1:
+            return pci > 3 or pci == 3 and len(data) < 3
+        if len(data) < 8:
+            return True
         ff_dl = ((data[0] & 0x0F) << 8) | data[1]
         if ff_dl:
             return ff_dl < 8
-        return len(data) >= 6 and int.from_bytes(data[2:6], "big") <= 0xFFF
+        return int.from_bytes(data[2:6], "big") <= 0xFFF
 
     def process(self) -> list[bytes]:
         """Run the ISO-TP state machines; returns the requests completed."""
@@ -380,6 +418,9 @@ class EcuNode:
         if self._answering and not diag.sending:      # its last frame is out (or it was given up)
             core.ids.diag_answered(diag.sent_s)
             self._answering = False
+            core.uds.hold_s3(now)                      # S3 runs from the end of the response
+        elif diag.busy:
+            core.uds.hold_s3(now)                      # ... and not while a transfer is under way
         core.faults.isotp = diag.errors
 
     def _save_nvm(self, now: float, force: bool = False) -> None:
