@@ -45,7 +45,8 @@ Lag at 90 % (``response_s``, against the ECU's target)
     For each rising edge of the target (a rise from one steady level L0 to a higher one L1,
     by at least ``min_edge_deg`` = 2 deg), the response time is the lag at 90 % of the edge:
     the time at which the true angle first reaches L0 + 0.9 (L1 - L0) minus the time at which
-    the target did. ``response_s`` is the median over the rising edges of a run (NaN if none).
+    the target did. The valve must reach it before the reference leaves L1 again; if it does
+    not, the edge has no crossing (NaN), never a later edge's. ``response_s`` is the median over the rising edges of a run (NaN if none).
     :func:`rising_edges` also returns each edge's levels and start, from which the bench
     computes the time-optimal limit (plant.dynamics.bang_bang_time with fraction 0.9).
 
@@ -225,7 +226,7 @@ class RisingEdge:
     low_deg: float
     high_deg: float
     target_cross_s: float  # the reference reaches low + 0.9 (high - low)
-    true_cross_s: float    # true angle reaches it (NaN if never)
+    true_cross_s: float    # true angle reaches it (NaN if not before the reference leaves high)
 
     @property
     def response_s(self) -> float:
@@ -254,11 +255,17 @@ def rising_edges(t: np.ndarray, target_deg: np.ndarray, true_deg: np.ndarray,
     if steady is None:
         steady = steady_mask(t, target_deg)
     edges = []
+    n = len(t)
     for i, j, w, low, high in _level_changes(t, target_deg, steady):
         if high - low >= min_edge_deg:
             level = low + fraction * (high - low)
             tc = np.nonzero(target_deg[i:j + 1] >= level)[0]
-            vc = np.nonzero(true_deg[i:] >= level)[0]
+            # the valve's crossing of this edge: before the reference leaves its new level
+            # (a crossing after that is a later move's, not this edge's)
+            k = j
+            while k < n and steady[k]:
+                k += 1
+            vc = np.nonzero(true_deg[i:k] >= level)[0]
             if len(tc):
                 start = rise_start(t[:j + 1], target_deg[:j + 1], max(0, i - w), low)
                 edges.append(RisingEdge(start if math.isfinite(start) else float(t[i]), low, high,

@@ -199,3 +199,18 @@ def test_score_has_both_references_labelled():
     assert s.max_deg == pytest.approx(0.0) and s.rms_deg == pytest.approx(0.0)
     assert s.demand.max_deg == pytest.approx(75.0 * 0.019, rel=0.02)   # 75 deg/s x 19 ms
     assert s.target_lag_s == pytest.approx(0.019, abs=2e-4)
+
+
+def test_a_rise_the_valve_never_reaches_has_no_crossing_from_a_later_edge():
+    # by hand: the target rises 10 -> 30 deg at 0.5 s, falls back at 1.5 s and rises to 50 deg at
+    # 2.0 s; the valve stays at 10 deg until 2.2 s, then jumps to 50 deg. On the first edge it
+    # never reaches 28 deg while the target is at 30: no crossing (NaN), not the second edge's
+    # 2.2 s (a lag of 1.7 s); the second edge's lag is 0.2 s.
+    dt = 1e-3
+    t = np.arange(0, 3, dt)
+    target = np.where(t < 0.5, 10.0, np.where(t < 1.5, 30.0, np.where(t < 2.0, 10.0, 50.0)))
+    true = np.where(t < 2.2 - dt / 2, 10.0, 50.0)
+    edges = metrics.rising_edges(t, target, true)
+    assert [(e.low_deg, e.high_deg) for e in edges] == [(10.0, 30.0), (10.0, 50.0)]
+    assert math.isnan(edges[0].true_cross_s) and math.isnan(edges[0].response_s)
+    assert edges[1].response_s == pytest.approx(0.2, abs=1e-9)
