@@ -48,7 +48,7 @@ Lag at 90 % (``response_s``, against the ECU's target)
     the target did. The valve must reach it before the reference leaves L1 again; if it does
     not, the edge has no crossing (NaN), never a later edge's. ``response_s`` is the median over the rising edges of a run (NaN if none).
     :func:`rising_edges` also returns each edge's levels and start, from which the bench
-    computes the time-optimal limit (plant.dynamics.bang_bang_time with fraction 0.9).
+    computes the time-optimal limit (plant.dynamics.reach_time with fraction 0.9).
 
 Start of an edge
     The moment the reference starts to rise (:func:`rise_start`): from the first sample more
@@ -62,9 +62,11 @@ Start of an edge
 Response time as the paper measures it (vs the demand)
     Per rising edge of the demand: the time at which the valve first reaches L0 + 0.9 (L1 - L0)
     minus the moment the demand starts to rise (``rise_s`` of each edge); the median over the
-    edges is ``demand_response_s``. The time-optimal limit of an edge is the bang-bang 90 %
-    time from rest at L0 towards L1 (plant.dynamics.bang_bang_time), from the same start: no
-    controller can do better, and a result below it would be a bug in this metric.
+    edges is ``demand_response_s``. The time-optimal limit of an edge is the least time to first
+    reach that 90 % level from rest at L0, full drive towards L1 (plant.dynamics.reach_time;
+    the rest-to-rest bang-bang passes 90 % as soon only on rises where it brakes after 90 %,
+    more than about 10 deg), from the same start: no controller can do better, and a result
+    below it would be a bug in this metric.
 
 Closing move (the paper's minimum objective, section 3.3: full open to full closed, settled
 within 2 %, within 200 ms)

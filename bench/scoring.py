@@ -1,6 +1,7 @@
 """The score keys of a results record, from a bus log alone (``etc-bench`` runs and
 ``etc-bench analyze`` alike), and the time-optimal limits they are compared with: the bang-bang
-motion of the plant the run is scored on (plant.dynamics.bang_bang_time)."""
+motion of the plant the run is scored on (plant.dynamics: reach_time, full drive, for the 90 %
+crossing of a rise; bang_bang_time, rest to rest, for the settling of a closing move)."""
 
 from __future__ import annotations
 
@@ -9,17 +10,18 @@ import math
 import numpy as np
 
 from bench.metrics import RISE_FRACTION, SETTLE_FRACTION, SETTLE_LIMIT_S, score
-from plant.dynamics import bang_bang_time
+from plant.dynamics import bang_bang_time, reach_time
 from plant.params import ThrottleParams
 
 
 def response_limits(s, params: ThrottleParams) -> list[float]:
-    """Per rising edge of the target: the lag at 90 % a time-optimal (bang-bang) motion starting
-    when the target starts to rise would have; 0 where the target itself is slower than that."""
+    """Per rising edge of the target: the lag at 90 % a time-optimal motion (full drive, which
+    reaches 90 % first: plant.dynamics.reach_time) starting when the target starts to rise would
+    have; 0 where the target itself is slower than that."""
     out = []
     for e in s.edges:
         try:
-            t90 = bang_bang_time(e.low_deg, e.high_deg, params, fraction=RISE_FRACTION)
+            t90 = reach_time(e.low_deg, e.high_deg, params, fraction=RISE_FRACTION)
         except ValueError:
             continue
         out.append(max(0.0, e.start_s + t90 - e.target_cross_s))
@@ -27,12 +29,13 @@ def response_limits(s, params: ThrottleParams) -> list[float]:
 
 
 def demand_response_limits(s, params: ThrottleParams) -> list[float]:
-    """Per rising edge of the demand: the time-optimal (bang-bang) 90 % time from rest at the
-    low level, from the moment the demand starts to rise (the start the response counts from)."""
+    """Per rising edge of the demand: the time-optimal 90 % time from rest at the low level (full
+    drive: plant.dynamics.reach_time), from the moment the demand starts to rise (the start the
+    response counts from)."""
     out = []
     for e in s.demand.edges:
         try:
-            out.append(bang_bang_time(e.low_deg, e.high_deg, params, fraction=RISE_FRACTION))
+            out.append(reach_time(e.low_deg, e.high_deg, params, fraction=RISE_FRACTION))
         except ValueError:
             continue
     return out

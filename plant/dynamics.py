@@ -26,7 +26,7 @@ from scipy.optimize import brentq
 
 from plant.params import ThrottleParams
 
-__all__ = ["dynamics", "static_angle_deg", "breakaway_voltage", "bang_bang_time"]
+__all__ = ["dynamics", "static_angle_deg", "breakaway_voltage", "bang_bang_time", "reach_time"]
 
 #: Armature voltage input of :func:`dynamics`: volts, a size-1 array, or a function of t.
 VoltageInput = float | np.ndarray | Callable[[float], float]
@@ -178,13 +178,66 @@ class _Branch:
         raise ValueError(f"theta {theta} is outside the branch")
 
 
+def _full_drive(from_deg: float, to_deg: float, p: ThrottleParams, voltage: float | None,
+                fraction: float | None) -> tuple[float, float, float, int]:
+    """The checks shared by :func:`bang_bang_time` and :func:`reach_time`: (Vmax, from and to in
+    rad, the direction of motion); ValueError for an angle outside the stops, a voltage <= 0, a
+    fraction outside [0, 1], or a drive that cannot break the valve away at the start."""
+    for name, value in (("from_deg", from_deg), ("to_deg", to_deg)):
+        if not p.closed_deg <= value <= p.wide_open_deg:
+            raise ValueError(f"{name}={value} is outside the stops "
+                             f"[{p.closed_deg}, {p.wide_open_deg}]")
+    vmax = p.max_voltage if voltage is None else float(voltage)
+    if not vmax > 0.0:
+        raise ValueError(f"voltage must be > 0, got {vmax}")
+    th_a, th_b = math.radians(from_deg), math.radians(to_deg)
+    if fraction is not None and not 0.0 <= fraction <= 1.0:
+        raise ValueError(f"fraction must be in [0, 1], got {fraction}")
+    s = 1 if th_b > th_a else -1
+    if th_a == th_b:
+        return vmax, th_a, th_b, s
+    th0 = p.theta0_rad
+    # breakaway from rest at th_a: drive beyond spring (detent set-valued at theta0) + stiction
+    load = p.ksp * (th_a - th0) + p.airflow_torque_Nm
+    if th_a != th0:
+        load += p.TLH * math.copysign(1.0, th_a - th0)
+    else:
+        load += s * p.TLH                     # leaving theta0 the detent resists, either way
+    if s * (p.torque_per_volt * s * vmax - load) <= p.breakaway_Nm:
+        raise ValueError(f"bang-bang: {vmax} V cannot break the valve away at {from_deg} deg")
+    return vmax, th_a, th_b, s
+
+
+@functools.lru_cache(maxsize=4096)
+def reach_time(from_deg: float, to_deg: float, params: ThrottleParams, fraction: float = 1.0,
+               voltage: float | None = None) -> float:
+    """Minimum time (s) for the reduced model (Eq. 7), from rest at ``from_deg``, to first reach
+    ``from + fraction * (to - from)``, |u| <= Vmax (default duty_limit * supply_V).
+
+    The limit of a rise-time measure such as the 90 % crossing: reaching a level first does not
+    require arriving there at rest, so the fastest motion is full drive all the way (in the phase
+    plane, at every angle of a monotone motion full drive gives the largest acceleration for a
+    given speed, so its speed is the largest at every angle). It equals :func:`bang_bang_time`
+    with ``fraction`` while the rest-to-rest motion switches to braking after that level (rises
+    of more than about 10 deg at 90 %), and is shorter on smaller ones (by about 0.25 ms on
+    2-3 deg), where the rest-to-rest motion brakes before it. Same checks as bang_bang_time.
+    """
+    p = params
+    vmax, th_a, th_b, s = _full_drive(from_deg, to_deg, p, voltage, fraction)
+    if th_a == th_b:
+        return 0.0
+    th_c = th_a + fraction * (th_b - th_a)
+    return _Branch(p, s * vmax, s, +1, th_a, th_b).at(th_c)[0]
+
+
 @functools.lru_cache(maxsize=4096)     # (pure: every run of a test on one plant asks the same edges)
 def bang_bang_time(from_deg: float, to_deg: float, params: ThrottleParams,
                    voltage: float | None = None, fraction: float | None = None) -> float:
     """Minimum time (s) to move the reduced model (Eq. 7) from rest to rest, |u| <= Vmax.
 
     With ``fraction`` (0..1): the time at which that time-optimal motion passes
-    ``from + fraction * (to - from)`` (the limit for a rise-time measure such as 90 %).
+    ``from + fraction * (to - from)`` (the limit of a settling measure, such as the closing
+    move's 98 %; the limit of a first crossing is :func:`reach_time`, which does not brake).
 
     Vmax defaults to duty_limit * supply_V. The reduced model is second order with real
     poles (here about -0.43 and -97 1/s), and while the valve moves one way its Coulomb and
@@ -198,28 +251,9 @@ def bang_bang_time(from_deg: float, to_deg: float, params: ThrottleParams,
     The valve must break away at the start (drive > spring + stiction); else ValueError.
     """
     p = params
-    for name, value in (("from_deg", from_deg), ("to_deg", to_deg)):
-        if not p.closed_deg <= value <= p.wide_open_deg:
-            raise ValueError(f"{name}={value} is outside the stops "
-                             f"[{p.closed_deg}, {p.wide_open_deg}]")
-    vmax = p.max_voltage if voltage is None else float(voltage)
-    if not vmax > 0.0:
-        raise ValueError(f"voltage must be > 0, got {vmax}")
-    th_a, th_b = math.radians(from_deg), math.radians(to_deg)
-    if fraction is not None and not 0.0 <= fraction <= 1.0:
-        raise ValueError(f"fraction must be in [0, 1], got {fraction}")
+    vmax, th_a, th_b, s = _full_drive(from_deg, to_deg, p, voltage, fraction)
     if th_a == th_b:
         return 0.0
-    s = 1 if th_b > th_a else -1
-    th0 = p.theta0_rad
-    # breakaway from rest at th_a: drive beyond spring (detent set-valued at theta0) + stiction
-    load = p.ksp * (th_a - th0) + p.airflow_torque_Nm
-    if th_a != th0:
-        load += p.TLH * math.copysign(1.0, th_a - th0)
-    else:
-        load += s * p.TLH                     # leaving theta0 the detent resists, either way
-    if s * (p.torque_per_volt * s * vmax - load) <= p.breakaway_Nm:
-        raise ValueError(f"bang-bang: {vmax} V cannot break the valve away at {from_deg} deg")
     accel = _Branch(p, s * vmax, s, +1, th_a, th_b)
     brake = _Branch(p, -s * vmax, s, -1, th_b, th_a)
 

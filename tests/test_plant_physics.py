@@ -442,3 +442,39 @@ def test_sensor_parameters_default_to_a_perfect_sensor():
     p = ThrottleParams().with_overrides(["tps1_gain=1.004", "tps2_offset_deg=-0.2"])
     assert (p.tps1_gain, p.tps2_gain, p.tps1_offset_deg, p.tps2_offset_deg) == (1.004, 1.0, 0.0, -0.2)
     assert ThrottleParams().tps_gm_rms_deg == 0.0
+
+
+def _full_drive_crossing_s(params: ThrottleParams, from_deg: float, level_deg: float) -> float:
+    """When the hybrid body (its own integrator, 10 us substeps, gear rigid), from rest at
+    from_deg under full duty, first reaches level_deg (linear between substeps)."""
+    body = ThrottleBody(params, angle_deg=from_deg)
+    h, t, prev = 1e-5, 0.0, from_deg
+    while t < 0.5:
+        body.advance(1.0, h)
+        t += h
+        if body.angle_deg >= level_deg:
+            return t - h * (body.angle_deg - level_deg) / (body.angle_deg - prev)
+        prev = body.angle_deg
+    raise AssertionError("never reached")
+
+
+@pytest.mark.parametrize("low, high", [(30.0, 32.0), (40.0, 43.0), (20.0, 50.0)])
+def test_rise_limits_are_never_slower_than_full_drive_on_the_plant(low, high):
+    # A limit on the 90 % crossing must be reachable by no motion faster than it; full duty all
+    # the way is a motion the plant can make, so each limit must be at most the time the body
+    # itself (an independent integrator) takes to reach 90 % at full duty. On a small rise the
+    # rest-to-rest bang-bang brakes before 90 % and passes it about 0.25 ms (3 %) later.
+    from bench.metrics import RisingEdge
+    from bench.scoring import demand_response_limits, response_limits
+
+    p = dataclasses.replace(ThrottleParams(), backlash_deg=0.0, substep_s=1e-5)
+    reach = _full_drive_crossing_s(p, low, low + 0.9 * (high - low))
+    edge = RisingEdge(1.0, low, high, 1.0, float("nan"))
+
+    class Tracked:
+        edges = [edge]
+        demand = type("Demand", (), {"edges": [edge]})()
+
+    for limit in demand_response_limits(Tracked, p) + response_limits(Tracked, p):
+        assert limit <= reach + 2e-5          # the body's first-order error at 10 us
+        assert limit == pytest.approx(reach, abs=5e-5)
