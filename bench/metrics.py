@@ -310,11 +310,18 @@ def falling_edges(t: np.ndarray, ref: np.ndarray, true_deg: np.ndarray, steady: 
     for i, j, w, high, low in _level_changes(t, ref, steady):
         if high - low >= min_edge_deg:
             start = rise_start(t[:j + 1], ref[:j + 1], max(0, i - w), high, sign=-1)
-            # until the reference leaves its new level again (or the run ends)
+            # until the reference leaves its new level again (or the run ends): k is the first
+            # sample no longer steady (the reference is off the level by more than the tolerance
+            # there, at once, not SETTLE_S later), and the valve is judged up to the foot of that
+            # move, the last sample before the reference leaves
             k = j
             while k < n and steady[k]:
                 k += 1
-            end = n if k >= n else max(j, k - w)
+            end = n
+            if k < n:
+                foot = rise_start(t[:k + 1], ref[:k + 1], j, low, sign=1 if ref[k] > low else -1)
+                end = k if not math.isfinite(foot) else int(np.searchsorted(t, foot)) + 1
+                end = max(j + 1, end)
             tol = fraction * (high - low)
             out = np.nonzero(np.abs(true_deg[i:end] - low) > tol)[0]
             if not len(out):

@@ -214,3 +214,20 @@ def test_a_rise_the_valve_never_reaches_has_no_crossing_from_a_later_edge():
     assert [(e.low_deg, e.high_deg) for e in edges] == [(10.0, 30.0), (10.0, 50.0)]
     assert math.isnan(edges[0].true_cross_s) and math.isnan(edges[0].response_s)
     assert edges[1].response_s == pytest.approx(0.2, abs=1e-9)
+
+
+def test_settling_of_a_fall_is_judged_until_the_reference_moves_again():
+    # by hand: the demand falls 50 -> 10 deg at 1.0 s (a step; its foot is the sample before,
+    # 0.999 s), holds 10 deg until 2.0 s, then rises again. The valve decays with tau = 0.2 s and
+    # enters the 2 % band (0.8 deg of the 40 deg travel) at 1.0 + 0.2 ln 50 = 1.782 s, while the
+    # demand is still at 10 deg: it settled 0.783 s after the fall began. The band is left only
+    # when the valve follows the next rise (after 2.0 s).
+    dt = 1e-3
+    t = np.arange(0, 3, dt)
+    demand = np.where(t < 1.0 - dt / 2, 50.0, np.where(t < 2.0 - dt / 2, 10.0, 50.0))
+    tau = 0.2
+    true = np.where(t < 1.0 - dt / 2, 50.0, 10.0 + 40.0 * np.exp(-(t - 1.0) / tau))
+    true = np.where(t < 2.0 - dt / 2, true, 50.0)
+    fall, = metrics.tracking(t, true, demand).falls
+    assert fall.start_s == pytest.approx(0.999, abs=1e-9)
+    assert fall.settle_s == pytest.approx(0.001 + tau * math.log(50.0), abs=1.5 * dt)
