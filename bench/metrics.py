@@ -46,7 +46,9 @@ Lag at 90 % (``response_s``, against the ECU's target)
     by at least ``min_edge_deg`` = 2 deg), the response time is the lag at 90 % of the edge:
     the time at which the true angle first reaches L0 + 0.9 (L1 - L0) minus the time at which
     the target did. The valve must reach it before the reference leaves L1 again; if it does
-    not, the edge has no crossing (NaN), never a later edge's. ``response_s`` is the median over the rising edges of a run (NaN if none).
+    not, the edge has no crossing (NaN), never a later edge's. ``response_s`` is the median
+    over the rising edges of a run (NaN if none); an edge the valve does not reach counts as
+    never (inf: the slowest), so missing one never improves it.
     :func:`rising_edges` also returns each edge's levels and start, from which the bench
     computes the time-optimal limit (plant.dynamics.reach_time with fraction 0.9).
 
@@ -296,10 +298,17 @@ def _level_changes(t: np.ndarray, ref: np.ndarray, steady: np.ndarray):
             i += 1
 
 
-def response_time(edges: list[RisingEdge]) -> float:
-    """Median lag at 90 % over the rising edges (NaN if there are none)."""
-    r = [e.response_s for e in edges if np.isfinite(e.response_s)]
+def _median_over_edges(values: list[float]) -> float:
+    """The median of per-edge times over every edge, an edge the valve never crossed on (NaN)
+    counted as never (inf), so a missed edge is the slowest, not left out; NaN without edges."""
+    r = [v if np.isfinite(v) else math.inf for v in values]
     return float(np.median(r)) if r else float("nan")
+
+
+def response_time(edges: list[RisingEdge]) -> float:
+    """Median lag at 90 % over the rising edges, a missed one counted as never (inf); NaN if
+    there are none."""
+    return _median_over_edges([e.response_s for e in edges])
 
 
 def falling_edges(t: np.ndarray, ref: np.ndarray, true_deg: np.ndarray, steady: np.ndarray,
@@ -385,9 +394,9 @@ class Tracking:
 
     @property
     def rise_s(self) -> float:
-        """Median response from the start of the rise (the paper's measure)."""
-        r = [e.rise_s for e in self.edges if np.isfinite(e.rise_s)]
-        return float(np.median(r)) if r else float("nan")
+        """Median response from the start of the rise (the paper's measure), a missed edge
+        counted as never (inf)."""
+        return _median_over_edges([e.rise_s for e in self.edges])
 
 
 NO_TRACKING = Tracking(float("nan"), float("nan"), float("nan"), float("nan"), float("nan"), {}, [], [], 0)

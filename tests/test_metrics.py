@@ -231,3 +231,25 @@ def test_settling_of_a_fall_is_judged_until_the_reference_moves_again():
     fall, = metrics.tracking(t, true, demand).falls
     assert fall.start_s == pytest.approx(0.999, abs=1e-9)
     assert fall.settle_s == pytest.approx(0.001 + tau * math.log(50.0), abs=1.5 * dt)
+
+
+def test_a_rise_the_valve_never_reaches_counts_in_the_median_as_never():
+    # by hand: three rises of the target, 10 -> 30 at 0.5 s, 10 -> 50 at 2.0 s, 10 -> 40 at
+    # 3.5 s, each held 1 s and followed by 0.5 s at 10 deg. The valve misses the first (it stays
+    # at 10 deg), follows the second 0.2 s late and the third 0.1 s late. Lags: never, 0.2, 0.1;
+    # their median is 0.2 s (the missed rise is the slowest), not 0.15 s, the median of the two
+    # it reached: a run is not scored better for missing an edge.
+    dt = 1e-3
+    t = np.arange(0, 5, dt)
+    h = dt / 2
+    target = np.full_like(t, 10.0)
+    true = np.full_like(t, 10.0)
+    for start, high, lag in ((0.5, 30.0, None), (2.0, 50.0, 0.2), (3.5, 40.0, 0.1)):
+        target[(t >= start - h) & (t < start + 1.0 - h)] = high
+        if lag is not None:
+            true[(t >= start + lag - h) & (t < start + 1.0 - h)] = high
+    for track in (metrics.tracking(t, true, target), metrics.tracking(t, true, target, 0.0)):
+        assert len(track.edges) == 3
+        assert track.response_s == pytest.approx(0.2, abs=1e-9)
+        assert track.rise_s == pytest.approx(0.201, abs=1e-9)     # from the foot, 1 ms before
+    assert metrics.response_time(metrics.rising_edges(t, target, true)) == pytest.approx(0.2, abs=1e-9)
