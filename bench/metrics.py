@@ -45,9 +45,12 @@ Lag at 90 % (``response_s``, against the ECU's target)
     For each rising edge of the target (a rise from one steady level L0 to a higher one L1,
     by at least ``min_edge_deg`` = 2 deg), the response time is the lag at 90 % of the edge:
     the time at which the true angle first reaches L0 + 0.9 (L1 - L0) minus the time at which
-    the target did. ``response_s`` is the median over the rising edges of a run (NaN if none).
+    the target did. The valve must reach it before the reference leaves L1 again; if it does
+    not, the edge has no crossing (NaN), never a later edge's. ``response_s`` is the median
+    over the rising edges of a run (NaN if none); an edge the valve does not reach counts as
+    never (inf: the slowest), so missing one never improves it.
     :func:`rising_edges` also returns each edge's levels and start, from which the bench
-    computes the time-optimal limit (plant.dynamics.bang_bang_time with fraction 0.9).
+    computes the time-optimal limit (plant.dynamics.reach_time with fraction 0.9).
 
 Start of an edge
     The moment the reference starts to rise (:func:`rise_start`): from the first sample more
@@ -61,9 +64,11 @@ Start of an edge
 Response time as the paper measures it (vs the demand)
     Per rising edge of the demand: the time at which the valve first reaches L0 + 0.9 (L1 - L0)
     minus the moment the demand starts to rise (``rise_s`` of each edge); the median over the
-    edges is ``demand_response_s``. The time-optimal limit of an edge is the bang-bang 90 %
-    time from rest at L0 towards L1 (plant.dynamics.bang_bang_time), from the same start: no
-    controller can do better, and a result below it would be a bug in this metric.
+    edges is ``demand_response_s``. The time-optimal limit of an edge is the least time to first
+    reach that 90 % level from rest at L0, full drive towards L1 (plant.dynamics.reach_time;
+    the rest-to-rest bang-bang passes 90 % as soon only on rises where it brakes after 90 %,
+    more than about 10 deg), from the same start: no controller can do better, and a result
+    below it would be a bug in this metric.
 
 Closing move (the paper's minimum objective, section 3.3: full open to full closed, settled
 within 2 %, within 200 ms)
@@ -225,7 +230,7 @@ class RisingEdge:
     low_deg: float
     high_deg: float
     target_cross_s: float  # the reference reaches low + 0.9 (high - low)
-    true_cross_s: float    # true angle reaches it (NaN if never)
+    true_cross_s: float    # true angle reaches it (NaN if not before the reference leaves high)
 
     @property
     def response_s(self) -> float:
@@ -254,11 +259,17 @@ def rising_edges(t: np.ndarray, target_deg: np.ndarray, true_deg: np.ndarray,
     if steady is None:
         steady = steady_mask(t, target_deg)
     edges = []
+    n = len(t)
     for i, j, w, low, high in _level_changes(t, target_deg, steady):
         if high - low >= min_edge_deg:
             level = low + fraction * (high - low)
             tc = np.nonzero(target_deg[i:j + 1] >= level)[0]
-            vc = np.nonzero(true_deg[i:] >= level)[0]
+            # the valve's crossing of this edge: before the reference leaves its new level
+            # (a crossing after that is a later move's, not this edge's)
+            k = j
+            while k < n and steady[k]:
+                k += 1
+            vc = np.nonzero(true_deg[i:k] >= level)[0]
             if len(tc):
                 start = rise_start(t[:j + 1], target_deg[:j + 1], max(0, i - w), low)
                 edges.append(RisingEdge(start if math.isfinite(start) else float(t[i]), low, high,
@@ -287,10 +298,17 @@ def _level_changes(t: np.ndarray, ref: np.ndarray, steady: np.ndarray):
             i += 1
 
 
-def response_time(edges: list[RisingEdge]) -> float:
-    """Median lag at 90 % over the rising edges (NaN if there are none)."""
-    r = [e.response_s for e in edges if np.isfinite(e.response_s)]
+def _median_over_edges(values: list[float]) -> float:
+    """The median of per-edge times over every edge, an edge the valve never crossed on (NaN)
+    counted as never (inf), so a missed edge is the slowest, not left out; NaN without edges."""
+    r = [v if np.isfinite(v) else math.inf for v in values]
     return float(np.median(r)) if r else float("nan")
+
+
+def response_time(edges: list[RisingEdge]) -> float:
+    """Median lag at 90 % over the rising edges, a missed one counted as never (inf); NaN if
+    there are none."""
+    return _median_over_edges([e.response_s for e in edges])
 
 
 def falling_edges(t: np.ndarray, ref: np.ndarray, true_deg: np.ndarray, steady: np.ndarray,
@@ -301,11 +319,18 @@ def falling_edges(t: np.ndarray, ref: np.ndarray, true_deg: np.ndarray, steady: 
     for i, j, w, high, low in _level_changes(t, ref, steady):
         if high - low >= min_edge_deg:
             start = rise_start(t[:j + 1], ref[:j + 1], max(0, i - w), high, sign=-1)
-            # until the reference leaves its new level again (or the run ends)
+            # until the reference leaves its new level again (or the run ends): k is the first
+            # sample no longer steady (the reference is off the level by more than the tolerance
+            # there, at once, not SETTLE_S later), and the valve is judged up to the foot of that
+            # move, the last sample before the reference leaves
             k = j
             while k < n and steady[k]:
                 k += 1
-            end = n if k >= n else max(j, k - w)
+            end = n
+            if k < n:
+                foot = rise_start(t[:k + 1], ref[:k + 1], j, low, sign=1 if ref[k] > low else -1)
+                end = k if not math.isfinite(foot) else int(np.searchsorted(t, foot)) + 1
+                end = max(j + 1, end)
             tol = fraction * (high - low)
             out = np.nonzero(np.abs(true_deg[i:end] - low) > tol)[0]
             if not len(out):
@@ -369,9 +394,9 @@ class Tracking:
 
     @property
     def rise_s(self) -> float:
-        """Median response from the start of the rise (the paper's measure)."""
-        r = [e.rise_s for e in self.edges if np.isfinite(e.rise_s)]
-        return float(np.median(r)) if r else float("nan")
+        """Median response from the start of the rise (the paper's measure), a missed edge
+        counted as never (inf)."""
+        return _median_over_edges([e.rise_s for e in self.edges])
 
 
 NO_TRACKING = Tracking(float("nan"), float("nan"), float("nan"), float("nan"), float("nan"), {}, [], [], 0)

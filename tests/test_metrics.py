@@ -199,3 +199,57 @@ def test_score_has_both_references_labelled():
     assert s.max_deg == pytest.approx(0.0) and s.rms_deg == pytest.approx(0.0)
     assert s.demand.max_deg == pytest.approx(75.0 * 0.019, rel=0.02)   # 75 deg/s x 19 ms
     assert s.target_lag_s == pytest.approx(0.019, abs=2e-4)
+
+
+def test_a_rise_the_valve_never_reaches_has_no_crossing_from_a_later_edge():
+    # by hand: the target rises 10 -> 30 deg at 0.5 s, falls back at 1.5 s and rises to 50 deg at
+    # 2.0 s; the valve stays at 10 deg until 2.2 s, then jumps to 50 deg. On the first edge it
+    # never reaches 28 deg while the target is at 30: no crossing (NaN), not the second edge's
+    # 2.2 s (a lag of 1.7 s); the second edge's lag is 0.2 s.
+    dt = 1e-3
+    t = np.arange(0, 3, dt)
+    target = np.where(t < 0.5, 10.0, np.where(t < 1.5, 30.0, np.where(t < 2.0, 10.0, 50.0)))
+    true = np.where(t < 2.2 - dt / 2, 10.0, 50.0)
+    edges = metrics.rising_edges(t, target, true)
+    assert [(e.low_deg, e.high_deg) for e in edges] == [(10.0, 30.0), (10.0, 50.0)]
+    assert math.isnan(edges[0].true_cross_s) and math.isnan(edges[0].response_s)
+    assert edges[1].response_s == pytest.approx(0.2, abs=1e-9)
+
+
+def test_settling_of_a_fall_is_judged_until_the_reference_moves_again():
+    # by hand: the demand falls 50 -> 10 deg at 1.0 s (a step; its foot is the sample before,
+    # 0.999 s), holds 10 deg until 2.0 s, then rises again. The valve decays with tau = 0.2 s and
+    # enters the 2 % band (0.8 deg of the 40 deg travel) at 1.0 + 0.2 ln 50 = 1.782 s, while the
+    # demand is still at 10 deg: it settled 0.783 s after the fall began. The band is left only
+    # when the valve follows the next rise (after 2.0 s).
+    dt = 1e-3
+    t = np.arange(0, 3, dt)
+    demand = np.where(t < 1.0 - dt / 2, 50.0, np.where(t < 2.0 - dt / 2, 10.0, 50.0))
+    tau = 0.2
+    true = np.where(t < 1.0 - dt / 2, 50.0, 10.0 + 40.0 * np.exp(-(t - 1.0) / tau))
+    true = np.where(t < 2.0 - dt / 2, true, 50.0)
+    fall, = metrics.tracking(t, true, demand).falls
+    assert fall.start_s == pytest.approx(0.999, abs=1e-9)
+    assert fall.settle_s == pytest.approx(0.001 + tau * math.log(50.0), abs=1.5 * dt)
+
+
+def test_a_rise_the_valve_never_reaches_counts_in_the_median_as_never():
+    # by hand: three rises of the target, 10 -> 30 at 0.5 s, 10 -> 50 at 2.0 s, 10 -> 40 at
+    # 3.5 s, each held 1 s and followed by 0.5 s at 10 deg. The valve misses the first (it stays
+    # at 10 deg), follows the second 0.2 s late and the third 0.1 s late. Lags: never, 0.2, 0.1;
+    # their median is 0.2 s (the missed rise is the slowest), not 0.15 s, the median of the two
+    # it reached: a run is not scored better for missing an edge.
+    dt = 1e-3
+    t = np.arange(0, 5, dt)
+    h = dt / 2
+    target = np.full_like(t, 10.0)
+    true = np.full_like(t, 10.0)
+    for start, high, lag in ((0.5, 30.0, None), (2.0, 50.0, 0.2), (3.5, 40.0, 0.1)):
+        target[(t >= start - h) & (t < start + 1.0 - h)] = high
+        if lag is not None:
+            true[(t >= start + lag - h) & (t < start + 1.0 - h)] = high
+    for track in (metrics.tracking(t, true, target), metrics.tracking(t, true, target, 0.0)):
+        assert len(track.edges) == 3
+        assert track.response_s == pytest.approx(0.2, abs=1e-9)
+        assert track.rise_s == pytest.approx(0.201, abs=1e-9)     # from the foot, 1 ms before
+    assert metrics.response_time(metrics.rising_edges(t, target, true)) == pytest.approx(0.2, abs=1e-9)
