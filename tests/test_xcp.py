@@ -1253,3 +1253,31 @@ def test_an_address_extension_the_a2l_does_not_declare_is_out_of_range(core):
         assert cmd(core, *command) == b"\xff", command
     assert cmd(core, 0xE1, 0xFF, 2, 1, u32(t.address)) == b"\xfe\x22"           # WRITE_DAQ
     assert cmd(core, 0xE1, 0xFF, 2, 0, u32(t.address)) == b"\xff"               # extension 0: the entry
+
+
+# -- GET_SEED: its mode and resource ------------------------------------------------------------
+def test_get_seed_mode_other_than_0_or_1_is_out_of_range_and_its_resource_one_supported_bit(core):
+    """ASAM XCP GET_SEED: mode 0 asks for the (first part of the) seed of one resource, mode 1
+    for the remaining part (its resource byte then "don't care"); there is no other mode, so any
+    other is a parameter out of range: ERR_OUT_OF_RANGE (0x22), with or without a seed under way,
+    and nothing changes (the seed given stays the one UNLOCK checks). Mode 1 with no mode 0
+    before it is ERR_SEQUENCE (0x29). Mode 0 must name exactly one resource the slave has (CONNECT
+    answers CAL/PAG 0x01 and DAQ 0x04): none, several at once, or one it lacks (STIM 0x08, PGM
+    0x10, undefined bits) is ERR_OUT_OF_RANGE. The slave took every mode but 0 as mode 1."""
+    import hashlib
+    import hmac
+
+    assert cmd(core, 0xFF, 0x00)[0] == 0xFF
+    for mode in (2, 3, 0x80, 0xFF):
+        assert cmd(core, 0xF8, mode, 0x01) == b"\xfe\x22", mode        # no seed under way
+    assert cmd(core, 0xF8, 0x01, 0x01) == b"\xfe\x29"                  # mode 1 before mode 0
+    for resource in (0x00, 0x05, 0x08, 0x10, 0x02, 0x20, 0x40, 0x80, 0xFF):
+        assert cmd(core, 0xF8, 0x00, resource) == b"\xfe\x22", resource
+    r = cmd(core, 0xF8, 0x00, 0x01)
+    assert r[:2] == b"\xff\x06"
+    seed = r[2:8]
+    for mode in (2, 3, 0x80, 0xFF):
+        assert cmd(core, 0xF8, mode, 0x04) == b"\xfe\x22", mode        # a seed under way: the same
+    assert cmd(core, 0xF8, 0x01, 0xFF) == b"\xff\x00"                  # mode 1: nothing remains
+    key = hmac.new(SECRET, b"\x01" + seed, hashlib.sha256).digest()[:6]
+    assert cmd(core, 0xF7, 6, key) == b"\xff\x04"                      # CAL/PAG unlocked by that seed

@@ -299,8 +299,13 @@ class XcpSlave:
 
     # -- seed and key ----------------------------------------------------------------------
     def _get_seed(self, data: bytes) -> bytes:
+        """GET_SEED: mode 0, the seed of one resource (exactly one bit the slave has, else
+        ERR_OUT_OF_RANGE); mode 1, its remaining part (none: the seed fits the first), ERR_SEQUENCE
+        without a mode 0 before it. There is no other mode: ERR_OUT_OF_RANGE."""
         mode, resource = data[1], data[2]
-        if mode != 0:
+        if mode not in (0, 1):
+            raise _Refused(P.ERR_OUT_OF_RANGE)
+        if mode == 1:
             if self._seed is None:
                 raise _Refused(P.ERR_SEQUENCE)
             return bytes((P.PID_RES, 0))            # the seed fits the first part
