@@ -1281,3 +1281,36 @@ def test_get_seed_mode_other_than_0_or_1_is_out_of_range_and_its_resource_one_su
     assert cmd(core, 0xF8, 0x01, 0xFF) == b"\xff\x00"                  # mode 1: nothing remains
     key = hmac.new(SECRET, b"\x01" + seed, hashlib.sha256).digest()[:6]
     assert cmd(core, 0xF7, 6, key) == b"\xff\x04"                      # CAL/PAG unlocked by that seed
+
+
+# -- START_STOP_SYNCH: stopping never fails for a configuration reason -------------------------
+def test_start_stop_synch_stop_selected_stops_them_whatever_their_configuration(core):
+    """ASAM XCP START_STOP_SYNCH mode 2, "stop selected": every selected DAQ list stops and its
+    selected flag is cleared. A configuration is checked to start a list (ERR_DAQ_CONFIG when
+    its ODTs do not fit a DTO), never to stop one (Vector's XCP basic driver stops the selected
+    lists without a check). List 0 runs and is selected; list 1, selected with one 7-byte entry
+    (PID + 7 = 8 bytes), then gets a timestamp (PID + 2 + 7 > 8: it could not start). The slave
+    checked both before stopping, answered ERR_DAQ_CONFIG, and list 0 went on sending."""
+    connect_unlocked(core)
+    s = meas(core, "state")
+    setup = [(0xD6,), (0xD5, 0, u16(2)), (0xD4, 0, u16(0), 1), (0xD4, 0, u16(1), 1),
+             (0xD3, 0, u16(0), 0, 1), (0xD3, 0, u16(1), 0, 1),
+             (0xE2, 0, u16(0), 0, 0), (0xE1, 0xFF, 1, 0, u32(s.address)),
+             (0xE2, 0, u16(1), 0, 0), (0xE1, 0xFF, 7, 0, u32(0x20000)),
+             (0xE0, 0x00, u16(0), u16(0), 1, 0), (0xE0, 0x00, u16(1), u16(0), 1, 0),
+             (0xDE, 1, u16(0)), (0xDE, 2, u16(0)), (0xDE, 2, u16(1)),
+             (0xE0, 0x10, u16(1), u16(0), 1, 0)]                 # list 1 (stopped): timestamp on
+    for command in setup:
+        assert cmd(core, *command)[0] == 0xFF, command
+    assert cmd(core, 0xDF, 0, u16(0))[1] == 0x41                  # list 0: selected, running
+    assert cmd(core, 0xDF, 0, u16(1))[1] == 0x11                  # list 1: selected, timestamp
+    core.xcp_tx.clear()
+    step(core, 0)
+    assert [i for i, _ in core.xcp_tx] == [0x602]
+    assert cmd(core, 0xDD, 2) == b"\xff"                          # stop selected
+    assert cmd(core, 0xDF, 0, u16(0))[1] == 0x00                  # stopped, no longer selected
+    assert cmd(core, 0xDF, 0, u16(1))[1] == 0x10
+    assert cmd(core, 0xFD)[1] & 0x40 == 0                         # GET_STATUS: no DAQ running
+    core.xcp_tx.clear()
+    step(core, 1)
+    assert core.xcp_tx == []

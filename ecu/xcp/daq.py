@@ -280,13 +280,16 @@ class DaqProcessor:
         return lst.first_pid
 
     def synch(self, mode: int) -> None:
-        """START_STOP_SYNCH: 0 stop all, 1 start selected, 2 stop selected."""
+        """START_STOP_SYNCH: 0 stop all, 1 start selected (all or none: ERR_DAQ_CONFIG if one
+        cannot start), 2 stop selected (never refused: a configuration matters to start only).
+        The selected lists are no longer selected after 1 or 2."""
         if mode == 0:
             self.stop_all()
         elif mode in (1, 2):
             chosen = [lst for lst in self.lists if lst.selected]
-            for lst in chosen:
-                self._check(lst)
+            if mode == 1:
+                for lst in chosen:
+                    self._check(lst)
             for lst in chosen:
                 (self._start if mode == 1 else self._stop)(lst)
                 lst.selected = False
