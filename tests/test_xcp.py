@@ -1314,3 +1314,31 @@ def test_start_stop_synch_stop_selected_stops_them_whatever_their_configuration(
     core.xcp_tx.clear()
     step(core, 1)
     assert core.xcp_tx == []
+
+
+# -- GET_DAQ_CLOCK: the DTO timestamps' clock, full width ----------------------------------------
+def test_get_daq_clock_is_the_clock_the_dto_timestamps_carry_at_full_width(core):
+    """ASAM XCP GET_DAQ_CLOCK answers the slave's free-running DAQ clock when the command was
+    received (a DWORD), in the format GET_DAQ_RESOLUTION_INFO gives (and the A2L's
+    TIMESTAMP_SUPPORTED: 1 tick of UNIT_1MS), the clock whose low TIMESTAMP_SIZE bytes (2 here,
+    SIZE_WORD) the DTOs carry; the master extends the DTO timestamps' wrap with it. Here the
+    clock is the control step count: between steps it is the last step's, the timestamp of the
+    DTOs that step sent (not the next one's), and it goes on past 0xFFFF where the DTOs wrap."""
+    (xcp,) = [if_data(d.Blob) for d in a2l_tree().PROJECT.MODULE[0].IF_DATA if d.Name.Value == "XCP"]
+    (daq,) = blocks(xcp, "DAQ")
+    assert blocks(daq, "TIMESTAMP_SUPPORTED") == [[1, "SIZE_WORD", "UNIT_1MS"]]
+    connect_unlocked(core)
+    assert cmd(core, 0xD9)[5:8] == bytes((0x62, 1, 0))             # 2 bytes, UNIT_1MS, 1 tick
+    t = meas(core, "target_deg")
+    for command in ((0xD6,), (0xD5, 0, u16(1)), (0xD4, 0, u16(0), 1), (0xD3, 0, u16(0), 0, 1),
+                    (0xE2, 0, u16(0), 0, 0), (0xE1, 0xFF, 2, 0, u32(t.address)),
+                    (0xE0, 0x10, u16(0), u16(0), 1, 0), (0xDE, 1, u16(0))):
+        assert cmd(core, *command)[0] == 0xFF, command
+    core.steps = 0x1_FFFD                                          # 131 s after the start
+    for k, (ts, clock) in enumerate(((0xFFFE, 0x1_FFFE), (0xFFFF, 0x1_FFFF), (0x0000, 0x2_0000))):
+        core.xcp_tx.clear()
+        step(core, k)
+        (dto,) = [d for _, d in core.xcp_tx]
+        assert struct.unpack_from("<H", dto, 1)[0] == ts
+        assert cmd(core, 0xDC) == struct.pack("<BBBBI", 0xFF, 0, 0, 0, clock)
+        assert cmd(core, 0xDC) == struct.pack("<BBBBI", 0xFF, 0, 0, 0, clock)   # until the next step

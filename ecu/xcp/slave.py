@@ -593,7 +593,11 @@ class XcpSlave:
         return bytes((P.PID_RES,))
 
     def _get_daq_clock(self, data: bytes) -> bytes:
-        """The DAQ clock now: the timestamp the next DTO would carry (ms, 32 bits)."""
+        """The DAQ clock when the command came, 32 bits: the clock of the DTO timestamps (1 ms
+        per tick, GET_DAQ_RESOLUTION_INFO and the A2L's TIMESTAMP_SUPPORTED), the control step
+        count. Between two steps it is the last step's, the timestamp the DTOs of that step
+        carry, and at full width: a DTO carries its low 2 bytes (TIMESTAMP_SIZE, wrapping after
+        65.536 s), which a master extends with this value."""
         return struct.pack("<BBBBI", P.PID_RES, 0, 0, 0, self._clock() & 0xFFFFFFFF)
 
     _HANDLERS = {
