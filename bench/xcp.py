@@ -164,8 +164,9 @@ def synchronise(x) -> None:
     timeout t1: SYNCH, then the command again). pyxcp hands each command the first response in
     its queue, so a response that came after its command had timed out answered the next
     command, and every later command got the response of the one before it. The slave handles
-    commands in order and answers SYNCH with ERR_CMD_SYNCH after every response it owed, so
-    everything up to that answer is dropped here: SYNCH goes again after each timeout without
+    commands in order and answers SYNCH with ERR_CMD_SYNCH after every response it owed (SYNCH
+    abandons a command whose response waits for a controller's build: none is owed for it, ever),
+    so everything up to that answer is dropped here: SYNCH goes again after each timeout without
     one (a slave slower than one timeout, a lost frame), up to :data:`SYNCH_ATTEMPTS` times,
     and the answers to all of them are awaited. A slave that answers none (not connected: its
     CONNECT was lost) owes nothing: the queue is emptied and the command goes again. (pyxcp has

@@ -1342,3 +1342,52 @@ def test_get_daq_clock_is_the_clock_the_dto_timestamps_carry_at_full_width(core)
         assert struct.unpack_from("<H", dto, 1)[0] == ts
         assert cmd(core, 0xDC) == struct.pack("<BBBBI", 0xFF, 0, 0, 0, clock)
         assert cmd(core, 0xDC) == struct.pack("<BBBBI", 0xFF, 0, 0, 0, clock)   # until the next step
+
+
+# -- SYNCH while a response waits ---------------------------------------------------------------
+def test_synch_while_a_response_waits_is_err_cmd_synch_and_abandons_that_command(stbc):
+    """ASAM XCP: SYNCH, the master's pre-action after a command timed out, is always answered
+    ERR_CMD_SYNCH (0xFE 0x00; no other response carries it, so the master knows every response
+    after it is the next command's). The slave answered it ERR_CMD_BUSY while a structural
+    write's build ran, and that write's response came later, after the master had given up on
+    it: pyxcp takes each command the first response it has queued, so every later command got
+    the one before it. Now SYNCH abandons the waiting command, as if it had not come: no response
+    to it ever, its build forgotten, its bytes off the working page (the DOWNLOADs before it were
+    answered: theirs stay), the MTA where it was; the master repeats it (the standard's action
+    after SYNCH) and that one is answered. The same for SET_CAL_PAGE (the ECU keeps its page) and
+    COPY_CAL_PAGE (the working page keeps its values)."""
+    core = stbc
+    old = core.controller
+    peaks = address_of(core, "stbc.fuzzy_k1_peaks")
+    before = upload(core, peaks, 24)
+    data = struct.pack("<3d", 40.0, 50.0, 60.0)
+    write_pending(core, "stbc.fuzzy_k1_peaks", data)
+    assert cmd(core, 0xFC, wait=False) == b"\xfe\x00"                 # ERR_CMD_SYNCH, at once
+    assert not core.rebuilding and core.xcp.pending_event() == []    # no EV_CMD_PENDING any more
+    assert core.calibration_responses(wait_s=None) == []             # never answered
+    assert core.cal["stbc"]["fuzzy_k1_peaks"] == PEAKS_REF
+    assert core.working_calibration()["stbc"]["fuzzy_k1_peaks"] == PEAKS_REF
+    assert cmd(core, 0xF5, 1) == b"\xff" + before[18:19]              # the MTA where the DOWNLOAD wrote
+    assert upload(core, peaks, 24) == data[:18] + before[18:]        # its 6 bytes not written
+    step(core, 0)
+    assert core.controller is old
+    assert cmd(core, 0xFC) == b"\xfe\x00"                             # (nothing waits: the same)
+    # the command again, from SET_MTA: answered once its build has ended, the new set in force
+    assert cmd(core, 0xF6, 0, 0, 0, u32(peaks + 18)) == b"\xff"
+    assert cmd(core, 0xF0, 6, data[18:]) == b"\xff"
+    step(core, 1)
+    assert core.controller.tuner.config.k1_peaks == (40.0, 50.0, 60.0)
+    assert upload(core, peaks, 24) == data
+    # SET_CAL_PAGE (the ECU onto the reference page) abandoned: the ECU stays on the working page
+    assert cmd(core, 0xEB, 0x01, 0, 0, wait=False) is None
+    assert cmd(core, 0xFC, wait=False) == b"\xfe\x00"
+    assert core.calibration_responses(wait_s=None) == []
+    assert cmd(core, 0xEA, 0x01, 0) == b"\xff\x00\x00\x01"
+    step(core, 2)
+    assert core.controller.tuner.config.k1_peaks == (40.0, 50.0, 60.0)
+    # COPY_CAL_PAGE 0 -> 1 (the page the ECU runs) abandoned: the working page as it was
+    assert cmd(core, 0xE4, 0, 0, 0, 1, wait=False) is None
+    assert cmd(core, 0xFC, wait=False) == b"\xfe\x00"
+    assert core.calibration_responses(wait_s=None) == []
+    assert upload(core, peaks, 24) == data
+    assert core.working_calibration()["stbc"]["fuzzy_k1_peaks"] == [40.0, 50.0, 60.0]

@@ -748,6 +748,17 @@ class EcuCore:
         accept(new)
         return self.xcp.resolve(True)
 
+    def abandon_calibration_change(self) -> None:
+        """SYNCH abandoned the XCP command whose response waits for a build: the build is
+        forgotten (its controller never used) and the calibration values it was to check come
+        back; the command is never answered."""
+        if self._rebuild is None:
+            return
+        _, undo = self._rebuild
+        self._rebuild = None
+        self.builder.cancel()
+        undo()
+
     def _swap_standby(self) -> None:
         """The controller standing by runs from now (the caller re-initialises it), its live
         gains as the calibration holds them (a UDS or XCP write meanwhile); the one that ran

@@ -71,5 +71,5 @@ def attach(core: Any, ident: str) -> tuple[XcpSlave, str]:
     # the clock as a partial, not a closure: a copy of the core (copy.deepcopy, pickle) then
     # reads its own step count, not the original's
     slave = XcpSlave(config, pages, daq, core.commit_characteristic, core.select_page,
-                     clock=functools.partial(getattr, core, "steps"))
+                     clock=functools.partial(getattr, core, "steps"), abandon=core.abandon_calibration_change)
     return slave, source

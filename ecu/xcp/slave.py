@@ -22,7 +22,12 @@ the change off its control thread (it builds a new controller). The command then
 response yet; :meth:`XcpSlave.resolve` gives it once the ECU knows: positive, or the command's
 error with the old values back (DOWNLOAD: ERR_OUT_OF_RANGE; SET_CAL_PAGE, COPY_CAL_PAGE:
 ERR_PAGE_NOT_VALID; a defect: ERR_GENERIC). XCP is request/response, so the master waits (up
-to its timeout); a command that comes meanwhile is answered ERR_CMD_BUSY and not executed.
+to its timeout); a command that comes meanwhile is answered ERR_CMD_BUSY and not executed, but
+SYNCH: always ERR_CMD_SYNCH, the master's pre-action after a timeout. SYNCH abandons the waiting
+command as if it had not come (``abandon()``: the ECU forgets the change's check; the bytes a
+DOWNLOAD wrote, a COPY_CAL_PAGE's page, come back, a SET_CAL_PAGE does not switch, the MTA stays):
+it is never answered, so that every response after ERR_CMD_SYNCH is the next command's (pyxcp
+hands each command the first response it has queued), and the master repeats it.
 """
 
 from __future__ import annotations
@@ -94,8 +99,10 @@ PENDING = _Pending()
 class _Waiting(Exception):
     """Raised by a handler whose response waits: what to do when the ECU has decided."""
 
-    def __init__(self, accept: Callable[[], None], refuse: Callable[[], None], code: int, refused: bool = False):
+    def __init__(self, accept: Callable[[], None], refuse: Callable[[], None], code: int, refused: bool = False,
+                 abort: Callable[[], None] | None = None):
         self.accept, self.refuse, self.code, self.refused = accept, refuse, code, refused
+        self.abort = abort or refuse            # SYNCH: back to the state before the command
 
 
 @dataclass(frozen=True)
@@ -115,13 +122,17 @@ class XcpSlave:
     working page (False: refused); ``ecu_page(page)`` switches the page the ECU runs on (False:
     that page is unusable); either may answer :data:`PENDING` (see the module docs).
     ``on_connect()`` is called at each CONNECT of a master that was not connected (the ECU starts
-    its controller builder there, before the first calibration write can need it)."""
+    its controller builder there, before the first calibration write can need it); ``abandon()``
+    when SYNCH abandons a command whose response waits (the ECU forgets that change's check and
+    puts back the values it took from it)."""
 
     def __init__(self, config: SlaveConfig, pages: CalibrationPages, daq: D.DaqProcessor,
                  commit: Callable[[Characteristic, object], object], ecu_page: Callable[[int], object],
-                 clock: Callable[[], int] = lambda: 0, on_connect: Callable[[], None] = lambda: None):
+                 clock: Callable[[], int] = lambda: 0, on_connect: Callable[[], None] = lambda: None,
+                 abandon: Callable[[], None] = lambda: None):
         self.config = config
         self.on_connect = on_connect
+        self._abandon_cb = abandon
         self.pages = pages
         self.daq = daq
         self._commit = commit
@@ -164,8 +175,10 @@ class XcpSlave:
         if not self.connected and cmd != P.CONNECT:
             return []
         if self._waiting is not None:
-            self.errors += 1
-            return [bytes((P.PID_ERR, P.ERR_CMD_BUSY))]
+            if cmd != P.SYNCH:
+                self.errors += 1
+                return [bytes((P.PID_ERR, P.ERR_CMD_BUSY))]
+            self._abandon()
         try:
             if len(data) < _MIN_LEN.get(cmd, 1):
                 raise _Refused(P.ERR_CMD_SYNTAX)
@@ -189,6 +202,12 @@ class XcpSlave:
         except (struct.error, IndexError, ValueError):
             self.errors += 1
             return [bytes((P.PID_ERR, P.ERR_CMD_SYNTAX))]
+
+    def _abandon(self) -> None:
+        """SYNCH while a command's response waits: that command is undone and never answered."""
+        waiting, self._waiting = self._waiting, None
+        self._abandon_cb()
+        waiting.abort()
 
     @property
     def waiting(self) -> bool:
@@ -428,9 +447,14 @@ class XcpSlave:
                 for a, b, _ in waiting:
                     pages.working[a:b] = self._committed[a:b]
                 restore_rest()
+            def abort() -> None:                # the bytes of this DOWNLOAD only: the earlier ones
+                for a, b, _ in waiting:         # of a characteristic stay, as before it
+                    lo, hi = max(a, off), min(b, end)
+                    pages.working[lo:hi] = before[lo - off:hi - off]
+                restore_rest()
             if refused:                         # the response is ERR_OUT_OF_RANGE whatever the build
                 restore_rest()
-            raise _Waiting(accept, refuse, P.ERR_OUT_OF_RANGE, refused)
+            raise _Waiting(accept, refuse, P.ERR_OUT_OF_RANGE, refused, abort)
         if refused:
             restore_rest()
             raise _Refused(P.ERR_OUT_OF_RANGE)
@@ -487,7 +511,7 @@ class XcpSlave:
         if mode & P.PAG_ECU and page != self.ecu_page:
             verdict = self._ecu_page_cb(page)
             if verdict is PENDING:
-                raise _Waiting(switch, lambda: None, P.ERR_PAGE_NOT_VALID)
+                raise _Waiting(switch, lambda: None, P.ERR_PAGE_NOT_VALID)   # (abandoned: no switch)
             if not verdict:
                 raise _Refused(P.ERR_PAGE_NOT_VALID)
         switch()
