@@ -1253,3 +1253,141 @@ def test_an_address_extension_the_a2l_does_not_declare_is_out_of_range(core):
         assert cmd(core, *command) == b"\xff", command
     assert cmd(core, 0xE1, 0xFF, 2, 1, u32(t.address)) == b"\xfe\x22"           # WRITE_DAQ
     assert cmd(core, 0xE1, 0xFF, 2, 0, u32(t.address)) == b"\xff"               # extension 0: the entry
+
+
+# -- GET_SEED: its mode and resource ------------------------------------------------------------
+def test_get_seed_mode_other_than_0_or_1_is_out_of_range_and_its_resource_one_supported_bit(core):
+    """ASAM XCP GET_SEED: mode 0 asks for the (first part of the) seed of one resource, mode 1
+    for the remaining part (its resource byte then "don't care"); there is no other mode, so any
+    other is a parameter out of range: ERR_OUT_OF_RANGE (0x22), with or without a seed under way,
+    and nothing changes (the seed given stays the one UNLOCK checks). Mode 1 with no mode 0
+    before it is ERR_SEQUENCE (0x29). Mode 0 must name exactly one resource the slave has (CONNECT
+    answers CAL/PAG 0x01 and DAQ 0x04): none, several at once, or one it lacks (STIM 0x08, PGM
+    0x10, undefined bits) is ERR_OUT_OF_RANGE. The slave took every mode but 0 as mode 1."""
+    import hashlib
+    import hmac
+
+    assert cmd(core, 0xFF, 0x00)[0] == 0xFF
+    for mode in (2, 3, 0x80, 0xFF):
+        assert cmd(core, 0xF8, mode, 0x01) == b"\xfe\x22", mode        # no seed under way
+    assert cmd(core, 0xF8, 0x01, 0x01) == b"\xfe\x29"                  # mode 1 before mode 0
+    for resource in (0x00, 0x05, 0x08, 0x10, 0x02, 0x20, 0x40, 0x80, 0xFF):
+        assert cmd(core, 0xF8, 0x00, resource) == b"\xfe\x22", resource
+    r = cmd(core, 0xF8, 0x00, 0x01)
+    assert r[:2] == b"\xff\x06"
+    seed = r[2:8]
+    for mode in (2, 3, 0x80, 0xFF):
+        assert cmd(core, 0xF8, mode, 0x04) == b"\xfe\x22", mode        # a seed under way: the same
+    assert cmd(core, 0xF8, 0x01, 0xFF) == b"\xff\x00"                  # mode 1: nothing remains
+    key = hmac.new(SECRET, b"\x01" + seed, hashlib.sha256).digest()[:6]
+    assert cmd(core, 0xF7, 6, key) == b"\xff\x04"                      # CAL/PAG unlocked by that seed
+
+
+# -- START_STOP_SYNCH: stopping never fails for a configuration reason -------------------------
+def test_start_stop_synch_stop_selected_stops_them_whatever_their_configuration(core):
+    """ASAM XCP START_STOP_SYNCH mode 2, "stop selected": every selected DAQ list stops and its
+    selected flag is cleared. A configuration is checked to start a list (ERR_DAQ_CONFIG when
+    its ODTs do not fit a DTO), never to stop one (Vector's XCP basic driver stops the selected
+    lists without a check). List 0 runs and is selected; list 1, selected with one 7-byte entry
+    (PID + 7 = 8 bytes), then gets a timestamp (PID + 2 + 7 > 8: it could not start). The slave
+    checked both before stopping, answered ERR_DAQ_CONFIG, and list 0 went on sending."""
+    connect_unlocked(core)
+    s = meas(core, "state")
+    setup = [(0xD6,), (0xD5, 0, u16(2)), (0xD4, 0, u16(0), 1), (0xD4, 0, u16(1), 1),
+             (0xD3, 0, u16(0), 0, 1), (0xD3, 0, u16(1), 0, 1),
+             (0xE2, 0, u16(0), 0, 0), (0xE1, 0xFF, 1, 0, u32(s.address)),
+             (0xE2, 0, u16(1), 0, 0), (0xE1, 0xFF, 7, 0, u32(0x20000)),
+             (0xE0, 0x00, u16(0), u16(0), 1, 0), (0xE0, 0x00, u16(1), u16(0), 1, 0),
+             (0xDE, 1, u16(0)), (0xDE, 2, u16(0)), (0xDE, 2, u16(1)),
+             (0xE0, 0x10, u16(1), u16(0), 1, 0)]                 # list 1 (stopped): timestamp on
+    for command in setup:
+        assert cmd(core, *command)[0] == 0xFF, command
+    assert cmd(core, 0xDF, 0, u16(0))[1] == 0x41                  # list 0: selected, running
+    assert cmd(core, 0xDF, 0, u16(1))[1] == 0x11                  # list 1: selected, timestamp
+    core.xcp_tx.clear()
+    step(core, 0)
+    assert [i for i, _ in core.xcp_tx] == [0x602]
+    assert cmd(core, 0xDD, 2) == b"\xff"                          # stop selected
+    assert cmd(core, 0xDF, 0, u16(0))[1] == 0x00                  # stopped, no longer selected
+    assert cmd(core, 0xDF, 0, u16(1))[1] == 0x10
+    assert cmd(core, 0xFD)[1] & 0x40 == 0                         # GET_STATUS: no DAQ running
+    core.xcp_tx.clear()
+    step(core, 1)
+    assert core.xcp_tx == []
+
+
+# -- GET_DAQ_CLOCK: the DTO timestamps' clock, full width ----------------------------------------
+def test_get_daq_clock_is_the_clock_the_dto_timestamps_carry_at_full_width(core):
+    """ASAM XCP GET_DAQ_CLOCK answers the slave's free-running DAQ clock when the command was
+    received (a DWORD), in the format GET_DAQ_RESOLUTION_INFO gives (and the A2L's
+    TIMESTAMP_SUPPORTED: 1 tick of UNIT_1MS), the clock whose low TIMESTAMP_SIZE bytes (2 here,
+    SIZE_WORD) the DTOs carry; the master extends the DTO timestamps' wrap with it. Here the
+    clock is the control step count: between steps it is the last step's, the timestamp of the
+    DTOs that step sent (not the next one's), and it goes on past 0xFFFF where the DTOs wrap."""
+    (xcp,) = [if_data(d.Blob) for d in a2l_tree().PROJECT.MODULE[0].IF_DATA if d.Name.Value == "XCP"]
+    (daq,) = blocks(xcp, "DAQ")
+    assert blocks(daq, "TIMESTAMP_SUPPORTED") == [[1, "SIZE_WORD", "UNIT_1MS"]]
+    connect_unlocked(core)
+    assert cmd(core, 0xD9)[5:8] == bytes((0x62, 1, 0))             # 2 bytes, UNIT_1MS, 1 tick
+    t = meas(core, "target_deg")
+    for command in ((0xD6,), (0xD5, 0, u16(1)), (0xD4, 0, u16(0), 1), (0xD3, 0, u16(0), 0, 1),
+                    (0xE2, 0, u16(0), 0, 0), (0xE1, 0xFF, 2, 0, u32(t.address)),
+                    (0xE0, 0x10, u16(0), u16(0), 1, 0), (0xDE, 1, u16(0))):
+        assert cmd(core, *command)[0] == 0xFF, command
+    core.steps = 0x1_FFFD                                          # 131 s after the start
+    for k, (ts, clock) in enumerate(((0xFFFE, 0x1_FFFE), (0xFFFF, 0x1_FFFF), (0x0000, 0x2_0000))):
+        core.xcp_tx.clear()
+        step(core, k)
+        (dto,) = [d for _, d in core.xcp_tx]
+        assert struct.unpack_from("<H", dto, 1)[0] == ts
+        assert cmd(core, 0xDC) == struct.pack("<BBBBI", 0xFF, 0, 0, 0, clock)
+        assert cmd(core, 0xDC) == struct.pack("<BBBBI", 0xFF, 0, 0, 0, clock)   # until the next step
+
+
+# -- SYNCH while a response waits ---------------------------------------------------------------
+def test_synch_while_a_response_waits_is_err_cmd_synch_and_abandons_that_command(stbc):
+    """ASAM XCP: SYNCH, the master's pre-action after a command timed out, is always answered
+    ERR_CMD_SYNCH (0xFE 0x00; no other response carries it, so the master knows every response
+    after it is the next command's). The slave answered it ERR_CMD_BUSY while a structural
+    write's build ran, and that write's response came later, after the master had given up on
+    it: pyxcp takes each command the first response it has queued, so every later command got
+    the one before it. Now SYNCH abandons the waiting command, as if it had not come: no response
+    to it ever, its build forgotten, its bytes off the working page (the DOWNLOADs before it were
+    answered: theirs stay), the MTA where it was; the master repeats it (the standard's action
+    after SYNCH) and that one is answered. The same for SET_CAL_PAGE (the ECU keeps its page) and
+    COPY_CAL_PAGE (the working page keeps its values)."""
+    core = stbc
+    old = core.controller
+    peaks = address_of(core, "stbc.fuzzy_k1_peaks")
+    before = upload(core, peaks, 24)
+    data = struct.pack("<3d", 40.0, 50.0, 60.0)
+    write_pending(core, "stbc.fuzzy_k1_peaks", data)
+    assert cmd(core, 0xFC, wait=False) == b"\xfe\x00"                 # ERR_CMD_SYNCH, at once
+    assert not core.rebuilding and core.xcp.pending_event() == []    # no EV_CMD_PENDING any more
+    assert core.calibration_responses(wait_s=None) == []             # never answered
+    assert core.cal["stbc"]["fuzzy_k1_peaks"] == PEAKS_REF
+    assert core.working_calibration()["stbc"]["fuzzy_k1_peaks"] == PEAKS_REF
+    assert cmd(core, 0xF5, 1) == b"\xff" + before[18:19]              # the MTA where the DOWNLOAD wrote
+    assert upload(core, peaks, 24) == data[:18] + before[18:]        # its 6 bytes not written
+    step(core, 0)
+    assert core.controller is old
+    assert cmd(core, 0xFC) == b"\xfe\x00"                             # (nothing waits: the same)
+    # the command again, from SET_MTA: answered once its build has ended, the new set in force
+    assert cmd(core, 0xF6, 0, 0, 0, u32(peaks + 18)) == b"\xff"
+    assert cmd(core, 0xF0, 6, data[18:]) == b"\xff"
+    step(core, 1)
+    assert core.controller.tuner.config.k1_peaks == (40.0, 50.0, 60.0)
+    assert upload(core, peaks, 24) == data
+    # SET_CAL_PAGE (the ECU onto the reference page) abandoned: the ECU stays on the working page
+    assert cmd(core, 0xEB, 0x01, 0, 0, wait=False) is None
+    assert cmd(core, 0xFC, wait=False) == b"\xfe\x00"
+    assert core.calibration_responses(wait_s=None) == []
+    assert cmd(core, 0xEA, 0x01, 0) == b"\xff\x00\x00\x01"
+    step(core, 2)
+    assert core.controller.tuner.config.k1_peaks == (40.0, 50.0, 60.0)
+    # COPY_CAL_PAGE 0 -> 1 (the page the ECU runs) abandoned: the working page as it was
+    assert cmd(core, 0xE4, 0, 0, 0, 1, wait=False) is None
+    assert cmd(core, 0xFC, wait=False) == b"\xfe\x00"
+    assert core.calibration_responses(wait_s=None) == []
+    assert upload(core, peaks, 24) == data
+    assert core.working_calibration()["stbc"]["fuzzy_k1_peaks"] == [40.0, 50.0, 60.0]
