@@ -52,7 +52,9 @@ replayed in its name is answered by the sender with a new epoch, which the recei
 or every genuine frame after it fails until its own resync); it accepts a response whose MAC
 verifies with one of them if R is above its current epoch, or, whatever R, if the nonce is its
 own (only the sender can have answered it since it was drawn); a receiver without freshness
-takes only answers to its own nonces. It then expects (R, M >= 0), and still accepts frames of the previous
+takes only answers to its own nonces. It keeps its own nonces apart from the others'
+(``NONCES_KEPT`` each): others' requests never push its own out, so a burst of forged requests
+put on the bus between its request and the answer cannot make it refuse that answer. It then expects (R, M >= 0), and still accepts frames of the previous
 epoch above its M_last until the first frame of the new one verifies (frames that were on the
 way; never one it accepted before). An old response replayed is refused (R not above, nonce
 not its own), a forged one fails the MAC.
@@ -107,7 +109,7 @@ ACCEPT_WINDOW = 64
 RESYNC_AFTER_FAILURES = 3
 #: Least time between two sync requests of one receiver for one stream.
 SYNC_RETRY_S = 0.2
-#: Nonces of seen requests a receiver remembers per stream.
+#: Nonces a receiver remembers per stream: of its own requests, and as many of others' it saw.
 NONCES_KEPT = 4
 
 #: Sync message of each node (the node that sends it).
@@ -271,10 +273,20 @@ class RxStream:
     R: int | None = None                   # None: no freshness yet (unsynchronised)
     last: int = -1                         # M of the last accepted frame (-1: none in R yet)
     prev: tuple[int, int] | None = None    # (R, last) of the previous epoch, until R verifies
-    nonces: collections.deque = field(default_factory=lambda: collections.deque(maxlen=NONCES_KEPT))
+    #: nonces of this node's own requests, used up only by their answers (or by its own newer
+    #: requests): others' requests, however many, never push one out
+    own: collections.deque = field(default_factory=lambda: collections.deque(maxlen=NONCES_KEPT))
+    #: nonces of other requests seen on the bus for the stream (someone else's, or forged or
+    #: replayed ones in this node's name)
+    seen: collections.deque = field(default_factory=lambda: collections.deque(maxlen=NONCES_KEPT))
     failures: int = 0                      # failed frames in a row
     requested_s: float | None = None       # when this node last asked
     asked_back: int | None = None          # the epoch tick it last asked a starting peer in
+
+    @property
+    def nonces(self) -> list[tuple[int, bool]]:
+        """Every nonce kept, with whether it is this node's own: (nonce, own)."""
+        return [(n, True) for n in self.own] + [(n, False) for n in self.seen]
 
 
 @dataclass
@@ -444,7 +456,7 @@ class Endpoint:
                     and now_s - r.requested_s < SYNC_RETRY_S:
                 continue                                   # (asking back a peer that starts: now)
             nonce = self._nonce() & 0xFFFFFFFF
-            r.nonces.append((nonce, True))
+            r.own.append(nonce)
             r.requested_s = now_s
             r.failures = 0
             self.stats.requests_sent += 1
@@ -468,11 +480,13 @@ class Endpoint:
         if kind == 0:
             nonce, startup = value & 0xFFFFFFFF, bool(value >> 32 & 1)
             rx = self._rx_by_data_id.get(stream)
-            if rx is not None and all(n != nonce for n, _ in rx.nonces):
+            if rx is not None and nonce not in rx.own and nonce not in rx.seen:
                 # someone else asked, its answer counts: another node, or a request in this
                 # node's own name that it never sent (forged or replayed; the sender answers
-                # it with a new epoch all the same, which this node must then follow)
-                rx.nonces.append((nonce, False))
+                # it with a new epoch all the same, which this node must then follow). Kept
+                # apart from the node's own nonces, which a burst of forged requests would
+                # otherwise push out before the answer to them came
+                rx.seen.append(nonce)
             t = self._tx_by_data_id.get(stream)
             if t is None or frame_id == self.own_sync_id:
                 return []
@@ -492,16 +506,18 @@ class Endpoint:
         r = self._rx_by_data_id.get(stream)
         if r is None or frame_id == self.own_sync_id:
             return []
-        for i, (nonce, own) in enumerate(r.nonces):
-            if self._response_mac(frame_id, stream, nonce, value) != mac:
-                continue
-            if own or (r.R is not None and value > r.R):
-                if r.R is not None:
-                    r.prev = (r.R, r.last)
-                r.R, r.last, r.failures = value, -1, 0
-                del r.nonces[i]
-                self.stats.syncs_accepted += 1
+        for own, kept in ((True, r.own), (False, r.seen)):
+            for i, nonce in enumerate(kept):
+                if self._response_mac(frame_id, stream, nonce, value) != mac:
+                    continue
+                if own or (r.R is not None and value > r.R):
+                    if r.R is not None:
+                        r.prev = (r.R, r.last)
+                    r.R, r.last, r.failures = value, -1, 0
+                    del kept[i]
+                    self.stats.syncs_accepted += 1
+                    return []
+                self.stats.syncs_refused += 1
                 return []
-            break
         self.stats.syncs_refused += 1
         return []

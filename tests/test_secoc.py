@@ -642,3 +642,39 @@ def test_junk_on_the_command_id_is_no_answer_to_the_plant_and_the_ecus_bad_crc_i
     assert take(core.encode(dbc.MOTOR_CMD, {"MotorEnable": 1, "DutyCycle_pct": 20.0}, 2))["DutyCycle_pct"] == 20.0
     junk[0] = spec.crc(junk) ^ 0x33
     assert [take(bytes(junk)) for _ in range(3)] == [None] * 3 and plant.faults.bridge_opened == 1
+
+
+def test_forged_requests_cannot_push_a_receivers_own_nonce_out():
+    """A keyless attacker desynchronises a stream for good with a handful of frames: a forged
+    request on the ECU's sync message makes the plant start a new epoch; the ECU fails, asks
+    with its own nonce, and the attacker (whose ID wins arbitration over the plant's answer, or
+    who is simply quicker) puts NONCES_KEPT forged requests on the bus before the answer comes.
+    Before, those pushed the ECU's own nonce out of the NONCES_KEPT it kept: the genuine answer
+    was refused, the plant was an epoch ahead, and every ETC_TPS frame failed, resync after
+    resync (limp-home). A receiver's own nonces are only ever used up by their answers."""
+    plant, ecu, clock = synced_pair()
+    sync_ecu = CODEC.db.get_message_by_name("ETC_SECOC_ECU")
+    forged_nonces = iter(range(0x1000, 0x2000))
+
+    def forged_request():                              # Kind 0, Stream TPS, a nonce, MAC 0
+        return bytes(sync_ecu.encode({"SYE_Kind": 0, "SYE_Stream": 2, "SYE_Value": next(forged_nonces),
+                                      "SYE_MAC": 0}))
+
+    def on_bus(fid, data):                             # both nodes hear every frame
+        out = ecu.on_sync(fid, data) + plant.on_sync(fid, data)
+        for f in out:
+            on_bus(*f)
+
+    for attempt in range(5):
+        clock.t += 0.25                                 # past SYNC_RETRY_S and the sender's tick
+        on_bus(sync_ecu.frame_id, forged_request())    # the plant starts an epoch ...
+        burst = [forged_request() for _ in range(secoc.NONCES_KEPT)]
+        fail_tps(ecu)                                  # ... the ECU's frames fail, it asks:
+        (fid, req), = ecu.requests(clock.t)
+        answers = plant.on_sync(fid, req)              # the plant answers its own nonce, but
+        for data in burst:                             # the attacker's burst comes first
+            on_bus(sync_ecu.frame_id, data)
+        for f in answers:
+            on_bus(*f)
+        assert ecu.rx[TPS_ID].R == plant.tx[TPS_ID].R, attempt
+        assert ecu.verify(TPS_ID, plant.protect(TPS_ID, tps())) == secoc.OK
