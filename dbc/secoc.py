@@ -50,9 +50,11 @@ Every receiver of the stream notes the nonces of the requests it sees on the bus
 and others', and those on its own sync message that it never sent: a request forged or
 replayed in its name is answered by the sender with a new epoch, which the receiver must take,
 or every genuine frame after it fails until its own resync); it accepts a response whose MAC
-verifies with one of them if R is above its current epoch, or, whatever R, if the nonce is its
-own (only the sender can have answered it since it was drawn); a receiver without freshness
-takes only answers to its own nonces. It keeps its own nonces apart from the others'
+verifies with one of them if R is above its current epoch, whoever asked (the sender's epochs
+only go up: an answer with an R not above is an old one, e.g. one the receiver never saw,
+replayed, which would take it back to an epoch whose frames it could then be fed again); a
+receiver without freshness takes only answers to its own nonces (only the sender can have
+answered one since it was drawn), whatever R. It keeps its own nonces apart from the others'
 (``NONCES_KEPT`` each): others' requests never push its own out, so a burst of forged requests
 put on the bus between its request and the answer cannot make it refuse that answer. It then expects (R, M >= 0), and still accepts frames of the previous
 epoch above its M_last until the first frame of the new one verifies (frames that were on the
@@ -510,7 +512,7 @@ class Endpoint:
             for i, nonce in enumerate(kept):
                 if self._response_mac(frame_id, stream, nonce, value) != mac:
                     continue
-                if own or (r.R is not None and value > r.R):
+                if (value > r.R) if r.R is not None else own:
                     if r.R is not None:
                         r.prev = (r.R, r.last)
                     r.R, r.last, r.failures = value, -1, 0

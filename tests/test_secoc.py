@@ -678,3 +678,33 @@ def test_forged_requests_cannot_push_a_receivers_own_nonce_out():
             on_bus(*f)
         assert ecu.rx[TPS_ID].R == plant.tx[TPS_ID].R, attempt
         assert ecu.verify(TPS_ID, plant.protect(TPS_ID, tps())) == secoc.OK
+
+
+def test_a_late_answer_to_an_own_nonce_cannot_take_a_synchronised_receiver_back():
+    """The answer to a receiver's own request that it never saw (dropped by its socket on a
+    flooded bus, recorded by the attacker) stays valid for its nonce. Replayed after the
+    receiver has moved on to a later epoch, it was taken ("own nonce, whatever R"): the
+    receiver went back to the old epoch with M_last = -1, and the frames the sender had sent in
+    that epoch, recorded too, were then accepted again: a replay. A synchronised receiver now
+    takes only an epoch above its own, whoever asked; the sender's epochs only go up."""
+    plant, ecu, clock = synced_pair()
+    clock.t += 0.25
+    fail_tps(ecu)
+    (fid, req1), = ecu.requests(clock.t)
+    (rfid, resp1), = plant.on_sync(fid, req1)            # the answer: lost to the ECU, recorded
+    recorded = [plant.protect(TPS_ID, tps(counter=k)) for k in range(5)]   # epoch R1, failing
+    for f in recorded[:secoc.RESYNC_AFTER_FAILURES]:
+        assert ecu.verify(TPS_ID, f) == secoc.FAILED
+    clock.t += 0.25
+    (fid, req2), = ecu.requests(clock.t)
+    for f in plant.on_sync(fid, req2):                   # the next answer arrives: epoch R2
+        ecu.on_sync(*f)
+    R2 = plant.tx[TPS_ID].R
+    assert ecu.rx[TPS_ID].R == R2
+    for k in range(3):
+        assert ecu.verify(TPS_ID, plant.protect(TPS_ID, tps(counter=k))) == secoc.OK
+    # the attacker replays the recorded answer, then the recorded frames of its epoch
+    ecu.on_sync(rfid, resp1)
+    assert ecu.rx[TPS_ID].R == R2
+    assert [ecu.verify(TPS_ID, f) for f in recorded] == [secoc.FAILED] * len(recorded)
+    assert ecu.verify(TPS_ID, plant.protect(TPS_ID, tps())) == secoc.OK
