@@ -161,3 +161,38 @@ def test_the_node_tells_its_own_echoes_from_a_second_sender():
     node._own_id_frame(can.Message(arbitration_id=0x0A0, is_extended_id=False, data=bytes(8)))
     node._own_id_frame(repeated)                        # one more than it sent
     assert loop.core.ids.counters.second_sender == 2
+
+
+def test_a_flood_of_29_bit_frames_that_win_arbitration_is_a_flood():
+    """A 29-bit frame arbitrates with its 11 most significant bits first (ISO 11898-1: the base
+    ID, then SRR and IDE recessive, so it loses only to the 11-bit frame of the same base): one
+    whose base ID is below ETC_MOTOR_CMD's 0x0A0 wins against all control traffic, as an 11-bit
+    flood of ID 0x000 does. Before, the node counted such frames as unknown IDs only and the
+    detector never saw them: a flood of 29-bit ID 0x00000000 raised no U1412."""
+    import can
+
+    from ecu.node import EcuNode
+
+    loop = Loop(1e-3)
+    loop.run(200)
+    node = EcuNode(None, loop.core)
+
+    def flood(lp, now):
+        for can_id in (0x0, 0x1234, (0x09F << 18) | 0x3FFFF):     # base IDs 0x000, 0x000, 0x09F
+            node._frame(can.Message(arbitration_id=can_id, is_extended_id=True, data=bytes(8)), now)
+
+    loop.run(100, flood)
+    c = loop.core.ids.counters
+    assert loop.core.faults.unknown_id == 300
+    assert c.flood_frames == 300 and c.floods >= 1 and dtc_failed(loop.core, "U1412")
+    # 29-bit frames that lose arbitration to the control traffic are no flood (unknown IDs only)
+    loop.run(1200)
+    assert not dtc_failed(loop.core, "U1412")
+    before = c.flood_frames
+
+    def low_priority(lp, now):
+        for can_id in (0x0A0 << 18, 0x1FFFFFFF, 0x7E0 << 18):
+            node._frame(can.Message(arbitration_id=can_id, is_extended_id=True, data=bytes(8)), now)
+
+    loop.run(100, low_priority)
+    assert c.flood_frames == before and not dtc_failed(loop.core, "U1412")

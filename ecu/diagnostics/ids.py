@@ -55,7 +55,9 @@ the bus, not the wall clock: a lockstep plant sends its frames faster than real 
   first, consecutive or flow control frame on it.
 * **Flood of high-priority IDs** (U1412): frames of IDs below the highest-priority message of
   the DBC (0x0A0, ETC_MOTOR_CMD) that the DBC does not know: they win arbitration against all
-  control traffic. ``FLOOD_LIMIT`` (20) of them in a window is a flood.
+  control traffic; and 29-bit frames whose 11 most significant bits (what they arbitrate with)
+  are below it (:meth:`IntrusionDetector.extended_frame`). ``FLOOD_LIMIT`` (20) of them in a
+  window is a flood.
 * **Second sender** (U1410): any frame on an ECU transmit ID that the ECU did not send.
 
 Each event is counted (``IdsCounters``; UDS DID 0x0106 has them all) and
@@ -141,6 +143,19 @@ class IntrusionDetector:
             self._start_s = now_s
         if self._tps >= WINDOW_TPS_FRAMES or (now_s is not None and self._start_s is not None
                                               and now_s - self._start_s >= WINDOW_S):
+            self.close_window(now_s)
+
+    def extended_frame(self, can_id: int, now_s: float | None) -> None:
+        """A 29-bit frame (every ID of this bus is 11-bit: the node counts it unknown). It
+        arbitrates with its 11 most significant bits first and loses only to the 11-bit frame of
+        the same base, so one whose base is below the DBC's highest-priority message is a flood
+        frame as an 11-bit one there is."""
+        if can_id >> 18 < self._top_priority:
+            self._flood += 1
+            self.counters.flood_frames += 1
+        if self._start_s is None:
+            self._start_s = now_s
+        elif now_s is not None and now_s - self._start_s >= WINDOW_S:
             self.close_window(now_s)
 
     def diag_frame(self, pci: int, arrival_s: float, receiving: bool, sending: bool) -> None:

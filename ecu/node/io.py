@@ -322,6 +322,7 @@ class EcuNode:
         core, fid = self.core, msg.arbitration_id
         if msg.is_extended_id:
             core.faults.unknown_id += 1
+            core.ids.extended_frame(fid, now)      # (one that wins arbitration: a flood frame)
         elif fid == core.uds_request_id:
             core.ids.frame(fid, now)
             diag = self.diag
