@@ -309,15 +309,23 @@ class Codec:
 
 
 class AliveCounter:
-    """Receive-side alive-counter check of E2E profile 2 (after AUTOSAR ``E2E_P02Check``).
+    """Receive-side alive-counter check of E2E profile 2 (AUTOSAR ``E2E_P02Check``, R4.2.2).
 
     ``check(counter)`` returns one of:
 
     * ``INITIAL``: the first frame seen (or the first after :meth:`reset`);
     * ``OK``: counter advanced by 1;
-    * ``OK_SOME_LOST``: advanced by 2..``max_delta`` (frames lost, data still new);
-    * ``REPEATED``: same counter as the last frame (no new data);
-    * ``WRONG_SEQUENCE``: advanced by more than ``max_delta``.
+    * ``OK_SOME_LOST``: advanced by 2 up to the tolerance (frames lost, data still new);
+    * ``REPEATED``: same counter as the last valid frame (no new data);
+    * ``WRONG_SEQUENCE``: advanced by more than the tolerance.
+
+    The tolerance is E2E_P02Check's MaxDeltaCounter as it stands at a call: ``max_delta``
+    (MaxDeltaCounterInit + 1, the call's own increment) right after a valid frame or a
+    WRONG_SEQUENCE, one more for every REPEATED frame since (the counter goes up at every call,
+    at most to 15). After a WRONG_SEQUENCE the received counter is taken as the last valid one (a sender
+    that restarted is followed at once): E2E_P02Check with a SyncCounterInit above 0, whose
+    SYNC frames after the jump (mapped to E2E_P_OK by E2E_P02MapStatusToSM) are OK or
+    OK_SOME_LOST here. tests/test_dbc.py compares it state for state with the rule written out.
 
     >>> ac = AliveCounter(max_delta=2)
     >>> [ac.check(c) for c in (5, 6, 6, 8, 12)]
@@ -335,19 +343,25 @@ class AliveCounter:
             raise ValueError("max_delta must be in 1..14")
         self.max_delta = max_delta
         self.last: int | None = None
+        self._tolerance = max_delta          # MaxDeltaCounter at the next call (after its increment)
 
     def reset(self) -> None:
         self.last = None
 
     def check(self, counter: int) -> str:
-        last, self.last = self.last, counter
+        last = self.last
         if last is None:
+            self.last, self._tolerance = counter, self.max_delta
             return self.INITIAL
         delta = (counter - last) & 0xF
         if delta == 0:
+            if self._tolerance < 15:
+                self._tolerance += 1
             return self.REPEATED
+        tolerance, self._tolerance = self._tolerance, self.max_delta
+        self.last = counter
         if delta == 1:
             return self.OK
-        if delta <= self.max_delta:
+        if delta <= tolerance:
             return self.OK_SOME_LOST
         return self.WRONG_SEQUENCE

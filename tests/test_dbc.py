@@ -326,3 +326,64 @@ def test_busload_command_prints_the_table():
     out = subprocess.run([sys.executable, "-m", "bench", "busload"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert "total" in out.stdout and "ETC_TPS" in out.stdout
+
+
+class P02Check:
+    """AUTOSAR E2E_P02Check (SWS E2E Library, R4.2.2) written out from the specification's
+    rules, for the counter only (every frame here has a valid CRC: NewDataAvailable, no
+    WRONGCRC), with MaxNoNewOrRepeatedData 15 (never reached) and SyncCounterInit 1: after a
+    WRONGSEQUENCE the receiver takes the received counter as its LastValidCounter, as
+    dbc.codec.AliveCounter does, and reports the next valid frames SYNC, which
+    E2E_P02MapStatusToSM maps to E2E_P_OK (profile behaviour R4.2.2). MaxDeltaCounter goes up by
+    one at every call (at most to 15) and back to MaxDeltaCounterInit on a valid frame."""
+
+    def __init__(self, max_delta_init: int, sync_init: int = 1):
+        self.init, self.sync_init = max_delta_init, sync_init
+        self.wait_first, self.last, self.mdc, self.sync = True, 0, 0, 0
+
+    def check(self, counter: int) -> str:
+        if self.mdc < 15:
+            self.mdc += 1
+        if self.wait_first:
+            self.wait_first, self.mdc, self.last = False, self.init, counter
+            return "INITIAL"
+        delta = (counter - self.last) % 16
+        if delta == 0:
+            return "REPEATED"
+        if delta <= self.mdc:                  # 1: OK, 2..MaxDeltaCounter: OKSOMELOST
+            self.mdc, self.last = self.init, counter
+            if self.sync > 0:
+                self.sync -= 1
+                return "SYNC"
+            return "OK" if delta == 1 else "OKSOMELOST"
+        self.sync = self.sync_init
+        if self.sync > 0:
+            self.mdc, self.last = self.init, counter
+        return "WRONGSEQUENCE"
+
+
+@pytest.mark.parametrize("max_delta", [1, 2, 3])
+def test_alive_counter_agrees_with_e2e_p02check_state_for_state(max_delta):
+    """AliveCounter(max_delta) against E2E_P02Check with MaxDeltaCounterInit = max_delta - 1
+    (the first call after a valid frame allows MaxDeltaCounterInit + 1), over seeded random
+    counter sequences rich in repeats, small gaps and jumps. Before, AliveCounter allowed a
+    fixed max_delta: after a REPEATED frame E2E_P02Check allows one more (5, 5, 8 is OKSOMELOST
+    with MaxDeltaCounterInit 1; AliveCounter(2) said WRONG_SEQUENCE)."""
+    import random
+
+    same = {"INITIAL": "INITIAL", "OK": "OK", "OKSOMELOST": "OK_SOME_LOST", "REPEATED": "REPEATED",
+            "WRONGSEQUENCE": "WRONG_SEQUENCE"}
+    rng = random.Random(20240 + max_delta)
+    for _ in range(300):
+        ref, ac = P02Check(max_delta - 1), AliveCounter(max_delta=max_delta)
+        c = rng.randrange(16)
+        for _ in range(60):
+            want, got = ref.check(c), ac.check(c)
+            if want == "SYNC":                 # mapped to E2E_P_OK: new data, a valid frame
+                assert got in ("OK", "OK_SOME_LOST"), (want, got)
+            else:
+                assert got == same[want], (want, got)
+            c = (c + rng.choice([0, 0, 1, 1, 1, 1, 2, 3, 4, rng.randrange(16)])) % 16
+    ac = AliveCounter(max_delta=2)
+    assert [ac.check(c) for c in (5, 5, 8, 8, 8, 12)] == ["INITIAL", "REPEATED", "OK_SOME_LOST", "REPEATED",
+                                                         "REPEATED", "OK_SOME_LOST"]
