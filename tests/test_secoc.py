@@ -642,3 +642,69 @@ def test_junk_on_the_command_id_is_no_answer_to_the_plant_and_the_ecus_bad_crc_i
     assert take(core.encode(dbc.MOTOR_CMD, {"MotorEnable": 1, "DutyCycle_pct": 20.0}, 2))["DutyCycle_pct"] == 20.0
     junk[0] = spec.crc(junk) ^ 0x33
     assert [take(bytes(junk)) for _ in range(3)] == [None] * 3 and plant.faults.bridge_opened == 1
+
+
+def test_forged_requests_cannot_push_a_receivers_own_nonce_out():
+    """A keyless attacker desynchronises a stream for good with a handful of frames: a forged
+    request on the ECU's sync message makes the plant start a new epoch; the ECU fails, asks
+    with its own nonce, and the attacker (whose ID wins arbitration over the plant's answer, or
+    who is simply quicker) puts NONCES_KEPT forged requests on the bus before the answer comes.
+    Before, those pushed the ECU's own nonce out of the NONCES_KEPT it kept: the genuine answer
+    was refused, the plant was an epoch ahead, and every ETC_TPS frame failed, resync after
+    resync (limp-home). A receiver's own nonces are only ever used up by their answers."""
+    plant, ecu, clock = synced_pair()
+    sync_ecu = CODEC.db.get_message_by_name("ETC_SECOC_ECU")
+    forged_nonces = iter(range(0x1000, 0x2000))
+
+    def forged_request():                              # Kind 0, Stream TPS, a nonce, MAC 0
+        return bytes(sync_ecu.encode({"SYE_Kind": 0, "SYE_Stream": 2, "SYE_Value": next(forged_nonces),
+                                      "SYE_MAC": 0}))
+
+    def on_bus(fid, data):                             # both nodes hear every frame
+        out = ecu.on_sync(fid, data) + plant.on_sync(fid, data)
+        for f in out:
+            on_bus(*f)
+
+    for attempt in range(5):
+        clock.t += 0.25                                 # past SYNC_RETRY_S and the sender's tick
+        on_bus(sync_ecu.frame_id, forged_request())    # the plant starts an epoch ...
+        burst = [forged_request() for _ in range(secoc.NONCES_KEPT)]
+        fail_tps(ecu)                                  # ... the ECU's frames fail, it asks:
+        (fid, req), = ecu.requests(clock.t)
+        answers = plant.on_sync(fid, req)              # the plant answers its own nonce, but
+        for data in burst:                             # the attacker's burst comes first
+            on_bus(sync_ecu.frame_id, data)
+        for f in answers:
+            on_bus(*f)
+        assert ecu.rx[TPS_ID].R == plant.tx[TPS_ID].R, attempt
+        assert ecu.verify(TPS_ID, plant.protect(TPS_ID, tps())) == secoc.OK
+
+
+def test_a_late_answer_to_an_own_nonce_cannot_take_a_synchronised_receiver_back():
+    """The answer to a receiver's own request that it never saw (dropped by its socket on a
+    flooded bus, recorded by the attacker) stays valid for its nonce. Replayed after the
+    receiver has moved on to a later epoch, it was taken ("own nonce, whatever R"): the
+    receiver went back to the old epoch with M_last = -1, and the frames the sender had sent in
+    that epoch, recorded too, were then accepted again: a replay. A synchronised receiver now
+    takes only an epoch above its own, whoever asked; the sender's epochs only go up."""
+    plant, ecu, clock = synced_pair()
+    clock.t += 0.25
+    fail_tps(ecu)
+    (fid, req1), = ecu.requests(clock.t)
+    (rfid, resp1), = plant.on_sync(fid, req1)            # the answer: lost to the ECU, recorded
+    recorded = [plant.protect(TPS_ID, tps(counter=k)) for k in range(5)]   # epoch R1, failing
+    for f in recorded[:secoc.RESYNC_AFTER_FAILURES]:
+        assert ecu.verify(TPS_ID, f) == secoc.FAILED
+    clock.t += 0.25
+    (fid, req2), = ecu.requests(clock.t)
+    for f in plant.on_sync(fid, req2):                   # the next answer arrives: epoch R2
+        ecu.on_sync(*f)
+    R2 = plant.tx[TPS_ID].R
+    assert ecu.rx[TPS_ID].R == R2
+    for k in range(3):
+        assert ecu.verify(TPS_ID, plant.protect(TPS_ID, tps(counter=k))) == secoc.OK
+    # the attacker replays the recorded answer, then the recorded frames of its epoch
+    ecu.on_sync(rfid, resp1)
+    assert ecu.rx[TPS_ID].R == R2
+    assert [ecu.verify(TPS_ID, f) for f in recorded] == [secoc.FAILED] * len(recorded)
+    assert ecu.verify(TPS_ID, plant.protect(TPS_ID, tps())) == secoc.OK
