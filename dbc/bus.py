@@ -67,12 +67,14 @@ def bus_config(namespace: argparse.Namespace | None = None, *, default_bitrate: 
             given.update(namespace.bus_kwargs)
     given.update({k: v for k, v in overrides.items() if v is not None})
     try:
-        config = dict(can.util.load_config(config=given))
-    except can.CanInterfaceNotImplementedError as exc:
-        # python-can refuses a configuration that names no interface at all: use ours
-        if given.get("interface") or '"None"' not in str(exc):
-            raise BusError(f"bad bus configuration: {_one_line(exc)}") from None
-        config = dict(can.util.load_config(config={**given, "interface": DEFAULT_INTERFACE}))
+        try:
+            config = dict(can.util.load_config(config=given))
+        except can.CanInterfaceNotImplementedError as exc:
+            # python-can refuses a configuration that names no interface at all: use ours
+            # (checked as the first: --port 0 without -i is the second load's error)
+            if given.get("interface") or '"None"' not in str(exc):
+                raise
+            config = dict(can.util.load_config(config={**given, "interface": DEFAULT_INTERFACE}))
     except Exception as exc:
         raise BusError(f"bad bus configuration: {_one_line(exc)}") from None
     rate = config.get("bitrate")             # (python-can keeps a config file's or CAN_BITRATE's

@@ -377,6 +377,16 @@ def test_a_bitrate_that_is_not_a_number_of_bits_is_one_line(monkeypatch, here):
                               f"bad bus configuration: bitrate {value} is not a number of bit/s >= 1")
 
 
+def test_a_bad_port_without_an_interface_is_one_line(tmp_path, monkeypatch, here):
+    # with no -i (nor CAN_INTERFACE, nor a config file) python-can's configuration is loaded a
+    # second time with udp_multicast: its port check there was a ValueError traceback
+    for name in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path))
+    for node, args in (("ecu", ("--port", "99999")), ("plant", ("--bus-kwargs", "port=abc"))):
+        assert_one_line_error(here(node, *args, "--peer-timeout", "0.5"), "bad bus configuration: Port config must be")
+
+
 def test_missing_and_malformed_dbc(tmp_path, here):
     assert_one_line_error(here("ecu", *fresh_bus(), "--dbc", str(tmp_path / "no.dbc")), "DBC file not found")
     bad = tmp_path / "bad.dbc"
