@@ -66,6 +66,10 @@ def bus_config(namespace: argparse.Namespace | None = None, *, default_bitrate: 
         if "bus_kwargs" in namespace and namespace.bus_kwargs:
             given.update(namespace.bus_kwargs)
     given.update({k: v for k, v in overrides.items() if v is not None})
+    port = given.get("port")
+    if isinstance(port, int) and not 0 < port < 65535:      # (python-can's range, which it calls
+        raise BusError(f"bad bus configuration: port {port} is not a UDP port "      # "0-65535")
+                       "1..65534 (--port or --bus-kwargs port=N)")
     try:
         try:
             config = dict(can.util.load_config(config=given))

@@ -383,8 +383,14 @@ def test_a_bad_port_without_an_interface_is_one_line(tmp_path, monkeypatch, here
     for name in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
         monkeypatch.delenv(name, raising=False)
     monkeypatch.setenv("HOME", str(tmp_path))
-    for node, args in (("ecu", ("--port", "99999")), ("plant", ("--bus-kwargs", "port=abc"))):
-        assert_one_line_error(here(node, *args, "--peer-timeout", "0.5"), "bad bus configuration: Port config must be")
+    for node, args, why in (("ecu", ("--port", "99999"), "port 99999 is not a UDP port"),
+                            ("plant", ("--bus-kwargs", "port=abc"), "Port config must be a number")):
+        assert_one_line_error(here(node, *args, "--peer-timeout", "0.5"), f"bad bus configuration: {why}")
+    # python-can's own message for a port out of its range, "must be inside 0-65535", also for 0
+    # and 65535, which it refuses
+    for node, port in (("ecu", "0"), ("plant", "65535"), ("ecu", "-3")):
+        proc = here(node, "-i", "udp_multicast", "--port", port, "--peer-timeout", "0.5")
+        assert_one_line_error(proc, f"bad bus configuration: port {port} is not a UDP port 1..65534")
 
 
 def test_missing_and_malformed_dbc(tmp_path, here):
