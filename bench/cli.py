@@ -20,6 +20,7 @@ import argparse
 import importlib
 import os
 import pkgutil
+import re
 import signal
 import sys
 import threading
@@ -62,6 +63,8 @@ def main(argv: list[str] | None = None) -> int:
                      + f" (choose from {', '.join(sub.choices)})")
     if not argv or (argv[0] not in sub.choices and argv[0] not in ("-h", "--help")):
         argv = [DEFAULT_COMMAND, *argv]
+    if argv[0] in sub.choices:
+        argv = _negative_ranges(sub.choices[argv[0]], argv)
     args = parser.parse_args(argv)
 
     def body() -> int:
@@ -85,6 +88,18 @@ def main(argv: list[str] | None = None) -> int:
             if ours:
                 signal.signal(signal.SIGTERM, signal.SIG_DFL)
     return run_main(PROG, body)
+
+
+def _negative_ranges(command: argparse.ArgumentParser, argv: list[str]) -> list[str]:
+    """``--temperature -40,125`` as ``--temperature=-40,125``: argparse takes a value that begins
+    with '-' and is no number (a LOW,HIGH range of ``sweep`` whose low end is negative) for an
+    option, and stops with "expected one argument"."""
+    ranges = {flag for action in command._actions if action.metavar == "LOW,HIGH" for flag in action.option_strings}
+    out = list(argv)
+    for i in range(len(out) - 1, 0, -1):
+        if out[i - 1] in ranges and re.match(r"-\.?\d", out[i]) and "--" not in out[:i]:
+            out[i - 1:i + 1] = [f"{out[i - 1]}={out[i]}"]
+    return out
 
 
 class _Sigterm:

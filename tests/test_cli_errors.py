@@ -191,6 +191,22 @@ def test_counts_and_priorities_out_of_range_are_refused_not_clamped(capsys, tmp_
         assert " runs (" not in err and "tuning" not in err
 
 
+def test_a_sweep_range_with_a_negative_low_end_is_its_value(capsys, tmp_path):
+    # argparse takes "-40,125" (not a negative number to it) for an option: the default of
+    # --temperature, given as it is printed, was "argument --temperature: expected one argument"
+    out = ("--out", str(tmp_path / "out"))
+    for args, needle in ((("--temperature", "-10,-40"), "temperature_C range must be finite with low <= high, "
+                                                        "got -10.0..-40.0"),
+                         (("--backlash", "-1,0"), "noise level and backlash must be >= 0"),
+                         (("--temperature", "-40,125", "--n", "0"), "--n, --jobs and --batch must be >= 1")):
+        rc, err = bench_main(capsys, "sweep", *args, *out)
+        assert_one_line(rc, err, needle)
+    # an option's name is never taken for a range's value
+    with pytest.raises(SystemExit):
+        bench_main(capsys, "sweep", "--temperature", "--n", "1", *out)
+    assert "argument --temperature: expected one argument" in capsys.readouterr().err
+
+
 def test_tune_sweep_0_and_a_quantile_without_a_sweep_are_refused(capsys, tmp_path, monkeypatch):
     # --sweep 0 was taken for "not given" and ran the whole non-sweep tuning (every controller,
     # 400 evaluations each); --quantile p95 without --sweep was ignored
