@@ -58,6 +58,8 @@ class Watch:
     """What the attacker saw of the target while it attacked."""
 
     heard: int = 0                 # frames of any ID not sent by the attacker
+    client_ids: frozenset = frozenset()  # the IDs the attacker's UDS client sends on (its requests,
+                                         # its flow control to a first frame on the response ID)
     commands: int = 0              # ETC_MOTOR_CMD frames not sent by the attacker
     full_duty: int = 0             # of them with |duty| >= 99 %
     max_error_deg: float = 0.0     # max |true angle - ECU target| (paired by alive counter)
@@ -73,6 +75,8 @@ class Watch:
             own[key] -= 1
             if not own[key]:
                 del own[key]
+            return
+        if msg.arbitration_id in self.client_ids:
             return
         self.heard += 1
         try:

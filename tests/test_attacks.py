@@ -241,6 +241,17 @@ def test_an_attack_on_a_bus_where_no_node_answers_is_an_error(attack_alone):
                             p.stderr.splitlines()[-1]), p.stderr
 
 
+def test_the_attackers_own_uds_client_is_not_another_node(attack_alone):
+    # fuzz seed 2's 522nd frame is an ISO-TP first frame on the UDS response ID 0x7E8: the
+    # attacker's own UDS client answered it with a flow control frame on 0x7E0, which the attack
+    # took for another node's, and printed a report of nothing with exit 0
+    group, port = fresh_udp_group()
+    bus = ["-i", "udp_multicast", "-c", group, "--port", str(port)]
+    p = attack_alone(bus, "fuzz", "--seed", "2", "--count", "600", "--duration", "5")
+    assert p.returncode == 1 and p.stdout == "", p.stdout + p.stderr
+    assert "etc-bench: error: no other node on udp_multicast" in p.stderr.splitlines()[-1], p.stderr
+
+
 def test_an_ecu_that_only_answers_uds_is_a_target(tmp_path, attack_alone):
     # the ECU alone (no plant: it sends nothing by itself in lockstep) answers the UDS report
     group, port = fresh_udp_group()

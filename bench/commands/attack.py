@@ -60,6 +60,8 @@ def _do_attack(args: argparse.Namespace) -> int:
             except BusError:
                 uds = None
         attacker = attack.Attacker(bus, codec, args.count, args.duration, args.seed)
+        if uds is not None:
+            attacker.watch.client_ids = frozenset({uds.ids.request})
         print(f"{prog}: {args.name} on {describe(config)} (at most {args.count} frames, {args.duration:g} s, "
               f"seed {args.seed})", file=sys.stderr)
         t0 = time.monotonic()
