@@ -34,6 +34,7 @@ prints what the target did, one line per finding.
 
 from __future__ import annotations
 
+import logging
 import math
 import random
 import time
@@ -263,9 +264,12 @@ class Uds:
 
         self.ids = UdsIds.from_calibration(calibration.load().get("uds", {}))
         self.bus = open_bus(config)
+        # can-isotp warns of every malformed frame on the response ID (a fuzz attack's): its
+        # warnings, as the ECU's (ecu.node.io), are not for the report
+        logging.getLogger("bench.attack.isotp").setLevel(logging.ERROR)
         self.stack = isotp.CanStack(self.bus, address=isotp.Address(
             isotp.AddressingMode.Normal_11bits, txid=self.ids.request, rxid=self.ids.response),
-            params={"tx_padding": 0x00, "blocking_send": False})
+            params={"tx_padding": 0x00, "blocking_send": False, "logger_name": "bench.attack.isotp"})
         self.stack.start()
 
     def request(self, payload: bytes, timeout: float = 1.0) -> bytes | None:

@@ -252,6 +252,17 @@ def test_the_attackers_own_uds_client_is_not_another_node(attack_alone):
     assert "etc-bench: error: no other node on udp_multicast" in p.stderr.splitlines()[-1], p.stderr
 
 
+def test_the_attackers_uds_client_prints_nothing_of_the_junk_it_receives():
+    # fuzz seed 1's 406th frame is on the UDS response ID with an ISO-TP frame type 15: can-isotp's
+    # warning about it ("Received invalid CAN frame. ...") was a bare line on the attack's stderr
+    group, port = fresh_udp_group()
+    p = subprocess.run([sys.executable, "-m", "bench", "attack", "fuzz", "--seed", "1", "--count", "450",
+                        "--duration", "5", "-i", "udp_multicast", "-c", group, "--port", str(port)],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 1, p.stdout + p.stderr
+    assert all(line.startswith("etc-bench") for line in p.stderr.splitlines()), p.stderr
+
+
 def test_an_ecu_that_only_answers_uds_is_a_target(tmp_path, attack_alone):
     # the ECU alone (no plant: it sends nothing by itself in lockstep) answers the UDS report
     group, port = fresh_udp_group()
