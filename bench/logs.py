@@ -182,6 +182,8 @@ class LogFrames:
         self.lost = 0
         self.unended = False                # an .asc log without its End TriggerBlock
         self.error: str | None = None       # the first reason a frame could not be read
+        if self.path.is_dir():              # (python-can: 'No read support for unknown log format ""')
+            raise UsageError(f"cannot read log {self.path}: it is a directory")
         mdf.need(self.path)
         try:
             with mdf.half_built_freed():

@@ -719,6 +719,15 @@ def test_analyze_bad_input_is_one_line(tmp_path, here):
         w.on_message_received(can.Message(arbitration_id=0x123, data=b"\x00", timestamp=1.0))
     assert_one_line_error(here("bench", "analyze", str(empty)), "no control steps")
     assert_one_line_error(here("bench", "analyze", str(empty), "--plant-set", "Fz=1"), "Fz")
+    # a folder for the log: python-can's 'No read support for unknown log format ""' (analyze),
+    # and the replay attack's after its banner, with the bus open
+    for folder in (tmp_path / "logs.blf", tmp_path / "logs"):
+        folder.mkdir()
+        for args in (("analyze", str(folder)), ("periods", str(folder)),
+                     ("attack", "replay", "--log", str(folder), *fresh_bus())):
+            proc = here("bench", *args)
+            assert_one_line_error(proc, f"cannot read log {folder}: it is a directory")
+            assert len(proc.stderr.splitlines()) == 1, proc.stderr
 
 
 def test_a_truncated_mf4_log_is_one_line_and_nothing_else(tmp_path):

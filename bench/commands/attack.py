@@ -41,6 +41,8 @@ def _do_attack(args: argparse.Namespace) -> int:
             raise UsageError("replay needs --log FILE (a recorded run)")
         if not Path(args.log).exists():
             raise UsageError(f"log file not found: {args.log}")
+        if Path(args.log).is_dir():
+            raise UsageError(f"cannot read log {args.log}: it is a directory")
         db = dbc.load()
         if args.ids:
             try:
