@@ -66,7 +66,7 @@ def load(path: str | Path | None = None, overrides: Mapping[str, str] | None = N
             data = tomllib.load(fh)
     except FileNotFoundError:
         raise CalibrationError(f"calibration file not found: {path}") from None
-    except tomllib.TOMLDecodeError as exc:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:      # (TOML is UTF-8 text)
         raise CalibrationError(f"malformed calibration file {path}: {exc}") from None
     except OSError as exc:
         raise CalibrationError(f"cannot read calibration file {path}: {exc.strerror or exc}") from None
