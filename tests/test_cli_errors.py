@@ -481,14 +481,15 @@ def test_a_calibration_file_is_the_packaged_ones_shape(tmp_path, here):
 
 
 def test_a_file_that_is_not_utf8_text_is_named_in_its_error(tmp_path, here):
-    # a calibration file of binary junk: the bare "'utf-8' codec can't
+    # a calibration file or an XCP secret file of binary junk: the bare "'utf-8' codec can't
     # decode byte 0xff in position 0: invalid start byte", which file unsaid
     junk = tmp_path / "junk.bin"
     junk.write_bytes(b"\xff\xfe\x00\x01")
     ecu = (*fresh_bus(), "--peer-timeout", "0.3")
     for node, args, needle in (("ecu", ("--calibration", str(junk), *ecu), f"malformed calibration file {junk}: "),
                                ("bench", ("sweep", "--calibration", str(junk), "--out", str(tmp_path / "o")),
-                                f"malformed calibration file {junk}: ")):
+                                f"malformed calibration file {junk}: "),
+                               ("ecu", ("--set", f"xcp.secret_file={junk}", *ecu), f"cannot read XCP secret file {junk}: ")):
         proc = here(node, *args)
         assert_one_line_error(proc, needle)
         assert "codec can't decode" in proc.stderr

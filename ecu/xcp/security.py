@@ -41,8 +41,8 @@ def load_secret(secret_file: str | Path | None = None) -> tuple[bytes, str]:
     if secret_file:
         try:
             line = Path(secret_file).read_text(encoding="utf-8").splitlines()
-        except OSError as exc:
-            raise SecretError(f"cannot read XCP secret file {secret_file}: {exc.strerror or exc}") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise SecretError(f"cannot read XCP secret file {secret_file}: {getattr(exc, 'strerror', None) or exc}") from None
         if not line or not line[0].strip():
             raise SecretError(f"XCP secret file {secret_file} is empty")
         return line[0].strip().encode("utf-8"), str(secret_file)
