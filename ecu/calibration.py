@@ -41,7 +41,10 @@ def _convert(text: str, like: Any, name: str) -> Any:
         try:
             value = float(text)
         except ValueError:
-            raise CalibrationError(f"{name} expects a number, got {text!r}") from None
+            try:                              # a whole number in hex, octal or binary, as TOML
+                value = float(int(text, 0))   # writes one (request_id = 0x7E0)
+            except ValueError:
+                raise CalibrationError(f"{name} expects a number, got {text!r}") from None
         if not math.isfinite(value):
             raise CalibrationError(f"{name} expects a finite number, got {text!r}")
         return value

@@ -664,6 +664,21 @@ def test_uds_ids_are_11_bit_distinct_and_used_by_nothing_else(tmp_path, here):
     assert proc.returncode == 0, proc.stderr
 
 
+def test_a_set_takes_a_number_in_hex_as_the_calibration_file_writes_it(tmp_path, here):
+    # ecu/calibration.toml writes its CAN IDs in hex (request_id = 0x7E0); --set uds.request_id=0x7E1
+    # was "uds.request_id expects a number, got '0x7E1'"
+    from ecu import calibration
+
+    cal = calibration.load(overrides={"uds.functional_id": "0x7FF", "xcp.cmd_id": "0X610", "uds.tx_padding": "0b1010"})
+    assert (cal["uds"]["functional_id"], cal["xcp"]["cmd_id"], cal["uds"]["tx_padding"]) == (2047.0, 1552.0, 10.0)
+    out = tmp_path / "x.a2l"
+    refused_with_no_a2l(here, out, (("uds.functional_id=0x7E0", "uds.functional_id 0x7E0 clashes with uds.request_id"),
+                                    ("uds.request_id=0x7G0", "uds.request_id expects a number, got '0x7G0'"),
+                                    ("pid.kp=0xnan", "pid.kp expects a number, got '0xnan'")))
+    proc = here("ecu", "--set", "uds.functional_id=0x7FF", "--write-a2l", str(out))
+    assert proc.returncode == 0, proc.stderr
+
+
 def test_plant_whose_ecu_never_answers(tmp_path):
     log = tmp_path / "silent.blf"
     proc = run("plant", *fresh_bus(), "--peer-timeout", "0.6", "--log", str(log))
