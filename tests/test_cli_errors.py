@@ -409,6 +409,23 @@ def test_a_bad_port_without_an_interface_is_one_line(tmp_path, monkeypatch, here
         assert_one_line_error(proc, f"bad bus configuration: port {port} is not a UDP port 1..65534")
 
 
+def test_a_run_passes_every_bus_argument_on_to_its_nodes():
+    # etc-bench run/experiment passed -i, -c, -b, --port and --bus-kwargs to the nodes, and
+    # dropped --timing, --fd and --data-bitrate without a word (the nodes ran the default rate)
+    from bench.cli import build_parser
+    from bench.commands.common import bus_args
+    from ecu.cli import build_parser as ecu_parser
+
+    timing = ["f_clock=80000000", "nom_brp=2", "nom_tseg1=31", "nom_tseg2=8", "nom_sjw=8",
+              "data_brp=2", "data_tseg1=15", "data_tseg2=4", "data_sjw=4"]
+    for command in ("run", "experiment"):
+        args = build_parser().parse_args([command, "-i", "socketcan", "-c", "vcan0", "--fd", "--data-bitrate",
+                                          "2000000", "--timing", *timing, "--bus-kwargs", "receive_own_messages=True"])
+        node = ecu_parser().parse_args(bus_args(args))
+        for key in ("interface", "channel", "fd", "data_bitrate", "timing", "bus_kwargs"):
+            assert getattr(node, key, None) == getattr(args, key), key
+
+
 def test_missing_and_malformed_dbc(tmp_path, here):
     assert_one_line_error(here("ecu", *fresh_bus(), "--dbc", str(tmp_path / "no.dbc")), "DBC file not found")
     bad = tmp_path / "bad.dbc"

@@ -40,9 +40,14 @@ def add_run_bus_arguments(p: argparse.ArgumentParser) -> None:
 def bus_args(args: argparse.Namespace) -> list[str] | None:
     """Explicit bus arguments to pass to the nodes, or None for a fresh udp_multicast group."""
     out: list[str] = []
-    for key, flag in (("interface", "-i"), ("channel", "-c"), ("bitrate", "-b"), ("port", "--port")):
+    for key, flag in (("interface", "-i"), ("channel", "-c"), ("bitrate", "-b"), ("port", "--port"),
+                      ("data_bitrate", "--data-bitrate")):
         if key in args and getattr(args, key) is not None:
             out += [flag, str(getattr(args, key))]
+    if getattr(args, "fd", None):
+        out.append("--fd")
+    if getattr(args, "timing", None) is not None:     # python-can's BitTiming(Fd): a mapping of its parameters
+        out += ["--timing", *(f"{k}={v}" for k, v in args.timing.items())]
     if "bus_kwargs" in args and args.bus_kwargs:
         out += ["--bus-kwargs", *(f"{k}={v}" for k, v in args.bus_kwargs.items())]
     return out or None
