@@ -91,7 +91,8 @@ def run_experiment(args) -> int:
     specs = [(runner.RunSpec(controller=c, scenario=scenario_of[t], seed=args.seed, noise=args.noise,
                              noise_level_deg=args.noise_level, mode=args.mode, plant=plant,
                              plant_set=list(args.plant_set),
-                             bus_args=bus_args, log_format=getattr(args, "log_format", "blf")), t)
+                             bus_args=bus_args, bus_options=list(getattr(args, "bus_options", [])),
+                             log_format=getattr(args, "log_format", "blf")), t)
              for t in tests for c in controllers]
     runner.check(specs[0][0])               # the noise the plant will refuse (every run has the same)
     print(f"etc-bench: {len(specs)} runs ({', '.join(controllers)} x {', '.join(scenario_of[t] for t in tests)}), "

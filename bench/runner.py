@@ -47,6 +47,7 @@ class RunSpec:
     faults: list[str] = field(default_factory=list)      # plant --fault NAME[=VALUE][@START[:END]]
     injects: list[str] = field(default_factory=list)     # ecu --inject NAME=VALUE[@START[:END]]
     bus_args: list[str] | None = None      # None: a fresh udp_multicast group for this run
+    bus_options: list[str] = field(default_factory=list)   # its nodes' -b, --timing, ... (bus_args None)
     log_format: str = "blf"                # the plant's log: blf, asc, log or mf4 (ASAM MDF4)
     rt_priority: int | None = None         # both nodes under SCHED_FIFO at this priority
 
@@ -217,7 +218,7 @@ def run(spec: RunSpec, out_dir: str | Path, timeout_s: float = 600.0) -> RunResu
     log = out_dir / f"{spec.label}.{spec.log_format}"
     if spec.bus_args is None:
         group, port = fresh_udp_group()
-        bus_args = ["-i", "udp_multicast", "-c", group, "--port", str(port)]
+        bus_args = ["-i", "udp_multicast", "-c", group, "--port", str(port), *spec.bus_options]
     else:
         bus_args = list(spec.bus_args)
     ecu_cmd = [*bus_args, "--controller", spec.controller, "--peer-timeout", "30"]

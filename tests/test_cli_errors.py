@@ -426,6 +426,27 @@ def test_a_run_passes_every_bus_argument_on_to_its_nodes():
             assert getattr(node, key, None) == getattr(args, key), key
 
 
+def test_a_run_with_bus_options_but_no_bus_named_is_on_a_fresh_group(tmp_path):
+    # etc-bench run -b 500000 (no -i, -c or --port) gave the nodes "-b 500000" alone: they took
+    # their bus from python-can's configuration (here CAN_INTERFACE=nope: "the ECU did not
+    # start") or the default group every hand-run node is on, not the fresh group the help says
+    import os
+
+    env = {**os.environ, "CAN_INTERFACE": "nope", "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    proc = subprocess.run([sys.executable, "-m", "bench", "run", "--controller", "pid", "--scenario", "step",
+                           "--duration", "0.2", "--out", str(tmp_path), "-b", "500000",
+                           "--bus-kwargs", "hop_limit=0"], capture_output=True, text=True, timeout=120, env=env)
+    assert proc.returncode == 0, proc.stderr
+    assert "pid on step, plant bench: 200 steps" in proc.stdout
+    from bench.cli import build_parser
+    from bench.commands.common import bus_args, bus_options
+
+    args = build_parser().parse_args(["experiment", "-b", "500000", "--fd"])
+    assert bus_args(args) is None and bus_options(args) == ["-b", "500000", "--fd"]
+    args = build_parser().parse_args(["experiment", "-c", "239.1.2.3", "-b", "500000"])
+    assert bus_args(args) == ["-c", "239.1.2.3", "-b", "500000"] and bus_options(args) == []
+
+
 def test_missing_and_malformed_dbc(tmp_path, here):
     assert_one_line_error(here("ecu", *fresh_bus(), "--dbc", str(tmp_path / "no.dbc")), "DBC file not found")
     bad = tmp_path / "bad.dbc"

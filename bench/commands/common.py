@@ -30,15 +30,29 @@ def add_run_bus_arguments(p: argparse.ArgumentParser) -> None:
     group = next(g for g in p._action_groups if g.title == "bus arguments")
     group.description = ("Without -i: each run on a fresh udp_multicast group of its own on this host "
                          "(hop_limit 0): the bus is not taken from python-can's configuration (~/.canrc, "
-                         "CAN_INTERFACE, CAN_CHANNEL). With -i (and -c ...): the nodes run on that bus, one "
-                         "run at a time.")
+                         "CAN_INTERFACE, CAN_CHANNEL); -b, --timing, --fd, --bus-kwargs go to its nodes. "
+                         "With -i (and -c ...), or -c or --port: the nodes run on that bus, one run at a time.")
     for action in group._group_actions:
         if action.dest == "interface":
             action.help = "the python-can interface for the nodes (default: a fresh udp_multicast group)"
 
 
 def bus_args(args: argparse.Namespace) -> list[str] | None:
-    """Explicit bus arguments to pass to the nodes, or None for a fresh udp_multicast group."""
+    """The bus arguments to pass to the nodes when they name a bus (-i, -c or --port): all of
+    them; None for a fresh udp_multicast group (whose nodes get :func:`bus_options`)."""
+    named = any(getattr(args, key, None) is not None for key in ("interface", "channel", "port"))
+    return _bus_words(args) if named else None
+
+
+def bus_options(args: argparse.Namespace) -> list[str]:
+    """Without a bus named (-i, -c, --port): the bus options given (-b, --timing, --fd,
+    --data-bitrate, --bus-kwargs), for the nodes on the fresh udp_multicast group; else none
+    (they are in :func:`bus_args`)."""
+    return [] if bus_args(args) is not None else _bus_words(args)
+
+
+def _bus_words(args: argparse.Namespace) -> list[str]:
+    """Every bus argument given, as the nodes' command line takes it."""
     out: list[str] = []
     for key, flag in (("interface", "-i"), ("channel", "-c"), ("bitrate", "-b"), ("port", "--port"),
                       ("data_bitrate", "--data-bitrate")):
@@ -50,7 +64,7 @@ def bus_args(args: argparse.Namespace) -> list[str] | None:
         out += ["--timing", *(f"{k}={v}" for k, v in args.timing.items())]
     if "bus_kwargs" in args and args.bus_kwargs:
         out += ["--bus-kwargs", *(f"{k}={v}" for k, v in args.bus_kwargs.items())]
-    return out or None
+    return out
 
 
 def session_bus(args: argparse.Namespace) -> tuple[list[str], dict]:
@@ -64,8 +78,8 @@ def session_bus(args: argparse.Namespace) -> tuple[list[str], dict]:
     if given is not None:
         return given, bus_config(args)
     group, port = fresh_udp_group()
-    return (["-i", "udp_multicast", "-c", group, "--port", str(port)],
-            bus_config(interface="udp_multicast", channel=group, port=port))
+    return (["-i", "udp_multicast", "-c", group, "--port", str(port), *bus_options(args)],
+            bus_config(args, interface="udp_multicast", channel=group, port=port))
 
 
 def add_plant_argument(p: argparse.ArgumentParser) -> None:

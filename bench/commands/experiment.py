@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from bench.commands.common import add_log_format, add_plant_argument, add_run_bus_arguments, bus_args
+from bench.commands.common import add_log_format, add_plant_argument, add_run_bus_arguments, bus_args, bus_options
 
 
 def add_subparser(subparsers) -> None:
@@ -35,5 +35,5 @@ def add_subparser(subparsers) -> None:
 def _do_experiment(args: argparse.Namespace) -> int:
     from bench import experiment
 
-    args.bus_args = bus_args(args)
+    args.bus_args, args.bus_options = bus_args(args), bus_options(args)
     return experiment.run_experiment(args)

@@ -5,7 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from bench.commands.common import PROG, add_log_format, add_plant_argument, add_run_bus_arguments, bus_args, format_score
+from bench.commands.common import (PROG, add_log_format, add_plant_argument, add_run_bus_arguments, bus_args,
+                                   bus_options, format_score)
 from dbc.cli import UsageError, check_rt_priority
 
 
@@ -44,6 +45,7 @@ def _do_run(args: argparse.Namespace) -> int:
                           noise=args.noise, noise_level_deg=args.noise_level, mode=args.mode,
                           duration_s=args.duration, plant=args.plant, plant_set=args.plant_set,
                           ecu_set=args.ecu_set, faults=args.fault, injects=args.inject, bus_args=bus_args(args),
+                          bus_options=bus_options(args),
                           log_format=args.log_format, rt_priority=args.rt_priority)
     runner.check(spec)                        # a bad one: a one-line error before any node starts
     print(f"{PROG}: running {spec.controller} on {spec.scenario} ({spec.mode}, seed {spec.seed}, "
