@@ -447,6 +447,17 @@ def test_a_run_with_bus_options_but_no_bus_named_is_on_a_fresh_group(tmp_path):
     assert bus_args(args) == ["-c", "239.1.2.3", "-b", "500000"] and bus_options(args) == []
 
 
+def test_a_run_on_the_virtual_interface_is_refused_before_it_starts(tmp_path, here):
+    # python-can's virtual bus reaches no other process: a run's ECU and plant (two processes)
+    # never met on it, and after 5 s the plant's "is the ECU running on this bus?" said otherwise
+    for args in (("run", "--scenario", "step"), ("experiment", "--tests", "step", "--controllers", "pid"),
+                 ("daq",), ("cal-latency",)):
+        start = time.monotonic()
+        proc = here("bench", *args, "--out", str(tmp_path / "out"), "-i", "virtual", "-c", "x")
+        assert_one_line_error(proc, "-i virtual: python-can's in-process bus")
+        assert "running" not in proc.stderr and time.monotonic() - start < 3, proc.stderr
+
+
 def test_missing_and_malformed_dbc(tmp_path, here):
     assert_one_line_error(here("ecu", *fresh_bus(), "--dbc", str(tmp_path / "no.dbc")), "DBC file not found")
     bad = tmp_path / "bad.dbc"

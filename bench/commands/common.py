@@ -40,6 +40,9 @@ def add_run_bus_arguments(p: argparse.ArgumentParser) -> None:
 def bus_args(args: argparse.Namespace) -> list[str] | None:
     """The bus arguments to pass to the nodes when they name a bus (-i, -c or --port): all of
     them; None for a fresh udp_multicast group (whose nodes get :func:`bus_options`)."""
+    if getattr(args, "interface", None) == "virtual":
+        raise UsageError("-i virtual: python-can's in-process bus reaches no other process, and a run's ECU "
+                         "and plant are two (udp_multicast, the default, or socketcan reach one another)")
     named = any(getattr(args, key, None) is not None for key in ("interface", "channel", "port"))
     return _bus_words(args) if named else None
 
