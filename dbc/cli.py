@@ -58,12 +58,20 @@ def add_node_arguments(p: argparse.ArgumentParser, rt_priority_keeps: str) -> No
     ``--rt-priority`` (``rt_priority_keeps``: what real-time priority keeps for that node)."""
     from dbc.secoc import KEY_ENV
 
-    p.add_argument("--key-file", default=None, metavar="FILE",
+    p.add_argument("--key-file", default=None, metavar="FILE", type=file_name,
                    help=f"SecOC key of this ECU/plant pairing: 32 hex digits (default: ${KEY_ENV}; "
                         "without either the bench's development key, with a warning)")
     p.add_argument("--rt-priority", type=int, default=None, metavar="N",
                    help="run under the SCHED_FIFO real-time policy at priority N (1-99; needs root or "
                         f"CAP_SYS_NICE): {rt_priority_keeps}")
+
+
+def file_name(text: str) -> str:
+    """The argparse ``type`` of a FILE option: an empty name (``--log "$LOG"`` with LOG unset) is
+    refused, not taken for the option not given (no log, the development key)."""
+    if not text:
+        raise argparse.ArgumentTypeError("an empty file name")
+    return text
 
 
 def check_rt_priority(priority: int | None) -> None:

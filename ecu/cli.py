@@ -25,8 +25,8 @@ from typing import TYPE_CHECKING
 import dbc
 from dbc import secoc
 from dbc.bus import add_bus_arguments, bus_config, describe, log_channel, open_bus
-from dbc.cli import (UsageError, add_node_arguments, check_seconds, check_writable, node_main, parse_assignments,
-                     warn_bitrate, write_file)
+from dbc.cli import (UsageError, add_node_arguments, check_seconds, check_writable, file_name, node_main,
+                     parse_assignments, warn_bitrate, write_file)
 from ecu import calibration
 from ecu.control.registry import CONTROLLERS, controller_class, make
 from ecu.diagnostics.inject import INJECTIONS, parse_inject
@@ -42,24 +42,25 @@ def build_parser() -> argparse.ArgumentParser:
                                 "step and one motor command per ETC_TPS frame.")
     p.add_argument("--controller", default="sbcklf", metavar="NAME",
                    help=f"control law: {', '.join(CONTROLLERS)} (default sbcklf)")
-    p.add_argument("--dbc", default=None, metavar="FILE", help="bus database (default: the packaged etc.dbc)")
-    p.add_argument("--calibration", default=None, metavar="FILE",
+    p.add_argument("--dbc", default=None, metavar="FILE", type=file_name,
+                   help="bus database (default: the packaged etc.dbc)")
+    p.add_argument("--calibration", default=None, metavar="FILE", type=file_name,
                    help="calibration TOML (default: the packaged ecu/calibration.toml)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override one calibration value (repeatable), e.g. --set pid.kp=50")
-    p.add_argument("--log", default=None, metavar="FILE",
+    p.add_argument("--log", default=None, metavar="FILE", type=file_name,
                    help="record every frame on the bus, own transmissions included (.blf, .asc, .log; .mf4 ASAM MDF4 with the [mdf] extra)")
-    p.add_argument("--dtc-file", default=None, metavar="FILE",
+    p.add_argument("--dtc-file", default=None, metavar="FILE", type=file_name,
                    help="keep the DTC memory in this JSON file: read at start, written on changes "
                         "(at most once a second), after a clear or an ECUReset, and on exit")
     p.add_argument("--peer-timeout", type=float, default=None, metavar="S",
                    help="exit with an error when no ETC_TPS frame arrives for S seconds (default: wait forever)")
     add_node_arguments(p, "on a loaded machine this is what keeps the 3 ms TPS-loss reaction; without it "
                           "the ECU takes whatever the scheduler gives")
-    p.add_argument("--save-calibration", default=None, metavar="FILE",
+    p.add_argument("--save-calibration", default=None, metavar="FILE", type=file_name,
                    help="on exit, write the XCP working page (every characteristic as calibrated) as a "
                         "calibration TOML file that --calibration loads")
-    p.add_argument("--write-a2l", default=None, metavar="FILE",
+    p.add_argument("--write-a2l", default=None, metavar="FILE", type=file_name,
                    help="write the A2L of this calibration (XCP: characteristics, measurements, CAN IDs) "
                         "to FILE and exit; the packaged ecu/etc.a2l is this for the packaged calibration")
     p.add_argument("--inject", action="append", default=[], metavar="NAME=VALUE[@START[:END]]",

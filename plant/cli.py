@@ -21,7 +21,8 @@ from typing import TYPE_CHECKING
 import dbc
 from dbc import secoc
 from dbc.bus import add_bus_arguments, bus_config, describe, log_channel, open_bus
-from dbc.cli import UsageError, add_node_arguments, check_seconds, node_main, parse_assignments, warn_bitrate
+from dbc.cli import (UsageError, add_node_arguments, check_seconds, file_name, node_main, parse_assignments,
+                     warn_bitrate)
 from plant import scenarios, units
 from plant.faults import FAULTS, parse_fault
 from plant.noise import NOISE_MODELS, make_noise
@@ -63,10 +64,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="lockstep: sensor-to-actuator delay of the loop (default 0.25 ms)")
     p.add_argument("--peer-timeout", type=float, default=5.0, metavar="S",
                    help="give up when the ECU has not answered for S seconds (default 5)")
-    p.add_argument("--log", default=None, metavar="FILE",
+    p.add_argument("--log", default=None, metavar="FILE", type=file_name,
                    help="record the bus: every frame received, own transmissions included, except other senders' frames on "
                         "the plant's own IDs (counted: 'second sender'); .blf, .asc, .log; .mf4 ASAM MDF4 with the [mdf] extra")
-    p.add_argument("--dbc", default=None, metavar="FILE", help="bus database (default: the packaged etc.dbc)")
+    p.add_argument("--dbc", default=None, metavar="FILE", type=file_name,
+                   help="bus database (default: the packaged etc.dbc)")
     add_node_arguments(p, "in realtime mode it keeps the 1 ms frame cycle on a loaded host")
     p.add_argument("-v", "--verbose", action="store_true", help="log at INFO")
     add_bus_arguments(p)

@@ -313,6 +313,19 @@ def test_the_nodes_check_times_and_files_before_they_start(tmp_path, here):
         assert "controller sbcklf on" not in proc.stderr and " on udp_multicast" not in proc.stderr
 
 
+def test_an_empty_file_name_is_refused_not_taken_for_none(here):
+    # --log "$LOG" with LOG unset: the node ran with no log at all (the record lost), and
+    # ecu --write-a2l "" started the ECU on the bus instead of writing; --key-file "" took the
+    # development key
+    for node, options in (("ecu", ("--log", "--write-a2l", "--key-file", "--dtc-file", "--save-calibration",
+                                   "--calibration", "--dbc")),
+                          ("plant", ("--log", "--key-file", "--dbc"))):
+        for option in options:
+            proc = here(node, *fresh_bus(), "--peer-timeout", "0.3", option, "")
+            assert proc.returncode == 2, (option, proc.stderr)
+            assert_one_line_error(proc, f"argument {option}: an empty file name")
+
+
 def test_every_bench_output_is_checked_before_the_command_runs(capsys, tmp_path):
     (tmp_path / "a-file").write_text("x")
     for args, needle in ((("--out", "/proc/res", "--controllers", "pid", "--tests", "step"),
