@@ -208,7 +208,9 @@ def write_file(path: str | Path, text: str) -> None:
     path = Path(path)
     with contextlib.suppress(RuntimeError):   # (a symlink loop: open() gives its OSError below)
         if path.is_symlink():
-            path = path.resolve()
+            target = path.resolve()
+            if target.exists() or not path.exists():    # (/dev/stdout on a pipe: a link to
+                path = target                            # "pipe:[N]", which names no file)
     try:
         old = path.stat()
     except OSError:

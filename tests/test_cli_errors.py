@@ -1055,6 +1055,15 @@ def test_an_output_file_in_a_folder_that_takes_no_new_file_is_written_in_place(t
     assert path.read_text() == "new" and sorted(p.name for p in tmp_path.iterdir()) == ["results.json"]
 
 
+def test_an_output_to_dev_stdout_on_a_pipe_is_written_to_the_pipe():
+    # /dev/stdout on a pipe is a link to "pipe:[N]", no file: the write resolved it to a path in
+    # /proc/PID/fd/ that does not exist, and 'ecu --write-a2l /dev/stdout | less' was "cannot
+    # write /dev/stdout: No such file or directory (its folder)"
+    proc = run("ecu", "--write-a2l", "/dev/stdout")
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.startswith("ASAP2_VERSION"), proc.stdout[:200]
+
+
 def test_an_output_file_keeps_its_mode_and_its_hard_links(tmp_path):
     import os
     import stat
