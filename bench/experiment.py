@@ -95,6 +95,8 @@ def run_experiment(args) -> int:
                              log_format=getattr(args, "log_format", "blf")), t)
              for t in tests for c in controllers]
     runner.check(specs[0][0])               # the noise the plant will refuse (every run has the same)
+    if args.json:
+        _check_json_path(Path(args.json), out, logs, specs)
     print(f"etc-bench: {len(specs)} runs ({', '.join(controllers)} x {', '.join(scenario_of[t] for t in tests)}), "
           f"{args.mode}, plant {plant}, noise {args.noise} {args.noise_level:g} deg RMS, seed {args.seed}, {jobs} at a time, "
           f"logs in {logs}/", file=sys.stderr)
@@ -156,6 +158,21 @@ def run_experiment(args) -> int:
         print(f"etc-bench: error: {len(failures)} of {len(specs)} runs failed", file=sys.stderr)
         return 1
     return 0
+
+
+def _check_json_path(path: Path, out: Path, logs: Path, specs) -> None:
+    """--json must not name a file the experiment writes itself: a run's bus log (or an .mf4
+    log's spool) would be written over by the results, a figure would write over them."""
+    mine = {}
+    for spec, test in specs:
+        log = logs / f"{spec.label}.{spec.log_format}"
+        mine[log] = mine[Path(f"{log}.blf")] = f"the bus log of {spec.label}"
+        mine[out / f"{spec.controller}-{test}.png"] = "a figure of the experiment"
+    for name in ("fuzzy-surfaces.png", "noise-density.png", "overview.png"):
+        mine[out / name] = "a figure of the experiment"
+    what = {p.resolve(): w for p, w in mine.items()}.get(path.resolve())
+    if what is not None:
+        raise UsageError(f"--json {path}: is {what} (written by the experiment too)")
 
 
 def _run_figure_path(out: Path, rec: dict) -> Path:

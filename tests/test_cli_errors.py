@@ -270,6 +270,21 @@ def test_times_and_files_to_write_are_checked(tmp_path):
     assert (tmp_path / "kept").is_dir() and not list((tmp_path / "kept").iterdir())
 
 
+def test_an_experiment_json_that_is_one_of_its_own_logs_or_figures_is_refused(capsys, tmp_path):
+    # etc-bench experiment --json OUT/logs/pid-step-seed0.blf: the results were written over the
+    # run's bus log, which was gone (exit 0); a figure's name likewise
+    out = tmp_path / "out"
+    for json_path, what in ((out / "logs" / "pid-step-seed0.blf", "the bus log of pid-step-seed0"),
+                            (out / "pid-step.png", "a figure")):
+        rc, err = bench_main(capsys, "experiment", "--controllers", "pid", "--tests", "step", "--out", str(out),
+                             "--json", str(json_path), "--no-progress")
+        assert_one_line(rc, err, f"--json {json_path}: is {what}")
+        assert " runs (" not in err
+    rc, err = bench_main(capsys, "experiment", "--controllers", "pid", "--tests", "step", "--out", str(out),
+                         "--log-format", "mf4", "--json", str(out / "logs" / "pid-step-seed0.mf4.blf"))
+    assert_one_line(rc, err, "is the bus log of pid-step-seed0")
+
+
 def test_a_path_under_a_file_names_the_file_in_the_way(tmp_path):
     # mkdir's "File exists" (and open's "Not a directory") read as if the output existed
     from dbc.bus import BusError
