@@ -54,8 +54,10 @@ class Recorder:
             raise BusError(f"{self.spool} is there: the frames of an earlier {path.name} whose node never reached "
                            f"its exit (python -m can.logconvert {self.spool} {path}); move it away first")
         self._mf4 = None
+        self._lock = None
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
+            self._lock = _lock(self.spool or path)
             kwargs = {"channel": channel} if suffix.startswith(".log") else {}
             if self.spool is not None:
                 # opened now: the file's start time is the recorder's, and a missing asammdf
@@ -65,10 +67,14 @@ class Recorder:
             else:
                 self.writer = can.Logger(path, **kwargs)
         except (ImportError, NotImplementedError):     # python-can says NotImplementedError
+            if self._lock is not None:
+                self._lock.close()
             raise BusError(f"writing {path.name} needs asammdf: pip install 'etc-emulator[mdf]'") from None
         except OSError as exc:
             if self._mf4 is not None:
                 self._mf4.stop()
+            if self._lock is not None:
+                self._lock.close()
             raise BusError(f"cannot write log {path}: {why_not_a_folder(path.parent, exc)}") from None
         self.path = path
         self.count = 0
@@ -82,7 +88,10 @@ class Recorder:
         """Close the log (once; later calls do nothing); for an .mf4 one, convert the spool."""
         if self.writer is not None:
             writer, self.writer = self.writer, None
-            writer.stop()
+            try:
+                writer.stop()
+            finally:
+                self._lock.close()            # (the spool's: no other writer of it meanwhile)
             if self._mf4 is not None:
                 mf4, self._mf4 = self._mf4, None
                 if self._notice is not None:          # (seconds for a long run: say why it waits)
@@ -102,6 +111,24 @@ class Recorder:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+def _lock(path: Path):
+    """An exclusive advisory lock (flock) on the file a recorder writes during the run, held
+    until it stops: a second node told to log the same file (``ecu --log run.blf`` beside
+    ``plant --log run.blf``) is refused instead of both writing into it. The file is opened
+    for appending (created if need be), so a file another node is writing is not cut."""
+    import fcntl
+
+    fh = open(path, "ab")
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        fh.close()
+        raise BusError(f"cannot write log {path}: another process is writing it (another node's --log?)") from None
+    except OSError:                           # a file system without locks: written as before
+        pass
+    return fh
 
 
 class _Batches:

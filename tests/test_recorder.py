@@ -5,6 +5,7 @@ with stalls of tens of ms: docs/speed.md), which runs at :meth:`Recorder.stop`."
 from __future__ import annotations
 
 import gc
+import re
 import random
 import weakref
 
@@ -138,3 +139,22 @@ def test_an_earlier_spool_is_never_written_over(tmp_path):
                                        r"never reached its exit \(python -m can\.logconvert "):
         Recorder(tmp_path / "run.mf4")
     assert spool.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["run.mf4.blf"]
+
+
+@pytest.mark.parametrize("name", ["run.blf", "run.asc", "run.log"])     # (.mf4: its spool is refused)
+def test_a_log_another_recorder_is_writing_is_refused_and_left_whole(tmp_path, name):
+    # ecu --log run.blf beside plant --log run.blf: both wrote into the one file (python-can's
+    # writers open it for writing), which held neither node's record whole; the second is refused
+    from dbc.bus import BusError
+
+    path = tmp_path / name
+    first = Recorder(path)
+    sent = frames(50)
+    for msg in sent:
+        first.record(msg)
+    with pytest.raises(BusError, match=rf"cannot write log {re.escape(str(path))}: another process is writing it"):
+        Recorder(path)
+    first.stop()
+    with can.LogReader(path) as reader:
+        assert [(m.arbitration_id, bytes(m.data)) for m in reader] == [(m.arbitration_id, bytes(m.data)) for m in sent]
+    Recorder(path).stop()                                # the file free again once the first stopped
