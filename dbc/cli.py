@@ -184,6 +184,28 @@ def check_writable(path: str | Path | None, flag: str, replaced: bool = False) -
         raise UsageError(f"{flag} {path}: cannot write it: {exc.strerror or exc}") from None
 
 
+def check_distinct(outputs: Iterable[tuple[str, str | Path | None]],
+                   inputs: Iterable[tuple[str, str | Path | None]] = (),
+                   allowed: Iterable[tuple[str, str]] = ()) -> None:
+    """The files a command writes (``outputs``: (flag, path or None)) are distinct and none is a
+    file it reads (``inputs``), but for the pairs of flags in ``allowed``: one named twice
+    (``ecu --log run.blf --save-calibration run.blf``) would be written over by the other, a
+    one-line error now instead of the lost file at the exit."""
+    def same(a, b) -> bool:
+        try:
+            return os.path.samefile(a, b)
+        except OSError:                       # (one not there yet)
+            return Path(a).resolve() == Path(b).resolve()
+
+    outputs = [(f, p) for f, p in outputs if p]
+    inputs = [(f, p) for f, p in inputs if p]
+    allowed = {frozenset(pair) for pair in allowed}
+    for i, (flag, path) in enumerate(outputs):
+        for other, given in outputs[i + 1:] + inputs:
+            if frozenset((flag, other)) not in allowed and same(path, given):
+                raise UsageError(f"{flag} {path} and {other} {given}: the same file (one would be written over)")
+
+
 def why_not_a_folder(folder: str | Path, exc: OSError) -> str:
     """Why ``folder`` could not be made or written into: a file where one of its folders would
     be (mkdir says "File exists", open "Not a directory"), named; else the error's own reason."""

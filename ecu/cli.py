@@ -25,8 +25,8 @@ from typing import TYPE_CHECKING
 import dbc
 from dbc import secoc
 from dbc.bus import add_bus_arguments, bus_config, describe, log_channel, open_bus
-from dbc.cli import (UsageError, add_node_arguments, check_seconds, check_writable, file_name, node_main,
-                     parse_assignments, warn_bitrate, write_file)
+from dbc.cli import (UsageError, add_node_arguments, check_distinct, check_seconds, check_writable, file_name,
+                     node_main, parse_assignments, warn_bitrate, write_file)
 from ecu import calibration
 from ecu.control.registry import CONTROLLERS, controller_class, make
 from ecu.diagnostics.inject import INJECTIONS, parse_inject
@@ -95,6 +95,10 @@ def _run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     check_seconds(args.peer_timeout, "--peer-timeout")
+    check_distinct((("--log", args.log), ("--dtc-file", args.dtc_file), ("--save-calibration", args.save_calibration),
+                    ("--write-a2l", args.write_a2l)),
+                   (("--calibration", args.calibration), ("--dbc", args.dbc), ("--key-file", args.key_file)),
+                   allowed=(("--save-calibration", "--calibration"),))    # (the working page saved back)
     # the files written later (on exit, on changes): refused now, not then
     check_writable(args.save_calibration, "--save-calibration")
     check_writable(args.dtc_file, "--dtc-file", replaced=True)     # dtc.save renames over it

@@ -21,8 +21,8 @@ from typing import TYPE_CHECKING
 import dbc
 from dbc import secoc
 from dbc.bus import add_bus_arguments, bus_config, describe, log_channel, open_bus
-from dbc.cli import (UsageError, add_node_arguments, check_seconds, file_name, node_main, parse_assignments,
-                     warn_bitrate)
+from dbc.cli import (UsageError, add_node_arguments, check_distinct, check_seconds, file_name, node_main,
+                     parse_assignments, warn_bitrate)
 from plant import scenarios, units
 from plant.faults import FAULTS, parse_fault
 from plant.noise import NOISE_MODELS, make_noise
@@ -85,6 +85,9 @@ def _run(args: argparse.Namespace) -> int:
         scenario = scenarios.get(args.scenario)
         check_seconds(args.duration, "--duration")
         check_seconds(args.peer_timeout, "--peer-timeout")
+        replay = args.scenario if args.scenario.lower().endswith(".csv") else None
+        check_distinct((("--log", args.log),), (("--scenario", replay), ("--plant", args.plant), ("--dbc", args.dbc),
+                                                ("--key-file", args.key_file)))
         if args.duration is not None:
             scenario = dataclasses.replace(scenario, duration_s=args.duration)
         plant = units.load(args.plant).with_overrides(parse_assignments(args.set, "--set"))

@@ -341,6 +341,24 @@ def test_an_empty_file_name_is_refused_not_taken_for_none(here):
             assert_one_line_error(proc, f"argument {option}: an empty file name")
 
 
+def test_a_node_file_named_twice_is_refused_before_anything_is_written(tmp_path, here):
+    # ecu --log run.blf --save-calibration run.blf (or --dtc-file run.blf): the log was replaced by
+    # the working page at the exit; plant --scenario pedal.csv --log pedal.csv wrote the bus log
+    # over the pedal replay it was reading
+    pedal = tmp_path / "pedal.csv"
+    pedal.write_text("time_s,pedal\n0,0.1\n1,0.2\n")
+    log = str(tmp_path / "run.log")
+    for node, args, needle in (
+            ("ecu", ("--log", log, "--save-calibration", log), f"--log {log} and --save-calibration {log}: the same file"),
+            ("ecu", ("--dtc-file", log, "--log", log), f"--log {log} and --dtc-file {log}: the same file"),
+            ("ecu", ("--calibration", str(pedal), "--dtc-file", str(pedal)), "--dtc-file"),
+            ("plant", ("--scenario", str(pedal), "--log", str(tmp_path / "." / "pedal.csv")),
+             f"--log {tmp_path / '.' / 'pedal.csv'} and --scenario {pedal}: the same file")):
+        proc = here(node, *fresh_bus(), "--peer-timeout", "0.3", *args)
+        assert_one_line_error(proc, needle)
+    assert pedal.read_text() == "time_s,pedal\n0,0.1\n1,0.2\n" and not Path(log).exists()
+
+
 def test_every_bench_output_is_checked_before_the_command_runs(capsys, tmp_path):
     (tmp_path / "a-file").write_text("x")
     for args, needle in ((("--out", "/proc/res", "--controllers", "pid", "--tests", "step"),
