@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable
 from pathlib import Path
 
@@ -55,9 +56,11 @@ class Recorder:
                            f"its exit (python -m can.logconvert {self.spool} {path}); move it away first")
         self._mf4 = None
         self._lock = None
+        written = self.spool or path
+        made = not written.exists()
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            self._lock = _lock(self.spool or path)
+            self._lock = _lock(written)
             kwargs = {"channel": channel} if suffix.startswith(".log") else {}
             if self.spool is not None:
                 # opened now: the file's start time is the recorder's, and a missing asammdf
@@ -67,17 +70,24 @@ class Recorder:
             else:
                 self.writer = can.Logger(path, **kwargs)
         except (ImportError, NotImplementedError):     # python-can says NotImplementedError
-            if self._lock is not None:
-                self._lock.close()
+            self._unlock(written if made else None)
             raise BusError(f"writing {path.name} needs asammdf: pip install 'etc-emulator[mdf]'") from None
         except OSError as exc:
             if self._mf4 is not None:
                 self._mf4.stop()
-            if self._lock is not None:
-                self._lock.close()
+            self._unlock(written if made else None)
             raise BusError(f"cannot write log {path}: {why_not_a_folder(path.parent, exc)}") from None
         self.path = path
         self.count = 0
+
+    def _unlock(self, made: Path | None) -> None:
+        """A failed start: the lock released, and the file it made (an empty spool would
+        be taken for an earlier run's) removed."""
+        if self._lock is not None:
+            self._lock.close()
+        if made is not None:
+            with contextlib.suppress(OSError):
+                made.unlink()
 
     def record(self, msg: can.Message) -> None:
         """Write one frame (set ``msg.is_rx = False`` on frames the node sent itself)."""

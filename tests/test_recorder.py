@@ -158,3 +158,15 @@ def test_a_log_another_recorder_is_writing_is_refused_and_left_whole(tmp_path, n
     with can.LogReader(path) as reader:
         assert [(m.arbitration_id, bytes(m.data)) for m in reader] == [(m.arbitration_id, bytes(m.data)) for m in sent]
     Recorder(path).stop()                                # the file free again once the first stopped
+
+
+def test_a_log_that_cannot_be_written_leaves_no_file(tmp_path):
+    # an .mf4 log on a folder's name: its (empty) spool stayed, and the next start took it for the
+    # frames of an earlier run ("run.mf4.blf is there")
+    from dbc.bus import BusError
+
+    (tmp_path / "run.mf4").mkdir()
+    for _ in range(2):
+        with pytest.raises(BusError, match="cannot write log .*run.mf4: Is a directory"):
+            Recorder(tmp_path / "run.mf4")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.mf4"]
