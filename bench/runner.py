@@ -181,6 +181,8 @@ def check(spec: RunSpec) -> None:
     try:
         rng_for(spec.seed, "check")
         scenarios.get(spec.scenario)
+        if spec.duration_s is not None:
+            scenarios.check_duration(spec.duration_s)
         make_noise(spec.noise, spec.noise_level_deg)
         units.load(spec.plant).with_overrides(parse_assignments(spec.plant_set, "--plant-set"))
         for text in spec.faults:

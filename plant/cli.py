@@ -89,6 +89,7 @@ def _run(args: argparse.Namespace) -> int:
         check_distinct((("--log", args.log),), (("--scenario", replay), ("--plant", args.plant), ("--dbc", args.dbc),
                                                 ("--key-file", args.key_file)))
         if args.duration is not None:
+            scenarios.check_duration(args.duration)
             scenario = dataclasses.replace(scenario, duration_s=args.duration)
         plant = units.load(args.plant).with_overrides(parse_assignments(args.set, "--set"))
         params = plant.params

@@ -55,6 +55,17 @@ class ScenarioError(ValueError):
     """An unknown scenario or an unusable CSV file (one-line message)."""
 
 
+#: The plant's tick: its ETC_TPS frames' period, one control step of the ECU
+TICK_S = 1e-3
+
+
+def check_duration(duration_s: float) -> None:
+    """A ``--duration`` (already a positive number of seconds) of at least one tick: a shorter
+    one rounds to none, and the run would be the start-up handshake alone."""
+    if round(duration_s / TICK_S) < 1:
+        raise ScenarioError(f"--duration {duration_s:g} s is shorter than the plant's {TICK_S * 1e3:g} ms tick")
+
+
 @dataclass(frozen=True)
 class Scenario:
     name: str

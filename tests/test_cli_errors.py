@@ -285,6 +285,17 @@ def test_an_experiment_json_that_is_one_of_its_own_logs_or_figures_is_refused(ca
     assert_one_line(rc, err, "is the bus log of pid-step-seed0")
 
 
+def test_a_duration_shorter_than_one_tick_is_refused(capsys, here):
+    # --duration 1e-9 rounds to no tick: the plant did its start-up handshake, said "0 ticks" and
+    # exited 0, and etc-bench run scored that one step ("target lag behind the demand nan ms")
+    for value in ("1e-9", "0.0004"):
+        needle = f"--duration {float(value):g} s is shorter than the plant's 1 ms tick"
+        assert_one_line_error(here("plant", *fresh_bus(), "--duration", value, "--peer-timeout", "0.3"), needle)
+        rc, err = bench_main(capsys, "run", "--duration", value, *fresh_bus())
+        assert_one_line(rc, err, needle)
+        assert "running" not in err
+
+
 def test_a_path_under_a_file_names_the_file_in_the_way(tmp_path):
     # mkdir's "File exists" (and open's "Not a directory") read as if the output existed
     from dbc.bus import BusError
