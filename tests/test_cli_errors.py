@@ -285,7 +285,7 @@ def test_an_experiment_json_that_is_one_of_its_own_logs_or_figures_is_refused(ca
     assert_one_line(rc, err, "is the bus log of pid-step-seed0")
 
 
-def test_a_duration_shorter_than_one_tick_is_refused(capsys, here):
+def test_a_duration_shorter_than_one_tick_is_refused(capsys, here, tmp_path):
     # --duration 1e-9 rounds to no tick: the plant did its start-up handshake, said "0 ticks" and
     # exited 0, and etc-bench run scored that one step ("target lag behind the demand nan ms")
     for value in ("1e-9", "0.0004"):
@@ -294,6 +294,12 @@ def test_a_duration_shorter_than_one_tick_is_refused(capsys, here):
         rc, err = bench_main(capsys, "run", "--duration", value, *fresh_bus())
         assert_one_line(rc, err, needle)
         assert "running" not in err
+    # the sweep ran its runs of no step, printed a table of dashes, then its box plot's
+    # ValueError traceback ("Number of columns must be a positive integer, not 0")
+    rc, err = bench_main(capsys, "sweep", "--duration", "1e-9", "--n", "1", "--controllers", "pid", "--tests", "step",
+                         "--jobs", "1", "--no-progress", "--out", str(tmp_path / "sweep"))
+    assert_one_line(rc, err, "--duration 1e-09 s is shorter than the plant's 1 ms tick")
+    assert " runs in " not in err
 
 
 def test_a_path_under_a_file_names_the_file_in_the_way(tmp_path):

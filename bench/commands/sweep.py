@@ -79,6 +79,13 @@ def _do_sweep(args: argparse.Namespace) -> int:
     if n < 1 or args.jobs < 1 or args.batch < 1 or args.retries < 0 or args.over_bus < 0:
         raise UsageError("--n, --jobs and --batch must be >= 1; --retries and --over-bus >= 0")
     check_seconds(args.duration, "--duration")
+    if args.duration is not None:
+        from plant.scenarios import ScenarioError, check_duration
+
+        try:
+            check_duration(args.duration)
+        except ScenarioError as exc:
+            raise UsageError(str(exc)) from None
     if args.over_bus > n:
         raise UsageError(f"--over-bus {args.over_bus} exceeds the {n} variants of the sweep")
     try:
