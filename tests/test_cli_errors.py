@@ -861,6 +861,23 @@ def test_analyze_bad_input_is_one_line(tmp_path, here):
         w.on_message_received(can.Message(arbitration_id=0x123, data=b"\x00", timestamp=1.0))
     assert_one_line_error(here("bench", "analyze", str(empty)), "no control steps")
     assert_one_line_error(here("bench", "analyze", str(empty), "--plant-set", "Fz=1"), "Fz")
+    # a log whose frames this DBC rejects, all of them (recorded under another DBC's E2E data
+    # IDs or layout): "no ETC_ECU_STATUS frames answering ..." alone, as if there were none
+    import dbc
+
+    codec = dbc.Codec(dbc.load())
+    other = tmp_path / "other-dbc.blf"
+    with can.Logger(str(other)) as w:
+        for k in range(20):
+            for name in (dbc.TRUTH, dbc.TPS, dbc.STATUS):
+                spec = codec.spec(name)
+                w.on_message_received(can.Message(arbitration_id=spec.frame_id, is_extended_id=False,
+                                                  data=bytes([0x5A, k & 0xF]) + bytes(spec.length - 2),
+                                                  timestamp=1.0 + k * 1e-3))
+    proc = here("bench", "analyze", str(other))
+    assert_one_line_error(proc, "no control steps in this log (no ETC_ECU_STATUS frames answering a ETC_PLANT_TRUTH "
+                                "frame); rejected frames: checksum ")
+    assert "(recorded under another DBC?)" in proc.stderr
     # a folder for the log: python-can's 'No read support for unknown log format ""' (analyze),
     # and the replay attack's after its banner, with the bus open
     for folder in (tmp_path / "logs.blf", tmp_path / "logs"):

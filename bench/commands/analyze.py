@@ -45,7 +45,9 @@ def _do_analyze(args: argparse.Namespace) -> int:
         raise UsageError(str(exc)) from None
     run = read_log(args.log)
     if len(run) == 0:
-        raise UsageError(f"{args.log}: no control steps in this log (no {dbc.STATUS} frames answering a {dbc.TRUTH} frame)")
+        rejected = ", ".join(f"{k} {v}" for k, v in sorted(run.bad_frames.items()))
+        raise UsageError(f"{args.log}: no control steps in this log (no {dbc.STATUS} frames answering a {dbc.TRUTH} frame)"
+                         + (f"; rejected frames: {rejected} (recorded under another DBC?)" if rejected else ""))
     end = float(run.t[-1])
     if args.start is not None and args.start > end:
         raise UsageError(f"{args.log}: --start {args.start:g} s is past the end: the log ends at {end:.3f} s "
