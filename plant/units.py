@@ -97,6 +97,8 @@ def load(spec: str | Plant | ThrottleParams | None = None) -> Plant:
         return _from_file(UNITS_DIR / f"{spec}.toml", spec)
     if spec.endswith(".toml") or "/" in spec:
         path = Path(spec)
+        if path.is_dir():
+            raise ValueError(f"plant file {spec}: is a folder, not a file")
         if not path.is_file():
             raise ValueError(f"plant file {spec}: no such file")
         return _from_file(path, None if spec.endswith(".toml") else spec)

@@ -131,6 +131,16 @@ def assert_one_line(rc, err, needle):
     assert rc == 1 and len(lines) == 1 and needle in lines[0], err
 
 
+def test_a_folder_for_a_plant_file_is_named_a_folder(tmp_path, here):
+    # --plant units.toml/ (a folder): "no such file", though there is one by that name
+    folder = tmp_path / "unit.toml"
+    folder.mkdir()
+    assert_one_line_error(here("plant", *fresh_bus(), "--plant", str(folder), "--peer-timeout", "0.3"),
+                          f"plant file {folder}: is a folder, not a file")
+    assert_one_line_error(here("bench", "run", "--plant", str(folder), *fresh_bus()),
+                          f"plant file {folder}: is a folder, not a file")
+
+
 def test_the_bench_refuses_a_bad_scenario_or_noise_before_any_node_starts(capsys, tmp_path):
     out = str(tmp_path / "out")
     for args, needle in ((("run", "--scenario", "nope"), "unknown scenario 'nope'"),
