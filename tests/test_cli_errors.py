@@ -131,6 +131,18 @@ def assert_one_line(rc, err, needle):
     assert rc == 1 and len(lines) == 1 and needle in lines[0], err
 
 
+def test_a_replay_ids_list_that_names_no_id_is_said_to(tmp_path, here):
+    # attack replay --ids , (or " "): the empty set of IDs filtered every frame out and the
+    # error blamed the log ("LOG: no frames to replay"), after the banner with the bus open
+    log = tmp_path / "run.asc"
+    with can.Logger(str(log)) as w:
+        w.on_message_received(can.Message(arbitration_id=0xB0, data=bytes(8), timestamp=1.0))
+    for ids in (",", " , "):
+        proc = here("bench", "attack", "replay", "--log", str(log), "--ids", ids, *fresh_bus())
+        assert_one_line_error(proc, f"--ids names no ID: {ids!r}")
+        assert len(proc.stderr.splitlines()) == 1, proc.stderr
+
+
 def test_a_folder_for_a_plant_file_is_named_a_folder(tmp_path, here):
     # --plant units.toml/ (a folder): "no such file", though there is one by that name
     folder = tmp_path / "unit.toml"

@@ -49,6 +49,8 @@ def _do_attack(args: argparse.Namespace) -> int:
                 ids = {int(x, 16) for x in args.ids.split(",") if x.strip()}
             except ValueError:
                 raise UsageError(f"--ids expects hex IDs separated by commas, got {args.ids!r}") from None
+            if not ids:
+                raise UsageError(f"--ids names no ID: {args.ids!r} (hex IDs separated by commas, e.g. 0A0,0B0)")
         else:
             ids = {m.frame_id for m in db.messages if m.name != dbc.STATUS}
     codec = dbc.Codec(dbc.load())
