@@ -297,7 +297,7 @@ def run(controllers: list[str], budget: int, out: str, jobs: int, sweep: dict | 
         what = (f"scenarios 'tune' and 'step', seeds {TUNE_SEEDS}, "
                 f"J = RMS + 0.25 MAX + {STEP_WEIGHT} (step response / time-optimal - 1)")
     print(f"tuning {', '.join(controllers)}: {what}, bounded Nelder-Mead, {budget} evaluations each")
-    with process_pool(jobs) as pool:
+    with process_pool(min(jobs, len(controllers))) as pool:     # (a fork pool starts every worker at once)
         results = list(pool.map(_tune_one, [(c, budget, cal) + ((evaluate,) if evaluate else ())
                                             for c in controllers]))
     lines = []

@@ -248,6 +248,27 @@ def test_tune_sweep_0_and_a_quantile_without_a_sweep_are_refused(capsys, tmp_pat
     assert [c[4] for c in calls] == [{"n": 3, "quantile": "median", "seed": 101, "scenario": "tune"}, None]
 
 
+def test_tune_starts_no_more_workers_than_controllers(capsys, tmp_path, monkeypatch):
+    # tune's pool forks (Python starts a fork pool's every worker at once): --jobs 1000 forked a
+    # thousand copies of the process for the one controller it tunes
+    import bench.tune
+    from bench import runner
+
+    asked = []
+
+    class Stop(Exception):
+        pass
+
+    def pool(jobs, *args, **kwargs):
+        asked.append(jobs)
+        raise Stop
+    monkeypatch.setattr(bench.tune, "process_pool", pool)
+    monkeypatch.setattr(runner, "compile_node_kernels", lambda *a: None)
+    with pytest.raises(Stop):
+        bench_main(capsys, "tune", "--controllers", "pid", "--jobs", "1000", "--out", str(tmp_path / "t.toml"))
+    assert asked == [1]
+
+
 def test_an_experiment_whose_every_run_fails_keeps_the_earlier_results(tmp_path, here):
     (tmp_path / "results.json").write_text("[]\n")
     proc = here("bench", "--controllers", "pid", "--tests", "step", "--out", str(tmp_path), "--no-progress",
