@@ -1026,6 +1026,20 @@ def test_decode_writes_only_the_mf4_file_it_names(capsys, tmp_path):
     assert rc == 0 and (tmp_path / "run-decoded.mf4").stat().st_size > 0
 
 
+def test_decode_of_an_mf4_without_bus_frames_is_an_error_and_writes_nothing(capsys, tmp_path):
+    # decode of a decoded file (physical signals, no CAN frames) wrote an MDF4 of 0 channels,
+    # over the -o file if there was one, and exit 0
+    pytest.importorskip("asammdf")
+    decoded = tmp_path / "run-decoded.mf4"
+    assert bench_main(capsys, "decode", str(scorable_log(tmp_path / "run.mf4", 200)))[0] == 0
+    other = tmp_path / "out.mf4"
+    other.write_text("someone else's")
+    rc, err = bench_main(capsys, "decode", str(decoded), "-o", str(other))
+    assert_one_line(rc, err, f"{decoded}: no frame of the DBC's messages in it (is it a bus log?")
+    assert other.read_text() == "someone else's"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.mf4", "run-decoded.mf4", "run.mf4"]
+
+
 def test_a_signal_inside_a_guarded_handler_still_ends_the_node(new_core, monkeypatch):
     # SIGTERM raises Terminate wherever the main thread is; inside the XCP or UDS handlers'
     # defect guards (which answer ERR_GENERIC / NRC 0x10 to any Exception) it must go through

@@ -39,12 +39,16 @@ def _do_decode(args: argparse.Namespace) -> int:
     try:
         with half_built_freed(), MDF(str(src)) as mdf:
             decoded = mdf.extract_bus_logging({"CAN": [(str(db_path), 0)]})
-            decoded.save(str(out), overwrite=True)
             n = sum(len(g.channels) for g in decoded.groups)
+            if n:
+                decoded.save(str(out), overwrite=True)
             decoded.close()
     except OSError as exc:
         raise UsageError(f"cannot decode {src}: {exc.strerror or exc}") from None
     except Exception as exc:                   # asammdf raises plain exceptions for a bad file
         raise UsageError(f"cannot decode {src}: {exc}") from None
+    if not n:                                 # (a decoded file, a measurement without CAN frames)
+        raise UsageError(f"{src}: no frame of the DBC's messages in it (is it a bus log? "
+                         f"{db_path.name}'s CAN frames, as ecu/plant --log FILE.mf4 records them); nothing written")
     print(f"{out}: {n} channels, physical signals of {db_path.name}")
     return 0
