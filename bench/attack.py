@@ -34,6 +34,7 @@ prints what the target did, one line per finding.
 
 from __future__ import annotations
 
+import logging
 import math
 import random
 import time
@@ -58,6 +59,8 @@ class Watch:
     """What the attacker saw of the target while it attacked."""
 
     heard: int = 0                 # frames of any ID not sent by the attacker
+    client_ids: frozenset = frozenset()  # the IDs the attacker's UDS client sends on (its requests,
+                                         # its flow control to a first frame on the response ID)
     commands: int = 0              # ETC_MOTOR_CMD frames not sent by the attacker
     full_duty: int = 0             # of them with |duty| >= 99 %
     max_error_deg: float = 0.0     # max |true angle - ECU target| (paired by alive counter)
@@ -73,6 +76,8 @@ class Watch:
             own[key] -= 1
             if not own[key]:
                 del own[key]
+            return
+        if msg.arbitration_id in self.client_ids:
             return
         self.heard += 1
         try:
@@ -259,9 +264,12 @@ class Uds:
 
         self.ids = UdsIds.from_calibration(calibration.load().get("uds", {}))
         self.bus = open_bus(config)
+        # can-isotp warns of every malformed frame on the response ID (a fuzz attack's): its
+        # warnings, as the ECU's (ecu.node.io), are not for the report
+        logging.getLogger("bench.attack.isotp").setLevel(logging.ERROR)
         self.stack = isotp.CanStack(self.bus, address=isotp.Address(
             isotp.AddressingMode.Normal_11bits, txid=self.ids.request, rxid=self.ids.response),
-            params={"tx_padding": 0x00, "blocking_send": False})
+            params={"tx_padding": 0x00, "blocking_send": False, "logger_name": "bench.attack.isotp"})
         self.stack.start()
 
     def request(self, payload: bytes, timeout: float = 1.0) -> bytes | None:

@@ -58,12 +58,20 @@ def add_node_arguments(p: argparse.ArgumentParser, rt_priority_keeps: str) -> No
     ``--rt-priority`` (``rt_priority_keeps``: what real-time priority keeps for that node)."""
     from dbc.secoc import KEY_ENV
 
-    p.add_argument("--key-file", default=None, metavar="FILE",
+    p.add_argument("--key-file", default=None, metavar="FILE", type=file_name,
                    help=f"SecOC key of this ECU/plant pairing: 32 hex digits (default: ${KEY_ENV}; "
                         "without either the bench's development key, with a warning)")
     p.add_argument("--rt-priority", type=int, default=None, metavar="N",
                    help="run under the SCHED_FIFO real-time policy at priority N (1-99; needs root or "
                         f"CAP_SYS_NICE): {rt_priority_keeps}")
+
+
+def file_name(text: str) -> str:
+    """The argparse ``type`` of a FILE option: an empty name (``--log "$LOG"`` with LOG unset) is
+    refused, not taken for the option not given (no log, the development key)."""
+    if not text:
+        raise argparse.ArgumentTypeError("an empty file name")
+    return text
 
 
 def check_rt_priority(priority: int | None) -> None:
@@ -176,6 +184,28 @@ def check_writable(path: str | Path | None, flag: str, replaced: bool = False) -
         raise UsageError(f"{flag} {path}: cannot write it: {exc.strerror or exc}") from None
 
 
+def check_distinct(outputs: Iterable[tuple[str, str | Path | None]],
+                   inputs: Iterable[tuple[str, str | Path | None]] = (),
+                   allowed: Iterable[tuple[str, str]] = ()) -> None:
+    """The files a command writes (``outputs``: (flag, path or None)) are distinct and none is a
+    file it reads (``inputs``), but for the pairs of flags in ``allowed``: one named twice
+    (``ecu --log run.blf --save-calibration run.blf``) would be written over by the other, a
+    one-line error now instead of the lost file at the exit."""
+    def same(a, b) -> bool:
+        try:
+            return os.path.samefile(a, b)
+        except OSError:                       # (one not there yet)
+            return Path(a).resolve() == Path(b).resolve()
+
+    outputs = [(f, p) for f, p in outputs if p]
+    inputs = [(f, p) for f, p in inputs if p]
+    allowed = {frozenset(pair) for pair in allowed}
+    for i, (flag, path) in enumerate(outputs):
+        for other, given in outputs[i + 1:] + inputs:
+            if frozenset((flag, other)) not in allowed and same(path, given):
+                raise UsageError(f"{flag} {path} and {other} {given}: the same file (one would be written over)")
+
+
 def why_not_a_folder(folder: str | Path, exc: OSError) -> str:
     """Why ``folder`` could not be made or written into: a file where one of its folders would
     be (mkdir says "File exists", open "Not a directory"), named; else the error's own reason."""
@@ -200,7 +230,9 @@ def write_file(path: str | Path, text: str) -> None:
     path = Path(path)
     with contextlib.suppress(RuntimeError):   # (a symlink loop: open() gives its OSError below)
         if path.is_symlink():
-            path = path.resolve()
+            target = path.resolve()
+            if target.exists() or not path.exists():    # (/dev/stdout on a pipe: a link to
+                path = target                            # "pipe:[N]", which names no file)
     try:
         old = path.stat()
     except OSError:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable
 from pathlib import Path
 
@@ -54,8 +55,12 @@ class Recorder:
             raise BusError(f"{self.spool} is there: the frames of an earlier {path.name} whose node never reached "
                            f"its exit (python -m can.logconvert {self.spool} {path}); move it away first")
         self._mf4 = None
+        self._lock = None
+        written = self.spool or path
+        made = not written.exists()
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
+            self._lock = _lock(written)
             kwargs = {"channel": channel} if suffix.startswith(".log") else {}
             if self.spool is not None:
                 # opened now: the file's start time is the recorder's, and a missing asammdf
@@ -69,13 +74,24 @@ class Recorder:
             else:
                 self.writer = can.Logger(path, **kwargs)
         except (ImportError, NotImplementedError):     # python-can says NotImplementedError
+            self._unlock(written if made else None)
             raise BusError(f"writing {path.name} needs asammdf: pip install 'etc-emulator[mdf]'") from None
         except OSError as exc:
             if self._mf4 is not None:
                 self._mf4.stop()
+            self._unlock(written if made else None)
             raise BusError(f"cannot write log {path}: {why_not_a_folder(path.parent, exc)}") from None
         self.path = path
         self.count = 0
+
+    def _unlock(self, made: Path | None) -> None:
+        """A failed start: the lock released, and the file it made (an empty spool would
+        be taken for an earlier run's) removed."""
+        if self._lock is not None:
+            self._lock.close()
+        if made is not None:
+            with contextlib.suppress(OSError):
+                made.unlink()
 
     def record(self, msg: can.Message) -> None:
         """Write one frame (set ``msg.is_rx = False`` on frames the node sent itself)."""
@@ -86,7 +102,10 @@ class Recorder:
         """Close the log (once; later calls do nothing); for an .mf4 one, convert the spool."""
         if self.writer is not None:
             writer, self.writer = self.writer, None
-            writer.stop()
+            try:
+                writer.stop()
+            finally:
+                self._lock.close()            # (the spool's: no other writer of it meanwhile)
             if self._mf4 is not None:
                 mf4, self._mf4 = self._mf4, None
                 if self._notice is not None:          # (seconds for a long run: say why it waits)
@@ -106,6 +125,27 @@ class Recorder:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+def _lock(path: Path):
+    """An exclusive advisory lock (flock) on the file a recorder writes during the run, held
+    until it stops: a second node told to log the same file (``ecu --log run.blf`` beside
+    ``plant --log run.blf``) is refused instead of both writing into it. The file is opened
+    for appending (created if need be), so a file another node is writing is not cut. Where
+    there is no flock (not a POSIX system) the file is written unlocked, as before."""
+    fh = open(path, "ab")
+    try:
+        import fcntl
+    except ImportError:
+        return fh
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        fh.close()
+        raise BusError(f"cannot write log {path}: another process is writing it (another node's --log?)") from None
+    except OSError:                           # a file system without locks: written as before
+        pass
+    return fh
 
 
 class _Batches:

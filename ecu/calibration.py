@@ -41,7 +41,10 @@ def _convert(text: str, like: Any, name: str) -> Any:
         try:
             value = float(text)
         except ValueError:
-            raise CalibrationError(f"{name} expects a number, got {text!r}") from None
+            try:                              # a whole number in hex, octal or binary, as TOML
+                value = float(int(text, 0))   # writes one (request_id = 0x7E0)
+            except ValueError:
+                raise CalibrationError(f"{name} expects a number, got {text!r}") from None
         if not math.isfinite(value):
             raise CalibrationError(f"{name} expects a finite number, got {text!r}")
         return value
@@ -66,7 +69,7 @@ def load(path: str | Path | None = None, overrides: Mapping[str, str] | None = N
             data = tomllib.load(fh)
     except FileNotFoundError:
         raise CalibrationError(f"calibration file not found: {path}") from None
-    except tomllib.TOMLDecodeError as exc:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:      # (TOML is UTF-8 text)
         raise CalibrationError(f"malformed calibration file {path}: {exc}") from None
     except OSError as exc:
         raise CalibrationError(f"cannot read calibration file {path}: {exc.strerror or exc}") from None

@@ -241,6 +241,28 @@ def test_an_attack_on_a_bus_where_no_node_answers_is_an_error(attack_alone):
                             p.stderr.splitlines()[-1]), p.stderr
 
 
+def test_the_attackers_own_uds_client_is_not_another_node(attack_alone):
+    # fuzz seed 2's 522nd frame is an ISO-TP first frame on the UDS response ID 0x7E8: the
+    # attacker's own UDS client answered it with a flow control frame on 0x7E0, which the attack
+    # took for another node's, and printed a report of nothing with exit 0
+    group, port = fresh_udp_group()
+    bus = ["-i", "udp_multicast", "-c", group, "--port", str(port)]
+    p = attack_alone(bus, "fuzz", "--seed", "2", "--count", "600", "--duration", "5")
+    assert p.returncode == 1 and p.stdout == "", p.stdout + p.stderr
+    assert "etc-bench: error: no other node on udp_multicast" in p.stderr.splitlines()[-1], p.stderr
+
+
+def test_the_attackers_uds_client_prints_nothing_of_the_junk_it_receives():
+    # fuzz seed 1's 406th frame is on the UDS response ID with an ISO-TP frame type 15: can-isotp's
+    # warning about it ("Received invalid CAN frame. ...") was a bare line on the attack's stderr
+    group, port = fresh_udp_group()
+    p = subprocess.run([sys.executable, "-m", "bench", "attack", "fuzz", "--seed", "1", "--count", "450",
+                        "--duration", "5", "-i", "udp_multicast", "-c", group, "--port", str(port)],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 1, p.stdout + p.stderr
+    assert all(line.startswith("etc-bench") for line in p.stderr.splitlines()), p.stderr
+
+
 def test_an_ecu_that_only_answers_uds_is_a_target(tmp_path, attack_alone):
     # the ECU alone (no plant: it sends nothing by itself in lockstep) answers the UDS report
     group, port = fresh_udp_group()

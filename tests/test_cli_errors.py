@@ -131,6 +131,28 @@ def assert_one_line(rc, err, needle):
     assert rc == 1 and len(lines) == 1 and needle in lines[0], err
 
 
+def test_a_replay_ids_list_that_names_no_id_is_said_to(tmp_path, here):
+    # attack replay --ids , (or " "): the empty set of IDs filtered every frame out and the
+    # error blamed the log ("LOG: no frames to replay"), after the banner with the bus open
+    log = tmp_path / "run.asc"
+    with can.Logger(str(log)) as w:
+        w.on_message_received(can.Message(arbitration_id=0xB0, data=bytes(8), timestamp=1.0))
+    for ids in (",", " , "):
+        proc = here("bench", "attack", "replay", "--log", str(log), "--ids", ids, *fresh_bus())
+        assert_one_line_error(proc, f"--ids names no ID: {ids!r}")
+        assert len(proc.stderr.splitlines()) == 1, proc.stderr
+
+
+def test_a_folder_for_a_plant_file_is_named_a_folder(tmp_path, here):
+    # --plant units.toml/ (a folder): "no such file", though there is one by that name
+    folder = tmp_path / "unit.toml"
+    folder.mkdir()
+    assert_one_line_error(here("plant", *fresh_bus(), "--plant", str(folder), "--peer-timeout", "0.3"),
+                          f"plant file {folder}: is a folder, not a file")
+    assert_one_line_error(here("bench", "run", "--plant", str(folder), *fresh_bus()),
+                          f"plant file {folder}: is a folder, not a file")
+
+
 def test_the_bench_refuses_a_bad_scenario_or_noise_before_any_node_starts(capsys, tmp_path):
     out = str(tmp_path / "out")
     for args, needle in ((("run", "--scenario", "nope"), "unknown scenario 'nope'"),
@@ -191,6 +213,22 @@ def test_counts_and_priorities_out_of_range_are_refused_not_clamped(capsys, tmp_
         assert " runs (" not in err and "tuning" not in err
 
 
+def test_a_sweep_range_with_a_negative_low_end_is_its_value(capsys, tmp_path):
+    # argparse takes "-40,125" (not a negative number to it) for an option: the default of
+    # --temperature, given as it is printed, was "argument --temperature: expected one argument"
+    out = ("--out", str(tmp_path / "out"))
+    for args, needle in ((("--temperature", "-10,-40"), "temperature_C range must be finite with low <= high, "
+                                                        "got -10.0..-40.0"),
+                         (("--backlash", "-1,0"), "noise level and backlash must be >= 0"),
+                         (("--temperature", "-40,125", "--n", "0"), "--n, --jobs and --batch must be >= 1")):
+        rc, err = bench_main(capsys, "sweep", *args, *out)
+        assert_one_line(rc, err, needle)
+    # an option's name is never taken for a range's value
+    with pytest.raises(SystemExit):
+        bench_main(capsys, "sweep", "--temperature", "--n", "1", *out)
+    assert "argument --temperature: expected one argument" in capsys.readouterr().err
+
+
 def test_tune_sweep_0_and_a_quantile_without_a_sweep_are_refused(capsys, tmp_path, monkeypatch):
     # --sweep 0 was taken for "not given" and ran the whole non-sweep tuning (every controller,
     # 400 evaluations each); --quantile p95 without --sweep was ignored
@@ -208,6 +246,27 @@ def test_tune_sweep_0_and_a_quantile_without_a_sweep_are_refused(capsys, tmp_pat
     assert bench_main(capsys, "tune", "--sweep", "3", "--out", out)[0] == 0
     assert bench_main(capsys, "tune", "--controllers", "pid", "--out", out)[0] == 0
     assert [c[4] for c in calls] == [{"n": 3, "quantile": "median", "seed": 101, "scenario": "tune"}, None]
+
+
+def test_tune_starts_no_more_workers_than_controllers(capsys, tmp_path, monkeypatch):
+    # tune's pool forks (Python starts a fork pool's every worker at once): --jobs 1000 forked a
+    # thousand copies of the process for the one controller it tunes
+    import bench.tune
+    from bench import runner
+
+    asked = []
+
+    class Stop(Exception):
+        pass
+
+    def pool(jobs, *args, **kwargs):
+        asked.append(jobs)
+        raise Stop
+    monkeypatch.setattr(bench.tune, "process_pool", pool)
+    monkeypatch.setattr(runner, "compile_node_kernels", lambda *a: None)
+    with pytest.raises(Stop):
+        bench_main(capsys, "tune", "--controllers", "pid", "--jobs", "1000", "--out", str(tmp_path / "t.toml"))
+    assert asked == [1]
 
 
 def test_an_experiment_whose_every_run_fails_keeps_the_earlier_results(tmp_path, here):
@@ -254,6 +313,38 @@ def test_times_and_files_to_write_are_checked(tmp_path):
     assert (tmp_path / "kept").is_dir() and not list((tmp_path / "kept").iterdir())
 
 
+def test_an_experiment_json_that_is_one_of_its_own_logs_or_figures_is_refused(capsys, tmp_path):
+    # etc-bench experiment --json OUT/logs/pid-step-seed0.blf: the results were written over the
+    # run's bus log, which was gone (exit 0); a figure's name likewise
+    out = tmp_path / "out"
+    for json_path, what in ((out / "logs" / "pid-step-seed0.blf", "the bus log of pid-step-seed0"),
+                            (out / "pid-step.png", "a figure")):
+        rc, err = bench_main(capsys, "experiment", "--controllers", "pid", "--tests", "step", "--out", str(out),
+                             "--json", str(json_path), "--no-progress")
+        assert_one_line(rc, err, f"--json {json_path}: is {what}")
+        assert " runs (" not in err
+    rc, err = bench_main(capsys, "experiment", "--controllers", "pid", "--tests", "step", "--out", str(out),
+                         "--log-format", "mf4", "--json", str(out / "logs" / "pid-step-seed0.mf4.blf"))
+    assert_one_line(rc, err, "is the bus log of pid-step-seed0")
+
+
+def test_a_duration_shorter_than_one_tick_is_refused(capsys, here, tmp_path):
+    # --duration 1e-9 rounds to no tick: the plant did its start-up handshake, said "0 ticks" and
+    # exited 0, and etc-bench run scored that one step ("target lag behind the demand nan ms")
+    for value in ("1e-9", "0.0004"):
+        needle = f"--duration {float(value):g} s is shorter than the plant's 1 ms tick"
+        assert_one_line_error(here("plant", *fresh_bus(), "--duration", value, "--peer-timeout", "0.3"), needle)
+        rc, err = bench_main(capsys, "run", "--duration", value, *fresh_bus())
+        assert_one_line(rc, err, needle)
+        assert "running" not in err
+    # the sweep ran its runs of no step, printed a table of dashes, then its box plot's
+    # ValueError traceback ("Number of columns must be a positive integer, not 0")
+    rc, err = bench_main(capsys, "sweep", "--duration", "1e-9", "--n", "1", "--controllers", "pid", "--tests", "step",
+                         "--jobs", "1", "--no-progress", "--out", str(tmp_path / "sweep"))
+    assert_one_line(rc, err, "--duration 1e-09 s is shorter than the plant's 1 ms tick")
+    assert " runs in " not in err
+
+
 def test_a_path_under_a_file_names_the_file_in_the_way(tmp_path):
     # mkdir's "File exists" (and open's "Not a directory") read as if the output existed
     from dbc.bus import BusError
@@ -295,6 +386,37 @@ def test_the_nodes_check_times_and_files_before_they_start(tmp_path, here):
         proc = here(module, *args, *fresh_bus())
         assert_one_line_error(proc, needle)
         assert "controller sbcklf on" not in proc.stderr and " on udp_multicast" not in proc.stderr
+
+
+def test_an_empty_file_name_is_refused_not_taken_for_none(here):
+    # --log "$LOG" with LOG unset: the node ran with no log at all (the record lost), and
+    # ecu --write-a2l "" started the ECU on the bus instead of writing; --key-file "" took the
+    # development key
+    for node, options in (("ecu", ("--log", "--write-a2l", "--key-file", "--dtc-file", "--save-calibration",
+                                   "--calibration", "--dbc")),
+                          ("plant", ("--log", "--key-file", "--dbc"))):
+        for option in options:
+            proc = here(node, *fresh_bus(), "--peer-timeout", "0.3", option, "")
+            assert proc.returncode == 2, (option, proc.stderr)
+            assert_one_line_error(proc, f"argument {option}: an empty file name")
+
+
+def test_a_node_file_named_twice_is_refused_before_anything_is_written(tmp_path, here):
+    # ecu --log run.blf --save-calibration run.blf (or --dtc-file run.blf): the log was replaced by
+    # the working page at the exit; plant --scenario pedal.csv --log pedal.csv wrote the bus log
+    # over the pedal replay it was reading
+    pedal = tmp_path / "pedal.csv"
+    pedal.write_text("time_s,pedal\n0,0.1\n1,0.2\n")
+    log = str(tmp_path / "run.log")
+    for node, args, needle in (
+            ("ecu", ("--log", log, "--save-calibration", log), f"--log {log} and --save-calibration {log}: the same file"),
+            ("ecu", ("--dtc-file", log, "--log", log), f"--log {log} and --dtc-file {log}: the same file"),
+            ("ecu", ("--calibration", str(pedal), "--dtc-file", str(pedal)), "--dtc-file"),
+            ("plant", ("--scenario", str(pedal), "--log", str(tmp_path / "." / "pedal.csv")),
+             f"--log {tmp_path / '.' / 'pedal.csv'} and --scenario {pedal}: the same file")):
+        proc = here(node, *fresh_bus(), "--peer-timeout", "0.3", *args)
+        assert_one_line_error(proc, needle)
+    assert pedal.read_text() == "time_s,pedal\n0,0.1\n1,0.2\n" and not Path(log).exists()
 
 
 def test_every_bench_output_is_checked_before_the_command_runs(capsys, tmp_path):
@@ -377,6 +499,71 @@ def test_a_bitrate_that_is_not_a_number_of_bits_is_one_line(monkeypatch, here):
                               f"bad bus configuration: bitrate {value} is not a number of bit/s >= 1")
 
 
+def test_a_bad_port_without_an_interface_is_one_line(tmp_path, monkeypatch, here):
+    # with no -i (nor CAN_INTERFACE, nor a config file) python-can's configuration is loaded a
+    # second time with udp_multicast: its port check there was a ValueError traceback
+    for name in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path))
+    for node, args, why in (("ecu", ("--port", "99999"), "port 99999 is not a UDP port"),
+                            ("plant", ("--bus-kwargs", "port=abc"), "Port config must be a number")):
+        assert_one_line_error(here(node, *args, "--peer-timeout", "0.5"), f"bad bus configuration: {why}")
+    # python-can's own message for a port out of its range, "must be inside 0-65535", also for 0
+    # and 65535, which it refuses
+    for node, port in (("ecu", "0"), ("plant", "65535"), ("ecu", "-3")):
+        proc = here(node, "-i", "udp_multicast", "--port", port, "--peer-timeout", "0.5")
+        assert_one_line_error(proc, f"bad bus configuration: port {port} is not a UDP port 1..65534")
+
+
+def test_a_run_passes_every_bus_argument_on_to_its_nodes():
+    # etc-bench run/experiment passed -i, -c, -b, --port and --bus-kwargs to the nodes, and
+    # dropped --timing, --fd and --data-bitrate without a word (the nodes ran the default rate)
+    from bench.cli import build_parser
+    from bench.commands.common import bus_args
+    from ecu.cli import build_parser as ecu_parser
+
+    timing = ["f_clock=80000000", "nom_brp=2", "nom_tseg1=31", "nom_tseg2=8", "nom_sjw=8",
+              "data_brp=2", "data_tseg1=15", "data_tseg2=4", "data_sjw=4"]
+    for command in ("run", "experiment"):
+        args = build_parser().parse_args([command, "-i", "socketcan", "-c", "vcan0", "--fd", "--data-bitrate",
+                                          "2000000", "--timing", *timing, "--bus-kwargs", "receive_own_messages=True"])
+        node = ecu_parser().parse_args(bus_args(args))
+        for key in ("interface", "channel", "fd", "data_bitrate", "timing", "bus_kwargs"):
+            assert getattr(node, key, None) == getattr(args, key), key
+
+
+def test_a_run_with_bus_options_but_no_bus_named_is_on_a_fresh_group(tmp_path):
+    # etc-bench run -b 500000 (no -i, -c or --port) gave the nodes "-b 500000" alone: they took
+    # their bus from python-can's configuration (here CAN_INTERFACE=nope: "the ECU did not
+    # start") or the default group every hand-run node is on, not the fresh group the help says
+    import os
+
+    env = {**os.environ, "CAN_INTERFACE": "nope", "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    proc = subprocess.run([sys.executable, "-m", "bench", "run", "--controller", "pid", "--scenario", "step",
+                           "--duration", "0.2", "--out", str(tmp_path), "-b", "500000",
+                           "--bus-kwargs", "hop_limit=0"], capture_output=True, text=True, timeout=120, env=env)
+    assert proc.returncode == 0, proc.stderr
+    assert "pid on step, plant bench: 200 steps" in proc.stdout
+    from bench.cli import build_parser
+    from bench.commands.common import bus_args, bus_options
+
+    args = build_parser().parse_args(["experiment", "-b", "500000", "--fd"])
+    assert bus_args(args) is None and bus_options(args) == ["-b", "500000", "--fd"]
+    args = build_parser().parse_args(["experiment", "-c", "239.1.2.3", "-b", "500000"])
+    assert bus_args(args) == ["-c", "239.1.2.3", "-b", "500000"] and bus_options(args) == []
+
+
+def test_a_run_on_the_virtual_interface_is_refused_before_it_starts(tmp_path, here):
+    # python-can's virtual bus reaches no other process: a run's ECU and plant (two processes)
+    # never met on it, and after 5 s the plant's "is the ECU running on this bus?" said otherwise
+    for args in (("run", "--scenario", "step"), ("experiment", "--tests", "step", "--controllers", "pid"),
+                 ("daq",), ("cal-latency",)):
+        start = time.monotonic()
+        proc = here("bench", *args, "--out", str(tmp_path / "out"), "-i", "virtual", "-c", "x")
+        assert_one_line_error(proc, "-i virtual: python-can's in-process bus")
+        assert "running" not in proc.stderr and time.monotonic() - start < 3, proc.stderr
+
+
 def test_missing_and_malformed_dbc(tmp_path, here):
     assert_one_line_error(here("ecu", *fresh_bus(), "--dbc", str(tmp_path / "no.dbc")), "DBC file not found")
     bad = tmp_path / "bad.dbc"
@@ -446,6 +633,21 @@ def test_a_calibration_file_is_the_packaged_ones_shape(tmp_path, here):
     assert_one_line_error(here("ecu", *fresh_bus(), "--calibration", str(tmp_path / "part.toml")), "not found")
     (tmp_path / "part.toml").write_text("[klf]\nN = 12.0\n")
     assert_one_line_error(here("ecu", *fresh_bus(), "--calibration", str(tmp_path / "part.toml")), "missing [model]")
+
+
+def test_a_file_that_is_not_utf8_text_is_named_in_its_error(tmp_path, here):
+    # a calibration file or an XCP secret file of binary junk: the bare "'utf-8' codec can't
+    # decode byte 0xff in position 0: invalid start byte", which file unsaid
+    junk = tmp_path / "junk.bin"
+    junk.write_bytes(b"\xff\xfe\x00\x01")
+    ecu = (*fresh_bus(), "--peer-timeout", "0.3")
+    for node, args, needle in (("ecu", ("--calibration", str(junk), *ecu), f"malformed calibration file {junk}: "),
+                               ("bench", ("sweep", "--calibration", str(junk), "--out", str(tmp_path / "o")),
+                                f"malformed calibration file {junk}: "),
+                               ("ecu", ("--set", f"xcp.secret_file={junk}", *ecu), f"cannot read XCP secret file {junk}: ")):
+        proc = here(node, *args)
+        assert_one_line_error(proc, needle)
+        assert "codec can't decode" in proc.stderr
 
 
 def test_a_calibration_number_that_is_not_finite_is_a_one_line_error(tmp_path, here):
@@ -617,6 +819,21 @@ def test_uds_ids_are_11_bit_distinct_and_used_by_nothing_else(tmp_path, here):
     assert proc.returncode == 0, proc.stderr
 
 
+def test_a_set_takes_a_number_in_hex_as_the_calibration_file_writes_it(tmp_path, here):
+    # ecu/calibration.toml writes its CAN IDs in hex (request_id = 0x7E0); --set uds.request_id=0x7E1
+    # was "uds.request_id expects a number, got '0x7E1'"
+    from ecu import calibration
+
+    cal = calibration.load(overrides={"uds.functional_id": "0x7FF", "xcp.cmd_id": "0X610", "uds.tx_padding": "0b1010"})
+    assert (cal["uds"]["functional_id"], cal["xcp"]["cmd_id"], cal["uds"]["tx_padding"]) == (2047.0, 1552.0, 10.0)
+    out = tmp_path / "x.a2l"
+    refused_with_no_a2l(here, out, (("uds.functional_id=0x7E0", "uds.functional_id 0x7E0 clashes with uds.request_id"),
+                                    ("uds.request_id=0x7G0", "uds.request_id expects a number, got '0x7G0'"),
+                                    ("pid.kp=0xnan", "pid.kp expects a number, got '0xnan'")))
+    proc = here("ecu", "--set", "uds.functional_id=0x7FF", "--write-a2l", str(out))
+    assert proc.returncode == 0, proc.stderr
+
+
 def test_plant_whose_ecu_never_answers(tmp_path):
     log = tmp_path / "silent.blf"
     proc = run("plant", *fresh_bus(), "--peer-timeout", "0.6", "--log", str(log))
@@ -687,6 +904,32 @@ def test_analyze_bad_input_is_one_line(tmp_path, here):
         w.on_message_received(can.Message(arbitration_id=0x123, data=b"\x00", timestamp=1.0))
     assert_one_line_error(here("bench", "analyze", str(empty)), "no control steps")
     assert_one_line_error(here("bench", "analyze", str(empty), "--plant-set", "Fz=1"), "Fz")
+    # a log whose frames this DBC rejects, all of them (recorded under another DBC's E2E data
+    # IDs or layout): "no ETC_ECU_STATUS frames answering ..." alone, as if there were none
+    import dbc
+
+    codec = dbc.Codec(dbc.load())
+    other = tmp_path / "other-dbc.blf"
+    with can.Logger(str(other)) as w:
+        for k in range(20):
+            for name in (dbc.TRUTH, dbc.TPS, dbc.STATUS):
+                spec = codec.spec(name)
+                w.on_message_received(can.Message(arbitration_id=spec.frame_id, is_extended_id=False,
+                                                  data=bytes([0x5A, k & 0xF]) + bytes(spec.length - 2),
+                                                  timestamp=1.0 + k * 1e-3))
+    proc = here("bench", "analyze", str(other))
+    assert_one_line_error(proc, "no control steps in this log (no ETC_ECU_STATUS frames answering a ETC_PLANT_TRUTH "
+                                "frame); rejected frames: checksum ")
+    assert "(recorded under another DBC?)" in proc.stderr
+    # a folder for the log: python-can's 'No read support for unknown log format ""' (analyze),
+    # and the replay attack's after its banner, with the bus open
+    for folder in (tmp_path / "logs.blf", tmp_path / "logs"):
+        folder.mkdir()
+        for args in (("analyze", str(folder)), ("periods", str(folder)),
+                     ("attack", "replay", "--log", str(folder), *fresh_bus())):
+            proc = here("bench", *args)
+            assert_one_line_error(proc, f"cannot read log {folder}: it is a directory")
+            assert len(proc.stderr.splitlines()) == 1, proc.stderr
 
 
 def test_a_truncated_mf4_log_is_one_line_and_nothing_else(tmp_path):
@@ -781,6 +1024,20 @@ def test_decode_writes_only_the_mf4_file_it_names(capsys, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.mf4", "run.mf4"]
     rc, err = bench_main(capsys, "decode", str(mf4))
     assert rc == 0 and (tmp_path / "run-decoded.mf4").stat().st_size > 0
+
+
+def test_decode_of_an_mf4_without_bus_frames_is_an_error_and_writes_nothing(capsys, tmp_path):
+    # decode of a decoded file (physical signals, no CAN frames) wrote an MDF4 of 0 channels,
+    # over the -o file if there was one, and exit 0
+    pytest.importorskip("asammdf")
+    decoded = tmp_path / "run-decoded.mf4"
+    assert bench_main(capsys, "decode", str(scorable_log(tmp_path / "run.mf4", 200)))[0] == 0
+    other = tmp_path / "out.mf4"
+    other.write_text("someone else's")
+    rc, err = bench_main(capsys, "decode", str(decoded), "-o", str(other))
+    assert_one_line(rc, err, f"{decoded}: no frame of the DBC's messages in it (is it a bus log?")
+    assert other.read_text() == "someone else's"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.mf4", "run-decoded.mf4", "run.mf4"]
 
 
 def test_a_signal_inside_a_guarded_handler_still_ends_the_node(new_core, monkeypatch):
@@ -920,6 +1177,15 @@ def test_an_output_file_in_a_folder_that_takes_no_new_file_is_written_in_place(t
     write_file(path, "new")
     monkeypatch.undo()
     assert path.read_text() == "new" and sorted(p.name for p in tmp_path.iterdir()) == ["results.json"]
+
+
+def test_an_output_to_dev_stdout_on_a_pipe_is_written_to_the_pipe():
+    # /dev/stdout on a pipe is a link to "pipe:[N]", no file: the write resolved it to a path in
+    # /proc/PID/fd/ that does not exist, and 'ecu --write-a2l /dev/stdout | less' was "cannot
+    # write /dev/stdout: No such file or directory (its folder)"
+    proc = run("ecu", "--write-a2l", "/dev/stdout")
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.startswith("ASAP2_VERSION"), proc.stdout[:200]
 
 
 def test_an_output_file_keeps_its_mode_and_its_hard_links(tmp_path):

@@ -5,6 +5,7 @@ with stalls of tens of ms: docs/speed.md), which runs at :meth:`Recorder.stop`."
 from __future__ import annotations
 
 import gc
+import re
 import random
 import weakref
 
@@ -167,3 +168,34 @@ def test_a_frame_stamped_before_the_first_one_recorded_keeps_its_timestamp(tmp_p
             stamps_mdf = mdf.get("CAN_DataFrame.ID").timestamps + mdf.header.start_time.timestamp()
         by_id = dict(zip(ids.tolist(), stamps_mdf.tolist()))
         assert np.allclose([by_id[m.arbitration_id] for m in sent], stamps, rtol=0, atol=1e-6), path.name
+
+
+@pytest.mark.parametrize("name", ["run.blf", "run.asc", "run.log"])     # (.mf4: its spool is refused)
+def test_a_log_another_recorder_is_writing_is_refused_and_left_whole(tmp_path, name):
+    # ecu --log run.blf beside plant --log run.blf: both wrote into the one file (python-can's
+    # writers open it for writing), which held neither node's record whole; the second is refused
+    from dbc.bus import BusError
+
+    path = tmp_path / name
+    first = Recorder(path)
+    sent = frames(50)
+    for msg in sent:
+        first.record(msg)
+    with pytest.raises(BusError, match=rf"cannot write log {re.escape(str(path))}: another process is writing it"):
+        Recorder(path)
+    first.stop()
+    with can.LogReader(path) as reader:
+        assert [(m.arbitration_id, bytes(m.data)) for m in reader] == [(m.arbitration_id, bytes(m.data)) for m in sent]
+    Recorder(path).stop()                                # the file free again once the first stopped
+
+
+def test_a_log_that_cannot_be_written_leaves_no_file(tmp_path):
+    # an .mf4 log on a folder's name: its (empty) spool stayed, and the next start took it for the
+    # frames of an earlier run ("run.mf4.blf is there")
+    from dbc.bus import BusError
+
+    (tmp_path / "run.mf4").mkdir()
+    for _ in range(2):
+        with pytest.raises(BusError, match="cannot write log .*run.mf4: Is a directory"):
+            Recorder(tmp_path / "run.mf4")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.mf4"]

@@ -41,12 +41,16 @@ def _do_attack(args: argparse.Namespace) -> int:
             raise UsageError("replay needs --log FILE (a recorded run)")
         if not Path(args.log).exists():
             raise UsageError(f"log file not found: {args.log}")
+        if Path(args.log).is_dir():
+            raise UsageError(f"cannot read log {args.log}: it is a directory")
         db = dbc.load()
         if args.ids:
             try:
                 ids = {int(x, 16) for x in args.ids.split(",") if x.strip()}
             except ValueError:
                 raise UsageError(f"--ids expects hex IDs separated by commas, got {args.ids!r}") from None
+            if not ids:
+                raise UsageError(f"--ids names no ID: {args.ids!r} (hex IDs separated by commas, e.g. 0A0,0B0)")
         else:
             ids = {m.frame_id for m in db.messages if m.name != dbc.STATUS}
     codec = dbc.Codec(dbc.load())
@@ -60,6 +64,8 @@ def _do_attack(args: argparse.Namespace) -> int:
             except BusError:
                 uds = None
         attacker = attack.Attacker(bus, codec, args.count, args.duration, args.seed)
+        if uds is not None:
+            attacker.watch.client_ids = frozenset({uds.ids.request})
         print(f"{prog}: {args.name} on {describe(config)} (at most {args.count} frames, {args.duration:g} s, "
               f"seed {args.seed})", file=sys.stderr)
         t0 = time.monotonic()
