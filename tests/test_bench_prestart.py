@@ -82,7 +82,7 @@ def test_a_run_takes_no_bus_from_pythons_can_configuration(tmp_path, monkeypatch
     monkeypatch.setattr(runner, "node_pair", node_pair)
     argv = ["run", "--controller", "pid", "--scenario", "step", "--out", str(tmp_path / "out")]
     assert main(argv) == 1
-    assert main([*argv, "-i", "virtual", "-c", "x9"]) == 1
+    assert main([*argv, "-i", "socketcan", "-c", "vcan9"]) == 1     # (virtual: refused, one process only)
     capsys.readouterr()
     (ecu_args, plant_args), (given_ecu, given_plant) = started
     for args in (ecu_args, plant_args):
@@ -90,7 +90,7 @@ def test_a_run_takes_no_bus_from_pythons_can_configuration(tmp_path, monkeypatch
         group = args[args.index("-c") + 1]
         assert group.startswith(("239.", "ff")), group        # a multicast group, IPv4 or IPv6
     for args in (given_ecu, given_plant):
-        assert args[:4] == ["-i", "virtual", "-c", "x9"]
+        assert args[:4] == ["-i", "socketcan", "-c", "vcan9"]
     with pytest.raises(SystemExit):
         main(["run", "--help"])
     text = " ".join(capsys.readouterr().out.split())
