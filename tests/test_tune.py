@@ -105,8 +105,9 @@ def test_a_sigterm_to_etc_bench_alone_ends_tune_and_its_workers(tmp_path):
 
     from support import bench_process, signalled
 
-    with bench_process(["tune", "--controllers", "pid", "--budget", "100000", "--out", str(tmp_path / "t.toml")]) as proc:
-        assert proc.stdout.readline().startswith("tuning pid")
+    # two controllers: the pool has a worker per controller, at most --jobs (2)
+    with bench_process(["tune", "--controllers", "pid,bc", "--budget", "100000", "--out", str(tmp_path / "t.toml")]) as proc:
+        assert proc.stdout.readline().startswith("tuning pid, bc")
         deadline, workers = time.monotonic() + 60, []
         while len(workers) < 2 and time.monotonic() < deadline:       # (--jobs 2: two workers)
             table = subprocess.run(["ps", "-eo", "pid,ppid"], capture_output=True, text=True).stdout.split()
@@ -114,7 +115,7 @@ def test_a_sigterm_to_etc_bench_alone_ends_tune_and_its_workers(tmp_path):
             time.sleep(0.05)
         err = signalled(proc, signal.SIGTERM)
     assert proc.returncode == 143 and err.splitlines()[-1] == "etc-bench: terminated", err
-    assert workers and not any(os.path.exists(f"/proc/{pid}") for pid in workers)
+    assert len(workers) == 2 and not any(os.path.exists(f"/proc/{pid}") for pid in workers)
 
 
 def test_a_pools_submit_in_another_thread_does_not_hold_the_main_threads_sigterm(monkeypatch):
