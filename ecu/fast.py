@@ -34,7 +34,7 @@ own (ecu.diagnostics.safety: band_faults, tracks_disagree, off_target, compiled)
   Degraded, the target limited to ``degraded_max_deg``); then the controller step, duty =
   100 u / supply within the duty limit, and the frame quantisation of the answer
   (DutyCycle_pct 0.01 %, EstimatedAngle 0.01 deg, TargetAngle 0.01 deg, as cantools encodes and
-  decodes them). Branches it does not implement (a TPS range or correlation DTC qualifying, a
+  decodes them). Branches it does not implement (a TPS range, frozen-track or correlation DTC qualifying, a
   pedal fault, a supply below ``supply_min_control_V``) are flagged, and the caller reruns
   such a run on the scalar path (bench.fastpath.UnsupportedRun). The level 3 program-flow
   monitor (ecu/diagnostics/flow.py) supervises the node's computer and has no part here; neither do the
@@ -71,7 +71,7 @@ from ecu.estimation.klf import KLFConfig, klf_data
 from ecu.model import NominalModel
 from ecu.diagnostics import dtc
 from ecu.diagnostics import monitoring as mon
-from ecu.diagnostics.safety import SafetyConfig, band_faults, off_target, tracks_disagree
+from ecu.diagnostics.safety import SafetyConfig, band_faults, frozen, off_target, tracks_disagree
 from ecu.sensing import (PedalTarget, TpsDecoder, mean_track_angle, pedal_sample, target_at, tps_measurement,
                          track_angles)
 
@@ -114,6 +114,7 @@ ECU_CONSTANTS = np.dtype([
     ("confirm_p0122", i8), ("confirm_p0123", i8), ("confirm_p0222", i8), ("confirm_p0223", i8),
     ("confirm_p2135", i8), ("confirm_p2101", i8), ("heal_p0122", i8), ("heal_p0123", i8),
     ("heal_p0222", i8), ("heal_p0223", i8), ("heal_p2135", i8), ("heal_p2101", i8),
+    ("confirm_p0121", i8), ("confirm_p0221", i8), ("heal_p0121", i8), ("heal_p0221", i8),
     ("degraded_max", f8),
     # calibration [monitoring]: P1631 at this many P1630 events in the operation cycle
     ("degrade_count", i8),
@@ -124,6 +125,8 @@ SAFETY_STATE = np.dtype([
     ("have_z", i8), ("z", f8),
     # the DTCs' debounce counters (ecu.diagnostics.dtc.debounce)
     ("p0122", i8), ("p0123", i8), ("p0222", i8), ("p0223", i8), ("p2135", i8), ("p2101", i8),
+    # P0121/P0221 (frozen track): their counters and the voltages of the last frame (NaN: none)
+    ("p0121", i8), ("p0221", i8), ("last_v1", f8), ("last_v2", f8),
     # limp-home latched (1); the FLAG_* branches met; the steps without the motor driven
     ("limp", i8), ("unsupported", i8), ("limp_steps", i8),
     # steps so far; P1630: estimator re-initialisations in the run and the step (1-based) of
@@ -134,9 +137,9 @@ SAFETY_STATE = np.dtype([
     ("mon", f8, (mon.N_S,)),
 ])
 #: Flags: the scalar ECU would take a branch of its safety monitor that the compiled path does
-#: not implement (a TPS range or correlation DTC qualifying, a pedal fault, a supply too low to
-#: drive); a run with a flag must be rerun on the scalar path (bench.fastpath does).
-FLAG_TPS_RANGE, FLAG_TPS_CORRELATION, FLAG_PEDAL, FLAG_SUPPLY = 1, 2, 4, 8
+#: not implement (a TPS range, frozen-track or correlation DTC qualifying, a pedal fault, a
+#: supply too low to drive); a run with a flag must be rerun on the scalar path (bench.fastpath does).
+FLAG_TPS_RANGE, FLAG_TPS_CORRELATION, FLAG_PEDAL, FLAG_SUPPLY, FLAG_TPS_FROZEN = 1, 2, 4, 8, 16
 #: Level 2 events that latch limp-home (P2119, P1632, P1633); P1630 re-initialises (ecu_step).
 _MON_LIMP = mon.EV_TRACKING | mon.EV_WRONG_DIRECTION | mon.EV_OSCILLATION
 
@@ -247,7 +250,7 @@ def _safety_constants(cal: Calibration, e) -> None:
     e.degraded_max = math.radians(cfg.degraded_max_deg)        # SafetyMonitor's Degraded limit
     # MonitorBounds.degrade_count: P1631 at this many P1630 events in the operation cycle
     e.degrade_count = int(mon.MonitorConfig.from_calibration(cal.get("monitoring", {})).estimator_degrade_count)
-    for code in ("P0122", "P0123", "P0222", "P0223", "P2135", "P2101"):
+    for code in ("P0122", "P0123", "P0222", "P0223", "P2135", "P2101", "P0121", "P0221"):
         setattr(e, f"confirm_{code.lower()}", dtcs[code].confirm_count)
         setattr(e, f"heal_{code.lower()}", dtcs[code].heal_count)
 
@@ -259,7 +262,9 @@ def new_state() -> np.ndarray:
 
 def new_safety_state() -> np.ndarray:
     """The safety monitor's state for :func:`ecu_step` at the start of a run (SAFETY_STATE)."""
-    return record(SAFETY_STATE)
+    ss = record(SAFETY_STATE)
+    ss[0]["last_v1"] = ss[0]["last_v2"] = math.nan          # SafetyMonitor: no frame yet
+    return ss
 
 
 def pedal_flags(ec: np.ndarray, app1: np.ndarray, app2: np.ndarray) -> int:
@@ -292,6 +297,7 @@ _monitor_step = njit(cache=False)(mon.monitor_step)
 _app_positions = njit(cache=False)(app_positions)
 _band_faults = njit(cache=False)(band_faults)
 _tracks_disagree = njit(cache=False)(tracks_disagree)
+_frozen = njit(cache=False)(frozen)
 _off_target = njit(cache=False)(off_target)
 
 
@@ -404,7 +410,8 @@ def ecu_step(ec, ss, d, st, v1, v2, r, dr, ddr, supply_V):
     e = ec[0]
     m = ss[0]
     m.steps += 1
-    # SafetyMonitor.tps_frame: range checks (P0122/3, P0222/3), correlation (P2135)
+    # SafetyMonitor.tps_frame: range checks (P0122/3, P0222/3), frozen tracks (P0121, P0221),
+    # correlation (P2135)
     low1, high1 = _band_faults(v1, e.tps_low_V, e.tps_high_V)
     low2, high2 = _band_faults(v2, e.tps_low_V, e.tps_high_V)
     m.p0122 = _debounce(m.p0122, low1, e.confirm_p0122, e.heal_p0122)
@@ -417,6 +424,14 @@ def ecu_step(ec, ss, d, st, v1, v2, r, dr, ddr, supply_V):
     a1, a2 = _track_angles(e.closed, e.low_V, e.high_V, e.rad_per_V, v1, v2)   # TpsDecoder.angles
     in1 = not (low1 or high1)
     in2 = not (low2 or high2)
+    if in1:                                   # a frozen track (P0121/P0221), in range only
+        m.p0121 = _debounce(m.p0121, _frozen(v1, m.last_v1), e.confirm_p0121, e.heal_p0121)
+    if in2:
+        m.p0221 = _debounce(m.p0221, _frozen(v2, m.last_v2), e.confirm_p0221, e.heal_p0221)
+    m.last_v1 = v1
+    m.last_v2 = v2
+    if m.p0121 >= e.confirm_p0121 or m.p0221 >= e.confirm_p0221:
+        m.unsupported |= FLAG_TPS_FROZEN
     if in1 and in2:
         m.p2135 = _debounce(m.p2135, _tracks_disagree(a1, a2, e.tps_correlation), e.confirm_p2135, e.heal_p2135)
         if m.p2135 >= e.confirm_p2135:

@@ -25,6 +25,17 @@ CODEC = Codec(dbc.load())
 DT = 1e-3
 
 
+#: A healthy sensor's noise on hand-made ETC_TPS frames (deg, common to both tracks, cycled per
+#: frame): a track that repeats its ADC code for 20 frames is frozen (P0121/P0221,
+#: ecu/diagnostics/safety.py), which a real one never does.
+TPS_DITHER_DEG = (0.0, 0.1, -0.1, 0.05, -0.05)
+
+
+def dithered(angle_deg: float, n: int) -> float:
+    """The angle of the ``n``-th hand-made TPS frame: ``angle_deg`` plus :data:`TPS_DITHER_DEG`."""
+    return angle_deg + TPS_DITHER_DEG[n % len(TPS_DITHER_DEG)]
+
+
 def make_core(controller: str = "pid", overrides: dict | None = None, dt: float = DT, **kwargs) -> EcuCore:
     """A fresh EcuCore of ``controller`` on the packaged calibration with ``overrides``
     (``section.key`` -> value, as ``ecu --set``); ``kwargs`` go to EcuCore (injections, secoc,

@@ -20,7 +20,7 @@ from dbc.transfer import app_voltages, tps_voltages
 from ecu import calibration
 from ecu.control.registry import make
 from ecu.node import SAFE_COMMAND
-from support import CODEC
+from support import CODEC, dithered
 
 DB = cantools.database.load_file(str(dbc.DBC_PATH))   # cantools itself, not our codec
 CMD = DB.get_message_by_name(dbc.MOTOR_CMD)
@@ -55,7 +55,7 @@ class Bench:
         self._send(PEDAL_ID, dbc.PEDAL, {"APP1_Voltage": a1, "APP2_Voltage": a2}, self.sent, now_s)
         self._send(SUPPLY_ID, dbc.SUPPLY, {"SupplyVoltage_V": 12.0}, self.sent, now_s)
         self.sent += 1
-        v1, v2 = tps_voltages(20.0)
+        v1, v2 = tps_voltages(dithered(20.0, self.sent))     # a healthy sensor's noise (P0121/P0221)
         return self._send(TPS_ID, dbc.TPS, {"TPS1_Voltage": v1, "TPS2_Voltage": v2}, counter, now_s)
 
     def tick(self, now_s: float):

@@ -175,6 +175,21 @@ def test_tps1_stuck_at_ground(ecu, tmp_path):
     assert state_after(state, STATE_DEGRADED, dtcs) and detail[0] == 0b10   # TPS2 in use
 
 
+def test_both_tracks_frozen(ecu, tmp_path):
+    # both frozen at their readings at 0.7 s, in range and agreeing, the valve at its 50 deg
+    # target: before P0121/P0221 the ECU stayed Normal and the valve ran to the wide-open stop
+    run, dtcs, state, detail, _ = run_plant(ecu, tmp_path / "frozen.blf", f"tps1-stuck@{FAULT_AT}",
+                                            f"tps2-stuck@{FAULT_AT}")
+    only(dtcs, "P0121", "P0221")
+    t = first_t(run, run.state == STATE_LIMP_HOME)
+    assert t == pytest.approx(FAULT_AT + 0.020, abs=1e-6)      # 20 repeated codes: the 20th frame after
+    assert set(run.state[(run.t > 0.01) & (run.t < t)]) == {STATE_NORMAL}
+    assert set(run.state[run.t >= t]) == {STATE_LIMP_HOME}
+    assert np.abs(run.duty_pct[run.t >= t]).max() == 0.0
+    assert abs(run.true_deg[-1] - 12.0) < 2.0                 # the spring holds theta0
+    assert state == STATE_LIMP_HOME and detail[0] == 0b00     # no TPS track in use (DID 0x0103)
+
+
 def test_pedal_frames_dropped(ecu, tmp_path):
     run, dtcs, state, _, _ = run_plant(ecu, tmp_path / "pedal.blf", f"pedal-drop@{FAULT_AT}")
     only(dtcs, "U0108")

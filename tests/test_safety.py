@@ -22,7 +22,7 @@ from plant.faults import parse_fault
 from plant.node import PlantSim
 from plant.params import ThrottleParams
 
-from support import CODEC, make_core
+from support import CODEC, dithered, make_core
 
 TPS_ID, PEDAL_ID, SUPPLY_ID = (CODEC.spec(n).frame_id for n in (dbc.TPS, dbc.PEDAL, dbc.SUPPLY))
 DT = 1e-3
@@ -55,14 +55,14 @@ class Run:
 
 
 def simulate(faults=(), controller="pid", scenario="step", duration=1.2, seed=1, on_tick=None,
-             overrides=None, plant_set=None) -> Run:
+             overrides=None, plant_set=None, noise_rms_deg=1.0) -> Run:
     """Lockstep in one process (bench.inprocess.lockstep), the frames encoded and decoded as on
     the bus (the crc fault included)."""
     core = new_core(controller, overrides)
     sc = scenario if isinstance(scenario, scenarios.Scenario) else scenarios.get(scenario)
     sc = dataclasses.replace(sc, duration_s=duration)
     sim = PlantSim(sc, ThrottleParams().with_overrides(plant_set or {}), seed=seed, dt=DT,
-                   faults=[parse_fault(f) for f in faults])
+                   noise_rms_deg=noise_rms_deg, faults=[parse_fault(f) for f in faults])
     rows = [(tick.k * DT, tick.true_deg, tick.status["EcuState"], tick.status["ActiveDtcCount"],
              tick.status["TargetAngle_deg"], tick.cmd["DutyCycle_pct"], tick.cmd["MotorEnable"], core.monitor.tracks)
             for tick in lockstep(core, sim, CODEC, before=on_tick)]
@@ -112,15 +112,19 @@ def test_track_out_of_range_degrades_on_the_other(fault, dtc, kept):
     assert set(run.tracks[run.t >= 0.8]) == {kept}            # never used from its first bad sample
 
 
-@pytest.mark.parametrize("fault, kept", [("tps1-stuck@0.3", 2), ("tps2-stuck@0.3", 1)])
-def test_frozen_track_is_found_when_the_valve_moves(fault, kept):
-    # frozen at its reading at 0.3 s (20 deg plus that sample's noise); at the latest the step to
-    # 50 deg at 0.5 s separates the tracks (before it, the live track's noise may already)
+@pytest.mark.parametrize("fault, dtc, kept", [("tps1-stuck@0.3", "P0121", 2), ("tps2-stuck@0.3", "P0221", 1)])
+def test_frozen_track_is_found_while_the_valve_rests(fault, dtc, kept):
+    # frozen at its reading at 0.3 s (20 deg plus that sample's noise): out after the frozen
+    # debounce (before P0121/P0221, P2135 found it once the step to 50 deg at 0.5 s separated
+    # the tracks); the step then runs Degraded on the live track, no P2135 on top (the frozen
+    # track is out already)
     run = simulate([fault])
-    assert run.confirmed() == {"P2135"}
+    assert run.confirmed() == {dtc}
     t = run.first(run.state == STATE_DEGRADED)
-    assert 0.3 < t < 0.56
+    assert t == pytest.approx(0.3 + run.core.dtcs.config(dtc).confirm_count * DT)
+    assert set(run.state[run.t >= t]) == {STATE_DEGRADED}
     assert set(run.tracks[run.t >= t]) == {kept}
+    assert np.abs(run.true_deg[run.t > 0.8] - 30.0).max() < 2.0    # the Degraded limit, on the live track
 
 
 @pytest.mark.parametrize("controller", ["sbcklf", "bc", "fuzzy-pid-ff"])
@@ -132,6 +136,58 @@ def test_p2135_never_keeps_the_wrong_track(controller, at, offset):
     assert "P2135" in run.confirmed()
     assert 2 not in set(run.tracks[run.t > float(at) + 0.02]) or run.state[-1] == STATE_LIMP_HOME
     assert run.state[-1] in (STATE_DEGRADED, STATE_LIMP_HOME)
+
+
+@pytest.mark.parametrize("controller", ["pid", "sbcklf"])
+def test_both_tracks_frozen_in_range_is_limp_home_within_the_frozen_debounce(controller):
+    """A reviewer's case: both tracks frozen at their reading at 0.8 s, after the step to 50 deg.
+    They agree, they are in range, and they sit at the target, so neither P2135 nor the tracking
+    checks see anything; before P0121/P0221 the ECU stayed Normal while the valve ran to the
+    wide-open stop (90 deg with pid, 83 deg with sbcklf). A healthy track carries tens of ADC
+    codes of noise (1 deg RMS common, 0.05 deg per track; one code is 0.0275 deg): the same
+    code twice in a row is a frozen track.
+
+    Debounce written out: the frame of tick 800 carries the frozen value (the reading at START),
+    ticks 801.. repeat it, one failed check each; the n-th failed check (tick 800 + n) confirms,
+    and that step already has no track left: LimpHome, motor off, at tick 800 + n."""
+    run = simulate(["tps1-stuck@0.8", "tps2-stuck@0.8"], controller=controller, duration=1.5)
+    t = run.first(run.state == STATE_LIMP_HOME)
+    assert t is not None, f"Normal to the end, the valve at {run.true_deg[-1]:.1f} deg"
+    n = run.core.dtcs.config("P0121").confirm_count
+    assert n == run.core.dtcs.config("P0221").confirm_count == 20
+    assert t == pytest.approx(0.8 + n * DT)
+    assert set(run.state[run.t < t]) == {STATE_NORMAL}
+    assert run.confirmed() == {"P0121", "P0221"}
+    limp = run.t >= t
+    assert set(run.state[limp]) == {STATE_LIMP_HOME}              # latched for the operation cycle
+    assert run.enable[limp].max() == 0 and np.abs(run.duty[limp]).max() == 0.0
+    # blind for 20 ms: pid's proportional term acts on the frozen sample's noise at once
+    # (6.3 deg away at the limp-home step on this seed, sbcklf 0.8 deg), then the spring takes over
+    assert np.abs(run.true_deg[(run.t >= 0.8) & (run.t < t)] - 50.0).max() < 10.0
+    assert abs(run.true_deg[-1] - 12.0) < 1.5                     # the spring: limp-home position
+
+
+def test_one_frozen_track_degrades_on_the_other_even_where_the_two_agree():
+    # tps2 frozen while the valve rests at 50 deg: the live track's noise keeps it within
+    # 2 deg of the frozen value (no P2135), and P0221 takes the frozen one out
+    run = simulate(["tps2-stuck@0.8"], duration=1.2)
+    t = run.first(run.state == STATE_DEGRADED)
+    n = run.core.dtcs.config("P0221").confirm_count
+    assert t == pytest.approx(0.8 + n * DT)
+    assert run.confirmed() == {"P0221"}
+    assert set(run.tracks[run.t >= t]) == {1}
+
+
+@pytest.mark.parametrize("controller", ["pid", "sbcklf"])
+def test_healthy_tracks_never_repeat_a_code_for_the_frozen_debounce(controller):
+    # the bound behind P0121/P0221's 20 frames, on the quietest sensor the plant has: no common
+    # noise at all, only the 0.05 deg electrical noise per track (1.8 codes RMS); two
+    # successive codes of one track are equal with probability about 1 / (sqrt(2 pi) 2.55) =
+    # 0.16, 20 in a row 1e-16
+    run = simulate(controller=controller, noise_rms_deg=0.0)
+    assert set(run.state) == {STATE_NORMAL} and run.confirmed() == set()
+    for code in ("P0121", "P0221"):
+        assert run.core.dtcs.status(code) == 0x00                  # tested, passed
 
 
 def test_both_tracks_out_means_limp_home():
@@ -231,12 +287,14 @@ def test_supply_below_6_v_is_limp_home():
 # -- P2101 ----------------------------------------------------------------------------------
 
 class FrameFeeder:
-    """Hand-made frames with correct E2E protection for an EcuCore."""
+    """Hand-made frames with correct E2E protection for an EcuCore (the TPS angle dithered as
+    a healthy sensor's noise would: support.dithered)."""
 
     def __init__(self, core: EcuCore):
         self.core = core
         self.c = {TPS_ID: 0, PEDAL_ID: 0, SUPPLY_ID: 0}
         self.out: list = []
+        self._n = 0
 
     def _send(self, fid, name, signals, now_s=None):
         c = self.c[fid]
@@ -245,7 +303,8 @@ class FrameFeeder:
         return self.out
 
     def tps(self, angle_deg, now_s=None):
-        v1, v2 = tps_voltages(angle_deg)
+        self._n += 1
+        v1, v2 = tps_voltages(dithered(angle_deg, self._n))
         return self._send(TPS_ID, dbc.TPS, {"TPS1_Voltage": v1, "TPS2_Voltage": v2}, now_s)
 
     def pedal(self, v1, v2):
@@ -477,3 +536,29 @@ def test_the_step_measurement_and_the_duty_by_hand_in_the_node_and_compiled():
         assert duty(-13.0, 12.0, 95.0) == (True, -95.0)
         assert duty(math.nan, 12.0, 95.0) == (False, 0.0)                 # never drive on NaN
         assert duty(math.inf, 12.0, 95.0) == (True, 95.0)
+
+
+def test_the_compiled_step_counts_a_frozen_track_as_the_node_and_hands_the_run_back():
+    # P0121/P0221 in ecu.fast.ecu_step: the node's check (safety.frozen) and debounce, counted
+    # per track; a run where one qualifies is flagged for the scalar path, as a range fault is
+    from ecu import fast
+    from ecu.diagnostics.safety import frozen
+
+    cal = calibration.load()
+    ec = fast.ecu_constants(cal, DT)
+    ctl = fast.compile_controller("pid", cal, DT)
+    d, st = ctl.fresh(), fast.new_state()
+    ss = fast.new_safety_state()
+    core = new_core()
+    n = core.dtcs.config("P0121").confirm_count
+    assert (ec[0]["confirm_p0121"], ec[0]["confirm_p0221"]) == (n, core.dtcs.config("P0221").confirm_count)
+    v2_live = [tps_voltages(dithered(30.0, k))[1] for k in range(n + 1)]
+    v1 = tps_voltages(30.0)[0]                                  # track 1 frozen from the first frame
+    for k in range(n + 1):
+        core.monitor.tps_frame(v1, v2_live[k])
+        fast.ecu_step(ec, ss, d, st, v1, v2_live[k], math.radians(30.0), 0.0, 0.0, 12.0)
+        assert ss[0]["p0121"] == core.dtcs.debounce("P0121") and ss[0]["p0221"] == core.dtcs.debounce("P0221")
+        flagged = bool(ss[0]["unsupported"] & fast.FLAG_TPS_FROZEN)
+        assert flagged == core.dtcs.failed("P0121") == (k >= n)  # n repeats after the first frame
+    for check in (frozen, fast._frozen):
+        assert check(1.0, 1.0) and not check(1.0, 1.0 + 2 ** -10) and not check(1.0, math.nan)

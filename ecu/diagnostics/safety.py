@@ -12,6 +12,8 @@ DTC      check                                                checked           
 =======  ===================================================  ==================  ===================
 P0122/3  TPS1 voltage below/above its fault band              every TPS frame     track 1 out
 P0222/3  TPS2 voltage below/above its fault band              every TPS frame     track 2 out
+P0121/   TPS1 / TPS2 frozen: the same ADC code as in the last  every TPS frame     that track out
+P0221    valid frame (tps_frozen, in range only)               (track in range)    (both: limp-home)
 P2135    |TPS1 angle - TPS2 angle| > tps_correlation_deg      TPS frame, both in  blamed track out,
                                                               range               or limp-home
 P2122/3  APP1 voltage below/above its fault band              every pedal frame   APP1 out
@@ -52,6 +54,16 @@ from :class:`~ecu.node.EcuCore`; their reactions latch here like the plausibilit
 A track out of its electrical band is never used, from the first such sample (no debounce is
 needed to ignore a voltage that is no angle); the debounce decides the DTC and the state.
 
+**A frozen track** (P0121, P0221): a healthy track carries tens of ADC codes of noise (the
+common 1 deg RMS is 36 codes of 0.0275 deg; even without it the 0.05 deg of electrical noise per
+track is 1.8 codes), so two successive frames with the same code are rare (1 / (sqrt(2 pi)
+sigma_diff): 0.16 per frame on the electrical noise alone) and 20 in a row (the default
+debounce, 20 ms) are 1e-16: a track that repeats its code that long is stuck (a frozen ADC, a
+sensor or gateway repeating its last value). Both tracks frozen at an agreeing, in-range value
+are invisible to every other check while the valve rests at the target: nothing in z moves,
+while the loop, blind, lets the valve wander (to the wide-open stop with an integrating law).
+A track out of range is not checked for it (its range DTC says what happened).
+
 **Which TPS track is right** when both are in range but disagree (P2135): the controller's own
 estimate cannot tell, since it is fed the mean of the two tracks and sits halfway between them.
 The monitor therefore keeps its own model-based observer, a standard Kalman filter on the
@@ -70,7 +82,7 @@ so over exactly those samples the *live* track is the one far from the estimate.
 **State machine** (``state()``, evaluated every step; EcuState in ETC_ECU_STATUS)::
 
       INIT --(TPS sample, pedal sample, supply >= min)--> NORMAL
-      NORMAL --(one TPS track or one APP track out, P2138, ETC_SUPPLY lost, P1631)--> DEGRADED
+      NORMAL --(one TPS track out or frozen, one APP track out, P2138, ETC_SUPPLY lost, P1631)--> DEGRADED
       NORMAL, DEGRADED --(both tracks out, P2135 unresolved, P2101, P2119, P1632, P1633,
                           P0606, TPS or pedal unavailable, supply < supply_min_control_V)--> LIMP_HOME
       DEGRADED, LIMP_HOME --(recovery, below)--> NORMAL
@@ -119,6 +131,8 @@ DTCS = (
     ("P0123", "Throttle position sensor 1 circuit high", True, (5, 50)),
     ("P0222", "Throttle position sensor 2 circuit low", True, (5, 50)),
     ("P0223", "Throttle position sensor 2 circuit high", True, (5, 50)),
+    ("P0121", "Throttle position sensor 1 circuit range/performance (signal frozen)", True, (20, 50)),
+    ("P0221", "Throttle position sensor 2 circuit range/performance (signal frozen)", True, (20, 50)),
     ("P2135", "Throttle position sensor 1/2 voltage correlation", True, (10, 100)),
     ("P2122", "Accelerator pedal position sensor 1 circuit low", True, (3, 10)),
     ("P2123", "Accelerator pedal position sensor 1 circuit high", True, (3, 10)),
@@ -154,6 +168,12 @@ def band_faults(v, low_V: float, high_V: float):
     """(below, above) a sensor track's fault band: the test results of its range DTCs
     (P0122/P0123, P0222/P0223, P2122/P2123, P2127/P2128). Elementwise on arrays."""
     return v < low_V, v > high_V
+
+
+def frozen(v, last) -> bool:
+    """A TPS track's voltage the same ADC code as in the last valid frame: the test result of
+    P0121/P0221 (the module docstring: a healthy track never repeats its code for long)."""
+    return v == last
 
 
 def tracks_disagree(x1, x2, limit: float):
@@ -304,6 +324,7 @@ class SafetyMonitor:
         self.tracks = 0                  # bit 0: track 1 in use, bit 1: track 2
         self._tps_seen = False
         self._tps_invalid_run = 0        # consecutive invalid TPS frames
+        self._last_v = (math.nan, math.nan)   # the voltages of the last valid TPS frame
         self._observer_ready = False
         self._res = [0.0, 0.0, 0]        # residual sums of track 1, 2 and their count
         self._window_v = (0.0, 0.0)      # the voltages at the start of the disagreement
@@ -341,14 +362,21 @@ class SafetyMonitor:
         rep("U0107", False)
         in1 = self._in_range(v1, cfg.tps_fault_low_V, cfg.tps_fault_high_V, "P0122", "P0123")
         in2 = self._in_range(v2, cfg.tps_fault_low_V, cfg.tps_fault_high_V, "P0222", "P0223")
+        last1, last2 = self._last_v
+        self._last_v = (v1, v2)
+        if in1:
+            rep("P0121", frozen(v1, last1))
+        if in2:
+            rep("P0221", frozen(v2, last2))
         a1, a2 = self.tps.angles(v1, v2)
         agree = True
-        if in1 and in2:
+        bad1, bad2 = self._latches()[:2]
+        if in1 and in2 and not (bad1 or bad2):   # a track already out has told what is wrong
             agree = not tracks_disagree(a1, a2, self._corr)
             rep("P2135", not agree)
             if not agree and self.dtcs.failed("P2135") and self.blame is None:
                 self._decide_blame()
-        bad1, bad2 = self._latches()[:2]
+            bad1, bad2 = self._latches()[:2]
         z, self.tracks = tps_measurement(in1 and not bad1, in2 and not bad2, a1, a2, self.tps.angle(v1, v2))
         # the observer: corrected only by samples that agree (or by the one trusted track)
         if self.tracks == 0:
@@ -402,8 +430,8 @@ class SafetyMonitor:
             p2135 = f("P2135")
             if not p2135:
                 self.blame = None                 # a new cycle or a clear forgets the verdict
-            bad1 = f("P0122") or f("P0123") or (p2135 and self.blame == 1)
-            bad2 = f("P0222") or f("P0223") or (p2135 and self.blame == 2)
+            bad1 = f("P0122") or f("P0123") or f("P0121") or (p2135 and self.blame == 1)
+            bad2 = f("P0222") or f("P0223") or f("P0221") or (p2135 and self.blame == 2)
             app1 = f("P2122") or f("P2123")
             app2 = f("P2127") or f("P2128")
             limp = (bad1 and bad2) or (p2135 and self.blame == 0) or f("P2101") or (app1 and app2)
