@@ -55,7 +55,7 @@ class Run:
 
 
 def simulate(faults=(), controller="pid", scenario="step", duration=1.2, seed=1, on_tick=None,
-             overrides=None, plant_set=None, noise_rms_deg=1.0) -> Run:
+             overrides=None, plant_set=None, noise_rms_deg=1.0, tps_wrap=None) -> Run:
     """Lockstep in one process (bench.inprocess.lockstep), the frames encoded and decoded as on
     the bus (the crc fault included)."""
     core = new_core(controller, overrides)
@@ -63,6 +63,8 @@ def simulate(faults=(), controller="pid", scenario="step", duration=1.2, seed=1,
     sc = dataclasses.replace(sc, duration_s=duration)
     sim = PlantSim(sc, ThrottleParams().with_overrides(plant_set or {}), seed=seed, dt=DT,
                    noise_rms_deg=noise_rms_deg, faults=[parse_fault(f) for f in faults])
+    if tps_wrap is not None:                              # a sensor fault the plant has no option for
+        sim.tps = tps_wrap(sim.tps)
     rows = [(tick.k * DT, tick.true_deg, tick.status["EcuState"], tick.status["ActiveDtcCount"],
              tick.status["TargetAngle_deg"], tick.cmd["DutyCycle_pct"], tick.cmd["MotorEnable"], core.monitor.tracks)
             for tick in lockstep(core, sim, CODEC, before=on_tick)]
@@ -562,3 +564,48 @@ def test_the_compiled_step_counts_a_frozen_track_as_the_node_and_hands_the_run_b
         assert flagged == core.dtcs.failed("P0121") == (k >= n)  # n repeats after the first frame
     for check in (frozen, fast._frozen):
         assert check(1.0, 1.0) and not check(1.0, 1.0 + 2 ** -10) and not check(1.0, math.nan)
+
+
+class _CommonModeTps:
+    """The plant's TPS with both track voltages shifted up by ``rate_V_s`` per second from
+    ``start_s`` (a ground offset of the sensor creeping in): opposite slopes turn it into
+    angle errors of opposite sign, +-22.5 deg/V, so the tracks' mean stays right and neither
+    track is. One read per tick (PlantSim.frames)."""
+
+    def __init__(self, tps, start_s, rate_V_s):
+        object.__setattr__(self, "_inner", tps)
+        object.__setattr__(self, "_shift", lambda k: max(0.0, k * DT - start_s) * rate_V_s)
+        object.__setattr__(self, "_k", 0)
+
+    def __getattr__(self, name):
+        return getattr(self._inner, name)
+
+    def __setattr__(self, name, value):                 # the fault hooks: the sensor's own
+        setattr(self._inner, name, value)
+
+    def read(self, angle_deg):
+        v1, v2 = self._inner.read(angle_deg)
+        d = self._shift(self._k)
+        object.__setattr__(self, "_k", self._k + 1)
+        return v1 + d, v2 + d
+
+
+@pytest.mark.parametrize("controller", ["pid", "sbcklf"])
+def test_a_common_mode_drift_of_both_tracks_is_never_blamed_on_one(controller):
+    """A reviewer's case: both tracks' voltages creeping up together, 0.2 V/s from 0.8 s. At
+    P2135 (D = 2 deg) the tracks are off by +-1 deg each, so their mean residuals against the
+    observer are +-D/2 + c, c the observer's error plus the common noise's mean over the
+    window, and the verdict's margin test |r1| - |r2| >= margin is 2|c| >= margin: c measured
+    0.53 deg RMS over 36 such verdicts (max 1.21), so the old 1 deg margin kept one drifting
+    track, Degraded, in 14 of 36 runs (here, seeds 8-13 of pid and sbcklf: 7 of 12), the valve
+    wandering on with it (4.5 deg/s). 3 deg asks 2.8 standard deviations of c: cannot tell,
+    LimpHome."""
+    kept = []
+    for seed in range(8, 14):
+        run = simulate(controller=controller, seed=seed, duration=1.1,
+                       tps_wrap=lambda tps: _CommonModeTps(tps, 0.8, 0.2))
+        assert "P2135" in run.confirmed()
+        t = run.first(run.state != STATE_NORMAL)
+        assert 0.8 < t < 1.1
+        kept.append((seed, int(run.state[-1]), set(run.tracks[run.t > t])))
+    assert all(state == STATE_LIMP_HOME for _, state, _ in kept), kept

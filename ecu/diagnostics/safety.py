@@ -73,7 +73,11 @@ model alone, and the mean residual of each track against it is accumulated over 
 disagreement (the common noise averages out: 1 deg RMS over 10 samples is 0.3 deg). When P2135
 qualifies, the track whose mean residual is within ``observer_max_residual_deg`` while the
 other's exceeds it by ``observer_margin_deg`` is kept; otherwise the monitor cannot tell and
-the ECU goes to limp-home. One case comes first: a track whose voltage did not change once
+the ECU goes to limp-home. The margin (3 deg) is set by what both residuals share, an error c of
+0.53 deg RMS (the common noise's mean and the observer's own error): with both tracks off by
+half the disagreement D (a common-mode voltage shift, which the opposite slopes make +-D/2 in
+angle) the residuals are +-D/2 + c and differ in magnitude by 2c only, so a margin of 1 deg
+blamed one of two drifting tracks in about 40 % of such faults. One case comes first: a track whose voltage did not change once
 over the disagreement while the other's did is frozen (a healthy track carries tens of ADC
 codes of noise) and is the one blamed. That matters for a track stuck while the valve rests:
 the tracks then disagree only when the live track's noise takes it away from the frozen value,
@@ -214,7 +218,7 @@ class SafetyConfig:
     tps_correlation_deg: float = 2.0
     app_correlation: float = 0.05
     observer_max_residual_deg: float = 1.5
-    observer_margin_deg: float = 1.0
+    observer_margin_deg: float = 3.0
     tracking_error_deg: float = 8.0
     supply_low_V: float = 10.0
     supply_high_V: float = 16.0
