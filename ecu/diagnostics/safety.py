@@ -129,7 +129,7 @@ TPS_DEADLINES = ("cyclic", "always", "off")
 
 #: (code, description, warning lamp, default [confirm, heal]) of every DTC the ECU supports.
 #: The counts are in checks of the DTC's own rate (table above): TPS frames and control steps
-#: every 1 ms, pedal and supply frames every 10 ms. ``[safety] debounce_CODE`` overrides them.
+#: every 1 ms, pedal frames every 2 ms, supply frames every 10 ms. ``[safety] debounce_CODE`` overrides them.
 DTCS = (
     ("P0122", "Throttle position sensor 1 circuit low", True, (5, 50)),
     ("P0123", "Throttle position sensor 1 circuit high", True, (5, 50)),
