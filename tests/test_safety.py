@@ -180,6 +180,17 @@ def test_one_frozen_track_degrades_on_the_other_even_where_the_two_agree():
     assert set(run.tracks[run.t >= t]) == {1}
 
 
+def test_the_frozen_track_debounce_is_a_calibration():
+    # a sensor bridge whose ADC holds its code at rest longer than the plant's sensors needs a
+    # longer count: [safety] debounce_P0221 (as every DTC's), here 45 frames written out
+    # (both tracks frozen, so that no P2135 comes first)
+    run = simulate(["tps1-stuck@0.8", "tps2-stuck@0.8"], duration=1.2,
+                   overrides={"safety.debounce_P0121": "[45, 50]", "safety.debounce_P0221": "[45, 50]"})
+    assert run.core.dtcs.config("P0121").confirm_count == run.core.dtcs.config("P0221").confirm_count == 45
+    assert run.first(run.state == STATE_LIMP_HOME) == pytest.approx(0.8 + 45 * DT)
+    assert run.confirmed() == {"P0121", "P0221"}
+
+
 @pytest.mark.parametrize("controller", ["pid", "sbcklf"])
 def test_healthy_tracks_never_repeat_a_code_for_the_frozen_debounce(controller):
     # the bound behind P0121/P0221's 20 frames, on the quietest sensor the plant has: no common
