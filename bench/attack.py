@@ -46,7 +46,7 @@ import can
 import isotp
 
 import dbc
-from dbc import mdf, secoc
+from dbc import secoc
 from dbc.bus import open_bus
 from dbc.cli import UsageError
 
@@ -162,13 +162,13 @@ class Attacker:
                 f"{supplies} spoofed {dbc.SUPPLY} frames (valid CRC and counter, 5.5 V)")
 
     def replay(self, log: Path, ids: set[int] | None) -> str:
-        mdf.need(log)
-        try:
-            with mdf.half_built_freed(), can.LogReader(log) as reader:
-                frames = [m for m in reader if not m.is_error_frame and not m.is_remote_frame
-                          and (ids is None or m.arbitration_id in ids)]
-        except Exception as exc:
-            raise UsageError(f"cannot read log {log}: {exc}") from None
+        from bench.logs import LogFrames      # (how every reader of logs here reads a file)
+
+        source = LogFrames(log)
+        frames = [m for m in source if not m.is_error_frame and not m.is_remote_frame
+                  and (ids is None or m.arbitration_id in ids)]
+        if source.unreadable and not source.frames:
+            raise source.nothing_read()
         if not frames:
             raise UsageError(f"{log}: no frames to replay")
         end = self._end()

@@ -184,12 +184,22 @@ class LogFrames:
         self.error: str | None = None       # the first reason a frame could not be read
         if self.path.is_dir():              # (python-can: 'No read support for unknown log format ""')
             raise UsageError(f"cannot read log {self.path}: it is a directory")
+        if self.path.is_file() and self.path.stat().st_size == 0:   # (BLF: 'unpack requires a buffer ...')
+            raise UsageError(f"cannot read log {self.path}: the file is empty")
         mdf.need(self.path)
         try:
             with mdf.half_built_freed():
                 self._reader = can.LogReader(self.path)
-        except Exception as exc:   # python-can raises ValueError, OSError, struct errors, ...
+        except OSError as exc:
             raise UsageError(f"cannot read log {self.path}: {reason(exc)}") from None
+        except Exception as exc:   # python-can raises ValueError, struct errors, ... on a file not of its format
+            raise UsageError(f"cannot read log {self.path}: not a {self.path.suffix} log python-can can read "
+                             f"({reason(exc)})") from None
+
+    def nothing_read(self) -> UsageError:
+        """The error for a log of which not one frame could be read (every line or object
+        unreadable), with the first reason."""
+        return UsageError(f"cannot read log {self.path}: no frame in it could be read (the first: {self.error})")
 
     def __iter__(self):
         reader = self._reader
@@ -521,7 +531,7 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
     frames = source.frames
     if source.unreadable:               # a malformed line skipped, or a corrupt file: what was read
         if not truth_c:
-            raise UsageError(f"cannot read log {path}: {source.error}")
+            raise source.nothing_read()
         bad["unreadable"] = source.unreadable
     if source.lost:                     # the frames a truncated BLF file lacks
         bad["truncated"] = source.lost

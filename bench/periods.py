@@ -101,7 +101,7 @@ def _read(path: Path):
     source = LogFrames(path)
     messages = list(source)
     if source.unreadable and not messages:
-        raise UsageError(f"cannot read log {path}: {source.error}")
+        raise source.nothing_read()
     return messages, source
 
 

@@ -932,6 +932,21 @@ def test_analyze_bad_input_is_one_line(tmp_path, here):
             assert len(proc.stderr.splitlines()) == 1, proc.stderr
 
 
+def test_a_log_python_can_cannot_read_says_why_in_words(tmp_path, here):
+    # python-can's own reasons alone: an empty .blf was 'unpack requires a buffer of 72 bytes', a
+    # candump .log of junk lines 'not enough values to unpack (expected 3, got 2)'
+    empty, junk, text = tmp_path / "empty.blf", tmp_path / "junk.log", tmp_path / "text.blf"
+    empty.write_bytes(b"")
+    junk.write_text("junk line\nmore junk\n")
+    text.write_text("this is not a BLF file, but long enough for its header to be read from it\n" * 4)
+    for args in (("analyze",), ("periods",), ("attack", "replay", *fresh_bus(), "--log")):
+        assert_one_line_error(here("bench", *args, str(empty)), f"cannot read log {empty}: the file is empty")
+        assert_one_line_error(here("bench", *args, str(junk)),
+                              f"cannot read log {junk}: no frame in it could be read (the first: ")
+        assert_one_line_error(here("bench", *args, str(text)), f"cannot read log {text}: not a .blf log python-can "
+                                                                "can read (")
+
+
 def test_a_truncated_mf4_log_is_one_line_and_nothing_else(tmp_path):
     # asammdf leaves a half-built MDF4 behind when a cut file fails to open; its __del__ printed
     # "Exception ignored in ... MDF4.__del__" and a traceback after the one-line error
