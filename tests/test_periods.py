@@ -230,7 +230,7 @@ def test_subcommand_prints_the_report(capture, capsys):
     (lambda d: d, "is a directory"),
     (lambda d: _write(d / "garbage.blf", b"not a BLF file at all" * 10), "cannot read log"),
     (lambda d: _write(d / "notes.txt", b"hello\n"), "unknown log format"),
-    (lambda d: _write(d / "empty.log", b""), "no CAN frames"),
+    (lambda d: _write(d / "empty.log", b""), "the file is empty"),
 ])
 def test_bad_files_are_one_line_errors(tmp_path, capsys, make, needle):
     path = make(tmp_path)
