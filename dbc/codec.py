@@ -321,8 +321,8 @@ class AliveCounter:
 
     The tolerance is E2E_P02Check's MaxDeltaCounter as it stands at a call: ``max_delta``
     (MaxDeltaCounterInit + 1, the call's own increment) right after a valid frame or a
-    WRONG_SEQUENCE, one more for every REPEATED frame since (the counter goes up at every call,
-    at most to 15). After a WRONG_SEQUENCE the received counter is taken as the last valid one (a sender
+    WRONG_SEQUENCE, one more for every REPEATED frame since and every frame with a wrong CRC
+    (:meth:`wrong_crc`; the counter goes up at every call, at most to 15). After a WRONG_SEQUENCE the received counter is taken as the last valid one (a sender
     that restarted is followed at once): E2E_P02Check with a SyncCounterInit above 0, whose
     SYNC frames after the jump (mapped to E2E_P_OK by E2E_P02MapStatusToSM) are OK or
     OK_SOME_LOST here. tests/test_dbc.py compares it state for state with the rule written out.
@@ -365,3 +365,10 @@ class AliveCounter:
         if delta <= tolerance:
             return self.OK_SOME_LOST
         return self.WRONG_SEQUENCE
+
+    def wrong_crc(self) -> None:
+        """A frame of the stream that failed its CRC check (its counter not read): E2E_P02Check
+        raises MaxDeltaCounter at that call too (WRONGCRC), so the next valid frame may be one
+        more counter ahead, as after a REPEATED one."""
+        if self.last is not None and self._tolerance < 15:
+            self._tolerance += 1

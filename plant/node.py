@@ -364,6 +364,8 @@ class PlantNode:
                                    or ep.verify(msg.arbitration_id, bytes(msg.data)) != sec.OK):
                 return self._unauthentic(stamp)
             self._auth_run = 0
+            if exc.kind == "checksum":
+                self._cmd_alive.wrong_crc()           # (E2E_P02Check's WRONGCRC call)
             return {}
         if ep is not None and ep.verify(msg.arbitration_id, bytes(msg.data)) != sec.OK:
             return self._unauthentic(stamp)

@@ -146,3 +146,29 @@ def test_the_plant_applies_the_safe_command_and_drops_a_repeated_one():
     repeated = b.core.encode(dbc.MOTOR_CMD, {"MotorEnable": 1, "DutyCycle_pct": 50.0}, 6)
     assert take(repeated) is None and plant.faults.repeated == 1 and plant.faults.auth == 0
     assert take(b.core.encode(dbc.MOTOR_CMD, {"MotorEnable": 1, "DutyCycle_pct": 50.0}, 6))["DutyCycle_pct"] == 50.0
+
+
+def test_frames_with_a_wrong_crc_widen_the_ecus_counter_tolerance_as_e2e_p02check_does():
+    """E2E_P02Check raises MaxDeltaCounter at every call, a frame with a wrong CRC included
+    (WRONGCRC), and sets it back to MaxDeltaCounterInit (1) on a valid frame; the first call
+    after a valid one allows 2. Written out for the ETC_TPS counters 0..5, two frames with a
+    wrong CRC (6, 7), then 9: MaxDeltaCounter 1 + 3 = 4 at 9, delta 4, OKSOMELOST (no sequence
+    fault; the ECU said WRONG_SEQUENCE, taking only a fixed 2); then 14: delta 5 > 2, WRONGSEQUENCE."""
+    b = Bench()
+    now = 10.0
+    for k in range(6):
+        now += 1e-3
+        b.tps(k, now)
+    for k in (6, 7):                                   # the MAC leaves the CRC byte out: still authentic
+        now += 1e-3
+        v1, v2 = tps_voltages(dithered(20.0, 100 + k))
+        data = bytearray(b.plant.protect(TPS_ID, CODEC.encode(dbc.TPS, {"TPS1_Voltage": v1, "TPS2_Voltage": v2}, k)))
+        data[0] ^= 0xFF
+        b._keep(b.core.handle(TPS_ID, bytes(data), now))
+    assert b.core.faults.checksum == 2 and b.core.faults.sequence == 0
+    now += 1e-3
+    b.tps(9, now)
+    assert b.core.faults.sequence == 0
+    now += 1e-3
+    b.tps(14, now)
+    assert b.core.faults.sequence == 1

@@ -361,6 +361,13 @@ class P02Check:
             self.mdc, self.last = self.init, counter
         return "WRONGSEQUENCE"
 
+    def wrong_crc(self) -> str:
+        """A call whose data fails the CRC: MaxDeltaCounter goes up (every call's increment), and
+        the check ends there, the state otherwise untouched."""
+        if self.mdc < 15:
+            self.mdc += 1
+        return "WRONGCRC"
+
 
 @pytest.mark.parametrize("max_delta", [1, 2, 3])
 def test_alive_counter_agrees_with_e2e_p02check_state_for_state(max_delta):
@@ -378,12 +385,20 @@ def test_alive_counter_agrees_with_e2e_p02check_state_for_state(max_delta):
         ref, ac = P02Check(max_delta - 1), AliveCounter(max_delta=max_delta)
         c = rng.randrange(16)
         for _ in range(60):
-            want, got = ref.check(c), ac.check(c)
-            if want == "SYNC":                 # mapped to E2E_P_OK: new data, a valid frame
-                assert got in ("OK", "OK_SOME_LOST"), (want, got)
+            if rng.random() < 0.15:            # a frame whose CRC fails (its counter unread)
+                ref.wrong_crc(), ac.wrong_crc()
             else:
-                assert got == same[want], (want, got)
+                want, got = ref.check(c), ac.check(c)
+                if want == "SYNC":             # mapped to E2E_P_OK: new data, a valid frame
+                    assert got in ("OK", "OK_SOME_LOST"), (want, got)
+                else:
+                    assert got == same[want], (want, got)
             c = (c + rng.choice([0, 0, 1, 1, 1, 1, 2, 3, 4, rng.randrange(16)])) % 16
     ac = AliveCounter(max_delta=2)
     assert [ac.check(c) for c in (5, 5, 8, 8, 8, 12)] == ["INITIAL", "REPEATED", "OK_SOME_LOST", "REPEATED",
                                                          "REPEATED", "OK_SOME_LOST"]
+    # two frames with a wrong CRC between 5 and 8: E2E_P02Check's MaxDeltaCounter is 1 + 3 at 8
+    ac = AliveCounter(max_delta=2)
+    assert ac.check(5) == "INITIAL"
+    ac.wrong_crc(), ac.wrong_crc()
+    assert ac.check(8) == "OK_SOME_LOST" and ac.check(12) == "WRONG_SEQUENCE"

@@ -310,6 +310,8 @@ class EcuCore:
                 if verdict != sec.OK or not ep.synced:
                     return self._unauthentic(frame_id, verdict, now_s)
                 self._authentic(frame_id)
+            if exc.kind == "checksum" and frame_id in self._alive:
+                self._alive[frame_id].wrong_crc()     # (E2E_P02Check's WRONGCRC call)
             if frame_id == self._tps_id:
                 out = self._tps_arrival(now_s, (self.step_counter + 1) & 0xF)
                 self.step_counter = (self.step_counter + 1) & 0xF
