@@ -146,13 +146,19 @@ def test_healing_after_m_passes_keeps_the_history_bits():
     assert m.active_count() == 0             # confirmed but no longer active
 
 
-def test_operation_cycles_pending_aging_and_lamp():
+def failed_healed_next_cycle():
+    """A memory whose P2135 confirmed and healed in one cycle, then a new operation cycle."""
     m = memory()
     for _ in range(N):
         m.report("P2135", True)
     for _ in range(M):
         m.report("P2135", False)
     m.start_operation_cycle()
+    return m
+
+
+def test_operation_cycles_pending_aging_and_lamp():
+    m = failed_healed_next_cycle()
     assert m.status("P2135") == PDTC | CDTC | TFSLC | WIR | TNCTOC   # pending until a good cycle
     m.start_operation_cycle()                # a cycle without any result: nothing changes
     assert m.status("P2135") == PDTC | CDTC | TFSLC | WIR | TNCTOC
@@ -264,12 +270,7 @@ def test_a_test_completed_in_a_cycle_a_power_cut_ends_still_clears_pending():
     when ``stored_revision`` changes; killed after that pass, the image it wrote must say the
     test completed, so that power-up ends cycle 2 as a completed, passed one: pendingDTC 0,
     and the cycle counted for aging and the lamp (here as a clean exit's image does)."""
-    m = memory()
-    for _ in range(N):
-        m.report("P2135", True)
-    for _ in range(M):
-        m.report("P2135", False)
-    m.start_operation_cycle()
+    m = failed_healed_next_cycle()
     assert m.status("P2135") == PDTC | CDTC | TFSLC | WIR | TNCTOC        # cycle 2: pending
     written, revision = m.to_dict(), m.stored_revision
     for _ in range(M):
