@@ -30,6 +30,22 @@ TABLE_METRICS = METRICS + (("demand_rms_deg", "RMS vs demand"), ("demand_max_deg
 TEST_TITLES = {"test1": "Test 1 (trapezium)", "test2": "Test 2 (sine)"}
 
 
+
+#: The files a sweep writes in its folder besides its records (``--json``, default sweep.json).
+TABLE, WORST_SH, WORST_JSON = "table.txt", "worst.sh", "worst.json"
+
+
+def box_path(out: Path, test: str) -> Path:
+    """The box plot of ``test`` (:func:`box_plots`)."""
+    return out / f"box-{test}.png"
+
+
+def outputs(out: Path, tests) -> dict[Path, str]:
+    """Every file a sweep of ``tests`` writes in ``out`` besides its records: what each one is."""
+    return {out / TABLE: "the sweep's table", out / WORST_SH: "the sweep's worst-sample commands",
+            out / WORST_JSON: "the sweep's worst samples", **{box_path(out, t): "a figure of the sweep" for t in tests}}
+
+
 def summary(values) -> tuple[float, float, float]:
     """(median, p95, worst) of the finite values (NaN, NaN, NaN if there are none)."""
     a = np.asarray([v for v in values if v is not None], dtype=float)
@@ -119,7 +135,7 @@ def box_plots(records: list[dict], out: Path) -> list[Path]:
         fig.suptitle(f"{TEST_TITLES.get(test, test)}: {n} plant variants (boxes: quartiles, whiskers: "
                      f"5-95 %, dots beyond)", fontsize=10)
         fig.tight_layout()
-        path = out / f"box-{test}.png"
+        path = box_path(out, test)
         fig.savefig(path, dpi=110)
         plt.close(fig)
         paths.append(path)
@@ -176,8 +192,8 @@ def worst_samples(records: list[dict], ecu_set: dict | None, duration_s: float |
         lines.append(f"# {w['controller']} {w['test']}: sample {w['sample']}, RMS {w['rms_deg']:.4f}, "
                      f"MAX {w['max_deg']:.4f} deg")
         lines.append(w["command"])
-    write_file(out / "worst.sh", "\n".join(lines) + "\n")
+    write_file(out / WORST_SH, "\n".join(lines) + "\n")
     from bench.report import sanitize
 
-    write_file(out / "worst.json", json.dumps(sanitize(worst), indent=1) + "\n")
+    write_file(out / WORST_JSON, json.dumps(sanitize(worst), indent=1) + "\n")
     return worst

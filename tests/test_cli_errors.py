@@ -328,6 +328,17 @@ def test_an_experiment_json_that_is_one_of_its_own_logs_or_figures_is_refused(ca
     assert_one_line(rc, err, "is the bus log of pid-step-seed0")
 
 
+def test_a_sweep_json_that_is_one_of_its_own_outputs_is_refused(capsys, tmp_path):
+    # etc-bench sweep --json OUT/table.txt: the records were written, then the table over them
+    out = tmp_path / "out"
+    for name, what in (("table.txt", "the sweep's table"), ("worst.sh", "the sweep's worst-sample commands"),
+                       ("box-test1.png", "a figure of the sweep")):
+        rc, err = bench_main(capsys, "sweep", "--n", "1", "--controllers", "pid", "--tests", "test1",
+                             "--out", str(out), "--json", str(out / name), "--no-progress")
+        assert_one_line(rc, err, f"--json {out / name}: is {what}")
+        assert " runs in " not in err and not (out.exists() and any(out.iterdir()))   # nothing run, nothing written
+
+
 def test_a_duration_shorter_than_one_tick_is_refused(capsys, here, tmp_path):
     # --duration 1e-9 rounds to no tick: the plant did its start-up handshake, said "0 ticks" and
     # exited 0, and etc-bench run scored that one step ("target lag behind the demand nan ms")

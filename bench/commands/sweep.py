@@ -103,6 +103,10 @@ def _do_sweep(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     out = Path(args.out)
+    if args.json:                             # (the records would be written over by, or over, another)
+        what = {p.resolve(): w for p, w in sweep_report.outputs(out, tests).items()}.get(Path(args.json).resolve())
+        if what is not None:
+            raise UsageError(f"--json {args.json}: is {what} (written by the sweep too)")
     if args.bench:
         from bench import sweep_checks
 
@@ -122,7 +126,7 @@ def _do_sweep(args: argparse.Namespace) -> int:
     write_file(json_path, json.dumps(sanitize(records), indent=1) + "\n")
     table = sweep_report.table(records, n, args.seed, space)
     print(table)
-    write_file(out / "table.txt", table + "\n")
+    write_file(out / sweep_report.TABLE, table + "\n")
     figures = sweep_report.box_plots(records, out)
     worst = sweep_report.worst_samples(records, ecu_set, args.duration, out)
     print("\nworst sample per controller and test (J = RMS + 0.25 MAX), rerun alone over the bus with:")
