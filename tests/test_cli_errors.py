@@ -822,7 +822,8 @@ def test_uds_ids_are_11_bit_distinct_and_used_by_nothing_else(tmp_path, here):
                             ("uds.functional_id=176", "uds.functional_id 0xB0 clashes with the DBC's ETC_TPS on 0xB0"),
                             ("uds.functional_id=1536", "xcp.cmd_id 0x600 clashes with uds.functional_id on 0x600"),
                             ("xcp.res_id=2015", "xcp.res_id 0x7DF clashes with uds.functional_id on 0x7DF"),
-                            ("uds.request_id=4096", "uds.request_id must be an 11-bit identifier"),
+                            ("uds.request_id=4096", "uds.request_id must be an 11-bit identifier (0..0x7FF), "
+                                                    "got 4096 (0x1000)"),
                             ("uds.response_id=176", "uds.response_id 0xB0 clashes with the DBC's ETC_TPS on 0xB0")))
     assert_one_line_error(here("ecu", *fresh_bus(), "--set", "uds.functional_id=2016"),
                           "uds.functional_id 0x7E0 clashes with uds.request_id")
