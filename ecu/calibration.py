@@ -172,9 +172,10 @@ def check_can_ids(section_name: str, values: Mapping[str, Any], taken: Mapping[i
     """
     blocks = blocks or {}
     for key, value in values.items():
-        if not (_is_whole(value) and 0 <= value <= MAX_BASE_ID):
-            whole = _is_whole(value)          # (a --set value comes as a float: 5000, not 5000.0)
-            shown = repr(value) if not whole else f"{int(value)}" + (f" (0x{int(value):X})" if value >= 0 else "")
+        whole = _is_whole(value)
+        if not (whole and 0 <= value <= MAX_BASE_ID):
+            # (a --set value comes as a float: shown 5000 (0x1388), not 5000.0)
+            shown = (f"{int(value)}" + (f" (0x{int(value):X})" if value >= 0 else "")) if whole else repr(value)
             raise CalibrationError(f"{section_name}.{key} must be an 11-bit identifier (0..0x{MAX_BASE_ID:X}), "
                                    f"got {shown}")
     spans = {}

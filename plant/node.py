@@ -84,7 +84,7 @@ from plant.body import ThrottleBody
 from plant.noise import make_noise
 from plant.params import ThrottleParams
 from plant.faults import Fault
-from plant.scenarios import MODES, Scenario
+from plant.scenarios import MODES, TICK_S, Scenario
 from plant.sensors import PedalSensor, TpsSensor
 
 log = logging.getLogger(__name__)
@@ -135,7 +135,7 @@ class PlantSim:
     """Throttle body + sensors + pedal scenario, stepped tick by tick (no bus, no clock)."""
 
     def __init__(self, scenario: Scenario, params: ThrottleParams, seed: int = 0,
-                 noise: str = "bimodal", noise_rms_deg: float = 1.0, dt: float = 1e-3,
+                 noise: str = "bimodal", noise_rms_deg: float = 1.0, dt: float = TICK_S,
                  faults: tuple[Fault, ...] | list[Fault] = ()):
         self.scenario = scenario
         self.params = params

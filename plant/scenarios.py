@@ -55,7 +55,7 @@ class ScenarioError(ValueError):
     """An unknown scenario or an unusable CSV file (one-line message)."""
 
 
-#: The plant's tick: its ETC_TPS frames' period, one control step of the ECU
+#: The plant's tick (PlantSim's default dt): its ETC_TPS frames' period, one control step of the ECU
 TICK_S = 1e-3
 
 
