@@ -226,6 +226,11 @@ def run(spec: RunSpec, out_dir: str | Path, timeout_s: float = 600.0) -> RunResu
     ecu_cmd = [*bus_args, "--controller", spec.controller, "--peer-timeout", "30"]
     for key, value in protocol(spec.controller, spec.scenario).items():   # the paper's Remark 5
         ecu_cmd += ["--set", f"{key}={value}"]
+    if spec.mode == "lockstep":
+        # the plant paces its ETC_TPS frames by the ECU's answers, not by the wall clock: only the
+        # backstop applies (ecu.node.watchdog: the cyclic guess can take a lockstep plant that a
+        # loaded host slows to real time for a cyclic sender, and trip on its next pause)
+        ecu_cmd += ["--set", "safety.tps_deadline=backstop"]
     for item in spec.ecu_set:                      # after the protocol: the user's own win
         ecu_cmd += ["--set", item]
     for item in spec.injects:

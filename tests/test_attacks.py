@@ -37,7 +37,10 @@ class Bench:
         self.bus = ["-i", "udp_multicast", "-c", group, "--port", str(port)]
         self.log = tmp / "plant.blf"
         self.plant = self.attacker = None
-        self.ecu = Node("ecu", [*self.bus, "--controller", "pid", "--set", "uds.rng_seed=5"], tmp / "ecu.err")
+        # the plant is a lockstep one: its ETC_TPS deadline is the backstop (ecu.node.watchdog;
+        # slowed to real time by the attack's load it could pass for a cyclic sender)
+        self.ecu = Node("ecu", [*self.bus, "--controller", "pid", "--set", "uds.rng_seed=5",
+                                "--set", "safety.tps_deadline=backstop"], tmp / "ecu.err")
         first = self.ecu.first_line(120)
         if not first.startswith("ecu: controller"):
             self.ecu.stop(grace_s=0)                   # (the fixture's teardown never comes)

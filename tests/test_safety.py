@@ -435,6 +435,18 @@ def test_a_sender_off_its_cycle_is_held_to_the_backstop_only():
     assert core.tick(t_last + 10.0) == [] and core.next_deadline() is None
 
 
+def test_backstop_mode_holds_even_a_sender_on_its_cycle_to_the_backstop_only():
+    # a lockstep plant slowed to real time by a loaded host can keep the 1 ms cycle for a while
+    # (ecu.node.watchdog): told that its sender is one, the ECU gives it the backstop, 1 s
+    core, f, t_last = primed(1e-3, {"safety.tps_deadline": "backstop"})
+    assert core.tps_cyclic                                     # the timing alone says cyclic ...
+    assert core.tick(t_last + 0.002) == [] and core.tick(t_last + 0.5) == []
+    assert core.next_deadline() == pytest.approx(t_last + 1.0)   # ... the mode says backstop
+    assert core.state == STATE_NORMAL and core.faults.timeout == 0
+    assert core.tick(t_last + 1.0)[0][1] == SAFE_COMMAND
+    assert core.state == STATE_LIMP_HOME
+
+
 def test_repeated_tps_frame_triggers_nothing():
     core, f, _ = primed(1e-3)
     steps = core.steps

@@ -124,8 +124,9 @@ from ecu.sensing import TpsDecoder, tps_measurement
 STATE_INIT, STATE_NORMAL, STATE_DEGRADED, STATE_LIMP_HOME = 0, 1, 2, 3
 STATE_NAMES = ("Init", "Normal", "Degraded", "LimpHome")
 
-#: ``[safety] tps_deadline``: when the ETC_TPS timeout is supervised on the wall clock.
-TPS_DEADLINES = ("cyclic", "always", "off")
+#: ``[safety] tps_deadline``: when the ETC_TPS timeout is supervised on the wall clock
+#: (ecu.node.watchdog): while the frames keep their cycle, always, never (the backstop only), off.
+TPS_DEADLINES = ("cyclic", "always", "backstop", "off")
 
 #: (code, description, warning lamp, default [confirm, heal]) of every DTC the ECU supports.
 #: The counts are in checks of the DTC's own rate (table above): TPS frames and control steps

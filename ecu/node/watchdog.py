@@ -22,7 +22,14 @@ pauses whenever the operating system or its own log writer holds it up (a .blf c
 takes 4-5 ms, every ~800 ticks): such a sender is only held to the backstop ``tps_backstop_s``
 (1 s), so a pause of the simulation does not read as a lost sensor. ``tps_deadline = "always"``
 holds any sender to the short deadline (a killed lockstep plant then gets its safe command
-within 3 ms too), ``"off"`` to none.
+within 3 ms too), ``"backstop"`` any sender to the backstop only, ``"off"`` to none.
+
+The guess has a blind spot: a lockstep plant that a loaded host slows to about real time keeps
+the cycle's mean and median for a while, and a pause of it then trips the short deadline. Its
+intervals scatter (0.4-2 ms) where a realtime plant's sit on the cycle, but on a host so loaded
+that the realtime plant too is held up for whole scheduler slices (4 ms) the two look alike.
+Where the sender is known to be a lockstep plant, say so: ``"backstop"`` (etc-bench's runs and
+the attack tests do; ecu/diagnostics/safety.py lists the modes).
 
 **Before the first frame** of an operation cycle (the node's start, an ECUReset) the deadline
 runs from the cycle's first clock tick: a sender silent from the start times out
@@ -38,8 +45,7 @@ from __future__ import annotations
 
 import collections
 
-__all__ = ["CYCLIC_WINDOW", "CYCLIC_MEAN_TOLERANCE", "CYCLIC_MEDIAN_TOLERANCE", "DEADLINE_MODES",
-           "TpsWatchdog"]
+__all__ = ["CYCLIC_WINDOW", "CYCLIC_MEAN_TOLERANCE", "CYCLIC_MEDIAN_TOLERANCE", "TpsWatchdog"]
 
 #: The ETC_TPS frames count as cyclic when, over the last CYCLIC_WINDOW intervals, the mean is
 #: within CYCLIC_MEAN_TOLERANCE of their cycle time and the median within
@@ -50,16 +56,13 @@ CYCLIC_WINDOW = 32
 CYCLIC_MEAN_TOLERANCE = 0.1
 CYCLIC_MEDIAN_TOLERANCE = 0.25
 
-#: ``[safety] tps_deadline`` values.
-DEADLINE_MODES = ("cyclic", "always", "off")
-
 
 class TpsWatchdog:
     """The ETC_TPS deadline of one operation cycle.
 
     ``cycle_s`` is the frame's GenMsgCycleTime; ``timeout_s`` the short deadline
     (``tps_timeout_cycles`` cycle times), ``backstop_s`` the one for a sender that does not keep
-    its cycle, ``mode`` one of :data:`DEADLINE_MODES`.
+    its cycle, ``mode`` one of :data:`ecu.diagnostics.safety.TPS_DEADLINES`.
     """
 
     def __init__(self, cycle_s: float, timeout_s: float, backstop_s: float, mode: str = "cyclic",
@@ -117,7 +120,7 @@ class TpsWatchdog:
         mode = self.mode
         if mode == "off":
             return None
-        if mode == "always" or self.cyclic:
+        if mode == "always" or (self.cyclic and mode == "cyclic"):
             return self.timeout_s
         return self.backstop_s
 
