@@ -70,7 +70,7 @@ def fuzzy_surfaces(cal, path: Path) -> None:
     from ecu.control.backstepping import fuzzy_config
     from ecu.control.fuzzy import FuzzyTuner
 
-    s = FuzzyTuner(fuzzy_config(cal["sbcklf"])).surfaces(41, 41, span=1.2)
+    s = FuzzyTuner(fuzzy_config(cal, "sbcklf")).surfaces(41, 41, span=1.2)
     e, de = np.meshgrid(np.degrees(s.e1), np.degrees(s.de1))
     fig = plt.figure(figsize=(11, 4.8))
     for i, (k, label) in enumerate(((s.k1, "k1"), (s.k2, "k2"))):

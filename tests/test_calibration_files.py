@@ -62,3 +62,16 @@ def test_calibration_file_lies_within_the_a2l_limits(path):
     assert seen == set(limits)
     assert outside == []
     check_limits(calibration.load(path))
+
+
+@pytest.mark.parametrize("controller, key", [("stbc", "stbc.fuzzy_k1_peaks"), ("sbcklf", "sbcklf.fuzzy_k2_peaks"),
+                                             ("fuzzy-pid-ff", "fuzzy-pid-ff.fuzzy_kp_pct"),
+                                             ("fuzzy-pid-ff", "fuzzy-pid-ff.fuzzy_kid_pct")])
+def test_a_fuzzy_setting_the_build_refuses_is_named_by_its_calibration_key(controller, key):
+    # the ValueError is the ECU's one-line start-up error: it names what the user typed
+    # (--set, a calibration file), not the tuner's field (k1_peaks)
+    cal = calibration.load(overrides={key: "60, 50, 45"})
+    with pytest.raises(ValueError) as err:
+        make(controller, cal, 1e-3)
+    assert str(err.value).startswith(f"{key} must be strictly increasing"), err.value
+    assert "_peaks must" not in str(err.value).replace(key, "")

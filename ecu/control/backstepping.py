@@ -60,7 +60,6 @@ build the kernels' records from the calibration and keep the public state for th
 from __future__ import annotations
 
 import math
-from typing import Any, Mapping
 
 import numpy as np
 
@@ -173,14 +172,11 @@ def law_constants(cal: Calibration, name: str) -> np.ndarray:
     return law_record(*_law_args(cal, name))
 
 
-def fuzzy_config(sec: Mapping[str, Any]) -> FuzzyTunerConfig:
-    """The fuzzy tuner of a self-tuning controller from its calibration section."""
-    return FuzzyTunerConfig().with_overrides({
-        "e1_range_deg": float(sec["fuzzy_e1_range_deg"]),
-        "de1_range_deg_s": float(sec["fuzzy_de1_range_deg_s"]),
-        "k1_peaks": tuple(sec["fuzzy_k1_peaks"]),
-        "k2_peaks": tuple(sec["fuzzy_k2_peaks"]),
-    })
+def fuzzy_config(cal: Calibration, name: str) -> FuzzyTunerConfig:
+    """The fuzzy tuner of a self-tuning controller from its calibration section ``name``."""
+    return FuzzyTunerConfig.from_section(name, section(cal, name), {
+        "e1_range_deg": "fuzzy_e1_range_deg", "de1_range_deg_s": "fuzzy_de1_range_deg_s",
+        "k1_peaks": "fuzzy_k1_peaks", "k2_peaks": "fuzzy_k2_peaks"})
 
 
 class _Backstepping(Controller):
@@ -198,7 +194,7 @@ class _Backstepping(Controller):
         values = dict(a=lowpass_coefficient(float(sec["velocity_filter_hz"]), dt), tuned=int(cls.tuned))
         gmap = NO_MAP
         if cls.tuned:
-            config = fuzzy_config(sec)
+            config = fuzzy_config(cal, cls.name)
             if gain_map:
                 gmap = FuzzyTuner(config).gain_map().data
         else:
@@ -285,7 +281,7 @@ class StbcController(_RawBackstepping):
 
     def __init__(self, cal: Calibration, dt: float):
         super().__init__(cal, dt)
-        self.tuner = FuzzyTuner(fuzzy_config(self.sec))
+        self.tuner = FuzzyTuner(fuzzy_config(cal, self.name))
 
 
 def klf_config(cal: Calibration, dt: float, name: str = "klf") -> KLFConfig:
@@ -323,7 +319,7 @@ class KfStbcController(_Backstepping):
 
     def __init__(self, cal: Calibration, dt: float):
         super().__init__(cal, dt)
-        self.tuner = FuzzyTuner(fuzzy_config(self.sec))
+        self.tuner = FuzzyTuner(fuzzy_config(cal, self.name))
         self.kf = StandardKalmanFilter(kf_config(cal, dt), nominal_model(cal))
         self.states = self._kf_states
 
@@ -366,7 +362,7 @@ class SbcklfController(_Backstepping):
 
     def __init__(self, cal: Calibration, dt: float):
         super().__init__(cal, dt)
-        self.tuner = FuzzyTuner(fuzzy_config(self.sec))
+        self.tuner = FuzzyTuner(fuzzy_config(cal, self.name))
         self.model_input = bool(section(cal, self.klf_section)["model_input"])
         self.klf = KalmanLikeFilter(klf_config(cal, dt, self.klf_section),
                                     input_model(self.law) if self.model_input else None)

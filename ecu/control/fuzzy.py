@@ -76,8 +76,9 @@ order in the node spacing: the surfaces have corners that do not lie on grid lin
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, fields, replace
-from typing import NamedTuple
+from typing import Any, Mapping, NamedTuple
 
 import numpy as np
 
@@ -188,6 +189,20 @@ class FuzzyTunerConfig:
     def de1_range(self) -> float:
         """Full scale of de1 in rad/s."""
         return math.radians(self.de1_range_deg_s)
+
+    @classmethod
+    def from_section(cls, name: str, sec: Mapping[str, Any], keys: Mapping[str, str],
+                     **fixed: Any) -> "FuzzyTunerConfig":
+        """The settings of calibration section ``name`` (its values ``sec``): field F from its
+        key ``keys[F]``, the ``fixed`` fields as given. A value it refuses is a ValueError that
+        names the calibration key (``stbc.fuzzy_k1_peaks``), not the field (``k1_peaks``)."""
+        try:
+            return cls().with_overrides({**{f: sec[k] for f, k in keys.items()}, **fixed})
+        except ValueError as exc:
+            text = str(exc)
+            for f, k in keys.items():
+                text = re.sub(rf"\b{f}\b", f"{name}.{k}", text)
+            raise ValueError(text) from None
 
     def with_overrides(self, values: dict) -> "FuzzyTunerConfig":
         """A copy with the given fields replaced (e.g. a calibration file's ``[fuzzy]`` table)."""

@@ -41,16 +41,11 @@ KP_TABLE = (("PB", "PM", "PS", "PM", "PB"),) * 5
 KID_TABLE = (("PS", "PM", "PB", "PM", "PS"),) * 5
 
 
-def schedule_config(sec: Mapping[str, Any]) -> FuzzyTunerConfig:
+def schedule_config(sec: Mapping[str, Any], name: str = "fuzzy-pid-ff") -> FuzzyTunerConfig:
     """The gain schedule's fuzzy system (kp %, kid %) from the [fuzzy-pid-ff] section."""
-    return FuzzyTunerConfig().with_overrides({
-        "e1_range_deg": float(sec["fuzzy_e_range_deg"]),
-        "de1_range_deg_s": float(sec["fuzzy_de_range_deg_s"]),
-        "k1_peaks": tuple(sec["fuzzy_kp_pct"]),
-        "k2_peaks": tuple(sec["fuzzy_kid_pct"]),
-        "k1_table": KP_TABLE,
-        "k2_table": KID_TABLE,
-    })
+    return FuzzyTunerConfig.from_section(name, sec, {
+        "e1_range_deg": "fuzzy_e_range_deg", "de1_range_deg_s": "fuzzy_de_range_deg_s",
+        "k1_peaks": "fuzzy_kp_pct", "k2_peaks": "fuzzy_kid_pct"}, k1_table=KP_TABLE, k2_table=KID_TABLE)
 
 
 class FuzzyPidFfController(PidGains):
