@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
 import logging
 import math
 import os
@@ -33,6 +34,29 @@ class Terminate(BaseException):
     A BaseException, as KeyboardInterrupt is: the guards that keep a defect in one request
     from taking the ECU down (``except Exception`` around an XCP or UDS handler) must not
     swallow a signal that lands while they run."""
+
+
+#: Set by a node's ``__main__`` (python -m, the console script): the node runs in a process of
+#: its own, not called by another program (a test, bench.nodes' fork server, which freezes its
+#: own heap before it forks).
+_own_process = False
+
+
+def own_process() -> None:
+    """A node's ``__main__`` says the process is the node's own (see :func:`settle_heap`)."""
+    global _own_process
+    _own_process = True
+
+
+def settle_heap() -> None:
+    """A node built, its bus not open yet: in a process of its own, everything alive now (the
+    imports, numba's kernels, the DBC, the controller) goes to the garbage collector's permanent
+    generation (gc.freeze). The run's collections never walk those objects again, and neither
+    does the interpreter's last collection at exit, which otherwise costs the ECU 0.8-0.9 s
+    (0.1 s frozen). Objects made later are collected as ever. Called by another program the
+    node's main leaves that program's heap alone."""
+    if _own_process:
+        gc.freeze()
 
 
 def install_signal_handlers() -> None:

@@ -26,7 +26,7 @@ import dbc
 from dbc import secoc
 from dbc.bus import add_bus_arguments, bus_config, describe, log_channel, open_bus
 from dbc.cli import (UsageError, add_node_arguments, check_distinct, check_seconds, check_writable, file_name,
-                     node_main, parse_assignments, warn_bitrate, write_file)
+                     node_main, parse_assignments, settle_heap, warn_bitrate, write_file)
 from ecu import calibration
 from ecu.control.registry import CONTROLLERS, controller_class, make
 from ecu.diagnostics.inject import INJECTIONS, parse_inject
@@ -137,6 +137,7 @@ def _run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     config = bus_config(args, default_bitrate=dbc.bitrate(db))
+    settle_heap()                                  # (in its own process: dbc.cli.settle_heap)
     # closed in reverse order, each whatever the others do: the node (and the working page
     # saved), then the bus, then the log
     node = None

@@ -22,7 +22,7 @@ import dbc
 from dbc import secoc
 from dbc.bus import add_bus_arguments, bus_config, describe, log_channel, open_bus
 from dbc.cli import (UsageError, add_node_arguments, check_distinct, check_seconds, file_name, node_main,
-                     parse_assignments, warn_bitrate)
+                     parse_assignments, settle_heap, warn_bitrate)
 from plant import scenarios, units
 from plant.faults import FAULTS, parse_fault
 from plant.noise import NOISE_MODELS, make_noise
@@ -118,6 +118,7 @@ def _run(args: argparse.Namespace) -> int:
     endpoint = secoc.Endpoint(codec, key.key, "PLANT")
     config = bus_config(args, default_bitrate=dbc.bitrate(db))
     recorder = node = None
+    settle_heap()                                  # (in its own process: dbc.cli.settle_heap)
     try:
         with contextlib.ExitStack() as stack:     # the bus shut down first, then the log closed
             recorder = stack.enter_context(Recorder(args.log, log_channel(config), _notice)) if args.log else None
