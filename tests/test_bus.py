@@ -48,38 +48,49 @@ def test_a_node_socket_queues_about_ten_times_the_kernels_default():
     assert held["node"] >= 8 * held["plain"], held   # 2,520 in 1 MiB (the kernel doubles it)
 
 
-def test_a_node_on_another_bitrate_than_the_dbcs_says_so_in_one_warning_and_runs(reap):
+def test_a_node_on_another_bitrate_than_the_dbcs_says_so_in_one_warning_and_runs(tmp_path, monkeypatch):
     """-b/--bitrate or python-can's CAN_BITRATE other than the DBC's BA_ "Baudrate" (read here
     from the file's text): one warning line naming both rates, after the banner, and the node
     runs on (it waits for its peer, and gives up on it as it would at any rate); the DBC's own
-    rate, given explicitly, is no warning."""
-    import os
+    rate, given explicitly, is no warning. The nodes are forked by bench.nodes (what ``python -m
+    ecu`` and ``python -m plant`` are, in the environment of this process when each starts),
+    without an interpreter's start-up and imports each."""
     import re
-    import subprocess
-    import sys
 
     import dbc
+    from bench.nodes import Node
 
     (declared,) = re.findall(r'^BA_ "Baudrate" (\d+);', dbc.DBC_PATH.read_text(), re.M)
     other = int(declared) // 2
 
     def start(module, *args, env=None):
         group, port = fresh_udp_group()
-        return reap(subprocess.Popen([sys.executable, "-m", module, "-i", "udp_multicast", "-c", group, "--port",
-                                      str(port), "--peer-timeout", "1", *args], stderr=subprocess.PIPE, text=True,
-                                     env={**os.environ, **(env or {})}))
+        with monkeypatch.context() as patch:
+            for name, value in (env or {}).items():
+                patch.setenv(name, value)
+            node = Node(module, ["-i", "udp_multicast", "-c", group, "--port", str(port), "--peer-timeout", "1",
+                                 *args], tmp_path / f"{module}-{len(nodes)}.err")
+        nodes.append(node)
+        return node
+    nodes: list = []
     # a bit timing (python-can's --timing): 8 MHz / (brp (1 + tseg1 + tseg2)) bit/s, so brp 2 and
     # 1 + 5 + 2 time quanta give 500 kbit/s, brp 1 1 Mbit/s; an interface takes it over a bitrate
     assert int(declared) == 8_000_000 // (1 + 5 + 2)
     timing = ["f_clock=8000000", "tseg1=5", "tseg2=2", "sjw=1", "nof_samples=1"]
-    procs = {"plant -b": start("plant", "-b", str(other)),
-             "ecu CAN_BITRATE": start("ecu", env={"CAN_BITRATE": str(other)}),
-             "ecu --timing": start("ecu", "--timing", "brp=2", *timing),
-             "plant -b declared": start("plant", "-b", declared),
-             "ecu -b declared": start("ecu", "-b", declared),
-             "plant --timing declared": start("plant", "--timing", "brp=1", *timing)}
+    try:
+        procs = {"plant -b": start("plant", "-b", str(other)),
+                 "ecu CAN_BITRATE": start("ecu", env={"CAN_BITRATE": str(other)}),
+                 "ecu --timing": start("ecu", "--timing", "brp=2", *timing),
+                 "plant -b declared": start("plant", "-b", declared),
+                 "ecu -b declared": start("ecu", "-b", declared),
+                 "plant --timing declared": start("plant", "--timing", "brp=1", *timing)}
+        for proc in procs.values():
+            assert proc.wait(120) is not None, proc.stderr()
+    finally:
+        for node in nodes:
+            node.stop(grace_s=0)
     for name, proc in procs.items():
-        err = proc.communicate(timeout=120)[1]
+        err = proc.stderr()
         prog = name.split()[0]
         warnings = [ln for ln in err.splitlines() if "bitrate" in ln]
         lines = err.splitlines()
