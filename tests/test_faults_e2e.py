@@ -7,10 +7,9 @@ ECU's own log timestamps (kernel receive time, send time) for the killed plant."
 from __future__ import annotations
 
 import json
+import os
 import re
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -28,7 +27,6 @@ from plant import scenarios
 from plant.faults import Fault, parse_fault
 from plant.node import PlantSim
 from plant.params import ThrottleParams
-from support import end, reaped
 from uds_tester import uds_client
 
 pytestmark = pytest.mark.slow
@@ -38,32 +36,36 @@ DURATION = 1.2
 
 
 class Ecu:
-    """An ``ecu`` process on a fresh udp_multicast group, and UDS access to it."""
+    """An ``ecu`` process on a fresh udp_multicast group, forked by bench.nodes as the bench's
+    runs start it (what ``python -m ecu`` is, without an interpreter's start-up and imports
+    each), and UDS access to it."""
 
-    def __init__(self, *args: str, group: tuple[str, int] | None = None):
+    def __init__(self, *args: str, group: tuple[str, int] | None = None, stderr: Path):
         self.group, self.port = group or fresh_udp_group()
         self.bus_args = ["-i", "udp_multicast", "-c", self.group, "--port", str(self.port)]
-        self.proc = subprocess.Popen([sys.executable, "-m", "ecu", *self.bus_args, "--set", "uds.rng_seed=11", *args],
-                                     stderr=subprocess.PIPE, text=True)
-        self.banner = self.proc.stderr.readline()       # printed once the bus is open
+        self.node = Node("ecu", [*self.bus_args, "--set", "uds.rng_seed=11", *args], stderr)
+        self.banner = self.node.first_line(120)          # printed once the bus is open
         if not self.banner.startswith("ecu: controller"):
-            end(self.proc)                               # (no ECU left running)
-            raise AssertionError(self.banner)
+            self.node.stop(grace_s=0)                    # (no ECU left running)
+            raise AssertionError(self.node.stderr())
         self.err = ""
+
+    @property
+    def running(self) -> bool:
+        return self.node.returncode is None
+
+    @property
+    def returncode(self) -> int | None:
+        return self.node.returncode
 
     def tester(self):
         bus = can.Bus(interface="udp_multicast", channel=self.group, port=self.port, hop_limit=0)
         return _Tester(bus)
 
-    def stop(self, sig=signal.SIGTERM) -> str:
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-        try:
-            _, rest = self.proc.communicate(timeout=20)
-        except subprocess.TimeoutExpired:
-            end(self.proc)                               # (not left running)
-            raise
-        self.err = self.banner + rest
+    def stop(self) -> str:
+        """SIGTERM, its clean stop (SIGKILL 20 s later: not left running); its stderr."""
+        self.node.stop(grace_s=20)
+        self.err = self.node.stderr()
         return self.err
 
 
@@ -87,11 +89,11 @@ def confirmed(client) -> dict[str, int]:
 
 
 @pytest.fixture(scope="module")
-def ecu():
-    e = Ecu("--controller", "pid")
+def ecu(tmp_path_factory):
+    e = Ecu("--controller", "pid", stderr=tmp_path_factory.mktemp("ecu") / "ecu.err")
     yield e
     err = e.stop()
-    assert e.proc.returncode == 0 and "Traceback" not in err, err
+    assert e.returncode == 0 and "Traceback" not in err, err
 
 
 def run_plant(ecu: Ecu, log: Path, *faults: str, mode="lockstep", scenario="step", duration=DURATION):
@@ -110,7 +112,7 @@ def run_plant(ecu: Ecu, log: Path, *faults: str, mode="lockstep", scenario="step
     if code is None:
         plant.stop(grace_s=0)
     assert code == 0, plant.stderr()
-    assert ecu.proc.poll() is None, "the ECU died"
+    assert ecu.running, "the ECU died"
     with ecu.tester() as client:
         # the state before the DTCs: if the plant's silence times out between the two reads
         # (the 1 s backstop, on a loaded host), a LimpHome read comes with its U0107 (state_after);
@@ -258,17 +260,19 @@ def sender_was_cyclic(log: Path) -> bool:
             and abs(float(np.median(d)) - 1e-3) <= CYCLIC_MEDIAN_TOLERANCE * 1e-3)
 
 
-def kill_plant(ecu: Ecu, mode: str) -> None:
+def kill_plant(ecu: Ecu, mode: str, stderr: Path) -> None:
     # SCHED_FIFO, as the ECU's: the other tests running beside this one (pytest-xdist) do not
-    # delay the realtime plant's ticks, which would make the valve follow late commands
-    with reaped() as reap:                                     # (killed whatever fails)
-        plant = reap(subprocess.Popen([sys.executable, "-m", "plant", *ecu.bus_args, "--scenario", "test1",
-                                       "--mode", mode, "--rt-priority", "20"], stderr=subprocess.PIPE, text=True))
-        assert plant.stderr.readline().startswith("plant: test1")
+    # delay the realtime plant's ticks, which would make the valve follow late commands; forked
+    # by bench.nodes as the ECU is
+    plant = Node("plant", [*ecu.bus_args, "--scenario", "test1", "--mode", mode, "--rt-priority", "20"], stderr)
+    try:
+        assert plant.first_line(120).startswith("plant: test1"), plant.stderr()
         time.sleep(1.0)                                        # running
-        assert plant.poll() is None
-        plant.kill()
-        plant.wait(timeout=10)
+        assert plant.returncode is None, plant.stderr()
+        os.kill(plant.pid, signal.SIGKILL)
+        assert plant.wait(10) == -signal.SIGKILL, plant.stderr()
+    finally:
+        plant.stop(grace_s=0)                                  # (killed whatever fails)
     time.sleep(1.3)                                            # past the 1 s backstop (see below)
 
 
@@ -283,16 +287,17 @@ KILLS = 3
 def kill_and_check(tmp_path, mode: str, extra: list[str], attempt: int) -> tuple[float, float, str]:
     """One ECU, its plant killed: the functional checks; returns (reaction s, its bound s, what)."""
     log, nvm = tmp_path / f"ecu{attempt}.log", tmp_path / f"dtc{attempt}.json"
-    ecu = Ecu("--controller", "pid", "--log", str(log), "--dtc-file", str(nvm), "--rt-priority", "20", *extra)
+    ecu = Ecu("--controller", "pid", "--log", str(log), "--dtc-file", str(nvm), "--rt-priority", "20", *extra,
+              stderr=tmp_path / f"ecu{attempt}.err")
     try:
-        kill_plant(ecu, mode)
-        assert ecu.proc.poll() is None, "the ECU died"
+        kill_plant(ecu, mode, tmp_path / f"plant{attempt}.err")
+        assert ecu.running, "the ECU died"
         with ecu.tester() as client:
             assert client.read_data_by_identifier_first(0x0102) == (STATE_LIMP_HOME,)
             dtcs = confirmed(client)
     finally:
         err = ecu.stop()
-    assert ecu.proc.returncode == 0 and "Traceback" not in err, err
+    assert ecu.returncode == 0 and "Traceback" not in err, err
     assert dtcs.keys() == {"U0107"} and dtcs["U0107"] & TF, f"{dtcs} (log {log}); the ECU's stderr:\n{err}"
     reaction, safe, regular = reaction_after_kill(log)
     # the safe command carries the last step, and is a new frame to an E2E receiver: its alive
@@ -303,7 +308,7 @@ def kill_and_check(tmp_path, mode: str, extra: list[str], attempt: int) -> tuple
     image = json.loads(nvm.read_text())
     assert image["dtcs"]["U0107"]["status"] & CDTC
     if mode == "realtime" and attempt == 0:
-        again = Ecu("--controller", "pid", "--dtc-file", str(nvm))
+        again = Ecu("--controller", "pid", "--dtc-file", str(nvm), stderr=tmp_path / "again.err")
         try:
             with again.tester() as client:
                 status = confirmed(client)["U0107"]
