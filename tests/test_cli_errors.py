@@ -23,6 +23,29 @@ def run(module, *args, timeout=60):
 
 
 @pytest.fixture
+def forked(tmp_path_factory):
+    """``forked(NODE, *ARGS)``: ``python -m NODE ARGS`` (ecu, plant) as bench.nodes forks it for
+    the bench's runs (the same main(argv) and interpreter exit, its stderr and exit code; no
+    interpreter start-up and imports each), for what a node does on the bus and at its exit, as
+    a CompletedProcess (stdout: empty, a forked node's is /dev/null)."""
+    from bench.nodes import Node
+
+    folder = tmp_path_factory.mktemp("forked")
+    count = iter(range(1_000_000))
+
+    def call(module, *args, timeout=60):
+        node = Node(module, list(args), folder / f"{module}-{next(count)}.err")
+        try:
+            code = node.wait(timeout)
+            if code is None:
+                raise subprocess.TimeoutExpired([module, *args], timeout)
+        finally:
+            node.stop(grace_s=0)
+        return subprocess.CompletedProcess([module, *args], code, "", node.stderr())
+    return call
+
+
+@pytest.fixture
 def here(monkeypatch, capsys, caplog):
     """``here(MODULE, *ARGS)``: ``python -m MODULE ARGS`` (ecu, plant, bench) run in this
     process, for what fails before a node is on the bus (no interpreter start-up and imports
@@ -467,17 +490,17 @@ def test_unknown_interface_is_refused_by_the_argument_parser(here):
     assert "invalid choice" in proc.stderr
 
 
-def test_unusable_channel(here):
+def test_unusable_channel(here, forked):
     proc = here("ecu", "-i", "socketcan", "-c", "nosuchcan7")
     assert_one_line_error(proc, "cannot open socketcan nosuchcan7")
     # a group that is no address, or a unicast address (the socket refuses to join it: an
     # OSError as the cause): the error line is all of stderr (python-can's "was not properly
-    # shut down", from the half-built bus, came after it); the last through a real process,
-    # whose exit would print a warning still pending
+    # shut down", from the half-built bus, came after it); the last through a real process
+    # (forked as the bench's nodes are), whose exit would print a warning still pending
     in_process = functools.partial(here, collect=True)
     for node, group, why, start in (("ecu", "not-an-address", "", in_process),
                                     ("plant", "not-an-address", "", in_process),
-                                    ("ecu", "10.0.0.1", "could not create or configure socket ([Errno 22]", run)):
+                                    ("ecu", "10.0.0.1", "could not create or configure socket ([Errno 22]", forked)):
         proc = start(node, "-i", "udp_multicast", "-c", group, "--port", "40999")
         assert_one_line_error(proc, f"cannot open udp_multicast {group} port 40999 hop_limit 0: {why}")
         assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
@@ -543,16 +566,15 @@ def test_a_run_passes_every_bus_argument_on_to_its_nodes():
             assert getattr(node, key, None) == getattr(args, key), key
 
 
-def test_a_run_with_bus_options_but_no_bus_named_is_on_a_fresh_group(tmp_path):
+def test_a_run_with_bus_options_but_no_bus_named_is_on_a_fresh_group(tmp_path, here, monkeypatch):
     # etc-bench run -b 500000 (no -i, -c or --port) gave the nodes "-b 500000" alone: they took
     # their bus from python-can's configuration (here CAN_INTERFACE=nope: "the ECU did not
     # start") or the default group every hand-run node is on, not the fresh group the help says
-    import os
-
-    env = {**os.environ, "CAN_INTERFACE": "nope", "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
-    proc = subprocess.run([sys.executable, "-m", "bench", "run", "--controller", "pid", "--scenario", "step",
-                           "--duration", "0.2", "--out", str(tmp_path), "-b", "500000",
-                           "--bus-kwargs", "hop_limit=0"], capture_output=True, text=True, timeout=120, env=env)
+    # (etc-bench in this process, its nodes forked by bench.nodes in its environment, as
+    # etc-bench's own are)
+    monkeypatch.setenv("CAN_INTERFACE", "nope")
+    proc = here("bench", "run", "--controller", "pid", "--scenario", "step", "--duration", "0.2",
+                "--out", str(tmp_path), "-b", "500000", "--bus-kwargs", "hop_limit=0")
     assert proc.returncode == 0, proc.stderr
     assert "pid on step, plant bench: 200 steps" in proc.stdout
     from bench.cli import build_parser
@@ -701,7 +723,7 @@ def _a2l_limits(name):
     return c.LowerLimit.Value, c.UpperLimit.Value
 
 
-def test_a_calibration_value_outside_its_a2l_limits_is_refused_at_start(tmp_path, here):
+def test_a_calibration_value_outside_its_a2l_limits_is_refused_at_start(tmp_path, here, forked):
     """The reference page is the calibration the ECU starts from: a value of it outside the
     limits the packaged A2L gives a calibration tool (pya2l: bc.k1 0.001 .. 300 1/s, the first
     ``k1 =`` of ecu/calibration.toml being [bc]'s) stops the ECU before it is on the bus, with
@@ -723,7 +745,7 @@ def test_a_calibration_value_outside_its_a2l_limits_is_refused_at_start(tmp_path
                "--peer-timeout", "1")
     assert_one_line_error(proc, "stbc.fuzzy_k1_peaks = [0.05, 20.0, 30.0] is outside its A2L limits [0.1, 10000] 1/s")
     path.write_text(re.sub(r"(?m)^k1 = \S+", "k1 = 300.0", packaged, count=1))
-    proc = run("ecu", *fresh_bus(), "--controller", "bc", "--calibration", str(path), "--peer-timeout", "0.5")
+    proc = forked("ecu", *fresh_bus(), "--controller", "bc", "--calibration", str(path), "--peer-timeout", "0.5")
     assert "ecu: controller bc on" in proc.stderr
     assert_one_line_error(proc, "is the plant running on this bus?")
 
@@ -846,9 +868,9 @@ def test_a_set_takes_a_number_in_hex_as_the_calibration_file_writes_it(tmp_path,
     assert proc.returncode == 0, proc.stderr
 
 
-def test_plant_whose_ecu_never_answers(tmp_path):
+def test_plant_whose_ecu_never_answers(tmp_path, forked):
     log = tmp_path / "silent.blf"
-    proc = run("plant", *fresh_bus(), "--peer-timeout", "0.6", "--log", str(log))
+    proc = forked("plant", *fresh_bus(), "--peer-timeout", "0.6", "--log", str(log))
     assert_one_line_error(proc, "is the ECU running on this bus?")
     # the log is complete up to that point: the plant's SecOC sync requests for ETC_MOTOR_CMD,
     # one per 0.2 s (it sends no tick before the ECU has answered one)
@@ -858,8 +880,8 @@ def test_plant_whose_ecu_never_answers(tmp_path):
     assert all(m.data[0] & 1 == 0 for m in frames)          # Kind 0: requests
 
 
-def test_ecu_whose_plant_never_sends():
-    proc = run("ecu", *fresh_bus(), "--peer-timeout", "1", "--set", "safety.tps_startup_s=0.2")
+def test_ecu_whose_plant_never_sends(forked):
+    proc = forked("ecu", *fresh_bus(), "--peer-timeout", "1", "--set", "safety.tps_startup_s=0.2")
     assert_one_line_error(proc, "is the plant running on this bus?")
     # before it gave up, its own judgement of the silent throttle body: the safe command once
     # (0.2 s after its first tick), U0107 confirmed after 10 more cycles of 1 ms (debounce 10):
@@ -873,6 +895,8 @@ def test_ecu_whose_plant_never_sends():
 def test_signals_end_both_nodes_cleanly_with_logs_flushed(tmp_path, sig, reap):
     bus = fresh_bus()
     ecu_log, plant_log = tmp_path / "ecu.asc", tmp_path / "plant.blf"
+    # this process listens on the nodes' group (a receiver only): the ECU's answers counted
+    listener = can.Bus(interface="udp_multicast", channel=bus[3], port=int(bus[5]), hop_limit=0)
     ecu = reap(subprocess.Popen([sys.executable, "-m", "ecu", *bus, "--log", str(ecu_log)],
                                 stderr=subprocess.PIPE, text=True))
     # the plant starts once the ECU is on the bus (its banner), as bench.runner starts them: the
@@ -883,7 +907,13 @@ def test_signals_end_both_nodes_cleanly_with_logs_flushed(tmp_path, sig, reap):
                                    "--log", str(plant_log)], stderr=subprocess.PIPE, text=True))
     first = plant.stderr.readline()            # the plant is up (handlers installed) ...
     assert first.startswith("plant: test1")
-    time.sleep(2.0)                            # ... and running
+    try:                                       # ... and running: 250 control steps on the bus
+        answers, deadline = 0, time.monotonic() + 60
+        while answers < 250 and time.monotonic() < deadline:
+            msg = listener.recv(0.5)
+            answers += msg is not None and msg.arbitration_id == 0x1A0        # ETC_ECU_STATUS
+    finally:
+        listener.shutdown()
     plant.send_signal(sig)
     _, plant_err = plant.communicate(timeout=20)
     plant_err = first + plant_err
@@ -1262,20 +1292,26 @@ def test_an_output_file_that_cannot_be_replaced_or_chmodded_is_still_written(tmp
     assert err.value.filename == str(tmp_path / "no-such-folder" / "x.toml")
 
 
-def test_a_working_page_that_cannot_be_saved_at_the_exit_is_an_error_and_a_non_zero_exit(tmp_path, reap):
+def test_a_working_page_that_cannot_be_saved_at_the_exit_is_an_error_and_a_non_zero_exit(tmp_path):
+    from bench.nodes import Node
+
     # the save runs at the stop (a SIGTERM, a clean exit 0 otherwise): its folder made a file in
     # the meantime, it was a line on stderr and exit 0, as if the page had been saved
     for broken in (False, True):
         folder = tmp_path / f"broken{broken}"
         target = folder / "cal.toml"
-        ecu = reap(subprocess.Popen([sys.executable, "-m", "ecu", *fresh_bus(), "--save-calibration", str(target)],
-                                    stderr=subprocess.PIPE, text=True))
-        assert ecu.stderr.readline().startswith("ecu: controller")
-        if broken:
-            folder.rmdir()                                    # (check_writable made it at the start)
-            folder.write_text("in the way\n")
-        ecu.terminate()
-        err = ecu.communicate(timeout=30)[1]
+        # forked by bench.nodes as the bench's nodes are (what python -m ecu is, its exit code
+        # and stderr, without an interpreter's start-up and imports each)
+        ecu = Node("ecu", [*fresh_bus(), "--save-calibration", str(target)], tmp_path / f"ecu-{broken}.err")
+        try:
+            assert ecu.first_line(120).startswith("ecu: controller"), ecu.stderr()
+            if broken:
+                folder.rmdir()                                # (check_writable made it at the start)
+                folder.write_text("in the way\n")
+            ecu.stop(grace_s=30)                              # SIGTERM
+        finally:
+            ecu.stop(grace_s=0)
+        err = ecu.stderr()
         if broken:
             assert ecu.returncode == 1 and "Traceback" not in err
             assert err.splitlines()[-1] == (f"ecu: error: cannot write {target}: Not a directory; "
