@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import gc
 import io
 import pickle
 import struct
@@ -79,7 +80,15 @@ def fresh(controller: str) -> EcuCore:
     blob, shared = _template(controller)
     unpickler = pickle.Unpickler(io.BytesIO(blob))
     unpickler.persistent_load = shared.__getitem__
-    core = unpickler.load()
+    # the garbage collector paused while the copy is made: its thousands of new containers
+    # otherwise set off collections that cost more than the load (none is garbage yet)
+    collecting = gc.isenabled()
+    gc.disable()
+    try:
+        core = unpickler.load()
+    finally:
+        if collecting:
+            gc.enable()
     core.uds.dids = dids.build(core)              # the DID closures must see the copy
     return core
 
