@@ -43,13 +43,14 @@ class Bench:
             self.ecu.stop(grace_s=0)                   # (the fixture's teardown never comes)
             raise AssertionError(self.ecu.stderr())
 
-    def attack(self, *args: str, timeout: float = 120) -> tuple[str, str]:
-        """Run the attack while the plant runs; returns (attacker's stdout, plant's stderr)."""
+    def attack(self, *args: str, timeout: float = 120, sim_s: float = SIM_S) -> tuple[str, str]:
+        """Run the attack while the plant runs ``sim_s`` simulated seconds of test 1; returns
+        (attacker's stdout, plant's stderr)."""
         self.attacker = subprocess.Popen([sys.executable, "-m", "bench", "attack", *args, *self.bus],
                                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         banner = self.attacker.stderr.readline()
         assert banner.startswith("etc-bench attack:"), banner + self.attacker.stderr.read()
-        self.plant = Node("plant", [*self.bus, "--scenario", "test1", "--mode", "lockstep", "--duration", str(SIM_S),
+        self.plant = Node("plant", [*self.bus, "--scenario", "test1", "--mode", "lockstep", "--duration", str(sim_s),
                                     "--seed", "4", "--log", str(self.log)], self.tmp / "plant.err")
         code = self.plant.wait(timeout)
         plant_err = self.plant.stderr()
@@ -155,10 +156,18 @@ def test_replayed_run_is_never_applied(bench, recording):
     assert "U0108" not in d
 
 
+#: The plant's run under the attacks that end within 4 s of their start (flood 1.5 s, fuzz 2 s,
+#: bruteforce 4 s; the plant starts after the attacker): every one of their frames still falls
+#: within it, and it still holds all of test 1's first trapezium (the rise at 1.0 s, the
+#: plateau, the fall that ends at 4.8 s) for the valve to follow after the attack, as SIM_S's
+#: run does (whose last 1.2 s more are at 10 deg, as its first second is).
+SHORT_SIM_S = 5.0
+
+
 def test_flood_of_id_0_keeps_the_loop_and_it_recovers(bench):
-    out, plant_err = bench.attack("flood", "--count", "30000", "--duration", "1.5")
+    out, plant_err = bench.attack("flood", "--count", "30000", "--duration", "1.5", sim_s=SHORT_SIM_S)
     ecu_err = bench.finish()
-    run = valve_followed_the_ecu(bench.log)                   # every tick answered, during the flood too
+    run = valve_followed_the_ecu(bench.log, round(SHORT_SIM_S * 1000))   # every tick answered, during the flood too
     c = counters(out)
     sent = int(re.search(r"attack: (\d+) frames on ID 0x000", out).group(1))
     # the ECU counts the flood frames it reads; on a loaded host the kernel drops udp_multicast
@@ -172,9 +181,9 @@ def test_flood_of_id_0_keeps_the_loop_and_it_recovers(bench):
 
 
 def test_fuzzing_crashes_nothing_and_is_counted(bench):
-    out, plant_err = bench.attack("fuzz", "--count", "4000", "--duration", "2", "--seed", "11")
+    out, plant_err = bench.attack("fuzz", "--count", "4000", "--duration", "2", "--seed", "11", sim_s=SHORT_SIM_S)
     ecu_err = bench.finish()
-    valve_followed_the_ecu(bench.log)
+    valve_followed_the_ecu(bench.log, round(SHORT_SIM_S * 1000))
     m = re.search(r"unknown id (\d+)", ecu_err)
     assert m and int(m.group(1)) > 100, ecu_err               # random IDs the DBC does not know: counted
     c = counters(out)
@@ -198,13 +207,13 @@ def test_garbled_frames_on_the_nodes_ids_make_no_step_and_no_answer(bench):
 
 
 def test_security_access_brute_force_is_throttled(bench):
-    out, _ = bench.attack("bruteforce", "--duration", "4")
+    out, _ = bench.attack("bruteforce", "--duration", "4", sim_s=SHORT_SIM_S)
     bench.finish()
     m = re.search(r"attack: (\d+) sendKey attempts: never unlocked; negative responses: (.*) in", out)
     assert m, out
     assert int(m.group(1)) == 3                               # 3 wrong keys, then the 10 s delay
     assert "0x36 x1" in m.group(2) and "0x37 x" in m.group(2)
-    valve_followed_the_ecu(bench.log)
+    valve_followed_the_ecu(bench.log, round(SHORT_SIM_S * 1000))
 
 
 @pytest.fixture
