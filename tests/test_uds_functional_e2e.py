@@ -7,18 +7,14 @@ ISO 15765-2's, not the ECU's code."""
 
 from __future__ import annotations
 
-import os
 import re
-import signal
-import subprocess
-import sys
 import time
 
 import can
 import pytest
 
+from bench.nodes import Node
 from dbc.bus import bus_config, fresh_udp_group, open_bus
-from support import end
 
 pytestmark = pytest.mark.slow
 
@@ -30,16 +26,16 @@ QUIET_S = 0.5                    # how long "no answer" is waited for (P2server 
 
 
 @pytest.fixture(scope="module")
-def tester():
+def tester(tmp_path_factory):
+    # the ECU forked by bench.nodes as the bench's runs start it (what python -m ecu is, its
+    # stderr and its SIGTERM stop, without an interpreter's start-up and imports)
     group, port = fresh_udp_group()
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    ecu = subprocess.Popen([sys.executable, "-m", "ecu", "-i", "udp_multicast", "-c", group, "--port", str(port),
-                            "--controller", "bc", "--set", f"uds.s3_timeout_s={S3_S}"],
-                           stderr=subprocess.PIPE, text=True, env=env)
+    ecu = Node("ecu", ["-i", "udp_multicast", "-c", group, "--port", str(port), "--controller", "bc",
+                       "--set", f"uds.s3_timeout_s={S3_S}"], tmp_path_factory.mktemp("ecu") / "ecu.err")
     bus = None
     try:
-        banner = ecu.stderr.readline()
-        assert banner.startswith("ecu: controller"), banner
+        banner = ecu.first_line(120)
+        assert banner.startswith("ecu: controller"), ecu.stderr()
         config = bus_config(interface="udp_multicast", channel=group, port=port)
         assert config["hop_limit"] == 0
         bus = open_bus(config)
@@ -47,12 +43,7 @@ def tester():
     finally:
         if bus is not None:
             bus.shutdown()
-        if ecu.poll() is None:
-            ecu.send_signal(signal.SIGTERM)
-        try:
-            ecu.communicate(timeout=30)
-        finally:
-            end(ecu)                            # (killed if SIGTERM did not end it)
+        ecu.stop(grace_s=30)                    # SIGTERM (SIGKILL if it did not end it)
 
 
 class RawTester:
@@ -159,6 +150,6 @@ def test_a_functional_first_frame_is_ignored_and_counted(tester):
     assert t.silent()
     t.send(FUNCTIONAL, "0322f186cccccccc")                    # the ECU serves the next request
     assert decoded(t.answer()).haslayer(uds.UDS_RDBIPR)
-    ecu.send_signal(signal.SIGTERM)
-    summary = ecu.communicate(timeout=30)[1]
+    assert ecu.stop(grace_s=30) == 0                           # SIGTERM: its clean stop
+    summary = ecu.stderr()
     assert re.search(r"\bisotp 1\b", summary), summary        # the first frame, and nothing else
