@@ -22,6 +22,7 @@ from ecu import calibration
 from ecu.diagnostics import dids
 from ecu.control.registry import make
 from ecu.node import EcuCore
+from ecu.node.builder import ControllerBuilder
 
 from support import (CODEC, XCP_SECRET as SECRET, address_of, clear_building_nothing, cmd, connect_unlocked,
                      download, make_core, u32)
@@ -37,12 +38,35 @@ def new_core(controller="bc", monkeypatch=None, **over):
     return make_core(controller, {"xcp.rng_seed": "7", **over})
 
 
+class SharedBuilder(ControllerBuilder):
+    """The module's one ControllerBuilder, its worker process spawned at the first build and kept
+    for every later test's (spawning one per test, a fresh interpreter importing the ECU, cost
+    each building test about 2 s). The worker keeps nothing between tasks (each task carries its
+    build function, names, calibration and dt), so a test's builds are what they would be on a
+    worker of its own. ``close()``, as a test or the fixtures call it, forgets the build under way
+    (what closing a worker does to it); :meth:`shutdown` ends the worker, at the module's end."""
+
+    def close(self) -> None:
+        self.cancel()
+
+    def shutdown(self) -> None:
+        super().close()
+
+
+@pytest.fixture(scope="module")
+def builder():
+    shared = SharedBuilder()
+    yield shared
+    shared.shutdown()
+
+
 @pytest.fixture
-def core(monkeypatch):
+def core(monkeypatch, builder):
     monkeypatch.setenv("ETC_XCP_SECRET", SECRET.decode())
     core = new_core()
+    core.builder = builder                # (its own was never started: nothing to end)
     yield core
-    core.builder.close()                  # its worker process, if a test started one
+    core.builder.close()                  # a build under way forgotten (or a test's own builder's)
 
 
 def u16(v): return struct.pack("<H", v)
@@ -204,10 +228,11 @@ def test_uds_gain_write_goes_to_the_working_page(core):
 # calibration_responses() is called (the node does it between frames), so whatever the worker's
 # speed, until then every step runs the old controller and the command has no response.
 @pytest.fixture
-def stbc(monkeypatch):
+def stbc(monkeypatch, builder):
     """An stbc ECU (the fuzzy gain map: a structural write rebuilds it), connected, unlocked."""
     monkeypatch.setenv("ETC_XCP_SECRET", SECRET.decode())
     core = new_core("stbc")
+    core.builder = builder                # the module's worker (see SharedBuilder)
     connect_unlocked(core)
     yield core
     core.builder.close()
