@@ -160,7 +160,7 @@ def test_lost_truth_frames_of_50_ticks_are_50_missing_steps(recorded):
     _same_placement(run, ref)
 
 
-def test_a_replayed_block_is_out_of_order_never_new_steps(recorded):
+def test_a_replayed_block_is_out_of_order_never_new_steps(recorded, analyze):
     # 500 frames (about 108 ticks) logged twice, the copy after the original: its timestamps go
     # back 0.1 s. Its TRUTH frames are no new steps and its answers overwrite no row: the run
     # scores as the original, and analyze warns with the count of the frames skipped
@@ -184,13 +184,13 @@ def test_a_replayed_block_is_out_of_order_never_new_steps(recorded):
                if (m.arbitration_id in (TRUTH_ID, TPS_ID, PEDAL_ID) and tick(m) < last)
                or (m.arbitration_id in ANSWER_IDS and tick(m) < last - 15))
     assert run.bad_frames == {"out_of_order": late}
-    proc = _analyze(path)
+    proc = analyze(path)
     assert proc.returncode == 0, proc.stderr
     warning = [ln for ln in proc.stderr.splitlines() if "warning" in ln]
     assert len(warning) == 1 and f"{late} frames out of order" in warning[0]
 
 
-def test_a_truncated_blf_is_told_and_its_lost_steps_refused(recorded):
+def test_a_truncated_blf_is_told_and_its_lost_steps_refused(recorded, analyze):
     # the recorded log cut at half its bytes: the BLF header lists every frame; the frames the
     # file lacks are counted, the steps after the cut estimated and counted as missing
     out, _, msgs, ref = recorded
@@ -202,10 +202,10 @@ def test_a_truncated_blf_is_told_and_its_lost_steps_refused(recorded):
     run = read_log(path)
     assert run.bad_frames == {"truncated": len(msgs) - readable}
     assert abs(run.steps_expected + run.cut_steps - ref.steps_expected) < 0.02 * ref.steps_expected
-    proc = _analyze(path)
+    proc = analyze(path)
     assert proc.returncode == 1 and "Traceback" not in proc.stderr
     assert "truncated" in proc.stderr and "refusing" in proc.stderr.splitlines()[-1]
-    proc = _analyze(path, "--max-missing", "100", "--json", str(out / "truncated.json"))   # scored on request, still warned
+    proc = analyze(path, "--max-missing", "100", "--json", str(out / "truncated.json"))   # scored on request, still warned
     assert proc.returncode == 0 and f"truncated: {len(msgs) - readable} of the {len(msgs)} frames" in proc.stderr
     rec = json.loads((out / "truncated.json").read_text())      # and the record says what the cut lost
     assert rec["cut_steps"] == run.cut_steps > 0
@@ -213,7 +213,7 @@ def test_a_truncated_blf_is_told_and_its_lost_steps_refused(recorded):
 
 
 @pytest.mark.parametrize("suffix", ["log", "asc"])
-def test_a_malformed_line_is_skipped_and_reading_goes_on(recorded, suffix):
+def test_a_malformed_line_is_skipped_and_reading_goes_on(recorded, suffix, analyze):
     # one malformed line in the middle of a text log: skipped and counted, every frame after it
     # read, by analyze and by periods alike (bench.logs.LogFrames)
     out, _, msgs, ref = recorded
@@ -228,7 +228,7 @@ def test_a_malformed_line_is_skipped_and_reading_goes_on(recorded, suffix):
     _same_placement(run, ref)
     report = analyze_periods(path)
     assert report.unreadable == 1 and sum(r.count for r in report.rows) == len(msgs)
-    proc = _analyze(path)
+    proc = analyze(path)
     assert proc.returncode == 0 and "1 unreadable line" in proc.stderr
 
 
@@ -245,7 +245,7 @@ def test_a_lost_tps_frame_leaves_its_step_without_raw_sensor_never_a_stale_one(r
     np.testing.assert_array_equal(run.true_deg, ref.true_deg)
 
 
-def test_lost_tps_frames_beside_their_truth_frames_are_counted_and_placed(recorded):
+def test_lost_tps_frames_beside_their_truth_frames_are_counted_and_placed(recorded, analyze):
     # the TPS frames alone of ticks 2000-2002, 4500 and 5001-5010 removed (their TRUTH frames and
     # the ECU's answers kept), and every frame of ticks 6000-6019 (missing steps, not missing TPS
     # frames): the count is of the frames removed, the places those ticks
@@ -262,7 +262,7 @@ def test_lost_tps_frames_beside_their_truth_frames_are_counted_and_placed(record
     run = read_log(path)
     assert run.missing_tps == removed and run.tps_gaps == [(2000, 3), (4500, 1), (5001, 10)]
     assert run.missing_steps == 20 and run.gaps == [(6000, 20)]
-    proc = _analyze(path, "--json", out / "tps-lost.json")
+    proc = analyze(path, "--json", out / "tps-lost.json")
     assert proc.returncode == 0, proc.stderr
     warning = [ln for ln in proc.stderr.splitlines() if "ETC_TPS" in ln]
     assert len(warning) == 1 and warning[0].startswith("etc-bench: warning: ")
@@ -301,11 +301,41 @@ def _analyze(*args):
                           capture_output=True, text=True, timeout=120)
 
 
-def test_analyze_warns_with_the_count_and_writes_the_run_record(recorded):
+@pytest.fixture
+def analyze(capsys, caplog):
+    """``analyze(*ARGS)``: ``etc-bench analyze ARGS`` in this process (bench.cli.main, what
+    ``python -m bench`` runs), as a CompletedProcess like :func:`_analyze`'s (which the refusal
+    test keeps: the real process's exit code and stderr), without an interpreter's start-up
+    and exit per call. Its stderr is what the command printed there, then what a process would
+    have added to it: records logged at WARNING or above (Python's last-resort handler prints
+    their message) and the warnings raised that a process's default filters show. An exception
+    the command lets out is raised here (a process's traceback and exit code 1)."""
+    import logging
+    import warnings
+
+    from bench.cli import main
+
+    def call(*args):
+        capsys.readouterr()
+        caplog.clear()
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("default")              # as a fresh interpreter's filters
+            for category in (DeprecationWarning, PendingDeprecationWarning, ImportWarning, ResourceWarning):
+                warnings.simplefilter("ignore", category)
+            code = main(["analyze", *map(str, args)])
+        out = capsys.readouterr()
+        logged = "".join(f"{r.getMessage()}\n" for r in caplog.records if r.levelno >= logging.WARNING)
+        warned = "".join(warnings.formatwarning(w.message, w.category, w.filename, w.lineno) for w in caught)
+        return subprocess.CompletedProcess(["etc-bench", "analyze", *map(str, args)], code, out.out,
+                                           out.err + logged + warned)
+    return call
+
+
+def test_analyze_warns_with_the_count_and_writes_the_run_record(recorded, analyze):
     out, log, msgs, ref = recorded
     t0 = msgs[0].timestamp
     path = _write(out / "warn.blf", _drop_ticks(msgs, t0, 3000, 3039))
-    proc = _analyze(path, "--json", out / "warn.json")
+    proc = analyze(path, "--json", out / "warn.json")
     assert proc.returncode == 0, proc.stderr
     warning = [ln for ln in proc.stderr.splitlines() if "warning" in ln]
     assert len(warning) == 1 and "40 of 6800 steps missing" in warning[0]
@@ -316,19 +346,19 @@ def test_analyze_warns_with_the_count_and_writes_the_run_record(recorded):
     for key, value in expected.items():
         assert rec[key] == (pytest.approx(value, nan_ok=True) if isinstance(value, float) else value), key
     # a clean log: no warning
-    proc = _analyze(log)
+    proc = analyze(log)
     assert proc.returncode == 0 and "warning" not in proc.stderr
 
 
-def test_analyze_refuses_a_log_with_too_many_missing_steps(recorded):
+def test_analyze_refuses_a_log_with_too_many_missing_steps(recorded, analyze):
     out, _, msgs, _ = recorded
     path = _write(out / "refuse.blf", _drop_ticks(msgs, msgs[0].timestamp, 4000, 4099))   # 1.5 %
-    proc = _analyze(path)
+    proc = _analyze(path)                                          # (the real process)
     assert proc.returncode == 1 and "Traceback" not in proc.stderr
     err = [ln for ln in proc.stderr.splitlines() if "error" in ln]
     assert len(err) == 1 and "100 of 6800 steps missing" in err[0] and "refusing" in err[0]
     assert "MAX" not in proc.stdout                                # nothing was scored
-    assert _analyze(path, "--max-missing", "2").returncode == 0
+    assert analyze(path, "--max-missing", "2").returncode == 0
 
 
 def _analyze_in_process(argv):
