@@ -5,6 +5,7 @@ import math
 import re
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -15,10 +16,20 @@ KEYS = {"controller", "test", "max_deg", "rms_deg", "sseb_deg", "teb_deg", "resp
         "demand_max_deg", "demand_rms_deg", "demand_response_s", "demand_response_limit_s", "target_lag_ms"}
 
 
+#: The fixture's controllers: sbcklf alone. Every check below needs a run of each test by sbcklf
+#: (the paper's SBCKLF column, analyze against its test1 and test2 logs, the step and close
+#: limits); a second controller (pid, until now) doubled the runs, their logs read, figures
+#: drawn and in-process checks, for nothing a check asks of it. That an experiment runs every
+#: controller named, two at a time, is what the Ctrl-C and SIGTERM tests below see: two logs of
+#: two controllers under way.
+CONTROLLERS = ("sbcklf",)
+TESTS = ("test1-quick", "test2-quick", "step", "close")
+
+
 @pytest.fixture(scope="module")
 def experiment(tmp_path_factory):
     out = tmp_path_factory.mktemp("exp")
-    proc = subprocess.run([sys.executable, "-m", "bench", "--quick", "--controllers", "sbcklf,pid",
+    proc = subprocess.run([sys.executable, "-m", "bench", "--quick", "--controllers", ",".join(CONTROLLERS),
                            "--tests", "test1,test2,step,close", "--out", str(out), "--no-progress"],
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
@@ -27,7 +38,7 @@ def experiment(tmp_path_factory):
 
 def test_results_json_has_one_object_per_run_with_the_keys(experiment):
     out, _, results = experiment
-    assert isinstance(results, list) and len(results) == 8
+    assert isinstance(results, list) and len(results) == len(CONTROLLERS) * len(TESTS)
     for r in results:
         assert KEYS <= set(r), KEYS - set(r)
         assert r["noise"] == "bimodal" and r["seed"] == 0
@@ -42,8 +53,7 @@ def test_results_json_has_one_object_per_run_with_the_keys(experiment):
             # the pedal (19 ms with the 10 ms pedal's B-spline; issue 11's goal is <= 2 ms)
             assert math.isfinite(r["target_lag_ms"]) and abs(r["target_lag_ms"]) <= 2.0
             assert r["demand_rms_deg"] >= r["rms_deg"] - 0.05
-    assert {(r["controller"], r["test"]) for r in results} == {
-        (c, t) for c in ("sbcklf", "pid") for t in ("test1-quick", "test2-quick", "step", "close")}
+    assert {(r["controller"], r["test"]) for r in results} == {(c, t) for c in CONTROLLERS for t in TESTS}
 
 
 def test_figures_are_written(experiment):
@@ -63,23 +73,33 @@ def test_tables_print_ours_beside_the_paper(experiment):
     assert "ranking on test2-quick by RMS" in stdout
 
 
-def test_analyze_scores_a_log_as_the_experiment_did(experiment):
+def _analyze(capsys, *args):
+    """etc-bench analyze ARGS in this process (bench.cli.main, what python -m bench runs; the
+    command's own process is the experiment fixture's and the signal tests'): (exit code,
+    stdout, stderr)."""
+    from bench.cli import main
+
+    capsys.readouterr()
+    code = main(["analyze", *args])
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_analyze_scores_a_log_as_the_experiment_did(experiment, capsys):
     _, _, results = experiment
     r = next(x for x in results if x["controller"] == "sbcklf" and x["test"] == "test2-quick")
-    proc = subprocess.run([sys.executable, "-m", "bench", "analyze", r["log"]], capture_output=True, text=True,
-                          timeout=120)
-    assert proc.returncode == 0, proc.stderr
-    m = re.search(r"MAX ([\d.]+) deg\s+RMS ([\d.]+) deg", proc.stdout)
+    code, stdout, stderr = _analyze(capsys, r["log"])
+    assert code == 0, stderr
+    m = re.search(r"MAX ([\d.]+) deg\s+RMS ([\d.]+) deg", stdout)
     assert float(m.group(1)) == pytest.approx(r["max_deg"], abs=1e-4)
     assert float(m.group(2)) == pytest.approx(r["rms_deg"], abs=1e-4)
 
 
-def test_analyze_json_is_the_record_the_run_wrote(experiment, tmp_path):
+def test_analyze_json_is_the_record_the_run_wrote(experiment, tmp_path, capsys):
     _, _, results = experiment
     r = next(x for x in results if x["controller"] == "sbcklf" and x["test"] == "test1-quick")
-    proc = subprocess.run([sys.executable, "-m", "bench", "analyze", r["log"], "--json", str(tmp_path / "a.json")],
-                          capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr
+    code, _, stderr = _analyze(capsys, r["log"], "--json", str(tmp_path / "a.json"))
+    assert code == 0, stderr
     a = json.loads((tmp_path / "a.json").read_text())
     for key in ("max_deg", "rms_deg", "sseb_deg", "demand_max_deg", "demand_rms_deg", "target_lag_ms",
                 "demand_response_s", "response_s", "steps", "missing_steps"):
@@ -168,21 +188,34 @@ def test_perf_and_tune_compile_the_kernels_before_they_time_or_fork(tmp_path, mo
         assert order == [("ecu kernels", "etc-bench"), ("plant kernels",), (last,)], argv
 
 
+def _nodes(bench_pid: int) -> list[str]:
+    """The pids of the ecu and plant processes of the etc-bench process ``bench_pid``: the
+    children of its node server (bench.nodes), from ps."""
+    table = [line.split() for line in subprocess.run(["ps", "-eo", "pid,ppid,comm"], capture_output=True,
+                                                      text=True).stdout.splitlines()[1:]]
+    servers = {pid for pid, ppid, _ in table if ppid == str(bench_pid)}
+    return [pid for pid, ppid, comm in table if ppid in servers and comm in ("ecu", "plant")]
+
+
+def _two_runs_under_way(proc, logs) -> None:
+    """Wait (up to 120 s) until the first two runs are under way: their two logs opened (by their
+    plants, started once their ECUs were on the bus) and their four nodes running."""
+    deadline = time.monotonic() + 120
+    while (len(list(logs.glob("*.blf"))) < 2 or len(_nodes(proc.pid)) < 4) and time.monotonic() < deadline:
+        time.sleep(0.05)
+
+
 def test_a_ctrl_c_ends_the_experiment_without_starting_the_queued_runs(tmp_path):
     # three runs, two at a time: a Ctrl-C to the terminal's process group once the first two
     # have started ends those two (their nodes have it too) and starts no third; one line, 130
     import signal
-    import time
 
     from support import bench_process, signalled
 
     out = tmp_path / "out"
     with bench_process(["--controllers", "pid,bc,stbc", "--tests", "test1", "--out", str(out), "--no-progress"],
                        group=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL)) as proc:
-        deadline = time.monotonic() + 120                  # (SIGINT's default, as a shell's job)
-        while len(list((out / "logs").glob("*.blf"))) < 2 and time.monotonic() < deadline:
-            time.sleep(0.05)
-        time.sleep(0.5)
+        _two_runs_under_way(proc, out / "logs")               # (SIGINT's default, as a shell's job)
         err = signalled(proc, signal.SIGINT, group=True)
     assert proc.returncode == 130 and err.splitlines()[-1] == "etc-bench: interrupted", err
     assert "Traceback" not in err
@@ -194,8 +227,6 @@ def test_a_sigterm_ends_the_experiment_and_its_nodes(tmp_path):
     # stops them; no node, no temporary folder is left, the runs under way are logged, 143
     import os
     import signal
-    import subprocess
-    import time
 
     from support import bench_process, signalled
 
@@ -203,14 +234,8 @@ def test_a_sigterm_ends_the_experiment_and_its_nodes(tmp_path):
     tmp.mkdir()
     with bench_process(["--controllers", "pid,bc,stbc", "--tests", "test1", "--out", str(out), "--no-progress"],
                        env={**os.environ, "TMPDIR": str(tmp)}) as proc:
-        deadline = time.monotonic() + 120
-        while len(list((out / "logs").glob("*.blf"))) < 2 and time.monotonic() < deadline:
-            time.sleep(0.05)
-        time.sleep(0.5)
-        table = [line.split() for line in subprocess.run(["ps", "-eo", "pid,ppid,comm"], capture_output=True,
-                                                          text=True).stdout.splitlines()[1:]]
-        servers = {pid for pid, ppid, _ in table if ppid == str(proc.pid)}       # (bench.nodes)
-        nodes = [pid for pid, ppid, comm in table if ppid in servers and comm in ("ecu", "plant")]
+        _two_runs_under_way(proc, out / "logs")
+        nodes = _nodes(proc.pid)
         err = signalled(proc, signal.SIGTERM)
     assert proc.returncode == 143 and err.splitlines()[-1] == "etc-bench: terminated", err
     assert "Traceback" not in err
