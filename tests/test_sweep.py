@@ -251,7 +251,10 @@ def test_local_pool_records_independent_of_n_jobs_and_batch():
 def test_local_pool_retries_a_killed_worker(tmp_path):
     kw = dict(controllers=["pid"], tests=["test1"], duration_s=1.0)
     flag = tmp_path / "crashed"
-    ref = _json(sweep.run_sweep(sweep.make_tasks(4, 2, batch=1, **kw), jobs=2, progress=False))
+    # the records of a pool that no worker left: the tasks run in this process, which is what a
+    # pool gives whatever its jobs and batch (the test above), without a second pool's workers
+    ref = _json(sorted((r for t in sweep.make_tasks(4, 2, batch=1, **kw) for r in sweep.run_task(t)),
+                       key=sweep.order_key))
     got = _json(sweep.run_sweep(sweep.make_tasks(4, 2, batch=1, crash_once=str(flag), **kw), jobs=2,
                                 progress=False))
     assert flag.exists() and got == ref
@@ -260,7 +263,11 @@ def test_local_pool_retries_a_killed_worker(tmp_path):
 def test_dask_local_cluster_gives_the_local_records_and_survives_a_killed_worker(tmp_path):
     distributed = pytest.importorskip("dask.distributed")
     kw = dict(controllers=["pid", "sbcklf"], tests=["test1", "test2"], duration_s=1.2)
-    local = _json(sweep.run_sweep(sweep.make_tasks(6, 4, batch=2, **kw), jobs=2, progress=False))
+    # the local records, the tasks run in this process: what a local pool gives, whatever its
+    # jobs and batch (test_local_pool_records_independent_of_n_jobs_and_batch), without a
+    # pool's workers to start and load the kernels for one comparison
+    local = _json(sorted((r for t in sweep.make_tasks(6, 4, batch=2, **kw) for r in sweep.run_task(t)),
+                         key=sweep.order_key))
     flag = tmp_path / "crashed"
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                                   dashboard_address=None) as cluster:
