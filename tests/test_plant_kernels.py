@@ -91,17 +91,22 @@ _TRACE = """
             body.supply_V = 12.0 if i % 500 < 400 else 9.5
             body.advance(duty, float(rng.choice([1e-3, 2.5e-4, 7.5e-4, 3.3e-4])), i % 53 > 3)
             rows.append(tuple(body.state) + tps.read(body.angle_deg) + pedal.read(i / 1500))
-    np.save(sys.argv[1] if len(sys.argv) > 1 else "trace.npy", np.array(rows))
+    np.save(OUT, np.array(rows))
 """
 
 
 def test_compiled_kernels_equal_the_same_functions_run_by_cpython(tmp_path):
     # the stick-slip, backlash, stops (with rebound), supply sag, bridge off, PWM ripple, and
     # the sensors with end-of-line errors and coloured noise: compiled (numba) and as plain
-    # Python (NUMBA_DISABLE_JIT), bit for bit
-    for mode in ("0", "1"):
-        r = _python(_TRACE.replace('"trace.npy"', f'"trace{mode}.npy"'), tmp_path, NUMBA_DISABLE_JIT=mode)
-        assert r.returncode == 0, r.stderr
+    # Python (NUMBA_DISABLE_JIT), bit for bit. Compiled: in this process, on the kernels the
+    # session compiled or loaded (conftest's kernels_compiled; numba compiles any other
+    # signature the trace needs); plain: a fresh interpreter, where NUMBA_DISABLE_JIT is read
+    import numba
+
+    assert not numba.config.DISABLE_JIT                     # (this process's kernels are compiled)
+    exec(compile(f"OUT = {str(tmp_path / 'trace0.npy')!r}\n" + textwrap.dedent(_TRACE), "<trace>", "exec"), {})
+    r = _python(f"OUT = 'trace1.npy'\n" + textwrap.dedent(_TRACE), tmp_path, NUMBA_DISABLE_JIT="1")
+    assert r.returncode == 0, r.stderr
     compiled, plain = np.load(tmp_path / "trace0.npy"), np.load(tmp_path / "trace1.npy")
     assert compiled.shape == (3000, 10)
     assert np.ptp(compiled[:, 0]) > 0.5 and np.any(compiled[:, 1] == 0.0)     # moved, and stuck
