@@ -202,7 +202,10 @@ def test_daq_reports_pyxcps_failed_set_up_in_one_line(tmp_path, monkeypatch, cap
                 raise RuntimeError("DAQ info from slave is incomplete; provide daq_info_override")
         return Failing
     monkeypatch.setattr(xcp, "capture_class", failing)
-    assert main(["daq", "--duration", "1", "--out", str(tmp_path)]) == 1
+    # 0.05 s runs, as the test above: the set-up raises before the command looks at the plant (its
+    # run may have ended by then), so this is the error whatever the host's speed; the first run
+    # (no DAQ) took the whole --duration of wall time for nothing this test reads
+    assert main(["daq", "--duration", "0.05", "--out", str(tmp_path)]) == 1
     err = capsys.readouterr().err
     assert err.splitlines() == ["etc-bench: error: XCP: the DAQ set-up failed: DAQ info from slave is incomplete; "
                                 "provide daq_info_override"], err
