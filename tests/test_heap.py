@@ -26,3 +26,15 @@ def test_a_nodes_own_process_freezes_its_heap_once_built(node):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert int(out.stdout) > 10_000                 # the imports' objects: python-can, cantools, numpy ...
+
+
+def test_etc_bench_freezes_its_heap_once_its_command_is_done(tmp_path):
+    # (bench/__main__.py: the exit's last collection then skips the imports' objects); what the
+    # command wrote is written by then: here its one-line error, and its exit code is kept
+    code = ("import gc, bench.__main__ as m; assert gc.get_freeze_count() == 0; "
+            f"code = m.main(['analyze', {str(tmp_path / 'none.blf')!r}]); print(code, gc.get_freeze_count())")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    exit_code, frozen = map(int, out.stdout.split())
+    assert exit_code == 1 and "log file not found" in out.stderr
+    assert frozen > 10_000
