@@ -27,6 +27,7 @@ normal processes wait for it. It ignores SIGINT: the node ends it.
 from __future__ import annotations
 
 import contextlib
+import gc
 import multiprocessing
 import os
 import signal
@@ -121,7 +122,11 @@ def _build_each(build: Build, names: tuple[str, ...], cal: Calibration, dt: floa
 
 
 def _warm() -> None:
-    """The worker's first task: unpickling it imported this module, hence the controllers."""
+    """The worker's first task: unpickling it imported this module, hence the controllers. Their
+    objects are then frozen (gc.freeze): the worker's collections never walk them again, nor
+    does its interpreter's last one, which otherwise held up the ECU's exit by 0.5-0.7 s (the
+    ECU waits for its worker); the builds' own objects are collected as ever."""
+    gc.freeze()
 
 
 _REALTIME = tuple(getattr(os, name) for name in ("SCHED_FIFO", "SCHED_RR") if hasattr(os, name))
