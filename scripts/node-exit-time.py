@@ -1,8 +1,10 @@
-"""How long `python -m ecu` and `python -m plant` take to exit after SIGTERM (docs/speed.md).
+"""How long `python -m ecu` and `python -m plant` take to exit after SIGTERM, and the ECU's
+controller-builder worker after ``close()`` (docs/speed.md).
 
 Each node is started on a fresh loopback udp_multicast group (hop_limit 0: nothing leaves the
 host), given 1 s after its banner, sent SIGTERM; the time to its exit is printed, five starts
-each, with the median. Run it with PYTHONPATH set to another tree to measure that tree."""
+each, with the median. Each worker builds pid once, then is closed: the time to its process's
+exit. Run it with PYTHONPATH set to another tree to measure that tree."""
 
 import signal
 import statistics
@@ -14,19 +16,48 @@ from dbc.bus import fresh_udp_group
 
 RUNS = 5
 
-for node in ("ecu", "plant"):
+
+def report(what: str, times: list[float]) -> None:
+    print(f"{what}, median {statistics.median(times):.2f} s of {len(times)} ({', '.join(f'{t:.2f}' for t in times)})")
+
+
+def node_exits() -> None:
+    for node in ("ecu", "plant"):
+        times = []
+        for _ in range(RUNS):
+            group, port = fresh_udp_group()
+            args = [sys.executable, "-m", node, "-i", "udp_multicast", "-c", group, "--port", str(port)]
+            if node == "plant":
+                args += ["--mode", "realtime", "--peer-timeout", "60"]
+            proc = subprocess.Popen(args, stderr=subprocess.PIPE, text=True)
+            proc.stderr.readline()                  # the banner: the bus is open
+            time.sleep(1.0)
+            start = time.monotonic()
+            proc.send_signal(signal.SIGTERM)
+            proc.communicate(timeout=30)
+            times.append(time.monotonic() - start)
+        report(f"{node}: SIGTERM to exit", times)
+
+
+def worker_exits() -> None:
+    from ecu import calibration
+    from ecu.node.builder import ControllerBuilder
+
     times = []
     for _ in range(RUNS):
-        group, port = fresh_udp_group()
-        args = [sys.executable, "-m", node, "-i", "udp_multicast", "-c", group, "--port", str(port)]
-        if node == "plant":
-            args += ["--mode", "realtime", "--peer-timeout", "60"]
-        proc = subprocess.Popen(args, stderr=subprocess.PIPE, text=True)
-        proc.stderr.readline()                      # the banner: the bus is open
-        time.sleep(1.0)
+        builder = ControllerBuilder()
+        builder.submit(("pid",), calibration.load(), 1e-3)
+        while not builder.done(0.1):
+            pass
+        processes = list(builder._executor._processes.values())
         start = time.monotonic()
-        proc.send_signal(signal.SIGTERM)
-        proc.communicate(timeout=30)
+        builder.close()
+        for p in processes:
+            p.join()
         times.append(time.monotonic() - start)
-    print(f"{node}: SIGTERM to exit, median {statistics.median(times):.2f} s of {RUNS} "
-          f"({', '.join(f'{t:.2f}' for t in times)})")
+    report("builder worker: close() to exit", times)
+
+
+if __name__ == "__main__":                          # (the worker is a spawned process)
+    node_exits()
+    worker_exits()
