@@ -105,7 +105,7 @@ def test_compiled_kernels_equal_the_same_functions_run_by_cpython(tmp_path):
 
     assert not numba.config.DISABLE_JIT                     # (this process's kernels are compiled)
     exec(compile(f"OUT = {str(tmp_path / 'trace0.npy')!r}\n" + textwrap.dedent(_TRACE), "<trace>", "exec"), {})
-    r = _python(f"OUT = 'trace1.npy'\n" + textwrap.dedent(_TRACE), tmp_path, NUMBA_DISABLE_JIT="1")
+    r = _python("OUT = 'trace1.npy'\n" + textwrap.dedent(_TRACE), tmp_path, NUMBA_DISABLE_JIT="1")
     assert r.returncode == 0, r.stderr
     compiled, plain = np.load(tmp_path / "trace0.npy"), np.load(tmp_path / "trace1.npy")
     assert compiled.shape == (3000, 10)
