@@ -30,7 +30,6 @@ TABLE_METRICS = METRICS + (("demand_rms_deg", "RMS vs demand"), ("demand_max_deg
 TEST_TITLES = {"test1": "Test 1 (trapezium)", "test2": "Test 2 (sine)"}
 
 
-
 #: The files a sweep writes in its folder besides its records (``--json``, default sweep.json).
 TABLE, WORST_SH, WORST_JSON = "table.txt", "worst.sh", "worst.json"
 

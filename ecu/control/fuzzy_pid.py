@@ -28,7 +28,6 @@ measurement; conditional-integration anti-windup as the plain PID.
 from __future__ import annotations
 
 import math
-from typing import Any, Mapping
 
 from ecu.calibration import Calibration, section
 from ecu.control.backstepping import nominal_model
@@ -41,9 +40,10 @@ KP_TABLE = (("PB", "PM", "PS", "PM", "PB"),) * 5
 KID_TABLE = (("PS", "PM", "PB", "PM", "PS"),) * 5
 
 
-def schedule_config(sec: Mapping[str, Any], name: str = "fuzzy-pid-ff") -> FuzzyTunerConfig:
-    """The gain schedule's fuzzy system (kp %, kid %) from the [fuzzy-pid-ff] section."""
-    return FuzzyTunerConfig.from_section(name, sec, {
+def schedule_config(cal: Calibration, name: str) -> FuzzyTunerConfig:
+    """The gain schedule's fuzzy system (kp %, kid %) from the calibration section ``name``
+    ([fuzzy-pid-ff])."""
+    return FuzzyTunerConfig.from_section(name, section(cal, name), {
         "e1_range_deg": "fuzzy_e_range_deg", "de1_range_deg_s": "fuzzy_de_range_deg_s",
         "k1_peaks": "fuzzy_kp_pct", "k2_peaks": "fuzzy_kid_pct"}, k1_table=KP_TABLE, k2_table=KID_TABLE)
 
@@ -65,7 +65,7 @@ class FuzzyPidFfController(PidGains):
                            detent_band=math.radians(float(p["detent_band_deg"])),
                            friction_band=float(p["friction_band_rad_s"]),
                            friction_gain=float(p["friction_sign_gain"]))
-        schedule = schedule_config(p)
+        schedule = schedule_config(cal, cls.name)
         gmap = FuzzyTuner(schedule).gain_map().data if gain_map else NO_MAP
         return super().kernel_data(cal, dt)._replace(c=c, gmap=gmap)
 
