@@ -106,6 +106,68 @@ def test_analyze_json_is_the_record_the_run_wrote(experiment, tmp_path, capsys):
         assert a[key] == pytest.approx(r[key]), key
 
 
+def _scores_from_cantools(log) -> dict:
+    """MAX, RMS, SSEB and TEB of one lockstep log against the ECU's target and the driver's
+    demand, from python-can's reader, cantools' decode and the definitions as the README and
+    bench/metrics.py's docstring state them, with none of the bench's code: a step is a
+    millisecond of simulated time (the lockstep log's timestamps), its true angle the TRUTH
+    frame of that tick, its target the STATUS frame answering it (0.25 ms later); the demand is
+    APP1's pedal position (0.5..4.5 V) times 90 deg, within the target's 2..88 deg, linear
+    between the ticks the ETC_PEDAL frames were sent in; scoring starts where the reference
+    first differs from its first value by more than 0.5 deg; a sample is steady when the
+    reference stayed within 0.25 deg of its value over the 0.3 s before it."""
+    import can
+    import cantools
+    import numpy as np
+
+    import dbc
+
+    db = cantools.database.load_file(str(dbc.DBC_PATH))
+    true, target, pedal = {}, {}, {}
+    with can.LogReader(log) as reader:
+        for msg in reader:
+            name = db.get_message_by_frame_id(msg.arbitration_id).name
+            if name not in ("ETC_PLANT_TRUTH", "ETC_ECU_STATUS", "ETC_PEDAL"):
+                continue
+            values = db.decode_message(msg.arbitration_id, msg.data, decode_choices=False)
+            if name == "ETC_PLANT_TRUTH":
+                true[round(msg.timestamp * 1e3)] = values["TrueAngle_deg"]
+            elif name == "ETC_ECU_STATUS":
+                target[round((msg.timestamp - 0.25e-3) * 1e3)] = values["TargetAngle_deg"]
+            else:
+                pedal[round(msg.timestamp * 1e3)] = values["APP1_Voltage"]
+    ticks = np.array(sorted(set(true) & set(target)))
+    assert len(ticks) == len(true) and ticks[-1] - ticks[0] == len(ticks) - 1   # every tick scored
+    theta = np.array([true[k] for k in ticks])
+    ks = np.array(sorted(pedal))
+    demand = np.interp(ticks, ks, np.clip((np.array([pedal[k] for k in ks]) - 0.5) / 4.0 * 90.0, 2.0, 88.0))
+    demand[ticks < ks[0]] = np.nan
+    out = {}
+    for prefix, ref in (("", np.array([target[k] for k in ticks])), ("demand_", demand)):
+        ok = np.isfinite(ref)
+        th, ref = theta[ok], ref[ok]
+        start = np.nonzero(np.abs(ref - ref[0]) > 0.5)[0][0]
+        steady = np.array([i >= 300 and np.all(np.abs(ref[i - 300:i + 1] - ref[i]) <= 0.25)
+                           for i in range(len(ref))])[start:]
+        eps = (th - ref)[start:]
+        out[prefix + "max_deg"] = np.abs(eps).max()
+        out[prefix + "rms_deg"] = np.sqrt(np.mean(eps ** 2))
+        out[prefix + "sseb_deg"] = np.abs(eps[steady]).max() if steady.any() else math.nan
+        out[prefix + "teb_deg"] = np.abs(eps[~steady]).max() if (~steady).any() else math.nan
+    return out
+
+
+def test_every_score_is_what_cantools_and_numpy_make_of_the_log(experiment):
+    """Each run's MAX, RMS, SSEB and TEB against both references, recomputed from its bus log
+    without the bench's reader or metrics, equal those results.json holds (null there: NaN, a
+    bound without samples)."""
+    _, _, results = experiment
+    for r in results:
+        for key, value in _scores_from_cantools(r["log"]).items():
+            held = math.nan if r[key] is None else r[key]
+            assert held == pytest.approx(value, rel=1e-9, abs=1e-12, nan_ok=True), (r["test"], key)
+
+
 def test_close_is_scored_against_its_time_optimal_limit(experiment):
     _, _, results = experiment
     for r in (x for x in results if x["test"] == "close"):
