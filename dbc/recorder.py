@@ -38,10 +38,12 @@ class Recorder:
 
     #: Frames the conversion hands asammdf at a time (python-can's writer gives it one each).
     MF4_BATCH = 10_000
-    #: The spool's BLF writer: containers of 32 KiB at zlib level 1 are compressed in about
-    #: 0.25 ms each (128 KiB at level 6, python-can's default, about 1 ms: docs/speed.md), and a
-    #: SIGKILL loses at most one (about 600 frames, a tenth of a second of this bus).
-    SPOOL = {"compression_level": 1, "max_container_size": 32 * 1024}
+    #: The BLF writer's settings, for a .blf log and for an .mf4 log's spool: containers of
+    #: 32 KiB at zlib level 1 are compressed in about 0.25 ms each (128 KiB at level 6,
+    #: python-can's default, about 1 ms, a stall a 1 ms loop feels: docs/speed.md), the file is
+    #: hardly larger, and a SIGKILL loses at most one (about 600 frames, a tenth of a second of
+    #: this bus).
+    BLF = {"compression_level": 1, "max_container_size": 32 * 1024}
 
     def __init__(self, path: str | Path, channel: str = "can0", notice: Callable[[str], None] | None = None):
         path = Path(path)
@@ -66,11 +68,13 @@ class Recorder:
                 # opened now: the file's start time is the recorder's, and a missing asammdf
                 # is an error at the start, not at the end of a run
                 self._mf4 = _batched_mf4_writer(path, self.MF4_BATCH)
-                self.writer = can.BLFWriter(self.spool, **self.SPOOL)
+                self.writer = can.BLFWriter(self.spool, **self.BLF)
                 # times from the epoch, not from the first frame's millisecond: python-can's BLF
                 # writer clamps a frame stamped before its start to the start, and a frame
                 # received before the first one recorded (recorded after it) is
                 self.writer.start_timestamp = 0.0
+            elif suffix == ".blf":
+                self.writer = can.BLFWriter(path, **self.BLF)
             else:
                 self.writer = can.Logger(path, **kwargs)
         except (ImportError, NotImplementedError):     # python-can says NotImplementedError

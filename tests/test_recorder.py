@@ -199,3 +199,44 @@ def test_a_log_that_cannot_be_written_leaves_no_file(tmp_path):
         with pytest.raises(BusError, match="cannot write log .*run.mf4: Is a directory"):
             Recorder(tmp_path / "run.mf4")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run.mf4"]
+
+
+def _blf_containers(path) -> list[tuple[int, int]]:
+    """(zlib's FLEVEL, uncompressed size) of every LOG_CONTAINER object of a BLF file, read by
+    hand from the format (a 144-byte "LOGG" header, then "LOBJ" objects: header size u16,
+    version u16, object size u32, type u32, padded to 4 bytes; a container, type 10, holds
+    compression method u16, 6 reserved bytes, the uncompressed size u32 and 4 reserved bytes
+    before its data) and RFC 1950 (FLEVEL, bits 6-7 of the zlib stream's second byte: 0 the
+    fastest compression, 2 the default)."""
+    import struct
+
+    raw = open(path, "rb").read()
+    assert raw[:4] == b"LOGG"
+    pos, out = struct.unpack_from("<L", raw, 4)[0], []
+    while pos + 16 <= len(raw):
+        sig, head, _, size, kind = struct.unpack_from("<4sHHLL", raw, pos)
+        assert sig == b"LOBJ"
+        if kind == 10:
+            method, uncompressed = struct.unpack_from("<H6xL", raw, pos + head)
+            assert method == 2                         # zlib deflate
+            out.append((raw[pos + head + 16 + 1] >> 6, uncompressed))
+        pos += size + size % 4
+    return out
+
+
+def test_a_blf_log_is_written_in_small_fast_containers_and_reads_back_whole(tmp_path):
+    """A .blf log is written as the .mf4 spool is: containers of at most 32 KiB at zlib's
+    fastest level (python-can's default, 128 KiB at level 6, compresses a container in about
+    1 ms, a stall a node's 1 ms loop feels: docs/speed.md); every frame reads back."""
+    path = tmp_path / "run.blf"
+    sent = frames(20_000)
+    with Recorder(path) as rec:
+        for msg in sent:
+            rec.record(msg)
+    containers = _blf_containers(path)
+    assert len(containers) >= 10
+    assert all(level == 0 and size <= 32 * 1024 for level, size in containers), containers[:3]
+    with can.BLFReader(str(path)) as reader:
+        got = list(reader)
+    assert [(m.arbitration_id, m.is_extended_id, m.dlc, bytes(m.data)) for m in got] == \
+        [(m.arbitration_id, m.is_extended_id, m.dlc, bytes(m.data)) for m in sent]
