@@ -555,7 +555,16 @@ def test_a_dtc_file_that_is_no_dtc_memory_is_refused_and_kept(tmp_path, monkeypa
 
     for name, text, needle in (("results.json", '[{"controller": "pid"}]\n', "not a DTC memory image (format 1)"),
                                ("notes.json", "not json\n", "cannot read DTC memory"),
-                               ("binary.json", b"\xff\xfe\x00", "cannot read DTC memory")):
+                               ("binary.json", b"\xff\xfe\x00", "cannot read DTC memory"),
+                               # (a JSON null was taken for an empty memory and written over; an
+                               # infinite count was an OverflowError's traceback)
+                               ("null.json", "null\n", "not a DTC memory image (format 1)"),
+                               ("inf.json", '{"format": 1, "dtcs": {"P0122": {"status": 1e400}}}',
+                                "P0122 status must be a whole number 0..255, got inf"),
+                               ("negative.json", '{"format": 1, "dtcs": {"P0122": {"aging": -3}}}',
+                                "P0122 aging must be a whole number >= 0, got -3"),
+                               ("attempts.json", '{"format": 1, "dtcs": {}, "security_attempts": 1e400}',
+                                "security_attempts must be a whole number >= 0, got inf")):
         path = tmp_path / name
         (path.write_bytes if isinstance(text, bytes) else path.write_text)(text)
         with pytest.raises(UsageError, match=re.escape(needle)) as err:

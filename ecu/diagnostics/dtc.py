@@ -82,6 +82,8 @@ AVAILABILITY_MASK = 0xFF
 DTC_FORMAT = 0x00
 #: A DTC never tested since the last clear.
 INITIAL_STATUS = TNCSLC | TNCTOC
+#: What a --dtc-file that is not an image of this memory is told.
+NOT_AN_IMAGE = "not a DTC memory image (format 1)"
 #: The bits a power cycle must keep (ISO 14229-1 D.2; the others restart with every operation cycle).
 STORED_BITS = PDTC | CDTC | TNCSLC | TFSLC | WIR
 #: The bits whose change the node's file must follow: those; testFailed, which the image
@@ -312,18 +314,30 @@ class DtcMemory:
     def load_dict(self, data: dict) -> None:
         """Restore what :meth:`to_dict` wrote (codes this ECU does not know are ignored)."""
         if not isinstance(data, dict) or data.get("format") != 1 or not isinstance(data.get("dtcs"), dict):
-            raise ValueError("not a DTC memory image (format 1)")
+            raise ValueError(NOT_AN_IMAGE)
+        # every field checked before any is restored (a hand-edited 1e400 or -3 is the file's
+        # error, not an OverflowError or a negative counter)
+        restored = []
         for code, rec in data["dtcs"].items():
             e = self._entries.get(code)
             if e is None or not isinstance(rec, dict):
                 continue
-            e.status = int(rec.get("status", INITIAL_STATUS)) & 0xFF
-            e.aging = int(rec.get("aging", 0))
-            e.wir_good = int(rec.get("wir_good", 0))
-            e.occurrences = int(rec.get("occurrences", 0))
+            status = whole_number(rec.get("status", INITIAL_STATUS), f"{code} status", 0xFF)
+            counts = [whole_number(rec.get(key, 0), f"{code} {key}") for key in ("aging", "wir_good", "occurrences")]
+            restored.append((e, status, counts))
+        for e, status, (aging, wir_good, occurrences) in restored:
+            e.status, e.aging, e.wir_good, e.occurrences = status, aging, wir_good, occurrences
             e.counter = 0
         self.revision += 1
         self.stored_revision += 1
+
+
+def whole_number(value: object, name: str, maximum: int | None = None) -> int:
+    """A count of a stored image: a JSON whole number within 0..maximum, else ValueError."""
+    if type(value) is not int or value < 0 or (maximum is not None and value > maximum):
+        bound = f"0..{maximum}" if maximum is not None else ">= 0"
+        raise ValueError(f"{name} must be a whole number {bound}, got {value!r}")
+    return value
 
 
 def save(memory_image: dict, path: str | Path) -> None:
@@ -339,8 +353,11 @@ def load(path: str | Path) -> dict | None:
     try:
         with open(path, encoding="utf-8") as fh:
             text = fh.read()
-        return json.loads(text) if text.strip() else None
+        image = json.loads(text) if text.strip() else None
     except FileNotFoundError:
         return None
     except (OSError, ValueError) as exc:      # (json's errors, and UnicodeDecodeError, are ValueErrors)
         raise ValueError(f"cannot read DTC memory {path}: {getattr(exc, 'strerror', None) or exc}") from None
+    if image is None and text.strip():         # a JSON null is a file, not an empty memory
+        raise ValueError(f"DTC memory {path} unusable ({NOT_AN_IMAGE})")
+    return image

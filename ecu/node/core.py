@@ -870,5 +870,5 @@ class EcuCore:
         keeps the count, not the delay's time)."""
         self.dtcs.load_dict(image)
         self.dtcs.start_operation_cycle()
-        self.uds.attempts = max(0, int(image.get("security_attempts", 0)))
+        self.uds.attempts = dtc.whole_number(image.get("security_attempts", 0), "security_attempts")
         self.uds.reset(now_s)
