@@ -376,3 +376,21 @@ def test_an_xcp_error_of_the_ecu_leaves_a_session_as_one_line(session):
     finally:
         bus.shutdown()
     assert str(err.value) == "XCP: the ECU answered ERR_ACCESS_LOCKED to FREE_DAQ"
+
+
+def test_the_readmes_pyxcp_session_without_an_ecu_is_one_line(tmp_path):
+    # docs/xcp/xcp_session.py run with no ECU on the bus (or with another ETC_XCP_SECRET) let
+    # pyxcp's exception leave its block: a traceback of pages, pyxcp's master logging another
+    from pathlib import Path
+
+    docs = Path(__file__).resolve().parent.parent / "docs" / "xcp"
+    group, port = fresh_udp_group()
+    conf = (docs / "pyxcp_conf.py").read_text().replace('"239.255.76.67"', f'"{group}"').replace("= 43113", f"= {port}")
+    assert group in conf and str(port) in conf
+    (tmp_path / "pyxcp_conf.py").write_text(conf + "c.Transport.timeout = 0.2\nc.General.connect_retries = 0\n")
+    out = subprocess.run([sys.executable, str(docs / "xcp_session.py"), "-c", "pyxcp_conf.py"], cwd=tmp_path,
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 1
+    assert "Traceback" not in out.stderr + out.stdout
+    assert out.stderr.splitlines()[-1].startswith("xcp_session: error: the ECU did not answer"), out.stderr[-2000:]
+    assert not (tmp_path / "daq.csv").exists()

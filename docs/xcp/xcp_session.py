@@ -4,6 +4,7 @@ Connect, read the A2L name and the EPK, unlock, upload a gain, download a new on
 list at the 1 ms event for 5 s and plot it (daq.png). Start the nodes first (README, "XCP")."""
 
 import struct
+import sys
 import time
 
 import matplotlib
@@ -12,15 +13,18 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 from pyxcp.cmdline import ArgumentParser
 from pyxcp.daq_stim import DaqList, DaqToCsv
+from pyxcp.master.errorhandler import SystemExit as XcpSessionEnded   # (pyxcp's own class, an Exception)
+from pyxcp.types import XcpResponseError, XcpTimeoutError
 
 # addresses and types from ecu/etc.a2l (MEASUREMENT ... ECU_ADDRESS; CHARACTERISTIC bc.k1)
-BC_K1 = 0x10020                                    # FLOAT64, 1/s, limits 0.001 .. 200
+BC_K1 = 0x10020                                    # FLOAT64, 1/s, limits 0.001 .. 300
 daq = DaqList(name="daq", event_num=0, stim=False, enable_timestamps=True, priority=0, prescaler=1,
               measurements=[("target_deg", 0x20002, 0, "I16"),      # SWORD, 0.01 deg
                             ("estimate_deg", 0x20004, 0, "I16")])    # one 6-byte DTO per ms
 recorder = DaqToCsv([daq])                         # writes daq.csv
 
-with ArgumentParser(description="ETC ECU session").run(policy=recorder) as x:
+
+def session(x):
     x.connect()
     x.getCommModeInfo()
     print("A2L:", x.identifier(1))                 # GET_ID 1: "etc" -> ecu/etc.a2l
@@ -39,6 +43,22 @@ with ArgumentParser(description="ETC ECU session").run(policy=recorder) as x:
     time.sleep(5.0)
     recorder.stop()
     x.disconnect()
+
+
+with ArgumentParser(description="ETC ECU session").run(policy=recorder) as x:
+    # the ECU's silence or refusal (no ECU on this bus, another ETC_XCP_SECRET): caught inside the
+    # block, since pyxcp's master logs a traceback for any exception that leaves it
+    try:
+        session(x)
+        failed = None
+    except XcpTimeoutError as exc:
+        failed = f"the ECU did not answer ({exc}): is it running on this bus?"
+    except XcpResponseError as exc:
+        failed = f"the ECU answered {exc.get_error_code()}"
+    except XcpSessionEnded as exc:             # e.g. ERR_ACCESS_LOCKED after a wrong key
+        failed = f"the ECU answered {exc.error_code} (a wrong key: the same ETC_XCP_SECRET as the ECU's?)"
+if failed:
+    sys.exit(f"xcp_session: error: {failed}")
 
 with open("daq.csv") as fh:
     header, *lines = fh.read().splitlines()
