@@ -613,6 +613,15 @@ _DECODE = {"UBYTE": "<B", "SBYTE": "<b", "UWORD": "<H", "SWORD": "<h", "ULONG": 
            "FLOAT64_IEEE": "<d"}
 
 
+def test_the_readme_counts_the_a2ls_characteristics():
+    # the README's "(111 in all" stayed when [safety] debounce_P0121/P0221 made them 113
+    import re
+
+    readme = " ".join((ROOT / "README.md").read_text().split())
+    claimed = int(re.search(r"`\[safety\]` \((\d+) in all;", readme).group(1))
+    assert claimed == (ROOT / "ecu" / "etc.a2l").read_text().count("/begin CHARACTERISTIC ")
+
+
 def test_a2l_parses_and_every_address_reads_back_what_the_ecu_uses(core):
     from pya2l.parser import A2lParser
 
