@@ -14,7 +14,7 @@ def add_subparser(subparsers) -> argparse.ArgumentParser:
     """Register ``periods`` on an ``argparse`` subparsers object (``etc-bench periods LOG``)."""
     p = subparsers.add_parser(
         "periods", help="measured periods per message ID and the exact bus load of a capture",
-        description="Timing report of a capture (.blf, .asc, candump .log), like canbusload: per "
+        description="Timing report of a capture (.blf, .asc, candump .log, .mf4), like canbusload: per "
                     "message ID the count, the median and p99 period next to the DBC cycle time, "
                     f"gaps (periods > {GAP_FACTOR:g} cycles) and the bus load from the exact frame "
                     "lengths at the DBC's bitrate.")
