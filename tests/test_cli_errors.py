@@ -1322,6 +1322,23 @@ def test_a_working_page_that_cannot_be_saved_at_the_exit_is_an_error_and_a_non_z
             assert f"ecu: working page saved to {target}" in err.splitlines()
 
 
+def test_uds_settings_out_of_range_are_named_and_the_padding_is_a_byte(here):
+    # uds.tx_padding=300 was can-isotp's ValueError's traceback once the bus had opened, 1.5 padded
+    # with 0x01; p2_ms=1e9 and the others out of range were one line naming none of them
+    from ecu.diagnostics.uds import UdsConfig
+
+    for setting, needle in (("uds.tx_padding=300", "uds.tx_padding must be a byte (0..0xFF; negative: no padding), got 300"),
+                            ("uds.tx_padding=1.5", "uds.tx_padding must be a whole number >= 0, got 1.5"),
+                            ("uds.p2_ms=1e9", "uds.p2_ms must be within 0..65535 ms, got 1000000000"),
+                            ("uds.p2_star_ms=7e6", "uds.p2_star_ms must be within 0..655359 ms, got 7000000"),
+                            ("uds.s3_timeout_s=0", "uds.s3_timeout_s must be above 0 s, got 0"),
+                            ("uds.security_max_attempts=0", "uds.security_max_attempts must be 1 or more, got 0"),
+                            ("uds.security_delay_s=-1", "uds.security_delay_s must be 0 s or more, got -1")):
+        assert_one_line_error(here("ecu", "-i", "virtual", "--peer-timeout", "0.5", "--set", setting), needle)
+    assert UdsConfig.from_calibration({"tx_padding": -1}).tx_padding is None        # (unpadded frames)
+    assert UdsConfig.from_calibration({"tx_padding": 204.0}).tx_padding == 0xCC     # (calibration-p95.toml's)
+
+
 def test_whole_numbers_of_uds_and_xcp_are_never_truncated(here):
     # uds.rng_seed = 1.5 ran on the seed 1, uds.security_max_attempts = 2.9 on 2 attempts
     for setting, needle in (("uds.rng_seed=1.5", "uds.rng_seed must be a whole number >= 0, got 1.5"),

@@ -229,6 +229,7 @@ class UdsConfig:
     max_attempts: int = 3
     security_delay_s: float = 10.0
     rng_seed: int = 0
+    tx_padding: int | None = 0xCC     # the byte ISO-TP frames are padded with; None (a negative one): no padding
 
     @classmethod
     def from_calibration(cls, sec: Mapping[str, Any]) -> "UdsConfig":
@@ -237,17 +238,30 @@ class UdsConfig:
                              "secret is derived from the ECU's SecOC key (README, UDS)")
         def whole(key: str, default: int) -> int:
             return whole_number("uds", key, sec.get(key, default))
+        padding = sec.get("tx_padding", cls.tx_padding)
+        unpadded = (isinstance(padding, (int, float)) and not isinstance(padding, bool) and padding < 0
+                    and float(padding).is_integer())
         try:
             cfg = cls(p2_ms=whole("p2_ms", cls.p2_ms), p2_star_ms=whole("p2_star_ms", cls.p2_star_ms),
                       s3_timeout_s=float(sec.get("s3_timeout_s", cls.s3_timeout_s)),
                       max_attempts=whole("security_max_attempts", cls.max_attempts),
                       security_delay_s=float(sec.get("security_delay_s", cls.security_delay_s)),
-                      rng_seed=whole("rng_seed", cls.rng_seed))
+                      rng_seed=whole("rng_seed", cls.rng_seed),
+                      tx_padding=None if unpadded else whole("tx_padding", padding))
         except (TypeError, ValueError) as exc:
             raise ValueError(f"calibration [uds]: {exc}") from None
-        if not (0 <= cfg.p2_ms <= 0xFFFF and 0 <= cfg.p2_star_ms // 10 <= 0xFFFF and cfg.max_attempts >= 1
-                and cfg.s3_timeout_s > 0 and cfg.security_delay_s >= 0 and 0 <= cfg.security_secret <= 0xFFFFFFFF):
-            raise ValueError("calibration [uds]: timing, attempts or secret out of range")
+        # each out of its range named, with the range (the DiagnosticSessionControl response
+        # carries P2 in ms and P2* in 10 ms, 16 bits each)
+        for bad, why in ((cfg.p2_ms > 0xFFFF, f"uds.p2_ms must be within 0..65535 ms, got {cfg.p2_ms}"),
+                         (cfg.p2_star_ms // 10 > 0xFFFF, f"uds.p2_star_ms must be within 0..655359 ms, got {cfg.p2_star_ms}"),
+                         (cfg.max_attempts < 1, f"uds.security_max_attempts must be 1 or more, got {cfg.max_attempts}"),
+                         (not cfg.s3_timeout_s > 0, f"uds.s3_timeout_s must be above 0 s, got {cfg.s3_timeout_s:g}"),
+                         (not cfg.security_delay_s >= 0, f"uds.security_delay_s must be 0 s or more, got {cfg.security_delay_s:g}"),
+                         (cfg.tx_padding is not None and cfg.tx_padding > 0xFF,
+                          f"uds.tx_padding must be a byte (0..0xFF; negative: no padding), got {cfg.tx_padding}"),
+                         (not 0 <= cfg.security_secret <= 0xFFFFFFFF, "the SecurityAccess secret must be 32 bits")):
+            if bad:
+                raise ValueError(f"calibration [uds]: {why}")
         return cfg
 
 

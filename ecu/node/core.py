@@ -205,6 +205,7 @@ class EcuCore:
         self._angle_lim = sts.limits("TargetAngle_deg")
         self.steps = 0
         uds_cfg = UdsConfig.from_calibration(uds)
+        self.uds_tx_padding = uds_cfg.tx_padding       # (ISO-TP: the node's DiagLink)
         #: intrusion detection (ecu/diagnostics/ids.py): its counters survive an ECUReset, as the DTCs do
         #: (XCP commands are not rate-judged: a calibration tool's uploads come in bursts)
         self.ids = IntrusionDetector(codec, self.dtcs, diag_request_id=self.uds_request_id,

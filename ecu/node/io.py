@@ -222,9 +222,7 @@ class EcuNode:
         self._diag_arrival = 0.0       # when the last frame on the UDS request ID arrived
         self._answering = False        # a response is being sent (for the IDS: when it ends)
         self.echo = EchoFilter()       # the frames sent, to tell their echoes from a second sender
-        padding = core.cal.get("uds", {}).get("tx_padding", 0xCC)
-        self.diag = DiagLink(self._send_raw, core.uds_request_id, core.uds_response_id,
-                             None if padding is None or int(padding) < 0 else int(padding))
+        self.diag = DiagLink(self._send_raw, core.uds_request_id, core.uds_response_id, core.uds_tx_padding)
         self._stop = False
         self._nvm_revision = -1
         self._nvm_saved_s = -math.inf
