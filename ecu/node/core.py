@@ -205,6 +205,7 @@ class EcuCore:
         self._angle_lim = sts.limits("TargetAngle_deg")
         self.steps = 0
         uds_cfg = UdsConfig.from_calibration(uds)
+        self.uds_tx_padding = uds_cfg.tx_padding       # (ISO-TP: the node's DiagLink)
         #: intrusion detection (ecu/diagnostics/ids.py): its counters survive an ECUReset, as the DTCs do
         #: (XCP commands are not rate-judged: a calibration tool's uploads come in bursts)
         self.ids = IntrusionDetector(codec, self.dtcs, diag_request_id=self.uds_request_id,
@@ -870,5 +871,5 @@ class EcuCore:
         keeps the count, not the delay's time)."""
         self.dtcs.load_dict(image)
         self.dtcs.start_operation_cycle()
-        self.uds.attempts = max(0, int(image.get("security_attempts", 0)))
+        self.uds.attempts = dtc.whole_number(image.get("security_attempts", 0), "security_attempts")
         self.uds.reset(now_s)
