@@ -91,12 +91,15 @@ def noise_density(errors_deg: np.ndarray, model, path: Path) -> None:
 
     x = errors_deg[np.isfinite(errors_deg)]
     sd = float(np.std(x))
-    grid = np.linspace(-4 * sd, 4 * sd, 400)
+    half = 4 * sd if sd > 0 else 0.01            # (a constant error: a histogram needs a width)
+    grid = np.linspace(-half, half, 400)
     fig, ax = plt.subplots(figsize=(7, 4.2))
     ax.hist(x, bins=120, range=(grid[0], grid[-1]), density=True, color="tab:blue", alpha=0.45,
             label=f"measured raw sensor error ({len(x)} samples)")
-    ax.plot(grid, model.pdf(grid), color="tab:blue", lw=1.5,
-            label=f"white-noise model alone: {model.describe()} (the unit's track offsets and coloured noise not in it)")
+    if model.rms > 0:                             # (--noise-level 0: no white noise, no density to draw)
+        ax.plot(grid, model.pdf(grid), color="tab:blue", lw=1.5,
+                label=f"white-noise model alone: {model.describe()} (the unit's track offsets and coloured noise "
+                      "not in it)")
     ax.plot(grid, stats.norm.pdf(grid, float(np.mean(x)), sd), color="tab:red", lw=1.2, ls="--",
             label=f"Gaussian of the same variance (sd {sd:.3f} deg)")
     k2, p = stats.normaltest(x)

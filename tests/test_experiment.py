@@ -64,6 +64,21 @@ def test_figures_are_written(experiment):
         assert (out / name).stat().st_size > 10_000
 
 
+def test_the_noise_figure_of_a_run_without_white_noise_is_drawn(tmp_path):
+    # etc-bench --noise-level 0: every run went, then the noise figure's model density raised
+    # ValueError ("a constant zero and has no density"), a traceback, and no results.json
+    import numpy as np
+
+    from bench import plots
+    from plant.noise import make_noise
+
+    errors = np.random.default_rng(0).normal(0.3, 0.05, 5000)          # the unit's bias and the tracks' noise
+    plots.noise_density(errors, make_noise("bimodal", 0.0), tmp_path / "noise-density.png")
+    assert (tmp_path / "noise-density.png").stat().st_size > 10_000
+    plots.noise_density(np.full(100, 0.25), make_noise("gaussian", 0.0), tmp_path / "flat.png")
+    assert (tmp_path / "flat.png").exists()
+
+
 def test_tables_print_ours_beside_the_paper(experiment):
     _, stdout, _ = experiment
     assert "Test 1 (trapezium)" in stdout and "Test 2 (sine" in stdout and "Step 20 -> 50 deg" in stdout
