@@ -194,8 +194,8 @@ def _figures(records, runs, out: Path, args) -> list[Path]:
         plots.noise_density(np.concatenate(raw), make_noise(args.noise, args.noise_level), path)
         figs.append(path)
     path = out / "overview.png"
-    plots.overview(records, path)
-    figs.append(path)
+    if plots.overview(records, path):         # (not drawn for --tests step,close: not listed either)
+        figs.append(path)
     return figs
 
 

@@ -114,12 +114,14 @@ def noise_density(errors_deg: np.ndarray, model, path: Path) -> None:
     plt.close(fig)
 
 
-def overview(records: list[dict], path: Path) -> None:
+def overview(records: list[dict], path: Path) -> bool:
+    """The controllers' MAX and RMS on test 1 and test 2 beside the paper's, to ``path``; False,
+    nothing drawn, where no record is of test 1 or test 2 (``--tests step,close``)."""
     tests = [t for t in ("test1", "test2", "test1-quick", "test2-quick") if any(r["test"] == t for r in records)]
     names = {r["controller"] for r in records}
     ctrls = [c for c in ORDER if c in names] + sorted(names - set(ORDER))   # a new variant too
     if not tests or not ctrls:
-        return
+        return False
     fig, axes = plt.subplots(1, len(tests), figsize=(6 * len(tests), 4.5), squeeze=False)
     width = 0.38
     for ax, test in zip(axes[0], tests):
@@ -147,3 +149,4 @@ def overview(records: list[dict], path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+    return True

@@ -64,6 +64,19 @@ def test_figures_are_written(experiment):
         assert (out / name).stat().st_size > 10_000
 
 
+def test_the_figures_listed_are_the_figures_written(tmp_path):
+    # etc-bench --tests step printed "figures: ..., OUT/overview.png", which it never drew (the
+    # overview is of test 1 and test 2 only), or which was an earlier experiment's
+    import argparse
+
+    from bench.experiment import _figures
+
+    step = {"controller": "pid", "test": "step", "max_deg": 30.0, "rms_deg": 4.0}
+    figs = _figures([step], {}, tmp_path, argparse.Namespace(noise="bimodal", noise_level=1.0))
+    assert tmp_path / "overview.png" not in figs and not (tmp_path / "overview.png").exists()
+    assert all(f.exists() for f in figs if f.name != "pid-step.png")       # (the run's: drawn as it ended)
+
+
 def test_the_noise_figure_of_a_run_without_white_noise_is_drawn(tmp_path):
     # etc-bench --noise-level 0: every run went, then the noise figure's model density raised
     # ValueError ("a constant zero and has no density"), a traceback, and no results.json
