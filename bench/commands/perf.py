@@ -9,10 +9,18 @@ from dbc.cli import UsageError, check_seconds, parse_names
 from ecu.control.registry import CONTROLLERS
 
 
+#: The most closed-loop seconds perf times per controller, --seconds x --rounds: it keeps every
+#: step's costs and the monitor's inputs (a few hundred bytes a step), and --seconds 1e8 asked numpy
+#: for 745 GiB (a traceback).
+MAX_STEP_SECONDS = 3600.0
+
+
 def add_subparser(subparsers) -> None:
     p = subparsers.add_parser("perf", help="cost of one control step per controller (median and p99, microseconds)")
     p.add_argument("--controllers", default=None, help="comma-separated (default: all seven; with --inprocess sbcklf)")
-    p.add_argument("--seconds", type=float, default=12.0, help="closed-loop seconds per controller (default 12)")
+    p.add_argument("--seconds", type=float, default=12.0,
+                   help=f"closed-loop seconds per controller and round (default 12, at least 10; --seconds x "
+                        f"--rounds at most {MAX_STEP_SECONDS:g})")
     p.add_argument("--rounds", type=int, default=3,
                    help="interleaved rounds, steps pooled (default 3)")
     p.add_argument("--json", default=None, metavar="FILE", help="also write the figures as JSON")
@@ -38,6 +46,9 @@ def _do_perf(args: argparse.Namespace) -> int:
     check_seconds(args.seconds, "--seconds")
     if not args.inprocess and args.seconds * 1000 < 10_000:
         raise UsageError("--seconds must give at least 10,000 steps (10 s)")
+    if not args.inprocess and args.seconds * args.rounds > MAX_STEP_SECONDS:
+        raise UsageError(f"--seconds x --rounds must be at most {MAX_STEP_SECONDS:g} s of steps per controller "
+                         f"(every step's cost is kept), got {args.seconds:g} x {args.rounds}")
     from bench import runner
 
     runner.compile_node_kernels()      # before any timing: one line each on a cold cache
