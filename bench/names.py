@@ -10,6 +10,12 @@ EXPERIMENT_DEFAULT_TESTS = ("test1", "test2")
 SWEEP_TESTS = ("test1", "test2", "tune", "step", "test1-quick", "test2-quick")
 SWEEP_DEFAULT_TESTS = ("test1", "test2")
 
+#: The most plant variants ``etc-bench sweep --n`` and ``tune --sweep`` take: a sweep holds its
+#: tasks and every run's record in memory (about 1.4 million runs of the seven controllers on
+#: two tests here; the README's sweeps have 500 variants), and --n 1000000000 had the host's
+#: memory run out before the first run.
+MAX_VARIANTS = 100_000
+
 #: The quantiles of J over sweep variants that ``etc-bench tune --sweep`` can minimise.
 QUANTILES = ("median", "p95")
 

@@ -243,13 +243,39 @@ def test_a_sweep_range_with_a_negative_low_end_is_its_value(capsys, tmp_path):
     for args, needle in ((("--temperature", "-10,-40"), "temperature_C range must be finite with low <= high, "
                                                         "got -10.0..-40.0"),
                          (("--backlash", "-1,0"), "noise level and backlash must be >= 0"),
-                         (("--temperature", "-40,125", "--n", "0"), "--n, --jobs and --batch must be >= 1")):
+                         (("--temperature", "-40,125", "--n", "0"), "--n must be at least 1, got 0")):
         rc, err = bench_main(capsys, "sweep", *args, *out)
         assert_one_line(rc, err, needle)
     # an option's name is never taken for a range's value
     with pytest.raises(SystemExit):
         bench_main(capsys, "sweep", "--temperature", "--n", "1", *out)
     assert "argument --temperature: expected one argument" in capsys.readouterr().err
+
+
+def test_a_count_too_large_to_hold_in_memory_is_refused_before_any_work(capsys, tmp_path, monkeypatch):
+    # sweep --n 1000000000 built its billion samples' tasks until the host's memory ran out (the
+    # process was killed), tune --sweep 1000000000 the same (a MemoryError traceback), perf
+    # --seconds 1e8 asked numpy for 745 GiB of step costs (a traceback)
+    import bench.perf
+    import bench.sweep
+    import bench.tune
+    from bench import runner
+
+    monkeypatch.setattr(bench.sweep, "make_tasks", lambda *a, **k: pytest.fail("tasks were made"))
+    monkeypatch.setattr(bench.tune, "run", lambda *a, **k: pytest.fail("tuning ran"))
+    monkeypatch.setattr(bench.perf, "run", lambda *a, **k: pytest.fail("perf timed"))
+    monkeypatch.setattr(runner, "compile_node_kernels", lambda *a, **k: None)
+    for args, needle in ((("sweep", "--n", "1000000000", "--out", str(tmp_path / "s")),
+                          "--n must be at most 100000 variants"),
+                         (("tune", "--sweep", "1000000000", "--out", str(tmp_path / "t.toml")),
+                          "--sweep must be at most 100000 variants, got 1000000000"),
+                         (("perf", "--seconds", "1e8"), "--seconds x --rounds must be at most 3600 s"),
+                         (("perf", "--seconds", "1300", "--rounds", "3"), "got 1300 x 3"),
+                         (("sweep", "--batch", "0"), "--batch must be at least 1, got 0"),   # (named, with its value)
+                         (("sweep", "--over-bus", "-1"), "--over-bus must be at least 0, got -1")):
+        rc, err = bench_main(capsys, *args)
+        assert_one_line(rc, err, needle)
+        assert " runs in " not in err and "tuning" not in err
 
 
 def test_tune_sweep_0_and_a_quantile_without_a_sweep_are_refused(capsys, tmp_path, monkeypatch):

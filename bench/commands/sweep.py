@@ -11,8 +11,8 @@ import time
 from pathlib import Path
 
 from bench.commands.common import add_log_format
-from bench.names import SWEEP_DEFAULT_TESTS as TESTS, SWEEP_TESTS
-from dbc.cli import UsageError, check_seconds, parse_assignments, parse_names, write_file
+from bench.names import MAX_VARIANTS, SWEEP_DEFAULT_TESTS as TESTS, SWEEP_TESTS
+from dbc.cli import UsageError, check_count, check_seconds, parse_assignments, parse_names, write_file
 from ecu.control.registry import CONTROLLERS
 
 
@@ -29,7 +29,8 @@ def add_subparser(subparsers) -> None:
 
     p = subparsers.add_parser("sweep", help="Monte Carlo robustness: controllers over plant variants, "
                               "noise and supply (local pool or Dask)")
-    p.add_argument("--n", type=int, default=None, help="plant variants (default 100; with --bench 48)")
+    p.add_argument("--n", type=int, default=None,
+                   help=f"plant variants (default 100; with --bench 48; at most {MAX_VARIANTS})")
     p.add_argument("--seed", type=int, default=0, help="sweep seed: sample i depends on it and i only")
     p.add_argument("--controllers", default=",".join(CONTROLLERS), metavar="A,B", help="default: all seven")
     p.add_argument("--tests", default=",".join(TESTS), metavar="T,..",
@@ -76,8 +77,12 @@ def _do_sweep(args: argparse.Namespace) -> int:
     if not controllers or not tests:
         raise UsageError("--controllers and --tests need at least one name each")
     n = args.n if args.n is not None else (48 if args.bench else 100)
-    if n < 1 or args.jobs < 1 or args.batch < 1 or args.retries < 0 or args.over_bus < 0:
-        raise UsageError("--n, --jobs and --batch must be >= 1; --retries and --over-bus >= 0")
+    for flag, value, least in (("--n", n, 1), ("--jobs", args.jobs, 1), ("--batch", args.batch, 1),
+                               ("--retries", args.retries, 0), ("--over-bus", args.over_bus, 0)):
+        check_count(value, flag, least)
+    if n > MAX_VARIANTS:
+        raise UsageError(f"--n must be at most {MAX_VARIANTS} variants (a sweep holds every run's record "
+                         f"in memory), got {n}")
     check_seconds(args.duration, "--duration")
     if args.duration is not None:
         from plant.scenarios import ScenarioError, check_duration

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from bench.names import QUANTILES, SWEEP_TESTS
+from bench.names import MAX_VARIANTS, QUANTILES, SWEEP_TESTS
 from dbc.cli import UsageError, check_count, parse_names
 from ecu.control.registry import CONTROLLERS
 
@@ -17,9 +17,11 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated (default: all seven)")
     p.add_argument("--budget", type=int, default=400, help="objective evaluations per controller (default 400)")
     p.add_argument("--jobs", type=int, default=2, help="controllers tuned in parallel (default 2)")
-    p.add_argument("--out", default="tuned-calibration.toml", metavar="FILE")
+    p.add_argument("--out", default="tuned-calibration.toml", metavar="FILE",
+                   help="the calibration file written (default tuned-calibration.toml)")
     p.add_argument("--sweep", type=int, default=None, metavar="N",
-                   help="tune for a quantile of J over N sweep variants instead (fast path; default off)")
+                   help="tune for a quantile of J over N sweep variants instead (fast path; default off; "
+                        f"at most {MAX_VARIANTS})")
     p.add_argument("--quantile", default=None, choices=QUANTILES, help="with --sweep: median (default) or p95")
     p.add_argument("--sweep-seed", type=int, default=None, metavar="S", help="with --sweep: the variants' seed "
                    f"(default {SWEEP_SEED})")
@@ -41,6 +43,8 @@ def _do_tune(args: argparse.Namespace) -> int:
         if args.sweep < 1 or scenario not in SWEEP_TESTS or seed < 0:
             raise UsageError(f"--sweep needs N >= 1, --sweep-scenario one of {', '.join(SWEEP_TESTS)} "
                              "and --sweep-seed >= 0")
+        if args.sweep > MAX_VARIANTS:
+            raise UsageError(f"--sweep must be at most {MAX_VARIANTS} variants, got {args.sweep}")
         sweep = {"n": args.sweep, "quantile": args.quantile or "median", "seed": seed, "scenario": scenario}
     elif args.sweep_seed is not None or args.sweep_scenario is not None or args.quantile is not None:
         raise UsageError("--quantile, --sweep-seed and --sweep-scenario need --sweep N")
