@@ -278,6 +278,23 @@ def test_a_count_too_large_to_hold_in_memory_is_refused_before_any_work(capsys, 
         assert " runs in " not in err and "tuning" not in err
 
 
+def test_an_option_the_command_would_ignore_is_refused(capsys, monkeypatch):
+    # busload --daq-pid without --daq printed the schedule without a DAQ list, perf --codec
+    # --inprocess (or --controllers) timed the codec alone, attack spoof --ids 0A0 spoofed all
+    # it spoofs: each silently, as if the option had been taken
+    import bench.perf
+
+    monkeypatch.setattr(bench.perf, "print_codec_cost", lambda: pytest.fail("the codec was timed"))
+    for args, needle in ((("busload", "--daq-pid"), "--daq-pid needs --daq"),
+                         (("perf", "--codec", "--inprocess"), "--codec measures the codec alone: no --inprocess"),
+                         (("perf", "--codec", "--controllers", "pid"), "no --controllers"),
+                         (("attack", "spoof", "--ids", "0A0", *fresh_bus()), "attack spoof takes neither"),
+                         (("attack", "flood", "--log", "run.blf", *fresh_bus()), "--log and --ids are replay's")):
+        rc, err = bench_main(capsys, *args)
+        assert_one_line(rc, err, needle)
+        assert "etc-bench attack:" not in err                 # no attack announced, no bus opened
+
+
 def test_tune_sweep_0_and_a_quantile_without_a_sweep_are_refused(capsys, tmp_path, monkeypatch):
     # --sweep 0 was taken for "not given" and ran the whole non-sweep tuning (every controller,
     # 400 evaluations each); --quantile p95 without --sweep was ignored

@@ -53,6 +53,8 @@ def _do_attack(args: argparse.Namespace) -> int:
                 raise UsageError(f"--ids names no ID: {args.ids!r} (hex IDs separated by commas, e.g. 0A0,0B0)")
         else:
             ids = {m.frame_id for m in db.messages if m.name != dbc.STATUS}
+    elif args.log or args.ids:
+        raise UsageError(f"--log and --ids are replay's: attack {args.name} takes neither")
     codec = dbc.Codec(dbc.load())
     config = bus_config(args, default_bitrate=dbc.bitrate(codec.db))
     bus = open_bus(config)

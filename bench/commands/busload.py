@@ -7,7 +7,7 @@ import argparse
 
 import dbc
 from dbc.busload import format_schedule, schedule_load
-from dbc.cli import parse_names
+from dbc.cli import UsageError, parse_names
 
 
 def add_subparser(subparsers) -> None:
@@ -22,6 +22,8 @@ def add_subparser(subparsers) -> None:
 
 
 def _do_busload(args: argparse.Namespace) -> int:
+    if args.daq_pid and args.daq is None:
+        raise UsageError("--daq-pid needs --daq (it sets how the DAQ list's DTOs are packed)")
     db = dbc.load(args.dbc)
     rows, rate = schedule_load(db)
     if args.daq is not None:

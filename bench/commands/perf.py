@@ -36,6 +36,8 @@ def add_subparser(subparsers) -> None:
 def _do_perf(args: argparse.Namespace) -> int:
     from bench import perf
 
+    if args.codec and (args.inprocess or args.controllers is not None):
+        raise UsageError(f"--codec measures the codec alone: no {'--inprocess' if args.inprocess else '--controllers'}")
     if args.codec:
         perf.write_json(args.json, {"codec": perf.print_codec_cost(), "unit": "us"})
         return 0
