@@ -33,7 +33,7 @@ import sys
 
 import numpy as np
 
-from dbc.cli import write_file
+from dbc.cli import UsageError, check_count, check_distinct, check_writable, reason, run_main, write_file
 
 CONTROLLERS = ("pid", "fuzzy-pid-ff", "bc", "stbc", "kf-stbc", "sbcklf", "sbcklf-ma")
 TESTS = ("test1", "test2")
@@ -180,18 +180,43 @@ def main(argv: list[str] | None = None) -> int:
                    help="the records of an earlier --json instead of sweeping (with the same --seed, --calibration)")
     p.add_argument("--node", action="store_true", help="rerun the unexplained runs on the node code")
     args = p.parse_args(argv)
-    prog = "python -m bench.monitor_sweep"
-    if args.n < 1 or args.jobs < 1:
-        print(f"{prog}: error: --n and --jobs must be at least 1", file=sys.stderr)
-        return 2
+    return run_main("python -m bench.monitor_sweep", lambda: _main(args))
+
+
+#: What every record of a ``--json`` file has (run_samples writes them).
+RECORD_KEYS = ("sample", "controller", "test", "fired")
+
+
+def _main(args: argparse.Namespace) -> int:
+    """Sweep (or read ``--records``) and print; every mistake in the command line a one-line
+    error before the first run: an unreadable --calibration, a negative --seed, an --n beyond
+    the sweep's, a --json that cannot be written (it was written after the whole sweep)."""
+    from bench.names import MAX_VARIANTS
+    from bench.variants import draw
+    from ecu import calibration
+
+    check_count(args.n, "--n")
+    check_count(args.jobs, "--jobs")
+    if args.n > MAX_VARIANTS:
+        raise UsageError(f"--n must be at most {MAX_VARIANTS} variants, got {args.n}")
+    try:
+        draw(args.seed, 0)                    # (a negative seed: its one line)
+        calibration.load(args.calibration)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    check_distinct([("--json", args.json)], [("--records", args.records)])
+    check_writable(args.json, "--json")
     if args.records:
         try:
             with open(args.records) as f:
                 records = json.load(f)
-            n = len({r["sample"] for r in records})
-        except (OSError, ValueError, TypeError, KeyError) as exc:
-            print(f"{prog}: error: --records {args.records}: {exc}", file=sys.stderr)
-            return 2
+        except (OSError, ValueError) as exc:
+            raise UsageError(f"--records {args.records}: {reason(exc)}") from None
+        if not (isinstance(records, list)
+                and all(isinstance(r, dict) and all(k in r for k in RECORD_KEYS) for r in records)):
+            raise UsageError(f"--records {args.records}: not the records of python -m bench.monitor_sweep --json "
+                             f"(a list of runs with {', '.join(RECORD_KEYS)})")
+        n = len({r["sample"] for r in records})
     else:
         from bench.sweep import worker_context
 

@@ -533,6 +533,29 @@ def test_monitor_sweep_records_where_and_why(fast, tmp_path):
         assert abs(mz - (mt - mzt)) < 1e-9 and abs(mz) > 2.0
 
 
+def test_monitor_sweep_mistakes_are_one_line_errors_before_any_run(tmp_path, capsys, monkeypatch):
+    # python -m bench.monitor_sweep: a missing --calibration or a negative --seed was a worker's
+    # traceback, an etc-bench sweep.json as --records a KeyError traceback, and a --json folder a
+    # traceback after the whole sweep, its records lost
+    import json
+
+    from bench import monitor_sweep
+
+    monkeypatch.setattr(monitor_sweep, "_task", lambda chunk: pytest.fail("a sample was run"))
+    sweep_json = tmp_path / "sweep.json"
+    sweep_json.write_text(json.dumps([{"sample": 0, "controller": "pid", "test": "test1", "rms_deg": 0.5}]))
+    for args, needle in ((["--calibration", str(tmp_path / "none.toml")], "calibration file not found"),
+                         (["--seed", "-1"], "sweep seed must be a non-negative integer, got -1"),
+                         (["--n", "0"], "--n must be at least 1, got 0"),
+                         (["--n", "1000000000"], "--n must be at most 100000 variants"),
+                         (["--json", str(tmp_path)], f"--json {tmp_path}: is a folder, not a file"),
+                         (["--records", str(sweep_json)], "not the records of python -m bench.monitor_sweep --json"),
+                         (["--records", str(sweep_json), "--json", str(sweep_json)], "the same file")):
+        assert monitor_sweep.main(["--n", "2", *args]) == 1, args
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and err.startswith("python -m bench.monitor_sweep: error: ") and needle in err, err
+
+
 @pytest.mark.parametrize("controller", ["bc", "stbc", "sbcklf"])
 @pytest.mark.parametrize("scale", [3.0, 0.5, -1.0])
 def test_gain_scale_is_the_gains_times_k_at_every_step(controller, scale):
