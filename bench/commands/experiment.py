@@ -10,19 +10,23 @@ from bench.commands.common import add_log_format, add_plant_argument, add_run_bu
 def add_subparser(subparsers) -> None:
     from bench.names import EXPERIMENT_DEFAULT_TESTS as DEFAULT_TESTS, EXPERIMENT_TESTS as TESTS
     from ecu.control.registry import CONTROLLERS
+    from plant.noise import NOISE_MODELS
 
     p = subparsers.add_parser("experiment", help="the paper's experiment over the bus (the default command)")
     p.add_argument("--controllers", default=",".join(CONTROLLERS), metavar="A,B", help="default: all seven")
     p.add_argument("--tests", default=",".join(DEFAULT_TESTS), metavar="T,..",
                    help=f"of {', '.join(TESTS)} (default {','.join(DEFAULT_TESTS)})")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--noise", default="bimodal", metavar="MODEL")
-    p.add_argument("--noise-level", type=float, default=1.0, metavar="DEG")
+    p.add_argument("--seed", type=int, default=0, help="seed of all noise, every run's the same (default 0)")
+    p.add_argument("--noise", default="bimodal", metavar="MODEL",
+                   help=f"white sensor noise model: {', '.join(NOISE_MODELS)} (default bimodal)")
+    p.add_argument("--noise-level", type=float, default=1.0, metavar="DEG",
+                   help="RMS of the white sensor angle noise, degrees (default 1.0)")
     p.add_argument("--plant-set", action="append", default=[], metavar="NAME=VALUE",
                    help="any throttle-body parameter, e.g. --plant-set Fs=0.3 (repeatable)")
-    p.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"))
+    p.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"), help="default lockstep")
     p.add_argument("--jobs", type=int, default=2, help="runs in parallel, each on its own bus (default 2)")
-    p.add_argument("--out", default="results", metavar="DIR")
+    p.add_argument("--out", default="results", metavar="DIR",
+                   help="logs (OUT/logs/), figures and results.json (default results)")
     add_log_format(p)
     p.add_argument("--json", default=None, metavar="FILE", help="results file (default OUT/results.json)")
     p.add_argument("--quick", action="store_true", help="shortened scenarios (a smoke test)")

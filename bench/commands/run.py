@@ -8,17 +8,22 @@ import sys
 from bench.commands.common import (PROG, add_log_format, add_plant_argument, add_run_bus_arguments, bus_args,
                                    bus_options, format_score)
 from dbc.cli import UsageError, check_rt_priority
+from plant.noise import NOISE_MODELS
 
 
 def add_subparser(subparsers) -> None:
     p = subparsers.add_parser("run", help="run one controller on one scenario over the bus and score it")
-    p.add_argument("--controller", default="sbcklf")
-    p.add_argument("--scenario", default="step", help="step, close, test1, test2, test1-quick, test2-quick, tune or a .csv pedal replay")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--noise", default="bimodal")
-    p.add_argument("--noise-level", type=float, default=1.0, metavar="DEG")
-    p.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"))
-    p.add_argument("--duration", type=float, default=None, metavar="S")
+    p.add_argument("--controller", default="sbcklf", help="default sbcklf")
+    p.add_argument("--scenario", default="step",
+                   help="step, close, test1, test2, test1-quick, test2-quick, tune or a .csv pedal replay (default step)")
+    p.add_argument("--seed", type=int, default=0, help="seed of all the run's noise (default 0)")
+    p.add_argument("--noise", default="bimodal", metavar="MODEL",
+                   help=f"white sensor noise model: {', '.join(NOISE_MODELS)} (default bimodal)")
+    p.add_argument("--noise-level", type=float, default=1.0, metavar="DEG",
+                   help="RMS of the white sensor angle noise, degrees (default 1.0)")
+    p.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"), help="default lockstep")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="simulated seconds (default: the scenario's length)")
     add_plant_argument(p)
     p.add_argument("--plant-set", action="append", default=[], metavar="NAME=VALUE")
     p.add_argument("--ecu-set", action="append", default=[], metavar="SECTION.KEY=VALUE")
@@ -29,7 +34,7 @@ def add_subparser(subparsers) -> None:
                         "(see ecu --help)")
     p.add_argument("--rt-priority", type=int, default=None, metavar="N",
                    help="run both nodes under SCHED_FIFO at N (1-99; realtime runs on a loaded host)")
-    p.add_argument("--out", default="results", metavar="DIR")
+    p.add_argument("--out", default="results", metavar="DIR", help="where the bus log goes (default results)")
     add_log_format(p)
     add_run_bus_arguments(p)
     p.set_defaults(func=_do_run, outputs={"out": "folder"})
