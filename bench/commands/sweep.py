@@ -31,17 +31,19 @@ def add_subparser(subparsers) -> None:
                               "noise and supply (local pool or Dask)")
     p.add_argument("--n", type=int, default=None,
                    help=f"plant variants (default 100; with --bench 48; at most {MAX_VARIANTS})")
-    p.add_argument("--seed", type=int, default=0, help="sweep seed: sample i depends on it and i only")
+    p.add_argument("--seed", type=int, default=0, help="sweep seed: sample i depends on it and i only (default 0)")
     p.add_argument("--controllers", default=",".join(CONTROLLERS), metavar="A,B", help="default: all seven")
     p.add_argument("--tests", default=",".join(TESTS), metavar="T,..",
                    help=f"of {', '.join(SWEEP_TESTS)} (default {','.join(TESTS)})")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="shorten every test to S seconds")
-    p.add_argument("--spread", type=float, default=0.2, help="relative spread of Table 1's parameters (0.2: +-20 %%)")
+    p.add_argument("--spread", type=float, default=0.2,
+                   help="relative spread of Table 1's parameters (default 0.2: +-20 %%)")
     p.add_argument("--temperature", default="-40,125", metavar="LOW,HIGH", help="degC (default -40,125)")
     p.add_argument("--supply", default="9,16", metavar="LOW,HIGH", help="V (default 9,16)")
     p.add_argument("--backlash", default="0,0.6", metavar="LOW,HIGH", help="deg (default 0,0.6)")
     p.add_argument("--stiction", default="1,1.3", metavar="LOW,HIGH", help="breakaway/Coulomb (default 1,1.3)")
-    p.add_argument("--theta0-spread", type=float, default=1.0, metavar="DEG", help="limp-home angle 12 +- DEG")
+    p.add_argument("--theta0-spread", type=float, default=1.0, metavar="DEG",
+                   help="limp-home angle 12 +- DEG (default 1)")
     p.add_argument("--noise-models", default=",".join(NOISE_MODELS), metavar="M,..", help="default: all six")
     p.add_argument("--noise-level", default="0.5,1.5", metavar="LOW,HIGH", help="deg RMS (default 0.5,1.5)")
     p.add_argument("--tps-coloured", default="0,0.3", metavar="LOW,HIGH",
@@ -56,7 +58,8 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--dask", default=None, metavar="ADDRESS", help="submit to this Dask scheduler instead")
     p.add_argument("--retries", type=int, default=2, help="resubmissions of tasks lost with a worker (default 2)")
     p.add_argument("--json", default=None, metavar="FILE", help="records file (default OUT/sweep.json)")
-    p.add_argument("--out", default="results/sweep", metavar="DIR")
+    p.add_argument("--out", default="results/sweep", metavar="DIR",
+                   help="the records, table.txt, box plots, worst.sh and worst.json (default results/sweep)")
     p.add_argument("--over-bus", type=int, default=0, metavar="K",
                    help="also run the first K samples over the bus and compare the scores")
     add_log_format(p, "format of the --over-bus runs' logs (mf4: ASAM MDF4, the [mdf] extra; default blf)")
