@@ -13,6 +13,7 @@ is stopped with SIGTERM once the plant has finished.
 from __future__ import annotations
 
 import contextlib
+import os
 import re
 import signal
 import time
@@ -214,10 +215,16 @@ def compile_node_kernels(params=None) -> None:
 
 
 def run(spec: RunSpec, out_dir: str | Path, timeout_s: float = 600.0) -> RunResult:
-    """Run one scenario over the bus; returns where the log is. Raises RunError if a node fails."""
+    """Run one scenario over the bus; returns where the log is. Raises RunError if a node fails.
+
+    The plant records into a file of its own (``.LABEL.partial.FMT``), renamed to the run's log
+    ``LABEL.FMT`` when the plant has ended well (also when stopped: a Ctrl-C's run is logged as
+    far as it went): a run that fails leaves the log of an earlier run by that name as it was
+    (the results.json kept beside it names it), its own kept as ``LABEL.failed.FMT``."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     log = out_dir / f"{spec.label}.{spec.log_format}"
+    part = out_dir / f".{spec.label}.partial.{spec.log_format}"
     if spec.bus_args is None:
         group, port = fresh_udp_group()
         bus_args = ["-i", "udp_multicast", "-c", group, "--port", str(port), *spec.bus_options]
@@ -237,7 +244,7 @@ def run(spec: RunSpec, out_dir: str | Path, timeout_s: float = 600.0) -> RunResu
         ecu_cmd += ["--inject", item]
     plant_cmd = [*bus_args, "--scenario", spec.scenario, "--mode", spec.mode, "--seed", str(spec.seed),
                  "--noise", spec.noise, "--noise-level", str(spec.noise_level_deg), "--plant", spec.plant,
-                 "--log", str(log)]
+                 "--log", str(part)]
     if spec.duration_s is not None:
         plant_cmd += ["--duration", str(spec.duration_s)]
     for item in spec.plant_set:
@@ -248,13 +255,37 @@ def run(spec: RunSpec, out_dir: str | Path, timeout_s: float = 600.0) -> RunResu
         ecu_cmd += ["--rt-priority", str(spec.rt_priority)]
         plant_cmd += ["--rt-priority", str(spec.rt_priority)]
     start = time.perf_counter()
-    with node_pair(ecu_cmd, plant_cmd, spec.label) as (ecu, plant):
-        if plant.wait(timeout_s) is None:
-            raise RunError(f"{spec.label}: the plant did not finish within {timeout_s:g} s")
+    try:
+        with node_pair(ecu_cmd, plant_cmd, spec.label) as (ecu, plant):
+            if plant.wait(timeout_s) is None:
+                raise RunError(f"{spec.label}: the plant did not finish within {timeout_s:g} s")
+    except RunError as exc:
+        raise RunError(f"{exc}{_set_aside(part, out_dir / f'{spec.label}.failed.{spec.log_format}')}") from None
+    except BaseException:                          # (a Ctrl-C, a SIGTERM: the run's log as far as it went)
+        _set_aside(part, log)
+        raise
     ecu_err, plant_err = ecu.stderr(), plant.stderr()
     wall = time.perf_counter() - start
     if plant.returncode != 0:
         ecu_hint = last_line(ecu_err) if ecu.returncode not in (0, -signal.SIGTERM) else ""
-        raise RunError(f"{spec.label}: {last_line(plant_err) or 'plant failed'}"
-                       + (f" [{ecu_hint}]" if ecu_hint else ""))
-    return RunResult(spec, log, wall, last_line(plant_err), last_line(ecu_err), ecu_steps_line(ecu_err))
+        # an exit code of its own is the plant's error; a signal's (-N: the bench stopping the
+        # runs under way, SIGTERM again while it flushed) is a run stopped, logged as far as it went
+        failed = plant.returncode is None or plant.returncode > 0
+        dest = out_dir / f"{spec.label}.failed.{spec.log_format}" if failed else log
+        raise RunError(f"{spec.label}: {last_line(plant_err).replace(str(part), str(dest)) or 'plant failed'}"
+                       + (f" [{ecu_hint}]" if ecu_hint else "") + _set_aside(part, dest))
+    _set_aside(part, log)
+    return RunResult(spec, log, wall, last_line(plant_err).replace(str(part), str(log)), last_line(ecu_err),
+                     ecu_steps_line(ecu_err))
+
+
+def _set_aside(part: Path, name: Path) -> str:
+    """The plant's log ``part`` (and an .mf4 log's spool beside it) renamed to ``name``; what to
+    add to a failed run's error: where its log went ("" where the plant wrote none)."""
+    spool, kept = Path(f"{part}.blf"), Path(f"{name}.blf")   # (dbc.recorder: an .mf4 log not yet converted)
+    if spool.exists() and not kept.exists():
+        os.replace(spool, kept)
+    if not part.exists():
+        return ""
+    os.replace(part, name)
+    return f" (its log: {name})"

@@ -345,6 +345,24 @@ def test_an_experiment_whose_every_run_fails_keeps_the_earlier_results(tmp_path,
     assert not list(tmp_path.glob("*.png"))
 
 
+def test_a_failed_run_leaves_the_earlier_log_of_its_name_as_it_was(tmp_path, here):
+    # a run whose plant fails (here a supply the ETC_SUPPLY frame cannot carry) kept the earlier
+    # results.json, but its plant had written over that experiment's log by the same name: the
+    # results named a log that was now an empty one
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    (tmp_path / "results.json").write_text("[]\n")
+    (logs / "pid-step-seed0.blf").write_bytes(b"the earlier run's log")
+    proc = here("bench", "--quick", "--controllers", "pid", "--tests", "step", "--out", str(tmp_path),
+                "--no-progress", "--plant-set", "supply_V=1e9")
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr
+    failed = logs / "pid-step-seed0.failed.blf"
+    assert f"is outside [0, 40.95] (its log: {failed})" in proc.stderr
+    assert (logs / "pid-step-seed0.blf").read_bytes() == b"the earlier run's log"
+    assert failed.stat().st_size > 0 and (tmp_path / "results.json").read_text() == "[]\n"
+    assert sorted(p.name for p in logs.iterdir()) == ["pid-step-seed0.blf", "pid-step-seed0.failed.blf"]
+
+
 def test_times_and_files_to_write_are_checked(tmp_path):
     from dbc.cli import UsageError, check_folder, check_seconds, check_writable
 
