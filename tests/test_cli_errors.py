@@ -242,7 +242,9 @@ def test_a_sweep_range_with_a_negative_low_end_is_its_value(capsys, tmp_path):
     out = ("--out", str(tmp_path / "out"))
     for args, needle in ((("--temperature", "-10,-40"), "temperature_C range must be finite with low <= high, "
                                                         "got -10.0..-40.0"),
-                         (("--backlash", "-1,0"), "noise level and backlash must be >= 0"),
+                         (("--backlash", "-1,0"), "backlash_deg range must have low >= 0 deg, got -1.0..0.0"),
+                         (("--supply", "0,12"), "supply_V range must have low above 1 V, got 0.0..12.0"),
+                         (("--noise-level", "-1,1"), "noise_level_deg range must have low >= 0 deg RMS"),
                          (("--temperature", "-40,125", "--n", "0"), "--n must be at least 1, got 0")):
         rc, err = bench_main(capsys, "sweep", *args, *out)
         assert_one_line(rc, err, needle)
