@@ -91,8 +91,10 @@ def noise_density(errors_deg: np.ndarray, model, path: Path) -> None:
 
     x = errors_deg[np.isfinite(errors_deg)]
     sd = float(np.std(x))
-    half = 4 * sd if sd > 0 else 0.01            # (a constant error: a histogram needs a width)
-    grid = np.linspace(-half, half, 400)
+    if sd > 0:
+        grid = np.linspace(-4 * sd, 4 * sd, 400)
+    else:                                         # (a constant error: a histogram about it needs a width)
+        grid = np.linspace(x[0] - 0.01, x[0] + 0.01, 400) if len(x) else np.linspace(-0.01, 0.01, 400)
     fig, ax = plt.subplots(figsize=(7, 4.2))
     ax.hist(x, bins=120, range=(grid[0], grid[-1]), density=True, color="tab:blue", alpha=0.45,
             label=f"measured raw sensor error ({len(x)} samples)")
@@ -100,11 +102,14 @@ def noise_density(errors_deg: np.ndarray, model, path: Path) -> None:
         ax.plot(grid, model.pdf(grid), color="tab:blue", lw=1.5,
                 label=f"white-noise model alone: {model.describe()} (the unit's track offsets and coloured noise "
                       "not in it)")
-    ax.plot(grid, stats.norm.pdf(grid, float(np.mean(x)), sd), color="tab:red", lw=1.2, ls="--",
-            label=f"Gaussian of the same variance (sd {sd:.3f} deg)")
-    k2, p = stats.normaltest(x)
-    ax.set_title(f"Sensor angle noise density (normality test p = {p:.1e}; kurtosis "
-                 f"{stats.kurtosis(x, fisher=False):.2f})", fontsize=10)
+    if sd > 0:
+        ax.plot(grid, stats.norm.pdf(grid, float(np.mean(x)), sd), color="tab:red", lw=1.2, ls="--",
+                label=f"Gaussian of the same variance (sd {sd:.3f} deg)")
+        k2, p = stats.normaltest(x)
+        ax.set_title(f"Sensor angle noise density (normality test p = {p:.1e}; kurtosis "
+                     f"{stats.kurtosis(x, fisher=False):.2f})", fontsize=10)
+    else:
+        ax.set_title(f"Sensor angle error: a constant {float(np.mean(x)):.3f} deg, no noise", fontsize=10)
     ax.set_xlabel("raw sensor angle error (deg)")
     ax.set_ylabel("probability density")
     ax.legend(fontsize=8)
