@@ -91,17 +91,25 @@ def noise_density(errors_deg: np.ndarray, model, path: Path) -> None:
 
     x = errors_deg[np.isfinite(errors_deg)]
     sd = float(np.std(x))
-    grid = np.linspace(-4 * sd, 4 * sd, 400)
+    if sd > 0:
+        grid = np.linspace(-4 * sd, 4 * sd, 400)
+    else:                                         # (a constant error: a histogram about it needs a width)
+        grid = np.linspace(x[0] - 0.01, x[0] + 0.01, 400) if len(x) else np.linspace(-0.01, 0.01, 400)
     fig, ax = plt.subplots(figsize=(7, 4.2))
     ax.hist(x, bins=120, range=(grid[0], grid[-1]), density=True, color="tab:blue", alpha=0.45,
             label=f"measured raw sensor error ({len(x)} samples)")
-    ax.plot(grid, model.pdf(grid), color="tab:blue", lw=1.5,
-            label=f"white-noise model alone: {model.describe()} (the unit's track offsets and coloured noise not in it)")
-    ax.plot(grid, stats.norm.pdf(grid, float(np.mean(x)), sd), color="tab:red", lw=1.2, ls="--",
-            label=f"Gaussian of the same variance (sd {sd:.3f} deg)")
-    k2, p = stats.normaltest(x)
-    ax.set_title(f"Sensor angle noise density (normality test p = {p:.1e}; kurtosis "
-                 f"{stats.kurtosis(x, fisher=False):.2f})", fontsize=10)
+    if model.rms > 0:                             # (--noise-level 0: no white noise, no density to draw)
+        ax.plot(grid, model.pdf(grid), color="tab:blue", lw=1.5,
+                label=f"white-noise model alone: {model.describe()} (the unit's track offsets and coloured noise "
+                      "not in it)")
+    if sd > 0:
+        ax.plot(grid, stats.norm.pdf(grid, float(np.mean(x)), sd), color="tab:red", lw=1.2, ls="--",
+                label=f"Gaussian of the same variance (sd {sd:.3f} deg)")
+        k2, p = stats.normaltest(x)
+        ax.set_title(f"Sensor angle noise density (normality test p = {p:.1e}; kurtosis "
+                     f"{stats.kurtosis(x, fisher=False):.2f})", fontsize=10)
+    else:
+        ax.set_title(f"Sensor angle error: a constant {float(np.mean(x)):.3f} deg, no noise", fontsize=10)
     ax.set_xlabel("raw sensor angle error (deg)")
     ax.set_ylabel("probability density")
     ax.legend(fontsize=8)
@@ -111,12 +119,14 @@ def noise_density(errors_deg: np.ndarray, model, path: Path) -> None:
     plt.close(fig)
 
 
-def overview(records: list[dict], path: Path) -> None:
+def overview(records: list[dict], path: Path) -> bool:
+    """The controllers' MAX and RMS on test 1 and test 2 beside the paper's, to ``path``; False,
+    nothing drawn, where no record is of test 1 or test 2 (``--tests step,close``)."""
     tests = [t for t in ("test1", "test2", "test1-quick", "test2-quick") if any(r["test"] == t for r in records)]
     names = {r["controller"] for r in records}
     ctrls = [c for c in ORDER if c in names] + sorted(names - set(ORDER))   # a new variant too
     if not tests or not ctrls:
-        return
+        return False
     fig, axes = plt.subplots(1, len(tests), figsize=(6 * len(tests), 4.5), squeeze=False)
     width = 0.38
     for ax, test in zip(axes[0], tests):
@@ -144,3 +154,4 @@ def overview(records: list[dict], path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+    return True

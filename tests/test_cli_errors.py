@@ -242,14 +242,59 @@ def test_a_sweep_range_with_a_negative_low_end_is_its_value(capsys, tmp_path):
     out = ("--out", str(tmp_path / "out"))
     for args, needle in ((("--temperature", "-10,-40"), "temperature_C range must be finite with low <= high, "
                                                         "got -10.0..-40.0"),
-                         (("--backlash", "-1,0"), "noise level and backlash must be >= 0"),
-                         (("--temperature", "-40,125", "--n", "0"), "--n, --jobs and --batch must be >= 1")):
+                         (("--backlash", "-1,0"), "backlash_deg range must have low >= 0 deg, got -1.0..0.0"),
+                         (("--supply", "0,12"), "supply_V range must have low above 1 V, got 0.0..12.0"),
+                         (("--noise-level", "-1,1"), "noise_level_deg range must have low >= 0 deg RMS"),
+                         (("--temperature", "-40,125", "--n", "0"), "--n must be at least 1, got 0")):
         rc, err = bench_main(capsys, "sweep", *args, *out)
         assert_one_line(rc, err, needle)
     # an option's name is never taken for a range's value
     with pytest.raises(SystemExit):
         bench_main(capsys, "sweep", "--temperature", "--n", "1", *out)
     assert "argument --temperature: expected one argument" in capsys.readouterr().err
+
+
+def test_a_count_too_large_to_hold_in_memory_is_refused_before_any_work(capsys, tmp_path, monkeypatch):
+    # sweep --n 1000000000 built its billion samples' tasks until the host's memory ran out (the
+    # process was killed), tune --sweep 1000000000 the same (a MemoryError traceback), perf
+    # --seconds 1e8 asked numpy for 745 GiB of step costs (a traceback)
+    import bench.perf
+    import bench.sweep
+    import bench.tune
+    from bench import runner
+
+    monkeypatch.setattr(bench.sweep, "make_tasks", lambda *a, **k: pytest.fail("tasks were made"))
+    monkeypatch.setattr(bench.tune, "run", lambda *a, **k: pytest.fail("tuning ran"))
+    monkeypatch.setattr(bench.perf, "run", lambda *a, **k: pytest.fail("perf timed"))
+    monkeypatch.setattr(runner, "compile_node_kernels", lambda *a, **k: None)
+    for args, needle in ((("sweep", "--n", "1000000000", "--out", str(tmp_path / "s")),
+                          "--n must be at most 100000 variants"),
+                         (("tune", "--sweep", "1000000000", "--out", str(tmp_path / "t.toml")),
+                          "--sweep must be at most 100000 variants, got 1000000000"),
+                         (("perf", "--seconds", "1e8"), "--seconds x --rounds must be at most 3600 s"),
+                         (("perf", "--seconds", "1300", "--rounds", "3"), "got 1300 x 3"),
+                         (("sweep", "--batch", "0"), "--batch must be at least 1, got 0"),   # (named, with its value)
+                         (("sweep", "--over-bus", "-1"), "--over-bus must be at least 0, got -1")):
+        rc, err = bench_main(capsys, *args)
+        assert_one_line(rc, err, needle)
+        assert " runs in " not in err and "tuning" not in err
+
+
+def test_an_option_the_command_would_ignore_is_refused(capsys, monkeypatch):
+    # busload --daq-pid without --daq printed the schedule without a DAQ list, perf --codec
+    # --inprocess (or --controllers) timed the codec alone, attack spoof --ids 0A0 spoofed all
+    # it spoofs: each silently, as if the option had been taken
+    import bench.perf
+
+    monkeypatch.setattr(bench.perf, "print_codec_cost", lambda: pytest.fail("the codec was timed"))
+    for args, needle in ((("busload", "--daq-pid"), "--daq-pid needs --daq"),
+                         (("perf", "--codec", "--inprocess"), "--codec measures the codec alone: no --inprocess"),
+                         (("perf", "--codec", "--controllers", "pid"), "no --controllers"),
+                         (("attack", "spoof", "--ids", "0A0", *fresh_bus()), "attack spoof takes neither"),
+                         (("attack", "flood", "--log", "run.blf", *fresh_bus()), "--log and --ids are replay's")):
+        rc, err = bench_main(capsys, *args)
+        assert_one_line(rc, err, needle)
+        assert "etc-bench attack:" not in err                 # no attack announced, no bus opened
 
 
 def test_tune_sweep_0_and_a_quantile_without_a_sweep_are_refused(capsys, tmp_path, monkeypatch):
@@ -300,6 +345,24 @@ def test_an_experiment_whose_every_run_fails_keeps_the_earlier_results(tmp_path,
     assert "all 1 runs failed; nothing written" in proc.stderr
     assert (tmp_path / "results.json").read_text() == "[]\n"
     assert not list(tmp_path.glob("*.png"))
+
+
+def test_a_failed_run_leaves_the_earlier_log_of_its_name_as_it_was(tmp_path, here):
+    # a run whose plant fails (here a supply the ETC_SUPPLY frame cannot carry) kept the earlier
+    # results.json, but its plant had written over that experiment's log by the same name: the
+    # results named a log that was now an empty one
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    (tmp_path / "results.json").write_text("[]\n")
+    (logs / "pid-step-seed0.blf").write_bytes(b"the earlier run's log")
+    proc = here("bench", "--quick", "--controllers", "pid", "--tests", "step", "--out", str(tmp_path),
+                "--no-progress", "--plant-set", "supply_V=1e9")
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr
+    failed = logs / "pid-step-seed0.failed.blf"
+    assert f"is outside [0, 40.95] (its log: {failed})" in proc.stderr
+    assert (logs / "pid-step-seed0.blf").read_bytes() == b"the earlier run's log"
+    assert failed.stat().st_size > 0 and (tmp_path / "results.json").read_text() == "[]\n"
+    assert sorted(p.name for p in logs.iterdir()) == ["pid-step-seed0.blf", "pid-step-seed0.failed.blf"]
 
 
 def test_times_and_files_to_write_are_checked(tmp_path):
