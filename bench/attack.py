@@ -210,14 +210,18 @@ class Attacker:
         codec, rng = self.codec, self.rng
         specs = [codec.spec(name) for name in (dbc.TPS, dbc.PEDAL, dbc.SUPPLY, dbc.MOTOR_CMD)]
         start, period = time.monotonic(), self.duration_s / self.count
-        while self.sent < self.count and time.monotonic() < start + self.duration_s:
+        end = start + self.duration_s
+        for i in range(self.count):          # frame i due at start + i x period: all within the duration
+            while (wait := min(start + i * period, end) - time.monotonic()) > 0:
+                self.drain(min(wait, 0.01))
+            if time.monotonic() >= end:
+                break
             spec = rng.choice(specs)
             data = bytearray(rng.getrandbits(8) for _ in range(spec.length))
             data[0] = spec.crc(data) ^ rng.randrange(1, 256)          # never the right CRC
             self.send(spec.frame_id, bytes(data))
-            due = start + (self.sent + 1) * period
-            while (wait := due - time.monotonic()) > 0:
-                self.drain(min(wait, 0.01))
+        while (wait := end - time.monotonic()) > 0:                    # watch to the end of the duration
+            self.drain(min(wait, 0.01))
         return f"{self.sent} garbled frames on {', '.join(s.name for s in specs)} (random payloads, wrong E2E CRC)"
 
     def bruteforce(self, uds) -> str:

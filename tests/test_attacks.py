@@ -11,12 +11,16 @@ import re
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
+import can
 import numpy as np
 import pytest
 
+import dbc
 from bench import runner
+from bench.attack import Attacker
 from bench.logs import read_log
 from bench.nodes import Node
 from dbc.bus import fresh_udp_group
@@ -287,3 +291,22 @@ def test_an_ecu_that_only_answers_uds_is_a_target(tmp_path, attack_alone):
         assert "ECU state: Init" in p.stdout.splitlines() and "no answer" not in p.stdout, p.stdout
     finally:
         ecu.stop(grace_s=20)
+
+
+def test_garble_spreads_its_count_over_the_duration_and_ends_with_it():
+    # --count 2 --duration 0.4: the frames were 2 periods apart (0 s, 0.4 s) and the attack
+    # waited one more period after the last, 0.6 s for a 0.4 s bound ("2999 garbled frames in
+    # 12.00 s" for --count 3000 --duration 12); now 0 s and 0.2 s, and it ends at 0.4 s
+    channel = f"garble-{id(object())}"
+    with can.Bus(interface="virtual", channel=channel) as bus, \
+            can.Bus(interface="virtual", channel=channel) as target:
+        attacker = Attacker(bus, dbc.Codec(dbc.load()), 2, 0.4, 0)
+        t0 = time.monotonic()
+        attacker.garble()
+        wall = time.monotonic() - t0
+        frames = [target.recv(0.1) for _ in range(2)]
+        assert attacker.sent == 2 and None not in frames and target.recv(0.0) is None
+        assert 0.38 < wall < 0.5, wall
+        gap = frames[1].timestamp - frames[0].timestamp
+        assert 0.18 < gap < 0.3, gap
+
