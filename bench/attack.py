@@ -95,7 +95,9 @@ class Watch:
         elif spec.name == dbc.STATUS and c in self._truth:
             self.max_error_deg = max(self.max_error_deg, abs(self._truth[c] - v["TargetAngle_deg"]))
         elif spec.name == dbc.TPS:
-            now = time.monotonic()
+            # the interface's receive time: the attack reads the bus when it can (bruteforce
+            # between its UDS requests), so the time it reads a frame is not when it came
+            now = msg.timestamp or time.monotonic()
             if self._last_tps is not None:
                 self.tps_periods.append(now - self._last_tps)
             self._last_tps = now
@@ -232,6 +234,8 @@ class Attacker:
         if uds.request(bytes((0x10, 0x03))) is None:
             raise UsageError(f"the ECU does not answer UDS on 0x{uds.ids.request:03X}/0x{uds.ids.response:03X}")
         while attempts < self.count and time.monotonic() < end:
+            while self.drain(0.0) is not None:       # the bus meanwhile (the watch's report)
+                pass
             r = uds.request(bytes((0x27, 0x01)))
             if r is None or r[:2] != b"\x67\x01":
                 nrcs[_nrc(r)] = nrcs.get(_nrc(r), 0) + 1

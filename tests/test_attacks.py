@@ -12,6 +12,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import can
@@ -20,7 +21,7 @@ import pytest
 
 import dbc
 from bench import runner
-from bench.attack import Attacker
+from bench.attack import Attacker, Watch
 from bench.logs import read_log
 from bench.nodes import Node
 from dbc.bus import fresh_udp_group
@@ -310,3 +311,14 @@ def test_garble_spreads_its_count_over_the_duration_and_ends_with_it():
         gap = frames[1].timestamp - frames[0].timestamp
         assert 0.18 < gap < 0.3, gap
 
+
+def test_the_watch_times_etc_tps_frames_by_their_arrival_not_by_when_it_reads_them():
+    # bruteforce reads the bus only between its UDS requests: a queue of frames 1 ms apart, read
+    # at once, was reported as "period median 0.044 ms, max 0.1 ms"
+    codec, watch = dbc.Codec(dbc.load()), Watch()
+    for k in range(20):
+        data = codec.encode(dbc.TPS, {"TPS1_Voltage": 0.8, "TPS2_Voltage": 4.2}, k)
+        watch.see(codec, can.Message(arbitration_id=codec.spec(dbc.TPS).frame_id, data=data,
+                                     is_extended_id=False, timestamp=1000.0 + k * 1e-3), Counter())
+    assert len(watch.tps_periods) == 19
+    assert all(abs(p - 1e-3) < 1e-6 for p in watch.tps_periods), watch.tps_periods
