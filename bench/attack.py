@@ -163,16 +163,8 @@ class Attacker:
         return (f"{commands} spoofed {dbc.MOTOR_CMD} frames (valid CRC and counter, full duty), "
                 f"{supplies} spoofed {dbc.SUPPLY} frames (valid CRC and counter, 5.5 V)")
 
-    def replay(self, log: Path, ids: set[int] | None) -> str:
-        from bench.logs import LogFrames      # (how every reader of logs here reads a file)
-
-        source = LogFrames(log)
-        frames = [m for m in source if not m.is_error_frame and not m.is_remote_frame
-                  and (ids is None or m.arbitration_id in ids)]
-        if source.unreadable and not source.frames:
-            raise source.nothing_read()
-        if not frames:
-            raise UsageError(f"{log}: no frames to replay")
+    def replay(self, frames: list[can.Message], log: Path) -> str:
+        """The ``frames`` of the recording ``log`` (:func:`replay_frames`), at their recorded pace."""
         end = self._end()
         start_wall, start_log = time.monotonic(), frames[0].timestamp
         i = 0
@@ -252,6 +244,22 @@ class Attacker:
         answers = ", ".join(f"{k} x{v}" for k, v in sorted(nrcs.items()))
         return (f"{attempts} sendKey attempts: {'UNLOCKED' if unlocked else 'never unlocked'}; "
                 f"negative responses: {answers or 'none'}")
+
+
+def replay_frames(log: Path, ids: set[int] | None) -> list[can.Message]:
+    """The frames of a recording to replay (those on ``ids``; None: all), error and remote frames
+    aside; a UsageError for a log that cannot be read or holds none of them (read before the
+    attack opens its bus: a mistake in --log is its one line, not an attack that stops)."""
+    from bench.logs import LogFrames      # (how every reader of logs here reads a file)
+
+    source = LogFrames(log)
+    frames = [m for m in source if not m.is_error_frame and not m.is_remote_frame
+              and (ids is None or m.arbitration_id in ids)]
+    if source.unreadable and not source.frames:
+        raise source.nothing_read()
+    if not frames:
+        raise UsageError(f"{log}: no frames to replay")
+    return frames
 
 
 def _nrc(response: bytes | None) -> str:

@@ -166,6 +166,21 @@ def test_a_replay_ids_list_that_names_no_id_is_said_to(tmp_path, here):
         assert len(proc.stderr.splitlines()) == 1, proc.stderr
 
 
+
+def test_a_replay_log_that_cannot_be_read_is_refused_before_the_attack_starts(tmp_path, here):
+    # a malformed --log was read after the bus was open and the attack's banner printed, so the
+    # one-line error came after a line saying the attack had begun; --log or --ids given to
+    # another attack were ignored without a word (spoof --log run.blf records nothing)
+    bad = tmp_path / "run.blf"
+    bad.write_text("not a BLF file")
+    proc = here("bench", "attack", "replay", "--log", str(bad), *fresh_bus())
+    assert_one_line_error(proc, f"cannot read log {bad}")
+    assert len(proc.stderr.splitlines()) == 1, proc.stderr
+    for extra in (("--log", str(bad)), ("--ids", "0B0")):
+        proc = here("bench", "attack", "spoof", *extra, "--duration", "1", *fresh_bus())
+        assert_one_line_error(proc, "--log and --ids are replay's (the recording to replay), not spoof's")
+        assert len(proc.stderr.splitlines()) == 1, proc.stderr
+
 def test_a_folder_for_a_plant_file_is_named_a_folder(tmp_path, here):
     # --plant units.toml/ (a folder): "no such file", though there is one by that name
     folder = tmp_path / "unit.toml"

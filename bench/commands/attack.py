@@ -35,7 +35,9 @@ def _do_attack(args: argparse.Namespace) -> int:
     prog = "etc-bench attack"
     if args.count < 1 or not (0 < args.duration <= 3600):
         raise UsageError("--count must be >= 1 and --duration in (0, 3600] s (attacks are bounded)")
-    ids = None
+    if args.name != "replay" and (args.log or args.ids):
+        raise UsageError(f"--log and --ids are replay's (the recording to replay), not {args.name}'s")
+    ids = frames = None
     if args.name == "replay":
         if not args.log:
             raise UsageError("replay needs --log FILE (a recorded run)")
@@ -53,6 +55,7 @@ def _do_attack(args: argparse.Namespace) -> int:
                 raise UsageError(f"--ids names no ID: {args.ids!r} (hex IDs separated by commas, e.g. 0A0,0B0)")
         else:
             ids = {m.frame_id for m in db.messages if m.name != dbc.STATUS}
+        frames = attack.replay_frames(Path(args.log), ids)
     codec = dbc.Codec(dbc.load())
     config = bus_config(args, default_bitrate=dbc.bitrate(codec.db))
     bus = open_bus(config)
@@ -74,7 +77,7 @@ def _do_attack(args: argparse.Namespace) -> int:
                 raise UsageError("cannot open the bus for UDS")
             what = attacker.bruteforce(uds)
         elif args.name == "replay":
-            what = attacker.replay(Path(args.log), ids)
+            what = attacker.replay(frames, Path(args.log))
         else:
             what = getattr(attacker, args.name)()
         wall = time.monotonic() - t0
