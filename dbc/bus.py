@@ -143,8 +143,9 @@ def open_bus(config: dict[str, Any], receive_queue: int = UDP_RECEIVE_QUEUE) -> 
             bus = can.Bus(**config)
         except Exception as exc:
             why = reason(exc)
-            if exc.__cause__ is not None and str(exc.__cause__):
-                why += f" ({exc.__cause__})"
+            cause = str(exc.__cause__ or "")
+            if cause and cause not in why:            # (slcan's error repeats its cause's)
+                why += f" ({cause})"
             error = BusError(f"cannot open {describe(config)}: {why}")
         # (the exception gone, the half-built bus it held is freed: its __del__ warns; no name
         # may keep its cause, whose traceback's frames hold the half-built bus's __init__)

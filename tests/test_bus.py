@@ -8,7 +8,7 @@ from pathlib import Path
 import can
 import pytest
 
-from dbc.bus import add_bus_arguments, bus_config, describe, fresh_udp_group, open_bus
+from dbc.bus import BusError, add_bus_arguments, bus_config, describe, fresh_udp_group, open_bus
 
 
 def test_udp_multicast_stays_on_this_host_unless_told():
@@ -121,3 +121,14 @@ def test_the_bitrate_warning_on_an_interface_with_a_bit_rate_and_on_one_without(
         'ecu: warning: bitrate 250000 bit/s is not the 1000000 bit/s the DBC declares (BA_ "Baudrate"); '
         "python-can's virtual interface has no bit rate and ignores it, but on a CAN bus every node must run "
         "the DBC's"]
+
+
+def test_a_bus_error_that_repeats_its_cause_says_it_once():
+    # ecu -i slcan -c /dev/nonexist: "[Errno 2] could not open port /dev/nonexist: ... ([Errno 2]
+    # could not open port /dev/nonexist: ...)", python-can's CanInitializationError and its cause
+    pytest.importorskip("serial")
+    with pytest.raises(BusError) as err:
+        open_bus({"interface": "slcan", "channel": "/dev/nonexistent-tty", "bitrate": 1_000_000})
+    text = str(err.value)
+    assert text.startswith("cannot open slcan /dev/nonexistent-tty 1000 kbit/s: ")
+    assert text.count("could not open port") == 1, text
