@@ -113,8 +113,8 @@ class Attacker:
         self.watch = Watch()
         self._own: Counter = Counter()  # frames this attacker sent, not yet seen echoed (a flood's are alike)
 
-    def send(self, arbitration_id: int, data: bytes) -> None:
-        msg = can.Message(arbitration_id=arbitration_id, is_extended_id=False, dlc=len(data), data=data)
+    def send(self, arbitration_id: int, data: bytes, extended: bool = False) -> None:
+        msg = can.Message(arbitration_id=arbitration_id, is_extended_id=extended, dlc=len(data), data=data)
         try:
             self.bus.send(msg)
         except can.CanError:
@@ -175,7 +175,7 @@ class Attacker:
             due = start_wall + min(m.timestamp - start_log, 1e6)
             while (wait := due - time.monotonic()) > 0:
                 self.drain(min(wait, 0.01))
-            self.send(m.arbitration_id, bytes(m.data))
+            self.send(m.arbitration_id, bytes(m.data), m.is_extended_id)   # (a 29-bit frame stays one)
             self.drain(0.0)
             i += 1
         return f"{self.sent} frames replayed from {log}"

@@ -21,7 +21,7 @@ import pytest
 
 import dbc
 from bench import runner
-from bench.attack import Attacker, Watch
+from bench.attack import Attacker, Watch, replay_frames
 from bench.logs import read_log
 from bench.nodes import Node
 from dbc.bus import fresh_udp_group
@@ -322,3 +322,19 @@ def test_the_watch_times_etc_tps_frames_by_their_arrival_not_by_when_it_reads_th
                                      is_extended_id=False, timestamp=1000.0 + k * 1e-3), Counter())
     assert len(watch.tps_periods) == 19
     assert all(abs(p - 1e-3) < 1e-6 for p in watch.tps_periods), watch.tps_periods
+
+
+def test_replay_sends_a_recorded_29_bit_frame_as_a_29_bit_frame(tmp_path):
+    # every replayed frame went out with an 11-bit ID: a recorded 0x18DAF110 became an 11-bit
+    # frame numbered beyond 0x7FF
+    log = tmp_path / "rec.asc"
+    with can.Logger(str(log)) as w:
+        w.on_message_received(can.Message(arbitration_id=0x18DAF110, data=b"\x02\x3e\x00", timestamp=1.0))
+        w.on_message_received(can.Message(arbitration_id=0x0B0, is_extended_id=False, data=bytes(8), timestamp=1.001))
+    channel = f"replay-{id(object())}"
+    with can.Bus(interface="virtual", channel=channel) as bus, \
+            can.Bus(interface="virtual", channel=channel) as target:
+        attacker = Attacker(bus, dbc.Codec(dbc.load()), 2, 1.0, 0)
+        attacker.replay(replay_frames(log, None), log)
+        got = [target.recv(0.1) for _ in range(2)]
+    assert [(m.arbitration_id, m.is_extended_id) for m in got] == [(0x18DAF110, True), (0x0B0, False)]
