@@ -12,10 +12,10 @@ key. Attacks (each bounded by ``--count`` frames or attempts and ``--duration`` 
 
 ``spoof``       for every ETC_TPS frame on the bus, an ETC_MOTOR_CMD with the step (CMD_Step) the
                 ECU's answer will carry, the alive counter after the last genuine command's, a
-                valid CRC, MotorEnable 1 and full duty (+100 %), and with
-                every 10th an ETC_SUPPLY of 5.5 V (the ECU's limp-home below 6 V) with a valid
-                CRC and the next counter; the MAC and freshness fields are random (``--seed``):
-                without the key it cannot do better
+                valid CRC, MotorEnable 1 and full duty (+100 %), and with every 10th an
+                ETC_SUPPLY of 5.5 V (the ECU's limp-home below 6 V) with a valid CRC and an
+                alive counter of its own (+1 each); the MAC and freshness fields are random
+                (``--seed``): without the key it cannot do better
 ``replay``      the frames of a recorded run (``--log``; default: every frame but the ECU's
                 ETC_ECU_STATUS, ``--ids`` to choose), at the recorded pace
 ``flood``       ID 0x000 (the highest priority there is), 8 zero bytes, back to back

@@ -181,6 +181,16 @@ def test_a_replay_log_that_cannot_be_read_is_refused_before_the_attack_starts(tm
         assert_one_line_error(proc, "--log and --ids are replay's (the recording to replay), not spoof's")
         assert len(proc.stderr.splitlines()) == 1, proc.stderr
 
+
+def test_attack_help_lists_the_attacks(here):
+    # the description was one paragraph of bench.attack's documentation, which ends "Attacks
+    # (each bounded by ...):", and the list of attacks it introduces was left out
+    proc = here("bench", "attack", "--help")
+    assert proc.returncode == 0
+    for name in ("spoof", "replay", "flood", "fuzz", "garble", "bruteforce"):
+        assert re.search(rf"^{name} +\S", proc.stdout, re.M), proc.stdout
+    assert "``" not in proc.stdout
+
 def test_a_folder_for_a_plant_file_is_named_a_folder(tmp_path, here):
     # --plant units.toml/ (a folder): "no such file", though there is one by that name
     folder = tmp_path / "unit.toml"

@@ -4,6 +4,7 @@ target did."""
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 import time
 from pathlib import Path
@@ -18,7 +19,7 @@ from dbc.cli import UsageError
 def add_subparser(subparsers) -> None:
     p = subparsers.add_parser("attack", help=f"attack the nodes on a bus ({', '.join(ATTACKS)}) "
                                               "and print what the target did",
-                              description=attack.__doc__.split("\n\n")[2] if attack.__doc__ else None)
+                              description=_description(), formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("name", choices=ATTACKS)
     p.add_argument("--count", type=int, default=10_000, help="frames (attempts) at most (default 10000)")
     p.add_argument("--duration", type=float, default=10.0, metavar="S", help="seconds at most (default 10)")
@@ -29,6 +30,16 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--no-uds", action="store_true", help="do not read the ECU over UDS afterwards")
     add_bus_arguments(p)
     p.set_defaults(func=_do_attack)
+
+
+def _description() -> str | None:
+    """bench.attack's documentation from the attacker's means to the report (the attacks listed:
+    its paragraph that introduces them alone ended "Attacks (...):" with nothing after it)."""
+    if not attack.__doc__:
+        return None
+    text = "\n\n".join(attack.__doc__.strip().split("\n\n")[2:])
+    text = re.sub(r"^``(\w+)``", r"\1    ", text, flags=re.M)      # (the list's columns kept)
+    return text.replace("``", "")
 
 
 def _do_attack(args: argparse.Namespace) -> int:
