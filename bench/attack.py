@@ -103,6 +103,23 @@ class Watch:
             self._last_tps = now
 
 
+    def report(self) -> list[str]:
+        """What the bus carried, the report's ``bus:`` lines. Without ETC_PLANT_TRUTH (a real
+        throttle body, a plant that sends none) there is no true angle to say anything of."""
+        if not self.commands:
+            lines = [f"bus: no genuine {dbc.MOTOR_CMD} frame seen"]
+        else:
+            valve = (f"max |true angle - ECU target| {self.max_error_deg:.2f} deg, max true angle "
+                     f"{self.max_true_deg:.2f} deg" if self._truth else f"no {dbc.TRUTH} seen (no true angle)")
+            lines = [f"bus: {self.commands} genuine {dbc.MOTOR_CMD} frames seen, {self.full_duty} of them at "
+                     f"full duty; valve: {valve}"]
+        if self.tps_periods:
+            ps = sorted(self.tps_periods)
+            lines.append(f"bus: {len(ps) + 1} {dbc.TPS} frames, period median {ps[len(ps) // 2] * 1e3:.3f} ms, "
+                         f"max {ps[-1] * 1e3:.1f} ms")
+        return lines
+
+
 class Attacker:
     def __init__(self, bus: can.BusABC, codec, count: int, duration_s: float, seed: int):
         self.bus, self.codec = bus, codec

@@ -338,3 +338,15 @@ def test_replay_sends_a_recorded_29_bit_frame_as_a_29_bit_frame(tmp_path):
         attacker.replay(replay_frames(log, None), log)
         got = [target.recv(0.1) for _ in range(2)]
     assert [(m.arbitration_id, m.is_extended_id) for m in got] == [(0x18DAF110, True), (0x0B0, False)]
+
+
+def test_the_report_says_when_the_bus_has_no_true_angle():
+    # against a real throttle body (no ETC_PLANT_TRUTH on the bus) it printed "valve: max |true
+    # angle - ECU target| 0.00 deg, max true angle -inf deg"
+    codec, watch = dbc.Codec(dbc.load()), Watch()
+    cmd = codec.spec(dbc.MOTOR_CMD).frame_id
+    for k in range(3):
+        data = codec.encode(dbc.MOTOR_CMD, {"MotorEnable": 1, "DutyCycle_pct": 10.0, "CMD_Step": k}, k)
+        watch.see(codec, can.Message(arbitration_id=cmd, data=data, is_extended_id=False), Counter())
+    assert watch.report() == [f"bus: 3 genuine {dbc.MOTOR_CMD} frames seen, 0 of them at full duty; "
+                              f"valve: no {dbc.TRUTH} seen (no true angle)"]

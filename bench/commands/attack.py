@@ -102,14 +102,7 @@ def _do_attack(args: argparse.Namespace) -> int:
             raise UsageError(f"no other node on {describe(config)}: nothing heard in {wall:.1f} s of {args.name}"
                              f"{'' if uds is None else ' and no UDS answer'} (is the target on this bus?)")
         print(f"attack: {what} in {wall:.2f} s")
-        print(f"bus: {w.commands} genuine {dbc.MOTOR_CMD} frames seen, {w.full_duty} of them at full duty; "
-              f"valve: max |true angle - ECU target| {w.max_error_deg:.2f} deg, max true angle "
-              f"{w.max_true_deg:.2f} deg" if w.commands else f"bus: no genuine {dbc.MOTOR_CMD} frame seen")
-        if w.tps_periods:
-            ps = sorted(w.tps_periods)
-            print(f"bus: {len(ps) + 1} {dbc.TPS} frames, period median {ps[len(ps) // 2] * 1e3:.3f} ms, "
-                  f"max {ps[-1] * 1e3:.1f} ms")
-        for line in report:
+        for line in w.report() + report:
             print(line)
     finally:
         if uds is not None:
