@@ -164,6 +164,10 @@ def test_a_replay_ids_list_that_names_no_id_is_said_to(tmp_path, here):
         proc = here("bench", "attack", "replay", "--log", str(log), "--ids", ids, *fresh_bus())
         assert_one_line_error(proc, f"--ids names no ID: {ids!r}")
         assert len(proc.stderr.splitlines()) == 1, proc.stderr
+    # a negative or wider than 29-bit ID filtered every frame out, and the error blamed the log
+    for ids, shown in (("-1", "-0x1"), ("0B0,20000000", "0x20000000")):
+        proc = here("bench", "attack", "replay", "--log", str(log), "--ids", ids, *fresh_bus())
+        assert_one_line_error(proc, f"--ids: {shown} is not a CAN ID")
 
 
 

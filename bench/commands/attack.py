@@ -64,6 +64,9 @@ def _do_attack(args: argparse.Namespace) -> int:
                 raise UsageError(f"--ids expects hex IDs separated by commas, got {args.ids!r}") from None
             if not ids:
                 raise UsageError(f"--ids names no ID: {args.ids!r} (hex IDs separated by commas, e.g. 0A0,0B0)")
+            bad = sorted(i for i in ids if not 0 <= i <= 0x1FFFFFFF)
+            if bad:
+                raise UsageError(f"--ids: {bad[0]:#x} is not a CAN ID (0..7FF, 29-bit up to 1FFFFFFF)")
         else:
             ids = {m.frame_id for m in db.messages if m.name != dbc.STATUS}
         frames = attack.replay_frames(Path(args.log), ids)
