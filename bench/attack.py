@@ -12,10 +12,10 @@ key. Attacks (each bounded by ``--count`` frames or attempts and ``--duration`` 
 
 ``spoof``       for every ETC_TPS frame on the bus, an ETC_MOTOR_CMD with the step (CMD_Step) the
                 ECU's answer will carry, the alive counter after the last genuine command's, a
-                valid CRC, MotorEnable 1 and full duty (+100 %), and with
-                every 10th an ETC_SUPPLY of 5.5 V (the ECU's limp-home below 6 V) with a valid
-                CRC and the next counter; the MAC and freshness fields are random (``--seed``):
-                without the key it cannot do better
+                valid CRC, MotorEnable 1 and full duty (+100 %), and with every 10th an
+                ETC_SUPPLY of 5.5 V (the ECU's limp-home below 6 V) with a valid CRC and an
+                alive counter of its own (+1 each); the MAC and freshness fields are random
+                (``--seed``): without the key it cannot do better
 ``replay``      the frames of a recorded run (``--log``; default: every frame but the ECU's
                 ETC_ECU_STATUS, ``--ids`` to choose), at the recorded pace
 ``flood``       ID 0x000 (the highest priority there is), 8 zero bytes, back to back
@@ -95,10 +95,29 @@ class Watch:
         elif spec.name == dbc.STATUS and c in self._truth:
             self.max_error_deg = max(self.max_error_deg, abs(self._truth[c] - v["TargetAngle_deg"]))
         elif spec.name == dbc.TPS:
-            now = time.monotonic()
+            # the interface's receive time: the attack reads the bus when it can (bruteforce
+            # between its UDS requests), so the time it reads a frame is not when it came
+            now = msg.timestamp or time.monotonic()
             if self._last_tps is not None:
                 self.tps_periods.append(now - self._last_tps)
             self._last_tps = now
+
+
+    def report(self) -> list[str]:
+        """What the bus carried, the report's ``bus:`` lines. Without ETC_PLANT_TRUTH (a real
+        throttle body, a plant that sends none) there is no true angle to say anything of."""
+        if not self.commands:
+            lines = [f"bus: no genuine {dbc.MOTOR_CMD} frame seen"]
+        else:
+            valve = (f"max |true angle - ECU target| {self.max_error_deg:.2f} deg, max true angle "
+                     f"{self.max_true_deg:.2f} deg" if self._truth else f"no {dbc.TRUTH} seen (no true angle)")
+            lines = [f"bus: {self.commands} genuine {dbc.MOTOR_CMD} frames seen, {self.full_duty} of them at "
+                     f"full duty; valve: {valve}"]
+        if self.tps_periods:
+            ps = sorted(self.tps_periods)
+            lines.append(f"bus: {len(ps) + 1} {dbc.TPS} frames, period median {ps[len(ps) // 2] * 1e3:.3f} ms, "
+                         f"max {ps[-1] * 1e3:.1f} ms")
+        return lines
 
 
 class Attacker:
@@ -111,8 +130,8 @@ class Attacker:
         self.watch = Watch()
         self._own: Counter = Counter()  # frames this attacker sent, not yet seen echoed (a flood's are alike)
 
-    def send(self, arbitration_id: int, data: bytes) -> None:
-        msg = can.Message(arbitration_id=arbitration_id, is_extended_id=False, dlc=len(data), data=data)
+    def send(self, arbitration_id: int, data: bytes, extended: bool = False) -> None:
+        msg = can.Message(arbitration_id=arbitration_id, is_extended_id=extended, dlc=len(data), data=data)
         try:
             self.bus.send(msg)
         except can.CanError:
@@ -161,16 +180,8 @@ class Attacker:
         return (f"{commands} spoofed {dbc.MOTOR_CMD} frames (valid CRC and counter, full duty), "
                 f"{supplies} spoofed {dbc.SUPPLY} frames (valid CRC and counter, 5.5 V)")
 
-    def replay(self, log: Path, ids: set[int] | None) -> str:
-        from bench.logs import LogFrames      # (how every reader of logs here reads a file)
-
-        source = LogFrames(log)
-        frames = [m for m in source if not m.is_error_frame and not m.is_remote_frame
-                  and (ids is None or m.arbitration_id in ids)]
-        if source.unreadable and not source.frames:
-            raise source.nothing_read()
-        if not frames:
-            raise UsageError(f"{log}: no frames to replay")
+    def replay(self, frames: list[can.Message], log: Path) -> str:
+        """The ``frames`` of the recording ``log`` (:func:`replay_frames`), at their recorded pace."""
         end = self._end()
         start_wall, start_log = time.monotonic(), frames[0].timestamp
         i = 0
@@ -181,7 +192,7 @@ class Attacker:
             due = start_wall + min(m.timestamp - start_log, 1e6)
             while (wait := due - time.monotonic()) > 0:
                 self.drain(min(wait, 0.01))
-            self.send(m.arbitration_id, bytes(m.data))
+            self.send(m.arbitration_id, bytes(m.data), m.is_extended_id)   # (a 29-bit frame stays one)
             self.drain(0.0)
             i += 1
         return f"{self.sent} frames replayed from {log}"
@@ -210,14 +221,18 @@ class Attacker:
         codec, rng = self.codec, self.rng
         specs = [codec.spec(name) for name in (dbc.TPS, dbc.PEDAL, dbc.SUPPLY, dbc.MOTOR_CMD)]
         start, period = time.monotonic(), self.duration_s / self.count
-        while self.sent < self.count and time.monotonic() < start + self.duration_s:
+        end = start + self.duration_s
+        for i in range(self.count):          # frame i due at start + i x period: all within the duration
+            while (wait := min(start + i * period, end) - time.monotonic()) > 0:
+                self.drain(min(wait, 0.01))
+            if time.monotonic() >= end:
+                break
             spec = rng.choice(specs)
             data = bytearray(rng.getrandbits(8) for _ in range(spec.length))
             data[0] = spec.crc(data) ^ rng.randrange(1, 256)          # never the right CRC
             self.send(spec.frame_id, bytes(data))
-            due = start + (self.sent + 1) * period
-            while (wait := due - time.monotonic()) > 0:
-                self.drain(min(wait, 0.01))
+        while (wait := end - time.monotonic()) > 0:                    # watch to the end of the duration
+            self.drain(min(wait, 0.01))
         return f"{self.sent} garbled frames on {', '.join(s.name for s in specs)} (random payloads, wrong E2E CRC)"
 
     def bruteforce(self, uds) -> str:
@@ -228,6 +243,8 @@ class Attacker:
         if uds.request(bytes((0x10, 0x03))) is None:
             raise UsageError(f"the ECU does not answer UDS on 0x{uds.ids.request:03X}/0x{uds.ids.response:03X}")
         while attempts < self.count and time.monotonic() < end:
+            while self.drain(0.0) is not None:       # the bus meanwhile (the watch's report)
+                pass
             r = uds.request(bytes((0x27, 0x01)))
             if r is None or r[:2] != b"\x67\x01":
                 nrcs[_nrc(r)] = nrcs.get(_nrc(r), 0) + 1
@@ -244,6 +261,22 @@ class Attacker:
         answers = ", ".join(f"{k} x{v}" for k, v in sorted(nrcs.items()))
         return (f"{attempts} sendKey attempts: {'UNLOCKED' if unlocked else 'never unlocked'}; "
                 f"negative responses: {answers or 'none'}")
+
+
+def replay_frames(log: Path, ids: set[int] | None) -> list[can.Message]:
+    """The frames of a recording to replay (those on ``ids``; None: all), error and remote frames
+    aside; a UsageError for a log that cannot be read or holds none of them (read before the
+    attack opens its bus: a mistake in --log is its one line, not an attack that stops)."""
+    from bench.logs import LogFrames      # (how every reader of logs here reads a file)
+
+    source = LogFrames(log)
+    frames = [m for m in source if not m.is_error_frame and not m.is_remote_frame
+              and (ids is None or m.arbitration_id in ids)]
+    if source.unreadable and not source.frames:
+        raise source.nothing_read()
+    if not frames:
+        raise UsageError(f"{log}: no frames to replay")
+    return frames
 
 
 def _nrc(response: bytes | None) -> str:

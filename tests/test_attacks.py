@@ -11,12 +11,17 @@ import re
 import signal
 import subprocess
 import sys
+import time
+from collections import Counter
 from pathlib import Path
 
+import can
 import numpy as np
 import pytest
 
+import dbc
 from bench import runner
+from bench.attack import Attacker, Watch, replay_frames
 from bench.logs import read_log
 from bench.nodes import Node
 from dbc.bus import fresh_udp_group
@@ -287,3 +292,61 @@ def test_an_ecu_that_only_answers_uds_is_a_target(tmp_path, attack_alone):
         assert "ECU state: Init" in p.stdout.splitlines() and "no answer" not in p.stdout, p.stdout
     finally:
         ecu.stop(grace_s=20)
+
+
+def test_garble_spreads_its_count_over_the_duration_and_ends_with_it():
+    # --count 2 --duration 0.4: the frames were 2 periods apart (0 s, 0.4 s) and the attack
+    # waited one more period after the last, 0.6 s for a 0.4 s bound ("2999 garbled frames in
+    # 12.00 s" for --count 3000 --duration 12); now 0 s and 0.2 s, and it ends at 0.4 s
+    channel = f"garble-{id(object())}"
+    with can.Bus(interface="virtual", channel=channel) as bus, \
+            can.Bus(interface="virtual", channel=channel) as target:
+        attacker = Attacker(bus, dbc.Codec(dbc.load()), 2, 0.4, 0)
+        t0 = time.monotonic()
+        attacker.garble()
+        wall = time.monotonic() - t0
+        frames = [target.recv(0.1) for _ in range(2)]
+        assert attacker.sent == 2 and None not in frames and target.recv(0.0) is None
+        assert 0.38 < wall < 0.5, wall
+        gap = frames[1].timestamp - frames[0].timestamp
+        assert 0.18 < gap < 0.3, gap
+
+
+def test_the_watch_times_etc_tps_frames_by_their_arrival_not_by_when_it_reads_them():
+    # bruteforce reads the bus only between its UDS requests: a queue of frames 1 ms apart, read
+    # at once, was reported as "period median 0.044 ms, max 0.1 ms"
+    codec, watch = dbc.Codec(dbc.load()), Watch()
+    for k in range(20):
+        data = codec.encode(dbc.TPS, {"TPS1_Voltage": 0.8, "TPS2_Voltage": 4.2}, k)
+        watch.see(codec, can.Message(arbitration_id=codec.spec(dbc.TPS).frame_id, data=data,
+                                     is_extended_id=False, timestamp=1000.0 + k * 1e-3), Counter())
+    assert len(watch.tps_periods) == 19
+    assert all(abs(p - 1e-3) < 1e-6 for p in watch.tps_periods), watch.tps_periods
+
+
+def test_replay_sends_a_recorded_29_bit_frame_as_a_29_bit_frame(tmp_path):
+    # every replayed frame went out with an 11-bit ID: a recorded 0x18DAF110 became an 11-bit
+    # frame numbered beyond 0x7FF
+    log = tmp_path / "rec.asc"
+    with can.Logger(str(log)) as w:
+        w.on_message_received(can.Message(arbitration_id=0x18DAF110, data=b"\x02\x3e\x00", timestamp=1.0))
+        w.on_message_received(can.Message(arbitration_id=0x0B0, is_extended_id=False, data=bytes(8), timestamp=1.001))
+    channel = f"replay-{id(object())}"
+    with can.Bus(interface="virtual", channel=channel) as bus, \
+            can.Bus(interface="virtual", channel=channel) as target:
+        attacker = Attacker(bus, dbc.Codec(dbc.load()), 2, 1.0, 0)
+        attacker.replay(replay_frames(log, None), log)
+        got = [target.recv(0.1) for _ in range(2)]
+    assert [(m.arbitration_id, m.is_extended_id) for m in got] == [(0x18DAF110, True), (0x0B0, False)]
+
+
+def test_the_report_says_when_the_bus_has_no_true_angle():
+    # against a real throttle body (no ETC_PLANT_TRUTH on the bus) it printed "valve: max |true
+    # angle - ECU target| 0.00 deg, max true angle -inf deg"
+    codec, watch = dbc.Codec(dbc.load()), Watch()
+    cmd = codec.spec(dbc.MOTOR_CMD).frame_id
+    for k in range(3):
+        data = codec.encode(dbc.MOTOR_CMD, {"MotorEnable": 1, "DutyCycle_pct": 10.0, "CMD_Step": k}, k)
+        watch.see(codec, can.Message(arbitration_id=cmd, data=data, is_extended_id=False), Counter())
+    assert watch.report() == [f"bus: 3 genuine {dbc.MOTOR_CMD} frames seen, 0 of them at full duty; "
+                              f"valve: no {dbc.TRUTH} seen (no true angle)"]

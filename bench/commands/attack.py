@@ -4,6 +4,7 @@ target did."""
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 import time
 from pathlib import Path
@@ -18,7 +19,7 @@ from dbc.cli import UsageError
 def add_subparser(subparsers) -> None:
     p = subparsers.add_parser("attack", help=f"attack the nodes on a bus ({', '.join(ATTACKS)}) "
                                               "and print what the target did",
-                              description=attack.__doc__.split("\n\n")[2] if attack.__doc__ else None)
+                              description=_description(), formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("name", choices=ATTACKS)
     p.add_argument("--count", type=int, default=10_000, help="frames (attempts) at most (default 10000)")
     p.add_argument("--duration", type=float, default=10.0, metavar="S", help="seconds at most (default 10)")
@@ -31,11 +32,23 @@ def add_subparser(subparsers) -> None:
     p.set_defaults(func=_do_attack)
 
 
+def _description() -> str | None:
+    """bench.attack's documentation from the attacker's means to the report (the attacks listed:
+    its paragraph that introduces them alone ended "Attacks (...):" with nothing after it)."""
+    if not attack.__doc__:
+        return None
+    text = "\n\n".join(attack.__doc__.strip().split("\n\n")[2:])
+    text = re.sub(r"^``(\w+)``", r"\1    ", text, flags=re.M)      # (the list's columns kept)
+    return text.replace("``", "")
+
+
 def _do_attack(args: argparse.Namespace) -> int:
     prog = "etc-bench attack"
     if args.count < 1 or not (0 < args.duration <= 3600):
         raise UsageError("--count must be >= 1 and --duration in (0, 3600] s (attacks are bounded)")
-    ids = None
+    if args.name != "replay" and (args.log or args.ids):
+        raise UsageError(f"--log and --ids are replay's (the recording to replay), not {args.name}'s")
+    ids = frames = None
     if args.name == "replay":
         if not args.log:
             raise UsageError("replay needs --log FILE (a recorded run)")
@@ -51,10 +64,12 @@ def _do_attack(args: argparse.Namespace) -> int:
                 raise UsageError(f"--ids expects hex IDs separated by commas, got {args.ids!r}") from None
             if not ids:
                 raise UsageError(f"--ids names no ID: {args.ids!r} (hex IDs separated by commas, e.g. 0A0,0B0)")
+            bad = sorted(i for i in ids if not 0 <= i <= 0x1FFFFFFF)
+            if bad:
+                raise UsageError(f"--ids: {bad[0]:#x} is not a CAN ID (0..7FF, 29-bit up to 1FFFFFFF)")
         else:
             ids = {m.frame_id for m in db.messages if m.name != dbc.STATUS}
-    elif args.log or args.ids:
-        raise UsageError(f"--log and --ids are replay's: attack {args.name} takes neither")
+        frames = attack.replay_frames(Path(args.log), ids)
     codec = dbc.Codec(dbc.load())
     config = bus_config(args, default_bitrate=dbc.bitrate(codec.db))
     bus = open_bus(config)
@@ -76,7 +91,7 @@ def _do_attack(args: argparse.Namespace) -> int:
                 raise UsageError("cannot open the bus for UDS")
             what = attacker.bruteforce(uds)
         elif args.name == "replay":
-            what = attacker.replay(Path(args.log), ids)
+            what = attacker.replay(frames, Path(args.log))
         else:
             what = getattr(attacker, args.name)()
         wall = time.monotonic() - t0
@@ -90,14 +105,7 @@ def _do_attack(args: argparse.Namespace) -> int:
             raise UsageError(f"no other node on {describe(config)}: nothing heard in {wall:.1f} s of {args.name}"
                              f"{'' if uds is None else ' and no UDS answer'} (is the target on this bus?)")
         print(f"attack: {what} in {wall:.2f} s")
-        print(f"bus: {w.commands} genuine {dbc.MOTOR_CMD} frames seen, {w.full_duty} of them at full duty; "
-              f"valve: max |true angle - ECU target| {w.max_error_deg:.2f} deg, max true angle "
-              f"{w.max_true_deg:.2f} deg" if w.commands else f"bus: no genuine {dbc.MOTOR_CMD} frame seen")
-        if w.tps_periods:
-            ps = sorted(w.tps_periods)
-            print(f"bus: {len(ps) + 1} {dbc.TPS} frames, period median {ps[len(ps) // 2] * 1e3:.3f} ms, "
-                  f"max {ps[-1] * 1e3:.1f} ms")
-        for line in report:
+        for line in w.report() + report:
             print(line)
     finally:
         if uds is not None:
