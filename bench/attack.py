@@ -102,7 +102,6 @@ class Watch:
                 self.tps_periods.append(now - self._last_tps)
             self._last_tps = now
 
-
     def report(self) -> list[str]:
         """What the bus carried, the report's ``bus:`` lines. Without ETC_PLANT_TRUTH (a real
         throttle body, a plant that sends none) there is no true angle to say anything of."""
