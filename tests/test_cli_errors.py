@@ -319,7 +319,7 @@ def test_an_option_the_command_would_ignore_is_refused(capsys, monkeypatch):
     for args, needle in ((("busload", "--daq-pid"), "--daq-pid needs --daq"),
                          (("perf", "--codec", "--inprocess"), "--codec measures the codec alone: no --inprocess"),
                          (("perf", "--codec", "--controllers", "pid"), "no --controllers"),
-                         (("attack", "spoof", "--ids", "0A0", *fresh_bus()), "attack spoof takes neither"),
+                         (("attack", "spoof", "--ids", "0A0", *fresh_bus()), "not spoof's"),
                          (("attack", "flood", "--log", "run.blf", *fresh_bus()), "--log and --ids are replay's")):
         rc, err = bench_main(capsys, *args)
         assert_one_line(rc, err, needle)
