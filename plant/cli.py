@@ -25,7 +25,7 @@ from dbc.cli import (UsageError, add_node_arguments, check_distinct, check_secon
                      parse_assignments, settle_heap, warn_bitrate)
 from plant import scenarios, units
 from plant.faults import FAULTS, parse_fault
-from plant.noise import NOISE_MODELS, make_noise
+from plant.noise import add_noise_arguments, make_noise
 from plant.scenarios import MODES
 
 if TYPE_CHECKING:
@@ -44,15 +44,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "realtime: send on the wall clock")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="simulated seconds (default: the scenario's length)")
-    p.add_argument("--seed", type=int, default=0, help="seed of all noise (default 0)")
-    p.add_argument("--noise", default="bimodal", metavar="MODEL",
-                   help=f"sensor noise model: {', '.join(NOISE_MODELS)} (default bimodal)")
-    p.add_argument("--noise-level", type=float, default=1.0, metavar="DEG",
-                   help="RMS of the sensor angle noise, degrees (default 1.0)")
-    p.add_argument("--plant", default=units.DEFAULT_PLANT, metavar="NAME|FILE.toml",
-                   help=f"the throttle body: {', '.join(units.NAMES)} or a plant file (default "
-                        f"{units.DEFAULT_PLANT}: the frozen production unit, plant/units/bench.toml; "
-                        "nominal: the ECU's own model, Table 1 with perfect sensors)")
+    add_noise_arguments(p)
+    units.add_plant_argument(p)
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="override a throttle-body parameter of that plant (repeatable), e.g. --set Fs=0.3 --set supply_V=13.5")
     p.add_argument("--fault", action="append", default=[], metavar="NAME[=VALUE][@START[:END]]",

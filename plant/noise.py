@@ -294,6 +294,16 @@ _MODELS: dict[str, type[NoiseModel]] = {
 NOISE_MODELS: tuple[str, ...] = tuple(_MODELS)
 
 
+def add_noise_arguments(parser, seed_help: str = "seed of all noise (default 0)") -> None:
+    """``--seed``, ``--noise MODEL`` and ``--noise-level DEG`` on an argparse parser (the plant's
+    command line, and etc-bench's run and experiment, which pass them on to it)."""
+    parser.add_argument("--seed", type=int, default=0, help=seed_help)
+    parser.add_argument("--noise", default="bimodal", metavar="MODEL",
+                        help=f"white sensor noise model: {', '.join(NOISE_MODELS)} (default bimodal)")
+    parser.add_argument("--noise-level", type=float, default=1.0, metavar="DEG",
+                        help="RMS of the white sensor angle noise, degrees (default 1.0)")
+
+
 def make_noise(name: str, rms_deg: float) -> NoiseModel:
     """The noise model ``name`` (one of :data:`NOISE_MODELS`) at ``rms_deg`` deg RMS.
 

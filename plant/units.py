@@ -57,6 +57,15 @@ class Plant:
         return Plant(self.name, self.params.with_overrides(overrides), self.source)
 
 
+def add_plant_argument(parser, extra_help: str = "") -> None:
+    """``--plant NAME|FILE.toml`` on an argparse parser (the plant's command line, etc-bench's run
+    and experiment)."""
+    parser.add_argument("--plant", default=DEFAULT_PLANT, metavar="NAME|FILE.toml",
+                        help=f"the throttle body: {', '.join(NAMES)} or a plant file (default {DEFAULT_PLANT}: the "
+                             "frozen production unit, plant/units/bench.toml; nominal: the ECU's own model, "
+                             f"Table 1 with perfect sensors){extra_help}")
+
+
 def _from_file(path: Path, name: str | None = None) -> Plant:
     try:
         data = tomllib.loads(path.read_text())

@@ -86,13 +86,10 @@ def session_bus(args: argparse.Namespace) -> tuple[list[str], dict]:
 
 
 def add_plant_argument(p: argparse.ArgumentParser) -> None:
-    """``--plant NAME|FILE.toml`` (run, experiment)."""
+    """``--plant NAME|FILE.toml`` (run, experiment): the plant's own option (plant.units)."""
     from plant import units
 
-    p.add_argument("--plant", default=units.DEFAULT_PLANT, metavar="NAME|FILE.toml",
-                   help=f"the throttle body: {', '.join(units.NAMES)} or a plant file (default "
-                        f"{units.DEFAULT_PLANT}: the frozen production unit; nominal: the ECU's own "
-                        "model); --plant-set overrides parameters on top of it")
+    units.add_plant_argument(p, "; --plant-set overrides parameters on top of it")
 
 
 def add_log_format(parser: argparse.ArgumentParser,

@@ -10,17 +10,13 @@ from bench.commands.common import add_log_format, add_plant_argument, add_run_bu
 def add_subparser(subparsers) -> None:
     from bench.names import EXPERIMENT_DEFAULT_TESTS as DEFAULT_TESTS, EXPERIMENT_TESTS as TESTS
     from ecu.control.registry import CONTROLLERS
-    from plant.noise import NOISE_MODELS
+    from plant.noise import add_noise_arguments
 
     p = subparsers.add_parser("experiment", help="the paper's experiment over the bus (the default command)")
     p.add_argument("--controllers", default=",".join(CONTROLLERS), metavar="A,B", help="default: all seven")
     p.add_argument("--tests", default=",".join(DEFAULT_TESTS), metavar="T,..",
                    help=f"of {', '.join(TESTS)} (default {','.join(DEFAULT_TESTS)})")
-    p.add_argument("--seed", type=int, default=0, help="seed of all noise, every run's the same (default 0)")
-    p.add_argument("--noise", default="bimodal", metavar="MODEL",
-                   help=f"white sensor noise model: {', '.join(NOISE_MODELS)} (default bimodal)")
-    p.add_argument("--noise-level", type=float, default=1.0, metavar="DEG",
-                   help="RMS of the white sensor angle noise, degrees (default 1.0)")
+    add_noise_arguments(p, "seed of all noise, every run's the same (default 0)")
     p.add_argument("--plant-set", action="append", default=[], metavar="NAME=VALUE",
                    help="any throttle-body parameter, e.g. --plant-set Fs=0.3 (repeatable)")
     p.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"), help="default lockstep")

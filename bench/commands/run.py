@@ -8,7 +8,7 @@ import sys
 from bench.commands.common import (PROG, add_log_format, add_plant_argument, add_run_bus_arguments, bus_args,
                                    bus_options, format_score)
 from dbc.cli import UsageError, check_rt_priority
-from plant.noise import NOISE_MODELS
+from plant.noise import add_noise_arguments
 
 
 def add_subparser(subparsers) -> None:
@@ -16,11 +16,7 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--controller", default="sbcklf", help="default sbcklf")
     p.add_argument("--scenario", default="step",
                    help="step, close, test1, test2, test1-quick, test2-quick, tune or a .csv pedal replay (default step)")
-    p.add_argument("--seed", type=int, default=0, help="seed of all the run's noise (default 0)")
-    p.add_argument("--noise", default="bimodal", metavar="MODEL",
-                   help=f"white sensor noise model: {', '.join(NOISE_MODELS)} (default bimodal)")
-    p.add_argument("--noise-level", type=float, default=1.0, metavar="DEG",
-                   help="RMS of the white sensor angle noise, degrees (default 1.0)")
+    add_noise_arguments(p, "seed of all the run's noise (default 0)")
     p.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"), help="default lockstep")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="simulated seconds (default: the scenario's length)")
