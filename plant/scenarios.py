@@ -27,8 +27,8 @@ protocol"), so these are our own:
 ``test1-quick``, ``test2-quick``
     Smoke-test versions: test 1 with one trapezium (40 deg, 6.8 s); test 2 with 2 s parts (5 s).
 ``FILE.csv``
-    Pedal replay: a header row, a column ``time_s`` and one of ``pedal`` (0..1), ``pedal_pct``
-    (0..100) or ``target_deg``; linear interpolation between rows, the last value held.
+    Pedal replay: a header row, a column ``time_s`` and exactly one of ``pedal`` (0..1),
+    ``pedal_pct`` (0..100) or ``target_deg``; linear interpolation between rows, the last value held.
 
 Every scenario also names its parts (``segments``): the time windows the metrics report on
 separately (for test 2 the medium- and high-frequency parts).
@@ -172,11 +172,14 @@ def from_csv(path: str | Path) -> Scenario:
     columns = set(rows[0])
     if "time_s" not in columns:
         raise ScenarioError(f"{path}: no time_s column (found: {', '.join(sorted(c for c in columns if c))})")
-    for col, to_deg in (("target_deg", 1.0), ("pedal", PEDAL_FULL_DEG), ("pedal_pct", PEDAL_FULL_DEG / 100.0)):
-        if col in columns:
-            break
-    else:
+    given = [(c, to_deg) for c, to_deg in (("target_deg", 1.0), ("pedal", PEDAL_FULL_DEG),
+                                           ("pedal_pct", PEDAL_FULL_DEG / 100.0)) if c in columns]
+    if not given:
         raise ScenarioError(f"{path}: needs a pedal, pedal_pct or target_deg column")
+    if len(given) > 1:                    # (which one drives the pedal would be a silent choice)
+        raise ScenarioError(f"{path}: give one of the columns pedal, pedal_pct and target_deg, "
+                            f"not {' and '.join(c for c, _ in given)}")
+    (col, to_deg), = given
     times, values = [], []
     for line, row in enumerate(rows, start=2):
         try:

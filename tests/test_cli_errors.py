@@ -729,7 +729,10 @@ def test_missing_and_malformed_csv(tmp_path, here):
     from plant.scenarios import ScenarioError, from_csv
     for text, needle in (("time_s,pedal\n0,0.1\n1,1.2\n", ":3: pedal 1.2 is beyond the pedal's travel (pedal 0..1)"),
                          ("time_s,pedal_pct\n0,-1\n", ":2: pedal_pct -1 is beyond the pedal's travel (pedal_pct 0..100)"),
-                         ("time_s,target_deg\n0,10\n2,91\n", "(target_deg 0..90)")):
+                         ("time_s,target_deg\n0,10\n2,91\n", "(target_deg 0..90)"),
+                         # (both columns: target_deg silently won over pedal_pct)
+                         ("time_s,pedal_pct,target_deg\n0,50,10\n", "not target_deg and pedal_pct"),
+                         ("time_s,pedal,pedal_pct\n0,0.5,50\n", "give one of the columns pedal, pedal_pct and target_deg")):
         (tmp_path / "far.csv").write_text(text)
         with pytest.raises(ScenarioError, match=re.escape(needle)):
             from_csv(tmp_path / "far.csv")
