@@ -187,7 +187,10 @@ def check(spec: RunSpec) -> None:
         make_noise(spec.noise, spec.noise_level_deg)
         units.load(spec.plant).with_overrides(parse_assignments(spec.plant_set, "--plant-set"))
         for text in spec.faults:
-            parse_fault(text)
+            try:
+                parse_fault(text)
+            except ValueError as exc:         # (named as --inject's are)
+                raise UsageError(f"--fault: {exc}") from None
         calibration.load(overrides=parse_assignments(spec.ecu_set, "--ecu-set"))
     except ValueError as exc:
         raise UsageError(str(exc)) from None

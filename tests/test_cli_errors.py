@@ -214,7 +214,7 @@ def test_the_bench_refuses_a_bad_scenario_or_noise_before_any_node_starts(capsys
                          (("run", "--seed", "-5"), "seed must be a non-negative integer, got -5"),
                          (("experiment", "--seed", "-1"), "seed must be a non-negative integer, got -1"),
                          (("sweep", "--duration", "nan"), "--duration must be a positive number of seconds"),
-                         (("run", "--fault", "nope"), "unknown fault 'nope'"),
+                         (("run", "--fault", "nope"), "--fault: unknown fault 'nope'"),
                          (("run", "--plant-set", "Fz=1"), "unknown plant parameter 'Fz'"),
                          (("run", "--ecu-set", "klf.NN=2"), "did you mean klf.N?"),
                          (("run", "--inject", "gain-scale=abc"), "--inject: bad injection"),
