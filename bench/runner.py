@@ -228,6 +228,7 @@ def run(spec: RunSpec, out_dir: str | Path, timeout_s: float = 600.0) -> RunResu
     out_dir.mkdir(parents=True, exist_ok=True)
     log = out_dir / f"{spec.label}.{spec.log_format}"
     part = out_dir / f".{spec.label}.partial.{spec.log_format}"
+    failed_log = out_dir / f"{spec.label}.failed.{spec.log_format}"
     if spec.bus_args is None:
         group, port = fresh_udp_group()
         bus_args = ["-i", "udp_multicast", "-c", group, "--port", str(port), *spec.bus_options]
@@ -263,7 +264,7 @@ def run(spec: RunSpec, out_dir: str | Path, timeout_s: float = 600.0) -> RunResu
             if plant.wait(timeout_s) is None:
                 raise RunError(f"{spec.label}: the plant did not finish within {timeout_s:g} s")
     except RunError as exc:
-        raise RunError(f"{exc}{_set_aside(part, out_dir / f'{spec.label}.failed.{spec.log_format}')}") from None
+        raise RunError(f"{exc}{_set_aside(part, failed_log)}") from None
     except BaseException:                          # (a Ctrl-C, a SIGTERM: the run's log as far as it went)
         _set_aside(part, log)
         raise
@@ -274,7 +275,7 @@ def run(spec: RunSpec, out_dir: str | Path, timeout_s: float = 600.0) -> RunResu
         # an exit code of its own is the plant's error; a signal's (-N: the bench stopping the
         # runs under way, SIGTERM again while it flushed) is a run stopped, logged as far as it went
         failed = plant.returncode is None or plant.returncode > 0
-        dest = out_dir / f"{spec.label}.failed.{spec.log_format}" if failed else log
+        dest = failed_log if failed else log
         raise RunError(f"{spec.label}: {last_line(plant_err).replace(str(part), str(dest)) or 'plant failed'}"
                        + (f" [{ecu_hint}]" if ecu_hint else "") + _set_aside(part, dest))
     _set_aside(part, log)
