@@ -19,8 +19,9 @@ from ecu import calibration
 from ecu.control.registry import make
 from ecu.diagnostics.flow import CP_CONTROL, CP_INPUT, CP_MONITOR, CP_OUTPUT, CP_TARGET, FlowMonitor
 from ecu.diagnostics.inject import Injector, parse_inject
-from ecu.diagnostics.monitoring import (EV_ESTIMATOR, EV_OSCILLATION, EV_TRACKING, EV_WRONG_DIRECTION, N_S,
-                            MonitorBounds, monitor_step)
+from ecu.diagnostics.monitoring import (EV_ESTIMATOR, EV_ESTIMATOR_PASSED, EV_FAILED, EV_OSCILLATION,
+                                        EV_OSCILLATION_PASSED, EV_TRACKING, EV_TRACKING_PASSED, EV_WRONG_DIRECTION,
+                                        EV_WRONG_DIRECTION_PASSED, N_S, FunctionMonitor, MonitorBounds, monitor_step)
 from ecu.node import EcuCore
 from ecu.diagnostics.safety import STATE_DEGRADED, STATE_LIMP_HOME, STATE_NORMAL
 from bench import inprocess
@@ -107,7 +108,7 @@ def test_a_valve_following_the_reference_valve_itself_never_trips():
         x += max(-SLEW_12V * DT, min(SLEW_12V * DT, (r[k] - x) * A_TAU))
         rs[k] = x
     ev = run_monitor(bounds(), rs + 4.9 * DEG, r, u=np.full(n, 6.0))
-    assert not ev.any()
+    assert not (ev & EV_FAILED).any()
     ev = run_monitor(bounds(), rs - 5.2 * DEG, r, u=np.full(n, 6.0))     # just outside: confirms
     assert first(ev, EV_TRACKING) is not None
 
@@ -185,6 +186,115 @@ def test_oscillation_around_a_constant_target():
     r2 = 30 * DEG + 0.5 * DEG * k
     z = r2 + 8.0 * DEG * np.sign(np.sin(2 * np.pi * 10 * k * DT + 1e-9))
     assert first(run_monitor(b, z, r2, u=np.full(n, 1.5)), EV_OSCILLATION) is None
+
+
+def test_each_test_completes_once_it_could_have_confirmed_a_failure():
+    # ISO 14229-1 D.2: a completed test resets testNotCompleted; each monitor reports its pass
+    # the first time it has run as long as its failure takes to confirm. By hand from the
+    # calibration: the tracking counter confirms at 40 / 2 = 20 steps out (index 19), the
+    # estimator's mean has a 32-step window (index 31), the wrong-direction check confirms
+    # after 31 steps beyond the band, and an oscillation of 4 alternations at most 250 steps
+    # apart after (4 + 1) x 250 steps of a steady target that has held for 100 steps (the
+    # first 100 steps of the run: index 100 + 1250 - 1).
+    n = 1500
+    hold = (KSP * (30 - TH0) * DEG + TLH) * RA / (N * KT)
+    z = r = np.full(n, 30 * DEG)
+    ev = run_monitor(bounds(), z, r, u=np.full(n, hold))       # a valve at rest on its target
+    assert not (ev & EV_FAILED).any()
+    for bit, at in ((EV_TRACKING_PASSED, 19), (EV_ESTIMATOR_PASSED, 31), (EV_OSCILLATION_PASSED, 1349)):
+        assert np.nonzero(ev & bit)[0].tolist() == [at]         # once, at its step
+    # inside the band the direction of the drive is never judged: P1632 is not completed
+    assert first(ev, EV_WRONG_DIRECTION_PASSED) is None
+    # 20 deg short of the target and driven towards it: judged from the first step, passed at the 31st
+    m = 100
+    ev = run_monitor(bounds(), np.full(m, 30 * DEG), np.full(m, 50 * DEG), u=np.full(m, 11.0))
+    assert first(ev, EV_WRONG_DIRECTION_PASSED) == 30 and first(ev, EV_WRONG_DIRECTION) is None
+    # a valve outside the band before its 20th step has no tracking pass (it fails at 30 instead)
+    assert first(ev, EV_TRACKING_PASSED) is None and first(ev, EV_TRACKING) is not None
+    # closing away from the target: the failure, never the pass
+    ev = run_monitor(bounds(), np.full(m, 30 * DEG), np.full(m, 50 * DEG), u=np.full(m, -3.0))
+    assert first(ev, EV_WRONG_DIRECTION) == 30 and first(ev, EV_WRONG_DIRECTION_PASSED) is None
+
+
+def test_a_restarted_motor_completes_the_tests_again():
+    b = bounds()
+    mc, ms = b.constants(), [0.0] * N_S
+    z = 30 * DEG
+
+    def steps(n, running=True):
+        return [monitor_step(mc, ms, z, z, z, 0.0, 12.0, running) for _ in range(n)]
+
+    first_run = steps(40)
+    assert steps(5, running=False) == [0] * 5              # the motor off: the monitor holds
+    again = steps(40)
+    for ev in (np.array(first_run), np.array(again)):
+        assert first(ev, EV_TRACKING_PASSED) == 19 and first(ev, EV_ESTIMATOR_PASSED) == 31
+
+
+def monitor_cycle(mon: FunctionMonitor, z_deg: float, n: int, r_deg: float = 30.0, u: float = 1.5) -> None:
+    for _ in range(n):
+        mon.step(z_deg * DEG, r_deg * DEG, z_deg * DEG, u, 12.0, True)
+
+
+def test_a_cycle_that_completes_the_tests_ends_pending_and_counts_for_the_lamp():
+    # ISO 14229-1 D.2: pendingDTC is reset at the end of a cycle in which the test completed
+    # and did not fail; the warning lamp goes off after 3 such cycles ([safety] wir_off_cycles),
+    # confirmedDTC ages out after 40. Without the passes the cycle never completes for the
+    # monitor's DTCs: pending and the lamp would stay on until a clear.
+    from ecu.diagnostics.safety import SafetyConfig
+
+    dtcs = SafetyConfig().memory()
+    # cycle 1: the valve stuck 20 deg off: P2119 confirmed (TF TFTOC PDTC CDTC TFSLC WIR)
+    monitor_cycle(FunctionMonitor(bounds(), dtcs), 10.0, 100)
+    assert dtcs.status("P2119") == 0x01 | 0x02 | 0x04 | 0x08 | 0x20 | 0x80
+    statuses = []
+    for _ in range(4):            # cycles 2-5, each with a healthy 1.5 s on a steady target
+        dtcs.start_operation_cycle()
+        monitor_cycle(FunctionMonitor(bounds(), dtcs), 30.0, 1500)
+        statuses.append(dtcs.status("P2119"))
+    # at the end of cycle 2 (passed): TF and TNCTOC reset, PDTC CDTC TFSLC WIR stay; from
+    # cycle 3 on PDTC is gone; the lamp goes off at the start of cycle 5, after 3 good cycles
+    assert statuses == [0x04 | 0x08 | 0x20 | 0x80, 0x08 | 0x20 | 0x80, 0x08 | 0x20 | 0x80, 0x08 | 0x20]
+    dtcs.start_operation_cycle()
+    assert dtcs.status("P2119") == 0x08 | 0x20 | 0x40              # CDTC TFSLC, TNCTOC (ages at 40)
+    for code in ("P1630", "P1631", "P1633"):    # completed and passed in every cycle: never failed
+        assert dtcs.status(code) == 0x40                           # only this new cycle not completed
+
+
+def test_the_flow_monitor_completes_p0606_after_its_confirmation_count_of_good_steps():
+    from ecu.diagnostics.safety import SafetyConfig
+
+    dtcs = SafetyConfig().memory()
+    wall = Clock()
+    f = FlowMonitor(0.5e-3, 3, dtcs, wall=wall, cpu=wall)
+    seen = []
+    for late in (False, False, True, False, False, False):
+        f.begin()
+        for cp in (CP_INPUT, CP_TARGET, CP_MONITOR, CP_OUTPUT):
+            f.checkpoint(cp)
+        wall.t += 600_000 if late else 100_000
+        f.end()
+        seen.append(dtcs.status("P0606"))
+    # 0x50 until the 3rd good step in a row; a single late step does not confirm (nor undo the pass)
+    assert seen == [0x50, 0x50, 0x50, 0x50, 0x50, 0x00]
+
+
+def test_a_healthy_run_completes_every_test_of_the_ecu():
+    # the nodes' run in one process, SecOC on (the authentication DTCs are tested too): a step
+    # of the pedal (the valve moves: the wrong-direction check runs) and 1.7 s on the new
+    # target (the oscillation check completes). Every DTC the ECU supports reads 0x00 (tested
+    # and passed) over UDS ReadDTCInformation: none matches testNotCompleted
+    cal = calibration.load()
+    core, plant_ep = inprocess.secured_pair(CODEC, cal, make("sbcklf", cal, DT))
+    sim = PlantSim(dataclasses.replace(scenarios.get("step"), duration_s=2.2), ThrottleParams(), seed=1, dt=DT)
+    states = [tick.status["EcuState"] for tick in inprocess.lockstep(core, sim, CODEC, plant_ep)]
+    assert states.count(STATE_NORMAL) > 2000
+    resp = core.diag_request(bytes((0x19, 0x02, 0x50)), 0.0)       # TNCSLC | TNCTOC
+    assert resp == bytes((0x59, 0x02, 0xFF))
+    resp = core.diag_request(bytes((0x19, 0x0A)), 0.0)             # reportSupportedDTC
+    assert resp[:3] == bytes((0x59, 0x0A, 0xFF)) and len(resp) > 3 + 4 * 30
+    records = [resp[i:i + 4] for i in range(3, len(resp), 4)]
+    assert {rec[3] for rec in records} == {0x00}
 
 
 def test_injection_syntax_and_errors():

@@ -23,7 +23,9 @@ checkpoint sequence is counted in :attr:`missed_sequence`. ``flow_confirm`` bad 
 row (the first over budget, the rest confirmed in CPU time, or out of sequence) confirm P0606
 and the ECU goes to LimpHome (the bridge open: the computer can no longer be trusted to drive
 it); ``flow_confirm`` good steps in a row heal it (the latch holds for the operation cycle,
-as every plausibility fault). The counts are UDS DID 0x0130.
+as every plausibility fault), and from the start they complete the test: P0606 reports its pass
+(ISO 14229-1 D.2: testNotCompleted reset), again after each run of bad steps that did not
+confirm. The counts are UDS DID 0x0130.
 """
 
 from __future__ import annotations
@@ -100,11 +102,12 @@ class FlowMonitor:
             if self._bad_run >= self.confirm and not self.failed:
                 self.failed = True
                 self.dtcs.report("P0606", True)
-        elif self.failed:
-            self._good_run += 1
-            if self._good_run >= self.confirm:
-                self.failed = False
-                self._bad_run = 0
-                self.dtcs.report("P0606", False)
         else:
-            self._bad_run = 0
+            if not self.failed:
+                self._bad_run = 0
+            if self._good_run < self.confirm:     # not completed since the start or the last bad step
+                self._good_run += 1
+                if self._good_run == self.confirm:
+                    self.failed = False
+                    self._bad_run = 0
+                    self.dtcs.report("P0606", False)

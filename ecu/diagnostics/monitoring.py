@@ -68,6 +68,25 @@ swing it passes what it does, and it takes a single noise impulse (an impulsive 
 
 Where the monitor does not run: with the motor off (Init, LimpHome, no measurement) it holds
 and restarts from the measurement with the motor.
+
+Test completion. A test reports a pass (its DTC's testNotCompleted bits reset, ISO 14229-1
+D.2, so that an operation cycle counts as completed for pendingDTC, aging and the warning lamp,
+ecu.diagnostics.dtc) once it has run as long as its failure takes to confirm without failing:
+
+* P2119 once after the motor started: from ``ceil(tracking_confirm / tracking_up)`` steps on
+  (20: the fewest steps outside the band that confirm) at the first step with the up/down
+  counter at 0;
+* P1630 once after the motor started: at ``estimator_window_steps`` steps (the mean's window),
+  or the first step after without a violation (a violation's re-initialisation is healed at the
+  next step, as before); P1631 with it, while the cycle's violations are fewer than
+  ``estimator_degrade_count``;
+* P1632 once after the motor started, at the ``wd_confirm``-th step in which the error was
+  beyond the static band: the direction of the drive is judged only then, so a valve that
+  never leaves the band leaves P1632 not completed (test 1's ramps, for instance);
+* P1633 at each stretch of a steady target past its settling time that lasts
+  (``oscillation_half_cycles`` + 1) x ``oscillation_max_half_period_s`` (1.25 s: a sustained
+  oscillation within the limits confirms in that time); a target that never holds so long
+  (test 2's sine) leaves P1633 not completed.
 """
 
 from __future__ import annotations
@@ -86,21 +105,30 @@ MONITOR_DTCS = (
     ("P1633", "Throttle controller oscillation around a constant target", True, (1, 1)),
 )
 
-#: Events :func:`monitor_step` returns (bits).
+#: Events :func:`monitor_step` returns (bits): the failures,
 EV_TRACKING = 1          # P2119 qualified failed
 EV_ESTIMATOR = 2         # P1630 violation: re-initialise the estimator on z
 EV_WRONG_DIRECTION = 4   # P1632 qualified failed
 EV_OSCILLATION = 8       # P1633 qualified failed
+EV_FAILED = EV_TRACKING | EV_ESTIMATOR | EV_WRONG_DIRECTION | EV_OSCILLATION
+#: and each test's first completion without a failure since the motor started (module
+#: docstring, "Test completion"): the DTC's passed report
+EV_TRACKING_PASSED = 16          # P2119
+EV_ESTIMATOR_PASSED = 32         # P1630 (and P1631 below its count)
+EV_WRONG_DIRECTION_PASSED = 64   # P1632
+EV_OSCILLATION_PASSED = 128      # P1633
+EV_PASSED = EV_TRACKING_PASSED | EV_ESTIMATOR_PASSED | EV_WRONG_DIRECTION_PASSED | EV_OSCILLATION_PASSED
+_EARLY_PASSED = EV_TRACKING_PASSED | EV_ESTIMATOR_PASSED     # the two that count steps from the start
 
 # --- constants (mc) -----------------------------------------------------------------------------
 (C_DT, C_STATIC, C_A_TAU, C_SLEW_B, C_SLEW_LOAD, C_UP, C_DOWN, C_CONFIRM, C_EST_A, C_EST_BOUND,
  C_LP_A, C_OSC_BAND, C_OSC_GAP, C_OSC_N, C_STEADY_BAND, C_SETTLE, C_WD_CONFIRM, C_INVB, C_SPRING,
- C_SOFF, C_DETENT, C_DB, C_TH0, C_FRIC_V, C_SPREAD) = range(25)
-N_C = 25
+ C_SOFF, C_DETENT, C_DB, C_TH0, C_FRIC_V, C_SPREAD, C_TRACK_MIN, C_EST_MIN, C_OSC_MIN) = range(28)
+N_C = 28
 # --- state (ms) ---------------------------------------------------------------------------------
 (S_ON, S_RS, S_CNT, S_TRACK, S_EMA, S_ZLP, S_ANCHOR, S_STILL, S_SIDE, S_NOSC, S_AGE, S_OSC, S_WD,
- S_WDQ, S_BAND, S_ERR) = range(16)
-N_S = 16
+ S_WDQ, S_BAND, S_ERR, S_N, S_WDN, S_OSCT, S_DONE) = range(20)
+N_S = 20
 
 
 def monitor_step(mc, ms, z, r, est, u, supply_V, running):
@@ -123,6 +151,10 @@ def monitor_step(mc, ms, z, r, est, u, supply_V, running):
         ms[S_NOSC] = 0.0
         ms[S_AGE] = 0.0
         ms[S_WD] = 0.0
+        ms[S_N] = 0.0
+        ms[S_WDN] = 0.0
+        ms[S_OSCT] = 0.0
+        ms[S_DONE] = 0.0
     ev = 0
     static = mc[C_STATIC]
     # -- tracking: the reference valve, the band, the up/down counter (P2119)
@@ -185,6 +217,10 @@ def monitor_step(mc, ms, z, r, est, u, supply_V, running):
                 ev |= EV_WRONG_DIRECTION
         else:
             ms[S_WD] = 0.0
+        judged = ms[S_WDN] + 1.0               # completed once judged as long as a failure takes
+        ms[S_WDN] = judged
+        if judged == mc[C_WD_CONFIRM] and ms[S_WDQ] == 0.0:
+            ev |= EV_WRONG_DIRECTION_PASSED
     else:
         ms[S_WD] = 0.0
     # -- oscillation around a constant target (P1633)
@@ -194,6 +230,7 @@ def monitor_step(mc, ms, z, r, est, u, supply_V, running):
         ms[S_NOSC] = 0.0
         ms[S_SIDE] = 0.0
         ms[S_AGE] = 0.0
+        ms[S_OSCT] = 0.0
     elif ms[S_STILL] < mc[C_SETTLE]:
         ms[S_STILL] += 1.0
     else:
@@ -214,6 +251,24 @@ def monitor_step(mc, ms, z, r, est, u, supply_V, running):
             age = 0.0
         ms[S_SIDE] = side
         ms[S_AGE] = age
+        steady = ms[S_OSCT] + 1.0              # completed once steady as long as a failure takes
+        ms[S_OSCT] = steady
+        if steady == mc[C_OSC_MIN] and ms[S_OSC] == 0.0:
+            ev |= EV_OSCILLATION_PASSED
+    # -- completion of the tracking and the estimator tests, once after the motor started
+    done = ms[S_DONE]
+    if done < _EARLY_PASSED:
+        n = ms[S_N] + 1.0
+        ms[S_N] = n
+        d = int(done)
+        p = 0
+        if not d & EV_TRACKING_PASSED and n >= mc[C_TRACK_MIN] and ms[S_CNT] == 0.0:
+            p |= EV_TRACKING_PASSED
+        if not d & EV_ESTIMATOR_PASSED and n >= mc[C_EST_MIN] and not ev & EV_ESTIMATOR:
+            p |= EV_ESTIMATOR_PASSED
+        if p:
+            ms[S_DONE] = float(d | p)
+            ev |= p
     return ev
 
 
@@ -303,6 +358,9 @@ class MonitorBounds:
     spread: float
     degrade_count: int
     fallback: str
+    track_min: float              # steps: the tracking test completes (ceil(confirm / up))
+    est_min: float                # steps: the estimator test completes (the window W)
+    osc_min: float                # steps of a steady target: the oscillation test completes ((n + 1) gap)
 
     @classmethod
     def derive(cls, cal: Mapping[str, Any], controller: str, cfg: MonitorConfig | None = None) -> "MonitorBounds":
@@ -324,6 +382,7 @@ class MonitorBounds:
         W = cfg.estimator_window_steps
         lp_a = 1.0 - math.exp(-model.alpha * dt)           # corner alpha / (2 pi)
         lp_noise = noise * math.sqrt(lp_a / (2.0 - lp_a))
+        gap = round(cfg.oscillation_max_half_period_s / dt)
         # the detent's boundary layer of the controller's own law (bc's for the laws without one)
         own = cal.get(controller, {})
         detent_band = math.radians(float(own.get("detent_band_deg", section(cal, "bc")["detent_band_deg"])))
@@ -335,13 +394,15 @@ class MonitorBounds:
             est_a=1.0 / W, est_bound=cfg.estimator_sigmas * noise, est_noise=noise / math.sqrt(2.0 * W - 1.0),
             lp_a=lp_a, lp_noise=lp_noise,
             osc_band=math.radians(cfg.tracking_tolerance_deg) + cfg.oscillation_sigmas * lp_noise,
-            osc_gap=round(cfg.oscillation_max_half_period_s / dt), osc_n=cfg.oscillation_half_cycles,
+            osc_gap=gap, osc_n=cfg.oscillation_half_cycles,
             steady_band=math.radians(cfg.steady_band_deg), settle=round(cfg.response_90_s / dt),
             wd_confirm=math.ceil(cfg.wrong_direction_time_constants / (model.alpha * dt) - 1e-9),
             inv_b=1.0 / model.b, spring=model.spring_rate, spring_offset=model.ksp * model.theta0 / model.J,
             detent=model.TLH / model.J, detent_band=detent_band, theta0=model.theta0,
             friction_V=model.Fs / model.J / model.b, spread=cfg.model_spread,
-            degrade_count=int(cfg.estimator_degrade_count), fallback=cfg.fallback_controller)
+            degrade_count=int(cfg.estimator_degrade_count), fallback=cfg.fallback_controller,
+            track_min=math.ceil(cfg.tracking_confirm / cfg.tracking_up - 1e-9), est_min=math.ceil(W - 1e-9),
+            osc_min=(cfg.oscillation_half_cycles + 1) * gap)
 
     def slew(self, supply_V: float) -> float:
         """The reference valve's rate limit at ``supply_V`` (rad/s, >= 0)."""
@@ -359,6 +420,7 @@ class MonitorBounds:
         mc[C_INVB], mc[C_SPRING], mc[C_SOFF] = self.inv_b, self.spring, self.spring_offset
         mc[C_DETENT], mc[C_DB], mc[C_TH0] = self.detent, self.detent_band, self.theta0
         mc[C_FRIC_V], mc[C_SPREAD] = self.friction_V, self.spread
+        mc[C_TRACK_MIN], mc[C_EST_MIN], mc[C_OSC_MIN] = self.track_min, self.est_min, self.osc_min
         return mc
 
 
@@ -393,6 +455,17 @@ class FunctionMonitor:
         if self.est_failed and not ev & EV_ESTIMATOR:
             self.est_failed = False
             rep("P1630", False)
+        if ev & EV_PASSED:
+            if ev & EV_TRACKING_PASSED:
+                rep("P2119", False)
+            if ev & EV_ESTIMATOR_PASSED:
+                rep("P1630", False)
+                if self.est_violations < self.bounds.degrade_count:
+                    rep("P1631", False)
+            if ev & EV_WRONG_DIRECTION_PASSED:
+                rep("P1632", False)
+            if ev & EV_OSCILLATION_PASSED:
+                rep("P1633", False)
         if ev & EV_TRACKING:
             rep("P2119", True)
         if ev & EV_ESTIMATOR:
