@@ -28,8 +28,9 @@ key. Attacks (each bounded by ``--count`` frames or attempts and ``--duration`` 
 
 While it attacks it watches the bus: the genuine commands, the bench's ETC_PLANT_TRUTH (the true
 valve angle) against the ECU's target (ETC_ECU_STATUS), and ETC_TPS periods. Afterwards it
-reads the ECU over UDS (state DID 0x0102, security counters DID 0x0106, confirmed DTCs) and
-prints what the target did, one line per finding.
+reads the ECU over UDS (state DID 0x0102, security counters DID 0x0106, E2E supervision DID
+0x0107: per received stream the frames its E2E state machine judged INVALID and its state now,
+confirmed DTCs) and prints what the target did, one line per finding.
 """
 
 from __future__ import annotations
@@ -331,21 +332,41 @@ class Uds:
             self.bus.shutdown()
 
 
+def e2e_report(response: bytes | None) -> str:
+    """The report's line of DID 0x0107 (E2E supervision, ecu/diagnostics/dids.py): for each stream
+    the ECU receives, in the DID's order (ETC_TPS, ETC_PEDAL, ETC_SUPPLY), the frames its E2E
+    state machine judged INVALID, their data not used (3 x uint16 after the states), then the
+    machine's state now (3 x uint8 first: E2E_SMStateType, dbc.e2e_sm.STATE_NAMES)."""
+    from dbc.e2e_sm import STATE_NAMES
+    from ecu.diagnostics.dids import E2E_STREAMS
+
+    n = len(E2E_STREAMS)
+    if not (response and response[:3] == b"\x62\x01\x07" and len(response) == 3 + 3 * n):
+        return f"ECU E2E supervision: no answer ({_nrc(response)})"
+    states = response[3:3 + n]
+    invalid = [int.from_bytes(response[3 + n + 2 * i:5 + n + 2 * i], "big") for i in range(n)]
+    return ("ECU E2E supervision (DID 0x0107): frames judged INVALID (data not used) "
+            + ", ".join(f"{s} {v}" for s, v in zip(E2E_STREAMS, invalid)) + "; state now "
+            + ", ".join(f"{s} {STATE_NAMES[v] if v < len(STATE_NAMES) else v}" for s, v in zip(E2E_STREAMS, states)))
+
+
 def target_report(uds: Uds, heard: bool = True) -> tuple[list[str], bool]:
-    """What the ECU says over UDS: state, security counters, confirmed DTCs (the report's lines),
-    and whether it answered any of the three requests at all (a negative response included).
-    ``heard``: whether the attack heard another node on the bus; when it heard none and the first
-    request goes unanswered there is no target (the attack's "no other node" error follows), and
-    the other two are not sent to wait out their time-outs as well. A target that was heard is
-    asked all three, whatever the first's fate (an answer lost on a loaded bus)."""
+    """What the ECU says over UDS: state, security counters, E2E supervision, confirmed DTCs (the
+    report's lines), and whether it answered any of the four requests at all (a negative
+    response included). ``heard``: whether the attack heard another node on the bus; when it
+    heard none and the first request goes unanswered there is no target (the attack's "no other
+    node" error follows), and the other three are not sent to wait out their time-outs as well.
+    A target that was heard is asked all four, whatever the first's fate (an answer lost on a
+    loaded bus)."""
     from ecu.diagnostics.dtc import dtc_code
 
-    # DID 0x0102, DID 0x0106, the DTCs testFailed or confirmed: in this order
+    # DID 0x0102, DID 0x0106, DID 0x0107, the DTCs testFailed or confirmed: in this order
     state = uds.request(bytes((0x22, 0x01, 0x02)))
     if state is None and not heard:
-        counters = dtcs = None
+        counters = e2e = dtcs = None
     else:
-        counters, dtcs = (uds.request(bytes(req)) for req in ((0x22, 0x01, 0x06), (0x19, 0x02, 0x09)))
+        counters, e2e, dtcs = (uds.request(bytes(req)) for req in ((0x22, 0x01, 0x06), (0x22, 0x01, 0x07),
+                                                                   (0x19, 0x02, 0x09)))
     states = ("Init", "Normal", "Degraded", "LimpHome")
     lines = ["ECU state: " + (states[state[3]] if state and state[:3] == b"\x62\x01\x02" and state[3] < 4
                               else f"no answer ({_nrc(state)})")]
@@ -355,6 +376,7 @@ def target_report(uds: Uds, heard: bool = True) -> tuple[list[str], bool]:
                      + ", ".join(f"{n} {v}" for n, v in zip(SECURITY_COUNTERS, values)))
     else:
         lines.append(f"ECU security counters: no answer ({_nrc(counters)})")
+    lines.append(e2e_report(e2e))
     if dtcs and dtcs[:2] == b"\x59\x02":
         recs = [(dtc_code(int.from_bytes(dtcs[3 + 4 * i:6 + 4 * i], "big")), dtcs[6 + 4 * i])
                 for i in range((len(dtcs) - 3) // 4)]
@@ -362,5 +384,5 @@ def target_report(uds: Uds, heard: bool = True) -> tuple[list[str], bool]:
                      + (", ".join(f"{c} 0x{s:02X}" for c, s in recs) if recs else "none"))
     else:
         lines.append(f"ECU DTCs: no answer ({_nrc(dtcs)})")
-    return lines, any(r is not None for r in (state, counters, dtcs))
+    return lines, any(r is not None for r in (state, counters, e2e, dtcs))
 

@@ -309,17 +309,18 @@ class _SilentUds:
 
 
 def test_with_no_other_node_heard_one_unanswered_uds_request_is_enough():
-    # the report's three UDS reads each waited out their 1 s time-out on a bus with no target,
-    # 3 s before the "no other node" error; the first one's silence is enough when nothing else
-    # was heard. A target that was heard is asked all three (an answer lost on a loaded bus)
+    # the report's UDS reads each waited out their 1 s time-out on a bus with no target, 3 s
+    # (three reads then) before the "no other node" error; the first one's silence is enough
+    # when nothing else was heard. A target that was heard is asked all four (an answer lost on
+    # a loaded bus)
     from bench.attack import target_report
 
-    for heard, asked in ((False, 1), (True, 3)):
+    for heard, asked in ((False, 1), (True, 4)):
         uds = _SilentUds()
         lines, answered = target_report(uds, heard=heard)
         assert not answered and len(uds.asked) == asked
         assert lines == ["ECU state: no answer (no answer)", "ECU security counters: no answer (no answer)",
-                         "ECU DTCs: no answer (no answer)"]
+                         "ECU E2E supervision: no answer (no answer)", "ECU DTCs: no answer (no answer)"]
 
 
 def test_the_uds_time_out_is_an_option_the_client_uses(monkeypatch):
@@ -392,3 +393,17 @@ def test_the_report_says_when_the_bus_has_no_true_angle():
         watch.see(codec, can.Message(arbitration_id=cmd, data=data, is_extended_id=False), Counter())
     assert watch.report() == [f"bus: 3 genuine {dbc.MOTOR_CMD} frames seen, 0 of them at full duty; "
                               f"valve: no {dbc.TRUTH} seen (no true angle)"]
+
+
+def test_the_e2e_line_decodes_did_0107_as_its_table_lays_it_out():
+    # ecu/diagnostics/dids.py: 3 x uint8 the E2E state machines' states (ETC_TPS, ETC_PEDAL,
+    # ETC_SUPPLY), then 3 x uint16 their frames judged INVALID; the attack did not read it
+    from bench.attack import e2e_report
+
+    did = b"\x62\x01\x07" + bytes((0, 4, 3)) + (202).to_bytes(2, "big") + (65535).to_bytes(2, "big") + bytes(2)
+    assert e2e_report(did) == ("ECU E2E supervision (DID 0x0107): frames judged INVALID (data not used) "
+                               "ETC_TPS 202, ETC_PEDAL 65535, ETC_SUPPLY 0; "
+                               "state now ETC_TPS VALID, ETC_PEDAL INVALID, ETC_SUPPLY INIT")
+    assert e2e_report(b"\x7f\x22\x31") == "ECU E2E supervision: no answer (0x31)"     # an ECU without the DID
+    assert e2e_report(did[:-1]) == "ECU E2E supervision: no answer (positive)"      # not the DID's 9 bytes
+    assert e2e_report(None) == "ECU E2E supervision: no answer (no answer)"
