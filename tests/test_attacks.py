@@ -94,6 +94,13 @@ def counters(out: str) -> dict[str, int]:
     return {k.strip(): int(v) for k, v in re.findall(r"([a-zA-Z ]+?) (\d+)(?:,|$)", line.split(": ", 1)[1])}
 
 
+def e2e_invalid(out: str) -> dict[str, int]:
+    """The report's DID 0x0107 line: per stream, its frames judged INVALID (data not used)."""
+    line = next(ln for ln in out.splitlines() if ln.startswith("ECU E2E supervision (DID 0x0107)"))
+    counts = line.split("frames judged INVALID (data not used) ", 1)[1].split("; ", 1)[0]
+    return {k: int(v) for k, v in re.findall(r"(ETC_\w+) (\d+)", counts)}
+
+
 def dtcs(out: str) -> dict[str, int]:
     line = next(ln for ln in out.splitlines() if ln.startswith("ECU DTCs"))
     return {c: int(s, 16) for c, s in re.findall(r"([PU]\d{4}) 0x([0-9A-F]{2})", line)}
@@ -136,6 +143,9 @@ def test_spoofed_commands_are_never_applied(bench):
     assert d["U1109"] & TF and "P0562" not in d, out
     c = counters(out)
     assert c["second sender"] >= n                            # the ECU saw a second sender on 0x0A0
+    # the forged supply frames between the genuine ones never reached its E2E state machine
+    # (SecOC drops them first; without SecOC: the in-process test at the end of this file)
+    assert e2e_invalid(out) == {dbc.TPS: 0, dbc.PEDAL: 0, dbc.SUPPLY: 0}, out
     # confirmed, not failing now: the count can run out before the plant's run does, and ten
     # clean IDS windows after the last spoofed frame the test passes again (testFailed clears)
     assert dtcs(out)["U1410"] & CDTC
@@ -156,6 +166,7 @@ def test_replayed_run_is_never_applied(bench, recording):
     assert plant_faults(plant_err)["auth"] > 100              # the replayed commands: dropped
     assert plant_faults(plant_err)["second sender"] > 100     # the replayed sensor frames, on its IDs
     assert c["SecOC failed"] > 100                            # the replayed sensor frames: dropped
+    assert e2e_invalid(out) == {dbc.TPS: 0, dbc.PEDAL: 0, dbc.SUPPLY: 0}, out   # ... before the E2E check
     assert c["second sender"] > 100 and c["rate anomalies"] >= 1
     d = dtcs(out)
     assert d["U1410"] & TF and {"U1107", "U1108", "U1411"} <= set(d)
@@ -212,6 +223,7 @@ def test_garbled_frames_on_the_nodes_ids_make_no_step_and_no_answer(bench):
     assert int(steps.group(2)) > 0.3 * 0.75 * sent, ecu_err               # the sensor IDs' junk: counted
     assert plant_faults(plant_err)["auth"] > 0                            # the command ID's: unauthentic
     assert counters(out)["SecOC failed"] > 0
+    assert e2e_invalid(out) == {dbc.TPS: 0, dbc.PEDAL: 0, dbc.SUPPLY: 0}, out   # no wrong CRC reached it
 
 
 def test_security_access_brute_force_is_throttled(bench):
@@ -407,3 +419,106 @@ def test_the_e2e_line_decodes_did_0107_as_its_table_lays_it_out():
     assert e2e_report(b"\x7f\x22\x31") == "ECU E2E supervision: no answer (0x31)"     # an ECU without the DID
     assert e2e_report(did[:-1]) == "ECU E2E supervision: no answer (positive)"      # not the DID's 9 bytes
     assert e2e_report(None) == "ECU E2E supervision: no answer (no answer)"
+
+
+# -- the attack in this process, against an ECU core with and without SecOC -------------------
+# The `ecu` command always runs with SecOC (the bus tests above); an ECU without it is an
+# EcuCore(secoc=None), as test_safety's E2E cases have it. Here etc-bench attack's own command
+# line runs against one, on a bus that is the lockstep loop of bench.inprocess.
+
+class LockstepBus(can.BusABC):
+    """The attacker's bus in this process: a read of the empty bus runs one lockstep tick of the
+    plant and the ECU (bench.inprocess.lockstep), whose frames (the plant's sensor frames, the
+    ECU's answers) the attacker then reads in order; what it sends reaches the ECU's core at
+    once, between two ticks. The lockstep loop talks to it as to the core."""
+
+    def __init__(self, core, codec, sim, plant_ep=None):
+        from bench.inprocess import lockstep
+
+        super().__init__(channel="lockstep")
+        self.core, self.codec, self.queue, self.now = core, codec, [], 0.0
+        self.ticks = lockstep(self, sim, codec, plant_ep)
+
+    def _frame(self, frame_id: int, data: bytes) -> can.Message:
+        return can.Message(arbitration_id=frame_id, data=data, is_extended_id=False, timestamp=self.now)
+
+    def handle(self, frame_id, data):                       # a frame of the plant's
+        self.queue.append(self._frame(frame_id, data))
+        return self.core.handle(frame_id, data)
+
+    def encode(self, name, signals, counter):               # the ECU's answer
+        data = self.core.encode(name, signals, counter)
+        self.queue.append(self._frame(self.codec.spec(name).frame_id, data))
+        return data
+
+    def _recv_internal(self, timeout):
+        if not self.queue:
+            if next(self.ticks, None) is None:               # the plant's run is over
+                return None, False
+            self.now += 1e-3
+        return (self.queue.pop(0) if self.queue else None), False
+
+    def send(self, msg, timeout=None):
+        self.core.handle(msg.arbitration_id, bytes(msg.data))
+
+
+class CoreUds:
+    """bench.attack.Uds answered by the core itself (EcuCore.diag_request)."""
+
+    def __init__(self, core):
+        from ecu.diagnostics.uds import UdsIds
+
+        self.core, self.ids, self.asked = core, UdsIds.from_calibration(core.cal.get("uds", {})), []
+
+    def request(self, payload: bytes) -> bytes | None:
+        self.asked.append(payload)
+        return self.core.diag_request(payload, 0.0)
+
+    def close(self) -> None:
+        pass
+
+
+@pytest.mark.parametrize("secured", [False, True], ids=["no-secoc", "secoc"])
+def test_an_interleaving_sender_shows_in_the_e2e_report_unless_secoc_drops_it(secured, attack_alone, monkeypatch):
+    """spoof puts an ETC_SUPPLY with a valid CRC and an alive counter of its own after every 10th
+    ETC_TPS frame: between the genuine ones, 10 ms apart, so the supply stream's counters come
+    out of sequence every other frame. Without SecOC its E2E state machine goes INVALID and the
+    ECU leaves the supply data unused from then on (U0409): DID 0x0107 counts the frames, and
+    the report says so for ETC_SUPPLY alone. With SecOC the forged frames are dropped before
+    the E2E check (SecOC failed, U1109): every stream 0."""
+    import dataclasses
+
+    import bench.commands.attack as command
+    from bench import attack
+    from bench.inprocess import secured_pair
+    from ecu import calibration
+    from ecu.control.registry import make
+    from ecu.node import EcuCore
+    from plant import scenarios
+    from plant.node import PlantSim
+    from plant.params import ThrottleParams
+
+    codec, cal = dbc.Codec(dbc.load()), calibration.load()
+    controller = make("pid", cal, 1e-3)
+    core, plant_ep = secured_pair(codec, cal, controller) if secured else (EcuCore(codec, cal, controller), None)
+    sim = PlantSim(dataclasses.replace(scenarios.get("step"), duration_s=0.4), ThrottleParams(), seed=1, dt=1e-3)
+    bus = LockstepBus(core, codec, sim, plant_ep)
+    uds = CoreUds(core)
+    monkeypatch.setattr(command, "open_bus", lambda config: bus)
+    monkeypatch.setattr(attack, "Uds", lambda config, timeout_s: uds)
+    try:
+        p = attack_alone(["-i", "virtual", "-c", "lockstep"], "spoof", "--count", "300", "--duration", "10")
+    finally:
+        bus.shutdown()
+    assert p.returncode == 0 and "Traceback" not in p.stderr, p.stdout + p.stderr
+    assert "300 spoofed ETC_MOTOR_CMD frames" in p.stdout and "30 spoofed ETC_SUPPLY frames" in p.stdout, p.stdout
+    assert bytes((0x22, 0x01, 0x07)) in uds.asked
+    invalid = e2e_invalid(p.stdout)
+    f = core.faults
+    assert invalid == {dbc.TPS: f.e2e_invalid_tps, dbc.PEDAL: f.e2e_invalid_pedal, dbc.SUPPLY: f.e2e_invalid_supply}
+    if secured:
+        assert invalid == {dbc.TPS: 0, dbc.PEDAL: 0, dbc.SUPPLY: 0}, p.stdout
+        assert counters(p.stdout)["SecOC failed"] == 30 and "U1109" in dtcs(p.stdout)
+    else:
+        assert invalid[dbc.SUPPLY] > 0 and invalid[dbc.TPS] == invalid[dbc.PEDAL] == 0, p.stdout
+        assert counters(p.stdout)["SecOC failed"] == 0 and "U0409" in dtcs(p.stdout)
