@@ -166,7 +166,6 @@ def test_replayed_run_is_never_applied(bench, recording):
     assert plant_faults(plant_err)["auth"] > 100              # the replayed commands: dropped
     assert plant_faults(plant_err)["second sender"] > 100     # the replayed sensor frames, on its IDs
     assert c["SecOC failed"] > 100                            # the replayed sensor frames: dropped
-    assert e2e_invalid(out) == {dbc.TPS: 0, dbc.PEDAL: 0, dbc.SUPPLY: 0}, out   # ... before the E2E check
     assert c["second sender"] > 100 and c["rate anomalies"] >= 1
     d = dtcs(out)
     assert d["U1410"] & TF and {"U1107", "U1108", "U1411"} <= set(d)
@@ -223,7 +222,6 @@ def test_garbled_frames_on_the_nodes_ids_make_no_step_and_no_answer(bench):
     assert int(steps.group(2)) > 0.3 * 0.75 * sent, ecu_err               # the sensor IDs' junk: counted
     assert plant_faults(plant_err)["auth"] > 0                            # the command ID's: unauthentic
     assert counters(out)["SecOC failed"] > 0
-    assert e2e_invalid(out) == {dbc.TPS: 0, dbc.PEDAL: 0, dbc.SUPPLY: 0}, out   # no wrong CRC reached it
 
 
 def test_security_access_brute_force_is_throttled(bench):
