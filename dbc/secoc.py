@@ -417,6 +417,15 @@ class Endpoint:
         self.stats.failed += 1
         return FAILED
 
+    def same_data(self, frame_id: int, data: bytes, other: bytes | None) -> bool:
+        """Two frames of a secured message this node receives carry the same data: they are equal
+        but for the fields a sender sending its frame again changes (the FV, the MAC and the E2E
+        CRC over them). False for any other message, and for ``other`` None."""
+        r = self.rx.get(frame_id)
+        if r is None or other is None or len(data) != len(other):
+            return False
+        return (int.from_bytes(data, "little") ^ int.from_bytes(other, "little")) & r.spec.keep_mask == 0
+
     # -- synchronisation -----------------------------------------------------------------
     def _sync_frame(self, kind: int, stream: int, value: int, mac: int) -> tuple[int, bytes]:
         m = self._sync[self.node]

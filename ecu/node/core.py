@@ -20,7 +20,8 @@ Per ETC_TPS frame (``GenMsgCycleTime`` 1 ms):
    the frame is counted (``Faults.e2e_invalid_tps`` and the others; DID 0x0107). In NODATA and
    INIT the data is used as the per-frame rules say; with
    ``e2e_transit_to_invalid_extended`` INIT lasts at most ``e2e_window_size`` frames. A frame
-   dropped by SecOC never reaches the state machine (SecOC sits below E2E);
+   dropped by SecOC never reaches the state machine (SecOC sits below E2E), and neither does a
+   retransmission (below): its data was judged with the first copy;
 2. the safety monitor (ecu.diagnostics.safety): range and correlation checks, DTC reports, which tracks to
    use, the state (Init, Normal, Degraded, LimpHome);
 3. pedal samples -> target with slope (ecu.sensing), limited in Degraded;
@@ -53,9 +54,19 @@ Without an endpoint (``secoc=None``: the control-logic unit tests) nothing is au
 **Retransmissions.** With SecOC, an ETC_TPS frame that repeats the alive counter of the frame
 just answered but verifies (fresh freshness: only the key holder can send it) is the sensor
 sending the same sample again because it got no answer (a lockstep plant does that after
-``RETRANSMIT_S``, e.g. when a flood made the bus drop a frame): the ECU sends its last STATUS
-and CMD again (fresh freshness) and runs no step. Without SecOC a repeated counter triggers
-nothing, as E2E profile 2 says.
+``RETRANSMIT_S``, e.g. when a flood made the bus drop a frame, and with every tick-0 frame
+during its start-up handshake): the ECU sends its last STATUS and CMD again (fresh freshness)
+and runs no step. Without SecOC a repeated counter triggers nothing, as E2E profile 2 says.
+A frame of ETC_TPS, ETC_PEDAL or ETC_SUPPLY that verifies and is the stream's last frame again
+(the same counter and data; only the freshness, the MAC and the CRC new:
+``secoc.Endpoint.same_data``) is such a retransmission: REPEATED to the profile check (no new
+data), but no verdict for the stream's E2E state machine, which judges each of the sender's
+frames once, as a receiver that checks once per cycle of the sender does; while the machine is
+INVALID it is counted as any frame then (``Faults.e2e_invalid_*``). So an answer that comes
+late (an ECU slow to start, a stalled host) or is lost costs the window no OKs, however many
+copies the sender sends meanwhile. A REPEATED frame with other data, and any REPEATED frame
+without SecOC (the interleaved sender of dbc.e2e_sm, whose genuine frames come REPEATED), is a
+verdict.
 
 Both answers carry the counter of the ETC_TPS frame that triggered the step (after a TPS frame
 with a bad CRC: the last good counter + 1): STATUS as its E2E alive counter, CMD in CMD_Step.
@@ -272,6 +283,9 @@ class EcuCore:
         self._standby: Controller = copy.deepcopy(self._reference_fallback)
         self.z = math.nan
         self._alive = {i: AliveCounter(max_delta=2) for i in (self._tps_id, self._pedal_id, self._supply_id)}
+        #: the last frame of each stream that passed the E2E check (and SecOC): what a
+        #: retransmission repeats
+        self._last_rx: dict[int, bytes] = {}
         self._new_state_machines(self.safety_cfg)
         self.step_counter = 15   # alive counter of the TPS frame being answered
         #: E2E alive counters the ECU counts per frame sent (messages with a *_Step signal): the
@@ -358,7 +372,12 @@ class EcuCore:
             self._authentic(frame_id)
         counter = values[spec.counter_signal]
         status = self._alive[frame_id].check(counter)
-        usable = self._sm[frame_id].check(P02_TO_SM[status]) != SM_INVALID   # E2E_P02MapStatusToSM, E2E_SMCheck
+        sm, last = self._sm[frame_id], self._last_rx.get(frame_id)
+        self._last_rx[frame_id] = data
+        if status == AliveCounter.REPEATED and ep is not None and ep.same_data(frame_id, data, last):
+            usable = sm.state != SM_INVALID      # the sender's retransmission: no verdict of its own
+        else:
+            usable = sm.check(P02_TO_SM[status]) != SM_INVALID   # E2E_P02MapStatusToSM, E2E_SMCheck
         if status == AliveCounter.REPEATED:
             self.faults.repeated += 1
             if not usable:                       # no new data, and the stream's data unusable
