@@ -27,7 +27,11 @@ Time modes (DESIGN.md):
 
 Both modes start with the same handshake: tick 0 is repeated every 0.2 s until the ECU has
 answered it (a starting ECU may need a moment), so a run always begins with the ECU alive;
-``peer_timeout_s`` without an answer is a one-line error.
+``peer_timeout_s`` without an answer is a one-line error. Each repeat is every frame of tick 0
+again, the same counters and data; with SecOC (fresh freshness) the ECU takes it as a
+retransmission, which it answers again and which is no verdict for its E2E state machines
+(ecu/node/core.py), so an ECU that answers late starts with its streams as healthy as one that
+answers at once.
 
 Fault injection (``plant --fault NAME[=VALUE][@START[:END]]``, :func:`plant.faults.parse_fault`): each fault
 acts from simulated time START (default 0) until END (default: the end of the run):
@@ -99,7 +103,8 @@ log = logging.getLogger(__name__)
 AUTH_FAIL_LIMIT = 3
 #: Lockstep: without the command of tick k after this long, ETC_TPS(k) is sent again (same
 #: sample and counter, fresh SecOC freshness; the ECU answers a verified repeat with its last
-#: answer): a frame lost on a busy bus (a flood) delays the run instead of ending it.
+#: answer, and its E2E state machine takes no verdict from it): a frame lost on a busy bus (a
+#: flood) delays the run instead of ending it.
 RETRANSMIT_S = 0.1
 #: Handshake: after answering a sync request, how long to wait for the tick-0 command before
 #: sending tick 0 again.
@@ -448,8 +453,9 @@ class PlantNode:
 
     def _handshake(self, stamp: float | None, cmd_stamp: float | None) -> dict:
         """Repeat tick 0 until the ECU answers it (its start-up may take a while); returns the
-        tick-0 command. The ECU sees the repeats as REPEATED frames and answers only once
-        (each repeat carries the same E2E counters and fresh SecOC freshness)."""
+        tick-0 command. Each repeat carries the same E2E counters and data, with SecOC fresh
+        freshness: the ECU takes it as a retransmission (REPEATED, no new data and no E2E
+        state-machine verdict) and answers it again; the answers after the first come stale."""
         self._sync_command_stream(stamp)
         frames = self.tx.counted(0)
         waited = 0.0
