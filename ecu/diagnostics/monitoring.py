@@ -123,12 +123,12 @@ _EARLY_PASSED = EV_TRACKING_PASSED | EV_ESTIMATOR_PASSED     # the two that coun
 # --- constants (mc) -----------------------------------------------------------------------------
 (C_DT, C_STATIC, C_A_TAU, C_SLEW_B, C_SLEW_LOAD, C_UP, C_DOWN, C_CONFIRM, C_EST_A, C_EST_BOUND,
  C_LP_A, C_OSC_BAND, C_OSC_GAP, C_OSC_N, C_STEADY_BAND, C_SETTLE, C_WD_CONFIRM, C_INVB, C_SPRING,
- C_SOFF, C_DETENT, C_DB, C_TH0, C_FRIC_V, C_SPREAD, C_TRACK_MIN, C_EST_MIN, C_OSC_MIN) = range(28)
+ C_SOFF, C_DETENT, C_DB, C_TH0, C_FRIC_V, C_SPREAD, C_TRACK_MIN, C_EST_MIN, C_OSC_DONE) = range(28)
 N_C = 28
 # --- state (ms) ---------------------------------------------------------------------------------
 (S_ON, S_RS, S_CNT, S_TRACK, S_EMA, S_ZLP, S_ANCHOR, S_STILL, S_SIDE, S_NOSC, S_AGE, S_OSC, S_WD,
- S_WDQ, S_BAND, S_ERR, S_N, S_WDN, S_OSCT, S_DONE) = range(20)
-N_S = 20
+ S_WDQ, S_BAND, S_ERR, S_N, S_WDN, S_DONE) = range(19)
+N_S = 19
 
 
 def monitor_step(mc, ms, z, r, est, u, supply_V, running):
@@ -153,7 +153,6 @@ def monitor_step(mc, ms, z, r, est, u, supply_V, running):
         ms[S_WD] = 0.0
         ms[S_N] = 0.0
         ms[S_WDN] = 0.0
-        ms[S_OSCT] = 0.0
         ms[S_DONE] = 0.0
     ev = 0
     static = mc[C_STATIC]
@@ -230,10 +229,11 @@ def monitor_step(mc, ms, z, r, est, u, supply_V, running):
         ms[S_NOSC] = 0.0
         ms[S_SIDE] = 0.0
         ms[S_AGE] = 0.0
-        ms[S_OSCT] = 0.0
-    elif ms[S_STILL] < mc[C_SETTLE]:
-        ms[S_STILL] += 1.0
+        still = 0.0
     else:
+        still = ms[S_STILL] + 1.0              # steps the target has held
+        ms[S_STILL] = still
+    if still > mc[C_SETTLE]:
         age = ms[S_AGE] + 1.0
         side = ms[S_SIDE]
         if age > mc[C_OSC_GAP]:
@@ -251,9 +251,7 @@ def monitor_step(mc, ms, z, r, est, u, supply_V, running):
             age = 0.0
         ms[S_SIDE] = side
         ms[S_AGE] = age
-        steady = ms[S_OSCT] + 1.0              # completed once steady as long as a failure takes
-        ms[S_OSCT] = steady
-        if steady == mc[C_OSC_MIN] and ms[S_OSC] == 0.0:
+        if still == mc[C_OSC_DONE] and ms[S_OSC] == 0.0:   # steady as long as a failure takes
             ev |= EV_OSCILLATION_PASSED
     # -- completion of the tracking and the estimator tests, once after the motor started
     done = ms[S_DONE]
@@ -360,7 +358,7 @@ class MonitorBounds:
     fallback: str
     track_min: float              # steps: the tracking test completes (ceil(confirm / up))
     est_min: float                # steps: the estimator test completes (the window W)
-    osc_min: float                # steps of a steady target: the oscillation test completes ((n + 1) gap)
+    osc_done: float               # steps of a steady target: the oscillation test completes (settle + (n + 1) gap)
 
     @classmethod
     def derive(cls, cal: Mapping[str, Any], controller: str, cfg: MonitorConfig | None = None) -> "MonitorBounds":
@@ -382,7 +380,7 @@ class MonitorBounds:
         W = cfg.estimator_window_steps
         lp_a = 1.0 - math.exp(-model.alpha * dt)           # corner alpha / (2 pi)
         lp_noise = noise * math.sqrt(lp_a / (2.0 - lp_a))
-        gap = round(cfg.oscillation_max_half_period_s / dt)
+        gap, settle = round(cfg.oscillation_max_half_period_s / dt), round(cfg.response_90_s / dt)
         # the detent's boundary layer of the controller's own law (bc's for the laws without one)
         own = cal.get(controller, {})
         detent_band = math.radians(float(own.get("detent_band_deg", section(cal, "bc")["detent_band_deg"])))
@@ -395,14 +393,14 @@ class MonitorBounds:
             lp_a=lp_a, lp_noise=lp_noise,
             osc_band=math.radians(cfg.tracking_tolerance_deg) + cfg.oscillation_sigmas * lp_noise,
             osc_gap=gap, osc_n=cfg.oscillation_half_cycles,
-            steady_band=math.radians(cfg.steady_band_deg), settle=round(cfg.response_90_s / dt),
+            steady_band=math.radians(cfg.steady_band_deg), settle=settle,
             wd_confirm=math.ceil(cfg.wrong_direction_time_constants / (model.alpha * dt) - 1e-9),
             inv_b=1.0 / model.b, spring=model.spring_rate, spring_offset=model.ksp * model.theta0 / model.J,
             detent=model.TLH / model.J, detent_band=detent_band, theta0=model.theta0,
             friction_V=model.Fs / model.J / model.b, spread=cfg.model_spread,
             degrade_count=int(cfg.estimator_degrade_count), fallback=cfg.fallback_controller,
             track_min=math.ceil(cfg.tracking_confirm / cfg.tracking_up - 1e-9), est_min=math.ceil(W - 1e-9),
-            osc_min=(cfg.oscillation_half_cycles + 1) * gap)
+            osc_done=settle + (cfg.oscillation_half_cycles + 1) * gap)
 
     def slew(self, supply_V: float) -> float:
         """The reference valve's rate limit at ``supply_V`` (rad/s, >= 0)."""
@@ -420,7 +418,7 @@ class MonitorBounds:
         mc[C_INVB], mc[C_SPRING], mc[C_SOFF] = self.inv_b, self.spring, self.spring_offset
         mc[C_DETENT], mc[C_DB], mc[C_TH0] = self.detent, self.detent_band, self.theta0
         mc[C_FRIC_V], mc[C_SPREAD] = self.friction_V, self.spread
-        mc[C_TRACK_MIN], mc[C_EST_MIN], mc[C_OSC_MIN] = self.track_min, self.est_min, self.osc_min
+        mc[C_TRACK_MIN], mc[C_EST_MIN], mc[C_OSC_DONE] = self.track_min, self.est_min, self.osc_done
         return mc
 
 
