@@ -279,6 +279,40 @@ def test_the_flow_monitor_completes_p0606_after_its_confirmation_count_of_good_s
     assert seen == [0x50, 0x50, 0x50, 0x50, 0x50, 0x00]
 
 
+@pytest.mark.parametrize("fault_at, late_at", [(1, None), (300, 400)])
+def test_no_pass_of_the_flow_monitor_heals_the_p0606_of_a_software_fault(fault_at, late_at):
+    # a software fault (an exception in the loop) confirms P0606 and latches limp-home; the flow
+    # monitor did not detect it, so its good steps (3 after the start, or after a single late
+    # step: a loaded host) must not reset testFailed: the STATUS frame keeps ActiveDtcCount 1
+    # and 19 02 01 lists P0606 (TF TFTOC PDTC CDTC TFSLC WIR) while the ECU sits in LimpHome.
+    # (Before, the flow monitor's completion reported the pass: 0xAE, ActiveDtcCount 0.)
+    budget = []
+
+    def on_tick(k, core):
+        if k == fault_at:
+            core.software_fault()
+        if k == late_at:                          # this step over its budget, as a preempted one
+            budget.append(core.flow.budget_ns)
+            core.flow.budget_ns = -1
+        elif budget and core.flow.budget_ns < 0:
+            core.flow.budget_ns = budget[0]
+
+    run = lockstep("pid", duration=0.6, on_tick=on_tick)
+    core = run.core
+    assert run.state[-1] == STATE_LIMP_HOME and core.flow.missed_budget == (1 if late_at else 0)
+    assert core.dtcs.status("P0606") == 0xAF and core.dtcs.active_count() == 1
+    assert core.diag_request(bytes((0x19, 0x02, 0x01)), 0.0) == bytes.fromhex("5902ff060600af")
+    # the next operation cycle: no software fault, the flow monitor completes the test again
+    assert core.diag_request(bytes((0x11, 0x01)), 0.0) == bytes((0x51, 0x01))     # ECUReset
+    core.diag_sent(0.0)
+    for _ in range(3):
+        core.flow.begin()
+        for cp in (CP_INPUT, CP_TARGET, CP_MONITOR, CP_OUTPUT):
+            core.flow.checkpoint(cp)
+        core.flow.end()
+    assert core.dtcs.status("P0606") == 0x04 | 0x08 | 0x20 | 0x80      # TF and TNCTOC reset
+
+
 def test_a_healthy_run_completes_every_test_of_the_ecu():
     # the nodes' run in one process, SecOC on (the authentication DTCs are tested too): a step
     # of the pedal (the valve moves: the wrong-direction check runs) and 1.7 s on the new

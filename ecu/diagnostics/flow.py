@@ -25,7 +25,11 @@ and the ECU goes to LimpHome (the bridge open: the computer can no longer be tru
 it); ``flow_confirm`` good steps in a row heal it (the latch holds for the operation cycle,
 as every plausibility fault), and from the start they complete the test: P0606 reports its pass
 (ISO 14229-1 D.2: testNotCompleted reset), again after each run of bad steps that did not
-confirm. The counts are UDS DID 0x0130.
+confirm. A P0606 of a software fault (:meth:`ecu.node.EcuCore.software_fault`, an exception in
+the loop: :meth:`FlowMonitor.software_fault`) is no failure of this test, so no pass of it
+heals it: the good steps after it report no pass for the rest of the operation cycle, and
+testFailed (the STATUS frame's ActiveDtcCount) stands with the limp-home it latched. The counts
+are UDS DID 0x0130.
 """
 
 from __future__ import annotations
@@ -67,6 +71,8 @@ class FlowMonitor:
         self._bad_run = 0
         self._good_run = 0
         self.failed = False
+        #: a software fault confirmed P0606 in this operation cycle (:meth:`software_fault`)
+        self.software = False
         #: steps over the budget (wall time) and steps with a wrong checkpoint sequence
         self.missed_budget = 0
         self.missed_sequence = 0
@@ -78,6 +84,12 @@ class FlowMonitor:
         if self._bad_run:
             self._cpu0 = self._cpu()
         self._t0 = self._wall()
+
+    def software_fault(self) -> None:
+        """A software fault confirmed P0606 (EcuCore.software_fault): this monitor's good steps
+        heal what they did not detect no longer, until the next operation cycle or a clear (a
+        new FlowMonitor)."""
+        self.software = True
 
     def checkpoint(self, cp: int) -> None:
         self._sig = self._sig * 8 + cp
@@ -110,4 +122,5 @@ class FlowMonitor:
                 if self._good_run == self.confirm:
                     self.failed = False
                     self._bad_run = 0
-                    self.dtcs.report("P0606", False)
+                    if not self.software:
+                        self.dtcs.report("P0606", False)

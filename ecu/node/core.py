@@ -451,6 +451,7 @@ class EcuCore:
         clean application (the fault memory keeps P0606)."""
         self.faults.software += 1
         self.dtcs.report("P0606", True)
+        self.flow.software_fault()               # (whose good steps must not heal it)
         self.monitor.state = STATE_LIMP_HOME
         return [(dbc.MOTOR_CMD, dict(SAFE_COMMAND), self.step_counter)]
 
