@@ -214,6 +214,32 @@ def test_each_test_completes_once_it_could_have_confirmed_a_failure():
     # closing away from the target: the failure, never the pass
     ev = run_monitor(bounds(), np.full(m, 30 * DEG), np.full(m, 50 * DEG), u=np.full(m, -3.0))
     assert first(ev, EV_WRONG_DIRECTION) == 30 and first(ev, EV_WRONG_DIRECTION_PASSED) is None
+    # no pass while a wrong-direction run counts: towards the target for 5 steps, then away, is
+    # 26 steps into its run at the 31st judged step, and fails at its 31st (index 35)
+    ev = run_monitor(bounds(), np.full(m, 30 * DEG), np.full(m, 50 * DEG), u=np.where(np.arange(m) < 5, 11.0, -3.0))
+    assert first(ev, EV_WRONG_DIRECTION_PASSED) is None and first(ev, EV_WRONG_DIRECTION) == 35
+    # away for 20 steps, then towards it: the run ended at index 20, the pass at the 31st judged step
+    ev = run_monitor(bounds(), np.full(m, 30 * DEG), np.full(m, 50 * DEG), u=np.where(np.arange(m) < 20, -3.0, 11.0))
+    assert first(ev, EV_WRONG_DIRECTION_PASSED) == 30 and first(ev, EV_WRONG_DIRECTION) is None
+
+
+def test_no_oscillation_pass_while_half_cycles_count():
+    # the target held from the start; at 1250 the valve swings 8 deg above it for 50 steps, then
+    # 8 deg below for 50: two sides, one alternation counting when the test would complete (index
+    # 1349). z_lp (a = 1 - exp(-alpha dt)) passes -h at 1300 + n1 - 1, from its value after 50
+    # steps towards +8; the count is dropped 251 steps after that alternation (more than 250
+    # since the last), and the pass comes at that step
+    n = 2000
+    k = np.arange(n)
+    r = np.full(n, 30 * DEG)
+    z = r + np.where((k >= 1250) & (k < 1300), 8.0, np.where((k >= 1300) & (k < 1350), -8.0, 0.0)) * DEG
+    a = 1.0 - math.exp(-ALPHA * DT)
+    h = 3.0 + 4.0 * math.sqrt(a / (2.0 - a))
+    top = 8.0 * (1.0 - (1.0 - a) ** 50)                          # z_lp after 50 steps at +8 deg
+    n1 = math.ceil(math.log((8.0 - h) / (top + 8.0)) / math.log(1.0 - a))
+    ev = run_monitor(bounds(), z, r, u=np.full(n, 1.5))
+    assert first(ev, EV_OSCILLATION) is None
+    assert 1300 + n1 - 1 < 1349 and np.nonzero(ev & EV_OSCILLATION_PASSED)[0].tolist() == [1300 + n1 - 1 + 251]
 
 
 def test_a_restarted_motor_completes_the_tests_again():

@@ -80,13 +80,15 @@ ecu.diagnostics.dtc) once it has run as long as its failure takes to confirm wit
   or the first step after without a violation (a violation's re-initialisation is healed at the
   next step, as before); P1631 with it, while the cycle's violations are fewer than
   ``estimator_degrade_count``;
-* P1632 once after the motor started, at the ``wd_confirm``-th step in which the error was
-  beyond the static band: the direction of the drive is judged only then, so a valve that
-  never leaves the band leaves P1632 not completed (test 1's ramps, for instance);
-* P1633 at each stretch of a steady target past its settling time that lasts
-  (``oscillation_half_cycles`` + 1) x ``oscillation_max_half_period_s`` (1.25 s: a sustained
-  oscillation within the limits confirms in that time); a target that never holds so long
-  (test 2's sine) leaves P1633 not completed.
+* P1632 once after the motor started: from the ``wd_confirm``-th step in which the error was
+  beyond the static band on, at the first such step with no wrong-direction run counting. The
+  direction of the drive is judged only there, so a valve that never leaves the band leaves
+  P1632 not completed (test 1's ramps, for instance);
+* P1633 once in each stretch of a steady target past its settling time: from
+  (``oscillation_half_cycles`` + 1) x ``oscillation_max_half_period_s`` into it on (1.25 s: a
+  sustained oscillation within the limits confirms in that time), at the first step with no
+  half cycles counting; a target that never holds so long (test 2's sine) leaves P1633 not
+  completed.
 """
 
 from __future__ import annotations
@@ -127,8 +129,8 @@ _EARLY_PASSED = EV_TRACKING_PASSED | EV_ESTIMATOR_PASSED     # the two that coun
 N_C = 28
 # --- state (ms) ---------------------------------------------------------------------------------
 (S_ON, S_RS, S_CNT, S_TRACK, S_EMA, S_ZLP, S_ANCHOR, S_STILL, S_SIDE, S_NOSC, S_AGE, S_OSC, S_WD,
- S_WDQ, S_BAND, S_ERR, S_N, S_WDN, S_DONE) = range(19)
-N_S = 19
+ S_WDQ, S_BAND, S_ERR, S_N, S_WDN, S_DONE, S_OSCP) = range(20)
+N_S = 20
 
 
 def monitor_step(mc, ms, z, r, est, u, supply_V, running):
@@ -153,6 +155,7 @@ def monitor_step(mc, ms, z, r, est, u, supply_V, running):
         ms[S_WD] = 0.0
         ms[S_N] = 0.0
         ms[S_WDN] = 0.0
+        ms[S_OSCP] = 0.0
         ms[S_DONE] = 0.0
     ev = 0
     static = mc[C_STATIC]
@@ -216,10 +219,13 @@ def monitor_step(mc, ms, z, r, est, u, supply_V, running):
                 ev |= EV_WRONG_DIRECTION
         else:
             ms[S_WD] = 0.0
-        judged = ms[S_WDN] + 1.0               # completed once judged as long as a failure takes
-        ms[S_WDN] = judged
-        if judged == mc[C_WD_CONFIRM] and ms[S_WDQ] == 0.0:
-            ev |= EV_WRONG_DIRECTION_PASSED
+        judged = ms[S_WDN]                     # steps judged; -1: completed since the motor started
+        if judged >= 0.0:
+            judged += 1.0
+            if judged >= mc[C_WD_CONFIRM] and ms[S_WD] == 0.0 and ms[S_WDQ] == 0.0:
+                ev |= EV_WRONG_DIRECTION_PASSED    # judged as long as a failure takes, no run counting
+                judged = -1.0
+            ms[S_WDN] = judged
     else:
         ms[S_WD] = 0.0
     # -- oscillation around a constant target (P1633)
@@ -229,6 +235,7 @@ def monitor_step(mc, ms, z, r, est, u, supply_V, running):
         ms[S_NOSC] = 0.0
         ms[S_SIDE] = 0.0
         ms[S_AGE] = 0.0
+        ms[S_OSCP] = 0.0
         still = 0.0
     else:
         still = ms[S_STILL] + 1.0              # steps the target has held
@@ -251,8 +258,9 @@ def monitor_step(mc, ms, z, r, est, u, supply_V, running):
             age = 0.0
         ms[S_SIDE] = side
         ms[S_AGE] = age
-        if still == mc[C_OSC_DONE] and ms[S_OSC] == 0.0:   # steady as long as a failure takes
-            ev |= EV_OSCILLATION_PASSED
+        if still >= mc[C_OSC_DONE] and ms[S_OSCP] == 0.0 and ms[S_NOSC] == 0.0 and ms[S_OSC] == 0.0:
+            ev |= EV_OSCILLATION_PASSED        # steady as long as a failure takes, no swing counting
+            ms[S_OSCP] = 1.0
     # -- completion of the tracking and the estimator tests, once after the motor started
     done = ms[S_DONE]
     if done < _EARLY_PASSED:
