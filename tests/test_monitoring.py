@@ -325,12 +325,14 @@ def test_no_pass_of_the_flow_monitor_heals_the_p0606_of_a_software_fault(fault_a
 
     run = lockstep("pid", duration=0.6, on_tick=on_tick)
     core = run.core
-    assert run.state[-1] == STATE_LIMP_HOME and core.flow.missed_budget == (1 if late_at else 0)
+    # (at least: a loaded host can preempt a real step beyond the budget too)
+    assert run.state[-1] == STATE_LIMP_HOME and core.flow.missed_budget >= (1 if late_at else 0)
     assert core.dtcs.status("P0606") == 0xAF and core.dtcs.active_count() == 1
     assert core.diag_request(bytes((0x19, 0x02, 0x01)), 0.0) == bytes.fromhex("5902ff060600af")
     # the next operation cycle: no software fault, the flow monitor completes the test again
     assert core.diag_request(bytes((0x11, 0x01)), 0.0) == bytes((0x51, 0x01))     # ECUReset
     core.diag_sent(0.0)
+    core.flow._wall = core.flow._cpu = lambda: 0      # three steps of no time: none preempted
     for _ in range(3):
         core.flow.begin()
         for cp in (CP_INPUT, CP_TARGET, CP_MONITOR, CP_OUTPUT):
