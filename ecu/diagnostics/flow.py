@@ -87,8 +87,8 @@ class FlowMonitor:
 
     def software_fault(self) -> None:
         """A software fault confirmed P0606 (EcuCore.software_fault): this monitor's good steps
-        heal what they did not detect no longer, until the next operation cycle or a clear (a
-        new FlowMonitor)."""
+        no longer report a pass, which would heal what they did not detect, until the next
+        operation cycle or a clear (a new FlowMonitor)."""
         self.software = True
 
     def checkpoint(self, cp: int) -> None:

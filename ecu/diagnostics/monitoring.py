@@ -113,8 +113,8 @@ EV_ESTIMATOR = 2         # P1630 violation: re-initialise the estimator on z
 EV_WRONG_DIRECTION = 4   # P1632 qualified failed
 EV_OSCILLATION = 8       # P1633 qualified failed
 EV_FAILED = EV_TRACKING | EV_ESTIMATOR | EV_WRONG_DIRECTION | EV_OSCILLATION
-#: and each test's first completion without a failure since the motor started (module
-#: docstring, "Test completion"): the DTC's passed report
+#: and the completions without a failure (module docstring, "Test completion"): the DTC's
+#: passed report
 EV_TRACKING_PASSED = 16          # P2119
 EV_ESTIMATOR_PASSED = 32         # P1630 (and P1631 below its count)
 EV_WRONG_DIRECTION_PASSED = 64   # P1632
