@@ -287,6 +287,27 @@ def test_a_cycle_that_completes_the_tests_ends_pending_and_counts_for_the_lamp()
         assert dtcs.status(code) == 0x40                           # only this new cycle not completed
 
 
+def test_after_p1631_a_restarted_motor_passes_p1630_but_never_p1631():
+    # P1631 counts the cycle's P1630 violations (2 confirm it): once failed, no pass of P1630's
+    # test in the same cycle may heal it, while P1630 itself passes again after a restart
+    from ecu.diagnostics.safety import SafetyConfig
+
+    dtcs = SafetyConfig().memory()
+    mon = FunctionMonitor(bounds(), dtcs)
+    z = 30 * DEG
+    # the estimate 10 deg off: the mean 10 (1 - (31/32)^k) passes 3 deg at k = 12, and is reset
+    k_viol = math.ceil(math.log(1 - 3 / 10) / math.log(31 / 32))
+    assert k_viol == 12
+    events = [mon.step(z, z, z + 10 * DEG, 1.5, 12.0, True) for _ in range(2 * k_viol)]
+    assert [i for i, ev in enumerate(events) if ev & EV_ESTIMATOR] == [k_viol - 1, 2 * k_viol - 1]
+    assert dtcs.failed("P1631") and dtcs.failed("P1630")
+    for _ in range(5):
+        mon.step(z, z, z, 0.0, 12.0, False)                  # the motor off
+    monitor_cycle(mon, 30.0, 40)                              # on again, the estimate on the valve
+    assert not dtcs.failed("P1630") and dtcs.failed_this_cycle("P1630")   # passed at its 32nd step
+    assert dtcs.status("P1631") == 0x01 | 0x02 | 0x04 | 0x08 | 0x20 | 0x80      # still failed
+
+
 def test_the_flow_monitor_completes_p0606_after_its_confirmation_count_of_good_steps():
     from ecu.diagnostics.safety import SafetyConfig
 
