@@ -186,3 +186,37 @@ def test_a_secured_frame_that_repeats_the_counter_with_new_data_is_still_repeate
         states.append(core.e2e_state(dbc.TPS))
     assert states == [SM_VALID, SM_VALID, SM_INVALID]
     assert core.faults.repeated == 4
+
+
+@pytest.mark.parametrize("message, dtc", [(dbc.PEDAL, "U0408"), (dbc.SUPPLY, "U0409")])
+def test_a_stuck_sender_behind_a_live_secoc_layer_is_still_judged_by_the_state_machine(message, dtc):
+    """A sender whose application sticks from tick 400 while its SecOC layer goes on sending its
+    last frame every cycle (same counter and data, fresh freshness): the ticks go on between the
+    copies (new ETC_TPS frames, control steps), so they are no retransmission but REPEATED
+    verdicts: the stream goes INVALID at the third in its window (7 OKs of 10) and the E2E DTC
+    confirms, as without SecOC. (Taken for retransmissions, the copies left the stream VALID and
+    only the stream's timeout spoke.)"""
+    from bench import inprocess
+
+    cal = calibration.load()
+    core, plant_ep = secured_pair(CODEC, cal, make("pid", cal, 1e-3))
+    fid = CODEC.spec(message).frame_id
+    tick, frozen = [0], []
+    handle = core.handle
+
+    def stuck(frame_id, data, now_s=None):
+        if frame_id == TPS_ID:
+            tick[0] += 1
+        if frame_id == fid and tick[0] >= 400:
+            frozen.append(frozen[0] if frozen else data)
+            data = plant_ep.protect(frame_id, frozen[0])
+        return handle(frame_id, data, now_s)
+
+    core.handle = stuck
+    sim = PlantSim(dataclasses.replace(scenarios.get("step"), duration_s=0.6), ThrottleParams(), seed=1, dt=1e-3)
+    for _ in inprocess.lockstep(core, sim, CODEC, plant_ep):
+        pass
+    assert len(frozen) > 10
+    assert core.e2e_state(message) == SM_INVALID
+    assert core.dtcs.status(dtc) & 0x09 == 0x09                  # testFailed, confirmed
+    assert core.e2e_state(dbc.TPS) == SM_VALID

@@ -59,14 +59,17 @@ during its start-up handshake): the ECU sends its last STATUS and CMD again (fre
 and runs no step. Without SecOC a repeated counter triggers nothing, as E2E profile 2 says.
 A frame of ETC_TPS, ETC_PEDAL or ETC_SUPPLY that verifies and is the stream's last frame again
 (the same counter and data; only the freshness, the MAC and the CRC new:
-``secoc.Endpoint.same_data``) is such a retransmission: REPEATED to the profile check (no new
-data), but no verdict for the stream's E2E state machine, which judges each of the sender's
-frames once, as a receiver that checks once per cycle of the sender does; while the machine is
-INVALID it is counted as any frame then (``Faults.e2e_invalid_*``). So an answer that comes
-late (an ECU slow to start, a stalled host) or is lost costs the window no OKs, however many
-copies the sender sends meanwhile. A REPEATED frame with other data, and any REPEATED frame
-without SecOC (the interleaved sender of dbc.e2e_sm, whose genuine frames come REPEATED), is a
-verdict.
+``secoc.Endpoint.same_data``) within the same tick (at most one control step run since that
+frame came: the step of its own tick's ETC_TPS) is such a retransmission: REPEATED to the
+profile check (no new data), but no verdict for the stream's E2E state machine, which judges
+each of the sender's frames once, as a receiver that checks once per cycle of the sender does;
+while the machine is INVALID it is counted as any frame then (``Faults.e2e_invalid_*``). So an
+answer that comes late (an ECU slow to start, a stalled host) or is lost costs the window no
+OKs, however many copies the sender sends meanwhile: the sender is held at that tick, and the
+ECU runs no step on a copy. A copy after the ticks went on (a sender whose application sticks
+while its SecOC layer keeps sending: ETC_PEDAL and ETC_SUPPLY between new ETC_TPS frames), a
+REPEATED frame with other data, and any REPEATED frame without SecOC (the interleaved sender of
+dbc.e2e_sm, whose genuine frames come REPEATED) are verdicts.
 
 Both answers carry the counter of the ETC_TPS frame that triggered the step (after a TPS frame
 with a bad CRC: the last good counter + 1): STATUS as its E2E alive counter, CMD in CMD_Step.
@@ -283,9 +286,9 @@ class EcuCore:
         self._standby: Controller = copy.deepcopy(self._reference_fallback)
         self.z = math.nan
         self._alive = {i: AliveCounter(max_delta=2) for i in (self._tps_id, self._pedal_id, self._supply_id)}
-        #: the last frame of each stream that passed the E2E check (and SecOC): what a
-        #: retransmission repeats
-        self._last_rx: dict[int, bytes] = {}
+        #: the last frame of each stream that passed the E2E check (and SecOC), and the control
+        #: steps run when it came: what a retransmission repeats, within the same tick
+        self._last_rx: dict[int, tuple[bytes, int]] = {}
         self._new_state_machines(self.safety_cfg)
         self.step_counter = 15   # alive counter of the TPS frame being answered
         #: E2E alive counters the ECU counts per frame sent (messages with a *_Step signal): the
@@ -373,8 +376,9 @@ class EcuCore:
         counter = values[spec.counter_signal]
         status = self._alive[frame_id].check(counter)
         sm, last = self._sm[frame_id], self._last_rx.get(frame_id)
-        self._last_rx[frame_id] = data
-        if status == AliveCounter.REPEATED and ep is not None and ep.same_data(frame_id, data, last):
+        self._last_rx[frame_id] = (data, self.steps)
+        if status == AliveCounter.REPEATED and ep is not None and last is not None \
+                and self.steps - last[1] <= 1 and ep.same_data(frame_id, data, last[0]):
             usable = sm.state != SM_INVALID      # the sender's retransmission: no verdict of its own
         else:
             usable = sm.check(P02_TO_SM[status]) != SM_INVALID   # E2E_P02MapStatusToSM, E2E_SMCheck
