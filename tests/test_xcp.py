@@ -223,6 +223,33 @@ def test_uds_gain_write_goes_to_the_working_page(core):
     assert struct.unpack("<2d", upload(core, address_of(core, "bc.k1"), 16)) == (33.0, 99.0)
 
 
+def test_a_uds_gain_write_while_the_ecu_runs_the_reference_page_is_conditions_not_correct(core):
+    # The ECU on the reference page (SET_CAL_PAGE, ECU mode, page 0) runs the calibration it
+    # started with; a UDS gain write went onto the working page only, answered positively, so
+    # the tester's write changed nothing that ran and its read-back (0x0120) disagreed with it.
+    # ISO 14229-1: a write the server cannot carry out in its present condition is NRC 0x22.
+    from uds_tester import key_of
+
+    connect_unlocked(core)
+    assert cmd(core, 0xEB, 0x01, 0, 0) == b"\xff"                 # the ECU onto the reference page
+    step(core, 0)
+    assert core.diag_request(b"\x10\x03", 0.0)[0] == 0x50
+    seed = int.from_bytes(core.diag_request(b"\x27\x01", 0.0)[2:6], "big")
+    assert core.diag_request(b"\x27\x02" + key_of(seed).to_bytes(4, "big"), 0.0) == b"\x67\x02"
+    write = b"\x2e\x01\x20" + struct.pack(">2f", 33.0, 99.0)
+    assert core.diag_request(write, 0.0) == b"\x7f\x2e\x22"
+    step(core, 1)
+    assert core.controller.k1 == K1_REF
+    assert struct.unpack("<d", upload(core, address_of(core, "bc.k1"), 8))[0] == K1_REF   # working page too
+    assert struct.unpack(">2f", core.diag_request(b"\x22\x01\x20", 0.0)[3:]) == \
+        pytest.approx((K1_REF, TOML["bc"]["k2"]), rel=1e-6)
+    # back on the working page the same write is carried out
+    assert cmd(core, 0xEB, 0x01, 0, 1) == b"\xff"
+    assert core.diag_request(write, 0.0) == b"\x6e\x01\x20"
+    step(core, 2)
+    assert (core.controller.k1, core.controller.k2) == (33.0, 99.0)
+
+
 # -- structural writes: the controller is built off the control loop ---------------------------
 # The build runs in the builder's worker process; the ECU takes its result only when
 # calibration_responses() is called (the node does it between frames), so whatever the worker's

@@ -67,10 +67,12 @@ DID      name                         len   encoding                            
 =======  ===========================  ====  ==========================================  =====
 
 Writes (WriteDataByIdentifier, extended session after SecurityAccess level 1) change the live
-controller at once and the ECU's calibration, so they survive an ECUReset (not a restart). A
-write for a controller that is not running answers 0x22 conditionsNotCorrect, whatever the
-data; a value out of range or not finite 0x31 requestOutOfRange; a wrong length 0x13 (ISO
-14229-1's order: the length, then the conditions, then the data's range).
+controller at once, on the XCP working page, until an ECUReset (which returns to the reference
+page: the calibration the ECU started with). A write for a controller that is not running, or
+while the ECU runs the XCP reference page (SET_CAL_PAGE: it runs the calibration it started
+with, which nothing writes), answers 0x22 conditionsNotCorrect, whatever the data; a value out
+of range or not finite 0x31 requestOutOfRange; a wrong length 0x13 (ISO 14229-1's order: the
+length, then the conditions, then the data's range).
 """
 
 from __future__ import annotations
@@ -86,7 +88,7 @@ from ecu.diagnostics.monitoring import S_BAND, S_CNT, S_EMA, S_ERR, S_NOSC, S_WD
 #: DID 0x0130's status bits: the DTC's reaction latched in this operation cycle (TFTOC).
 MONITOR_CODES = ("P2119", "P1630", "P1631", "P1632", "P1633", "P0606")
 from ecu.diagnostics.uds import CONDITIONS_NOT_CORRECT, REQUEST_OUT_OF_RANGE, Did
-from ecu.xcp.memory import limits
+from ecu.xcp.memory import WORKING_PAGE, limits
 
 SW_VERSION_LEN = 16
 VIN_LEN = 17
@@ -187,8 +189,13 @@ def build(core: Any) -> dict[int, Did]:
             return floats(c.k1, c.k2)
         return floats(float(core.cal["bc"]["k1"]), float(core.cal["bc"]["k2"]))
 
+    def on_working_page() -> bool:
+        """The ECU runs the XCP working page, the page a gain write changes (on the reference
+        page it would land on the working page only: a positive response that changed nothing)."""
+        return core.xcp.ecu_page == WORKING_PAGE
+
     def bc_write(data: bytes) -> int | None:
-        if core.controller.name != "bc":
+        if core.controller.name != "bc" or not on_working_page():
             return CONDITIONS_NOT_CORRECT
         k1, k2 = struct.unpack(">2f", data)
         if not within("bc", ("k1", "k2"), (k1, k2)):
@@ -204,7 +211,7 @@ def build(core: Any) -> dict[int, Did]:
         return floats(float(sec["kp"]), float(sec["ki"]), float(sec["kd"]))
 
     def pid_write(data: bytes) -> int | None:
-        if core.controller.name not in PID_CONTROLLERS:
+        if core.controller.name not in PID_CONTROLLERS or not on_working_page():
             return CONDITIONS_NOT_CORRECT
         values = struct.unpack(">3f", data)
         if not within(core.controller.name, ("kp", "ki", "kd"), values):
