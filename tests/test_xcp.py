@@ -692,12 +692,35 @@ def test_a2l_parses_and_every_address_reads_back_what_the_ecu_uses(core):
         fmt = _DECODE[m.DataType.Value]
         raw = struct.unpack(fmt, upload(core, m.ECU_ADDRESS.Address.Value, struct.calcsize(fmt)))[0]
         cm = compu[m.Conversion.Value]
-        a, b = cm.COEFFS_LINEAR.A.Value, cm.COEFFS_LINEAR.B.Value
+        a, b = (1.0, 0.0) if cm.ConversionType == "TAB_VERB" else (cm.COEFFS_LINEAR.A.Value, cm.COEFFS_LINEAR.B.Value)
         assert a * raw + b == pytest.approx(truth[name], abs=abs(a) / 2 + 1e-9), name
         seen.add(name)
     assert seen == set(truth)
     assert {"angle_deg", "target_deg", "estimate_deg", "k1", "k2", "duty_pct", "state", "supply_V", "dtc_count",
             "filter_var_deg2"} <= seen
+
+
+def test_the_a2ls_ecu_state_measurement_names_its_states_as_the_dbc_does():
+    # MEASUREMENT state had a LINEAR 1:1 conversion: a calibration tool showed "2" where the
+    # bus (the DBC's VAL_ of ETC_ECU_STATUS.EcuState, cantools) says "Degraded". A TAB_VERB
+    # COMPU_METHOD with a COMPU_VTAB gives the tool the same names for the same values.
+    import cantools
+    from pya2l.parser import A2lParser
+
+    with A2lParser() as parser:
+        tree = parser.tree_from_a2l((ROOT / "ecu" / "etc.a2l").read_bytes())
+    module = tree.PROJECT.MODULE[0]
+    state = next(m for m in module.MEASUREMENT if m.Name.Value == "state")
+    cm = next(c for c in module.COMPU_METHOD if c.Name.Value == state.Conversion.Value)
+    assert cm.ConversionType == "TAB_VERB"
+    vtab = next(v for v in module.COMPU_VTAB if v.Name.Value == cm.COMPU_TAB_REF.ConversionTable.Value)
+    a2l = {int(p.InVal.Source): p.OutVal.Value for p in vtab.InValOutVal}
+    db = cantools.database.load_file(str(ROOT / "dbc" / "etc.dbc"))
+    choices = db.get_message_by_name("ETC_ECU_STATUS").get_signal_by_name("EcuState").choices
+    assert a2l == {int(k): str(v) for k, v in choices.items()}
+    from ecu.diagnostics.safety import STATE_NAMES
+
+    assert a2l == dict(enumerate(STATE_NAMES))
 
 
 # -- the bus: the DAQ list's load, the event-driven frames -------------------------------------

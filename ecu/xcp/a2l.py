@@ -109,6 +109,12 @@ def write(cal: Calibration, version: str, bitrate: int, taken: Mapping[int, str]
     out.append("    /begin COMPU_METHOD CM_switch \"off/on\" TAB_VERB \"%.0f\" \"\" COMPU_TAB_REF VT_switch /end COMPU_METHOD")
     out.append("    /begin COMPU_VTAB VT_switch \"\" TAB_VERB 2 0 \"false\" 1 \"true\" /end COMPU_VTAB")
     for m in MEASUREMENTS:
+        if m.names:                     # an enumeration: its names, as the DBC's VAL_ gives them
+            pairs = " ".join(f"{k} {_q(n)}" for k, n in enumerate(m.names))
+            out.append(f"    /begin COMPU_METHOD CM_{m.name} \"\" TAB_VERB \"%.0f\" {_q(m.unit)} "
+                       f"COMPU_TAB_REF VT_{m.name} /end COMPU_METHOD")
+            out.append(f"    /begin COMPU_VTAB VT_{m.name} \"\" TAB_VERB {len(m.names)} {pairs} /end COMPU_VTAB")
+            continue
         out.append(f"    /begin COMPU_METHOD CM_{m.name} \"\" LINEAR \"%.4g\" {_q(m.unit)} "
                    f"COEFFS_LINEAR {_num(m.factor)} {_num(m.offset)} /end COMPU_METHOD")
     for c in chars:

@@ -28,7 +28,7 @@ import fnmatch
 import math
 import struct
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Callable
 
 from ecu.calibration import Calibration, CalibrationError
@@ -240,6 +240,9 @@ class Measurement:
     description: str
     read: Callable[[Any], float]   # core -> physical value
     address: int = 0
+    #: names of the raw values 0, 1, ... (an enumeration: the A2L's TAB_VERB conversion and
+    #: COMPU_VTAB instead of the linear one); () for a quantity
+    names: tuple[str, ...] = ()
 
     @property
     def code(self) -> str:
@@ -286,7 +289,7 @@ def layout_measurements(measurements: list[Measurement]) -> list[Measurement]:
     address = MEAS_BASE
     for m in measurements:
         address = (address + m.size - 1) // m.size * m.size
-        out.append(Measurement(m.name, m.type, m.factor, m.offset, m.unit, m.description, m.read, address))
+        out.append(replace(m, address=address))
         address += m.size
     return out
 

@@ -43,7 +43,8 @@ MEASUREMENTS: list[Measurement] = layout_measurements([
     Measurement("duty_pct", "SWORD", 0.01, 0.0, "%", "commanded H-bridge duty (signed)",
                 lambda core: core.duty_pct),
     Measurement("state", "UBYTE", 1.0, 0.0, "", "ECU state: 0 Init, 1 Normal, 2 Degraded, 3 LimpHome",
-                lambda core: core.state),
+                lambda core: core.state,
+                names=("Init", "Normal", "Degraded", "LimpHome")),   # ecu.diagnostics.safety.STATE_NAMES, the DBC's VAL_
     Measurement("supply_V", "UWORD", 0.01, 0.0, "V", "supply voltage in use",
                 lambda core: core.supply_V),
     Measurement("dtc_count", "UBYTE", 1.0, 0.0, "", "confirmed, active DTCs",
