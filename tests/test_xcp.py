@@ -223,6 +223,33 @@ def test_uds_gain_write_goes_to_the_working_page(core):
     assert struct.unpack("<2d", upload(core, address_of(core, "bc.k1"), 16)) == (33.0, 99.0)
 
 
+def test_a_uds_gain_write_while_the_ecu_runs_the_reference_page_is_conditions_not_correct(core):
+    # The ECU on the reference page (SET_CAL_PAGE, ECU mode, page 0) runs the calibration it
+    # started with; a UDS gain write went onto the working page only, answered positively, so
+    # the tester's write changed nothing that ran and its read-back (0x0120) disagreed with it.
+    # ISO 14229-1: a write the server cannot carry out in its present condition is NRC 0x22.
+    from uds_tester import key_of
+
+    connect_unlocked(core)
+    assert cmd(core, 0xEB, 0x01, 0, 0) == b"\xff"                 # the ECU onto the reference page
+    step(core, 0)
+    assert core.diag_request(b"\x10\x03", 0.0)[0] == 0x50
+    seed = int.from_bytes(core.diag_request(b"\x27\x01", 0.0)[2:6], "big")
+    assert core.diag_request(b"\x27\x02" + key_of(seed).to_bytes(4, "big"), 0.0) == b"\x67\x02"
+    write = b"\x2e\x01\x20" + struct.pack(">2f", 33.0, 99.0)
+    assert core.diag_request(write, 0.0) == b"\x7f\x2e\x22"
+    step(core, 1)
+    assert core.controller.k1 == K1_REF
+    assert struct.unpack("<d", upload(core, address_of(core, "bc.k1"), 8))[0] == K1_REF   # working page too
+    assert struct.unpack(">2f", core.diag_request(b"\x22\x01\x20", 0.0)[3:]) == \
+        pytest.approx((K1_REF, TOML["bc"]["k2"]), rel=1e-6)
+    # back on the working page the same write is carried out
+    assert cmd(core, 0xEB, 0x01, 0, 1) == b"\xff"
+    assert core.diag_request(write, 0.0) == b"\x6e\x01\x20"
+    step(core, 2)
+    assert (core.controller.k1, core.controller.k2) == (33.0, 99.0)
+
+
 # -- structural writes: the controller is built off the control loop ---------------------------
 # The build runs in the builder's worker process; the ECU takes its result only when
 # calibration_responses() is called (the node does it between frames), so whatever the worker's
@@ -665,12 +692,35 @@ def test_a2l_parses_and_every_address_reads_back_what_the_ecu_uses(core):
         fmt = _DECODE[m.DataType.Value]
         raw = struct.unpack(fmt, upload(core, m.ECU_ADDRESS.Address.Value, struct.calcsize(fmt)))[0]
         cm = compu[m.Conversion.Value]
-        a, b = cm.COEFFS_LINEAR.A.Value, cm.COEFFS_LINEAR.B.Value
+        a, b = (1.0, 0.0) if cm.ConversionType == "TAB_VERB" else (cm.COEFFS_LINEAR.A.Value, cm.COEFFS_LINEAR.B.Value)
         assert a * raw + b == pytest.approx(truth[name], abs=abs(a) / 2 + 1e-9), name
         seen.add(name)
     assert seen == set(truth)
     assert {"angle_deg", "target_deg", "estimate_deg", "k1", "k2", "duty_pct", "state", "supply_V", "dtc_count",
             "filter_var_deg2"} <= seen
+
+
+def test_the_a2ls_ecu_state_measurement_names_its_states_as_the_dbc_does():
+    # MEASUREMENT state had a LINEAR 1:1 conversion: a calibration tool showed "2" where the
+    # bus (the DBC's VAL_ of ETC_ECU_STATUS.EcuState, cantools) says "Degraded". A TAB_VERB
+    # COMPU_METHOD with a COMPU_VTAB gives the tool the same names for the same values.
+    import cantools
+    from pya2l.parser import A2lParser
+
+    with A2lParser() as parser:
+        tree = parser.tree_from_a2l((ROOT / "ecu" / "etc.a2l").read_bytes())
+    module = tree.PROJECT.MODULE[0]
+    state = next(m for m in module.MEASUREMENT if m.Name.Value == "state")
+    cm = next(c for c in module.COMPU_METHOD if c.Name.Value == state.Conversion.Value)
+    assert cm.ConversionType == "TAB_VERB"
+    vtab = next(v for v in module.COMPU_VTAB if v.Name.Value == cm.COMPU_TAB_REF.ConversionTable.Value)
+    a2l = {int(p.InVal.Source): p.OutVal.Value for p in vtab.InValOutVal}
+    db = cantools.database.load_file(str(ROOT / "dbc" / "etc.dbc"))
+    choices = db.get_message_by_name("ETC_ECU_STATUS").get_signal_by_name("EcuState").choices
+    assert a2l == {int(k): str(v) for k, v in choices.items()}
+    from ecu.diagnostics.safety import STATE_NAMES
+
+    assert a2l == dict(enumerate(STATE_NAMES))
 
 
 # -- the bus: the DAQ list's load, the event-driven frames -------------------------------------
