@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 
+from ecu.diagnostics.safety import STATE_NAMES
 from ecu.xcp.memory import Measurement, layout_measurements
 
 
@@ -44,7 +45,7 @@ MEASUREMENTS: list[Measurement] = layout_measurements([
                 lambda core: core.duty_pct),
     Measurement("state", "UBYTE", 1.0, 0.0, "", "ECU state: 0 Init, 1 Normal, 2 Degraded, 3 LimpHome",
                 lambda core: core.state,
-                names=("Init", "Normal", "Degraded", "LimpHome")),   # ecu.diagnostics.safety.STATE_NAMES, the DBC's VAL_
+                names=STATE_NAMES),   # the DBC's VAL_ of EcuState
     Measurement("supply_V", "UWORD", 0.01, 0.0, "V", "supply voltage in use",
                 lambda core: core.supply_V),
     Measurement("dtc_count", "UBYTE", 1.0, 0.0, "", "confirmed, active DTCs",
