@@ -20,8 +20,9 @@ at the target, converted to volts with Ra/(n kt):
     u_ff = (Ra / (n kt)) [ ksp (theta_r - theta0) + TLH sat((theta_r - theta0)/detent_band)
                            + Fs sat(x2d / friction_band) ]
 
-with the friction sign taken from the desired motion x2d = theta_r' - friction_sign_gain * e
-(as in the backstepping's ``friction_sign = "desired"``). Derivative on the filtered
+with the friction sign taken from the desired motion x2d = theta_r' + friction_sign_gain * e,
+e = theta_r - theta (as in the backstepping's ``friction_sign = "desired"``: x2d = theta_r' -
+k1 eps1 of Eq. 18, eps1 = -e; ecu/control/kernels.py ``fuzzy_pid_step``). Derivative on the filtered
 measurement; conditional-integration anti-windup as the plain PID.
 """
 
