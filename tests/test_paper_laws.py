@@ -212,3 +212,27 @@ def test_fuzzy_pid_feedforward_is_the_static_balance_of_eq7(angle_deg):
         want = hold + Ra / (n * kt) * Fs * sat(x2d, sec["friction_band_rad_s"])
         assert u == pytest.approx(want, rel=1e-12)
         assert math.copysign(1.0, u - hold) == -dz_sign
+
+
+@pytest.mark.parametrize("x1_deg,x2", [(40.0, 3.0), (40.0, -3.0), (8.0, 2.0), (8.0, -2.0)])
+def test_kf_prediction_is_eq9_with_beta_from_table1(x1_deg, x2):
+    """kf-stbc's Kalman filter predicts with Eq. 9 from Table 1 (typed here), beta as a second
+    input held over the period at x(k|k), both discretised with scipy's zero-order hold: the
+    signs of its spring offset, friction and limp-home terms on both sides of theta0 and for
+    both directions of motion (tests/test_kalman.py takes the model's own beta)."""
+    from scipy.signal import cont2discrete
+
+    from ecu.control.backstepping import kf_config, nominal_model
+    from ecu.estimation.kalman import StandardKalmanFilter
+
+    cal = calibration.load()
+    kf = StandardKalmanFilter(kf_config(cal, DT), nominal_model(cal))
+    A = np.array([[0.0, 1.0], [-ksp / J, -ALPHA]])
+    Bin = np.array([[0.0, 0.0], [BU, 1.0]])
+    Fd, Bd, *_ = cont2discrete((A, Bin, np.eye(2), np.zeros((2, 2))), DT, method="zoh")
+    x1 = math.radians(x1_deg)
+    beta = (ksp * TH0 - Fs * np.sign(x2) - TLH * np.sign(x1 - TH0)) / J
+    u = 2.5
+    kf.reset(x1, x2)
+    kf.predict(u)
+    np.testing.assert_allclose(kf.x, Fd @ [x1, x2] + Bd @ [u, beta], rtol=1e-10, atol=1e-13)
