@@ -79,14 +79,16 @@ def mamdani(e1, de1, sec, samples=1001):
     return tuple(out)
 
 
-def eq24(k1, k2, x1, x2, r, dr, ddr, sec):
+def eq24(k1, k2, x1, x2, r, dr, ddr, sec, d=0.0):
     """u of Eq. 24 with beta of Eq. 9, its friction sign from x2d (Eq. 18) or x2 and its detent
-    side from the target or x1, as the section chooses, through their boundary layers."""
+    side from the target or x1, as the section chooses, through their boundary layers; with
+    ``d`` (rad/s^2) added to beta where the section compensates a disturbance estimate."""
     e1 = x1 - r
     v = (-k1 * e1 + dr) if sec["friction_sign"] == "desired" else x2
     side = (r if sec["detent_sign"] == "target" else x1) - TH0
     beta = (ksp * TH0 - Fs * sat(v, sec["friction_band_rad_s"])
             - TLH * sat(side, math.radians(sec["detent_band_deg"]))) / J
+    beta += d if sec.get("disturbance_compensation", False) else 0.0
     return (1.0 / BU) * ((ksp / J - 1 - k1 * k2) * x1 + (ALPHA - k1 - k2) * x2 - beta
                          + (1 + k1 * k2) * r + (k1 + k2) * dr + ddr)
 
@@ -112,7 +114,8 @@ def test_filtered_self_tuning_step_is_eq24_with_the_tables_gains(name):
     """The kernel the node runs on the states a filter gave: gains from Tables 2-3 at (x1 -
     theta_r, x2 - theta_r'), then Eq. 24 with the section's corrections, then the supply limit;
     on a trapezium (Remark 5, reference_feedforward "first") theta_r'' is dropped. One target
-    far from theta0, one inside the detent's band (the side of the target, not of x1)."""
+    far from theta0, one inside the detent's band (the side of the target, not of x1). A
+    disturbance estimate is cancelled by sbcklf-ma only: the paper's sbcklf and kf-stbc ignore it."""
     from ecu.control.kernels import backstepping_step
 
     sec = TOML[name]
@@ -127,13 +130,18 @@ def test_filtered_self_tuning_step_is_eq24_with_the_tables_gains(name):
             dr, ddr = 0.4, 30.0
             x1, x2 = r + e1, dr + de1
             k1, k2 = mamdani(e1, de1, sec)
-            want = eq24(k1, k2, x1, x2, r, dr, ddr if ff == "both" else 0.0, sec)
-            u, gk1, gk2 = backstepping_step(ctl.c, law, g, t1, t2, ctl.s, 1.0, 0.0, 0.0, x1, x2, 0.0,
+            want = eq24(k1, k2, x1, x2, r, dr, ddr if ff == "both" else 0.0, sec, d=37.0)
+            u, gk1, gk2 = backstepping_step(ctl.c, law, g, t1, t2, ctl.s, 1.0, 0.0, 0.0, x1, x2, 37.0,
                                             r, dr, ddr, SUPPLY)
             assert (gk1, gk2) == pytest.approx((k1, k2), rel=1e-9)
             assert u == pytest.approx(max(-U_MAX, min(U_MAX, want)), rel=1e-9, abs=1e-9)
             saturated += abs(want) > U_MAX
         assert 0 < saturated < 2 * len(POINTS)     # both the law and the supply limit were exercised
+    # the published sbcklf's KLF is model-free (section 3.1, difference 1): no input, no observer
+    assert (name == "sbcklf-ma") == bool(TOML[name].get("disturbance_compensation", False))
+    if name == "sbcklf":
+        assert make(name, calibration.load(), DT).model_input is False
+        assert TOML["klf"]["model_input"] is False and TOML["klf"].get("disturbance_psd", 0.0) == 0.0
 
 
 def test_desired_friction_sign_breaks_a_resting_valve_free():
