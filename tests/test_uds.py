@@ -830,6 +830,36 @@ def test_a_frame_the_receiver_ignores_leaves_a_segmented_request_under_way(monke
     assert len(peer.out) == 1 and peer.link.errors == 1
 
 
+@pytest.mark.parametrize("short", ["2144454647",            # CAN_DL 5, 8 bytes still to come
+                                   "21444546474849",        # CAN_DL 7: one byte short of a full CF
+                                   "2144"])                 # CAN_DL 2
+def test_a_consecutive_frame_shorter_than_the_first_frame_is_ignored_unless_it_ends_the_message(
+        monkeypatch, short):
+    """ISO 15765-2:2016 (RX_DL from the first frame's CAN_DL): every consecutive frame but the
+    last has the first frame's CAN_DL, 8 on classic CAN; a shorter one that does not carry the
+    rest of the message is ignored, as the Linux kernel's isotp and scapy's ISOTPSoftSocket do
+    (``cf->len < ll_dl`` with more than a frame's data to come). can-isotp 2.0.7 takes its
+    RX_DL as max(8, CAN_DL), so it took the short frame and put the next frames' bytes at the
+    wrong offsets: a 2E write got data the tester never sent. Here the short frame is ignored
+    and counted, and the message completes with the right consecutive frames."""
+    peer = IsoTpPeer(monkeypatch)
+    want = bytes.fromhex("2e0120" "414243" "44454647484950" "51525354555657")   # FF_DL 20
+    peer.frame("10142e0120414243")
+    peer.frame(short)
+    assert peer.link.receiving and peer.link.errors == 1 and peer.requests == []
+    peer.frame("2144454647484950")
+    peer.frame("2251525354555657")
+    assert peer.requests == [want] and peer.link.errors == 1
+
+
+def test_a_short_last_consecutive_frame_that_carries_the_rest_is_taken(monkeypatch):
+    """The last consecutive frame may be shorter than the first frame (no padding): taken."""
+    peer = IsoTpPeer(monkeypatch)
+    peer.frame("100c2e0120414243")
+    peer.frame("21444546474849")                   # CAN_DL 7: the 6 bytes left
+    assert peer.requests == [bytes.fromhex("2e0120414243444546474849")] and peer.link.errors == 0
+
+
 # -- functional addressing on the node: 0x7DF in, single frames only, answers on 0x7E8 --------
 
 def test_a_functional_request_is_answered_on_the_physical_response_id(monkeypatch):

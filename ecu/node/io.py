@@ -84,7 +84,26 @@ class DiagLink:
             error_handler=self._error, params=params)
 
     def _rxfn(self, timeout: float) -> isotp.CanMessage | None:
-        return self._rx.popleft() if self._rx else None
+        while self._rx:
+            msg = self._rx.popleft()
+            if self._short_consecutive_frame(msg.data):
+                self.errors += 1
+                continue
+            return msg
+        return None
+
+    def _short_consecutive_frame(self, data) -> bool:
+        """A consecutive frame of the segmented request under way that is shorter than its
+        first frame (CAN_DL below 8 on classic CAN) and does not carry the rest of the
+        message: ISO 15765-2:2016 has every consecutive frame but the last one at the first
+        frame's CAN_DL (RX_DL), and a receiver ignore one that is not (as Linux's isotp and
+        scapy's ISOTPSoftSocket do). can-isotp 2.0.7 takes RX_DL as max(8, CAN_DL) and would
+        take it, putting the next frames' bytes at the wrong offsets. Checked when can-isotp
+        takes the frame, on the reception's state then; N_Cr runs on."""
+        layer = self.layer
+        if data[0] >> 4 != 2 or len(data) >= 8 or layer.rx_state != layer.RxState.WAIT_CF:
+            return False
+        return len(data) - 1 < layer.rx_frame_length - len(layer.rx_buffer)
 
     def _txfn(self, msg: isotp.CanMessage) -> None:
         self.sent_s = time.time()
