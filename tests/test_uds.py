@@ -785,6 +785,34 @@ def test_a_reserved_flow_status_aborts_the_segmented_response(monkeypatch, fs):
     assert peer.requests == [b"\x3e\x00"]
 
 
+@pytest.mark.parametrize("stray", ["300000cccccccccc",        # ContinueToSend, STmin 0
+                                   "310000cccccccccc",        # WAIT
+                                   "320000cccccccccc",        # Overflow
+                                   "330000cccccccccc"])       # reserved FlowStatus
+def test_a_flow_control_the_sender_does_not_await_is_ignored(monkeypatch, stray):
+    """ISO 15765-2:2016 9.8.3 (Table 18, unexpected N_PDU arrival), a node whose segmented
+    transmission is in progress: a flow control "if awaited, process it; otherwise ignore it".
+    The ECU awaits one after its first frame and after each block of BS consecutive frames
+    only. Mid-block (here BS 0, STmin 20 ms: one flow control for the whole message) a stray
+    one, a tester's duplicate or another tester's, neither changes the pace the receiver asked
+    for nor stops the response (can-isotp 2.0.7 took every flow control while sending: an
+    Overflow or WAIT stopped the response after its first consecutive frame, a ContinueToSend
+    with STmin 0 sent the rest back to back). Counted as an ISO-TP error; the message arrives
+    whole (scapy's builder), its consecutive frames 20 ms apart."""
+    peer = IsoTpPeer(monkeypatch)
+    payload = bytes(range(0x62, 0x62 + 60))           # a first frame and 8 consecutive frames
+    peer.link.send(payload)
+    peer.frame("300014cccccccccc")                      # BS 0, STmin 20 ms
+    peer.advance(0.025)                                # one consecutive frame out, the next due
+    assert [d[0] >> 4 for _, d in peer.out] == [1, 2]
+    peer.frame(stray)
+    peer.advance(0.3)
+    cfs = [t for t, d in peer.out if d[0] >> 4 == 2]
+    assert len(cfs) == 8 and peer.answer() == payload, stray
+    assert min(b - a for a, b in zip(cfs, cfs[1:])) >= 0.020 - 1e-9
+    assert peer.link.errors == 1 and not peer.link.sending
+
+
 
 def test_a_single_frame_with_sf_dl_0_and_a_short_first_frame_are_ignored_on_classic_can(monkeypatch):
     """ISO 15765-2 on classic CAN (CAN_DL at most 8, normal addressing): SF_DL 0 is reserved

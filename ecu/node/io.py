@@ -86,22 +86,39 @@ class DiagLink:
     def _rxfn(self, timeout: float) -> isotp.CanMessage | None:
         while self._rx:
             msg = self._rx.popleft()
-            if self._short_consecutive_frame(msg.data):
+            if self._ignored_now(msg.data):
                 self.errors += 1
                 continue
             return msg
         return None
 
-    def _short_consecutive_frame(self, data) -> bool:
-        """A consecutive frame of the segmented request under way that is shorter than its
-        first frame (CAN_DL below 8 on classic CAN) and does not carry the rest of the
-        message: ISO 15765-2:2016 has every consecutive frame but the last one at the first
-        frame's CAN_DL (RX_DL), and a receiver ignore one that is not (as Linux's isotp and
-        scapy's ISOTPSoftSocket do). can-isotp 2.0.7 takes RX_DL as max(8, CAN_DL) and would
-        take it, putting the next frames' bytes at the wrong offsets. Checked when can-isotp
-        takes the frame, on the reception's state then; N_Cr runs on."""
+    def _ignored_now(self, data) -> bool:
+        """Whether a frame can-isotp is about to take is one ISO 15765-2 has ignored in the
+        state the link is in now (checked when can-isotp takes it, on its state then):
+
+        * a flow control the response being sent does not await (9.8.3, Table 18: "if
+          awaited, process the FC N_PDU, otherwise ignore it"): the ECU awaits one after its
+          first frame and after each block of BS consecutive frames, nowhere else (can-isotp
+          2.0.7 takes one in any state: a stray Overflow or WAIT mid-block stopped the
+          response, a ContinueToSend changed its STmin). An awaited one with a reserved
+          FlowStatus (3-F) aborts the transmission (9.6.5, N_INVALID_FS; can-isotp would
+          ignore it and go on at a ContinueToSend after it), counted so too;
+        * a consecutive frame of the segmented request under way that is shorter than its
+          first frame (CAN_DL below 8 on classic CAN) and does not carry the rest of the
+          message: ISO 15765-2:2016 has every consecutive frame but the last at the first
+          frame's CAN_DL (RX_DL), and a receiver ignore one that is not, as Linux's isotp and
+          scapy's ISOTPSoftSocket do (can-isotp 2.0.7 takes RX_DL as max(8, CAN_DL): it took
+          the frame and put the next frames' bytes at the wrong offsets); N_Cr runs on."""
         layer = self.layer
-        if data[0] >> 4 != 2 or len(data) >= 8 or layer.rx_state != layer.RxState.WAIT_CF:
+        pci = data[0] >> 4
+        if pci == 3:
+            if layer.tx_state != layer.TxState.WAIT_FC:
+                return True
+            if data[0] & 0x0F > 2:
+                layer.stop_sending()
+                return True
+            return False
+        if pci != 2 or len(data) >= 8 or layer.rx_state != layer.RxState.WAIT_CF:
             return False
         return len(data) - 1 < layer.rx_frame_length - len(layer.rx_buffer)
 
@@ -116,32 +133,19 @@ class DiagLink:
     def feed(self, msg: can.Message) -> None:
         """Queue a frame for :meth:`process`; a frame ISO 15765-2 has the receiver ignore
         (:meth:`ignored_frame`) is dropped here and counted in :attr:`errors`: can-isotp 2.0.7
-        would take some of them, and end a reception under way on the others."""
+        would take some of them, and end a reception under way on the others. A flow control
+        with a reserved STmin (0x80-0xF0, 0xFA-0xFF) goes to can-isotp with 0x7F, the longest,
+        which ISO 15765-2 (9.6.5) has the sender use for the transfer (can-isotp refuses such
+        a frame and waits on until N_Bs ends it). What else is ignored depends on the state
+        the link is in when can-isotp takes the frame: :meth:`_ignored_now`."""
         data = msg.data
         if self.ignored_frame(data):
             self.errors += 1
             return
-        if data[0] >> 4 == 3:                  # a flow control: for the response being sent
-            data = self._flow_control(data)
-            if data is None:
-                return
+        if data[0] >> 4 == 3 and (0x80 <= data[2] <= 0xF0 or data[2] >= 0xFA):
+            data = bytes(data[:2]) + b"\x7f" + bytes(data[3:])
         self._rx.append(isotp.CanMessage(arbitration_id=msg.arbitration_id, dlc=len(data),
                                          data=bytes(data), extended_id=False))
-
-    def _flow_control(self, data):
-        """A flow control frame as can-isotp 2.0.7 is to take it (None: taken here). ISO 15765-2
-        (9.6.5): a reserved FlowStatus (3-F) aborts the transmission (N_INVALID_FS; can-isotp
-        would ignore the frame and go on at a ContinueToSend after it), counted; a reserved
-        STmin (0x80-0xF0, 0xFA-0xFF) is replaced by 0x7F, the longest, which the sender is to
-        use for the transfer (can-isotp refuses such a frame and waits on until N_Bs ends it)."""
-        if data[0] & 0x0F > 2:
-            self.errors += 1
-            if self.layer.transmitting():
-                self.layer.stop_sending()
-            return None
-        if 0x80 <= data[2] <= 0xF0 or data[2] >= 0xFA:
-            return bytes(data[:2]) + b"\x7f" + bytes(data[3:])
-        return data
 
     def functional_request(self, data) -> bytes | None:
         """The request a frame on the functional request ID carries: a single frame's payload
