@@ -7,6 +7,7 @@ float signal that keeps cantools' path); and the frame errors. Derandomized hypo
 from __future__ import annotations
 
 import math
+import random
 
 import cantools
 import pytest
@@ -211,3 +212,27 @@ def test_a_dbc_whose_layout_the_codec_refuses_is_a_one_line_load_error(tmp_path)
     with pytest.raises(dbc.DbcError, match="SupplyVoltage_V") as info:
         dbc.load(path)
     assert "\n" not in str(info.value)
+
+
+def test_the_e2e_crc_is_crc_8_autosar_by_two_independent_crc_libraries():
+    """E2E profile 2's CRC is AUTOSAR's Crc_CalculateCRC8H2F (polynomial 0x2F, initial value
+    and final XOR 0xFF: the catalogue's CRC-8/AUTOSAR, check value 0xDF), over bytes 1..n-1
+    and then the DataID. crccheck and fastcrc compute it here for encoded frames of every E2E
+    message; SAE J1850's CRC-8 (polynomial 0x1D) is another CRC, which the DBC's comment
+    named: it gives other bytes for the same frames."""
+    from crccheck.crc import Crc8Autosar, Crc8SaeJ1850
+    import fastcrc
+
+    assert Crc8Autosar.calc(b"123456789") == 0xDF == fastcrc.crc8.autosar(b"123456789")
+    rnd = random.Random(5)
+    differs = 0
+    for spec in CODEC.specs:
+        for _ in range(50):
+            values = {name: rnd.uniform(lo, hi) for name, lo, hi in spec.ranges}
+            data = CODEC.encode(spec.name, values, counter=rnd.randrange(16))
+            covered = data[1:] + bytes((spec.data_id,))
+            assert data[0] == Crc8Autosar.calc(covered) == fastcrc.crc8.autosar(covered)
+            differs += data[0] != Crc8SaeJ1850.calc(covered)
+    assert differs > 0
+    text = dbc.DBC_PATH.read_text(encoding="utf-8")
+    assert "SAE-J1850" not in text and "CRC-8/AUTOSAR" in text
