@@ -51,7 +51,7 @@ import math
 import time
 from dataclasses import dataclass
 from functools import partial
-from typing import Callable
+from typing import Callable, Mapping
 
 import numpy as np
 from scipy.optimize import minimize
@@ -164,13 +164,15 @@ def _run(controller: str, scenario, seed: int, ecu_set: dict):
         return simulate(controller, scenario, seed=seed, ecu_set=ecu_set, plant=TUNE_PLANT)[0]
 
 
-def objective(controller: str, values: dict[str, float], seeds=TUNE_SEEDS) -> float:
+def objective(controller: str, values: dict[str, float], seeds=TUNE_SEEDS,
+              held: Mapping[str, str] | None = None) -> float:
     """J of the module docstring (deg): tracking on 'tune' plus the step's excess response time,
-    on the plant :data:`TUNE_PLANT` (the nominal model, not the bench unit)."""
+    on the plant :data:`TUNE_PLANT` (the nominal model, not the bench unit), with the settings
+    ``held`` (``SECTION.KEY`` -> text, ``--ecu-set``) under the searched ``values``."""
     from bench.scoring import response_limits
     from plant import units
 
-    ecu_set = overrides(values)
+    ecu_set = {**(held or {}), **overrides(values)}
     try:
         calibration.load(overrides=ecu_set)
         js = []
@@ -189,14 +191,15 @@ def objective(controller: str, values: dict[str, float], seeds=TUNE_SEEDS) -> fl
 
 
 def sweep_objective(controller: str, values: dict[str, float], n: int = 20, quantile: str = "median",
-                    seed: int = 101, scenario: str = "tune") -> float:
-    """The median or p95 of J = RMS + 0.25 MAX (deg) over sweep samples 0..n-1 (fast path)."""
+                    seed: int = 101, scenario: str = "tune", held: Mapping[str, str] | None = None) -> float:
+    """The median or p95 of J = RMS + 0.25 MAX (deg) over sweep samples 0..n-1 (fast path),
+    with the settings ``held`` under the searched ``values`` as in :func:`objective`."""
     from bench.sweep import make_tasks, run_task
 
     if quantile not in QUANTILES:
         raise ValueError(f"quantile must be one of {', '.join(QUANTILES)}, got {quantile!r}")
     try:
-        ecu_set = overrides(values)
+        ecu_set = {**(held or {}), **overrides(values)}
         calibration.load(overrides=ecu_set)
         records = []
         for task in make_tasks(n, seed, [controller], [scenario], n, ecu_set=ecu_set):
@@ -278,28 +281,32 @@ def _tune_one(args):
     return tune(*args)
 
 
-def run(controllers: list[str], budget: int, out: str, jobs: int, sweep: dict | None = None) -> list[TuneResult]:
+def run(controllers: list[str], budget: int, out: str, jobs: int, sweep: dict | None = None,
+        held: Mapping[str, str] | None = None) -> list[TuneResult]:
     """Tune and write the calibration. ``sweep``: the keyword arguments of
-    :func:`sweep_objective` (n, quantile, seed, scenario) to tune for a sweep's quantile."""
-    cal = calibration.load()
-    evaluate = None
+    :func:`sweep_objective` (n, quantile, seed, scenario) to tune for a sweep's quantile.
+    ``held``: settings (``SECTION.KEY`` -> text, ``--ecu-set``) applied to the packaged
+    calibration before tuning: held in every evaluation unless searched (a searched one is the
+    search's start), and written into the file."""
+    held = dict(held or {})
+    cal = calibration.load(overrides=held)
     if sweep:
         from bench import fastpath
 
         fastpath.warm_up("etc-bench tune")  # compiled once here; the forked workers inherit it
-        evaluate = partial(sweep_objective, **sweep)
+        evaluate = partial(sweep_objective, **sweep, held=held)
         what = (f"the {sweep['quantile']} of J = RMS + 0.25 MAX over {sweep['n']} sweep variants "
                 f"(seed {sweep['seed']}, scenario '{sweep['scenario']}', fast path)")
     else:
         from bench import runner
 
         runner.compile_node_kernels()       # for the in-process runs; the forked workers inherit them
+        evaluate = partial(objective, held=held)
         what = (f"scenarios 'tune' and 'step', seeds {TUNE_SEEDS}, "
                 f"J = RMS + 0.25 MAX + {STEP_WEIGHT} (step response / time-optimal - 1)")
     print(f"tuning {', '.join(controllers)}: {what}, bounded Nelder-Mead, {budget} evaluations each")
     with process_pool(min(jobs, len(controllers))) as pool:     # (a fork pool starts every worker at once)
-        results = list(pool.map(_tune_one, [(c, budget, cal) + ((evaluate,) if evaluate else ())
-                                            for c in controllers]))
+        results = list(pool.map(_tune_one, [(c, budget, cal, evaluate) for c in controllers]))
     lines = []
     for r in results:
         print(f"{r.controller}: J {r.start_j:.4f} -> {r.best_j:.4f} deg in {r.evaluations} evaluations "
@@ -311,6 +318,8 @@ def run(controllers: list[str], budget: int, out: str, jobs: int, sweep: dict | 
             value = [float(v) for v in text.split(",")] if "," in text else float(text)
             cal[sec][name] = value
         lines.append(f"# {r.controller}: J {r.start_j:.4f} -> {r.best_j:.4f} deg ({r.evaluations} evaluations)")
+    if held:
+        lines.append("# with " + ", ".join(f"--ecu-set {k}={v}" for k, v in held.items()))
     if sweep:
         header = ("# ETC ECU calibration written by `etc-bench tune --sweep` (bench/tune.py): objective\n"
                   f"# {what},\n# bounded Nelder-Mead, {budget} evaluations per controller.\n"

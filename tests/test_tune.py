@@ -155,3 +155,39 @@ def test_every_calibration_the_tuner_can_write_lies_within_the_a2l_limits(contro
     for corner in (1, 2):
         point = {key: bounds[corner - 1] for key, *bounds in space}
         check_limits(calibration.load(overrides=tune.overrides(point)))
+
+
+def test_an_ecu_set_is_held_in_every_evaluation_and_written_into_the_file(tmp_path, monkeypatch, capsys):
+    # `etc-bench tune --ecu-set sbcklf.friction_sign=estimate`: every run of the objective gets the
+    # printed friction sign beside the searched values (the runs are recorded from the forked
+    # worker into a file), and the calibration written carries it and says so in its header
+    from bench.cli import main
+
+    seen = tmp_path / "seen"
+
+    def recorded(controller, scenario, seed, ecu_set):
+        with open(seen, "a") as fh:
+            fh.write(f"{ecu_set.get('sbcklf.friction_sign', '-')} {'sbcklf.fuzzy_k1_peaks' in ecu_set}\n")
+        raise ValueError("not run")                # the objective's penalty: nothing simulated
+
+    monkeypatch.setattr(tune, "_run", recorded)
+    out = tmp_path / "t.toml"
+    assert main(["tune", "--controllers", "sbcklf", "--budget", "6", "--jobs", "1",
+                 "--ecu-set", "sbcklf.friction_sign=estimate", "--out", str(out)]) == 0
+    assert seen.read_text().splitlines() == ["estimate True"] * 6
+    assert calibration.load(out)["sbcklf"]["friction_sign"] == "estimate"
+    assert calibration.load(out)["bc"]["friction_sign"] == "desired"          # only what was set
+    assert "# with --ecu-set sbcklf.friction_sign=estimate" in out.read_text().splitlines()[:6]
+
+
+@pytest.mark.parametrize("setting, needle", [("sbcklf.friction_sign=sometimes", "friction_sign must be one of"),
+                                             ("nope.k1=3", "unknown calibration key 'nope.k1'"),
+                                             ("sbcklf.friction_sign", "expects NAME=VALUE")])
+def test_a_bad_ecu_set_is_one_line_before_any_tuning(tmp_path, capsys, setting, needle):
+    from bench.cli import main
+
+    code = main(["tune", "--controllers", "sbcklf", "--budget", "6", "--ecu-set", setting,
+                 "--out", str(tmp_path / "t.toml")])
+    out, err = capsys.readouterr()
+    assert code == 1 and len(err.splitlines()) == 1 and needle in err, err
+    assert "tuning" not in out and not (tmp_path / "t.toml").exists()

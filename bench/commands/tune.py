@@ -5,8 +5,9 @@ from __future__ import annotations
 import argparse
 
 from bench.names import MAX_VARIANTS, QUANTILES, SWEEP_TESTS
-from dbc.cli import UsageError, check_count, parse_names
-from ecu.control.registry import CONTROLLERS
+from dbc.cli import UsageError, check_count, parse_assignments, parse_names
+from ecu import calibration
+from ecu.control.registry import CONTROLLERS, controller_class
 
 #: ``--sweep``'s variants: their seed and the scenario they are tuned on, unless given.
 SWEEP_SEED, SWEEP_SCENARIO = 101, "tune"
@@ -26,6 +27,9 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--sweep-seed", type=int, default=None, metavar="S", help="with --sweep: the variants' seed "
                    f"(default {SWEEP_SEED})")
     p.add_argument("--sweep-scenario", default=None, metavar="NAME", help=f"with --sweep: default {SWEEP_SCENARIO!r}")
+    p.add_argument("--ecu-set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="a calibration setting to tune with (repeatable): held in every evaluation, "
+                        "or the start of a searched one, and written into the file")
     p.set_defaults(func=_do_tune, outputs={"out": "file"})
 
 
@@ -48,5 +52,12 @@ def _do_tune(args: argparse.Namespace) -> int:
         sweep = {"n": args.sweep, "quantile": args.quantile or "median", "seed": seed, "scenario": scenario}
     elif args.sweep_seed is not None or args.sweep_scenario is not None or args.quantile is not None:
         raise UsageError("--quantile, --sweep-seed and --sweep-scenario need --sweep N")
-    tune.run(names, args.budget, args.out, args.jobs, sweep)
+    held = parse_assignments(args.ecu_set, "--ecu-set")
+    try:
+        cal = calibration.load(overrides=held)
+        for name in names:                    # (a setting no controller accepts: not 400 evaluations of J = 1e3)
+            controller_class(name).check(cal, float(cal["actuator"]["control_period_s"]))
+    except ValueError as exc:
+        raise UsageError(f"--ecu-set: {exc}") from None
+    tune.run(names, args.budget, args.out, args.jobs, sweep, held)
     return 0
