@@ -343,9 +343,9 @@ class SbcklfController(_Backstepping):
     so the bench applies it there (bench.paper.protocol: ``reference_feedforward = "first"``).
     The corrections are the law's documented ones (module docstring: the restored signs,
     friction and detent signs with their boundary layers), where the paper is silent or wrong.
-    The friction sign is a departure from the printed beta of Eq. 9 in Eq. 24, not a detail:
-    with the printed sgn(x2) and these gains sbcklf's RMS doubles on test 1 and test 2
-    (docs/interpretations.md, "The friction's sign").
+    The friction sign is a departure from the printed beta of Eq. 9 in Eq. 24, not a detail
+    (``friction_sign = "estimate"`` is the printed sgn(x2); docs/interpretations.md, "The
+    friction's sign", scores both, each with gains tuned for it).
     """
 
     name = "sbcklf"
