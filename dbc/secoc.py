@@ -190,10 +190,10 @@ class Mac:
         return c.finalize()
 
 
-def uds_secret(key: bytes, vin: str) -> int:
-    """The ECU's SecurityAccess secret: the first 4 bytes (big-endian) of
-    CMAC(K, "ETC-UDS-SA-L1" || VIN)."""
-    return int.from_bytes(Mac(key).tag(b"ETC-UDS-SA-L1" + vin.encode("ascii"))[:4], "big")
+def uds_secret(key: bytes, vin: str) -> bytes:
+    """The ECU's SecurityAccess key K_SA (16 bytes): CMAC(K, "ETC-UDS-SA-L1" || VIN), the
+    AES-128 key of :func:`ecu.diagnostics.uds.security_key`."""
+    return Mac(key).tag(b"ETC-UDS-SA-L1" + vin.encode("ascii"))
 
 
 def epoch_tick(now_s: float) -> int:

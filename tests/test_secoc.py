@@ -388,7 +388,7 @@ def test_uds_secret_is_derived_per_ecu():
     a = secoc.uds_secret(KEY, "1ETCEMU0000000001")
     c = cmac.CMAC(algorithms.AES(KEY))
     c.update(b"ETC-UDS-SA-L1" + b"1ETCEMU0000000001")
-    assert a == int.from_bytes(c.finalize()[:4], "big")
+    assert a == c.finalize() and len(a) == 16
     assert a != secoc.uds_secret(KEY, "1ETCEMU0000000002") != secoc.uds_secret(bytes(16), "1ETCEMU0000000002")
 @pytest.mark.parametrize("prog", ["ecu", "plant"])
 def test_nodes_name_a_missing_key_file_in_one_line(tmp_path, prog):

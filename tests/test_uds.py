@@ -9,6 +9,7 @@ import re
 import threading
 import tomllib
 import uuid
+from pathlib import Path
 
 import can
 import pytest
@@ -20,7 +21,7 @@ from ecu import calibration
 from ecu.diagnostics.dtc import CDTC, TFTOC, dtc_number
 from ecu.node import STATE_LIMP_HOME, STATE_NORMAL, EcuCore, EcuNode
 from ecu.diagnostics.uds import is_valid_response
-from uds_tester import secret_of, SECRET, key_of, nrc, raw, uds_client
+from uds_tester import aes_cmac, secret_of, SECRET, key_of, nrc, raw, uds_client
 
 from plant import units
 from plant.node import PlantFrames, PlantSim
@@ -308,6 +309,26 @@ def unlock(core: EcuCore, now: float = 0.0) -> None:
     assert ask(core, "2702" + f"{key_of(seed):08x}", now) == "6702"
 
 
+def test_the_readmes_security_algo_unlocks_an_ecu_on_the_development_key():
+    # the README's udsoncan security_algo, run as written, against the ECU; and a key sniffed
+    # with one seed is refused for the next seed (the old XOR-and-rotate key gave the secret away)
+    import re
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
+    block = re.search(r"A udsoncan `security_algo` for it:\n\n```python\n(.*?)```", readme, re.S).group(1)
+    names: dict = {}
+    exec(block, names)
+    core = new_core()
+    ask(core, "1003")
+    seed = bytes.fromhex(ask(core, "2701")[4:])
+    sniffed = names["security_algo"](1, seed)
+    assert ask(core, "2702" + sniffed.hex()) == "6702"
+    core = make_core("bc", {"uds.rng_seed": "8"})
+    ask(core, "1003")
+    assert ask(core, "2701")[4:] != seed.hex()
+    assert ask(core, "2702" + sniffed.hex()) == "7f2735"
+
+
 def test_s3_timeout_returns_to_the_default_session_locked():
     core = new_core()
     ask(core, "1003", 0.0)
@@ -352,7 +373,13 @@ def test_seed_rules():
     for c in (a, b):
         c.diag_request(b"\x10\x03", 0)
     assert a.diag_request(b"\x27\x01", 0) == b.diag_request(b"\x27\x01", 0)   # seeded per start
-    assert key_of(0x12345678, 0x5A3C96E1) == 0x04604CA4          # the README's algorithm
+    # the README's algorithm on RFC 4493's key (2.4, Example 2's key): the tester's CMAC gives
+    # the RFC's tag of its 16-byte message, and a key is the first 4 bytes of the tag of the seed
+    rfc_key = bytes.fromhex("2b7e151628aed2a6abf7158809cf4f3c")
+    assert aes_cmac(rfc_key, bytes.fromhex("6bc1bee22e409f96e93d7e117393172a")) == bytes.fromhex(
+        "070a16b46b4d4144f79bdd9dd04a287c")
+    assert key_of(0x12345678, rfc_key) == int.from_bytes(aes_cmac(rfc_key, b"\x12\x34\x56\x78")[:4], "big")
+    assert len(SECRET) == 16
     assert ask(core, "1003") and ask(core, "2701")[:4] == "6701"
     assert SECRET != secret_of(vin="1ETCEMU0000000002")          # per ECU (VIN), per key
 

@@ -3,8 +3,8 @@
 The DID codecs and the key algorithm are written here from the README's description of the
 ECU's identifiers and of SecurityAccess level 1, not imported from the ECU, so the tests check
 the ECU against its documentation. The secret is that of an ECU on the bench's development key
-(README: the first 4 bytes of AES-CMAC(key, "ETC-UDS-SA-L1" || VIN), computed here with the
-crypto library directly).
+(README: K_SA = AES-CMAC(key, "ETC-UDS-SA-L1" || VIN); the key of a seed the first 4 bytes of
+AES-CMAC(K_SA, seed), both computed here with the crypto library directly).
 """
 
 from __future__ import annotations
@@ -25,19 +25,23 @@ DEV_KEY = b"ETC-BENCH-DEVKEY"          # README: the documented development key
 VIN = "1ETCEMU0000000001"
 
 
-def secret_of(key: bytes = DEV_KEY, vin: str = VIN) -> int:
+def aes_cmac(key: bytes, data: bytes) -> bytes:
+    """AES-128-CMAC (RFC 4493), the crypto library's."""
     c = cmac.CMAC(algorithms.AES(key))
-    c.update(b"ETC-UDS-SA-L1" + vin.encode("ascii"))
-    return int.from_bytes(c.finalize()[:4], "big")
+    c.update(data)
+    return c.finalize()
+
+
+def secret_of(key: bytes = DEV_KEY, vin: str = VIN) -> bytes:
+    return aes_cmac(key, b"ETC-UDS-SA-L1" + vin.encode("ascii"))
 
 
 SECRET = secret_of()
 
 
-def key_of(seed: int, secret: int = SECRET) -> int:
-    """README: key = ROTL32(seed XOR secret, 7)."""
-    x = (seed ^ secret) & 0xFFFFFFFF
-    return ((x << 7) | (x >> 25)) & 0xFFFFFFFF
+def key_of(seed: int, secret: bytes = SECRET) -> int:
+    """README: key = the first 4 bytes of AES-CMAC(K_SA, seed), big-endian."""
+    return int.from_bytes(aes_cmac(secret, seed.to_bytes(4, "big"))[:4], "big")
 
 
 def security_algo(level, seed, params=None):

@@ -75,12 +75,14 @@ delay), 0x37 requiredTimeDelayNotExpired (requestSeed during the delay).
 **Security access, level 1.** The seed is 4 random bytes from a PRNG seeded once per ECU start
 (``[uds] rng_seed``; 0 seeds it from the operating system). The key is::
 
-    key = ROTL32(seed XOR secret, 7)        (32-bit, big-endian on the wire)
+    key = AES-128-CMAC(K_SA, seed)[0:4]      (RFC 4493; seed and key 32-bit, big-endian on the wire)
 
-with ``secret`` the ECU's own 32-bit secret, derived from its SecOC key and VIN
-(:func:`dbc.secoc.uds_secret`; ``EcuCore(uds_secret=...)``): every ECU provisioned with its
-own key has its own secret, and none is in the repository (``[uds] security_secret`` is
-refused). An unlocked ECU answers a
+with ``K_SA`` the ECU's own 16-byte secret, derived from its SecOC key and VIN
+(:func:`dbc.secoc.uds_secret`: CMAC(K, "ETC-UDS-SA-L1" || VIN); ``EcuCore(uds_secret=...)``):
+every ECU provisioned with its own key has its own secret, and none is in the repository
+(``[uds] security_secret`` is refused). A seed and key seen on the bus give nothing of K_SA
+(a key derivation that an observed pair inverts, XOR and rotate as many ECUs once had, gives
+the secret away with the first unlock a sniffer sees). An unlocked ECU answers a
 requestSeed with the seed 00 00 00 00. A wrong key counts an attempt; the ``max_attempts``-th
 (default 3) answers 0x36 and starts a delay of ``security_delay_s`` (default 10 s) during which
 requestSeed answers 0x37; after it the count starts again. The count survives an ECUReset (and
@@ -110,6 +112,9 @@ import random
 import struct
 from dataclasses import dataclass
 from typing import Any, Callable, Mapping
+
+from cryptography.hazmat.primitives import cmac
+from cryptography.hazmat.primitives.ciphers import algorithms
 
 from ecu.calibration import check_can_ids, whole_number
 from ecu.diagnostics.dtc import AVAILABILITY_MASK, DTC_FORMAT, DtcMemory
@@ -177,18 +182,12 @@ MAX_DIDS = 16
 DID_ACTIVE_SESSION = 0xF186
 
 
-def rotl32(x: int, n: int) -> int:
-    x &= 0xFFFFFFFF
-    return ((x << n) | (x >> (32 - n))) & 0xFFFFFFFF
-
-
-def security_key(seed: int, secret: int) -> int:
-    """The level-1 key of a 32-bit seed: ROTL32(seed XOR secret, 7).
-
-    >>> hex(security_key(0x12345678, 0x11223344))
-    '0x8b329e01'
-    """
-    return rotl32(seed ^ secret, 7)
+def security_key(seed: int, secret: bytes) -> int:
+    """The level-1 key of a 32-bit seed: the first 4 bytes (big-endian) of AES-128-CMAC (RFC
+    4493) under the ECU's 16-byte secret K_SA over the seed's 4 bytes (big-endian)."""
+    c = cmac.CMAC(algorithms.AES(secret))
+    c.update(seed.to_bytes(4, "big"))
+    return int.from_bytes(c.finalize()[:4], "big")
 
 
 @dataclass(frozen=True)
@@ -225,7 +224,7 @@ class UdsConfig:
     p2_ms: int = 50
     p2_star_ms: int = 5000
     s3_timeout_s: float = 5.0
-    security_secret: int = 0          # set by the ECU from its key (dbc.secoc.uds_secret)
+    security_secret: bytes = bytes(16)   # K_SA, set by the ECU from its key (dbc.secoc.uds_secret)
     max_attempts: int = 3
     security_delay_s: float = 10.0
     rng_seed: int = 0
@@ -259,7 +258,7 @@ class UdsConfig:
                          (not cfg.security_delay_s >= 0, f"uds.security_delay_s must be 0 s or more, got {cfg.security_delay_s:g}"),
                          (cfg.tx_padding is not None and cfg.tx_padding > 0xFF,
                           f"uds.tx_padding must be a byte (0..0xFF; negative: no padding), got {cfg.tx_padding}"),
-                         (not 0 <= cfg.security_secret <= 0xFFFFFFFF, "the SecurityAccess secret must be 32 bits")):
+                         (len(cfg.security_secret) != 16, "the SecurityAccess secret must be 16 bytes (an AES-128 key)")):
             if bad:
                 raise ValueError(f"calibration [uds]: {why}")
         return cfg

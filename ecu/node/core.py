@@ -183,7 +183,7 @@ class EcuCore:
 
     def __init__(self, codec: Codec, cal: Calibration, controller: Controller,
                  faults: Faults | None = None, dtcs: dtc.DtcMemory | None = None,
-                 secoc: sec.Endpoint | None = None, uds_secret: int | None = None,
+                 secoc: sec.Endpoint | None = None, uds_secret: bytes | None = None,
                  injections: tuple[Injection, ...] | list[Injection] = ()):
         self.codec = codec
         self.secoc = secoc
