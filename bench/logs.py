@@ -171,8 +171,11 @@ class LogFrames:
     truncated or broke off, ``lost`` is the number of objects its header lists that were not read
     (the frames after the cut). An .asc log whose last line is not ``End TriggerBlock`` (which
     its writer, python-can's or CANoe's, puts there as it closes the file) was cut too
-    (``unended``), how much is unknown; a candump .log cut at a line end cannot tell. UsageError
-    for a file python-can cannot open."""
+    (``unended``), how much is unknown; so was a BLF file whose header lists no object while
+    frames were read: python-can's writer (and so the nodes') puts the count and the size into
+    the header only as it closes the file, so a writer killed or stopped by a full disk leaves
+    the header it began with. A candump .log cut at a line end cannot tell. UsageError for a
+    file python-can cannot open."""
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
@@ -180,7 +183,8 @@ class LogFrames:
         self.unreadable = 0
         self.truncated = False
         self.lost = 0
-        self.unended = False                # an .asc log without its End TriggerBlock
+        self.unended = False                # an .asc log without its End TriggerBlock, a BLF
+                                            # file whose header its writer never completed
         self.error: str | None = None       # the first reason a frame could not be read
         if self.path.is_dir():              # (python-can: 'No read support for unknown log format ""')
             raise UsageError(f"cannot read log {self.path}: it is a directory")
@@ -236,8 +240,16 @@ class LogFrames:
             return
         listed, size = reader.object_count, reader.file_size
         self.truncated = bool(size) and self.path.stat().st_size < size
+        self.unended = not listed and self.frames > 0      # the header the writer began with
         if (self.truncated or self.unreadable) and listed > self.frames:
             self.lost = listed - self.frames
+
+
+def unended_why(path: str | Path) -> str:
+    """What says that a log's writer never closed it (:attr:`LogFrames.unended`), for a warning."""
+    if Path(path).suffix.lower() == ".blf":
+        return "its header lists no object (its writer never closed it)"
+    return "no 'End TriggerBlock' at its end (its writer never closed it)"
 
 
 def demand_deg(app1_V) -> np.ndarray:

@@ -74,7 +74,8 @@ class PeriodsReport:
     rows: tuple[IdTiming, ...]     # ordered by identifier
     unreadable: int = 0            # malformed lines (or a corrupt object) skipped
     lost: int = 0                  # frames a truncated BLF file lacks (its header's count)
-    unended: bool = False          # an .asc log without its End TriggerBlock: cut, how much unknown
+    unended: bool = False          # an .asc log without its End TriggerBlock, a BLF file whose header
+                                   # lists no object: cut, how much unknown
 
     @property
     def load_pct(self) -> float:
@@ -200,7 +201,8 @@ def format_periods(report: PeriodsReport) -> str:
     if r.lost:
         lines.append(f"truncated: {r.lost} frames its header lists are missing (not in the report)")
     if r.unended:
-        lines.append("cut: no 'End TriggerBlock' at its end (its writer never closed it): frames after the cut "
-                     "are not in the report")
+        from bench.logs import unended_why
+
+        lines.append(f"cut: {unended_why(r.path)}: frames after the cut are not in the report")
     return "\n".join(lines)
 

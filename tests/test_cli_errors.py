@@ -1256,6 +1256,30 @@ def test_an_asc_log_cut_at_a_line_end_is_said_to_be_cut(capsys, tmp_path):
         assert (needle in capsys.readouterr().out) == warned
 
 
+def test_a_blf_log_whose_writer_never_closed_it_is_said_to_be_cut(capsys, tmp_path):
+    # python-can's BLF writer puts the object count and the file size into the header only as
+    # it closes the file: a node killed, or stopped by a full disk (etc-bench run --out on a full
+    # file system kept LABEL.failed.blf), leaves a header that lists no object, and analyze
+    # scored the frames before the cut as the whole run and said nothing
+    whole = scorable_log(tmp_path / "whole.blf")
+    cut = tmp_path / "cut.blf"
+    writer = can.BLFWriter(str(tmp_path / "open.blf"), max_container_size=4096)
+    for msg in list(can.LogReader(str(whole)))[:1200]:
+        writer.on_message_received(msg)
+    writer.file.flush()
+    cut.write_bytes((tmp_path / "open.blf").read_bytes())    # what a kill leaves
+    writer.stop()
+    assert can.BLFReader(str(cut)).object_count == 0
+    from bench.cli import main
+
+    needle = "cut: its header lists no object (its writer never closed it)"
+    for log, warned in ((whole, False), (tmp_path / "open.blf", False), (cut, True)):
+        rc, err = bench_main(capsys, "analyze", str(log))
+        assert rc == 0 and (f"warning: {log}: {needle}" in err) == warned, err
+        assert main(["periods", str(log)]) == 0
+        assert (needle in capsys.readouterr().out) == warned
+
+
 def test_decode_writes_only_the_mf4_file_it_names(capsys, tmp_path):
     # asammdf saves under the .mf4 suffix whatever -o says: decode -o out.blf wrote out.mf4
     # (over any file of that name) and printed "out.blf: N channels", a file that did not exist

@@ -139,7 +139,9 @@ def check_losses(run, log, max_missing_pct: float = MAX_MISSING_PCT) -> None:
               f"frames its header lists are missing, about {run.cut_steps} steps after the cut",
               file=sys.stderr)
     if bad.get("unended"):
-        print(f"{PROG}: warning: {log}: cut: no 'End TriggerBlock' at its end (its writer never closed it); "
+        from bench.logs import unended_why
+
+        print(f"{PROG}: warning: {log}: cut: {unended_why(log)}; "
               "the steps after the cut are unknown and not counted as missing", file=sys.stderr)
     if bad.get("out_of_order"):
         print(f"{PROG}: warning: {log}: {bad['out_of_order']} frames out of order (timestamps more than "
