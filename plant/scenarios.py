@@ -161,8 +161,12 @@ def from_csv(path: str | Path) -> Scenario:
     """A pedal replay from a CSV file (see the module docstring for the columns)."""
     path = Path(path)
     try:
-        with open(path, newline="") as fh:
-            rows = list(csv.DictReader(fh))
+        # utf-8-sig: a spreadsheet's "CSV UTF-8" begins with a byte order mark, which would
+        # otherwise be part of the first column's name
+        with open(path, newline="", encoding="utf-8-sig") as fh:
+            reader = csv.DictReader(fh)
+            rows = list(reader)
+            header = reader.fieldnames or []
     except FileNotFoundError:
         raise ScenarioError(f"scenario file not found: {path}") from None
     except (OSError, UnicodeDecodeError, csv.Error) as exc:
@@ -182,6 +186,10 @@ def from_csv(path: str | Path) -> Scenario:
     (col, to_deg), = given
     times, values = [], []
     for line, row in enumerate(rows, start=2):
+        if None in row:                   # more fields than the header (a decimal comma?): csv
+            raise ScenarioError(          # would drop the extra ones without a word
+                f"{path}:{line}: {len(header) + len(row[None])} fields, the header has {len(header)} "
+                "(a decimal comma? the separator is ',' and the decimal point '.')")
         try:
             t, v = float(row["time_s"]), float(row[col])
         except (TypeError, ValueError):

@@ -791,6 +791,24 @@ def test_missing_and_malformed_csv(tmp_path, here):
     assert from_csv(tmp_path / "ends.csv").duration_s == 1.0
 
 
+def test_a_csv_row_with_more_fields_than_the_header_is_refused_and_a_bom_is_no_column(tmp_path, here):
+    # a row wider than the header (a decimal comma: "0,0,5" for time 0, pedal 0.5) was read as
+    # its first fields, the rest dropped: the replay drove pedal 0 without a word
+    from plant.scenarios import ScenarioError, from_csv
+
+    wide = tmp_path / "wide.csv"
+    wide.write_text("time_s,pedal\n0,0,5\n1,0,7\n")
+    with pytest.raises(ScenarioError, match=re.escape("wide.csv:2: 3 fields, the header has 2")):
+        from_csv(wide)
+    assert_one_line_error(here("plant", *fresh_bus(), "--scenario", str(wide)), "wide.csv:2: 3 fields")
+    # a spreadsheet's "CSV UTF-8" begins with a byte order mark: its first column was
+    # "\ufefftime_s", refused as "no time_s column (found: pedal, time_s)"
+    bom = tmp_path / "bom.csv"
+    bom.write_bytes("time_s,pedal\r\n0,0.25\r\n2,0.5\r\n".encode("utf-8-sig"))
+    replay = from_csv(bom)
+    assert replay.duration_s == 2.0
+
+
 def test_a_calibration_file_is_the_packaged_ones_shape(tmp_path, here):
     from ecu import calibration
 
