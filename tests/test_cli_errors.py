@@ -1315,6 +1315,37 @@ def test_decode_writes_only_the_mf4_file_it_names(capsys, tmp_path):
     assert rc == 0 and (tmp_path / "run-decoded.mf4").stat().st_size > 0
 
 
+def test_decode_that_cannot_finish_its_output_leaves_the_earlier_one_whole(capsys, tmp_path, monkeypatch):
+    # asammdf saved straight into --output: a full disk (or a Ctrl-C during a long save) left
+    # half an MDF4 file there, over the earlier decode, and the error blamed the input
+    # ("cannot decode run.mf4: No space left on device")
+    import errno
+
+    asammdf = pytest.importorskip("asammdf")
+    mf4 = scorable_log(tmp_path / "run.mf4", 200)
+    out = tmp_path / "run-decoded.mf4"
+    out.write_bytes(b"the earlier decode")
+    save = asammdf.MDF.save
+
+    def full_disk(self, dst, *args, **kwargs):
+        Path(dst).write_bytes(b"half an MDF4 file")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    for failure in (full_disk, lambda *a, **k: (_ for _ in ()).throw(KeyboardInterrupt())):
+        monkeypatch.setattr(asammdf.MDF, "save", failure)
+        rc, err = bench_main(capsys, "decode", str(mf4))
+        assert out.read_bytes() == b"the earlier decode"
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["run-decoded.mf4", "run.mf4"]
+        if failure is full_disk:
+            assert_one_line(rc, err, f"cannot write {out}: No space left on device")
+        else:
+            assert rc == 130
+    monkeypatch.setattr(asammdf.MDF, "save", save)
+    rc, err = bench_main(capsys, "decode", str(mf4))
+    assert rc == 0 and out.read_bytes()[:3] == b"MDF"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run-decoded.mf4", "run.mf4"]
+
+
 def test_decode_of_an_mf4_without_bus_frames_is_an_error_and_writes_nothing(capsys, tmp_path):
     # decode of a decoded file (physical signals, no CAN frames) wrote an MDF4 of 0 channels,
     # over the -o file if there was one, and exit 0

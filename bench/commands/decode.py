@@ -41,8 +41,10 @@ def _do_decode(args: argparse.Namespace) -> int:
             decoded = mdf.extract_bus_logging({"CAN": [(str(db_path), 0)]})
             n = sum(len(g.channels) for g in decoded.groups)
             if n:
-                decoded.save(str(out), overwrite=True)
+                _save(decoded, out)
             decoded.close()
+    except UsageError:
+        raise
     except OSError as exc:
         raise UsageError(f"cannot decode {src}: {exc.strerror or exc}") from None
     except Exception as exc:                   # asammdf raises plain exceptions for a bad file
@@ -52,3 +54,38 @@ def _do_decode(args: argparse.Namespace) -> int:
                          f"{db_path.name}'s CAN frames, as ecu/plant --log FILE.mf4 records them); nothing written")
     print(f"{out}: {n} channels, physical signals of {db_path.name}")
     return 0
+
+
+def _save(decoded, out) -> None:
+    """``decoded.save`` into a temporary .mf4 beside ``out`` (asammdf keeps only the suffix .mf4),
+    renamed over it once whole: a full disk or a Ctrl-C during a long save leaves no half file
+    and an earlier ``out`` as it was (UsageError naming ``out`` for a write that failed)."""
+    import contextlib
+    import errno
+    import os
+    import tempfile
+
+    from dbc.cli import current_umask
+
+    try:
+        fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.stem}.", suffix=".mf4")
+    except OSError as exc:                         # a writable file in a folder that takes no new
+        if exc.errno not in (errno.EACCES, errno.EPERM, errno.EROFS):      # file: in place
+            raise UsageError(f"cannot write {out}: {exc.strerror or exc}") from None
+        try:
+            decoded.save(str(out), overwrite=True)
+        except OSError as exc:
+            raise UsageError(f"cannot write {out}: {exc.strerror or exc}") from None
+        return
+    os.close(fd)
+    try:
+        with contextlib.suppress(OSError):         # the mode a new file gets, or the old file's
+            os.chmod(tmp, out.stat().st_mode & 0o7777 if out.exists() else 0o666 & ~current_umask())
+        try:
+            decoded.save(tmp, overwrite=True)
+        except OSError as exc:
+            raise UsageError(f"cannot write {out}: {exc.strerror or exc}") from None
+        os.replace(tmp, out)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
