@@ -98,18 +98,47 @@ class Recorder:
                 made.unlink()
 
     def record(self, msg: can.Message) -> None:
-        """Write one frame (set ``msg.is_rx = False`` on frames the node sent itself)."""
-        self.writer.on_message_received(msg)
+        """Write one frame (set ``msg.is_rx = False`` on frames the node sent itself). A write
+        that fails (a full disk, an I/O error) is a :class:`BusError` naming the log: the node
+        stops, the frames written before kept."""
+        try:
+            self.writer.on_message_received(msg)
+        except OSError as exc:
+            self.failed = exc
+            raise self._write_error(exc) from None
         self.count += 1
 
+    failed: OSError | None = None      # the write that failed (record): stop() then only closes
+
+    def _write_error(self, exc: OSError) -> BusError:
+        kept = self.spool or self.path
+        return BusError(f"cannot write log {self.path}: {exc.strerror or reason(exc)} "
+                        f"(the frames before it are in {kept}, cut)")
+
     def stop(self) -> None:
-        """Close the log (once; later calls do nothing); for an .mf4 one, convert the spool."""
+        """Close the log (once; later calls do nothing); for an .mf4 one, convert the spool. A
+        close that cannot write (a full disk) is a :class:`BusError` naming the log, and so is
+        one after :meth:`record` failed only where it was not said already (the node's error
+        is that one)."""
         if self.writer is not None:
             writer, self.writer = self.writer, None
             try:
                 writer.stop()
+            except OSError as exc:
+                with contextlib.suppress(OSError):          # (the descriptor closed all the same)
+                    writer.file.close()
+                if self._mf4 is not None:
+                    with contextlib.suppress(Exception):
+                        self._mf4.stop()
+                    self._mf4 = None
+                if self.failed is None:
+                    self.failed = exc
+                    raise self._write_error(exc) from None
+                return
             finally:
                 self._lock.close()            # (the spool's: no other writer of it meanwhile)
+            if self.failed is not None:
+                return
             if self._mf4 is not None:
                 mf4, self._mf4 = self._mf4, None
                 if self._notice is not None:          # (seconds for a long run: say why it waits)

@@ -1113,6 +1113,28 @@ def test_signals_end_both_nodes_cleanly_with_logs_flushed(tmp_path, sig, reap):
     assert len(read_log(plant_log)) > 100
 
 
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs Linux's /dev/full")
+def test_a_log_the_disk_cannot_take_is_a_one_line_error_not_a_traceback(tmp_path, reap, forked):
+    # a full disk under a node's --log (/dev/full: every write ENOSPC) ended the node with two
+    # chained tracebacks: python-can's writer raised OSError in record() during the run, and
+    # again as the ExitStack closed it (BLFWriter.stop seeks to write the header)
+    bus = fresh_bus()
+    plant_log = tmp_path / "plant.blf"
+    plant_log.symlink_to("/dev/full")
+    ecu = reap(subprocess.Popen([sys.executable, "-m", "ecu", *bus, "--set", "safety.tps_deadline=backstop"],
+                                stderr=subprocess.PIPE, text=True))
+    assert ecu.stderr.readline().startswith("ecu: controller")
+    proc = forked("plant", *bus, "--scenario", "step", "--log", str(plant_log))
+    assert_one_line_error(proc, f"cannot write log {plant_log}: No space left on device")
+    ecu.send_signal(signal.SIGTERM)
+    assert ecu.wait(30) == 0
+    # a log whose last frames fail only as it is closed (an ECU that stops): its one line too
+    ecu_log = tmp_path / "ecu.asc"
+    ecu_log.symlink_to("/dev/full")
+    proc = forked("ecu", *fresh_bus(), "--log", str(ecu_log), "--peer-timeout", "0.5")
+    assert_one_line_error(proc, f"cannot write log {ecu_log}: No space left on device")
+
+
 def test_analyze_bad_input_is_one_line(tmp_path, here):
     assert_one_line_error(here("bench", "analyze", str(tmp_path / "none.blf")), "log file not found")
     empty = tmp_path / "empty.asc"
