@@ -928,6 +928,16 @@ def test_a_control_period_that_is_not_positive_is_a_one_line_error(here):
                           "the control period (actuator.control_period_s) must be a positive number of seconds")
 
 
+def test_a_control_period_far_too_long_is_a_one_line_error_not_a_memory_error(here):
+    # --set actuator.control_period_s=10 with a KLF controller: its random walk per step spanned
+    # 1e11 cells, and the filter's kernel buffer (860 GiB) was a numpy MemoryError traceback,
+    # before the check that the pedal period is at least the control period (pid's one line)
+    for controller in ("sbcklf", "sbcklf-ma"):
+        assert_one_line_error(here("ecu", *fresh_bus(), "--controller", controller,
+                                   "--set", "actuator.control_period_s=10"),
+                              "is wider than its whole travel")
+
+
 def test_an_e2e_state_machine_calibration_the_prs_forbids_is_a_one_line_error(here):
     # [safety] e2e_*: min_ok + max_error of a state at most the window (ecu/calibration.toml);
     # the ECU stops before it is on the bus

@@ -252,6 +252,10 @@ def klf_constants(config: KLFConfig) -> tuple[np.ndarray, np.ndarray]:
     diffusion = matched if config.diffusion_deg is None else math.radians(config.diffusion_deg)
     # per-step variance of the walk in cells^2, split into n_fold [a, 1-2a, a] stages
     var_cells = (diffusion / w) ** 2
+    if not var_cells <= n_cells ** 2:   # (a period of seconds: 1e11 cells, a kernel of hundreds of GiB)
+        raise ValueError(f"the KLF's random walk per step ({math.degrees(diffusion):.3g} deg RMS) is wider than its "
+                         f"whole travel ({config.travel_max_deg - config.travel_min_deg:g} deg): the control "
+                         f"period (actuator.control_period_s, {config.dt:g} s) or the accel_psd is far too large")
     n_fold = max(1, math.ceil(var_cells / _STAGE_VAR_MAX - 1e-12))
     k.N, k.n_cells, k.top, k.half = N, n_cells, n_cells - N, 0.5 * (N - 1)
     k.n_fold, k.L, k.var_cells = n_fold, 2 * n_fold + 2, var_cells   # taps: [1-f, f] * the walk
