@@ -1145,6 +1145,23 @@ def test_a_log_the_disk_cannot_take_is_a_one_line_error_not_a_traceback(tmp_path
     assert_one_line_error(proc, f"cannot write log {ecu_log}: No space left on device")
 
 
+def test_a_dtc_memory_the_disk_cannot_take_at_the_exit_is_a_non_zero_exit(tmp_path, here, monkeypatch):
+    # --dtc-file on a full disk: the last write, at the exit, failed with a line like the ones
+    # during the run and exit 0, the DTC memory of the run lost (--save-calibration's is exit 1)
+    import errno
+
+    from ecu.diagnostics import dtc
+
+    def full(image, path):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(dtc, "save", full)
+    memory = tmp_path / "dtc.json"
+    proc = here("ecu", *fresh_bus(), "--dtc-file", str(memory), "--peer-timeout", "0.3")
+    assert_one_line_error(proc, f"cannot write DTC memory {memory}: No space left on device; "
+                                "this run's DTC memory is not saved")
+
+
 def test_analyze_bad_input_is_one_line(tmp_path, here):
     assert_one_line_error(here("bench", "analyze", str(tmp_path / "none.blf")), "log file not found")
     empty = tmp_path / "empty.asc"

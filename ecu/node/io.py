@@ -422,29 +422,40 @@ class EcuNode:
             core.uds.hold_s3(now)                      # ... and not while a transfer is under way
         core.faults.isotp = diag.errors
 
-    def _save_nvm(self, now: float, force: bool = False) -> None:
+    def _save_nvm(self, now: float, force: bool = False, final: bool = False) -> OSError | None:
+        """Write the fault memory when it changed (at most every NVM_INTERVAL_S unless asked):
+        a write that fails is a line on stderr and the ECU runs on; the ``final`` one (at the
+        exit) is returned instead, for :meth:`close` to make it the exit's error."""
         core = self.core
         if self.dtc_file is None:
-            return
+            return None
         rev = core.dtcs.stored_revision
         if not force:
             if rev == self._nvm_revision and not core.nvm_request:
-                return
+                return None
             if not core.nvm_request and now - self._nvm_saved_s < self.NVM_INTERVAL_S:
-                return
+                return None
+        failed = None
         try:
             dtc.save(core.nvm_image(), self.dtc_file)
         except OSError as exc:
-            log.error("cannot write DTC memory %s: %s", self.dtc_file, exc)
+            failed = exc
+            if not final:
+                log.error("cannot write DTC memory %s: %s", self.dtc_file, exc)
         self._nvm_revision = rev
         self._nvm_saved_s = now
         core.nvm_request = False
+        return failed
 
     def close(self) -> None:
         """Write the fault memory one last time and end the controller builder's worker (the
-        CLI calls this on exit and on signals)."""
-        self._save_nvm(time.monotonic(), force=True)
+        CLI calls this on exit and on signals). A last write that fails is a UsageError: the
+        exit says the DTC memory is lost, with its code (as --save-calibration's does)."""
+        failed = self._save_nvm(time.monotonic(), force=True, final=True)
         self.core.builder.close()
+        if failed is not None:
+            raise UsageError(f"cannot write DTC memory {self.dtc_file}: {failed.strerror or failed}; "
+                             "this run's DTC memory is not saved")
 
     def _send_raw(self, out: can.Message) -> None:
         out.timestamp = time.time()
