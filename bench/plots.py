@@ -22,6 +22,7 @@ import numpy as np  # noqa: E402
 
 from bench.paper import paper  # noqa: E402
 from bench.report import ORDER  # noqa: E402
+from dbc.cli import save_figure  # noqa: E402
 
 TITLES = {"sbcklf": "SBCKLF (the paper's)", "sbcklf-ma": "SBCKLF with the model-aided KLF (this project's variant)",
           "kf-stbc": "Kalman filter + self-tuning backstepping",
@@ -62,8 +63,10 @@ def run_figure(record: dict, run, path: Path) -> None:
                  f"{vs_demand}\n(noise {record['noise']} {record['noise_level_deg']:.2f} deg RMS, seed {record['seed']})",
                  fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    try:
+        save_figure(fig, path, dpi=110)
+    finally:
+        plt.close(fig)
 
 
 def fuzzy_surfaces(cal, path: Path) -> None:
@@ -82,8 +85,10 @@ def fuzzy_surfaces(cal, path: Path) -> None:
         ax.set_title(f"{label}(e1, de1)")
     fig.suptitle("Fuzzy self-tuning surfaces of SBCKLF (Tables 2-3, Eq. 37; calibration [sbcklf])", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    try:
+        save_figure(fig, path, dpi=110)
+    finally:
+        plt.close(fig)
 
 
 def noise_density(errors_deg: np.ndarray, model, path: Path) -> None:
@@ -115,8 +120,10 @@ def noise_density(errors_deg: np.ndarray, model, path: Path) -> None:
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    try:
+        save_figure(fig, path, dpi=110)
+    finally:
+        plt.close(fig)
 
 
 def overview(records: list[dict], path: Path) -> bool:
@@ -152,6 +159,8 @@ def overview(records: list[dict], path: Path) -> bool:
              "black marks the paper (Table\u00a04)")
     fig.suptitle(textwrap.fill(title, width=75 * len(tests)), fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    try:
+        save_figure(fig, path, dpi=110)
+    finally:
+        plt.close(fig)
     return True

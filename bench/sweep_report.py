@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.report import ORDER
-from dbc.cli import write_file
+from dbc.cli import save_figure, write_file
 
 METRICS = (("rms_deg", "RMS"), ("max_deg", "MAX"), ("sseb_deg", "SSEB"))
 #: The table's columns: the ECU-target metrics, then RMS and MAX against the driver's demand.
@@ -135,8 +135,10 @@ def box_plots(records: list[dict], out: Path) -> list[Path]:
                      f"5-95 %, dots beyond)", fontsize=10)
         fig.tight_layout()
         path = box_path(out, test)
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
+        try:
+            save_figure(fig, path, dpi=110)
+        finally:
+            plt.close(fig)
         paths.append(path)
     return paths
 

@@ -284,6 +284,39 @@ def write_file(path: str | Path, text: str) -> None:
         out.write(text)
 
 
+def save_figure(fig, path: str | Path, **kwargs) -> None:
+    """``fig.savefig(path, **kwargs)`` (matplotlib) as :func:`write_file` writes text: into a
+    temporary file of the same suffix beside ``path``, renamed over it once whole, so a full disk
+    or a Ctrl-C leaves no half a figure and an earlier one as it was (in place where the folder
+    takes no new file); a write that fails is a UsageError naming ``path``, not a traceback
+    from the image library."""
+    import errno
+    import tempfile
+
+    path = Path(path)
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
+    except OSError as exc:
+        if exc.errno not in (errno.EACCES, errno.EPERM, errno.EROFS):
+            raise UsageError(f"cannot write {path}: {exc.strerror or exc}") from None
+        tmp = None
+    try:
+        if tmp is None:
+            fig.savefig(path, **kwargs)
+            return
+        os.close(fd)
+        with contextlib.suppress(OSError):
+            os.chmod(tmp, 0o666 & ~current_umask())
+        fig.savefig(tmp, **kwargs)
+        os.replace(tmp, path)
+    except OSError as exc:
+        raise UsageError(f"cannot write {path}: {exc.strerror or exc}") from None
+    finally:
+        if tmp is not None:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+
+
 def _replaced(path: Path, text: str, mode: int) -> bool:
     """``text`` into a temporary file beside ``path`` (``mode`` best effort: vfat, some CIFS
     mounts refuse it) renamed over it; False, nothing written, where the folder takes no new

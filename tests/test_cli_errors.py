@@ -1529,6 +1529,36 @@ def test_an_output_file_is_never_left_half_written(tmp_path, monkeypatch):
     assert got == ["through the pipe"] and fifo.is_fifo()
 
 
+def test_a_figure_the_disk_cannot_take_is_one_line_and_leaves_the_earlier_one(tmp_path, monkeypatch):
+    # etc-bench sweep --out on a full disk: sweep.json and table.txt were written, then the box
+    # plot's savefig was a 60-line traceback out of PIL, half a PNG left (the experiment's
+    # figures alike)
+    import errno
+
+    import matplotlib.figure
+
+    from bench import plots
+    from dbc.cli import UsageError
+    from ecu import calibration
+
+    png = tmp_path / "fuzzy-surfaces.png"
+    png.write_bytes(b"the earlier figure")
+    savefig = matplotlib.figure.Figure.savefig
+
+    def full_disk(self, fname, *args, **kwargs):
+        Path(fname).write_bytes(b"half a PNG")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", full_disk)
+    with pytest.raises(UsageError, match=re.escape(f"cannot write {png}: No space left on device")):
+        plots.fuzzy_surfaces(calibration.load(), png)
+    assert png.read_bytes() == b"the earlier figure"
+    assert [p.name for p in tmp_path.iterdir()] == ["fuzzy-surfaces.png"]
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", savefig)
+    plots.fuzzy_surfaces(calibration.load(), png)
+    assert png.read_bytes()[:4] == b"\x89PNG" and [p.name for p in tmp_path.iterdir()] == ["fuzzy-surfaces.png"]
+
+
 def test_an_output_file_in_a_folder_that_takes_no_new_file_is_written_in_place(tmp_path, monkeypatch):
     # a writable file in a read-only folder (which check_writable accepts): the atomic write's
     # temporary file cannot be made there, so the file is written in place
