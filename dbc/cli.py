@@ -257,6 +257,20 @@ def why_not_a_folder(folder: str | Path, exc: OSError) -> str:
 
 
 def write_file(path: str | Path, text: str) -> None:
+    """Write ``text`` to ``path`` (see :func:`_write_file`). A failure is the OSError of its kind
+    with ``path`` as its file name (not the temporary file's) and marked as a write (the
+    attribute ``written_by_write_file``), which :func:`run_main` makes the one-line error
+    ``cannot write FILE: REASON`` where no caller says more (results.json on a full disk)."""
+    try:
+        _write_file(path, text)
+    except OSError as exc:
+        if exc.filename != str(path):
+            exc = type(exc)(exc.errno, exc.strerror or str(exc), str(path))
+        exc.written_by_write_file = True
+        raise exc from None
+
+
+def _write_file(path: str | Path, text: str) -> None:
     """Write ``text`` to ``path`` so that an interruption (a Ctrl-C, a SIGTERM, a crash) never
     leaves half a file: into a temporary file beside it, which gets the old file's mode, renamed
     over it (a symlink's target is replaced, the link kept). Written in place instead: a path
@@ -433,4 +447,9 @@ def run_main(prog: str, body: Callable[[], int]) -> int:
         return 0
     except (UsageError, DbcError) as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:                    # (results.json, sweep.json, ... on a full disk)
+        if not getattr(exc, "written_by_write_file", False):
+            raise
+        print(f"{prog}: error: cannot write {exc.filename}: {exc.strerror}", file=sys.stderr)
         return 1

@@ -1529,6 +1529,16 @@ def test_an_output_file_is_never_left_half_written(tmp_path, monkeypatch):
     assert got == ["through the pipe"] and fifo.is_fifo()
 
 
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs Linux's /dev/full")
+def test_a_results_file_the_disk_cannot_take_is_one_line(capsys, tmp_path):
+    # sweep.json, results.json, a tuned calibration, perf --json on a full disk: an OSError
+    # traceback out of dbc.cli.write_file (its temporary file's name in it)
+    rc, err = bench_main(capsys, "sweep", "--n", "1", "--controllers", "pid", "--jobs", "1",
+                         "--out", str(tmp_path / "sweep"), "--json", "/dev/full")
+    assert_one_line(rc, err, "cannot write /dev/full: No space left on device")
+    assert "Traceback" not in err
+
+
 def test_a_figure_the_disk_cannot_take_is_one_line_and_leaves_the_earlier_one(tmp_path, monkeypatch):
     # etc-bench sweep --out on a full disk: sweep.json and table.txt were written, then the box
     # plot's savefig was a 60-line traceback out of PIL, half a PNG left (the experiment's

@@ -73,7 +73,7 @@ def _do_analyze(args: argparse.Namespace) -> int:
         try:
             write_file(args.json, json.dumps(sanitize(rec), indent=2) + "\n")
         except OSError as exc:
-            raise UsageError(f"cannot write {args.json}: {exc}") from None
+            raise UsageError(f"cannot write {args.json}: {exc.strerror or exc}") from None
     return 0
 
 
