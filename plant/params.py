@@ -27,6 +27,13 @@ from dataclasses import dataclass
 #: Largest integration substep the plant accepts (the hybrid integrator is first order and
 #: its impact/stick resolution is one substep; 0.1 ms keeps those errors below 0.01 deg).
 MAX_SUBSTEP_S = 1e-4
+#: Smallest substep, and the highest PWM frequency with ``pwm_ripple`` (whose integration cuts
+#: each interval at the PWM edges, in Python): 10,000 substeps and 2,000 PWM edges per 1 ms
+#: tick, where a plant simulates its tick in well under a millisecond at the defaults. Below
+#: and above, one tick takes seconds to hours: ``substep_s = 1e-12`` hung the plant at its
+#: first tick, deaf to its own --peer-timeout.
+MIN_SUBSTEP_S = 1e-7
+MAX_PWM_HZ = 1e6
 
 _TRUE = frozenset({"1", "true", "yes", "on"})
 _FALSE = frozenset({"0", "false", "no", "off"})
@@ -169,6 +176,11 @@ class ThrottleParams:
         if self.substep_s > MAX_SUBSTEP_S:
             raise ValueError(f"plant parameter substep_s must be <= {MAX_SUBSTEP_S} s, "
                              f"got {self.substep_s}")
+        if self.substep_s < MIN_SUBSTEP_S:
+            raise ValueError(f"plant parameter substep_s must be >= {MIN_SUBSTEP_S} s (10,000 substeps a "
+                             f"1 ms tick), got {self.substep_s}")
+        if self.pwm_hz > MAX_PWM_HZ:
+            raise ValueError(f"plant parameter pwm_hz must be <= {MAX_PWM_HZ:g} Hz, got {self.pwm_hz:g}")
         if not self.closed_deg < self.wide_open_deg:
             raise ValueError("plant parameters need closed_deg < wide_open_deg, "
                              f"got {self.closed_deg} and {self.wide_open_deg}")

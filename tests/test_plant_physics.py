@@ -76,6 +76,10 @@ def test_with_overrides_parses_cli_strings_and_mappings():
     (["backlash_deg"], "NAME=VALUE"),
     ({"J": -1.0}, "J must be > 0"),
     ({"substep_s": 2e-4}, "substep_s must be <="),
+    # (1e-12: 1e9 substeps a tick, the plant hung at its first tick, deaf to --peer-timeout;
+    # pwm_hz 1e12 with pwm_ripple alike, 1e9 PWM edges a tick in Python)
+    ({"substep_s": 1e-12}, "substep_s must be >= 1e-07 s"),
+    ({"pwm_hz": 1e12}, "pwm_hz must be <= 1e+06 Hz"),
     ({"motor_inertia_share": 1.0}, "motor_inertia_share"),
     ({"stiction_ratio": 0.9}, "stiction_ratio"),
     ({"theta0_deg": 95.0}, "outside the stops"),
