@@ -451,5 +451,5 @@ def run_main(prog: str, body: Callable[[], int]) -> int:
     except OSError as exc:                    # (results.json, sweep.json, ... on a full disk)
         if not getattr(exc, "written_by_write_file", False):
             raise
-        print(f"{prog}: error: cannot write {exc.filename}: {exc.strerror}", file=sys.stderr)
+        print(f"{prog}: error: cannot write {exc.filename}: {exc.strerror or exc}", file=sys.stderr)
         return 1
