@@ -147,18 +147,26 @@ def run_command(rec: dict, ecu_set: dict | None = None, duration_s: float | None
     """The ``etc-bench run`` command that reruns the run of ``rec`` alone over the bus."""
     from bench.variants import BASE_PLANT, PLANT_FIELDS
 
-    plant = [f"--plant-set {k}={rec[k]!r}" for k in PLANT_FIELDS if k in rec]
-    cmd = [f"etc-bench run --controller {rec['controller']} --scenario {rec['test']} --seed {rec['seed']}",
-           f"--noise {rec['noise']} --noise-level {rec['noise_level_deg']!r} --plant {BASE_PLANT}", *plant]
-    cmd += [f"--ecu-set {k}={v}" for k, v in sorted((ecu_set or {}).items())]
+    import shlex
+
+    words = ["etc-bench", "run", "--controller", rec["controller"], "--scenario", rec["test"], "--seed", str(rec["seed"]),
+             "--noise", rec["noise"], "--noise-level", repr(rec["noise_level_deg"]), "--plant", BASE_PLANT]
+    for k in PLANT_FIELDS:
+        if k in rec:
+            words += ["--plant-set", f"{k}={rec[k]!r}"]
+    for k, v in sorted((ecu_set or {}).items()):
+        words += ["--ecu-set", f"{k}={v}"]
     if duration_s:
-        cmd.append(f"--duration {duration_s!r}")
-    return " ".join(cmd)
+        words += ["--duration", repr(duration_s)]
+    # each word quoted for the shell (worst.sh): an --ecu-set list "[5, 50]" was two words there
+    return " ".join(shlex.quote(w) for w in words)
 
 
 def parse_command(cmd: str) -> dict:
     """The run a :func:`run_command` line describes, as bench.inprocess.simulate arguments."""
-    words = cmd.split()
+    import shlex
+
+    words = shlex.split(cmd)
     args = {"plant_set": {}, "ecu_set": {}, "duration_s": None}
     for flag, value in zip(words[2::2], words[3::2]):
         if flag == "--plant-set" or flag == "--ecu-set":

@@ -325,6 +325,24 @@ def test_cli_writes_records_table_plots_and_a_worst_command_that_reproduces(tmp_
         assert (s.rms_deg, s.max_deg) == (w["rms_deg"], w["max_deg"])
 
 
+def test_a_worst_command_is_one_the_shell_passes_to_etc_bench_run_word_for_word():
+    # worst.sh wrote --ecu-set KEY=VALUE unquoted: a list value, "safety.debounce_P0121=[5, 50]",
+    # was two words for the shell, and the rerun stopped with "unrecognized arguments: 50]"
+    import shlex
+
+    from bench.cli import build_parser
+
+    rec = {"controller": "pid", "test": "test1", "seed": 7, "noise": "bimodal", "noise_level_deg": 1.0, "kt": 0.02}
+    ecu_set = {"safety.debounce_P0121": "[5, 50]", "pid.reference_feedforward": "first"}
+    cmd = sweep_report.run_command(rec, ecu_set, 1.5)
+    words = shlex.split(cmd)
+    assert words[:2] == ["etc-bench", "run"]
+    args = build_parser().parse_args(words[1:])
+    assert sorted(args.ecu_set) == ["pid.reference_feedforward=first", "safety.debounce_P0121=[5, 50]"]
+    assert args.plant_set == ["kt=0.02"] and args.duration == 1.5
+    assert sweep_report.parse_command(cmd)["ecu_set"] == ecu_set
+
+
 @pytest.mark.slow
 def test_over_bus_scores_equal_the_sweep(tmp_path):
     from bench import sweep_checks
