@@ -257,6 +257,20 @@ def why_not_a_folder(folder: str | Path, exc: OSError) -> str:
 
 
 def write_file(path: str | Path, text: str) -> None:
+    """Write ``text`` to ``path`` (see :func:`_write_file`). A failure is the OSError of its kind
+    with ``path`` as its file name (not the temporary file's) and marked as a write (the
+    attribute ``written_by_write_file``), which :func:`run_main` makes the one-line error
+    ``cannot write FILE: REASON`` where no caller says more (results.json on a full disk)."""
+    try:
+        _write_file(path, text)
+    except OSError as exc:
+        if exc.filename != str(path):
+            exc = type(exc)(exc.errno, exc.strerror or str(exc), str(path))
+        exc.written_by_write_file = True
+        raise exc from None
+
+
+def _write_file(path: str | Path, text: str) -> None:
     """Write ``text`` to ``path`` so that an interruption (a Ctrl-C, a SIGTERM, a crash) never
     leaves half a file: into a temporary file beside it, which gets the old file's mode, renamed
     over it (a symlink's target is replaced, the link kept). Written in place instead: a path
@@ -282,6 +296,39 @@ def write_file(path: str | Path, text: str) -> None:
             return
     with open(path, "w", encoding="utf-8") as out:
         out.write(text)
+
+
+def save_figure(fig, path: str | Path, **kwargs) -> None:
+    """``fig.savefig(path, **kwargs)`` (matplotlib) as :func:`write_file` writes text: into a
+    temporary file of the same suffix beside ``path``, renamed over it once whole, so a full disk
+    or a Ctrl-C leaves no half a figure and an earlier one as it was (in place where the folder
+    takes no new file); a write that fails is a UsageError naming ``path``, not a traceback
+    from the image library."""
+    import errno
+    import tempfile
+
+    path = Path(path)
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
+    except OSError as exc:
+        if exc.errno not in (errno.EACCES, errno.EPERM, errno.EROFS):
+            raise UsageError(f"cannot write {path}: {exc.strerror or exc}") from None
+        tmp = None
+    try:
+        if tmp is None:
+            fig.savefig(path, **kwargs)
+            return
+        os.close(fd)
+        with contextlib.suppress(OSError):
+            os.chmod(tmp, 0o666 & ~current_umask())
+        fig.savefig(tmp, **kwargs)
+        os.replace(tmp, path)
+    except OSError as exc:
+        raise UsageError(f"cannot write {path}: {exc.strerror or exc}") from None
+    finally:
+        if tmp is not None:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
 
 
 def _replaced(path: Path, text: str, mode: int) -> bool:
@@ -400,4 +447,9 @@ def run_main(prog: str, body: Callable[[], int]) -> int:
         return 0
     except (UsageError, DbcError) as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:                    # (results.json, sweep.json, ... on a full disk)
+        if not getattr(exc, "written_by_write_file", False):
+            raise
+        print(f"{prog}: error: cannot write {exc.filename}: {exc.strerror or exc}", file=sys.stderr)
         return 1

@@ -791,6 +791,24 @@ def test_missing_and_malformed_csv(tmp_path, here):
     assert from_csv(tmp_path / "ends.csv").duration_s == 1.0
 
 
+def test_a_csv_row_with_more_fields_than_the_header_is_refused_and_a_bom_is_no_column(tmp_path, here):
+    # a row wider than the header (a decimal comma: "0,0,5" for time 0, pedal 0.5) was read as
+    # its first fields, the rest dropped: the replay drove pedal 0 without a word
+    from plant.scenarios import ScenarioError, from_csv
+
+    wide = tmp_path / "wide.csv"
+    wide.write_text("time_s,pedal\n0,0,5\n1,0,7\n")
+    with pytest.raises(ScenarioError, match=re.escape("wide.csv:2: 3 fields, the header has 2")):
+        from_csv(wide)
+    assert_one_line_error(here("plant", *fresh_bus(), "--scenario", str(wide)), "wide.csv:2: 3 fields")
+    # a spreadsheet's "CSV UTF-8" begins with a byte order mark: its first column was
+    # "\ufefftime_s", refused as "no time_s column (found: pedal, time_s)"
+    bom = tmp_path / "bom.csv"
+    bom.write_bytes("time_s,pedal\r\n0,0.25\r\n2,0.5\r\n".encode("utf-8-sig"))
+    replay = from_csv(bom)
+    assert replay.duration_s == 2.0
+
+
 def test_a_calibration_file_is_the_packaged_ones_shape(tmp_path, here):
     from ecu import calibration
 
@@ -908,6 +926,16 @@ def test_a_control_period_that_is_not_positive_is_a_one_line_error(here):
             make("pid", calibration.load(overrides={"actuator.control_period_s": value}), float(value))
     assert_one_line_error(here("ecu", *fresh_bus(), "--controller", "pid", "--set", "actuator.control_period_s=0"),
                           "the control period (actuator.control_period_s) must be a positive number of seconds")
+
+
+def test_a_control_period_far_too_long_is_a_one_line_error_not_a_memory_error(here):
+    # --set actuator.control_period_s=10 with a KLF controller: its random walk per step spanned
+    # 1e11 cells, and the filter's kernel buffer (860 GiB) was a numpy MemoryError traceback,
+    # before the check that the pedal period is at least the control period (pid's one line)
+    for controller in ("sbcklf", "sbcklf-ma"):
+        assert_one_line_error(here("ecu", *fresh_bus(), "--controller", controller,
+                                   "--set", "actuator.control_period_s=10"),
+                              "is wider than its whole travel")
 
 
 def test_an_e2e_state_machine_calibration_the_prs_forbids_is_a_one_line_error(here):
@@ -1095,6 +1123,45 @@ def test_signals_end_both_nodes_cleanly_with_logs_flushed(tmp_path, sig, reap):
     assert len(read_log(plant_log)) > 100
 
 
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs Linux's /dev/full")
+def test_a_log_the_disk_cannot_take_is_a_one_line_error_not_a_traceback(tmp_path, reap, forked):
+    # a full disk under a node's --log (/dev/full: every write ENOSPC) ended the node with two
+    # chained tracebacks: python-can's writer raised OSError in record() during the run, and
+    # again as the ExitStack closed it (BLFWriter.stop seeks to write the header)
+    bus = fresh_bus()
+    plant_log = tmp_path / "plant.blf"
+    plant_log.symlink_to("/dev/full")
+    ecu = reap(subprocess.Popen([sys.executable, "-m", "ecu", *bus, "--set", "safety.tps_deadline=backstop"],
+                                stderr=subprocess.PIPE, text=True))
+    assert ecu.stderr.readline().startswith("ecu: controller")
+    proc = forked("plant", *bus, "--scenario", "step", "--log", str(plant_log))
+    assert_one_line_error(proc, f"cannot write log {plant_log}: No space left on device")
+    ecu.send_signal(signal.SIGTERM)
+    assert ecu.wait(30) == 0
+    # a log whose last frames fail only as it is closed (an ECU that stops): its one line too
+    ecu_log = tmp_path / "ecu.asc"
+    ecu_log.symlink_to("/dev/full")
+    proc = forked("ecu", *fresh_bus(), "--log", str(ecu_log), "--peer-timeout", "0.5")
+    assert_one_line_error(proc, f"cannot write log {ecu_log}: No space left on device")
+
+
+def test_a_dtc_memory_the_disk_cannot_take_at_the_exit_is_a_non_zero_exit(tmp_path, here, monkeypatch):
+    # --dtc-file on a full disk: the last write, at the exit, failed with a line like the ones
+    # during the run and exit 0, the DTC memory of the run lost (--save-calibration's is exit 1)
+    import errno
+
+    from ecu.diagnostics import dtc
+
+    def full(image, path):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(dtc, "save", full)
+    memory = tmp_path / "dtc.json"
+    proc = here("ecu", *fresh_bus(), "--dtc-file", str(memory), "--peer-timeout", "0.3")
+    assert_one_line_error(proc, f"cannot write DTC memory {memory}: No space left on device; "
+                                "this run's DTC memory is not saved")
+
+
 def test_analyze_bad_input_is_one_line(tmp_path, here):
     assert_one_line_error(here("bench", "analyze", str(tmp_path / "none.blf")), "log file not found")
     empty = tmp_path / "empty.asc"
@@ -1256,6 +1323,30 @@ def test_an_asc_log_cut_at_a_line_end_is_said_to_be_cut(capsys, tmp_path):
         assert (needle in capsys.readouterr().out) == warned
 
 
+def test_a_blf_log_whose_writer_never_closed_it_is_said_to_be_cut(capsys, tmp_path):
+    # python-can's BLF writer puts the object count and the file size into the header only as
+    # it closes the file: a node killed, or stopped by a full disk (etc-bench run --out on a full
+    # file system kept LABEL.failed.blf), leaves a header that lists no object, and analyze
+    # scored the frames before the cut as the whole run and said nothing
+    whole = scorable_log(tmp_path / "whole.blf")
+    cut = tmp_path / "cut.blf"
+    writer = can.BLFWriter(str(tmp_path / "open.blf"), max_container_size=4096)
+    for msg in list(can.LogReader(str(whole)))[:1200]:
+        writer.on_message_received(msg)
+    writer.file.flush()
+    cut.write_bytes((tmp_path / "open.blf").read_bytes())    # what a kill leaves
+    writer.stop()
+    assert can.BLFReader(str(cut)).object_count == 0
+    from bench.cli import main
+
+    needle = "cut: its header lists no object (its writer never closed it)"
+    for log, warned in ((whole, False), (tmp_path / "open.blf", False), (cut, True)):
+        rc, err = bench_main(capsys, "analyze", str(log))
+        assert rc == 0 and (f"warning: {log}: {needle}" in err) == warned, err
+        assert main(["periods", str(log)]) == 0
+        assert (needle in capsys.readouterr().out) == warned
+
+
 def test_decode_writes_only_the_mf4_file_it_names(capsys, tmp_path):
     # asammdf saves under the .mf4 suffix whatever -o says: decode -o out.blf wrote out.mf4
     # (over any file of that name) and printed "out.blf: N channels", a file that did not exist
@@ -1271,6 +1362,37 @@ def test_decode_writes_only_the_mf4_file_it_names(capsys, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.mf4", "run.mf4"]
     rc, err = bench_main(capsys, "decode", str(mf4))
     assert rc == 0 and (tmp_path / "run-decoded.mf4").stat().st_size > 0
+
+
+def test_decode_that_cannot_finish_its_output_leaves_the_earlier_one_whole(capsys, tmp_path, monkeypatch):
+    # asammdf saved straight into --output: a full disk (or a Ctrl-C during a long save) left
+    # half an MDF4 file there, over the earlier decode, and the error blamed the input
+    # ("cannot decode run.mf4: No space left on device")
+    import errno
+
+    asammdf = pytest.importorskip("asammdf")
+    mf4 = scorable_log(tmp_path / "run.mf4", 200)
+    out = tmp_path / "run-decoded.mf4"
+    out.write_bytes(b"the earlier decode")
+    save = asammdf.MDF.save
+
+    def full_disk(self, dst, *args, **kwargs):
+        Path(dst).write_bytes(b"half an MDF4 file")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    for failure in (full_disk, lambda *a, **k: (_ for _ in ()).throw(KeyboardInterrupt())):
+        monkeypatch.setattr(asammdf.MDF, "save", failure)
+        rc, err = bench_main(capsys, "decode", str(mf4))
+        assert out.read_bytes() == b"the earlier decode"
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["run-decoded.mf4", "run.mf4"]
+        if failure is full_disk:
+            assert_one_line(rc, err, f"cannot write {out}: No space left on device")
+        else:
+            assert rc == 130
+    monkeypatch.setattr(asammdf.MDF, "save", save)
+    rc, err = bench_main(capsys, "decode", str(mf4))
+    assert rc == 0 and out.read_bytes()[:3] == b"MDF"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run-decoded.mf4", "run.mf4"]
 
 
 def test_decode_of_an_mf4_without_bus_frames_is_an_error_and_writes_nothing(capsys, tmp_path):
@@ -1405,6 +1527,46 @@ def test_an_output_file_is_never_left_half_written(tmp_path, monkeypatch):
     write_file(fifo, "through the pipe")
     reader.join(10)
     assert got == ["through the pipe"] and fifo.is_fifo()
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs Linux's /dev/full")
+def test_a_results_file_the_disk_cannot_take_is_one_line(capsys, tmp_path):
+    # sweep.json, results.json, a tuned calibration, perf --json on a full disk: an OSError
+    # traceback out of dbc.cli.write_file (its temporary file's name in it)
+    rc, err = bench_main(capsys, "sweep", "--n", "1", "--controllers", "pid", "--jobs", "1",
+                         "--out", str(tmp_path / "sweep"), "--json", "/dev/full")
+    assert_one_line(rc, err, "cannot write /dev/full: No space left on device")
+    assert "Traceback" not in err
+
+
+def test_a_figure_the_disk_cannot_take_is_one_line_and_leaves_the_earlier_one(tmp_path, monkeypatch):
+    # etc-bench sweep --out on a full disk: sweep.json and table.txt were written, then the box
+    # plot's savefig was a 60-line traceback out of PIL, half a PNG left (the experiment's
+    # figures alike)
+    import errno
+
+    import matplotlib.figure
+
+    from bench import plots
+    from dbc.cli import UsageError
+    from ecu import calibration
+
+    png = tmp_path / "fuzzy-surfaces.png"
+    png.write_bytes(b"the earlier figure")
+    savefig = matplotlib.figure.Figure.savefig
+
+    def full_disk(self, fname, *args, **kwargs):
+        Path(fname).write_bytes(b"half a PNG")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", full_disk)
+    with pytest.raises(UsageError, match=re.escape(f"cannot write {png}: No space left on device")):
+        plots.fuzzy_surfaces(calibration.load(), png)
+    assert png.read_bytes() == b"the earlier figure"
+    assert [p.name for p in tmp_path.iterdir()] == ["fuzzy-surfaces.png"]
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", savefig)
+    plots.fuzzy_surfaces(calibration.load(), png)
+    assert png.read_bytes()[:4] == b"\x89PNG" and [p.name for p in tmp_path.iterdir()] == ["fuzzy-surfaces.png"]
 
 
 def test_an_output_file_in_a_folder_that_takes_no_new_file_is_written_in_place(tmp_path, monkeypatch):
