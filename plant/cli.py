@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING
 import dbc
 from dbc import secoc
 from dbc.bus import add_bus_arguments, bus_config, describe, log_channel, open_bus
-from dbc.cli import (UsageError, add_node_arguments, check_distinct, check_seconds, file_name, node_main,
+from dbc.cli import (Terminate, UsageError, add_node_arguments, check_distinct, check_seconds, file_name, node_main,
                      parse_assignments, settle_heap, warn_bitrate)
 from plant import scenarios, units
 from plant.faults import FAULTS, parse_fault
@@ -130,6 +130,11 @@ def _run(args: argparse.Namespace) -> int:
             if key.development:
                 print(key.warning(PROG), file=sys.stderr)
             node.run()
+    except Terminate as exc:                       # a signal before the scenario's end: said so
+        if node is not None and node.ticks < round(scenario.duration_s / sim.dt):
+            print(f"{PROG}: stopped by {exc} at {node.ticks * sim.dt:.3f} s of the scenario's "
+                  f"{scenario.duration_s:g} s: the run and its log are incomplete", file=sys.stderr)
+        raise
     finally:                                       # also after a failure or SIGTERM: what was done
         if node is not None:
             _summary(node, sim, recorder)

@@ -1110,6 +1110,12 @@ def test_signals_end_both_nodes_cleanly_with_logs_flushed(tmp_path, sig, reap):
     ticks = int(re.search(r"plant: (\d+) ticks", plant_err).group(1))
     steps = int(re.search(r"ecu: (\d+) control steps", ecu_err).group(1))
     assert ticks > 100 and steps > 100
+    # the plant says its run was cut short, where (its tick count at 1 ms) and of what (test 1's
+    # 30 s); the ECU, whose stop a signal is, says nothing of the kind
+    stopped = re.search(r"plant: stopped by (\w+) at ([\d.]+) s of the scenario's 30 s: the run and its log "
+                        r"are incomplete", plant_err)
+    assert stopped and stopped.group(1) == sig.name and float(stopped.group(2)) == pytest.approx(ticks * 1e-3)
+    assert "stopped by" not in ecu_err
     # the line the bench's daq and cal-latency read, found among the warnings (the SecOC
     # development key's came first and was read as the count)
     assert runner.ecu_steps_line(ecu_err).split()[1] == str(steps)
