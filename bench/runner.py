@@ -164,13 +164,13 @@ def check(spec: RunSpec) -> None:
     seed, scenario, duration and sensor noise (plant.noise.rng_for, plant.scenarios.get,
     dbc.cli.check_seconds, plant.noise.make_noise), the plant and its overrides (plant.units, and
     that its frames carry them: plant.units.check_bus), its faults
-    (plant.faults.parse_fault), the ECU's controller (ecu.control.registry.controller_class),
+    (plant.faults.parse_fault), the ECU's controller (ecu.control.registry.controller_class) and every controller's settings (check_all),
     calibration overrides (ecu.calibration.load) and injections
     (ecu.diagnostics.inject.parse_inject). A one-line UsageError for the first wrong."""
     import dbc
     from dbc.cli import parse_assignments
     from ecu import calibration
-    from ecu.control.registry import controller_class
+    from ecu.control.registry import check_all, controller_class
     from ecu.diagnostics.inject import parse_inject
     from plant import scenarios, units
     from plant.faults import parse_fault
@@ -194,7 +194,8 @@ def check(spec: RunSpec) -> None:
                 parse_fault(text)
             except ValueError as exc:         # (named as --inject's are)
                 raise UsageError(f"--fault: {exc}") from None
-        calibration.load(overrides=parse_assignments(spec.ecu_set, "--ecu-set"))
+        cal = calibration.load(overrides=parse_assignments(spec.ecu_set, "--ecu-set"))
+        check_all(cal, float(cal["actuator"]["control_period_s"]))
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     for text in spec.injects:

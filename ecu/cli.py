@@ -28,7 +28,7 @@ from dbc.bus import add_bus_arguments, bus_config, describe, log_channel, open_b
 from dbc.cli import (UsageError, add_node_arguments, check_distinct, check_seconds, check_writable, file_name,
                      node_main, parse_assignments, settle_heap, warn_bitrate, write_file)
 from ecu import calibration
-from ecu.control.registry import CONTROLLERS, controller_class, make
+from ecu.control.registry import CONTROLLERS, check_all, controller_class, make
 from ecu.diagnostics.inject import INJECTIONS, parse_inject
 
 if TYPE_CHECKING:
@@ -115,6 +115,7 @@ def _run(args: argparse.Namespace) -> int:
     try:
         # (within the A2L's limits: the reference page, before anything is built from it)
         cal = calibration.load(args.calibration, parse_assignments(args.set, "--set"))
+        check_all(cal, float(cal["actuator"]["control_period_s"]))
         if args.write_a2l:
             from ecu.diagnostics.dids import software_version
             from ecu.xcp import a2l, ids_in_use

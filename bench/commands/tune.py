@@ -7,7 +7,7 @@ import argparse
 from bench.names import MAX_VARIANTS, QUANTILES, SWEEP_TESTS
 from dbc.cli import UsageError, check_count, parse_assignments, parse_names
 from ecu import calibration
-from ecu.control.registry import CONTROLLERS, controller_class
+from ecu.control.registry import CONTROLLERS, check_all
 
 #: ``--sweep``'s variants: their seed and the scenario they are tuned on, unless given.
 SWEEP_SEED, SWEEP_SCENARIO = 101, "tune"
@@ -54,9 +54,8 @@ def _do_tune(args: argparse.Namespace) -> int:
         raise UsageError("--quantile, --sweep-seed and --sweep-scenario need --sweep N")
     held = parse_assignments(args.ecu_set, "--ecu-set")
     try:
-        cal = calibration.load(overrides=held)
-        for name in names:                    # (a setting no controller accepts: not 400 evaluations of J = 1e3)
-            controller_class(name).check(cal, float(cal["actuator"]["control_period_s"]))
+        cal = calibration.load(overrides=held)    # (not 400 evaluations of J = 1e3)
+        check_all(cal, float(cal["actuator"]["control_period_s"]))
     except ValueError as exc:
         raise UsageError(f"--ecu-set: {exc}") from None
     tune.run(names, args.budget, args.out, args.jobs, sweep, held)

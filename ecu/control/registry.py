@@ -58,12 +58,30 @@ def controller_class(name: str) -> type[Controller]:
         raise ValueError(f"unknown controller {name!r} (choose from {', '.join(CONTROLLERS)})") from None
 
 
+def _check_period(dt: float) -> None:
+    if not (math.isfinite(dt) and dt > 0):
+        raise ValueError(f"the control period (actuator.control_period_s) must be a positive number of seconds, "
+                         f"got {dt!r}")
+
+
 def make(name: str, cal: Calibration, dt: float) -> Controller:
     """Instantiate the controller ``name`` from the calibration, stepped every ``dt`` seconds
     (``[actuator] control_period_s``). ValueError for an unknown name or a ``dt`` that is not a
     positive number of seconds (0 and -1 were a ZeroDivisionError and an OverflowError)."""
     cls = controller_class(name)
-    if not (math.isfinite(dt) and dt > 0):
-        raise ValueError(f"the control period (actuator.control_period_s) must be a positive number of seconds, "
-                         f"got {dt!r}")
+    _check_period(dt)
     return cls(cal, dt)
+
+
+def check_all(cal: Calibration, dt: float) -> None:
+    """Every controller's settings in ``cal`` as building it would check them
+    (:meth:`Controller.check`, no gain map or filter built): a calibration is one data set, and a
+    setting only another controller reads (``pid.reference_feedforward = "foo"`` on an sbcklf
+    ECU) is refused at the start, not when that controller is built or a saved working page is
+    loaded. A one-line ValueError naming the controller."""
+    _check_period(dt)
+    for name in CONTROLLERS:
+        try:
+            CONTROLLERS[name].check(cal, dt)
+        except (ValueError, TypeError, KeyError) as exc:
+            raise ValueError(f"calibration for controller {name}: {exc}") from None
