@@ -292,59 +292,53 @@ def _write_file(path: str | Path, text: str) -> None:
         old = None
     if old is None or (stat.S_ISREG(old.st_mode) and old.st_nlink == 1):
         mode = stat.S_IMODE(old.st_mode) if old is not None else 0o666 & ~current_umask()
-        if _replaced(path, text, mode):
+        if _replaced(path, lambda name: Path(name).write_text(text, encoding="utf-8"), mode):
             return
     with open(path, "w", encoding="utf-8") as out:
         out.write(text)
 
 
-def save_figure(fig, path: str | Path, **kwargs) -> None:
-    """``fig.savefig(path, **kwargs)`` (matplotlib) as :func:`write_file` writes text: into a
-    temporary file of the same suffix beside ``path``, renamed over it once whole, so a full disk
-    or a Ctrl-C leaves no half a figure and an earlier one as it was (in place where the folder
-    takes no new file); a write that fails is a UsageError naming ``path``, not a traceback
-    from the image library."""
-    import errno
-    import tempfile
+def replace_file(path: str | Path, write: Callable[[str], None], suffix: str = ".tmp") -> None:
+    """``write(name)`` (a writer that takes a file name: matplotlib's savefig, asammdf's save)
+    into a temporary file of ``suffix`` beside ``path``, with the old file's mode (a new one's
+    from the umask), renamed over it once whole, as :func:`write_file` writes text: a full disk
+    or a Ctrl-C leaves no half a file and an earlier one as it was. Written in place where the
+    folder takes no new file or the rename is refused. OSError for a write that fails."""
+    import stat
 
     path = Path(path)
     try:
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
-    except OSError as exc:
-        if exc.errno not in (errno.EACCES, errno.EPERM, errno.EROFS):
-            raise UsageError(f"cannot write {path}: {exc.strerror or exc}") from None
-        tmp = None
+        mode = stat.S_IMODE(path.stat().st_mode)
+    except OSError:
+        mode = 0o666 & ~current_umask()
+    if not _replaced(path, write, mode, suffix):
+        write(str(path))
+
+
+def save_figure(fig, path: str | Path, **kwargs) -> None:
+    """``fig.savefig(path, **kwargs)`` (matplotlib) by :func:`replace_file`; a write that fails
+    is a UsageError naming ``path``, not a traceback from the image library."""
+    path = Path(path)
     try:
-        if tmp is None:
-            fig.savefig(path, **kwargs)
-            return
-        os.close(fd)
-        with contextlib.suppress(OSError):
-            os.chmod(tmp, 0o666 & ~current_umask())
-        fig.savefig(tmp, **kwargs)
-        os.replace(tmp, path)
+        replace_file(path, lambda name: fig.savefig(name, **kwargs), suffix=path.suffix)
     except OSError as exc:
         raise UsageError(f"cannot write {path}: {exc.strerror or exc}") from None
-    finally:
-        if tmp is not None:
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(tmp)
 
 
-def _replaced(path: Path, text: str, mode: int) -> bool:
-    """``text`` into a temporary file beside ``path`` (``mode`` best effort: vfat, some CIFS
-    mounts refuse it) renamed over it; False, nothing written, where the folder takes no new
-    file or the rename is refused (EACCES, EPERM, EROFS)."""
+def _replaced(path: Path, write: Callable[[str], None], mode: int, suffix: str = ".tmp") -> bool:
+    """``write(name)`` into a temporary file of ``suffix`` beside ``path`` (``mode`` best
+    effort: vfat, some CIFS mounts refuse it) renamed over it; False, nothing written, where the
+    folder takes no new file or the rename is refused (EACCES, EPERM, EROFS)."""
     import errno
     import tempfile
 
     tmp = None
     try:
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
         with contextlib.suppress(OSError):
             os.fchmod(fd, mode)
-        with open(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
+        os.close(fd)
+        write(tmp)
         os.replace(tmp, path)
         return True
     except OSError as exc:

@@ -57,35 +57,12 @@ def _do_decode(args: argparse.Namespace) -> int:
 
 
 def _save(decoded, out) -> None:
-    """``decoded.save`` into a temporary .mf4 beside ``out`` (asammdf keeps only the suffix .mf4),
-    renamed over it once whole: a full disk or a Ctrl-C during a long save leaves no half file
-    and an earlier ``out`` as it was (UsageError naming ``out`` for a write that failed)."""
-    import contextlib
-    import errno
-    import os
-    import tempfile
-
-    from dbc.cli import current_umask
+    """``decoded.save`` by :func:`dbc.cli.replace_file` (asammdf keeps only the suffix .mf4): a
+    full disk or a Ctrl-C during a long save leaves no half file and an earlier ``out`` as it
+    was (UsageError naming ``out`` for a write that failed)."""
+    from dbc.cli import replace_file
 
     try:
-        fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.stem}.", suffix=".mf4")
-    except OSError as exc:                         # a writable file in a folder that takes no new
-        if exc.errno not in (errno.EACCES, errno.EPERM, errno.EROFS):      # file: in place
-            raise UsageError(f"cannot write {out}: {exc.strerror or exc}") from None
-        try:
-            decoded.save(str(out), overwrite=True)
-        except OSError as exc:
-            raise UsageError(f"cannot write {out}: {exc.strerror or exc}") from None
-        return
-    os.close(fd)
-    try:
-        with contextlib.suppress(OSError):         # the mode a new file gets, or the old file's
-            os.chmod(tmp, out.stat().st_mode & 0o7777 if out.exists() else 0o666 & ~current_umask())
-        try:
-            decoded.save(tmp, overwrite=True)
-        except OSError as exc:
-            raise UsageError(f"cannot write {out}: {exc.strerror or exc}") from None
-        os.replace(tmp, out)
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
+        replace_file(out, lambda name: decoded.save(name, overwrite=True), suffix=".mf4")
+    except OSError as exc:
+        raise UsageError(f"cannot write {out}: {exc.strerror or exc}") from None
