@@ -313,7 +313,14 @@ def kill_and_check(tmp_path, mode: str, extra: list[str], attempt: int) -> tuple
     finally:
         err = ecu.stop()
     assert ecu.returncode == 0 and "Traceback" not in err, err
-    assert dtcs.keys() == {"U0107"} and dtcs["U0107"] & TF, f"{dtcs} (log {log}); the ECU's stderr:\n{err}"
+    # U0107, and nothing else but a P2119 after TPS timeouts before the kill: a host that stalls
+    # a node (this VM) makes the ECU send its safe command at those, and a run of them can hold
+    # the valve off its target for P2119's 20 steps (seen 2 in 10 runs here, with 22-84 timeouts
+    # in the 1 s before the kill), which the ECU then rightly confirms
+    timeouts = int(re.search(r"timeouts (\d+)", err).group(1))
+    others = dtcs.keys() - {"U0107"}
+    assert "U0107" in dtcs and dtcs["U0107"] & TF and (not others or (others == {"P2119"} and timeouts > 1)), \
+        f"{dtcs} (log {log}); the ECU's stderr:\n{err}"
     reaction, safe, regular = reaction_after_kill(log)
     # the safe command carries the last step, and is a new frame to an E2E receiver: its alive
     # counter one after the last command's (E2E_P02Check would drop a repeated one)
