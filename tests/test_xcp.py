@@ -700,6 +700,49 @@ def test_a2l_parses_and_every_address_reads_back_what_the_ecu_uses(core):
             "filter_var_deg2"} <= seen
 
 
+def test_a_gain_at_the_top_of_its_calibration_limits_reads_unclipped_through_the_a2l(monkeypatch):
+    # k1 and k2 were UWORD x 0.1: 6553.5 at most, while a fuzzy peak may be calibrated up to
+    # 10000 1/s (LIMITS), so a calibration tool showed 6553.5 where the law applied 9000+
+    from ecu.xcp.memory import LIMITS
+
+    monkeypatch.setenv("ETC_XCP_SECRET", SECRET.decode())
+    module = _a2l_module()
+    compu = {c.Name.Value: c for c in module.COMPU_METHOD}
+    top = max(hi for _, _, hi, unit in LIMITS if unit == "1/s")
+    core = new_core("stbc", **{"stbc.fuzzy_k1_peaks": f"{top - 1000:g},{top - 500:g},{top:g}",
+                               "stbc.fuzzy_k2_peaks": f"{top - 1000:g},{top - 500:g},{top:g}"})
+    connect_unlocked(core)
+    for k in range(5):
+        step(core, k, 1.0 + 0.05 * k)
+    law = {"k1": core.controller.k1_used, "k2": core.controller.k2_used}
+    assert min(law.values()) > top - 1000          # what the map gives: a blend of the peaks
+    for m in module.MEASUREMENT:
+        if m.Name.Value not in law:
+            continue
+        fmt = _DECODE[m.DataType.Value]
+        raw = struct.unpack(fmt, upload(core, m.ECU_ADDRESS.Address.Value, struct.calcsize(fmt)))[0]
+        a, b = compu[m.Conversion.Value].COEFFS_LINEAR.A.Value, compu[m.Conversion.Value].COEFFS_LINEAR.B.Value
+        assert a * raw + b == pytest.approx(law[m.Name.Value], abs=a / 2), m.Name.Value
+        assert m.UpperLimit.Value >= top, m.Name.Value
+
+
+def test_the_epk_tells_a_measurements_conversion_apart():
+    """Two A2Ls that read the same bytes at the same addresses with another factor (k1's 0.1
+    against 0.2) show different values: their EPKs differ, as a tool's check at CONNECT needs."""
+    from dataclasses import replace
+
+    from ecu.xcp.memory import characteristics, epk
+    from ecu.xcp.signals import MEASUREMENTS
+
+    cal = calibration.load()
+    chars = characteristics(cal)
+    other = [replace(m, factor=m.factor / 2) if m.name == "k1" else m for m in MEASUREMENTS]
+    assert [(m.address, m.type) for m in other] == [(m.address, m.type) for m in MEASUREMENTS]
+    assert epk(chars, other) != epk(chars, MEASUREMENTS)
+    renamed = [replace(m, names=m.names[:-1] + ("Limp",)) if m.names else m for m in MEASUREMENTS]
+    assert epk(chars, renamed) != epk(chars, MEASUREMENTS)
+
+
 def test_the_a2ls_ecu_state_measurement_names_its_states_as_the_dbc_does():
     # MEASUREMENT state had a LINEAR 1:1 conversion: a calibration tool showed "2" where the
     # bus (the DBC's VAL_ of ETC_ECU_STATUS.EcuState, cantools) says "Degraded". A TAB_VERB

@@ -216,11 +216,16 @@ def check_limits(cal: Calibration) -> None:
 
 def epk(chars: list[Characteristic], measurements: list["Measurement"]) -> str:
     """The EPK of a memory layout: ``ETC_ECU-`` and the CRC-32 (8 hex digits, XCP_CRC_32 as
-    BUILD_CHECKSUM) of one ``NAME@0xADDRESS:TYPE*COUNT;`` per characteristic, then per measurement,
-    in order (TYPE: the A2L's, FLOAT64_IEEE or UBYTE for a characteristic). 16 ASCII characters."""
-    items = [(c.name, c.address, "UBYTE" if c.kind == "bool" else "FLOAT64_IEEE", c.count) for c in chars]
-    items += [(m.name, m.address, m.type, 1) for m in measurements]
-    text = "".join(f"{name}@0x{address:X}:{kind}*{count};" for name, address, kind, count in items)
+    BUILD_CHECKSUM) of one ``NAME@0xADDRESS:TYPE*COUNT;`` per characteristic (TYPE FLOAT64_IEEE,
+    or UBYTE for a switch: stored physical), then one ``NAME@0xADDRESS:TYPE*1=FACTOR,OFFSET;`` per
+    measurement (its A2L type and linear conversion, and ``[NAME|NAME...]`` before the ``;`` for an
+    enumeration's names: an A2L that reads the same bytes with another conversion shows wrong
+    values, and must not pass a tool's EPK check), in order. 16 ASCII characters."""
+    items = [f"{c.name}@0x{c.address:X}:{'UBYTE' if c.kind == 'bool' else 'FLOAT64_IEEE'}*{c.count};"
+             for c in chars]
+    items += [f"{m.name}@0x{m.address:X}:{m.type}*1={m.factor!r},{m.offset!r}"
+              + (f"[{'|'.join(m.names)}]" if m.names else "") + ";" for m in measurements]
+    text = "".join(items)
     return f"ETC_ECU-{zlib.crc32(text.encode('ascii')) & 0xFFFFFFFF:08X}"
 
 

@@ -1,7 +1,8 @@
 """The ECU's measurements for XCP (the one list; the A2L's MEASUREMENT entries come from it).
 
 Compact encodings, so a DAQ list at the 1 ms event fits the bus (README, "XCP"): angles int16
-in 0.01 deg, gains uint16 in 0.1 1/s, duty int16 in 0.01 %, supply uint16 in 0.01 V. Each
+in 0.01 deg, gains uint16 in 0.2 1/s (up to 13107: every gain the calibration limits allow,
+ecu.xcp.memory.LIMITS, reads unclipped), duty int16 in 0.01 %, supply uint16 in 0.01 V. Each
 ``read`` takes the :class:`ecu.node.EcuCore` and returns the physical value of the last
 control step; it is called only when the value is uploaded or sampled by a DAQ list.
 """
@@ -37,9 +38,9 @@ MEASUREMENTS: list[Measurement] = layout_measurements([
                 lambda core: _deg(core.target_angle)),
     Measurement("estimate_deg", "SWORD", 0.01, 0.0, "deg", "angle the controller uses (filter estimate or raw)",
                 lambda core: _deg(core.estimate)),
-    Measurement("k1", "UWORD", 0.1, 0.0, "1/s", "backstepping gain k1 in use (0: law without one)",
+    Measurement("k1", "UWORD", 0.2, 0.0, "1/s", "backstepping gain k1 in use (0: law without one)",
                 lambda core: core.controller.k1_used),
-    Measurement("k2", "UWORD", 0.1, 0.0, "1/s", "backstepping gain k2 in use (0: law without one)",
+    Measurement("k2", "UWORD", 0.2, 0.0, "1/s", "backstepping gain k2 in use (0: law without one)",
                 lambda core: core.controller.k2_used),
     Measurement("duty_pct", "SWORD", 0.01, 0.0, "%", "commanded H-bridge duty (signed)",
                 lambda core: core.duty_pct),
