@@ -72,8 +72,10 @@ conditions before the data), 0x24 requestSequenceError (sendKey without a seed),
 invalidKey, 0x36 exceededNumberOfAttempts (the ``max_attempts``-th wrong key; starts the
 delay), 0x37 requiredTimeDelayNotExpired (requestSeed during the delay).
 
-**Security access, level 1.** The seed is 4 random bytes from a PRNG seeded once per ECU start
-(``[uds] rng_seed``; 0 seeds it from the operating system). The key is::
+**Security access, level 1.** The seed is 4 random bytes from the operating system's CSPRNG
+(``os.urandom``), or with a ``[uds] rng_seed`` other than 0 from a PRNG seeded with it (a
+reproducible sequence for tests; never in a vehicle: a Mersenne Twister's 624 outputs give its
+state away, and a client may ask for seeds at will). The key is::
 
     key = AES-128-CMAC(K_SA, seed)[0:4]      (RFC 4493; seed and key 32-bit, big-endian on the wire)
 
@@ -297,8 +299,9 @@ class UdsServer:
         self.on_reset = on_reset
         self.on_clear = on_clear
         self.on_attempts = on_attempts
-        seed = cfg.rng_seed or int.from_bytes(os.urandom(8), "big")
-        self._rng = random.Random(seed)
+        # a calibrated rng_seed: a reproducible sequence (tests, benches); 0: every seed from the
+        # OS's CSPRNG (a Mersenne Twister's state follows from 624 of its seeds: CWE-338)
+        self._rng = random.Random(cfg.rng_seed) if cfg.rng_seed else None
         self.session = SESSION_DEFAULT
         self.unlocked = False
         self._seed: int | None = None
@@ -486,7 +489,7 @@ class UdsServer:
                 return bytes((0x67, 0x01, 0, 0, 0, 0))
             seed = 0
             while seed == 0:
-                seed = self._rng.getrandbits(32)
+                seed = self._rng.getrandbits(32) if self._rng else int.from_bytes(os.urandom(4), "big")
             self._seed = seed
             return bytes((0x67, 0x01)) + seed.to_bytes(4, "big")
         if sub == 0x02:                                       # sendKey, level 1

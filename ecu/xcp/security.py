@@ -1,8 +1,9 @@
 """Seed and key for the XCP resources (GET_SEED / UNLOCK), and where the secret comes from.
 
 key = the first :data:`KEY_LEN` bytes of HMAC-SHA256(secret, resource byte || seed). The seed
-is :data:`SEED_LEN` bytes from a PRNG seeded once per ECU start (``[xcp] rng_seed``, 0: from
-the operating system), so a recorded key never unlocks a later session.
+is :data:`SEED_LEN` bytes from the operating system's CSPRNG (``os.urandom``; a ``[xcp] rng_seed``
+other than 0 gives a reproducible PRNG sequence instead, for tests only), so a recorded key never
+unlocks a later session and no number of seeds predicts the next.
 
 The secret is the user's, never a constant of this project's documentation. In this order:
 

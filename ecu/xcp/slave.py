@@ -32,6 +32,7 @@ hands each command the first response it has queued), and the master repeats it.
 
 from __future__ import annotations
 
+import os
 import random
 import struct
 import zlib
@@ -138,7 +139,8 @@ class XcpSlave:
         self._commit = commit
         self._ecu_page_cb = ecu_page
         self._clock = clock
-        self._rng = random.Random(config.rng_seed or None)
+        # a calibrated rng_seed: reproducible seeds (tests); 0: the OS's CSPRNG (ecu/xcp/security.py)
+        self._rng = random.Random(config.rng_seed) if config.rng_seed else None
         self._committed = bytearray(pages.working)
         self.connected = False
         self.protection = P.RES_CAL_PAG | P.RES_DAQ
@@ -333,7 +335,8 @@ class XcpSlave:
         if not self.protection & resource:
             self._seed = None
             return bytes((P.PID_RES, 0))            # not protected (any more): no seed
-        seed = bytes(self._rng.randrange(256) for _ in range(SEED_LEN))
+        seed = (bytes(self._rng.randrange(256) for _ in range(SEED_LEN)) if self._rng
+                else os.urandom(SEED_LEN))
         self._seed = (resource, seed)
         self._key_rx = b""
         return bytes((P.PID_RES, SEED_LEN)) + seed
