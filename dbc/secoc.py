@@ -31,7 +31,14 @@ window lost). Each node sends ETC_SECOC_ECU or ETC_SECOC_PLANT (no E2E, event-dr
 
 * request (Kind 0): Stream = SecOCDataID of a message the node receives (1..7), Value bits
   0..31 = a fresh random 32-bit nonce (``os.urandom``), bit 32 = *start-up* (the requester has
-  no freshness for any stream yet: it has just started). A receiver sends one when it has no FV
+  no freshness for any stream yet: it has just started), MAC = CMAC(K, SecOCDataID of its sync
+  message (2 bytes) || 0x00 || Stream (1) || Value (5 bytes)) truncated to 24 bits. Every node
+  takes a request only if its MAC verifies and its nonce was not heard before for the stream
+  (``NONCES_HEARD`` kept): a forged or replayed request is neither answered nor noted (counted,
+  ``requests_refused``). Before (requests carried no MAC), a keyless attacker's burst of 8
+  forged requests after each epoch tick made the sender start two epochs and pushed both
+  answered nonces out of the receiver's ``NONCES_KEPT``: desynchronised for good, at ~130
+  frames/s; its requests also took the sender's one answer per tick from the genuine ones. A receiver sends one when it has no FV
   for the stream, or after ``RESYNC_AFTER_FAILURES`` failed frames in a row, at most every
   ``SYNC_RETRY_S``. A node that sees a start-up request for a stream it sends also asks the
   requester at once for the streams it receives from it: a restarted sender is then known
@@ -113,6 +120,9 @@ RESYNC_AFTER_FAILURES = 3
 SYNC_RETRY_S = 0.2
 #: Nonces a receiver remembers per stream: of its own requests, and as many of others' it saw.
 NONCES_KEPT = 4
+#: Request nonces a node remembers per stream as heard (answered, noted or its own): a request
+#: with one of them again is a replay, neither answered nor noted.
+NONCES_HEARD = 4096
 
 #: Sync message of each node (the node that sends it).
 SYNC_MESSAGES = {"ECU": "ETC_SECOC_ECU", "PLANT": "ETC_SECOC_PLANT"}
@@ -301,13 +311,14 @@ class SecOCStats:
     syncs_accepted: int = 0
     syncs_refused: int = 0   # responses that did not verify or were not fresh
     requests_ignored: int = 0  # requests answered too often (rate limit)
+    requests_refused: int = 0  # requests whose MAC failed (forged, another key) or heard before (replayed)
 
     def describe(self) -> str:
         """The counters in one line (a node's exit summary)."""
         return (f"frames verified {self.accepted}, failed {self.failed}, before the sync {self.unsynced}; "
                 f"sync requests sent {self.requests_sent}, answered {self.responses_sent}, "
-                f"ignored {self.requests_ignored}; responses accepted {self.syncs_accepted}, "
-                f"refused {self.syncs_refused}")
+                f"ignored {self.requests_ignored}, refused {self.requests_refused}; "
+                f"responses accepted {self.syncs_accepted}, refused {self.syncs_refused}")
 
 
 class Endpoint:
@@ -337,6 +348,8 @@ class Endpoint:
         self.own_sync_id = self._sync[node].frame_id
         self.stats = SecOCStats()
         self._all_synced = False
+        #: per stream (SecOCDataID), the request nonces heard: a bounded set, oldest out first
+        self._heard: dict[int, tuple[set, collections.deque]] = {}
 
     # -- properties ----------------------------------------------------------------------
     @property
@@ -448,6 +461,25 @@ class Endpoint:
                 + nonce.to_bytes(4, "big") + R.to_bytes(8, "big"))
         return int.from_bytes(self.mac.tag(data)[:3], "little")
 
+    def _request_mac(self, sync_frame_id: int, stream: int, value: int) -> int:
+        """A request's truncated MAC: CMAC(K, SecOCDataID of the sync message (2 bytes) || 0
+        (Kind, 1 byte) || Stream (1) || Value (nonce and start-up bit, 5 bytes)), first 3 bytes;
+        9 bytes of input, a response's 15: no request's MAC is a response's."""
+        data = (self._sync_data_id[sync_frame_id].to_bytes(2, "big") + bytes((0, stream))
+                + value.to_bytes(5, "big"))
+        return int.from_bytes(self.mac.tag(data)[:3], "little")
+
+    def _heard_before(self, stream: int, nonce: int) -> bool:
+        """Whether a request nonce was heard for ``stream`` before; notes it if not."""
+        heard, order = self._heard.setdefault(stream, (set(), collections.deque()))
+        if nonce in heard:
+            return True
+        heard.add(nonce)
+        order.append(nonce)
+        if len(order) > NONCES_HEARD:
+            heard.discard(order.popleft())
+        return False
+
     def requests(self, now_s: float | None = None, peer: str | None = None) -> list[tuple[int, bytes]]:
         """Sync requests due now: for every stream without freshness, or with
         RESYNC_AFTER_FAILURES failures in a row, at most every SYNC_RETRY_S per stream; with
@@ -467,11 +499,15 @@ class Endpoint:
                     and now_s - r.requested_s < SYNC_RETRY_S:
                 continue                                   # (asking back a peer that starts: now)
             nonce = self._nonce() & 0xFFFFFFFF
+            while self._heard_before(r.spec.data_id, nonce):   # (one heard before: its request
+                nonce = self._nonce() & 0xFFFFFFFF            # would be refused as a replay)
             r.own.append(nonce)
             r.requested_s = now_s
             r.failures = 0
             self.stats.requests_sent += 1
-            out.append(self._sync_frame(0, r.spec.data_id, nonce | (startup << 32), 0))
+            value = nonce | (startup << 32)
+            out.append(self._sync_frame(0, r.spec.data_id, value,
+                                        self._request_mac(self.own_sync_id, r.spec.data_id, value)))
         return out
 
     def on_sync(self, frame_id: int, data: bytes, now_s: float | None = None) -> list[tuple[int, bytes]]:
@@ -491,6 +527,16 @@ class Endpoint:
         if kind == 0:
             nonce, startup = value & 0xFFFFFFFF, bool(value >> 32 & 1)
             rx = self._rx_by_data_id.get(stream)
+            if frame_id == self.own_sync_id and rx is not None and nonce in rx.own:
+                return []                                  # this node's own request, echoed
+            if stream not in self._rx_by_data_id and stream not in self._tx_by_data_id:
+                return []                                  # a stream this node has no part in
+            # only the key holder's requests, each once: a forged one (no key) or a replayed
+            # one would make the sender start an epoch and, noted, push the nonce of the one
+            # it answered out of the receiver's NONCES_KEPT (desynchronised for good, before)
+            if mac != self._request_mac(frame_id, stream, value) or self._heard_before(stream, nonce):
+                self.stats.requests_refused += 1
+                return []
             if rx is not None and nonce not in rx.own and nonce not in rx.seen:
                 # someone else asked, its answer counts: another node, or a request in this
                 # node's own name that it never sent (forged or replayed; the sender answers

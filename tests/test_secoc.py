@@ -466,14 +466,16 @@ def test_the_ecu_summary_counts_the_exchange(capsys):
     _summary(core)
     line = next(x for x in capsys.readouterr().err.splitlines() if x.startswith("ecu: SecOC: "))
     m = re.fullmatch(r"ecu: SecOC: frames verified (\d+), failed (\d+), before the sync (\d+); sync requests "
-                     r"sent (\d+), answered (\d+), ignored (\d+); responses accepted (\d+), refused (\d+)", line)
+                     r"sent (\d+), answered (\d+), ignored (\d+), refused (\d+); responses accepted (\d+), "
+                     r"refused (\d+)", line)
     assert m, line
-    verified, failed, unsynced, sent, answered, ignored, accepted, refused = map(int, m.groups())
+    verified, failed, unsynced, sent, answered, ignored, req_refused, accepted, refused = map(int, m.groups())
     plant = plant_ep.stats
     assert (verified, failed, unsynced) == (len(ticks) + pedal_frames + supply_frames, 0, 0)
     assert plant.requests_sent == answered + ignored and sent == plant.responses_sent + plant.requests_ignored
     assert accepted == plant.responses_sent >= 3 and plant.syncs_accepted == answered >= 1
     assert refused == 0 == plant.syncs_refused
+    assert req_refused == 0 == plant.requests_refused                # every request genuine, heard once
 
 
 def test_a_29_bit_frame_numbered_as_the_command_is_no_command_to_the_plant():
@@ -707,4 +709,88 @@ def test_a_late_answer_to_an_own_nonce_cannot_take_a_synchronised_receiver_back(
     ecu.on_sync(rfid, resp1)
     assert ecu.rx[TPS_ID].R == R2
     assert [ecu.verify(TPS_ID, f) for f in recorded] == [secoc.FAILED] * len(recorded)
+    assert ecu.verify(TPS_ID, plant.protect(TPS_ID, tps())) == secoc.OK
+
+
+def _forged_requests(stream, count, seed, sync="ETC_SECOC_ECU"):
+    """Requests a keyless attacker builds with the DBC (cantools): Kind 0, a nonce, and a MAC
+    it can only guess (0, then seeded random values)."""
+    import random
+
+    m = CODEC.db.get_message_by_name(sync)
+    p = "SYE_" if sync == "ETC_SECOC_ECU" else "SYP_"
+    rnd = random.Random(seed)
+    return [(m.frame_id, bytes(m.encode({p + "Kind": 0, p + "Stream": stream, p + "Value": rnd.getrandbits(33),
+                                         p + "MAC": 0 if i == 0 else rnd.getrandbits(24)})))
+            for i in range(count)]
+
+
+def test_a_burst_of_forged_requests_desynchronises_nothing():
+    """Found on the bus (ecu and plant processes, 25 Dec 2026): 8 forged requests for ETC_TPS on
+    the ECU's sync message just after each epoch tick, ~130 frames/s, stopped the run: the plant
+    answered the first two (two new epochs), the ECU noted all eight, so the six after them pushed
+    both answered nonces out of its NONCES_KEPT and it refused both answers; every ETC_TPS frame
+    then failed (U1107, limp-home, U0107), its own resync every 0.2 s undone by the next burst.
+    Requests now carry a MAC: the forged ones are refused by both nodes, no epoch starts."""
+    plant, ecu, clock = synced_pair()
+    R, answered = plant.tx[TPS_ID].R, plant.stats.responses_sent
+    for burst in range(5):
+        clock.t += secoc.EPOCH_TICK_S                      # the sender may answer again
+        answers = []
+        for fid, data in _forged_requests(2, 8, burst):    # the burst, all before any answer
+            ecu.on_sync(fid, data)                         # (the ECU hears its own ID: noted?)
+            answers += plant.on_sync(fid, data)
+        for fid, data in answers:
+            ecu.on_sync(fid, data)
+        assert ecu.verify(TPS_ID, plant.protect(TPS_ID, tps())) == secoc.OK, burst
+        assert answers == [] and plant.tx[TPS_ID].R == R, burst
+    assert plant.stats.requests_refused == ecu.stats.requests_refused == 40
+    assert ecu.stats.failed == 0 and plant.stats.responses_sent == answered
+
+
+def test_forged_requests_never_take_the_senders_answers_from_a_genuine_one():
+    """The sender answers at most once per epoch tick and stream: before, forged requests sent at
+    each tick's start took those answers, and the genuine receiver's own request, later in the
+    tick, was ignored (rate limit) for as long as the attacker went on."""
+    plant, ecu, clock = synced_pair()
+    clock.t += secoc.EPOCH_TICK_S
+    fail_tps(ecu)
+    for fid, data in _forged_requests(2, 2, 9):            # first in the tick
+        assert plant.on_sync(fid, data) == []
+    (fid, req), = ecu.requests(None)
+    (rfid, resp), = plant.on_sync(fid, req)                # answered: the tick's answer is its own
+    ecu.on_sync(rfid, resp)
+    assert ecu.verify(TPS_ID, plant.protect(TPS_ID, tps())) == secoc.OK
+
+
+def test_a_request_carries_the_mac_laid_out_in_the_documentation():
+    """Request MAC = CMAC(K, SecOCDataID of the sync message (2 bytes) || 0x00 || Stream ||
+    Value (5 bytes, big-endian)), first 3 bytes, Intel in frame bytes 5..7; computed here with
+    the cryptography library and cantools, not the module."""
+    ecu = secoc.Endpoint(CODEC, KEY, "ECU", clock=Clock(), nonce=lambda: 0x12345678)
+    sync_ecu = CODEC.db.get_message_by_name("ETC_SECOC_ECU")
+    data_id = int(sync_ecu.dbc.attributes["SecOCDataID"].value)
+    for fid, data in ecu.requests(None):
+        d = sync_ecu.decode(data, decode_choices=False)
+        assert fid == sync_ecu.frame_id and d["SYE_Kind"] == 0 and d["SYE_Value"] == 0x1_12345678   # start-up
+        c = cmac.CMAC(algorithms.AES(KEY))
+        c.update(data_id.to_bytes(2, "big") + bytes((0, d["SYE_Stream"])) + d["SYE_Value"].to_bytes(5, "big"))
+        assert data[5:8] == c.finalize()[:3]
+
+
+def test_a_replayed_request_is_answered_once_at_most():
+    """A genuine request heard before (recorded and put on the bus again, at once or later) is
+    neither answered nor noted: a recorded burst replayed is refused as a forged one is."""
+    plant, ecu, clock = synced_pair()
+    clock.t += secoc.EPOCH_TICK_S
+    fail_tps(ecu)
+    (fid, req), = ecu.requests(None)
+    for f in plant.on_sync(fid, req):
+        ecu.on_sync(*f)
+    R = plant.tx[TPS_ID].R
+    for _ in range(6):
+        clock.t += secoc.EPOCH_TICK_S
+        ecu.on_sync(fid, req)
+        assert plant.on_sync(fid, req) == []
+    assert plant.tx[TPS_ID].R == R and plant.stats.requests_refused == 6
     assert ecu.verify(TPS_ID, plant.protect(TPS_ID, tps())) == secoc.OK

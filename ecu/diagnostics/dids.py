@@ -169,7 +169,7 @@ def build(core: Any) -> dict[int, Did]:
     def security() -> bytes:
         f, c = core.faults, core.ids.counters
         st = core.secoc.stats if core.secoc is not None else None
-        refused = st.syncs_refused if st else 0
+        refused = st.syncs_refused + st.requests_refused if st else 0   # answers and requests
         ignored = st.requests_ignored if st else 0
         return b"".join(u16(v) for v in (f.auth, f.unsynced, c.second_sender, c.rate_anomalies,
                                          c.flood_frames, c.floods, refused, ignored, c.diag_out_of_turn))
