@@ -23,6 +23,11 @@ key. Attacks (each bounded by ``--count`` frames or attempts and ``--duration`` 
 ``garble``      frames on the IDs the nodes act on (ETC_TPS, ETC_PEDAL, ETC_SUPPLY,
                 ETC_MOTOR_CMD), each a random payload of its message's length with a wrong
                 E2E CRC (seeded), ``--count`` of them spread evenly over ``--duration``
+``sync``        forged SecOC sync requests: just after each 1/64 s epoch tick, a burst of 8 on
+                one sync message for one stream it carries (ETC_SECOC_ECU for ETC_TPS,
+                ETC_PEDAL, ETC_SUPPLY, ETC_SECOC_PLANT for ETC_MOTOR_CMD, in turn), random
+                nonces and MACs (until 25 Dec 2026 requests had no MAC: such bursts made the
+                sender start epochs the receiver could not follow, and stopped the run)
 ``bruteforce``  UDS SecurityAccess level 1 over ISO-TP: extended session, then requestSeed and
                 a random sendKey, again and again
 
@@ -237,6 +242,31 @@ class Attacker:
         while (wait := end - time.monotonic()) > 0:                    # watch to the end of the duration
             self.drain(min(wait, 0.01))
         return f"{self.sent} garbled frames on {', '.join(s.name for s in specs)} (random payloads, wrong E2E CRC)"
+
+    def sync(self) -> str:
+        """Forged sync requests in bursts just after each epoch tick (the module documentation)."""
+        rng, end = self.rng, self._end()
+        db = self.codec.db
+        targets = []                                   # (sync message, its signal prefix, stream)
+        for name, streams in (("ETC_SECOC_ECU", (dbc.TPS, dbc.PEDAL, dbc.SUPPLY)), ("ETC_SECOC_PLANT", (dbc.MOTOR_CMD,))):
+            m = db.get_message_by_name(name)
+            prefix = m.signals[0].name.split("_", 1)[0] + "_"
+            for stream in streams:
+                targets.append((m, prefix, int(db.get_message_by_name(stream).dbc.attributes["SecOCDataID"].value)))
+        bursts = 0
+        while self.sent < self.count and time.monotonic() < end:
+            now = time.time()
+            due = secoc.EPOCH_UNIX_S + (secoc.epoch_tick(now) + 1) * secoc.EPOCH_TICK_S + 0.001
+            stop = time.monotonic() + (due - now)
+            while (wait := stop - time.monotonic()) > 0:
+                self.drain(min(wait, 0.005))
+            m, prefix, stream = targets[bursts % len(targets)]
+            for _ in range(min(8, self.count - self.sent)):
+                data = m.encode({prefix + "Kind": 0, prefix + "Stream": stream,
+                                 prefix + "Value": rng.getrandbits(32), prefix + "MAC": rng.getrandbits(24)})
+                self.send(m.frame_id, bytes(data))
+            bursts += 1
+        return f"{self.sent} forged sync requests in {bursts} bursts (random nonces and MACs)"
 
     def bruteforce(self, uds) -> str:
         rng, end = self.rng, self._end()

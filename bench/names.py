@@ -20,4 +20,4 @@ MAX_VARIANTS = 100_000
 QUANTILES = ("median", "p95")
 
 #: ``etc-bench attack NAME``.
-ATTACKS = ("spoof", "replay", "flood", "fuzz", "garble", "bruteforce")
+ATTACKS = ("spoof", "replay", "flood", "fuzz", "garble", "sync", "bruteforce")

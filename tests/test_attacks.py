@@ -224,6 +224,23 @@ def test_garbled_frames_on_the_nodes_ids_make_no_step_and_no_answer(bench):
     assert counters(out)["SecOC failed"] > 0
 
 
+def test_forged_sync_requests_neither_desynchronise_nor_stop_the_run(bench):
+    """Bursts of 8 forged sync requests after each epoch tick, on both sync messages for every
+    stream in turn. Before requests had a MAC (25 Dec 2026) such a burst made the sender start
+    two epochs and pushed both answered nonces out of the receiver's memory: the ECU refused the
+    answers, every ETC_TPS (or, on the plant's side, ETC_MOTOR_CMD) frame failed, and the lockstep
+    run stopped within 0.2 simulated seconds (U1107, U0107, LimpHome; the plant's "the ECU stopped
+    answering"). Now every forged request is refused by both nodes and nothing else happens."""
+    out, plant_err = bench.attack("sync", "--count", "3000", "--duration", "6", "--seed", "3")
+    ecu_err = bench.finish()
+    valve_followed_the_ecu(bench.log)                     # every tick answered, the valve on target
+    sent = int(re.search(r"attack: (\d+) forged sync requests", out).group(1))
+    assert sent >= 400, out
+    assert "ECU state: Normal" in out and "SecOC failed 0," in out, out
+    assert counters(out)["sync refused"] > 0
+    assert plant_faults(plant_err)["auth"] == 0 and "failed 0," in ecu_err.split("ecu: SecOC: ")[1], ecu_err
+
+
 def test_security_access_brute_force_is_throttled(bench):
     out, _ = bench.attack("bruteforce", "--duration", "4", sim_s=SHORT_SIM_S)
     bench.finish()
