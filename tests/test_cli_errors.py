@@ -191,7 +191,7 @@ def test_attack_help_lists_the_attacks(here):
     # (each bounded by ...):", and the list of attacks it introduces was left out
     proc = here("bench", "attack", "--help")
     assert proc.returncode == 0
-    for name in ("spoof", "replay", "flood", "fuzz", "garble", "bruteforce"):
+    for name in ("spoof", "replay", "flood", "fuzz", "garble", "sync", "bruteforce"):
         assert re.search(rf"^{name} +\S", proc.stdout, re.M), proc.stdout
     assert "``" not in proc.stdout
 
