@@ -534,8 +534,12 @@ class Endpoint:
             # only the key holder's requests, each once: a forged one (no key) or a replayed
             # one would make the sender start an epoch and, noted, push the nonce of the one
             # it answered out of the receiver's NONCES_KEPT (desynchronised for good, before)
-            if mac != self._request_mac(frame_id, stream, value) or self._heard_before(stream, nonce):
+            if mac != self._request_mac(frame_id, stream, value):
                 self.stats.requests_refused += 1
+                return []
+            if self._heard_before(stream, nonce):
+                if frame_id != self.own_sync_id:   # (on its own message: its echo, late, or a
+                    self.stats.requests_refused += 1   # replay that the sender refuses and counts)
                 return []
             if rx is not None and nonce not in rx.own and nonce not in rx.seen:
                 # someone else asked, its answer counts: another node, or a request in this

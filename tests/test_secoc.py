@@ -794,3 +794,17 @@ def test_a_replayed_request_is_answered_once_at_most():
         assert plant.on_sync(fid, req) == []
     assert plant.tx[TPS_ID].R == R and plant.stats.requests_refused == 6
     assert ecu.verify(TPS_ID, plant.protect(TPS_ID, tps())) == secoc.OK
+
+
+def test_a_nodes_own_request_echoed_after_its_answer_is_not_counted_as_refused():
+    """udp_multicast hands a node its own frames back, and the plant passes those on its sync
+    message to its endpoint: an echo that comes after the answer (which used the nonce up) is the
+    node's own request, not a replay to count."""
+    plant, ecu, clock = synced_pair()
+    clock.t += secoc.EPOCH_TICK_S
+    plant.rx[CMD_ID].failures = secoc.RESYNC_AFTER_FAILURES
+    (fid, req), = plant.requests(None)
+    for f in ecu.on_sync(fid, req):
+        plant.on_sync(*f)                                  # the answer first ...
+    assert plant.on_sync(fid, req) == []                   # ... then the echo
+    assert plant.stats.requests_refused == 0 and plant.rx[CMD_ID].R == ecu.tx[CMD_ID].R
