@@ -499,8 +499,10 @@ class Endpoint:
                     and now_s - r.requested_s < SYNC_RETRY_S:
                 continue                                   # (asking back a peer that starts: now)
             nonce = self._nonce() & 0xFFFFFFFF
-            while self._heard_before(r.spec.data_id, nonce):   # (one heard before: its request
-                nonce = self._nonce() & 0xFFFFFFFF            # would be refused as a replay)
+            for _ in range(8):                    # (one heard before: its request would be refused
+                if not self._heard_before(r.spec.data_id, nonce):   # as a replay; 8 draws bound a
+                    break                                           # source that repeats itself)
+                nonce = self._nonce() & 0xFFFFFFFF
             r.own.append(nonce)
             r.requested_s = now_s
             r.failures = 0
