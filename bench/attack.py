@@ -26,8 +26,8 @@ key. Attacks (each bounded by ``--count`` frames or attempts and ``--duration`` 
 ``sync``        forged SecOC sync requests: just after each 1/64 s epoch tick, a burst of 8 on
                 one sync message for one stream it carries (ETC_SECOC_ECU for ETC_TPS,
                 ETC_PEDAL, ETC_SUPPLY, ETC_SECOC_PLANT for ETC_MOTOR_CMD, in turn), random
-                nonces and MACs (until 25 Dec 2026 requests had no MAC: such bursts made the
-                sender start epochs the receiver could not follow, and stopped the run)
+                nonces and MACs (without the requests' MAC such bursts make the sender start
+                epochs the receiver cannot follow: docs/security-review.md)
 ``bruteforce``  UDS SecurityAccess level 1 over ISO-TP: extended session, then requestSeed and
                 a random sendKey, again and again
 

@@ -35,10 +35,10 @@ window lost). Each node sends ETC_SECOC_ECU or ETC_SECOC_PLANT (no E2E, event-dr
   message (2 bytes) || 0x00 || Stream (1) || Value (5 bytes)) truncated to 24 bits. Every node
   takes a request only if its MAC verifies and its nonce was not heard before for the stream
   (``NONCES_HEARD`` kept): a forged or replayed request is neither answered nor noted (counted,
-  ``requests_refused``). Before (requests carried no MAC), a keyless attacker's burst of 8
-  forged requests after each epoch tick made the sender start two epochs and pushed both
-  answered nonces out of the receiver's ``NONCES_KEPT``: desynchronised for good, at ~130
-  frames/s; its requests also took the sender's one answer per tick from the genuine ones. A receiver sends one when it has no FV
+  ``requests_refused``): without the MAC, a burst of forged requests after each epoch tick
+  would make the sender start epochs and push the answered nonces out of the receiver's
+  ``NONCES_KEPT`` (desynchronised for good), and take the sender's one answer per tick from
+  the genuine requests (docs/security-review.md). A receiver sends one when it has no FV
   for the stream, or after ``RESYNC_AFTER_FAILURES`` failed frames in a row, at most every
   ``SYNC_RETRY_S``. A node that sees a start-up request for a stream it sends also asks the
   requester at once for the streams it receives from it: a restarted sender is then known
