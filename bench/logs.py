@@ -82,7 +82,12 @@ the step it was sent in: that of the ETC_TPS frame that follows it in the same t
 after a lost TRUTH frame: the step the counters of the TPS frames since the last placed TRUTH
 frame reach, so a lost TRUTH frame does not move it), else that of the TRUTH frame it followed. The
 samples are linearly interpolated onto the steps; the pedal period comes from the frames, not
-from a constant. Before the first sample the demand is NaN, after the last it holds.
+from a constant. Before the first sample the demand is NaN, after the last it holds for one pedal
+period. A lost pedal frame is not interpolated over: where two consecutive samples are more than
+1.5 pedal periods apart (the period: the median spacing of the samples), the demand at the steps
+between them is unknown (NaN), and so is every step more than one period after the last sample;
+:func:`pedal_gaps` counts the lost frames (``RunLog.missing_pedal``, ``RunLog.pedal_gaps``), and
+the demand_* scores leave those steps out (bench.metrics.tracking scores finite samples only).
 
 Frames that fail the E2E check are counted and skipped, and so are a text log's malformed lines
 (reading goes on after them); a BLF file shorter than its header states is truncated: the frames
@@ -260,16 +265,53 @@ def demand_deg(app1_V) -> np.ndarray:
     return np.clip(pos * PEDAL_FULL_DEG, DEMAND_MIN_DEG, DEMAND_MAX_DEG)
 
 
+def pedal_period(sample_steps) -> float:
+    """The pedal period in steps: the median spacing of the distinct steps pedal samples were sent
+    in (NaN with fewer than two)."""
+    ks = np.unique(np.asarray(sample_steps, dtype=float))
+    return float(np.median(np.diff(ks))) if len(ks) > 1 else float("nan")
+
+
+def pedal_gaps(sample_steps, last_step: float | None = None) -> list[tuple[int, int, int]]:
+    """(first step, steps, pedal frames lost) per gap of the pedal samples: two consecutive
+    samples more than 1.5 periods apart (:func:`pedal_period`), the steps strictly between them
+    without a demand, and after the last sample, when the log's ``last_step`` is more than one
+    period later, the steps from one period after it (:func:`demand_on_steps`)."""
+    ks = np.unique(np.asarray(sample_steps, dtype=float))
+    period = pedal_period(ks)
+    if not period > 0:
+        return []
+    out = []
+    for a, b in zip(ks[:-1], ks[1:]):
+        if b - a > 1.5 * period:
+            out.append((int(a) + 1, int(b - a) - 1, int(round((b - a) / period)) - 1))
+    if last_step is not None and last_step - ks[-1] > period:
+        first = int(np.floor(ks[-1] + period)) + 1
+        out.append((first, int(last_step) - first + 1, int((last_step - ks[-1]) // period)))
+    return out
+
+
 def demand_on_steps(sample_steps, app1_V, steps) -> np.ndarray:
     """The demand at each of ``steps`` (step indices): the pedal samples sent at
-    ``sample_steps`` linearly interpolated, NaN before the first sample, held after the last."""
+    ``sample_steps`` linearly interpolated, NaN before the first sample, inside a gap of lost
+    pedal frames (consecutive samples more than 1.5 pedal periods apart: never interpolated
+    over) and more than one period after the last sample, held for up to one period after it."""
     steps = np.asarray(steps, dtype=float)
     ks = np.asarray(sample_steps, dtype=float)
     if len(ks) == 0:
         return np.full(len(steps), np.nan)
     order = np.argsort(ks, kind="stable")
-    d = np.interp(steps, ks[order], demand_deg(np.asarray(app1_V, dtype=float)[order]))
-    d[steps < ks[order][0]] = np.nan
+    ks = ks[order]
+    d = np.interp(steps, ks, demand_deg(np.asarray(app1_V, dtype=float)[order]))
+    d[steps < ks[0]] = np.nan
+    period = pedal_period(ks)
+    if period > 0:
+        u = np.unique(ks)
+        j = np.searchsorted(u, steps, side="right")       # u[j - 1] <= step < u[j]
+        inner = (j > 0) & (j < len(u))
+        span = np.where(inner, u[np.minimum(j, len(u) - 1)] - u[np.maximum(j - 1, 0)], 0.0)
+        d[inner & (span > 1.5 * period) & (steps > u[np.maximum(j - 1, 0)])] = np.nan
+        d[steps > u[-1] + period] = np.nan
     return d
 
 
@@ -300,11 +342,28 @@ class RunLog:
                               # STATUS, CMD), decoded or rejected
     unknown_ids: dict = field(default_factory=dict)   # arbitration ID -> frames, for the IDs no
                               # message of the DBC has (another DBC's, UDS, XCP)
+    pedal_gaps: list = field(default_factory=list)   # (first step, steps, frames lost) per gap of
+                              # the ETC_PEDAL samples (pedal_gaps): the demand there is unknown (NaN)
 
     @property
     def missing_tps(self) -> int:
         """Placed steps (their TRUTH frame in the log) whose ETC_TPS frame is not in it."""
         return int(sum(n for _, n in self.tps_gaps))
+
+    @property
+    def missing_pedal(self) -> int:
+        """ETC_PEDAL frames missing between the first and the last step (pedal_gaps)."""
+        return int(sum(n for _, _, n in self.pedal_gaps))
+
+    @property
+    def demand_unknown_steps(self) -> int:
+        """Scored steps at or after the first pedal sample whose demand is unknown (NaN: inside a
+        gap of lost pedal frames); 0 without pedal frames."""
+        d = self.demand_deg
+        if d is None or not np.isfinite(d).any():
+            return 0
+        first = int(np.argmax(np.isfinite(d)))
+        return int(np.count_nonzero(~np.isfinite(d[first:])))
 
     @property
     def error_deg(self) -> np.ndarray:
@@ -645,7 +704,7 @@ def read_log(path: str | Path, codec: Codec | None = None) -> RunLog:
     cut = round(source.lost * expected / frames) if source.lost and frames else 0
     return RunLog(*(a[:, i] for i in range(9)), frames, bad, demand, expected, expected - len(keys),
                   list(placed.gaps), cut, _runs(k for k in placed.steps.tolist() if k >= 0 and k not in tps_steps),
-                  etc_frames, unknown)
+                  etc_frames, unknown, pedal_gaps(pedal_k, expected - 1) if pedal_k else [])
 
 
 def _runs(steps) -> list[tuple[int, int]]:

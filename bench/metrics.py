@@ -83,7 +83,8 @@ Target lag (:func:`reference_lag_s`)
     first differences (rates) over the scoring window (from ``MAX_LAG_S`` = 0.1 s before the
     earlier of the two references' first move, so that the first move is whole), refined by a
     parabola through the peak and its neighbours (sub-sample); positive means the target comes
-    later. Searched within +-0.1 s.
+    later. Searched within +-0.1 s. A sample whose reference is unknown (NaN: the demand in a gap
+    of lost pedal frames) gives a zero rate on either side of it, on the same time axis.
 """
 
 from __future__ import annotations
@@ -348,14 +349,14 @@ def reference_lag_s(t: np.ndarray, lead: np.ndarray, lagging: np.ndarray,
     """Delay of ``lagging`` behind ``lead`` (s, positive: later) from the cross-correlation of
     their first differences, with parabolic sub-sample interpolation of the peak. NaN when
     either is flat or shorter than the search range."""
-    ok = np.isfinite(lead) & np.isfinite(lagging)
-    if len(t) < 3 or not ok.all():
-        t, lead, lagging = t[ok], lead[ok], lagging[ok]
-    if len(t) < 3:
+    ok_a, ok_b = np.isfinite(lead), np.isfinite(lagging)
+    if len(t) < 3 or ok_a.sum() < 3 or ok_b.sum() < 3:
         return float("nan")
     dt = float(np.median(np.diff(t)))
-    a, b = np.diff(lead), np.diff(lagging)
-    a, b = a - a.mean(), b - b.mean()
+    # each signal's rates where both ends are known; an unknown sample (the demand in a gap of
+    # lost pedal frames, bench.logs.demand_on_steps) gives zero rates, so the time axis is kept
+    # (left out, the samples after it would shift by the gap's length)
+    a, b = _rates(lead, ok_a), _rates(lagging, ok_b)
     L = int(min(round(max_lag_s / dt), len(a) // 2))
     if L < 1 or not (np.any(a) and np.any(b)):
         return float("nan")
@@ -371,6 +372,16 @@ def reference_lag_s(t: np.ndarray, lead: np.ndarray, lagging: np.ndarray,
         if den < 0:
             frac = 0.5 * (r[p - 1] - r[p + 1]) / den
     return float((p - L + frac) * dt)
+
+
+def _rates(x: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """First differences less their mean, zero where either end is unknown (reference_lag_s)."""
+    known = ok[1:] & ok[:-1]
+    if known.all():
+        d = np.diff(x)
+        return d - d.mean()
+    d = np.diff(np.where(ok, x, 0.0))
+    return np.where(known, d - d[known].mean(), 0.0)
 
 
 @dataclass(frozen=True)

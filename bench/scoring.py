@@ -74,6 +74,7 @@ def score_record(run, params: ThrottleParams, start_s: float | None = None) -> d
         "duration_s": float(run.t[-1] - run.t[0] + 1e-3), "scored_from_s": s.start_s, "start_s": s.start_s,
         "steps": len(run), "steps_expected": run.steps_expected or len(run), "missing_steps": run.missing_steps,
         "cut_steps": run.cut_steps, "missing_tps": run.missing_tps,
+        "missing_pedal": run.missing_pedal, "demand_unknown_steps": run.demand_unknown_steps,
         "reference": "ECU target (keys without prefix) and driver demand (demand_*)",
         "demand_max_deg": d.max_deg, "demand_rms_deg": d.rms_deg, "demand_sseb_deg": d.sseb_deg,
         "demand_teb_deg": d.teb_deg, "demand_teb_parts": d.teb_parts, "demand_scored_from_s": d.start_s,

@@ -77,14 +77,20 @@ def _drop_ticks(msgs, orig_t0, first, last, only_truth=False, only=None):
 
 def _same_placement(run, ref, demand_atol=0.0):
     """Every step of ``run`` is a step of ``ref`` at the same time, with the same values (the
-    demand within ``demand_atol`` where pedal samples were lost and it interpolates across; not
-    compared with None)."""
+    demand within ``demand_atol`` where it is known, and unknown (NaN) exactly at the steps
+    inside the gaps of lost pedal frames, never interpolated across; not compared with None)."""
     idx = np.searchsorted(ref.t, run.t)
     assert np.allclose(ref.t[idx], run.t, atol=1e-12)
     for name in ("true_deg", "target_deg", "duty_pct"):
         np.testing.assert_array_equal(getattr(run, name), getattr(ref, name)[idx], err_msg=name)
     if demand_atol is not None:
-        np.testing.assert_allclose(run.demand_deg, ref.demand_deg[idx], rtol=0, atol=demand_atol)
+        k = np.round(run.t / 1e-3).astype(int)
+        gap = np.zeros(len(k), dtype=bool)
+        for first, n, _ in run.pedal_gaps:
+            gap |= (k >= first) & (k < first + n)
+        known = np.isfinite(run.demand_deg)
+        np.testing.assert_array_equal(~known, gap)
+        np.testing.assert_allclose(run.demand_deg[known], ref.demand_deg[idx][known], rtol=0, atol=demand_atol)
 
 
 def test_a_clean_recording_has_no_missing_step(recorded):
@@ -116,9 +122,10 @@ def test_dropped_frames_and_a_gap_longer_than_16_are_placed_and_counted(recorded
     assert run.missing_steps == 43
     assert (3000, 40) in run.gaps and (1000, 3) in run.gaps
     assert run.t[-1] == ref.t[-1]
-    # the pedal samples of ticks 3000-3030 are lost: across them the demand interpolates
-    # between its neighbours, within the pedal's noise (2 mV = 0.045 deg RMS) on this plateau
-    _same_placement(run, ref, demand_atol=0.2)
+    # the pedal samples of ticks 3000-3039 are lost: the demand of step 2999, between the
+    # samples of 2998 and 3040, is unknown, every other one the recording's own
+    assert run.pedal_gaps == [(2999, 41, 20)]
+    _same_placement(run, ref)
 
 
 def _late_answers(msgs, lag_s=2.3e-3):
@@ -148,6 +155,82 @@ def test_a_lost_burst_cut_at_any_frame_is_counted_whole(recorded, late, offset, 
     assert run.gaps == [(truth_cut[0], len(truth_cut))]
     assert run.missing_steps >= len(truth_cut)
     _same_placement(run, ref, demand_atol=None)     # (the pedal samples of 60-300 ticks lost)
+
+
+def _cantools_steps(path):
+    """Per tick (a lockstep log's simulated millisecond): the true angle, the ECU's target and
+    the APP1 voltage of the ETC_PEDAL frame sent in it, from python-can's reader and cantools'
+    decode alone (the answers 0.25 ms after their tick)."""
+    import cantools
+
+    db = cantools.database.load_file(str(dbc.DBC_PATH))
+    true, target, pedal = {}, {}, {}
+    t0 = None
+    with can.LogReader(path) as reader:
+        for msg in reader:
+            name = db.get_message_by_frame_id(msg.arbitration_id).name
+            if name not in ("ETC_PLANT_TRUTH", "ETC_ECU_STATUS", "ETC_PEDAL"):
+                continue
+            t0 = msg.timestamp if t0 is None else t0
+            k = round((msg.timestamp - t0) / 1e-3 - 0.1)
+            v = db.decode_message(msg.arbitration_id, msg.data, decode_choices=False)
+            if name == "ETC_PLANT_TRUTH":
+                true[k] = v["TrueAngle_deg"]
+            elif name == "ETC_ECU_STATUS":
+                target.setdefault(k, v["TargetAngle_deg"])
+            else:
+                pedal[k] = v["APP1_Voltage"]
+    return true, target, pedal
+
+
+def test_lost_pedal_frames_leave_the_demand_unknown_never_interpolated(recorded, analyze):
+    # the ETC_PEDAL frames alone of ticks 1300-1500 lost, across the top corner of the ramp at
+    # 1.4 s (10 -> 50 deg from 1.0 s): the pedal there is unknown, and a straight line from the
+    # sample at 1298 to the one at 1502 would cut the corner by up to about 1.3 deg. The demand
+    # scores are those of the steps whose demand the log holds, by an oracle of cantools and
+    # numpy: linear only between samples one pedal period (2 ms) apart
+    out, _, msgs, ref = recorded
+    lossy = _drop_ticks(msgs, msgs[0].timestamp, 1300, 1500, only=PEDAL_ID)
+    removed = len(msgs) - len(lossy)
+    assert removed == 101                                  # ticks 1300, 1302, ..., 1500
+    path = _write(out / "pedal-lost.blf", lossy)
+    run = read_log(path)
+    true, target, pedal = _cantools_steps(path)
+    ticks = np.array(sorted(set(true) & set(target)))
+    ks = np.array(sorted(pedal))
+    angle = np.clip((np.array([pedal[k] for k in ks]) - 0.5) / 4.0 * 90.0, 2.0, 88.0)
+    demand = np.full(len(ticks), np.nan)
+    for i, k in enumerate(ticks):
+        j = np.searchsorted(ks, k, side="right") - 1       # ks[j] <= k
+        if ks[j] == k:
+            demand[i] = angle[j]
+        elif j + 1 < len(ks) and ks[j + 1] - ks[j] == 2:
+            demand[i] = angle[j] + (angle[j + 1] - angle[j]) * (k - ks[j]) / 2.0
+        elif j + 1 == len(ks) and k - ks[j] <= 2:         # held for a period after the last sample
+            demand[i] = angle[j]
+    ok = np.isfinite(demand)
+    assert (~ok).sum() == 1501 - 1299 + 1                  # steps 1299..1501
+    theta, d = np.array([true[k] for k in ticks])[ok], demand[ok]
+    start = np.nonzero(np.abs(d - d[0]) > 0.5)[0][0]
+    eps = (theta - d)[start:]
+    s = score(run)
+    assert s.demand.max_deg == pytest.approx(np.abs(eps).max(), rel=1e-12)
+    assert s.demand.rms_deg == pytest.approx(np.sqrt(np.mean(eps ** 2)), rel=1e-12)
+    # the ECU's side is the recording's own: the target scores are the clean log's
+    assert (s.max_deg, s.rms_deg) == (score(ref).max_deg, score(ref).rms_deg)
+    assert run.missing_steps == 0 and run.missing_pedal == removed and run.demand_unknown_steps == 203
+    assert run.pedal_gaps == [(1299, 203, 101)]
+    proc = analyze(path, "--json", out / "pedal-lost.json", "--max-missing", "5")
+    assert proc.returncode == 0, proc.stderr
+    warning = [ln for ln in proc.stderr.splitlines() if "ETC_PEDAL" in ln]
+    assert len(warning) == 1 and warning[0].startswith("etc-bench: warning: ")
+    assert "101 ETC_PEDAL frame(s) missing" in warning[0] and "unknown at 203 scored step(s)" in warning[0]
+    rec = json.loads((out / "pedal-lost.json").read_text())
+    assert (rec["missing_pedal"], rec["demand_unknown_steps"]) == (101, 203)
+    assert rec["demand_rms_deg"] == pytest.approx(np.sqrt(np.mean(eps ** 2)), rel=1e-12)
+    # 203 of 6800 steps (3 %) without the demand: refused at the default 1 %, as missing steps are
+    proc = analyze(path)
+    assert proc.returncode == 1 and "demand is unknown at 203 of 6800 steps" in proc.stderr
 
 
 def test_lost_truth_frames_of_50_ticks_are_50_missing_steps(recorded):
@@ -337,7 +420,7 @@ def test_analyze_warns_with_the_count_and_writes_the_run_record(recorded, analyz
     path = _write(out / "warn.blf", _drop_ticks(msgs, t0, 3000, 3039))
     proc = analyze(path, "--json", out / "warn.json")
     assert proc.returncode == 0, proc.stderr
-    warning = [ln for ln in proc.stderr.splitlines() if "warning" in ln]
+    warning = [ln for ln in proc.stderr.splitlines() if "warning" in ln and "steps missing" in ln]
     assert len(warning) == 1 and "40 of 6800 steps missing" in warning[0]
     rec = json.loads((out / "warn.json").read_text())
     assert rec["missing_steps"] == 40 and rec["steps_expected"] == 6800

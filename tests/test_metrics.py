@@ -141,6 +141,35 @@ def test_demand_is_interpolated_between_the_steps_the_samples_were_sent_in(perio
     assert (d[k[-1]:] == d[k[-1]]).all()                  # held after the last sample
 
 
+def test_demand_is_unknown_inside_a_gap_of_lost_pedal_frames_never_interpolated():
+    # samples every 2 steps from 0 to 40, those of steps 12..20 lost (5 frames): the pedal went
+    # 10 -> 20 deg at step 14 (a step), which a straight line from 10 (step 10) to 20 (step 22)
+    # would turn into a ramp; by hand: NaN at steps 11..21, the samples' values elsewhere
+    k = np.array([s for s in range(0, 41, 2) if not 12 <= s <= 20])
+    angle = np.where(k < 14, 10.0, 20.0)
+    v = 0.5 + 4.0 * angle / 90.0
+    d = logs.demand_on_steps(k, v, np.arange(45))
+    assert np.isnan(d[11:22]).all() and np.isfinite(d[:11]).all() and np.isfinite(d[22:43]).all()
+    np.testing.assert_allclose(d[:11], 10.0, atol=1e-9)
+    np.testing.assert_allclose(d[22:43], 20.0, atol=1e-9)
+    assert np.isnan(d[43:]).all()                        # more than one period after the last sample
+    assert logs.pedal_gaps(k, 44) == [(11, 11, 5), (43, 2, 2)]
+    assert logs.pedal_gaps(k, 42) == [(11, 11, 5)]       # the last sample held for one period
+
+
+def test_lag_estimator_keeps_its_time_axis_across_unknown_samples():
+    # the lead (the demand) unknown over two 0.2 s stretches (lost pedal frames): the delay of
+    # the lagging signal is still the one imposed (left out, the samples after a gap slid by
+    # its length and the estimate fell to 0 ms)
+    t = np.arange(0, 8, 1e-3)
+    lead = (np.interp(t, [0, 1, 1.4, 3, 3.4, 4], [10, 10, 50, 50, 10, 10])
+            + np.where(t > 4, 15 * np.sin(2 * np.pi * 1.3 * (t - 4)), 0.0))
+    rng = np.random.default_rng(5)
+    lagging = np.interp(t - 7.3e-3, t, lead) + 0.01 * rng.standard_normal(t.size)
+    lead[((t > 1.3) & (t < 1.5)) | ((t > 5.0) & (t < 5.2))] = np.nan
+    assert metrics.reference_lag_s(t, lead, lagging) * 1e3 == pytest.approx(7.3, abs=0.15)
+
+
 @pytest.mark.parametrize("delay_ms", [7.3, -4.6, 19.0])
 def test_lag_estimator_recovers_a_known_delay(delay_ms):
     t = np.arange(0, 8, 1e-3)

@@ -121,11 +121,13 @@ def format_score(s) -> str:
 def check_losses(run, log, max_missing_pct: float = MAX_MISSING_PCT) -> None:
     """Warn (one line on stderr each, with the count) on unreadable lines or objects, on a
     truncated file, on frames out of order, on ETC_TPS frames missing at steps that have
-    their TRUTH frame (count and where: such a step is scored, its raw angle unknown) and on
-    any missing step; refuse (UsageError) above
+    their TRUTH frame (count and where: such a step is scored, its raw angle unknown), on
+    ETC_PEDAL frames missing (the demand at the steps between the samples around them is
+    unknown, left out of the demand_* scores) and on any missing step; refuse (UsageError) above
     ``max_missing_pct`` per cent of the steps missing, the steps a truncated file lost after its
     cut (``run.cut_steps``, estimated from the frames its header lists) counted with them: they
-    are unknown. Why 1 %: a missing step can hold any error up to MAX, so with a fraction f
+    are unknown; and above it of the steps without the driver's demand (those and the steps in
+    gaps of pedal frames). Why 1 %: a missing step can hold any error up to MAX, so with a fraction f
     missing the RMS is uncertain by up to sqrt(RMS^2 + f MAX^2) - RMS, and MAX itself may be the
     lost sample; at f = 1 % and today's test-1 figures (RMS 0.10, MAX 0.36 deg) that bound is 6 %
     of the RMS, the same order as the difference between two controllers worth ranking; above
@@ -153,16 +155,26 @@ def check_losses(run, log, max_missing_pct: float = MAX_MISSING_PCT) -> None:
               "angle is unknown, left out of the raw RMS", file=sys.stderr)
     cut = run.cut_steps
     missing, expected = run.missing_steps + cut, max(run.steps_expected, len(run)) + cut
-    if not missing:
-        return
-    pct = 100.0 * missing / expected
-    longest = max((n for _, n in run.gaps), default=0)
-    after = f", {cut} of them after the cut" if cut else ""
-    print(f"{PROG}: warning: {log}: {missing} of {expected} steps missing ({pct:.2f} %; "
-          f"{len(run.gaps)} gap(s) of TRUTH frames, longest {longest} steps{after})", file=sys.stderr)
-    if pct > max_missing_pct:
-        raise UsageError(f"{log}: {missing} of {expected} steps missing ({pct:.2f} %), more than "
-                         f"{max_missing_pct:g} %: refusing to score (--max-missing PCT to change)")
+    unknown = run.demand_unknown_steps
+    if run.missing_pedal:
+        print(f"{PROG}: warning: {log}: {run.missing_pedal} {dbc.PEDAL} frame(s) missing ({len(run.pedal_gaps)} "
+              f"gap(s), at {_where([(k, n) for k, n, _ in run.pedal_gaps])}): the driver's demand is unknown at "
+              f"{unknown} scored step(s), left out of the demand_* scores (never interpolated over)", file=sys.stderr)
+    if missing:
+        pct = 100.0 * missing / expected
+        longest = max((n for _, n in run.gaps), default=0)
+        after = f", {cut} of them after the cut" if cut else ""
+        print(f"{PROG}: warning: {log}: {missing} of {expected} steps missing ({pct:.2f} %; "
+              f"{len(run.gaps)} gap(s) of TRUTH frames, longest {longest} steps{after})", file=sys.stderr)
+        if pct > max_missing_pct:
+            raise UsageError(f"{log}: {missing} of {expected} steps missing ({pct:.2f} %), more than "
+                             f"{max_missing_pct:g} %: refusing to score (--max-missing PCT to change)")
+    # the demand_* scores lack the missing steps and those in gaps of pedal frames: the same rule
+    if unknown and 100.0 * (missing + unknown) / expected > max_missing_pct:
+        raise UsageError(f"{log}: the driver's demand is unknown at {missing + unknown} of {expected} steps "
+                         f"({100.0 * (missing + unknown) / expected:.2f} %: {missing} missing, {unknown} in gaps of "
+                         f"{dbc.PEDAL} frames), more than {max_missing_pct:g} %: refusing to score "
+                         "(--max-missing PCT to change)")
 
 
 def _where(gaps, shown: int = 5) -> str:
