@@ -17,14 +17,16 @@ from plant.params import ThrottleParams
 def response_limits(s, params: ThrottleParams) -> list[float]:
     """Per rising edge of the target: the lag at 90 % a time-optimal motion (full drive, which
     reaches 90 % first: plant.dynamics.reach_time) starting when the target starts to rise would
-    have; 0 where the target itself is slower than that."""
+    have. Negative where the target itself is slower than that (a ramp): the valve can cross
+    before the target does, and the limit says by how much at most (it was clamped to 0, which
+    a valve leading a ramp by a millisecond "beat")."""
     out = []
     for e in s.edges:
         try:
             t90 = reach_time(e.low_deg, e.high_deg, params, fraction=RISE_FRACTION)
         except ValueError:
             continue
-        out.append(max(0.0, e.start_s + t90 - e.target_cross_s))
+        out.append(e.start_s + t90 - e.target_cross_s)
     return out
 
 

@@ -482,3 +482,23 @@ def test_rise_limits_are_never_slower_than_full_drive_on_the_plant(low, high):
     for limit in demand_response_limits(Tracked, p) + response_limits(Tracked, p):
         assert limit <= reach + 2e-5          # the body's first-order error at 10 us
         assert limit == pytest.approx(reach, abs=5e-5)
+
+
+def test_the_lag_limit_behind_a_ramp_is_negative_never_clamped_to_zero():
+    # a target ramp 10 -> 30 deg from 1.0 s at 50 deg/s crosses its 90 % (28 deg) at 1.36 s; a
+    # full-drive valve starting at 1.0 s crosses it at 1.0 s + (the body's own time at full
+    # duty, an integrator independent of plant.dynamics), some 0.33 s before the target: that
+    # is the least lag at 90 %, and a valve leading the ramp by 1 ms (test 1's kf-stbc) is above it
+    from bench.metrics import RisingEdge
+    from bench.scoring import response_limits
+
+    p = dataclasses.replace(ThrottleParams(), backlash_deg=0.0, substep_s=1e-5)
+    reach = _full_drive_crossing_s(p, 10.0, 28.0)
+    edge = RisingEdge(1.0, 10.0, 30.0, 1.36, 1.359)
+
+    class Tracked:
+        edges = [edge]
+
+    limit, = response_limits(Tracked, p)
+    assert limit == pytest.approx(1.0 + reach - 1.36, abs=5e-5)
+    assert limit < -0.3 and edge.response_s == pytest.approx(-0.001) and edge.response_s >= limit
