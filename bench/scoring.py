@@ -17,14 +17,16 @@ from plant.params import ThrottleParams
 def response_limits(s, params: ThrottleParams) -> list[float]:
     """Per rising edge of the target: the lag at 90 % a time-optimal motion (full drive, which
     reaches 90 % first: plant.dynamics.reach_time) starting when the target starts to rise would
-    have; 0 where the target itself is slower than that."""
+    have. Negative where the target itself is slower than that (a ramp): the valve can cross
+    before the target does, and the limit says by how much at most (it was clamped to 0, which
+    a valve leading a ramp by a millisecond "beat")."""
     out = []
     for e in s.edges:
         try:
             t90 = reach_time(e.low_deg, e.high_deg, params, fraction=RISE_FRACTION)
         except ValueError:
             continue
-        out.append(max(0.0, e.start_s + t90 - e.target_cross_s))
+        out.append(e.start_s + t90 - e.target_cross_s)
     return out
 
 
@@ -74,6 +76,7 @@ def score_record(run, params: ThrottleParams, start_s: float | None = None) -> d
         "duration_s": float(run.t[-1] - run.t[0] + 1e-3), "scored_from_s": s.start_s, "start_s": s.start_s,
         "steps": len(run), "steps_expected": run.steps_expected or len(run), "missing_steps": run.missing_steps,
         "cut_steps": run.cut_steps, "missing_tps": run.missing_tps,
+        "missing_pedal": run.missing_pedal, "demand_unknown_steps": run.demand_unknown_steps,
         "reference": "ECU target (keys without prefix) and driver demand (demand_*)",
         "demand_max_deg": d.max_deg, "demand_rms_deg": d.rms_deg, "demand_sseb_deg": d.sseb_deg,
         "demand_teb_deg": d.teb_deg, "demand_teb_parts": d.teb_parts, "demand_scored_from_s": d.start_s,
