@@ -231,9 +231,13 @@ def test_forged_sync_requests_neither_desynchronise_nor_stop_the_run(bench):
     answers, every ETC_TPS (or, on the plant's side, ETC_MOTOR_CMD) frame failed, and the lockstep
     run stopped within 0.2 simulated seconds (U1107, U0107, LimpHome; the plant's "the ECU stopped
     answering"). Now every forged request is refused by both nodes and nothing else happens."""
-    out, plant_err = bench.attack("sync", "--count", "3000", "--duration", "6", "--seed", "3")
+    # the attack (about 3 s: 200 bursts, one per 1/64 s) must end while the plant still runs: the
+    # state it reads at its end is then the run's, not that of an ECU whose plant has stopped for
+    # longer than the ETC_TPS backstop (1 s: U0107, LimpHome), as 3000 requests (5.9 s) were
+    # beside a 6 s lockstep run at 3x real time
+    out, plant_err = bench.attack("sync", "--count", "1600", "--duration", "6", "--seed", "3", sim_s=2 * SIM_S)
     ecu_err = bench.finish()
-    valve_followed_the_ecu(bench.log)                     # every tick answered, the valve on target
+    valve_followed_the_ecu(bench.log, round(2 * SIM_S * 1000))                     # every tick answered, the valve on target
     sent = int(re.search(r"attack: (\d+) forged sync requests", out).group(1))
     assert sent >= 400, out
     assert "ECU state: Normal" in out and "SecOC failed 0," in out, out
