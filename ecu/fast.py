@@ -3,7 +3,7 @@
 Each computation is the node's own function or kernel, compiled here or called from here, so a
 compiled run equals the node code's. What this module writes itself is the order of the healthy
 step's decisions and DTC counters in place of a DtcMemory; the checks are the safety monitor's
-own (ecu.diagnostics.safety: band_faults, tracks_disagree, off_target, compiled):
+own (ecu.diagnostics.safety: band_faults, tracks_disagree, tps_correlation, off_target, compiled):
 
 * :func:`tps_angle` is :meth:`ecu.sensing.TpsDecoder.angle` (its function, compiled);
   :func:`target_series` runs :class:`ecu.sensing.PedalTarget` (pedal samples every 2 ms to the
@@ -71,7 +71,7 @@ from ecu.estimation.klf import KLFConfig, klf_data
 from ecu.model import NominalModel
 from ecu.diagnostics import dtc
 from ecu.diagnostics import monitoring as mon
-from ecu.diagnostics.safety import SafetyConfig, band_faults, frozen, off_target, tracks_disagree
+from ecu.diagnostics.safety import SafetyConfig, band_faults, frozen, off_target, tps_correlation, tracks_disagree
 from ecu.sensing import (PedalTarget, TpsDecoder, mean_track_angle, pedal_sample, target_at, tps_measurement,
                          track_angles)
 
@@ -107,8 +107,8 @@ ECU_CONSTANTS = np.dtype([
     # calibration [safety] (SafetyConfig): the TPS fault bands (V), the tracks' correlation
     # limit and the tracking error (rad), the supply floor (V), the pedal's fault bands (V) and
     # correlation limit (pedal fraction), the DTCs' debounce counts (confirm, heal), the
-    # Degraded target limit (rad)
-    ("tps_low_V", f8), ("tps_high_V", f8), ("tps_correlation", f8),
+    # Degraded target limit (rad); the weight of P2135's mean (1 / its confirm count)
+    ("tps_low_V", f8), ("tps_high_V", f8), ("tps_correlation", f8), ("corr_weight", f8),
     ("tracking_error", f8), ("supply_min_V", f8), ("app1_low_V", f8), ("app1_high_V", f8),
     ("app2_low_V", f8), ("app2_high_V", f8), ("app_correlation", f8),
     ("confirm_p0122", i8), ("confirm_p0123", i8), ("confirm_p0222", i8), ("confirm_p0223", i8),
@@ -128,6 +128,8 @@ SAFETY_STATE = np.dtype([
     ("p0122", i8), ("p0123", i8), ("p0222", i8), ("p0223", i8), ("p2135", i8), ("p2101", i8),
     # P0121/P0221 (frozen track): their counters and the voltages of the last frame (NaN: none)
     ("p0121", i8), ("p0221", i8), ("last_v1", f8), ("last_v2", f8),
+    # P2135: the exponential mean of TPS1 - TPS2 (rad; ecu.diagnostics.safety.tps_correlation)
+    ("corr_mean", f8),
     # limp-home latched (1); the FLAG_* branches met; the steps without the motor driven
     ("limp", i8), ("unsupported", i8), ("limp_steps", i8),
     # steps so far; P1630: estimator re-initialisations in the run and the step (1-based) of
@@ -243,6 +245,7 @@ def _safety_constants(cal: Calibration, e) -> None:
     dtcs = {c.code: c for c in cfg.dtc_configs()}
     e.tps_low_V, e.tps_high_V = cfg.tps_fault_low_V, cfg.tps_fault_high_V
     e.tps_correlation = math.radians(cfg.tps_correlation_deg)
+    e.corr_weight = 1.0 / dtcs["P2135"].confirm_count          # SafetyMonitor.configure's
     e.tracking_error = math.radians(cfg.tracking_error_deg)
     e.supply_min_V = cfg.supply_min_control_V
     e.app1_low_V, e.app1_high_V = cfg.app1_fault_low_V, cfg.app1_fault_high_V
@@ -316,7 +319,7 @@ _target_at = njit(cache=False)(target_at)
 _monitor_step = njit(cache=False)(mon.monitor_step)
 _app_positions = njit(cache=False)(app_positions)
 _band_faults = njit(cache=False)(band_faults)
-_tracks_disagree = njit(cache=False)(tracks_disagree)
+_tps_correlation = njit(cache=False)(tps_correlation)
 _frozen = njit(cache=False)(frozen)
 _off_target = njit(cache=False)(off_target)
 
@@ -453,9 +456,12 @@ def ecu_step(ec, ss, d, st, v1, v2, r, dr, ddr, supply_V):
     if m.p0121 >= e.confirm_p0121 or m.p0221 >= e.confirm_p0221:
         m.unsupported |= FLAG_TPS_FROZEN
     if in1 and in2:
-        m.p2135 = _debounce(m.p2135, _tracks_disagree(a1, a2, e.tps_correlation), e.confirm_p2135, e.heal_p2135)
+        m.corr_mean, disagree = _tps_correlation(m.corr_mean, a1, a2, e.corr_weight, e.tps_correlation)
+        m.p2135 = _debounce(m.p2135, disagree, e.confirm_p2135, e.heal_p2135)
         if m.p2135 >= e.confirm_p2135:
             m.unsupported |= FLAG_TPS_CORRELATION
+    else:
+        m.corr_mean = 0.0                     # (SafetyMonitor.tps_frame: not judged)
     z, tracks = _tps_measurement(in1, in2, a1, a2, tps_angle(ec, v1, v2))
     have = tracks != 0
     if supply_V < e.supply_min_V:

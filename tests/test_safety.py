@@ -177,6 +177,78 @@ def test_p2135_never_keeps_the_wrong_track(controller, at, offset):
     assert run.state[-1] in (STATE_DEGRADED, STATE_LIMP_HOME)
 
 
+class _IntermittentTrack2:
+    """The plant's TPS with track 2 reading ``offset_deg`` too far open from ``start_s`` on, in
+    every frame but one in ``period`` (an intermittent contact that is bad most of the time):
+    the frames that agree keep the per-frame disagreement from ever making P2135's 10 in a
+    row. One read per tick (PlantSim.frames)."""
+
+    def __init__(self, tps, start_s, offset_deg, period):
+        object.__setattr__(self, "_inner", tps)
+        object.__setattr__(self, "_on", lambda k: k * DT >= start_s and k % period != 0)
+        object.__setattr__(self, "_offset", offset_deg)
+        object.__setattr__(self, "_k", 0)
+
+    def __getattr__(self, name):
+        return getattr(self._inner, name)
+
+    def read(self, angle_deg):
+        self._inner.track2_offset_deg = self._offset if self._on(self._k) else 0.0
+        object.__setattr__(self, "_k", self._k + 1)
+        return self._inner.read(angle_deg)
+
+
+@pytest.mark.parametrize("controller", ["pid", "sbcklf"])
+@pytest.mark.parametrize("offset, period", [(20.0, 10), (20.0, 5), (6.0, 10)])
+def test_an_intermittent_track_off_in_most_frames_is_p2135_and_never_normal_off_target(controller, offset, period):
+    """Track 2 off by ``offset`` in all but one frame in ``period`` from 0.8 s (the step's 50
+    deg held). The ECU's measurement, the mean of the tracks, is off by offset / 2 in those
+    frames, (period - 1) / period x offset / 2 on average (9 deg for 20 deg at 9 in 10), and the
+    loop puts the valve there: before, the agreeing frame reset P2135's debounce, and the ECU
+    stayed Normal, no DTC, the true valve 8-9 deg off the target to the end. Judged on the
+    plant's truth: P2135, TPS2 blamed (Degraded on TPS1, which reads right), and while Normal
+    the valve never more than the static band (5 deg) off the target. By hand (weight 1/10,
+    limit 2 deg): the frame test fails from the first bad frame (0.801 s; 0.8 s is a good one);
+    the mean after the first 9 bad frames is offset (1 - 0.9^9) = 0.61 offset (3.7 deg for 6
+    deg), 0.9 of it after the good frame that follows (3.3 deg > 2, and more after each cycle),
+    so from 0.801 s the test fails in every frame and P2135 confirms at its 10th, 0.810 s."""
+    run = simulate(controller=controller, duration=1.2,
+                   tps_wrap=lambda tps: _IntermittentTrack2(tps, 0.8, offset, period))
+    n = run.core.dtcs.config("P2135").confirm_count
+    assert "P2135" in run.confirmed()
+    t = run.first(run.state != STATE_NORMAL)
+    assert 0.8 < t <= 0.8 + (n + 4) * DT
+    after = run.t >= t
+    assert set(run.state[after]) == {STATE_DEGRADED} and set(run.tracks[after]) == {1}
+    normal = (run.state == STATE_NORMAL) & (run.t > 0.7)       # the step's 50 deg settled
+    assert np.abs(run.true_deg[normal] - run.target_deg[normal]).max() < 5.0
+    assert np.abs(run.true_deg[run.t > t + 0.3] - 30.0).max() < 2.0    # on TPS1, Degraded's limit
+
+
+def test_the_tps_correlation_test_fails_on_the_frame_or_on_the_mean_by_hand():
+    """tps_correlation against a hand recursion (weight 0.1, limit 2 deg): 20 deg apart fails in
+    that frame and leaves the mean at 2.0 (not beyond); a frame that agrees passes, 1.8; 20 deg
+    apart again, 1.8 + 0.1 (20 - 1.8) = 3.62; agreeing frames then fail on the mean while
+    3.62 x 0.9^j > 2, j <= 5 (2.14), and pass from the 6th (1.92). The node's function and the
+    compiled one agree."""
+    from ecu import fast
+    from ecu.diagnostics.safety import tps_correlation
+    r = math.radians
+    for check in (tps_correlation, fast._tps_correlation):
+        m, failed = check(0.0, r(40.0), r(20.0), 0.1, r(2.0))
+        assert failed and math.degrees(m) == pytest.approx(2.0)
+        m, failed = check(m, r(30.0), r(30.0), 0.1, r(2.0))
+        assert not failed and math.degrees(m) == pytest.approx(1.8)      # 2 x 0.9: not beyond
+        m, _ = check(m, r(40.0), r(20.0), 0.1, r(2.0))
+        assert math.degrees(m) == pytest.approx(3.62)
+        results = []
+        for _ in range(7):
+            m, failed = check(m, r(30.0), r(30.0), 0.1, r(2.0))
+            results.append(failed)
+        assert results == [True] * 5 + [False] * 2                      # 3.62 x 0.9^j > 2 for j <= 5
+        assert math.degrees(m) == pytest.approx(3.62 * 0.9 ** 7)
+
+
 @pytest.mark.parametrize("controller", ["pid", "sbcklf"])
 def test_both_tracks_frozen_in_range_is_limp_home_within_the_frozen_debounce(controller):
     """A reviewer's case: both tracks frozen at their reading at 0.8 s, after the step to 50 deg.

@@ -14,8 +14,8 @@ P0122/3  TPS1 voltage below/above its fault band              every TPS frame   
 P0222/3  TPS2 voltage below/above its fault band              every TPS frame     track 2 out
 P0121/   TPS1 / TPS2 frozen: the same ADC code as in the last  every TPS frame     that track out
 P0221    valid frame (tps_frozen, in range only)               (track in range)    (both: limp-home)
-P2135    |TPS1 angle - TPS2 angle| > tps_correlation_deg      TPS frame, both in  blamed track out,
-                                                              range               or limp-home
+P2135    |TPS1 angle - TPS2 angle| > tps_correlation_deg,     TPS frame, both in  blamed track out,
+         in the frame or on average (tps_correlation)         range               or limp-home
 P2122/3  APP1 voltage below/above its fault band              every pedal frame   APP1 out
 P2127/8  APP2 voltage below/above its fault band              every pedal frame   APP2 out
 P2121/   APP1 / APP2 frozen: the same ADC code as in the       every pedal frame   that track out
@@ -269,6 +269,20 @@ def tracks_disagree(x1, x2, limit: float):
     return abs(x1 - x2) > limit
 
 
+def tps_correlation(mean: float, a1: float, a2: float, weight: float, limit: float):
+    """P2135's test result on one TPS frame, and the new mean: the track angles ``a1``, ``a2``
+    more than ``limit`` apart in this frame, or on average, ``mean`` being the exponential mean
+    of a1 - a2 with ``weight`` (1 / P2135's confirm count: the mean over about the frames a
+    failure takes to confirm). The mean is what biases the measurement, their average: a track
+    off by X in a fraction d of the frames moves it by d X / 2, and with one frame in ten in
+    agreement the per-frame test alone never made the debounce's 10 in a row (a track off by 20
+    deg on 9 of 10 frames left the valve 9 deg off target, Normal, no DTC). Plain arithmetic
+    (SafetyMonitor.tps_frame, compiled in ecu.fast.ecu_step); returns (mean, failed)."""
+    d = a1 - a2
+    mean += weight * (d - mean)
+    return mean, abs(d) > limit or abs(mean) > limit
+
+
 def off_target(z: float, target: float, limit: float) -> bool:
     """The measured angle more than ``limit`` from the target: P2101's test result."""
     return abs(z - target) > limit
@@ -412,6 +426,7 @@ class SafetyMonitor:
         dt = self.dt
         self.cfg = cfg
         self._corr = math.radians(cfg.tps_correlation_deg)
+        self._corr_weight = 1.0 / next(c.confirm_count for c in cfg.dtc_configs() if c.code == "P2135")
         self._max_res = math.radians(cfg.observer_max_residual_deg)
         self._margin = math.radians(cfg.observer_margin_deg)
         self._track_err = math.radians(cfg.tracking_error_deg)
@@ -442,6 +457,7 @@ class SafetyMonitor:
         self._res = [0.0, 0.0, 0]        # residual sums of track 1, 2 and their count
         self._window_v = (0.0, 0.0)      # the voltages at the start of the disagreement
         self._varied = [False, False]    # whether each track's voltage changed since
+        self._corr_mean = 0.0            # P2135: exponential mean of TPS1 - TPS2 (rad, tps_correlation)
         self.blame: int | None = None    # P2135: 1 or 2 = that track is wrong, 0 = cannot tell
         self._latch_rev = -1
         self._latch_blame: int | None = None
@@ -497,11 +513,14 @@ class SafetyMonitor:
         agree = True
         bad1, bad2 = self._latches()[:2]
         if in1 and in2 and not (bad1 or bad2):   # a track already out has told what is wrong
-            agree = not tracks_disagree(a1, a2, self._corr)
+            self._corr_mean, disagree = tps_correlation(self._corr_mean, a1, a2, self._corr_weight, self._corr)
+            agree = not disagree
             rep("P2135", not agree)
             if not agree and self.dtcs.failed("P2135") and self.blame is None:
                 self._decide_blame()
             bad1, bad2 = self._latches()[:2]
+        else:
+            self._corr_mean = 0.0                # not judged: the mean starts afresh when it is again
         z, self.tracks = tps_measurement(in1 and not bad1, in2 and not bad2, a1, a2, self.tps.angle(v1, v2))
         # the observer: corrected only by samples that agree (or by the one trusted track)
         if self.tracks == 0:
