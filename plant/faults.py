@@ -13,6 +13,7 @@ __all__ = ["FAULTS", "Fault", "parse_fault"]
 #: Fault name -> (default value, unit, help).
 FAULTS = {
     "tps2-drift": (5.0, "deg", "TPS track 2 offset"),
+    "tps2-intermittent": (20.0, "deg", "TPS track 2 offset in 9 of every 10 frames (an intermittent contact)"),
     "tps1-stuck": (None, "V", "TPS track 1 frozen (default: at its reading at START)"),
     "tps2-stuck": (None, "V", "TPS track 2 frozen (default: at its reading at START)"),
     "app1-stuck": (None, "V", "pedal track APP1 frozen (default: at its reading at START)"),

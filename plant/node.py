@@ -37,6 +37,9 @@ Fault injection (``plant --fault NAME[=VALUE][@START[:END]]``, :func:`plant.faul
 acts from simulated time START (default 0) until END (default: the end of the run):
 
 ``tps2-drift[=DEG]``     TPS track 2 reads DEG (default 5.0) degrees too far open
+``tps2-intermittent[=DEG]`` TPS track 2 reads DEG (default 20.0) degrees too far open in 9 of
+                         every 10 frames (ticks k with k mod 10 != 0): an intermittent contact
+                         that is bad most of the time
 ``tps1-stuck[=V]``       TPS track 1 frozen at V volts (default: what it read at START)
 ``tps2-stuck[=V]``       the same for track 2
 ``app1-stuck[=V]``       pedal track APP1 frozen at V volts (default: what it read at the first
@@ -179,6 +182,8 @@ class PlantSim:
                 continue
             if f.name == "tps2-drift":
                 tps.track2_offset_deg = f.value
+            elif f.name == "tps2-intermittent":
+                tps.track2_offset_deg = 0.0 if int(round(t / self.dt)) % 10 == 0 else f.value
             elif f.name in ("tps1-stuck", "tps2-stuck"):
                 value = f.value if f.value is not None else self._frozen.get(f.name)
                 if value is None:

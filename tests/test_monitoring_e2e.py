@@ -95,3 +95,14 @@ def test_step_overrun_is_a_level_3_fault(tmp_path):
     out, state, first_out = run_and_judge(tmp_path, {"P0606"}, LIMP_HOME, controller="pid", scenario="step",
                                           duration_s=1.0, injects=["step-overrun=2@0.6:0.65"])
     assert int(np.argmax(state == LIMP_HOME)) == 603                 # 600, 601, 602 over budget
+
+
+def test_an_intermittent_track_is_p2135_and_degraded_on_the_other(tmp_path):
+    # track 2 20 deg too far open in 9 frames of 10 from 0.8 s (plant --fault tps2-intermittent):
+    # the frame that agrees reset P2135's count, and the ECU stayed Normal, no DTC, the valve
+    # 8.9 deg short of the 50 deg target (679 steps out of band to the end of the run); the mean
+    # of TPS1 - TPS2 now fails the test in every frame from 0.801 s, P2135 at the 10th
+    out, state, first_out = run_and_judge(tmp_path, {"P2135"}, DEGRADED, controller="sbcklf", scenario="step",
+                                          duration_s=1.5, faults=["tps2-intermittent=20@0.8"])
+    assert first_out is None
+    assert int(np.argmax(state == DEGRADED)) == 810

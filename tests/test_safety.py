@@ -225,6 +225,24 @@ def test_an_intermittent_track_off_in_most_frames_is_p2135_and_never_normal_off_
     assert np.abs(run.true_deg[run.t > t + 0.3] - 30.0).max() < 2.0    # on TPS1, Degraded's limit
 
 
+def test_the_plant_fault_tps2_intermittent_offsets_track_2_in_9_frames_of_10_and_is_p2135():
+    """``plant --fault tps2-intermittent=20@0.8``: the plant's track 2 reads 20 deg too far open
+    at every tick from 0.8 s but those with k mod 10 = 0 (checked on the plant's own frames,
+    decoded by the bus contract's transfer, against the true angle), and the ECU (sbcklf) sets
+    P2135 at its 10th failing frame, 0.810 s (0.800 s agrees), and runs Degraded on TPS1."""
+    sim = PlantSim(dataclasses.replace(scenarios.get("step"), duration_s=0.9), ThrottleParams(), seed=1, dt=DT,
+                   faults=[parse_fault("tps2-intermittent=20@0.8")])
+    for k in range(790, 830):
+        frames = dict(sim.frames(k))
+        a1, a2 = tps_angles_deg(frames[dbc.TPS]["TPS1_Voltage"], frames[dbc.TPS]["TPS2_Voltage"])
+        expected = 20.0 if k >= 800 and k % 10 else 0.0
+        assert a2 - a1 == pytest.approx(expected, abs=0.5), k
+    run = simulate(["tps2-intermittent=20@0.8"], controller="sbcklf")
+    assert run.confirmed() == {"P2135"}
+    assert run.first(run.state != STATE_NORMAL) == pytest.approx(0.810)
+    assert set(run.tracks[run.t >= 0.810]) == {1} and set(run.state[run.t >= 0.810]) == {STATE_DEGRADED}
+
+
 def test_the_tps_correlation_test_fails_on_the_frame_or_on_the_mean_by_hand():
     """tps_correlation against a hand recursion (weight 0.1, limit 2 deg): 20 deg apart fails in
     that frame and leaves the mean at 2.0 (not beyond); a frame that agrees passes, 1.8; 20 deg
