@@ -46,10 +46,11 @@ def out_of_band_steps(bounds, true_deg: np.ndarray, target_deg: np.ndarray, supp
     slew = bounds.slew(supply_V) * bounds.dt
     true = np.radians(true_deg[:n_run])
     target = np.radians(target_deg[:n_run])
-    rs = true[0] if n_run else 0.0
+    lag = rs = true[0] if n_run else 0.0
     out = 0
     for k in range(n_run):
-        rs += max(-slew, min(slew, (target[k] - rs) * bounds.a_tau))
+        lag += max(-slew, min(slew, (target[k] - lag) * bounds.a_tau))
+        rs += (lag - rs) * bounds.lp_a            # the reference valve: the lag through the mechanical corner
         out += abs(true[k] - target[k]) > bounds.static_band + abs(target[k] - rs)
     return int(out)
 

@@ -21,7 +21,7 @@ from ecu.diagnostics.flow import CP_CONTROL, CP_INPUT, CP_MONITOR, CP_OUTPUT, CP
 from ecu.diagnostics.inject import Injector, parse_inject
 from ecu.diagnostics.monitoring import (EV_ESTIMATOR, EV_ESTIMATOR_PASSED, EV_FAILED, EV_OSCILLATION,
                                         EV_OSCILLATION_PASSED, EV_TRACKING, EV_TRACKING_PASSED, EV_WRONG_DIRECTION,
-                                        EV_WRONG_DIRECTION_PASSED, N_S, FunctionMonitor, MonitorBounds, monitor_step)
+                                        EV_WRONG_DIRECTION_PASSED, N_S, S_BAND, FunctionMonitor, MonitorBounds, monitor_step)
 from ecu.node import EcuCore
 from ecu.diagnostics.safety import STATE_DEGRADED, STATE_LIMP_HOME, STATE_NORMAL
 from bench import inprocess
@@ -86,31 +86,75 @@ def first(events, bit):
 
 
 def test_a_stuck_valve_leaves_the_band_as_the_reference_valve_closes_in():
-    # target 50 deg, the valve stuck at 20 (driven open: no wrong direction). r_s starts at 20
-    # and is rate-limited (0.02276 x 30 deg = 0.68 > 0.4187 deg a step): after k steps it is at
-    # 20 + 0.4187 k; the error 30 deg exceeds 5 + (50 - r_s) once r_s > 25, i.e. from step
-    # k = ceil(5 / 0.4187) = 12 (index 11); +2 a step from there: 40 at the 20th failed step
+    # target 50 deg, the valve stuck at 20 (driven open: no wrong direction). The lag l starts at
+    # 20 and is rate-limited (0.02276 x 30 deg = 0.68 > 0.4187 deg a step) while l < 50 - 0.4187
+    # / 0.02276 = 31.6 deg: l = 20 + 0.4187 k; r_s is l through the mechanical corner, a = 1 - q,
+    # q = exp(-alpha dt) = 0.90704, so l - r_s = 0.4187 q (1 - q^k) / (1 - q) (e_k = q (e_k-1 +
+    # 0.4187), e_0 = 0) and r_s = 20 + 0.4187 (k - 9.757 (1 - q^k)); the error 30 deg exceeds 5 +
+    # (50 - r_s) once r_s > 25: k - 9.757 (1 - q^k) > 5 / 0.4187 = 11.94, k = 21 (12.50; k = 20:
+    # 11.63), index 20; +2 a step from there: 40 at the 20th failed step. (Before the mechanical
+    # corner r_s was l itself, out from index 11: the reference valve took its full speed at once.)
     n = 60
     ev = run_monitor(bounds(), np.full(n, 20 * DEG), np.full(n, 50 * DEG), u=np.full(n, 11.0))
-    k_out = math.ceil(5.0 / STEP_SLEW_DEG) - 1
-    assert k_out == 11
+    q = math.exp(-ALPHA * DT)
+    k_out = next(k for k in range(1, n) if STEP_SLEW_DEG * (k - q * (1 - q ** k) / (1 - q)) > 5.0) - 1
+    assert k_out == 20
     assert first(ev, EV_TRACKING) == k_out + 19
     assert first(ev, EV_WRONG_DIRECTION) is None and first(ev, EV_ESTIMATOR) is None
+
+
+def reference_valve(r, start, slew_step=SLEW_12V * DT):
+    """r_s written out from the README's definition: the rate-limited lag, through the mechanical corner."""
+    rs = np.empty(len(r))
+    lag = x = start
+    a_m = 1.0 - math.exp(-ALPHA * DT)
+    for k in range(len(r)):
+        lag += max(-slew_step, min(slew_step, (r[k] - lag) * A_TAU))
+        x += (lag - x) * a_m
+        rs[k] = x
+    return rs
 
 
 def test_a_valve_following_the_reference_valve_itself_never_trips():
     # the slowest acceptable valve: exactly r_s (hand-integrated here), 4.9 deg off on top
     n = 600
     r = np.where(np.arange(n) < 100, 20 * DEG, 70 * DEG)
-    rs = np.empty(n)
-    x = 20 * DEG
-    for k in range(n):
-        x += max(-SLEW_12V * DT, min(SLEW_12V * DT, (r[k] - x) * A_TAU))
-        rs[k] = x
+    rs = reference_valve(r, 20 * DEG)
     ev = run_monitor(bounds(), rs + 4.9 * DEG, r, u=np.full(n, 6.0))
     assert not (ev & EV_FAILED).any()
     ev = run_monitor(bounds(), rs - 5.2 * DEG, r, u=np.full(n, 6.0))     # just outside: confirms
     assert first(ev, EV_TRACKING) is not None
+
+
+def test_the_reference_valve_takes_its_speed_through_the_mechanical_corner():
+    # On a 20 -> 50 deg step a valve on the old reference (the rate-limited lag alone: full speed
+    # in the first step) is up to slew / alpha = 4.29 deg ahead of the new one, inside the static
+    # band, and never trips; r_s rises monotonically to 50 deg and never passes it (two lags in
+    # series). A 1 deg step (no rate limit) is 90 % done in 0.1117 s: 1 - (t1 exp(-t/t1) - t2
+    # exp(-t/t2)) / (t1 - t2), t1 = 43.43 ms, t2 = 10.25 ms; at 0.1 s 86.9 %.
+    n = 400
+    r = np.full(n, 50 * DEG)
+    old = np.empty(n)
+    x = 20 * DEG
+    for k in range(n):
+        x += max(-SLEW_12V * DT, min(SLEW_12V * DT, (r[k] - x) * A_TAU))
+        old[k] = x
+    assert math.degrees(SLEW_12V / ALPHA) == pytest.approx(4.29, abs=0.01)
+    b = bounds()
+    mc, ms = b.constants(), [0.0] * N_S
+    band = []
+    for k in range(n):
+        ev = monitor_step(mc, ms, float(old[k]), float(r[k]), float(old[k]), 6.0, 12.0, True)
+        assert not ev & EV_FAILED
+        band.append(ms[S_BAND])
+    rs = r - (np.array(band) - b.static_band)               # band = static + |r - r_s|, r_s <= r here
+    assert np.allclose(rs, reference_valve(r, old[0]), rtol=0, atol=1e-12)     # (it starts at z)
+    assert (np.diff(rs) >= 0).all() and rs.max() <= 50 * DEG
+    assert (np.abs(old - r) <= np.array(band)).all()
+    # (the rate limit holds for 27 steps only, l reaching 31.6 deg: 3.44 deg of the 4.29)
+    assert 3.4 < (old - rs).max() / DEG < 4.29
+    small = reference_valve(np.full(200, 21 * DEG), 20 * DEG) / DEG - 20.0
+    assert 0.86 < small[99] < 0.88 and 110 <= int(np.argmax(small >= 0.9)) <= 112
 
 
 @pytest.mark.parametrize("pattern, fires_at", [((1, 0), 76), ((1, 1, 0, 0, 0), 181), ((1, 0, 0), None),
@@ -209,8 +253,13 @@ def test_each_test_completes_once_it_could_have_confirmed_a_failure():
     m = 100
     ev = run_monitor(bounds(), np.full(m, 30 * DEG), np.full(m, 50 * DEG), u=np.full(m, 11.0))
     assert first(ev, EV_WRONG_DIRECTION_PASSED) == 30 and first(ev, EV_WRONG_DIRECTION) is None
-    # a valve outside the band before its 20th step has no tracking pass (it fails at 30 instead)
-    assert first(ev, EV_TRACKING_PASSED) is None and first(ev, EV_TRACKING) is not None
+    # a valve outside the band before its 20th step has no tracking pass: one that closes 0.5 deg
+    # a step from 30 deg against the 50 deg target is out at index j once 0.5 j + (r_s - 30) > 5
+    # deg, r_s - 30 = 0.4187 (j + 1 - 9.757 (1 - q^(j + 1))) (above): j = 8, 4 + 1.379 (j = 7:
+    # 3.5 + 1.135), and fails at its 20th step out, index 27
+    closing = 30 * DEG - 0.5 * DEG * np.arange(m)
+    ev = run_monitor(bounds(), closing, np.full(m, 50 * DEG), u=np.full(m, 11.0))
+    assert first(ev, EV_TRACKING_PASSED) is None and first(ev, EV_TRACKING) == 27
     # closing away from the target: the failure, never the pass
     ev = run_monitor(bounds(), np.full(m, 30 * DEG), np.full(m, 50 * DEG), u=np.full(m, -3.0))
     assert first(ev, EV_WRONG_DIRECTION) == 30 and first(ev, EV_WRONG_DIRECTION_PASSED) is None
@@ -468,6 +517,30 @@ def lockstep(controller, scenario="step", duration=1.2, injects=(), overrides=No
         names.append(core.controller.name)
     a = np.array(rows)
     return Run(core, a[:, 0], a[:, 1], a[:, 2], names)
+
+
+@pytest.mark.parametrize("sample, controller", [(188, "sbcklf"), (188, "bc"), (253, "stbc")])
+def test_a_hot_production_unit_on_a_pedal_step_is_no_p2119(sample, controller):
+    """Healthy units of the sweep's production spread (bench.variants, seed 0) on the pedal step
+    20 -> 50 deg, the node code: sample 188 (108 degC: Ra 1.58 ohm, kt -28 %, J +18 %), 253 (120
+    degC: Ra 1.89 ohm). Their valves accelerate more slowly than the reference valve did when it
+    took its full speed in the first step: the true valve was 19-22 steps beyond that band and
+    P2119 set, LimpHome, in a healthy unit. Judged here on the plant's truth: the valve reaches
+    the target (within 2 deg from 0.25 s after the step to the end) and the ECU stays Normal
+    with no DTC at all."""
+    from bench.variants import BASE_PLANT, draw
+    from plant import units
+    v = draw(0, sample)
+    cal = calibration.load()
+    core = EcuCore(CODEC, cal, make(controller, cal, DT))
+    sim = PlantSim(scenarios.get("step"), units.load(BASE_PLANT).params.with_overrides(v.plant), seed=v.seed,
+                   noise=v.noise, noise_rms_deg=v.noise_level_deg, dt=DT)
+    rows = [(tick.true_deg, tick.status["TargetAngle_deg"], tick.status["EcuState"])
+            for tick in inprocess.lockstep(core, sim, CODEC)]
+    true, target, state = np.array(rows).T
+    assert np.abs(true[750:] - target[750:]).max() < 2.0                 # a working valve
+    assert set(state[1:]) == {STATE_NORMAL}
+    assert core.dtcs.active_count() == 0 and not any(core.dtcs.failed_this_cycle(c) for c in core.dtcs.codes)
 
 
 def did_0130(core) -> dict:

@@ -5,9 +5,9 @@ the true angle, the target).
 
 The oracle of "out of the band" is written out here from the README's definition with the
 Table 1 numbers (tests/test_monitoring.py derives the same figures by hand): the reference
-valve r_s (first-order lag, 90 % in 0.1 s, at most 418.7 deg/s at 12 V) starting from the true
-angle, band = 5 deg + abs(target - r_s), judged on the TRUE angle (the ECU only sees the noisy
-TPS). For every run: the ECU leaves Normal within 100 ms of the valve first being out of the
+valve r_s (first-order lag, 90 % in 0.1 s, at most 418.7 deg/s at 12 V, seen through the
+mechanical time constant 1 / alpha = 10.25 ms) starting from the true angle, band = 5 deg +
+abs(target - r_s), judged on the TRUE angle (the ECU only sees the noisy TPS). For every run: the ECU leaves Normal within 100 ms of the valve first being out of the
 band while Normal, the valve is out of the band for at most 0.5 s in total while Normal, and
 the right DTC is stored (the ``ecu`` process's last line lists the stored DTCs)."""
 
@@ -26,16 +26,18 @@ pytestmark = pytest.mark.slow
 NORMAL, DEGRADED, LIMP_HOME = 1, 2, 3
 SLEW_DEG_PER_STEP = 0.41866959615361593      # tests/test_monitoring.py: 0.5 (b 0.95 12 V - load) / alpha
 A_TAU = 1.0 - math.exp(-1e-3 * math.log(10.0) / 0.1)
+A_MECH = 1.0 - math.exp(-1e-3 * 97.559)     # the mechanical corner: alpha of Table 1, 97.559 1/s
 
 
 def out_of_band(true_deg: np.ndarray, target_deg: np.ndarray, state: np.ndarray) -> np.ndarray:
-    rs = true_deg[0]
+    lag = rs = true_deg[0]
     out = np.zeros(len(true_deg), dtype=bool)
     for k in range(len(true_deg)):
         if state[k] not in (NORMAL, DEGRADED):
-            rs = true_deg[k]                  # the motor is off: the reference valve restarts with it
+            lag = rs = true_deg[k]            # the motor is off: the reference valve restarts with it
             continue
-        rs += max(-SLEW_DEG_PER_STEP, min(SLEW_DEG_PER_STEP, (target_deg[k] - rs) * A_TAU))
+        lag += max(-SLEW_DEG_PER_STEP, min(SLEW_DEG_PER_STEP, (target_deg[k] - lag) * A_TAU))
+        rs += (lag - rs) * A_MECH
         out[k] = abs(true_deg[k] - target_deg[k]) > 5.0 + abs(target_deg[k] - rs)
     return out
 

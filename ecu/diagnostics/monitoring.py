@@ -30,12 +30,24 @@ healthy valve would: a first-order lag with the 90 % response time ``response_90
 model reaches at full duty at the supply voltage now, against the spring at full travel:
 
     slew = slew_fraction * (b * duty_limit * supply_V - (ksp (travel_max - theta0) + TLH + Fs) / J) / alpha
-    r_s(k) = r_s(k-1) + clip((r - r_s(k-1)) * (1 - exp(-dt / tau)), +-slew dt)
+    l(k)   = l(k-1) + clip((r - l(k-1)) * (1 - exp(-dt / tau)), +-slew dt)
+    r_s(k) = r_s(k-1) + (l(k) - r_s(k-1)) * (1 - exp(-alpha dt))
     band   = tolerance + noise_sigmas * noise_rms + abs(r - r_s)
+
+l is the rate-limited lag; the reference valve r_s is l seen through the valve's mechanical time
+constant 1 / alpha (10.25 ms for Table 1; the coefficient of the z low-pass below): a valve
+cannot take its speed at once, the nominal model at full duty from rest reaching omega_max (1 -
+exp(-alpha t)), whose angle is exactly the ramp omega_max t through that low-pass. Without it
+the reference valve took its full speed in the first step and ran slew / alpha (4.3 deg at 12
+V) ahead of any real valve, most of the static band: on the pedal step 20 -> 50 deg, 80 of 3500
+runs of production units (hot windings: Ra 1.4-1.9 ohm, kt -10..-30 %) had the true valve beyond
+the band for 20 steps or more, up to 3.5 deg, and 48 set P2119, LimpHome (bc, stbc, sbcklf,
+sbcklf-ma; samples of seed 0; docs/monitoring.md). Two first-order lags in series never
+overshoot a step; a small step is 90 % done in 0.112 s (0.1 s for l alone).
 
 so the band is the static tolerance plus the noise while the target holds, and widens by what a
 valve with that response would still owe while the target moves (a step of the pedal, a ramp,
-a sine). r_s starts at the measurement whenever the motor starts (power-up, the end of
+a sine). l and r_s start at the measurement whenever the motor starts (power-up, the end of
 limp-home): the valve's first travel is a transient too. The test is debounced by an up/down
 counter (+``tracking_up`` per step outside the band, -``tracking_down`` inside, failed at
 ``tracking_confirm``): a valve outside the band for more than down / (up + down) of the steps
@@ -129,8 +141,8 @@ _EARLY_PASSED = EV_TRACKING_PASSED | EV_ESTIMATOR_PASSED     # the two that coun
 N_C = 28
 # --- state (ms) ---------------------------------------------------------------------------------
 (S_ON, S_RS, S_CNT, S_TRACK, S_EMA, S_ZLP, S_ANCHOR, S_STILL, S_SIDE, S_NOSC, S_AGE, S_OSC, S_WD,
- S_WDQ, S_BAND, S_ERR, S_N, S_WDN, S_DONE, S_OSCP) = range(20)
-N_S = 20
+ S_WDQ, S_BAND, S_ERR, S_N, S_WDN, S_DONE, S_OSCP, S_RSM) = range(21)
+N_S = 21
 
 
 def monitor_step(mc, ms, z, r, est, u, supply_V, running):
@@ -145,6 +157,7 @@ def monitor_step(mc, ms, z, r, est, u, supply_V, running):
     if ms[S_ON] == 0.0:                        # the motor starts: everything from the measurement
         ms[S_ON] = 1.0
         ms[S_RS] = z
+        ms[S_RSM] = z
         ms[S_ZLP] = z
         ms[S_ANCHOR] = r
         ms[S_STILL] = 0.0
@@ -171,7 +184,10 @@ def monitor_step(mc, ms, z, r, est, u, supply_V, running):
         move = -lim
     rs += move
     ms[S_RS] = rs
-    band = static + abs(r - rs)
+    rsm = ms[S_RSM]                            # through the valve's mechanical time constant
+    rsm += mc[C_LP_A] * (rs - rsm)
+    ms[S_RSM] = rsm
+    band = static + abs(r - rsm)
     err = z - r
     ms[S_BAND] = band
     ms[S_ERR] = err
