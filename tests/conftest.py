@@ -1,17 +1,33 @@
 """Fixtures shared by the test modules: the codec, the packaged calibration, an EcuCore factory,
-and the session's one compilation of the kernels.
+the session's one compilation of the kernels, and the packages' bytecode.
 
 No ECU is built at import time: a module that needs one asks for ``new_core`` (or builds one
 in a fixture of its own from :func:`support.make_core`)."""
 
 from __future__ import annotations
 
+import compileall
 import os
+from pathlib import Path
 
 import pytest
 
 from ecu import calibration
 from support import CODEC, make_core, reaped
+
+
+def pytest_configure(config):
+    """Byte-compile the project's packages once, in the controlling process, before any worker
+    starts: every ``ecu``, ``plant`` and ``etc-bench`` process the tests start imports them, and
+    without their .pyc files (a fresh clone; ``PYTHONDONTWRITEBYTECODE`` set, so no process
+    writes them) each such start compiles the sources again, about a second of CPU
+    (docs/speed.md). ``compileall`` writes the standard ``__pycache__`` files whatever that
+    variable says, and skips those that are up to date."""
+    if hasattr(config, "workerinput"):               # an xdist worker: the controller did it
+        return
+    root = Path(__file__).resolve().parents[1]
+    for package in ("dbc", "ecu", "plant", "bench"):
+        compileall.compile_dir(root / package, quiet=1)
 
 
 @pytest.fixture(scope="session", autouse=True)
