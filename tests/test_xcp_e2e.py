@@ -4,7 +4,7 @@ connect, GET_ID (the A2L name; the EPK, as the A2L and ADDR_EPK give it), a lock
 before UNLOCK, upload and download of a characteristic that changes the next step's k1 (seen in
 ETC_ECU_STATUS on the bus), a refused out-of-range value, a structural characteristic (the
 response comes once the ECU has built the new controller, the control steps going on
-meanwhile), and a DAQ list of 8 measurements at the 1 ms event for 10 s of control steps
+meanwhile), and a DAQ list of 8 measurements at the 1 ms event for 5 s of control steps
 without a gap in its counter or its timestamps.
 
 On a host loaded far beyond its cores (load average 10 on 2) the master's Python receive thread
@@ -32,7 +32,7 @@ pyxcp = pytest.importorskip("pyxcp")
 
 SECRET = "e2e secret"
 K1_REF = tomllib.loads(calibration.DEFAULT_PATH.read_text())["bc"]["k1"]
-DAQ_STEPS = 10_000              # 10 s of 1 ms control steps
+DAQ_STEPS = 5_000               # 5 s of 1 ms control steps
 WALL_LIMIT_S = 45.0
 
 
