@@ -289,17 +289,30 @@ def test_every_captured_frame_decodes_with_the_cantools_cli(lockstep_run, codec)
 
 def test_candump_capture_scores_like_the_plants_own_recording(lockstep_run, capsys):
     """``etc-bench analyze`` (its entry point, in this process: a VM start of Python costs
-    seconds) gives the same steps and metrics from candump's capture as from the plant's log."""
+    seconds) gives the same steps and metrics from candump's capture as from the plant's log when
+    the two hold the same frames; a capture that lost frames (candump in the slow VM) is scored
+    with a warning that says so, never silently otherwise."""
     from bench.cli import main as etc_bench
 
     def analyze(path):
         assert etc_bench(["analyze", str(path)]) == 0
-        first, *rest = capsys.readouterr().out.splitlines()
+        captured = capsys.readouterr()
+        first, *rest = captured.out.splitlines()
         assert first.startswith(f"{path}: ")
-        return first.removeprefix(f"{path}: "), rest
+        return (first.removeprefix(f"{path}: "), rest), captured.err
 
-    candump, own = analyze(lockstep_run["capture"]), analyze(lockstep_run["blf"])
-    assert candump == own
+    def frames(path):
+        with can.LogReader(path) as reader:
+            return Counter((m.arbitration_id, bytes(m.data)) for m in reader if not m.is_error_frame)
+
+    (candump, warned), (own, _) = analyze(lockstep_run["capture"]), analyze(lockstep_run["blf"])
+    in_capture, in_log = frames(lockstep_run["capture"]), frames(lockstep_run["blf"])
+    if candump != own:      # only where the capture lost frames, and analyze said so
+        assert in_capture != in_log, "the same frames, other scores"
+        lost = sum((in_log - in_capture).values())
+        assert lost and "missing" in warned, (f"{lost} frames of the plant's log not in the capture, "
+                                              f"{sum((in_capture - in_log).values())} the other way; "
+                                              f"analyze's warnings: {warned!r}")
     assert candump[0].startswith(f"{TICKS} steps (")
     for ref in ("vs ECU target:", "vs driver demand:"):            # both references scored
         metrics = next(ln for ln in candump[1] if ln.startswith(ref))
