@@ -304,14 +304,8 @@ def demand_on_steps(sample_steps, app1_V, steps) -> np.ndarray:
     ks = ks[order]
     d = np.interp(steps, ks, demand_deg(np.asarray(app1_V, dtype=float)[order]))
     d[steps < ks[0]] = np.nan
-    period = pedal_period(ks)
-    if period > 0:
-        u = np.unique(ks)
-        j = np.searchsorted(u, steps, side="right")       # u[j - 1] <= step < u[j]
-        inner = (j > 0) & (j < len(u))
-        span = np.where(inner, u[np.minimum(j, len(u) - 1)] - u[np.maximum(j - 1, 0)], 0.0)
-        d[inner & (span > 1.5 * period) & (steps > u[np.maximum(j - 1, 0)])] = np.nan
-        d[steps > u[-1] + period] = np.nan
+    for first, n, _ in pedal_gaps(ks, steps.max() if len(steps) else None):   # the one gap rule
+        d[(steps >= first) & (steps < first + n)] = np.nan
     return d
 
 
