@@ -38,12 +38,9 @@ l is the rate-limited lag; the reference valve r_s is l seen through the valve's
 constant 1 / alpha (10.25 ms for Table 1; the coefficient of the z low-pass below): a valve
 cannot take its speed at once, the nominal model at full duty from rest reaching omega_max (1 -
 exp(-alpha t)), whose angle is exactly the ramp omega_max t through that low-pass. Without it
-the reference valve took its full speed in the first step and ran slew / alpha (4.3 deg at 12
-V) ahead of any real valve, most of the static band: on the pedal step 20 -> 50 deg, 80 of 3500
-runs of production units (hot windings: Ra 1.4-1.9 ohm, kt -10..-30 %) had the true valve beyond
-the band for 20 steps or more, up to 3.5 deg, and 48 set P2119, LimpHome (bc, stbc, sbcklf,
-sbcklf-ma; samples of seed 0; docs/monitoring.md). Two first-order lags in series never
-overshoot a step; a small step is 90 % done in 0.112 s (0.1 s for l alone).
+the reference valve would take its full speed in the first step and run slew / alpha ahead of
+any real valve, most of the static band, so that healthy hot production units fail on a pedal
+step (docs/monitoring.md has the sweep). Two first-order lags in series never overshoot a step.
 
 so the band is the static tolerance plus the noise while the target holds, and widens by what a
 valve with that response would still owe while the target moves (a step of the pedal, a ramp,
